@@ -1,0 +1,1 @@
+"""typer commands: thin shells over library functions."""
