@@ -1,0 +1,1 @@
+"""Metrics: relations (Kümmerle), ATE/RPE, cloud metrics, feature residuals, segment lengths."""
