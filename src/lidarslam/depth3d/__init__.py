@@ -1,0 +1,21 @@
+"""Depth frames to points, registration back ends, the 3D mapper, map and mesh export.
+
+Kept light: importing :mod:`lidarslam.depth3d` loads numpy only; open3d, small_gicp and gtsam are
+loaded when the mapper is first used. ``Mapper3D`` and ``MapperConfig`` resolve lazily.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from lidarslam.depth3d.frame import Capture, DepthFrame, ImuSamples, LazyFrames, scale_intrinsics
+
+__all__ = ["Capture", "DepthFrame", "ImuSamples", "LazyFrames", "Mapper3D", "MapperConfig", "scale_intrinsics"]
+
+
+def __getattr__(name: str) -> Any:
+    if name in ("Mapper3D", "MapperConfig"):
+        from lidarslam.depth3d import mapper
+
+        return getattr(mapper, name)
+    raise AttributeError(f"module 'lidarslam.depth3d' has no attribute {name!r}")

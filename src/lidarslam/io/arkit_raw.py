@@ -1,0 +1,118 @@
+"""Raw ARKit dumps: ``metadata.json`` + ``frames.jsonl`` with per-frame intrinsics and poses.
+
+Layout::
+
+    metadata.json          device, app and scan mode (read for the capture's name only)
+    frames.jsonl           one JSON object a line: timestamp, depth_path, confidence_path, depth_width,
+                           depth_height, intrinsics_depth (3x3, already at depth resolution),
+                           camera_to_world (4x4, ARKit camera axes: x right, y up, z backward)
+    depth/*.float32        raw little-endian float32 metres, depth_height x depth_width
+    confidence/*.uint8     raw uint8 0/1/2
+
+The poses are converted to OpenCV camera axes (x right, y down, z forward) so that
+``T_world_camera @ frame.points()`` lands in the world, like every other reader here.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from lidarslam.depth3d.frame import Capture, DepthFrame, LazyFrames
+from lidarslam.errors import DepthError, ReaderError
+from lidarslam.geometry.trajectory import Trajectory
+
+#: OpenCV camera axes expressed in ARKit's camera axes (flip y and z).
+T_ARKIT_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+def is_arkit_raw(path: Path) -> bool:
+    return path.is_dir() and (path / "frames.jsonl").is_file()
+
+
+def _field(record: dict[str, Any], key: str, where: str) -> Any:
+    if key not in record:
+        raise ReaderError(f"{where}: missing field '{key}'")
+    return record[key]
+
+
+def _matrix(record: dict[str, Any], key: str, shape: tuple[int, int], where: str) -> NDArray[np.float64]:
+    try:
+        m = np.array(_field(record, key, where), dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise ReaderError(f"{where}: field '{key}' is not a numeric matrix") from err
+    if m.shape != shape or not np.all(np.isfinite(m)):
+        raise ReaderError(f"{where}: field '{key}' must be a finite {shape[0]}x{shape[1]} matrix, got shape {m.shape}")
+    return m
+
+
+def _raw(path: Path, dtype: type, count: int, where: str) -> NDArray[Any]:
+    try:
+        data = np.fromfile(path, dtype=dtype)
+    except FileNotFoundError as err:
+        raise ReaderError(f"{where}: {path} is missing") from err
+    except OSError as err:
+        raise ReaderError(f"{where}: cannot read {path}: {err}") from err
+    if data.size != count:
+        raise ReaderError(f"{where}: {path} holds {data.size} values, expected {count}")
+    return data
+
+
+def read_arkit_raw(path: str | Path) -> Capture:
+    """Read a raw ARKit dump folder (frames load lazily, records are parsed up front)."""
+    root = Path(path)
+    jsonl = root / "frames.jsonl"
+    if not jsonl.is_file():
+        raise ReaderError(f"{root}: not a raw ARKit dump (frames.jsonl is missing)")
+    name = root.name
+    if (root / "metadata.json").is_file():
+        try:
+            meta = json.loads((root / "metadata.json").read_text())
+        except (OSError, json.JSONDecodeError) as err:
+            raise ReaderError(f"{root / 'metadata.json'}: invalid JSON: {err}") from err
+        if isinstance(meta, dict) and meta.get("scan_mode"):
+            name = f"{root.name} ({meta.get('device_model', 'ARKit')}, {meta['scan_mode']})"
+    records: list[dict[str, Any]] = []
+    for lineno, line in enumerate(jsonl.read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        where = f"{jsonl}:{lineno}"
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError as err:
+            raise ReaderError(f"{where}: invalid JSON: {err.msg}") from err
+        if not isinstance(rec, dict):
+            raise ReaderError(f"{where}: a frame record must be a JSON object")
+        rec["_where"] = where
+        for key in ("timestamp", "depth_path", "depth_width", "depth_height"):
+            _field(rec, key, where)
+        rec["_K"] = _matrix(rec, "intrinsics_depth", (3, 3), where)
+        rec["_T"] = _matrix(rec, "camera_to_world", (4, 4), where) @ T_ARKIT_OPENCV
+        rec["_T"][3] = (0.0, 0.0, 0.0, 1.0)
+        records.append(rec)
+    if not records:
+        raise ReaderError(f"{jsonl}: no frame records")
+    stamps = np.array([float(r["timestamp"]) for r in records])
+    if np.any(np.diff(stamps) <= 0):
+        bad = int(np.nonzero(np.diff(stamps) <= 0)[0][0]) + 1
+        raise ReaderError(f"{records[bad]['_where']}: timestamp does not increase")
+    poses = np.stack([r["_T"] for r in records])
+
+    def load(i: int) -> DepthFrame:
+        rec = records[i]
+        where = rec["_where"]
+        w, h = int(rec["depth_width"]), int(rec["depth_height"])
+        depth = _raw(root / rec["depth_path"], np.float32, w * h, where).reshape(h, w)
+        conf = None
+        if rec.get("confidence_path"):
+            conf = _raw(root / rec["confidence_path"], np.uint8, w * h, where).reshape(h, w)
+        try:
+            return DepthFrame(depth, rec["_K"], float(stamps[i]), i, conf, poses[i], where)
+        except DepthError as err:
+            raise ReaderError(str(err)) from err
+
+    return Capture(name, LazyFrames(len(records), load), Trajectory(stamps, poses), None, "arkit-raw")

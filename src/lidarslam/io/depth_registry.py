@@ -1,0 +1,48 @@
+"""Pick the depth capture reader from a folder's content (rosbags-style explicit registry).
+
+``read_capture(path) -> Capture`` with frames (lazy), the device's reference trajectory, IMU samples (or
+None) and a name. The reference poses are never fed to the mapper unless the caller asks.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+from lidarslam.depth3d.frame import Capture
+from lidarslam.errors import ReaderError
+from lidarslam.io.arkit_raw import is_arkit_raw, read_arkit_raw
+from lidarslam.io.sevenscenes import is_sevenscenes, read_sevenscenes
+from lidarslam.io.stray import is_stray, read_stray
+
+#: (format name, detector, reader), tried in order.
+DEPTH_READERS: tuple[tuple[str, Callable[[Path], bool], Callable[[Path], Capture]], ...] = (
+    ("stray", is_stray, read_stray),
+    ("arkit-raw", is_arkit_raw, read_arkit_raw),
+    ("7scenes", is_sevenscenes, read_sevenscenes),
+)
+
+
+def detect_format(path: str | Path) -> str:
+    """The format name of a capture folder, or ReaderError saying what was looked for."""
+    p = Path(path)
+    if not p.exists():
+        raise ReaderError(f"{p}: capture does not exist")
+    if not p.is_dir():
+        raise ReaderError(f"{p}: a depth capture is a folder (Stray export, ARKit dump, 7-Scenes sequence)")
+    for name, detect, _ in DEPTH_READERS:
+        if detect(p):
+            return name
+    raise ReaderError(
+        f"{p}: unknown capture layout: expected depth/ + camera_matrix.csv (Stray), frames.jsonl (ARKit raw)"
+        " or frame-NNNNNN.depth.png (7-Scenes)"
+    )
+
+
+def read_capture(path: str | Path, *, format: str | None = None) -> Capture:
+    """Read a depth capture folder with the reader its content calls for (or the named ``format``)."""
+    name = format or detect_format(path)
+    for fmt, _, reader in DEPTH_READERS:
+        if fmt == name:
+            return reader(Path(path))
+    raise ReaderError(f"unknown depth capture format '{name}' (known: {', '.join(f for f, _, _ in DEPTH_READERS)})")
