@@ -1,0 +1,275 @@
+"""Line and corner features of a 2D scan, typed and weighted by reliability.
+
+After Ren, Liu & He (2021): the scan is cut into straight pieces (:mod:`lidarslam.scan2d.segment`), each
+piece gets a total-least-squares line whose endpoints are the extreme points projected onto it; where two
+lines of neighbouring pieces meet at a clear angle near their shared end, a corner. Long, well-fitted walls
+with many points weigh more; a corner weighs what its two walls do. Features below ``min_weight`` are
+dropped before matching.
+
+A :class:`FeatureSet` stores everything as arrays so matchers work on all features at once; a reference set
+may be the union of several scans' features (:meth:`FeatureSet.concat`) for scan-to-map matching.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from lidarslam.errors import ScanError
+from lidarslam.geometry import SE2
+from lidarslam.scan2d.scan import LaserScan
+from lidarslam.scan2d.segment import SegmentConfig, fit_lines, prefix_moments, segment_points
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.intp]
+
+
+@dataclass(frozen=True)
+class FeatureConfig:
+    """Feature extraction parameters (metres, degrees)."""
+
+    segment: SegmentConfig = field(default_factory=SegmentConfig)
+    min_line_points: int = 6
+    min_line_length_m: float = 0.12
+    max_line_rms_sigma: float = 3.0  # a piece fitting worse than this many noise sigmas is not a line
+    length_scale_m: float = 0.8  # weight factor 1 - exp(-length / scale)
+    count_scale: float = 8.0  # weight factor 1 - exp(-points / scale)
+    corner_min_angle_deg: float = 30.0  # lines meeting closer to parallel (or antiparallel) make no corner
+    corner_max_gap_m: float = 0.25  # the intersection lies within this of both lines' shared ends ...
+    corner_gap_spacing: float = 4.0  # ... or within this many beam spacings there
+    min_weight: float = 0.1  # features lighter than this are dropped
+
+
+@dataclass(frozen=True)
+class LineFeature:
+    """One line segment: endpoints (2, 2) metres, direction angle rad, length m, RMS residual m."""
+
+    endpoints: FloatArray
+    angle: float
+    length_m: float
+    rms_m: float
+    points: int
+    weight: float
+
+
+@dataclass(frozen=True)
+class CornerFeature:
+    """Where two lines meet: point (2,) metres, the two line indices, the angle between them (rad)."""
+
+    point: FloatArray
+    lines: tuple[int, int]
+    angle: float
+    weight: float
+
+
+def _empty_f(*shape: int) -> FloatArray:
+    return np.zeros(shape, dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class FeatureSet:
+    """Lines and corners of one scan (or a union of scans), in one frame.
+
+    line_endpoints: (L, 2, 2) metres, [line, end, xy]; end 0 comes first in beam order.
+    line_angles: (L,) direction of end 0 -> end 1, radians.
+    line_lengths: (L,) metres; line_rms: (L,) RMS orthogonal fit residual, metres;
+    line_counts: (L,) points fitted; line_weights: (L,) reliability in (0, 1].
+    corner_points: (C, 2) metres; corner_lines: (C, 2) indices into the lines (-1 once a line is dropped);
+    corner_angles: (C,) angle between the two lines in (0, pi), radians; corner_weights: (C,) in (0, 1].
+    """
+
+    line_endpoints: FloatArray = field(default_factory=lambda: _empty_f(0, 2, 2))
+    line_angles: FloatArray = field(default_factory=lambda: _empty_f(0))
+    line_lengths: FloatArray = field(default_factory=lambda: _empty_f(0))
+    line_rms: FloatArray = field(default_factory=lambda: _empty_f(0))
+    line_counts: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.intp))
+    line_weights: FloatArray = field(default_factory=lambda: _empty_f(0))
+    corner_points: FloatArray = field(default_factory=lambda: _empty_f(0, 2))
+    corner_lines: IntArray = field(default_factory=lambda: np.zeros((0, 2), dtype=np.intp))
+    corner_angles: FloatArray = field(default_factory=lambda: _empty_f(0))
+    corner_weights: FloatArray = field(default_factory=lambda: _empty_f(0))
+
+    @property
+    def line_count(self) -> int:
+        return int(self.line_lengths.size)
+
+    @property
+    def corner_count(self) -> int:
+        return int(self.corner_weights.size)
+
+    @property
+    def total_weight(self) -> float:
+        return float(self.line_weights.sum() + self.corner_weights.sum())
+
+    def line(self, i: int) -> LineFeature:
+        return LineFeature(
+            endpoints=self.line_endpoints[i].copy(),
+            angle=float(self.line_angles[i]),
+            length_m=float(self.line_lengths[i]),
+            rms_m=float(self.line_rms[i]),
+            points=int(self.line_counts[i]),
+            weight=float(self.line_weights[i]),
+        )
+
+    def corner(self, i: int) -> CornerFeature:
+        a, b = self.corner_lines[i]
+        return CornerFeature(
+            point=self.corner_points[i].copy(), lines=(int(a), int(b)),
+            angle=float(self.corner_angles[i]), weight=float(self.corner_weights[i]),
+        )
+
+    def lines(self) -> list[LineFeature]:
+        return [self.line(i) for i in range(self.line_count)]
+
+    def corners(self) -> list[CornerFeature]:
+        return [self.corner(i) for i in range(self.corner_count)]
+
+    def transformed(self, T: SE2) -> FeatureSet:
+        """The same features seen from the frame ``T`` maps into (``T_new_old``)."""
+        c, s = math.cos(T.theta), math.sin(T.theta)
+        R = np.array([[c, s], [-s, c]])  # row-vector form of the rotation
+        ends = self.line_endpoints @ R + np.array([T.x, T.y])
+        corners = self.corner_points @ R + np.array([T.x, T.y])
+        angles = (self.line_angles + T.theta + math.pi) % (2.0 * math.pi) - math.pi
+        return FeatureSet(
+            ends, angles, self.line_lengths, self.line_rms, self.line_counts, self.line_weights,
+            corners, self.corner_lines, self.corner_angles, self.corner_weights,
+        )
+
+    def filtered(self, min_weight: float) -> FeatureSet:
+        """Only the features weighing at least ``min_weight``; corner line indices are remapped."""
+        keep = self.line_weights >= min_weight
+        keep_c = self.corner_weights >= min_weight
+        remap = np.full(self.line_count + 1, -1, dtype=np.intp)
+        remap[:-1][keep] = np.arange(int(keep.sum()))
+        cl = self.corner_lines[keep_c]
+        return FeatureSet(
+            self.line_endpoints[keep], self.line_angles[keep], self.line_lengths[keep], self.line_rms[keep],
+            self.line_counts[keep], self.line_weights[keep], self.corner_points[keep_c],
+            remap[cl], self.corner_angles[keep_c], self.corner_weights[keep_c],
+        )
+
+    @staticmethod
+    def concat(sets: Sequence[FeatureSet]) -> FeatureSet:
+        """One set holding every feature of ``sets`` (all in one frame), e.g. a local map of keyframes."""
+        if not sets:
+            return FeatureSet()
+        offsets = np.cumsum([0] + [fs.line_count for fs in sets[:-1]])
+        corner_lines = [
+            np.where(fs.corner_lines >= 0, fs.corner_lines + off, -1) for fs, off in zip(sets, offsets, strict=True)
+        ]
+        return FeatureSet(
+            np.concatenate([fs.line_endpoints for fs in sets]),
+            np.concatenate([fs.line_angles for fs in sets]),
+            np.concatenate([fs.line_lengths for fs in sets]),
+            np.concatenate([fs.line_rms for fs in sets]),
+            np.concatenate([fs.line_counts for fs in sets]),
+            np.concatenate([fs.line_weights for fs in sets]),
+            np.concatenate([fs.corner_points for fs in sets]),
+            np.concatenate(corner_lines).astype(np.intp).reshape(-1, 2),
+            np.concatenate([fs.corner_angles for fs in sets]),
+            np.concatenate([fs.corner_weights for fs in sets]),
+        )
+
+
+def scan_points(scan: LaserScan | NDArray[np.float64], *, minimum: int) -> tuple[FloatArray, FloatArray | None]:
+    """(M, 2) valid points in beam order and their bearings (None for raw points); checks the input."""
+    if isinstance(scan, LaserScan):
+        ok = scan.valid_mask()
+        count = int(ok.sum())
+        if count < minimum:
+            raise ScanError(
+                f"scan has {count} valid returns of {scan.beam_count} beams; a line needs at least {minimum}"
+            )
+        r, a = scan.ranges[ok], scan.angles[ok]
+        return np.column_stack((r * np.cos(a), r * np.sin(a))), a
+    pts = np.asarray(scan, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 2:
+        raise ScanError(f"extract_features needs a LaserScan or (N, 2) points, got shape {pts.shape}")
+    if not np.all(np.isfinite(pts)):
+        raise ScanError("extract_features: points contain NaN or inf")
+    if pts.shape[0] < minimum:
+        raise ScanError(f"scan has {pts.shape[0]} points; a line needs at least {minimum}")
+    return pts, None
+
+
+def extract_features(scan: LaserScan | NDArray[np.float64], config: FeatureConfig | None = None) -> FeatureSet:
+    """Lines and corners of one scan, in the laser frame.
+
+    scan: a :class:`LaserScan`, or (N, 2) points in metres, ordered as the beams swept, sensor at the origin.
+    Raises :class:`ScanError` for a scan with fewer valid points than a line needs, or NaN/inf points.
+    Features lighter than ``config.min_weight`` are already dropped.
+    """
+    cfg = config or FeatureConfig()
+    pts, bearings = scan_points(scan, minimum=max(cfg.min_line_points, cfg.segment.min_points))
+    seg = segment_points(pts, cfg.segment, bearings=bearings)
+    p = seg.points
+    starts, ends = seg.starts, seg.ends
+    counts = ends - starts
+    enough = counts >= cfg.min_line_points
+    starts, ends, clusters = starts[enough], ends[enough], seg.clusters[enough]
+    lines = fit_lines(prefix_moments(p), starts, ends)
+    d = np.column_stack((np.cos(lines.angle), np.sin(lines.angle)))
+    first, last = p[starts], p[ends - 1]
+    t0 = np.einsum("ij,ij->i", first - lines.centroid, d)
+    t1 = np.einsum("ij,ij->i", last - lines.centroid, d)
+    # orient every line from its first point to its last (beam order)
+    flip = t1 < t0
+    d[flip] *= -1.0
+    t0[flip] *= -1.0
+    t1[flip] *= -1.0
+    e0 = lines.centroid + t0[:, None] * d
+    e1 = lines.centroid + t1[:, None] * d
+    length = t1 - t0
+    sig = 0.5 * (seg.sigma[starts] + seg.sigma[ends - 1])
+    rms_ratio = lines.rms / sig
+    good = (length >= cfg.min_line_length_m) & (rms_ratio <= cfg.max_line_rms_sigma)
+    w = (
+        (1.0 - np.exp(-length / cfg.length_scale_m))
+        * (1.0 - np.exp(-lines.counts / cfg.count_scale))
+        / (1.0 + np.maximum(rms_ratio - 1.0, 0.0) ** 2)
+    )
+    keep = good & (w >= cfg.min_weight)
+    ends_arr = np.stack((e0, e1), axis=1)[keep]
+    angles = np.arctan2(d[keep, 1], d[keep, 0])
+    fs_lines = (ends_arr, angles, length[keep], lines.rms[keep], lines.counts[keep], w[keep])
+    corners = _corners(ends_arr, angles, w[keep], clusters[keep], starts[keep], ends[keep], seg.sigma, p, cfg)
+    return FeatureSet(*fs_lines, *corners)
+
+
+def _corners(
+    ends: FloatArray, angles: FloatArray, weights: FloatArray, clusters: IntArray, starts: IntArray,
+    stops: IntArray, sigma: FloatArray, points: FloatArray, cfg: FeatureConfig,
+) -> tuple[FloatArray, IntArray, FloatArray, FloatArray]:
+    """Corners where consecutive lines of one cluster meet near their shared end."""
+    empty = (_empty_f(0, 2), np.zeros((0, 2), dtype=np.intp), _empty_f(0), _empty_f(0))
+    if angles.size < 2:
+        return empty
+    a, b = np.arange(angles.size - 1), np.arange(1, angles.size)
+    between = np.abs((angles[b] - angles[a] + math.pi) % (2.0 * math.pi) - math.pi)  # turn, in [0, pi]
+    min_ang = math.radians(cfg.corner_min_angle_deg)
+    ok = (clusters[a] == clusters[b]) & (between > min_ang) & (between < math.pi - min_ang)
+    if not ok.any():
+        return empty
+    a, b, between = a[ok], b[ok], between[ok]
+    pa, da = ends[a, 1], ends[a, 1] - ends[a, 0]
+    pb, db = ends[b, 0], ends[b, 1] - ends[b, 0]
+    denom = da[:, 0] * db[:, 1] - da[:, 1] * db[:, 0]
+    w = pb - pa
+    ta = (w[:, 0] * db[:, 1] - w[:, 1] * db[:, 0]) / denom
+    x = pa + ta[:, None] * da
+    # the gap allowed grows with the beam spacing at the corner (a few missing beams)
+    joint = points[stops[a] - 1]
+    spacing = np.hypot(*(points[starts[b]] - joint).T) / np.maximum(starts[b] - stops[a] + 1, 1)
+    gap_max = np.maximum(cfg.corner_max_gap_m, cfg.corner_gap_spacing * spacing + 3.0 * sigma[stops[a] - 1])
+    near = (np.hypot(*(x - pa).T) < gap_max) & (np.hypot(*(x - pb).T) < gap_max)
+    if not near.any():
+        return empty
+    a, b, x, between = a[near], b[near], x[near], between[near]
+    interior = math.pi - between  # the angle between the two walls as seen at the corner
+    cw = np.sqrt(weights[a] * weights[b]) * np.sin(np.maximum(between, 1e-9)) ** 0.5
+    return x, np.column_stack((a, b)).astype(np.intp), interior, cw

@@ -1,0 +1,333 @@
+"""Segmentation of one ordered 2D scan into straight pieces.
+
+Three vectorised steps, after Ren, Liu & He (2021, J. Shaanxi Univ. Sci. Technol. 39(3)):
+
+1. **Breakpoints** (Borges & Aldon 2004, adaptive breakpoint detector): two consecutive returns belong to
+   different objects when their distance exceeds ``r * sin(dphi) / sin(lambda - dphi) + 3 sigma(r)``,
+   the gap a surface seen at the grazing incidence ``lambda`` would leave, plus the range noise.
+2. **Slope differences**: inside a cluster, the change of direction between the chord arriving at a point
+   and the chord leaving it; a run of changes beyond a threshold marks a corner at its strongest point.
+   Chords span a minimum length (growing with range) so that range noise does not drown the slope.
+3. **Split and merge** refinement: a piece whose farthest point lies too far from its total-least-squares
+   line is split there; neighbouring pieces on the same line are merged.
+
+Every step works on whole arrays: per-segment sums come from prefix sums, so segments are ``[start, end)``
+index ranges into the scan's points. The noise level ``sigma(r) = hypot(floor, rel * r)`` is estimated
+from the scan itself (second differences of the ranges), so one set of defaults serves a SICK, a Hokuyo
+and a 1 %-noise RPLIDAR.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from lidarslam.errors import ScanError
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.intp]
+
+
+@dataclass(frozen=True)
+class SegmentConfig:
+    """Parameters of the segmentation (lengths in metres, angles in degrees)."""
+
+    breakpoint_lambda_deg: float = 10.0  # grazing incidence angle still taken as one surface
+    max_gap_beams: float = 4.0  # a run of missing beams wider than this many steps breaks a cluster
+    noise_floor_m: float = 0.008  # range noise floor; the relative part is estimated from the scan
+    noise_rel_min: float = 0.0015
+    noise_rel_max: float = 0.03
+    chord_min_m: float = 0.08  # chords for the slope difference span at least this long ...
+    chord_noise_factor: float = 12.0  # ... and this many noise sigmas
+    chord_max_points: int = 40
+    corner_threshold_deg: float = 35.0  # slope difference marking a corner
+    split_sigma: float = 4.0  # split where a point lies this many sigmas off its piece's line
+    split_passes: int = 3
+    merge_angle_deg: float = 4.0  # neighbouring pieces closer in direction than this ...
+    merge_sigma: float = 2.0  # ... whose joint fit stays within this many sigmas are merged
+    min_points: int = 5  # a piece with fewer points is not a line
+
+
+@dataclass(frozen=True)
+class Segmentation:
+    """Pieces of one ordered scan.
+
+    points: (N, 2) metres, sensor frame, in beam order (after wrapping a 360° scan at its widest break).
+    starts, ends: (S,) indices into ``points``, each piece is ``points[start:end]``.
+    clusters: (S,) the breakpoint-delimited cluster each piece belongs to (pieces of one cluster touch).
+    sigma: (N,) metres, the estimated range noise at each point.
+    """
+
+    points: FloatArray
+    starts: IntArray
+    ends: IntArray
+    clusters: IntArray
+    sigma: FloatArray
+
+    @property
+    def count(self) -> int:
+        return int(self.starts.size)
+
+
+@dataclass(frozen=True)
+class LineMoments:
+    """Total-least-squares lines of index ranges, all at once (from prefix sums).
+
+    centroid: (S, 2); angle: (S,) direction in [-pi/2, pi/2); rms: (S,) orthogonal RMS residual, metres;
+    counts: (S,) points in each range.
+    """
+
+    centroid: FloatArray
+    angle: FloatArray
+    rms: FloatArray
+    counts: IntArray
+
+
+def prefix_moments(points: FloatArray) -> FloatArray:
+    """(N + 1, 5) prefix sums of x, y, xx, xy, yy, centred on the points' mean for accuracy."""
+    x = points[:, 0]
+    y = points[:, 1]
+    cols = np.empty((points.shape[0] + 1, 5))
+    cols[0] = 0.0
+    np.cumsum(np.column_stack((x, y, x * x, x * y, y * y)), axis=0, out=cols[1:])
+    return cols
+
+
+def fit_lines(prefix: FloatArray, starts: IntArray, ends: IntArray) -> LineMoments:
+    """Total-least-squares lines of ``points[start:end]`` for every range, from :func:`prefix_moments`."""
+    s = prefix[ends] - prefix[starts]
+    n = (ends - starts).astype(np.float64)
+    inv = 1.0 / np.maximum(n, 1.0)
+    mx = s[:, 0] * inv
+    my = s[:, 1] * inv
+    cxx = s[:, 2] * inv - mx * mx
+    cxy = s[:, 3] * inv - mx * my
+    cyy = s[:, 4] * inv - my * my
+    half = 0.5 * (cxx - cyy)
+    lam_min = 0.5 * (cxx + cyy) - np.hypot(half, cxy)
+    angle = 0.5 * np.arctan2(2.0 * cxy, cxx - cyy)
+    return LineMoments(
+        centroid=np.column_stack((mx, my)),
+        angle=angle,
+        rms=np.sqrt(np.maximum(lam_min, 0.0)),
+        counts=(ends - starts).astype(np.intp),
+    )
+
+
+def estimate_noise(ranges: FloatArray, config: SegmentConfig) -> FloatArray:
+    """(N,) range noise sigma in metres: ``hypot(floor, rel * r)``, ``rel`` from the scan's second differences."""
+    if ranges.size < 5:
+        rel = config.noise_rel_min
+    else:
+        d2 = np.abs(ranges[:-2] - 2.0 * ranges[1:-1] + ranges[2:]) / ranges[1:-1]
+        # MAD of a second difference of white noise is 0.6745 * sqrt(6) sigma
+        rel = float(np.median(d2)) / (0.6745 * math.sqrt(6.0))
+        rel = min(max(rel, config.noise_rel_min), config.noise_rel_max)
+    return np.hypot(config.noise_floor_m, rel * ranges)
+
+
+def breakpoint_mask(
+    points: FloatArray, ranges: FloatArray, bearings: FloatArray, sigma: FloatArray, config: SegmentConfig
+) -> NDArray[np.bool_]:
+    """(N - 1,) True where a break separates point i from point i + 1 (adaptive breakpoint detector)."""
+    gap = np.hypot(*(points[1:] - points[:-1]).T)
+    dphi = np.abs(bearings[1:] - bearings[:-1])
+    dphi = np.minimum(dphi, 2.0 * math.pi - dphi)
+    step = float(np.median(dphi)) if dphi.size else 0.0
+    lam = math.radians(config.breakpoint_lambda_deg)
+    safe = np.minimum(dphi, 0.5 * lam)
+    r = np.minimum(ranges[1:], ranges[:-1])
+    d_max = r * np.sin(safe) / np.sin(lam - safe) + 3.0 * np.maximum(sigma[1:], sigma[:-1])
+    return (gap > d_max) | (dphi > config.max_gap_beams * max(step, 1e-9))
+
+
+def slope_differences(
+    points: FloatArray, ranges: FloatArray, sigma: FloatArray, first: IntArray, last: IntArray, step: float,
+    config: SegmentConfig,
+) -> tuple[FloatArray, IntArray, IntArray]:
+    """(N,) radians: the turn between the chord into and the chord out of each point (0 at cluster ends).
+
+    first / last: (N,) index of the first / last point of each point's cluster.
+    Also returns the (N,) indices where each point's incoming and outgoing chords start and end.
+    """
+    chord = np.maximum(config.chord_min_m, config.chord_noise_factor * sigma)
+    spacing = np.maximum(ranges * step, 1e-6)
+    k = np.clip(np.ceil(chord / spacing), 1, config.chord_max_points).astype(np.intp)
+    idx = np.arange(points.shape[0])
+    back = np.maximum(idx - k, first)
+    fwd = np.minimum(idx + k, last)
+    b = points - points[back]
+    f = points[fwd] - points
+    cross = b[:, 0] * f[:, 1] - b[:, 1] * f[:, 0]
+    dot = b[:, 0] * f[:, 0] + b[:, 1] * f[:, 1]
+    turn = np.abs(np.arctan2(cross, dot))
+    turn[(back == idx) | (fwd == idx)] = 0.0
+    return turn, back, fwd
+
+
+def _window_max(values: FloatArray, lo: IntArray, hi: IntArray) -> FloatArray:
+    """max(values[lo[i] : hi[i] + 1]) for every i, by a sparse table (log2 of the widest window levels)."""
+    width = hi - lo + 1
+    levels = [values]
+    span = 1
+    while 2 * span <= int(width.max()):
+        prev = levels[-1]
+        nxt = prev.copy()
+        nxt[: prev.size - span] = np.maximum(prev[: prev.size - span], prev[span:])
+        levels.append(nxt)
+        span *= 2
+    table = np.stack(levels)
+    j = np.floor(np.log2(width)).astype(np.intp)
+    return np.maximum(table[j, lo], table[j, hi - (1 << j) + 1])
+
+
+def _corner_points(turn: FloatArray, back: IntArray, fwd: IntArray, threshold: float) -> IntArray:
+    """Points whose turn exceeds ``threshold`` and is the largest within their own chord window."""
+    cand = np.flatnonzero(turn > threshold)
+    if cand.size == 0:
+        return cand
+    peak = _window_max(turn, back[cand], fwd[cand])
+    return cand[turn[cand] >= peak]
+
+
+def _split_pass(
+    points: FloatArray, prefix: FloatArray, starts: IntArray, ends: IntArray, clusters: IntArray,
+    sigma: FloatArray, config: SegmentConfig,
+) -> tuple[IntArray, IntArray, IntArray, bool]:
+    """Split every piece at its farthest point from its TLS line when that is too far; one pass."""
+    long_enough = (ends - starts) >= 2 * config.min_points + 1
+    if not long_enough.any():
+        return starts, ends, clusters, False
+    cand = np.flatnonzero(long_enough)
+    cs, ce = starts[cand], ends[cand]
+    lines = fit_lines(prefix, cs, ce)
+    lengths = ce - cs
+    owner = np.repeat(np.arange(cand.size), lengths)
+    idx = np.arange(lengths.sum()) + np.repeat(cs - np.concatenate(([0], np.cumsum(lengths)[:-1])), lengths)
+    nx = -np.sin(lines.angle)[owner]
+    ny = np.cos(lines.angle)[owner]
+    rel = points[idx] - lines.centroid[owner]
+    dist = np.abs(rel[:, 0] * nx + rel[:, 1] * ny) / (config.split_sigma * sigma[idx])
+    offsets = np.concatenate(([0], np.cumsum(lengths)[:-1]))
+    worst = np.maximum.reduceat(dist, offsets)
+    split = worst > 1.0
+    if not split.any():
+        return starts, ends, clusters, False
+    # index of the worst point of each piece (first occurrence)
+    is_worst = dist == worst[owner]
+    first_worst = np.full(cand.size, -1, dtype=np.intp)
+    hits = np.flatnonzero(is_worst)
+    first_worst[owner[hits[::-1]]] = idx[hits[::-1]]
+    at = first_worst[split]
+    pieces = cand[split]
+    # the split point goes to neither side; both sides keep at least one point
+    ok = (at > starts[pieces]) & (at < ends[pieces] - 1)
+    at, pieces = at[ok], pieces[ok]
+    if pieces.size == 0:
+        return starts, ends, clusters, False
+    new_starts = np.concatenate((starts, at + 1))
+    new_ends = ends.copy()
+    new_ends[pieces] = at
+    new_ends = np.concatenate((new_ends, ends[pieces]))
+    new_clusters = np.concatenate((clusters, clusters[pieces]))
+    order = np.argsort(new_starts, kind="stable")
+    return new_starts[order], new_ends[order], new_clusters[order], True
+
+
+def _merge_pass(
+    prefix: FloatArray, starts: IntArray, ends: IntArray, clusters: IntArray, sigma: FloatArray,
+    config: SegmentConfig,
+) -> tuple[IntArray, IntArray, IntArray]:
+    """Merge neighbouring pieces of one cluster that lie on one line (joint fit within the noise)."""
+    if starts.size < 2:
+        return starts, ends, clusters
+    lines = fit_lines(prefix, starts, ends)
+    same = clusters[1:] == clusters[:-1]
+    dang = np.abs(lines.angle[1:] - lines.angle[:-1])
+    dang = np.minimum(dang, math.pi - dang)
+    joint = fit_lines(prefix, starts[:-1], ends[1:])
+    mid_sigma = sigma[np.minimum(ends[:-1], sigma.size - 1)]
+    merge = same & (dang < math.radians(config.merge_angle_deg)) & (joint.rms < config.merge_sigma * mid_sigma)
+    if not merge.any():
+        return starts, ends, clusters
+    keep_start = np.concatenate(([True], ~merge))
+    keep_end = np.concatenate((~merge, [True]))
+    return starts[keep_start], ends[keep_end], clusters[keep_start]
+
+
+def segment_points(
+    points: FloatArray,
+    config: SegmentConfig | None = None,
+    *,
+    bearings: FloatArray | None = None,
+) -> Segmentation:
+    """Cut ordered scan points (N, 2), metres in the sensor frame, into straight pieces.
+
+    bearings: (N,) beam angles in radians; computed from the points when omitted.
+    Raises :class:`ScanError` when the points are not (N, 2) finite values or fewer than a line needs.
+    """
+    cfg = config or SegmentConfig()
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 2:
+        raise ScanError(f"segment_points needs (N, 2) points, got shape {pts.shape}")
+    if not np.all(np.isfinite(pts)):
+        raise ScanError("segment_points: points contain NaN or inf")
+    if pts.shape[0] < cfg.min_points:
+        raise ScanError(f"scan has {pts.shape[0]} valid points; a line needs at least {cfg.min_points}")
+    ranges = np.hypot(pts[:, 0], pts[:, 1])
+    bear = np.arctan2(pts[:, 1], pts[:, 0]) if bearings is None else np.asarray(bearings, dtype=np.float64)
+    sigma = estimate_noise(ranges, cfg)
+    breaks = breakpoint_mask(pts, ranges, bear, sigma, cfg)
+    pts, ranges, bear, sigma, breaks = _wrap_full_turn(pts, ranges, bear, sigma, breaks, cfg)
+    n = pts.shape[0]
+    cut = np.flatnonzero(breaks) + 1
+    cl_starts = np.concatenate(([0], cut))
+    cl_ends = np.concatenate((cut, [n]))
+    cl_of_point = np.repeat(np.arange(cl_starts.size), cl_ends - cl_starts)
+    step = float(np.median(np.abs(np.diff(bear)))) if n > 1 else 0.0
+    turn, back, fwd = slope_differences(
+        pts, ranges, sigma, cl_starts[cl_of_point], cl_ends[cl_of_point] - 1, step, cfg
+    )
+    corners = _corner_points(turn, back, fwd, math.radians(cfg.corner_threshold_deg))
+    # pieces: clusters cut at the corner points, the corner point itself excluded
+    starts = np.concatenate((cl_starts, corners + 1))
+    ends = np.concatenate((cl_ends, corners))
+    order_s = np.argsort(starts, kind="stable")
+    starts = starts[order_s]
+    ends = np.sort(ends, kind="stable")
+    keep = ends > starts
+    starts, ends = starts[keep], ends[keep]
+    clusters = cl_of_point[starts]
+    prefix = prefix_moments(pts)
+    for _ in range(cfg.split_passes):
+        starts, ends, clusters, changed = _split_pass(pts, prefix, starts, ends, clusters, sigma, cfg)
+        if not changed:
+            break
+    starts, ends, clusters = _merge_pass(prefix, starts, ends, clusters, sigma, cfg)
+    return Segmentation(points=pts, starts=starts, ends=ends, clusters=clusters, sigma=sigma)
+
+
+def _wrap_full_turn(
+    pts: FloatArray, ranges: FloatArray, bear: FloatArray, sigma: FloatArray, breaks: NDArray[np.bool_],
+    cfg: SegmentConfig,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, NDArray[np.bool_]]:
+    """For a scan covering a full turn, start it at a break so no surface is cut at the seam."""
+    if pts.shape[0] < 3 or not breaks.any():
+        return pts, ranges, bear, sigma, breaks
+    seam = bear[0] - bear[-1]
+    seam = abs((seam + math.pi) % (2.0 * math.pi) - math.pi)
+    step = float(np.median(np.abs(np.diff(bear))))
+    if seam > cfg.max_gap_beams * step:
+        return pts, ranges, bear, sigma, breaks
+    seam_break = breakpoint_mask(
+        np.stack((pts[-1], pts[0])), ranges[[-1, 0]], bear[[-1, 0]], sigma[[-1, 0]], cfg
+    )
+    if seam_break[0]:
+        return pts, ranges, bear, sigma, breaks
+    shift = int(np.flatnonzero(breaks)[0]) + 1
+    roll = np.concatenate((np.arange(shift, pts.shape[0]), np.arange(shift)))
+    new_breaks = np.concatenate((breaks[shift:], [False], breaks[: shift - 1]))
+    return pts[roll], ranges[roll], bear[roll], sigma[roll], new_breaks
