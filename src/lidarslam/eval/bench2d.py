@@ -1,0 +1,382 @@
+"""The 2D scan-matching benchmark: every method on the same scan pairs, from the same perturbed guesses.
+
+For pair (i, j) the reference relative pose of the two lasers is
+``T_ref_cur = inv(pose_i @ T_base_laser) @ (pose_j @ T_base_laser)``, where ``pose`` is the scans' reference
+pose (simulated ground truth, the SLAM-corrected poses of the radish logs) or their odometry when nothing
+better exists. Every method starts from the reference plus a seeded uniform offset of up to ``noise_xy_m``
+per axis and ``noise_theta_deg``, is timed with ``time.perf_counter`` around the whole call (feature
+extraction of both scans included), and is scored by its pose error (only when the reference is better
+than odometry) and by the seed's feature error (:mod:`lidarslam.eval.features`), computed the same way for
+every method. A method that raises a :class:`LidarSlamError` on a pair counts as a failure there and is
+scored at its initial guess.
+
+:func:`run_trapezoid` is the seed's real-world experiment in simulation: ten RPLIDAR A2 scans of the
+trapezoidal platform, nine aligned to the first, the platform's edge lengths measured from the merged points.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from lidarslam.errors import EvalError, LidarSlamError
+from lidarslam.eval.features import FeatureErrorResult, feature_error
+from lidarslam.eval.pose import PoseError, pose_error, summarize_pose_errors
+from lidarslam.eval.segments import EdgeLengthResult, measure_polygon_edges
+from lidarslam.geometry import SE2
+from lidarslam.scan2d.features import FeatureSet, extract_features
+from lidarslam.scan2d.result import MatchResult
+from lidarslam.scan2d.scan import LaserScan
+
+#: A matcher under test: (ref scan, cur scan, initial T_ref_cur) -> estimated T_ref_cur (or a MatchResult).
+MatchFn = Callable[[LaserScan, LaserScan, SE2], "SE2 | MatchResult"]
+#: What the reference poses are: exact (simulation), SLAM-corrected (radish logs), or odometry only.
+ReferenceKind = Literal["ground_truth", "corrected", "odometry"]
+METHODS: tuple[str, ...] = ("features", "icp", "plicp", "csm")
+
+
+@dataclass(frozen=True)
+class MatchBenchConfig:
+    """pairs: how many pairs (None: all the log allows); pairs are (start + k*stride, start + (k+1)*stride).
+    noise_xy_m / noise_theta_deg: half-width of the uniform offset added to the reference for the initial
+    guess, per axis (m) and in heading (deg). seed: of that offset. warmup: one untimed call per method first
+    (imports, caches)."""
+
+    methods: tuple[str, ...] = METHODS
+    pairs: int | None = 50
+    start: int = 0
+    stride: int = 1
+    noise_xy_m: float = 0.1
+    noise_theta_deg: float = 5.0
+    seed: int = 0
+    warmup: bool = True
+
+    def __post_init__(self) -> None:
+        if self.stride < 1 or self.start < 0 or (self.pairs is not None and self.pairs < 1):
+            raise EvalError(f"bench needs stride >= 1, start >= 0, pairs >= 1; got {self}")
+        if self.noise_xy_m < 0.0 or self.noise_theta_deg < 0.0:
+            raise EvalError("bench initial-guess noise must be non-negative")
+
+
+@dataclass(frozen=True)
+class PairRecord:
+    """One method on one pair. Pose-error fields are None when the reference is odometry only."""
+
+    method: str
+    ref_index: int
+    cur_index: int
+    T_est: SE2
+    T_reference: SE2
+    T_initial: SE2
+    ms: float
+    failed: bool
+    converged: bool
+    degenerate: bool
+    trans_err_m: float | None
+    rot_err_deg: float | None
+    success: bool | None
+    feature_err_mean_m: float
+    feature_err_max_m: float
+    feature_count: int
+
+
+@dataclass(frozen=True)
+class MethodSummary:
+    """One row of the benchmark table (the ``--json`` keys); pose-error entries None without a reference."""
+
+    method: str
+    pairs: int
+    median_trans_err_m: float | None
+    p90_trans_err_m: float | None
+    median_rot_err_deg: float | None
+    success_rate: float | None
+    feature_err_mean_m: float
+    feature_err_max_m: float
+    median_ms: float
+    p90_ms: float
+    failures: int
+    reference: str
+
+    def as_dict(self) -> dict[str, object]:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class MatchBenchResult:
+    summaries: tuple[MethodSummary, ...]
+    records: tuple[PairRecord, ...]
+    reference: str
+    pair_indices: tuple[tuple[int, int], ...]
+    config: MatchBenchConfig
+
+    def summary(self, method: str) -> MethodSummary:
+        for row in self.summaries:
+            if row.method == method:
+                return row
+        raise EvalError(f"no method {method!r} in this benchmark (have {[r.method for r in self.summaries]})")
+
+
+def laser_pose(scan: LaserScan, reference: ReferenceKind, index: int) -> SE2:
+    """The world pose of the scan's laser under the chosen reference (pose, or odometry)."""
+    base = scan.odom if reference == "odometry" else scan.pose
+    if base is None:
+        what = "odometry" if reference == "odometry" else "reference pose"
+        raise EvalError(f"scan {index} has no {what}; cannot benchmark against the {reference} reference")
+    return base @ scan.T_base_laser
+
+
+def reference_relative(scans: Sequence[LaserScan], i: int, j: int, reference: ReferenceKind) -> SE2:
+    """``T_ref_cur`` of scans i and j: inv(pose_i @ T_base_laser) @ (pose_j @ T_base_laser)."""
+    return laser_pose(scans[i], reference, i).inverse() @ laser_pose(scans[j], reference, j)
+
+
+def pair_indices(count: int, config: MatchBenchConfig) -> list[tuple[int, int]]:
+    """The (ref, cur) index pairs of a log of ``count`` scans."""
+    out: list[tuple[int, int]] = []
+    i = config.start
+    while i + config.stride < count and (config.pairs is None or len(out) < config.pairs):
+        out.append((i, i + config.stride))
+        i += config.stride
+    if not out:
+        raise EvalError(f"a log of {count} scans has no pair from scan {config.start} with stride {config.stride}")
+    return out
+
+
+def perturbed(T: SE2, rng: np.random.Generator, noise_xy_m: float, noise_theta_deg: float) -> SE2:
+    """``T`` plus a uniform offset of up to +-noise_xy_m per axis and +-noise_theta_deg (applied in T's frame)."""
+    dx, dy = rng.uniform(-noise_xy_m, noise_xy_m, 2) if noise_xy_m > 0 else (0.0, 0.0)
+    dth = math.radians(float(rng.uniform(-noise_theta_deg, noise_theta_deg))) if noise_theta_deg > 0 else 0.0
+    return T @ SE2(float(dx), float(dy), dth)
+
+
+def library_matcher(method: str) -> MatchFn:
+    """A :data:`MatchFn` calling this project's ``lidarslam.scan2d.matcher.match`` with ``method``."""
+    from lidarslam.scan2d.matcher import match
+
+    def run(ref: LaserScan, cur: LaserScan, initial: SE2) -> MatchResult:
+        return match(ref, cur, method=method, initial=initial)
+
+    return run
+
+
+def _estimate(out: SE2 | MatchResult) -> tuple[SE2, bool, bool]:
+    if isinstance(out, MatchResult):
+        return out.T_ref_cur, out.converged, out.degenerate
+    return out, True, False
+
+
+def _summarize(method: str, records: list[PairRecord], reference: ReferenceKind) -> MethodSummary:
+    ms = np.array([r.ms for r in records])
+    fmean = np.array([r.feature_err_mean_m for r in records])
+    fmax = np.array([r.feature_err_max_m for r in records])
+    has_pose = reference != "odometry"
+    stats = summarize_pose_errors(
+        [PoseError(r.trans_err_m or 0.0, r.rot_err_deg or 0.0) for r in records] if has_pose else []
+    )
+    return MethodSummary(
+        method=method,
+        pairs=len(records),
+        median_trans_err_m=stats.median_trans_m if has_pose else None,
+        p90_trans_err_m=stats.p90_trans_m if has_pose else None,
+        median_rot_err_deg=stats.median_rot_deg if has_pose else None,
+        success_rate=stats.success_rate if has_pose else None,
+        # the seed's figure: mean over pairs of each pair's mean feature error; max over all pairs
+        feature_err_mean_m=float(np.nanmean(fmean)) if np.any(np.isfinite(fmean)) else float("nan"),
+        feature_err_max_m=float(np.nanmax(fmax)) if np.any(np.isfinite(fmax)) else float("nan"),
+        median_ms=float(np.median(ms)),
+        p90_ms=float(np.percentile(ms, 90.0)),
+        failures=sum(r.failed for r in records),
+        reference=reference,
+    )
+
+
+def run_match_benchmark(
+    scans: Sequence[LaserScan],
+    *,
+    reference: ReferenceKind,
+    config: MatchBenchConfig | None = None,
+    matchers: Mapping[str, MatchFn] | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> MatchBenchResult:
+    """Run every method of ``config.methods`` (through :func:`library_matcher`) and every extra ``matchers``
+    entry (e.g. peer libraries) on the same pairs and initial guesses. ``progress(k)`` is called after each
+    pair with the number of pairs done."""
+    cfg = config or MatchBenchConfig()
+    fns: dict[str, MatchFn] = {m: library_matcher(m) for m in cfg.methods}
+    fns.update(matchers or {})
+    if not fns:
+        raise EvalError("bench needs at least one method")
+    pairs = pair_indices(len(scans), cfg)
+    rng = np.random.default_rng(cfg.seed)
+    truths = [reference_relative(scans, i, j, reference) for i, j in pairs]
+    initials = [perturbed(T, rng, cfg.noise_xy_m, cfg.noise_theta_deg) for T in truths]
+    features: dict[int, FeatureSet | None] = {}
+
+    def features_of(k: int) -> FeatureSet | None:
+        if k not in features:
+            try:
+                features[k] = extract_features(scans[k])
+            except LidarSlamError:
+                features[k] = None
+        return features[k]
+
+    if cfg.warmup:
+        i0, j0 = pairs[0]
+        for fn in fns.values():
+            with contextlib.suppress(LidarSlamError):
+                fn(scans[i0], scans[j0], initials[0])
+    by_method: dict[str, list[PairRecord]] = {name: [] for name in fns}
+    for k, ((i, j), T_true, T_init) in enumerate(zip(pairs, truths, initials, strict=True)):
+        f_ref, f_cur = features_of(i), features_of(j)
+        for name, fn in fns.items():
+            failed = False
+            t0 = time.perf_counter()
+            try:
+                T_est, converged, degenerate = _estimate(fn(scans[i], scans[j], T_init))
+            except LidarSlamError:
+                T_est, converged, degenerate, failed = T_init, False, False, True
+            ms = (time.perf_counter() - t0) * 1000.0
+            ferr: FeatureErrorResult | None = (
+                feature_error(f_ref, f_cur, T_est) if f_ref is not None and f_cur is not None else None
+            )
+            perr = pose_error(T_est, T_true) if reference != "odometry" else None
+            by_method[name].append(PairRecord(
+                method=name, ref_index=i, cur_index=j, T_est=T_est, T_reference=T_true, T_initial=T_init,
+                ms=ms, failed=failed, converged=converged, degenerate=degenerate,
+                trans_err_m=perr.trans_m if perr else None, rot_err_deg=perr.rot_deg if perr else None,
+                success=(perr.is_success() and not failed) if perr else None,
+                feature_err_mean_m=ferr.mean_m if ferr else float("nan"),
+                feature_err_max_m=ferr.max_m if ferr else float("nan"),
+                feature_count=ferr.count if ferr else 0,
+            ))  # fmt: skip
+        if progress is not None:
+            progress(k + 1)
+    summaries = tuple(_summarize(name, recs, reference) for name, recs in by_method.items())
+    records = tuple(r for recs in by_method.values() for r in recs)
+    return MatchBenchResult(summaries, records, reference, tuple(pairs), cfg)
+
+
+# ----------------------------------------------------------------------------------------------- trapezoid
+
+
+@dataclass(frozen=True)
+class TrapezoidConfig:
+    """scans: how many scans (the first is the reference); noise: the initial-guess offset (as the bench);
+    min_edge_points: viewpoints are redrawn until every edge gets this many points in the merged scans."""
+
+    methods: tuple[str, ...] = METHODS
+    scans: int = 10
+    noise_xy_m: float = 0.1
+    noise_theta_deg: float = 5.0
+    min_edge_points: int = 30
+    max_redraws: int = 50
+
+
+@dataclass(frozen=True)
+class TrapezoidRow:
+    method: str
+    mean_rel_err: float
+    max_rel_err: float
+    worst_edge: int
+    measured_edges: int
+    median_ms: float
+    edges: EdgeLengthResult = field(repr=False)
+
+    def as_dict(self) -> dict[str, object]:
+        return {
+            "method": self.method, "mean_rel_err": self.mean_rel_err, "max_rel_err": self.max_rel_err,
+            "worst_edge": self.worst_edge, "worst_edge_true_m": float(self.edges.true_m[self.worst_edge])
+            if self.worst_edge >= 0 else None, "measured_edges": self.measured_edges, "median_ms": self.median_ms,
+        }  # fmt: skip
+
+
+@dataclass(frozen=True)
+class TrapezoidResult:
+    """rows: one per method, plus ``ground_truth`` (the scans merged at their exact poses: the floor the
+    sensor noise alone leaves). scans: the simulated scans; estimates: per method the T_ref_cur of scans
+    1..n-1 in scan 0's laser frame."""
+
+    rows: tuple[TrapezoidRow, ...]
+    scans: tuple[LaserScan, ...]
+    estimates: dict[str, tuple[SE2, ...]]
+    true_lengths_m: np.ndarray
+
+
+def _merged_world_points(scans: Sequence[LaserScan], T_0_k: Sequence[SE2]) -> np.ndarray:
+    """All scans' points in the world frame, placed by scan 0's true laser pose and the relative poses."""
+    T_world_0 = laser_pose(scans[0], "ground_truth", 0)
+    parts = [(T_world_0 @ T).apply(s.points()) for s, T in zip(scans, T_0_k, strict=True)]
+    return np.concatenate(parts, axis=0)
+
+
+def trapezoid_scans(seed: int, config: TrapezoidConfig | None = None) -> list[LaserScan]:
+    """The experiment's scans: RPLIDAR A2 scans of :func:`worlds.trapezoid_platform` from random viewpoints
+    around it, redrawn (seeded) until every edge of the platform is seen well enough to be measured."""
+    from lidarslam.sim import sensors, simulate_scan, worlds
+
+    cfg = config or TrapezoidConfig()
+    world = worlds.trapezoid_platform()
+    assert world.polygon is not None
+    rng = np.random.default_rng(seed)
+    for _ in range(cfg.max_redraws):
+        poses = worlds.trapezoid_viewpoints(cfg.scans, rng)
+        scans = [simulate_scan(world, sensors.RPLIDAR_A2, p, rng, stamp=0.1 * k) for k, p in enumerate(poses)]
+        exact = [laser_pose(scans[0], "ground_truth", 0).inverse() @ laser_pose(s, "ground_truth", k)
+                 for k, s in enumerate(scans)]  # fmt: skip
+        edges = measure_polygon_edges(_merged_world_points(scans, exact), world.polygon)
+        if edges.measured_count == world.polygon.shape[0] and edges.points_per_edge.min() >= cfg.min_edge_points:
+            return scans
+    raise EvalError(f"no viewpoint set in {cfg.max_redraws} draws (seed {seed}) sees every edge of the platform")
+
+
+def run_trapezoid(
+    seed: int = 0,
+    config: TrapezoidConfig | None = None,
+    *,
+    matchers: Mapping[str, MatchFn] | None = None,
+) -> TrapezoidResult:
+    """The seed's trapezoid experiment (see the module docstring). The seed does not say how its nine scans
+    were initialised; here each starts from its true pose relative to scan 0 plus the bench's uniform offset
+    (default +-0.1 m per axis, +-5 deg), seeded by ``seed``."""
+    from lidarslam.sim import worlds
+
+    cfg = config or TrapezoidConfig()
+    scans = trapezoid_scans(seed, cfg)
+    polygon = worlds.trapezoid_platform().polygon
+    assert polygon is not None
+    rng = np.random.default_rng(seed + 7919)
+    truths = [reference_relative(scans, 0, k, "ground_truth") for k in range(len(scans))]
+    initials = [truths[0]] + [perturbed(T, rng, cfg.noise_xy_m, cfg.noise_theta_deg) for T in truths[1:]]
+    fns: dict[str, MatchFn] = {m: library_matcher(m) for m in cfg.methods}
+    fns.update(matchers or {})
+    rows = [_trapezoid_row("ground_truth", truths, [0.0], scans, polygon)]
+    estimates: dict[str, tuple[SE2, ...]] = {"ground_truth": tuple(truths)}
+    for name, fn in fns.items():
+        est, times = [SE2.identity()], []
+        for k in range(1, len(scans)):
+            t0 = time.perf_counter()
+            try:
+                T, _, _ = _estimate(fn(scans[0], scans[k], initials[k]))
+            except LidarSlamError:
+                T = initials[k]
+            times.append((time.perf_counter() - t0) * 1000.0)
+            est.append(T)
+        estimates[name] = tuple(est)
+        rows.append(_trapezoid_row(name, est, times, scans, polygon))
+    return TrapezoidResult(tuple(rows), tuple(scans), estimates, rows[0].edges.true_m)
+
+
+def _trapezoid_row(
+    name: str, T_0_k: Sequence[SE2], times: Sequence[float], scans: Sequence[LaserScan], polygon: np.ndarray
+) -> TrapezoidRow:
+    edges = measure_polygon_edges(_merged_world_points(scans, T_0_k), polygon)
+    return TrapezoidRow(
+        method=name, mean_rel_err=edges.mean_rel_err, max_rel_err=edges.max_rel_err, worst_edge=edges.worst_edge,
+        measured_edges=edges.measured_count, median_ms=float(np.median(times)), edges=edges,
+    )  # fmt: skip
