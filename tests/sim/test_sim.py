@@ -58,7 +58,11 @@ def test_laser_mounting_offset_is_applied() -> None:
 
 @pytest.mark.parametrize(
     ("sensor", "beams", "fov_deg"),
-    [(sensors.RPLIDAR_A2, 800, 360.0 - 0.45), (sensors.SICK_LMS, 361, 180.0), (sensors.HOKUYO_URG, 682, 240.0)],
+    [
+        (sensors.RPLIDAR_A2, 800, 360.0 - 0.45),
+        (sensors.SICK_LMS, 361, 180.0),
+        (sensors.HOKUYO_URG, 682, 681 * 360.0 / 1024),
+    ],
 )
 def test_sensor_beam_counts_and_field_of_view(sensor: sensors.SensorModel, beams: int, fov_deg: float) -> None:
     assert sensor.beam_count == beams

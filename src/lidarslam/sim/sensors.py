@@ -6,7 +6,8 @@ Figures from the makers' data sheets:
   accuracy about 1 % of the range. No return is reported as ``inf`` (the rplidar_ros convention).
 - SICK LMS 2xx: 180 deg in 0.5 deg steps (361 beams), up to 80 m, about 1 cm systematic error; as recorded in
   CARMEN logs. No return is reported as ``inf`` here (CARMEN logs write the max reading, e.g. 81.9 m).
-- Hokuyo URG-04LX: 240 deg, 682 beams, 0.02-5.6 m, 10 Hz; +-10 mm up to 1 m, 1 % of the range beyond.
+- Hokuyo URG-04LX: 682 beams 360/1024 deg apart (239.4 deg, "240 deg"), 0.02-5.6 m, 10 Hz; +-10 mm up to 1 m,
+  1 % of the range beyond.
   No return is reported as ``0`` (the sensor's error codes are below 20 mm).
 """
 
@@ -84,6 +85,9 @@ def _fov_angles(angle_min_deg: float, angle_max_deg: float, count: int, *, full_
     return np.asarray(np.deg2rad(np.linspace(angle_min_deg, angle_max_deg, count)), dtype=np.float64)
 
 
+# The URG-04LX steps 1024 to a turn; 682 beams centred on the x axis (as in the hokuyo-urg-mines log).
+URG_ANGLES = np.asarray((np.arange(682) - 340.5) * (2.0 * np.pi / 1024.0), dtype=np.float64)
+
 RPLIDAR_A2 = SensorModel(
     name="RPLIDAR A2",
     angles=_fov_angles(-180.0, 180.0, 800, full_turn=True),
@@ -108,7 +112,7 @@ SICK_LMS = SensorModel(
 
 HOKUYO_URG = SensorModel(
     name="Hokuyo URG-04LX",
-    angles=_fov_angles(-120.0, 120.0, 682, full_turn=False),
+    angles=URG_ANGLES,
     range_min=0.02,
     range_max=5.6,
     rate_hz=10.0,
