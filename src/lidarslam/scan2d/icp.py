@@ -1,0 +1,214 @@
+"""Point-to-point ICP with trimmed outliers: the classic baseline.
+
+Besl & McKay, "A method for registration of 3-D shapes", IEEE PAMI 1992; trimming after
+Chetverikov et al., "The Trimmed Iterative Closest Point algorithm", ICPR 2002.
+
+Each iteration: associate every current point with its nearest reference point (a kd-tree
+built once per reference), drop pairs beyond a distance gate that shrinks over the
+iterations, keep the best ``trim_fraction`` of the rest, and solve the rigid SE(2) update in
+closed form (Umeyama). Stops when the update is below tolerance once the gate has shrunk.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.spatial import cKDTree
+
+from lidarslam.errors import ConfigError
+from lidarslam.geometry import SE2, umeyama
+from lidarslam.scan2d._pointops import (
+    check_points,
+    covariance_from_information,
+    inflate_along,
+    is_degenerate,
+    line_jacobian,
+    pca_normals,
+    rotate,
+)
+from lidarslam.scan2d.result import MatchResult
+
+
+@dataclass(frozen=True)
+class IcpConfig:
+    """Point-to-point ICP settings (metres, radians)."""
+
+    max_iterations: int = 60
+    #: correspondence gate at the first iteration, metres; it shrinks by ``gate_decay`` per iteration
+    max_correspondence_m: float = 1.0
+    #: the gate never shrinks below this, metres (far, sparse points still need room)
+    min_correspondence_m: float = 0.3
+    gate_decay: float = 0.75
+    #: fraction of the gated pairs kept, best first (trimmed ICP)
+    trim_fraction: float = 0.95
+    tolerance_m: float = 1e-5
+    tolerance_rad: float = 1e-6
+    #: the gate shrinks once an update is below these (a looser tolerance than the final one)
+    stage_tolerance_m: float = 2e-3
+    stage_tolerance_rad: float = 2e-4
+    min_matches: int = 8
+    #: a current point nearer than this to the reference after alignment counts as an inlier (score)
+    inlier_distance_m: float = 0.05
+    #: neighbours for the reference normals used only by the degeneracy test
+    normal_neighbours: int = 15
+    #: degenerate when fewer than this fraction of the point-to-line rows see the weakest direction
+    degenerate_fraction: float = 0.04
+    #: variance added along the unconstrained direction of a degenerate match (m², or rad²)
+    degenerate_variance: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.max_iterations < 1:
+            raise ConfigError(f"IcpConfig.max_iterations must be >= 1, got {self.max_iterations}")
+        if not 0.0 < self.min_correspondence_m <= self.max_correspondence_m:
+            raise ConfigError(
+                "IcpConfig needs 0 < min_correspondence_m <= max_correspondence_m, got "
+                f"{self.min_correspondence_m} and {self.max_correspondence_m}"
+            )
+        if not 0.0 < self.gate_decay <= 1.0:
+            raise ConfigError(f"IcpConfig.gate_decay must be in (0, 1], got {self.gate_decay}")
+        if not 0.0 < self.trim_fraction <= 1.0:
+            raise ConfigError(f"IcpConfig.trim_fraction must be in (0, 1], got {self.trim_fraction}")
+        if self.min_matches < 3:
+            raise ConfigError(f"IcpConfig.min_matches must be >= 3, got {self.min_matches}")
+
+
+def trim_best(distances: NDArray[np.float64], fraction: float, minimum: int) -> NDArray[np.bool_]:
+    """Mask of the ``fraction`` smallest distances (at least ``minimum`` of them, ties kept)."""
+    n = distances.size
+    keep = min(n, max(minimum, math.ceil(fraction * n)))
+    if keep >= n:
+        return np.ones(n, dtype=bool)
+    threshold = np.partition(distances, keep - 1)[keep - 1]
+    return np.asarray(distances <= threshold)
+
+
+class IcpMatcher:
+    """Point-to-point ICP against one reference point set; the kd-tree is built once.
+
+    ref_pts: (N, 2) metres in the reference frame.
+    """
+
+    method = "icp"
+
+    def __init__(self, ref_pts: ArrayLike, config: IcpConfig | None = None) -> None:
+        self.config = config or IcpConfig()
+        self.ref = check_points(ref_pts, "icp reference", self.config.min_matches)
+        self.tree = cKDTree(self.ref)
+        self._normals: NDArray[np.float64] | None = None
+
+    def normals(self) -> NDArray[np.float64]:
+        """(N, 2) local line normals of the reference, computed on first use."""
+        if self._normals is None:
+            self._normals, _ = pca_normals(self.ref, self.tree, self.config.normal_neighbours)
+        return self._normals
+
+    def match(self, cur_pts: ArrayLike, initial: SE2 | None = None) -> MatchResult:
+        """Align ``cur_pts`` (M, 2, current frame) to the reference; returns ``T_ref_cur``."""
+        cfg = self.config
+        cur = check_points(cur_pts, "icp current", cfg.min_matches)
+        T = initial or SE2.identity()
+        converged = False
+        iterations = 0
+        gate = cfg.max_correspondence_m
+        for iteration in range(1, cfg.max_iterations + 1):
+            iterations = iteration
+            keep, ref_idx, _ = self._associate(cur, T, gate)
+            if keep.sum() < cfg.min_matches:
+                break
+            R, t, _ = umeyama(cur[keep], self.ref[ref_idx[keep]])
+            T_new = SE2(float(t[0]), float(t[1]), math.atan2(R[1, 0], R[0, 0]))
+            step = T.between(T_new)
+            T = T_new
+            small = step.translation_norm < cfg.tolerance_m and abs(step.theta) < cfg.tolerance_rad
+            settled = step.translation_norm < cfg.stage_tolerance_m and abs(step.theta) < cfg.stage_tolerance_rad
+            if gate <= cfg.min_correspondence_m and small:
+                converged = True
+                break
+            # shrink the gate only once the alignment has settled at the current one, so that
+            # a slowly converging rotation is not frozen by excluding the points that drive it
+            if settled:
+                gate = max(cfg.min_correspondence_m, gate * cfg.gate_decay)
+        return self._result(cur, T, gate, iterations, converged)
+
+    def _associate(
+        self, cur: NDArray[np.float64], T: SE2, gate: float
+    ) -> tuple[NDArray[np.bool_], NDArray[np.intp], NDArray[np.float64]]:
+        """Nearest reference point of each transformed current point, gated then trimmed."""
+        dist, idx = self.tree.query(T.apply(cur), k=1, distance_upper_bound=gate, workers=1)
+        within = np.isfinite(dist)
+        keep = np.zeros(cur.shape[0], dtype=bool)
+        if within.any():
+            keep[within] = trim_best(dist[within], self.config.trim_fraction, self.config.min_matches)
+        idx = np.where(within, idx, 0)
+        return keep, idx, dist
+
+    def _result(self, cur: NDArray[np.float64], T: SE2, gate: float, iterations: int, converged: bool) -> MatchResult:
+        cfg = self.config
+        keep, ref_idx, dist = self._associate(cur, T, gate)
+        k = int(keep.sum())
+        nearest = np.where(np.isfinite(dist), dist, np.inf)
+        score = float(np.mean(nearest < cfg.inlier_distance_m))
+        if k < cfg.min_matches:
+            return MatchResult(
+                T_ref_cur=T,
+                covariance=np.diag([1e6, 1e6, 1e6]),
+                iterations=iterations,
+                converged=False,
+                method=self.method,
+                degenerate=True,
+                score=score,
+                details={"matches": k, "reason": "too few correspondences"},
+            )
+        matched_cur = cur[keep]
+        matched_ref = self.ref[ref_idx[keep]]
+        residuals = dist[keep]
+        rotated = rotate(matched_cur, T.theta)
+        # point-to-point Hessian: rows [1, 0, -(Rp)_y] and [0, 1, (Rp)_x] per pair
+        H = np.zeros((3, 3))
+        H[0, 0] = H[1, 1] = k
+        H[0, 2] = H[2, 0] = -rotated[:, 1].sum()
+        H[1, 2] = H[2, 1] = rotated[:, 0].sum()
+        H[2, 2] = float((rotated**2).sum())
+        sigma2 = float((residuals**2).sum() / max(2 * k - 3, 1))
+        covariance = covariance_from_information(H, sigma2)
+        # point-to-point information is never singular (it would call a corridor well
+        # constrained), so test with the reference's local line normals instead
+        J = line_jacobian(self.normals()[ref_idx[keep]], rotated)
+        length = float(np.sqrt(np.mean(np.sum((rotated - rotated.mean(axis=0)) ** 2, axis=1))))
+        degenerate, ratio, fraction, weakest = is_degenerate(J, length, min_fraction=cfg.degenerate_fraction)
+        if degenerate:
+            covariance = inflate_along(covariance, weakest, cfg.degenerate_variance)
+        return MatchResult(
+            T_ref_cur=T,
+            covariance=covariance,
+            iterations=iterations,
+            converged=converged,
+            method=self.method,
+            degenerate=degenerate,
+            score=score,
+            matched_ref=matched_ref,
+            matched_cur=matched_cur,
+            residuals=residuals,
+            details={
+                "matches": k,
+                "gate_m": gate,
+                "sigma_m": math.sqrt(sigma2),
+                "information_ratio": ratio,
+                "constraining_fraction": fraction,
+            },
+        )
+
+
+def icp_points(
+    ref_pts: ArrayLike, cur_pts: ArrayLike, initial: SE2 | None = None, config: IcpConfig | None = None
+) -> MatchResult:
+    """Point-to-point ICP of ``cur_pts`` (M, 2) onto ``ref_pts`` (N, 2), metres.
+
+    initial: the guess of ``T_ref_cur`` (identity when None). Returns a :class:`MatchResult`
+    with ``method="icp"``; ``score`` is the fraction of current points within
+    ``inlier_distance_m`` of the reference after alignment.
+    """
+    return IcpMatcher(ref_pts, config).match(cur_pts, initial)
