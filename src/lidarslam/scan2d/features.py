@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 from lidarslam.errors import ScanError
 from lidarslam.geometry import SE2
 from lidarslam.scan2d.scan import LaserScan
-from lidarslam.scan2d.segment import SegmentConfig, fit_lines, prefix_moments, segment_points
+from lidarslam.scan2d.segment import SegmentConfig, fit_lines, segment_points
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
@@ -176,8 +176,10 @@ class FeatureSet:
         )
 
 
-def scan_points(scan: LaserScan | NDArray[np.float64], *, minimum: int) -> tuple[FloatArray, FloatArray | None]:
-    """(M, 2) valid points in beam order and their bearings (None for raw points); checks the input."""
+def scan_points(
+    scan: LaserScan | NDArray[np.float64], *, minimum: int
+) -> tuple[FloatArray, FloatArray | None, float | None]:
+    """(M, 2) valid points in beam order, their bearings and the beam step (None for raw points)."""
     if isinstance(scan, LaserScan):
         ok = scan.valid_mask()
         count = int(ok.sum())
@@ -186,7 +188,11 @@ def scan_points(scan: LaserScan | NDArray[np.float64], *, minimum: int) -> tuple
                 f"scan has {count} valid returns of {scan.beam_count} beams; a line needs at least {minimum}"
             )
         r, a = scan.ranges[ok], scan.angles[ok]
-        return np.column_stack((r * np.cos(a), r * np.sin(a))), a
+        pts = np.empty((count, 2))
+        np.multiply(r, np.cos(a), out=pts[:, 0])
+        np.multiply(r, np.sin(a), out=pts[:, 1])
+        step = abs(float(scan.angles[1] - scan.angles[0])) if scan.beam_count > 1 else None
+        return pts, a, step
     pts = np.asarray(scan, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 2:
         raise ScanError(f"extract_features needs a LaserScan or (N, 2) points, got shape {pts.shape}")
@@ -194,7 +200,7 @@ def scan_points(scan: LaserScan | NDArray[np.float64], *, minimum: int) -> tuple
         raise ScanError("extract_features: points contain NaN or inf")
     if pts.shape[0] < minimum:
         raise ScanError(f"scan has {pts.shape[0]} points; a line needs at least {minimum}")
-    return pts, None
+    return pts, None, None
 
 
 def extract_features(scan: LaserScan | NDArray[np.float64], config: FeatureConfig | None = None) -> FeatureSet:
@@ -205,40 +211,42 @@ def extract_features(scan: LaserScan | NDArray[np.float64], config: FeatureConfi
     Features lighter than ``config.min_weight`` are already dropped.
     """
     cfg = config or FeatureConfig()
-    pts, bearings = scan_points(scan, minimum=max(cfg.min_line_points, cfg.segment.min_points))
-    seg = segment_points(pts, cfg.segment, bearings=bearings)
-    p = seg.points
-    starts, ends = seg.starts, seg.ends
-    counts = ends - starts
-    enough = counts >= cfg.min_line_points
-    starts, ends, clusters = starts[enough], ends[enough], seg.clusters[enough]
-    lines = fit_lines(prefix_moments(p), starts, ends)
-    d = np.column_stack((np.cos(lines.angle), np.sin(lines.angle)))
-    first, last = p[starts], p[ends - 1]
-    t0 = np.einsum("ij,ij->i", first - lines.centroid, d)
-    t1 = np.einsum("ij,ij->i", last - lines.centroid, d)
+    pts, bearings, step = scan_points(scan, minimum=max(cfg.min_line_points, cfg.segment.min_points))
+    seg = segment_points(pts, cfg.segment, bearings=bearings, step=step)
+    lines = seg.lines
+    assert lines is not None
+    p, starts, stops = seg.points, seg.starts, seg.ends
+    c, s = np.cos(lines.angle), np.sin(lines.angle)
+    cx, cy = lines.centroid[:, 0], lines.centroid[:, 1]
+    first, last = p[starts], p[stops - 1]
+    t0 = (first[:, 0] - cx) * c + (first[:, 1] - cy) * s
+    t1 = (last[:, 0] - cx) * c + (last[:, 1] - cy) * s
     # orient every line from its first point to its last (beam order)
-    flip = t1 < t0
-    d[flip] *= -1.0
-    t0[flip] *= -1.0
-    t1[flip] *= -1.0
-    e0 = lines.centroid + t0[:, None] * d
-    e1 = lines.centroid + t1[:, None] * d
+    sign = np.where(t1 >= t0, 1.0, -1.0)
+    c, s, t0, t1 = c * sign, s * sign, t0 * sign, t1 * sign
+    ends = np.empty((starts.size, 2, 2))
+    ends[:, 0, 0] = cx + t0 * c
+    ends[:, 0, 1] = cy + t0 * s
+    ends[:, 1, 0] = cx + t1 * c
+    ends[:, 1, 1] = cy + t1 * s
     length = t1 - t0
-    sig = 0.5 * (seg.sigma[starts] + seg.sigma[ends - 1])
-    rms_ratio = lines.rms / sig
-    good = (length >= cfg.min_line_length_m) & (rms_ratio <= cfg.max_line_rms_sigma)
+    rms_ratio = lines.rms / seg.sigma[(starts + stops - 1) // 2]
     w = (
         (1.0 - np.exp(-length / cfg.length_scale_m))
         * (1.0 - np.exp(-lines.counts / cfg.count_scale))
         / (1.0 + np.maximum(rms_ratio - 1.0, 0.0) ** 2)
     )
-    keep = good & (w >= cfg.min_weight)
-    ends_arr = np.stack((e0, e1), axis=1)[keep]
-    angles = np.arctan2(d[keep, 1], d[keep, 0])
-    fs_lines = (ends_arr, angles, length[keep], lines.rms[keep], lines.counts[keep], w[keep])
-    corners = _corners(ends_arr, angles, w[keep], clusters[keep], starts[keep], ends[keep], seg.sigma, p, cfg)
-    return FeatureSet(*fs_lines, *corners)
+    keep = np.flatnonzero(
+        (lines.counts >= cfg.min_line_points)
+        & (length >= cfg.min_line_length_m)
+        & (rms_ratio <= cfg.max_line_rms_sigma)
+        & (w >= cfg.min_weight)
+    )
+    ends = ends[keep]
+    angles = np.arctan2(s[keep], c[keep])
+    w = w[keep]
+    corners = _corners(ends, angles, w, seg.clusters[keep], starts[keep], stops[keep], seg.sigma, p, cfg)
+    return FeatureSet(ends, angles, length[keep], lines.rms[keep], lines.counts[keep], w, *corners)
 
 
 def _corners(

@@ -20,10 +20,11 @@ and a 1 %-noise RPLIDAR.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.ndimage import maximum_filter1d
 
 from lidarslam.errors import ScanError
 
@@ -44,32 +45,12 @@ class SegmentConfig:
     chord_noise_factor: float = 12.0  # ... and this many noise sigmas
     chord_max_points: int = 40
     corner_threshold_deg: float = 35.0  # slope difference marking a corner
-    split_sigma: float = 4.0  # split where a point lies this many sigmas off its piece's line
+    split_rms_sigma: float = 1.4  # a piece fitting worse than this many noise sigmas is checked for a split ...
+    split_sigma: float = 4.0  # ... where a point lies this many sigmas off its line
     split_passes: int = 3
     merge_angle_deg: float = 4.0  # neighbouring pieces closer in direction than this ...
     merge_sigma: float = 2.0  # ... whose joint fit stays within this many sigmas are merged
     min_points: int = 5  # a piece with fewer points is not a line
-
-
-@dataclass(frozen=True)
-class Segmentation:
-    """Pieces of one ordered scan.
-
-    points: (N, 2) metres, sensor frame, in beam order (after wrapping a 360° scan at its widest break).
-    starts, ends: (S,) indices into ``points``, each piece is ``points[start:end]``.
-    clusters: (S,) the breakpoint-delimited cluster each piece belongs to (pieces of one cluster touch).
-    sigma: (N,) metres, the estimated range noise at each point.
-    """
-
-    points: FloatArray
-    starts: IntArray
-    ends: IntArray
-    clusters: IntArray
-    sigma: FloatArray
-
-    @property
-    def count(self) -> int:
-        return int(self.starts.size)
 
 
 @dataclass(frozen=True)
@@ -86,13 +67,44 @@ class LineMoments:
     counts: IntArray
 
 
+@dataclass(frozen=True)
+class Segmentation:
+    """Pieces of one ordered scan.
+
+    points: (N, 2) metres, sensor frame, in beam order (after wrapping a 360° scan at its widest break).
+    starts, ends: (S,) indices into ``points``, each piece is ``points[start:end]``.
+    clusters: (S,) the breakpoint-delimited cluster each piece belongs to (pieces of one cluster touch).
+    sigma: (N,) metres, the estimated range noise at each point.
+    prefix: (N + 1, 5) :func:`prefix_moments` of the points, for fitting lines to any index range.
+    lines: the total-least-squares lines of the pieces (set by :func:`segment_points`).
+    """
+
+    points: FloatArray
+    starts: IntArray
+    ends: IntArray
+    clusters: IntArray
+    sigma: FloatArray
+    prefix: FloatArray
+    lines: LineMoments | None = None
+
+    @property
+    def count(self) -> int:
+        return int(self.starts.size)
+
+
 def prefix_moments(points: FloatArray) -> FloatArray:
     """(N + 1, 5) prefix sums of x, y, xx, xy, yy, centred on the points' mean for accuracy."""
     x = points[:, 0]
     y = points[:, 1]
     cols = np.empty((points.shape[0] + 1, 5))
     cols[0] = 0.0
-    np.cumsum(np.column_stack((x, y, x * x, x * y, y * y)), axis=0, out=cols[1:])
+    body = cols[1:]
+    body[:, 0] = x
+    body[:, 1] = y
+    np.multiply(x, x, out=body[:, 2])
+    np.multiply(x, y, out=body[:, 3])
+    np.multiply(y, y, out=body[:, 4])
+    np.cumsum(body, axis=0, out=body)
     return cols
 
 
@@ -124,19 +136,23 @@ def estimate_noise(ranges: FloatArray, config: SegmentConfig) -> FloatArray:
     else:
         d2 = np.abs(ranges[:-2] - 2.0 * ranges[1:-1] + ranges[2:]) / ranges[1:-1]
         # MAD of a second difference of white noise is 0.6745 * sqrt(6) sigma
-        rel = float(np.median(d2)) / (0.6745 * math.sqrt(6.0))
+        rel = float(np.partition(d2, d2.size // 2)[d2.size // 2]) / (0.6745 * math.sqrt(6.0))
         rel = min(max(rel, config.noise_rel_min), config.noise_rel_max)
     return np.hypot(config.noise_floor_m, rel * ranges)
 
 
 def breakpoint_mask(
-    points: FloatArray, ranges: FloatArray, bearings: FloatArray, sigma: FloatArray, config: SegmentConfig
+    points: FloatArray, ranges: FloatArray, bearings: FloatArray, sigma: FloatArray, step: float,
+    config: SegmentConfig,
 ) -> NDArray[np.bool_]:
-    """(N - 1,) True where a break separates point i from point i + 1 (adaptive breakpoint detector)."""
-    gap = np.hypot(*(points[1:] - points[:-1]).T)
+    """(N - 1,) True where a break separates point i from point i + 1 (adaptive breakpoint detector).
+
+    step: the scan's angular step between beams, radians.
+    """
+    diff = points[1:] - points[:-1]
+    gap = np.hypot(diff[:, 0], diff[:, 1])
     dphi = np.abs(bearings[1:] - bearings[:-1])
     dphi = np.minimum(dphi, 2.0 * math.pi - dphi)
-    step = float(np.median(dphi)) if dphi.size else 0.0
     lam = math.radians(config.breakpoint_lambda_deg)
     safe = np.minimum(dphi, 0.5 * lam)
     r = np.minimum(ranges[1:], ranges[:-1])
@@ -147,11 +163,11 @@ def breakpoint_mask(
 def slope_differences(
     points: FloatArray, ranges: FloatArray, sigma: FloatArray, first: IntArray, last: IntArray, step: float,
     config: SegmentConfig,
-) -> tuple[FloatArray, IntArray, IntArray]:
+) -> tuple[FloatArray, IntArray]:
     """(N,) radians: the turn between the chord into and the chord out of each point (0 at cluster ends).
 
     first / last: (N,) index of the first / last point of each point's cluster.
-    Also returns the (N,) indices where each point's incoming and outgoing chords start and end.
+    Also returns the (N,) chord lengths in points.
     """
     chord = np.maximum(config.chord_min_m, config.chord_noise_factor * sigma)
     spacing = np.maximum(ranges * step, 1e-6)
@@ -165,94 +181,78 @@ def slope_differences(
     dot = b[:, 0] * f[:, 0] + b[:, 1] * f[:, 1]
     turn = np.abs(np.arctan2(cross, dot))
     turn[(back == idx) | (fwd == idx)] = 0.0
-    return turn, back, fwd
+    return turn, k
 
 
-def _window_max(values: FloatArray, lo: IntArray, hi: IntArray) -> FloatArray:
-    """max(values[lo[i] : hi[i] + 1]) for every i, by a sparse table (log2 of the widest window levels)."""
-    width = hi - lo + 1
-    levels = [values]
-    span = 1
-    while 2 * span <= int(width.max()):
-        prev = levels[-1]
-        nxt = prev.copy()
-        nxt[: prev.size - span] = np.maximum(prev[: prev.size - span], prev[span:])
-        levels.append(nxt)
-        span *= 2
-    table = np.stack(levels)
-    j = np.floor(np.log2(width)).astype(np.intp)
-    return np.maximum(table[j, lo], table[j, hi - (1 << j) + 1])
-
-
-def _corner_points(turn: FloatArray, back: IntArray, fwd: IntArray, threshold: float) -> IntArray:
-    """Points whose turn exceeds ``threshold`` and is the largest within their own chord window."""
-    cand = np.flatnonzero(turn > threshold)
-    if cand.size == 0:
-        return cand
-    peak = _window_max(turn, back[cand], fwd[cand])
-    return cand[turn[cand] >= peak]
+def _corner_points(turn: FloatArray, k: IntArray, threshold: float) -> IntArray:
+    """Points whose turn exceeds ``threshold`` and is the largest within a chord's reach."""
+    cand = turn > threshold
+    if not cand.any():
+        return np.zeros(0, dtype=np.intp)
+    reach = int(np.median(k[cand]))
+    peak = maximum_filter1d(turn, 2 * reach + 1, mode="constant")
+    return np.flatnonzero(cand & (turn >= peak))
 
 
 def _split_pass(
-    points: FloatArray, prefix: FloatArray, starts: IntArray, ends: IntArray, clusters: IntArray,
-    sigma: FloatArray, config: SegmentConfig,
-) -> tuple[IntArray, IntArray, IntArray, bool]:
-    """Split every piece at its farthest point from its TLS line when that is too far; one pass."""
-    long_enough = (ends - starts) >= 2 * config.min_points + 1
-    if not long_enough.any():
-        return starts, ends, clusters, False
-    cand = np.flatnonzero(long_enough)
+    seg: Segmentation, lines: LineMoments, config: SegmentConfig
+) -> tuple[IntArray, IntArray, IntArray] | None:
+    """Split pieces that fit their line badly at their farthest point, when that is far; None if none is."""
+    starts, ends, sigma = seg.starts, seg.ends, seg.sigma
+    piece_sigma = sigma[(starts + ends - 1) // 2]
+    suspect = (lines.rms > config.split_rms_sigma * piece_sigma) & ((ends - starts) >= 2 * config.min_points + 1)
+    if not suspect.any():
+        return None
+    cand = np.flatnonzero(suspect)
     cs, ce = starts[cand], ends[cand]
-    lines = fit_lines(prefix, cs, ce)
     lengths = ce - cs
-    owner = np.repeat(np.arange(cand.size), lengths)
-    idx = np.arange(lengths.sum()) + np.repeat(cs - np.concatenate(([0], np.cumsum(lengths)[:-1])), lengths)
-    nx = -np.sin(lines.angle)[owner]
-    ny = np.cos(lines.angle)[owner]
-    rel = points[idx] - lines.centroid[owner]
-    dist = np.abs(rel[:, 0] * nx + rel[:, 1] * ny) / (config.split_sigma * sigma[idx])
     offsets = np.concatenate(([0], np.cumsum(lengths)[:-1]))
+    owner = np.repeat(np.arange(cand.size), lengths)
+    idx = np.arange(int(lengths.sum())) + np.repeat(cs - offsets, lengths)
+    ang = lines.angle[cand]
+    rel = seg.points[idx] - lines.centroid[cand][owner]
+    dist = np.abs(rel[:, 1] * np.cos(ang)[owner] - rel[:, 0] * np.sin(ang)[owner]) / sigma[idx]
     worst = np.maximum.reduceat(dist, offsets)
-    split = worst > 1.0
+    split = worst > config.split_sigma
     if not split.any():
-        return starts, ends, clusters, False
-    # index of the worst point of each piece (first occurrence)
-    is_worst = dist == worst[owner]
-    first_worst = np.full(cand.size, -1, dtype=np.intp)
-    hits = np.flatnonzero(is_worst)
-    first_worst[owner[hits[::-1]]] = idx[hits[::-1]]
-    at = first_worst[split]
-    pieces = cand[split]
+        return None
+    # index of the worst point of each piece (the first one when tied)
+    hits = np.flatnonzero(dist == worst[owner])[::-1]
+    at_all = np.empty(cand.size, dtype=np.intp)
+    at_all[owner[hits]] = idx[hits]
+    at, pieces = at_all[split], cand[split]
     # the split point goes to neither side; both sides keep at least one point
     ok = (at > starts[pieces]) & (at < ends[pieces] - 1)
     at, pieces = at[ok], pieces[ok]
     if pieces.size == 0:
-        return starts, ends, clusters, False
+        return None
     new_starts = np.concatenate((starts, at + 1))
     new_ends = ends.copy()
     new_ends[pieces] = at
     new_ends = np.concatenate((new_ends, ends[pieces]))
-    new_clusters = np.concatenate((clusters, clusters[pieces]))
+    new_clusters = np.concatenate((seg.clusters, seg.clusters[pieces]))
     order = np.argsort(new_starts, kind="stable")
-    return new_starts[order], new_ends[order], new_clusters[order], True
+    return new_starts[order], new_ends[order], new_clusters[order]
 
 
 def _merge_pass(
-    prefix: FloatArray, starts: IntArray, ends: IntArray, clusters: IntArray, sigma: FloatArray,
-    config: SegmentConfig,
-) -> tuple[IntArray, IntArray, IntArray]:
-    """Merge neighbouring pieces of one cluster that lie on one line (joint fit within the noise)."""
+    seg: Segmentation, lines: LineMoments, config: SegmentConfig
+) -> tuple[IntArray, IntArray, IntArray] | None:
+    """Merge neighbouring pieces of one cluster on one line (joint fit within the noise); None if none."""
+    starts, ends, clusters = seg.starts, seg.ends, seg.clusters
     if starts.size < 2:
-        return starts, ends, clusters
-    lines = fit_lines(prefix, starts, ends)
-    same = clusters[1:] == clusters[:-1]
+        return None
     dang = np.abs(lines.angle[1:] - lines.angle[:-1])
     dang = np.minimum(dang, math.pi - dang)
-    joint = fit_lines(prefix, starts[:-1], ends[1:])
-    mid_sigma = sigma[np.minimum(ends[:-1], sigma.size - 1)]
-    merge = same & (dang < math.radians(config.merge_angle_deg)) & (joint.rms < config.merge_sigma * mid_sigma)
-    if not merge.any():
-        return starts, ends, clusters
+    pair = np.flatnonzero((clusters[1:] == clusters[:-1]) & (dang < math.radians(config.merge_angle_deg)))
+    if pair.size == 0:
+        return None
+    joint = fit_lines(seg.prefix, starts[pair], ends[pair + 1])
+    ok = joint.rms < config.merge_sigma * seg.sigma[ends[pair]]
+    if not ok.any():
+        return None
+    merge = np.zeros(starts.size - 1, dtype=bool)
+    merge[pair[ok]] = True
     keep_start = np.concatenate(([True], ~merge))
     keep_end = np.concatenate((~merge, [True]))
     return starts[keep_start], ends[keep_end], clusters[keep_start]
@@ -263,10 +263,12 @@ def segment_points(
     config: SegmentConfig | None = None,
     *,
     bearings: FloatArray | None = None,
+    step: float | None = None,
 ) -> Segmentation:
     """Cut ordered scan points (N, 2), metres in the sensor frame, into straight pieces.
 
     bearings: (N,) beam angles in radians; computed from the points when omitted.
+    step: the angle between neighbouring beams, radians; the median bearing step when omitted.
     Raises :class:`ScanError` when the points are not (N, 2) finite values or fewer than a line needs.
     """
     cfg = config or SegmentConfig()
@@ -279,51 +281,52 @@ def segment_points(
         raise ScanError(f"scan has {pts.shape[0]} valid points; a line needs at least {cfg.min_points}")
     ranges = np.hypot(pts[:, 0], pts[:, 1])
     bear = np.arctan2(pts[:, 1], pts[:, 0]) if bearings is None else np.asarray(bearings, dtype=np.float64)
+    if step is None:
+        dphi = np.abs(np.diff(bear))
+        step = float(np.median(np.minimum(dphi, 2.0 * math.pi - dphi))) if dphi.size else 0.0
     sigma = estimate_noise(ranges, cfg)
-    breaks = breakpoint_mask(pts, ranges, bear, sigma, cfg)
-    pts, ranges, bear, sigma, breaks = _wrap_full_turn(pts, ranges, bear, sigma, breaks, cfg)
+    breaks = breakpoint_mask(pts, ranges, bear, sigma, step, cfg)
+    pts, ranges, bear, sigma, breaks = _wrap_full_turn(pts, ranges, bear, sigma, breaks, step, cfg)
     n = pts.shape[0]
     cut = np.flatnonzero(breaks) + 1
     cl_starts = np.concatenate(([0], cut))
     cl_ends = np.concatenate((cut, [n]))
     cl_of_point = np.repeat(np.arange(cl_starts.size), cl_ends - cl_starts)
-    step = float(np.median(np.abs(np.diff(bear)))) if n > 1 else 0.0
-    turn, back, fwd = slope_differences(
-        pts, ranges, sigma, cl_starts[cl_of_point], cl_ends[cl_of_point] - 1, step, cfg
-    )
-    corners = _corner_points(turn, back, fwd, math.radians(cfg.corner_threshold_deg))
+    turn, k = slope_differences(pts, ranges, sigma, cl_starts[cl_of_point], cl_ends[cl_of_point] - 1, step, cfg)
+    corners = _corner_points(turn, k, math.radians(cfg.corner_threshold_deg))
     # pieces: clusters cut at the corner points, the corner point itself excluded
-    starts = np.concatenate((cl_starts, corners + 1))
-    ends = np.concatenate((cl_ends, corners))
-    order_s = np.argsort(starts, kind="stable")
-    starts = starts[order_s]
-    ends = np.sort(ends, kind="stable")
+    starts = np.sort(np.concatenate((cl_starts, corners + 1)))
+    ends = np.sort(np.concatenate((cl_ends, corners)))
     keep = ends > starts
     starts, ends = starts[keep], ends[keep]
-    clusters = cl_of_point[starts]
-    prefix = prefix_moments(pts)
+    seg = Segmentation(pts, starts, ends, cl_of_point[starts], sigma, prefix_moments(pts))
+    lines = fit_lines(seg.prefix, seg.starts, seg.ends)
     for _ in range(cfg.split_passes):
-        starts, ends, clusters, changed = _split_pass(pts, prefix, starts, ends, clusters, sigma, cfg)
-        if not changed:
+        pieces = _split_pass(seg, lines, cfg)
+        if pieces is None:
             break
-    starts, ends, clusters = _merge_pass(prefix, starts, ends, clusters, sigma, cfg)
-    return Segmentation(points=pts, starts=starts, ends=ends, clusters=clusters, sigma=sigma)
+        seg = replace(seg, starts=pieces[0], ends=pieces[1], clusters=pieces[2])
+        lines = fit_lines(seg.prefix, seg.starts, seg.ends)
+    pieces = _merge_pass(seg, lines, cfg)
+    if pieces is not None:
+        seg = replace(seg, starts=pieces[0], ends=pieces[1], clusters=pieces[2])
+        lines = fit_lines(seg.prefix, seg.starts, seg.ends)
+    return replace(seg, lines=lines)
 
 
 def _wrap_full_turn(
     pts: FloatArray, ranges: FloatArray, bear: FloatArray, sigma: FloatArray, breaks: NDArray[np.bool_],
-    cfg: SegmentConfig,
+    step: float, cfg: SegmentConfig,
 ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, NDArray[np.bool_]]:
     """For a scan covering a full turn, start it at a break so no surface is cut at the seam."""
     if pts.shape[0] < 3 or not breaks.any():
         return pts, ranges, bear, sigma, breaks
     seam = bear[0] - bear[-1]
     seam = abs((seam + math.pi) % (2.0 * math.pi) - math.pi)
-    step = float(np.median(np.abs(np.diff(bear))))
     if seam > cfg.max_gap_beams * step:
         return pts, ranges, bear, sigma, breaks
     seam_break = breakpoint_mask(
-        np.stack((pts[-1], pts[0])), ranges[[-1, 0]], bear[[-1, 0]], sigma[[-1, 0]], cfg
+        np.stack((pts[-1], pts[0])), ranges[[-1, 0]], bear[[-1, 0]], sigma[[-1, 0]], step, cfg
     )
     if seam_break[0]:
         return pts, ranges, bear, sigma, breaks
