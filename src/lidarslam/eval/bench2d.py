@@ -123,8 +123,9 @@ class MatchBenchResult:
 
 
 def laser_pose(scan: LaserScan, reference: ReferenceKind, index: int) -> SE2:
-    """The world pose of the scan's laser under the chosen reference (pose, or odometry)."""
-    base = scan.odom if reference == "odometry" else scan.pose
+    """The world pose of the scan's laser under the chosen reference: ``scan.pose`` for ground truth and
+    corrected logs; for odometry ``scan.odom``, or the log's own ``pose`` when it has no separate odometry."""
+    base = (scan.odom if scan.odom is not None else scan.pose) if reference == "odometry" else scan.pose
     if base is None:
         what = "odometry" if reference == "odometry" else "reference pose"
         raise EvalError(f"scan {index} has no {what}; cannot benchmark against the {reference} reference")
@@ -260,6 +261,40 @@ def run_match_benchmark(
     summaries = tuple(_summarize(name, recs, reference) for name, recs in by_method.items())
     records = tuple(r for recs in by_method.values() for r in recs)
     return MatchBenchResult(summaries, records, reference, tuple(pairs), cfg)
+
+
+# ------------------------------------------------------------------------------------------ simulated logs
+
+SIM_WORLDS: tuple[str, ...] = ("office", "corridor", "trapezoid")
+SIM_SENSORS: tuple[str, ...] = ("sick", "hokuyo", "rplidar")
+
+
+def simulated_log(spec: str, *, count: int = 101, seed: int = 0) -> list[LaserScan]:
+    """Scans of a simulated log named ``sim:WORLD[:SENSOR]`` with exact poses (reference ``ground_truth``).
+
+    WORLD: ``office`` (``count`` scans along :func:`worlds.office_path`, 0.2 m / at most 5 deg apart),
+    ``corridor`` (``count`` scans 0.2 m apart down a 2 m wide corridor: degenerate along it), ``trapezoid``
+    (the trapezoid experiment's ten RPLIDAR A2 scans from random viewpoints; SENSOR is ignored).
+    SENSOR: ``sick`` (default, SICK LMS 361 beams), ``hokuyo`` (URG-04LX), ``rplidar`` (A2, 360 deg).
+    """
+    from lidarslam.sim import sensors, simulate_sequence, worlds
+
+    parts = spec.split(":")
+    if len(parts) not in (2, 3) or parts[0] != "sim" or parts[1] not in SIM_WORLDS:
+        raise EvalError(f"simulated log {spec!r}: expected sim:WORLD[:SENSOR], WORLD one of {', '.join(SIM_WORLDS)}")
+    sensor_name = parts[2] if len(parts) == 3 else "sick"
+    models = {"sick": sensors.SICK_LMS, "hokuyo": sensors.HOKUYO_URG, "rplidar": sensors.RPLIDAR_A2}
+    if sensor_name not in models:
+        raise EvalError(f"simulated log {spec!r}: sensor {sensor_name!r} is not one of {', '.join(SIM_SENSORS)}")
+    if count < 2:
+        raise EvalError(f"a simulated log needs at least 2 scans, got {count}")
+    rng = np.random.default_rng(seed)
+    if parts[1] == "trapezoid":
+        return trapezoid_scans(seed)
+    if parts[1] == "office":
+        return simulate_sequence(worlds.office(), models[sensor_name], worlds.office_path(count), rng)
+    poses = [SE2(-20.0 + 0.2 * k, 0.3 * math.sin(0.1 * k), 0.05 * math.cos(0.1 * k)) for k in range(count)]
+    return simulate_sequence(worlds.corridor(), models[sensor_name], poses, rng)
 
 
 # ----------------------------------------------------------------------------------------------- trapezoid

@@ -1,0 +1,270 @@
+"""``lidarslam match``, ``lidarslam bench match`` and ``lidarslam bench trapezoid``: thin shells over
+:mod:`lidarslam.eval.bench2d` and :func:`lidarslam.scan2d.matcher.match`.
+
+LOG is a file any reader of :mod:`lidarslam.io.registry` understands, or a simulated log
+``sim:WORLD[:SENSOR]`` (WORLD office, corridor or trapezoid; SENSOR sick, hokuyo or rplidar; see
+:func:`lidarslam.eval.bench2d.simulated_log`), whose poses are exact.
+
+The reference poses (``--reference auto``): simulated logs have ground truth; a file whose name contains
+``corrected`` (the radish logs) has SLAM-corrected poses; any other log only odometry, against which no pose
+error is reported (only the seed's feature error and the time).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from lidarslam.cli.app import app, bench_app
+from lidarslam.errors import EvalError
+from lidarslam.eval.bench2d import METHODS, MatchBenchConfig, MatchBenchResult, ReferenceKind, TrapezoidResult
+from lidarslam.geometry import SE2
+from lidarslam.scan2d.scan import LaserScan
+
+_REFERENCES = ("auto", "ground_truth", "corrected", "odometry")
+
+
+def _finite(value: Any) -> Any:
+    """JSON has no NaN: NaN and inf become null, recursively."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    return value
+
+
+def _dumps(obj: dict[str, Any]) -> str:
+    return json.dumps(_finite(obj), allow_nan=False)
+
+
+def load_log(log: str, *, count: int, seed: int) -> tuple[list[LaserScan], ReferenceKind]:
+    """The scans of LOG and what their poses are worth (see the module docstring)."""
+    from lidarslam.eval.bench2d import simulated_log
+
+    if log.startswith("sim:"):
+        return simulated_log(log, count=count, seed=seed), "ground_truth"
+    from lidarslam.io.registry import read_scans
+
+    scans = read_scans(Path(log))
+    if not scans:
+        raise EvalError(f"{log}: the log holds no scans")
+    if "corrected" in Path(log).name:
+        return scans, "corrected"
+    return scans, "odometry"
+
+
+def _reference(auto: ReferenceKind, option: str) -> ReferenceKind:
+    if option not in _REFERENCES:
+        raise EvalError(f"--reference must be one of {', '.join(_REFERENCES)}, got {option!r}")
+    return auto if option == "auto" else option  # type: ignore[return-value]
+
+
+def _methods(values: list[str] | None) -> tuple[str, ...]:
+    if not values:
+        return METHODS
+    out = tuple(m.strip() for v in values for m in v.split(",") if m.strip())
+    unknown = [m for m in out if m not in METHODS]
+    if unknown:
+        raise EvalError(f"unknown method(s) {', '.join(unknown)}; choose from {', '.join(METHODS)}")
+    return out
+
+
+def _fmt(value: float | None, scale: float = 1.0, digits: int = 3) -> str:
+    if value is None or not math.isfinite(value):
+        return "-"
+    return f"{value * scale:.{digits}f}"
+
+
+@app.command("match")
+def match_command(
+    log: Annotated[str, typer.Argument(help="Log file, or sim:office / sim:corridor / sim:trapezoid[:SENSOR].")],
+    pair: Annotated[tuple[int, int], typer.Option("--pair", help="Reference and current scan indices.")] = (0, 1),
+    method: Annotated[str, typer.Option(help="features, icp, plicp or csm.")] = "features",
+    noise_xy: Annotated[float, typer.Option("--noise-xy", help="Initial-guess offset, +- metres per axis.")] = 0.0,
+    noise_theta: Annotated[float, typer.Option("--noise-theta", help="Initial-guess offset, +- degrees.")] = 0.0,
+    seed: Annotated[int, typer.Option(help="Seed of the offset and of simulated logs.")] = 0,
+    reference: Annotated[str, typer.Option(help="auto, ground_truth, corrected or odometry.")] = "auto",
+    plot: Annotated[Path | None, typer.Option(help="Write a figure of the match (PNG).")] = None,
+    json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+) -> None:
+    """Match scan J of LOG against scan I; the initial guess is the log's relative pose (plus any offset)."""
+    import numpy as np
+
+    from lidarslam.eval.bench2d import perturbed, reference_relative
+    from lidarslam.eval.pose import pose_error
+    from lidarslam.scan2d.matcher import match
+
+    (method_name,) = _methods([method])
+    i, j = pair
+    scans, auto = load_log(log, count=max(i, j) + 1, seed=seed)
+    kind = _reference(auto, reference)
+    for k in (i, j):
+        if not 0 <= k < len(scans):
+            raise EvalError(f"{log}: scan index {k} out of range (the log has {len(scans)} scans)")
+    try:
+        T_ref = reference_relative(scans, i, j, kind)
+    except EvalError:
+        T_ref = None
+    rng = np.random.default_rng(seed)
+    initial = perturbed(T_ref or SE2.identity(), rng, noise_xy, noise_theta)
+    t0 = time.perf_counter()
+    result = match(scans[i], scans[j], method=method_name, initial=initial)
+    ms = (time.perf_counter() - t0) * 1000.0
+    T = result.T_ref_cur
+    out: dict[str, Any] = {
+        "method": method_name, "pair": [i, j],
+        "T_ref_cur": {"x": T.x, "y": T.y, "theta_deg": math.degrees(T.theta)},
+        "initial": {"x": initial.x, "y": initial.y, "theta_deg": math.degrees(initial.theta)},
+        "covariance": np.asarray(result.covariance).tolist(), "iterations": result.iterations,
+        "converged": result.converged, "degenerate": result.degenerate, "score": result.score,
+        "matches": int(result.matched_ref.shape[0]), "rmse_m": result.rmse_m, "ms": ms, "reference_kind": kind,
+    }  # fmt: skip
+    if T_ref is not None:
+        err = pose_error(T, T_ref)
+        out["reference"] = {"x": T_ref.x, "y": T_ref.y, "theta_deg": math.degrees(T_ref.theta)}
+        out["trans_err_m"], out["rot_err_deg"] = err.trans_m, err.rot_deg
+    if plot is not None:
+        from lidarslam.scan2d.features import extract_features
+        from lidarslam.viz.plots2d import plot_match
+
+        shown = replace(result, details={**result.details, "initial": initial})
+        plot_match(scans[i], scans[j], shown, plot, ref_features=extract_features(scans[i]),
+                   cur_features=extract_features(scans[j]))  # fmt: skip
+        out["plot"] = str(plot)
+    if json_out:
+        print(_dumps(out))
+        return
+    _print_match(out)
+
+
+def _print_match(out: dict[str, Any]) -> None:
+    from rich.console import Console
+
+    c = Console()
+    t, cov = out["T_ref_cur"], out["covariance"]
+    c.print(f"[bold]{out['method']}[/] scan {out['pair'][1]} -> scan {out['pair'][0]}: "
+            f"T_ref_cur = ({t['x']:.4f} m, {t['y']:.4f} m, {t['theta_deg']:.3f}°)")  # fmt: skip
+    c.print("covariance (x m, y m, θ rad):")
+    for row in cov:
+        c.print("  " + "  ".join(f"{v: .3e}" for v in row))
+    c.print(f"iterations {out['iterations']}, converged {out['converged']}, degenerate {out['degenerate']}, "
+            f"{out['matches']} matches, rmse {_fmt(out['rmse_m'])} m, {out['ms']:.2f} ms")  # fmt: skip
+    if "reference" in out:
+        r = out["reference"]
+        label = "odometry (not a ground truth)" if out["reference_kind"] == "odometry" else out["reference_kind"]
+        c.print(f"reference [{label}]: ({r['x']:.4f} m, {r['y']:.4f} m, {r['theta_deg']:.3f}°); "
+                f"error {out['trans_err_m']:.4f} m, {out['rot_err_deg']:.3f}°")  # fmt: skip
+    if "plot" in out:
+        c.print(f"plot written to {out['plot']}")
+
+
+@bench_app.command("match")
+def bench_match_command(
+    log: Annotated[str, typer.Argument(help="Log file, or sim:office / sim:corridor / sim:trapezoid[:SENSOR].")],
+    pairs: Annotated[int, typer.Option(help="Number of consecutive pairs.")] = 50,
+    methods: Annotated[list[str] | None, typer.Option(help="Methods (repeat or comma-separate).")] = None,
+    noise_xy: Annotated[float, typer.Option("--noise-xy", help="Initial-guess offset, +- metres per axis.")] = 0.1,
+    noise_theta: Annotated[float, typer.Option("--noise-theta", help="Initial-guess offset, +- degrees.")] = 5.0,
+    seed: Annotated[int, typer.Option(help="Seed of the offsets and of simulated logs.")] = 0,
+    start: Annotated[int, typer.Option(help="First reference scan.")] = 0,
+    stride: Annotated[int, typer.Option(help="Scans between reference and current.")] = 1,
+    reference: Annotated[str, typer.Option(help="auto, ground_truth, corrected or odometry.")] = "auto",
+    plot: Annotated[Path | None, typer.Option(help="Write box plots of errors and times (PNG).")] = None,
+    json_out: Annotated[bool, typer.Option("--json", help="One JSON object per method per line.")] = False,
+) -> None:
+    """Match consecutive pairs of LOG by every method from the same perturbed initial guesses."""
+    from lidarslam.eval.bench2d import run_match_benchmark
+
+    cfg = MatchBenchConfig(methods=_methods(methods), pairs=pairs, start=start, stride=stride,
+                           noise_xy_m=noise_xy, noise_theta_deg=noise_theta, seed=seed)  # fmt: skip
+    scans, auto = load_log(log, count=start + (pairs + 1) * stride, seed=seed)
+    kind = _reference(auto, reference)
+    result = _run_with_progress(lambda progress: run_match_benchmark(
+        scans, reference=kind, config=cfg, progress=progress), pairs, show=not json_out)  # fmt: skip
+    if plot is not None:
+        from lidarslam.viz.plots2d import plot_benchmark
+
+        plot_benchmark(result, plot, title=f"{log}: {len(result.pair_indices)} pairs, reference {kind}")
+    if json_out:
+        for row in result.summaries:
+            print(_dumps({**row.as_dict(), "log": log}))
+        return
+    print_bench_table(result, title=f"{log}: {len(result.pair_indices)} pairs, ±{noise_xy} m / ±{noise_theta}°")
+
+
+def _run_with_progress(run: Any, total: int, *, show: bool) -> MatchBenchResult:
+    if not show or total < 10:
+        return run(None)
+    from rich.console import Console
+    from rich.progress import Progress
+
+    with Progress(console=Console(stderr=True), transient=True) as bar:
+        task = bar.add_task("matching pairs", total=total)
+        return run(lambda done: bar.update(task, completed=done))
+
+
+def print_bench_table(result: MatchBenchResult, *, title: str) -> None:
+    """The benchmark as a rich table, one row per method."""
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"{title} (reference: {result.reference})")
+    for col in ("method", "pairs", "median t err (cm)", "p90 t err (cm)", "median θ err (°)", "success",
+                "feat err mean (mm)", "feat err max (mm)", "median ms", "p90 ms", "failures"):  # fmt: skip
+        table.add_column(col, justify="left" if col == "method" else "right")
+    for r in result.summaries:
+        table.add_row(
+            r.method, str(r.pairs), _fmt(r.median_trans_err_m, 100, 2), _fmt(r.p90_trans_err_m, 100, 2),
+            _fmt(r.median_rot_err_deg, 1, 3), _fmt(r.success_rate, 100, 1) + ("" if r.success_rate is None else " %"),
+            _fmt(r.feature_err_mean_m, 1000, 1), _fmt(r.feature_err_max_m, 1000, 1), _fmt(r.median_ms, 1, 2),
+            _fmt(r.p90_ms, 1, 2), str(r.failures),
+        )  # fmt: skip
+    Console().print(table)
+
+
+@bench_app.command("trapezoid")
+def bench_trapezoid_command(
+    seed: Annotated[int, typer.Option(help="Seed of the viewpoints, the sensor noise and the initial guesses.")] = 0,
+    methods: Annotated[list[str] | None, typer.Option(help="Methods (repeat or comma-separate).")] = None,
+    plot: Annotated[Path | None, typer.Option(help="Write the merged scans per method (PNG).")] = None,
+    json_out: Annotated[bool, typer.Option("--json", help="One JSON object per method per line.")] = False,
+) -> None:
+    """The seed's trapezoid experiment: ten RPLIDAR A2 scans of the platform, nine aligned to the first by
+    each method, the platform's edge lengths measured from the merged points ('ground_truth': the scans
+    merged at their exact poses, the floor left by the sensor noise)."""
+    from lidarslam.eval.bench2d import TrapezoidConfig, run_trapezoid
+
+    result = run_trapezoid(seed, TrapezoidConfig(methods=_methods(methods)))
+    if plot is not None:
+        from lidarslam.viz.plots2d import plot_trapezoid
+
+        plot_trapezoid(result, plot)
+    if json_out:
+        for row in result.rows:
+            print(_dumps({**row.as_dict(), "seed": seed}))
+        return
+    print_trapezoid_table(result, seed=seed)
+
+
+def print_trapezoid_table(result: TrapezoidResult, *, seed: int) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"trapezoid platform, seed {seed}: edge-length error of the merged scans")
+    for col in ("method", "mean rel err", "worst rel err", "worst edge (m)", "edges measured", "median ms"):
+        table.add_column(col, justify="left" if col == "method" else "right")
+    for r in result.rows:
+        worst = "-" if r.worst_edge < 0 else f"{result.true_lengths_m[r.worst_edge]:.3f}"
+        table.add_row(r.method, _fmt(r.mean_rel_err, 100, 2) + " %", _fmt(r.max_rel_err, 100, 2) + " %", worst,
+                      str(r.measured_edges), _fmt(r.median_ms, 1, 2))  # fmt: skip
+    Console().print(table)
+    sys.stdout.flush()
