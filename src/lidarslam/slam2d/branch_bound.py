@@ -1,0 +1,178 @@
+"""Wide-window correlative matching of a scan against a submap by branch and bound.
+
+After Hess, Kohler, Rapp & Andor, "Real-Time Loop Closure in 2D LIDAR SLAM" (ICRA 2016), section V:
+the submap becomes a likelihood grid; precomputed grids hold, for each cell, the maximum over a
+2^h x 2^h block, so the score of a node at height h bounds every translation beneath it. The search
+runs level by level in numpy (every surviving node of a level scored at once) with the minimum score,
+raised by a greedy first descent, as the bound that prunes.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import ndimage
+
+from lidarslam.geometry import SE2
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class SearchResult:
+    """Best pose of the query points in the submap frame, its score in [0, 1], and the best rival far from it."""
+
+    T_map_query: SE2
+    score: float
+    rival_score: float
+    nodes_scored: int
+
+
+class LikelihoodGrid:
+    """A Gaussian likelihood field of submap points (N, 2) with branch-and-bound precomputation grids."""
+
+    def __init__(self, points: FloatArray, resolution_m: float, sigma_m: float, levels: int = 7) -> None:
+        self.resolution = float(resolution_m)
+        margin = 4.0 * sigma_m + resolution_m
+        # The low side is padded by 2^levels zero cells so that every precomputed block that starts at a
+        # clipped index 0 is all padding; one zero row/column at the high side catches the rest.
+        lo = points.min(axis=0) - margin - (1 << levels) * self.resolution
+        hi = points.max(axis=0) + margin
+        self.origin = lo
+        shape = np.ceil((hi - lo) / self.resolution).astype(int) + 1
+        occ = np.zeros((int(shape[0]) + 1, int(shape[1]) + 1), dtype=bool)
+        cells = np.floor((points - lo) / self.resolution).astype(int)
+        occ[cells[:, 0], cells[:, 1]] = True
+        dist = ndimage.distance_transform_edt(~occ) * self.resolution
+        base = np.exp(-0.5 * (dist / sigma_m) ** 2).astype(np.float32)
+        base[-1, :] = 0.0
+        base[:, -1] = 0.0
+        self.grids: list[NDArray[np.float32]] = [base]
+        for h in range(1, levels + 1):
+            prev = self.grids[-1]
+            half = 1 << (h - 1)
+            g = prev.copy()
+            g[:-half, :] = np.maximum(g[:-half, :], prev[half:, :])
+            g2 = g.copy()
+            g2[:, :-half] = np.maximum(g2[:, :-half], g[:, half:])
+            self.grids.append(g2)
+
+    @property
+    def levels(self) -> int:
+        return len(self.grids) - 1
+
+    def _score(self, level: int, cells: NDArray[np.int64], rot: NDArray[np.int64], off: NDArray[np.int64]) -> FloatArray:
+        """Mean grid value of rotation ``rot[k]``'s points shifted by ``off[k]`` (K nodes), cells (R, N, 2).
+
+        Indices outside the grid are clipped onto its zero padding, so they score zero.
+        """
+        grid = self.grids[level]
+        flat_grid = grid.ravel()
+        h, w = grid.shape
+        out = np.empty(rot.shape[0])
+        chunk = max(1, 400_000 // max(cells.shape[1], 1))
+        for a in range(0, rot.shape[0], chunk):
+            b = min(a + chunk, rot.shape[0])
+            cx = cells[rot[a:b], :, 0] + off[a:b, None, 0]
+            cy = cells[rot[a:b], :, 1] + off[a:b, None, 1]
+            np.clip(cx, 0, h - 1, out=cx)
+            np.clip(cy, 0, w - 1, out=cy)
+            cx *= w
+            cx += cy
+            out[a:b] = flat_grid.take(cx).mean(axis=1)
+        return out
+
+    def search(
+        self,
+        points: FloatArray,
+        initial: SE2,
+        window_m: float,
+        window_rad: float,
+        *,
+        min_score: float,
+        angular_step_rad: float | None = None,
+        rival_distance_m: float = 0.4,
+        max_nodes: int = 20_000,
+    ) -> SearchResult | None:
+        """Best pose of ``points`` (N, 2, query frame) within ``initial`` ± window, or None below ``min_score``."""
+        if points.shape[0] == 0:
+            return None
+        ranges = np.hypot(points[:, 0], points[:, 1])
+        far = float(np.percentile(ranges, 90)) if ranges.size else 1.0
+        step = angular_step_rad or max(math.acos(max(1.0 - self.resolution**2 / (2.0 * far**2), -1.0)), 0.0087)
+        n_rot = int(math.ceil(window_rad / step))
+        thetas = initial.theta + step * np.arange(-n_rot, n_rot + 1)
+        c, s = np.cos(thetas), np.sin(thetas)
+        rx = c[:, None] * points[None, :, 0] - s[:, None] * points[None, :, 1]
+        ry = s[:, None] * points[None, :, 0] + c[:, None] * points[None, :, 1]
+        cells = np.stack(
+            (
+                np.floor((rx + initial.x - self.origin[0]) / self.resolution),
+                np.floor((ry + initial.y - self.origin[1]) / self.resolution),
+            ),
+            axis=-1,
+        ).astype(np.int64)
+        w = int(math.ceil(window_m / self.resolution))
+        top = min(self.levels, max(0, int(math.ceil(math.log2(2 * w + 1)))))
+        size = 1 << top
+        starts = np.arange(-w, w + 1, size)
+        gx, gy = np.meshgrid(starts, starts, indexing="ij")
+        rot = np.repeat(np.arange(thetas.size), gx.size)
+        off = np.tile(np.column_stack((gx.ravel(), gy.ravel())), (thetas.size, 1))
+        nodes = 0
+        lower = min_score
+        # Greedy first descent from the best top node raises the bound before the breadth-first sweep.
+        bounds = self._score(top, cells, rot, off)
+        nodes += bounds.size
+        best_top = int(np.argmax(bounds))
+        g_rot, g_off = rot[best_top : best_top + 1], off[best_top : best_top + 1]
+        greedy = float(bounds[best_top])
+        for level in range(top - 1, -1, -1):
+            g_rot, g_off = _children(g_rot, g_off, level, w)
+            sc = self._score(level, cells, g_rot, g_off)
+            nodes += sc.size
+            k = int(np.argmax(sc))
+            g_rot, g_off = g_rot[k : k + 1], g_off[k : k + 1]
+            greedy = float(sc[k])
+        lower = max(lower, 0.9 * greedy)
+        keep = bounds >= lower
+        rot, off, bounds = rot[keep], off[keep], bounds[keep]
+        for level in range(top - 1, -1, -1):
+            if rot.size == 0:
+                break
+            rot, off = _children(rot, off, level, w)
+            bounds = self._score(level, cells, rot, off)
+            nodes += bounds.size
+            keep = bounds >= lower
+            rot, off, bounds = rot[keep], off[keep], bounds[keep]
+            if rot.size > max_nodes:
+                order = np.argsort(-bounds, kind="stable")[:max_nodes]
+                rot, off, bounds = rot[order], off[order], bounds[order]
+        if rot.size == 0:
+            return None
+        k = int(np.argmax(bounds))
+        best = float(bounds[k])
+        if best < min_score:
+            return None
+        dx = (off[:, 0] - off[k, 0]) * self.resolution
+        dy = (off[:, 1] - off[k, 1]) * self.resolution
+        dth = (rot - rot[k]) * step
+        far_away = np.hypot(dx, dy) + far * np.abs(dth) > rival_distance_m
+        rival = float(bounds[far_away].max()) if np.any(far_away) else 0.0
+        T = SE2(initial.x + off[k, 0] * self.resolution, initial.y + off[k, 1] * self.resolution, float(thetas[rot[k]]))
+        return SearchResult(T_map_query=T, score=best, rival_score=rival, nodes_scored=nodes)
+
+
+def _children(
+    rot: NDArray[np.int64], off: NDArray[np.int64], level: int, w: int
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """The four children (at ``level``) of each node one level up, clipped to the window [-w, w]."""
+    half = 1 << level
+    steps = np.array([[0, 0], [half, 0], [0, half], [half, half]], dtype=np.int64)
+    child_off = (off[:, None, :] + steps[None, :, :]).reshape(-1, 2)
+    child_rot = np.repeat(rot, 4)
+    inside = (child_off[:, 0] <= w) & (child_off[:, 1] <= w)
+    return child_rot[inside], child_off[inside]

@@ -1,0 +1,169 @@
+"""Configuration of the 2D SLAM pipeline: one frozen dataclass per stage under :class:`Slam2DConfig`.
+
+The defaults are the ones benchmarked on every real 2D log of the project; no log has its own.
+A config file (JSON or TOML) holds any subset of the fields, nested by section::
+
+    {"frontend": {"max_range_m": 30.0}, "loop_closure": {"enabled": false}}
+"""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from dataclasses import asdict, dataclass, field, fields, is_dataclass, replace
+from pathlib import Path
+from typing import Any
+
+from lidarslam.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class FrontEndConfig:
+    """Scan-to-local-map registration.
+
+    Ranges outside [min_range_m, max_range_m] are dropped (mit-csail's no-return value is 81.9 m).
+    The local map holds the points of the last ``local_map_keyframes`` keyframes.
+    """
+
+    min_range_m: float = 0.05
+    max_range_m: float = 40.0
+    scan_voxel_m: float = 0.05
+    map_voxel_m: float = 0.03
+    local_map_keyframes: int = 20
+    normal_window: int = 2
+    max_correspondence_m: float = 0.5
+    min_correspondence_m: float = 0.1
+    icp_iterations: int = 30
+    icp_tolerance: float = 1e-4
+    min_inlier_fraction: float = 0.5
+    min_points: int = 20
+    odom_sigma_xy_m: float = 0.1
+    odom_sigma_theta_rad: float = 0.05
+    use_odometry: bool = True
+    odom_max_speed_mps: float = 3.0
+    odom_max_turn_rate_rps: float = 2.0
+    fallback_window_m: float = 0.6
+    fallback_window_rad: float = 0.7
+    fallback_resolution_m: float = 0.05
+    max_time_gap_s: float = 5.0
+
+
+@dataclass(frozen=True)
+class KeyframeConfig:
+    """A scan becomes a keyframe once the robot travelled or turned enough since the last one."""
+
+    distance_m: float = 0.4
+    angle_rad: float = 0.2
+    max_interval_s: float = 30.0
+
+
+@dataclass(frozen=True)
+class LoopClosureConfig:
+    """Loop candidates, the wide-window branch-and-bound verification and the rejection tests."""
+
+    enabled: bool = True
+    min_keyframe_gap: int = 40
+    every_n_keyframes: int = 3
+    max_candidates: int = 2
+    base_radius_m: float = 1.0
+    radius_per_m: float = 0.05
+    max_radius_m: float = 8.0
+    base_window_rad: float = 0.2
+    window_rad_per_m: float = 0.01
+    max_window_rad: float = 0.7
+    submap_half_width: int = 6
+    query_keyframes: int = 6
+    resolution_m: float = 0.05
+    likelihood_sigma_m: float = 0.05
+    min_score: float = 0.55
+    min_inlier_fraction: float = 0.65
+    max_rmse_m: float = 0.06
+    min_constraint_eigen: float = 0.15
+    huber_k: float = 1.345
+    max_chi2: float = 16.0
+    sigma_floor_xy_m: float = 0.02
+    sigma_floor_theta_rad: float = 0.005
+
+
+@dataclass(frozen=True)
+class GridConfig:
+    """The log-odds occupancy grid rendered after optimisation."""
+
+    resolution_m: float = 0.05
+    log_odds_hit: float = 0.85
+    log_odds_miss: float = -0.4
+    log_odds_min: float = -2.0
+    log_odds_max: float = 3.5
+    max_range_m: float = 30.0
+    margin_m: float = 1.0
+    keyframes_only: bool = True
+
+
+@dataclass(frozen=True)
+class Slam2DConfig:
+    """The root config of :class:`lidarslam.slam2d.pipeline.Slam2D`."""
+
+    frontend: FrontEndConfig = field(default_factory=FrontEndConfig)
+    keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
+    loop_closure: LoopClosureConfig = field(default_factory=LoopClosureConfig)
+    grid: GridConfig = field(default_factory=GridConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @staticmethod
+    def from_dict(data: dict[str, Any], *, source: str = "config") -> Slam2DConfig:
+        """Defaults overridden by the sections and fields in ``data``; unknown names raise ConfigError."""
+        return _build(Slam2DConfig(), data, source)
+
+    @staticmethod
+    def load(path: str | Path) -> Slam2DConfig:
+        """Read a JSON (``.json``) or TOML (``.toml``) file."""
+        p = Path(path)
+        try:
+            text = p.read_text(encoding="utf-8")
+        except OSError as err:
+            raise ConfigError(f"{p}: cannot read config: {err}") from err
+        try:
+            data = tomllib.loads(text) if p.suffix.lower() == ".toml" else json.loads(text)
+        except (json.JSONDecodeError, tomllib.TOMLDecodeError) as err:
+            raise ConfigError(f"{p}: not valid {'TOML' if p.suffix.lower() == '.toml' else 'JSON'}: {err}") from err
+        if not isinstance(data, dict):
+            raise ConfigError(f"{p}: the config must be a table/object of sections")
+        return Slam2DConfig.from_dict(data, source=str(p))
+
+    def save(self, path: str | Path) -> None:
+        """Write the config as JSON (the ``config.json`` beside every output)."""
+        Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n", encoding="utf-8")
+
+
+def _build(default: Any, data: dict[str, Any], where: str) -> Any:
+    known = {f.name: f for f in fields(default)}
+    changes: dict[str, Any] = {}
+    for key, value in data.items():
+        if key not in known:
+            raise ConfigError(f"{where}: unknown field {key!r} (known: {', '.join(sorted(known))})")
+        current = getattr(default, key)
+        if is_dataclass(current):
+            if not isinstance(value, dict):
+                raise ConfigError(f"{where}.{key}: expected a section (table), got {type(value).__name__}")
+            changes[key] = _build(current, value, f"{where}.{key}")
+            continue
+        changes[key] = _coerce(current, value, f"{where}.{key}")
+    return replace(default, **changes)
+
+
+def _coerce(current: Any, value: Any, where: str) -> Any:
+    if isinstance(current, bool):
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true/false, got {value!r}")
+        return value
+    if isinstance(current, int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if isinstance(current, float):
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    return value

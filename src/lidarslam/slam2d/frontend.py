@@ -1,0 +1,161 @@
+"""The front end: each scan registered against a local map of recent keyframes.
+
+The prediction comes from the odometry when the log has it and the step is plausible (mit-csail's
+odometry turns up to 85° in 0.2 s where the scans show half of that), from a constant-velocity model
+otherwise. The plausible odometry also enters the registration as a weighted prior. When the
+point-to-line registration fits poorly (too few inliers) a correlative branch-and-bound search over
+a wider window around the prediction restarts it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from lidarslam.geometry import SE2
+from lidarslam.scan2d import MatchResult
+from lidarslam.slam2d.branch_bound import LikelihoodGrid
+from lidarslam.slam2d.config import FrontEndConfig
+from lidarslam.slam2d.localmap import PointMap, PosePrior, prior_information, register_points
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class TrackResult:
+    """The world pose of one scan and how it was found.
+
+    method: "first", "map" (registration from the prediction) or "fallback" (after the correlative search).
+    odometry: "used", "jump" (implausible step, ignored), "absent".
+    """
+
+    T_world_scan: SE2
+    covariance: FloatArray
+    score: float
+    method: str
+    odometry: str
+    match: MatchResult | None = None
+
+
+@dataclass
+class FrontEnd:
+    """Scan-to-local-map tracking. State is plain numpy/python so the whole front end pickles."""
+
+    config: FrontEndConfig
+    local_map: PointMap | None = None
+    last_pose: SE2 | None = None
+    last_stamp: float | None = None
+    last_odom: SE2 | None = None
+    velocity: FloatArray = field(default_factory=lambda: np.zeros(3))
+    odometry_jumps: int = 0
+    fallbacks: int = 0
+    poor_matches: int = 0
+    last_match_covariance: FloatArray = field(default_factory=lambda: np.diag([1e-4, 1e-4, 1e-6]))
+    _grid: LikelihoodGrid | None = field(default=None, repr=False)
+
+    def __getstate__(self) -> dict[str, object]:
+        state = dict(self.__dict__)
+        state["_grid"] = None
+        return state
+
+    def set_local_map(self, local_map: PointMap) -> None:
+        """Replace the local map (world frame); the fallback's likelihood grid is rebuilt on demand."""
+        self.local_map = local_map
+        self._grid = None
+
+    def reanchor(self, T_world_scan: SE2) -> None:
+        """Move the last tracked pose (after the graph moved its keyframe)."""
+        self.last_pose = T_world_scan
+
+    def _predict(self, stamp: float, odom: SE2 | None) -> tuple[SE2, str, float]:
+        """Predicted world pose, the odometry status, and the odometry's turn of this step (rad)."""
+        assert self.last_pose is not None
+        dt = stamp - self.last_stamp if self.last_stamp is not None else 0.0
+        if odom is not None and self.last_odom is not None and self.config.use_odometry:
+            step = self.last_odom.between(odom)
+            span = max(dt, 1e-3)
+            fast = step.translation_norm / span > self.config.odom_max_speed_mps
+            spin = abs(step.theta) / span > self.config.odom_max_turn_rate_rps
+            if not (fast or spin):
+                return self.last_pose @ step, "used", step.theta
+            self.odometry_jumps += 1
+            v = SE2.from_vector(self.velocity * dt)
+            return self.last_pose @ v, "jump", step.theta
+        v = SE2.from_vector(self.velocity * dt) if dt > 0 else SE2.identity()
+        return self.last_pose @ v, "absent", 0.0
+
+    def predict_only(self, stamp: float, odom: SE2 | None) -> SE2:
+        """Advance by the prediction alone (a scan too sparse to register); the covariance grows."""
+        if self.last_pose is None:
+            self._advance(SE2.identity(), stamp, odom)
+            return SE2.identity()
+        predicted, _, _ = self._predict(stamp, odom)
+        self.last_match_covariance = np.diag([0.1**2, 0.1**2, 0.05**2])
+        self._advance(predicted, stamp, odom)
+        return predicted
+
+    def track(self, points: FloatArray, stamp: float, odom: SE2 | None) -> TrackResult:
+        """World pose of a scan with ``points`` (N, 2, base frame) at ``stamp`` seconds."""
+        cfg = self.config
+        if self.last_pose is None or self.local_map is None or self.local_map.size < cfg.min_points:
+            first = self.last_pose or SE2.identity()
+            result = TrackResult(first, np.diag([1e-4, 1e-4, 1e-6]), 1.0, "first", "absent")
+            self._advance(first, stamp, odom)
+            return result
+        predicted, odom_status, odom_turn = self._predict(stamp, odom)
+        prior = None
+        if odom_status == "used":
+            info = prior_information(predicted, cfg.odom_sigma_xy_m, cfg.odom_sigma_theta_rad)
+            prior = PosePrior(predicted, info)
+        match = self._register(points, predicted, prior)
+        method = "map"
+        if match.score < cfg.min_inlier_fraction or odom_status == "jump":
+            window_rad = cfg.fallback_window_rad + (abs(odom_turn) if odom_status == "jump" else 0.0)
+            retry = self._fallback(points, predicted, window_rad)
+            if retry is not None and retry.score > match.score:
+                match, method = retry, "fallback"
+                self.fallbacks += 1
+        if match.score < cfg.min_inlier_fraction:
+            self.poor_matches += 1
+        pose = match.T_ref_cur
+        self.last_match_covariance = match.covariance
+        self._advance(pose, stamp, odom)
+        return TrackResult(pose, match.covariance, match.score, method, odom_status, match)
+
+    def _register(self, points: FloatArray, initial: SE2, prior: PosePrior | None) -> MatchResult:
+        assert self.local_map is not None
+        cfg = self.config
+        return register_points(
+            self.local_map,
+            points,
+            initial,
+            prior=prior,
+            max_correspondence_m=cfg.max_correspondence_m,
+            min_correspondence_m=cfg.min_correspondence_m,
+            iterations=cfg.icp_iterations,
+            tolerance=cfg.icp_tolerance,
+        )
+
+    def _fallback(self, points: FloatArray, predicted: SE2, window_rad: float) -> MatchResult | None:
+        """Correlative search around the prediction, then point-to-line refinement without prior."""
+        assert self.local_map is not None
+        cfg = self.config
+        if self._grid is None:
+            self._grid = LikelihoodGrid(self.local_map.points, cfg.fallback_resolution_m, cfg.fallback_resolution_m)
+        found = self._grid.search(
+            points, predicted, cfg.fallback_window_m, min(window_rad, math.pi), min_score=0.2
+        )
+        if found is None:
+            return None
+        return self._register(points, found.T_map_query, None)
+
+    def _advance(self, pose: SE2, stamp: float, odom: SE2 | None) -> None:
+        if self.last_pose is not None and self.last_stamp is not None and stamp > self.last_stamp:
+            step = self.last_pose.between(pose).as_vector() / (stamp - self.last_stamp)
+            self.velocity = step
+        self.last_pose = pose
+        self.last_stamp = stamp
+        self.last_odom = odom

@@ -1,0 +1,115 @@
+"""The pose graph of the keyframes, optimised with GTSAM.
+
+Nodes are keyframe poses ``T_world_kf``; edges are relative poses ``T_i_j`` with a (3, 3) information
+matrix of (x, y, theta) in frame i, GTSAM's Pose2 tangent order. Sequential edges come from the front
+end; loop-closure edges carry a Huber kernel. The graph keeps its state in numpy and python lists and
+builds GTSAM objects only inside :meth:`PoseGraph.optimize`, so it pickles and replays exactly.
+Between loop closures the graph is a chain whose optimum is the chain itself, so nodes are placed by
+composition and the batch Levenberg-Marquardt solve runs only after a closure.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from lidarslam.errors import SlamError
+from lidarslam.geometry import SE2
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class Edge:
+    """A relative-pose constraint ``T_i_j`` between keyframes i and j. kind: "sequential" or "loop"."""
+
+    i: int
+    j: int
+    T_i_j: SE2
+    information: FloatArray
+    kind: str = "sequential"
+    robust_k: float = 0.0
+
+
+def information_from_covariance(cov: FloatArray, floor_xy_m: float, floor_theta_rad: float) -> FloatArray:
+    """Information (3, 3) of a covariance with its diagonal floored (matchers are overconfident)."""
+    c = 0.5 * (np.asarray(cov, dtype=np.float64) + np.asarray(cov, dtype=np.float64).T)
+    c = c + np.diag([floor_xy_m**2, floor_xy_m**2, floor_theta_rad**2])
+    return np.asarray(np.linalg.inv(c), dtype=np.float64)
+
+
+def edge_error(T_i: SE2, T_j: SE2, edge: Edge) -> FloatArray:
+    """(x, y, theta) error of ``edge`` at the given node poses: ``inv(T_i_j) · inv(T_i) · T_j``."""
+    e = edge.T_i_j.inverse() @ T_i.between(T_j)
+    return e.as_vector()
+
+
+@dataclass
+class PoseGraph:
+    """Keyframe poses and the constraints between them."""
+
+    poses: list[SE2] = field(default_factory=list)
+    edges: list[Edge] = field(default_factory=list)
+    optimizations: int = 0
+    optimize_time_s: float = 0.0
+
+    @property
+    def size(self) -> int:
+        return len(self.poses)
+
+    def add_node(self, T_world_kf: SE2) -> int:
+        self.poses.append(T_world_kf)
+        return len(self.poses) - 1
+
+    def add_edge(self, edge: Edge) -> None:
+        if not (0 <= edge.i < self.size and 0 <= edge.j < self.size) or edge.i == edge.j:
+            raise SlamError(f"graph edge ({edge.i}, {edge.j}) refers to a missing node (graph has {self.size})")
+        self.edges.append(edge)
+
+    def remove_edge(self, edge: Edge) -> None:
+        self.edges = [e for e in self.edges if e is not edge]
+
+    def chi2(self, edge: Edge) -> float:
+        e = edge_error(self.poses[edge.i], self.poses[edge.j], edge)
+        return float(e @ edge.information @ e)
+
+    def optimize(self, max_iterations: int = 50) -> None:
+        """Batch Levenberg-Marquardt over every node and edge, the first node held fixed."""
+        import time
+
+        import gtsam
+
+        start = time.perf_counter()
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        for k, T in enumerate(self.poses):
+            values.insert(k, gtsam.Pose2(T.x, T.y, T.theta))
+        first = self.poses[0]
+        graph.add(
+            gtsam.PriorFactorPose2(
+                0, gtsam.Pose2(first.x, first.y, first.theta), gtsam.noiseModel.Diagonal.Sigmas([1e-4, 1e-4, 1e-5])
+            )
+        )
+        for e in self.edges:
+            noise = gtsam.noiseModel.Gaussian.Information(e.information)
+            if e.robust_k > 0.0:
+                noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(e.robust_k), noise)
+            z = gtsam.Pose2(e.T_i_j.x, e.T_i_j.y, e.T_i_j.theta)
+            graph.add(gtsam.BetweenFactorPose2(e.i, e.j, z, noise))
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(max_iterations)
+        params.setRelativeErrorTol(1e-6)
+        params.setAbsoluteErrorTol(1e-6)
+        result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+        out: list[SE2] = []
+        for k in range(len(self.poses)):
+            p = result.atPose2(k)
+            out.append(SE2(p.x(), p.y(), p.theta()))
+        if not all(math.isfinite(p.x) and math.isfinite(p.y) for p in out):
+            raise SlamError("pose graph optimisation diverged (non-finite poses)")
+        self.poses = out
+        self.optimizations += 1
+        self.optimize_time_s += time.perf_counter() - start

@@ -1,0 +1,219 @@
+"""The local map of the front end: keyframe points with normals, and point-to-line registration against it.
+
+Each keyframe keeps its points in its own frame with a normal per point (PCA over neighbouring beams).
+The local map gathers the last keyframes' points in the world frame into one k-d tree, so a scan is
+registered against many scans at once (KISS-ICP's idea, here with point-to-line residuals as in
+Censi's PL-ICP, 2008). Gauss-Newton with Cauchy weights and an optional pose prior (the odometry).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+from lidarslam.geometry import SE2
+from lidarslam.scan2d import LaserScan, MatchResult
+
+FloatArray = NDArray[np.float64]
+
+
+def scan_points(scan: LaserScan, min_range_m: float, max_range_m: float) -> FloatArray:
+    """Valid returns within [min_range_m, max_range_m] as (M, 2) points in the robot base frame, beam order."""
+    ok = scan.valid_mask() & (scan.ranges >= min_range_m) & (scan.ranges <= max_range_m)
+    r, a = scan.ranges[ok], scan.angles[ok]
+    pts = np.column_stack((r * np.cos(a), r * np.sin(a)))
+    return scan.T_base_laser.apply(pts)
+
+
+def voxel_downsample(points: FloatArray, voxel_m: float) -> NDArray[np.intp]:
+    """Indices of the first point in every occupied voxel (deterministic, in input order)."""
+    if points.shape[0] == 0 or voxel_m <= 0.0:
+        return np.arange(points.shape[0])
+    keys = np.floor(points / voxel_m).astype(np.int64)
+    _, first = np.unique(keys, axis=0, return_index=True)
+    return np.sort(first)
+
+
+def estimate_normals(points: FloatArray, window: int) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """Unit normals of (M, 2) points in beam order from the PCA of ±window neighbours.
+
+    Returns normals (M, 2) and a mask of points whose neighbourhood is a line (close neighbours,
+    a clear dominant direction). Corners and isolated returns are masked out.
+    """
+    m = points.shape[0]
+    normals = np.zeros((m, 2))
+    ok = np.zeros(m, dtype=bool)
+    if m < 2 * window + 1:
+        return normals, ok
+    ranges = np.hypot(points[:, 0], points[:, 1])
+    max_gap = 0.1 + 0.05 * ranges
+    sx = np.zeros(m)
+    sy = np.zeros(m)
+    sxx = np.zeros(m)
+    syy = np.zeros(m)
+    sxy = np.zeros(m)
+    count = np.zeros(m)
+    good = np.ones(m, dtype=bool)
+    for off in range(-window, window + 1):
+        idx = np.clip(np.arange(m) + off, 0, m - 1)
+        q = points[idx] - points
+        dist = np.hypot(q[:, 0], q[:, 1])
+        good &= dist <= max_gap * max(1, abs(off))
+        sx += q[:, 0]
+        sy += q[:, 1]
+        sxx += q[:, 0] ** 2
+        syy += q[:, 1] ** 2
+        sxy += q[:, 0] * q[:, 1]
+        count += 1
+    ends = np.arange(m)
+    good &= (ends >= window) & (ends < m - window)
+    mx, my = sx / count, sy / count
+    cxx, cyy, cxy = sxx / count - mx**2, syy / count - my**2, sxy / count - mx * my
+    # Smallest eigenvector of the 2x2 covariance: the normal; eigenvalue ratio tells line vs blob.
+    tr, det = cxx + cyy, cxx * cyy - cxy**2
+    disc = np.sqrt(np.maximum(tr**2 / 4.0 - det, 0.0))
+    lam_small, lam_big = tr / 2.0 - disc, tr / 2.0 + disc
+    angle = 0.5 * np.arctan2(2.0 * cxy, cxx - cyy)  # direction of the line
+    normals[:, 0] = -np.sin(angle)
+    normals[:, 1] = np.cos(angle)
+    ok = good & (lam_big > 1e-8) & (lam_small < 0.1 * lam_big)
+    return normals, ok
+
+
+@dataclass
+class PointMap:
+    """Points (N, 2) and unit normals (N, 2) in one frame, with a lazily built k-d tree."""
+
+    points: FloatArray
+    normals: FloatArray
+    _tree: cKDTree | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def tree(self) -> cKDTree:
+        if self._tree is None:
+            self._tree = cKDTree(self.points)
+        return self._tree
+
+    @property
+    def size(self) -> int:
+        return int(self.points.shape[0])
+
+    def __getstate__(self) -> dict[str, object]:
+        return {"points": self.points, "normals": self.normals}
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        self.points = state["points"]  # type: ignore[assignment]
+        self.normals = state["normals"]  # type: ignore[assignment]
+        self._tree = None
+
+    @staticmethod
+    def merge(parts: list[tuple[SE2, FloatArray, FloatArray]], voxel_m: float) -> PointMap:
+        """Points and normals of several frames moved by their poses into one frame, voxel-thinned."""
+        if not parts:
+            return PointMap(np.zeros((0, 2)), np.zeros((0, 2)))
+        pts = np.vstack([T.apply(p) for T, p, _ in parts])
+        nrm = np.vstack([n @ T.rotation.T for T, _, n in parts])
+        keep = voxel_downsample(pts, voxel_m)
+        return PointMap(pts[keep], nrm[keep])
+
+
+@dataclass(frozen=True)
+class PosePrior:
+    """A Gaussian prior on the world pose: mean and (3, 3) information of (x, y, theta) in the world frame."""
+
+    mean: SE2
+    information: FloatArray
+
+
+def prior_information(mean: SE2, sigma_xy_m: float, sigma_theta_rad: float) -> FloatArray:
+    """Information of an isotropic (robot-frame) prior rotated into the world frame (it stays isotropic)."""
+    del mean
+    return np.diag([1.0 / sigma_xy_m**2, 1.0 / sigma_xy_m**2, 1.0 / sigma_theta_rad**2])
+
+
+def register_points(
+    local_map: PointMap,
+    points: FloatArray,
+    initial: SE2,
+    *,
+    prior: PosePrior | None = None,
+    max_correspondence_m: float = 0.5,
+    min_correspondence_m: float = 0.1,
+    iterations: int = 30,
+    tolerance: float = 1e-4,
+    point_sigma_m: float = 0.03,
+) -> MatchResult:
+    """Align ``points`` (N, 2, current frame) to ``local_map`` (reference frame) by point-to-line Gauss-Newton.
+
+    Returns a MatchResult whose ``T_ref_cur`` is the pose of the current frame in the map frame,
+    ``covariance`` (3, 3) from the inverse Hessian scaled by the residual variance, ``score`` the
+    fraction of points within ``min_correspondence_m`` of a map line, ``degenerate`` when one direction
+    is barely constrained. ``details`` holds ``min_eigen`` (normalised translational constraint).
+    Each point-to-line residual counts with standard deviation ``point_sigma_m`` against the prior.
+    """
+    point_info = 1.0 / point_sigma_m**2
+    x = initial.as_vector().copy()
+    threshold = max_correspondence_m
+    H_icp = np.eye(3) * 1e-9
+    converged = False
+    it = 0
+    n = points.shape[0]
+    residuals = np.zeros(0)
+    weights = np.zeros(0)
+    for it in range(1, iterations + 1):
+        c, s = math.cos(x[2]), math.sin(x[2])
+        px = c * points[:, 0] - s * points[:, 1] + x[0]
+        py = s * points[:, 0] + c * points[:, 1] + x[1]
+        moved = np.column_stack((px, py))
+        dist, idx = local_map.tree.query(moved, distance_upper_bound=threshold)
+        ok = np.isfinite(dist)
+        idx_ok = idx[ok]
+        q = local_map.points[idx_ok]
+        nrm = local_map.normals[idx_ok]
+        p = moved[ok]
+        r = np.einsum("ij,ij->i", nrm, p - q)
+        scale = max(threshold / 3.0, 0.01)
+        w = 1.0 / (1.0 + (r / scale) ** 2)
+        lever = np.column_stack((-(p[:, 1] - x[1]), p[:, 0] - x[0]))
+        J = np.column_stack((nrm[:, 0], nrm[:, 1], np.einsum("ij,ij->i", nrm, lever)))
+        Jw = J * w[:, None]
+        H_icp = J.T @ Jw + np.eye(3) * 1e-9
+        g = Jw.T @ r
+        H = H_icp * point_info
+        g = g * point_info
+        if prior is not None:
+            e = x - prior.mean.as_vector()
+            e[2] = (e[2] + math.pi) % (2 * math.pi) - math.pi
+            H += prior.information
+            g += prior.information @ e
+        dx = -np.linalg.solve(H, g)
+        x += dx
+        residuals, weights = r, w
+        if abs(dx[0]) + abs(dx[1]) < tolerance and abs(dx[2]) < tolerance and it >= 3:
+            converged = True
+            break
+        if it >= 2:
+            spread = float(np.sqrt(np.sum(w * r**2) / max(np.sum(w), 1e-9)))
+            threshold = float(np.clip(4.0 * spread, min_correspondence_m, threshold))
+    T = SE2.from_vector(x)
+    dof = max(float(np.sum(weights)) - 3.0, 1.0)
+    sigma2 = max(float(np.sum(weights * residuals**2)) / dof, 1e-6)
+    cov = sigma2 * np.linalg.inv(H_icp)
+    inliers = int(np.sum(np.abs(residuals) < min_correspondence_m))
+    score = inliers / n if n else 0.0
+    eig = np.linalg.eigvalsh(H_icp[:2, :2] / max(n, 1))
+    return MatchResult(
+        T_ref_cur=T,
+        covariance=cov,
+        iterations=it,
+        converged=converged,
+        method="slam2d.point_to_line",
+        degenerate=bool(eig[0] < 0.05),
+        score=float(score),
+        residuals=residuals,
+        details={"min_eigen": float(eig[0]), "inliers": inliers, "points": n, "sigma_m": math.sqrt(sigma2)},
+    )

@@ -1,0 +1,296 @@
+"""2D SLAM in one object: ``Slam2D(config).add_scan(scan) -> SE2``, then ``.finish()``.
+
+Each scan is registered against the local map of recent keyframes; a scan that moved far enough
+becomes a keyframe, a node of the pose graph; every few keyframes older keyframes near the estimate
+are tried as loop closures, and an accepted closure triggers a batch optimisation whose every edge
+must stay consistent. Non-keyframe scans keep their pose relative to their keyframe, so the
+trajectory has one pose per scan that follows the optimised graph.
+
+The whole object pickles (plain numpy/python state; GTSAM objects, k-d trees and likelihood grids
+are rebuilt on demand) and an unpickled copy continues to the identical result.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from lidarslam.errors import SlamError
+from lidarslam.geometry import SE2
+from lidarslam.geometry.trajectory import Trajectory
+from lidarslam.scan2d import LaserScan
+from lidarslam.slam2d.config import Slam2DConfig
+from lidarslam.slam2d.frontend import FrontEnd
+from lidarslam.slam2d.graph import Edge, PoseGraph, information_from_covariance
+from lidarslam.slam2d.grid import OccupancyGrid, build_occupancy_grid
+from lidarslam.slam2d.localmap import PointMap, estimate_normals, scan_points, voxel_downsample
+from lidarslam.slam2d.loop_closure import LoopCandidateResult, LoopCloser
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass
+class Keyframe:
+    """A keyframe: its scan, stamp, map points and normals (own frame), the full scan for the grid."""
+
+    scan_index: int
+    stamp: float
+    points: FloatArray
+    normals: FloatArray
+    full_points: FloatArray
+    laser_origin: FloatArray
+
+
+@dataclass
+class Slam2DMetrics:
+    """Counters and timings of a run."""
+
+    scans_in: int = 0
+    scans_used: int = 0
+    keyframes: int = 0
+    closures_accepted: int = 0
+    closures_rejected: int = 0
+    closures_rejected_by_graph: int = 0
+    closure_reasons: dict[str, int] = field(default_factory=dict)
+    fallbacks: int = 0
+    odometry_jumps: int = 0
+    poor_matches: int = 0
+    time_total_s: float = 0.0
+    time_loop_closure_s: float = 0.0
+    time_optimize_s: float = 0.0
+    first_stamp: float | None = None
+    last_stamp: float | None = None
+    warnings: list[str] = field(default_factory=list)
+
+
+class Slam2D:
+    """The 2D SLAM pipeline (see the module docstring)."""
+
+    def __init__(self, config: Slam2DConfig | None = None) -> None:
+        self.config = config or Slam2DConfig()
+        self.frontend = FrontEnd(self.config.frontend)
+        self.graph = PoseGraph()
+        self.closer = LoopCloser(self.config.loop_closure)
+        self.keyframes: list[Keyframe] = []
+        self.scan_stamps: list[float] = []
+        self.scan_keyframe: list[int] = []
+        self.scan_T_kf: list[SE2] = []
+        self.loop_results: list[LoopCandidateResult] = []
+        self.metrics = Slam2DMetrics()
+        self.graph_version = 0
+        self._skipped_stamps: list[int] = []
+
+    # ---------------------------------------------------------------- the story
+    def add_scan(self, scan: LaserScan) -> SE2:
+        """Track one scan and return its world pose ``T_world_base`` (before later optimisation)."""
+        index = self.metrics.scans_in
+        self.metrics.scans_in += 1
+        if not self._stamp_ok(scan.stamp, index):
+            return self.frontend.last_pose or SE2.identity()
+        start = time.perf_counter()
+        cfg = self.config.frontend
+        # Preprocess: valid ranges in the base frame, thinned for registration.
+        points = scan_points(scan, cfg.min_range_m, cfg.max_range_m)
+        thin = points[voxel_downsample(points, cfg.scan_voxel_m)]
+        if thin.shape[0] < cfg.min_points and not self.keyframes:
+            self.metrics.warnings.append(f"scan {index}: {thin.shape[0]} usable returns, skipped before first keyframe")
+            return SE2.identity()
+        if thin.shape[0] < cfg.min_points:
+            self._warn_once("few_points", f"scan {index}: only {thin.shape[0]} usable returns; pose from prediction")
+            track_pose = self.frontend.predict_only(scan.stamp, scan.odom)
+        else:
+            # Register against the local map (odometry as initial guess and prior).
+            track_pose = self.frontend.track(thin, scan.stamp, scan.odom).T_world_scan
+            if not math.isfinite(track_pose.x):
+                raise SlamError(f"scan {index}: registration diverged")
+        # A keyframe when the robot moved or turned enough since the last one.
+        if self._is_keyframe(track_pose, scan.stamp) and points.shape[0] >= cfg.min_points:
+            self._add_keyframe(index, scan, points, track_pose)
+        self.metrics.time_total_s += time.perf_counter() - start
+        # Every scan keeps its pose relative to its keyframe.
+        kf = len(self.keyframes) - 1
+        self.scan_stamps.append(scan.stamp)
+        self.scan_keyframe.append(kf)
+        self.scan_T_kf.append(self.graph.poses[kf].between(track_pose))
+        self.metrics.scans_used += 1
+        return track_pose
+
+    def finish(self) -> None:
+        """Close the run (the graph is already optimised after every accepted closure)."""
+        self.metrics.fallbacks = self.frontend.fallbacks
+        self.metrics.odometry_jumps = self.frontend.odometry_jumps
+        self.metrics.poor_matches = self.frontend.poor_matches
+        if self._skipped_stamps:
+            self.metrics.warnings.append(
+                f"{len(self._skipped_stamps)} scans skipped for non-increasing stamps: {self._skipped_stamps[:20]}"
+            )
+            self._skipped_stamps = []
+        if not self.keyframes:
+            raise SlamError("no usable scans: no scan had enough valid returns to start the map")
+
+    # ---------------------------------------------------------------- steps
+    def _stamp_ok(self, stamp: float, index: int) -> bool:
+        last = self.metrics.last_stamp
+        if last is not None and stamp <= last:
+            self._skipped_stamps.append(index)
+            return False
+        if last is not None and stamp - last > self.config.frontend.max_time_gap_s:
+            self.metrics.warnings.append(f"scan {index}: {stamp - last:.1f} s gap in time before it")
+        if self.metrics.first_stamp is None:
+            self.metrics.first_stamp = stamp
+        self.metrics.last_stamp = stamp
+        return True
+
+    def _warn_once(self, key: str, message: str) -> None:
+        tag = f"[{key}]"
+        if not any(w.startswith(tag) for w in self.metrics.warnings):
+            self.metrics.warnings.append(f"{tag} {message}")
+
+    def _is_keyframe(self, pose: SE2, stamp: float) -> bool:
+        if not self.keyframes:
+            return True
+        cfg = self.config.keyframes
+        step = self.graph.poses[-1].between(pose)
+        return (
+            step.translation_norm >= cfg.distance_m
+            or abs(step.theta) >= cfg.angle_rad
+            or stamp - self.keyframes[-1].stamp >= cfg.max_interval_s
+        )
+
+    def _add_keyframe(self, index: int, scan: LaserScan, points: FloatArray, pose: SE2) -> None:
+        fcfg = self.config.frontend
+        normals, ok = estimate_normals(points, fcfg.normal_window)
+        keep = np.flatnonzero(ok)
+        keep = keep[voxel_downsample(points[keep], fcfg.map_voxel_m)]
+        kf = Keyframe(index, scan.stamp, points[keep], normals[keep], points, scan.T_base_laser.translation)
+        if self.keyframes:
+            prev = self.graph.poses[-1]
+            match = self.frontend.last_match_covariance
+            R = np.eye(3)
+            R[:2, :2] = prev.rotation.T
+            cov = R @ match @ R.T
+            self.closer.distance_since_closure_m += prev.between(pose).translation_norm
+        self.keyframes.append(kf)
+        k = self.graph.add_node(pose)
+        if k > 0:
+            info = information_from_covariance(cov, 0.005, 0.001)
+            self.graph.add_edge(Edge(k - 1, k, self.graph.poses[k - 1].between(pose), info))
+        self.metrics.keyframes = len(self.keyframes)
+        lcfg = self.config.loop_closure
+        if lcfg.enabled and k % lcfg.every_n_keyframes == 0:
+            self._close_loops(k)
+        self._rebuild_local_map()
+
+    def _close_loops(self, current: int) -> None:
+        start = time.perf_counter()
+        clouds = [(kf.points, kf.normals) for kf in self.keyframes]
+        accepted: list[Edge] = []
+        lcfg = self.config.loop_closure
+        for cand in self.closer.candidates(self.graph.poses, current):
+            res = self.closer.verify(self.graph.poses, clouds, cand, current, self.graph_version)
+            self.loop_results.append(res)
+            self.metrics.closure_reasons[res.reason] = self.metrics.closure_reasons.get(res.reason, 0) + 1
+            if not res.accepted or res.T_cand_cur is None or res.covariance is None:
+                self.metrics.closures_rejected += 1
+                continue
+            info = information_from_covariance(res.covariance, lcfg.sigma_floor_xy_m, lcfg.sigma_floor_theta_rad)
+            accepted.append(Edge(cand, current, res.T_cand_cur, info, "loop", lcfg.huber_k))
+        self.metrics.time_loop_closure_s += time.perf_counter() - start
+        if accepted:
+            self._optimize_with(accepted)
+
+    def _optimize_with(self, new_edges: list[Edge]) -> None:
+        """Add closures, optimise, and drop any closure the optimised graph disagrees with."""
+        start = time.perf_counter()
+        before = list(self.graph.poses)
+        lcfg = self.config.loop_closure
+        pending = list(new_edges)
+        while pending:
+            for e in pending:
+                self.graph.add_edge(e)
+            self.graph.optimize()
+            worst = max(pending, key=self.graph.chi2)
+            seq_worst = max((self.graph.chi2(e) for e in self.graph.edges if e.kind == "sequential"), default=0.0)
+            if self.graph.chi2(worst) <= lcfg.max_chi2 and seq_worst <= 4.0 * lcfg.max_chi2:
+                break
+            for e in pending:
+                self.graph.remove_edge(e)
+            pending.remove(worst)
+            self.graph.poses = list(before)
+            self.metrics.closures_rejected += 1
+            self.metrics.closures_rejected_by_graph += 1
+            self.metrics.closure_reasons["inconsistent with the graph"] = (
+                self.metrics.closure_reasons.get("inconsistent with the graph", 0) + 1
+            )
+        if pending:
+            self.metrics.closures_accepted += len(pending)
+            self.closer.distance_since_closure_m = 0.0
+            self.graph_version += 1
+            self.frontend.reanchor(self.graph.poses[-1])
+        self.metrics.time_optimize_s += time.perf_counter() - start
+
+    def _rebuild_local_map(self) -> None:
+        n = self.config.frontend.local_map_keyframes
+        first = max(0, len(self.keyframes) - n)
+        parts = [(self.graph.poses[k], self.keyframes[k].points, self.keyframes[k].normals)
+                 for k in range(first, len(self.keyframes))]
+        self.frontend.set_local_map(PointMap.merge(parts, self.config.frontend.map_voxel_m))
+
+    # ---------------------------------------------------------------- results
+    def poses(self) -> list[SE2]:
+        """One world pose per used scan, following the optimised graph."""
+        return [self.graph.poses[k] @ T for k, T in zip(self.scan_keyframe, self.scan_T_kf, strict=True)]
+
+    def trajectory(self) -> Trajectory:
+        """The trajectory: one pose per used scan, stamps = the scans' stamps."""
+        if not self.scan_stamps:
+            raise SlamError("no scans were used: the trajectory is empty")
+        return Trajectory.from_se2(np.array(self.scan_stamps), self.poses())
+
+    def keyframe_poses(self) -> list[SE2]:
+        return list(self.graph.poses)
+
+    def graph_edges(self) -> list[Edge]:
+        return list(self.graph.edges)
+
+    def point_map(self) -> FloatArray:
+        """(N, 2) world points of every keyframe, thinned on the map voxel, metres."""
+        parts = [(self.graph.poses[k], kf.points, kf.normals) for k, kf in enumerate(self.keyframes)]
+        return PointMap.merge(parts, self.config.frontend.map_voxel_m).points
+
+    def occupancy_grid(self) -> OccupancyGrid:
+        """The log-odds occupancy grid of every keyframe scan at its optimised pose."""
+        if not self.keyframes:
+            raise SlamError("no keyframes: nothing to map")
+        origins = [self.graph.poses[k].apply(kf.laser_origin[None, :])[0] for k, kf in enumerate(self.keyframes)]
+        clouds = [self.graph.poses[k].apply(kf.full_points) for k, kf in enumerate(self.keyframes)]
+        return build_occupancy_grid(origins, clouds, self.config.grid)
+
+    def metrics_dict(self) -> dict[str, Any]:
+        m = self.metrics
+        span = (m.last_stamp - m.first_stamp) if m.first_stamp is not None and m.last_stamp is not None else 0.0
+        return {
+            "scans_in": m.scans_in,
+            "scans_used": m.scans_used,
+            "keyframes": m.keyframes,
+            "closures_accepted": m.closures_accepted,
+            "closures_rejected": m.closures_rejected,
+            "closures_rejected_by_graph": m.closures_rejected_by_graph,
+            "closure_attempts": self.closer.attempts,
+            "closure_reasons": dict(m.closure_reasons),
+            "optimizations": self.graph.optimizations,
+            "frontend_fallbacks": self.frontend.fallbacks,
+            "odometry_jumps_ignored": self.frontend.odometry_jumps,
+            "poor_matches": self.frontend.poor_matches,
+            "time_total_s": m.time_total_s,
+            "time_frontend_s": m.time_total_s - m.time_loop_closure_s - m.time_optimize_s,
+            "time_loop_closure_s": m.time_loop_closure_s,
+            "time_optimize_s": m.time_optimize_s,
+            "data_duration_s": span,
+            "warnings": list(m.warnings),
+        }
