@@ -1,0 +1,147 @@
+"""The database: engine set-up (SQLite pragmas, PostgreSQL pool) and Alembic migrations run at start-up."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy import Engine, create_engine, event, inspect, text
+from sqlalchemy.exc import ArgumentError, DBAPIError, OperationalError
+from sqlalchemy.orm import Session, sessionmaker
+
+from lidarslam.errors import ServiceError
+
+MIGRATIONS_DIR = Path(__file__).resolve().parent / "migrations"
+_MIGRATE_LOCK_KEY = 0x6C6964617253  # "lidarS": PostgreSQL advisory lock serialising concurrent start-ups
+_migrate_lock = threading.Lock()
+
+
+class Database:
+    """An engine plus a session factory; ``dialect`` is "sqlite" or "postgresql"."""
+
+    def __init__(self, url: str, *, echo: bool = False) -> None:
+        self.url = url
+        try:
+            if url.startswith("sqlite"):
+                self.engine: Engine = create_engine(
+                    url,
+                    echo=echo,
+                    connect_args={"timeout": 30, "check_same_thread": False},
+                    pool_size=8,
+                    max_overflow=16,
+                )
+                event.listen(self.engine, "connect", _sqlite_pragmas)
+                event.listen(self.engine, "begin", _sqlite_begin_immediate)
+                # Readers use plain (deferred) transactions so they never wait for the write lock.
+                self.read_engine: Engine = create_engine(
+                    url, connect_args={"timeout": 30, "check_same_thread": False}, pool_size=8, max_overflow=16
+                )
+                event.listen(self.read_engine, "connect", _sqlite_pragmas)
+                event.listen(self.read_engine, "begin", _sqlite_begin_deferred)
+            else:
+                self.engine = create_engine(
+                    url,
+                    echo=echo,
+                    pool_pre_ping=True,
+                    pool_size=8,
+                    max_overflow=16,
+                    pool_timeout=10,
+                    connect_args={"connect_timeout": 5},
+                )
+                self.read_engine = self.engine
+        except (ArgumentError, ImportError, ValueError) as err:
+            raise ServiceError(f"database URL {url!r} is not usable: {err}") from err
+        self.dialect = self.engine.dialect.name
+        self.sessions = sessionmaker(self.engine, expire_on_commit=False)
+        self.read_sessions = sessionmaker(self.read_engine, expire_on_commit=False)
+
+    @contextmanager
+    def session(self) -> Iterator[Session]:
+        """A session in a transaction: committed on success, rolled back on any error."""
+        with self.sessions() as s, s.begin():
+            yield s
+
+    @contextmanager
+    def read(self) -> Iterator[Session]:
+        """A read-only transaction (on SQLite it never takes the write lock)."""
+        with self.read_sessions() as s, s.begin():
+            yield s
+
+    def ping(self) -> bool:
+        """True when the database answers a trivial query."""
+        try:
+            with self.engine.connect() as conn:
+                conn.execute(text("SELECT 1"))
+            return True
+        except (OperationalError, DBAPIError):
+            return False
+
+    def schema_ready(self) -> bool:
+        try:
+            with self.engine.connect() as conn:
+                return bool(inspect(conn).has_table("leases"))
+        except (OperationalError, DBAPIError):
+            return False
+
+    def migrate(self, *, retries: int = 3) -> None:
+        """Upgrade the schema to the newest Alembic revision (safe when several processes start at once)."""
+        from alembic import command
+        from alembic.config import Config
+
+        cfg = Config()
+        cfg.set_main_option("script_location", str(MIGRATIONS_DIR))
+        cfg.set_main_option("sqlalchemy.url", self.url.replace("%", "%%"))
+        last: Exception | None = None
+        for attempt in range(retries):
+            try:
+                with _migrate_lock, self.engine.connect() as conn:
+                    if self.dialect == "postgresql":
+                        conn.execute(text("SELECT pg_advisory_lock(:k)"), {"k": _MIGRATE_LOCK_KEY})
+                        conn.commit()
+                    try:
+                        cfg.attributes["connection"] = conn
+                        command.upgrade(cfg, "head")
+                        conn.commit()
+                    finally:
+                        if self.dialect == "postgresql":
+                            conn.execute(text("SELECT pg_advisory_unlock(:k)"), {"k": _MIGRATE_LOCK_KEY})
+                            conn.commit()
+                return
+            except (OperationalError, DBAPIError) as err:
+                # Another process may have created the tables between our check and our DDL: retry.
+                last = err
+                time.sleep(0.2 * (attempt + 1))
+        raise ServiceError(f"database migration failed on {self.safe_url()}: {last}")
+
+    def safe_url(self) -> str:
+        """The URL with any password masked, for messages."""
+        return self.engine.url.render_as_string(hide_password=True)
+
+    def dispose(self) -> None:
+        self.engine.dispose()
+        self.read_engine.dispose()
+
+
+def _sqlite_pragmas(dbapi_conn: Any, _record: Any) -> None:
+    # Let SQLAlchemy's "begin" event issue BEGIN itself (pysqlite's implicit BEGIN is deferred and racy).
+    dbapi_conn.isolation_level = None
+    cur = dbapi_conn.cursor()
+    # WAL lets the worker write poses while the API writes frames; FULL sync: an acknowledged commit survives a crash.
+    cur.execute("PRAGMA journal_mode=WAL")
+    cur.execute("PRAGMA synchronous=FULL")
+    cur.execute("PRAGMA foreign_keys=ON")
+    cur.execute("PRAGMA busy_timeout=30000")
+    cur.close()
+
+
+def _sqlite_begin_immediate(conn: Any) -> None:
+    # Writers take the write lock up front: no "database is locked" upgrade failure mid-transaction.
+    conn.exec_driver_sql("BEGIN IMMEDIATE")
+
+
+def _sqlite_begin_deferred(conn: Any) -> None:
+    conn.exec_driver_sql("BEGIN")

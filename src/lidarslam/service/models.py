@@ -1,0 +1,97 @@
+"""Database tables of the mapping service (SQLAlchemy 2 declarative).
+
+- ``sessions``: one capture being mapped; ``next_seq`` is the first sequence number not yet processed.
+- ``frames``: every acknowledged upload, unique on (session_id, seq): a re-sent frame is never stored twice.
+- ``poses``: one row per processed frame (the pose, or the error that frame raised), unique on (session_id, seq).
+- ``checkpoints``: the pickled pipeline after frame ``seq``; written in the same transaction as that frame's pose.
+- ``leases``: which worker owns a session until when; claimed with ``FOR UPDATE SKIP LOCKED`` (PostgreSQL) or a
+  conditional UPDATE (SQLite).
+"""
+
+from __future__ import annotations
+
+from sqlalchemy import (
+    BigInteger,
+    Boolean,
+    Float,
+    ForeignKey,
+    Integer,
+    LargeBinary,
+    String,
+    Text,
+    UniqueConstraint,
+)
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
+
+
+class Base(DeclarativeBase):
+    pass
+
+
+class SessionRow(Base):
+    __tablename__ = "sessions"
+
+    id: Mapped[str] = mapped_column(String(32), primary_key=True)
+    kind: Mapped[str] = mapped_column(String(16))
+    token_sha256: Mapped[str] = mapped_column(String(64))
+    params_json: Mapped[str] = mapped_column(Text)
+    name: Mapped[str] = mapped_column(String(200), default="")
+    created_at: Mapped[float] = mapped_column(Float)
+    frames_received: Mapped[int] = mapped_column(Integer, default=0)
+    next_seq: Mapped[int] = mapped_column(Integer, default=0)
+    errors: Mapped[int] = mapped_column(Integer, default=0)
+    last_error: Mapped[str | None] = mapped_column(Text, nullable=True)
+    last_pose_json: Mapped[str | None] = mapped_column(Text, nullable=True)
+    updated_at: Mapped[float] = mapped_column(Float)
+    revoked: Mapped[bool] = mapped_column(Boolean, default=False)
+    token_expires_at: Mapped[float | None] = mapped_column(Float, nullable=True)
+
+
+class FrameRow(Base):
+    __tablename__ = "frames"
+    __table_args__ = (UniqueConstraint("session_id", "seq", name="uq_frames_session_seq"),)
+
+    id: Mapped[int] = mapped_column(BigInteger().with_variant(Integer, "sqlite"), primary_key=True, autoincrement=True)
+    session_id: Mapped[str] = mapped_column(String(32), ForeignKey("sessions.id", ondelete="CASCADE"), index=True)
+    seq: Mapped[int] = mapped_column(Integer)
+    stamp: Mapped[float] = mapped_column(Float)
+    encoding: Mapped[str] = mapped_column(String(32))
+    payload: Mapped[bytes] = mapped_column(LargeBinary)
+    sha256: Mapped[str] = mapped_column(String(64))
+    received_at: Mapped[float] = mapped_column(Float)
+
+
+class PoseRow(Base):
+    __tablename__ = "poses"
+
+    session_id: Mapped[str] = mapped_column(
+        String(32), ForeignKey("sessions.id", ondelete="CASCADE"), primary_key=True
+    )
+    seq: Mapped[int] = mapped_column(Integer, primary_key=True)
+    stamp: Mapped[float] = mapped_column(Float)
+    # Row-major 4x4 T_world_sensor as JSON (16 numbers); NULL when the frame raised an error.
+    pose_json: Mapped[str | None] = mapped_column(Text, nullable=True)
+    error: Mapped[str | None] = mapped_column(Text, nullable=True)
+    processed_at: Mapped[float] = mapped_column(Float)
+    worker: Mapped[str] = mapped_column(String(100))
+
+
+class CheckpointRow(Base):
+    __tablename__ = "checkpoints"
+
+    session_id: Mapped[str] = mapped_column(
+        String(32), ForeignKey("sessions.id", ondelete="CASCADE"), primary_key=True
+    )
+    seq: Mapped[int] = mapped_column(Integer)
+    state: Mapped[bytes] = mapped_column(LargeBinary)
+    created_at: Mapped[float] = mapped_column(Float)
+
+
+class LeaseRow(Base):
+    __tablename__ = "leases"
+
+    session_id: Mapped[str] = mapped_column(
+        String(32), ForeignKey("sessions.id", ondelete="CASCADE"), primary_key=True
+    )
+    owner: Mapped[str | None] = mapped_column(String(100), nullable=True)
+    expires_at: Mapped[float] = mapped_column(Float, default=0.0)

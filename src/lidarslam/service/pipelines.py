@@ -1,0 +1,216 @@
+"""The session's pipeline: stored frames in, poses out, maps on request.
+
+:class:`SessionPipeline` wraps :class:`lidarslam.slam2d.pipeline.Slam2D` (kind ``lidar2d``) or
+:class:`lidarslam.depth3d.mapper.Mapper3D` (kind ``depth``) with the conversion from the stored frame
+encodings of :mod:`lidarslam.service.codec`. It pickles (the worker's checkpoint) and, being fed the same frames
+in the same order, reaches the same state: the pipelines are deterministic.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from lidarslam.errors import ConfigError, LidarSlamError, ServiceError
+from lidarslam.geometry import SE2
+from lidarslam.service.codec import (
+    DEPTH_ENCODING,
+    SCAN_ENCODING,
+    UploadError,
+    check_finite,
+    check_intrinsics,
+    decode_depth,
+    decode_scan,
+)
+
+KINDS = ("lidar2d", "depth")
+
+
+def se2_to_matrix4(T: SE2) -> NDArray[np.float64]:
+    """An SE(2) pose as a (4, 4) SE(3) matrix in the z = 0 plane."""
+    out = np.eye(4)
+    c, s = math.cos(T.theta), math.sin(T.theta)
+    out[:2, :2] = [[c, -s], [s, c]]
+    out[0, 3], out[1, 3] = T.x, T.y
+    return out
+
+
+def validate_params(kind: str, params: dict[str, Any], *, max_beams: int, max_pixels: int) -> dict[str, Any]:
+    """Check the sensor parameters of a new session; returns them normalised. Raises UploadError (422)."""
+    if kind == "lidar2d":
+        out: dict[str, Any] = {}
+        angles = params.get("angles")
+        if angles is not None:
+            if not isinstance(angles, list) or not 0 < len(angles) <= max_beams:
+                raise UploadError(f"angles must be a list of 1..{max_beams} radians", 422, "angles")
+            vals = [check_finite(a, "angles") for a in angles]
+            out["angles"] = vals
+        elif params.get("angle_min") is not None:
+            n = params.get("beam_count")
+            if isinstance(n, bool) or not isinstance(n, int) or not 0 < n <= max_beams:
+                raise UploadError(f"beam_count must be an integer in 1..{max_beams}", 422, "beam_count")
+            amin = check_finite(params["angle_min"], "angle_min")
+            inc = check_finite(params.get("angle_increment"), "angle_increment")
+            if inc == 0 or abs(amin) > 4 * math.pi or abs(amin + inc * n) > 4 * math.pi:
+                raise UploadError("angle_min/angle_increment must span a field of view within ±4π", 422, "angles")
+            out.update(angle_min=amin, angle_increment=inc, beam_count=n)
+        rmin = check_finite(params.get("range_min", 0.0), "range_min")
+        rmax = check_finite(params.get("range_max", 1000.0), "range_max")
+        if not 0 <= rmin < rmax:
+            raise UploadError(f"range_min {rmin} and range_max {rmax} must satisfy 0 <= min < max", 422, "range_max")
+        out.update(range_min=rmin, range_max=rmax)
+        tbl = params.get("T_base_laser")
+        if tbl is not None:
+            if not isinstance(tbl, list) or len(tbl) != 3:
+                raise UploadError("T_base_laser must be [x, y, theta]", 422, "T_base_laser")
+            out["T_base_laser"] = [check_finite(v, "T_base_laser") for v in tbl]
+    elif kind == "depth":
+        out = {}
+        w, h = params.get("width"), params.get("height")
+        if w is not None or h is not None:
+            if any(isinstance(v, bool) or not isinstance(v, int) for v in (w, h)):
+                raise UploadError("width and height must be integers", 422, "width")
+            assert isinstance(w, int) and isinstance(h, int)
+            if w < 2 or h < 2 or w * h > max_pixels:
+                raise UploadError(f"image {w}x{h} must be at least 2x2 and at most {max_pixels} pixels", 422, "width")
+            out.update(width=w, height=h)
+        if params.get("intrinsics") is not None:
+            out["intrinsics"] = list(check_intrinsics(params["intrinsics"], out.get("width", 0), out.get("height", 0)))
+    else:
+        raise UploadError(f"kind must be one of {list(KINDS)}, got {kind!r}", 422, "kind")
+    rate = params.get("rate_hz")
+    if rate is not None:
+        r = check_finite(rate, "rate_hz")
+        if not 0 < r <= 1000:
+            raise UploadError("rate_hz must be in (0, 1000]", 422, "rate_hz")
+        out["rate_hz"] = r
+    config = params.get("config")
+    if config is not None:
+        if not isinstance(config, dict):
+            raise UploadError("config must be an object of sections", 422, "config")
+        out["config"] = config
+    return out
+
+
+class SessionPipeline:
+    """One session's mapping state; ``add(encoding, payload)`` returns the frame's (4, 4) T_world_sensor."""
+
+    def __init__(self, kind: str, params: dict[str, Any]) -> None:
+        self.kind = kind
+        self.params = params
+        self.frames = 0
+        config = params.get("config") or {}
+        try:
+            if kind == "lidar2d":
+                from lidarslam.slam2d.config import Slam2DConfig
+                from lidarslam.slam2d.pipeline import Slam2D
+
+                self.core: Any = Slam2D(Slam2DConfig.from_dict(config, source="session config"))
+                if "angles" in params:
+                    self._angles: NDArray[np.float64] | None = np.asarray(params["angles"], dtype=np.float64)
+                elif "angle_min" in params:
+                    n = int(params["beam_count"])
+                    self._angles = params["angle_min"] + params["angle_increment"] * np.arange(n, dtype=np.float64)
+                else:
+                    self._angles = None
+            elif kind == "depth":
+                from lidarslam.depth3d.mapper import Mapper3D, MapperConfig
+
+                from_dict = getattr(MapperConfig, "from_dict", None)
+                cfg = from_dict(config) if from_dict is not None and config else MapperConfig()
+                self.core = Mapper3D(cfg)
+            else:
+                raise ServiceError(f"unknown session kind {kind!r}")
+        except ConfigError as err:
+            raise UploadError(f"config: {err}", 422, "config") from err
+
+    # ---------------------------------------------------------------- frames
+    def add(self, encoding: str, payload: bytes) -> tuple[float, NDArray[np.float64]]:
+        """Feed one stored frame; returns (stamp, (4, 4) pose). Raises LidarSlamError on an unusable frame."""
+        self.frames += 1
+        if self.kind == "lidar2d":
+            if encoding != SCAN_ENCODING:
+                raise ServiceError(f"lidar2d session got a frame encoded as {encoding!r}")
+            return self._add_scan(payload)
+        if encoding != DEPTH_ENCODING:
+            raise ServiceError(f"depth session got a frame encoded as {encoding!r}")
+        return self._add_depth(payload)
+
+    def _add_scan(self, payload: bytes) -> tuple[float, NDArray[np.float64]]:
+        from lidarslam.scan2d import LaserScan
+
+        up = decode_scan(payload)
+        if up.angles is not None:
+            angles = up.angles.astype(np.float64)
+        elif self._angles is not None and self._angles.size == up.ranges.size:
+            angles = self._angles
+        else:
+            raise ServiceError(f"scan seq {up.seq}: {up.ranges.size} ranges but no matching beam angles")
+        tbl = self.params.get("T_base_laser")
+        scan = LaserScan(
+            ranges=up.ranges.astype(np.float64),
+            angles=angles,
+            stamp=up.stamp,
+            range_min=float(self.params.get("range_min", 0.0)),
+            range_max=float(self.params.get("range_max", 1000.0)),
+            odom=SE2(*up.odom) if up.odom is not None else None,
+            T_base_laser=SE2(*tbl) if tbl is not None else SE2.identity(),
+        )
+        pose = self.core.add_scan(scan)
+        return up.stamp, se2_to_matrix4(pose)
+
+    def _add_depth(self, payload: bytes) -> tuple[float, NDArray[np.float64]]:
+        from lidarslam.depth3d.frame import DepthFrame
+
+        up = decode_depth(payload)
+        intr = up.intrinsics or self.params.get("intrinsics")
+        if intr is None:
+            raise ServiceError(f"depth seq {up.seq}: no intrinsics in the frame or the session")
+        fx, fy, cx, cy = intr
+        K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+        frame = DepthFrame(
+            depth=up.depth_m(),
+            K=K,
+            stamp=up.stamp,
+            index=up.seq,
+            confidence=up.confidence,
+            T_world_camera=up.pose,
+            source="upload",
+        )
+        pose = np.asarray(self.core.add_frame(frame), dtype=np.float64)
+        return up.stamp, pose
+
+    # ---------------------------------------------------------------- outputs
+    def trajectory(self) -> Any:
+        """The current best trajectory (a ``Trajectory``; after loop closure where the pipeline has it)."""
+        return self.core.trajectory()
+
+    def map_points(self) -> NDArray[np.float64]:
+        """The map as (N, 3) points, metres (2D maps at z = 0)."""
+        if self.kind == "lidar2d":
+            pts = np.asarray(self.core.point_map(), dtype=np.float64).reshape(-1, 2)
+            return np.column_stack((pts, np.zeros(len(pts))))
+        return np.asarray(self.core.map_points(), dtype=np.float64).reshape(-1, 3)
+
+    def occupancy_grid(self) -> Any:
+        if self.kind != "lidar2d":
+            raise UploadError("occupancy grids exist for lidar2d sessions only", 404)
+        return self.core.occupancy_grid()
+
+    def mesh(self) -> Any:
+        if self.kind != "depth":
+            raise UploadError("meshes exist for depth sessions only", 404)
+        return self.core.mesh()
+
+
+def new_pipeline(kind: str, params: dict[str, Any]) -> SessionPipeline:
+    """A fresh pipeline; wraps unexpected pipeline construction errors."""
+    try:
+        return SessionPipeline(kind, params)
+    except UploadError:
+        raise
+    except LidarSlamError as err:
+        raise UploadError(f"cannot build the {kind} pipeline: {err}", 422, "config") from err

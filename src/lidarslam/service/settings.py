@@ -1,0 +1,99 @@
+"""Service settings: one frozen dataclass, filled from arguments or ``LIDARSLAM_*`` environment variables."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+from lidarslam.errors import ConfigError
+
+DEFAULT_DB_URL = "sqlite:///lidarslam.db"
+
+
+def _env_int(name: str, default: int) -> int:
+    raw = os.environ.get(name)
+    if raw is None or raw == "":
+        return default
+    try:
+        return int(raw)
+    except ValueError as err:
+        raise ConfigError(f"environment variable {name}={raw!r} is not an integer") from err
+
+
+def _env_float(name: str, default: float) -> float:
+    raw = os.environ.get(name)
+    if raw is None or raw == "":
+        return default
+    try:
+        return float(raw)
+    except ValueError as err:
+        raise ConfigError(f"environment variable {name}={raw!r} is not a number") from err
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Request limits: anything beyond them is refused with a 4xx JSON error."""
+
+    max_body_bytes: int = 16 * 1024 * 1024
+    max_image_pixels: int = 4_000_000
+    max_beams: int = 100_000
+    max_seq: int = 2**31 - 1
+    # Uploads per session (token bucket): sustained rate and burst.
+    upload_rate_per_s: float = 500.0
+    upload_burst: int = 1000
+    # Other requests per client address (session creation, listing, downloads).
+    request_rate_per_s: float = 200.0
+    request_burst: int = 400
+    max_sessions: int = 10_000
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Everything the app and the worker need; ``admin_token`` None disables the admin endpoints."""
+
+    db_url: str = DEFAULT_DB_URL
+    admin_token: str | None = None
+    limits: Limits = field(default_factory=Limits)
+    # Worker: lease length, checkpoint cadence (frames and seconds), poll interval when idle.
+    lease_s: float = 30.0
+    checkpoint_every: int = 10
+    checkpoint_interval_s: float = 1.0
+    poll_s: float = 0.05
+    # Where the viewer's three.js lives (the npm step installs it at the repo root).
+    node_modules: Path | None = None
+    run_migrations: bool = True
+
+    @staticmethod
+    def from_env(**overrides: object) -> Settings:
+        """Settings from ``LIDARSLAM_DB``, ``LIDARSLAM_ADMIN_TOKEN``, ``LIDARSLAM_MAX_*``, plus overrides."""
+        limits = Limits(
+            max_body_bytes=_env_int("LIDARSLAM_MAX_BODY_BYTES", Limits.max_body_bytes),
+            max_image_pixels=_env_int("LIDARSLAM_MAX_IMAGE_PIXELS", Limits.max_image_pixels),
+            upload_rate_per_s=_env_float("LIDARSLAM_UPLOAD_RATE", Limits.upload_rate_per_s),
+            request_rate_per_s=_env_float("LIDARSLAM_REQUEST_RATE", Limits.request_rate_per_s),
+        )
+        settings = Settings(
+            db_url=os.environ.get("LIDARSLAM_DB") or DEFAULT_DB_URL,
+            admin_token=os.environ.get("LIDARSLAM_ADMIN_TOKEN") or None,
+            limits=limits,
+        )
+        clean = {k: v for k, v in overrides.items() if v is not None}
+        return replace(settings, **clean)  # type: ignore[arg-type]
+
+
+def find_node_modules(start: Path | None = None) -> Path | None:
+    """The ``node_modules`` folder holding three.js: beside the repo's package.json, or None."""
+    candidates: list[Path] = []
+    if start is not None:
+        candidates.append(start)
+    env = os.environ.get("LIDARSLAM_NODE_MODULES")
+    if env:
+        candidates.append(Path(env))
+    here = Path(__file__).resolve()
+    candidates += [p / "node_modules" for p in here.parents]
+    candidates.append(Path.cwd() / "node_modules")
+    for path in candidates:
+        if (path / "three" / "build" / "three.module.js").is_file():
+            return path
+    return None

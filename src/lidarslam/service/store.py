@@ -1,0 +1,264 @@
+"""Database operations of the API: sessions, tokens, idempotent frame storage, status, deletion.
+
+Every function runs one transaction; a frame is acknowledged only after its transaction committed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import json
+import secrets
+import time
+import uuid
+from dataclasses import dataclass
+from typing import Any
+
+from sqlalchemy import delete, func, select, update
+from sqlalchemy.exc import IntegrityError
+
+from lidarslam.service.codec import UploadError
+from lidarslam.service.db import Database
+from lidarslam.service.models import CheckpointRow, FrameRow, LeaseRow, PoseRow, SessionRow
+
+SESSION_TABLES = (LeaseRow, CheckpointRow, PoseRow, FrameRow)
+
+
+def hash_token(token: str) -> str:
+    """Tokens are stored as their sha256 hex digest only."""
+    return hashlib.sha256(token.encode("utf-8")).hexdigest()
+
+
+def token_matches(token: str, digest: str) -> bool:
+    return hmac.compare_digest(hash_token(token), digest)
+
+
+@dataclass(frozen=True)
+class SessionInfo:
+    id: str
+    kind: str
+    params: dict[str, Any]
+    token_sha256: str
+    revoked: bool
+    token_expires_at: float | None
+
+
+@dataclass(frozen=True)
+class Ack:
+    """What an upload is answered with; a re-sent frame gets the same body."""
+
+    id: str
+    seq: int
+    sha256: str
+    duplicate: bool
+
+    def body(self) -> dict[str, Any]:
+        return {"id": self.id, "seq": self.seq, "sha256": self.sha256, "stored": True}
+
+
+def create_session(
+    db: Database, kind: str, params: dict[str, Any], name: str, *, max_sessions: int, token_ttl_s: float | None
+) -> tuple[str, str]:
+    """A new session: returns (id, token); the token is shown once and stored hashed."""
+    sid = uuid.uuid4().hex
+    token = secrets.token_urlsafe(32)
+    now = time.time()
+    with db.session() as s:
+        count = s.scalar(select(func.count()).select_from(SessionRow)) or 0
+        if count >= max_sessions:
+            raise UploadError(f"the server holds {count} sessions, the limit; delete some first", 429)
+        s.add(
+            SessionRow(
+                id=sid,
+                kind=kind,
+                token_sha256=hash_token(token),
+                params_json=json.dumps(params),
+                name=name,
+                created_at=now,
+                updated_at=now,
+                frames_received=0,
+                next_seq=0,
+                errors=0,
+                revoked=False,
+                token_expires_at=None if token_ttl_s is None else now + token_ttl_s,
+            )
+        )
+        s.flush()
+        s.add(LeaseRow(session_id=sid, owner=None, expires_at=0.0))
+    return sid, token
+
+
+def get_session(db: Database, sid: str) -> SessionInfo | None:
+    with db.read() as s:
+        row = s.get(SessionRow, sid)
+        if row is None:
+            return None
+        return SessionInfo(
+            row.id, row.kind, json.loads(row.params_json), row.token_sha256, row.revoked, row.token_expires_at
+        )
+
+
+def rotate_token(db: Database, sid: str) -> str:
+    """A fresh token for the session; the old one stops working at once."""
+    token = secrets.token_urlsafe(32)
+    with db.session() as s:
+        s.execute(update(SessionRow).where(SessionRow.id == sid).values(token_sha256=hash_token(token)))
+    return token
+
+
+def store_frame(db: Database, sid: str, seq: int, stamp: float, encoding: str, payload: bytes) -> Ack:
+    """Store a frame once: the same (seq, content) again returns the same ack; other content under a used seq is 409."""
+    digest = hashlib.sha256(payload).hexdigest()
+    for _attempt in range(2):
+        try:
+            with db.session() as s:
+                existing = s.scalar(select(FrameRow.sha256).where(FrameRow.session_id == sid, FrameRow.seq == seq))
+                if existing is not None:
+                    return _duplicate(sid, seq, digest, existing)
+                s.add(
+                    FrameRow(
+                        session_id=sid,
+                        seq=seq,
+                        stamp=stamp,
+                        encoding=encoding,
+                        payload=payload,
+                        sha256=digest,
+                        received_at=time.time(),
+                    )
+                )
+                s.execute(
+                    update(SessionRow)
+                    .where(SessionRow.id == sid)
+                    .values(frames_received=SessionRow.frames_received + 1, updated_at=time.time())
+                )
+            return Ack(sid, seq, digest, duplicate=False)
+        except IntegrityError:
+            # A concurrent upload of the same seq won the race (PostgreSQL); read what it stored.
+            continue
+    with db.read() as s:
+        existing = s.scalar(select(FrameRow.sha256).where(FrameRow.session_id == sid, FrameRow.seq == seq))
+    if existing is None:
+        raise UploadError(f"session {sid} vanished while frame {seq} was being stored", 404)
+    return _duplicate(sid, seq, digest, existing)
+
+
+def _duplicate(sid: str, seq: int, digest: str, existing: str) -> Ack:
+    if existing != digest:
+        raise UploadError(
+            f"seq {seq} was already stored with different content (sha256 {existing[:12]}…); sequence numbers"
+            " must be unique within a session",
+            409,
+            "seq",
+        )
+    return Ack(sid, seq, digest, duplicate=True)
+
+
+def session_status(db: Database, sid: str) -> dict[str, Any] | None:
+    """Counts, the current pose and errors of one session."""
+    now = time.time()
+    with db.read() as s:
+        row = s.get(SessionRow, sid)
+        if row is None:
+            return None
+        processed = s.scalar(select(func.count()).select_from(PoseRow).where(PoseRow.session_id == sid)) or 0
+        ckpt = s.scalar(select(CheckpointRow.seq).where(CheckpointRow.session_id == sid))
+        lease = s.get(LeaseRow, sid)
+        next_present = s.scalar(
+            select(func.count()).select_from(FrameRow).where(FrameRow.session_id == sid, FrameRow.seq == row.next_seq)
+        )
+        last_error = s.scalars(
+            select(PoseRow.error)
+            .where(PoseRow.session_id == sid, PoseRow.error.is_not(None))
+            .order_by(PoseRow.seq.desc())
+            .limit(1)
+        ).first()
+    pending = row.frames_received - processed
+    return {
+        "id": row.id,
+        "kind": row.kind,
+        "name": row.name,
+        "created_at": row.created_at,
+        "updated_at": row.updated_at,
+        "frames_received": row.frames_received,
+        "frames_processed": processed,
+        "frames_pending": pending,
+        "next_seq": row.next_seq,
+        "waiting_for_seq": row.next_seq if pending > 0 and not next_present else None,
+        "errors": row.errors,
+        "last_error": last_error,
+        "pose": json.loads(row.last_pose_json) if row.last_pose_json else None,
+        "checkpoint_seq": ckpt,
+        "worker": lease.owner if lease is not None and lease.expires_at > now else None,
+        "params": json.loads(row.params_json),
+    }
+
+
+def list_sessions(db: Database) -> list[dict[str, Any]]:
+    with db.read() as s:
+        rows = s.execute(
+            select(
+                SessionRow.id,
+                SessionRow.kind,
+                SessionRow.name,
+                SessionRow.created_at,
+                SessionRow.frames_received,
+                SessionRow.next_seq,
+                SessionRow.errors,
+            ).order_by(SessionRow.created_at.desc())
+        ).all()
+    return [
+        {
+            "id": r.id,
+            "kind": r.kind,
+            "name": r.name,
+            "created_at": r.created_at,
+            "frames_received": r.frames_received,
+            "next_seq": r.next_seq,
+            "errors": r.errors,
+        }
+        for r in rows
+    ]
+
+
+def delete_session(db: Database, sid: str) -> bool:
+    """Delete a session and everything stored for it; False when it did not exist."""
+    with db.session() as s:
+        for table in SESSION_TABLES:
+            s.execute(delete(table).where(table.session_id == sid))
+        result = s.execute(delete(SessionRow).where(SessionRow.id == sid))
+    return bool(result.rowcount)  # type: ignore[attr-defined]
+
+
+def clear_all(db: Database) -> int:
+    """The seed's 'clear the database': every session and its data. Returns how many sessions were deleted."""
+    with db.session() as s:
+        for table in SESSION_TABLES:
+            s.execute(delete(table))
+        result = s.execute(delete(SessionRow))
+    return int(result.rowcount)  # type: ignore[attr-defined]
+
+
+def poses_after(db: Database, sid: str, after: int, limit: int) -> list[dict[str, Any]]:
+    """Processed frames with seq > after, in order: seq, stamp, pose (16 numbers) or error."""
+    with db.read() as s:
+        rows = s.execute(
+            select(PoseRow.seq, PoseRow.stamp, PoseRow.pose_json, PoseRow.error)
+            .where(PoseRow.session_id == sid, PoseRow.seq > after)
+            .order_by(PoseRow.seq)
+            .limit(limit)
+        ).all()
+    return [
+        {"seq": r.seq, "stamp": r.stamp, "pose": json.loads(r.pose_json) if r.pose_json else None, "error": r.error}
+        for r in rows
+    ]
+
+
+def checkpoint_seq(db: Database, sid: str) -> int | None:
+    with db.read() as s:
+        return s.scalar(select(CheckpointRow.seq).where(CheckpointRow.session_id == sid))
+
+
+def load_checkpoint(db: Database, sid: str) -> tuple[int, bytes] | None:
+    with db.read() as s:
+        row = s.get(CheckpointRow, sid)
+        return None if row is None else (row.seq, row.state)

@@ -1,0 +1,313 @@
+"""The worker: claims sessions with pending frames under a lease and runs their pipelines.
+
+Design (one transaction per processed frame, so a worker killed at any moment leaves nothing half-done):
+
+1. **Claim** a session whose next frame (``frames.seq == sessions.next_seq``) is stored and whose lease has
+   expired: on PostgreSQL ``SELECT ... FOR UPDATE OF leases SKIP LOCKED`` so concurrent workers never wait on
+   each other, on SQLite the same SELECT inside ``BEGIN IMMEDIATE`` plus a conditional UPDATE.
+2. **Restore** the pipeline: the in-memory copy if this worker processed the session last, else the checkpoint
+   (the pickled pipeline after frame ``c``), then a deterministic replay of the stored frames ``c+1 .. next_seq-1``
+   whose results are already committed.
+3. **Process** frames in sequence order, only the next contiguous one; out-of-order uploads wait for the gap.
+   Each result is committed in ONE transaction with: the lease renewal (fenced on ``owner``: a worker that lost its
+   lease cannot commit), ``next_seq`` advanced by a conditional UPDATE, the pose row (unique on session+seq), and
+   every ``checkpoint_every`` frames or ``checkpoint_interval_s`` seconds the checkpoint of the pipeline.
+4. When the session has no next frame, write a final checkpoint if the last one is older, and release the lease.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import pickle
+import socket
+import threading
+import time
+import traceback
+import uuid
+from collections import OrderedDict
+from dataclasses import dataclass
+
+from sqlalchemy import and_, select, update
+from sqlalchemy.exc import DBAPIError, OperationalError
+
+from lidarslam.errors import LidarSlamError
+from lidarslam.service.db import Database
+from lidarslam.service.models import CheckpointRow, FrameRow, LeaseRow, PoseRow, SessionRow
+from lidarslam.service.pipelines import SessionPipeline, new_pipeline
+from lidarslam.service.settings import Settings
+
+log = logging.getLogger("lidarslam.worker")
+BATCH = 16
+
+
+class LeaseLostError(Exception):
+    """Another worker owns the session now (or it was deleted): drop the work in memory."""
+
+
+@dataclass
+class WorkerStats:
+    frames: int = 0
+    replayed: int = 0
+    checkpoints: int = 0
+    claims: int = 0
+    lease_lost: int = 0
+    db_errors: int = 0
+
+
+class Worker:
+    """Processes pending frames of any session; several workers (processes, machines) can share one database."""
+
+    def __init__(self, db: Database, settings: Settings, *, owner: str | None = None, cache_size: int = 8) -> None:
+        self.db = db
+        self.settings = settings
+        self.owner = owner or f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:6]}"
+        self.stats = WorkerStats()
+        self._cache: OrderedDict[str, tuple[int, SessionPipeline]] = OrderedDict()
+        self._cache_size = cache_size
+
+    # ---------------------------------------------------------------- loop
+    def run(self, stop: threading.Event | None = None, *, until_idle: bool = False) -> None:
+        """Work until ``stop`` is set (or, with ``until_idle``, until no session has a pending frame)."""
+        stop = stop or threading.Event()
+        backoff = self.settings.poll_s
+        while not stop.is_set():
+            try:
+                done = self.step(stop)
+                backoff = self.settings.poll_s
+            except (OperationalError, DBAPIError) as err:
+                # Database away (restart, network): keep nothing, retry with backoff.
+                self.stats.db_errors += 1
+                self._cache.clear()
+                log.warning("database error, retrying in %.1f s: %s", backoff, err)
+                stop.wait(backoff)
+                backoff = min(backoff * 2, 5.0)
+                continue
+            if done == 0:
+                if until_idle:
+                    return
+                stop.wait(self.settings.poll_s)
+
+    def step(self, stop: threading.Event | None = None) -> int:
+        """Claim one session and process its contiguous pending frames; returns how many were processed."""
+        sid = self.claim()
+        if sid is None:
+            return 0
+        self.stats.claims += 1
+        try:
+            return self.process(sid, stop)
+        except LeaseLostError:
+            self.stats.lease_lost += 1
+            self._cache.pop(sid, None)
+            return 1
+
+    # ---------------------------------------------------------------- lease
+    def claim(self) -> str | None:
+        now = time.time()
+        with self.db.session() as s:
+            query = (
+                select(LeaseRow.session_id)
+                .join(SessionRow, SessionRow.id == LeaseRow.session_id)
+                .join(FrameRow, and_(FrameRow.session_id == SessionRow.id, FrameRow.seq == SessionRow.next_seq))
+                .where(LeaseRow.expires_at < now)
+                .order_by(LeaseRow.expires_at)
+                .limit(1)
+            )
+            if self.db.dialect == "postgresql":
+                query = query.with_for_update(skip_locked=True, of=LeaseRow)
+            sid = s.scalar(query)
+            if sid is None:
+                return None
+            result = s.execute(
+                update(LeaseRow)
+                .where(LeaseRow.session_id == sid, LeaseRow.expires_at < now)
+                .values(owner=self.owner, expires_at=now + self.settings.lease_s)
+            )
+            if result.rowcount != 1:  # type: ignore[attr-defined]
+                return None
+        return str(sid)
+
+    def release(self, sid: str) -> None:
+        with self.db.session() as s:
+            s.execute(
+                update(LeaseRow)
+                .where(LeaseRow.session_id == sid, LeaseRow.owner == self.owner)
+                .values(owner=None, expires_at=time.time() - self.settings.lease_s)
+            )
+
+    # ---------------------------------------------------------------- processing
+    def process(self, sid: str, stop: threading.Event | None = None) -> int:
+        with self.db.read() as s:
+            row = s.get(SessionRow, sid)
+            if row is None:
+                raise LeaseLostError(sid)
+            kind, params, next_seq = row.kind, json.loads(row.params_json), row.next_seq
+            ckpt_seq = s.scalar(select(CheckpointRow.seq).where(CheckpointRow.session_id == sid))
+        pipeline, ckpt_seq = self._restore(sid, kind, params, next_seq, ckpt_seq)
+        last_ckpt_time = time.monotonic()
+        processed = 0
+        lease_deadline = time.monotonic() + self.settings.lease_s * 0.5
+        while stop is None or not stop.is_set():
+            frames = self._next_frames(sid, next_seq)
+            if not frames:
+                break
+            for seq, stamp, encoding, payload in frames:
+                pose, error = self._run_frame(pipeline, seq, encoding, payload)
+                due = (
+                    seq - (ckpt_seq if ckpt_seq is not None else -1) >= self.settings.checkpoint_every
+                    or time.monotonic() - last_ckpt_time >= self.settings.checkpoint_interval_s
+                )
+                state = pickle.dumps(pipeline, protocol=pickle.HIGHEST_PROTOCOL) if due else None
+                self._commit(sid, seq, stamp, pose, error, state)
+                self._cache[sid] = (seq, pipeline)
+                if state is not None:
+                    ckpt_seq, last_ckpt_time = seq, time.monotonic()
+                    self.stats.checkpoints += 1
+                next_seq = seq + 1
+                processed += 1
+                self.stats.frames += 1
+            if time.monotonic() > lease_deadline:
+                break  # let other sessions have their turn; the lease is renewed with every commit anyway
+        if processed and ckpt_seq != next_seq - 1:
+            self._commit_checkpoint(sid, next_seq - 1, pickle.dumps(pipeline, protocol=pickle.HIGHEST_PROTOCOL))
+            self.stats.checkpoints += 1
+        if sid in self._cache:
+            self._cache.move_to_end(sid)
+        while len(self._cache) > self._cache_size:
+            self._cache.popitem(last=False)
+        self.release(sid)
+        return processed
+
+    def _restore(
+        self, sid: str, kind: str, params: dict[str, object], next_seq: int, ckpt_seq: int | None
+    ) -> tuple[SessionPipeline, int | None]:
+        cached = self._cache.get(sid)
+        if cached is not None and cached[0] == next_seq - 1:
+            return cached[1], ckpt_seq
+        self._cache.pop(sid, None)
+        start = -1
+        pipeline: SessionPipeline | None = None
+        if ckpt_seq is not None:
+            with self.db.read() as s:
+                ck = s.get(CheckpointRow, sid)
+                if ck is not None:
+                    pipeline, start = pickle.loads(ck.state), ck.seq
+        if pipeline is None:
+            pipeline = new_pipeline(kind, params)
+        # Deterministic replay of the frames committed after the checkpoint.
+        seq = start + 1
+        while seq < next_seq:
+            with self.db.read() as s:
+                rows = s.execute(
+                    select(FrameRow.seq, FrameRow.encoding, FrameRow.payload)
+                    .where(FrameRow.session_id == sid, FrameRow.seq >= seq, FrameRow.seq < next_seq)
+                    .order_by(FrameRow.seq)
+                    .limit(BATCH)
+                ).all()
+            if not rows:
+                break
+            for r in rows:
+                self._run_frame(pipeline, r.seq, r.encoding, r.payload)
+                self.stats.replayed += 1
+                seq = r.seq + 1
+        return pipeline, ckpt_seq
+
+    def _next_frames(self, sid: str, next_seq: int) -> list[tuple[int, float, str, bytes]]:
+        with self.db.read() as s:
+            rows = s.execute(
+                select(FrameRow.seq, FrameRow.stamp, FrameRow.encoding, FrameRow.payload)
+                .where(FrameRow.session_id == sid, FrameRow.seq >= next_seq, FrameRow.seq < next_seq + BATCH)
+                .order_by(FrameRow.seq)
+            ).all()
+        out: list[tuple[int, float, str, bytes]] = []
+        for r in rows:  # only the contiguous run: an out-of-order frame waits for the gap to fill
+            if r.seq != next_seq + len(out):
+                break
+            out.append((r.seq, r.stamp, r.encoding, r.payload))
+        return out
+
+    @staticmethod
+    def _run_frame(
+        pipeline: SessionPipeline, seq: int, encoding: str, payload: bytes
+    ) -> tuple[list[float] | None, str | None]:
+        try:
+            _stamp, T = pipeline.add(encoding, payload)
+            return [float(v) for v in T.reshape(-1)], None
+        except LidarSlamError as err:
+            return None, f"frame {seq}: {err}"
+        except Exception as err:  # a pipeline bug must not stall the session: record it against the frame
+            log.error("frame %d raised:\n%s", seq, traceback.format_exc())
+            return None, f"frame {seq}: internal error {type(err).__name__}: {err}"
+
+    def _fence(self, s: object, sid: str) -> None:
+        from sqlalchemy.orm import Session
+
+        assert isinstance(s, Session)
+        renewed = s.execute(
+            update(LeaseRow)
+            .where(LeaseRow.session_id == sid, LeaseRow.owner == self.owner)
+            .values(expires_at=time.time() + self.settings.lease_s)
+        )
+        if renewed.rowcount != 1:  # type: ignore[attr-defined]
+            raise LeaseLostError(sid)
+
+    def _commit(
+        self, sid: str, seq: int, stamp: float, pose: list[float] | None, error: str | None, state: bytes | None
+    ) -> None:
+        now = time.time()
+        with self.db.session() as s:
+            self._fence(s, sid)
+            values: dict[str, object] = {"next_seq": seq + 1, "updated_at": now}
+            if pose is not None:
+                values["last_pose_json"] = json.dumps({"seq": seq, "stamp": stamp, "T": pose})
+            if error is not None:
+                values["errors"] = SessionRow.errors + 1
+                values["last_error"] = error
+            advanced = s.execute(
+                update(SessionRow).where(SessionRow.id == sid, SessionRow.next_seq == seq).values(**values)
+            )
+            if advanced.rowcount != 1:  # type: ignore[attr-defined]
+                raise LeaseLostError(sid)
+            s.add(
+                PoseRow(
+                    session_id=sid,
+                    seq=seq,
+                    stamp=stamp,
+                    pose_json=json.dumps(pose) if pose is not None else None,
+                    error=error,
+                    processed_at=now,
+                    worker=self.owner[:100],
+                )
+            )
+            if state is not None:
+                self._put_checkpoint(s, sid, seq, state, now)
+
+    def _commit_checkpoint(self, sid: str, seq: int, state: bytes) -> None:
+        with self.db.session() as s:
+            self._fence(s, sid)
+            self._put_checkpoint(s, sid, seq, state, time.time())
+
+    @staticmethod
+    def _put_checkpoint(s: object, sid: str, seq: int, state: bytes, now: float) -> None:
+        from sqlalchemy.orm import Session
+
+        assert isinstance(s, Session)
+        row = s.get(CheckpointRow, sid)
+        if row is None:
+            s.add(CheckpointRow(session_id=sid, seq=seq, state=state, created_at=now))
+        else:
+            row.seq, row.state, row.created_at = seq, state, now
+
+
+def run_worker_forever(settings: Settings, stop: threading.Event | None = None) -> None:
+    """Entry point of ``lidarslam worker``: migrate, then work until stopped."""
+    db = Database(settings.db_url)
+    if settings.run_migrations:
+        db.migrate()
+    worker = Worker(db, settings)
+    log.info("worker %s on %s", worker.owner, db.safe_url())
+    try:
+        worker.run(stop)
+    finally:
+        db.dispose()
