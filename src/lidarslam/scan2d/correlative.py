@@ -1,0 +1,422 @@
+"""Real-time correlative scan matching (CSM).
+
+Olson, "Real-Time Correlative Scan Matching", ICRA 2009.
+
+The reference is rasterised once into a lookup table of per-point log-likelihoods: each cell
+holds ``-d² / (2 sigma²)`` for the distance ``d`` from its centre to the nearest reference
+point (clamped at a floor so that outliers cost a constant), with the reference densified
+along its scan-order segments so that sparse far returns do not leave holes in a wall. A
+pose (x, y, theta) scores the sum of the table values under the transformed current points.
+
+The search is exhaustive over a window around the initial guess, made fast by Olson's
+multi-resolution trick: a coarse table whose cell ``c`` is the maximum of the fine table over
+the ``k x k`` fine cells ``c .. c + k - 1`` bounds the score of every fine translation in a
+coarse block from above. All rotations are evaluated at once on the coarse level; the coarse
+blocks are then expanded best bound first (branch and bound) until no remaining bound beats
+the best fine score, so the result is the exact maximum over the fine grid of the window.
+A final parabolic fit through the neighbouring fine scores refines each axis below one cell.
+
+The covariance follows Olson: the score distribution ``p ∝ exp(score)`` over the poses around
+the maximum gives a mean and covariance; when the scores of the coarse blocks over the whole
+window say the optimum is not unique along some direction (a corridor), the window-wide
+spread is added and the match is flagged ``degenerate``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.ndimage import maximum_filter1d
+from scipy.spatial import cKDTree
+
+from lidarslam.errors import ConfigError, MatchError
+from lidarslam.geometry import SE2
+from lidarslam.scan2d._pointops import check_points
+from lidarslam.scan2d.result import MatchResult
+
+
+@dataclass(frozen=True)
+class CorrelativeConfig:
+    """CSM settings (metres, radians)."""
+
+    #: fine table cell, metres
+    resolution_m: float = 0.02
+    #: standard deviation of the likelihood blur around each reference point, metres
+    sigma_m: float = 0.04
+    #: beyond this many sigmas a point is an outlier and costs a constant
+    floor_sigmas: float = 3.0
+    #: a coarse block spans this many fine cells per axis
+    coarse_factor: int = 8
+    #: half-widths of the default search window around the initial guess
+    window_xy_m: float = 0.25
+    window_theta_rad: float = math.radians(7.0)
+    #: rotation step; None picks Olson's: the 95th-percentile current point moves one fine cell
+    angular_step_rad: float | None = None
+    max_angular_step_rad: float = math.radians(0.5)
+    min_angular_step_rad: float = math.radians(0.05)
+    #: fill reference segments between scan-order neighbours closer than this, metres
+    max_segment_m: float = 0.5
+    #: a current point within this of the reference after alignment counts as matched (residuals)
+    inlier_distance_m: float = 0.1
+    #: flag degenerate when the weakest curvature of the score peak is below this fraction of the strongest
+    degenerate_curvature_ratio: float = 0.025
+    #: cap on the gathered table lookups per vectorised batch (memory)
+    max_batch_lookups: int = 2_000_000
+
+    def __post_init__(self) -> None:
+        if self.resolution_m <= 0.0 or self.sigma_m <= 0.0:
+            raise ConfigError(
+                f"CorrelativeConfig needs positive resolution_m and sigma_m, got {self.resolution_m}, {self.sigma_m}"
+            )
+        if self.coarse_factor < 1:
+            raise ConfigError(f"CorrelativeConfig.coarse_factor must be >= 1, got {self.coarse_factor}")
+        if self.window_xy_m < 0.0 or self.window_theta_rad < 0.0:
+            raise ConfigError("CorrelativeConfig search windows must be >= 0")
+        if not 0.0 < self.min_angular_step_rad <= self.max_angular_step_rad:
+            raise ConfigError("CorrelativeConfig needs 0 < min_angular_step_rad <= max_angular_step_rad")
+
+
+def densify_polyline(points: NDArray[np.float64], step_m: float, max_segment_m: float) -> NDArray[np.float64]:
+    """Points in scan order plus points every ``step_m`` along segments shorter than ``max_segment_m``."""
+    seg = np.diff(points, axis=0)
+    length = np.hypot(seg[:, 0], seg[:, 1])
+    fill = np.where(length <= max_segment_m, np.floor(length / step_m).astype(np.intp), 0)
+    if fill.sum() == 0:
+        return points
+    owner = np.repeat(np.arange(seg.shape[0]), fill)
+    # the fractions 1/(f+1) .. f/(f+1) along each filled segment
+    first = np.cumsum(fill) - fill
+    rank = np.arange(owner.size) - np.repeat(first, fill) + 1
+    frac = rank / (fill[owner] + 1.0)
+    extra = points[owner] + frac[:, None] * seg[owner]
+    return np.vstack((points, extra))
+
+
+class CorrelativeMatcher:
+    """Olson's correlative matcher against one reference; the tables are built once.
+
+    ref_pts: (N, 2) metres in the reference frame (a scan or a local submap).
+    ordered: True when ``ref_pts`` are in scan order (segments are densified).
+    Reuse one matcher for many current scans, or with a big window for loop-closure checks.
+    """
+
+    method = "csm"
+
+    def __init__(self, ref_pts: ArrayLike, config: CorrelativeConfig | None = None, *, ordered: bool = True) -> None:
+        self.config = cfg = config or CorrelativeConfig()
+        self.ref = check_points(ref_pts, "csm reference", 3)
+        res = cfg.resolution_m
+        dense = densify_polyline(self.ref, res, cfg.max_segment_m) if ordered else self.ref
+        self.floor = -0.5 * cfg.floor_sigmas**2
+        radius = math.ceil(cfg.floor_sigmas * cfg.sigma_m / res)
+        margin = radius + 2
+        lo = dense.min(axis=0)
+        self.origin = lo - margin * res
+        shape = np.ceil((dense.max(axis=0) - lo) / res).astype(np.intp) + 2 * margin + 1
+        self.shape = (int(shape[0]), int(shape[1]))
+        if self.shape[0] * self.shape[1] > 60_000_000:
+            raise MatchError(
+                f"csm reference spans {self.shape[0]} x {self.shape[1]} cells at {res} m: too large a table"
+            )
+        self.fine = self._splat(dense, radius)
+        k = cfg.coarse_factor
+        coarse = maximum_filter1d(self.fine, size=k, axis=0, origin=-(k // 2), mode="nearest")
+        self.coarse = maximum_filter1d(coarse, size=k, axis=1, origin=-(k // 2), mode="nearest")
+        self._fine_flat = self.fine.ravel()
+        self._coarse_flat = self.coarse.ravel()
+        self._tree: cKDTree | None = None
+
+    def _splat(self, dense: NDArray[np.float64], radius: int) -> NDArray[np.float32]:
+        """The fine table: the best log-likelihood any reference point gives each cell."""
+        res, inv2s2 = self.config.resolution_m, 0.5 / self.config.sigma_m**2
+        table = np.full(self.shape, self.floor, dtype=np.float32)
+        cell = np.floor((dense - self.origin) / res).astype(np.intp)
+        off = np.arange(-radius, radius + 1)
+        # separable: the squared distance to a cell is dx² + dy², each (N, 2r+1)
+        ix = cell[:, 0, None] + off[None, :]
+        iy = cell[:, 1, None] + off[None, :]
+        dx2 = ((self.origin[0] + (ix + 0.5) * res - dense[:, 0, None]) ** 2 * inv2s2).astype(np.float32)
+        dy2 = ((self.origin[1] + (iy + 0.5) * res - dense[:, 1, None]) ** 2 * inv2s2).astype(np.float32)
+        value = np.maximum(-(dx2[:, :, None] + dy2[:, None, :]), np.float32(self.floor))
+        flat = ix[:, :, None] * self.shape[1] + iy[:, None, :]
+        np.maximum.at(table.ravel(), flat.ravel(), value.ravel())
+        return table
+
+    def _cells(
+        self, cur: NDArray[np.float64], thetas: NDArray[np.float64], t0: NDArray[np.float64]
+    ) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+        """Fine cell (ix, iy), each (T, M), of every current point at every rotation, translation t0."""
+        c, s = np.cos(thetas)[:, None], np.sin(thetas)[:, None]
+        px = c * cur[None, :, 0] - s * cur[None, :, 1] + (t0[0] - self.origin[0])
+        py = s * cur[None, :, 0] + c * cur[None, :, 1] + (t0[1] - self.origin[1])
+        inv = 1.0 / self.config.resolution_m
+        return np.floor(px * inv).astype(np.intp), np.floor(py * inv).astype(np.intp)
+
+    def _scores(
+        self,
+        flat: NDArray[np.float32],
+        ix: NDArray[np.intp],
+        iy: NDArray[np.intp],
+        ox: NDArray[np.int_],
+        oy: NDArray[np.int_],
+    ) -> NDArray[np.float64]:
+        """Scores (B, A, C) of B rotated point sets at cell offsets.
+
+        ix, iy: (B, M) fine cells of the points; ox (B, A) or (A,), oy (B, C) or (C,): offsets
+        in cells. The points are the last (contiguous) axis so that the sum streams.
+        """
+        nx, ny = self.shape
+        ox2 = np.broadcast_to(ox, (ix.shape[0], np.shape(ox)[-1]))
+        oy2 = np.broadcast_to(oy, (iy.shape[0], np.shape(oy)[-1]))
+        gx = (np.clip(ix[:, None, :] + ox2[:, :, None], 0, nx - 1) * ny).astype(np.int32)
+        gy = np.clip(iy[:, None, :] + oy2[:, :, None], 0, ny - 1).astype(np.int32)
+        vals = flat[gx[:, :, None, :] + gy[:, None, :, :]]
+        return np.asarray(vals.sum(axis=3, dtype=np.float32), dtype=np.float64)
+
+    def match(
+        self,
+        cur_pts: ArrayLike,
+        initial: SE2 | None = None,
+        *,
+        window_xy_m: float | None = None,
+        window_theta_rad: float | None = None,
+    ) -> MatchResult:
+        """Best ``T_ref_cur`` for ``cur_pts`` (M, 2) within the window around ``initial``.
+
+        window_xy_m: half-width of the translation window per axis, metres; window_theta_rad:
+        half-width of the rotation window, radians (defaults from the config).
+        """
+        cfg = self.config
+        cur = check_points(cur_pts, "csm current", 3)
+        T0 = initial or SE2.identity()
+        wxy = cfg.window_xy_m if window_xy_m is None else float(window_xy_m)
+        wth = cfg.window_theta_rad if window_theta_rad is None else float(window_theta_rad)
+        if not (math.isfinite(wxy) and math.isfinite(wth) and wxy >= 0.0 and wth >= 0.0):
+            raise MatchError(f"csm search window must be finite and >= 0, got xy {wxy} m, theta {wth} rad")
+        res, k = cfg.resolution_m, cfg.coarse_factor
+        dtheta = self._angular_step(cur)
+        n_theta = math.ceil(wth / dtheta - 1e-9)
+        thetas = np.asarray(T0.theta + dtheta * np.arange(-n_theta, n_theta + 1), dtype=np.float64)
+        n_xy = math.ceil(wxy / res - 1e-9)
+        t0 = T0.translation
+        ix, iy = self._cells(cur, thetas, t0)
+        m = cur.shape[0]
+
+        # coarse level: an upper bound for every (rotation, k x k block of fine translations)
+        starts = -n_xy + k * np.arange(math.ceil((2 * n_xy + 1) / k))
+        per_theta = m * starts.size**2
+        chunk = max(1, cfg.max_batch_lookups // per_theta)
+        bounds = np.concatenate(
+            [
+                self._scores(self._coarse_flat, ix[i : i + chunk], iy[i : i + chunk], starts, starts)
+                for i in range(0, thetas.size, chunk)
+            ]
+        )
+
+        # branch and bound over the blocks, best bound first
+        order = np.argsort(-bounds, axis=None, kind="stable")
+        flat_bounds = bounds.ravel()
+        fine_off = np.arange(k)
+        best = (-np.inf, 0, 0, 0)
+        batch = max(1, min(16, cfg.max_batch_lookups // (m * k * k)))
+        expanded = 0
+        for b0 in range(0, order.size, batch):
+            cand = order[b0 : b0 + batch]
+            cand = cand[flat_bounds[cand] > best[0]]
+            if cand.size == 0:
+                break
+            t_idx, a_idx, c_idx = np.unravel_index(cand, bounds.shape)
+            off_a = starts[a_idx, None] + fine_off[None, :]
+            off_c = starts[c_idx, None] + fine_off[None, :]
+            scores = self._scores(self._fine_flat, ix[t_idx], iy[t_idx], off_a, off_c)
+            expanded += cand.size
+            # fine offsets past the window edge belong to no block
+            scores[(off_a > n_xy)[:, :, None] | (off_c > n_xy)[:, None, :]] = -np.inf
+            j = int(np.argmax(scores))
+            jb, ja, jc = np.unravel_index(j, scores.shape)
+            if scores[jb, ja, jc] > best[0]:
+                best = (
+                    float(scores[jb, ja, jc]),
+                    int(t_idx[jb]),
+                    int(starts[a_idx[jb]] + ja),
+                    int(starts[c_idx[jb]] + jc),
+                )
+            if flat_bounds[cand[-1]] <= best[0]:
+                break
+        best_score, bt, ba, bc = best
+        return self._finish(cur, T0, thetas, dtheta, (bt, ba, bc), best_score, int(bounds.size), wxy, wth, expanded)
+
+    def _angular_step(self, cur: NDArray[np.float64]) -> float:
+        cfg = self.config
+        if cfg.angular_step_rad is not None:
+            return float(cfg.angular_step_rad)
+        reach = float(np.percentile(np.hypot(cur[:, 0], cur[:, 1]), 95))
+        step = cfg.resolution_m / max(reach, 1e-6)
+        return float(np.clip(step, cfg.min_angular_step_rad, cfg.max_angular_step_rad))
+
+    def _finish(
+        self,
+        cur: NDArray[np.float64],
+        T0: SE2,
+        thetas: NDArray[np.float64],
+        dtheta: float,
+        peak: tuple[int, int, int],
+        best_score: float,
+        blocks: int,
+        wxy: float,
+        wth: float,
+        expanded: int,
+    ) -> MatchResult:
+        """Sub-cell refinement, Olson's covariance, the degeneracy test and the result."""
+        cfg = self.config
+        res = cfg.resolution_m
+        t0 = T0.translation
+        bt, ba, bc = peak
+        # the 5 x 5 x 5 fine poses around the best one
+        steps = np.arange(-2, 3)
+        local_thetas = np.asarray(thetas[bt] + dtheta * steps, dtype=np.float64)
+        lix, liy = self._cells(cur, local_thetas, t0)
+        local = self._scores(self._fine_flat, lix, liy, ba + steps, bc + steps)
+        centre = local[2, 2, 2]
+        delta = [
+            _parabola_peak(local[1, 2, 2], centre, local[3, 2, 2]),
+            _parabola_peak(local[2, 1, 2], centre, local[2, 3, 2]),
+            _parabola_peak(local[2, 2, 1], centre, local[2, 2, 3]),
+        ]
+        theta = float(thetas[bt] + delta[0] * dtheta)
+        T = SE2(float(t0[0] + (ba + delta[1]) * res), float(t0[1] + (bc + delta[2]) * res), theta)
+
+        # Olson's covariance from the score distribution around the peak, plus the grid's own spread
+        grid_t, grid_x, grid_y = np.meshgrid(
+            local_thetas, t0[0] + (ba + steps) * res, t0[1] + (bc + steps) * res, indexing="ij"
+        )
+        poses = np.column_stack((grid_x.ravel(), grid_y.ravel(), grid_t.ravel()))
+        covariance = _weighted_covariance(poses, local.ravel()) + np.diag([res**2, res**2, dtheta**2]) / 12.0
+
+        # the curvature of the score at the peak: a direction along which it is nearly flat
+        # (a corridor's axis) is not constrained, whatever the noise made the maximum
+        reach = float(np.sqrt(np.mean(np.sum(cur**2, axis=1))))
+        curvature, weakest = _peak_curvature(local, res, dtheta, reach)
+        degenerate = curvature < cfg.degenerate_curvature_ratio
+        if degenerate:
+            # anywhere in the window along that direction: the variance of a uniform spread
+            half = np.array([wxy, wxy, wth])
+            extent = 1.0 / max(float(np.linalg.norm(weakest / np.maximum(half, 1e-9))), 1e-9)
+            covariance = covariance + (extent**2 / 3.0) * np.outer(weakest, weakest)
+
+        # normalised likelihood of the current points at the best discrete pose
+        nx, ny = self.shape
+        values = self._fine_flat[np.clip(lix[2] + ba, 0, nx - 1) * ny + np.clip(liy[2] + bc, 0, ny - 1)]
+        base = math.exp(self.floor)
+        score = float(np.clip(np.mean((np.exp(values.astype(np.float64)) - base) / (1.0 - base)), 0.0, 1.0))
+
+        if self._tree is None:
+            self._tree = cKDTree(self.ref)
+        dist, idx = self._tree.query(T.apply(cur), k=1, distance_upper_bound=cfg.inlier_distance_m, workers=1)
+        hit = np.isfinite(dist)
+        return MatchResult(
+            T_ref_cur=T,
+            covariance=np.asarray(0.5 * (covariance + covariance.T), dtype=np.float64),
+            iterations=1,
+            converged=bool(np.isfinite(best_score)),
+            method=self.method,
+            degenerate=bool(degenerate),
+            score=score,
+            matched_ref=self.ref[idx[hit]],
+            matched_cur=cur[hit],
+            residuals=dist[hit],
+            details={
+                "log_likelihood": best_score,
+                "angular_step_rad": dtheta,
+                "rotations": int(thetas.size),
+                "blocks": blocks,
+                "blocks_expanded": expanded,
+                "window_xy_m": wxy,
+                "window_theta_rad": wth,
+                "curvature_ratio": curvature,
+                "at_window_edge": bool(
+                    abs(ba) >= math.ceil(wxy / res - 1e-9)
+                    or abs(bc) >= math.ceil(wxy / res - 1e-9)
+                    or bt in (0, thetas.size - 1)
+                ),
+            },
+        )
+
+
+def _parabola_peak(left: float, centre: float, right: float) -> float:
+    """Offset in (-0.5, 0.5) steps of the vertex of the parabola through three equally spaced values."""
+    curvature = left - 2.0 * centre + right
+    if not (np.isfinite(curvature) and curvature < 0.0):
+        return 0.0
+    return float(np.clip(0.5 * (left - right) / curvature, -0.5, 0.5))
+
+
+def _peak_curvature(
+    local: NDArray[np.float64], res: float, dtheta: float, reach: float
+) -> tuple[float, NDArray[np.float64]]:
+    """Weakest/strongest curvature of the score around its peak, and the weakest direction.
+
+    local: (5, 5, 5) scores over (theta, x, y) steps centred on the peak. A quadratic is
+    fitted by least squares; the rotation is scaled by ``reach`` (metres) to compare it with
+    the translations. Returns (ratio in [0, 1], unit (3,) direction in (x, y, theta)).
+    """
+    u, v, w = np.meshgrid(*(np.arange(-2.0, 3.0),) * 3, indexing="ij")
+    u, v, w = u.ravel(), v.ravel(), w.ravel()
+    design = np.column_stack((np.ones_like(u), u, v, w, u * u, v * v, w * w, u * v, u * w, v * w))
+    values = local.ravel()
+    finite = np.isfinite(values)
+    unit_x = np.array([1.0, 0.0, 0.0])
+    if finite.sum() < design.shape[1]:
+        return 0.0, unit_x
+    coef, *_ = np.linalg.lstsq(design[finite], values[finite], rcond=None)
+    H = -np.array(
+        [
+            [2.0 * coef[4], coef[7], coef[8]],
+            [coef[7], 2.0 * coef[5], coef[9]],
+            [coef[8], coef[9], 2.0 * coef[6]],
+        ]
+    )
+    scale = 1.0 / np.array([dtheta * reach, res, res])  # steps -> metres (rotation as arc at reach)
+    H = H * scale[:, None] * scale[None, :]
+    eig, vec = np.linalg.eigh(H)
+    if eig[-1] <= 0.0:
+        return 0.0, unit_x
+    ratio = float(max(eig[0], 0.0) / eig[-1])
+    weak = vec[:, 0]  # in (theta * reach, x, y) metres
+    direction = np.array([weak[1], weak[2], weak[0] / max(reach, 1e-6)])
+    return ratio, direction / np.linalg.norm(direction)
+
+
+def _weighted_covariance(poses: NDArray[np.float64], log_weights: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Covariance (3, 3) of ``poses`` (K, 3) under weights ``exp(log_weights)`` (Olson's estimate)."""
+    finite = np.isfinite(log_weights)
+    if not finite.any():
+        return np.zeros((3, 3))
+    w = np.exp(np.where(finite, log_weights - np.max(log_weights[finite]), -np.inf))
+    w /= w.sum()
+    mean = w @ poses
+    centred = poses - mean
+    return np.asarray((centred * w[:, None]).T @ centred, dtype=np.float64)
+
+
+def correlative_match_points(
+    ref_pts: ArrayLike,
+    cur_pts: ArrayLike,
+    initial: SE2 | None = None,
+    *,
+    window_xy_m: float | None = None,
+    window_theta_rad: float | None = None,
+    config: CorrelativeConfig | None = None,
+    ordered: bool = True,
+) -> MatchResult:
+    """Correlative scan matching of ``cur_pts`` (M, 2) onto ``ref_pts`` (N, 2), metres.
+
+    Searches ``initial`` ± ``window_xy_m`` per axis and ± ``window_theta_rad`` (config defaults
+    when None). Returns a :class:`MatchResult` with ``method="csm"`` and ``score`` the normalised
+    likelihood in [0, 1] (1: every current point on a reference point).
+    """
+    matcher = CorrelativeMatcher(ref_pts, config, ordered=ordered)
+    return matcher.match(cur_pts, initial, window_xy_m=window_xy_m, window_theta_rad=window_theta_rad)
