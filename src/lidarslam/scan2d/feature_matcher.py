@@ -33,11 +33,14 @@ FloatArray = NDArray[np.float64]
 
 @dataclass(frozen=True)
 class FeatureMatcherConfig:
-    """Feature matcher parameters (metres, degrees). Gates go from ``*_start`` to ``*_end`` geometrically."""
+    """Feature matcher parameters (metres, degrees).
+
+    Gates and the kernel scale run from ``*_start`` to ``*_end`` as the iterations converge.
+    """
 
     features: FeatureConfig = field(default_factory=FeatureConfig)
     max_iterations: int = 30
-    coarse_iterations: int = 6  # iterations over which the gates shrink from start to end
+    gate_decay: float = 0.5  # the gates shrink at least by this factor every iteration
     gate_dist_start_m: float = 1.0
     gate_dist_end_m: float = 0.2
     gate_angle_start_deg: float = 15.0
@@ -49,9 +52,10 @@ class FeatureMatcherConfig:
     kernel_end_m: float = 0.03
     corner_weight: float = 1.0  # a corner's two residuals weigh this much relative to a line endpoint's
     angle_cost_m: float = 0.5  # association cost: distance + this times |sin| of the orientation difference
-    converge_trans_m: float = 1e-4
-    converge_rot_deg: float = 0.005
+    converge_trans_m: float = 5e-4
+    converge_rot_deg: float = 0.02
     degeneracy_ratio: float = 1e-3  # smallest / largest eigenvalue of the scaled normal matrix
+    damping: float = 1e-6  # Levenberg damping relative to the normal matrix's scaled trace
     min_weight: float = 0.1  # features lighter than this are not matched
 
 
@@ -81,54 +85,142 @@ def _prepare_ref(ref: FeatureSet) -> _Ref:
     )
 
 
-def _schedule(start: float, end: float, it: int, coarse: int) -> float:
-    if it >= coarse:
-        return end
-    return start * (end / start) ** (it / max(coarse, 1))
-
-
 def _associate_lines(
-    ref: _Ref, q: FloatArray, cur_len: FloatArray, gate_d: float, gate_sin: float, angle_cost: float
-) -> tuple[NDArray[np.intp], NDArray[np.intp], FloatArray, FloatArray]:
+    ref: _Ref, q: FloatArray, inv_len: FloatArray, gate_d: float, gate_sin: float, angle_cost: float
+) -> tuple[NDArray[np.intp], NDArray[np.intp], FloatArray]:
     """Match transformed current segments q (Lc, 2, 2) to reference lines.
 
-    Returns the current and reference indices of the matches and the (K, 2) signed endpoint distances to the
-    reference lines (the residuals) plus the matched current endpoints (K, 2, 2) in the reference frame.
+    Returns the current and reference indices of the matches and their (K, 2) signed endpoint distances
+    to the reference lines (the residuals).
     """
     lc, lr = q.shape[0], ref.length.size
     uv = q.reshape(-1, 2) @ ref.proj  # (2Lc, 2Lr): along then normal coordinates
     u = uv[:, :lr].reshape(lc, 2, lr) - ref.off_u
     v = uv[:, lr:].reshape(lc, 2, lr) - ref.off_v
     u0, u1, v0, v1 = u[:, 0], u[:, 1], v[:, 0], v[:, 1]
-    # same direction (lines are oriented by the sweep) and within the orientation gate
-    along = u1 - u0
-    sin_d = np.abs(v1 - v0) / cur_len[:, None]
-    ok = (along > 0.0) & (sin_d < gate_sin)
-    # shortest distance between near-parallel segments: longitudinal gap and lateral offset
-    gap = np.maximum(np.maximum(np.minimum(u0, u1) - ref.length, -np.maximum(u0, u1)), 0.0)
+    sin_d = np.abs(v1 - v0) * inv_len[:, None]
+    # shortest distance between near-parallel segments: longitudinal gap and lateral offset (0 if crossing)
+    gap = np.maximum(np.maximum(u0 - ref.length, -u1), 0.0)
     lateral = np.where(v0 * v1 <= 0.0, 0.0, np.minimum(np.abs(v0), np.abs(v1)))
     dist = np.hypot(gap, lateral)
-    ok &= dist < gate_d
+    # same direction (lines are oriented by the sweep), within the orientation and distance gates
+    ok = (u1 > u0) & (sin_d < gate_sin) & (dist < gate_d)
     cost = np.where(ok, dist + angle_cost * sin_d, np.inf)
     best = np.argmin(cost, axis=1)
     rows = np.arange(lc)
-    matched = np.isfinite(cost[rows, best])
-    ci, ri = rows[matched], best[matched]
-    res = np.stack((v0[ci, ri], v1[ci, ri]), axis=1)
-    return ci, ri, res, q[ci]
+    ci = rows[ok[rows, best]]
+    ri = best[ci]
+    return ci, ri, np.stack((v0[ci, ri], v1[ci, ri]), axis=1)
 
 
 def _corner_pairs(
     ref_pts: FloatArray, ref_ang: FloatArray, cur_pts: FloatArray, cur_ang: FloatArray, gate: float,
     angle_gate: float,
 ) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
-    diff = cur_pts[:, None, :] - ref_pts[None, :, :]
-    d2 = diff[..., 0] ** 2 + diff[..., 1] ** 2
-    d2 = np.where(np.abs(cur_ang[:, None] - ref_ang[None, :]) < angle_gate, d2, np.inf)
+    dx = cur_pts[:, 0, None] - ref_pts[None, :, 0]
+    dy = cur_pts[:, 1, None] - ref_pts[None, :, 1]
+    d2 = np.where(np.abs(cur_ang[:, None] - ref_ang[None, :]) < angle_gate, dx * dx + dy * dy, np.inf)
     best = np.argmin(d2, axis=1)
     rows = np.arange(cur_pts.shape[0])
     ok = d2[rows, best] < gate * gate
     return rows[ok], best[ok]
+
+
+@dataclass(frozen=True)
+class _Assoc:
+    """The associations of one iteration and the weighted normal equations they give."""
+
+    line_cur: NDArray[np.intp]
+    line_ref: NDArray[np.intp]
+    line_res: FloatArray  # (K, 2) metres
+    corner_cur: NDArray[np.intp]
+    corner_ref: NDArray[np.intp]
+    corner_res: FloatArray  # (Kc, 2) metres
+    H: FloatArray
+    g: FloatArray
+    sq_res: float
+    n_res: int
+
+
+def _associate_and_linearise(
+    rp: _Ref, ref: FeatureSet, cur: FeatureSet, pose: tuple[float, float, float],
+    gates: tuple[float, float, float, float], cfg: FeatureMatcherConfig, inv_len: FloatArray,
+) -> _Assoc | None:
+    """Association at ``pose`` and the Gauss-Newton normal equations; None when nothing matches."""
+    x, y, th = pose
+    gate_d, gate_sin, gate_c, kernel = gates
+    c, s = math.cos(th), math.sin(th)
+    rot_t = np.array([[c, s], [-s, c]])
+    t = np.array([x, y])
+    blocks: list[tuple[FloatArray, FloatArray, FloatArray]] = []
+    empty_i = np.zeros(0, dtype=np.intp)
+    ci = ri = cc = rc = empty_i
+    res = cres = np.zeros((0, 2))
+    if rp.length.size and cur.line_count:
+        q = cur.line_endpoints @ rot_t + t  # (Lc, 2, 2) in the reference frame
+        ci, ri, res = _associate_lines(rp, q, inv_len, gate_d, gate_sin, cfg.angle_cost_m)
+        if ci.size:
+            n = rp.normal[ri]
+            lever = q[ci] - t  # (K, 2, 2)
+            J = np.empty((ci.size, 2, 3))
+            J[:, :, 0] = n[:, 0, None]
+            J[:, :, 1] = n[:, 1, None]
+            J[:, :, 2] = n[:, 1, None] * lever[:, :, 0] - n[:, 0, None] * lever[:, :, 1]
+            w = np.sqrt(cur.line_weights[ci] * rp.weight[ri])[:, None] / (1.0 + (res / kernel) ** 2)
+            blocks.append((J.reshape(-1, 3), res.reshape(-1), w.reshape(-1)))
+    if ref.corner_count and cur.corner_count:
+        qc = cur.corner_points @ rot_t + t
+        cc, rc = _corner_pairs(
+            ref.corner_points, ref.corner_angles, qc, cur.corner_angles, gate_c, math.radians(cfg.corner_angle_gate_deg)
+        )
+        if cc.size:
+            cres = qc[cc] - ref.corner_points[rc]
+            lever_c = qc[cc] - t
+            Jc = np.zeros((cc.size, 2, 3))
+            Jc[:, 0, 0] = 1.0
+            Jc[:, 1, 1] = 1.0
+            Jc[:, 0, 2] = -lever_c[:, 1]
+            Jc[:, 1, 2] = lever_c[:, 0]
+            wc = cfg.corner_weight * np.sqrt(cur.corner_weights[cc] * ref.corner_weights[rc])
+            wc2 = wc[:, None] / (1.0 + (cres / kernel) ** 2)
+            blocks.append((Jc.reshape(-1, 3), cres.reshape(-1), wc2.reshape(-1)))
+    if not blocks:
+        return None
+    if len(blocks) == 1:
+        J, r, w = blocks[0]
+    else:
+        J = np.concatenate((blocks[0][0], blocks[1][0]))
+        r = np.concatenate((blocks[0][1], blocks[1][1]))
+        w = np.concatenate((blocks[0][2], blocks[1][2]))
+    Jw = J * w[:, None]
+    return _Assoc(ci, ri, res, cc, rc, cres, J.T @ Jw, Jw.T @ r, float(w @ (r * r)), int(r.size))
+
+
+def _damped_step(H: FloatArray, g: FloatArray, radius: float, damping: float) -> tuple[float, float, float]:
+    """Solve (H + lambda D) delta = -g, D the scaled identity, so unconstrained directions do not move.
+
+    A 3x3 system: Cramer's rule on Python floats is several times faster than a LAPACK call here.
+    """
+    (a, b, c), (_, e, f), (_, _, i) = H.tolist()
+    g0, g1, g2 = g.tolist()
+    r2 = radius * radius
+    lam = damping * (a + e + i / r2) + 1e-300
+    a, e, i = a + lam, e + lam, i + lam * r2
+    # symmetric: H = [[a, b, c], [b, e, f], [c, f, i]]
+    A = e * i - f * f
+    B = c * f - b * i
+    C = b * f - c * e
+    det = a * A + b * B + c * C
+    if not math.isfinite(det) or abs(det) < 1e-300:
+        return 0.0, 0.0, 0.0
+    E = a * i - c * c
+    F = b * c - a * f
+    K = a * e - b * b
+    return (
+        -(A * g0 + B * g1 + C * g2) / det,
+        -(B * g0 + E * g1 + F * g2) / det,
+        -(C * g0 + F * g1 + K * g2) / det,
+    )
 
 
 def match_features(
@@ -157,185 +249,94 @@ def match_features(
         "cur_lines": cur.line_count, "cur_corners": cur.corner_count,
     }
     if ref.line_count + ref.corner_count == 0 or cur.line_count + cur.corner_count == 0:
-        return MatchResult(
-            T_ref_cur=T, covariance=np.diag([1e6, 1e6, 1e6]), iterations=0, converged=False, method="features",
-            degenerate=True, details={**counts, "reason": "no feature above min_weight in one of the scans"},
-        )
+        return _failed(T, 0, counts, "no feature above min_weight in one of the scans")
     rp = _prepare_ref(ref)
-    cur_e = cur.line_endpoints
-    cur_len = np.maximum(cur.line_lengths, 1e-9)
-    cur_w = cur.line_weights
-    total_w = float(cur_w.sum() + cfg.corner_weight * cur.corner_weights.sum())
-    # rotation is scaled by the scene's radius when judging what the features constrain
-    radius = float(np.sqrt(np.mean(np.concatenate((cur_e.reshape(-1, 2), cur.corner_points)) ** 2) * 2.0))
-    radius = max(radius, 0.5)
+    inv_len = 1.0 / np.maximum(cur.line_lengths, 1e-9)
+    pts = np.concatenate((cur.line_endpoints.reshape(-1, 2), cur.corner_points))
+    radius = max(float(np.sqrt(np.mean(pts**2) * 2.0)), 0.5)  # scales rotation against translation
     x, y, th = T.x, T.y, T.theta
     converged = False
     it = 0
-    state: _Step | None = None
+    assoc: _Assoc | None = None
+    conv_rot = math.radians(cfg.converge_rot_deg)
+    # coarse to fine: the gates start wide and follow the size of the last step (how wrong the pose still is)
+    level = 1.0
+    span_d = cfg.gate_dist_start_m - cfg.gate_dist_end_m
+    span_a = cfg.gate_angle_start_deg - cfg.gate_angle_end_deg
+    span_c = cfg.corner_gate_start_m - cfg.corner_gate_end_m
+    span_k = cfg.kernel_start_m - cfg.kernel_end_m
     for it in range(1, cfg.max_iterations + 1):
-        k = it - 1
         gates = (
-            _schedule(cfg.gate_dist_start_m, cfg.gate_dist_end_m, k, cfg.coarse_iterations),
-            math.sin(math.radians(_schedule(cfg.gate_angle_start_deg, cfg.gate_angle_end_deg, k,
-                                            cfg.coarse_iterations))),
-            _schedule(cfg.corner_gate_start_m, cfg.corner_gate_end_m, k, cfg.coarse_iterations),
-            _schedule(cfg.kernel_start_m, cfg.kernel_end_m, k, cfg.coarse_iterations),
+            cfg.gate_dist_end_m + level * span_d,
+            math.sin(math.radians(cfg.gate_angle_end_deg + level * span_a)),
+            cfg.corner_gate_end_m + level * span_c,
+            cfg.kernel_end_m + level * span_k,
         )
-        state = _step(rp, ref, cur, cur_e, cur_len, cur_w, (x, y, th), gates, radius, cfg)
-        if state is None:
+        step = _associate_and_linearise(rp, ref, cur, (x, y, th), gates, cfg, inv_len)
+        if step is None:
             break
-        dx, dy, dth = state.delta
+        assoc = step
+        dx, dy, dth = _damped_step(step.H, step.g, radius, cfg.damping)
         x, y, th = x + dx, y + dy, th + dth
-        if k >= cfg.coarse_iterations and math.hypot(dx, dy) < cfg.converge_trans_m and abs(dth) < math.radians(
-            cfg.converge_rot_deg
-        ):
+        moved = math.hypot(dx, dy) + radius * abs(dth)
+        if level == 0.0 and math.hypot(dx, dy) < cfg.converge_trans_m and abs(dth) < conv_rot:
             converged = True
             break
-    T_final = SE2(x, y, th)
-    if state is None:
-        return MatchResult(
-            T_ref_cur=T_final, covariance=np.diag([1e6, 1e6, 1e6]), iterations=it, converged=False,
-            method="features", degenerate=True,
-            details={**counts, "reason": "no feature of the current scan matched the reference"},
-        )
-    return _result(T_final, state, it, converged, total_w, radius, counts, cfg)
+        # the next gates: at least shrink by the decay; no wider than what the last step says is left
+        level = min(level * cfg.gate_decay, moved / cfg.gate_dist_start_m)
+        if level < 0.05:
+            level = 0.0
+    if assoc is None:
+        return _failed(T, it, counts, "no feature of the current scan matched the reference")
+    return _result(SE2(x, y, th), assoc, rp, ref, cur, it, converged, radius, counts, cfg)
 
 
-@dataclass(frozen=True)
-class _Step:
-    delta: tuple[float, float, float]
-    H: FloatArray
-    sq_res: float
-    dof: int
-    weak: FloatArray | None
-    eig_ratio: float
-    matched_ref: FloatArray
-    matched_cur: FloatArray
-    residuals: FloatArray
-    matched_weight: float
-    line_matches: int
-    corner_matches: int
-
-
-def _step(
-    rp: _Ref, ref: FeatureSet, cur: FeatureSet, cur_e: FloatArray, cur_len: FloatArray, cur_w: FloatArray,
-    pose: tuple[float, float, float], gates: tuple[float, float, float, float], radius: float,
-    cfg: FeatureMatcherConfig,
-) -> _Step | None:
-    """One association and one Gauss-Newton step at ``pose``; None when nothing matches."""
-    x, y, th = pose
-    gate_d, gate_sin, gate_c, kernel = gates
-    c, s = math.cos(th), math.sin(th)
-    rot_t = np.array([[c, s], [-s, c]])
-    t = np.array([x, y])
-    q = cur_e @ rot_t + t  # (Lc, 2, 2) in the reference frame
-    rows: list[FloatArray] = []
-    res_list: list[FloatArray] = []
-    w_list: list[FloatArray] = []
-    mref: list[FloatArray] = []
-    mcur: list[FloatArray] = []
-    matched_weight = 0.0
-    nl = nc = 0
-    if rp.length.size and cur_e.shape[0]:
-        ci, ri, res, qm = _associate_lines(rp, q, cur_len, gate_d, gate_sin, cfg.angle_cost_m)
-        nl = ci.size
-        if nl:
-            n = np.repeat(rp.normal[ri], 2, axis=0)  # (2K, 2)
-            qp = qm.reshape(-1, 2)
-            lever = qp - t
-            J = np.empty((2 * nl, 3))
-            J[:, 0] = n[:, 0]
-            J[:, 1] = n[:, 1]
-            J[:, 2] = n[:, 1] * lever[:, 0] - n[:, 0] * lever[:, 1]
-            r = res.reshape(-1)
-            w = np.repeat(np.sqrt(cur_w[ci] * rp.weight[ri]), 2)
-            rows.append(J)
-            res_list.append(r)
-            w_list.append(w)
-            mref.append(qp - r[:, None] * n)
-            mcur.append(cur_e[ci].reshape(-1, 2))
-            matched_weight += float(cur_w[ci].sum())
-    if ref.corner_count and cur.corner_count:
-        qc = cur.corner_points @ rot_t + t
-        cc, rc = _corner_pairs(
-            ref.corner_points, ref.corner_angles, qc, cur.corner_angles, gate_c, math.radians(cfg.corner_angle_gate_deg)
-        )
-        nc = cc.size
-        if nc:
-            diff = qc[cc] - ref.corner_points[rc]
-            lever = qc[cc] - t
-            J = np.zeros((2 * nc, 3))
-            J[0::2, 0] = 1.0
-            J[1::2, 1] = 1.0
-            J[0::2, 2] = -lever[:, 1]
-            J[1::2, 2] = lever[:, 0]
-            wc = cfg.corner_weight * np.sqrt(cur.corner_weights[cc] * ref.corner_weights[rc])
-            rows.append(J)
-            res_list.append(diff.reshape(-1))
-            w_list.append(np.repeat(wc, 2))
-            mref.append(ref.corner_points[rc])
-            mcur.append(cur.corner_points[cc])
-            matched_weight += float(cfg.corner_weight * cur.corner_weights[cc].sum())
-    if not rows:
-        return None
-    J = np.concatenate(rows) if len(rows) > 1 else rows[0]
-    r = np.concatenate(res_list) if len(res_list) > 1 else res_list[0]
-    w = np.concatenate(w_list) if len(w_list) > 1 else w_list[0]
-    w = w / (1.0 + (r / kernel) ** 2)  # Cauchy
-    Jw = J * w[:, None]
-    H = J.T @ Jw
-    g = Jw.T @ r
-    # eigen-analysis with rotation scaled by the radius: step only where the features constrain
-    S = np.array([1.0, 1.0, 1.0 / radius])
-    Hs = H * S[:, None] * S[None, :]
-    evals, evecs = np.linalg.eigh(Hs)
-    top = max(float(evals[-1]), 1e-12)
-    strong = evals > cfg.degeneracy_ratio * top
-    coeff = (evecs.T @ (g * S))[strong] / evals[strong]
-    delta = -S * (evecs[:, strong] @ coeff)
-    weak = None if strong.all() else evecs[:, ~strong]
-    if not strong.all() and nc == 0 and nl == 0:
-        return None
-    ref_pts = np.concatenate(mref) if len(mref) > 1 else mref[0]
-    cur_pts = np.concatenate(mcur) if len(mcur) > 1 else mcur[0]
-    per_res = np.concatenate((np.abs(res_list[0]), np.hypot(*res_list[-1].reshape(-1, 2).T))) if (
-        nl and nc) else (np.abs(r) if nl else np.hypot(*r.reshape(-1, 2).T))
-    return _Step(
-        delta=(float(delta[0]), float(delta[1]), float(delta[2])), H=H, sq_res=float(w @ (r * r)),
-        dof=max(r.size - 3, 1), weak=weak, eig_ratio=float(evals[0]) / top, matched_ref=ref_pts,
-        matched_cur=cur_pts, residuals=per_res, matched_weight=matched_weight, line_matches=nl,
-        corner_matches=nc,
+def _failed(T: SE2, iterations: int, counts: dict[str, object], reason: str) -> MatchResult:
+    return MatchResult(
+        T_ref_cur=T, covariance=np.diag([1e6, 1e6, 1e6]), iterations=iterations, converged=False,
+        method="features", degenerate=True, details={**counts, "reason": reason},
     )
 
 
 def _result(
-    T: SE2, st: _Step, iterations: int, converged: bool, total_w: float, radius: float, counts: dict[str, object],
-    cfg: FeatureMatcherConfig,
+    T: SE2, a: _Assoc, rp: _Ref, ref: FeatureSet, cur: FeatureSet, iterations: int, converged: bool,
+    radius: float, counts: dict[str, object], cfg: FeatureMatcherConfig,
 ) -> MatchResult:
-    """Covariance from the weighted normal matrix and the residual variance; the degeneracy verdict."""
-    sigma2 = st.sq_res / st.dof
-    degenerate = st.weak is not None
-    if degenerate:
-        cov = np.linalg.pinv(st.H) * sigma2
-        assert st.weak is not None
-        weak = st.weak[:, 0] * np.array([1.0, 1.0, 1.0 / radius])
-        weak = weak / np.linalg.norm(weak)
-        # nothing is known along the weak direction: say so in the covariance too
-        cov = cov + 1e6 * np.outer(weak, weak)
-    else:
-        cov = np.linalg.inv(st.H) * sigma2
+    """Matched features, covariance (inverse normal matrix times residual variance), degeneracy verdict."""
+    sigma2 = a.sq_res / max(a.n_res - 3, 1)
+    S = np.array([1.0, 1.0, 1.0 / radius])
+    evals, evecs = np.linalg.eigh(a.H * S[:, None] * S[None, :])
+    top = max(float(evals[-1]), 1e-300)
+    ratio = float(evals[0]) / top
+    degenerate = ratio < cfg.degeneracy_ratio
     details: dict[str, object] = {
-        **counts, "matched_lines": st.line_matches, "matched_corners": st.corner_matches,
-        "eigen_ratio": st.eig_ratio, "scene_radius_m": radius,
+        **counts, "matched_lines": int(a.line_cur.size), "matched_corners": int(a.corner_cur.size),
+        "eigen_ratio": ratio, "scene_radius_m": radius,
     }
     if degenerate:
+        weak = evecs[:, 0] * S
+        weak = weak / np.linalg.norm(weak)
+        # nothing is known along the weak direction: the covariance says so too
+        cov = np.linalg.pinv(a.H) * sigma2 + 1e6 * np.outer(weak, weak)
         details["weak_direction"] = [float(v) for v in weak]
         details["reason"] = "the matched features do not constrain every direction"
+    else:
+        cov = np.linalg.inv(a.H) * sigma2
+    # correspondences: current endpoints and their feet on the reference lines; corners to corners
+    n = np.repeat(rp.normal[a.line_ref], 2, axis=0)
+    q_lines = T.apply(cur.line_endpoints[a.line_cur].reshape(-1, 2))
+    q_res = np.einsum("ij,ij->i", q_lines - np.repeat(rp.a[a.line_ref], 2, axis=0), n)
+    foot = q_lines - q_res[:, None] * n
+    q_corners = T.apply(cur.corner_points[a.corner_cur])
+    c_res = np.hypot(*(q_corners - ref.corner_points[a.corner_ref]).T)
+    matched_w = float(cur.line_weights[a.line_cur].sum() + cfg.corner_weight * cur.corner_weights[a.corner_cur].sum())
+    total_w = float(cur.line_weights.sum() + cfg.corner_weight * cur.corner_weights.sum())
     return MatchResult(
-        T_ref_cur=T, covariance=cov, iterations=iterations, converged=converged,
-        method="features", degenerate=degenerate, score=min(st.matched_weight / max(total_w, 1e-12), 1.0),
-        matched_ref=st.matched_ref, matched_cur=st.matched_cur, residuals=st.residuals, details=details,
+        T_ref_cur=T, covariance=cov, iterations=iterations, converged=converged, method="features",
+        degenerate=degenerate, score=min(matched_w / max(total_w, 1e-12), 1.0),
+        matched_ref=np.concatenate((foot, ref.corner_points[a.corner_ref])),
+        matched_cur=np.concatenate((cur.line_endpoints[a.line_cur].reshape(-1, 2), cur.corner_points[a.corner_cur])),
+        residuals=np.concatenate((np.abs(q_res), c_res)), details=details,
     )
 
 

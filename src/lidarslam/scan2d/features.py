@@ -39,8 +39,8 @@ class FeatureConfig:
     length_scale_m: float = 0.8  # weight factor 1 - exp(-length / scale)
     count_scale: float = 8.0  # weight factor 1 - exp(-points / scale)
     corner_min_angle_deg: float = 30.0  # lines meeting closer to parallel (or antiparallel) make no corner
-    corner_max_gap_m: float = 0.25  # the intersection lies within this of both lines' shared ends ...
-    corner_gap_spacing: float = 4.0  # ... or within this many beam spacings there
+    corner_max_gap_m: float = 0.15  # the intersection lies within this of both lines' shared ends ...
+    corner_gap_spacing: float = 4.0  # ... plus this many beam spacings there
     min_weight: float = 0.1  # features lighter than this are dropped
 
 
@@ -144,6 +144,8 @@ class FeatureSet:
         """Only the features weighing at least ``min_weight``; corner line indices are remapped."""
         keep = self.line_weights >= min_weight
         keep_c = self.corner_weights >= min_weight
+        if keep.all() and keep_c.all():
+            return self
         remap = np.full(self.line_count + 1, -1, dtype=np.intp)
         remap[:-1][keep] = np.arange(int(keep.sum()))
         cl = self.corner_lines[keep_c]
@@ -245,39 +247,38 @@ def extract_features(scan: LaserScan | NDArray[np.float64], config: FeatureConfi
     ends = ends[keep]
     angles = np.arctan2(s[keep], c[keep])
     w = w[keep]
-    corners = _corners(ends, angles, w, seg.clusters[keep], starts[keep], stops[keep], seg.sigma, p, cfg)
+    beam_step = step if step is not None else math.radians(0.5)
+    corners = _corners(ends, angles, w, seg.clusters[keep], beam_step, cfg)
     return FeatureSet(ends, angles, length[keep], lines.rms[keep], lines.counts[keep], w, *corners)
 
 
 def _corners(
-    ends: FloatArray, angles: FloatArray, weights: FloatArray, clusters: IntArray, starts: IntArray,
-    stops: IntArray, sigma: FloatArray, points: FloatArray, cfg: FeatureConfig,
+    ends: FloatArray, angles: FloatArray, weights: FloatArray, clusters: IntArray, step: float,
+    cfg: FeatureConfig,
 ) -> tuple[FloatArray, IntArray, FloatArray, FloatArray]:
-    """Corners where consecutive lines of one cluster meet near their shared end."""
+    """Corners where consecutive lines of one cluster meet near their shared end.
+
+    step: the angle between beams, radians; the gap allowed at a corner grows with the beam spacing there.
+    """
     empty = (_empty_f(0, 2), np.zeros((0, 2), dtype=np.intp), _empty_f(0), _empty_f(0))
     if angles.size < 2:
         return empty
-    a, b = np.arange(angles.size - 1), np.arange(1, angles.size)
-    between = np.abs((angles[b] - angles[a] + math.pi) % (2.0 * math.pi) - math.pi)  # turn, in [0, pi]
+    turn = np.abs((angles[1:] - angles[:-1] + math.pi) % (2.0 * math.pi) - math.pi)  # in [0, pi]
     min_ang = math.radians(cfg.corner_min_angle_deg)
-    ok = (clusters[a] == clusters[b]) & (between > min_ang) & (between < math.pi - min_ang)
-    if not ok.any():
+    a = np.flatnonzero((clusters[1:] == clusters[:-1]) & (turn > min_ang) & (turn < math.pi - min_ang))
+    if a.size == 0:
         return empty
-    a, b, between = a[ok], b[ok], between[ok]
-    pa, da = ends[a, 1], ends[a, 1] - ends[a, 0]
-    pb, db = ends[b, 0], ends[b, 1] - ends[b, 0]
-    denom = da[:, 0] * db[:, 1] - da[:, 1] * db[:, 0]
+    b = a + 1
+    pa, pb = ends[a, 1], ends[b, 0]
+    da, db = pa - ends[a, 0], ends[b, 1] - pb
     w = pb - pa
-    ta = (w[:, 0] * db[:, 1] - w[:, 1] * db[:, 0]) / denom
-    x = pa + ta[:, None] * da
-    # the gap allowed grows with the beam spacing at the corner (a few missing beams)
-    joint = points[stops[a] - 1]
-    spacing = np.hypot(*(points[starts[b]] - joint).T) / np.maximum(starts[b] - stops[a] + 1, 1)
-    gap_max = np.maximum(cfg.corner_max_gap_m, cfg.corner_gap_spacing * spacing + 3.0 * sigma[stops[a] - 1])
-    near = (np.hypot(*(x - pa).T) < gap_max) & (np.hypot(*(x - pb).T) < gap_max)
+    ta = (w[:, 0] * db[:, 1] - w[:, 1] * db[:, 0]) / (da[:, 0] * db[:, 1] - da[:, 1] * db[:, 0])
+    off_a = ta[:, None] * da  # from the end of line a to the intersection
+    off_b = off_a - w  # from the start of line b to the intersection
+    gap2 = (cfg.corner_max_gap_m + cfg.corner_gap_spacing * step * np.hypot(pa[:, 0], pa[:, 1])) ** 2
+    near = ((off_a * off_a).sum(axis=1) < gap2) & ((off_b * off_b).sum(axis=1) < gap2)
     if not near.any():
         return empty
-    a, b, x, between = a[near], b[near], x[near], between[near]
-    interior = math.pi - between  # the angle between the two walls as seen at the corner
-    cw = np.sqrt(weights[a] * weights[b]) * np.sin(np.maximum(between, 1e-9)) ** 0.5
-    return x, np.column_stack((a, b)).astype(np.intp), interior, cw
+    a, b, between = a[near], b[near], turn[a[near]]
+    cw = np.sqrt(weights[a] * weights[b] * np.sin(between))
+    return (pa + off_a)[near], np.stack((a, b), axis=1), math.pi - between, cw

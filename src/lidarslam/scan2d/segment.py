@@ -179,9 +179,8 @@ def slope_differences(
     f = points[fwd] - points
     cross = b[:, 0] * f[:, 1] - b[:, 1] * f[:, 0]
     dot = b[:, 0] * f[:, 0] + b[:, 1] * f[:, 1]
-    turn = np.abs(np.arctan2(cross, dot))
-    turn[(back == idx) | (fwd == idx)] = 0.0
-    return turn, k
+    # at a cluster's ends a chord is empty and arctan2(0, 0) = 0: no turn there
+    return np.abs(np.arctan2(cross, dot)), k
 
 
 def _corner_points(turn: FloatArray, k: IntArray, threshold: float) -> IntArray:
@@ -189,7 +188,8 @@ def _corner_points(turn: FloatArray, k: IntArray, threshold: float) -> IntArray:
     cand = turn > threshold
     if not cand.any():
         return np.zeros(0, dtype=np.intp)
-    reach = int(np.median(k[cand]))
+    kc = k[cand]
+    reach = int(kc.sum()) // kc.size
     peak = maximum_filter1d(turn, 2 * reach + 1, mode="constant")
     return np.flatnonzero(cand & (turn >= peak))
 
