@@ -64,7 +64,9 @@ class LikelihoodGrid:
     def levels(self) -> int:
         return len(self.grids) - 1
 
-    def _score(self, level: int, cells: NDArray[np.int64], rot: NDArray[np.int64], off: NDArray[np.int64]) -> FloatArray:
+    def _score(
+        self, level: int, cells: NDArray[np.int64], rot: NDArray[np.int64], off: NDArray[np.int64]
+    ) -> FloatArray:
         """Mean grid value of rotation ``rot[k]``'s points shifted by ``off[k]`` (K nodes), cells (R, N, 2).
 
         Indices outside the grid are clipped onto its zero padding, so they score zero.
@@ -103,7 +105,7 @@ class LikelihoodGrid:
         ranges = np.hypot(points[:, 0], points[:, 1])
         far = float(np.percentile(ranges, 90)) if ranges.size else 1.0
         step = angular_step_rad or max(math.acos(max(1.0 - self.resolution**2 / (2.0 * far**2), -1.0)), 0.0087)
-        n_rot = int(math.ceil(window_rad / step))
+        n_rot = math.ceil(window_rad / step)
         thetas = initial.theta + step * np.arange(-n_rot, n_rot + 1)
         c, s = np.cos(thetas), np.sin(thetas)
         rx = c[:, None] * points[None, :, 0] - s[:, None] * points[None, :, 1]
@@ -115,8 +117,8 @@ class LikelihoodGrid:
             ),
             axis=-1,
         ).astype(np.int64)
-        w = int(math.ceil(window_m / self.resolution))
-        top = min(self.levels, max(0, int(math.ceil(math.log2(2 * w + 1)))))
+        w = math.ceil(window_m / self.resolution)
+        top = min(self.levels, max(0, math.ceil(math.log2(2 * w + 1))))
         size = 1 << top
         starts = np.arange(-w, w + 1, size)
         gx, gy = np.meshgrid(starts, starts, indexing="ij")

@@ -76,7 +76,7 @@ class FrontEnd:
         dt = stamp - self.last_stamp if self.last_stamp is not None else 0.0
         if odom is not None and self.last_odom is not None and self.config.use_odometry:
             step = self.last_odom.between(odom)
-            span = max(dt, 1e-3)
+            span = dt if dt > 1e-3 else 1.0  # stamps that do not increase: judge the step as if 1 s apart
             fast = step.translation_norm / span > self.config.odom_max_speed_mps
             spin = abs(step.theta) / span > self.config.odom_max_turn_rate_rps
             if not (fast or spin):

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -94,7 +95,7 @@ class PoseGraph:
             )
         )
         for e in self.edges:
-            noise = gtsam.noiseModel.Gaussian.Information(e.information)
+            noise: Any = gtsam.noiseModel.Gaussian.Information(e.information)
             if e.robust_k > 0.0:
                 noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(e.robust_k), noise)
             z = gtsam.Pose2(e.T_i_j.x, e.T_i_j.y, e.T_i_j.theta)

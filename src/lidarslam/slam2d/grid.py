@@ -56,7 +56,10 @@ def build_occupancy_grid(
     if len(origins) != len(clouds) or not clouds:
         raise SlamError(f"occupancy grid needs one origin per scan, got {len(origins)} origins, {len(clouds)} scans")
     res = config.resolution_m
-    ends_all = [_clip_range(np.asarray(o, float), np.asarray(c, float), config.max_range_m) for o, c in zip(origins, clouds, strict=True)]
+    ends_all = [
+        _clip_range(np.asarray(o, float), np.asarray(c, float), config.max_range_m)
+        for o, c in zip(origins, clouds, strict=True)
+    ]
     stacked = np.vstack([np.vstack([e, o[None, :]]) for e, o in zip(ends_all, origins, strict=True)])
     lo = stacked.min(axis=0) - config.margin_m
     hi = stacked.max(axis=0) + config.margin_m

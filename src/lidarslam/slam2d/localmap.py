@@ -202,7 +202,7 @@ def register_points(
     T = SE2.from_vector(x)
     dof = max(float(np.sum(weights)) - 3.0, 1.0)
     sigma2 = max(float(np.sum(weights * residuals**2)) / dof, 1e-6)
-    cov = sigma2 * np.linalg.inv(H_icp)
+    cov = np.asarray(sigma2 * np.linalg.inv(H_icp), dtype=np.float64)
     inliers = int(np.sum(np.abs(residuals) < min_correspondence_m))
     score = inliers / n if n else 0.0
     eig = np.linalg.eigvalsh(H_icp[:2, :2] / max(n, 1))

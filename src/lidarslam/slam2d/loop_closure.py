@@ -140,16 +140,20 @@ class LoopCloser:
         inliers = match.score
         sigma = float(match.details.get("sigma_m", 1.0))  # type: ignore[arg-type]
         min_eigen = float(match.details.get("min_eigen", 0.0))  # type: ignore[arg-type]
-        common = {"score": found.score, "inlier_fraction": inliers}
-        if inliers < cfg.min_inlier_fraction:
-            return LoopCandidateResult(candidate, current, False, f"few inliers ({inliers:.2f})", **common)
-        if sigma > cfg.max_rmse_m:
-            return LoopCandidateResult(candidate, current, False, f"residual {sigma:.3f} m too high", **common)
-        if min_eigen < cfg.min_constraint_eigen:
-            return LoopCandidateResult(candidate, current, False, f"degenerate (eigen {min_eigen:.3f})", **common)
+        reason = ""
         shift = match.T_ref_cur.between(found.T_map_query)
-        if shift.translation_norm > 4.0 * cfg.resolution_m or abs(shift.theta) > 0.05:
-            return LoopCandidateResult(candidate, current, False, "refinement left the search peak", **common)
+        if inliers < cfg.min_inlier_fraction:
+            reason = "few inliers after refinement"
+        elif sigma > cfg.max_rmse_m:
+            reason = "residual too high after refinement"
+        elif min_eigen < cfg.min_constraint_eigen:
+            reason = "degenerate: a direction is unconstrained"
+        elif shift.translation_norm > 4.0 * cfg.resolution_m or abs(shift.theta) > 0.05:
+            reason = "refinement left the search peak"
+        if reason:
+            return LoopCandidateResult(
+                candidate, current, False, reason, score=found.score, inlier_fraction=inliers
+            )
         return LoopCandidateResult(
             candidate, current, True, "accepted", match.T_ref_cur, match.covariance, found.score, inliers
         )

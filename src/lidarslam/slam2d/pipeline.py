@@ -83,15 +83,14 @@ class Slam2D:
         self.loop_results: list[LoopCandidateResult] = []
         self.metrics = Slam2DMetrics()
         self.graph_version = 0
-        self._skipped_stamps: list[int] = []
+        self._skipped_stamps: list[int] = []  # scans whose stamp did not increase
 
     # ---------------------------------------------------------------- the story
     def add_scan(self, scan: LaserScan) -> SE2:
         """Track one scan and return its world pose ``T_world_base`` (before later optimisation)."""
         index = self.metrics.scans_in
         self.metrics.scans_in += 1
-        if not self._stamp_ok(scan.stamp, index):
-            return self.frontend.last_pose or SE2.identity()
+        self._check_stamp(scan.stamp, index)
         start = time.perf_counter()
         cfg = self.config.frontend
         # Preprocess: valid ranges in the base frame, thinned for registration.
@@ -125,26 +124,25 @@ class Slam2D:
         self.metrics.fallbacks = self.frontend.fallbacks
         self.metrics.odometry_jumps = self.frontend.odometry_jumps
         self.metrics.poor_matches = self.frontend.poor_matches
-        if self._skipped_stamps:
+        if self._skipped_stamps and not any(w.startswith("[stamps]") for w in self.metrics.warnings):
             self.metrics.warnings.append(
-                f"{len(self._skipped_stamps)} scans skipped for non-increasing stamps: {self._skipped_stamps[:20]}"
+                f"[stamps] {len(self._skipped_stamps)} scans have a stamp not after their predecessor's "
+                f"(first: {self._skipped_stamps[:10]}); they were used, the trajectory is stamped by scan index"
             )
-            self._skipped_stamps = []
         if not self.keyframes:
             raise SlamError("no usable scans: no scan had enough valid returns to start the map")
 
     # ---------------------------------------------------------------- steps
-    def _stamp_ok(self, stamp: float, index: int) -> bool:
+    def _check_stamp(self, stamp: float, index: int) -> None:
+        """Record stamps that do not increase (the scan is still used) and gaps in time."""
         last = self.metrics.last_stamp
         if last is not None and stamp <= last:
             self._skipped_stamps.append(index)
-            return False
-        if last is not None and stamp - last > self.config.frontend.max_time_gap_s:
+        elif last is not None and stamp - last > self.config.frontend.max_time_gap_s:
             self.metrics.warnings.append(f"scan {index}: {stamp - last:.1f} s gap in time before it")
         if self.metrics.first_stamp is None:
             self.metrics.first_stamp = stamp
-        self.metrics.last_stamp = stamp
-        return True
+        self.metrics.last_stamp = max(stamp, last) if last is not None else stamp
 
     def _warn_once(self, key: str, message: str) -> None:
         tag = f"[{key}]"
@@ -250,7 +248,11 @@ class Slam2D:
         """The trajectory: one pose per used scan, stamps = the scans' stamps."""
         if not self.scan_stamps:
             raise SlamError("no scans were used: the trajectory is empty")
-        return Trajectory.from_se2(np.array(self.scan_stamps), self.poses())
+        stamps = np.array(self.scan_stamps)
+        if self._skipped_stamps:
+            # Stamps that do not increase cannot stamp a trajectory (the metrics carry a warning).
+            stamps = np.arange(stamps.size, dtype=np.float64)
+        return Trajectory.from_se2(stamps, self.poses())
 
     def keyframe_poses(self) -> list[SE2]:
         return list(self.graph.poses)
@@ -274,6 +276,8 @@ class Slam2D:
     def metrics_dict(self) -> dict[str, Any]:
         m = self.metrics
         span = (m.last_stamp - m.first_stamp) if m.first_stamp is not None and m.last_stamp is not None else 0.0
+        if self._skipped_stamps:
+            span = float("nan")
         return {
             "scans_in": m.scans_in,
             "scans_used": m.scans_used,
