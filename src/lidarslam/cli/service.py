@@ -1,0 +1,286 @@
+"""``lidarslam serve``, ``lidarslam worker``, ``lidarslam replay``, ``lidarslam capture rplidar``."""
+
+from __future__ import annotations
+
+import ipaddress
+import json
+import logging
+import os
+import secrets
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import typer
+
+from lidarslam.cli.app import app
+from lidarslam.errors import ServiceError
+
+capture_app = typer.Typer(help="Stream a live sensor to the mapping service.", no_args_is_help=True)
+app.add_typer(capture_app, name="capture")
+
+
+def _absolute_sqlite(url: str) -> str:
+    """sqlite:///relative.db -> sqlite:////abs/relative.db, so the worker process opens the same file."""
+    prefix = "sqlite:///"
+    if url.startswith(prefix) and not url.startswith(prefix + "/") and ":memory:" not in url:
+        return prefix + str(Path(url[len(prefix) :]).resolve())
+    return url
+
+
+def _is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+@app.command("serve")
+def serve(
+    host: str = typer.Option("127.0.0.1", help="Bind address (loopback unless --allow-remote)."),
+    port: int = typer.Option(8000, help="TCP port."),
+    db: str = typer.Option(None, "--db", help="Database URL (default sqlite:///lidarslam.db or $LIDARSLAM_DB)."),
+    allow_remote: bool = typer.Option(False, "--allow-remote", help="Allow binding a non-loopback address."),
+    no_worker: bool = typer.Option(False, "--no-worker", help="Do not run a worker beside the server."),
+    worker_mode: str = typer.Option("process", help="Worker beside the server: 'process' or 'thread'."),
+    admin_token: str = typer.Option(None, help="Admin token (default $LIDARSLAM_ADMIN_TOKEN, else a random one)."),
+    demo: bool = typer.Option(False, "--demo", help="Feed a demo session with a simulated 2D capture at 10 Hz."),
+) -> None:
+    """Run the mapping service (HTTP API, viewer and by default a worker)."""
+    import uvicorn
+
+    from lidarslam.service.app import create_app
+    from lidarslam.service.settings import Settings
+    from lidarslam.service.worker import run_worker_forever
+
+    if not allow_remote and not _is_loopback(host):
+        raise ServiceError(
+            f"refusing to bind {host}: not a loopback address; pass --allow-remote to expose the service"
+        )
+    admin = admin_token or os.environ.get("LIDARSLAM_ADMIN_TOKEN") or secrets.token_urlsafe(24)
+    settings = Settings.from_env(admin_token=admin)
+    settings = Settings.from_env(admin_token=admin, db_url=_absolute_sqlite(db or settings.db_url))
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    application = create_app(settings)
+    base = f"http://{host}:{port}"
+    typer.echo(f"lidarslam service on {base}  (database {application.state.db.safe_url()})")
+    typer.echo(f"sessions: {base}/#admin={admin}")
+    stop = threading.Event()
+    child: subprocess.Popen[bytes] | None = None
+    if not no_worker:
+        if worker_mode == "thread":
+            threading.Thread(target=run_worker_forever, args=(settings, stop), daemon=True, name="worker").start()
+        else:
+            cmd = [
+                sys.executable,
+                "-m",
+                "lidarslam.cli.main",
+                "worker",
+                "--db",
+                settings.db_url,
+                "--parent",
+                str(os.getpid()),
+            ]
+            child = subprocess.Popen(cmd)
+    if demo:
+        threading.Thread(target=_demo, args=(base, admin, stop), daemon=True, name="demo").start()
+    try:
+        uvicorn.run(application, host=host, port=port, log_level="warning", h11_max_incomplete_event_size=64 * 1024)
+    finally:
+        stop.set()
+        if child is not None:
+            child.terminate()
+            try:
+                child.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                child.kill()
+
+
+def _demo(base: str, admin: str, stop: threading.Event) -> None:
+    """A simulated RPLIDAR driving through the office world, uploaded at 10 Hz."""
+    import numpy as np
+
+    from lidarslam.service.client import ServiceClient
+    from lidarslam.sim import sensors, simulate_sequence, worlds
+
+    sensor = sensors.RPLIDAR_A2
+    path = worlds.office_path(300)
+    scans = simulate_sequence(worlds.office(), sensor, path, np.random.default_rng(1))
+    with ServiceClient(base, admin_token=admin, retries=20) as client:
+        sid = client.create_session(
+            "lidar2d",
+            name="demo: simulated office",
+            angles=np.asarray(sensor.angles).tolist(),
+            range_min=sensor.range_min,
+            range_max=sensor.range_max,
+            rate_hz=sensor.rate_hz,
+        )
+        typer.echo(f"demo session: {base}/view/{sid}#token={client.token}")
+        for i, scan in enumerate(scans):
+            if stop.wait(1.0 / sensor.rate_hz):
+                return
+            odom = tuple(scan.odom.as_vector()) if scan.odom is not None else None
+            client.upload_scan(sid, i, scan.ranges, scan.stamp, odom=odom)
+
+
+@app.command("worker")
+def worker(
+    db: str = typer.Option(None, "--db", help="Database URL (default sqlite:///lidarslam.db or $LIDARSLAM_DB)."),
+    parent: int = typer.Option(0, help="Exit when this process id is gone (used by serve)."),
+    checkpoint_every: int = typer.Option(10, help="Checkpoint the pipeline every N frames."),
+) -> None:
+    """Process pending frames of every session (several workers may share one database)."""
+    from lidarslam.service.settings import Settings
+    from lidarslam.service.worker import run_worker_forever
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    settings = Settings.from_env(checkpoint_every=checkpoint_every)
+    settings = Settings.from_env(db_url=_absolute_sqlite(db or settings.db_url), checkpoint_every=checkpoint_every)
+    stop = threading.Event()
+    if parent:
+
+        def watch() -> None:
+            while not stop.wait(1.0):
+                if os.getppid() != parent:
+                    stop.set()
+
+        threading.Thread(target=watch, daemon=True).start()
+    try:
+        run_worker_forever(settings, stop)
+    except KeyboardInterrupt:
+        stop.set()
+
+
+def _load_capture(path: Path) -> tuple[str, list[Any], dict[str, Any]]:
+    """('lidar2d' | 'depth', frames, session parameters) of any capture the readers know."""
+    from lidarslam.io.depth_registry import detect_format
+
+    try:
+        detect_format(path)
+        is_depth = True
+    except Exception:
+        is_depth = False
+    if is_depth:
+        from lidarslam.io.depth_registry import read_capture
+
+        cap = read_capture(path)
+        frames = list(cap.frames)
+        if not frames:
+            raise ServiceError(f"{path}: the capture has no frames")
+        h, w = frames[0].shape
+        K = frames[0].K
+        params = {"width": w, "height": h, "intrinsics": {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2]}}
+        return "depth", frames, {"name": cap.name, **params}
+    from lidarslam.io.registry import read_scans
+
+    scans = read_scans(path)
+    if not scans:
+        raise ServiceError(f"{path}: the log has no scans")
+    return (
+        "lidar2d",
+        scans,
+        {"name": path.name, "range_min": scans[0].range_min, "range_max": min(scans[0].range_max, 1000.0)},
+    )
+
+
+@app.command("replay")
+def replay(
+    capture: Path = typer.Argument(..., help="A recorded capture: 2D log (CARMEN, bag, .dat) or depth folder."),
+    url: str = typer.Option("http://127.0.0.1:8000", help="Service URL."),
+    rate: float = typer.Option(
+        None, help="Frames per second (default: the capture's own pace; 0 = as fast as accepted)."
+    ),
+    wait: bool = typer.Option(False, "--wait", help="Wait until every frame is processed."),
+    out: Path = typer.Option(None, help="With --wait: download trajectory.tum and the map into this folder."),
+    limit: int = typer.Option(0, help="Send only the first N frames (0 = all)."),
+    json_out: bool = typer.Option(False, "--json", help="Print a JSON summary."),
+) -> None:
+    """Stream a recorded capture to the service like a live sensor; prints the session id."""
+    import numpy as np
+    from rich.progress import Progress
+
+    from lidarslam.service.client import ServiceClient, save_downloads
+
+    kind, frames, params = _load_capture(capture)
+    if limit > 0:
+        frames = frames[:limit]
+    stamps = [float(f.stamp) for f in frames]
+    with ServiceClient(url) as client:
+        sid = client.create_session(kind, **params)
+        if not json_out:
+            typer.echo(f"session {sid}  token {client.token}")
+        start = time.monotonic()
+        latencies: list[float] = []
+        with Progress(disable=json_out, transient=False) as progress:
+            task = progress.add_task(f"uploading {len(frames)} {kind} frames", total=len(frames))
+            for i, frame in enumerate(frames):
+                due = start + (stamps[i] - stamps[0] if rate is None else (i / rate if rate > 0 else 0.0))
+                delay = due - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+                t0 = time.perf_counter()
+                if kind == "lidar2d":
+                    odom = tuple(frame.odom.as_vector()) if frame.odom is not None else None
+                    client.upload_scan(sid, i, frame.ranges, frame.stamp, angles=frame.angles, odom=odom)
+                else:
+                    K = frame.K
+                    client.upload_depth(
+                        sid,
+                        i,
+                        frame.depth,
+                        frame.stamp,
+                        intrinsics=(K[0, 0], K[1, 1], K[0, 2], K[1, 2]),
+                        confidence=frame.confidence,
+                    )
+                latencies.append((time.perf_counter() - t0) * 1000.0)
+                progress.advance(task)
+        upload_s = time.monotonic() - start
+        summary: dict[str, Any] = {
+            "session": sid,
+            "token": client.token,
+            "frames": len(frames),
+            "upload_s": round(upload_s, 3),
+            "frames_per_s": round(len(frames) / max(upload_s, 1e-9), 1),
+            "p95_upload_ms": round(float(np.percentile(latencies, 95)), 2),
+            "retries": client.retry_count,
+        }
+        if wait:
+            status = client.wait_processed(sid, len(frames))
+            summary.update(
+                processed=status["frames_processed"], errors=status["errors"], wall_s=round(time.monotonic() - start, 3)
+            )
+            if out is not None:
+                summary["files"] = [str(p) for p in save_downloads(client, sid, kind, out)]
+    typer.echo(json.dumps(summary) if json_out else f"session {sid}: {summary}")
+
+
+@capture_app.command("rplidar")
+def capture_rplidar(
+    port: str = typer.Option("/dev/ttyUSB0", help="Serial port of the RPLIDAR."),
+    url: str = typer.Option("http://127.0.0.1:8000", help="Service URL."),
+    baudrate: int = typer.Option(115200, help="Serial baud rate (A1/A2: 115200, A3/S1: 256000)."),
+    max_scans: int = typer.Option(0, help="Stop after N scans (0 = until interrupted)."),
+) -> None:
+    """Stream a live RPLIDAR (via the rplidar-roboticia package) to the service; prints the session id."""
+    from lidarslam.service.client import ServiceClient
+    from lidarslam.service.rplidar_capture import stream_rplidar
+
+    with ServiceClient(url) as client:
+
+        def progress(seq: int, _ack: dict[str, Any]) -> None:
+            if seq == 0:
+                typer.echo(f"streaming; token {client.token}")
+            if seq % 50 == 0:
+                typer.echo(f"scan {seq}")
+
+        try:
+            sid, sent = stream_rplidar(port, client, baudrate=baudrate, max_scans=max_scans or None, on_scan=progress)
+        except KeyboardInterrupt:
+            typer.echo("stopped")
+            return
+    typer.echo(f"session {sid}: {sent} scans sent")
