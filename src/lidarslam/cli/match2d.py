@@ -78,6 +78,16 @@ def _methods(values: list[str] | None) -> tuple[str, ...]:
     return out
 
 
+def _console(*, stderr: bool = False) -> Any:
+    """A rich console that prints text as given (no emoji codes such as ``:office:``, no markup guessing)
+    and, when not on a terminal, wide enough for the tables."""
+    from rich.console import Console
+
+    probe = Console(stderr=stderr)
+    width = None if probe.is_terminal else 160
+    return Console(stderr=stderr, emoji=False, highlight=False, markup=False, width=width)
+
+
 def _fmt(value: float | None, scale: float = 1.0, digits: int = 3) -> str:
     if value is None or not math.isfinite(value):
         return "-"
@@ -147,11 +157,9 @@ def match_command(
 
 
 def _print_match(out: dict[str, Any]) -> None:
-    from rich.console import Console
-
-    c = Console()
+    c = _console()
     t, cov = out["T_ref_cur"], out["covariance"]
-    c.print(f"[bold]{out['method']}[/] scan {out['pair'][1]} -> scan {out['pair'][0]}: "
+    c.print(f"{out['method']} scan {out['pair'][1]} -> scan {out['pair'][0]}: "
             f"T_ref_cur = ({t['x']:.4f} m, {t['y']:.4f} m, {t['theta_deg']:.3f}°)")  # fmt: skip
     c.print("covariance (x m, y m, θ rad):")
     for row in cov:
@@ -161,7 +169,7 @@ def _print_match(out: dict[str, Any]) -> None:
     if "reference" in out:
         r = out["reference"]
         label = "odometry (not a ground truth)" if out["reference_kind"] == "odometry" else out["reference_kind"]
-        c.print(f"reference [{label}]: ({r['x']:.4f} m, {r['y']:.4f} m, {r['theta_deg']:.3f}°); "
+        c.print(f"reference, {label}: ({r['x']:.4f} m, {r['y']:.4f} m, {r['theta_deg']:.3f}°); "
                 f"error {out['trans_err_m']:.4f} m, {out['rot_err_deg']:.3f}°")  # fmt: skip
     if "plot" in out:
         c.print(f"plot written to {out['plot']}")
@@ -204,23 +212,22 @@ def bench_match_command(
 def _run_with_progress(run: Any, total: int, *, show: bool) -> MatchBenchResult:
     if not show or total < 10:
         return run(None)
-    from rich.console import Console
     from rich.progress import Progress
 
-    with Progress(console=Console(stderr=True), transient=True) as bar:
+    with Progress(console=_console(stderr=True), transient=True) as bar:
         task = bar.add_task("matching pairs", total=total)
         return run(lambda done: bar.update(task, completed=done))
 
 
 def print_bench_table(result: MatchBenchResult, *, title: str) -> None:
     """The benchmark as a rich table, one row per method."""
-    from rich.console import Console
     from rich.table import Table
+    from rich.text import Text
 
-    table = Table(title=f"{title} (reference: {result.reference})")
-    for col in ("method", "pairs", "median t err (cm)", "p90 t err (cm)", "median θ err (°)", "success",
-                "feat err mean (mm)", "feat err max (mm)", "median ms", "p90 ms", "failures"):  # fmt: skip
-        table.add_column(col, justify="left" if col == "method" else "right")
+    table = Table(title=Text(f"{title} (reference: {result.reference})"))
+    for col in ("method", "pairs", "t err med cm", "t err p90 cm", "θ err med °", "success",
+                "feat err mean mm", "feat err max mm", "ms med", "ms p90", "failures"):  # fmt: skip
+        table.add_column(col, justify="left" if col == "method" else "right", no_wrap=col == "method")
     for r in result.summaries:
         table.add_row(
             r.method, str(r.pairs), _fmt(r.median_trans_err_m, 100, 2), _fmt(r.p90_trans_err_m, 100, 2),
@@ -228,7 +235,7 @@ def print_bench_table(result: MatchBenchResult, *, title: str) -> None:
             _fmt(r.feature_err_mean_m, 1000, 1), _fmt(r.feature_err_max_m, 1000, 1), _fmt(r.median_ms, 1, 2),
             _fmt(r.p90_ms, 1, 2), str(r.failures),
         )  # fmt: skip
-    Console().print(table)
+    _console().print(table)
 
 
 @bench_app.command("trapezoid")
@@ -256,15 +263,14 @@ def bench_trapezoid_command(
 
 
 def print_trapezoid_table(result: TrapezoidResult, *, seed: int) -> None:
-    from rich.console import Console
     from rich.table import Table
 
     table = Table(title=f"trapezoid platform, seed {seed}: edge-length error of the merged scans")
     for col in ("method", "mean rel err", "worst rel err", "worst edge (m)", "edges measured", "median ms"):
-        table.add_column(col, justify="left" if col == "method" else "right")
+        table.add_column(col, justify="left" if col == "method" else "right", no_wrap=col == "method")
     for r in result.rows:
         worst = "-" if r.worst_edge < 0 else f"{result.true_lengths_m[r.worst_edge]:.3f}"
         table.add_row(r.method, _fmt(r.mean_rel_err, 100, 2) + " %", _fmt(r.max_rel_err, 100, 2) + " %", worst,
                       str(r.measured_edges), _fmt(r.median_ms, 1, 2))  # fmt: skip
-    Console().print(table)
+    _console().print(table)
     sys.stdout.flush()

@@ -9,8 +9,10 @@ method's own correspondences:
 3. associate, with fixed gates: each current corner to the nearest reference corner (within
    ``corner_gate_m``); each current line segment to the orientation-compatible reference segment nearest to it
    (shortest segment-to-segment distance within ``line_gate_m``, directions within ``angle_gate_deg``);
-4. the errors are the corner-to-corner distances and, for each associated line, the distances of both its
-   endpoints to the reference segment's supporting line (segments of different lengths still compare).
+4. the errors are the corner-to-corner distances and, for each associated line, the distances to the
+   reference segment's supporting line of the current segment at both ends of the stretch where the two
+   segments overlap (segments of different lengths still compare, and a short reference piece is not
+   extrapolated far beyond its end).
 
 ``mean_m`` and ``max_m`` are over all those errors; ``count`` says how many there were and
 ``matched_fraction`` which share of the current features found a partner (a method that fails badly leaves
@@ -84,6 +86,33 @@ def segment_distances(cur: FloatArray, ref: FloatArray) -> FloatArray:
     return np.asarray(np.where(crosses, 0.0, d), dtype=np.float64)
 
 
+def _overlap_offsets(cur: FloatArray, ref: FloatArray) -> FloatArray:
+    """Distances (2K,) to each reference segment's line (K, 2, 2) of the two points of the current segment
+    (K, 2, 2) that bound the stretch where both segments overlap along the reference line. Where the
+    segments do not overlap (pieces of one wall side by side), the current endpoint nearest the reference
+    segment is used twice."""
+    a = ref[:, 0]
+    length = np.maximum(np.hypot(*(ref[:, 1] - a).T), 1e-12)
+    u = (ref[:, 1] - a) / length[:, None]
+    n = np.column_stack((-u[:, 1], u[:, 0]))
+    s0 = np.einsum("kj,kj->k", cur[:, 0] - a, u)
+    s1 = np.einsum("kj,kj->k", cur[:, 1] - a, u)
+    h0 = np.einsum("kj,kj->k", cur[:, 0] - a, n)
+    h1 = np.einsum("kj,kj->k", cur[:, 1] - a, n)
+    lo, hi = np.minimum(s0, s1), np.maximum(s0, s1)
+    start, stop = np.maximum(lo, 0.0), np.minimum(hi, length)
+    span = np.where(np.abs(s1 - s0) > 1e-12, s1 - s0, 1e-12)
+
+    def offset_at(s: FloatArray) -> FloatArray:  # the current segment's offset where it projects to s
+        return np.asarray(np.abs(h0 + (np.clip(s, lo, hi) - s0) / span * (h1 - h0)), dtype=np.float64)
+
+    overlap = start <= stop
+    nearest = np.where(np.abs(np.clip(s0, 0, length) - s0) < np.abs(np.clip(s1, 0, length) - s1), s0, s1)
+    first = np.where(overlap, offset_at(start), offset_at(nearest))
+    second = np.where(overlap, offset_at(stop), offset_at(nearest))
+    return np.asarray(np.column_stack((first, second)).reshape(-1), dtype=np.float64)
+
+
 def feature_error(
     ref: FeatureSet, cur: FeatureSet, T_ref_cur: SE2, config: FeatureErrorConfig | None = None
 ) -> FeatureErrorResult:
@@ -108,12 +137,7 @@ def feature_error(
         hit = dist[rows, best] <= cfg.line_gate_m
         n_lines = int(np.count_nonzero(hit))
         if n_lines:
-            seg = ref.line_endpoints[best[hit]]  # (K, 2, 2)
-            d = seg[:, 1] - seg[:, 0]
-            normal = np.column_stack((-d[:, 1], d[:, 0])) / np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-12)[:, None]
-            ends = moved.line_endpoints[hit]  # (K, 2, 2)
-            off = np.abs(np.einsum("kej,kj->ke", ends - seg[:, None, 0, :], normal))
-            errors.append(off.reshape(-1))
+            errors.append(_overlap_offsets(moved.line_endpoints[hit], ref.line_endpoints[best[hit]]))
     all_err = np.concatenate(errors) if errors else np.zeros(0)
     total = moved.corner_count + moved.line_count
     return FeatureErrorResult(

@@ -45,10 +45,10 @@ def _save(fig: Any, out: Path | str) -> Path:
     return path
 
 
-def _draw_features(ax: Any, fs: FeatureSet, colour: str, label: str) -> None:
+def _draw_features(ax: Any, fs: FeatureSet, colour: str, label: str, style: str = "-") -> None:
     for k in range(fs.line_count):
         e = fs.line_endpoints[k]
-        ax.plot(e[:, 0], e[:, 1], "-", color=colour, lw=2.2, alpha=0.85, label=f"{label} segments" if k == 0 else None)
+        ax.plot(e[:, 0], e[:, 1], style, color=colour, lw=2.2, alpha=0.85, label=None if k else f"{label} segments")
     if fs.corner_count:
         ax.plot(fs.corner_points[:, 0], fs.corner_points[:, 1], "s", mfc="none", mec=colour, ms=7, mew=1.5,
                 label=f"{label} corners")  # fmt: skip
@@ -84,14 +84,15 @@ def plot_match(
     if ref_features is not None:
         _draw_features(ax, ref_features, "#0b3d91", "reference")
     if cur_features is not None:
-        _draw_features(ax, cur_features.transformed(T), "#8b0000", "current")
+        _draw_features(ax, cur_features.transformed(T), "#ff7f0e", "current", "--")
     if result.matched_ref.shape[0]:
-        mc = T.apply(result.matched_cur)
+        # the correspondences the method used, drawn where they were before and after the alignment
         mr = result.matched_ref
-        segs = np.stack((mr, mc), axis=1)
-        for s in segs:
-            ax.plot(s[:, 0], s[:, 1], "-", color="#2ca02c", lw=0.8)
-        ax.plot([], [], "-", color="#2ca02c", lw=0.8, label=f"{mr.shape[0]} matches")
+        for a, Tc in ((axes[0], T0), (axes[1], T)):
+            for s in np.stack((mr, Tc.apply(result.matched_cur)), axis=1):
+                a.plot(s[:, 0], s[:, 1], "-", color="#2ca02c", lw=0.9)
+            a.plot(mr[:, 0], mr[:, 1], ".", color="#2ca02c", ms=4)
+        ax.plot([], [], "-", color="#2ca02c", lw=0.9, label=f"{mr.shape[0]} matched points")
     for a in axes:
         a.set_aspect("equal", adjustable="datalim")
         a.grid(True, lw=0.3)
@@ -149,7 +150,10 @@ def plot_trapezoid(result: TrapezoidResult, out: Path | str, *, methods: Sequenc
         outline = np.vstack((verts, verts[:1]))
         ax.plot(outline[:, 0], outline[:, 1], "k-", lw=0.8)
         ax.set_title(f"{name}: mean {100 * row.mean_rel_err:.2f} %, worst {100 * row.max_rel_err:.2f} %")
-        ax.set_aspect("equal", adjustable="datalim")
+        lo, hi = np.nanmin(verts, axis=0) - 0.6, np.nanmax(verts, axis=0) + 0.6  # the platform, not the hall
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
+        ax.set_aspect("equal", adjustable="box")
         ax.grid(True, lw=0.3)
     for ax in axes.reshape(-1)[len(names):]:
         ax.axis("off")

@@ -1,0 +1,362 @@
+"""Reproduce the seed's 2D scan-matching experiments and check the issue's goals.
+
+    .venv/bin/python benchmarks/bench_match2d.py            # full run, rewrites '## 2D scan matching'
+    .venv/bin/python benchmarks/bench_match2d.py --quick    # a short run, prints only
+
+(1) one pair and ten consecutive pairs of a real log, per method (the seed's scans 61/62 and 61..71);
+(2) up to N consecutive pairs of every real log in ../shared/data/lidar2d (CARMEN logs), and of simulated
+    offices seen by a SICK LMS, a Hokuyo URG and an RPLIDAR A2, from initial guesses off by up to
+    +-10 cm per axis and +-5 deg; pose error only where a reference better than odometry exists;
+(3) the trapezoid platform (ten simulated RPLIDAR A2 scans, nine aligned to the first).
+The peer libraries (benchmarks/peers2d.py) run in the same process on the same pairs and guesses.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import platform
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from lidarslam.io.registry import read_scans  # noqa: E402
+
+from lidarslam.eval.bench2d import (  # noqa: E402
+    METHODS,
+    MatchBenchConfig,
+    MatchBenchResult,
+    MatchFn,
+    ReferenceKind,
+    TrapezoidConfig,
+    TrapezoidResult,
+    run_match_benchmark,
+    run_trapezoid,
+    simulated_log,
+)
+from lidarslam.scan2d.scan import LaserScan  # noqa: E402
+
+DATA = (ROOT / ".." / "shared" / "data" / "lidar2d").resolve()
+DOC = ROOT / "docs" / "BENCHMARKS.md"
+SECTION = "## 2D scan matching"
+BASELINES = ("icp", "plicp", "csm")
+
+# (label, path under DATA, reference kind)
+REAL_LOGS: tuple[tuple[str, str, ReferenceKind], ...] = (
+    ("radish csail (corrected)", "radish-corrected/csail-corrected.log.gz", "corrected"),
+    ("radish freiburg-101 (corrected)", "radish-corrected/freiburg-101-corrected.log.gz", "corrected"),
+    ("radish orebro (corrected)", "radish-corrected/orebro-corrected.log.gz", "corrected"),
+    ("radish edmonton (corrected)", "radish-corrected/edmonton-corrected.log.gz", "corrected"),
+    ("mit-csail (odometry only)", "mit-csail/mit-csail.clf", "odometry"),
+    ("sick-laserazos (odometry only)", "sick-laserazos/laserazosSM3.log", "odometry"),
+)
+SIM_LOGS = (
+    ("sim office, SICK LMS 361", "sim:office:sick"),
+    ("sim office, Hokuyo URG 682", "sim:office:hokuyo"),
+    ("sim office, RPLIDAR A2 800", "sim:office:rplidar"),
+)
+
+
+def peer_matchers() -> tuple[dict[str, MatchFn], list[str]]:
+    """The peer libraries' matchers from benchmarks/peers2d.py, and notes on any that are unavailable."""
+    try:
+        import peers2d
+    except ImportError as err:
+        return {}, [f"benchmarks/peers2d.py not importable: {err}"]
+    return peers2d.available_peers()
+
+
+def fmt(v: float | None, scale: float = 1.0, digits: int = 2, unit: str = "") -> str:
+    if v is None or not math.isfinite(v):
+        return "–"
+    return f"{v * scale:.{digits}f}{unit}"
+
+
+def md_table(headers: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    lines = [
+        "| " + " | ".join(headers) + " |",
+        "|" + "|".join("---" if i == 0 else "---:" for i in range(len(headers))) + "|",
+    ]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def summary_table(result: MatchBenchResult) -> str:
+    feat = result.summary("features").median_ms if any(s.method == "features" for s in result.summaries) else None
+    rows = []
+    for s in result.summaries:
+        ratio = "1.0×" if s.method == "features" else (fmt(s.median_ms / feat, 1, 1, "×") if feat else "–")
+        rows.append(
+            [
+                s.method,
+                str(s.pairs),
+                fmt(s.median_trans_err_m, 100, 2),
+                fmt(s.p90_trans_err_m, 100, 2),
+                fmt(s.median_rot_err_deg, 1, 3),
+                fmt(s.success_rate, 100, 1, " %"),
+                fmt(s.feature_err_mean_m, 1000, 1),
+                fmt(s.feature_err_max_m, 1000, 1),
+                fmt(s.median_ms, 1, 2),
+                fmt(s.p90_ms, 1, 2),
+                ratio,
+                str(s.failures),
+            ]
+        )
+    return md_table(
+        [
+            "method",
+            "pairs",
+            "median t err (cm)",
+            "p90 t err (cm)",
+            "median θ err (°)",
+            "success",
+            "feature err mean (mm)",
+            "feature err max (mm)",
+            "median ms",
+            "p90 ms",
+            "ms ÷ features ms",
+            "failures",
+        ],
+        rows,
+    )
+
+
+def load_real(rel: str) -> list[LaserScan] | None:
+    path = DATA / rel
+    return read_scans(path) if path.exists() else None
+
+
+def run_bench(
+    scans: Sequence[LaserScan],
+    reference: ReferenceKind,
+    pairs: int,
+    peers: dict[str, MatchFn],
+    start: int = 0,
+    seed: int = 0,
+) -> MatchBenchResult:
+    cfg = MatchBenchConfig(
+        methods=METHODS,
+        pairs=min(pairs, len(scans) - 1 - start),
+        start=start,
+        noise_xy_m=0.1,
+        noise_theta_deg=5.0,
+        seed=seed,
+    )
+    return run_match_benchmark(scans, reference=reference, config=cfg, matchers=peers)
+
+
+def seed_pair_experiment(scans: Sequence[LaserScan], reference: ReferenceKind, peers: dict[str, MatchFn]) -> str:
+    """The seed's figures: one pair (61, 62), then the ten pairs 61..71, per method."""
+    one = run_bench(scans, reference, 1, peers, start=61)
+    ten = run_bench(scans, reference, 10, peers, start=61)
+    methods = [s.method for s in ten.summaries]
+    rows = []
+    for k, (i, j) in enumerate(ten.pair_indices):
+        cells = [f"{i}→{j}"]
+        for m in methods:
+            r = [x for x in ten.records if x.method == m][k]
+            cells.append(f"{fmt(r.feature_err_mean_m, 1000, 1)} / {fmt(r.trans_err_m, 100, 1)}")
+        rows.append(cells)
+    per_pair = md_table(["pair", *methods], rows)
+    return (
+        f"One pair (61→62):\n\n{summary_table(one)}\n\nTen consecutive pairs (61→62 … 70→71): mean feature "
+        f"error (mm) / translation error (cm) of each pair\n\n{per_pair}\n\nTheir summary:\n\n{summary_table(ten)}"
+    )
+
+
+def trapezoid_section(seeds: Sequence[int], peers: dict[str, MatchFn]) -> tuple[str, list[TrapezoidResult]]:
+    results = [run_trapezoid(s, TrapezoidConfig(), matchers=peers) for s in seeds]
+    first = results[0]
+    rows = [
+        [
+            r.method,
+            fmt(r.mean_rel_err, 100, 2, " %"),
+            fmt(r.max_rel_err, 100, 2, " %"),
+            "–" if r.worst_edge < 0 else f"{first.true_lengths_m[r.worst_edge]:.3f}",
+            str(r.measured_edges),
+            fmt(r.median_ms, 1, 2),
+        ]
+        for r in first.rows
+    ]
+    t1 = md_table(["method", "mean rel err", "worst rel err", "worst edge (m)", "edges", "median ms"], rows)
+    methods = [r.method for r in first.rows]
+    agg = []
+    for m in methods:
+        means = [next(r for r in res.rows if r.method == m).mean_rel_err for res in results]
+        worsts = [next(r for r in res.rows if r.method == m).max_rel_err for res in results]
+        agg.append(
+            [
+                m,
+                fmt(float(np.mean(means)), 100, 2, " %"),
+                fmt(float(np.max(means)), 100, 2, " %"),
+                fmt(float(np.mean(worsts)), 100, 2, " %"),
+                fmt(float(np.max(worsts)), 100, 2, " %"),
+            ]
+        )
+    t2 = md_table(
+        [
+            "method",
+            "mean rel err (avg)",
+            "mean rel err (worst seed)",
+            "worst edge err (avg)",
+            "worst edge err (worst seed)",
+        ],
+        agg,
+    )
+    lengths = ", ".join(f"{v:.3f}" for v in first.true_lengths_m)
+    text = (
+        f"True edge lengths (m): {lengths}.\n\nSeed {seeds[0]}:\n\n{t1}\n\nOver seeds {seeds[0]}–{seeds[-1]} "
+        f"({len(seeds)} runs):\n\n{t2}"
+    )
+    return text, results
+
+
+def goals(bench: dict[str, MatchBenchResult], trap: list[TrapezoidResult], peers: Sequence[str]) -> str:
+    lines = []
+    for label, res in bench.items():
+        f = res.summary("features")
+        beams = ""
+        checks = []
+        checks.append(("median ≤ 1 ms", f.median_ms <= 1.0, f"{f.median_ms:.2f} ms"))
+        for b in BASELINES:
+            s = res.summary(b)
+            checks.append(
+                (f"≥ 5× faster than {b}", s.median_ms >= 5 * f.median_ms, f"{s.median_ms / f.median_ms:.1f}×")
+            )
+        for p in peers:
+            s = res.summary(p)
+            checks.append((f"faster than {p}", s.median_ms > f.median_ms, f"{s.median_ms / f.median_ms:.1f}×"))
+        if res.reference != "odometry":
+            best = min(res.summary(b).median_trans_err_m or math.inf for b in BASELINES)
+            mine = f.median_trans_err_m or math.inf
+            checks.append(("median t err ≤ best baseline", mine <= best, f"{100 * mine:.2f} vs {100 * best:.2f} cm"))
+            if not label.startswith("sim"):
+                sr = f.success_rate or 0.0
+                checks.append(("success ≥ 99 %", sr >= 0.99, f"{100 * sr:.1f} %"))
+        else:
+            best_f = min(res.summary(b).feature_err_mean_m for b in BASELINES)
+            checks.append(
+                (
+                    "feature err ≤ best baseline",
+                    f.feature_err_mean_m <= best_f,
+                    f"{1000 * f.feature_err_mean_m:.1f} vs {1000 * best_f:.1f} mm",
+                )
+            )
+        cells = "; ".join(f"{name}: {'**met**' if ok else '**missed**'} ({val})" for name, ok, val in checks)
+        lines.append(f"- {label}{beams}: {cells}")
+    fm = [next(r for r in t.rows if r.method == "features") for t in trap]
+    mean = float(np.mean([r.mean_rel_err for r in fm]))
+    worst = float(np.max([r.max_rel_err for r in fm]))
+    floor = float(np.mean([next(r for r in t.rows if r.method == "ground_truth").mean_rel_err for t in trap]))
+    lines.append(
+        f"- trapezoid (features, {len(trap)} seeds): mean ≤ 0.5 %: {'**met**' if mean <= 0.005 else '**missed**'}"
+        f" ({100 * mean:.2f} %; exact poses give {100 * floor:.2f} %); worst ≤ 2 %: "
+        f"{'**met**' if worst <= 0.02 else '**missed**'} ({100 * worst:.2f} %)"
+    )
+    return "\n".join(lines)
+
+
+def replace_section(doc: Path, body: str) -> None:
+    text = doc.read_text(encoding="utf-8") if doc.exists() else "# Benchmarks\n"
+    start = text.find(SECTION)
+    if start < 0:
+        text = text.rstrip() + "\n\n" + SECTION + "\n"
+        start = text.find(SECTION)
+    after = start + len(SECTION)
+    nxt = text.find("\n## ", after)
+    tail = text[nxt + 1 :] if nxt >= 0 else ""
+    doc.write_text(text[:start] + SECTION + "\n\n" + body.strip() + "\n\n" + tail, encoding="utf-8")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--pairs", type=int, default=200, help="pairs per real log (default 200)")
+    ap.add_argument("--sim-pairs", type=int, default=100, help="pairs per simulated log (default 100)")
+    ap.add_argument("--trapezoid-seeds", type=int, default=5)
+    ap.add_argument("--quick", action="store_true", help="20 pairs, 2 trapezoid seeds, do not write the doc")
+    ap.add_argument("--no-write", action="store_true", help="print the section instead of writing it")
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.pairs, args.sim_pairs, args.trapezoid_seeds, args.no_write = 20, 20, 2, True
+    t_start = time.perf_counter()
+    peers, notes = peer_matchers()
+    log: Callable[[str], None] = lambda msg: print(f"[{time.perf_counter() - t_start:6.1f} s] {msg}", file=sys.stderr)  # noqa: E731
+    log(f"peers: {', '.join(peers) or 'none'} {'; '.join(notes)}")
+
+    parts: list[str] = []
+    bench: dict[str, MatchBenchResult] = {}
+    first = load_real(REAL_LOGS[0][1])
+    if first is not None:
+        log("seed experiment (pairs 61..71)")
+        parts.append(
+            f"### (1) The seed's pair experiment on {REAL_LOGS[0][0]}\n\n"
+            f"{seed_pair_experiment(first, REAL_LOGS[0][2], peers)}"
+        )
+    parts.append(
+        f"### (2) Consecutive pairs, initial guess off by up to ±10 cm per axis and ±5°\n\n"
+        f"Up to {args.pairs} pairs per real log, {args.sim_pairs} per simulated one. Pose errors only where "
+        "the reference is better than odometry (simulation: exact; radish: SLAM-corrected, itself good to "
+        "a few cm, so errors and the 5 cm / 1° success test there are against an imperfect reference)."
+    )
+    for label, rel, ref in REAL_LOGS:
+        scans = load_real(rel)
+        if scans is None:
+            parts.append(f"#### {label}\n\nskipped: {DATA / rel} is absent")
+            continue
+        log(f"{label}: {len(scans)} scans")
+        res = run_bench(scans, ref, args.pairs, peers)
+        bench[label] = res
+        parts.append(
+            f"#### {label}: {scans[0].beam_count} beams, {len(res.pair_indices)} pairs, reference "
+            f"{ref}\n\n{summary_table(res)}"
+        )
+    for label, spec in SIM_LOGS:
+        scans = simulated_log(spec, count=args.sim_pairs + 1, seed=1)
+        log(f"{label}: {len(scans)} scans")
+        res = run_bench(scans, "ground_truth", args.sim_pairs, peers, seed=1)
+        bench[label] = res
+        parts.append(f"#### {label}: {len(res.pair_indices)} pairs, exact reference\n\n{summary_table(res)}")
+    log("trapezoid")
+    text, trap = trapezoid_section(list(range(args.trapezoid_seeds)), peers)
+    parts.append(
+        "### (3) The trapezoid platform\n\nTen simulated RPLIDAR A2 scans of the platform from random "
+        "viewpoints around it (redrawn until every edge is seen), nine aligned to the first by each method "
+        "from their true relative pose plus up to ±10 cm / ±5° (the seed does not say how it initialised "
+        "them), merged; every edge measured by total-least-squares fits of the points nearest it, "
+        "intersected with its neighbours. `ground_truth` merges the scans at their exact poses: the floor "
+        f"the sensor's 1 % range noise leaves.\n\n{text}"
+    )
+    parts.append("### Goals of issue 2\n\n" + goals(bench, trap, list(peers)))
+    elapsed = time.perf_counter() - t_start
+    stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    header = (
+        f"Command: `.venv/bin/python benchmarks/bench_match2d.py` (pairs {args.pairs}, sim pairs "
+        f"{args.sim_pairs}, trapezoid seeds {args.trapezoid_seeds}); {stamp}, "
+        f"{platform.processor() or platform.machine()}, Python {platform.python_version()}, {elapsed:.0f} s. "
+        "Times are per match with feature extraction of both scans included (the whole call), median "
+        "and p90 over the pairs; all methods and peers in this one process on the same pairs and initial "
+        "guesses. 'ms ÷ features ms' > 1 means the features matcher is that many times faster. Feature "
+        "error: the seed's metric, computed identically for every method (eval/features.py). Success: "
+        "error < 5 cm and < 1°. Peers: "
+        + (", ".join(peers) or "none")
+        + ("" if not notes else " (" + "; ".join(notes) + ")")
+        + "."
+    )
+    body = header + "\n\n" + "\n\n".join(parts)
+    if args.no_write:
+        print(body)
+    else:
+        replace_section(DOC, body)
+        log(f"wrote {DOC}")
+        print(body)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
