@@ -39,7 +39,7 @@ from lidarslam.service.codec import (
     parse_scan_json,
 )
 from lidarslam.service.db import Database
-from lidarslam.service.pipelines import new_pipeline, validate_params
+from lidarslam.service.pipelines import PipelineUnavailableError, new_pipeline, validate_params
 from lidarslam.service.render import MEDIA_TYPES, ArtefactCache
 from lidarslam.service.security import BodyLimitMiddleware, RateLimiter, bearer_token, is_admin
 from lidarslam.service.settings import Settings, find_node_modules
@@ -262,7 +262,10 @@ def create_app(settings: Settings | None = None, *, db: Database | None = None) 
         params = validate_params(
             body.kind, raw, max_beams=limits.max_beams, max_pixels=limits.max_image_pixels
         )
-        await run_in_threadpool(new_pipeline, body.kind, params)  # the config must build a pipeline
+        try:
+            await run_in_threadpool(new_pipeline, body.kind, params)  # the config must build a pipeline
+        except PipelineUnavailableError as err:
+            log.warning("%s; frames will wait for a worker that has it", err)
         sid, token = await run_in_threadpool(
             store.create_session,
             db,

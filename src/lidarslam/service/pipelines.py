@@ -206,10 +206,16 @@ class SessionPipeline:
         return self.core.mesh()
 
 
+class PipelineUnavailableError(ServiceError):
+    """The pipeline's module is not installed (yet): frames stay pending until a worker that has it runs."""
+
+
 def new_pipeline(kind: str, params: dict[str, Any]) -> SessionPipeline:
     """A fresh pipeline; wraps unexpected pipeline construction errors."""
     try:
         return SessionPipeline(kind, params)
+    except ModuleNotFoundError as err:
+        raise PipelineUnavailableError(f"the {kind} pipeline is not available in this installation: {err}") from err
     except UploadError:
         raise
     except LidarSlamError as err:

@@ -35,7 +35,7 @@ from sqlalchemy.exc import DBAPIError, OperationalError
 from lidarslam.errors import LidarSlamError
 from lidarslam.service.db import Database
 from lidarslam.service.models import CheckpointRow, FrameRow, LeaseRow, PoseRow, SessionRow
-from lidarslam.service.pipelines import SessionPipeline, new_pipeline
+from lidarslam.service.pipelines import PipelineUnavailableError, SessionPipeline, new_pipeline
 from lidarslam.service.settings import Settings
 
 log = logging.getLogger("lidarslam.worker")
@@ -97,6 +97,10 @@ class Worker:
         self.stats.claims += 1
         try:
             return self.process(sid, stop)
+        except PipelineUnavailableError as err:
+            log.error("session %s: %s", sid, err)
+            self.release(sid, backoff_s=30.0)  # leave its frames pending; retry later
+            return 0
         except LeaseLostError:
             self.stats.lease_lost += 1
             self._cache.pop(sid, None)
@@ -128,12 +132,14 @@ class Worker:
                 return None
         return str(sid)
 
-    def release(self, sid: str) -> None:
+    def release(self, sid: str, backoff_s: float = 0.0) -> None:
+        """Give the session back; ``backoff_s`` > 0 keeps every worker off it for that long."""
+        expires = time.time() + backoff_s if backoff_s > 0 else time.time() - self.settings.lease_s
         with self.db.session() as s:
             s.execute(
                 update(LeaseRow)
                 .where(LeaseRow.session_id == sid, LeaseRow.owner == self.owner)
-                .values(owner=None, expires_at=time.time() - self.settings.lease_s)
+                .values(owner=None, expires_at=expires)
             )
 
     # ---------------------------------------------------------------- processing
