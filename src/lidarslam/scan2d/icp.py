@@ -4,9 +4,12 @@ Besl & McKay, "A method for registration of 3-D shapes", IEEE PAMI 1992; trimmin
 Chetverikov et al., "The Trimmed Iterative Closest Point algorithm", ICPR 2002.
 
 Each iteration: associate every current point with its nearest reference point (a kd-tree
-built once per reference), drop pairs beyond a distance gate that shrinks over the
-iterations, keep the best ``trim_fraction`` of the rest, and solve the rigid SE(2) update in
-closed form (Umeyama). Stops when the update is below tolerance once the gate has shrunk.
+built once per reference), drop pairs beyond a distance gate, keep the best ``trim_fraction``
+of the rest, and solve the rigid SE(2) update in closed form (Umeyama). The gate shrinks
+each time the alignment settles at it, down to ``min_correspondence_m``; the match has
+converged when the update is below tolerance at the smallest gate. Pairs are ranked for
+trimming by their distance over the reference's local point spacing, so that far, sparsely
+sampled walls (which carry most of the rotation) are not trimmed merely for being sparse.
 """
 
 from __future__ import annotations
@@ -40,10 +43,15 @@ class IcpConfig:
     #: correspondence gate at the first iteration, metres; it shrinks by ``gate_decay`` per iteration
     max_correspondence_m: float = 1.0
     #: the gate never shrinks below this, metres (far, sparse points still need room)
-    min_correspondence_m: float = 0.3
+    min_correspondence_m: float = 0.15
     gate_decay: float = 0.75
     #: fraction of the gated pairs kept, best first (trimmed ICP)
     trim_fraction: float = 0.95
+    #: rank pairs for trimming by distance over the reference's local point spacing (so that
+    #: sparse far returns are not trimmed for being sparse); False ranks by plain distance
+    trim_by_spacing: bool = True
+    #: the spacing never counts as smaller than this, metres (about the range noise)
+    min_spacing_m: float = 0.01
     tolerance_m: float = 1e-5
     tolerance_rad: float = 1e-6
     #: the gate shrinks once an update is below these (a looser tolerance than the final one)
@@ -98,6 +106,10 @@ class IcpMatcher:
         self.ref = check_points(ref_pts, "icp reference", self.config.min_matches)
         self.tree = cKDTree(self.ref)
         self._normals: NDArray[np.float64] | None = None
+        # the reference's own sampling gap at each point: a far, sparsely sampled wall leaves
+        # its nearest neighbours further away, which is no reason to trim it
+        gaps, _ = self.tree.query(self.ref, k=2, workers=1)
+        self.spacing = np.maximum(gaps[:, 1], self.config.min_spacing_m)
 
     def normals(self) -> NDArray[np.float64]:
         """(N, 2) local line normals of the reference, computed on first use."""
@@ -140,9 +152,10 @@ class IcpMatcher:
         dist, idx = self.tree.query(T.apply(cur), k=1, distance_upper_bound=gate, workers=1)
         within = np.isfinite(dist)
         keep = np.zeros(cur.shape[0], dtype=bool)
-        if within.any():
-            keep[within] = trim_best(dist[within], self.config.trim_fraction, self.config.min_matches)
         idx = np.where(within, idx, 0)
+        if within.any():
+            normalised = dist[within] / self.spacing[idx[within]] if self.config.trim_by_spacing else dist[within]
+            keep[within] = trim_best(normalised, self.config.trim_fraction, self.config.min_matches)
         return keep, idx, dist
 
     def _result(self, cur: NDArray[np.float64], T: SE2, gate: float, iterations: int, converged: bool) -> MatchResult:
