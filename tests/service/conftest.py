@@ -27,7 +27,9 @@ def sim_scans(n: int = 30, seed: int = 0) -> tuple[Any, list[Any]]:
     from lidarslam.sim import sensors, simulate_sequence, worlds
 
     sensor = sensors.RPLIDAR_A2
-    return sensor, simulate_sequence(worlds.office(), sensor, worlds.office_path(n), np.random.default_rng(seed))
+    return sensor, simulate_sequence(
+        worlds.office(), sensor, worlds.office_path(n), np.random.default_rng(seed)
+    )
 
 
 def lidar_session_body(sensor: Any) -> dict[str, Any]:
@@ -51,7 +53,9 @@ def scan_json(seq: int, scan: Any) -> dict[str, Any]:
 
 @pytest.fixture
 def settings(tmp_path: Path) -> Settings:
-    return Settings(db_url=f"sqlite:///{tmp_path / 'service.db'}", admin_token="admin-secret", checkpoint_every=5)
+    return Settings(
+        db_url=f"sqlite:///{tmp_path / 'service.db'}", admin_token="admin-secret", checkpoint_every=5
+    )
 
 
 @dataclass
@@ -63,7 +67,7 @@ class LiveServer:
 
 @pytest.fixture
 def live_server(tmp_path: Path) -> Iterator[LiveServer]:
-    """uvicorn on a free loopback port with a worker thread beside it (like ``lidarslam serve --worker-mode thread``)."""
+    """uvicorn on a free loopback port with a worker thread beside it (``serve --worker-mode thread``)."""
     import uvicorn
 
     from lidarslam.service.app import create_app

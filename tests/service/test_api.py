@@ -82,7 +82,9 @@ def test_upload_process_and_download(
     Worker(client.app.state.db, settings).run(until_idle=True)
     st = client.get(f"/api/v1/sessions/{sid}", headers=auth(token)).json()
     assert st["frames_received"] == st["frames_processed"] == len(scans)
-    assert st["errors"] == 0 and st["checkpoint_seq"] == len(scans) - 1 and st["pose"]["seq"] == len(scans) - 1
+    assert (
+        st["errors"] == 0 and st["checkpoint_seq"] == len(scans) - 1 and st["pose"]["seq"] == len(scans) - 1
+    )
     tum = client.get(f"/api/v1/sessions/{sid}/trajectory.tum", headers=auth(token)).text.strip().splitlines()
     assert len(tum) == len(scans)
     ply = client.get(f"/api/v1/sessions/{sid}/map.ply", headers=auth(token)).content
@@ -106,13 +108,17 @@ def test_exactly_once_and_out_of_order(
     order = [2, 0, 3, 1, 0, 2]  # out of order, with re-sends
     acks: dict[int, Any] = {}
     for seq in order:
-        res = client.post(f"/api/v1/sessions/{sid}/frames", json=scan_json(seq, scans[seq]), headers=auth(token))
+        res = client.post(
+            f"/api/v1/sessions/{sid}/frames", json=scan_json(seq, scans[seq]), headers=auth(token)
+        )
         assert res.status_code == 200
         if seq in acks:
             assert res.json() == acks[seq] and res.headers["x-duplicate"] == "1"
         acks[seq] = res.json()
     other = scan_json(1, scans[5])
-    assert_json_error(client.post(f"/api/v1/sessions/{sid}/frames", json=other, headers=auth(token)), 409, "seq 1")
+    assert_json_error(
+        client.post(f"/api/v1/sessions/{sid}/frames", json=other, headers=auth(token)), 409, "seq 1"
+    )
     # Seq 4 missing: the worker processes 0..3 and waits for it.
     client.post(f"/api/v1/sessions/{sid}/frames", json=scan_json(5, scans[5]), headers=auth(token))
     worker = Worker(client.app.state.db, settings)
@@ -135,7 +141,9 @@ def test_auth(client: TestClient, session: tuple[str, str, Any, list[Any]]) -> N
     assert_json_error(client.get(url, headers=auth("wrong")), 403)
     assert_json_error(client.get(url, headers=auth(other["token"])), 403)
     assert_json_error(client.get(url, headers={"Authorization": f"Basic {token}"}), 401)
-    assert_json_error(client.post(f"{url}/frames", json=scan_json(0, scans[0]), headers=auth(other["token"])), 403)
+    assert_json_error(
+        client.post(f"{url}/frames", json=scan_json(0, scans[0]), headers=auth(other["token"])), 403
+    )
     assert_json_error(client.delete(url, headers=auth(other["token"])), 403)
     assert_json_error(client.get(f"{url}/map.ply", headers=auth(other["token"])), 403)
     assert_json_error(client.get("/api/v1/sessions/..%2F..%2Fetc", headers=auth(token)), 404)
@@ -159,9 +167,17 @@ def test_auth(client: TestClient, session: tuple[str, str, Any, list[Any]]) -> N
 
 
 def test_expired_token(client: TestClient) -> None:
-    body = {"kind": "lidar2d", "angle_min": -1.0, "angle_increment": 0.01, "beam_count": 200, "token_ttl_s": 1e-6}
+    body = {
+        "kind": "lidar2d",
+        "angle_min": -1.0,
+        "angle_increment": 0.01,
+        "beam_count": 200,
+        "token_ttl_s": 1e-6,
+    }
     created = client.post("/api/v1/sessions", json=body).json()
-    assert_json_error(client.get(f"/api/v1/sessions/{created['id']}", headers=auth(created["token"])), 403, "expired")
+    assert_json_error(
+        client.get(f"/api/v1/sessions/{created['id']}", headers=auth(created["token"])), 403, "expired"
+    )
 
 
 def test_bad_requests_are_4xx_json(client: TestClient, session: tuple[str, str, Any, list[Any]]) -> None:
@@ -181,7 +197,11 @@ def test_bad_requests_are_4xx_json(client: TestClient, session: tuple[str, str, 
         ({"json": {**good, "odom": [1, 2]}}, 422, "odom"),
         ({"json": {**good, "extra": 1}}, 422, "unknown"),
         ({"json": [1, 2, 3]}, 422, "object"),
-        ({"content": b"LS2D" + b"\0" * 10, "headers": {"Content-Type": "application/octet-stream"}}, 400, "header"),
+        (
+            {"content": b"LS2D" + b"\0" * 10, "headers": {"Content-Type": "application/octet-stream"}},
+            400,
+            "header",
+        ),
         ({"content": b"x" * 100, "headers": {"Content-Type": "application/octet-stream"}}, 400, "LS2D"),
         ({"content": b"hello", "headers": {"Content-Type": "text/plain"}}, 415, "application/json"),
     ]
@@ -235,7 +255,9 @@ def test_depth_uploads_and_image_limits(settings: Settings) -> None:
     )
     assert again.json() == res.json()
     frame = DepthUpload(1, 0.1, np.full((192, 256), 1.5, np.float32), 1.0, None, None, None).encode()
-    res = client.post(url, content=frame, headers={**auth(token), "Content-Type": "application/x-lidarslam-depth"})
+    res = client.post(
+        url, content=frame, headers={**auth(token), "Content-Type": "application/x-lidarslam-depth"}
+    )
     assert res.status_code == 200, res.text
     # A PNG whose header claims 10 000 x 10 000 pixels is refused before decoding (no decompression bomb).
     bomb = bytearray(png16(depth))
@@ -246,24 +268,35 @@ def test_depth_uploads_and_image_limits(settings: Settings) -> None:
     res = client.post(
         url,
         headers=auth(token),
-        files={"meta": (None, meta.replace('"seq": 0', '"seq": 2')), "depth": ("d.png", bytes(bomb), "image/png")},
+        files={
+            "meta": (None, meta.replace('"seq": 0', '"seq": 2')),
+            "depth": ("d.png", bytes(bomb), "image/png"),
+        },
     )
     assert_json_error(res, 413, "10000x10000")
     big = DEPTH_HEADER.pack(b"LSDP", 1, 0, 3, 1000, 1000, 0.0, 1.0, 0, 0, 0, 0, *[0.0] * 16)
     assert_json_error(
-        client.post(url, content=big, headers={**auth(token), "Content-Type": "application/x-lidarslam-depth"}),
+        client.post(
+            url, content=big, headers={**auth(token), "Content-Type": "application/x-lidarslam-depth"}
+        ),
         413,
         "pixels",
     )
     wrong_size = DepthUpload(4, 0.2, np.ones((100, 100), np.float32), 1.0, None, None, None).encode()
     assert_json_error(
-        client.post(url, content=wrong_size, headers={**auth(token), "Content-Type": "application/x-lidarslam-depth"}),
+        client.post(
+            url, content=wrong_size, headers={**auth(token), "Content-Type": "application/x-lidarslam-depth"}
+        ),
         422,
         "256x192",
     )
-    nan_pose = DepthUpload(5, 0.2, np.ones((192, 256), np.float32), 1.0, None, None, np.full((4, 4), np.nan)).encode()
+    nan_pose = DepthUpload(
+        5, 0.2, np.ones((192, 256), np.float32), 1.0, None, None, np.full((4, 4), np.nan)
+    ).encode()
     assert_json_error(
-        client.post(url, content=nan_pose, headers={**auth(token), "Content-Type": "application/x-lidarslam-depth"}),
+        client.post(
+            url, content=nan_pose, headers={**auth(token), "Content-Type": "application/x-lidarslam-depth"}
+        ),
         422,
         "pose",
     )
@@ -272,12 +305,17 @@ def test_depth_uploads_and_image_limits(settings: Settings) -> None:
     res = client.post(
         url,
         headers=auth(token),
-        files={"meta": (None, meta.replace('"seq": 0', '"seq": 6')), "depth": ("d.png", rgb.getvalue(), "image/png")},
+        files={
+            "meta": (None, meta.replace('"seq": 0', '"seq": 6')),
+            "depth": ("d.png", rgb.getvalue(), "image/png"),
+        },
     )
     assert_json_error(res, 415, "16-bit")
     assert_json_error(
         client.post(
-            url, content=b"x" * 2_000_001, headers={**auth(token), "Content-Type": "application/x-lidarslam-depth"}
+            url,
+            content=b"x" * 2_000_001,
+            headers={**auth(token), "Content-Type": "application/x-lidarslam-depth"},
         ),
         413,
         "limit",
@@ -298,7 +336,9 @@ def test_rate_limit(settings: Settings) -> None:
     ]
     assert codes[:3] == [200, 200, 200] and 429 in codes[3:]
     res = client.post(
-        f"/api/v1/sessions/{created['id']}/frames", json=scan_json(4, scans[4]), headers=auth(created["token"])
+        f"/api/v1/sessions/{created['id']}/frames",
+        json=scan_json(4, scans[4]),
+        headers=auth(created["token"]),
     )
     assert_json_error(res, 429, "rate")
     assert "retry-after" in res.headers
@@ -318,7 +358,9 @@ def test_database_unreachable_gives_503(settings: Settings) -> None:
     client.app.state.db.read_sessions.configure(bind=bad)
     client.app.state.db.engine = bad
     res = client.post(
-        f"/api/v1/sessions/{created['id']}/frames", json=scan_json(0, scans[0]), headers=auth(created["token"])
+        f"/api/v1/sessions/{created['id']}/frames",
+        json=scan_json(0, scans[0]),
+        headers=auth(created["token"]),
     )
     assert_json_error(res, 503, "database")
     assert res.headers["retry-after"]
