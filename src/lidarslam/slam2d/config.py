@@ -30,7 +30,7 @@ class FrontEndConfig:
     scan_voxel_m: float = 0.05
     map_voxel_m: float = 0.03
     local_map_keyframes: int = 20
-    normal_window: int = 2
+    normal_window: int = 3
     max_correspondence_m: float = 0.5
     min_correspondence_m: float = 0.1
     icp_iterations: int = 30
@@ -39,9 +39,11 @@ class FrontEndConfig:
     min_points: int = 20
     odom_sigma_xy_m: float = 0.1
     odom_sigma_theta_rad: float = 0.05
+    motion_sigma_xy_m: float = 0.2
+    motion_sigma_theta_rad: float = 0.1
     use_odometry: bool = True
-    odom_max_speed_mps: float = 3.0
-    odom_max_turn_rate_rps: float = 2.0
+    odom_max_step_m: float = 0.5
+    odom_max_step_rad: float = 0.35
     fallback_window_m: float = 0.6
     fallback_window_rad: float = 0.7
     fallback_resolution_m: float = 0.05

@@ -76,14 +76,12 @@ class FrontEnd:
         dt = stamp - self.last_stamp if self.last_stamp is not None else 0.0
         if odom is not None and self.last_odom is not None and self.config.use_odometry:
             step = self.last_odom.between(odom)
-            span = dt if dt > 1e-3 else 1.0  # stamps that do not increase: judge the step as if 1 s apart
-            fast = step.translation_norm / span > self.config.odom_max_speed_mps
-            spin = abs(step.theta) / span > self.config.odom_max_turn_rate_rps
+            fast = step.translation_norm > self.config.odom_max_step_m
+            spin = abs(step.theta) > self.config.odom_max_step_rad
             if not (fast or spin):
                 return self.last_pose @ step, "used", step.theta
             self.odometry_jumps += 1
-            v = SE2.from_vector(self.velocity * dt)
-            return self.last_pose @ v, "jump", step.theta
+            return self.last_pose @ step, "jump", step.theta
         v = SE2.from_vector(self.velocity * dt) if dt > 0 else SE2.identity()
         return self.last_pose @ v, "absent", 0.0
 
@@ -110,9 +108,19 @@ class FrontEnd:
         if odom_status == "used":
             info = prior_information(predicted, cfg.odom_sigma_xy_m, cfg.odom_sigma_theta_rad)
             prior = PosePrior(predicted, info)
+        elif odom_status == "absent" and self.last_stamp is not None and stamp > self.last_stamp:
+            # No odometry: the constant-velocity guess, loosely, holds directions the map leaves free.
+            info = prior_information(predicted, cfg.motion_sigma_xy_m, cfg.motion_sigma_theta_rad)
+            prior = PosePrior(predicted, info)
         match = self._register(points, predicted, prior)
         method = "map"
-        if match.score < cfg.min_inlier_fraction or odom_status == "jump":
+        if odom_status == "jump":
+            # Implausible odometry: also try the constant-velocity guess and half the odometry's step.
+            for guess in (self._constant_velocity(stamp), self.last_pose @ _half(self.last_pose.between(predicted))):
+                retry = self._register(points, guess, None)
+                if retry.score > match.score:
+                    match = retry
+        if match.score < cfg.min_inlier_fraction:
             window_rad = cfg.fallback_window_rad + (abs(odom_turn) if odom_status == "jump" else 0.0)
             retry = self._fallback(points, predicted, window_rad)
             if retry is not None and retry.score > match.score:
@@ -124,6 +132,11 @@ class FrontEnd:
         self.last_match_covariance = match.covariance
         self._advance(pose, stamp, odom)
         return TrackResult(pose, match.covariance, match.score, method, odom_status, match)
+
+    def _constant_velocity(self, stamp: float) -> SE2:
+        assert self.last_pose is not None
+        dt = stamp - self.last_stamp if self.last_stamp is not None else 0.0
+        return self.last_pose @ SE2.from_vector(self.velocity * dt) if dt > 0 else self.last_pose
 
     def _register(self, points: FloatArray, initial: SE2, prior: PosePrior | None) -> MatchResult:
         assert self.local_map is not None
@@ -159,3 +172,7 @@ class FrontEnd:
         self.last_pose = pose
         self.last_stamp = stamp
         self.last_odom = odom
+
+
+def _half(step: SE2) -> SE2:
+    return SE2(0.5 * step.x, 0.5 * step.y, 0.5 * step.theta)

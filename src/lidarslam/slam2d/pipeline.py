@@ -162,10 +162,10 @@ class Slam2D:
 
     def _add_keyframe(self, index: int, scan: LaserScan, points: FloatArray, pose: SE2) -> None:
         fcfg = self.config.frontend
-        normals, ok = estimate_normals(points, fcfg.normal_window)
-        keep = np.flatnonzero(ok)
-        keep = keep[voxel_downsample(points[keep], fcfg.map_voxel_m)]
-        kf = Keyframe(index, scan.stamp, points[keep], normals[keep], points, scan.T_base_laser.translation)
+        # Thin first (beam order is kept) so the normals' neighbourhoods span similar lengths at any density.
+        thin = points[voxel_downsample(points, fcfg.map_voxel_m)]
+        normals, ok = estimate_normals(thin, fcfg.normal_window)
+        kf = Keyframe(index, scan.stamp, thin[ok], normals[ok], points, scan.T_base_laser.translation)
         if self.keyframes:
             prev = self.graph.poses[-1]
             match = self.frontend.last_match_covariance

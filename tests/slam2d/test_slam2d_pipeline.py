@@ -1,0 +1,144 @@
+"""The 2D SLAM pipeline on simulated worlds with exact ground truth."""
+
+from __future__ import annotations
+
+import math
+import pickle
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from lidarslam.errors import SlamError
+from lidarslam.geometry import SE2
+from lidarslam.scan2d import LaserScan
+from lidarslam.sim import sensors, simulate_sequence, worlds
+from lidarslam.slam2d import Slam2D, Slam2DConfig
+
+PICKLE_AT = 380
+
+
+def _errors_m(slam: Slam2D, scans: list[LaserScan]) -> np.ndarray:
+    """Position errors of every pose after anchoring the estimate at the first true pose."""
+    anchor = scans[0].pose
+    assert anchor is not None
+    est = [anchor @ p for p in slam.poses()]
+    return np.array([math.hypot(e.x - s.pose.x, e.y - s.pose.y) for e, s in zip(est, scans, strict=True)])
+
+
+def _loop_errors(slam: Slam2D, scans: list[LaserScan]) -> list[float]:
+    """For every accepted loop edge, how far its relative pose is from the true one (metres)."""
+    out = []
+    for e in slam.graph_edges():
+        if e.kind != "loop":
+            continue
+        a, b = scans[slam.keyframes[e.i].scan_index].pose, scans[slam.keyframes[e.j].scan_index].pose
+        assert a is not None and b is not None
+        out.append((a.between(b)).inverse().__matmul__(e.T_i_j).translation_norm)
+    return out
+
+
+@pytest.fixture(scope="module")
+def office_run() -> tuple[list[LaserScan], Slam2D, bytes]:
+    """A lap and a bit of the office with drifting odometry; the pipeline pickled at scan PICKLE_AT."""
+    rng = np.random.default_rng(7)
+    scans = simulate_sequence(worlds.office(), sensors.SICK_LMS, worlds.office_path(450), rng)
+    slam = Slam2D()
+    blob = b""
+    for k, scan in enumerate(scans):
+        if k == PICKLE_AT:
+            blob = pickle.dumps(slam)
+        slam.add_scan(scan)
+    slam.finish()
+    return scans, slam, blob
+
+
+def test_office_loop_is_accurate_and_closes(office_run: tuple[list[LaserScan], Slam2D, bytes]) -> None:
+    scans, slam, _ = office_run
+    errors = _errors_m(slam, scans)
+    odometry = [scans[0].pose @ scans[0].odom.inverse() @ s.odom for s in scans]  # type: ignore[operator, union-attr]
+    odo_err = max(math.hypot(o.x - s.pose.x, o.y - s.pose.y) for o, s in zip(odometry, scans, strict=True))  # type: ignore[union-attr]
+    assert odo_err > 0.5  # the odometry alone drifts
+    assert errors.max() < 0.1
+    assert errors.mean() < 0.03
+    metrics = slam.metrics_dict()
+    assert metrics["closures_accepted"] >= 1
+    assert max(_loop_errors(slam, scans)) < 0.1
+    traj = slam.trajectory()
+    assert len(traj) == len(scans)
+    assert np.array_equal(traj.stamps, [s.stamp for s in scans])
+
+
+def test_pickled_mid_run_continues_identically(office_run: tuple[list[LaserScan], Slam2D, bytes]) -> None:
+    scans, slam, blob = office_run
+    copy = pickle.loads(blob)
+    for scan in scans[PICKLE_AT:]:
+        copy.add_scan(scan)
+    copy.finish()
+    assert copy.metrics.closures_accepted == slam.metrics.closures_accepted
+    assert np.array_equal(copy.trajectory().poses, slam.trajectory().poses)
+
+
+def test_corridor_accepts_no_false_closure() -> None:
+    """Up and down a featureless corridor: every closure would be a guess along its axis."""
+    out = [SE2(x, 0.0, 0.0) for x in np.arange(0.0, 24.0, 0.2)]
+    turn = [SE2(24.0, 0.0, th) for th in np.linspace(0.0, math.pi, 30)[1:]]
+    back = [SE2(x, 0.0, math.pi) for x in np.arange(24.0, -0.01, -0.2)[1:]]
+    rng = np.random.default_rng(3)
+    scans = simulate_sequence(worlds.corridor(), sensors.SICK_LMS, out + turn + back, rng)
+    slam = Slam2D()
+    for scan in scans:
+        slam.add_scan(scan)
+    slam.finish()
+    metrics = slam.metrics_dict()
+    assert metrics["closure_attempts"] > 0
+    assert all(err < 0.3 for err in _loop_errors(slam, scans))
+    assert metrics["closures_accepted"] == 0
+
+
+def test_without_odometry_and_with_sparse_scans() -> None:
+    rng = np.random.default_rng(5)
+    scans = simulate_sequence(worlds.office(), sensors.HOKUYO_URG, worlds.office_path(120), rng, with_odometry=False)
+    slam = Slam2D()
+    for scan in scans:
+        slam.add_scan(scan)
+    slam.finish()
+    assert _errors_m(slam, scans).max() < 0.15
+
+
+def test_no_usable_scans_is_an_error() -> None:
+    slam = Slam2D()
+    for k in range(5):
+        slam.add_scan(LaserScan.from_fov(np.full(181, np.inf), -math.pi / 2, math.pi / 180, stamp=float(k)))
+    with pytest.raises(SlamError, match="no usable scans"):
+        slam.finish()
+
+
+def test_duplicate_stamps_are_warned_and_indexed() -> None:
+    rng = np.random.default_rng(2)
+    scans = simulate_sequence(worlds.office(), sensors.SICK_LMS, worlds.office_path(20), rng)
+    scans = [replace(s, stamp=0.0) for s in scans]
+    slam = Slam2D()
+    for scan in scans:
+        slam.add_scan(scan)
+    slam.finish()
+    assert any("stamp" in w for w in slam.metrics_dict()["warnings"])
+    assert np.array_equal(slam.trajectory().stamps, np.arange(len(scans)))
+
+
+def test_config_roundtrip_and_unknown_field(tmp_path: object) -> None:
+    from pathlib import Path
+
+    from lidarslam.errors import ConfigError
+
+    folder = Path(str(tmp_path))
+    cfg = Slam2DConfig.from_dict({"frontend": {"max_range_m": 20}, "loop_closure": {"enabled": False}})
+    assert cfg.frontend.max_range_m == 20.0 and not cfg.loop_closure.enabled
+    cfg.save(folder / "config.json")
+    assert Slam2DConfig.load(folder / "config.json") == cfg
+    (folder / "c.toml").write_text("[keyframes]\ndistance_m = 0.5\n")
+    assert Slam2DConfig.load(folder / "c.toml").keyframes.distance_m == 0.5
+    with pytest.raises(ConfigError, match="unknown field"):
+        Slam2DConfig.from_dict({"frontend": {"max_rang": 1.0}})
+    with pytest.raises(ConfigError, match="expected a number"):
+        Slam2DConfig.from_dict({"grid": {"resolution_m": "fine"}})
