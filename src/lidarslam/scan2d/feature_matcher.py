@@ -25,6 +25,7 @@ from numpy.typing import NDArray
 from lidarslam.errors import MatchError
 from lidarslam.geometry import SE2
 from lidarslam.scan2d.features import FeatureConfig, FeatureSet, extract_features
+from lidarslam.scan2d.point_refine import RefineConfig, RefineResult, refine_points
 from lidarslam.scan2d.result import MatchResult
 from lidarslam.scan2d.scan import LaserScan
 
@@ -39,7 +40,7 @@ class FeatureMatcherConfig:
     """
 
     features: FeatureConfig = field(default_factory=FeatureConfig)
-    max_iterations: int = 30
+    max_iterations: int = 15
     gate_decay: float = 0.5  # the gates shrink at least by this factor every iteration
     gate_dist_start_m: float = 1.0
     gate_dist_end_m: float = 0.2
@@ -52,11 +53,12 @@ class FeatureMatcherConfig:
     kernel_end_m: float = 0.03
     corner_weight: float = 1.0  # a corner's two residuals weigh this much relative to a line endpoint's
     angle_cost_m: float = 0.5  # association cost: distance + this times |sin| of the orientation difference
-    converge_trans_m: float = 5e-4
-    converge_rot_deg: float = 0.02
+    converge_trans_m: float = 1e-3  # the point refinement takes it from there
+    converge_rot_deg: float = 0.03
     degeneracy_ratio: float = 1e-3  # smallest / largest eigenvalue of the scaled normal matrix
-    damping: float = 1e-6  # Levenberg damping relative to the normal matrix's scaled trace
+    damping: float = 1e-3  # Levenberg damping relative to the normal matrix's scaled trace
     min_weight: float = 0.1  # features lighter than this are not matched
+    refine: RefineConfig | None = field(default_factory=RefineConfig)  # None: features only
 
 
 @dataclass(frozen=True)
@@ -196,31 +198,17 @@ def _associate_and_linearise(
     return _Assoc(ci, ri, res, cc, rc, cres, J.T @ Jw, Jw.T @ r, float(w @ (r * r)), int(r.size))
 
 
-def _damped_step(H: FloatArray, g: FloatArray, radius: float, damping: float) -> tuple[float, float, float]:
-    """Solve (H + lambda D) delta = -g, D the scaled identity, so unconstrained directions do not move.
+def _truncated_step(H: FloatArray, g: FloatArray, scale: FloatArray, ratio: float) -> tuple[float, float, float]:
+    """Gauss-Newton step in the directions the features constrain (rotation scaled by the scene radius).
 
-    A 3x3 system: Cramer's rule on Python floats is several times faster than a LAPACK call here.
+    Directions whose eigenvalue is below ``ratio`` times the largest do not move: a corridor's features
+    leave the pose along it at the initial guess instead of drifting on noise.
     """
-    (a, b, c), (_, e, f), (_, _, i) = H.tolist()
-    g0, g1, g2 = g.tolist()
-    r2 = radius * radius
-    lam = damping * (a + e + i / r2) + 1e-300
-    a, e, i = a + lam, e + lam, i + lam * r2
-    # symmetric: H = [[a, b, c], [b, e, f], [c, f, i]]
-    A = e * i - f * f
-    B = c * f - b * i
-    C = b * f - c * e
-    det = a * A + b * B + c * C
-    if not math.isfinite(det) or abs(det) < 1e-300:
-        return 0.0, 0.0, 0.0
-    E = a * i - c * c
-    F = b * c - a * f
-    K = a * e - b * b
-    return (
-        -(A * g0 + B * g1 + C * g2) / det,
-        -(B * g0 + E * g1 + F * g2) / det,
-        -(C * g0 + F * g1 + K * g2) / det,
-    )
+    evals, evecs = np.linalg.eigh(H * scale[:, None] * scale[None, :])
+    strong = evals > ratio * max(float(evals[-1]), 1e-300)
+    proj = (evecs.T @ (g * scale))[strong] / evals[strong]
+    d = -scale * (evecs[:, strong] @ proj)
+    return float(d[0]), float(d[1]), float(d[2])
 
 
 def match_features(
@@ -254,6 +242,7 @@ def match_features(
     inv_len = 1.0 / np.maximum(cur.line_lengths, 1e-9)
     pts = np.concatenate((cur.line_endpoints.reshape(-1, 2), cur.corner_points))
     radius = max(float(np.sqrt(np.mean(pts**2) * 2.0)), 0.5)  # scales rotation against translation
+    scale = np.array([1.0, 1.0, 1.0 / radius])
     x, y, th = T.x, T.y, T.theta
     converged = False
     it = 0
@@ -265,7 +254,8 @@ def match_features(
     span_a = cfg.gate_angle_start_deg - cfg.gate_angle_end_deg
     span_c = cfg.corner_gate_start_m - cfg.corner_gate_end_m
     span_k = cfg.kernel_start_m - cfg.kernel_end_m
-    for it in range(1, cfg.max_iterations + 1):
+    for iteration in range(1, cfg.max_iterations + 1):
+        it = iteration
         gates = (
             cfg.gate_dist_end_m + level * span_d,
             math.sin(math.radians(cfg.gate_angle_end_deg + level * span_a)),
@@ -276,7 +266,7 @@ def match_features(
         if step is None:
             break
         assoc = step
-        dx, dy, dth = _damped_step(step.H, step.g, radius, cfg.damping)
+        dx, dy, dth = _truncated_step(step.H, step.g, scale, cfg.degeneracy_ratio)
         x, y, th = x + dx, y + dy, th + dth
         moved = math.hypot(dx, dy) + radius * abs(dth)
         if level == 0.0 and math.hypot(dx, dy) < cfg.converge_trans_m and abs(dth) < conv_rot:
@@ -288,7 +278,15 @@ def match_features(
             level = 0.0
     if assoc is None:
         return _failed(T, it, counts, "no feature of the current scan matched the reference")
-    return _result(SE2(x, y, th), assoc, rp, ref, cur, it, converged, radius, counts, cfg)
+    T_est = SE2(x, y, th)
+    refined = None
+    if cfg.refine and ref.points.shape[0] and cur.points.shape[0]:
+        refined = refine_points(
+            ref.points, ref.normals, ref.bearings, ref.origin, cur.points, T_est, radius, cfg.damping, cfg.refine
+        )
+        if refined is not None:
+            T_est = refined.T_ref_cur
+    return _result(T_est, assoc, refined, rp, ref, cur, it, converged, radius, counts, cfg)
 
 
 def _failed(T: SE2, iterations: int, counts: dict[str, object], reason: str) -> MatchResult:
@@ -298,30 +296,47 @@ def _failed(T: SE2, iterations: int, counts: dict[str, object], reason: str) -> 
     )
 
 
+def _eigen_ratio(H: FloatArray, S: FloatArray) -> tuple[float, FloatArray]:
+    """Smallest over largest eigenvalue of the scaled normal matrix, and the weakest direction (scaled back)."""
+    evals, evecs = np.linalg.eigh(H * S[:, None] * S[None, :])
+    top = max(float(evals[-1]), 1e-300)
+    weak = evecs[:, 0] * S
+    return float(evals[0]) / top, weak / np.linalg.norm(weak)
+
+
 def _result(
-    T: SE2, a: _Assoc, rp: _Ref, ref: FeatureSet, cur: FeatureSet, iterations: int, converged: bool,
-    radius: float, counts: dict[str, object], cfg: FeatureMatcherConfig,
+    T: SE2, a: _Assoc, refined: RefineResult | None, rp: _Ref, ref: FeatureSet, cur: FeatureSet,
+    iterations: int, converged: bool, radius: float, counts: dict[str, object], cfg: FeatureMatcherConfig,
 ) -> MatchResult:
-    """Matched features, covariance (inverse normal matrix times residual variance), degeneracy verdict."""
+    """Matched features, covariance (inverse normal matrix times residual variance), degeneracy verdict.
+
+    The verdict is the point refinement's when it ran (it saw every return), else the features'.
+    """
     sigma2 = a.sq_res / max(a.n_res - 3, 1)
     S = np.array([1.0, 1.0, 1.0 / radius])
-    evals, evecs = np.linalg.eigh(a.H * S[:, None] * S[None, :])
-    top = max(float(evals[-1]), 1e-300)
-    ratio = float(evals[0]) / top
-    degenerate = ratio < cfg.degeneracy_ratio
+    ratio, weak = _eigen_ratio(a.H, S)
     details: dict[str, object] = {
         **counts, "matched_lines": int(a.line_cur.size), "matched_corners": int(a.corner_cur.size),
-        "eigen_ratio": ratio, "scene_radius_m": radius,
+        "eigen_ratio": ratio, "scene_radius_m": radius, "feature_iterations": iterations,
     }
+    if refined is not None:
+        ratio, weak = _eigen_ratio(refined.H, S)
+        details.update(
+            refine_iterations=refined.iterations, refine_matched=refined.matched, refine_used=refined.used,
+            refine_rmse_m=refined.rmse_m, refine_eigen_ratio=ratio,
+        )
+        iterations += refined.iterations
+    degenerate = ratio < cfg.degeneracy_ratio
+    # covariance: inverse weighted normal matrix times the residual variance, of the stage that set the pose
+    H_used = a.H
+    if refined is not None:
+        H_used, sigma2 = refined.H, refined.rmse_m**2
+    cov = np.asarray(np.linalg.pinv(H_used) * sigma2, dtype=np.float64)
     if degenerate:
-        weak = evecs[:, 0] * S
-        weak = weak / np.linalg.norm(weak)
         # nothing is known along the weak direction: the covariance says so too
-        cov = np.linalg.pinv(a.H) * sigma2 + 1e6 * np.outer(weak, weak)
+        cov = cov + 1e6 * np.outer(weak, weak)
         details["weak_direction"] = [float(v) for v in weak]
         details["reason"] = "the matched features do not constrain every direction"
-    else:
-        cov = np.linalg.inv(a.H) * sigma2
     # correspondences: current endpoints and their feet on the reference lines; corners to corners
     n = np.repeat(rp.normal[a.line_ref], 2, axis=0)
     q_lines = T.apply(cur.line_endpoints[a.line_cur].reshape(-1, 2))

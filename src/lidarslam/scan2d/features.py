@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 from lidarslam.errors import ScanError
 from lidarslam.geometry import SE2
 from lidarslam.scan2d.scan import LaserScan
-from lidarslam.scan2d.segment import SegmentConfig, fit_lines, segment_points
+from lidarslam.scan2d.segment import Segmentation, SegmentConfig, segment_points
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
@@ -80,6 +80,9 @@ class FeatureSet:
     line_counts: (L,) points fitted; line_weights: (L,) reliability in (0, 1].
     corner_points: (C, 2) metres; corner_lines: (C, 2) indices into the lines (-1 once a line is dropped);
     corner_angles: (C,) angle between the two lines in (0, pi), radians; corner_weights: (C,) in (0, 1].
+    points / normals: (P, 2) the scan's valid points and unit normals (zero where unknown), for a final
+        point-level refinement; bearings: (P,) their beam angles in the sensor frame, ascending;
+        origin: the sensor's pose in this set's frame (None for a union of several scans).
     """
 
     line_endpoints: FloatArray = field(default_factory=lambda: _empty_f(0, 2, 2))
@@ -92,6 +95,10 @@ class FeatureSet:
     corner_lines: IntArray = field(default_factory=lambda: np.zeros((0, 2), dtype=np.intp))
     corner_angles: FloatArray = field(default_factory=lambda: _empty_f(0))
     corner_weights: FloatArray = field(default_factory=lambda: _empty_f(0))
+    points: FloatArray = field(default_factory=lambda: _empty_f(0, 2))
+    normals: FloatArray = field(default_factory=lambda: _empty_f(0, 2))
+    bearings: FloatArray = field(default_factory=lambda: _empty_f(0))
+    origin: SE2 | None = None
 
     @property
     def line_count(self) -> int:
@@ -138,6 +145,8 @@ class FeatureSet:
         return FeatureSet(
             ends, angles, self.line_lengths, self.line_rms, self.line_counts, self.line_weights,
             corners, self.corner_lines, self.corner_angles, self.corner_weights,
+            self.points @ R + np.array([T.x, T.y]), self.normals @ R, self.bearings,
+            None if self.origin is None else T @ self.origin,
         )
 
     def filtered(self, min_weight: float) -> FeatureSet:
@@ -153,11 +162,15 @@ class FeatureSet:
             self.line_endpoints[keep], self.line_angles[keep], self.line_lengths[keep], self.line_rms[keep],
             self.line_counts[keep], self.line_weights[keep], self.corner_points[keep_c],
             remap[cl], self.corner_angles[keep_c], self.corner_weights[keep_c],
+            self.points, self.normals, self.bearings, self.origin,
         )
 
     @staticmethod
     def concat(sets: Sequence[FeatureSet]) -> FeatureSet:
-        """One set holding every feature of ``sets`` (all in one frame), e.g. a local map of keyframes."""
+        """One set holding every feature of ``sets`` (all in one frame), e.g. a local map of keyframes.
+
+        The union has no single sensor origin: its points are refined against by nearest neighbours.
+        """
         if not sets:
             return FeatureSet()
         offsets = np.cumsum([0] + [fs.line_count for fs in sets[:-1]])
@@ -175,6 +188,10 @@ class FeatureSet:
             np.concatenate(corner_lines).astype(np.intp).reshape(-1, 2),
             np.concatenate([fs.corner_angles for fs in sets]),
             np.concatenate([fs.corner_weights for fs in sets]),
+            np.concatenate([fs.points for fs in sets]),
+            np.concatenate([fs.normals for fs in sets]),
+            np.concatenate([fs.bearings for fs in sets]),
+            sets[0].origin if len(sets) == 1 else None,
         )
 
 
@@ -249,7 +266,31 @@ def extract_features(scan: LaserScan | NDArray[np.float64], config: FeatureConfi
     w = w[keep]
     beam_step = step if step is not None else math.radians(0.5)
     corners = _corners(ends, angles, w, seg.clusters[keep], beam_step, cfg)
-    return FeatureSet(ends, angles, length[keep], lines.rms[keep], lines.counts[keep], w, *corners)
+    points, normals, bearings = _point_normals(seg, starts[keep], stops[keep], c[keep], s[keep])
+    return FeatureSet(
+        ends, angles, length[keep], lines.rms[keep], lines.counts[keep], w, *corners,
+        points, normals, bearings, SE2.identity(),
+    )
+
+
+def _point_normals(
+    seg: Segmentation, starts: IntArray, stops: IntArray, cos_l: FloatArray, sin_l: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Points sorted by bearing with unit normals: their line's where they lie on one, else the local chord's."""
+    t = seg.tangents
+    norm = np.hypot(t[:, 0], t[:, 1])
+    inv = np.where(norm > 0.0, 1.0 / np.maximum(norm, 1e-12), 0.0)
+    normals = np.empty_like(t)
+    normals[:, 0] = -t[:, 1] * inv
+    normals[:, 1] = t[:, 0] * inv
+    if starts.size:
+        counts = stops - starts
+        offsets = np.cumsum(counts) - counts
+        idx = np.arange(int(counts.sum())) + np.repeat(starts - offsets, counts)
+        normals[idx, 0] = np.repeat(-sin_l, counts)
+        normals[idx, 1] = np.repeat(cos_l, counts)
+    order = np.argsort(seg.bearings, kind="stable")
+    return seg.points[order], normals[order], seg.bearings[order]
 
 
 def _corners(

@@ -76,6 +76,8 @@ class Segmentation:
     clusters: (S,) the breakpoint-delimited cluster each piece belongs to (pieces of one cluster touch).
     sigma: (N,) metres, the estimated range noise at each point.
     prefix: (N + 1, 5) :func:`prefix_moments` of the points, for fitting lines to any index range.
+    tangents: (N, 2) the local direction of the scan at each point (a chord across it), not normalised.
+    bearings: (N,) radians, each point's beam angle in the sensor frame.
     lines: the total-least-squares lines of the pieces (set by :func:`segment_points`).
     """
 
@@ -85,6 +87,8 @@ class Segmentation:
     clusters: IntArray
     sigma: FloatArray
     prefix: FloatArray
+    tangents: FloatArray
+    bearings: FloatArray
     lines: LineMoments | None = None
 
     @property
@@ -163,11 +167,11 @@ def breakpoint_mask(
 def slope_differences(
     points: FloatArray, ranges: FloatArray, sigma: FloatArray, first: IntArray, last: IntArray, step: float,
     config: SegmentConfig,
-) -> tuple[FloatArray, IntArray]:
+) -> tuple[FloatArray, IntArray, FloatArray]:
     """(N,) radians: the turn between the chord into and the chord out of each point (0 at cluster ends).
 
     first / last: (N,) index of the first / last point of each point's cluster.
-    Also returns the (N,) chord lengths in points.
+    Also returns the (N,) chord lengths in points and the (N, 2) local tangents (not normalised).
     """
     chord = np.maximum(config.chord_min_m, config.chord_noise_factor * sigma)
     spacing = np.maximum(ranges * step, 1e-6)
@@ -180,7 +184,7 @@ def slope_differences(
     cross = b[:, 0] * f[:, 1] - b[:, 1] * f[:, 0]
     dot = b[:, 0] * f[:, 0] + b[:, 1] * f[:, 1]
     # at a cluster's ends a chord is empty and arctan2(0, 0) = 0: no turn there
-    return np.abs(np.arctan2(cross, dot)), k
+    return np.abs(np.arctan2(cross, dot)), k, b + f
 
 
 def _corner_points(turn: FloatArray, k: IntArray, threshold: float) -> IntArray:
@@ -292,14 +296,15 @@ def segment_points(
     cl_starts = np.concatenate(([0], cut))
     cl_ends = np.concatenate((cut, [n]))
     cl_of_point = np.repeat(np.arange(cl_starts.size), cl_ends - cl_starts)
-    turn, k = slope_differences(pts, ranges, sigma, cl_starts[cl_of_point], cl_ends[cl_of_point] - 1, step, cfg)
+    first, last = cl_starts[cl_of_point], cl_ends[cl_of_point] - 1
+    turn, k, tangents = slope_differences(pts, ranges, sigma, first, last, step, cfg)
     corners = _corner_points(turn, k, math.radians(cfg.corner_threshold_deg))
     # pieces: clusters cut at the corner points, the corner point itself excluded
     starts = np.sort(np.concatenate((cl_starts, corners + 1)))
     ends = np.sort(np.concatenate((cl_ends, corners)))
     keep = ends > starts
     starts, ends = starts[keep], ends[keep]
-    seg = Segmentation(pts, starts, ends, cl_of_point[starts], sigma, prefix_moments(pts))
+    seg = Segmentation(pts, starts, ends, cl_of_point[starts], sigma, prefix_moments(pts), tangents, bear)
     lines = fit_lines(seg.prefix, seg.starts, seg.ends)
     for _ in range(cfg.split_passes):
         pieces = _split_pass(seg, lines, cfg)

@@ -1,0 +1,158 @@
+"""Final point-level refinement of a feature match: point-to-line on the raw returns.
+
+The feature stage gives a pose within a few centimetres; a few Gauss-Newton steps of every current return
+against the reference's local lines (its fitted wall where the return lies on one, else the local chord)
+take in the clutter and short structures that make no reliable feature. When the reference is one scan the
+association is projective (Diosi & Kleeman's polar matching: the reference return at the nearest bearing, a
+``searchsorted`` on its sorted bearings, O(N)); a union of scans falls back to nearest neighbours.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+from lidarslam.geometry import SE2
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    """Point refinement parameters (metres)."""
+
+    iterations: int = 4
+    max_points: int = 240  # current returns used (an even stride through the scan)
+    gate_m: float = 0.3  # a return farther than this from its reference point is not matched
+    kernel_m: float = 0.03  # Cauchy kernel scale of the point-to-line residuals
+    converge_trans_m: float = 3e-4
+    converge_rot_deg: float = 0.01
+
+
+@dataclass(frozen=True)
+class RefineResult:
+    """The refined pose and the last normal equations (for the degeneracy verdict)."""
+
+    T_ref_cur: SE2
+    H: FloatArray
+    matched: int
+    used: int
+    iterations: int
+    rmse_m: float
+
+
+def damped_solve(H: FloatArray, g: FloatArray, radius: float, damping: float) -> tuple[float, float, float]:
+    """Solve (H + lambda D) delta = -g with D = diag(1, 1, radius^2), lambda = damping x scaled trace.
+
+    Directions the data barely constrain do not move. A 3x3 system: Cramer's rule on Python floats is
+    several times faster than a LAPACK call at this size.
+    """
+    (a, b, c), (_, e, f), (_, _, i) = H.tolist()
+    g0, g1, g2 = g.tolist()
+    r2 = radius * radius
+    lam = damping * (a + e + i / r2) + 1e-300
+    a, e, i = a + lam, e + lam, i + lam * r2
+    A = e * i - f * f
+    B = c * f - b * i
+    C = b * f - c * e
+    det = a * A + b * B + c * C
+    if not math.isfinite(det) or abs(det) < 1e-300:
+        return 0.0, 0.0, 0.0
+    E = a * i - c * c
+    F = b * c - a * f
+    K = a * e - b * b
+    return (
+        -(A * g0 + B * g1 + C * g2) / det,
+        -(B * g0 + E * g1 + F * g2) / det,
+        -(C * g0 + F * g1 + K * g2) / det,
+    )
+
+
+def refine_points(
+    ref_points: FloatArray,
+    ref_normals: FloatArray,
+    ref_bearings: FloatArray | None,
+    ref_origin: SE2 | None,
+    cur_points: FloatArray,
+    T_ref_cur: SE2,
+    radius: float,
+    damping: float,
+    config: RefineConfig | None = None,
+) -> RefineResult | None:
+    """Refine ``T_ref_cur`` by point-to-line Gauss-Newton; None when too few returns match.
+
+    ref_points / ref_normals: (P, 2) in the reference frame (normals unit, zero where unknown);
+    ref_bearings: (P,) ascending beam angles in the reference sensor's frame, whose pose in the reference
+    frame is ``ref_origin`` (None: nearest-neighbour association); cur_points: (M, 2) current frame.
+    """
+    cfg = config or RefineConfig()
+    if ref_points.shape[0] < 3 or cur_points.shape[0] < 3:
+        return None
+    stride = max(1, math.ceil(cur_points.shape[0] / cfg.max_points))
+    pc = cur_points[::stride]
+    projective = ref_origin is not None and ref_bearings is not None
+    if projective:
+        assert ref_origin is not None and ref_bearings is not None
+        # work in the reference sensor's frame, where bearings index the returns
+        O_inv = ref_origin.inverse()
+        rpts = O_inv.apply(ref_points)
+        c0, s0 = math.cos(O_inv.theta), math.sin(O_inv.theta)
+        rn = ref_normals @ np.array([[c0, s0], [-s0, c0]])
+        T = O_inv @ T_ref_cur
+        last = ref_points.shape[0] - 1
+        tree = None
+    else:
+        rpts, rn, T = ref_points, ref_normals, T_ref_cur
+        tree = cKDTree(ref_points)
+    x, y, th = T.x, T.y, T.theta
+    gate2 = cfg.gate_m * cfg.gate_m
+    inv_k2 = 1.0 / (cfg.kernel_m * cfg.kernel_m)
+    conv_rot = math.radians(cfg.converge_rot_deg)
+    H = np.zeros((3, 3))
+    matched = 0
+    rmse = float("nan")
+    it = 0
+    for iteration in range(1, cfg.iterations + 1):
+        it = iteration
+        c, s = math.cos(th), math.sin(th)
+        lever = pc @ np.array([[c, s], [-s, c]])
+        q = lever + np.array([x, y])
+        if tree is None:
+            beta = np.arctan2(q[:, 1], q[:, 0])
+            j = np.clip(np.searchsorted(ref_bearings, beta), 1, last)  # type: ignore[arg-type]
+            prev_closer = (beta - ref_bearings[j - 1]) < (ref_bearings[j] - beta)  # type: ignore[index]
+            j -= prev_closer
+        else:
+            _, j = tree.query(q, k=1)
+        d = q - rpts[j]
+        n = rn[j]
+        r = d[:, 0] * n[:, 0] + d[:, 1] * n[:, 1]
+        ok = (d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]) < gate2
+        w = ok / (1.0 + r * r * inv_k2)
+        matched = int(np.count_nonzero(ok))
+        if matched < 6:
+            return None
+        J = np.empty((pc.shape[0], 3))
+        J[:, 0] = n[:, 0]
+        J[:, 1] = n[:, 1]
+        J[:, 2] = n[:, 1] * lever[:, 0] - n[:, 0] * lever[:, 1]
+        Jw = J * w[:, None]
+        H = J.T @ Jw
+        dx, dy, dth = damped_solve(H, Jw.T @ r, radius, damping)
+        x, y, th = x + dx, y + dy, th + dth
+        rmse = math.sqrt(float(r[ok] @ r[ok]) / matched)
+        if math.hypot(dx, dy) < cfg.converge_trans_m and abs(dth) < conv_rot:
+            break
+    T_out = SE2(x, y, th)
+    if projective:
+        assert ref_origin is not None
+        T_out = ref_origin @ T_out
+        # the normal matrix back in the reference frame: rotate its translation block
+        c0, s0 = math.cos(ref_origin.theta), math.sin(ref_origin.theta)
+        Rb = np.array([[c0, -s0, 0.0], [s0, c0, 0.0], [0.0, 0.0, 1.0]])
+        H = Rb @ H @ Rb.T
+    return RefineResult(T_ref_cur=T_out, H=H, matched=matched, used=int(pc.shape[0]), iterations=it, rmse_m=rmse)
