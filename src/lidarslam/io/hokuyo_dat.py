@@ -6,7 +6,8 @@ left and right wheel encoder ticks, further robot status fields, then (after a d
 360/1024 deg apart, centred on the laser's x axis, counter-clockwise.
 
 Odometry is dead-reckoned from the tick increments of a differential drive (4000 ticks a wheel turn,
-77 mm wheel radius, 165 mm half axle) with the midpoint rule; the laser sits 145 mm ahead of the axle.
+77 mm wheel radius, 165 mm half axle), each step an exact circular arc (constant wheel speeds within
+it); the laser sits 145 mm ahead of the axle.
 """
 
 from __future__ import annotations
@@ -52,16 +53,18 @@ def urg_angles(beams: int = URG_BEAMS) -> NDArray[np.float64]:
 def differential_drive(
     left_ticks: NDArray[np.float64], right_ticks: NDArray[np.float64], config: HokuyoDatConfig
 ) -> list[SE2]:
-    """Odometry poses (N,) of the base from cumulative wheel ticks (N,), starting at the origin."""
+    """Odometry poses (N,) of the base from cumulative wheel ticks (N,), starting at the origin; each step is
+    the arc driven at constant wheel speeds."""
     metres_per_tick = 2.0 * math.pi * config.wheel_radius_m / config.ticks_per_turn
     dl = np.diff(left_ticks) * metres_per_tick
     dr = np.diff(right_ticks) * metres_per_tick
     ds = 0.5 * (dl + dr)
     dtheta = (dr - dl) / (2.0 * config.half_axle_m)
     theta = np.concatenate(([0.0], np.cumsum(dtheta)))
-    mid = theta[:-1] + 0.5 * dtheta  # the heading halfway through each step
-    x = np.concatenate(([0.0], np.cumsum(ds * np.cos(mid))))
-    y = np.concatenate(([0.0], np.cumsum(ds * np.sin(mid))))
+    mid = theta[:-1] + 0.5 * dtheta  # the chord of an arc points along the heading halfway through it
+    chord = ds * np.sinc(dtheta / (2.0 * np.pi))  # 2 R sin(dtheta / 2) for an arc of length ds
+    x = np.concatenate(([0.0], np.cumsum(chord * np.cos(mid))))
+    y = np.concatenate(([0.0], np.cumsum(chord * np.sin(mid))))
     return [SE2(float(a), float(b), float(c)) for a, b, c in zip(x, y, theta, strict=True)]
 
 

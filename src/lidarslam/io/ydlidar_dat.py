@@ -39,12 +39,13 @@ class YdlidarDatConfig:
 
 def integrate_odometry(dist: NDArray[np.float64], dtheta: NDArray[np.float64]) -> list[SE2]:
     """Poses (N,) from per-step travel (N,) metres and turn (N,) rad (step i moves from pose i-1 to i;
-    step 0 is ignored), moving along the heading halfway through the turn."""
+    step 0 is ignored), each step a circular arc."""
     poses = [SE2.identity()]
     for d, dth in zip(dist[1:], dtheta[1:], strict=True):
         last = poses[-1]
         mid = last.theta + 0.5 * float(dth)
-        poses.append(SE2(last.x + float(d) * math.cos(mid), last.y + float(d) * math.sin(mid), last.theta + float(dth)))
+        chord = float(d) * float(np.sinc(float(dth) / (2.0 * math.pi)))  # the chord of an arc of length d
+        poses.append(SE2(last.x + chord * math.cos(mid), last.y + chord * math.sin(mid), last.theta + float(dth)))
     return poses
 
 
