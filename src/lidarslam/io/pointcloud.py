@@ -75,7 +75,7 @@ def read_ply(path: str | Path) -> PointCloud:
     except OSError as err:
         raise ReaderError(f"{p}: cannot read PLY: {err.strerror}") from err
     end = raw.find(b"end_header")
-    if not raw.startswith(b"ply") or end < 0:
+    if not raw.startswith(b"ply") or end < 0 or raw.find(b"\n", end) < 0:
         raise ReaderError(f"{p}: not a PLY file (no 'ply' magic or end_header)")
     header_lines = raw[:end].decode("ascii", errors="replace").splitlines()
     body = raw[raw.index(b"\n", end) + 1:]
@@ -85,6 +85,10 @@ def read_ply(path: str | Path) -> PointCloud:
         parts = line.split()
         if not parts:
             continue
+        if parts[0] in ("format", "element", "property") and len(parts) < (2 if parts[0] == "format" else 3):
+            raise ReaderError(f"{p}:{lineno}: incomplete PLY header line {line[:80]!r}")
+        if parts[0] == "element" and not parts[2].isdigit():
+            raise ReaderError(f"{p}:{lineno}: PLY element count {parts[2][:40]!r} is not a non-negative integer")
         if parts[0] == "format":
             fmt = parts[1]
         elif parts[0] == "element":
@@ -115,6 +119,8 @@ def read_ply(path: str | Path) -> PointCloud:
         cols = {n: table[:, i] for i, n in enumerate(names)}
     elif fmt in ("binary_little_endian", "binary_big_endian"):
         order = "<" if fmt == "binary_little_endian" else ">"
+        if len(set(names)) != len(names):
+            raise ReaderError(f"{p}: vertex element repeats a property name ({', '.join(names)})")
         dtype = np.dtype([(n, order + t) for n, t in props])
         if len(body) < dtype.itemsize * count:
             raise ReaderError(f"{p}: truncated: {count} vertices need {dtype.itemsize * count} bytes, got {len(body)}")
@@ -178,12 +184,20 @@ def read_pcd(path: str | Path) -> PointCloud:
         if key not in header:
             raise ReaderError(f"{p}: PCD header lacks {key}")
     fields = header["FIELDS"]
-    counts = [int(c) for c in header.get("COUNT", ["1"] * len(fields))]
-    if any(c != 1 for c in counts):
-        raise ReaderError(f"{p}: PCD fields with COUNT > 1 are not supported")
+    counts = header.get("COUNT", ["1"] * len(fields))
+    if any(c != "1" for c in counts):
+        raise ReaderError(f"{p}: PCD fields with COUNT other than 1 are not supported (COUNT {' '.join(counts)[:80]})")
+    if len(header["POINTS"]) != 1 or not header["POINTS"][0].isdigit() or len(header["DATA"]) != 1:
+        raise ReaderError(f"{p}: PCD POINTS must be one non-negative integer and DATA one word")
     n = int(header["POINTS"][0])
     kind = {"F": "f", "I": "i", "U": "u"}
-    dtype = np.dtype([(f, "<" + kind[t] + s) for f, s, t in zip(fields, header["SIZE"], header["TYPE"], strict=True)])
+    types = {("f", "4"), ("f", "8")} | {(k, s) for k in "iu" for s in "1248"}
+    layout = list(zip(fields, header["SIZE"], [kind.get(t, "?") for t in header["TYPE"]], strict=False))
+    if len({len(fields), len(header["SIZE"]), len(header["TYPE"]), len(counts)}) != 1 or len(set(fields)) != len(fields):
+        raise ReaderError(f"{p}: PCD FIELDS, SIZE, TYPE and COUNT must list the same number of distinct fields")
+    if any((t, s) not in types for _, s, t in layout):
+        raise ReaderError(f"{p}: PCD field types {header['TYPE']} of sizes {header['SIZE']} are not supported")
+    dtype = np.dtype([(f, "<" + t + s) for f, s, t in layout])
     mode = header["DATA"][0]
     if mode == "ascii":
         text = raw[pos:].decode("ascii", errors="replace").split("\n")[:n]
