@@ -193,7 +193,8 @@ def read_pcd(path: str | Path) -> PointCloud:
     kind = {"F": "f", "I": "i", "U": "u"}
     types = {("f", "4"), ("f", "8")} | {(k, s) for k in "iu" for s in "1248"}
     layout = list(zip(fields, header["SIZE"], [kind.get(t, "?") for t in header["TYPE"]], strict=False))
-    if len({len(fields), len(header["SIZE"]), len(header["TYPE"]), len(counts)}) != 1 or len(set(fields)) != len(fields):
+    lengths = {len(fields), len(header["SIZE"]), len(header["TYPE"]), len(counts)}
+    if len(lengths) != 1 or len(set(fields)) != len(fields):
         raise ReaderError(f"{p}: PCD FIELDS, SIZE, TYPE and COUNT must list the same number of distinct fields")
     if any((t, s) not in types for _, s, t in layout):
         raise ReaderError(f"{p}: PCD field types {header['TYPE']} of sizes {header['SIZE']} are not supported")
