@@ -1,0 +1,169 @@
+"""The feature matcher: known transforms on simulated scans, degeneracy, partial segments, bad input."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from lidarslam.errors import MatchError
+from lidarslam.geometry import SE2
+from lidarslam.scan2d.feature_matcher import FeatureMatcherConfig, match_features, match_scans_features
+from lidarslam.scan2d.features import FeatureSet, extract_features
+from lidarslam.scan2d.matcher import match
+from lidarslam.sim import sensors, simulate_scan, worlds
+
+OFFICE = worlds.office()
+PATH = worlds.office_path(14)
+
+
+def _pose_error(est: SE2, truth: SE2) -> tuple[float, float]:
+    e = est.inverse() @ truth
+    return math.hypot(e.x, e.y), abs(math.degrees(e.theta))
+
+
+def _perturbed(truth: SE2, rng: np.random.Generator) -> SE2:
+    return SE2(
+        truth.x + rng.uniform(-0.1, 0.1), truth.y + rng.uniform(-0.1, 0.1),
+        truth.theta + math.radians(rng.uniform(-5.0, 5.0)),
+    )
+
+
+@pytest.mark.parametrize("sensor", [sensors.SICK_LMS, sensors.HOKUYO_URG, sensors.RPLIDAR_A2], ids=lambda s: s.name)
+def test_recovers_simulated_motion_from_a_bad_guess(sensor: object) -> None:
+    rng = np.random.default_rng(7)
+    scans = [simulate_scan(OFFICE, sensor, p, rng) for p in PATH[:8]]  # type: ignore[arg-type]
+    errors = []
+    for a, b in zip(scans[:-1], scans[1:], strict=True):
+        assert a.pose is not None and b.pose is not None
+        truth = a.pose.inverse() @ b.pose
+        res = match_scans_features(a, b, _perturbed(truth, rng))
+        assert res.method == "features"
+        assert 0.0 < res.score <= 1.0
+        assert res.matched_ref.shape == res.matched_cur.shape and res.residuals.shape == (res.matched_ref.shape[0],)
+        assert res.covariance.shape == (3, 3) and np.allclose(res.covariance, res.covariance.T)
+        errors.append(_pose_error(res.T_ref_cur, truth))
+    err = np.array(errors)
+    assert np.median(err[:, 0]) < 0.02 and np.median(err[:, 1]) < 0.3
+    assert np.all(err[:, 0] < 0.05) and np.all(err[:, 1] < 1.0), err
+
+
+def test_features_only_stage_is_accurate_on_noise_free_scans() -> None:
+    rng = np.random.default_rng(1)
+    sick = sensors.SICK_LMS.with_(sigma_abs_m=0.0)
+    a, b = (simulate_scan(OFFICE, sick, p, rng) for p in PATH[2:4])
+    assert a.pose is not None and b.pose is not None
+    truth = a.pose.inverse() @ b.pose
+    res = match_scans_features(a, b, _perturbed(truth, rng), FeatureMatcherConfig(refine=None))
+    t_err, r_err = _pose_error(res.T_ref_cur, truth)
+    assert t_err < 0.005 and r_err < 0.05
+    assert res.converged and not res.degenerate
+    assert res.details["matched_lines"] >= 3
+    assert float(np.max(res.residuals)) < 0.01
+
+
+def test_corridor_is_flagged_degenerate_along_its_axis() -> None:
+    world = worlds.corridor()
+    rng = np.random.default_rng(2)
+    a = simulate_scan(world, sensors.SICK_LMS, SE2(0.0, 0.1, 0.05), rng)
+    b = simulate_scan(world, sensors.SICK_LMS, SE2(0.5, 0.05, 0.08), rng)
+    assert a.pose is not None and b.pose is not None
+    truth = a.pose.inverse() @ b.pose
+    guess = SE2(truth.x + 0.3, truth.y + 0.05, truth.theta + 0.02)
+    res = match_scans_features(a, b, guess)
+    assert res.degenerate
+    weak = np.array(res.details["weak_direction"])  # type: ignore[arg-type]
+    axis = np.array([math.cos(a.pose.theta), -math.sin(a.pose.theta)])  # corridor x axis in the ref frame
+    assert abs(float(weak[:2] @ axis)) > 0.95
+    # what the walls constrain is right; along the corridor the guess is kept, not a confident wrong pose
+    e = res.T_ref_cur.inverse() @ truth
+    lateral = abs(float(np.array([e.x, e.y]) @ np.array([-axis[1], axis[0]])))
+    assert lateral < 0.02 and abs(math.degrees(e.theta)) < 0.3
+    along_shift = float((res.T_ref_cur.translation - guess.translation) @ axis)
+    assert abs(along_shift) < 0.05
+    assert res.covariance[:2, :2] @ axis @ axis > 1e3
+
+
+def _wall_set(segments: list[tuple[tuple[float, float], tuple[float, float]]]) -> FeatureSet:
+    ends = np.array(segments, dtype=np.float64)
+    d = ends[:, 1] - ends[:, 0]
+    n = len(segments)
+    return FeatureSet(
+        line_endpoints=ends, line_angles=np.arctan2(d[:, 1], d[:, 0]), line_lengths=np.hypot(d[:, 0], d[:, 1]),
+        line_rms=np.full(n, 0.005), line_counts=np.full(n, 40, dtype=np.intp), line_weights=np.ones(n),
+    )
+
+
+def test_segments_of_different_lengths_still_match() -> None:
+    # the reference sees three long walls; the current scan only pieces of them, shifted along the walls
+    ref = _wall_set([((4.0, -3.0), (4.0, 3.0)), ((4.0, 3.0), (-2.0, 3.0)), ((-2.0, -3.0), (4.0, -3.0))])
+    truth = SE2(0.12, -0.08, math.radians(3.0))
+    pieces_ref = _wall_set([((4.0, 1.5), (4.0, 2.6)), ((1.0, 3.0), (-1.5, 3.0)), ((2.5, -3.0), (3.2, -3.0))])
+    cur = pieces_ref.transformed(truth.inverse())
+    res = match_features(ref, cur, SE2.identity(), FeatureMatcherConfig(refine=None))
+    t_err, r_err = _pose_error(res.T_ref_cur, truth)
+    assert t_err < 1e-6 and r_err < 1e-5
+    assert res.details["matched_lines"] == 3
+    # both endpoints of each segment are used: six line correspondences, all on the reference lines
+    assert res.matched_cur.shape == (6, 2)
+    assert float(np.max(res.residuals)) < 1e-6
+
+
+def test_midpoint_would_not_suffice_both_endpoints_fix_rotation() -> None:
+    # two walls only (an L): rotation about the corner is fixed by the endpoints' distances
+    ref = _wall_set([((3.0, -2.0), (3.0, 2.0)), ((3.0, 2.0), (-1.0, 2.0))])
+    truth = SE2(-0.05, 0.04, math.radians(-4.0))
+    cur = _wall_set([((3.0, -1.0), (3.0, 1.5)), ((2.0, 2.0), (0.0, 2.0))]).transformed(truth.inverse())
+    res = match_features(ref, cur, None, FeatureMatcherConfig(refine=None))
+    t_err, r_err = _pose_error(res.T_ref_cur, truth)
+    assert t_err < 1e-6 and r_err < 1e-5 and not res.degenerate
+
+
+def test_union_of_scans_as_reference_map() -> None:
+    rng = np.random.default_rng(5)
+    scans = [simulate_scan(OFFICE, sensors.SICK_LMS, p, rng) for p in PATH[4:7]]
+    poses = [s.pose for s in scans]
+    assert all(p is not None for p in poses)
+    # a local map in the first scan's frame from the first two scans
+    local = FeatureSet.concat(
+        [extract_features(scans[0]), extract_features(scans[1]).transformed(poses[0].inverse() @ poses[1])]  # type: ignore[union-attr,operator]
+    )
+    truth = poses[0].inverse() @ poses[2]  # type: ignore[union-attr,operator]
+    res = match_features(local, extract_features(scans[2]), _perturbed(truth, rng))
+    t_err, r_err = _pose_error(res.T_ref_cur, truth)
+    assert t_err < 0.03 and r_err < 0.5
+
+
+def test_registry_dispatches_to_the_feature_matcher() -> None:
+    rng = np.random.default_rng(3)
+    a, b = (simulate_scan(OFFICE, sensors.SICK_LMS, p, rng) for p in PATH[:2])
+    assert a.pose is not None and b.pose is not None
+    truth = a.pose.inverse() @ b.pose
+    res = match(a, b, method="features", initial=truth)
+    assert res.method == "features"
+    assert _pose_error(res.T_ref_cur, truth)[0] < 0.03
+
+
+def test_empty_or_featureless_input() -> None:
+    walls = _wall_set([((3.0, -2.0), (3.0, 2.0)), ((3.0, 2.0), (-1.0, 2.0))])
+    with pytest.raises(MatchError, match="features in both scans"):
+        match_features(FeatureSet(), walls)
+    with pytest.raises(MatchError, match="features in both scans"):
+        match_features(walls, FeatureSet())
+    light = FeatureSet(**{**walls.__dict__, "line_weights": np.full(2, 0.01)})
+    res = match_features(walls, light)
+    assert not res.converged and res.degenerate and "min_weight" in str(res.details["reason"])
+    far = walls.transformed(SE2(20.0, 0.0, 0.0))
+    res = match_features(walls, far)
+    assert not res.converged and res.degenerate and "matched" in str(res.details["reason"])
+
+
+def test_single_wall_is_degenerate() -> None:
+    ref = _wall_set([((3.0, -2.0), (3.0, 2.0))])
+    cur = _wall_set([((3.0, -1.0), (3.0, 1.5))]).transformed(SE2(0.0, 0.0, 0.0))
+    res = match_features(ref, cur, SE2(0.02, 0.3, 0.0), FeatureMatcherConfig(refine=None))
+    assert res.degenerate
+    assert "weak_direction" in res.details
+    # the constrained directions are solved, the free one (along the wall, y) stays at the guess
+    assert abs(res.T_ref_cur.x) < 1e-6 and res.T_ref_cur.y == pytest.approx(0.3, abs=1e-6)
