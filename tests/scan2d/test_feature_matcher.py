@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -35,7 +36,7 @@ def test_recovers_simulated_motion_from_a_bad_guess(sensor: object) -> None:
     rng = np.random.default_rng(7)
     scans = [simulate_scan(OFFICE, sensor, p, rng) for p in PATH[:8]]  # type: ignore[arg-type]
     errors = []
-    for a, b in zip(scans[:-1], scans[1:], strict=True):
+    for a, b in itertools.pairwise(scans):
         assert a.pose is not None and b.pose is not None
         truth = a.pose.inverse() @ b.pose
         res = match_scans_features(a, b, _perturbed(truth, rng))
