@@ -53,10 +53,14 @@ class CorrelativeConfig:
     #: half-widths of the default search window around the initial guess
     window_xy_m: float = 0.25
     window_theta_rad: float = math.radians(7.0)
-    #: rotation step; None picks Olson's: the 95th-percentile current point moves one fine cell
+    #: rotation step; None picks Olson's rule: a current point at the ``reach_percentile`` range
+    #: moves one fine cell per step (the parabolic refinement recovers the rest)
     angular_step_rad: float | None = None
+    reach_percentile: float = 75.0
     max_angular_step_rad: float = math.radians(0.5)
     min_angular_step_rad: float = math.radians(0.05)
+    #: search with one current point per fine cell (points sharing a cell score alike)
+    thin_to_cells: bool = True
     #: fill reference segments between scan-order neighbours closer than this, metres
     max_segment_m: float = 0.5
     #: a current point within this of the reference after alignment counts as matched (residuals)
@@ -93,6 +97,14 @@ def densify_polyline(points: NDArray[np.float64], step_m: float, max_segment_m: 
     frac = rank / (fill[owner] + 1.0)
     extra = points[owner] + frac[:, None] * seg[owner]
     return np.vstack((points, extra))
+
+
+def thin_to_cells(points: NDArray[np.float64], cell_m: float) -> NDArray[np.float64]:
+    """The first point (in order) of each ``cell_m`` grid cell that holds any, order kept."""
+    cells = np.floor(points / cell_m).astype(np.int64)
+    key = cells[:, 0] * 4_000_003 + cells[:, 1]
+    _, first = np.unique(key, return_index=True)
+    return points[np.sort(first)]
 
 
 class CorrelativeMatcher:
@@ -190,7 +202,8 @@ class CorrelativeMatcher:
         half-width of the rotation window, radians (defaults from the config).
         """
         cfg = self.config
-        cur = check_points(cur_pts, "csm current", 3)
+        full = check_points(cur_pts, "csm current", 3)
+        cur = thin_to_cells(full, cfg.resolution_m) if cfg.thin_to_cells else full
         T0 = initial or SE2.identity()
         wxy = cfg.window_xy_m if window_xy_m is None else float(window_xy_m)
         wth = cfg.window_theta_rad if window_theta_rad is None else float(window_theta_rad)
@@ -247,19 +260,22 @@ class CorrelativeMatcher:
             if flat_bounds[cand[-1]] <= best[0]:
                 break
         best_score, bt, ba, bc = best
-        return self._finish(cur, T0, thetas, dtheta, (bt, ba, bc), best_score, int(bounds.size), wxy, wth, expanded)
+        return self._finish(
+            cur, full, T0, thetas, dtheta, (bt, ba, bc), best_score, int(bounds.size), wxy, wth, expanded
+        )
 
     def _angular_step(self, cur: NDArray[np.float64]) -> float:
         cfg = self.config
         if cfg.angular_step_rad is not None:
             return float(cfg.angular_step_rad)
-        reach = float(np.percentile(np.hypot(cur[:, 0], cur[:, 1]), 95))
+        reach = float(np.percentile(np.hypot(cur[:, 0], cur[:, 1]), cfg.reach_percentile))
         step = cfg.resolution_m / max(reach, 1e-6)
         return float(np.clip(step, cfg.min_angular_step_rad, cfg.max_angular_step_rad))
 
     def _finish(
         self,
         cur: NDArray[np.float64],
+        full: NDArray[np.float64],
         T0: SE2,
         thetas: NDArray[np.float64],
         dtheta: float,
@@ -315,7 +331,7 @@ class CorrelativeMatcher:
 
         if self._tree is None:
             self._tree = cKDTree(self.ref)
-        dist, idx = self._tree.query(T.apply(cur), k=1, distance_upper_bound=cfg.inlier_distance_m, workers=1)
+        dist, idx = self._tree.query(T.apply(full), k=1, distance_upper_bound=cfg.inlier_distance_m, workers=1)
         hit = np.isfinite(dist)
         return MatchResult(
             T_ref_cur=T,
@@ -326,10 +342,11 @@ class CorrelativeMatcher:
             degenerate=bool(degenerate),
             score=score,
             matched_ref=self.ref[idx[hit]],
-            matched_cur=cur[hit],
+            matched_cur=full[hit],
             residuals=dist[hit],
             details={
                 "log_likelihood": best_score,
+                "search_points": int(cur.shape[0]),
                 "angular_step_rad": dtheta,
                 "rotations": int(thetas.size),
                 "blocks": blocks,
