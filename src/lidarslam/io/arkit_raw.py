@@ -72,12 +72,16 @@ def read_arkit_raw(path: str | Path) -> Capture:
     if (root / "metadata.json").is_file():
         try:
             meta = json.loads((root / "metadata.json").read_text())
-        except (OSError, json.JSONDecodeError) as err:
+        except (OSError, ValueError) as err:  # ValueError: JSONDecodeError and UnicodeDecodeError
             raise ReaderError(f"{root / 'metadata.json'}: invalid JSON: {err}") from err
         if isinstance(meta, dict) and meta.get("scan_mode"):
             name = f"{root.name} ({meta.get('device_model', 'ARKit')}, {meta['scan_mode']})"
     records: list[dict[str, Any]] = []
-    for lineno, line in enumerate(jsonl.read_text().splitlines(), start=1):
+    try:
+        text = jsonl.read_text()
+    except (OSError, UnicodeDecodeError) as err:
+        raise ReaderError(f"{jsonl}: cannot read: {err}") from err
+    for lineno, line in enumerate(text.splitlines(), start=1):
         if not line.strip():
             continue
         where = f"{jsonl}:{lineno}"
@@ -90,6 +94,14 @@ def read_arkit_raw(path: str | Path) -> Capture:
         rec["_where"] = where
         for key in ("timestamp", "depth_path", "depth_width", "depth_height"):
             _field(rec, key, where)
+        if not isinstance(rec["depth_path"], str) or not isinstance(rec.get("confidence_path") or "", str):
+            raise ReaderError(f"{where}: 'depth_path' and 'confidence_path' must be strings")
+        try:
+            rec["timestamp"], rec["depth_width"], rec["depth_height"] = (
+                float(rec["timestamp"]), int(rec["depth_width"]), int(rec["depth_height"])
+            )
+        except (TypeError, ValueError, OverflowError) as err:
+            raise ReaderError(f"{where}: timestamp, depth_width and depth_height must be numbers ({err})") from err
         rec["_K"] = _matrix(rec, "intrinsics_depth", (3, 3), where)
         rec["_T"] = _matrix(rec, "camera_to_world", (4, 4), where) @ T_ARKIT_OPENCV
         rec["_T"][3] = (0.0, 0.0, 0.0, 1.0)
