@@ -19,6 +19,7 @@ import typer
 from lidarslam.cli.app import app
 from lidarslam.errors import ServiceError
 
+SINGLE_THREADED = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 capture_app = typer.Typer(help="Stream a live sensor to the mapping service.", no_args_is_help=True)
 app.add_typer(capture_app, name="capture")
 
@@ -133,14 +134,22 @@ def worker(
     db: str = typer.Option(None, "--db", help="Database URL (default sqlite:///lidarslam.db or $LIDARSLAM_DB)."),
     parent: int = typer.Option(0, help="Exit when this process id is gone (used by serve)."),
     checkpoint_every: int = typer.Option(10, help="Checkpoint the pipeline every N frames."),
+    lease_s: float = typer.Option(30.0, help="Lease length, seconds: how long a dead worker blocks its session."),
 ) -> None:
     """Process pending frames of every session (several workers may share one database)."""
+    if any(os.environ.get(k) != v for k, v in SINGLE_THREADED.items()):
+        # Multi-threaded BLAS/OpenMP reductions can differ in the last bits from run to run; a resumed session must
+        # reach exactly the result of an uninterrupted one, so the worker runs its numerics on one thread.
+        os.environ.update(SINGLE_THREADED)
+        os.execv(sys.executable, [sys.executable, "-m", "lidarslam.cli.main", *sys.argv[1:]])
     from lidarslam.service.settings import Settings
     from lidarslam.service.worker import run_worker_forever
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    settings = Settings.from_env(checkpoint_every=checkpoint_every)
-    settings = Settings.from_env(db_url=_absolute_sqlite(db or settings.db_url), checkpoint_every=checkpoint_every)
+    settings = Settings.from_env()
+    settings = Settings.from_env(
+        db_url=_absolute_sqlite(db or settings.db_url), checkpoint_every=checkpoint_every, lease_s=lease_s
+    )
     stop = threading.Event()
     if parent:
 
