@@ -91,11 +91,20 @@ class PointMap:
     points: FloatArray
     normals: FloatArray
     _tree: cKDTree | None = field(default=None, repr=False, compare=False)
+    _columns: tuple[FloatArray, FloatArray, FloatArray] | None = field(default=None, repr=False, compare=False)
+
+    def normal_columns(self) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Normal x, normal y and normal·point of every map point (the line offsets), cached."""
+        if self._columns is None:
+            nx = np.ascontiguousarray(self.normals[:, 0])
+            ny = np.ascontiguousarray(self.normals[:, 1])
+            self._columns = (nx, ny, nx * self.points[:, 0] + ny * self.points[:, 1])
+        return self._columns
 
     @property
     def tree(self) -> cKDTree:
         if self._tree is None:
-            self._tree = cKDTree(self.points)
+            self._tree = cKDTree(self.points, balanced_tree=False, compact_nodes=False)
         return self._tree
 
     @property
@@ -109,6 +118,7 @@ class PointMap:
         self.points = state["points"]  # type: ignore[assignment]
         self.normals = state["normals"]  # type: ignore[assignment]
         self._tree = None
+        self._columns = None
 
     @staticmethod
     def merge(parts: list[tuple[SE2, FloatArray, FloatArray]], voxel_m: float) -> PointMap:
@@ -164,24 +174,31 @@ def register_points(
     n = points.shape[0]
     residuals = np.zeros(0)
     weights = np.zeros(0)
+    tree = local_map.tree
+    nx_all, ny_all, nq_all = local_map.normal_columns()
+    moved = np.empty_like(points)
+    J = np.empty((n, 3))
     for it in range(1, iterations + 1):
         c, s = math.cos(x[2]), math.sin(x[2])
-        px = c * points[:, 0] - s * points[:, 1] + x[0]
-        py = s * points[:, 0] + c * points[:, 1] + x[1]
-        moved = np.column_stack((px, py))
-        dist, idx = local_map.tree.query(moved, distance_upper_bound=threshold)
-        ok = np.isfinite(dist)
+        # Rotated points (the lever arm of the rotation) and moved points.
+        rx = c * points[:, 0] - s * points[:, 1]
+        ry = s * points[:, 0] + c * points[:, 1]
+        moved[:, 0] = rx + x[0]
+        moved[:, 1] = ry + x[1]
+        dist, idx = tree.query(moved, distance_upper_bound=threshold)
+        ok = dist < threshold
         idx_ok = idx[ok]
-        q = local_map.points[idx_ok]
-        nrm = local_map.normals[idx_ok]
-        p = moved[ok]
-        r = np.einsum("ij,ij->i", nrm, p - q)
+        nx, ny = nx_all[idx_ok], ny_all[idx_ok]
+        r = nx * moved[ok, 0] + ny * moved[ok, 1] - nq_all[idx_ok]
         scale = max(threshold / 3.0, 0.01)
         w = 1.0 / (1.0 + (r / scale) ** 2)
-        lever = np.column_stack((-(p[:, 1] - x[1]), p[:, 0] - x[0]))
-        J = np.column_stack((nrm[:, 0], nrm[:, 1], np.einsum("ij,ij->i", nrm, lever)))
-        Jw = J * w[:, None]
-        H_icp = J.T @ Jw + np.eye(3) * 1e-9
+        k = r.size
+        Jk = J[:k]
+        Jk[:, 0] = nx
+        Jk[:, 1] = ny
+        Jk[:, 2] = ny * rx[ok] - nx * ry[ok]
+        Jw = Jk * w[:, None]
+        H_icp = Jk.T @ Jw + np.eye(3) * 1e-9
         g = Jw.T @ r
         H = H_icp * point_info
         g = g * point_info
