@@ -227,13 +227,28 @@ def _iter_ros1_fallback(p: Path, topic: str | None) -> Iterator[LaserScan]:
     store = get_typestore(Stores.ROS1_NOETIC)
     first = next(m for m in messages if m.topic == chosen)
     if first.msgdef:
-        store.register(get_types_from_msg(first.msgdef, first.msgtype))
+        try:
+            store.register(get_types_from_msg(first.msgdef, first.msgtype))
+        except Exception as err:  # rosbags' TypesysError and friends on a corrupt definition
+            raise ReaderError(f"{p}: the message definition of {chosen} cannot be parsed: {err}") from err
     for i, m in enumerate(mm for mm in messages if mm.topic == chosen):
         try:
             msg = store.deserialize_ros1(m.data, m.msgtype)
         except Exception as err:  # rosbags raises assorted errors on bad payloads
             raise ReaderError(f"{p}: message {i} on {chosen} does not deserialise: {err}") from err
         yield scan_from_message(msg, m.time_ns, f"{p}: message {i} on {chosen}")
+
+
+def _guarded(messages: Iterator[Any], p: Path) -> Iterator[Any]:
+    """rosbags' message iterator, its assorted errors on corrupt chunks turned into :class:`ReaderError`."""
+    while True:
+        try:
+            item = next(messages)
+        except StopIteration:
+            return
+        except Exception as err:  # rosbags' ReaderError, OSError (bz2), struct.error, lz4 and sqlite errors
+            raise ReaderError(f"{p}: messages cannot be read (corrupt chunk or database?): {err!r}") from err
+        yield item
 
 
 def _bag_paths(p: Path) -> Path:
@@ -270,7 +285,7 @@ def iter_rosbag(path: str | Path, *, topic: str | None = None) -> Iterator[Laser
     try:
         chosen = _select_topic({c.topic: c.msgtype for c in reader.connections}, topic, p)
         conns = [c for c in reader.connections if c.topic == chosen]
-        for i, (conn, t, raw) in enumerate(reader.messages(connections=conns)):
+        for i, (conn, t, raw) in enumerate(_guarded(reader.messages(connections=conns), p)):
             try:
                 msg = reader.deserialize(raw, conn.msgtype)
             except Exception as err:
