@@ -19,7 +19,7 @@ def read_png(path: Path, *, what: str) -> NDArray[np.generic]:
             return np.asarray(img)
     except FileNotFoundError as err:
         raise ReaderError(f"{path}: {what} image is missing") from err
-    except (OSError, UnidentifiedImageError, ValueError) as err:
+    except (OSError, UnidentifiedImageError, ValueError, Image.DecompressionBombError) as err:
         raise ReaderError(f"{path}: cannot read {what} image: {err}") from err
 
 
