@@ -26,26 +26,33 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from lidarslam.io.registry import read_scans  # noqa: E402
-
+from lidarslam.errors import MatchError  # noqa: E402
 from lidarslam.eval.bench2d import (  # noqa: E402
     METHODS,
     MatchBenchConfig,
     MatchBenchResult,
     MatchFn,
     ReferenceKind,
+    ReferencePair,
     TrapezoidConfig,
     TrapezoidResult,
+    relation_pairs,
     run_match_benchmark,
     run_trapezoid,
     simulated_log,
 )
+from lidarslam.eval.relations import read_relations  # noqa: E402
+from lidarslam.geometry import SE2  # noqa: E402
+from lidarslam.io.registry import read_scans  # noqa: E402
+from lidarslam.scan2d.result import MatchResult  # noqa: E402
 from lidarslam.scan2d.scan import LaserScan  # noqa: E402
 
 DATA = (ROOT / ".." / "shared" / "data" / "lidar2d").resolve()
 DOC = ROOT / "docs" / "BENCHMARKS.md"
 SECTION = "## 2D scan matching"
 BASELINES = ("icp", "plicp", "csm")
+#: each match is timed this many times and the fastest kept (set by --repeats)
+REPEATS = 3
 
 # (label, path under DATA, reference kind)
 REAL_LOGS: tuple[tuple[str, str, ReferenceKind], ...] = (
@@ -53,7 +60,7 @@ REAL_LOGS: tuple[tuple[str, str, ReferenceKind], ...] = (
     ("radish freiburg-101 (corrected)", "radish-corrected/freiburg-101-corrected.log.gz", "corrected"),
     ("radish orebro (corrected)", "radish-corrected/orebro-corrected.log.gz", "corrected"),
     ("radish edmonton (corrected)", "radish-corrected/edmonton-corrected.log.gz", "corrected"),
-    ("mit-csail (odometry only)", "mit-csail/mit-csail.clf", "odometry"),
+    ("mit-csail (Freiburg relations)", "mit-csail/mit-csail.clf", "relations"),
     ("sick-laserazos (odometry only)", "sick-laserazos/laserazosSM3.log", "odometry"),
 )
 SIM_LOGS = (
@@ -69,7 +76,20 @@ def peer_matchers() -> tuple[dict[str, MatchFn], list[str]]:
         import peers2d
     except ImportError as err:
         return {}, [f"benchmarks/peers2d.py not importable: {err}"]
-    return peers2d.available_peers()
+    fns, notes = peers2d.available_peers()
+    return {name: _guarded(name, fn) for name, fn in fns.items()}, notes
+
+
+def _guarded(name: str, fn: MatchFn) -> MatchFn:
+    """A peer that raises on a pair counts as a failure there (as our methods' MatchError does)."""
+
+    def run(ref: LaserScan, cur: LaserScan, initial: SE2) -> SE2 | MatchResult:
+        try:
+            return fn(ref, cur, initial)
+        except Exception as err:
+            raise MatchError(f"peer {name}: {type(err).__name__}: {err}") from err
+
+    return run
 
 
 def fmt(v: float | None, scale: float = 1.0, digits: int = 2, unit: str = "") -> str:
@@ -139,6 +159,7 @@ def run_bench(
     peers: dict[str, MatchFn],
     start: int = 0,
     seed: int = 0,
+    reference_pairs: Sequence[ReferencePair] | None = None,
 ) -> MatchBenchResult:
     cfg = MatchBenchConfig(
         methods=METHODS,
@@ -147,8 +168,20 @@ def run_bench(
         noise_xy_m=0.1,
         noise_theta_deg=5.0,
         seed=seed,
+        repeats=REPEATS,
     )
-    return run_match_benchmark(scans, reference=reference, config=cfg, matchers=peers)
+    return run_match_benchmark(scans, reference=reference, config=cfg, matchers=peers, reference_pairs=reference_pairs)
+
+
+def unsolved_fraction(result: MatchBenchResult) -> float | None:
+    """Share of pairs that no method (nor peer) gets within 5 cm / 1 deg of the reference: a floor set by the
+    reference's own error or by pairs without enough overlap, which caps every method's success rate."""
+    if result.reference == "odometry":
+        return None
+    ok = {p: False for p in result.pair_indices}
+    for r in result.records:
+        ok[(r.ref_index, r.cur_index)] |= bool(r.success)
+    return 1.0 - sum(ok.values()) / len(ok)
 
 
 def seed_pair_experiment(scans: Sequence[LaserScan], reference: ReferenceKind, peers: dict[str, MatchFn]) -> str:
@@ -168,6 +201,13 @@ def seed_pair_experiment(scans: Sequence[LaserScan], reference: ReferenceKind, p
         f"One pair (61→62):\n\n{summary_table(one)}\n\nTen consecutive pairs (61→62 … 70→71): mean feature "
         f"error (mm) / translation error (cm) of each pair\n\n{per_pair}\n\nTheir summary:\n\n{summary_table(ten)}"
     )
+
+
+def floor_note(result: MatchBenchResult) -> str:
+    u = unsolved_fraction(result)
+    if u is None:
+        return ""
+    return f"\n\nPairs no method solves (within 5 cm / 1° of the reference): {100 * u:.1f} %."
 
 
 def trapezoid_section(seeds: Sequence[int], peers: dict[str, MatchFn]) -> tuple[str, list[TrapezoidResult]]:
@@ -217,49 +257,47 @@ def trapezoid_section(seeds: Sequence[int], peers: dict[str, MatchFn]) -> tuple[
     return text, results
 
 
+def _mark(ok: bool, text: str) -> str:
+    return f"{text} ✅" if ok else f"{text} ❌"
+
+
 def goals(bench: dict[str, MatchBenchResult], trap: list[TrapezoidResult], peers: Sequence[str]) -> str:
-    lines = []
+    """One row per dataset: the issue's goals for the features matcher, ✅ met / ❌ missed."""
+    headers = ["dataset", "features median ms (≤ 1)", *[f"{b} ÷ features (≥ 5×)" for b in BASELINES],
+               "slowest-to-fastest peer ÷ features (> 1×)", "median t err vs best baseline (cm)",
+               "success (≥ 99 %)"]  # fmt: skip
+    rows = []
     for label, res in bench.items():
         f = res.summary("features")
-        beams = ""
-        checks = []
-        checks.append(("median ≤ 1 ms", f.median_ms <= 1.0, f"{f.median_ms:.2f} ms"))
+        cells = [label, _mark(f.median_ms <= 1.0, f"{f.median_ms:.2f}")]
         for b in BASELINES:
-            s = res.summary(b)
-            checks.append(
-                (f"≥ 5× faster than {b}", s.median_ms >= 5 * f.median_ms, f"{s.median_ms / f.median_ms:.1f}×")
-            )
-        for p in peers:
-            s = res.summary(p)
-            checks.append((f"faster than {p}", s.median_ms > f.median_ms, f"{s.median_ms / f.median_ms:.1f}×"))
+            ratio = res.summary(b).median_ms / f.median_ms
+            cells.append(_mark(ratio >= 5.0, f"{ratio:.1f}×"))
+        peer_ratios = sorted((res.summary(p).median_ms / f.median_ms, p) for p in peers)
+        cells.append(", ".join(_mark(r > 1.0, f"{p} {r:.1f}×") for r, p in peer_ratios) or "–")
         if res.reference != "odometry":
-            best = min(res.summary(b).median_trans_err_m or math.inf for b in BASELINES)
+            best, who = min((res.summary(b).median_trans_err_m or math.inf, b) for b in BASELINES)
             mine = f.median_trans_err_m or math.inf
-            checks.append(("median t err ≤ best baseline", mine <= best, f"{100 * mine:.2f} vs {100 * best:.2f} cm"))
-            if not label.startswith("sim"):
-                sr = f.success_rate or 0.0
-                checks.append(("success ≥ 99 %", sr >= 0.99, f"{100 * sr:.1f} %"))
+            cells.append(_mark(mine <= best, f"{100 * mine:.2f} vs {100 * best:.2f} ({who})"))
+            sr = f.success_rate or 0.0
+            cells.append(_mark(sr >= 0.99, f"{100 * sr:.1f} %"))
         else:
-            best_f = min(res.summary(b).feature_err_mean_m for b in BASELINES)
-            checks.append(
-                (
-                    "feature err ≤ best baseline",
-                    f.feature_err_mean_m <= best_f,
-                    f"{1000 * f.feature_err_mean_m:.1f} vs {1000 * best_f:.1f} mm",
-                )
-            )
-        cells = "; ".join(f"{name}: {'**met**' if ok else '**missed**'} ({val})" for name, ok, val in checks)
-        lines.append(f"- {label}{beams}: {cells}")
+            best_f, who = min((res.summary(b).feature_err_mean_m, b) for b in BASELINES)
+            text = f"no reference; feature err {1000 * f.feature_err_mean_m:.1f} vs {1000 * best_f:.1f} mm ({who})"
+            cells.append(_mark(f.feature_err_mean_m <= best_f, text))
+            cells.append("–")
+        rows.append(cells)
     fm = [next(r for r in t.rows if r.method == "features") for t in trap]
     mean = float(np.mean([r.mean_rel_err for r in fm]))
     worst = float(np.max([r.max_rel_err for r in fm]))
     floor = float(np.mean([next(r for r in t.rows if r.method == "ground_truth").mean_rel_err for t in trap]))
-    lines.append(
-        f"- trapezoid (features, {len(trap)} seeds): mean ≤ 0.5 %: {'**met**' if mean <= 0.005 else '**missed**'}"
-        f" ({100 * mean:.2f} %; exact poses give {100 * floor:.2f} %); worst ≤ 2 %: "
-        f"{'**met**' if worst <= 0.02 else '**missed**'} ({100 * worst:.2f} %)"
+    floor_worst = float(np.max([next(r for r in t.rows if r.method == "ground_truth").max_rel_err for t in trap]))
+    trap_line = (
+        f"Trapezoid (features, {len(trap)} seeds): mean edge error {_mark(mean <= 0.005, f'{100 * mean:.2f} %')}"
+        f" (goal ≤ 0.5 %), worst {_mark(worst <= 0.02, f'{100 * worst:.2f} %')} (goal ≤ 2 %); the scans merged "
+        f"at their exact poses give {100 * floor:.2f} % mean, {100 * floor_worst:.2f} % worst."
     )
-    return "\n".join(lines)
+    return md_table(headers, rows) + "\n\n" + trap_line
 
 
 def replace_section(doc: Path, body: str) -> None:
@@ -279,11 +317,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--pairs", type=int, default=200, help="pairs per real log (default 200)")
     ap.add_argument("--sim-pairs", type=int, default=100, help="pairs per simulated log (default 100)")
     ap.add_argument("--trapezoid-seeds", type=int, default=5)
+    ap.add_argument("--repeats", type=int, default=3, help="time each match N times, keep the fastest (default 3)")
     ap.add_argument("--quick", action="store_true", help="20 pairs, 2 trapezoid seeds, do not write the doc")
     ap.add_argument("--no-write", action="store_true", help="print the section instead of writing it")
     args = ap.parse_args(argv)
     if args.quick:
-        args.pairs, args.sim_pairs, args.trapezoid_seeds, args.no_write = 20, 20, 2, True
+        args.pairs, args.sim_pairs, args.trapezoid_seeds, args.no_write, args.repeats = 20, 20, 2, True, 1
+    global REPEATS
+    REPEATS = args.repeats
     t_start = time.perf_counter()
     peers, notes = peer_matchers()
     log: Callable[[str], None] = lambda msg: print(f"[{time.perf_counter() - t_start:6.1f} s] {msg}", file=sys.stderr)  # noqa: E731
@@ -310,18 +351,23 @@ def main(argv: Sequence[str] | None = None) -> int:
             parts.append(f"#### {label}\n\nskipped: {DATA / rel} is absent")
             continue
         log(f"{label}: {len(scans)} scans")
-        res = run_bench(scans, ref, args.pairs, peers)
+        ref_pairs = None
+        if ref == "relations":
+            ref_pairs = relation_pairs(scans, read_relations((DATA / rel).with_suffix(".relations")))
+        res = run_bench(scans, ref, args.pairs, peers, reference_pairs=ref_pairs)
         bench[label] = res
         parts.append(
             f"#### {label}: {scans[0].beam_count} beams, {len(res.pair_indices)} pairs, reference "
-            f"{ref}\n\n{summary_table(res)}"
+            f"{ref}\n\n{summary_table(res)}{floor_note(res)}"
         )
     for label, spec in SIM_LOGS:
         scans = simulated_log(spec, count=args.sim_pairs + 1, seed=1)
         log(f"{label}: {len(scans)} scans")
         res = run_bench(scans, "ground_truth", args.sim_pairs, peers, seed=1)
         bench[label] = res
-        parts.append(f"#### {label}: {len(res.pair_indices)} pairs, exact reference\n\n{summary_table(res)}")
+        parts.append(
+            f"#### {label}: {len(res.pair_indices)} pairs, exact reference\n\n{summary_table(res)}{floor_note(res)}"
+        )
     log("trapezoid")
     text, trap = trapezoid_section(list(range(args.trapezoid_seeds)), peers)
     parts.append(
@@ -337,11 +383,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     header = (
         f"Command: `.venv/bin/python benchmarks/bench_match2d.py` (pairs {args.pairs}, sim pairs "
-        f"{args.sim_pairs}, trapezoid seeds {args.trapezoid_seeds}); {stamp}, "
+        f"{args.sim_pairs}, trapezoid seeds {args.trapezoid_seeds}, repeats {args.repeats}); {stamp}, "
         f"{platform.processor() or platform.machine()}, Python {platform.python_version()}, {elapsed:.0f} s. "
-        "Times are per match with feature extraction of both scans included (the whole call), median "
-        "and p90 over the pairs; all methods and peers in this one process on the same pairs and initial "
-        "guesses. 'ms ÷ features ms' > 1 means the features matcher is that many times faster. Feature "
+        "Times are per match with feature extraction of both scans included (the whole call; each match "
+        "timed `repeats` times and the fastest kept, to filter out the load of other processes on this shared "
+        "2-core machine), median and p90 over the pairs; all methods and peers in this one process on the "
+        "same pairs and initial guesses. 'ms ÷ features ms' > 1 means the features matcher is that many times faster. Feature "
         "error: the seed's metric, computed identically for every method (eval/features.py). Success: "
         "error < 5 cm and < 1°. Peers: "
         + (", ".join(peers) or "none")

@@ -14,6 +14,7 @@ from lidarslam.eval.bench2d import (
     pair_indices,
     perturbed,
     reference_relative,
+    relation_pairs,
     run_match_benchmark,
     run_trapezoid,
 )
@@ -101,3 +102,21 @@ def test_trapezoid_experiment_floor_and_a_bad_method() -> None:
     assert np.allclose(res.true_lengths_m, worlds.trapezoid_platform().edge_lengths)
     d = rows["initial"].as_dict()
     assert {"method", "mean_rel_err", "max_rel_err"} <= set(d)
+
+
+def test_relation_pairs_give_the_reference(office_scans: list[LaserScan]) -> None:
+    from lidarslam.eval.relations import Relations
+
+    stamps = np.array([s.stamp for s in office_scans])
+    # relations between scans 0->2 and 3->4 (true base poses), one far apart (a loop closure), one unmatched
+    rel = [(0, 2), (3, 4), (0, 6)]
+    T = [office_scans[i].pose.between(office_scans[j].pose) for i, j in rel]  # type: ignore[union-attr]
+    t1 = np.array([stamps[i] for i, _ in rel] + [99.0])
+    t2 = np.array([stamps[j] for _, j in rel] + [99.1])
+    relations = Relations(t1, t2, [*T, SE2.identity()])
+    pairs = relation_pairs(office_scans, relations, max_span_s=0.1)
+    assert [(i, j) for i, j, _ in pairs] == [(0, 2), (3, 4)]
+    res = run_match_benchmark(office_scans, reference="relations", config=MatchBenchConfig(methods=()),
+                              matchers={"oracle": oracle(office_scans)}, reference_pairs=pairs)  # fmt: skip
+    row = res.summary("oracle")
+    assert row.pairs == 2 and row.success_rate == 1.0 and row.reference == "relations"

@@ -7,7 +7,10 @@ LOG is a file any reader of :mod:`lidarslam.io.registry` understands, or a simul
 
 The reference poses (``--reference auto``): simulated logs have ground truth; a file whose name contains
 ``corrected`` (the radish logs) has SLAM-corrected poses; any other log only odometry, against which no pose
-error is reported (only the seed's feature error and the time).
+error is reported (only the seed's feature error and the time). ``bench match --relations FILE`` (found
+automatically as ``LOG``'s sibling ``<stem>.relations``, e.g. mit-csail.relations) takes the pairs and their
+reference relative poses from a Freiburg relations file instead of consecutive scans (local relations only,
+at most 1 s apart).
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ from lidarslam.eval.bench2d import METHODS, MatchBenchConfig, MatchBenchResult, 
 from lidarslam.geometry import SE2
 from lidarslam.scan2d.scan import LaserScan
 
-_REFERENCES = ("auto", "ground_truth", "corrected", "odometry")
+_REFERENCES = ("auto", "ground_truth", "corrected", "relations", "odometry")
 
 
 def _finite(value: Any) -> Any:
@@ -185,19 +188,29 @@ def bench_match_command(
     seed: Annotated[int, typer.Option(help="Seed of the offsets and of simulated logs.")] = 0,
     start: Annotated[int, typer.Option(help="First reference scan.")] = 0,
     stride: Annotated[int, typer.Option(help="Scans between reference and current.")] = 1,
-    reference: Annotated[str, typer.Option(help="auto, ground_truth, corrected or odometry.")] = "auto",
+    repeats: Annotated[int, typer.Option(help="Time each match this many times, keep the fastest.")] = 1,
+    reference: Annotated[str, typer.Option(help="auto, ground_truth, corrected, relations or odometry.")] = "auto",
+    relations: Annotated[Path | None, typer.Option(help="Freiburg relations file giving the pairs.")] = None,
     plot: Annotated[Path | None, typer.Option(help="Write box plots of errors and times (PNG).")] = None,
     json_out: Annotated[bool, typer.Option("--json", help="One JSON object per method per line.")] = False,
 ) -> None:
     """Match consecutive pairs of LOG by every method from the same perturbed initial guesses."""
-    from lidarslam.eval.bench2d import run_match_benchmark
+    from lidarslam.eval.bench2d import relation_pairs, run_match_benchmark
+    from lidarslam.eval.relations import read_relations
 
     cfg = MatchBenchConfig(methods=_methods(methods), pairs=pairs, start=start, stride=stride,
-                           noise_xy_m=noise_xy, noise_theta_deg=noise_theta, seed=seed)  # fmt: skip
+                           noise_xy_m=noise_xy, noise_theta_deg=noise_theta, seed=seed, repeats=repeats)  # fmt: skip
     scans, auto = load_log(log, count=start + (pairs + 1) * stride, seed=seed)
-    kind = _reference(auto, reference)
+    sibling = Path(log).with_name(Path(log).name.split(".")[0] + ".relations") if not log.startswith("sim:") else None
+    if relations is None and reference in ("auto", "relations") and sibling is not None and sibling.exists():
+        relations = sibling
+    if reference == "relations" and relations is None:
+        raise EvalError(f"{log}: --reference relations needs --relations FILE (no {sibling} found)")
+    ref_pairs = relation_pairs(scans, read_relations(relations)) if relations is not None else None
+    kind = "relations" if ref_pairs is not None else _reference(auto, reference)
     result = _run_with_progress(lambda progress: run_match_benchmark(
-        scans, reference=kind, config=cfg, progress=progress), pairs, show=not json_out)  # fmt: skip
+        scans, reference=kind, config=cfg, progress=progress, reference_pairs=ref_pairs), pairs,
+        show=not json_out)  # fmt: skip
     if plot is not None:
         from lidarslam.viz.plots2d import plot_benchmark
 

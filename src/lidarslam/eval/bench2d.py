@@ -28,6 +28,7 @@ import numpy as np
 from lidarslam.errors import EvalError, LidarSlamError
 from lidarslam.eval.features import FeatureErrorResult, feature_error
 from lidarslam.eval.pose import PoseError, pose_error, summarize_pose_errors
+from lidarslam.eval.relations import Relations
 from lidarslam.eval.segments import EdgeLengthResult, measure_polygon_edges
 from lidarslam.geometry import SE2
 from lidarslam.scan2d.features import FeatureSet, extract_features
@@ -36,8 +37,11 @@ from lidarslam.scan2d.scan import LaserScan
 
 #: A matcher under test: (ref scan, cur scan, initial T_ref_cur) -> estimated T_ref_cur (or a MatchResult).
 MatchFn = Callable[[LaserScan, LaserScan, SE2], "SE2 | MatchResult"]
-#: What the reference poses are: exact (simulation), SLAM-corrected (radish logs), or odometry only.
-ReferenceKind = Literal["ground_truth", "corrected", "odometry"]
+#: What the reference poses are: exact (simulation), SLAM-corrected (radish logs), the relations of the
+#: Freiburg SLAM benchmark (Kümmerle et al. 2009; explicit pairs), or odometry only.
+ReferenceKind = Literal["ground_truth", "corrected", "relations", "odometry"]
+#: An explicit benchmark pair: (ref index, cur index, reference T_ref_cur between the two lasers).
+ReferencePair = tuple[int, int, SE2]
 METHODS: tuple[str, ...] = ("features", "icp", "plicp", "csm")
 
 
@@ -46,7 +50,8 @@ class MatchBenchConfig:
     """pairs: how many pairs (None: all the log allows); pairs are (start + k*stride, start + (k+1)*stride).
     noise_xy_m / noise_theta_deg: half-width of the uniform offset added to the reference for the initial
     guess, per axis (m) and in heading (deg). seed: of that offset. warmup: one untimed call per method first
-    (imports, caches)."""
+    (imports, caches). repeats: each match is timed this many times and the fastest kept (the estimate is
+    the same every time; on a shared machine the minimum filters out the other processes' load)."""
 
     methods: tuple[str, ...] = METHODS
     pairs: int | None = 50
@@ -56,8 +61,11 @@ class MatchBenchConfig:
     noise_theta_deg: float = 5.0
     seed: int = 0
     warmup: bool = True
+    repeats: int = 1
 
     def __post_init__(self) -> None:
+        if self.repeats < 1:
+            raise EvalError(f"bench repeats must be >= 1, got {self.repeats}")
         if self.stride < 1 or self.start < 0 or (self.pairs is not None and self.pairs < 1):
             raise EvalError(f"bench needs stride >= 1, start >= 0, pairs >= 1; got {self}")
         if self.noise_xy_m < 0.0 or self.noise_theta_deg < 0.0:
@@ -155,6 +163,32 @@ def pair_indices(count: int, config: MatchBenchConfig) -> list[tuple[int, int]]:
     return out
 
 
+def relation_pairs(
+    scans: Sequence[LaserScan], relations: Relations, *, max_dt_s: float = 0.01, max_span_s: float = 1.0
+) -> list[ReferencePair]:
+    """The benchmark pairs given by a relations file: for each relation ``T_t1_t2`` (robot base) whose two
+    stamps match scans within ``max_dt_s`` and lie at most ``max_span_s`` apart (local relations, not loop
+    closures), ``(i, j, inv(T_base_laser_i) @ T_t1_t2 @ T_base_laser_j)``; sorted by the first stamp."""
+    stamps = np.array([s.stamp for s in scans], dtype=np.float64)
+    order = np.argsort(stamps, kind="stable")
+    out: list[ReferencePair] = []
+    for t1, t2, T in sorted(zip(relations.t1, relations.t2, relations.poses, strict=True), key=lambda r: r[0]):
+        if abs(t2 - t1) > max_span_s:
+            continue
+        idx = []
+        for t in (t1, t2):
+            pos = int(np.clip(np.searchsorted(stamps[order], t), 1, max(len(scans) - 1, 1)))
+            cand = [int(order[k]) for k in (pos - 1, pos) if 0 <= k < len(scans)]
+            best = min(cand, key=lambda k: abs(stamps[k] - t))
+            idx.append(best if abs(stamps[best] - t) <= max_dt_s else -1)
+        i, j = idx
+        if i >= 0 and j >= 0 and i != j:
+            out.append((i, j, scans[i].T_base_laser.inverse() @ T @ scans[j].T_base_laser))
+    if not out:
+        raise EvalError(f"no relation (of {len(relations)}) matches two scans within {max_dt_s} s")
+    return out
+
+
 def perturbed(T: SE2, rng: np.random.Generator, noise_xy_m: float, noise_theta_deg: float) -> SE2:
     """``T`` plus a uniform offset of up to +-noise_xy_m per axis and +-noise_theta_deg (applied in T's frame)."""
     dx, dy = rng.uniform(-noise_xy_m, noise_xy_m, 2) if noise_xy_m > 0 else (0.0, 0.0)
@@ -210,18 +244,27 @@ def run_match_benchmark(
     config: MatchBenchConfig | None = None,
     matchers: Mapping[str, MatchFn] | None = None,
     progress: Callable[[int], None] | None = None,
+    reference_pairs: Sequence[ReferencePair] | None = None,
 ) -> MatchBenchResult:
     """Run every method of ``config.methods`` (through :func:`library_matcher`) and every extra ``matchers``
     entry (e.g. peer libraries) on the same pairs and initial guesses. ``progress(k)`` is called after each
-    pair with the number of pairs done."""
+    pair with the number of pairs done. ``reference_pairs`` (e.g. from :func:`relation_pairs`) replaces the
+    consecutive pairs and the scans' poses: the first ``config.pairs`` of them are used."""
     cfg = config or MatchBenchConfig()
     fns: dict[str, MatchFn] = {m: library_matcher(m) for m in cfg.methods}
     fns.update(matchers or {})
     if not fns:
         raise EvalError("bench needs at least one method")
-    pairs = pair_indices(len(scans), cfg)
+    if reference_pairs is not None:
+        chosen = list(reference_pairs)[: cfg.pairs] if cfg.pairs is not None else list(reference_pairs)
+        if not chosen:
+            raise EvalError("bench was given no reference pairs")
+        pairs = [(i, j) for i, j, _ in chosen]
+        truths = [T for _, _, T in chosen]
+    else:
+        pairs = pair_indices(len(scans), cfg)
+        truths = [reference_relative(scans, i, j, reference) for i, j in pairs]
     rng = np.random.default_rng(cfg.seed)
-    truths = [reference_relative(scans, i, j, reference) for i, j in pairs]
     initials = [perturbed(T, rng, cfg.noise_xy_m, cfg.noise_theta_deg) for T in truths]
     features: dict[int, FeatureSet | None] = {}
 
@@ -243,12 +286,14 @@ def run_match_benchmark(
         f_ref, f_cur = features_of(i), features_of(j)
         for name, fn in fns.items():
             failed = False
-            t0 = time.perf_counter()
-            try:
-                T_est, converged, degenerate = _estimate(fn(scans[i], scans[j], T_init))
-            except LidarSlamError:
-                T_est, converged, degenerate, failed = T_init, False, False, True
-            ms = (time.perf_counter() - t0) * 1000.0
+            ms = math.inf
+            for _ in range(cfg.repeats):
+                t0 = time.perf_counter()
+                try:
+                    T_est, converged, degenerate = _estimate(fn(scans[i], scans[j], T_init))
+                except LidarSlamError:
+                    T_est, converged, degenerate, failed = T_init, False, False, True
+                ms = min(ms, (time.perf_counter() - t0) * 1000.0)
             ferr: FeatureErrorResult | None = (
                 feature_error(f_ref, f_cur, T_est) if f_ref is not None and f_cur is not None else None
             )
