@@ -388,8 +388,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "Times are per match with feature extraction of both scans included (the whole call; each match "
         "timed `repeats` times and the fastest kept, to filter out the load of other processes on this shared "
         "2-core machine), median and p90 over the pairs; all methods and peers in this one process on the "
-        "same pairs and initial guesses. 'ms ÷ features ms' > 1 means the features matcher is that many times faster. Feature "
-        "error: the seed's metric, computed identically for every method (eval/features.py). Success: "
+        "same pairs and initial guesses. 'ms ÷ features ms' > 1 means the features matcher is that many "
+        "times faster. Feature error: the seed's metric, computed identically for every method (eval/features.py). Success: "
         "error < 5 cm and < 1°. Peers: "
         + (", ".join(peers) or "none")
         + ("" if not notes else " (" + "; ".join(notes) + ")")
