@@ -389,8 +389,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "timed `repeats` times and the fastest kept, to filter out the load of other processes on this shared "
         "2-core machine), median and p90 over the pairs; all methods and peers in this one process on the "
         "same pairs and initial guesses. 'ms ÷ features ms' > 1 means the features matcher is that many "
-        "times faster. Feature error: the seed's metric, computed identically for every method (eval/features.py). Success: "
-        "error < 5 cm and < 1°. Peers: "
+        "times faster. Feature error: the seed's metric, computed identically for every method "
+        "(eval/features.py). Success: error < 5 cm and < 1°. Peers: "
         + (", ".join(peers) or "none")
         + ("" if not notes else " (" + "; ".join(notes) + ")")
         + "."
