@@ -14,7 +14,10 @@ the ``k x k`` fine cells ``c .. c + k - 1`` bounds the score of every fine trans
 coarse block from above. All rotations are evaluated at once on the coarse level; the coarse
 blocks are then expanded best bound first (branch and bound) until no remaining bound beats
 the best fine score, so the result is the exact maximum over the fine grid of the window.
-A final parabolic fit through the neighbouring fine scores refines each axis below one cell.
+A parabolic fit through the neighbouring fine scores refines each axis below one cell, then
+a few Gauss-Newton steps on the bilinearly interpolated likelihood (as in Hector SLAM, and
+as Cartographer polishes its correlative search) finish the pose, confined to one cell and
+one rotation step of the search's answer.
 
 The covariance follows Olson: the score distribution ``p ∝ exp(score)`` over the poses around
 the maximum gives a mean and covariance; when the scores of the coarse blocks over the whole
@@ -59,6 +62,8 @@ class CorrelativeConfig:
     reach_percentile: float = 75.0
     max_angular_step_rad: float = math.radians(0.5)
     min_angular_step_rad: float = math.radians(0.05)
+    #: Gauss-Newton iterations on the interpolated likelihood after the search (0: parabolic fit only)
+    refine_iterations: int = 5
     #: search with one current point per fine cell (points sharing a cell score alike)
     thin_to_cells: bool = True
     #: fill reference segments between scan-order neighbours closer than this, metres
@@ -264,6 +269,62 @@ class CorrelativeMatcher:
             cur, full, T0, thetas, dtheta, (bt, ba, bc), best_score, int(bounds.size), wxy, wth, expanded
         )
 
+    def _interpolate(
+        self, points: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """Bilinear likelihood ``exp(L)`` (K,) at points (K, 2) and its gradient (K, 2) per metre; also L (K,)."""
+        res = self.config.resolution_m
+        nx, ny = self.shape
+        u = (points - self.origin) / res - 0.5  # cell centres at integer u
+        i0 = np.floor(u).astype(np.intp)
+        f = u - i0
+        ix0, iy0 = np.clip(i0[:, 0], 0, nx - 2), np.clip(i0[:, 1], 0, ny - 2)
+        fx, fy = np.clip(f[:, 0], 0.0, 1.0), np.clip(f[:, 1], 0.0, 1.0)
+        L = self.fine
+        p00, p10 = np.exp(L[ix0, iy0]), np.exp(L[ix0 + 1, iy0])
+        p01, p11 = np.exp(L[ix0, iy0 + 1]), np.exp(L[ix0 + 1, iy0 + 1])
+        value = (p00 * (1 - fx) + p10 * fx) * (1 - fy) + (p01 * (1 - fx) + p11 * fx) * fy
+        gx = ((p10 - p00) * (1 - fy) + (p11 - p01) * fy) / res
+        gy = ((p01 - p00) * (1 - fx) + (p11 - p10) * fx) / res
+        grad = np.column_stack((gx, gy))
+        return value.astype(np.float64), grad.astype(np.float64), np.log(np.maximum(value, 1e-30))
+
+    def _refine(self, cur: NDArray[np.float64], T: SE2, dtheta: float) -> tuple[SE2, int]:
+        """Gauss-Newton on the bilinearly interpolated likelihood (as in Hector SLAM), from the grid peak.
+
+        Minimises ``sum (1 - P(T p))²``; a step is kept only if it raises the interpolated
+        log-likelihood, and the refinement may move at most one cell / one rotation step, so it
+        polishes the exhaustive search's answer without leaving its basin.
+        """
+        cfg = self.config
+        start = T
+        value, _, logp = self._interpolate(T.apply(cur))
+        best = float(logp.sum())
+        done = 0
+        for _ in range(cfg.refine_iterations):
+            done += 1
+            c, s = math.cos(T.theta), math.sin(T.theta)
+            rotated = np.column_stack((c * cur[:, 0] - s * cur[:, 1], s * cur[:, 0] + c * cur[:, 1]))
+            value, grad, _ = self._interpolate(rotated + T.translation)
+            J = np.column_stack((grad[:, 0], grad[:, 1], -grad[:, 0] * rotated[:, 1] + grad[:, 1] * rotated[:, 0]))
+            r = 1.0 - value
+            H = J.T @ J + np.eye(3) * 1e-9
+            step = np.linalg.solve(H, J.T @ r)  # r decreases along +J: P rises with the gradient
+            candidate = SE2(T.x + step[0], T.y + step[1], T.theta + step[2])
+            offset = start.inverse() @ candidate
+            if abs(candidate.x - start.x) > cfg.resolution_m or abs(candidate.y - start.y) > cfg.resolution_m:
+                break
+            if abs(offset.theta) > dtheta:
+                break
+            _, _, logp = self._interpolate(candidate.apply(cur))
+            score = float(logp.sum())
+            if score <= best:
+                break
+            best, T = score, candidate
+            if np.linalg.norm(step[:2]) < 1e-5 and abs(step[2]) < 1e-6:
+                break
+        return T, done
+
     def _angular_step(self, cur: NDArray[np.float64]) -> float:
         cfg = self.config
         if cfg.angular_step_rad is not None:
@@ -304,6 +365,9 @@ class CorrelativeMatcher:
         ]
         theta = float(thetas[bt] + delta[0] * dtheta)
         T = SE2(float(t0[0] + (ba + delta[1]) * res), float(t0[1] + (bc + delta[2]) * res), theta)
+        refined = 0
+        if cfg.refine_iterations > 0:
+            T, refined = self._refine(full, T, dtheta)
 
         # Olson's covariance from the score distribution around the peak, plus the grid's own spread
         grid_t, grid_x, grid_y = np.meshgrid(
@@ -347,6 +411,7 @@ class CorrelativeMatcher:
             details={
                 "log_likelihood": best_score,
                 "search_points": int(cur.shape[0]),
+                "refine_iterations": refined,
                 "angular_step_rad": dtheta,
                 "rotations": int(thetas.size),
                 "blocks": blocks,
