@@ -90,9 +90,12 @@ def test_bench_match_odometry_log_table_and_plot(office_logs: tuple[Path, Path],
     assert row["median_trans_err_m"] is None and row["feature_err_mean_m"] is not None
 
 
-def test_bench_trapezoid_json(capsys: pytest.CaptureFixture[str]) -> None:
-    code, out, err = run(["bench", "trapezoid", "--seed", "1", "--methods", "features", "--json"], capsys)
+def test_bench_trapezoid_json_and_plot(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    png = tmp_path / "trapezoid.png"
+    code, out, err = run(["bench", "trapezoid", "--seed", "1", "--methods", "features", "--json", "--plot", str(png)],
+                         capsys)  # fmt: skip
     assert code == 0, err
+    assert png.exists()
     rows = {json.loads(line)["method"]: json.loads(line) for line in out.splitlines()}
     assert set(rows) == {"ground_truth", "features"}
     for r in rows.values():

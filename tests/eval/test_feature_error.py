@@ -54,6 +54,21 @@ def test_known_errors_for_shifted_features() -> None:
     assert r2.mean_m == pytest.approx(0.0, abs=1e-12)
 
 
+def test_line_error_is_measured_over_the_overlap_only() -> None:
+    # a short reference piece tilted by 2 deg: its line, extrapolated 4 m, would be 14 cm off the long wall
+    tilt = math.radians(2.0)
+    ref = feature_set([((0.0, 0.0), (0.5 * math.cos(tilt), 0.5 * math.sin(tilt)))], [])
+    cur = feature_set([((0.0, 0.0), (4.0, 0.0))], [])
+    r = feature_error(ref, cur, SE2.identity())
+    assert r.lines == 1 and r.count == 2
+    assert r.max_m == pytest.approx(0.5 * math.sin(tilt), rel=1e-3)  # at the end of the overlap, not at 4 m
+    # pieces of one wall side by side (no overlap) compare at the nearest end
+    side = feature_set([((0.6, 0.01), (2.0, 0.01))], [])
+    flat = feature_set([((0.0, 0.0), (0.5, 0.0))], [])
+    r2 = feature_error(flat, side, SE2.identity())
+    assert r2.lines == 1 and r2.max_m == pytest.approx(0.01)
+
+
 def test_gates_leave_far_features_unmatched() -> None:
     ref = feature_set([((0.0, 0.0), (4.0, 0.0))], [(0.0, 0.0)])
     cur = feature_set([((0.0, 1.0), (4.0, 1.0)), ((1.0, -0.1), (1.0, 0.5))], [(2.0, 2.0)])
