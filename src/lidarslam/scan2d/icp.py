@@ -52,8 +52,8 @@ class IcpConfig:
     trim_by_spacing: bool = True
     #: the spacing never counts as smaller than this, metres (about the range noise)
     min_spacing_m: float = 0.01
-    tolerance_m: float = 1e-5
-    tolerance_rad: float = 1e-6
+    tolerance_m: float = 1e-4
+    tolerance_rad: float = 1e-5
     #: the gate shrinks once an update is below these (a looser tolerance than the final one)
     stage_tolerance_m: float = 2e-3
     stage_tolerance_rad: float = 2e-4
