@@ -335,7 +335,7 @@ def create_app(settings: Settings | None = None, *, db: Database | None = None) 
             if ctype == "application/json":
                 try:
                     obj = json.loads(body)
-                except (ValueError, UnicodeDecodeError) as err:
+                except (ValueError, UnicodeDecodeError, RecursionError) as err:  # RecursionError: [[[[...]]]]
                     raise UploadError(f"body is not valid JSON: {err}", 400) from err
                 scan = parse_scan_json(obj, max_seq=limits.max_seq, max_beams=limits.max_beams)
             elif ctype == "application/octet-stream":
@@ -421,6 +421,7 @@ def create_app(settings: Settings | None = None, *, db: Database | None = None) 
         limit_requests(request)
         await authorize(request, sid)
         limit = max(1, min(limit, 10_000))
+        after = max(-1, min(after, 2**31 - 1))  # beyond the database's INTEGER: nothing after it anyway
         return {"poses": await run_in_threadpool(store.poses_after, db, sid, after, limit)}
 
     for artefact in MEDIA_TYPES:
@@ -433,6 +434,7 @@ def create_app(settings: Settings | None = None, *, db: Database | None = None) 
         last_event = request.headers.get("last-event-id")
         if last_event is not None and last_event.isdigit():
             after = int(last_event)
+        after = max(-1, min(after, 2**31 - 1))
         stream = event_stream(db, sid, request, after, max_s)
         return StreamingResponse(
             stream,

@@ -182,7 +182,7 @@ def _float_list(value: Any, name: str, max_len: int) -> NDArray[np.float32]:
         elif isinstance(v, bool) or not isinstance(v, (int, float)):
             raise UploadError(f"{name}[{i}] must be a number or null, got {type(v).__name__}", 422, name)
         else:
-            out[i] = np.float32(v) if abs(float(v)) < 3e38 else np.float32(np.inf if v > 0 else -np.inf)
+            out[i] = np.float32(v) if abs(v) < 3e38 else np.float32(np.inf if v > 0 else -np.inf)  # no float(10**400)
     return out
 
 
@@ -389,7 +389,7 @@ def parse_depth_parts(
     """
     try:
         meta = json.loads(meta_raw)
-    except (ValueError, UnicodeDecodeError) as err:
+    except (ValueError, UnicodeDecodeError, RecursionError) as err:
         raise UploadError(f"meta is not valid JSON: {err}", 400, "meta") from err
     if not isinstance(meta, dict):
         raise UploadError("meta must be a JSON object", 422, "meta")

@@ -153,11 +153,12 @@ async function stream(view) {
   async function refreshMap() {
     if (mapBusy) { mapWanted = true; return; }
     mapBusy = true;
-    try { await view.loadMap(); } catch (err) { console.warn(err); }
+    try { await view.loadMap(); } catch (err) { showError("map: " + err.message); }
     mapBusy = false;
     updateStatus();
     if (mapWanted) { mapWanted = false; setTimeout(refreshMap, 300); }
   }
+  refreshMap();
   for (;;) {
     try {
       const res = await fetch(`/api/v1/sessions/${sid}/events?after=${after}`, { headers: auth });
