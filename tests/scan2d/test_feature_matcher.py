@@ -148,9 +148,9 @@ def test_registry_dispatches_to_the_feature_matcher() -> None:
 
 def test_empty_or_featureless_input() -> None:
     walls = _wall_set([((3.0, -2.0), (3.0, 2.0)), ((3.0, 2.0), (-1.0, 2.0))])
-    with pytest.raises(MatchError, match="features in both scans"):
+    with pytest.raises(MatchError, match="reference set has no lines, corners or points"):
         match_features(FeatureSet(), walls)
-    with pytest.raises(MatchError, match="features in both scans"):
+    with pytest.raises(MatchError, match="current set has no lines, corners or points"):
         match_features(walls, FeatureSet())
     light = FeatureSet(**{**walls.__dict__, "line_weights": np.full(2, 0.01)})
     res = match_features(walls, light)
@@ -158,6 +158,23 @@ def test_empty_or_featureless_input() -> None:
     far = walls.transformed(SE2(20.0, 0.0, 0.0))
     res = match_features(walls, far)
     assert not res.converged and res.degenerate and "matched" in str(res.details["reason"])
+
+
+def test_scan_without_features_falls_back_to_its_points() -> None:
+    # a round pillar room: no straight walls, but plenty of returns for the point refinement
+    angles = np.linspace(-math.pi, math.pi, 720, endpoint=False)
+    r = 3.0 + 0.4 * np.sin(3.0 * angles)  # a smooth trefoil, no line anywhere
+    from lidarslam.scan2d import LaserScan
+
+    a = LaserScan(ranges=r, angles=angles)
+    fa = extract_features(a)
+    truth = SE2(0.03, -0.02, math.radians(1.0))
+    fb = FeatureSet(**{**fa.transformed(truth.inverse()).__dict__, "origin": SE2.identity()})
+    light = FeatureMatcherConfig(min_weight=2.0)  # no feature is that heavy: points only
+    res = match_features(fa, fb, SE2.identity(), light)
+    assert "point refinement only" in str(res.details["reason"])
+    t_err, r_err = _pose_error(res.T_ref_cur, truth)
+    assert t_err < 0.005 and r_err < 0.1
 
 
 def test_single_wall_is_degenerate() -> None:

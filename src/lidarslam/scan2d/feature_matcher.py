@@ -221,27 +221,57 @@ def match_features(
 
     ref, cur: features in their own frames (ref may be a union of several scans' features).
     initial: a guess of ``T_ref_cur`` (identity when omitted).
-    Raises :class:`MatchError` when either set has no features at all.
+    Raises :class:`MatchError` when either set has neither features nor points. Without features in one
+    of them (after dropping those below ``min_weight``) only the point refinement runs; without that too,
+    the result is ``converged=False, degenerate=True`` with the reason in ``details``.
     """
     cfg = config or FeatureMatcherConfig()
     T = initial or SE2.identity()
-    if ref.line_count + ref.corner_count == 0 or cur.line_count + cur.corner_count == 0:
-        raise MatchError(
-            f"feature matching needs features in both scans: reference has {ref.line_count} lines and "
-            f"{ref.corner_count} corners, current {cur.line_count} lines and {cur.corner_count} corners"
-        )
+    for role, fs in (("reference", ref), ("current", cur)):
+        if fs.line_count + fs.corner_count == 0 and fs.points.shape[0] == 0:
+            raise MatchError(f"feature matching: the {role} set has no lines, corners or points")
     ref = ref.filtered(cfg.min_weight)
     cur = cur.filtered(cfg.min_weight)
     counts: dict[str, object] = {
         "ref_lines": ref.line_count, "ref_corners": ref.corner_count,
         "cur_lines": cur.line_count, "cur_corners": cur.corner_count,
     }
-    if ref.line_count + ref.corner_count == 0 or cur.line_count + cur.corner_count == 0:
-        return _failed(T, 0, counts, "no feature above min_weight in one of the scans")
     rp = _prepare_ref(ref)
-    inv_len = 1.0 / np.maximum(cur.line_lengths, 1e-9)
     pts = np.concatenate((cur.line_endpoints.reshape(-1, 2), cur.corner_points))
-    radius = max(float(np.sqrt(np.mean(pts**2) * 2.0)), 0.5)  # scales rotation against translation
+    if pts.shape[0] == 0:
+        pts = cur.points
+    # rotation is scaled by the scene's radius against translation
+    radius = max(float(np.sqrt(np.mean(pts**2) * 2.0)), 0.5) if pts.shape[0] else 1.0
+    have_features = ref.line_count + ref.corner_count > 0 and cur.line_count + cur.corner_count > 0
+    T_est, assoc, it, converged = _feature_loop(rp, ref, cur, T, radius, cfg) if have_features else (T, None, 0, False)
+    refined = None
+    if cfg.refine is not None and ref.points.shape[0] and cur.points.shape[0]:
+        refined = refine_points(
+            ref.points, ref.normals, ref.bearings, ref.point_sigma, ref.origin, cur.points, cur.normals,
+            cur.point_sigma, T_est, radius, cfg.damping, cfg.refine,
+        )
+        if refined is not None:
+            T_est = refined.T_ref_cur
+    if assoc is None and refined is None:
+        reason = "no feature of the current scan matched the reference" if have_features else (
+            "no feature above min_weight in one of the scans")
+        return _failed(T, it, counts, reason)
+    if assoc is None:
+        # no usable features: the points alone set the pose
+        assert refined is not None and cfg.refine is not None
+        counts["reason"] = "no usable features: point refinement only"
+        converged = refined.iterations < cfg.refine.iterations
+        none = np.zeros(0, dtype=np.intp)
+        assoc = _Assoc(none, none, np.zeros((0, 2)), none, none, np.zeros((0, 2)), np.zeros((3, 3)), np.zeros(3),
+                       0.0, 0)  # fmt: skip
+    return _result(T_est, assoc, refined, rp, ref, cur, it, converged, radius, counts, cfg)
+
+
+def _feature_loop(
+    rp: _Ref, ref: FeatureSet, cur: FeatureSet, T: SE2, radius: float, cfg: FeatureMatcherConfig
+) -> tuple[SE2, _Assoc | None, int, bool]:
+    """ICP-style iterations over the features: (estimate, last association, iterations, converged)."""
+    inv_len = 1.0 / np.maximum(cur.line_lengths, 1e-9)
     scale = np.array([1.0, 1.0, 1.0 / radius])
     x, y, th = T.x, T.y, T.theta
     converged = False
@@ -276,17 +306,7 @@ def match_features(
         level = min(level * cfg.gate_decay, moved / cfg.gate_dist_start_m)
         if level < 0.05:
             level = 0.0
-    if assoc is None:
-        return _failed(T, it, counts, "no feature of the current scan matched the reference")
-    T_est = SE2(x, y, th)
-    refined = None
-    if cfg.refine and ref.points.shape[0] and cur.points.shape[0]:
-        refined = refine_points(
-            ref.points, ref.normals, ref.bearings, ref.origin, cur.points, T_est, radius, cfg.damping, cfg.refine
-        )
-        if refined is not None:
-            T_est = refined.T_ref_cur
-    return _result(T_est, assoc, refined, rp, ref, cur, it, converged, radius, counts, cfg)
+    return SE2(x, y, th), assoc, it, converged
 
 
 def _failed(T: SE2, iterations: int, counts: dict[str, object], reason: str) -> MatchResult:
@@ -330,7 +350,7 @@ def _result(
     # covariance: inverse weighted normal matrix times the residual variance, of the stage that set the pose
     H_used = a.H
     if refined is not None:
-        H_used, sigma2 = refined.H, refined.rmse_m**2
+        H_used, sigma2 = refined.H, refined.variance_factor
     cov = np.asarray(np.linalg.pinv(H_used) * sigma2, dtype=np.float64)
     if degenerate:
         # nothing is known along the weak direction: the covariance says so too
@@ -346,9 +366,13 @@ def _result(
     c_res = np.hypot(*(q_corners - ref.corner_points[a.corner_ref]).T)
     matched_w = float(cur.line_weights[a.line_cur].sum() + cfg.corner_weight * cur.corner_weights[a.corner_cur].sum())
     total_w = float(cur.line_weights.sum() + cfg.corner_weight * cur.corner_weights.sum())
+    if total_w > 0.0:
+        score = min(matched_w / total_w, 1.0)
+    else:
+        score = refined.matched / max(refined.used, 1) if refined is not None else 0.0
     return MatchResult(
         T_ref_cur=T, covariance=cov, iterations=iterations, converged=converged, method="features",
-        degenerate=degenerate, score=min(matched_w / max(total_w, 1e-12), 1.0),
+        degenerate=degenerate, score=score,
         matched_ref=np.concatenate((foot, ref.corner_points[a.corner_ref])),
         matched_cur=np.concatenate((cur.line_endpoints[a.line_cur].reshape(-1, 2), cur.corner_points[a.corner_cur])),
         residuals=np.concatenate((np.abs(q_res), c_res)), details=details,

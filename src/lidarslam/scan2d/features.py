@@ -38,6 +38,7 @@ class FeatureConfig:
     max_line_rms_sigma: float = 3.0  # a piece fitting worse than this many noise sigmas is not a line
     length_scale_m: float = 0.8  # weight factor 1 - exp(-length / scale)
     count_scale: float = 8.0  # weight factor 1 - exp(-points / scale)
+    rms_scale_m: float = 0.04  # weight factor 1 / (1 + (rms / scale)^2): a well-fitted wall weighs more
     corner_min_angle_deg: float = 30.0  # lines meeting closer to parallel (or antiparallel) make no corner
     corner_max_gap_m: float = 0.15  # the intersection lies within this of both lines' shared ends ...
     corner_gap_spacing: float = 4.0  # ... plus this many beam spacings there
@@ -82,6 +83,7 @@ class FeatureSet:
     corner_angles: (C,) angle between the two lines in (0, pi), radians; corner_weights: (C,) in (0, 1].
     points / normals: (P, 2) the scan's valid points and unit normals (zero where unknown), for a final
         point-level refinement; bearings: (P,) their beam angles in the sensor frame, ascending;
+        point_sigma: (P,) metres, the estimated range noise of each point;
         origin: the sensor's pose in this set's frame (None for a union of several scans).
     """
 
@@ -98,6 +100,7 @@ class FeatureSet:
     points: FloatArray = field(default_factory=lambda: _empty_f(0, 2))
     normals: FloatArray = field(default_factory=lambda: _empty_f(0, 2))
     bearings: FloatArray = field(default_factory=lambda: _empty_f(0))
+    point_sigma: FloatArray = field(default_factory=lambda: _empty_f(0))
     origin: SE2 | None = None
 
     @property
@@ -145,7 +148,7 @@ class FeatureSet:
         return FeatureSet(
             ends, angles, self.line_lengths, self.line_rms, self.line_counts, self.line_weights,
             corners, self.corner_lines, self.corner_angles, self.corner_weights,
-            self.points @ R + np.array([T.x, T.y]), self.normals @ R, self.bearings,
+            self.points @ R + np.array([T.x, T.y]), self.normals @ R, self.bearings, self.point_sigma,
             None if self.origin is None else T @ self.origin,
         )
 
@@ -162,7 +165,7 @@ class FeatureSet:
             self.line_endpoints[keep], self.line_angles[keep], self.line_lengths[keep], self.line_rms[keep],
             self.line_counts[keep], self.line_weights[keep], self.corner_points[keep_c],
             remap[cl], self.corner_angles[keep_c], self.corner_weights[keep_c],
-            self.points, self.normals, self.bearings, self.origin,
+            self.points, self.normals, self.bearings, self.point_sigma, self.origin,
         )
 
     @staticmethod
@@ -191,6 +194,7 @@ class FeatureSet:
             np.concatenate([fs.points for fs in sets]),
             np.concatenate([fs.normals for fs in sets]),
             np.concatenate([fs.bearings for fs in sets]),
+            np.concatenate([fs.point_sigma for fs in sets]),
             sets[0].origin if len(sets) == 1 else None,
         )
 
@@ -253,7 +257,7 @@ def extract_features(scan: LaserScan | NDArray[np.float64], config: FeatureConfi
     w = (
         (1.0 - np.exp(-length / cfg.length_scale_m))
         * (1.0 - np.exp(-lines.counts / cfg.count_scale))
-        / (1.0 + np.maximum(rms_ratio - 1.0, 0.0) ** 2)
+        / (1.0 + (lines.rms / cfg.rms_scale_m) ** 2)
     )
     keep = np.flatnonzero(
         (lines.counts >= cfg.min_line_points)
@@ -266,16 +270,16 @@ def extract_features(scan: LaserScan | NDArray[np.float64], config: FeatureConfi
     w = w[keep]
     beam_step = step if step is not None else math.radians(0.5)
     corners = _corners(ends, angles, w, seg.clusters[keep], beam_step, cfg)
-    points, normals, bearings = _point_normals(seg, starts[keep], stops[keep], c[keep], s[keep])
+    points, normals, bearings, sigma = _point_normals(seg, starts[keep], stops[keep], c[keep], s[keep])
     return FeatureSet(
         ends, angles, length[keep], lines.rms[keep], lines.counts[keep], w, *corners,
-        points, normals, bearings, SE2.identity(),
+        points, normals, bearings, sigma, SE2.identity(),
     )
 
 
 def _point_normals(
     seg: Segmentation, starts: IntArray, stops: IntArray, cos_l: FloatArray, sin_l: FloatArray
-) -> tuple[FloatArray, FloatArray, FloatArray]:
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
     """Points sorted by bearing with unit normals: their line's where they lie on one, else the local chord's."""
     t = seg.tangents
     norm = np.hypot(t[:, 0], t[:, 1])
@@ -290,7 +294,7 @@ def _point_normals(
         normals[idx, 0] = np.repeat(-sin_l, counts)
         normals[idx, 1] = np.repeat(cos_l, counts)
     order = np.argsort(seg.bearings, kind="stable")
-    return seg.points[order], normals[order], seg.bearings[order]
+    return seg.points[order], normals[order], seg.bearings[order], seg.sigma[order]
 
 
 def _corners(

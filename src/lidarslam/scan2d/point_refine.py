@@ -25,10 +25,13 @@ FloatArray = NDArray[np.float64]
 class RefineConfig:
     """Point refinement parameters (metres)."""
 
-    iterations: int = 4
-    max_points: int = 240  # current returns used (an even stride through the scan)
-    gate_m: float = 0.3  # a return farther than this from its reference point is not matched
-    kernel_m: float = 0.03  # Cauchy kernel scale of the point-to-line residuals
+    iterations: int = 5
+    max_points: int = 400  # current returns used (an even stride through the scan)
+    gate_start_m: float = 0.3  # a return farther than this from its reference point is not matched ...
+    gate_end_m: float = 0.2  # ... shrinking to this
+    kernel_sigma: float = 3.0  # Cauchy kernel scale, in sigmas of the pair's range noise
+    min_normal_cos: float = 0.5  # the two returns' surface normals must agree this well
+    min_overlap: float = 0.5  # refine only when this fraction of the current returns finds a partner
     converge_trans_m: float = 3e-4
     converge_rot_deg: float = 0.01
 
@@ -43,6 +46,7 @@ class RefineResult:
     used: int
     iterations: int
     rmse_m: float
+    variance_factor: float  # weighted squared residuals over degrees of freedom (1 when the sigmas are right)
 
 
 def damped_solve(H: FloatArray, g: FloatArray, radius: float, damping: float) -> tuple[float, float, float]:
@@ -76,24 +80,34 @@ def refine_points(
     ref_points: FloatArray,
     ref_normals: FloatArray,
     ref_bearings: FloatArray | None,
+    ref_sigma: FloatArray,
     ref_origin: SE2 | None,
     cur_points: FloatArray,
+    cur_normals: FloatArray,
+    cur_sigma: FloatArray,
     T_ref_cur: SE2,
     radius: float,
     damping: float,
     config: RefineConfig | None = None,
 ) -> RefineResult | None:
-    """Refine ``T_ref_cur`` by point-to-line Gauss-Newton; None when too few returns match.
+    """Refine ``T_ref_cur`` by point-to-line Gauss-Newton; None when too few returns match (then the
+    feature estimate stands).
 
     ref_points / ref_normals: (P, 2) in the reference frame (normals unit, zero where unknown);
     ref_bearings: (P,) ascending beam angles in the reference sensor's frame, whose pose in the reference
-    frame is ``ref_origin`` (None: nearest-neighbour association); cur_points: (M, 2) current frame.
+    frame is ``ref_origin`` (None: nearest-neighbour association); ref_sigma / cur_sigma: (P,) / (M,) range
+    noise, metres; cur_points / cur_normals: (M, 2) in the current frame.
+
+    Each pair weighs 1 / (sigma_ref^2 + sigma_cur^2) times a Cauchy kernel in those sigmas: far, noisy
+    returns count less, as they should.
     """
     cfg = config or RefineConfig()
     if ref_points.shape[0] < 3 or cur_points.shape[0] < 3:
         return None
     stride = max(1, math.ceil(cur_points.shape[0] / cfg.max_points))
     pc = cur_points[::stride]
+    nc = cur_normals[::stride]
+    sc2 = cur_sigma[::stride] ** 2
     projective = ref_origin is not None and ref_bearings is not None
     if projective:
         assert ref_origin is not None and ref_bearings is not None
@@ -109,18 +123,22 @@ def refine_points(
         rpts, rn, T = ref_points, ref_normals, T_ref_cur
         tree = cKDTree(ref_points)
     x, y, th = T.x, T.y, T.theta
-    gate2 = cfg.gate_m * cfg.gate_m
-    inv_k2 = 1.0 / (cfg.kernel_m * cfg.kernel_m)
+    inv_k2 = 1.0 / (cfg.kernel_sigma * cfg.kernel_sigma)
+    sr2 = ref_sigma**2
+    decay = (cfg.gate_end_m / cfg.gate_start_m) ** (1.0 / max(cfg.iterations - 1, 1))
     conv_rot = math.radians(cfg.converge_rot_deg)
     H = np.zeros((3, 3))
     matched = 0
     rmse = float("nan")
+    vf = 1.0
     it = 0
     for iteration in range(1, cfg.iterations + 1):
         it = iteration
         c, s = math.cos(th), math.sin(th)
-        lever = pc @ np.array([[c, s], [-s, c]])
+        rot_t = np.array([[c, s], [-s, c]])
+        lever = pc @ rot_t
         q = lever + np.array([x, y])
+        gate = max(cfg.gate_start_m * decay ** (it - 1), cfg.gate_end_m)
         if tree is None:
             beta = np.arctan2(q[:, 1], q[:, 0])
             j = np.clip(np.searchsorted(ref_bearings, beta), 1, last)  # type: ignore[arg-type]
@@ -131,10 +149,15 @@ def refine_points(
         d = q - rpts[j]
         n = rn[j]
         r = d[:, 0] * n[:, 0] + d[:, 1] * n[:, 1]
-        ok = (d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]) < gate2
-        w = ok / (1.0 + r * r * inv_k2)
+        ncr = nc @ rot_t
+        ok = ((d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]) < gate * gate) & (
+            (ncr[:, 0] * n[:, 0] + ncr[:, 1] * n[:, 1]) > cfg.min_normal_cos
+        )
+        var = sc2 + sr2[j]
+        w = ok / (var * (1.0 + r * r * inv_k2 / var))
         matched = int(np.count_nonzero(ok))
-        if matched < 6:
+        if matched < max(6, cfg.min_overlap * pc.shape[0]):
+            # little overlap (a far viewpoint): the points would follow whatever they happen to hit
             return None
         J = np.empty((pc.shape[0], 3))
         J[:, 0] = n[:, 0]
@@ -145,6 +168,7 @@ def refine_points(
         dx, dy, dth = damped_solve(H, Jw.T @ r, radius, damping)
         x, y, th = x + dx, y + dy, th + dth
         rmse = math.sqrt(float(r[ok] @ r[ok]) / matched)
+        vf = float(w @ (r * r)) / max(matched - 3, 1)
         if math.hypot(dx, dy) < cfg.converge_trans_m and abs(dth) < conv_rot:
             break
     T_out = SE2(x, y, th)
@@ -155,4 +179,7 @@ def refine_points(
         c0, s0 = math.cos(ref_origin.theta), math.sin(ref_origin.theta)
         Rb = np.array([[c0, -s0, 0.0], [s0, c0, 0.0], [0.0, 0.0, 1.0]])
         H = Rb @ H @ Rb.T
-    return RefineResult(T_ref_cur=T_out, H=H, matched=matched, used=int(pc.shape[0]), iterations=it, rmse_m=rmse)
+    return RefineResult(
+        T_ref_cur=T_out, H=H, matched=matched, used=int(pc.shape[0]), iterations=it, rmse_m=rmse,
+        variance_factor=vf,
+    )
