@@ -10,9 +10,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import lidar_session_body, sim_scans
 from PIL import Image
 
+from conftest import lidar_session_body, sim_scans
 from lidarslam.service.client import ServiceClient
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
