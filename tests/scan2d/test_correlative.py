@@ -40,11 +40,12 @@ def test_tables_hold_the_likelihood_and_its_upper_bound() -> None:
     cell = np.floor((ref[1] - m.origin) / cfg.resolution_m).astype(int)
     assert m.fine[cell[0], cell[1]] > -0.5 * (0.5 * 0.05 * math.sqrt(2) / 0.1) ** 2 - 1e-6
     assert m.fine.min() == pytest.approx(-0.5 * cfg.floor_sigmas**2)
-    # coarse cell c bounds every fine cell c .. c + k - 1
-    k = cfg.coarse_factor
+    # a coarse cell c bounds every fine cell c .. c + k - 1, at every level
     nx, ny = m.fine.shape
-    for i, j in [(0, 0), (cell[0] - 2, cell[1] - 3), (nx - 2, ny - 1)]:
-        assert m.coarse[i, j] == pytest.approx(m.fine[i : i + k, j : j + k].max())
+    for k in (cfg.coarse_factor, cfg.coarse_factor * cfg.level_factor):
+        coarse = m._table(k).reshape(nx, ny)
+        for i, j in [(0, 0), (cell[0] - 2, cell[1] - 3), (nx - 2, ny - 1)]:
+            assert coarse[i, j] == pytest.approx(m.fine[i : i + k, j : j + k].max())
 
 
 def test_densify_fills_short_segments_only() -> None:

@@ -27,6 +27,7 @@ spread is added and the match is flagged ``degenerate``.
 
 from __future__ import annotations
 
+import heapq
 import math
 from dataclasses import dataclass
 
@@ -53,6 +54,9 @@ class CorrelativeConfig:
     floor_sigmas: float = 3.0
     #: a coarse block spans this many fine cells per axis
     coarse_factor: int = 8
+    #: each further level (used when the window is wider than a block) is this many times wider
+    level_factor: int = 4
+    max_levels: int = 5
     #: half-widths of the default search window around the initial guess
     window_xy_m: float = 0.25
     window_theta_rad: float = math.radians(7.0)
@@ -139,11 +143,10 @@ class CorrelativeMatcher:
                 f"csm reference spans {self.shape[0]} x {self.shape[1]} cells at {res} m: too large a table"
             )
         self.fine = self._splat(dense, radius)
-        k = cfg.coarse_factor
-        coarse = maximum_filter1d(self.fine, size=k, axis=0, origin=-(k // 2), mode="nearest")
-        self.coarse = maximum_filter1d(coarse, size=k, axis=1, origin=-(k // 2), mode="nearest")
         self._fine_flat = self.fine.ravel()
-        self._coarse_flat = self.coarse.ravel()
+        # max-pooled tables by block width, built on first use (wide windows use more levels)
+        self._tables: dict[int, NDArray[np.float32]] = {1: self._fine_flat}
+        self._table(cfg.coarse_factor)
         self._tree: cKDTree | None = None
 
     def _splat(self, dense: NDArray[np.float64], radius: int) -> NDArray[np.float32]:
@@ -214,7 +217,7 @@ class CorrelativeMatcher:
         wth = cfg.window_theta_rad if window_theta_rad is None else float(window_theta_rad)
         if not (math.isfinite(wxy) and math.isfinite(wth) and wxy >= 0.0 and wth >= 0.0):
             raise MatchError(f"csm search window must be finite and >= 0, got xy {wxy} m, theta {wth} rad")
-        res, k = cfg.resolution_m, cfg.coarse_factor
+        res = cfg.resolution_m
         dtheta = self._angular_step(cur)
         n_theta = math.ceil(wth / dtheta - 1e-9)
         thetas = np.asarray(T0.theta + dtheta * np.arange(-n_theta, n_theta + 1), dtype=np.float64)
@@ -223,51 +226,80 @@ class CorrelativeMatcher:
         ix, iy = self._cells(cur, thetas, t0)
         m = cur.shape[0]
 
-        # coarse level: an upper bound for every (rotation, k x k block of fine translations)
-        starts = -n_xy + k * np.arange(math.ceil((2 * n_xy + 1) / k))
-        per_theta = m * starts.size**2
-        chunk = max(1, cfg.max_batch_lookups // per_theta)
+        # the top level bounds every (rotation, block of fine translations) from above
+        widths = self._widths(2 * n_xy + 1)
+        top = widths[-1]
+        starts = -n_xy + top * np.arange(math.ceil((2 * n_xy + 1) / top))
+        chunk = max(1, cfg.max_batch_lookups // (m * starts.size**2))
+        table = self._table(top)
         bounds = np.concatenate(
             [
-                self._scores(self._coarse_flat, ix[i : i + chunk], iy[i : i + chunk], starts, starts)
+                self._scores(table, ix[i : i + chunk], iy[i : i + chunk], starts, starts)
                 for i in range(0, thetas.size, chunk)
             ]
         )
+        peak, best_score, expanded = self._branch_and_bound(bounds, starts, widths, ix, iy, n_xy)
+        return self._finish(cur, full, T0, thetas, dtheta, peak, best_score, int(bounds.size), wxy, wth, expanded)
 
-        # branch and bound over the blocks, best bound first
-        order = np.argsort(-bounds, axis=None, kind="stable")
-        flat_bounds = bounds.ravel()
-        fine_off = np.arange(k)
-        best = (-np.inf, 0, 0, 0)
-        batch = max(1, min(16, cfg.max_batch_lookups // (m * k * k)))
+    def _widths(self, span: int) -> list[int]:
+        """Block widths in fine cells, finest first: 1, k, k·f, ... while a block fits in the window."""
+        cfg = self.config
+        widths = [1]
+        w = cfg.coarse_factor
+        while w > widths[-1] and w <= span and len(widths) <= cfg.max_levels:
+            widths.append(w)
+            w *= cfg.level_factor
+        return widths
+
+    def _table(self, width: int) -> NDArray[np.float32]:
+        """Flat table whose cell c holds the maximum of the fine table over cells c .. c + width - 1."""
+        if width not in self._tables:
+            grid = maximum_filter1d(self.fine, size=width, axis=0, origin=-(width // 2), mode="nearest")
+            grid = maximum_filter1d(grid, size=width, axis=1, origin=-(width // 2), mode="nearest")
+            self._tables[width] = grid.ravel()
+        return self._tables[width]
+
+    def _branch_and_bound(
+        self,
+        bounds: NDArray[np.float64],
+        starts: NDArray[np.int_],
+        widths: list[int],
+        ix: NDArray[np.intp],
+        iy: NDArray[np.intp],
+        n_xy: int,
+    ) -> tuple[tuple[int, int, int], float, int]:
+        """Best-first search from the top-level blocks down to single fine poses.
+
+        A node is (level, rotation, first x offset, first y offset); its key is an upper bound of
+        every fine pose inside it. The first fine pose popped therefore beats every bound left:
+        it is the exact optimum over the window. Returns ((rotation, x, y) indices, score, expanded).
+        """
+        level = len(widths) - 1
+        heap: list[tuple[float, int, int, int, int]] = [
+            (-float(bounds[t, a, c]), level, t, int(starts[a]), int(starts[c]))
+            for t, a, c in zip(*np.unravel_index(np.arange(bounds.size), bounds.shape), strict=True)
+        ]
+        heapq.heapify(heap)
         expanded = 0
-        for b0 in range(0, order.size, batch):
-            cand = order[b0 : b0 + batch]
-            cand = cand[flat_bounds[cand] > best[0]]
-            if cand.size == 0:
-                break
-            t_idx, a_idx, c_idx = np.unravel_index(cand, bounds.shape)
-            off_a = starts[a_idx, None] + fine_off[None, :]
-            off_c = starts[c_idx, None] + fine_off[None, :]
-            scores = self._scores(self._fine_flat, ix[t_idx], iy[t_idx], off_a, off_c)
-            expanded += cand.size
-            # fine offsets past the window edge belong to no block
-            scores[(off_a > n_xy)[:, :, None] | (off_c > n_xy)[:, None, :]] = -np.inf
-            j = int(np.argmax(scores))
-            jb, ja, jc = np.unravel_index(j, scores.shape)
-            if scores[jb, ja, jc] > best[0]:
-                best = (
-                    float(scores[jb, ja, jc]),
-                    int(t_idx[jb]),
-                    int(starts[a_idx[jb]] + ja),
-                    int(starts[c_idx[jb]] + jc),
-                )
-            if flat_bounds[cand[-1]] <= best[0]:
-                break
-        best_score, bt, ba, bc = best
-        return self._finish(
-            cur, full, T0, thetas, dtheta, (bt, ba, bc), best_score, int(bounds.size), wxy, wth, expanded
-        )
+        while True:
+            key, lvl, t, a0, c0 = heapq.heappop(heap)
+            if lvl == 0:
+                return (t, a0, c0), -key, expanded
+            expanded += 1
+            child = widths[lvl - 1]
+            offsets = np.arange(0, widths[lvl], child)
+            off_a, off_c = a0 + offsets, c0 + offsets
+            off_a, off_c = off_a[off_a <= n_xy], off_c[off_c <= n_xy]  # past the window edge: no pose
+            scores = self._scores(self._table(child), ix[t : t + 1], iy[t : t + 1], off_a, off_c)[0]
+            if lvl == 1:
+                # fine poses score exactly: only the best of this block can be the answer
+                flat = int(np.argmax(scores))
+                ja, jc = divmod(flat, scores.shape[1])
+                heapq.heappush(heap, (-float(scores[ja, jc]), 0, t, int(off_a[ja]), int(off_c[jc])))
+            else:
+                for ja, a in enumerate(off_a.tolist()):
+                    for jc, c in enumerate(off_c.tolist()):
+                        heapq.heappush(heap, (-float(scores[ja, jc]), lvl - 1, t, a, c))
 
     def _interpolate(
         self, points: NDArray[np.float64]
