@@ -53,7 +53,7 @@ class CorrelativeConfig:
     #: beyond this many sigmas a point is an outlier and costs a constant
     floor_sigmas: float = 3.0
     #: a coarse block spans this many fine cells per axis
-    coarse_factor: int = 8
+    coarse_factor: int = 4
     #: each further level (used when the window is wider than a block) is this many times wider
     level_factor: int = 4
     max_levels: int = 5
