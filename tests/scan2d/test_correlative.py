@@ -9,12 +9,8 @@ import pytest
 
 from lidarslam.errors import ConfigError, MatchError
 from lidarslam.geometry import SE2
-from lidarslam.scan2d.correlative import (
-    CorrelativeConfig,
-    CorrelativeMatcher,
-    correlative_match_points,
-    densify_polyline,
-)
+from lidarslam.scan2d.correlative import CorrelativeConfig, CorrelativeMatcher, correlative_match_points
+from lidarslam.scan2d.likelihood_field import densify_polyline
 from lidarslam.sim import sensors, simulate_scan, worlds
 
 
@@ -35,7 +31,7 @@ def _errors(truth: SE2, estimate: SE2) -> tuple[float, float]:
 def test_tables_hold_the_likelihood_and_its_upper_bound() -> None:
     ref = np.array([[0.0, 0.0], [1.0, 0.5], [2.0, -0.3]])
     cfg = CorrelativeConfig(resolution_m=0.05, sigma_m=0.1, coarse_factor=4)
-    m = CorrelativeMatcher(ref, cfg, ordered=False)
+    m = CorrelativeMatcher(ref, cfg, ordered=False).field
     # the cell holding a reference point is near log-likelihood 0; far cells are at the floor
     cell = np.floor((ref[1] - m.origin) / cfg.resolution_m).astype(int)
     assert m.fine[cell[0], cell[1]] > -0.5 * (0.5 * 0.05 * math.sqrt(2) / 0.1) ** 2 - 1e-6
@@ -43,7 +39,7 @@ def test_tables_hold_the_likelihood_and_its_upper_bound() -> None:
     # a coarse cell c bounds every fine cell c .. c + k - 1, at every level
     nx, ny = m.fine.shape
     for k in (cfg.coarse_factor, cfg.coarse_factor * cfg.level_factor):
-        coarse = m._table(k).reshape(nx, ny)
+        coarse = m.table(k).reshape(nx, ny)
         for i, j in [(0, 0), (cell[0] - 2, cell[1] - 3), (nx - 2, ny - 1)]:
             assert coarse[i, j] == pytest.approx(m.fine[i : i + k, j : j + k].max())
 

@@ -2,27 +2,27 @@
 
 Olson, "Real-Time Correlative Scan Matching", ICRA 2009.
 
-The reference is rasterised once into a lookup table of per-point log-likelihoods: each cell
-holds ``-d² / (2 sigma²)`` for the distance ``d`` from its centre to the nearest reference
-point (clamped at a floor so that outliers cost a constant), with the reference densified
-along its scan-order segments so that sparse far returns do not leave holes in a wall. A
-pose (x, y, theta) scores the sum of the table values under the transformed current points.
+The reference is rasterised once into a likelihood field
+(:mod:`lidarslam.scan2d.likelihood_field`), densified along its scan-order segments so that
+sparse far returns do not leave holes in a wall. A pose (x, y, theta) scores the sum of the
+field's log-likelihoods under the transformed current points.
 
 The search is exhaustive over a window around the initial guess, made fast by Olson's
-multi-resolution trick: a coarse table whose cell ``c`` is the maximum of the fine table over
-the ``k x k`` fine cells ``c .. c + k - 1`` bounds the score of every fine translation in a
-coarse block from above. All rotations are evaluated at once on the coarse level; the coarse
-blocks are then expanded best bound first (branch and bound) until no remaining bound beats
-the best fine score, so the result is the exact maximum over the fine grid of the window.
-A parabolic fit through the neighbouring fine scores refines each axis below one cell, then
-a few Gauss-Newton steps on the bilinearly interpolated likelihood (as in Hector SLAM, and
-as Cartographer polishes its correlative search) finish the pose, confined to one cell and
-one rotation step of the search's answer.
+multi-resolution trick: a max-pooled table whose cell ``c`` is the maximum of the fine table
+over the ``w x w`` fine cells from ``c`` bounds the score of every translation in a ``w``-wide
+block from above. All rotations are scored at once on the widest level that fits the window
+(4 cells, then 16, 64, ... for loop-closure windows); blocks are then split best bound first
+(branch and bound) down to single fine poses, so the answer is the exact maximum over the
+fine grid of the window. A parabolic fit through the neighbouring fine scores refines each
+axis below one cell, then a few Gauss-Newton steps on the bilinearly interpolated likelihood
+(as in Hector SLAM, and as Cartographer polishes its correlative search) finish the pose,
+confined to one cell and one rotation step of the search's answer.
 
-The covariance follows Olson: the score distribution ``p ∝ exp(score)`` over the poses around
-the maximum gives a mean and covariance; when the scores of the coarse blocks over the whole
-window say the optimum is not unique along some direction (a corridor), the window-wide
-spread is added and the match is flagged ``degenerate``.
+The covariance follows Olson: the score distribution ``p ∝ exp(score)`` over the 5 x 5 x 5
+fine poses around the maximum gives a mean and covariance, plus the grid's own quantisation.
+When the fitted curvature of the score at the peak is nearly flat along some direction
+relative to the others (a corridor's axis), the match is flagged ``degenerate`` and the
+covariance gets the variance of a uniform spread over the window along that direction.
 """
 
 from __future__ import annotations
@@ -33,12 +33,12 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.ndimage import maximum_filter1d
 from scipy.spatial import cKDTree
 
 from lidarslam.errors import ConfigError, MatchError
 from lidarslam.geometry import SE2
 from lidarslam.scan2d._pointops import check_points
+from lidarslam.scan2d.likelihood_field import LikelihoodField, densify_polyline, thin_to_cells
 from lidarslam.scan2d.result import MatchResult
 
 
@@ -92,30 +92,6 @@ class CorrelativeConfig:
             raise ConfigError("CorrelativeConfig needs 0 < min_angular_step_rad <= max_angular_step_rad")
 
 
-def densify_polyline(points: NDArray[np.float64], step_m: float, max_segment_m: float) -> NDArray[np.float64]:
-    """Points in scan order plus points every ``step_m`` along segments shorter than ``max_segment_m``."""
-    seg = np.diff(points, axis=0)
-    length = np.hypot(seg[:, 0], seg[:, 1])
-    fill = np.where(length <= max_segment_m, np.floor(length / step_m).astype(np.intp), 0)
-    if fill.sum() == 0:
-        return points
-    owner = np.repeat(np.arange(seg.shape[0]), fill)
-    # the fractions 1/(f+1) .. f/(f+1) along each filled segment
-    first = np.cumsum(fill) - fill
-    rank = np.arange(owner.size) - np.repeat(first, fill) + 1
-    frac = rank / (fill[owner] + 1.0)
-    extra = points[owner] + frac[:, None] * seg[owner]
-    return np.vstack((points, extra))
-
-
-def thin_to_cells(points: NDArray[np.float64], cell_m: float) -> NDArray[np.float64]:
-    """The first point (in order) of each ``cell_m`` grid cell that holds any, order kept."""
-    cells = np.floor(points / cell_m).astype(np.int64)
-    key = cells[:, 0] * 4_000_003 + cells[:, 1]
-    _, first = np.unique(key, return_index=True)
-    return points[np.sort(first)]
-
-
 class CorrelativeMatcher:
     """Olson's correlative matcher against one reference; the tables are built once.
 
@@ -129,72 +105,10 @@ class CorrelativeMatcher:
     def __init__(self, ref_pts: ArrayLike, config: CorrelativeConfig | None = None, *, ordered: bool = True) -> None:
         self.config = cfg = config or CorrelativeConfig()
         self.ref = check_points(ref_pts, "csm reference", 3)
-        res = cfg.resolution_m
-        dense = densify_polyline(self.ref, res, cfg.max_segment_m) if ordered else self.ref
-        self.floor = -0.5 * cfg.floor_sigmas**2
-        radius = math.ceil(cfg.floor_sigmas * cfg.sigma_m / res)
-        margin = radius + 2
-        lo = dense.min(axis=0)
-        self.origin = lo - margin * res
-        shape = np.ceil((dense.max(axis=0) - lo) / res).astype(np.intp) + 2 * margin + 1
-        self.shape = (int(shape[0]), int(shape[1]))
-        if self.shape[0] * self.shape[1] > 60_000_000:
-            raise MatchError(
-                f"csm reference spans {self.shape[0]} x {self.shape[1]} cells at {res} m: too large a table"
-            )
-        self.fine = self._splat(dense, radius)
-        self._fine_flat = self.fine.ravel()
-        # max-pooled tables by block width, built on first use (wide windows use more levels)
-        self._tables: dict[int, NDArray[np.float32]] = {1: self._fine_flat}
-        self._table(cfg.coarse_factor)
+        dense = densify_polyline(self.ref, cfg.resolution_m, cfg.max_segment_m) if ordered else self.ref
+        self.field = LikelihoodField(dense, cfg.resolution_m, cfg.sigma_m, cfg.floor_sigmas)
+        self.field.table(cfg.coarse_factor)
         self._tree: cKDTree | None = None
-
-    def _splat(self, dense: NDArray[np.float64], radius: int) -> NDArray[np.float32]:
-        """The fine table: the best log-likelihood any reference point gives each cell."""
-        res, inv2s2 = self.config.resolution_m, 0.5 / self.config.sigma_m**2
-        table = np.full(self.shape, self.floor, dtype=np.float32)
-        cell = np.floor((dense - self.origin) / res).astype(np.intp)
-        off = np.arange(-radius, radius + 1)
-        # separable: the squared distance to a cell is dx² + dy², each (N, 2r+1)
-        ix = cell[:, 0, None] + off[None, :]
-        iy = cell[:, 1, None] + off[None, :]
-        dx2 = ((self.origin[0] + (ix + 0.5) * res - dense[:, 0, None]) ** 2 * inv2s2).astype(np.float32)
-        dy2 = ((self.origin[1] + (iy + 0.5) * res - dense[:, 1, None]) ** 2 * inv2s2).astype(np.float32)
-        value = np.maximum(-(dx2[:, :, None] + dy2[:, None, :]), np.float32(self.floor))
-        flat = ix[:, :, None] * self.shape[1] + iy[:, None, :]
-        np.maximum.at(table.ravel(), flat.ravel(), value.ravel())
-        return table
-
-    def _cells(
-        self, cur: NDArray[np.float64], thetas: NDArray[np.float64], t0: NDArray[np.float64]
-    ) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
-        """Fine cell (ix, iy), each (T, M), of every current point at every rotation, translation t0."""
-        c, s = np.cos(thetas)[:, None], np.sin(thetas)[:, None]
-        px = c * cur[None, :, 0] - s * cur[None, :, 1] + (t0[0] - self.origin[0])
-        py = s * cur[None, :, 0] + c * cur[None, :, 1] + (t0[1] - self.origin[1])
-        inv = 1.0 / self.config.resolution_m
-        return np.floor(px * inv).astype(np.intp), np.floor(py * inv).astype(np.intp)
-
-    def _scores(
-        self,
-        flat: NDArray[np.float32],
-        ix: NDArray[np.intp],
-        iy: NDArray[np.intp],
-        ox: NDArray[np.int_],
-        oy: NDArray[np.int_],
-    ) -> NDArray[np.float64]:
-        """Scores (B, A, C) of B rotated point sets at cell offsets.
-
-        ix, iy: (B, M) fine cells of the points; ox (B, A) or (A,), oy (B, C) or (C,): offsets
-        in cells. The points are the last (contiguous) axis so that the sum streams.
-        """
-        nx, ny = self.shape
-        ox2 = np.broadcast_to(ox, (ix.shape[0], np.shape(ox)[-1]))
-        oy2 = np.broadcast_to(oy, (iy.shape[0], np.shape(oy)[-1]))
-        gx = (np.clip(ix[:, None, :] + ox2[:, :, None], 0, nx - 1) * ny).astype(np.int32)
-        gy = np.clip(iy[:, None, :] + oy2[:, :, None], 0, ny - 1).astype(np.int32)
-        vals = flat[gx[:, :, None, :] + gy[:, None, :, :]]
-        return np.asarray(vals.sum(axis=3, dtype=np.float32), dtype=np.float64)
 
     def match(
         self,
@@ -223,7 +137,7 @@ class CorrelativeMatcher:
         thetas = np.asarray(T0.theta + dtheta * np.arange(-n_theta, n_theta + 1), dtype=np.float64)
         n_xy = math.ceil(wxy / res - 1e-9)
         t0 = T0.translation
-        ix, iy = self._cells(cur, thetas, t0)
+        ix, iy = self.field.cells(cur, thetas, t0)
         m = cur.shape[0]
 
         # the top level bounds every (rotation, block of fine translations) from above
@@ -231,10 +145,10 @@ class CorrelativeMatcher:
         top = widths[-1]
         starts = -n_xy + top * np.arange(math.ceil((2 * n_xy + 1) / top))
         chunk = max(1, cfg.max_batch_lookups // (m * starts.size**2))
-        table = self._table(top)
+        table = self.field.table(top)
         bounds = np.concatenate(
             [
-                self._scores(table, ix[i : i + chunk], iy[i : i + chunk], starts, starts)
+                self.field.scores(table, ix[i : i + chunk], iy[i : i + chunk], starts, starts)
                 for i in range(0, thetas.size, chunk)
             ]
         )
@@ -250,14 +164,6 @@ class CorrelativeMatcher:
             widths.append(w)
             w *= cfg.level_factor
         return widths
-
-    def _table(self, width: int) -> NDArray[np.float32]:
-        """Flat table whose cell c holds the maximum of the fine table over cells c .. c + width - 1."""
-        if width not in self._tables:
-            grid = maximum_filter1d(self.fine, size=width, axis=0, origin=-(width // 2), mode="nearest")
-            grid = maximum_filter1d(grid, size=width, axis=1, origin=-(width // 2), mode="nearest")
-            self._tables[width] = grid.ravel()
-        return self._tables[width]
 
     def _branch_and_bound(
         self,
@@ -290,7 +196,7 @@ class CorrelativeMatcher:
             offsets = np.arange(0, widths[lvl], child)
             off_a, off_c = a0 + offsets, c0 + offsets
             off_a, off_c = off_a[off_a <= n_xy], off_c[off_c <= n_xy]  # past the window edge: no pose
-            scores = self._scores(self._table(child), ix[t : t + 1], iy[t : t + 1], off_a, off_c)[0]
+            scores = self.field.scores(self.field.table(child), ix[t : t + 1], iy[t : t + 1], off_a, off_c)[0]
             if lvl == 1:
                 # fine poses score exactly: only the best of this block can be the answer
                 flat = int(np.argmax(scores))
@@ -301,26 +207,6 @@ class CorrelativeMatcher:
                     for jc, c in enumerate(off_c.tolist()):
                         heapq.heappush(heap, (-float(scores[ja, jc]), lvl - 1, t, a, c))
 
-    def _interpolate(
-        self, points: NDArray[np.float64]
-    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-        """Bilinear likelihood ``exp(L)`` (K,) at points (K, 2) and its gradient (K, 2) per metre; also L (K,)."""
-        res = self.config.resolution_m
-        nx, ny = self.shape
-        u = (points - self.origin) / res - 0.5  # cell centres at integer u
-        i0 = np.floor(u).astype(np.intp)
-        f = u - i0
-        ix0, iy0 = np.clip(i0[:, 0], 0, nx - 2), np.clip(i0[:, 1], 0, ny - 2)
-        fx, fy = np.clip(f[:, 0], 0.0, 1.0), np.clip(f[:, 1], 0.0, 1.0)
-        L = self.fine
-        p00, p10 = np.exp(L[ix0, iy0]), np.exp(L[ix0 + 1, iy0])
-        p01, p11 = np.exp(L[ix0, iy0 + 1]), np.exp(L[ix0 + 1, iy0 + 1])
-        value = (p00 * (1 - fx) + p10 * fx) * (1 - fy) + (p01 * (1 - fx) + p11 * fx) * fy
-        gx = ((p10 - p00) * (1 - fy) + (p11 - p01) * fy) / res
-        gy = ((p01 - p00) * (1 - fx) + (p11 - p10) * fx) / res
-        grad = np.column_stack((gx, gy))
-        return value.astype(np.float64), grad.astype(np.float64), np.log(np.maximum(value, 1e-30))
-
     def _refine(self, cur: NDArray[np.float64], T: SE2, dtheta: float) -> tuple[SE2, int]:
         """Gauss-Newton on the bilinearly interpolated likelihood (as in Hector SLAM), from the grid peak.
 
@@ -330,14 +216,14 @@ class CorrelativeMatcher:
         """
         cfg = self.config
         start = T
-        value, _, logp = self._interpolate(T.apply(cur))
+        value, _, logp = self.field.interpolate(T.apply(cur))
         best = float(logp.sum())
         done = 0
         for _ in range(cfg.refine_iterations):
             done += 1
             c, s = math.cos(T.theta), math.sin(T.theta)
             rotated = np.column_stack((c * cur[:, 0] - s * cur[:, 1], s * cur[:, 0] + c * cur[:, 1]))
-            value, grad, _ = self._interpolate(rotated + T.translation)
+            value, grad, _ = self.field.interpolate(rotated + T.translation)
             J = np.column_stack((grad[:, 0], grad[:, 1], -grad[:, 0] * rotated[:, 1] + grad[:, 1] * rotated[:, 0]))
             r = 1.0 - value
             H = J.T @ J + np.eye(3) * 1e-9
@@ -348,7 +234,7 @@ class CorrelativeMatcher:
                 break
             if abs(offset.theta) > dtheta:
                 break
-            _, _, logp = self._interpolate(candidate.apply(cur))
+            _, _, logp = self.field.interpolate(candidate.apply(cur))
             score = float(logp.sum())
             if score <= best:
                 break
@@ -387,8 +273,8 @@ class CorrelativeMatcher:
         # the 5 x 5 x 5 fine poses around the best one
         steps = np.arange(-2, 3)
         local_thetas = np.asarray(thetas[bt] + dtheta * steps, dtype=np.float64)
-        lix, liy = self._cells(cur, local_thetas, t0)
-        local = self._scores(self._fine_flat, lix, liy, ba + steps, bc + steps)
+        lix, liy = self.field.cells(cur, local_thetas, t0)
+        local = self.field.scores(self.field.table(1), lix, liy, ba + steps, bc + steps)
         centre = local[2, 2, 2]
         delta = [
             _parabola_peak(local[1, 2, 2], centre, local[3, 2, 2]),
@@ -420,9 +306,8 @@ class CorrelativeMatcher:
             covariance = covariance + (extent**2 / 3.0) * np.outer(weakest, weakest)
 
         # normalised likelihood of the current points at the best discrete pose
-        nx, ny = self.shape
-        values = self._fine_flat[np.clip(lix[2] + ba, 0, nx - 1) * ny + np.clip(liy[2] + bc, 0, ny - 1)]
-        base = math.exp(self.floor)
+        values = self.field.values_at(lix[2] + ba, liy[2] + bc)
+        base = math.exp(self.field.floor)
         score = float(np.clip(np.mean((np.exp(values.astype(np.float64)) - base) / (1.0 - base)), 0.0, 1.0))
 
         if self._tree is None:
