@@ -24,6 +24,7 @@ from numpy.typing import NDArray
 
 from lidarslam.errors import MatchError
 from lidarslam.geometry import SE2
+from lidarslam.scan2d import _feature_kernels as kernels
 from lidarslam.scan2d.features import FeatureConfig, FeatureSet, extract_features
 from lidarslam.scan2d.point_refine import RefineConfig, RefineResult, refine_points
 from lidarslam.scan2d.result import MatchResult
@@ -72,6 +73,11 @@ class _Ref:
     length: FloatArray
     normal: FloatArray  # (L, 2)
     weight: FloatArray
+    d: FloatArray  # (L, 2) unit directions
+    sqrt_w: FloatArray  # (L,)
+    corner_sqrt_w: FloatArray  # (C,)
+    corners: FloatArray  # (C, 2)
+    corner_angles: FloatArray  # (C,)
 
 
 def _prepare_ref(ref: FeatureSet) -> _Ref:
@@ -83,7 +89,9 @@ def _prepare_ref(ref: FeatureSet) -> _Ref:
     n = np.stack((-d[:, 1], d[:, 0]), axis=1)
     return _Ref(
         a=a, proj=np.concatenate((d, n)).T, off_u=np.einsum("ij,ij->i", a, d), off_v=np.einsum("ij,ij->i", a, n),
-        length=length, normal=n, weight=ref.line_weights,
+        length=length, normal=n, weight=ref.line_weights, d=np.ascontiguousarray(d),
+        sqrt_w=np.sqrt(ref.line_weights), corner_sqrt_w=np.sqrt(ref.corner_weights),
+        corners=np.ascontiguousarray(ref.corner_points), corner_angles=np.ascontiguousarray(ref.corner_angles),
     )
 
 
@@ -132,70 +140,62 @@ def _corner_pairs(
 class _Assoc:
     """The associations of one iteration and the weighted normal equations they give."""
 
-    line_cur: NDArray[np.intp]
-    line_ref: NDArray[np.intp]
-    line_res: FloatArray  # (K, 2) metres
-    corner_cur: NDArray[np.intp]
-    corner_ref: NDArray[np.intp]
-    corner_res: FloatArray  # (Kc, 2) metres
+    line_ref: NDArray[np.intp]  # (Lc,) reference line of each current line, -1 when unmatched
+    line_res: FloatArray  # (Lc, 2) metres, both endpoints' signed distances
+    corner_ref: NDArray[np.intp]  # (Cc,) reference corner of each current corner, -1 when unmatched
     H: FloatArray
     g: FloatArray
     sq_res: float
     n_res: int
 
+    @property
+    def line_cur(self) -> NDArray[np.intp]:
+        return np.flatnonzero(self.line_ref >= 0)
+
+    @property
+    def corner_cur(self) -> NDArray[np.intp]:
+        return np.flatnonzero(self.corner_ref >= 0)
+
+
+@dataclass(frozen=True)
+class _Cur:
+    """Current features prepared once for the compiled association."""
+
+    ends: FloatArray
+    inv_len: FloatArray
+    sqrt_w: FloatArray
+    corners: FloatArray
+    corner_angles: FloatArray
+    corner_sqrt_w: FloatArray
+
+
+def _prepare_cur(cur: FeatureSet) -> _Cur:
+    return _Cur(
+        ends=np.ascontiguousarray(cur.line_endpoints), inv_len=1.0 / np.maximum(cur.line_lengths, 1e-9),
+        sqrt_w=np.sqrt(cur.line_weights), corners=np.ascontiguousarray(cur.corner_points),
+        corner_angles=np.ascontiguousarray(cur.corner_angles), corner_sqrt_w=np.sqrt(cur.corner_weights),
+    )
+
 
 def _associate_and_linearise(
-    rp: _Ref, ref: FeatureSet, cur: FeatureSet, pose: tuple[float, float, float],
-    gates: tuple[float, float, float, float], cfg: FeatureMatcherConfig, inv_len: FloatArray,
+    rp: _Ref, ref: FeatureSet, cp: _Cur, pose: tuple[float, float, float],
+    gates: tuple[float, float, float, float], cfg: FeatureMatcherConfig,
 ) -> _Assoc | None:
-    """Association at ``pose`` and the Gauss-Newton normal equations; None when nothing matches."""
-    x, y, th = pose
+    """Association at ``pose`` and the Gauss-Newton normal equations; None when nothing matches.
+
+    The loops run compiled (:func:`_feature_kernels.feature_normal_equations`); :func:`_associate_lines`
+    is the same line association written with numpy, its reference.
+    """
     gate_d, gate_sin, gate_c, kernel = gates
-    c, s = math.cos(th), math.sin(th)
-    rot_t = np.array([[c, s], [-s, c]])
-    t = np.array([x, y])
-    blocks: list[tuple[FloatArray, FloatArray, FloatArray]] = []
-    empty_i = np.zeros(0, dtype=np.intp)
-    ci = ri = cc = rc = empty_i
-    res = cres = np.zeros((0, 2))
-    if rp.length.size and cur.line_count:
-        q = cur.line_endpoints @ rot_t + t  # (Lc, 2, 2) in the reference frame
-        ci, ri, res = _associate_lines(rp, q, inv_len, gate_d, gate_sin, cfg.angle_cost_m)
-        if ci.size:
-            n = rp.normal[ri]
-            lever = q[ci] - t  # (K, 2, 2)
-            J = np.empty((ci.size, 2, 3))
-            J[:, :, 0] = n[:, 0, None]
-            J[:, :, 1] = n[:, 1, None]
-            J[:, :, 2] = n[:, 1, None] * lever[:, :, 0] - n[:, 0, None] * lever[:, :, 1]
-            w = np.sqrt(cur.line_weights[ci] * rp.weight[ri])[:, None] / (1.0 + (res / kernel) ** 2)
-            blocks.append((J.reshape(-1, 3), res.reshape(-1), w.reshape(-1)))
-    if ref.corner_count and cur.corner_count:
-        qc = cur.corner_points @ rot_t + t
-        cc, rc = _corner_pairs(
-            ref.corner_points, ref.corner_angles, qc, cur.corner_angles, gate_c, math.radians(cfg.corner_angle_gate_deg)
-        )
-        if cc.size:
-            cres = qc[cc] - ref.corner_points[rc]
-            lever_c = qc[cc] - t
-            Jc = np.zeros((cc.size, 2, 3))
-            Jc[:, 0, 0] = 1.0
-            Jc[:, 1, 1] = 1.0
-            Jc[:, 0, 2] = -lever_c[:, 1]
-            Jc[:, 1, 2] = lever_c[:, 0]
-            wc = cfg.corner_weight * np.sqrt(cur.corner_weights[cc] * ref.corner_weights[rc])
-            wc2 = wc[:, None] / (1.0 + (cres / kernel) ** 2)
-            blocks.append((Jc.reshape(-1, 3), cres.reshape(-1), wc2.reshape(-1)))
-    if not blocks:
+    H, g, sq, nres, line_ref, line_res, corner_ref = kernels.feature_normal_equations(
+        cp.ends, cp.inv_len, cp.sqrt_w, rp.a, rp.d, rp.off_u, rp.off_v, rp.length, rp.sqrt_w,
+        cp.corners, cp.corner_angles, cp.corner_sqrt_w, rp.corners, rp.corner_angles, rp.corner_sqrt_w,
+        pose[0], pose[1], pose[2], gate_d, gate_sin, cfg.angle_cost_m, gate_c,
+        math.radians(cfg.corner_angle_gate_deg), kernel, cfg.corner_weight,
+    )
+    if nres == 0:
         return None
-    if len(blocks) == 1:
-        J, r, w = blocks[0]
-    else:
-        J = np.concatenate((blocks[0][0], blocks[1][0]))
-        r = np.concatenate((blocks[0][1], blocks[1][1]))
-        w = np.concatenate((blocks[0][2], blocks[1][2]))
-    Jw = J * w[:, None]
-    return _Assoc(ci, ri, res, cc, rc, cres, J.T @ Jw, Jw.T @ r, float(w @ (r * r)), int(r.size))
+    return _Assoc(line_ref, line_res, corner_ref, H, g, float(sq), int(nres))
 
 
 def _truncated_step(H: FloatArray, g: FloatArray, scale: FloatArray, ratio: float) -> tuple[float, float, float]:
@@ -261,9 +261,10 @@ def match_features(
         assert refined is not None and cfg.refine is not None
         counts["reason"] = "no usable features: point refinement only"
         converged = refined.iterations < cfg.refine.iterations
-        none = np.zeros(0, dtype=np.intp)
-        assoc = _Assoc(none, none, np.zeros((0, 2)), none, none, np.zeros((0, 2)), np.zeros((3, 3)), np.zeros(3),
-                       0.0, 0)  # fmt: skip
+        assoc = _Assoc(
+            np.full(cur.line_count, -1, dtype=np.intp), np.zeros((cur.line_count, 2)),
+            np.full(cur.corner_count, -1, dtype=np.intp), np.zeros((3, 3)), np.zeros(3), 0.0, 0,
+        )
     return _result(T_est, assoc, refined, rp, ref, cur, it, converged, radius, counts, cfg)
 
 
@@ -271,7 +272,7 @@ def _feature_loop(
     rp: _Ref, ref: FeatureSet, cur: FeatureSet, T: SE2, radius: float, cfg: FeatureMatcherConfig
 ) -> tuple[SE2, _Assoc | None, int, bool]:
     """ICP-style iterations over the features: (estimate, last association, iterations, converged)."""
-    inv_len = 1.0 / np.maximum(cur.line_lengths, 1e-9)
+    cp = _prepare_cur(cur)
     scale = np.array([1.0, 1.0, 1.0 / radius])
     x, y, th = T.x, T.y, T.theta
     converged = False
@@ -292,7 +293,7 @@ def _feature_loop(
             cfg.corner_gate_end_m + level * span_c,
             cfg.kernel_end_m + level * span_k,
         )
-        step = _associate_and_linearise(rp, ref, cur, (x, y, th), gates, cfg, inv_len)
+        step = _associate_and_linearise(rp, ref, cp, (x, y, th), gates, cfg)
         if step is None:
             break
         assoc = step
@@ -332,39 +333,41 @@ def _result(
 
     The verdict is the point refinement's when it ran (it saw every return), else the features'.
     """
-    sigma2 = a.sq_res / max(a.n_res - 3, 1)
+    ci, cc = a.line_cur, a.corner_cur
+    ri, rc = a.line_ref[ci], a.corner_ref[cc]
     S = np.array([1.0, 1.0, 1.0 / radius])
-    ratio, weak = _eigen_ratio(a.H, S)
     details: dict[str, object] = {
-        **counts, "matched_lines": int(a.line_cur.size), "matched_corners": int(a.corner_cur.size),
-        "eigen_ratio": ratio, "scene_radius_m": radius, "feature_iterations": iterations,
+        **counts, "matched_lines": int(ci.size), "matched_corners": int(cc.size), "scene_radius_m": radius,
+        "feature_iterations": iterations,
     }
-    if refined is not None:
-        ratio, weak = _eigen_ratio(refined.H, S)
-        details.update(
-            refine_iterations=refined.iterations, refine_matched=refined.matched, refine_used=refined.used,
-            refine_rmse_m=refined.rmse_m, refine_eigen_ratio=ratio,
-        )
-        iterations += refined.iterations
-    degenerate = ratio < cfg.degeneracy_ratio
     # covariance: inverse weighted normal matrix times the residual variance, of the stage that set the pose
-    H_used = a.H
     if refined is not None:
         H_used, sigma2 = refined.H, refined.variance_factor
-    cov = np.asarray(np.linalg.pinv(H_used) * sigma2, dtype=np.float64)
+        details.update(
+            refine_iterations=refined.iterations, refine_matched=refined.matched, refine_used=refined.used,
+            refine_rmse_m=refined.rmse_m,
+        )
+        iterations += refined.iterations
+    else:
+        H_used, sigma2 = a.H, a.sq_res / max(a.n_res - 3, 1)
+    ratio, weak = _eigen_ratio(H_used, S)
+    details["eigen_ratio"] = ratio
+    degenerate = ratio < cfg.degeneracy_ratio
     if degenerate:
         # nothing is known along the weak direction: the covariance says so too
-        cov = cov + 1e6 * np.outer(weak, weak)
+        cov = np.asarray(np.linalg.pinv(H_used) * sigma2 + 1e6 * np.outer(weak, weak), dtype=np.float64)
         details["weak_direction"] = [float(v) for v in weak]
         details["reason"] = "the matched features do not constrain every direction"
+    else:
+        cov = np.asarray(np.linalg.inv(H_used) * sigma2, dtype=np.float64)
     # correspondences: current endpoints and their feet on the reference lines; corners to corners
-    n = np.repeat(rp.normal[a.line_ref], 2, axis=0)
-    q_lines = T.apply(cur.line_endpoints[a.line_cur].reshape(-1, 2))
-    q_res = np.einsum("ij,ij->i", q_lines - np.repeat(rp.a[a.line_ref], 2, axis=0), n)
+    n = np.repeat(rp.normal[ri], 2, axis=0)
+    q_lines = T.apply(cur.line_endpoints[ci].reshape(-1, 2))
+    q_res = np.einsum("ij,ij->i", q_lines - np.repeat(rp.a[ri], 2, axis=0), n)
     foot = q_lines - q_res[:, None] * n
-    q_corners = T.apply(cur.corner_points[a.corner_cur])
-    c_res = np.hypot(*(q_corners - ref.corner_points[a.corner_ref]).T)
-    matched_w = float(cur.line_weights[a.line_cur].sum() + cfg.corner_weight * cur.corner_weights[a.corner_cur].sum())
+    q_corners = T.apply(cur.corner_points[cc])
+    c_res = np.hypot(*(q_corners - ref.corner_points[rc]).T)
+    matched_w = float(cur.line_weights[ci].sum() + cfg.corner_weight * cur.corner_weights[cc].sum())
     total_w = float(cur.line_weights.sum() + cfg.corner_weight * cur.corner_weights.sum())
     if total_w > 0.0:
         score = min(matched_w / total_w, 1.0)
@@ -373,8 +376,8 @@ def _result(
     return MatchResult(
         T_ref_cur=T, covariance=cov, iterations=iterations, converged=converged, method="features",
         degenerate=degenerate, score=score,
-        matched_ref=np.concatenate((foot, ref.corner_points[a.corner_ref])),
-        matched_cur=np.concatenate((cur.line_endpoints[a.line_cur].reshape(-1, 2), cur.corner_points[a.corner_cur])),
+        matched_ref=np.concatenate((foot, ref.corner_points[rc])),
+        matched_cur=np.concatenate((cur.line_endpoints[ci].reshape(-1, 2), cur.corner_points[cc])),
         residuals=np.concatenate((np.abs(q_res), c_res)), details=details,
     )
 

@@ -17,6 +17,7 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from lidarslam.geometry import SE2
+from lidarslam.scan2d import _feature_kernels as kernels
 
 FloatArray = NDArray[np.float64]
 
@@ -105,9 +106,9 @@ def refine_points(
     if ref_points.shape[0] < 3 or cur_points.shape[0] < 3:
         return None
     stride = max(1, math.ceil(cur_points.shape[0] / cfg.max_points))
-    pc = cur_points[::stride]
-    nc = cur_normals[::stride]
-    sc2 = cur_sigma[::stride] ** 2
+    pc = np.ascontiguousarray(cur_points[::stride])
+    nc = np.ascontiguousarray(cur_normals[::stride])
+    sc2 = np.ascontiguousarray(cur_sigma[::stride] ** 2)
     projective = ref_origin is not None and ref_bearings is not None
     if projective:
         assert ref_origin is not None and ref_bearings is not None
@@ -117,14 +118,13 @@ def refine_points(
         c0, s0 = math.cos(O_inv.theta), math.sin(O_inv.theta)
         rn = ref_normals @ np.array([[c0, s0], [-s0, c0]])
         T = O_inv @ T_ref_cur
-        last = ref_points.shape[0] - 1
         tree = None
     else:
         rpts, rn, T = ref_points, ref_normals, T_ref_cur
         tree = cKDTree(ref_points)
     x, y, th = T.x, T.y, T.theta
     inv_k2 = 1.0 / (cfg.kernel_sigma * cfg.kernel_sigma)
-    sr2 = ref_sigma**2
+    sr2 = np.ascontiguousarray(ref_sigma**2)
     decay = (cfg.gate_end_m / cfg.gate_start_m) ** (1.0 / max(cfg.iterations - 1, 1))
     conv_rot = math.radians(cfg.converge_rot_deg)
     H = np.zeros((3, 3))
@@ -132,43 +132,24 @@ def refine_points(
     rmse = float("nan")
     vf = 1.0
     it = 0
+    no_index = np.zeros(0, dtype=np.intp)
+    bearings = ref_bearings if projective and ref_bearings is not None else np.zeros(0)
     for iteration in range(1, cfg.iterations + 1):
         it = iteration
-        c, s = math.cos(th), math.sin(th)
-        rot_t = np.array([[c, s], [-s, c]])
-        lever = pc @ rot_t
-        q = lever + np.array([x, y])
         gate = max(cfg.gate_start_m * decay ** (it - 1), cfg.gate_end_m)
-        if tree is None:
-            beta = np.arctan2(q[:, 1], q[:, 0])
-            j = np.clip(np.searchsorted(ref_bearings, beta), 1, last)  # type: ignore[arg-type]
-            prev_closer = (beta - ref_bearings[j - 1]) < (ref_bearings[j] - beta)  # type: ignore[index]
-            j -= prev_closer
-        else:
-            _, j = tree.query(q, k=1)
-        d = q - rpts[j]
-        n = rn[j]
-        r = d[:, 0] * n[:, 0] + d[:, 1] * n[:, 1]
-        ncr = nc @ rot_t
-        ok = ((d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]) < gate * gate) & (
-            (ncr[:, 0] * n[:, 0] + ncr[:, 1] * n[:, 1]) > cfg.min_normal_cos
+        given = no_index
+        if tree is not None:
+            given = tree.query(SE2(x, y, th).apply(pc), k=1, distance_upper_bound=gate)[1].astype(np.intp)
+        H, g, matched, sum_r2, sum_wr2 = kernels.point_normal_equations(
+            pc, nc, sc2, rpts, rn, sr2, bearings, given, x, y, th, gate, inv_k2, cfg.min_normal_cos
         )
-        var = sc2 + sr2[j]
-        w = ok / (var * (1.0 + r * r * inv_k2 / var))
-        matched = int(np.count_nonzero(ok))
         if matched < max(6, cfg.min_overlap * pc.shape[0]):
             # little overlap (a far viewpoint): the points would follow whatever they happen to hit
             return None
-        J = np.empty((pc.shape[0], 3))
-        J[:, 0] = n[:, 0]
-        J[:, 1] = n[:, 1]
-        J[:, 2] = n[:, 1] * lever[:, 0] - n[:, 0] * lever[:, 1]
-        Jw = J * w[:, None]
-        H = J.T @ Jw
-        dx, dy, dth = damped_solve(H, Jw.T @ r, radius, damping)
+        dx, dy, dth = damped_solve(H, g, radius, damping)
         x, y, th = x + dx, y + dy, th + dth
-        rmse = math.sqrt(float(r[ok] @ r[ok]) / matched)
-        vf = float(w @ (r * r)) / max(matched - 3, 1)
+        rmse = math.sqrt(sum_r2 / matched)
+        vf = sum_wr2 / max(matched - 3, 1)
         if math.hypot(dx, dy) < cfg.converge_trans_m and abs(dth) < conv_rot:
             break
     T_out = SE2(x, y, th)

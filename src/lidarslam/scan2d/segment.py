@@ -12,9 +12,10 @@ Three vectorised steps, after Ren, Liu & He (2021, J. Shaanxi Univ. Sci. Technol
    line is split there; neighbouring pieces on the same line are merged.
 
 Every step works on whole arrays: per-segment sums come from prefix sums, so segments are ``[start, end)``
-index ranges into the scan's points. The noise level ``sigma(r) = hypot(floor, rel * r)`` is estimated
-from the scan itself (second differences of the ranges), so one set of defaults serves a SICK, a Hokuyo
-and a 1 %-noise RPLIDAR.
+index ranges into the scan's points. The per-point loops of steps 1 and 2 run compiled
+(:mod:`lidarslam.scan2d._feature_kernels`); the numpy functions here are their reference definitions.
+The noise level ``sigma(r) = hypot(floor, rel * r)`` is estimated from the scan itself (second
+differences of the ranges), so one set of defaults serves a SICK, a Hokuyo and a 1 %-noise RPLIDAR.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from numpy.typing import NDArray
 from scipy.ndimage import maximum_filter1d
 
 from lidarslam.errors import ScanError
+from lidarslam.scan2d import _feature_kernels as kernels
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
@@ -187,7 +189,7 @@ def slope_differences(
     return np.abs(np.arctan2(cross, dot)), k, b + f
 
 
-def _corner_points(turn: FloatArray, k: IntArray, threshold: float) -> IntArray:
+def corner_points(turn: FloatArray, k: IntArray, threshold: float) -> IntArray:
     """Points whose turn exceeds ``threshold`` and is the largest within a chord's reach."""
     cand = turn > threshold
     if not cand.any():
@@ -288,17 +290,21 @@ def segment_points(
     if step is None:
         dphi = np.abs(np.diff(bear))
         step = float(np.median(np.minimum(dphi, 2.0 * math.pi - dphi))) if dphi.size else 0.0
-    sigma = estimate_noise(ranges, cfg)
-    breaks = breakpoint_mask(pts, ranges, bear, sigma, step, cfg)
+    # compiled loops of estimate_noise + breakpoint_mask, and of slope_differences + the corner peaks
+    ranges, sigma, breaks = kernels.noise_and_breaks(
+        pts, bear, step, cfg.noise_floor_m, cfg.noise_rel_min, cfg.noise_rel_max,
+        math.radians(cfg.breakpoint_lambda_deg), cfg.max_gap_beams,
+    )
     pts, ranges, bear, sigma, breaks = _wrap_full_turn(pts, ranges, bear, sigma, breaks, step, cfg)
     n = pts.shape[0]
     cut = np.flatnonzero(breaks) + 1
     cl_starts = np.concatenate(([0], cut))
     cl_ends = np.concatenate((cut, [n]))
     cl_of_point = np.repeat(np.arange(cl_starts.size), cl_ends - cl_starts)
-    first, last = cl_starts[cl_of_point], cl_ends[cl_of_point] - 1
-    turn, k, tangents = slope_differences(pts, ranges, sigma, first, last, step, cfg)
-    corners = _corner_points(turn, k, math.radians(cfg.corner_threshold_deg))
+    corners, tangents = kernels.slopes_and_corners(
+        pts, ranges, sigma, breaks, step, cfg.chord_min_m, cfg.chord_noise_factor, cfg.chord_max_points,
+        math.radians(cfg.corner_threshold_deg),
+    )
     # pieces: clusters cut at the corner points, the corner point itself excluded
     starts = np.sort(np.concatenate((cl_starts, corners + 1)))
     ends = np.sort(np.concatenate((cl_ends, corners)))

@@ -1,0 +1,309 @@
+"""Compiled inner loops of the feature pipeline (numba): the per-point and per-pair work.
+
+Numpy pays a few microseconds per call whatever the array size; the segmentation and every matcher
+iteration need dozens of calls on arrays of a few hundred points or a few dozen features, so those loops
+are compiled instead (cached on disk after the first run). Each kernel is the plain loop of the maths its
+caller's docstring describes; the callers keep the logic and the checks.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.intp]
+
+_jit = numba.njit(cache=True, fastmath=False, nogil=True)
+
+
+@_jit
+def noise_and_breaks(  # pragma: no cover - compiled
+    pts: FloatArray, bear: FloatArray, step: float, floor: float, rel_min: float, rel_max: float,
+    lam: float, max_gap_beams: float,
+) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
+    """Ranges (N,), noise sigma (N,) and breakpoints (N - 1,) of ordered points (adaptive detector)."""
+    n = pts.shape[0]
+    ranges = np.empty(n)
+    for i in range(n):
+        ranges[i] = math.hypot(pts[i, 0], pts[i, 1])
+    if n >= 5:
+        d2 = np.empty(n - 2)
+        for i in range(1, n - 1):
+            d2[i - 1] = abs(ranges[i - 1] - 2.0 * ranges[i] + ranges[i + 1]) / max(ranges[i], 1e-9)
+        rel = np.median(d2) / (0.6745 * math.sqrt(6.0))
+        rel = min(max(rel, rel_min), rel_max)
+    else:
+        rel = rel_min
+    sigma = np.empty(n)
+    for i in range(n):
+        sigma[i] = math.hypot(floor, rel * ranges[i])
+    breaks = np.zeros(max(n - 1, 0), dtype=np.bool_)
+    gap_angle = max_gap_beams * max(step, 1e-9)
+    for i in range(n - 1):
+        dphi = abs(bear[i + 1] - bear[i])
+        dphi = min(dphi, 2.0 * math.pi - dphi)
+        safe = min(dphi, 0.5 * lam)
+        r = min(ranges[i], ranges[i + 1])
+        d_max = r * math.sin(safe) / math.sin(lam - safe) + 3.0 * max(sigma[i], sigma[i + 1])
+        gap = math.hypot(pts[i + 1, 0] - pts[i, 0], pts[i + 1, 1] - pts[i, 1])
+        breaks[i] = gap > d_max or dphi > gap_angle
+    return ranges, sigma, breaks
+
+
+@_jit
+def slopes_and_corners(  # pragma: no cover - compiled
+    pts: FloatArray, ranges: FloatArray, sigma: FloatArray, breaks: NDArray[np.bool_], step: float,
+    chord_min: float, chord_noise: float, chord_max: int, threshold: float,
+) -> tuple[IntArray, FloatArray]:
+    """Corner indices (strongest turn beyond ``threshold`` within a chord's reach) and (N, 2) tangents.
+
+    The turn at a point is the angle between the chord arriving at it and the chord leaving it, chords
+    spanning at least ``max(chord_min, chord_noise * sigma)`` and staying inside the point's cluster.
+    """
+    n = pts.shape[0]
+    first = np.empty(n, dtype=np.intp)
+    last = np.empty(n, dtype=np.intp)
+    start = 0
+    for i in range(n):
+        if i > 0 and breaks[i - 1]:
+            start = i
+        first[i] = start
+    end = n - 1
+    for i in range(n - 1, -1, -1):
+        if i < n - 1 and breaks[i]:
+            end = i
+        last[i] = end
+    turn = np.zeros(n)
+    tangents = np.zeros((n, 2))
+    ks = np.empty(n, dtype=np.intp)
+    for i in range(n):
+        chord = max(chord_min, chord_noise * sigma[i])
+        spacing = max(ranges[i] * step, 1e-6)
+        k = math.ceil(chord / spacing)
+        k = min(max(k, 1), chord_max)
+        ks[i] = k
+        b = max(i - k, first[i])
+        f = min(i + k, last[i])
+        bx, by = pts[i, 0] - pts[b, 0], pts[i, 1] - pts[b, 1]
+        fx, fy = pts[f, 0] - pts[i, 0], pts[f, 1] - pts[i, 1]
+        turn[i] = abs(math.atan2(bx * fy - by * fx, bx * fx + by * fy))
+        tangents[i, 0] = bx + fx
+        tangents[i, 1] = by + fy
+    total = 0
+    count = 0
+    for i in range(n):
+        if turn[i] > threshold:
+            total += ks[i]
+            count += 1
+    corners = np.empty(count, dtype=np.intp)
+    if count == 0:
+        return corners, tangents
+    reach = total // count
+    m = 0
+    for i in range(n):
+        if turn[i] <= threshold:
+            continue
+        peak = True
+        for j in range(max(i - reach, 0), min(i + reach + 1, n)):
+            if turn[j] > turn[i]:
+                peak = False
+                break
+        if peak:
+            corners[m] = i
+            m += 1
+    return corners[:m], tangents
+
+
+@_jit
+def feature_normal_equations(  # pragma: no cover - compiled
+    cur_e: FloatArray, cur_inv_len: FloatArray, cur_sw: FloatArray,
+    ref_a: FloatArray, ref_d: FloatArray, ref_off_u: FloatArray, ref_off_v: FloatArray, ref_len: FloatArray,
+    ref_sw: FloatArray,
+    cur_c: FloatArray, cur_ca: FloatArray, cur_csw: FloatArray,
+    ref_c: FloatArray, ref_ca: FloatArray, ref_csw: FloatArray,
+    x: float, y: float, th: float,
+    gate_d: float, gate_sin: float, angle_cost: float, gate_c: float, angle_gate_c: float, kernel: float,
+    corner_weight: float,
+) -> tuple[FloatArray, FloatArray, float, int, IntArray, FloatArray, IntArray]:
+    """Associate at pose (x, y, th) and accumulate the weighted Gauss-Newton normal equations.
+
+    Lines: each current segment goes to the same-direction reference segment within the orientation gate
+    (|sin| < gate_sin) at the shortest segment-to-segment distance (< gate_d), cost = distance +
+    angle_cost * |sin|; residuals are both current endpoints' signed distances to the reference line.
+    Corners: nearest reference corner of similar opening within gate_c. Weights: the features' sqrt
+    weights multiplied, times a Cauchy kernel. Returns H (3, 3), g (3,), sum w r^2, residual count,
+    the reference line of each current line (-1: none), their (Lc, 2) residuals, and the reference
+    corner of each current corner (-1: none).
+    """
+    c, s = math.cos(th), math.sin(th)
+    H = np.zeros((3, 3))
+    g = np.zeros(3)
+    sq = 0.0
+    nres = 0
+    lc = cur_e.shape[0]
+    lr = ref_a.shape[0]
+    line_ref = np.full(lc, -1, dtype=np.intp)
+    line_res = np.zeros((lc, 2))
+    inv_k2 = 1.0 / (kernel * kernel)
+    jrow = np.empty(3)
+    for i in range(lc):
+        q0x = c * cur_e[i, 0, 0] - s * cur_e[i, 0, 1] + x
+        q0y = s * cur_e[i, 0, 0] + c * cur_e[i, 0, 1] + y
+        q1x = c * cur_e[i, 1, 0] - s * cur_e[i, 1, 1] + x
+        q1y = s * cur_e[i, 1, 0] + c * cur_e[i, 1, 1] + y
+        best = -1
+        best_cost = np.inf
+        bv0 = 0.0
+        bv1 = 0.0
+        for j in range(lr):
+            dx, dy = ref_d[j, 0], ref_d[j, 1]
+            u0 = q0x * dx + q0y * dy - ref_off_u[j]
+            u1 = q1x * dx + q1y * dy - ref_off_u[j]
+            if u1 <= u0:
+                continue
+            v0 = -q0x * dy + q0y * dx - ref_off_v[j]
+            v1 = -q1x * dy + q1y * dx - ref_off_v[j]
+            sin_d = abs(v1 - v0) * cur_inv_len[i]
+            if sin_d >= gate_sin:
+                continue
+            gap = max(u0 - ref_len[j], -u1, 0.0)
+            lateral = 0.0 if v0 * v1 <= 0.0 else min(abs(v0), abs(v1))
+            dist = math.hypot(gap, lateral)
+            if dist >= gate_d:
+                continue
+            cost = dist + angle_cost * sin_d
+            if cost < best_cost:
+                best_cost = cost
+                best = j
+                bv0 = v0
+                bv1 = v1
+        if best < 0:
+            continue
+        line_ref[i] = best
+        line_res[i, 0] = bv0
+        line_res[i, 1] = bv1
+        nx, ny = -ref_d[best, 1], ref_d[best, 0]
+        w0 = cur_sw[i] * ref_sw[best]
+        for e in range(2):
+            lx = (q0x if e == 0 else q1x) - x
+            ly = (q0y if e == 0 else q1y) - y
+            r = bv0 if e == 0 else bv1
+            w = w0 / (1.0 + r * r * inv_k2)
+            jrow[0] = nx
+            jrow[1] = ny
+            jrow[2] = ny * lx - nx * ly
+            for a in range(3):
+                g[a] += w * jrow[a] * r
+                for b in range(a, 3):
+                    H[a, b] += w * jrow[a] * jrow[b]
+            sq += w * r * r
+            nres += 1
+    cc = cur_c.shape[0]
+    corner_ref = np.full(cc, -1, dtype=np.intp)
+    gate_c2 = gate_c * gate_c
+    for i in range(cc):
+        qx = c * cur_c[i, 0] - s * cur_c[i, 1] + x
+        qy = s * cur_c[i, 0] + c * cur_c[i, 1] + y
+        best = -1
+        best_d2 = gate_c2
+        for j in range(ref_c.shape[0]):
+            if abs(cur_ca[i] - ref_ca[j]) >= angle_gate_c:
+                continue
+            d2 = (qx - ref_c[j, 0]) ** 2 + (qy - ref_c[j, 1]) ** 2
+            if d2 < best_d2:
+                best_d2 = d2
+                best = j
+        if best < 0:
+            continue
+        corner_ref[i] = best
+        lx, ly = qx - x, qy - y
+        w0 = corner_weight * cur_csw[i] * ref_csw[best]
+        for e in range(2):
+            r = (qx - ref_c[best, 0]) if e == 0 else (qy - ref_c[best, 1])
+            w = w0 / (1.0 + r * r * inv_k2)
+            jrow[0] = 1.0 if e == 0 else 0.0
+            jrow[1] = 0.0 if e == 0 else 1.0
+            jrow[2] = -ly if e == 0 else lx
+            for a in range(3):
+                g[a] += w * jrow[a] * r
+                for b in range(a, 3):
+                    H[a, b] += w * jrow[a] * jrow[b]
+            sq += w * r * r
+            nres += 1
+    for a in range(3):
+        for b in range(a):
+            H[a, b] = H[b, a]
+    return H, g, sq, nres, line_ref, line_res, corner_ref
+
+
+@_jit
+def point_normal_equations(  # pragma: no cover - compiled
+    pc: FloatArray, nc: FloatArray, sc2: FloatArray, rpts: FloatArray, rn: FloatArray, sr2: FloatArray,
+    bearings: FloatArray, given: IntArray, x: float, y: float, th: float, gate: float, inv_k2: float,
+    min_cos: float,
+) -> tuple[FloatArray, FloatArray, int, float, float]:
+    """Point-to-line normal equations of the current points (cur frame) at pose (x, y, th).
+
+    The partner of a point is ``given[i]`` when ``given`` is not empty, else (projective association) the
+    reference return at the nearest bearing (``bearings`` ascending). A pair counts when within ``gate``
+    and the normals agree (cos > min_cos); it weighs 1 / var times a Cauchy kernel in sigmas.
+    Returns H (3, 3), g (3,), the matched count, sum of squared residuals and sum w r^2.
+    """
+    c, s = math.cos(th), math.sin(th)
+    H = np.zeros((3, 3))
+    g = np.zeros(3)
+    matched = 0
+    sum_r2 = 0.0
+    sum_wr2 = 0.0
+    nref = rpts.shape[0]
+    gate2 = gate * gate
+    use_given = given.shape[0] > 0
+    for i in range(pc.shape[0]):
+        lx = c * pc[i, 0] - s * pc[i, 1]
+        ly = s * pc[i, 0] + c * pc[i, 1]
+        qx, qy = lx + x, ly + y
+        if use_given:
+            j = given[i]
+            if j < 0 or j >= nref:
+                continue
+        else:
+            beta = math.atan2(qy, qx)
+            j = np.searchsorted(bearings, beta)
+            if j <= 0:
+                j = 0
+            elif j >= nref:
+                j = nref - 1
+            elif beta - bearings[j - 1] < bearings[j] - beta:
+                j -= 1
+        dx, dy = qx - rpts[j, 0], qy - rpts[j, 1]
+        if dx * dx + dy * dy >= gate2:
+            continue
+        nx, ny = rn[j, 0], rn[j, 1]
+        ncx = c * nc[i, 0] - s * nc[i, 1]
+        ncy = s * nc[i, 0] + c * nc[i, 1]
+        if ncx * nx + ncy * ny <= min_cos:
+            continue
+        r = dx * nx + dy * ny
+        var = sc2[i] + sr2[j]
+        w = 1.0 / (var * (1.0 + r * r * inv_k2 / var))
+        j0, j1, j2 = nx, ny, ny * lx - nx * ly
+        g[0] += w * j0 * r
+        g[1] += w * j1 * r
+        g[2] += w * j2 * r
+        H[0, 0] += w * j0 * j0
+        H[0, 1] += w * j0 * j1
+        H[0, 2] += w * j0 * j2
+        H[1, 1] += w * j1 * j1
+        H[1, 2] += w * j1 * j2
+        H[2, 2] += w * j2 * j2
+        matched += 1
+        sum_r2 += r * r
+        sum_wr2 += w * r * r
+    H[1, 0] = H[0, 1]
+    H[2, 0] = H[0, 2]
+    H[2, 1] = H[1, 2]
+    return H, g, matched, sum_r2, sum_wr2
