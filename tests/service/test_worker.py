@@ -69,7 +69,16 @@ def test_kill_and_resume_equals_uninterrupted(tmp_path: Path) -> None:
     ref_url = f"sqlite:///{tmp_path / 'ref.db'}"
     ref = TestClient(create_app(Settings(db_url=ref_url)))
     ref_sid, ref_token = upload_all(ref, scans, sensor)
-    ref_cmd = [sys.executable, "-m", "lidarslam.cli.main", "worker", "--db", ref_url, "--checkpoint-every", "7"]
+    ref_cmd = [
+        sys.executable,
+        "-m",
+        "lidarslam.cli.main",
+        "worker",
+        "--db",
+        ref_url,
+        "--checkpoint-every",
+        "7",
+    ]
     ref_proc = subprocess.Popen(ref_cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     # Killed twice with kill -9, restarted each time, in real worker processes.
     url = f"sqlite:///{tmp_path / 'crash.db'}"
@@ -115,9 +124,13 @@ def test_kill_and_resume_equals_uninterrupted(tmp_path: Path) -> None:
             proc.kill()
             proc.wait(timeout=10)
     deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and ref.get(
-        f"/api/v1/sessions/{ref_sid}", headers={"Authorization": f"Bearer {ref_token}"}
-    ).json()["checkpoint_seq"] != len(scans) - 1:
+    while (
+        time.monotonic() < deadline
+        and ref.get(f"/api/v1/sessions/{ref_sid}", headers={"Authorization": f"Bearer {ref_token}"}).json()[
+            "checkpoint_seq"
+        ]
+        != len(scans) - 1
+    ):
         time.sleep(0.05)
     ref_proc.kill()
     ref_proc.wait(timeout=10)

@@ -11,6 +11,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -165,7 +166,7 @@ def worker(
         stop.set()
 
 
-def _load_capture(path: Path) -> tuple[str, list[Any], dict[str, Any]]:
+def _load_capture(path: Path) -> tuple[str, Sequence[Any], dict[str, Any]]:
     """('lidar2d' | 'depth', frames, session parameters) of any capture the readers know."""
     from lidarslam.io.depth_registry import detect_format
 
@@ -178,23 +179,32 @@ def _load_capture(path: Path) -> tuple[str, list[Any], dict[str, Any]]:
         from lidarslam.io.depth_registry import read_capture
 
         cap = read_capture(path)
-        frames = list(cap.frames)
-        if not frames:
+        frames = cap.frames  # lazy: frames are read from disk as they are sent
+        if len(frames) == 0:
             raise ServiceError(f"{path}: the capture has no frames")
         h, w = frames[0].shape
         K = frames[0].K
-        params = {"width": w, "height": h, "intrinsics": {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2]}}
-        return "depth", frames, {"name": cap.name, **params}
+        intrinsics = {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2]}
+        return "depth", frames, {"name": cap.name, "width": w, "height": h, "intrinsics": intrinsics}
     from lidarslam.io.registry import read_scans
 
     scans = read_scans(path)
     if not scans:
         raise ServiceError(f"{path}: the log has no scans")
-    return (
-        "lidar2d",
-        scans,
-        {"name": path.name, "range_min": scans[0].range_min, "range_max": min(scans[0].range_max, 1000.0)},
-    )
+    import numpy as np
+
+    params: dict[str, Any] = {
+        "name": path.name,
+        "range_min": scans[0].range_min,
+        "range_max": min(scans[0].range_max, 1000.0),
+    }
+    first = scans[0].angles
+    if all(sc.angles.shape == first.shape and np.array_equal(sc.angles, first) for sc in scans):
+        params["angles"] = first.tolist()  # one beam layout: sent once, not with every scan
+    T = scans[0].T_base_laser
+    if (T.x, T.y, T.theta) != (0.0, 0.0, 0.0):
+        params["T_base_laser"] = [T.x, T.y, T.theta]
+    return "lidar2d", scans, params
 
 
 @app.command("replay")
@@ -216,9 +226,7 @@ def replay(
     from lidarslam.service.client import ServiceClient, save_downloads
 
     kind, frames, params = _load_capture(capture)
-    if limit > 0:
-        frames = frames[:limit]
-    stamps = [float(f.stamp) for f in frames]
+    count = min(len(frames), limit) if limit > 0 else len(frames)
     with ServiceClient(url) as client:
         sid = client.create_session(kind, **params)
         if not json_out:
@@ -226,16 +234,19 @@ def replay(
         start = time.monotonic()
         latencies: list[float] = []
         with Progress(disable=json_out, transient=False) as progress:
-            task = progress.add_task(f"uploading {len(frames)} {kind} frames", total=len(frames))
-            for i, frame in enumerate(frames):
-                due = start + (stamps[i] - stamps[0] if rate is None else (i / rate if rate > 0 else 0.0))
+            task = progress.add_task(f"uploading {count} {kind} frames", total=count)
+            stamp0 = float(frames[0].stamp)
+            for i in range(count):
+                frame = frames[i]
+                due = start + (frame.stamp - stamp0 if rate is None else (i / rate if rate > 0 else 0.0))
                 delay = due - time.monotonic()
                 if delay > 0:
                     time.sleep(delay)
                 t0 = time.perf_counter()
                 if kind == "lidar2d":
                     odom = tuple(frame.odom.as_vector()) if frame.odom is not None else None
-                    client.upload_scan(sid, i, frame.ranges, frame.stamp, angles=frame.angles, odom=odom)
+                    angles = None if "angles" in params else frame.angles
+                    client.upload_scan(sid, i, frame.ranges, frame.stamp, angles=angles, odom=odom)
                 else:
                     K = frame.K
                     client.upload_depth(
@@ -252,14 +263,14 @@ def replay(
         summary: dict[str, Any] = {
             "session": sid,
             "token": client.token,
-            "frames": len(frames),
+            "frames": count,
             "upload_s": round(upload_s, 3),
-            "frames_per_s": round(len(frames) / max(upload_s, 1e-9), 1),
+            "frames_per_s": round(count / max(upload_s, 1e-9), 1),
             "p95_upload_ms": round(float(np.percentile(latencies, 95)), 2),
             "retries": client.retry_count,
         }
         if wait:
-            status = client.wait_processed(sid, len(frames))
+            status = client.wait_processed(sid, count)
             summary.update(
                 processed=status["frames_processed"], errors=status["errors"], wall_s=round(time.monotonic() - start, 3)
             )

@@ -120,6 +120,8 @@ class SessionPipeline:
                 from lidarslam.depth3d.mapper import Mapper3D, MapperConfig
 
                 from_dict = getattr(MapperConfig, "from_dict", None)
+                if config and from_dict is None:
+                    raise UploadError("this depth mapper takes no config overrides", 422, "config")
                 cfg = from_dict(config) if from_dict is not None and config else MapperConfig()
                 self.core = Mapper3D(cfg)
             else:

@@ -1,0 +1,66 @@
+"""``lidarslam replay CAPTURE --url URL --rate 0 --wait --out DIR`` against a live server on loopback."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lidarslam.cli.main import main
+
+
+def write_carmen(path: Path, n: int) -> list[float]:
+    """A CARMEN FLASER log of a simulated SICK LMS (361 beams over 180°) in the office world; returns stamps."""
+    from lidarslam.sim import sensors, simulate_sequence, worlds
+
+    sensor = sensors.SICK_LMS
+    scans = simulate_sequence(worlds.office(), sensor, worlds.office_path(n), np.random.default_rng(2))
+    lines = []
+    for scan in scans:
+        r = np.where(np.isfinite(scan.ranges), scan.ranges, 81.91)
+        p, o = scan.pose, scan.odom
+        stamp = 1000.0 + scan.stamp
+        fields = [f"{v:.3f}" for v in r] + [f"{v:.6f}" for v in (p.x, p.y, p.theta, o.x, o.y, o.theta)]
+        lines.append(f"FLASER {r.size} {' '.join(fields)} {stamp:.6f} sim {stamp:.6f}")
+    path.write_text("\n".join(lines) + "\n")
+    return [1000.0 + s.stamp for s in scans]
+
+
+def test_replay_wait_and_download(
+    live_server: object, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    url = live_server.url  # type: ignore[attr-defined]
+    log = tmp_path / "sim.clf"
+    stamps = write_carmen(log, 20)
+    out = tmp_path / "out"
+    code = main(["replay", str(log), "--url", url, "--rate", "0", "--wait", "--out", str(out), "--json"])
+    assert code == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["frames"] == summary["processed"] == 20 and summary["errors"] == 0
+    tum = (out / "trajectory.tum").read_text().strip().splitlines()
+    assert len(tum) == 20
+    np.testing.assert_allclose([float(line.split()[0]) for line in tum], stamps, atol=1e-5)
+    for name in ("map.ply", "map.pgm", "map.yaml", "map.png"):
+        assert (out / name).stat().st_size > 100
+    assert (out / "map.pgm").read_bytes().startswith(b"P5")
+    # The path it mapped is the simulated one (SE(2)-aligned), up to SLAM error.
+    from lidarslam.eval.trajectory import ate
+    from lidarslam.geometry import SE2
+    from lidarslam.geometry.trajectory import Trajectory
+    from lidarslam.io.tum import read_tum
+    from lidarslam.sim import worlds
+
+    ref = Trajectory.from_se2(np.array(stamps), [SE2(p.x, p.y, p.theta) for p in worlds.office_path(20)])
+    assert ate(read_tum(out / "trajectory.tum"), ref, alignment="se2").rmse_m < 0.1
+    assert math.isfinite(summary["p95_upload_ms"])
+
+
+def test_replay_refuses_a_bad_url(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    log = tmp_path / "sim.clf"
+    write_carmen(log, 2)
+    code = main(["replay", str(log), "--url", "http://127.0.0.1:9", "--rate", "0"])
+    assert code == 1
+    assert "failed after" in capsys.readouterr().err
