@@ -307,3 +307,154 @@ def point_normal_equations(  # pragma: no cover - compiled
     H[2, 0] = H[0, 2]
     H[2, 1] = H[1, 2]
     return H, g, matched, sum_r2, sum_wr2
+
+
+@_jit
+def _fit(pts: FloatArray, s: int, e: int) -> tuple[float, float, float, float]:  # pragma: no cover
+    """Total-least-squares line of pts[s:e]: centroid x, y, direction angle in [-pi/2, pi/2), RMS residual."""
+    ox, oy = pts[s, 0], pts[s, 1]
+    sx = sy = sxx = sxy = syy = 0.0
+    for i in range(s, e):
+        dx, dy = pts[i, 0] - ox, pts[i, 1] - oy
+        sx += dx
+        sy += dy
+        sxx += dx * dx
+        sxy += dx * dy
+        syy += dy * dy
+    n = float(e - s)
+    mx, my = sx / n, sy / n
+    cxx, cxy, cyy = sxx / n - mx * mx, sxy / n - mx * my, syy / n - my * my
+    lam = 0.5 * (cxx + cyy) - math.hypot(0.5 * (cxx - cyy), cxy)
+    return ox + mx, oy + my, 0.5 * math.atan2(2.0 * cxy, cxx - cyy), math.sqrt(max(lam, 0.0))
+
+
+@_jit
+def split_and_merge(  # pragma: no cover - compiled
+    pts: FloatArray, sigma: FloatArray, starts: IntArray, ends: IntArray, clusters: IntArray, min_points: int,
+    split_rms_sigma: float, split_sigma: float, split_passes: int, merge_angle: float, merge_sigma: float,
+) -> tuple[IntArray, IntArray, IntArray, FloatArray, FloatArray, FloatArray]:
+    """Split pieces that fit badly at their farthest point, merge neighbours on one line, fit the result.
+
+    Returns starts, ends, clusters, centroids (S, 2), angles (S,), RMS residuals (S,).
+    """
+    n = pts.shape[0]
+    cap = n + 1
+    os_ = np.empty(cap, dtype=np.intp)
+    oe = np.empty(cap, dtype=np.intp)
+    oc = np.empty(cap, dtype=np.intp)
+    m = 0
+    stack_s = np.empty(cap, dtype=np.intp)
+    stack_e = np.empty(cap, dtype=np.intp)
+    stack_d = np.empty(cap, dtype=np.intp)
+    for p in range(starts.shape[0]):
+        top = 0
+        stack_s[0], stack_e[0], stack_d[0] = starts[p], ends[p], 0
+        top = 1
+        while top > 0:
+            top -= 1
+            s, e, d = stack_s[top], stack_e[top], stack_d[top]
+            at = -1
+            if d < split_passes and e - s >= 2 * min_points + 1:
+                cx, cy, ang, rms = _fit(pts, s, e)
+                if rms > split_rms_sigma * sigma[(s + e - 1) // 2]:
+                    nx, ny = -math.sin(ang), math.cos(ang)
+                    worst = 0.0
+                    for i in range(s, e):
+                        dist = abs((pts[i, 0] - cx) * nx + (pts[i, 1] - cy) * ny) / sigma[i]
+                        if dist > worst:
+                            worst = dist
+                            at = i
+                    if worst <= split_sigma or at <= s or at >= e - 1:
+                        at = -1
+            if at < 0:
+                os_[m], oe[m], oc[m] = s, e, clusters[p]
+                m += 1
+            else:
+                # the split point goes to neither side; the left half is handled first (order kept)
+                stack_s[top], stack_e[top], stack_d[top] = at + 1, e, d + 1
+                stack_s[top + 1], stack_e[top + 1], stack_d[top + 1] = s, at, d + 1
+                top += 2
+    # merge neighbours of one cluster whose joint fit stays within the noise
+    ms = np.empty(m, dtype=np.intp)
+    me = np.empty(m, dtype=np.intp)
+    mc = np.empty(m, dtype=np.intp)
+    k = 0
+    for i in range(m):
+        if k > 0 and mc[k - 1] == oc[i] and oe[i] - os_[i] >= 2 and me[k - 1] - ms[k - 1] >= 2:
+            a1 = _fit(pts, ms[k - 1], me[k - 1])[2]
+            a2 = _fit(pts, os_[i], oe[i])[2]
+            da = abs(a1 - a2)
+            da = min(da, math.pi - da)
+            if da < merge_angle:
+                rms = _fit(pts, ms[k - 1], oe[i])[3]
+                if rms < merge_sigma * sigma[min(me[k - 1], n - 1)]:
+                    me[k - 1] = oe[i]
+                    continue
+        ms[k], me[k], mc[k] = os_[i], oe[i], oc[i]
+        k += 1
+    cen = np.empty((k, 2))
+    ang_out = np.empty(k)
+    rms_out = np.empty(k)
+    for i in range(k):
+        if me[i] > ms[i]:
+            cen[i, 0], cen[i, 1], ang_out[i], rms_out[i] = _fit(pts, ms[i], me[i])
+        else:
+            cen[i, 0], cen[i, 1], ang_out[i], rms_out[i] = pts[ms[i], 0], pts[ms[i], 1], 0.0, 0.0
+    return ms[:k].copy(), me[:k].copy(), mc[:k].copy(), cen, ang_out, rms_out
+
+
+@_jit
+def line_segments(  # pragma: no cover - compiled
+    pts: FloatArray, sigma: FloatArray, tangents: FloatArray, starts: IntArray, ends: IntArray,
+    cen: FloatArray, ang: FloatArray, rms: FloatArray, min_points: int, min_length: float, max_rms_sigma: float,
+    length_scale: float, count_scale: float, rms_scale: float, min_weight: float,
+) -> tuple[IntArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    """The kept lines: indices of the pieces, endpoints (L, 2, 2), direction angles, lengths, weights, and
+    unit normals (N, 2) of every point (its line's where it lies on a kept line, else the local chord's).
+
+    Endpoints are the piece's first and last points projected on its line, oriented in beam order; the
+    weight is (1 - e^(-length/scale)) (1 - e^(-points/scale)) / (1 + (rms/scale)^2).
+    """
+    n = pts.shape[0]
+    normals = np.zeros((n, 2))
+    for i in range(n):
+        t = math.hypot(tangents[i, 0], tangents[i, 1])
+        if t > 0.0:
+            normals[i, 0] = -tangents[i, 1] / t
+            normals[i, 1] = tangents[i, 0] / t
+    S = starts.shape[0]
+    keep = np.empty(S, dtype=np.intp)
+    seg_ends = np.empty((S, 2, 2))
+    angles = np.empty(S)
+    lengths = np.empty(S)
+    weights = np.empty(S)
+    L = 0
+    for p in range(S):
+        s, e = starts[p], ends[p]
+        cnt = e - s
+        if cnt < min_points:
+            continue
+        c, sn = math.cos(ang[p]), math.sin(ang[p])
+        cx, cy = cen[p, 0], cen[p, 1]
+        t0 = (pts[s, 0] - cx) * c + (pts[s, 1] - cy) * sn
+        t1 = (pts[e - 1, 0] - cx) * c + (pts[e - 1, 1] - cy) * sn
+        if t1 < t0:
+            c, sn, t0, t1 = -c, -sn, -t0, -t1
+        length = t1 - t0
+        if length < min_length or rms[p] > max_rms_sigma * sigma[(s + e - 1) // 2]:
+            continue
+        w = (1.0 - math.exp(-length / length_scale)) * (1.0 - math.exp(-cnt / count_scale))
+        w /= 1.0 + (rms[p] / rms_scale) ** 2
+        if w < min_weight:
+            continue
+        keep[L] = p
+        seg_ends[L, 0, 0], seg_ends[L, 0, 1] = cx + t0 * c, cy + t0 * sn
+        seg_ends[L, 1, 0], seg_ends[L, 1, 1] = cx + t1 * c, cy + t1 * sn
+        angles[L] = math.atan2(sn, c)
+        lengths[L] = length
+        weights[L] = w
+        for i in range(s, e):
+            normals[i, 0] = -sn
+            normals[i, 1] = c
+        L += 1
+    return keep[:L].copy(), seg_ends[:L].copy(), angles[:L].copy(), lengths[:L].copy(), weights[:L].copy(), normals

@@ -21,8 +21,9 @@ from numpy.typing import NDArray
 
 from lidarslam.errors import ScanError
 from lidarslam.geometry import SE2
+from lidarslam.scan2d import _feature_kernels as kernels
 from lidarslam.scan2d.scan import LaserScan
-from lidarslam.scan2d.segment import Segmentation, SegmentConfig, segment_points
+from lidarslam.scan2d.segment import SegmentConfig, segment_points
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
@@ -238,63 +239,19 @@ def extract_features(scan: LaserScan | NDArray[np.float64], config: FeatureConfi
     seg = segment_points(pts, cfg.segment, bearings=bearings, step=step)
     lines = seg.lines
     assert lines is not None
-    p, starts, stops = seg.points, seg.starts, seg.ends
-    c, s = np.cos(lines.angle), np.sin(lines.angle)
-    cx, cy = lines.centroid[:, 0], lines.centroid[:, 1]
-    first, last = p[starts], p[stops - 1]
-    t0 = (first[:, 0] - cx) * c + (first[:, 1] - cy) * s
-    t1 = (last[:, 0] - cx) * c + (last[:, 1] - cy) * s
-    # orient every line from its first point to its last (beam order)
-    sign = np.where(t1 >= t0, 1.0, -1.0)
-    c, s, t0, t1 = c * sign, s * sign, t0 * sign, t1 * sign
-    ends = np.empty((starts.size, 2, 2))
-    ends[:, 0, 0] = cx + t0 * c
-    ends[:, 0, 1] = cy + t0 * s
-    ends[:, 1, 0] = cx + t1 * c
-    ends[:, 1, 1] = cy + t1 * s
-    length = t1 - t0
-    rms_ratio = lines.rms / seg.sigma[(starts + stops - 1) // 2]
-    w = (
-        (1.0 - np.exp(-length / cfg.length_scale_m))
-        * (1.0 - np.exp(-lines.counts / cfg.count_scale))
-        / (1.0 + (lines.rms / cfg.rms_scale_m) ** 2)
+    keep, ends, angles, length, w, normals = kernels.line_segments(
+        seg.points, seg.sigma, seg.tangents, seg.starts, seg.ends, lines.centroid, lines.angle, lines.rms,
+        cfg.min_line_points, cfg.min_line_length_m, cfg.max_line_rms_sigma, cfg.length_scale_m, cfg.count_scale,
+        cfg.rms_scale_m, cfg.min_weight,
     )
-    keep = np.flatnonzero(
-        (lines.counts >= cfg.min_line_points)
-        & (length >= cfg.min_line_length_m)
-        & (rms_ratio <= cfg.max_line_rms_sigma)
-        & (w >= cfg.min_weight)
-    )
-    ends = ends[keep]
-    angles = np.arctan2(s[keep], c[keep])
-    w = w[keep]
     beam_step = step if step is not None else math.radians(0.5)
     corners = _corners(ends, angles, w, seg.clusters[keep], beam_step, cfg)
-    points, normals, bearings, sigma = _point_normals(seg, starts[keep], stops[keep], c[keep], s[keep])
-    return FeatureSet(
-        ends, angles, length[keep], lines.rms[keep], lines.counts[keep], w, *corners,
-        points, normals, bearings, sigma, SE2.identity(),
-    )
-
-
-def _point_normals(
-    seg: Segmentation, starts: IntArray, stops: IntArray, cos_l: FloatArray, sin_l: FloatArray
-) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-    """Points sorted by bearing with unit normals: their line's where they lie on one, else the local chord's."""
-    t = seg.tangents
-    norm = np.hypot(t[:, 0], t[:, 1])
-    inv = np.where(norm > 0.0, 1.0 / np.maximum(norm, 1e-12), 0.0)
-    normals = np.empty_like(t)
-    normals[:, 0] = -t[:, 1] * inv
-    normals[:, 1] = t[:, 0] * inv
-    if starts.size:
-        counts = stops - starts
-        offsets = np.cumsum(counts) - counts
-        idx = np.arange(int(counts.sum())) + np.repeat(starts - offsets, counts)
-        normals[idx, 0] = np.repeat(-sin_l, counts)
-        normals[idx, 1] = np.repeat(cos_l, counts)
+    # the points for the final refinement, sorted by bearing for the projective association
     order = np.argsort(seg.bearings, kind="stable")
-    return seg.points[order], normals[order], seg.bearings[order], seg.sigma[order]
+    return FeatureSet(
+        ends, angles, length, lines.rms[keep], lines.counts[keep], w, *corners,
+        seg.points[order], normals[order], seg.bearings[order], seg.sigma[order], SE2.identity(),
+    )
 
 
 def _corners(

@@ -21,7 +21,7 @@ differences of the ranges), so one set of defaults serves a SICK, a Hokuyo and a
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -77,10 +77,9 @@ class Segmentation:
     starts, ends: (S,) indices into ``points``, each piece is ``points[start:end]``.
     clusters: (S,) the breakpoint-delimited cluster each piece belongs to (pieces of one cluster touch).
     sigma: (N,) metres, the estimated range noise at each point.
-    prefix: (N + 1, 5) :func:`prefix_moments` of the points, for fitting lines to any index range.
     tangents: (N, 2) the local direction of the scan at each point (a chord across it), not normalised.
     bearings: (N,) radians, each point's beam angle in the sensor frame.
-    lines: the total-least-squares lines of the pieces (set by :func:`segment_points`).
+    lines: the total-least-squares lines of the pieces (:func:`fit_lines` of them).
     """
 
     points: FloatArray
@@ -88,7 +87,6 @@ class Segmentation:
     ends: IntArray
     clusters: IntArray
     sigma: FloatArray
-    prefix: FloatArray
     tangents: FloatArray
     bearings: FloatArray
     lines: LineMoments | None = None
@@ -200,70 +198,6 @@ def corner_points(turn: FloatArray, k: IntArray, threshold: float) -> IntArray:
     return np.flatnonzero(cand & (turn >= peak))
 
 
-def _split_pass(
-    seg: Segmentation, lines: LineMoments, config: SegmentConfig
-) -> tuple[IntArray, IntArray, IntArray] | None:
-    """Split pieces that fit their line badly at their farthest point, when that is far; None if none is."""
-    starts, ends, sigma = seg.starts, seg.ends, seg.sigma
-    piece_sigma = sigma[(starts + ends - 1) // 2]
-    suspect = (lines.rms > config.split_rms_sigma * piece_sigma) & ((ends - starts) >= 2 * config.min_points + 1)
-    if not suspect.any():
-        return None
-    cand = np.flatnonzero(suspect)
-    cs, ce = starts[cand], ends[cand]
-    lengths = ce - cs
-    offsets = np.concatenate(([0], np.cumsum(lengths)[:-1]))
-    owner = np.repeat(np.arange(cand.size), lengths)
-    idx = np.arange(int(lengths.sum())) + np.repeat(cs - offsets, lengths)
-    ang = lines.angle[cand]
-    rel = seg.points[idx] - lines.centroid[cand][owner]
-    dist = np.abs(rel[:, 1] * np.cos(ang)[owner] - rel[:, 0] * np.sin(ang)[owner]) / sigma[idx]
-    worst = np.maximum.reduceat(dist, offsets)
-    split = worst > config.split_sigma
-    if not split.any():
-        return None
-    # index of the worst point of each piece (the first one when tied)
-    hits = np.flatnonzero(dist == worst[owner])[::-1]
-    at_all = np.empty(cand.size, dtype=np.intp)
-    at_all[owner[hits]] = idx[hits]
-    at, pieces = at_all[split], cand[split]
-    # the split point goes to neither side; both sides keep at least one point
-    ok = (at > starts[pieces]) & (at < ends[pieces] - 1)
-    at, pieces = at[ok], pieces[ok]
-    if pieces.size == 0:
-        return None
-    new_starts = np.concatenate((starts, at + 1))
-    new_ends = ends.copy()
-    new_ends[pieces] = at
-    new_ends = np.concatenate((new_ends, ends[pieces]))
-    new_clusters = np.concatenate((seg.clusters, seg.clusters[pieces]))
-    order = np.argsort(new_starts, kind="stable")
-    return new_starts[order], new_ends[order], new_clusters[order]
-
-
-def _merge_pass(
-    seg: Segmentation, lines: LineMoments, config: SegmentConfig
-) -> tuple[IntArray, IntArray, IntArray] | None:
-    """Merge neighbouring pieces of one cluster on one line (joint fit within the noise); None if none."""
-    starts, ends, clusters = seg.starts, seg.ends, seg.clusters
-    if starts.size < 2:
-        return None
-    dang = np.abs(lines.angle[1:] - lines.angle[:-1])
-    dang = np.minimum(dang, math.pi - dang)
-    pair = np.flatnonzero((clusters[1:] == clusters[:-1]) & (dang < math.radians(config.merge_angle_deg)))
-    if pair.size == 0:
-        return None
-    joint = fit_lines(seg.prefix, starts[pair], ends[pair + 1])
-    ok = joint.rms < config.merge_sigma * seg.sigma[ends[pair]]
-    if not ok.any():
-        return None
-    merge = np.zeros(starts.size - 1, dtype=bool)
-    merge[pair[ok]] = True
-    keep_start = np.concatenate(([True], ~merge))
-    keep_end = np.concatenate((~merge, [True]))
-    return starts[keep_start], ends[keep_end], clusters[keep_start]
-
-
 def segment_points(
     points: FloatArray,
     config: SegmentConfig | None = None,
@@ -310,19 +244,12 @@ def segment_points(
     ends = np.sort(np.concatenate((cl_ends, corners)))
     keep = ends > starts
     starts, ends = starts[keep], ends[keep]
-    seg = Segmentation(pts, starts, ends, cl_of_point[starts], sigma, prefix_moments(pts), tangents, bear)
-    lines = fit_lines(seg.prefix, seg.starts, seg.ends)
-    for _ in range(cfg.split_passes):
-        pieces = _split_pass(seg, lines, cfg)
-        if pieces is None:
-            break
-        seg = replace(seg, starts=pieces[0], ends=pieces[1], clusters=pieces[2])
-        lines = fit_lines(seg.prefix, seg.starts, seg.ends)
-    pieces = _merge_pass(seg, lines, cfg)
-    if pieces is not None:
-        seg = replace(seg, starts=pieces[0], ends=pieces[1], clusters=pieces[2])
-        lines = fit_lines(seg.prefix, seg.starts, seg.ends)
-    return replace(seg, lines=lines)
+    starts, ends, clusters, centroid, angle, rms = kernels.split_and_merge(
+        pts, sigma, starts, ends, cl_of_point[starts], cfg.min_points, cfg.split_rms_sigma, cfg.split_sigma,
+        cfg.split_passes, math.radians(cfg.merge_angle_deg), cfg.merge_sigma,
+    )
+    lines = LineMoments(centroid=centroid, angle=angle, rms=rms, counts=ends - starts)
+    return Segmentation(pts, starts, ends, clusters, sigma, tangents, bear, lines)
 
 
 def _wrap_full_turn(
