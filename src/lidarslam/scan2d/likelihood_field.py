@@ -90,8 +90,19 @@ class LikelihoodField:
     def table(self, width: int) -> NDArray[np.float32]:
         """Flat table whose cell c holds the maximum of the fine table over cells c .. c + width - 1."""
         if width not in self._tables:
-            grid = maximum_filter1d(self.fine, size=width, axis=0, origin=-(width // 2), mode="nearest")
-            grid = maximum_filter1d(grid, size=width, axis=1, origin=-(width // 2), mode="nearest")
+            if width & (width - 1) == 0:
+                # a power of two: double the previous level, max(T_w[c], T_w[c + w]) per axis
+                h = width // 2
+                half = self.table(h).reshape(self.shape)
+                rows = np.empty_like(half)
+                np.maximum(half[:-h], half[h:], out=rows[:-h])
+                rows[-h:] = half[-h:]
+                grid = np.empty_like(rows)
+                np.maximum(rows[:, :-h], rows[:, h:], out=grid[:, :-h])
+                grid[:, -h:] = rows[:, -h:]
+            else:
+                grid = maximum_filter1d(self.fine, size=width, axis=0, origin=-(width // 2), mode="nearest")
+                grid = maximum_filter1d(grid, size=width, axis=1, origin=-(width // 2), mode="nearest")
             self._tables[width] = grid.ravel()
         return self._tables[width]
 
