@@ -20,9 +20,10 @@ confined to one cell and one rotation step of the search's answer.
 
 The covariance follows Olson: the score distribution ``p ∝ exp(score)`` over the 5 x 5 x 5
 fine poses around the maximum gives a mean and covariance, plus the grid's own quantisation.
-When the fitted curvature of the score at the peak is nearly flat along some direction
-relative to the others (a corridor's axis), the match is flagged ``degenerate`` and the
-covariance gets the variance of a uniform spread over the window along that direction.
+The principal axes of the score's curvature at the peak are then probed 10 cm out: when the
+score barely drops along one of them compared with the others (a corridor's axis), the match
+is flagged ``degenerate`` and the covariance gets the variance of a uniform spread over the
+window along that direction.
 """
 
 from __future__ import annotations
@@ -74,8 +75,11 @@ class CorrelativeConfig:
     max_segment_m: float = 0.5
     #: a current point within this of the reference after alignment counts as matched (residuals)
     inlier_distance_m: float = 0.1
-    #: flag degenerate when the weakest curvature of the score peak is below this fraction of the strongest
-    degenerate_curvature_ratio: float = 0.025
+    #: probe the score this far from the peak along each principal axis (rotation as an arc at the
+    #: points' rms range), metres; degenerate when the smallest drop is below ``degenerate_flatness``
+    #: of the largest (a corridor's axis barely changes the score)
+    flatness_probe_m: float = 0.1
+    degenerate_flatness: float = 0.05
     #: cap on the gathered table lookups per vectorised batch (memory)
     max_batch_lookups: int = 2_000_000
 
@@ -243,6 +247,33 @@ class CorrelativeMatcher:
                 break
         return T, done
 
+    def _flatness(
+        self, cur: NDArray[np.float64], T: SE2, axes: NDArray[np.float64], reach: float
+    ) -> tuple[float, NDArray[np.float64]]:
+        """Smallest over largest score drop a ``flatness_probe_m`` step away along each axis, and that axis.
+
+        axes: (3, 3) unit columns in (x, y, theta); a column's metric length counts the rotation
+        as an arc at ``reach`` metres, so every probe moves the points by about the same distance.
+        """
+        d = self.config.flatness_probe_m
+        metric = np.array([1.0, 1.0, reach])
+        centre = self._table_score(cur, T)
+        drops = np.empty(3)
+        for k in range(3):
+            step = d * axes[:, k] / max(float(np.linalg.norm(axes[:, k] * metric)), 1e-12)
+            plus = self._table_score(cur, SE2(T.x + step[0], T.y + step[1], T.theta + step[2]))
+            minus = self._table_score(cur, SE2(T.x - step[0], T.y - step[1], T.theta - step[2]))
+            drops[k] = centre - 0.5 * (plus + minus)
+        if not drops.max() > 0.0:
+            return 0.0, axes[:, 0]
+        weakest = int(np.argmin(drops))
+        return float(max(drops[weakest], 0.0) / drops.max()), axes[:, weakest]
+
+    def _table_score(self, cur: NDArray[np.float64], T: SE2) -> float:
+        """Sum of fine-table log-likelihoods of ``cur`` at pose ``T``."""
+        ix, iy = self.field.cells(cur, np.array([T.theta]), T.translation)
+        return float(self.field.values_at(ix[0], iy[0]).sum())
+
     def _angular_step(self, cur: NDArray[np.float64]) -> float:
         cfg = self.config
         if cfg.angular_step_rad is not None:
@@ -297,8 +328,8 @@ class CorrelativeMatcher:
         # the curvature of the score at the peak: a direction along which it is nearly flat
         # (a corridor's axis) is not constrained, whatever the noise made the maximum
         reach = float(np.sqrt(np.mean(np.sum(cur**2, axis=1))))
-        curvature, weakest = _peak_curvature(local, res, dtheta, reach)
-        degenerate = curvature < cfg.degenerate_curvature_ratio
+        flatness, weakest = self._flatness(cur, T, _peak_axes(local, res, dtheta, reach), reach)
+        degenerate = flatness < cfg.degenerate_flatness
         if degenerate:
             # anywhere in the window along that direction: the variance of a uniform spread
             half = np.array([wxy, wxy, wth])
@@ -335,7 +366,7 @@ class CorrelativeMatcher:
                 "blocks_expanded": expanded,
                 "window_xy_m": wxy,
                 "window_theta_rad": wth,
-                "curvature_ratio": curvature,
+                "flatness": flatness,
                 "at_window_edge": bool(
                     abs(ba) >= math.ceil(wxy / res - 1e-9)
                     or abs(bc) >= math.ceil(wxy / res - 1e-9)
@@ -353,23 +384,20 @@ def _parabola_peak(left: float, centre: float, right: float) -> float:
     return float(np.clip(0.5 * (left - right) / curvature, -0.5, 0.5))
 
 
-def _peak_curvature(
-    local: NDArray[np.float64], res: float, dtheta: float, reach: float
-) -> tuple[float, NDArray[np.float64]]:
-    """Weakest/strongest curvature of the score around its peak, and the weakest direction.
+def _peak_axes(local: NDArray[np.float64], res: float, dtheta: float, reach: float) -> NDArray[np.float64]:
+    """Principal axes (3, 3), columns unit in (x, y, theta), of the score's curvature at its peak.
 
     local: (5, 5, 5) scores over (theta, x, y) steps centred on the peak. A quadratic is
     fitted by least squares; the rotation is scaled by ``reach`` (metres) to compare it with
-    the translations. Returns (ratio in [0, 1], unit (3,) direction in (x, y, theta)).
+    the translations. Falls back to the coordinate axes when the fit is impossible.
     """
     u, v, w = np.meshgrid(*(np.arange(-2.0, 3.0),) * 3, indexing="ij")
     u, v, w = u.ravel(), v.ravel(), w.ravel()
     design = np.column_stack((np.ones_like(u), u, v, w, u * u, v * v, w * w, u * v, u * w, v * w))
     values = local.ravel()
     finite = np.isfinite(values)
-    unit_x = np.array([1.0, 0.0, 0.0])
     if finite.sum() < design.shape[1]:
-        return 0.0, unit_x
+        return np.eye(3)
     coef, *_ = np.linalg.lstsq(design[finite], values[finite], rcond=None)
     H = -np.array(
         [
@@ -379,14 +407,10 @@ def _peak_curvature(
         ]
     )
     scale = 1.0 / np.array([dtheta * reach, res, res])  # steps -> metres (rotation as arc at reach)
-    H = H * scale[:, None] * scale[None, :]
-    eig, vec = np.linalg.eigh(H)
-    if eig[-1] <= 0.0:
-        return 0.0, unit_x
-    ratio = float(max(eig[0], 0.0) / eig[-1])
-    weak = vec[:, 0]  # in (theta * reach, x, y) metres
-    direction = np.array([weak[1], weak[2], weak[0] / max(reach, 1e-6)])
-    return ratio, direction / np.linalg.norm(direction)
+    _, vec = np.linalg.eigh(H * scale[:, None] * scale[None, :])
+    # (theta * reach, x, y) metres -> (x, y, theta) with the rotation as an arc at ``reach``
+    axes = np.vstack((vec[1], vec[2], vec[0] / max(reach, 1e-6)))
+    return np.asarray(axes / np.linalg.norm(axes, axis=0), dtype=np.float64)
 
 
 def _weighted_covariance(poses: NDArray[np.float64], log_weights: NDArray[np.float64]) -> NDArray[np.float64]:
