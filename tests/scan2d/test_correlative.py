@@ -90,8 +90,9 @@ def test_wide_window_from_a_far_guess_and_reuse() -> None:
     assert dt < 0.02 and dr < 0.3, (dt, dr)
     # the default window cannot reach that far: the same matcher finds a worse, edge-of-window pose
     narrow = matcher.match(cur, far)
-    assert narrow.details["at_window_edge"]
+    assert narrow.details["at_window_edge"] and not narrow.converged
     assert narrow.score < result.score
+    assert result.converged
 
 
 def test_perfect_overlap_scores_near_one_and_offset_scores_low() -> None:

@@ -341,6 +341,8 @@ class CorrelativeMatcher:
         base = math.exp(self.field.floor)
         score = float(np.clip(np.mean((np.exp(values.astype(np.float64)) - base) / (1.0 - base)), 0.0, 1.0))
 
+        n_xy = math.ceil(wxy / res - 1e-9)
+        at_edge = bool((n_xy > 0 and max(abs(ba), abs(bc)) >= n_xy) or (thetas.size > 1 and bt in (0, thetas.size - 1)))
         if self._tree is None:
             self._tree = cKDTree(self.ref)
         dist, idx = self._tree.query(T.apply(full), k=1, distance_upper_bound=cfg.inlier_distance_m, workers=1)
@@ -349,7 +351,8 @@ class CorrelativeMatcher:
             T_ref_cur=T,
             covariance=np.asarray(0.5 * (covariance + covariance.T), dtype=np.float64),
             iterations=1,
-            converged=bool(np.isfinite(best_score)),
+            # an optimum on the window's edge may have a better one just outside it
+            converged=bool(np.isfinite(best_score) and not at_edge and score > 0.0),
             method=self.method,
             degenerate=bool(degenerate),
             score=score,
@@ -367,11 +370,7 @@ class CorrelativeMatcher:
                 "window_xy_m": wxy,
                 "window_theta_rad": wth,
                 "flatness": flatness,
-                "at_window_edge": bool(
-                    abs(ba) >= math.ceil(wxy / res - 1e-9)
-                    or abs(bc) >= math.ceil(wxy / res - 1e-9)
-                    or bt in (0, thetas.size - 1)
-                ),
+                "at_window_edge": at_edge,
             },
         )
 
