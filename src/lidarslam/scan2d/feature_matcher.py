@@ -26,7 +26,7 @@ from lidarslam.errors import MatchError
 from lidarslam.geometry import SE2
 from lidarslam.scan2d import _feature_kernels as kernels
 from lidarslam.scan2d.features import FeatureConfig, FeatureSet, extract_features
-from lidarslam.scan2d.point_refine import RefineConfig, RefineResult, damped_solve, refine_points
+from lidarslam.scan2d.point_refine import RefineConfig, RefineResult, refine_points
 from lidarslam.scan2d.result import MatchResult
 from lidarslam.scan2d.scan import LaserScan
 
@@ -198,6 +198,19 @@ def _associate_and_linearise(
     return _Assoc(line_ref, line_res, corner_ref, H, g, float(sq), int(nres))
 
 
+def _truncated_step(H: FloatArray, g: FloatArray, scale: FloatArray, ratio: float) -> tuple[float, float, float]:
+    """Gauss-Newton step in the directions the features constrain (rotation scaled by the scene radius).
+
+    Directions whose eigenvalue is below ``ratio`` times the largest do not move: a corridor's features
+    leave the pose along it at the initial guess instead of drifting on noise.
+    """
+    evals, evecs = np.linalg.eigh(H * scale[:, None] * scale[None, :])
+    strong = evals > ratio * max(float(evals[-1]), 1e-300)
+    proj = (evecs.T @ (g * scale))[strong] / evals[strong]
+    d = -scale * (evecs[:, strong] @ proj)
+    return float(d[0]), float(d[1]), float(d[2])
+
+
 def match_features(
     ref: FeatureSet,
     cur: FeatureSet,
@@ -237,6 +250,15 @@ def match_features(
             ref.points, ref.normals, ref.bearings, ref.point_sigma, ref.origin, cur.points, cur.normals,
             cur.point_sigma, T_est, radius, cfg.damping, cfg.refine,
         )
+        if refined is None and T_est != T:
+            # the returns barely overlap at the features' pose: they may at the initial guess (features
+            # can lock onto the wrong wall among few), and then the points decide
+            refined = refine_points(
+                ref.points, ref.normals, ref.bearings, ref.point_sigma, ref.origin, cur.points, cur.normals,
+                cur.point_sigma, T, radius, cfg.damping, cfg.refine,
+            )
+            if refined is not None:
+                counts["refined_from"] = "initial guess"
         if refined is not None:
             T_est = refined.T_ref_cur
     if assoc is None and refined is None:
@@ -260,6 +282,7 @@ def _feature_loop(
 ) -> tuple[SE2, _Assoc | None, int, bool]:
     """ICP-style iterations over the features: (estimate, last association, iterations, converged)."""
     cp = _prepare_cur(cur)
+    scale = np.array([1.0, 1.0, 1.0 / radius])
     x, y, th = T.x, T.y, T.theta
     converged = False
     it = 0
@@ -283,8 +306,7 @@ def _feature_loop(
         if step is None:
             break
         assoc = step
-        # Levenberg damping at the degeneracy threshold: what the features do not constrain stays put
-        dx, dy, dth = damped_solve(step.H, step.g, radius, cfg.degeneracy_ratio)
+        dx, dy, dth = _truncated_step(step.H, step.g, scale, cfg.degeneracy_ratio)
         x, y, th = x + dx, y + dy, th + dth
         moved = math.hypot(dx, dy) + radius * abs(dth)
         if level == 0.0 and math.hypot(dx, dy) < cfg.converge_trans_m and abs(dth) < conv_rot:

@@ -28,8 +28,8 @@ class RefineConfig:
 
     iterations: int = 5
     max_points: int = 400  # current returns used (an even stride through the scan)
-    gate_start_m: float = 0.3  # a return farther than this from its reference point is not matched ...
-    gate_end_m: float = 0.2  # ... shrinking to this
+    gate_start_m: float = 0.5  # a return farther than this from its reference point is not matched ...
+    gate_end_m: float = 0.3  # ... shrinking to this
     kernel_sigma: float = 3.0  # Cauchy kernel scale, in sigmas of the pair's range noise
     min_normal_cos: float = 0.5  # the two returns' surface normals must agree this well
     min_overlap: float = 0.5  # refine only when this fraction of the current returns finds a partner
