@@ -6,17 +6,19 @@ Each current point is matched to a reference line through its nearest reference 
 line models: ``"segment"`` is Censi's, the segment between the nearest point and whichever of
 its scan-order neighbours lies nearer (points in beam order, not across a range jump);
 ``"fit"`` (the default) is the total-least-squares line through the nearest point's
-``normal_neighbours`` neighbours, precomputed once. The fitted line is the stronger baseline on
-noisy scanners (RPLIDAR, Hokuyo: ~1 % range noise makes two-point normals wobble) and also
-serves point sets without scan order (a submap); ``"segment"`` falls back to it across jumps. The error
-is the distance of the transformed current point to that line. Pairs beyond a shrinking gate
-are dropped and the best ``trim_fraction`` kept; the update is one Gauss-Newton step on
-(x, y, theta) per association (the residual is linear in x, y and the rotation is handled
-exactly by relinearising), which converges quadratically like Censi's closed form.
+``normal_neighbours`` neighbours, precomputed once. The fitted line is the stronger baseline
+on noisy scanners (RPLIDAR, Hokuyo: ~1 % range noise makes two-point normals wobble) and also
+serves point sets without scan order (a submap); ``"segment"`` falls back to it across jumps.
 
-The information matrix ``J^T J`` of the point-to-line residuals says honestly when the scene
-leaves a direction unconstrained (a corridor along its axis): ``degenerate`` is set and the
-covariance is large along that direction.
+The error is the distance of the transformed current point to its line. Pairs beyond a gate
+are dropped (the gate shrinks each time the alignment settles) and the best ``trim_fraction``
+kept; the update is one Gauss-Newton step on (x, y, theta) per association (the residual is
+linear in x, y and the rotation is relinearised each time), which converges quadratically,
+like Censi's closed-form solution of the same objective.
+
+Degeneracy is judged from the point-to-line Jacobian: when almost no residual constrains the
+weakest direction of ``J^T J`` (a corridor along its axis), ``degenerate`` is set and the
+covariance is inflated along that direction.
 """
 
 from __future__ import annotations
@@ -64,7 +66,7 @@ class PlIcpConfig:
     line_model: str = "fit"
     #: two scan-order neighbours further apart than this are not one surface (a range jump), metres
     max_segment_m: float = 0.5
-    #: neighbours of the local line fitted when the reference has no scan order (or across a jump)
+    #: neighbours of the local line fit ("fit", the fallback of "segment", and the degeneracy test)
     normal_neighbours: int = 11
     inlier_distance_m: float = 0.05
     #: degenerate when fewer than this fraction of the point-to-line rows see the weakest direction
