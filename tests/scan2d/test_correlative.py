@@ -10,7 +10,7 @@ import pytest
 from lidarslam.errors import ConfigError, MatchError
 from lidarslam.geometry import SE2
 from lidarslam.scan2d.correlative import CorrelativeConfig, CorrelativeMatcher, correlative_match_points
-from lidarslam.scan2d.likelihood_field import densify_polyline
+from lidarslam.scan2d.likelihood_field import LikelihoodField, densify_polyline
 from lidarslam.sim import sensors, simulate_scan, worlds
 
 
@@ -105,6 +105,21 @@ def test_perfect_overlap_scores_near_one_and_offset_scores_low() -> None:
     assert moved.score < 0.2
 
 
+def test_a_large_reference_gets_coarser_cells() -> None:
+    rng = np.random.default_rng(2)
+    # three walls of a 120 m hall: 2 cm cells would need ~36 M of them
+    wall = np.column_stack((np.linspace(0.0, 120.0, 3000), np.zeros(3000)))
+    ref = np.vstack((wall, wall[:, ::-1], wall + np.array([0.0, 120.0])))
+    ref = ref + rng.normal(0.0, 0.005, ref.shape)
+    matcher = CorrelativeMatcher(ref, ordered=False)
+    assert matcher.resolution_m > 0.02
+    assert matcher.field.shape[0] * matcher.field.shape[1] <= 1.2 * CorrelativeConfig().max_table_cells
+    truth = SE2(0.1, -0.05, math.radians(1.0))
+    result = matcher.match(truth.inverse().apply(ref[::7]), SE2.identity())
+    dt, dr = _errors(truth, result.T_ref_cur)
+    assert dt < 0.03 and dr < 0.1, (dt, dr)
+
+
 def test_corridor_is_flagged_degenerate() -> None:
     ref, cur, truth = _laser_pair(
         sensors.RPLIDAR_A2, SE2(10.0, 0.0, 0.0), SE2(10.2, 0.02, 0.02), world=worlds.corridor()
@@ -122,6 +137,6 @@ def test_bad_input_raises() -> None:
     with pytest.raises(MatchError, match="window"):
         correlative_match_points(ref, ref, window_xy_m=-1.0)
     with pytest.raises(MatchError, match="too large"):
-        CorrelativeMatcher(np.array([[0.0, 0.0], [1000.0, 1000.0], [0.0, 1000.0]]))
+        LikelihoodField(np.array([[0.0, 0.0], [1000.0, 1000.0]]), 0.02, 0.04, 3.0)
     with pytest.raises(ConfigError):
         CorrelativeConfig(resolution_m=0.0)

@@ -49,6 +49,8 @@ class CorrelativeConfig:
 
     #: fine table cell, metres
     resolution_m: float = 0.02
+    #: a reference too large for this many fine cells gets proportionally larger cells (and blur)
+    max_table_cells: int = 4_000_000
     #: standard deviation of the likelihood blur around each reference point, metres
     sigma_m: float = 0.04
     #: beyond this many sigmas a point is an outlier and costs a constant
@@ -109,8 +111,14 @@ class CorrelativeMatcher:
     def __init__(self, ref_pts: ArrayLike, config: CorrelativeConfig | None = None, *, ordered: bool = True) -> None:
         self.config = cfg = config or CorrelativeConfig()
         self.ref = check_points(ref_pts, "csm reference", 3)
-        dense = densify_polyline(self.ref, cfg.resolution_m, cfg.max_segment_m) if ordered else self.ref
-        self.field = LikelihoodField(dense, cfg.resolution_m, cfg.sigma_m, cfg.floor_sigmas)
+        # a reference spanning a large area (a big hall, 50 m returns) gets coarser cells rather
+        # than a table that costs more to build than the search
+        extent = np.ptp(self.ref, axis=0) + 2.0 * cfg.floor_sigmas * cfg.sigma_m
+        cells = float(np.prod(extent / cfg.resolution_m))
+        self.resolution_m = cfg.resolution_m * max(1.0, math.sqrt(cells / cfg.max_table_cells))
+        sigma = cfg.sigma_m * self.resolution_m / cfg.resolution_m
+        dense = densify_polyline(self.ref, self.resolution_m, cfg.max_segment_m) if ordered else self.ref
+        self.field = LikelihoodField(dense, self.resolution_m, sigma, cfg.floor_sigmas)
         self.field.table(cfg.coarse_factor)
         self._tree: cKDTree | None = None
 
@@ -129,13 +137,13 @@ class CorrelativeMatcher:
         """
         cfg = self.config
         full = check_points(cur_pts, "csm current", 3)
-        cur = thin_to_cells(full, cfg.resolution_m) if cfg.thin_to_cells else full
+        cur = thin_to_cells(full, self.resolution_m) if cfg.thin_to_cells else full
         T0 = initial or SE2.identity()
         wxy = cfg.window_xy_m if window_xy_m is None else float(window_xy_m)
         wth = cfg.window_theta_rad if window_theta_rad is None else float(window_theta_rad)
         if not (math.isfinite(wxy) and math.isfinite(wth) and wxy >= 0.0 and wth >= 0.0):
             raise MatchError(f"csm search window must be finite and >= 0, got xy {wxy} m, theta {wth} rad")
-        res = cfg.resolution_m
+        res = self.resolution_m
         dtheta = self._angular_step(cur)
         n_theta = math.ceil(wth / dtheta - 1e-9)
         thetas = np.asarray(T0.theta + dtheta * np.arange(-n_theta, n_theta + 1), dtype=np.float64)
@@ -234,7 +242,7 @@ class CorrelativeMatcher:
             step = np.linalg.solve(H, J.T @ r)  # r decreases along +J: P rises with the gradient
             candidate = SE2(T.x + step[0], T.y + step[1], T.theta + step[2])
             offset = start.inverse() @ candidate
-            if abs(candidate.x - start.x) > cfg.resolution_m or abs(candidate.y - start.y) > cfg.resolution_m:
+            if max(abs(candidate.x - start.x), abs(candidate.y - start.y)) > self.resolution_m:
                 break
             if abs(offset.theta) > dtheta:
                 break
@@ -279,7 +287,7 @@ class CorrelativeMatcher:
         if cfg.angular_step_rad is not None:
             return float(cfg.angular_step_rad)
         reach = float(np.percentile(np.hypot(cur[:, 0], cur[:, 1]), cfg.reach_percentile))
-        step = cfg.resolution_m / max(reach, 1e-6)
+        step = self.resolution_m / max(reach, 1e-6)
         return float(np.clip(step, cfg.min_angular_step_rad, cfg.max_angular_step_rad))
 
     def _finish(
@@ -298,7 +306,7 @@ class CorrelativeMatcher:
     ) -> MatchResult:
         """Sub-cell refinement, Olson's covariance, the degeneracy test and the result."""
         cfg = self.config
-        res = cfg.resolution_m
+        res = self.resolution_m
         t0 = T0.translation
         bt, ba, bc = peak
         # the 5 x 5 x 5 fine poses around the best one
@@ -362,6 +370,7 @@ class CorrelativeMatcher:
             details={
                 "log_likelihood": best_score,
                 "search_points": int(cur.shape[0]),
+                "resolution_m": res,
                 "refine_iterations": refined,
                 "angular_step_rad": dtheta,
                 "rotations": int(thetas.size),
