@@ -61,6 +61,6 @@ def test_replay_wait_and_download(
 def test_replay_refuses_a_bad_url(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     log = tmp_path / "sim.clf"
     write_carmen(log, 2)
-    code = main(["replay", str(log), "--url", "http://127.0.0.1:9", "--rate", "0"])
+    code = main(["replay", str(log), "--url", "http://127.0.0.1:9", "--rate", "0", "--retries", "1"])
     assert code == 1
     assert "failed after" in capsys.readouterr().err

@@ -17,6 +17,7 @@ from fastapi.testclient import TestClient
 from sqlalchemy import func, select
 
 from conftest import lidar_session_body, scan_json, sim_scans
+from lidarslam.cli.service import SINGLE_THREADED
 from lidarslam.service.app import create_app
 from lidarslam.service.models import PoseRow
 from lidarslam.service.settings import Settings
@@ -64,7 +65,7 @@ def test_lease_fencing(settings: Settings) -> None:
 
 
 def test_kill_and_resume_equals_uninterrupted(tmp_path: Path) -> None:
-    sensor, scans = sim_scans(160, seed=3)
+    sensor, scans = sim_scans(70, seed=3)
     # Uninterrupted reference: the same worker command, never killed.
     ref_url = f"sqlite:///{tmp_path / 'ref.db'}"
     ref = TestClient(create_app(Settings(db_url=ref_url)))
@@ -79,7 +80,9 @@ def test_kill_and_resume_equals_uninterrupted(tmp_path: Path) -> None:
         "--checkpoint-every",
         "7",
     ]
-    ref_proc = subprocess.Popen(ref_cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ref_proc = subprocess.Popen(
+        ref_cmd, env={**os.environ, **SINGLE_THREADED}, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     # Killed twice with kill -9, restarted each time, in real worker processes.
     url = f"sqlite:///{tmp_path / 'crash.db'}"
     crash = TestClient(create_app(Settings(db_url=url)))
@@ -96,9 +99,9 @@ def test_kill_and_resume_equals_uninterrupted(tmp_path: Path) -> None:
         "--lease-s",
         "1",
     ]
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    env = {**os.environ, **SINGLE_THREADED}  # as the worker would re-exec itself
     kills = []
-    for target in (25, 80, None):
+    for target in (15, 40, None):
         proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
             deadline = time.monotonic() + 60

@@ -218,6 +218,7 @@ def replay(
     out: Path = typer.Option(None, help="With --wait: download trajectory.tum and the map into this folder."),
     limit: int = typer.Option(0, help="Send only the first N frames (0 = all)."),
     json_out: bool = typer.Option(False, "--json", help="Print a JSON summary."),
+    retries: int = typer.Option(8, help="Retries per request (exponential backoff, honouring Retry-After)."),
 ) -> None:
     """Stream a recorded capture to the service like a live sensor; prints the session id."""
     import numpy as np
@@ -227,7 +228,7 @@ def replay(
 
     kind, frames, params = _load_capture(capture)
     count = min(len(frames), limit) if limit > 0 else len(frames)
-    with ServiceClient(url) as client:
+    with ServiceClient(url, retries=retries) as client:
         sid = client.create_session(kind, **params)
         if not json_out:
             typer.echo(f"session {sid}  token {client.token}")
