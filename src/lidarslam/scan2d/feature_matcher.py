@@ -54,8 +54,8 @@ class FeatureMatcherConfig:
     kernel_end_m: float = 0.03
     corner_weight: float = 1.0  # a corner's two residuals weigh this much relative to a line endpoint's
     angle_cost_m: float = 0.5  # association cost: distance + this times |sin| of the orientation difference
-    converge_trans_m: float = 1e-3  # the point refinement takes it from there
-    converge_rot_deg: float = 0.03
+    converge_trans_m: float = 3e-3  # the point refinement takes it from there
+    converge_rot_deg: float = 0.1
     degeneracy_ratio: float = 1e-3  # smallest / largest eigenvalue of the scaled normal matrix
     damping: float = 1e-3  # Levenberg damping relative to the normal matrix's scaled trace
     min_weight: float = 0.1  # features lighter than this are not matched

@@ -26,15 +26,15 @@ FloatArray = NDArray[np.float64]
 class RefineConfig:
     """Point refinement parameters (metres)."""
 
-    iterations: int = 5
+    iterations: int = 6
     max_points: int = 400  # current returns used (an even stride through the scan)
     gate_start_m: float = 0.5  # a return farther than this from its reference point is not matched ...
     gate_end_m: float = 0.3  # ... shrinking to this
     kernel_sigma: float = 3.0  # Cauchy kernel scale, in sigmas of the pair's range noise
     min_normal_cos: float = 0.5  # the two returns' surface normals must agree this well
     min_overlap: float = 0.5  # refine only when this fraction of the current returns finds a partner
-    converge_trans_m: float = 3e-4
-    converge_rot_deg: float = 0.01
+    converge_trans_m: float = 1e-3
+    converge_rot_deg: float = 0.03
 
 
 @dataclass(frozen=True)
