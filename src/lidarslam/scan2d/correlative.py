@@ -29,6 +29,7 @@ window along that direction.
 from __future__ import annotations
 
 import heapq
+import itertools
 import math
 from dataclasses import dataclass
 
@@ -193,31 +194,55 @@ class CorrelativeMatcher:
         it is the exact optimum over the window. Returns ((rotation, x, y) indices, score, expanded).
         """
         level = len(widths) - 1
-        heap: list[tuple[float, int, int, int, int]] = [
-            (-float(bounds[t, a, c]), level, t, int(starts[a]), int(starts[c]))
-            for t, a, c in zip(*np.unravel_index(np.arange(bounds.size), bounds.shape), strict=True)
-        ]
+        t_all, a_all, c_all = np.unravel_index(np.arange(bounds.size), bounds.shape)
+        heap: list[tuple[float, int, int, int, int]] = list(
+            zip(
+                (-bounds.ravel()).tolist(),
+                itertools.repeat(level),
+                t_all.tolist(),
+                starts[a_all].tolist(),
+                starts[c_all].tolist(),
+                strict=False,
+            )
+        )
         heapq.heapify(heap)
         expanded = 0
         while True:
-            key, lvl, t, a0, c0 = heapq.heappop(heap)
-            if lvl == 0:
+            if heap[0][1] == 0:
+                key, _, t, a0, c0 = heap[0]
                 return (t, a0, c0), -key, expanded
-            expanded += 1
+            # expand the best nodes of one level together (one vectorised lookup, less Python)
+            lvl = heap[0][1]
+            batch = [heapq.heappop(heap)]
+            while heap and len(batch) < 16 and heap[0][1] == lvl:
+                batch.append(heapq.heappop(heap))
+            expanded += len(batch)
             child = widths[lvl - 1]
             offsets = np.arange(0, widths[lvl], child)
-            off_a, off_c = a0 + offsets, c0 + offsets
-            off_a, off_c = off_a[off_a <= n_xy], off_c[off_c <= n_xy]  # past the window edge: no pose
-            scores = self.field.scores(self.field.table(child), ix[t : t + 1], iy[t : t + 1], off_a, off_c)[0]
+            t_idx = np.array([node[2] for node in batch])
+            off_a = np.array([node[3] for node in batch])[:, None] + offsets
+            off_c = np.array([node[4] for node in batch])[:, None] + offsets
+            scores = self.field.scores(self.field.table(child), ix[t_idx], iy[t_idx], off_a, off_c)
+            # offsets past the window edge hold no pose
+            scores[(off_a > n_xy)[:, :, None] | (off_c > n_xy)[:, None, :]] = -np.inf
             if lvl == 1:
-                # fine poses score exactly: only the best of this block can be the answer
-                flat = int(np.argmax(scores))
-                ja, jc = divmod(flat, scores.shape[1])
-                heapq.heappush(heap, (-float(scores[ja, jc]), 0, t, int(off_a[ja]), int(off_c[jc])))
+                # fine poses score exactly: only the best of each block can be the answer
+                b = np.arange(len(batch))
+                ja, jc = np.divmod(scores.reshape(len(batch), -1).argmax(axis=1), offsets.size)
+                child_level = 0
             else:
-                for ja, a in enumerate(off_a.tolist()):
-                    for jc, c in enumerate(off_c.tolist()):
-                        heapq.heappush(heap, (-float(scores[ja, jc]), lvl - 1, t, a, c))
+                b, ja, jc = np.nonzero(np.isfinite(scores))
+                child_level = lvl - 1
+            nodes = zip(
+                (-scores[b, ja, jc]).tolist(),
+                itertools.repeat(child_level),
+                t_idx[b].tolist(),
+                off_a[b, ja].tolist(),
+                off_c[b, jc].tolist(),
+                strict=False,
+            )
+            for node in nodes:
+                heapq.heappush(heap, node)
 
     def _refine(self, cur: NDArray[np.float64], T: SE2, dtheta: float) -> tuple[SE2, int]:
         """Gauss-Newton on the bilinearly interpolated likelihood (as in Hector SLAM), from the grid peak.
