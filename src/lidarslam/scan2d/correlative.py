@@ -39,6 +39,7 @@ from scipy.spatial import cKDTree
 
 from lidarslam.errors import ConfigError, MatchError
 from lidarslam.geometry import SE2
+from lidarslam.scan2d._peak import parabola_peak, peak_axes, weighted_covariance
 from lidarslam.scan2d._pointops import check_points
 from lidarslam.scan2d.likelihood_field import LikelihoodField, densify_polyline, thin_to_cells
 from lidarslam.scan2d.result import MatchResult
@@ -341,9 +342,9 @@ class CorrelativeMatcher:
         local = self.field.scores(self.field.table(1), lix, liy, ba + steps, bc + steps)
         centre = local[2, 2, 2]
         delta = [
-            _parabola_peak(local[1, 2, 2], centre, local[3, 2, 2]),
-            _parabola_peak(local[2, 1, 2], centre, local[2, 3, 2]),
-            _parabola_peak(local[2, 2, 1], centre, local[2, 2, 3]),
+            parabola_peak(local[1, 2, 2], centre, local[3, 2, 2]),
+            parabola_peak(local[2, 1, 2], centre, local[2, 3, 2]),
+            parabola_peak(local[2, 2, 1], centre, local[2, 2, 3]),
         ]
         theta = float(thetas[bt] + delta[0] * dtheta)
         T = SE2(float(t0[0] + (ba + delta[1]) * res), float(t0[1] + (bc + delta[2]) * res), theta)
@@ -356,12 +357,12 @@ class CorrelativeMatcher:
             local_thetas, t0[0] + (ba + steps) * res, t0[1] + (bc + steps) * res, indexing="ij"
         )
         poses = np.column_stack((grid_x.ravel(), grid_y.ravel(), grid_t.ravel()))
-        covariance = _weighted_covariance(poses, local.ravel()) + np.diag([res**2, res**2, dtheta**2]) / 12.0
+        covariance = weighted_covariance(poses, local.ravel()) + np.diag([res**2, res**2, dtheta**2]) / 12.0
 
         # the curvature of the score at the peak: a direction along which it is nearly flat
         # (a corridor's axis) is not constrained, whatever the noise made the maximum
         reach = float(np.sqrt(np.mean(np.sum(cur**2, axis=1))))
-        flatness, weakest = self._flatness(cur, T, _peak_axes(local, res, dtheta, reach), reach)
+        flatness, weakest = self._flatness(cur, T, peak_axes(local, res, dtheta, reach), reach)
         degenerate = flatness < cfg.degenerate_flatness
         if degenerate:
             # anywhere in the window along that direction: the variance of a uniform spread
@@ -407,55 +408,6 @@ class CorrelativeMatcher:
                 "at_window_edge": at_edge,
             },
         )
-
-
-def _parabola_peak(left: float, centre: float, right: float) -> float:
-    """Offset in (-0.5, 0.5) steps of the vertex of the parabola through three equally spaced values."""
-    curvature = left - 2.0 * centre + right
-    if not (np.isfinite(curvature) and curvature < 0.0):
-        return 0.0
-    return float(np.clip(0.5 * (left - right) / curvature, -0.5, 0.5))
-
-
-def _peak_axes(local: NDArray[np.float64], res: float, dtheta: float, reach: float) -> NDArray[np.float64]:
-    """Principal axes (3, 3), columns unit in (x, y, theta), of the score's curvature at its peak.
-
-    local: (5, 5, 5) scores over (theta, x, y) steps centred on the peak. A quadratic is
-    fitted by least squares; the rotation is scaled by ``reach`` (metres) to compare it with
-    the translations. Falls back to the coordinate axes when the fit is impossible.
-    """
-    u, v, w = np.meshgrid(*(np.arange(-2.0, 3.0),) * 3, indexing="ij")
-    u, v, w = u.ravel(), v.ravel(), w.ravel()
-    design = np.column_stack((np.ones_like(u), u, v, w, u * u, v * v, w * w, u * v, u * w, v * w))
-    values = local.ravel()
-    finite = np.isfinite(values)
-    if finite.sum() < design.shape[1]:
-        return np.eye(3)
-    coef, *_ = np.linalg.lstsq(design[finite], values[finite], rcond=None)
-    H = -np.array(
-        [
-            [2.0 * coef[4], coef[7], coef[8]],
-            [coef[7], 2.0 * coef[5], coef[9]],
-            [coef[8], coef[9], 2.0 * coef[6]],
-        ]
-    )
-    scale = 1.0 / np.array([dtheta * reach, res, res])  # steps -> metres (rotation as arc at reach)
-    _, vec = np.linalg.eigh(H * scale[:, None] * scale[None, :])
-    # (theta * reach, x, y) metres -> (x, y, theta) with the rotation as an arc at ``reach``
-    axes = np.vstack((vec[1], vec[2], vec[0] / max(reach, 1e-6)))
-    return np.asarray(axes / np.linalg.norm(axes, axis=0), dtype=np.float64)
-
-
-def _weighted_covariance(poses: NDArray[np.float64], log_weights: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Covariance (3, 3) of ``poses`` (K, 3) under weights ``exp(log_weights)`` (Olson's estimate)."""
-    finite = np.isfinite(log_weights)
-    if not finite.any():
-        return np.zeros((3, 3))
-    w = np.exp(np.where(finite, log_weights - np.max(log_weights[finite]), -np.inf))
-    w /= w.sum()
-    mean = w @ poses
-    centred = poses - mean
-    return np.asarray((centred * w[:, None]).T @ centred, dtype=np.float64)
 
 
 def correlative_match_points(
