@@ -60,6 +60,7 @@ class FeatureMatcherConfig:
     damping: float = 1e-3  # Levenberg damping relative to the normal matrix's scaled trace
     min_weight: float = 0.1  # features lighter than this are not matched
     refine: RefineConfig | None = field(default_factory=RefineConfig)  # None: features only
+    confident_overlap: float = 0.6  # below this fraction of returns agreeing, the initial guess is tried too
 
 
 @dataclass(frozen=True)
@@ -246,19 +247,7 @@ def match_features(
     T_est, assoc, it, converged = _feature_loop(rp, ref, cur, T, radius, cfg) if have_features else (T, None, 0, False)
     refined = None
     if cfg.refine is not None and ref.points.shape[0] and cur.points.shape[0]:
-        refined = refine_points(
-            ref.points, ref.normals, ref.bearings, ref.point_sigma, ref.origin, cur.points, cur.normals,
-            cur.point_sigma, T_est, radius, cfg.damping, cfg.refine,
-        )
-        if refined is None and T_est != T:
-            # the returns barely overlap at the features' pose: they may at the initial guess (features
-            # can lock onto the wrong wall among few), and then the points decide
-            refined = refine_points(
-                ref.points, ref.normals, ref.bearings, ref.point_sigma, ref.origin, cur.points, cur.normals,
-                cur.point_sigma, T, radius, cfg.damping, cfg.refine,
-            )
-            if refined is not None:
-                counts["refined_from"] = "initial guess"
+        refined = _refine_best(ref, cur, T_est, T, radius, cfg, cfg.refine, counts)
         if refined is not None:
             T_est = refined.T_ref_cur
     if assoc is None and refined is None:
@@ -275,6 +264,28 @@ def match_features(
             np.full(cur.corner_count, -1, dtype=np.intp), np.zeros((3, 3)), np.zeros(3), 0.0, 0,
         )
     return _result(T_est, assoc, refined, rp, ref, cur, it, converged, radius, counts, cfg)
+
+
+def _refine_best(
+    ref: FeatureSet, cur: FeatureSet, T_feat: SE2, T_init: SE2, radius: float, cfg: FeatureMatcherConfig,
+    rcfg: RefineConfig, counts: dict[str, object],
+) -> RefineResult | None:
+    """Point refinement from the features' pose; when few returns agree there, also from the initial guess
+    (features can lock onto the wrong wall among few), keeping the start whose result more returns support."""
+
+    def run(T0: SE2) -> RefineResult | None:
+        return refine_points(
+            ref.points, ref.normals, ref.bearings, ref.point_sigma, ref.origin, cur.points, cur.normals,
+            cur.point_sigma, T0, radius, cfg.damping, rcfg,
+        )
+
+    best = run(T_feat)
+    if T_init != T_feat and (best is None or best.matched < cfg.confident_overlap * best.used):
+        other = run(T_init)
+        if other is not None and (best is None or other.matched > best.matched):
+            counts["refined_from"] = "initial guess"
+            best = other
+    return best
 
 
 def _feature_loop(

@@ -30,9 +30,10 @@ class RefineConfig:
     max_points: int = 400  # current returns used (an even stride through the scan)
     gate_start_m: float = 0.5  # a return farther than this from its reference point is not matched ...
     gate_end_m: float = 0.3  # ... shrinking to this
-    kernel_sigma: float = 3.0  # Cauchy kernel scale, in sigmas of the pair's range noise
+    kernel_sigma: float = 1.5  # Cauchy kernel scale, in sigmas of the pair's range noise
+    sigma_floor_m: float = 0.05  # added to every point's noise sigma: real scans are not white noise
     min_normal_cos: float = 0.5  # the two returns' surface normals must agree this well
-    min_overlap: float = 0.5  # refine only when this fraction of the current returns finds a partner
+    min_overlap: float = 0.3  # refine only when this fraction of the current returns finds a partner
     converge_trans_m: float = 1e-3
     converge_rot_deg: float = 0.03
 
@@ -108,7 +109,7 @@ def refine_points(
     stride = max(1, math.ceil(cur_points.shape[0] / cfg.max_points))
     pc = np.ascontiguousarray(cur_points[::stride])
     nc = np.ascontiguousarray(cur_normals[::stride])
-    sc2 = np.ascontiguousarray(cur_sigma[::stride] ** 2)
+    sc2 = np.ascontiguousarray(cur_sigma[::stride] ** 2 + cfg.sigma_floor_m**2)
     projective = ref_origin is not None and ref_bearings is not None
     if projective:
         assert ref_origin is not None and ref_bearings is not None
@@ -124,7 +125,7 @@ def refine_points(
         tree = cKDTree(ref_points)
     x, y, th = T.x, T.y, T.theta
     inv_k2 = 1.0 / (cfg.kernel_sigma * cfg.kernel_sigma)
-    sr2 = np.ascontiguousarray(ref_sigma**2)
+    sr2 = np.ascontiguousarray(ref_sigma**2 + cfg.sigma_floor_m**2)
     decay = (cfg.gate_end_m / cfg.gate_start_m) ** (1.0 / max(cfg.iterations - 1, 1))
     conv_rot = math.radians(cfg.converge_rot_deg)
     H = np.zeros((3, 3))
