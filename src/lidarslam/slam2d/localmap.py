@@ -33,8 +33,11 @@ def voxel_downsample(points: FloatArray, voxel_m: float) -> NDArray[np.intp]:
     """Indices of the first point in every occupied voxel (deterministic, in input order)."""
     if points.shape[0] == 0 or voxel_m <= 0.0:
         return np.arange(points.shape[0])
-    keys = np.floor(points / voxel_m).astype(np.int64)
-    _, first = np.unique(keys, axis=0, return_index=True)
+    cells = np.floor(points / voxel_m).astype(np.int64)
+    # One int64 key per voxel (row-wise np.unique is an order of magnitude slower).
+    cells -= cells.min(axis=0)
+    keys = cells[:, 0] * (int(cells[:, 1].max()) + 1) + cells[:, 1]
+    _, first = np.unique(keys, return_index=True)
     return np.sort(first)
 
 
@@ -175,6 +178,8 @@ def register_points(
     residuals = np.zeros(0)
     weights = np.zeros(0)
     tree = local_map.tree
+    regulariser = np.eye(3) * 1e-9
+    prior_mean = prior.mean.as_vector() if prior is not None else None
     nx_all, ny_all, nq_all = local_map.normal_columns()
     moved = np.empty_like(points)
     J = np.empty((n, 3))
@@ -185,7 +190,7 @@ def register_points(
         ry = s * points[:, 0] + c * points[:, 1]
         moved[:, 0] = rx + x[0]
         moved[:, 1] = ry + x[1]
-        dist, idx = tree.query(moved, distance_upper_bound=threshold)
+        dist, idx = tree.query(moved, distance_upper_bound=threshold, eps=0.2)
         ok = dist < threshold
         idx_ok = idx[ok]
         nx, ny = nx_all[idx_ok], ny_all[idx_ok]
@@ -198,16 +203,16 @@ def register_points(
         Jk[:, 1] = ny
         Jk[:, 2] = ny * rx[ok] - nx * ry[ok]
         Jw = Jk * w[:, None]
-        H_icp = Jk.T @ Jw + np.eye(3) * 1e-9
+        H_icp = Jk.T @ Jw + regulariser
         g = Jw.T @ r
         H = H_icp * point_info
         g = g * point_info
         if prior is not None:
-            e = x - prior.mean.as_vector()
+            e = x - prior_mean
             e[2] = (e[2] + math.pi) % (2 * math.pi) - math.pi
             H += prior.information
             g += prior.information @ e
-        dx = -np.linalg.solve(H, g)
+        dx = -_solve3(H, g)
         x += dx
         residuals, weights = r, w
         if abs(dx[0]) + abs(dx[1]) < tolerance and abs(dx[2]) < tolerance and it >= 3:
@@ -233,4 +238,27 @@ def register_points(
         score=float(score),
         residuals=residuals,
         details={"min_eigen": float(eig[0]), "inliers": inliers, "points": n, "sigma_m": math.sqrt(sigma2)},
+    )
+
+
+def _solve3(A: FloatArray, b: FloatArray) -> FloatArray:
+    """Solve the symmetric 3x3 system ``A x = b`` by Cramer's rule (numpy's solver costs more in overhead)."""
+    a00, a01, a02 = float(A[0, 0]), float(A[0, 1]), float(A[0, 2])
+    a11, a12, a22 = float(A[1, 1]), float(A[1, 2]), float(A[2, 2])
+    b0, b1, b2 = float(b[0]), float(b[1]), float(b[2])
+    c00 = a11 * a22 - a12 * a12
+    c01 = a02 * a12 - a01 * a22
+    c02 = a01 * a12 - a02 * a11
+    det = a00 * c00 + a01 * c01 + a02 * c02
+    if abs(det) < 1e-300:
+        return np.asarray(np.linalg.lstsq(A, b, rcond=None)[0], dtype=np.float64)
+    c11 = a00 * a22 - a02 * a02
+    c12 = a01 * a02 - a00 * a12
+    c22 = a00 * a11 - a01 * a01
+    return np.array(
+        [
+            (c00 * b0 + c01 * b1 + c02 * b2) / det,
+            (c01 * b0 + c11 * b1 + c12 * b2) / det,
+            (c02 * b0 + c12 * b1 + c22 * b2) / det,
+        ]
     )

@@ -95,7 +95,7 @@ class LoopCloser:
         lo, hi = max(0, center - cfg.submap_half_width), min(len(clouds), center + cfg.submap_half_width + 1)
         ref = poses[center]
         parts = [(ref.between(poses[k]), clouds[k][0], clouds[k][1]) for k in range(lo, hi)]
-        submap = PointMap.merge(parts, cfg.resolution_m * 0.5)
+        submap = PointMap.merge(parts, 0.5 * cfg.query_voxel_m)
         grid = LikelihoodGrid(submap.points, cfg.resolution_m, cfg.likelihood_sigma_m)
         self._cache[key] = (submap, grid)
         while len(self._cache) > 24:
@@ -117,7 +117,7 @@ class LoopCloser:
         cur = poses[current]
         first = max(0, current - cfg.query_keyframes + 1)
         query_parts = [(cur.between(poses[k]), clouds[k][0], clouds[k][1]) for k in range(first, current + 1)]
-        query = PointMap.merge(query_parts, 2.0 * cfg.resolution_m)
+        query = PointMap.merge(query_parts, cfg.query_voxel_m)
         if query.size < 20 or submap.size < 20:
             return LoopCandidateResult(candidate, current, False, "too few points")
         initial = poses[candidate].between(cur)
@@ -134,7 +134,7 @@ class LoopCloser:
             query.points,
             found.T_map_query,
             max_correspondence_m=3.0 * cfg.resolution_m,
-            min_correspondence_m=cfg.resolution_m,
+            min_correspondence_m=cfg.refine_correspondence_m,
             iterations=30,
         )
         inliers = match.score

@@ -1,0 +1,235 @@
+"""2D SLAM benchmark: every real 2D log of ../shared/data/lidar2d through lidarslam.slam2d, peers beside it.
+
+    .venv/bin/python benchmarks/bench_slam2d.py [--no-peers] [--only NAME] [--write-docs]
+
+- mit-csail: the Kümmerle et al. (2009) relation metric against mit-csail.relations, beside the published
+  Cartographer figure (Hess et al. 2016) and the raw odometry; peers yag-slam (OpenKarto) and KISS-ICP
+  (2D odometry) run in the same process on the same scans.
+- radish-corrected: ATE (SE(2) alignment) against the logs' SLAM-corrected FLASER poses (their stamps are
+  0 or coarse, so the poses are paired by scan index).
+- every other log: time, keyframes, closures (no ground truth).
+
+Wall time is the pipeline alone (reading excluded); the real-time factor is the log's own duration over
+it. CPU seconds are given too, since the machine is shared and wall time moves with its load.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = (ROOT / ".." / "shared" / "data" / "lidar2d").resolve()
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from lidarslam.eval.relations import read_relations, relation_errors  # noqa: E402
+from lidarslam.eval.trajectory import ate  # noqa: E402
+from lidarslam.geometry import SE2  # noqa: E402
+from lidarslam.geometry.trajectory import Trajectory  # noqa: E402
+from lidarslam.io.registry import read_scans  # noqa: E402
+from lidarslam.scan2d import LaserScan  # noqa: E402
+from lidarslam.slam2d import Slam2D  # noqa: E402
+
+CARTOGRAPHER = {"trans": (0.0319, 0.0363), "rot": (0.369, 0.365)}
+LOGS: dict[str, str] = {
+    "mit-csail": "mit-csail/mit-csail.clf",
+    "radish csail": "radish-corrected/csail-corrected.log.gz",
+    "radish freiburg-101": "radish-corrected/freiburg-101-corrected.log.gz",
+    "radish orebro": "radish-corrected/orebro-corrected.log.gz",
+    "radish edmonton": "radish-corrected/edmonton-corrected.log.gz",
+    "sick-laserazos": "sick-laserazos/laserazosSM3.log",
+    "hokuyo-urg-mines": "hokuyo-urg-mines/exp1.dat",
+    "ydlidar-x4 193828": "ydlidar-x4/run-193828.dat",
+    "ydlidar-x4 194250": "ydlidar-x4/run-194250.dat",
+    "hokuyo-rosbag1": "hokuyo-rosbag1/demo.bag",
+}
+
+
+@dataclass
+class Row:
+    log: str
+    method: str
+    scans: int
+    wall_s: float
+    cpu_s: float = float("nan")
+    duration_s: float = float("nan")
+    keyframes: int | None = None
+    closures: str = ""
+    accuracy: str = ""
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def rtf(self) -> float:
+        return self.duration_s / self.wall_s if self.wall_s > 0 else float("nan")
+
+    @property
+    def rtf_cpu(self) -> float:
+        return self.duration_s / self.cpu_s if self.cpu_s > 0 else float("nan")
+
+
+def _stamps_ok(scans: list[LaserScan]) -> bool:
+    s = np.array([x.stamp for x in scans])
+    return bool(s.size > 1 and np.all(np.diff(s) > 0))
+
+
+def _traj(scans: list[LaserScan], poses: list[SE2]) -> Trajectory:
+    stamps = [s.stamp for s in scans] if _stamps_ok(scans) else list(range(len(scans)))
+    return Trajectory.from_se2(np.array(stamps, dtype=float), poses)
+
+
+def _accuracy(name: str, scans: list[LaserScan], poses: list[SE2]) -> tuple[str, dict[str, Any]]:
+    if name == "mit-csail":
+        r = relation_errors(_traj(scans, poses), read_relations(DATA / "mit-csail" / "mit-csail.relations"))
+        text = f"{r.trans_mean_m:.4f} ± {r.trans_std_m:.4f} m, {r.rot_mean_deg:.3f} ± {r.rot_std_deg:.3f}°"
+        return text, {"relations": r.summary()}
+    if name.startswith("radish") and all(s.pose is not None for s in scans):
+        ref = _traj(scans, [s.pose for s in scans if s.pose is not None])
+        a = ate(_traj(scans, poses), ref, alignment="se2")
+        return f"ATE {a.rmse_m:.3f} m rmse (max {a.max_m:.2f} m)", {"ate_rmse_m": a.rmse_m, "ate_max_m": a.max_m}
+    return "", {}
+
+
+def run_ours(name: str, scans: list[LaserScan]) -> tuple[Row, Slam2D]:
+    slam = Slam2D()
+    wall, cpu = time.perf_counter(), time.process_time()
+    for scan in scans:
+        slam.add_scan(scan)
+    slam.finish()
+    wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+    m = slam.metrics_dict()
+    acc, extra = _accuracy(name, scans, slam.poses())
+    extra["metrics"] = m
+    row = Row(name, "lidarslam slam2d", len(scans), wall, cpu, m["data_duration_s"], m["keyframes"],
+              f"{m['closures_accepted']} / {m['closures_rejected']}", acc, extra)  # fmt: skip
+    return row, slam
+
+
+def run_peers(name: str, scans: list[LaserScan]) -> list[Row]:
+    from peers_slam2d import run_kiss_icp, run_yag_slam
+
+    rows = []
+    duration = scans[-1].stamp - scans[0].stamp if _stamps_ok(scans) else float("nan")
+    for runner in (run_yag_slam, run_kiss_icp):
+        cpu = time.process_time()
+        try:
+            peer = runner(scans)
+        except Exception as err:  # a peer that cannot run is reported, not fatal
+            rows.append(Row(name, runner.__name__, len(scans), float("nan"), accuracy=f"failed: {err}"))
+            continue
+        cpu = time.process_time() - cpu
+        acc, extra = _accuracy(name, scans, peer.poses)
+        rows.append(Row(name, peer.name, len(scans), peer.seconds, cpu, duration, None, "", acc, extra))
+    return rows
+
+
+def odometry_row(name: str, scans: list[LaserScan]) -> Row | None:
+    if not all(s.odom is not None for s in scans):
+        return None
+    acc, extra = _accuracy(name, scans, [s.odom for s in scans if s.odom is not None])
+    return Row(name, "raw odometry", len(scans), 0.0, accuracy=acc, extra=extra)
+
+
+def _fmt(v: float, spec: str) -> str:
+    return format(v, spec) if math.isfinite(v) else "–"
+
+
+def markdown(rows: list[Row], command: str) -> str:
+    out = [
+        "Every real 2D log of `../shared/data/lidar2d/` through `lidarslam.slam2d.Slam2D` with its default config "
+        "(the same for every log). Wall time is the pipeline alone, reading excluded; the real-time factor (RTF) is "
+        "the log's duration over it, by wall clock and by CPU time (the machine is shared by several processes, "
+        "so wall time moves with its load). Peers run in the same process on the same scans.",
+        "",
+        "| log | method | scans | wall s | CPU s | RTF wall | RTF CPU | keyframes | closures acc / rej | accuracy |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---|---|",
+    ]
+    for r in rows:
+        out.append(
+            f"| {r.log} | {r.method} | {r.scans} | {_fmt(r.wall_s, '.2f')} | {_fmt(r.cpu_s, '.2f')} | "
+            f"{_fmt(r.rtf, '.0f')} | {_fmt(r.rtf_cpu, '.0f')} | {r.keyframes if r.keyframes is not None else ''} | "
+            f"{r.closures} | {r.accuracy} |"
+        )
+    t, rr = CARTOGRAPHER["trans"], CARTOGRAPHER["rot"]
+    out += [
+        f"| mit-csail | Cartographer (published, Hess et al. 2016, 6-core Xeon) | 1988 | 35 | | 12 | | | | "
+        f"{t[0]} ± {t[1]} m, {rr[0]} ± {rr[1]}° |",
+        "",
+        "mit-csail accuracy is the relation metric of Kümmerle et al. (2009) over the 1172 relations of "
+        "`mit-csail.relations` (mean ± std of translational and rotational error); radish logs: ATE after SE(2) "
+        "alignment against their SLAM-corrected FLASER poses, paired by scan index (their stamps are 0 or coarse).",
+        "",
+        f"Command: `{command}`",
+        "",
+    ]
+    return "\n".join(out)
+
+
+def write_docs(section: str) -> None:
+    path = ROOT / "docs" / "BENCHMARKS.md"
+    text = path.read_text()
+    head = "## 2D SLAM\n"
+    start = text.index(head) + len(head)
+    nxt = text.find("\n## ", start)
+    end = nxt + 1 if nxt >= 0 else len(text)
+    path.write_text(text[:start] + "\n" + section + "\n" + text[end:])
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--no-peers", action="store_true")
+    parser.add_argument("--only", action="append", help="log name(s) from the table (repeatable)")
+    parser.add_argument("--write-docs", action="store_true", help="replace the '## 2D SLAM' section of BENCHMARKS.md")
+    parser.add_argument("--json", type=Path, help="also write every row as JSON here")
+    args = parser.parse_args()
+    if not DATA.exists():
+        print(f"real data not available: {DATA} is absent", file=sys.stderr)
+        return 1
+    rows: list[Row] = []
+    for name, rel in LOGS.items():
+        if args.only and name not in args.only:
+            continue
+        path = DATA / rel
+        if not path.exists():
+            print(f"skip {name}: {path} is absent", file=sys.stderr)
+            continue
+        try:
+            scans = read_scans(path)
+        except Exception as err:
+            print(f"skip {name}: {err}", file=sys.stderr)
+            rows.append(Row(name, "lidarslam slam2d", 0, float("nan"), accuracy=f"unreadable: {err}"))
+            continue
+        row, _ = run_ours(name, scans)
+        rows.append(row)
+        print(f"{name}: {row.scans} scans {row.wall_s:.1f} s wall {row.cpu_s:.1f} s CPU, RTF {row.rtf:.0f} "
+              f"(CPU {row.rtf_cpu:.0f}), closures {row.closures}, {row.accuracy}", flush=True)  # fmt: skip
+        if name == "mit-csail":
+            odo = odometry_row(name, scans)
+            if odo is not None:
+                rows.append(odo)
+            if not args.no_peers:
+                for peer in run_peers(name, scans):
+                    rows.append(peer)
+                    print(f"  {peer.method}: {peer.wall_s:.1f} s, {peer.accuracy}", flush=True)
+    command = "python benchmarks/bench_slam2d.py" + (" --no-peers" if args.no_peers else "") + " --write-docs"
+    section = markdown(rows, command)
+    print(section)
+    if args.write_docs:
+        write_docs(section)
+    if args.json:
+        args.json.write_text(json.dumps([r.__dict__ | {"extra": r.extra} for r in rows], indent=1, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
