@@ -6,8 +6,9 @@ Each ``run_<peer>(scans) -> PeerRun`` returns one pose per scan (T_world_base) a
   its own defaults (``GraphSlam(Scan2DMatcherCpp(), Scan2DMatcherCpp(loop=True))``). Like Karto, a scan enters
   the graph only after 0.2 m or 10 deg of odometry; the scans in between get the last graph pose composed
   with the odometry since it. Poses are read back from the optimised graph at the end.
-- ``kiss_icp``: KISS-ICP as 2D odometry: each scan lifted to two layers z = ±0.1 m and registered by the ``KissICP``
-  pipeline (0.3 m voxels, a fixed 0.3 m correspondence threshold as in ``peers2d.py``, no deskewing, one thread); no loop closure.
+- ``kiss_icp``: KISS-ICP as 2D odometry: each scan lifted to two layers z = ±0.1 m and registered by the
+  ``KissICP`` pipeline (0.3 m voxels, a fixed 0.3 m correspondence threshold as in ``peers2d.py``, no
+  deskewing, one thread); no loop closure.
 """
 
 from __future__ import annotations

@@ -117,9 +117,9 @@ class FrontEnd:
         if odom_status == "jump":
             # Implausible odometry: also try the constant-velocity guess and half the odometry's step.
             for guess in (self._constant_velocity(stamp), self.last_pose @ _half(self.last_pose.between(predicted))):
-                retry = self._register(points, guess, None)
-                if retry.score > match.score:
-                    match = retry
+                second = self._register(points, guess, None)
+                if second.score > match.score:
+                    match = second
         if match.score < cfg.min_inlier_fraction:
             window_rad = cfg.fallback_window_rad + (abs(odom_turn) if odom_status == "jump" else 0.0)
             retry = self._fallback(points, predicted, window_rad)
