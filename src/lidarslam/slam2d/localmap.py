@@ -207,7 +207,7 @@ def register_points(
         g = Jw.T @ r
         H = H_icp * point_info
         g = g * point_info
-        if prior is not None:
+        if prior is not None and prior_mean is not None:
             e = x - prior_mean
             e[2] = (e[2] + math.pi) % (2 * math.pi) - math.pi
             H += prior.information
