@@ -195,3 +195,103 @@ def pg_cluster() -> Iterator[PgCluster | None]:
         with contextlib.suppress(Exception):
             cluster.stop("immediate")
         shutil.rmtree(data, ignore_errors=True)
+
+
+# ---------------------------------------------------------------- crash cycles
+
+SINGLE_THREADED = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+def spawn_worker(
+    db_url: str, workdir: Path, *, checkpoint_every: int = 5, lease_s: float = 1.0
+) -> subprocess.Popen[bytes]:
+    """``lidarslam worker`` as a subprocess (single-threaded numerics, as the command enforces)."""
+    log = (workdir / f"worker-{time.monotonic_ns()}.log").open("wb")
+    cmd = [PYTHON, "-m", "lidarslam.cli.main", "worker", "--db", db_url, "--checkpoint-every", str(checkpoint_every),
+           "--lease-s", str(lease_s)]  # fmt: skip
+    return subprocess.Popen(
+        cmd, stdout=log, stderr=subprocess.STDOUT, cwd=workdir, env={**os.environ, **SINGLE_THREADED}
+    )
+
+
+def store_session(db_url: str, scans: list[Any], sensor: Any) -> str:
+    """A lidar2d session holding every scan as an acknowledged frame (through the store, as the API does)."""
+    from lidarslam.service import store
+    from lidarslam.service.codec import SCAN_ENCODING
+    from lidarslam.service.db import Database
+
+    db = Database(db_url)
+    db.migrate()
+    params = {k: v for k, v in lidar_session_body(sensor).items() if k not in ("kind", "name")}
+    sid, _token = store.create_session(db, "lidar2d", params, "crash", max_sessions=10**6, token_ttl_s=None)
+    for i, scan in enumerate(scans):
+        store.store_frame(db, sid, i, float(scan.stamp), SCAN_ENCODING, scan_binary(i, scan))
+    db.dispose()
+    return sid
+
+
+def processed_poses(db_url: str, sid: str) -> dict[int, tuple[Any, Any]]:
+    """seq -> (pose JSON, error) of every processed frame."""
+    from sqlalchemy import select
+
+    from lidarslam.service.db import Database
+    from lidarslam.service.models import PoseRow
+
+    db = Database(db_url)
+    try:
+        with db.read() as s:
+            rows = s.execute(
+                select(PoseRow.seq, PoseRow.pose_json, PoseRow.error).where(PoseRow.session_id == sid)
+            ).all()
+    finally:
+        db.dispose()
+    out: dict[int, tuple[Any, Any]] = {}
+    for r in rows:
+        assert r.seq not in out, f"frame {r.seq} processed twice"
+        out[r.seq] = (r.pose_json, r.error)
+    return out
+
+
+def count_processed(db_url: str, sid: str) -> int:
+    import sqlite3
+
+    if db_url.startswith("sqlite:///"):
+        with contextlib.closing(sqlite3.connect(db_url[len("sqlite:///") :], timeout=30)) as con:
+            return int(con.execute("SELECT count(*) FROM poses WHERE session_id = ?", (sid,)).fetchone()[0])
+    return len(processed_poses(db_url, sid))
+
+
+def run_worker_to_end(db_url: str, sid: str, n: int, workdir: Path, timeout_s: float = 300) -> None:
+    worker = spawn_worker(db_url, workdir)
+    try:
+        deadline = time.monotonic() + timeout_s
+        while count_processed(db_url, sid) < n:
+            if time.monotonic() > deadline or worker.poll() is not None:
+                raise RuntimeError(f"worker stalled at {count_processed(db_url, sid)}/{n} frames")
+            time.sleep(0.05)
+    finally:
+        worker.kill()
+        worker.wait()
+
+
+def crash_cycles(db_url: str, sid: str, n: int, workdir: Path, kills: int, seed: int) -> int:
+    """Process the session with ``kills`` SIGKILLs of the worker at seeded random moments (each when a seeded
+    number of frames is done, plus a random delay to land mid-frame, mid-commit or mid-checkpoint), restarting
+    it after each; returns how many kills landed before the session was done."""
+    import random
+
+    rng = random.Random(seed)
+    targets = sorted(rng.randrange(1, n) for _ in range(kills))
+    landed = 0
+    for target in targets:
+        worker = spawn_worker(db_url, workdir)
+        deadline = time.monotonic() + 120
+        while count_processed(db_url, sid) < target and worker.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.005)
+        time.sleep(rng.uniform(0.0, 0.05))
+        if count_processed(db_url, sid) < n:
+            landed += 1
+        worker.send_signal(signal.SIGKILL)
+        worker.wait()
+    run_worker_to_end(db_url, sid, n, workdir)
+    return landed
