@@ -59,7 +59,8 @@ def slopes_and_corners(  # pragma: no cover - compiled
     pts: FloatArray, ranges: FloatArray, sigma: FloatArray, breaks: NDArray[np.bool_], step: float,
     chord_min: float, chord_noise: float, chord_max: int, threshold: float,
 ) -> tuple[IntArray, FloatArray]:
-    """Corner indices (strongest turn beyond ``threshold`` within a chord's reach) and (N, 2) tangents.
+    """Corner indices (strongest turn beyond ``threshold`` within a chord's reach) and (N, 2) tangents
+    (neighbour to neighbour inside the cluster, zero for an isolated point).
 
     The turn at a point is the angle between the chord arriving at it and the chord leaving it, chords
     spanning at least ``max(chord_min, chord_noise * sigma)`` and staying inside the point's cluster.
@@ -91,8 +92,10 @@ def slopes_and_corners(  # pragma: no cover - compiled
         bx, by = pts[i, 0] - pts[b, 0], pts[i, 1] - pts[b, 1]
         fx, fy = pts[f, 0] - pts[i, 0], pts[f, 1] - pts[i, 1]
         turn[i] = abs(math.atan2(bx * fy - by * fx, bx * fx + by * fy))
-        tangents[i, 0] = bx + fx
-        tangents[i, 1] = by + fy
+        # the local direction for point-to-line matching: the immediate neighbours of the cluster
+        lo, hi = max(i - 1, first[i]), min(i + 1, last[i])
+        tangents[i, 0] = pts[hi, 0] - pts[lo, 0]
+        tangents[i, 1] = pts[hi, 1] - pts[lo, 1]
     total = 0
     count = 0
     for i in range(n):
@@ -244,13 +247,14 @@ def feature_normal_equations(  # pragma: no cover - compiled
 def point_normal_equations(  # pragma: no cover - compiled
     pc: FloatArray, nc: FloatArray, sc2: FloatArray, rpts: FloatArray, rn: FloatArray, sr2: FloatArray,
     bearings: FloatArray, given: IntArray, x: float, y: float, th: float, gate: float, inv_k2: float,
-    min_cos: float,
+    min_cos: float, window: int,
 ) -> tuple[FloatArray, FloatArray, int, float, float]:
     """Point-to-line normal equations of the current points (cur frame) at pose (x, y, th).
 
     The partner of a point is ``given[i]`` when ``given`` is not empty, else (projective association) the
-    reference return at the nearest bearing (``bearings`` ascending). A pair counts when within ``gate``
-    and the normals agree (cos > min_cos); it weighs 1 / var times a Cauchy kernel in sigmas.
+    closest of the reference returns within ``window`` of the nearest bearing (``bearings`` ascending).
+    A pair counts when within ``gate`` and the normals agree (cos > min_cos); it weighs 1 / var times a
+    Cauchy kernel in sigmas.
     Returns H (3, 3), g (3,), the matched count, sum of squared residuals and sum w r^2.
     """
     c, s = math.cos(th), math.sin(th)
@@ -271,14 +275,18 @@ def point_normal_equations(  # pragma: no cover - compiled
             if j < 0 or j >= nref:
                 continue
         else:
+            # projective: the reference returns at the nearest bearings; the closest of a few neighbours
             beta = math.atan2(qy, qx)
-            j = np.searchsorted(bearings, beta)
-            if j <= 0:
-                j = 0
-            elif j >= nref:
-                j = nref - 1
-            elif beta - bearings[j - 1] < bearings[j] - beta:
-                j -= 1
+            j0 = int(np.searchsorted(bearings, beta))
+            j = -1
+            best = np.inf
+            for jj in range(max(j0 - window, 0), min(j0 + window, nref)):
+                d2 = (qx - rpts[jj, 0]) ** 2 + (qy - rpts[jj, 1]) ** 2
+                if d2 < best:
+                    best = d2
+                    j = jj
+            if j < 0:
+                continue
         dx, dy = qx - rpts[j, 0], qy - rpts[j, 1]
         if dx * dx + dy * dy >= gate2:
             continue

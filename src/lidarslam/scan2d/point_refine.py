@@ -33,6 +33,7 @@ class RefineConfig:
     kernel_sigma: float = 1.5  # Cauchy kernel scale, in sigmas of the pair's range noise
     sigma_floor_m: float = 0.05  # added to every point's noise sigma: real scans are not white noise
     min_normal_cos: float = 0.5  # the two returns' surface normals must agree this well
+    window: int = 3  # projective association: the closest of the returns this many beams around the bearing
     min_overlap: float = 0.3  # refine only when this fraction of the current returns finds a partner
     converge_trans_m: float = 1e-3
     converge_rot_deg: float = 0.03
@@ -142,7 +143,7 @@ def refine_points(
         if tree is not None:
             given = tree.query(SE2(x, y, th).apply(pc), k=1, distance_upper_bound=gate)[1].astype(np.intp)
         H, g, matched, sum_r2, sum_wr2 = kernels.point_normal_equations(
-            pc, nc, sc2, rpts, rn, sr2, bearings, given, x, y, th, gate, inv_k2, cfg.min_normal_cos
+            pc, nc, sc2, rpts, rn, sr2, bearings, given, x, y, th, gate, inv_k2, cfg.min_normal_cos, cfg.window
         )
         if matched < max(6, cfg.min_overlap * pc.shape[0]):
             # little overlap (a far viewpoint): the points would follow whatever they happen to hit

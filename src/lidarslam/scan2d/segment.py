@@ -77,7 +77,8 @@ class Segmentation:
     starts, ends: (S,) indices into ``points``, each piece is ``points[start:end]``.
     clusters: (S,) the breakpoint-delimited cluster each piece belongs to (pieces of one cluster touch).
     sigma: (N,) metres, the estimated range noise at each point.
-    tangents: (N, 2) the local direction of the scan at each point (a chord across it), not normalised.
+    tangents: (N, 2) the local direction of the scan at each point (from its previous to its next point in
+        the cluster), not normalised; zero for an isolated point.
     bearings: (N,) radians, each point's beam angle in the sensor frame.
     lines: the total-least-squares lines of the pieces (:func:`fit_lines` of them).
     """
@@ -184,7 +185,8 @@ def slope_differences(
     cross = b[:, 0] * f[:, 1] - b[:, 1] * f[:, 0]
     dot = b[:, 0] * f[:, 0] + b[:, 1] * f[:, 1]
     # at a cluster's ends a chord is empty and arctan2(0, 0) = 0: no turn there
-    return np.abs(np.arctan2(cross, dot)), k, b + f
+    tangents = points[np.minimum(idx + 1, last)] - points[np.maximum(idx - 1, first)]
+    return np.abs(np.arctan2(cross, dot)), k, tangents
 
 
 def corner_points(turn: FloatArray, k: IntArray, threshold: float) -> IntArray:
