@@ -108,16 +108,18 @@ class Slam2D:
             if not math.isfinite(track_pose.x):
                 raise SlamError(f"scan {index}: registration diverged")
         # A keyframe when the robot moved or turned enough since the last one.
-        if self._is_keyframe(track_pose, scan.stamp) and points.shape[0] >= cfg.min_points:
+        is_keyframe = self._is_keyframe(track_pose, scan.stamp) and points.shape[0] >= cfg.min_points
+        if is_keyframe:
             self._add_keyframe(index, scan, points, track_pose)
         self.metrics.time_total_s += time.perf_counter() - start
         # Every scan keeps its pose relative to its keyframe.
         kf = len(self.keyframes) - 1
         self.scan_stamps.append(scan.stamp)
         self.scan_keyframe.append(kf)
-        self.scan_T_kf.append(self.graph.poses[kf].between(track_pose))
+        # A keyframe scan is its node (the graph may have moved it already, closing a loop).
+        self.scan_T_kf.append(SE2.identity() if is_keyframe else self.graph.poses[kf].between(track_pose))
         self.metrics.scans_used += 1
-        return track_pose
+        return self.graph.poses[kf] @ self.scan_T_kf[-1]
 
     def finish(self) -> None:
         """Close the run (the graph is already optimised after every accepted closure)."""
