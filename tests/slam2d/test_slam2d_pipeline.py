@@ -142,3 +142,28 @@ def test_config_roundtrip_and_unknown_field(tmp_path: object) -> None:
         Slam2DConfig.from_dict({"frontend": {"max_rang": 1.0}})
     with pytest.raises(ConfigError, match="expected a number"):
         Slam2DConfig.from_dict({"grid": {"resolution_m": "fine"}})
+
+
+def test_mit_csail_prefix_meets_the_relations(shared_data: object) -> None:
+    """The first 400 scans of mit-csail (85 s of data) against the Freiburg relations inside them."""
+    from pathlib import Path
+
+    from lidarslam.eval.relations import Relations, read_relations, relation_errors
+    from lidarslam.io.registry import read_scans
+
+    folder = Path(str(shared_data)) / "lidar2d" / "mit-csail"
+    if not (folder / "mit-csail.clf").exists() or not (folder / "mit-csail.relations").exists():
+        pytest.skip(f"{folder} lacks mit-csail.clf or mit-csail.relations")
+    scans = read_scans(folder / "mit-csail.clf")[:400]
+    slam = Slam2D()
+    for scan in scans:
+        slam.add_scan(scan)
+    slam.finish()
+    rel = read_relations(folder / "mit-csail.relations")
+    inside = (rel.t1 <= scans[-1].stamp) & (rel.t2 <= scans[-1].stamp)
+    subset = Relations(rel.t1[inside], rel.t2[inside], [p for p, k in zip(rel.poses, inside, strict=True) if k])
+    result = relation_errors(slam.trajectory(), subset)
+    assert result.used == len(subset) > 100
+    # Raw odometry scores 1.68 m / 5.07 deg over the whole log, Cartographer 0.032 m / 0.37 deg.
+    assert result.trans_mean_m < 0.04
+    assert result.rot_mean_deg < 0.5
