@@ -12,6 +12,7 @@ import hashlib
 import json
 import logging
 import re
+import threading
 import time
 from collections.abc import AsyncIterator
 from typing import Any, Literal
@@ -39,6 +40,7 @@ from lidarslam.service.codec import (
     parse_scan_json,
 )
 from lidarslam.service.db import Database
+from lidarslam.service.ingest import FrameWriter
 from lidarslam.service.pipelines import PipelineUnavailableError, new_pipeline, validate_params
 from lidarslam.service.render import MEDIA_TYPES, ArtefactCache
 from lidarslam.service.security import BodyLimitMiddleware, RateLimiter, bearer_token, is_admin
@@ -48,6 +50,38 @@ from lidarslam.service.viewer import mount_viewer
 log = logging.getLogger("lidarslam.service")
 SESSION_ID = re.compile(r"^[0-9a-f]{32}$")
 RETRY_AFTER_S = 2
+SESSION_CACHE_S = 1.0
+
+
+class TTLCache:
+    """A small thread-safe map whose entries expire after ``ttl_s`` seconds."""
+
+    def __init__(self, ttl_s: float, size: int = 4096) -> None:
+        self.ttl_s = ttl_s
+        self.size = size
+        self._items: dict[str, tuple[float, store.SessionInfo]] = {}
+        self._lock = threading.Lock()
+
+    def get(self, key: str) -> store.SessionInfo | None:
+        with self._lock:
+            hit = self._items.get(key)
+            if hit is None or time.monotonic() - hit[0] > self.ttl_s:
+                return None
+            return hit[1]
+
+    def put(self, key: str, value: store.SessionInfo) -> None:
+        with self._lock:
+            if len(self._items) >= self.size:
+                self._items.clear()
+            self._items[key] = (time.monotonic(), value)
+
+    def forget(self, key: str) -> None:
+        with self._lock:
+            self._items.pop(key, None)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._items.clear()
 
 
 class CreateSession(BaseModel):
@@ -154,6 +188,11 @@ def create_app(settings: Settings | None = None, *, db: Database | None = None) 
     uploads = RateLimiter(limits.upload_rate_per_s, limits.upload_burst)
     requests = RateLimiter(limits.request_rate_per_s, limits.request_burst)
     artefacts = ArtefactCache(db)
+    writer = FrameWriter(db)
+    # Uploads arrive ~10 times a second per session: remember its token hash and parameters for a second instead of
+    # reading them for every frame. Deleting or rotating through this process forgets them at once; another API
+    # process sharing the database sees a revocation within SESSION_CACHE_S.
+    sessions_cache = TTLCache(SESSION_CACHE_S)
 
     app = FastAPI(
         title="lidarslam mapping service",
@@ -164,6 +203,7 @@ def create_app(settings: Settings | None = None, *, db: Database | None = None) 
     app.state.db = db
     app.state.settings = settings
     app.state.artefacts = artefacts
+    app.state.writer = writer
 
     # ---------------------------------------------------------------- errors
     @app.exception_handler(UploadError)
@@ -229,7 +269,11 @@ def create_app(settings: Settings | None = None, *, db: Database | None = None) 
             raise StarletteHTTPException(
                 401, "missing Authorization: Bearer TOKEN", {"WWW-Authenticate": "Bearer"}
             )
-        info = await run_in_threadpool(store.get_session, db, sid)
+        info = sessions_cache.get(sid)
+        if info is None:
+            info = await run_in_threadpool(store.get_session, db, sid)
+            if info is not None:
+                sessions_cache.put(sid, info)
         if info is None:
             raise UploadError(f"session {sid} does not exist", 404, "id")
         if is_admin(token, admin_sha):
@@ -287,6 +331,7 @@ def create_app(settings: Settings | None = None, *, db: Database | None = None) 
     async def clear_sessions(request: Request) -> dict[str, Any]:
         require_admin(request)
         count = await run_in_threadpool(store.clear_all, db)
+        sessions_cache.clear()
         artefacts.forget()
         return {"deleted": count}
 
@@ -303,13 +348,16 @@ def create_app(settings: Settings | None = None, *, db: Database | None = None) 
     async def delete_session(sid: str, request: Request) -> dict[str, Any]:
         await authorize(request, sid)
         await run_in_threadpool(store.delete_session, db, sid)
+        sessions_cache.forget(sid)
         artefacts.forget(sid)
         return {"deleted": sid}
 
     @app.post("/api/v1/sessions/{sid}/token", tags=["sessions"])
     async def rotate_token(sid: str, request: Request) -> dict[str, str]:
         await authorize(request, sid)
-        return {"id": sid, "token": await run_in_threadpool(store.rotate_token, db, sid)}
+        token = await run_in_threadpool(store.rotate_token, db, sid)
+        sessions_cache.forget(sid)
+        return {"id": sid, "token": token}
 
     # ---------------------------------------------------------------- frames
     @app.post(
@@ -322,9 +370,7 @@ def create_app(settings: Settings | None = None, *, db: Database | None = None) 
             raise UploadError(f"upload rate limit of session {sid} reached; retry in {wait:.2f} s", 429)
         upload = await parse_upload(request, info)
         encoding = SCAN_ENCODING if isinstance(upload, ScanUpload) else DEPTH_ENCODING
-        ack = await run_in_threadpool(
-            store.store_frame, db, sid, upload.seq, upload.stamp, encoding, upload.encode()
-        )
+        ack = await writer.store(sid, upload.seq, upload.stamp, encoding, upload.encode())
         headers = {"X-Duplicate": "1"} if ack.duplicate else None
         return JSONResponse(ack.body(), status_code=200, headers=headers)
 

@@ -15,10 +15,10 @@ from dataclasses import dataclass
 from typing import Any
 
 from sqlalchemy import delete, func, select, update
-from sqlalchemy.exc import IntegrityError
 
 from lidarslam.service.codec import UploadError
 from lidarslam.service.db import Database
+from lidarslam.service.ingest import Ack
 from lidarslam.service.models import CheckpointRow, FrameRow, LeaseRow, PoseRow, SessionRow
 
 SESSION_TABLES = (LeaseRow, CheckpointRow, PoseRow, FrameRow)
@@ -41,19 +41,6 @@ class SessionInfo:
     token_sha256: str
     revoked: bool
     token_expires_at: float | None
-
-
-@dataclass(frozen=True)
-class Ack:
-    """What an upload is answered with; a re-sent frame gets the same body."""
-
-    id: str
-    seq: int
-    sha256: str
-    duplicate: bool
-
-    def body(self) -> dict[str, Any]:
-        return {"id": self.id, "seq": self.seq, "sha256": self.sha256, "stored": True}
 
 
 def create_session(
@@ -107,50 +94,16 @@ def rotate_token(db: Database, sid: str) -> str:
 
 
 def store_frame(db: Database, sid: str, seq: int, stamp: float, encoding: str, payload: bytes) -> Ack:
-    """Store a frame once: the same (seq, content) again returns the same ack; other content under a used seq is 409."""
-    digest = hashlib.sha256(payload).hexdigest()
-    for _attempt in range(2):
-        try:
-            with db.session() as s:
-                existing = s.scalar(select(FrameRow.sha256).where(FrameRow.session_id == sid, FrameRow.seq == seq))
-                if existing is not None:
-                    return _duplicate(sid, seq, digest, existing)
-                s.add(
-                    FrameRow(
-                        session_id=sid,
-                        seq=seq,
-                        stamp=stamp,
-                        encoding=encoding,
-                        payload=payload,
-                        sha256=digest,
-                        received_at=time.time(),
-                    )
-                )
-                s.execute(
-                    update(SessionRow)
-                    .where(SessionRow.id == sid)
-                    .values(frames_received=SessionRow.frames_received + 1, updated_at=time.time())
-                )
-            return Ack(sid, seq, digest, duplicate=False)
-        except IntegrityError:
-            # A concurrent upload of the same seq won the race (PostgreSQL); read what it stored.
-            continue
-    with db.read() as s:
-        existing = s.scalar(select(FrameRow.sha256).where(FrameRow.session_id == sid, FrameRow.seq == seq))
-    if existing is None:
-        raise UploadError(f"session {sid} vanished while frame {seq} was being stored", 404)
-    return _duplicate(sid, seq, digest, existing)
+    """Store one frame once (the API's group-commit path with a batch of one): the same (seq, content) again
+    returns the same ack; other content under a used seq raises UploadError 409."""
+    from lidarslam.service.ingest import FrameWriter, commit_frames
 
-
-def _duplicate(sid: str, seq: int, digest: str, existing: str) -> Ack:
-    if existing != digest:
-        raise UploadError(
-            f"seq {seq} was already stored with different content (sha256 {existing[:12]}…); sequence numbers"
-            " must be unique within a session",
-            409,
-            "seq",
-        )
-    return Ack(sid, seq, digest, duplicate=True)
+    item = FrameWriter.pending(sid, seq, stamp, encoding, payload)
+    commit_frames(db, [item])
+    if isinstance(item.result, BaseException):
+        raise item.result
+    assert item.result is not None
+    return item.result
 
 
 def session_status(db: Database, sid: str) -> dict[str, Any] | None:

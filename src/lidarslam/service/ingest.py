@@ -1,0 +1,187 @@
+"""Group commit of uploads: one writer thread stores every queued frame in ONE transaction, then acknowledges them.
+
+SQLite has one writer and every durable commit waits for an fsync; committing each upload alone caps the rate
+at a few hundred per second and makes latency jump when the worker writes a checkpoint. The writer takes all
+frames queued while the previous commit ran (up to ``max_batch``), inserts them with ``ON CONFLICT DO NOTHING``
+on (session_id, seq), and resolves each upload only after the commit: an acknowledgement still always means
+"committed", a re-sent frame gets the same acknowledgement, other content under a used seq is refused (409).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import hashlib
+import queue
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any
+
+from sqlalchemy import select, update
+from sqlalchemy.dialects.postgresql import insert as pg_insert
+from sqlalchemy.dialects.sqlite import insert as sqlite_insert
+from sqlalchemy.orm import Session
+
+from lidarslam.service.codec import UploadError
+from lidarslam.service.db import Database
+from lidarslam.service.models import FrameRow, SessionRow
+
+
+@dataclass(frozen=True)
+class Ack:
+    """What an upload is answered with; a re-sent frame gets the same body."""
+
+    id: str
+    seq: int
+    sha256: str
+    duplicate: bool
+
+    def body(self) -> dict[str, Any]:
+        return {"id": self.id, "seq": self.seq, "sha256": self.sha256, "stored": True}
+
+
+@dataclass
+class PendingFrame:
+    sid: str
+    seq: int
+    stamp: float
+    encoding: str
+    payload: bytes
+    sha256: str
+    result: Ack | BaseException | None = None
+    done: threading.Event = field(default_factory=threading.Event)
+    loop: asyncio.AbstractEventLoop | None = None
+    future: asyncio.Future[Ack] | None = None
+
+
+def commit_frames(db: Database, batch: list[PendingFrame]) -> None:
+    """Store a batch in one transaction; sets each item's result (Ack or UploadError) only if the commit succeeds."""
+    results: dict[int, Ack | BaseException] = {}
+    with db.session() as s:
+        sids = {item.sid for item in batch}
+        alive = set(s.scalars(select(SessionRow.id).where(SessionRow.id.in_(sids))))
+        added: Counter[str] = Counter()
+        for k, item in enumerate(batch):
+            if item.sid not in alive:
+                results[k] = UploadError(f"session {item.sid} does not exist (deleted?)", 404, "id")
+                continue
+            if _insert(s, db.dialect, item):
+                results[k] = Ack(item.sid, item.seq, item.sha256, duplicate=False)
+                added[item.sid] += 1
+                continue
+            existing = s.scalar(
+                select(FrameRow.sha256).where(FrameRow.session_id == item.sid, FrameRow.seq == item.seq)
+            )
+            if existing == item.sha256:
+                results[k] = Ack(item.sid, item.seq, item.sha256, duplicate=True)
+            else:
+                results[k] = UploadError(
+                    f"seq {item.seq} was already stored with different content (sha256 {str(existing)[:12]}…);"
+                    " sequence numbers must be unique within a session",
+                    409,
+                    "seq",
+                )
+        now = time.time()
+        for sid, n in added.items():
+            s.execute(
+                update(SessionRow)
+                .where(SessionRow.id == sid)
+                .values(frames_received=SessionRow.frames_received + n, updated_at=now)
+            )
+    for k, item in enumerate(batch):  # committed: now, and only now, the answers exist
+        item.result = results[k]
+
+
+def _insert(s: Session, dialect: str, item: PendingFrame) -> bool:
+    values = {
+        "session_id": item.sid,
+        "seq": item.seq,
+        "stamp": item.stamp,
+        "encoding": item.encoding,
+        "payload": item.payload,
+        "sha256": item.sha256,
+        "received_at": time.time(),
+    }
+    maker = pg_insert if dialect == "postgresql" else sqlite_insert
+    stmt = maker(FrameRow).values(**values).on_conflict_do_nothing(index_elements=["session_id", "seq"])
+    # RETURNING tells inserted from skipped on both dialects (rowcount is not reliable for ON CONFLICT).
+    return s.execute(stmt.returning(FrameRow.id)).first() is not None
+
+
+class FrameWriter:
+    """The single writer thread of the API process; ``store`` (async) and ``store_sync`` queue a frame."""
+
+    def __init__(self, db: Database, *, max_batch: int = 64) -> None:
+        self.db = db
+        self.max_batch = max_batch
+        self._queue: queue.Queue[PendingFrame] = queue.Queue()
+        self._thread: threading.Thread | None = None
+        self._lock = threading.Lock()
+        self.batches = 0
+        self.frames = 0
+
+    def _ensure_thread(self) -> None:
+        with self._lock:
+            if self._thread is None or not self._thread.is_alive():
+                self._thread = threading.Thread(target=self._run, name="frame-writer", daemon=True)
+                self._thread.start()
+
+    @staticmethod
+    def pending(sid: str, seq: int, stamp: float, encoding: str, payload: bytes) -> PendingFrame:
+        return PendingFrame(sid, seq, stamp, encoding, payload, hashlib.sha256(payload).hexdigest())
+
+    async def store(self, sid: str, seq: int, stamp: float, encoding: str, payload: bytes) -> Ack:
+        item = self.pending(sid, seq, stamp, encoding, payload)
+        item.loop = asyncio.get_running_loop()
+        item.future = item.loop.create_future()
+        self._ensure_thread()
+        self._queue.put(item)
+        return await item.future
+
+    def store_sync(self, sid: str, seq: int, stamp: float, encoding: str, payload: bytes) -> Ack:
+        item = self.pending(sid, seq, stamp, encoding, payload)
+        self._ensure_thread()
+        self._queue.put(item)
+        item.done.wait()
+        if isinstance(item.result, BaseException):
+            raise item.result
+        assert item.result is not None
+        return item.result
+
+    def _run(self) -> None:
+        while True:
+            batch = [self._queue.get()]
+            while len(batch) < self.max_batch:
+                try:
+                    batch.append(self._queue.get_nowait())
+                except queue.Empty:
+                    break
+            try:
+                commit_frames(self.db, batch)
+                self.batches += 1
+                self.frames += len(batch)
+            except Exception as err:  # the database failed: nothing of this batch was stored, tell every upload
+                for item in batch:
+                    item.result = err
+            for item in batch:
+                self._resolve(item)
+
+    @staticmethod
+    def _resolve(item: PendingFrame) -> None:
+        item.done.set()
+        if item.future is None or item.loop is None:
+            return
+        future, result = item.future, item.result
+
+        def settle() -> None:
+            if future.done():
+                return
+            if isinstance(result, BaseException):
+                future.set_exception(result)
+            elif result is not None:
+                future.set_result(result)
+
+        with contextlib.suppress(RuntimeError):  # the event loop is gone (shutdown)
+            item.loop.call_soon_threadsafe(settle)
