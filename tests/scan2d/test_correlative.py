@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -140,3 +141,18 @@ def test_bad_input_raises() -> None:
         LikelihoodField(np.array([[0.0, 0.0], [1000.0, 1000.0]]), 0.02, 0.04, 3.0)
     with pytest.raises(ConfigError):
         CorrelativeConfig(resolution_m=0.0)
+
+
+def test_refinement_goes_below_the_grid() -> None:
+    # a noise-free room seen twice, the motion deliberately off the 2 cm / angular grid
+    corners = np.array([[-3.0, -2.0], [3.0, -2.0], [3.0, 2.0], [-3.0, 2.0], [-3.0, -2.0]])
+    ref = np.vstack(
+        [a + np.linspace(0, 1, 300, endpoint=False)[:, None] * (b - a) for a, b in itertools.pairwise(corners)]
+    )
+    truth = SE2(0.0137, -0.0071, math.radians(0.37))
+    cur = truth.inverse().apply(ref[::3])
+    grid_only = correlative_match_points(ref, cur, config=CorrelativeConfig(refine_iterations=0))
+    refined = correlative_match_points(ref, cur)
+    assert refined.details["refine_iterations"] >= 1
+    assert _errors(truth, refined.T_ref_cur)[0] < 0.002
+    assert _errors(truth, refined.T_ref_cur)[0] <= _errors(truth, grid_only.T_ref_cur)[0] + 1e-4

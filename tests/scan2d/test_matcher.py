@@ -91,3 +91,21 @@ def test_wrong_argument_types_raise(scan_pair) -> None:
         match(ref, np.zeros((10, 2)), method="icp")  # type: ignore[arg-type]
     with pytest.raises(MatchError, match="initial"):
         match(ref, cur, method="csm", initial=(0.0, 0.0, 0.0))  # type: ignore[arg-type]
+
+
+@pytest.mark.realdata
+@pytest.mark.parametrize("method", ["icp", "plicp", "csm"])
+def test_baselines_on_a_real_pair(method: str, shared_data) -> None:
+    from lidarslam.io.registry import read_scans
+
+    path = shared_data / "lidar2d" / "radish-corrected" / "freiburg-101-corrected.log.gz"
+    if not path.exists():
+        pytest.skip(f"{path} is absent")
+    scans = read_scans(path)
+    ref, cur = scans[10], scans[11]
+    # the SLAM-corrected poses are good to a few centimetres
+    truth = (ref.pose @ ref.T_base_laser).between(cur.pose @ cur.T_base_laser)
+    result = match(ref, cur, method=method, initial=truth @ SE2(0.08, -0.06, math.radians(4.0)))
+    e = truth.between(result.T_ref_cur)
+    assert e.translation_norm < 0.03 and abs(math.degrees(e.theta)) < 0.5, e
+    assert result.converged and not result.degenerate

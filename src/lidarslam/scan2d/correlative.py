@@ -40,7 +40,7 @@ from scipy.spatial import cKDTree
 from lidarslam.errors import ConfigError, MatchError
 from lidarslam.geometry import SE2
 from lidarslam.scan2d._peak import parabola_peak, peak_axes, weighted_covariance
-from lidarslam.scan2d._pointops import check_points
+from lidarslam.scan2d._pointops import check_points, rotate
 from lidarslam.scan2d.likelihood_field import LikelihoodField, densify_polyline, thin_to_cells
 from lidarslam.scan2d.result import MatchResult
 
@@ -71,8 +71,8 @@ class CorrelativeConfig:
     reach_percentile: float = 75.0
     max_angular_step_rad: float = math.radians(0.5)
     min_angular_step_rad: float = math.radians(0.05)
-    #: Gauss-Newton iterations on the interpolated likelihood after the search (0: parabolic fit only)
-    refine_iterations: int = 5
+    #: Newton iterations on the bicubic likelihood after the search (0: parabolic fit only)
+    refine_iterations: int = 4
     #: search with one current point per fine cell (points sharing a cell score alike)
     thin_to_cells: bool = True
     #: fill reference segments between scan-order neighbours closer than this, metres
@@ -246,38 +246,41 @@ class CorrelativeMatcher:
                 heapq.heappush(heap, node)
 
     def _refine(self, cur: NDArray[np.float64], T: SE2, dtheta: float) -> tuple[SE2, int]:
-        """Gauss-Newton on the bilinearly interpolated likelihood (as in Hector SLAM), from the grid peak.
+        """Newton steps on the bicubically interpolated log-likelihood, from the grid's peak.
 
-        Minimises ``sum (1 - P(T p))²``; a step is kept only if it raises the interpolated
-        log-likelihood, and the refinement may move at most one cell / one rotation step, so it
-        polishes the exhaustive search's answer without leaving its basin.
+        Near a wall L = -d²/2σ², whose Hessian is ``∇L ∇Lᵀ / (-2 L)``: that makes a Gauss-Newton
+        Hessian from first derivatives only. A step is kept only if it raises the interpolated
+        sum, and the pose may move at most one cell / one rotation step from the search's answer,
+        so the refinement polishes it without leaving its basin (as Cartographer refines its
+        correlative search on a bicubic grid).
         """
         cfg = self.config
         start = T
-        value, _, logp = self.field.interpolate(T.apply(cur))
-        best = float(logp.sum())
+        floor = self.field.floor
+        best = float(self.field.interpolate(T.apply(cur), with_gradient=False)[0].sum())
         done = 0
         for _ in range(cfg.refine_iterations):
             done += 1
-            c, s = math.cos(T.theta), math.sin(T.theta)
-            rotated = np.column_stack((c * cur[:, 0] - s * cur[:, 1], s * cur[:, 0] + c * cur[:, 1]))
-            value, grad, _ = self.field.interpolate(rotated + T.translation)
-            J = np.column_stack((grad[:, 0], grad[:, 1], -grad[:, 0] * rotated[:, 1] + grad[:, 1] * rotated[:, 0]))
-            r = 1.0 - value
-            H = J.T @ J + np.eye(3) * 1e-9
-            step = np.linalg.solve(H, J.T @ r)  # r decreases along +J: P rises with the gradient
-            candidate = SE2(T.x + step[0], T.y + step[1], T.theta + step[2])
-            offset = start.inverse() @ candidate
-            if max(abs(candidate.x - start.x), abs(candidate.y - start.y)) > self.resolution_m:
-                break
-            if abs(offset.theta) > dtheta:
-                break
-            _, _, logp = self.field.interpolate(candidate.apply(cur))
-            score = float(logp.sum())
-            if score <= best:
-                break
-            best, T = score, candidate
-            if np.linalg.norm(step[:2]) < 1e-5 and abs(step[2]) < 1e-6:
+            rotated = rotate(cur, T.theta)
+            value, grad = self.field.interpolate(rotated + T.translation)
+            on_wall = value > floor + 1e-6  # points at the floor carry no gradient
+            g = grad[on_wall]
+            r = rotated[on_wall]
+            J = np.column_stack((g[:, 0], g[:, 1], -g[:, 0] * r[:, 1] + g[:, 1] * r[:, 0]))
+            weight = 1.0 / np.maximum(-2.0 * value[on_wall], 1e-3)
+            H = (J * weight[:, None]).T @ J + np.eye(3) * 1e-9
+            step = np.linalg.solve(H, J.sum(axis=0))
+            gain = 0.0
+            for _ in range(3):  # backtrack: L is only near-quadratic (a max of paraboloids)
+                candidate = SE2(T.x + step[0], T.y + step[1], T.theta + step[2])
+                inside = max(abs(candidate.x - start.x), abs(candidate.y - start.y)) <= self.resolution_m
+                if inside and abs(start.between(candidate).theta) <= dtheta:
+                    score = float(self.field.interpolate(candidate.apply(cur), with_gradient=False)[0].sum())
+                    if score > best:
+                        gain, best, T = score - best, score, candidate
+                        break
+                step = 0.5 * step
+            if gain < 1e-2:  # no step, or a negligible one (log-likelihood units)
                 break
         return T, done
 
@@ -350,7 +353,7 @@ class CorrelativeMatcher:
         T = SE2(float(t0[0] + (ba + delta[1]) * res), float(t0[1] + (bc + delta[2]) * res), theta)
         refined = 0
         if cfg.refine_iterations > 0:
-            T, refined = self._refine(full, T, dtheta)
+            T, refined = self._refine(cur, T, dtheta)
 
         # Olson's covariance from the score distribution around the peak, plus the grid's own spread
         grid_t, grid_x, grid_y = np.meshgrid(

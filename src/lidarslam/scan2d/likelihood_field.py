@@ -144,21 +144,45 @@ class LikelihoodField:
         return self.fine[np.clip(ix, 0, nx - 1), np.clip(iy, 0, ny - 1)]
 
     def interpolate(
-        self, points: NDArray[np.float64]
-    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-        """Bilinear likelihood ``exp(L)`` (K,) at points (K, 2), its gradient (K, 2) per metre, and its log."""
+        self, points: NDArray[np.float64], *, with_gradient: bool = True
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Bicubic (Catmull-Rom) log-likelihood L (K,) at points (K, 2) and its gradient (K, 2) per metre.
+
+        Cubic convolution reproduces quadratics, so near a wall (where L = -d²/2σ²) it follows
+        the field between cell centres, where nearest-cell lookups or bilinear interpolation
+        (piecewise linear along each axis) cannot resolve a sub-cell optimum.
+        """
         res = self.resolution_m
         nx, ny = self.shape
         u = (points - self.origin) / res - 0.5  # cell centres at integer u
-        i0 = np.floor(u).astype(np.intp)
-        f = u - i0
-        ix0, iy0 = np.clip(i0[:, 0], 0, nx - 2), np.clip(i0[:, 1], 0, ny - 2)
-        fx, fy = np.clip(f[:, 0], 0.0, 1.0), np.clip(f[:, 1], 0.0, 1.0)
-        L = self.fine
-        p00, p10 = np.exp(L[ix0, iy0]), np.exp(L[ix0 + 1, iy0])
-        p01, p11 = np.exp(L[ix0, iy0 + 1]), np.exp(L[ix0 + 1, iy0 + 1])
-        value = (p00 * (1 - fx) + p10 * fx) * (1 - fy) + (p01 * (1 - fx) + p11 * fx) * fy
-        gx = ((p10 - p00) * (1 - fy) + (p11 - p01) * fy) / res
-        gy = ((p01 - p00) * (1 - fx) + (p11 - p10) * fx) / res
-        grad = np.column_stack((gx, gy))
-        return value.astype(np.float64), grad.astype(np.float64), np.log(np.maximum(value, 1e-30))
+        base = np.floor(u).astype(np.intp)
+        t = u - base
+        wx, dwx = _catmull_rom(t[:, 0])
+        wy, dwy = _catmull_rom(t[:, 1])
+        ix = np.clip(base[:, 0, None] + np.arange(-1, 3), 0, nx - 1) * ny  # (K, 4)
+        iy = np.clip(base[:, 1, None] + np.arange(-1, 3), 0, ny - 1)
+        patch = self._tables[1][ix[:, :, None] + iy[:, None, :]].astype(np.float64)  # (K, 4, 4)
+        along_y = (patch * wy[:, None, :]).sum(axis=2)  # (K, 4) interpolated in y
+        value = (wx * along_y).sum(axis=1)
+        if not with_gradient:
+            return value, np.zeros((0, 2))
+        gx = (dwx * along_y).sum(axis=1) / res
+        gy = (wx * (patch * dwy[:, None, :]).sum(axis=2)).sum(axis=1) / res
+        return value, np.column_stack((gx, gy))
+
+
+def _catmull_rom(t: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Weights (K, 4) of samples -1, 0, 1, 2 at fractions t (K,) in [0, 1), and their derivatives."""
+    t2 = t * t
+    t3 = t2 * t
+    w = np.empty((t.size, 4))
+    w[:, 0] = 0.5 * (-t3 + 2.0 * t2 - t)
+    w[:, 1] = 0.5 * (3.0 * t3 - 5.0 * t2 + 2.0)
+    w[:, 2] = 0.5 * (-3.0 * t3 + 4.0 * t2 + t)
+    w[:, 3] = 0.5 * (t3 - t2)
+    dw = np.empty((t.size, 4))
+    dw[:, 0] = 0.5 * (-3.0 * t2 + 4.0 * t - 1.0)
+    dw[:, 1] = 0.5 * (9.0 * t2 - 10.0 * t)
+    dw[:, 2] = 0.5 * (-9.0 * t2 + 8.0 * t + 1.0)
+    dw[:, 3] = 0.5 * (3.0 * t2 - 2.0 * t)
+    return w, dw
