@@ -176,12 +176,25 @@ def run_bench(
 def unsolved_fraction(result: MatchBenchResult) -> float | None:
     """Share of pairs that no method (nor peer) gets within 5 cm / 1 deg of the reference: a floor set by the
     reference's own error or by pairs without enough overlap, which caps every method's success rate."""
+    solved = solvable_pairs(result)
+    return None if solved is None else 1.0 - len(solved) / len(result.pair_indices)
+
+
+def solvable_pairs(result: MatchBenchResult) -> set[tuple[int, int]] | None:
+    """The pairs that at least one method or peer gets within 5 cm / 1 deg of the reference."""
     if result.reference == "odometry":
         return None
-    ok = {p: False for p in result.pair_indices}
-    for r in result.records:
-        ok[(r.ref_index, r.cur_index)] |= bool(r.success)
-    return 1.0 - sum(ok.values()) / len(ok)
+    return {(r.ref_index, r.cur_index) for r in result.records if r.success}
+
+
+def success_on_solvable(result: MatchBenchResult, method: str) -> float | None:
+    """A method's success rate over the pairs some method solves: what is left of the success test once
+    pairs that only an error of the reference (or no overlap) makes unsolvable are set aside."""
+    solved = solvable_pairs(result)
+    if not solved:
+        return None
+    mine = [r for r in result.records if r.method == method and (r.ref_index, r.cur_index) in solved]
+    return sum(bool(r.success) for r in mine) / len(mine)
 
 
 def seed_pair_experiment(scans: Sequence[LaserScan], reference: ReferenceKind, peers: dict[str, MatchFn]) -> str:
@@ -265,7 +278,7 @@ def goals(bench: dict[str, MatchBenchResult], trap: list[TrapezoidResult], peers
     """One row per dataset: the issue's goals for the features matcher, ✅ met / ❌ missed."""
     headers = ["dataset", "features median ms (≤ 1)", *[f"{b} ÷ features (≥ 5×)" for b in BASELINES],
                "slowest-to-fastest peer ÷ features (> 1×)", "median t err vs best baseline (cm)",
-               "success (≥ 99 %)"]  # fmt: skip
+               "success (≥ 99 %)", "success on pairs some method solves"]  # fmt: skip
     rows = []
     for label, res in bench.items():
         f = res.summary("features")
@@ -281,11 +294,13 @@ def goals(bench: dict[str, MatchBenchResult], trap: list[TrapezoidResult], peers
             cells.append(_mark(mine <= best, f"{100 * mine:.2f} vs {100 * best:.2f} ({who})"))
             sr = f.success_rate or 0.0
             cells.append(_mark(sr >= 0.99, f"{100 * sr:.1f} %"))
+            so = success_on_solvable(res, "features")
+            cells.append("–" if so is None else _mark(so >= 0.99, f"{100 * so:.1f} %"))
         else:
             best_f, who = min((res.summary(b).feature_err_mean_m, b) for b in BASELINES)
             text = f"no reference; feature err {1000 * f.feature_err_mean_m:.1f} vs {1000 * best_f:.1f} mm ({who})"
             cells.append(_mark(f.feature_err_mean_m <= best_f, text))
-            cells.append("–")
+            cells += ["–", "–"]
         rows.append(cells)
     fm = [next(r for r in t.rows if r.method == "features") for t in trap]
     mean = float(np.mean([r.mean_rel_err for r in fm]))
@@ -390,7 +405,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         "2-core machine), median and p90 over the pairs; all methods and peers in this one process on the "
         "same pairs and initial guesses. 'ms ÷ features ms' > 1 means the features matcher is that many "
         "times faster. Feature error: the seed's metric, computed identically for every method "
-        "(eval/features.py). Success: error < 5 cm and < 1°. Peers: "
+        "(eval/features.py); it associates the features of the project's own extractor, whose residuals the "
+        "features matcher minimises, so it leans towards that method: where a reference exists, the pose "
+        "error is the fair measure. Success: error < 5 cm and < 1°; 'success on pairs some method solves' sets "
+        "aside the pairs that no method nor peer gets within those bounds (the reference's own error, or too "
+        "little overlap). Peers: "
         + (", ".join(peers) or "none")
         + ("" if not notes else " (" + "; ".join(notes) + ")")
         + "."

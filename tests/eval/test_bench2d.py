@@ -120,3 +120,19 @@ def test_relation_pairs_give_the_reference(office_scans: list[LaserScan]) -> Non
                               matchers={"oracle": oracle(office_scans)}, reference_pairs=pairs)  # fmt: skip
     row = res.summary("oracle")
     assert row.pairs == 2 and row.success_rate == 1.0 and row.reference == "relations"
+
+
+def test_repeats_time_every_method_again_and_keep_the_first_estimate(office_scans: list[LaserScan]) -> None:
+    calls: list[int] = []
+
+    def counting(ref: LaserScan, cur: LaserScan, initial: SE2) -> SE2:
+        calls.append(1)
+        return initial @ SE2(0.001 * len(calls), 0.0, 0.0)  # a different answer on every call
+
+    cfg = MatchBenchConfig(methods=(), pairs=2, repeats=3, warmup=False)
+    res = run_match_benchmark(office_scans, reference="ground_truth", config=cfg, matchers={"c": counting})
+    assert len(calls) == 6
+    first = [r for r in res.records if r.method == "c"][0]
+    assert first.T_est.x == pytest.approx((first.T_initial @ SE2(0.001, 0.0, 0.0)).x)
+    with pytest.raises(EvalError):
+        MatchBenchConfig(repeats=0)

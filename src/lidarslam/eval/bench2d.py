@@ -51,7 +51,8 @@ class MatchBenchConfig:
     noise_xy_m / noise_theta_deg: half-width of the uniform offset added to the reference for the initial
     guess, per axis (m) and in heading (deg). seed: of that offset. warmup: one untimed call per method first
     (imports, caches). repeats: each match is timed this many times and the fastest kept (the estimate is
-    the same every time; on a shared machine the minimum filters out the other processes' load)."""
+    the first run's; on a shared machine the minimum filters out the other processes' load); the repeats
+    go round all methods in turn."""
 
     methods: tuple[str, ...] = METHODS
     pairs: int | None = 50
@@ -284,16 +285,23 @@ def run_match_benchmark(
     by_method: dict[str, list[PairRecord]] = {name: [] for name in fns}
     for k, ((i, j), T_true, T_init) in enumerate(zip(pairs, truths, initials, strict=True)):
         f_ref, f_cur = features_of(i), features_of(j)
-        for name, fn in fns.items():
-            failed = False
-            ms = math.inf
-            for _ in range(cfg.repeats):
+        # repeats interleave the methods, so a burst of load elsewhere does not fall on one method only
+        outcome: dict[str, tuple[SE2, bool, bool, bool]] = {}
+        best_ms: dict[str, float] = dict.fromkeys(fns, math.inf)
+        for rep in range(cfg.repeats):
+            for name, fn in fns.items():
                 t0 = time.perf_counter()
                 try:
-                    T_est, converged, degenerate = _estimate(fn(scans[i], scans[j], T_init))
+                    T_out, conv, degen = _estimate(fn(scans[i], scans[j], T_init))
+                    fail = False
                 except LidarSlamError:
-                    T_est, converged, degenerate, failed = T_init, False, False, True
-                ms = min(ms, (time.perf_counter() - t0) * 1000.0)
+                    T_out, conv, degen, fail = T_init, False, False, True
+                best_ms[name] = min(best_ms[name], (time.perf_counter() - t0) * 1000.0)
+                if rep == 0:
+                    outcome[name] = (T_out, conv, degen, fail)
+        for name in fns:
+            T_est, converged, degenerate, failed = outcome[name]
+            ms = best_ms[name]
             ferr: FeatureErrorResult | None = (
                 feature_error(f_ref, f_cur, T_est) if f_ref is not None and f_cur is not None else None
             )
