@@ -132,7 +132,7 @@ def test_repeats_time_every_method_again_and_keep_the_first_estimate(office_scan
     cfg = MatchBenchConfig(methods=(), pairs=2, repeats=3, warmup=False)
     res = run_match_benchmark(office_scans, reference="ground_truth", config=cfg, matchers={"c": counting})
     assert len(calls) == 6
-    first = [r for r in res.records if r.method == "c"][0]
+    first = next(r for r in res.records if r.method == "c")
     assert first.T_est.x == pytest.approx((first.T_initial @ SE2(0.001, 0.0, 0.0)).x)
     with pytest.raises(EvalError):
         MatchBenchConfig(repeats=0)
