@@ -60,3 +60,80 @@ def test_viewer_shows_the_2d_map(live_server: object, tmp_path: Path) -> None:
     white = (area > 240).all(axis=2).mean()  # free cells of the occupancy grid
     red = ((area[:, :, 0] > 200) & (area[:, :, 1] < 120)).sum()  # the robot's path
     assert white > 0.02 and red > 10
+
+
+def corner_depth(h: int, w: int, fx: float, cx: float, cy: float, shift_m: float) -> np.ndarray:
+    """Depth (H, W) metres of a room corner seen by a camera moved ``shift_m`` along x: wall z = 3 m, floor
+    y = 1 m below, side wall at x = 1.2 m (camera axes: x right, y down, z forward)."""
+    v, u = np.mgrid[0:h, 0:w].astype(float)
+    rx, ry = (u - cx) / fx, (v - cy) / fx
+    with np.errstate(divide="ignore", invalid="ignore"):
+        floor = np.where(ry > 0, 1.0 / ry, np.inf)
+        side = np.where(rx > 0, (1.2 - shift_m) / rx, np.inf)
+    return np.minimum(np.minimum(np.full_like(rx, 3.0), floor), side).astype(np.float32)
+
+
+def screenshot(url: str, tmp_path: Path) -> np.ndarray:
+    shot = tmp_path / "view.png"
+    cmd = [
+        str(CHROMIUM),
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--use-angle=swiftshader",
+        "--enable-unsafe-swiftshader",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        "--no-first-run",
+        f"--user-data-dir={tmp_path / 'profile'}",
+        f"--screenshot={shot}",
+        "--window-size=800,600",
+        "--virtual-time-budget=8000",
+        url,
+    ]
+    subprocess.run(cmd, check=False, capture_output=True, timeout=90)
+    assert shot.exists(), "chromium wrote no screenshot"
+    return np.asarray(Image.open(shot).convert("RGB")).astype(int)
+
+
+@pytest.mark.browser
+@pytest.mark.skipif(CHROMIUM is None, reason="chromium is not installed (apt-get install chromium)")
+def test_viewer_shows_the_3d_point_map(live_server: object, tmp_path: Path) -> None:
+    pytest.importorskip("lidarslam.depth3d.mapper", reason="the 3D mapper is not in this tree yet")
+    from lidarslam.service.settings import find_node_modules
+
+    if find_node_modules() is None:
+        pytest.skip("node_modules/three is absent: run npm install at the repository root")
+    url = live_server.url  # type: ignore[attr-defined]
+    h, w, f, cx, cy = 96, 128, 100.0, 64.0, 48.0
+    with ServiceClient(url) as client:
+        sid = client.create_session(
+            "depth", width=w, height=h, intrinsics={"fx": f, "fy": f, "cx": cx, "cy": cy}
+        )
+        for i in range(5):
+            client.upload_depth(sid, i, corner_depth(h, w, f, cx, cy, 0.02 * i), i / 10)
+        client.wait_processed(sid, 5, timeout_s=120)
+        client.download(sid, "map.ply")  # rendered once before the browser comes
+        token = client.token
+    img = screenshot(f"{url}/view/{sid}#token={token}", tmp_path)
+    area = img[80:, :, :]
+    blue = (area[:, :, 2] > 150) & (area[:, :, 0] < 150)  # the points are drawn light blue on near-black
+    assert blue.mean() > 0.02, f"only {blue.mean():.3%} of the view shows map points"
+
+
+def test_viewer_says_when_three_is_missing(tmp_path: Path) -> None:
+    from dataclasses import replace
+
+    from fastapi.testclient import TestClient
+
+    from lidarslam.service.app import create_app
+    from lidarslam.service.settings import Settings
+
+    empty = tmp_path / "node_modules"
+    empty.mkdir()
+    settings = replace(Settings(db_url=f"sqlite:///{tmp_path / 'v.db'}"), node_modules=empty)
+    client = TestClient(create_app(settings))
+    page = client.get("/view/0123456789abcdef0123456789abcdef").text
+    assert "three.js is not installed" in page and "npm install" in page
+    assert client.get("/vendor/three/build/three.module.js").status_code == 404
