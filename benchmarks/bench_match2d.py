@@ -29,6 +29,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from lidarslam.errors import MatchError  # noqa: E402
 from lidarslam.eval.bench2d import (  # noqa: E402
     METHODS,
+    POSE_REFERENCES,
     MatchBenchConfig,
     MatchBenchResult,
     MatchFn,
@@ -62,6 +63,8 @@ REAL_LOGS: tuple[tuple[str, str, ReferenceKind], ...] = (
     ("radish edmonton (corrected)", "radish-corrected/edmonton-corrected.log.gz", "corrected"),
     ("mit-csail (Freiburg relations)", "mit-csail/mit-csail.clf", "relations"),
     ("sick-laserazos (odometry only)", "sick-laserazos/laserazosSM3.log", "odometry"),
+    ("hokuyo-urg-mines, URG-04LX 682 (wheel odometry only)", "hokuyo-urg-mines/exp1.dat", "odometry"),
+    ("hokuyo-rosbag1, 681 beams (no poses: identity guess)", "hokuyo-rosbag1/demo.bag", "none"),
 )
 SIM_LOGS = (
     ("sim office, SICK LMS 361", "sim:office:sick"),
@@ -182,7 +185,7 @@ def unsolved_fraction(result: MatchBenchResult) -> float | None:
 
 def solvable_pairs(result: MatchBenchResult) -> set[tuple[int, int]] | None:
     """The pairs that at least one method or peer gets within 5 cm / 1 deg of the reference."""
-    if result.reference == "odometry":
+    if result.reference not in POSE_REFERENCES:
         return None
     return {(r.ref_index, r.cur_index) for r in result.records if r.success}
 
@@ -288,7 +291,7 @@ def goals(bench: dict[str, MatchBenchResult], trap: list[TrapezoidResult], peers
             cells.append(_mark(ratio >= 5.0, f"{ratio:.1f}×"))
         peer_ratios = sorted((res.summary(p).median_ms / f.median_ms, p) for p in peers)
         cells.append(", ".join(_mark(r > 1.0, f"{p} {r:.1f}×") for r, p in peer_ratios) or "–")
-        if res.reference != "odometry":
+        if res.reference in POSE_REFERENCES:
             best, who = min((res.summary(b).median_trans_err_m or math.inf, b) for b in BASELINES)
             mine = f.median_trans_err_m or math.inf
             cells.append(_mark(mine <= best, f"{100 * mine:.2f} vs {100 * best:.2f} ({who})"))

@@ -136,3 +136,10 @@ def test_repeats_time_every_method_again_and_keep_the_first_estimate(office_scan
     assert first.T_est.x == pytest.approx((first.T_initial @ SE2(0.001, 0.0, 0.0)).x)
     with pytest.raises(EvalError):
         MatchBenchConfig(repeats=0)
+
+
+def test_no_reference_starts_from_identity(office_scans: list[LaserScan]) -> None:
+    cfg = MatchBenchConfig(methods=(), pairs=2, noise_xy_m=0.0, noise_theta_deg=0.0)
+    res = run_match_benchmark(office_scans, reference="none", config=cfg, matchers={"initial": keep_initial})
+    assert all(r.T_initial == SE2.identity() and r.trans_err_m is None for r in res.records)
+    assert res.summary("initial").success_rate is None

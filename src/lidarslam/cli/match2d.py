@@ -7,7 +7,8 @@ LOG is a file any reader of :mod:`lidarslam.io.registry` understands, or a simul
 
 The reference poses (``--reference auto``): simulated logs have ground truth; a file whose name contains
 ``corrected`` (the radish logs) has SLAM-corrected poses; any other log only odometry, against which no pose
-error is reported (only the seed's feature error and the time). ``bench match --relations FILE`` (found
+error is reported (only the seed's feature error and the time); a log without any poses (``none``) starts
+every pair from the identity plus the offset. ``bench match --relations FILE`` (found
 automatically as ``LOG``'s sibling ``<stem>.relations``, e.g. mit-csail.relations) takes the pairs and their
 reference relative poses from a Freiburg relations file instead of consecutive scans (local relations only,
 at most 1 s apart).
@@ -31,7 +32,7 @@ from lidarslam.eval.bench2d import METHODS, MatchBenchConfig, MatchBenchResult, 
 from lidarslam.geometry import SE2
 from lidarslam.scan2d.scan import LaserScan
 
-_REFERENCES = ("auto", "ground_truth", "corrected", "relations", "odometry")
+_REFERENCES = ("auto", "ground_truth", "corrected", "relations", "odometry", "none")
 
 
 def _finite(value: Any) -> Any:
@@ -60,9 +61,11 @@ def load_log(log: str, *, count: int, seed: int) -> tuple[list[LaserScan], Refer
     scans = read_scans(Path(log))
     if not scans:
         raise EvalError(f"{log}: the log holds no scans")
-    if "corrected" in Path(log).name:
+    if "corrected" in Path(log).name and all(s.pose is not None for s in scans):
         return scans, "corrected"
-    return scans, "odometry"
+    if all(s.odom is not None or s.pose is not None for s in scans):
+        return scans, "odometry"
+    return scans, "none"
 
 
 def _reference(auto: ReferenceKind, option: str) -> ReferenceKind:
@@ -105,7 +108,7 @@ def match_command(
     noise_xy: Annotated[float, typer.Option("--noise-xy", help="Initial-guess offset, +- metres per axis.")] = 0.0,
     noise_theta: Annotated[float, typer.Option("--noise-theta", help="Initial-guess offset, +- degrees.")] = 0.0,
     seed: Annotated[int, typer.Option(help="Seed of the offset and of simulated logs.")] = 0,
-    reference: Annotated[str, typer.Option(help="auto, ground_truth, corrected or odometry.")] = "auto",
+    reference: Annotated[str, typer.Option(help="auto, ground_truth, corrected, odometry or none.")] = "auto",
     plot: Annotated[Path | None, typer.Option(help="Write a figure of the match (PNG).")] = None,
     json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
 ) -> None:
@@ -124,7 +127,7 @@ def match_command(
         if not 0 <= k < len(scans):
             raise EvalError(f"{log}: scan index {k} out of range (the log has {len(scans)} scans)")
     try:
-        T_ref = reference_relative(scans, i, j, kind)
+        T_ref = None if kind == "none" else reference_relative(scans, i, j, kind)
     except EvalError:
         T_ref = None
     rng = np.random.default_rng(seed)
@@ -189,7 +192,7 @@ def bench_match_command(
     start: Annotated[int, typer.Option(help="First reference scan.")] = 0,
     stride: Annotated[int, typer.Option(help="Scans between reference and current.")] = 1,
     repeats: Annotated[int, typer.Option(help="Time each match this many times, keep the fastest.")] = 1,
-    reference: Annotated[str, typer.Option(help="auto, ground_truth, corrected, relations or odometry.")] = "auto",
+    reference: Annotated[str, typer.Option(help="auto, ground_truth, corrected, relations, odometry, none.")] = "auto",
     relations: Annotated[Path | None, typer.Option(help="Freiburg relations file giving the pairs.")] = None,
     plot: Annotated[Path | None, typer.Option(help="Write box plots of errors and times (PNG).")] = None,
     json_out: Annotated[bool, typer.Option("--json", help="One JSON object per method per line.")] = False,

@@ -38,8 +38,11 @@ from lidarslam.scan2d.scan import LaserScan
 #: A matcher under test: (ref scan, cur scan, initial T_ref_cur) -> estimated T_ref_cur (or a MatchResult).
 MatchFn = Callable[[LaserScan, LaserScan, SE2], "SE2 | MatchResult"]
 #: What the reference poses are: exact (simulation), SLAM-corrected (radish logs), the relations of the
-#: Freiburg SLAM benchmark (Kümmerle et al. 2009; explicit pairs), or odometry only.
-ReferenceKind = Literal["ground_truth", "corrected", "relations", "odometry"]
+#: Freiburg SLAM benchmark (Kümmerle et al. 2009; explicit pairs), odometry only, or nothing at all (a log
+#: without poses: the guess is the identity plus the offset).
+ReferenceKind = Literal["ground_truth", "corrected", "relations", "odometry", "none"]
+#: The kinds good enough to score pose errors against.
+POSE_REFERENCES: tuple[str, ...] = ("ground_truth", "corrected", "relations")
 #: An explicit benchmark pair: (ref index, cur index, reference T_ref_cur between the two lasers).
 ReferencePair = tuple[int, int, SE2]
 METHODS: tuple[str, ...] = ("features", "icp", "plicp", "csm")
@@ -139,7 +142,10 @@ class MatchBenchResult:
 
 def laser_pose(scan: LaserScan, reference: ReferenceKind, index: int) -> SE2:
     """The world pose of the scan's laser under the chosen reference: ``scan.pose`` for ground truth and
-    corrected logs; for odometry ``scan.odom``, or the log's own ``pose`` when it has no separate odometry."""
+    corrected logs; for odometry ``scan.odom``, or the log's own ``pose`` when it has no separate odometry;
+    the identity for ``none`` (consecutive scans of a log without poses are taken to be close)."""
+    if reference == "none":
+        return SE2.identity()
     base = (scan.odom if scan.odom is not None else scan.pose) if reference == "odometry" else scan.pose
     if base is None:
         what = "odometry" if reference == "odometry" else "reference pose"
@@ -217,7 +223,7 @@ def _summarize(method: str, records: list[PairRecord], reference: ReferenceKind)
     ms = np.array([r.ms for r in records])
     fmean = np.array([r.feature_err_mean_m for r in records])
     fmax = np.array([r.feature_err_max_m for r in records])
-    has_pose = reference != "odometry"
+    has_pose = reference in POSE_REFERENCES
     stats = summarize_pose_errors(
         [PoseError(r.trans_err_m or 0.0, r.rot_err_deg or 0.0) for r in records] if has_pose else []
     )
@@ -305,7 +311,7 @@ def run_match_benchmark(
             ferr: FeatureErrorResult | None = (
                 feature_error(f_ref, f_cur, T_est) if f_ref is not None and f_cur is not None else None
             )
-            perr = pose_error(T_est, T_true) if reference != "odometry" else None
+            perr = pose_error(T_est, T_true) if reference in POSE_REFERENCES else None
             by_method[name].append(PairRecord(
                 method=name, ref_index=i, cur_index=j, T_est=T_est, T_reference=T_true, T_initial=T_init,
                 ms=ms, failed=failed, converged=converged, degenerate=degenerate,

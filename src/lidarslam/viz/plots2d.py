@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from lidarslam.errors import WriterError
-from lidarslam.eval.bench2d import MatchBenchResult, TrapezoidResult, laser_pose
+from lidarslam.eval.bench2d import POSE_REFERENCES, MatchBenchResult, TrapezoidResult, laser_pose
 from lidarslam.geometry import SE2
 from lidarslam.scan2d.features import FeatureSet
 from lidarslam.scan2d.result import MatchResult
@@ -111,7 +111,7 @@ def plot_benchmark(result: MatchBenchResult, out: Path | str, *, title: str | No
     methods = [s.method for s in result.summaries]
     by = {m: [r for r in result.records if r.method == m] for m in methods}
     panels: list[tuple[str, list[list[float]], bool]] = []
-    if result.reference != "odometry":
+    if result.reference in POSE_REFERENCES:
         panels.append(("translation error (m)", [[r.trans_err_m or 0.0 for r in by[m]] for m in methods], False))
         panels.append(("rotation error (deg)", [[r.rot_err_deg or 0.0 for r in by[m]] for m in methods], False))
     fe = [[r.feature_err_mean_m for r in by[m] if math.isfinite(r.feature_err_mean_m)] for m in methods]
