@@ -80,3 +80,32 @@ def test_bad_input_raises_scan_error() -> None:
         segment_points(np.array([[1.0, 0.0], [np.nan, 1.0], [1.0, 2.0], [1.0, 3.0], [1.0, 4.0], [1.0, 5.0]]))
     with pytest.raises(ScanError, match="shape"):
         segment_points(np.zeros((10, 3)))
+
+
+def test_compiled_loops_match_their_numpy_definitions() -> None:
+    from lidarslam.scan2d import _feature_kernels as kernels
+    from lidarslam.scan2d.segment import breakpoint_mask, corner_points, slope_differences
+
+    rng = np.random.default_rng(8)
+    room = World.from_parts([box_segments(0.0, 0.0, 8.0, 5.0), box_segments(1.5, 0.5, 0.6, 0.6)], name="room")
+    scan = simulate_scan(room, sensors.HOKUYO_URG, SE2(-1.0, -0.5, 0.3), rng)
+    pts, bear = scan.points(), scan.angles[scan.valid_mask()]
+    step, cfg = float(scan.angles[1] - scan.angles[0]), SegmentConfig()
+    lam = math.radians(cfg.breakpoint_lambda_deg)
+    ranges, sigma, breaks = kernels.noise_and_breaks(
+        pts, bear, step, cfg.noise_floor_m, cfg.noise_rel_min, cfg.noise_rel_max, lam, cfg.max_gap_beams
+    )
+    assert np.allclose(sigma, estimate_noise(np.hypot(pts[:, 0], pts[:, 1]), cfg))
+    assert np.array_equal(breaks, breakpoint_mask(pts, ranges, bear, sigma, step, cfg))
+    assert breaks.sum() >= 2  # the box in the room leaves range jumps
+    threshold = math.radians(cfg.corner_threshold_deg)
+    corners, tangents = kernels.slopes_and_corners(
+        pts, ranges, sigma, breaks, step, cfg.chord_min_m, cfg.chord_noise_factor, cfg.chord_max_points, threshold
+    )
+    cl = np.concatenate(([0], np.cumsum(breaks)))
+    starts = np.flatnonzero(np.r_[True, np.diff(cl) > 0])
+    ends = np.r_[starts[1:], pts.shape[0]]
+    first, last = starts[cl], ends[cl] - 1
+    turn, k, tangents_np = slope_differences(pts, ranges, sigma, first, last, step, cfg)
+    assert np.array_equal(corners, corner_points(turn, k, threshold))
+    assert np.allclose(tangents, tangents_np)

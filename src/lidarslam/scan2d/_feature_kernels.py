@@ -466,3 +466,123 @@ def line_segments(  # pragma: no cover - compiled
             normals[i, 1] = c
         L += 1
     return keep[:L].copy(), seg_ends[:L].copy(), angles[:L].copy(), lengths[:L].copy(), weights[:L].copy(), normals
+
+
+@_jit
+def line_corners(  # pragma: no cover - compiled
+    ends: FloatArray, angles: FloatArray, weights: FloatArray, clusters: IntArray, step: float, min_ang: float,
+    max_gap: float, gap_spacing: float,
+) -> tuple[FloatArray, IntArray, FloatArray, FloatArray]:
+    """Corners where consecutive lines of one cluster meet (turn in (min_ang, pi - min_ang)) with the
+    intersection within ``max_gap + gap_spacing * step * range`` of both lines' shared ends.
+
+    Returns points (C, 2), line pairs (C, 2), the angle between the walls (pi - turn) and weights
+    sqrt(w_a w_b sin(turn)).
+    """
+    L = angles.shape[0]
+    pts = np.empty((max(L - 1, 0), 2))
+    pairs = np.empty((max(L - 1, 0), 2), dtype=np.intp)
+    opening = np.empty(max(L - 1, 0))
+    cw = np.empty(max(L - 1, 0))
+    m = 0
+    for a in range(L - 1):
+        b = a + 1
+        if clusters[a] != clusters[b]:
+            continue
+        turn = abs((angles[b] - angles[a] + math.pi) % (2.0 * math.pi) - math.pi)
+        if turn <= min_ang or turn >= math.pi - min_ang:
+            continue
+        pax, pay = ends[a, 1, 0], ends[a, 1, 1]
+        pbx, pby = ends[b, 0, 0], ends[b, 0, 1]
+        dax, day = pax - ends[a, 0, 0], pay - ends[a, 0, 1]
+        dbx, dby = ends[b, 1, 0] - pbx, ends[b, 1, 1] - pby
+        wx, wy = pbx - pax, pby - pay
+        ta = (wx * dby - wy * dbx) / (dax * dby - day * dbx)
+        oax, oay = ta * dax, ta * day  # from the end of line a to the intersection
+        obx, oby = oax - wx, oay - wy  # from the start of line b to the intersection
+        gap = max_gap + gap_spacing * step * math.hypot(pax, pay)
+        if oax * oax + oay * oay >= gap * gap or obx * obx + oby * oby >= gap * gap:
+            continue
+        pts[m, 0], pts[m, 1] = pax + oax, pay + oay
+        pairs[m, 0], pairs[m, 1] = a, b
+        opening[m] = math.pi - turn
+        cw[m] = math.sqrt(weights[a] * weights[b] * math.sin(turn))
+        m += 1
+    return pts[:m].copy(), pairs[:m].copy(), opening[:m].copy(), cw[:m].copy()
+
+
+@_jit
+def segment_scan(  # pragma: no cover - compiled
+    pts_in: FloatArray, bear_in: FloatArray, step: float, floor: float, rel_min: float, rel_max: float,
+    lam: float, max_gap_beams: float, chord_min: float, chord_noise: float, chord_max: int, corner_thr: float,
+    min_points: int, split_rms_sigma: float, split_sigma: float, split_passes: int, merge_angle: float,
+    merge_sigma: float,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, IntArray, IntArray, IntArray, FloatArray, FloatArray,
+           FloatArray]:
+    """The whole segmentation in one call: noise and breakpoints, the seam of a full turn, slope-difference
+    corners, pieces, split and merge. Returns the (possibly rolled) points, bearings, sigma, tangents, and the
+    pieces' starts, ends, clusters, centroids, angles and RMS residuals."""
+    ranges, sigma, breaks = noise_and_breaks(pts_in, bear_in, step, floor, rel_min, rel_max, lam, max_gap_beams)
+    n = pts_in.shape[0]
+    shift = 0
+    first_break = -1
+    for i in range(n - 1):
+        if breaks[i]:
+            first_break = i
+            break
+    if n >= 3 and first_break >= 0:
+        seam = bear_in[0] - bear_in[n - 1]
+        seam = abs((seam + math.pi) % (2.0 * math.pi) - math.pi)
+        if seam <= max_gap_beams * step:
+            # a full turn whose seam is no break: start the scan after its first break instead
+            safe = min(seam, 0.5 * lam)
+            d_max = min(ranges[0], ranges[n - 1]) * math.sin(safe) / math.sin(lam - safe)
+            d_max += 3.0 * max(sigma[0], sigma[n - 1])
+            gap = math.hypot(pts_in[0, 0] - pts_in[n - 1, 0], pts_in[0, 1] - pts_in[n - 1, 1])
+            if gap <= d_max:
+                shift = first_break + 1
+    if shift > 0:
+        pts = np.empty_like(pts_in)
+        bear = np.empty_like(bear_in)
+        r2 = np.empty_like(ranges)
+        s2 = np.empty_like(sigma)
+        b2 = np.zeros_like(breaks)
+        for k in range(n):
+            src = (k + shift) % n
+            pts[k, 0], pts[k, 1] = pts_in[src, 0], pts_in[src, 1]
+            bear[k], r2[k], s2[k] = bear_in[src], ranges[src], sigma[src]
+        for k in range(n - 1):
+            src = k + shift
+            b2[k] = breaks[src] if src < n - 1 else (False if src == n - 1 else breaks[src - n])
+        ranges, sigma, breaks = r2, s2, b2
+    else:
+        pts, bear = pts_in, bear_in
+    corners, tangents = slopes_and_corners(
+        pts, ranges, sigma, breaks, step, chord_min, chord_noise, chord_max, corner_thr
+    )
+    # pieces: clusters cut at the corner points, the corner point itself excluded
+    nb = 0
+    for i in range(n - 1):
+        if breaks[i]:
+            nb += 1
+    cl_starts = np.empty(nb + 1, dtype=np.intp)
+    cl_ends = np.empty(nb + 1, dtype=np.intp)
+    cluster_of = np.empty(n, dtype=np.intp)
+    c = 0
+    cl_starts[0] = 0
+    for i in range(n):
+        if i > 0 and breaks[i - 1]:
+            cl_ends[c] = i
+            c += 1
+            cl_starts[c] = i
+        cluster_of[i] = c
+    cl_ends[c] = n
+    starts = np.sort(np.concatenate((cl_starts, corners + 1)))
+    ends = np.sort(np.concatenate((cl_ends, corners)))
+    keep = ends > starts
+    starts, ends = starts[keep], ends[keep]
+    s_out, e_out, c_out, cen, ang, rms = split_and_merge(
+        pts, sigma, starts, ends, cluster_of[starts], min_points, split_rms_sigma, split_sigma, split_passes,
+        merge_angle, merge_sigma,
+    )
+    return pts, bear, sigma, tangents, s_out, e_out, c_out, cen, ang, rms

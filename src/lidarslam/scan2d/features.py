@@ -258,29 +258,11 @@ def _corners(
     ends: FloatArray, angles: FloatArray, weights: FloatArray, clusters: IntArray, step: float,
     cfg: FeatureConfig,
 ) -> tuple[FloatArray, IntArray, FloatArray, FloatArray]:
-    """Corners where consecutive lines of one cluster meet near their shared end.
+    """Corners where consecutive lines of one cluster meet near their shared end (compiled loop).
 
     step: the angle between beams, radians; the gap allowed at a corner grows with the beam spacing there.
     """
-    empty = (_empty_f(0, 2), np.zeros((0, 2), dtype=np.intp), _empty_f(0), _empty_f(0))
-    if angles.size < 2:
-        return empty
-    turn = np.abs((angles[1:] - angles[:-1] + math.pi) % (2.0 * math.pi) - math.pi)  # in [0, pi]
-    min_ang = math.radians(cfg.corner_min_angle_deg)
-    a = np.flatnonzero((clusters[1:] == clusters[:-1]) & (turn > min_ang) & (turn < math.pi - min_ang))
-    if a.size == 0:
-        return empty
-    b = a + 1
-    pa, pb = ends[a, 1], ends[b, 0]
-    da, db = pa - ends[a, 0], ends[b, 1] - pb
-    w = pb - pa
-    ta = (w[:, 0] * db[:, 1] - w[:, 1] * db[:, 0]) / (da[:, 0] * db[:, 1] - da[:, 1] * db[:, 0])
-    off_a = ta[:, None] * da  # from the end of line a to the intersection
-    off_b = off_a - w  # from the start of line b to the intersection
-    gap2 = (cfg.corner_max_gap_m + cfg.corner_gap_spacing * step * np.hypot(pa[:, 0], pa[:, 1])) ** 2
-    near = ((off_a * off_a).sum(axis=1) < gap2) & ((off_b * off_b).sum(axis=1) < gap2)
-    if not near.any():
-        return empty
-    a, b, between = a[near], b[near], turn[a[near]]
-    cw = np.sqrt(weights[a] * weights[b] * np.sin(between))
-    return (pa + off_a)[near], np.stack((a, b), axis=1), math.pi - between, cw
+    return kernels.line_corners(
+        ends, angles, weights, clusters, step, math.radians(cfg.corner_min_angle_deg), cfg.corner_max_gap_m,
+        cfg.corner_gap_spacing,
+    )

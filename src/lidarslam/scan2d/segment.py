@@ -141,7 +141,7 @@ def estimate_noise(ranges: FloatArray, config: SegmentConfig) -> FloatArray:
     else:
         d2 = np.abs(ranges[:-2] - 2.0 * ranges[1:-1] + ranges[2:]) / ranges[1:-1]
         # MAD of a second difference of white noise is 0.6745 * sqrt(6) sigma
-        rel = float(np.partition(d2, d2.size // 2)[d2.size // 2]) / (0.6745 * math.sqrt(6.0))
+        rel = float(np.median(d2)) / (0.6745 * math.sqrt(6.0))
         rel = min(max(rel, config.noise_rel_min), config.noise_rel_max)
     return np.hypot(config.noise_floor_m, rel * ranges)
 
@@ -214,41 +214,24 @@ def segment_points(
     Raises :class:`ScanError` when the points are not (N, 2) finite values or fewer than a line needs.
     """
     cfg = config or SegmentConfig()
-    pts = np.asarray(points, dtype=np.float64)
+    pts = np.ascontiguousarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 2:
         raise ScanError(f"segment_points needs (N, 2) points, got shape {pts.shape}")
     if not np.all(np.isfinite(pts)):
         raise ScanError("segment_points: points contain NaN or inf")
     if pts.shape[0] < cfg.min_points:
         raise ScanError(f"scan has {pts.shape[0]} valid points; a line needs at least {cfg.min_points}")
-    ranges = np.hypot(pts[:, 0], pts[:, 1])
-    bear = np.arctan2(pts[:, 1], pts[:, 0]) if bearings is None else np.asarray(bearings, dtype=np.float64)
+    bear = np.arctan2(pts[:, 1], pts[:, 0]) if bearings is None else np.ascontiguousarray(bearings, dtype=np.float64)
     if step is None:
         dphi = np.abs(np.diff(bear))
         step = float(np.median(np.minimum(dphi, 2.0 * math.pi - dphi))) if dphi.size else 0.0
-    # compiled loops of estimate_noise + breakpoint_mask, and of slope_differences + the corner peaks
-    ranges, sigma, breaks = kernels.noise_and_breaks(
+    # one compiled pass: estimate_noise, breakpoint_mask, _wrap_full_turn, slope_differences with
+    # corner_points, then split and merge (the numpy functions here define what it computes)
+    pts, bear, sigma, tangents, starts, ends, clusters, centroid, angle, rms = kernels.segment_scan(
         pts, bear, step, cfg.noise_floor_m, cfg.noise_rel_min, cfg.noise_rel_max,
-        math.radians(cfg.breakpoint_lambda_deg), cfg.max_gap_beams,
-    )
-    pts, ranges, bear, sigma, breaks = _wrap_full_turn(pts, ranges, bear, sigma, breaks, step, cfg)
-    n = pts.shape[0]
-    cut = np.flatnonzero(breaks) + 1
-    cl_starts = np.concatenate(([0], cut))
-    cl_ends = np.concatenate((cut, [n]))
-    cl_of_point = np.repeat(np.arange(cl_starts.size), cl_ends - cl_starts)
-    corners, tangents = kernels.slopes_and_corners(
-        pts, ranges, sigma, breaks, step, cfg.chord_min_m, cfg.chord_noise_factor, cfg.chord_max_points,
-        math.radians(cfg.corner_threshold_deg),
-    )
-    # pieces: clusters cut at the corner points, the corner point itself excluded
-    starts = np.sort(np.concatenate((cl_starts, corners + 1)))
-    ends = np.sort(np.concatenate((cl_ends, corners)))
-    keep = ends > starts
-    starts, ends = starts[keep], ends[keep]
-    starts, ends, clusters, centroid, angle, rms = kernels.split_and_merge(
-        pts, sigma, starts, ends, cl_of_point[starts], cfg.min_points, cfg.split_rms_sigma, cfg.split_sigma,
-        cfg.split_passes, math.radians(cfg.merge_angle_deg), cfg.merge_sigma,
+        math.radians(cfg.breakpoint_lambda_deg), cfg.max_gap_beams, cfg.chord_min_m, cfg.chord_noise_factor,
+        cfg.chord_max_points, math.radians(cfg.corner_threshold_deg), cfg.min_points, cfg.split_rms_sigma,
+        cfg.split_sigma, cfg.split_passes, math.radians(cfg.merge_angle_deg), cfg.merge_sigma,
     )
     lines = LineMoments(centroid=centroid, angle=angle, rms=rms, counts=ends - starts)
     return Segmentation(pts, starts, ends, clusters, sigma, tangents, bear, lines)
@@ -265,10 +248,11 @@ def _wrap_full_turn(
     seam = abs((seam + math.pi) % (2.0 * math.pi) - math.pi)
     if seam > cfg.max_gap_beams * step:
         return pts, ranges, bear, sigma, breaks
-    seam_break = breakpoint_mask(
-        np.stack((pts[-1], pts[0])), ranges[[-1, 0]], bear[[-1, 0]], sigma[[-1, 0]], step, cfg
-    )
-    if seam_break[0]:
+    # the breakpoint test of breakpoint_mask across the seam, on scalars
+    lam = math.radians(cfg.breakpoint_lambda_deg)
+    safe = min(seam, 0.5 * lam)
+    d_max = min(ranges[0], ranges[-1]) * math.sin(safe) / math.sin(lam - safe) + 3.0 * max(sigma[0], sigma[-1])
+    if math.hypot(pts[0, 0] - pts[-1, 0], pts[0, 1] - pts[-1, 1]) > d_max:
         return pts, ranges, bear, sigma, breaks
     shift = int(np.flatnonzero(breaks)[0]) + 1
     roll = np.concatenate((np.arange(shift, pts.shape[0]), np.arange(shift)))
