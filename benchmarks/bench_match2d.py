@@ -19,6 +19,7 @@ import platform
 import sys
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -318,6 +319,34 @@ def goals(bench: dict[str, MatchBenchResult], trap: list[TrapezoidResult], peers
     return md_table(headers, rows) + "\n\n" + trap_line
 
 
+FIGURES = ROOT / "docs" / "figures"
+
+
+def write_figures(seed_log: Sequence[LaserScan] | None, bench: dict[str, MatchBenchResult],
+                  trap: TrapezoidResult) -> str:  # fmt: skip
+    """The seed-like figures under docs/figures; returns the markdown that shows them."""
+    from lidarslam.scan2d.features import extract_features
+    from lidarslam.scan2d.matcher import match
+    from lidarslam.viz.plots2d import plot_benchmark, plot_match, plot_trapezoid
+
+    lines = []
+    if seed_log is not None:
+        label, _, ref = REAL_LOGS[0]
+        truth = run_bench(seed_log, ref, 1, {}, start=61).records[0].T_initial
+        result = match(seed_log[61], seed_log[62], method="features", initial=truth)
+        shown = replace(result, details={**result.details, "initial": truth})
+        plot_match(seed_log[61], seed_log[62], shown, FIGURES / "match2d_pair.png",
+                   ref_features=extract_features(seed_log[61]), cur_features=extract_features(seed_log[62]),
+                   title=f"{label}, scans 61 and 62: features matcher")  # fmt: skip
+        lines.append("![features match, scans 61/62](figures/match2d_pair.png)")
+        if label in bench:
+            plot_benchmark(bench[label], FIGURES / "match2d_bench.png", title=f"{label}: errors and time per method")
+            lines.append("![benchmark box plots](figures/match2d_bench.png)")
+    plot_trapezoid(trap, FIGURES / "match2d_trapezoid.png")
+    lines.append("![trapezoid: merged scans per method](figures/match2d_trapezoid.png)")
+    return "\n\n" + "\n\n".join(lines)
+
+
 def replace_section(doc: Path, body: str) -> None:
     text = doc.read_text(encoding="utf-8") if doc.exists() else "# Benchmarks\n"
     start = text.find(SECTION)
@@ -396,7 +425,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "intersected with its neighbours. `ground_truth` merges the scans at their exact poses: the floor "
         f"the sensor's 1 % range noise leaves.\n\n{text}"
     )
-    parts.append("### Goals of issue 2\n\n" + goals(bench, trap, list(peers)))
+    figures = "" if args.no_write else write_figures(first, bench, trap[0])
+    parts.insert(0, "### Goals of issue 2\n\n" + goals(bench, trap, list(peers)) + figures)
     elapsed = time.perf_counter() - t_start
     stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     header = (
