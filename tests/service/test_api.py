@@ -365,3 +365,26 @@ def test_database_unreachable_gives_503(settings: Settings) -> None:
     assert_json_error(res, 503, "database")
     assert res.headers["retry-after"]
     assert_json_error(client.get("/readyz"), 503)
+
+
+def test_event_stream(
+    client: TestClient, session: tuple[str, str, Any, list[Any]], settings: Settings
+) -> None:
+    sid, token, _sensor, scans = session
+    for i, scan in enumerate(scans[:4]):
+        client.post(f"/api/v1/sessions/{sid}/frames", json=scan_json(i, scan), headers=auth(token))
+    Worker(client.app.state.db, settings).run(until_idle=True)
+    events: list[tuple[str, Any]] = []
+    with client.stream("GET", f"/api/v1/sessions/{sid}/events?after=0&max_s=0.5", headers=auth(token)) as res:
+        assert res.status_code == 200 and res.headers["content-type"].startswith("text/event-stream")
+        kind = None
+        for line in res.iter_lines():
+            if line.startswith("event: "):
+                kind = line[7:]
+            elif line.startswith("data: "):
+                events.append((kind, json.loads(line[6:])))
+    assert events[0][0] == "status" and events[0][1]["frames_processed"] == 4
+    assert [e[1]["seq"] for e in events if e[0] == "pose"] == [1, 2, 3]  # after=0
+    assert all(len(e[1]["pose"]) == 16 for e in events if e[0] == "pose")
+    assert ("map", {"checkpoint_seq": 3}) in events
+    assert_json_error(client.get(f"/api/v1/sessions/{sid}/events"), 401)

@@ -64,3 +64,56 @@ def test_replay_refuses_a_bad_url(tmp_path: Path, capsys: pytest.CaptureFixture[
     code = main(["replay", str(log), "--url", "http://127.0.0.1:9", "--rate", "0", "--retries", "1"])
     assert code == 1
     assert "failed after" in capsys.readouterr().err
+
+
+def test_serve_refuses_a_public_address_without_the_flag(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["serve", "--host", "0.0.0.0", "--port", "1"]) == 1
+    assert "--allow-remote" in capsys.readouterr().err
+
+
+def test_serve_with_demo(tmp_path: Path) -> None:
+    """``lidarslam serve --demo`` (what ``make run`` should start): ready, a worker process, a demo session mapped."""
+    import os
+    import signal
+    import socket
+    import subprocess
+    import sys
+    import time
+
+    import httpx
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    cmd = [
+        sys.executable,
+        "-m",
+        "lidarslam.cli.main",
+        "serve",
+        "--port",
+        str(port),
+        "--demo",
+        "--db",
+        f"sqlite:///{tmp_path / 'demo.db'}",
+        "--admin-token",
+        "adm",
+    ]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env={**os.environ})
+    base = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 60
+        done = False
+        while time.monotonic() < deadline and not done:
+            time.sleep(0.3)
+            try:
+                listed = httpx.get(f"{base}/api/v1/sessions", headers={"Authorization": "Bearer adm"}).json()
+            except httpx.TransportError:
+                continue
+            done = any(s["next_seq"] >= 5 for s in listed.get("sessions", []))
+        assert done, "the demo session was not mapped"
+        assert httpx.get(f"{base}/readyz").json()["status"] == "ready"
+        assert "lidarslam" in httpx.get(f"{base}/").text
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        out = proc.communicate(timeout=20)[0].decode()
+    assert "demo session:" in out and "/view/" in out
