@@ -131,6 +131,18 @@ def test_exactly_once_and_out_of_order(
     assert st["frames_processed"] == 6 and st["waiting_for_seq"] is None
     poses = client.get(f"/api/v1/sessions/{sid}/poses", headers=auth(token)).json()["poses"]
     assert [p["seq"] for p in poses] == list(range(6))
+    # A frame lost for good: the client declares it skipped and the worker goes on past the gap.
+    client.post(f"/api/v1/sessions/{sid}/frames", json=scan_json(7, scans[7]), headers=auth(token))
+    worker.run(until_idle=True)
+    assert client.get(f"/api/v1/sessions/{sid}", headers=auth(token)).json()["waiting_for_seq"] == 6
+    assert (
+        client.post(f"/api/v1/sessions/{sid}/skip", json={"seq": 6}, headers=auth(token)).status_code == 200
+    )
+    worker.run(until_idle=True)
+    st = client.get(f"/api/v1/sessions/{sid}", headers=auth(token)).json()
+    assert st["frames_processed"] == 8 and st["errors"] == 1 and "skipped" in st["last_error"]
+    late = client.post(f"/api/v1/sessions/{sid}/frames", json=scan_json(6, scans[6]), headers=auth(token))
+    assert_json_error(late, 409, "seq 6")
 
 
 def test_auth(client: TestClient, session: tuple[str, str, Any, list[Any]]) -> None:

@@ -41,7 +41,7 @@ from lidarslam.service.codec import (
 )
 from lidarslam.service.db import Database
 from lidarslam.service.ingest import FrameWriter
-from lidarslam.service.pipelines import PipelineUnavailableError, new_pipeline, validate_params
+from lidarslam.service.pipelines import SKIP_ENCODING, PipelineUnavailableError, new_pipeline, validate_params
 from lidarslam.service.render import MEDIA_TYPES, ArtefactCache
 from lidarslam.service.security import BodyLimitMiddleware, RateLimiter, bearer_token, is_admin
 from lidarslam.service.settings import Settings, find_node_modules
@@ -105,6 +105,11 @@ class CreateSession(BaseModel):
     rate_hz: float | None = Field(None, gt=0, le=1000)
     config: dict[str, Any] | None = Field(None, description="pipeline config overrides (sections and fields)")
     token_ttl_s: float | None = Field(None, gt=0, le=10 * 365 * 86400, description="token lifetime, seconds")
+
+
+class SkipFrame(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    seq: int = Field(..., ge=0)
 
 
 class SessionCreated(BaseModel):
@@ -371,6 +376,16 @@ def create_app(settings: Settings | None = None, *, db: Database | None = None) 
         upload = await parse_upload(request, info)
         encoding = SCAN_ENCODING if isinstance(upload, ScanUpload) else DEPTH_ENCODING
         ack = await writer.store(sid, upload.seq, upload.stamp, encoding, upload.encode())
+        headers = {"X-Duplicate": "1"} if ack.duplicate else None
+        return JSONResponse(ack.body(), status_code=200, headers=headers)
+
+    @app.post("/api/v1/sessions/{sid}/skip", response_model=FrameAck, tags=["frames"])
+    async def skip_frame(sid: str, body: SkipFrame, request: Request) -> JSONResponse:
+        """Declare a sequence number lost for good, so the worker goes on past the gap (recorded as an error)."""
+        await authorize(request, sid)
+        if body.seq > limits.max_seq:
+            raise UploadError(f"seq {body.seq} is out of range [0, {limits.max_seq}]", 422, "seq")
+        ack = await writer.store(sid, body.seq, 0.0, SKIP_ENCODING, b"")
         headers = {"X-Duplicate": "1"} if ack.duplicate else None
         return JSONResponse(ack.body(), status_code=200, headers=headers)
 

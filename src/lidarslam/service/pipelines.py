@@ -27,6 +27,7 @@ from lidarslam.service.codec import (
 )
 
 KINDS = ("lidar2d", "depth")
+SKIP_ENCODING = "skip"
 
 
 def se2_to_matrix4(T: SE2) -> NDArray[np.float64]:
@@ -132,6 +133,8 @@ class SessionPipeline:
     # ---------------------------------------------------------------- frames
     def add(self, encoding: str, payload: bytes) -> tuple[float, NDArray[np.float64]]:
         """Feed one stored frame; returns (stamp, (4, 4) pose). Raises LidarSlamError on an unusable frame."""
+        if encoding == SKIP_ENCODING:  # the client declared this seq lost: nothing reaches the pipeline
+            raise ServiceError("skipped: the client declared this frame lost")
         self.frames += 1
         if self.kind == "lidar2d":
             if encoding != SCAN_ENCODING:
