@@ -586,3 +586,120 @@ def segment_scan(  # pragma: no cover - compiled
         merge_angle, merge_sigma,
     )
     return pts, bear, sigma, tangents, s_out, e_out, c_out, cen, ang, rms
+
+
+@_jit
+def damped_step(  # pragma: no cover - compiled
+    H: FloatArray, g: FloatArray, radius: float, damping: float
+) -> tuple[float, float, float]:
+    """Compiled twin of :func:`lidarslam.scan2d.point_refine.damped_solve`."""
+    a, b, c, e, f, i = H[0, 0], H[0, 1], H[0, 2], H[1, 1], H[1, 2], H[2, 2]
+    r2 = radius * radius
+    lam = damping * (a + e + i / r2) + 1e-300
+    a, e, i = a + lam, e + lam, i + lam * r2
+    A = e * i - f * f
+    B = c * f - b * i
+    C = b * f - c * e
+    det = a * A + b * B + c * C
+    if not math.isfinite(det) or abs(det) < 1e-300:
+        return 0.0, 0.0, 0.0
+    E = a * i - c * c
+    F = b * c - a * f
+    K = a * e - b * b
+    return (-(A * g[0] + B * g[1] + C * g[2]) / det, -(B * g[0] + E * g[1] + F * g[2]) / det,
+            -(C * g[0] + F * g[1] + K * g[2]) / det)  # fmt: skip
+
+
+@_jit
+def refine_projective(  # pragma: no cover - compiled
+    pc: FloatArray, nc: FloatArray, sc2: FloatArray, rpts: FloatArray, rn: FloatArray, sr2: FloatArray,
+    bearings: FloatArray, x: float, y: float, th: float, gate_start: float, gate_end: float, iterations: int,
+    inv_k2: float, min_cos: float, window: int, radius: float, damping: float, min_matched: float,
+    conv_t: float, conv_r: float,
+) -> tuple[float, float, float, FloatArray, int, float, float, int, bool]:
+    """The point refinement's loop with projective association (see ``refine_points``): returns the pose,
+    the last normal matrix, matched count, sum r^2, sum w r^2, iterations, and False when too few matched."""
+    decay = (gate_end / gate_start) ** (1.0 / max(iterations - 1, 1))
+    no_index = np.zeros(0, dtype=np.intp)
+    H = np.zeros((3, 3))
+    matched, sum_r2, sum_wr2, it = 0, 0.0, 0.0, 0
+    for k in range(iterations):
+        it = k + 1
+        gate = max(gate_start * decay**k, gate_end)
+        H, g, matched, sum_r2, sum_wr2 = point_normal_equations(
+            pc, nc, sc2, rpts, rn, sr2, bearings, no_index, x, y, th, gate, inv_k2, min_cos, window
+        )
+        if matched < min_matched:
+            return x, y, th, H, matched, sum_r2, sum_wr2, it, False
+        dx, dy, dth = damped_step(H, g, radius, damping)
+        x, y, th = x + dx, y + dy, th + dth
+        if math.hypot(dx, dy) < conv_t and abs(dth) < conv_r:
+            break
+    return x, y, th, H, matched, sum_r2, sum_wr2, it, True
+
+
+@_jit
+def feature_iterations(  # pragma: no cover - compiled
+    cur_e: FloatArray, cur_inv_len: FloatArray, cur_sw: FloatArray,
+    ref_a: FloatArray, ref_d: FloatArray, ref_off_u: FloatArray, ref_off_v: FloatArray, ref_len: FloatArray,
+    ref_sw: FloatArray, cur_c: FloatArray, cur_ca: FloatArray, cur_csw: FloatArray,
+    ref_c: FloatArray, ref_ca: FloatArray, ref_csw: FloatArray,
+    x: float, y: float, th: float, radius: float, gates: FloatArray, angle_cost: float, angle_gate_c: float,
+    corner_weight: float, max_iterations: int, gate_decay: float, gate_ref_m: float, ratio: float,
+    conv_t: float, conv_r: float,
+) -> tuple[float, float, float, int, bool, FloatArray, FloatArray, float, int, IntArray, FloatArray, IntArray,
+           bool]:
+    """The feature stage's ICP loop (see ``_feature_loop``). gates: (8,) start and end of the distance gate,
+    the orientation gate (degrees), the corner gate and the kernel scale. Steps are truncated to the
+    directions whose scaled eigenvalue exceeds ``ratio`` times the largest."""
+    scale = np.array([1.0, 1.0, 1.0 / radius])
+    level = 1.0
+    converged = False
+    found = False
+    it = 0
+    H = np.zeros((3, 3))
+    g = np.zeros(3)
+    sq = 0.0
+    nres = 0
+    line_ref = np.full(cur_e.shape[0], -1, dtype=np.intp)
+    line_res = np.zeros((cur_e.shape[0], 2))
+    corner_ref = np.full(cur_c.shape[0], -1, dtype=np.intp)
+    for k in range(max_iterations):
+        gd = gates[1] + level * (gates[0] - gates[1])
+        ga = math.sin(math.radians(gates[3] + level * (gates[2] - gates[3])))
+        gc = gates[5] + level * (gates[4] - gates[5])
+        kern = gates[7] + level * (gates[6] - gates[7])
+        H2, g2, sq2, n2, lr2, res2, cr2 = feature_normal_equations(
+            cur_e, cur_inv_len, cur_sw, ref_a, ref_d, ref_off_u, ref_off_v, ref_len, ref_sw,
+            cur_c, cur_ca, cur_csw, ref_c, ref_ca, ref_csw, x, y, th, gd, ga, angle_cost, gc, angle_gate_c,
+            kern, corner_weight,
+        )
+        if n2 == 0:
+            break
+        it = k + 1
+        found = True
+        H, g, sq, nres, line_ref, line_res, corner_ref = H2, g2, sq2, n2, lr2, res2, cr2
+        Hs = np.empty((3, 3))
+        for a in range(3):
+            for b in range(3):
+                Hs[a, b] = H[a, b] * scale[a] * scale[b]
+        evals, evecs = np.linalg.eigh(Hs)
+        top = max(evals[2], 1e-300)
+        d = np.zeros(3)
+        for m in range(3):
+            if evals[m] > ratio * top:
+                proj = 0.0
+                for a in range(3):
+                    proj += evecs[a, m] * g[a] * scale[a]
+                proj /= evals[m]
+                for a in range(3):
+                    d[a] -= scale[a] * evecs[a, m] * proj
+        x, y, th = x + d[0], y + d[1], th + d[2]
+        moved = math.hypot(d[0], d[1]) + radius * abs(d[2])
+        if level == 0.0 and math.hypot(d[0], d[1]) < conv_t and abs(d[2]) < conv_r:
+            converged = True
+            break
+        level = min(level * gate_decay, moved / gate_ref_m)
+        if level < 0.05:
+            level = 0.0
+    return x, y, th, it, converged, H, g, sq, nres, line_ref, line_res, corner_ref, found

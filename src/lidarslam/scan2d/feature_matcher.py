@@ -291,43 +291,27 @@ def _refine_best(
 def _feature_loop(
     rp: _Ref, ref: FeatureSet, cur: FeatureSet, T: SE2, radius: float, cfg: FeatureMatcherConfig
 ) -> tuple[SE2, _Assoc | None, int, bool]:
-    """ICP-style iterations over the features: (estimate, last association, iterations, converged)."""
+    """ICP-style iterations over the features: (estimate, last association, iterations, converged).
+
+    Coarse to fine: the gates start wide and follow the size of the last step (how wrong the pose still is),
+    shrinking at least by ``gate_decay`` an iteration. Every iteration is :func:`_associate_and_linearise`
+    then :func:`_truncated_step`; the loop runs compiled (:func:`_feature_kernels.feature_iterations`).
+    """
     cp = _prepare_cur(cur)
-    scale = np.array([1.0, 1.0, 1.0 / radius])
-    x, y, th = T.x, T.y, T.theta
-    converged = False
-    it = 0
-    assoc: _Assoc | None = None
-    conv_rot = math.radians(cfg.converge_rot_deg)
-    # coarse to fine: the gates start wide and follow the size of the last step (how wrong the pose still is)
-    level = 1.0
-    span_d = cfg.gate_dist_start_m - cfg.gate_dist_end_m
-    span_a = cfg.gate_angle_start_deg - cfg.gate_angle_end_deg
-    span_c = cfg.corner_gate_start_m - cfg.corner_gate_end_m
-    span_k = cfg.kernel_start_m - cfg.kernel_end_m
-    for iteration in range(1, cfg.max_iterations + 1):
-        it = iteration
-        gates = (
-            cfg.gate_dist_end_m + level * span_d,
-            math.sin(math.radians(cfg.gate_angle_end_deg + level * span_a)),
-            cfg.corner_gate_end_m + level * span_c,
-            cfg.kernel_end_m + level * span_k,
-        )
-        step = _associate_and_linearise(rp, ref, cp, (x, y, th), gates, cfg)
-        if step is None:
-            break
-        assoc = step
-        dx, dy, dth = _truncated_step(step.H, step.g, scale, cfg.degeneracy_ratio)
-        x, y, th = x + dx, y + dy, th + dth
-        moved = math.hypot(dx, dy) + radius * abs(dth)
-        if level == 0.0 and math.hypot(dx, dy) < cfg.converge_trans_m and abs(dth) < conv_rot:
-            converged = True
-            break
-        # the next gates: at least shrink by the decay; no wider than what the last step says is left
-        level = min(level * cfg.gate_decay, moved / cfg.gate_dist_start_m)
-        if level < 0.05:
-            level = 0.0
-    return SE2(x, y, th), assoc, it, converged
+    gates = np.array([
+        cfg.gate_dist_start_m, cfg.gate_dist_end_m, cfg.gate_angle_start_deg, cfg.gate_angle_end_deg,
+        cfg.corner_gate_start_m, cfg.corner_gate_end_m, cfg.kernel_start_m, cfg.kernel_end_m,
+    ])  # fmt: skip
+    x, y, th, it, converged, H, g, sq, nres, line_ref, line_res, corner_ref, found = kernels.feature_iterations(
+        cp.ends, cp.inv_len, cp.sqrt_w, rp.a, rp.d, rp.off_u, rp.off_v, rp.length, rp.sqrt_w,
+        cp.corners, cp.corner_angles, cp.corner_sqrt_w, rp.corners, rp.corner_angles, rp.corner_sqrt_w,
+        T.x, T.y, T.theta, radius, gates, cfg.angle_cost_m, math.radians(cfg.corner_angle_gate_deg),
+        cfg.corner_weight, cfg.max_iterations, cfg.gate_decay, cfg.gate_dist_start_m, cfg.degeneracy_ratio,
+        cfg.converge_trans_m, math.radians(cfg.converge_rot_deg),
+    )
+    if not found:
+        return T, None, 0, False
+    return SE2(x, y, th), _Assoc(line_ref, line_res, corner_ref, H, g, float(sq), int(nres)), int(it), bool(converged)
 
 
 def _failed(T: SE2, iterations: int, counts: dict[str, object], reason: str) -> MatchResult:

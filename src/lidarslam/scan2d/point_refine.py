@@ -134,18 +134,28 @@ def refine_points(
     rmse = float("nan")
     vf = 1.0
     it = 0
-    no_index = np.zeros(0, dtype=np.intp)
-    bearings = ref_bearings if projective and ref_bearings is not None else np.zeros(0)
-    for iteration in range(1, cfg.iterations + 1):
+    min_matched = max(6.0, cfg.min_overlap * pc.shape[0])
+    if tree is None:
+        assert ref_bearings is not None
+        # the loop below, compiled (projective association needs no tree)
+        x, y, th, H, matched, sum_r2, sum_wr2, it, ok = kernels.refine_projective(
+            pc, nc, sc2, rpts, rn, sr2, np.ascontiguousarray(ref_bearings), x, y, th, cfg.gate_start_m,
+            cfg.gate_end_m, cfg.iterations, inv_k2, cfg.min_normal_cos, cfg.window, radius, damping, min_matched,
+            cfg.converge_trans_m, conv_rot,
+        )
+        if not ok:
+            return None
+        rmse = math.sqrt(sum_r2 / matched)
+        vf = sum_wr2 / max(matched - 3, 1)
+    for iteration in range(1, cfg.iterations + 1 if tree is not None else 1):
+        assert tree is not None
         it = iteration
         gate = max(cfg.gate_start_m * decay ** (it - 1), cfg.gate_end_m)
-        given = no_index
-        if tree is not None:
-            given = tree.query(SE2(x, y, th).apply(pc), k=1, distance_upper_bound=gate)[1].astype(np.intp)
+        given = tree.query(SE2(x, y, th).apply(pc), k=1, distance_upper_bound=gate)[1].astype(np.intp)
         H, g, matched, sum_r2, sum_wr2 = kernels.point_normal_equations(
-            pc, nc, sc2, rpts, rn, sr2, bearings, given, x, y, th, gate, inv_k2, cfg.min_normal_cos, cfg.window
+            pc, nc, sc2, rpts, rn, sr2, np.zeros(0), given, x, y, th, gate, inv_k2, cfg.min_normal_cos, cfg.window
         )
-        if matched < max(6, cfg.min_overlap * pc.shape[0]):
+        if matched < min_matched:
             # little overlap (a far viewpoint): the points would follow whatever they happen to hit
             return None
         dx, dy, dth = damped_solve(H, g, radius, damping)
