@@ -3,7 +3,8 @@
     .venv/bin/python benchmarks/bench_features.py [--pairs 30] [--json]
 
 Simulated office scans (SICK LMS 361 beams, Hokuyo URG 682, RPLIDAR A2 800 with 1 % noise) and real
-consecutive pairs from ../shared/data/lidar2d (skipped when absent), from the bench's perturbed guess
+consecutive pairs of the SLAM-corrected radish logs in ../shared/data/lidar2d (skipped when absent; their
+reference poses are good to a few cm, so success there is capped), from the bench's perturbed guess
 (+-0.1 m per axis, +-5 deg). Each pair is timed as the best of three runs of ``match_scans_features``
 (extraction of both scans included); the table gives the median over pairs and the stage split.
 """
@@ -29,7 +30,8 @@ DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "lidar2d
 REAL = {
     "csail-corrected": DATA / "radish-corrected" / "csail-corrected.log.gz",
     "freiburg-101": DATA / "radish-corrected" / "freiburg-101-corrected.log.gz",
-    "mit-csail": DATA / "mit-csail" / "mit-csail.clf",
+    "orebro-corrected": DATA / "radish-corrected" / "orebro-corrected.log.gz",
+    "edmonton-corrected": DATA / "radish-corrected" / "edmonton-corrected.log.gz",
 }
 
 
@@ -41,7 +43,7 @@ def simulated(sensor_name: str, count: int) -> list[LaserScan]:
     return [simulate_scan(worlds.office(), sensor, p, rng) for p in worlds.office_path(count)]
 
 
-def real(path: Path, count: int, start: int = 200) -> list[LaserScan]:
+def real(path: Path, count: int, start: int = 0) -> list[LaserScan]:
     from lidarslam.io.registry import iter_scans
 
     out: list[LaserScan] = []
