@@ -36,14 +36,12 @@ from lidarslam.eval.bench2d import (  # noqa: E402
     MatchFn,
     ReferenceKind,
     ReferencePair,
-    TrapezoidConfig,
-    TrapezoidResult,
     relation_pairs,
     run_match_benchmark,
-    run_trapezoid,
     simulated_log,
 )
 from lidarslam.eval.relations import read_relations  # noqa: E402
+from lidarslam.eval.trapezoid import TrapezoidConfig, TrapezoidResult, run_trapezoid  # noqa: E402
 from lidarslam.geometry import SE2  # noqa: E402
 from lidarslam.io.registry import read_scans  # noqa: E402
 from lidarslam.scan2d.result import MatchResult  # noqa: E402

@@ -10,14 +10,13 @@ import pytest
 from lidarslam.errors import EvalError, MatchError
 from lidarslam.eval.bench2d import (
     MatchBenchConfig,
-    TrapezoidConfig,
     pair_indices,
     perturbed,
     reference_relative,
     relation_pairs,
     run_match_benchmark,
-    run_trapezoid,
 )
+from lidarslam.eval.trapezoid import TrapezoidConfig, run_trapezoid
 from lidarslam.geometry import SE2
 from lidarslam.scan2d import LaserScan
 from lidarslam.sim import sensors, simulate_sequence, worlds

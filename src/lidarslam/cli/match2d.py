@@ -28,7 +28,8 @@ import typer
 
 from lidarslam.cli.app import app, bench_app
 from lidarslam.errors import EvalError
-from lidarslam.eval.bench2d import METHODS, MatchBenchConfig, MatchBenchResult, ReferenceKind, TrapezoidResult
+from lidarslam.eval.bench2d import METHODS, MatchBenchConfig, MatchBenchResult, ReferenceKind
+from lidarslam.eval.trapezoid import TrapezoidResult
 from lidarslam.geometry import SE2
 from lidarslam.scan2d.scan import LaserScan
 
@@ -264,7 +265,7 @@ def bench_trapezoid_command(
     """The seed's trapezoid experiment: ten RPLIDAR A2 scans of the platform, nine aligned to the first by
     each method, the platform's edge lengths measured from the merged points ('ground_truth': the scans
     merged at their exact poses, the floor left by the sensor noise)."""
-    from lidarslam.eval.bench2d import TrapezoidConfig, run_trapezoid
+    from lidarslam.eval.trapezoid import TrapezoidConfig, run_trapezoid
 
     result = run_trapezoid(seed, TrapezoidConfig(methods=_methods(methods)))
     if plot is not None:

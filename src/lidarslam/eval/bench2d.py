@@ -10,8 +10,9 @@ than odometry) and by the seed's feature error (:mod:`lidarslam.eval.features`),
 every method. A method that raises a :class:`LidarSlamError` on a pair counts as a failure there and is
 scored at its initial guess.
 
-:func:`run_trapezoid` is the seed's real-world experiment in simulation: ten RPLIDAR A2 scans of the
-trapezoidal platform, nine aligned to the first, the platform's edge lengths measured from the merged points.
+:func:`run_trapezoid` (in :mod:`lidarslam.eval.trapezoid`) is the seed's real-world experiment in
+simulation: ten RPLIDAR A2 scans of the trapezoidal platform, nine aligned to the first, the platform's edge
+lengths measured from the merged points.
 """
 
 from __future__ import annotations
@@ -20,8 +21,8 @@ import contextlib
 import math
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import asdict, dataclass, field
-from typing import Literal
+from dataclasses import asdict, dataclass
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
@@ -29,11 +30,13 @@ from lidarslam.errors import EvalError, LidarSlamError
 from lidarslam.eval.features import FeatureErrorResult, feature_error
 from lidarslam.eval.pose import PoseError, pose_error, summarize_pose_errors
 from lidarslam.eval.relations import Relations
-from lidarslam.eval.segments import EdgeLengthResult, measure_polygon_edges
 from lidarslam.geometry import SE2
 from lidarslam.scan2d.features import FeatureSet, extract_features
 from lidarslam.scan2d.result import MatchResult
 from lidarslam.scan2d.scan import LaserScan
+
+if TYPE_CHECKING:
+    from lidarslam.eval.trapezoid import TrapezoidConfig, TrapezoidResult
 
 #: A matcher under test: (ref scan, cur scan, initial T_ref_cur) -> estimated T_ref_cur (or a MatchResult).
 MatchFn = Callable[[LaserScan, LaserScan, SE2], "SE2 | MatchResult"]
@@ -213,7 +216,7 @@ def library_matcher(method: str) -> MatchFn:
     return run
 
 
-def _estimate(out: SE2 | MatchResult) -> tuple[SE2, bool, bool]:
+def estimate_of(out: SE2 | MatchResult) -> tuple[SE2, bool, bool]:
     if isinstance(out, MatchResult):
         return out.T_ref_cur, out.converged, out.degenerate
     return out, True, False
@@ -298,7 +301,7 @@ def run_match_benchmark(
             for name, fn in fns.items():
                 t0 = time.perf_counter()
                 try:
-                    T_out, conv, degen = _estimate(fn(scans[i], scans[j], T_init))
+                    T_out, conv, degen = estimate_of(fn(scans[i], scans[j], T_init))
                     fail = False
                 except LidarSlamError:
                     T_out, conv, degen, fail = T_init, False, False, True
@@ -355,6 +358,8 @@ def simulated_log(spec: str, *, count: int = 101, seed: int = 0) -> list[LaserSc
         raise EvalError(f"a simulated log needs at least 2 scans, got {count}")
     rng = np.random.default_rng(seed)
     if parts[1] == "trapezoid":
+        from lidarslam.eval.trapezoid import trapezoid_scans
+
         return trapezoid_scans(seed)
     if parts[1] == "office":
         return simulate_sequence(worlds.office(), models[sensor_name], worlds.office_path(count), rng)
@@ -362,121 +367,11 @@ def simulated_log(spec: str, *, count: int = 101, seed: int = 0) -> list[LaserSc
     return simulate_sequence(worlds.corridor(), models[sensor_name], poses, rng)
 
 
-# ----------------------------------------------------------------------------------------------- trapezoid
-
-
-@dataclass(frozen=True)
-class TrapezoidConfig:
-    """scans: how many scans (the first is the reference); noise: the initial-guess offset (as the bench);
-    min_edge_points: viewpoints are redrawn until every edge gets this many points in the merged scans."""
-
-    methods: tuple[str, ...] = METHODS
-    scans: int = 10
-    noise_xy_m: float = 0.1
-    noise_theta_deg: float = 5.0
-    min_edge_points: int = 30
-    max_redraws: int = 50
-
-
-@dataclass(frozen=True)
-class TrapezoidRow:
-    method: str
-    mean_rel_err: float
-    max_rel_err: float
-    worst_edge: int
-    measured_edges: int
-    median_ms: float
-    edges: EdgeLengthResult = field(repr=False)
-
-    def as_dict(self) -> dict[str, object]:
-        return {
-            "method": self.method, "mean_rel_err": self.mean_rel_err, "max_rel_err": self.max_rel_err,
-            "worst_edge": self.worst_edge, "worst_edge_true_m": float(self.edges.true_m[self.worst_edge])
-            if self.worst_edge >= 0 else None, "measured_edges": self.measured_edges, "median_ms": self.median_ms,
-        }  # fmt: skip
-
-
-@dataclass(frozen=True)
-class TrapezoidResult:
-    """rows: one per method, plus ``ground_truth`` (the scans merged at their exact poses: the floor the
-    sensor noise alone leaves). scans: the simulated scans; estimates: per method the T_ref_cur of scans
-    1..n-1 in scan 0's laser frame."""
-
-    rows: tuple[TrapezoidRow, ...]
-    scans: tuple[LaserScan, ...]
-    estimates: dict[str, tuple[SE2, ...]]
-    true_lengths_m: np.ndarray
-
-
-def _merged_world_points(scans: Sequence[LaserScan], T_0_k: Sequence[SE2]) -> np.ndarray:
-    """All scans' points in the world frame, placed by scan 0's true laser pose and the relative poses."""
-    T_world_0 = laser_pose(scans[0], "ground_truth", 0)
-    parts = [(T_world_0 @ T).apply(s.points()) for s, T in zip(scans, T_0_k, strict=True)]
-    return np.concatenate(parts, axis=0)
-
-
-def trapezoid_scans(seed: int, config: TrapezoidConfig | None = None) -> list[LaserScan]:
-    """The experiment's scans: RPLIDAR A2 scans of :func:`worlds.trapezoid_platform` from random viewpoints
-    around it, redrawn (seeded) until every edge of the platform is seen well enough to be measured."""
-    from lidarslam.sim import sensors, simulate_scan, worlds
-
-    cfg = config or TrapezoidConfig()
-    world = worlds.trapezoid_platform()
-    assert world.polygon is not None
-    rng = np.random.default_rng(seed)
-    for _ in range(cfg.max_redraws):
-        poses = worlds.trapezoid_viewpoints(cfg.scans, rng)
-        scans = [simulate_scan(world, sensors.RPLIDAR_A2, p, rng, stamp=0.1 * k) for k, p in enumerate(poses)]
-        exact = [laser_pose(scans[0], "ground_truth", 0).inverse() @ laser_pose(s, "ground_truth", k)
-                 for k, s in enumerate(scans)]  # fmt: skip
-        edges = measure_polygon_edges(_merged_world_points(scans, exact), world.polygon)
-        if edges.measured_count == world.polygon.shape[0] and edges.points_per_edge.min() >= cfg.min_edge_points:
-            return scans
-    raise EvalError(f"no viewpoint set in {cfg.max_redraws} draws (seed {seed}) sees every edge of the platform")
-
-
 def run_trapezoid(
-    seed: int = 0,
-    config: TrapezoidConfig | None = None,
-    *,
-    matchers: Mapping[str, MatchFn] | None = None,
+    seed: int = 0, config: TrapezoidConfig | None = None, *, matchers: Mapping[str, MatchFn] | None = None
 ) -> TrapezoidResult:
-    """The seed's trapezoid experiment (see the module docstring). The seed does not say how its nine scans
-    were initialised; here each starts from its true pose relative to scan 0 plus the bench's uniform offset
-    (default +-0.1 m per axis, +-5 deg), seeded by ``seed``."""
-    from lidarslam.sim import worlds
+    """The trapezoid experiment: :func:`lidarslam.eval.trapezoid.run_trapezoid` (kept here beside the
+    matching benchmark)."""
+    from lidarslam.eval.trapezoid import run_trapezoid as run
 
-    cfg = config or TrapezoidConfig()
-    scans = trapezoid_scans(seed, cfg)
-    polygon = worlds.trapezoid_platform().polygon
-    assert polygon is not None
-    rng = np.random.default_rng(seed + 7919)
-    truths = [reference_relative(scans, 0, k, "ground_truth") for k in range(len(scans))]
-    initials = [truths[0]] + [perturbed(T, rng, cfg.noise_xy_m, cfg.noise_theta_deg) for T in truths[1:]]
-    fns: dict[str, MatchFn] = {m: library_matcher(m) for m in cfg.methods}
-    fns.update(matchers or {})
-    rows = [_trapezoid_row("ground_truth", truths, [0.0], scans, polygon)]
-    estimates: dict[str, tuple[SE2, ...]] = {"ground_truth": tuple(truths)}
-    for name, fn in fns.items():
-        est, times = [SE2.identity()], []
-        for k in range(1, len(scans)):
-            t0 = time.perf_counter()
-            try:
-                T, _, _ = _estimate(fn(scans[0], scans[k], initials[k]))
-            except LidarSlamError:
-                T = initials[k]
-            times.append((time.perf_counter() - t0) * 1000.0)
-            est.append(T)
-        estimates[name] = tuple(est)
-        rows.append(_trapezoid_row(name, est, times, scans, polygon))
-    return TrapezoidResult(tuple(rows), tuple(scans), estimates, rows[0].edges.true_m)
-
-
-def _trapezoid_row(
-    name: str, T_0_k: Sequence[SE2], times: Sequence[float], scans: Sequence[LaserScan], polygon: np.ndarray
-) -> TrapezoidRow:
-    edges = measure_polygon_edges(_merged_world_points(scans, T_0_k), polygon)
-    return TrapezoidRow(
-        method=name, mean_rel_err=edges.mean_rel_err, max_rel_err=edges.max_rel_err, worst_edge=edges.worst_edge,
-        measured_edges=edges.measured_count, median_ms=float(np.median(times)), edges=edges,
-    )  # fmt: skip
+    return run(seed, config, matchers=matchers)

@@ -14,7 +14,8 @@ from typing import Any
 import numpy as np
 
 from lidarslam.errors import WriterError
-from lidarslam.eval.bench2d import POSE_REFERENCES, MatchBenchResult, TrapezoidResult, laser_pose
+from lidarslam.eval.bench2d import POSE_REFERENCES, MatchBenchResult, laser_pose
+from lidarslam.eval.trapezoid import TrapezoidResult
 from lidarslam.geometry import SE2
 from lidarslam.scan2d.features import FeatureSet
 from lidarslam.scan2d.result import MatchResult
