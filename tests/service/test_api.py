@@ -216,6 +216,8 @@ def test_bad_requests_are_4xx_json(client: TestClient, session: tuple[str, str, 
         ),
         ({"content": b"x" * 100, "headers": {"Content-Type": "application/octet-stream"}}, 400, "LS2D"),
         ({"content": b"hello", "headers": {"Content-Type": "text/plain"}}, 415, "application/json"),
+        ({"content": b"[" * 100_000, "headers": {"Content-Type": "application/json"}}, 400, "json"),
+        ({"json": good, "headers": {"X-Big": "a" * 20_000}}, 431, "headers"),
     ]
     for kwargs, status, text in cases:
         assert_json_error(

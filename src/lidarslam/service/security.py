@@ -26,13 +26,22 @@ async def send_json_error(send: Send, status: int, message: str, headers: dict[s
 
 
 class BodyLimitMiddleware:
-    """Refuses request bodies beyond ``max_bytes`` with 413 before the app sees them (memory stays bounded)."""
+    """Refuses request bodies beyond ``max_bytes`` with 413 before the app sees them (memory stays bounded), and
+    header blocks beyond ``max_header_bytes`` with 431."""
 
-    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
+    def __init__(self, app: ASGIApp, max_bytes: int, max_header_bytes: int = 16 * 1024) -> None:
         self.app = app
         self.max_bytes = max_bytes
+        self.max_header_bytes = max_header_bytes
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] == "http":
+            header_bytes = sum(len(k) + len(v) + 4 for k, v in scope.get("headers") or [])
+            if header_bytes > self.max_header_bytes:
+                await send_json_error(
+                    send, 431, f"request headers of {header_bytes} bytes exceed the limit of {self.max_header_bytes}"
+                )
+                return
         if scope["type"] != "http" or scope["method"] in ("GET", "HEAD", "OPTIONS"):
             await self.app(scope, receive, send)
             return
