@@ -222,7 +222,22 @@ def floor_note(result: MatchBenchResult) -> str:
     u = unsolved_fraction(result)
     if u is None:
         return ""
-    return f"\n\nPairs no method solves (within 5 cm / 1° of the reference): {100 * u:.1f} %."
+    return f"\n\nPairs no method solves (within 5 cm / 1° of the reference): {100 * u:.1f} %. " + worst_pairs(result)
+
+
+def worst_pairs(result: MatchBenchResult, n: int = 5) -> str:
+    """The features matcher's worst pairs by translation error, each with the best other method there."""
+    mine = sorted((r for r in result.records if r.method == "features"), key=lambda r: -(r.trans_err_m or 0.0))
+    items = []
+    for r in mine[:n]:
+        if r.success:
+            break
+        others = [o for o in result.records if (o.ref_index, o.cur_index) == (r.ref_index, r.cur_index)
+                  and o.method != "features"]  # fmt: skip
+        best = min(others, key=lambda o: o.trans_err_m or math.inf) if others else None
+        items.append(f"{r.ref_index}→{r.cur_index} {fmt(r.trans_err_m, 100, 1)} cm / {fmt(r.rot_err_deg, 1, 2)}°"
+                     + (f" (best: {best.method} {fmt(best.trans_err_m, 100, 1)} cm)" if best else ""))  # fmt: skip
+    return ("Features' worst pairs: " + "; ".join(items) + ".") if items else ""
 
 
 def trapezoid_section(seeds: Sequence[int], peers: dict[str, MatchFn]) -> tuple[str, list[TrapezoidResult]]:
