@@ -50,7 +50,7 @@ class CorrelativeConfig:
     """CSM settings (metres, radians)."""
 
     #: fine table cell, metres
-    resolution_m: float = 0.02
+    resolution_m: float = 0.03
     #: a reference too large for this many fine cells gets proportionally larger cells (and blur)
     max_table_cells: int = 4_000_000
     #: standard deviation of the likelihood blur around each reference point, metres
@@ -373,10 +373,11 @@ class CorrelativeMatcher:
             extent = 1.0 / max(float(np.linalg.norm(weakest / np.maximum(half, 1e-9))), 1e-9)
             covariance = covariance + (extent**2 / 3.0) * np.outer(weakest, weakest)
 
-        # normalised likelihood of the current points at the best discrete pose
-        values = self.field.values_at(lix[2] + ba, liy[2] + bc)
+        # normalised likelihood of the current points at the final pose (interpolated, so that
+        # the cell size does not cap it): 1 when every point lies on the reference
+        values = np.minimum(self.field.interpolate(T.apply(cur), with_gradient=False)[0], 0.0)
         base = math.exp(self.field.floor)
-        score = float(np.clip(np.mean((np.exp(values.astype(np.float64)) - base) / (1.0 - base)), 0.0, 1.0))
+        score = float(np.clip(np.mean((np.exp(values) - base) / (1.0 - base)), 0.0, 1.0))
 
         n_xy = math.ceil(wxy / res - 1e-9)
         at_edge = bool((n_xy > 0 and max(abs(ba), abs(bc)) >= n_xy) or (thetas.size > 1 and bt in (0, thetas.size - 1)))
