@@ -27,7 +27,7 @@ class RefineConfig:
     """Point refinement parameters (metres)."""
 
     iterations: int = 6
-    max_points: int = 400  # current returns used (an even stride through the scan)
+    max_points: int = 800  # current returns used (an even stride through the scan)
     gate_start_m: float = 0.5  # a return farther than this from its reference point is not matched ...
     gate_end_m: float = 0.3  # ... shrinking to this
     kernel_sigma: float = 1.5  # Cauchy kernel scale, in sigmas of the pair's range noise
