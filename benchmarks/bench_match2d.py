@@ -336,7 +336,7 @@ FIGURES = ROOT / "docs" / "figures"
 
 
 def write_figures(seed_log: Sequence[LaserScan] | None, bench: dict[str, MatchBenchResult],
-                  trap: TrapezoidResult) -> str:  # fmt: skip
+                  trap: TrapezoidResult, folder: Path = FIGURES) -> str:  # fmt: skip
     """The seed-like figures under docs/figures; returns the markdown that shows them."""
     from lidarslam.scan2d.features import extract_features
     from lidarslam.scan2d.matcher import match
@@ -348,14 +348,14 @@ def write_figures(seed_log: Sequence[LaserScan] | None, bench: dict[str, MatchBe
         truth = run_bench(seed_log, ref, 1, {}, start=61).records[0].T_initial
         result = match(seed_log[61], seed_log[62], method="features", initial=truth)
         shown = replace(result, details={**result.details, "initial": truth})
-        plot_match(seed_log[61], seed_log[62], shown, FIGURES / "match2d_pair.png",
+        plot_match(seed_log[61], seed_log[62], shown, folder / "match2d_pair.png",
                    ref_features=extract_features(seed_log[61]), cur_features=extract_features(seed_log[62]),
                    title=f"{label}, scans 61 and 62: features matcher")  # fmt: skip
         lines.append("![features match, scans 61/62](figures/match2d_pair.png)")
         if label in bench:
-            plot_benchmark(bench[label], FIGURES / "match2d_bench.png", title=f"{label}: errors and time per method")
+            plot_benchmark(bench[label], folder / "match2d_bench.png", title=f"{label}: errors and time per method")
             lines.append("![benchmark box plots](figures/match2d_bench.png)")
-    plot_trapezoid(trap, FIGURES / "match2d_trapezoid.png")
+    plot_trapezoid(trap, folder / "match2d_trapezoid.png")
     lines.append("![trapezoid: merged scans per method](figures/match2d_trapezoid.png)")
     return "\n\n" + "\n\n".join(lines)
 
@@ -380,6 +380,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=3, help="time each match N times, keep the fastest (default 3)")
     ap.add_argument("--quick", action="store_true", help="20 pairs, 2 trapezoid seeds, do not write the doc")
     ap.add_argument("--no-write", action="store_true", help="print the section instead of writing it")
+    ap.add_argument("--doc", type=Path, default=DOC, help="the markdown file whose section is rewritten")
     args = ap.parse_args(argv)
     if args.quick:
         args.pairs, args.sim_pairs, args.trapezoid_seeds, args.no_write, args.repeats = 20, 20, 2, True, 1
@@ -438,7 +439,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "intersected with its neighbours. `ground_truth` merges the scans at their exact poses: the floor "
         f"the sensor's 1 % range noise leaves.\n\n{text}"
     )
-    figures = "" if args.no_write else write_figures(first, bench, trap[0])
+    figures = "" if args.no_write else write_figures(first, bench, trap[0], args.doc.parent / "figures")
     parts.insert(0, "### Goals of issue 2\n\n" + goals(bench, trap, list(peers)) + figures)
     elapsed = time.perf_counter() - t_start
     stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
@@ -464,8 +465,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.no_write:
         print(body)
     else:
-        replace_section(DOC, body)
-        log(f"wrote {DOC}")
+        replace_section(args.doc, body)
+        log(f"wrote {args.doc}")
         print(body)
     return 0
 
