@@ -3,12 +3,13 @@
 For pair (i, j) the reference relative pose of the two lasers is
 ``T_ref_cur = inv(pose_i @ T_base_laser) @ (pose_j @ T_base_laser)``, where ``pose`` is the scans' reference
 pose (simulated ground truth, the SLAM-corrected poses of the radish logs) or their odometry when nothing
-better exists. Every method starts from the reference plus a seeded uniform offset of up to ``noise_xy_m``
-per axis and ``noise_theta_deg``, is timed with ``time.perf_counter`` around the whole call (feature
-extraction of both scans included), and is scored by its pose error (only when the reference is better
-than odometry) and by the seed's feature error (:mod:`lidarslam.eval.features`), computed the same way for
-every method. A method that raises a :class:`LidarSlamError` on a pair counts as a failure there and is
-scored at its initial guess.
+better exists; or the pairs and their relative poses come from a relations file (:func:`relation_pairs`,
+the Freiburg benchmark's mit-csail relations). Every method starts from the reference plus a seeded
+uniform offset of up to ``noise_xy_m`` per axis and ``noise_theta_deg``, is timed with
+``time.perf_counter`` around the whole call (feature extraction of both scans included), and is scored by
+its pose error (only when the reference is better than odometry) and by the seed's feature error
+(:mod:`lidarslam.eval.features`), computed the same way for every method. A method that raises a
+:class:`LidarSlamError` on a pair counts as a failure there and is scored at its initial guess.
 
 :func:`run_trapezoid` (in :mod:`lidarslam.eval.trapezoid`) is the seed's real-world experiment in
 simulation: ten RPLIDAR A2 scans of the trapezoidal platform, nine aligned to the first, the platform's edge
