@@ -167,7 +167,11 @@ def markdown(rows: list[Row], command: str) -> str:
         "",
         "mit-csail accuracy is the relation metric of Kümmerle et al. (2009) over the 1172 relations of "
         "`mit-csail.relations` (mean ± std of translational and rotational error); radish logs: ATE after SE(2) "
-        "alignment against their SLAM-corrected FLASER poses, paired by scan index (their stamps are 0 or coarse).",
+        "alignment against their SLAM-corrected FLASER poses, paired by scan index (their stamps are 0 or coarse). "
+        "Beware: the odometry fields of the radish-corrected logs hold the corrected poses too, so the pipeline's "
+        "odometry input there is the reference itself and their ATE measures how far scan matching moves away "
+        "from a perfect prior (and the closures); without that odometry the pipeline loses track on these sparse "
+        "logs (1-3 m between scans, no usable stamps for a motion model).",
         "",
         f"Command: `{command}`",
         "",

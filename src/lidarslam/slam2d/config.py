@@ -42,11 +42,15 @@ class FrontEndConfig:
     motion_sigma_xy_m: float = 0.2
     motion_sigma_theta_rad: float = 0.1
     use_odometry: bool = True
-    odom_max_step_m: float = 0.5
-    odom_max_step_rad: float = 0.35
+    odom_max_step_m: float = 0.3
+    odom_max_step_rad: float = 0.2
+    odom_max_speed_mps: float = 3.0
+    odom_max_turn_rate_rps: float = 1.5
     fallback_window_m: float = 0.6
     fallback_window_rad: float = 0.7
     fallback_resolution_m: float = 0.05
+    fallback_margin: float = 0.1
+    odometry_fallback_score: float = 0.2
     max_time_gap_s: float = 5.0
 
 

@@ -28,7 +28,8 @@ FloatArray = NDArray[np.float64]
 class TrackResult:
     """The world pose of one scan and how it was found.
 
-    method: "first", "map" (registration from the prediction) or "fallback" (after the correlative search).
+    method: "first", "map" (registration from the prediction), "fallback" (after the correlative search) or
+    "odometry" (no fit was good enough; the plausible odometry step is kept).
     odometry: "used", "jump" (implausible step, ignored), "absent".
     """
 
@@ -76,9 +77,11 @@ class FrontEnd:
         dt = stamp - self.last_stamp if self.last_stamp is not None else 0.0
         if odom is not None and self.last_odom is not None and self.config.use_odometry:
             step = self.last_odom.between(odom)
-            fast = step.translation_norm > self.config.odom_max_step_m
-            spin = abs(step.theta) > self.config.odom_max_step_rad
-            if not (fast or spin):
+            # A jump is a step both large and implausibly fast; without usable stamps no step is judged.
+            cfg = self.config
+            fast = step.translation_norm > cfg.odom_max_step_m and step.translation_norm > cfg.odom_max_speed_mps * dt
+            spin = abs(step.theta) > cfg.odom_max_step_rad and abs(step.theta) > cfg.odom_max_turn_rate_rps * dt
+            if dt <= 0.0 or not (fast or spin):
                 return self.last_pose @ step, "used", step.theta
             self.odometry_jumps += 1
             return self.last_pose @ step, "jump", step.theta
@@ -122,16 +125,22 @@ class FrontEnd:
                     match = second
         if match.score < cfg.min_inlier_fraction:
             window_rad = cfg.fallback_window_rad + (abs(odom_turn) if odom_status == "jump" else 0.0)
-            retry = self._fallback(points, predicted, window_rad)
-            if retry is not None and retry.score > match.score:
+            retry = self._fallback(points, predicted, window_rad, prior)
+            # A wide search finds some fit anywhere: it must beat the local one clearly.
+            if retry is not None and retry.score > match.score + cfg.fallback_margin:
                 match, method = retry, "fallback"
                 self.fallbacks += 1
+        pose = match.T_ref_cur
+        covariance = match.covariance
         if match.score < cfg.min_inlier_fraction:
             self.poor_matches += 1
-        pose = match.T_ref_cur
-        self.last_match_covariance = match.covariance
+            if odom_status == "used" and match.score < cfg.odometry_fallback_score:
+                # Nothing fits: the plausible odometry is the better estimate.
+                pose, method = predicted, "odometry"
+                covariance = np.diag([cfg.odom_sigma_xy_m**2, cfg.odom_sigma_xy_m**2, cfg.odom_sigma_theta_rad**2])
+        self.last_match_covariance = covariance
         self._advance(pose, stamp, odom)
-        return TrackResult(pose, match.covariance, match.score, method, odom_status, match)
+        return TrackResult(pose, covariance, match.score, method, odom_status, match)
 
     def _constant_velocity(self, stamp: float) -> SE2:
         assert self.last_pose is not None
@@ -152,8 +161,10 @@ class FrontEnd:
             tolerance=cfg.icp_tolerance,
         )
 
-    def _fallback(self, points: FloatArray, predicted: SE2, window_rad: float) -> MatchResult | None:
-        """Correlative search around the prediction, then point-to-line refinement without prior."""
+    def _fallback(
+        self, points: FloatArray, predicted: SE2, window_rad: float, prior: PosePrior | None
+    ) -> MatchResult | None:
+        """Correlative search around the prediction, then point-to-line refinement (with the same prior)."""
         assert self.local_map is not None
         cfg = self.config
         if self._grid is None:
@@ -163,7 +174,7 @@ class FrontEnd:
         )
         if found is None:
             return None
-        return self._register(points, found.T_map_query, None)
+        return self._register(points, found.T_map_query, prior)
 
     def _advance(self, pose: SE2, stamp: float, odom: SE2 | None) -> None:
         if self.last_pose is not None and self.last_stamp is not None and stamp > self.last_stamp:
