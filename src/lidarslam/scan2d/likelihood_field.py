@@ -90,16 +90,18 @@ class LikelihoodField:
     def table(self, width: int) -> NDArray[np.float32]:
         """Flat table whose cell c holds the maximum of the fine table over cells c .. c + width - 1."""
         if width not in self._tables:
-            if width & (width - 1) == 0:
-                # a power of two: double the previous level, max(T_w[c], T_w[c + w]) per axis
-                h = width // 2
-                half = self.table(h).reshape(self.shape)
-                rows = np.empty_like(half)
-                np.maximum(half[:-h], half[h:], out=rows[:-h])
-                rows[-h:] = half[-h:]
-                grid = np.empty_like(rows)
-                np.maximum(rows[:, :-h], rows[:, h:], out=grid[:, :-h])
-                grid[:, -h:] = rows[:, -h:]
+            # pool from the widest cached level that divides the width: with width = f * v,
+            # max over [c, c + w) = max over k < f of T_v[c + k v], per axis (no extra levels)
+            v = max(w for w in self._tables if width % w == 0)
+            if v < width and width // v <= 8:
+                f = width // v
+                src = self._tables[v].reshape(self.shape)
+                rows = src.copy()
+                for k in range(1, f):
+                    np.maximum(rows[: -k * v], src[k * v :], out=rows[: -k * v])
+                grid = rows.copy()
+                for k in range(1, f):
+                    np.maximum(grid[:, : -k * v], rows[:, k * v :], out=grid[:, : -k * v])
             else:
                 grid = maximum_filter1d(self.fine, size=width, axis=0, origin=-(width // 2), mode="nearest")
                 grid = maximum_filter1d(grid, size=width, axis=1, origin=-(width // 2), mode="nearest")
