@@ -84,10 +84,11 @@ class Slam2D:
         self.metrics = Slam2DMetrics()
         self.graph_version = 0
         self._skipped_stamps: list[int] = []  # scans whose stamp did not increase
+        self._skipped_before_start: list[int] = []  # scans too sparse to start the map
 
     # ---------------------------------------------------------------- the story
     def add_scan(self, scan: LaserScan) -> SE2:
-        """Track one scan and return its world pose ``T_world_base`` (before later optimisation)."""
+        """Track one scan and return its world pose ``T_world_base`` (later closures may still move it)."""
         index = self.metrics.scans_in
         self.metrics.scans_in += 1
         self._check_stamp(scan.stamp, index)
@@ -97,7 +98,8 @@ class Slam2D:
         points = scan_points(scan, cfg.min_range_m, cfg.max_range_m)
         thin = points[voxel_downsample(points, cfg.scan_voxel_m)]
         if thin.shape[0] < cfg.min_points and not self.keyframes:
-            self.metrics.warnings.append(f"scan {index}: {thin.shape[0]} usable returns, skipped before first keyframe")
+            # Nothing to anchor the map yet: the scan gets no pose (counted in a warning by finish()).
+            self._skipped_before_start.append(index)
             return SE2.identity()
         if thin.shape[0] < cfg.min_points:
             self._warn_once("few_points", f"scan {index}: only {thin.shape[0]} usable returns; pose from prediction")
@@ -131,8 +133,18 @@ class Slam2D:
                 f"[stamps] {len(self._skipped_stamps)} scans have a stamp not after their predecessor's "
                 f"(first: {self._skipped_stamps[:10]}); they were used, the trajectory is stamped by scan index"
             )
+        if self._skipped_before_start and not any(w.startswith("[start]") for w in self.metrics.warnings):
+            self.metrics.warnings.append(
+                f"[start] {len(self._skipped_before_start)} scans before the first usable one were skipped and have "
+                f"no pose (first: {self._skipped_before_start[:10]}); fewer than "
+                f"{self.config.frontend.min_points} usable returns each"
+            )
         if not self.keyframes:
-            raise SlamError("no usable scans: no scan had enough valid returns to start the map")
+            raise SlamError(
+                f"no usable scans: none of the {self.metrics.scans_in} scans had "
+                f"{self.config.frontend.min_points} valid returns within "
+                f"[{self.config.frontend.min_range_m}, {self.config.frontend.max_range_m}] m to start the map"
+            )
 
     # ---------------------------------------------------------------- steps
     def _check_stamp(self, stamp: float, index: int) -> None:
