@@ -124,11 +124,30 @@ def scale_intrinsics(K: NDArray[np.float64], sx: float, sy: float) -> NDArray[np
 
 @dataclass(frozen=True, eq=False)
 class ImuSamples:
-    """Inertial samples: stamps (N,) s, accel (N, 3) m/s², gyro (N, 3) rad/s, in the device's IMU frame."""
+    """Inertial samples: stamps (N,) s, accel (N, 3) m/s², gyro (N, 3) rad/s, in the device's IMU frame.
+
+    R_camera_imu: (3, 3) rotation taking IMU-frame vectors into the depth camera's (OpenCV) frame.
+    """
 
     stamps: NDArray[np.float64]
     accel: NDArray[np.float64]
     gyro: NDArray[np.float64]
+    R_camera_imu: NDArray[np.float64] = field(default_factory=lambda: np.eye(3))
+
+    def rotation_between(self, t0: float, t1: float) -> NDArray[np.float64] | None:
+        """R_cam0_cam1: the camera's rotation from t0 to t1 integrated from the gyro, or None without samples."""
+        from scipy.spatial.transform import Rotation
+
+        if t1 <= t0 or len(self.stamps) < 2 or t0 < self.stamps[0] or t1 > self.stamps[-1]:
+            return None
+        inside = (self.stamps > t0) & (self.stamps < t1)
+        times = np.concatenate([[t0], self.stamps[inside], [t1]])
+        rates = np.stack([np.interp(times, self.stamps, self.gyro[:, k]) for k in range(3)], axis=1)
+        mid = 0.5 * (rates[1:] + rates[:-1]) * np.diff(times)[:, None]
+        R = np.eye(3)
+        for step in mid:
+            R = R @ Rotation.from_rotvec(step).as_matrix()
+        return np.asarray(self.R_camera_imu @ R @ self.R_camera_imu.T, dtype=np.float64)
 
     def __post_init__(self) -> None:
         n = len(self.stamps)

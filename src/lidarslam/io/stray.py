@@ -26,6 +26,10 @@ from lidarslam.geometry.se3 import matrix_from_quaternion
 from lidarslam.geometry.trajectory import Trajectory
 from lidarslam.io._depth_common import read_depth_png_mm, read_matrix_txt, read_numeric_csv, read_png
 
+#: The IMU axes in the depth camera's (OpenCV) frame for Stray's landscape captures: x_cam = -y_imu,
+#: y_cam = -x_imu, z_cam = -z_imu (the back camera faces away from the screen's normal).
+STRAY_R_CAMERA_IMU = np.array([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+
 #: Resolution of the colour stream that camera_matrix.csv refers to.
 STRAY_COLOR_SIZE = (1920, 1440)
 
@@ -38,7 +42,7 @@ def is_stray(path: Path) -> bool:
 def read_imu_csv(path: Path) -> ImuSamples:
     """Stray's imu.csv: (N,) stamps, accel (N, 3) m/s², gyro (N, 3) rad/s."""
     table = read_numeric_csv(path, columns=7)
-    return ImuSamples(table[:, 0].copy(), table[:, 1:4].copy(), table[:, 4:7].copy())
+    return ImuSamples(table[:, 0].copy(), table[:, 1:4].copy(), table[:, 4:7].copy(), STRAY_R_CAMERA_IMU.copy())
 
 
 def read_stray(path: str | Path, *, color_size: tuple[int, int] = STRAY_COLOR_SIZE) -> Capture:

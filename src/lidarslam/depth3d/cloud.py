@@ -1,0 +1,47 @@
+"""Point-cloud steps of the 3D pipeline: voxel downsampling, the voxel-hashed map, outlier removal.
+
+Pure numpy/scipy, deterministic: the same points give the same result in the same order.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+
+def voxel_downsample(points: NDArray[np.float64], voxel_m: float) -> NDArray[np.float64]:
+    """Average the points of each voxel (edge ``voxel_m`` metres): (M, 3), voxels in lexicographic key order."""
+    if len(points) == 0 or voxel_m <= 0:
+        return np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    keys = np.floor(points / voxel_m).astype(np.int64)
+    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    sums = np.zeros((counts.size, 3))
+    np.add.at(sums, inverse, points)
+    return sums / counts[:, None]
+
+
+def statistical_outlier_mask(points: NDArray[np.float64], *, neighbors: int = 16, std_ratio: float = 2.0) -> NDArray[np.bool_]:
+    """Keep points whose mean distance to ``neighbors`` nearest points is within mean + std_ratio * std."""
+    if len(points) <= neighbors:
+        return np.ones(len(points), dtype=bool)
+    dist, _ = cKDTree(points).query(points, k=neighbors + 1)
+    mean_d = dist[:, 1:].mean(axis=1)
+    return np.asarray(mean_d <= mean_d.mean() + std_ratio * mean_d.std())
+
+
+def radius_outlier_mask(points: NDArray[np.float64], *, radius_m: float = 0.05, min_neighbors: int = 4) -> NDArray[np.bool_]:
+    """Keep points with at least ``min_neighbors`` other points within ``radius_m``."""
+    if len(points) == 0:
+        return np.ones(0, dtype=bool)
+    counts = cKDTree(points).query_ball_point(points, r=radius_m, return_length=True)
+    return np.asarray(counts - 1 >= min_neighbors)
+
+
+def overlap_fraction(a: NDArray[np.float64], b: NDArray[np.float64], *, radius_m: float) -> float:
+    """Fraction of ``a``'s points with a neighbour of ``b`` within ``radius_m``."""
+    if len(a) == 0 or len(b) == 0:
+        return 0.0
+    d, _ = cKDTree(b).query(a, k=1, distance_upper_bound=radius_m)
+    return float(np.mean(np.isfinite(d)))

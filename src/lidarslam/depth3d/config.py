@@ -1,0 +1,160 @@
+"""Configuration of the 3D mapper: one frozen dataclass per stage under :class:`MapperConfig`.
+
+Defaults work on real iPhone LiDAR and Kinect frames without per-capture tuning. ``config_from_dict``
+builds a config from a JSON/TOML mapping (unknown keys are errors); ``config_to_dict`` is its inverse.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from lidarslam.depth3d.registration import BACKENDS, RegistrationConfig
+from lidarslam.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class PreprocessConfig:
+    """Which pixels become points. stride 0 picks one so that frames are about 256 px wide."""
+
+    min_confidence: int = 1
+    min_depth_m: float = 0.1
+    max_depth_m: float = 4.0
+    stride: int = 0
+    voxel_m: float = 0.03
+    min_points: int = 300
+
+
+@dataclass(frozen=True)
+class MotionConfig:
+    """Constant-velocity prediction from the poses of the last ``velocity_window_s``, scaled by ``damping``;
+    with ``use_gyro`` and IMU samples, the rotation comes from the integrated gyro instead."""
+
+    velocity_window_s: float = 0.1
+    damping: float = 0.5
+    use_gyro: bool = True
+
+
+@dataclass(frozen=True)
+class TrackingConfig:
+    """When a registration is trusted; a failed one triggers re-localisation, then the prediction is kept."""
+
+    min_fitness: float = 0.5
+    max_correction_m: float = 0.25
+    max_correction_deg: float = 20.0
+    relocalize_keyframes: int = 30
+    relocalize_correspondence_m: float = 0.3
+
+
+@dataclass(frozen=True)
+class KeyframeConfig:
+    """A new keyframe after this much motion; the local map is the last ``local_map_size`` keyframes."""
+
+    translation_m: float = 0.08
+    rotation_deg: float = 6.0
+    local_map_size: int = 12
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Loop candidates: keyframes ``min_keyframe_gap`` back, within ``radius_m``, viewing within ``max_angle_deg``,
+    overlapping by ``min_overlap``; accepted when ICP reaches ``min_fitness``."""
+
+    enabled: bool = True
+    radius_m: float = 0.8
+    max_angle_deg: float = 45.0
+    min_keyframe_gap: int = 15
+    min_overlap: float = 0.3
+    min_fitness: float = 0.75
+    max_correction_m: float = 0.3
+    odometry_sigma_m: float = 0.01
+    odometry_sigma_rad: float = 0.01
+    loop_sigma_m: float = 0.01
+    loop_sigma_rad: float = 0.01
+
+
+@dataclass(frozen=True)
+class MapConfig:
+    """The voxel-hashed global map, its outlier filters and the TSDF mesh."""
+
+    voxel_m: float = 0.02
+    sor_neighbors: int = 16
+    sor_std_ratio: float = 2.0
+    radius_m: float = 0.05
+    radius_min_neighbors: int = 4
+    tsdf_voxel_m: float = 0.02
+    tsdf_truncation_m: float = 0.08
+
+
+@dataclass(frozen=True)
+class SeedConfig:
+    """The seed replica: Open3D point-to-point ICP of each frame against the whole global map,
+    statistical outlier removal and downsampling of the map every ``filter_every`` frames."""
+
+    max_correspondence_m: float = 0.05
+    filter_every: int = 10
+    sor_neighbors: int = 20
+    sor_std_ratio: float = 2.0
+    map_voxel_m: float = 0.02
+
+
+@dataclass(frozen=True)
+class MapperConfig:
+    """mode: "default" (frame-to-local-map, loop closure, pose graph) or "seed" (the paper's pipeline)."""
+
+    mode: str = "default"
+    preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
+    registration: RegistrationConfig = field(default_factory=RegistrationConfig)
+    motion: MotionConfig = field(default_factory=MotionConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
+    loop: LoopConfig = field(default_factory=LoopConfig)
+    map: MapConfig = field(default_factory=MapConfig)
+    seed: SeedConfig = field(default_factory=SeedConfig)
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("default", "seed"):
+            raise ConfigError(f"mapper mode must be 'default' or 'seed', got '{self.mode}'")
+        if self.registration.backend not in BACKENDS:
+            raise ConfigError(f"registration.backend must be one of {', '.join(BACKENDS)}, got '{self.registration.backend}'")
+        if self.preprocess.voxel_m <= 0 or self.map.voxel_m <= 0:
+            raise ConfigError("preprocess.voxel_m and map.voxel_m must be positive")
+
+
+def for_backend(name: str, base: MapperConfig | None = None) -> MapperConfig:
+    """A config for a CLI back end name: a registration back end, or "seed" for the seed replica."""
+    base = base or MapperConfig()
+    if name == "seed":
+        return dataclasses.replace(base, mode="seed")
+    if name not in BACKENDS:
+        raise ConfigError(f"unknown backend '{name}' (known: seed, {', '.join(BACKENDS)})")
+    return dataclasses.replace(base, mode="default", registration=dataclasses.replace(base.registration, backend=name))
+
+
+def _build(cls: Any, data: dict[str, Any], where: str) -> Any:
+    if not isinstance(data, dict):
+        raise ConfigError(f"config section '{where}' must be a table/object, got {type(data).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    kwargs: dict[str, Any] = {}
+    for key, value in data.items():
+        if key not in fields:
+            raise ConfigError(f"unknown config key '{where}.{key}' (known: {', '.join(fields)})")
+        sub = getattr(cls, "__dataclass_fields__")[key].default_factory
+        if dataclasses.is_dataclass(sub) or (callable(sub) and dataclasses.is_dataclass(sub)):
+            kwargs[key] = _build(sub, value, f"{where}.{key}")
+        else:
+            kwargs[key] = value
+    try:
+        return cls(**kwargs)
+    except TypeError as err:
+        raise ConfigError(f"config section '{where}': {err}") from err
+
+
+def config_from_dict(data: dict[str, Any]) -> MapperConfig:
+    """A MapperConfig from nested mappings; missing keys keep their defaults."""
+    return _build(MapperConfig, data, "mapper")  # type: ignore[no-any-return]
+
+
+def config_to_dict(config: MapperConfig) -> dict[str, Any]:
+    return dataclasses.asdict(config)

@@ -1,0 +1,402 @@
+"""The 3D depth mapper: depth frames in, camera poses, a global map and a mesh out.
+
+``Mapper3D.add_frame`` reads like KISS-ICP's loop (Vizzo et al. 2023): preprocess the frame, predict its
+pose, register it against the local map of recent keyframes, check the result, keep a keyframe now and
+then and close loops on it in a GTSAM pose graph. ``mode="seed"`` replays the seed pipeline instead
+(Kazan, "Indoor SLAM using ICP and an iPhone": point-to-point ICP of every frame against the global map,
+statistical outlier removal and downsampling of the map).
+
+State is numpy and plain python only, so a mapper pickles and the copy continues to the identical result;
+small_gicp/Open3D handles are rebuilt lazily. The device poses of the frames are never read.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
+
+from lidarslam.depth3d import cloud
+from lidarslam.depth3d.config import MapperConfig
+from lidarslam.depth3d.frame import DepthFrame, ImuSamples
+from lidarslam.depth3d.pose_graph import Edge, optimize_pose_graph
+from lidarslam.depth3d.registration import Prepared, Registration, RegistrationResult, make_registration
+from lidarslam.errors import DepthError
+from lidarslam.geometry.se3 import rotation_angle, se3_inverse, transform_points_3d
+from lidarslam.geometry.trajectory import Trajectory
+
+
+@dataclass(eq=False)
+class Keyframe:
+    """A keyframe: its frame, tracking points (camera frame), map points (camera frame), depth for the TSDF."""
+
+    frame_index: int
+    stamp: float
+    T_world_camera: NDArray[np.float64]
+    points: NDArray[np.float64]
+    map_points: NDArray[np.float64]
+    depth: NDArray[np.float32]
+    K: NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class MapperStats:
+    frames: int
+    keyframes: int
+    lost_frames: int
+    skipped_frames: int
+    relocalized_frames: int
+    loop_closures: int
+    skipped: tuple[str, ...] = ()
+
+
+@dataclass(eq=False)
+class _Native:
+    """Handles rebuilt on demand, never pickled."""
+
+    registration: Registration | None = None
+    local_map: Prepared | None = None
+    local_map_key: tuple[int, ...] = ()
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def se3_log(T: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(6,) rotation vector (rad) then translation (m); a first-order log, fine for small motions."""
+    return np.concatenate([Rotation.from_matrix(T[:3, :3]).as_rotvec(), T[:3, 3]])
+
+
+def se3_exp(xi: NDArray[np.float64]) -> NDArray[np.float64]:
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(xi[:3]).as_matrix()
+    T[:3, 3] = xi[3:]
+    return T
+
+
+class Mapper3D:
+    """Incremental 3D mapping of depth frames. ``add_frame(frame) -> T_world_camera (4, 4)``.
+
+    imu: optional gyro samples for the rotation prior (the frames' device poses are never used).
+    """
+
+    def __init__(self, config: MapperConfig | None = None, *, imu: ImuSamples | None = None) -> None:
+        self.config = config or MapperConfig()
+        self.imu = imu
+        self.stamps: list[float] = []
+        self.frame_indices: list[int] = []
+        self.anchors: list[int] = []  # keyframe each frame is expressed in
+        self.T_anchor_frame: list[NDArray[np.float64]] = []
+        self.lost: list[bool] = []
+        self.relocalized = 0
+        self.skipped: list[str] = []
+        self.keyframes: list[Keyframe] = []
+        self.edges: list[Edge] = []
+        self.loops = 0
+        self.velocity = np.zeros(6)
+        self.seed_map = np.zeros((0, 3))
+        self.seed_poses: list[NDArray[np.float64]] = []
+        self._native = _Native()
+
+    # -- pickling: drop the native handles ---------------------------------------------------------
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_native"] = None
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._native = _Native()
+
+    # -- the main loop ----------------------------------------------------------------------------
+    def add_frame(self, frame: DepthFrame) -> NDArray[np.float64]:
+        """Track one frame and update the map; returns its estimated T_world_camera (4, 4)."""
+        if self.stamps and frame.stamp <= self.stamps[-1]:
+            raise DepthError(f"depth frame {frame.index}: stamp {frame.stamp} does not follow {self.stamps[-1]}")
+        if self.config.mode == "seed":
+            return self._add_frame_seed(frame)
+        points = self._preprocess(frame)  # confidence and range filter, voxel downsample
+        if len(points) < self.config.preprocess.min_points:  # too little to register: keep the prediction
+            return self._skip(frame, f"frame {frame.index}: {len(points)} valid points")
+        if not self.keyframes:  # the first frame defines the world
+            self._record(frame, np.eye(4), lost=False)
+            self._add_keyframe(frame, points, np.eye(4))
+            return np.eye(4)
+        T_pred = self._predict(frame.stamp)  # constant velocity, gyro rotation
+        result = self._register_local(points, T_pred)  # frame to local map
+        T, lost = result.T_target_source, False
+        if not self._trusted(result, T_pred):  # lost: re-localise against more of the map
+            retry = self._relocalize(points, T_pred)
+            if retry is not None and self._trusted(retry, T_pred, relaxed=True):
+                T = retry.T_target_source
+                self.relocalized += 1
+            else:
+                T, lost = T_pred, True
+        self._update_velocity(self._pose(len(self.stamps) - 1), T, frame.stamp - self.stamps[-1], lost=lost)
+        self._record(frame, T, lost=lost)
+        if not lost and self._is_keyframe(T):
+            self._add_keyframe(frame, points, T)
+            self._close_loop()  # verified loop edge, pose graph, map rebuilt from optimised poses
+        return T
+
+    # -- steps ------------------------------------------------------------------------------------
+    def _stride(self, frame: DepthFrame) -> int:
+        s = self.config.preprocess.stride
+        return s if s > 0 else max(1, round(frame.shape[1] / 256))
+
+    def _preprocess(self, frame: DepthFrame) -> NDArray[np.float64]:
+        c = self.config.preprocess
+        pts = frame.points(min_confidence=c.min_confidence, min_depth_m=c.min_depth_m, max_depth_m=c.max_depth_m,
+                           stride=self._stride(frame))
+        return cloud.voxel_downsample(pts, c.voxel_m)
+
+    def _pose(self, k: int) -> NDArray[np.float64]:
+        return self.keyframes[self.anchors[k]].T_world_camera @ self.T_anchor_frame[k]
+
+    def _predict(self, stamp: float) -> NDArray[np.float64]:
+        c = self.config.motion
+        dt = stamp - self.stamps[-1]
+        T_step = se3_exp(c.damping * self.velocity * dt)
+        if c.use_gyro and self.imu is not None:
+            R = self.imu.rotation_between(self.stamps[-1], stamp)
+            if R is not None:
+                T_step[:3, :3] = R
+        return self._pose(len(self.stamps) - 1) @ T_step
+
+    def _update_velocity(self, T_prev: NDArray[np.float64], T: NDArray[np.float64], dt: float, *, lost: bool) -> None:
+        """Exponential average of the body velocity (6,) per second with time constant velocity_window_s;
+        decays while lost so that a lost stretch coasts to a stop instead of running away."""
+        if lost or dt <= 0:
+            self.velocity = 0.5 * self.velocity
+            return
+        alpha = dt / (self.config.motion.velocity_window_s + dt)
+        self.velocity = (1 - alpha) * self.velocity + alpha * se3_log(se3_inverse(T_prev) @ T) / dt
+
+    def _registration(self) -> Registration:
+        if self._native.registration is None:
+            self._native.registration = make_registration(self.config.registration)
+        return self._native.registration
+
+    def _target(self, keyframe_ids: list[int]) -> Prepared:
+        pts = np.vstack([transform_points_3d(self.keyframes[i].T_world_camera, self.keyframes[i].points)
+                         for i in keyframe_ids])
+        return self._registration().prepare(cloud.voxel_downsample(pts, self.config.preprocess.voxel_m), as_target=True)
+
+    def _register_local(self, points: NDArray[np.float64], T_pred: NDArray[np.float64]) -> RegistrationResult:
+        ids = list(range(max(0, len(self.keyframes) - self.config.keyframes.local_map_size), len(self.keyframes)))
+        key = tuple(ids)
+        if self._native.local_map is None or self._native.local_map_key != key:
+            self._native.local_map = self._target(ids)
+            self._native.local_map_key = key
+        reg = self._registration()
+        res = reg.align(self._native.local_map, reg.prepare(points, as_target=False), T_pred)
+        self._native.extra["last"] = res
+        return res
+
+    def _trusted(self, result: RegistrationResult, T_pred: NDArray[np.float64], *, relaxed: bool = False) -> bool:
+        c = self.config.tracking
+        delta = se3_inverse(T_pred) @ result.T_target_source
+        scale = 2.0 if relaxed else 1.0
+        return bool(
+            np.all(np.isfinite(result.T_target_source))
+            and result.fitness >= c.min_fitness
+            and np.linalg.norm(delta[:3, 3]) <= c.max_correction_m * scale
+            and np.degrees(rotation_angle(delta[:3, :3])) <= c.max_correction_deg * scale
+        )
+
+    def _relocalize(self, points: NDArray[np.float64], T_pred: NDArray[np.float64]) -> RegistrationResult | None:
+        """Register against the keyframes nearest the prediction, with a wider correspondence radius."""
+        c = self.config.tracking
+        positions = np.array([kf.T_world_camera[:3, 3] for kf in self.keyframes])
+        order = np.argsort(np.linalg.norm(positions - T_pred[:3, 3], axis=1), kind="stable")
+        ids = sorted(int(i) for i in order[: c.relocalize_keyframes])
+        target = self._target(ids)
+        reg = self._registration()
+        source = reg.prepare(points, as_target=False)
+        from dataclasses import replace
+
+        from lidarslam.depth3d.registration import make_registration as make
+
+        wide = make(replace(self.config.registration, max_correspondence_m=c.relocalize_correspondence_m))
+        coarse = wide.align(wide.prepare(target.points, as_target=True), wide.prepare(points, as_target=False), T_pred)
+        return reg.align(target, source, coarse.T_target_source)
+
+    def _record(self, frame: DepthFrame, T: NDArray[np.float64], *, lost: bool) -> None:
+        anchor = len(self.keyframes) - 1 if self.keyframes else 0
+        T_anchor = self.keyframes[anchor].T_world_camera if self.keyframes else np.eye(4)
+        self.stamps.append(frame.stamp)
+        self.frame_indices.append(frame.index)
+        self.anchors.append(anchor)
+        self.T_anchor_frame.append(se3_inverse(T_anchor) @ T)
+        self.lost.append(lost)
+
+    def _skip(self, frame: DepthFrame, reason: str) -> NDArray[np.float64]:
+        self.skipped.append(reason)
+        if not self.keyframes:
+            return np.eye(4)
+        T = self._predict(frame.stamp)
+        self._update_velocity(T, T, 0.0, lost=True)
+        self._record(frame, T, lost=True)
+        return T
+
+    def _is_keyframe(self, T: NDArray[np.float64]) -> bool:
+        c = self.config.keyframes
+        delta = se3_inverse(self.keyframes[-1].T_world_camera) @ T
+        return bool(np.linalg.norm(delta[:3, 3]) >= c.translation_m
+                    or np.degrees(rotation_angle(delta[:3, :3])) >= c.rotation_deg)
+
+    def _add_keyframe(self, frame: DepthFrame, points: NDArray[np.float64], T: NDArray[np.float64]) -> None:
+        c = self.config.preprocess
+        stride = self._stride(frame)
+        dense = frame.points(min_confidence=c.min_confidence, min_depth_m=c.min_depth_m, max_depth_m=c.max_depth_m,
+                             stride=stride)
+        mask = frame.valid_mask(min_confidence=c.min_confidence, min_depth_m=c.min_depth_m,
+                                max_depth_m=c.max_depth_m, stride=stride)
+        depth = np.where(mask, frame.depth[::stride, ::stride], 0.0).astype(np.float32)
+        K = frame.K.copy()
+        K[:2, :] /= stride
+        if self.keyframes:
+            prev = len(self.keyframes) - 1
+            self.edges.append(self._odometry_edge(prev, len(self.keyframes), self.keyframes[prev].T_world_camera, T))
+        self.keyframes.append(Keyframe(frame.index, frame.stamp, T.copy(), points,
+                                       cloud.voxel_downsample(dense, self.config.map.voxel_m), depth, K))
+        # this frame is the new keyframe's origin
+        if self.anchors and self.frame_indices[-1] == frame.index:
+            self.anchors[-1] = len(self.keyframes) - 1
+            self.T_anchor_frame[-1] = np.eye(4)
+
+    def _odometry_edge(self, i: int, j: int, T_i: NDArray[np.float64], T_j: NDArray[np.float64]) -> Edge:
+        c = self.config.loop
+        sig = np.array([c.odometry_sigma_rad] * 3 + [c.odometry_sigma_m] * 3)
+        return Edge(i, j, se3_inverse(T_i) @ T_j, sig)
+
+    def _close_loop(self) -> None:
+        """Try the current keyframe against old ones near it; on a verified loop, optimise the graph."""
+        c = self.config.loop
+        k = len(self.keyframes) - 1
+        if not c.enabled or k < c.min_keyframe_gap:
+            return
+        cur = self.keyframes[k]
+        candidates = []
+        for j in range(k - c.min_keyframe_gap + 1):
+            old = self.keyframes[j]
+            dist = float(np.linalg.norm(old.T_world_camera[:3, 3] - cur.T_world_camera[:3, 3]))
+            view = np.degrees(np.arccos(np.clip(old.T_world_camera[:3, 2] @ cur.T_world_camera[:3, 2], -1, 1)))
+            if dist <= c.radius_m and view <= c.max_angle_deg:
+                candidates.append((dist, j))
+        for _, j in sorted(candidates)[:2]:
+            ids = [i for i in range(j - 2, j + 3) if 0 <= i <= k - c.min_keyframe_gap]
+            target = self._target(ids)
+            guess = se3_inverse(self.keyframes[j].T_world_camera) @ cur.T_world_camera
+            in_world = transform_points_3d(cur.T_world_camera, cur.points)
+            if cloud.overlap_fraction(in_world, target.points, radius_m=0.1) < c.min_overlap:
+                continue
+            reg = self._registration()
+            res = reg.align(target, reg.prepare(cur.points, as_target=False), cur.T_world_camera)
+            correction = se3_inverse(cur.T_world_camera) @ res.T_target_source
+            if res.fitness < c.min_fitness or np.linalg.norm(correction[:3, 3]) > c.max_correction_m:
+                continue
+            T_j_k = se3_inverse(self.keyframes[j].T_world_camera) @ res.T_target_source
+            del guess
+            sig = np.array([c.loop_sigma_rad] * 3 + [c.loop_sigma_m] * 3)
+            self.edges.append(Edge(j, k, T_j_k, sig, loop=True))
+            self.loops += 1
+            self._optimize()
+            return
+
+    def _optimize(self) -> None:
+        poses = np.stack([kf.T_world_camera for kf in self.keyframes])
+        optimised = optimize_pose_graph(poses, self.edges)
+        for kf, T in zip(self.keyframes, optimised, strict=True):
+            kf.T_world_camera = T
+        self._native.local_map = None  # the local map is rebuilt from the optimised poses
+
+    # -- the seed replica -------------------------------------------------------------------------
+    def _add_frame_seed(self, frame: DepthFrame) -> NDArray[np.float64]:
+        import open3d as o3d
+
+        c, p = self.config.seed, self.config.preprocess
+        pts = frame.points(min_confidence=p.min_confidence, min_depth_m=p.min_depth_m, max_depth_m=p.max_depth_m,
+                           stride=self._stride(frame))
+        pts = cloud.voxel_downsample(pts, c.map_voxel_m)
+        if len(pts) < p.min_points:
+            self.skipped.append(f"frame {frame.index}: {len(pts)} valid points")
+            T = self.seed_poses[-1] if self.seed_poses else np.eye(4)
+            self._record_seed(frame, T, lost=bool(self.seed_poses))
+            return T
+        if not self.seed_poses:
+            T = np.eye(4)
+        else:
+            reg = o3d.pipelines.registration
+            target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.seed_map))
+            source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+            res = reg.registration_icp(source, target, c.max_correspondence_m, self.seed_poses[-1],
+                                       reg.TransformationEstimationPointToPoint(),
+                                       reg.ICPConvergenceCriteria(max_iteration=self.config.registration.max_iterations))
+            T = np.array(res.transformation)
+        self.seed_map = np.vstack([self.seed_map, transform_points_3d(T, pts)])
+        if len(self.seed_poses) % c.filter_every == 0:
+            pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.seed_map))
+            pcd, _ = pcd.remove_statistical_outlier(c.sor_neighbors, c.sor_std_ratio)
+            pcd = pcd.voxel_down_sample(c.map_voxel_m)
+            self.seed_map = np.asarray(pcd.points).copy()
+        self._record_seed(frame, T, lost=False)
+        return T
+
+    def _record_seed(self, frame: DepthFrame, T: NDArray[np.float64], *, lost: bool) -> None:
+        self.seed_poses.append(T.copy())
+        self.stamps.append(frame.stamp)
+        self.frame_indices.append(frame.index)
+        self.lost.append(lost)
+
+    # -- results ----------------------------------------------------------------------------------
+    def trajectory(self) -> Trajectory:
+        """T_world_camera of every tracked frame, at the frames' own stamps (optimised keyframes applied)."""
+        if self.config.mode == "seed":
+            poses = np.stack(self.seed_poses) if self.seed_poses else np.zeros((0, 4, 4))
+        else:
+            poses = np.stack([self._pose(k) for k in range(len(self.stamps))]) if self.stamps else np.zeros((0, 4, 4))
+        return Trajectory(np.array(self.stamps, dtype=np.float64), poses)
+
+    def stats(self) -> MapperStats:
+        return MapperStats(len(self.stamps), len(self.keyframes), int(sum(self.lost)), len(self.skipped),
+                           self.relocalized, self.loops, tuple(self.skipped))
+
+    def map_points(self, *, filtered: bool = True) -> NDArray[np.float64]:
+        """The global map (M, 3) metres: keyframe points at their optimised poses, averaged per voxel,
+        then statistical and radius outlier removal (``filtered``)."""
+        c = self.config.map
+        if self.config.mode == "seed":
+            return self.seed_map.copy()
+        if not self.keyframes:
+            return np.zeros((0, 3))
+        pts = np.vstack([transform_points_3d(kf.T_world_camera, kf.map_points) for kf in self.keyframes])
+        pts = cloud.voxel_downsample(pts, c.voxel_m)
+        if filtered:
+            pts = pts[cloud.statistical_outlier_mask(pts, neighbors=c.sor_neighbors, std_ratio=c.sor_std_ratio)]
+            pts = pts[cloud.radius_outlier_mask(pts, radius_m=c.radius_m, min_neighbors=c.radius_min_neighbors)]
+        return pts
+
+    def mesh(self) -> Any:
+        """A TSDF mesh (open3d TriangleMesh) fused from the keyframes' depth at their optimised poses."""
+        import open3d as o3d
+
+        if self.config.mode == "seed" or not self.keyframes:
+            raise DepthError("a TSDF mesh needs keyframes: run the default mode on at least one frame")
+        c = self.config.map
+        volume = o3d.pipelines.integration.ScalableTSDFVolume(
+            voxel_length=c.tsdf_voxel_m, sdf_trunc=c.tsdf_truncation_m,
+            color_type=o3d.pipelines.integration.TSDFVolumeColorType.NoColor)
+        for kf in self.keyframes:
+            h, w = kf.depth.shape
+            intr = o3d.camera.PinholeCameraIntrinsic(w, h, kf.K[0, 0], kf.K[1, 1], kf.K[0, 2], kf.K[1, 2])
+            depth = o3d.geometry.Image(np.ascontiguousarray(kf.depth))
+            color = o3d.geometry.Image(np.zeros((h, w, 3), dtype=np.uint8))
+            rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
+                color, depth, depth_scale=1.0, depth_trunc=self.config.preprocess.max_depth_m,
+                convert_rgb_to_intensity=False)
+            volume.integrate(rgbd, intr, se3_inverse(kf.T_world_camera))
+        mesh = volume.extract_triangle_mesh()
+        mesh.compute_vertex_normals()
+        return mesh

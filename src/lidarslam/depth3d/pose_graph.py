@@ -1,0 +1,55 @@
+"""A GTSAM ``Pose3`` pose graph over keyframes: odometry edges, verified loop edges, robust loops.
+
+State stays in numpy (picklable); the gtsam graph is built on each ``optimize()`` call.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from lidarslam.errors import DepthError
+from lidarslam.geometry.se3 import se3_inverse
+
+
+@dataclass(frozen=True)
+class Edge:
+    """T_i_j: pose of node j in node i's frame; sigmas (6,) rotation rad then translation m."""
+
+    i: int
+    j: int
+    T_i_j: NDArray[np.float64]
+    sigmas: NDArray[np.float64]
+    loop: bool = False
+
+
+def optimize_pose_graph(poses: NDArray[np.float64], edges: list[Edge], *, huber_k: float = 1.345,
+                        iterations: int = 50) -> NDArray[np.float64]:
+    """Optimise (N, 4, 4) node poses T_world_node under the edges (node 0 fixed); Levenberg-Marquardt."""
+    import gtsam
+
+    if len(poses) == 0:
+        return poses
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    for k, T in enumerate(poses):
+        values.insert(k, gtsam.Pose3(np.asarray(T, dtype=np.float64)))
+    graph.add(gtsam.PriorFactorPose3(0, gtsam.Pose3(poses[0]), gtsam.noiseModel.Constrained.All(6)))
+    for e in edges:
+        if not (0 <= e.i < len(poses) and 0 <= e.j < len(poses)):
+            raise DepthError(f"pose graph edge {e.i}->{e.j} names a node outside 0..{len(poses) - 1}")
+        noise = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(e.sigmas, dtype=np.float64))
+        if e.loop:
+            noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(huber_k), noise)
+        graph.add(gtsam.BetweenFactorPose3(e.i, e.j, gtsam.Pose3(np.asarray(e.T_i_j, dtype=np.float64)), noise))
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(iterations)
+    result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+    return np.stack([result.atPose3(k).matrix() for k in range(len(poses))])
+
+
+def relative(T_world_i: NDArray[np.float64], T_world_j: NDArray[np.float64]) -> NDArray[np.float64]:
+    """T_i_j from two world poses."""
+    return se3_inverse(T_world_i) @ T_world_j

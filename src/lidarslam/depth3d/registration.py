@@ -1,0 +1,157 @@
+"""Registration back ends behind one interface: align a source cloud onto a prepared target.
+
+* ``small-gicp``: GICP (Segal et al. 2009) of small_gicp (Koide 2024), the fast default.
+* ``small-gicp-vgicp``: small_gicp's voxelised GICP.
+* ``open3d-p2p``: Open3D point-to-point ICP (Besl & McKay 1992), the seed's method.
+* ``open3d-p2plane``: Open3D point-to-plane ICP (Chen & Medioni 1991) with a Tukey kernel.
+
+A back end prepares a target once (downsampled cloud, covariances or normals, a KD-tree) and aligns many
+sources onto it: ``T_target_source = align(target, source, T_init).T_target_source``. Prepared objects hold
+native handles and are never pickled: the mapper rebuilds them from numpy points.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from lidarslam.errors import DepthError
+
+BACKENDS = ("small-gicp", "small-gicp-vgicp", "open3d-p2p", "open3d-p2plane")
+
+
+@dataclass(frozen=True)
+class RegistrationConfig:
+    """backend: one of BACKENDS; distances in metres."""
+
+    backend: str = "small-gicp"
+    max_correspondence_m: float = 0.1
+    max_iterations: int = 30
+    num_neighbors: int = 10
+    robust_kernel_m: float = 0.05
+    vgicp_voxel_m: float = 0.06
+
+
+@dataclass(frozen=True, eq=False)
+class RegistrationResult:
+    """T_target_source (4, 4); fitness: fraction of source points with a correspondence in [0, 1];
+    hessian: (6, 6) information of (rotation, translation) or None when the back end gives none."""
+
+    T_target_source: NDArray[np.float64]
+    fitness: float
+    iterations: int
+    converged: bool
+    backend: str
+    hessian: NDArray[np.float64] | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class Prepared:
+    """A cloud made ready for one back end: points (N, 3) plus the back end's native handles."""
+
+    points: NDArray[np.float64]
+    native: Any
+
+
+class Registration(Protocol):
+    name: str
+
+    def prepare(self, points: NDArray[np.float64], *, as_target: bool) -> Prepared: ...
+
+    def align(self, target: Prepared, source: Prepared, T_init: NDArray[np.float64]) -> RegistrationResult: ...
+
+
+class SmallGicp:
+    """small_gicp GICP / VGICP."""
+
+    def __init__(self, config: RegistrationConfig, *, voxelized: bool = False) -> None:
+        self.config = config
+        self.voxelized = voxelized
+        self.name = "small-gicp-vgicp" if voxelized else "small-gicp"
+
+    def prepare(self, points: NDArray[np.float64], *, as_target: bool) -> Prepared:
+        import small_gicp
+
+        cloud = small_gicp.PointCloud(np.ascontiguousarray(points, dtype=np.float64))
+        small_gicp.estimate_covariances(cloud, num_neighbors=self.config.num_neighbors)
+        if not as_target:
+            return Prepared(points, (cloud,))
+        if self.voxelized:
+            vmap = small_gicp.GaussianVoxelMap(self.config.vgicp_voxel_m)
+            vmap.insert(cloud)
+            return Prepared(points, (cloud, vmap))
+        return Prepared(points, (cloud, small_gicp.KdTree(cloud)))
+
+    def align(self, target: Prepared, source: Prepared, T_init: NDArray[np.float64]) -> RegistrationResult:
+        import small_gicp
+
+        c = self.config
+        init = np.ascontiguousarray(T_init, dtype=np.float64)
+        kw = dict(max_correspondence_distance=c.max_correspondence_m, max_iterations=c.max_iterations,
+                  rotation_epsilon=1e-4, translation_epsilon=1e-5)
+        if self.voxelized:
+            res = small_gicp.align(target.native[1], source.native[0], init, **kw)
+        else:
+            res = small_gicp.align(target.native[0], source.native[0], target.native[1], init,
+                                   registration_type="GICP", **kw)
+        n = max(len(source.points), 1)
+        return RegistrationResult(np.array(res.T_target_source, dtype=np.float64), float(res.num_inliers) / n,
+                                  int(res.iterations), bool(res.converged), self.name, np.array(res.H, dtype=np.float64))
+
+
+class Open3dIcp:
+    """Open3D ICP, point-to-point (the seed) or point-to-plane with a Tukey kernel."""
+
+    def __init__(self, config: RegistrationConfig, *, point_to_plane: bool, robust: bool = True) -> None:
+        self.config = config
+        self.point_to_plane = point_to_plane
+        self.robust = robust
+        self.name = "open3d-p2plane" if point_to_plane else "open3d-p2p"
+
+    def prepare(self, points: NDArray[np.float64], *, as_target: bool) -> Prepared:
+        import open3d as o3d
+
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
+        if self.point_to_plane and as_target:
+            cloud.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(self.config.num_neighbors))
+        return Prepared(points, cloud)
+
+    def align(self, target: Prepared, source: Prepared, T_init: NDArray[np.float64]) -> RegistrationResult:
+        import open3d as o3d
+
+        reg = o3d.pipelines.registration
+        c = self.config
+        if self.point_to_plane:
+            kernel = reg.TukeyLoss(k=c.robust_kernel_m) if self.robust else None
+            estimation = reg.TransformationEstimationPointToPlane(kernel) if kernel else reg.TransformationEstimationPointToPlane()
+        else:
+            estimation = reg.TransformationEstimationPointToPoint()
+        criteria = reg.ICPConvergenceCriteria(max_iteration=c.max_iterations)
+        res = reg.registration_icp(source.native, target.native, c.max_correspondence_m,
+                                   np.asarray(T_init, dtype=np.float64), estimation, criteria)
+        return RegistrationResult(np.array(res.transformation, dtype=np.float64), float(res.fitness),
+                                  c.max_iterations, True, self.name, None)
+
+
+def make_registration(config: RegistrationConfig) -> Registration:
+    """The back end named by ``config.backend``."""
+    if config.backend == "small-gicp":
+        return SmallGicp(config)
+    if config.backend == "small-gicp-vgicp":
+        return SmallGicp(config, voxelized=True)
+    if config.backend == "open3d-p2p":
+        return Open3dIcp(config, point_to_plane=False)
+    if config.backend == "open3d-p2plane":
+        return Open3dIcp(config, point_to_plane=True)
+    raise DepthError(f"unknown registration backend '{config.backend}' (known: {', '.join(BACKENDS)})")
+
+
+def align(target_points: NDArray[np.float64], source_points: NDArray[np.float64],
+          T_init: NDArray[np.float64] | None = None, config: RegistrationConfig | None = None) -> RegistrationResult:
+    """One call: prepare both clouds (already downsampled, (N, 3) metres) and align source onto target."""
+    reg = make_registration(config or RegistrationConfig())
+    return reg.align(reg.prepare(target_points, as_target=True), reg.prepare(source_points, as_target=False),
+                     np.eye(4) if T_init is None else T_init)
