@@ -48,7 +48,7 @@ class FrontEndConfig:
     odom_max_turn_rate_rps: float = 1.5
     fallback_window_m: float = 0.6
     fallback_window_rad: float = 0.7
-    fallback_resolution_m: float = 0.05
+    fallback_resolution_m: float = 0.1
     fallback_margin: float = 0.1
     odometry_fallback_score: float = 0.2
     max_time_gap_s: float = 5.0
