@@ -185,3 +185,23 @@ def test_single_wall_is_degenerate() -> None:
     assert "weak_direction" in res.details
     # the constrained directions are solved, the free one (along the wall, y) stays at the guess
     assert abs(res.T_ref_cur.x) < 1e-6 and res.T_ref_cur.y == pytest.approx(0.3, abs=1e-6)
+
+
+def test_compiled_association_matches_the_numpy_definition() -> None:
+    from lidarslam.scan2d import feature_matcher as fm
+
+    rng = np.random.default_rng(11)
+    a, b = (simulate_scan(OFFICE, sensors.HOKUYO_URG, p, rng) for p in PATH[5:7])
+    ref, cur = extract_features(a), extract_features(b)
+    assert a.pose is not None and b.pose is not None
+    guess = _perturbed(a.pose.inverse() @ b.pose, rng)
+    rp, cp, cfg = fm._prepare_ref(ref), fm._prepare_cur(cur), FeatureMatcherConfig()
+    gates = (0.6, math.sin(math.radians(10.0)), 0.5, 0.05)
+    assoc = fm._associate_and_linearise(rp, ref, cp, (guess.x, guess.y, guess.theta), gates, cfg)
+    assert assoc is not None
+    q = cur.transformed(guess).line_endpoints
+    ci, ri, res = fm._associate_lines(rp, q, cp.inv_len, gates[0], gates[1], cfg.angle_cost_m)
+    assert np.array_equal(assoc.line_cur, ci) and np.array_equal(assoc.line_ref[ci], ri)
+    assert np.allclose(assoc.line_res[ci], res)
+    # the weighted normal equations: H = J^T W J over both endpoints of every matched line and the corners
+    assert np.allclose(assoc.H, assoc.H.T) and np.all(np.linalg.eigvalsh(assoc.H) >= -1e-9)

@@ -109,3 +109,20 @@ def test_compiled_loops_match_their_numpy_definitions() -> None:
     turn, k, tangents_np = slope_differences(pts, ranges, sigma, first, last, step, cfg)
     assert np.array_equal(corners, corner_points(turn, k, threshold))
     assert np.allclose(tangents, tangents_np)
+
+
+def test_full_turn_scan_starts_after_a_break() -> None:
+    from lidarslam.scan2d.segment import _wrap_full_turn, breakpoint_mask
+
+    rng = np.random.default_rng(9)
+    room = World.from_parts([box_segments(0.0, 0.0, 8.0, 5.0), box_segments(-2.0, 1.0, 0.5, 0.5)], name="room")
+    scan = simulate_scan(room, sensors.RPLIDAR_A2, SE2(0.5, 0.3, 0.2), rng)
+    pts, bear = scan.points(), scan.angles[scan.valid_mask()]
+    step, cfg = float(scan.angles[1] - scan.angles[0]), SegmentConfig()
+    ranges = np.hypot(pts[:, 0], pts[:, 1])
+    sigma = estimate_noise(ranges, cfg)
+    breaks = breakpoint_mask(pts, ranges, bear, sigma, step, cfg)
+    expected = _wrap_full_turn(pts, ranges, bear, sigma, breaks, step, cfg)[0]
+    seg = segment_points(pts, cfg, bearings=bear, step=step)
+    assert np.allclose(seg.points, expected)
+    assert not np.allclose(seg.points[0], pts[0])  # the seam lies on a wall: the scan was rolled
