@@ -205,3 +205,19 @@ def test_compiled_association_matches_the_numpy_definition() -> None:
     assert np.allclose(assoc.line_res[ci], res)
     # the weighted normal equations: H = J^T W J over both endpoints of every matched line and the corners
     assert np.allclose(assoc.H, assoc.H.T) and np.all(np.linalg.eigvalsh(assoc.H) >= -1e-9)
+
+
+def test_reference_in_another_frame() -> None:
+    # a reference set moved into a map frame: the projective refinement works in its sensor's frame
+    rng = np.random.default_rng(12)
+    a, b = (simulate_scan(OFFICE, sensors.SICK_LMS, p, rng) for p in PATH[8:10])
+    assert a.pose is not None and b.pose is not None
+    T_map_a = SE2(3.0, -1.0, 0.8)
+    ref = extract_features(a).transformed(T_map_a)
+    truth = T_map_a @ (a.pose.inverse() @ b.pose)
+    res = match_features(ref, extract_features(b), _perturbed(truth, rng))
+    assert "refine_iterations" in res.details
+    t_err, r_err = _pose_error(res.T_ref_cur, truth)
+    assert t_err < 0.01 and r_err < 0.2
+    # the covariance is expressed in the map frame: symmetric, positive, small
+    assert np.all(np.linalg.eigvalsh(res.covariance) > 0.0) and res.covariance[0, 0] < 1e-3
