@@ -392,3 +392,13 @@ def match_scans_features(
     """Extract features of both scans and match them; ``T_ref_cur`` between the laser frames."""
     cfg = config or FeatureMatcherConfig()
     return match_features(extract_features(ref, cfg.features), extract_features(cur, cfg.features), initial, cfg)
+
+
+def warm_up() -> None:
+    """Load (or, on a fresh checkout, compile) the matcher's compiled kernels, so that the first timed
+    match does not pay for it (~0.3 s from the on-disk cache, seconds to compile)."""
+    angles = np.linspace(-math.pi / 2, math.pi / 2, 181)
+    # a corner of two walls, 3 m ahead and 2 m to the sides
+    ranges = np.minimum(3.0 / np.maximum(np.abs(np.cos(angles)), 1e-3), 2.0 / np.maximum(np.abs(np.sin(angles)), 1e-3))
+    scan = LaserScan(ranges=ranges, angles=angles)
+    match_scans_features(scan, scan, SE2(0.02, -0.01, 0.01))
