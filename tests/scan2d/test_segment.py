@@ -83,7 +83,7 @@ def test_bad_input_raises_scan_error() -> None:
 
 
 def test_compiled_loops_match_their_numpy_definitions() -> None:
-    from lidarslam.scan2d import _feature_kernels as kernels
+    from lidarslam.scan2d import _segment_kernels as kernels
     from lidarslam.scan2d.segment import breakpoint_mask, corner_points, slope_differences
 
     rng = np.random.default_rng(8)

@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 
 from lidarslam.errors import MatchError
 from lidarslam.geometry import SE2
-from lidarslam.scan2d import _feature_kernels as kernels
+from lidarslam.scan2d import _match_kernels as kernels
 from lidarslam.scan2d.features import FeatureConfig, FeatureSet, extract_features
 from lidarslam.scan2d.point_refine import RefineConfig, RefineResult, refine_points
 from lidarslam.scan2d.result import MatchResult
@@ -184,7 +184,7 @@ def _associate_and_linearise(
 ) -> _Assoc | None:
     """Association at ``pose`` and the Gauss-Newton normal equations; None when nothing matches.
 
-    The loops run compiled (:func:`_feature_kernels.feature_normal_equations`); :func:`_associate_lines`
+    The loops run compiled (:func:`_match_kernels.feature_normal_equations`); :func:`_associate_lines`
     is the same line association written with numpy, its reference.
     """
     gate_d, gate_sin, gate_c, kernel = gates
@@ -295,7 +295,7 @@ def _feature_loop(
 
     Coarse to fine: the gates start wide and follow the size of the last step (how wrong the pose still is),
     shrinking at least by ``gate_decay`` an iteration. Every iteration is :func:`_associate_and_linearise`
-    then :func:`_truncated_step`; the loop runs compiled (:func:`_feature_kernels.feature_iterations`).
+    then :func:`_truncated_step`; the loop runs compiled (:func:`_match_kernels.feature_iterations`).
     """
     cp = _prepare_cur(cur)
     gates = np.array([

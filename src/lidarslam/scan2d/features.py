@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 
 from lidarslam.errors import ScanError
 from lidarslam.geometry import SE2
-from lidarslam.scan2d import _feature_kernels as kernels
+from lidarslam.scan2d import _segment_kernels as kernels
 from lidarslam.scan2d.scan import LaserScan
 from lidarslam.scan2d.segment import SegmentConfig, segment_points
 

@@ -17,7 +17,7 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from lidarslam.geometry import SE2
-from lidarslam.scan2d import _feature_kernels as kernels
+from lidarslam.scan2d import _match_kernels as kernels
 
 FloatArray = NDArray[np.float64]
 

@@ -13,7 +13,7 @@ Three vectorised steps, after Ren, Liu & He (2021, J. Shaanxi Univ. Sci. Technol
 
 Every step works on whole arrays: per-segment sums come from prefix sums, so segments are ``[start, end)``
 index ranges into the scan's points. The per-point loops of steps 1 and 2 run compiled
-(:mod:`lidarslam.scan2d._feature_kernels`); the numpy functions here are their reference definitions.
+(:mod:`lidarslam.scan2d._segment_kernels`); the numpy functions here are their reference definitions.
 The noise level ``sigma(r) = hypot(floor, rel * r)`` is estimated from the scan itself (second
 differences of the ranges), so one set of defaults serves a SICK, a Hokuyo and a 1 %-noise RPLIDAR.
 """
@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 from scipy.ndimage import maximum_filter1d
 
 from lidarslam.errors import ScanError
-from lidarslam.scan2d import _feature_kernels as kernels
+from lidarslam.scan2d import _segment_kernels as kernels
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
