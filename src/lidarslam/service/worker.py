@@ -32,7 +32,7 @@ from dataclasses import dataclass
 from sqlalchemy import and_, select, update
 from sqlalchemy.exc import DBAPIError, OperationalError
 
-from lidarslam.errors import LidarSlamError
+from lidarslam.errors import LidarSlamError, ServiceError
 from lidarslam.service.db import Database
 from lidarslam.service.models import CheckpointRow, FrameRow, LeaseRow, PoseRow, SessionRow
 from lidarslam.service.pipelines import PipelineUnavailableError, SessionPipeline, new_pipeline
@@ -310,7 +310,15 @@ def run_worker_forever(settings: Settings, stop: threading.Event | None = None) 
     """Entry point of ``lidarslam worker``: migrate, then work until stopped."""
     db = Database(settings.db_url)
     if settings.run_migrations:
-        db.migrate()
+        while True:  # a worker started while the database restarts waits for it instead of exiting
+            try:
+                db.migrate()
+                break
+            except ServiceError as err:
+                log.warning("%s; retrying in 2 s", err)
+                if (stop or threading.Event()).wait(2.0):
+                    db.dispose()
+                    return
     worker = Worker(db, settings)
     log.info("worker %s on %s", worker.owner, db.safe_url())
     try:
