@@ -48,7 +48,8 @@ def run_pytest(test_file: str, env: dict[str, str], stats_var: str, workdir: Pat
     cmd = [sys.executable, "-m", "pytest", "-p", "no:cacheprovider", str(TESTS / test_file)]
     res = subprocess.run(cmd, env={**os.environ, **env, stats_var: str(out)}, capture_output=True, text=True,
                          cwd=ROOT, timeout=3600)  # fmt: skip
-    summary = (res.stdout.strip().splitlines() or ["(no output)"])[-1]
+    out_lines = res.stdout.strip().splitlines() or ["(no output)"]
+    summary = next((x for x in reversed(out_lines) if " passed" in x or " failed" in x), out_lines[-1]).strip("= ")
     if res.returncode != 0:
         log(f"{test_file} FAILED:\n{res.stdout[-4000:]}")
     counts = json.loads(out.read_text()) if out.exists() else {}
@@ -264,6 +265,8 @@ def load_phase(workdir: Path, clients: int, seconds: float, rate_hz: float, fram
                for _ in range(clients)]  # fmt: skip
         threads = [threading.Thread(target=u.run) for u in ups]
         t0 = time.monotonic()
+        for u in ups:  # the clock starts once every session exists
+            u.stop_at = t0 + seconds
         for t in threads:
             t.start()
         while any(t.is_alive() for t in threads):
@@ -442,8 +445,13 @@ BUGS = [
     "`service/app.py` + `service/codec.py`: a deeply nested JSON frame or multipart `meta` (`[[[[...]]]]`) raised "
     "RecursionError -> 500; an integer range of 400 digits raised OverflowError -> 500; `poses?after=` or "
     "`Last-Event-ID` beyond 64 bits raised OverflowError in SQLite -> 500.",
+    "`service/worker.py`: a worker started while the database was unreachable (PostgreSQL restarting) exited "
+    "after three migration attempts and never came back, so `serve`'s frames stayed pending for good (found by "
+    "the PostgreSQL restart under load); it now waits for the database.",
 ]
 OPEN = [
+    "`lidarslam serve` does not restart its worker subprocess if that dies for another reason; the server "
+    "itself does not start while the database is unreachable (it migrates at start-up).",
     "The body limit is per request: the middleware buffers up to `max_body_bytes` (16 MB) per upload, so N "
     "concurrent near-limit uploads can hold N x 16 MB; there is no cap on concurrent uploads.",
     "`io/arkit_raw.py` follows `depth_path` wherever it points (`../../x`): fine for a local file reader, "
