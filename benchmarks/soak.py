@@ -261,7 +261,7 @@ def load_phase(workdir: Path, clients: int, seconds: float, rate_hz: float, fram
     memory: list[float] = []
     try:
         stop_at = time.monotonic() + seconds
-        ups = [Uploader(server.url, *new_session(server.url, sensor), bodies * 50, rate_hz=rate_hz, stop_at=stop_at)
+        ups = [Uploader(server.url, *new_session(server.url, sensor), bodies, rate_hz=rate_hz, stop_at=stop_at)
                for _ in range(clients)]  # fmt: skip
         threads = [threading.Thread(target=u.run) for u in ups]
         t0 = time.monotonic()
@@ -503,7 +503,7 @@ def main() -> None:
         results["load"] = []
         for clients, rate, secs in ((10, 10.0, 30 * s), (20, 0.0, 20 * s)):
             log(f"load: {clients} clients at {rate or 'max'} Hz for {secs:.0f} s")
-            results["load"].append(load_phase(work, clients, max(5.0, secs), rate, frames=40))
+            results["load"].append(load_phase(work, clients, max(5.0, secs), rate, frames=600))
             log(f"  { {k: v for k, v in results['load'][-1].items() if k != 'rss_mb_series'} }")
     results["duration_min"] = (time.monotonic() - t_start) / 60
     command = "nice .venv/bin/python benchmarks/soak.py" + (f" --scale {s:g}" if s != 1.0 else "")
