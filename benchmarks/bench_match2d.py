@@ -429,6 +429,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         parts.append(
             f"#### {label}: {len(res.pair_indices)} pairs, exact reference\n\n{summary_table(res)}{floor_note(res)}"
         )
+    # a degenerate scene (not part of the goals): parallel walls say nothing about motion along them
+    scans = simulated_log("sim:corridor:sick", count=args.sim_pairs // 2 + 1, seed=1)
+    log(f"sim corridor: {len(scans)} scans")
+    res = run_bench(scans, "ground_truth", args.sim_pairs // 2, peers, seed=1)
+    degenerate = sum(r.degenerate for r in res.records if r.method == "features")
+    parts.append(
+        f"#### sim corridor, SICK LMS 361 (degenerate along the corridor; not in the goals): "
+        f"{len(res.pair_indices)} pairs\n\n{summary_table(res)}\n\nThe features matcher flagged "
+        f"{degenerate} of {len(res.pair_indices)} pairs `degenerate=True`; no method can recover the motion along "
+        "the corridor, so the errors there are the guess's offset."
+    )
     log("trapezoid")
     text, trap = trapezoid_section(list(range(args.trapezoid_seeds)), peers)
     parts.append(
