@@ -82,6 +82,7 @@ class LoopClosureConfig:
     resolution_m: float = 0.1
     likelihood_sigma_m: float = 0.1
     query_voxel_m: float = 0.1
+    angular_step_rad: float = 0.0  # 0: one grid cell at the query's 90th-percentile range
     refine_correspondence_m: float = 0.05
     min_score: float = 0.55
     min_inlier_fraction: float = 0.65

@@ -122,7 +122,12 @@ class LoopCloser:
             return LoopCandidateResult(candidate, current, False, "too few points")
         initial = poses[candidate].between(cur)
         found = grid.search(
-            query.points, initial, self.search_radius_m(), self.window_rad(), min_score=cfg.min_score
+            query.points,
+            initial,
+            self.search_radius_m(),
+            self.window_rad(),
+            min_score=cfg.min_score,
+            angular_step_rad=cfg.angular_step_rad or None,
         )
         if found is None:
             return LoopCandidateResult(candidate, current, False, "search score below minimum")
