@@ -1,6 +1,6 @@
 """A log-odds occupancy grid by ray casting (Moravec & Elfes 1985; Thrun et al., Probabilistic Robotics ch. 9).
 
-Each beam marks the cells it crosses as free (sampled along the ray at half the cell size, each
+Each beam marks the cells it crosses as free (sampled along the ray at 0.7 of the cell size, each
 cell counted once per scan) and its end cell as occupied. The grid is rendered once, after the
 pose graph has been optimised.
 """
@@ -90,7 +90,7 @@ def _ray_cells(
     """Flat indices of the free cells (once each, end cells excluded) and the hit cells of one scan."""
     vec = ends - origin
     length = np.hypot(vec[:, 0], vec[:, 1])
-    steps = np.maximum(np.ceil(length / (0.5 * res)).astype(np.int64), 1)
+    steps = np.maximum(np.ceil(length / (0.7 * res)).astype(np.int64), 1)
     total = int(steps.sum())
     ray = np.repeat(np.arange(ends.shape[0]), steps)
     start = np.cumsum(steps) - steps
