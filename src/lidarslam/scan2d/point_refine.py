@@ -34,7 +34,7 @@ class RefineConfig:
     sigma_floor_m: float = 0.05  # added to every point's noise sigma: real scans are not white noise
     min_normal_cos: float = 0.5  # the two returns' surface normals must agree this well
     window: int = 3  # projective association: the closest of the returns this many beams around the bearing
-    min_overlap: float = 0.3  # refine only when this fraction of the current returns finds a partner
+    min_overlap: float = 0.15  # refine only when this fraction of the current returns finds a partner
     converge_trans_m: float = 1e-3
     converge_rot_deg: float = 0.03
 
