@@ -235,6 +235,22 @@ def pose_latency(
     }
 
 
+def end_to_end(url: str, params: dict[str, Any], bodies: list[bytes]) -> dict[str, Any]:
+    """A 2D capture sent as fast as accepted, then waited for: upload and end-to-end (all processed) frames/s."""
+    with httpx.Client(base_url=url, timeout=30) as c:
+        body = c.post("/api/v1/sessions", json={"kind": "lidar2d", "name": "flat2d", **params}).json()
+        sid = body["id"]
+        h = {"Authorization": f"Bearer {body['token']}", "Content-Type": "application/octet-stream"}
+        t0 = time.monotonic()
+        for b in bodies:
+            assert c.post(f"/api/v1/sessions/{sid}/frames", content=b, headers=h).status_code == 200
+        upload_s = time.monotonic() - t0
+        while c.get(f"/api/v1/sessions/{sid}", headers=h).json()["frames_processed"] < len(bodies):
+            time.sleep(0.05)
+        total_s = time.monotonic() - t0
+    return {"frames": len(bodies), "upload_fps": len(bodies) / upload_s, "e2e_fps": len(bodies) / total_s}
+
+
 def scan_bodies(n: int) -> tuple[list[bytes], dict[str, Any]]:
     from lidarslam.service.codec import ScanUpload
     from lidarslam.sim import sensors, simulate_sequence, worlds
@@ -261,40 +277,54 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.quick:
         args.seconds, args.no_write = 3.0, True
+    load0 = os.getloadavg()[0]
     frames, params, source = depth_frames(60)
     bodies = [encode_depth(i, d, c, s) for i, (d, c, s) in enumerate(frames)]
     tmp = Path(tempfile.mkdtemp(prefix="lidarslam-bench-"))
     db_url = f"sqlite:///{tmp / 'bench.db'}"
     server = Server(db_url, *(["--no-worker"] if args.only_accept else []))
     try:
+        n_live = int(10 * args.seconds)
+        live: list[dict[str, Any]] = []
+        flat2d: dict[str, Any] = {}
+        if not args.only_accept:
+            # Live sessions first, on an idle worker (the load runs below leave it a backlog).
+            sb, sp = scan_bodies(max(n_live, 100))
+            live.append(
+                pose_latency(server.url, db_url, "lidar2d", sp, sb[:n_live], "application/octet-stream", 10.0)
+            )
+            if STRAY.exists():
+                step = 6  # 60 Hz capture -> 10 Hz, like the seed's uploads
+                from lidarslam.io.depth_registry import read_capture
+
+                cap = read_capture(STRAY)
+                sub = [
+                    encode_depth(
+                        i,
+                        cap.frames[i * step].depth,
+                        cap.frames[i * step].confidence,
+                        cap.frames[i * step].stamp,
+                    )
+                    for i in range(min(30, n_live, len(cap.frames) // step))
+                ]
+                live.append(
+                    pose_latency(
+                        server.url, db_url, "depth", params, sub, "application/x-lidarslam-depth", 10.0
+                    )
+                )
+            flat2d = end_to_end(server.url, sp, sb)
         paced = run_clients(server.url, params, bodies, 10, args.seconds, 10.0)
         flat = run_clients(server.url, params, bodies, 10, args.seconds, 0.0)
-        n_live = int(10 * args.seconds)
         if args.only_accept:
             print(paced, flat)
             return 0
-        sb, sp = scan_bodies(n_live)
-        live = [pose_latency(server.url, db_url, "lidar2d", sp, sb, "application/octet-stream", 10.0)]
-        if STRAY.exists():
-            step = 6  # 60 Hz capture -> 10 Hz, like the seed's uploads
-            sub = [encode_depth(i, *frames[0][:2], 0.0) for i in range(0)]
-            from lidarslam.io.depth_registry import read_capture
-
-            cap = read_capture(STRAY)
-            sub = [
-                encode_depth(
-                    i, cap.frames[i * step].depth, cap.frames[i * step].confidence, cap.frames[i * step].stamp
-                )
-                for i in range(min(n_live, len(cap.frames) // step))
-            ]
-            live.append(
-                pose_latency(server.url, db_url, "depth", params, sub, "application/x-lidarslam-depth", 10.0)
-            )
     finally:
         server.close()
     lines = [
         f"`{' '.join(['.venv/bin/python', 'benchmarks/bench_service.py', *(argv or sys.argv[1:])])}` on "
-        f"{platform.node()} ({os.cpu_count()} cores), SQLite, `lidarslam serve` with its worker process; "
+        f"{platform.node()} ({os.cpu_count()} cores, load average {load0:.1f} before / {os.getloadavg()[0]:.1f} after"
+        " the run: the machine is shared, figures are lower bounds), SQLite, `lidarslam serve` with its worker"
+        " process; "
         f"depth frames: {source}, 256x192 uint16 binary uploads (~{len(bodies[0]) // 1024} KiB).",
         "",
         "| load | clients | frames/s accepted | p50 ms | p95 ms | p99 ms | errors | lost |",
@@ -305,6 +335,14 @@ def main(argv: list[str] | None = None) -> int:
             f"| {name} | {r['clients']} | {r['fps']:.0f} | {r['p50']:.1f} | {r['p95']:.1f} | "
             f"{r['p99']:.1f} | {r['errors']} | {r['lost']} |"
         )
+    if flat2d:
+        lines += [
+            "",
+            f"2D capture of {flat2d['frames']} simulated RPLIDAR A2 scans (800 beams) sent as fast as accepted "
+            f"by one client: {flat2d['upload_fps']:.0f} frames/s uploaded, {flat2d['e2e_fps']:.0f} frames/s "
+            "uploaded and mapped (last pose committed).",
+            "",
+        ]
     lines += [
         "",
         "| live 10 Hz session | frames | upload -> pose committed p50 ms | p95 ms | max ms | frame errors |",

@@ -16,7 +16,7 @@ from typing import Any
 import pytest
 from fastapi.testclient import TestClient
 from pg_cluster import PgCluster, pg_bin
-from sqlalchemy import select
+from sqlalchemy import select, text
 
 from conftest import lidar_session_body, scan_json, sim_scans
 from lidarslam.cli.service import SINGLE_THREADED
@@ -99,11 +99,32 @@ def test_concurrent_duplicates_stored_once(pg_url: str) -> None:
 def test_two_workers_process_two_sessions_in_parallel(pg_url: str) -> None:
     client = TestClient(create_app(Settings(db_url=pg_url)))
     sensor, scans = sim_scans(40, seed=4)
-    sessions = [new_session(client, scans, sensor) for _ in range(2)]
+    sessions = [
+        (b["id"], b["token"])
+        for b in (client.post("/api/v1/sessions", json=lidar_session_body(sensor)).json() for _ in range(2))
+    ]
+    app_name = "lidarslam-test-worker"
     procs = [
-        subprocess.Popen(worker_cmd(pg_url), env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        subprocess.Popen(
+            worker_cmd(f"{pg_url}?application_name={app_name}"),
+            env=ENV,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
         for _ in range(2)
     ]
+    # Wait until both workers are connected, then feed both sessions at once, frame by frame.
+    deadline = time.monotonic() + 60
+    sql = text("SELECT count(DISTINCT pid) FROM pg_stat_activity WHERE application_name = :a")
+    while time.monotonic() < deadline:
+        with client.app.state.db.read() as s:  # a new transaction each time: the statistics are per snapshot
+            if (s.execute(sql, {"a": app_name}).scalar() or 0) >= 2:
+                break
+        time.sleep(0.1)
+    for i, scan in enumerate(scans):
+        for sid, tok in sessions:
+            res = client.post(f"/api/v1/sessions/{sid}/frames", json=scan_json(i, scan), headers=auth(tok))
+            assert res.status_code == 200
     try:
         deadline = time.monotonic() + 90
         while time.monotonic() < deadline:
@@ -142,7 +163,7 @@ def test_two_workers_process_two_sessions_in_parallel(pg_url: str) -> None:
 
 def test_kill_and_resume_on_postgres(pg_url: str) -> None:
     client = TestClient(create_app(Settings(db_url=pg_url)))
-    sensor, scans = sim_scans(50, seed=6)
+    sensor, scans = sim_scans(60, seed=6)
     (ref_sid, ref_tok), (sid, tok) = new_session(client, scans, sensor), new_session(client, scans, sensor)
     # The reference session is processed first and uninterrupted by its own worker.
     proc = subprocess.Popen(
@@ -153,7 +174,7 @@ def test_kill_and_resume_on_postgres(pg_url: str) -> None:
         deadline = time.monotonic() + 90
         while time.monotonic() < deadline:
             n = client.get(f"/api/v1/sessions/{sid}", headers=auth(tok)).json()["frames_processed"]
-            if killed_at is None and n >= 20:
+            if killed_at is None and n >= 12:
                 proc.send_signal(signal.SIGKILL)
                 proc.wait(timeout=10)
                 killed_at = n
@@ -169,13 +190,19 @@ def test_kill_and_resume_on_postgres(pg_url: str) -> None:
             ]
             if all(st["checkpoint_seq"] == len(scans) - 1 for st in sts):
                 break
-            time.sleep(0.05)
+            time.sleep(0.01)
     finally:
         proc.kill()
         proc.wait(timeout=10)
     assert killed_at is not None and killed_at < len(scans)
     got = client.get(f"/api/v1/sessions/{sid}/trajectory.tum", headers=auth(tok)).content
     want = client.get(f"/api/v1/sessions/{ref_sid}/trajectory.tum", headers=auth(ref_tok)).content
+    got_poses = client.get(f"/api/v1/sessions/{sid}/poses?limit=1000", headers=auth(tok)).json()["poses"]
+    want_poses = client.get(f"/api/v1/sessions/{ref_sid}/poses?limit=1000", headers=auth(ref_tok)).json()[
+        "poses"
+    ]
+    first = next((i for i, (a, b) in enumerate(zip(got_poses, want_poses, strict=True)) if a != b), None)
+    assert first is None, f"killed at {killed_at}: poses differ from seq {first}"
     assert got == want and len(got.splitlines()) == len(scans)
 
 

@@ -23,7 +23,10 @@ _migrate_lock = threading.Lock()
 class Database:
     """An engine plus a session factory; ``dialect`` is "sqlite" or "postgresql"."""
 
-    def __init__(self, url: str, *, echo: bool = False) -> None:
+    def __init__(self, url: str, *, echo: bool = False, durable: bool = True) -> None:
+        """``durable=False`` (the worker's connections): on SQLite, commits skip the fsync of the WAL; still atomic
+        and consistent after any crash, and after a power cut the last results are simply recomputed from the
+        frames, which the API commits durably."""
         self.url = url
         try:
             if url.startswith("sqlite"):
@@ -34,7 +37,7 @@ class Database:
                     pool_size=8,
                     max_overflow=16,
                 )
-                event.listen(self.engine, "connect", _sqlite_pragmas)
+                event.listen(self.engine, "connect", _sqlite_pragmas if durable else _sqlite_pragmas_fast)
                 event.listen(self.engine, "begin", _sqlite_begin_immediate)
                 # Readers use plain (deferred) transactions so they never wait for the write lock.
                 self.read_engine: Engine = create_engine(
@@ -135,6 +138,13 @@ def _sqlite_pragmas(dbapi_conn: Any, _record: Any) -> None:
     cur.execute("PRAGMA synchronous=FULL")
     cur.execute("PRAGMA foreign_keys=ON")
     cur.execute("PRAGMA busy_timeout=30000")
+    cur.close()
+
+
+def _sqlite_pragmas_fast(dbapi_conn: Any, record: Any) -> None:
+    _sqlite_pragmas(dbapi_conn, record)
+    cur = dbapi_conn.cursor()
+    cur.execute("PRAGMA synchronous=NORMAL")
     cur.close()
 
 

@@ -29,7 +29,7 @@ import uuid
 from collections import OrderedDict
 from dataclasses import dataclass
 
-from sqlalchemy import and_, select, update
+from sqlalchemy import and_, insert, select, update
 from sqlalchemy.exc import DBAPIError, OperationalError
 
 from lidarslam.errors import LidarSlamError, ServiceError
@@ -40,6 +40,8 @@ from lidarslam.service.settings import Settings
 
 log = logging.getLogger("lidarslam.worker")
 BATCH = 16
+GROUP_S = 0.05
+Result = tuple[int, float, "list[float] | None", "str | None"]
 
 
 class LeaseLostError(Exception):
@@ -152,27 +154,41 @@ class Worker:
             ckpt_seq = s.scalar(select(CheckpointRow.seq).where(CheckpointRow.session_id == sid))
         pipeline, ckpt_seq = self._restore(sid, kind, params, next_seq, ckpt_seq)
         last_ckpt_time = time.monotonic()
+        ckpt_cost_s = 0.0
         processed = 0
         lease_deadline = time.monotonic() + self.settings.lease_s * 0.5
         while stop is None or not stop.is_set():
             frames = self._next_frames(sid, next_seq)
             if not frames:
                 break
-            for seq, stamp, encoding, payload in frames:
+            group: list[Result] = []
+            group_start = time.monotonic()
+            for k, (seq, stamp, encoding, payload) in enumerate(frames):
                 pose, error = self._run_frame(pipeline, seq, encoding, payload)
-                due = (
+                group.append((seq, stamp, pose, error))
+                # A backlog is committed in groups (one transaction per ~GROUP_S of work); a live frame alone.
+                if k < len(frames) - 1 and time.monotonic() - group_start < GROUP_S:
+                    continue
+                elapsed = time.monotonic() - last_ckpt_time
+                # Every N frames or T seconds, but never more than ~10 % of the time on checkpoints (a 3D map's
+                # pickle grows to many MB): the frames after a checkpoint are replayed on resume anyway.
+                due = elapsed >= 10 * ckpt_cost_s and (
                     seq - (ckpt_seq if ckpt_seq is not None else -1) >= self.settings.checkpoint_every
-                    or time.monotonic() - last_ckpt_time >= self.settings.checkpoint_interval_s
+                    or elapsed >= self.settings.checkpoint_interval_s
                 )
+                t0 = time.monotonic()
                 state = pickle.dumps(pipeline, protocol=pickle.HIGHEST_PROTOCOL) if due else None
-                self._commit(sid, seq, stamp, pose, error, state)
+                self._commit_group(sid, group, state)
                 self._cache[sid] = (seq, pipeline)
                 if state is not None:
                     ckpt_seq, last_ckpt_time = seq, time.monotonic()
+                    ckpt_cost_s = last_ckpt_time - t0
                     self.stats.checkpoints += 1
                 next_seq = seq + 1
-                processed += 1
-                self.stats.frames += 1
+                processed += len(group)
+                self.stats.frames += len(group)
+                group = []
+                group_start = time.monotonic()
             if time.monotonic() > lease_deadline:
                 break  # let other sessions have their turn; the lease is renewed with every commit anyway
         if processed and ckpt_seq != next_seq - 1:
@@ -261,33 +277,43 @@ class Worker:
     def _commit(
         self, sid: str, seq: int, stamp: float, pose: list[float] | None, error: str | None, state: bytes | None
     ) -> None:
+        self._commit_group(sid, [(seq, stamp, pose, error)], state)
+
+    def _commit_group(self, sid: str, group: list[Result], state: bytes | None) -> None:
+        """Consecutive results (seq, stamp, pose, error) and optionally the checkpoint after the last, atomically."""
         now = time.time()
+        first, last = group[0][0], group[-1][0]
         with self.db.session() as s:
             self._fence(s, sid)
-            values: dict[str, object] = {"next_seq": seq + 1, "updated_at": now}
-            if pose is not None:
+            values: dict[str, object] = {"next_seq": last + 1, "updated_at": now}
+            posed = [r for r in group if r[2] is not None]
+            if posed:
+                seq, stamp, pose, _ = posed[-1]
                 values["last_pose_json"] = json.dumps({"seq": seq, "stamp": stamp, "T": pose})
-            if error is not None:
-                values["errors"] = SessionRow.errors + 1
-                values["last_error"] = error
+            failed = [r for r in group if r[3] is not None]
+            if failed:
+                values["errors"] = SessionRow.errors + len(failed)
+                values["last_error"] = failed[-1][3]
             advanced = s.execute(
-                update(SessionRow).where(SessionRow.id == sid, SessionRow.next_seq == seq).values(**values)
+                update(SessionRow).where(SessionRow.id == sid, SessionRow.next_seq == first).values(**values)
             )
             if advanced.rowcount != 1:  # type: ignore[attr-defined]
                 raise LeaseLostError(sid)
-            s.add(
-                PoseRow(
-                    session_id=sid,
-                    seq=seq,
-                    stamp=stamp,
-                    pose_json=json.dumps(pose) if pose is not None else None,
-                    error=error,
-                    processed_at=now,
-                    worker=self.owner[:100],
-                )
-            )
+            rows = [
+                {
+                    "session_id": sid,
+                    "seq": seq,
+                    "stamp": stamp,
+                    "pose_json": json.dumps(pose) if pose is not None else None,
+                    "error": error,
+                    "processed_at": now,
+                    "worker": self.owner[:100],
+                }
+                for seq, stamp, pose, error in group
+            ]
+            s.execute(insert(PoseRow), rows)
             if state is not None:
-                self._put_checkpoint(s, sid, seq, state, now)
+                self._put_checkpoint(s, sid, last, state, now)
 
     def _commit_checkpoint(self, sid: str, seq: int, state: bytes) -> None:
         with self.db.session() as s:
@@ -308,7 +334,7 @@ class Worker:
 
 def run_worker_forever(settings: Settings, stop: threading.Event | None = None) -> None:
     """Entry point of ``lidarslam worker``: migrate, then work until stopped."""
-    db = Database(settings.db_url)
+    db = Database(settings.db_url, durable=False)  # results are recomputable from the durably stored frames
     if settings.run_migrations:
         while True:  # a worker started while the database restarts waits for it instead of exiting
             try:
