@@ -7,6 +7,11 @@ consecutive pairs of the SLAM-corrected radish logs in ../shared/data/lidar2d (s
 reference poses are good to a few cm, so success there is capped), from the bench's perturbed guess
 (+-0.1 m per axis, +-5 deg). Each pair is timed as the best of three runs of ``match_scans_features``
 (extraction of both scans included); the table gives the median over pairs and the stage split.
+
+Two reference-independent figures say how much of a real log's failure is the matcher's: ``same`` is the
+fraction of pairs whose result from the perturbed guess equals (within 1 cm / 0.2 deg) the result started
+at the reference pose itself (the guess's offset did not change the answer), and ``ceiling`` is the success
+rate of that reference-started match (what the reference's own error leaves reachable).
 """
 
 from __future__ import annotations
@@ -63,7 +68,7 @@ def pose_of(scan: LaserScan) -> SE2:
 
 def run(name: str, scans: Sequence[LaserScan], seed: int = 0) -> dict[str, object]:
     rng = np.random.default_rng(seed)
-    total, extract, matching, t_err, r_err = [], [], [], [], []
+    total, extract, matching, t_err, r_err, same, from_ref = [], [], [], [], [], [], []
     match_scans_features(scans[0], scans[1])  # load the compiled kernels before timing
     for a, b in itertools.pairwise(scans):
         truth = pose_of(a).inverse() @ pose_of(b)
@@ -84,6 +89,10 @@ def run(name: str, scans: Sequence[LaserScan], seed: int = 0) -> dict[str, objec
         e = res.T_ref_cur.inverse() @ truth
         t_err.append(math.hypot(e.x, e.y))
         r_err.append(abs(math.degrees(e.theta)))
+        anchor = match_scans_features(a, b, truth).T_ref_cur  # untimed: started at the reference itself
+        d, e0 = res.T_ref_cur.inverse() @ anchor, anchor.inverse() @ truth
+        same.append(math.hypot(d.x, d.y) < 0.01 and abs(math.degrees(d.theta)) < 0.2)
+        from_ref.append(math.hypot(e0.x, e0.y) < 0.05 and abs(math.degrees(e0.theta)) < 1.0)
     te, re = np.array(t_err), np.array(r_err)
     return {
         "data": name, "pairs": len(total), "beams": scans[0].beam_count,
@@ -91,6 +100,7 @@ def run(name: str, scans: Sequence[LaserScan], seed: int = 0) -> dict[str, objec
         "extract_both_ms": 1e3 * float(np.median(extract)), "match_ms": 1e3 * float(np.median(matching)),
         "median_trans_err_m": float(np.median(te)), "median_rot_err_deg": float(np.median(re)),
         "success_rate": float(np.mean((te < 0.05) & (re < 1.0))),
+        "same_as_from_reference": float(np.mean(same)), "success_from_reference": float(np.mean(from_ref)),
     }  # fmt: skip
 
 
@@ -106,11 +116,12 @@ def main() -> None:
             print(json.dumps(row))
         return
     print(f"{'data':18s} {'beams':>5s} {'med ms':>7s} {'p90 ms':>7s} {'extr2':>6s} {'match':>6s} "
-          f"{'err cm':>7s} {'err deg':>7s} {'succ':>5s}")  # fmt: skip
+          f"{'err cm':>7s} {'err deg':>7s} {'succ':>5s} {'same':>5s} {'ceil':>5s}")  # fmt: skip
     for r in rows:
         print(f"{r['data']!s:18s} {r['beams']!s:>5s} {r['median_ms']:7.3f} {r['p90_ms']:7.3f} "
               f"{r['extract_both_ms']:6.3f} {r['match_ms']:6.3f} {100 * r['median_trans_err_m']:7.2f} "  # type: ignore[operator]
-              f"{r['median_rot_err_deg']:7.3f} {r['success_rate']:5.2f}")  # fmt: skip
+              f"{r['median_rot_err_deg']:7.3f} {r['success_rate']:5.2f} {r['same_as_from_reference']:5.2f} "
+              f"{r['success_from_reference']:5.2f}")  # fmt: skip
 
 
 if __name__ == "__main__":
