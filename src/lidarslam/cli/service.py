@@ -88,7 +88,7 @@ def serve(
                 "--parent",
                 str(os.getpid()),
             ]
-            child = subprocess.Popen(cmd)
+            child = subprocess.Popen(cmd, env={**os.environ, **SINGLE_THREADED})
     if demo:
         threading.Thread(target=_demo, args=(base, admin, stop), daemon=True, name="demo").start()
     try:
