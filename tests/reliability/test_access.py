@@ -8,6 +8,7 @@ before the app sees it) and must leave the victim session intact.
 from __future__ import annotations
 
 import hashlib
+import json
 import sqlite3
 from pathlib import Path
 from typing import Any
@@ -66,19 +67,32 @@ def two_sessions(client: TestClient) -> tuple[dict[str, str], dict[str, str], li
     return a, b, scans
 
 
-def protected_requests(sid: str, scans: list[Any]) -> list[tuple[str, str, dict[str, Any]]]:
-    """Every endpoint that needs the session's token: (method, path, request kwargs)."""
-    base = f"/api/v1/sessions/{sid}"
-    out: list[tuple[str, str, dict[str, Any]]] = [
-        ("GET", base, {}),
-        ("DELETE", base, {}),
-        ("POST", f"{base}/token", {}),
-        ("POST", f"{base}/frames", {"content": scan_binary(1, scans[1]), "headers": OCTET}),
-        ("GET", f"{base}/poses", {}),
-        ("GET", f"{base}/events?max_s=0.1", {}),
-    ]
-    for name in ("trajectory.tum", "map.ply", "map.pgm", "map.png", "map.yaml", "mesh.ply"):
-        out.append(("GET", f"{base}/{name}", {}))
+def protected_requests(client: TestClient, sid: str, scans: list[Any]) -> list[tuple[str, str, dict[str, Any]]]:
+    """Every operation of the OpenAPI schema on one session (``{sid}`` paths): (method, path, request kwargs).
+
+    Taken from the app's own schema, so an endpoint added later is attacked too."""
+    spec = client.get("/openapi.json").json()
+    samples = {"integer": 1, "number": 0.0, "string": "x", "array": [], "object": {}, "boolean": False}
+    out: list[tuple[str, str, dict[str, Any]]] = []
+    for path, methods in spec["paths"].items():
+        if "{sid}" not in path:
+            continue
+        url = path.replace("{sid}", sid)
+        for method, op in methods.items():
+            kwargs: dict[str, Any] = {}
+            schema = op.get("requestBody", {}).get("content", {}).get("application/json", {}).get("schema", {})
+            if "$ref" in schema:  # a pydantic body: a valid one, so only the token can be what is refused
+                schema = spec["components"]["schemas"][schema["$ref"].rsplit("/", 1)[1]]
+            if url.endswith("/frames"):
+                kwargs = {"content": scan_binary(1, scans[1]), "headers": OCTET}
+            elif schema.get("properties"):
+                props = schema["properties"]
+                body = {k: samples.get(props[k].get("type", "string"), 1) for k in schema.get("required", [])}
+                kwargs = {"content": json.dumps(body).encode(), "headers": {"Content-Type": "application/json"}}
+            if url.endswith("/events"):
+                url += "?max_s=0.1"
+            out.append((method.upper(), url, kwargs))
+    assert len(out) >= 12, out
     return out
 
 
@@ -107,7 +121,7 @@ def test_no_wrong_or_foreign_token_is_refused_everywhere(client: TestClient, two
         "a 10 kB token": (auth("x" * 10_000), (403,)),
     }
     for label, (headers, statuses) in cases.items():
-        for method, path, kwargs in protected_requests(victim["id"], scans):
+        for method, path, kwargs in protected_requests(client, victim["id"], scans):
             refused(_send(client, method, path, kwargs, headers), *statuses)
             note(label)
     # Query-string tokens are not accepted either.
@@ -119,17 +133,17 @@ def test_revoked_and_expired_tokens_are_refused(client: TestClient, two_sessions
     victim, attacker, scans = two_sessions
     # Rotation revokes the old token at once.
     new = client.post(f"/api/v1/sessions/{attacker['id']}/token", headers=auth(attacker["token"])).json()["token"]
-    for method, path, kwargs in protected_requests(attacker["id"], scans):
+    for method, path, kwargs in protected_requests(client, attacker["id"], scans):
         refused(_send(client, method, path, kwargs, auth(attacker["token"])), 403)
     # A deleted session's token opens nothing, and cannot be used to resurrect the session by uploading.
     assert client.delete(f"/api/v1/sessions/{attacker['id']}", headers=auth(new)).status_code == 200
-    for method, path, kwargs in protected_requests(attacker["id"], scans):
+    for method, path, kwargs in protected_requests(client, attacker["id"], scans):
         refused(_send(client, method, path, kwargs, auth(new)), 404)
     # Nor another session: the deleted token is foreign to the victim.
     refused(client.get(f"/api/v1/sessions/{victim['id']}", headers=auth(new)), 403)
     sensor, _ = sim_scans(1)
     short = client.post("/api/v1/sessions", json={**lidar_session_body(sensor), "token_ttl_s": 1e-6}).json()
-    for method, path, kwargs in protected_requests(short["id"], scans):
+    for method, path, kwargs in protected_requests(client, short["id"], scans):
         refused(_send(client, method, path, kwargs, auth(short["token"])), 403)
     _victim_intact(client, victim)
 

@@ -94,7 +94,8 @@ def test_server_killed_during_uploads_keeps_every_acknowledged_frame(tmp_path: P
     kills: list[tuple[float, int]] = []
     try:
         for _ in range(2):
-            while len(acked) < rng.randrange(5, N_FRAMES - 10) and not done.is_set():
+            target = rng.randrange(5, N_FRAMES - 10) if not kills else rng.randrange(kills[-1][1] + 3, N_FRAMES - 3)
+            while len(acked) < target and not done.is_set():
                 time.sleep(0.01)
             time.sleep(rng.uniform(0, 0.03))
             kills.append((time.monotonic(), len(acked)))

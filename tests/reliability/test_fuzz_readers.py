@@ -173,6 +173,7 @@ def seeds(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     write_carmen(root / "a.clf", sick)
     out["carmen"] = [(root / "a.clf").read_bytes()]
     out["carmen_gz"] = [gzip.compress(out["carmen"][0], mtime=0)]
+    out["carmen_gz_content"] = out["carmen"]
     real = _real_head("lidar2d/mit-csail/mit-csail.clf", 12)
     if real:
         out["carmen"].append(real)
@@ -306,6 +307,7 @@ FILE_READERS: dict[str, tuple[str, Callable[[Path], None], bool]] = {
     # name: (file name, reader, text format)
     "carmen": ("log.clf", _read_scans, True),
     "carmen_gz": ("log.clf.gz", _read_scans, False),
+    "carmen_gz_content": ("log.clf.gz", _read_scans, True),  # the text is corrupted, then gzipped
     "rosbag1": ("scans.bag", _read_scans, False),
     "hokuyo_dat": ("exp.dat", _read_scans, True),
     "ydlidar_dat": ("run.dat", _read_scans, True),
@@ -329,6 +331,8 @@ def test_corrupted_files_parse_or_fail_cleanly(seeds: dict[str, Any], reader: st
     seed = data.draw(st.sampled_from(seeds[reader]), label="seed")
     ops = data.draw(mutations(text), label="ops")
     blob = mutate(seed, ops)
+    if reader == "carmen_gz_content":
+        blob = gzip.compress(blob, mtime=0)
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / name
         path.write_bytes(blob)
