@@ -477,12 +477,12 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="lidarslam-soak-") as tmp:
         work = Path(tmp)
         log("fuzzing the readers")
-        counts, summary = run_pytest("test_fuzz_readers.py", {"LIDARSLAM_FUZZ_EXAMPLES": str(int(250 * s))},
+        counts, summary = run_pytest("test_fuzz_readers.py", {"LIDARSLAM_FUZZ_EXAMPLES": str(int(400 * s))},
                                      "LIDARSLAM_FUZZ_STATS", work)  # fmt: skip
         results["fuzz"] = {"counts": counts, "summary": summary}
         log(f"  {summary}")
         log("fuzzing the API (schemathesis)")
-        counts, summary = run_pytest("test_api_schemathesis.py", {"LIDARSLAM_API_EXAMPLES": str(int(40 * s))},
+        counts, summary = run_pytest("test_api_schemathesis.py", {"LIDARSLAM_API_EXAMPLES": str(int(60 * s))},
                                      "LIDARSLAM_API_STATS", work)  # fmt: skip
         results["api"] = {"counts": counts, "summary": summary}
         log(f"  {summary}")
@@ -492,16 +492,16 @@ def main() -> None:
         counts, summary = run_pytest("test_access.py", {}, "LIDARSLAM_ACCESS_STATS", work)
         results["access"] = {"counts": counts, "summary": summary}
         log("worker kill -9 cycles")
-        results["worker_kills"] = worker_kill_cycles(work, sessions=max(1, int(4 * s)), kills_each=5, frames=40)
+        results["worker_kills"] = worker_kill_cycles(work, sessions=max(1, int(6 * s)), kills_each=5, frames=40)
         log(f"  {results['worker_kills']}")
         log("server kill -9 cycles")
-        results["server_kills"] = server_kill_cycles(work, cycles=max(1, int(4 * s)), frames=int(120 * max(s, 0.5)))
+        results["server_kills"] = server_kill_cycles(work, cycles=max(1, int(6 * s)), frames=int(160 * max(s, 0.5)))
         log(f"  {results['server_kills']}")
         log("PostgreSQL restarts under load")
-        results["postgres"] = postgres_restart_under_load(work, clients=4, frames=int(80 * max(s, 0.5)), restarts=2)
+        results["postgres"] = postgres_restart_under_load(work, clients=4, frames=int(120 * max(s, 0.5)), restarts=3)
         log(f"  {results['postgres']}")
         results["load"] = []
-        for clients, rate, secs in ((10, 10.0, 30 * s), (20, 0.0, 20 * s)):
+        for clients, rate, secs in ((10, 10.0, 60 * s), (20, 0.0, 30 * s)):
             log(f"load: {clients} clients at {rate or 'max'} Hz for {secs:.0f} s")
             results["load"].append(load_phase(work, clients, max(5.0, secs), rate, frames=600))
             log(f"  { {k: v for k, v in results['load'][-1].items() if k != 'rss_mb_series'} }")
