@@ -341,7 +341,6 @@ def main(argv: list[str] | None = None) -> int:
             f"2D capture of {flat2d['frames']} simulated RPLIDAR A2 scans (800 beams) sent as fast as accepted "
             f"by one client: {flat2d['upload_fps']:.0f} frames/s uploaded, {flat2d['e2e_fps']:.0f} frames/s "
             "uploaded and mapped (last pose committed).",
-            "",
         ]
     lines += [
         "",
@@ -353,6 +352,13 @@ def main(argv: list[str] | None = None) -> int:
             f"| {r['kind']} | {r['frames']} | {r['p50']:.0f} | {r['p95']:.0f} | {r['max']:.0f} | "
             f"{r['errors']} |"
         )
+    lines += [
+        "",
+        "Uploads are acknowledged only after their commit (group commit by one writer thread, SQLite"
+        " `synchronous=FULL`); `lost` compares every session's acknowledged frames with what the server holds."
+        " The live depth latency is the 3D mapper's own pace on this machine (a frame takes longer than the 100 ms"
+        " between uploads, so the worker works through a growing queue, in order), not the service's.",
+    ]
     body = "\n".join(lines)
     print(body)
     if not args.no_write:
