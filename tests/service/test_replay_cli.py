@@ -117,3 +117,21 @@ def test_serve_with_demo(tmp_path: Path) -> None:
         proc.send_signal(signal.SIGTERM)
         out = proc.communicate(timeout=20)[0].decode()
     assert "demo session:" in out and "/view/" in out
+
+
+@pytest.mark.realdata
+def test_replay_real_depth_capture(
+    live_server: object, shared_data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    pytest.importorskip("lidarslam.depth3d.mapper", reason="the 3D mapper is not in this tree yet")
+    capture = shared_data / "depth" / "7scenes-50"
+    if not capture.exists():
+        pytest.skip(f"{capture} is absent")
+    url = live_server.url  # type: ignore[attr-defined]
+    out = tmp_path / "out"
+    args = ["replay", str(capture), "--url", url, "--rate", "0", "--limit", "4", "--wait", "--out", str(out)]
+    assert main([*args, "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["processed"] == 4 and summary["errors"] == 0
+    assert len((out / "trajectory.tum").read_text().strip().splitlines()) == 4
+    assert (out / "map.ply").read_bytes().startswith(b"ply")

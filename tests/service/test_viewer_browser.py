@@ -115,7 +115,13 @@ def test_viewer_shows_the_3d_point_map(live_server: object, tmp_path: Path) -> N
             client.upload_depth(sid, i, corner_depth(h, w, f, cx, cy, 0.02 * i), i / 10)
         client.wait_processed(sid, 5, timeout_s=120)
         client.download(sid, "map.ply")  # rendered once before the browser comes
+        mesh = client.download(sid, "mesh.ply")
         token = client.token
+    # A binary PLY whose size matches its header: float32 xyz per vertex, uchar count + 3 int32 per face.
+    head, _, data = mesh.partition(b"end_header\n")
+    vertices = int(head.split(b"element vertex ")[1].split(b"\n")[0])
+    faces = int(head.split(b"element face ")[1].split(b"\n")[0])
+    assert head.startswith(b"ply\nformat binary_little_endian") and len(data) == 12 * vertices + 13 * faces
     img = screenshot(f"{url}/view/{sid}#token={token}", tmp_path)
     area = img[80:, :, :]
     blue = (area[:, :, 2] > 150) & (area[:, :, 0] < 150)  # the points are drawn light blue on near-black
