@@ -221,3 +221,40 @@ def test_reference_in_another_frame() -> None:
     assert t_err < 0.01 and r_err < 0.2
     # the covariance is expressed in the map frame: symmetric, positive, small
     assert np.all(np.linalg.eigvalsh(res.covariance) > 0.0) and res.covariance[0, 0] < 1e-3
+
+
+def test_inlier_fraction_scores_poses_in_any_reference_frame() -> None:
+    from lidarslam.scan2d.point_refine import inlier_fraction
+
+    rng = np.random.default_rng(11)
+    a, b = (simulate_scan(OFFICE, sensors.SICK_LMS, p, rng) for p in PATH[4:6])
+    assert a.pose is not None and b.pose is not None
+    truth = a.pose.inverse() @ b.pose
+    fa, fb = extract_features(a), extract_features(b)
+
+    def score(fs: FeatureSet, T: SE2) -> float:
+        assert fs.origin is not None
+        return inlier_fraction(fs.points, fs.normals, fs.bearings, fs.point_sigma, fs.origin, fb.points, fb.normals,
+                               fb.point_sigma, T, 0.1)  # fmt: skip
+
+    good = score(fa, truth)
+    assert good > 0.8
+    assert score(fa, truth @ SE2(0.4, -0.3, 0.0)) < 0.5 * good
+    # the same reference moved into a map frame scores the same pose the same
+    M = SE2(3.0, -1.0, 0.7)
+    assert score(fa.transformed(M), M @ truth) == pytest.approx(good, abs=0.01)
+
+
+def test_forced_fallback_keeps_the_best_supported_pose() -> None:
+    rng = np.random.default_rng(12)
+    a, b = (simulate_scan(OFFICE, sensors.HOKUYO_URG, p, rng) for p in PATH[6:8])
+    assert a.pose is not None and b.pose is not None
+    truth = a.pose.inverse() @ b.pose
+    guess = truth @ SE2(0.08, -0.06, math.radians(4.0))
+    plain = match_scans_features(a, b, guess, FeatureMatcherConfig(fallback_turns_deg=()))
+    forced = match_scans_features(a, b, guess, FeatureMatcherConfig(fallback_below=1.01, confident_overlap=1.01))
+    assert "support" not in plain.details
+    assert float(forced.details["support"]) > 0.8  # type: ignore[arg-type]
+    for res in (plain, forced):
+        t_err, r_err = _pose_error(res.T_ref_cur, truth)
+        assert t_err < 0.02 and r_err < 0.3

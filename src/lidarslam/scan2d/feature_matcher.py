@@ -12,11 +12,17 @@ The normal matrix tells what the features constrain: its eigenvalues, with rotat
 radius, flag a degenerate geometry (a corridor of parallel walls says nothing about motion along it). The
 step is then taken only in the constrained directions, the rest stays at the initial guess, and the result
 says ``degenerate=True`` with the weak direction in ``details``.
+
+A final consistency check (single-scan references): when too few of the current returns lie near the
+reference at the result (``details["support"]``), the whole match is rerun from the initial guess turned by
+a few degrees either way and the pose most returns support is kept. It catches gross failures of
+low-overlap pairs (two lines locked onto the wrong walls), not centimetre-level ones.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -26,7 +32,7 @@ from lidarslam.errors import MatchError
 from lidarslam.geometry import SE2
 from lidarslam.scan2d import _match_kernels as kernels
 from lidarslam.scan2d.features import FeatureConfig, FeatureSet, extract_features
-from lidarslam.scan2d.point_refine import RefineConfig, RefineResult, refine_points
+from lidarslam.scan2d.point_refine import RefineConfig, RefineResult, inlier_fraction, refine_points
 from lidarslam.scan2d.result import MatchResult
 from lidarslam.scan2d.scan import LaserScan
 
@@ -61,6 +67,12 @@ class FeatureMatcherConfig:
     min_weight: float = 0.1  # features lighter than this are not matched
     refine: RefineConfig | None = field(default_factory=RefineConfig)  # None: features only
     confident_overlap: float = 0.6  # below this fraction of returns agreeing, the initial guess is tried too
+    # final check (single-scan references): when fewer than ``fallback_below`` of the current returns lie
+    # within ``fallback_gate_m`` of the reference at the result, the whole match is rerun from the initial
+    # guess turned by each of ``fallback_turns_deg`` and the pose most returns support is kept
+    fallback_below: float = 0.35
+    fallback_gate_m: float = 0.1
+    fallback_turns_deg: tuple[float, ...] = (0.0, -4.0, 4.0)
 
 
 @dataclass(frozen=True)
@@ -244,12 +256,23 @@ def match_features(
     # rotation is scaled by the scene's radius against translation
     radius = max(float(np.sqrt(np.mean(pts**2) * 2.0)), 0.5) if pts.shape[0] else 1.0
     have_features = ref.line_count + ref.corner_count > 0 and cur.line_count + cur.corner_count > 0
-    T_est, assoc, it, converged = _feature_loop(rp, ref, cur, T, radius, cfg) if have_features else (T, None, 0, False)
-    refined = None
-    if cfg.refine is not None and ref.points.shape[0] and cur.points.shape[0]:
-        refined = _refine_best(ref, cur, T_est, T, radius, cfg, cfg.refine, counts)
-        if refined is not None:
-            T_est = refined.T_ref_cur
+
+    def solve(T0: SE2) -> tuple[SE2, _Assoc | None, int, bool, RefineResult | None]:
+        T_est, assoc, it, converged = (
+            _feature_loop(rp, ref, cur, T0, radius, cfg) if have_features else (T0, None, 0, False))
+        refined = None
+        if cfg.refine is not None and ref.points.shape[0] and cur.points.shape[0]:
+            refined = _refine_best(ref, cur, T_est, T0, radius, cfg, cfg.refine, counts)
+            if refined is not None:
+                T_est = refined.T_ref_cur
+        return T_est, assoc, it, converged, refined
+
+    T_est, assoc, it, converged, refined = solve(T)
+    # a refinement most returns agreed with needs no second opinion
+    doubtful = refined is None or refined.matched < cfg.confident_overlap * refined.used
+    if doubtful and cfg.fallback_turns_deg and ref.origin is not None and ref.bearings.size == ref.points.shape[0]:
+        T_est, assoc, it, converged, refined = _fallback(
+            ref, cur, T, (T_est, assoc, it, converged, refined), solve, cfg, counts)
     if assoc is None and refined is None:
         reason = "no feature of the current scan matched the reference" if have_features else (
             "no feature above min_weight in one of the scans")
@@ -264,6 +287,39 @@ def match_features(
             np.full(cur.corner_count, -1, dtype=np.intp), np.zeros((3, 3)), np.zeros(3), 0.0, 0,
         )
     return _result(T_est, assoc, refined, rp, ref, cur, it, converged, radius, counts, cfg)
+
+
+def _fallback(
+    ref: FeatureSet, cur: FeatureSet, T_init: SE2,
+    first: tuple[SE2, _Assoc | None, int, bool, RefineResult | None],
+    solve: Callable[[SE2], tuple[SE2, _Assoc | None, int, bool, RefineResult | None]],
+    cfg: FeatureMatcherConfig, counts: dict[str, object],
+) -> tuple[SE2, _Assoc | None, int, bool, RefineResult | None]:
+    """The final consistency check: keep ``first`` when enough returns support it, else the best of the
+    matches rerun from the initial guess turned by ``cfg.fallback_turns_deg`` (a wrong basin from a
+    several-degree guess, or two lines of a low-overlap pair locked onto the wrong walls)."""
+    origin = ref.origin
+    assert origin is not None
+    rcfg = cfg.refine or RefineConfig()
+
+    def support(T: SE2) -> float:
+        return inlier_fraction(
+            ref.points, ref.normals, ref.bearings, ref.point_sigma, origin, cur.points, cur.normals,
+            cur.point_sigma, T, cfg.fallback_gate_m, rcfg,
+        )
+
+    best, best_s = first, support(first[0])
+    counts["support"] = best_s
+    if best_s >= cfg.fallback_below:
+        return best
+    for turn in cfg.fallback_turns_deg:
+        cand = solve(T_init @ SE2(0.0, 0.0, math.radians(turn)))
+        s = support(cand[0])
+        if s > best_s:
+            best, best_s = cand, s
+            counts["fallback_turn_deg"] = turn
+    counts["support"] = best_s
+    return best
 
 
 def _refine_best(

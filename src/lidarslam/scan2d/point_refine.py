@@ -176,3 +176,42 @@ def refine_points(
         T_ref_cur=T_out, H=H, matched=matched, used=int(pc.shape[0]), iterations=it, rmse_m=rmse,
         variance_factor=vf,
     )
+
+
+def inlier_fraction(
+    ref_points: FloatArray,
+    ref_normals: FloatArray,
+    ref_bearings: FloatArray,
+    ref_sigma: FloatArray,
+    ref_origin: SE2,
+    cur_points: FloatArray,
+    cur_normals: FloatArray,
+    cur_sigma: FloatArray,
+    T_ref_cur: SE2,
+    gate_m: float,
+    config: RefineConfig | None = None,
+) -> float:
+    """Fraction of the (strided) current returns that land within ``gate_m`` of a reference return of
+    agreeing normal at ``T_ref_cur``: a reference-free score of a pose, for choosing between candidates.
+
+    Same arrays as :func:`refine_points` with a single-scan reference (projective association).
+    """
+    cfg = config or RefineConfig()
+    if ref_points.shape[0] < 3 or cur_points.shape[0] < 3:
+        return 0.0
+    stride = max(1, math.ceil(cur_points.shape[0] / cfg.max_points))
+    pc = np.ascontiguousarray(cur_points[::stride])
+    T, rpts, rn = T_ref_cur, ref_points, ref_normals
+    if ref_origin != SE2.identity():
+        # into the reference sensor's frame, where bearings index the returns
+        O_inv = ref_origin.inverse()
+        c0, s0 = math.cos(O_inv.theta), math.sin(O_inv.theta)
+        T, rpts, rn = O_inv @ T_ref_cur, O_inv.apply(ref_points), ref_normals @ np.array([[c0, s0], [-s0, c0]])
+    floor2 = cfg.sigma_floor_m**2
+    _, _, matched, _, _ = kernels.point_normal_equations(
+        pc, np.ascontiguousarray(cur_normals[::stride]), np.ascontiguousarray(cur_sigma[::stride] ** 2 + floor2),
+        np.ascontiguousarray(rpts), np.ascontiguousarray(rn), ref_sigma**2 + floor2,
+        np.ascontiguousarray(ref_bearings), np.zeros(0, dtype=np.intp), T.x, T.y, T.theta, gate_m,
+        1.0 / (cfg.kernel_sigma * cfg.kernel_sigma), cfg.min_normal_cos, cfg.window,
+    )
+    return matched / pc.shape[0]
