@@ -402,3 +402,25 @@ def test_event_stream(
     assert all(len(e[1]["pose"]) == 16 for e in events if e[0] == "pose")
     assert ("map", {"checkpoint_seq": 3}) in events
     assert_json_error(client.get(f"/api/v1/sessions/{sid}/events"), 401)
+
+
+def test_unrenderable_map_is_a_409(client: TestClient, settings: Settings) -> None:
+    """A config the pipeline accepts but cannot render (grid cells of 0 m) gives a 4xx JSON error, not a 500."""
+    sensor, scans = sim_scans(3)
+    body = {**lidar_session_body(sensor), "config": {"grid": {"resolution_m": 0}}}
+    created = client.post("/api/v1/sessions", json=body).json()
+    for i, scan in enumerate(scans):
+        client.post(
+            f"/api/v1/sessions/{created['id']}/frames",
+            json=scan_json(i, scan),
+            headers=auth(created["token"]),
+        )
+    Worker(client.app.state.db, settings).run(until_idle=True)
+    res = client.get(f"/api/v1/sessions/{created['id']}/map.png", headers=auth(created["token"]))
+    assert_json_error(res, 409, "cannot be rendered")
+    assert (
+        client.get(
+            f"/api/v1/sessions/{created['id']}/trajectory.tum", headers=auth(created["token"])
+        ).status_code
+        == 200
+    )

@@ -518,7 +518,15 @@ def add_artefact_route(
             raise UploadError("mesh.ply exists for depth sessions only", 404)
         if name in ("map.pgm", "map.png", "map.yaml") and info.kind != "lidar2d":
             raise UploadError(f"{name} exists for lidar2d sessions only (use map.ply)", 404)
-        seq, data = await run_in_threadpool(artefacts.get, sid, name)
+        try:
+            seq, data = await run_in_threadpool(artefacts.get, sid, name)
+        except (UploadError, LidarSlamError, OperationalError, DBAPIError, PoolTimeoutError):
+            raise
+        except Exception as err:  # a pipeline state that cannot be rendered (e.g. a nonsensical config value)
+            log.exception("rendering %s of session %s failed", name, sid)
+            raise UploadError(
+                f"{name} cannot be rendered from this session's state: {type(err).__name__}: {err}", 409
+            ) from err
         return Response(data, media_type=MEDIA_TYPES[name], headers={"X-Checkpoint-Seq": str(seq)})
 
     app.add_api_route(
