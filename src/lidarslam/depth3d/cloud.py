@@ -10,16 +10,20 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 
+def voxel_keys(points: NDArray[np.float64], voxel_m: float) -> NDArray[np.int64]:
+    """One int64 per point naming its voxel (21 bits an axis: ±10 km at 1 cm voxels)."""
+    ijk = np.floor(points / voxel_m).astype(np.int64) + (1 << 20)
+    ijk = np.clip(ijk, 0, (1 << 21) - 1)
+    return np.asarray((ijk[:, 0] << 42) | (ijk[:, 1] << 21) | ijk[:, 2])
+
+
 def voxel_downsample(points: NDArray[np.float64], voxel_m: float) -> NDArray[np.float64]:
-    """Average the points of each voxel (edge ``voxel_m`` metres): (M, 3), voxels in lexicographic key order."""
+    """Average the points of each voxel (edge ``voxel_m`` metres): (M, 3), voxels in key order."""
     if len(points) == 0 or voxel_m <= 0:
         return np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    keys = np.floor(points / voxel_m).astype(np.int64)
-    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    inverse = inverse.reshape(-1)
-    sums = np.zeros((counts.size, 3))
-    np.add.at(sums, inverse, points)
-    return sums / counts[:, None]
+    _, inverse, counts = np.unique(voxel_keys(points, voxel_m), return_inverse=True, return_counts=True)
+    sums = np.stack([np.bincount(inverse, weights=points[:, k], minlength=counts.size) for k in range(3)], axis=1)
+    return np.asarray(sums / counts[:, None], dtype=np.float64)
 
 
 def statistical_outlier_mask(points: NDArray[np.float64], *, neighbors: int = 16, std_ratio: float = 2.0) -> NDArray[np.bool_]:

@@ -16,14 +16,15 @@ from lidarslam.errors import ConfigError
 
 @dataclass(frozen=True)
 class PreprocessConfig:
-    """Which pixels become points. stride 0 picks one so that frames are about 256 px wide."""
+    """Which pixels become points. stride 0 picks one so that frames are about 256 px wide; ``voxel_m`` is the
+    source's voxel (the local map's is ``keyframes.target_voxel_m``)."""
 
     min_confidence: int = 1
     min_depth_m: float = 0.1
     max_depth_m: float = 4.0
     stride: int = 0
-    voxel_m: float = 0.03
-    min_points: int = 300
+    voxel_m: float = 0.05
+    min_points: int = 150
 
 
 @dataclass(frozen=True)
@@ -54,6 +55,7 @@ class KeyframeConfig:
     translation_m: float = 0.08
     rotation_deg: float = 6.0
     local_map_size: int = 12
+    target_voxel_m: float = 0.03
 
 
 @dataclass(frozen=True)

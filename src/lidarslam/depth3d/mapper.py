@@ -23,7 +23,7 @@ from lidarslam.depth3d import cloud
 from lidarslam.depth3d.config import MapperConfig
 from lidarslam.depth3d.frame import DepthFrame, ImuSamples
 from lidarslam.depth3d.pose_graph import Edge, optimize_pose_graph
-from lidarslam.depth3d.registration import Prepared, Registration, RegistrationResult, make_registration
+from lidarslam.depth3d.registration import Prepared, Registration, RegistrationResult, make_registration, orthonormalized
 from lidarslam.errors import DepthError
 from lidarslam.geometry.se3 import rotation_angle, se3_inverse, transform_points_3d
 from lidarslam.geometry.trajectory import Trajectory
@@ -66,6 +66,14 @@ class _Native:
 def se3_log(T: NDArray[np.float64]) -> NDArray[np.float64]:
     """(6,) rotation vector (rad) then translation (m); a first-order log, fine for small motions."""
     return np.concatenate([Rotation.from_matrix(T[:3, :3]).as_rotvec(), T[:3, 3]])
+
+
+def is_rigid(T: NDArray[np.float64], tol: float = 1e-6) -> bool:
+    """A finite 4x4 with an orthonormal, right-handed rotation (a failed solver can return neither)."""
+    if not np.all(np.isfinite(T)):
+        return False
+    R = T[:3, :3]
+    return bool(np.allclose(R.T @ R, np.eye(3), atol=tol * 1e3) and abs(np.linalg.det(R) - 1.0) < tol * 1e3)
 
 
 def se3_exp(xi: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -162,7 +170,7 @@ class Mapper3D:
             R = self.imu.rotation_between(self.stamps[-1], stamp)
             if R is not None:
                 T_step[:3, :3] = R
-        return self._pose(len(self.stamps) - 1) @ T_step
+        return orthonormalized(self._pose(len(self.stamps) - 1) @ T_step)
 
     def _update_velocity(self, T_prev: NDArray[np.float64], T: NDArray[np.float64], dt: float, *, lost: bool) -> None:
         """Exponential average of the body velocity (6,) per second with time constant velocity_window_s;
@@ -181,7 +189,8 @@ class Mapper3D:
     def _target(self, keyframe_ids: list[int]) -> Prepared:
         pts = np.vstack([transform_points_3d(self.keyframes[i].T_world_camera, self.keyframes[i].points)
                          for i in keyframe_ids])
-        return self._registration().prepare(cloud.voxel_downsample(pts, self.config.preprocess.voxel_m), as_target=True)
+        return self._registration().prepare(cloud.voxel_downsample(pts, self.config.keyframes.target_voxel_m),
+                                            as_target=True)
 
     def _register_local(self, points: NDArray[np.float64], T_pred: NDArray[np.float64]) -> RegistrationResult:
         ids = list(range(max(0, len(self.keyframes) - self.config.keyframes.local_map_size), len(self.keyframes)))
@@ -199,7 +208,7 @@ class Mapper3D:
         delta = se3_inverse(T_pred) @ result.T_target_source
         scale = 2.0 if relaxed else 1.0
         return bool(
-            np.all(np.isfinite(result.T_target_source))
+            is_rigid(result.T_target_source)
             and result.fitness >= c.min_fitness
             and np.linalg.norm(delta[:3, 3]) <= c.max_correction_m * scale
             and np.degrees(rotation_angle(delta[:3, :3])) <= c.max_correction_deg * scale
@@ -228,7 +237,7 @@ class Mapper3D:
         self.stamps.append(frame.stamp)
         self.frame_indices.append(frame.index)
         self.anchors.append(anchor)
-        self.T_anchor_frame.append(se3_inverse(T_anchor) @ T)
+        self.T_anchor_frame.append(orthonormalized(se3_inverse(T_anchor) @ T))
         self.lost.append(lost)
 
     def _skip(self, frame: DepthFrame, reason: str) -> NDArray[np.float64]:
@@ -259,7 +268,8 @@ class Mapper3D:
         if self.keyframes:
             prev = len(self.keyframes) - 1
             self.edges.append(self._odometry_edge(prev, len(self.keyframes), self.keyframes[prev].T_world_camera, T))
-        self.keyframes.append(Keyframe(frame.index, frame.stamp, T.copy(), points,
+        self.keyframes.append(Keyframe(frame.index, frame.stamp, orthonormalized(T),
+                                       cloud.voxel_downsample(dense, self.config.keyframes.target_voxel_m),
                                        cloud.voxel_downsample(dense, self.config.map.voxel_m), depth, K))
         # this frame is the new keyframe's origin
         if self.anchors and self.frame_indices[-1] == frame.index:
@@ -309,7 +319,7 @@ class Mapper3D:
         poses = np.stack([kf.T_world_camera for kf in self.keyframes])
         optimised = optimize_pose_graph(poses, self.edges)
         for kf, T in zip(self.keyframes, optimised, strict=True):
-            kf.T_world_camera = T
+            kf.T_world_camera = orthonormalized(T)
         self._native.local_map = None  # the local map is rebuilt from the optimised poses
 
     # -- the seed replica -------------------------------------------------------------------------

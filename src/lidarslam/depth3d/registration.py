@@ -27,7 +27,7 @@ BACKENDS = ("small-gicp", "small-gicp-vgicp", "open3d-p2p", "open3d-p2plane")
 class RegistrationConfig:
     """backend: one of BACKENDS; distances in metres."""
 
-    backend: str = "small-gicp"
+    backend: str = "small-gicp-vgicp"
     max_correspondence_m: float = 0.1
     max_iterations: int = 30
     num_neighbors: int = 10
@@ -98,7 +98,7 @@ class SmallGicp:
             res = small_gicp.align(target.native[0], source.native[0], target.native[1], init,
                                    registration_type="GICP", **kw)
         n = max(len(source.points), 1)
-        return RegistrationResult(np.array(res.T_target_source, dtype=np.float64), float(res.num_inliers) / n,
+        return RegistrationResult(orthonormalized(res.T_target_source), float(res.num_inliers) / n,
                                   int(res.iterations), bool(res.converged), self.name, np.array(res.H, dtype=np.float64))
 
 
@@ -132,8 +132,23 @@ class Open3dIcp:
         criteria = reg.ICPConvergenceCriteria(max_iteration=c.max_iterations)
         res = reg.registration_icp(source.native, target.native, c.max_correspondence_m,
                                    np.asarray(T_init, dtype=np.float64), estimation, criteria)
-        return RegistrationResult(np.array(res.transformation, dtype=np.float64), float(res.fitness),
+        return RegistrationResult(orthonormalized(res.transformation), float(res.fitness),
                                   c.max_iterations, True, self.name, None)
+
+
+def orthonormalized(T: NDArray[np.float64]) -> NDArray[np.float64]:
+    """T with its rotation block projected onto SO(3) (solvers drift off it by rounding)."""
+    out = np.array(T, dtype=np.float64)
+    if not np.all(np.isfinite(out)):
+        return out
+    U, _, Vt = np.linalg.svd(out[:3, :3])
+    R = U @ Vt
+    if np.linalg.det(R) < 0:
+        U[:, -1] *= -1
+        R = U @ Vt
+    out[:3, :3] = R
+    out[3] = (0.0, 0.0, 0.0, 1.0)
+    return out
 
 
 def make_registration(config: RegistrationConfig) -> Registration:
