@@ -1,0 +1,131 @@
+"""``lidarslam map3d CAPTURE --out DIR`` and ``lidarslam eval clouds A B``.
+
+A thin shell over :func:`lidarslam.depth3d.pipeline.run_capture`: read the capture, map it with a progress
+bar, write the run folder (trajectory.tum, map.ply, mesh.ply with --mesh, metrics.json, config.json).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from lidarslam.cli.app import app, eval_app
+from lidarslam.errors import ConfigError, WriterError
+
+
+def _finite(value: Any) -> Any:
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    return value
+
+
+def load_mapper_config(path: Path | None) -> Any:
+    """A MapperConfig from a JSON or TOML file (missing keys keep defaults)."""
+    from lidarslam.depth3d.config import MapperConfig, config_from_dict
+
+    if path is None:
+        return MapperConfig()
+    try:
+        text = path.read_text()
+        data = tomllib.loads(text) if path.suffix.lower() == ".toml" else json.loads(text)
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot read config: {err.strerror}") from err
+    except (json.JSONDecodeError, tomllib.TOMLDecodeError) as err:
+        raise ConfigError(f"{path}: invalid config: {err}") from err
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: a config file holds a table/object at the top")
+    return config_from_dict(data.get("mapper", data))
+
+
+@app.command("map3d")
+def map3d_command(
+    capture: Annotated[Path, typer.Argument(help="A depth capture folder (Stray export, ARKit dump, 7-Scenes).")],
+    out: Annotated[Path, typer.Option("--out", help="Output folder (created).")],
+    backend: Annotated[str | None, typer.Option(
+        "--backend", help="small-gicp-vgicp (default), small-gicp, open3d-p2p, open3d-p2plane, or seed.")] = None,
+    rate: Annotated[float | None, typer.Option("--rate", help="Use every k-th frame for about this rate, Hz.")] = None,
+    config: Annotated[Path | None, typer.Option("--config", help="JSON or TOML mapper config.")] = None,
+    mesh: Annotated[bool, typer.Option("--mesh", help="Also write a TSDF mesh (mesh.ply).")] = False,
+    no_imu: Annotated[bool, typer.Option("--no-imu", help="Ignore imu.csv (no gyro prior).")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the metrics as JSON.")] = False,
+) -> None:
+    """3D mapping of depth frames: trajectory, point map, mesh and metrics against the capture's own poses."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from lidarslam.depth3d.config import config_to_dict, for_backend
+    from lidarslam.depth3d.pipeline import evaluate_run, run_capture
+    from lidarslam.io.depth_registry import read_capture
+    from lidarslam.io.pointcloud import write_ply
+    from lidarslam.io.tum import write_tum
+
+    cfg = load_mapper_config(config)
+    if backend is not None:
+        cfg = for_backend(backend, cfg)
+    cap = read_capture(capture).subsampled(rate)
+    start = time.perf_counter()
+    with Progress(TextColumn("[bold]map3d[/bold]"), BarColumn(), MofNCompleteColumn(),
+                  TextColumn("{task.fields[rate]:>6.1f} frames/s"), TimeRemainingColumn(),
+                  disable=as_json, transient=True) as progress:
+        task = progress.add_task("frames", total=len(cap.frames), rate=0.0)
+
+        def tick(done: int, total: int) -> None:
+            if done % 5 == 0 or done == total:
+                progress.update(task, completed=done, rate=done / max(time.perf_counter() - start, 1e-9))
+
+        result = run_capture(cap, cfg, use_imu=not no_imu, on_frame=tick)
+    metrics = evaluate_run(result, cap)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise WriterError(f"{out}: cannot create output folder: {err.strerror}") from err
+    write_tum(out / "trajectory.tum", result.mapper.trajectory())
+    map_points = result.mapper.map_points()
+    write_ply(out / "map.ply", map_points)
+    metrics["map_points"] = len(map_points)
+    if mesh:
+        import open3d as o3d
+
+        tri = result.mapper.mesh()
+        if not o3d.io.write_triangle_mesh(str(out / "mesh.ply"), tri):
+            raise WriterError(f"{out / 'mesh.ply'}: Open3D could not write the mesh")
+        metrics["mesh_vertices"] = len(tri.vertices)
+        metrics["mesh_triangles"] = len(tri.triangles)
+    (out / "config.json").write_text(json.dumps(config_to_dict(cfg), indent=2) + "\n")
+    (out / "metrics.json").write_text(json.dumps(_finite(metrics), indent=2, allow_nan=False) + "\n")
+    if as_json:
+        typer.echo(json.dumps(_finite(metrics), allow_nan=False))
+        return
+    line = f"{metrics['frames']} frames, {metrics['frames_per_s']:.1f} frames/s, {metrics['lost_frames']} lost"
+    if "ate_rmse_m" in metrics:
+        line += f", ATE {100 * metrics['ate_rmse_m']:.1f} cm, end drift {100 * metrics['end_drift_m']:.1f} cm"
+    typer.echo(f"{line} -> {out}")
+
+
+@eval_app.command("clouds")
+def eval_clouds_command(
+    source: Annotated[Path, typer.Argument(help="Aligned scan (PLY/PCD), compared against TARGET.")],
+    target: Annotated[Path, typer.Argument(help="Reference scan (PLY/PCD) in the same frame.")],
+    overlap_m: Annotated[float, typer.Option("--overlap", help="Overlap radius, metres.")] = 0.05,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+) -> None:
+    """The seed's metrics between two aligned clouds: MSE (cm²), mean distance (cm), Hausdorff (m), and overlap."""
+    from lidarslam.eval.clouds import cloud_metrics
+    from lidarslam.io.pointcloud import read_points
+
+    m = cloud_metrics(read_points(source).points, read_points(target).points, overlap_radius_m=overlap_m)
+    if as_json:
+        typer.echo(json.dumps(_finite(m.as_dict()), allow_nan=False))
+        return
+    typer.echo(f"MSE {m.mse_cm2:.2f} cm², mean {m.mean_cm:.2f} cm, Hausdorff {m.hausdorff_m:.3f} m; "
+               f"overlap {100 * m.overlap_fraction:.1f}%: MSE {m.overlap_mse_cm2:.2f} cm², "
+               f"mean {m.overlap_mean_cm:.2f} cm, RMSE {m.overlap_rmse_cm:.2f} cm")
