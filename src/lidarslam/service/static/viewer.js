@@ -30,42 +30,68 @@ function updateStatus() {
 }
 
 // ------------------------------------------------------------------ 2D canvas
+// The point map (map.ply, cheap to render) is fetched on every map update; the occupancy grid (map.png, a
+// full re-render on the server) at most every GRID_EVERY_MS, drawn underneath.
+const GRID_EVERY_MS = 4000;
+
+async function fetchPly(path) {
+  const res = await fetch(path, { headers: auth });
+  if (!res.ok) return null;
+  const buf = await res.arrayBuffer();
+  const head = new TextDecoder().decode(new Uint8Array(buf, 0, Math.min(buf.byteLength, 512)));
+  const end = head.indexOf("end_header\n") + "end_header\n".length;
+  const count = parseInt(head.match(/element vertex (\d+)/)[1], 10);
+  return new Float32Array(buf.slice(end, end + count * 12));
+}
+
 function make2D() {
   const canvas = document.createElement("canvas");
   mapEl.appendChild(canvas);
   const ctx = canvas.getContext("2d");
   let grid = null; // {img, res, ox, oy, w, h}
+  let points = null; // Float32Array x, y, z
+  let gridAt = -Infinity;
   function resize() {
     canvas.width = mapEl.clientWidth;
     canvas.height = mapEl.clientHeight;
   }
   window.addEventListener("resize", () => { resize(); draw(); });
   resize();
-  function view() {
-    if (!grid) return null;
-    const s = Math.min(canvas.width / grid.w, canvas.height / grid.h);
-    return { s, x0: (canvas.width - grid.w * s) / 2, y0: (canvas.height - grid.h * s) / 2 };
+  function bounds() {
+    if (grid) return { x0: grid.ox, y0: grid.oy, x1: grid.ox + grid.w * grid.res, y1: grid.oy + grid.h * grid.res };
+    let x0 = Infinity, y0 = Infinity, x1 = -Infinity, y1 = -Infinity;
+    const add = (x, y) => { x0 = Math.min(x0, x); y0 = Math.min(y0, y); x1 = Math.max(x1, x); y1 = Math.max(y1, y); };
+    if (points) for (let i = 0; i < points.length; i += 3) add(points[i], points[i + 1]);
+    for (const p of state.poses) add(p[3], p[7]);
+    if (!isFinite(x0)) return null;
+    const m = 0.5;
+    return { x0: x0 - m, y0: y0 - m, x1: x1 + m, y1: y1 + m };
   }
   function draw() {
     ctx.fillStyle = "#111";
     ctx.fillRect(0, 0, canvas.width, canvas.height);
-    const v = view();
-    if (!v) return;
-    ctx.imageSmoothingEnabled = false;
-    ctx.drawImage(grid.img, v.x0, v.y0, grid.w * v.s, grid.h * v.s);
+    const b = bounds();
+    if (!b) return;
+    const s = Math.min(canvas.width / (b.x1 - b.x0), canvas.height / (b.y1 - b.y0));
+    const ox = (canvas.width - (b.x1 - b.x0) * s) / 2, oy = (canvas.height - (b.y1 - b.y0) * s) / 2;
+    const px = (x) => ox + (x - b.x0) * s;
+    const py = (y) => oy + (b.y1 - y) * s;
+    if (grid) {
+      ctx.imageSmoothingEnabled = false;
+      ctx.drawImage(grid.img, px(b.x0), py(b.y1), (b.x1 - b.x0) * s, (b.y1 - b.y0) * s);
+    }
+    if (points) {
+      ctx.fillStyle = "#39f";
+      for (let i = 0; i < points.length; i += 3) ctx.fillRect(px(points[i]) - 1, py(points[i + 1]) - 1, 2, 2);
+    }
     ctx.strokeStyle = "#f43";
     ctx.lineWidth = 2;
     ctx.beginPath();
-    let first = true;
-    for (const p of state.poses) {
-      const px = v.x0 + ((p[3] - grid.ox) / grid.res) * v.s;
-      const py = v.y0 + (grid.h - (p[7] - grid.oy) / grid.res) * v.s;
-      if (first) ctx.moveTo(px, py); else ctx.lineTo(px, py);
-      first = false;
-    }
+    state.poses.forEach((p, i) => (i ? ctx.lineTo(px(p[3]), py(p[7])) : ctx.moveTo(px(p[3]), py(p[7]))));
     ctx.stroke();
   }
-  async function loadMap() {
+  async function loadGrid() {
+    gridAt = performance.now();
     const yaml = await (await fetch(`/api/v1/sessions/${sid}/map.yaml`, { headers: auth })).text();
     const field = (k) => yaml.match(new RegExp("^" + k + ":\\s*(.+)$", "m"))[1];
     const origin = JSON.parse(field("origin"));
@@ -73,9 +99,12 @@ function make2D() {
     if (!res.ok) return;
     const img = await createImageBitmap(await res.blob());
     grid = { img, res: parseFloat(field("resolution")), ox: origin[0], oy: origin[1], w: img.width, h: img.height };
-    state.mapPoints = img.width * img.height;
-    state.drawn = true;
+  }
+  async function loadMap() {
+    const pts = await fetchPly(`/api/v1/sessions/${sid}/map.ply`);
+    if (pts) { points = pts; state.mapPoints = pts.length / 3; state.drawn = true; }
     draw();
+    if (performance.now() - gridAt > GRID_EVERY_MS) { await loadGrid(); draw(); }
   }
   return { loadMap, draw };
 }
@@ -120,13 +149,9 @@ async function make3D() {
     render();
   }
   async function loadMap() {
-    const res = await fetch(`/api/v1/sessions/${sid}/map.ply`, { headers: auth });
-    if (!res.ok) return;
-    const buf = await res.arrayBuffer();
-    const head = new TextDecoder().decode(new Uint8Array(buf, 0, Math.min(buf.byteLength, 512)));
-    const end = head.indexOf("end_header\n") + "end_header\n".length;
-    const count = parseInt(head.match(/element vertex (\d+)/)[1], 10);
-    const xyz = new Float32Array(buf.slice(end, end + count * 12));
+    const xyz = await fetchPly(`/api/v1/sessions/${sid}/map.ply`);
+    if (!xyz) return;
+    const count = xyz.length / 3;
     points.geometry.dispose();
     points.geometry = new THREE.BufferGeometry();
     points.geometry.setAttribute("position", new THREE.BufferAttribute(xyz, 3));
