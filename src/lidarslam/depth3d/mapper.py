@@ -395,9 +395,15 @@ class Mapper3D:
         if self.config.mode == "seed" or not self.keyframes:
             raise DepthError("a TSDF mesh needs keyframes: run the default mode on at least one frame")
         c = self.config.map
-        volume = o3d.pipelines.integration.ScalableTSDFVolume(
-            voxel_length=c.tsdf_voxel_m, sdf_trunc=c.tsdf_truncation_m,
-            color_type=o3d.pipelines.integration.TSDFVolumeColorType.NoColor)
+        # A uniform volume over the map's bounds (Open3D 0.20's ScalableTSDFVolume extracts nothing here);
+        # at most 256 voxels an edge, so a large map gets coarser voxels rather than gigabytes.
+        pts = np.vstack([transform_points_3d(kf.T_world_camera, kf.points) for kf in self.keyframes])
+        lo, hi = pts.min(axis=0) - 2 * c.tsdf_truncation_m, pts.max(axis=0) + 2 * c.tsdf_truncation_m
+        length = float((hi - lo).max())
+        resolution = int(min(256, max(16, np.ceil(length / c.tsdf_voxel_m))))
+        volume = o3d.pipelines.integration.UniformTSDFVolume(
+            length=length, resolution=resolution, sdf_trunc=max(c.tsdf_truncation_m, 3 * length / resolution),
+            color_type=o3d.pipelines.integration.TSDFVolumeColorType.NoColor, origin=lo.reshape(3, 1))
         for kf in self.keyframes:
             h, w = kf.depth.shape
             intr = o3d.camera.PinholeCameraIntrinsic(w, h, kf.K[0, 0], kf.K[1, 1], kf.K[0, 2], kf.K[1, 2])
