@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -32,7 +32,7 @@ from lidarslam.errors import MatchError
 from lidarslam.geometry import SE2
 from lidarslam.scan2d import _match_kernels as kernels
 from lidarslam.scan2d.features import FeatureConfig, FeatureSet, extract_features
-from lidarslam.scan2d.point_refine import RefineConfig, RefineResult, inlier_fraction, refine_points
+from lidarslam.scan2d.point_refine import RefineConfig, RefineResult, inlier_scorer, refine_points
 from lidarslam.scan2d.result import MatchResult
 from lidarslam.scan2d.scan import LaserScan
 
@@ -73,6 +73,13 @@ class FeatureMatcherConfig:
     fallback_below: float = 0.35
     fallback_gate_m: float = 0.1
     fallback_turns_deg: tuple[float, ...] = (0.0, -4.0, 4.0)
+    # ... and from the best ``fallback_grid_starts`` of a grid around the guess: x and y at -h, 0, +h
+    # (h = ``fallback_grid_m``, 0: no grid), heading at -4..4 steps of ``fallback_grid_deg``, scored on
+    # ``fallback_grid_points`` returns
+    fallback_grid_m: float = 0.1
+    fallback_grid_deg: float = 1.5
+    fallback_grid_starts: int = 2
+    fallback_grid_points: int = 120
 
 
 @dataclass(frozen=True)
@@ -302,22 +309,32 @@ def _fallback(
     assert origin is not None
     rcfg = cfg.refine or RefineConfig()
 
-    def support(T: SE2) -> float:
-        return inlier_fraction(
-            ref.points, ref.normals, ref.bearings, ref.point_sigma, origin, cur.points, cur.normals,
-            cur.point_sigma, T, cfg.fallback_gate_m, rcfg,
-        )
-
+    support = inlier_scorer(
+        ref.points, ref.normals, ref.bearings, ref.point_sigma, origin, cur.points, cur.normals, cur.point_sigma,
+        cfg.fallback_gate_m, rcfg,
+    )
     best, best_s = first, support(first[0])
     counts["support"] = best_s
     if best_s >= cfg.fallback_below:
         return best
-    for turn in cfg.fallback_turns_deg:
-        cand = solve(T_init @ SE2(0.0, 0.0, math.radians(turn)))
+    starts = [T_init @ SE2(0.0, 0.0, math.radians(turn)) for turn in cfg.fallback_turns_deg]
+    if cfg.fallback_grid_m > 0.0:
+        # the best-supported poses of a coarse grid around the guess (scored on a sparser set of returns)
+        # start a match too
+        coarse = inlier_scorer(
+            ref.points, ref.normals, ref.bearings, ref.point_sigma, origin, cur.points, cur.normals,
+            cur.point_sigma, cfg.fallback_gate_m, replace(rcfg, max_points=cfg.fallback_grid_points),
+        )
+        h, step = cfg.fallback_grid_m, math.radians(cfg.fallback_grid_deg)
+        grid = [T_init @ SE2(dx, dy, k * step) for dx in (-h, 0.0, h) for dy in (-h, 0.0, h) for k in range(-4, 5)]
+        scores = np.array([coarse(T) for T in grid])
+        starts += [grid[k] for k in np.argsort(-scores)[: cfg.fallback_grid_starts]]
+    for k, T0 in enumerate(starts):
+        cand = solve(T0)
         s = support(cand[0])
         if s > best_s:
             best, best_s = cand, s
-            counts["fallback_turn_deg"] = turn
+            counts["fallback_start"] = k
     counts["support"] = best_s
     return best
 

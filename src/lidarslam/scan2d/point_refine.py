@@ -10,6 +10,7 @@ association is projective (Diosi & Kleeman's polar matching: the reference retur
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -178,6 +179,7 @@ def refine_points(
     )
 
 
+
 def inlier_fraction(
     ref_points: FloatArray,
     ref_normals: FloatArray,
@@ -196,22 +198,51 @@ def inlier_fraction(
 
     Same arrays as :func:`refine_points` with a single-scan reference (projective association).
     """
+    return inlier_scorer(
+        ref_points, ref_normals, ref_bearings, ref_sigma, ref_origin, cur_points, cur_normals, cur_sigma, gate_m,
+        config,
+    )(T_ref_cur)
+
+
+def inlier_scorer(
+    ref_points: FloatArray,
+    ref_normals: FloatArray,
+    ref_bearings: FloatArray,
+    ref_sigma: FloatArray,
+    ref_origin: SE2,
+    cur_points: FloatArray,
+    cur_normals: FloatArray,
+    cur_sigma: FloatArray,
+    gate_m: float,
+    config: RefineConfig | None = None,
+) -> Callable[[SE2], float]:
+    """:func:`inlier_fraction` as a function of the pose, the arrays prepared once (for scoring many poses)."""
     cfg = config or RefineConfig()
     if ref_points.shape[0] < 3 or cur_points.shape[0] < 3:
-        return 0.0
+        return lambda T: 0.0
     stride = max(1, math.ceil(cur_points.shape[0] / cfg.max_points))
     pc = np.ascontiguousarray(cur_points[::stride])
-    T, rpts, rn = T_ref_cur, ref_points, ref_normals
+    O_inv = ref_origin.inverse()
+    rpts, rn = ref_points, ref_normals
     if ref_origin != SE2.identity():
         # into the reference sensor's frame, where bearings index the returns
-        O_inv = ref_origin.inverse()
         c0, s0 = math.cos(O_inv.theta), math.sin(O_inv.theta)
-        T, rpts, rn = O_inv @ T_ref_cur, O_inv.apply(ref_points), ref_normals @ np.array([[c0, s0], [-s0, c0]])
+        rpts, rn = O_inv.apply(ref_points), ref_normals @ np.array([[c0, s0], [-s0, c0]])
     floor2 = cfg.sigma_floor_m**2
-    _, _, matched, _, _ = kernels.point_normal_equations(
-        pc, np.ascontiguousarray(cur_normals[::stride]), np.ascontiguousarray(cur_sigma[::stride] ** 2 + floor2),
-        np.ascontiguousarray(rpts), np.ascontiguousarray(rn), ref_sigma**2 + floor2,
-        np.ascontiguousarray(ref_bearings), np.zeros(0, dtype=np.intp), T.x, T.y, T.theta, gate_m,
-        1.0 / (cfg.kernel_sigma * cfg.kernel_sigma), cfg.min_normal_cos, cfg.window,
-    )
-    return matched / pc.shape[0]
+    nc = np.ascontiguousarray(cur_normals[::stride])
+    sc2 = np.ascontiguousarray(cur_sigma[::stride] ** 2 + floor2)
+    rpts, rn = np.ascontiguousarray(rpts), np.ascontiguousarray(rn)
+    sr2 = np.ascontiguousarray(ref_sigma**2 + floor2)
+    bearings = np.ascontiguousarray(ref_bearings)
+    no_index = np.zeros(0, dtype=np.intp)
+    inv_k2 = 1.0 / (cfg.kernel_sigma * cfg.kernel_sigma)
+
+    def score(T_ref_cur: SE2) -> float:
+        T = O_inv @ T_ref_cur
+        matched = kernels.point_normal_equations(
+            pc, nc, sc2, rpts, rn, sr2, bearings, no_index, T.x, T.y, T.theta, gate_m, inv_k2, cfg.min_normal_cos,
+            cfg.window,
+        )[2]
+        return matched / pc.shape[0]
+
+    return score
