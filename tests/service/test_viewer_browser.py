@@ -143,3 +143,104 @@ def test_viewer_says_when_three_is_missing(tmp_path: Path) -> None:
     page = client.get("/view/0123456789abcdef0123456789abcdef").text
     assert "three.js is not installed" in page and "npm install" in page
     assert client.get("/vendor/three/build/three.module.js").status_code == 404
+
+
+class DevTools:
+    """A headless Chromium driven through the DevTools protocol (websocket), for pages that must update live."""
+
+    def __init__(self, url: str, tmp_path: Path) -> None:
+        import json
+        import urllib.request
+
+        from websockets.sync.client import connect
+
+        profile = tmp_path / "cdp-profile"
+        cmd = [
+            str(CHROMIUM),
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--disable-background-networking",
+            "--disable-component-update",
+            "--disable-sync",
+            "--no-first-run",
+            f"--user-data-dir={profile}",
+            "--remote-debugging-port=0",
+            "--window-size=800,600",
+            url,
+        ]
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        port_file = profile / "DevToolsActivePort"
+        deadline = time.monotonic() + 30
+        while not port_file.exists() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        port = int(port_file.read_text().split()[0])
+        targets = json.loads(urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list", timeout=10).read())
+        page = next(t for t in targets if t["type"] == "page")
+        self.ws = connect(page["webSocketDebuggerUrl"], max_size=50_000_000)
+        self.next_id = 0
+        self.json = json
+
+    def call(self, method: str, **params: object) -> dict[str, object]:
+        self.next_id += 1
+        self.ws.send(self.json.dumps({"id": self.next_id, "method": method, "params": params}))
+        while True:
+            msg = self.json.loads(self.ws.recv(timeout=30))
+            if msg.get("id") == self.next_id:
+                return dict(msg.get("result", {}))
+
+    def evaluate(self, expression: str) -> object:
+        result = self.call("Runtime.evaluate", expression=expression, returnByValue=True)
+        return result.get("result", {}).get("value")  # type: ignore[union-attr]
+
+    def wait_for(self, expression: str, timeout_s: float = 30.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.evaluate(expression):
+                return
+            time.sleep(0.2)
+        raise AssertionError(
+            f"page never satisfied {expression!r}: {self.evaluate('JSON.stringify(lidarslamViewer)')}"
+        )
+
+    def close(self) -> None:
+        self.ws.close()
+        self.proc.kill()
+        self.proc.wait(timeout=10)
+
+
+@pytest.mark.browser
+@pytest.mark.skipif(CHROMIUM is None, reason="chromium is not installed (apt-get install chromium)")
+def test_viewer_updates_live_without_reload(live_server: object, tmp_path: Path) -> None:
+    import base64
+    import io
+
+    url = live_server.url  # type: ignore[attr-defined]
+    sensor, scans = sim_scans(30)
+    with ServiceClient(url) as client:
+        body = lidar_session_body(sensor)
+        sid = client.create_session(body.pop("kind"), **body)
+        for i, scan in enumerate(scans[:5]):
+            client.upload_scan(sid, i, scan.ranges, scan.stamp, odom=tuple(scan.odom.as_vector()))
+        client.wait_processed(sid, 5, timeout_s=60)
+        browser = DevTools(f"{url}/view/{sid}#token={client.token}", tmp_path)
+        try:
+            browser.wait_for(
+                "window.lidarslamViewer && lidarslamViewer.poses.length === 5 && lidarslamViewer.drawn"
+            )
+            first_points = browser.evaluate("lidarslamViewer.mapPoints")
+            browser.evaluate("window.loadedOnce = true")  # gone if the page reloads
+            for i, scan in enumerate(scans[5:], start=5):
+                client.upload_scan(sid, i, scan.ranges, scan.stamp, odom=tuple(scan.odom.as_vector()))
+            browser.wait_for(f"lidarslamViewer.poses.length === {len(scans)}")
+            browser.wait_for(f"lidarslamViewer.mapSeq === {len(scans) - 1}")
+            browser.wait_for(f"lidarslamViewer.mapPoints > {first_points}")
+            assert browser.evaluate("window.loadedOnce") is True
+            shot = browser.call("Page.captureScreenshot", format="png")
+        finally:
+            browser.close()
+    img = np.asarray(Image.open(io.BytesIO(base64.b64decode(str(shot["data"])))).convert("RGB")).astype(int)
+    area = img[80:, :, :]
+    blue = ((area[:, :, 2] > 200) & (area[:, :, 0] < 120)).sum()  # map points
+    red = ((area[:, :, 0] > 200) & (area[:, :, 1] < 120)).sum()  # the path
+    assert blue > 200 and red > 10
