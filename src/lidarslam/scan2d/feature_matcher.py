@@ -15,7 +15,8 @@ says ``degenerate=True`` with the weak direction in ``details``.
 
 A final consistency check (single-scan references): when too few of the current returns lie near the
 reference at the result (``details["support"]``), the whole match is rerun from the initial guess turned by
-a few degrees either way and the pose most returns support is kept. It catches gross failures of
+a few degrees either way and from the best poses of a coarse grid around it, and the pose most returns
+support is kept. It catches gross failures of
 low-overlap pairs (two lines locked onto the wrong walls), not centimetre-level ones.
 """
 
@@ -302,9 +303,10 @@ def _fallback(
     solve: Callable[[SE2], tuple[SE2, _Assoc | None, int, bool, RefineResult | None]],
     cfg: FeatureMatcherConfig, counts: dict[str, object],
 ) -> tuple[SE2, _Assoc | None, int, bool, RefineResult | None]:
-    """The final consistency check: keep ``first`` when enough returns support it, else the best of the
-    matches rerun from the initial guess turned by ``cfg.fallback_turns_deg`` (a wrong basin from a
-    several-degree guess, or two lines of a low-overlap pair locked onto the wrong walls)."""
+    """The final consistency check: keep ``first`` when enough returns support it, else the best-supported
+    of the matches rerun from the initial guess turned by ``cfg.fallback_turns_deg`` and from the best poses
+    of a coarse grid around it (a wrong basin from a several-degree guess, or two lines of a low-overlap
+    pair locked onto the wrong walls)."""
     origin = ref.origin
     assert origin is not None
     rcfg = cfg.refine or RefineConfig()
