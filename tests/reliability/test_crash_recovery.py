@@ -167,3 +167,48 @@ def test_database_unreachable_gives_503_and_recovers_without_restart(capture: An
         poses = processed_poses(settings.db_url, sid)
         assert sorted(poses) == list(range(N_FRAMES))
         client.app.state.db.dispose()  # type: ignore[attr-defined]
+
+
+def test_deleting_a_session_while_the_worker_maps_it(tmp_path: Path, capture: Any) -> None:
+    """The owner deletes the session mid-processing: the worker drops it without error, nothing of it is left
+    in any table, and the worker goes on with another session."""
+    import sqlite3
+
+    from fastapi.testclient import TestClient
+
+    from lidarslam.service.app import create_app
+    from lidarslam.service.settings import Settings
+    from lidarslam.service.worker import Worker
+
+    sensor, scans = capture
+    db = tmp_path / "delete.db"
+    settings = Settings(db_url=f"sqlite:///{db}", admin_token=ADMIN, checkpoint_every=3)
+    client = TestClient(create_app(settings))
+    doomed = client.post("/api/v1/sessions", json=lidar_session_body(sensor)).json()
+    other = client.post("/api/v1/sessions", json=lidar_session_body(sensor)).json()
+    for s in (doomed, other):
+        for i, scan in enumerate(scans):
+            assert client.post(f"/api/v1/sessions/{s['id']}/frames", content=scan_binary(i, scan),
+                               headers=binary_headers(s["token"])).status_code == 200  # fmt: skip
+    worker = Worker(client.app.state.db, settings)  # type: ignore[attr-defined]
+    stop = threading.Event()
+    thread = threading.Thread(target=worker.run, args=(stop,))
+    thread.start()
+    while not processed_poses(settings.db_url, doomed["id"]) and thread.is_alive():
+        time.sleep(0.01)
+    res = client.delete(f"/api/v1/sessions/{doomed['id']}", headers=auth(doomed["token"]))
+    assert res.status_code == 200, res.text
+    late = client.post(f"/api/v1/sessions/{doomed['id']}/frames", content=scan_binary(0, scans[0]),
+                       headers=binary_headers(doomed["token"]))  # fmt: skip
+    assert late.status_code == 404 and late.json()["status"] == 404
+    deadline = time.monotonic() + 120
+    while len(processed_poses(settings.db_url, other["id"])) < N_FRAMES:
+        assert thread.is_alive() and time.monotonic() < deadline, "the worker died or stalled after the delete"
+        time.sleep(0.05)
+    stop.set()
+    thread.join(timeout=30)
+    with sqlite3.connect(db) as con:
+        for table in ("frames", "poses", "checkpoints", "leases", "sessions"):
+            column = "id" if table == "sessions" else "session_id"
+            left = con.execute(f"SELECT count(*) FROM {table} WHERE {column} = ?", (doomed["id"],)).fetchone()[0]
+            assert left == 0, f"{left} rows of the deleted session remain in {table}"

@@ -370,3 +370,27 @@ def test_scan_upload_roundtrip_still_exact() -> None:
     back = parse_scan_binary(up.encode(), max_seq=2**31 - 1, max_beams=10)
     assert back.seq == 7 and back.stamp == 1.25 and back.odom == (1.0, 2.0, 0.5)
     np.testing.assert_array_equal(back.ranges, ranges)
+
+
+def test_a_flooding_session_is_throttled_alone(tmp_path: Path) -> None:
+    from lidarslam.service.settings import Limits
+
+    limits = Limits(upload_rate_per_s=5.0, upload_burst=5, max_sessions=3)
+    client = TestClient(create_app(Settings(db_url=f"sqlite:///{tmp_path / 'f.db'}", admin_token=ADMIN, limits=limits)))
+    sensor, scans = sim_scans(12)
+    flood = client.post("/api/v1/sessions", json=lidar_session_body(sensor)).json()
+    calm = client.post("/api/v1/sessions", json=lidar_session_body(sensor)).json()
+    statuses = []
+    for i, scan in enumerate(scans):
+        res = client.post(f"/api/v1/sessions/{flood['id']}/frames", content=scan_binary(i, scan),
+                          headers=binary_headers(flood["token"]))  # fmt: skip
+        statuses.append(res.status_code)
+        if res.status_code == 429:
+            refused(res, "upload flood beyond the session's rate", 429)
+            assert float(res.headers["retry-after"]) > 0
+    assert statuses.count(200) <= 6 and statuses.count(429) >= 6, statuses
+    ok = client.post(f"/api/v1/sessions/{calm['id']}/frames", content=scan_binary(0, scans[0]),
+                     headers=binary_headers(calm["token"]))  # fmt: skip
+    assert ok.status_code == 200, "another session was throttled by the flood"
+    client.post("/api/v1/sessions", json=lidar_session_body(sensor))
+    refused(client.post("/api/v1/sessions", json=lidar_session_body(sensor)), "sessions beyond max_sessions", 429)
