@@ -151,3 +151,37 @@ def test_kill_and_resume_equals_uninterrupted(tmp_path: Path) -> None:
         f"/api/v1/sessions/{ref_sid}/map.pgm", headers={"Authorization": f"Bearer {ref_token}"}
     ).content
     assert got_map == want_map
+
+
+def test_unreadable_checkpoint_is_rebuilt_from_the_frames(settings: Settings) -> None:
+    """A checkpoint another code version wrote (here: garbage) is not trusted: the worker replays from seq 0."""
+    from sqlalchemy import update
+
+    from lidarslam.service.models import CheckpointRow
+
+    client = TestClient(create_app(settings))
+    sensor, scans = sim_scans(12)
+    ref_sid, ref_tok = upload_all(client, scans, sensor)
+    sid, tok = upload_all(client, scans[:6], sensor)
+    Worker(client.app.state.db, settings).run(until_idle=True)
+    with client.app.state.db.session() as s:
+        s.execute(update(CheckpointRow).where(CheckpointRow.session_id == sid).values(state=b"not a pickle"))
+    assert_409 = client.get(f"/api/v1/sessions/{sid}/map.ply", headers={"Authorization": f"Bearer {tok}"})
+    assert assert_409.status_code == 409 and "another version" in assert_409.json()["error"]
+    for i, scan in enumerate(scans[6:], start=6):
+        client.post(
+            f"/api/v1/sessions/{sid}/frames",
+            json=scan_json(i, scan),
+            headers={"Authorization": f"Bearer {tok}"},
+        )
+    worker = Worker(client.app.state.db, settings)  # a fresh worker: no pipeline in memory
+    worker.run(until_idle=True)
+    assert worker.stats.replayed == 6
+    assert poses_of(client, sid, tok) == poses_of(client, ref_sid, ref_tok)
+    got = client.get(
+        f"/api/v1/sessions/{sid}/trajectory.tum", headers={"Authorization": f"Bearer {tok}"}
+    ).content
+    want = client.get(
+        f"/api/v1/sessions/{ref_sid}/trajectory.tum", headers={"Authorization": f"Bearer {ref_tok}"}
+    )
+    assert got == want.content

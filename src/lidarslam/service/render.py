@@ -142,7 +142,9 @@ class ArtefactCache:
         if ck is None:
             if fallback is not None:
                 return -1, fallback()
-            raise UploadError(f"session {sid} has no processed frame yet; try again once frames_processed > 0", 404)
+            raise UploadError(
+                f"session {sid} has no processed frame yet; try again once frames_processed > 0", 404
+            )
         seq, state = ck
         key = (sid, seq, name)
         with self._lock:
@@ -156,7 +158,14 @@ class ArtefactCache:
             if cached is not None and cached[0] == seq:
                 pipeline = cached[1]
             else:
-                pipeline = pickle.loads(state)
+                try:
+                    pipeline = pickle.loads(state)
+                except Exception as err:  # a checkpoint of another code version; the worker rebuilds it
+                    raise UploadError(
+                        f"the map of session {sid} was saved by another version of lidarslam ({err}); it is rebuilt"
+                        " when the worker next processes this session",
+                        409,
+                    ) from err
                 with self._lock:
                     self._pipelines[sid] = (seq, pipeline)
                     while len(self._pipelines) > 4:

@@ -61,7 +61,9 @@ class WorkerStats:
 class Worker:
     """Processes pending frames of any session; several workers (processes, machines) can share one database."""
 
-    def __init__(self, db: Database, settings: Settings, *, owner: str | None = None, cache_size: int = 8) -> None:
+    def __init__(
+        self, db: Database, settings: Settings, *, owner: str | None = None, cache_size: int = 8
+    ) -> None:
         self.db = db
         self.settings = settings
         self.owner = owner or f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:6]}"
@@ -115,7 +117,9 @@ class Worker:
             query = (
                 select(LeaseRow.session_id)
                 .join(SessionRow, SessionRow.id == LeaseRow.session_id)
-                .join(FrameRow, and_(FrameRow.session_id == SessionRow.id, FrameRow.seq == SessionRow.next_seq))
+                .join(
+                    FrameRow, and_(FrameRow.session_id == SessionRow.id, FrameRow.seq == SessionRow.next_seq)
+                )
                 .where(LeaseRow.expires_at < now)
                 .order_by(LeaseRow.expires_at)
                 .limit(1)
@@ -192,7 +196,9 @@ class Worker:
             if time.monotonic() > lease_deadline:
                 break  # let other sessions have their turn; the lease is renewed with every commit anyway
         if processed and ckpt_seq != next_seq - 1:
-            self._commit_checkpoint(sid, next_seq - 1, pickle.dumps(pipeline, protocol=pickle.HIGHEST_PROTOCOL))
+            self._commit_checkpoint(
+                sid, next_seq - 1, pickle.dumps(pipeline, protocol=pickle.HIGHEST_PROTOCOL)
+            )
             self.stats.checkpoints += 1
         if sid in self._cache:
             self._cache.move_to_end(sid)
@@ -214,7 +220,18 @@ class Worker:
             with self.db.read() as s:
                 ck = s.get(CheckpointRow, sid)
                 if ck is not None:
-                    pipeline, start = pickle.loads(ck.state), ck.seq
+                    try:
+                        pipeline, start = pickle.loads(ck.state), ck.seq
+                    except (
+                        Exception
+                    ) as err:  # written by another version of the code: rebuild from the frames
+                        log.warning(
+                            "session %s: checkpoint at seq %d unusable (%s); replaying from 0",
+                            sid,
+                            ck.seq,
+                            err,
+                        )
+                        pipeline, start, ckpt_seq = None, -1, None
         if pipeline is None:
             pipeline = new_pipeline(kind, params)
         # Deterministic replay of the frames committed after the checkpoint.
@@ -275,7 +292,13 @@ class Worker:
             raise LeaseLostError(sid)
 
     def _commit(
-        self, sid: str, seq: int, stamp: float, pose: list[float] | None, error: str | None, state: bytes | None
+        self,
+        sid: str,
+        seq: int,
+        stamp: float,
+        pose: list[float] | None,
+        error: str | None,
+        state: bytes | None,
     ) -> None:
         self._commit_group(sid, [(seq, stamp, pose, error)], state)
 
