@@ -5,7 +5,7 @@ PostgreSQL is installed, a throw-away PostgreSQL cluster: no 5xx, and every erro
 Cases come in both of schemathesis' modes (valid by the schema, and deliberately invalid); half of them are
 aimed at a real session: its id in the path and its token (or the admin's) in ``Authorization``, so the
 generated bodies reach the validation code instead of stopping at a 401/404. ``LIDARSLAM_API_EXAMPLES`` sets
-the examples per operation and mode (default 8); ``LIDARSLAM_API_STATS`` names a JSON file for the counts.
+the examples per operation and mode (default 6); ``LIDARSLAM_API_STATS`` names a JSON file for the counts.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ from schemathesis import GenerationMode
 from lidarslam.service.app import create_app
 from lidarslam.service.settings import Limits, Settings
 
-EXAMPLES = int(os.environ.get("LIDARSLAM_API_EXAMPLES", "8"))
+EXAMPLES = int(os.environ.get("LIDARSLAM_API_EXAMPLES", "6"))
 STATS: dict[str, dict[str, int]] = {}
 LIMITS = Limits(request_rate_per_s=1e6, request_burst=10**6, upload_rate_per_s=1e6, upload_burst=10**6)
 

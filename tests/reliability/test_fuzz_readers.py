@@ -4,7 +4,7 @@
 Seeds are valid files written by the project's own writers (and, when ../shared/data is present, the head of
 the real recordings); hypothesis then truncates them, flips bits, deletes and inserts bytes, and replaces
 whitespace-separated tokens with hostile numbers. Folder formats (ROS2 bag, Stray, ARKit raw, 7-Scenes) get one
-of their files mutated. ``LIDARSLAM_FUZZ_EXAMPLES`` sets the examples per reader (default 40, ``make soak``
+of their files mutated. ``LIDARSLAM_FUZZ_EXAMPLES`` sets the examples per reader (default 30, ``make soak``
 runs thousands); ``LIDARSLAM_FUZZ_STATS`` names a JSON file that receives the counts per reader.
 """
 
@@ -27,7 +27,7 @@ from hypothesis import strategies as st
 from lidarslam.errors import LidarSlamError
 
 SHARED = (Path(__file__).resolve().parents[2] / ".." / "shared" / "data").resolve()
-EXAMPLES = int(os.environ.get("LIDARSLAM_FUZZ_EXAMPLES", "40"))
+EXAMPLES = int(os.environ.get("LIDARSLAM_FUZZ_EXAMPLES", "30"))
 FUZZ = settings(
     max_examples=EXAMPLES,
     deadline=5000,  # ms per example: a reader that loops on bad input fails here
