@@ -35,6 +35,7 @@ class MotionConfig:
     velocity_window_s: float = 0.1
     damping: float = 0.5
     use_gyro: bool = True
+    max_coast_s: float = 0.5
 
 
 @dataclass(frozen=True)

@@ -141,7 +141,10 @@ class Mapper3D:
                 self.relocalized += 1
             else:
                 T, lost = T_pred, True
-        self._update_velocity(self._pose(len(self.stamps) - 1), T, frame.stamp - self.stamps[-1], lost=lost)
+        base = len(self.stamps) - 1
+        while base > 0 and self.lost[base]:
+            base -= 1
+        self._update_velocity(self._pose(base), T, frame.stamp - self.stamps[base], lost=lost)
         self._record(frame, T, lost=lost)
         if not lost and self._is_keyframe(T):
             self._add_keyframe(frame, points, T)
@@ -163,20 +166,24 @@ class Mapper3D:
         return self.keyframes[self.anchors[k]].T_world_camera @ self.T_anchor_frame[k]
 
     def _predict(self, stamp: float) -> NDArray[np.float64]:
+        """Coast from the last tracked frame with the averaged velocity (and the gyro's rotation)."""
         c = self.config.motion
-        dt = stamp - self.stamps[-1]
-        T_step = se3_exp(c.damping * self.velocity * dt)
+        base = len(self.stamps) - 1
+        while base > 0 and self.lost[base]:
+            base -= 1
+        dt = stamp - self.stamps[base]
+        velocity = self.velocity if dt <= c.max_coast_s else np.zeros(6)
+        T_step = se3_exp(c.damping * velocity * dt)
         if c.use_gyro and self.imu is not None:
-            R = self.imu.rotation_between(self.stamps[-1], stamp)
+            R = self.imu.rotation_between(self.stamps[base], stamp)
             if R is not None:
                 T_step[:3, :3] = R
-        return orthonormalized(self._pose(len(self.stamps) - 1) @ T_step)
+        return orthonormalized(self._pose(base) @ T_step)
 
     def _update_velocity(self, T_prev: NDArray[np.float64], T: NDArray[np.float64], dt: float, *, lost: bool) -> None:
         """Exponential average of the body velocity (6,) per second with time constant velocity_window_s;
-        decays while lost so that a lost stretch coasts to a stop instead of running away."""
+        held while lost (the prediction coasts from the last tracked frame, at most max_coast_s)."""
         if lost or dt <= 0:
-            self.velocity = 0.5 * self.velocity
             return
         alpha = dt / (self.config.motion.velocity_window_s + dt)
         self.velocity = (1 - alpha) * self.velocity + alpha * se3_log(se3_inverse(T_prev) @ T) / dt

@@ -1,0 +1,154 @@
+"""3D depth mapping on the real captures: our mapper's back ends, the seed replica and peers, one run.
+
+    .venv/bin/python benchmarks/bench_depth3d.py [--quick] [--out benchmarks/results/depth3d.json]
+
+Captures (../shared/data/depth/): stray-office-a at its own 60 Hz and at 10 Hz (the seed's upload
+interval), 7scenes-50 (Kinect 640x480, subsampled to 320x240 by the mapper's stride), arkit-raw-object.
+Methods: ``ours`` (default config: small_gicp VGICP frame-to-local-map, gyro prior, loop closure), our mapper
+with the other back ends, ``seed`` (the replica: Open3D point-to-point against the global map, SOR,
+downsampling), and peers used as their authors ship them: KISS-ICP's python pipeline on the camera points,
+small_gicp GICP frame-to-frame. Scores against the capture's own poses (ARKit / 7-Scenes ground truth):
+ATE RMSE after SE(3) alignment, end drift, ms/frame (mapping only, frames preloaded), seed cloud metrics.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lidarslam.depth3d.config import MapperConfig, for_backend
+from lidarslam.depth3d.frame import Capture, LazyFrames
+from lidarslam.depth3d.pipeline import RunResult, consecutive_metrics, run_capture
+from lidarslam.eval.trajectory import ate, end_drift_m
+from lidarslam.geometry.trajectory import Trajectory
+from lidarslam.io.depth_registry import read_capture
+
+DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "depth"
+
+
+def preload(capture: Capture) -> Capture:
+    frames = list(capture.frames)
+    return Capture(capture.name, LazyFrames(len(frames), frames.__getitem__), capture.reference, capture.imu,
+                   capture.format, capture.notes)
+
+
+def peer_points(frame: Any, stride: int) -> np.ndarray:
+    return frame.points(min_confidence=1, min_depth_m=0.1, max_depth_m=4.0, stride=stride)
+
+
+def run_kiss_icp(capture: Capture) -> tuple[Trajectory, float]:
+    from kiss_icp.config import KISSConfig
+    from kiss_icp.kiss_icp import KissICP
+
+    cfg = KISSConfig()
+    cfg.data.max_range = 4.0
+    cfg.data.min_range = 0.1
+    cfg.data.deskew = False
+    cfg.mapping.voxel_size = 0.05
+    cfg.registration.max_num_threads = 1
+    odo = KissICP(cfg)
+    stride = max(1, round(capture.frames[0].shape[1] / 256))
+    poses, elapsed = [], 0.0
+    for f in capture.frames:
+        pts = peer_points(f, stride)
+        t0 = time.perf_counter()
+        odo.register_frame(pts, np.zeros(len(pts)))
+        elapsed += time.perf_counter() - t0
+        poses.append(np.array(odo.last_pose))
+    return Trajectory(np.array([f.stamp for f in capture.frames]), np.stack(poses)), elapsed
+
+
+def run_small_gicp_f2f(capture: Capture) -> tuple[Trajectory, float]:
+    import small_gicp
+
+    stride = max(1, round(capture.frames[0].shape[1] / 256))
+    T = np.eye(4)
+    poses, elapsed, prev = [], 0.0, None
+    for f in capture.frames:
+        pts = peer_points(f, stride)
+        t0 = time.perf_counter()
+        cur, tree = small_gicp.preprocess_points(pts, downsampling_resolution=0.05, num_neighbors=10)
+        if prev is not None:
+            res = small_gicp.align(prev[0], cur, prev[1], registration_type="GICP", max_correspondence_distance=0.1)
+            T = T @ np.array(res.T_target_source)
+        prev = (cur, tree)
+        elapsed += time.perf_counter() - t0
+        poses.append(T.copy())
+    return Trajectory(np.array([f.stamp for f in capture.frames]), np.stack(poses)), elapsed
+
+
+def score(name: str, capture: Capture, traj: Trajectory, elapsed: float, lost: int,
+          clouds: dict[str, float] | None) -> dict[str, Any]:
+    ref = capture.reference
+    row: dict[str, Any] = {"method": name, "frames": len(traj), "ms_per_frame": 1000 * elapsed / max(len(traj), 1),
+                           "lost_frames": lost}
+    try:
+        row["ate_rmse_cm"] = 100 * ate(traj, ref).rmse_m
+        row["end_drift_cm"] = 100 * end_drift_m(traj, ref)
+    except Exception as err:  # a diverged peer: report, don't stop the run
+        row["error"] = str(err)
+    if clouds:
+        row["clouds"] = clouds
+    return row
+
+
+def bench_capture(label: str, capture: Capture, methods: list[str]) -> list[dict[str, Any]]:
+    rows = []
+    ref_clouds: dict[str, float] | None = None
+    for method in methods:
+        print(f"  {label}: {method} ...", file=sys.stderr, flush=True)
+        if method in ("kiss-icp", "small-gicp-f2f"):
+            traj, elapsed = (run_kiss_icp if method == "kiss-icp" else run_small_gicp_f2f)(capture)
+            rows.append(score(method, capture, traj, elapsed, 0, None))
+            continue
+        cfg = MapperConfig() if method == "ours" else for_backend(method.removeprefix("ours-"), MapperConfig())
+        result: RunResult = run_capture(capture, cfg)
+        traj = result.mapper.trajectory()
+        clouds = consecutive_metrics(result, traj.poses) if len(traj) == result.frames else None
+        if ref_clouds is None and len(capture.reference) == result.frames:
+            ref_clouds = consecutive_metrics(result, capture.reference.poses)
+            rows.append({"method": "reference poses (ARKit / ground truth)", "clouds": ref_clouds})
+        st = result.mapper.stats()
+        row = score(method, capture, traj, result.processing_s, st.lost_frames, clouds)
+        row.update({"keyframes": st.keyframes, "loop_closures": st.loop_closures, "relocalized": st.relocalized_frames})
+        rows.append(row)
+    return rows
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--out", type=Path, default=Path("benchmarks/results/depth3d.json"))
+    ap.add_argument("--quick", action="store_true", help="10 Hz stray and 7-Scenes only, fewer methods")
+    args = ap.parse_args()
+    if not DATA.exists():
+        print(f"no data at {DATA}", file=sys.stderr)
+        return 1
+    all_methods = ["ours", "ours-small-gicp", "ours-open3d-p2plane", "ours-open3d-p2p", "seed", "kiss-icp",
+                   "small-gicp-f2f"]
+    stray = read_capture(DATA / "stray-office-a")
+    plan: list[tuple[str, Capture, list[str]]] = [
+        ("stray-office-a @10 Hz", stray.subsampled(10.0), all_methods),
+        ("7scenes-50 (30 Hz)", read_capture(DATA / "7scenes-50"), all_methods),
+        ("arkit-raw-object (4 frames)", read_capture(DATA / "arkit-raw-object"), ["ours", "seed", "small-gicp-f2f"]),
+    ]
+    if not args.quick:
+        # the seed replica at 60 Hz grows its map every frame: left out to keep the run within minutes
+        plan.insert(0, ("stray-office-a @60 Hz", stray, [m for m in all_methods if m != "seed"]))
+    report: dict[str, Any] = {"machine": f"{os.cpu_count()} cores, loaded by other jobs", "captures": {}}
+    for label, cap, methods in plan:
+        report["captures"][label] = bench_capture(label, preload(cap), methods)
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(report, indent=2) + "\n")
+    print(json.dumps(report, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
