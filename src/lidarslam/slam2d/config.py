@@ -95,6 +95,36 @@ class LoopClosureConfig:
 
 
 @dataclass(frozen=True)
+class RefineConfig:
+    """The final refinement over every scan (:mod:`lidarslam.slam2d.refine`), run by ``Slam2D.finish``.
+
+    Scan-to-scan edges: each scan's ``scan_voxel`` points (the front end's) registered point-to-line to
+    its predecessor's full returns, normals over ±``normal_window`` beams. Cross-pass edges: each
+    keyframe registered to up to ``cross_neighbours`` keyframes of other passes within ``cross_radius_m``.
+    """
+
+    enabled: bool = True
+    normal_window: int = 2
+    max_correspondence_m: float = 0.3
+    min_correspondence_m: float = 0.05
+    iterations: int = 20
+    min_score: float = 0.3
+    max_shift_m: float = 0.2
+    sigma_floor_xy_m: float = 0.005
+    sigma_floor_theta_rad: float = 0.001
+    cross_pass: bool = True
+    cross_radius_m: float = 4.0
+    cross_neighbours: int = 8
+    cross_min_gap: int = 20
+    cross_map_voxel_m: float = 0.03
+    cross_min_score: float = 0.6
+    cross_max_shift_m: float = 0.3
+    cross_floor_xy_m: float = 0.01
+    cross_floor_theta_rad: float = 0.002
+    huber_k: float = 1.345
+
+
+@dataclass(frozen=True)
 class GridConfig:
     """The log-odds occupancy grid rendered after optimisation."""
 
@@ -116,6 +146,7 @@ class Slam2DConfig:
     keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
     loop_closure: LoopClosureConfig = field(default_factory=LoopClosureConfig)
     grid: GridConfig = field(default_factory=GridConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -30,6 +30,7 @@ from lidarslam.slam2d.graph import Edge, PoseGraph, information_from_covariance
 from lidarslam.slam2d.grid import OccupancyGrid, build_occupancy_grid
 from lidarslam.slam2d.localmap import PointMap, estimate_normals, scan_points, voxel_downsample
 from lidarslam.slam2d.loop_closure import LoopCandidateResult, LoopCloser
+from lidarslam.slam2d.refine import ScanChain, cross_pass_edges, refine_scans
 
 FloatArray = NDArray[np.float64]
 
@@ -63,6 +64,8 @@ class Slam2DMetrics:
     time_total_s: float = 0.0
     time_loop_closure_s: float = 0.0
     time_optimize_s: float = 0.0
+    time_refine_s: float = 0.0
+    refine: dict[str, float] = field(default_factory=dict)
     first_stamp: float | None = None
     last_stamp: float | None = None
     warnings: list[str] = field(default_factory=list)
@@ -81,6 +84,8 @@ class Slam2D:
         self.scan_keyframe: list[int] = []
         self.scan_T_kf: list[SE2] = []
         self.loop_results: list[LoopCandidateResult] = []
+        self.chain = ScanChain(self.config.refine)
+        self.keyframe_scan: list[int] = []  # the used-scan index of every keyframe
         self.metrics = Slam2DMetrics()
         self.graph_version = 0
         self._skipped_stamps: list[int] = []  # scans whose stamp did not increase
@@ -112,8 +117,8 @@ class Slam2D:
         # A keyframe when the robot moved or turned enough since the last one.
         is_keyframe = self._is_keyframe(track_pose, scan.stamp) and points.shape[0] >= cfg.min_points
         if is_keyframe:
+            self.keyframe_scan.append(len(self.scan_stamps))
             self._add_keyframe(index, scan, points, track_pose)
-        self.metrics.time_total_s += time.perf_counter() - start
         # Every scan keeps its pose relative to its keyframe.
         kf = len(self.keyframes) - 1
         self.scan_stamps.append(scan.stamp)
@@ -121,7 +126,12 @@ class Slam2D:
         # A keyframe scan is its node (the graph may have moved it already, closing a loop).
         self.scan_T_kf.append(SE2.identity() if is_keyframe else self.graph.poses[kf].between(track_pose))
         self.metrics.scans_used += 1
-        return self.graph.poses[kf] @ self.scan_T_kf[-1]
+        T_world_scan = self.graph.poses[kf] @ self.scan_T_kf[-1]
+        # The scan-to-scan edge of the final refinement.
+        if self.config.refine.enabled:
+            self.chain.add(len(self.scan_stamps) - 1, T_world_scan, points, thin)
+        self.metrics.time_total_s += time.perf_counter() - start
+        return T_world_scan
 
     def finish(self) -> None:
         """Close the run (the graph is already optimised after every accepted closure)."""
@@ -145,6 +155,35 @@ class Slam2D:
                 f"{self.config.frontend.min_points} valid returns within "
                 f"[{self.config.frontend.min_range_m}, {self.config.frontend.max_range_m}] m to start the map"
             )
+        if self.config.refine.enabled and len(self.scan_stamps) > 1:
+            self._refine()
+
+    def _refine(self) -> None:
+        """The final refinement over every scan (:mod:`lidarslam.slam2d.refine`); keyframes follow their scans."""
+        start = time.perf_counter()
+        rcfg = self.config.refine
+        cross = []
+        if rcfg.cross_pass:
+            clouds = [(kf.points, kf.normals) for kf in self.keyframes]
+            cross = cross_pass_edges(self.graph.poses, clouds, rcfg)
+        result = refine_scans(
+            self.poses(), self.keyframe_scan, self.graph.edges, list(self.chain.edges.values()), cross
+        )
+        self.graph.poses = [result.poses[i] for i in self.keyframe_scan]
+        self.scan_T_kf = [
+            self.graph.poses[k].between(T) for k, T in zip(self.scan_keyframe, result.poses, strict=True)
+        ]
+        self.frontend.reanchor(result.poses[-1])
+        self.metrics.refine = {
+            "scan_edges": result.scan_edges,
+            "scan_edges_rejected": self.chain.rejected,
+            "cross_edges": result.cross_edges,
+            "keyframe_edges": result.keyframe_edges,
+            "max_chi2": result.max_chi2,
+        }
+        elapsed = time.perf_counter() - start
+        self.metrics.time_refine_s += elapsed
+        self.metrics.time_total_s += elapsed
 
     # ---------------------------------------------------------------- steps
     def _check_stamp(self, stamp: float, index: int) -> None:
@@ -306,9 +345,11 @@ class Slam2D:
             "odometry_jumps_ignored": self.frontend.odometry_jumps,
             "poor_matches": self.frontend.poor_matches,
             "time_total_s": m.time_total_s,
-            "time_frontend_s": m.time_total_s - m.time_loop_closure_s - m.time_optimize_s,
+            "time_frontend_s": m.time_total_s - m.time_loop_closure_s - m.time_optimize_s - m.time_refine_s,
             "time_loop_closure_s": m.time_loop_closure_s,
             "time_optimize_s": m.time_optimize_s,
+            "time_refine_s": m.time_refine_s,
+            "refine": dict(m.refine),
             "data_duration_s": span,
             "warnings": list(m.warnings),
         }
