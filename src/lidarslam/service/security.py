@@ -29,10 +29,15 @@ class BodyLimitMiddleware:
     """Refuses request bodies beyond ``max_bytes`` with 413 before the app sees them (memory stays bounded), and
     header blocks beyond ``max_header_bytes`` with 431."""
 
-    def __init__(self, app: ASGIApp, max_bytes: int, max_header_bytes: int = 16 * 1024) -> None:
+    def __init__(
+        self, app: ASGIApp, max_bytes: int, max_header_bytes: int = 16 * 1024, max_inflight_bytes: int | None = None
+    ) -> None:
         self.app = app
         self.max_bytes = max_bytes
         self.max_header_bytes = max_header_bytes
+        # All bodies held at once, across requests: N concurrent near-limit uploads must not hold N x max_bytes.
+        self.max_inflight_bytes = max_inflight_bytes or 4 * max_bytes
+        self.inflight = 0
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] == "http":
@@ -58,19 +63,30 @@ class BodyLimitMiddleware:
                 return
         chunks: list[bytes] = []
         total = 0
-        while True:
-            message = await receive()
-            if message["type"] == "http.disconnect":
-                return
-            chunk = message.get("body", b"")
-            total += len(chunk)
-            if total > self.max_bytes:
-                await send_json_error(send, 413, f"body exceeds the limit of {self.max_bytes} bytes")
-                return
-            chunks.append(chunk)
-            if not message.get("more_body", False):
-                break
-        body = b"".join(chunks)
+        try:
+            while True:
+                message = await receive()
+                if message["type"] == "http.disconnect":
+                    return
+                chunk = message.get("body", b"")
+                total += len(chunk)
+                self.inflight += len(chunk)
+                if total > self.max_bytes:
+                    await send_json_error(send, 413, f"body exceeds the limit of {self.max_bytes} bytes")
+                    return
+                if self.inflight > self.max_inflight_bytes:
+                    await send_json_error(send, 503, "server busy receiving other uploads; retry", {"Retry-After": "1"})
+                    return
+                chunks.append(chunk)
+                if not message.get("more_body", False):
+                    break
+            body = b"".join(chunks)
+            del chunks
+            await self._forward(scope, receive, send, body)
+        finally:
+            self.inflight -= total
+
+    async def _forward(self, scope: Scope, receive: Receive, send: Send, body: bytes) -> None:
         sent = False
 
         async def replay() -> Message:
