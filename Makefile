@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 run: $(STAMP)
-	$(VENV)/bin/lidarslam serve
+	$(VENV)/bin/lidarslam serve --demo
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check src tests benchmarks
