@@ -377,10 +377,11 @@ def write_report(results: dict[str, Any], path: Path, command: str) -> None:
         lines.append(f"| access: {name} | 1 | {count} | {count} |")
     lines += ["", "The hostile uploads: " + "; ".join(f"{k} ({v})" for k, v in sorted(uploads.items())) + "."]
     growth = results["uploads"]["counts"].get("_server_rss_growth_mb", "?")
+    concurrent = results["uploads"]["counts"].get("_server_rss_growth_concurrent_mb", "?")
     lines += [
         "",
-        f"Server RSS growth while 10 000 x 10 000 PNGs, bomb PNGs and 64 MB bodies arrived: {growth} MB "
-        "(the test's bound: 120 MB).",
+        f"Server RSS growth while 10 000 x 10 000 PNGs, bomb PNGs and 64 MB bodies arrived one at a time: {growth} MB "
+        f"(bound asserted: 120 MB); while 16 clients streamed 15 MB bodies at once: {concurrent} MB (bound: 160 MB).",
         "",
         f"pytest: uploads {results['uploads']['summary']}; access {results['access']['summary']}",
         "",
@@ -448,12 +449,13 @@ BUGS = [
     "`service/worker.py`: a worker started while the database was unreachable (PostgreSQL restarting) exited "
     "after three migration attempts and never came back, so `serve`'s frames stayed pending for good (found by "
     "the PostgreSQL restart under load); it now waits for the database.",
+    "`service/security.py`: the body limit was per request only, so 16 concurrent 15 MB uploads made the server "
+    "hold +270 MB; the bodies buffered at once are now capped at 4 x the limit (503 + Retry-After beyond it): "
+    "+93 MB measured for the same attack.",
 ]
 OPEN = [
     "`lidarslam serve` does not restart its worker subprocess if that dies for another reason; the server "
     "itself does not start while the database is unreachable (it migrates at start-up).",
-    "The body limit is per request: the middleware buffers up to `max_body_bytes` (16 MB) per upload, so N "
-    "concurrent near-limit uploads can hold N x 16 MB; there is no cap on concurrent uploads.",
     "`io/arkit_raw.py` follows `depth_path` wherever it points (`../../x`): fine for a local file reader, "
     "to be restricted if captures ever come from untrusted sources.",
     "`GET /events?max_s=0` streams until the client disconnects (by design); a client that never reads is only "

@@ -11,6 +11,7 @@ import io
 import json
 import struct
 import threading
+import time
 import zlib
 from collections.abc import Iterator
 from pathlib import Path
@@ -342,6 +343,9 @@ def test_huge_bodies_and_images_keep_the_server_memory_bounded(tmp_path: Path) -
             grown = peak - base
             REFUSED["_server_rss_growth_mb"] = round(grown)
             assert grown < 120, f"server RSS grew by {grown:.0f} MB under oversized uploads"
+            grown = concurrent_near_limit_bodies(server, victim, clients=16) - base
+            REFUSED["_server_rss_growth_concurrent_mb"] = round(grown)
+            assert grown < 160, f"server RSS grew by {grown:.0f} MB under 16 concurrent 15 MB uploads"
             # The other session still works, and nothing was stored for the victim.
             res = http.post(f"/api/v1/sessions/{other['id']}/frames", content=scan_binary(0, scans[0]),
                             headers=binary_headers(other["token"]))  # fmt: skip
@@ -349,6 +353,39 @@ def test_huge_bodies_and_images_keep_the_server_memory_bounded(tmp_path: Path) -
             assert http.get(f"/api/v1/sessions/{victim['id']}", headers=hdr).json()["frames_received"] == 0
     finally:
         server.stop()
+
+
+def concurrent_near_limit_bodies(server: Any, session: dict[str, str], clients: int) -> float:
+    """``clients`` uploads of 15 MB (just under the 16 MB limit) streamed at once, slowly, so that the server
+    holds them together; returns the server's peak RSS (MB). Each must be refused (garbage) or deferred (503)."""
+    chunk = b"\0" * 2**20
+    statuses: list[int] = []
+
+    def body() -> Iterator[bytes]:
+        for k in range(15):
+            time.sleep(0.15 if k < 14 else 1.5)
+            yield chunk
+
+    def upload() -> None:
+        headers = {**auth(session["token"]), "Content-Type": "application/x-lidarslam-depth"}
+        try:
+            res = httpx.post(f"{server.url}/api/v1/sessions/{session['id']}/frames", content=body(), headers=headers,
+                             timeout=60)  # fmt: skip
+            statuses.append(res.status_code)
+            assert res.headers["content-type"].startswith("application/json")
+        except (httpx.RemoteProtocolError, httpx.WriteError, httpx.ReadError):
+            statuses.append(499)  # cut off mid-body by the server
+
+    threads = [threading.Thread(target=upload) for _ in range(clients)]
+    for t in threads:
+        t.start()
+    peak = 0.0
+    while any(t.is_alive() for t in threads):
+        peak = max(peak, rss_mb(server.proc.pid))
+        time.sleep(0.05)
+    assert len(statuses) == clients and all(s in (400, 413, 415, 422, 499, 503) for s in statuses), statuses
+    REFUSED["16 concurrent 15 MB bodies"] = REFUSED.get("16 concurrent 15 MB bodies", 0) + clients
+    return peak
 
 
 @pytest.fixture(scope="module", autouse=True)
