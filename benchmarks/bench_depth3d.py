@@ -139,8 +139,9 @@ def main() -> int:
         ("arkit-raw-object (4 frames)", read_capture(DATA / "arkit-raw-object"), ["ours", "seed", "small-gicp-f2f"]),
     ]
     if not args.quick:
-        # the seed replica at 60 Hz grows its map every frame: left out to keep the run within minutes
-        plan.insert(0, ("stray-office-a @60 Hz", stray, [m for m in all_methods if m != "seed"]))
+        # at 60 Hz the seed replica (its map grows every frame) and the Open3D back ends take too long for
+        # this shared 2-core machine; they run at 10 Hz above
+        plan.insert(0, ("stray-office-a @60 Hz", stray, ["ours", "ours-small-gicp", "kiss-icp", "small-gicp-f2f"]))
     report: dict[str, Any] = {"machine": f"{os.cpu_count()} cores, loaded by other jobs", "captures": {}}
     for label, cap, methods in plan:
         report["captures"][label] = bench_capture(label, preload(cap), methods)

@@ -96,7 +96,8 @@ def map3d_command(
         import open3d as o3d
 
         tri = result.mapper.mesh()
-        if not o3d.io.write_triangle_mesh(str(out / "mesh.ply"), tri):
+        written = o3d.io.write_triangle_mesh(str(out / "mesh.ply"), tri)  # type: ignore[arg-type]
+        if not written:
             raise WriterError(f"{out / 'mesh.ply'}: Open3D could not write the mesh")
         metrics["mesh_vertices"] = len(tri.vertices)
         metrics["mesh_triangles"] = len(tri.triangles)

@@ -26,7 +26,9 @@ def voxel_downsample(points: NDArray[np.float64], voxel_m: float) -> NDArray[np.
     return np.asarray(sums / counts[:, None], dtype=np.float64)
 
 
-def statistical_outlier_mask(points: NDArray[np.float64], *, neighbors: int = 16, std_ratio: float = 2.0) -> NDArray[np.bool_]:
+def statistical_outlier_mask(
+    points: NDArray[np.float64], *, neighbors: int = 16, std_ratio: float = 2.0
+) -> NDArray[np.bool_]:
     """Keep points whose mean distance to ``neighbors`` nearest points is within mean + std_ratio * std."""
     if len(points) <= neighbors:
         return np.ones(len(points), dtype=bool)
@@ -35,7 +37,9 @@ def statistical_outlier_mask(points: NDArray[np.float64], *, neighbors: int = 16
     return np.asarray(mean_d <= mean_d.mean() + std_ratio * mean_d.std())
 
 
-def radius_outlier_mask(points: NDArray[np.float64], *, radius_m: float = 0.05, min_neighbors: int = 4) -> NDArray[np.bool_]:
+def radius_outlier_mask(
+    points: NDArray[np.float64], *, radius_m: float = 0.05, min_neighbors: int = 4
+) -> NDArray[np.bool_]:
     """Keep points with at least ``min_neighbors`` other points within ``radius_m``."""
     if len(points) == 0:
         return np.ones(0, dtype=bool)

@@ -120,7 +120,9 @@ class MapperConfig:
         if self.mode not in ("default", "seed"):
             raise ConfigError(f"mapper mode must be 'default' or 'seed', got '{self.mode}'")
         if self.registration.backend not in BACKENDS:
-            raise ConfigError(f"registration.backend must be one of {', '.join(BACKENDS)}, got '{self.registration.backend}'")
+            raise ConfigError(
+                f"registration.backend must be one of {', '.join(BACKENDS)}, got '{self.registration.backend}'"
+            )
         if self.preprocess.voxel_m <= 0 or self.map.voxel_m <= 0:
             raise ConfigError("preprocess.voxel_m and map.voxel_m must be positive")
 
@@ -143,7 +145,7 @@ def _build(cls: Any, data: dict[str, Any], where: str) -> Any:
     for key, value in data.items():
         if key not in fields:
             raise ConfigError(f"unknown config key '{where}.{key}' (known: {', '.join(fields)})")
-        sub = getattr(cls, "__dataclass_fields__")[key].default_factory
+        sub = cls.__dataclass_fields__[key].default_factory
         if dataclasses.is_dataclass(sub) or (callable(sub) and dataclasses.is_dataclass(sub)):
             kwargs[key] = _build(sub, value, f"{where}.{key}")
         else:
@@ -156,7 +158,8 @@ def _build(cls: Any, data: dict[str, Any], where: str) -> Any:
 
 def config_from_dict(data: dict[str, Any]) -> MapperConfig:
     """A MapperConfig from nested mappings; missing keys keep their defaults."""
-    return _build(MapperConfig, data, "mapper")  # type: ignore[no-any-return]
+    config: MapperConfig = _build(MapperConfig, data, "mapper")
+    return config
 
 
 def config_to_dict(config: MapperConfig) -> dict[str, Any]:

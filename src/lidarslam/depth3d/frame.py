@@ -54,7 +54,8 @@ class DepthFrame:
         fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
         if fx <= 0 or fy <= 0 or not (0 <= cx <= w) or not (0 <= cy <= h):
             raise DepthError(
-                f"{where}: intrinsics do not fit the {w}x{h} image (fx={fx:.3f}, fy={fy:.3f}, cx={cx:.3f}, cy={cy:.3f});"
+                f"{where}: intrinsics do not fit the {w}x{h} image"
+                f" (fx={fx:.3f}, fy={fy:.3f}, cx={cx:.3f}, cy={cy:.3f});"
                 " were they scaled to the depth resolution?"
             )
         object.__setattr__(self, "K", K)

@@ -23,7 +23,13 @@ from lidarslam.depth3d import cloud
 from lidarslam.depth3d.config import MapperConfig
 from lidarslam.depth3d.frame import DepthFrame, ImuSamples
 from lidarslam.depth3d.pose_graph import Edge, optimize_pose_graph
-from lidarslam.depth3d.registration import Prepared, Registration, RegistrationResult, make_registration, orthonormalized
+from lidarslam.depth3d.registration import (
+    Prepared,
+    Registration,
+    RegistrationResult,
+    make_registration,
+    orthonormalized,
+)
 from lidarslam.errors import DepthError
 from lidarslam.geometry.se3 import rotation_angle, se3_inverse, transform_points_3d
 from lidarslam.geometry.trajectory import Trajectory
@@ -414,8 +420,8 @@ class Mapper3D:
         for kf in self.keyframes:
             h, w = kf.depth.shape
             intr = o3d.camera.PinholeCameraIntrinsic(w, h, kf.K[0, 0], kf.K[1, 1], kf.K[0, 2], kf.K[1, 2])
-            depth = o3d.geometry.Image(np.ascontiguousarray(kf.depth))
-            color = o3d.geometry.Image(np.zeros((h, w, 3), dtype=np.uint8))
+            depth = o3d.geometry.Image(np.ascontiguousarray(kf.depth))  # type: ignore[call-overload]
+            color = o3d.geometry.Image(np.zeros((h, w, 3), dtype=np.uint8))  # type: ignore[call-overload]
             rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
                 color, depth, depth_scale=1.0, depth_trunc=self.config.preprocess.max_depth_m,
                 convert_rgb_to_intensity=False)

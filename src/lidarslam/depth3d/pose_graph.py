@@ -6,6 +6,7 @@ State stays in numpy (picklable); the gtsam graph is built on each ``optimize()`
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -40,7 +41,7 @@ def optimize_pose_graph(poses: NDArray[np.float64], edges: list[Edge], *, huber_
     for e in edges:
         if not (0 <= e.i < len(poses) and 0 <= e.j < len(poses)):
             raise DepthError(f"pose graph edge {e.i}->{e.j} names a node outside 0..{len(poses) - 1}")
-        noise = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(e.sigmas, dtype=np.float64))
+        noise: Any = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(e.sigmas, dtype=np.float64))
         if e.loop:
             noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(huber_k), noise)
         graph.add(gtsam.BetweenFactorPose3(e.i, e.j, gtsam.Pose3(np.asarray(e.T_i_j, dtype=np.float64)), noise))

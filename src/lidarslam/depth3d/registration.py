@@ -90,16 +90,27 @@ class SmallGicp:
 
         c = self.config
         init = np.ascontiguousarray(T_init, dtype=np.float64)
-        kw = dict(max_correspondence_distance=c.max_correspondence_m, max_iterations=c.max_iterations,
-                  rotation_epsilon=1e-4, translation_epsilon=1e-5)
+        kw = dict(
+            max_correspondence_distance=c.max_correspondence_m,
+            max_iterations=c.max_iterations,
+            rotation_epsilon=1e-4,
+            translation_epsilon=1e-5,
+        )
         if self.voxelized:
             res = small_gicp.align(target.native[1], source.native[0], init, **kw)
         else:
-            res = small_gicp.align(target.native[0], source.native[0], target.native[1], init,
-                                   registration_type="GICP", **kw)
+            res = small_gicp.align(
+                target.native[0], source.native[0], target.native[1], init, registration_type="GICP", **kw
+            )
         n = max(len(source.points), 1)
-        return RegistrationResult(orthonormalized(res.T_target_source), float(res.num_inliers) / n,
-                                  int(res.iterations), bool(res.converged), self.name, np.array(res.H, dtype=np.float64))
+        return RegistrationResult(
+            orthonormalized(res.T_target_source),
+            float(res.num_inliers) / n,
+            int(res.iterations),
+            bool(res.converged),
+            self.name,
+            np.array(res.H, dtype=np.float64),
+        )
 
 
 class Open3dIcp:
@@ -126,14 +137,25 @@ class Open3dIcp:
         c = self.config
         if self.point_to_plane:
             kernel = reg.TukeyLoss(k=c.robust_kernel_m) if self.robust else None
-            estimation = reg.TransformationEstimationPointToPlane(kernel) if kernel else reg.TransformationEstimationPointToPlane()
+            estimation: Any = (
+                reg.TransformationEstimationPointToPlane(kernel)
+                if kernel
+                else reg.TransformationEstimationPointToPlane()
+            )
         else:
             estimation = reg.TransformationEstimationPointToPoint()
         criteria = reg.ICPConvergenceCriteria(max_iteration=c.max_iterations)
-        res = reg.registration_icp(source.native, target.native, c.max_correspondence_m,
-                                   np.asarray(T_init, dtype=np.float64), estimation, criteria)
-        return RegistrationResult(orthonormalized(res.transformation), float(res.fitness),
-                                  c.max_iterations, True, self.name, None)
+        res = reg.registration_icp(
+            source.native,
+            target.native,
+            c.max_correspondence_m,
+            np.asarray(T_init, dtype=np.float64),
+            estimation,
+            criteria,
+        )
+        return RegistrationResult(
+            orthonormalized(res.transformation), float(res.fitness), c.max_iterations, True, self.name, None
+        )
 
 
 def orthonormalized(T: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -164,9 +186,16 @@ def make_registration(config: RegistrationConfig) -> Registration:
     raise DepthError(f"unknown registration backend '{config.backend}' (known: {', '.join(BACKENDS)})")
 
 
-def align(target_points: NDArray[np.float64], source_points: NDArray[np.float64],
-          T_init: NDArray[np.float64] | None = None, config: RegistrationConfig | None = None) -> RegistrationResult:
+def align(
+    target_points: NDArray[np.float64],
+    source_points: NDArray[np.float64],
+    T_init: NDArray[np.float64] | None = None,
+    config: RegistrationConfig | None = None,
+) -> RegistrationResult:
     """One call: prepare both clouds (already downsampled, (N, 3) metres) and align source onto target."""
     reg = make_registration(config or RegistrationConfig())
-    return reg.align(reg.prepare(target_points, as_target=True), reg.prepare(source_points, as_target=False),
-                     np.eye(4) if T_init is None else T_init)
+    return reg.align(
+        reg.prepare(target_points, as_target=True),
+        reg.prepare(source_points, as_target=False),
+        np.eye(4) if T_init is None else T_init,
+    )

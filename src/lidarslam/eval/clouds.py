@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
+from itertools import pairwise
 
 import numpy as np
 from numpy.typing import NDArray
@@ -75,7 +76,7 @@ def consecutive_cloud_metrics(clouds_world: Sequence[NDArray[np.float64]], *, ov
         return p[::step]
 
     rows = [cloud_metrics(thin(b), thin(a), overlap_radius_m=overlap_radius_m)
-            for a, b in zip(clouds_world[:-1], clouds_world[1:], strict=True) if len(a) and len(b)]
+            for a, b in pairwise(clouds_world) if len(a) and len(b)]
     if not rows:
         raise EvalError("no pair of consecutive non-empty scans")
 

@@ -52,7 +52,7 @@ def _matrix(record: dict[str, Any], key: str, shape: tuple[int, int], where: str
 
 def _raw(path: Path, dtype: type, count: int, where: str) -> NDArray[Any]:
     try:
-        data = np.fromfile(path, dtype=dtype)
+        data: NDArray[Any] = np.fromfile(path, dtype=dtype)
     except FileNotFoundError as err:
         raise ReaderError(f"{where}: {path} is missing") from err
     except OSError as err:

@@ -33,12 +33,14 @@ def is_sevenscenes(path: Path) -> bool:
 def read_sevenscenes(path: str | Path, *, rate_hz: float = KINECT_RATE_HZ) -> Capture:
     """Read a 7-Scenes sequence folder; every depth frame needs its pose file."""
     root = Path(path)
-    frames = sorted(
-        (int(m.group(1)), p) for p in root.glob("frame-*.depth.png") if (m := _DEPTH_NAME.match(p.name))
-    )
+    frames = sorted((int(m.group(1)), p) for p in root.glob("frame-*.depth.png") if (m := _DEPTH_NAME.match(p.name)))
     if not frames:
         raise ReaderError(f"{root}: no frame-NNNNNN.depth.png images")
-    K = read_matrix_txt(root / "camera-intrinsics.txt", (3, 3)) if (root / "camera-intrinsics.txt").is_file() else SEVENSCENES_K
+    K = (
+        read_matrix_txt(root / "camera-intrinsics.txt", (3, 3))
+        if (root / "camera-intrinsics.txt").is_file()
+        else SEVENSCENES_K
+    )
     poses = []
     for n, _ in frames:
         pose_path = root / f"frame-{n:06d}.pose.txt"

@@ -55,10 +55,12 @@ def read_stray(path: str | Path, *, color_size: tuple[int, int] = STRAY_COLOR_SI
         raise ReaderError(f"{root / 'depth'}: no NNNNNN.png depth images")
     K_color = read_matrix_txt(root / "camera_matrix.csv", (3, 3))
     odometry = read_numeric_csv(root / "odometry.csv", columns=9)
-    rows = {int(round(r[1])): r for r in odometry}
+    rows = {round(r[1]): r for r in odometry}
     missing = sorted(set(depth_files) - set(rows))
     if missing:
-        raise ReaderError(f"{root / 'odometry.csv'}: no row for depth frame {missing[0]} ({len(missing)} frames without a stamp)")
+        raise ReaderError(
+            f"{root / 'odometry.csv'}: no row for depth frame {missing[0]} ({len(missing)} frames without a stamp)"
+        )
     numbers = sorted(depth_files)
     stamps = np.array([rows[n][0] for n in numbers])
     if np.any(np.diff(stamps) <= 0):
@@ -82,7 +84,9 @@ def read_stray(path: str | Path, *, color_size: tuple[int, int] = STRAY_COLOR_SI
         n = numbers[i]
         depth = read_depth_png_mm(depth_files[n])
         if depth.shape != (h, w):
-            raise ReaderError(f"{depth_files[n]}: depth frame {n} is {depth.shape[1]}x{depth.shape[0]}, the capture is {w}x{h}")
+            raise ReaderError(
+                f"{depth_files[n]}: depth frame {n} is {depth.shape[1]}x{depth.shape[0]}, the capture is {w}x{h}"
+            )
         conf: NDArray[np.uint8] | None = None
         if has_conf:
             conf = np.asarray(read_png(conf_dir / f"{n:06d}.png", what="confidence"), dtype=np.uint8)
