@@ -159,6 +159,8 @@ def register_points(
     iterations: int = 30,
     tolerance: float = 1e-4,
     point_sigma_m: float = 0.03,
+    requery_m: float = 0.002,
+    requery_rad: float = 0.001,
 ) -> MatchResult:
     """Align ``points`` (N, 2, current frame) to ``local_map`` (reference frame) by point-to-line Gauss-Newton.
 
@@ -167,6 +169,8 @@ def register_points(
     fraction of points within ``min_correspondence_m`` of a map line, ``degenerate`` when one direction
     is barely constrained. ``details`` holds ``min_eigen`` (normalised translational constraint).
     Each point-to-line residual counts with standard deviation ``point_sigma_m`` against the prior.
+    Correspondences are searched again only after the pose moved ``requery_m`` / ``requery_rad`` (or the
+    gate shrank) since the last search.
     """
     point_info = 1.0 / point_sigma_m**2
     x = initial.as_vector().copy()
@@ -183,6 +187,7 @@ def register_points(
     nx_all, ny_all, nq_all = local_map.normal_columns()
     moved = np.empty_like(points)
     J = np.empty((n, 3))
+    x_query, threshold_query = x.copy(), threshold
     for it in range(1, iterations + 1):
         c, s = math.cos(x[2]), math.sin(x[2])
         # Rotated points (the lever arm of the rotation) and moved points.
@@ -190,11 +195,20 @@ def register_points(
         ry = s * points[:, 0] + c * points[:, 1]
         moved[:, 0] = rx + x[0]
         moved[:, 1] = ry + x[1]
-        dist, idx = tree.query(moved, distance_upper_bound=threshold, eps=0.2)
-        ok = dist < threshold
-        idx_ok = idx[ok]
-        nx, ny = nx_all[idx_ok], ny_all[idx_ok]
-        r = nx * moved[ok, 0] + ny * moved[ok, 1] - nq_all[idx_ok]
+        # New correspondences only when the pose or the gate moved since the last query (the k-d tree
+        # query is most of an iteration's cost; near convergence the nearest lines do not change).
+        if (
+            it <= 2
+            or abs(x[0] - x_query[0]) + abs(x[1] - x_query[1]) > requery_m
+            or abs(x[2] - x_query[2]) > requery_rad
+            or threshold < 0.8 * threshold_query
+        ):
+            dist, idx = tree.query(moved, distance_upper_bound=threshold, eps=0.2)
+            ok = dist < threshold
+            idx_ok = idx[ok]
+            nx, ny, nq = nx_all[idx_ok], ny_all[idx_ok], nq_all[idx_ok]
+            x_query, threshold_query = x.copy(), threshold
+        r = nx * moved[ok, 0] + ny * moved[ok, 1] - nq
         scale = max(threshold / 3.0, 0.01)
         w = 1.0 / (1.0 + (r / scale) ** 2)
         k = r.size
