@@ -122,16 +122,64 @@ def bench_capture(label: str, capture: Capture, methods: list[str]) -> list[dict
     return rows
 
 
+def fmt(value: Any, digits: int = 1) -> str:
+    return f"{value:.{digits}f}" if isinstance(value, int | float) and np.isfinite(value) else "—"
+
+
+def render(report: dict[str, Any]) -> str:
+    """The markdown section for docs/BENCHMARKS.md."""
+    lines = [
+        "## 3D depth mapping",
+        "",
+        f"`nice .venv/bin/python benchmarks/bench_depth3d.py --write-docs` on {report['machine']} (ms/frame are upper",
+        "bounds: the machine is shared). ATE RMSE after SE(3) alignment and end drift (first-to-last relative pose",
+        "error) against the capture's own poses (ARKit for the iPhone captures, the dataset's ground truth for",
+        "7-Scenes); ms/frame is mapping only, frames preloaded. Seed metrics between consecutive aligned scans",
+        "(sampled pairs; MSE cm², mean cm, Hausdorff m as the seed defined them, and restricted to the overlap",
+        "= nearest neighbour within 5 cm), with the same figures for the reference-posed scans on the first row.",
+        "`ours` = default config (small_gicp VGICP frame-to-local-map, gyro prior from imu.csv, relocalisation,",
+        "loop closure in a GTSAM Pose3 graph); `ours-<backend>` = the same mapper with another registration back end;",
+        "`seed` = the replica of the paper's pipeline; peers as shipped (KISS-ICP python pipeline on the camera",
+        "points, 5 cm voxels; small_gicp GICP frame-to-frame).",
+        "",
+    ]
+    for label, rows in report["captures"].items():
+        lines += [f"**{label}**", "",
+                  "| method | ATE RMSE cm | end drift cm | ms/frame | lost | MSE cm² | mean cm | Hausdorff m "
+                  "| overlap % | overlap RMSE cm |", "|---|---|---|---|---|---|---|---|---|---|"]
+        for r in rows:
+            c = r.get("clouds") or {}
+            lines.append(
+                f"| {r['method']} | {fmt(r.get('ate_rmse_cm'))} | {fmt(r.get('end_drift_cm'))} "
+                f"| {fmt(r.get('ms_per_frame'), 0)} | {r.get('lost_frames', '')} | {fmt(c.get('mse_cm2'))} "
+                f"| {fmt(c.get('mean_cm'), 2)} | {fmt(c.get('hausdorff_m'), 2)} "
+                f"| {fmt(100 * c['overlap_fraction'] if 'overlap_fraction' in c else None, 0)} "
+                f"| {fmt(c.get('overlap_rmse_cm'), 2)} |"
+            )
+        lines.append("")
+    return "\n".join(lines) + "\n"
+
+
+def write_docs(section: str, path: Path) -> None:
+    text = path.read_text()
+    start = text.index("## 3D depth mapping")
+    nxt = text.find("\n## ", start + 3)
+    path.write_text(text[:start] + section + (text[nxt + 1:] if nxt >= 0 else ""))
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/depth3d.json"))
     ap.add_argument("--quick", action="store_true", help="10 Hz stray and 7-Scenes only, fewer methods")
+    ap.add_argument("--write-docs", action="store_true", help="replace the section in docs/BENCHMARKS.md")
+    ap.add_argument("--from-json", type=Path, help="render an earlier run's JSON instead of running")
     args = ap.parse_args()
     if not DATA.exists():
         print(f"no data at {DATA}", file=sys.stderr)
         return 1
     all_methods = ["ours", "ours-small-gicp", "ours-open3d-p2plane", "ours-open3d-p2p", "seed", "kiss-icp",
                    "small-gicp-f2f"]
+    report: dict[str, Any]
     stray = read_capture(DATA / "stray-office-a")
     plan: list[tuple[str, Capture, list[str]]] = [
         ("stray-office-a @10 Hz", stray.subsampled(10.0), all_methods),
@@ -142,12 +190,20 @@ def main() -> int:
         # at 60 Hz the seed replica (its map grows every frame) and the Open3D back ends take too long for
         # this shared 2-core machine; they run at 10 Hz above
         plan.insert(0, ("stray-office-a @60 Hz", stray, ["ours", "ours-small-gicp", "kiss-icp", "small-gicp-f2f"]))
-    report: dict[str, Any] = {"machine": f"{os.cpu_count()} cores, loaded by other jobs", "captures": {}}
+    if args.from_json:
+        report = json.loads(args.from_json.read_text())
+        if args.write_docs:
+            write_docs(render(report), Path(__file__).resolve().parents[1] / "docs" / "BENCHMARKS.md")
+        print(render(report))
+        return 0
+    report = {"machine": f"{os.cpu_count()} cores, loaded by other jobs", "captures": {}}
     for label, cap, methods in plan:
         report["captures"][label] = bench_capture(label, preload(cap), methods)
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(report, indent=2) + "\n")
-    print(json.dumps(report, indent=2))
+    if args.write_docs:
+        write_docs(render(report), Path(__file__).resolve().parents[1] / "docs" / "BENCHMARKS.md")
+    print(render(report))
     return 0
 
 
