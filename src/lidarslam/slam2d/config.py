@@ -104,14 +104,17 @@ class RefineConfig:
     """
 
     enabled: bool = True
+    scan_to_scan: bool = True
     normal_window: int = 2
     max_correspondence_m: float = 0.3
     min_correspondence_m: float = 0.05
     iterations: int = 20
+    requery_m: float = 0.002
+    requery_rad: float = 0.001
     min_score: float = 0.3
     max_shift_m: float = 0.2
-    sigma_floor_xy_m: float = 0.005
-    sigma_floor_theta_rad: float = 0.001
+    sigma_floor_xy_m: float = 0.01
+    sigma_floor_theta_rad: float = 0.002
     cross_pass: bool = True
     cross_radius_m: float = 4.0
     cross_neighbours: int = 8

@@ -159,8 +159,8 @@ def register_points(
     iterations: int = 30,
     tolerance: float = 1e-4,
     point_sigma_m: float = 0.03,
-    requery_m: float = 0.002,
-    requery_rad: float = 0.001,
+    requery_m: float = 0.0,
+    requery_rad: float = 0.0,
 ) -> MatchResult:
     """Align ``points`` (N, 2, current frame) to ``local_map`` (reference frame) by point-to-line Gauss-Newton.
 

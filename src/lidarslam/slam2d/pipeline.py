@@ -86,6 +86,7 @@ class Slam2D:
         self.loop_results: list[LoopCandidateResult] = []
         self.chain = ScanChain(self.config.refine)
         self.keyframe_scan: list[int] = []  # the used-scan index of every keyframe
+        self.tracked_edges: list[Edge] = []  # keyframe scan -> scan, as tracked (used-scan indices)
         self.metrics = Slam2DMetrics()
         self.graph_version = 0
         self._skipped_stamps: list[int] = []  # scans whose stamp did not increase
@@ -127,9 +128,16 @@ class Slam2D:
         self.scan_T_kf.append(SE2.identity() if is_keyframe else self.graph.poses[kf].between(track_pose))
         self.metrics.scans_used += 1
         T_world_scan = self.graph.poses[kf] @ self.scan_T_kf[-1]
-        # The scan-to-scan edge of the final refinement.
         if self.config.refine.enabled:
-            self.chain.add(len(self.scan_stamps) - 1, T_world_scan, points, thin)
+            # The final refinement's edges: the tracked pose in its keyframe, and scan-to-scan.
+            used = len(self.scan_stamps) - 1
+            if not is_keyframe:
+                info = information_from_covariance(
+                    _in_frame(self.frontend.last_match_covariance, self.graph.poses[kf]), 0.005, 0.001
+                )
+                self.tracked_edges.append(Edge(self.keyframe_scan[kf], used, self.scan_T_kf[-1], info, "tracked"))
+            if self.config.refine.scan_to_scan:
+                self.chain.add(used, T_world_scan, points, thin)
         self.metrics.time_total_s += time.perf_counter() - start
         return T_world_scan
 
@@ -167,7 +175,7 @@ class Slam2D:
             clouds = [(kf.points, kf.normals) for kf in self.keyframes]
             cross = cross_pass_edges(self.graph.poses, clouds, rcfg)
         result = refine_scans(
-            self.poses(), self.keyframe_scan, self.graph.edges, list(self.chain.edges.values()), cross
+            self.poses(), self.keyframe_scan, self.graph.edges, [*self.chain.edges.values(), *self.tracked_edges], cross
         )
         self.graph.poses = [result.poses[i] for i in self.keyframe_scan]
         self.scan_T_kf = [
@@ -221,10 +229,7 @@ class Slam2D:
         kf = Keyframe(index, scan.stamp, thin[ok], normals[ok], points, scan.T_base_laser.translation)
         if self.keyframes:
             prev = self.graph.poses[-1]
-            match = self.frontend.last_match_covariance
-            R = np.eye(3)
-            R[:2, :2] = prev.rotation.T
-            cov = R @ match @ R.T
+            cov = _in_frame(self.frontend.last_match_covariance, prev)
             self.closer.distance_since_closure_m += prev.between(pose).translation_norm
         self.keyframes.append(kf)
         k = self.graph.add_node(pose)
@@ -353,3 +358,10 @@ class Slam2D:
             "data_duration_s": span,
             "warnings": list(m.warnings),
         }
+
+
+def _in_frame(cov_world: FloatArray, T_world_frame: SE2) -> FloatArray:
+    """A (3, 3) world-frame pose covariance expressed in the frame ``T_world_frame`` (x, y rotated)."""
+    R = np.eye(3)
+    R[:2, :2] = T_world_frame.rotation.T
+    return np.asarray(R @ cov_world @ R.T, dtype=np.float64)

@@ -56,6 +56,8 @@ class ScanChain:
                 max_correspondence_m=cfg.max_correspondence_m,
                 min_correspondence_m=cfg.min_correspondence_m,
                 iterations=cfg.iterations,
+                requery_m=cfg.requery_m,
+                requery_rad=cfg.requery_rad,
             )
             shift = match.T_ref_cur.between(T_prev_cur)
             if match.score >= cfg.min_score and shift.translation_norm <= cfg.max_shift_m and not match.degenerate:
@@ -98,6 +100,8 @@ def cross_pass_edges(
             max_correspondence_m=cfg.max_correspondence_m,
             min_correspondence_m=cfg.min_correspondence_m,
             iterations=cfg.iterations,
+            requery_m=cfg.requery_m,
+            requery_rad=cfg.requery_rad,
         )
         if match.score < cfg.cross_min_score or match.degenerate:
             continue
@@ -131,12 +135,13 @@ def refine_scans(
 
     ``scan_poses``: current world pose of every used scan (the initial values); ``keyframe_scans[k]``:
     the scan index of keyframe k; ``keyframe_edges`` and ``cross`` are in keyframe indices, ``scan_edges``
-    in scan indices. Scans with no scan edge stay tied to their neighbours by their tracked pose.
+    in scan indices (kind "scan": scan-to-scan; "tracked": a keyframe's scan to a scan tracked from it).
+    A scan with no scan-to-scan edge stays tied to its predecessor by the tracked step, loosely.
     """
     graph = PoseGraph(poses=list(scan_poses))
     for e in scan_edges:
         graph.add_edge(e)
-    linked = {e.j for e in scan_edges}
+    linked = {e.j for e in scan_edges if e.kind == "scan"}
     # A scan without its scan-to-scan edge keeps its tracked pose relative to its predecessor, loosely.
     loose = np.linalg.inv(np.diag([0.05**2, 0.05**2, 0.02**2]))
     for i in range(1, len(scan_poses)):
@@ -146,4 +151,5 @@ def refine_scans(
         graph.add_edge(Edge(keyframe_scans[e.i], keyframe_scans[e.j], e.T_i_j, e.information, e.kind, e.robust_k))
     graph.optimize()
     worst = max((graph.chi2(e) for e in graph.edges), default=0.0)
-    return RefineResult(graph.poses, len(scan_edges), len(cross), len(keyframe_edges), worst)
+    n_scan = sum(1 for e in scan_edges if e.kind == "scan")
+    return RefineResult(graph.poses, n_scan, len(cross), len(keyframe_edges), worst)
