@@ -100,6 +100,38 @@ def _accuracy(name: str, scans: list[LaserScan], poses: list[SE2]) -> tuple[str,
     return "", {}
 
 
+def closure_check(slam: Slam2D, window: int = 10) -> dict[str, Any]:
+    """Every accepted closure of a mit-csail run against the relations around it.
+
+    For closure scans (a, b): the relations with one end within ``window`` scans of a and the other within
+    ``window`` of b (they span the closure), else those with an end near a or b; their largest errors
+    (a wrong closure shows as decimetres), and the closure's chi² against the refined graph.
+    """
+    r = relation_errors(slam.trajectory(), read_relations(DATA / "mit-csail" / "mit-csail.relations"))
+    stamps = np.array(slam.scan_stamps)
+    rel = read_relations(DATA / "mit-csail" / "mit-csail.relations")
+    i1 = np.searchsorted(stamps, rel.t1 - 1e-3)
+    i2 = np.searchsorted(stamps, rel.t2 - 1e-3)
+    out = []
+    for c in slam.metrics_dict()["closure_checks"]:
+        a, b = c["scans"]
+        near_a1, near_a2 = np.abs(i1 - a) <= window, np.abs(i2 - a) <= window
+        near_b1, near_b2 = np.abs(i1 - b) <= window, np.abs(i2 - b) <= window
+        span = (near_a1 & near_b2) | (near_b1 & near_a2)
+        kind = "spanning"
+        if not span.any():
+            span, kind = near_a1 | near_a2 | near_b1 | near_b2, "local"
+        out.append({
+            "scans": [int(a), int(b)],
+            "chi2_final": round(float(c["chi2_final"]), 2),
+            "relations": int(span.sum()),
+            "kind": kind,
+            "max_trans_m": round(float(r.trans_errors_m[span].max()), 4) if span.any() else None,
+            "max_rot_deg": round(float(r.rot_errors_deg[span].max()), 3) if span.any() else None,
+        })
+    return {"closures": out, "worst_trans_m": max((o["max_trans_m"] or 0.0) for o in out) if out else None}
+
+
 def run_ours(name: str, scans: list[LaserScan]) -> tuple[Row, Slam2D]:
     slam = Slam2D()
     wall, cpu = time.perf_counter(), time.process_time()
@@ -110,6 +142,8 @@ def run_ours(name: str, scans: list[LaserScan]) -> tuple[Row, Slam2D]:
     m = slam.metrics_dict()
     acc, extra = _accuracy(name, scans, slam.poses())
     extra["metrics"] = m
+    if name == "mit-csail":
+        extra["closure_check"] = closure_check(slam)
     row = Row(name, "lidarslam slam2d", len(scans), wall, cpu, m["data_duration_s"], m["keyframes"],
               f"{m['closures_accepted']} / {m['closures_rejected']}", acc, extra)  # fmt: skip
     return row, slam

@@ -66,6 +66,7 @@ class Slam2DMetrics:
     time_optimize_s: float = 0.0
     time_refine_s: float = 0.0
     refine: dict[str, float] = field(default_factory=dict)
+    closure_checks: list[dict[str, Any]] = field(default_factory=list)
     first_stamp: float | None = None
     last_stamp: float | None = None
     warnings: list[str] = field(default_factory=list)
@@ -189,6 +190,17 @@ class Slam2D:
             "keyframe_edges": result.keyframe_edges,
             "max_chi2": result.max_chi2,
         }
+        # Every accepted closure checked once more against the refined graph (scan chain, cross-pass edges).
+        loops = [e for e in self.graph.edges if e.kind == "loop"]
+        self.metrics.closure_checks = [
+            {
+                "keyframes": [e.i, e.j],
+                "scans": [self.keyframe_scan[e.i], self.keyframe_scan[e.j]],
+                "chi2_final": chi2,
+                "consistent": chi2 <= self.config.loop_closure.max_chi2,
+            }
+            for e, chi2 in zip(loops, result.loop_chi2, strict=True)
+        ]
         elapsed = time.perf_counter() - start
         self.metrics.time_refine_s += elapsed
         self.metrics.time_total_s += elapsed
@@ -355,6 +367,7 @@ class Slam2D:
             "time_optimize_s": m.time_optimize_s,
             "time_refine_s": m.time_refine_s,
             "refine": dict(m.refine),
+            "closure_checks": [dict(c) for c in m.closure_checks],
             "data_duration_s": span,
             "warnings": list(m.warnings),
         }

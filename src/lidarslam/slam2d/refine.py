@@ -122,6 +122,7 @@ class RefineResult:
     cross_edges: int
     keyframe_edges: int
     max_chi2: float
+    loop_chi2: list[float]  # chi² of every loop-closure edge (keyframe graph order) at the refined poses
 
 
 def refine_scans(
@@ -151,5 +152,6 @@ def refine_scans(
         graph.add_edge(Edge(keyframe_scans[e.i], keyframe_scans[e.j], e.T_i_j, e.information, e.kind, e.robust_k))
     graph.optimize()
     worst = max((graph.chi2(e) for e in graph.edges), default=0.0)
+    loop_chi2 = [graph.chi2(e) for e in graph.edges if e.kind == "loop"]
     n_scan = sum(1 for e in scan_edges if e.kind == "scan")
-    return RefineResult(graph.poses, n_scan, len(cross), len(keyframe_edges), worst)
+    return RefineResult(graph.poses, n_scan, len(cross), len(keyframe_edges), worst, loop_chi2)
