@@ -65,7 +65,7 @@ class LikelihoodGrid:
         return len(self.grids) - 1
 
     def _score(
-        self, level: int, cells: NDArray[np.int64], rot: NDArray[np.int64], off: NDArray[np.int64]
+        self, level: int, cells: NDArray[np.int32], rot: NDArray[np.int64], off: NDArray[np.int64]
     ) -> FloatArray:
         """Mean grid value of rotation ``rot[k]``'s points shifted by ``off[k]`` (K nodes), cells (R, N, 2).
 
@@ -78,8 +78,8 @@ class LikelihoodGrid:
         chunk = max(1, 400_000 // max(cells.shape[1], 1))
         for a in range(0, rot.shape[0], chunk):
             b = min(a + chunk, rot.shape[0])
-            cx = cells[rot[a:b], :, 0] + off[a:b, None, 0]
-            cy = cells[rot[a:b], :, 1] + off[a:b, None, 1]
+            cx = cells[rot[a:b], :, 0] + off[a:b, None, 0].astype(np.int32)
+            cy = cells[rot[a:b], :, 1] + off[a:b, None, 1].astype(np.int32)
             np.clip(cx, 0, h - 1, out=cx)
             np.clip(cy, 0, w - 1, out=cy)
             cx *= w
@@ -116,7 +116,7 @@ class LikelihoodGrid:
                 np.floor((ry + initial.y - self.origin[1]) / self.resolution),
             ),
             axis=-1,
-        ).astype(np.int64)
+        ).astype(np.int32)  # half the memory traffic of int64 in the scoring gathers
         w = math.ceil(window_m / self.resolution)
         top = min(self.levels, max(0, math.ceil(math.log2(2 * w + 1))))
         size = 1 << top

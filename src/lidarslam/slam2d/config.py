@@ -108,7 +108,7 @@ class RefineConfig:
     normal_window: int = 2
     max_correspondence_m: float = 0.3
     min_correspondence_m: float = 0.05
-    iterations: int = 20
+    iterations: int = 10
     requery_m: float = 0.002
     requery_rad: float = 0.001
     min_score: float = 0.3
@@ -118,6 +118,7 @@ class RefineConfig:
     cross_pass: bool = True
     cross_radius_m: float = 4.0
     cross_neighbours: int = 8
+    cross_stride: int = 2  # every n-th keyframe gets cross-pass edges
     cross_min_gap: int = 20
     cross_map_voxel_m: float = 0.03
     cross_min_score: float = 0.6

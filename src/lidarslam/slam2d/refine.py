@@ -85,7 +85,7 @@ def cross_pass_edges(
     xy = np.array([[p.x, p.y] for p in poses])
     tree = cKDTree(xy)
     edges: list[Edge] = []
-    for k in range(len(poses)):
+    for k in range(0, len(poses), max(1, cfg.cross_stride)):
         near = np.array(sorted(tree.query_ball_point(xy[k], cfg.cross_radius_m)), dtype=np.intp)
         near = near[np.abs(near - k) > cfg.cross_min_gap]
         dist = np.hypot(*(xy[near] - xy[k]).T)
