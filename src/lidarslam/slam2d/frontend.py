@@ -4,7 +4,8 @@ The prediction comes from the odometry when the log has it and the step is plaus
 odometry turns up to 85° in 0.2 s where the scans show half of that), from a constant-velocity model
 otherwise. The plausible odometry also enters the registration as a weighted prior. When the
 point-to-line registration fits poorly (too few inliers) a correlative branch-and-bound search over
-a wider window around the prediction restarts it.
+a wider window around the prediction (:class:`lidarslam.scan2d.correlative.CorrelativeMatcher`)
+restarts it.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from numpy.typing import NDArray
 
 from lidarslam.geometry import SE2
 from lidarslam.scan2d import MatchResult
-from lidarslam.slam2d.branch_bound import LikelihoodGrid
+from lidarslam.scan2d.correlative import CorrelativeConfig, CorrelativeMatcher
 from lidarslam.slam2d.config import FrontEndConfig
 from lidarslam.slam2d.localmap import PointMap, PosePrior, prior_information, register_points
 
@@ -55,7 +56,7 @@ class FrontEnd:
     fallbacks: int = 0
     poor_matches: int = 0
     last_match_covariance: FloatArray = field(default_factory=lambda: np.diag([1e-4, 1e-4, 1e-6]))
-    _grid: LikelihoodGrid | None = field(default=None, repr=False)
+    _grid: CorrelativeMatcher | None = field(default=None, repr=False)
 
     def __getstate__(self) -> dict[str, object]:
         state = dict(self.__dict__)
@@ -168,13 +169,20 @@ class FrontEnd:
         assert self.local_map is not None
         cfg = self.config
         if self._grid is None:
-            self._grid = LikelihoodGrid(self.local_map.points, cfg.fallback_resolution_m, cfg.fallback_resolution_m)
-        found = self._grid.search(
-            points, predicted, cfg.fallback_window_m, min(window_rad, math.pi), min_score=0.2
+            # The project's correlative matcher (Olson's multi-level branch and bound) on the local map.
+            csm = CorrelativeConfig(
+                resolution_m=cfg.fallback_resolution_m,
+                sigma_m=cfg.fallback_resolution_m,
+                max_angular_step_rad=math.radians(1.0),
+                refine_iterations=0,
+            )
+            self._grid = CorrelativeMatcher(self.local_map.points, csm, ordered=False)
+        found = self._grid.match(
+            points, predicted, window_xy_m=cfg.fallback_window_m, window_theta_rad=min(window_rad, math.pi)
         )
-        if found is None:
+        if found.score < 0.2:
             return None
-        return self._register(points, found.T_map_query, prior)
+        return self._register(points, found.T_ref_cur, prior)
 
     def _advance(self, pose: SE2, stamp: float, odom: SE2 | None) -> None:
         if self.last_pose is not None and self.last_stamp is not None and stamp > self.last_stamp:
