@@ -115,6 +115,8 @@ class RefineConfig:
     max_shift_m: float = 0.2
     sigma_floor_xy_m: float = 0.01
     sigma_floor_theta_rad: float = 0.002
+    tracked_floor_xy_m: float = 0.005
+    tracked_floor_theta_rad: float = 0.001
     cross_pass: bool = True
     cross_radius_m: float = 4.0
     cross_neighbours: int = 8

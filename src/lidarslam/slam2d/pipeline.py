@@ -133,8 +133,11 @@ class Slam2D:
             # The final refinement's edges: the tracked pose in its keyframe, and scan-to-scan.
             used = len(self.scan_stamps) - 1
             if not is_keyframe:
+                rcfg = self.config.refine
                 info = information_from_covariance(
-                    _in_frame(self.frontend.last_match_covariance, self.graph.poses[kf]), 0.005, 0.001
+                    _in_frame(self.frontend.last_match_covariance, self.graph.poses[kf]),
+                    rcfg.tracked_floor_xy_m,
+                    rcfg.tracked_floor_theta_rad,
                 )
                 self.tracked_edges.append(Edge(self.keyframe_scan[kf], used, self.scan_T_kf[-1], info, "tracked"))
             if self.config.refine.scan_to_scan:
