@@ -35,6 +35,8 @@ class FrontEndConfig:
     min_correspondence_m: float = 0.1
     icp_iterations: int = 30
     icp_tolerance: float = 3e-4
+    requery_m: float = 0.0  # correspondences searched again after this motion (0: every iteration)
+    requery_rad: float = 0.0
     min_inlier_fraction: float = 0.5
     min_points: int = 20
     odom_sigma_xy_m: float = 0.1
@@ -105,10 +107,11 @@ class RefineConfig:
 
     enabled: bool = True
     scan_to_scan: bool = True
+    scan_voxel_m: float = 0.1  # the scan's points thinned again for its scan-to-scan edge
     normal_window: int = 2
     max_correspondence_m: float = 0.3
     min_correspondence_m: float = 0.05
-    iterations: int = 10
+    iterations: int = 5
     requery_m: float = 0.002
     requery_rad: float = 0.001
     min_score: float = 0.3

@@ -160,6 +160,8 @@ class FrontEnd:
             min_correspondence_m=cfg.min_correspondence_m,
             iterations=cfg.icp_iterations,
             tolerance=cfg.icp_tolerance,
+            requery_m=cfg.requery_m,
+            requery_rad=cfg.requery_rad,
         )
 
     def _fallback(

@@ -17,6 +17,7 @@ from scipy.spatial import cKDTree
 
 from lidarslam.geometry import SE2
 from lidarslam.scan2d import LaserScan, MatchResult
+from lidarslam.slam2d._kernels import grid_build, grid_nearest, point_to_line_step
 
 FloatArray = NDArray[np.float64]
 
@@ -94,6 +95,7 @@ class PointMap:
     points: FloatArray
     normals: FloatArray
     _tree: cKDTree | None = field(default=None, repr=False, compare=False)
+    _grid: _CellGrid | None = field(default=None, repr=False, compare=False)
     _columns: tuple[FloatArray, FloatArray, FloatArray] | None = field(default=None, repr=False, compare=False)
 
     def normal_columns(self) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -110,6 +112,25 @@ class PointMap:
             self._tree = cKDTree(self.points, balanced_tree=False, compact_nodes=False)
         return self._tree
 
+    def nearest(self, query: FloatArray, max_distance_m: float, cell_m: float) -> NDArray[np.int64]:
+        """Index of the exact nearest map point of each (M, 2) query point within ``max_distance_m``, else -1.
+
+        A bucket grid of ``cell_m`` cells (``max_distance_m`` <= ``cell_m``) is built on first use; a map
+        too wide for a dense grid of that cell falls back on the k-d tree.
+        """
+        grid = self._grid
+        if grid is None or grid.cell != cell_m:
+            grid = self._grid = _CellGrid.build(self.points, cell_m)
+        if grid.order.size == 0 and self.points.shape[0] > 0:
+            dist, idx = self.tree.query(query, distance_upper_bound=max_distance_m)
+            return np.where(dist <= max_distance_m, idx, -1).astype(np.int64)
+        out = np.empty(query.shape[0], dtype=np.int64)
+        grid_nearest(
+            self.points, grid.order, grid.starts, grid.origin[0], grid.origin[1], 1.0 / grid.cell,
+            grid.n_x, grid.n_y, np.ascontiguousarray(query), min(max_distance_m, grid.cell), out,
+        )  # fmt: skip
+        return out
+
     @property
     def size(self) -> int:
         return int(self.points.shape[0])
@@ -121,6 +142,7 @@ class PointMap:
         self.points = state["points"]  # type: ignore[assignment]
         self.normals = state["normals"]  # type: ignore[assignment]
         self._tree = None
+        self._grid = None
         self._columns = None
 
     @staticmethod
@@ -132,6 +154,33 @@ class PointMap:
         nrm = np.vstack([n @ T.rotation.T for T, _, n in parts])
         keep = voxel_downsample(pts, voxel_m)
         return PointMap(pts[keep], nrm[keep])
+
+
+@dataclass(frozen=True)
+class _CellGrid:
+    """Points bucketed in a dense grid (CSR: ``order[starts[c]:starts[c+1]]``); empty order: too wide."""
+
+    cell: float
+    origin: tuple[float, float]
+    n_x: int
+    n_y: int
+    order: NDArray[np.int64]
+    starts: NDArray[np.int64]
+
+    MAX_CELLS = 4_000_000
+
+    @staticmethod
+    def build(points: FloatArray, cell_m: float) -> _CellGrid:
+        empty = np.zeros(0, dtype=np.int64)
+        if points.shape[0] == 0:
+            return _CellGrid(cell_m, (0.0, 0.0), 1, 1, empty, np.zeros(2, dtype=np.int64))
+        lo = points.min(axis=0)
+        n_x, n_y = (np.floor((points.max(axis=0) - lo) / cell_m).astype(np.int64) + 1).tolist()
+        if n_x * n_y > _CellGrid.MAX_CELLS:
+            return _CellGrid(cell_m, (float(lo[0]), float(lo[1])), 1, 1, empty, empty)
+        pts = np.ascontiguousarray(points, dtype=np.float64)
+        order, starts = grid_build(pts, float(lo[0]), float(lo[1]), 1.0 / cell_m, int(n_x), int(n_y))
+        return _CellGrid(cell_m, (float(lo[0]), float(lo[1])), int(n_x), int(n_y), order, starts)
 
 
 @dataclass(frozen=True)
@@ -181,20 +230,15 @@ def register_points(
     n = points.shape[0]
     residuals = np.zeros(0)
     weights = np.zeros(0)
-    tree = local_map.tree
     regulariser = np.eye(3) * 1e-9
     prior_mean = prior.mean.as_vector() if prior is not None else None
     nx_all, ny_all, nq_all = local_map.normal_columns()
     moved = np.empty_like(points)
-    J = np.empty((n, 3))
+    H_sum = np.zeros((3, 3))
+    g_sum = np.zeros(3)
     x_query, threshold_query = x.copy(), threshold
     for it in range(1, iterations + 1):
         c, s = math.cos(x[2]), math.sin(x[2])
-        # Rotated points (the lever arm of the rotation) and moved points.
-        rx = c * points[:, 0] - s * points[:, 1]
-        ry = s * points[:, 0] + c * points[:, 1]
-        moved[:, 0] = rx + x[0]
-        moved[:, 1] = ry + x[1]
         # New correspondences only when the pose or the gate moved since the last query (the k-d tree
         # query is most of an iteration's cost; near convergence the nearest lines do not change).
         if (
@@ -203,24 +247,21 @@ def register_points(
             or abs(x[2] - x_query[2]) > requery_rad
             or threshold < 0.8 * threshold_query
         ):
-            dist, idx = tree.query(moved, distance_upper_bound=threshold, eps=0.2)
-            ok = dist < threshold
+            moved[:, 0] = c * points[:, 0] - s * points[:, 1] + x[0]
+            moved[:, 1] = s * points[:, 0] + c * points[:, 1] + x[1]
+            idx = local_map.nearest(moved, threshold, max_correspondence_m)
+            ok = idx >= 0
             idx_ok = idx[ok]
             nx, ny, nq = nx_all[idx_ok], ny_all[idx_ok], nq_all[idx_ok]
+            px, py = np.ascontiguousarray(points[ok, 0]), np.ascontiguousarray(points[ok, 1])
             x_query, threshold_query = x.copy(), threshold
-        r = nx * moved[ok, 0] + ny * moved[ok, 1] - nq
-        scale = max(threshold / 3.0, 0.01)
-        w = 1.0 / (1.0 + (r / scale) ** 2)
-        k = r.size
-        Jk = J[:k]
-        Jk[:, 0] = nx
-        Jk[:, 1] = ny
-        Jk[:, 2] = ny * rx[ok] - nx * ry[ok]
-        Jw = Jk * w[:, None]
-        H_icp = Jk.T @ Jw + regulariser
-        g = Jw.T @ r
+            r = np.empty(px.size)
+            w = np.empty(px.size)
+        # Residuals, Cauchy weights and normal equations of the matched points (one compiled loop).
+        point_to_line_step(px, py, nx, ny, nq, x[0], x[1], x[2], max(threshold / 3.0, 0.01), H_sum, g_sum, r, w)
+        H_icp = H_sum + regulariser
         H = H_icp * point_info
-        g = g * point_info
+        g = g_sum * point_info
         if prior is not None and prior_mean is not None:
             e = x - prior_mean
             e[2] = (e[2] + math.pi) % (2 * math.pi) - math.pi
@@ -233,13 +274,14 @@ def register_points(
             converged = True
             break
         if it >= 2:
-            spread = float(np.sqrt(np.sum(w * r**2) / max(np.sum(w), 1e-9)))
-            threshold = float(np.clip(4.0 * spread, min_correspondence_m, threshold))
+            # Scalar maths in Python: numpy's sum/clip wrappers cost more than the sums themselves here.
+            spread = math.sqrt(float(w @ (r * r)) / max(float(w.sum()), 1e-9))
+            threshold = min(max(4.0 * spread, min_correspondence_m), threshold)
     T = SE2.from_vector(x)
-    dof = max(float(np.sum(weights)) - 3.0, 1.0)
-    sigma2 = max(float(np.sum(weights * residuals**2)) / dof, 1e-6)
+    dof = max(float(weights.sum()) - 3.0, 1.0)
+    sigma2 = max(float(weights @ (residuals * residuals)) / dof, 1e-6)
     cov = np.asarray(sigma2 * np.linalg.inv(H_icp), dtype=np.float64)
-    inliers = int(np.sum(np.abs(residuals) < min_correspondence_m))
+    inliers = int(np.count_nonzero(np.abs(residuals) < min_correspondence_m))
     score = inliers / n if n else 0.0
     eig = np.linalg.eigvalsh(H_icp[:2, :2] / max(n, 1))
     return MatchResult(

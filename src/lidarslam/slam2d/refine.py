@@ -26,7 +26,7 @@ from scipy.spatial import cKDTree
 from lidarslam.geometry import SE2
 from lidarslam.slam2d.config import RefineConfig
 from lidarslam.slam2d.graph import Edge, PoseGraph, information_from_covariance
-from lidarslam.slam2d.localmap import PointMap, estimate_normals, register_points
+from lidarslam.slam2d.localmap import PointMap, estimate_normals, register_points, voxel_downsample
 
 FloatArray = NDArray[np.float64]
 
@@ -47,6 +47,8 @@ class ScanChain:
         """Register scan ``index`` (full ``points`` and ``thin`` points, (N, 2) base frame) to the previous one."""
         cfg = self.config
         prev = self._prev
+        if cfg.scan_voxel_m > 0.0:
+            thin = thin[voxel_downsample(thin, cfg.scan_voxel_m)]
         if prev is not None and prev[0] == index - 1 and thin.shape[0] >= 20 and prev[2].size >= 20:
             T_prev_cur = prev[1].between(T_world_scan)
             match = register_points(

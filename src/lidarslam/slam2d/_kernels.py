@@ -1,0 +1,155 @@
+"""Compiled inner loop of the point-to-line registration (numba), cached on disk after the first run.
+
+One Gauss-Newton iteration of :func:`lidarslam.slam2d.localmap.register_points` needs about thirty numpy
+calls on arrays of a few hundred points, and numpy pays microseconds per call whatever the size; this
+kernel does the per-point work (rotate, residual, Cauchy weight, Jacobian, normal equations) in one loop.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+
+@numba.njit(cache=True, fastmath=False, nogil=True)
+def point_to_line_step(  # pragma: no cover - compiled
+    px: FloatArray,
+    py: FloatArray,
+    nx: FloatArray,
+    ny: FloatArray,
+    nq: FloatArray,
+    x: float,
+    y: float,
+    theta: float,
+    scale: float,
+    H: FloatArray,
+    g: FloatArray,
+    r: FloatArray,
+    w: FloatArray,
+) -> None:
+    """Normal equations of the point-to-line residuals at pose (x, y, theta).
+
+    px, py: matched current points (K,) in their own frame; nx, ny, nq: the matched map lines' unit
+    normals and offsets (K,). Fills H (3, 3) = Σ w JᵀJ, g (3,) = Σ w Jᵀ r, and the residuals r (K,)
+    and Cauchy weights w (K,) with the given scale (metres).
+    """
+    c = math.cos(theta)
+    s = math.sin(theta)
+    for a in range(3):
+        g[a] = 0.0
+        for b in range(3):
+            H[a, b] = 0.0
+    inv_scale = 1.0 / scale
+    for k in range(px.shape[0]):
+        rx = c * px[k] - s * py[k]
+        ry = s * px[k] + c * py[k]
+        res = nx[k] * (rx + x) + ny[k] * (ry + y) - nq[k]
+        u = res * inv_scale
+        wk = 1.0 / (1.0 + u * u)
+        j0 = nx[k]
+        j1 = ny[k]
+        j2 = ny[k] * rx - nx[k] * ry
+        r[k] = res
+        w[k] = wk
+        H[0, 0] += wk * j0 * j0
+        H[0, 1] += wk * j0 * j1
+        H[0, 2] += wk * j0 * j2
+        H[1, 1] += wk * j1 * j1
+        H[1, 2] += wk * j1 * j2
+        H[2, 2] += wk * j2 * j2
+        g[0] += wk * j0 * res
+        g[1] += wk * j1 * res
+        g[2] += wk * j2 * res
+    H[1, 0] = H[0, 1]
+    H[2, 0] = H[0, 2]
+    H[2, 1] = H[1, 2]
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) the kernel on a tiny problem."""
+    z = np.zeros(2)
+    point_to_line_step(z, z, z + 1.0, z, z, 0.0, 0.0, 0.0, 0.1, np.zeros((3, 3)), np.zeros(3), np.zeros(2), np.zeros(2))
+
+
+@numba.njit(cache=True, fastmath=False, nogil=True)
+def grid_build(  # pragma: no cover - compiled
+    points: FloatArray, origin_x: float, origin_y: float, inv_cell: float, n_x: int, n_y: int
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Bucket (N, 2) points into a dense n_x x n_y grid: (order, starts), CSR style.
+
+    The points of cell ``c = ix * n_y + iy`` are ``order[starts[c]:starts[c + 1]]``, in input order.
+    """
+    n = points.shape[0]
+    keys = np.empty(n, dtype=np.int64)
+    starts = np.zeros(n_x * n_y + 1, dtype=np.int64)
+    for i in range(n):
+        ix = int((points[i, 0] - origin_x) * inv_cell)
+        iy = int((points[i, 1] - origin_y) * inv_cell)
+        keys[i] = ix * n_y + iy
+        starts[keys[i] + 1] += 1
+    for c in range(n_x * n_y):
+        starts[c + 1] += starts[c]
+    fill = starts[:-1].copy()
+    order = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        order[fill[keys[i]]] = i
+        fill[keys[i]] += 1
+    return order, starts
+
+
+@numba.njit(cache=True, fastmath=False, nogil=True)
+def grid_nearest(  # pragma: no cover - compiled
+    points: FloatArray,
+    order: NDArray[np.int64],
+    starts: NDArray[np.int64],
+    origin_x: float,
+    origin_y: float,
+    inv_cell: float,
+    n_x: int,
+    n_y: int,
+    query: FloatArray,
+    max_distance: float,
+    out_index: NDArray[np.int64],
+) -> None:
+    """Exact nearest grid point of each query point within ``max_distance`` (<= one cell), else -1.
+
+    Ties go to the lowest point index (deterministic).
+    """
+    limit = max_distance * max_distance
+    for m in range(query.shape[0]):
+        qx = query[m, 0]
+        qy = query[m, 1]
+        fx = (qx - origin_x) * inv_cell
+        fy = (qy - origin_y) * inv_cell
+        best = limit
+        best_i = -1
+        if fx > -1.0 and fy > -1.0 and fx < n_x + 1.0 and fy < n_y + 1.0:
+            cx = math.floor(fx)
+            cy = math.floor(fy)
+            cell = 1.0 / inv_cell
+            # The query's own cell first, then the 8 around it, each skipped when even its nearest edge
+            # is farther than the best point found so far.
+            for step in range(9):
+                ix = cx + (0, -1, 1, 0, 0, -1, -1, 1, 1)[step]
+                iy = cy + (0, 0, 0, -1, 1, -1, 1, -1, 1)[step]
+                if ix < 0 or iy < 0 or ix >= n_x or iy >= n_y:
+                    continue
+                gx = max(origin_x + ix * cell - qx, 0.0, qx - (origin_x + (ix + 1) * cell))
+                gy = max(origin_y + iy * cell - qy, 0.0, qy - (origin_y + (iy + 1) * cell))
+                if gx * gx + gy * gy >= best:
+                    continue
+                c = ix * n_y + iy
+                for j in range(starts[c], starts[c + 1]):
+                    p = order[j]
+                    dx = points[p, 0] - qx
+                    dy = points[p, 1] - qy
+                    d2 = dx * dx + dy * dy
+                    if d2 < best or (d2 == best and best_i >= 0 and p < best_i):
+                        best = d2
+                        best_i = p
+        out_index[m] = best_i
