@@ -133,6 +133,9 @@ def closure_check(slam: Slam2D, window: int = 10) -> dict[str, Any]:
 
 
 def run_ours(name: str, scans: list[LaserScan]) -> tuple[Row, Slam2D]:
+    from lidarslam.slam2d._kernels import warm_up
+
+    warm_up()  # numba's compile (first run on a machine) is not the pipeline's time
     slam = Slam2D()
     wall, cpu = time.perf_counter(), time.process_time()
     for scan in scans:

@@ -70,12 +70,6 @@ def point_to_line_step(  # pragma: no cover - compiled
     H[2, 1] = H[1, 2]
 
 
-def warm_up() -> None:
-    """Compile (or load from the cache) the kernel on a tiny problem."""
-    z = np.zeros(2)
-    point_to_line_step(z, z, z + 1.0, z, z, 0.0, 0.0, 0.0, 0.1, np.zeros((3, 3)), np.zeros(3), np.zeros(2), np.zeros(2))
-
-
 @numba.njit(cache=True, fastmath=False, nogil=True)
 def grid_build(  # pragma: no cover - compiled
     points: FloatArray, origin_x: float, origin_y: float, inv_cell: float, n_x: int, n_y: int
@@ -153,3 +147,12 @@ def grid_nearest(  # pragma: no cover - compiled
                         best = d2
                         best_i = p
         out_index[m] = best_i
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's disk cache) every kernel on a tiny problem, outside any timing."""
+    z = np.zeros(2)
+    point_to_line_step(z, z, z + 1.0, z, z, 0.0, 0.0, 0.0, 0.1, np.zeros((3, 3)), np.zeros(3), np.zeros(2), np.zeros(2))
+    pts = np.array([[0.0, 0.0], [0.3, 0.1]])
+    order, starts = grid_build(pts, 0.0, 0.0, 2.0, 2, 2)
+    grid_nearest(pts, order, starts, 0.0, 0.0, 2.0, 2, 2, pts, 0.5, np.empty(2, dtype=np.int64))
