@@ -4,7 +4,7 @@
 
 Captures (../shared/data/depth/): stray-office-a at its own 60 Hz and at 10 Hz (the seed's upload
 interval), 7scenes-50 (Kinect 640x480, subsampled to 320x240 by the mapper's stride), arkit-raw-object.
-Methods: ``ours`` (default config: small_gicp VGICP frame-to-local-map, gyro prior, loop closure), our mapper
+Methods: ``ours`` (default config: small_gicp GICP frame-to-local-map, gyro prior, loop closure), our mapper
 with the other back ends, ``seed`` (the replica: Open3D point-to-point against the global map, SOR,
 downsampling), and peers used as their authors ship them: KISS-ICP's python pipeline on the camera points,
 small_gicp GICP frame-to-frame. Scores against the capture's own poses (ARKit / 7-Scenes ground truth):
@@ -137,7 +137,7 @@ def render(report: dict[str, Any]) -> str:
         "7-Scenes); ms/frame is mapping only, frames preloaded. Seed metrics between consecutive aligned scans",
         "(sampled pairs; MSE cm², mean cm, Hausdorff m as the seed defined them, and restricted to the overlap",
         "= nearest neighbour within 5 cm), with the same figures for the reference-posed scans on the first row.",
-        "`ours` = default config (small_gicp VGICP frame-to-local-map, gyro prior from imu.csv, relocalisation,",
+        "`ours` = default config (small_gicp GICP frame-to-local-map, gyro prior from imu.csv, relocalisation,",
         "loop closure in a GTSAM Pose3 graph); `ours-<backend>` = the same mapper with another registration back end;",
         "`seed` = the replica of the paper's pipeline; peers as shipped (KISS-ICP python pipeline on the camera",
         "points, 5 cm voxels; small_gicp GICP frame-to-frame).",
@@ -177,7 +177,7 @@ def main() -> int:
     if not DATA.exists():
         print(f"no data at {DATA}", file=sys.stderr)
         return 1
-    all_methods = ["ours", "ours-small-gicp", "ours-open3d-p2plane", "ours-open3d-p2p", "seed", "kiss-icp",
+    all_methods = ["ours", "ours-small-gicp-vgicp", "ours-open3d-p2plane", "ours-open3d-p2p", "seed", "kiss-icp",
                    "small-gicp-f2f"]
     report: dict[str, Any]
     stray = read_capture(DATA / "stray-office-a")
@@ -189,7 +189,7 @@ def main() -> int:
     if not args.quick:
         # at 60 Hz the seed replica (its map grows every frame) and the Open3D back ends take too long for
         # this shared 2-core machine; they run at 10 Hz above
-        plan.insert(0, ("stray-office-a @60 Hz", stray, ["ours", "ours-small-gicp", "kiss-icp", "small-gicp-f2f"]))
+        plan.insert(0, ("stray-office-a @60 Hz", stray, ["ours", "ours-small-gicp-vgicp", "kiss-icp", "small-gicp-f2f"]))
     if args.from_json:
         report = json.loads(args.from_json.read_text())
         if args.write_docs:

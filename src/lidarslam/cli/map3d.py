@@ -52,7 +52,7 @@ def map3d_command(
     capture: Annotated[Path, typer.Argument(help="A depth capture folder (Stray export, ARKit dump, 7-Scenes).")],
     out: Annotated[Path, typer.Option("--out", help="Output folder (created).")],
     backend: Annotated[str | None, typer.Option(
-        "--backend", help="small-gicp-vgicp (default), small-gicp, open3d-p2p, open3d-p2plane, or seed.")] = None,
+        "--backend", help="small-gicp (default), small-gicp-vgicp, open3d-p2p, open3d-p2plane, or seed.")] = None,
     rate: Annotated[float | None, typer.Option("--rate", help="Use every k-th frame for about this rate, Hz.")] = None,
     config: Annotated[Path | None, typer.Option("--config", help="JSON or TOML mapper config.")] = None,
     mesh: Annotated[bool, typer.Option("--mesh", help="Also write a TSDF mesh (mesh.ply).")] = False,

@@ -46,6 +46,7 @@ class Keyframe:
     map_points: NDArray[np.float64]
     depth: NDArray[np.float32]
     K: NDArray[np.float64]
+    scale: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -162,11 +163,18 @@ class Mapper3D:
         s = self.config.preprocess.stride
         return s if s > 0 else max(1, round(frame.shape[1] / 256))
 
+    def _scale(self, points: NDArray[np.float64]) -> float:
+        """Voxel scale for close-up scenes: 1 from ``preprocess.scale_depth_m`` on, shrinking with the median depth
+        (an object 25 cm away gets voxels a sixth the size), so a close-up keeps enough points."""
+        if len(points) == 0:
+            return 1.0
+        return float(np.clip(np.median(points[:, 2]) / self.config.preprocess.scale_depth_m, 0.1, 1.0))
+
     def _preprocess(self, frame: DepthFrame) -> NDArray[np.float64]:
         c = self.config.preprocess
         pts = frame.points(min_confidence=c.min_confidence, min_depth_m=c.min_depth_m, max_depth_m=c.max_depth_m,
                            stride=self._stride(frame))
-        return cloud.voxel_downsample(pts, c.voxel_m)
+        return cloud.voxel_downsample(pts, c.voxel_m * self._scale(pts))
 
     def _pose(self, k: int) -> NDArray[np.float64]:
         return self.keyframes[self.anchors[k]].T_world_camera @ self.T_anchor_frame[k]
@@ -202,7 +210,8 @@ class Mapper3D:
     def _target(self, keyframe_ids: list[int]) -> Prepared:
         pts = np.vstack([transform_points_3d(self.keyframes[i].T_world_camera, self.keyframes[i].points)
                          for i in keyframe_ids])
-        return self._registration().prepare(cloud.voxel_downsample(pts, self.config.keyframes.target_voxel_m),
+        scale = min(self.keyframes[i].scale for i in keyframe_ids)
+        return self._registration().prepare(cloud.voxel_downsample(pts, self.config.keyframes.target_voxel_m * scale),
                                             as_target=True)
 
     def _register_local(self, points: NDArray[np.float64], T_pred: NDArray[np.float64]) -> RegistrationResult:
@@ -281,9 +290,11 @@ class Mapper3D:
         if self.keyframes:
             prev = len(self.keyframes) - 1
             self.edges.append(self._odometry_edge(prev, len(self.keyframes), self.keyframes[prev].T_world_camera, T))
+        scale = self._scale(dense)
         self.keyframes.append(Keyframe(frame.index, frame.stamp, orthonormalized(T),
-                                       cloud.voxel_downsample(dense, self.config.keyframes.target_voxel_m),
-                                       cloud.voxel_downsample(dense, self.config.map.voxel_m), depth, K))
+                                       cloud.voxel_downsample(dense, self.config.keyframes.target_voxel_m * scale),
+                                       cloud.voxel_downsample(dense, self.config.map.voxel_m * scale), depth, K,
+                                       scale))
         # this frame is the new keyframe's origin
         if self.anchors and self.frame_indices[-1] == frame.index:
             self.anchors[-1] = len(self.keyframes) - 1

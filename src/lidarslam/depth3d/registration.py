@@ -1,7 +1,8 @@
 """Registration back ends behind one interface: align a source cloud onto a prepared target.
 
-* ``small-gicp``: GICP (Segal et al. 2009) of small_gicp (Koide 2024), the fast default.
-* ``small-gicp-vgicp``: small_gicp's voxelised GICP.
+* ``small-gicp``: GICP (Segal et al. 2009) of small_gicp (Koide 2024), the default: measured the most
+  robust of the fast ones (benchmarks/bench_depth3d.py: no lost frame at 10 Hz, where VGICP loses track).
+* ``small-gicp-vgicp``: small_gicp's voxelised GICP, 3x faster at 60 Hz but with a narrower basin.
 * ``open3d-p2p``: Open3D point-to-point ICP (Besl & McKay 1992), the seed's method.
 * ``open3d-p2plane``: Open3D point-to-plane ICP (Chen & Medioni 1991) with a Tukey kernel.
 
@@ -27,7 +28,7 @@ BACKENDS = ("small-gicp", "small-gicp-vgicp", "open3d-p2p", "open3d-p2plane")
 class RegistrationConfig:
     """backend: one of BACKENDS; distances in metres."""
 
-    backend: str = "small-gicp-vgicp"
+    backend: str = "small-gicp"
     max_correspondence_m: float = 0.1
     max_iterations: int = 30
     num_neighbors: int = 10
