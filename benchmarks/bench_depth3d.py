@@ -189,7 +189,8 @@ def main() -> int:
     if not args.quick:
         # at 60 Hz the seed replica (its map grows every frame) and the Open3D back ends take too long for
         # this shared 2-core machine; they run at 10 Hz above
-        plan.insert(0, ("stray-office-a @60 Hz", stray, ["ours", "ours-small-gicp-vgicp", "kiss-icp", "small-gicp-f2f"]))
+        at_60 = ["ours", "ours-small-gicp-vgicp", "kiss-icp", "small-gicp-f2f"]
+        plan.insert(0, ("stray-office-a @60 Hz", stray, at_60))
     if args.from_json:
         report = json.loads(args.from_json.read_text())
         if args.write_docs:
