@@ -213,6 +213,21 @@ def markdown(rows: list[Row], command: str) -> str:
         f"Command: `{command}`",
         "",
     ]
+    for r in rows:
+        check = r.extra.get("closure_check")
+        if not check:
+            continue
+        closures = check["closures"]
+        spanning = [c for c in closures if c["kind"] == "spanning"]
+        worst_rot = max((c["max_rot_deg"] or 0.0) for c in closures) if closures else 0.0
+        worst_chi2 = max(c["chi2_final"] for c in closures) if closures else 0.0
+        out += [
+            f"Closure check ({r.log}): each of the {len(closures)} accepted closures against the relations "
+            f"around its two scans ({len(spanning)} have relations spanning it, ends within 10 scans of both): "
+            f"worst {check['worst_trans_m']} m / {worst_rot}° (a false closure shows as decimetres); chi² of "
+            f"every closure against the refined graph at most {worst_chi2} (gate 16).",
+            "",
+        ]
     return "\n".join(out)
 
 
