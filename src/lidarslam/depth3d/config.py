@@ -25,7 +25,7 @@ class PreprocessConfig:
     stride: int = 0
     voxel_m: float = 0.05
     min_points: int = 150
-    scale_depth_m: float = 1.5
+    scale_depth_m: float = 0.6
 
 
 @dataclass(frozen=True)

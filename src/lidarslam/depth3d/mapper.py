@@ -165,7 +165,7 @@ class Mapper3D:
 
     def _scale(self, points: NDArray[np.float64]) -> float:
         """Voxel scale for close-up scenes: 1 from ``preprocess.scale_depth_m`` on, shrinking with the median depth
-        (an object 25 cm away gets voxels a sixth the size), so a close-up keeps enough points."""
+        (an object 25 cm away gets voxels 0.4 times the size), so a close-up keeps enough points."""
         if len(points) == 0:
             return 1.0
         return float(np.clip(np.median(points[:, 2]) / self.config.preprocess.scale_depth_m, 0.1, 1.0))
