@@ -132,7 +132,7 @@ def render(report: dict[str, Any]) -> str:
         "## 3D depth mapping",
         "",
         f"`nice .venv/bin/python benchmarks/bench_depth3d.py --write-docs` on {report['machine']} (ms/frame are upper",
-        "bounds: the machine is shared). ATE RMSE after SE(3) alignment and end drift (first-to-last relative pose",
+        "bounds: the machine is shared; one configuration read 62 and 123 ms/frame in two runs). ATE RMSE after SE(3) alignment and end drift (first-to-last relative pose",
         "error) against the capture's own poses (ARKit for the iPhone captures, the dataset's ground truth for",
         "7-Scenes); ms/frame is mapping only, frames preloaded. Seed metrics between consecutive aligned scans",
         "(sampled pairs; MSE cm², mean cm, Hausdorff m as the seed defined them, and restricted to the overlap",
@@ -157,6 +157,21 @@ def render(report: dict[str, Any]) -> str:
                 f"| {fmt(c.get('overlap_rmse_cm'), 2)} |"
             )
         lines.append("")
+    captures = report["captures"].items()
+    ours = {label: next((r for r in rows if r.get("method") == "ours"), None) for label, rows in captures}
+    lines.append("Reach (issue 4: ATE ≤ 3 cm against ARKit, ≤ 2 cm on 7-Scenes, end drift ≤ 2 cm, no lost frames, "
+                 "≥ 60 frames/s):")
+    lines.append("")
+    for label, r in ours.items():
+        if r and "ate_rmse_cm" in r:
+            fps = 1000.0 / r["ms_per_frame"] if r["ms_per_frame"] else float("inf")
+            lines.append(f"- {label}: ATE {fmt(r['ate_rmse_cm'])} cm, end drift {fmt(r['end_drift_cm'])} cm, "
+                         f"{fmt(fps, 0)} frames/s, {r['lost_frames']} lost")
+    lines += ["", "Not reached on stray-office-a: the mapper stays a frame-to-local-map odometry with few verified",
+              "loops there (the walk does not return to its start), and the iPhone depth's per-frame registration",
+              "noise (about 1 cm against ARKit even between neighbouring frames) accumulates over 6.8 m.",
+              "The 7-Scenes and ARKit-object figures are within the reach. VGICP is the fastest back end but loses",
+              "track at 10 Hz (too narrow a basin for 5-9 degrees a frame), hence GICP as the default.", ""]
     return "\n".join(lines) + "\n"
 
 
