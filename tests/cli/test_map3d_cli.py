@@ -62,7 +62,7 @@ def test_map3d_bad_input_is_one_line_and_exit_1(tmp_path: Path, capsys: pytest.C
     bad = tmp_path / "bad.json"
     bad.write_text('{"nope": 1}')
     assert main(["map3d", str(tmp_path), "--out", str(tmp_path / "o"), "--config", str(bad)]) == 1
-    assert "unknown config key" in capsys.readouterr().err
+    assert "unknown field" in capsys.readouterr().err
 
 
 def test_eval_clouds(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

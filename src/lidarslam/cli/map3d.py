@@ -9,14 +9,13 @@ from __future__ import annotations
 import json
 import math
 import time
-import tomllib
 from pathlib import Path
 from typing import Annotated, Any
 
 import typer
 
 from lidarslam.cli.app import app, eval_app
-from lidarslam.errors import ConfigError, WriterError
+from lidarslam.errors import WriterError
 
 
 def _finite(value: Any) -> Any:
@@ -31,19 +30,12 @@ def _finite(value: Any) -> Any:
 
 def load_mapper_config(path: Path | None) -> Any:
     """A MapperConfig from a JSON or TOML file (missing keys keep defaults)."""
+    from lidarslam.configfile import read_config_file
     from lidarslam.depth3d.config import MapperConfig, config_from_dict
 
     if path is None:
         return MapperConfig()
-    try:
-        text = path.read_text()
-        data = tomllib.loads(text) if path.suffix.lower() == ".toml" else json.loads(text)
-    except OSError as err:
-        raise ConfigError(f"{path}: cannot read config: {err.strerror}") from err
-    except (json.JSONDecodeError, tomllib.TOMLDecodeError) as err:
-        raise ConfigError(f"{path}: invalid config: {err}") from err
-    if not isinstance(data, dict):
-        raise ConfigError(f"{path}: a config file holds a table/object at the top")
+    data = read_config_file(path)
     return config_from_dict(data.get("mapper", data))
 
 

@@ -10,6 +10,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
+from lidarslam.configfile import override
 from lidarslam.depth3d.registration import BACKENDS, RegistrationConfig
 from lidarslam.errors import ConfigError
 
@@ -138,29 +139,9 @@ def for_backend(name: str, base: MapperConfig | None = None) -> MapperConfig:
     return dataclasses.replace(base, mode="default", registration=dataclasses.replace(base.registration, backend=name))
 
 
-def _build(cls: Any, data: dict[str, Any], where: str) -> Any:
-    if not isinstance(data, dict):
-        raise ConfigError(f"config section '{where}' must be a table/object, got {type(data).__name__}")
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    kwargs: dict[str, Any] = {}
-    for key, value in data.items():
-        if key not in fields:
-            raise ConfigError(f"unknown config key '{where}.{key}' (known: {', '.join(fields)})")
-        sub = cls.__dataclass_fields__[key].default_factory
-        if dataclasses.is_dataclass(sub) or (callable(sub) and dataclasses.is_dataclass(sub)):
-            kwargs[key] = _build(sub, value, f"{where}.{key}")
-        else:
-            kwargs[key] = value
-    try:
-        return cls(**kwargs)
-    except TypeError as err:
-        raise ConfigError(f"config section '{where}': {err}") from err
-
-
 def config_from_dict(data: dict[str, Any]) -> MapperConfig:
     """A MapperConfig from nested mappings; missing keys keep their defaults."""
-    config: MapperConfig = _build(MapperConfig, data, "mapper")
-    return config
+    return override(MapperConfig(), data, "mapper")
 
 
 def config_to_dict(config: MapperConfig) -> dict[str, Any]:

@@ -9,12 +9,11 @@ A config file (JSON or TOML) holds any subset of the fields, nested by section::
 from __future__ import annotations
 
 import json
-import tomllib
-from dataclasses import asdict, dataclass, field, fields, is_dataclass, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from lidarslam.errors import ConfigError
+from lidarslam.configfile import override, read_config_file
 
 
 @dataclass(frozen=True)
@@ -163,56 +162,13 @@ class Slam2DConfig:
     @staticmethod
     def from_dict(data: dict[str, Any], *, source: str = "config") -> Slam2DConfig:
         """Defaults overridden by the sections and fields in ``data``; unknown names raise ConfigError."""
-        return _build(Slam2DConfig(), data, source)
+        return override(Slam2DConfig(), data, source)
 
     @staticmethod
     def load(path: str | Path) -> Slam2DConfig:
         """Read a JSON (``.json``) or TOML (``.toml``) file."""
-        p = Path(path)
-        try:
-            text = p.read_text(encoding="utf-8")
-        except OSError as err:
-            raise ConfigError(f"{p}: cannot read config: {err}") from err
-        try:
-            data = tomllib.loads(text) if p.suffix.lower() == ".toml" else json.loads(text)
-        except (json.JSONDecodeError, tomllib.TOMLDecodeError) as err:
-            raise ConfigError(f"{p}: not valid {'TOML' if p.suffix.lower() == '.toml' else 'JSON'}: {err}") from err
-        if not isinstance(data, dict):
-            raise ConfigError(f"{p}: the config must be a table/object of sections")
-        return Slam2DConfig.from_dict(data, source=str(p))
+        return Slam2DConfig.from_dict(read_config_file(path), source=str(path))
 
     def save(self, path: str | Path) -> None:
         """Write the config as JSON (the ``config.json`` beside every output)."""
         Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n", encoding="utf-8")
-
-
-def _build(default: Any, data: dict[str, Any], where: str) -> Any:
-    known = {f.name: f for f in fields(default)}
-    changes: dict[str, Any] = {}
-    for key, value in data.items():
-        if key not in known:
-            raise ConfigError(f"{where}: unknown field {key!r} (known: {', '.join(sorted(known))})")
-        current = getattr(default, key)
-        if is_dataclass(current):
-            if not isinstance(value, dict):
-                raise ConfigError(f"{where}.{key}: expected a section (table), got {type(value).__name__}")
-            changes[key] = _build(current, value, f"{where}.{key}")
-            continue
-        changes[key] = _coerce(current, value, f"{where}.{key}")
-    return replace(default, **changes)
-
-
-def _coerce(current: Any, value: Any, where: str) -> Any:
-    if isinstance(current, bool):
-        if not isinstance(value, bool):
-            raise ConfigError(f"{where}: expected true/false, got {value!r}")
-        return value
-    if isinstance(current, int):
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{where}: expected an integer, got {value!r}")
-        return value
-    if isinstance(current, float):
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(f"{where}: expected a number, got {value!r}")
-        return float(value)
-    return value
