@@ -67,7 +67,7 @@ def serve(
     admin = admin_token or os.environ.get("LIDARSLAM_ADMIN_TOKEN") or secrets.token_urlsafe(24)
     settings = Settings.from_env(admin_token=admin)
     settings = Settings.from_env(admin_token=admin, db_url=_absolute_sqlite(db or settings.db_url))
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    _configure_logging()
     application = create_app(settings)
     base = f"http://{host}:{port}"
     typer.echo(f"lidarslam service on {base}  (database {application.state.db.safe_url()})")
@@ -146,7 +146,7 @@ def worker(
     from lidarslam.service.settings import Settings
     from lidarslam.service.worker import run_worker_forever
 
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    _configure_logging()
     settings = Settings.from_env()
     settings = Settings.from_env(
         db_url=_absolute_sqlite(db or settings.db_url), checkpoint_every=checkpoint_every, lease_s=lease_s
@@ -305,3 +305,10 @@ def capture_rplidar(
             typer.echo("stopped")
             return
     typer.echo(f"session {sid}: {sent} scans sent")
+
+
+def _configure_logging() -> None:
+    """INFO from the service and the worker; the HTTP client's per-request lines and Alembic's set-up stay quiet."""
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    for noisy in ("httpx", "httpcore", "alembic"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
