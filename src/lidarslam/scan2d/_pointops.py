@@ -7,12 +7,13 @@ point-to-line information matrix used for the degeneracy test.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
-from lidarslam.errors import MatchError
+from lidarslam.errors import ConfigError, MatchError
 
 
 def check_points(points: ArrayLike, what: str, minimum: int) -> NDArray[np.float64]:
@@ -123,3 +124,21 @@ def covariance_from_information(hessian: NDArray[np.float64], sigma2: float) -> 
         inv = (v * w) @ v.T
     cov = sigma2 * inv
     return np.asarray(0.5 * (cov + cov.T), dtype=np.float64)
+
+
+def check_iterative_config(config: Any) -> None:
+    """The checks every ICP-style config shares (iterations, correspondence gates, trimming, matches)."""
+    name = type(config).__name__
+    if config.max_iterations < 1:
+        raise ConfigError(f"{name}.max_iterations must be >= 1, got {config.max_iterations}")
+    if not 0.0 < config.min_correspondence_m <= config.max_correspondence_m:
+        raise ConfigError(
+            f"{name} needs 0 < min_correspondence_m <= max_correspondence_m, got "
+            f"{config.min_correspondence_m} and {config.max_correspondence_m}"
+        )
+    if not 0.0 < config.gate_decay <= 1.0:
+        raise ConfigError(f"{name}.gate_decay must be in (0, 1], got {config.gate_decay}")
+    if not 0.0 < config.trim_fraction <= 1.0:
+        raise ConfigError(f"{name}.trim_fraction must be in (0, 1], got {config.trim_fraction}")
+    if config.min_matches < 3:
+        raise ConfigError(f"{name}.min_matches must be >= 3, got {config.min_matches}")

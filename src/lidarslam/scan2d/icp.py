@@ -21,9 +21,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
-from lidarslam.errors import ConfigError
 from lidarslam.geometry import SE2, umeyama
 from lidarslam.scan2d._pointops import (
+    check_iterative_config,
     check_points,
     covariance_from_information,
     inflate_along,
@@ -68,19 +68,7 @@ class IcpConfig:
     degenerate_variance: float = 1.0
 
     def __post_init__(self) -> None:
-        if self.max_iterations < 1:
-            raise ConfigError(f"IcpConfig.max_iterations must be >= 1, got {self.max_iterations}")
-        if not 0.0 < self.min_correspondence_m <= self.max_correspondence_m:
-            raise ConfigError(
-                "IcpConfig needs 0 < min_correspondence_m <= max_correspondence_m, got "
-                f"{self.min_correspondence_m} and {self.max_correspondence_m}"
-            )
-        if not 0.0 < self.gate_decay <= 1.0:
-            raise ConfigError(f"IcpConfig.gate_decay must be in (0, 1], got {self.gate_decay}")
-        if not 0.0 < self.trim_fraction <= 1.0:
-            raise ConfigError(f"IcpConfig.trim_fraction must be in (0, 1], got {self.trim_fraction}")
-        if self.min_matches < 3:
-            raise ConfigError(f"IcpConfig.min_matches must be >= 3, got {self.min_matches}")
+        check_iterative_config(self)
 
 
 def trim_best(distances: NDArray[np.float64], fraction: float, minimum: int) -> NDArray[np.bool_]:

@@ -33,6 +33,7 @@ from scipy.spatial import cKDTree
 from lidarslam.errors import ConfigError
 from lidarslam.geometry import SE2
 from lidarslam.scan2d._pointops import (
+    check_iterative_config,
     check_points,
     covariance_from_information,
     inflate_along,
@@ -75,19 +76,7 @@ class PlIcpConfig:
     degenerate_variance: float = 1.0
 
     def __post_init__(self) -> None:
-        if self.max_iterations < 1:
-            raise ConfigError(f"PlIcpConfig.max_iterations must be >= 1, got {self.max_iterations}")
-        if not 0.0 < self.min_correspondence_m <= self.max_correspondence_m:
-            raise ConfigError(
-                "PlIcpConfig needs 0 < min_correspondence_m <= max_correspondence_m, got "
-                f"{self.min_correspondence_m} and {self.max_correspondence_m}"
-            )
-        if not 0.0 < self.gate_decay <= 1.0:
-            raise ConfigError(f"PlIcpConfig.gate_decay must be in (0, 1], got {self.gate_decay}")
-        if not 0.0 < self.trim_fraction <= 1.0:
-            raise ConfigError(f"PlIcpConfig.trim_fraction must be in (0, 1], got {self.trim_fraction}")
-        if self.min_matches < 3:
-            raise ConfigError(f"PlIcpConfig.min_matches must be >= 3, got {self.min_matches}")
+        check_iterative_config(self)
         if self.line_model not in ("fit", "segment"):
             raise ConfigError(f"PlIcpConfig.line_model must be 'fit' or 'segment', got {self.line_model!r}")
 
