@@ -7,7 +7,6 @@ import json
 import logging
 import os
 import secrets
-import subprocess
 import sys
 import threading
 import time
@@ -58,6 +57,7 @@ def serve(
 
     from lidarslam.service.app import create_app
     from lidarslam.service.settings import Settings
+    from lidarslam.service.supervisor import WorkerSupervisor
     from lidarslam.service.worker import run_worker_forever
 
     if not allow_remote and not _is_loopback(host):
@@ -73,7 +73,7 @@ def serve(
     typer.echo(f"lidarslam service on {base}  (database {application.state.db.safe_url()})")
     typer.echo(f"sessions: {base}/#admin={admin}")
     stop = threading.Event()
-    child: subprocess.Popen[bytes] | None = None
+    supervisor: WorkerSupervisor | None = None
     if not no_worker:
         if worker_mode == "thread":
             threading.Thread(target=run_worker_forever, args=(settings, stop), daemon=True, name="worker").start()
@@ -88,19 +88,15 @@ def serve(
                 "--parent",
                 str(os.getpid()),
             ]
-            child = subprocess.Popen(cmd, env={**os.environ, **SINGLE_THREADED})
+            supervisor = WorkerSupervisor(cmd, {**os.environ, **SINGLE_THREADED}).start()
     if demo:
         threading.Thread(target=_demo, args=(base, admin, stop), daemon=True, name="demo").start()
     try:
         uvicorn.run(application, host=host, port=port, log_level="warning", h11_max_incomplete_event_size=64 * 1024)
     finally:
         stop.set()
-        if child is not None:
-            child.terminate()
-            try:
-                child.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                child.kill()
+        if supervisor is not None:
+            supervisor.stop()
 
 
 def _demo(base: str, admin: str, stop: threading.Event) -> None:
