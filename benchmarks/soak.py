@@ -454,8 +454,8 @@ BUGS = [
     "+93 MB measured for the same attack.",
 ]
 OPEN = [
-    "`lidarslam serve` does not restart its worker subprocess if that dies for another reason; the server "
-    "itself does not start while the database is unreachable (it migrates at start-up).",
+    "The server does not start while the database is unreachable (it migrates at start-up); once up, it "
+    "rides out outages, and `lidarslam serve` restarts a worker subprocess that dies.",
     "`io/arkit_raw.py` follows `depth_path` wherever it points (`../../x`): fine for a local file reader, "
     "to be restricted if captures ever come from untrusted sources.",
     "`GET /events?max_s=0` streams until the client disconnects (by design); a client that never reads is only "
