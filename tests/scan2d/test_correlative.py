@@ -7,26 +7,13 @@ import math
 
 import numpy as np
 import pytest
+from pair_builders import laser_pair, pose_errors
 
 from lidarslam.errors import ConfigError, MatchError
 from lidarslam.geometry import SE2
 from lidarslam.scan2d.correlative import CorrelativeConfig, CorrelativeMatcher, correlative_match_points
 from lidarslam.scan2d.likelihood_field import LikelihoodField, densify_polyline
-from lidarslam.sim import sensors, simulate_scan, worlds
-
-
-def _laser_pair(sensor, pose_ref: SE2, pose_cur: SE2, seed: int = 0, world=None):
-    rng = np.random.default_rng(seed)
-    world = world or worlds.office()
-    ref = simulate_scan(world, sensor, pose_ref, rng)
-    cur = simulate_scan(world, sensor, pose_cur, rng)
-    truth = (pose_ref @ sensor.T_base_laser).between(pose_cur @ sensor.T_base_laser)
-    return ref.points(), cur.points(), truth
-
-
-def _errors(truth: SE2, estimate: SE2) -> tuple[float, float]:
-    e = truth.between(estimate)
-    return e.translation_norm, abs(math.degrees(e.theta))
+from lidarslam.sim import sensors, worlds
 
 
 def test_tables_hold_the_likelihood_and_its_upper_bound() -> None:
@@ -56,7 +43,7 @@ def test_densify_fills_short_segments_only() -> None:
 
 def test_branch_and_bound_finds_the_exhaustive_optimum() -> None:
     path = worlds.office_path(3)
-    ref, cur, truth = _laser_pair(sensors.HOKUYO_URG, path[0], path[1], seed=3)
+    ref, cur, truth = laser_pair(sensors.HOKUYO_URG, path[0], path[1], seed=3)
     initial = truth @ SE2(0.06, -0.05, math.radians(2.0))
     fast = correlative_match_points(ref, cur, initial, window_xy_m=0.12, window_theta_rad=math.radians(3))
     # coarse_factor=1: every block is one fine cell, so the search is plain exhaustive
@@ -70,9 +57,9 @@ def test_branch_and_bound_finds_the_exhaustive_optimum() -> None:
 @pytest.mark.parametrize("sensor", [sensors.SICK_LMS, sensors.RPLIDAR_A2], ids=lambda s: s.name)
 def test_recovers_a_known_motion_from_a_perturbed_guess(sensor) -> None:
     path = worlds.office_path(3)
-    ref, cur, truth = _laser_pair(sensor, path[0], path[1], seed=1)
+    ref, cur, truth = laser_pair(sensor, path[0], path[1], seed=1)
     result = correlative_match_points(ref, cur, truth @ SE2(0.09, -0.1, math.radians(5.0)))
-    dt, dr = _errors(truth, result.T_ref_cur)
+    dt, dr = pose_errors(truth, result.T_ref_cur)
     assert dt < 0.015 and dr < 0.2, (dt, dr)
     assert result.method == "csm" and result.converged
     assert 0.5 < result.score <= 1.0
@@ -83,11 +70,11 @@ def test_recovers_a_known_motion_from_a_perturbed_guess(sensor) -> None:
 
 def test_wide_window_from_a_far_guess_and_reuse() -> None:
     path = worlds.office_path(5)
-    ref, cur, truth = _laser_pair(sensors.HOKUYO_URG, path[0], path[3], seed=7)
+    ref, cur, truth = laser_pair(sensors.HOKUYO_URG, path[0], path[3], seed=7)
     matcher = CorrelativeMatcher(ref)
     far = truth @ SE2(0.4, -0.35, math.radians(15.0))
     result = matcher.match(cur, far, window_xy_m=0.5, window_theta_rad=math.radians(20.0))
-    dt, dr = _errors(truth, result.T_ref_cur)
+    dt, dr = pose_errors(truth, result.T_ref_cur)
     assert dt < 0.02 and dr < 0.3, (dt, dr)
     # the default window cannot reach that far: the same matcher finds a worse, edge-of-window pose
     narrow = matcher.match(cur, far)
@@ -117,12 +104,12 @@ def test_a_large_reference_gets_coarser_cells() -> None:
     assert matcher.field.shape[0] * matcher.field.shape[1] <= 1.2 * CorrelativeConfig().max_table_cells
     truth = SE2(0.1, -0.05, math.radians(1.0))
     result = matcher.match(truth.inverse().apply(ref[::7]), SE2.identity())
-    dt, dr = _errors(truth, result.T_ref_cur)
+    dt, dr = pose_errors(truth, result.T_ref_cur)
     assert dt < 0.03 and dr < 0.1, (dt, dr)
 
 
 def test_corridor_is_flagged_degenerate() -> None:
-    ref, cur, truth = _laser_pair(
+    ref, cur, truth = laser_pair(
         sensors.RPLIDAR_A2, SE2(10.0, 0.0, 0.0), SE2(10.2, 0.02, 0.02), world=worlds.corridor()
     )
     result = correlative_match_points(ref, cur, truth @ SE2(0.1, 0.03, 0.02))
@@ -154,5 +141,5 @@ def test_refinement_goes_below_the_grid() -> None:
     grid_only = correlative_match_points(ref, cur, config=CorrelativeConfig(refine_iterations=0))
     refined = correlative_match_points(ref, cur)
     assert refined.details["refine_iterations"] >= 1
-    assert _errors(truth, refined.T_ref_cur)[0] < 0.002
-    assert _errors(truth, refined.T_ref_cur)[0] <= _errors(truth, grid_only.T_ref_cur)[0] + 1e-4
+    assert pose_errors(truth, refined.T_ref_cur)[0] < 0.002
+    assert pose_errors(truth, refined.T_ref_cur)[0] <= pose_errors(truth, grid_only.T_ref_cur)[0] + 1e-4

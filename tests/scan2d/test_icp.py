@@ -6,25 +6,12 @@ import math
 
 import numpy as np
 import pytest
+from pair_builders import laser_pair, pose_errors
 
 from lidarslam.errors import ConfigError, MatchError
 from lidarslam.geometry import SE2
 from lidarslam.scan2d.icp import IcpConfig, IcpMatcher, icp_points, trim_best
-from lidarslam.sim import sensors, simulate_scan, worlds
-
-
-def _laser_pair(sensor, pose_ref: SE2, pose_cur: SE2, seed: int = 0, world=None):
-    rng = np.random.default_rng(seed)
-    world = world or worlds.office()
-    ref = simulate_scan(world, sensor, pose_ref, rng)
-    cur = simulate_scan(world, sensor, pose_cur, rng)
-    truth = (pose_ref @ sensor.T_base_laser).between(pose_cur @ sensor.T_base_laser)
-    return ref.points(), cur.points(), truth
-
-
-def _errors(truth: SE2, estimate: SE2) -> tuple[float, float]:
-    e = truth.between(estimate)
-    return e.translation_norm, abs(math.degrees(e.theta))
+from lidarslam.sim import sensors, worlds
 
 
 def test_exact_correspondences_are_recovered_exactly() -> None:
@@ -35,7 +22,7 @@ def test_exact_correspondences_are_recovered_exactly() -> None:
     result = icp_points(ref, cur, SE2.identity())
     assert result.converged
     assert result.method == "icp"
-    dt, dr = _errors(truth, result.T_ref_cur)
+    dt, dr = pose_errors(truth, result.T_ref_cur)
     assert dt < 1e-6 and dr < 1e-5
     assert result.score == pytest.approx(1.0)
     assert result.residuals.max() < 1e-6
@@ -43,10 +30,10 @@ def test_exact_correspondences_are_recovered_exactly() -> None:
 
 def test_recovers_a_known_motion_from_a_perturbed_guess() -> None:
     path = worlds.office_path(3)
-    ref, cur, truth = _laser_pair(sensors.RPLIDAR_A2, path[0], path[2])
+    ref, cur, truth = laser_pair(sensors.RPLIDAR_A2, path[0], path[2])
     initial = truth @ SE2(0.08, -0.07, math.radians(4.0))
     result = icp_points(ref, cur, initial)
-    dt, dr = _errors(truth, result.T_ref_cur)
+    dt, dr = pose_errors(truth, result.T_ref_cur)
     assert dt < 0.03 and dr < 0.3, (dt, dr)
     assert result.matched_ref.shape == result.matched_cur.shape
     assert result.residuals.shape == (result.matched_cur.shape[0],)
@@ -56,7 +43,7 @@ def test_recovers_a_known_motion_from_a_perturbed_guess() -> None:
 
 def test_trimming_ignores_outliers() -> None:
     path = worlds.office_path(3)
-    ref, cur, truth = _laser_pair(sensors.RPLIDAR_A2, path[0], path[1], seed=5)
+    ref, cur, truth = laser_pair(sensors.RPLIDAR_A2, path[0], path[1], seed=5)
     rng = np.random.default_rng(9)
     clutter = (
         rng.uniform(-0.5, 0.5, size=(cur.shape[0] // 10, 2)) + cur[rng.integers(0, cur.shape[0], cur.shape[0] // 10)]
@@ -64,9 +51,9 @@ def test_trimming_ignores_outliers() -> None:
     cur_with_clutter = np.vstack((cur, clutter))
     clean = icp_points(ref, cur, truth @ SE2(0.05, 0.05, 0.03))
     cluttered = icp_points(ref, cur_with_clutter, truth @ SE2(0.05, 0.05, 0.03))
-    dt, dr = _errors(truth, cluttered.T_ref_cur)
+    dt, dr = pose_errors(truth, cluttered.T_ref_cur)
     assert dt < 0.03 and dr < 0.3, (dt, dr)
-    assert _errors(clean.T_ref_cur, cluttered.T_ref_cur)[0] < 0.02
+    assert pose_errors(clean.T_ref_cur, cluttered.T_ref_cur)[0] < 0.02
 
 
 def test_trim_best_keeps_the_smallest_fraction() -> None:
@@ -77,7 +64,7 @@ def test_trim_best_keeps_the_smallest_fraction() -> None:
 
 
 def test_corridor_is_flagged_degenerate() -> None:
-    ref, cur, truth = _laser_pair(sensors.SICK_LMS, SE2(10.0, 0.0, 0.0), SE2(10.2, 0.02, 0.02), world=worlds.corridor())
+    ref, cur, truth = laser_pair(sensors.SICK_LMS, SE2(10.0, 0.0, 0.0), SE2(10.2, 0.02, 0.02), world=worlds.corridor())
     result = icp_points(ref, cur, truth @ SE2(0.1, 0.03, 0.02))
     assert result.degenerate
     # the covariance says the position along the corridor (x) is unknown
@@ -87,7 +74,7 @@ def test_corridor_is_flagged_degenerate() -> None:
 
 def test_matcher_reuses_its_tree() -> None:
     path = worlds.office_path(3)
-    ref, cur, truth = _laser_pair(sensors.SICK_LMS, path[0], path[1])
+    ref, cur, truth = laser_pair(sensors.SICK_LMS, path[0], path[1])
     matcher = IcpMatcher(ref)
     a = matcher.match(cur, truth)
     b = icp_points(ref, cur, truth)

@@ -7,25 +7,12 @@ import math
 
 import numpy as np
 import pytest
+from pair_builders import laser_pair, pose_errors
 
 from lidarslam.errors import ConfigError, MatchError
 from lidarslam.geometry import SE2
 from lidarslam.scan2d.plicp import PlIcpConfig, PlIcpMatcher, plicp_points
-from lidarslam.sim import sensors, simulate_scan, worlds
-
-
-def _laser_pair(sensor, pose_ref: SE2, pose_cur: SE2, seed: int = 0, world=None):
-    rng = np.random.default_rng(seed)
-    world = world or worlds.office()
-    ref = simulate_scan(world, sensor, pose_ref, rng)
-    cur = simulate_scan(world, sensor, pose_cur, rng)
-    truth = (pose_ref @ sensor.T_base_laser).between(pose_cur @ sensor.T_base_laser)
-    return ref.points(), cur.points(), truth
-
-
-def _errors(truth: SE2, estimate: SE2) -> tuple[float, float]:
-    e = truth.between(estimate)
-    return e.translation_norm, abs(math.degrees(e.theta))
+from lidarslam.sim import sensors, worlds
 
 
 def _square_room(step: float = 0.02) -> np.ndarray:
@@ -46,7 +33,7 @@ def test_noise_free_room_is_recovered(line_model: str) -> None:
     cur = truth.inverse().apply(_square_room(0.027))
     result = plicp_points(ref, cur, SE2.identity(), PlIcpConfig(line_model=line_model))
     assert result.converged and result.method == "plicp"
-    dt, dr = _errors(truth, result.T_ref_cur)
+    dt, dr = pose_errors(truth, result.T_ref_cur)
     assert dt < 1e-3 and dr < 0.01, (dt, dr)
     assert result.residuals.max() < 0.02
     assert not result.degenerate
@@ -55,9 +42,9 @@ def test_noise_free_room_is_recovered(line_model: str) -> None:
 @pytest.mark.parametrize("sensor", [sensors.SICK_LMS, sensors.HOKUYO_URG, sensors.RPLIDAR_A2], ids=lambda s: s.name)
 def test_recovers_a_known_motion_from_a_perturbed_guess(sensor) -> None:
     path = worlds.office_path(3)
-    ref, cur, truth = _laser_pair(sensor, path[0], path[1], seed=2)
+    ref, cur, truth = laser_pair(sensor, path[0], path[1], seed=2)
     result = plicp_points(ref, cur, truth @ SE2(-0.09, 0.08, math.radians(-4.5)))
-    dt, dr = _errors(truth, result.T_ref_cur)
+    dt, dr = pose_errors(truth, result.T_ref_cur)
     assert dt < 0.02 and dr < 0.2, (dt, dr)
     assert 0.5 < result.score <= 1.0
     assert np.all(np.linalg.eigvalsh(result.covariance) > 0)
@@ -68,15 +55,15 @@ def test_recovers_a_known_motion_from_a_perturbed_guess(sensor) -> None:
 
 def test_unordered_reference_works_like_a_submap() -> None:
     path = worlds.office_path(3)
-    ref, cur, truth = _laser_pair(sensors.HOKUYO_URG, path[0], path[1], seed=4)
+    ref, cur, truth = laser_pair(sensors.HOKUYO_URG, path[0], path[1], seed=4)
     shuffled = ref[np.random.default_rng(0).permutation(ref.shape[0])]
     result = PlIcpMatcher(shuffled, ordered=False).match(cur, truth @ SE2(0.05, -0.05, 0.05))
-    dt, dr = _errors(truth, result.T_ref_cur)
+    dt, dr = pose_errors(truth, result.T_ref_cur)
     assert dt < 0.02 and dr < 0.2
 
 
 def test_corridor_is_flagged_degenerate() -> None:
-    ref, cur, truth = _laser_pair(
+    ref, cur, truth = laser_pair(
         sensors.HOKUYO_URG, SE2(10.0, 0.0, 0.0), SE2(10.2, 0.02, 0.02), world=worlds.corridor()
     )
     result = plicp_points(ref, cur, truth @ SE2(0.1, 0.03, 0.02))
@@ -89,7 +76,7 @@ def test_corridor_is_flagged_degenerate() -> None:
 
 def test_office_is_not_degenerate() -> None:
     path = worlds.office_path(3)
-    ref, cur, truth = _laser_pair(sensors.SICK_LMS, path[0], path[1])
+    ref, cur, truth = laser_pair(sensors.SICK_LMS, path[0], path[1])
     assert not plicp_points(ref, cur, truth).degenerate
 
 
