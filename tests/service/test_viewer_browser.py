@@ -33,26 +33,7 @@ def test_viewer_shows_the_2d_map(live_server: object, tmp_path: Path) -> None:
         # Render once before the browser comes: under --virtual-time-budget a slow first render may miss the shot.
         client.download(sid, "map.yaml")
         client.download(sid, "map.png")
-    shot = tmp_path / "view.png"
-    cmd = [
-        str(CHROMIUM),
-        "--headless",
-        "--no-sandbox",
-        "--disable-gpu",
-        "--disable-background-networking",
-        "--disable-component-update",
-        "--disable-sync",
-        "--no-first-run",
-        f"--user-data-dir={tmp_path / 'profile'}",
-        f"--screenshot={shot}",
-        "--window-size=800,600",
-        "--virtual-time-budget=8000",
-        f"{url}/view/{sid}#token={token}",
-    ]
-    start = time.monotonic()
-    subprocess.run(cmd, check=False, capture_output=True, timeout=60)
-    assert shot.exists(), f"chromium wrote no screenshot in {time.monotonic() - start:.1f} s"
-    img = np.asarray(Image.open(shot).convert("RGB")).astype(int)
+    img = screenshot(f"{url}/view/{sid}#token={token}", tmp_path)
     area = img[80:, :, :]  # below the header: the map canvas
     background = np.array([0x11, 0x11, 0x11])
     differs = np.abs(area - background).sum(axis=2) > 30
@@ -73,27 +54,33 @@ def corner_depth(h: int, w: int, fx: float, cx: float, cy: float, shift_m: float
     return np.minimum(np.minimum(np.full_like(rx, 3.0), floor), side).astype(np.float32)
 
 
-def screenshot(url: str, tmp_path: Path) -> np.ndarray:
-    shot = tmp_path / "view.png"
-    cmd = [
+# WebGL (the 3D view) without a GPU: Chromium's software rasteriser.
+WEBGL_FLAGS = ("--use-angle=swiftshader", "--enable-unsafe-swiftshader")
+
+
+def chromium_command(profile: Path, *extra: str) -> list[str]:
+    """Debian's Chromium, headless, with nothing reaching out to the (closed) network."""
+    return [
         str(CHROMIUM),
         "--headless",
         "--no-sandbox",
         "--disable-gpu",
-        "--use-angle=swiftshader",
-        "--enable-unsafe-swiftshader",
         "--disable-background-networking",
         "--disable-component-update",
         "--disable-sync",
         "--no-first-run",
-        f"--user-data-dir={tmp_path / 'profile'}",
-        f"--screenshot={shot}",
+        f"--user-data-dir={profile}",
         "--window-size=800,600",
-        "--virtual-time-budget=8000",
-        url,
+        *extra,
     ]
+
+
+def screenshot(url: str, tmp_path: Path, *extra: str) -> np.ndarray:
+    shot = tmp_path / "view.png"
+    cmd = chromium_command(tmp_path / "profile", *extra, f"--screenshot={shot}", "--virtual-time-budget=8000", url)
+    start = time.monotonic()
     subprocess.run(cmd, check=False, capture_output=True, timeout=90)
-    assert shot.exists(), "chromium wrote no screenshot"
+    assert shot.exists(), f"chromium wrote no screenshot in {time.monotonic() - start:.1f} s"
     return np.asarray(Image.open(shot).convert("RGB")).astype(int)
 
 
@@ -122,7 +109,7 @@ def test_viewer_shows_the_3d_point_map(live_server: object, tmp_path: Path) -> N
     vertices = int(head.split(b"element vertex ")[1].split(b"\n")[0])
     faces = int(head.split(b"element face ")[1].split(b"\n")[0])
     assert head.startswith(b"ply\nformat binary_little_endian") and len(data) == 12 * vertices + 13 * faces
-    img = screenshot(f"{url}/view/{sid}#token={token}", tmp_path)
+    img = screenshot(f"{url}/view/{sid}#token={token}", tmp_path, *WEBGL_FLAGS)
     area = img[80:, :, :]
     blue = (area[:, :, 2] > 150) & (area[:, :, 0] < 150)  # the points are drawn light blue on near-black
     assert blue.mean() > 0.02, f"only {blue.mean():.3%} of the view shows map points"
@@ -155,20 +142,7 @@ class DevTools:
         from websockets.sync.client import connect
 
         profile = tmp_path / "cdp-profile"
-        cmd = [
-            str(CHROMIUM),
-            "--headless",
-            "--no-sandbox",
-            "--disable-gpu",
-            "--disable-background-networking",
-            "--disable-component-update",
-            "--disable-sync",
-            "--no-first-run",
-            f"--user-data-dir={profile}",
-            "--remote-debugging-port=0",
-            "--window-size=800,600",
-            url,
-        ]
+        cmd = chromium_command(profile, "--remote-debugging-port=0", url)
         self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         port_file = profile / "DevToolsActivePort"
         deadline = time.monotonic() + 30
