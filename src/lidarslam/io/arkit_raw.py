@@ -62,6 +62,18 @@ def _raw(path: Path, dtype: type, count: int, where: str) -> NDArray[Any]:
     return data
 
 
+def _inside(root: Path, rel: str, key: str, where: str, index: int) -> Path:
+    """``root / rel`` when it stays inside the capture folder (symlinks resolved); else ReaderError naming the frame."""
+    base = root.resolve()
+    try:
+        target = (base / rel).resolve()
+    except (OSError, ValueError) as err:  # ValueError: an embedded NUL byte
+        raise ReaderError(f"{where}: frame {index}: '{key}' {rel!r} is not a usable path: {err}") from err
+    if not target.is_relative_to(base):
+        raise ReaderError(f"{where}: frame {index}: '{key}' {rel!r} points outside the capture folder {base}")
+    return target
+
+
 def read_arkit_raw(path: str | Path) -> Capture:
     """Read a raw ARKit dump folder (frames load lazily, records are parsed up front)."""
     root = Path(path)
@@ -96,6 +108,10 @@ def read_arkit_raw(path: str | Path) -> Capture:
             _field(rec, key, where)
         if not isinstance(rec["depth_path"], str) or not isinstance(rec.get("confidence_path") or "", str):
             raise ReaderError(f"{where}: 'depth_path' and 'confidence_path' must be strings")
+        # A capture is a folder of its own: a record must not make the reader open files elsewhere.
+        rec["_depth"] = _inside(root, rec["depth_path"], "depth_path", where, len(records))
+        if rec.get("confidence_path"):
+            rec["_confidence"] = _inside(root, rec["confidence_path"], "confidence_path", where, len(records))
         try:
             rec["timestamp"], rec["depth_width"], rec["depth_height"] = (
                 float(rec["timestamp"]), int(rec["depth_width"]), int(rec["depth_height"])
@@ -118,10 +134,10 @@ def read_arkit_raw(path: str | Path) -> Capture:
         rec = records[i]
         where = rec["_where"]
         w, h = int(rec["depth_width"]), int(rec["depth_height"])
-        depth = _raw(root / rec["depth_path"], np.float32, w * h, where).reshape(h, w)
+        depth = _raw(rec["_depth"], np.float32, w * h, where).reshape(h, w)
         conf = None
         if rec.get("confidence_path"):
-            conf = _raw(root / rec["confidence_path"], np.uint8, w * h, where).reshape(h, w)
+            conf = _raw(rec["_confidence"], np.uint8, w * h, where).reshape(h, w)
         try:
             return DepthFrame(depth, rec["_K"], float(stamps[i]), i, conf, poses[i], where)
         except DepthError as err:
