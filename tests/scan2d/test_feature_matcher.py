@@ -258,3 +258,30 @@ def test_forced_fallback_keeps_the_best_supported_pose() -> None:
     for res in (plain, forced):
         t_err, r_err = _pose_error(res.T_ref_cur, truth)
         assert t_err < 0.02 and r_err < 0.3
+
+
+@pytest.mark.parametrize("T_map_ref", [SE2.identity(), SE2(3.0, -1.0, 0.8)], ids=["sensor frame", "map frame"])
+def test_compiled_solver_matches_the_staged_python_one(T_map_ref: SE2) -> None:
+    from lidarslam.scan2d import feature_matcher as fm
+
+    rng = np.random.default_rng(5)
+    a, b = (simulate_scan(OFFICE, sensors.HOKUYO_URG, p, rng) for p in PATH[3:5])
+    assert a.pose is not None and b.pose is not None
+    ref, cur = extract_features(a).transformed(T_map_ref), extract_features(b)
+    truth = T_map_ref @ (a.pose.inverse() @ b.pose)
+    cfg = FeatureMatcherConfig()
+    radius = fm._scene_radius(cur)
+    for guess in (_perturbed(truth, rng), truth @ SE2(0.3, -0.2, 0.2)):
+        counts_c: dict[str, object] = {}
+        counts_p: dict[str, object] = {}
+        fast = fm._compiled_solver(ref, cur, radius, True, cfg, counts_c)(guess)
+        slow = fm._python_solver(ref, cur, radius, True, cfg, counts_p)(guess)
+        assert fast[0].as_vector() == pytest.approx(slow[0].as_vector(), abs=1e-9)
+        assert fast[2:4] == slow[2:4] and counts_c == counts_p
+        assert fast[1] is not None and slow[1] is not None
+        assert np.array_equal(fast[1].line_ref, slow[1].line_ref)
+        assert np.array_equal(fast[1].corner_ref, slow[1].corner_ref)
+        rf, rs = fast[4], slow[4]
+        assert rf is not None and rs is not None
+        assert (rf.matched, rf.used, rf.iterations) == (rs.matched, rs.used, rs.iterations)
+        assert np.allclose(rf.H, rs.H, rtol=1e-9)

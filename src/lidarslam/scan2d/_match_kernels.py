@@ -331,3 +331,216 @@ def feature_iterations(  # pragma: no cover - compiled
         if level < 0.05:
             level = 0.0
     return x, y, th, it, converged, H, g, sq, nres, line_ref, line_res, corner_ref, found
+
+
+@_jit
+def wrap_angle(t: float) -> float:  # pragma: no cover - compiled
+    """``lidarslam.geometry.wrap_angle``, compiled: [-pi, pi)."""
+    return (t + math.pi) % (2.0 * math.pi) - math.pi
+
+
+@_jit
+def prepare_lines(  # pragma: no cover - compiled
+    e: FloatArray, w: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Reference segments (L, 2, 2) prepared for the association: end 0 (L, 2), unit directions (L, 2), the
+    along / normal offsets of end 0, lengths and sqrt weights (``feature_matcher._prepare_ref``'s arrays)."""
+    L = e.shape[0]
+    a = np.empty((L, 2))
+    d = np.empty((L, 2))
+    off_u = np.empty(L)
+    off_v = np.empty(L)
+    length = np.empty(L)
+    sw = np.empty(L)
+    for i in range(L):
+        a[i, 0], a[i, 1] = e[i, 0, 0], e[i, 0, 1]
+        dx, dy = e[i, 1, 0] - e[i, 0, 0], e[i, 1, 1] - e[i, 0, 1]
+        length[i] = math.hypot(dx, dy)
+        inv = max(length[i], 1e-12)
+        d[i, 0], d[i, 1] = dx / inv, dy / inv
+        off_u[i] = a[i, 0] * d[i, 0] + a[i, 1] * d[i, 1]
+        off_v[i] = a[i, 0] * -d[i, 1] + a[i, 1] * d[i, 0]
+        sw[i] = math.sqrt(w[i])
+    return a, d, off_u, off_v, length, sw
+
+
+@_jit
+def refine_in_ref_frame(  # pragma: no cover - compiled
+    pc: FloatArray, nc: FloatArray, sc2: FloatArray, rpts: FloatArray, rn: FloatArray, sr2: FloatArray,
+    bearings: FloatArray, origin: FloatArray, x: float, y: float, th: float, rp: FloatArray, radius: float,
+    min_matched: float,
+) -> tuple[bool, float, float, float, FloatArray, int, float, float, int]:
+    """``point_refine.refine_points`` (projective) from pose (x, y, th) of the reference frame: into the
+    reference sensor's frame (``origin`` = its pose (3,)), :func:`refine_projective`, and back. rp: the
+    refinement parameters of :func:`solve_pose`. Returns ok, the pose, H (reference frame), matched, sums
+    of r^2 and w r^2, iterations."""
+    # T = origin^-1 @ T_ref_cur, as SE2 composes it
+    co, so = math.cos(origin[2]), math.sin(origin[2])
+    ix, iy, ith = -co * origin[0] - so * origin[1], so * origin[0] - co * origin[1], wrap_angle(-origin[2])
+    ci, si = math.cos(ith), math.sin(ith)
+    tx, ty, tth = ix + ci * x - si * y, iy + si * x + ci * y, wrap_angle(ith + th)
+    rx, ry, rth, H, matched, sum_r2, sum_wr2, it, ok = refine_projective(
+        pc, nc, sc2, rpts, rn, sr2, bearings, tx, ty, tth, rp[2], rp[3], int(rp[4]), rp[5], rp[6], int(rp[7]),
+        radius, rp[8], min_matched, rp[10], rp[11],
+    )
+    if not ok:
+        return False, x, y, th, H, matched, sum_r2, sum_wr2, it
+    rth = wrap_angle(rth)
+    ox, oy = origin[0] + co * rx - so * ry, origin[1] + so * rx + co * ry
+    oth = wrap_angle(origin[2] + rth)
+    if origin[2] != 0.0:
+        # the normal matrix back in the reference frame: rotate its translation block
+        Rb = np.array([[co, -so, 0.0], [so, co, 0.0], [0.0, 0.0, 1.0]])
+        H = Rb @ H @ Rb.T
+    return True, ox, oy, oth, H, matched, sum_r2, sum_wr2, it
+
+
+@_jit
+def solve_pose(  # pragma: no cover - compiled
+    cur_e: FloatArray, cur_len: FloatArray, cur_w: FloatArray, cur_c: FloatArray, cur_ca: FloatArray,
+    cur_cw: FloatArray, ref_e: FloatArray, ref_w: FloatArray, ref_c: FloatArray, ref_ca: FloatArray,
+    ref_cw: FloatArray, fp: FloatArray, cur_pts: FloatArray, cur_nrm: FloatArray, cur_sig: FloatArray,
+    rpts: FloatArray, rn: FloatArray, ref_sig: FloatArray, bearings: FloatArray, origin: FloatArray,
+    rp: FloatArray, x0: float, y0: float, th0: float, radius: float, have_features: bool, do_refine: bool,
+) -> tuple[float, float, float, int, bool, FloatArray, FloatArray, float, int, IntArray, FloatArray, IntArray,
+           bool, bool, float, float, float, FloatArray, int, int, int, float, float, bool]:
+    """One whole match from start pose (x0, y0, th0) with a single-scan reference (projective point stage):
+    the feature loop (:func:`feature_iterations`), then the point refinement from its pose and, when few
+    returns agree there, from the start pose too, keeping the one more returns match
+    (``feature_matcher._refine_best``).
+
+    fp: gates (8), angle_cost, corner angle gate (rad), corner_weight, max_iterations, gate_decay,
+    gate_ref_m, degeneracy ratio, converge_trans_m, converge_rot (rad).
+    rp: max_points, sigma_floor^2, gate_start, gate_end, iterations, 1 / kernel_sigma^2, min_normal_cos,
+    window, damping, min_overlap, converge_trans_m, converge_rot (rad), confident_overlap.
+    rpts / rn: the reference returns and normals in the reference sensor's frame (``origin`` (3,)).
+    Returns the feature stage (pose, iterations, converged, H, g, sum w r^2, residual count, line / corner
+    associations, found) then the point stage (ok, pose, H, matched, used, iterations, sum r^2,
+    sum w r^2, started from the start pose).
+    """
+    x, y, th, it, conv = x0, y0, th0, 0, False
+    H = np.zeros((3, 3))
+    g = np.zeros(3)
+    sq, nres, found = 0.0, 0, False
+    line_ref = np.full(cur_e.shape[0], -1, dtype=np.intp)
+    line_res = np.zeros((cur_e.shape[0], 2))
+    corner_ref = np.full(cur_c.shape[0], -1, dtype=np.intp)
+    if have_features:
+        ra, rd, roff_u, roff_v, rlen, rsw = prepare_lines(ref_e, ref_w)
+        lc = cur_e.shape[0]
+        inv_len = np.empty(lc)
+        csw = np.empty(lc)
+        for i in range(lc):
+            inv_len[i] = 1.0 / max(cur_len[i], 1e-9)
+            csw[i] = math.sqrt(cur_w[i])
+        ccsw = np.sqrt(cur_cw)
+        rcsw = np.sqrt(ref_cw)
+        fx, fy, fth, fit, fconv, fH, fg, fsq, fn, flr, fres, fcr, ffound = feature_iterations(
+            cur_e, inv_len, csw, ra, rd, roff_u, roff_v, rlen, rsw, cur_c, cur_ca, ccsw, ref_c, ref_ca, rcsw,
+            x0, y0, th0, radius, fp[:8], fp[8], fp[9], fp[10], int(fp[11]), fp[12], fp[13], fp[14], fp[15], fp[16],
+        )
+        if ffound:
+            x, y, th, it, conv = fx, fy, wrap_angle(fth), fit, fconv
+            H, g, sq, nres, line_ref, line_res, corner_ref, found = fH, fg, fsq, fn, flr, fres, fcr, True
+    r_ok, rx, ry, rth, rH, matched, used, r_it, sum_r2, sum_wr2, from_start = (
+        False, x, y, th, np.zeros((3, 3)), 0, 0, 0, 0.0, 0.0, False)
+    if do_refine and rpts.shape[0] >= 3 and cur_pts.shape[0] >= 3:
+        stride = max(1, math.ceil(cur_pts.shape[0] / rp[0]))
+        m = (cur_pts.shape[0] + stride - 1) // stride
+        pc = np.empty((m, 2))
+        nc = np.empty((m, 2))
+        sc2 = np.empty(m)
+        for k in range(m):
+            i = k * stride
+            pc[k, 0], pc[k, 1] = cur_pts[i, 0], cur_pts[i, 1]
+            nc[k, 0], nc[k, 1] = cur_nrm[i, 0], cur_nrm[i, 1]
+            sc2[k] = cur_sig[i] ** 2 + rp[1]
+        sr2 = np.empty(ref_sig.shape[0])
+        for j in range(ref_sig.shape[0]):
+            sr2[j] = ref_sig[j] ** 2 + rp[1]
+        used = m
+        min_matched = max(6.0, rp[9] * m)
+        r_ok, rx, ry, rth, rH, matched, sum_r2, sum_wr2, r_it = refine_in_ref_frame(
+            pc, nc, sc2, rpts, rn, sr2, bearings, origin, x, y, th, rp, radius, min_matched)
+        moved = x != x0 or y != y0 or th != th0
+        if moved and (not r_ok or matched < rp[12] * m):
+            other = refine_in_ref_frame(
+                pc, nc, sc2, rpts, rn, sr2, bearings, origin, x0, y0, th0, rp, radius, min_matched)
+            if other[0] and (not r_ok or other[5] > matched):
+                r_ok, rx, ry, rth, rH, matched, sum_r2, sum_wr2, r_it = other
+                from_start = True
+    return (x, y, th, it, conv, H, g, sq, nres, line_ref, line_res, corner_ref, found,
+            r_ok, rx, ry, rth, rH, matched, used, r_it, sum_r2, sum_wr2, from_start)  # fmt: skip
+
+
+@_jit
+def match_summary(  # pragma: no cover - compiled
+    x: float, y: float, th: float, cur_e: FloatArray, line_ref: IntArray, ref_e: FloatArray, cur_c: FloatArray,
+    corner_ref: IntArray, ref_c: FloatArray, cur_w: FloatArray, cur_cw: FloatArray, corner_weight: float,
+    H: FloatArray, sigma2: float, radius: float, degeneracy: float,
+) -> tuple[FloatArray, FloatArray, FloatArray, int, int, float, float, FloatArray, float, FloatArray, bool]:
+    """What ``feature_matcher._result`` reports, at pose (x, y, th): the correspondences (current line
+    endpoints and their feet on the reference lines, then corners to corners: matched_ref, matched_cur (K, 2),
+    |residuals| (K,)), matched lines and corners, matched and total feature weight, and the covariance
+    (inverse normal matrix H times sigma2), eigenvalue ratio and weakest direction of H with rotation scaled
+    by the scene radius, degenerate when the ratio is below ``degeneracy`` (the covariance is then the
+    pseudo-inverse's plus 1e6 along the weak direction)."""
+    c, s = math.cos(th), math.sin(th)
+    nl = 0
+    for i in range(line_ref.shape[0]):
+        if line_ref[i] >= 0:
+            nl += 1
+    nc = 0
+    for i in range(corner_ref.shape[0]):
+        if corner_ref[i] >= 0:
+            nc += 1
+    K = 2 * nl + nc
+    mref = np.empty((K, 2))
+    mcur = np.empty((K, 2))
+    res = np.empty(K)
+    matched_w, total_w, corner_w, corner_total = 0.0, 0.0, 0.0, 0.0
+    k = 0
+    for i in range(line_ref.shape[0]):
+        total_w += cur_w[i]
+        j = line_ref[i]
+        if j < 0:
+            continue
+        matched_w += cur_w[i]
+        dx, dy = ref_e[j, 1, 0] - ref_e[j, 0, 0], ref_e[j, 1, 1] - ref_e[j, 0, 1]
+        ln = max(math.hypot(dx, dy), 1e-12)
+        nx, ny = -(dy / ln), dx / ln
+        for e in range(2):
+            px, py = cur_e[i, e, 0], cur_e[i, e, 1]
+            qx, qy = c * px - s * py + x, s * px + c * py + y
+            r = (qx - ref_e[j, 0, 0]) * nx + (qy - ref_e[j, 0, 1]) * ny
+            mref[k, 0], mref[k, 1] = qx - r * nx, qy - r * ny
+            mcur[k, 0], mcur[k, 1] = px, py
+            res[k] = abs(r)
+            k += 1
+    for i in range(corner_ref.shape[0]):
+        corner_total += cur_cw[i]
+        j = corner_ref[i]
+        if j < 0:
+            continue
+        corner_w += cur_cw[i]
+        px, py = cur_c[i, 0], cur_c[i, 1]
+        qx, qy = c * px - s * py + x, s * px + c * py + y
+        mref[k, 0], mref[k, 1] = ref_c[j, 0], ref_c[j, 1]
+        mcur[k, 0], mcur[k, 1] = px, py
+        res[k] = math.hypot(qx - ref_c[j, 0], qy - ref_c[j, 1])
+        k += 1
+    matched_w += corner_weight * corner_w
+    total_w += corner_weight * corner_total
+    S = np.array([1.0, 1.0, 1.0 / radius])
+    Hs = np.empty((3, 3))
+    for a in range(3):
+        for b in range(3):
+            Hs[a, b] = H[a, b] * S[a] * S[b]
+    evals, evecs = np.linalg.eigh(Hs)
+    ratio = evals[0] / max(evals[2], 1e-300)
+    weak = evecs[:, 0] * S
+    weak = weak / math.sqrt(weak[0] ** 2 + weak[1] ** 2 + weak[2] ** 2)
+    degenerate = ratio < degeneracy
+    cov = np.empty((3, 3))
+    cov[:, :] = np.linalg.pinv(H) * sigma2 + 1e6 * np.outer(weak, weak) if degenerate else np.linalg.inv(H) * sigma2
+    return mref, mcur, res, nl, nc, matched_w, total_w, cov, ratio, weak, degenerate

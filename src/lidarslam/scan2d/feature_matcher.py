@@ -83,6 +83,10 @@ class FeatureMatcherConfig:
     fallback_grid_points: int = 120
 
 
+#: the defaults, built once (a config is a few nested dataclasses: not free per match)
+_DEFAULT = FeatureMatcherConfig()
+
+
 @dataclass(frozen=True)
 class _Ref:
     """Reference lines prepared once: endpoints, unit directions, along/normal offsets of end 0."""
@@ -246,10 +250,10 @@ def match_features(
     of them (after dropping those below ``min_weight``) only the point refinement runs; without that too,
     the result is ``converged=False, degenerate=True`` with the reason in ``details``.
     """
-    cfg = config or FeatureMatcherConfig()
+    cfg = config or _DEFAULT
     T = initial or SE2.identity()
     for role, fs in (("reference", ref), ("current", cur)):
-        if fs.line_count + fs.corner_count == 0 and fs.points.shape[0] == 0:
+        if fs.line_lengths.size + fs.corner_weights.size == 0 and fs.points.shape[0] == 0:
             raise MatchError(f"feature matching: the {role} set has no lines, corners or points")
     ref = ref.filtered(cfg.min_weight)
     cur = cur.filtered(cfg.min_weight)
@@ -257,28 +261,15 @@ def match_features(
         "ref_lines": ref.line_count, "ref_corners": ref.corner_count,
         "cur_lines": cur.line_count, "cur_corners": cur.corner_count,
     }
-    rp = _prepare_ref(ref)
-    pts = np.concatenate((cur.line_endpoints.reshape(-1, 2), cur.corner_points))
-    if pts.shape[0] == 0:
-        pts = cur.points
-    # rotation is scaled by the scene's radius against translation
-    radius = max(float(np.sqrt(np.mean(pts**2) * 2.0)), 0.5) if pts.shape[0] else 1.0
+    radius = _scene_radius(cur)
     have_features = ref.line_count + ref.corner_count > 0 and cur.line_count + cur.corner_count > 0
-
-    def solve(T0: SE2) -> tuple[SE2, _Assoc | None, int, bool, RefineResult | None]:
-        T_est, assoc, it, converged = (
-            _feature_loop(rp, ref, cur, T0, radius, cfg) if have_features else (T0, None, 0, False))
-        refined = None
-        if cfg.refine is not None and ref.points.shape[0] and cur.points.shape[0]:
-            refined = _refine_best(ref, cur, T_est, T0, radius, cfg, cfg.refine, counts)
-            if refined is not None:
-                T_est = refined.T_ref_cur
-        return T_est, assoc, it, converged, refined
+    single_scan = ref.origin is not None and ref.bearings.size == ref.points.shape[0]
+    solve = (_compiled_solver if single_scan else _python_solver)(ref, cur, radius, have_features, cfg, counts)
 
     T_est, assoc, it, converged, refined = solve(T)
     # a refinement most returns agreed with needs no second opinion
     doubtful = refined is None or refined.matched < cfg.confident_overlap * refined.used
-    if doubtful and cfg.fallback_turns_deg and ref.origin is not None and ref.bearings.size == ref.points.shape[0]:
+    if doubtful and cfg.fallback_turns_deg and single_scan:
         T_est, assoc, it, converged, refined = _fallback(
             ref, cur, T, (T_est, assoc, it, converged, refined), solve, cfg, counts)
     if assoc is None and refined is None:
@@ -294,7 +285,111 @@ def match_features(
             np.full(cur.line_count, -1, dtype=np.intp), np.zeros((cur.line_count, 2)),
             np.full(cur.corner_count, -1, dtype=np.intp), np.zeros((3, 3)), np.zeros(3), 0.0, 0,
         )
-    return _result(T_est, assoc, refined, rp, ref, cur, it, converged, radius, counts, cfg)
+    return _result(T_est, assoc, refined, ref, cur, it, converged, radius, counts, cfg)
+
+
+#: what one match from one start pose gives: pose, last feature association, iterations, converged, point stage
+Solution = tuple[SE2, _Assoc | None, int, bool, RefineResult | None]
+
+
+def _scene_radius(cur: FeatureSet) -> float:
+    """RMS distance of the current features from the sensor (m, at least 0.5): rotation is scaled by it
+    against translation. The points' when there are no features."""
+    e, c = cur.line_endpoints.ravel(), cur.corner_points.ravel()
+    n = e.size + c.size
+    if n == 0:
+        p = cur.points.ravel()
+        return max(math.sqrt(float(p @ p) / p.size * 2.0), 0.5) if p.size else 1.0
+    return max(math.sqrt(float(e @ e + c @ c) / n * 2.0), 0.5)
+
+
+def _python_solver(
+    ref: FeatureSet, cur: FeatureSet, radius: float, have_features: bool, cfg: FeatureMatcherConfig,
+    counts: dict[str, object],
+) -> Callable[[SE2], Solution]:
+    """The match from one start pose, any reference (a union of scans too: nearest-neighbour point stage)."""
+    rp = _prepare_ref(ref)
+
+    def solve(T0: SE2) -> Solution:
+        T_est, assoc, it, converged = (
+            _feature_loop(rp, ref, cur, T0, radius, cfg) if have_features else (T0, None, 0, False))
+        refined = None
+        if cfg.refine is not None and ref.points.shape[0] and cur.points.shape[0]:
+            refined = _refine_best(ref, cur, T_est, T0, radius, cfg, cfg.refine, counts)
+            if refined is not None:
+                T_est = refined.T_ref_cur
+        return T_est, assoc, it, converged, refined
+
+    return solve
+
+
+_PARAMS: dict[int, tuple[FeatureMatcherConfig, FloatArray, FloatArray]] = {}
+
+
+def _kernel_params(cfg: FeatureMatcherConfig) -> tuple[FloatArray, FloatArray]:
+    """The parameter vectors of :func:`_match_kernels.solve_pose`, built once per config object."""
+    hit = _PARAMS.get(id(cfg))
+    if hit is not None and hit[0] is cfg:
+        return hit[1], hit[2]
+    r = cfg.refine or RefineConfig()
+    fp = np.array([
+        cfg.gate_dist_start_m, cfg.gate_dist_end_m, cfg.gate_angle_start_deg, cfg.gate_angle_end_deg,
+        cfg.corner_gate_start_m, cfg.corner_gate_end_m, cfg.kernel_start_m, cfg.kernel_end_m,
+        cfg.angle_cost_m, math.radians(cfg.corner_angle_gate_deg), cfg.corner_weight, cfg.max_iterations,
+        cfg.gate_decay, cfg.gate_dist_start_m, cfg.degeneracy_ratio, cfg.converge_trans_m,
+        math.radians(cfg.converge_rot_deg),
+    ], dtype=np.float64)  # fmt: skip
+    rp = np.array([
+        r.max_points, r.sigma_floor_m**2, r.gate_start_m, r.gate_end_m, r.iterations,
+        1.0 / (r.kernel_sigma * r.kernel_sigma), r.min_normal_cos, r.window, cfg.damping, r.min_overlap,
+        r.converge_trans_m, math.radians(r.converge_rot_deg), cfg.confident_overlap,
+    ], dtype=np.float64)  # fmt: skip
+    if len(_PARAMS) > 64:
+        _PARAMS.clear()
+    _PARAMS[id(cfg)] = (cfg, fp, rp)
+    return fp, rp
+
+
+def _compiled_solver(
+    ref: FeatureSet, cur: FeatureSet, radius: float, have_features: bool, cfg: FeatureMatcherConfig,
+    counts: dict[str, object],
+) -> Callable[[SE2], Solution]:
+    """The match from one start pose with a single-scan reference, in one compiled call
+    (:func:`_match_kernels.solve_pose`: :func:`_feature_loop` then :func:`_refine_best`, the same maths)."""
+    T_ref_sensor = ref.origin
+    assert T_ref_sensor is not None
+    fp, rp = _kernel_params(cfg)
+    if T_ref_sensor.x == 0.0 and T_ref_sensor.y == 0.0 and T_ref_sensor.theta == 0.0:
+        rpts, rn = ref.points, ref.normals
+    else:
+        # the reference returns in their sensor's frame, where bearings index them
+        O_inv = T_ref_sensor.inverse()
+        c0, s0 = math.cos(O_inv.theta), math.sin(O_inv.theta)
+        rpts, rn = O_inv.apply(ref.points), ref.normals @ np.array([[c0, s0], [-s0, c0]])
+    origin = np.array([T_ref_sensor.x, T_ref_sensor.y, T_ref_sensor.theta])
+    do_refine = cfg.refine is not None and ref.points.shape[0] > 0 and cur.points.shape[0] > 0
+
+    def solve(T0: SE2) -> Solution:
+        (x, y, th, it, conv, H, g, sq, nres, line_ref, line_res, corner_ref, found, r_ok, rx, ry, rth, rH, matched,
+         used, r_it, sum_r2, sum_wr2, from_start) = kernels.solve_pose(
+            cur.line_endpoints, cur.line_lengths, cur.line_weights, cur.corner_points, cur.corner_angles,
+            cur.corner_weights, ref.line_endpoints, ref.line_weights, ref.corner_points, ref.corner_angles,
+            ref.corner_weights, fp, cur.points, cur.normals, cur.point_sigma, rpts, rn, ref.point_sigma,
+            ref.bearings, origin, rp, T0.x, T0.y, T0.theta, radius, have_features, do_refine,
+        )  # fmt: skip
+        assoc = _Assoc(line_ref, line_res, corner_ref, H, g, sq, nres) if found else None
+        refined = None
+        if r_ok:
+            refined = RefineResult(
+                T_ref_cur=SE2(rx, ry, rth), H=rH, matched=matched, used=used, iterations=r_it,
+                rmse_m=math.sqrt(sum_r2 / matched), variance_factor=sum_wr2 / max(matched - 3, 1),
+            )
+            if from_start:
+                counts["refined_from"] = "initial guess"
+            return refined.T_ref_cur, assoc, it, conv, refined
+        return (SE2(x, y, th) if found else T0), assoc, it, conv, None
+
+    return solve
 
 
 def _fallback(
@@ -396,68 +491,47 @@ def _failed(T: SE2, iterations: int, counts: dict[str, object], reason: str) -> 
     )
 
 
-def _eigen_ratio(H: FloatArray, S: FloatArray) -> tuple[float, FloatArray]:
-    """Smallest over largest eigenvalue of the scaled normal matrix, and the weakest direction (scaled back)."""
-    evals, evecs = np.linalg.eigh(H * S[:, None] * S[None, :])
-    top = max(float(evals[-1]), 1e-300)
-    weak = evecs[:, 0] * S
-    return float(evals[0]) / top, weak / np.linalg.norm(weak)
-
-
 def _result(
-    T: SE2, a: _Assoc, refined: RefineResult | None, rp: _Ref, ref: FeatureSet, cur: FeatureSet,
+    T: SE2, a: _Assoc, refined: RefineResult | None, ref: FeatureSet, cur: FeatureSet,
     iterations: int, converged: bool, radius: float, counts: dict[str, object], cfg: FeatureMatcherConfig,
 ) -> MatchResult:
-    """Matched features, covariance (inverse normal matrix times residual variance), degeneracy verdict.
+    """Matched features, covariance (inverse normal matrix times residual variance), degeneracy verdict
+    (one compiled call, :func:`_match_kernels.match_summary`).
 
     The verdict is the point refinement's when it ran (it saw every return), else the features'.
     """
-    ci, cc = a.line_cur, a.corner_cur
-    ri, rc = a.line_ref[ci], a.corner_ref[cc]
-    S = np.array([1.0, 1.0, 1.0 / radius])
-    details: dict[str, object] = {
-        **counts, "matched_lines": int(ci.size), "matched_corners": int(cc.size), "scene_radius_m": radius,
-        "feature_iterations": iterations,
-    }
     # covariance: inverse weighted normal matrix times the residual variance, of the stage that set the pose
     if refined is not None:
         H_used, sigma2 = refined.H, refined.variance_factor
+    else:
+        H_used, sigma2 = a.H, a.sq_res / max(a.n_res - 3, 1)
+    mref, mcur, res, n_lines, n_corners, matched_w, total_w, cov, ratio, weak, degenerate = kernels.match_summary(
+        T.x, T.y, T.theta, cur.line_endpoints, a.line_ref, ref.line_endpoints, cur.corner_points, a.corner_ref,
+        ref.corner_points, cur.line_weights, cur.corner_weights, cfg.corner_weight, H_used, sigma2, radius,
+        cfg.degeneracy_ratio,
+    )  # fmt: skip
+    details: dict[str, object] = {
+        **counts, "matched_lines": n_lines, "matched_corners": n_corners, "scene_radius_m": radius,
+        "feature_iterations": iterations,
+    }
+    if refined is not None:
         details.update(
             refine_iterations=refined.iterations, refine_matched=refined.matched, refine_used=refined.used,
             refine_rmse_m=refined.rmse_m,
         )
         iterations += refined.iterations
-    else:
-        H_used, sigma2 = a.H, a.sq_res / max(a.n_res - 3, 1)
-    ratio, weak = _eigen_ratio(H_used, S)
     details["eigen_ratio"] = ratio
-    degenerate = ratio < cfg.degeneracy_ratio
     if degenerate:
         # nothing is known along the weak direction: the covariance says so too
-        cov = np.asarray(np.linalg.pinv(H_used) * sigma2 + 1e6 * np.outer(weak, weak), dtype=np.float64)
         details["weak_direction"] = [float(v) for v in weak]
         details["reason"] = "the matched features do not constrain every direction"
-    else:
-        cov = np.asarray(np.linalg.inv(H_used) * sigma2, dtype=np.float64)
-    # correspondences: current endpoints and their feet on the reference lines; corners to corners
-    n = np.repeat(rp.normal[ri], 2, axis=0)
-    q_lines = T.apply(cur.line_endpoints[ci].reshape(-1, 2))
-    q_res = np.einsum("ij,ij->i", q_lines - np.repeat(rp.a[ri], 2, axis=0), n)
-    foot = q_lines - q_res[:, None] * n
-    q_corners = T.apply(cur.corner_points[cc])
-    c_res = np.hypot(*(q_corners - ref.corner_points[rc]).T)
-    matched_w = float(cur.line_weights[ci].sum() + cfg.corner_weight * cur.corner_weights[cc].sum())
-    total_w = float(cur.line_weights.sum() + cfg.corner_weight * cur.corner_weights.sum())
     if total_w > 0.0:
         score = min(matched_w / total_w, 1.0)
     else:
         score = refined.matched / max(refined.used, 1) if refined is not None else 0.0
     return MatchResult(
         T_ref_cur=T, covariance=cov, iterations=iterations, converged=converged, method="features",
-        degenerate=degenerate, score=score,
-        matched_ref=np.concatenate((foot, ref.corner_points[rc])),
-        matched_cur=np.concatenate((cur.line_endpoints[ci].reshape(-1, 2), cur.corner_points[cc])),
-        residuals=np.concatenate((np.abs(q_res), c_res)), details=details,
+        degenerate=degenerate, score=score, matched_ref=mref, matched_cur=mcur, residuals=res, details=details,
     )
 
 
@@ -465,7 +539,7 @@ def match_scans_features(
     ref: LaserScan, cur: LaserScan, initial: SE2 | None = None, config: FeatureMatcherConfig | None = None
 ) -> MatchResult:
     """Extract features of both scans and match them; ``T_ref_cur`` between the laser frames."""
-    cfg = config or FeatureMatcherConfig()
+    cfg = config or _DEFAULT
     return match_features(extract_features(ref, cfg.features), extract_features(cur, cfg.features), initial, cfg)
 
 
