@@ -145,3 +145,23 @@ def test_scan_with_inf_ranges_still_extracts() -> None:
     r[5] = np.nan
     fs = extract_features(LaserScan(ranges=r, angles=scan.angles))
     assert fs.line_count >= 3
+
+
+@pytest.mark.parametrize("sensor", [sensors.SICK_LMS, sensors.RPLIDAR_A2], ids=lambda s: s.name)
+def test_compiled_extraction_matches_the_staged_one(sensor: object) -> None:
+    from lidarslam.scan2d.features import FeatureConfig, extract_staged, scan_points
+    from lidarslam.sim import worlds
+
+    rng = np.random.default_rng(4)
+    for pose in worlds.office_path(4):
+        scan = simulate_scan(worlds.office(), sensor, pose, rng)  # type: ignore[arg-type]
+        # a few dropped returns, as real scans have
+        ranges = scan.ranges.copy()
+        ranges[rng.choice(ranges.size, 15, replace=False)] = np.nan
+        scan = LaserScan(ranges=ranges, angles=scan.angles, range_min=scan.range_min, range_max=scan.range_max)
+        fast = extract_features(scan)
+        slow = extract_staged(*scan_points(scan, minimum=6), FeatureConfig())
+        assert fast.line_count >= 3 and fast.points.shape[0] > 300
+        for name, value in fast.__dict__.items():
+            if isinstance(value, np.ndarray):
+                assert np.allclose(value, getattr(slow, name), rtol=1e-12, atol=1e-12), name

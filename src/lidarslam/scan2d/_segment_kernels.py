@@ -390,3 +390,66 @@ def segment_scan(  # pragma: no cover - compiled
         merge_angle, merge_sigma,
     )
     return pts, bear, sigma, tangents, s_out, e_out, c_out, cen, ang, rms
+
+
+@_jit
+def extract_scan(  # pragma: no cover - compiled
+    ranges: FloatArray, angles: FloatArray, range_min: float, range_max: float, minimum: int, sp: FloatArray,
+    lp: FloatArray, cp: FloatArray,
+) -> tuple[int, FloatArray, FloatArray, FloatArray, FloatArray, IntArray, FloatArray, FloatArray, IntArray,
+           FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    """``features.extract_features`` of a LaserScan in one call: the valid returns as points, the
+    segmentation (:func:`segment_scan`), the kept lines (:func:`line_segments`), their corners
+    (:func:`line_corners`) and the points, normals, bearings and noise sorted by bearing.
+
+    sp: the :func:`segment_scan` parameters after ``step`` (floor, rel_min, rel_max, lambda (rad),
+    max_gap_beams, chord_min, chord_noise, chord_max, corner threshold (rad), min_points, split_rms_sigma,
+    split_sigma, split_passes, merge_angle (rad), merge_sigma); lp: :func:`line_segments`'s after ``rms``;
+    cp: :func:`line_corners`'s after ``step``.
+    Returns the valid count first; when it is below ``minimum`` nothing else is computed (empty arrays).
+    Then line endpoints, angles, lengths, RMS, point counts, weights; corner points, line pairs, angles,
+    weights; points, normals, bearings, sigma.
+    """
+    n_all = ranges.shape[0]
+    count = 0
+    for i in range(n_all):
+        r = ranges[i]
+        if math.isfinite(r) and r > 0.0 and r >= range_min and r <= range_max:
+            count += 1
+    if count < minimum:
+        e2 = np.zeros((0, 2))
+        e1 = np.zeros(0)
+        return (count, np.zeros((0, 2, 2)), e1, e1, e1, np.zeros(0, dtype=np.intp), e1, e2,
+                np.zeros((0, 2), dtype=np.intp), e1, e1, e2, e2, e1, e1)  # fmt: skip
+    pts = np.empty((count, 2))
+    bear = np.empty(count)
+    k = 0
+    for i in range(n_all):
+        r = ranges[i]
+        if math.isfinite(r) and r > 0.0 and r >= range_min and r <= range_max:
+            pts[k, 0] = r * math.cos(angles[i])
+            pts[k, 1] = r * math.sin(angles[i])
+            bear[k] = angles[i]
+            k += 1
+    # one beam (only when ``minimum`` allows it): no step; corners then use half a degree
+    step = abs(angles[1] - angles[0]) if n_all > 1 else 0.0
+    pts, bear, sigma, tangents, starts, ends, clusters, cen, ang, rms = segment_scan(
+        pts, bear, step, sp[0], sp[1], sp[2], sp[3], sp[4], sp[5], sp[6], int(sp[7]), sp[8], int(sp[9]), sp[10],
+        sp[11], int(sp[12]), sp[13], sp[14],
+    )
+    keep, seg_ends, line_ang, length, w, normals = line_segments(
+        pts, sigma, tangents, starts, ends, cen, ang, rms, int(lp[0]), lp[1], lp[2], lp[3], lp[4], lp[5], lp[6],
+    )
+    c_step = step if n_all > 1 else math.radians(0.5)
+    c_pts, c_pairs, c_ang, c_w = line_corners(seg_ends, line_ang, w, clusters[keep], c_step, cp[0], cp[1], cp[2])
+    ordered = True
+    for i in range(count - 1):
+        if bear[i + 1] < bear[i]:
+            ordered = False
+            break
+    if not ordered:
+        order = np.argsort(bear, kind="mergesort")
+        pts, normals, bear, sigma = pts[order], normals[order], bear[order], sigma[order]
+    counts = (ends - starts)[keep]
+    return (count, seg_ends, line_ang, length, rms[keep], counts, w, c_pts, c_pairs, c_ang, c_w, pts, normals,
+            bear, sigma)  # fmt: skip

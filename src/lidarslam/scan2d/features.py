@@ -200,6 +200,10 @@ class FeatureSet:
         )
 
 
+#: the defaults, built once
+_DEFAULT = FeatureConfig()
+
+
 def scan_points(
     scan: LaserScan | NDArray[np.float64], *, minimum: int
 ) -> tuple[FloatArray, FloatArray | None, float | None]:
@@ -234,8 +238,17 @@ def extract_features(scan: LaserScan | NDArray[np.float64], config: FeatureConfi
     Raises :class:`ScanError` for a scan with fewer valid points than a line needs, or NaN/inf points.
     Features lighter than ``config.min_weight`` are already dropped.
     """
-    cfg = config or FeatureConfig()
-    pts, bearings, step = scan_points(scan, minimum=max(cfg.min_line_points, cfg.segment.min_points))
+    cfg = config or _DEFAULT
+    minimum = max(cfg.min_line_points, cfg.segment.min_points)
+    if isinstance(scan, LaserScan):
+        return _extract_scan(scan, cfg, minimum)
+    return extract_staged(*scan_points(scan, minimum=minimum), cfg)
+
+
+def extract_staged(pts: FloatArray, bearings: FloatArray | None, step: float | None, cfg: FeatureConfig) -> FeatureSet:
+    """:func:`extract_features` stage by stage (:func:`segment_points`, then the line and corner kernels) from
+    :func:`scan_points`'s output; a scan's features come from one compiled call doing the same
+    (:func:`_extract_scan`), this is its readable definition and the path of raw points."""
     seg = segment_points(pts, cfg.segment, bearings=bearings, step=step)
     lines = seg.lines
     assert lines is not None
@@ -251,6 +264,47 @@ def extract_features(scan: LaserScan | NDArray[np.float64], config: FeatureConfi
     return FeatureSet(
         ends, angles, length, lines.rms[keep], lines.counts[keep], w, *corners,
         seg.points[order], normals[order], seg.bearings[order], seg.sigma[order], SE2.identity(),
+    )
+
+
+_PARAMS: dict[int, tuple[FeatureConfig, tuple[FloatArray, FloatArray, FloatArray]]] = {}
+
+
+def _kernel_params(cfg: FeatureConfig) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The parameter vectors of :func:`_segment_kernels.extract_scan`, built once per config object."""
+    hit = _PARAMS.get(id(cfg))
+    if hit is not None and hit[0] is cfg:
+        return hit[1]
+    sc = cfg.segment
+    sp = np.array([
+        sc.noise_floor_m, sc.noise_rel_min, sc.noise_rel_max, math.radians(sc.breakpoint_lambda_deg),
+        sc.max_gap_beams, sc.chord_min_m, sc.chord_noise_factor, sc.chord_max_points,
+        math.radians(sc.corner_threshold_deg), sc.min_points, sc.split_rms_sigma, sc.split_sigma, sc.split_passes,
+        math.radians(sc.merge_angle_deg), sc.merge_sigma,
+    ], dtype=np.float64)  # fmt: skip
+    lp = np.array([
+        cfg.min_line_points, cfg.min_line_length_m, cfg.max_line_rms_sigma, cfg.length_scale_m, cfg.count_scale,
+        cfg.rms_scale_m, cfg.min_weight,
+    ], dtype=np.float64)  # fmt: skip
+    cp = np.array([math.radians(cfg.corner_min_angle_deg), cfg.corner_max_gap_m, cfg.corner_gap_spacing])
+    if len(_PARAMS) > 64:
+        _PARAMS.clear()
+    _PARAMS[id(cfg)] = (cfg, (sp, lp, cp))
+    return sp, lp, cp
+
+
+def _extract_scan(scan: LaserScan, cfg: FeatureConfig, minimum: int) -> FeatureSet:
+    """:func:`extract_features` of a scan in one compiled call (:func:`_segment_kernels.extract_scan`: the
+    same steps as :func:`scan_points`, :func:`segment_points`, the line and corner kernels and the sort)."""
+    (count, ends, angles, lengths, rms, counts, weights, c_pts, c_lines, c_angles, c_weights, pts, normals, bearings,
+     sigma) = kernels.extract_scan(
+        scan.ranges, scan.angles, scan.range_min, scan.range_max, minimum, *_kernel_params(cfg)
+    )  # fmt: skip
+    if count < minimum:
+        raise ScanError(f"scan has {count} valid returns of {scan.beam_count} beams; a line needs at least {minimum}")
+    return FeatureSet(
+        ends, angles, lengths, rms, counts, weights, c_pts, c_lines, c_angles, c_weights, pts, normals, bearings,
+        sigma, SE2.identity(),
     )
 
 
