@@ -8,7 +8,13 @@ import numpy as np
 import pytest
 
 from lidarslam.errors import EvalError
-from lidarslam.eval.segments import fit_line_tls, intersect_lines, measure_polygon_edges
+from lidarslam.eval.segments import (
+    EdgeLengthConfig,
+    EdgeLengthResult,
+    fit_line_tls,
+    intersect_lines,
+    measure_polygon_edges,
+)
 
 TRAPEZOID = np.array([(0.0, 0.0), (4.0, 0.0), (3.0, 2.0), (1.0, 2.0)])
 
@@ -62,14 +68,50 @@ def test_noisy_points_and_a_stretched_edge() -> None:
     assert r2.rel_err[0] == pytest.approx(0.03 / 1.03, abs=0.003)
 
 
-def test_misaligned_copy_shows_as_error() -> None:
+def test_misaligned_scan_shows_as_error() -> None:
     rng = np.random.default_rng(4)
     good = sample_edges(TRAPEZOID, 0.01, rng, 0.002)
-    c, s = math.cos(0.03), math.sin(0.03)
-    rotated = sample_edges(TRAPEZOID, 0.01, rng, 0.002) @ np.array([[c, s], [-s, c]]) + np.array([0.05, 0.0])
+    # a second scan that saw only edges 0 and 1, placed 5 cm off: those walls blur towards it, their
+    # neighbours do not, so the lengths between the fitted lines' crossings change. (A shifted copy of the
+    # whole polygon would not show: the lines fitted to both copies are their rigid average.)
+    side = sample_edges(TRAPEZOID, 0.01, rng, 0.002)
+    side = side[(side[:, 1] < 1e-9) | (side[:, 0] > 3.0 - 1e-9) & (side[:, 1] < 2.0 - 1e-9)]
     clean = measure_polygon_edges(good, TRAPEZOID)
-    blurred = measure_polygon_edges(np.vstack((good, rotated)), TRAPEZOID)
-    assert blurred.mean_rel_err > 3 * clean.mean_rel_err
+    blurred = measure_polygon_edges(np.vstack((good, side + np.array([0.05, 0.0]))), TRAPEZOID)
+    assert clean.mean_rel_err < 0.001
+    assert blurred.mean_rel_err > 3 * clean.mean_rel_err and blurred.max_rel_err > 0.004
+
+
+def test_the_guess_only_starts_the_assignment() -> None:
+    rng = np.random.default_rng(6)
+    pts = sample_edges(TRAPEZOID, 0.005, rng, 0.005)
+    exact = measure_polygon_edges(pts, TRAPEZOID)
+    # a rough guess, vertices up to 8 cm off: the passes converge to the same measurement
+    guess = TRAPEZOID + rng.uniform(-0.08, 0.08, TRAPEZOID.shape)
+    rough = measure_polygon_edges(pts, guess, true_lengths_m=exact.true_m)
+    assert np.allclose(rough.measured_m, exact.measured_m, atol=1e-6)
+    assert np.allclose(rough.true_m, exact.true_m)
+
+
+def test_stray_returns_and_grazing_returns() -> None:
+    rng = np.random.default_rng(7)
+    pts = sample_edges(TRAPEZOID, 0.005, rng, 0.003)
+    clean = measure_polygon_edges(pts, TRAPEZOID)
+    # 3 % stray returns 4-10 cm off the walls (mixed pixels, clutter): the Huber weights keep the lines
+    pick = rng.choice(pts.shape[0], pts.shape[0] // 33, replace=False)
+    stray = pts[pick] + rng.uniform(0.04, 0.1, (pick.size, 1)) * rng.choice([-1.0, 1.0], (pick.size, 2))
+    dirty = measure_polygon_edges(np.vstack((pts, stray)), TRAPEZOID)
+    plain = measure_polygon_edges(np.vstack((pts, stray)), TRAPEZOID, EdgeLengthConfig(irls_iterations=0))
+    def worst(r: EdgeLengthResult) -> float:
+        return float(np.max(np.abs(r.measured_m - clean.measured_m)))
+
+    assert worst(dirty) < 0.5 * worst(plain)
+    # a sensor at (-1, -0.3) sees the bottom edge (y = 0) at grazing incidence beyond x = 0.7: left out
+    bottom = pts[np.abs(pts[:, 1]) < 1e-2]
+    ray = bottom - np.array([-1.0, -0.3])
+    r = measure_polygon_edges(bottom, TRAPEZOID, ranges=np.hypot(*ray.T), directions=ray / np.hypot(*ray.T)[:, None])
+    steep = np.abs(ray[:, 1]) / np.hypot(*ray.T) >= math.cos(math.radians(80.0))
+    assert r.points_per_edge[0] <= int(np.count_nonzero(steep)) < bottom.shape[0]
 
 
 def test_unseen_edge_is_nan_and_bad_input() -> None:
@@ -84,3 +126,7 @@ def test_unseen_edge_is_nan_and_bad_input() -> None:
         measure_polygon_edges(pts, TRAPEZOID[:2])
     with pytest.raises(EvalError):
         measure_polygon_edges(pts, TRAPEZOID, weights=np.ones(3))
+    with pytest.raises(EvalError):
+        measure_polygon_edges(pts, TRAPEZOID, ranges=np.ones(pts.shape[0]))
+    with pytest.raises(EvalError):
+        measure_polygon_edges(pts, TRAPEZOID, true_lengths_m=[1.0, 2.0])

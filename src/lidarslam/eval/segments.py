@@ -1,14 +1,22 @@
 """Edge lengths of a known polygon measured from aligned scan points (the seed's trapezoid experiment).
 
-Several scans of an object (the trapezoidal platform) are aligned into one frame and merged. Every merged
-point is assigned to the polygon edge it lies nearest (within a gate), each edge's points get a total
-least-squares line fit (points near the edge's ends are left out, where the neighbouring wall's points and
-the corner's rounding would bias it), neighbouring fitted lines are intersected to give the measured
-vertices, and the distance between an edge's two measured vertices is its measured length. The known polygon
-is used only to tell which points belong to which edge; the lengths come from the points alone, so a
-misaligned scan shows as a blurred, shifted or tilted wall and a wrong length.
+Several scans of an object (the trapezoidal platform) are aligned into one frame and merged, and its edges
+are measured the way one would survey a real platform from such a cloud. What may be known is its
+topology (which edge follows which) and a rough guess of where its vertices are, nothing more:
 
-The measurement is the same for every matcher: it sees only the merged points.
+1. every merged point is assigned to the edge of the current polygon estimate it lies nearest (within a
+   gate); the first estimate is the rough guess, every later one is the previous pass's measurement;
+2. each edge's points (those projecting near the edge's ends left out, where the neighbouring wall's
+   points mix in) get a robust total least-squares line: each point weighs 1 / sigma^2 of its offset
+   across the wall (range noise along the beam, bearing noise across it, so a grazing return counts for
+   what it is worth; returns beyond a grazing limit are left out), Huber-reweighted against outliers;
+3. neighbouring fitted lines are intersected to give the measured vertices, and an edge's measured length
+   is the distance between its two vertices.
+
+The passes repeat until the vertices stop moving, so the result depends on the points alone, not on the
+guess (nor on the true polygon): a misaligned scan shows as a blurred, shifted or tilted wall and a wrong
+length. The measurement is the same for every matcher: it sees only the merged points, their ranges and
+beam directions.
 """
 
 from __future__ import annotations
@@ -26,13 +34,32 @@ _MIN_SIN_ANGLE = 0.05
 
 @dataclass(frozen=True)
 class EdgeLengthConfig:
-    """gate_m: points farther than this from every edge are ignored (metres).
-    end_trim_m: points projecting within this distance of an edge's ends are left out of its line fit.
-    min_points: edges with fewer points are reported as unmeasured (NaN)."""
+    """How the edges are measured (metres, degrees).
+
+    gate_m: a point farther than this from every edge of the current polygon estimate is not assigned;
+    first_gate_m / first_trim_m: the same and the end trim on the first pass, around the rough guess (whose
+    vertices may be several centimetres off); end_trim_m: later passes leave out points projecting within
+    this of an edge's measured ends (there the neighbouring wall's points mix in); min_points: edges with
+    fewer points are reported as unmeasured (NaN); passes: assignment-and-fit rounds (the polygon estimate
+    of one pass assigns the points of the next); huber_k: residuals beyond this many sigmas get Huber
+    weights (robust TLS); irls_iterations: reweighting rounds of each fit.
+    Per-point noise, when ranges and beam directions are given (see :func:`measure_polygon_edges`):
+    range_sigma_rel (a fraction of the range) and range_sigma_floor_m along the beam, bearing_sigma_deg
+    across it; returns hitting a wall at more than max_incidence_deg from its normal (grazing) are left out.
+    """
 
     gate_m: float = 0.15
-    end_trim_m: float = 0.05
+    first_gate_m: float = 0.25
+    first_trim_m: float = 0.15
+    end_trim_m: float = 0.03
     min_points: int = 8
+    passes: int = 4
+    huber_k: float = 3.0
+    irls_iterations: int = 3
+    range_sigma_rel: float = 0.01
+    range_sigma_floor_m: float = 0.002
+    bearing_sigma_deg: float = 0.13
+    max_incidence_deg: float = 80.0
 
 
 @dataclass(frozen=True)
@@ -111,16 +138,62 @@ def assign_to_edges(
     return edge, np.asarray(s[rows, nearest], dtype=np.float64)
 
 
+def fit_line_robust(
+    points: NDArray[np.float64],
+    sigma: NDArray[np.float64] | None,
+    weights: NDArray[np.float64],
+    *,
+    huber_k: float,
+    iterations: int,
+) -> LineFit:
+    """Total least-squares line through ``points`` (N, 2) weighing each 1 / sigma^2 (``sigma`` (N,) metres
+    across the line; None: uniform, the scale from the residuals' median absolute deviation) times
+    ``weights`` (N,), then Huber-reweighted ``iterations`` times: residuals beyond ``huber_k`` sigmas weigh
+    ``huber_k / z``, so a few stray returns do not tilt the line."""
+    base = weights if sigma is None else weights / np.maximum(sigma, 1e-9) ** 2
+    fit = fit_line_tls(points, base)
+    for _ in range(iterations):
+        n = np.array([-fit.direction[1], fit.direction[0]])
+        r = np.abs((points - fit.centroid) @ n)
+        scale = sigma if sigma is not None else max(1.4826 * float(np.median(r)), 1e-12)
+        z = r / scale
+        huber = np.where(z <= huber_k, 1.0, huber_k / np.maximum(z, 1e-300))
+        fit = fit_line_tls(points, base * huber)
+    return fit
+
+
+def _across_sigma(
+    ranges: NDArray[np.float64], directions: NDArray[np.float64], normal: NDArray[np.float64],
+    cfg: EdgeLengthConfig,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Noise sigma (N,) of returns across a wall of unit ``normal`` (2,), and the cosine (N,) of their
+    incidence: range noise projects onto the normal by the cosine, bearing noise by the sine."""
+    cos_i = np.abs(directions @ normal)
+    sin_i = np.sqrt(np.maximum(1.0 - cos_i * cos_i, 0.0))
+    s_range = np.hypot(cfg.range_sigma_floor_m, cfg.range_sigma_rel * ranges)
+    s_bearing = ranges * np.radians(cfg.bearing_sigma_deg)
+    return np.hypot(s_range * cos_i, s_bearing * sin_i), cos_i
+
+
 def measure_polygon_edges(
     points: ArrayLike,
     polygon: ArrayLike,
     config: EdgeLengthConfig | None = None,
     *,
     weights: ArrayLike | None = None,
+    ranges: ArrayLike | None = None,
+    directions: ArrayLike | None = None,
+    true_lengths_m: ArrayLike | None = None,
 ) -> EdgeLengthResult:
-    """Measure every edge of ``polygon`` (E >= 3, 2) from merged ``points`` (N, 2), both in the same frame
-    (metres). ``weights`` (N,): optional per-point weights of the line fits (e.g. 1 / range^2 for a sensor
-    whose noise grows with range). See the module docstring for the method."""
+    """Measure every edge of a polygon from merged ``points`` (N, 2) metres (see the module docstring).
+
+    polygon: (E >= 3, 2) the rough guess of the vertices, in the points' frame, in the order the edges
+    follow each other (edge i runs from vertex i to vertex i+1); only the first pass's assignment uses it.
+    weights: (N,) optional extra per-point weights. ranges (N,) metres and directions (N, 2) unit beam
+    directions (sensor to point, same frame) give each point its noise across the wall it lies on; without
+    them every point weighs the same. true_lengths_m: (E,) the lengths the errors are taken against (default:
+    the polygon's own, for a guess that is the truth).
+    """
     cfg = config or EdgeLengthConfig()
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
     poly = np.asarray(polygon, dtype=np.float64)
@@ -128,31 +201,39 @@ def measure_polygon_edges(
         raise EvalError(f"polygon needs (E>=3, 2) vertices, got shape {poly.shape}")
     if pts.shape[0] == 0:
         raise EvalError("no points to measure the polygon's edges from")
-    wts = np.ones(pts.shape[0]) if weights is None else np.asarray(weights, dtype=np.float64).reshape(-1)
-    if wts.shape[0] != pts.shape[0]:
-        raise EvalError(f"{wts.shape[0]} weights given for {pts.shape[0]} points")
-    finite = np.all(np.isfinite(pts), axis=1) & np.isfinite(wts) & (wts > 0.0)
-    pts, wts = pts[finite], wts[finite]
-    n_edges = poly.shape[0]
+    n_pts, n_edges = pts.shape[0], poly.shape[0]
+    wts = np.ones(n_pts) if weights is None else np.asarray(weights, dtype=np.float64).reshape(-1)
+    if wts.shape[0] != n_pts:
+        raise EvalError(f"{wts.shape[0]} weights given for {n_pts} points")
+    if (ranges is None) != (directions is None):
+        raise EvalError("ranges and directions go together (both or neither)")
+    rng_m = np.full(n_pts, np.nan) if ranges is None else np.asarray(ranges, dtype=np.float64).reshape(-1)
+    dirs = np.zeros((n_pts, 2)) if directions is None else np.asarray(directions, dtype=np.float64).reshape(-1, 2)
+    if rng_m.shape[0] != n_pts or dirs.shape[0] != n_pts:
+        raise EvalError(f"ranges / directions need {n_pts} entries, got {rng_m.shape[0]} / {dirs.shape[0]}")
     true_len = np.hypot(*(np.roll(poly, -1, axis=0) - poly).T)
-    edge, s = assign_to_edges(pts, poly, gate_m=cfg.gate_m)
+    if true_lengths_m is not None:
+        true_len = np.asarray(true_lengths_m, dtype=np.float64).reshape(-1)
+        if true_len.shape[0] != n_edges or not np.all(true_len > 0.0):
+            raise EvalError(f"true_lengths_m needs {n_edges} positive lengths, got {true_len.shape[0]}")
+    finite = np.all(np.isfinite(pts), axis=1) & np.isfinite(wts) & (wts > 0.0)
+    if ranges is not None:
+        finite &= np.isfinite(rng_m) & (rng_m > 0.0) & np.all(np.isfinite(dirs), axis=1)
+    pts, wts, rng_m, dirs = pts[finite], wts[finite], rng_m[finite], dirs[finite]
 
-    fits: list[LineFit | None] = []
-    used = np.zeros(n_edges, dtype=np.int64)
-    for k in range(n_edges):
-        trim = cfg.end_trim_m / max(float(true_len[k]), 1e-9)
-        mine = (edge == k) & (s > trim) & (s < 1.0 - trim)
-        used[k] = int(np.count_nonzero(mine))
-        fits.append(fit_line_tls(pts[mine], wts[mine]) if used[k] >= cfg.min_points else None)
-
-    # vertex k joins edge k-1 and edge k
+    estimate = poly.copy()
     vertices = np.full((n_edges, 2), np.nan)
-    for k in range(n_edges):
-        before, after = fits[k - 1], fits[k]
-        if before is not None and after is not None:
-            hit = intersect_lines(before, after)
-            if hit is not None:
-                vertices[k] = hit
+    used = np.zeros(n_edges, dtype=np.int64)
+    for p in range(max(cfg.passes, 1)):
+        first = p == 0
+        fits, used = _fit_edges(pts, wts, rng_m, dirs, estimate, ranges is not None, first, cfg)
+        vertices = _vertices(fits)
+        # the next pass assigns by this measurement (the previous estimate where a vertex is undefined)
+        known = np.all(np.isfinite(vertices), axis=1)
+        moved = float(np.max(np.abs(vertices[known] - estimate[known]))) if known.any() else 0.0
+        estimate = np.where(known[:, None], vertices, estimate)
+        if not first and moved < 1e-5:
+            break
     measured = np.hypot(*(np.roll(vertices, -1, axis=0) - vertices).T)
     rel = np.abs(measured - true_len) / true_len
     ok = np.isfinite(rel)
@@ -168,3 +249,45 @@ def measure_polygon_edges(
         vertices=vertices,
         points_per_edge=used,
     )
+
+
+def _fit_edges(
+    pts: NDArray[np.float64], wts: NDArray[np.float64], ranges: NDArray[np.float64], dirs: NDArray[np.float64],
+    estimate: NDArray[np.float64], have_noise: bool, first: bool, cfg: EdgeLengthConfig,
+) -> tuple[list[LineFit | None], NDArray[np.int64]]:
+    """One pass: assign the points to the edges of ``estimate`` (E, 2) and fit each edge's line."""
+    n_edges = estimate.shape[0]
+    gate, trim_m = (cfg.first_gate_m, cfg.first_trim_m) if first else (cfg.gate_m, cfg.end_trim_m)
+    edge, s = assign_to_edges(pts, estimate, gate_m=gate)
+    seg = np.roll(estimate, -1, axis=0) - estimate
+    lengths = np.hypot(seg[:, 0], seg[:, 1])
+    max_cos = np.cos(np.radians(cfg.max_incidence_deg))
+    fits: list[LineFit | None] = []
+    used = np.zeros(n_edges, dtype=np.int64)
+    for k in range(n_edges):
+        trim = trim_m / max(float(lengths[k]), 1e-9)
+        mine = np.flatnonzero((edge == k) & (s > trim) & (s < 1.0 - trim))
+        sigma = None
+        if have_noise and mine.size:
+            normal = np.array([-seg[k, 1], seg[k, 0]]) / max(float(lengths[k]), 1e-12)
+            sigma, cos_i = _across_sigma(ranges[mine], dirs[mine], normal, cfg)
+            steep = cos_i >= max_cos  # grazing returns are left out
+            mine, sigma = mine[steep], sigma[steep]
+        used[k] = mine.size
+        if mine.size < cfg.min_points:
+            fits.append(None)
+            continue
+        fits.append(fit_line_robust(pts[mine], sigma, wts[mine], huber_k=cfg.huber_k, iterations=cfg.irls_iterations))
+    return fits, used
+
+
+def _vertices(fits: list[LineFit | None]) -> NDArray[np.float64]:
+    """Vertex k where the lines of edges k-1 and k cross (NaN where either is missing or they are parallel)."""
+    out = np.full((len(fits), 2), np.nan)
+    for k in range(len(fits)):
+        before, after = fits[k - 1], fits[k]
+        if before is not None and after is not None:
+            hit = intersect_lines(before, after)
+            if hit is not None:
+                out[k] = hit
+    return out

@@ -4,6 +4,11 @@ Ten RPLIDAR A2 scans of :func:`lidarslam.sim.worlds.trapezoid_platform` from ran
 nine aligned to the first by each method, merged in the first scan's frame; the platform's edge lengths are
 measured from the merged points (:func:`lidarslam.eval.segments.measure_polygon_edges`) and compared with
 the truth. A ``ground_truth`` row merges the scans at their exact poses: the floor the sensor noise leaves.
+
+The measurement knows what a surveyor of the real platform would: its topology (which edge follows which)
+and a rough guess of its vertices (the true ones each moved by up to ``guess_error_m`` per axis, seeded,
+the same guess for every method); it assigns the points to the edges by its own passes over the merged
+cloud, never by the true polygon, and weighs each return by the sensor's noise at its range and incidence.
 """
 
 from __future__ import annotations
@@ -24,7 +29,7 @@ from lidarslam.eval.bench2d import (
     perturbed,
     reference_relative,
 )
-from lidarslam.eval.segments import EdgeLengthResult, measure_polygon_edges
+from lidarslam.eval.segments import EdgeLengthConfig, EdgeLengthResult, measure_polygon_edges
 from lidarslam.geometry import SE2
 from lidarslam.scan2d.scan import LaserScan
 
@@ -32,7 +37,9 @@ from lidarslam.scan2d.scan import LaserScan
 @dataclass(frozen=True)
 class TrapezoidConfig:
     """scans: how many scans (the first is the reference); noise: the initial-guess offset (as the bench);
-    min_edge_points: viewpoints are redrawn until every edge gets this many points in the merged scans."""
+    min_edge_points: viewpoints are redrawn until every edge gets this many points in the merged scans;
+    guess_error_m: how far (per axis, uniform) each vertex of the measurement's rough guess is from the
+    truth; edges: the measurement (its noise model is the sensor's data sheet, 1 % of the range)."""
 
     methods: tuple[str, ...] = METHODS
     scans: int = 10
@@ -40,6 +47,8 @@ class TrapezoidConfig:
     noise_theta_deg: float = 5.0
     min_edge_points: int = 30
     max_redraws: int = 50
+    guess_error_m: float = 0.05
+    edges: EdgeLengthConfig = field(default_factory=EdgeLengthConfig)
 
 
 @dataclass(frozen=True)
@@ -72,11 +81,34 @@ class TrapezoidResult:
     true_lengths_m: np.ndarray
 
 
-def _merged_world_points(scans: Sequence[LaserScan], T_0_k: Sequence[SE2]) -> np.ndarray:
-    """All scans' points in the world frame, placed by scan 0's true laser pose and the relative poses."""
+def _merged_world_points(
+    scans: Sequence[LaserScan], T_0_k: Sequence[SE2]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """All scans' returns placed by scan 0's true laser pose and the relative poses: points (N, 2) in the
+    world frame, their ranges (N,) metres and unit beam directions (N, 2) in that frame."""
     T_world_0 = laser_pose(scans[0], "ground_truth", 0)
-    parts = [(T_world_0 @ T).apply(s.points()) for s, T in zip(scans, T_0_k, strict=True)]
-    return np.concatenate(parts, axis=0)
+    pts, ranges, dirs = [], [], []
+    for s, T in zip(scans, T_0_k, strict=True):
+        T_world_k = T_world_0 @ T
+        ok = s.valid_mask()
+        bearing = s.angles[ok] + T_world_k.theta
+        pts.append(T_world_k.apply(s.points()))
+        ranges.append(s.ranges[ok])
+        dirs.append(np.column_stack((np.cos(bearing), np.sin(bearing))))
+    return np.concatenate(pts), np.concatenate(ranges), np.concatenate(dirs)
+
+
+def _measure(
+    scans: Sequence[LaserScan], T_0_k: Sequence[SE2], guess: np.ndarray, true_m: np.ndarray,
+    config: EdgeLengthConfig,
+) -> EdgeLengthResult:
+    pts, ranges, dirs = _merged_world_points(scans, T_0_k)
+    return measure_polygon_edges(pts, guess, config, ranges=ranges, directions=dirs, true_lengths_m=true_m)
+
+
+# the viewpoint check (trapezoid_scans): the first measurement's single pass around the true polygon, so
+# that the scans drawn for a seed do not depend on the measurement's settings
+_COVERAGE = EdgeLengthConfig(gate_m=0.15, first_gate_m=0.15, first_trim_m=0.05, end_trim_m=0.05, passes=1)
 
 
 def trapezoid_scans(seed: int, config: TrapezoidConfig | None = None) -> list[LaserScan]:
@@ -93,7 +125,7 @@ def trapezoid_scans(seed: int, config: TrapezoidConfig | None = None) -> list[La
         scans = [simulate_scan(world, sensors.RPLIDAR_A2, p, rng, stamp=0.1 * k) for k, p in enumerate(poses)]
         exact = [laser_pose(scans[0], "ground_truth", 0).inverse() @ laser_pose(s, "ground_truth", k)
                  for k, s in enumerate(scans)]  # fmt: skip
-        edges = measure_polygon_edges(_merged_world_points(scans, exact), world.polygon)
+        edges = measure_polygon_edges(_merged_world_points(scans, exact)[0], world.polygon, _COVERAGE)
         if edges.measured_count == world.polygon.shape[0] and edges.points_per_edge.min() >= cfg.min_edge_points:
             return scans
     raise EvalError(f"no viewpoint set in {cfg.max_redraws} draws (seed {seed}) sees every edge of the platform")
@@ -115,11 +147,16 @@ def run_trapezoid(
     polygon = worlds.trapezoid_platform().polygon
     assert polygon is not None
     rng = np.random.default_rng(seed + 7919)
+    true_m = np.hypot(*(np.roll(polygon, -1, axis=0) - polygon).T)
+    guess = polygon + np.random.default_rng(seed + 104729).uniform(-cfg.guess_error_m, cfg.guess_error_m, polygon.shape)
     truths = [reference_relative(scans, 0, k, "ground_truth") for k in range(len(scans))]
     initials = [truths[0]] + [perturbed(T, rng, cfg.noise_xy_m, cfg.noise_theta_deg) for T in truths[1:]]
     fns: dict[str, MatchFn] = {m: library_matcher(m) for m in cfg.methods}
     fns.update(matchers or {})
-    rows = [_trapezoid_row("ground_truth", truths, [0.0], scans, polygon)]
+    def row(name: str, T_0_k: Sequence[SE2], times: Sequence[float]) -> TrapezoidRow:
+        return _trapezoid_row(name, _measure(scans, T_0_k, guess, true_m, cfg.edges), times)
+
+    rows = [row("ground_truth", truths, [0.0])]
     estimates: dict[str, tuple[SE2, ...]] = {"ground_truth": tuple(truths)}
     for name, fn in fns.items():
         est, times = [SE2.identity()], []
@@ -132,14 +169,11 @@ def run_trapezoid(
             times.append((time.perf_counter() - t0) * 1000.0)
             est.append(T)
         estimates[name] = tuple(est)
-        rows.append(_trapezoid_row(name, est, times, scans, polygon))
+        rows.append(row(name, est, times))
     return TrapezoidResult(tuple(rows), tuple(scans), estimates, rows[0].edges.true_m)
 
 
-def _trapezoid_row(
-    name: str, T_0_k: Sequence[SE2], times: Sequence[float], scans: Sequence[LaserScan], polygon: np.ndarray
-) -> TrapezoidRow:
-    edges = measure_polygon_edges(_merged_world_points(scans, T_0_k), polygon)
+def _trapezoid_row(name: str, edges: EdgeLengthResult, times: Sequence[float]) -> TrapezoidRow:
     return TrapezoidRow(
         method=name, mean_rel_err=edges.mean_rel_err, max_rel_err=edges.max_rel_err, worst_edge=edges.worst_edge,
         measured_edges=edges.measured_count, median_ms=float(np.median(times)), edges=edges,
