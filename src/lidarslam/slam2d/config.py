@@ -21,7 +21,8 @@ class FrontEndConfig:
     """Scan-to-local-map registration.
 
     Ranges outside [min_range_m, max_range_m] are dropped (mit-csail's no-return value is 81.9 m).
-    The local map holds the points of the last ``local_map_keyframes`` keyframes.
+    The local map holds the points of the last ``local_map_keyframes`` keyframes. Interlaced scans (odd
+    beams a sweep later than the even ones) are moved to their mid time by the tracked motion.
     """
 
     min_range_m: float = 0.05
@@ -53,6 +54,10 @@ class FrontEndConfig:
     fallback_margin: float = 0.1
     odometry_fallback_score: float = 0.2
     max_time_gap_s: float = 5.0
+    # Interlaced sweeps (slam2d/deskew.py): the odd beams' delay, < 0 to measure it on the first moving scans.
+    interlace_delay_s: float = -1.0
+    interlace_samples: int = 40
+    interlace_min_speed_mps: float = 0.3  # speed plus turn rate at 1 m for a scan to count
 
 
 @dataclass(frozen=True)

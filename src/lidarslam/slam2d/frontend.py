@@ -72,7 +72,19 @@ class FrontEnd:
         """Move the last tracked pose (after the graph moved its keyframe)."""
         self.last_pose = T_world_scan
 
-    def _predict(self, stamp: float, odom: SE2 | None) -> tuple[SE2, str, float]:
+    def predicted_twist(self, stamp: float, odom: SE2 | None) -> FloatArray:
+        """(vx, vy, omega) of the predicted step to ``stamp`` in the last pose's frame (m/s, rad/s); 0 if unknown.
+
+        The plausible odometry's step, else the constant-velocity model (an odometry jump is not trusted).
+        """
+        if self.last_pose is None or self.last_stamp is None or stamp <= self.last_stamp:
+            return np.zeros(3)
+        predicted, status, _ = self._predict(stamp, odom, count_jumps=False)
+        if status != "used":
+            return self.velocity.copy()
+        return self.last_pose.between(predicted).as_vector() / (stamp - self.last_stamp)
+
+    def _predict(self, stamp: float, odom: SE2 | None, *, count_jumps: bool = True) -> tuple[SE2, str, float]:
         """Predicted world pose, the odometry status, and the odometry's turn of this step (rad)."""
         assert self.last_pose is not None
         dt = stamp - self.last_stamp if self.last_stamp is not None else 0.0
@@ -84,7 +96,7 @@ class FrontEnd:
             spin = abs(step.theta) > cfg.odom_max_step_rad and abs(step.theta) > cfg.odom_max_turn_rate_rps * dt
             if dt <= 0.0 or not (fast or spin):
                 return self.last_pose @ step, "used", step.theta
-            self.odometry_jumps += 1
+            self.odometry_jumps += int(count_jumps)
             return self.last_pose @ step, "jump", step.theta
         v = SE2.from_vector(self.velocity * dt) if dt > 0 else SE2.identity()
         return self.last_pose @ v, "absent", 0.0

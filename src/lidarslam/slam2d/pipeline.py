@@ -25,10 +25,11 @@ from lidarslam.geometry import SE2
 from lidarslam.geometry.trajectory import Trajectory
 from lidarslam.scan2d import LaserScan
 from lidarslam.slam2d.config import Slam2DConfig
+from lidarslam.slam2d.deskew import InterlaceCalibration, beam_points, deskew_interlaced
 from lidarslam.slam2d.frontend import FrontEnd
 from lidarslam.slam2d.graph import Edge, PoseGraph, information_from_covariance
 from lidarslam.slam2d.grid import OccupancyGrid, build_occupancy_grid
-from lidarslam.slam2d.localmap import PointMap, estimate_normals, scan_points, voxel_downsample
+from lidarslam.slam2d.localmap import PointMap, estimate_normals, voxel_downsample
 from lidarslam.slam2d.loop_closure import LoopCandidateResult, LoopCloser
 from lidarslam.slam2d.refine import ScanChain, cross_pass_edges, refine_scans
 
@@ -80,6 +81,7 @@ class Slam2D:
         self.frontend = FrontEnd(self.config.frontend)
         self.graph = PoseGraph()
         self.closer = LoopCloser(self.config.loop_closure)
+        self.interlace = InterlaceCalibration(self.config.frontend)
         self.keyframes: list[Keyframe] = []
         self.scan_stamps: list[float] = []
         self.scan_keyframe: list[int] = []
@@ -101,9 +103,14 @@ class Slam2D:
         self._check_stamp(scan.stamp, index)
         start = time.perf_counter()
         cfg = self.config.frontend
-        # Preprocess: valid ranges in the base frame, thinned for registration.
-        points = scan_points(scan, cfg.min_range_m, cfg.max_range_m)
-        thin = points[voxel_downsample(points, cfg.scan_voxel_m)]
+        # Preprocess: valid ranges in the base frame, interlaced sweeps moved to the scan's mid time by the
+        # predicted motion, thinned for registration.
+        raw, odd = beam_points(scan, cfg.min_range_m, cfg.max_range_m)
+        delay = self.interlace.delay_s or 0.0
+        points = deskew_interlaced(raw, odd, self.frontend.predicted_twist(scan.stamp, scan.odom), delay)
+        keep = voxel_downsample(points, cfg.scan_voxel_m)
+        thin = points[keep]
+        last_pose, last_stamp = self.frontend.last_pose, self.frontend.last_stamp
         if thin.shape[0] < cfg.min_points and not self.keyframes:
             # Nothing to anchor the map yet: the scan gets no pose (counted in a warning by finish()).
             self._skipped_before_start.append(index)
@@ -116,6 +123,13 @@ class Slam2D:
             track_pose = self.frontend.track(thin, scan.stamp, scan.odom).T_world_scan
             if not math.isfinite(track_pose.x):
                 raise SlamError(f"scan {index}: registration diverged")
+        if last_pose is not None and last_stamp is not None and scan.stamp > last_stamp:
+            # The tracked motion (not the prediction) places the two sweeps for the map and the refinement.
+            twist = last_pose.between(track_pose).as_vector() / (scan.stamp - last_stamp)
+            self.interlace.observe(raw, odd, twist)
+            if delay:
+                points = deskew_interlaced(raw, odd, twist, delay)
+                thin = points[keep]
         # A keyframe when the robot moved or turned enough since the last one.
         is_keyframe = self._is_keyframe(track_pose, scan.stamp) and points.shape[0] >= cfg.min_points
         if is_keyframe:
@@ -364,6 +378,8 @@ class Slam2D:
             "frontend_fallbacks": self.frontend.fallbacks,
             "odometry_jumps_ignored": self.frontend.odometry_jumps,
             "poor_matches": self.frontend.poor_matches,
+            "interlace_delay_s": self.interlace.delay_s,
+            "interlace_samples": self.interlace.samples,
             "time_total_s": m.time_total_s,
             "time_frontend_s": m.time_total_s - m.time_loop_closure_s - m.time_optimize_s - m.time_refine_s,
             "time_loop_closure_s": m.time_loop_closure_s,
