@@ -285,3 +285,27 @@ def test_compiled_solver_matches_the_staged_python_one(T_map_ref: SE2) -> None:
         assert rf is not None and rs is not None
         assert (rf.matched, rf.used, rf.iterations) == (rs.matched, rs.used, rs.iterations)
         assert np.allclose(rf.H, rs.H, rtol=1e-9)
+
+
+def test_projective_association_matches_a_searchsorted_definition() -> None:
+    from lidarslam.scan2d import _match_kernels as kernels
+
+    rng = np.random.default_rng(9)
+    a, b = (simulate_scan(OFFICE, sensors.RPLIDAR_A2, p, rng) for p in PATH[1:3])
+    ref, cur = extract_features(a), extract_features(b)
+    assert a.pose is not None and b.pose is not None
+    T = _perturbed(a.pose.inverse() @ b.pose, rng)
+    window, gate = 3, 0.5
+    # numpy: the reference return at the nearest bearing, then the closest of its +-window neighbours
+    q = T.apply(cur.points)
+    j0 = np.searchsorted(ref.bearings, np.arctan2(q[:, 1], q[:, 0]))
+    cand = np.clip(j0[:, None] + np.arange(-window, window)[None, :], 0, ref.points.shape[0] - 1)
+    d2 = np.sum((q[:, None, :] - ref.points[cand]) ** 2, axis=2)
+    given = cand[np.arange(q.shape[0]), np.argmin(d2, axis=1)].astype(np.intp)
+    floor2 = 0.05**2
+    args = (cur.points, cur.normals, cur.point_sigma**2 + floor2, ref.points, ref.normals, ref.point_sigma**2 + floor2)
+    tail = (T.x, T.y, T.theta, gate, 1.0 / 1.5**2, 0.5, window)
+    projective = kernels.point_normal_equations(*args, ref.bearings, np.zeros(0, dtype=np.intp), *tail)
+    indexed = kernels.point_normal_equations(*args, np.zeros(0), given, *tail)
+    assert projective[2] == indexed[2] > 0.5 * cur.points.shape[0]
+    assert np.allclose(projective[0], indexed[0]) and np.allclose(projective[1], indexed[1])

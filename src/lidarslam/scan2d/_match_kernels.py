@@ -165,6 +165,7 @@ def point_normal_equations(  # pragma: no cover - compiled
     nref = rpts.shape[0]
     gate2 = gate * gate
     use_given = given.shape[0] > 0
+    j0 = 0
     for i in range(pc.shape[0]):
         lx = c * pc[i, 0] - s * pc[i, 1]
         ly = s * pc[i, 0] + c * pc[i, 1]
@@ -176,7 +177,12 @@ def point_normal_equations(  # pragma: no cover - compiled
         else:
             # projective: the reference returns at the nearest bearings; the closest of a few neighbours
             beta = math.atan2(qy, qx)
-            j0 = int(np.searchsorted(bearings, beta))
+            # np.searchsorted(bearings, beta) (the first bearing >= beta), walked from the previous point's:
+            # the current returns come in bearing order too, so the walk is a step or two
+            while j0 < nref and bearings[j0] < beta:
+                j0 += 1
+            while j0 > 0 and bearings[j0 - 1] >= beta:
+                j0 -= 1
             j = -1
             best = np.inf
             for jj in range(max(j0 - window, 0), min(j0 + window, nref)):
@@ -197,16 +203,16 @@ def point_normal_equations(  # pragma: no cover - compiled
         r = dx * nx + dy * ny
         var = sc2[i] + sr2[j]
         w = 1.0 / (var * (1.0 + r * r * inv_k2 / var))
-        j0, j1, j2 = nx, ny, ny * lx - nx * ly
-        g[0] += w * j0 * r
-        g[1] += w * j1 * r
-        g[2] += w * j2 * r
-        H[0, 0] += w * j0 * j0
-        H[0, 1] += w * j0 * j1
-        H[0, 2] += w * j0 * j2
-        H[1, 1] += w * j1 * j1
-        H[1, 2] += w * j1 * j2
-        H[2, 2] += w * j2 * j2
+        ja, jb, jc = nx, ny, ny * lx - nx * ly
+        g[0] += w * ja * r
+        g[1] += w * jb * r
+        g[2] += w * jc * r
+        H[0, 0] += w * ja * ja
+        H[0, 1] += w * ja * jb
+        H[0, 2] += w * ja * jc
+        H[1, 1] += w * jb * jb
+        H[1, 2] += w * jb * jc
+        H[2, 2] += w * jc * jc
         matched += 1
         sum_r2 += r * r
         sum_wr2 += w * r * r
