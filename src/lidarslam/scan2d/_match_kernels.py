@@ -550,3 +550,32 @@ def match_summary(  # pragma: no cover - compiled
     cov = np.empty((3, 3))
     cov[:, :] = np.linalg.pinv(H) * sigma2 + 1e6 * np.outer(weak, weak) if degenerate else np.linalg.inv(H) * sigma2
     return mref, mcur, res, nl, nc, matched_w, total_w, cov, ratio, weak, degenerate
+
+
+@_jit
+def compose(  # pragma: no cover - compiled
+    ax: float, ay: float, ath: float, bx: float, by: float, bth: float
+) -> tuple[float, float, float]:
+    """``SE2(a) @ SE2(b)`` as :class:`lidarslam.geometry.SE2` computes it (theta wrapped)."""
+    c, s = math.cos(ath), math.sin(ath)
+    return ax + c * bx - s * by, ay + s * bx + c * by, wrap_angle(ath + bth)
+
+
+@_jit
+def grid_inlier_fractions(  # pragma: no cover - compiled
+    pc: FloatArray, nc: FloatArray, sc2: FloatArray, rpts: FloatArray, rn: FloatArray, sr2: FloatArray,
+    bearings: FloatArray, origin_inv: FloatArray, base: FloatArray, offsets: FloatArray, gate: float,
+    inv_k2: float, min_cos: float, window: int,
+) -> FloatArray:
+    """Fraction of the current returns within ``gate`` of a reference return of agreeing normal (projective
+    association, :func:`point_normal_equations`) at each pose ``base @ offsets[k]`` (K, 3) of the reference
+    frame, whose sensor sits at ``origin_inv``'s inverse: ``point_refine.InlierScorer`` over a grid."""
+    no_index = np.zeros(0, dtype=np.intp)
+    out = np.empty(offsets.shape[0])
+    for k in range(offsets.shape[0]):
+        tx, ty, tth = compose(base[0], base[1], base[2], offsets[k, 0], offsets[k, 1], wrap_angle(offsets[k, 2]))
+        sx, sy, sth = compose(origin_inv[0], origin_inv[1], origin_inv[2], tx, ty, tth)
+        matched = point_normal_equations(
+            pc, nc, sc2, rpts, rn, sr2, bearings, no_index, sx, sy, sth, gate, inv_k2, min_cos, window)[2]
+        out[k] = matched / pc.shape[0]
+    return out

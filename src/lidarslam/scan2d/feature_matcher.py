@@ -423,9 +423,9 @@ def _fallback(
             cur.point_sigma, cfg.fallback_gate_m, replace(rcfg, max_points=cfg.fallback_grid_points),
         )
         h, step = cfg.fallback_grid_m, math.radians(cfg.fallback_grid_deg)
-        grid = [T_init @ SE2(dx, dy, k * step) for dx in (-h, 0.0, h) for dy in (-h, 0.0, h) for k in range(-4, 5)]
-        scores = np.array([coarse(T) for T in grid])
-        starts += [grid[k] for k in np.argsort(-scores)[: cfg.fallback_grid_starts]]
+        offsets = [(dx, dy, k * step) for dx in (-h, 0.0, h) for dy in (-h, 0.0, h) for k in range(-4, 5)]
+        scores = coarse.grid(T_init, np.array(offsets))
+        starts += [T_init @ SE2(*offsets[k]) for k in np.argsort(-scores)[: cfg.fallback_grid_starts]]
     for k, T0 in enumerate(starts):
         cand = solve(T0)
         s = support(cand[0])
@@ -551,3 +551,6 @@ def warm_up() -> None:
     ranges = np.minimum(3.0 / np.maximum(np.abs(np.cos(angles)), 1e-3), 2.0 / np.maximum(np.abs(np.sin(angles)), 1e-3))
     scan = LaserScan(ranges=ranges, angles=angles)
     match_scans_features(scan, scan, SE2(0.02, -0.01, 0.01))
+    # the final consistency check's kernels too (forced)
+    forced = FeatureMatcherConfig(fallback_below=1.01, confident_overlap=1.01)
+    match_scans_features(scan, scan, SE2(0.02, -0.01, 0.01), forced)

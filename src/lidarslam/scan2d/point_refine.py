@@ -10,7 +10,6 @@ association is projective (Diosi & Kleeman's polar matching: the reference retur
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -215,34 +214,62 @@ def inlier_scorer(
     cur_sigma: FloatArray,
     gate_m: float,
     config: RefineConfig | None = None,
-) -> Callable[[SE2], float]:
+) -> InlierScorer:
     """:func:`inlier_fraction` as a function of the pose, the arrays prepared once (for scoring many poses)."""
-    cfg = config or RefineConfig()
-    if ref_points.shape[0] < 3 or cur_points.shape[0] < 3:
-        return lambda T: 0.0
-    stride = max(1, math.ceil(cur_points.shape[0] / cfg.max_points))
-    pc = np.ascontiguousarray(cur_points[::stride])
-    O_inv = ref_origin.inverse()
-    rpts, rn = ref_points, ref_normals
-    if ref_origin != SE2.identity():
-        # into the reference sensor's frame, where bearings index the returns
-        c0, s0 = math.cos(O_inv.theta), math.sin(O_inv.theta)
-        rpts, rn = O_inv.apply(ref_points), ref_normals @ np.array([[c0, s0], [-s0, c0]])
-    floor2 = cfg.sigma_floor_m**2
-    nc = np.ascontiguousarray(cur_normals[::stride])
-    sc2 = np.ascontiguousarray(cur_sigma[::stride] ** 2 + floor2)
-    rpts, rn = np.ascontiguousarray(rpts), np.ascontiguousarray(rn)
-    sr2 = np.ascontiguousarray(ref_sigma**2 + floor2)
-    bearings = np.ascontiguousarray(ref_bearings)
-    no_index = np.zeros(0, dtype=np.intp)
-    inv_k2 = 1.0 / (cfg.kernel_sigma * cfg.kernel_sigma)
+    return InlierScorer(
+        ref_points, ref_normals, ref_bearings, ref_sigma, ref_origin, cur_points, cur_normals, cur_sigma, gate_m,
+        config or RefineConfig(),
+    )
 
-    def score(T_ref_cur: SE2) -> float:
-        T = O_inv @ T_ref_cur
+
+class InlierScorer:
+    """:func:`inlier_fraction` of any pose (``scorer(T_ref_cur)``) or of a grid of them
+    (:meth:`grid`), with the arrays prepared once. Built by :func:`inlier_scorer`."""
+
+    def __init__(
+        self, ref_points: FloatArray, ref_normals: FloatArray, ref_bearings: FloatArray, ref_sigma: FloatArray,
+        ref_origin: SE2, cur_points: FloatArray, cur_normals: FloatArray, cur_sigma: FloatArray, gate_m: float,
+        cfg: RefineConfig,
+    ) -> None:
+        self.empty = ref_points.shape[0] < 3 or cur_points.shape[0] < 3
+        if self.empty:
+            return
+        stride = max(1, math.ceil(cur_points.shape[0] / cfg.max_points))
+        self.pc = np.ascontiguousarray(cur_points[::stride])
+        self.O_inv = O_inv = ref_origin.inverse()
+        rpts, rn = ref_points, ref_normals
+        if ref_origin != SE2.identity():
+            # into the reference sensor's frame, where bearings index the returns
+            c0, s0 = math.cos(O_inv.theta), math.sin(O_inv.theta)
+            rpts, rn = O_inv.apply(ref_points), ref_normals @ np.array([[c0, s0], [-s0, c0]])
+        floor2 = cfg.sigma_floor_m**2
+        self.nc = np.ascontiguousarray(cur_normals[::stride])
+        self.sc2 = np.ascontiguousarray(cur_sigma[::stride] ** 2 + floor2)
+        self.rpts, self.rn = np.ascontiguousarray(rpts), np.ascontiguousarray(rn)
+        self.sr2 = np.ascontiguousarray(ref_sigma**2 + floor2)
+        self.bearings = np.ascontiguousarray(ref_bearings)
+        self.no_index = np.zeros(0, dtype=np.intp)
+        self.inv_k2 = 1.0 / (cfg.kernel_sigma * cfg.kernel_sigma)
+        self.gate_m, self.min_cos, self.window = gate_m, cfg.min_normal_cos, cfg.window
+
+    def __call__(self, T_ref_cur: SE2) -> float:
+        if self.empty:
+            return 0.0
+        T = self.O_inv @ T_ref_cur
         matched = kernels.point_normal_equations(
-            pc, nc, sc2, rpts, rn, sr2, bearings, no_index, T.x, T.y, T.theta, gate_m, inv_k2, cfg.min_normal_cos,
-            cfg.window,
+            self.pc, self.nc, self.sc2, self.rpts, self.rn, self.sr2, self.bearings, self.no_index, T.x, T.y,
+            T.theta, self.gate_m, self.inv_k2, self.min_cos, self.window,
         )[2]
-        return matched / pc.shape[0]
+        return float(matched / self.pc.shape[0])
 
-    return score
+    def grid(self, base: SE2, offsets: FloatArray) -> FloatArray:
+        """(K,) the scores of the poses ``base @ SE2(*offsets[k])``, offsets (K, 3) (x m, y m, theta rad), in
+        one compiled call (:func:`_match_kernels.grid_inlier_fractions`)."""
+        if self.empty:
+            return np.zeros(offsets.shape[0])
+        Oi = self.O_inv
+        return kernels.grid_inlier_fractions(
+            self.pc, self.nc, self.sc2, self.rpts, self.rn, self.sr2, self.bearings, np.array([Oi.x, Oi.y, Oi.theta]),
+            np.array([base.x, base.y, base.theta]), np.ascontiguousarray(offsets, dtype=np.float64), self.gate_m,
+            self.inv_k2, self.min_cos, self.window,
+        )
