@@ -309,3 +309,21 @@ def test_projective_association_matches_a_searchsorted_definition() -> None:
     indexed = kernels.point_normal_equations(*args, np.zeros(0), given, *tail)
     assert projective[2] == indexed[2] > 0.5 * cur.points.shape[0]
     assert np.allclose(projective[0], indexed[0]) and np.allclose(projective[1], indexed[1])
+
+
+def test_grid_scores_equal_one_pose_at_a_time() -> None:
+    from lidarslam.scan2d.point_refine import inlier_scorer
+
+    rng = np.random.default_rng(13)
+    a, b = (simulate_scan(OFFICE, sensors.SICK_LMS, p, rng) for p in PATH[2:4])
+    assert a.pose is not None and b.pose is not None
+    M = SE2(1.0, 2.0, -0.4)
+    fa, fb = extract_features(a).transformed(M), extract_features(b)
+    assert fa.origin is not None
+    scorer = inlier_scorer(fa.points, fa.normals, fa.bearings, fa.point_sigma, fa.origin, fb.points, fb.normals,
+                           fb.point_sigma, 0.1)  # fmt: skip
+    base = M @ a.pose.inverse() @ b.pose
+    offsets = rng.uniform(-0.2, 0.2, (20, 3))
+    one_by_one = [scorer(base @ SE2(*o)) for o in offsets]
+    assert np.array_equal(scorer.grid(base, offsets), one_by_one)
+    assert max(one_by_one) > 0.3
