@@ -81,6 +81,16 @@ class FeatureMatcherConfig:
     fallback_grid_deg: float = 1.5
     fallback_grid_starts: int = 2
     fallback_grid_points: int = 120
+    # a fallback answer farther than ``fallback_far_m`` from the first one must be supported by
+    # ``fallback_far_gain`` times as many returns (in a low-overlap scene a far basin can gather a few more
+    # inliers by chance)
+    fallback_far_m: float = 0.25
+    fallback_far_gain: float = 1.25
+    # second opinion (single-scan references): when the feature stage moved the pose more than
+    # ``second_opinion_m`` or ``second_opinion_deg`` from the initial guess, the point stage also runs from
+    # the guess itself and the pose more returns support is kept (lines can slide along a corridor-like scene)
+    second_opinion_m: float = 0.2
+    second_opinion_deg: float = 6.0
 
 
 #: the defaults, built once (a config is a few nested dataclasses: not free per match)
@@ -267,6 +277,8 @@ def match_features(
     solve = (_compiled_solver if single_scan else _python_solver)(ref, cur, radius, have_features, cfg, counts)
 
     T_est, assoc, it, converged, refined = solve(T)
+    if single_scan and refined is not None and _moved_far(T, T_est, cfg.second_opinion_m, cfg.second_opinion_deg):
+        T_est, refined = _second_opinion(ref, cur, T, refined, radius, cfg, counts)
     # a refinement most returns agreed with needs no second opinion
     doubtful = refined is None or refined.matched < cfg.confident_overlap * refined.used
     if doubtful and cfg.fallback_turns_deg and single_scan:
@@ -426,14 +438,46 @@ def _fallback(
         offsets = [(dx, dy, k * step) for dx in (-h, 0.0, h) for dy in (-h, 0.0, h) for k in range(-4, 5)]
         scores = coarse.grid(T_init, np.array(offsets))
         starts += [T_init @ SE2(*offsets[k]) for k in np.argsort(-scores)[: cfg.fallback_grid_starts]]
+    first_s = best_s
     for k, T0 in enumerate(starts):
         cand = solve(T0)
         s = support(cand[0])
-        if s > best_s:
+        far = _moved_far(first[0], cand[0], cfg.fallback_far_m, 180.0)
+        if s > best_s and (not far or s >= cfg.fallback_far_gain * first_s):
             best, best_s = cand, s
             counts["fallback_start"] = k
     counts["support"] = best_s
     return best
+
+
+def _moved_far(T_a: SE2, T_b: SE2, max_m: float, max_deg: float) -> bool:
+    d = T_a.inverse() @ T_b
+    return math.hypot(d.x, d.y) > max_m or abs(math.degrees(d.theta)) > max_deg
+
+
+def _second_opinion(
+    ref: FeatureSet, cur: FeatureSet, T_init: SE2, refined: RefineResult, radius: float,
+    cfg: FeatureMatcherConfig, counts: dict[str, object],
+) -> tuple[SE2, RefineResult]:
+    """The point stage from the initial guess itself, against the feature answer ``refined`` that moved far
+    from it: the pose more returns support (within ``fallback_gate_m``) is kept. A few lines of a
+    corridor-like scene can slide the features 0.2-0.6 m along it where the returns, started at the guess,
+    stay (csail 161->162, orebro 123->124)."""
+    rcfg = cfg.refine or RefineConfig()
+    other = refine_points(
+        ref.points, ref.normals, ref.bearings, ref.point_sigma, ref.origin, cur.points, cur.normals,
+        cur.point_sigma, T_init, radius, cfg.damping, rcfg,
+    )
+    if other is None or ref.origin is None:
+        return refined.T_ref_cur, refined
+    support = inlier_scorer(
+        ref.points, ref.normals, ref.bearings, ref.point_sigma, ref.origin, cur.points, cur.normals,
+        cur.point_sigma, cfg.fallback_gate_m, rcfg,
+    )
+    if support(other.T_ref_cur) > support(refined.T_ref_cur):
+        counts["refined_from"] = "initial guess (second opinion)"
+        return other.T_ref_cur, other
+    return refined.T_ref_cur, refined
 
 
 def _refine_best(
