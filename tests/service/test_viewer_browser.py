@@ -135,14 +135,14 @@ def test_viewer_says_when_three_is_missing(tmp_path: Path) -> None:
 class DevTools:
     """A headless Chromium driven through the DevTools protocol (websocket), for pages that must update live."""
 
-    def __init__(self, url: str, tmp_path: Path) -> None:
+    def __init__(self, url: str, tmp_path: Path, *extra: str) -> None:
         import json
         import urllib.request
 
         from websockets.sync.client import connect
 
         profile = tmp_path / "cdp-profile"
-        cmd = chromium_command(profile, "--remote-debugging-port=0", url)
+        cmd = chromium_command(profile, *extra, "--remote-debugging-port=0", url)
         self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         port_file = profile / "DevToolsActivePort"
         deadline = time.monotonic() + 30
@@ -203,13 +203,22 @@ def test_viewer_updates_live_without_reload(live_server: object, tmp_path: Path)
                 "window.lidarslamViewer && lidarslamViewer.poses.length === 5 && lidarslamViewer.drawn"
             )
             first_points = browser.evaluate("lidarslamViewer.mapPoints")
+            first_cells = browser.evaluate("lidarslamViewer.gridCells")
+            first_deltas = browser.evaluate("lidarslamViewer.deltas")
+            assert first_points > 0 and first_cells > 0
             browser.evaluate("window.loadedOnce = true")  # gone if the page reloads
             for i, scan in enumerate(scans[5:], start=5):
                 client.upload_scan(sid, i, scan.ranges, scan.stamp, odom=tuple(scan.odom.as_vector()))
+                if i == 15:  # the map grows while frames arrive, not only at the end
+                    browser.wait_for(f"lidarslamViewer.mapSeq >= 10 && lidarslamViewer.mapPoints > {first_points}")
             browser.wait_for(f"lidarslamViewer.poses.length === {len(scans)}")
             browser.wait_for(f"lidarslamViewer.mapSeq === {len(scans) - 1}")
-            browser.wait_for(f"lidarslamViewer.mapPoints > {first_points}")
+            assert browser.evaluate("lidarslamViewer.deltas") > first_deltas
+            assert browser.evaluate("lidarslamViewer.gridCells") > first_cells
             assert browser.evaluate("window.loadedOnce") is True
+            # Appended from the event stream: the page never downloads the map files.
+            downloads = "performance.getEntriesByType('resource').filter(e => /map\\.(ply|png|yaml)/.test(e.name))"
+            assert browser.evaluate(downloads + ".length") == 0
             shot = browser.call("Page.captureScreenshot", format="png")
         finally:
             browser.close()
@@ -218,3 +227,35 @@ def test_viewer_updates_live_without_reload(live_server: object, tmp_path: Path)
     blue = ((area[:, :, 2] > 200) & (area[:, :, 0] < 120)).sum()  # map points
     red = ((area[:, :, 0] > 200) & (area[:, :, 1] < 120)).sum()  # the path
     assert blue > 200 and red > 10
+
+
+@pytest.mark.browser
+@pytest.mark.skipif(CHROMIUM is None, reason="chromium is not installed (apt-get install chromium)")
+def test_3d_viewer_grows_live(live_server: object, tmp_path: Path) -> None:
+    pytest.importorskip("lidarslam.depth3d.mapper", reason="the 3D mapper is not in this tree yet")
+    from lidarslam.service.settings import find_node_modules
+    from lidarslam.sim.depth_camera import synthetic_frames
+
+    if find_node_modules() is None:
+        pytest.skip("node_modules/three is absent: run npm install at the repository root")
+    url = live_server.url  # type: ignore[attr-defined]
+    frames = synthetic_frames(10, shape=(48, 64), rate_hz=10.0)
+    K = frames[0].K
+    with ServiceClient(url) as client:
+        sid = client.create_session(
+            "depth", width=64, height=48, intrinsics={"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2]}
+        )
+        for f in frames[:3]:
+            client.upload_depth(sid, f.index, np.nan_to_num(f.depth, nan=0.0), f.stamp)
+        client.wait_processed(sid, 3, timeout_s=60)
+        browser = DevTools(f"{url}/view/{sid}#token={client.token}", tmp_path, *WEBGL_FLAGS)
+        try:
+            browser.wait_for("window.lidarslamViewer && lidarslamViewer.mapSeq === 2 && lidarslamViewer.drawn")
+            first = browser.evaluate("lidarslamViewer.mapPoints")
+            for f in frames[3:]:
+                client.upload_depth(sid, f.index, np.nan_to_num(f.depth, nan=0.0), f.stamp)
+            browser.wait_for(f"lidarslamViewer.mapSeq === {len(frames) - 1}", timeout_s=60)
+            browser.wait_for(f"lidarslamViewer.mapPoints > {first}")
+            assert browser.evaluate("lidarslamViewer.poses.length") == len(frames)
+        finally:
+            browser.close()

@@ -51,6 +51,7 @@ log = logging.getLogger("lidarslam.service")
 SESSION_ID = re.compile(r"^[0-9a-f]{32}$")
 RETRY_AFTER_S = 2
 SESSION_CACHE_S = 1.0
+EVENT_POLL_S = 0.03  # an idle event stream looks for new results this often (part of the live map's age)
 
 
 class TTLCache:
@@ -489,14 +490,23 @@ def create_app(settings: Settings | None = None, *, db: Database | None = None) 
         add_artefact_route(app, artefact, authorize, limit_requests, artefacts)
 
     @app.get("/api/v1/sessions/{sid}/events", tags=["results"])
-    async def events(sid: str, request: Request, after: int = -1, max_s: float = 0.0) -> StreamingResponse:
-        """Server-sent events: ``pose`` (seq, stamp, pose or error), ``map`` (a new checkpoint), ``status``."""
+    async def events(
+        sid: str,
+        request: Request,
+        after: int = -1,
+        max_s: float = 0.0,
+        map_after: int | None = None,
+        follow: bool = True,
+    ) -> StreamingResponse:
+        """Server-sent events: ``status``, ``pose`` (seq, stamp, pose or error), ``mapdelta`` (the live map's
+        change), ``map`` (a new checkpoint), ``deleted``."""
         await authorize(request, sid)
         last_event = request.headers.get("last-event-id")
         if last_event is not None and last_event.isdigit():
             after = int(last_event)
         after = max(-1, min(after, 2**31 - 1))
-        stream = event_stream(db, sid, request, after, max_s)
+        map_after = after if map_after is None else max(-1, min(map_after, 2**31 - 1))
+        stream = event_stream(db, sid, request, after, max_s, map_after=map_after, follow=follow)
         return StreamingResponse(
             stream,
             media_type="text/event-stream",
@@ -539,8 +549,19 @@ def add_artefact_route(
 
 
 async def event_stream(
-    db: Database, sid: str, request: Request, after: int, max_s: float
+    db: Database,
+    sid: str,
+    request: Request,
+    after: int,
+    max_s: float,
+    *,
+    map_after: int,
+    follow: bool = True,
 ) -> AsyncIterator[bytes]:
+    """``status`` once, then as they are committed: ``pose`` per frame after ``after``, ``mapdelta`` per commit
+    group after ``map_after`` (the live map's change, see :mod:`lidarslam.service.live_map`), ``map`` per new
+    checkpoint (downloads changed). ``follow=False`` ends the stream once everything committed so far was sent
+    (a client's catch-up request)."""
     start = time.monotonic()
     last_ckpt: int | None = None
     last_beat = last_check = start
@@ -552,8 +573,7 @@ async def event_stream(
         if max_s > 0 and time.monotonic() - start > max_s:
             return
         try:
-            rows = await run_in_threadpool(store.poses_after, db, sid, after, 500)
-            ckpt = await run_in_threadpool(store.checkpoint_seq, db, sid)
+            rows, deltas, ckpt = await run_in_threadpool(_poll_events, db, sid, after, map_after)
         except (OperationalError, DBAPIError):
             yield b": database unavailable, retrying\n\n"
             await asyncio.sleep(1.0)
@@ -561,19 +581,35 @@ async def event_stream(
         for row in rows:
             after = row["seq"]
             yield sse("pose", json.dumps(row), event_id=row["seq"])
+        for seq, body in deltas:
+            map_after = seq
+            yield b"event: mapdelta\ndata: " + body + b"\n\n"
         if ckpt is not None and ckpt != last_ckpt:
             last_ckpt = ckpt
             yield sse("map", json.dumps({"checkpoint_seq": ckpt}))
         if time.monotonic() - last_beat > 10:
             last_beat = time.monotonic()
             yield b": keep-alive\n\n"
-        if not rows:
+        if not rows and not deltas:
+            if not follow:
+                return
             if time.monotonic() - last_check > 2.0:
                 last_check = time.monotonic()
                 if await run_in_threadpool(store.get_session, db, sid) is None:
                     yield sse("deleted", json.dumps({"id": sid}))
                     return
-            await asyncio.sleep(0.1)
+            await asyncio.sleep(EVENT_POLL_S)
+
+
+def _poll_events(
+    db: Database, sid: str, after: int, map_after: int
+) -> tuple[list[dict[str, Any]], list[tuple[int, bytes]], int | None]:
+    """One poll of the event stream (one thread hop): poses, live map deltas, the checkpoint seq."""
+    return (
+        store.poses_after(db, sid, after, 500),
+        store.map_updates_after(db, sid, map_after, 50),
+        store.checkpoint_seq(db, sid),
+    )
 
 
 def sse(event: str, data: str, event_id: int | None = None) -> bytes:

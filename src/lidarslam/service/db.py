@@ -18,6 +18,7 @@ from lidarslam.errors import ServiceError
 MIGRATIONS_DIR = Path(__file__).resolve().parent / "migrations"
 _MIGRATE_LOCK_KEY = 0x6C6964617253  # "lidarS": PostgreSQL advisory lock serialising concurrent start-ups
 _migrate_lock = threading.Lock()
+NEWEST_TABLE = "map_updates"  # created by the newest migration: present means migrated
 
 
 class Database:
@@ -86,7 +87,7 @@ class Database:
     def schema_ready(self) -> bool:
         try:
             with self.engine.connect() as conn:
-                return bool(inspect(conn).has_table("leases"))
+                return bool(inspect(conn).has_table(NEWEST_TABLE))
         except (OperationalError, DBAPIError):
             return False
 

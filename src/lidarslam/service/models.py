@@ -4,6 +4,8 @@
 - ``frames``: every acknowledged upload, unique on (session_id, seq): a re-sent frame is never stored twice.
 - ``poses``: one row per processed frame (the pose, or the error that frame raised), unique on (session_id, seq).
 - ``checkpoints``: the pickled pipeline after frame ``seq``; written in the same transaction as that frame's pose.
+- ``map_updates``: the live map's delta of one commit group of frames ``first_seq .. seq`` (JSON, see
+  :mod:`lidarslam.service.live_map`), committed with their poses; a ``full`` row replaces every older one.
 - ``leases``: which worker owns a session until when; claimed with ``FOR UPDATE SKIP LOCKED`` (PostgreSQL) or a
   conditional UPDATE (SQLite).
 """
@@ -84,6 +86,19 @@ class CheckpointRow(Base):
     )
     seq: Mapped[int] = mapped_column(Integer)
     state: Mapped[bytes] = mapped_column(LargeBinary)
+    created_at: Mapped[float] = mapped_column(Float)
+
+
+class MapUpdateRow(Base):
+    __tablename__ = "map_updates"
+
+    session_id: Mapped[str] = mapped_column(
+        String(32), ForeignKey("sessions.id", ondelete="CASCADE"), primary_key=True
+    )
+    seq: Mapped[int] = mapped_column(Integer, primary_key=True)
+    first_seq: Mapped[int] = mapped_column(Integer)
+    full: Mapped[bool] = mapped_column(Boolean, default=False)
+    payload: Mapped[bytes] = mapped_column(LargeBinary)
     created_at: Mapped[float] = mapped_column(Float)
 
 

@@ -25,6 +25,7 @@ from lidarslam.service.codec import (
     decode_depth,
     decode_scan,
 )
+from lidarslam.service.live_map import LiveMapTracker, MapDelta
 
 KINDS = ("lidar2d", "depth")
 SKIP_ENCODING = "skip"
@@ -129,10 +130,35 @@ class SessionPipeline:
                 raise ServiceError(f"unknown session kind {kind!r}")
         except ConfigError as err:
             raise UploadError(f"config: {err}", 422, "config") from err
+        self.live = LiveMapTracker(kind)
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        if "live" not in state:  # a checkpoint from before live maps: the next delta is the whole map
+            self.live = LiveMapTracker(self.kind)
+            core = self.core
+            self.live.recorded = len(core.scan_stamps if self.kind == "lidar2d" else core.stamps)
+            self.live.seqs = list(range(self.live.recorded))
+            self.live.full_due = True
 
     # ---------------------------------------------------------------- frames
-    def add(self, encoding: str, payload: bytes) -> tuple[float, NDArray[np.float64]]:
-        """Feed one stored frame; returns (stamp, (4, 4) pose). Raises LidarSlamError on an unusable frame."""
+    def add(self, encoding: str, payload: bytes, *, seq: int | None = None) -> tuple[float, NDArray[np.float64]]:
+        """Feed one stored frame (its sequence number ``seq``); returns (stamp, (4, 4) pose).
+        Raises LidarSlamError on an unusable frame. What the map gained waits in :meth:`take_map_delta`."""
+        seq = self.frames if seq is None else seq
+        try:
+            stamp, pose = self._add(encoding, payload)
+        except Exception:
+            self.live.after_frame(self.core, seq, None)
+            raise
+        self.live.after_frame(self.core, seq, pose)
+        return stamp, pose
+
+    def take_map_delta(self) -> MapDelta | None:
+        """The map's change since the last call (None when no frame was added since)."""
+        return self.live.take(self.core)
+
+    def _add(self, encoding: str, payload: bytes) -> tuple[float, NDArray[np.float64]]:
         if encoding == SKIP_ENCODING:  # the client declared this seq lost: nothing reaches the pipeline
             raise ServiceError("skipped: the client declared this frame lost")
         self.frames += 1

@@ -19,9 +19,9 @@ from sqlalchemy import delete, func, select, update
 from lidarslam.service.codec import UploadError
 from lidarslam.service.db import Database
 from lidarslam.service.ingest import Ack
-from lidarslam.service.models import CheckpointRow, FrameRow, LeaseRow, PoseRow, SessionRow
+from lidarslam.service.models import CheckpointRow, FrameRow, LeaseRow, MapUpdateRow, PoseRow, SessionRow
 
-SESSION_TABLES = (LeaseRow, CheckpointRow, PoseRow, FrameRow)
+SESSION_TABLES = (LeaseRow, CheckpointRow, MapUpdateRow, PoseRow, FrameRow)
 
 
 def hash_token(token: str) -> str:
@@ -204,6 +204,19 @@ def poses_after(db: Database, sid: str, after: int, limit: int) -> list[dict[str
         {"seq": r.seq, "stamp": r.stamp, "pose": json.loads(r.pose_json) if r.pose_json else None, "error": r.error}
         for r in rows
     ]
+
+
+def map_updates_after(db: Database, sid: str, after: int, limit: int) -> list[tuple[int, bytes]]:
+    """Live map deltas of the frames after ``after``, in order: (seq, JSON body). The first row of a session is
+    a full one or its first delta (older rows are deleted when a full refresh is written)."""
+    with db.read() as s:
+        rows = s.execute(
+            select(MapUpdateRow.seq, MapUpdateRow.payload)
+            .where(MapUpdateRow.session_id == sid, MapUpdateRow.seq > after)
+            .order_by(MapUpdateRow.seq)
+            .limit(limit)
+        ).all()
+    return [(int(r.seq), bytes(r.payload)) for r in rows]
 
 
 def checkpoint_seq(db: Database, sid: str) -> int | None:

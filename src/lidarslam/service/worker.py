@@ -11,7 +11,8 @@ Design (one transaction per processed frame, so a worker killed at any moment le
 3. **Process** frames in sequence order, only the next contiguous one; out-of-order uploads wait for the gap.
    Each result is committed in ONE transaction with: the lease renewal (fenced on ``owner``: a worker that lost its
    lease cannot commit), ``next_seq`` advanced by a conditional UPDATE, the pose row (unique on session+seq), and
-   every ``checkpoint_every`` frames or ``checkpoint_interval_s`` seconds the checkpoint of the pipeline.
+   every ``checkpoint_every`` frames or ``checkpoint_interval_s`` seconds the checkpoint of the pipeline, and the
+   live map's delta of the group (a ``map_updates`` row; a full refresh after a loop closure deletes the older ones).
 4. When the session has no next frame, write a final checkpoint if the last one is older, and release the lease.
 """
 
@@ -29,12 +30,13 @@ import uuid
 from collections import OrderedDict
 from dataclasses import dataclass
 
-from sqlalchemy import and_, insert, select, update
+from sqlalchemy import and_, delete, insert, select, update
 from sqlalchemy.exc import DBAPIError, OperationalError
 
 from lidarslam.errors import LidarSlamError, ServiceError
 from lidarslam.service.db import Database
-from lidarslam.service.models import CheckpointRow, FrameRow, LeaseRow, PoseRow, SessionRow
+from lidarslam.service.live_map import MapDelta
+from lidarslam.service.models import CheckpointRow, FrameRow, LeaseRow, MapUpdateRow, PoseRow, SessionRow
 from lidarslam.service.pipelines import PipelineUnavailableError, SessionPipeline, new_pipeline
 from lidarslam.service.settings import Settings
 
@@ -181,8 +183,9 @@ class Worker:
                     or elapsed >= self.settings.checkpoint_interval_s
                 )
                 t0 = time.monotonic()
+                delta = pipeline.take_map_delta()  # before the pickle: nothing pending goes into a checkpoint
                 state = pickle.dumps(pipeline, protocol=pickle.HIGHEST_PROTOCOL) if due else None
-                self._commit_group(sid, group, state)
+                self._commit_group(sid, group, state, delta)
                 self._cache[sid] = (seq, pipeline)
                 if state is not None:
                     ckpt_seq, last_ckpt_time = seq, time.monotonic()
@@ -250,6 +253,7 @@ class Worker:
                 self._run_frame(pipeline, r.seq, r.encoding, r.payload)
                 self.stats.replayed += 1
                 seq = r.seq + 1
+        pipeline.take_map_delta()  # the replayed frames' map updates were committed with their poses
         return pipeline, ckpt_seq
 
     def _next_frames(self, sid: str, next_seq: int) -> list[tuple[int, float, str, bytes]]:
@@ -271,7 +275,7 @@ class Worker:
         pipeline: SessionPipeline, seq: int, encoding: str, payload: bytes
     ) -> tuple[list[float] | None, str | None]:
         try:
-            _stamp, T = pipeline.add(encoding, payload)
+            _stamp, T = pipeline.add(encoding, payload, seq=seq)
             return [float(v) for v in T.reshape(-1)], None
         except LidarSlamError as err:
             return None, f"frame {seq}: {err}"
@@ -302,8 +306,11 @@ class Worker:
     ) -> None:
         self._commit_group(sid, [(seq, stamp, pose, error)], state)
 
-    def _commit_group(self, sid: str, group: list[Result], state: bytes | None) -> None:
-        """Consecutive results (seq, stamp, pose, error) and optionally the checkpoint after the last, atomically."""
+    def _commit_group(
+        self, sid: str, group: list[Result], state: bytes | None, delta: MapDelta | None = None
+    ) -> None:
+        """Consecutive results (seq, stamp, pose, error), optionally the checkpoint after the last and the live
+        map's delta over the group, atomically."""
         now = time.time()
         first, last = group[0][0], group[-1][0]
         with self.db.session() as s:
@@ -335,6 +342,19 @@ class Worker:
                 for seq, stamp, pose, error in group
             ]
             s.execute(insert(PoseRow), rows)
+            if delta is not None:
+                if delta.full:  # it holds the whole map: older deltas are of no use to any client
+                    s.execute(delete(MapUpdateRow).where(MapUpdateRow.session_id == sid))
+                s.add(
+                    MapUpdateRow(
+                        session_id=sid,
+                        seq=delta.seq,
+                        first_seq=delta.first_seq,
+                        full=delta.full,
+                        payload=delta.to_json(),
+                        created_at=now,
+                    )
+                )
             if state is not None:
                 self._put_checkpoint(s, sid, last, state, now)
 

@@ -1,6 +1,8 @@
 // One session, live: the 2D occupancy grid with the robot's path on a canvas, or the 3D point map with the
-// camera trajectory in three.js (orbit and zoom). Updates come from the server-sent event stream
-// /api/v1/sessions/{id}/events, read with fetch so the bearer token travels in the Authorization header.
+// camera trajectory in three.js (orbit and zoom). Everything comes from the server-sent event stream
+// /api/v1/sessions/{id}/events (read with fetch so the bearer token travels in the Authorization header):
+// `pose` per processed frame, `mapdelta` per commit group with what the map gained (appended here, no download),
+// a `full` mapdelta after a loop closure moved the poses (replaces the map and corrects the path).
 "use strict";
 
 const sid = location.pathname.split("/").filter(Boolean).pop();
@@ -8,7 +10,12 @@ const token = new URLSearchParams(location.hash.replace(/^#/, "")).get("token") 
 const auth = { Authorization: "Bearer " + token };
 const statusEl = document.getElementById("status");
 const mapEl = document.getElementById("map");
-const state = { kind: null, poses: [], mapPoints: 0, mapSeq: -1, drawn: false, errors: 0 };
+// poses: every frame's 16-number pose, in stream order (seqs beside); corrected: seq -> [x, y, z] of the newest
+// full refresh (the loop-closed path); mapSeq: the newest frame the shown map includes.
+const state = {
+  kind: null, poses: [], seqs: [], corrected: new Map(), mapPoints: 0, mapSeq: -1, checkpointSeq: -1,
+  deltas: 0, fulls: 0, gridCells: 0, drawn: false, errors: 0,
+};
 window.lidarslamViewer = state;
 
 function showError(message) {
@@ -25,44 +32,139 @@ async function getJSON(path) {
 }
 
 function updateStatus() {
-  statusEl.textContent = `${state.poses.length} poses · map ${state.mapPoints} points (checkpoint ${state.mapSeq})` +
-    (state.errors ? ` · ${state.errors} frame errors` : "");
+  statusEl.textContent = `${state.poses.length} poses · map ${state.mapPoints} points up to frame ${state.mapSeq}` +
+    ` (${state.deltas} updates, ${state.fulls} full)` + (state.errors ? ` · ${state.errors} frame errors` : "");
 }
 
-// ------------------------------------------------------------------ 2D canvas
-// The point map (map.ply, cheap to render) is fetched on every map update; the occupancy grid (map.png, a
-// full re-render on the server) at most every GRID_EVERY_MS, drawn underneath.
-const GRID_EVERY_MS = 4000;
+function floats(b64) {
+  const bin = atob(b64 || "");
+  const bytes = new Uint8Array(bin.length);
+  for (let i = 0; i < bin.length; i++) bytes[i] = bin.charCodeAt(i);
+  return new Float32Array(bytes.buffer);
+}
 
-async function fetchPly(path) {
-  const res = await fetch(path, { headers: auth });
-  if (!res.ok) return null;
-  const buf = await res.arrayBuffer();
-  const head = new TextDecoder().decode(new Uint8Array(buf, 0, Math.min(buf.byteLength, 512)));
-  const end = head.indexOf("end_header\n") + "end_header\n".length;
-  const count = parseInt(head.match(/element vertex (\d+)/)[1], 10);
-  return new Float32Array(buf.slice(end, end + count * 12));
+// The path: each frame's own pose, or its corrected position from the newest full refresh.
+function pathXYZ() {
+  const out = new Float32Array(state.poses.length * 3);
+  state.poses.forEach((p, i) => {
+    const c = state.corrected.get(state.seqs[i]);
+    out[3 * i] = c ? c[0] : p[3]; out[3 * i + 1] = c ? c[1] : p[7]; out[3 * i + 2] = c ? c[2] : p[11];
+  });
+  return out;
+}
+
+function correctPath(msg) {
+  state.corrected = new Map();
+  const xyz = floats(msg.path);
+  msg.path_seqs.forEach((s, i) => state.corrected.set(s, [xyz[3 * i], xyz[3 * i + 1], xyz[3 * i + 2]]));
+}
+
+// A Float32Array that grows by appending (amortised doubling).
+class Growable {
+  constructor() { this.data = new Float32Array(3 * 4096); this.length = 0; }
+  clear() { this.length = 0; }
+  push(values) {
+    if (this.length + values.length > this.data.length) {
+      const next = new Float32Array(Math.max(2 * this.data.length, this.length + values.length));
+      next.set(this.data.subarray(0, this.length));
+      this.data = next;
+    }
+    this.data.set(values, this.length);
+    this.length += values.length;
+  }
+  view() { return this.data.subarray(0, this.length); }
+}
+
+// ------------------------------------------------------------------ 2D: log-odds grid ray-cast here
+// The same update as lidarslam.slam2d.grid.build_occupancy_grid (free cells along each beam sampled every
+// 0.7 cell, the end cell a hit, both clipped), on an unbounded lattice of TILE x TILE cell tiles.
+const TILE = 128;
+
+class LiveGrid {
+  constructor() { this.tiles = new Map(); this.params = null; this.cells = 0; }
+  clear() { this.tiles = new Map(); this.cells = 0; }
+  tile(tx, ty) {
+    const key = tx + "," + ty;
+    let t = this.tiles.get(key);
+    if (!t) {
+      const canvas = document.createElement("canvas");
+      canvas.width = canvas.height = TILE;
+      const ctx = canvas.getContext("2d");
+      t = { tx, ty, lo: new Float32Array(TILE * TILE), canvas, ctx, img: ctx.createImageData(TILE, TILE), dirty: true };
+      this.tiles.set(key, t);
+    }
+    return t;
+  }
+  add(cx, cy, delta) {
+    const g = this.params;
+    const tx = Math.floor(cx / TILE), ty = Math.floor(cy / TILE);
+    const t = this.tile(tx, ty);
+    const i = (cy - ty * TILE) * TILE + (cx - tx * TILE);
+    if (t.lo[i] === 0) this.cells += 1;
+    t.lo[i] = Math.min(g.log_odds_max, Math.max(g.log_odds_min, t.lo[i] + delta));
+    if (t.lo[i] === 0) this.cells -= 1;
+    t.dirty = true;
+  }
+  castScan(origin, ends) {
+    const res = this.params.resolution_m;
+    const key = (cx, cy) => (cx + 1048576) * 2097152 + (cy + 1048576);
+    const free = new Set(), hit = new Set();
+    const [ox, oy] = origin;
+    for (let k = 0; k < ends.length; k += 2) {
+      const vx = ends[k] - ox, vy = ends[k + 1] - oy;
+      const steps = Math.max(Math.ceil(Math.hypot(vx, vy) / (0.7 * res)), 1);
+      for (let s = 0; s < steps; s++) {
+        const t = s / steps;
+        free.add(key(Math.floor((ox + vx * t) / res), Math.floor((oy + vy * t) / res)));
+      }
+      hit.add(key(Math.floor(ends[k] / res), Math.floor(ends[k + 1] / res)));
+    }
+    const apply = (k, delta) => this.add(Math.floor(k / 2097152) - 1048576, (k % 2097152) - 1048576, delta);
+    for (const k of free) if (!hit.has(k)) apply(k, this.params.log_odds_miss);
+    for (const k of hit) apply(k, this.params.log_odds_hit);
+  }
+  bounds() {
+    if (!this.tiles.size || !this.params) return null;
+    const s = TILE * this.params.resolution_m;
+    let x0 = Infinity, y0 = Infinity, x1 = -Infinity, y1 = -Infinity;
+    for (const t of this.tiles.values()) {
+      x0 = Math.min(x0, t.tx * s); y0 = Math.min(y0, t.ty * s); x1 = Math.max(x1, (t.tx + 1) * s); y1 = Math.max(y1, (t.ty + 1) * s);
+    }
+    return { x0, y0, x1, y1 };
+  }
+  // map_server colours: occupied black, free white, observed but uncertain grey; unobserved stays transparent.
+  paint(t) {
+    const d = t.img.data;
+    for (let row = 0; row < TILE; row++) {
+      for (let col = 0; col < TILE; col++) {
+        const lo = t.lo[row * TILE + col];
+        const o = 4 * ((TILE - 1 - row) * TILE + col); // image row 0 is the tile's top (largest y)
+        if (lo === 0) { d[o + 3] = 0; continue; }
+        const p = 1 / (1 + Math.exp(-lo));
+        const v = p >= 0.65 ? 0 : p <= 0.196 ? 254 : 205;
+        d[o] = d[o + 1] = d[o + 2] = v; d[o + 3] = 255;
+      }
+    }
+    t.ctx.putImageData(t.img, 0, 0);
+    t.dirty = false;
+  }
 }
 
 function make2D() {
   const canvas = document.createElement("canvas");
   mapEl.appendChild(canvas);
   const ctx = canvas.getContext("2d");
-  let grid = null; // {img, res, ox, oy, w, h}
-  let points = null; // Float32Array x, y, z
-  let gridAt = -Infinity;
-  function resize() {
-    canvas.width = mapEl.clientWidth;
-    canvas.height = mapEl.clientHeight;
-  }
+  const grid = new LiveGrid();
+  const points = new Growable(); // x, y, z
+  function resize() { canvas.width = mapEl.clientWidth; canvas.height = mapEl.clientHeight; }
   window.addEventListener("resize", () => { resize(); draw(); });
   resize();
-  function bounds() {
-    if (grid) return { x0: grid.ox, y0: grid.oy, x1: grid.ox + grid.w * grid.res, y1: grid.oy + grid.h * grid.res };
+  function bounds(path) {
     let x0 = Infinity, y0 = Infinity, x1 = -Infinity, y1 = -Infinity;
     const add = (x, y) => { x0 = Math.min(x0, x); y0 = Math.min(y0, y); x1 = Math.max(x1, x); y1 = Math.max(y1, y); };
-    if (points) for (let i = 0; i < points.length; i += 3) add(points[i], points[i + 1]);
-    for (const p of state.poses) add(p[3], p[7]);
+    const pts = points.view();
+    for (let i = 0; i < pts.length; i += 3) add(pts[i], pts[i + 1]);
+    for (let i = 0; i < path.length; i += 3) add(path[i], path[i + 1]);
     if (!isFinite(x0)) return null;
     const m = 0.5;
     return { x0: x0 - m, y0: y0 - m, x1: x1 + m, y1: y1 + m };
@@ -70,43 +172,40 @@ function make2D() {
   function draw() {
     ctx.fillStyle = "#111";
     ctx.fillRect(0, 0, canvas.width, canvas.height);
-    const b = bounds();
+    const path = pathXYZ();
+    const b = bounds(path);
     if (!b) return;
     const s = Math.min(canvas.width / (b.x1 - b.x0), canvas.height / (b.y1 - b.y0));
     const ox = (canvas.width - (b.x1 - b.x0) * s) / 2, oy = (canvas.height - (b.y1 - b.y0) * s) / 2;
     const px = (x) => ox + (x - b.x0) * s;
     const py = (y) => oy + (b.y1 - y) * s;
-    if (grid) {
+    if (grid.params) {
+      const size = TILE * grid.params.resolution_m;
       ctx.imageSmoothingEnabled = false;
-      ctx.drawImage(grid.img, px(b.x0), py(b.y1), (b.x1 - b.x0) * s, (b.y1 - b.y0) * s);
+      for (const t of grid.tiles.values()) {
+        if (t.dirty) grid.paint(t);
+        ctx.drawImage(t.canvas, px(t.tx * size), py((t.ty + 1) * size), size * s, size * s);
+      }
     }
-    if (points) {
-      ctx.fillStyle = "#39f";
-      for (let i = 0; i < points.length; i += 3) ctx.fillRect(px(points[i]) - 1, py(points[i + 1]) - 1, 2, 2);
-    }
+    const pts = points.view();
+    ctx.fillStyle = "#39f";
+    for (let i = 0; i < pts.length; i += 3) ctx.fillRect(px(pts[i]) - 1, py(pts[i + 1]) - 1, 2, 2);
     ctx.strokeStyle = "#f43";
     ctx.lineWidth = 2;
     ctx.beginPath();
-    state.poses.forEach((p, i) => (i ? ctx.lineTo(px(p[3]), py(p[7])) : ctx.moveTo(px(p[3]), py(p[7]))));
+    for (let i = 0; i < path.length; i += 3) (i ? ctx.lineTo(px(path[i]), py(path[i + 1])) : ctx.moveTo(px(path[i]), py(path[i + 1])));
     ctx.stroke();
+    state.drawn = state.mapSeq >= 0;
   }
-  async function loadGrid() {
-    gridAt = performance.now();
-    const yaml = await (await fetch(`/api/v1/sessions/${sid}/map.yaml`, { headers: auth })).text();
-    const field = (k) => yaml.match(new RegExp("^" + k + ":\\s*(.+)$", "m"))[1];
-    const origin = JSON.parse(field("origin"));
-    const res = await fetch(`/api/v1/sessions/${sid}/map.png`, { headers: auth });
-    if (!res.ok) return;
-    const img = await createImageBitmap(await res.blob());
-    grid = { img, res: parseFloat(field("resolution")), ox: origin[0], oy: origin[1], w: img.width, h: img.height };
+  function applyDelta(msg) {
+    if (msg.full) { points.clear(); grid.clear(); }
+    if (msg.grid) grid.params = msg.grid;
+    points.push(floats(msg.points));
+    for (const scan of msg.scans || []) grid.castScan(scan.origin, floats(scan.ends));
+    state.mapPoints = points.length / 3;
+    state.gridCells = grid.cells;
   }
-  async function loadMap() {
-    const pts = await fetchPly(`/api/v1/sessions/${sid}/map.ply`);
-    if (pts) { points = pts; state.mapPoints = pts.length / 3; state.drawn = true; }
-    draw();
-    if (performance.now() - gridAt > GRID_EVERY_MS) { await loadGrid(); draw(); }
-  }
-  return { loadMap, draw };
+  return { applyDelta, draw };
 }
 
 // ------------------------------------------------------------------ 3D three.js
@@ -128,8 +227,12 @@ async function make3D() {
   camera.position.set(0, -3, -3);
   camera.up.set(0, -1, 0); // OpenCV camera axes: y down
   const controls = new OrbitControls(camera, renderer.domElement);
+  const cloud = new Growable();
+  let uploaded = null; // the Float32Array the GPU buffer was made from (replaced when the cloud outgrows it)
   const points = new THREE.Points(new THREE.BufferGeometry(), new THREE.PointsMaterial({ size: 0.02, color: 0x66ccff }));
+  points.frustumCulled = false; // the cloud grows: no bounding sphere to keep up to date
   const path = new THREE.Line(new THREE.BufferGeometry(), new THREE.LineBasicMaterial({ color: 0xff4433 }));
+  path.frustumCulled = false;
   scene.add(points, path, new THREE.AxesHelper(0.3));
   let fitted = false;
   function render() { renderer.render(scene, camera); }
@@ -140,90 +243,103 @@ async function make3D() {
     renderer.setSize(mapEl.clientWidth, mapEl.clientHeight);
     render();
   });
+  function fit() {
+    const geo = new THREE.BufferGeometry();
+    geo.setAttribute("position", new THREE.BufferAttribute(cloud.view(), 3));
+    geo.computeBoundingSphere();
+    const { center, radius } = geo.boundingSphere;
+    controls.target.copy(center);
+    camera.position.set(center.x, center.y - radius * 1.2, center.z - radius * 1.2);
+    controls.update();
+    fitted = true;
+  }
   function draw() {
-    const xyz = new Float32Array(state.poses.length * 3);
-    state.poses.forEach((p, i) => { xyz[3 * i] = p[3]; xyz[3 * i + 1] = p[7]; xyz[3 * i + 2] = p[11]; });
     path.geometry.dispose();
     path.geometry = new THREE.BufferGeometry();
-    path.geometry.setAttribute("position", new THREE.BufferAttribute(xyz, 3));
-    render();
-  }
-  async function loadMap() {
-    const xyz = await fetchPly(`/api/v1/sessions/${sid}/map.ply`);
-    if (!xyz) return;
-    const count = xyz.length / 3;
-    points.geometry.dispose();
-    points.geometry = new THREE.BufferGeometry();
-    points.geometry.setAttribute("position", new THREE.BufferAttribute(xyz, 3));
-    state.mapPoints = count;
-    if (!fitted && count > 0) {
-      points.geometry.computeBoundingSphere();
-      const { center, radius } = points.geometry.boundingSphere;
-      controls.target.copy(center);
-      camera.position.set(center.x, center.y - radius * 1.2, center.z - radius * 1.2);
-      controls.update();
-      fitted = true;
+    path.geometry.setAttribute("position", new THREE.BufferAttribute(pathXYZ(), 3));
+    if (cloud.data !== uploaded) { // a new (larger) array: a new GPU buffer; else only the appended range
+      points.geometry.dispose();
+      points.geometry = new THREE.BufferGeometry();
+      points.geometry.setAttribute("position", new THREE.BufferAttribute(cloud.data, 3));
+      uploaded = cloud.data;
+    } else {
+      points.geometry.attributes.position.needsUpdate = true;
     }
-    state.drawn = true;
+    points.geometry.setDrawRange(0, cloud.length / 3);
+    if (!fitted && cloud.length > 0) fit();
     render();
+    state.drawn = state.mapSeq >= 0 && cloud.length > 0;
   }
-  return { loadMap, draw };
+  function applyDelta(msg) {
+    if (msg.full) cloud.clear();
+    cloud.push(floats(msg.points));
+    state.mapPoints = cloud.length / 3;
+  }
+  return { applyDelta, draw };
 }
 
 // ------------------------------------------------------------------ event stream
+// A finite catch-up request first (everything committed so far, then the response ends), then the live stream;
+// the cursors (last pose seq, last map delta seq) let a reconnection continue where the last one stopped.
 async function stream(view) {
-  let after = -1;
-  let mapBusy = false;
-  let mapWanted = false;
-  async function refreshMap() {
-    if (mapBusy) { mapWanted = true; return; }
-    mapBusy = true;
-    try { await view.loadMap(); } catch (err) { showError("map: " + err.message); }
-    mapBusy = false;
-    updateStatus();
-    if (mapWanted) { mapWanted = false; setTimeout(refreshMap, 300); }
+  let after = -1, mapAfter = -1;
+  function handle(event, msg) {
+    if (event === "pose") {
+      after = msg.seq;
+      if (msg.pose) { state.poses.push(msg.pose); state.seqs.push(msg.seq); } else state.errors += 1;
+    } else if (event === "mapdelta") {
+      view.applyDelta(msg);
+      if (msg.full) { correctPath(msg); state.fulls += 1; }
+      mapAfter = state.mapSeq = msg.seq;
+      state.deltas += 1;
+    } else if (event === "map") {
+      state.checkpointSeq = msg.checkpoint_seq;
+    } else if (event === "deleted") {
+      showError("this session was deleted");
+      return false;
+    }
+    return true;
   }
-  refreshMap();
-  for (;;) {
-    try {
-      const res = await fetch(`/api/v1/sessions/${sid}/events?after=${after}`, { headers: auth });
-      if (!res.ok) { showError((await res.json()).error); return; }
-      const reader = res.body.getReader();
-      const decoder = new TextDecoder();
-      let buffer = "";
-      for (;;) {
-        const { value, done } = await reader.read();
-        if (done) break;
-        buffer += decoder.decode(value, { stream: true });
-        let cut;
-        while ((cut = buffer.indexOf("\n\n")) >= 0) {
-          const block = buffer.slice(0, cut);
-          buffer = buffer.slice(cut + 2);
-          let event = "message", data = "";
-          for (const line of block.split("\n")) {
-            if (line.startsWith("event: ")) event = line.slice(7);
-            else if (line.startsWith("data: ")) data += line.slice(6);
-          }
-          if (!data) continue;
-          const msg = JSON.parse(data);
-          if (event === "pose") {
-            after = msg.seq;
-            if (msg.pose) state.poses.push(msg.pose); else state.errors += 1;
-          } else if (event === "map") {
-            state.mapSeq = msg.checkpoint_seq;
-            refreshMap();
-          } else if (event === "deleted") {
-            showError("this session was deleted");
-            return;
-          }
+  async function read(follow) {
+    const res = await fetch(`/api/v1/sessions/${sid}/events?after=${after}&map_after=${mapAfter}&follow=${follow}`,
+      { headers: auth });
+    if (!res.ok) { showError((await res.json()).error); return false; }
+    let buffer = "";
+    function consume() { // every complete event in the buffer; false after a 'deleted' event
+      let cut;
+      while ((cut = buffer.indexOf("\n\n")) >= 0) {
+        const block = buffer.slice(0, cut);
+        buffer = buffer.slice(cut + 2);
+        let event = "message", data = "";
+        for (const line of block.split("\n")) {
+          if (line.startsWith("event: ")) event = line.slice(7);
+          else if (line.startsWith("data: ")) data += line.slice(6);
         }
-        view.draw();
-        updateStatus();
+        if (data && !handle(event, JSON.parse(data))) return false;
       }
+      view.draw();
+      updateStatus();
+      return true;
+    }
+    if (!follow) { buffer = await res.text(); return consume(); } // finite: read whole (waited for by headless)
+    const reader = res.body.getReader();
+    const decoder = new TextDecoder();
+    for (;;) {
+      const { value, done } = await reader.read();
+      if (done) return true;
+      buffer += decoder.decode(value, { stream: true });
+      if (!consume()) return false;
+    }
+  }
+  for (let follow = false; ; follow = true) {
+    try {
+      if (!(await read(follow))) return;
     } catch (err) {
       console.warn("event stream interrupted", err);
     }
-    await new Promise((r) => setTimeout(r, 1000));
+    view.draw();
+    updateStatus();
+    if (follow) await new Promise((r) => setTimeout(r, 1000)); // the live stream ended: reconnect shortly
   }
 }
 
