@@ -6,7 +6,7 @@ Simulated office scans (SICK LMS 361 beams, Hokuyo URG 682, RPLIDAR A2 800 with 
 consecutive pairs of the SLAM-corrected radish logs in ../shared/data/lidar2d (skipped when absent; their
 reference poses are good to a few cm, so success there is capped), from the bench's perturbed guess
 (+-0.1 m per axis, +-5 deg). Each pair is timed as the best of three runs of ``match_scans_features``
-(extraction of both scans included); the table gives the median over pairs and the stage split.
+(extraction of both scans included), and each stage too; the table gives the medians over pairs.
 
 Two reference-independent figures say how much of a real log's failure is the matcher's: ``same`` is the
 fraction of pairs whose result from the perturbed guess equals (within 1 cm / 0.2 deg) the result started
@@ -28,7 +28,7 @@ import numpy as np
 
 from lidarslam.geometry import SE2
 from lidarslam.scan2d import LaserScan
-from lidarslam.scan2d.feature_matcher import match_features, match_scans_features
+from lidarslam.scan2d.feature_matcher import match_features, match_scans_features, warm_up
 from lidarslam.scan2d.features import extract_features
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "lidar2d"
@@ -69,7 +69,7 @@ def pose_of(scan: LaserScan) -> SE2:
 def run(name: str, scans: Sequence[LaserScan], seed: int = 0) -> dict[str, object]:
     rng = np.random.default_rng(seed)
     total, extract, matching, t_err, r_err, same, from_ref = [], [], [], [], [], [], []
-    match_scans_features(scans[0], scans[1])  # load the compiled kernels before timing
+    warm_up()  # load (or compile) the kernels before timing
     for a, b in itertools.pairwise(scans):
         truth = pose_of(a).inverse() @ pose_of(b)
         guess = SE2(truth.x + rng.uniform(-0.1, 0.1), truth.y + rng.uniform(-0.1, 0.1),
@@ -80,12 +80,15 @@ def run(name: str, scans: Sequence[LaserScan], seed: int = 0) -> dict[str, objec
             res = match_scans_features(a, b, guess)
             best = min(best, time.perf_counter() - t0)
         total.append(best)
-        t0 = time.perf_counter()
-        fa, fb = extract_features(a), extract_features(b)
-        extract.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        match_features(fa, fb, guess)
-        matching.append(time.perf_counter() - t0)
+        best_extract = best_match = math.inf
+        for _ in range(3):  # the stages, best of three too
+            t0 = time.perf_counter()
+            fa, fb = extract_features(a), extract_features(b)
+            t1 = time.perf_counter()
+            match_features(fa, fb, guess)
+            best_extract, best_match = min(best_extract, t1 - t0), min(best_match, time.perf_counter() - t1)
+        extract.append(best_extract)
+        matching.append(best_match)
         e = res.T_ref_cur.inverse() @ truth
         t_err.append(math.hypot(e.x, e.y))
         r_err.append(abs(math.degrees(e.theta)))
