@@ -26,7 +26,7 @@ from sqlalchemy.exc import TimeoutError as PoolTimeoutError
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from lidarslam.errors import LidarSlamError
+from lidarslam.errors import LidarSlamError, ServiceError
 from lidarslam.service import store
 from lidarslam.service.codec import (
     DEPTH_ENCODING,
@@ -51,6 +51,7 @@ log = logging.getLogger("lidarslam.service")
 SESSION_ID = re.compile(r"^[0-9a-f]{32}$")
 RETRY_AFTER_S = 2
 SESSION_CACHE_S = 1.0
+MIGRATE_RETRY_S = 2
 EVENT_POLL_S = 0.03  # an idle event stream looks for new results this often (part of the live map's age)
 
 
@@ -187,8 +188,20 @@ def create_app(settings: Settings | None = None, *, db: Database | None = None) 
     """The ASGI app. Migrates the schema at start-up unless ``settings.run_migrations`` is False."""
     settings = settings or Settings.from_env()
     db = db or Database(settings.db_url)
+    migrated = threading.Event()
+    stopping = threading.Event()
     if settings.run_migrations:
-        db.migrate()
+        try:
+            db.migrate()
+            migrated.set()
+        except ServiceError as err:
+            # The database is down (or not yet created): serve anyway, /readyz says 503 until the schema is there.
+            log.warning("%s; serving without it (readyz: not ready), retrying every %d s", err, MIGRATE_RETRY_S)
+            threading.Thread(
+                target=_migrate_when_up, args=(db, migrated, stopping), daemon=True, name="migrate"
+            ).start()
+    else:
+        migrated.set()
     limits = settings.limits
     admin_sha = hashlib.sha256(settings.admin_token.encode()).hexdigest() if settings.admin_token else None
     uploads = RateLimiter(limits.upload_rate_per_s, limits.upload_burst)
@@ -207,6 +220,8 @@ def create_app(settings: Settings | None = None, *, db: Database | None = None) 
         responses=ERRORS,
     )
     app.state.db = db
+    app.state.migrated = migrated
+    app.router.on_shutdown.append(stopping.set)
     app.state.settings = settings
     app.state.artefacts = artefacts
     app.state.writer = writer
@@ -297,7 +312,7 @@ def create_app(settings: Settings | None = None, *, db: Database | None = None) 
 
     @app.get("/readyz", tags=["health"])
     async def readyz() -> JSONResponse:
-        ok = await run_in_threadpool(db.schema_ready)
+        ok = migrated.is_set() and await run_in_threadpool(db.schema_ready)
         if not ok:
             return error_response(
                 503, "database not reachable or not migrated", headers={"Retry-After": str(RETRY_AFTER_S)}
@@ -516,6 +531,19 @@ def create_app(settings: Settings | None = None, *, db: Database | None = None) 
     mount_viewer(app, settings.node_modules or find_node_modules())
     app.add_middleware(BodyLimitMiddleware, max_bytes=limits.max_body_bytes)
     return app
+
+
+def _migrate_when_up(db: Database, migrated: threading.Event, stopping: threading.Event) -> None:
+    """Retry the start-up migration until the database answers (or the app stops)."""
+    while not stopping.wait(MIGRATE_RETRY_S):
+        try:
+            db.migrate(retries=1)
+        except ServiceError as err:
+            log.debug("database still unavailable: %s", err)
+            continue
+        log.warning("database %s is up and migrated: ready", db.safe_url())
+        migrated.set()
+        return
 
 
 def add_artefact_route(
