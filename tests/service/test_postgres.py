@@ -228,3 +228,11 @@ def test_database_down_then_back(cluster: PgCluster, pg_url: str) -> None:
         ]
         == 2
     )
+
+
+def test_depth_session_killed_between_checkpoints_resumes_exactly_on_postgres(cluster: PgCluster) -> None:
+    from depth_resume import assert_depth_resume_is_exact
+
+    assert_depth_resume_is_exact(
+        cluster.create_database("r" + uuid.uuid4().hex[:10]), cluster.create_database("c" + uuid.uuid4().hex[:10])
+    )

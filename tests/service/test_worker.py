@@ -185,3 +185,9 @@ def test_unreadable_checkpoint_is_rebuilt_from_the_frames(settings: Settings) ->
         f"/api/v1/sessions/{ref_sid}/trajectory.tum", headers={"Authorization": f"Bearer {ref_tok}"}
     )
     assert got == want.content
+
+
+def test_depth_session_killed_between_checkpoints_resumes_exactly(tmp_path: Path) -> None:
+    from depth_resume import assert_depth_resume_is_exact
+
+    assert_depth_resume_is_exact(f"sqlite:///{tmp_path / 'ref.db'}", f"sqlite:///{tmp_path / 'crash.db'}")
