@@ -38,6 +38,7 @@ from lidarslam.scan2d.scan import LaserScan
 class TrapezoidConfig:
     """scans: how many scans (the first is the reference); noise: the initial-guess offset (as the bench);
     min_edge_points: viewpoints are redrawn until every edge gets this many points in the merged scans;
+    view_clearance_m: the viewpoints' distance to the platform's nearest edge (a user walking around it);
     guess_error_m: how far (per axis, uniform) each vertex of the measurement's rough guess is from the
     truth; edges: the measurement (its noise model is the sensor's data sheet, 1 % of the range)."""
 
@@ -47,6 +48,7 @@ class TrapezoidConfig:
     noise_theta_deg: float = 5.0
     min_edge_points: int = 30
     max_redraws: int = 50
+    view_clearance_m: tuple[float, float] = (0.8, 3.0)
     guess_error_m: float = 0.05
     edges: EdgeLengthConfig = field(default_factory=EdgeLengthConfig)
 
@@ -121,7 +123,8 @@ def trapezoid_scans(seed: int, config: TrapezoidConfig | None = None) -> list[La
     assert world.polygon is not None
     rng = np.random.default_rng(seed)
     for _ in range(cfg.max_redraws):
-        poses = worlds.trapezoid_viewpoints(cfg.scans, rng)
+        near, far = cfg.view_clearance_m
+        poses = worlds.trapezoid_viewpoints(cfg.scans, rng, min_clearance_m=near, max_distance_m=far)
         scans = [simulate_scan(world, sensors.RPLIDAR_A2, p, rng, stamp=0.1 * k) for k, p in enumerate(poses)]
         exact = [laser_pose(scans[0], "ground_truth", 0).inverse() @ laser_pose(s, "ground_truth", k)
                  for k, s in enumerate(scans)]  # fmt: skip
