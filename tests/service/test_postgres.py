@@ -139,6 +139,7 @@ def test_two_workers_process_two_sessions_in_parallel(pg_url: str) -> None:
             p.kill()
             p.wait(timeout=10)
     spans = {}
+    by_worker: dict[str, list[float]] = {}
     with client.app.state.db.read() as s:
         for sid, _ in sessions:
             rows = s.execute(
@@ -150,10 +151,18 @@ def test_two_workers_process_two_sessions_in_parallel(pg_url: str) -> None:
                 max(r.processed_at for r in rows),
                 {r.worker for r in rows},
             )
+            for r in rows:
+                by_worker.setdefault(r.worker, []).append(r.processed_at)
     (a0, a1, wa), (b0, b1, wb) = spans.values()
-    assert wa.isdisjoint(wb) or len(wa | wb) == 2  # each session held by one worker at a time
-    assert len(wa | wb) == 2, "both workers took part"
+    assert len(wa | wb) == 2 and len(by_worker) == 2, "both workers took part"
     assert min(a1, b1) > max(a0, b0), "the two sessions were processed at the same time"
+    # One worker alternating between the sessions would also interleave them; two in parallel commit at the same
+    # time: while both were active, each committed frames (its own commits interleaved with the other's).
+    (t1, t2) = (sorted(v) for v in by_worker.values())
+    lo, hi = max(t1[0], t2[0]), min(t1[-1], t2[-1])
+    assert hi > lo, "the two workers were never active at the same time"
+    both = [sum(lo <= t <= hi for t in ts) for ts in (t1, t2)]
+    assert min(both) >= 10, f"commits while both workers were active: {both}"
     poses = [
         client.get(f"/api/v1/sessions/{sid}/poses?limit=100", headers=auth(tok)).json()
         for sid, tok in sessions
