@@ -446,9 +446,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         "### (3) The trapezoid platform\n\nTen simulated RPLIDAR A2 scans of the platform from random "
         "viewpoints around it (redrawn until every edge is seen), nine aligned to the first by each method "
         "from their true relative pose plus up to ±10 cm / ±5° (the seed does not say how it initialised "
-        "them), merged; every edge measured by total-least-squares fits of the points nearest it, "
-        "intersected with its neighbours. `ground_truth` merges the scans at their exact poses: the floor "
-        f"the sensor's 1 % range noise leaves.\n\n{text}"
+        "them), merged; every edge measured as a surveyor of the real platform could (eval/segments.py): "
+        "from its topology and a rough guess of its vertices (±5 cm), passes that assign the merged points "
+        "to the edges of the previous pass's measured polygon (never the true one), robust total-least-squares "
+        "lines weighing each return by 1/σ² of the sensor's noise at its range and incidence (grazing returns "
+        "beyond 80° left out), intersected with their neighbours. `ground_truth` merges the scans at their "
+        f"exact poses: the floor the sensor's 1 % range noise leaves.\n\n{text}"
     )
     figures = "" if args.no_write else write_figures(first, bench, trap[0], args.doc.parent / "figures")
     parts.insert(0, "### Goals of issue 2\n\n" + goals(bench, trap, list(peers)) + figures)
