@@ -228,10 +228,14 @@ def measure_polygon_edges(
         first = p == 0
         fits, used = _fit_edges(pts, wts, rng_m, dirs, estimate, ranges is not None, first, cfg)
         vertices = _vertices(fits)
-        # the next pass assigns by this measurement (the previous estimate where a vertex is undefined)
+        # the next pass assigns by this measurement, except where a vertex is undefined or implausibly far
+        # from the guess (a misaligned cloud whose line caught a wall of the room would lock onto it): the
+        # surveyor knows roughly where the platform is, so there the guess's vertex assigns
         known = np.all(np.isfinite(vertices), axis=1)
-        moved = float(np.max(np.abs(vertices[known] - estimate[known]))) if known.any() else 0.0
-        estimate = np.where(known[:, None], vertices, estimate)
+        known[known] = np.hypot(*(vertices[known] - poly[known]).T) <= cfg.first_gate_m
+        nxt = np.where(known[:, None], vertices, poly)
+        moved = float(np.max(np.abs(nxt - estimate)))
+        estimate = nxt
         if not first and moved < 1e-5:
             break
     measured = np.hypot(*(np.roll(vertices, -1, axis=0) - vertices).T)
