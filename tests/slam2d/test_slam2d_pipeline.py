@@ -167,3 +167,5 @@ def test_mit_csail_prefix_meets_the_relations(shared_data: object) -> None:
     # Raw odometry scores 1.68 m / 5.07 deg over the whole log, Cartographer 0.032 m / 0.37 deg.
     assert result.trans_mean_m < 0.04
     assert result.rot_mean_deg < 0.5
+    # The SICK's two interlaced 1-degree sweeps are one mirror turn apart (75 Hz: 13.3 ms), measured on the run.
+    assert slam.interlace.delay_s is not None and 0.011 < slam.interlace.delay_s < 0.0155
