@@ -106,6 +106,19 @@ def test_without_odometry_and_with_sparse_scans() -> None:
     assert _errors_m(slam, scans).max() < 0.15
 
 
+def test_feature_matcher_as_the_first_guess() -> None:
+    """frontend.feature_initial: lines and corners against the local map's, then point-to-line."""
+    rng = np.random.default_rng(5)
+    scans = simulate_sequence(worlds.office(), sensors.HOKUYO_URG, worlds.office_path(120), rng, with_odometry=False)
+    slam = Slam2D(Slam2DConfig.from_dict({"frontend": {"feature_initial": True}}))
+    for scan in scans:
+        slam.add_scan(scan)
+    slam.finish()
+    assert slam.metrics_dict()["feature_guesses"] > 0.8 * len(scans)
+    assert all(kf.features is not None and kf.features.line_count > 0 for kf in slam.keyframes)
+    assert _errors_m(slam, scans).max() < 0.15
+
+
 def test_no_usable_scans_is_an_error() -> None:
     slam = Slam2D()
     for k in range(5):

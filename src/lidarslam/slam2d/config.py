@@ -54,6 +54,11 @@ class FrontEndConfig:
     fallback_margin: float = 0.1
     odometry_fallback_score: float = 0.2
     max_time_gap_s: float = 5.0
+    # The project's feature matcher (lines and corners, scan2d.feature_matcher) against the local map's
+    # features as the first guess of the point-to-line registration. Off: on mit-csail it changed the relation
+    # errors by under 1 % and doubled the front end's time (see docs/BENCHMARKS.md, 2D SLAM).
+    feature_initial: bool = False
+    feature_keyframes: int = 6
     # Interlaced sweeps (slam2d/deskew.py): the odd beams' delay, < 0 to measure it on the first moving scans.
     interlace_delay_s: float = -1.0
     interlace_samples: int = 40

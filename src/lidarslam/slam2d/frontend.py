@@ -16,9 +16,12 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from lidarslam.errors import LidarSlamError
 from lidarslam.geometry import SE2
 from lidarslam.scan2d import MatchResult
 from lidarslam.scan2d.correlative import CorrelativeConfig, CorrelativeMatcher
+from lidarslam.scan2d.feature_matcher import match_features
+from lidarslam.scan2d.features import FeatureSet, extract_features
 from lidarslam.slam2d.config import FrontEndConfig
 from lidarslam.slam2d.localmap import PointMap, PosePrior, prior_information, register_points
 
@@ -56,6 +59,8 @@ class FrontEnd:
     fallbacks: int = 0
     poor_matches: int = 0
     last_match_covariance: FloatArray = field(default_factory=lambda: np.diag([1e-4, 1e-4, 1e-6]))
+    local_features: FeatureSet | None = None
+    feature_guesses: int = 0
     _grid: CorrelativeMatcher | None = field(default=None, repr=False)
 
     def __getstate__(self) -> dict[str, object]:
@@ -128,7 +133,8 @@ class FrontEnd:
             # No odometry: the constant-velocity guess, loosely, holds directions the map leaves free.
             info = prior_information(predicted, cfg.motion_sigma_xy_m, cfg.motion_sigma_theta_rad)
             prior = PosePrior(predicted, info)
-        match = self._register(points, predicted, prior)
+        start = self._feature_guess(points, predicted) if cfg.feature_initial else predicted
+        match = self._register(points, start, prior)
         method = "map"
         if odom_status == "jump":
             # Implausible odometry: also try the constant-velocity guess and half the odometry's step.
@@ -154,6 +160,20 @@ class FrontEnd:
         self.last_match_covariance = covariance
         self._advance(pose, stamp, odom)
         return TrackResult(pose, covariance, match.score, method, odom_status, match)
+
+    def _feature_guess(self, points: FloatArray, predicted: SE2) -> SE2:
+        """The feature matcher's pose of ``points`` against the local map's features, else the prediction."""
+        lf = self.local_features
+        if lf is None or lf.line_count < 3:
+            return predicted
+        try:
+            found = match_features(lf, extract_scan_features(points), predicted)
+        except LidarSlamError:
+            return predicted
+        if not found.converged or found.degenerate or predicted.between(found.T_ref_cur).translation_norm > 0.5:
+            return predicted
+        self.feature_guesses += 1
+        return found.T_ref_cur
 
     def _constant_velocity(self, stamp: float) -> SE2:
         assert self.last_pose is not None
@@ -205,6 +225,14 @@ class FrontEnd:
         self.last_pose = pose
         self.last_stamp = stamp
         self.last_odom = odom
+
+
+def extract_scan_features(points: FloatArray) -> FeatureSet:
+    """Lines and corners of (M, 2) points in beam order, sensor at the origin; empty when there are none."""
+    try:
+        return extract_features(points)
+    except LidarSlamError:
+        return FeatureSet()
 
 
 def _half(step: SE2) -> SE2:

@@ -24,9 +24,10 @@ from lidarslam.errors import SlamError
 from lidarslam.geometry import SE2
 from lidarslam.geometry.trajectory import Trajectory
 from lidarslam.scan2d import LaserScan
+from lidarslam.scan2d.features import FeatureSet
 from lidarslam.slam2d.config import Slam2DConfig
 from lidarslam.slam2d.deskew import InterlaceCalibration, beam_points, deskew_interlaced
-from lidarslam.slam2d.frontend import FrontEnd
+from lidarslam.slam2d.frontend import FrontEnd, extract_scan_features
 from lidarslam.slam2d.graph import Edge, PoseGraph, information_from_covariance
 from lidarslam.slam2d.grid import OccupancyGrid, build_occupancy_grid
 from lidarslam.slam2d.localmap import PointMap, estimate_normals, voxel_downsample
@@ -46,6 +47,7 @@ class Keyframe:
     normals: FloatArray
     full_points: FloatArray
     laser_origin: FloatArray
+    features: FeatureSet | None = None  # lines and corners (own frame), kept when frontend.feature_initial
 
 
 @dataclass
@@ -256,6 +258,8 @@ class Slam2D:
         thin = points[voxel_downsample(points, fcfg.map_voxel_m)]
         normals, ok = estimate_normals(thin, fcfg.normal_window)
         kf = Keyframe(index, scan.stamp, thin[ok], normals[ok], points, scan.T_base_laser.translation)
+        if fcfg.feature_initial:
+            kf.features = extract_scan_features(points)
         if self.keyframes:
             prev = self.graph.poses[-1]
             cov = _in_frame(self.frontend.last_match_covariance, prev)
@@ -325,6 +329,12 @@ class Slam2D:
         parts = [(self.graph.poses[k], self.keyframes[k].points, self.keyframes[k].normals)
                  for k in range(first, len(self.keyframes))]
         self.frontend.set_local_map(PointMap.merge(parts, self.config.frontend.map_voxel_m))
+        if self.config.frontend.feature_initial:
+            first = max(0, len(self.keyframes) - self.config.frontend.feature_keyframes)
+            self.frontend.local_features = FeatureSet.concat([
+                kf.features.transformed(self.graph.poses[k])
+                for k, kf in enumerate(self.keyframes[first:], start=first) if kf.features is not None
+            ])
 
     # ---------------------------------------------------------------- results
     def poses(self) -> list[SE2]:
@@ -378,6 +388,7 @@ class Slam2D:
             "frontend_fallbacks": self.frontend.fallbacks,
             "odometry_jumps_ignored": self.frontend.odometry_jumps,
             "poor_matches": self.frontend.poor_matches,
+            "feature_guesses": self.frontend.feature_guesses,
             "interlace_delay_s": self.interlace.delay_s,
             "interlace_samples": self.interlace.samples,
             "time_total_s": m.time_total_s,
