@@ -260,6 +260,7 @@ def trapezoid_section(seeds: Sequence[int], peers: dict[str, MatchFn]) -> tuple[
     for m in methods:
         means = [next(r for r in res.rows if r.method == m).mean_rel_err for res in results]
         worsts = [next(r for r in res.rows if r.method == m).max_rel_err for res in results]
+        counts = [next(r for r in res.rows if r.method == m).measured_edges for res in results]
         agg.append(
             [
                 m,
@@ -267,6 +268,7 @@ def trapezoid_section(seeds: Sequence[int], peers: dict[str, MatchFn]) -> tuple[
                 fmt(float(np.max(means)), 100, 2, " %"),
                 fmt(float(np.mean(worsts)), 100, 2, " %"),
                 fmt(float(np.max(worsts)), 100, 2, " %"),
+                f"{min(counts)} ({sum(c < len(first.true_lengths_m) for c in counts)})",
             ]
         )
     t2 = md_table(
@@ -276,6 +278,7 @@ def trapezoid_section(seeds: Sequence[int], peers: dict[str, MatchFn]) -> tuple[
             "mean rel err (worst seed)",
             "worst edge err (avg)",
             "worst edge err (worst seed)",
+            "fewest edges measured (seeds short of all)",
         ],
         agg,
     )
