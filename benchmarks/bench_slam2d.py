@@ -132,6 +132,78 @@ def closure_check(slam: Slam2D, window: int = 10) -> dict[str, Any]:
     return {"closures": out, "worst_trans_m": max((o["max_trans_m"] or 0.0) for o in out) if out else None}
 
 
+def relations_audit(scans: list[LaserScan], slam: Slam2D, short_span: int = 5) -> dict[str, Any]:
+    """What the mit-csail relations are made of, and our errors split by the relations' span.
+
+    - ``short`` / ``long``: our mean errors on relations at most ``short_span`` scans apart, and on the others;
+    - ``on_lattice``: short relations whose translation differs from the log's odometry by a vector of a
+      5 cm grid (its length within 1.5 mm of 5 cm · sqrt(i² + j²)), ``odometry_equal`` those where it is
+      zero (1 mm), ``heading_lattice`` those whose heading differs by 0.25° steps (plus one common offset):
+      the reference was searched around the odometry on that lattice, so it carries its resolution;
+    - ``lattice_floor``: our own relative poses against the nearest point of that lattice around the
+      odometry: what a reference of that resolution scores against the trajectory it was made from;
+    - ``triangles``: the mean closure error of the relations that form triangles (three independent
+      measurements of one loop).
+    """
+    rel = read_relations(DATA / "mit-csail" / "mit-csail.relations")
+    r = relation_errors(slam.trajectory(), rel)
+    stamps = np.array(slam.scan_stamps)
+    i1 = np.searchsorted(stamps, rel.t1 - 1e-3)
+    i2 = np.searchsorted(stamps, rel.t2 - 1e-3)
+    short = np.abs(i2 - i1) <= short_span
+    poses = slam.poses()
+    step, turn = 0.05, math.radians(0.25)
+    grid = np.array(sorted({step * math.hypot(i, j) for i in range(-8, 9) for j in range(-8, 9)}))
+    same, on_grid, heading, lattice = [], [], [], []
+    for k, T in enumerate(rel.poses):
+        a, b = int(i1[k]), int(i2[k])
+        oa, ob = scans[a].odom, scans[b].odom
+        if oa is None or ob is None:
+            continue
+        odo, est = oa.between(ob), poses[a].between(poses[b])
+        shift = math.hypot(T.x - odo.x, T.y - odo.y)
+        if not short[k]:
+            continue
+        same.append(shift < 1e-3)
+        on_grid.append(float(np.abs(grid - shift).min()) < 1.5e-3)
+        heading.append((T.theta - odo.theta) / turn % 1.0)
+        q = SE2(odo.x + step * round((est.x - odo.x) / step), odo.y + step * round((est.y - odo.y) / step),
+                odo.theta + turn * round((est.theta - odo.theta) / turn))  # fmt: skip
+        e = q.inverse() @ est
+        lattice.append((math.hypot(e.x, e.y), abs(math.degrees(e.theta))))  # short relations only
+    pairs = {(int(a), int(b)): T for a, b, T in zip(i1, i2, rel.poses, strict=True)}
+    starting: dict[int, list[int]] = {}
+    for a, b in pairs:
+        starting.setdefault(a, []).append(b)
+    tri = []
+    for (a, b), T_ab in pairs.items():
+        for d in starting.get(b, []):
+            if (a, d) in pairs:
+                e = pairs[(a, d)].inverse() @ (T_ab @ pairs[(b, d)])
+                tri.append((math.hypot(e.x, e.y), abs(math.degrees(e.theta))))
+    lat = np.array(lattice).reshape(-1, 2)
+    tri_a = np.array(tri).reshape(-1, 2)
+    te, re = r.trans_errors_m, r.rot_errors_deg
+    return {
+        "short": {"span": short_span, "n": int(short.sum()), "trans_m": float(te[short].mean()),
+                  "rot_deg": float(re[short].mean())},
+        "long": {"n": int((~short).sum()), "trans_m": float(te[~short].mean()), "rot_deg": float(re[~short].mean())},
+        "odometry_equal": int(np.sum(same)), "on_lattice": int(np.sum(on_grid)),
+        "heading_lattice": _common_offset(np.array(heading)), "relations": len(rel),
+        "lattice_floor": {"trans_m": float(lat[:, 0].mean()), "rot_deg": float(lat[:, 1].mean())},
+        "triangles": {"n": len(tri), "trans_m": float(tri_a[:, 0].mean()) if tri else None,
+                      "rot_deg": float(tri_a[:, 1].mean()) if tri else None},
+    }  # fmt: skip
+
+
+def _common_offset(fractions: np.ndarray) -> int:
+    """How many fractional parts (of 0.25° steps) lie within 0.02 of their median: one common offset."""
+    if fractions.size == 0:
+        return 0
+    d = np.abs(fractions - np.median(fractions))
+    return int(np.count_nonzero(np.minimum(d, 1.0 - d) < 0.02))
+
+
 def run_ours(name: str, scans: list[LaserScan]) -> tuple[Row, Slam2D]:
     from lidarslam.slam2d._kernels import warm_up
 
@@ -147,6 +219,7 @@ def run_ours(name: str, scans: list[LaserScan]) -> tuple[Row, Slam2D]:
     extra["metrics"] = m
     if name == "mit-csail":
         extra["closure_check"] = closure_check(slam)
+        extra["relations_audit"] = relations_audit(scans, slam)
     row = Row(name, "lidarslam slam2d", len(scans), wall, cpu, m["data_duration_s"], m["keyframes"],
               f"{m['closures_accepted']} / {m['closures_rejected']}", acc, extra)  # fmt: skip
     return row, slam
@@ -226,6 +299,23 @@ def markdown(rows: list[Row], command: str) -> str:
             f"around its two scans ({len(spanning)} have relations spanning it, ends within 10 scans of both): "
             f"worst {check['worst_trans_m']} m / {worst_rot}° (a false closure shows as decimetres); chi² of "
             f"every closure against the refined graph at most {worst_chi2} (gate 16).",
+            "",
+        ]
+    for r in rows:
+        audit = r.extra.get("relations_audit")
+        if not audit:
+            continue
+        sh, lo, lat, tri = audit["short"], audit["long"], audit["lattice_floor"], audit["triangles"]
+        out += [
+            f"Relations audit ({r.log}): relations spanning ≤ {sh['span']} scans ({sh['n']}) "
+            f"{sh['trans_m']:.4f} m / {sh['rot_deg']:.3f}°, longer ones ({lo['n']}) {lo['trans_m']:.4f} m / "
+            f"{lo['rot_deg']:.3f}°. The reference itself: of the {sh['n']} short relations, {audit['on_lattice']} "
+            f"differ from the log's odometry translation by a vector of a 5 cm grid ({audit['odometry_equal']} by "
+            f"zero) and {audit['heading_lattice']} from its heading by steps of 0.25° (one common offset); our "
+            f"short relative poses against the nearest point of that lattice around the odometry: "
+            f"{lat['trans_m']:.4f} m / {lat['rot_deg']:.3f}° (the resolution floor of such a reference); "
+            f"the {tri['n']} relation triangles "
+            f"close to {tri['trans_m']:.4f} m / {tri['rot_deg']:.3f}°.",
             "",
         ]
     return "\n".join(out)
