@@ -61,3 +61,19 @@ def test_scale_intrinsics_maps_colour_to_depth_resolution() -> None:
     Kd = scale_intrinsics(K_color, 256 / 1920, 192 / 1440)
     np.testing.assert_allclose(Kd[0], [1352 * 256 / 1920, 0.0, 962 * 256 / 1920])
     np.testing.assert_allclose(Kd[2], [0.0, 0.0, 1.0])
+
+
+def test_precomputed_rays_give_the_same_points() -> None:
+    from lidarslam.depth3d.frame import ray_directions
+
+    rng = np.random.default_rng(3)
+    depth = rng.uniform(0.2, 6.0, (48, 64)).astype(np.float32)
+    depth[5, 7] = np.nan
+    conf = rng.integers(0, 3, (48, 64)).astype(np.uint8)
+    f = DepthFrame(depth, K, 0.0, confidence=conf)
+    for stride in (1, 2, 3):
+        kw = {"min_confidence": 1, "max_depth_m": 4.0, "stride": stride}
+        rays = ray_directions(K, f.shape, stride)
+        np.testing.assert_allclose(f.points(rays=rays, **kw), f.points(**kw), rtol=1e-12, atol=1e-12)
+    with pytest.raises(DepthError, match="rays of shape"):
+        f.points(rays=ray_directions(K, f.shape, 2), stride=1)

@@ -17,14 +17,16 @@ from lidarslam.errors import ConfigError
 
 @dataclass(frozen=True)
 class PreprocessConfig:
-    """Which pixels become points. stride 0 picks one so that frames are about 256 px wide; ``voxel_m`` is the
-    source's voxel (the local map's is ``keyframes.target_voxel_m``)."""
+    """Which pixels become points. stride 0 picks one so that frames are about 256 px wide (keyframes, the map);
+    the tracking source takes every ``track_stride``-th pixel of that grid, voxel-averaged at ``voxel_m`` (the
+    local map's voxel is ``keyframes.target_voxel_m``)."""
 
     min_confidence: int = 1
     min_depth_m: float = 0.1
     max_depth_m: float = 4.0
     stride: int = 0
-    voxel_m: float = 0.05
+    track_stride: int = 2
+    voxel_m: float = 0.08
     min_points: int = 150
     scale_depth_m: float = 0.6
 
@@ -32,12 +34,16 @@ class PreprocessConfig:
 @dataclass(frozen=True)
 class MotionConfig:
     """Constant-velocity prediction from the poses of the last ``velocity_window_s``, scaled by ``damping``;
-    with ``use_gyro`` and IMU samples, the rotation comes from the integrated gyro instead."""
+    with ``use_gyro`` and IMU samples, the rotation comes from the integrated gyro instead. The prediction is
+    also a prior weighed against each registration (:mod:`lidarslam.depth3d.motion`): rotation sigma
+    ``gyro_sigma_deg_per_s`` times the interval, translation sigma 0.5 ``accel_sigma_m_per_s2`` dt² (0: off)."""
 
     velocity_window_s: float = 0.1
     damping: float = 0.5
     use_gyro: bool = True
     max_coast_s: float = 0.5
+    gyro_sigma_deg_per_s: float = 0.0
+    accel_sigma_m_per_s2: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -58,19 +64,19 @@ class KeyframeConfig:
     translation_m: float = 0.08
     rotation_deg: float = 6.0
     local_map_size: int = 12
-    target_voxel_m: float = 0.03
+    target_voxel_m: float = 0.04
 
 
 @dataclass(frozen=True)
 class LoopConfig:
-    """Loop candidates: keyframes ``min_keyframe_gap`` back, within ``radius_m``, viewing within ``max_angle_deg``,
-    overlapping by ``min_overlap``; accepted when ICP reaches ``min_fitness``."""
+    """Loop candidates: keyframes ``min_keyframe_gap`` back, within ``radius_m``, viewing within ``max_angle_deg``;
+    accepted when ICP of the new keyframe's tracking points against the candidate and its neighbours matches
+    a fraction ``min_fitness`` of them (the overlap test) with a correction under ``max_correction_m``."""
 
     enabled: bool = True
     radius_m: float = 0.8
     max_angle_deg: float = 45.0
     min_keyframe_gap: int = 15
-    min_overlap: float = 0.3
     min_fitness: float = 0.75
     max_correction_m: float = 0.3
     odometry_sigma_m: float = 0.01

@@ -93,15 +93,22 @@ class DepthFrame:
         return mask
 
     def points(
-        self, *, min_confidence: int = 0, min_depth_m: float = 0.05, max_depth_m: float = 10.0, stride: int = 1
+        self, *, min_confidence: int = 0, min_depth_m: float = 0.05, max_depth_m: float = 10.0, stride: int = 1,
+        rays: NDArray[np.float64] | None = None,
     ) -> NDArray[np.float64]:
         """Back-project the valid pixels: (N, 3) float64 in the camera frame, metres, in row-major pixel order.
 
-        ``stride`` keeps every stride-th row and column (a cheap subsampling for 640x480 frames).
+        ``stride`` keeps every stride-th row and column (a cheap subsampling for 640x480 frames). ``rays``:
+        the (H // stride, W // stride, 3) grid of :func:`ray_directions` for this K, shape and stride, precomputed
+        by a caller that back-projects many frames of one camera (the same points, fewer operations).
         """
         mask = self.valid_mask(
             min_confidence=min_confidence, min_depth_m=min_depth_m, max_depth_m=max_depth_m, stride=stride
         )
+        if rays is not None:
+            if rays.shape != (*mask.shape, 3):
+                raise DepthError(f"depth frame {self.index}: rays of shape {rays.shape} for a {mask.shape} grid")
+            return np.asarray(rays[mask] * self.depth[::stride, ::stride][mask, None].astype(np.float64))
         rows, cols = np.nonzero(mask)
         z = self.depth[::stride, ::stride][rows, cols].astype(np.float64)
         u = cols.astype(np.float64) * stride
@@ -112,6 +119,19 @@ class DepthFrame:
         out[:, 1] = (v - cy) * z / fy
         out[:, 2] = z
         return out
+
+
+def ray_directions(K: NDArray[np.float64], shape: tuple[int, int], stride: int = 1) -> NDArray[np.float64]:
+    """(H // stride, W // stride, 3) float64: the camera-frame point at depth 1 m of each strided pixel,
+    ((u - cx) / fx, (v - cy) / fy, 1), so that a pixel's point is ``depth * ray``."""
+    h, w = shape
+    u = np.arange(0, w, stride, dtype=np.float64)
+    v = np.arange(0, h, stride, dtype=np.float64)
+    out = np.empty((len(v), len(u), 3), dtype=np.float64)
+    out[..., 0] = ((u - K[0, 2]) / K[0, 0])[None, :]
+    out[..., 1] = ((v - K[1, 2]) / K[1, 1])[:, None]
+    out[..., 2] = 1.0
+    return out
 
 
 def scale_intrinsics(K: NDArray[np.float64], sx: float, sy: float) -> NDArray[np.float64]:

@@ -12,16 +12,16 @@ small_gicp/Open3D handles are rebuilt lazily. The device poses of the frames are
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial.transform import Rotation
 
 from lidarslam.depth3d import cloud
 from lidarslam.depth3d.config import MapperConfig
-from lidarslam.depth3d.frame import DepthFrame, ImuSamples
+from lidarslam.depth3d.frame import DepthFrame, ImuSamples, ray_directions
+from lidarslam.depth3d.motion import fuse_with_prior, prior_information, se3_exp, se3_log
 from lidarslam.depth3d.pose_graph import Edge, optimize_pose_graph
 from lidarslam.depth3d.registration import (
     Prepared,
@@ -67,12 +67,9 @@ class _Native:
     registration: Registration | None = None
     local_map: Prepared | None = None
     local_map_key: tuple[int, ...] = ()
+    rays: dict[tuple[bytes, tuple[int, int], int], NDArray[np.float64]] = field(default_factory=dict)
+    keyframe_clouds: dict[int, Prepared] = field(default_factory=dict)  # camera frame, for loop checks
     extra: dict[str, Any] = field(default_factory=dict)
-
-
-def se3_log(T: NDArray[np.float64]) -> NDArray[np.float64]:
-    """(6,) rotation vector (rad) then translation (m); a first-order log, fine for small motions."""
-    return np.concatenate([Rotation.from_matrix(T[:3, :3]).as_rotvec(), T[:3, 3]])
 
 
 def is_rigid(T: NDArray[np.float64], tol: float = 1e-6) -> bool:
@@ -81,13 +78,6 @@ def is_rigid(T: NDArray[np.float64], tol: float = 1e-6) -> bool:
         return False
     R = T[:3, :3]
     return bool(np.allclose(R.T @ R, np.eye(3), atol=tol * 1e3) and abs(np.linalg.det(R) - 1.0) < tol * 1e3)
-
-
-def se3_exp(xi: NDArray[np.float64]) -> NDArray[np.float64]:
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_rotvec(xi[:3]).as_matrix()
-    T[:3, 3] = xi[3:]
-    return T
 
 
 class Mapper3D:
@@ -131,30 +121,30 @@ class Mapper3D:
             raise DepthError(f"depth frame {frame.index}: stamp {frame.stamp} does not follow {self.stamps[-1]}")
         if self.config.mode == "seed":
             return self._add_frame_seed(frame)
-        points = self._preprocess(frame)  # confidence and range filter, voxel downsample
-        if len(points) < self.config.preprocess.min_points:  # too little to register: keep the prediction
-            return self._skip(frame, f"frame {frame.index}: {len(points)} valid points")
+        source = self._preprocess(frame)  # confidence and range filter, voxel downsample, covariances
+        if len(source.points) < self.config.preprocess.min_points:  # too little to register: keep the prediction
+            return self._skip(frame, f"frame {frame.index}: {len(source.points)} valid points")
         if not self.keyframes:  # the first frame defines the world
             self._record(frame, np.eye(4), lost=False)
-            self._add_keyframe(frame, points, np.eye(4))
+            self._add_keyframe(frame, np.eye(4))
             return np.eye(4)
-        T_pred = self._predict(frame.stamp)  # constant velocity, gyro rotation
-        result = self._register_local(points, T_pred)  # frame to local map
-        T, lost = result.T_target_source, False
+        T_pred, gyro = self._predict(frame.stamp)  # constant velocity, gyro rotation
+        result = self._register_local(source, T_pred)  # frame to local map
+        lost = False
         if not self._trusted(result, T_pred):  # lost: re-localise against more of the map
-            retry = self._relocalize(points, T_pred)
+            retry = self._relocalize(source, T_pred)
             if retry is not None and self._trusted(retry, T_pred, relaxed=True):
-                T = retry.T_target_source
+                result = retry
                 self.relocalized += 1
             else:
-                T, lost = T_pred, True
-        base = len(self.stamps) - 1
-        while base > 0 and self.lost[base]:
-            base -= 1
+                lost = True
+        # the registration weighed against the motion prior (gyro rotation, constant-velocity translation)
+        T = T_pred if lost else self._fuse_prior(result, T_pred, frame.stamp, gyro=gyro)
+        base = self._last_tracked()
         self._update_velocity(self._pose(base), T, frame.stamp - self.stamps[base], lost=lost)
         self._record(frame, T, lost=lost)
         if not lost and self._is_keyframe(T):
-            self._add_keyframe(frame, points, T)
+            self._add_keyframe(frame, T)
             self._close_loop()  # verified loop edge, pose graph, map rebuilt from optimised poses
         return T
 
@@ -170,29 +160,59 @@ class Mapper3D:
             return 1.0
         return float(np.clip(np.median(points[:, 2]) / self.config.preprocess.scale_depth_m, 0.1, 1.0))
 
-    def _preprocess(self, frame: DepthFrame) -> NDArray[np.float64]:
+    def _points(self, frame: DepthFrame, stride: int) -> NDArray[np.float64]:
+        """The frame's valid points (N, 3), camera frame, back-projected along cached per-pixel rays."""
         c = self.config.preprocess
-        pts = frame.points(min_confidence=c.min_confidence, min_depth_m=c.min_depth_m, max_depth_m=c.max_depth_m,
-                           stride=self._stride(frame))
-        return cloud.voxel_downsample(pts, c.voxel_m * self._scale(pts))
+        key = (frame.K.tobytes(), frame.shape, stride)
+        rays = self._native.rays.get(key)
+        if rays is None:
+            rays = self._native.rays[key] = ray_directions(frame.K, frame.shape, stride)
+        return frame.points(min_confidence=c.min_confidence, min_depth_m=c.min_depth_m, max_depth_m=c.max_depth_m,
+                            stride=stride, rays=rays)
+
+    def _preprocess(self, frame: DepthFrame) -> Prepared:
+        """The tracking source: every ``track_stride``-th pixel of the strided grid (a 0.08 m voxel holds many
+        pixels anyway), voxel-averaged, with covariances, in one native call for small_gicp."""
+        c = self.config.preprocess
+        pts = self._points(frame, self._stride(frame) * max(1, c.track_stride))
+        return self._registration().preprocess(pts, c.voxel_m * self._scale(pts), as_target=False)
 
     def _pose(self, k: int) -> NDArray[np.float64]:
         return self.keyframes[self.anchors[k]].T_world_camera @ self.T_anchor_frame[k]
 
-    def _predict(self, stamp: float) -> NDArray[np.float64]:
-        """Coast from the last tracked frame with the averaged velocity (and the gyro's rotation)."""
-        c = self.config.motion
+    def _last_tracked(self) -> int:
         base = len(self.stamps) - 1
         while base > 0 and self.lost[base]:
             base -= 1
+        return base
+
+    def _predict(self, stamp: float) -> tuple[NDArray[np.float64], bool]:
+        """Coast from the last tracked frame with the averaged velocity (and the gyro's rotation);
+        returns T_world_camera (4, 4) and whether the rotation came from the gyro."""
+        c = self.config.motion
+        base = self._last_tracked()
         dt = stamp - self.stamps[base]
         velocity = self.velocity if dt <= c.max_coast_s else np.zeros(6)
         T_step = se3_exp(c.damping * velocity * dt)
+        gyro = False
         if c.use_gyro and self.imu is not None:
             R = self.imu.rotation_between(self.stamps[base], stamp)
             if R is not None:
                 T_step[:3, :3] = R
-        return orthonormalized(self._pose(base) @ T_step)
+                gyro = True
+        return orthonormalized(self._pose(base) @ T_step), gyro
+
+    def _fuse_prior(self, result: RegistrationResult, T_pred: NDArray[np.float64], stamp: float, *,
+                    gyro: bool) -> NDArray[np.float64]:
+        """The registration and the prediction combined by their information (:mod:`lidarslam.depth3d.motion`);
+        the registration alone for a back end without a Hessian or after a coast longer than max_coast_s."""
+        c = self.config.motion
+        dt = stamp - self.stamps[self._last_tracked()]
+        if result.hessian is None or dt > c.max_coast_s:
+            return result.T_target_source
+        P = prior_information(dt, gyro=gyro, gyro_sigma_deg_per_s=c.gyro_sigma_deg_per_s,
+                              translation_sigma_m_per_s2=c.accel_sigma_m_per_s2)
+        return orthonormalized(fuse_with_prior(result.T_target_source, result.hessian, T_pred, P))
 
     def _update_velocity(self, T_prev: NDArray[np.float64], T: NDArray[np.float64], dt: float, *, lost: bool) -> None:
         """Exponential average of the body velocity (6,) per second with time constant velocity_window_s;
@@ -208,20 +228,20 @@ class Mapper3D:
         return self._native.registration
 
     def _target(self, keyframe_ids: list[int]) -> Prepared:
+        """The keyframes' points in the world, merged per voxel, with covariances and a KD-tree.
+        Rebuilt only when the window of keyframes changes (a new keyframe, an optimised graph)."""
         pts = np.vstack([transform_points_3d(self.keyframes[i].T_world_camera, self.keyframes[i].points)
                          for i in keyframe_ids])
         scale = min(self.keyframes[i].scale for i in keyframe_ids)
-        return self._registration().prepare(cloud.voxel_downsample(pts, self.config.keyframes.target_voxel_m * scale),
-                                            as_target=True)
+        return self._registration().preprocess(pts, self.config.keyframes.target_voxel_m * scale, as_target=True)
 
-    def _register_local(self, points: NDArray[np.float64], T_pred: NDArray[np.float64]) -> RegistrationResult:
+    def _register_local(self, source: Prepared, T_pred: NDArray[np.float64]) -> RegistrationResult:
         ids = list(range(max(0, len(self.keyframes) - self.config.keyframes.local_map_size), len(self.keyframes)))
         key = tuple(ids)
         if self._native.local_map is None or self._native.local_map_key != key:
             self._native.local_map = self._target(ids)
             self._native.local_map_key = key
-        reg = self._registration()
-        res = reg.align(self._native.local_map, reg.prepare(points, as_target=False), T_pred)
+        res = self._registration().align(self._native.local_map, source, T_pred)
         self._native.extra["last"] = res
         return res
 
@@ -236,7 +256,7 @@ class Mapper3D:
             and np.degrees(rotation_angle(delta[:3, :3])) <= c.max_correction_deg * scale
         )
 
-    def _relocalize(self, points: NDArray[np.float64], T_pred: NDArray[np.float64]) -> RegistrationResult | None:
+    def _relocalize(self, source: Prepared, T_pred: NDArray[np.float64]) -> RegistrationResult | None:
         """Register against the keyframes nearest the prediction, with a wider correspondence radius."""
         c = self.config.tracking
         positions = np.array([kf.T_world_camera[:3, 3] for kf in self.keyframes])
@@ -244,13 +264,10 @@ class Mapper3D:
         ids = sorted(int(i) for i in order[: c.relocalize_keyframes])
         target = self._target(ids)
         reg = self._registration()
-        source = reg.prepare(points, as_target=False)
-        from dataclasses import replace
-
-        from lidarslam.depth3d.registration import make_registration as make
-
-        wide = make(replace(self.config.registration, max_correspondence_m=c.relocalize_correspondence_m))
-        coarse = wide.align(wide.prepare(target.points, as_target=True), wide.prepare(points, as_target=False), T_pred)
+        wide = make_registration(replace(self.config.registration,
+                                         max_correspondence_m=c.relocalize_correspondence_m))
+        coarse = wide.align(wide.prepare(target.points, as_target=True), wide.prepare(source.points, as_target=False),
+                            T_pred)
         return reg.align(target, source, coarse.T_target_source)
 
     def _record(self, frame: DepthFrame, T: NDArray[np.float64], *, lost: bool) -> None:
@@ -266,7 +283,7 @@ class Mapper3D:
         self.skipped.append(reason)
         if not self.keyframes:
             return np.eye(4)
-        T = self._predict(frame.stamp)
+        T, _ = self._predict(frame.stamp)
         self._update_velocity(T, T, 0.0, lost=True)
         self._record(frame, T, lost=True)
         return T
@@ -277,11 +294,10 @@ class Mapper3D:
         return bool(np.linalg.norm(delta[:3, 3]) >= c.translation_m
                     or np.degrees(rotation_angle(delta[:3, :3])) >= c.rotation_deg)
 
-    def _add_keyframe(self, frame: DepthFrame, points: NDArray[np.float64], T: NDArray[np.float64]) -> None:
+    def _add_keyframe(self, frame: DepthFrame, T: NDArray[np.float64]) -> None:
         c = self.config.preprocess
         stride = self._stride(frame)
-        dense = frame.points(min_confidence=c.min_confidence, min_depth_m=c.min_depth_m, max_depth_m=c.max_depth_m,
-                             stride=stride)
+        dense = self._points(frame, stride)
         mask = frame.valid_mask(min_confidence=c.min_confidence, min_depth_m=c.min_depth_m,
                                 max_depth_m=c.max_depth_m, stride=stride)
         depth = np.where(mask, frame.depth[::stride, ::stride], 0.0).astype(np.float32)
@@ -305,8 +321,18 @@ class Mapper3D:
         sig = np.array([c.odometry_sigma_rad] * 3 + [c.odometry_sigma_m] * 3)
         return Edge(i, j, se3_inverse(T_i) @ T_j, sig)
 
+    def _loop_target(self, j: int, k: int) -> Prepared:
+        """Keyframes j-2..j+2 (none newer than the loop gap allows) in the world, prepared once and reused
+        by the next keyframes that see the same place (cleared when the graph moves the poses)."""
+        target = self._native.keyframe_clouds.get(j)
+        if target is None:
+            ids = [i for i in range(j - 2, j + 3) if 0 <= i <= k - self.config.loop.min_keyframe_gap]
+            target = self._native.keyframe_clouds[j] = self._target(ids)
+        return target
+
     def _close_loop(self) -> None:
-        """Try the current keyframe against old ones near it; on a verified loop, optimise the graph."""
+        """Try the new keyframe (its points, camera frame) against old keyframes near it; on a verified loop
+        (enough of it matched, a small correction), add the edge and optimise the graph."""
         c = self.config.loop
         k = len(self.keyframes) - 1
         if not c.enabled or k < c.min_keyframe_gap:
@@ -319,20 +345,15 @@ class Mapper3D:
             view = np.degrees(np.arccos(np.clip(old.T_world_camera[:3, 2] @ cur.T_world_camera[:3, 2], -1, 1)))
             if dist <= c.radius_m and view <= c.max_angle_deg:
                 candidates.append((dist, j))
+        reg = self._registration()
+        source = reg.prepare(cur.points, as_target=False) if candidates else None
         for _, j in sorted(candidates)[:2]:
-            ids = [i for i in range(j - 2, j + 3) if 0 <= i <= k - c.min_keyframe_gap]
-            target = self._target(ids)
-            guess = se3_inverse(self.keyframes[j].T_world_camera) @ cur.T_world_camera
-            in_world = transform_points_3d(cur.T_world_camera, cur.points)
-            if cloud.overlap_fraction(in_world, target.points, radius_m=0.1) < c.min_overlap:
-                continue
-            reg = self._registration()
-            res = reg.align(target, reg.prepare(cur.points, as_target=False), cur.T_world_camera)
+            assert source is not None
+            res = reg.align(self._loop_target(j, k), source, cur.T_world_camera)
             correction = se3_inverse(cur.T_world_camera) @ res.T_target_source
             if res.fitness < c.min_fitness or np.linalg.norm(correction[:3, 3]) > c.max_correction_m:
                 continue
             T_j_k = se3_inverse(self.keyframes[j].T_world_camera) @ res.T_target_source
-            del guess
             sig = np.array([c.loop_sigma_rad] * 3 + [c.loop_sigma_m] * 3)
             self.edges.append(Edge(j, k, T_j_k, sig, loop=True))
             self.loops += 1
@@ -345,6 +366,7 @@ class Mapper3D:
         for kf, T in zip(self.keyframes, optimised, strict=True):
             kf.T_world_camera = orthonormalized(T)
         self._native.local_map = None  # the local map is rebuilt from the optimised poses
+        self._native.keyframe_clouds.clear()
 
     # -- the seed replica -------------------------------------------------------------------------
     def _add_frame_seed(self, frame: DepthFrame) -> NDArray[np.float64]:

@@ -26,7 +26,10 @@ BACKENDS = ("small-gicp", "small-gicp-vgicp", "open3d-p2p", "open3d-p2plane")
 
 @dataclass(frozen=True)
 class RegistrationConfig:
-    """backend: one of BACKENDS; distances in metres."""
+    """backend: one of BACKENDS; distances in metres. The iterations stop once a step moves less than
+    ``rotation_epsilon_rad`` and ``translation_epsilon_m`` (0.1 degree and 1 mm: tighter ones tripled the
+    iterations on stray-office-a for no gain in ATE); ``num_threads`` for small_gicp (1: on this shared 2-core
+    machine a second thread made frames slower, and one thread keeps runs bit-for-bit repeatable)."""
 
     backend: str = "small-gicp"
     max_correspondence_m: float = 0.1
@@ -34,6 +37,9 @@ class RegistrationConfig:
     num_neighbors: int = 10
     robust_kernel_m: float = 0.05
     vgicp_voxel_m: float = 0.06
+    rotation_epsilon_rad: float = 1.7e-3
+    translation_epsilon_m: float = 1e-3
+    num_threads: int = 1
 
 
 @dataclass(frozen=True, eq=False)
@@ -62,6 +68,8 @@ class Registration(Protocol):
 
     def prepare(self, points: NDArray[np.float64], *, as_target: bool) -> Prepared: ...
 
+    def preprocess(self, points: NDArray[np.float64], voxel_m: float, *, as_target: bool) -> Prepared: ...
+
     def align(self, target: Prepared, source: Prepared, T_init: NDArray[np.float64]) -> RegistrationResult: ...
 
 
@@ -74,17 +82,36 @@ class SmallGicp:
         self.name = "small-gicp-vgicp" if voxelized else "small-gicp"
 
     def prepare(self, points: NDArray[np.float64], *, as_target: bool) -> Prepared:
+        """Covariances from the ``num_neighbors`` nearest points (one KD-tree, kept for a target)."""
         import small_gicp
 
+        c = self.config
         cloud = small_gicp.PointCloud(np.ascontiguousarray(points, dtype=np.float64))
-        small_gicp.estimate_covariances(cloud, num_neighbors=self.config.num_neighbors)
+        tree = small_gicp.KdTree(cloud, num_threads=c.num_threads)
+        small_gicp.estimate_covariances(cloud, tree, num_neighbors=c.num_neighbors, num_threads=c.num_threads)
+        return self._wrap(points, cloud, tree, as_target=as_target)
+
+    def preprocess(self, points: NDArray[np.float64], voxel_m: float, *, as_target: bool) -> Prepared:
+        """Voxel averaging and covariances in one native call (small_gicp's ``preprocess_points``).
+        Single-threaded on purpose: its threaded voxel grid varies the point count from run to run."""
+        import small_gicp
+
+        c = self.config
+        cloud, tree = small_gicp.preprocess_points(np.ascontiguousarray(points, dtype=np.float64),
+                                                   downsampling_resolution=voxel_m, num_neighbors=c.num_neighbors,
+                                                   num_threads=1)
+        return self._wrap(np.asarray(cloud.points())[:, :3].copy(), cloud, tree, as_target=as_target)
+
+    def _wrap(self, points: NDArray[np.float64], cloud: Any, tree: Any, *, as_target: bool) -> Prepared:
+        import small_gicp
+
         if not as_target:
             return Prepared(points, (cloud,))
         if self.voxelized:
             vmap = small_gicp.GaussianVoxelMap(self.config.vgicp_voxel_m)
             vmap.insert(cloud)
             return Prepared(points, (cloud, vmap))
-        return Prepared(points, (cloud, small_gicp.KdTree(cloud)))
+        return Prepared(points, (cloud, tree))
 
     def align(self, target: Prepared, source: Prepared, T_init: NDArray[np.float64]) -> RegistrationResult:
         import small_gicp
@@ -94,8 +121,9 @@ class SmallGicp:
         kw = dict(
             max_correspondence_distance=c.max_correspondence_m,
             max_iterations=c.max_iterations,
-            rotation_epsilon=1e-4,
-            translation_epsilon=1e-5,
+            rotation_epsilon=c.rotation_epsilon_rad,
+            translation_epsilon=c.translation_epsilon_m,
+            num_threads=c.num_threads,
         )
         if self.voxelized:
             res = small_gicp.align(target.native[1], source.native[0], init, **kw)
@@ -130,6 +158,12 @@ class Open3dIcp:
         if self.point_to_plane and as_target:
             cloud.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(self.config.num_neighbors))
         return Prepared(points, cloud)
+
+    def preprocess(self, points: NDArray[np.float64], voxel_m: float, *, as_target: bool) -> Prepared:
+        """Voxel averaging (numpy, :func:`lidarslam.depth3d.cloud.voxel_downsample`), then :meth:`prepare`."""
+        from lidarslam.depth3d.cloud import voxel_downsample
+
+        return self.prepare(voxel_downsample(points, voxel_m), as_target=as_target)
 
     def align(self, target: Prepared, source: Prepared, T_init: NDArray[np.float64]) -> RegistrationResult:
         import open3d as o3d
