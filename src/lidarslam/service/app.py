@@ -52,7 +52,7 @@ SESSION_ID = re.compile(r"^[0-9a-f]{32}$")
 RETRY_AFTER_S = 2
 SESSION_CACHE_S = 1.0
 MIGRATE_RETRY_S = 2
-EVENT_POLL_S = 0.03  # an idle event stream looks for new results this often (part of the live map's age)
+EVENT_POLL_S = 0.02  # an idle event stream looks for new results this often (part of the live map's age)
 
 
 class TTLCache:

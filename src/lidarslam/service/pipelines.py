@@ -251,3 +251,18 @@ def new_pipeline(kind: str, params: dict[str, Any]) -> SessionPipeline:
         raise
     except LidarSlamError as err:
         raise UploadError(f"cannot build the {kind} pipeline: {err}", 422, "config") from err
+
+
+def warm_up_pipelines() -> None:
+    """Import every pipeline and compile the 2D kernels before the first frame: on a cold start that takes
+    seconds, which the first live frames would otherwise wait for."""
+    for kind in KINDS:
+        try:
+            SessionPipeline(kind, {})
+        except (ImportError, LidarSlamError):
+            continue  # that pipeline is unavailable: its sessions wait (PipelineUnavailableError)
+    try:
+        from lidarslam.slam2d._kernels import warm_up
+    except ImportError:
+        return
+    warm_up()

@@ -59,7 +59,7 @@ class Settings:
     lease_s: float = 30.0
     checkpoint_every: int = 10
     checkpoint_interval_s: float = 1.0
-    poll_s: float = 0.05
+    poll_s: float = 0.02
     # Where the viewer's three.js lives (the npm step installs it at the repo root).
     node_modules: Path | None = None
     run_migrations: bool = True

@@ -13,7 +13,10 @@ Design (one transaction per processed frame, so a worker killed at any moment le
    lease cannot commit), ``next_seq`` advanced by a conditional UPDATE, the pose row (unique on session+seq), and
    every ``checkpoint_every`` frames or ``checkpoint_interval_s`` seconds the checkpoint of the pipeline, and the
    live map's delta of the group (a ``map_updates`` row; a full refresh after a loop closure deletes the older ones).
-4. When the session has no next frame, write a final checkpoint if the last one is older, and release the lease.
+4. When the session has no next frame, release the lease. The checkpoint of its last frame is written at once
+   only when it is due by the rule of step 3 (or the session has none yet); else when the session stays idle for
+   ``checkpoint_interval_s`` (a live 10 Hz session would otherwise write its whole state after every frame: MBs
+   for a 3D map). Checkpoints are a shortcut only: a resumed session replays the committed frames after the last.
 """
 
 from __future__ import annotations
@@ -37,7 +40,7 @@ from lidarslam.errors import LidarSlamError, ServiceError
 from lidarslam.service.db import Database
 from lidarslam.service.live_map import MapDelta
 from lidarslam.service.models import CheckpointRow, FrameRow, LeaseRow, MapUpdateRow, PoseRow, SessionRow
-from lidarslam.service.pipelines import PipelineUnavailableError, SessionPipeline, new_pipeline
+from lidarslam.service.pipelines import PipelineUnavailableError, SessionPipeline, new_pipeline, warm_up_pipelines
 from lidarslam.service.settings import Settings
 
 log = logging.getLogger("lidarslam.worker")
@@ -72,6 +75,10 @@ class Worker:
         self.stats = WorkerStats()
         self._cache: OrderedDict[str, tuple[int, SessionPipeline]] = OrderedDict()
         self._cache_size = cache_size
+        # Per session: (monotonic time of its last checkpoint, what that checkpoint cost, s).
+        self._ckpt_meta: dict[str, tuple[float, float]] = {}
+        # Sessions whose newest processed frame has no checkpoint yet: sid -> (seq, monotonic time processed).
+        self._unsaved: dict[str, tuple[int, float]] = {}
 
     # ---------------------------------------------------------------- loop
     def run(self, stop: threading.Event | None = None, *, until_idle: bool = False) -> None:
@@ -86,14 +93,20 @@ class Worker:
                 # Database away (restart, network): keep nothing, retry with backoff.
                 self.stats.db_errors += 1
                 self._cache.clear()
+                self._unsaved.clear()
                 log.warning("database error, retrying in %.1f s: %s", backoff, err)
                 stop.wait(backoff)
                 backoff = min(backoff * 2, 5.0)
                 continue
             if done == 0:
+                self.flush_checkpoints(idle_s=0.0 if until_idle else self.settings.checkpoint_interval_s)
                 if until_idle:
                     return
                 stop.wait(self.settings.poll_s)
+        try:
+            self.flush_checkpoints(idle_s=0.0)
+        except (OperationalError, DBAPIError) as err:
+            log.warning("final checkpoints not written (the frames are replayed on resume): %s", err)
 
     def step(self, stop: threading.Event | None = None) -> int:
         """Claim one session and process its contiguous pending frames; returns how many were processed."""
@@ -115,6 +128,16 @@ class Worker:
     # ---------------------------------------------------------------- lease
     def claim(self) -> str | None:
         now = time.time()
+        pending = (
+            select(LeaseRow.session_id)
+            .join(SessionRow, SessionRow.id == LeaseRow.session_id)
+            .join(FrameRow, and_(FrameRow.session_id == SessionRow.id, FrameRow.seq == SessionRow.next_seq))
+            .where(LeaseRow.expires_at < now)
+            .limit(1)
+        )
+        with self.db.read() as s:  # idle polls stay reads: on SQLite no write lock unless there is work
+            if s.scalar(pending) is None:
+                return None
         with self.db.session() as s:
             query = (
                 select(LeaseRow.session_id)
@@ -159,8 +182,8 @@ class Worker:
             kind, params, next_seq = row.kind, json.loads(row.params_json), row.next_seq
             ckpt_seq = s.scalar(select(CheckpointRow.seq).where(CheckpointRow.session_id == sid))
         pipeline, ckpt_seq = self._restore(sid, kind, params, next_seq, ckpt_seq)
-        last_ckpt_time = time.monotonic()
-        ckpt_cost_s = 0.0
+        last_ckpt_time, ckpt_cost_s = self._ckpt_meta.get(sid, (time.monotonic(), 0.0))
+        unsaved = self._unsaved.pop(sid, None)
         processed = 0
         lease_deadline = time.monotonic() + self.settings.lease_s * 0.5
         while stop is None or not stop.is_set():
@@ -190,6 +213,7 @@ class Worker:
                 if state is not None:
                     ckpt_seq, last_ckpt_time = seq, time.monotonic()
                     ckpt_cost_s = last_ckpt_time - t0
+                    self._ckpt_meta[sid] = (last_ckpt_time, ckpt_cost_s)
                     self.stats.checkpoints += 1
                 next_seq = seq + 1
                 processed += len(group)
@@ -198,17 +222,66 @@ class Worker:
                 group_start = time.monotonic()
             if time.monotonic() > lease_deadline:
                 break  # let other sessions have their turn; the lease is renewed with every commit anyway
+        if not processed and unsaved is not None:
+            self._unsaved[sid] = unsaved
         if processed and ckpt_seq != next_seq - 1:
-            self._commit_checkpoint(
-                sid, next_seq - 1, pickle.dumps(pipeline, protocol=pickle.HIGHEST_PROTOCOL)
-            )
-            self.stats.checkpoints += 1
+            if ckpt_seq is None:  # a first checkpoint at once: downloads need one
+                self._checkpoint(sid, next_seq - 1, pipeline)
+            else:
+                self._unsaved[sid] = (next_seq - 1, time.monotonic())
         if sid in self._cache:
             self._cache.move_to_end(sid)
         while len(self._cache) > self._cache_size:
-            self._cache.popitem(last=False)
+            old = next(iter(self._cache))
+            if old in self._unsaved:
+                self.flush_checkpoints(idle_s=0.0, only=old)
+            self._cache.pop(old, None)
+            self._unsaved.pop(old, None)
         self.release(sid)
         return processed
+
+    def _checkpoint(self, sid: str, seq: int, pipeline: SessionPipeline) -> None:
+        """The checkpoint after frame ``seq`` (the caller holds the lease)."""
+        t0 = time.monotonic()
+        self._commit_checkpoint(sid, seq, pickle.dumps(pipeline, protocol=pickle.HIGHEST_PROTOCOL))
+        self._ckpt_meta[sid] = (time.monotonic(), time.monotonic() - t0)
+        self._unsaved.pop(sid, None)
+        self.stats.checkpoints += 1
+
+    def flush_checkpoints(self, *, idle_s: float, only: str | None = None) -> int:
+        """Checkpoint the sessions this worker processed last whose newest frame has none, once idle for
+        ``idle_s``; skipped where another worker took the session since. Returns how many were written."""
+        written = 0
+        now = time.monotonic()
+        for sid, (seq, at) in list(self._unsaved.items()):
+            if (only is not None and sid != only) or now - at < idle_s:
+                continue
+            self._unsaved.pop(sid, None)
+            cached = self._cache.get(sid)
+            if cached is None or cached[0] != seq or not self._claim_session(sid):
+                continue
+            try:
+                with self.db.read() as s:
+                    still = s.scalar(select(SessionRow.next_seq).where(SessionRow.id == sid)) == seq + 1
+                if still:
+                    self._checkpoint(sid, seq, cached[1])
+                    written += 1
+            except LeaseLostError:
+                pass
+            finally:
+                self.release(sid)
+        return written
+
+    def _claim_session(self, sid: str) -> bool:
+        """The lease of this one session, if nobody holds it."""
+        now = time.time()
+        with self.db.session() as s:
+            result = s.execute(
+                update(LeaseRow)
+                .where(LeaseRow.session_id == sid, LeaseRow.expires_at < now)
+                .values(owner=self.owner, expires_at=now + self.settings.lease_s)
+            )
+        return bool(result.rowcount == 1)  # type: ignore[attr-defined]
 
     def _restore(
         self, sid: str, kind: str, params: dict[str, object], next_seq: int, ckpt_seq: int | None
@@ -388,6 +461,7 @@ def run_worker_forever(settings: Settings, stop: threading.Event | None = None) 
                 if (stop or threading.Event()).wait(2.0):
                     db.dispose()
                     return
+    warm_up_pipelines()
     worker = Worker(db, settings)
     log.info("worker %s on %s", worker.owner, db.safe_url())
     try:
