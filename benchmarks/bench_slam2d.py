@@ -142,6 +142,8 @@ def relations_audit(scans: list[LaserScan], slam: Slam2D, short_span: int = 5) -
       the reference was searched around the odometry on that lattice, so it carries its resolution;
     - ``lattice_floor``: our own relative poses against the nearest point of that lattice around the
       odometry: what a reference of that resolution scores against the trajectory it was made from;
+    - ``heading_steps_off``: short relations whose heading lies in the same 0.25° step as ours, one step
+      off, two or more;
     - ``triangles``: the mean closure error of the relations that form triangles (three independent
       measurements of one loop).
     """
@@ -154,7 +156,7 @@ def relations_audit(scans: list[LaserScan], slam: Slam2D, short_span: int = 5) -
     poses = slam.poses()
     step, turn = 0.05, math.radians(0.25)
     grid = np.array(sorted({step * math.hypot(i, j) for i in range(-8, 9) for j in range(-8, 9)}))
-    same, on_grid, heading, lattice = [], [], [], []
+    same, on_grid, heading, lattice, steps = [], [], [], [], []
     for k, T in enumerate(rel.poses):
         a, b = int(i1[k]), int(i2[k])
         oa, ob = scans[a].odom, scans[b].odom
@@ -167,6 +169,7 @@ def relations_audit(scans: list[LaserScan], slam: Slam2D, short_span: int = 5) -
         same.append(shift < 1e-3)
         on_grid.append(float(np.abs(grid - shift).min()) < 1.5e-3)
         heading.append((T.theta - odo.theta) / turn % 1.0)
+        steps.append(((T.theta - odo.theta) / turn, (est.theta - odo.theta) / turn))
         q = SE2(odo.x + step * round((est.x - odo.x) / step), odo.y + step * round((est.y - odo.y) / step),
                 odo.theta + turn * round((est.theta - odo.theta) / turn))  # fmt: skip
         e = q.inverse() @ est
@@ -182,6 +185,11 @@ def relations_audit(scans: list[LaserScan], slam: Slam2D, short_span: int = 5) -
                 e = pairs[(a, d)].inverse() @ (T_ab @ pairs[(b, d)])
                 tri.append((math.hypot(e.x, e.y), abs(math.degrees(e.theta))))
     lat = np.array(lattice).reshape(-1, 2)
+    # Which 0.25° step of the reference's lattice our heading falls in, against the reference's own step.
+    st_a = np.array(steps).reshape(-1, 2)
+    offset = float(np.median(st_a[:, 0] % 1.0))
+    off_by = np.abs(np.round(st_a[:, 0] - offset) - np.round(st_a[:, 1] - offset))
+    steps_off = [int(np.sum(off_by == 0)), int(np.sum(off_by == 1)), int(np.sum(off_by >= 2))]
     tri_a = np.array(tri).reshape(-1, 2)
     te, re = r.trans_errors_m, r.rot_errors_deg
     return {
@@ -189,7 +197,8 @@ def relations_audit(scans: list[LaserScan], slam: Slam2D, short_span: int = 5) -
                   "rot_deg": float(re[short].mean())},
         "long": {"n": int((~short).sum()), "trans_m": float(te[~short].mean()), "rot_deg": float(re[~short].mean())},
         "odometry_equal": int(np.sum(same)), "on_lattice": int(np.sum(on_grid)),
-        "heading_lattice": _common_offset(np.array(heading)), "relations": len(rel),
+        "heading_lattice": _common_offset(np.array(heading)), "heading_steps_off": steps_off,
+        "relations": len(rel),
         "lattice_floor": {"trans_m": float(lat[:, 0].mean()), "rot_deg": float(lat[:, 1].mean())},
         "triangles": {"n": len(tri), "trans_m": float(tri_a[:, 0].mean()) if tri else None,
                       "rot_deg": float(tri_a[:, 1].mean()) if tri else None},
@@ -314,8 +323,9 @@ def markdown(rows: list[Row], command: str) -> str:
             f"zero) and {audit['heading_lattice']} from its heading by steps of 0.25° (one common offset); our "
             f"short relative poses against the nearest point of that lattice around the odometry: "
             f"{lat['trans_m']:.4f} m / {lat['rot_deg']:.3f}° (the resolution floor of such a reference); "
-            f"the {tri['n']} relation triangles "
-            f"close to {tri['trans_m']:.4f} m / {tri['rot_deg']:.3f}°.",
+            f"our heading falls in the reference's own 0.25° step for {audit['heading_steps_off'][0]} of them, "
+            f"one step off for {audit['heading_steps_off'][1]}, two or more for {audit['heading_steps_off'][2]}; "
+            f"the {tri['n']} relation triangles close to {tri['trans_m']:.4f} m / {tri['rot_deg']:.3f}°.",
             "",
         ]
     return "\n".join(out)
