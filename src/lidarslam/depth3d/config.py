@@ -39,11 +39,11 @@ class MotionConfig:
     ``gyro_sigma_deg_per_s`` times the interval, translation sigma 0.5 ``accel_sigma_m_per_s2`` dt² (0: off)."""
 
     velocity_window_s: float = 0.1
-    damping: float = 0.5
+    damping: float = 1.0
     use_gyro: bool = True
     max_coast_s: float = 0.5
-    gyro_sigma_deg_per_s: float = 0.0
-    accel_sigma_m_per_s2: float = 0.0
+    gyro_sigma_deg_per_s: float = 0.3
+    accel_sigma_m_per_s2: float = 14.4
 
 
 @dataclass(frozen=True)
