@@ -6,9 +6,14 @@
 (1) ten simulated phones, each its own depth session, uploading 256x192 depth frames at 10 Hz (the seed's
     interval) for D seconds: accepted frames/s, upload latency p50/p95/p99, errors, frames lost;
 (2) the same ten clients as fast as the server accepts: the saturation rate;
-(3) one live 10 Hz session (2D RPLIDAR, simulated; and depth when the real capture is there): how long after
-    its upload each frame's pose is committed (frames.received_at -> poses.processed_at), p50/p95/max.
-Frames are the real iPhone capture ../shared/data/depth/stray-office-a when present, else a synthetic room.
+(3) the live map of one 10 Hz session, as a viewer sees it: a client on the event stream records when each
+    ``mapdelta`` arrives; the map's age is that time minus the upload time (request sent) of the newest frame the
+    delta includes, p50/p95/max, and per frame the time until a delta including it arrived. Captures: the real
+    Hokuyo log ../shared/data/lidar2d/hokuyo-urg-mines (10 Hz), the iPhone capture stray-office-a (60 Hz, every
+    6th frame: 10 Hz) and a simulated depth camera (box room, 128x96). The 3D mapper's own time per frame
+    (in a single-threaded process, like the worker) is measured apart: above 100 ms it cannot keep up with 10 Hz
+    and the map's age grows with the queue, whatever the service does.
+Frames of (1)-(2) are the real iPhone capture ../shared/data/depth/stray-office-a when present, else synthetic.
 """
 
 from __future__ import annotations
@@ -33,6 +38,8 @@ ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "BENCHMARKS.md"
 SECTION = "## Mapping service"
 STRAY = ROOT.parent / "shared" / "data" / "depth" / "stray-office-a"
+MINES = ROOT.parent / "shared" / "data" / "lidar2d" / "hokuyo-urg-mines" / "exp1.dat"
+SINGLE_THREADED = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 ADMIN = "bench-admin"
 
 
@@ -190,33 +197,62 @@ def run_clients(
     }
 
 
-def pose_latency(
+class EventClient(threading.Thread):
+    """Reads a session's event stream like the viewer: (arrival wall time, seq, full) of every ``mapdelta``."""
+
+    def __init__(self, url: str, sid: str, token: str, last_seq: int, timeout_s: float) -> None:
+        super().__init__(daemon=True)
+        self.req = (f"{url}/api/v1/sessions/{sid}/events", {"Authorization": f"Bearer {token}"})
+        self.last_seq, self.timeout_s = last_seq, timeout_s
+        self.deltas: list[tuple[float, int, bool]] = []
+        self.connected = threading.Event()
+
+    def run(self) -> None:
+        import json
+
+        path, headers = self.req
+        with httpx.stream("GET", path, headers=headers, params={"max_s": self.timeout_s}, timeout=None) as res:
+            self.connected.set()
+            event = ""
+            for line in res.iter_lines():
+                if line.startswith("event: "):
+                    event = line[7:]
+                elif line.startswith("data: ") and event == "mapdelta":
+                    now = time.time()
+                    msg = json.loads(line[6:])
+                    self.deltas.append((now, int(msg["seq"]), bool(msg["full"])))
+                    if msg["seq"] >= self.last_seq:
+                        return
+
+
+def map_age(
     url: str, db_url: str, kind: str, params: dict[str, Any], bodies: list[bytes], ctype: str, rate_hz: float
 ) -> dict[str, Any]:
-    """One live session at rate_hz: received_at -> processed_at of every frame, from the database."""
+    """One live session at rate_hz with a client on its event stream: the age of the map the client holds."""
     from sqlalchemy import create_engine, text
 
+    n = len(bodies)
     with httpx.Client(base_url=url, timeout=30) as c:
         body = c.post("/api/v1/sessions", json={"kind": kind, "name": "live", **params}).json()
         sid, h = body["id"], {"Authorization": f"Bearer {body['token']}", "Content-Type": ctype}
+        viewer = EventClient(url, sid, body["token"], n - 1, timeout_s=n / rate_hz + 300)
+        viewer.start()
+        viewer.connected.wait(30)
+        sent: list[float] = []
         t0 = time.monotonic()
         for i, b in enumerate(bodies):
             delay = t0 + i / rate_hz - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
+            sent.append(time.time())
             assert c.post(f"/api/v1/sessions/{sid}/frames", content=b, headers=h).status_code == 200
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            st = c.get(f"/api/v1/sessions/{sid}", headers=h).json()
-            if st["frames_processed"] == len(bodies):
-                break
-            time.sleep(0.2)
+        viewer.join(timeout=n / rate_hz + 300)
     engine = create_engine(db_url)
     with engine.connect() as conn:
         rows = conn.execute(
             text(
-                "SELECT p.processed_at - f.received_at FROM poses p JOIN frames f ON f.session_id = p.session_id "
-                "AND f.seq = p.seq WHERE p.session_id = :s"
+                "SELECT p.seq, p.processed_at, p.processed_at - f.received_at FROM poses p JOIN frames f"
+                " ON f.session_id = p.session_id AND f.seq = p.seq WHERE p.session_id = :s"
             ),
             {"s": sid},
         ).all()
@@ -224,15 +260,155 @@ def pose_latency(
             text("SELECT count(*) FROM poses WHERE session_id = :s AND error IS NOT NULL"), {"s": sid}
         ).scalar()
     engine.dispose()
-    d = np.array([r[0] for r in rows]) * 1000
+    commit = np.array([r[2] for r in rows]) * 1000
+    committed_at = {int(r[0]): float(r[1]) for r in rows}
+    ages = np.array([(t - sent[seq]) * 1000 for t, seq, _ in viewer.deltas])
+    # The service's delivery alone: the delta's commit (with its poses) until the client has it.
+    delivery = np.array([(t - committed_at[seq]) * 1000 for t, seq, _ in viewer.deltas if seq in committed_at])
+    # Per frame: how long until the client held a map including it (the first delta with seq >= the frame's).
+    shown, k = [], 0
+    for i in range(n):
+        while k < len(viewer.deltas) and viewer.deltas[k][1] < i:
+            k += 1
+        if k < len(viewer.deltas):
+            shown.append((viewer.deltas[k][0] - sent[i]) * 1000)
+    per_frame = np.array(shown)
     return {
         "kind": kind,
-        "frames": len(d),
-        "p50": float(np.median(d)),
-        "p95": float(np.percentile(d, 95)),
-        "max": float(d.max()),
+        "frames": n,
+        "updates": len(viewer.deltas),
+        "fulls": sum(full for _, _, full in viewer.deltas),
+        "complete": bool(viewer.deltas) and viewer.deltas[-1][1] == n - 1,
+        "age_p50": float(np.median(ages)),
+        "age_p95": float(np.percentile(ages, 95)),
+        "age_max": float(ages.max()),
+        "frame_p95": float(np.percentile(per_frame, 95)),
+        "frame_max": float(per_frame.max()),
+        "commit_p50": float(np.median(commit)),
+        "commit_p95": float(np.percentile(commit, 95)),
+        "delivery_p50": float(np.median(delivery)),
+        "delivery_p95": float(np.percentile(delivery, 95)),
         "errors": int(errs or 0),
     }
+
+
+def mines_bodies(n: int) -> tuple[list[bytes], dict[str, Any], str]:
+    """The real 10 Hz Hokuyo log (first n scans), else the simulated RPLIDAR office; (bodies, params, source)."""
+    if not MINES.exists():
+        bodies, params = scan_bodies(n)
+        return bodies, params, "simulated RPLIDAR A2 (800 beams)"
+    from lidarslam.io.registry import read_scans
+    from lidarslam.service.codec import ScanUpload
+
+    scans = read_scans(MINES)[:n]
+    T = scans[0].T_base_laser
+    params = {
+        "angles": scans[0].angles.tolist(),
+        "range_min": scans[0].range_min,
+        "range_max": scans[0].range_max,
+        "T_base_laser": [T.x, T.y, T.theta],
+    }
+    bodies = [
+        ScanUpload(
+            i, s.stamp, s.ranges.astype(np.float32), None, tuple(s.odom.as_vector()) if s.odom else None
+        ).encode()
+        for i, s in enumerate(scans)
+    ]
+    return bodies, params, "hokuyo-urg-mines (Hokuyo URG-04LX, 682 beams, 10 Hz)"
+
+
+def stray_10hz(n: int) -> list[Any]:
+    from lidarslam.io.depth_registry import read_capture
+
+    cap = read_capture(STRAY)
+    return [cap.frames[i * 6] for i in range(min(n, len(cap.frames) // 6))]  # 60 Hz capture -> 10 Hz
+
+
+def sim_depth(n: int) -> list[Any]:
+    from lidarslam.sim.depth_camera import synthetic_frames
+
+    return synthetic_frames(n, shape=(96, 128), rate_hz=10.0)
+
+
+def depth_session(frames: list[Any]) -> tuple[list[bytes], dict[str, Any]]:
+    K = frames[0].K
+    h, w = frames[0].shape
+    params = {"width": w, "height": h, "intrinsics": {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2]}}
+    bodies = [encode_depth(i, np.nan_to_num(f.depth, nan=0.0), f.confidence, f.stamp) for i, f in enumerate(frames)]
+    return bodies, params
+
+
+def _mapper_ms(which: str, n: int, out: Any) -> None:
+    from lidarslam.depth3d.mapper import Mapper3D
+
+    frames = stray_10hz(n) if which == "stray" else sim_depth(n)
+    mapper = Mapper3D()
+    times = []
+    for f in frames:
+        t0 = time.perf_counter()
+        mapper.add_frame(f)
+        times.append((time.perf_counter() - t0) * 1000)
+    out.put(times)
+
+
+def mapper_ms(which: str, n: int) -> dict[str, float]:
+    """The 3D mapper's own ms per frame on these frames, in a fresh single-threaded process like the worker."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    saved = {k: os.environ.get(k) for k in SINGLE_THREADED}
+    os.environ.update(SINGLE_THREADED)
+    try:
+        q = ctx.Queue()
+        proc = ctx.Process(target=_mapper_ms, args=(which, n, q))
+        proc.start()
+        times = np.array(q.get(timeout=900))
+        proc.join()
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    return {"p50": float(np.median(times)), "p95": float(np.percentile(times, 95)), "max": float(times.max())}
+
+
+def warm_up(url: str, db_url: str) -> dict[str, float]:
+    """A short 2D and a short depth session through the fresh worker; the first frame's upload -> pose committed,
+    ms, per kind (the cold start: imports, kernel compiles), then both sessions are deleted."""
+    from sqlalchemy import create_engine, text
+
+    sb, sp = scan_bodies(3)
+    db_, dp = depth_session(sim_depth(3))
+    out: dict[str, float] = {}
+    engine = create_engine(db_url)
+    with httpx.Client(base_url=url, timeout=30) as c:
+        for kind, params, bodies, ctype in (
+            ("lidar2d", sp, sb, "application/octet-stream"),
+            ("depth", dp, db_, "application/x-lidarslam-depth"),
+        ):
+            body = c.post("/api/v1/sessions", json={"kind": kind, "name": "warm-up", **params}).json()
+            sid, h = body["id"], {"Authorization": f"Bearer {body['token']}", "Content-Type": ctype}
+            for b in bodies:
+                assert c.post(f"/api/v1/sessions/{sid}/frames", content=b, headers=h).status_code == 200
+            deadline = time.monotonic() + 300
+            while c.get(f"/api/v1/sessions/{sid}", headers=h).json()["frames_processed"] < len(bodies):
+                assert time.monotonic() < deadline, "the worker never processed the warm-up session"
+                time.sleep(0.1)
+            with engine.connect() as conn:
+                out[kind] = 1000 * float(
+                    conn.execute(
+                        text(
+                            "SELECT p.processed_at - f.received_at FROM poses p JOIN frames f ON f.session_id ="
+                            " p.session_id AND f.seq = p.seq WHERE p.session_id = :s AND p.seq = 0"
+                        ),
+                        {"s": sid},
+                    ).scalar()
+                    or 0.0
+                )
+            c.delete(f"/api/v1/sessions/{sid}", headers=h)
+    engine.dispose()
+    return out
 
 
 def end_to_end(url: str, params: dict[str, Any], bodies: list[bytes]) -> dict[str, Any]:
@@ -274,6 +450,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--no-write", action="store_true")
     ap.add_argument("--only-accept", action="store_true", help="only the upload loads, server without worker")
+    ap.add_argument("--skip-mapper-timing", action="store_true", help="do not time the 3D mapper alone")
     args = ap.parse_args(argv)
     if args.quick:
         args.seconds, args.no_write = 3.0, True
@@ -286,32 +463,30 @@ def main(argv: list[str] | None = None) -> int:
     try:
         n_live = int(10 * args.seconds)
         live: list[dict[str, Any]] = []
+        mapper: list[tuple[str, dict[str, float]]] = []
         flat2d: dict[str, Any] = {}
+        live_source = ""
+        cold: dict[str, float] = {}
         if not args.only_accept:
-            # Live sessions first, on an idle worker (the load runs below leave it a backlog).
-            sb, sp = scan_bodies(max(n_live, 100))
-            live.append(
-                pose_latency(server.url, db_url, "lidar2d", sp, sb[:n_live], "application/octet-stream", 10.0)
-            )
+            # Live sessions first, on an idle worker (the load runs below leave it a backlog), once the worker
+            # has loaded both pipelines (a cold worker's first frame waits for imports and compiles: timed apart).
+            cold = warm_up(server.url, db_url)
+            mb, mp_, live_source = mines_bodies(n_live)
+            live.append(map_age(server.url, db_url, "lidar2d", mp_, mb, "application/octet-stream", 10.0))
+            live[-1]["capture"] = live_source.split(" (")[0]
+            captures = [("simulated box room 128x96", sim_depth(n_live))]
             if STRAY.exists():
-                step = 6  # 60 Hz capture -> 10 Hz, like the seed's uploads
-                from lidarslam.io.depth_registry import read_capture
-
-                cap = read_capture(STRAY)
-                sub = [
-                    encode_depth(
-                        i,
-                        cap.frames[i * step].depth,
-                        cap.frames[i * step].confidence,
-                        cap.frames[i * step].stamp,
-                    )
-                    for i in range(min(30, n_live, len(cap.frames) // step))
-                ]
-                live.append(
-                    pose_latency(
-                        server.url, db_url, "depth", params, sub, "application/x-lidarslam-depth", 10.0
-                    )
-                )
+                captures.insert(0, ("stray-office-a 256x192", stray_10hz(n_live)))
+            for name, dframes in captures:
+                db_, dp = depth_session(dframes)
+                live.append(map_age(server.url, db_url, "depth", dp, db_, "application/x-lidarslam-depth", 10.0))
+                live[-1]["capture"] = name
+            if not args.skip_mapper_timing:
+                for name, which in (("stray-office-a 256x192", "stray"), ("simulated box room 128x96", "sim")):
+                    if which == "stray" and not STRAY.exists():
+                        continue
+                    mapper.append((name, mapper_ms(which, n_live)))
+            sb, sp = scan_bodies(100)
             flat2d = end_to_end(server.url, sp, sb)
         paced = run_clients(server.url, params, bodies, 10, args.seconds, 10.0)
         flat = run_clients(server.url, params, bodies, 10, args.seconds, 0.0)
@@ -344,20 +519,50 @@ def main(argv: list[str] | None = None) -> int:
         ]
     lines += [
         "",
-        "| live 10 Hz session | frames | upload -> pose committed p50 ms | p95 ms | max ms | frame errors |",
-        "|---|---|---|---|---|---|",
+        "Live map of one 10 Hz session (a client on the event stream, `mapdelta` events appended as the viewer does):"
+        " age = arrival of a map update minus the upload of the newest frame it includes; frame -> shown = upload of"
+        " each frame until the client holds a map including it; upload -> committed = the frame's upload until its"
+        " pose and map delta are committed (worker pick-up, mapping, commit; from the database); committed -> client"
+        " = the rest, the service's delivery.",
+        "",
+        "| capture | kind | frames | map updates (full) | age p50 ms | p95 ms | max ms | frame -> shown p95 ms"
+        " | upload -> committed p50 ms | p95 ms | committed -> client p50 ms | p95 ms | frame errors |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in live:
         lines.append(
-            f"| {r['kind']} | {r['frames']} | {r['p50']:.0f} | {r['p95']:.0f} | {r['max']:.0f} | "
-            f"{r['errors']} |"
+            f"| {r['capture']} | {r['kind']} | {r['frames']} | {r['updates']} ({r['fulls']}) | {r['age_p50']:.0f} | "
+            f"{r['age_p95']:.0f} | {r['age_max']:.0f} | {r['frame_p95']:.0f} | {r['commit_p50']:.0f} | "
+            f"{r['commit_p95']:.0f} | {r['delivery_p50']:.0f} | {r['delivery_p95']:.0f} | {r['errors']} |"
+            + ("" if r["complete"] else " (the last frame's update never came)")
         )
+    if cold:
+        lines += [
+            "",
+            f"Before these, one short session of each kind woke the fresh worker: its first frame waited "
+            f"{cold['lidar2d'] / 1000:.1f} s (2D) and {cold['depth'] / 1000:.1f} s (depth) from upload to pose"
+            " (the worker process was still importing the pipelines and compiling the 2D kernels).",
+        ]
+    if mapper:
+        lines += [
+            "",
+            "The 3D mapper alone (`Mapper3D.add_frame`, one thread like the worker, same frames):",
+            "",
+            "| capture | ms/frame p50 | p95 | max | keeps up with 10 Hz |",
+            "|---|---|---|---|---|",
+        ]
+        for name, m in mapper:
+            lines.append(
+                f"| {name} | {m['p50']:.0f} | {m['p95']:.0f} | {m['max']:.0f} | "
+                f"{'yes' if m['p95'] < 100 else ('on average' if m['p50'] < 100 else 'no')} |"
+            )
     lines += [
         "",
         "Uploads are acknowledged only after their commit (group commit by one writer thread, SQLite"
         " `synchronous=FULL`); `lost` compares every session's acknowledged frames with what the server holds."
-        " The live depth latency is the 3D mapper's own pace on this machine (a frame takes longer than the 100 ms"
-        " between uploads, so the worker works through a growing queue, in order), not the service's.",
+        " The map's age is the worker's pick-up (it polls every 20 ms when idle), the pipeline's time on the frame,"
+        " the commit, and the event stream's poll (20 ms); where the 3D mapper takes more than the 100 ms between"
+        " frames, the queue and so the age grow with the session: that is the mapper's pace, not the service's.",
     ]
     body = "\n".join(lines)
     print(body)
