@@ -229,6 +229,7 @@ async function make3D() {
   const controls = new OrbitControls(camera, renderer.domElement);
   const cloud = new Growable();
   let uploaded = null; // the Float32Array the GPU buffer was made from (replaced when the cloud outgrows it)
+  let changedFrom = Infinity; // the first float changed since the last upload (0 after a full refresh)
   const points = new THREE.Points(new THREE.BufferGeometry(), new THREE.PointsMaterial({ size: 0.02, color: 0x66ccff }));
   points.frustumCulled = false; // the cloud grows: no bounding sphere to keep up to date
   const path = new THREE.Line(new THREE.BufferGeometry(), new THREE.LineBasicMaterial({ color: 0xff4433 }));
@@ -262,9 +263,13 @@ async function make3D() {
       points.geometry = new THREE.BufferGeometry();
       points.geometry.setAttribute("position", new THREE.BufferAttribute(cloud.data, 3));
       uploaded = cloud.data;
-    } else {
-      points.geometry.attributes.position.needsUpdate = true;
+    } else if (changedFrom < cloud.length) {
+      const attr = points.geometry.attributes.position;
+      attr.clearUpdateRanges();
+      attr.addUpdateRange(changedFrom, cloud.length - changedFrom);
+      attr.needsUpdate = true;
     }
+    changedFrom = Infinity;
     points.geometry.setDrawRange(0, cloud.length / 3);
     if (!fitted && cloud.length > 0) fit();
     render();
@@ -272,6 +277,7 @@ async function make3D() {
   }
   function applyDelta(msg) {
     if (msg.full) cloud.clear();
+    changedFrom = Math.min(changedFrom, cloud.length);
     cloud.push(floats(msg.points));
     state.mapPoints = cloud.length / 3;
   }
