@@ -3,7 +3,10 @@
 Numpy pays a few microseconds per call whatever the array size; the segmentation and every matcher
 iteration need dozens of calls on arrays of a few hundred points or a few dozen features, so those loops
 are compiled instead (cached on disk after the first run). Each kernel is the plain loop of the maths its
-caller's docstring describes; the callers keep the logic and the checks.
+caller's docstring describes; the callers keep the logic and the checks. The last kernels fuse a whole
+stage into one call (a numpy call costs microseconds whatever the array size); the staged Python functions
+stay as their definitions, which the tests compare them with. Kernels that call each other share one file:
+numba invalidates its on-disk cache per file, so a caller in another file would keep a stale copy.
 """
 
 from __future__ import annotations
