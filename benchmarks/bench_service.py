@@ -455,6 +455,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.quick:
         args.seconds, args.no_write = 3.0, True
     load0 = os.getloadavg()[0]
+    started = time.strftime("%Y-%m-%d %H:%M", time.gmtime())
     frames, params, source = depth_frames(60)
     bodies = [encode_depth(i, d, c, s) for i, (d, c, s) in enumerate(frames)]
     tmp = Path(tempfile.mkdtemp(prefix="lidarslam-bench-"))
@@ -497,7 +498,8 @@ def main(argv: list[str] | None = None) -> int:
         server.close()
     lines = [
         f"`{' '.join(['.venv/bin/python', 'benchmarks/bench_service.py', *(argv or sys.argv[1:])])}` on "
-        f"{platform.node()} ({os.cpu_count()} cores, load average {load0:.1f} before / {os.getloadavg()[0]:.1f} after"
+        f"{platform.node()} at {started} UTC ({os.cpu_count()} cores, load average {load0:.1f} before /"
+        f" {os.getloadavg()[0]:.1f} after"
         " the run: the machine is shared, figures are lower bounds), SQLite, `lidarslam serve` with its worker"
         " process; "
         f"depth frames: {source}, 256x192 uint16 binary uploads (~{len(bodies[0]) // 1024} KiB).",
@@ -562,7 +564,10 @@ def main(argv: list[str] | None = None) -> int:
         " `synchronous=FULL`); `lost` compares every session's acknowledged frames with what the server holds."
         " The map's age is the worker's pick-up (it polls every 20 ms when idle), the pipeline's time on the frame,"
         " the commit, and the event stream's poll (20 ms); where the 3D mapper takes more than the 100 ms between"
-        " frames, the queue and so the age grow with the session: that is the mapper's pace, not the service's.",
+        " frames, the queue and so the age grow with the session: that is the mapper's pace, not the service's."
+        " Two workers on PostgreSQL mapping two sessions at the same time is shown by"
+        " `tests/service/test_postgres.py::test_two_workers_process_two_sessions_in_parallel` (each worker commits"
+        " frames while the other does), not timed here.",
     ]
     body = "\n".join(lines)
     print(body)
