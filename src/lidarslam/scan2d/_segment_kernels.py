@@ -46,12 +46,29 @@ def noise_and_breaks(  # pragma: no cover - compiled
         sigma[i] = math.hypot(floor, rel * ranges[i])
     breaks = np.zeros(max(n - 1, 0), dtype=np.bool_)
     gap_angle = max_gap_beams * max(step, 1e-9)
+    # a scan's beam gaps take a handful of distinct values: their sines are remembered, not recomputed
+    seen = np.empty(8)
+    sin_a = np.empty(8)
+    sin_b = np.empty(8)
+    n_seen = 0
     for i in range(n - 1):
         dphi = abs(bear[i + 1] - bear[i])
         dphi = min(dphi, 2.0 * math.pi - dphi)
         safe = min(dphi, 0.5 * lam)
+        hit = -1
+        for c in range(n_seen):
+            if seen[c] == safe:
+                hit = c
+                break
+        if hit >= 0:
+            sa, sb = sin_a[hit], sin_b[hit]
+        else:
+            sa, sb = math.sin(safe), math.sin(lam - safe)
+            if n_seen < 8:
+                seen[n_seen], sin_a[n_seen], sin_b[n_seen] = safe, sa, sb
+                n_seen += 1
         r = min(ranges[i], ranges[i + 1])
-        d_max = r * math.sin(safe) / math.sin(lam - safe) + 3.0 * max(sigma[i], sigma[i + 1])
+        d_max = r * sa / sb + 3.0 * max(sigma[i], sigma[i + 1])
         gap = math.hypot(pts[i + 1, 0] - pts[i, 0], pts[i + 1, 1] - pts[i, 1])
         breaks[i] = gap > d_max or dphi > gap_angle
     return ranges, sigma, breaks
