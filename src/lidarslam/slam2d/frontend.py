@@ -5,7 +5,9 @@ odometry turns up to 85° in 0.2 s where the scans show half of that), from a co
 otherwise. The plausible odometry also enters the registration as a weighted prior. When the
 point-to-line registration fits poorly (too few inliers) a correlative branch-and-bound search over
 a wider window around the prediction (:class:`lidarslam.scan2d.correlative.CorrelativeMatcher`)
-restarts it.
+restarts it. With ``feature_initial`` the project's feature matcher (lines and corners against the local
+map's) gives the registration its first guess instead of the prediction; it is off by default, since on
+mit-csail it changed the relation errors by under 1 % at twice the front end's time.
 """
 
 from __future__ import annotations
