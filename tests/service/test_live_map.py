@@ -168,3 +168,33 @@ def test_a_client_joining_late_gets_the_map_from_the_start(settings: Settings) -
 
     with client.app.state.db.read() as s:
         assert s.scalar(select(func.count()).select_from(MapUpdateRow).where(MapUpdateRow.session_id == sid)) == 0
+
+
+def test_a_failing_live_map_never_costs_a_frame_its_pose(monkeypatch: Any) -> None:
+    from conftest import sim_scans
+    from lidarslam.service.codec import SCAN_ENCODING, ScanUpload
+    from lidarslam.service.live_map import LiveMapTracker
+    from lidarslam.service.pipelines import SessionPipeline
+
+    sensor, scans = sim_scans(8, seed=5)
+    params = {k: v for k, v in lidar_session_body(sensor).items() if k in ("angles", "range_min", "range_max")}
+    good, flaky = SessionPipeline("lidar2d", params), SessionPipeline("lidar2d", params)
+    real = LiveMapTracker._after_scan
+
+    def broken(self: LiveMapTracker, core: Any) -> None:
+        if len(core.scan_stamps) == 3:
+            raise RuntimeError("a bug in the live map")
+        real(self, core)
+
+    monkeypatch.setattr(LiveMapTracker, "_after_scan", broken)
+    deltas = []
+    for i, scan in enumerate(scans):
+        body = ScanUpload(i, scan.stamp, scan.ranges.astype(np.float32), None, tuple(scan.odom.as_vector())).encode()
+        _, want = good.add(SCAN_ENCODING, body, seq=i)
+        _, got = flaky.add(SCAN_ENCODING, body, seq=i)
+        assert np.array_equal(got, want)  # the pose never depends on the live map
+        deltas.append(flaky.take_map_delta())
+    assert [d.full for d in deltas if d is not None] == [False, False, True, False, False, False, False, False]
+    full = deltas[2]
+    assert full is not None and full.path_seqs == [0, 1, 2]
+    assert len(full.scans) == sum(kf.scan_index <= 2 for kf in flaky.core.keyframes) >= 1

@@ -183,14 +183,20 @@ class LiveMapTracker:
                 "log_odds_min": g.log_odds_min,
                 "log_odds_max": g.log_odds_max,
             }
-        if self.full_due:
-            self._fill_full(core, delta)
-        else:
-            if self._points:
-                delta.points = np.vstack(self._points)
-            delta.scans = self._scans
-        self._first, self._pose, self._points, self._scans = None, None, [], []
+        try:
+            if self.full_due:
+                self._fill_full(core, delta)
+            else:
+                if self._points:
+                    delta.points = np.vstack(self._points)
+                delta.scans = self._scans
+        finally:
+            self.drop_pending()
         return delta
+
+    def drop_pending(self) -> None:
+        """Forget the parts gathered since the last take (the frames were replayed, or the delta failed)."""
+        self._first, self._pose, self._points, self._scans = None, None, [], []
 
     def _fill_full(self, core: Any, delta: MapDelta) -> None:
         delta.full = True
@@ -208,7 +214,7 @@ class LiveMapTracker:
                 self.seed_rows = len(core.seed_map)
                 self.seed_last = core.seed_map[-1].tolist() if self.seed_rows else None
             else:
-                self.keyframes, self.version = len(core.keyframes), core.loops
+                self.keyframes, self.version = len(getattr(core, "keyframes", ())), getattr(core, "loops", 0)
         n = min(len(xyz), len(self.seqs))
         delta.path_seqs = self.seqs[len(self.seqs) - n :]
         delta.path_xyz = np.ascontiguousarray(xyz[len(xyz) - n :])

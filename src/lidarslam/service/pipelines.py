@@ -8,6 +8,7 @@ in the same order, reaches the same state: the pipelines are deterministic.
 
 from __future__ import annotations
 
+import logging
 import math
 from typing import Any
 
@@ -28,6 +29,7 @@ from lidarslam.service.codec import (
 from lidarslam.service.live_map import LiveMapTracker, MapDelta
 
 KINDS = ("lidar2d", "depth")
+log = logging.getLogger("lidarslam.worker")
 SKIP_ENCODING = "skip"
 
 
@@ -149,14 +151,26 @@ class SessionPipeline:
         try:
             stamp, pose = self._add(encoding, payload)
         except Exception:
-            self.live.after_frame(self.core, seq, None)
+            self._track(seq, None)
             raise
-        self.live.after_frame(self.core, seq, pose)
+        self._track(seq, pose)
         return stamp, pose
 
+    def _track(self, seq: int, pose: NDArray[np.float64] | None) -> None:
+        try:
+            self.live.after_frame(self.core, seq, pose)
+        except Exception:  # the live map must never cost a frame its pose: send the whole map next time
+            log.exception("live map of frame %d failed; the next update is a full one", seq)
+            self.live.full_due = True
+
     def take_map_delta(self) -> MapDelta | None:
-        """The map's change since the last call (None when no frame was added since)."""
-        return self.live.take(self.core)
+        """The map's change since the last call (None when no frame was added since, or it failed)."""
+        try:
+            return self.live.take(self.core)
+        except Exception:
+            log.exception("live map delta failed; clients keep the map they have")
+            self.live.drop_pending()
+            return None
 
     def _add(self, encoding: str, payload: bytes) -> tuple[float, NDArray[np.float64]]:
         if encoding == SKIP_ENCODING:  # the client declared this seq lost: nothing reaches the pipeline
