@@ -64,3 +64,32 @@ def test_mapper_with_an_exact_gyro_tracks_the_sweep() -> None:
     truth = Trajectory(np.array([f.stamp for f in frames]), np.stack([T0 @ f.T_world_camera for f in frames]))
     assert mapper.stats().lost_frames == 0
     assert ate(mapper.trajectory(), truth).rmse_m < 0.01
+
+
+def test_inertial_step_integrates_a_known_acceleration_and_cancels_gravity_under_rotation() -> None:
+    from scipy.spatial.transform import Rotation
+
+    from lidarslam.depth3d.motion import inertial_step
+
+    t = np.linspace(0.0, 1.0, 201)
+    g_world = np.array([0.0, -9.81, 0.0])  # world = IMU frame at t=0
+    a_world = np.array([0.5, 0.0, -0.2])
+    # a device spinning at 0.8 rad/s about z while accelerating: ROS convention, reading = R^T (a - g)
+    omega = np.array([0.0, 0.0, 0.8])
+    R_t = Rotation.from_rotvec(np.outer(t, omega)).as_matrix()
+    readings = np.einsum("nji,j->ni", R_t, a_world - g_world)
+    imu = ImuSamples(t, readings, np.tile(omega, (len(t), 1)))
+    v0 = np.array([0.1, 0.0, 0.3])
+    step = inertial_step(imu, 0.1, 0.6, R_t[20], v0, R_t[20] @ readings[20] - a_world, accel_sign=1.0,
+                         gravity_window_s=1e9)
+    assert step is not None
+    dt = 0.5
+    np.testing.assert_allclose(step.displacement_m, v0 * dt + 0.5 * a_world * dt**2, atol=2e-4)
+    np.testing.assert_allclose(step.velocity_m_s, v0 + a_world * dt, atol=2e-4)
+    # CoreMotion's sign (reading = -specific force) gives the same step with accel_sign = -1
+    flipped = ImuSamples(t, -readings, np.tile(omega, (len(t), 1)))
+    same = inertial_step(flipped, 0.1, 0.6, R_t[20], v0, R_t[20] @ readings[20] - a_world, accel_sign=-1.0,
+                         gravity_window_s=1e9)
+    assert same is not None
+    np.testing.assert_allclose(same.displacement_m, step.displacement_m, atol=1e-12)
+    assert inertial_step(imu, 0.5, 1.5, np.eye(3), v0, None, accel_sign=1.0, gravity_window_s=2.0) is None

@@ -36,7 +36,11 @@ class MotionConfig:
     """Constant-velocity prediction from the poses of the last ``velocity_window_s``, scaled by ``damping``;
     with ``use_gyro`` and IMU samples, the rotation comes from the integrated gyro instead. The prediction is
     also a prior weighed against each registration (:mod:`lidarslam.depth3d.motion`): rotation sigma
-    ``gyro_sigma_deg_per_s`` times the interval, translation sigma 0.5 ``accel_sigma_m_per_s2`` dt² (0: off)."""
+    ``gyro_sigma_deg_per_s`` times the interval, translation sigma 0.5 ``accel_sigma_m_per_s2`` dt² (0: off).
+    With ``use_accel`` the predicted translation is dead-reckoned from the accelerometer instead
+    (:func:`lidarslam.depth3d.motion.inertial_step`; ``accel_sign`` -1 is CoreMotion's convention, i.e. iPhone
+    captures: the reading is minus the specific force), its velocity corrected by ``velocity_gain`` of each
+    registration's position innovation."""
 
     velocity_window_s: float = 0.1
     damping: float = 1.0
@@ -44,6 +48,10 @@ class MotionConfig:
     max_coast_s: float = 0.5
     gyro_sigma_deg_per_s: float = 0.3
     accel_sigma_m_per_s2: float = 14.4
+    use_accel: bool = True
+    accel_sign: float = -1.0
+    gravity_window_s: float = 2.0
+    velocity_gain: float = 0.2
 
 
 @dataclass(frozen=True)

@@ -170,6 +170,18 @@ class ImuSamples:
             R = R @ Rotation.from_rotvec(step).as_matrix()
         return np.asarray(self.R_camera_imu @ R @ self.R_camera_imu.T, dtype=np.float64)
 
+    def interval(self, t0: float, t1: float) -> tuple[NDArray[np.float64], NDArray[np.float64],
+                                                    NDArray[np.float64]] | None:
+        """The samples inside (t0, t1) with both ends interpolated: times (M,) s, gyro (M, 3) rad/s,
+        accel (M, 3) m/s², IMU frame; None when the samples do not cover [t0, t1]."""
+        if t1 <= t0 or len(self.stamps) < 2 or t0 < self.stamps[0] or t1 > self.stamps[-1]:
+            return None
+        inside = (self.stamps > t0) & (self.stamps < t1)
+        times = np.concatenate([[t0], self.stamps[inside], [t1]])
+        gyro = np.stack([np.interp(times, self.stamps, self.gyro[:, k]) for k in range(3)], axis=1)
+        accel = np.stack([np.interp(times, self.stamps, self.accel[:, k]) for k in range(3)], axis=1)
+        return times, gyro, accel
+
     def __post_init__(self) -> None:
         n = len(self.stamps)
         if self.accel.shape != (n, 3) or self.gyro.shape != (n, 3):

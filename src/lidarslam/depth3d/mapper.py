@@ -21,7 +21,14 @@ from numpy.typing import NDArray
 from lidarslam.depth3d import cloud
 from lidarslam.depth3d.config import MapperConfig
 from lidarslam.depth3d.frame import DepthFrame, ImuSamples, ray_directions
-from lidarslam.depth3d.motion import fuse_with_prior, prior_information, se3_exp, se3_log
+from lidarslam.depth3d.motion import (
+    InertialStep,
+    fuse_with_prior,
+    inertial_step,
+    prior_information,
+    se3_exp,
+    se3_log,
+)
 from lidarslam.depth3d.pose_graph import Edge, optimize_pose_graph
 from lidarslam.depth3d.registration import (
     Prepared,
@@ -100,6 +107,8 @@ class Mapper3D:
         self.edges: list[Edge] = []
         self.loops = 0
         self.velocity = np.zeros(6)
+        self.v_world: NDArray[np.float64] | None = None  # inertial velocity (3,) m/s, world frame
+        self.mean_force: NDArray[np.float64] | None = None  # running mean of the world-frame specific force
         self.seed_map = np.zeros((0, 3))
         self.seed_poses: list[NDArray[np.float64]] = []
         self._native = _Native()
@@ -128,7 +137,7 @@ class Mapper3D:
             self._record(frame, np.eye(4), lost=False)
             self._add_keyframe(frame, np.eye(4))
             return np.eye(4)
-        T_pred, gyro = self._predict(frame.stamp)  # constant velocity, gyro rotation
+        T_pred, gyro, inertial = self._predict(frame.stamp)  # gyro rotation, inertial or constant velocity
         result = self._register_local(source, T_pred)  # frame to local map
         lost = False
         if not self._trusted(result, T_pred):  # lost: re-localise against more of the map
@@ -140,6 +149,8 @@ class Mapper3D:
                 lost = True
         # the registration weighed against the motion prior (gyro rotation, constant-velocity translation)
         T = T_pred if lost else self._fuse_prior(result, T_pred, frame.stamp, gyro=gyro)
+        if inertial is not None and not lost:
+            self._update_inertial(inertial, T, T_pred, frame.stamp - self.stamps[self._last_tracked()])
         base = self._last_tracked()
         self._update_velocity(self._pose(base), T, frame.stamp - self.stamps[base], lost=lost)
         self._record(frame, T, lost=lost)
@@ -186,9 +197,10 @@ class Mapper3D:
             base -= 1
         return base
 
-    def _predict(self, stamp: float) -> tuple[NDArray[np.float64], bool]:
-        """Coast from the last tracked frame with the averaged velocity (and the gyro's rotation);
-        returns T_world_camera (4, 4) and whether the rotation came from the gyro."""
+    def _predict(self, stamp: float) -> tuple[NDArray[np.float64], bool, InertialStep | None]:
+        """Coast from the last tracked frame with the averaged velocity, the gyro's rotation and, with
+        ``use_accel``, the accelerometer's displacement; returns T_world_camera (4, 4), whether the rotation
+        came from the gyro, and the inertial step (None without one)."""
         c = self.config.motion
         base = self._last_tracked()
         dt = stamp - self.stamps[base]
@@ -200,7 +212,24 @@ class Mapper3D:
             if R is not None:
                 T_step[:3, :3] = R
                 gyro = True
-        return orthonormalized(self._pose(base) @ T_step), gyro
+        T_base = self._pose(base)
+        T_pred = orthonormalized(T_base @ T_step)
+        inertial = None
+        if c.use_accel and self.imu is not None and dt <= c.max_coast_s:
+            v0 = self.v_world if self.v_world is not None else T_base[:3, :3] @ velocity[3:]
+            inertial = inertial_step(self.imu, self.stamps[base], stamp, T_base[:3, :3], v0, self.mean_force,
+                                     accel_sign=c.accel_sign, gravity_window_s=c.gravity_window_s)
+            if inertial is not None:
+                T_pred[:3, 3] = T_base[:3, 3] + inertial.displacement_m
+        return T_pred, gyro, inertial
+
+    def _update_inertial(self, step: InertialStep, T: NDArray[np.float64], T_pred: NDArray[np.float64],
+                         dt: float) -> None:
+        """The velocity after a tracked frame: the dead-reckoned one, corrected by a share ``velocity_gain`` of
+        the position innovation per second (an alpha-beta filter on the registration's answer)."""
+        innovation = T[:3, 3] - T_pred[:3, 3]
+        self.v_world = step.velocity_m_s + self.config.motion.velocity_gain * innovation / max(dt, 1e-6)
+        self.mean_force = step.mean_force_world
 
     def _fuse_prior(self, result: RegistrationResult, T_pred: NDArray[np.float64], stamp: float, *,
                     gyro: bool) -> NDArray[np.float64]:
@@ -283,7 +312,7 @@ class Mapper3D:
         self.skipped.append(reason)
         if not self.keyframes:
             return np.eye(4)
-        T, _ = self._predict(frame.stamp)
+        T, _, _ = self._predict(frame.stamp)
         self._update_velocity(T, T, 0.0, lost=True)
         self._record(frame, T, lost=True)
         return T

@@ -20,9 +20,23 @@ chosen once, on stray-office-a, and are used unchanged for every capture.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
+
+from lidarslam.depth3d.frame import ImuSamples
+
+
+@dataclass(frozen=True, eq=False)
+class InertialStep:
+    """A dead-reckoned step: displacement (3,) m and end velocity (3,) m/s in the world frame, and the running
+    mean of the world-frame specific force (3,) m/s² (minus gravity)."""
+
+    displacement_m: NDArray[np.float64]
+    velocity_m_s: NDArray[np.float64]
+    mean_force_world: NDArray[np.float64]
 
 
 def se3_log(T: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -66,3 +80,40 @@ def fuse_with_prior(T_icp: NDArray[np.float64], H: NDArray[np.float64], T_pred: 
         return T_icp
     d_star = np.asarray(np.linalg.solve(A, P @ d_p), dtype=np.float64)
     return np.asarray(np.asarray(T_icp, dtype=np.float64) @ se3_exp(d_star), dtype=np.float64)
+
+
+def inertial_step(imu: ImuSamples, t0: float, t1: float, R_world_camera0: NDArray[np.float64],
+                  v_world: NDArray[np.float64], mean_force_world: NDArray[np.float64] | None, *,
+                  accel_sign: float, gravity_window_s: float) -> InertialStep | None:
+    """Dead-reckon the camera's position from t0 to t1 with the accelerometer, rotated by the gyro.
+
+    The specific force ``f = accel_sign * reading`` (CoreMotion, hence iPhone captures, reports minus the
+    specific force: a device at rest reads gravity pointing down, so ``accel_sign = -1``; an IMU in the
+    ROS/Android convention reads +9.81 up, ``accel_sign = 1``) is rotated into the world by the gyro's
+    attitude. Gravity is the running mean of the world-frame force over ``gravity_window_s`` (a handheld
+    walk's mean acceleration is near zero), so ``a = f_world - mean`` needs no gravity direction nor
+    accelerometer bias up front, and a slow attitude error cancels (it rotates both terms alike).
+    Returns None when the IMU does not cover [t0, t1].
+    """
+    samples = imu.interval(t0, t1)
+    if samples is None:
+        return None
+    times, gyro, accel = samples
+    Rci = imu.R_camera_imu
+    R = np.array(R_world_camera0, dtype=np.float64)
+    force = R @ Rci @ (accel_sign * accel[0])
+    mean = force.copy() if mean_force_world is None else np.array(mean_force_world, dtype=np.float64)
+    v = np.array(v_world, dtype=np.float64)
+    dp = np.zeros(3)
+    a_prev = force - mean
+    for k in range(len(times) - 1):
+        h = times[k + 1] - times[k]
+        R = R @ Rci @ Rotation.from_rotvec(0.5 * (gyro[k] + gyro[k + 1]) * h).as_matrix() @ Rci.T
+        force = R @ Rci @ (accel_sign * accel[k + 1])
+        mean += min(1.0, h / gravity_window_s) * (force - mean)
+        a = force - mean
+        a_mid = 0.5 * (a_prev + a)
+        dp += v * h + 0.5 * a_mid * h * h
+        v += a_mid * h
+        a_prev = a
+    return InertialStep(dp, v, mean)
