@@ -370,7 +370,13 @@ def mapper_ms(which: str, n: int) -> dict[str, float]:
                 os.environ.pop(k, None)
             else:
                 os.environ[k] = v
-    return {"p50": float(np.median(times)), "p95": float(np.percentile(times, 95)), "max": float(times.max())}
+    return {
+        "p50": float(np.median(times)),
+        "p95": float(np.percentile(times, 95)),
+        "max": float(times.max()),
+        "over": int((times > 100).sum()),
+        "frames": len(times),
+    }
 
 
 def warm_up(url: str, db_url: str) -> dict[str, float]:
@@ -538,6 +544,12 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['commit_p95']:.0f} | {r['delivery_p50']:.0f} | {r['delivery_p95']:.0f} | {r['errors']} |"
             + ("" if r["complete"] else " (the last frame's update never came)")
         )
+    if live:
+        verdict = "; ".join(
+            f"{r['capture']} {r['age_p95']:.0f} ms ({'yes' if r['age_p95'] <= 200 else 'no'})" for r in live
+        )
+        goal = "the map of a 10 Hz capture stays within 200 ms of the newest frame"
+        lines += ["", f"Goal \"{goal}\", age p95: {verdict}."]
     if cold:
         lines += [
             "",
@@ -550,13 +562,12 @@ def main(argv: list[str] | None = None) -> int:
             "",
             "The 3D mapper alone (`Mapper3D.add_frame`, one thread like the worker, same frames):",
             "",
-            "| capture | ms/frame p50 | p95 | max | keeps up with 10 Hz |",
+            "| capture | ms/frame p50 | p95 | max | frames over 100 ms (of) |",
             "|---|---|---|---|---|",
         ]
         for name, m in mapper:
             lines.append(
-                f"| {name} | {m['p50']:.0f} | {m['p95']:.0f} | {m['max']:.0f} | "
-                f"{'yes' if m['p95'] < 100 else ('on average' if m['p50'] < 100 else 'no')} |"
+                f"| {name} | {m['p50']:.0f} | {m['p95']:.0f} | {m['max']:.0f} | {m['over']} ({m['frames']}) |"
             )
     lines += [
         "",
