@@ -569,6 +569,15 @@ def main(argv: list[str] | None = None) -> int:
             lines.append(
                 f"| {name} | {m['p50']:.0f} | {m['p95']:.0f} | {m['max']:.0f} | {m['over']} ({m['frames']}) |"
             )
+        slow = [(name, m) for name, m in mapper if m["over"]]
+        if slow:
+            lines += [
+                "",
+                "The depth rows' tails are these slow frames of the mapper ("
+                + "; ".join(f"{n}: {m['over']} frames over 100 ms, the slowest {m['max']:.0f} ms" for n, m in slow)
+                + "): the frames behind one wait in the queue, so the map falls behind by about as long and catches"
+                " up at the mapper's pace; the service's own part (committed -> client) stays as above.",
+            ]
     lines += [
         "",
         "Uploads are acknowledged only after their commit (group commit by one writer thread, SQLite"
