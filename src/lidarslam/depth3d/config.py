@@ -19,7 +19,10 @@ from lidarslam.errors import ConfigError
 class PreprocessConfig:
     """Which pixels become points. stride 0 picks one so that frames are about 256 px wide (keyframes, the map);
     the tracking source takes every ``track_stride``-th pixel of that grid, voxel-averaged at ``voxel_m`` (the
-    local map's voxel is ``keyframes.target_voxel_m``)."""
+    local map's voxel is ``keyframes.target_voxel_m``). A frame more than ``dense_after_s`` after the last one
+    (a 10 Hz stream, a gap) moved further and leaves more time: its source is denser (``dense_track_stride``,
+    ``dense_voxel_m``; measured on stray-office-a @10 Hz: ATE 15.7 -> 9.6 cm, where @60 Hz it gained nothing
+    for 3x the time)."""
 
     min_confidence: int = 1
     min_depth_m: float = 0.1
@@ -27,6 +30,9 @@ class PreprocessConfig:
     stride: int = 0
     track_stride: int = 2
     voxel_m: float = 0.08
+    dense_after_s: float = 0.05
+    dense_track_stride: int = 1
+    dense_voxel_m: float = 0.05
     min_points: int = 150
     scale_depth_m: float = 0.6
 

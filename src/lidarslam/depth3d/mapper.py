@@ -185,8 +185,14 @@ class Mapper3D:
         """The tracking source: every ``track_stride``-th pixel of the strided grid (a 0.08 m voxel holds many
         pixels anyway), voxel-averaged, with covariances, in one native call for small_gicp."""
         c = self.config.preprocess
-        pts = self._points(frame, self._stride(frame) * max(1, c.track_stride))
-        return self._registration().preprocess(pts, c.voxel_m * self._scale(pts), as_target=False)
+        reg = self._registration()
+        if not self.stamps or frame.stamp - self.stamps[-1] <= c.dense_after_s:
+            pts = self._points(frame, self._stride(frame) * max(1, c.track_stride))
+            source = reg.preprocess(pts, c.voxel_m * self._scale(pts), as_target=False)
+            if len(source.points) >= 2 * c.min_points:  # else: a close, flat view; take the dense source
+                return source
+        pts = self._points(frame, self._stride(frame) * max(1, c.dense_track_stride))
+        return reg.preprocess(pts, c.dense_voxel_m * self._scale(pts), as_target=False)
 
     def _pose(self, k: int) -> NDArray[np.float64]:
         return self.keyframes[self.anchors[k]].T_world_camera @ self.T_anchor_frame[k]
