@@ -30,9 +30,7 @@ def depth_frames() -> list[Any]:
     return synthetic_frames(N_FRAMES, shape=(48, 64), rate_hz=10.0)
 
 
-def upload_depth_session(client: TestClient, frames: list[Any]) -> tuple[str, dict[str, str]]:
-    from lidarslam.service.codec import DepthUpload
-
+def create_depth_session(client: TestClient, frames: list[Any]) -> tuple[str, dict[str, str]]:
     K = frames[0].K
     h, w = frames[0].shape
     created = client.post(
@@ -44,14 +42,19 @@ def upload_depth_session(client: TestClient, frames: list[Any]) -> tuple[str, di
             "intrinsics": {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2]},
         },
     ).json()
-    sid, auth = created["id"], {"Authorization": f"Bearer {created['token']}"}
-    for i, f in enumerate(frames):
+    return created["id"], {"Authorization": f"Bearer {created['token']}"}
+
+
+def upload(client: TestClient, sid: str, auth: dict[str, str], frames: list[Any], seqs: range) -> None:
+    from lidarslam.service.codec import DepthUpload
+
+    for i in seqs:
+        f = frames[i]
         mm = np.round(np.nan_to_num(f.depth, nan=0.0) * 1000).astype(np.uint16)
         body = DepthUpload(i, f.stamp, mm, 0.001, f.confidence, None, None).encode()
         res = client.post(f"/api/v1/sessions/{sid}/frames", content=body,
                           headers={**auth, "Content-Type": "application/x-lidarslam-depth"})  # fmt: skip
         assert res.status_code == 200, res.text
-    return sid, auth
 
 
 def spawn(url: str) -> subprocess.Popen[bytes]:
@@ -77,19 +80,26 @@ def assert_depth_resume_is_exact(ref_url: str, crash_url: str) -> None:
     """Same poses (to the bit), trajectory.tum, map.ply and live map as the uninterrupted run."""
     frames = depth_frames()
     ref, crash = TestClient(create_app(Settings(db_url=ref_url))), TestClient(create_app(Settings(db_url=crash_url)))
-    (ref_sid, ref_auth), (sid, auth) = upload_depth_session(ref, frames), upload_depth_session(crash, frames)
+    (ref_sid, ref_auth), (sid, auth) = create_depth_session(ref, frames), create_depth_session(crash, frames)
+    upload(ref, ref_sid, ref_auth, frames, range(N_FRAMES))  # the reference: one backlog, never interrupted
     procs = [spawn(ref_url), spawn(crash_url)]
     try:
-        deadline = time.monotonic() + 120
-        while (n := status(crash, sid, auth)["frames_processed"]) < KILL_AT:
-            assert procs[1].poll() is None and time.monotonic() < deadline, "the worker never got going"
-            time.sleep(0.002)
+        # Live, frame by frame: the worker checkpoints after frame CHECKPOINT_EVERY - 1, then processes the next
+        # ones without (the next is due after frame 2 * CHECKPOINT_EVERY - 1, or after 1 s idle); SIGKILL right
+        # after frame KILL_AT - 1 is committed, while that idle second runs.
+        for i in range(KILL_AT):
+            upload(crash, sid, auth, frames, range(i, i + 1))
+            deadline = time.monotonic() + 60
+            while status(crash, sid, auth)["frames_processed"] <= i:
+                assert procs[1].poll() is None and time.monotonic() < deadline, "the worker does not process"
+                time.sleep(0.002)
         procs[1].send_signal(signal.SIGKILL)
         procs[1].wait(timeout=10)
         at_kill = status(crash, sid, auth)
         n, ckpt = at_kill["frames_processed"], at_kill["checkpoint_seq"]
         # Killed between checkpoints: the next worker restores frame `ckpt` and replays ckpt+1 .. n-1.
-        assert n < N_FRAMES and ckpt is not None and ckpt < n - 1, at_kill
+        assert n == KILL_AT and ckpt is not None and ckpt < n - 1, at_kill
+        upload(crash, sid, auth, frames, range(KILL_AT, N_FRAMES))
         procs[1] = spawn(crash_url)  # another worker process (its own owner id) takes the session over
         run_until_final_checkpoint(crash, sid, auth, procs[1])
         run_until_final_checkpoint(ref, ref_sid, ref_auth, procs[0])
