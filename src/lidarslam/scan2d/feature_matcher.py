@@ -13,6 +13,9 @@ radius, flag a degenerate geometry (a corridor of parallel walls says nothing ab
 step is then taken only in the constrained directions, the rest stays at the initial guess, and the result
 says ``degenerate=True`` with the weak direction in ``details``.
 
+Last of all (after the check below) the pose is polished (:mod:`lidarslam.scan2d.polish`): point-to-line plus a Gaussian
+field around the reference polyline, which holds clutter and wall ends the fitted normals describe poorly.
+
 A final consistency check (single-scan references): when too few of the current returns lie near the
 reference at the result (``details["support"]``), the whole match is rerun from the initial guess turned by
 a few degrees either way and from the best poses of a coarse grid around it, and the pose most returns
@@ -34,6 +37,7 @@ from lidarslam.geometry import SE2
 from lidarslam.scan2d import _match_kernels as kernels
 from lidarslam.scan2d.features import FeatureConfig, FeatureSet, extract_features
 from lidarslam.scan2d.point_refine import RefineConfig, RefineResult, inlier_scorer, refine_points
+from lidarslam.scan2d.polish import PolishConfig, polish_pose
 from lidarslam.scan2d.result import MatchResult
 from lidarslam.scan2d.scan import LaserScan
 
@@ -67,6 +71,9 @@ class FeatureMatcherConfig:
     damping: float = 1e-3  # Levenberg damping relative to the normal matrix's scaled trace
     min_weight: float = 0.1  # features lighter than this are not matched
     refine: RefineConfig | None = field(default_factory=RefineConfig)  # None: features only
+    # the last stage (single-scan references, after the point stage): point-to-line plus a Gaussian field
+    # around the reference polyline (:mod:`lidarslam.scan2d.polish`); None: none
+    polish: PolishConfig | None = field(default_factory=PolishConfig)
     confident_overlap: float = 0.6  # below this fraction of returns agreeing, the initial guess is tried too
     # final check (single-scan references): when fewer than ``fallback_below`` of the current returns lie
     # within ``fallback_gate_m`` of the reference at the result, the whole match is rerun from the initial
@@ -284,6 +291,11 @@ def match_features(
     if doubtful and cfg.fallback_turns_deg and single_scan:
         T_est, assoc, it, converged, refined = _fallback(
             ref, cur, T, (T_est, assoc, it, converged, refined), solve, cfg, counts)
+    if single_scan and refined is not None and cfg.polish is not None and cfg.refine is not None:
+        polished = polish_pose(ref, cur, T_est, radius, cfg.damping, cfg.refine, cfg.polish)
+        if polished is not None:
+            T_est = polished.T_ref_cur
+            counts["polish_iterations"] = polished.iterations
     if assoc is None and refined is None:
         reason = "no feature of the current scan matched the reference" if have_features else (
             "no feature above min_weight in one of the scans")

@@ -1,0 +1,125 @@
+"""The feature matcher's last stage: a polish against a smooth model of the reference scan.
+
+The point stage (:mod:`lidarslam.scan2d.point_refine`) measures each return along one normal: a wall's
+fitted line, or a chord of two neighbours where no line was fitted. On clutter, curved furniture and wall
+ends those normals are noisy and say nothing along the surface. The polish adds the model correlative
+matchers use (Olson 2009; Cartographer's real-time matcher on its bicubic grid): a Gaussian field around the
+reference polyline (its returns joined in bearing order where they lie closer than ``max_segment_m``),
+truncated at ``gate_sigmas``. Without a grid: the field's Gauss-Newton system is the point-to-foot residual
+on the nearest polyline segment, found projectively a few beams around each return's bearing, so it costs
+what the point stage does. The two costs are summed (the point-to-line one as the point stage weighs it,
+the field's as a Gaussian of ``sigma_m``) and minimised from the point stage's pose.
+
+On simulated offices (exact truth, straight walls) the answer stays within 0.4 mm of the point stage's;
+on the real logs it moves the median error 0.1-0.2 cm closer to the references (docs/BENCHMARKS.md).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from lidarslam.geometry import SE2
+from lidarslam.scan2d import _match_kernels as kernels
+from lidarslam.scan2d.features import FeatureSet
+from lidarslam.scan2d.point_refine import RefineConfig
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class PolishConfig:
+    """Final polish parameters (metres)."""
+
+    sigma_m: float = 0.03  # the field's Gaussian around the reference polyline
+    gate_sigmas: float = 3.0  # returns farther than this many sigmas from the polyline are outliers
+    field_weight: float = 1.0  # the field's cost relative to the point-to-line cost
+    max_segment_m: float = 0.5  # neighbouring reference returns farther apart than this are not joined
+    iterations: int = 4  # a few steps from the point stage's pose: more chase sub-millimetre noise
+    converge_trans_m: float = 3e-4
+    converge_rot_deg: float = 0.01
+    min_matched: int = 6
+
+
+@dataclass(frozen=True)
+class PolishResult:
+    T_ref_cur: SE2
+    iterations: int
+    matched: int  # returns within the field's gate at the last iteration
+
+
+def polyline_normal_equations(
+    points: FloatArray, ref_points: FloatArray, ref_bearings: FloatArray, T: SE2, window: int,
+    max_segment_m: float, gate_m: float,
+) -> tuple[FloatArray, FloatArray, int, float]:
+    """Numpy definition of :func:`_match_kernels.polyline_normal_equations` (its test reference).
+
+    points: (M, 2) current returns in their frame; ref_points (P, 2) in the reference sensor's frame with
+    ascending ``ref_bearings`` (P,); T: the pose of the current frame there. Returns H (3, 3), g (3,),
+    matched count, sum of squared distances (m^2).
+    """
+    c, s = math.cos(T.theta), math.sin(T.theta)
+    local = points @ np.array([[c, s], [-s, c]])
+    q = local + np.array([T.x, T.y])
+    a, d = ref_points[:-1], np.diff(ref_points, axis=0)
+    l2 = np.einsum("ij,ij->i", d, d)
+    j0 = np.searchsorted(ref_bearings, np.arctan2(q[:, 1], q[:, 0]))
+    best = np.full(q.shape[0], np.inf)
+    foot = np.zeros_like(q)
+    for off in range(-window, window):
+        j = j0 + off
+        valid = (j >= 0) & (j < a.shape[0])
+        jj = np.clip(j, 0, max(a.shape[0] - 1, 0))
+        t = np.clip(np.einsum("ij,ij->i", q - a[jj], d[jj]) / np.maximum(l2[jj], 1e-12), 0.0, 1.0)
+        f = a[jj] + t[:, None] * d[jj]
+        d2 = np.where(valid & (l2[jj] < max_segment_m**2), np.einsum("ij,ij->i", q - f, q - f), np.inf)
+        better = d2 < best
+        best[better], foot[better] = d2[better], f[better]
+    ok = best < gate_m**2
+    r, lo = (q - foot)[ok], local[ok]
+    jx = np.column_stack((np.ones(lo.shape[0]), np.zeros(lo.shape[0]), -lo[:, 1]))
+    jy = np.column_stack((np.zeros(lo.shape[0]), np.ones(lo.shape[0]), lo[:, 0]))
+    H = jx.T @ jx + jy.T @ jy
+    g = jx.T @ r[:, 0] + jy.T @ r[:, 1]
+    return H, g, int(ok.sum()), float(best[ok].sum())
+
+
+def polish_pose(
+    ref: FeatureSet, cur: FeatureSet, T_ref_cur: SE2, radius: float, damping: float, refine: RefineConfig,
+    config: PolishConfig | None = None,
+) -> PolishResult | None:
+    """Polish ``T_ref_cur`` (a single-scan reference: ``ref.origin`` set, returns in bearing order) on the
+    point-to-line plus polyline-field cost; None when fewer than ``min_matched`` returns lie in the field.
+
+    refine: the point stage's parameters (its stride, noise floor, kernel, normal gate, window and final
+    gate weigh the point-to-line term as that stage does); radius: the scene radius, metres, and
+    damping: the Levenberg damping of the step (see ``point_refine.damped_solve``).
+    """
+    cfg = config or PolishConfig()
+    origin = ref.origin
+    if origin is None or ref.points.shape[0] < 3 or cur.points.shape[0] < 3:
+        return None
+    stride = max(1, math.ceil(cur.points.shape[0] / refine.max_points))
+    floor2 = refine.sigma_floor_m**2
+    O_inv = origin.inverse()
+    rpts, rn = ref.points, ref.normals
+    if origin != SE2.identity():
+        c0, s0 = math.cos(O_inv.theta), math.sin(O_inv.theta)
+        rpts, rn = O_inv.apply(ref.points), ref.normals @ np.array([[c0, s0], [-s0, c0]])
+    T = O_inv @ T_ref_cur
+    gate = cfg.gate_sigmas * cfg.sigma_m
+    x, y, th, it, matched, ok = kernels.polish_projective(
+        np.ascontiguousarray(cur.points[::stride]), np.ascontiguousarray(cur.normals[::stride]),
+        np.ascontiguousarray(cur.point_sigma[::stride] ** 2 + floor2), np.ascontiguousarray(rpts),
+        np.ascontiguousarray(rn), np.ascontiguousarray(ref.point_sigma**2 + floor2),
+        np.ascontiguousarray(ref.bearings), T.x, T.y, T.theta, refine.gate_end_m,
+        1.0 / (refine.kernel_sigma * refine.kernel_sigma), refine.min_normal_cos, refine.window,
+        cfg.max_segment_m**2, gate * gate, cfg.field_weight / (2.0 * cfg.sigma_m**2), cfg.iterations, radius,
+        damping, float(cfg.min_matched), cfg.converge_trans_m, math.radians(cfg.converge_rot_deg),
+    )  # fmt: skip
+    if not ok:
+        return None
+    return PolishResult(T_ref_cur=origin @ SE2(x, y, th), iterations=int(it), matched=int(matched))
