@@ -43,7 +43,7 @@ def peer_points(frame: Any, stride: int) -> np.ndarray:
     return frame.points(min_confidence=1, min_depth_m=0.1, max_depth_m=4.0, stride=stride)
 
 
-def run_kiss_icp(capture: Capture) -> tuple[Trajectory, float]:
+def run_kiss_icp(capture: Capture) -> tuple[Trajectory, float, float]:
     from kiss_icp.config import KISSConfig
     from kiss_icp.kiss_icp import KissICP
 
@@ -55,40 +55,43 @@ def run_kiss_icp(capture: Capture) -> tuple[Trajectory, float]:
     cfg.registration.max_num_threads = 1
     odo = KissICP(cfg)
     stride = max(1, round(capture.frames[0].shape[1] / 256))
-    poses, elapsed = [], 0.0
+    poses, elapsed, cpu = [], 0.0, 0.0
     for f in capture.frames:
         pts = peer_points(f, stride)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         odo.register_frame(pts, np.zeros(len(pts)))
         elapsed += time.perf_counter() - t0
+        cpu += time.process_time() - c0
         poses.append(np.array(odo.last_pose))
-    return Trajectory(np.array([f.stamp for f in capture.frames]), np.stack(poses)), elapsed
+    return Trajectory(np.array([f.stamp for f in capture.frames]), np.stack(poses)), elapsed, cpu
 
 
-def run_small_gicp_f2f(capture: Capture) -> tuple[Trajectory, float]:
+def run_small_gicp_f2f(capture: Capture) -> tuple[Trajectory, float, float]:
     import small_gicp
 
     stride = max(1, round(capture.frames[0].shape[1] / 256))
     T = np.eye(4)
-    poses, elapsed, prev = [], 0.0, None
+    poses, elapsed, cpu, prev = [], 0.0, 0.0, None
     for f in capture.frames:
         pts = peer_points(f, stride)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         cur, tree = small_gicp.preprocess_points(pts, downsampling_resolution=0.05, num_neighbors=10)
         if prev is not None:
             res = small_gicp.align(prev[0], cur, prev[1], registration_type="GICP", max_correspondence_distance=0.1)
             T = T @ np.array(res.T_target_source)
         prev = (cur, tree)
         elapsed += time.perf_counter() - t0
+        cpu += time.process_time() - c0
         poses.append(T.copy())
-    return Trajectory(np.array([f.stamp for f in capture.frames]), np.stack(poses)), elapsed
+    return Trajectory(np.array([f.stamp for f in capture.frames]), np.stack(poses)), elapsed, cpu
 
 
-def score(name: str, capture: Capture, traj: Trajectory, elapsed: float, lost: int,
+def score(name: str, capture: Capture, traj: Trajectory, elapsed: float, cpu: float, lost: int,
           clouds: dict[str, float] | None) -> dict[str, Any]:
     ref = capture.reference
-    row: dict[str, Any] = {"method": name, "frames": len(traj), "ms_per_frame": 1000 * elapsed / max(len(traj), 1),
-                           "lost_frames": lost}
+    n = max(len(traj), 1)
+    row: dict[str, Any] = {"method": name, "frames": len(traj), "ms_per_frame": 1000 * elapsed / n,
+                           "cpu_ms_per_frame": 1000 * cpu / n, "lost_frames": lost}
     try:
         row["ate_rmse_cm"] = 100 * ate(traj, ref).rmse_m
         row["end_drift_cm"] = 100 * end_drift_m(traj, ref)
@@ -105,8 +108,8 @@ def bench_capture(label: str, capture: Capture, methods: list[str]) -> list[dict
     for method in methods:
         print(f"  {label}: {method} ...", file=sys.stderr, flush=True)
         if method in ("kiss-icp", "small-gicp-f2f"):
-            traj, elapsed = (run_kiss_icp if method == "kiss-icp" else run_small_gicp_f2f)(capture)
-            rows.append(score(method, capture, traj, elapsed, 0, None))
+            traj, elapsed, cpu = (run_kiss_icp if method == "kiss-icp" else run_small_gicp_f2f)(capture)
+            rows.append(score(method, capture, traj, elapsed, cpu, 0, None))
             continue
         cfg = MapperConfig() if method == "ours" else for_backend(method.removeprefix("ours-"), MapperConfig())
         result: RunResult = run_capture(capture, cfg)
@@ -116,7 +119,7 @@ def bench_capture(label: str, capture: Capture, methods: list[str]) -> list[dict
             ref_clouds = consecutive_metrics(result, capture.reference.poses)
             rows.append({"method": "reference poses (ARKit / ground truth)", "clouds": ref_clouds})
         st = result.mapper.stats()
-        row = score(method, capture, traj, result.processing_s, st.lost_frames, clouds)
+        row = score(method, capture, traj, result.processing_s, result.cpu_s, st.lost_frames, clouds)
         row.update({"keyframes": st.keyframes, "loop_closures": st.loop_closures, "relocalized": st.relocalized_frames})
         rows.append(row)
     return rows
@@ -131,29 +134,34 @@ def render(report: dict[str, Any]) -> str:
     lines = [
         "## 3D depth mapping",
         "",
-        f"`nice .venv/bin/python benchmarks/bench_depth3d.py --write-docs` on {report['machine']} (ms/frame are upper",
-        "bounds: the machine is shared; one configuration read 62 and 123 ms/frame in two runs).",
-        "ATE RMSE after SE(3) alignment and end drift (first-to-last relative pose",
-        "error) against the capture's own poses (ARKit for the iPhone captures, the dataset's ground truth for",
-        "7-Scenes); ms/frame is mapping only, frames preloaded. Seed metrics between consecutive aligned scans",
-        "(sampled pairs; MSE cm², mean cm, Hausdorff m as the seed defined them, and restricted to the overlap",
-        "= nearest neighbour within 5 cm), with the same figures for the reference-posed scans on the first row.",
-        "`ours` = default config (small_gicp GICP frame-to-local-map, gyro prior from imu.csv, relocalisation,",
-        "loop closure in a GTSAM Pose3 graph); `ours-<backend>` = the same mapper with another registration back end;",
+        f"`nice .venv/bin/python benchmarks/bench_depth3d.py --write-docs`, one run on {report['machine']}"
+        + (f" ({report['when']})" if report.get("when") else "") + ". Every row below comes from that run.",
+        "ms/frame is wall time of mapping only (frames preloaded); the machine is shared, so wall time is an upper",
+        "bound and CPU ms/frame (process time, all back ends single-threaded) is the steadier figure.",
+        "ATE RMSE after SE(3) alignment and end drift (first-to-last relative pose error) against the capture's",
+        "own poses (ARKit for the iPhone captures, the dataset's ground truth for 7-Scenes), never fed to the mapper.",
+        "Seed metrics between consecutive aligned scans (sampled pairs; MSE cm², mean cm, Hausdorff m as the seed",
+        "defined them, and restricted to the overlap = nearest neighbour within 5 cm), with the same figures for",
+        "the reference-posed scans on the first row.",
+        "`ours` = default config: small_gicp GICP of each frame against a local map of the last 12 keyframes",
+        "(tracking source: every 2nd pixel at 8 cm voxels, denser below 20 Hz), the registration fused with a",
+        "motion prior (gyro rotation and accelerometer dead-reckoned translation from imu.csv, weighed by",
+        "small_gicp's Hessian), relocalisation, loop closure in a GTSAM Pose3 graph; `ours-<backend>` = the same",
+        "mapper with another registration back end (the Open3D ones give no Hessian, so no prior fusion);",
         "`seed` = the replica of the paper's pipeline; peers as shipped (KISS-ICP python pipeline on the camera",
         "points, 5 cm voxels; small_gicp GICP frame-to-frame).",
         "",
     ]
     for label, rows in report["captures"].items():
         lines += [f"**{label}**", "",
-                  "| method | ATE RMSE cm | end drift cm | ms/frame | lost | MSE cm² | mean cm | Hausdorff m "
-                  "| overlap % | overlap RMSE cm |", "|---|---|---|---|---|---|---|---|---|---|"]
+                  "| method | ATE RMSE cm | end drift cm | ms/frame | CPU ms/frame | lost | MSE cm² | mean cm "
+                  "| Hausdorff m | overlap % | overlap RMSE cm |", "|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in rows:
             c = r.get("clouds") or {}
             lines.append(
                 f"| {r['method']} | {fmt(r.get('ate_rmse_cm'))} | {fmt(r.get('end_drift_cm'))} "
-                f"| {fmt(r.get('ms_per_frame'), 0)} | {r.get('lost_frames', '')} | {fmt(c.get('mse_cm2'))} "
-                f"| {fmt(c.get('mean_cm'), 2)} | {fmt(c.get('hausdorff_m'), 2)} "
+                f"| {fmt(r.get('ms_per_frame'), 0)} | {fmt(r.get('cpu_ms_per_frame'), 0)} | {r.get('lost_frames', '')} "
+                f"| {fmt(c.get('mse_cm2'))} | {fmt(c.get('mean_cm'), 2)} | {fmt(c.get('hausdorff_m'), 2)} "
                 f"| {fmt(100 * c['overlap_fraction'] if 'overlap_fraction' in c else None, 0)} "
                 f"| {fmt(c.get('overlap_rmse_cm'), 2)} |"
             )
@@ -166,14 +174,27 @@ def render(report: dict[str, Any]) -> str:
     for label, r in ours.items():
         if r and "ate_rmse_cm" in r:
             fps = 1000.0 / r["ms_per_frame"] if r["ms_per_frame"] else float("inf")
+            cpu_fps = 1000.0 / r["cpu_ms_per_frame"] if r.get("cpu_ms_per_frame") else float("inf")
             lines.append(f"- {label}: ATE {fmt(r['ate_rmse_cm'])} cm, end drift {fmt(r['end_drift_cm'])} cm, "
-                         f"{fmt(fps, 0)} frames/s, {r['lost_frames']} lost")
-    lines += ["", "Not reached on stray-office-a: the mapper stays a frame-to-local-map odometry with few verified",
-              "loops there (the walk does not return to its start), and the iPhone depth's per-frame registration",
-              "noise (about 1 cm against ARKit even between neighbouring frames) accumulates over 6.8 m.",
-              "The 7-Scenes and ARKit-object figures are within the reach. VGICP is the fastest back end but loses",
-              "track at 10 Hz (too narrow a basin for 5-9 degrees a frame), hence GICP as the default.", ""]
+                         f"{fmt(fps, 0)} frames/s wall ({fmt(cpu_fps, 0)} by CPU time), {r['lost_frames']} lost")
+    lines += ["", *NOTES, ""]
     return "\n".join(lines) + "\n"
+
+
+#: What the numbers say, measured while building the defaults (see the git log of src/lidarslam/depth3d).
+NOTES = [
+    "Where the error on stray-office-a comes from (error over time against ARKit, windows of 30 frames):",
+    "before the motion prior, ICP's rotation drifted up to 6° in half a second while the gyro alone agrees",
+    "with ARKit to 0.015° over 0.1 s (0.6° over the whole capture); fusing each registration with the gyro",
+    "rotation took the 60 Hz ATE from 21 to 8 cm. The last third faces nearly one plane: small_gicp's",
+    "Hessian there pins the forward translation but leaves the sideways one almost free, which the",
+    "accelerometer's dead reckoning now carries (8.2 -> 7.3 cm). What is left: (1) the fast turns near",
+    "frames 420-540 (48-58°/s), where the README also doubts ARKit's own poses; (2) a scale-like bias:",
+    "frame pairs 10 apart registered from ARKit's own relative pose converge to a motion 3.8% (median)",
+    "longer than ARKit's, so the depth itself disagrees with ARKit's scale by about that much, which over",
+    "a 6.8 m walk is several cm of ATE that no registration on this depth can remove. ≤ 3 cm against",
+    "ARKit is not reached here; 7-Scenes and the ARKit object are within the reach.",
+]
 
 
 def write_docs(section: str, path: Path) -> None:
@@ -213,7 +234,8 @@ def main() -> int:
             write_docs(render(report), Path(__file__).resolve().parents[1] / "docs" / "BENCHMARKS.md")
         print(render(report))
         return 0
-    report = {"machine": f"{os.cpu_count()} cores, loaded by other jobs", "captures": {}}
+    report = {"machine": f"{os.cpu_count()} cores shared with other jobs", "captures": {},
+              "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
     for label, cap, methods in plan:
         report["captures"][label] = bench_capture(label, preload(cap), methods)
         args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -32,6 +32,7 @@ class RunResult:
     processing_s: float
     frames: int
     sample_indices: list[int] = field(default_factory=list)
+    cpu_s: float = 0.0  # process CPU time of add_frame (wall time inflates on a shared machine)
     sample_points: list[NDArray[np.float64]] = field(default_factory=list)
 
     @property
@@ -54,18 +55,20 @@ def run_capture(capture: Capture, config: MapperConfig | None = None, *, use_imu
     every = max(1, (n - 1) // max_samples)
     sampled = {i for k in range(0, n - 1, every) for i in (k, k + 1)}
     result = RunResult(mapper, 0.0, 0)
-    elapsed = 0.0
+    elapsed = cpu = 0.0
     for i in range(n):
         frame = capture.frames[i]
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         mapper.add_frame(frame)
         elapsed += time.perf_counter() - t0
+        cpu += time.process_time() - c0
         if i in sampled:
             result.sample_indices.append(i)
             result.sample_points.append(_scan_points(frame, cfg, sample_voxel_m))
         if on_frame is not None:
             on_frame(i + 1, n)
     result.processing_s = elapsed
+    result.cpu_s = cpu
     result.frames = n
     return result
 
@@ -115,6 +118,7 @@ def evaluate_run(result: RunResult, capture: Capture) -> dict[str, Any]:
         "processing_s": round(result.processing_s, 4),
         "frames_per_s": round(result.frames_per_s, 3),
         "ms_per_frame": round(1000.0 * result.processing_s / max(result.frames, 1), 3),
+        "cpu_ms_per_frame": round(1000.0 * result.cpu_s / max(result.frames, 1), 3),
         "lost_frames": stats.lost_frames,
         "skipped_frames": stats.skipped_frames,
         "relocalized_frames": stats.relocalized_frames,
