@@ -13,7 +13,7 @@ from lidarslam.scan2d import _match_kernels as kernels
 from lidarslam.scan2d.feature_matcher import FeatureMatcherConfig, match_features
 from lidarslam.scan2d.features import FeatureSet, extract_features
 from lidarslam.scan2d.point_refine import RefineConfig
-from lidarslam.scan2d.polish import PolishConfig, polish_pose, polyline_normal_equations
+from lidarslam.scan2d.polish import PolishConfig, polish_best, polish_pose, polyline_normal_equations
 from lidarslam.sim import sensors, simulate_scan, worlds
 
 OFFICE = worlds.office()
@@ -99,3 +99,19 @@ def test_matcher_runs_the_polish_and_it_can_be_turned_off() -> None:
         e = res.T_ref_cur.inverse() @ truth
         assert math.hypot(e.x, e.y) < 0.01 and abs(math.degrees(e.theta)) < 0.2
     assert on.T_ref_cur != off.T_ref_cur
+
+
+def test_polish_best_prefers_the_first_start_unless_far_better_supported() -> None:
+    ref, cur, truth = _pair(sensors.SICK_LMS, 5, 26)
+    near, other_near = truth @ SE2(0.004, 0.0, 0.001), truth @ SE2(-0.003, 0.004, 0.0)
+    wrong = truth @ SE2(0.35, 0.2, 0.15)
+    cfg, rcfg = PolishConfig(), RefineConfig()
+    out, k = polish_best(ref, cur, [wrong, near], 3.0, 1e-3, rcfg, cfg, 0.1)
+    assert k == 1 and out is not None
+    e = out.T_ref_cur.inverse() @ truth
+    assert math.hypot(e.x, e.y) < 0.01
+    # two good starts: similar support, the first is kept
+    assert polish_best(ref, cur, [near, other_near], 3.0, 1e-3, rcfg, cfg, 0.1)[1] == 0
+    # a start the polish cannot use is skipped
+    assert polish_best(ref, cur, [truth @ SE2(40.0, 0.0, 0.0), near], 3.0, 1e-3, rcfg, cfg, 0.1)[1] == 1
+    assert polish_best(ref, cur, [truth @ SE2(40.0, 0.0, 0.0)], 3.0, 1e-3, rcfg, cfg, 0.1) == (None, -1)

@@ -37,7 +37,7 @@ from lidarslam.geometry import SE2
 from lidarslam.scan2d import _match_kernels as kernels
 from lidarslam.scan2d.features import FeatureConfig, FeatureSet, extract_features
 from lidarslam.scan2d.point_refine import RefineConfig, RefineResult, inlier_scorer, refine_points
-from lidarslam.scan2d.polish import PolishConfig, polish_pose
+from lidarslam.scan2d.polish import PolishConfig, polish_best
 from lidarslam.scan2d.result import MatchResult
 from lidarslam.scan2d.scan import LaserScan
 
@@ -189,6 +189,7 @@ class _Assoc:
     g: FloatArray
     sq_res: float
     n_res: int
+    T_feat: SE2 | None = None  # the feature stage's pose (the point stage starts from it)
 
     @property
     def line_cur(self) -> NDArray[np.intp]:
@@ -292,10 +293,19 @@ def match_features(
         T_est, assoc, it, converged, refined = _fallback(
             ref, cur, T, (T_est, assoc, it, converged, refined), solve, cfg, counts)
     if single_scan and refined is not None and cfg.polish is not None and cfg.refine is not None:
-        polished = polish_pose(ref, cur, T_est, radius, cfg.damping, cfg.refine, cfg.polish)
+        # the point stage's answer, and the feature stage's when the point stage moved it far (its
+        # outliers can drag it off a pose the returns agreed with): the better-supported polish is kept
+        starts = [T_est]
+        if assoc is not None and assoc.T_feat is not None and _moved_far(
+                T_est, assoc.T_feat, cfg.polish.recheck_m, cfg.polish.recheck_deg):
+            starts.append(assoc.T_feat)
+        polished, k = polish_best(
+            ref, cur, starts, radius, cfg.damping, cfg.refine, cfg.polish, cfg.fallback_gate_m)
         if polished is not None:
             T_est = polished.T_ref_cur
             counts["polish_iterations"] = polished.iterations
+            if k > 0:
+                counts["polished_from"] = "feature stage"
     if assoc is None and refined is None:
         reason = "no feature of the current scan matched the reference" if have_features else (
             "no feature above min_weight in one of the scans")
@@ -337,6 +347,8 @@ def _python_solver(
     def solve(T0: SE2) -> Solution:
         T_est, assoc, it, converged = (
             _feature_loop(rp, ref, cur, T0, radius, cfg) if have_features else (T0, None, 0, False))
+        if assoc is not None:
+            assoc = replace(assoc, T_feat=T_est)
         refined = None
         if cfg.refine is not None and ref.points.shape[0] and cur.points.shape[0]:
             refined = _refine_best(ref, cur, T_est, T0, radius, cfg, cfg.refine, counts)
@@ -401,7 +413,7 @@ def _compiled_solver(
             ref.corner_weights, fp, cur.points, cur.normals, cur.point_sigma, rpts, rn, ref.point_sigma,
             ref.bearings, origin, rp, T0.x, T0.y, T0.theta, radius, have_features, do_refine,
         )  # fmt: skip
-        assoc = _Assoc(line_ref, line_res, corner_ref, H, g, sq, nres) if found else None
+        assoc = _Assoc(line_ref, line_res, corner_ref, H, g, sq, nres, SE2(x, y, th)) if found else None
         refined = None
         if r_ok:
             refined = RefineResult(

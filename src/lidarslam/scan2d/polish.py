@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 from lidarslam.geometry import SE2
 from lidarslam.scan2d import _match_kernels as kernels
 from lidarslam.scan2d.features import FeatureSet
-from lidarslam.scan2d.point_refine import RefineConfig
+from lidarslam.scan2d.point_refine import RefineConfig, inlier_scorer
 
 FloatArray = NDArray[np.float64]
 
@@ -42,6 +42,11 @@ class PolishConfig:
     converge_trans_m: float = 3e-4
     converge_rot_deg: float = 0.01
     min_matched: int = 6
+    # the feature stage's pose is polished too when the point stage moved farther than this from it, and
+    # replaces the point stage's answer when ``recheck_gain`` times as many returns support it
+    recheck_m: float = 0.08
+    recheck_deg: float = 2.0
+    recheck_gain: float = 1.15
 
 
 @dataclass(frozen=True)
@@ -123,3 +128,29 @@ def polish_pose(
     if not ok:
         return None
     return PolishResult(T_ref_cur=origin @ SE2(x, y, th), iterations=int(it), matched=int(matched))
+
+
+def polish_best(
+    ref: FeatureSet, cur: FeatureSet, starts: list[SE2], radius: float, damping: float, refine: RefineConfig,
+    config: PolishConfig, support_gate_m: float,
+) -> tuple[PolishResult | None, int]:
+    """:func:`polish_pose` from each of ``starts``, the first preferred: a later result replaces the best so
+    far only when ``config.recheck_gain`` times as many current returns support its pose (within
+    ``support_gate_m`` of a reference return of agreeing normal, :func:`point_refine.inlier_scorer`; a
+    support score cannot rank poses a centimetre apart). Returns it and the index of its start (None, -1 when
+    no polish succeeded)."""
+    results = [polish_pose(ref, cur, T, radius, damping, refine, config) for T in starts]
+    found = [(k, r) for k, r in enumerate(results) if r is not None]
+    if len(found) < 2:
+        return (found[0][1], found[0][0]) if found else (None, -1)
+    assert ref.origin is not None
+    support = inlier_scorer(
+        ref.points, ref.normals, ref.bearings, ref.point_sigma, ref.origin, cur.points, cur.normals,
+        cur.point_sigma, support_gate_m, refine,
+    )
+    scores = [support(r.T_ref_cur) for _, r in found]
+    best = 0
+    for i in range(1, len(found)):
+        if scores[i] > config.recheck_gain * scores[best]:
+            best = i
+    return found[best][1], found[best][0]
