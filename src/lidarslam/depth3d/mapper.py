@@ -1,8 +1,10 @@
 """The 3D depth mapper: depth frames in, camera poses, a global map and a mesh out.
 
 ``Mapper3D.add_frame`` reads like KISS-ICP's loop (Vizzo et al. 2023): preprocess the frame, predict its
-pose, register it against the local map of recent keyframes, check the result, keep a keyframe now and
-then and close loops on it in a GTSAM pose graph. ``mode="seed"`` replays the seed pipeline instead
+pose (gyro rotation, accelerometer or constant-velocity translation), register it against the local map of
+recent keyframes, check the result, weigh it against the prediction by their information
+(:mod:`lidarslam.depth3d.motion`), keep a keyframe now and then and close loops on it in a GTSAM pose graph.
+``mode="seed"`` replays the seed pipeline instead
 (Kazan, "Indoor SLAM using ICP and an iPhone": point-to-point ICP of every frame against the global map,
 statistical outlier removal and downsampling of the map).
 
@@ -147,7 +149,7 @@ class Mapper3D:
                 self.relocalized += 1
             else:
                 lost = True
-        # the registration weighed against the motion prior (gyro rotation, constant-velocity translation)
+        # the registration weighed against the motion prior (gyro rotation, inertial translation)
         T = T_pred if lost else self._fuse_prior(result, T_pred, frame.stamp, gyro=gyro, accel=inertial is not None)
         if inertial is not None and not lost:
             self._update_inertial(inertial, T, T_pred, frame.stamp - self.stamps[self._last_tracked()])

@@ -2,7 +2,8 @@
 
 * ``small-gicp``: GICP (Segal et al. 2009) of small_gicp (Koide 2024), the default: measured the most
   robust of the fast ones (benchmarks/bench_depth3d.py: no lost frame at 10 Hz, where VGICP loses track).
-* ``small-gicp-vgicp``: small_gicp's voxelised GICP, 3x faster at 60 Hz but with a narrower basin.
+* ``small-gicp-vgicp``: small_gicp's voxelised GICP with 0.15 m voxels (each source point looks up its own
+  voxel only: with 0.06-0.1 m voxels and the sparse 8 cm tracking source it lost half of stray-office-a).
 * ``open3d-p2p``: Open3D point-to-point ICP (Besl & McKay 1992), the seed's method.
 * ``open3d-p2plane``: Open3D point-to-plane ICP (Chen & Medioni 1991) with a Tukey kernel.
 
@@ -36,7 +37,7 @@ class RegistrationConfig:
     max_iterations: int = 30
     num_neighbors: int = 10
     robust_kernel_m: float = 0.05
-    vgicp_voxel_m: float = 0.06
+    vgicp_voxel_m: float = 0.15
     rotation_epsilon_rad: float = 1.7e-3
     translation_epsilon_m: float = 1e-3
     num_threads: int = 1
