@@ -1,4 +1,4 @@
-"""The feature matcher's final polish: the compiled polyline field against its numpy definition, its
+"""The feature matcher's final polish: the compiled equations against their numpy definitions, the field's
 gradient, and the polished pose on simulated scans (exact truth), in the sensor's and a map frame."""
 
 from __future__ import annotations
@@ -27,15 +27,19 @@ def _pair(sensor: sensors.SensorModel, k: int, seed: int) -> tuple[FeatureSet, F
     return extract_features(a), extract_features(b), a.pose.inverse() @ b.pose
 
 
-@pytest.mark.parametrize("sensor", [sensors.SICK_LMS, sensors.RPLIDAR_A2], ids=lambda s: s.name)
-def test_compiled_polyline_field_matches_the_numpy_definition(sensor: sensors.SensorModel) -> None:
-    ref, cur, truth = _pair(sensor, 3, 21)
-    for T in (truth, truth @ SE2(0.03, -0.02, 0.01)):
-        args = (cur.points, ref.points, ref.bearings)
-        Hc, gc, nc, sc = kernels.polyline_normal_equations(*args, T.x, T.y, T.theta, 3, 0.25, 0.09**2)
-        Hn, gn, nn, sn = polyline_normal_equations(*args, T, 3, 0.5, 0.09)
-        assert nc == nn > 0.5 * cur.points.shape[0]
-        assert np.allclose(Hc, Hn) and np.allclose(gc, gn) and sc == pytest.approx(sn)
+@pytest.mark.parametrize("sensor", [sensors.HOKUYO_URG, sensors.RPLIDAR_A2], ids=lambda s: s.name)
+def test_fused_polish_equations_are_the_sum_of_their_two_terms(sensor: sensors.SensorModel) -> None:
+    ref, cur, truth = _pair(sensor, 4, 27)
+    T = truth @ SE2(0.02, -0.01, 0.005)
+    floor2, k = 0.05**2, 1.0 / (2 * 0.03**2)
+    pts = (cur.points, cur.normals, cur.point_sigma**2 + floor2, ref.points, ref.normals, ref.point_sigma**2 + floor2)
+    H, g, n = kernels.polish_normal_equations(
+        *pts, ref.bearings, T.x, T.y, T.theta, 0.3, 1.0 / 1.5**2, 0.5, 3, 0.25, 0.09**2, k)
+    H1, g1 = kernels.point_normal_equations(
+        *pts, ref.bearings, np.zeros(0, dtype=np.intp), T.x, T.y, T.theta, 0.3, 1.0 / 1.5**2, 0.5, 3)[:2]
+    H2, g2, n2, _ = polyline_normal_equations(cur.points, ref.points, ref.bearings, T, 3, 0.5, 0.09)
+    assert n == n2 > 0
+    assert np.allclose(H, H1 + k * H2, rtol=1e-10) and np.allclose(g, g1 + k * g2, rtol=1e-10, atol=1e-12)
 
 
 def test_polyline_gradient_is_that_of_half_the_squared_distances() -> None:

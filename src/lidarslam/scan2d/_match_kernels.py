@@ -585,91 +585,129 @@ def grid_inlier_fractions(  # pragma: no cover - compiled
 
 
 @_jit
-def polyline_normal_equations(  # pragma: no cover - compiled
-    pc: FloatArray, rpts: FloatArray, bearings: FloatArray, x: float, y: float, th: float, window: int,
-    max_segment2: float, gate2: float,
-) -> tuple[FloatArray, FloatArray, int, float]:
-    """Point-to-polyline normal equations of the current points (cur frame) at pose (x, y, th).
+def polish_normal_equations(  # pragma: no cover - compiled
+    pc: FloatArray, nc: FloatArray, sc2: FloatArray, rpts: FloatArray, rn: FloatArray, sr2: FloatArray,
+    bearings: FloatArray, x: float, y: float, th: float, line_gate: float, inv_k2: float, min_cos: float,
+    window: int, max_segment2: float, gate2: float, field_weight: float,
+) -> tuple[FloatArray, FloatArray, int]:
+    """:func:`point_normal_equations` (projective, gate ``line_gate``) plus ``field_weight`` times the
+    point-to-polyline normal equations (``polish.polyline_normal_equations``, their numpy definition), in one
+    pass over the points (one bearing walk for both).
 
-    The reference polyline joins bearing-ordered neighbours closer than sqrt(max_segment2); a point's
-    partner is the foot on the nearest of the segments starting within ``window`` beams of its bearing
-    (``bearings`` ascending, as :func:`point_normal_equations` finds them). Pairs closer than sqrt(gate2)
-    count with unit weight and a 2-D residual (the point minus its foot): the Gauss-Newton system of a
-    truncated Gaussian field around the polyline. Returns H (3, 3), g (3,), the matched count, sum r^2.
-    """
+    The polyline joins bearing-ordered reference returns closer than sqrt(max_segment2); a point's partner
+    is its foot on the nearest of the segments starting within ``window`` beams of its bearing, counted when
+    closer than sqrt(gate2), with unit weight and a 2-D residual (the Gauss-Newton system of a truncated
+    Gaussian field around the polyline). Returns H (3, 3), g (3,) and the polyline's matched count."""
     c, s = math.cos(th), math.sin(th)
     H = np.zeros((3, 3))
     g = np.zeros(3)
     matched = 0
-    sum_r2 = 0.0
-    nseg = rpts.shape[0] - 1
+    nref = rpts.shape[0]
+    nseg = nref - 1
+    line_gate2 = line_gate * line_gate
     j0 = 0
     for i in range(pc.shape[0]):
         lx = c * pc[i, 0] - s * pc[i, 1]
         ly = s * pc[i, 0] + c * pc[i, 1]
         qx, qy = lx + x, ly + y
         beta = math.atan2(qy, qx)
-        while j0 < rpts.shape[0] and bearings[j0] < beta:
+        while j0 < nref and bearings[j0] < beta:
             j0 += 1
         while j0 > 0 and bearings[j0 - 1] >= beta:
             j0 -= 1
+        lo = max(j0 - window, 0)
+        # point to line: the closest reference return around the bearing, its normal
+        j = -1
+        best = np.inf
+        for jj in range(lo, min(j0 + window, nref)):
+            d2 = (qx - rpts[jj, 0]) ** 2 + (qy - rpts[jj, 1]) ** 2
+            if d2 < best:
+                best = d2
+                j = jj
+        if j >= 0 and best < line_gate2:
+            nx, ny = rn[j, 0], rn[j, 1]
+            ncx = c * nc[i, 0] - s * nc[i, 1]
+            ncy = s * nc[i, 0] + c * nc[i, 1]
+            if ncx * nx + ncy * ny > min_cos:
+                r = (qx - rpts[j, 0]) * nx + (qy - rpts[j, 1]) * ny
+                var = sc2[i] + sr2[j]
+                w = 1.0 / (var * (1.0 + r * r * inv_k2 / var))
+                ja, jb, jc = nx, ny, ny * lx - nx * ly
+                g[0] += w * ja * r
+                g[1] += w * jb * r
+                g[2] += w * jc * r
+                H[0, 0] += w * ja * ja
+                H[0, 1] += w * ja * jb
+                H[0, 2] += w * ja * jc
+                H[1, 1] += w * jb * jb
+                H[1, 2] += w * jb * jc
+                H[2, 2] += w * jc * jc
+        # point to polyline: the foot on the nearest segment around the bearing
         best = np.inf
         fx, fy = 0.0, 0.0
-        for j in range(max(j0 - window, 0), min(j0 + window, nseg)):
-            ax, ay = rpts[j, 0], rpts[j, 1]
-            dx, dy = rpts[j + 1, 0] - ax, rpts[j + 1, 1] - ay
+        for jj in range(lo, min(j0 + window, nseg)):
+            ax, ay = rpts[jj, 0], rpts[jj, 1]
+            dx, dy = rpts[jj + 1, 0] - ax, rpts[jj + 1, 1] - ay
             l2 = dx * dx + dy * dy
             if l2 >= max_segment2:
                 continue
-            t = ((qx - ax) * dx + (qy - ay) * dy) / max(l2, 1e-12)
-            t = min(max(t, 0.0), 1.0)
+            t = min(max(((qx - ax) * dx + (qy - ay) * dy) / max(l2, 1e-12), 0.0), 1.0)
             px, py = ax + t * dx, ay + t * dy
             d2 = (qx - px) ** 2 + (qy - py) ** 2
             if d2 < best:
                 best = d2
                 fx, fy = px, py
-        if best >= gate2:
-            continue
-        rx, ry = qx - fx, qy - fy
-        # d(q)/d(x, y, th) = [[1, 0, -ly], [0, 1, lx]]
-        g[0] += rx
-        g[1] += ry
-        g[2] += -ly * rx + lx * ry
-        H[0, 0] += 1.0
-        H[1, 1] += 1.0
-        H[0, 2] += -ly
-        H[1, 2] += lx
-        H[2, 2] += ly * ly + lx * lx
-        matched += 1
-        sum_r2 += best
+        if best < gate2:
+            rx, ry = field_weight * (qx - fx), field_weight * (qy - fy)
+            g[0] += rx
+            g[1] += ry
+            g[2] += -ly * rx + lx * ry
+            H[0, 0] += field_weight
+            H[1, 1] += field_weight
+            H[0, 2] -= field_weight * ly
+            H[1, 2] += field_weight * lx
+            H[2, 2] += field_weight * (ly * ly + lx * lx)
+            matched += 1
+    H[1, 0] = H[0, 1]
     H[2, 0] = H[0, 2]
     H[2, 1] = H[1, 2]
-    return H, g, matched, sum_r2
+    return H, g, matched
 
 
 @_jit
 def polish_projective(  # pragma: no cover - compiled
-    pc: FloatArray, nc: FloatArray, sc2: FloatArray, rpts: FloatArray, rn: FloatArray, sr2: FloatArray,
-    bearings: FloatArray, x: float, y: float, th: float, line_gate: float, inv_k2: float, min_cos: float,
-    window: int, max_segment2: float, gate2: float, field_weight: float, iterations: int, radius: float,
-    damping: float, min_matched: float, conv_t: float, conv_r: float,
+    cur_pts: FloatArray, cur_nrm: FloatArray, cur_sig: FloatArray, rpts: FloatArray, rn: FloatArray,
+    ref_sig: FloatArray, bearings: FloatArray, floor2: float, stride: int, x: float, y: float, th: float,
+    line_gate: float, inv_k2: float, min_cos: float, window: int, max_segment2: float, gate2: float,
+    field_weight: float, iterations: int, radius: float, damping: float, min_matched: float, conv_t: float,
+    conv_r: float,
 ) -> tuple[float, float, float, int, int, bool]:
-    """The final polish (``polish.polish_pose``): Gauss-Newton on the point-to-line cost of
-    :func:`point_normal_equations` plus ``field_weight`` times the point-to-polyline cost of
-    :func:`polyline_normal_equations`, in the reference sensor's frame. Returns the pose, the iterations,
-    the polyline matches of the last one, and False (pose unchanged) when fewer than ``min_matched``."""
-    no_index = np.zeros(0, dtype=np.intp)
+    """The final polish (``polish.polish_pose``): Gauss-Newton on the point-to-line cost plus ``field_weight``
+    times the point-to-polyline cost (:func:`polish_normal_equations`), in the reference sensor's frame.
+    Every ``stride``-th current return is used; the noise variances are the sigmas squared plus ``floor2``.
+    Returns the pose, the iterations, the polyline matches of the last one, and False (pose
+    unchanged) when fewer than ``min_matched``."""
+    m = (cur_pts.shape[0] + stride - 1) // stride
+    pc = np.empty((m, 2))
+    nc = np.empty((m, 2))
+    sc2 = np.empty(m)
+    for k in range(m):
+        i = k * stride
+        pc[k, 0], pc[k, 1] = cur_pts[i, 0], cur_pts[i, 1]
+        nc[k, 0], nc[k, 1] = cur_nrm[i, 0], cur_nrm[i, 1]
+        sc2[k] = cur_sig[i] ** 2 + floor2
+    sr2 = np.empty(ref_sig.shape[0])
+    for j in range(ref_sig.shape[0]):
+        sr2[j] = ref_sig[j] ** 2 + floor2
     x0, y0, th0 = x, y, th
     it, matched = 0, 0
     for k in range(iterations):
         it = k + 1
-        H1, g1 = point_normal_equations(
-            pc, nc, sc2, rpts, rn, sr2, bearings, no_index, x, y, th, line_gate, inv_k2, min_cos, window)[:2]
-        H2, g2, matched, _ = polyline_normal_equations(pc, rpts, bearings, x, y, th, window, max_segment2, gate2)
+        H, g, matched = polish_normal_equations(
+            pc, nc, sc2, rpts, rn, sr2, bearings, x, y, th, line_gate, inv_k2, min_cos, window, max_segment2,
+            gate2, field_weight)
         if matched < min_matched:
             return x0, y0, th0, it, matched, False
-        H = H1 + field_weight * H2
-        g = g1 + field_weight * g2
         dx, dy, dth = damped_step(H, g, radius, damping)
         x, y, th = x + dx, y + dy, th + dth
         if math.hypot(dx, dy) < conv_t and abs(dth) < conv_r:

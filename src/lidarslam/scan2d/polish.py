@@ -38,6 +38,7 @@ class PolishConfig:
     gate_sigmas: float = 3.0  # returns farther than this many sigmas from the polyline are outliers
     field_weight: float = 1.0  # the field's cost relative to the point-to-line cost
     max_segment_m: float = 0.5  # neighbouring reference returns farther apart than this are not joined
+    max_points: int = 800  # current returns used (an even stride; the point stage's max_points caps it too)
     iterations: int = 4  # a few steps from the point stage's pose: more chase sub-millimetre noise
     converge_trans_m: float = 3e-4
     converge_rot_deg: float = 0.01
@@ -60,7 +61,8 @@ def polyline_normal_equations(
     points: FloatArray, ref_points: FloatArray, ref_bearings: FloatArray, T: SE2, window: int,
     max_segment_m: float, gate_m: float,
 ) -> tuple[FloatArray, FloatArray, int, float]:
-    """Numpy definition of :func:`_match_kernels.polyline_normal_equations` (its test reference).
+    """Point-to-polyline normal equations, the field term of :func:`_match_kernels.polish_normal_equations`
+    (its numpy definition, which the tests compare it with).
 
     points: (M, 2) current returns in their frame; ref_points (P, 2) in the reference sensor's frame with
     ascending ``ref_bearings`` (P,); T: the pose of the current frame there. Returns H (3, 3), g (3,),
@@ -107,8 +109,7 @@ def polish_pose(
     origin = ref.origin
     if origin is None or ref.points.shape[0] < 3 or cur.points.shape[0] < 3:
         return None
-    stride = max(1, math.ceil(cur.points.shape[0] / refine.max_points))
-    floor2 = refine.sigma_floor_m**2
+    stride = max(1, math.ceil(cur.points.shape[0] / min(refine.max_points, cfg.max_points)))
     O_inv = origin.inverse()
     rpts, rn = ref.points, ref.normals
     if origin != SE2.identity():
@@ -117,13 +118,11 @@ def polish_pose(
     T = O_inv @ T_ref_cur
     gate = cfg.gate_sigmas * cfg.sigma_m
     x, y, th, it, matched, ok = kernels.polish_projective(
-        np.ascontiguousarray(cur.points[::stride]), np.ascontiguousarray(cur.normals[::stride]),
-        np.ascontiguousarray(cur.point_sigma[::stride] ** 2 + floor2), np.ascontiguousarray(rpts),
-        np.ascontiguousarray(rn), np.ascontiguousarray(ref.point_sigma**2 + floor2),
-        np.ascontiguousarray(ref.bearings), T.x, T.y, T.theta, refine.gate_end_m,
-        1.0 / (refine.kernel_sigma * refine.kernel_sigma), refine.min_normal_cos, refine.window,
-        cfg.max_segment_m**2, gate * gate, cfg.field_weight / (2.0 * cfg.sigma_m**2), cfg.iterations, radius,
-        damping, float(cfg.min_matched), cfg.converge_trans_m, math.radians(cfg.converge_rot_deg),
+        cur.points, cur.normals, cur.point_sigma, rpts, rn, ref.point_sigma, ref.bearings, refine.sigma_floor_m**2,
+        stride, T.x, T.y, T.theta, refine.gate_end_m, 1.0 / (refine.kernel_sigma * refine.kernel_sigma),
+        refine.min_normal_cos, refine.window, cfg.max_segment_m**2, gate * gate,
+        cfg.field_weight / (2.0 * cfg.sigma_m**2), cfg.iterations, radius, damping, float(cfg.min_matched),
+        cfg.converge_trans_m, math.radians(cfg.converge_rot_deg),
     )  # fmt: skip
     if not ok:
         return None
