@@ -1,0 +1,106 @@
+"""Who may do what: a session's bearer token (or the admin's), and the per-client request rate limit.
+
+Uploads arrive ~10 times a second per session: :class:`Access` remembers a session's token hash and parameters for
+``SESSION_CACHE_S`` instead of reading them for every frame. Deleting or rotating through this process forgets them
+at once; another API process sharing the database sees a revocation within ``SESSION_CACHE_S``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+import threading
+import time
+
+from fastapi import Request
+from starlette.concurrency import run_in_threadpool
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from lidarslam.service import store
+from lidarslam.service.codec import UploadError
+from lidarslam.service.db import Database
+from lidarslam.service.security import RateLimiter, bearer_token, is_admin
+from lidarslam.service.settings import Limits
+
+SESSION_ID = re.compile(r"^[0-9a-f]{32}$")
+SESSION_CACHE_S = 1.0
+
+
+class TTLCache:
+    """A small thread-safe map whose entries expire after ``ttl_s`` seconds."""
+
+    def __init__(self, ttl_s: float, size: int = 4096) -> None:
+        self.ttl_s = ttl_s
+        self.size = size
+        self._items: dict[str, tuple[float, store.SessionInfo]] = {}
+        self._lock = threading.Lock()
+
+    def get(self, key: str) -> store.SessionInfo | None:
+        with self._lock:
+            hit = self._items.get(key)
+            if hit is None or time.monotonic() - hit[0] > self.ttl_s:
+                return None
+            return hit[1]
+
+    def put(self, key: str, value: store.SessionInfo) -> None:
+        with self._lock:
+            if len(self._items) >= self.size:
+                self._items.clear()
+            self._items[key] = (time.monotonic(), value)
+
+    def forget(self, key: str) -> None:
+        with self._lock:
+            self._items.pop(key, None)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._items.clear()
+
+
+class Access:
+    """Checks a request's bearer token against a session (or the admin token) and its client's request rate."""
+
+    def __init__(self, db: Database, admin_token: str | None, limits: Limits) -> None:
+        self.db = db
+        self.admin_sha = hashlib.sha256(admin_token.encode()).hexdigest() if admin_token else None
+        self.requests = RateLimiter(limits.request_rate_per_s, limits.request_burst)
+        self.sessions = TTLCache(SESSION_CACHE_S)
+
+    def limit_requests(self, request: Request) -> None:
+        host = request.client.host if request.client else "unknown"
+        wait = self.requests.allow(host)
+        if wait > 0:
+            raise UploadError(f"too many requests from {host}; retry in {wait:.2f} s", 429)
+
+    def require_admin(self, request: Request) -> None:
+        token = bearer_token(request.headers.get("authorization"))
+        if self.admin_sha is None:
+            raise UploadError("admin endpoints are disabled: start the server with --admin-token", 403)
+        if token is None:
+            raise StarletteHTTPException(
+                401, "missing Authorization: Bearer ADMIN_TOKEN", {"WWW-Authenticate": "Bearer"}
+            )
+        if not is_admin(token, self.admin_sha):
+            raise UploadError("the admin token is wrong", 403)
+
+    async def authorize(self, request: Request, sid: str) -> store.SessionInfo:
+        """The session, if the bearer token is its own (or the admin's); 401/403/404 otherwise."""
+        if not SESSION_ID.match(sid):
+            raise UploadError("session id must be 32 lowercase hex digits", 404, "id")
+        token = bearer_token(request.headers.get("authorization"))
+        if token is None:
+            raise StarletteHTTPException(401, "missing Authorization: Bearer TOKEN", {"WWW-Authenticate": "Bearer"})
+        info = self.sessions.get(sid)
+        if info is None:
+            info = await run_in_threadpool(store.get_session, self.db, sid)
+            if info is not None:
+                self.sessions.put(sid, info)
+        if info is None:
+            raise UploadError(f"session {sid} does not exist", 404, "id")
+        if is_admin(token, self.admin_sha):
+            return info
+        if info.revoked or not store.token_matches(token, info.token_sha256):
+            raise UploadError("this token does not grant access to this session", 403)
+        if info.token_expires_at is not None and time.time() > info.token_expires_at:
+            raise UploadError("this session's token has expired", 403)
+        return info

@@ -1,0 +1,123 @@
+"""``GET /api/v1/sessions/{id}/events``: server-sent events of new poses and live map changes as they commit."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import time
+from collections.abc import AsyncIterator
+from typing import Any
+
+from fastapi import APIRouter, Request
+from fastapi.responses import StreamingResponse
+from sqlalchemy.exc import DBAPIError, OperationalError
+from starlette.concurrency import run_in_threadpool
+
+from lidarslam.service import store
+from lidarslam.service.api.access import Access
+from lidarslam.service.api.schemas import clamp_seq
+from lidarslam.service.db import Database
+
+EVENT_POLL_S = 0.02  # an idle event stream looks for new results this often (part of the live map's age)
+KEEP_ALIVE_S = 10.0
+DELETED_CHECK_S = 2.0
+
+
+def events_router(db: Database, access: Access) -> APIRouter:
+    router = APIRouter(prefix="/api/v1/sessions/{sid}", tags=["results"])
+
+    @router.get("/events")
+    async def events(
+        sid: str,
+        request: Request,
+        after: int = -1,
+        max_s: float = 0.0,
+        map_after: int | None = None,
+        follow: bool = True,
+    ) -> StreamingResponse:
+        """Server-sent events: ``status``, ``pose`` (seq, stamp, pose or error), ``mapdelta`` (the live map's
+        change), ``map`` (a new checkpoint), ``deleted``."""
+        await access.authorize(request, sid)
+        last_event = request.headers.get("last-event-id")
+        if last_event is not None and last_event.isdigit():
+            after = int(last_event)
+        after = clamp_seq(after)
+        map_after = after if map_after is None else clamp_seq(map_after)
+        stream = event_stream(db, sid, request, after, max_s, map_after=map_after, follow=follow)
+        return StreamingResponse(
+            stream,
+            media_type="text/event-stream",
+            headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
+        )
+
+    return router
+
+
+async def event_stream(
+    db: Database,
+    sid: str,
+    request: Request,
+    after: int,
+    max_s: float,
+    *,
+    map_after: int,
+    follow: bool = True,
+) -> AsyncIterator[bytes]:
+    """``status`` once, then as they are committed: ``pose`` per frame after ``after``, ``mapdelta`` per commit
+    group after ``map_after`` (the live map's change, see :mod:`lidarslam.service.live_map`), ``map`` per new
+    checkpoint (downloads changed). ``follow=False`` ends the stream once everything committed so far was sent
+    (a client's catch-up request)."""
+    start = time.monotonic()
+    last_ckpt: int | None = None
+    last_beat = last_check = start
+    status = await run_in_threadpool(store.session_status, db, sid)
+    yield sse("status", json.dumps(status))
+    while True:
+        if await request.is_disconnected():
+            return
+        if max_s > 0 and time.monotonic() - start > max_s:
+            return
+        try:
+            rows, deltas, ckpt = await run_in_threadpool(_poll_events, db, sid, after, map_after)
+        except (OperationalError, DBAPIError):
+            yield b": database unavailable, retrying\n\n"
+            await asyncio.sleep(1.0)
+            continue
+        for row in rows:
+            after = row["seq"]
+            yield sse("pose", json.dumps(row), event_id=row["seq"])
+        for seq, body in deltas:
+            map_after = seq
+            yield b"event: mapdelta\ndata: " + body + b"\n\n"
+        if ckpt is not None and ckpt != last_ckpt:
+            last_ckpt = ckpt
+            yield sse("map", json.dumps({"checkpoint_seq": ckpt}))
+        if time.monotonic() - last_beat > KEEP_ALIVE_S:
+            last_beat = time.monotonic()
+            yield b": keep-alive\n\n"
+        if not rows and not deltas:
+            if not follow:
+                return
+            if time.monotonic() - last_check > DELETED_CHECK_S:
+                last_check = time.monotonic()
+                if await run_in_threadpool(store.get_session, db, sid) is None:
+                    yield sse("deleted", json.dumps({"id": sid}))
+                    return
+            await asyncio.sleep(EVENT_POLL_S)
+
+
+def _poll_events(
+    db: Database, sid: str, after: int, map_after: int
+) -> tuple[list[dict[str, Any]], list[tuple[int, bytes]], int | None]:
+    """One poll of the event stream (one thread hop): poses, live map deltas, the checkpoint seq."""
+    return (
+        store.poses_after(db, sid, after, 500),
+        store.map_updates_after(db, sid, map_after, 50),
+        store.checkpoint_seq(db, sid),
+    )
+
+
+def sse(event: str, data: str, event_id: int | None = None) -> bytes:
+    """One server-sent event (``id`` lets a reconnecting client resume with ``Last-Event-ID``)."""
+    head = f"id: {event_id}\n" if event_id is not None else ""
+    return f"{head}event: {event}\ndata: {data}\n\n".encode()

@@ -1,0 +1,30 @@
+"""``GET /healthz`` (the process answers) and ``GET /readyz`` (the database answers and is migrated)."""
+
+from __future__ import annotations
+
+import threading
+
+from fastapi import APIRouter
+from fastapi.responses import JSONResponse
+from starlette.concurrency import run_in_threadpool
+
+from lidarslam.service.api.errors import database_unavailable
+from lidarslam.service.db import Database
+
+
+def health_router(db: Database, migrated: threading.Event) -> APIRouter:
+    """``migrated`` is set once the start-up migration succeeded (it may be retried in the background)."""
+    router = APIRouter(tags=["health"])
+
+    @router.get("/healthz")
+    async def healthz() -> dict[str, str]:
+        return {"status": "ok"}
+
+    @router.get("/readyz")
+    async def readyz() -> JSONResponse:
+        ok = migrated.is_set() and await run_in_threadpool(db.schema_ready)
+        if not ok:
+            return database_unavailable("database not reachable or not migrated")
+        return JSONResponse({"status": "ready", "database": db.dialect})
+
+    return router

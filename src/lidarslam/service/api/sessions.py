@@ -1,0 +1,84 @@
+"""Sessions: create one, its status, a new token, delete it; the admin's list of all and clear everything."""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+from fastapi import APIRouter, Request
+from starlette.concurrency import run_in_threadpool
+
+from lidarslam.service import store
+from lidarslam.service.api.access import Access
+from lidarslam.service.api.schemas import CreateSession, SessionCreated
+from lidarslam.service.codec import UploadError
+from lidarslam.service.db import Database
+from lidarslam.service.pipelines import PipelineUnavailableError, new_pipeline, validate_params
+from lidarslam.service.render import ArtefactCache
+from lidarslam.service.settings import Limits
+
+log = logging.getLogger("lidarslam.service")
+
+
+def sessions_router(db: Database, access: Access, artefacts: ArtefactCache, limits: Limits) -> APIRouter:
+    router = APIRouter(prefix="/api/v1/sessions", tags=["sessions"])
+
+    @router.post("", status_code=201, response_model=SessionCreated)
+    async def create_session(body: CreateSession, request: Request) -> SessionCreated:
+        access.limit_requests(request)
+        raw = body.model_dump(exclude_none=True, exclude={"kind", "name", "token_ttl_s"})
+        params = validate_params(body.kind, raw, max_beams=limits.max_beams, max_pixels=limits.max_image_pixels)
+        try:
+            await run_in_threadpool(new_pipeline, body.kind, params)  # the config must build a pipeline
+        except PipelineUnavailableError as err:
+            log.warning("%s; frames will wait for a worker that has it", err)
+        sid, token = await run_in_threadpool(
+            store.create_session,
+            db,
+            body.kind,
+            params,
+            body.name,
+            max_sessions=limits.max_sessions,
+            token_ttl_s=body.token_ttl_s,
+        )
+        return SessionCreated(id=sid, token=token, kind=body.kind)
+
+    @router.get("")
+    async def list_sessions(request: Request) -> dict[str, Any]:
+        access.limit_requests(request)
+        access.require_admin(request)
+        return {"sessions": await run_in_threadpool(store.list_sessions, db)}
+
+    @router.delete("")
+    async def clear_sessions(request: Request) -> dict[str, Any]:
+        access.require_admin(request)
+        count = await run_in_threadpool(store.clear_all, db)
+        access.sessions.clear()
+        artefacts.forget()
+        return {"deleted": count}
+
+    @router.get("/{sid}")
+    async def session_status(sid: str, request: Request) -> dict[str, Any]:
+        access.limit_requests(request)
+        await access.authorize(request, sid)
+        status = await run_in_threadpool(store.session_status, db, sid)
+        if status is None:
+            raise UploadError(f"session {sid} does not exist", 404, "id")
+        return status
+
+    @router.delete("/{sid}")
+    async def delete_session(sid: str, request: Request) -> dict[str, Any]:
+        await access.authorize(request, sid)
+        await run_in_threadpool(store.delete_session, db, sid)
+        access.sessions.forget(sid)
+        artefacts.forget(sid)
+        return {"deleted": sid}
+
+    @router.post("/{sid}/token")
+    async def rotate_token(sid: str, request: Request) -> dict[str, str]:
+        await access.authorize(request, sid)
+        token = await run_in_threadpool(store.rotate_token, db, sid)
+        access.sessions.forget(sid)
+        return {"id": sid, "token": token}
+
+    return router
