@@ -22,6 +22,7 @@ from lidarslam.service.app import create_app
 from lidarslam.service.models import PoseRow
 from lidarslam.service.settings import Settings
 from lidarslam.service.worker import LeaseLostError, Worker
+from lidarslam.service.worker_store import commit_results
 
 
 def upload_all(client: TestClient, scans: list[Any], sensor: Any) -> tuple[str, str]:
@@ -59,7 +60,7 @@ def test_lease_fencing(settings: Settings) -> None:
     time.sleep(0.3)  # a stalls past its lease
     assert b.claim() == sid
     with pytest.raises(LeaseLostError):
-        a._commit(sid, 0, 0.0, [1.0] * 16, None, None)
+        commit_results(a.db, a.leases, sid, [(0, 0.0, [1.0] * 16, None)], None)
     assert processed(client, sid) == 0
     assert b.process(sid) == len(scans)
 

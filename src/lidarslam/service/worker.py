@@ -1,18 +1,15 @@
 """The worker: claims sessions with pending frames under a lease and runs their pipelines.
 
-Design (one transaction per processed frame, so a worker killed at any moment leaves nothing half-done):
+Design (one transaction per processed group of frames, so a worker killed at any moment leaves nothing half-done):
 
-1. **Claim** a session whose next frame (``frames.seq == sessions.next_seq``) is stored and whose lease has
-   expired: on PostgreSQL ``SELECT ... FOR UPDATE OF leases SKIP LOCKED`` so concurrent workers never wait on
-   each other, on SQLite the same SELECT inside ``BEGIN IMMEDIATE`` plus a conditional UPDATE.
+1. **Claim** a session whose next frame is stored and whose lease has expired (:mod:`lidarslam.service.leases`).
 2. **Restore** the pipeline: the in-memory copy if this worker processed the session last, else the checkpoint
    (the pickled pipeline after frame ``c``), then a deterministic replay of the stored frames ``c+1 .. next_seq-1``
    whose results are already committed.
 3. **Process** frames in sequence order, only the next contiguous one; out-of-order uploads wait for the gap.
-   Each result is committed in ONE transaction with: the lease renewal (fenced on ``owner``: a worker that lost its
-   lease cannot commit), ``next_seq`` advanced by a conditional UPDATE, the pose row (unique on session+seq), and
-   every ``checkpoint_every`` frames or ``checkpoint_interval_s`` seconds the checkpoint of the pipeline, and the
-   live map's delta of the group (a ``map_updates`` row; a full refresh after a loop closure deletes the older ones).
+   Each result is committed in ONE transaction (:func:`lidarslam.service.worker_store.commit_results`) with the
+   lease renewal, and every ``checkpoint_every`` frames or ``checkpoint_interval_s`` seconds the checkpoint of
+   the pipeline, and the live map's delta of the group.
 4. When the session has no next frame, release the lease. The checkpoint of its last frame is written at once
    only when it is due by the rule of step 3 (or the session has none yet); else when the session stays idle for
    ``checkpoint_interval_s`` (a live 10 Hz session would otherwise write its whole state after every frame: MBs
@@ -21,7 +18,6 @@ Design (one transaction per processed frame, so a worker killed at any moment le
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import pickle
@@ -33,24 +29,28 @@ import uuid
 from collections import OrderedDict
 from dataclasses import dataclass
 
-from sqlalchemy import and_, delete, insert, select, update
 from sqlalchemy.exc import DBAPIError, OperationalError
 
 from lidarslam.errors import LidarSlamError, ServiceError
+from lidarslam.service import store
 from lidarslam.service.db import Database
-from lidarslam.service.live_map import MapDelta
-from lidarslam.service.models import CheckpointRow, FrameRow, LeaseRow, MapUpdateRow, PoseRow, SessionRow
+from lidarslam.service.leases import LeaseLostError, Leases
 from lidarslam.service.pipelines import PipelineUnavailableError, SessionPipeline, new_pipeline, warm_up_pipelines
 from lidarslam.service.settings import Settings
+from lidarslam.service.worker_store import (
+    Result,
+    commit_checkpoint,
+    commit_results,
+    committed_frames,
+    next_frames,
+    next_seq_of,
+    session_to_process,
+)
+
+__all__ = ["LeaseLostError", "Worker", "WorkerStats", "run_worker_forever"]
 
 log = logging.getLogger("lidarslam.worker")
-BATCH = 16
 GROUP_S = 0.05
-Result = tuple[int, float, "list[float] | None", "str | None"]
-
-
-class LeaseLostError(Exception):
-    """Another worker owns the session now (or it was deleted): drop the work in memory."""
 
 
 @dataclass
@@ -66,12 +66,11 @@ class WorkerStats:
 class Worker:
     """Processes pending frames of any session; several workers (processes, machines) can share one database."""
 
-    def __init__(
-        self, db: Database, settings: Settings, *, owner: str | None = None, cache_size: int = 8
-    ) -> None:
+    def __init__(self, db: Database, settings: Settings, *, owner: str | None = None, cache_size: int = 8) -> None:
         self.db = db
         self.settings = settings
-        self.owner = owner or f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:6]}"
+        owner = owner or f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:6]}"
+        self.leases = Leases(db, owner, settings.lease_s)
         self.stats = WorkerStats()
         self._cache: OrderedDict[str, tuple[int, SessionPipeline]] = OrderedDict()
         self._cache_size = cache_size
@@ -79,6 +78,11 @@ class Worker:
         self._ckpt_meta: dict[str, tuple[float, float]] = {}
         # Sessions whose newest processed frame has no checkpoint yet: sid -> (seq, monotonic time processed).
         self._unsaved: dict[str, tuple[int, float]] = {}
+
+    @property
+    def owner(self) -> str:
+        """This worker's name in the leases and pose rows: host:pid:random."""
+        return self.leases.owner
 
     # ---------------------------------------------------------------- loop
     def run(self, stop: threading.Event | None = None, *, until_idle: bool = False) -> None:
@@ -125,69 +129,24 @@ class Worker:
             self._cache.pop(sid, None)
             return 1
 
-    # ---------------------------------------------------------------- lease
     def claim(self) -> str | None:
-        now = time.time()
-        pending = (
-            select(LeaseRow.session_id)
-            .join(SessionRow, SessionRow.id == LeaseRow.session_id)
-            .join(FrameRow, and_(FrameRow.session_id == SessionRow.id, FrameRow.seq == SessionRow.next_seq))
-            .where(LeaseRow.expires_at < now)
-            .limit(1)
-        )
-        with self.db.read() as s:  # idle polls stay reads: on SQLite no write lock unless there is work
-            if s.scalar(pending) is None:
-                return None
-        with self.db.session() as s:
-            query = (
-                select(LeaseRow.session_id)
-                .join(SessionRow, SessionRow.id == LeaseRow.session_id)
-                .join(
-                    FrameRow, and_(FrameRow.session_id == SessionRow.id, FrameRow.seq == SessionRow.next_seq)
-                )
-                .where(LeaseRow.expires_at < now)
-                .order_by(LeaseRow.expires_at)
-                .limit(1)
-            )
-            if self.db.dialect == "postgresql":
-                query = query.with_for_update(skip_locked=True, of=LeaseRow)
-            sid = s.scalar(query)
-            if sid is None:
-                return None
-            result = s.execute(
-                update(LeaseRow)
-                .where(LeaseRow.session_id == sid, LeaseRow.expires_at < now)
-                .values(owner=self.owner, expires_at=now + self.settings.lease_s)
-            )
-            if result.rowcount != 1:  # type: ignore[attr-defined]
-                return None
-        return str(sid)
+        """A session with a pending next frame, now leased to this worker (see :meth:`Leases.claim_next`)."""
+        return self.leases.claim_next()
 
     def release(self, sid: str, backoff_s: float = 0.0) -> None:
         """Give the session back; ``backoff_s`` > 0 keeps every worker off it for that long."""
-        expires = time.time() + backoff_s if backoff_s > 0 else time.time() - self.settings.lease_s
-        with self.db.session() as s:
-            s.execute(
-                update(LeaseRow)
-                .where(LeaseRow.session_id == sid, LeaseRow.owner == self.owner)
-                .values(owner=None, expires_at=expires)
-            )
+        self.leases.release(sid, backoff_s)
 
     # ---------------------------------------------------------------- processing
     def process(self, sid: str, stop: threading.Event | None = None) -> int:
-        with self.db.read() as s:
-            row = s.get(SessionRow, sid)
-            if row is None:
-                raise LeaseLostError(sid)
-            kind, params, next_seq = row.kind, json.loads(row.params_json), row.next_seq
-            ckpt_seq = s.scalar(select(CheckpointRow.seq).where(CheckpointRow.session_id == sid))
+        kind, params, next_seq, ckpt_seq = session_to_process(self.db, sid)
         pipeline, ckpt_seq = self._restore(sid, kind, params, next_seq, ckpt_seq)
         last_ckpt_time, ckpt_cost_s = self._ckpt_meta.get(sid, (time.monotonic(), 0.0))
         unsaved = self._unsaved.pop(sid, None)
         processed = 0
         lease_deadline = time.monotonic() + self.settings.lease_s * 0.5
         while stop is None or not stop.is_set():
-            frames = self._next_frames(sid, next_seq)
+            frames = next_frames(self.db, sid, next_seq)
             if not frames:
                 break
             group: list[Result] = []
@@ -208,7 +167,7 @@ class Worker:
                 t0 = time.monotonic()
                 delta = pipeline.take_map_delta()  # before the pickle: nothing pending goes into a checkpoint
                 state = pickle.dumps(pipeline, protocol=pickle.HIGHEST_PROTOCOL) if due else None
-                self._commit_group(sid, group, state, delta)
+                commit_results(self.db, self.leases, sid, group, state, delta)
                 self._cache[sid] = (seq, pipeline)
                 if state is not None:
                     ckpt_seq, last_ckpt_time = seq, time.monotonic()
@@ -240,10 +199,11 @@ class Worker:
         self.release(sid)
         return processed
 
+    # ---------------------------------------------------------------- checkpoints
     def _checkpoint(self, sid: str, seq: int, pipeline: SessionPipeline) -> None:
         """The checkpoint after frame ``seq`` (the caller holds the lease)."""
         t0 = time.monotonic()
-        self._commit_checkpoint(sid, seq, pickle.dumps(pipeline, protocol=pickle.HIGHEST_PROTOCOL))
+        commit_checkpoint(self.db, self.leases, sid, seq, pickle.dumps(pipeline, protocol=pickle.HIGHEST_PROTOCOL))
         self._ckpt_meta[sid] = (time.monotonic(), time.monotonic() - t0)
         self._unsaved.pop(sid, None)
         self.stats.checkpoints += 1
@@ -258,12 +218,10 @@ class Worker:
                 continue
             self._unsaved.pop(sid, None)
             cached = self._cache.get(sid)
-            if cached is None or cached[0] != seq or not self._claim_session(sid):
+            if cached is None or cached[0] != seq or not self.leases.claim(sid):
                 continue
             try:
-                with self.db.read() as s:
-                    still = s.scalar(select(SessionRow.next_seq).where(SessionRow.id == sid)) == seq + 1
-                if still:
+                if next_seq_of(self.db, sid) == seq + 1:
                     self._checkpoint(sid, seq, cached[1])
                     written += 1
             except LeaseLostError:
@@ -271,17 +229,6 @@ class Worker:
             finally:
                 self.release(sid)
         return written
-
-    def _claim_session(self, sid: str) -> bool:
-        """The lease of this one session, if nobody holds it."""
-        now = time.time()
-        with self.db.session() as s:
-            result = s.execute(
-                update(LeaseRow)
-                .where(LeaseRow.session_id == sid, LeaseRow.expires_at < now)
-                .values(owner=self.owner, expires_at=now + self.settings.lease_s)
-            )
-        return bool(result.rowcount == 1)  # type: ignore[attr-defined]
 
     def _restore(
         self, sid: str, kind: str, params: dict[str, object], next_seq: int, ckpt_seq: int | None
@@ -292,56 +239,27 @@ class Worker:
         self._cache.pop(sid, None)
         start = -1
         pipeline: SessionPipeline | None = None
-        if ckpt_seq is not None:
-            with self.db.read() as s:
-                ck = s.get(CheckpointRow, sid)
-                if ck is not None:
-                    try:
-                        pipeline, start = pickle.loads(ck.state), ck.seq
-                    except (
-                        Exception
-                    ) as err:  # written by another version of the code: rebuild from the frames
-                        log.warning(
-                            "session %s: checkpoint at seq %d unusable (%s); replaying from 0",
-                            sid,
-                            ck.seq,
-                            err,
-                        )
-                        pipeline, start, ckpt_seq = None, -1, None
+        checkpoint = store.load_checkpoint(self.db, sid) if ckpt_seq is not None else None
+        if checkpoint is not None:
+            try:
+                pipeline, start = pickle.loads(checkpoint[1]), checkpoint[0]
+            except Exception as err:  # written by another version of the code: rebuild from the frames
+                log.warning("session %s: checkpoint at seq %d unusable (%s); replaying from 0", sid, checkpoint[0], err)
+                pipeline, start, ckpt_seq = None, -1, None
         if pipeline is None:
             pipeline = new_pipeline(kind, params)
         # Deterministic replay of the frames committed after the checkpoint.
         seq = start + 1
         while seq < next_seq:
-            with self.db.read() as s:
-                rows = s.execute(
-                    select(FrameRow.seq, FrameRow.encoding, FrameRow.payload)
-                    .where(FrameRow.session_id == sid, FrameRow.seq >= seq, FrameRow.seq < next_seq)
-                    .order_by(FrameRow.seq)
-                    .limit(BATCH)
-                ).all()
+            rows = committed_frames(self.db, sid, seq, next_seq)
             if not rows:
                 break
-            for r in rows:
-                self._run_frame(pipeline, r.seq, r.encoding, r.payload)
+            for row_seq, encoding, payload in rows:
+                self._run_frame(pipeline, row_seq, encoding, payload)
                 self.stats.replayed += 1
-                seq = r.seq + 1
+                seq = row_seq + 1
         pipeline.take_map_delta()  # the replayed frames' map updates were committed with their poses
         return pipeline, ckpt_seq
-
-    def _next_frames(self, sid: str, next_seq: int) -> list[tuple[int, float, str, bytes]]:
-        with self.db.read() as s:
-            rows = s.execute(
-                select(FrameRow.seq, FrameRow.stamp, FrameRow.encoding, FrameRow.payload)
-                .where(FrameRow.session_id == sid, FrameRow.seq >= next_seq, FrameRow.seq < next_seq + BATCH)
-                .order_by(FrameRow.seq)
-            ).all()
-        out: list[tuple[int, float, str, bytes]] = []
-        for r in rows:  # only the contiguous run: an out-of-order frame waits for the gap to fill
-            if r.seq != next_seq + len(out):
-                break
-            out.append((r.seq, r.stamp, r.encoding, r.payload))
-        return out
 
     @staticmethod
     def _run_frame(
@@ -355,97 +273,6 @@ class Worker:
         except Exception as err:  # a pipeline bug must not stall the session: record it against the frame
             log.error("frame %d raised:\n%s", seq, traceback.format_exc())
             return None, f"frame {seq}: internal error {type(err).__name__}: {err}"
-
-    def _fence(self, s: object, sid: str) -> None:
-        from sqlalchemy.orm import Session
-
-        assert isinstance(s, Session)
-        renewed = s.execute(
-            update(LeaseRow)
-            .where(LeaseRow.session_id == sid, LeaseRow.owner == self.owner)
-            .values(expires_at=time.time() + self.settings.lease_s)
-        )
-        if renewed.rowcount != 1:  # type: ignore[attr-defined]
-            raise LeaseLostError(sid)
-
-    def _commit(
-        self,
-        sid: str,
-        seq: int,
-        stamp: float,
-        pose: list[float] | None,
-        error: str | None,
-        state: bytes | None,
-    ) -> None:
-        self._commit_group(sid, [(seq, stamp, pose, error)], state)
-
-    def _commit_group(
-        self, sid: str, group: list[Result], state: bytes | None, delta: MapDelta | None = None
-    ) -> None:
-        """Consecutive results (seq, stamp, pose, error), optionally the checkpoint after the last and the live
-        map's delta over the group, atomically."""
-        now = time.time()
-        first, last = group[0][0], group[-1][0]
-        with self.db.session() as s:
-            self._fence(s, sid)
-            values: dict[str, object] = {"next_seq": last + 1, "updated_at": now}
-            posed = [r for r in group if r[2] is not None]
-            if posed:
-                seq, stamp, pose, _ = posed[-1]
-                values["last_pose_json"] = json.dumps({"seq": seq, "stamp": stamp, "T": pose})
-            failed = [r for r in group if r[3] is not None]
-            if failed:
-                values["errors"] = SessionRow.errors + len(failed)
-                values["last_error"] = failed[-1][3]
-            advanced = s.execute(
-                update(SessionRow).where(SessionRow.id == sid, SessionRow.next_seq == first).values(**values)
-            )
-            if advanced.rowcount != 1:  # type: ignore[attr-defined]
-                raise LeaseLostError(sid)
-            rows = [
-                {
-                    "session_id": sid,
-                    "seq": seq,
-                    "stamp": stamp,
-                    "pose_json": json.dumps(pose) if pose is not None else None,
-                    "error": error,
-                    "processed_at": now,
-                    "worker": self.owner[:100],
-                }
-                for seq, stamp, pose, error in group
-            ]
-            s.execute(insert(PoseRow), rows)
-            if delta is not None:
-                if delta.full:  # it holds the whole map: older deltas are of no use to any client
-                    s.execute(delete(MapUpdateRow).where(MapUpdateRow.session_id == sid))
-                s.add(
-                    MapUpdateRow(
-                        session_id=sid,
-                        seq=delta.seq,
-                        first_seq=delta.first_seq,
-                        full=delta.full,
-                        payload=delta.to_json(),
-                        created_at=now,
-                    )
-                )
-            if state is not None:
-                self._put_checkpoint(s, sid, last, state, now)
-
-    def _commit_checkpoint(self, sid: str, seq: int, state: bytes) -> None:
-        with self.db.session() as s:
-            self._fence(s, sid)
-            self._put_checkpoint(s, sid, seq, state, time.time())
-
-    @staticmethod
-    def _put_checkpoint(s: object, sid: str, seq: int, state: bytes, now: float) -> None:
-        from sqlalchemy.orm import Session
-
-        assert isinstance(s, Session)
-        row = s.get(CheckpointRow, sid)
-        if row is None:
-            s.add(CheckpointRow(session_id=sid, seq=seq, state=state, created_at=now))
-        else:
-            row.seq, row.state, row.created_at = seq, state, now
 
 
 def run_worker_forever(settings: Settings, stop: threading.Event | None = None) -> None:
