@@ -137,7 +137,8 @@ def render(report: dict[str, Any]) -> str:
         f"`nice .venv/bin/python benchmarks/bench_depth3d.py --write-docs`, one run on {report['machine']}"
         + (f" ({report['when']})" if report.get("when") else "") + ". Every row below comes from that run.",
         "ms/frame is wall time of mapping only (frames preloaded); the machine is shared, so wall time is an upper",
-        "bound and CPU ms/frame (process time, all back ends single-threaded) is the steadier figure.",
+        "bound and CPU ms/frame (process time) the steadier figure. small_gicp runs one thread; Open3D and",
+        "numpy may use both cores, so their CPU time can exceed their wall time.",
         "ATE RMSE after SE(3) alignment and end drift (first-to-last relative pose error) against the capture's",
         "own poses (ARKit for the iPhone captures, the dataset's ground truth for 7-Scenes), never fed to the mapper.",
         "Seed metrics between consecutive aligned scans (sampled pairs; MSE cm², mean cm, Hausdorff m as the seed",
@@ -193,7 +194,14 @@ NOTES = [
     "frame pairs 10 apart registered from ARKit's own relative pose converge to a motion 3.8% (median)",
     "longer than ARKit's, so the depth itself disagrees with ARKit's scale by about that much, which over",
     "a 6.8 m walk is several cm of ATE that no registration on this depth can remove. ≤ 3 cm against",
-    "ARKit is not reached here; 7-Scenes and the ARKit object are within the reach.",
+    "ARKit is not reached here; 7-Scenes and the ARKit object are within the reach. End drift (first to last",
+    "frame) stays far above 2 cm on stray-office-a: no loop is verified on a walk that never returns.",
+    "Speed: the default's CPU time per 256×192 frame at 60 Hz is 11-13 ms (80-90 frames/s); wall time",
+    "depends on the load (the run of this table had a load average near 5 on 2 cores: 17 ms; an earlier",
+    "run the same evening 13 ms). Before this work the default took 62 ms (16 frames/s); the seed replica",
+    "takes 736 ms CPU a frame at 10 Hz. At 10 Hz the Open3D back ends, which get the inertial",
+    "prediction but no prior fusion, beat the default (8.9 and 10.4 vs 12.0 cm): at 0.1 s a frame the",
+    "prior is weak and the registration itself decides. VGICP still loses track at 10 Hz.",
 ]
 
 
