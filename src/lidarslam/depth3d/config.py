@@ -85,7 +85,10 @@ class KeyframeConfig:
 class LoopConfig:
     """Loop candidates: keyframes ``min_keyframe_gap`` back, within ``radius_m``, viewing within ``max_angle_deg``;
     accepted when ICP of the new keyframe's tracking points against the candidate and its neighbours matches
-    a fraction ``min_fitness`` of them (the overlap test) with a correction under ``max_correction_m``."""
+    a fraction ``min_fitness`` of them (the overlap test) with a correction under ``max_correction_m``.
+    Verification is spread over frames: each new keyframe queues its two nearest candidates (the newest
+    ``max_queued`` are kept), each tracked frame verifies one: ``coarse_iterations`` of ICP of every
+    ``coarse_stride``-th point first, which must match ``coarse_min_fitness`` of them, then ICP of all points."""
 
     enabled: bool = True
     radius_m: float = 0.8
@@ -93,6 +96,10 @@ class LoopConfig:
     min_keyframe_gap: int = 15
     min_fitness: float = 0.75
     max_correction_m: float = 0.3
+    max_queued: int = 4
+    coarse_stride: int = 4
+    coarse_iterations: int = 8
+    coarse_min_fitness: float = 0.4
     odometry_sigma_m: float = 0.01
     odometry_sigma_rad: float = 0.01
     loop_sigma_m: float = 0.01

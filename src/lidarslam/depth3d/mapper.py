@@ -14,7 +14,7 @@ small_gicp/Open3D handles are rebuilt lazily. The device poses of the frames are
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -23,6 +23,8 @@ from numpy.typing import NDArray
 from lidarslam.depth3d import cloud
 from lidarslam.depth3d.config import MapperConfig
 from lidarslam.depth3d.frame import DepthFrame, ImuSamples, ray_directions
+from lidarslam.depth3d.loop_closure import LoopVerifier, keyframe_target, loop_candidates
+from lidarslam.depth3d.mesh import tsdf_mesh
 from lidarslam.depth3d.motion import (
     InertialStep,
     fuse_with_prior,
@@ -39,6 +41,7 @@ from lidarslam.depth3d.registration import (
     make_registration,
     orthonormalized,
 )
+from lidarslam.depth3d.seed import seed_extend_map, seed_frame_points, seed_register
 from lidarslam.errors import DepthError
 from lidarslam.geometry.se3 import rotation_angle, se3_inverse, transform_points_3d
 from lidarslam.geometry.trajectory import Trajectory
@@ -77,7 +80,7 @@ class _Native:
     local_map: Prepared | None = None
     local_map_key: tuple[int, ...] = ()
     rays: dict[tuple[bytes, tuple[int, int], int], NDArray[np.float64]] = field(default_factory=dict)
-    keyframe_clouds: dict[int, Prepared] = field(default_factory=dict)  # camera frame, for loop checks
+    loops: LoopVerifier | None = None
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -108,6 +111,7 @@ class Mapper3D:
         self.keyframes: list[Keyframe] = []
         self.edges: list[Edge] = []
         self.loops = 0
+        self.loop_queue: list[tuple[int, int]] = []  # (new keyframe k, old keyframe j) to verify, oldest first
         self.velocity = np.zeros(6)
         self.v_world: NDArray[np.float64] | None = None  # inertial velocity (3,) m/s, world frame
         self.mean_force: NDArray[np.float64] | None = None  # running mean of the world-frame specific force
@@ -122,6 +126,7 @@ class Mapper3D:
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
+        state.setdefault("loop_queue", [])  # a checkpoint from before the queue: verification was immediate
         self.__dict__.update(state)
         self._native = _Native()
 
@@ -141,10 +146,11 @@ class Mapper3D:
             return np.eye(4)
         T_pred, gyro, inertial = self._predict(frame.stamp)  # gyro rotation, inertial or constant velocity
         result = self._register_local(source, T_pred)  # frame to local map
-        lost = False
+        lost = relocalizing = False
         if not self._trusted(result, T_pred):  # lost: re-localise against more of the map
+            relocalizing = True
             retry = self._relocalize(source, T_pred)
-            if retry is not None and self._trusted(retry, T_pred, relaxed=True):
+            if self._trusted(retry, T_pred, relaxed=True):
                 result = retry
                 self.relocalized += 1
             else:
@@ -158,7 +164,9 @@ class Mapper3D:
         self._record(frame, T, lost=lost)
         if not lost and self._is_keyframe(T):
             self._add_keyframe(frame, T)
-            self._close_loop()  # verified loop edge, pose graph, map rebuilt from optimised poses
+            self._queue_loop_candidates()  # old keyframes near the new one, verified later, one a frame
+        if not lost and not relocalizing:  # a frame's budget: tracking, then at most one loop candidate
+            self._verify_next_loop()  # coarse check, fine ICP; an accepted loop optimises the pose graph
         return T
 
     # -- steps ------------------------------------------------------------------------------------
@@ -267,12 +275,10 @@ class Mapper3D:
         return self._native.registration
 
     def _target(self, keyframe_ids: list[int]) -> Prepared:
-        """The keyframes' points in the world, merged per voxel, with covariances and a KD-tree.
-        Rebuilt only when the window of keyframes changes (a new keyframe, an optimised graph)."""
-        pts = np.vstack([transform_points_3d(self.keyframes[i].T_world_camera, self.keyframes[i].points)
-                         for i in keyframe_ids])
-        scale = min(self.keyframes[i].scale for i in keyframe_ids)
-        return self._registration().preprocess(pts, self.config.keyframes.target_voxel_m * scale, as_target=True)
+        """The keyframes merged in the world (:func:`keyframe_target`). Rebuilt only when the window of keyframes
+        changes (a new keyframe, an optimised graph)."""
+        return keyframe_target(self._registration(), self.keyframes, keyframe_ids,
+                               self.config.keyframes.target_voxel_m)
 
     def _register_local(self, source: Prepared, T_pred: NDArray[np.float64]) -> RegistrationResult:
         ids = list(range(max(0, len(self.keyframes) - self.config.keyframes.local_map_size), len(self.keyframes)))
@@ -295,19 +301,18 @@ class Mapper3D:
             and np.degrees(rotation_angle(delta[:3, :3])) <= c.max_correction_deg * scale
         )
 
-    def _relocalize(self, source: Prepared, T_pred: NDArray[np.float64]) -> RegistrationResult | None:
-        """Register against the keyframes nearest the prediction, with a wider correspondence radius."""
+    def _relocalize(self, source: Prepared, T_pred: NDArray[np.float64]) -> RegistrationResult:
+        """One attempt against the ``relocalize_keyframes`` keyframes nearest the prediction: a pass with a wide
+        correspondence radius, then a normal one, both on the one prepared target. (A cheaper first attempt on
+        the cached local map was measured: trusted as loosely it cost stray-office-a @10 Hz 4 cm of ATE,
+        trusted as tracking is it never passed and only added 90 ms.)"""
         c = self.config.tracking
+        reg = self._registration()
         positions = np.array([kf.T_world_camera[:3, 3] for kf in self.keyframes])
         order = np.argsort(np.linalg.norm(positions - T_pred[:3, 3], axis=1), kind="stable")
-        ids = sorted(int(i) for i in order[: c.relocalize_keyframes])
-        target = self._target(ids)
-        reg = self._registration()
-        wide = make_registration(replace(self.config.registration,
-                                         max_correspondence_m=c.relocalize_correspondence_m))
-        coarse = wide.align(wide.prepare(target.points, as_target=True), wide.prepare(source.points, as_target=False),
-                            T_pred)
-        return reg.align(target, source, coarse.T_target_source)
+        target = self._target(sorted(int(i) for i in order[: c.relocalize_keyframes]))
+        wide = reg.align(target, source, T_pred, max_correspondence_m=c.relocalize_correspondence_m)
+        return reg.align(target, source, wide.T_target_source)
 
     def _record(self, frame: DepthFrame, T: NDArray[np.float64], *, lost: bool) -> None:
         anchor = len(self.keyframes) - 1 if self.keyframes else 0
@@ -360,44 +365,27 @@ class Mapper3D:
         sig = np.array([c.odometry_sigma_rad] * 3 + [c.odometry_sigma_m] * 3)
         return Edge(i, j, se3_inverse(T_i) @ T_j, sig)
 
-    def _loop_target(self, j: int, k: int) -> Prepared:
-        """Keyframes j-2..j+2 (none newer than the loop gap allows) in the world, prepared once and reused
-        by the next keyframes that see the same place (cleared when the graph moves the poses)."""
-        target = self._native.keyframe_clouds.get(j)
-        if target is None:
-            ids = [i for i in range(j - 2, j + 3) if 0 <= i <= k - self.config.loop.min_keyframe_gap]
-            target = self._native.keyframe_clouds[j] = self._target(ids)
-        return target
+    def _queue_loop_candidates(self) -> None:
+        """Queue the new keyframe's candidates; the newest ``loop.max_queued`` are kept, so a burst of
+        keyframes cannot pile up work."""
+        self.loop_queue.extend(loop_candidates(self.keyframes, self.config.loop))
+        del self.loop_queue[: max(0, len(self.loop_queue) - self.config.loop.max_queued)]
 
-    def _close_loop(self) -> None:
-        """Try the new keyframe (its points, camera frame) against old keyframes near it; on a verified loop
-        (enough of it matched, a small correction), add the edge and optimise the graph."""
-        c = self.config.loop
-        k = len(self.keyframes) - 1
-        if not c.enabled or k < c.min_keyframe_gap:
+    def _verify_next_loop(self) -> None:
+        """Verify the oldest queued candidate; an accepted loop adds its edge and optimises the graph."""
+        if not self.loop_queue:
             return
-        cur = self.keyframes[k]
-        candidates = []
-        for j in range(k - c.min_keyframe_gap + 1):
-            old = self.keyframes[j]
-            dist = float(np.linalg.norm(old.T_world_camera[:3, 3] - cur.T_world_camera[:3, 3]))
-            view = np.degrees(np.arccos(np.clip(old.T_world_camera[:3, 2] @ cur.T_world_camera[:3, 2], -1, 1)))
-            if dist <= c.radius_m and view <= c.max_angle_deg:
-                candidates.append((dist, j))
-        reg = self._registration()
-        source = reg.prepare(cur.points, as_target=False) if candidates else None
-        for _, j in sorted(candidates)[:2]:
-            assert source is not None
-            res = reg.align(self._loop_target(j, k), source, cur.T_world_camera)
-            correction = se3_inverse(cur.T_world_camera) @ res.T_target_source
-            if res.fitness < c.min_fitness or np.linalg.norm(correction[:3, 3]) > c.max_correction_m:
-                continue
-            T_j_k = se3_inverse(self.keyframes[j].T_world_camera) @ res.T_target_source
-            sig = np.array([c.loop_sigma_rad] * 3 + [c.loop_sigma_m] * 3)
-            self.edges.append(Edge(j, k, T_j_k, sig, loop=True))
-            self.loops += 1
-            self._optimize()
+        k, j = self.loop_queue.pop(0)
+        if self._native.loops is None:
+            self._native.loops = LoopVerifier(self._registration(), self.config.loop,
+                                              self.config.keyframes.target_voxel_m)
+        edge = self._native.loops.verify(self.keyframes, k, j)
+        if edge is None:
             return
+        self.edges.append(edge)
+        self.loops += 1
+        self.loop_queue = [(kk, jj) for kk, jj in self.loop_queue if kk != k]  # one loop edge per keyframe
+        self._optimize()
 
     def _optimize(self) -> None:
         poses = np.stack([kf.T_world_camera for kf in self.keyframes])
@@ -405,37 +393,22 @@ class Mapper3D:
         for kf, T in zip(self.keyframes, optimised, strict=True):
             kf.T_world_camera = orthonormalized(T)
         self._native.local_map = None  # the local map is rebuilt from the optimised poses
-        self._native.keyframe_clouds.clear()
+        if self._native.loops is not None:
+            self._native.loops.poses_moved()
 
-    # -- the seed replica -------------------------------------------------------------------------
+    # -- the seed replica (lidarslam.depth3d.seed) ------------------------------------------------
     def _add_frame_seed(self, frame: DepthFrame) -> NDArray[np.float64]:
-        import open3d as o3d
-
-        c, p = self.config.seed, self.config.preprocess
-        pts = frame.points(min_confidence=p.min_confidence, min_depth_m=p.min_depth_m, max_depth_m=p.max_depth_m,
-                           stride=self._stride(frame))
-        pts = cloud.voxel_downsample(pts, c.map_voxel_m)
-        if len(pts) < p.min_points:
+        c = self.config
+        pts = seed_frame_points(frame, c.preprocess, c.seed, self._stride(frame))
+        if len(pts) < c.preprocess.min_points:
             self.skipped.append(f"frame {frame.index}: {len(pts)} valid points")
             T = self.seed_poses[-1] if self.seed_poses else np.eye(4)
             self._record_seed(frame, T, lost=bool(self.seed_poses))
             return T
-        if not self.seed_poses:
-            T = np.eye(4)
-        else:
-            reg = o3d.pipelines.registration
-            target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.seed_map))
-            source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
-            res = reg.registration_icp(source, target, c.max_correspondence_m, self.seed_poses[-1],
-                                       reg.TransformationEstimationPointToPoint(),
-                                       reg.ICPConvergenceCriteria(max_iteration=self.config.registration.max_iterations))
-            T = np.array(res.transformation)
-        self.seed_map = np.vstack([self.seed_map, transform_points_3d(T, pts)])
-        if len(self.seed_poses) % c.filter_every == 0:
-            pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.seed_map))
-            pcd, _ = pcd.remove_statistical_outlier(c.sor_neighbors, c.sor_std_ratio)
-            pcd = pcd.voxel_down_sample(c.map_voxel_m)
-            self.seed_map = np.asarray(pcd.points).copy()
+        T = seed_register(self.seed_map, pts, self.seed_poses[-1], c.seed, c.registration.max_iterations) \
+            if self.seed_poses else np.eye(4)
+        self.seed_map = seed_extend_map(self.seed_map, pts, T, c.seed,
+                                        filter_now=len(self.seed_poses) % c.seed.filter_every == 0)
         self._record_seed(frame, T, lost=False)
         return T
 
@@ -475,29 +448,6 @@ class Mapper3D:
 
     def mesh(self) -> Any:
         """A TSDF mesh (open3d TriangleMesh) fused from the keyframes' depth at their optimised poses."""
-        import open3d as o3d
-
         if self.config.mode == "seed" or not self.keyframes:
             raise DepthError("a TSDF mesh needs keyframes: run the default mode on at least one frame")
-        c = self.config.map
-        # A uniform volume over the map's bounds (Open3D 0.20's ScalableTSDFVolume extracts nothing here);
-        # at most 256 voxels an edge, so a large map gets coarser voxels rather than gigabytes.
-        pts = np.vstack([transform_points_3d(kf.T_world_camera, kf.points) for kf in self.keyframes])
-        lo, hi = pts.min(axis=0) - 2 * c.tsdf_truncation_m, pts.max(axis=0) + 2 * c.tsdf_truncation_m
-        length = float((hi - lo).max())
-        resolution = int(min(256, max(16, np.ceil(length / c.tsdf_voxel_m))))
-        volume = o3d.pipelines.integration.UniformTSDFVolume(
-            length=length, resolution=resolution, sdf_trunc=max(c.tsdf_truncation_m, 3 * length / resolution),
-            color_type=o3d.pipelines.integration.TSDFVolumeColorType.NoColor, origin=lo.reshape(3, 1))
-        for kf in self.keyframes:
-            h, w = kf.depth.shape
-            intr = o3d.camera.PinholeCameraIntrinsic(w, h, kf.K[0, 0], kf.K[1, 1], kf.K[0, 2], kf.K[1, 2])
-            depth = o3d.geometry.Image(np.ascontiguousarray(kf.depth))  # type: ignore[call-overload]
-            color = o3d.geometry.Image(np.zeros((h, w, 3), dtype=np.uint8))  # type: ignore[call-overload]
-            rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
-                color, depth, depth_scale=1.0, depth_trunc=self.config.preprocess.max_depth_m,
-                convert_rgb_to_intensity=False)
-            volume.integrate(rgbd, intr, se3_inverse(kf.T_world_camera))
-        mesh = volume.extract_triangle_mesh()
-        mesh.compute_vertex_normals()
-        return mesh
+        return tsdf_mesh(self.keyframes, self.config.map, self.config.preprocess.max_depth_m)

@@ -71,7 +71,8 @@ class Registration(Protocol):
 
     def preprocess(self, points: NDArray[np.float64], voxel_m: float, *, as_target: bool) -> Prepared: ...
 
-    def align(self, target: Prepared, source: Prepared, T_init: NDArray[np.float64]) -> RegistrationResult: ...
+    def align(self, target: Prepared, source: Prepared, T_init: NDArray[np.float64], *,
+              max_correspondence_m: float | None = None, max_iterations: int | None = None) -> RegistrationResult: ...
 
 
 class SmallGicp:
@@ -114,14 +115,18 @@ class SmallGicp:
             return Prepared(points, (cloud, vmap))
         return Prepared(points, (cloud, tree))
 
-    def align(self, target: Prepared, source: Prepared, T_init: NDArray[np.float64]) -> RegistrationResult:
+    def align(self, target: Prepared, source: Prepared, T_init: NDArray[np.float64], *,
+              max_correspondence_m: float | None = None, max_iterations: int | None = None) -> RegistrationResult:
+        """``max_correspondence_m`` and ``max_iterations`` override the config's (a wide first pass or a quick
+        check reuses the prepared clouds)."""
         import small_gicp
 
         c = self.config
         init = np.ascontiguousarray(T_init, dtype=np.float64)
+        radius = c.max_correspondence_m if max_correspondence_m is None else max_correspondence_m
         kw = dict(
-            max_correspondence_distance=c.max_correspondence_m,
-            max_iterations=c.max_iterations,
+            max_correspondence_distance=radius,
+            max_iterations=c.max_iterations if max_iterations is None else max_iterations,
             rotation_epsilon=c.rotation_epsilon_rad,
             translation_epsilon=c.translation_epsilon_m,
             num_threads=c.num_threads,
@@ -166,7 +171,8 @@ class Open3dIcp:
 
         return self.prepare(voxel_downsample(points, voxel_m), as_target=as_target)
 
-    def align(self, target: Prepared, source: Prepared, T_init: NDArray[np.float64]) -> RegistrationResult:
+    def align(self, target: Prepared, source: Prepared, T_init: NDArray[np.float64], *,
+              max_correspondence_m: float | None = None, max_iterations: int | None = None) -> RegistrationResult:
         import open3d as o3d
 
         reg = o3d.pipelines.registration
@@ -180,17 +186,18 @@ class Open3dIcp:
             )
         else:
             estimation = reg.TransformationEstimationPointToPoint()
-        criteria = reg.ICPConvergenceCriteria(max_iteration=c.max_iterations)
+        iterations = c.max_iterations if max_iterations is None else max_iterations
+        criteria = reg.ICPConvergenceCriteria(max_iteration=iterations)
         res = reg.registration_icp(
             source.native,
             target.native,
-            c.max_correspondence_m,
+            c.max_correspondence_m if max_correspondence_m is None else max_correspondence_m,
             np.asarray(T_init, dtype=np.float64),
             estimation,
             criteria,
         )
         return RegistrationResult(
-            orthonormalized(res.transformation), float(res.fitness), c.max_iterations, True, self.name, None
+            orthonormalized(res.transformation), float(res.fitness), iterations, True, self.name, None
         )
 
 
