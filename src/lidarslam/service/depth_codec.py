@@ -1,0 +1,241 @@
+"""Depth frame uploads: parse and validate what clients send (binary or multipart with a 16-bit PNG or raw
+float32) and the compact binary stored form.
+
+Depth frame, binary (``application/x-lidarslam-depth``, also the stored form, encoding ``lsdp-v1``)::
+
+    0      4     magic b"LSDP"
+    4      2     version u16 = 1
+    6      2     flags u16: bit0 pose, bit1 confidence, bit2 intrinsics, bit3 depth is uint16 (else float32)
+    8      4     seq u32
+    12     4     width u32
+    16     4     height u32
+    20     8     stamp f64, seconds
+    28     8     depth_scale f64, metres per unit of uint16 depth (e.g. 0.001 for millimetres)
+    36     32    fx, fy, cx, cy f64, pixels (used when bit2 is set; else the session's intrinsics)
+    68     128   T_world_camera 4x4 f64 row-major (device pose; used when bit0 is set)
+    196    ...   depth, width*height f32 metres or u16 units, row-major
+    ...    ...   confidence, width*height u8 (0 low, 1 medium, 2 high) when bit1 is set
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import struct
+import zlib
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from lidarslam.service.upload_checks import (
+    MAX_ABS_RANGE_M,
+    UploadError,
+    check_finite,
+    check_intrinsics,
+    check_pose_matrix,
+    check_seq,
+)
+
+DEPTH_MAGIC = b"LSDP"
+DEPTH_HEADER = struct.Struct("<4sHHIIIdd4d16d")
+DEPTH_ENCODING = "lsdp-v1"
+F_POSE, F_CONF, F_INTR, F_U16 = 1, 2, 4, 8
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+@dataclass(frozen=True, eq=False)
+class DepthUpload:
+    """A validated depth frame: depth (H, W) float32 metres or uint16 units times ``depth_scale``."""
+
+    seq: int
+    stamp: float
+    depth: NDArray[Any]
+    depth_scale: float
+    confidence: NDArray[np.uint8] | None
+    intrinsics: tuple[float, float, float, float] | None
+    pose: NDArray[np.float64] | None
+
+    def depth_m(self) -> NDArray[np.float32]:
+        if self.depth.dtype == np.uint16:
+            return (self.depth.astype(np.float32) * np.float32(self.depth_scale)).astype(np.float32)
+        return self.depth.astype(np.float32)
+
+    def encode(self) -> bytes:
+        u16 = self.depth.dtype == np.uint16
+        flags = (
+            (F_POSE if self.pose is not None else 0)
+            | (F_CONF if self.confidence is not None else 0)
+            | (F_INTR if self.intrinsics is not None else 0)
+            | (F_U16 if u16 else 0)
+        )
+        h, w = self.depth.shape
+        intr = self.intrinsics or (0.0, 0.0, 0.0, 0.0)
+        pose = self.pose.reshape(-1) if self.pose is not None else np.zeros(16)
+        head = DEPTH_HEADER.pack(
+            DEPTH_MAGIC, 1, flags, self.seq, w, h, self.stamp, self.depth_scale, *intr, *pose.tolist()
+        )
+        parts = [head, self.depth.astype("<u2" if u16 else "<f4").tobytes()]
+        if self.confidence is not None:
+            parts.append(self.confidence.astype(np.uint8).tobytes())
+        return b"".join(parts)
+
+
+def png_header(data: bytes, name: str) -> tuple[int, int, int, int]:
+    """(width, height, bit depth, colour type) from a PNG's IHDR, read before decoding anything."""
+    if len(data) < 33 or data[:8] != PNG_MAGIC or data[12:16] != b"IHDR":
+        raise UploadError(f"{name} is not a PNG image", 415, name)
+    width, height, bit_depth, colour = struct.unpack(">IIBB", data[16:26])
+    if zlib.crc32(data[12:29]) & 0xFFFFFFFF != struct.unpack(">I", data[29:33])[0]:
+        raise UploadError(f"{name}: PNG header checksum is wrong (corrupted upload?)", 400, name)
+    return width, height, bit_depth, colour
+
+
+def check_image_size(width: int, height: int, max_pixels: int, name: str) -> None:
+    if width < 2 or height < 2:
+        raise UploadError(f"{name} is {width}x{height}; at least 2x2 pixels are needed", 422, name)
+    if width * height > max_pixels:
+        raise UploadError(f"{name} is {width}x{height} = {width * height} pixels; the limit is {max_pixels}", 413, name)
+
+
+def decode_png(data: bytes, name: str, *, bit_depth: int, max_pixels: int) -> NDArray[Any]:
+    """A single-channel PNG of the given bit depth as (H, W) uint16/uint8; the size is checked before decoding."""
+    from PIL import Image
+
+    width, height, depth, colour = png_header(data, name)
+    check_image_size(width, height, max_pixels, name)
+    if colour != 0 or depth != bit_depth:
+        raise UploadError(
+            f"{name} must be a {bit_depth}-bit greyscale PNG, got bit depth {depth} colour type {colour}", 415, name
+        )
+    try:
+        with Image.open(io.BytesIO(data)) as img:
+            img.load()
+            arr = np.asarray(img)
+    except Exception as err:  # PIL raises many types for corrupt streams
+        raise UploadError(f"{name}: PNG cannot be decoded ({err})", 400, name) from err
+    if arr.shape != (height, width):
+        raise UploadError(f"{name}: decoded to shape {arr.shape}, header said {height}x{width}", 400, name)
+    return arr.astype(np.uint16 if bit_depth == 16 else np.uint8)
+
+
+def check_depth_scale(value: Any) -> float:
+    """The metres per unit of uint16 depth: finite, in (0, 1]."""
+    scale = check_finite(value, "depth_scale")
+    if not 0 < scale <= 1.0:
+        raise UploadError(f"depth_scale {scale} must be in (0, 1] metres per unit", 422, "depth_scale")
+    return scale
+
+
+def check_depth_values(depth: NDArray[Any]) -> None:
+    if depth.dtype == np.uint16:
+        return
+    with np.errstate(invalid="ignore"):
+        bad = np.isfinite(depth) & ((depth < 0.0) | (depth > MAX_ABS_RANGE_M))
+        bad |= np.isneginf(depth)
+    if bad.any():
+        r, c = (int(v[0]) for v in np.nonzero(bad))
+        raise UploadError(
+            f"depth[{r}, {c}] = {float(depth[r, c])} is negative or beyond {MAX_ABS_RANGE_M} m (use 0 or NaN)",
+            422,
+            "depth",
+        )
+
+
+def parse_depth_binary(body: bytes, *, max_seq: int, max_pixels: int) -> DepthUpload:
+    """A depth frame from the LSDP binary layout (see the module docstring)."""
+    if len(body) < DEPTH_HEADER.size:
+        raise UploadError(f"binary depth frame is {len(body)} bytes, shorter than its {DEPTH_HEADER.size}-byte header")
+    vals = DEPTH_HEADER.unpack_from(body)
+    magic, version, flags, seq, width, height, stamp, scale = vals[:8]
+    intr, pose = vals[8:12], vals[12:28]
+    if magic != DEPTH_MAGIC:
+        raise UploadError(f"binary depth frame must start with {DEPTH_MAGIC!r}, got {magic!r}")
+    if version != 1:
+        raise UploadError(f"binary depth frame version {version} is not supported (only 1)")
+    if flags & ~(F_POSE | F_CONF | F_INTR | F_U16):
+        raise UploadError(f"binary depth flags {flags:#x} has unknown bits")
+    check_seq(seq, max_seq)
+    check_image_size(width, height, max_pixels, "depth")
+    bpp = 2 if flags & F_U16 else 4
+    n = width * height
+    expected = DEPTH_HEADER.size + n * bpp + (n if flags & F_CONF else 0)
+    if len(body) != expected:
+        raise UploadError(f"binary {width}x{height} depth frame must be {expected} bytes, got {len(body)}")
+    stamp = check_finite(stamp, "stamp")
+    off = DEPTH_HEADER.size
+    depth = np.frombuffer(body, "<u2" if bpp == 2 else "<f4", n, off).reshape(height, width)
+    depth = depth.astype(np.uint16 if bpp == 2 else np.float32)
+    scale = check_depth_scale(scale) if bpp == 2 else 1.0
+    check_depth_values(depth)
+    conf = None
+    if flags & F_CONF:
+        conf = np.frombuffer(body, np.uint8, n, off + n * bpp).reshape(height, width).copy()
+    intrinsics = check_intrinsics(list(intr), width, height) if flags & F_INTR else None
+    T = check_pose_matrix(list(pose)) if flags & F_POSE else None
+    return DepthUpload(seq, stamp, depth, float(scale), conf, intrinsics, T)  # type: ignore[arg-type]
+
+
+def parse_depth_parts(
+    meta_raw: str | bytes,
+    depth_data: bytes,
+    depth_type: str,
+    conf_data: bytes | None,
+    *,
+    max_seq: int,
+    max_pixels: int,
+) -> DepthUpload:
+    """A depth frame from multipart parts: ``meta`` JSON, ``depth`` (16-bit PNG or raw float32), ``confidence``.
+
+    meta: ``{"seq", "stamp", "depth_scale"?: 0.001, "intrinsics"?: {fx, fy, cx, cy}, "pose"?: [16 numbers],
+    "width"?, "height"?}`` (width and height are needed for raw float32 depth).
+    """
+    try:
+        meta = json.loads(meta_raw)
+    except (ValueError, UnicodeDecodeError, RecursionError) as err:
+        raise UploadError(f"meta is not valid JSON: {err}", 400, "meta") from err
+    if not isinstance(meta, dict):
+        raise UploadError("meta must be a JSON object", 422, "meta")
+    unknown = set(meta) - {"seq", "stamp", "depth_scale", "intrinsics", "pose", "width", "height"}
+    if unknown:
+        raise UploadError(f"meta has unknown fields: {sorted(unknown)}", 422, "meta")
+    for key in ("seq", "stamp"):
+        if key not in meta:
+            raise UploadError(f"meta is missing {key!r}", 422, key)
+    seq = check_seq(meta["seq"], max_seq)
+    stamp = check_finite(meta["stamp"], "stamp")
+    if depth_data[:8] == PNG_MAGIC:
+        depth: NDArray[Any] = decode_png(depth_data, "depth", bit_depth=16, max_pixels=max_pixels)
+        scale = check_depth_scale(meta.get("depth_scale", 0.001))
+    else:
+        if depth_type not in ("application/octet-stream", "application/x-float32"):
+            raise UploadError(f"depth part must be a 16-bit PNG or raw float32, got {depth_type!r}", 415, "depth")
+        w, h = meta.get("width"), meta.get("height")
+        if not (isinstance(w, int) and isinstance(h, int)) or isinstance(w, bool) or isinstance(h, bool):
+            raise UploadError("raw float32 depth needs integer meta.width and meta.height", 422, "width")
+        check_image_size(w, h, max_pixels, "depth")
+        if len(depth_data) != 4 * w * h:
+            raise UploadError(f"raw depth of {w}x{h} float32 must be {4 * w * h} bytes, got {len(depth_data)}")
+        depth = np.frombuffer(depth_data, "<f4").reshape(h, w).astype(np.float32)
+        scale = 1.0
+        check_depth_values(depth)
+    h, w = depth.shape
+    conf = None
+    if conf_data is not None and len(conf_data) > 0:
+        if conf_data[:8] == PNG_MAGIC:
+            conf = decode_png(conf_data, "confidence", bit_depth=8, max_pixels=max_pixels)
+        elif len(conf_data) == w * h:
+            conf = np.frombuffer(conf_data, np.uint8).reshape(h, w).copy()
+        else:
+            raise UploadError(f"confidence must be an 8-bit PNG or {w * h} raw bytes", 422, "confidence")
+        if conf.shape != depth.shape:
+            raise UploadError(f"confidence is {conf.shape[1]}x{conf.shape[0]} but depth is {w}x{h}", 422, "confidence")
+    intrinsics = check_intrinsics(meta["intrinsics"], w, h) if meta.get("intrinsics") is not None else None
+    T = check_pose_matrix(meta["pose"]) if meta.get("pose") is not None else None
+    return DepthUpload(seq, stamp, depth, float(scale), conf, intrinsics, T)  # type: ignore[arg-type]
+
+
+def decode_depth(payload: bytes) -> DepthUpload:
+    """The stored form back (trusted: it was validated on upload)."""
+    return parse_depth_binary(payload, max_seq=2**32, max_pixels=2**40)

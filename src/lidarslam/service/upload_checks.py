@@ -1,0 +1,86 @@
+"""What both upload formats share: :class:`UploadError` (an HTTP 4xx with the field at fault) and the checks
+of single values (sequence numbers, finite numbers, number lists, poses, intrinsics)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from lidarslam.errors import ServiceError
+
+MAX_ABS_RANGE_M = 1000.0  # a range or depth beyond this is an error, not a far return
+
+
+class UploadError(ServiceError):
+    """An upload that cannot be accepted; ``status`` is the HTTP status to answer with (4xx)."""
+
+    def __init__(self, message: str, status: int = 400, field: str | None = None) -> None:
+        super().__init__(message)
+        self.status = status
+        self.field = field
+
+
+def check_seq(value: Any, max_seq: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise UploadError(f"seq must be an integer, got {type(value).__name__}", 422, "seq")
+    if not 0 <= value <= max_seq:
+        raise UploadError(f"seq {value} is out of range [0, {max_seq}]", 422, "seq")
+    return value
+
+
+def check_finite(value: Any, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise UploadError(f"{name} must be a number, got {type(value).__name__}", 422, name)
+    out = float(value)
+    if not np.isfinite(out):
+        raise UploadError(f"{name} must be finite, got {out}", 422, name)
+    return out
+
+
+def float_list(value: Any, name: str, max_len: int) -> NDArray[np.float32]:
+    if not isinstance(value, list):
+        raise UploadError(f"{name} must be a list of numbers", 422, name)
+    if len(value) > max_len:
+        raise UploadError(f"{name} has {len(value)} values, the limit is {max_len}", 413, name)
+    out = np.empty(len(value), dtype=np.float32)
+    for i, v in enumerate(value):
+        if v is None:  # JSON has no NaN: null means no return
+            out[i] = np.nan
+        elif isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise UploadError(f"{name}[{i}] must be a number or null, got {type(v).__name__}", 422, name)
+        else:
+            out[i] = np.float32(v) if abs(v) < 3e38 else np.float32(np.inf if v > 0 else -np.inf)  # no float(10**400)
+    return out
+
+
+def check_pose_matrix(value: Any, name: str = "pose") -> NDArray[np.float64]:
+    try:
+        T = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise UploadError(f"{name} must be 16 numbers (a row-major 4x4 matrix)", 422, name) from err
+    if T.size != 16:
+        raise UploadError(f"{name} must have 16 numbers (row-major 4x4), got {T.size}", 422, name)
+    T = T.reshape(4, 4)
+    if not np.all(np.isfinite(T)):
+        raise UploadError(f"{name} contains NaN or inf", 422, name)
+    return T
+
+
+def check_intrinsics(value: Any, width: int, height: int, name: str = "intrinsics") -> tuple[float, ...]:
+    if isinstance(value, dict):
+        try:
+            vals = [value[k] for k in ("fx", "fy", "cx", "cy")]
+        except KeyError as err:
+            raise UploadError(f"{name} needs fx, fy, cx, cy (missing {err.args[0]})", 422, name) from err
+    elif isinstance(value, (list, tuple)) and len(value) == 4:
+        vals = list(value)
+    else:
+        raise UploadError(f"{name} must be an object with fx, fy, cx, cy", 422, name)
+    fx, fy, cx, cy = (check_finite(v, f"{name}.{k}") for v, k in zip(vals, ("fx", "fy", "cx", "cy"), strict=True))
+    if fx <= 0 or fy <= 0:
+        raise UploadError(f"{name}: fx and fy must be positive, got {fx}, {fy}", 422, name)
+    if width > 0 and not (0 <= cx <= width and 0 <= cy <= height):
+        raise UploadError(f"{name}: principal point ({cx}, {cy}) lies outside the {width}x{height} image", 422, name)
+    return (fx, fy, cx, cy)
