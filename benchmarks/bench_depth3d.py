@@ -120,7 +120,9 @@ def bench_capture(label: str, capture: Capture, methods: list[str]) -> list[dict
             rows.append({"method": "reference poses (ARKit / ground truth)", "clouds": ref_clouds})
         st = result.mapper.stats()
         row = score(method, capture, traj, result.processing_s, result.cpu_s, st.lost_frames, clouds)
-        row.update({"keyframes": st.keyframes, "loop_closures": st.loop_closures, "relocalized": st.relocalized_frames})
+        row.update({"keyframes": st.keyframes, "loop_closures": st.loop_closures, "relocalized": st.relocalized_frames,
+                    "cpu_ms_p99": float(np.percentile(result.frame_cpu_ms, 99)),
+                    "cpu_ms_max": float(np.max(result.frame_cpu_ms))})
         rows.append(row)
     return rows
 
@@ -176,8 +178,11 @@ def render(report: dict[str, Any]) -> str:
         if r and "ate_rmse_cm" in r:
             fps = 1000.0 / r["ms_per_frame"] if r["ms_per_frame"] else float("inf")
             cpu_fps = 1000.0 / r["cpu_ms_per_frame"] if r.get("cpu_ms_per_frame") else float("inf")
+            worst = (f", worst frame {fmt(r['cpu_ms_max'], 0)} ms CPU (p99 {fmt(r['cpu_ms_p99'], 0)})"
+                     if "cpu_ms_max" in r else "")
             lines.append(f"- {label}: ATE {fmt(r['ate_rmse_cm'])} cm, end drift {fmt(r['end_drift_cm'])} cm, "
-                         f"{fmt(fps, 0)} frames/s wall ({fmt(cpu_fps, 0)} by CPU time), {r['lost_frames']} lost")
+                         f"{fmt(fps, 0)} frames/s wall ({fmt(cpu_fps, 0)} by CPU time), {r['lost_frames']} lost"
+                         + worst)
     lines += ["", *NOTES, ""]
     return "\n".join(lines) + "\n"
 
@@ -218,6 +223,7 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="10 Hz stray and 7-Scenes only, fewer methods")
     ap.add_argument("--write-docs", action="store_true", help="replace the section in docs/BENCHMARKS.md")
     ap.add_argument("--from-json", type=Path, help="render an earlier run's JSON instead of running")
+    ap.add_argument("--methods", help="comma-separated subset of the methods, e.g. 'ours' (a quick re-measure)")
     args = ap.parse_args()
     if not DATA.exists():
         print(f"no data at {DATA}", file=sys.stderr)
@@ -236,6 +242,9 @@ def main() -> int:
         # this shared 2-core machine; they run at 10 Hz above
         at_60 = ["ours", "ours-small-gicp-vgicp", "kiss-icp", "small-gicp-f2f"]
         plan.insert(0, ("stray-office-a @60 Hz", stray, at_60))
+    if args.methods:
+        keep = set(args.methods.split(","))
+        plan = [(label, cap, [m for m in methods if m in keep]) for label, cap, methods in plan]
     if args.from_json:
         report = json.loads(args.from_json.read_text())
         if args.write_docs:

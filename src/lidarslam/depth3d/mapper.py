@@ -281,7 +281,11 @@ class Mapper3D:
                                self.config.keyframes.target_voxel_m)
 
     def _register_local(self, source: Prepared, T_pred: NDArray[np.float64]) -> RegistrationResult:
-        ids = list(range(max(0, len(self.keyframes) - self.config.keyframes.local_map_size), len(self.keyframes)))
+        """Against the last ``local_map_size`` keyframes up to the newest whose index is a multiple of
+        ``local_map_every`` (a function of the keyframe count alone, so a resumed mapper rebuilds the same map)."""
+        c = self.config.keyframes
+        end = len(self.keyframes) - (len(self.keyframes) - 1) % max(1, c.local_map_every)
+        ids = list(range(max(0, end - c.local_map_size), end))
         key = tuple(ids)
         if self._native.local_map is None or self._native.local_map_key != key:
             self._native.local_map = self._target(ids)
@@ -302,12 +306,18 @@ class Mapper3D:
         )
 
     def _relocalize(self, source: Prepared, T_pred: NDArray[np.float64]) -> RegistrationResult:
-        """One attempt against the ``relocalize_keyframes`` keyframes nearest the prediction: a pass with a wide
-        correspondence radius, then a normal one, both on the one prepared target. (A cheaper first attempt on
-        the cached local map was measured: trusted as loosely it cost stray-office-a @10 Hz 4 cm of ATE,
-        trusted as tracking is it never passed and only added 90 ms.)"""
+        """When the local map lags (``local_map_every``), first the newest keyframes, trusted as tracking is; then
+        the ``relocalize_keyframes`` keyframes nearest the prediction: a pass with a wide correspondence radius,
+        then a normal one, both on the one prepared target. (A wide pass on the cached local map was measured as
+        a first attempt: trusted as loosely it cost stray-office-a @10 Hz 4 cm of ATE, trusted as tracking is it
+        never passed and only added 90 ms.)"""
         c = self.config.tracking
         reg = self._registration()
+        fresh = list(range(max(0, len(self.keyframes) - self.config.keyframes.local_map_size), len(self.keyframes)))
+        if tuple(fresh) != self._native.local_map_key:  # the local map lags the newest keyframes: try them first
+            result = reg.align(self._target(fresh), source, T_pred)
+            if self._trusted(result, T_pred):
+                return result
         positions = np.array([kf.T_world_camera[:3, 3] for kf in self.keyframes])
         order = np.argsort(np.linalg.norm(positions - T_pred[:3, 3], axis=1), kind="stable")
         target = self._target(sorted(int(i) for i in order[: c.relocalize_keyframes]))

@@ -33,6 +33,7 @@ class RunResult:
     frames: int
     sample_indices: list[int] = field(default_factory=list)
     cpu_s: float = 0.0  # process CPU time of add_frame (wall time inflates on a shared machine)
+    frame_cpu_ms: list[float] = field(default_factory=list)  # CPU time of each add_frame, ms (the worst case)
     sample_points: list[NDArray[np.float64]] = field(default_factory=list)
 
     @property
@@ -62,6 +63,7 @@ def run_capture(capture: Capture, config: MapperConfig | None = None, *, use_imu
         mapper.add_frame(frame)
         elapsed += time.perf_counter() - t0
         cpu += time.process_time() - c0
+        result.frame_cpu_ms.append(1000.0 * (time.process_time() - c0))
         if i in sampled:
             result.sample_indices.append(i)
             result.sample_points.append(_scan_points(frame, cfg, sample_voxel_m))
