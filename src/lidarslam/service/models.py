@@ -30,6 +30,13 @@ class Base(DeclarativeBase):
     pass
 
 
+def session_key(*, primary_key: bool = False, index: bool | None = None) -> Mapped[str]:
+    """A row's session: deleting the session deletes the row (ON DELETE CASCADE)."""
+    return mapped_column(
+        String(32), ForeignKey("sessions.id", ondelete="CASCADE"), primary_key=primary_key, index=index
+    )
+
+
 class SessionRow(Base):
     __tablename__ = "sessions"
 
@@ -54,7 +61,7 @@ class FrameRow(Base):
     __table_args__ = (UniqueConstraint("session_id", "seq", name="uq_frames_session_seq"),)
 
     id: Mapped[int] = mapped_column(BigInteger().with_variant(Integer, "sqlite"), primary_key=True, autoincrement=True)
-    session_id: Mapped[str] = mapped_column(String(32), ForeignKey("sessions.id", ondelete="CASCADE"), index=True)
+    session_id: Mapped[str] = session_key(index=True)
     seq: Mapped[int] = mapped_column(Integer)
     stamp: Mapped[float] = mapped_column(Float)
     encoding: Mapped[str] = mapped_column(String(32))
@@ -66,9 +73,7 @@ class FrameRow(Base):
 class PoseRow(Base):
     __tablename__ = "poses"
 
-    session_id: Mapped[str] = mapped_column(
-        String(32), ForeignKey("sessions.id", ondelete="CASCADE"), primary_key=True
-    )
+    session_id: Mapped[str] = session_key(primary_key=True)
     seq: Mapped[int] = mapped_column(Integer, primary_key=True)
     stamp: Mapped[float] = mapped_column(Float)
     # Row-major 4x4 T_world_sensor as JSON (16 numbers); NULL when the frame raised an error.
@@ -81,9 +86,7 @@ class PoseRow(Base):
 class CheckpointRow(Base):
     __tablename__ = "checkpoints"
 
-    session_id: Mapped[str] = mapped_column(
-        String(32), ForeignKey("sessions.id", ondelete="CASCADE"), primary_key=True
-    )
+    session_id: Mapped[str] = session_key(primary_key=True)
     seq: Mapped[int] = mapped_column(Integer)
     state: Mapped[bytes] = mapped_column(LargeBinary)
     created_at: Mapped[float] = mapped_column(Float)
@@ -92,9 +95,7 @@ class CheckpointRow(Base):
 class MapUpdateRow(Base):
     __tablename__ = "map_updates"
 
-    session_id: Mapped[str] = mapped_column(
-        String(32), ForeignKey("sessions.id", ondelete="CASCADE"), primary_key=True
-    )
+    session_id: Mapped[str] = session_key(primary_key=True)
     seq: Mapped[int] = mapped_column(Integer, primary_key=True)
     first_seq: Mapped[int] = mapped_column(Integer)
     full: Mapped[bool] = mapped_column(Boolean, default=False)
@@ -105,8 +106,6 @@ class MapUpdateRow(Base):
 class LeaseRow(Base):
     __tablename__ = "leases"
 
-    session_id: Mapped[str] = mapped_column(
-        String(32), ForeignKey("sessions.id", ondelete="CASCADE"), primary_key=True
-    )
+    session_id: Mapped[str] = session_key(primary_key=True)
     owner: Mapped[str | None] = mapped_column(String(100), nullable=True)
     expires_at: Mapped[float] = mapped_column(Float, default=0.0)

@@ -3,32 +3,34 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import TypeVar
 
 from lidarslam.errors import ConfigError
 
+Number = TypeVar("Number", int, float)
 DEFAULT_DB_URL = "sqlite:///lidarslam.db"
 
 
-def _env_int(name: str, default: int) -> int:
+def _env_number(name: str, default: Number, parse: Callable[[str], Number], what: str) -> Number:
+    """The environment variable ``name`` parsed by ``parse``, or ``default`` when it is unset or empty."""
     raw = os.environ.get(name)
     if raw is None or raw == "":
         return default
     try:
-        return int(raw)
+        return parse(raw)
     except ValueError as err:
-        raise ConfigError(f"environment variable {name}={raw!r} is not an integer") from err
+        raise ConfigError(f"environment variable {name}={raw!r} is not {what}") from err
+
+
+def _env_int(name: str, default: int) -> int:
+    return _env_number(name, default, int, "an integer")
 
 
 def _env_float(name: str, default: float) -> float:
-    raw = os.environ.get(name)
-    if raw is None or raw == "":
-        return default
-    try:
-        return float(raw)
-    except ValueError as err:
-        raise ConfigError(f"environment variable {name}={raw!r} is not a number") from err
+    return _env_number(name, default, float, "a number")
 
 
 @dataclass(frozen=True)
