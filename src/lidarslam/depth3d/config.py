@@ -73,17 +73,18 @@ class TrackingConfig:
 
 @dataclass(frozen=True)
 class KeyframeConfig:
-    """A new keyframe after this much motion; the local map is the last ``local_map_size`` keyframes up to the
-    newest whose index is a multiple of ``local_map_every``, so it is rebuilt (merge, covariances, KD-tree:
-    50-80 ms at 10 Hz) at every 2nd keyframe only; a frame that does not fit it is tried against the newest
-    keyframes before re-localisation. Measured against rebuilding at every keyframe (CPU ms per frame):
-    stray-office-a @10 Hz ATE 12.0 -> 10.3 cm, mean 36 -> 31 ms, worst 252 -> 164 ms; @60 Hz 7.8 -> 6.6 cm,
-    worst 91 -> 78 ms; 7-Scenes 0.90 -> 0.87 cm. Every 3rd: 13.6 cm @10 Hz, 5 re-localisations."""
+    """A new keyframe after this much motion; the local map is the last ``local_map_size`` keyframes, refreshed
+    (merge, covariances, KD-tree: 30-80 ms at 10 Hz) once ``local_map_every`` keyframes were added, or at once
+    when a frame does not fit it. Every 2nd keyframe was measured (CPU ms per frame): stray-office-a @10 Hz ATE
+    12.0 -> 10.4 cm, mean 36 -> 29 ms, worst 252 -> 93 ms; @60 Hz 7.8 -> 6.9 cm; 7-Scenes 0.90 -> 0.87 cm; but
+    in the service (no IMU, 16-bit depth) the lagging map costs the fast turns of frames 456-498 more ICP
+    iterations, 80-100 ms on consecutive frames, and the live map's age p95 rose from 0.2-0.35 s to 1.1-1.3 s:
+    so 1 by default."""
 
     translation_m: float = 0.08
     rotation_deg: float = 6.0
     local_map_size: int = 12
-    local_map_every: int = 2
+    local_map_every: int = 1
     target_voxel_m: float = 0.04
 
 

@@ -111,6 +111,7 @@ class Mapper3D:
         self.keyframes: list[Keyframe] = []
         self.edges: list[Edge] = []
         self.loops = 0
+        self.local_map_end = 0  # the local map holds keyframes up to (excluding) this one
         self.loop_queue: list[tuple[int, int]] = []  # (new keyframe k, old keyframe j) to verify, oldest first
         self.velocity = np.zeros(6)
         self.v_world: NDArray[np.float64] | None = None  # inertial velocity (3,) m/s, world frame
@@ -126,7 +127,9 @@ class Mapper3D:
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
-        state.setdefault("loop_queue", [])  # a checkpoint from before the queue: verification was immediate
+        # a checkpoint from before these fields: loops were verified at once, the map held every keyframe
+        state.setdefault("loop_queue", [])
+        state.setdefault("local_map_end", len(state["keyframes"]))
         self.__dict__.update(state)
         self._native = _Native()
 
@@ -147,6 +150,9 @@ class Mapper3D:
         T_pred, gyro, inertial = self._predict(frame.stamp)  # gyro rotation, inertial or constant velocity
         result = self._register_local(source, T_pred)  # frame to local map
         lost = relocalizing = False
+        if not self._trusted(result, T_pred) and self.local_map_end < len(self.keyframes):
+            self.local_map_end = len(self.keyframes)  # the local map lagged: refresh it, try again
+            result = self._register_local(source, T_pred)
         if not self._trusted(result, T_pred):  # lost: re-localise against more of the map
             relocalizing = True
             retry = self._relocalize(source, T_pred)
@@ -281,10 +287,14 @@ class Mapper3D:
                                self.config.keyframes.target_voxel_m)
 
     def _register_local(self, source: Prepared, T_pred: NDArray[np.float64]) -> RegistrationResult:
-        """Against the last ``local_map_size`` keyframes up to the newest whose index is a multiple of
-        ``local_map_every`` (a function of the keyframe count alone, so a resumed mapper rebuilds the same map)."""
+        """Against the last ``local_map_size`` keyframes before ``local_map_end``, which moves to the newest keyframe
+        once ``local_map_every`` have been added (or when a frame does not fit: see add_frame); it is state, so a
+        resumed mapper rebuilds the same map."""
         c = self.config.keyframes
-        end = len(self.keyframes) - (len(self.keyframes) - 1) % max(1, c.local_map_every)
+        n = len(self.keyframes)
+        if self.local_map_end == 0 or n - self.local_map_end >= max(1, c.local_map_every):
+            self.local_map_end = n
+        end = self.local_map_end
         ids = list(range(max(0, end - c.local_map_size), end))
         key = tuple(ids)
         if self._native.local_map is None or self._native.local_map_key != key:
@@ -306,18 +316,12 @@ class Mapper3D:
         )
 
     def _relocalize(self, source: Prepared, T_pred: NDArray[np.float64]) -> RegistrationResult:
-        """When the local map lags (``local_map_every``), first the newest keyframes, trusted as tracking is; then
-        the ``relocalize_keyframes`` keyframes nearest the prediction: a pass with a wide correspondence radius,
-        then a normal one, both on the one prepared target. (A wide pass on the cached local map was measured as
+        """Against the ``relocalize_keyframes`` keyframes nearest the prediction: a pass with a wide correspondence
+        radius, then a normal one, both on the one prepared target. (A wide pass on the cached local map was measured as
         a first attempt: trusted as loosely it cost stray-office-a @10 Hz 4 cm of ATE, trusted as tracking is it
         never passed and only added 90 ms.)"""
         c = self.config.tracking
         reg = self._registration()
-        fresh = list(range(max(0, len(self.keyframes) - self.config.keyframes.local_map_size), len(self.keyframes)))
-        if tuple(fresh) != self._native.local_map_key:  # the local map lags the newest keyframes: try them first
-            result = reg.align(self._target(fresh), source, T_pred)
-            if self._trusted(result, T_pred):
-                return result
         positions = np.array([kf.T_world_camera[:3, 3] for kf in self.keyframes])
         order = np.argsort(np.linalg.norm(positions - T_pred[:3, 3], axis=1), kind="stable")
         target = self._target(sorted(int(i) for i in order[: c.relocalize_keyframes]))
