@@ -137,7 +137,8 @@ def render(report: dict[str, Any]) -> str:
         "## 3D depth mapping",
         "",
         f"`nice .venv/bin/python benchmarks/bench_depth3d.py --write-docs`, one run on {report['machine']}"
-        + (f" ({report['when']})" if report.get("when") else "") + ". Every row below comes from that run.",
+        + (f" ({report['when']})" if report.get("when") else "")
+        + (". Every row below comes from that run." if ";" not in report.get("when", "") else "."),
         "ms/frame is wall time of mapping only (frames preloaded); the machine is shared, so wall time is an upper",
         "bound and CPU ms/frame (process time) the steadier figure. small_gicp runs one thread; Open3D and",
         "numpy may use both cores, so their CPU time can exceed their wall time.",
@@ -189,6 +190,17 @@ def render(report: dict[str, Any]) -> str:
 
 #: What the numbers say, measured while building the defaults (see the git log of src/lidarslam/depth3d).
 NOTES = [
+    "The worst frame (CPU ms of one add_frame; before the bounded work of 2026-12-14 22:00 -> after, tracking",
+    "bit-for-bit unchanged): stray-office-a @60 Hz 214 -> 87-102 ms (p99 65 -> 60), @10 Hz 317 -> 241-259 ms",
+    "(p99 91 -> 81-84). At 60 Hz the slow frames were loop verification (two full ICPs of a keyframe against",
+    "old places, 80-90 ms each, none ever accepted): now one queued candidate a frame, after a quick check",
+    "(8 iterations of every 4th point, 15-22 ms) that every stray candidate fails. At 10 Hz the worst is the one",
+    "re-localised frame (capture frame 468): the 30 nearest keyframes prepared once instead of twice (the wide",
+    "pass reuses them), 233 -> 165 ms. What is left is the local map's rebuild at every keyframe (merge,",
+    "covariances, KD-tree: 30-80 ms, 60 % of the 10 Hz time); rebuilding at every 2nd keyframe",
+    "(keyframes.local_map_every = 2) lowered the 10 Hz worst frame to 93 ms and ATE to 10.4 cm here but made the",
+    "service's live map lag (see the KeyframeConfig docstring), so it is off by default.",
+    "",
     "Where the error on stray-office-a comes from (error over time against ARKit, windows of 30 frames):",
     "before the motion prior, ICP's rotation drifted up to 6° in half a second while the gyro alone agrees",
     "with ARKit to 0.015° over 0.1 s (0.6° over the whole capture); fusing each registration with the gyro",
@@ -201,9 +213,9 @@ NOTES = [
     "a 6.8 m walk is several cm of ATE that no registration on this depth can remove. ≤ 3 cm against",
     "ARKit is not reached here; 7-Scenes and the ARKit object are within the reach. End drift (first to last",
     "frame) stays far above 2 cm on stray-office-a: no loop is verified on a walk that never returns.",
-    "Speed: the default's CPU time per 256×192 frame at 60 Hz is 11-13 ms (80-90 frames/s); wall time",
-    "depends on the load (the run of this table had a load average near 5 on 2 cores: 17 ms; an earlier",
-    "run the same evening 13 ms). Before this work the default took 62 ms (16 frames/s); the seed replica",
+    "Speed: the default's CPU time per 256×192 frame at 60 Hz is 10-13 ms (80-100 frames/s); wall time",
+    "depends on the load (the 21:24 run had a load average near 5 on 2 cores: 17 ms; the 22:04 re-run of",
+    "our rows, load 2.4-3.7: 10 ms). Before this work the default took 62 ms (16 frames/s); the seed replica",
     "takes 736 ms CPU a frame at 10 Hz. At 10 Hz the Open3D back ends, which get the inertial",
     "prediction but no prior fusion, beat the default (8.9 and 10.4 vs 12.0 cm): at 0.1 s a frame the",
     "prior is weak and the registration itself decides. VGICP still loses track at 10 Hz.",
