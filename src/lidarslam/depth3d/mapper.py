@@ -23,6 +23,7 @@ from numpy.typing import NDArray
 from lidarslam.depth3d import cloud
 from lidarslam.depth3d.config import MapperConfig
 from lidarslam.depth3d.frame import DepthFrame, ImuSamples, ray_directions
+from lidarslam.depth3d.keyframe import Keyframe, MapperStats, is_rigid
 from lidarslam.depth3d.loop_closure import LoopVerifier, keyframe_target, loop_candidates
 from lidarslam.depth3d.mesh import tsdf_mesh
 from lidarslam.depth3d.motion import (
@@ -48,31 +49,6 @@ from lidarslam.geometry.trajectory import Trajectory
 
 
 @dataclass(eq=False)
-class Keyframe:
-    """A keyframe: its frame, tracking points (camera frame), map points (camera frame), depth for the TSDF."""
-
-    frame_index: int
-    stamp: float
-    T_world_camera: NDArray[np.float64]
-    points: NDArray[np.float64]
-    map_points: NDArray[np.float64]
-    depth: NDArray[np.float32]
-    K: NDArray[np.float64]
-    scale: float = 1.0
-
-
-@dataclass(frozen=True)
-class MapperStats:
-    frames: int
-    keyframes: int
-    lost_frames: int
-    skipped_frames: int
-    relocalized_frames: int
-    loop_closures: int
-    skipped: tuple[str, ...] = ()
-
-
-@dataclass(eq=False)
 class _Native:
     """Handles rebuilt on demand, never pickled."""
 
@@ -82,14 +58,6 @@ class _Native:
     rays: dict[tuple[bytes, tuple[int, int], int], NDArray[np.float64]] = field(default_factory=dict)
     loops: LoopVerifier | None = None
     extra: dict[str, Any] = field(default_factory=dict)
-
-
-def is_rigid(T: NDArray[np.float64], tol: float = 1e-6) -> bool:
-    """A finite 4x4 with an orthonormal, right-handed rotation (a failed solver can return neither)."""
-    if not np.all(np.isfinite(T)):
-        return False
-    R = T[:3, :3]
-    return bool(np.allclose(R.T @ R, np.eye(3), atol=tol * 1e3) and abs(np.linalg.det(R) - 1.0) < tol * 1e3)
 
 
 class Mapper3D:
