@@ -1,20 +1,22 @@
 """Leases on sessions (the ``leases`` table): a worker processes a session only while it holds its lease.
 
 Claiming picks a session whose next frame (``frames.seq == sessions.next_seq``) is stored and whose lease has
-expired: on PostgreSQL ``SELECT ... FOR UPDATE OF leases SKIP LOCKED`` so concurrent workers never wait on each
-other, on SQLite the same SELECT inside ``BEGIN IMMEDIATE`` plus a conditional UPDATE. Every commit of a worker
-renews its lease fenced on ``owner`` (:meth:`Leases.renew`): a worker that lost its lease cannot commit.
+expired, or one whose newest processed frame has no checkpoint and whose lease has lain unclaimed for
+``orphan_s`` (the worker that processed it died before its idle checkpoint: another one replays and writes it).
+On PostgreSQL ``SELECT ... FOR UPDATE OF leases SKIP LOCKED`` so concurrent workers never wait on each other, on
+SQLite the same SELECT inside ``BEGIN IMMEDIATE`` plus a conditional UPDATE. Every commit of a worker renews its
+lease fenced on ``owner`` (:meth:`Leases.renew`): a worker that lost its lease cannot commit.
 """
 
 from __future__ import annotations
 
 import time
 
-from sqlalchemy import Select, and_, select, update
+from sqlalchemy import Select, and_, or_, select, update
 from sqlalchemy.orm import Session
 
 from lidarslam.service.db import Database
-from lidarslam.service.models import FrameRow, LeaseRow, SessionRow
+from lidarslam.service.models import CheckpointRow, FrameRow, LeaseRow, SessionRow
 
 
 class LeaseLostError(Exception):
@@ -24,19 +26,20 @@ class LeaseLostError(Exception):
 class Leases:
     """The leases of one worker, ``owner``, each valid for ``lease_s`` seconds after its last renewal."""
 
-    def __init__(self, db: Database, owner: str, lease_s: float) -> None:
+    def __init__(self, db: Database, owner: str, lease_s: float, orphan_s: float | None = None) -> None:
         self.db = db
         self.owner = owner
         self.lease_s = lease_s
+        self.orphan_s = orphan_s if orphan_s is not None else 3.0 * lease_s
 
     def claim_next(self) -> str | None:
         """The id of a session with a pending next frame whose lease this worker now holds, or None."""
         now = time.time()
         with self.db.read() as s:  # idle polls stay reads: on SQLite no write lock unless there is work
-            if s.scalar(_claimable(now).limit(1)) is None:
+            if s.scalar(_claimable(now, self.orphan_s).limit(1)) is None:
                 return None
         with self.db.session() as s:
-            query = _claimable(now).order_by(LeaseRow.expires_at).limit(1)
+            query = _claimable(now, self.orphan_s).order_by(LeaseRow.expires_at).limit(1)
             if self.db.dialect == "postgresql":
                 query = query.with_for_update(skip_locked=True, of=LeaseRow)
             sid = s.scalar(query)
@@ -80,11 +83,22 @@ class Leases:
         return bool(result.rowcount == 1)  # type: ignore[attr-defined]
 
 
-def _claimable(now: float) -> Select[str]:
-    """Sessions whose next frame is stored and whose lease has expired."""
+def _claimable(now: float, orphan_s: float) -> Select[str]:
+    """Sessions whose lease has expired and whose next frame is stored, or whose checkpoint lags behind their
+    processed frames with the lease unclaimed for ``orphan_s``."""
+    pending = (
+        select(FrameRow.seq)
+        .where(FrameRow.session_id == SessionRow.id, FrameRow.seq == SessionRow.next_seq)
+        .exists()
+    )
+    ckpt_seq = select(CheckpointRow.seq).where(CheckpointRow.session_id == SessionRow.id).scalar_subquery()
+    orphaned = and_(
+        SessionRow.next_seq > 0,
+        or_(ckpt_seq.is_(None), ckpt_seq < SessionRow.next_seq - 1),
+        LeaseRow.expires_at < now - orphan_s,
+    )
     return (
         select(LeaseRow.session_id)
         .join(SessionRow, SessionRow.id == LeaseRow.session_id)
-        .join(FrameRow, and_(FrameRow.session_id == SessionRow.id, FrameRow.seq == SessionRow.next_seq))
-        .where(LeaseRow.expires_at < now)
+        .where(LeaseRow.expires_at < now, or_(pending, orphaned))
     )

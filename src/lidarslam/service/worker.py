@@ -183,6 +183,9 @@ class Worker:
                 break  # let other sessions have their turn; the lease is renewed with every commit anyway
         if not processed and unsaved is not None:
             self._unsaved[sid] = unsaved
+        elif not processed and next_seq > 0 and ckpt_seq != next_seq - 1:
+            # Claimed for its missing checkpoint (the worker that processed it died first): replayed, write it.
+            self._checkpoint(sid, next_seq - 1, pipeline)
         if processed and ckpt_seq != next_seq - 1:
             if ckpt_seq is None:  # a first checkpoint at once: downloads need one
                 self._checkpoint(sid, next_seq - 1, pipeline)
