@@ -418,6 +418,7 @@ def test_a_flooding_session_is_throttled_alone(tmp_path: Path) -> None:
     flood = client.post("/api/v1/sessions", json=lidar_session_body(sensor)).json()
     calm = client.post("/api/v1/sessions", json=lidar_session_body(sensor)).json()
     statuses = []
+    start = time.monotonic()
     for i, scan in enumerate(scans):
         res = client.post(f"/api/v1/sessions/{flood['id']}/frames", content=scan_binary(i, scan),
                           headers=binary_headers(flood["token"]))  # fmt: skip
@@ -425,7 +426,10 @@ def test_a_flooding_session_is_throttled_alone(tmp_path: Path) -> None:
         if res.status_code == 429:
             refused(res, "upload flood beyond the session's rate", 429)
             assert float(res.headers["retry-after"]) > 0
-    assert statuses.count(200) <= 6 and statuses.count(429) >= 6, statuses
+    # The bucket holds 5 and refills 5/s: on a loaded machine the 12 uploads take long enough to earn a few more.
+    allowed = 5 + int(5.0 * (time.monotonic() - start)) + 1
+    assert statuses.count(200) <= allowed and statuses.count(429) >= len(scans) - allowed, (statuses, allowed)
+    assert statuses.count(429) > 0, statuses
     ok = client.post(f"/api/v1/sessions/{calm['id']}/frames", content=scan_binary(0, scans[0]),
                      headers=binary_headers(calm["token"]))  # fmt: skip
     assert ok.status_code == 200, "another session was throttled by the flood"
