@@ -173,11 +173,33 @@ def test_two_workers_process_two_sessions_in_parallel(pg_url: str) -> None:
 def test_kill_and_resume_on_postgres(pg_url: str) -> None:
     client = TestClient(create_app(Settings(db_url=pg_url)))
     sensor, scans = sim_scans(60, seed=6)
-    (ref_sid, ref_tok), (sid, tok) = new_session(client, scans, sensor), new_session(client, scans, sensor)
-    # The reference session is processed first and uninterrupted by its own worker.
+    # The reference session: processed uninterrupted by its own worker process, before the other one exists.
+    ref_sid, ref_tok = new_session(client, scans, sensor)
+    ref_proc = subprocess.Popen(worker_cmd(pg_url), env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 90
+        while client.get(f"/api/v1/sessions/{ref_sid}", headers=auth(ref_tok)).json()["checkpoint_seq"] != 59:
+            assert time.monotonic() < deadline, "the reference session was not processed in time"
+            time.sleep(0.05)
+    finally:
+        ref_proc.terminate()
+        ref_proc.wait(timeout=30)
+    # The other session is fed live at ~100 Hz (as a fast sensor would) while a worker process maps it; the worker
+    # is killed with SIGKILL once 12 frames are processed, mid-stream, and a new one resumes.
+    created = client.post("/api/v1/sessions", json=lidar_session_body(sensor)).json()
+    sid, tok = created["id"], created["token"]
+
+    def feed() -> None:
+        for i, scan in enumerate(scans):
+            res = client.post(f"/api/v1/sessions/{sid}/frames", json=scan_json(i, scan), headers=auth(tok))
+            assert res.status_code == 200, res.text
+            time.sleep(0.01)
+
+    feeder = threading.Thread(target=feed)
     proc = subprocess.Popen(
         worker_cmd(pg_url, "--lease-s", "1"), env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
     )
+    feeder.start()
     killed_at = None
     try:
         deadline = time.monotonic() + 90
@@ -193,14 +215,12 @@ def test_kill_and_resume_on_postgres(pg_url: str) -> None:
                     stdout=subprocess.DEVNULL,
                     stderr=subprocess.DEVNULL,
                 )
-            sts = [
-                client.get(f"/api/v1/sessions/{x}", headers=auth(t)).json()
-                for x, t in ((sid, tok), (ref_sid, ref_tok))
-            ]
-            if all(st["checkpoint_seq"] == len(scans) - 1 for st in sts):
+            st = client.get(f"/api/v1/sessions/{sid}", headers=auth(tok)).json()
+            if st["checkpoint_seq"] == len(scans) - 1:
                 break
             time.sleep(0.01)
     finally:
+        feeder.join(timeout=60)
         proc.kill()
         proc.wait(timeout=10)
     assert killed_at is not None and killed_at < len(scans)
