@@ -7,7 +7,6 @@ bar, write the run folder (trajectory.tum, map.ply, mesh.ply with --mesh, metric
 from __future__ import annotations
 
 import json
-import math
 import time
 from pathlib import Path
 from typing import Annotated, Any
@@ -15,17 +14,8 @@ from typing import Annotated, Any
 import typer
 
 from lidarslam.cli.app import app, eval_app
+from lidarslam.cli.jsonout import json_safe
 from lidarslam.errors import WriterError
-
-
-def _finite(value: Any) -> Any:
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_finite(v) for v in value]
-    return value
 
 
 def load_mapper_config(path: Path | None) -> Any:
@@ -94,9 +84,9 @@ def map3d_command(
         metrics["mesh_vertices"] = len(tri.vertices)
         metrics["mesh_triangles"] = len(tri.triangles)
     (out / "config.json").write_text(json.dumps(config_to_dict(cfg), indent=2) + "\n")
-    (out / "metrics.json").write_text(json.dumps(_finite(metrics), indent=2, allow_nan=False) + "\n")
+    (out / "metrics.json").write_text(json.dumps(json_safe(metrics), indent=2, allow_nan=False) + "\n")
     if as_json:
-        typer.echo(json.dumps(_finite(metrics), allow_nan=False))
+        typer.echo(json.dumps(json_safe(metrics), allow_nan=False))
         return
     line = f"{metrics['frames']} frames, {metrics['frames_per_s']:.1f} frames/s, {metrics['lost_frames']} lost"
     if "ate_rmse_m" in metrics:
@@ -117,7 +107,7 @@ def eval_clouds_command(
 
     m = cloud_metrics(read_points(source).points, read_points(target).points, overlap_radius_m=overlap_m)
     if as_json:
-        typer.echo(json.dumps(_finite(m.as_dict()), allow_nan=False))
+        typer.echo(json.dumps(json_safe(m.as_dict()), allow_nan=False))
         return
     typer.echo(f"MSE {m.mse_cm2:.2f} cm², mean {m.mean_cm:.2f} cm, Hausdorff {m.hausdorff_m:.3f} m; "
                f"overlap {100 * m.overlap_fraction:.1f}%: MSE {m.overlap_mse_cm2:.2f} cm², "

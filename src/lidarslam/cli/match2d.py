@@ -27,6 +27,7 @@ from typing import Annotated, Any
 import typer
 
 from lidarslam.cli.app import app, bench_app
+from lidarslam.cli.jsonout import json_safe
 from lidarslam.errors import EvalError
 from lidarslam.eval.bench2d import METHODS, MatchBenchConfig, MatchBenchResult, ReferenceKind
 from lidarslam.eval.trapezoid import TrapezoidResult
@@ -36,19 +37,9 @@ from lidarslam.scan2d.scan import LaserScan
 _REFERENCES = ("auto", "ground_truth", "corrected", "relations", "odometry", "none")
 
 
-def _finite(value: Any) -> Any:
-    """JSON has no NaN: NaN and inf become null, recursively."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_finite(v) for v in value]
-    return value
-
 
 def _dumps(obj: dict[str, Any]) -> str:
-    return json.dumps(_finite(obj), allow_nan=False)
+    return json.dumps(json_safe(obj), allow_nan=False)
 
 
 def load_log(log: str, *, count: int, seed: int) -> tuple[list[LaserScan], ReferenceKind]:

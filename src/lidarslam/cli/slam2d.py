@@ -7,7 +7,6 @@ write the run folder (trajectory.tum, map.pgm/.yaml/.png, map.ply, graph.g2o, me
 from __future__ import annotations
 
 import json
-import math
 import time
 from pathlib import Path
 from typing import Annotated, Any
@@ -16,18 +15,9 @@ import numpy as np
 import typer
 
 from lidarslam.cli.app import app, eval_app
+from lidarslam.cli.jsonout import json_safe
 from lidarslam.errors import ReaderError, SlamError
 from lidarslam.scan2d import LaserScan
-
-
-def _finite(value: Any) -> Any:
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_finite(v) for v in value]
-    return value
 
 
 def read_log(path: Path) -> list[LaserScan]:
@@ -80,7 +70,7 @@ def slam2d_command(
     run_s = time.perf_counter() - start
     metrics = write_run(slam, out, read_s=read_s, run_s=run_s, plot=plot)
     if as_json:
-        typer.echo(json.dumps(_finite(metrics), allow_nan=False))
+        typer.echo(json.dumps(json_safe(metrics), allow_nan=False))
     else:
         typer.echo(
             f"{metrics['scans_used']} scans, {metrics['keyframes']} keyframes, "
@@ -129,7 +119,7 @@ def write_run(slam: Any, out: Path, *, read_s: float, run_s: float, plot: bool =
         from lidarslam.viz.slam2d_plots import plot_slam2d
 
         plot_slam2d(out / "map_trajectory.png", grid, slam.poses(), slam.keyframe_poses(), slam.graph_edges())
-    (out / "metrics.json").write_text(json.dumps(_finite(metrics), indent=2, allow_nan=False) + "\n")
+    (out / "metrics.json").write_text(json.dumps(json_safe(metrics), indent=2, allow_nan=False) + "\n")
     return metrics
 
 
@@ -146,7 +136,7 @@ def eval_relations_command(
 
     result = relation_errors(read_tum(trajectory), read_relations(relations), max_dt_s=max_dt)
     if as_json:
-        typer.echo(json.dumps(_finite(result.summary()), allow_nan=False))
+        typer.echo(json.dumps(json_safe(result.summary()), allow_nan=False))
         return
     typer.echo(
         f"translation {result.trans_mean_m:.4f} ± {result.trans_std_m:.4f} m, "
@@ -182,7 +172,7 @@ def eval_ate_command(
         "alignment": result.alignment,
     }
     if as_json:
-        typer.echo(json.dumps(_finite(summary), allow_nan=False))
+        typer.echo(json.dumps(json_safe(summary), allow_nan=False))
         return
     typer.echo(
         f"ATE ({result.alignment}) rmse {result.rmse_m:.4f} m, mean {result.mean_m:.4f} m, "
