@@ -146,6 +146,23 @@ def feature_normal_equations(  # pragma: no cover - compiled
 
 
 @_jit
+def add_weighted_row(  # pragma: no cover - compiled
+    H: FloatArray, g: FloatArray, w: float, ja: float, jb: float, jc: float, r: float
+) -> None:
+    """Adds one residual ``r`` with Jacobian row (ja, jb, jc) and weight ``w`` to the upper triangle of ``H`` and to
+    ``g`` (the normal equations of a weighted Gauss-Newton step in x, y, theta)."""
+    g[0] += w * ja * r
+    g[1] += w * jb * r
+    g[2] += w * jc * r
+    H[0, 0] += w * ja * ja
+    H[0, 1] += w * ja * jb
+    H[0, 2] += w * ja * jc
+    H[1, 1] += w * jb * jb
+    H[1, 2] += w * jb * jc
+    H[2, 2] += w * jc * jc
+
+
+@_jit
 def point_normal_equations(  # pragma: no cover - compiled
     pc: FloatArray, nc: FloatArray, sc2: FloatArray, rpts: FloatArray, rn: FloatArray, sr2: FloatArray,
     bearings: FloatArray, given: IntArray, x: float, y: float, th: float, gate: float, inv_k2: float,
@@ -207,15 +224,7 @@ def point_normal_equations(  # pragma: no cover - compiled
         var = sc2[i] + sr2[j]
         w = 1.0 / (var * (1.0 + r * r * inv_k2 / var))
         ja, jb, jc = nx, ny, ny * lx - nx * ly
-        g[0] += w * ja * r
-        g[1] += w * jb * r
-        g[2] += w * jc * r
-        H[0, 0] += w * ja * ja
-        H[0, 1] += w * ja * jb
-        H[0, 2] += w * ja * jc
-        H[1, 1] += w * jb * jb
-        H[1, 2] += w * jb * jc
-        H[2, 2] += w * jc * jc
+        add_weighted_row(H, g, w, ja, jb, jc, r)
         matched += 1
         sum_r2 += r * r
         sum_wr2 += w * r * r
@@ -633,15 +642,7 @@ def polish_normal_equations(  # pragma: no cover - compiled
                 var = sc2[i] + sr2[j]
                 w = 1.0 / (var * (1.0 + r * r * inv_k2 / var))
                 ja, jb, jc = nx, ny, ny * lx - nx * ly
-                g[0] += w * ja * r
-                g[1] += w * jb * r
-                g[2] += w * jc * r
-                H[0, 0] += w * ja * ja
-                H[0, 1] += w * ja * jb
-                H[0, 2] += w * ja * jc
-                H[1, 1] += w * jb * jb
-                H[1, 2] += w * jb * jc
-                H[2, 2] += w * jc * jc
+                add_weighted_row(H, g, w, ja, jb, jc, r)
         # point to polyline: the foot on the nearest segment around the bearing
         best = np.inf
         fx, fy = 0.0, 0.0
