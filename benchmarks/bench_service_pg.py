@@ -20,29 +20,25 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-TESTS = Path(__file__).resolve().parents[1] / "tests" / "reliability"
-sys.path.insert(0, str(TESTS))
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent / "tests" / "reliability"))
+sys.path.insert(0, str(HERE))
 
 import reliability_helpers as rh  # noqa: E402
 
+import bench_service  # noqa: E402
+
 
 def _sessions(client: Any, n: int, frames: int) -> list[tuple[str, dict[str, str]]]:
-    from lidarslam.sim import sensors, simulate_sequence, worlds
-
-    sensor = sensors.RPLIDAR_A2
-    scans = simulate_sequence(worlds.office(), sensor, worlds.office_path(frames), np.random.default_rng(1))
-    body = {"kind": "lidar2d", "angles": np.asarray(sensor.angles).tolist(), "range_min": sensor.range_min,
-            "range_max": sensor.range_max, "rate_hz": sensor.rate_hz}  # fmt: skip
+    """``n`` lidar2d sessions holding the same ``frames`` simulated scans (binary uploads, as bench_service's)."""
+    bodies, params = bench_service.scan_bodies(frames)
     out = []
     for _ in range(n):
-        created = client.post("/api/v1/sessions", json=body).json()
+        created = client.post("/api/v1/sessions", json={"kind": "lidar2d", **params}).json()
         auth = {"Authorization": f"Bearer {created['token']}"}
-        for i, scan in enumerate(scans):
-            frame = {"seq": i, "stamp": scan.stamp, "odom": list(scan.odom.as_vector()) if scan.odom else None,
-                     "ranges": [float(v) if np.isfinite(v) else None for v in scan.ranges]}  # fmt: skip
-            res = client.post(f"/api/v1/sessions/{created['id']}/frames", json=frame, headers=auth)
+        for body in bodies:
+            res = client.post(f"/api/v1/sessions/{created['id']}/frames", content=body,
+                              headers={**auth, "Content-Type": "application/octet-stream"})  # fmt: skip
             if res.status_code != 200:
                 raise RuntimeError(res.text)
         out.append((created["id"], auth))
