@@ -40,8 +40,9 @@ from lidarslam.eval.bench2d import (  # noqa: E402
     run_match_benchmark,
     simulated_log,
 )
+from lidarslam.eval.multiview import MultiViewConfig  # noqa: E402
 from lidarslam.eval.relations import read_relations  # noqa: E402
-from lidarslam.eval.trapezoid import TrapezoidConfig, TrapezoidResult, run_trapezoid  # noqa: E402
+from lidarslam.eval.trapezoid import TrapezoidConfig, TrapezoidResult, TrapezoidRow, run_trapezoid  # noqa: E402
 from lidarslam.geometry import SE2  # noqa: E402
 from lidarslam.io.registry import read_scans  # noqa: E402
 from lidarslam.scan2d.result import MatchResult  # noqa: E402
@@ -240,53 +241,65 @@ def worst_pairs(result: MatchBenchResult, n: int = 5) -> str:
     return ("Features' worst pairs: " + "; ".join(items) + ".") if items else ""
 
 
-def trapezoid_section(seeds: Sequence[int], peers: dict[str, MatchFn]) -> tuple[str, list[TrapezoidResult]]:
-    results = [run_trapezoid(s, TrapezoidConfig(), matchers=peers) for s in seeds]
+def _trapezoid_tables(results: Sequence[TrapezoidResult], seeds: Sequence[int], refined: bool) -> tuple[str, str]:
+    """The seed-0 table and the table over the seeds, of the pairwise rows or (``refined``) the multi-view
+    ones (with the pairwise ``ground_truth`` row first: the floor of both)."""
+
+    def rows_of(res: TrapezoidResult) -> list[TrapezoidRow]:
+        return [res.rows[0], *res.refined] if refined else list(res.rows)
+
     first = results[0]
-    rows = [
+    t1 = md_table(
+        ["method", "mean rel err", "worst rel err", "worst edge (m)", "edges", "median ms", "total ms"],
         [
-            r.method,
-            fmt(r.mean_rel_err, 100, 2, " %"),
-            fmt(r.max_rel_err, 100, 2, " %"),
-            "–" if r.worst_edge < 0 else f"{first.true_lengths_m[r.worst_edge]:.3f}",
-            str(r.measured_edges),
-            fmt(r.median_ms, 1, 2),
-        ]
-        for r in first.rows
-    ]
-    t1 = md_table(["method", "mean rel err", "worst rel err", "worst edge (m)", "edges", "median ms"], rows)
-    methods = [r.method for r in first.rows]
-    agg = []
-    for m in methods:
-        means = [next(r for r in res.rows if r.method == m).mean_rel_err for res in results]
-        worsts = [next(r for r in res.rows if r.method == m).max_rel_err for res in results]
-        counts = [next(r for r in res.rows if r.method == m).measured_edges for res in results]
-        agg.append(
-            [
-                m,
-                fmt(float(np.mean(means)), 100, 2, " %"),
-                fmt(float(np.max(means)), 100, 2, " %"),
-                fmt(float(np.mean(worsts)), 100, 2, " %"),
-                fmt(float(np.max(worsts)), 100, 2, " %"),
-                f"{min(counts)} ({sum(c < len(first.true_lengths_m) for c in counts)})",
-            ]
-        )
-    t2 = md_table(
-        [
-            "method",
-            "mean rel err (avg)",
-            "mean rel err (worst seed)",
-            "worst edge err (avg)",
-            "worst edge err (worst seed)",
-            "fewest edges measured (seeds short of all)",
+            [r.method, fmt(r.mean_rel_err, 100, 2, " %"), fmt(r.max_rel_err, 100, 2, " %"),
+             "–" if r.worst_edge < 0 else f"{first.true_lengths_m[r.worst_edge]:.3f}", str(r.measured_edges),
+             fmt(r.median_ms, 1, 2), fmt(r.total_ms, 1, 1)]
+            for r in rows_of(first)
         ],
+    )  # fmt: skip
+    agg = []
+    for m in [r.method for r in rows_of(first)]:
+        mine = [next(r for r in rows_of(res) if r.method == m) for res in results]
+        means, worsts = [r.mean_rel_err for r in mine], [r.max_rel_err for r in mine]
+        counts = [r.measured_edges for r in mine]
+        agg.append([
+            m, fmt(float(np.mean(means)), 100, 2, " %"), fmt(float(np.max(means)), 100, 2, " %"),
+            fmt(float(np.mean(worsts)), 100, 2, " %"), fmt(float(np.max(worsts)), 100, 2, " %"),
+            f"{min(counts)} ({sum(c < len(first.true_lengths_m) for c in counts)})",
+            fmt(float(np.mean([r.total_ms for r in mine])), 1, 1),
+        ])  # fmt: skip
+    t2 = md_table(
+        ["method", "mean rel err (avg)", "mean rel err (worst seed)", "worst edge err (avg)",
+         "worst edge err (worst seed)", "fewest edges measured (seeds short of all)", "total ms (avg)"],
         agg,
-    )
+    )  # fmt: skip
+    return t1, t2
+
+
+def trapezoid_section(
+    seeds: Sequence[int], peers: dict[str, MatchFn], *, refine: MultiViewConfig | None = None
+) -> tuple[str, list[TrapezoidResult]]:
+    """The trapezoid tables: the issue's pairwise protocol, and with ``refine`` the multi-view refinement
+    of the same alignments in a second pair of tables."""
+    results = [run_trapezoid(s, TrapezoidConfig(refine=refine), matchers=peers) for s in seeds]
+    first = results[0]
+    t1, t2 = _trapezoid_tables(results, seeds, refined=False)
     lengths = ", ".join(f"{v:.3f}" for v in first.true_lengths_m)
     text = (
         f"True edge lengths (m): {lengths}.\n\nSeed {seeds[0]}:\n\n{t1}\n\nOver seeds {seeds[0]}–{seeds[-1]} "
         f"({len(seeds)} runs):\n\n{t2}"
     )
+    if refine is not None:
+        r1, r2 = _trapezoid_tables(results, seeds, refined=True)
+        text += (
+            f"\n\n**Multi-view refinement** (not the issue's protocol: a second one beside it; "
+            f"eval/multiview.py, {refine.rounds} Gauss-Seidel rounds, beams seen by ≥ {refine.min_views} other "
+            "scans): the same nine pairwise alignments, then every scan k ≥ 1 re-aligned by the same method to "
+            "a virtual scan of the other nine merged at their current poses, scan 0 fixed. `ground_truth` is "
+            "the exact-pose floor as above; total ms includes the pairwise stage."
+            f"\n\nSeed {seeds[0]}:\n\n{r1}\n\nOver seeds {seeds[0]}–{seeds[-1]} ({len(seeds)} runs):\n\n{r2}"
+        )
     return text, results
 
 
@@ -332,6 +345,15 @@ def goals(bench: dict[str, MatchBenchResult], trap: list[TrapezoidResult], peers
         f" (goal ≤ 0.5 %), worst {_mark(worst <= 0.02, f'{100 * worst:.2f} %')} (goal ≤ 2 %); the scans merged "
         f"at their exact poses give {100 * floor:.2f} % mean, {100 * floor_worst:.2f} % worst."
     )
+    refined = [next((r for r in t.refined if r.method == "features"), None) for t in trap]
+    if all(r is not None for r in refined):
+        r_mean = float(np.mean([r.mean_rel_err for r in refined if r is not None]))
+        r_worst = float(np.max([r.max_rel_err for r in refined if r is not None]))
+        trap_line += (
+            f" That is the issue's pairwise protocol; with the multi-view refinement beside it (each scan then "
+            f"re-aligned to the other nine merged, section (3)): mean {_mark(r_mean <= 0.005, f'{100 * r_mean:.2f} %')}"
+            f", worst {_mark(r_worst <= 0.02, f'{100 * r_worst:.2f} %')}."
+        )
     return md_table(headers, rows) + "\n\n" + trap_line
 
 
@@ -444,7 +466,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "the corridor, so the errors there are the guess's offset."
     )
     log("trapezoid")
-    text, trap = trapezoid_section(list(range(args.trapezoid_seeds)), peers)
+    text, trap = trapezoid_section(list(range(args.trapezoid_seeds)), peers, refine=MultiViewConfig())
     parts.append(
         "### (3) The trapezoid platform\n\nTen simulated RPLIDAR A2 scans of the platform from random "
         "viewpoints around it (redrawn until every edge is seen), nine aligned to the first by each method "

@@ -250,21 +250,27 @@ def print_bench_table(result: MatchBenchResult, *, title: str) -> None:
 def bench_trapezoid_command(
     seed: Annotated[int, typer.Option(help="Seed of the viewpoints, the sensor noise and the initial guesses.")] = 0,
     methods: Annotated[list[str] | None, typer.Option(help="Methods (repeat or comma-separate).")] = None,
+    refine: Annotated[bool, typer.Option("--refine", help="Also refine each method's nine pairwise alignments "
+                      "multi-view (each scan re-aligned to the others merged) and report those rows too.")] = False,
     plot: Annotated[Path | None, typer.Option(help="Write the merged scans per method (PNG).")] = None,
     json_out: Annotated[bool, typer.Option("--json", help="One JSON object per method per line.")] = False,
 ) -> None:
     """The seed's trapezoid experiment: ten RPLIDAR A2 scans of the platform, nine aligned to the first by
     each method, the platform's edge lengths measured from the merged points ('ground_truth': the scans
-    merged at their exact poses, the floor left by the sensor noise)."""
+    merged at their exact poses, the floor left by the sensor noise). --refine adds a second protocol
+    (JSON "protocol": "multiview"; the issue's is "pairwise")."""
+    from lidarslam.eval.multiview import MultiViewConfig
     from lidarslam.eval.trapezoid import TrapezoidConfig, run_trapezoid
 
-    result = run_trapezoid(seed, TrapezoidConfig(methods=_methods(methods)))
+    result = run_trapezoid(
+        seed, TrapezoidConfig(methods=_methods(methods), refine=MultiViewConfig() if refine else None)
+    )
     if plot is not None:
         from lidarslam.viz.plots2d import plot_trapezoid
 
         plot_trapezoid(result, plot)
     if json_out:
-        for row in result.rows:
+        for row in (*result.rows, *result.refined):
             print(_dumps({**row.as_dict(), "seed": seed}))
         return
     print_trapezoid_table(result, seed=seed)
@@ -273,12 +279,17 @@ def bench_trapezoid_command(
 def print_trapezoid_table(result: TrapezoidResult, *, seed: int) -> None:
     from rich.table import Table
 
-    table = Table(title=f"trapezoid platform, seed {seed}: edge-length error of the merged scans")
-    for col in ("method", "mean rel err", "worst rel err", "worst edge (m)", "edges measured", "median ms"):
-        table.add_column(col, justify="left" if col == "method" else "right", no_wrap=col == "method")
-    for r in result.rows:
-        worst = "-" if r.worst_edge < 0 else f"{result.true_lengths_m[r.worst_edge]:.3f}"
-        table.add_row(r.method, _fmt(r.mean_rel_err, 100, 2) + " %", _fmt(r.max_rel_err, 100, 2) + " %", worst,
-                      str(r.measured_edges), _fmt(r.median_ms, 1, 2))  # fmt: skip
-    _console().print(table)
+    blocks = [("pairwise: nine scans aligned to the first (the issue's protocol)", result.rows)]
+    if result.refined:
+        blocks.append(("multi-view: the same, each scan then re-aligned to the other nine merged", result.refined))
+    for title, rows in blocks:
+        table = Table(title=f"trapezoid platform, seed {seed}, {title}: edge-length error of the merged scans")
+        for col in ("method", "mean rel err", "worst rel err", "worst edge (m)", "edges measured", "median ms",
+                    "total ms"):  # fmt: skip
+            table.add_column(col, justify="left" if col == "method" else "right", no_wrap=col == "method")
+        for r in rows:
+            worst = "-" if r.worst_edge < 0 else f"{result.true_lengths_m[r.worst_edge]:.3f}"
+            table.add_row(r.method, _fmt(r.mean_rel_err, 100, 2) + " %", _fmt(r.max_rel_err, 100, 2) + " %", worst,
+                          str(r.measured_edges), _fmt(r.median_ms, 1, 2), _fmt(r.total_ms, 1, 1))  # fmt: skip
+        _console().print(table)
     sys.stdout.flush()

@@ -9,6 +9,11 @@ The measurement knows what a surveyor of the real platform would: its topology (
 and a rough guess of its vertices (the true ones each moved by up to ``guess_error_m`` per axis, seeded,
 the same guess for every method); it assigns the points to the edges by its own passes over the merged
 cloud, never by the true polygon, and weighs each return by the sensor's noise at its range and incidence.
+
+The issue's protocol is that pairwise one (``rows``). With ``TrapezoidConfig.refine`` set, every method's
+nine pairwise estimates are then refined by :func:`lidarslam.eval.multiview.refine_to_others` (each scan
+re-aligned by the same matcher to a virtual scan of the other nine merged, scan 0 fixed) and measured
+again (``refined``): a second protocol reported beside the first, never in its place.
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ from lidarslam.eval.bench2d import (
     perturbed,
     reference_relative,
 )
+from lidarslam.eval.multiview import MultiViewConfig, refine_to_others
 from lidarslam.eval.segments import EdgeLengthConfig, EdgeLengthResult, measure_polygon_edges
 from lidarslam.geometry import SE2
 from lidarslam.scan2d.scan import LaserScan
@@ -40,7 +46,8 @@ class TrapezoidConfig:
     min_edge_points: viewpoints are redrawn until every edge gets this many points in the merged scans;
     view_clearance_m: the viewpoints' distance to the platform's nearest edge (a user walking around it);
     guess_error_m: how far (per axis, uniform) each vertex of the measurement's rough guess is from the
-    truth; edges: the measurement (its noise model is the sensor's data sheet, 1 % of the range)."""
+    truth; edges: the measurement (its noise model is the sensor's data sheet, 1 % of the range);
+    refine: when set, the multi-view refinement run after the pairwise alignments (a second protocol)."""
 
     methods: tuple[str, ...] = METHODS
     scans: int = 10
@@ -51,10 +58,19 @@ class TrapezoidConfig:
     view_clearance_m: tuple[float, float] = (0.8, 3.0)
     guess_error_m: float = 0.05
     edges: EdgeLengthConfig = field(default_factory=EdgeLengthConfig)
+    refine: MultiViewConfig | None = None
+
+
+#: The protocols a row can come from: the issue's nine pairwise alignments to scan 0, or those refined.
+PAIRWISE, MULTIVIEW = "pairwise", "multiview"
 
 
 @dataclass(frozen=True)
 class TrapezoidRow:
+    """median_ms: the median matcher call of this protocol (a multi-view call includes building its
+    virtual scan); total_ms: all the alignment this row's poses took (a multi-view row includes the
+    pairwise stage it starts from); failures: matcher calls that raised (their pose kept)."""
+
     method: str
     mean_rel_err: float
     max_rel_err: float
@@ -62,12 +78,16 @@ class TrapezoidRow:
     measured_edges: int
     median_ms: float
     edges: EdgeLengthResult = field(repr=False)
+    protocol: str = PAIRWISE
+    total_ms: float = 0.0
+    failures: int = 0
 
     def as_dict(self) -> dict[str, object]:
         return {
             "method": self.method, "mean_rel_err": self.mean_rel_err, "max_rel_err": self.max_rel_err,
             "worst_edge": self.worst_edge, "worst_edge_true_m": float(self.edges.true_m[self.worst_edge])
             if self.worst_edge >= 0 else None, "measured_edges": self.measured_edges, "median_ms": self.median_ms,
+            "protocol": self.protocol, "total_ms": self.total_ms, "failures": self.failures,
         }  # fmt: skip
 
 
@@ -75,12 +95,15 @@ class TrapezoidRow:
 class TrapezoidResult:
     """rows: one per method, plus ``ground_truth`` (the scans merged at their exact poses: the floor the
     sensor noise alone leaves). scans: the simulated scans; estimates: per method the T_ref_cur of scans
-    1..n-1 in scan 0's laser frame."""
+    0..n-1 in scan 0's laser frame (scan 0 the identity). refined / refined_estimates: the same after the
+    multi-view refinement (one row per method, no ``ground_truth``), empty unless ``config.refine``."""
 
     rows: tuple[TrapezoidRow, ...]
     scans: tuple[LaserScan, ...]
     estimates: dict[str, tuple[SE2, ...]]
     true_lengths_m: np.ndarray
+    refined: tuple[TrapezoidRow, ...] = ()
+    refined_estimates: dict[str, tuple[SE2, ...]] = field(default_factory=dict)
 
 
 def _merged_world_points(
@@ -156,28 +179,37 @@ def run_trapezoid(
     initials = [truths[0]] + [perturbed(T, rng, cfg.noise_xy_m, cfg.noise_theta_deg) for T in truths[1:]]
     fns: dict[str, MatchFn] = {m: library_matcher(m) for m in cfg.methods}
     fns.update(matchers or {})
-    def row(name: str, T_0_k: Sequence[SE2], times: Sequence[float]) -> TrapezoidRow:
-        return _trapezoid_row(name, _measure(scans, T_0_k, guess, true_m, cfg.edges), times)
+    def row(name: str, T_0_k: Sequence[SE2], times: Sequence[float], protocol: str = PAIRWISE,
+            total_ms: float = 0.0, failures: int = 0) -> TrapezoidRow:  # fmt: skip
+        edges = _measure(scans, T_0_k, guess, true_m, cfg.edges)
+        return TrapezoidRow(
+            method=name, mean_rel_err=edges.mean_rel_err, max_rel_err=edges.max_rel_err,
+            worst_edge=edges.worst_edge, measured_edges=edges.measured_count, median_ms=float(np.median(times)),
+            edges=edges, protocol=protocol, total_ms=total_ms, failures=failures,
+        )  # fmt: skip
 
     rows = [row("ground_truth", truths, [0.0])]
     estimates: dict[str, tuple[SE2, ...]] = {"ground_truth": tuple(truths)}
+    refined: list[TrapezoidRow] = []
+    refined_estimates: dict[str, tuple[SE2, ...]] = {}
     for name, fn in fns.items():
-        est, times = [SE2.identity()], []
+        est, times, failures = [SE2.identity()], [], 0
         for k in range(1, len(scans)):
             t0 = time.perf_counter()
             try:
                 T, _, _ = estimate_of(fn(scans[0], scans[k], initials[k]))
             except LidarSlamError:
-                T = initials[k]
+                T, failures = initials[k], failures + 1
             times.append((time.perf_counter() - t0) * 1000.0)
             est.append(T)
         estimates[name] = tuple(est)
-        rows.append(row(name, est, times))
-    return TrapezoidResult(tuple(rows), tuple(scans), estimates, rows[0].edges.true_m)
+        rows.append(row(name, est, times, total_ms=float(np.sum(times)), failures=failures))
+        if cfg.refine is not None:
+            mv = refine_to_others(scans, est, fn, cfg.refine)
+            refined_estimates[name] = mv.poses
+            total = float(np.sum(times) + np.sum(mv.ms))
+            refined.append(row(name, mv.poses, mv.ms or [0.0], MULTIVIEW, total, failures + mv.failures))
+    return TrapezoidResult(
+        tuple(rows), tuple(scans), estimates, rows[0].edges.true_m, tuple(refined), refined_estimates
+    )
 
-
-def _trapezoid_row(name: str, edges: EdgeLengthResult, times: Sequence[float]) -> TrapezoidRow:
-    return TrapezoidRow(
-        method=name, mean_rel_err=edges.mean_rel_err, max_rel_err=edges.max_rel_err, worst_edge=edges.worst_edge,
-        measured_edges=edges.measured_count, median_ms=float(np.median(times)), edges=edges,
-    )  # fmt: skip
