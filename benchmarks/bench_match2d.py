@@ -41,6 +41,7 @@ from lidarslam.eval.bench2d import (  # noqa: E402
     simulated_log,
 )
 from lidarslam.eval.multiview import MultiViewConfig  # noqa: E402
+from lidarslam.eval.pairgraph import PoseGraphConfig  # noqa: E402
 from lidarslam.eval.relations import read_relations  # noqa: E402
 from lidarslam.eval.trapezoid import TrapezoidConfig, TrapezoidResult, TrapezoidRow, run_trapezoid  # noqa: E402
 from lidarslam.geometry import SE2  # noqa: E402
@@ -242,7 +243,7 @@ def worst_pairs(result: MatchBenchResult, n: int = 5) -> str:
 
 
 def _trapezoid_tables(results: Sequence[TrapezoidResult], seeds: Sequence[int], refined: bool) -> tuple[str, str]:
-    """The seed-0 table and the table over the seeds, of the pairwise rows or (``refined``) the multi-view
+    """The seed-0 table and the table over the seeds, of the pairwise rows or (``refined``) the refined
     ones (with the pairwise ``ground_truth`` row first: the floor of both)."""
 
     def rows_of(res: TrapezoidResult) -> list[TrapezoidRow]:
@@ -278,10 +279,10 @@ def _trapezoid_tables(results: Sequence[TrapezoidResult], seeds: Sequence[int], 
 
 
 def trapezoid_section(
-    seeds: Sequence[int], peers: dict[str, MatchFn], *, refine: MultiViewConfig | None = None
+    seeds: Sequence[int], peers: dict[str, MatchFn], *, refine: PoseGraphConfig | MultiViewConfig | None = None
 ) -> tuple[str, list[TrapezoidResult]]:
-    """The trapezoid tables: the issue's pairwise protocol, and with ``refine`` the multi-view refinement
-    of the same alignments in a second pair of tables."""
+    """The trapezoid tables: the issue's pairwise protocol, and with ``refine`` the refinement of the same
+    alignments (pose graph or virtual scans) in a second pair of tables."""
     results = [run_trapezoid(s, TrapezoidConfig(refine=refine), matchers=peers) for s in seeds]
     first = results[0]
     t1, t2 = _trapezoid_tables(results, seeds, refined=False)
@@ -292,12 +293,20 @@ def trapezoid_section(
     )
     if refine is not None:
         r1, r2 = _trapezoid_tables(results, seeds, refined=True)
+        how = (
+            "a pose graph (eval/pairgraph.py): every pair of the ten scans that overlaps at the pairwise "
+            f"estimates (≥ {100 * refine.min_overlap:.0f} % of the returns within "
+            f"{100 * refine.overlap_gate_m:.0f} cm) "
+            "matched by the same method from those estimates, then the SE(2) least squares over all those "
+            "relative poses (GTSAM, each weighted by its matcher's covariance, Huber kernel), scan 0 fixed"
+            if isinstance(refine, PoseGraphConfig)
+            else f"eval/multiview.py, {refine.rounds} Gauss-Seidel rounds: every scan k ≥ 1 re-aligned by the same "
+            "method to a virtual scan of the other nine merged at their current poses, scan 0 fixed"
+        )
         text += (
-            f"\n\n**Multi-view refinement** (not the issue's protocol: a second one beside it; "
-            f"eval/multiview.py, {refine.rounds} Gauss-Seidel rounds, beams seen by ≥ {refine.min_views} other "
-            "scans): the same nine pairwise alignments, then every scan k ≥ 1 re-aligned by the same method to "
-            "a virtual scan of the other nine merged at their current poses, scan 0 fixed. `ground_truth` is "
-            "the exact-pose floor as above; total ms includes the pairwise stage."
+            "\n\n**Refined: all ten scans together** (not the issue's protocol: a second one beside it): the "
+            f"same nine pairwise alignments, then {how}. `ground_truth` is the exact-pose floor as above; total "
+            "ms includes the pairwise stage."
             f"\n\nSeed {seeds[0]}:\n\n{r1}\n\nOver seeds {seeds[0]}–{seeds[-1]} ({len(seeds)} runs):\n\n{r2}"
         )
     return text, results
@@ -349,9 +358,9 @@ def goals(bench: dict[str, MatchBenchResult], trap: list[TrapezoidResult], peers
     if all(r is not None for r in refined):
         r_mean = float(np.mean([r.mean_rel_err for r in refined if r is not None]))
         r_worst = float(np.max([r.max_rel_err for r in refined if r is not None]))
-        trap_line += (
-            f" That is the issue's pairwise protocol; with the multi-view refinement beside it (each scan then "
-            f"re-aligned to the other nine merged, section (3)): mean {_mark(r_mean <= 0.005, f'{100 * r_mean:.2f} %')}"
+        trap_line += (  # the refinement the bench runs (main: a pose graph)
+            f" That is the issue's pairwise protocol; refined with all ten scans beside it (a pose graph over "
+            f"every overlapping pair, section (3)): mean {_mark(r_mean <= 0.005, f'{100 * r_mean:.2f} %')}"
             f", worst {_mark(r_worst <= 0.02, f'{100 * r_worst:.2f} %')}."
         )
     return md_table(headers, rows) + "\n\n" + trap_line
@@ -466,7 +475,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "the corridor, so the errors there are the guess's offset."
     )
     log("trapezoid")
-    text, trap = trapezoid_section(list(range(args.trapezoid_seeds)), peers, refine=MultiViewConfig())
+    text, trap = trapezoid_section(list(range(args.trapezoid_seeds)), peers, refine=PoseGraphConfig())
     parts.append(
         "### (3) The trapezoid platform\n\nTen simulated RPLIDAR A2 scans of the platform from random "
         "viewpoints around it (redrawn until every edge is seen), nine aligned to the first by each method "

@@ -11,7 +11,7 @@ import pytest
 from lidarslam.errors import EvalError
 from lidarslam.eval.bench2d import library_matcher
 from lidarslam.eval.multiview import MultiViewConfig, refine_to_others, virtual_scan
-from lidarslam.eval.trapezoid import MULTIVIEW, PAIRWISE, TrapezoidConfig, run_trapezoid
+from lidarslam.eval.trapezoid import PAIRWISE, VIRTUAL_SCAN, TrapezoidConfig, run_trapezoid
 from lidarslam.geometry import SE2
 from lidarslam.scan2d.scan import LaserScan
 from lidarslam.sim import sensors, simulate_scan, worlds
@@ -86,12 +86,12 @@ def test_refinement_keeps_scan_zero_fixed(clean_views: tuple[list[LaserScan], li
 def test_trapezoid_reports_both_protocols() -> None:
     res = run_trapezoid(0, TrapezoidConfig(methods=("features",), refine=MultiViewConfig()))
     assert [r.protocol for r in res.rows] == [PAIRWISE, PAIRWISE]
-    assert [(r.method, r.protocol) for r in res.refined] == [("features", MULTIVIEW)]
+    assert [(r.method, r.protocol) for r in res.refined] == [("features", VIRTUAL_SCAN)]
     pair, multi = res.rows[1], res.refined[0]
     assert res.refined_estimates["features"][0] == SE2.identity()
     assert multi.measured_edges == 10 and multi.total_ms > pair.total_ms > 0.0
     d = multi.as_dict()
-    assert d["protocol"] == "multiview" and {"method", "mean_rel_err", "max_rel_err"} <= set(d)
+    assert d["protocol"] == "virtual_scan" and {"method", "mean_rel_err", "max_rel_err"} <= set(d)
     # a second protocol, not a replacement: the pairwise rows are those of a run without it
     assert multi.mean_rel_err < 0.01 and multi.max_rel_err < 0.03
     plain = run_trapezoid(0, TrapezoidConfig(methods=("features",)))

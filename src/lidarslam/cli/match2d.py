@@ -251,20 +251,26 @@ def bench_trapezoid_command(
     seed: Annotated[int, typer.Option(help="Seed of the viewpoints, the sensor noise and the initial guesses.")] = 0,
     methods: Annotated[list[str] | None, typer.Option(help="Methods (repeat or comma-separate).")] = None,
     refine: Annotated[bool, typer.Option("--refine", help="Also refine each method's nine pairwise alignments "
-                      "multi-view (each scan re-aligned to the others merged) and report those rows too.")] = False,
+                      "with all the scans and report those rows too (a second protocol).")] = False,
+    refine_by: Annotated[str, typer.Option(help="How --refine refines: 'graph' (a pose graph over every "
+                         "overlapping pair) or 'virtual' (each scan re-aligned to a virtual scan of the "
+                         "others merged).")] = "graph",
     plot: Annotated[Path | None, typer.Option(help="Write the merged scans per method (PNG).")] = None,
     json_out: Annotated[bool, typer.Option("--json", help="One JSON object per method per line.")] = False,
 ) -> None:
     """The seed's trapezoid experiment: ten RPLIDAR A2 scans of the platform, nine aligned to the first by
     each method, the platform's edge lengths measured from the merged points ('ground_truth': the scans
     merged at their exact poses, the floor left by the sensor noise). --refine adds a second protocol
-    (JSON "protocol": "multiview"; the issue's is "pairwise")."""
+    (JSON "protocol": "pose_graph" or "virtual_scan"; the issue's is "pairwise")."""
     from lidarslam.eval.multiview import MultiViewConfig
+    from lidarslam.eval.pairgraph import PoseGraphConfig
     from lidarslam.eval.trapezoid import TrapezoidConfig, run_trapezoid
 
-    result = run_trapezoid(
-        seed, TrapezoidConfig(methods=_methods(methods), refine=MultiViewConfig() if refine else None)
-    )
+    refiners = {"graph": PoseGraphConfig, "virtual": MultiViewConfig}
+    if refine_by not in refiners:
+        raise EvalError(f"unknown --refine-by {refine_by!r}; valid: {', '.join(refiners)}")
+    cfg = refiners[refine_by]() if refine else None
+    result = run_trapezoid(seed, TrapezoidConfig(methods=_methods(methods), refine=cfg))
     if plot is not None:
         from lidarslam.viz.plots2d import plot_trapezoid
 
@@ -281,7 +287,9 @@ def print_trapezoid_table(result: TrapezoidResult, *, seed: int) -> None:
 
     blocks = [("pairwise: nine scans aligned to the first (the issue's protocol)", result.rows)]
     if result.refined:
-        blocks.append(("multi-view: the same, each scan then re-aligned to the other nine merged", result.refined))
+        how = {"pose_graph": "a pose graph over every overlapping pair",
+               "virtual_scan": "each scan re-aligned to a virtual scan of the other nine"}  # fmt: skip
+        blocks.append((f"refined: the same, then {how.get(result.refined[0].protocol, '?')}", result.refined))
     for title, rows in blocks:
         table = Table(title=f"trapezoid platform, seed {seed}, {title}: edge-length error of the merged scans")
         for col in ("method", "mean rel err", "worst rel err", "worst edge (m)", "edges measured", "median ms",

@@ -11,9 +11,11 @@ the same guess for every method); it assigns the points to the edges by its own 
 cloud, never by the true polygon, and weighs each return by the sensor's noise at its range and incidence.
 
 The issue's protocol is that pairwise one (``rows``). With ``TrapezoidConfig.refine`` set, every method's
-nine pairwise estimates are then refined by :func:`lidarslam.eval.multiview.refine_to_others` (each scan
-re-aligned by the same matcher to a virtual scan of the other nine merged, scan 0 fixed) and measured
-again (``refined``): a second protocol reported beside the first, never in its place.
+nine pairwise estimates are then refined and measured again (``refined``), by the same method's matcher:
+a second protocol reported beside the first, never in its place. A :class:`PoseGraphConfig` matches
+every overlapping pair and solves the SE(2) least squares (:func:`lidarslam.eval.pairgraph.refine_by_pose_graph`);
+a :class:`MultiViewConfig` re-aligns each scan to a virtual scan of the other nine merged
+(:func:`lidarslam.eval.multiview.refine_to_others`). Scan 0 stays fixed in both.
 """
 
 from __future__ import annotations
@@ -34,7 +36,8 @@ from lidarslam.eval.bench2d import (
     perturbed,
     reference_relative,
 )
-from lidarslam.eval.multiview import MultiViewConfig, refine_to_others
+from lidarslam.eval.multiview import MultiViewConfig, MultiViewResult, refine_to_others
+from lidarslam.eval.pairgraph import PoseGraphConfig, PoseGraphResult, refine_by_pose_graph
 from lidarslam.eval.segments import EdgeLengthConfig, EdgeLengthResult, measure_polygon_edges
 from lidarslam.geometry import SE2
 from lidarslam.scan2d.scan import LaserScan
@@ -47,7 +50,7 @@ class TrapezoidConfig:
     view_clearance_m: the viewpoints' distance to the platform's nearest edge (a user walking around it);
     guess_error_m: how far (per axis, uniform) each vertex of the measurement's rough guess is from the
     truth; edges: the measurement (its noise model is the sensor's data sheet, 1 % of the range);
-    refine: when set, the multi-view refinement run after the pairwise alignments (a second protocol)."""
+    refine: when set, the refinement run after the pairwise alignments (a second protocol; module docstring)."""
 
     methods: tuple[str, ...] = METHODS
     scans: int = 10
@@ -58,11 +61,12 @@ class TrapezoidConfig:
     view_clearance_m: tuple[float, float] = (0.8, 3.0)
     guess_error_m: float = 0.05
     edges: EdgeLengthConfig = field(default_factory=EdgeLengthConfig)
-    refine: MultiViewConfig | None = None
+    refine: PoseGraphConfig | MultiViewConfig | None = None
 
 
-#: The protocols a row can come from: the issue's nine pairwise alignments to scan 0, or those refined.
-PAIRWISE, MULTIVIEW = "pairwise", "multiview"
+#: The protocols a row can come from: the issue's nine pairwise alignments to scan 0, or those refined by
+#: a pose graph over all overlapping pairs, or by re-alignment to virtual scans of the others.
+PAIRWISE, POSE_GRAPH, VIRTUAL_SCAN = "pairwise", "pose_graph", "virtual_scan"
 
 
 @dataclass(frozen=True)
@@ -96,7 +100,7 @@ class TrapezoidResult:
     """rows: one per method, plus ``ground_truth`` (the scans merged at their exact poses: the floor the
     sensor noise alone leaves). scans: the simulated scans; estimates: per method the T_ref_cur of scans
     0..n-1 in scan 0's laser frame (scan 0 the identity). refined / refined_estimates: the same after the
-    multi-view refinement (one row per method, no ``ground_truth``), empty unless ``config.refine``."""
+    refinement (one row per method, no ``ground_truth``), empty unless ``config.refine``."""
 
     rows: tuple[TrapezoidRow, ...]
     scans: tuple[LaserScan, ...]
@@ -205,10 +209,14 @@ def run_trapezoid(
         estimates[name] = tuple(est)
         rows.append(row(name, est, times, total_ms=float(np.sum(times)), failures=failures))
         if cfg.refine is not None:
-            mv = refine_to_others(scans, est, fn, cfg.refine)
-            refined_estimates[name] = mv.poses
-            total = float(np.sum(times) + np.sum(mv.ms))
-            refined.append(row(name, mv.poses, mv.ms or [0.0], MULTIVIEW, total, failures + mv.failures))
+            if isinstance(cfg.refine, PoseGraphConfig):
+                out: PoseGraphResult | MultiViewResult = refine_by_pose_graph(scans, est, fn, cfg.refine)
+            else:
+                out = refine_to_others(scans, est, fn, cfg.refine)
+            protocol = POSE_GRAPH if isinstance(out, PoseGraphResult) else VIRTUAL_SCAN
+            refined_estimates[name] = out.poses
+            total = float(np.sum(times) + np.sum(out.ms))
+            refined.append(row(name, out.poses, out.ms or [0.0], protocol, total, failures + out.failures))
     return TrapezoidResult(
         tuple(rows), tuple(scans), estimates, rows[0].edges.true_m, tuple(refined), refined_estimates
     )
