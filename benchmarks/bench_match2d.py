@@ -268,11 +268,11 @@ def _trapezoid_tables(results: Sequence[TrapezoidResult], seeds: Sequence[int], 
             m, fmt(float(np.mean(means)), 100, 2, " %"), fmt(float(np.max(means)), 100, 2, " %"),
             fmt(float(np.mean(worsts)), 100, 2, " %"), fmt(float(np.max(worsts)), 100, 2, " %"),
             f"{min(counts)} ({sum(c < len(first.true_lengths_m) for c in counts)})",
-            fmt(float(np.mean([r.total_ms for r in mine])), 1, 1),
+            fmt(float(np.median([r.total_ms for r in mine])), 1, 1),
         ])  # fmt: skip
     t2 = md_table(
         ["method", "mean rel err (avg)", "mean rel err (worst seed)", "worst edge err (avg)",
-         "worst edge err (worst seed)", "fewest edges measured (seeds short of all)", "total ms (avg)"],
+         "worst edge err (worst seed)", "fewest edges measured (seeds short of all)", "total ms (median)"],
         agg,
     )  # fmt: skip
     return t1, t2

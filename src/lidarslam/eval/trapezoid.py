@@ -20,6 +20,7 @@ a :class:`MultiViewConfig` re-aligns each scan to a virtual scan of the other ni
 
 from __future__ import annotations
 
+import contextlib
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -50,7 +51,8 @@ class TrapezoidConfig:
     view_clearance_m: the viewpoints' distance to the platform's nearest edge (a user walking around it);
     guess_error_m: how far (per axis, uniform) each vertex of the measurement's rough guess is from the
     truth; edges: the measurement (its noise model is the sensor's data sheet, 1 % of the range);
-    refine: when set, the refinement run after the pairwise alignments (a second protocol; module docstring)."""
+    refine: when set, the refinement run after the pairwise alignments (a second protocol; module docstring);
+    warmup: one untimed call per method first (compiled kernels, caches), as the match bench does."""
 
     methods: tuple[str, ...] = METHODS
     scans: int = 10
@@ -62,6 +64,7 @@ class TrapezoidConfig:
     guess_error_m: float = 0.05
     edges: EdgeLengthConfig = field(default_factory=EdgeLengthConfig)
     refine: PoseGraphConfig | MultiViewConfig | None = None
+    warmup: bool = True
 
 
 #: The protocols a row can come from: the issue's nine pairwise alignments to scan 0, or those refined by
@@ -197,6 +200,9 @@ def run_trapezoid(
     refined: list[TrapezoidRow] = []
     refined_estimates: dict[str, tuple[SE2, ...]] = {}
     for name, fn in fns.items():
+        if cfg.warmup and len(scans) > 1:
+            with contextlib.suppress(LidarSlamError):
+                fn(scans[0], scans[1], initials[1])
         est, times, failures = [SE2.identity()], [], 0
         for k in range(1, len(scans)):
             t0 = time.perf_counter()
