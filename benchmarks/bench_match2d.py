@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import math
 import platform
+import re
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -394,7 +395,15 @@ def write_figures(seed_log: Sequence[LaserScan] | None, bench: dict[str, MatchBe
     return "\n\n" + "\n\n".join(lines)
 
 
+def _subsections(body: str) -> dict[str, str]:
+    """The ``### `` subsections of a section body, by their heading line."""
+    parts = re.split(r"(?m)^(?=### )", body)
+    return {p.splitlines()[0]: p.strip() for p in parts if p.startswith("### ")}
+
+
 def replace_section(doc: Path, body: str) -> None:
+    """Rewrite this benchmark's section with ``body``; hand-written ``### `` subsections of the old section
+    that the benchmark does not generate (analyses, ablations) are kept, after the generated ones."""
     text = doc.read_text(encoding="utf-8") if doc.exists() else "# Benchmarks\n"
     start = text.find(SECTION)
     if start < 0:
@@ -403,7 +412,11 @@ def replace_section(doc: Path, body: str) -> None:
     after = start + len(SECTION)
     nxt = text.find("\n## ", after)
     tail = text[nxt + 1 :] if nxt >= 0 else ""
-    doc.write_text(text[:start] + SECTION + "\n\n" + body.strip() + "\n\n" + tail, encoding="utf-8")
+    old = text[after : nxt + 1 if nxt >= 0 else len(text)]
+    generated = _subsections(body)
+    kept = [part for heading, part in _subsections(old).items() if heading not in generated]
+    new_body = "\n\n".join([body.strip(), *kept])
+    doc.write_text(text[:start] + SECTION + "\n\n" + new_body + "\n\n" + tail, encoding="utf-8")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
