@@ -14,7 +14,6 @@ reference by more than the success test's 5 cm / 1°: what the reference's own e
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import sys
 from pathlib import Path
@@ -29,46 +28,14 @@ from bench_match2d import DATA, REAL_LOGS, SIM_LOGS, load_real
 from lidarslam.eval.bench2d import (
     MatchBenchConfig,
     MatchBenchResult,
-    PairRecord,
     relation_pairs,
     run_match_benchmark,
     simulated_log,
 )
+from lidarslam.eval.paired import median_gap, reference_limited_share, translation_errors
 from lidarslam.eval.relations import read_relations
 
 BASELINES = ("icp", "plicp", "csm")
-
-
-def errors_by_pair(result: MatchBenchResult, method: str) -> np.ndarray:
-    """Translation errors (m) of ``method`` in the benchmark's pair order (inf where it failed)."""
-    by_pair = {(r.ref_index, r.cur_index): r.trans_err_m for r in result.records if r.method == method}
-    return np.array([np.inf if by_pair[p] is None else by_pair[p] for p in result.pair_indices], dtype=float)
-
-
-def reference_limited(result: MatchBenchResult, methods: tuple[str, ...]) -> float:
-    """Share of pairs where every method fails the success test while all agree to 1 cm / 0.2°."""
-    by_pair: dict[tuple[int, int], list[PairRecord]] = {}
-    for r in result.records:
-        if r.method in methods:
-            by_pair.setdefault((r.ref_index, r.cur_index), []).append(r)
-    count = 0
-    for records in by_pair.values():
-        first = records[0].T_est
-        agree = all(
-            (d := first.inverse() @ r.T_est).translation_norm < 0.01 and abs(math.degrees(d.theta)) < 0.2
-            for r in records[1:]
-        )
-        count += agree and not any(r.success for r in records)
-    return count / len(by_pair)
-
-
-def paired_median_gap(a: np.ndarray, b: np.ndarray, resamples: int, seed: int = 0) -> tuple[float, float, float]:
-    """median(a) − median(b) and its 95 % percentile-bootstrap interval over pairs resampled together."""
-    rng = np.random.default_rng(seed)
-    idx = rng.integers(0, a.size, size=(resamples, a.size))
-    gaps = np.median(a[idx], axis=1) - np.median(b[idx], axis=1)
-    lo, hi = np.percentile(gaps, [2.5, 97.5])
-    return float(np.median(a) - np.median(b)), float(lo), float(hi)
 
 
 def main() -> None:
@@ -101,13 +68,12 @@ def main() -> None:
               "95 % interval (cm)", "pairs where features is closer", "pairs the reference's error fails")  # fmt: skip
     print("| " + " | ".join(header) + " |\n|---|" + "---:|" * (len(header) - 1))
     for label, result in runs:
-        feats = errors_by_pair(result, "features")
-        best = min(BASELINES, key=lambda m: float(np.median(errors_by_pair(result, m))))
-        base = errors_by_pair(result, best)
-        gap, lo, hi = paired_median_gap(feats, base, args.resamples)
-        cells = (label, f"{100 * np.median(feats):.2f}", f"{100 * np.median(base):.2f} ({best})", f"{100 * gap:+.2f}",
-                 f"[{100 * lo:+.2f}, {100 * hi:+.2f}]", f"{100 * np.mean(feats < base):.0f} %",
-                 f"{100 * reference_limited(result, methods):.1f} %")  # fmt: skip
+        best = min(BASELINES, key=lambda m: float(np.median(translation_errors(result, m))))
+        gap = median_gap(result, "features", best, resamples=args.resamples)
+        cells = (label, f"{100 * np.median(translation_errors(result, 'features')):.2f}",
+                 f"{100 * np.median(translation_errors(result, best)):.2f} ({best})", f"{100 * gap.gap_m:+.2f}",
+                 f"[{100 * gap.low_m:+.2f}, {100 * gap.high_m:+.2f}]", f"{100 * gap.a_closer:.0f} %",
+                 f"{100 * reference_limited_share(result, methods):.1f} %")  # fmt: skip
         print("| " + " | ".join(cells) + " |")
 
 
