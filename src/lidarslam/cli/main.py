@@ -11,7 +11,7 @@ from lidarslam.cli.app import app
 from lidarslam.errors import LidarSlamError
 
 # Each module adds its commands to the app on import.
-COMMAND_MODULES: tuple[str, ...] = ("match2d", "slam2d", "service", "map3d")
+COMMAND_MODULES: tuple[str, ...] = ("match2d", "slam2d", "service", "map3d", "evaluate")
 
 
 def load_commands() -> None:

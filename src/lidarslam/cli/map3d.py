@@ -1,4 +1,4 @@
-"""``lidarslam map3d CAPTURE --out DIR`` and ``lidarslam eval clouds A B``.
+"""``lidarslam map3d CAPTURE --out DIR`` (``eval clouds`` lives in :mod:`lidarslam.cli.evaluate`).
 
 A thin shell over :func:`lidarslam.depth3d.pipeline.run_capture`: read the capture, map it with a progress
 bar, write the run folder (trajectory.tum, map.ply, mesh.ply with --mesh, metrics.json, config.json).
@@ -13,7 +13,7 @@ from typing import Annotated, Any
 
 import typer
 
-from lidarslam.cli.app import app, eval_app
+from lidarslam.cli.app import app
 from lidarslam.cli.jsonout import json_safe
 from lidarslam.errors import WriterError
 
@@ -92,23 +92,3 @@ def map3d_command(
     if "ate_rmse_m" in metrics:
         line += f", ATE {100 * metrics['ate_rmse_m']:.1f} cm, end drift {100 * metrics['end_drift_m']:.1f} cm"
     typer.echo(f"{line} -> {out}")
-
-
-@eval_app.command("clouds")
-def eval_clouds_command(
-    source: Annotated[Path, typer.Argument(help="Aligned scan (PLY/PCD), compared against TARGET.")],
-    target: Annotated[Path, typer.Argument(help="Reference scan (PLY/PCD) in the same frame.")],
-    overlap_m: Annotated[float, typer.Option("--overlap", help="Overlap radius, metres.")] = 0.05,
-    as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
-) -> None:
-    """The seed's metrics between two aligned clouds: MSE (cm²), mean distance (cm), Hausdorff (m), and overlap."""
-    from lidarslam.eval.clouds import cloud_metrics
-    from lidarslam.io.pointcloud import read_points
-
-    m = cloud_metrics(read_points(source).points, read_points(target).points, overlap_radius_m=overlap_m)
-    if as_json:
-        typer.echo(json.dumps(json_safe(m.as_dict()), allow_nan=False))
-        return
-    typer.echo(f"MSE {m.mse_cm2:.2f} cm², mean {m.mean_cm:.2f} cm, Hausdorff {m.hausdorff_m:.3f} m; "
-               f"overlap {100 * m.overlap_fraction:.1f}%: MSE {m.overlap_mse_cm2:.2f} cm², "
-               f"mean {m.overlap_mean_cm:.2f} cm, RMSE {m.overlap_rmse_cm:.2f} cm")

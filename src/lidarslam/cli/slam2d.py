@@ -1,4 +1,4 @@
-"""``lidarslam slam2d LOG --out DIR``, ``lidarslam eval relations`` and ``lidarslam eval ate``.
+"""``lidarslam slam2d LOG --out DIR`` (the ``eval`` commands live in :mod:`lidarslam.cli.evaluate`).
 
 A thin shell over :class:`lidarslam.slam2d.Slam2D`: read the log, feed the scans with a progress bar,
 write the run folder (trajectory.tum, map.pgm/.yaml/.png, map.ply, graph.g2o, metrics.json, config.json).
@@ -14,7 +14,7 @@ from typing import Annotated, Any
 import numpy as np
 import typer
 
-from lidarslam.cli.app import app, eval_app
+from lidarslam.cli.app import app
 from lidarslam.cli.jsonout import json_safe
 from lidarslam.errors import ReaderError, SlamError
 from lidarslam.scan2d import LaserScan
@@ -121,60 +121,3 @@ def write_run(slam: Any, out: Path, *, read_s: float, run_s: float, plot: bool =
         plot_slam2d(out / "map_trajectory.png", grid, slam.poses(), slam.keyframe_poses(), slam.graph_edges())
     (out / "metrics.json").write_text(json.dumps(json_safe(metrics), indent=2, allow_nan=False) + "\n")
     return metrics
-
-
-@eval_app.command("relations")
-def eval_relations_command(
-    trajectory: Annotated[Path, typer.Argument(help="Estimated trajectory (TUM).")],
-    relations: Annotated[Path, typer.Argument(help="Relations file: t1 t2 x y z roll pitch yaw per line.")],
-    max_dt: Annotated[float, typer.Option("--max-dt", help="Stamp matching tolerance, seconds.")] = 0.01,
-    as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
-) -> None:
-    """The Kümmerle et al. (2009) relation metric of a trajectory."""
-    from lidarslam.eval.relations import read_relations, relation_errors
-    from lidarslam.io.tum import read_tum
-
-    result = relation_errors(read_tum(trajectory), read_relations(relations), max_dt_s=max_dt)
-    if as_json:
-        typer.echo(json.dumps(json_safe(result.summary()), allow_nan=False))
-        return
-    typer.echo(
-        f"translation {result.trans_mean_m:.4f} ± {result.trans_std_m:.4f} m, "
-        f"rotation {result.rot_mean_deg:.3f} ± {result.rot_std_deg:.3f} deg, "
-        f"squared {result.trans_sq_mean_m2:.5f} ± {result.trans_sq_std_m2:.5f} m², "
-        f"{result.rot_sq_mean_deg2:.3f} ± {result.rot_sq_std_deg2:.3f} deg²; "
-        f"{result.used} relations used, {result.missing} missing"
-    )
-
-
-@eval_app.command("ate")
-def eval_ate_command(
-    trajectory: Annotated[Path, typer.Argument(help="Estimated trajectory (TUM).")],
-    reference: Annotated[Path, typer.Argument(help="Reference trajectory (TUM).")],
-    alignment: Annotated[str, typer.Option("--align", help="se2 (planar), se3, sim3 or none.")] = "se2",
-    max_dt: Annotated[float, typer.Option("--max-dt", help="Stamp matching tolerance, seconds.")] = 0.02,
-    as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
-) -> None:
-    """Absolute trajectory error after alignment (SE(2) by default, for 2D runs)."""
-    from lidarslam.errors import EvalError
-    from lidarslam.eval.trajectory import ate
-    from lidarslam.io.tum import read_tum
-
-    if alignment not in ("se2", "se3", "sim3", "none"):
-        raise EvalError(f"--align must be se2, se3, sim3 or none, got {alignment!r}")
-    result = ate(read_tum(trajectory), read_tum(reference), alignment=alignment, max_dt_s=max_dt)  # type: ignore[arg-type]
-    summary = {
-        "rmse_m": result.rmse_m,
-        "mean_m": result.mean_m,
-        "median_m": result.median_m,
-        "max_m": result.max_m,
-        "pairs": result.pairs,
-        "alignment": result.alignment,
-    }
-    if as_json:
-        typer.echo(json.dumps(json_safe(summary), allow_nan=False))
-        return
-    typer.echo(
-        f"ATE ({result.alignment}) rmse {result.rmse_m:.4f} m, mean {result.mean_m:.4f} m, "
-        f"median {result.median_m:.4f} m, max {result.max_m:.4f} m over {result.pairs} poses"
-    )

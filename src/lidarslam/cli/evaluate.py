@@ -1,0 +1,94 @@
+"""``lidarslam eval relations|ate|clouds``: metrics of a run against a reference, as thin shells.
+
+Each command reads its files, calls one function of :mod:`lidarslam.eval` and prints one line (or ``--json``).
+Unreadable files, empty trajectories and stamps that match nothing are :class:`LidarSlamError` s, which
+:func:`lidarslam.cli.main.main` turns into one line on stderr and exit code 1.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from lidarslam.cli.app import eval_app
+from lidarslam.cli.jsonout import json_safe
+
+
+@eval_app.command("relations")
+def eval_relations_command(
+    trajectory: Annotated[Path, typer.Argument(help="Estimated trajectory (TUM).")],
+    relations: Annotated[Path, typer.Argument(help="Relations file: t1 t2 x y z roll pitch yaw per line.")],
+    max_dt: Annotated[float, typer.Option("--max-dt", help="Stamp matching tolerance, seconds.")] = 0.01,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
+) -> None:
+    """The Kümmerle et al. (2009) relation metric of a trajectory."""
+    from lidarslam.eval.relations import read_relations, relation_errors
+    from lidarslam.io.tum import read_tum
+
+    result = relation_errors(read_tum(trajectory), read_relations(relations), max_dt_s=max_dt)
+    if as_json:
+        typer.echo(json.dumps(json_safe(result.summary()), allow_nan=False))
+        return
+    typer.echo(
+        f"translation {result.trans_mean_m:.4f} ± {result.trans_std_m:.4f} m, "
+        f"rotation {result.rot_mean_deg:.3f} ± {result.rot_std_deg:.3f} deg, "
+        f"squared {result.trans_sq_mean_m2:.5f} ± {result.trans_sq_std_m2:.5f} m², "
+        f"{result.rot_sq_mean_deg2:.3f} ± {result.rot_sq_std_deg2:.3f} deg²; "
+        f"{result.used} relations used, {result.missing} missing"
+    )
+
+
+@eval_app.command("ate")
+def eval_ate_command(
+    trajectory: Annotated[Path, typer.Argument(help="Estimated trajectory (TUM).")],
+    reference: Annotated[Path, typer.Argument(help="Reference trajectory (TUM).")],
+    alignment: Annotated[str, typer.Option("--align", help="se2 (planar), se3, sim3 or none.")] = "se2",
+    max_dt: Annotated[float, typer.Option("--max-dt", help="Stamp matching tolerance, seconds.")] = 0.02,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
+) -> None:
+    """Absolute trajectory error after alignment (SE(2) by default, for 2D runs)."""
+    from lidarslam.errors import EvalError
+    from lidarslam.eval.trajectory import ate
+    from lidarslam.io.tum import read_tum
+
+    if alignment not in ("se2", "se3", "sim3", "none"):
+        raise EvalError(f"--align must be se2, se3, sim3 or none, got {alignment!r}")
+    result = ate(read_tum(trajectory), read_tum(reference), alignment=alignment, max_dt_s=max_dt)  # type: ignore[arg-type]
+    summary = {
+        "rmse_m": result.rmse_m,
+        "mean_m": result.mean_m,
+        "median_m": result.median_m,
+        "max_m": result.max_m,
+        "pairs": result.pairs,
+        "alignment": result.alignment,
+    }
+    if as_json:
+        typer.echo(json.dumps(json_safe(summary), allow_nan=False))
+        return
+    typer.echo(
+        f"ATE ({result.alignment}) rmse {result.rmse_m:.4f} m, mean {result.mean_m:.4f} m, "
+        f"median {result.median_m:.4f} m, max {result.max_m:.4f} m over {result.pairs} poses"
+    )
+
+
+@eval_app.command("clouds")
+def eval_clouds_command(
+    source: Annotated[Path, typer.Argument(help="Aligned scan (PLY/PCD), compared against TARGET.")],
+    target: Annotated[Path, typer.Argument(help="Reference scan (PLY/PCD) in the same frame.")],
+    overlap_m: Annotated[float, typer.Option("--overlap", help="Overlap radius, metres.")] = 0.05,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+) -> None:
+    """The seed's metrics between two aligned clouds: MSE (cm²), mean distance (cm), Hausdorff (m), and overlap."""
+    from lidarslam.eval.clouds import cloud_metrics
+    from lidarslam.io.pointcloud import read_points
+
+    m = cloud_metrics(read_points(source).points, read_points(target).points, overlap_radius_m=overlap_m)
+    if as_json:
+        typer.echo(json.dumps(json_safe(m.as_dict()), allow_nan=False))
+        return
+    typer.echo(f"MSE {m.mse_cm2:.2f} cm², mean {m.mean_cm:.2f} cm, Hausdorff {m.hausdorff_m:.3f} m; "
+               f"overlap {100 * m.overlap_fraction:.1f}%: MSE {m.overlap_mse_cm2:.2f} cm², "
+               f"mean {m.overlap_mean_cm:.2f} cm, RMSE {m.overlap_rmse_cm:.2f} cm")
