@@ -98,3 +98,20 @@ def test_frames_out_of_order_are_refused(frames: list[DepthFrame]) -> None:
     mapper.add_frame(frames[1])
     with pytest.raises(DepthError, match="does not follow"):
         mapper.add_frame(frames[0])
+
+
+def test_a_view_that_stays_lost_restarts_from_the_prediction_as_a_keyframe(frames: list[DepthFrame]) -> None:
+    mapper = Mapper3D(MapperConfig())
+    for f in frames[:10]:
+        mapper.add_frame(f)
+    rng = np.random.default_rng(4)
+    before = len(mapper.keyframes)
+    limit = mapper.config.tracking.restart_after_lost
+    for k in range(limit + 1):  # depth that matches nothing in the map: registration fails every time
+        f = frames[10 + k]
+        noise = rng.uniform(0.5, 3.0, f.depth.shape).astype(np.float32)
+        mapper.add_frame(DepthFrame(noise, f.K, f.stamp, f.index))
+    stats = mapper.stats()
+    assert stats.lost_frames == limit and stats.restarted_frames == 1
+    assert len(mapper.keyframes) == before + 1
+    assert np.all(np.isfinite(mapper.trajectory().poses))

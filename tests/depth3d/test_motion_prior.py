@@ -93,3 +93,22 @@ def test_inertial_step_integrates_a_known_acceleration_and_cancels_gravity_under
     assert same is not None
     np.testing.assert_allclose(same.displacement_m, step.displacement_m, atol=1e-12)
     assert inertial_step(imu, 0.5, 1.5, np.eye(3), v0, None, accel_sign=1.0, gravity_window_s=2.0) is None
+
+
+def test_sparse_frames_get_the_prior_inside_gicp_and_still_track_the_sweep() -> None:
+    import dataclasses
+
+    frames = synthetic_frames(20, noise_m=0.004, seed=3, rate_hz=10.0)  # 0.1 s apart: above prior_after_s
+    T0 = se3_inverse(frames[0].T_world_camera)
+    truth = Trajectory(np.array([f.stamp for f in frames]), np.stack([T0 @ f.T_world_camera for f in frames]))
+    runs = {}
+    for iterations in (0, 5):
+        cfg = MapperConfig()
+        cfg = dataclasses.replace(cfg, motion=dataclasses.replace(cfg.motion, prior_iterations=iterations))
+        mapper = Mapper3D(cfg, imu=exact_gyro(frames))
+        for f in frames:
+            mapper.add_frame(f)
+        assert mapper.stats().lost_frames == 0
+        runs[iterations] = mapper.trajectory()
+    assert ate(runs[5], truth).rmse_m < 0.01
+    assert not np.array_equal(runs[5].poses, runs[0].poses)  # the refinement ran

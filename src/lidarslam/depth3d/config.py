@@ -46,7 +46,8 @@ class MotionConfig:
     With ``use_accel`` the predicted translation is dead-reckoned from the accelerometer instead
     (:func:`lidarslam.depth3d.motion.inertial_step`; ``accel_sign`` -1 is CoreMotion's convention, i.e. iPhone
     captures: the reading is minus the specific force), its velocity corrected by ``velocity_gain`` of each
-    registration's position innovation."""
+    registration's position innovation. A frame more than ``prior_after_s`` after the last tracked one then gets
+    ``prior_iterations`` Gauss-Newton steps of GICP with the prior inside (:mod:`lidarslam.depth3d.prior_gicp`)."""
 
     velocity_window_s: float = 0.1
     damping: float = 1.0
@@ -58,17 +59,22 @@ class MotionConfig:
     accel_sign: float = -1.0
     gravity_window_s: float = 2.0
     velocity_gain: float = 0.2
+    prior_iterations: int = 5
+    prior_after_s: float = 0.05
 
 
 @dataclass(frozen=True)
 class TrackingConfig:
-    """When a registration is trusted; a failed one triggers re-localisation, then the prediction is kept."""
+    """When a registration is trusted; a failed one triggers re-localisation, then the prediction is kept.
+    After ``restart_after_lost`` lost frames in a row the next lost one is taken at its prediction and made a
+    keyframe, so that a view turned away from the local map (a fast turn) does not stay lost for good."""
 
-    min_fitness: float = 0.5
+    min_fitness: float = 0.3
     max_correction_m: float = 0.25
     max_correction_deg: float = 20.0
     relocalize_keyframes: int = 30
     relocalize_correspondence_m: float = 0.3
+    restart_after_lost: int = 3
 
 
 @dataclass(frozen=True)

@@ -35,6 +35,7 @@ class MapperStats:
     relocalized_frames: int
     loop_closures: int
     skipped: tuple[str, ...] = ()
+    restarted_frames: int = 0  # lost frames after which tracking went on from the prediction (a new keyframe)
 
 
 

@@ -35,6 +35,7 @@ from lidarslam.depth3d.motion import (
     se3_log,
 )
 from lidarslam.depth3d.pose_graph import Edge, optimize_pose_graph
+from lidarslam.depth3d.prior_gicp import gaussian_cloud, refine_with_prior
 from lidarslam.depth3d.registration import (
     Prepared,
     Registration,
@@ -75,6 +76,7 @@ class Mapper3D:
         self.T_anchor_frame: list[NDArray[np.float64]] = []
         self.lost: list[bool] = []
         self.relocalized = 0
+        self.restarts = 0  # frames taken at their prediction after restart_after_lost lost ones
         self.skipped: list[str] = []
         self.keyframes: list[Keyframe] = []
         self.edges: list[Edge] = []
@@ -98,6 +100,7 @@ class Mapper3D:
         # a checkpoint from before these fields: loops were verified at once, the map held every keyframe
         state.setdefault("loop_queue", [])
         state.setdefault("local_map_end", len(state["keyframes"]))
+        state.setdefault("restarts", 0)
         self.__dict__.update(state)
         self._native = _Native()
 
@@ -129,14 +132,21 @@ class Mapper3D:
                 self.relocalized += 1
             else:
                 lost = True
+        restart = lost and self._lost_run() >= self.config.tracking.restart_after_lost
+        if restart:  # the view has left the map (a fast turn): go on from the prediction as a new keyframe
+            lost = False
+            self.restarts += 1
         # the registration weighed against the motion prior (gyro rotation, inertial translation)
-        T = T_pred if lost else self._fuse_prior(result, T_pred, frame.stamp, gyro=gyro, accel=inertial is not None)
+        accel = inertial is not None
+        T = T_pred if lost or restart else self._fuse_prior(result, T_pred, frame.stamp, gyro=gyro, accel=accel)
+        if not lost and not relocalizing:  # the prior inside GICP, correspondences searched at the fused pose
+            T = self._refine_with_prior(source, T, T_pred, frame.stamp, gyro=gyro, accel=accel)
         if inertial is not None and not lost:
             self._update_inertial(inertial, T, T_pred, frame.stamp - self.stamps[self._last_tracked()])
         base = self._last_tracked()
         self._update_velocity(self._pose(base), T, frame.stamp - self.stamps[base], lost=lost)
         self._record(frame, T, lost=lost)
-        if not lost and self._is_keyframe(T):
+        if not lost and (restart or self._is_keyframe(T)):
             self._add_keyframe(frame, T)
             self._queue_loop_candidates()  # old keyframes near the new one, verified later, one a frame
         if not lost and not relocalizing:  # a frame's budget: tracking, then at most one loop candidate
@@ -180,6 +190,13 @@ class Mapper3D:
 
     def _pose(self, k: int) -> NDArray[np.float64]:
         return self.keyframes[self.anchors[k]].T_world_camera @ self.T_anchor_frame[k]
+
+    def _lost_run(self) -> int:
+        """How many of the latest frames were lost in a row."""
+        run = 0
+        while run < len(self.lost) and self.lost[-1 - run]:
+            run += 1
+        return run
 
     def _last_tracked(self) -> int:
         base = len(self.stamps) - 1
@@ -234,6 +251,31 @@ class Mapper3D:
         P = prior_information(dt, gyro=gyro, gyro_sigma_deg_per_s=c.gyro_sigma_deg_per_s,
                               translation_sigma_m_per_s2=c.accel_sigma_m_per_s2 if accel else 0.0)
         return orthonormalized(fuse_with_prior(result.T_target_source, result.hessian, T_pred, P))
+
+    def _refine_with_prior(self, source: Prepared, T: NDArray[np.float64], T_pred: NDArray[np.float64],
+                           stamp: float, *, gyro: bool, accel: bool) -> NDArray[np.float64]:
+        """``motion.prior_iterations`` Gauss-Newton steps of GICP against the local map with the motion prior
+        inside (:mod:`lidarslam.depth3d.prior_gicp`), from the fused pose; small_gicp GICP only (the other back
+        ends keep no covariances or give no Hessian)."""
+        c = self.config.motion
+        dt = stamp - self.stamps[self._last_tracked()]
+        reg = self._registration()
+        target = self._native.local_map
+        if (c.prior_iterations <= 0 or reg.name != "small-gicp" or target is None or dt > c.max_coast_s
+                or dt <= c.prior_after_s):
+            return T
+        P = prior_information(dt, gyro=gyro, gyro_sigma_deg_per_s=c.gyro_sigma_deg_per_s,
+                              translation_sigma_m_per_s2=c.accel_sigma_m_per_s2 if accel else 0.0)
+        if not np.any(P):
+            return T
+        cached = self._native.extra.get("gaussian_target")
+        if cached is None or cached[0] is not target:  # numpy copies of the map's covariances, once per map
+            cached = (target, gaussian_cloud(target.native[0], target.native[1]))
+            self._native.extra["gaussian_target"] = cached
+        refined = refine_with_prior(cached[1], gaussian_cloud(source.native[0]), T, T_pred, P,
+                                    max_correspondence_m=self.config.registration.max_correspondence_m,
+                                    iterations=c.prior_iterations)
+        return orthonormalized(refined) if is_rigid(orthonormalized(refined)) else T
 
     def _update_velocity(self, T_prev: NDArray[np.float64], T: NDArray[np.float64], dt: float, *, lost: bool) -> None:
         """Exponential average of the body velocity (6,) per second with time constant velocity_window_s;
@@ -411,7 +453,7 @@ class Mapper3D:
 
     def stats(self) -> MapperStats:
         return MapperStats(len(self.stamps), len(self.keyframes), int(sum(self.lost)), len(self.skipped),
-                           self.relocalized, self.loops, tuple(self.skipped))
+                           self.relocalized, self.loops, tuple(self.skipped), self.restarts)
 
     def map_points(self, *, filtered: bool = True) -> NDArray[np.float64]:
         """The global map (M, 3) metres: keyframe points at their optimised poses, averaged per voxel,

@@ -124,6 +124,7 @@ def evaluate_run(result: RunResult, capture: Capture) -> dict[str, Any]:
         "lost_frames": stats.lost_frames,
         "skipped_frames": stats.skipped_frames,
         "relocalized_frames": stats.relocalized_frames,
+        "restarted_frames": stats.restarted_frames,
         "keyframes": stats.keyframes,
         "loop_closures": stats.loop_closures,
         "mode": result.mapper.config.mode,
