@@ -1,6 +1,7 @@
-"""``lidarslam eval relations|ate|clouds``: metrics of a run against a reference, as thin shells.
+"""``lidarslam eval relations|ate|rpe|clouds``: metrics of a run against a reference, as thin shells.
 
-Each command reads its files, calls one function of :mod:`lidarslam.eval` and prints one line (or ``--json``).
+Each command reads its files, calls one function of :mod:`lidarslam.eval` and prints one line (or ``--json``);
+``--plot FILE`` draws the figure with :mod:`lidarslam.viz.eval_plots` (matplotlib is imported only then).
 Unreadable files, empty trajectories and stamps that match nothing are :class:`LidarSlamError` s, which
 :func:`lidarslam.cli.main.main` turns into one line on stderr and exit code 1.
 """
@@ -23,12 +24,19 @@ def eval_relations_command(
     relations: Annotated[Path, typer.Argument(help="Relations file: t1 t2 x y z roll pitch yaw per line.")],
     max_dt: Annotated[float, typer.Option("--max-dt", help="Stamp matching tolerance, seconds.")] = 0.01,
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
+    plot: Annotated[Path | None, typer.Option(
+        "--plot", help="Write a figure (PNG): errors over t1 and their histograms.")] = None,
 ) -> None:
     """The Kümmerle et al. (2009) relation metric of a trajectory."""
     from lidarslam.eval.relations import read_relations, relation_errors
     from lidarslam.io.tum import read_tum
 
-    result = relation_errors(read_tum(trajectory), read_relations(relations), max_dt_s=max_dt)
+    rel = read_relations(relations)
+    result = relation_errors(read_tum(trajectory), rel, max_dt_s=max_dt)
+    if plot is not None:
+        from lidarslam.viz.eval_plots import plot_relations
+
+        plot_relations(plot, rel, result)
     if as_json:
         typer.echo(json.dumps(json_safe(result.summary()), allow_nan=False))
         return
@@ -48,6 +56,8 @@ def eval_ate_command(
     alignment: Annotated[str, typer.Option("--align", help="se2 (planar), se3, sim3 or none.")] = "se2",
     max_dt: Annotated[float, typer.Option("--max-dt", help="Stamp matching tolerance, seconds.")] = 0.02,
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
+    plot: Annotated[Path | None, typer.Option(
+        "--plot", help="Write a figure (PNG): top view coloured by error, error over time.")] = None,
 ) -> None:
     """Absolute trajectory error after alignment (SE(2) by default, for 2D runs)."""
     from lidarslam.errors import EvalError
@@ -56,7 +66,12 @@ def eval_ate_command(
 
     if alignment not in ("se2", "se3", "sim3", "none"):
         raise EvalError(f"--align must be se2, se3, sim3 or none, got {alignment!r}")
-    result = ate(read_tum(trajectory), read_tum(reference), alignment=alignment, max_dt_s=max_dt)  # type: ignore[arg-type]
+    est, ref = read_tum(trajectory), read_tum(reference)
+    result = ate(est, ref, alignment=alignment, max_dt_s=max_dt)  # type: ignore[arg-type]
+    if plot is not None:
+        from lidarslam.viz.eval_plots import plot_ate
+
+        plot_ate(plot, est, ref, result, max_dt_s=max_dt)
     summary = {
         "rmse_m": result.rmse_m,
         "mean_m": result.mean_m,
@@ -71,6 +86,40 @@ def eval_ate_command(
     typer.echo(
         f"ATE ({result.alignment}) rmse {result.rmse_m:.4f} m, mean {result.mean_m:.4f} m, "
         f"median {result.median_m:.4f} m, max {result.max_m:.4f} m over {result.pairs} poses"
+    )
+
+
+@eval_app.command("rpe")
+def eval_rpe_command(
+    trajectory: Annotated[Path, typer.Argument(help="Estimated trajectory (TUM).")],
+    reference: Annotated[Path, typer.Argument(help="Reference trajectory (TUM).")],
+    delta: Annotated[float, typer.Option("--delta", help="Pose pair distance, in --unit.")] = 1,
+    unit: Annotated[str, typer.Option(
+        "--unit", help="frames, s (elapsed time) or m (path travelled by the estimate).")] = "frames",
+    all_pairs: Annotated[bool, typer.Option(
+        "--all-pairs", help="Every pose starts a pair (evo's --all_pairs), not only consecutive ones.")] = False,
+    max_dt: Annotated[float, typer.Option("--max-dt", help="Stamp matching tolerance, seconds.")] = 0.02,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
+) -> None:
+    """Relative pose error as evo_rpe computes it: translation (m) and rotation (deg) of pose pairs DELTA apart."""
+    from lidarslam.errors import EvalError
+    from lidarslam.eval.trajectory import rpe
+    from lidarslam.io.tum import read_tum
+
+    if unit not in ("frames", "s", "m"):
+        raise EvalError(f"--unit must be frames, s or m, got {unit!r}")
+    est, ref = read_tum(trajectory), read_tum(reference)
+    result = rpe(est, ref, delta=delta, unit=unit, all_pairs=all_pairs, max_dt_s=max_dt)  # type: ignore[arg-type]
+    if as_json:
+        typer.echo(json.dumps(json_safe(result.summary()), allow_nan=False))
+        return
+    step = f"{int(result.delta)} frames" if result.unit == "frames" else f"{result.delta:g} {result.unit}"
+    typer.echo(
+        f"RPE over {step} ({'all' if all_pairs else 'consecutive'} pairs, {result.pairs}): "
+        f"translation rmse {result.trans_rmse_m:.4f} m, mean {result.trans_mean_m:.4f}, "
+        f"median {result.trans_median_m:.4f}, max {result.trans_max_m:.4f}; "
+        f"rotation rmse {result.rot_rmse_deg:.3f} deg, mean {result.rot_mean_deg:.3f}, "
+        f"median {result.rot_median_deg:.3f}, max {result.rot_max_deg:.3f}"
     )
 
 

@@ -35,7 +35,8 @@ class Relations:
 
 @dataclass(frozen=True)
 class RelationsResult:
-    """The metric. Errors in metres and degrees; ``*_sq`` are the squared errors (m², deg²)."""
+    """The metric. Errors in metres and degrees; ``*_sq`` are the squared errors (m², deg²).
+    ``used_index``: (used,) index into the relations of each error in ``trans_errors_m`` / ``rot_errors_deg``."""
 
     trans_mean_m: float
     trans_std_m: float
@@ -49,6 +50,7 @@ class RelationsResult:
     missing: int
     trans_errors_m: FloatArray
     rot_errors_deg: FloatArray
+    used_index: NDArray[np.int64]
 
     def summary(self) -> dict[str, float | int]:
         return {
@@ -143,4 +145,5 @@ def relation_errors(trajectory: Trajectory, relations: Relations, *, max_dt_s: f
         missing=int(len(relations) - t.size),
         trans_errors_m=t,
         rot_errors_deg=r,
+        used_index=np.flatnonzero(ok).astype(np.int64),
     )
