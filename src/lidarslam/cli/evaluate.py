@@ -113,7 +113,8 @@ def eval_rpe_command(
     if as_json:
         typer.echo(json.dumps(json_safe(result.summary()), allow_nan=False))
         return
-    step = f"{int(result.delta)} frames" if result.unit == "frames" else f"{result.delta:g} {result.unit}"
+    frames = int(result.delta)
+    step = f"{frames} frame{'s' * (frames != 1)}" if result.unit == "frames" else f"{result.delta:g} {result.unit}"
     typer.echo(
         f"RPE over {step} ({'all' if all_pairs else 'consecutive'} pairs, {result.pairs}): "
         f"translation rmse {result.trans_rmse_m:.4f} m, mean {result.trans_mean_m:.4f}, "

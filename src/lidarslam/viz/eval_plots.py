@@ -88,11 +88,12 @@ def plot_ate(path: str | Path, est: Trajectory, ref: Trajectory, result: AteResu
     xy = aligned[:, [a, b]]
     if len(xy) > 1:
         segments = np.stack((xy[:-1], xy[1:]), axis=1)
-        lines = LineCollection(list(segments), cmap=ERROR_CMAP, norm=norm, linewidths=2.0, label="estimate (aligned)")
+        lines = LineCollection(list(segments), cmap=ERROR_CMAP, norm=norm, linewidths=2.0)
         lines.set_array(0.5 * (errors[:-1] + errors[1:]))
         top.add_collection(lines)
     points = top.scatter(xy[:, 0], xy[:, 1], c=errors, cmap=ERROR_CMAP, norm=norm, s=6, zorder=3)
     top.plot(xy[0, 0], xy[0, 1], "o", mfc="none", mec="k", ms=9, label="start")
+    top.plot([], [], "-", lw=2.0, color=points.cmap(0.6), label="estimate, aligned (colour: error)")
     fig.colorbar(points, ax=top, label="position error [m]", shrink=0.8)
     top.set_xlabel(f"{AXIS_NAMES[a]} [m]")
     top.set_ylabel(f"{AXIS_NAMES[b]} [m]")
