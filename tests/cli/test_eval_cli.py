@@ -80,6 +80,15 @@ def test_rpe_units_and_text(spatial: tuple[Path, Path], capsys: pytest.CaptureFi
     assert line.startswith("RPE over 3 frames (consecutive pairs, 10)") and "rotation rmse" in line
 
 
+def test_rpe_plot(spatial: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    est, ref = spatial
+    png = tmp_path / "rpe.png"
+    assert main(["eval", "rpe", str(est), str(ref), "--delta", "2", "--plot", str(png)]) == 0
+    assert capsys.readouterr().out.startswith("RPE over 2 frames (consecutive pairs, 15)")
+    with Image.open(png) as img:
+        assert img.format == "PNG" and img.size == (1440, 840)
+
+
 def test_ate_plot_and_unchanged_json(planar: tuple[Path, Path, np.ndarray, list[SE2]], tmp_path: Path,
                                      capsys: pytest.CaptureFixture[str]) -> None:
     est, ref, _, _ = planar

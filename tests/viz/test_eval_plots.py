@@ -8,10 +8,10 @@ from PIL import Image
 
 from lidarslam.errors import EvalError
 from lidarslam.eval.relations import Relations, relation_errors
-from lidarslam.eval.trajectory import ate
+from lidarslam.eval.trajectory import ate, rpe
 from lidarslam.geometry import SE2, matrix_from_quaternion
 from lidarslam.geometry.trajectory import Trajectory
-from lidarslam.viz.eval_plots import ate_aligned_positions, plot_ate, plot_relations, top_view_axes
+from lidarslam.viz.eval_plots import ate_aligned_positions, plot_ate, plot_relations, plot_rpe, top_view_axes
 
 
 def _wall_trajectory(n: int = 60) -> Trajectory:
@@ -72,3 +72,14 @@ def test_relation_figure_uses_the_t1_of_the_used_relations(tmp_path: Path) -> No
     plot_relations(tmp_path / "rel.png", rel, result)
     with Image.open(tmp_path / "rel.png") as img:
         assert img.size == (1440, 840)
+
+
+def test_rpe_figure_is_written_for_every_unit(tmp_path: Path) -> None:
+    ref = _wall_trajectory()
+    noisy = ref.poses.copy()
+    noisy[:, :3, 3] += np.random.default_rng(2).normal(0.0, 0.01, (len(ref), 3))
+    est = Trajectory(ref.stamps, noisy)
+    for unit, delta in (("frames", 1), ("s", 0.5), ("m", 1.0)):
+        plot_rpe(tmp_path / f"rpe_{unit}.png", est, rpe(est, ref, delta=delta, unit=unit))  # type: ignore[arg-type]
+        with Image.open(tmp_path / f"rpe_{unit}.png") as img:
+            assert img.size == (1440, 840)

@@ -100,6 +100,8 @@ def eval_rpe_command(
         "--all-pairs", help="Every pose starts a pair (evo's --all_pairs), not only consecutive ones.")] = False,
     max_dt: Annotated[float, typer.Option("--max-dt", help="Stamp matching tolerance, seconds.")] = 0.02,
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
+    plot: Annotated[Path | None, typer.Option(
+        "--plot", help="Write a figure (PNG): errors over time and their histograms.")] = None,
 ) -> None:
     """Relative pose error as evo_rpe computes it: translation (m) and rotation (deg) of pose pairs DELTA apart."""
     from lidarslam.errors import EvalError
@@ -110,6 +112,10 @@ def eval_rpe_command(
         raise EvalError(f"--unit must be frames, s or m, got {unit!r}")
     est, ref = read_tum(trajectory), read_tum(reference)
     result = rpe(est, ref, delta=delta, unit=unit, all_pairs=all_pairs, max_dt_s=max_dt)  # type: ignore[arg-type]
+    if plot is not None:
+        from lidarslam.viz.eval_plots import plot_rpe
+
+        plot_rpe(plot, est, result)
     if as_json:
         typer.echo(json.dumps(json_safe(result.summary()), allow_nan=False))
         return

@@ -2,10 +2,12 @@
 
 matplotlib's object API (``Figure``, Agg canvas), no pyplot state; written to PNG (or any suffix matplotlib
 knows). Never imported by the core: ``lidarslam eval ... --plot`` calls these after computing the metric.
+Relation and RPE figures share one layout: per error kind, the errors over time and their histogram.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -14,7 +16,7 @@ from numpy.typing import NDArray
 
 from lidarslam.errors import EvalError, WriterError
 from lidarslam.eval.relations import Relations, RelationsResult
-from lidarslam.eval.trajectory import AteResult, associate
+from lidarslam.eval.trajectory import AteResult, RpeResult, associate
 from lidarslam.geometry.trajectory import Trajectory
 
 AXIS_NAMES = ("x", "y", "z")
@@ -122,28 +124,77 @@ def plot_relations(path: str | Path, relations: Relations, result: RelationsResu
     t1 = relations.t1[result.used_index]
     if t1.size != result.trans_errors_m.size:
         raise EvalError(f"{t1.size} used relations but {result.trans_errors_m.size} errors: mismatched result")
-    t = t1 - t1.min()
-    fig = _figure(12.0, 7.0)
-    axes = fig.subplots(2, 2, width_ratios=(2.4, 1.0))
     rows = (
-        ("translational error", "m", result.trans_errors_m, result.trans_mean_m, result.trans_std_m, "tab:blue", 4),
-        ("rotational error", "deg", result.rot_errors_deg, result.rot_mean_deg, result.rot_std_deg, "tab:red", 3),
+        ErrorRow("translational error", "m", result.trans_errors_m, f"{result.trans_mean_m:.4f} ± "
+                 f"{result.trans_std_m:.4f} m", result.trans_mean_m, result.trans_std_m, "tab:blue"),
+        ErrorRow("rotational error", "deg", result.rot_errors_deg, f"{result.rot_mean_deg:.3f} ± "
+                 f"{result.rot_std_deg:.3f} deg", result.rot_mean_deg, result.rot_std_deg, "tab:red"),
     )
-    for (name, unit, err, mean, std, colour, digits), (over_time, hist) in zip(rows, axes, strict=True):
-        order = np.argsort(t, kind="stable")
-        over_time.plot(t[order], err[order], ".", color=colour, ms=3, alpha=0.7)
-        over_time.axhline(mean, color="k", ls="--", lw=0.8, label=f"mean {mean:.{digits}f} {unit}")
-        over_time.axhspan(max(mean - std, 0.0), mean + std, color=colour, alpha=0.12, label="± std")
-        over_time.set_title(f"{name}: {mean:.{digits}f} ± {std:.{digits}f} {unit}")
-        over_time.set_xlabel(f"t1 since {t1.min():.3f} s [s]")
-        over_time.set_ylabel(f"{name} [{unit}]")
+    title = f"Relation errors (Kümmerle et al. 2009): {result.used} relations used, {result.missing} missing"
+    _error_figure(path, t1, "t1", rows, title, count_label="relations")
+
+
+def plot_rpe(path: str | Path, est: Trajectory, result: RpeResult) -> None:
+    """Translational (m) and rotational (deg) RPE of each pair over the stamp of its second pose (as evo
+    draws it) and their histograms; RMSE / mean / median / max in the titles."""
+    stamps = est.stamps[result.est_pair_index[:, 1]]
+    rows = (
+        ErrorRow("translational RPE", "m", result.trans_errors_m,
+                 f"RMSE {result.trans_rmse_m:.4f}, mean {result.trans_mean_m:.4f}, median "
+                 f"{result.trans_median_m:.4f}, max {result.trans_max_m:.4f} m",
+                 result.trans_mean_m, result.trans_std_m, "tab:blue"),
+        ErrorRow("rotational RPE", "deg", result.rot_errors_deg,
+                 f"RMSE {result.rot_rmse_deg:.3f}, mean {result.rot_mean_deg:.3f}, median "
+                 f"{result.rot_median_deg:.3f}, max {result.rot_max_deg:.3f} deg",
+                 result.rot_mean_deg, result.rot_std_deg, "tab:red"),
+    )
+    frames = int(result.delta)
+    delta = f"{frames} frame{'s' * (frames != 1)}" if result.unit == "frames" else f"{result.delta:g} {result.unit}"
+    pairing = "all pairs" if result.all_pairs else "consecutive pairs"
+    _error_figure(path, stamps, "stamp", rows, f"RPE for delta {delta}, {pairing}: {result.pairs} pairs",
+                  count_label="pose pairs")
+
+
+@dataclass(frozen=True)
+class ErrorRow:
+    """One row of an error figure: (K,) errors in ``unit``, a statistics text, mean ± std for the band."""
+
+    name: str
+    unit: str
+    errors: NDArray[np.float64]
+    stats: str
+    mean: float
+    std: float
+    colour: str
+
+    @property
+    def digits(self) -> int:
+        """Decimals of the histogram's mean ± std: 0.1 mm and 0.001 deg."""
+        return 4 if self.unit == "m" else 3
+
+
+def _error_figure(path: str | Path, stamps: NDArray[np.float64], stamp_name: str, rows: tuple[ErrorRow, ...],
+                  title: str, *, count_label: str) -> None:
+    """Each row: the errors over ``stamps`` (K,) s with the mean and a ± std band, and their histogram."""
+    fig = _figure(12.0, 3.5 * len(rows))
+    axes = fig.subplots(len(rows), 2, width_ratios=(2.4, 1.0), squeeze=False)
+    t0 = float(stamps.min())
+    order = np.argsort(stamps, kind="stable")
+    for row, (over_time, hist) in zip(rows, axes, strict=True):
+        over_time.plot(stamps[order] - t0, row.errors[order], ".", color=row.colour, ms=3, alpha=0.7)
+        over_time.axhline(row.mean, color="k", ls="--", lw=0.8, label="mean")
+        over_time.axhspan(max(row.mean - row.std, 0.0), row.mean + row.std, color=row.colour, alpha=0.12,
+                          label="± std")
+        over_time.set_title(f"{row.name}: {row.stats}")
+        over_time.set_xlabel(f"{stamp_name} since {t0:.3f} s [s]")
+        over_time.set_ylabel(f"{row.name} [{row.unit}]")
         over_time.set_ylim(bottom=0.0)
         over_time.grid(alpha=0.3)
         over_time.legend(loc="upper right", fontsize=8)
-        hist.hist(err, bins=min(50, max(5, err.size // 10)), color=colour, alpha=0.8)
-        hist.axvline(mean, color="k", ls="--", lw=0.8)
-        hist.set_title(f"histogram: {mean:.{digits}f} ± {std:.{digits}f} {unit}")
-        hist.set_xlabel(f"{name} [{unit}]")
-        hist.set_ylabel("relations")
-    fig.suptitle(f"Relation errors (Kümmerle et al. 2009): {result.used} relations used, {result.missing} missing")
+        hist.hist(row.errors, bins=min(50, max(5, row.errors.size // 10)), color=row.colour, alpha=0.8)
+        hist.axvline(row.mean, color="k", ls="--", lw=0.8)
+        hist.set_title(f"histogram: {row.mean:.{row.digits}f} ± {row.std:.{row.digits}f} {row.unit}")
+        hist.set_xlabel(f"{row.name} [{row.unit}]")
+        hist.set_ylabel(count_label)
+    fig.suptitle(title)
     _save(fig, path)
