@@ -127,6 +127,32 @@ def bench_capture(label: str, capture: Capture, methods: list[str]) -> list[dict
     return rows
 
 
+def phase_capture(capture: Capture, rate_hz: float, phase: int) -> Capture:
+    """Every k-th frame from frame ``phase`` on (k as in Capture.subsampled): the same rate, other frames."""
+    frames = capture.frames
+    own = (len(frames) - 1) / max(frames[len(frames) - 1].stamp - frames[0].stamp, 1e-9)
+    step = max(1, round(own / rate_hz))
+    picked = list(range(phase % step, len(frames), step))
+    ref = capture.reference
+    return Capture(capture.name, LazyFrames(len(picked), lambda i: frames[picked[i]]),
+                   type(ref)(ref.stamps[picked], ref.poses[picked]), capture.imu, capture.format, capture.notes)
+
+
+def bench_phases(capture: Capture, rate_hz: float, phases: int) -> list[dict[str, Any]]:
+    """``ours`` on each subsampling phase of a capture: how much one 10 Hz figure depends on which frames."""
+    rows = []
+    for phase in range(phases):
+        print(f"  phase {phase}/{phases} @{rate_hz:g} Hz ...", file=sys.stderr, flush=True)
+        cap = preload(phase_capture(capture, rate_hz, phase))
+        result = run_capture(cap, MapperConfig(), max_samples=1)
+        st = result.mapper.stats()
+        row = score(f"ours phase {phase}", cap, result.mapper.trajectory(), result.processing_s, result.cpu_s,
+                    st.lost_frames, None)
+        row.update({"phase": phase, "restarted": st.restarted_frames, "relocalized": st.relocalized_frames})
+        rows.append(row)
+    return rows
+
+
 def fmt(value: Any, digits: int = 1) -> str:
     return f"{value:.{digits}f}" if isinstance(value, int | float) and np.isfinite(value) else "—"
 
@@ -184,6 +210,14 @@ def render(report: dict[str, Any]) -> str:
             lines.append(f"- {label}: ATE {fmt(r['ate_rmse_cm'])} cm, end drift {fmt(r['end_drift_cm'])} cm, "
                          f"{fmt(fps, 0)} frames/s wall ({fmt(cpu_fps, 0)} by CPU time), {r['lost_frames']} lost"
                          + worst)
+    for label, rows in report.get("phases", {}).items():
+        ates = [r["ate_rmse_cm"] for r in rows if "ate_rmse_cm" in r]
+        if ates:
+            lines.append(f"- {label}, `ours` on each of the {len(rows)} subsampling phases (every 6th frame from frame"
+                         f" 0, 1, ...): ATE median {fmt(float(np.median(ates)))} cm, best {fmt(min(ates))}, worst "
+                         f"{fmt(max(ates))} ({', '.join(fmt(a) for a in ates)}); lost frames "
+                         f"{', '.join(str(r['lost_frames']) for r in rows)}; CPU ms/frame median "
+                         f"{fmt(float(np.median([r['cpu_ms_per_frame'] for r in rows])), 0)}")
     lines += ["", *NOTES, ""]
     return "\n".join(lines) + "\n"
 
@@ -236,6 +270,8 @@ def main() -> int:
     ap.add_argument("--write-docs", action="store_true", help="replace the section in docs/BENCHMARKS.md")
     ap.add_argument("--from-json", type=Path, help="render an earlier run's JSON instead of running")
     ap.add_argument("--methods", help="comma-separated subset of the methods, e.g. 'ours' (a quick re-measure)")
+    ap.add_argument("--phases", type=int, default=6,
+                    help="also run ours on stray-office-a @10 Hz at this many subsampling phases (0: none)")
     args = ap.parse_args()
     if not DATA.exists():
         print(f"no data at {DATA}", file=sys.stderr)
@@ -268,6 +304,9 @@ def main() -> int:
     for label, cap, methods in plan:
         report["captures"][label] = bench_capture(label, preload(cap), methods)
         args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(report, indent=2) + "\n")
+    if args.phases > 0:
+        report["phases"] = {"stray-office-a @10 Hz": bench_phases(stray, 10.0, args.phases)}
         args.out.write_text(json.dumps(report, indent=2) + "\n")
     if args.write_docs:
         write_docs(render(report), Path(__file__).resolve().parents[1] / "docs" / "BENCHMARKS.md")

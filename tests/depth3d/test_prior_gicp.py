@@ -6,7 +6,7 @@ import numpy as np
 import small_gicp
 
 from lidarslam.depth3d.motion import se3_exp, se3_log
-from lidarslam.depth3d.prior_gicp import GaussianCloud, gaussian_cloud, refine_with_prior
+from lidarslam.depth3d.prior_gicp import GaussianTarget, gaussian_target, refine_with_prior
 from lidarslam.geometry.se3 import se3_inverse, transform_points_3d
 
 
@@ -24,11 +24,10 @@ def _corner() -> np.ndarray:
                       np.c_[z - 0.6, g[:, 0], g[:, 1] + 2.0]])
 
 
-def _clouds(scene: np.ndarray, T_target_source: np.ndarray) -> tuple[GaussianCloud, GaussianCloud]:
-    source_pts = transform_points_3d(se3_inverse(T_target_source), scene)
+def _clouds(scene: np.ndarray, T_target_source: np.ndarray) -> tuple[GaussianTarget, np.ndarray]:
     t_cloud, t_tree = small_gicp.preprocess_points(scene, downsampling_resolution=0.03, num_neighbors=10)
-    s_cloud, _ = small_gicp.preprocess_points(source_pts, downsampling_resolution=0.03, num_neighbors=10)
-    return gaussian_cloud(t_cloud, t_tree), gaussian_cloud(s_cloud)
+    source = transform_points_3d(se3_inverse(T_target_source), scene[::3])
+    return gaussian_target(t_cloud, t_tree), source
 
 
 def test_without_prior_the_true_pose_is_recovered_from_a_perturbed_start() -> None:

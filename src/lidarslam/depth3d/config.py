@@ -59,7 +59,7 @@ class MotionConfig:
     accel_sign: float = -1.0
     gravity_window_s: float = 2.0
     velocity_gain: float = 0.2
-    prior_iterations: int = 5
+    prior_iterations: int = 3
     prior_after_s: float = 0.05
 
 

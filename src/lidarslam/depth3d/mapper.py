@@ -35,7 +35,7 @@ from lidarslam.depth3d.motion import (
     se3_log,
 )
 from lidarslam.depth3d.pose_graph import Edge, optimize_pose_graph
-from lidarslam.depth3d.prior_gicp import gaussian_cloud, refine_with_prior
+from lidarslam.depth3d.prior_gicp import gaussian_target, refine_with_prior
 from lidarslam.depth3d.registration import (
     Prepared,
     Registration,
@@ -270,9 +270,9 @@ class Mapper3D:
             return T
         cached = self._native.extra.get("gaussian_target")
         if cached is None or cached[0] is not target:  # numpy copies of the map's covariances, once per map
-            cached = (target, gaussian_cloud(target.native[0], target.native[1]))
+            cached = (target, gaussian_target(target.native[0], target.native[1]))
             self._native.extra["gaussian_target"] = cached
-        refined = refine_with_prior(cached[1], gaussian_cloud(source.native[0]), T, T_pred, P,
+        refined = refine_with_prior(cached[1], source.points, T, T_pred, P,
                                     max_correspondence_m=self.config.registration.max_correspondence_m,
                                     iterations=c.prior_iterations)
         return orthonormalized(refined) if is_rigid(orthonormalized(refined)) else T

@@ -7,11 +7,14 @@ the rotation a degree or two off (the camera centre then moves with the lever ar
 no longer hold at the fused pose. Here the correspondences are searched again at the current estimate and
 each step minimises the GICP cost plus the prior's::
 
-    sum_i e_i^T (C_t,i + R C_s,i R^T)^-1 e_i  +  (d - d_p)^T P (d - d_p),   e_i = t_i - T s_i
+    sum_i e_i^T (2 C_t,i)^-1 e_i  +  (d - d_p)^T P (d - d_p),   e_i = t_i - T s_i
 
 in small_gicp's right perturbation ``T @ exp(d)`` (rotation, translation) and with its plane-regularised
 covariances, so ``P`` (:func:`lidarslam.depth3d.motion.prior_information`) has the meaning it has in the
-fusion. Numpy and small_gicp's KD-tree only; deterministic.
+fusion. GICP's ``C_t + R C_s R^T`` is taken as ``2 C_t`` (the source's surface is the target's once aligned):
+the per-point information is then computed once per map, not per frame and iteration (copying a source's
+covariances out of small_gicp and inverting 3x3 blocks cost more than the steps). Numpy and small_gicp's
+KD-tree only; deterministic.
 """
 
 from __future__ import annotations
@@ -26,20 +29,20 @@ from lidarslam.depth3d.motion import se3_exp, se3_log
 
 
 @dataclass(frozen=True, eq=False)
-class GaussianCloud:
-    """Points (N, 3) metres and their covariances (N, 3, 3) m² as numpy arrays, plus an optional KD-tree with
-    ``batch_nearest_neighbor_search`` (small_gicp's) for a target."""
+class GaussianTarget:
+    """A target's points (N, 3) metres, the information of each point (N, 3, 3) 1/m² (``(2 C)^-1`` of its
+    covariance ``C``) and its KD-tree (small_gicp's, with ``batch_nearest_neighbor_search``)."""
 
     points: NDArray[np.float64]
-    covs: NDArray[np.float64]
-    tree: Any = None
+    infos: NDArray[np.float64]
+    tree: Any
 
 
-def gaussian_cloud(native_cloud: Any, tree: Any = None) -> GaussianCloud:
-    """Copy a small_gicp PointCloud's points and covariances out once (a target serves many frames)."""
+def gaussian_target(native_cloud: Any, tree: Any) -> GaussianTarget:
+    """Points and per-point information of a small_gicp PointCloud with covariances, copied out once."""
     pts = np.ascontiguousarray(np.asarray(native_cloud.points())[:, :3], dtype=np.float64)
-    covs = np.ascontiguousarray(np.asarray(native_cloud.covs())[:, :3, :3], dtype=np.float64)
-    return GaussianCloud(pts, covs, tree)
+    covs = np.asarray(native_cloud.covs(), dtype=np.float64)[:, :3, :3]
+    return GaussianTarget(pts, np.asarray(np.linalg.inv(2.0 * covs), dtype=np.float64), tree)
 
 
 def _skew(v: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -51,16 +54,16 @@ def _skew(v: NDArray[np.float64]) -> NDArray[np.float64]:
     return out
 
 
-def refine_with_prior(target: GaussianCloud, source: GaussianCloud, T_init: NDArray[np.float64],
+def refine_with_prior(target: GaussianTarget, source: NDArray[np.float64], T_init: NDArray[np.float64],
                       T_prior: NDArray[np.float64], P: NDArray[np.float64], *, max_correspondence_m: float,
                       iterations: int, epsilon: float = 1e-4) -> NDArray[np.float64]:
-    """T_target_source (4, 4) after at most ``iterations`` Gauss-Newton steps of GICP plus the prior
-    ``N(T_prior, P^-1)`` (P (6, 6), rotation then translation), from ``T_init``; stops once a step is below
-    ``epsilon`` (rad and m). Fewer than 6 correspondences leave the pose where it is."""
+    """T_target_source (4, 4) after at most ``iterations`` Gauss-Newton steps of the GICP cost of the source
+    points (M, 3) plus the prior ``N(T_prior, P^-1)`` (P (6, 6), rotation then translation), from ``T_init``;
+    stops once a step is below ``epsilon`` (rad and m). Fewer than 6 correspondences leave the pose as it is."""
     T = np.array(T_init, dtype=np.float64)
     for _ in range(iterations):
         R, t = T[:3, :3], T[:3, 3]
-        moved = source.points @ R.T + t
+        moved = source @ R.T + t
         idx, d2 = target.tree.batch_nearest_neighbor_search(moved)
         idx, d2 = np.asarray(idx), np.asarray(d2)
         ok = (idx >= 0) & (d2 < max_correspondence_m**2)
@@ -68,9 +71,9 @@ def refine_with_prior(target: GaussianCloud, source: GaussianCloud, T_init: NDAr
             break
         i = idx[ok]
         e = target.points[i] - moved[ok]
-        info = np.linalg.inv(target.covs[i] + R @ source.covs[ok] @ R.T)
+        info = target.infos[i]
         J = np.empty((len(i), 3, 6))
-        J[:, :, :3] = R @ _skew(source.points[ok])
+        J[:, :, :3] = R @ _skew(source[ok])
         J[:, :, 3:] = -R
         JtM = np.matmul(J.transpose(0, 2, 1), info)  # (n, 6, 3)
         H = np.tensordot(JtM, J, axes=([0, 2], [0, 1]))
