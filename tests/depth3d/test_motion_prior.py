@@ -112,3 +112,20 @@ def test_sparse_frames_get_the_prior_inside_gicp_and_still_track_the_sweep() -> 
         runs[iterations] = mapper.trajectory()
     assert ate(runs[5], truth).rmse_m < 0.01
     assert not np.array_equal(runs[5].poses, runs[0].poses)  # the refinement ran
+
+
+def test_sparse_frames_with_the_refinement_resume_bitwise_from_a_pickle() -> None:
+    import pickle
+
+    frames = synthetic_frames(16, noise_m=0.004, seed=5, rate_hz=10.0)
+    imu = exact_gyro(frames)
+    straight = Mapper3D(MapperConfig(), imu=imu)
+    for f in frames:
+        straight.add_frame(f)
+    half = Mapper3D(MapperConfig(), imu=imu)
+    for f in frames[:8]:
+        half.add_frame(f)
+    copy = pickle.loads(pickle.dumps(half))
+    for f in frames[8:]:
+        copy.add_frame(f)
+    np.testing.assert_array_equal(copy.trajectory().poses, straight.trajectory().poses)
