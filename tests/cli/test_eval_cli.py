@@ -70,8 +70,8 @@ def test_rpe_units_and_text(spatial: tuple[Path, Path], capsys: pytest.CaptureFi
     est, ref = spatial
     assert main(["eval", "rpe", str(est), str(ref), "--delta", "2.0", "--unit", "s", "--json"]) == 0
     by_time = json.loads(capsys.readouterr().out)
-    # 31 poses 0.25 s apart: 2 s is reached at poses 8, 16 and 24.
-    assert by_time["unit"] == "s" and by_time["delta"] == 2.0 and by_time["pairs"] == 2
+    # 31 poses 0.25 s apart: pairs (0, 8), (8, 16), (16, 24).
+    assert by_time["unit"] == "s" and by_time["delta"] == 2.0 and by_time["pairs"] == 3
     assert main(["eval", "rpe", str(est), str(ref), "--delta", "1", "--unit", "m", "--all-pairs", "--json"]) == 0
     by_path = json.loads(capsys.readouterr().out)
     assert by_path["all_pairs"] is True and by_path["pairs"] == 29  # pose i with pose i + 2

@@ -101,13 +101,12 @@ def test_matches_the_textbook_loop_on_a_random_trajectory() -> None:
 
 def test_metre_delta_accumulates_the_estimated_path_like_evo() -> None:
     ref = _chain([_T((0.5, 0.0, 0.0))] * 20)
-    # The path reaches 1 m at pose 2, so (as in evo) the first pair starts there.
     pairs = rpe_pairs(ref.poses, ref.stamps, delta=1.0, unit="m")
-    assert pairs.tolist() == [[k, k + 2] for k in range(2, 19, 2)]
+    assert pairs.tolist() == [[k, k + 2] for k in range(0, 19, 2)]
     every = rpe_pairs(ref.poses, ref.stamps, delta=1.0, unit="m", all_pairs=True)
     assert every.tolist() == [[k, k + 2] for k in range(19)]
     r = rpe(ref, ref, delta=1.0, unit="m")
-    assert r.pairs == 9 and r.summary()["unit"] == "m"
+    assert r.pairs == 10 and r.summary()["unit"] == "m"
 
 
 def test_metre_delta_all_pairs_takes_the_first_pose_of_a_standstill() -> None:
@@ -120,7 +119,7 @@ def test_metre_delta_all_pairs_takes_the_first_pose_of_a_standstill() -> None:
 def test_second_delta_uses_the_stamps() -> None:
     stamps = np.array([0.0, 0.25, 0.5, 1.0, 1.25, 1.5, 2.0, 2.5])
     ref = _chain([_T((1.0, 0.0, 0.0))] * 7, stamps=stamps)
-    assert rpe_pairs(ref.poses, ref.stamps, delta=0.5, unit="s").tolist() == [[2, 3], [3, 5], [5, 6], [6, 7]]
+    assert rpe_pairs(ref.poses, ref.stamps, delta=0.5, unit="s").tolist() == [[0, 2], [2, 3], [3, 5], [5, 6], [6, 7]]
     every = rpe_pairs(ref.poses, ref.stamps, delta=0.5, unit="s", all_pairs=True)
     # Poses 1 and 4 have no pose 0.5 s later within the 10 % tolerance (the nearest are 0.25 s off): dropped.
     assert every.tolist() == [[0, 2], [2, 3], [3, 5], [5, 6], [6, 7]]

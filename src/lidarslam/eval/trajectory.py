@@ -214,13 +214,13 @@ def rpe_pairs(
     all_pairs: bool = False,
     rel_tol: float = 0.1,
 ) -> NDArray[np.int64]:
-    """(P, 2) index pairs into ``poses`` (N, 4, 4) / ``stamps`` (N,) seconds, chosen as evo chooses them.
+    """(P, 2) index pairs into ``poses`` (N, 4, 4) / ``stamps`` (N,) seconds, chosen as evo (1.38) chooses them.
 
     frames: consecutive pairs ``(0, d), (d, 2d), ...``, or with ``all_pairs`` every ``(i, i + d)``.
-    m / s: the travelled path (m) or the elapsed time (s) is accumulated from the first pose, and every
-    pose where it reaches ``delta`` starts a new segment (so, as in evo, the first pair starts where the
-    amount first reaches ``delta``); with ``all_pairs`` each pose ``i`` is paired with the pose whose
-    amount from ``i`` is nearest ``delta``, kept within ``rel_tol * delta``.
+    m / s: from the first pose on, the travelled path (m) or the elapsed time (s) is accumulated step by
+    step and every pose where it reaches ``delta`` ends a segment and starts the next; with ``all_pairs``
+    each pose ``i`` is paired with the pose whose amount from ``i`` is nearest ``delta``, kept within
+    ``rel_tol * delta``. (evo has no time unit; seconds follow its path rule on the stamps.)
     """
     n = len(poses)
     if unit not in ("frames", "s", "m"):
@@ -245,10 +245,11 @@ def rpe_pairs(
 
 
 def _pairs_consecutive(steps: NDArray[np.float64], delta: float) -> NDArray[np.int64]:
-    """Segment ends where the amount accumulated (step by step, as evo sums it) reaches ``delta``."""
-    ids: list[int] = []
+    """Pose 0 and every pose where the amount accumulated since the last one (summed step by step, as
+    evo sums it) reaches ``delta``; ``steps`` (N - 1,) between consecutive poses."""
+    ids: list[int] = [0]
     current = 0.0
-    for i, step in enumerate(np.concatenate(([0.0], steps))):
+    for i, step in enumerate(steps, start=1):
         current += float(step)
         if current >= delta:
             ids.append(i)
