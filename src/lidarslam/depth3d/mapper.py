@@ -35,7 +35,7 @@ from lidarslam.depth3d.motion import (
     se3_log,
 )
 from lidarslam.depth3d.pose_graph import Edge, optimize_pose_graph
-from lidarslam.depth3d.prior_gicp import gaussian_target, refine_with_prior
+from lidarslam.depth3d.prior_gicp import gaussian_source, refine_with_prior, target_points
 from lidarslam.depth3d.registration import (
     Prepared,
     Registration,
@@ -268,11 +268,11 @@ class Mapper3D:
                               translation_sigma_m_per_s2=c.accel_sigma_m_per_s2 if accel else 0.0)
         if not np.any(P):
             return T
-        cached = self._native.extra.get("gaussian_target")
-        if cached is None or cached[0] is not target:  # numpy copies of the map's covariances, once per map
-            cached = (target, gaussian_target(target.native[0], target.native[1]))
-            self._native.extra["gaussian_target"] = cached
-        refined = refine_with_prior(cached[1], source.points, T, T_pred, P,
+        cached = self._native.extra.get("target_points")
+        if cached is None or cached[0] is not target:  # a numpy copy of the map's points, once per map
+            cached = (target, target_points(target.native[0]))
+            self._native.extra["target_points"] = cached
+        refined = refine_with_prior(cached[1], target.native[1], gaussian_source(source.native[0]), T, T_pred, P,
                                     max_correspondence_m=self.config.registration.max_correspondence_m,
                                     iterations=c.prior_iterations)
         return orthonormalized(refined) if is_rigid(orthonormalized(refined)) else T

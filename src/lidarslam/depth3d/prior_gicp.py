@@ -11,10 +11,12 @@ each step minimises the GICP cost plus the prior's::
 
 in small_gicp's right perturbation ``T @ exp(d)`` (rotation, translation) and with its plane-regularised
 covariances, so ``P`` (:func:`lidarslam.depth3d.motion.prior_information`) has the meaning it has in the
-fusion. GICP's ``C_t + R C_s R^T`` is taken as ``2 C_t`` (the source's surface is the target's once aligned):
-the per-point information is then computed once per map, not per frame and iteration (copying a source's
-covariances out of small_gicp and inverting 3x3 blocks cost more than the steps). Numpy and small_gicp's
-KD-tree only; deterministic.
+fusion. GICP's ``C_t + R C_s R^T`` is taken as ``2 R C_s R^T`` (the target's surface is the source's once
+aligned): the source is the small cloud (hundreds to a few thousand points, against a local map of tens of
+thousands), its information is computed once per frame, and in the source's frame ``R^T J = [[s]x, -I]``
+does not depend on the pose. (The target's covariances instead cost 20 ms to copy out of small_gicp at
+every local map; the full ``C_t + R C_s R^T`` needs both and a 3x3 inverse per point and step.) Numpy and
+small_gicp's KD-tree only; deterministic.
 """
 
 from __future__ import annotations
@@ -29,20 +31,24 @@ from lidarslam.depth3d.motion import se3_exp, se3_log
 
 
 @dataclass(frozen=True, eq=False)
-class GaussianTarget:
-    """A target's points (N, 3) metres, the information of each point (N, 3, 3) 1/m² (``(2 C)^-1`` of its
-    covariance ``C``) and its KD-tree (small_gicp's, with ``batch_nearest_neighbor_search``)."""
+class GaussianSource:
+    """A source's points (M, 3) metres and the information of each point (M, 3, 3) 1/m², ``(2 C)^-1`` of its
+    covariance ``C``, both in the source's frame."""
 
     points: NDArray[np.float64]
     infos: NDArray[np.float64]
-    tree: Any
 
 
-def gaussian_target(native_cloud: Any, tree: Any) -> GaussianTarget:
-    """Points and per-point information of a small_gicp PointCloud with covariances, copied out once."""
+def gaussian_source(native_cloud: Any) -> GaussianSource:
+    """Points and per-point information of a small_gicp PointCloud with covariances."""
     pts = np.ascontiguousarray(np.asarray(native_cloud.points())[:, :3], dtype=np.float64)
     covs = np.asarray(native_cloud.covs(), dtype=np.float64)[:, :3, :3]
-    return GaussianTarget(pts, np.asarray(np.linalg.inv(2.0 * covs), dtype=np.float64), tree)
+    return GaussianSource(pts, np.asarray(np.linalg.inv(2.0 * covs), dtype=np.float64))
+
+
+def target_points(native_cloud: Any) -> NDArray[np.float64]:
+    """(N, 3) points of a small_gicp PointCloud (a target serves many frames: copy once)."""
+    return np.ascontiguousarray(np.asarray(native_cloud.points())[:, :3], dtype=np.float64)
 
 
 def _skew(v: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -54,29 +60,28 @@ def _skew(v: NDArray[np.float64]) -> NDArray[np.float64]:
     return out
 
 
-def refine_with_prior(target: GaussianTarget, source: NDArray[np.float64], T_init: NDArray[np.float64],
+def refine_with_prior(target: NDArray[np.float64], tree: Any, source: GaussianSource, T_init: NDArray[np.float64],
                       T_prior: NDArray[np.float64], P: NDArray[np.float64], *, max_correspondence_m: float,
                       iterations: int, epsilon: float = 1e-4) -> NDArray[np.float64]:
     """T_target_source (4, 4) after at most ``iterations`` Gauss-Newton steps of the GICP cost of the source
-    points (M, 3) plus the prior ``N(T_prior, P^-1)`` (P (6, 6), rotation then translation), from ``T_init``;
-    stops once a step is below ``epsilon`` (rad and m). Fewer than 6 correspondences leave the pose as it is."""
+    against the target points (N, 3) (``tree``: small_gicp's KD-tree of them) plus the prior
+    ``N(T_prior, P^-1)`` (P (6, 6), rotation then translation), from ``T_init``; stops once a step is below
+    ``epsilon`` (rad and m). Fewer than 6 correspondences leave the pose as it is."""
     T = np.array(T_init, dtype=np.float64)
     for _ in range(iterations):
         R, t = T[:3, :3], T[:3, 3]
-        moved = source @ R.T + t
-        idx, d2 = target.tree.batch_nearest_neighbor_search(moved)
+        moved = source.points @ R.T + t
+        idx, d2 = tree.batch_nearest_neighbor_search(moved)
         idx, d2 = np.asarray(idx), np.asarray(d2)
         ok = (idx >= 0) & (d2 < max_correspondence_m**2)
         if int(ok.sum()) < 6:
             break
-        i = idx[ok]
-        e = target.points[i] - moved[ok]
-        info = target.infos[i]
-        J = np.empty((len(i), 3, 6))
-        J[:, :, :3] = R @ _skew(source[ok])
-        J[:, :, 3:] = -R
-        JtM = np.matmul(J.transpose(0, 2, 1), info)  # (n, 6, 3)
-        H = np.tensordot(JtM, J, axes=([0, 2], [0, 1]))
+        e = (target[idx[ok]] - moved[ok]) @ R  # residuals in the source's frame, R^T e
+        Js = np.zeros((int(ok.sum()), 3, 6))  # R^T J = [[s]x, -I]
+        Js[:, :, :3] = _skew(source.points[ok])
+        Js[:, 0, 3] = Js[:, 1, 4] = Js[:, 2, 5] = -1.0
+        JtM = np.matmul(Js.transpose(0, 2, 1), source.infos[ok])  # (n, 6, 3)
+        H = np.tensordot(JtM, Js, axes=([0, 2], [0, 1]))
         b = np.matmul(JtM, e[:, :, None]).sum(axis=0)[:, 0]
         d_p = se3_log(np.linalg.inv(T) @ T_prior)
         step = np.linalg.solve(H + P, P @ d_p - b)
