@@ -47,7 +47,9 @@ class MotionConfig:
     (:func:`lidarslam.depth3d.motion.inertial_step`; ``accel_sign`` -1 is CoreMotion's convention, i.e. iPhone
     captures: the reading is minus the specific force), its velocity corrected by ``velocity_gain`` of each
     registration's position innovation. A frame more than ``prior_after_s`` after the last tracked one then gets
-    ``prior_iterations`` Gauss-Newton steps of GICP with the prior inside (:mod:`lidarslam.depth3d.prior_gicp`)."""
+    ``prior_iterations`` Gauss-Newton steps of GICP with the prior inside (:mod:`lidarslam.depth3d.prior_gicp`):
+    stray-office-a @10 Hz, six subsampling phases, median ATE 11.5 -> 7.0 cm for +10-14 ms a frame; at 60 Hz
+    (every frame, 5 steps) it followed the depth's scale, 3.6 % longer than ARKit's: 7.8 -> 8.5 cm, so off."""
 
     velocity_window_s: float = 0.1
     damping: float = 1.0
@@ -67,7 +69,9 @@ class MotionConfig:
 class TrackingConfig:
     """When a registration is trusted; a failed one triggers re-localisation, then the prediction is kept.
     After ``restart_after_lost`` lost frames in a row the next lost one is taken at its prediction and made a
-    keyframe, so that a view turned away from the local map (a fast turn) does not stay lost for good."""
+    keyframe, so that a view turned away from the local map (a fast turn) does not stay lost for good.
+    Measured on the six 10 Hz subsampling phases of stray-office-a: with min_fitness 0.5 and no restart two
+    phases lost track for good in the turn (92-93 cm ATE); with both, none (median 17.8 -> 11.5 cm)."""
 
     min_fitness: float = 0.3
     max_correction_m: float = 0.25
