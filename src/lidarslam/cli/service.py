@@ -162,8 +162,9 @@ def worker(
         stop.set()
 
 
-def _load_capture(path: Path) -> tuple[str, Sequence[Any], dict[str, Any]]:
-    """('lidar2d' | 'depth', frames, session parameters) of any capture the readers know."""
+def _load_capture(path: Path) -> tuple[str, Sequence[Any], dict[str, Any], Any]:
+    """('lidar2d' | 'depth', frames, session parameters, the capture's ImuSamples or None) of any capture the
+    readers know."""
     from lidarslam.io.depth_registry import detect_format
 
     try:
@@ -181,7 +182,8 @@ def _load_capture(path: Path) -> tuple[str, Sequence[Any], dict[str, Any]]:
         h, w = frames[0].shape
         K = frames[0].K
         intrinsics = {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2]}
-        return "depth", frames, {"name": cap.name, "width": w, "height": h, "intrinsics": intrinsics}
+        depth_params = {"name": cap.name, "width": w, "height": h, "intrinsics": intrinsics}
+        return "depth", frames, depth_params, cap.imu
     from lidarslam.io.registry import read_scans
 
     scans = read_scans(path)
@@ -200,7 +202,7 @@ def _load_capture(path: Path) -> tuple[str, Sequence[Any], dict[str, Any]]:
     T = scans[0].T_base_laser
     if (T.x, T.y, T.theta) != (0.0, 0.0, 0.0):
         params["T_base_laser"] = [T.x, T.y, T.theta]
-    return "lidar2d", scans, params
+    return "lidar2d", scans, params, None
 
 
 @app.command("replay")
@@ -213,6 +215,8 @@ def replay(
     wait: bool = typer.Option(False, "--wait", help="Wait until every frame is processed."),
     out: Path = typer.Option(None, help="With --wait: download trajectory.tum and the map into this folder."),
     limit: int = typer.Option(0, help="Send only the first N frames (0 = all)."),
+    every: int = typer.Option(1, min=1, help="Send every N-th frame (6: a 60 Hz capture at 10 Hz)."),
+    no_imu: bool = typer.Option(False, "--no-imu", help="Depth: send depth only, not the capture's IMU samples."),
     json_out: bool = typer.Option(False, "--json", help="Print a JSON summary."),
     retries: int = typer.Option(8, help="Retries per request (exponential backoff, honouring Retry-After)."),
 ) -> None:
@@ -220,10 +224,21 @@ def replay(
     import numpy as np
     from rich.progress import Progress
 
-    from lidarslam.service.client import ServiceClient, save_downloads
+    from lidarslam.service.client import ImuChunker, ServiceClient, save_downloads
 
-    kind, frames, params = _load_capture(capture)
+    kind, all_frames, params, imu = _load_capture(capture)
+    picked = range(0, len(all_frames), every)
+    frames = [all_frames[i] for i in picked] if every > 1 and kind == "lidar2d" else all_frames
+    if every > 1 and kind == "depth":  # lazy: frames are read from disk as they are sent
+        from lidarslam.depth3d.frame import LazyFrames
+
+        frames = LazyFrames(len(picked), lambda i: all_frames[picked[i]])
     count = min(len(frames), limit) if limit > 0 else len(frames)
+    chunker = None
+    if kind == "depth" and imu is not None and not no_imu:  # each frame carries the samples since the last
+        params["R_camera_imu"] = np.asarray(imu.R_camera_imu, dtype=np.float64).ravel().tolist()
+        chunker = ImuChunker(imu)
+    imu_sent = 0
     with ServiceClient(url, retries=retries) as client:
         sid = client.create_session(kind, **params)
         if not json_out:
@@ -246,6 +261,8 @@ def replay(
                     client.upload_scan(sid, i, frame.ranges, frame.stamp, angles=angles, odom=odom)
                 else:
                     K = frame.K
+                    chunk = chunker.next(float(frame.stamp)) if chunker is not None else None
+                    imu_sent += len(chunk.stamps) if chunk is not None else 0
                     client.upload_depth(
                         sid,
                         i,
@@ -253,6 +270,7 @@ def replay(
                         frame.stamp,
                         intrinsics=(K[0, 0], K[1, 1], K[0, 2], K[1, 2]),
                         confidence=frame.confidence,
+                        imu=chunk,
                     )
                 latencies.append((time.perf_counter() - t0) * 1000.0)
                 progress.advance(task)
@@ -261,6 +279,7 @@ def replay(
             "session": sid,
             "token": client.token,
             "frames": count,
+            "imu_samples": imu_sent,
             "upload_s": round(upload_s, 3),
             "frames_per_s": round(count / max(upload_s, 1e-9), 1),
             "p95_upload_ms": round(float(np.percentile(latencies, 95)), 2),

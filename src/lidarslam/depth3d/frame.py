@@ -187,6 +187,34 @@ class ImuSamples:
         if self.accel.shape != (n, 3) or self.gyro.shape != (n, 3):
             raise DepthError(f"imu: {n} stamps but accel {self.accel.shape} and gyro {self.gyro.shape}")
 
+    def appended(self, more: ImuSamples) -> ImuSamples:
+        """These samples followed by those of ``more`` after the last one held (a re-sent overlap is dropped);
+        ``more`` must use the same R_camera_imu. The arrays are new: the result shares nothing with either."""
+        if not np.array_equal(np.asarray(more.R_camera_imu), np.asarray(self.R_camera_imu)):
+            raise DepthError("imu: appended samples have another R_camera_imu than the ones held")
+        new = more.stamps > self.stamps[-1] if len(self.stamps) else np.ones(len(more.stamps), dtype=bool)
+        if np.any(np.diff(more.stamps[new]) <= 0):
+            raise DepthError("imu: appended sample stamps do not increase")
+        return ImuSamples(np.concatenate([self.stamps, more.stamps[new]]).astype(np.float64),
+                          np.concatenate([self.accel, more.accel[new]]).astype(np.float64),
+                          np.concatenate([self.gyro, more.gyro[new]]).astype(np.float64),
+                          np.array(self.R_camera_imu, dtype=np.float64))
+
+    def chunk(self, after: float, until: float) -> ImuSamples:
+        """The samples with ``after < stamp <= until`` (what a streaming client sends with one frame)."""
+        keep = (self.stamps > after) & (self.stamps <= until)
+        return ImuSamples(self.stamps[keep], self.accel[keep], self.gyro[keep], self.R_camera_imu)
+
+    def since(self, t: float) -> ImuSamples:
+        """The samples from the last one at or before ``t`` on (all when none is): what :meth:`rotation_between`
+        and :meth:`interval` need for any t0 >= t, with the same results to the bit (np.interp reads only the
+        two samples around a time)."""
+        first = max(0, int(np.searchsorted(self.stamps, t, side="right")) - 1)
+        if first == 0:
+            return self
+        return ImuSamples(self.stamps[first:].copy(), self.accel[first:].copy(), self.gyro[first:].copy(),
+                          self.R_camera_imu)
+
 
 class LazyFrames(Sequence[DepthFrame]):
     """A sequence of frames read from disk on access (a 942-frame capture need not sit in memory)."""

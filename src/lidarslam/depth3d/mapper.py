@@ -104,6 +104,23 @@ class Mapper3D:
         self.__dict__.update(state)
         self._native = _Native()
 
+    # -- streaming inertial data -----------------------------------------------------------------
+    def add_imu(self, samples: ImuSamples) -> None:
+        """Append inertial samples that arrived with a frame (feed them before that frame).
+
+        The mapper reads the gyro and accelerometer from the last tracked frame to the new frame's stamp, so a
+        frame's prior needs the samples up to the first one after its stamp; with those present the streamed
+        run equals the run given all samples up front (``imu=``) to the bit. Samples older than the last one at or
+        before the last tracked frame are dropped (no later frame reads them), so a checkpoint stays small.
+        Samples at or before the newest one held are ignored (a re-sent overlap).
+        """
+        held = self.imu
+        if held is None:
+            held = ImuSamples(np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)), samples.R_camera_imu)
+        elif self.stamps:
+            held = held.since(self.stamps[self._last_tracked()])
+        self.imu = held.appended(samples)
+
     # -- the main loop ----------------------------------------------------------------------------
     def add_frame(self, frame: DepthFrame) -> NDArray[np.float64]:
         """Track one frame and update the map; returns its estimated T_world_camera (4, 4)."""

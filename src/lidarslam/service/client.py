@@ -11,13 +11,17 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import httpx
 import numpy as np
 
 from lidarslam.errors import ServiceError
-from lidarslam.service.codec import DepthUpload, ScanUpload
+from lidarslam.service.codec import DepthUpload, ImuChunk, ScanUpload
+from lidarslam.service.upload_checks import IMU_MAX_AGE_S, IMU_MAX_LEAD_S, MAX_IMU_SAMPLES
+
+if TYPE_CHECKING:
+    from lidarslam.depth3d.frame import ImuSamples
 
 RETRY_STATUS = {429, 500, 502, 503, 504}
 
@@ -146,7 +150,9 @@ class ServiceClient:
         intrinsics: tuple[float, float, float, float] | None = None,
         confidence: np.ndarray | None = None,
         pose: np.ndarray | None = None,
+        imu: ImuChunk | None = None,
     ) -> dict[str, Any]:
+        """One depth frame as a binary upload; ``imu``: its inertial samples (see :func:`imu_chunks`)."""
         d = np.asarray(depth_m, np.float32)
         # Millimetre uint16 halves the upload and is what iPhone/Kinect deliver anyway.
         with np.errstate(invalid="ignore"):
@@ -160,6 +166,7 @@ class ServiceClient:
             None if confidence is None else np.asarray(confidence, np.uint8),
             intrinsics,
             None if pose is None else np.asarray(pose, np.float64),
+            imu,
         )
         return self.upload(sid, frame.encode(), "application/x-lidarslam-depth")
 
@@ -192,6 +199,36 @@ class ServiceClient:
                     f"session {sid}: {st['frames_processed']}/{frames} frames processed after {timeout_s:.0f} s"
                 )
             time.sleep(poll_s)
+
+
+class ImuChunker:
+    """The inertial samples to send with each frame, as a phone would: frame k carries the samples after frame
+    k-1's up to and including the first one after its own stamp (the mapper's prior integrates to the frame's
+    stamp, so it needs that one; it is sent only when it comes within IMU_MAX_LEAD_S), the first frame also the
+    last ``history_s`` seconds before it. A chunk keeps its newest MAX_IMU_SAMPLES samples, none older than
+    IMU_MAX_AGE_S before its frame. ``next(stamp)`` for each frame in order (stamps in s, increasing)."""
+
+    def __init__(self, imu: ImuSamples, *, history_s: float = 1.0) -> None:
+        self.imu = imu
+        self.history_s = history_s
+        self.cut: float | None = None  # samples up to this stamp were sent
+
+    def next(self, stamp: float) -> ImuChunk:
+        imu, n = self.imu, len(self.imu.stamps)
+        cut = stamp - self.history_s if self.cut is None else self.cut
+        after = int(np.searchsorted(imu.stamps, stamp, side="right"))  # the first sample after the frame
+        until = float(imu.stamps[after]) if after < n and imu.stamps[after] <= stamp + IMU_MAX_LEAD_S else stamp
+        chunk = imu.chunk(max(cut, stamp - IMU_MAX_AGE_S), until)
+        keep = slice(max(0, len(chunk.stamps) - MAX_IMU_SAMPLES), None)
+        self.cut = max(cut, until)
+        return ImuChunk(chunk.stamps[keep].astype(np.float64), chunk.accel[keep].astype(np.float64),
+                        chunk.gyro[keep].astype(np.float64))
+
+
+def imu_chunks(imu: ImuSamples, stamps: list[float], *, history_s: float = 1.0) -> list[ImuChunk]:
+    """:class:`ImuChunker`'s chunk for each of the frame stamps ``stamps`` (s, increasing)."""
+    chunker = ImuChunker(imu, history_s=history_s)
+    return [chunker.next(s) for s in stamps]
 
 
 def paced(

@@ -12,6 +12,7 @@ from lidarslam.service.depth_codec import (
     DEPTH_HEADER,
     DEPTH_MAGIC,
     DepthUpload,
+    ImuChunk,
     decode_depth,
     parse_depth_binary,
     parse_depth_parts,
@@ -25,7 +26,13 @@ from lidarslam.service.scan_codec import (
     parse_scan_binary,
     parse_scan_json,
 )
-from lidarslam.service.upload_checks import MAX_ABS_RANGE_M, UploadError, check_finite, check_intrinsics
+from lidarslam.service.upload_checks import (
+    MAX_ABS_RANGE_M,
+    UploadError,
+    check_finite,
+    check_intrinsics,
+    check_rotation_matrix,
+)
 
 __all__ = [
     "DEPTH_ENCODING",
@@ -36,10 +43,12 @@ __all__ = [
     "SCAN_HEADER",
     "SCAN_MAGIC",
     "DepthUpload",
+    "ImuChunk",
     "ScanUpload",
     "UploadError",
     "check_finite",
     "check_intrinsics",
+    "check_rotation_matrix",
     "decode_depth",
     "decode_scan",
     "parse_depth_binary",

@@ -5,7 +5,8 @@ Depth frame, binary (``application/x-lidarslam-depth``, also the stored form, en
 
     0      4     magic b"LSDP"
     4      2     version u16 = 1
-    6      2     flags u16: bit0 pose, bit1 confidence, bit2 intrinsics, bit3 depth is uint16 (else float32)
+    6      2     flags u16: bit0 pose, bit1 confidence, bit2 intrinsics, bit3 depth is uint16 (else float32),
+                 bit4 inertial samples
     8      4     seq u32
     12     4     width u32
     16     4     height u32
@@ -15,6 +16,12 @@ Depth frame, binary (``application/x-lidarslam-depth``, also the stored form, en
     68     128   T_world_camera 4x4 f64 row-major (device pose; used when bit0 is set)
     196    ...   depth, width*height f32 metres or u16 units, row-major
     ...    ...   confidence, width*height u8 (0 low, 1 medium, 2 high) when bit1 is set
+    ...    4     imu count N u32, when bit4 is set; then
+    ...    56*N  N rows of 7 f64: stamp s, accel x y z m/s², gyro x y z rad/s (device IMU frame)
+
+The inertial samples are those since the previous frame's, up to the first one after this frame's stamp (the
+mapper's prior integrates the gyro to the frame's stamp, so it needs the sample after it; at most
+``IMU_MAX_LEAD_S`` past the stamp). The session's ``R_camera_imu`` takes them into the camera frame.
 """
 
 from __future__ import annotations
@@ -31,8 +38,10 @@ from numpy.typing import NDArray
 
 from lidarslam.service.upload_checks import (
     MAX_ABS_RANGE_M,
+    MAX_IMU_SAMPLES,
     UploadError,
     check_finite,
+    check_imu_samples,
     check_intrinsics,
     check_pose_matrix,
     check_seq,
@@ -41,8 +50,51 @@ from lidarslam.service.upload_checks import (
 DEPTH_MAGIC = b"LSDP"
 DEPTH_HEADER = struct.Struct("<4sHHIIIdd4d16d")
 DEPTH_ENCODING = "lsdp-v1"
-F_POSE, F_CONF, F_INTR, F_U16 = 1, 2, 4, 8
+F_POSE, F_CONF, F_INTR, F_U16, F_IMU = 1, 2, 4, 8, 16
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+IMU_COUNT = struct.Struct("<I")
+
+
+@dataclass(frozen=True, eq=False)
+class ImuChunk:
+    """A frame's inertial samples: stamps (N,) s, accel (N, 3) m/s², gyro (N, 3) rad/s, all float64, in the
+    device's IMU frame (:class:`lidarslam.depth3d.frame.ImuSamples` without the session's R_camera_imu)."""
+
+    stamps: NDArray[np.float64]
+    accel: NDArray[np.float64]
+    gyro: NDArray[np.float64]
+
+    def encode(self) -> bytes:
+        rows = np.column_stack([self.stamps, self.accel, self.gyro]).astype("<f8")
+        return IMU_COUNT.pack(len(self.stamps)) + rows.tobytes()
+
+
+def imu_from_json(value: Any, frame_stamp: float) -> ImuChunk:
+    """``meta.imu`` of a multipart upload: ``{"stamps": [N], "accel": [[x, y, z]] * N, "gyro": [[x, y, z]] * N}``."""
+    if not isinstance(value, dict) or set(value) != {"stamps", "accel", "gyro"}:
+        raise UploadError("meta.imu must be an object with exactly stamps, accel and gyro", 422, "imu")
+    arrays = []
+    for key, width in (("stamps", 0), ("accel", 3), ("gyro", 3)):
+        rows = value[key]
+        if not isinstance(rows, list):
+            raise UploadError(f"imu.{key} must be a list", 422, f"imu.{key}")
+        if len(rows) > MAX_IMU_SAMPLES:
+            raise UploadError(f"imu.{key} has {len(rows)} samples, the limit is {MAX_IMU_SAMPLES} a frame", 413,
+                              f"imu.{key}")
+        flat = rows if width == 0 else [r for r in rows if isinstance(r, list) and len(r) == width]
+        if len(flat) != len(rows):
+            raise UploadError(f"imu.{key} must be a list of [x, y, z] rows", 422, f"imu.{key}")
+        vals = flat if width == 0 else [v for r in flat for v in r]
+        if any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in vals):
+            raise UploadError(f"imu.{key} must hold numbers only", 422, f"imu.{key}")
+        try:
+            arr = np.array(vals, dtype=np.float64) if vals else np.zeros(0)
+        except OverflowError as err:  # an integer beyond float64
+            raise UploadError(f"imu.{key} holds a number beyond float64", 422, f"imu.{key}") from err
+        arrays.append(arr if width == 0 else arr.reshape(-1, 3))
+    stamps, accel, gyro = arrays
+    check_imu_samples(stamps, accel, gyro, frame_stamp)
+    return ImuChunk(stamps, accel, gyro)
 
 
 @dataclass(frozen=True, eq=False)
@@ -56,10 +108,14 @@ class DepthUpload:
     confidence: NDArray[np.uint8] | None
     intrinsics: tuple[float, float, float, float] | None
     pose: NDArray[np.float64] | None
+    imu: ImuChunk | None = None
 
     def depth_m(self) -> NDArray[np.float32]:
+        """(H, W) float32 metres. uint16 depth is divided by the units per metre (1000 for millimetres), which
+        rounds once, as the capture readers do: a millimetre PNG uploaded maps to the bit as it does offline."""
         if self.depth.dtype == np.uint16:
-            return (self.depth.astype(np.float32) * np.float32(self.depth_scale)).astype(np.float32)
+            units_per_m = np.float32(1.0 / self.depth_scale)
+            return (self.depth.astype(np.float32) / units_per_m).astype(np.float32)
         return self.depth.astype(np.float32)
 
     def encode(self) -> bytes:
@@ -69,6 +125,7 @@ class DepthUpload:
             | (F_CONF if self.confidence is not None else 0)
             | (F_INTR if self.intrinsics is not None else 0)
             | (F_U16 if u16 else 0)
+            | (F_IMU if self.imu is not None else 0)
         )
         h, w = self.depth.shape
         intr = self.intrinsics or (0.0, 0.0, 0.0, 0.0)
@@ -79,6 +136,8 @@ class DepthUpload:
         parts = [head, self.depth.astype("<u2" if u16 else "<f4").tobytes()]
         if self.confidence is not None:
             parts.append(self.confidence.astype(np.uint8).tobytes())
+        if self.imu is not None:
+            parts.append(self.imu.encode())
         return b"".join(parts)
 
 
@@ -154,13 +213,22 @@ def parse_depth_binary(body: bytes, *, max_seq: int, max_pixels: int) -> DepthUp
         raise UploadError(f"binary depth frame must start with {DEPTH_MAGIC!r}, got {magic!r}")
     if version != 1:
         raise UploadError(f"binary depth frame version {version} is not supported (only 1)")
-    if flags & ~(F_POSE | F_CONF | F_INTR | F_U16):
+    if flags & ~(F_POSE | F_CONF | F_INTR | F_U16 | F_IMU):
         raise UploadError(f"binary depth flags {flags:#x} has unknown bits")
     check_seq(seq, max_seq)
     check_image_size(width, height, max_pixels, "depth")
     bpp = 2 if flags & F_U16 else 4
     n = width * height
     expected = DEPTH_HEADER.size + n * bpp + (n if flags & F_CONF else 0)
+    imu_count = 0
+    if flags & F_IMU:
+        if len(body) < expected + IMU_COUNT.size:
+            raise UploadError(f"binary {width}x{height} depth frame with imu ends before its imu count", 400, "imu")
+        imu_count = IMU_COUNT.unpack_from(body, expected)[0]
+        if imu_count > MAX_IMU_SAMPLES:
+            raise UploadError(f"imu has {imu_count} samples, the limit is {MAX_IMU_SAMPLES} a frame", 413,
+                              "imu.stamps")
+        expected += IMU_COUNT.size + 56 * imu_count
     if len(body) != expected:
         raise UploadError(f"binary {width}x{height} depth frame must be {expected} bytes, got {len(body)}")
     stamp = check_finite(stamp, "stamp")
@@ -174,7 +242,13 @@ def parse_depth_binary(body: bytes, *, max_seq: int, max_pixels: int) -> DepthUp
         conf = np.frombuffer(body, np.uint8, n, off + n * bpp).reshape(height, width).copy()
     intrinsics = check_intrinsics(list(intr), width, height) if flags & F_INTR else None
     T = check_pose_matrix(list(pose)) if flags & F_POSE else None
-    return DepthUpload(seq, stamp, depth, float(scale), conf, intrinsics, T)  # type: ignore[arg-type]
+    imu = None
+    if flags & F_IMU:
+        rows = np.frombuffer(body, "<f8", 7 * imu_count, expected - 56 * imu_count).reshape(imu_count, 7)
+        rows = rows.astype(np.float64)
+        imu = ImuChunk(rows[:, 0].copy(), rows[:, 1:4].copy(), rows[:, 4:7].copy())
+        check_imu_samples(imu.stamps, imu.accel, imu.gyro, stamp)
+    return DepthUpload(seq, stamp, depth, float(scale), conf, intrinsics, T, imu)  # type: ignore[arg-type]
 
 
 def parse_depth_parts(
@@ -189,7 +263,8 @@ def parse_depth_parts(
     """A depth frame from multipart parts: ``meta`` JSON, ``depth`` (16-bit PNG or raw float32), ``confidence``.
 
     meta: ``{"seq", "stamp", "depth_scale"?: 0.001, "intrinsics"?: {fx, fy, cx, cy}, "pose"?: [16 numbers],
-    "width"?, "height"?}`` (width and height are needed for raw float32 depth).
+    "width"?, "height"?, "imu"?: {"stamps", "accel", "gyro"}}`` (width and height are needed for raw float32
+    depth; imu: :func:`imu_from_json`).
     """
     try:
         meta = json.loads(meta_raw)
@@ -197,7 +272,7 @@ def parse_depth_parts(
         raise UploadError(f"meta is not valid JSON: {err}", 400, "meta") from err
     if not isinstance(meta, dict):
         raise UploadError("meta must be a JSON object", 422, "meta")
-    unknown = set(meta) - {"seq", "stamp", "depth_scale", "intrinsics", "pose", "width", "height"}
+    unknown = set(meta) - {"seq", "stamp", "depth_scale", "intrinsics", "pose", "width", "height", "imu"}
     if unknown:
         raise UploadError(f"meta has unknown fields: {sorted(unknown)}", 422, "meta")
     for key in ("seq", "stamp"):
@@ -233,7 +308,8 @@ def parse_depth_parts(
             raise UploadError(f"confidence is {conf.shape[1]}x{conf.shape[0]} but depth is {w}x{h}", 422, "confidence")
     intrinsics = check_intrinsics(meta["intrinsics"], w, h) if meta.get("intrinsics") is not None else None
     T = check_pose_matrix(meta["pose"]) if meta.get("pose") is not None else None
-    return DepthUpload(seq, stamp, depth, float(scale), conf, intrinsics, T)  # type: ignore[arg-type]
+    imu = imu_from_json(meta["imu"], stamp) if meta.get("imu") is not None else None
+    return DepthUpload(seq, stamp, depth, float(scale), conf, intrinsics, T, imu)  # type: ignore[arg-type]
 
 
 def decode_depth(payload: bytes) -> DepthUpload:

@@ -23,6 +23,7 @@ from lidarslam.service.codec import (
     UploadError,
     check_finite,
     check_intrinsics,
+    check_rotation_matrix,
     decode_depth,
     decode_scan,
 )
@@ -83,6 +84,8 @@ def validate_params(kind: str, params: dict[str, Any], *, max_beams: int, max_pi
             out.update(width=w, height=h)
         if params.get("intrinsics") is not None:
             out["intrinsics"] = list(check_intrinsics(params["intrinsics"], out.get("width", 0), out.get("height", 0)))
+        if params.get("R_camera_imu") is not None:
+            out["R_camera_imu"] = check_rotation_matrix(params["R_camera_imu"], "R_camera_imu")
     else:
         raise UploadError(f"kind must be one of {list(KINDS)}, got {kind!r}", 422, "kind")
     rate = params.get("rate_hz")
@@ -208,9 +211,12 @@ class SessionPipeline:
         return up.stamp, se2_to_matrix4(pose)
 
     def _add_depth(self, payload: bytes) -> tuple[float, NDArray[np.float64]]:
-        from lidarslam.depth3d.frame import DepthFrame
+        from lidarslam.depth3d.frame import DepthFrame, ImuSamples
 
         up = decode_depth(payload)
+        if up.imu is not None and len(up.imu.stamps):  # the samples since the last frame, before the frame
+            R = np.asarray(self.params.get("R_camera_imu", np.eye(3).ravel().tolist()), dtype=np.float64)
+            self.core.add_imu(ImuSamples(up.imu.stamps, up.imu.accel, up.imu.gyro, R.reshape(3, 3)))
         intr = up.intrinsics or self.params.get("intrinsics")
         if intr is None:
             raise ServiceError(f"depth seq {up.seq}: no intrinsics in the frame or the session")

@@ -11,6 +11,11 @@ from numpy.typing import NDArray
 from lidarslam.errors import ServiceError
 
 MAX_ABS_RANGE_M = 1000.0  # a range or depth beyond this is an error, not a far return
+MAX_IMU_SAMPLES = 4096  # per frame: 4 s of a 1 kHz IMU, 40 s of a phone's 100 Hz
+IMU_MAX_LEAD_S = 0.2  # a frame's samples may run this far past its stamp (the prior needs the one after it)
+IMU_MAX_AGE_S = 60.0  # ... and start at most this long before it
+MAX_ABS_ACCEL_M_S2 = 160.0  # 16 g, the full scale of phone accelerometers
+MAX_ABS_GYRO_RAD_S = 35.0  # 2000 deg/s, the full scale of phone gyroscopes
 
 
 class UploadError(ServiceError):
@@ -84,3 +89,50 @@ def check_intrinsics(value: Any, width: int, height: int, name: str = "intrinsic
     if width > 0 and not (0 <= cx <= width and 0 <= cy <= height):
         raise UploadError(f"{name}: principal point ({cx}, {cy}) lies outside the {width}x{height} image", 422, name)
     return (fx, fy, cx, cy)
+
+
+def check_imu_samples(stamps: NDArray[np.float64], accel: NDArray[np.float64], gyro: NDArray[np.float64],
+                      frame_stamp: float, name: str = "imu") -> None:
+    """A frame's inertial samples: stamps (N,) s strictly increasing, within [frame_stamp - IMU_MAX_AGE_S,
+    frame_stamp + IMU_MAX_LEAD_S]; accel (N, 3) m/s² and gyro (N, 3) rad/s finite and within the full scale
+    of a phone's sensors. Raises UploadError naming the field (``imu.stamps``, ``imu.accel``, ``imu.gyro``)."""
+    n = len(stamps)
+    if n > MAX_IMU_SAMPLES:
+        raise UploadError(f"{name} has {n} samples, the limit is {MAX_IMU_SAMPLES} a frame", 413, f"{name}.stamps")
+    for arr, key in ((accel, "accel"), (gyro, "gyro")):
+        if arr.shape != (n, 3):
+            raise UploadError(f"{name}.{key} must be {n} rows of 3 numbers (one per stamp), got shape {arr.shape}",
+                              422, f"{name}.{key}")
+    for arr, key in ((stamps, "stamps"), (accel, "accel"), (gyro, "gyro")):
+        if not np.all(np.isfinite(arr)):
+            i = int(np.nonzero((~np.isfinite(arr.reshape(n, -1))).any(axis=1))[0][0])
+            raise UploadError(f"{name}.{key}[{i}] is not finite", 422, f"{name}.{key}")
+    if n == 0:
+        return
+    steps = np.diff(stamps)
+    if np.any(steps <= 0):
+        i = int(np.nonzero(steps <= 0)[0][0]) + 1
+        raise UploadError(f"{name}.stamps[{i}] = {stamps[i]!r} does not increase", 422, f"{name}.stamps")
+    if stamps[-1] > frame_stamp + IMU_MAX_LEAD_S:
+        raise UploadError(f"{name}.stamps[{n - 1}] = {stamps[-1]!r} is more than {IMU_MAX_LEAD_S} s after the"
+                          f" frame's stamp {frame_stamp!r} (same clock as the frames?)", 422, f"{name}.stamps")
+    if stamps[0] < frame_stamp - IMU_MAX_AGE_S:
+        raise UploadError(f"{name}.stamps[0] = {stamps[0]!r} is more than {IMU_MAX_AGE_S} s before the frame's"
+                          f" stamp {frame_stamp!r} (same clock as the frames?)", 422, f"{name}.stamps")
+    for arr, key, limit, unit in ((accel, "accel", MAX_ABS_ACCEL_M_S2, "m/s²"),
+                                  (gyro, "gyro", MAX_ABS_GYRO_RAD_S, "rad/s")):
+        big = np.abs(arr) > limit
+        if big.any():
+            i, k = (int(v[0]) for v in np.nonzero(big))
+            raise UploadError(f"{name}.{key}[{i}][{k}] = {arr[i, k]!r} is beyond ±{limit} {unit}", 422, f"{name}.{key}")
+
+
+def check_rotation_matrix(value: Any, name: str) -> list[float]:
+    """A 3x3 rotation as 9 numbers, row-major: finite, orthonormal to 1e-6, determinant +1."""
+    if not isinstance(value, (list, tuple)) or len(value) != 9:
+        raise UploadError(f"{name} must be 9 numbers (a row-major 3x3 rotation)", 422, name)
+    vals = [check_finite(v, name) for v in value]
+    R = np.array(vals).reshape(3, 3)
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+        raise UploadError(f"{name} is not a rotation (orthonormal, determinant +1)", 422, name)
+    return vals

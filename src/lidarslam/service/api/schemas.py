@@ -23,6 +23,11 @@ class CreateSession(BaseModel):
     width: int | None = Field(None, description="depth: image width, pixels", ge=2, le=100_000)
     height: int | None = Field(None, description="depth: image height, pixels", ge=2, le=100_000)
     intrinsics: dict[str, float] | None = Field(None, description="depth: fx, fy, cx, cy at the depth resolution")
+    R_camera_imu: list[float] | None = Field(
+        None, min_length=9, max_length=9,
+        description="depth: row-major 3x3 rotation taking the IMU samples' axes into the camera's (OpenCV x right,"
+        " y down, z forward); default identity",
+    )
     rate_hz: float | None = Field(None, gt=0, le=1000)
     config: dict[str, Any] | None = Field(None, description="pipeline config overrides (sections and fields)")
     token_ttl_s: float | None = Field(None, gt=0, le=10 * 365 * 86400, description="token lifetime, seconds")
@@ -81,7 +86,8 @@ FRAME_BODY = {
                     "properties": {
                         "meta": {
                             "type": "string",
-                            "description": "JSON: seq, stamp, intrinsics, pose, depth_scale",
+                            "description": "JSON: seq, stamp, intrinsics, pose, depth_scale, width, height,"
+                            " imu {stamps [N] s, accel [[x, y, z]] m/s², gyro [[x, y, z]] rad/s}",
                         },
                         "depth": {"type": "string", "format": "binary"},
                         "confidence": {"type": "string", "format": "binary"},
