@@ -133,6 +133,8 @@ def test_api_refuses_bad_imu_with_a_4xx_naming_the_field_and_stores_nothing(clie
     frames = synthetic_frames(2, shape=(48, 64), rate_hz=10.0)
     bad_R = client.post("/api/v1/sessions", json=session_params(frames, np.diag([1.0, 1.0, 2.0])))
     assert bad_R.status_code == 422 and bad_R.json()["field"] == "R_camera_imu"
+    bad_sign = client.post("/api/v1/sessions", json={**session_params(frames, None), "imu_accel_sign": 9.81})
+    assert bad_sign.status_code == 422 and "imu_accel_sign" in bad_sign.text
     created = client.post("/api/v1/sessions", json=session_params(frames, R_TURNED)).json()
     sid, auth = created["id"], {"Authorization": f"Bearer {created['token']}"}
     url = f"/api/v1/sessions/{sid}/frames"
@@ -191,6 +193,13 @@ def test_pipeline_streamed_with_imu_equals_the_offline_mapper_and_resumes_from_a
         for i, body in enumerate(payloads[9:], start=9):
             p.add("lsdp-v1", body, seq=i)
         np.testing.assert_array_equal(p.trajectory().poses, offline.trajectory().poses)
+    # an Android-convention phone (+9.81 up at rest) says so: the negated readings give the same trajectory
+    flipped = [depth_upload(i, f, ImuChunk(c.stamps, -c.accel, c.gyro))
+               for i, (f, c) in enumerate(zip(frames, imu_chunks(imu, [f.stamp for f in frames]), strict=True))]
+    android = SessionPipeline("depth", {**params, "imu_accel_sign": 1})
+    for i, up in enumerate(flipped):
+        android.add("lsdp-v1", up.encode(), seq=i)
+    np.testing.assert_array_equal(android.trajectory().poses, offline.trajectory().poses)
     # without the session's R_camera_imu the samples would be read in the camera's axes: another trajectory
     params.pop("R_camera_imu")
     wrong = SessionPipeline("depth", params)

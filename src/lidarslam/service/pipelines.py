@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import math
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -86,6 +87,11 @@ def validate_params(kind: str, params: dict[str, Any], *, max_beams: int, max_pi
             out["intrinsics"] = list(check_intrinsics(params["intrinsics"], out.get("width", 0), out.get("height", 0)))
         if params.get("R_camera_imu") is not None:
             out["R_camera_imu"] = check_rotation_matrix(params["R_camera_imu"], "R_camera_imu")
+        sign = params.get("imu_accel_sign")
+        if sign is not None:
+            if isinstance(sign, bool) or sign not in (-1, 1):
+                raise UploadError(f"imu_accel_sign must be -1 or 1, got {sign!r}", 422, "imu_accel_sign")
+            out["imu_accel_sign"] = int(sign)
     else:
         raise UploadError(f"kind must be one of {list(KINDS)}, got {kind!r}", 422, "kind")
     rate = params.get("rate_hz")
@@ -130,6 +136,8 @@ class SessionPipeline:
                 if config and from_dict is None:
                     raise UploadError("this depth mapper takes no config overrides", 422, "config")
                 cfg = from_dict(config) if from_dict is not None and config else MapperConfig()
+                if "imu_accel_sign" in params:  # the phone's accelerometer convention
+                    cfg = replace(cfg, motion=replace(cfg.motion, accel_sign=float(params["imu_accel_sign"])))
                 self.core = Mapper3D(cfg)
             else:
                 raise ServiceError(f"unknown session kind {kind!r}")

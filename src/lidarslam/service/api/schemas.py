@@ -28,6 +28,10 @@ class CreateSession(BaseModel):
         description="depth: row-major 3x3 rotation taking the IMU samples' axes into the camera's (OpenCV x right,"
         " y down, z forward); default identity",
     )
+    imu_accel_sign: Literal[-1, 1] | None = Field(
+        None, description="depth: -1 when the accelerometer reads gravity (CoreMotion, iPhone; the default), 1 when it"
+        " reads the specific force, +9.81 up at rest (Android, ROS)",
+    )
     rate_hz: float | None = Field(None, gt=0, le=1000)
     config: dict[str, Any] | None = Field(None, description="pipeline config overrides (sections and fields)")
     token_ttl_s: float | None = Field(None, gt=0, le=10 * 365 * 86400, description="token lifetime, seconds")
