@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from docsections import replace_section
 from lidarslam.depth3d.config import MapperConfig, for_backend
 from lidarslam.depth3d.frame import Capture, LazyFrames
 from lidarslam.depth3d.pipeline import RunResult, consecutive_metrics, run_capture
@@ -294,10 +295,8 @@ NOTES = [
 
 
 def write_docs(section: str, path: Path) -> None:
-    text = path.read_text()
-    start = text.index("## 3D depth mapping")
-    nxt = text.find("\n## ", start + 3)
-    path.write_text(text[:start] + section + (text[nxt + 1:] if nxt >= 0 else ""))
+    heading = "## 3D depth mapping"
+    replace_section(path, heading, section.strip().removeprefix(heading))
 
 
 def main() -> int:

@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import math
 import platform
-import re
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -28,6 +27,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
+from docsections import replace_section  # noqa: E402
 from lidarslam.errors import MatchError  # noqa: E402
 from lidarslam.eval.bench2d import (  # noqa: E402
     METHODS,
@@ -400,30 +400,6 @@ def write_figures(seed_log: Sequence[LaserScan] | None, bench: dict[str, MatchBe
     return "\n\n" + "\n\n".join(lines)
 
 
-def _subsections(body: str) -> dict[str, str]:
-    """The ``### `` subsections of a section body, by their heading line."""
-    parts = re.split(r"(?m)^(?=### )", body)
-    return {p.splitlines()[0]: p.strip() for p in parts if p.startswith("### ")}
-
-
-def replace_section(doc: Path, body: str) -> None:
-    """Rewrite this benchmark's section with ``body``; hand-written ``### `` subsections of the old section
-    that the benchmark does not generate (analyses, ablations) are kept, after the generated ones."""
-    text = doc.read_text(encoding="utf-8") if doc.exists() else "# Benchmarks\n"
-    start = text.find(SECTION)
-    if start < 0:
-        text = text.rstrip() + "\n\n" + SECTION + "\n"
-        start = text.find(SECTION)
-    after = start + len(SECTION)
-    nxt = text.find("\n## ", after)
-    tail = text[nxt + 1 :] if nxt >= 0 else ""
-    old = text[after : nxt + 1 if nxt >= 0 else len(text)]
-    generated = _subsections(body)
-    kept = [part for heading, part in _subsections(old).items() if heading not in generated]
-    new_body = "\n\n".join([body.strip(), *kept])
-    doc.write_text(text[:start] + SECTION + "\n\n" + new_body + "\n\n" + tail, encoding="utf-8")
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--pairs", type=int, default=200, help="pairs per real log (default 200)")
@@ -531,7 +507,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.no_write:
         print(body)
     else:
-        replace_section(args.doc, body)
+        replace_section(args.doc, SECTION, body)
         log(f"wrote {args.doc}")
         print(body)
     return 0

@@ -34,6 +34,8 @@ from typing import Any
 import httpx
 import numpy as np
 
+from docsections import replace_section
+
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "BENCHMARKS.md"
 SECTION = "## Mapping service"
@@ -592,14 +594,7 @@ def main(argv: list[str] | None = None) -> int:
     body = "\n".join(lines)
     print(body)
     if not args.no_write:
-        text = DOC.read_text(encoding="utf-8") if DOC.exists() else "# Benchmarks\n"
-        start = text.find(SECTION)
-        if start < 0:
-            text = text.rstrip() + "\n\n" + SECTION + "\n"
-            start = text.find(SECTION)
-        nxt = text.find("\n## ", start + len(SECTION))
-        tail = text[nxt + 1 :] if nxt >= 0 else ""
-        DOC.write_text(text[:start] + SECTION + "\n\n" + body.strip() + "\n\n" + tail, encoding="utf-8")
+        replace_section(DOC, SECTION, body)
     return 0
 
 

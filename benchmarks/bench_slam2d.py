@@ -33,6 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 DATA = (ROOT / ".." / "shared" / "data" / "lidar2d").resolve()
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from docsections import replace_section  # noqa: E402
 from lidarslam.eval.relations import read_relations, relation_errors  # noqa: E402
 from lidarslam.eval.trajectory import ate  # noqa: E402
 from lidarslam.geometry import SE2  # noqa: E402
@@ -332,13 +333,7 @@ def markdown(rows: list[Row], command: str) -> str:
 
 
 def write_docs(section: str) -> None:
-    path = ROOT / "docs" / "BENCHMARKS.md"
-    text = path.read_text()
-    head = "## 2D SLAM\n"
-    start = text.index(head) + len(head)
-    nxt = text.find("\n## ", start)
-    end = nxt + 1 if nxt >= 0 else len(text)
-    path.write_text(text[:start] + "\n" + section + "\n" + text[end:])
+    replace_section(ROOT / "docs" / "BENCHMARKS.md", "## 2D SLAM", section)
 
 
 def main() -> int:
