@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import platform
 import sys
 import time
@@ -415,6 +416,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     global REPEATS
     REPEATS = args.repeats
     t_start = time.perf_counter()
+    load_start = os.getloadavg()[0]
     peers, notes = peer_matchers()
     log: Callable[[str], None] = lambda msg: print(f"[{time.perf_counter() - t_start:6.1f} s] {msg}", file=sys.stderr)  # noqa: E731
     log(f"peers: {', '.join(peers) or 'none'} {'; '.join(notes)}")
@@ -488,7 +490,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     header = (
         f"Command: `.venv/bin/python benchmarks/bench_match2d.py` (pairs {args.pairs}, sim pairs "
         f"{args.sim_pairs}, trapezoid seeds {args.trapezoid_seeds}, repeats {args.repeats}); {stamp}, "
-        f"{platform.processor() or platform.machine()}, Python {platform.python_version()}, {elapsed:.0f} s. "
+        f"{platform.processor() or platform.machine()}, Python {platform.python_version()}, {elapsed:.0f} s, "
+        f"load average {load_start:.1f} at the start and {os.getloadavg()[0]:.1f} at the end (other jobs share the "
+        "2 cores). "
         "Times are per match with feature extraction of both scans included (the whole call; each match "
         "timed `repeats` times and the fastest kept, to filter out the load of other processes on this shared "
         "2-core machine), median and p90 over the pairs; all methods and peers in this one process on the "
