@@ -71,7 +71,10 @@ class TrackingConfig:
     After ``restart_after_lost`` lost frames in a row the next lost one is taken at its prediction and made a
     keyframe, so that a view turned away from the local map (a fast turn) does not stay lost for good.
     Measured on the six 10 Hz subsampling phases of stray-office-a: with min_fitness 0.5 and no restart two
-    phases lost track for good in the turn (92-93 cm ATE); with both, none (median 17.8 -> 11.5 cm)."""
+    phases lost track for good in the turn (92-93 cm ATE); with both, none (median 17.8 -> 11.5 cm).
+    Before re-localising, a frame whose GICP was not trusted gets ``prior_rescue_iterations`` Gauss-Newton steps of
+    GICP with the motion prior inside from the prediction (0: off; only with an IMU prior and frames more than
+    ``motion.prior_after_s`` apart), trusted on the same terms (fitness at its pose, correction)."""
 
     min_fitness: float = 0.3
     max_correction_m: float = 0.25
@@ -79,6 +82,7 @@ class TrackingConfig:
     relocalize_keyframes: int = 30
     relocalize_correspondence_m: float = 0.3
     restart_after_lost: int = 3
+    prior_rescue_iterations: int = 10
 
 
 @dataclass(frozen=True)

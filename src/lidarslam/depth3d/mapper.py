@@ -35,7 +35,7 @@ from lidarslam.depth3d.motion import (
     se3_log,
 )
 from lidarslam.depth3d.pose_graph import Edge, optimize_pose_graph
-from lidarslam.depth3d.prior_gicp import gaussian_source, refine_with_prior, target_points
+from lidarslam.depth3d.prior_gicp import gaussian_source, inlier_fraction, refine_with_prior, target_points
 from lidarslam.depth3d.registration import (
     Prepared,
     Registration,
@@ -77,6 +77,7 @@ class Mapper3D:
         self.lost: list[bool] = []
         self.relocalized = 0
         self.restarts = 0  # frames taken at their prediction after restart_after_lost lost ones
+        self.prior_rescued = 0  # of the relocalized: by GICP with the prior inside, from the prediction
         self.skipped: list[str] = []
         self.keyframes: list[Keyframe] = []
         self.edges: list[Edge] = []
@@ -101,6 +102,7 @@ class Mapper3D:
         state.setdefault("loop_queue", [])
         state.setdefault("local_map_end", len(state["keyframes"]))
         state.setdefault("restarts", 0)
+        state.setdefault("prior_rescued", 0)
         self.__dict__.update(state)
         self._native = _Native()
 
@@ -137,10 +139,16 @@ class Mapper3D:
             return np.eye(4)
         T_pred, gyro, inertial = self._predict(frame.stamp)  # gyro rotation, inertial or constant velocity
         result = self._register_local(source, T_pred)  # frame to local map
-        lost = relocalizing = False
+        lost = relocalizing = rescued = False
         if not self._trusted(result, T_pred) and self.local_map_end < len(self.keyframes):
             self.local_map_end = len(self.keyframes)  # the local map lagged: refresh it, try again
             result = self._register_local(source, T_pred)
+        if not self._trusted(result, T_pred):  # GICP alone ran off: GICP with the prior inside, from the prediction
+            rescue = self._rescue_with_prior(source, T_pred, frame.stamp, gyro=gyro, accel=inertial is not None)
+            if rescue is not None and self._trusted(rescue, T_pred):
+                result, rescued = rescue, True
+                self.relocalized += 1
+                self.prior_rescued += 1
         if not self._trusted(result, T_pred):  # lost: re-localise against more of the map
             relocalizing = True
             retry = self._relocalize(source, T_pred)
@@ -155,8 +163,13 @@ class Mapper3D:
             self.restarts += 1
         # the registration weighed against the motion prior (gyro rotation, inertial translation)
         accel = inertial is not None
-        T = T_pred if lost or restart else self._fuse_prior(result, T_pred, frame.stamp, gyro=gyro, accel=accel)
-        if not lost and not relocalizing:  # the prior inside GICP, correspondences searched at the fused pose
+        if lost or restart:
+            T = T_pred
+        elif rescued:  # the prior is inside already
+            T = result.T_target_source
+        else:
+            T = self._fuse_prior(result, T_pred, frame.stamp, gyro=gyro, accel=accel)
+        if not lost and not relocalizing and not rescued:  # the prior inside GICP, correspondences at the fused pose
             T = self._refine_with_prior(source, T, T_pred, frame.stamp, gyro=gyro, accel=accel)
         if inertial is not None and not lost:
             self._update_inertial(inertial, T, T_pred, frame.stamp - self.stamps[self._last_tracked()])
@@ -274,25 +287,51 @@ class Mapper3D:
         """``motion.prior_iterations`` Gauss-Newton steps of GICP against the local map with the motion prior
         inside (:mod:`lidarslam.depth3d.prior_gicp`), from the fused pose; small_gicp GICP only (the other back
         ends keep no covariances or give no Hessian)."""
+        out = self._prior_gicp(source, T, T_pred, stamp, gyro=gyro, accel=accel,
+                               iterations=self.config.motion.prior_iterations)
+        return T if out is None else out[0]
+
+    def _rescue_with_prior(self, source: Prepared, T_pred: NDArray[np.float64], stamp: float, *, gyro: bool,
+                           accel: bool) -> RegistrationResult | None:
+        """GICP with the prior inside from the prediction, ``tracking.prior_rescue_iterations`` steps, for a frame
+        whose free GICP was not trusted; judged like any registration by the caller (fitness at the refined pose,
+        the correction from the prediction). In a fast turn at 10 Hz the free optimum slid 0.5-0.9 m and 15-21
+        degrees along weakly constrained directions while the refinement kept 43-65 % of the points matched
+        within centimetres of the prediction. None where the refinement does not apply (see
+        :meth:`_prior_gicp`)."""
+        n = self.config.tracking.prior_rescue_iterations
+        out = self._prior_gicp(source, T_pred, T_pred, stamp, gyro=gyro, accel=accel, iterations=n) if n > 0 else None
+        if out is None:
+            return None
+        T, fitness = out
+        return RegistrationResult(T, fitness, n, True, "prior-gicp", None)
+
+    def _prior_gicp(self, source: Prepared, T: NDArray[np.float64], T_pred: NDArray[np.float64], stamp: float, *,
+                    gyro: bool, accel: bool, iterations: int) -> tuple[NDArray[np.float64], float] | None:
+        """(T_world_camera (4, 4), fitness in [0, 1] at it) after GICP with the prior inside from ``T``; None
+        without a prior (no IMU, a coast past max_coast_s, frames at most ``prior_after_s`` apart), for back ends
+        other than small_gicp GICP, without iterations. A non-rigid answer returns ``T``."""
         c = self.config.motion
         dt = stamp - self.stamps[self._last_tracked()]
         reg = self._registration()
         target = self._native.local_map
-        if (c.prior_iterations <= 0 or reg.name != "small-gicp" or target is None or dt > c.max_coast_s
+        if (iterations <= 0 or reg.name != "small-gicp" or target is None or dt > c.max_coast_s
                 or dt <= c.prior_after_s):
-            return T
+            return None
         P = prior_information(dt, gyro=gyro, gyro_sigma_deg_per_s=c.gyro_sigma_deg_per_s,
                               translation_sigma_m_per_s2=c.accel_sigma_m_per_s2 if accel else 0.0)
         if not np.any(P):
-            return T
+            return None
         cached = self._native.extra.get("target_points")
         if cached is None or cached[0] is not target:  # a numpy copy of the map's points, once per map
             cached = (target, target_points(target.native[0]))
             self._native.extra["target_points"] = cached
-        refined = refine_with_prior(cached[1], target.native[1], gaussian_source(source.native[0]), T, T_pred, P,
-                                    max_correspondence_m=self.config.registration.max_correspondence_m,
-                                    iterations=c.prior_iterations)
-        return orthonormalized(refined) if is_rigid(orthonormalized(refined)) else T
+        radius = self.config.registration.max_correspondence_m
+        gauss = gaussian_source(source.native[0])
+        refined = orthonormalized(refine_with_prior(cached[1], target.native[1], gauss, T, T_pred, P,
+                                                    max_correspondence_m=radius, iterations=iterations))
+        T_out = refined if is_rigid(refined) else T
+        return T_out, inlier_fraction(target.native[1], gauss, T_out, max_correspondence_m=radius)
 
     def _update_velocity(self, T_prev: NDArray[np.float64], T: NDArray[np.float64], dt: float, *, lost: bool) -> None:
         """Exponential average of the body velocity (6,) per second with time constant velocity_window_s;

@@ -91,3 +91,15 @@ def refine_with_prior(target: NDArray[np.float64], tree: Any, source: GaussianSo
         if np.linalg.norm(step[:3]) < epsilon and np.linalg.norm(step[3:]) < epsilon:
             break
     return T
+
+
+def inlier_fraction(tree: Any, source: GaussianSource, T: NDArray[np.float64], *,
+                    max_correspondence_m: float) -> float:
+    """The fraction in [0, 1] of the source's points that have a target point (``tree``: small_gicp's KD-tree)
+    within ``max_correspondence_m`` at ``T`` (4, 4): small_gicp's fitness, for a pose it did not compute."""
+    if len(source.points) == 0:
+        return 0.0
+    moved = source.points @ T[:3, :3].T + T[:3, 3]
+    idx, d2 = tree.batch_nearest_neighbor_search(moved)
+    ok = (np.asarray(idx) >= 0) & (np.asarray(d2) < max_correspondence_m**2)
+    return float(ok.sum()) / len(source.points)
