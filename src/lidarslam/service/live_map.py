@@ -12,6 +12,8 @@ downloading the whole map again:
 - **full refresh**: when a loop closure moves the poses (``Slam2D.graph_version``, ``Mapper3D.loops``) or the
   seed map is re-filtered, the whole map (point map, every keyframe scan) and the corrected path of every frame.
 
+A client many updates behind gets them folded into one by :class:`MapSnapshot` (the event stream's side).
+
 The tracker holds counters and the frame seqs only (it pickles with the pipeline, a few bytes per frame) and only
 reads the core, so it cannot change the pipeline's results.
 """
@@ -57,6 +59,7 @@ class MapDelta:
     path_xyz: Points = field(default_factory=lambda: np.zeros((0, 3), np.float32))
     pose: list[float] | None = None
     grid: dict[str, float] | None = None
+    voxel_m: float | None = None  # the full map's thinning voxel (compacted snapshots thin on it)
 
     def to_json(self) -> bytes:
         """The event's body (``event: mapdelta``), documented in docs/PROTOCOL.md."""
@@ -68,6 +71,8 @@ class MapDelta:
             "count": len(self.points),
             "pose": self.pose,
         }
+        if self.voxel_m is not None:
+            body["voxel_m"] = self.voxel_m
         if self.grid is not None:
             body["grid"] = self.grid
             body["scans"] = [{"origin": [float(o[0]), float(o[1])], "ends": b64(e)} for o, e in self.scans]
@@ -175,6 +180,7 @@ class LiveMapTracker:
             return None
         delta = MapDelta(self._first, self._last, pose=self._pose)
         if self.kind == "lidar2d":
+            delta.voxel_m = float(core.config.frontend.map_voxel_m)
             g = core.config.grid
             delta.grid = {
                 "resolution_m": g.resolution_m,
@@ -183,6 +189,8 @@ class LiveMapTracker:
                 "log_odds_min": g.log_odds_min,
                 "log_odds_max": g.log_odds_max,
             }
+        elif getattr(core.config, "mode", "default") != "seed":  # the seed map is filtered its own way
+            delta.voxel_m = float(core.config.map.voxel_m)
         try:
             if self.full_due:
                 self._fill_full(core, delta)
@@ -219,3 +227,80 @@ class LiveMapTracker:
         delta.path_seqs = self.seqs[len(self.seqs) - n :]
         delta.path_xyz = np.ascontiguousarray(xyz[len(xyz) - n :])
         self.full_due = False
+
+
+# -------------------------------------------------------------------- compaction (the event stream's side)
+class MapSnapshot:
+    """Stored ``mapdelta`` bodies folded into one, for a client that is many updates behind.
+
+    Fold the bodies in seq order with :meth:`add` (a ``full`` body drops what came before it, as a client does),
+    then :meth:`to_json` gives one event body: the points of every folded body concatenated and averaged per voxel
+    of the map's own thinning voxel (``voxel_m``; 3D voxel keys, so 2D points stay at z = 0), the 2D scans in
+    order (the grid ray-casts them all), the newest pose. With ``full`` (the client holds nothing, or a full body
+    was folded) it replaces the client's map and carries the path: the newest full body's corrected positions,
+    and every other frame's own pose (position, float32), as a client of every update holds it.
+    """
+
+    def __init__(self, full: bool) -> None:
+        self.full = full
+        self.count = 0  # bodies folded
+        self.first_seq: int | None = None
+        self.seq = -1
+        self.last: dict[str, Any] = {}
+        self._points: list[Points] = []
+        self._scans: list[Any] = []  # the bodies' scan objects, passed on verbatim
+        self._path: dict[int, Points] = {}  # seq -> (3,) from the newest full body
+
+    def add(self, payload: bytes) -> None:
+        body = json.loads(payload)
+        if body["full"]:
+            self.full, self._points, self._scans, self.first_seq = True, [], [], None
+            xyz = unb64(body.get("path", ""), 3)
+            self._path = {int(s): xyz[i] for i, s in enumerate(body.get("path_seqs", []))}
+        if self.first_seq is None:
+            self.first_seq = int(body["first_seq"])
+        self.seq, self.last, self.count = int(body["seq"]), body, self.count + 1
+        if body["count"]:
+            self._points.append(unb64(body["points"], 3))
+        self._scans.extend(body.get("scans", []))
+
+    def points(self) -> Points:
+        """(N, 3) float32: the folded points, averaged per ``voxel_m`` voxel (concatenated when it is absent)."""
+        from lidarslam.depth3d.cloud import voxel_downsample
+
+        pts = np.vstack(self._points) if self._points else np.zeros((0, 3), np.float32)
+        voxel = self.last.get("voxel_m")
+        if voxel is None or len(pts) == 0:
+            return pts
+        return voxel_downsample(pts.astype(np.float64), float(voxel)).astype(np.float32)
+
+    def to_json(self, poses: list[tuple[int, list[float]]]) -> bytes:
+        """The compacted event body; ``poses``: (seq, 16 numbers row-major) of the processed frames that have a
+        pose, in seq order (used with ``full`` only: the frames the full body corrected keep their correction)."""
+        if self.first_seq is None:
+            raise ValueError("no map update was folded")
+        pts = self.points()
+        body: dict[str, Any] = {
+            "seq": self.seq,
+            "first_seq": self.first_seq,
+            "full": self.full,
+            "points": b64(pts),
+            "count": len(pts),
+            "pose": self.last.get("pose"),
+            "compacted": self.count,
+        }
+        for key in ("voxel_m", "grid"):
+            if key in self.last:
+                body[key] = self.last[key]
+        if "grid" in self.last:
+            body["scans"] = self._scans
+        if self.full:
+            path = dict(self._path)
+            for seq, T in poses:
+                if seq <= self.seq and seq not in self._path:
+                    path[seq] = np.array([T[3], T[7], T[11]], dtype=np.float32)
+            seqs = sorted(path)
+            body["path_seqs"] = seqs
+            xyz = np.array([path[s] for s in seqs], dtype=np.float32).reshape(-1, 3)
+            body["path"] = b64(xyz)
+        return json.dumps(body, separators=(",", ":")).encode()

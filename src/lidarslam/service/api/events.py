@@ -17,9 +17,12 @@ from lidarslam.service import store
 from lidarslam.service.api.access import Access
 from lidarslam.service.api.schemas import clamp_seq
 from lidarslam.service.db import Database
+from lidarslam.service.live_map import MapSnapshot
 
 EVENT_POLL_S = 0.02  # an idle event stream looks for new results this often (part of the live map's age)
 KEEP_ALIVE_S = 10.0
+COMPACT_MIN_UPDATES = 32  # a client this many map updates behind gets them folded into one (MapSnapshot)
+_PAGE = 500
 DELETED_CHECK_S = 2.0
 
 
@@ -109,12 +112,41 @@ async def event_stream(
 def _poll_events(
     db: Database, sid: str, after: int, map_after: int
 ) -> tuple[list[dict[str, Any]], list[tuple[int, bytes]], int | None]:
-    """One poll of the event stream (one thread hop): poses, live map deltas, the checkpoint seq."""
-    return (
-        store.poses_after(db, sid, after, 500),
-        store.map_updates_after(db, sid, map_after, 50),
-        store.checkpoint_seq(db, sid),
-    )
+    """One poll of the event stream (one thread hop): poses, live map deltas, the checkpoint seq. A client
+    :data:`COMPACT_MIN_UPDATES` or more map updates behind gets them as one (:func:`compacted_updates`)."""
+    poses = store.poses_after(db, sid, after, 500)
+    deltas = store.map_updates_after(db, sid, map_after, COMPACT_MIN_UPDATES)
+    if len(deltas) >= COMPACT_MIN_UPDATES:
+        deltas = compacted_updates(db, sid, map_after)
+    return poses, deltas, store.checkpoint_seq(db, sid)
+
+
+def compacted_updates(db: Database, sid: str, map_after: int) -> list[tuple[int, bytes]]:
+    """Every stored map update after ``map_after`` folded into one body (seq of the newest one it covers): a
+    ``full`` one when the client holds no map (``map_after`` < 0) or a full update is among them (older rows are
+    deleted when one is written, so a late client's backlog starts with it), else one delta. Read in pages; a
+    full update committed meanwhile deletes the older rows and is folded like any other (it resets the fold)."""
+    snapshot = MapSnapshot(full=map_after < 0)
+    cursor = map_after
+    while True:
+        page = store.map_updates_after(db, sid, cursor, _PAGE)
+        for seq, payload in page:
+            snapshot.add(payload)
+            cursor = seq
+        if len(page) < _PAGE:
+            break
+    if snapshot.count == 0:
+        return []
+    poses: list[tuple[int, list[float]]] = []
+    if snapshot.full:
+        after = -1
+        while after < snapshot.seq:
+            rows = store.poses_after(db, sid, after, 5000)
+            poses += [(r["seq"], r["pose"]) for r in rows if r["pose"] is not None]
+            if len(rows) < 5000:
+                break
+            after = rows[-1]["seq"]
+    return [(snapshot.seq, snapshot.to_json(poses))]
 
 
 def sse(event: str, data: str, event_id: int | None = None) -> bytes:
