@@ -19,6 +19,7 @@ import os
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -120,12 +121,43 @@ def join(url: str, sid: str, token: str, last_seq: int) -> dict[str, float]:
     return {"bytes": nbytes, "events": events, "mapdeltas": deltas, "map_s": t_map}
 
 
+HOOK = """window.__mapMs = null; (function watch() {
+  const v = window.lidarslamViewer;
+  if (v && v.mapSeq === %d && v.drawn) { window.__mapMs = performance.now(); return; }
+  setTimeout(watch, 5);
+})();"""
+
+
+def browser_ms(url: str, sid: str, token: str, last_seq: int, kind: str, repeat: int) -> float:
+    """Median ms from navigation start until the viewer page in headless Chromium has drawn the complete map
+    (tests/service/test_viewer_browser.py's DevTools driver; the page reloaded ``repeat`` times)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "service"))
+    from test_viewer_browser import WEBGL_FLAGS, DevTools
+
+    with tempfile.TemporaryDirectory() as tmp:
+        flags = WEBGL_FLAGS if kind == "depth" else ()
+        browser = DevTools(f"{url}/view/{sid}#token={token}", Path(tmp), *flags)
+        try:
+            browser.call("Page.enable")
+            browser.call("Page.addScriptToEvaluateOnNewDocument", source=HOOK % last_seq)
+            runs = []
+            for _ in range(repeat):
+                browser.call("Page.reload", ignoreCache=True)
+                time.sleep(0.1)
+                browser.wait_for("window.__mapMs !== null && window.__mapMs !== undefined", timeout_s=120)
+                runs.append(float(browser.evaluate("window.__mapMs")))  # type: ignore[arg-type]
+        finally:
+            browser.close()
+    return statistics.median(runs)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--n", type=int, nargs="+", default=[100, 1000])
     ap.add_argument("--kinds", nargs="+", default=["lidar2d", "depth"])
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--dir", type=Path, default=Path("/tmp/bench_live_compact"), help="sessions kept for re-runs")
+    ap.add_argument("--browser", action="store_true", help="also time the viewer page in headless Chromium")
     ap.add_argument("--serve", nargs=3, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.serve:
@@ -149,6 +181,9 @@ def main(argv: list[str] | None = None) -> int:
                 url, proc = serve(db_url, threshold)
                 try:
                     runs = [join(url, sid, token, n - 1) for _ in range(args.repeat)]
+                    if args.browser:
+                        page_ms = browser_ms(url, sid, token, n - 1, kind, args.repeat)
+                        runs = [{**r, "page_ms": page_ms} for r in runs]
                 finally:
                     proc.terminate()
                     proc.wait(timeout=15)
@@ -160,7 +195,8 @@ def main(argv: list[str] | None = None) -> int:
         b, a = out["before"], out["after"]
         print(f"| {kind} | {n} | {stored} | {b['bytes'] / 1e6:.2f} → {a['bytes'] / 1e6:.2f} MB "
               f"({b['bytes'] / a['bytes']:.1f}×) "
-              f"| {b['map_s'] * 1000:.0f} → {a['map_s'] * 1000:.0f} ms ({b['map_s'] / a['map_s']:.1f}×) |")  # fmt: skip
+              f"| {b['map_s'] * 1000:.0f} → {a['map_s'] * 1000:.0f} ms ({b['map_s'] / a['map_s']:.1f}×) |"
+              + (f" page {b['page_ms']:.0f} → {a['page_ms']:.0f} ms |" if "page_ms" in b else ""))  # fmt: skip
     print(f"load {os.getloadavg()[0]:.1f}, median of {args.repeat}; np {np.__version__}")
     return 0
 

@@ -67,7 +67,8 @@ async def event_stream(
     follow: bool = True,
 ) -> AsyncIterator[bytes]:
     """``status`` once, then as they are committed: ``pose`` per frame after ``after``, ``mapdelta`` per commit
-    group after ``map_after`` (the live map's change, see :mod:`lidarslam.service.live_map`), ``map`` per new
+    group after ``map_after`` (the live map's change, see :mod:`lidarslam.service.live_map`; one folded
+    ``mapdelta`` for a client :data:`COMPACT_MIN_UPDATES` or more behind), ``map`` per new
     checkpoint (downloads changed). ``follow=False`` ends the stream once everything committed so far was sent
     (a client's catch-up request)."""
     start = time.monotonic()
