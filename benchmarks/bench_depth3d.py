@@ -149,7 +149,8 @@ def bench_phases(capture: Capture, rate_hz: float, phases: int) -> list[dict[str
         st = result.mapper.stats()
         row = score(f"ours phase {phase}", cap, result.mapper.trajectory(), result.processing_s, result.cpu_s,
                     st.lost_frames, None)
-        row.update({"phase": phase, "restarted": st.restarted_frames, "relocalized": st.relocalized_frames})
+        row.update({"phase": phase, "restarted": st.restarted_frames, "relocalized": st.relocalized_frames,
+                    "prior_rescued": result.mapper.prior_rescued})
         rows.append(row)
     return rows
 
@@ -178,7 +179,8 @@ def render(report: dict[str, Any]) -> str:
         "(tracking source: every 2nd pixel at 8 cm voxels, denser below 20 Hz), the registration fused with a",
         "motion prior (gyro rotation and accelerometer dead-reckoned translation from imu.csv, weighed by",
         "small_gicp's Hessian; frames more than 0.05 s apart also get 3 Gauss-Newton steps of GICP with the prior",
-        "inside), relocalisation, a restart from the prediction after 3 lost frames, loop closure in a GTSAM Pose3",
+        "inside; a frame whose GICP is not trusted gets 10 of them from the prediction before the wider",
+        "relocalisation), a restart from the prediction after 3 lost frames, loop closure in a GTSAM Pose3",
         "graph; `ours-<backend>` = the same",
         "mapper with another registration back end (the Open3D ones give no Hessian, so no prior fusion);",
         "`seed` = the replica of the paper's pipeline; peers as shipped (KISS-ICP python pipeline on the camera",
@@ -227,12 +229,33 @@ def render(report: dict[str, Any]) -> str:
 
 #: What the numbers say, measured while building the defaults (see the git log of src/lidarslam/depth3d).
 NOTES = [
-    "This run: 2026-12-14 23:41-23:48 UTC, load average 1.0-1.3 on the 2 cores. Before -> after this round",
-    "(`ours`; before = the 22:04 rows): stray-office-a @60 Hz ATE 7.8 -> 7.8 cm, end drift 26.8 -> 26.8 cm,",
-    "CPU 10 -> 11 ms a frame (same code path at 60 Hz); @10 Hz 12.0 -> 5.9 cm, end drift 41.1 -> 35.7 cm, CPU",
-    "34 -> 45 ms; over the six 10 Hz subsampling phases median 17.8 -> 7.0 cm, worst 93 -> 10.4 cm, runs lost",
-    "for good 2 -> 0 (phase 2 loses 1 frame, phase 3 loses 3 and restarts); `ours-small-gicp-vgicp` @10 Hz",
-    "86.0 -> 26.1 cm, 77 -> 0 lost frames (the restart); 7-Scenes 0.9 -> 0.9 cm, the ARKit object 0.1 -> 0.1.",
+    "This run: 2026-12-15 00:20-00:29 UTC, load average 1.1-2.5 on the 2 cores (heavier than the 23:41 run:",
+    "the peers ran 13-30 % slower, KISS-ICP @60 Hz 187 -> 242 ms, small_gicp f2f 8.3 -> 9.4). Before -> after",
+    "this round (`ours`; before = the 23:41 rows): stray-office-a @60 Hz ATE 7.8 -> 7.8 cm (the change does not",
+    "act there: frames 0.017 s apart get no prior-inside GICP), CPU 11 -> 13 ms a frame (the load), 75 frames/s",
+    "wall; @10 Hz (phase 0) 5.9 -> 6.7 cm, CPU 45 -> 52 ms (the load; the rescue runs on 0-2 frames a run); the six",
+    "10 Hz subsampling phases 5.9 / 6.7 / 6.9 / 10.4 / 7.5 / 7.1 -> 6.7 / 6.7 / 6.7 / 8.5 / 6.8 / 6.7 cm",
+    "(median 7.0 -> 6.7, worst 10.4 -> 8.5), lost frames 0 / 0 / 1 / 3 / 0 / 0 -> none; 7-Scenes 0.9 -> 0.9 cm,",
+    "the ARKit object 0.1 -> 0.1.",
+    "",
+    "**Why the 10 Hz frames were lost, and the fix** (per-frame log of fitness, correction, re-localisation and",
+    "the prior-inside result, phases 0-5). Not the fitness: the four lost frames (phase 2 frame 452, phase 3",
+    "frames 459 / 465 / 471, the fast turn) had GICP fitness 0.66 / 0.60 / 0.51 / 0.38, above min_fitness 0.3;",
+    "GICP alone slid 52-94 cm and 15-21° from the prediction (or 58 cm at 1.6°) along the directions the view",
+    "does not pin, past max_correction 25 cm / 20°, and the wide re-localisation against 30 keyframes slid as",
+    "far (58-70 cm). The prior-inside GICP (the same Gauss-Newton as the refinement, 10 steps) started at the",
+    "prediction stays within 2.6-7.6 cm and 0.5° of it with 43-79 % of the points matched within 10 cm. So a",
+    "frame whose free GICP is not trusted now gets that refinement first, judged on the same terms (fitness at",
+    "its pose >= min_fitness, the correction within bounds), then, failing it, the wide re-localisation and",
+    "the restart as before; noise depth (tests/depth3d/test_prior_rescue.py) still matches < 30 % and stays",
+    "lost. The rescued frames' step error against ARKit: phase 0 frame 456 6.7 -> 2.2 cm (it was re-localised);",
+    "phase 3 frame 459 2.3 cm, after which GICP alone tracks 465-477 again (1.1-3.3 cm) where three frames were",
+    "lost and the fourth restarted. Rescued frames per phase 0 / 1 / 1 / 1 / 1 / 2 (phases 0, 4, 5 had been",
+    "re-localised against 30 keyframes instead, now never reached). Mean per-frame step error over the turn",
+    "(frames 440-580) 2.3 / 2.2 / 2.0 / 2.5 / 2.1 / 2.6 -> 1.7 / 2.2 / 2.7 / 2.1 / 2.3 / 2.7 cm. Phase 0's ATE",
+    "grows 5.9 -> 6.7 though its turn is tracked better (the ATE there is mostly the ~3 % scale, below, and",
+    "how the drift cancels); in phase 2 the prediction was right to 0.6 cm and the refinement moved 7.6 cm off",
+    "it (the accelerometer prior is 7 cm at 0.1 s). 3 or 5 steps instead of 10: median 6.8 / 6.8 cm.",
     "",
     "**Where the 7.8 cm on stray-office-a @60 Hz comes from** (2026-12-14 23:00 UTC; GICP of full-resolution",
     "frames, our trajectories against ARKit's). Error over time (SE(3)-aligned): 5-8 cm to frame 450, 11-15 cm",
