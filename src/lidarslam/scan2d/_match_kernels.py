@@ -383,6 +383,27 @@ def prepare_lines(  # pragma: no cover - compiled
 
 
 @_jit
+def strided_with_variances(  # pragma: no cover - compiled
+    cur_pts: FloatArray, cur_nrm: FloatArray, cur_sig: FloatArray, ref_sig: FloatArray, stride: int, floor2: float
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Every ``stride``-th current return and normal, their noise variances (sigma² + ``floor2``), and the
+    reference returns' variances: what the point stage and the polish both weigh their rows by."""
+    m = (cur_pts.shape[0] + stride - 1) // stride
+    pc = np.empty((m, 2))
+    nc = np.empty((m, 2))
+    sc2 = np.empty(m)
+    for k in range(m):
+        i = k * stride
+        pc[k, 0], pc[k, 1] = cur_pts[i, 0], cur_pts[i, 1]
+        nc[k, 0], nc[k, 1] = cur_nrm[i, 0], cur_nrm[i, 1]
+        sc2[k] = cur_sig[i] ** 2 + floor2
+    sr2 = np.empty(ref_sig.shape[0])
+    for j in range(ref_sig.shape[0]):
+        sr2[j] = ref_sig[j] ** 2 + floor2
+    return pc, nc, sc2, sr2
+
+
+@_jit
 def refine_in_ref_frame(  # pragma: no cover - compiled
     pc: FloatArray, nc: FloatArray, sc2: FloatArray, rpts: FloatArray, rn: FloatArray, sr2: FloatArray,
     bearings: FloatArray, origin: FloatArray, x: float, y: float, th: float, rp: FloatArray, radius: float,
@@ -464,18 +485,8 @@ def solve_pose(  # pragma: no cover - compiled
         False, x, y, th, np.zeros((3, 3)), 0, 0, 0, 0.0, 0.0, False)
     if do_refine and rpts.shape[0] >= 3 and cur_pts.shape[0] >= 3:
         stride = max(1, math.ceil(cur_pts.shape[0] / rp[0]))
-        m = (cur_pts.shape[0] + stride - 1) // stride
-        pc = np.empty((m, 2))
-        nc = np.empty((m, 2))
-        sc2 = np.empty(m)
-        for k in range(m):
-            i = k * stride
-            pc[k, 0], pc[k, 1] = cur_pts[i, 0], cur_pts[i, 1]
-            nc[k, 0], nc[k, 1] = cur_nrm[i, 0], cur_nrm[i, 1]
-            sc2[k] = cur_sig[i] ** 2 + rp[1]
-        sr2 = np.empty(ref_sig.shape[0])
-        for j in range(ref_sig.shape[0]):
-            sr2[j] = ref_sig[j] ** 2 + rp[1]
+        pc, nc, sc2, sr2 = strided_with_variances(cur_pts, cur_nrm, cur_sig, ref_sig, stride, rp[1])
+        m = pc.shape[0]
         used = m
         min_matched = max(6.0, rp[9] * m)
         r_ok, rx, ry, rth, rH, matched, sum_r2, sum_wr2, r_it = refine_in_ref_frame(
@@ -688,18 +699,7 @@ def polish_projective(  # pragma: no cover - compiled
     Every ``stride``-th current return is used; the noise variances are the sigmas squared plus ``floor2``.
     Returns the pose, the iterations, the polyline matches of the last one, and False (pose
     unchanged) when fewer than ``min_matched``."""
-    m = (cur_pts.shape[0] + stride - 1) // stride
-    pc = np.empty((m, 2))
-    nc = np.empty((m, 2))
-    sc2 = np.empty(m)
-    for k in range(m):
-        i = k * stride
-        pc[k, 0], pc[k, 1] = cur_pts[i, 0], cur_pts[i, 1]
-        nc[k, 0], nc[k, 1] = cur_nrm[i, 0], cur_nrm[i, 1]
-        sc2[k] = cur_sig[i] ** 2 + floor2
-    sr2 = np.empty(ref_sig.shape[0])
-    for j in range(ref_sig.shape[0]):
-        sr2[j] = ref_sig[j] ** 2 + floor2
+    pc, nc, sc2, sr2 = strided_with_variances(cur_pts, cur_nrm, cur_sig, ref_sig, stride, floor2)
     x0, y0, th0 = x, y, th
     it, matched = 0, 0
     for k in range(iterations):
