@@ -12,22 +12,14 @@ import pytest
 from lidarslam.depth3d.config import MapperConfig
 from lidarslam.depth3d.frame import DepthFrame, ImuSamples
 from lidarslam.depth3d.mapper import Mapper3D
-from lidarslam.depth3d.motion import se3_log
 from lidarslam.errors import DepthError
-from lidarslam.geometry.se3 import se3_inverse
+from lidarslam.sim.depth_camera import sweep_imu as synthetic_imu
 from lidarslam.sim.depth_camera import synthetic_frames
 
 
-def sweep_imu(frames: list[DepthFrame], rate_hz: float = 200.0) -> ImuSamples:
-    """Gyro rates at ``rate_hz`` from the exact sweep, from 0.1 s before the first frame to 0.1 s after the last,
-    and an accelerometer reading of gravity with some noise (CoreMotion's sign), IMU frame = camera frame."""
-    stamps = np.array([f.stamp for f in frames])
-    t = np.arange(stamps[0] - 0.1, stamps[-1] + 0.1, 1 / rate_hz)
-    rates = np.array([se3_log(se3_inverse(frames[k].T_world_camera) @ frames[k + 1].T_world_camera)[:3]
-                      / (stamps[k + 1] - stamps[k]) for k in range(len(frames) - 1)])  # fmt: skip
-    gyro = rates[np.clip(np.searchsorted(stamps, t, side="right") - 1, 0, len(rates) - 1)]
-    accel = np.tile([0.0, 9.81, 0.0], (len(t), 1)) + np.random.default_rng(3).normal(0.0, 0.05, (len(t), 3))
-    return ImuSamples(t, accel, gyro)
+def sweep_imu(frames: list[DepthFrame]) -> ImuSamples:
+    """200 Hz samples of the exact sweep from 0.1 s before the first frame to 0.1 s after the last."""
+    return synthetic_imu(frames, rate_hz=200.0, before_s=0.1, after_s=0.1, seed=3)
 
 
 def first_after(imu: ImuSamples, stamp: float) -> float:

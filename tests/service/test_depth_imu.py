@@ -17,28 +17,21 @@ from PIL import Image
 from lidarslam.depth3d.config import MapperConfig
 from lidarslam.depth3d.frame import DepthFrame, ImuSamples
 from lidarslam.depth3d.mapper import Mapper3D
-from lidarslam.depth3d.motion import se3_log
-from lidarslam.geometry.se3 import se3_inverse
 from lidarslam.service.app import create_app
 from lidarslam.service.client import ImuChunker, imu_chunks
 from lidarslam.service.codec import DepthUpload, ImuChunk, UploadError, decode_depth, parse_depth_binary
 from lidarslam.service.pipelines import SessionPipeline, validate_params
 from lidarslam.service.settings import Settings
 from lidarslam.service.upload_checks import IMU_MAX_LEAD_S, MAX_IMU_SAMPLES
+from lidarslam.sim.depth_camera import sweep_imu as synthetic_imu
 from lidarslam.sim.depth_camera import synthetic_frames
 
 R_TURNED = np.array([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])  # Stray's IMU axes
 
 
-def sweep_imu(frames: list[DepthFrame], R_camera_imu: np.ndarray, rate_hz: float = 100.0) -> ImuSamples:
-    """The sweep's exact body rates at ``rate_hz`` in the IMU's axes, gravity plus noise on the accelerometer."""
-    stamps = np.array([f.stamp for f in frames])
-    t = np.arange(stamps[0] - 0.05, stamps[-1] + 0.05, 1 / rate_hz)
-    rates = np.array([se3_log(se3_inverse(frames[k].T_world_camera) @ frames[k + 1].T_world_camera)[:3]
-                      / (stamps[k + 1] - stamps[k]) for k in range(len(frames) - 1)])  # fmt: skip
-    gyro_cam = rates[np.clip(np.searchsorted(stamps, t, side="right") - 1, 0, len(rates) - 1)]
-    accel_cam = np.tile([0.0, 9.81, 0.0], (len(t), 1)) + np.random.default_rng(5).normal(0.0, 0.05, (len(t), 3))
-    return ImuSamples(t, accel_cam @ R_camera_imu, gyro_cam @ R_camera_imu, R_camera_imu)
+def sweep_imu(frames: list[DepthFrame], R_camera_imu: np.ndarray) -> ImuSamples:
+    """The sweep's exact body rates at 100 Hz in the IMU's axes, gravity plus noise on the accelerometer."""
+    return synthetic_imu(frames, R_camera_imu=R_camera_imu, seed=5)
 
 
 def depth_upload(seq: int, frame: DepthFrame, imu: ImuChunk | None) -> DepthUpload:

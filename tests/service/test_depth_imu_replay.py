@@ -7,33 +7,23 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from lidarslam.cli.main import main
 from lidarslam.depth3d.config import MapperConfig
-from lidarslam.depth3d.frame import ImuSamples
 from lidarslam.depth3d.mapper import Mapper3D
-from lidarslam.depth3d.motion import se3_log
-from lidarslam.geometry.se3 import se3_inverse
 from lidarslam.io.depth_registry import read_capture
 from lidarslam.io.stray import STRAY_R_CAMERA_IMU, write_stray
 from lidarslam.io.tum import write_tum
-from lidarslam.sim.depth_camera import synthetic_frames
+from lidarslam.sim.depth_camera import sweep_imu, synthetic_frames
 
 
 def write_capture(path: Path) -> None:
     """A 20 Hz sweep as a Stray export with a 100 Hz imu.csv in Stray's IMU axes (CoreMotion's accel sign)."""
     frames = synthetic_frames(24, shape=(48, 64), rate_hz=20.0, noise_m=0.003, seed=7)
-    stamps = np.array([f.stamp for f in frames]) + 1000.0
-    t = np.arange(stamps[0] - 0.03, stamps[-1] + 0.05, 0.01)
-    rates = np.array([se3_log(se3_inverse(frames[k].T_world_camera) @ frames[k + 1].T_world_camera)[:3]
-                      / (stamps[k + 1] - stamps[k]) for k in range(len(frames) - 1)])  # fmt: skip
-    gyro = rates[np.clip(np.searchsorted(stamps, t, side="right") - 1, 0, len(rates) - 1)]
-    accel = np.tile([0.0, 9.81, 0.0], (len(t), 1)) + np.random.default_rng(8).normal(0.0, 0.05, (len(t), 3))
-    R = STRAY_R_CAMERA_IMU
     shifted = [type(f)(f.depth, f.K, f.stamp + 1000.0, f.index, f.confidence, f.T_world_camera) for f in frames]
-    write_stray(path, shifted, imu=ImuSamples(t, accel @ R, gyro @ R, R))
+    imu = sweep_imu(shifted, before_s=0.03, after_s=0.05, R_camera_imu=STRAY_R_CAMERA_IMU, seed=8)
+    write_stray(path, shifted, imu=imu)
 
 
 def offline_tum(capture: Path, out: Path, *, imu: bool, every: int) -> str:

@@ -7,12 +7,14 @@ their exact ``T_world_camera``, so a mapper can be scored against ground truth.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 
-from lidarslam.depth3d.frame import DepthFrame
+from lidarslam.depth3d.frame import DepthFrame, ImuSamples
+from lidarslam.errors import DepthError
 from lidarslam.geometry.se3 import se3_matrix
 
 
@@ -27,17 +29,20 @@ class BoxScene:
 def box_room() -> BoxScene:
     """A 4 x 3 x 2.5 m room (z up) with a desk, a cabinet and a pillar, enough to constrain all six axes."""
     room = np.array([[-2.0, -1.5, 0.0], [2.0, 1.5, 2.5]])
-    boxes = np.array([
-        [[0.8, 0.6, 0.0], [1.6, 1.4, 0.75]],     # desk
-        [[-1.9, -1.4, 0.0], [-1.3, -0.6, 1.8]],  # cabinet
-        [[1.2, -1.2, 0.0], [1.5, -0.9, 2.5]],    # pillar
-        [[-0.6, 1.1, 0.9], [0.2, 1.5, 1.3]],     # shelf on the wall
-    ])
+    boxes = np.array(
+        [
+            [[0.8, 0.6, 0.0], [1.6, 1.4, 0.75]],  # desk
+            [[-1.9, -1.4, 0.0], [-1.3, -0.6, 1.8]],  # cabinet
+            [[1.2, -1.2, 0.0], [1.5, -0.9, 2.5]],  # pillar
+            [[-0.6, 1.1, 0.9], [0.2, 1.5, 1.3]],  # shelf on the wall
+        ]
+    )
     return BoxScene(room, boxes)
 
 
-def _slabs(origin: NDArray[np.float64], dirs: NDArray[np.float64], lo: NDArray[np.float64],
-           hi: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+def _slabs(
+    origin: NDArray[np.float64], dirs: NDArray[np.float64], lo: NDArray[np.float64], hi: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     with np.errstate(divide="ignore", invalid="ignore"):
         inv = 1.0 / dirs
         t1 = (lo - origin) * inv
@@ -47,9 +52,15 @@ def _slabs(origin: NDArray[np.float64], dirs: NDArray[np.float64], lo: NDArray[n
     return t_near, t_far
 
 
-def render_depth(scene: BoxScene, K: NDArray[np.float64], T_world_camera: NDArray[np.float64],
-                 shape: tuple[int, int], *, noise_m: float = 0.0,
-                 rng: np.random.Generator | None = None) -> NDArray[np.float32]:
+def render_depth(
+    scene: BoxScene,
+    K: NDArray[np.float64],
+    T_world_camera: NDArray[np.float64],
+    shape: tuple[int, int],
+    *,
+    noise_m: float = 0.0,
+    rng: np.random.Generator | None = None,
+) -> NDArray[np.float32]:
     """Depth image (H, W) float32 metres (z along the optical axis) of the scene from the camera pose."""
     h, w = shape
     v, u = np.mgrid[0:h, 0:w].astype(np.float64)
@@ -69,8 +80,9 @@ def render_depth(scene: BoxScene, K: NDArray[np.float64], T_world_camera: NDArra
     return depth.astype(np.float32)
 
 
-def look_at(position: NDArray[np.float64], target: NDArray[np.float64],
-            up: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+def look_at(
+    position: NDArray[np.float64], target: NDArray[np.float64], up: NDArray[np.float64] | None = None
+) -> NDArray[np.float64]:
     """T_world_camera of a camera at ``position`` looking at ``target`` (OpenCV axes, y down)."""
     up_vec = np.array([0.0, 0.0, 1.0]) if up is None else up
     z = target - position
@@ -87,15 +99,27 @@ def sweep_trajectory(n: int, *, radius_m: float = 0.4, turn_deg: float = 120.0) 
     for k in range(n):
         s = k / max(n - 1, 1)
         a = np.radians(-turn_deg / 2 + turn_deg * s)
-        pos = np.array([radius_m * np.cos(2 * np.pi * s * 0.25) - radius_m, radius_m * np.sin(2 * np.pi * s * 0.25),
-                        1.3 + 0.1 * np.sin(2 * np.pi * s)])
+        pos = np.array(
+            [
+                radius_m * np.cos(2 * np.pi * s * 0.25) - radius_m,
+                radius_m * np.sin(2 * np.pi * s * 0.25),
+                1.3 + 0.1 * np.sin(2 * np.pi * s),
+            ]
+        )
         target = pos + np.array([np.cos(a), np.sin(a), -0.25])
         poses.append(look_at(pos, target))
     return poses
 
 
-def synthetic_frames(n: int = 30, *, shape: tuple[int, int] = (96, 128), rate_hz: float = 30.0,
-                     noise_m: float = 0.0, seed: int = 0, scene: BoxScene | None = None) -> list[DepthFrame]:
+def synthetic_frames(
+    n: int = 30,
+    *,
+    shape: tuple[int, int] = (96, 128),
+    rate_hz: float = 30.0,
+    noise_m: float = 0.0,
+    seed: int = 0,
+    scene: BoxScene | None = None,
+) -> list[DepthFrame]:
     """Frames of a sweep through :func:`box_room` with exact ``T_world_camera``, confidence 2 everywhere."""
     h, w = shape
     K = np.array([[0.8 * w, 0.0, w / 2.0], [0.0, 0.8 * w, h / 2.0], [0.0, 0.0, 1.0]])
@@ -106,3 +130,33 @@ def synthetic_frames(n: int = 30, *, shape: tuple[int, int] = (96, 128), rate_hz
         depth = render_depth(world, K, T, shape, noise_m=noise_m, rng=rng)
         frames.append(DepthFrame(depth, K, k / rate_hz, k, np.full(shape, 2, np.uint8), T))
     return frames
+
+
+def sweep_imu(
+    frames: list[DepthFrame],
+    *,
+    rate_hz: float = 100.0,
+    before_s: float = 0.05,
+    after_s: float = 0.05,
+    R_camera_imu: NDArray[np.float64] | None = None,
+    accel_noise: float = 0.05,
+    seed: int = 0,
+) -> ImuSamples:
+    """IMU samples of a sweep of frames with exact poses, at ``rate_hz`` from ``before_s`` before the first frame
+    to ``after_s`` after the last: the gyro reads the exact body rate between consecutive frames (held
+    constant over each interval), the accelerometer gravity as CoreMotion reports it at rest (+9.81 along the
+    camera's y, which points down) plus Gaussian noise; both in the IMU's axes (``R_camera_imu``, default
+    the camera's own)."""
+    from scipy.spatial.transform import Rotation
+
+    R = np.eye(3) if R_camera_imu is None else np.asarray(R_camera_imu, dtype=float)
+    if any(f.T_world_camera is None for f in frames):
+        raise DepthError("sweep_imu needs frames with exact poses (T_world_camera)")
+    stamps = np.array([f.stamp for f in frames])
+    t = np.arange(stamps[0] - before_s, stamps[-1] + after_s, 1.0 / rate_hz)
+    poses = [f.T_world_camera for f in frames if f.T_world_camera is not None]
+    steps = [a[:3, :3].T @ b[:3, :3] for a, b in itertools.pairwise(poses)]
+    rates = Rotation.from_matrix(np.array(steps)).as_rotvec() / np.diff(stamps)[:, None]
+    gyro = rates[np.clip(np.searchsorted(stamps, t, side="right") - 1, 0, len(rates) - 1)]
+    accel = np.tile([0.0, 9.81, 0.0], (len(t), 1)) + np.random.default_rng(seed).normal(0.0, accel_noise, (len(t), 3))
+    return ImuSamples(t, accel @ R, gyro @ R, R)
