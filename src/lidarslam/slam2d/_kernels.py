@@ -13,6 +13,8 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
+from lidarslam.scan2d._match_kernels import add_weighted_row
+
 FloatArray = NDArray[np.float64]
 
 
@@ -56,15 +58,7 @@ def point_to_line_step(  # pragma: no cover - compiled
         j2 = ny[k] * rx - nx[k] * ry
         r[k] = res
         w[k] = wk
-        H[0, 0] += wk * j0 * j0
-        H[0, 1] += wk * j0 * j1
-        H[0, 2] += wk * j0 * j2
-        H[1, 1] += wk * j1 * j1
-        H[1, 2] += wk * j1 * j2
-        H[2, 2] += wk * j2 * j2
-        g[0] += wk * j0 * res
-        g[1] += wk * j1 * res
-        g[2] += wk * j2 * res
+        add_weighted_row(H, g, wk, j0, j1, j2, res)
     H[1, 0] = H[0, 1]
     H[2, 0] = H[0, 2]
     H[2, 1] = H[1, 2]
