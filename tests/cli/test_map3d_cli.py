@@ -72,3 +72,17 @@ def test_eval_clouds(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None
     assert main(["eval", "clouds", str(tmp_path / "b.ply"), str(tmp_path / "a.ply"), "--json"]) == 0
     m = json.loads(capsys.readouterr().out)
     assert m["hausdorff_m"] <= 0.0101 and m["overlap_fraction"] == 1.0
+
+
+def test_map3d_mesh_as_obj(capture: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import open3d as o3d
+
+    args = ["map3d", str(capture), "--out", str(tmp_path / "run"), "--rate", "15", "--mesh", "--mesh-format", "obj",
+            "--json"]
+    assert main(args) == 0
+    metrics = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    mesh = o3d.io.read_triangle_mesh(str(tmp_path / "run" / "mesh.obj"))
+    assert len(mesh.triangles) == metrics["mesh_triangles"] > 100
+    assert not (tmp_path / "run" / "mesh.ply").exists()
+    assert main(["map3d", str(capture), "--out", str(tmp_path / "o"), "--mesh-format", "stl"]) == 1
+    assert "--mesh-format" in capsys.readouterr().err

@@ -15,7 +15,7 @@ import typer
 
 from lidarslam.cli.app import app
 from lidarslam.cli.jsonout import json_safe
-from lidarslam.errors import WriterError
+from lidarslam.errors import ConfigError, WriterError
 
 
 def load_mapper_config(path: Path | None) -> Any:
@@ -37,7 +37,9 @@ def map3d_command(
         "--backend", help="small-gicp (default), small-gicp-vgicp, open3d-p2p, open3d-p2plane, or seed.")] = None,
     rate: Annotated[float | None, typer.Option("--rate", help="Use every k-th frame for about this rate, Hz.")] = None,
     config: Annotated[Path | None, typer.Option("--config", help="JSON or TOML mapper config.")] = None,
-    mesh: Annotated[bool, typer.Option("--mesh", help="Also write a TSDF mesh (mesh.ply).")] = False,
+    mesh: Annotated[bool, typer.Option("--mesh", help="Also write a TSDF mesh (mesh.ply, or mesh.obj).")] = False,
+    mesh_format: Annotated[str, typer.Option(
+        "--mesh-format", help="File format of the mesh: ply or obj (Wavefront, for Blender/MeshLab).")] = "ply",
     no_imu: Annotated[bool, typer.Option("--no-imu", help="Ignore imu.csv (no gyro prior).")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print the metrics as JSON.")] = False,
 ) -> None:
@@ -50,6 +52,8 @@ def map3d_command(
     from lidarslam.io.pointcloud import write_ply
     from lidarslam.io.tum import write_tum
 
+    if mesh_format not in ("ply", "obj"):
+        raise ConfigError(f"--mesh-format: ply or obj, got {mesh_format!r}")
     cfg = load_mapper_config(config)
     if backend is not None:
         cfg = for_backend(backend, cfg)
@@ -78,9 +82,10 @@ def map3d_command(
         import open3d as o3d
 
         tri = result.mapper.mesh()
-        written = o3d.io.write_triangle_mesh(str(out / "mesh.ply"), tri)  # type: ignore[arg-type]
+        mesh_path = out / f"mesh.{mesh_format}"
+        written = o3d.io.write_triangle_mesh(str(mesh_path), tri)  # type: ignore[arg-type]
         if not written:
-            raise WriterError(f"{out / 'mesh.ply'}: Open3D could not write the mesh")
+            raise WriterError(f"{mesh_path}: Open3D could not write the mesh")
         metrics["mesh_vertices"] = len(tri.vertices)
         metrics["mesh_triangles"] = len(tri.triangles)
     (out / "config.json").write_text(json.dumps(config_to_dict(cfg), indent=2) + "\n")
