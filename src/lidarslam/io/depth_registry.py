@@ -14,12 +14,14 @@ from lidarslam.errors import ReaderError
 from lidarslam.io.arkit_raw import is_arkit_raw, read_arkit_raw
 from lidarslam.io.sevenscenes import is_sevenscenes, read_sevenscenes
 from lidarslam.io.stray import is_stray, read_stray
+from lidarslam.io.tum_rgbd import is_tum_rgbd, read_tum_rgbd
 
 #: (format name, detector, reader), tried in order.
 DEPTH_READERS: tuple[tuple[str, Callable[[Path], bool], Callable[[Path], Capture]], ...] = (
     ("stray", is_stray, read_stray),
     ("arkit-raw", is_arkit_raw, read_arkit_raw),
     ("7scenes", is_sevenscenes, read_sevenscenes),
+    ("tum-rgbd", is_tum_rgbd, read_tum_rgbd),
 )
 
 
@@ -35,7 +37,7 @@ def detect_format(path: str | Path) -> str:
             return name
     raise ReaderError(
         f"{p}: unknown capture layout: expected depth/ + camera_matrix.csv (Stray), frames.jsonl (ARKit raw)"
-        " or frame-NNNNNN.depth.png (7-Scenes)"
+        ", frame-NNNNNN.depth.png (7-Scenes) or depth.txt (TUM RGB-D)"
     )
 
 
