@@ -12,6 +12,7 @@ from pathlib import Path
 from lidarslam.depth3d.frame import Capture
 from lidarslam.errors import ReaderError
 from lidarslam.io.arkit_raw import is_arkit_raw, read_arkit_raw
+from lidarslam.io.rosbag_depth import is_depth_rosbag, read_depth_rosbag
 from lidarslam.io.sevenscenes import is_sevenscenes, read_sevenscenes
 from lidarslam.io.stray import is_stray, read_stray
 from lidarslam.io.tum_rgbd import is_tum_rgbd, read_tum_rgbd
@@ -22,6 +23,7 @@ DEPTH_READERS: tuple[tuple[str, Callable[[Path], bool], Callable[[Path], Capture
     ("arkit-raw", is_arkit_raw, read_arkit_raw),
     ("7scenes", is_sevenscenes, read_sevenscenes),
     ("tum-rgbd", is_tum_rgbd, read_tum_rgbd),
+    ("rosbag", is_depth_rosbag, read_depth_rosbag),
 )
 
 
@@ -30,14 +32,14 @@ def detect_format(path: str | Path) -> str:
     p = Path(path)
     if not p.exists():
         raise ReaderError(f"{p}: capture does not exist")
-    if not p.is_dir():
-        raise ReaderError(f"{p}: a depth capture is a folder (Stray export, ARKit dump, 7-Scenes sequence)")
+    if not p.is_dir() and not is_depth_rosbag(p):
+        raise ReaderError(f"{p}: a depth capture is a folder (Stray, ARKit dump, 7-Scenes, TUM RGB-D) or a ROS bag")
     for name, detect, _ in DEPTH_READERS:
         if detect(p):
             return name
     raise ReaderError(
         f"{p}: unknown capture layout: expected depth/ + camera_matrix.csv (Stray), frames.jsonl (ARKit raw)"
-        ", frame-NNNNNN.depth.png (7-Scenes) or depth.txt (TUM RGB-D)"
+        ", frame-NNNNNN.depth.png (7-Scenes), depth.txt (TUM RGB-D) or metadata.yaml (ROS2 bag)"
     )
 
 

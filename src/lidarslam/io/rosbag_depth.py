@@ -1,0 +1,455 @@
+"""Depth cameras in ROS1 bags (``.bag``) and ROS2 bags (folders with ``metadata.yaml``, ``.db3``, ``.mcap``).
+
+A capture is one ``sensor_msgs/msg/Image`` depth topic (``16UC1`` millimetres or ``32FC1`` metres, as
+``depth_image_proc`` and the RealSense / Azure Kinect / OAK drivers publish them; REP 118), the
+``sensor_msgs/msg/CameraInfo`` of the same namespace (``/camera/depth/image_raw`` ->
+``/camera/depth/camera_info``; its ``K`` at the image's width and height) and, optionally, a
+``sensor_msgs/msg/Imu`` topic. Stamps are the messages' ``header.stamp`` (the bag's receive time only
+when a header stamp is zero).
+
+The IMU keeps the ROS convention of REP 145: at rest the accelerometer reads +9.81 m/s² *up*, the specific
+force, where CoreMotion (iPhone captures, the mapper's default ``motion.accel_sign = -1``) reports minus
+it: map a bag's IMU with ``motion.accel_sign = 1`` (a config file's ``[motion]`` section; a service session's
+``imu_accel_sign: 1``). ``R_camera_imu`` comes from ``/tf_static`` when it links the IMU's frame to the
+depth image's frame, else it is the identity (a note on the capture says which).
+
+Frames load lazily: the bag's message times of the depth topic are listed once (a ROS1 bag's index, a
+ROS2 bag's one pass over the topic), and frame i is read with a one-nanosecond time window, which
+rosbags answers from the ROS1 index, the SQLite timestamp index or the MCAP chunk index without reading
+the other frames. Writers for roundtrip tests are at the end.
+"""
+
+from __future__ import annotations
+
+import weakref
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from lidarslam.depth3d.frame import Capture, DepthFrame, ImuSamples, LazyFrames
+from lidarslam.errors import DepthError, ReaderError, WriterError
+from lidarslam.io.rosbag import ROS1_MAGIC, _bag_paths, _guarded, sniff_rosbag
+
+IMAGE = "sensor_msgs/msg/Image"
+CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
+IMU = "sensor_msgs/msg/Imu"
+TF_MESSAGE = "tf2_msgs/msg/TFMessage"
+#: encoding -> (little-endian dtype, metres per unit)
+DEPTH_ENCODINGS: dict[str, tuple[str, float]] = {"16UC1": ("<u2", 0.001), "32FC1": ("<f4", 1.0)}
+_TF_MSGDEF = "geometry_msgs/TransformStamped[] transforms"
+
+
+def is_depth_rosbag(path: Path) -> bool:
+    """A ROS1 bag file, a ROS2 bag folder, or a ROS2 storage file beside its metadata.yaml."""
+    if path.is_dir():
+        return (path / "metadata.yaml").is_file()
+    if path.suffix in (".db3", ".mcap"):
+        return (path.parent / "metadata.yaml").is_file()
+    try:
+        with path.open("rb") as fh:
+            head = fh.read(len(ROS1_MAGIC))
+    except OSError:
+        return False
+    return sniff_rosbag(path, head) == "ros1"
+
+
+def _stamp(header: Any, time_ns: int) -> float:
+    sec, nsec = int(header.stamp.sec), int(header.stamp.nanosec)
+    return sec + 1e-9 * nsec if (sec or nsec) else time_ns * 1e-9
+
+
+def depth_from_image(msg: Any, where: str) -> NDArray[np.float32]:
+    """(H, W) float32 metres of a ``sensor_msgs/Image`` (16UC1 mm or 32FC1 m; ``is_bigendian`` and ``step``
+    honoured, 0 and NaN mark no return); ReaderError naming ``where`` on anything else."""
+    enc = str(msg.encoding)
+    if enc not in DEPTH_ENCODINGS:
+        raise ReaderError(f"{where}: encoding {enc!r} is not a depth encoding (expected {', '.join(DEPTH_ENCODINGS)})")
+    dtype_str, scale = DEPTH_ENCODINGS[enc]
+    dtype = np.dtype(dtype_str).newbyteorder(">" if msg.is_bigendian else "<")
+    h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    data = np.asarray(msg.data, dtype=np.uint8)
+    if h < 2 or w < 2:
+        raise ReaderError(f"{where}: image is {w}x{h}")
+    if step < w * dtype.itemsize:
+        raise ReaderError(f"{where}: step {step} is shorter than {w} {enc} pixels ({w * dtype.itemsize} bytes)")
+    if data.size < step * h:
+        raise ReaderError(f"{where}: {data.size} bytes of data, step {step} x height {h} needs {step * h} (truncated)")
+    rows = data[: step * h].reshape(h, step)[:, : w * dtype.itemsize]
+    raw = np.ascontiguousarray(rows).view(dtype).reshape(h, w)
+    if enc == "16UC1":
+        return raw.astype(np.float32) / np.float32(1.0 / scale)
+    return raw.astype(np.float32)
+
+
+def _K_of(info: Any) -> NDArray[np.float64]:
+    k = info.k if hasattr(info, "k") else info.K  # ROS2 spells the fields in lower case
+    return np.asarray(k, dtype=np.float64).reshape(3, 3)
+
+
+def _namespace(topic: str) -> str:
+    return topic.rsplit("/", 1)[0]
+
+
+@dataclass(frozen=True)
+class _Topics:
+    """The connections of each topic of an open bag and the message type of each topic."""
+
+    conns: dict[str, list[Any]]
+    types: dict[str, str]
+
+    @classmethod
+    def of(cls, reader: Any) -> _Topics:
+        conns: dict[str, list[Any]] = {}
+        for c in reader.connections:
+            conns.setdefault(c.topic, []).append(c)
+        return cls(conns, {t: cs[0].msgtype for t, cs in conns.items()})
+
+    def with_type(self, msgtype: str) -> list[str]:
+        return sorted(t for t, typ in self.types.items() if typ == msgtype)
+
+
+def _messages(reader: Any, topics: _Topics, topic: str, p: Path, **window: int) -> Iterator[tuple[int, Any]]:
+    """(bag time ns, deserialised message) of one topic, in time order."""
+    for i, (conn, t, raw) in enumerate(_guarded(reader.messages(connections=topics.conns[topic], **window), p)):
+        try:
+            yield t, reader.deserialize(raw, conn.msgtype)
+        except Exception as err:  # rosbags' serde errors on a corrupt payload
+            raise ReaderError(f"{p}: message {i} on {topic} does not deserialise: {err}") from err
+
+
+def _choose_depth_topic(reader: Any, topics: _Topics, depth_topic: str | None, p: Path) -> str:
+    listing = ", ".join(f"{t} ({typ})" for t, typ in sorted(topics.types.items())) or "none"
+    if depth_topic is not None:
+        if depth_topic not in topics.types:
+            raise ReaderError(f"{p}: no topic {depth_topic!r}; topics: {listing}")
+        if topics.types[depth_topic] != IMAGE:
+            raise ReaderError(f"{p}: topic {depth_topic!r} is {topics.types[depth_topic]}, not {IMAGE}")
+        return depth_topic
+    encodings = {}
+    for t in topics.with_type(IMAGE):  # the first message's encoding tells depth from colour and infrared
+        first = next(_messages(reader, topics, t, p), None)
+        encodings[t] = str(first[1].encoding) if first is not None else "no messages"
+    depth = [t for t, enc in encodings.items() if enc in DEPTH_ENCODINGS]
+    if len(depth) == 1:
+        return depth[0]
+    if depth:
+        raise ReaderError(f"{p}: several depth image topics ({', '.join(depth)}); choose one with depth_topic=")
+    images = ", ".join(f"{t} ({enc})" for t, enc in encodings.items()) or "none"
+    raise ReaderError(f"{p}: no 16UC1/32FC1 depth image topic; image topics: {images}; topics: {listing}")
+
+
+def _camera_info(reader: Any, topics: _Topics, depth_topic: str, p: Path) -> tuple[NDArray[np.float64], int, int]:
+    info_topic = f"{_namespace(depth_topic)}/camera_info"
+    if topics.types.get(info_topic) != CAMERA_INFO:
+        others = ", ".join(topics.with_type(CAMERA_INFO)) or "none"
+        raise ReaderError(f"{p}: no {CAMERA_INFO} on {info_topic} for {depth_topic} (camera_info topics: {others})")
+    first = next(_messages(reader, topics, info_topic, p), None)
+    if first is None:
+        raise ReaderError(f"{p}: {info_topic} holds no messages")
+    K = _K_of(first[1])
+    if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise ReaderError(f"{p}: message 0 on {info_topic}: K {K.tolist()} is not a pinhole matrix")
+    return K, int(first[1].width), int(first[1].height)
+
+
+def _choose_imu_topic(topics: _Topics, imu_topic: str | None, depth_topic: str, p: Path) -> str | None:
+    if imu_topic is not None:
+        if topics.types.get(imu_topic) != IMU:
+            raise ReaderError(f"{p}: {imu_topic!r} is not an {IMU} topic (those: {', '.join(topics.with_type(IMU))})")
+        return imu_topic
+    imus = topics.with_type(IMU)
+    if len(imus) <= 1:
+        return imus[0] if imus else None
+
+    def shared(t: str) -> int:  # namespace levels in common with the depth topic (/camera/imu for /camera/depth/..)
+        a, b = t.split("/")[:-1], depth_topic.split("/")[:-1]
+        return next((k for k, (x, y) in enumerate(zip(a, b, strict=False)) if x != y), min(len(a), len(b)))
+
+    best = max(shared(t) for t in imus)
+    near = [t for t in imus if shared(t) == best]
+    if len(near) > 1:
+        raise ReaderError(f"{p}: several IMU topics ({', '.join(imus)}); choose one with imu_topic=")
+    return near[0]
+
+
+def _static_tree(reader: Any, topics: _Topics, p: Path) -> dict[str, tuple[str, NDArray[np.float64]]]:
+    """child frame -> (parent frame, T_parent_child (4, 4)) from every ``/tf_static`` message."""
+    from lidarslam.geometry.se3 import matrix_from_quaternion
+
+    tree: dict[str, tuple[str, NDArray[np.float64]]] = {}
+    if topics.types.get("/tf_static") != TF_MESSAGE:
+        return tree
+    for _, msg in _messages(reader, topics, "/tf_static", p):
+        for tf in msg.transforms:
+            tr, q = tf.transform.translation, tf.transform.rotation
+            T = matrix_from_quaternion([tr.x, tr.y, tr.z], [q.x, q.y, q.z, q.w])
+            tree[str(tf.child_frame_id).lstrip("/")] = (str(tf.header.frame_id).lstrip("/"), T)
+    return tree
+
+
+def _T_root(tree: dict[str, tuple[str, NDArray[np.float64]]], frame: str) -> tuple[str, NDArray[np.float64]]:
+    T = np.eye(4)
+    seen = {frame}
+    while frame in tree:
+        frame, T_parent_child = tree[frame][0], tree[frame][1]
+        T = T_parent_child @ T
+        if frame in seen:
+            break  # a cycle in a broken tf tree: stop rather than loop
+        seen.add(frame)
+    return frame, T
+
+
+def _imu(reader: Any, topics: _Topics, topic: str, camera_frame: str, p: Path) -> tuple[ImuSamples, str]:
+    stamps, accel, gyro = [], [], []
+    imu_frame = ""
+    for i, (t, msg) in enumerate(_messages(reader, topics, topic, p)):
+        stamps.append(_stamp(msg.header, t))
+        a, g = msg.linear_acceleration, msg.angular_velocity
+        accel.append((a.x, a.y, a.z))
+        gyro.append((g.x, g.y, g.z))
+        imu_frame = imu_frame or str(msg.header.frame_id).lstrip("/")
+        if i and stamps[-1] <= stamps[-2]:
+            raise ReaderError(f"{p}: message {i} on {topic}: stamp {stamps[-1]:.9f} does not increase")
+    table = np.column_stack([stamps, accel, gyro]) if stamps else np.zeros((0, 7))
+    if not np.all(np.isfinite(table)):
+        bad = int(np.nonzero(~np.all(np.isfinite(table), axis=1))[0][0])
+        raise ReaderError(f"{p}: message {bad} on {topic}: NaN or inf in the IMU sample")
+    R = np.eye(3)
+    tree = _static_tree(reader, topics, p)
+    if imu_frame == camera_frame:
+        how = f"R_camera_imu identity ({topic} and the depth images share frame {camera_frame!r})"
+    else:
+        (root_c, T_rc), (root_i, T_ri) = _T_root(tree, camera_frame), _T_root(tree, imu_frame)
+        if root_c == root_i and camera_frame and imu_frame:
+            R = (np.linalg.inv(T_rc) @ T_ri)[:3, :3]
+            how = f"R_camera_imu from /tf_static ({imu_frame!r} -> {camera_frame!r})"
+        else:
+            how = f"R_camera_imu assumed identity: /tf_static does not link {imu_frame!r} to {camera_frame!r}"
+    imu = ImuSamples(table[:, 0].copy(), table[:, 1:4].copy(), table[:, 4:7].copy(), R)
+    note = (f"IMU {topic}: {len(stamps)} samples, ROS accelerometer convention (map with motion.accel_sign = 1);"
+            f" {how}")
+    return imu, note
+
+
+def _depth_times(reader: Any, topics: _Topics, topic: str, p: Path) -> list[int]:
+    """The bag times (ns) of the topic's messages, in order, without deserialising them."""
+    from rosbags.rosbag1 import Reader as Reader1
+
+    owner = reader.readers[0]
+    if isinstance(owner, Reader1):  # the index holds them: no chunk is read
+        ids = {c.id for c in topics.conns[topic]}
+        return sorted(e.time for cid, entries in owner.indexes.items() if cid in ids for e in entries)
+    return [t for _, t, _ in _guarded(reader.messages(connections=topics.conns[topic]), p)]
+
+
+def _open(bag: Path, p: Path) -> Any:
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    reader = AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
+    try:
+        reader.open()
+    except Exception as err:  # rosbags' reader fails with ReaderError, AssertionError, struct.error ...
+        raise ReaderError(f"{p}: rosbags cannot open this bag: {err!r}") from err
+    return reader
+
+
+def read_depth_rosbag(path: str | Path, *, depth_topic: str | None = None, imu_topic: str | None = None) -> Capture:
+    """A :class:`Capture` of a bag's depth topic (the only 16UC1/32FC1 image topic when None), its camera_info's
+    K and the IMU topic (the only one, or the one nearest the depth topic's namespace); no reference poses.
+    Frames load lazily and hold the bag open (closed when the capture is collected)."""
+    p = Path(path)
+    if not p.exists():
+        raise ReaderError(f"{p}: no such bag")
+    bag = _bag_paths(p)
+    reader = _open(bag, p)
+    try:
+        topics = _Topics.of(reader)
+        topic = _choose_depth_topic(reader, topics, depth_topic, p)
+        K, width, height = _camera_info(reader, topics, topic, p)
+        times = _depth_times(reader, topics, topic, p)
+        if not times:
+            raise ReaderError(f"{p}: {topic} holds no messages")
+        first = next(_messages(reader, topics, topic, p))[1]
+        notes = [f"depth {topic} ({first.encoding}, {width}x{height}), K from {_namespace(topic)}/camera_info"]
+        imu = None
+        chosen_imu = _choose_imu_topic(topics, imu_topic, topic, p)
+        if chosen_imu is not None:
+            imu, note = _imu(reader, topics, chosen_imu, str(first.header.frame_id).lstrip("/"), p)
+            notes.append(note)
+    finally:
+        reader.close()
+    # frame i is the rank-th message at its bag time (two messages may share one nanosecond)
+    ranks = [0] * len(times)
+    for k in range(1, len(times)):
+        ranks[k] = ranks[k - 1] + 1 if times[k] == times[k - 1] else 0
+    state: dict[str, Any] = {}
+
+    def load(i: int) -> DepthFrame:
+        if "reader" not in state:
+            state["reader"] = _open(bag, p)
+            weakref.finalize(frames, state["reader"].close)
+        where = f"{p}: message {i} on {topic}"
+        window = {"start": times[i], "stop": times[i] + 1}
+        msgs = [m for _, m in _messages(state["reader"], topics_open(), topic, p, **window)]
+        if len(msgs) <= ranks[i]:
+            raise ReaderError(f"{where}: the message is gone (bag changed since it was opened?)")
+        msg = msgs[ranks[i]]
+        depth = depth_from_image(msg, f"{where} ({msg.encoding}, step {msg.step})")
+        if depth.shape != (height, width):
+            raise ReaderError(f"{where}: image is {depth.shape[1]}x{depth.shape[0]}, its camera_info {width}x{height}")
+        try:
+            return DepthFrame(depth, K, _stamp(msg.header, times[i]), i, None, None, where)
+        except DepthError as err:
+            raise ReaderError(str(err)) from err
+
+    def topics_open() -> _Topics:
+        if "topics" not in state:
+            state["topics"] = _Topics.of(state["reader"])
+        return state["topics"]
+
+    frames = LazyFrames(len(times), load)
+    return Capture(bag.stem if bag.is_file() else bag.name, frames, None, imu, "rosbag", tuple(notes))
+
+
+# --- writers (roundtrip tests, exports) ------------------------------------------------------------------
+
+#: one message to write: (topic, message type, bag time ns, message object of the bag's typestore)
+BagMessage = tuple[str, str, int, Any]
+
+
+def depth_typestore(ros1: bool) -> Any:
+    """The rosbags typestore of ROS1 Noetic or ROS2 Humble, with tf2_msgs/TFMessage (Noetic's lacks it)."""
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    store = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
+    if TF_MESSAGE not in store.types:
+        store.register(get_types_from_msg(_TF_MSGDEF, TF_MESSAGE))
+    return store
+
+
+def _header(store: Any, stamp: float, frame_id: str, seq: int, ros1: bool) -> Any:
+    t = store.types
+    sec = int(np.floor(stamp))
+    time = t["builtin_interfaces/msg/Time"](sec=sec, nanosec=round((stamp - sec) * 1e9) % 1_000_000_000)
+    if ros1:
+        return t["std_msgs/msg/Header"](seq=seq, stamp=time, frame_id=frame_id)
+    return t["std_msgs/msg/Header"](stamp=time, frame_id=frame_id)
+
+
+def depth_bag_messages(
+    frames: Iterable[DepthFrame],
+    *,
+    ros1: bool,
+    imu: ImuSamples | None = None,
+    encoding: str = "16UC1",
+    depth_topic: str = "/camera/depth/image_raw",
+    imu_topic: str = "/camera/imu",
+    camera_frame: str = "camera_depth_optical_frame",
+    imu_frame: str | None = None,
+    T_camera_imu: NDArray[np.float64] | None = None,
+    bigendian: bool = False,
+    row_padding: int = 0,
+) -> list[BagMessage]:
+    """The messages of a depth capture: each frame's Image (depth as 16UC1 mm, invalid 0, or 32FC1 m, invalid
+    NaN; ``row_padding`` bytes after each row, so ``step`` > width x pixel size) and a CameraInfo at its stamp,
+    the IMU samples (accel and gyro as given; frame ``imu_frame``, default ``camera_frame``) and, with
+    ``T_camera_imu``, one /tf_static TFMessage making ``imu_frame`` a child of ``camera_frame``."""
+    from lidarslam.geometry.se3 import quaternion_from_matrix
+
+    if encoding not in DEPTH_ENCODINGS:
+        raise WriterError(f"encoding {encoding!r}: write 16UC1 or 32FC1")
+    store = depth_typestore(ros1)
+    t = store.types
+    info_topic = f"{_namespace(depth_topic)}/camera_info"
+    dtype = np.dtype(DEPTH_ENCODINGS[encoding][0]).newbyteorder(">" if bigendian else "<")
+    out: list[BagMessage] = []
+    frame_list = list(frames)
+    t0 = min([f.stamp for f in frame_list] + ([float(imu.stamps[0])] if imu is not None and len(imu.stamps) else []))
+    if T_camera_imu is not None:
+        tq, q = quaternion_from_matrix(T_camera_imu)
+        tf = t["geometry_msgs/msg/TransformStamped"](
+            header=_header(store, t0, camera_frame, 0, ros1), child_frame_id=imu_frame or "imu",
+            transform=t["geometry_msgs/msg/Transform"](translation=t["geometry_msgs/msg/Vector3"](*map(float, tq)),
+                                                       rotation=t["geometry_msgs/msg/Quaternion"](*map(float, q))))
+        out.append(("/tf_static", TF_MESSAGE, round(t0 * 1e9), t[TF_MESSAGE](transforms=[tf])))
+    for seq, f in enumerate(frame_list):
+        d = f.depth.astype(np.float64)
+        valid = np.isfinite(d) & (d > 0)
+        if encoding == "16UC1":
+            px = np.where(valid, np.clip(np.round(d * 1000.0), 0, 65535), 0).astype(dtype)
+        else:
+            px = np.where(valid, d, np.nan).astype(dtype)
+        h, w = f.shape
+        rows = np.zeros((h, w * dtype.itemsize + row_padding), np.uint8)
+        rows[:, : w * dtype.itemsize] = px.view(np.uint8).reshape(h, -1)
+        header = _header(store, f.stamp, camera_frame, seq, ros1)
+        image = t[IMAGE](header=header, height=h, width=w, encoding=encoding, is_bigendian=int(bigendian),
+                         step=rows.shape[1], data=rows.reshape(-1))
+        out.append((depth_topic, IMAGE, round(f.stamp * 1e9), image))
+        k = f.K.reshape(-1).astype(np.float64)
+        P = np.hstack([f.K, np.zeros((3, 1))]).reshape(-1)
+        arrays = {"D": np.zeros(5), "K": k, "R": np.eye(3).reshape(-1), "P": P}
+        roi = t["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
+        info = t[CAMERA_INFO](header=header, height=h, width=w, distortion_model="plumb_bob", binning_x=0,
+                              binning_y=0, roi=roi, **{(n if ros1 else n.lower()): a for n, a in arrays.items()})
+        out.append((info_topic, CAMERA_INFO, round(f.stamp * 1e9), info))
+    if imu is not None:
+        vec, quat = t["geometry_msgs/msg/Vector3"], t["geometry_msgs/msg/Quaternion"]
+        unknown = np.zeros(9)
+        unknown[0] = -1.0  # REP 145: no orientation estimate
+        for seq, (s, a, g) in enumerate(zip(imu.stamps, imu.accel, imu.gyro, strict=True)):
+            msg = t[IMU](header=_header(store, float(s), imu_frame or camera_frame, seq, ros1),
+                         orientation=quat(0.0, 0.0, 0.0, 1.0), orientation_covariance=unknown,
+                         angular_velocity=vec(*map(float, g)), angular_velocity_covariance=np.zeros(9),
+                         linear_acceleration=vec(*map(float, a)), linear_acceleration_covariance=np.zeros(9))
+            out.append((imu_topic, IMU, round(float(s) * 1e9), msg))
+    out.sort(key=lambda m: m[2])
+    return out
+
+
+def write_bag_messages(path: str | Path, messages: Iterable[BagMessage], *, ros2: bool | None = None,
+                       storage: str = "sqlite3", compression: str | None = None) -> int:
+    """Write messages (of :func:`depth_typestore`'s types) to a bag; returns the count. ros2: None decides by
+    the name (``.bag`` is ROS1); storage ``"sqlite3"`` or ``"mcap"``; compression ROS1 ``"bz2"`` / ``"lz4"``."""
+    from rosbags.rosbag1 import Writer as Writer1
+    from rosbags.rosbag2 import StoragePlugin
+    from rosbags.rosbag2 import Writer as Writer2
+
+    p = Path(path)
+    as_ros2 = p.suffix != ".bag" if ros2 is None else ros2
+    store = depth_typestore(not as_ros2)
+    count = 0
+    try:
+        writer: Any
+        if as_ros2:
+            plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
+            writer = Writer2(p, version=9, storage_plugin=plugin)
+        else:
+            writer = Writer1(p)
+            if compression:
+                writer.set_compression(Writer1.CompressionFormat[compression.upper()])
+        with writer:
+            conns: dict[str, Any] = {}
+            for topic, msgtype, time_ns, msg in messages:
+                if topic not in conns:
+                    conns[topic] = writer.add_connection(topic, msgtype, typestore=store)
+                data = store.serialize_cdr(msg, msgtype) if as_ros2 else store.serialize_ros1(msg, msgtype)
+                writer.write(conns[topic], time_ns, data)
+                count += 1
+    except Exception as err:  # rosbags' WriterError, serde errors, OSError
+        raise WriterError(f"{p}: cannot write bag: {err}") from err
+    return count
+
+
+def write_depth_rosbag(path: str | Path, frames: Iterable[DepthFrame], *, ros2: bool | None = None,
+                       storage: str = "sqlite3", **options: Any) -> int:
+    """:func:`depth_bag_messages` written by :func:`write_bag_messages`; returns the message count."""
+    p = Path(path)
+    as_ros2 = p.suffix != ".bag" if ros2 is None else ros2
+    return write_bag_messages(p, depth_bag_messages(frames, ros1=not as_ros2, **options), ros2=as_ros2,
+                              storage=storage)
