@@ -31,7 +31,8 @@ def load_mapper_config(path: Path | None) -> Any:
 
 @app.command("map3d")
 def map3d_command(
-    capture: Annotated[Path, typer.Argument(help="A depth capture folder (Stray export, ARKit dump, 7-Scenes).")],
+    capture: Annotated[Path, typer.Argument(
+        help="A depth capture folder (Stray export, ARKit dump, 7-Scenes, TUM RGB-D) or a ROS1 .bag / ROS2 bag.")],
     out: Annotated[Path, typer.Option("--out", help="Output folder (created).")],
     backend: Annotated[str | None, typer.Option(
         "--backend", help="small-gicp (default), small-gicp-vgicp, open3d-p2p, open3d-p2plane, or seed.")] = None,
@@ -42,6 +43,8 @@ def map3d_command(
         "--mesh-format", help="File format of the mesh: ply or obj (Wavefront, for Blender/MeshLab).")] = "ply",
     no_imu: Annotated[bool, typer.Option("--no-imu", help="Ignore imu.csv (no gyro prior).")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print the metrics as JSON.")] = False,
+    depth_topic: Annotated[str | None, typer.Option(
+        "--depth-topic", help="ROS bags: the depth image topic (default: the only 16UC1/32FC1 one).")] = None,
 ) -> None:
     """3D mapping of depth frames: trajectory, point map, mesh and metrics against the capture's own poses."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
@@ -57,7 +60,12 @@ def map3d_command(
     cfg = load_mapper_config(config)
     if backend is not None:
         cfg = for_backend(backend, cfg)
-    cap = read_capture(capture).subsampled(rate)
+    if depth_topic is not None:
+        from lidarslam.io.rosbag_depth import read_depth_rosbag
+
+        cap = read_depth_rosbag(capture, depth_topic=depth_topic).subsampled(rate)
+    else:
+        cap = read_capture(capture).subsampled(rate)
     start = time.perf_counter()
     with Progress(TextColumn("[bold]map3d[/bold]"), BarColumn(), MofNCompleteColumn(),
                   TextColumn("{task.fields[rate]:>6.1f} frames/s"), TimeRemainingColumn(),
