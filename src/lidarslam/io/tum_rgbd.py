@@ -115,8 +115,8 @@ def interpolate_poses(
     reference: Trajectory, stamps: NDArray[np.float64], *, max_gap_s: float
 ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
     """Poses (N, 4, 4) at ``stamps`` (N,) s from the samples around each (position linear, rotation slerp),
-    and a mask (N,) of the stamps that have one: inside the reference's span, samples at most ``max_gap_s``
-    apart. Poses where the mask is False are left as identity."""
+    and a mask (N,) of the stamps that have one: on a sample, or inside the reference's span between samples at
+    most ``max_gap_s`` apart. Poses where the mask is False are left as identity."""
     ref_t = reference.stamps
     if len(ref_t) == 1:
         left = right = np.zeros(len(stamps), dtype=np.intp)
@@ -125,7 +125,8 @@ def interpolate_poses(
         left = right - 1
     inside = (stamps >= ref_t[0]) & (stamps <= ref_t[-1])
     span = ref_t[right] - ref_t[left]
-    ok = inside & (span <= max_gap_s)
+    on_sample = (stamps == ref_t[left]) | (stamps == ref_t[right])  # exact, whatever the gap beside it
+    ok = inside & ((span <= max_gap_s) | on_sample)
     poses = np.tile(np.eye(4), (len(stamps), 1, 1))
     if not np.any(ok):
         return poses, ok
