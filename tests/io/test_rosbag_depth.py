@@ -1,0 +1,225 @@
+"""Depth cameras in ROS1/ROS2 bags: roundtrips through rosbags' writers, bad input, mapping a bag end to end."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from lidarslam.depth3d.frame import DepthFrame, ImuSamples, LazyFrames
+from lidarslam.errors import ReaderError
+from lidarslam.geometry.se3 import se3_matrix
+from lidarslam.io.depth_registry import detect_format, read_capture
+from lidarslam.io.rosbag_depth import (
+    CAMERA_INFO,
+    IMAGE,
+    BagMessage,
+    depth_bag_messages,
+    read_depth_rosbag,
+    write_bag_messages,
+    write_depth_rosbag,
+)
+from lidarslam.sim.depth_camera import sweep_imu, synthetic_frames
+
+EPOCH = 1_700_000_000.0  # a real bag's stamps: float64 seconds then resolve ~0.24 us
+TOPIC = "/camera/depth/image_raw"
+#: an IMU mounted turned against the optical frame (body axes x forward, z up, as ROS drivers publish)
+T_CAMERA_IMU = se3_matrix(Rotation.from_euler("xyz", [-90.0, 0.0, -90.0], degrees=True).as_matrix(), [0.02, 0, 0])
+
+
+def _frames(n: int = 5, shape: tuple[int, int] = (24, 32)) -> list[DepthFrame]:
+    return [dataclasses.replace(f, stamp=EPOCH + f.stamp) for f in synthetic_frames(n, shape=shape)]
+
+
+def _ros_imu(frames: list[DepthFrame]) -> ImuSamples:
+    """The sweep's IMU in the ROS convention (REP 145: +9.81 up at rest, minus CoreMotion's reading)."""
+    sim = sweep_imu(frames, R_camera_imu=T_CAMERA_IMU[:3, :3])
+    return dataclasses.replace(sim, accel=-sim.accel)
+
+
+def _mm(depth: np.ndarray) -> np.ndarray:
+    """What a 16UC1 image holds, in metres as the reader converts it."""
+    return np.round(depth.astype(np.float64) * 1000.0).astype(np.uint16).astype(np.float32) / np.float32(1000.0)
+
+
+BAGS = [("bag.bag", "sqlite3"), ("bag2", "sqlite3"), ("bag2", "mcap")]
+
+
+@pytest.mark.parametrize("encoding", ["16UC1", "32FC1"])
+@pytest.mark.parametrize(("name", "storage"), BAGS)
+def test_roundtrip_depth_intrinsics_stamps_and_imu(tmp_path: Path, name: str, storage: str, encoding: str) -> None:
+    frames = _frames()
+    imu = _ros_imu(frames)
+    path = tmp_path / name
+    write_depth_rosbag(path, frames, imu=imu, encoding=encoding, storage=storage, imu_frame="camera_imu_frame",
+                       T_camera_imu=T_CAMERA_IMU)
+    assert detect_format(path) == "rosbag"
+    cap = read_capture(path)
+    assert cap.format == "rosbag" and cap.reference is None and isinstance(cap.frames, LazyFrames)
+    assert len(cap.frames) == len(frames)
+    for want, got in zip(frames, cap.frames, strict=True):
+        expected = want.depth if encoding == "32FC1" else _mm(want.depth)
+        assert got.depth.dtype == np.float32 and np.array_equal(got.depth, expected)
+        assert np.array_equal(got.K, want.K)
+        assert got.stamp == pytest.approx(want.stamp, abs=5e-7)
+    assert cap.imu is not None
+    np.testing.assert_allclose(cap.imu.stamps, imu.stamps, rtol=0, atol=5e-7)
+    assert np.array_equal(cap.imu.accel, imu.accel) and np.array_equal(cap.imu.gyro, imu.gyro)
+    np.testing.assert_allclose(cap.imu.R_camera_imu, T_CAMERA_IMU[:3, :3], atol=1e-12)
+    assert any("R_camera_imu from /tf_static" in n and "accel_sign = 1" in n for n in cap.notes)
+    if path.is_dir():  # the storage file beside its metadata.yaml is the same bag
+        storage_file = next(path.glob("*.db3" if storage == "sqlite3" else "*.mcap"))
+        assert len(read_capture(storage_file).frames) == len(frames)
+
+
+def test_big_endian_and_padded_rows_are_honoured(tmp_path: Path) -> None:
+    frames = _frames(3)
+    for encoding in ("16UC1", "32FC1"):
+        path = tmp_path / f"{encoding}.bag"
+        write_depth_rosbag(path, frames, encoding=encoding, bigendian=True, row_padding=6)
+        cap = read_depth_rosbag(path)
+        for want, got in zip(frames, cap.frames, strict=True):
+            assert np.array_equal(got.depth, want.depth if encoding == "32FC1" else _mm(want.depth))
+
+
+def test_frames_load_on_access_and_same_time_messages_keep_their_order(tmp_path: Path) -> None:
+    frames = _frames(4)
+    msgs = depth_bag_messages(frames, ros1=True)
+    t_same = msgs[0][2]
+    # frames 0 and 1 share one bag time (a driver stamping two images in the same nanosecond)
+    msgs = [(tp, typ, t_same if t == msgs[2][2] else t, m) for tp, typ, t, m in msgs]
+    write_bag_messages(tmp_path / "same.bag", sorted(msgs, key=lambda m: m[2]))
+    cap = read_depth_rosbag(tmp_path / "same.bag")
+    assert [f.index for f in cap.frames] == [0, 1, 2, 3]
+    assert np.array_equal(cap.frames[1].depth, _mm(frames[1].depth))
+    assert np.array_equal(cap.frames[-1].depth, _mm(frames[3].depth))
+    assert cap.frames[1].stamp == pytest.approx(frames[1].stamp, abs=5e-7)  # header stamp, not bag time
+
+
+def _edit(msgs: list[BagMessage], topic: str, index: int, **changes: Any) -> list[BagMessage]:
+    out, k = [], -1
+    for tp, typ, t, m in msgs:
+        if tp == topic:
+            k += 1
+            if k == index:
+                m = dataclasses.replace(m, **changes)
+        out.append((tp, typ, t, m))
+    return out
+
+
+@pytest.mark.parametrize("ros1", [True, False])
+def test_bad_images_name_topic_and_message_index(tmp_path: Path, ros1: bool) -> None:
+    frames = _frames(4)
+    msgs = depth_bag_messages(frames, ros1=ros1)
+    bag = tmp_path / ("bad.bag" if ros1 else "bad2")
+    data = next(m for tp, _, _, m in msgs if tp == TOPIC).data
+    write_bag_messages(bag, _edit(_edit(msgs, TOPIC, 2, encoding="rgb8"), TOPIC, 1, data=data[:-10]))
+    cap = read_depth_rosbag(bag)
+    assert np.array_equal(cap.frames[0].depth, _mm(frames[0].depth))
+    with pytest.raises(ReaderError, match=rf"message 1 on {TOPIC}.*truncated"):
+        cap.frames[1]
+    with pytest.raises(ReaderError, match=rf"message 2 on {TOPIC}.*encoding 'rgb8' is not a depth encoding"):
+        cap.frames[2]
+    # a step shorter than a row, and an image of another size than its camera_info
+    bag = tmp_path / ("step.bag" if ros1 else "step2")
+    write_bag_messages(bag, _edit(_edit(msgs, TOPIC, 3, step=10), TOPIC, 0, width=16, step=32))
+    cap = read_depth_rosbag(bag)
+    with pytest.raises(ReaderError, match=rf"message 3 on {TOPIC}.*step 10 is shorter than 32 16UC1 pixels"):
+        cap.frames[3]
+    with pytest.raises(ReaderError, match=rf"message 0 on {TOPIC}: image is 16x24, its camera_info 32x24"):
+        cap.frames[0]
+
+
+def test_topic_choice_and_missing_camera_info(tmp_path: Path) -> None:
+    frames = _frames(3)
+    msgs = depth_bag_messages(frames, ros1=True)
+    aligned = [(tp.replace("/camera/depth/", "/camera/aligned_depth_to_color/"), typ, t, m) for tp, typ, t, m in msgs]
+    write_bag_messages(tmp_path / "two.bag", sorted(msgs + aligned, key=lambda m: m[2]))
+    with pytest.raises(ReaderError, match=r"several depth image topics \(/camera/aligned_depth_to_color/image_raw, "
+                                          r"/camera/depth/image_raw\); choose one with depth_topic="):
+        read_depth_rosbag(tmp_path / "two.bag")
+    cap = read_depth_rosbag(tmp_path / "two.bag", depth_topic="/camera/aligned_depth_to_color/image_raw")
+    assert len(cap.frames) == 3 and "aligned_depth_to_color/camera_info" in cap.notes[0]
+    with pytest.raises(ReaderError, match=r"topic '/camera/depth/camera_info' is sensor_msgs/msg/CameraInfo"):
+        read_depth_rosbag(tmp_path / "two.bag", depth_topic="/camera/depth/camera_info")
+    # a colour stream is not a depth topic
+    colour = _edit(msgs, TOPIC, 0, encoding="rgb8")
+    write_bag_messages(tmp_path / "colour.bag", colour)
+    with pytest.raises(ReaderError, match=rf"no 16UC1/32FC1 depth image topic; image topics: {TOPIC} \(rgb8\)"):
+        read_depth_rosbag(tmp_path / "colour.bag")
+    # camera_info only in another namespace
+    moved = [(tp.replace("/camera/depth/", "/camera/color/") if typ == CAMERA_INFO else tp, typ, t, m)
+             for tp, typ, t, m in msgs]
+    write_bag_messages(tmp_path / "noinfo.bag", moved)
+    with pytest.raises(ReaderError, match=r"no sensor_msgs/msg/CameraInfo on /camera/depth/camera_info for "
+                                          rf"{TOPIC} \(camera_info topics: /camera/color/camera_info\)"):
+        read_depth_rosbag(tmp_path / "noinfo.bag")
+    write_bag_messages(tmp_path / "noimage.bag", [m for m in msgs if m[1] != IMAGE])
+    with pytest.raises(ReaderError, match=r"no 16UC1/32FC1 depth image topic; image topics: none"):
+        read_capture(tmp_path / "noimage.bag")
+
+
+def test_imu_errors_and_frames_without_tf_static(tmp_path: Path) -> None:
+    frames = _frames(3)
+    imu = _ros_imu(frames)
+    msgs = depth_bag_messages(frames, ros1=False, imu=imu, imu_frame="imu_link")
+    write_bag_messages(tmp_path / "notf", msgs)
+    cap = read_depth_rosbag(tmp_path / "notf")
+    assert cap.imu is not None and np.array_equal(cap.imu.R_camera_imu, np.eye(3))
+    assert any("R_camera_imu assumed identity: /tf_static does not link 'imu_link'" in n for n in cap.notes)
+    stamp = next(m for tp, _, _, m in msgs if tp == "/camera/imu").header.stamp
+    write_bag_messages(tmp_path / "back", _edit(msgs, "/camera/imu", 7, header=dataclasses.replace(
+        next(m for tp, _, _, m in msgs if tp == "/camera/imu").header, stamp=stamp)))
+    with pytest.raises(ReaderError, match=r"message 7 on /camera/imu: stamp .* does not increase"):
+        read_depth_rosbag(tmp_path / "back")
+    second = [("/imu/data", typ, t, m) for tp, typ, t, m in msgs if tp == "/camera/imu"]
+    write_bag_messages(tmp_path / "twoimu", sorted(msgs + second, key=lambda m: m[2]))
+    cap = read_depth_rosbag(tmp_path / "twoimu")  # /camera/imu shares the depth topic's /camera namespace
+    assert any(n.startswith("IMU /camera/imu:") for n in cap.notes)
+    assert read_depth_rosbag(tmp_path / "twoimu", imu_topic="/imu/data").imu is not None
+    with pytest.raises(ReaderError, match=r"'/nope' is not an sensor_msgs/msg/Imu topic"):
+        read_depth_rosbag(tmp_path / "twoimu", imu_topic="/nope")
+
+
+def test_not_a_bag(tmp_path: Path) -> None:
+    (tmp_path / "x.bag").write_bytes(b"#ROSBAG V2.0\n" + b"\0" * 20)
+    with pytest.raises(ReaderError, match=r"x\.bag: rosbags cannot open this bag"):
+        read_capture(tmp_path / "x.bag")
+    (tmp_path / "notes.txt").write_text("hello")
+    with pytest.raises(ReaderError, match=r"a depth capture is a folder .* or a ROS bag"):
+        detect_format(tmp_path / "notes.txt")
+    with pytest.raises(ReaderError, match="no such bag"):
+        read_depth_rosbag(tmp_path / "missing.bag")
+
+
+def test_a_bag_maps_end_to_end(tmp_path: Path) -> None:
+    from lidarslam.depth3d.config import MapperConfig
+    from lidarslam.depth3d.frame import Capture
+    from lidarslam.depth3d.pipeline import run_capture
+    from lidarslam.eval.trajectory import ate
+    from lidarslam.geometry.se3 import se3_inverse
+    from lidarslam.geometry.trajectory import Trajectory
+
+    frames = [dataclasses.replace(f, stamp=EPOCH + f.stamp) for f in synthetic_frames(30, noise_m=0.002, seed=3)]
+    T0 = se3_inverse(frames[0].T_world_camera)
+    truth = Trajectory(np.array([f.stamp for f in frames]), np.stack([T0 @ f.T_world_camera for f in frames]))
+    cfg = MapperConfig()
+    ros_cfg = dataclasses.replace(cfg, motion=dataclasses.replace(cfg.motion, accel_sign=1.0))  # REP 145
+    core_motion = sweep_imu(frames, R_camera_imu=T_CAMERA_IMU[:3, :3])
+    direct = run_capture(Capture("sweep", frames, None, core_motion), cfg).mapper.trajectory()
+    for encoding in ("16UC1", "32FC1"):
+        path = tmp_path / encoding
+        write_depth_rosbag(path, frames, imu=_ros_imu(frames), imu_frame="imu", T_camera_imu=T_CAMERA_IMU,
+                           encoding=encoding, storage="mcap")
+        cap = read_capture(path)
+        with_imu = run_capture(cap, ros_cfg)
+        assert with_imu.mapper.stats().lost_frames == 0
+        # the sweep's IMU reads gravity only (no linear acceleration), so its dead reckoning lags: ~1.1 cm
+        assert ate(with_imu.mapper.trajectory(), truth).rmse_m < 0.015
+        assert ate(run_capture(cap, cfg, use_imu=False).mapper.trajectory(), truth).rmse_m < 0.002
+        if encoding == "32FC1":  # the bag's frames, IMU, R_camera_imu and sign map as the capture they came from
+            np.testing.assert_allclose(with_imu.mapper.trajectory().poses, direct.poses, atol=1e-6)
