@@ -169,6 +169,7 @@ def test_bad_depth_lists_name_the_file_and_line(tmp_path: Path) -> None:
         ([*good[:4], good[5], good[4]], r"depth.txt:6: timestamp .* does not increase"),
         ([*good[:4], good[3]], r"depth.txt:5: timestamp .* does not increase"),
         ([*good[:4], f"{stamps[1]:.6f} ../../etc/passwd"], r"depth.txt:5: frame 1: 'filename' .* outside"),
+        ([*good[:4], f"{stamps[1]:.6f} depth/{stamps[2]:.6f}.png"], r"depth.txt:5: timestamp .* differs from the"),
         (good[:3], r"depth.txt: no 'timestamp filename' lines"),
     ]
     for lines, message in cases:
@@ -219,3 +220,13 @@ def test_map3d_maps_the_synthetic_tum_sequence(sequence: Path, tmp_path: Path,
     assert any("no reference pose" in n for n in metrics["notes"])
     traj = read_tum(out / "trajectory.tum")
     np.testing.assert_allclose(traj.stamps - T0, np.arange(FRAMES) / DEPTH_HZ, atol=2e-6)
+
+
+def test_a_sequence_without_ground_truth_has_no_reference(tmp_path: Path) -> None:
+    root = tmp_path / "rgbd_dataset_freiburg3_nostructure"
+    flat_sequence(root, n=3)
+    (root / "groundtruth.txt").unlink()
+    cap = read_capture(root)
+    assert cap.reference is None and len(cap.frames) == 3
+    assert all(f.T_world_camera is None for f in cap.frames)
+    assert any("no groundtruth.txt" in n for n in cap.notes)

@@ -49,6 +49,7 @@ TUM_INTRINSICS: dict[str, tuple[float, float, float, float]] = {
 ROS_DEFAULT_INTRINSICS = (525.0, 525.0, 319.5, 239.5)
 
 _CAMERA_NAME = re.compile(r"freiburg([123])")
+_STAMP_NAME = re.compile(r"^\d+\.\d+$")  # depth/1305031102.160407.png
 
 
 def is_tum_rgbd(path: Path) -> bool:
@@ -103,6 +104,10 @@ def read_stamp_list(path: Path, root: Path) -> tuple[NDArray[np.float64], list[P
             raise ReaderError(f"{where}: timestamp {fields[0]!r} is not finite")
         if stamps and stamp <= stamps[-1]:
             raise ReaderError(f"{where}: timestamp {fields[0]} does not increase (previous {stamps[-1]:.6f})")
+        stem = Path(fields[1]).stem
+        if _STAMP_NAME.match(stem) and abs(float(stem) - stamp) > 1e-5:
+            # TUM names each image after its stamp: a disagreement means a shifted or edited list
+            raise ReaderError(f"{where}: timestamp {fields[0]} differs from the image's name {fields[1]!r}")
         files.append(_inside(root, fields[1], "filename", where, len(files)))
         stamps.append(stamp)
         lines.append(lineno)
