@@ -222,6 +222,15 @@ def test_map3d_maps_the_synthetic_tum_sequence(sequence: Path, tmp_path: Path,
     np.testing.assert_allclose(traj.stamps - T0, np.arange(FRAMES) / DEPTH_HZ, atol=2e-6)
 
 
+def test_a_lower_rate_keeps_the_ground_truth_poses_of_the_frames_it_takes(sequence: Path, tmp_path: Path,
+                                                                          capsys: pytest.CaptureFixture[str]) -> None:
+    # two frames lie outside the ground truth's span, so the reference is not one pose a frame
+    assert main(["map3d", str(sequence), "--out", str(tmp_path / "run"), "--rate", "10", "--json"]) == 0
+    metrics = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert "eval_error" not in metrics and metrics["frames"] == FRAMES // 3
+    assert metrics["ate_pairs"] >= FRAMES // 3 - 2 and metrics["ate_rmse_m"] < 0.005
+
+
 def test_a_sequence_without_ground_truth_has_no_reference(tmp_path: Path) -> None:
     root = tmp_path / "rgbd_dataset_freiburg3_nostructure"
     flat_sequence(root, n=3)

@@ -272,6 +272,7 @@ class Capture:
         frames = self.frames
         sub = LazyFrames(len(picked), lambda i: frames[picked[i]])
         reference = self.reference
-        if reference is not None:
+        if reference is not None and len(reference) == len(self.frames):  # one pose a frame: pick them alike
             reference = type(reference)(reference.stamps[picked], reference.poses[picked])
+        # else (frames outside a ground truth's span have none): kept whole, the evaluation pairs poses by stamp
         return Capture(self.name, sub, reference, self.imu, self.format, self.notes)
