@@ -215,6 +215,7 @@ def seeds(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     out["stray"] = root / "stray"
     out["arkit"] = _write_arkit(root / "arkit", frames)
     out["sevenscenes"] = _write_sevenscenes(root / "7scenes", frames)
+    out["tum_rgbd"] = _write_tum_rgbd(root / "rgbd_dataset_freiburg1_fuzz", frames)
 
     pts = np.random.default_rng(2).normal(size=(20, 3))
     write_ply(root / "a.ply", pts, normals=pts / np.linalg.norm(pts, axis=1, keepdims=True), colors=np.abs(pts) % 1)
@@ -273,6 +274,25 @@ def _write_sevenscenes(root: Path, frames: list[Any]) -> Path:
     return root
 
 
+def _write_tum_rgbd(root: Path, frames: list[Any]) -> Path:
+    from PIL import Image
+
+    from lidarslam.geometry.se3 import quaternion_from_matrix
+
+    (root / "depth").mkdir(parents=True)
+    lines, gt = ["# depth maps", "# timestamp filename"], ["# timestamp tx ty tz qx qy qz qw"]
+    for f in frames:
+        stamp = f"{1305031102.0 + f.stamp:.6f}"
+        Image.fromarray((f.depth * 5000).astype(np.uint16)).save(root / "depth" / f"{stamp}.png")
+        lines.append(f"{stamp} depth/{stamp}.png")
+        t, q = quaternion_from_matrix(f.T_world_camera)
+        gt.append(" ".join([stamp, *(f"{v:.9f}" for v in (*t, *q))]))
+    (root / "depth.txt").write_text("\n".join(lines) + "\n")
+    (root / "groundtruth.txt").write_text("\n".join(gt) + "\n")
+    np.savetxt(root / "camera-intrinsics.txt", frames[0].K)  # the small frames' own K, not freiburg1's
+    return root
+
+
 # ---------------------------------------------------------------- readers under test
 
 
@@ -320,6 +340,7 @@ FOLDER_READERS: dict[str, Callable[[Path], None]] = {
     "stray": _read_capture,
     "arkit": _read_capture,
     "sevenscenes": _read_capture,
+    "tum_rgbd": _read_capture,
 }
 
 
@@ -408,7 +429,7 @@ def bomb_png(width: int, height: int, bit_depth: int = 16) -> bytes:
     return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\0" * 64)) + chunk(b"IEND", b"")
 
 
-@pytest.mark.parametrize("reader", ["stray", "sevenscenes"])
+@pytest.mark.parametrize("reader", ["stray", "sevenscenes", "tum_rgbd"])
 @pytest.mark.parametrize("size", [(20_000, 20_000), (100_000, 100_000)])
 def test_decompression_bomb_depth_png_is_refused(seeds: dict[str, Any], reader: str, size: tuple[int, int]) -> None:
     import resource
@@ -416,7 +437,7 @@ def test_decompression_bomb_depth_png_is_refused(seeds: dict[str, Any], reader: 
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp) / "capture"
         shutil.copytree(seeds[reader], root)
-        pngs = sorted((root / "depth").glob("*.png")) if reader == "stray" else sorted(root.glob("*.depth.png"))
+        pngs = sorted(root.glob("*.depth.png")) if reader == "sevenscenes" else sorted((root / "depth").glob("*.png"))
         pngs[0].write_bytes(bomb_png(*size))
         before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
         with pytest.raises(LidarSlamError, match="pixels"):
