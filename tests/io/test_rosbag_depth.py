@@ -1,4 +1,4 @@
-"""Depth cameras in ROS1/ROS2 bags: roundtrips through rosbags' writers, bad input, mapping a bag end to end."""
+"""Depth cameras in ROS1/ROS2 bags: roundtrips through rosbags' writers, bad input, a bag mapped end to end."""
 
 from __future__ import annotations
 
@@ -14,15 +14,8 @@ from lidarslam.depth3d.frame import DepthFrame, ImuSamples, LazyFrames
 from lidarslam.errors import ReaderError
 from lidarslam.geometry.se3 import se3_matrix
 from lidarslam.io.depth_registry import detect_format, read_capture
-from lidarslam.io.rosbag_depth import (
-    CAMERA_INFO,
-    IMAGE,
-    BagMessage,
-    depth_bag_messages,
-    read_depth_rosbag,
-    write_bag_messages,
-    write_depth_rosbag,
-)
+from lidarslam.io.rosbag_depth import CAMERA_INFO, IMAGE, read_depth_rosbag
+from lidarslam.io.rosbag_depth_writer import BagMessage, depth_bag_messages, write_bag_messages, write_depth_rosbag
 from lidarslam.sim.depth_camera import sweep_imu, synthetic_frames
 
 EPOCH = 1_700_000_000.0  # a real bag's stamps: float64 seconds then resolve ~0.24 us
@@ -185,6 +178,45 @@ def test_imu_errors_and_frames_without_tf_static(tmp_path: Path) -> None:
         read_depth_rosbag(tmp_path / "twoimu", imu_topic="/nope")
 
 
+def test_reference_poses_from_odometry_moved_to_the_camera_by_tf_static(tmp_path: Path) -> None:
+    from lidarslam.geometry.se3 import se3_inverse
+    from lidarslam.io.rosbag_depth import ODOMETRY, POSE_STAMPED, TF_MESSAGE
+    from lidarslam.io.rosbag_depth_writer import depth_typestore, pose_message, tf_static_message
+
+    frames = _frames(4)
+    poses = np.stack([f.T_world_camera for f in frames])
+    write_depth_rosbag(tmp_path / "odo.bag", frames, odometry_topic="/odom")
+    cap = read_depth_rosbag(tmp_path / "odo.bag")
+    np.testing.assert_allclose(cap.reference.poses, poses, atol=1e-12)
+    np.testing.assert_allclose(cap.reference.stamps, [f.stamp for f in frames], rtol=0, atol=5e-7)
+    # a robot's odometry of base_link; /tf_static holds base_link -> camera and base_link -> imu
+    store = depth_typestore(ros1=False)
+    T_base_camera = se3_matrix(Rotation.from_euler("zyx", [-90.0, 0.0, -90.0], degrees=True).as_matrix(), [0.2, 0, 0.5])
+    T_base_imu = se3_matrix(Rotation.from_euler("z", 30.0, degrees=True).as_matrix(), [0.0, 0.1, 0.3])
+    msgs = depth_bag_messages(frames, ros1=False, imu=_ros_imu(frames), imu_frame="imu_link")
+    tf = tf_static_message(store, [("base_link", "camera_depth_optical_frame", T_base_camera),
+                                   ("base_link", "imu_link", T_base_imu)], frames[0].stamp, ros1=False)
+    odom = [("/odom", ODOMETRY, round(f.stamp * 1e9), pose_message(
+        store, ODOMETRY, f.T_world_camera @ se3_inverse(T_base_camera), f.stamp, world_frame="odom",
+        body_frame="base_link", seq=k, ros1=False)) for k, f in enumerate(frames)]
+    pose = [("/slam/pose", POSE_STAMPED, t, pose_message(store, POSE_STAMPED, np.eye(4), 1.0 + k, world_frame="map",
+                                                        body_frame="", seq=k, ros1=False)) for k, (_, _, t, _) in
+            enumerate(odom)]
+    write_bag_messages(tmp_path / "robot", sorted(msgs + odom + pose + [("/tf_static", TF_MESSAGE, msgs[0][2], tf)],
+                                                  key=lambda m: m[2]))
+    with pytest.raises(ReaderError, match=r"'/camera/imu' is not a nav_msgs/msg/Odometry or geometry_msgs/msg/Pos"):
+        read_depth_rosbag(tmp_path / "robot", pose_topic="/camera/imu")
+    unchosen = read_depth_rosbag(tmp_path / "robot")
+    assert unchosen.reference is None and any("several pose topics (/odom, /slam/pose)" in n for n in unchosen.notes)
+    cap = read_depth_rosbag(tmp_path / "robot", pose_topic="/odom")
+    np.testing.assert_allclose(cap.reference.poses, poses, atol=1e-12)
+    assert any("'base_link' moved to 'camera_depth_optical_frame' by /tf_static" in n for n in cap.notes)
+    np.testing.assert_allclose(cap.imu.R_camera_imu, (se3_inverse(T_base_camera) @ T_base_imu)[:3, :3], atol=1e-12)
+    slam = read_depth_rosbag(tmp_path / "robot", pose_topic="/slam/pose")
+    assert np.array_equal(slam.reference.poses, np.tile(np.eye(4), (4, 1, 1)))
+    assert any("taken as the camera's poses (PoseStamped names no body frame)" in n for n in slam.notes)
+
+
 def test_not_a_bag(tmp_path: Path) -> None:
     (tmp_path / "x.bag").write_bytes(b"#ROSBAG V2.0\n" + b"\0" * 20)
     with pytest.raises(ReaderError, match=r"x\.bag: rosbags cannot open this bag"):
@@ -199,14 +231,9 @@ def test_not_a_bag(tmp_path: Path) -> None:
 def test_a_bag_maps_end_to_end(tmp_path: Path) -> None:
     from lidarslam.depth3d.config import MapperConfig
     from lidarslam.depth3d.frame import Capture
-    from lidarslam.depth3d.pipeline import run_capture
-    from lidarslam.eval.trajectory import ate
-    from lidarslam.geometry.se3 import se3_inverse
-    from lidarslam.geometry.trajectory import Trajectory
+    from lidarslam.depth3d.pipeline import evaluate_run, run_capture
 
     frames = [dataclasses.replace(f, stamp=EPOCH + f.stamp) for f in synthetic_frames(30, noise_m=0.002, seed=3)]
-    T0 = se3_inverse(frames[0].T_world_camera)
-    truth = Trajectory(np.array([f.stamp for f in frames]), np.stack([T0 @ f.T_world_camera for f in frames]))
     cfg = MapperConfig()
     ros_cfg = dataclasses.replace(cfg, motion=dataclasses.replace(cfg.motion, accel_sign=1.0))  # REP 145
     core_motion = sweep_imu(frames, R_camera_imu=T_CAMERA_IMU[:3, :3])
@@ -214,12 +241,34 @@ def test_a_bag_maps_end_to_end(tmp_path: Path) -> None:
     for encoding in ("16UC1", "32FC1"):
         path = tmp_path / encoding
         write_depth_rosbag(path, frames, imu=_ros_imu(frames), imu_frame="imu", T_camera_imu=T_CAMERA_IMU,
-                           encoding=encoding, storage="mcap")
+                           encoding=encoding, storage="mcap", odometry_topic="/ground_truth")
         cap = read_capture(path)
         with_imu = run_capture(cap, ros_cfg)
-        assert with_imu.mapper.stats().lost_frames == 0
+        metrics = evaluate_run(with_imu, cap)  # against the bag's own /ground_truth
+        assert metrics["lost_frames"] == 0 and metrics["ate_pairs"] == len(frames)
         # the sweep's IMU reads gravity only (no linear acceleration), so its dead reckoning lags: ~1.1 cm
-        assert ate(with_imu.mapper.trajectory(), truth).rmse_m < 0.015
-        assert ate(run_capture(cap, cfg, use_imu=False).mapper.trajectory(), truth).rmse_m < 0.002
+        assert metrics["ate_rmse_m"] < 0.015
+        assert evaluate_run(run_capture(cap, cfg, use_imu=False), cap)["ate_rmse_m"] < 0.002
         if encoding == "32FC1":  # the bag's frames, IMU, R_camera_imu and sign map as the capture they came from
             np.testing.assert_allclose(with_imu.mapper.trajectory().poses, direct.poses, atol=1e-6)
+
+
+def test_map3d_cli_maps_a_bag(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import json
+
+    from lidarslam.cli.main import main
+
+    frames = _frames(30, shape=(72, 96))
+    msgs = depth_bag_messages(frames, ros1=True, imu=_ros_imu(frames), imu_frame="imu", T_camera_imu=T_CAMERA_IMU,
+                              odometry_topic="/odom")
+    aligned = [(tp.replace("/camera/depth/", "/camera/aligned/"), typ, t, m) for tp, typ, t, m in msgs
+               if typ in (IMAGE, CAMERA_INFO)]
+    write_bag_messages(tmp_path / "cam.bag", sorted(msgs + aligned, key=lambda m: m[2]))
+    (tmp_path / "ros.toml").write_text("[motion]\naccel_sign = 1.0\n")
+    args = ["map3d", str(tmp_path / "cam.bag"), "--out", str(tmp_path / "run"), "--json"]
+    assert main(args) == 1
+    assert "several depth image topics" in capsys.readouterr().err
+    assert main([*args, "--depth-topic", TOPIC, "--config", str(tmp_path / "ros.toml")]) == 0
+    metrics = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert metrics["frames"] == 30 and metrics["format"] == "rosbag" and metrics["ate_rmse_m"] < 0.03  # ~1.6 cm
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["motion"]["accel_sign"] == 1.0

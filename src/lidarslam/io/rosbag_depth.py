@@ -16,13 +16,13 @@ depth image's frame, else it is the identity (a note on the capture says which).
 Frames load lazily: the bag's message times of the depth topic are listed once (a ROS1 bag's index, a
 ROS2 bag's one pass over the topic), and frame i is read with a one-nanosecond time window, which
 rosbags answers from the ROS1 index, the SQLite timestamp index or the MCAP chunk index without reading
-the other frames. Writers for roundtrip tests are at the end.
+the other frames. The writers are in :mod:`lidarslam.io.rosbag_depth_writer`.
 """
 
 from __future__ import annotations
 
 import weakref
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -31,16 +31,21 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lidarslam.depth3d.frame import Capture, DepthFrame, ImuSamples, LazyFrames
-from lidarslam.errors import DepthError, ReaderError, WriterError
+from lidarslam.errors import DepthError, GeometryError, ReaderError
+from lidarslam.geometry.trajectory import Trajectory
 from lidarslam.io.rosbag import ROS1_MAGIC, _bag_paths, _guarded, sniff_rosbag
 
 IMAGE = "sensor_msgs/msg/Image"
 CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
 IMU = "sensor_msgs/msg/Imu"
 TF_MESSAGE = "tf2_msgs/msg/TFMessage"
+ODOMETRY = "nav_msgs/msg/Odometry"
+POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
+POSE_TYPES = (ODOMETRY, POSE_STAMPED)
 #: encoding -> (little-endian dtype, metres per unit)
 DEPTH_ENCODINGS: dict[str, tuple[str, float]] = {"16UC1": ("<u2", 0.001), "32FC1": ("<f4", 1.0)}
-_TF_MSGDEF = "geometry_msgs/TransformStamped[] transforms"
+#: child frame -> (parent frame, T_parent_child (4, 4)), the static tf tree
+_Tree = dict[str, tuple[str, NDArray[np.float64]]]
 
 
 def is_depth_rosbag(path: Path) -> bool:
@@ -90,7 +95,8 @@ def _K_of(info: Any) -> NDArray[np.float64]:
     return np.asarray(k, dtype=np.float64).reshape(3, 3)
 
 
-def _namespace(topic: str) -> str:
+def namespace(topic: str) -> str:
+    """The topic's namespace: ``/camera/depth`` of ``/camera/depth/image_raw``."""
     return topic.rsplit("/", 1)[0]
 
 
@@ -143,7 +149,7 @@ def _choose_depth_topic(reader: Any, topics: _Topics, depth_topic: str | None, p
 
 
 def _camera_info(reader: Any, topics: _Topics, depth_topic: str, p: Path) -> tuple[NDArray[np.float64], int, int]:
-    info_topic = f"{_namespace(depth_topic)}/camera_info"
+    info_topic = f"{namespace(depth_topic)}/camera_info"
     if topics.types.get(info_topic) != CAMERA_INFO:
         others = ", ".join(topics.with_type(CAMERA_INFO)) or "none"
         raise ReaderError(f"{p}: no {CAMERA_INFO} on {info_topic} for {depth_topic} (camera_info topics: {others})")
@@ -176,11 +182,11 @@ def _choose_imu_topic(topics: _Topics, imu_topic: str | None, depth_topic: str, 
     return near[0]
 
 
-def _static_tree(reader: Any, topics: _Topics, p: Path) -> dict[str, tuple[str, NDArray[np.float64]]]:
+def _static_tree(reader: Any, topics: _Topics, p: Path) -> _Tree:
     """child frame -> (parent frame, T_parent_child (4, 4)) from every ``/tf_static`` message."""
     from lidarslam.geometry.se3 import matrix_from_quaternion
 
-    tree: dict[str, tuple[str, NDArray[np.float64]]] = {}
+    tree: _Tree = {}
     if topics.types.get("/tf_static") != TF_MESSAGE:
         return tree
     for _, msg in _messages(reader, topics, "/tf_static", p):
@@ -191,7 +197,7 @@ def _static_tree(reader: Any, topics: _Topics, p: Path) -> dict[str, tuple[str, 
     return tree
 
 
-def _T_root(tree: dict[str, tuple[str, NDArray[np.float64]]], frame: str) -> tuple[str, NDArray[np.float64]]:
+def _T_root(tree: _Tree, frame: str) -> tuple[str, NDArray[np.float64]]:
     T = np.eye(4)
     seen = {frame}
     while frame in tree:
@@ -203,7 +209,17 @@ def _T_root(tree: dict[str, tuple[str, NDArray[np.float64]]], frame: str) -> tup
     return frame, T
 
 
-def _imu(reader: Any, topics: _Topics, topic: str, camera_frame: str, p: Path) -> tuple[ImuSamples, str]:
+def _T_between(tree: _Tree, target: str, source: str) -> NDArray[np.float64] | None:
+    """T_target_source from the static tf tree; None when the two frames are not linked."""
+    if target == source:
+        return np.eye(4)
+    (root_t, T_rt), (root_s, T_rs) = _T_root(tree, target), _T_root(tree, source)
+    if not target or not source or root_t != root_s:
+        return None
+    return np.asarray(np.linalg.inv(T_rt) @ T_rs, dtype=np.float64)
+
+
+def _imu(reader: Any, topics: _Topics, topic: str, camera_frame: str, tree: _Tree, p: Path) -> tuple[ImuSamples, str]:
     stamps, accel, gyro = [], [], []
     imu_frame = ""
     for i, (t, msg) in enumerate(_messages(reader, topics, topic, p)):
@@ -218,21 +234,68 @@ def _imu(reader: Any, topics: _Topics, topic: str, camera_frame: str, p: Path) -
     if not np.all(np.isfinite(table)):
         bad = int(np.nonzero(~np.all(np.isfinite(table), axis=1))[0][0])
         raise ReaderError(f"{p}: message {bad} on {topic}: NaN or inf in the IMU sample")
-    R = np.eye(3)
-    tree = _static_tree(reader, topics, p)
+    T = _T_between(tree, camera_frame, imu_frame)
     if imu_frame == camera_frame:
         how = f"R_camera_imu identity ({topic} and the depth images share frame {camera_frame!r})"
+    elif T is not None:
+        how = f"R_camera_imu from /tf_static ({imu_frame!r} -> {camera_frame!r})"
     else:
-        (root_c, T_rc), (root_i, T_ri) = _T_root(tree, camera_frame), _T_root(tree, imu_frame)
-        if root_c == root_i and camera_frame and imu_frame:
-            R = (np.linalg.inv(T_rc) @ T_ri)[:3, :3]
-            how = f"R_camera_imu from /tf_static ({imu_frame!r} -> {camera_frame!r})"
-        else:
-            how = f"R_camera_imu assumed identity: /tf_static does not link {imu_frame!r} to {camera_frame!r}"
+        how = f"R_camera_imu assumed identity: /tf_static does not link {imu_frame!r} to {camera_frame!r}"
+    R = np.eye(3) if T is None else T[:3, :3].copy()
     imu = ImuSamples(table[:, 0].copy(), table[:, 1:4].copy(), table[:, 4:7].copy(), R)
     note = (f"IMU {topic}: {len(stamps)} samples, ROS accelerometer convention (map with motion.accel_sign = 1);"
             f" {how}")
     return imu, note
+
+
+def _choose_pose_topic(topics: _Topics, pose_topic: str | None, p: Path) -> tuple[str | None, str | None]:
+    """(the reference topic or None, a note when several are left unchosen)."""
+    if pose_topic is not None:
+        if topics.types.get(pose_topic) not in POSE_TYPES:
+            raise ReaderError(f"{p}: {pose_topic!r} is not a {' or '.join(POSE_TYPES)} topic")
+        return pose_topic, None
+    found = sorted(t for t, typ in topics.types.items() if typ in POSE_TYPES)
+    if len(found) > 1:
+        return None, f"no reference: several pose topics ({', '.join(found)}); choose one with pose_topic="
+    return (found[0] if found else None), None
+
+
+def _reference(reader: Any, topics: _Topics, topic: str, camera_frame: str, tree: _Tree,
+               p: Path) -> tuple[Trajectory, str]:
+    """The poses of an Odometry / PoseStamped topic at their header stamps, moved from the message's child frame
+    to the depth camera by /tf_static when it links them (``T_world_camera = T_world_body @ T_body_camera``)."""
+    from lidarslam.geometry.se3 import matrix_from_quaternion
+
+    stamps: list[float] = []
+    poses: list[NDArray[np.float64]] = []
+    body = ""
+    for i, (t, msg) in enumerate(_messages(reader, topics, topic, p)):
+        odometry = hasattr(msg, "child_frame_id")
+        pose = msg.pose.pose if odometry else msg.pose
+        body = body or (str(msg.child_frame_id).lstrip("/") if odometry else "")
+        pos, q = pose.position, pose.orientation
+        try:
+            T = matrix_from_quaternion([pos.x, pos.y, pos.z], [q.x, q.y, q.z, q.w])
+        except GeometryError as err:
+            raise ReaderError(f"{p}: message {i} on {topic}: {err}") from err
+        stamps.append(_stamp(msg.header, t))
+        if not np.all(np.isfinite(T)):
+            raise ReaderError(f"{p}: message {i} on {topic}: NaN or inf in the pose")
+        if i and stamps[-1] <= stamps[-2]:
+            raise ReaderError(f"{p}: message {i} on {topic}: stamp {stamps[-1]:.9f} does not increase")
+        poses.append(T)
+    if not poses:
+        raise ReaderError(f"{p}: {topic} holds no messages")
+    T_body_camera = _T_between(tree, body, camera_frame) if body else None
+    if body == camera_frame:
+        how = f"poses of the depth camera's frame {camera_frame!r}"
+    elif T_body_camera is not None:
+        poses = [T @ T_body_camera for T in poses]
+        how = f"{body!r} moved to {camera_frame!r} by /tf_static"
+    else:
+        why = f"/tf_static does not link {body!r} to {camera_frame!r}" if body else "PoseStamped names no body frame"
+        how = f"taken as the camera's poses ({why})"
+    return Trajectory(np.array(stamps), np.stack(poses)), f"reference {topic}: {len(poses)} poses, {how}"
 
 
 def _depth_times(reader: Any, topics: _Topics, topic: str, p: Path) -> list[int]:
@@ -258,9 +321,11 @@ def _open(bag: Path, p: Path) -> Any:
     return reader
 
 
-def read_depth_rosbag(path: str | Path, *, depth_topic: str | None = None, imu_topic: str | None = None) -> Capture:
+def read_depth_rosbag(path: str | Path, *, depth_topic: str | None = None, imu_topic: str | None = None,
+                      pose_topic: str | None = None) -> Capture:
     """A :class:`Capture` of a bag's depth topic (the only 16UC1/32FC1 image topic when None), its camera_info's
-    K and the IMU topic (the only one, or the one nearest the depth topic's namespace); no reference poses.
+    K, the IMU topic (the only one, or the one nearest the depth topic's namespace) and as the reference the
+    poses of ``pose_topic`` (default: the only nav_msgs/Odometry or geometry_msgs/PoseStamped topic).
     Frames load lazily and hold the bag open (closed when the capture is collected)."""
     p = Path(path)
     if not p.exists():
@@ -275,12 +340,19 @@ def read_depth_rosbag(path: str | Path, *, depth_topic: str | None = None, imu_t
         if not times:
             raise ReaderError(f"{p}: {topic} holds no messages")
         first = next(_messages(reader, topics, topic, p))[1]
-        notes = [f"depth {topic} ({first.encoding}, {width}x{height}), K from {_namespace(topic)}/camera_info"]
-        imu = None
+        notes = [f"depth {topic} ({first.encoding}, {width}x{height}), K from {namespace(topic)}/camera_info"]
+        camera_frame = str(first.header.frame_id).lstrip("/")
+        tree = _static_tree(reader, topics, p)
+        imu = reference = None
         chosen_imu = _choose_imu_topic(topics, imu_topic, topic, p)
         if chosen_imu is not None:
-            imu, note = _imu(reader, topics, chosen_imu, str(first.header.frame_id).lstrip("/"), p)
+            imu, note = _imu(reader, topics, chosen_imu, camera_frame, tree, p)
             notes.append(note)
+        chosen_poses, unchosen = _choose_pose_topic(topics, pose_topic, p)
+        if chosen_poses is not None:
+            reference, note = _reference(reader, topics, chosen_poses, camera_frame, tree, p)
+            notes.append(note)
+        notes.extend([unchosen] if unchosen else [])
     finally:
         reader.close()
     # frame i is the rank-th message at its bag time (two messages may share one nanosecond)
@@ -313,143 +385,4 @@ def read_depth_rosbag(path: str | Path, *, depth_topic: str | None = None, imu_t
         return state["topics"]
 
     frames = LazyFrames(len(times), load)
-    return Capture(bag.stem if bag.is_file() else bag.name, frames, None, imu, "rosbag", tuple(notes))
-
-
-# --- writers (roundtrip tests, exports) ------------------------------------------------------------------
-
-#: one message to write: (topic, message type, bag time ns, message object of the bag's typestore)
-BagMessage = tuple[str, str, int, Any]
-
-
-def depth_typestore(ros1: bool) -> Any:
-    """The rosbags typestore of ROS1 Noetic or ROS2 Humble, with tf2_msgs/TFMessage (Noetic's lacks it)."""
-    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
-
-    store = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
-    if TF_MESSAGE not in store.types:
-        store.register(get_types_from_msg(_TF_MSGDEF, TF_MESSAGE))
-    return store
-
-
-def _header(store: Any, stamp: float, frame_id: str, seq: int, ros1: bool) -> Any:
-    t = store.types
-    sec = int(np.floor(stamp))
-    time = t["builtin_interfaces/msg/Time"](sec=sec, nanosec=round((stamp - sec) * 1e9) % 1_000_000_000)
-    if ros1:
-        return t["std_msgs/msg/Header"](seq=seq, stamp=time, frame_id=frame_id)
-    return t["std_msgs/msg/Header"](stamp=time, frame_id=frame_id)
-
-
-def depth_bag_messages(
-    frames: Iterable[DepthFrame],
-    *,
-    ros1: bool,
-    imu: ImuSamples | None = None,
-    encoding: str = "16UC1",
-    depth_topic: str = "/camera/depth/image_raw",
-    imu_topic: str = "/camera/imu",
-    camera_frame: str = "camera_depth_optical_frame",
-    imu_frame: str | None = None,
-    T_camera_imu: NDArray[np.float64] | None = None,
-    bigendian: bool = False,
-    row_padding: int = 0,
-) -> list[BagMessage]:
-    """The messages of a depth capture: each frame's Image (depth as 16UC1 mm, invalid 0, or 32FC1 m, invalid
-    NaN; ``row_padding`` bytes after each row, so ``step`` > width x pixel size) and a CameraInfo at its stamp,
-    the IMU samples (accel and gyro as given; frame ``imu_frame``, default ``camera_frame``) and, with
-    ``T_camera_imu``, one /tf_static TFMessage making ``imu_frame`` a child of ``camera_frame``."""
-    from lidarslam.geometry.se3 import quaternion_from_matrix
-
-    if encoding not in DEPTH_ENCODINGS:
-        raise WriterError(f"encoding {encoding!r}: write 16UC1 or 32FC1")
-    store = depth_typestore(ros1)
-    t = store.types
-    info_topic = f"{_namespace(depth_topic)}/camera_info"
-    dtype = np.dtype(DEPTH_ENCODINGS[encoding][0]).newbyteorder(">" if bigendian else "<")
-    out: list[BagMessage] = []
-    frame_list = list(frames)
-    t0 = min([f.stamp for f in frame_list] + ([float(imu.stamps[0])] if imu is not None and len(imu.stamps) else []))
-    if T_camera_imu is not None:
-        tq, q = quaternion_from_matrix(T_camera_imu)
-        tf = t["geometry_msgs/msg/TransformStamped"](
-            header=_header(store, t0, camera_frame, 0, ros1), child_frame_id=imu_frame or "imu",
-            transform=t["geometry_msgs/msg/Transform"](translation=t["geometry_msgs/msg/Vector3"](*map(float, tq)),
-                                                       rotation=t["geometry_msgs/msg/Quaternion"](*map(float, q))))
-        out.append(("/tf_static", TF_MESSAGE, round(t0 * 1e9), t[TF_MESSAGE](transforms=[tf])))
-    for seq, f in enumerate(frame_list):
-        d = f.depth.astype(np.float64)
-        valid = np.isfinite(d) & (d > 0)
-        if encoding == "16UC1":
-            px = np.where(valid, np.clip(np.round(d * 1000.0), 0, 65535), 0).astype(dtype)
-        else:
-            px = np.where(valid, d, np.nan).astype(dtype)
-        h, w = f.shape
-        rows = np.zeros((h, w * dtype.itemsize + row_padding), np.uint8)
-        rows[:, : w * dtype.itemsize] = px.view(np.uint8).reshape(h, -1)
-        header = _header(store, f.stamp, camera_frame, seq, ros1)
-        image = t[IMAGE](header=header, height=h, width=w, encoding=encoding, is_bigendian=int(bigendian),
-                         step=rows.shape[1], data=rows.reshape(-1))
-        out.append((depth_topic, IMAGE, round(f.stamp * 1e9), image))
-        k = f.K.reshape(-1).astype(np.float64)
-        P = np.hstack([f.K, np.zeros((3, 1))]).reshape(-1)
-        arrays = {"D": np.zeros(5), "K": k, "R": np.eye(3).reshape(-1), "P": P}
-        roi = t["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
-        info = t[CAMERA_INFO](header=header, height=h, width=w, distortion_model="plumb_bob", binning_x=0,
-                              binning_y=0, roi=roi, **{(n if ros1 else n.lower()): a for n, a in arrays.items()})
-        out.append((info_topic, CAMERA_INFO, round(f.stamp * 1e9), info))
-    if imu is not None:
-        vec, quat = t["geometry_msgs/msg/Vector3"], t["geometry_msgs/msg/Quaternion"]
-        unknown = np.zeros(9)
-        unknown[0] = -1.0  # REP 145: no orientation estimate
-        for seq, (s, a, g) in enumerate(zip(imu.stamps, imu.accel, imu.gyro, strict=True)):
-            msg = t[IMU](header=_header(store, float(s), imu_frame or camera_frame, seq, ros1),
-                         orientation=quat(0.0, 0.0, 0.0, 1.0), orientation_covariance=unknown,
-                         angular_velocity=vec(*map(float, g)), angular_velocity_covariance=np.zeros(9),
-                         linear_acceleration=vec(*map(float, a)), linear_acceleration_covariance=np.zeros(9))
-            out.append((imu_topic, IMU, round(float(s) * 1e9), msg))
-    out.sort(key=lambda m: m[2])
-    return out
-
-
-def write_bag_messages(path: str | Path, messages: Iterable[BagMessage], *, ros2: bool | None = None,
-                       storage: str = "sqlite3", compression: str | None = None) -> int:
-    """Write messages (of :func:`depth_typestore`'s types) to a bag; returns the count. ros2: None decides by
-    the name (``.bag`` is ROS1); storage ``"sqlite3"`` or ``"mcap"``; compression ROS1 ``"bz2"`` / ``"lz4"``."""
-    from rosbags.rosbag1 import Writer as Writer1
-    from rosbags.rosbag2 import StoragePlugin
-    from rosbags.rosbag2 import Writer as Writer2
-
-    p = Path(path)
-    as_ros2 = p.suffix != ".bag" if ros2 is None else ros2
-    store = depth_typestore(not as_ros2)
-    count = 0
-    try:
-        writer: Any
-        if as_ros2:
-            plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
-            writer = Writer2(p, version=9, storage_plugin=plugin)
-        else:
-            writer = Writer1(p)
-            if compression:
-                writer.set_compression(Writer1.CompressionFormat[compression.upper()])
-        with writer:
-            conns: dict[str, Any] = {}
-            for topic, msgtype, time_ns, msg in messages:
-                if topic not in conns:
-                    conns[topic] = writer.add_connection(topic, msgtype, typestore=store)
-                data = store.serialize_cdr(msg, msgtype) if as_ros2 else store.serialize_ros1(msg, msgtype)
-                writer.write(conns[topic], time_ns, data)
-                count += 1
-    except Exception as err:  # rosbags' WriterError, serde errors, OSError
-        raise WriterError(f"{p}: cannot write bag: {err}") from err
-    return count
-
-
-def write_depth_rosbag(path: str | Path, frames: Iterable[DepthFrame], *, ros2: bool | None = None,
-                       storage: str = "sqlite3", **options: Any) -> int:
-    """:func:`depth_bag_messages` written by :func:`write_bag_messages`; returns the message count."""
-    p = Path(path)
-    as_ros2 = p.suffix != ".bag" if ros2 is None else ros2
-    return write_bag_messages(p, depth_bag_messages(frames, ros1=not as_ros2, **options), ros2=as_ros2,
-                              storage=storage)
+    return Capture(bag.stem if bag.is_file() else bag.name, frames, reference, imu, "rosbag", tuple(notes))

@@ -1,0 +1,201 @@
+"""Writers of depth-camera ROS bags (ROS1 ``.bag``, ROS2 sqlite3 / mcap), the inverse of
+:mod:`lidarslam.io.rosbag_depth`: roundtrip tests and exports.
+
+:func:`depth_bag_messages` builds the messages of a capture (Image, CameraInfo, Imu, /tf_static, Odometry) as
+``(topic, type, bag time ns, message)`` tuples that a test may edit before :func:`write_bag_messages` writes them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from lidarslam.depth3d.frame import DepthFrame, ImuSamples
+from lidarslam.errors import WriterError
+from lidarslam.io.rosbag_depth import (
+    CAMERA_INFO,
+    DEPTH_ENCODINGS,
+    IMAGE,
+    IMU,
+    ODOMETRY,
+    POSE_STAMPED,
+    TF_MESSAGE,
+    namespace,
+)
+
+_TF_MSGDEF = "geometry_msgs/TransformStamped[] transforms"
+
+#: one message to write: (topic, message type, bag time ns, message object of the bag's typestore)
+BagMessage = tuple[str, str, int, Any]
+
+
+def depth_typestore(ros1: bool) -> Any:
+    """The rosbags typestore of ROS1 Noetic or ROS2 Humble, with tf2_msgs/TFMessage (Noetic's lacks it)."""
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    store = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
+    if TF_MESSAGE not in store.types:
+        store.register(get_types_from_msg(_TF_MSGDEF, TF_MESSAGE))
+    return store
+
+
+def _header(store: Any, stamp: float, frame_id: str, seq: int, ros1: bool) -> Any:
+    t = store.types
+    sec = int(np.floor(stamp))
+    time = t["builtin_interfaces/msg/Time"](sec=sec, nanosec=round((stamp - sec) * 1e9) % 1_000_000_000)
+    if ros1:
+        return t["std_msgs/msg/Header"](seq=seq, stamp=time, frame_id=frame_id)
+    return t["std_msgs/msg/Header"](stamp=time, frame_id=frame_id)
+
+
+def tf_static_message(store: Any, transforms: Iterable[tuple[str, str, NDArray[np.float64]]], stamp: float,
+                      ros1: bool) -> Any:
+    """A tf2_msgs/TFMessage of (parent frame, child frame, T_parent_child (4, 4)) transforms."""
+    from lidarslam.geometry.se3 import quaternion_from_matrix
+
+    t = store.types
+    out = []
+    for parent, child, T in transforms:
+        tq, q = quaternion_from_matrix(T)
+        transform = t["geometry_msgs/msg/Transform"](translation=t["geometry_msgs/msg/Vector3"](*map(float, tq)),
+                                                     rotation=t["geometry_msgs/msg/Quaternion"](*map(float, q)))
+        out.append(t["geometry_msgs/msg/TransformStamped"](header=_header(store, stamp, parent, 0, ros1),
+                                                           child_frame_id=child, transform=transform))
+    return t[TF_MESSAGE](transforms=out)
+
+
+def pose_message(store: Any, msgtype: str, T_world_body: NDArray[np.float64], stamp: float, *, world_frame: str,
+                 body_frame: str, seq: int, ros1: bool) -> Any:
+    """A nav_msgs/Odometry (child frame ``body_frame``, zero twist) or geometry_msgs/PoseStamped of a pose."""
+    from lidarslam.geometry.se3 import quaternion_from_matrix
+
+    t = store.types
+    tq, q = quaternion_from_matrix(T_world_body)
+    pose = t["geometry_msgs/msg/Pose"](position=t["geometry_msgs/msg/Point"](*map(float, tq)),
+                                       orientation=t["geometry_msgs/msg/Quaternion"](*map(float, q)))
+    header = _header(store, stamp, world_frame, seq, ros1)
+    if msgtype == POSE_STAMPED:
+        return t[POSE_STAMPED](header=header, pose=pose)
+    zero = t["geometry_msgs/msg/Vector3"](0.0, 0.0, 0.0)
+    twist = t["geometry_msgs/msg/TwistWithCovariance"](twist=t["geometry_msgs/msg/Twist"](linear=zero, angular=zero),
+                                                       covariance=np.zeros(36))
+    return t[ODOMETRY](header=header, child_frame_id=body_frame,
+                       pose=t["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=np.zeros(36)), twist=twist)
+
+
+def depth_bag_messages(
+    frames: Iterable[DepthFrame],
+    *,
+    ros1: bool,
+    imu: ImuSamples | None = None,
+    encoding: str = "16UC1",
+    depth_topic: str = "/camera/depth/image_raw",
+    imu_topic: str = "/camera/imu",
+    camera_frame: str = "camera_depth_optical_frame",
+    imu_frame: str | None = None,
+    T_camera_imu: NDArray[np.float64] | None = None,
+    bigendian: bool = False,
+    row_padding: int = 0,
+    odometry_topic: str | None = None,
+) -> list[BagMessage]:
+    """The messages of a depth capture: each frame's Image (depth as 16UC1 mm, invalid 0, or 32FC1 m, invalid
+    NaN; ``row_padding`` bytes after each row, so ``step`` > width x pixel size) and a CameraInfo at its stamp,
+    the IMU samples (accel and gyro as given; frame ``imu_frame``, default ``camera_frame``) and, with
+    ``T_camera_imu``, one /tf_static TFMessage making ``imu_frame`` a child of ``camera_frame``; with
+    ``odometry_topic``, each frame's ``T_world_camera`` as a nav_msgs/Odometry of ``camera_frame``."""
+    if encoding not in DEPTH_ENCODINGS:
+        raise WriterError(f"encoding {encoding!r}: write 16UC1 or 32FC1")
+    store = depth_typestore(ros1)
+    t = store.types
+    info_topic = f"{namespace(depth_topic)}/camera_info"
+    dtype = np.dtype(DEPTH_ENCODINGS[encoding][0]).newbyteorder(">" if bigendian else "<")
+    out: list[BagMessage] = []
+    frame_list = list(frames)
+    t0 = min([f.stamp for f in frame_list] + ([float(imu.stamps[0])] if imu is not None and len(imu.stamps) else []))
+    if T_camera_imu is not None:
+        tf = tf_static_message(store, [(camera_frame, imu_frame or "imu", T_camera_imu)], t0, ros1)
+        out.append(("/tf_static", TF_MESSAGE, round(t0 * 1e9), tf))
+    for seq, f in enumerate(frame_list):
+        d = f.depth.astype(np.float64)
+        valid = np.isfinite(d) & (d > 0)
+        if encoding == "16UC1":
+            px = np.where(valid, np.clip(np.round(d * 1000.0), 0, 65535), 0).astype(dtype)
+        else:
+            px = np.where(valid, d, np.nan).astype(dtype)
+        h, w = f.shape
+        rows = np.zeros((h, w * dtype.itemsize + row_padding), np.uint8)
+        rows[:, : w * dtype.itemsize] = px.view(np.uint8).reshape(h, -1)
+        header = _header(store, f.stamp, camera_frame, seq, ros1)
+        image = t[IMAGE](header=header, height=h, width=w, encoding=encoding, is_bigendian=int(bigendian),
+                         step=rows.shape[1], data=rows.reshape(-1))
+        out.append((depth_topic, IMAGE, round(f.stamp * 1e9), image))
+        k = f.K.reshape(-1).astype(np.float64)
+        P = np.hstack([f.K, np.zeros((3, 1))]).reshape(-1)
+        arrays = {"D": np.zeros(5), "K": k, "R": np.eye(3).reshape(-1), "P": P}
+        roi = t["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
+        info = t[CAMERA_INFO](header=header, height=h, width=w, distortion_model="plumb_bob", binning_x=0,
+                              binning_y=0, roi=roi, **{(n if ros1 else n.lower()): a for n, a in arrays.items()})
+        out.append((info_topic, CAMERA_INFO, round(f.stamp * 1e9), info))
+        if odometry_topic is not None and f.T_world_camera is not None:
+            odo = pose_message(store, ODOMETRY, f.T_world_camera, f.stamp, world_frame="odom", body_frame=camera_frame,
+                               seq=seq, ros1=ros1)
+            out.append((odometry_topic, ODOMETRY, round(f.stamp * 1e9), odo))
+    if imu is not None:
+        vec, quat = t["geometry_msgs/msg/Vector3"], t["geometry_msgs/msg/Quaternion"]
+        unknown = np.zeros(9)
+        unknown[0] = -1.0  # REP 145: no orientation estimate
+        for seq, (s, a, g) in enumerate(zip(imu.stamps, imu.accel, imu.gyro, strict=True)):
+            msg = t[IMU](header=_header(store, float(s), imu_frame or camera_frame, seq, ros1),
+                         orientation=quat(0.0, 0.0, 0.0, 1.0), orientation_covariance=unknown,
+                         angular_velocity=vec(*map(float, g)), angular_velocity_covariance=np.zeros(9),
+                         linear_acceleration=vec(*map(float, a)), linear_acceleration_covariance=np.zeros(9))
+            out.append((imu_topic, IMU, round(float(s) * 1e9), msg))
+    out.sort(key=lambda m: m[2])
+    return out
+
+
+def write_bag_messages(path: str | Path, messages: Iterable[BagMessage], *, ros2: bool | None = None,
+                       storage: str = "sqlite3", compression: str | None = None) -> int:
+    """Write messages (of :func:`depth_typestore`'s types) to a bag; returns the count. ros2: None decides by
+    the name (``.bag`` is ROS1); storage ``"sqlite3"`` or ``"mcap"``; compression ROS1 ``"bz2"`` / ``"lz4"``."""
+    from rosbags.rosbag1 import Writer as Writer1
+    from rosbags.rosbag2 import StoragePlugin
+    from rosbags.rosbag2 import Writer as Writer2
+
+    p = Path(path)
+    as_ros2 = p.suffix != ".bag" if ros2 is None else ros2
+    store = depth_typestore(not as_ros2)
+    count = 0
+    try:
+        writer: Any
+        if as_ros2:
+            plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
+            writer = Writer2(p, version=9, storage_plugin=plugin)
+        else:
+            writer = Writer1(p)
+            if compression:
+                writer.set_compression(Writer1.CompressionFormat[compression.upper()])
+        with writer:
+            conns: dict[str, Any] = {}
+            for topic, msgtype, time_ns, msg in messages:
+                if topic not in conns:
+                    conns[topic] = writer.add_connection(topic, msgtype, typestore=store)
+                data = store.serialize_cdr(msg, msgtype) if as_ros2 else store.serialize_ros1(msg, msgtype)
+                writer.write(conns[topic], time_ns, data)
+                count += 1
+    except Exception as err:  # rosbags' WriterError, serde errors, OSError
+        raise WriterError(f"{p}: cannot write bag: {err}") from err
+    return count
+
+
+def write_depth_rosbag(path: str | Path, frames: Iterable[DepthFrame], *, ros2: bool | None = None,
+                       storage: str = "sqlite3", **options: Any) -> int:
+    """:func:`depth_bag_messages` written by :func:`write_bag_messages`; returns the message count."""
+    p = Path(path)
+    as_ros2 = p.suffix != ".bag" if ros2 is None else ros2
+    return write_bag_messages(p, depth_bag_messages(frames, ros1=not as_ros2, **options), ros2=as_ros2,
+                              storage=storage)
