@@ -217,6 +217,32 @@ def test_reference_poses_from_odometry_moved_to_the_camera_by_tf_static(tmp_path
     assert any("taken as the camera's poses (PoseStamped names no body frame)" in n for n in slam.notes)
 
 
+def test_a_ros1_bag_without_its_index_is_read_by_a_record_scan(tmp_path: Path) -> None:
+    import struct
+
+    from lidarslam.io.rosbag import ROS1_MAGIC
+
+    frames = _frames(4)
+    imu = _ros_imu(frames)
+    path = tmp_path / "interrupted.bag"
+    write_depth_rosbag(path, frames, imu=imu, compression="bz2")
+    buf = path.read_bytes()
+    pos = len(ROS1_MAGIC)
+    while True:  # cut at the index section (connection / chunk-info records), as a killed recorder leaves it
+        (hlen,) = struct.unpack_from("<I", buf, pos)
+        if b"op=\x07" in buf[pos + 4 : pos + 4 + hlen] or b"op=\x06" in buf[pos + 4 : pos + 4 + hlen]:
+            break
+        pos += 8 + hlen + struct.unpack_from("<I", buf, pos + 4 + hlen)[0]
+    path.write_bytes(buf[:pos])
+    cap = read_capture(path)
+    assert any("read by a record scan" in n for n in cap.notes)
+    assert [np.array_equal(f.depth, _mm(w.depth)) for f, w in zip(cap.frames, frames, strict=True)] == [True] * 4
+    assert cap.imu is not None and np.array_equal(cap.imu.gyro, imu.gyro)
+    path.write_bytes(buf[: pos - 40])  # now the last chunk is cut short too
+    with pytest.raises(ReaderError, match=r"rosbags cannot open this bag .*nor a record scan: .*byte \d+"):
+        read_capture(path)
+
+
 def test_not_a_bag(tmp_path: Path) -> None:
     (tmp_path / "x.bag").write_bytes(b"#ROSBAG V2.0\n" + b"\0" * 20)
     with pytest.raises(ReaderError, match=r"x\.bag: rosbags cannot open this bag"):

@@ -11,18 +11,24 @@ The IMU keeps the ROS convention of REP 145: at rest the accelerometer reads +9.
 force, where CoreMotion (iPhone captures, the mapper's default ``motion.accel_sign = -1``) reports minus
 it: map a bag's IMU with ``motion.accel_sign = 1`` (a config file's ``[motion]`` section; a service session's
 ``imu_accel_sign: 1``). ``R_camera_imu`` comes from ``/tf_static`` when it links the IMU's frame to the
-depth image's frame, else it is the identity (a note on the capture says which).
+depth image's frame, else it is the identity (a note on the capture says which). The reference trajectory
+is the poses of the bag's one ``nav_msgs/Odometry`` or ``geometry_msgs/PoseStamped`` topic (or ``pose_topic=``),
+moved from the message's child frame to the depth camera by ``/tf_static``; never fed to the mapper.
 
 Frames load lazily: the bag's message times of the depth topic are listed once (a ROS1 bag's index, a
 ROS2 bag's one pass over the topic), and frame i is read with a one-nanosecond time window, which
 rosbags answers from the ROS1 index, the SQLite timestamp index or the MCAP chunk index without reading
-the other frames. The writers are in :mod:`lidarslam.io.rosbag_depth_writer`.
+the other frames (a 185 MB bag of 300 640x480 frames: +10 MB resident). A ROS1 bag whose index rosbags
+refuses (an interrupted recording never wrote it) is read by the 2D reader's record scan, held in memory.
+The writers are in :mod:`lidarslam.io.rosbag_depth_writer`.
 """
 
 from __future__ import annotations
 
+import bisect
+import heapq
 import weakref
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -33,7 +39,7 @@ from numpy.typing import NDArray
 from lidarslam.depth3d.frame import Capture, DepthFrame, ImuSamples, LazyFrames
 from lidarslam.errors import DepthError, GeometryError, ReaderError
 from lidarslam.geometry.trajectory import Trajectory
-from lidarslam.io.rosbag import ROS1_MAGIC, _bag_paths, _guarded, sniff_rosbag
+from lidarslam.io.rosbag import ROS1_MAGIC, _bag_paths, _guarded, scan_ros1_records, sniff_rosbag
 
 IMAGE = "sensor_msgs/msg/Image"
 CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
@@ -309,7 +315,57 @@ def _depth_times(reader: Any, topics: _Topics, topic: str, p: Path) -> list[int]
     return [t for _, t, _ in _guarded(reader.messages(connections=topics.conns[topic]), p)]
 
 
-def _open(bag: Path, p: Path) -> Any:
+@dataclass(frozen=True)
+class _ScannedConnection:
+    id: int
+    topic: str
+    msgtype: str
+
+
+class _RecordScanReader:
+    """The part of rosbags' AnyReader this module uses, over :func:`lidarslam.io.rosbag.scan_ros1_records`: a ROS1
+    bag whose index rosbags refuses (broken, or never written by an interrupted recording), held in memory."""
+
+    def __init__(self, path: Path) -> None:
+        from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+        self._store = get_typestore(Stores.ROS1_NOETIC)
+        self._by_conn: dict[int, list[tuple[int, bytes]]] = {}
+        self.connections: list[_ScannedConnection] = []
+        ids: dict[tuple[str, str], int] = {}
+        for m in scan_ros1_records(path):  # in time order
+            key = (m.topic, m.msgtype)
+            if key not in ids:
+                ids[key] = len(self.connections)
+                self.connections.append(_ScannedConnection(ids[key], m.topic, m.msgtype))
+                try:
+                    self._store.register(get_types_from_msg(m.msgdef, m.msgtype) if m.msgdef else {})
+                except Exception as err:  # rosbags' TypesysError on a corrupt definition
+                    raise ReaderError(f"{path}: the message definition of {m.topic} cannot be parsed: {err}") from err
+            self._by_conn.setdefault(ids[key], []).append((m.time_ns, m.data))
+        self.readers = [self]
+
+    def messages(self, connections: Iterable[_ScannedConnection] = (), start: int | None = None,
+                 stop: int | None = None) -> Iterator[tuple[_ScannedConnection, int, bytes]]:
+        chosen = list(connections) or self.connections
+        streams = []
+        for c in chosen:
+            rows = self._by_conn.get(c.id, [])
+            lo = 0 if start is None else bisect.bisect_left(rows, start, key=lambda r: r[0])
+            hi = len(rows) if stop is None else bisect.bisect_left(rows, stop, key=lambda r: r[0])
+            streams.append([(t, c.id, data) for t, data in rows[lo:hi]])
+        for t, cid, data in heapq.merge(*streams, key=lambda r: r[0]):
+            yield self.connections[cid], t, data
+
+    def deserialize(self, raw: bytes, msgtype: str) -> Any:
+        return self._store.deserialize_ros1(raw, msgtype)
+
+    def close(self) -> None:
+        """Nothing to close: the bag was read at once."""
+
+
+def _open(bag: Path, p: Path) -> tuple[Any, str | None]:
+    """An open reader of the bag and, when rosbags refused a ROS1 bag's index, a note on the record scan."""
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import Stores, get_typestore
 
@@ -317,8 +373,14 @@ def _open(bag: Path, p: Path) -> Any:
     try:
         reader.open()
     except Exception as err:  # rosbags' reader fails with ReaderError, AssertionError, struct.error ...
-        raise ReaderError(f"{p}: rosbags cannot open this bag: {err!r}") from err
-    return reader
+        if bag.is_dir():
+            raise ReaderError(f"{p}: rosbags cannot open this bag: {err!r}") from err
+        try:
+            scanned = _RecordScanReader(bag)
+        except ReaderError as scan_err:
+            raise ReaderError(f"{p}: rosbags cannot open this bag ({err!r}), nor a record scan: {scan_err}") from err
+        return scanned, f"rosbags refused the bag's index ({err}): read by a record scan, the whole bag in memory"
+    return reader, None
 
 
 def read_depth_rosbag(path: str | Path, *, depth_topic: str | None = None, imu_topic: str | None = None,
@@ -331,7 +393,7 @@ def read_depth_rosbag(path: str | Path, *, depth_topic: str | None = None, imu_t
     if not p.exists():
         raise ReaderError(f"{p}: no such bag")
     bag = _bag_paths(p)
-    reader = _open(bag, p)
+    reader, scanned = _open(bag, p)
     try:
         topics = _Topics.of(reader)
         topic = _choose_depth_topic(reader, topics, depth_topic, p)
@@ -341,6 +403,7 @@ def read_depth_rosbag(path: str | Path, *, depth_topic: str | None = None, imu_t
             raise ReaderError(f"{p}: {topic} holds no messages")
         first = next(_messages(reader, topics, topic, p))[1]
         notes = [f"depth {topic} ({first.encoding}, {width}x{height}), K from {namespace(topic)}/camera_info"]
+        notes.extend([scanned] if scanned else [])
         camera_frame = str(first.header.frame_id).lstrip("/")
         tree = _static_tree(reader, topics, p)
         imu = reference = None
@@ -359,11 +422,11 @@ def read_depth_rosbag(path: str | Path, *, depth_topic: str | None = None, imu_t
     ranks = [0] * len(times)
     for k in range(1, len(times)):
         ranks[k] = ranks[k - 1] + 1 if times[k] == times[k - 1] else 0
-    state: dict[str, Any] = {}
+    state: dict[str, Any] = {"reader": reader} if scanned else {}
 
     def load(i: int) -> DepthFrame:
         if "reader" not in state:
-            state["reader"] = _open(bag, p)
+            state["reader"] = _open(bag, p)[0]
             weakref.finalize(frames, state["reader"].close)
         where = f"{p}: message {i} on {topic}"
         window = {"start": times[i], "stop": times[i] + 1}

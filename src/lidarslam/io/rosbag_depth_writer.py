@@ -193,9 +193,9 @@ def write_bag_messages(path: str | Path, messages: Iterable[BagMessage], *, ros2
 
 
 def write_depth_rosbag(path: str | Path, frames: Iterable[DepthFrame], *, ros2: bool | None = None,
-                       storage: str = "sqlite3", **options: Any) -> int:
-    """:func:`depth_bag_messages` written by :func:`write_bag_messages`; returns the message count."""
+                       storage: str = "sqlite3", compression: str | None = None, **options: Any) -> int:
+    """:func:`depth_bag_messages` (``options``) written by :func:`write_bag_messages`; returns the message count."""
     p = Path(path)
     as_ros2 = p.suffix != ".bag" if ros2 is None else ros2
     return write_bag_messages(p, depth_bag_messages(frames, ros1=not as_ros2, **options), ros2=as_ros2,
-                              storage=storage)
+                              storage=storage, compression=compression)
