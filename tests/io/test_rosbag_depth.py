@@ -153,6 +153,8 @@ def test_topic_choice_and_missing_camera_info(tmp_path: Path) -> None:
         read_depth_rosbag(tmp_path / "noinfo.bag")
     write_bag_messages(tmp_path / "noimage.bag", [m for m in msgs if m[1] != IMAGE])
     with pytest.raises(ReaderError, match=r"no 16UC1/32FC1 depth image topic; image topics: none"):
+        read_depth_rosbag(tmp_path / "noimage.bag")
+    with pytest.raises(ReaderError, match=r"noimage\.bag: a depth capture is a folder .* or a depth ROS bag"):
         read_capture(tmp_path / "noimage.bag")
 
 
@@ -243,12 +245,38 @@ def test_a_ros1_bag_without_its_index_is_read_by_a_record_scan(tmp_path: Path) -
         read_capture(path)
 
 
+def test_laserscan_bags_stay_2d_logs(tmp_path: Path) -> None:
+    from lidarslam.cli.service import _load_capture
+    from lidarslam.io.rosbag import write_rosbag
+    from lidarslam.scan2d import LaserScan
+
+    angles = np.linspace(-1.0, 1.0, 50)
+    scans = [LaserScan(ranges=np.full(50, 2.0), angles=angles, stamp=EPOCH + k, range_min=0.1, range_max=5.0)
+             for k in range(3)]
+    for bag in (tmp_path / "scan.bag", tmp_path / "scan2"):
+        write_rosbag(bag, scans)
+        with pytest.raises(ReaderError, match=r"depth ROS bag|unknown capture layout"):
+            detect_format(bag)
+        assert _load_capture(bag)[0] == "lidar2d"  # lidarslam replay sends it as a 2D log, as before
+
+
+def test_the_real_laserscan_bag_is_not_a_depth_capture(shared_data: Path) -> None:
+    from lidarslam.cli.service import _load_capture
+
+    demo = shared_data / "lidar2d" / "hokuyo-rosbag1" / "demo.bag"  # its index is broken: the record scan reads it
+    if not demo.exists():
+        pytest.skip(f"{demo} is absent")
+    with pytest.raises(ReaderError, match=r"demo\.bag: a depth capture is a folder .* or a depth ROS bag"):
+        detect_format(demo)
+    assert _load_capture(demo)[0] == "lidar2d"
+
+
 def test_not_a_bag(tmp_path: Path) -> None:
     (tmp_path / "x.bag").write_bytes(b"#ROSBAG V2.0\n" + b"\0" * 20)
     with pytest.raises(ReaderError, match=r"x\.bag: rosbags cannot open this bag"):
         read_capture(tmp_path / "x.bag")
     (tmp_path / "notes.txt").write_text("hello")
-    with pytest.raises(ReaderError, match=r"a depth capture is a folder .* or a ROS bag"):
+    with pytest.raises(ReaderError, match=r"a depth capture is a folder .* or a depth ROS bag"):
         detect_format(tmp_path / "notes.txt")
     with pytest.raises(ReaderError, match="no such bag"):
         read_depth_rosbag(tmp_path / "missing.bag")

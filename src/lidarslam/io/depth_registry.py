@@ -33,13 +33,13 @@ def detect_format(path: str | Path) -> str:
     if not p.exists():
         raise ReaderError(f"{p}: capture does not exist")
     if not p.is_dir() and not is_depth_rosbag(p):
-        raise ReaderError(f"{p}: a depth capture is a folder (Stray, ARKit dump, 7-Scenes, TUM RGB-D) or a ROS bag")
+        raise ReaderError(f"{p}: a depth capture is a folder (Stray, ARKit, 7-Scenes, TUM RGB-D) or a depth ROS bag")
     for name, detect, _ in DEPTH_READERS:
         if detect(p):
             return name
     raise ReaderError(
         f"{p}: unknown capture layout: expected depth/ + camera_matrix.csv (Stray), frames.jsonl (ARKit raw)"
-        ", frame-NNNNNN.depth.png (7-Scenes), depth.txt (TUM RGB-D) or metadata.yaml (ROS2 bag)"
+        ", frame-NNNNNN.depth.png (7-Scenes), depth.txt (TUM RGB-D) or a ROS2 bag with a sensor_msgs/Image topic"
     )
 
 

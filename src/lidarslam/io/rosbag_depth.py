@@ -55,17 +55,28 @@ _Tree = dict[str, tuple[str, NDArray[np.float64]]]
 
 
 def is_depth_rosbag(path: Path) -> bool:
-    """A ROS1 bag file, a ROS2 bag folder, or a ROS2 storage file beside its metadata.yaml."""
+    """A ROS1 bag file, a ROS2 bag folder, or a ROS2 storage file beside its metadata.yaml, that holds a
+    sensor_msgs/Image topic (a LaserScan bag is a 2D log) or cannot be opened (the reader then says why)."""
     if path.is_dir():
-        return (path / "metadata.yaml").is_file()
-    if path.suffix in (".db3", ".mcap"):
-        return (path.parent / "metadata.yaml").is_file()
-    try:
-        with path.open("rb") as fh:
-            head = fh.read(len(ROS1_MAGIC))
-    except OSError:
+        is_bag = (path / "metadata.yaml").is_file()
+    elif path.suffix in (".db3", ".mcap"):
+        is_bag = (path.parent / "metadata.yaml").is_file()
+    else:
+        try:
+            with path.open("rb") as fh:
+                is_bag = sniff_rosbag(path, fh.read(len(ROS1_MAGIC))) == "ros1"
+        except OSError:
+            return False
+    if not is_bag:
         return False
-    return sniff_rosbag(path, head) == "ros1"
+    try:
+        reader = _open(_bag_paths(path), path)[0]
+    except ReaderError:
+        return True
+    try:
+        return any(c.msgtype == IMAGE for c in reader.connections)
+    finally:
+        reader.close()
 
 
 def _stamp(header: Any, time_ns: int) -> float:
