@@ -282,6 +282,40 @@ def test_not_a_bag(tmp_path: Path) -> None:
         read_depth_rosbag(tmp_path / "missing.bag")
 
 
+@pytest.mark.parametrize(("name", "storage"), BAGS)
+def test_mutated_bags_parse_or_fail_cleanly(tmp_path: Path, name: str, storage: str) -> None:
+    """Truncated and bit-flipped bags (the file itself, or a ROS2 bag's storage file) either read, every frame
+    included, or raise a LidarSlamError: nothing else escapes (found a KeyError of the record scan so)."""
+    import random
+    import shutil
+
+    from lidarslam.errors import LidarSlamError
+
+    frames = _frames(3, shape=(12, 16))
+    seed_bag = tmp_path / name
+    write_depth_rosbag(seed_bag, frames, imu=_ros_imu(frames), odometry_topic="/odom", storage=storage)
+    source = seed_bag if seed_bag.is_file() else next(p for p in seed_bag.iterdir() if p.name != "metadata.yaml")
+    original = source.read_bytes()
+    rng = random.Random(f"{name}-{storage}")
+    outcomes = {"read": 0, "refused": 0}
+    for k in range(25):
+        buf = bytearray(original[: rng.randrange(len(original))] if k % 3 == 0 else original)
+        for _ in range(0 if k % 3 == 0 else rng.randint(1, 8)):
+            buf[rng.randrange(len(buf))] = rng.randrange(256)
+        bag = tmp_path / f"m{k}{seed_bag.suffix}"
+        if seed_bag.is_dir():
+            shutil.copytree(seed_bag, bag)
+        (bag / source.name if seed_bag.is_dir() else bag).write_bytes(bytes(buf))
+        try:
+            cap = read_capture(bag)
+            assert all(f.depth.shape == (12, 16) for f in cap.frames)
+            outcomes["read"] += 1
+        except LidarSlamError as err:
+            assert str(err)
+            outcomes["refused"] += 1
+    assert outcomes["refused"] > 0
+
+
 def test_a_bag_maps_end_to_end(tmp_path: Path) -> None:
     from lidarslam.depth3d.config import MapperConfig
     from lidarslam.depth3d.frame import Capture

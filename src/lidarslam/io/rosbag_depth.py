@@ -344,7 +344,13 @@ class _RecordScanReader:
         self._by_conn: dict[int, list[tuple[int, bytes]]] = {}
         self.connections: list[_ScannedConnection] = []
         ids: dict[tuple[str, str], int] = {}
-        for m in scan_ros1_records(path):  # in time order
+        try:
+            messages = scan_ros1_records(path)  # in time order
+        except ReaderError:
+            raise
+        except Exception as err:  # a record header without its fields (KeyError), a short time field ...
+            raise ReaderError(f"{path}: malformed record: {err!r}") from err
+        for m in messages:
             key = (m.topic, m.msgtype)
             if key not in ids:
                 ids[key] = len(self.connections)
