@@ -158,7 +158,7 @@ def test_topic_choice_and_missing_camera_info(tmp_path: Path) -> None:
         read_capture(tmp_path / "noimage.bag")
 
 
-def test_imu_errors_and_frames_without_tf_static(tmp_path: Path) -> None:
+def test_imu_checks_and_frames_without_tf_static(tmp_path: Path) -> None:
     frames = _frames(3)
     imu = _ros_imu(frames)
     msgs = depth_bag_messages(frames, ros1=False, imu=imu, imu_frame="imu_link")
@@ -166,18 +166,42 @@ def test_imu_errors_and_frames_without_tf_static(tmp_path: Path) -> None:
     cap = read_depth_rosbag(tmp_path / "notf")
     assert cap.imu is not None and np.array_equal(cap.imu.R_camera_imu, np.eye(3))
     assert any("R_camera_imu assumed identity: /tf_static does not link 'imu_link'" in n for n in cap.notes)
-    stamp = next(m for tp, _, _, m in msgs if tp == "/camera/imu").header.stamp
-    write_bag_messages(tmp_path / "back", _edit(msgs, "/camera/imu", 7, header=dataclasses.replace(
-        next(m for tp, _, _, m in msgs if tp == "/camera/imu").header, stamp=stamp)))
-    with pytest.raises(ReaderError, match=r"message 7 on /camera/imu: stamp .* does not increase"):
-        read_depth_rosbag(tmp_path / "back")
+    first = next(m for tp, _, _, m in msgs if tp == "/camera/imu")
+    # message 7 re-sends message 0's stamp: dropped and counted
+    write_bag_messages(tmp_path / "back", _edit(msgs, "/camera/imu", 7, header=first.header))
+    cap = read_depth_rosbag(tmp_path / "back")
+    assert cap.imu is not None and len(cap.imu.stamps) == len(imu.stamps) - 1
+    assert np.array_equal(cap.imu.gyro, np.delete(imu.gyro, 7, axis=0))
+    assert any("1 samples not after the one before dropped (first: message 7)" in n for n in cap.notes)
+    nan = dataclasses.replace(first.angular_velocity, y=float("nan"))
+    write_bag_messages(tmp_path / "nan", _edit(msgs, "/camera/imu", 5, angular_velocity=nan))
+    with pytest.raises(ReaderError, match=r"message 5 on /camera/imu: NaN or inf in the IMU sample"):
+        read_depth_rosbag(tmp_path / "nan")
+    # an accelerometer-only IMU (REP 145: angular_velocity_covariance[0] = -1) gives no gyro prior: not used
+    no_gyro = np.zeros(9)
+    no_gyro[0] = -1.0
+    accel_only = [(tp, typ, t, dataclasses.replace(m, angular_velocity_covariance=no_gyro) if tp == "/camera/imu"
+                   else m) for tp, typ, t, m in msgs]
+    write_bag_messages(tmp_path / "accel_only", accel_only)
+    cap = read_depth_rosbag(tmp_path / "accel_only")
+    assert cap.imu is None
+    assert "IMU /camera/imu has no gyro (angular_velocity_covariance[0] = -1): not used" in cap.notes
+    # two IMU topics: the one in the depth topic's namespace; two there (RealSense's gyro and accel): none
     second = [("/imu/data", typ, t, m) for tp, typ, t, m in msgs if tp == "/camera/imu"]
     write_bag_messages(tmp_path / "twoimu", sorted(msgs + second, key=lambda m: m[2]))
-    cap = read_depth_rosbag(tmp_path / "twoimu")  # /camera/imu shares the depth topic's /camera namespace
+    cap = read_depth_rosbag(tmp_path / "twoimu")
     assert any(n.startswith("IMU /camera/imu:") for n in cap.notes)
     assert read_depth_rosbag(tmp_path / "twoimu", imu_topic="/imu/data").imu is not None
     with pytest.raises(ReaderError, match=r"'/nope' is not an sensor_msgs/msg/Imu topic"):
         read_depth_rosbag(tmp_path / "twoimu", imu_topic="/nope")
+    realsense = [(tp.replace("/camera/imu", f"/camera/{part}/sample"), typ, t, m) for tp, typ, t, m in msgs
+                 if tp == "/camera/imu" for part in ("gyro", "accel")]
+    write_bag_messages(tmp_path / "realsense", sorted([m for m in msgs if m[0] != "/camera/imu"] + realsense,
+                                                      key=lambda m: m[2]))
+    cap = read_depth_rosbag(tmp_path / "realsense")
+    assert cap.imu is None and len(cap.frames) == 3
+    assert "no IMU: several IMU topics (/camera/accel/sample, /camera/gyro/sample); choose one with imu_topic=" in (
+        cap.notes)
 
 
 def test_reference_poses_from_odometry_moved_to_the_camera_by_tf_static(tmp_path: Path) -> None:

@@ -179,14 +179,16 @@ def _camera_info(reader: Any, topics: _Topics, depth_topic: str, p: Path) -> tup
     return K, int(first[1].width), int(first[1].height)
 
 
-def _choose_imu_topic(topics: _Topics, imu_topic: str | None, depth_topic: str, p: Path) -> str | None:
+def _choose_imu_topic(topics: _Topics, imu_topic: str | None, depth_topic: str,
+                      p: Path) -> tuple[str | None, str | None]:
+    """(the IMU topic or None, a note when several are left unchosen: RealSense's separate gyro and accel)."""
     if imu_topic is not None:
         if topics.types.get(imu_topic) != IMU:
             raise ReaderError(f"{p}: {imu_topic!r} is not an {IMU} topic (those: {', '.join(topics.with_type(IMU))})")
-        return imu_topic
+        return imu_topic, None
     imus = topics.with_type(IMU)
     if len(imus) <= 1:
-        return imus[0] if imus else None
+        return (imus[0] if imus else None), None
 
     def shared(t: str) -> int:  # namespace levels in common with the depth topic (/camera/imu for /camera/depth/..)
         a, b = t.split("/")[:-1], depth_topic.split("/")[:-1]
@@ -195,8 +197,8 @@ def _choose_imu_topic(topics: _Topics, imu_topic: str | None, depth_topic: str, 
     best = max(shared(t) for t in imus)
     near = [t for t in imus if shared(t) == best]
     if len(near) > 1:
-        raise ReaderError(f"{p}: several IMU topics ({', '.join(imus)}); choose one with imu_topic=")
-    return near[0]
+        return None, f"no IMU: several IMU topics ({', '.join(imus)}); choose one with imu_topic="
+    return near[0], None
 
 
 def _static_tree(reader: Any, topics: _Topics, p: Path) -> _Tree:
@@ -236,21 +238,31 @@ def _T_between(tree: _Tree, target: str, source: str) -> NDArray[np.float64] | N
     return np.asarray(np.linalg.inv(T_rt) @ T_rs, dtype=np.float64)
 
 
-def _imu(reader: Any, topics: _Topics, topic: str, camera_frame: str, tree: _Tree, p: Path) -> tuple[ImuSamples, str]:
-    stamps, accel, gyro = [], [], []
+def _imu(reader: Any, topics: _Topics, topic: str, camera_frame: str, tree: _Tree,
+         p: Path) -> tuple[ImuSamples | None, str]:
+    """The samples and a note; None when the topic is empty or has no gyro (covariance[0] = -1, REP 145)."""
+    stamps: list[float] = []
+    accel, gyro, dropped = [], [], []
     imu_frame = ""
+    has_gyro = has_accel = False
     for i, (t, msg) in enumerate(_messages(reader, topics, topic, p)):
-        stamps.append(_stamp(msg.header, t))
+        stamp = _stamp(msg.header, t)
+        if stamps and stamp <= stamps[-1]:  # a re-sent or reordered sample: the integration needs increasing times
+            dropped.append(i)
+            continue
+        has_gyro |= float(msg.angular_velocity_covariance[0]) != -1.0
+        has_accel |= float(msg.linear_acceleration_covariance[0]) != -1.0
+        stamps.append(stamp)
         a, g = msg.linear_acceleration, msg.angular_velocity
         accel.append((a.x, a.y, a.z))
         gyro.append((g.x, g.y, g.z))
+        if not np.all(np.isfinite([stamp, *accel[-1], *gyro[-1]])):
+            raise ReaderError(f"{p}: message {i} on {topic}: NaN or inf in the IMU sample")
         imu_frame = imu_frame or str(msg.header.frame_id).lstrip("/")
-        if i and stamps[-1] <= stamps[-2]:
-            raise ReaderError(f"{p}: message {i} on {topic}: stamp {stamps[-1]:.9f} does not increase")
-    table = np.column_stack([stamps, accel, gyro]) if stamps else np.zeros((0, 7))
-    if not np.all(np.isfinite(table)):
-        bad = int(np.nonzero(~np.all(np.isfinite(table), axis=1))[0][0])
-        raise ReaderError(f"{p}: message {bad} on {topic}: NaN or inf in the IMU sample")
+    if not has_gyro:
+        why = "holds no messages" if not stamps else "has no gyro (angular_velocity_covariance[0] = -1)"
+        return None, f"IMU {topic} {why}: not used"
+    table = np.column_stack([stamps, accel, gyro])
     T = _T_between(tree, camera_frame, imu_frame)
     if imu_frame == camera_frame:
         how = f"R_camera_imu identity ({topic} and the depth images share frame {camera_frame!r})"
@@ -260,8 +272,11 @@ def _imu(reader: Any, topics: _Topics, topic: str, camera_frame: str, tree: _Tre
         how = f"R_camera_imu assumed identity: /tf_static does not link {imu_frame!r} to {camera_frame!r}"
     R = np.eye(3) if T is None else T[:3, :3].copy()
     imu = ImuSamples(table[:, 0].copy(), table[:, 1:4].copy(), table[:, 4:7].copy(), R)
-    note = (f"IMU {topic}: {len(stamps)} samples, ROS accelerometer convention (map with motion.accel_sign = 1);"
-            f" {how}")
+    sign = ("ROS accelerometer convention (map with motion.accel_sign = 1)" if has_accel else
+            "no accelerometer (linear_acceleration_covariance[0] = -1: map with motion.use_accel = false)")
+    note = f"IMU {topic}: {len(stamps)} samples, {sign}; {how}"
+    if dropped:
+        note += f"; {len(dropped)} samples not after the one before dropped (first: message {dropped[0]})"
     return imu, note
 
 
@@ -424,14 +439,13 @@ def read_depth_rosbag(path: str | Path, *, depth_topic: str | None = None, imu_t
         camera_frame = str(first.header.frame_id).lstrip("/")
         tree = _static_tree(reader, topics, p)
         imu = reference = None
-        chosen_imu = _choose_imu_topic(topics, imu_topic, topic, p)
+        chosen_imu, unchosen = _choose_imu_topic(topics, imu_topic, topic, p)
         if chosen_imu is not None:
-            imu, note = _imu(reader, topics, chosen_imu, camera_frame, tree, p)
-            notes.append(note)
+            imu, unchosen = _imu(reader, topics, chosen_imu, camera_frame, tree, p)
+        notes.extend([unchosen] if unchosen else [])
         chosen_poses, unchosen = _choose_pose_topic(topics, pose_topic, p)
         if chosen_poses is not None:
-            reference, note = _reference(reader, topics, chosen_poses, camera_frame, tree, p)
-            notes.append(note)
+            reference, unchosen = _reference(reader, topics, chosen_poses, camera_frame, tree, p)
         notes.extend([unchosen] if unchosen else [])
     finally:
         reader.close()
