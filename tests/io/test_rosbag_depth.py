@@ -69,14 +69,19 @@ def test_roundtrip_depth_intrinsics_stamps_and_imu(tmp_path: Path, name: str, st
         assert len(read_capture(storage_file).frames) == len(frames)
 
 
-def test_big_endian_and_padded_rows_are_honoured(tmp_path: Path) -> None:
+def test_big_endian_padded_rows_and_holes(tmp_path: Path) -> None:
     frames = _frames(3)
+    holes = frames[1].depth.copy()
+    holes[5:9, 10:20] = 0.0  # no return: 0 in a 16UC1 image, NaN in a 32FC1 one (REP 118)
+    frames[1] = dataclasses.replace(frames[1], depth=holes)
     for encoding in ("16UC1", "32FC1"):
         path = tmp_path / f"{encoding}.bag"
         write_depth_rosbag(path, frames, encoding=encoding, bigendian=True, row_padding=6)
         cap = read_depth_rosbag(path)
         for want, got in zip(frames, cap.frames, strict=True):
-            assert np.array_equal(got.depth, want.depth if encoding == "32FC1" else _mm(want.depth))
+            expected = np.where(want.depth > 0, want.depth, np.nan) if encoding == "32FC1" else _mm(want.depth)
+            assert np.array_equal(got.depth, expected, equal_nan=True)
+        assert cap.frames[1].valid_mask().sum() == holes.size - 40
 
 
 def test_frames_load_on_access_and_same_time_messages_keep_their_order(tmp_path: Path) -> None:
