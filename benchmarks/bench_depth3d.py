@@ -112,8 +112,9 @@ def bench_capture(label: str, capture: Capture, methods: list[str]) -> list[dict
             traj, elapsed, cpu = (run_kiss_icp if method == "kiss-icp" else run_small_gicp_f2f)(capture)
             rows.append(score(method, capture, traj, elapsed, cpu, 0, None))
             continue
-        cfg = MapperConfig() if method == "ours" else for_backend(method.removeprefix("ours-"), MapperConfig())
-        result: RunResult = run_capture(capture, cfg)
+        no_imu = method == "ours-no-imu"  # a client that streams no inertial samples (the service's default)
+        cfg = MapperConfig() if method in ("ours", "ours-no-imu") else for_backend(method.removeprefix("ours-"))
+        result: RunResult = run_capture(capture, cfg, use_imu=not no_imu)
         traj = result.mapper.trajectory()
         clouds = consecutive_metrics(result, traj.poses) if len(traj) == result.frames else None
         if ref_clouds is None and len(capture.reference) == result.frames:
@@ -139,13 +140,14 @@ def phase_capture(capture: Capture, rate_hz: float, phase: int) -> Capture:
                    type(ref)(ref.stamps[picked], ref.poses[picked]), capture.imu, capture.format, capture.notes)
 
 
-def bench_phases(capture: Capture, rate_hz: float, phases: int) -> list[dict[str, Any]]:
+def bench_phases(capture: Capture, rate_hz: float, phases: int, *, use_imu: bool = True) -> list[dict[str, Any]]:
     """``ours`` on each subsampling phase of a capture: how much one 10 Hz figure depends on which frames."""
     rows = []
     for phase in range(phases):
-        print(f"  phase {phase}/{phases} @{rate_hz:g} Hz ...", file=sys.stderr, flush=True)
+        print(f"  phase {phase}/{phases} @{rate_hz:g} Hz{'' if use_imu else ' without IMU'} ...", file=sys.stderr,
+              flush=True)
         cap = preload(phase_capture(capture, rate_hz, phase))
-        result = run_capture(cap, MapperConfig(), max_samples=1)
+        result = run_capture(cap, MapperConfig(), max_samples=1, use_imu=use_imu)
         st = result.mapper.stats()
         row = score(f"ours phase {phase}", cap, result.mapper.trajectory(), result.processing_s, result.cpu_s,
                     st.lost_frames, None)
@@ -215,11 +217,13 @@ def render(report: dict[str, Any]) -> str:
             lines.append(f"- {label}: ATE {fmt(r['ate_rmse_cm'])} cm, end drift {fmt(r['end_drift_cm'])} cm, "
                          f"{fmt(fps, 0)} frames/s wall ({fmt(cpu_fps, 0)} by CPU time), {r['lost_frames']} lost"
                          + worst)
-    for label, rows in report.get("phases", {}).items():
+    phased = [(label, "`ours`", rows) for label, rows in report.get("phases", {}).items()]
+    phased += [(label, "`ours-no-imu`", rows) for label, rows in report.get("phases_no_imu", {}).items()]
+    for label, method, rows in phased:
         ates = [r["ate_rmse_cm"] for r in rows if "ate_rmse_cm" in r]
         if ates:
-            lines.append(f"- {label}, `ours` on each of the {len(rows)} subsampling phases (every 6th frame from frame"
-                         f" 0, 1, ...): ATE median {fmt(float(np.median(ates)))} cm, best {fmt(min(ates))}, worst "
+            lines.append(f"- {label}, {method} on each of the {len(rows)} subsampling phases (every 6th frame from "
+                         f"frame 0, 1, ...): ATE median {fmt(float(np.median(ates)))} cm, best {fmt(min(ates))}, worst "
                          f"{fmt(max(ates))} ({', '.join(fmt(a) for a in ates)}); lost frames "
                          f"{', '.join(str(r['lost_frames']) for r in rows)}; CPU ms/frame median "
                          f"{fmt(float(np.median([r['cpu_ms_per_frame'] for r in rows])), 0)}")
@@ -331,26 +335,36 @@ def main() -> int:
     ap.add_argument("--methods", help="comma-separated subset of the methods, e.g. 'ours' (a quick re-measure)")
     ap.add_argument("--phases", type=int, default=6,
                     help="also run ours on stray-office-a @10 Hz at this many subsampling phases (0: none)")
+    ap.add_argument("--no-imu", action="store_true",
+                    help="only the runs without imu.csv: ours-no-imu on stray-office-a and its phases, ours on "
+                         "7-Scenes (which has no IMU)")
     args = ap.parse_args()
     if not DATA.exists():
         print(f"no data at {DATA}", file=sys.stderr)
         return 1
     all_methods = ["ours", "ours-small-gicp-vgicp", "ours-open3d-p2plane", "ours-open3d-p2p", "seed", "kiss-icp",
                    "small-gicp-f2f"]
+    with_imu_too = ["ours", "ours-no-imu", *all_methods[1:]]  # stray-office-a has imu.csv; 7-Scenes none
     report: dict[str, Any]
     stray = read_capture(DATA / "stray-office-a")
     plan: list[tuple[str, Capture, list[str]]] = [
-        ("stray-office-a @10 Hz", stray.subsampled(10.0), all_methods),
+        ("stray-office-a @10 Hz", stray.subsampled(10.0), with_imu_too),
         ("7scenes-50 (30 Hz)", read_capture(DATA / "7scenes-50"), all_methods),
         ("arkit-raw-object (4 frames)", read_capture(DATA / "arkit-raw-object"), ["ours", "seed", "small-gicp-f2f"]),
     ]
     if not args.quick:
         # at 60 Hz the seed replica (its map grows every frame) and the Open3D back ends take too long for
         # this shared 2-core machine; they run at 10 Hz above
-        at_60 = ["ours", "ours-small-gicp-vgicp", "kiss-icp", "small-gicp-f2f"]
+        at_60 = ["ours", "ours-no-imu", "ours-small-gicp-vgicp", "kiss-icp", "small-gicp-f2f"]
         plan.insert(0, ("stray-office-a @60 Hz", stray, at_60))
+    if args.no_imu:
+        args.methods = "ours-no-imu,ours"
+        plan = [p for p in plan if p[0].startswith(("stray-office-a", "7scenes"))]
     if args.methods:
         keep = set(args.methods.split(","))
+        if args.no_imu:  # ours stands for itself only where the capture has no IMU
+            plan = [(label, cap, [m for m in methods if m != "ours" or cap.imu is None])
+                    for label, cap, methods in plan]
         plan = [(label, cap, [m for m in methods if m in keep]) for label, cap, methods in plan]
     if args.from_json:
         report = json.loads(args.from_json.read_text())
@@ -365,7 +379,9 @@ def main() -> int:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(report, indent=2) + "\n")
     if args.phases > 0:
-        report["phases"] = {"stray-office-a @10 Hz": bench_phases(stray, 10.0, args.phases)}
+        if not args.no_imu:
+            report["phases"] = {"stray-office-a @10 Hz": bench_phases(stray, 10.0, args.phases)}
+        report["phases_no_imu"] = {"stray-office-a @10 Hz": bench_phases(stray, 10.0, args.phases, use_imu=False)}
         args.out.write_text(json.dumps(report, indent=2) + "\n")
     if args.write_docs:
         write_docs(render(report), Path(__file__).resolve().parents[1] / "docs" / "BENCHMARKS.md")

@@ -45,13 +45,32 @@ def test_the_rescue_does_not_apply_without_a_prior_or_when_switched_off() -> Non
     T_pred, gyro, _ = mapper._predict(f.stamp)
     assert gyro
     assert mapper._rescue_with_prior(mapper._preprocess(f), T_pred, f.stamp, gyro=gyro, accel=False) is None
-    no_imu = Mapper3D(MapperConfig())
+    cv_off = dataclasses.replace(MapperConfig().motion, cv_accel_sigma_m_per_s2=0.0,
+                                 cv_angular_accel_sigma_rad_per_s2=0.0)
+    no_imu = Mapper3D(dataclasses.replace(MapperConfig(), motion=cv_off))
     for f in frames[:10]:
         no_imu.add_frame(f)
     T_pred, gyro, _ = no_imu._predict(frames[10].stamp)
     assert not gyro
     assert no_imu._rescue_with_prior(no_imu._preprocess(frames[10]), T_pred, frames[10].stamp, gyro=gyro,
                                      accel=False) is None
+
+
+def test_without_an_imu_the_rescue_runs_on_the_constant_velocity_prior() -> None:
+    frames = synthetic_frames(12, noise_m=0.004, seed=7, rate_hz=10.0)
+    mapper = Mapper3D(MapperConfig())  # no IMU: the prior is the constant velocity, after its warm-up
+    for f in frames[:10]:
+        mapper.add_frame(f)
+    assert mapper.velocity_age_s >= mapper.config.motion.cv_warmup_s
+    f = frames[10]
+    T_pred, gyro, inertial = mapper._predict(f.stamp)
+    assert not gyro and inertial is None
+    rescue = mapper._rescue_with_prior(mapper._preprocess(f), T_pred, f.stamp, gyro=False, accel=False)
+    assert rescue is not None
+    truth = se3_inverse(frames[0].T_world_camera) @ f.T_world_camera
+    err = se3_inverse(truth) @ rescue.T_target_source
+    assert np.linalg.norm(err[:3, 3]) < 0.02 and np.degrees(rotation_angle(err[:3, :3])) < 1.0
+    assert mapper._trusted(rescue, T_pred)
 
 
 def test_frames_that_match_nothing_stay_lost_with_the_prior_and_then_restart() -> None:

@@ -49,7 +49,22 @@ class MotionConfig:
     registration's position innovation. A frame more than ``prior_after_s`` after the last tracked one then gets
     ``prior_iterations`` Gauss-Newton steps of GICP with the prior inside (:mod:`lidarslam.depth3d.prior_gicp`):
     stray-office-a @10 Hz, six subsampling phases, median ATE 11.5 -> 7.0 cm for +10-14 ms a frame; at 60 Hz
-    (every frame, 5 steps) it followed the depth's scale, 3.6 % longer than ARKit's: 7.8 -> 8.5 cm, so off."""
+    (every frame, 5 steps) it followed the depth's scale, 3.6 % longer than ARKit's: 7.8 -> 8.5 cm, so off.
+
+    Without an IMU (or for the part it does not give) the prior is the constant velocity itself
+    (:func:`lidarslam.depth3d.motion.constant_velocity_information`): sigma ``a dt (0.5 dt + velocity_window_s)``
+    with ``a`` = ``cv_accel_sigma_m_per_s2`` for the translation and ``cv_angular_accel_sigma_rad_per_s2`` for the
+    rotation (0: off), once ``cv_warmup_s`` of tracked motion is in the velocity (a sweep that starts at full speed
+    is not held back by the zero it starts from). Against a registration its information is scaled by the
+    registration's mean cost per matched point over ``cv_reference_cost`` (the a-posteriori variance factor:
+    small_gicp's Hessian assumes unit-weight residuals, so a frame that matches worse leans more on the prior);
+    ``cv_max_info_ratio`` > 0 keeps it only along the directions the Hessian constrains less than that many times
+    the prior (:func:`lidarslam.depth3d.motion.weakly_constrained`; 0: all). stray-office-a without imu.csv,
+    ATE median of start frames 0-2 @60 Hz / of the six 10 Hz phases: off 20.5 / 21.8 cm; 1 m/s², 1 rad/s²
+    13.0 / 11.3; with the cost scaling 12.7 / 12.0, and the synthetic sweeps 3.6 -> 0.6 cm (off: 0.06; the
+    warm-up: 0.63 -> 0.56); 2 / 2 16.2 / 15.6; 0.5 / 1 19.5 / 10.3; 1 / 0.5 25.7 / 12.1; weak directions only
+    (ratio 1 / 3 / 10) 12.7 / 14.3, 12.2 / 13.9, 11.2 / 12.0; every frame's prior-inside GICP at 60 Hz 14.1
+    (and 55 frames/s)."""
 
     velocity_window_s: float = 0.1
     damping: float = 1.0
@@ -63,6 +78,11 @@ class MotionConfig:
     velocity_gain: float = 0.2
     prior_iterations: int = 3
     prior_after_s: float = 0.05
+    cv_accel_sigma_m_per_s2: float = 1.0
+    cv_angular_accel_sigma_rad_per_s2: float = 1.0
+    cv_max_info_ratio: float = 0.0
+    cv_warmup_s: float = 0.3
+    cv_reference_cost: float = 0.0075
 
 
 @dataclass(frozen=True)

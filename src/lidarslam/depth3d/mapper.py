@@ -28,11 +28,13 @@ from lidarslam.depth3d.loop_closure import LoopVerifier, keyframe_target, loop_c
 from lidarslam.depth3d.mesh import tsdf_mesh
 from lidarslam.depth3d.motion import (
     InertialStep,
+    constant_velocity_information,
     fuse_with_prior,
     inertial_step,
     prior_information,
     se3_exp,
     se3_log,
+    weakly_constrained,
 )
 from lidarslam.depth3d.pose_graph import Edge, optimize_pose_graph
 from lidarslam.depth3d.prior_gicp import gaussian_source, inlier_fraction, refine_with_prior, target_points
@@ -85,6 +87,7 @@ class Mapper3D:
         self.local_map_end = 0  # the local map holds keyframes up to (excluding) this one
         self.loop_queue: list[tuple[int, int]] = []  # (new keyframe k, old keyframe j) to verify, oldest first
         self.velocity = np.zeros(6)
+        self.velocity_age_s = 0.0  # seconds of tracked motion averaged into velocity (the CV prior's warm-up)
         self.v_world: NDArray[np.float64] | None = None  # inertial velocity (3,) m/s, world frame
         self.mean_force: NDArray[np.float64] | None = None  # running mean of the world-frame specific force
         self.seed_map = np.zeros((0, 3))
@@ -103,6 +106,7 @@ class Mapper3D:
         state.setdefault("local_map_end", len(state["keyframes"]))
         state.setdefault("restarts", 0)
         state.setdefault("prior_rescued", 0)
+        state.setdefault("velocity_age_s", 0.0)
         self.__dict__.update(state)
         self._native = _Native()
 
@@ -170,7 +174,8 @@ class Mapper3D:
         else:
             T = self._fuse_prior(result, T_pred, frame.stamp, gyro=gyro, accel=accel)
         if not lost and not relocalizing and not rescued:  # the prior inside GICP, correspondences at the fused pose
-            T = self._refine_with_prior(source, T, T_pred, frame.stamp, gyro=gyro, accel=accel)
+            T = self._refine_with_prior(source, T, T_pred, frame.stamp, gyro=gyro, accel=accel,
+                                        free=result)
         if inertial is not None and not lost:
             self._update_inertial(inertial, T, T_pred, frame.stamp - self.stamps[self._last_tracked()])
         base = self._last_tracked()
@@ -271,24 +276,48 @@ class Mapper3D:
     def _fuse_prior(self, result: RegistrationResult, T_pred: NDArray[np.float64], stamp: float, *,
                     gyro: bool, accel: bool) -> NDArray[np.float64]:
         """The registration and the prediction combined by their information (:mod:`lidarslam.depth3d.motion`):
-        the rotation part with a gyro rotation, the translation part with an inertial one (a constant-velocity
-        guess is no measurement: without an IMU it cost 7-Scenes 0.2 cm and broke fast synthetic sweeps);
-        the registration alone for a back end without a Hessian or after a coast longer than max_coast_s."""
+        the rotation part with a gyro rotation, the translation part with an inertial one, a part without an IMU
+        with the constant velocity (:meth:`_prior_info`; with a fixed sigma it held the synthetic sweeps' near-exact
+        registrations to a lagging prediction, 0.06 -> 3.6 cm at 1 m/s²: scaled by each registration's residual
+        0.6 cm, the warm-up 0.63 -> 0.56); the registration alone for a back end without a Hessian or after a coast
+        longer than max_coast_s."""
         c = self.config.motion
         dt = stamp - self.stamps[self._last_tracked()]
         if result.hessian is None or dt > c.max_coast_s:
             return result.T_target_source
-        P = prior_information(dt, gyro=gyro, gyro_sigma_deg_per_s=c.gyro_sigma_deg_per_s,
-                              translation_sigma_m_per_s2=c.accel_sigma_m_per_s2 if accel else 0.0)
+        P = self._prior_info(dt, gyro=gyro, accel=accel, free=result)
         return orthonormalized(fuse_with_prior(result.T_target_source, result.hessian, T_pred, P))
 
+    def _prior_info(self, dt: float, *, gyro: bool, accel: bool,
+                    free: RegistrationResult | None = None) -> NDArray[np.float64]:
+        """(6, 6) information of the prediction: the gyro's rotation and the inertial translation
+        (:func:`prior_information`); a part the IMU does not give comes from the constant velocity
+        (:func:`constant_velocity_information`, once ``cv_warmup_s`` of motion is averaged into it); against the
+        free registration ``free`` it is scaled by that registration's mean cost per inlier over
+        ``cv_reference_cost`` and kept only along the directions its Hessian leaves weak
+        (:func:`weakly_constrained`, ``cv_max_info_ratio``)."""
+        c = self.config.motion
+        P = prior_information(dt, gyro=gyro, gyro_sigma_deg_per_s=c.gyro_sigma_deg_per_s,
+                              translation_sigma_m_per_s2=c.accel_sigma_m_per_s2 if accel else 0.0)
+        if self.velocity_age_s < c.cv_warmup_s or dt > c.max_coast_s:
+            return P
+        cv = constant_velocity_information(dt, c.velocity_window_s, accel_sigma_m_per_s2=0.0 if accel else
+                                           c.cv_accel_sigma_m_per_s2, angular_accel_sigma_rad_per_s2=0.0 if gyro
+                                           else c.cv_angular_accel_sigma_rad_per_s2)
+        if free is not None and free.hessian is not None:
+            if c.cv_reference_cost > 0 and free.cost is not None and free.inliers > 0:
+                cv = cv * (free.cost / free.inliers / c.cv_reference_cost)
+            cv = weakly_constrained(cv, free.hessian, c.cv_max_info_ratio)
+        return P + cv
+
     def _refine_with_prior(self, source: Prepared, T: NDArray[np.float64], T_pred: NDArray[np.float64],
-                           stamp: float, *, gyro: bool, accel: bool) -> NDArray[np.float64]:
+                           stamp: float, *, gyro: bool, accel: bool,
+                           free: RegistrationResult | None = None) -> NDArray[np.float64]:
         """``motion.prior_iterations`` Gauss-Newton steps of GICP against the local map with the motion prior
         inside (:mod:`lidarslam.depth3d.prior_gicp`), from the fused pose; small_gicp GICP only (the other back
         ends keep no covariances or give no Hessian)."""
         out = self._prior_gicp(source, T, T_pred, stamp, gyro=gyro, accel=accel,
-                               iterations=self.config.motion.prior_iterations)
+                               iterations=self.config.motion.prior_iterations, free=free)
         return T if out is None else out[0]
 
     def _rescue_with_prior(self, source: Prepared, T_pred: NDArray[np.float64], stamp: float, *, gyro: bool,
@@ -307,7 +336,8 @@ class Mapper3D:
         return RegistrationResult(T, fitness, n, True, "prior-gicp", None)
 
     def _prior_gicp(self, source: Prepared, T: NDArray[np.float64], T_pred: NDArray[np.float64], stamp: float, *,
-                    gyro: bool, accel: bool, iterations: int) -> tuple[NDArray[np.float64], float] | None:
+                    gyro: bool, accel: bool, iterations: int,
+                    free: RegistrationResult | None = None) -> tuple[NDArray[np.float64], float] | None:
         """(T_world_camera (4, 4), fitness in [0, 1] at it) after GICP with the prior inside from ``T``; None
         without a prior (no IMU, a coast past max_coast_s, frames at most ``prior_after_s`` apart), for back ends
         other than small_gicp GICP, without iterations. A non-rigid answer returns ``T``."""
@@ -318,8 +348,7 @@ class Mapper3D:
         if (iterations <= 0 or reg.name != "small-gicp" or target is None or dt > c.max_coast_s
                 or dt <= c.prior_after_s):
             return None
-        P = prior_information(dt, gyro=gyro, gyro_sigma_deg_per_s=c.gyro_sigma_deg_per_s,
-                              translation_sigma_m_per_s2=c.accel_sigma_m_per_s2 if accel else 0.0)
+        P = self._prior_info(dt, gyro=gyro, accel=accel, free=free)
         if not np.any(P):
             return None
         cached = self._native.extra.get("target_points")
@@ -340,6 +369,7 @@ class Mapper3D:
             return
         alpha = dt / (self.config.motion.velocity_window_s + dt)
         self.velocity = (1 - alpha) * self.velocity + alpha * se3_log(se3_inverse(T_prev) @ T) / dt
+        self.velocity_age_s = self.velocity_age_s + dt if dt <= self.config.motion.max_coast_s else 0.0
 
     def _registration(self) -> Registration:
         if self._native.registration is None:

@@ -46,7 +46,9 @@ class RegistrationConfig:
 @dataclass(frozen=True, eq=False)
 class RegistrationResult:
     """T_target_source (4, 4); fitness: fraction of source points with a correspondence in [0, 1];
-    hessian: (6, 6) information of (rotation, translation) or None when the back end gives none."""
+    hessian: (6, 6) information of (rotation, translation) or None when the back end gives none;
+    cost: the back end's cost at the optimum (small_gicp: the sum of the inliers' squared Mahalanobis residuals,
+    halved) or None; inliers: the matched source points (0 when unknown)."""
 
     T_target_source: NDArray[np.float64]
     fitness: float
@@ -54,6 +56,8 @@ class RegistrationResult:
     converged: bool
     backend: str
     hessian: NDArray[np.float64] | None = None
+    cost: float | None = None
+    inliers: int = 0
 
 
 @dataclass(frozen=True, eq=False)
@@ -145,6 +149,8 @@ class SmallGicp:
             bool(res.converged),
             self.name,
             np.array(res.H, dtype=np.float64),
+            float(res.error),
+            int(res.num_inliers),
         )
 
 
