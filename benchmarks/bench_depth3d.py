@@ -183,7 +183,8 @@ def render(report: dict[str, Any]) -> str:
         "small_gicp's Hessian; frames more than 0.05 s apart also get 3 Gauss-Newton steps of GICP with the prior",
         "inside; a frame whose GICP is not trusted gets 10 of them from the prediction before the wider",
         "relocalisation), a restart from the prediction after 3 lost frames, loop closure in a GTSAM Pose3",
-        "graph; `ours-<backend>` = the same",
+        "graph; `ours-no-imu` = the same without imu.csv (a client that streams no inertial samples, the service's",
+        "default: a constant-velocity prior instead, see the last subsection); `ours-<backend>` = the same",
         "mapper with another registration back end (the Open3D ones give no Hessian, so no prior fusion);",
         "`seed` = the replica of the paper's pipeline; peers as shipped (KISS-ICP python pipeline on the camera",
         "points, 5 cm voxels; small_gicp GICP frame-to-frame).",
@@ -204,12 +205,15 @@ def render(report: dict[str, Any]) -> str:
             )
         lines.append("")
     captures = report["captures"].items()
-    ours = {label: next((r for r in rows if r.get("method") == "ours"), None) for label, rows in captures}
+    ours = [(label, r) for method in ("ours", "ours-no-imu") for label, rows in captures for r in rows
+            if r.get("method") == method]
     lines.append("Reach (issue 4: ATE ≤ 3 cm against ARKit, ≤ 2 cm on 7-Scenes, end drift ≤ 2 cm, no lost frames, "
                  "≥ 60 frames/s):")
     lines.append("")
-    for label, r in ours.items():
-        if r and "ate_rmse_cm" in r:
+    for label, r in ours:
+        if r["method"] != "ours":
+            label = f"{label}, `{r['method']}`"
+        if "ate_rmse_cm" in r:
             fps = 1000.0 / r["ms_per_frame"] if r["ms_per_frame"] else float("inf")
             cpu_fps = 1000.0 / r["cpu_ms_per_frame"] if r.get("cpu_ms_per_frame") else float("inf")
             worst = (f", worst frame {fmt(r['cpu_ms_max'], 0)} ms CPU (p99 {fmt(r['cpu_ms_p99'], 0)})"
@@ -295,8 +299,9 @@ NOTES = [
     "from the source's covariances: 5.9 / 6.7 / 6.9 / 10.4 / 7.5 / 7.1 (median 7.0) for 39 -> 49-53 ms CPU a",
     "frame (A/B on one load). With the target's covariances instead: median 8.4 at 56-61 ms (5 steps: 9.3).",
     "At 60 Hz and on 7-Scenes (30 Hz) neither acts (no frame is lost there, frames are 0.017-0.033 s apart,",
-    "7-Scenes has no IMU): same figures as before. The service streams no IMU: there only the restart and",
-    "min_fitness apply (stray-office-a without imu.csv: 20.5 cm @60 Hz, 25.1 cm @10 Hz, bit-for-bit as before).",
+    "7-Scenes has no IMU): same figures as before. Without an IMU (the service's default) only the restart and",
+    "min_fitness applied then (stray-office-a without imu.csv: 20.5 cm @60 Hz, 25.1 cm @10 Hz); since 01:50 UTC the",
+    "constant-velocity prior does (last subsection).",
     "",
     "Tried and not kept (stray-office-a @60 Hz ATE before -> after; the six starting frames 0-5 of the 60 Hz",
     "run spread 7.6-8.0 cm, so a single run moves by about ±0.3 cm): flying-pixel mask in the preprocessing",
@@ -313,7 +318,7 @@ NOTES = [
     "tracking does. What is left: the ~3 % depth-vs-ARKit scale (a Sim(3) ATE of 7.0 cm and ~14 cm of the",
     "end drift over the 4.7 m between the walk's ends), and the fast turn, where the depth does not pin the",
     "translation and the inertial prediction carries it. ≤ 3 cm against ARKit and ≤ 2 cm end drift are not",
-    "reached on stray-office-a; 7-Scenes (0.9 cm) and the ARKit object (0.1 cm) are within the reach.",
+    "reached on stray-office-a; 7-Scenes (0.8 cm) and the ARKit object (0.1 cm) are within the reach.",
     "",
     "The worst frame: at 60 Hz loop verification is spread over frames (one queued candidate a frame after a",
     "quick check); at 10 Hz the worst frames are the local map's rebuild at a keyframe (merge, covariances,",
