@@ -103,3 +103,20 @@ def test_an_exact_gyro_run_is_unchanged_by_the_constant_velocity_sigmas() -> Non
             mapper.add_frame(f)
         poses.append(mapper.trajectory().poses)
     np.testing.assert_array_equal(poses[0], poses[1])
+
+
+def test_a_sparse_run_without_an_imu_resumes_bitwise_from_a_pickle() -> None:
+    import pickle
+
+    frames = synthetic_frames(14, noise_m=0.004, seed=6, rate_hz=10.0)  # the prior-inside refinement runs
+    straight = Mapper3D(MapperConfig())
+    for f in frames:
+        straight.add_frame(f)
+    half = Mapper3D(MapperConfig())
+    for f in frames[:7]:
+        half.add_frame(f)
+    copy = pickle.loads(pickle.dumps(half))
+    assert copy.velocity_age_s == half.velocity_age_s >= half.config.motion.cv_warmup_s
+    for f in frames[7:]:
+        copy.add_frame(f)
+    np.testing.assert_array_equal(copy.trajectory().poses, straight.trajectory().poses)
