@@ -63,7 +63,8 @@ def test_roundtrip_depth_intrinsics_stamps_and_imu(tmp_path: Path, name: str, st
     np.testing.assert_allclose(cap.imu.stamps, imu.stamps, rtol=0, atol=5e-7)
     assert np.array_equal(cap.imu.accel, imu.accel) and np.array_equal(cap.imu.gyro, imu.gyro)
     np.testing.assert_allclose(cap.imu.R_camera_imu, T_CAMERA_IMU[:3, :3], atol=1e-12)
-    assert any("R_camera_imu from /tf_static" in n and "accel_sign = 1" in n for n in cap.notes)
+    assert cap.imu.accel_sign == 1.0  # REP 145, declared: the mapper needs no setting
+    assert any("R_camera_imu from /tf_static" in n and "REP 145" in n for n in cap.notes)
     if path.is_dir():  # the storage file beside its metadata.yaml is the same bag
         storage_file = next(path.glob("*.db3" if storage == "sqlite3" else "*.mcap"))
         assert len(read_capture(storage_file).frames) == len(frames)
@@ -352,7 +353,6 @@ def test_a_bag_maps_end_to_end(tmp_path: Path) -> None:
 
     frames = [dataclasses.replace(f, stamp=EPOCH + f.stamp) for f in synthetic_frames(30, noise_m=0.002, seed=3)]
     cfg = MapperConfig()
-    ros_cfg = dataclasses.replace(cfg, motion=dataclasses.replace(cfg.motion, accel_sign=1.0))  # REP 145
     core_motion = sweep_imu(frames, R_camera_imu=T_CAMERA_IMU[:3, :3])
     direct = run_capture(Capture("sweep", frames, None, core_motion), cfg).mapper.trajectory()
     for encoding in ("16UC1", "32FC1"):
@@ -360,14 +360,16 @@ def test_a_bag_maps_end_to_end(tmp_path: Path) -> None:
         write_depth_rosbag(path, frames, imu=_ros_imu(frames), imu_frame="imu", T_camera_imu=T_CAMERA_IMU,
                            encoding=encoding, storage="mcap", odometry_topic="/ground_truth")
         cap = read_capture(path)
-        with_imu = run_capture(cap, ros_cfg)
+        with_imu = run_capture(cap, cfg)  # the default config: the samples declare REP 145 themselves
         metrics = evaluate_run(with_imu, cap)  # against the bag's own /ground_truth
         assert metrics["lost_frames"] == 0 and metrics["ate_pairs"] == len(frames)
         # the sweep's IMU reads gravity only (no linear acceleration), so its dead reckoning lags: ~1.1 cm
         assert metrics["ate_rmse_m"] < 0.015
-        assert evaluate_run(run_capture(cap, cfg, use_imu=False), cap)["ate_rmse_m"] < 0.002
+        no_imu_ate = evaluate_run(run_capture(cap, cfg, use_imu=False), cap)["ate_rmse_m"]
         if encoding == "32FC1":  # the bag's frames, IMU, R_camera_imu and sign map as the capture they came from
             np.testing.assert_allclose(with_imu.mapper.trajectory().poses, direct.poses, atol=1e-6)
+        # 0.06 cm before the constant-velocity prior of the depth-only path, 0.77 with it (the sweep bounces 4 m/s²)
+        assert no_imu_ate < 0.01
 
 
 def test_map3d_cli_maps_a_bag(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -381,11 +383,9 @@ def test_map3d_cli_maps_a_bag(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     aligned = [(tp.replace("/camera/depth/", "/camera/aligned/"), typ, t, m) for tp, typ, t, m in msgs
                if typ in (IMAGE, CAMERA_INFO)]
     write_bag_messages(tmp_path / "cam.bag", sorted(msgs + aligned, key=lambda m: m[2]))
-    (tmp_path / "ros.toml").write_text("[motion]\naccel_sign = 1.0\n")
     args = ["map3d", str(tmp_path / "cam.bag"), "--out", str(tmp_path / "run"), "--json"]
     assert main(args) == 1
     assert "several depth image topics" in capsys.readouterr().err
-    assert main([*args, "--depth-topic", TOPIC, "--config", str(tmp_path / "ros.toml")]) == 0
+    assert main([*args, "--depth-topic", TOPIC]) == 0
     metrics = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert metrics["frames"] == 30 and metrics["format"] == "rosbag" and metrics["ate_rmse_m"] < 0.03  # ~1.6 cm
-    assert json.loads((tmp_path / "run" / "config.json").read_text())["motion"]["accel_sign"] == 1.0

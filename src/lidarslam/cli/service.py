@@ -237,6 +237,8 @@ def replay(
     chunker = None
     if kind == "depth" and imu is not None and not no_imu:  # each frame carries the samples since the last
         params["R_camera_imu"] = np.asarray(imu.R_camera_imu, dtype=np.float64).ravel().tolist()
+        if imu.accel_sign is not None:  # the reader knows its device's convention (CoreMotion -1, REP 145 +1)
+            params["imu_accel_sign"] = int(imu.accel_sign)
         chunker = ImuChunker(imu)
     imu_sent = 0
     with ServiceClient(url, retries=retries) as client:

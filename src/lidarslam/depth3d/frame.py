@@ -148,12 +148,17 @@ class ImuSamples:
     """Inertial samples: stamps (N,) s, accel (N, 3) m/s², gyro (N, 3) rad/s, in the device's IMU frame.
 
     R_camera_imu: (3, 3) rotation taking IMU-frame vectors into the depth camera's (OpenCV) frame.
+    accel_sign: the accelerometer's sign convention when the source declares it (a reader knows its device):
+    -1 for CoreMotion (iPhone captures: minus the specific force, gravity reads down), +1 for REP 145 (ROS,
+    Android: the specific force, +9.81 m/s² up at rest); it overrides the mapper's ``motion.accel_sign``, which
+    applies to samples that declare none (None).
     """
 
     stamps: NDArray[np.float64]
     accel: NDArray[np.float64]
     gyro: NDArray[np.float64]
     R_camera_imu: NDArray[np.float64] = field(default_factory=lambda: np.eye(3))
+    accel_sign: float | None = None
 
     def rotation_between(self, t0: float, t1: float) -> NDArray[np.float64] | None:
         """R_cam0_cam1: the camera's rotation from t0 to t1 integrated from the gyro, or None without samples."""
@@ -186,24 +191,29 @@ class ImuSamples:
         n = len(self.stamps)
         if self.accel.shape != (n, 3) or self.gyro.shape != (n, 3):
             raise DepthError(f"imu: {n} stamps but accel {self.accel.shape} and gyro {self.gyro.shape}")
+        if self.accel_sign not in (None, -1.0, 1.0):
+            raise DepthError(f"imu: accel_sign must be -1, 1 or None, got {self.accel_sign!r}")
 
     def appended(self, more: ImuSamples) -> ImuSamples:
         """These samples followed by those of ``more`` after the last one held (a re-sent overlap is dropped);
         ``more`` must use the same R_camera_imu. The arrays are new: the result shares nothing with either."""
         if not np.array_equal(np.asarray(more.R_camera_imu), np.asarray(self.R_camera_imu)):
             raise DepthError("imu: appended samples have another R_camera_imu than the ones held")
+        if more.accel_sign != self.accel_sign:
+            raise DepthError(f"imu: appended samples declare accel_sign {more.accel_sign}, the ones held"
+                             f" {self.accel_sign}")
         new = more.stamps > self.stamps[-1] if len(self.stamps) else np.ones(len(more.stamps), dtype=bool)
         if np.any(np.diff(more.stamps[new]) <= 0):
             raise DepthError("imu: appended sample stamps do not increase")
         return ImuSamples(np.concatenate([self.stamps, more.stamps[new]]).astype(np.float64),
                           np.concatenate([self.accel, more.accel[new]]).astype(np.float64),
                           np.concatenate([self.gyro, more.gyro[new]]).astype(np.float64),
-                          np.array(self.R_camera_imu, dtype=np.float64))
+                          np.array(self.R_camera_imu, dtype=np.float64), self.accel_sign)
 
     def chunk(self, after: float, until: float) -> ImuSamples:
         """The samples with ``after < stamp <= until`` (what a streaming client sends with one frame)."""
         keep = (self.stamps > after) & (self.stamps <= until)
-        return ImuSamples(self.stamps[keep], self.accel[keep], self.gyro[keep], self.R_camera_imu)
+        return ImuSamples(self.stamps[keep], self.accel[keep], self.gyro[keep], self.R_camera_imu, self.accel_sign)
 
     def since(self, t: float) -> ImuSamples:
         """The samples from the last one at or before ``t`` on (all when none is): what :meth:`rotation_between`
@@ -213,7 +223,7 @@ class ImuSamples:
         if first == 0:
             return self
         return ImuSamples(self.stamps[first:].copy(), self.accel[first:].copy(), self.gyro[first:].copy(),
-                          self.R_camera_imu)
+                          self.R_camera_imu, self.accel_sign)
 
 
 class LazyFrames(Sequence[DepthFrame]):

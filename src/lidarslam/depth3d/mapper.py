@@ -122,7 +122,8 @@ class Mapper3D:
         """
         held = self.imu
         if held is None:
-            held = ImuSamples(np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)), samples.R_camera_imu)
+            held = ImuSamples(np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)), samples.R_camera_imu,
+                              samples.accel_sign)
         elif self.stamps:
             held = held.since(self.stamps[self._last_tracked()])
         self.imu = held.appended(samples)
@@ -260,10 +261,15 @@ class Mapper3D:
         if c.use_accel and self.imu is not None and dt <= c.max_coast_s:
             v0 = self.v_world if self.v_world is not None else T_base[:3, :3] @ velocity[3:]
             inertial = inertial_step(self.imu, self.stamps[base], stamp, T_base[:3, :3], v0, self.mean_force,
-                                     accel_sign=c.accel_sign, gravity_window_s=c.gravity_window_s)
+                                     accel_sign=self._accel_sign(), gravity_window_s=c.gravity_window_s)
             if inertial is not None:
                 T_pred[:3, 3] = T_base[:3, 3] + inertial.displacement_m
         return T_pred, gyro, inertial
+
+    def _accel_sign(self) -> float:
+        """The samples' own accelerometer convention (a reader declares its device's), else motion.accel_sign."""
+        declared = getattr(self.imu, "accel_sign", None)  # samples pickled before the field have none
+        return float(declared) if declared is not None else self.config.motion.accel_sign
 
     def _update_inertial(self, step: InertialStep, T: NDArray[np.float64], T_pred: NDArray[np.float64],
                          dt: float) -> None:

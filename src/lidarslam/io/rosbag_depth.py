@@ -9,11 +9,12 @@ when a header stamp is zero).
 
 The IMU keeps the ROS convention of REP 145: at rest the accelerometer reads +9.81 m/s² *up*, the specific
 force, where CoreMotion (iPhone captures, the mapper's default ``motion.accel_sign = -1``) reports minus
-it: map a bag's IMU with ``motion.accel_sign = 1`` (a config file's ``[motion]`` section; a service session's
-``imu_accel_sign: 1``). ``R_camera_imu`` comes from ``/tf_static`` when it links the IMU's frame to the
-depth image's frame, else it is the identity (a note on the capture says which). The reference trajectory
-is the poses of the bag's one ``nav_msgs/Odometry`` or ``geometry_msgs/PoseStamped`` topic (or ``pose_topic=``),
-moved from the message's child frame to the depth camera by ``/tf_static``; never fed to the mapper.
+it; the samples declare it (``ImuSamples.accel_sign = 1``), so the mapper and ``lidarslam replay`` (a session's
+``imu_accel_sign``) read them right without a setting. ``R_camera_imu`` comes from ``/tf_static`` when it
+links the IMU's frame to the depth image's frame, else it is the identity (a note on the capture says which).
+The reference trajectory is the poses of the bag's one ``nav_msgs/Odometry`` or ``geometry_msgs/PoseStamped``
+topic (or ``pose_topic=``), moved from the message's child frame to the depth camera by ``/tf_static``; never fed
+to the mapper.
 
 Frames load lazily: the bag's message times of the depth topic are listed once (a ROS1 bag's index, a
 ROS2 bag's one pass over the topic), and frame i is read with a one-nanosecond time window, which
@@ -271,8 +272,8 @@ def _imu(reader: Any, topics: _Topics, topic: str, camera_frame: str, tree: _Tre
     else:
         how = f"R_camera_imu assumed identity: /tf_static does not link {imu_frame!r} to {camera_frame!r}"
     R = np.eye(3) if T is None else T[:3, :3].copy()
-    imu = ImuSamples(table[:, 0].copy(), table[:, 1:4].copy(), table[:, 4:7].copy(), R)
-    sign = ("ROS accelerometer convention (map with motion.accel_sign = 1)" if has_accel else
+    imu = ImuSamples(table[:, 0].copy(), table[:, 1:4].copy(), table[:, 4:7].copy(), R, accel_sign=1.0)
+    sign = ("ROS accelerometer convention (REP 145: accel_sign +1)" if has_accel else
             "no accelerometer (linear_acceleration_covariance[0] = -1: map with motion.use_accel = false)")
     note = f"IMU {topic}: {len(stamps)} samples, {sign}; {how}"
     if dropped:

@@ -42,7 +42,8 @@ def is_stray(path: Path) -> bool:
 def read_imu_csv(path: Path) -> ImuSamples:
     """Stray's imu.csv: (N,) stamps, accel (N, 3) m/s², gyro (N, 3) rad/s."""
     table = read_numeric_csv(path, columns=7)
-    return ImuSamples(table[:, 0].copy(), table[:, 1:4].copy(), table[:, 4:7].copy(), STRAY_R_CAMERA_IMU.copy())
+    return ImuSamples(table[:, 0].copy(), table[:, 1:4].copy(), table[:, 4:7].copy(), STRAY_R_CAMERA_IMU.copy(),
+                      accel_sign=-1.0)  # CoreMotion: minus the specific force
 
 
 def read_stray(path: str | Path, *, color_size: tuple[int, int] = STRAY_COLOR_SIZE) -> Capture:
