@@ -22,12 +22,23 @@ rosbags answers from the ROS1 index, the SQLite timestamp index or the MCAP chun
 the other frames (a 185 MB bag of 300 640x480 frames: +10 MB resident). A ROS1 bag whose index rosbags
 refuses (an interrupted recording never wrote it) is read by the 2D reader's record scan, held in memory.
 The writers are in :mod:`lidarslam.io.rosbag_depth_writer`.
+
+Compressed transports (image_transport) are depth topics too: ``sensor_msgs/msg/CompressedImage`` on
+``<image topic>/compressedDepth`` (compressed_depth_image_transport, ``format`` ``"16UC1; compressedDepth png"``,
+``"32FC1; compressedDepth"``, or the bare encoding of old versions: a 12-byte little-endian ``ConfigHeader``,
+int32 format + float32 ``depthParam[2]``, then a 16-bit PNG of millimetres, or for 32FC1 of the quantised
+inverse depth ``q = A / z + B``, decoded ``z = A / (q - B)``, q = 0 no return) and ``<image topic>/compressed``
+(compressed_image_transport, ``"16UC1; png compressed ..."``: the PNG alone). Their camera_info is in the base
+image topic's namespace (``/camera/depth/image_raw/compressedDepth`` -> ``/camera/depth/camera_info``). The RVL
+codec (``"...; compressedDepth rvl"``, newer ROS2) and lossy JPEG are refused with a ReaderError.
 """
 
 from __future__ import annotations
 
 import bisect
 import heapq
+import io
+import struct
 import weakref
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
@@ -43,6 +54,13 @@ from lidarslam.geometry.trajectory import Trajectory
 from lidarslam.io.rosbag import ROS1_MAGIC, _bag_paths, _guarded, scan_ros1_records, sniff_rosbag
 
 IMAGE = "sensor_msgs/msg/Image"
+COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
+DEPTH_IMAGE_TYPES = (IMAGE, COMPRESSED_IMAGE)
+#: the image_transport sub-topics of an image topic that carry depth
+TRANSPORTS = ("compressedDepth", "compressed")
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+#: compressed_depth_image_transport's ConfigHeader: int32 format (INV_DEPTH = 0), float32 depthParam[2]
+CONFIG_HEADER = struct.Struct("<iff")
 CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
 IMU = "sensor_msgs/msg/Imu"
 TF_MESSAGE = "tf2_msgs/msg/TFMessage"
@@ -57,7 +75,8 @@ _Tree = dict[str, tuple[str, NDArray[np.float64]]]
 
 def is_depth_rosbag(path: Path) -> bool:
     """A ROS1 bag file, a ROS2 bag folder, or a ROS2 storage file beside its metadata.yaml, that holds a
-    sensor_msgs/Image topic (a LaserScan bag is a 2D log) or cannot be opened (the reader then says why)."""
+    sensor_msgs/Image or CompressedImage topic (a LaserScan bag is a 2D log) or cannot be opened (the reader
+    then says why)."""
     if path.is_dir():
         is_bag = (path / "metadata.yaml").is_file()
     elif path.suffix in (".db3", ".mcap"):
@@ -75,7 +94,7 @@ def is_depth_rosbag(path: Path) -> bool:
     except ReaderError:
         return True
     try:
-        return any(c.msgtype == IMAGE for c in reader.connections)
+        return any(c.msgtype in DEPTH_IMAGE_TYPES for c in reader.connections)
     finally:
         reader.close()
 
@@ -106,6 +125,73 @@ def depth_from_image(msg: Any, where: str) -> NDArray[np.float32]:
     if enc == "16UC1":
         return raw.astype(np.float32) / np.float32(1.0 / scale)
     return raw.astype(np.float32)
+
+
+def base_topic(topic: str, msgtype: str) -> str:
+    """The image topic a transport sub-topic belongs to (``/a/image_raw`` of ``/a/image_raw/compressedDepth``)."""
+    head, _, tail = topic.rpartition("/")
+    return head if msgtype == COMPRESSED_IMAGE and tail in TRANSPORTS and head else topic
+
+
+def compressed_format(fmt: str, data: bytes, where: str) -> tuple[str, bool]:
+    """(depth encoding, whether a ConfigHeader precedes the PNG) of a CompressedImage's ``format`` string."""
+    encoding, sep, codec = (part.strip() for part in fmt.partition(";"))
+    if encoding not in DEPTH_ENCODINGS:
+        raise ReaderError(f"{where}: format {fmt!r} is not a depth format (expected 16UC1 or 32FC1 first)")
+    if not sep:  # compressed_depth_image_transport before 1.9 wrote the bare encoding: sniff the PNG
+        return encoding, data[CONFIG_HEADER.size : CONFIG_HEADER.size + 8] == PNG_MAGIC
+    words = codec.split()
+    if words[:1] == ["compressedDepth"] and words[1:] in ([], ["png"]):
+        return encoding, True
+    if words[:1] == ["compressedDepth"] and words[1:2] == ["rvl"]:
+        raise ReaderError(f"{where}: format {fmt!r}: the RVL codec is not supported (record with png)")
+    if words[:2] == ["png", "compressed"] and encoding == "16UC1" and words[2:] in ([], ["16UC1"]):
+        return encoding, False
+    raise ReaderError(f"{where}: unknown compressed depth format {fmt!r} (expected '16UC1; compressedDepth png', "
+                      f"'32FC1; compressedDepth' or '16UC1; png compressed')")
+
+
+def _png_u16(data: bytes, size: tuple[int, int] | None, where: str) -> NDArray[np.uint16]:
+    """A single-channel 16-bit PNG as (H, W) uint16; its size (W, H) is checked against ``size`` before the pixels
+    are decompressed, and Pillow's decompression-bomb guard stays on."""
+    from PIL import Image, UnidentifiedImageError
+
+    if data[:8] != PNG_MAGIC:
+        raise ReaderError(f"{where}: the payload is not a PNG (starts {data[:8]!r})")
+    try:
+        with Image.open(io.BytesIO(data), formats=["PNG"]) as img:
+            if size is not None and img.size != size:
+                raise ReaderError(f"{where}: image is {img.size[0]}x{img.size[1]}, its camera_info {size[0]}x{size[1]}")
+            if img.mode not in ("I;16", "I;16B"):
+                raise ReaderError(f"{where}: PNG mode {img.mode} is not a single-channel 16-bit depth image")
+            raw = np.asarray(img)
+    except (OSError, UnidentifiedImageError, ValueError, SyntaxError, Image.DecompressionBombError) as err:
+        raise ReaderError(f"{where}: PNG does not decode: {err}") from err
+    return raw.astype(np.uint16, copy=False)
+
+
+def depth_from_compressed(msg: Any, where: str, size: tuple[int, int] | None = None) -> NDArray[np.float32]:
+    """(H, W) float32 metres of a ``sensor_msgs/CompressedImage`` of compressed_depth_image_transport (12-byte
+    ConfigHeader + PNG; 32FC1 as ``A / (q - B)`` of the 16-bit inverse-depth code q, NaN where q = 0) or of
+    compressed_image_transport (a 16UC1 millimetre PNG, 0 no return); ``size`` (W, H) from the camera_info."""
+    data = bytes(np.asarray(msg.data, dtype=np.uint8))
+    encoding, has_header = compressed_format(str(msg.format), data, where)
+    if not has_header:
+        return _png_u16(data, size, where).astype(np.float32) / np.float32(1000.0)
+    if len(data) <= CONFIG_HEADER.size:
+        raise ReaderError(f"{where}: {len(data)} bytes, shorter than the {CONFIG_HEADER.size}-byte ConfigHeader and "
+                          f"a PNG (truncated)")
+    _, quant_a, quant_b = CONFIG_HEADER.unpack_from(data)
+    code = _png_u16(data[CONFIG_HEADER.size :], size, where)
+    if encoding == "16UC1":
+        return code.astype(np.float32) / np.float32(1000.0)
+    if not (np.isfinite(quant_a) and np.isfinite(quant_b) and quant_a > 0):
+        raise ReaderError(f"{where}: ConfigHeader depthParam ({quant_a}, {quant_b}) cannot dequantise 32FC1 depth")
+    a, b = np.float32(quant_a), np.float32(quant_b)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        depth = a / (code.astype(np.float32) - b)
+    depth[(code == 0) | ~(depth > 0) | ~np.isfinite(depth)] = np.nan  # q <= B decodes to no depth, not < 0
+    return depth.astype(np.float32, copy=False)
 
 
 def _K_of(info: Any) -> NDArray[np.float64]:
@@ -145,21 +231,34 @@ def _messages(reader: Any, topics: _Topics, topic: str, p: Path, **window: int) 
             raise ReaderError(f"{p}: message {i} on {topic} does not deserialise: {err}") from err
 
 
+def _depth_encoding(msg: Any, msgtype: str) -> str:
+    """The encoding of an Image, or the encoding part of a CompressedImage's format ("16UC1; compressedDepth")."""
+    return str(msg.encoding) if msgtype == IMAGE else str(msg.format).partition(";")[0].strip()
+
+
 def _choose_depth_topic(reader: Any, topics: _Topics, depth_topic: str | None, p: Path) -> str:
     listing = ", ".join(f"{t} ({typ})" for t, typ in sorted(topics.types.items())) or "none"
     if depth_topic is not None:
         if depth_topic not in topics.types:
             raise ReaderError(f"{p}: no topic {depth_topic!r}; topics: {listing}")
-        if topics.types[depth_topic] != IMAGE:
-            raise ReaderError(f"{p}: topic {depth_topic!r} is {topics.types[depth_topic]}, not {IMAGE}")
+        if topics.types[depth_topic] not in DEPTH_IMAGE_TYPES:
+            raise ReaderError(f"{p}: topic {depth_topic!r} is {topics.types[depth_topic]}, not {IMAGE} or "
+                              f"{COMPRESSED_IMAGE}")
         return depth_topic
     encodings = {}
-    for t in topics.with_type(IMAGE):  # the first message's encoding tells depth from colour and infrared
+    candidates = topics.with_type(IMAGE) + [t for t in topics.with_type(COMPRESSED_IMAGE)
+                                            if base_topic(t, COMPRESSED_IMAGE) != t]
+    for t in sorted(candidates):  # the first message's encoding tells depth from colour and infrared
         first = next(_messages(reader, topics, t, p), None)
-        encodings[t] = str(first[1].encoding) if first is not None else "no messages"
+        encodings[t] = _depth_encoding(first[1], topics.types[t]) if first is not None else "no messages"
     depth = [t for t, enc in encodings.items() if enc in DEPTH_ENCODINGS]
-    if len(depth) == 1:
-        return depth[0]
+    # one camera recorded in several transports: the raw image, else compressedDepth (lossless), else compressed
+    rank = {"": 0, **{tr: k + 1 for k, tr in enumerate(TRANSPORTS)}}
+    by_base: dict[str, list[str]] = {}
+    for t in depth:
+        by_base.setdefault(base_topic(t, topics.types[t]), []).append(t)
+    if len(by_base) == 1:
+        return min(depth, key=lambda t: rank[t[len(base_topic(t, topics.types[t])) + 1 :]])
     if depth:
         raise ReaderError(f"{p}: several depth image topics ({', '.join(depth)}); choose one with depth_topic=")
     images = ", ".join(f"{t} ({enc})" for t, enc in encodings.items()) or "none"
@@ -167,7 +266,7 @@ def _choose_depth_topic(reader: Any, topics: _Topics, depth_topic: str | None, p
 
 
 def _camera_info(reader: Any, topics: _Topics, depth_topic: str, p: Path) -> tuple[NDArray[np.float64], int, int]:
-    info_topic = f"{namespace(depth_topic)}/camera_info"
+    info_topic = f"{namespace(base_topic(depth_topic, topics.types[depth_topic]))}/camera_info"
     if topics.types.get(info_topic) != CAMERA_INFO:
         others = ", ".join(topics.with_type(CAMERA_INFO)) or "none"
         raise ReaderError(f"{p}: no {CAMERA_INFO} on {info_topic} for {depth_topic} (camera_info topics: {others})")
@@ -418,7 +517,8 @@ def _open(bag: Path, p: Path) -> tuple[Any, str | None]:
 
 def read_depth_rosbag(path: str | Path, *, depth_topic: str | None = None, imu_topic: str | None = None,
                       pose_topic: str | None = None) -> Capture:
-    """A :class:`Capture` of a bag's depth topic (the only 16UC1/32FC1 image topic when None), its camera_info's
+    """A :class:`Capture` of a bag's depth topic (the only 16UC1/32FC1 image topic when None; of one camera's
+    transports the raw image, else compressedDepth, else compressed), its camera_info's
     K, the IMU topic (the only one, or the one nearest the depth topic's namespace) and as the reference the
     poses of ``pose_topic`` (default: the only nav_msgs/Odometry or geometry_msgs/PoseStamped topic).
     Frames load lazily and hold the bag open (closed when the capture is collected)."""
@@ -435,7 +535,10 @@ def read_depth_rosbag(path: str | Path, *, depth_topic: str | None = None, imu_t
         if not times:
             raise ReaderError(f"{p}: {topic} holds no messages")
         first = next(_messages(reader, topics, topic, p))[1]
-        notes = [f"depth {topic} ({first.encoding}, {width}x{height}), K from {namespace(topic)}/camera_info"]
+        msgtype = topics.types[topic]
+        described = first.encoding if msgtype == IMAGE else f"{COMPRESSED_IMAGE} {first.format!r}"
+        notes = [f"depth {topic} ({described}, {width}x{height}), K from "
+                 f"{namespace(base_topic(topic, msgtype))}/camera_info"]
         notes.extend([scanned] if scanned else [])
         camera_frame = str(first.header.frame_id).lstrip("/")
         tree = _static_tree(reader, topics, p)
@@ -466,7 +569,10 @@ def read_depth_rosbag(path: str | Path, *, depth_topic: str | None = None, imu_t
         if len(msgs) <= ranks[i]:
             raise ReaderError(f"{where}: the message is gone (bag changed since it was opened?)")
         msg = msgs[ranks[i]]
-        depth = depth_from_image(msg, f"{where} ({msg.encoding}, step {msg.step})")
+        if msgtype == COMPRESSED_IMAGE:
+            depth = depth_from_compressed(msg, where, (width, height))
+        else:
+            depth = depth_from_image(msg, f"{where} ({msg.encoding}, step {msg.step})")
         if depth.shape != (height, width):
             raise ReaderError(f"{where}: image is {depth.shape[1]}x{depth.shape[0]}, its camera_info {width}x{height}")
         try:

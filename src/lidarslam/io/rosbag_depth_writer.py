@@ -2,7 +2,8 @@
 :mod:`lidarslam.io.rosbag_depth`: roundtrip tests and exports.
 
 :func:`depth_bag_messages` builds the messages of a capture (Image, CameraInfo, Imu, /tf_static, Odometry) as
-``(topic, type, bag time ns, message)`` tuples that a test may edit before :func:`write_bag_messages` writes them.
+``(topic, type, bag time ns, message)`` tuples that a test may edit before :func:`write_bag_messages` writes them;
+:func:`encode_compressed_depth` writes the image_transport compressed formats the reader decodes.
 """
 
 from __future__ import annotations
@@ -18,6 +19,8 @@ from lidarslam.depth3d.frame import DepthFrame, ImuSamples
 from lidarslam.errors import WriterError
 from lidarslam.io.rosbag_depth import (
     CAMERA_INFO,
+    COMPRESSED_IMAGE,
+    CONFIG_HEADER,
     DEPTH_ENCODINGS,
     IMAGE,
     IMU,
@@ -28,6 +31,8 @@ from lidarslam.io.rosbag_depth import (
 )
 
 _TF_MSGDEF = "geometry_msgs/TransformStamped[] transforms"
+#: depth_bag_messages' transports: the raw Image or a CompressedImage sub-topic of image_transport
+DEPTH_TRANSPORTS = ("raw", "compressedDepth", "compressed")
 
 #: one message to write: (topic, message type, bag time ns, message object of the bag's typestore)
 BagMessage = tuple[str, str, int, Any]
@@ -87,6 +92,56 @@ def pose_message(store: Any, msgtype: str, T_world_body: NDArray[np.float64], st
                        pose=t["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=np.zeros(36)), twist=twist)
 
 
+def _png(code: NDArray[np.uint16], level: int) -> bytes:
+    """A single-channel 16-bit PNG of a (H, W) uint16 array."""
+    import io
+
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(code, dtype=np.uint16)).save(buf, format="PNG", compress_level=level)
+    return buf.getvalue()
+
+
+def encode_compressed_depth(depth: NDArray[np.floating[Any]], encoding: str, *, transport: str = "compressedDepth",
+                            depth_max_m: float = 10.0, depth_quantization: float = 100.0,
+                            png_level: int = 6) -> tuple[str, bytes]:
+    """(format, data) of a ``sensor_msgs/CompressedImage`` of a (H, W) depth image in metres (0 / NaN: no return).
+
+    ``compressedDepth`` (compressed_depth_image_transport's PNG codec): the 12-byte ConfigHeader
+    (``<iff``: INV_DEPTH = 0, depthParam A, B) then a 16-bit PNG. 16UC1 holds millimetres, those beyond
+    ``depth_max_m`` zeroed (A = B = 0); 32FC1 holds the inverse-depth code ``q = trunc(A / z + B)`` with
+    ``A = d_q (d_q + 1)``, ``B = 1 - A / depth_max_m`` (``d_q = depth_quantization``; float32 as the publisher),
+    q = 0 for no return and for ``z >= depth_max_m``, saturated at 65535 below ``A / (65535 - B)`` (0.15 m by
+    default) where the publisher's cast overflows. ``compressed`` (compressed_image_transport): 16UC1 only,
+    the millimetre PNG alone, format ``"16UC1; png compressed "``."""
+    if encoding not in DEPTH_ENCODINGS:
+        raise WriterError(f"encoding {encoding!r}: write 16UC1 or 32FC1")
+    d = np.asarray(depth, dtype=np.float32)
+    valid = np.isfinite(d) & (d > 0)
+    if transport == "compressed":
+        if encoding != "16UC1":
+            raise WriterError(f"compressed_image_transport writes 16-bit PNGs: {encoding} needs compressedDepth")
+        mm = np.where(valid, np.clip(np.round(d.astype(np.float64) * 1000.0), 0, 65535), 0).astype(np.uint16)
+        return "16UC1; png compressed ", _png(mm, png_level)
+    if transport != "compressedDepth":
+        raise WriterError(f"transport {transport!r}: write compressedDepth or compressed")
+    if encoding == "16UC1":
+        mm = np.where(valid, np.clip(np.round(d.astype(np.float64) * 1000.0), 0, 65535), 0)
+        mm[mm > np.uint16(depth_max_m * 1000.0)] = 0
+        header, code = CONFIG_HEADER.pack(0, 0.0, 0.0), mm.astype(np.uint16)
+    else:
+        z0, zmax = np.float32(depth_quantization), np.float32(depth_max_m)
+        a = np.float32(z0 * (z0 + np.float32(1.0)))
+        b = np.float32(np.float32(1.0) - a / zmax)
+        inside = valid & (d < zmax)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            q = np.where(inside, a / np.where(inside, d, np.float32(1.0)) + b, np.float32(0.0))
+        code = np.clip(np.trunc(q), 0, 65535).astype(np.uint16)
+        header = CONFIG_HEADER.pack(0, float(a), float(b))
+    return f"{encoding}; compressedDepth png", header + _png(code, png_level)
+
+
 def depth_bag_messages(
     frames: Iterable[DepthFrame],
     *,
@@ -101,14 +156,20 @@ def depth_bag_messages(
     bigendian: bool = False,
     row_padding: int = 0,
     odometry_topic: str | None = None,
+    transport: str = "raw",
+    depth_max_m: float = 10.0,
 ) -> list[BagMessage]:
     """The messages of a depth capture: each frame's Image (depth as 16UC1 mm, invalid 0, or 32FC1 m, invalid
     NaN; ``row_padding`` bytes after each row, so ``step`` > width x pixel size) and a CameraInfo at its stamp,
     the IMU samples (accel and gyro as given; frame ``imu_frame``, default ``camera_frame``) and, with
     ``T_camera_imu``, one /tf_static TFMessage making ``imu_frame`` a child of ``camera_frame``; with
-    ``odometry_topic``, each frame's ``T_world_camera`` as a nav_msgs/Odometry of ``camera_frame``."""
+    ``odometry_topic``, each frame's ``T_world_camera`` as a nav_msgs/Odometry of ``camera_frame``. With
+    ``transport`` ``"compressedDepth"`` or ``"compressed"`` the images are CompressedImages on
+    ``<depth_topic>/<transport>`` (:func:`encode_compressed_depth`, ``depth_max_m``), CameraInfo unchanged."""
     if encoding not in DEPTH_ENCODINGS:
         raise WriterError(f"encoding {encoding!r}: write 16UC1 or 32FC1")
+    if transport not in DEPTH_TRANSPORTS:
+        raise WriterError(f"transport {transport!r}: write one of {', '.join(DEPTH_TRANSPORTS)}")
     store = depth_typestore(ros1)
     t = store.types
     info_topic = f"{namespace(depth_topic)}/camera_info"
@@ -130,9 +191,14 @@ def depth_bag_messages(
         rows = np.zeros((h, w * dtype.itemsize + row_padding), np.uint8)
         rows[:, : w * dtype.itemsize] = px.view(np.uint8).reshape(h, -1)
         header = _header(store, f.stamp, camera_frame, seq, ros1)
-        image = t[IMAGE](header=header, height=h, width=w, encoding=encoding, is_bigendian=int(bigendian),
-                         step=rows.shape[1], data=rows.reshape(-1))
-        out.append((depth_topic, IMAGE, round(f.stamp * 1e9), image))
+        if transport == "raw":
+            image = t[IMAGE](header=header, height=h, width=w, encoding=encoding, is_bigendian=int(bigendian),
+                             step=rows.shape[1], data=rows.reshape(-1))
+            out.append((depth_topic, IMAGE, round(f.stamp * 1e9), image))
+        else:
+            fmt, data = encode_compressed_depth(f.depth, encoding, transport=transport, depth_max_m=depth_max_m)
+            image = t[COMPRESSED_IMAGE](header=header, format=fmt, data=np.frombuffer(data, np.uint8).copy())
+            out.append((f"{depth_topic}/{transport}", COMPRESSED_IMAGE, round(f.stamp * 1e9), image))
         k = f.K.reshape(-1).astype(np.float64)
         P = np.hstack([f.K, np.zeros((3, 1))]).reshape(-1)
         arrays = {"D": np.zeros(5), "K": k, "R": np.eye(3).reshape(-1), "P": P}
