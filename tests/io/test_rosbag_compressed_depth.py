@@ -78,15 +78,16 @@ def _edit(msgs: list[BagMessage], topic: str, index: int, **changes: Any) -> lis
 BAGS = [("bag.bag", "sqlite3"), ("bag2", "sqlite3"), ("bag2", "mcap")]
 
 
+@pytest.mark.parametrize("codec", ["png", "rvl"])
 @pytest.mark.parametrize(("name", "storage"), BAGS)
-def test_16uc1_compressed_depth_roundtrips_exactly(tmp_path: Path, name: str, storage: str) -> None:
+def test_16uc1_compressed_depth_roundtrips_exactly(tmp_path: Path, name: str, storage: str, codec: str) -> None:
     frames = _frames()
     path = tmp_path / name
-    write_depth_rosbag(path, frames, encoding="16UC1", transport="compressedDepth", storage=storage)
+    write_depth_rosbag(path, frames, encoding="16UC1", transport="compressedDepth", storage=storage, codec=codec)
     assert detect_format(path) == "rosbag"
     cap = read_capture(path)
     assert len(cap.frames) == len(frames)
-    assert cap.notes[0] == (f"depth {CDEPTH} ({COMPRESSED_IMAGE} '16UC1; compressedDepth png', 32x24), "
+    assert cap.notes[0] == (f"depth {CDEPTH} ({COMPRESSED_IMAGE} '16UC1; compressedDepth {codec}', 32x24), "
                             "K from /camera/depth/camera_info")
     for want, got in zip(frames, cap.frames, strict=True):
         assert got.depth.dtype == np.float32 and np.array_equal(got.depth, _mm(want.depth))
@@ -95,9 +96,10 @@ def test_16uc1_compressed_depth_roundtrips_exactly(tmp_path: Path, name: str, st
     assert cap.frames[1].valid_mask().sum() == frames[1].depth.size - 40 - 4  # the holes and the 12 m pixels
 
 
-def test_32fc1_compressed_depth_within_the_inverse_depth_quantisation(tmp_path: Path) -> None:
+@pytest.mark.parametrize("codec", ["png", "rvl"])
+def test_32fc1_compressed_depth_within_the_inverse_depth_quantisation(tmp_path: Path, codec: str) -> None:
     frames = _frames()
-    write_depth_rosbag(tmp_path / "f.bag", frames, encoding="32FC1", transport="compressedDepth")
+    write_depth_rosbag(tmp_path / "f.bag", frames, encoding="32FC1", transport="compressedDepth", codec=codec)
     cap = read_depth_rosbag(tmp_path / "f.bag")
     for want, got in zip(frames, cap.frames, strict=True):
         z = want.depth.astype(np.float64)
@@ -128,6 +130,23 @@ def test_a_hand_built_compressed_depth_message_decodes_as_published() -> None:
         assert np.array_equal(depth_from_compressed(_msg(fmt, _png(codes)), "m"), codes / np.float32(1000.0))
 
 
+def test_a_hand_built_rvl_message_decodes_as_published() -> None:
+    # pixels 0 0 5 7: VLE numbers zeros 2, nonzeros 2, zigzag(+5) = 10, zigzag(+2) = 4 -> nibbles 2 2 (8|2) 1 4,
+    # packed from the top of one little-endian uint32 word: 0x22A14000
+    rvl = struct.pack("<II", 2, 2) + struct.pack("<I", 0x22A14000)
+    header = struct.pack("<iff", 0, 0.0, 0.0)
+    mm = depth_from_compressed(_msg("16UC1; compressedDepth rvl", header + rvl), "m", (2, 2))
+    assert np.array_equal(mm, np.array([[0, 0], [5, 7]], np.float32) / np.float32(1000.0))
+    assert encode_compressed_depth(np.array([[0, 0], [0.005, 0.007]]), "16UC1", codec="rvl")[1] == header + rvl
+    # a sawtooth with holes, deltas of both signs and of 1..6 nibbles
+    rng = np.random.default_rng(5)
+    code = rng.integers(1, 65536, (40, 50)).astype(np.uint16)
+    code[rng.random(code.shape) < 0.3] = 0
+    code[:3] = 0
+    fmt, data = encode_compressed_depth(code / 1000.0, "16UC1", codec="rvl", depth_max_m=66.0)
+    assert np.array_equal(depth_from_compressed(_msg(fmt, data), "m", (50, 40)), code / np.float32(1000.0))
+
+
 def test_plain_png_compressed_topic(tmp_path: Path) -> None:
     frames = _frames(3)
     write_depth_rosbag(tmp_path / "p2", frames, transport="compressed")
@@ -151,22 +170,27 @@ def _huge_png() -> bytes:
 
 @pytest.mark.parametrize("ros1", [True, False])
 def test_bad_compressed_messages_name_topic_and_message_index(tmp_path: Path, ros1: bool) -> None:
-    frames = _frames(11)
+    frames = _frames(12)
     msgs = depth_bag_messages(frames, ros1=ros1, transport="compressedDepth")
     good = bytes(next(m for tp, _, _, m in msgs if tp == CDEPTH).data)
     small = encode_compressed_depth(frames[0].depth[:, :16], "16UC1")[1]
     grey8 = struct.pack("<iff", 0, 0.0, 0.0) + _png(np.zeros((24, 32), np.uint8))
+    rvl = encode_compressed_depth(frames[5].depth, "16UC1", codec="rvl")[1]
+    rvl_cut = rvl[: len(rvl) // 2]
     bad = {1: {"data": np.frombuffer(good[:8], np.uint8)},  # a truncated ConfigHeader
            2: {"data": np.frombuffer(good[:12] + good[12:60], np.uint8)},  # a PNG cut short
            3: {"data": np.frombuffer(good[:12] + b"GIF89a" + good[18:], np.uint8)},  # not a PNG
            4: {"format": "16UC1; compressedDepth zstd"},
-           5: {"format": "16UC1; compressedDepth rvl"},
+           5: {"format": "16UC1; compressedDepth rvl", "data": np.frombuffer(rvl_cut, np.uint8)},
            6: {"data": np.frombuffer(small, np.uint8)},  # another size than its camera_info
            7: {"format": "32FC1; compressedDepth png", "data": np.frombuffer(struct.pack("<iff", 0, 0.0, 0.0)
                                                                              + good[12:], np.uint8)},
            8: {"data": np.frombuffer(grey8, np.uint8)},
            9: {"format": "bgr8; jpeg compressed bgr8"},
-           10: {"data": np.frombuffer(good[:12] + _huge_png(), np.uint8)}}
+           10: {"data": np.frombuffer(good[:12] + _huge_png(), np.uint8)},
+           # zeros 7 (nibble 7), nonzeros 4095 (nibbles F F F 7) of a 32x24 image
+           11: {"format": "16UC1; compressedDepth rvl",
+                "data": np.frombuffer(good[:12] + struct.pack("<III", 32, 24, 0x7FFF7000), np.uint8)}}
     for k, change in bad.items():
         msgs = _edit(msgs, CDEPTH, k, **change)
     bag = tmp_path / ("bad.bag" if ros1 else "bad2")
@@ -174,16 +198,17 @@ def test_bad_compressed_messages_name_topic_and_message_index(tmp_path: Path, ro
     cap = read_depth_rosbag(bag)
     assert np.array_equal(cap.frames[0].depth, _mm(frames[0].depth))
     where = rf"message {{}} on {CDEPTH}: "
-    expected = {1: r"8 bytes, shorter than the 12-byte ConfigHeader and a PNG \(truncated\)",
+    expected = {1: r"8 bytes, shorter than the 12-byte ConfigHeader and a PNG image \(truncated\)",
                 2: r"PNG does not decode",
                 3: r"the payload is not a PNG",
                 4: r"unknown compressed depth format '16UC1; compressedDepth zstd'",
-                5: r"format '16UC1; compressedDepth rvl': the RVL codec is not supported",
+                5: r"RVL stream ends \d+ pixels short of 32x24 \(truncated\)",
                 6: r"image is 16x24, its camera_info 32x24",
                 7: r"ConfigHeader depthParam \(0.0, 0.0\) cannot dequantise 32FC1",
                 8: r"PNG mode L is not a single-channel 16-bit depth image",
                 9: r"format 'bgr8; jpeg compressed bgr8' is not a depth format",
-                10: r"PNG does not decode: .*decompression bomb"}  # Pillow's guard, before any pixel is inflated
+                10: r"PNG does not decode: .*decompression bomb",  # Pillow's guard, before any pixel is inflated
+                11: r"RVL run of 7 \+ 4095 pixels overruns the image \(corrupt\)"}
     for k, message in expected.items():
         with pytest.raises(ReaderError, match=where.format(k) + message):
             cap.frames[k]
@@ -233,3 +258,28 @@ def test_a_compressed_depth_bag_maps_end_to_end(tmp_path: Path) -> None:
     metrics = evaluate_run(run_capture(cap, MapperConfig(), use_imu=False), cap)  # against the bag's /ground_truth
     assert metrics["lost_frames"] == 0 and metrics["ate_pairs"] == len(frames)
     assert metrics["ate_rmse_m"] < 0.01  # 0.77 cm, as the raw 32FC1 bag without an IMU (test_rosbag_depth.py)
+
+
+@pytest.mark.parametrize(("encoding", "codec"), [("16UC1", "png"), ("32FC1", "png"), ("16UC1", "rvl"),
+                                                 ("32FC1", "rvl")])
+def test_mutated_payloads_decode_or_fail_cleanly(encoding: str, codec: str) -> None:
+    """Truncated and byte-flipped compressedDepth payloads either decode to an image of the camera_info's size or
+    raise a ReaderError: nothing else escapes Pillow or the RVL decoder."""
+    import random
+
+    depth = _frames(2)[1].depth  # with holes and pixels beyond depth_max
+    fmt, original = encode_compressed_depth(depth, encoding, codec=codec)
+    rng = random.Random(f"{encoding}-{codec}")
+    outcomes = {"read": 0, "refused": 0}
+    for k in range(150):
+        buf = bytearray(original[: rng.randrange(len(original))] if k % 3 == 0 else original)
+        for _ in range(0 if k % 3 == 0 else rng.randint(1, 6)):
+            buf[rng.randrange(len(buf))] = rng.randrange(256)
+        try:
+            got = depth_from_compressed(_msg(fmt, bytes(buf)), f"payload {k}", (32, 24))
+            assert got.shape == (24, 32) and got.dtype == np.float32
+            outcomes["read"] += 1
+        except ReaderError as err:
+            assert str(err).startswith(f"payload {k}: ")
+            outcomes["refused"] += 1
+    assert outcomes["refused"] > 0

@@ -8,6 +8,7 @@
 
 from __future__ import annotations
 
+import struct
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -103,9 +104,43 @@ def _png(code: NDArray[np.uint16], level: int) -> bytes:
     return buf.getvalue()
 
 
+def _rvl(code: NDArray[np.uint16]) -> bytes:
+    """RVL of a (H, W) uint16 array as compressed_depth_image_transport writes it: uint32 cols, rows, then the runs
+    ``zeros, nonzeros, zigzag(delta)...`` as VLE nibbles (3 bits, 0x8 = more), 8 to a little-endian uint32 word,
+    first nibble in the top bits, the last word padded with zero nibbles."""
+    flat = code.ravel().astype(np.int64)
+    nonzero = flat != 0
+    change = np.flatnonzero(np.diff(nonzero.astype(np.int8))) + 1
+    bounds = np.concatenate([[0], change, [flat.size]])
+    lengths = np.diff(bounds).tolist()
+    if nonzero[0]:
+        lengths.insert(0, 0)  # every run pair starts with its zeros
+    if len(lengths) % 2:
+        lengths.append(0)  # and ends with its nonzeros
+    values = flat[nonzero]
+    deltas = np.diff(values, prepend=0)
+    zigzag = np.where(deltas >= 0, 2 * deltas, -2 * deltas - 1).tolist()
+    numbers: list[int] = []
+    k = 0
+    for zeros, nonzeros in zip(lengths[0::2], lengths[1::2], strict=True):
+        numbers += [zeros, nonzeros, *zigzag[k : k + nonzeros]]
+        k += nonzeros
+    nums = np.asarray(numbers, dtype=np.int64)
+    count = np.maximum(1, (np.floor(np.log2(np.maximum(nums, 1))).astype(np.int64) + 3) // 3)
+    count[nums == 0] = 1
+    owner = np.repeat(np.arange(nums.size), count)
+    position = np.arange(owner.size) - np.repeat(np.cumsum(count) - count, count)
+    nibbles = (nums[owner] >> (3 * position)) & 7
+    nibbles |= np.where(position < count[owner] - 1, 8, 0)
+    nibbles = np.concatenate([nibbles, np.zeros(-nibbles.size % 8, np.int64)]).reshape(-1, 8)
+    words = (nibbles << np.arange(28, -4, -4)).sum(axis=1).astype("<u4")
+    h, w = code.shape
+    return struct.pack("<II", w, h) + words.tobytes()
+
+
 def encode_compressed_depth(depth: NDArray[np.floating[Any]], encoding: str, *, transport: str = "compressedDepth",
                             depth_max_m: float = 10.0, depth_quantization: float = 100.0,
-                            png_level: int = 6) -> tuple[str, bytes]:
+                            png_level: int = 6, codec: str = "png") -> tuple[str, bytes]:
     """(format, data) of a ``sensor_msgs/CompressedImage`` of a (H, W) depth image in metres (0 / NaN: no return).
 
     ``compressedDepth`` (compressed_depth_image_transport's PNG codec): the 12-byte ConfigHeader
@@ -114,7 +149,8 @@ def encode_compressed_depth(depth: NDArray[np.floating[Any]], encoding: str, *, 
     ``A = d_q (d_q + 1)``, ``B = 1 - A / depth_max_m`` (``d_q = depth_quantization``; float32 as the publisher),
     q = 0 for no return and for ``z >= depth_max_m``, saturated at 65535 below ``A / (65535 - B)`` (0.15 m by
     default) where the publisher's cast overflows. ``compressed`` (compressed_image_transport): 16UC1 only,
-    the millimetre PNG alone, format ``"16UC1; png compressed "``."""
+    the millimetre PNG alone, format ``"16UC1; png compressed "``. ``codec="rvl"``: compressedDepth with the
+    RVL image (:func:`_rvl`) in place of the PNG."""
     if encoding not in DEPTH_ENCODINGS:
         raise WriterError(f"encoding {encoding!r}: write 16UC1 or 32FC1")
     d = np.asarray(depth, dtype=np.float32)
@@ -126,9 +162,11 @@ def encode_compressed_depth(depth: NDArray[np.floating[Any]], encoding: str, *, 
         return "16UC1; png compressed ", _png(mm, png_level)
     if transport != "compressedDepth":
         raise WriterError(f"transport {transport!r}: write compressedDepth or compressed")
+    if codec not in ("png", "rvl"):
+        raise WriterError(f"compressedDepth codec {codec!r}: write png or rvl")
     if encoding == "16UC1":
         mm = np.where(valid, np.clip(np.round(d.astype(np.float64) * 1000.0), 0, 65535), 0)
-        mm[mm > np.uint16(depth_max_m * 1000.0)] = 0
+        mm[mm > np.floor(depth_max_m * 1000.0)] = 0  # the publisher's unsigned short of depth_max in mm
         header, code = CONFIG_HEADER.pack(0, 0.0, 0.0), mm.astype(np.uint16)
     else:
         z0, zmax = np.float32(depth_quantization), np.float32(depth_max_m)
@@ -139,7 +177,7 @@ def encode_compressed_depth(depth: NDArray[np.floating[Any]], encoding: str, *, 
             q = np.where(inside, a / np.where(inside, d, np.float32(1.0)) + b, np.float32(0.0))
         code = np.clip(np.trunc(q), 0, 65535).astype(np.uint16)
         header = CONFIG_HEADER.pack(0, float(a), float(b))
-    return f"{encoding}; compressedDepth png", header + _png(code, png_level)
+    return f"{encoding}; compressedDepth {codec}", header + (_png(code, png_level) if codec == "png" else _rvl(code))
 
 
 def depth_bag_messages(
@@ -158,6 +196,7 @@ def depth_bag_messages(
     odometry_topic: str | None = None,
     transport: str = "raw",
     depth_max_m: float = 10.0,
+    codec: str = "png",
 ) -> list[BagMessage]:
     """The messages of a depth capture: each frame's Image (depth as 16UC1 mm, invalid 0, or 32FC1 m, invalid
     NaN; ``row_padding`` bytes after each row, so ``step`` > width x pixel size) and a CameraInfo at its stamp,
@@ -165,7 +204,8 @@ def depth_bag_messages(
     ``T_camera_imu``, one /tf_static TFMessage making ``imu_frame`` a child of ``camera_frame``; with
     ``odometry_topic``, each frame's ``T_world_camera`` as a nav_msgs/Odometry of ``camera_frame``. With
     ``transport`` ``"compressedDepth"`` or ``"compressed"`` the images are CompressedImages on
-    ``<depth_topic>/<transport>`` (:func:`encode_compressed_depth`, ``depth_max_m``), CameraInfo unchanged."""
+    ``<depth_topic>/<transport>`` (:func:`encode_compressed_depth`, ``depth_max_m``, ``codec`` png or rvl),
+    CameraInfo unchanged."""
     if encoding not in DEPTH_ENCODINGS:
         raise WriterError(f"encoding {encoding!r}: write 16UC1 or 32FC1")
     if transport not in DEPTH_TRANSPORTS:
@@ -196,7 +236,8 @@ def depth_bag_messages(
                              step=rows.shape[1], data=rows.reshape(-1))
             out.append((depth_topic, IMAGE, round(f.stamp * 1e9), image))
         else:
-            fmt, data = encode_compressed_depth(f.depth, encoding, transport=transport, depth_max_m=depth_max_m)
+            fmt, data = encode_compressed_depth(f.depth, encoding, transport=transport, depth_max_m=depth_max_m,
+                                                codec=codec)
             image = t[COMPRESSED_IMAGE](header=header, format=fmt, data=np.frombuffer(data, np.uint8).copy())
             out.append((f"{depth_topic}/{transport}", COMPRESSED_IMAGE, round(f.stamp * 1e9), image))
         k = f.K.reshape(-1).astype(np.float64)
