@@ -232,10 +232,13 @@ def test_transport_choice_camera_info_namespace_and_colour_topics(tmp_path: Path
     write_bag_messages(tmp_path / "colour.bag", sorted(lossy + cdepth + colour, key=lambda m: m[2]))
     assert read_depth_rosbag(tmp_path / "colour.bag").notes[0].startswith(f"depth {CDEPTH} ")
     write_bag_messages(tmp_path / "onlycolour.bag", sorted(lossy + colour, key=lambda m: m[2]))
-    assert detect_format(tmp_path / "onlycolour.bag") == "rosbag"  # a CompressedImage bag: the reader says why
+    with pytest.raises(ReaderError, match=r"onlycolour\.bag: a depth capture is a folder .* or a depth ROS bag"):
+        detect_format(tmp_path / "onlycolour.bag")  # a robot's JPEG camera does not make its bag a depth capture
     with pytest.raises(ReaderError, match=r"no 16UC1/32FC1 depth image topic; image topics: "
                                           r"/camera/color/image_raw/compressed \(bgr8\)"):
         read_depth_rosbag(tmp_path / "onlycolour.bag")
+    write_bag_messages(tmp_path / "plain.bag", sorted(lossy + plain, key=lambda m: m[2]))
+    assert detect_format(tmp_path / "plain.bag") == "rosbag"  # a 16UC1 png on /compressed is depth
     second = [(tp.replace("/camera/depth/", "/camera/aligned/"), typ, t, m) for tp, typ, t, m in cdepth]
     write_bag_messages(tmp_path / "cams.bag", sorted(lossy + cdepth + second, key=lambda m: m[2]))
     with pytest.raises(ReaderError, match=r"several depth image topics \(/camera/aligned/image_raw/compressedDepth, "

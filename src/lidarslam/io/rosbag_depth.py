@@ -76,7 +76,8 @@ _Tree = dict[str, tuple[str, NDArray[np.float64]]]
 
 def is_depth_rosbag(path: Path) -> bool:
     """A ROS1 bag file, a ROS2 bag folder, or a ROS2 storage file beside its metadata.yaml, that holds a
-    sensor_msgs/Image or CompressedImage topic (a LaserScan bag is a 2D log) or cannot be opened (the reader
+    sensor_msgs/Image topic, a CompressedImage on ``.../compressedDepth`` or one on ``.../compressed`` whose first
+    message is 16UC1 (a LaserScan bag, with or without a JPEG camera, is a 2D log) or cannot be opened (the reader
     then says why)."""
     if path.is_dir():
         is_bag = (path / "metadata.yaml").is_file()
@@ -95,7 +96,16 @@ def is_depth_rosbag(path: Path) -> bool:
     except ReaderError:
         return True
     try:
-        return any(c.msgtype in DEPTH_IMAGE_TYPES for c in reader.connections)
+        topics = _Topics.of(reader)
+        if topics.with_type(IMAGE) or any(t.endswith("/compressedDepth") for t in topics.with_type(COMPRESSED_IMAGE)):
+            return True
+        for t in (t for t in topics.with_type(COMPRESSED_IMAGE) if t.endswith("/compressed")):
+            first = next(_messages(reader, topics, t, path), None)
+            if first is not None and _depth_encoding(first[1], COMPRESSED_IMAGE) in DEPTH_ENCODINGS:
+                return True
+        return False
+    except ReaderError:
+        return True
     finally:
         reader.close()
 
@@ -223,11 +233,13 @@ def _png_u16(data: bytes, size: tuple[int, int] | None, where: str) -> NDArray[n
         with Image.open(io.BytesIO(data), formats=["PNG"]) as img:
             if size is not None and img.size != size:
                 raise ReaderError(f"{where}: image is {img.size[0]}x{img.size[1]}, its camera_info {size[0]}x{size[1]}")
-            if img.mode not in ("I;16", "I;16B"):
+            if img.mode not in ("I;16", "I;16B", "I"):
                 raise ReaderError(f"{where}: PNG mode {img.mode} is not a single-channel 16-bit depth image")
-            raw = np.asarray(img)
+            raw = np.asarray(img)  # older Pillow opens 16-bit grey as mode I (int32)
     except (OSError, UnidentifiedImageError, ValueError, SyntaxError, Image.DecompressionBombError) as err:
         raise ReaderError(f"{where}: PNG does not decode: {err}") from err
+    if raw.dtype != np.uint16 and (raw.min(initial=0) < 0 or raw.max(initial=0) > 65535):
+        raise ReaderError(f"{where}: PNG values outside 16 bits")
     return raw.astype(np.uint16, copy=False)
 
 
