@@ -17,7 +17,8 @@ from PIL import Image
 from lidarslam.depth3d.frame import DepthFrame
 from lidarslam.errors import ReaderError, WriterError
 from lidarslam.io.depth_registry import detect_format, read_capture
-from lidarslam.io.rosbag_depth import COMPRESSED_IMAGE, IMAGE, depth_from_compressed, read_depth_rosbag
+from lidarslam.io.ros_depth_image import COMPRESSED_IMAGE, IMAGE, depth_from_compressed
+from lidarslam.io.rosbag_depth import read_depth_rosbag
 from lidarslam.io.rosbag_depth_writer import (
     BagMessage,
     depth_bag_messages,

@@ -18,18 +18,8 @@ from numpy.typing import NDArray
 
 from lidarslam.depth3d.frame import DepthFrame, ImuSamples
 from lidarslam.errors import WriterError
-from lidarslam.io.rosbag_depth import (
-    CAMERA_INFO,
-    COMPRESSED_IMAGE,
-    CONFIG_HEADER,
-    DEPTH_ENCODINGS,
-    IMAGE,
-    IMU,
-    ODOMETRY,
-    POSE_STAMPED,
-    TF_MESSAGE,
-    namespace,
-)
+from lidarslam.io.ros_depth_image import COMPRESSED_IMAGE, CONFIG_HEADER, DEPTH_ENCODINGS, IMAGE
+from lidarslam.io.rosbag_depth import CAMERA_INFO, IMU, ODOMETRY, POSE_STAMPED, TF_MESSAGE, namespace
 
 _TF_MSGDEF = "geometry_msgs/TransformStamped[] transforms"
 #: depth_bag_messages' transports: the raw Image or a CompressedImage sub-topic of image_transport
