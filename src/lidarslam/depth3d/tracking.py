@@ -34,7 +34,7 @@ from lidarslam.geometry.se3 import rotation_angle, se3_inverse
 
 def accel_sign(imu: ImuSamples | None, config: MotionConfig) -> float:
     """The samples' own accelerometer convention (a reader declares its device's), else motion.accel_sign."""
-    declared = getattr(imu, "accel_sign", None)  # samples pickled before the field have none
+    declared = None if imu is None else imu.accel_sign  # None too for samples pickled before the field
     return float(declared) if declared is not None else config.accel_sign
 
 
