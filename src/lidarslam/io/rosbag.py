@@ -327,6 +327,22 @@ def _message(store: Any, scan: LaserScan, seq: int, frame_id: str, ros1: bool) -
     )
 
 
+def bag_writer(path: Path, *, ros2: bool, storage: str = "sqlite3", compression: str | None = None) -> Any:
+    """An unopened rosbags writer (use it as a context manager): a ROS2 bag folder (storage ``"sqlite3"`` or
+    ``"mcap"``) or a ROS1 ``.bag`` (chunk compression ``"bz2"`` / ``"lz4"`` or None)."""
+    from rosbags.rosbag1 import Writer as Writer1
+    from rosbags.rosbag2 import StoragePlugin
+    from rosbags.rosbag2 import Writer as Writer2
+
+    if ros2:
+        plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
+        return Writer2(path, version=9, storage_plugin=plugin)
+    writer = Writer1(path)
+    if compression:
+        writer.set_compression(Writer1.CompressionFormat[compression.upper()])
+    return writer
+
+
 def write_rosbag(
     path: str | Path,
     scans: Iterable[LaserScan],
@@ -342,9 +358,6 @@ def write_rosbag(
     ros2: None decides by the name (``.bag`` is ROS1, anything else a ROS2 bag folder). compression: ROS1
     chunk compression ``"bz2"`` or ``"lz4"``. storage: ROS2 ``"sqlite3"`` or ``"mcap"``.
     """
-    from rosbags.rosbag1 import Writer as Writer1
-    from rosbags.rosbag2 import StoragePlugin
-    from rosbags.rosbag2 import Writer as Writer2
     from rosbags.typesys import Stores, get_typestore
 
     p = Path(path)
@@ -352,15 +365,7 @@ def write_rosbag(
     store = get_typestore(Stores.ROS2_HUMBLE if as_ros2 else Stores.ROS1_NOETIC)
     count = 0
     try:
-        writer: Any
-        if as_ros2:
-            plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
-            writer = Writer2(p, version=9, storage_plugin=plugin)
-        else:
-            writer = Writer1(p)
-            if compression:
-                writer.set_compression(Writer1.CompressionFormat[compression.upper()])
-        with writer:
+        with bag_writer(p, ros2=as_ros2, storage=storage, compression=compression) as writer:
             conn = writer.add_connection(topic, LASERSCAN, typestore=store)
             for scan in scans:
                 msg = _message(store, scan, count, frame_id, ros1=not as_ros2)

@@ -19,6 +19,7 @@ from numpy.typing import NDArray
 from lidarslam.depth3d.frame import DepthFrame, ImuSamples
 from lidarslam.errors import WriterError
 from lidarslam.io.ros_depth_image import COMPRESSED_IMAGE, CONFIG_HEADER, DEPTH_ENCODINGS, IMAGE
+from lidarslam.io.rosbag import bag_writer
 from lidarslam.io.rosbag_depth import CAMERA_INFO, IMU, ODOMETRY, POSE_STAMPED, TF_MESSAGE, namespace
 
 _TF_MSGDEF = "geometry_msgs/TransformStamped[] transforms"
@@ -259,24 +260,12 @@ def write_bag_messages(path: str | Path, messages: Iterable[BagMessage], *, ros2
                        storage: str = "sqlite3", compression: str | None = None) -> int:
     """Write messages (of :func:`depth_typestore`'s types) to a bag; returns the count. ros2: None decides by
     the name (``.bag`` is ROS1); storage ``"sqlite3"`` or ``"mcap"``; compression ROS1 ``"bz2"`` / ``"lz4"``."""
-    from rosbags.rosbag1 import Writer as Writer1
-    from rosbags.rosbag2 import StoragePlugin
-    from rosbags.rosbag2 import Writer as Writer2
-
     p = Path(path)
     as_ros2 = p.suffix != ".bag" if ros2 is None else ros2
     store = depth_typestore(not as_ros2)
     count = 0
     try:
-        writer: Any
-        if as_ros2:
-            plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
-            writer = Writer2(p, version=9, storage_plugin=plugin)
-        else:
-            writer = Writer1(p)
-            if compression:
-                writer.set_compression(Writer1.CompressionFormat[compression.upper()])
-        with writer:
+        with bag_writer(p, ros2=as_ros2, storage=storage, compression=compression) as writer:
             conns: dict[str, Any] = {}
             for topic, msgtype, time_ns, msg in messages:
                 if topic not in conns:
