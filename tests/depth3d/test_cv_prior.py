@@ -11,7 +11,7 @@ from test_motion_prior import exact_gyro
 
 from lidarslam.depth3d.config import MapperConfig
 from lidarslam.depth3d.mapper import Mapper3D
-from lidarslam.depth3d.motion import constant_velocity_information, prior_information, weakly_constrained
+from lidarslam.depth3d.motion import constant_velocity_information, prior_information
 from lidarslam.depth3d.registration import RegistrationResult
 from lidarslam.eval.trajectory import ate
 from lidarslam.geometry.se3 import se3_inverse
@@ -31,21 +31,6 @@ def test_sigmas_follow_the_stale_velocity_and_the_step() -> None:
     np.testing.assert_allclose(1 / np.sqrt(np.diag(P)[:3]), 3.0 * 0.1 * (0.05 + 0.1))
     off = constant_velocity_information(0.1, 0.1, accel_sigma_m_per_s2=0.0, angular_accel_sigma_rad_per_s2=1.0)
     assert not np.any(off[3:, 3:]) and np.all(np.diag(off)[:3] > 0)
-
-
-def test_the_prior_is_kept_only_along_the_weak_directions() -> None:
-    rng = np.random.default_rng(0)
-    Q, _ = np.linalg.qr(rng.normal(size=(6, 6)))
-    mu = np.array([1e-3, 0.5, 50.0, 1e3, 1e4, 1e5])  # registration information in units of the prior's
-    P = np.diag([4.0, 4.0, 4.0, 9.0, 9.0, 9.0])
-    s = np.sqrt(np.diag(P))
-    H = (Q * mu) @ Q.T * s[:, None] * s[None, :]  # H v = mu P v for v = P^-1/2 Q
-    kept = weakly_constrained(P, H, 10.0)
-    V = Q / s[:, None]
-    np.testing.assert_allclose(V.T @ kept @ V, np.diag([1.0, 1.0, 0.0, 0.0, 0.0, 0.0]), atol=1e-9)
-    np.testing.assert_array_equal(weakly_constrained(P, H, 0.0), P)  # 0: the whole prior
-    rot_only = np.diag([4.0, 4.0, 4.0, 0.0, 0.0, 0.0])  # axes without prior information stay without
-    assert not np.any(weakly_constrained(rot_only, H, 1e9)[3:, 3:])
 
 
 def test_no_constant_velocity_prior_before_the_warm_up_and_none_added_to_an_imu_prior() -> None:

@@ -57,13 +57,13 @@ class MotionConfig:
     rotation (0: off), once ``cv_warmup_s`` of tracked motion is in the velocity (a sweep that starts at full speed
     is not held back by the zero it starts from). Against a registration its information is scaled by the
     registration's mean cost per matched point over ``cv_reference_cost`` (the a-posteriori variance factor:
-    small_gicp's Hessian assumes unit-weight residuals, so a frame that matches worse leans more on the prior);
-    ``cv_max_info_ratio`` > 0 keeps it only along the directions the Hessian constrains less than that many times
-    the prior (:func:`lidarslam.depth3d.motion.weakly_constrained`; 0: all). stray-office-a without imu.csv,
+    small_gicp's Hessian assumes unit-weight residuals, so a frame that matches worse leans more on the prior).
+    stray-office-a without imu.csv,
     ATE median of start frames 0-2 @60 Hz / of the six 10 Hz phases: off 20.5 / 21.8 cm; 1 m/s², 1 rad/s²
     13.0 / 11.3; with the cost scaling 12.7 / 12.0, and the synthetic sweeps 3.6 -> 0.6 cm (off: 0.06; the
-    warm-up: 0.63 -> 0.56); 2 / 2 16.2 / 15.6; 0.5 / 1 19.5 / 10.3; 1 / 0.5 25.7 / 12.1; weak directions only
-    (ratio 1 / 3 / 10) 12.7 / 14.3, 12.2 / 13.9, 11.2 / 12.0; every frame's prior-inside GICP at 60 Hz 14.1
+    warm-up: 0.63 -> 0.56); 2 / 2 16.2 / 15.6; 0.5 / 1 19.5 / 10.3; 1 / 0.5 25.7 / 12.1; the prior only along
+    the Hessian's weak directions (generalised eigenvalues below 1 / 3 / 10, measured, removed) 12.7 / 14.3,
+    12.2 / 13.9, 11.2 / 12.0; every frame's prior-inside GICP at 60 Hz 14.1
     (and 55 frames/s)."""
 
     velocity_window_s: float = 0.1
@@ -80,7 +80,6 @@ class MotionConfig:
     prior_after_s: float = 0.05
     cv_accel_sigma_m_per_s2: float = 1.0
     cv_angular_accel_sigma_rad_per_s2: float = 1.0
-    cv_max_info_ratio: float = 0.0
     cv_warmup_s: float = 0.3
     cv_reference_cost: float = 0.0075
 

@@ -86,24 +86,6 @@ def constant_velocity_information(dt_s: float, window_s: float, *, accel_sigma_m
     return np.diag(info)
 
 
-def weakly_constrained(P: NDArray[np.float64], H: NDArray[np.float64], max_ratio: float) -> NDArray[np.float64]:
-    """The prior ``P`` (6, 6) kept only along the directions where the registration's information ``H`` (6, 6)
-    is below ``max_ratio`` times the prior's (the degenerate directions of Zhang & Singh 2016, measured against
-    the prior: the generalised eigenproblem ``H v = mu P v`` on the axes ``P`` covers); ``max_ratio`` <= 0 or
-    inf keeps the whole prior. Axes without prior information (zero rows) stay without."""
-    if not np.any(P) or max_ratio <= 0 or not np.isfinite(max_ratio) or not np.all(np.isfinite(H)):
-        return P
-    on = np.flatnonzero(np.diag(P) > 0)
-    s = 1.0 / np.sqrt(np.diag(P)[on])  # P^-1/2 on the covered axes (P is diagonal)
-    Hw = (H[np.ix_(on, on)] * s[:, None]) * s[None, :]
-    mu, V = np.linalg.eigh(0.5 * (Hw + Hw.T))
-    keep = V[:, mu < max_ratio]
-    out = np.zeros_like(P)
-    Pk = (keep @ keep.T) / s[:, None] / s[None, :]  # P^1/2 V_k V_k^T P^1/2
-    out[np.ix_(on, on)] = Pk
-    return out
-
-
 def fuse_with_prior(T_icp: NDArray[np.float64], H: NDArray[np.float64], T_pred: NDArray[np.float64],
                     P: NDArray[np.float64]) -> NDArray[np.float64]:
     """The MAP pose (4, 4) of a registration ``T_icp`` with information ``H`` (6, 6) and a prior ``T_pred``

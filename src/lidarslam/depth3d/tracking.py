@@ -25,7 +25,6 @@ from lidarslam.depth3d.motion import (
     prior_information,
     se3_exp,
     se3_log,
-    weakly_constrained,
 )
 from lidarslam.depth3d.prior_gicp import gaussian_source, inlier_fraction, refine_with_prior, target_points
 from lidarslam.depth3d.registration import Prepared, Registration, RegistrationResult, orthonormalized
@@ -93,8 +92,7 @@ def prior_info(config: MotionConfig, dt: float, velocity_age_s: float, *, gyro: 
     (:func:`prior_information`); a part the IMU does not give comes from the constant velocity
     (:func:`constant_velocity_information`, once ``cv_warmup_s`` of motion is averaged into it: ``velocity_age_s``);
     against the free registration ``free`` it is scaled by that registration's mean cost per inlier over
-    ``cv_reference_cost`` and kept only along the directions its Hessian leaves weak
-    (:func:`weakly_constrained`, ``cv_max_info_ratio``)."""
+    ``cv_reference_cost``."""
     c = config
     P = prior_information(dt, gyro=gyro, gyro_sigma_deg_per_s=c.gyro_sigma_deg_per_s,
                           translation_sigma_m_per_s2=c.accel_sigma_m_per_s2 if accel else 0.0)
@@ -103,10 +101,9 @@ def prior_info(config: MotionConfig, dt: float, velocity_age_s: float, *, gyro: 
     cv = constant_velocity_information(dt, c.velocity_window_s, accel_sigma_m_per_s2=0.0 if accel else
                                        c.cv_accel_sigma_m_per_s2, angular_accel_sigma_rad_per_s2=0.0 if gyro
                                        else c.cv_angular_accel_sigma_rad_per_s2)
-    if free is not None and free.hessian is not None:
-        if c.cv_reference_cost > 0 and free.cost is not None and free.inliers > 0:
-            cv = cv * (free.cost / free.inliers / c.cv_reference_cost)
-        cv = weakly_constrained(cv, free.hessian, c.cv_max_info_ratio)
+    if (free is not None and free.hessian is not None and c.cv_reference_cost > 0 and free.cost is not None
+            and free.inliers > 0):
+        cv = cv * (free.cost / free.inliers / c.cv_reference_cost)
     return P + cv
 
 
