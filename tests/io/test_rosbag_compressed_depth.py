@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from depth_bag_cases import BAGS, edit_message
 from PIL import Image
 
 from lidarslam.depth3d.frame import DepthFrame
@@ -20,7 +21,6 @@ from lidarslam.io.depth_registry import detect_format, read_capture
 from lidarslam.io.ros_depth_image import COMPRESSED_IMAGE, IMAGE, depth_from_compressed
 from lidarslam.io.rosbag_depth import read_depth_rosbag
 from lidarslam.io.rosbag_depth_writer import (
-    BagMessage,
     depth_bag_messages,
     depth_typestore,
     encode_compressed_depth,
@@ -63,20 +63,6 @@ def _msg(fmt: str, data: bytes) -> Any:
     t = depth_typestore(ros1=False).types
     header = t["std_msgs/msg/Header"](stamp=t["builtin_interfaces/msg/Time"](sec=1, nanosec=0), frame_id="cam")
     return t[COMPRESSED_IMAGE](header=header, format=fmt, data=np.frombuffer(data, np.uint8).copy())
-
-
-def _edit(msgs: list[BagMessage], topic: str, index: int, **changes: Any) -> list[BagMessage]:
-    out, k = [], -1
-    for tp, typ, t, m in msgs:
-        if tp == topic:
-            k += 1
-            if k == index:
-                m = dataclasses.replace(m, **changes)
-        out.append((tp, typ, t, m))
-    return out
-
-
-BAGS = [("bag.bag", "sqlite3"), ("bag2", "sqlite3"), ("bag2", "mcap")]
 
 
 @pytest.mark.parametrize("codec", ["png", "rvl"])
@@ -193,7 +179,7 @@ def test_bad_compressed_messages_name_topic_and_message_index(tmp_path: Path, ro
            11: {"format": "16UC1; compressedDepth rvl",
                 "data": np.frombuffer(good[:12] + struct.pack("<III", 32, 24, 0x7FFF7000), np.uint8)}}
     for k, change in bad.items():
-        msgs = _edit(msgs, CDEPTH, k, **change)
+        msgs = edit_message(msgs, CDEPTH, k, **change)
     bag = tmp_path / ("bad.bag" if ros1 else "bad2")
     write_bag_messages(bag, msgs)
     cap = read_depth_rosbag(bag)

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
+from depth_bag_cases import BAGS, edit_message
 from scipy.spatial.transform import Rotation
 
 from lidarslam.depth3d.frame import DepthFrame, ImuSamples, LazyFrames
@@ -15,7 +15,7 @@ from lidarslam.errors import ReaderError
 from lidarslam.geometry.se3 import se3_matrix
 from lidarslam.io.depth_registry import detect_format, read_capture
 from lidarslam.io.rosbag_depth import CAMERA_INFO, IMAGE, read_depth_rosbag
-from lidarslam.io.rosbag_depth_writer import BagMessage, depth_bag_messages, write_bag_messages, write_depth_rosbag
+from lidarslam.io.rosbag_depth_writer import depth_bag_messages, write_bag_messages, write_depth_rosbag
 from lidarslam.sim.depth_camera import sweep_imu, synthetic_frames
 
 EPOCH = 1_700_000_000.0  # a real bag's stamps: float64 seconds then resolve ~0.24 us
@@ -37,9 +37,6 @@ def _ros_imu(frames: list[DepthFrame]) -> ImuSamples:
 def _mm(depth: np.ndarray) -> np.ndarray:
     """What a 16UC1 image holds, in metres as the reader converts it."""
     return np.round(depth.astype(np.float64) * 1000.0).astype(np.uint16).astype(np.float32) / np.float32(1000.0)
-
-
-BAGS = [("bag.bag", "sqlite3"), ("bag2", "sqlite3"), ("bag2", "mcap")]
 
 
 @pytest.mark.parametrize("encoding", ["16UC1", "32FC1"])
@@ -99,24 +96,13 @@ def test_frames_load_on_access_and_same_time_messages_keep_their_order(tmp_path:
     assert cap.frames[1].stamp == pytest.approx(frames[1].stamp, abs=5e-7)  # header stamp, not bag time
 
 
-def _edit(msgs: list[BagMessage], topic: str, index: int, **changes: Any) -> list[BagMessage]:
-    out, k = [], -1
-    for tp, typ, t, m in msgs:
-        if tp == topic:
-            k += 1
-            if k == index:
-                m = dataclasses.replace(m, **changes)
-        out.append((tp, typ, t, m))
-    return out
-
-
 @pytest.mark.parametrize("ros1", [True, False])
 def test_bad_images_name_topic_and_message_index(tmp_path: Path, ros1: bool) -> None:
     frames = _frames(4)
     msgs = depth_bag_messages(frames, ros1=ros1)
     bag = tmp_path / ("bad.bag" if ros1 else "bad2")
     data = next(m for tp, _, _, m in msgs if tp == TOPIC).data
-    write_bag_messages(bag, _edit(_edit(msgs, TOPIC, 2, encoding="rgb8"), TOPIC, 1, data=data[:-10]))
+    write_bag_messages(bag, edit_message(edit_message(msgs, TOPIC, 2, encoding="rgb8"), TOPIC, 1, data=data[:-10]))
     cap = read_depth_rosbag(bag)
     assert np.array_equal(cap.frames[0].depth, _mm(frames[0].depth))
     with pytest.raises(ReaderError, match=rf"message 1 on {TOPIC}.*truncated"):
@@ -125,7 +111,7 @@ def test_bad_images_name_topic_and_message_index(tmp_path: Path, ros1: bool) -> 
         cap.frames[2]
     # a step shorter than a row, and an image of another size than its camera_info
     bag = tmp_path / ("step.bag" if ros1 else "step2")
-    write_bag_messages(bag, _edit(_edit(msgs, TOPIC, 3, step=10), TOPIC, 0, width=16, step=32))
+    write_bag_messages(bag, edit_message(edit_message(msgs, TOPIC, 3, step=10), TOPIC, 0, width=16, step=32))
     cap = read_depth_rosbag(bag)
     with pytest.raises(ReaderError, match=rf"message 3 on {TOPIC}.*step 10 is shorter than 32 16UC1 pixels"):
         cap.frames[3]
@@ -146,7 +132,7 @@ def test_topic_choice_and_missing_camera_info(tmp_path: Path) -> None:
     with pytest.raises(ReaderError, match=r"topic '/camera/depth/camera_info' is sensor_msgs/msg/CameraInfo"):
         read_depth_rosbag(tmp_path / "two.bag", depth_topic="/camera/depth/camera_info")
     # a colour stream is not a depth topic
-    colour = _edit(msgs, TOPIC, 0, encoding="rgb8")
+    colour = edit_message(msgs, TOPIC, 0, encoding="rgb8")
     write_bag_messages(tmp_path / "colour.bag", colour)
     with pytest.raises(ReaderError, match=rf"no 16UC1/32FC1 depth image topic; image topics: {TOPIC} \(rgb8\)"):
         read_depth_rosbag(tmp_path / "colour.bag")
@@ -174,13 +160,13 @@ def test_imu_checks_and_frames_without_tf_static(tmp_path: Path) -> None:
     assert any("R_camera_imu assumed identity: /tf_static does not link 'imu_link'" in n for n in cap.notes)
     first = next(m for tp, _, _, m in msgs if tp == "/camera/imu")
     # message 7 re-sends message 0's stamp: dropped and counted
-    write_bag_messages(tmp_path / "back", _edit(msgs, "/camera/imu", 7, header=first.header))
+    write_bag_messages(tmp_path / "back", edit_message(msgs, "/camera/imu", 7, header=first.header))
     cap = read_depth_rosbag(tmp_path / "back")
     assert cap.imu is not None and len(cap.imu.stamps) == len(imu.stamps) - 1
     assert np.array_equal(cap.imu.gyro, np.delete(imu.gyro, 7, axis=0))
     assert any("1 samples not after the one before dropped (first: message 7)" in n for n in cap.notes)
     nan = dataclasses.replace(first.angular_velocity, y=float("nan"))
-    write_bag_messages(tmp_path / "nan", _edit(msgs, "/camera/imu", 5, angular_velocity=nan))
+    write_bag_messages(tmp_path / "nan", edit_message(msgs, "/camera/imu", 5, angular_velocity=nan))
     with pytest.raises(ReaderError, match=r"message 5 on /camera/imu: NaN or inf in the IMU sample"):
         read_depth_rosbag(tmp_path / "nan")
     # an accelerometer-only IMU (REP 145: angular_velocity_covariance[0] = -1) gives no gyro prior: not used
