@@ -51,6 +51,26 @@ def scan_json(seq: int, scan: Any) -> dict[str, Any]:
     }
 
 
+DEPTH_CONTENT_TYPE = "application/x-lidarslam-depth"
+
+
+def depth_session_body(frame: Any) -> dict[str, Any]:
+    """A depth session's creation body for frames like ``frame`` (its size and intrinsics)."""
+    K = frame.K
+    h, w = frame.shape
+    return {"kind": "depth", "width": w, "height": h,
+            "intrinsics": {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2]}}  # fmt: skip
+
+
+def depth_upload(seq: int, frame: Any, *, confidence: bool = True, imu: Any = None) -> Any:
+    """The frame as a binary depth upload: millimetres (NaN -> 0), its confidence unless ``confidence=False``,
+    and an IMU chunk when given."""
+    from lidarslam.service.codec import DepthUpload
+
+    mm = np.round(np.nan_to_num(frame.depth, nan=0.0) * 1000).astype(np.uint16)
+    return DepthUpload(seq, frame.stamp, mm, 0.001, frame.confidence if confidence else None, None, None, imu)
+
+
 @pytest.fixture
 def settings(tmp_path: Path) -> Settings:
     return Settings(

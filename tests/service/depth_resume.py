@@ -15,6 +15,7 @@ import numpy as np
 from fastapi.testclient import TestClient
 from live_replay import replay
 
+from conftest import DEPTH_CONTENT_TYPE, depth_session_body, depth_upload
 from lidarslam.cli.service import SINGLE_THREADED
 from lidarslam.service.app import create_app
 from lidarslam.service.settings import Settings
@@ -31,29 +32,14 @@ def depth_frames() -> list[Any]:
 
 
 def create_depth_session(client: TestClient, frames: list[Any]) -> tuple[str, dict[str, str]]:
-    K = frames[0].K
-    h, w = frames[0].shape
-    created = client.post(
-        "/api/v1/sessions",
-        json={
-            "kind": "depth",
-            "width": w,
-            "height": h,
-            "intrinsics": {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2]},
-        },
-    ).json()
+    created = client.post("/api/v1/sessions", json=depth_session_body(frames[0])).json()
     return created["id"], {"Authorization": f"Bearer {created['token']}"}
 
 
 def upload(client: TestClient, sid: str, auth: dict[str, str], frames: list[Any], seqs: range) -> None:
-    from lidarslam.service.codec import DepthUpload
-
     for i in seqs:
-        f = frames[i]
-        mm = np.round(np.nan_to_num(f.depth, nan=0.0) * 1000).astype(np.uint16)
-        body = DepthUpload(i, f.stamp, mm, 0.001, f.confidence, None, None).encode()
-        res = client.post(f"/api/v1/sessions/{sid}/frames", content=body,
-                          headers={**auth, "Content-Type": "application/x-lidarslam-depth"})  # fmt: skip
+        res = client.post(f"/api/v1/sessions/{sid}/frames", content=depth_upload(i, frames[i]).encode(),
+                          headers={**auth, "Content-Type": DEPTH_CONTENT_TYPE})  # fmt: skip
         assert res.status_code == 200, res.text
 
 

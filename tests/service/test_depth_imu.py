@@ -14,12 +14,13 @@ import pytest
 from fastapi.testclient import TestClient
 from PIL import Image
 
+from conftest import depth_session_body, depth_upload
 from lidarslam.depth3d.config import MapperConfig
 from lidarslam.depth3d.frame import DepthFrame, ImuSamples
 from lidarslam.depth3d.mapper import Mapper3D
 from lidarslam.service.app import create_app
 from lidarslam.service.client import ImuChunker, imu_chunks
-from lidarslam.service.codec import DepthUpload, ImuChunk, UploadError, decode_depth, parse_depth_binary
+from lidarslam.service.codec import ImuChunk, UploadError, decode_depth, parse_depth_binary
 from lidarslam.service.pipelines import SessionPipeline, validate_params
 from lidarslam.service.settings import Settings
 from lidarslam.service.upload_checks import IMU_MAX_LEAD_S, MAX_IMU_SAMPLES
@@ -34,16 +35,8 @@ def sweep_imu(frames: list[DepthFrame], R_camera_imu: np.ndarray) -> ImuSamples:
     return synthetic_imu(frames, R_camera_imu=R_camera_imu, seed=5)
 
 
-def depth_upload(seq: int, frame: DepthFrame, imu: ImuChunk | None) -> DepthUpload:
-    mm = np.round(np.nan_to_num(frame.depth, nan=0.0) * 1000).astype(np.uint16)
-    return DepthUpload(seq, frame.stamp, mm, 0.001, frame.confidence, None, None, imu)
-
-
 def session_params(frames: list[DepthFrame], R: np.ndarray | None) -> dict[str, Any]:
-    K = frames[0].K
-    h, w = frames[0].shape
-    params: dict[str, Any] = {"kind": "depth", "width": w, "height": h,
-                              "intrinsics": {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2]}}
+    params = depth_session_body(frames[0])
     if R is not None:
         params["R_camera_imu"] = R.ravel().tolist()
     return params
@@ -54,13 +47,13 @@ def test_binary_roundtrip_with_imu_and_the_old_layout_without() -> None:
     frames = synthetic_frames(3, shape=(8, 12), rate_hz=10.0)
     imu = sweep_imu(frames, R_TURNED)
     chunk = imu_chunks(imu, [f.stamp for f in frames])[1]
-    body = depth_upload(1, frames[1], chunk).encode()
+    body = depth_upload(1, frames[1], imu=chunk).encode()
     back = decode_depth(body)
     assert back.imu is not None
     for got, want in ((back.imu.stamps, chunk.stamps), (back.imu.accel, chunk.accel), (back.imu.gyro, chunk.gyro)):
         np.testing.assert_array_equal(got, want)
-    np.testing.assert_array_equal(back.depth, depth_upload(1, frames[1], None).depth)
-    plain = depth_upload(1, frames[1], None).encode()
+    np.testing.assert_array_equal(back.depth, depth_upload(1, frames[1]).depth)
+    plain = depth_upload(1, frames[1]).encode()
     assert decode_depth(plain).imu is None
     assert body[: len(plain)][6:8] != plain[6:8]  # flags differ (bit4) ...
     assert len(body) == len(plain) + 4 + 56 * len(chunk.stamps)  # ... and the samples follow the frame
@@ -86,7 +79,7 @@ def test_chunks_partition_the_samples_and_end_with_the_first_after_each_frame() 
 # ---------------------------------------------------------------- validation
 def bad_binary(chunk: ImuChunk, frame: DepthFrame) -> int | str:
     try:
-        parse_depth_binary(depth_upload(0, frame, chunk).encode(), max_seq=2**31, max_pixels=10**6)
+        parse_depth_binary(depth_upload(0, frame, imu=chunk).encode(), max_seq=2**31, max_pixels=10**6)
     except UploadError as err:
         return err.field or ""
     return 0
@@ -106,11 +99,11 @@ def test_bad_samples_are_refused_naming_the_field() -> None:
     spin = ok.gyro.copy()
     spin[0, 2] = 100.0  # rad/s: no phone gyro measures that
     assert bad_binary(ImuChunk(t, ok.accel, spin), frame) == "imu.gyro"
-    body = depth_upload(0, frame, ok).encode()
+    body = depth_upload(0, frame, imu=ok).encode()
     with pytest.raises(UploadError, match="bytes"):
         parse_depth_binary(body[:-8], max_seq=2**31, max_pixels=10**6)  # truncated samples
     many = bytearray(body)
-    head = len(depth_upload(0, frame, None).encode())
+    head = len(depth_upload(0, frame).encode())
     many[head : head + 4] = (MAX_IMU_SAMPLES + 1).to_bytes(4, "little")
     with pytest.raises(UploadError) as err:
         parse_depth_binary(bytes(many), max_seq=2**31, max_pixels=10**6)
@@ -134,7 +127,7 @@ def test_api_refuses_bad_imu_with_a_4xx_naming_the_field_and_stores_nothing(clie
     f = frames[1]
     t = f.stamp - 0.05 + 0.01 * np.arange(6)
     accel, gyro = np.tile([0.0, -9.8, 0.0], (6, 1)), np.zeros((6, 3))
-    late = depth_upload(0, f, ImuChunk(t + 1.0, accel, gyro)).encode()
+    late = depth_upload(0, f, imu=ImuChunk(t + 1.0, accel, gyro)).encode()
     res = client.post(url, content=late, headers={**auth, "Content-Type": "application/x-lidarslam-depth"})
     assert res.status_code == 422 and res.json()["field"] == "imu.stamps" and "after" in res.json()["error"]
     mm = np.round(np.nan_to_num(f.depth) * 1000).astype(np.uint16)
@@ -164,7 +157,7 @@ def test_api_refuses_bad_imu_with_a_4xx_naming_the_field_and_stores_nothing(clie
 # ---------------------------------------------------------------- the pipeline
 def mm_frame(f: DepthFrame) -> DepthFrame:
     """The frame at the millimetre depth a uint16 upload carries (what a Stray or ARKit capture holds anyway)."""
-    depth = depth_upload(f.index, f, None).depth_m()
+    depth = depth_upload(f.index, f).depth_m()
     return DepthFrame(depth, f.K, f.stamp, f.index, f.confidence, f.T_world_camera)
 
 
@@ -176,7 +169,7 @@ def test_pipeline_streamed_with_imu_equals_the_offline_mapper_and_resumes_from_a
         offline.add_frame(f)
     raw = session_params(frames, R_TURNED)
     params = validate_params(raw.pop("kind"), raw, max_beams=10, max_pixels=10**6)  # as the API stores them
-    payloads = [depth_upload(i, f, c).encode()
+    payloads = [depth_upload(i, f, imu=c).encode()
                 for i, (f, c) in enumerate(zip(frames, imu_chunks(imu, [f.stamp for f in frames]), strict=True))]
     pipeline = SessionPipeline("depth", params)
     for i, body in enumerate(payloads[:9]):
@@ -187,7 +180,7 @@ def test_pipeline_streamed_with_imu_equals_the_offline_mapper_and_resumes_from_a
             p.add("lsdp-v1", body, seq=i)
         np.testing.assert_array_equal(p.trajectory().poses, offline.trajectory().poses)
     # an Android-convention phone (+9.81 up at rest) says so: the negated readings give the same trajectory
-    flipped = [depth_upload(i, f, ImuChunk(c.stamps, -c.accel, c.gyro))
+    flipped = [depth_upload(i, f, imu=ImuChunk(c.stamps, -c.accel, c.gyro))
                for i, (f, c) in enumerate(zip(frames, imu_chunks(imu, [f.stamp for f in frames]), strict=True))]
     android = SessionPipeline("depth", {**params, "imu_accel_sign": 1})
     for i, up in enumerate(flipped):
@@ -204,5 +197,5 @@ def test_pipeline_streamed_with_imu_equals_the_offline_mapper_and_resumes_from_a
     plain = SessionPipeline("depth", params)
     for i, f in enumerate(frames):
         blind.add_frame(f)
-        plain.add("lsdp-v1", depth_upload(i, f, None).encode(), seq=i)
+        plain.add("lsdp-v1", depth_upload(i, f).encode(), seq=i)
     np.testing.assert_array_equal(plain.trajectory().poses, blind.trajectory().poses)

@@ -12,7 +12,7 @@ import numpy as np
 from fastapi.testclient import TestClient
 from live_replay import LiveMap, replay
 
-from conftest import lidar_session_body, scan_json
+from conftest import DEPTH_CONTENT_TYPE, depth_session_body, depth_upload, lidar_session_body, scan_json
 from lidarslam.geometry.se3 import transform_points_3d
 from lidarslam.service.app import create_app
 from lidarslam.service.settings import Settings
@@ -106,27 +106,16 @@ def test_2d_live_map_is_the_pipelines_map_with_a_full_refresh_after_a_loop(setti
 
 
 def test_depth_live_map_appends_each_keyframes_world_points(settings: Settings) -> None:
-    from lidarslam.service.codec import DepthUpload
     from lidarslam.sim.depth_camera import synthetic_frames
 
     frames = synthetic_frames(12, shape=(48, 64), rate_hz=10.0)
-    K = frames[0].K
     client = TestClient(create_app(settings))
-    created = client.post(
-        "/api/v1/sessions",
-        json={
-            "kind": "depth",
-            "width": 64,
-            "height": 48,
-            "intrinsics": {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2]},
-        },
-    ).json()
+    created = client.post("/api/v1/sessions", json=depth_session_body(frames[0])).json()
     sid, h = created["id"], {"Authorization": f"Bearer {created['token']}"}
     for i, f in enumerate(frames):
-        mm = np.round(np.nan_to_num(f.depth, nan=0.0) * 1000).astype(np.uint16)
-        body = DepthUpload(i, f.stamp, mm, 0.001, None, None, None).encode()
+        body = depth_upload(i, f, confidence=False).encode()
         res = client.post(f"/api/v1/sessions/{sid}/frames", content=body,
-                          headers={**h, "Content-Type": "application/x-lidarslam-depth"})  # fmt: skip
+                          headers={**h, "Content-Type": DEPTH_CONTENT_TYPE})  # fmt: skip
         assert res.status_code == 200, res.text
     Worker(client.app.state.db, settings).run(until_idle=True)
     core = final_core(client, sid)

@@ -15,7 +15,7 @@ from fastapi.testclient import TestClient
 from live_replay import LiveMap, replay, sse_events
 from pg_cluster import PgCluster, pg_bin
 
-from conftest import lidar_session_body, scan_json, sim_scans
+from conftest import DEPTH_CONTENT_TYPE, depth_session_body, depth_upload, lidar_session_body, scan_json, sim_scans
 from lidarslam.service import worker as worker_module
 from lidarslam.service.api.events import COMPACT_MIN_UPDATES
 from lidarslam.service.app import create_app
@@ -150,24 +150,19 @@ def test_a_late_2d_viewer_gets_one_snapshot_equal_to_an_early_viewers_map(db_set
 
 
 def test_a_viewer_far_behind_gets_one_delta_and_a_late_depth_viewer_one_snapshot(settings: Settings) -> None:
-    from lidarslam.service.codec import DepthUpload
     from lidarslam.sim.depth_camera import synthetic_frames
 
     n = COMPACT_MIN_UPDATES + 8
     frames = synthetic_frames(n, shape=(48, 64), rate_hz=10.0)
-    K = frames[0].K
     client = TestClient(create_app(settings))
-    intrinsics = {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2]}
-    created = client.post("/api/v1/sessions", json={"kind": "depth", "width": 64, "height": 48,
-                                                    "intrinsics": intrinsics}).json()  # fmt: skip
+    created = client.post("/api/v1/sessions", json=depth_session_body(frames[0])).json()
     sid, h = created["id"], {"Authorization": f"Bearer {created['token']}"}
     worker = Worker(client.app.state.db, settings)
     early, behind = Viewer(client, sid, h), Viewer(client, sid, h)
     for i, f in enumerate(frames):
-        mm = np.round(np.nan_to_num(f.depth, nan=0.0) * 1000).astype(np.uint16)
-        body = DepthUpload(i, f.stamp, mm, 0.001, None, None, None).encode()
+        body = depth_upload(i, f, confidence=False).encode()
         res = client.post(f"/api/v1/sessions/{sid}/frames", content=body,
-                          headers={**h, "Content-Type": "application/x-lidarslam-depth"})  # fmt: skip
+                          headers={**h, "Content-Type": DEPTH_CONTENT_TYPE})  # fmt: skip
         assert res.status_code == 200, res.text
         worker.run(until_idle=True)
         early.catch_up()
