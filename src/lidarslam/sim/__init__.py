@@ -5,6 +5,7 @@ Typical use: ``scan = simulate_scan(worlds.office(), sensors.RPLIDAR_A2, worlds.
 """
 
 from lidarslam.sim import sensors, worlds
+from lidarslam.sim.odometry import degrade_odometry
 from lidarslam.sim.sensors import SensorModel
 from lidarslam.sim.simulate import noisy_odometry, simulate_scan, simulate_sequence
 from lidarslam.sim.world import World, box_segments, polygon_segments
@@ -13,6 +14,7 @@ __all__ = [
     "SensorModel",
     "World",
     "box_segments",
+    "degrade_odometry",
     "noisy_odometry",
     "polygon_segments",
     "sensors",
