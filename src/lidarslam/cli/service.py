@@ -16,11 +16,11 @@ from typing import Any
 
 import typer
 
-from lidarslam.cli.app import app
+from lidarslam.cli.app import PLAIN_HELP, app
 from lidarslam.errors import ServiceError
 
 SINGLE_THREADED = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-capture_app = typer.Typer(help="Stream a live sensor to the mapping service.", no_args_is_help=True)
+capture_app = typer.Typer(help="Stream a live sensor to the mapping service.", **PLAIN_HELP)
 app.add_typer(capture_app, name="capture")
 
 
