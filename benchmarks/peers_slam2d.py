@@ -5,7 +5,9 @@ Each ``run_<peer>(scans) -> PeerRun`` returns one pose per scan (T_world_base) a
 - ``yag_slam``: yag-slam 0.3 (OpenKarto's correlative matcher and loop closure, SPA optimisation),
   its own defaults (``GraphSlam(Scan2DMatcherCpp(), Scan2DMatcherCpp(loop=True))``). Like Karto, a scan enters
   the graph only after 0.2 m or 10 deg of odometry; the scans in between get the last graph pose composed
-  with the odometry since it. Poses are read back from the optimised graph at the end.
+  with the odometry since it. A log without odometry (``scan.odom`` None) gives no travel to gate on: every
+  scan enters the graph, each matched from the last graph pose. Poses are read back from the optimised graph
+  at the end; ``closures`` counts the scans whose loop closure it accepted (it does not count rejections).
 - ``kiss_icp``: KISS-ICP as 2D odometry: each scan lifted to two layers z = ±0.1 m and registered by the
   ``KissICP`` pipeline (0.3 m voxels, a fixed 0.3 m correspondence threshold as in ``peers2d.py``, no
   deskewing, one thread); no loop closure.
@@ -32,6 +34,7 @@ class PeerRun:
     poses: list[SE2]
     seconds: float
     note: str = ""
+    closures: int | None = None
 
 
 def _regular_beams(scan: LaserScan) -> tuple[np.ndarray, float, float]:
@@ -50,28 +53,32 @@ def run_yag_slam(scans: list[LaserScan], *, min_travel_m: float = 0.2, min_turn_
     added: list[tuple[int, LocalizedRangeScan]] = []
     last_odom: SE2 | None = None
     owner: list[tuple[int, SE2]] = []  # (index into added, odometry increment since that scan)
+    closures = 0
     for scan in scans:
         odom = scan.odom or SE2()
         step = last_odom.between(odom) if last_odom is not None else None
-        if step is None or step.translation_norm >= min_travel_m or abs(step.theta) >= min_turn_rad:
+        moved = step is None or step.translation_norm >= min_travel_m or abs(step.theta) >= min_turn_rad
+        if scan.odom is None or moved:
             ranges, amin, inc = _regular_beams(scan)
             reach = float(np.nanmax(ranges)) if np.any(np.isfinite(ranges)) else 1.0
             thr = float(min(20.0, reach))
             amax = amin + inc * (ranges.size - 1)
             rng = np.where(np.isfinite(ranges), ranges, thr + 1.0)
             lrs = LocalizedRangeScan(rng.tolist(), amin, amax, inc, 0.0, thr + 1.0, thr, odom.x, odom.y, odom.theta)
-            slam.process_scan(lrs)
+            _, closed = slam.process_scan(lrs)
+            closures += bool(closed)
             added.append((len(owner), lrs))
             last_odom = odom
             owner.append((len(added) - 1, SE2()))
         else:
-            owner.append((len(added) - 1, step))
+            owner.append((len(added) - 1, step or SE2()))
     graph_poses = []
     for _, lrs in added:
         p = lrs.corrected_pose
         graph_poses.append(SE2(float(p.x), float(p.y), float(p.euler[-1])))
     poses = [graph_poses[k] @ inc for k, inc in owner]
-    return PeerRun("yag-slam (OpenKarto)", poses, time.perf_counter() - start, f"{len(added)} scans in its graph")
+    seconds = time.perf_counter() - start
+    return PeerRun("yag-slam (OpenKarto)", poses, seconds, f"{len(added)} scans in its graph", closures)
 
 
 def run_kiss_icp(
