@@ -2,6 +2,9 @@
 
 A thin shell over :func:`lidarslam.depth3d.pipeline.run_capture`: read the capture, map it with a progress
 bar, write the run folder (trajectory.tum, map.ply, mesh.ply with --mesh, metrics.json, config.json).
+
+Ctrl-C writes nothing (``run_capture`` returns its mapper only at the end), prints one line and exits 130;
+the folder is written whole or not at all (:mod:`lidarslam.cli.runfolder`).
 """
 
 from __future__ import annotations
@@ -14,8 +17,13 @@ from typing import Annotated, Any
 import typer
 
 from lidarslam.cli.app import app
+from lidarslam.cli.interrupt import INTERRUPTED, Interrupted
 from lidarslam.cli.jsonout import json_safe
+from lidarslam.cli.progress import progress_bar
+from lidarslam.cli.runfolder import staged_run_folder
 from lidarslam.errors import ConfigError, WriterError
+
+RUN_FILES = ("trajectory.tum", "map.ply", "mesh.ply", "mesh.obj", "mesh.mtl", "config.json", "metrics.json")
 
 
 def load_mapper_config(path: Path | None) -> Any:
@@ -31,7 +39,7 @@ def load_mapper_config(path: Path | None) -> Any:
 
 @app.command("map3d")
 def map3d_command(
-    capture: Annotated[Path, typer.Argument(
+    capture: Annotated[Path, typer.Argument(metavar="CAPTURE",
         help="A depth capture folder (Stray export, ARKit dump, 7-Scenes, TUM RGB-D) or a ROS1 .bag / ROS2 bag.")],
     out: Annotated[Path, typer.Option("--out", help="Output folder (created).")],
     backend: Annotated[str | None, typer.Option(
@@ -47,57 +55,18 @@ def map3d_command(
         "--depth-topic", help="ROS bags: the depth image topic (default: the only 16UC1/32FC1 one).")] = None,
 ) -> None:
     """3D mapping of depth frames: trajectory, point map, mesh and metrics against the capture's own poses."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
-    from lidarslam.depth3d.config import config_to_dict, for_backend
-    from lidarslam.depth3d.pipeline import evaluate_run, run_capture
-    from lidarslam.io.depth_registry import read_capture
-    from lidarslam.io.pointcloud import write_ply
-    from lidarslam.io.tum import write_tum
-
     if mesh_format not in ("ply", "obj"):
         raise ConfigError(f"--mesh-format: ply or obj, got {mesh_format!r}")
     cfg = load_mapper_config(config)
     if backend is not None:
+        from lidarslam.depth3d.config import for_backend
+
         cfg = for_backend(backend, cfg)
-    if depth_topic is not None:
-        from lidarslam.io.rosbag_depth import read_depth_rosbag
-
-        cap = read_depth_rosbag(capture, depth_topic=depth_topic).subsampled(rate)
-    else:
-        cap = read_capture(capture).subsampled(rate)
-    start = time.perf_counter()
-    with Progress(TextColumn("[bold]map3d[/bold]"), BarColumn(), MofNCompleteColumn(),
-                  TextColumn("{task.fields[rate]:>6.1f} frames/s"), TimeRemainingColumn(),
-                  disable=as_json, transient=True) as progress:
-        task = progress.add_task("frames", total=len(cap.frames), rate=0.0)
-
-        def tick(done: int, total: int) -> None:
-            if done % 5 == 0 or done == total:
-                progress.update(task, completed=done, rate=done / max(time.perf_counter() - start, 1e-9))
-
-        result = run_capture(cap, cfg, use_imu=not no_imu, on_frame=tick)
-    metrics = evaluate_run(result, cap)
     try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise WriterError(f"{out}: cannot create output folder: {err.strerror}") from err
-    write_tum(out / "trajectory.tum", result.mapper.trajectory())
-    map_points = result.mapper.map_points()
-    write_ply(out / "map.ply", map_points)
-    metrics["map_points"] = len(map_points)
-    if mesh:
-        import open3d as o3d
-
-        tri = result.mapper.mesh()
-        mesh_path = out / f"mesh.{mesh_format}"
-        written = o3d.io.write_triangle_mesh(str(mesh_path), tri)  # type: ignore[arg-type]
-        if not written:
-            raise WriterError(f"{mesh_path}: Open3D could not write the mesh")
-        metrics["mesh_vertices"] = len(tri.vertices)
-        metrics["mesh_triangles"] = len(tri.triangles)
-    (out / "config.json").write_text(json.dumps(config_to_dict(cfg), indent=2) + "\n")
-    (out / "metrics.json").write_text(json.dumps(json_safe(metrics), indent=2, allow_nan=False) + "\n")
+        metrics = _map_and_write(capture, out, cfg, rate=rate, mesh_format=mesh_format if mesh else None,
+                                 use_imu=not no_imu, depth_topic=depth_topic, show_progress=not as_json)  # fmt: skip
+    except KeyboardInterrupt:
+        raise Interrupted(f"{INTERRUPTED}: nothing written") from None
     if as_json:
         typer.echo(json.dumps(json_safe(metrics), allow_nan=False))
         return
@@ -105,3 +74,53 @@ def map3d_command(
     if "ate_rmse_m" in metrics:
         line += f", ATE {100 * metrics['ate_rmse_m']:.1f} cm, end drift {100 * metrics['end_drift_m']:.1f} cm"
     typer.echo(f"{line} -> {out}")
+
+
+def _map_and_write(capture: Path, out: Path, cfg: Any, *, rate: float | None, mesh_format: str | None,
+                   use_imu: bool, depth_topic: str | None, show_progress: bool) -> dict[str, Any]:  # fmt: skip
+    """Read the capture, map it with a progress bar, write the run folder; the metrics written."""
+    from lidarslam.depth3d.config import config_to_dict
+    from lidarslam.depth3d.pipeline import evaluate_run, run_capture
+    from lidarslam.io.depth_registry import read_capture
+    from lidarslam.io.pointcloud import write_ply
+    from lidarslam.io.tum import write_tum
+
+    with progress_bar("map3d", "frames", enabled=show_progress) as bar:
+        reading = bar.add_task(f"reading {capture.name}", total=None, rate=0.0)
+        if depth_topic is not None:
+            from lidarslam.io.rosbag_depth import read_depth_rosbag
+
+            cap = read_depth_rosbag(capture, depth_topic=depth_topic).subsampled(rate)
+        else:
+            cap = read_capture(capture).subsampled(rate)
+        bar.remove_task(reading)
+        task = bar.add_task(capture.name, total=len(cap.frames), rate=0.0)
+        start = time.perf_counter()
+
+        def tick(done: int, total: int) -> None:
+            if done % 5 == 0 or done == total:
+                bar.update(task, completed=done, rate=done / max(time.perf_counter() - start, 1e-9))
+
+        result = run_capture(cap, cfg, use_imu=use_imu, on_frame=tick)
+        bar.remove_task(task)
+        bar.add_task("writing the run folder", total=None, rate=0.0)
+        metrics = evaluate_run(result, cap)
+        with staged_run_folder(out, outputs=RUN_FILES) as stage:
+            write_tum(stage / "trajectory.tum", result.mapper.trajectory())
+            map_points = result.mapper.map_points()
+            write_ply(stage / "map.ply", map_points)
+            metrics["map_points"] = len(map_points)
+            if mesh_format is not None:
+                import open3d as o3d
+
+                tri = result.mapper.mesh()
+                mesh_path = stage / f"mesh.{mesh_format}"
+                written = o3d.io.write_triangle_mesh(str(mesh_path), tri)  # type: ignore[arg-type]
+                if not written:
+                    raise WriterError(f"{out / mesh_path.name}: Open3D could not write the mesh")
+                metrics["mesh_vertices"] = len(tri.vertices)
+                metrics["mesh_triangles"] = len(tri.triangles)
+            metrics["partial"] = False
+            (stage / "config.json").write_text(json.dumps(config_to_dict(cfg), indent=2) + "\n")
+            (stage / "metrics.json").write_text(json.dumps(json_safe(metrics), indent=2, allow_nan=False) + "\n")
+    return metrics

@@ -2,12 +2,17 @@
 
 A thin shell over :class:`lidarslam.slam2d.Slam2D`: read the log, feed the scans with a progress bar,
 write the run folder (trajectory.tum, map.pgm/.yaml/.png, map.ply, graph.g2o, metrics.json, config.json).
+
+Ctrl-C lets the current scan finish, writes the scans done so far as a run marked ``"partial": true`` in
+metrics.json, prints one line and exits 130; a second Ctrl-C stops at once and writes nothing. The folder
+is written whole or not at all (:mod:`lidarslam.cli.runfolder`).
 """
 
 from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -15,9 +20,15 @@ import numpy as np
 import typer
 
 from lidarslam.cli.app import app
+from lidarslam.cli.interrupt import INTERRUPTED, Interrupted, stop_on_ctrl_c
 from lidarslam.cli.jsonout import json_safe
+from lidarslam.cli.progress import progress_bar
+from lidarslam.cli.runfolder import staged_run_folder
 from lidarslam.errors import ReaderError, SlamError
 from lidarslam.scan2d import LaserScan
+
+RUN_FILES = ("trajectory.tum", "map.pgm", "map.yaml", "map.png", "map.ply", "graph.g2o", "map_trajectory.png",
+             "config.json", "metrics.json")  # fmt: skip
 
 
 def read_log(path: Path) -> list[LaserScan]:
@@ -34,41 +45,47 @@ def read_log(path: Path) -> list[LaserScan]:
 
 @app.command("slam2d")
 def slam2d_command(
-    log: Annotated[Path, typer.Argument(help="A 2D lidar log (CARMEN .clf/.log/.gz, ROS bag, Hokuyo/YDLIDAR .dat).")],
+    log: Annotated[Path, typer.Argument(
+        metavar="LOG", help="A 2D lidar log (CARMEN .clf/.log/.gz, ROS bag, Hokuyo/YDLIDAR .dat).")],
     out: Annotated[Path, typer.Option("--out", help="Output folder (created).")],
     config: Annotated[Path | None, typer.Option("--config", help="JSON or TOML config overriding defaults.")] = None,
     plot: Annotated[bool, typer.Option("--plot", help="Also write map_trajectory.png with the graph.")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print the metrics as JSON.")] = False,
 ) -> None:
     """2D SLAM of a log: trajectory, occupancy map, point map, pose graph and metrics."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
     from lidarslam.slam2d import Slam2D, Slam2DConfig
 
     cfg = Slam2DConfig.load(config) if config is not None else Slam2DConfig()
-    read_start = time.perf_counter()
-    scans = read_log(log)
-    read_s = time.perf_counter() - read_start
-    slam = Slam2D(cfg)
-    start = time.perf_counter()
-    with Progress(
-        TextColumn("[bold]slam2d[/bold]"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("{task.fields[rate]:>7.1f} scans/s"),
-        TimeRemainingColumn(),
-        disable=as_json,
-        transient=True,
-    ) as progress:
-        task = progress.add_task("scans", total=len(scans), rate=0.0)
-        for k, scan in enumerate(scans):
-            slam.add_scan(scan)
-            if k % 10 == 9 or k == len(scans) - 1:
-                rate = (k + 1) / max(time.perf_counter() - start, 1e-9)
-                progress.update(task, completed=k + 1, rate=rate)
-    slam.finish()
-    run_s = time.perf_counter() - start
-    metrics = write_run(slam, out, read_s=read_s, run_s=run_s, plot=plot)
+    try:
+        with progress_bar("slam2d", "scans", enabled=not as_json) as bar:
+            reading = bar.add_task(f"reading {log.name}", total=None, rate=0.0)
+            read_start = time.perf_counter()
+            scans = read_log(log)
+            read_s = time.perf_counter() - read_start
+            bar.remove_task(reading)
+            task = bar.add_task(log.name, total=len(scans), rate=0.0)
+            slam = Slam2D(cfg)
+            start = time.perf_counter()
+
+            def advance(done: int) -> None:
+                if done % 10 == 0 or done == len(scans):
+                    bar.update(task, completed=done, rate=done / max(time.perf_counter() - start, 1e-9))
+
+            done, stopped = feed_scans(slam, scans, advance)
+            if not stopped:
+                slam.finish()
+            run_s = time.perf_counter() - start
+            bar.remove_task(task)
+            if stopped and not slam.keyframe_poses():
+                raise Interrupted(f"{INTERRUPTED} before the first keyframe: nothing written")
+            bar.add_task("writing the run folder", total=None, rate=0.0)
+            metrics = write_run(slam, out, read_s=read_s, run_s=run_s, plot=plot,
+                                scans_total=len(scans) if stopped else None)  # fmt: skip
+    except KeyboardInterrupt:
+        raise Interrupted(f"{INTERRUPTED}: nothing written") from None
+    if stopped:
+        raise Interrupted(f'{INTERRUPTED} after {done} of {len(scans)} scans: the partial run is in {out} '
+                          '(metrics.json: "partial": true)')  # fmt: skip
     if as_json:
         typer.echo(json.dumps(json_safe(metrics), allow_nan=False))
     else:
@@ -81,43 +98,64 @@ def slam2d_command(
             typer.echo(f"warning: {warning}", err=True)
 
 
-def write_run(slam: Any, out: Path, *, read_s: float, run_s: float, plot: bool = False) -> dict[str, Any]:
-    """Write the run folder of a finished :class:`Slam2D`; returns the metrics written to metrics.json."""
+def feed_scans(slam: Any, scans: Sequence[LaserScan], advance: Callable[[int], None]) -> tuple[int, bool]:
+    """Add the scans in order until the last or until Ctrl-C, which lets the scan being added finish so
+    the map stays consistent; (scans added, whether Ctrl-C stopped it)."""
+    with stop_on_ctrl_c() as stop:
+        for k, scan in enumerate(scans):
+            if stop.requested:
+                return k, True
+            slam.add_scan(scan)
+            advance(k + 1)
+        return len(scans), stop.requested
+
+
+def write_run(slam: Any, out: Path, *, read_s: float, run_s: float, plot: bool = False,
+              scans_total: int | None = None) -> dict[str, Any]:  # fmt: skip
+    """Write the run folder of a :class:`Slam2D`; returns the metrics written to metrics.json.
+
+    ``scans_total`` marks a partial run (stopped before the end of a log of that many scans, not finished):
+    metrics.json then says ``"partial": true``. The folder appears whole or not at all.
+    """
     from lidarslam.io.g2o import G2oEdge, write_g2o
     from lidarslam.io.map_server import write_map_server
     from lidarslam.io.pointcloud import write_ply
     from lidarslam.io.tum import write_tum
 
-    out.mkdir(parents=True, exist_ok=True)
-    write_tum(out / "trajectory.tum", slam.trajectory())
-    grid_start = time.perf_counter()
-    grid = slam.occupancy_grid()
-    probs, seen = grid.probabilities(), grid.observed()
-    write_map_server(out / "map.yaml", probs, grid.resolution_m, grid.origin, observed=seen)
-    write_map_server(out / "map_png.yaml", probs, grid.resolution_m, grid.origin, observed=seen, image_format="png")
-    (out / "map_png.png").replace(out / "map.png")
-    (out / "map_png.yaml").unlink()
-    grid_s = time.perf_counter() - grid_start
-    pts = slam.point_map()
-    write_ply(out / "map.ply", np.column_stack((pts, np.zeros(len(pts)))))
-    edges = [G2oEdge(e.i, e.j, e.T_i_j, e.information) for e in slam.graph_edges()]
-    write_g2o(out / "graph.g2o", slam.keyframe_poses(), edges)
-    slam.config.save(out / "config.json")
-    metrics = slam.metrics_dict()
-    duration = metrics["data_duration_s"]
-    metrics.update(
-        {
-            "time_read_s": read_s,
-            "time_slam_s": run_s,
-            "time_grid_s": grid_s,
-            "scans_per_s": metrics["scans_used"] / max(run_s, 1e-9),
-            "real_time_factor": duration / max(run_s, 1e-9),
-            "grid_cells": list(grid.shape),
-        }
-    )
-    if plot:
-        from lidarslam.viz.slam2d_plots import plot_slam2d
+    with staged_run_folder(out, outputs=RUN_FILES) as stage:
+        write_tum(stage / "trajectory.tum", slam.trajectory())
+        grid_start = time.perf_counter()
+        grid = slam.occupancy_grid()
+        probs, seen = grid.probabilities(), grid.observed()
+        write_map_server(stage / "map.yaml", probs, grid.resolution_m, grid.origin, observed=seen)
+        write_map_server(stage / "map_png.yaml", probs, grid.resolution_m, grid.origin, observed=seen,
+                         image_format="png")  # fmt: skip
+        (stage / "map_png.png").replace(stage / "map.png")
+        (stage / "map_png.yaml").unlink()
+        grid_s = time.perf_counter() - grid_start
+        pts = slam.point_map()
+        write_ply(stage / "map.ply", np.column_stack((pts, np.zeros(len(pts)))))
+        edges = [G2oEdge(e.i, e.j, e.T_i_j, e.information) for e in slam.graph_edges()]
+        write_g2o(stage / "graph.g2o", slam.keyframe_poses(), edges)
+        slam.config.save(stage / "config.json")
+        metrics = slam.metrics_dict()
+        duration = metrics["data_duration_s"]
+        metrics.update(
+            {
+                "partial": scans_total is not None,
+                "time_read_s": read_s,
+                "time_slam_s": run_s,
+                "time_grid_s": grid_s,
+                "scans_per_s": metrics["scans_used"] / max(run_s, 1e-9),
+                "real_time_factor": duration / max(run_s, 1e-9),
+                "grid_cells": list(grid.shape),
+            }
+        )
+        if scans_total is not None:
+            metrics["scans_in_log"] = scans_total
+        if plot:
+            from lidarslam.viz.slam2d_plots import plot_slam2d
 
-        plot_slam2d(out / "map_trajectory.png", grid, slam.poses(), slam.keyframe_poses(), slam.graph_edges())
-    (out / "metrics.json").write_text(json.dumps(json_safe(metrics), indent=2, allow_nan=False) + "\n")
+            plot_slam2d(stage / "map_trajectory.png", grid, slam.poses(), slam.keyframe_poses(), slam.graph_edges())
+        (stage / "metrics.json").write_text(json.dumps(json_safe(metrics), indent=2, allow_nan=False) + "\n")
     return metrics
