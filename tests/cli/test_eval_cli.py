@@ -95,11 +95,47 @@ def test_ate_plot_and_unchanged_json(planar: tuple[Path, Path, np.ndarray, list[
     png = tmp_path / "ate.png"
     assert main(["eval", "ate", str(est), str(ref), "--json", "--plot", str(png)]) == 0
     result = json.loads(capsys.readouterr().out)
-    assert set(result) == {"rmse_m", "mean_m", "median_m", "max_m", "pairs", "alignment"}
+    assert set(result) == {"rmse_m", "mean_m", "median_m", "max_m", "pairs", "alignment", "alignment_reason"}
     assert result["pairs"] == 40 and result["alignment"] == "se2"
+    assert result["alignment_reason"] == "both trajectories are planar"
     assert 0.3 < result["max_m"] < 0.4  # the SE(2) fit spreads the outlier's 0.4 m a little
     with Image.open(png) as img:
         assert img.format == "PNG" and img.size == (1080, 1200)
+
+
+def _helix(tmp_path: Path, T_est_ref: np.ndarray) -> tuple[Path, Path]:
+    """A reference climbing a helix (0.3 m of height) and the same path seen from a tilted frame."""
+    k = np.arange(60)
+    poses = np.stack([_T((2.0 * np.cos(0.1 * i), 2.0 * np.sin(0.1 * i), 0.005 * i), (0.0, 0.0, 5.73 * i)) for i in k])
+    ref, est = tmp_path / "helix_ref.tum", tmp_path / "helix_est.tum"
+    write_tum(ref, Trajectory(0.1 * k, poses))
+    write_tum(est, Trajectory(0.1 * k, T_est_ref @ poses))
+    return est, ref
+
+
+def test_ate_aligns_3d_motion_in_se3_unless_told(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    est, ref = _helix(tmp_path, _T((1.0, -2.0, 0.5), (20.0, -10.0, 30.0)))
+    assert main(["eval", "ate", str(est), str(ref), "--json"]) == 0
+    auto = json.loads(capsys.readouterr().out)
+    assert auto["alignment"] == "se3" and auto["rmse_m"] < 1e-5
+    assert auto["alignment_reason"].startswith("the reference moves in 3D (z spans 0.295 m")
+    assert main(["eval", "ate", str(est), str(ref), "--alignment", "se2", "--json"]) == 0
+    forced = json.loads(capsys.readouterr().out)
+    assert forced["alignment"] == "se2" and forced["alignment_reason"] == "--align se2"
+    assert forced["rmse_m"] > 0.05  # a tilted frame cannot be undone in the plane
+    assert main(["eval", "ate", str(est), str(ref)]) == 0
+    assert capsys.readouterr().out.startswith("ATE (se3 alignment: the reference moves in 3D (z spans 0.295 m)) rmse")
+
+
+def test_ate_tilt_alone_is_3d_motion(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Level positions but a rolling body (a handheld sensor at one height) also count as 3D."""
+    k = np.arange(20)
+    poses = np.stack([_T((0.1 * i, 0.0, 0.0), (3.0 * np.sin(i), 0.0, 0.0)) for i in k])
+    path = tmp_path / "roll.tum"
+    write_tum(path, Trajectory(0.1 * k, poses))
+    assert main(["eval", "ate", str(path), str(path), "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["alignment"] == "se3" and result["alignment_reason"] == "the reference moves in 3D (tilts up to 3°)"
 
 
 def test_relations_plot(planar: tuple[Path, Path, np.ndarray, list[SE2]], tmp_path: Path,

@@ -12,10 +12,12 @@ import json
 from pathlib import Path
 from typing import Annotated
 
+import numpy as np
 import typer
 
 from lidarslam.cli.app import eval_app
 from lidarslam.cli.jsonout import json_safe
+from lidarslam.geometry.trajectory import Trajectory
 
 
 @eval_app.command("relations")
@@ -49,24 +51,55 @@ def eval_relations_command(
     )
 
 
+PLANAR_Z_SPAN_M = 1e-3  # a trajectory whose heights span less than this, and
+PLANAR_TILT_DEG = 0.5  # whose z axis tilts less than this from the world's, moves in the plane
+
+
+def out_of_plane(traj: Trajectory) -> str | None:
+    """Why ``traj`` is not planar ("z spans 0.41 m", "tilts up to 12.3°"), or None when it is."""
+    z = traj.poses[:, 2, 3]
+    if np.ptp(z) > PLANAR_Z_SPAN_M:
+        return f"z spans {np.ptp(z):.3g} m"
+    tilt_deg = np.degrees(np.arccos(np.clip(traj.poses[:, 2, 2], -1.0, 1.0)))
+    if tilt_deg.max() > PLANAR_TILT_DEG:
+        return f"tilts up to {tilt_deg.max():.3g}°"
+    return None
+
+
+def choose_alignment(est: Trajectory, ref: Trajectory) -> tuple[str, str]:
+    """(alignment, why): SE(3) when either trajectory moves in 3D, SE(2) when both stay in the plane."""
+    for name, traj in (("reference", ref), ("estimate", est)):
+        reason = out_of_plane(traj)
+        if reason is not None:
+            return "se3", f"the {name} moves in 3D ({reason})"
+    return "se2", "both trajectories are planar"
+
+
 @eval_app.command("ate")
 def eval_ate_command(
-    trajectory: Annotated[Path, typer.Argument(help="Estimated trajectory (TUM).")],
-    reference: Annotated[Path, typer.Argument(help="Reference trajectory (TUM).")],
-    alignment: Annotated[str, typer.Option("--align", help="se2 (planar), se3, sim3 or none.")] = "se2",
+    trajectory: Annotated[Path, typer.Argument(metavar="TRAJECTORY", help="Estimated trajectory (TUM).")],
+    reference: Annotated[Path, typer.Argument(metavar="REFERENCE", help="Reference trajectory (TUM).")],
+    alignment: Annotated[str | None, typer.Option(
+        "--align", "--alignment", help="se2 (planar), se3, sim3 or none. Default: se3 when either trajectory "
+        "moves in 3D (its height varies or it tilts), se2 when both are planar.")] = None,
     max_dt: Annotated[float, typer.Option("--max-dt", help="Stamp matching tolerance, seconds.")] = 0.02,
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
     plot: Annotated[Path | None, typer.Option(
         "--plot", help="Write a figure (PNG): top view coloured by error, error over time.")] = None,
 ) -> None:
-    """Absolute trajectory error after alignment (SE(2) by default, for 2D runs)."""
+    """Absolute trajectory error after aligning the estimate onto the reference (SE(3) for 3D motion, SE(2)
+    for planar; the alignment used is printed)."""
     from lidarslam.errors import EvalError
     from lidarslam.eval.trajectory import ate
     from lidarslam.io.tum import read_tum
 
-    if alignment not in ("se2", "se3", "sim3", "none"):
+    if alignment is not None and alignment not in ("se2", "se3", "sim3", "none"):
         raise EvalError(f"--align must be se2, se3, sim3 or none, got {alignment!r}")
     est, ref = read_tum(trajectory), read_tum(reference)
+    if alignment is None:
+        alignment, reason = choose_alignment(est, ref)
+    else:
+        reason = f"--align {alignment}"
     result = ate(est, ref, alignment=alignment, max_dt_s=max_dt)  # type: ignore[arg-type]
     if plot is not None:
         from lidarslam.viz.eval_plots import plot_ate
@@ -79,12 +112,13 @@ def eval_ate_command(
         "max_m": result.max_m,
         "pairs": result.pairs,
         "alignment": result.alignment,
+        "alignment_reason": reason,
     }
     if as_json:
         typer.echo(json.dumps(json_safe(summary), allow_nan=False))
         return
     typer.echo(
-        f"ATE ({result.alignment}) rmse {result.rmse_m:.4f} m, mean {result.mean_m:.4f} m, "
+        f"ATE ({result.alignment} alignment: {reason}) rmse {result.rmse_m:.4f} m, mean {result.mean_m:.4f} m, "
         f"median {result.median_m:.4f} m, max {result.max_m:.4f} m over {result.pairs} poses"
     )
 
