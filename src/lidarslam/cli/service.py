@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import errno
 import ipaddress
 import json
 import logging
 import os
 import secrets
+import socket
 import sys
 import threading
 import time
@@ -64,12 +66,18 @@ def serve(
         raise ServiceError(
             f"refusing to bind {host}: not a loopback address; pass --allow-remote to expose the service"
         )
+    sock = bind_port(host, port)  # before anything is printed: a busy port is one line, not working-looking URLs
+    port = sock.getsockname()[1]  # the one the system chose for --port 0
     admin = admin_token or os.environ.get("LIDARSLAM_ADMIN_TOKEN") or secrets.token_urlsafe(24)
     settings = Settings.from_env(admin_token=admin)
     settings = Settings.from_env(admin_token=admin, db_url=_absolute_sqlite(db or settings.db_url))
     _configure_logging()
-    application = create_app(settings)
-    base = f"http://{host}:{port}"
+    try:
+        application = create_app(settings)
+    except BaseException:
+        sock.close()
+        raise
+    base = f"http://{host}:{port}" if ":" not in host else f"http://[{host}]:{port}"
     typer.echo(f"lidarslam service on {base}  (database {application.state.db.safe_url()})")
     typer.echo(f"sessions: {base}/#admin={admin}")
     stop = threading.Event()
@@ -91,12 +99,33 @@ def serve(
             supervisor = WorkerSupervisor(cmd, {**os.environ, **SINGLE_THREADED}).start()
     if demo:
         threading.Thread(target=_demo, args=(base, admin, stop), daemon=True, name="demo").start()
+    server = uvicorn.Server(uvicorn.Config(application, host=host, port=port, log_level="warning",
+                                           h11_max_incomplete_event_size=64 * 1024))  # fmt: skip
     try:
-        uvicorn.run(application, host=host, port=port, log_level="warning", h11_max_incomplete_event_size=64 * 1024)
+        server.run(sockets=[sock])
     finally:
         stop.set()
         if supervisor is not None:
             supervisor.stop()
+    if not server.started:
+        raise ServiceError(f"the service on {base} did not start (see the log above)")
+
+
+def bind_port(host: str, port: int) -> socket.socket:
+    """A TCP socket bound to ``host:port`` for uvicorn to serve on; a port in use is a ServiceError naming it."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn: a restart need not wait TIME_WAIT
+    try:
+        sock.bind((host, port))
+    except OSError as err:
+        sock.close()
+        if err.errno == errno.EADDRINUSE:
+            raise ServiceError(f"port {port} on {host} is already in use (another lidarslam serve?); "
+                               "choose another with --port") from err  # fmt: skip
+        raise ServiceError(f"cannot listen on {host}:{port}: {err.strerror}") from err
+    sock.set_inheritable(True)
+    return sock
 
 
 def _demo(base: str, admin: str, stop: threading.Event) -> None:
@@ -222,9 +251,12 @@ def replay(
 ) -> None:
     """Stream a recorded capture to the service like a live sensor; prints the session id."""
     import numpy as np
-    from rich.progress import Progress
 
+    from lidarslam.cli.progress import progress_bar
+    from lidarslam.cli.service_url import ReportUnreachable, check_service_url
     from lidarslam.service.client import ImuChunker, ServiceClient, save_downloads
+
+    check_service_url(url)
 
     kind, all_frames, params, imu = _load_capture(capture)
     picked = range(0, len(all_frames), every)
@@ -241,14 +273,14 @@ def replay(
             params["imu_accel_sign"] = int(imu.accel_sign)
         chunker = ImuChunker(imu)
     imu_sent = 0
-    with ServiceClient(url, retries=retries) as client:
+    with ServiceClient(url, retries=retries, transport=ReportUnreachable(url, retries=retries)) as client:
         sid = client.create_session(kind, **params)
         if not json_out:
             typer.echo(f"session {sid}  token {client.token}")
         start = time.monotonic()
         latencies: list[float] = []
-        with Progress(disable=json_out, transient=False) as progress:
-            task = progress.add_task(f"uploading {count} {kind} frames", total=count)
+        with progress_bar("replay", "frames", enabled=not json_out) as progress:
+            task = progress.add_task(f"uploading {kind} frames", total=count, rate=0.0)
             stamp0 = float(frames[0].stamp)
             for i in range(count):
                 frame = frames[i]
@@ -275,7 +307,7 @@ def replay(
                         imu=chunk,
                     )
                 latencies.append((time.perf_counter() - t0) * 1000.0)
-                progress.advance(task)
+                progress.update(task, completed=i + 1, rate=(i + 1) / max(time.monotonic() - start, 1e-9))
         upload_s = time.monotonic() - start
         summary: dict[str, Any] = {
             "session": sid,
@@ -305,10 +337,13 @@ def capture_rplidar(
     max_scans: int = typer.Option(0, help="Stop after N scans (0 = until interrupted)."),
 ) -> None:
     """Stream a live RPLIDAR (via the rplidar-roboticia package) to the service; prints the session id."""
+    from lidarslam.cli.service_url import ReportUnreachable, check_service_url
+
+    check_service_url(url)
     from lidarslam.service.client import ServiceClient
     from lidarslam.service.rplidar_capture import stream_rplidar
 
-    with ServiceClient(url) as client:
+    with ServiceClient(url, transport=ReportUnreachable(url, retries=8)) as client:
 
         def progress(seq: int, _ack: dict[str, Any]) -> None:
             if seq == 0:
