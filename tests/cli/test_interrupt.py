@@ -4,22 +4,18 @@ pseudo-terminal, so the progress bar is drawn and SIGINT is sent once it shows s
 
 from __future__ import annotations
 
-import fcntl
 import json
 import os
 import re
-import select
 import signal
-import struct
-import subprocess
-import sys
-import termios
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
+from cli_helpers import last_lines, run_on_terminal
 
 from lidarslam.cli.runfolder import staged_run_folder, staging_path
 from lidarslam.cli.slam2d import feed_scans
@@ -28,43 +24,22 @@ from lidarslam.io.stray import write_stray
 from lidarslam.sim import sensors, simulate_sequence, worlds
 from lidarslam.sim.depth_camera import synthetic_frames
 
-ANSI = re.compile(r"\x1b\[[0-9;?]*[A-Za-z]")
+
+def progress_reached(total: int, after: int) -> Callable[[str], bool]:
+    """True once a progress bar shows at least ``after`` of ``total`` done."""
+
+    def reached(shown: str) -> bool:
+        return any(int(m) >= after for m in re.findall(rf"(\d+)/{total}\b", shown))
+
+    return reached
 
 
-def run_and_interrupt(args: list[str], total: int, *, after: int, timeout: float = 180) -> tuple[int, str, str]:
-    """Run the CLI with stderr on a pseudo-terminal (120 columns); send SIGINT once the progress bar shows
-    at least ``after`` of ``total`` done. (exit code, stdout, stderr without escape codes)."""
-    master, slave = os.openpty()
-    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 40, 120, 0, 0))
-    proc = subprocess.Popen([sys.executable, "-m", "lidarslam.cli.main", *args], stdout=subprocess.PIPE,
-                            stderr=slave, stdin=subprocess.DEVNULL, text=True)  # fmt: skip
-    os.close(slave)
-    err, sent, deadline = b"", False, time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        ready, _, _ = select.select([master], [], [], 0.1)
-        if ready:
-            try:
-                chunk = os.read(master, 65536)
-            except OSError:  # EIO: the process closed its end
-                break
-            if not chunk:
-                break
-            err += chunk
-        if not sent:
-            done = [int(m) for m in re.findall(rf"(\d+)/{total}\b", ANSI.sub("", err.decode(errors="replace")))]
-            if done and max(done) >= after:
-                proc.send_signal(signal.SIGINT)
-                sent = True
-    os.close(master)
-    stdout, _ = proc.communicate(timeout=60)
-    assert sent, f"the progress bar never reached {after}/{total}: {ANSI.sub('', err.decode(errors='replace'))}"
-    return proc.returncode, stdout, ANSI.sub("", err.decode(errors="replace"))
-
-
-def last_lines(stderr: str) -> list[str]:
-    """What stays on screen after the transient progress bar: the lines printed after its last redraw."""
-    tail = stderr.replace("\r\n", "\n").split("\r")[-1]
-    return [line for line in tail.split("\n") if line.strip()]
+def run_and_interrupt(args: list[str], total: int, *, after: int) -> tuple[int, str, str]:
+    """Run the CLI with stderr on a terminal; SIGINT once its progress bar shows ``after`` of ``total``.
+    (exit code, stdout, what stderr showed)."""
+    run = run_on_terminal(args, interrupt_when=progress_reached(total, after))
+    assert run.interrupted, f"the progress bar never reached {after}/{total}: {run.tty}"
+    return run.code, run.piped, run.tty
 
 
 @pytest.fixture(scope="module")

@@ -28,6 +28,7 @@ import typer
 
 from lidarslam.cli.app import app, bench_app
 from lidarslam.cli.jsonout import json_safe
+from lidarslam.cli.tables import console, print_table
 from lidarslam.errors import EvalError
 from lidarslam.eval.bench2d import METHODS, MatchBenchConfig, MatchBenchResult, ReferenceKind
 from lidarslam.eval.trapezoid import TrapezoidResult
@@ -74,16 +75,6 @@ def _methods(values: list[str] | None) -> tuple[str, ...]:
     if unknown:
         raise EvalError(f"unknown method(s) {', '.join(unknown)}; choose from {', '.join(METHODS)}")
     return out
-
-
-def _console(*, stderr: bool = False) -> Any:
-    """A rich console that prints text as given (no emoji codes such as ``:office:``, no markup guessing)
-    and, when not on a terminal, wide enough for the tables."""
-    from rich.console import Console
-
-    probe = Console(stderr=stderr)
-    width = None if probe.is_terminal else 160
-    return Console(stderr=stderr, emoji=False, highlight=False, markup=False, width=width)
 
 
 def _fmt(value: float | None, scale: float = 1.0, digits: int = 3) -> str:
@@ -155,7 +146,7 @@ def match_command(
 
 
 def _print_match(out: dict[str, Any]) -> None:
-    c = _console()
+    c = console()
     t, cov = out["T_ref_cur"], out["covariance"]
     c.print(f"{out['method']} scan {out['pair'][1]} -> scan {out['pair'][0]}: "
             f"T_ref_cur = ({t['x']:.4f} m, {t['y']:.4f} m, {t['theta_deg']:.3f}°)")  # fmt: skip
@@ -222,28 +213,23 @@ def _run_with_progress(run: Any, total: int, *, show: bool) -> MatchBenchResult:
         return run(None)
     from rich.progress import Progress
 
-    with Progress(console=_console(stderr=True), transient=True) as bar:
+    with Progress(console=console(stderr=True), transient=True) as bar:
         task = bar.add_task("matching pairs", total=total)
         return run(lambda done: bar.update(task, completed=done))
 
 
 def print_bench_table(result: MatchBenchResult, *, title: str) -> None:
-    """The benchmark as a rich table, one row per method."""
-    from rich.table import Table
-    from rich.text import Text
-
-    table = Table(title=Text(f"{title} (reference: {result.reference})"))
-    for col in ("method", "pairs", "t err med cm", "t err p90 cm", "θ err med °", "success",
-                "feat err mean mm", "feat err max mm", "ms med", "ms p90", "failures"):  # fmt: skip
-        table.add_column(col, justify="left" if col == "method" else "right", no_wrap=col == "method")
-    for r in result.summaries:
-        table.add_row(
-            r.method, str(r.pairs), _fmt(r.median_trans_err_m, 100, 2), _fmt(r.p90_trans_err_m, 100, 2),
-            _fmt(r.median_rot_err_deg, 1, 3), _fmt(r.success_rate, 100, 1) + ("" if r.success_rate is None else " %"),
-            _fmt(r.feature_err_mean_m, 1000, 1), _fmt(r.feature_err_max_m, 1000, 1), _fmt(r.median_ms, 1, 2),
-            _fmt(r.p90_ms, 1, 2), str(r.failures),
-        )  # fmt: skip
-    _console().print(table)
+    """The benchmark as a table, one row per method."""
+    columns = ("method", "pairs", "t err med cm", "t err p90 cm", "θ err med °", "success", "feat err mean mm",
+               "feat err max mm", "ms med", "ms p90", "failures")  # fmt: skip
+    rows = [
+        (r.method, str(r.pairs), _fmt(r.median_trans_err_m, 100, 2), _fmt(r.p90_trans_err_m, 100, 2),
+         _fmt(r.median_rot_err_deg, 1, 3), _fmt(r.success_rate, 100, 1) + ("" if r.success_rate is None else " %"),
+         _fmt(r.feature_err_mean_m, 1000, 1), _fmt(r.feature_err_max_m, 1000, 1), _fmt(r.median_ms, 1, 2),
+         _fmt(r.p90_ms, 1, 2), str(r.failures))
+        for r in result.summaries
+    ]  # fmt: skip
+    print_table(f"{title} (reference: {result.reference})", columns, rows)
 
 
 @bench_app.command("trapezoid")
@@ -283,21 +269,19 @@ def bench_trapezoid_command(
 
 
 def print_trapezoid_table(result: TrapezoidResult, *, seed: int) -> None:
-    from rich.table import Table
-
-    blocks = [("pairwise: nine scans aligned to the first (the issue's protocol)", result.rows)]
+    """One table per protocol, one row per method: the edge-length errors of the merged scans."""
+    blocks = [("pairwise: each of the nine scans aligned to the first, as in the paper", result.rows)]
     if result.refined:
         how = {"pose_graph": "a pose graph over every overlapping pair",
                "virtual_scan": "each scan re-aligned to a virtual scan of the other nine"}  # fmt: skip
         blocks.append((f"refined: the same, then {how.get(result.refined[0].protocol, '?')}", result.refined))
+    columns = ("method", "mean rel err", "worst rel err", "worst edge (m)", "edges measured", "median ms", "total ms")
     for title, rows in blocks:
-        table = Table(title=f"trapezoid platform, seed {seed}, {title}: edge-length error of the merged scans")
-        for col in ("method", "mean rel err", "worst rel err", "worst edge (m)", "edges measured", "median ms",
-                    "total ms"):  # fmt: skip
-            table.add_column(col, justify="left" if col == "method" else "right", no_wrap=col == "method")
-        for r in rows:
-            worst = "-" if r.worst_edge < 0 else f"{result.true_lengths_m[r.worst_edge]:.3f}"
-            table.add_row(r.method, _fmt(r.mean_rel_err, 100, 2) + " %", _fmt(r.max_rel_err, 100, 2) + " %", worst,
-                          str(r.measured_edges), _fmt(r.median_ms, 1, 2), _fmt(r.total_ms, 1, 1))  # fmt: skip
-        _console().print(table)
+        cells = [
+            (r.method, _fmt(r.mean_rel_err, 100, 2) + " %", _fmt(r.max_rel_err, 100, 2) + " %",
+             "-" if r.worst_edge < 0 else f"{result.true_lengths_m[r.worst_edge]:.3f}", str(r.measured_edges),
+             _fmt(r.median_ms, 1, 2), _fmt(r.total_ms, 1, 1))
+            for r in rows
+        ]  # fmt: skip
+        print_table(f"trapezoid platform, seed {seed}, {title}: edge-length error of the merged scans", columns, cells)
     sys.stdout.flush()
