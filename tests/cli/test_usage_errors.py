@@ -63,3 +63,21 @@ def test_help_shows_flags_without_a_type() -> None:
     proc = run_cli("slam2d", "--help")
     assert proc.returncode == 0
     assert "<bool>" not in proc.stdout and "--plot " in proc.stdout
+
+
+COMMANDS = [[], ["match"], ["slam2d"], ["map3d"], ["serve"], ["worker"], ["replay"], ["bench"], ["bench", "match"],
+            ["bench", "trapezoid"], ["eval"], ["eval", "relations"], ["eval", "ate"], ["eval", "rpe"],
+            ["eval", "clouds"], ["capture"], ["capture", "rplidar"]]  # fmt: skip
+JARGON = ("<bool>", "the seed", "seed's", "the issue", "issue's", "+-")
+
+
+@pytest.mark.parametrize("command", COMMANDS, ids=lambda c: " ".join(c) or "lidarslam")
+def test_help_speaks_to_users(command: list[str], capsys: pytest.CaptureFixture[str]) -> None:
+    from lidarslam.cli.main import main
+
+    assert main([*command, "--help"]) == 0
+    text = capsys.readouterr().out
+    assert text.startswith("Usage: lidarslam")
+    assert not [word for word in JARGON if word in text], text
+    if "Commands:" in text:
+        assert "..." not in text.split("Commands:")[1], text  # every command's summary whole

@@ -20,16 +20,18 @@ from lidarslam.cli.jsonout import json_safe
 from lidarslam.geometry.trajectory import Trajectory
 
 
-@eval_app.command("relations")
+@eval_app.command("relations", short_help="Relation error of a trajectory (Kümmerle et al., 2009).")
 def eval_relations_command(
-    trajectory: Annotated[Path, typer.Argument(help="Estimated trajectory (TUM).")],
-    relations: Annotated[Path, typer.Argument(help="Relations file: t1 t2 x y z roll pitch yaw per line.")],
+    trajectory: Annotated[Path, typer.Argument(metavar="TRAJECTORY", help="Estimated trajectory (TUM).")],
+    relations: Annotated[Path, typer.Argument(
+        metavar="RELATIONS", help="Freiburg relations file: t1 t2 x y z roll pitch yaw per line.")],
     max_dt: Annotated[float, typer.Option("--max-dt", help="Stamp matching tolerance, seconds.")] = 0.01,
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
     plot: Annotated[Path | None, typer.Option(
         "--plot", help="Write a figure (PNG): errors over t1 and their histograms.")] = None,
 ) -> None:
-    """The Kümmerle et al. (2009) relation metric of a trajectory."""
+    """Relation error of a trajectory: the error of its relative poses between the stamp pairs of a
+    Freiburg relations file, as Kümmerle et al. (2009) define it."""
     from lidarslam.eval.relations import read_relations, relation_errors
     from lidarslam.io.tum import read_tum
 
@@ -75,7 +77,7 @@ def choose_alignment(est: Trajectory, ref: Trajectory) -> tuple[str, str]:
     return "se2", "both trajectories are planar"
 
 
-@eval_app.command("ate")
+@eval_app.command("ate", short_help="Absolute trajectory error after se3 or se2 alignment.")
 def eval_ate_command(
     trajectory: Annotated[Path, typer.Argument(metavar="TRAJECTORY", help="Estimated trajectory (TUM).")],
     reference: Annotated[Path, typer.Argument(metavar="REFERENCE", help="Reference trajectory (TUM).")],
@@ -123,10 +125,10 @@ def eval_ate_command(
     )
 
 
-@eval_app.command("rpe")
+@eval_app.command("rpe", short_help="Relative pose error, as evo_rpe computes it.")
 def eval_rpe_command(
-    trajectory: Annotated[Path, typer.Argument(help="Estimated trajectory (TUM).")],
-    reference: Annotated[Path, typer.Argument(help="Reference trajectory (TUM).")],
+    trajectory: Annotated[Path, typer.Argument(metavar="TRAJECTORY", help="Estimated trajectory (TUM).")],
+    reference: Annotated[Path, typer.Argument(metavar="REFERENCE", help="Reference trajectory (TUM).")],
     delta: Annotated[float, typer.Option("--delta", help="Pose pair distance, in --unit.")] = 1,
     unit: Annotated[str, typer.Option(
         "--unit", help="frames, s (elapsed time) or m (path travelled by the estimate).")] = "frames",
@@ -137,7 +139,8 @@ def eval_rpe_command(
     plot: Annotated[Path | None, typer.Option(
         "--plot", help="Write a figure (PNG): errors over time and their histograms.")] = None,
 ) -> None:
-    """Relative pose error as evo_rpe computes it: translation (m) and rotation (deg) of pose pairs DELTA apart."""
+    """Relative pose error, as evo_rpe computes it: translation (m) and rotation (deg) of pose pairs --delta
+    apart."""
     from lidarslam.errors import EvalError
     from lidarslam.eval.trajectory import rpe
     from lidarslam.io.tum import read_tum
@@ -164,14 +167,16 @@ def eval_rpe_command(
     )
 
 
-@eval_app.command("clouds")
+@eval_app.command("clouds", short_help="Distances between two aligned point clouds.")
 def eval_clouds_command(
-    source: Annotated[Path, typer.Argument(help="Aligned scan (PLY/PCD), compared against TARGET.")],
-    target: Annotated[Path, typer.Argument(help="Reference scan (PLY/PCD) in the same frame.")],
-    overlap_m: Annotated[float, typer.Option("--overlap", help="Overlap radius, metres.")] = 0.05,
-    as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+    source: Annotated[Path, typer.Argument(metavar="SOURCE", help="Aligned cloud (PLY/PCD), compared against TARGET.")],
+    target: Annotated[Path, typer.Argument(metavar="TARGET", help="Reference cloud (PLY/PCD) in the same frame.")],
+    overlap_m: Annotated[float, typer.Option(
+        "--overlap", help="Points of SOURCE within this distance of TARGET, metres, count as overlapping.")] = 0.05,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
 ) -> None:
-    """The seed's metrics between two aligned clouds: MSE (cm²), mean distance (cm), Hausdorff (m), and overlap."""
+    """Distances between two aligned point clouds: MSE (cm²), mean (cm), Hausdorff (m), and the same over the
+    overlap (the cloud metrics of Kazan, "Indoor SLAM using ICP and an iPhone")."""
     from lidarslam.eval.clouds import cloud_metrics
     from lidarslam.io.pointcloud import read_points
 

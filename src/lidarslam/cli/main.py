@@ -19,7 +19,7 @@ from lidarslam.cli.interrupt import EXIT_INTERRUPTED, INTERRUPTED, Interrupted
 from lidarslam.errors import LidarSlamError
 
 # Each module adds its commands to the app on import.
-COMMAND_MODULES: tuple[str, ...] = ("match2d", "slam2d", "service", "map3d", "evaluate")
+COMMAND_MODULES: tuple[str, ...] = ("match2d", "slam2d", "map3d", "evaluate", "service")  # the order of --help
 
 
 def load_commands() -> None:

@@ -37,19 +37,22 @@ def load_mapper_config(path: Path | None) -> Any:
     return config_from_dict(data.get("mapper", data))
 
 
-@app.command("map3d")
+@app.command("map3d", short_help="3D mapping of depth frames: trajectory, point map, mesh.")
 def map3d_command(
     capture: Annotated[Path, typer.Argument(metavar="CAPTURE",
         help="A depth capture folder (Stray export, ARKit dump, 7-Scenes, TUM RGB-D) or a ROS1 .bag / ROS2 bag.")],
     out: Annotated[Path, typer.Option("--out", help="Output folder (created).")],
     backend: Annotated[str | None, typer.Option(
-        "--backend", help="small-gicp (default), small-gicp-vgicp, open3d-p2p, open3d-p2plane, or seed.")] = None,
-    rate: Annotated[float | None, typer.Option("--rate", help="Use every k-th frame for about this rate, Hz.")] = None,
+        "--backend", help="Registration: small-gicp (default), small-gicp-vgicp, open3d-p2p, open3d-p2plane, or "
+        "seed (point-to-point ICP against the whole map, as in Kazan's iPhone ICP SLAM, for comparison).")] = None,
+    rate: Annotated[float | None, typer.Option(
+        "--rate", help="Use every k-th frame, k chosen for about this many frames per second.")] = None,
     config: Annotated[Path | None, typer.Option("--config", help="JSON or TOML mapper config.")] = None,
     mesh: Annotated[bool, typer.Option("--mesh", help="Also write a TSDF mesh (mesh.ply, or mesh.obj).")] = False,
     mesh_format: Annotated[str, typer.Option(
         "--mesh-format", help="File format of the mesh: ply or obj (Wavefront, for Blender/MeshLab).")] = "ply",
-    no_imu: Annotated[bool, typer.Option("--no-imu", help="Ignore imu.csv (no gyro prior).")] = False,
+    no_imu: Annotated[bool, typer.Option(
+        "--no-imu", help="Ignore the capture's IMU samples (no gyroscope prior on the rotation).")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print the metrics as JSON.")] = False,
     depth_topic: Annotated[str | None, typer.Option(
         "--depth-topic", help="ROS bags: the depth image topic (default: the only 16UC1/32FC1 one).")] = None,

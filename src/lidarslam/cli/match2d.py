@@ -7,7 +7,7 @@ LOG is a file any reader of :mod:`lidarslam.io.registry` understands, or a simul
 
 The reference poses (``--reference auto``): simulated logs have ground truth; a file whose name contains
 ``corrected`` (the radish logs) has SLAM-corrected poses; any other log only odometry, against which no pose
-error is reported (only the seed's feature error and the time); a log without any poses (``none``) starts
+error is reported (only the feature error of Ren, Liu & He 2021 and the time); a log without any poses (``none``) starts
 every pair from the identity plus the offset. ``bench match --relations FILE`` (found
 automatically as ``LOG``'s sibling ``<stem>.relations``, e.g. mit-csail.relations) takes the pairs and their
 reference relative poses from a Freiburg relations file instead of consecutive scans (local relations only,
@@ -36,6 +36,11 @@ from lidarslam.geometry import SE2
 from lidarslam.scan2d.scan import LaserScan
 
 _REFERENCES = ("auto", "ground_truth", "corrected", "relations", "odometry", "none")
+LOG_HELP = "A 2D lidar log file, or a simulated one: sim:office, sim:corridor or sim:trapezoid[:sick|hokuyo|rplidar]."
+REFERENCE_HELP = ("What pose errors are measured against: auto (exact poses for sim: logs, the SLAM-corrected poses "
+                  "of *corrected* logs, else odometry, which is not a ground truth), ground_truth, corrected, {extra}"
+                  "odometry or none.")  # fmt: skip
+METHODS_HELP = "Matchers to run: features, icp, plicp, csm (repeat the option or separate with commas; default: all)."
 
 
 
@@ -83,19 +88,23 @@ def _fmt(value: float | None, scale: float = 1.0, digits: int = 3) -> str:
     return f"{value * scale:.{digits}f}"
 
 
-@app.command("match")
+@app.command("match", short_help="Align two scans of a log and show the transform and its error.")
 def match_command(
-    log: Annotated[str, typer.Argument(help="Log file, or sim:office / sim:corridor / sim:trapezoid[:SENSOR].")],
-    pair: Annotated[tuple[int, int], typer.Option("--pair", help="Reference and current scan indices.")] = (0, 1),
-    method: Annotated[str, typer.Option(help="features, icp, plicp or csm.")] = "features",
-    noise_xy: Annotated[float, typer.Option("--noise-xy", help="Initial-guess offset, +- metres per axis.")] = 0.0,
-    noise_theta: Annotated[float, typer.Option("--noise-theta", help="Initial-guess offset, +- degrees.")] = 0.0,
-    seed: Annotated[int, typer.Option(help="Seed of the offset and of simulated logs.")] = 0,
-    reference: Annotated[str, typer.Option(help="auto, ground_truth, corrected, odometry or none.")] = "auto",
+    log: Annotated[str, typer.Argument(metavar="LOG", help=LOG_HELP)],
+    pair: Annotated[tuple[int, int], typer.Option(
+        "--pair", metavar="I J", help="Indices of the reference scan and of the scan aligned to it.")] = (0, 1),
+    method: Annotated[str, typer.Option(help="Matcher: features, icp, plicp or csm (correlative).")] = "features",
+    noise_xy: Annotated[float, typer.Option(
+        "--noise-xy", help="Random offset added to the initial guess, up to ± this many metres in x and y.")] = 0.0,
+    noise_theta: Annotated[float, typer.Option(
+        "--noise-theta", help="Random offset added to the initial guess's heading, up to ± degrees.")] = 0.0,
+    seed: Annotated[int, typer.Option(help="Random seed of the offsets and of simulated logs.")] = 0,
+    reference: Annotated[str, typer.Option(help=REFERENCE_HELP.format(extra=""))] = "auto",
     plot: Annotated[Path | None, typer.Option(help="Write a figure of the match (PNG).")] = None,
-    json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+    json_out: Annotated[bool, typer.Option("--json", help="Print the result as one JSON object.")] = False,
 ) -> None:
-    """Match scan J of LOG against scan I; the initial guess is the log's relative pose (plus any offset)."""
+    """Align two scans of a log (--pair I J), starting from the log's relative pose between them plus any
+    --noise offset; prints the transform, its covariance and the error against the reference."""
     import numpy as np
 
     from lidarslam.eval.bench2d import perturbed, reference_relative
@@ -164,23 +173,27 @@ def _print_match(out: dict[str, Any]) -> None:
         c.print(f"plot written to {out['plot']}")
 
 
-@bench_app.command("match")
+@bench_app.command("match", short_help="Benchmark the matchers on scan pairs of a log.")
 def bench_match_command(
-    log: Annotated[str, typer.Argument(help="Log file, or sim:office / sim:corridor / sim:trapezoid[:SENSOR].")],
-    pairs: Annotated[int, typer.Option(help="Number of consecutive pairs.")] = 50,
-    methods: Annotated[list[str] | None, typer.Option(help="Methods (repeat or comma-separate).")] = None,
-    noise_xy: Annotated[float, typer.Option("--noise-xy", help="Initial-guess offset, +- metres per axis.")] = 0.1,
-    noise_theta: Annotated[float, typer.Option("--noise-theta", help="Initial-guess offset, +- degrees.")] = 5.0,
-    seed: Annotated[int, typer.Option(help="Seed of the offsets and of simulated logs.")] = 0,
-    start: Annotated[int, typer.Option(help="First reference scan.")] = 0,
-    stride: Annotated[int, typer.Option(help="Scans between reference and current.")] = 1,
-    repeats: Annotated[int, typer.Option(help="Time each match this many times, keep the fastest.")] = 1,
-    reference: Annotated[str, typer.Option(help="auto, ground_truth, corrected, relations, odometry, none.")] = "auto",
-    relations: Annotated[Path | None, typer.Option(help="Freiburg relations file giving the pairs.")] = None,
+    log: Annotated[str, typer.Argument(metavar="LOG", help=LOG_HELP)],
+    pairs: Annotated[int, typer.Option(help="Number of consecutive scan pairs.")] = 50,
+    methods: Annotated[list[str] | None, typer.Option(help=METHODS_HELP)] = None,
+    noise_xy: Annotated[float, typer.Option(
+        "--noise-xy", help="Random offset added to each initial guess, up to ± this many metres in x and y.")] = 0.1,
+    noise_theta: Annotated[float, typer.Option(
+        "--noise-theta", help="Random offset added to each initial guess's heading, up to ± degrees.")] = 5.0,
+    seed: Annotated[int, typer.Option(help="Random seed of the offsets and of simulated logs.")] = 0,
+    start: Annotated[int, typer.Option(help="Index of the first reference scan.")] = 0,
+    stride: Annotated[int, typer.Option(help="Scans from each reference scan to the scan aligned to it.")] = 1,
+    repeats: Annotated[int, typer.Option(help="Time each match this many times and keep the fastest.")] = 1,
+    reference: Annotated[str, typer.Option(help=REFERENCE_HELP.format(
+        extra="relations (the --relations file's), "))] = "auto",
+    relations: Annotated[Path | None, typer.Option(help="A Freiburg relations file giving the pairs and their "
+                       "reference poses (default: LOG's sibling <stem>.relations).")] = None,
     plot: Annotated[Path | None, typer.Option(help="Write box plots of errors and times (PNG).")] = None,
-    json_out: Annotated[bool, typer.Option("--json", help="One JSON object per method per line.")] = False,
+    json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object per method per line.")] = False,
 ) -> None:
-    """Match consecutive pairs of LOG by every method from the same perturbed initial guesses."""
+    """Benchmark the matchers on scan pairs of a log, every method from the same perturbed initial guesses."""
     from lidarslam.eval.bench2d import relation_pairs, run_match_benchmark
     from lidarslam.eval.relations import read_relations
 
@@ -232,22 +245,26 @@ def print_bench_table(result: MatchBenchResult, *, title: str) -> None:
     print_table(f"{title} (reference: {result.reference})", columns, rows)
 
 
-@bench_app.command("trapezoid")
+@bench_app.command("trapezoid", short_help="The trapezoid-platform experiment of Ren, Liu & He (2021).")
 def bench_trapezoid_command(
-    seed: Annotated[int, typer.Option(help="Seed of the viewpoints, the sensor noise and the initial guesses.")] = 0,
-    methods: Annotated[list[str] | None, typer.Option(help="Methods (repeat or comma-separate).")] = None,
+    seed: Annotated[int, typer.Option(
+        help="Random seed of the viewpoints, the sensor noise and the initial guesses.")] = 0,
+    methods: Annotated[list[str] | None, typer.Option(help=METHODS_HELP)] = None,
     refine: Annotated[bool, typer.Option("--refine", help="Also refine each method's nine pairwise alignments "
-                      "with all the scans and report those rows too (a second protocol).")] = False,
+                      "with all ten scans, and print those results too.")] = False,
     refine_by: Annotated[str, typer.Option(help="How --refine refines: 'graph' (a pose graph over every "
                          "overlapping pair) or 'virtual' (each scan re-aligned to a virtual scan of the "
                          "others merged).")] = "graph",
     plot: Annotated[Path | None, typer.Option(help="Write the merged scans per method (PNG).")] = None,
-    json_out: Annotated[bool, typer.Option("--json", help="One JSON object per method per line.")] = False,
+    json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object per method per line.")] = False,
 ) -> None:
-    """The seed's trapezoid experiment: ten RPLIDAR A2 scans of the platform, nine aligned to the first by
-    each method, the platform's edge lengths measured from the merged points ('ground_truth': the scans
-    merged at their exact poses, the floor left by the sensor noise). --refine adds a second protocol
-    (JSON "protocol": "pose_graph" or "virtual_scan"; the issue's is "pairwise")."""
+    """The trapezoid-platform experiment of Ren, Liu & He (2021), simulated.
+
+    Ten RPLIDAR A2 scans of a trapezoidal platform from random viewpoints; each method aligns nine of them to
+    the first; the platform's edge lengths are measured from the merged points and compared with the true
+    ones. The 'ground_truth' row merges the scans at their exact poses: the error the sensor noise alone
+    leaves. --refine adds rows refined with all ten scans (JSON "protocol": "pose_graph" or "virtual_scan";
+    the paper's pairwise alignments are "pairwise")."""
     from lidarslam.eval.multiview import MultiViewConfig
     from lidarslam.eval.pairgraph import PoseGraphConfig
     from lidarslam.eval.trapezoid import TrapezoidConfig, run_trapezoid

@@ -43,7 +43,7 @@ def _is_loopback(host: str) -> bool:
         return False
 
 
-@app.command("serve")
+@app.command("serve", short_help="Run the mapping service: HTTP API, live viewer, a worker.")
 def serve(
     host: str = typer.Option("127.0.0.1", help="Bind address (loopback unless --allow-remote)."),
     port: int = typer.Option(8000, help="TCP port."),
@@ -155,12 +155,14 @@ def _demo(base: str, admin: str, stop: threading.Event) -> None:
             client.upload_scan(sid, i, scan.ranges, scan.stamp, odom=odom)
 
 
-@app.command("worker")
+@app.command("worker", short_help="Map the frames uploaded to the service.")
 def worker(
     db: str = typer.Option(None, "--db", help="Database URL (default sqlite:///lidarslam.db or $LIDARSLAM_DB)."),
-    parent: int = typer.Option(0, help="Exit when this process id is gone (used by serve)."),
-    checkpoint_every: int = typer.Option(10, help="Checkpoint the pipeline every N frames."),
-    lease_s: float = typer.Option(30.0, help="Lease length, seconds: how long a dead worker blocks its session."),
+    parent: int = typer.Option(0, hidden=True, help="Exit when this process id is gone (serve's own worker)."),
+    checkpoint_every: int = typer.Option(
+        10, help="Save each session's mapping state every N frames; a restarted worker resumes from there."),
+    lease_s: float = typer.Option(
+        30.0, help="Seconds a session stays with a worker that stopped answering before another takes it over."),
 ) -> None:
     """Process pending frames of every session (several workers may share one database)."""
     if any(os.environ.get(k) != v for k, v in SINGLE_THREADED.items()):
@@ -234,12 +236,14 @@ def _load_capture(path: Path) -> tuple[str, Sequence[Any], dict[str, Any], Any]:
     return "lidar2d", scans, params, None
 
 
-@app.command("replay")
+@app.command("replay", short_help="Stream a recorded capture to the service like a live sensor.")
 def replay(
-    capture: Path = typer.Argument(..., help="A recorded capture: 2D log (CARMEN, bag, .dat) or depth folder."),
-    url: str = typer.Option("http://127.0.0.1:8000", help="Service URL."),
+    capture: Path = typer.Argument(
+        ..., metavar="CAPTURE", help="A recorded capture: 2D log (CARMEN, bag, .dat) or depth capture folder."),
+    url: str = typer.Option("http://127.0.0.1:8000", help="URL of the mapping service (lidarslam serve)."),
     rate: float = typer.Option(
-        None, help="Frames per second (default: the capture's own pace; 0 = as fast as accepted)."
+        None, help="Frames per second to send. Default: the capture's own pace, as long as it was recorded; "
+        "0: as fast as the service accepts them."
     ),
     wait: bool = typer.Option(False, "--wait", help="Wait until every frame is processed."),
     out: Path = typer.Option(None, help="With --wait: download trajectory.tum and the map into this folder."),
@@ -329,10 +333,10 @@ def replay(
     typer.echo(json.dumps(summary) if json_out else f"session {sid}: {summary}")
 
 
-@capture_app.command("rplidar")
+@capture_app.command("rplidar", short_help="Stream a live RPLIDAR to the service.")
 def capture_rplidar(
     port: str = typer.Option("/dev/ttyUSB0", help="Serial port of the RPLIDAR."),
-    url: str = typer.Option("http://127.0.0.1:8000", help="Service URL."),
+    url: str = typer.Option("http://127.0.0.1:8000", help="URL of the mapping service (lidarslam serve)."),
     baudrate: int = typer.Option(115200, help="Serial baud rate (A1/A2: 115200, A3/S1: 256000)."),
     max_scans: int = typer.Option(0, help="Stop after N scans (0 = until interrupted)."),
 ) -> None:

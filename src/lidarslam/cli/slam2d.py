@@ -43,7 +43,7 @@ def read_log(path: Path) -> list[LaserScan]:
     return scans
 
 
-@app.command("slam2d")
+@app.command("slam2d", short_help="2D SLAM of a log: trajectory, occupancy map, pose graph.")
 def slam2d_command(
     log: Annotated[Path, typer.Argument(
         metavar="LOG", help="A 2D lidar log (CARMEN .clf/.log/.gz, ROS bag, Hokuyo/YDLIDAR .dat).")],
