@@ -29,6 +29,7 @@ import math
 import os
 import sys
 import time
+import traceback
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
@@ -149,14 +150,20 @@ def run_log(name: str, scans: list[LaserScan], conditions: list[str], seed: int,
             rows.append(Row(name, c, "–", len(scans), note="no odometry in log"))
             continue
         given = condition_input(scans, c, seed)
-        row, slam = run_ours(name, c, given)
-        if name == "mit-csail" and c == "a":
+        try:
+            row, slam = run_ours(name, c, given)
+        except Exception as err:  # the pipeline is under development: a crash is a row, and the run goes on
+            traceback.print_exc()
+            rows.append(Row(name, c, OURS, len(scans), note=f"failed: {type(err).__name__}: {err}"[:200]))
+            slam = None
+        else:
+            rows.append(row)
+            _progress(row)
+        if slam is not None and name == "mit-csail" and c == "a":
             from mitcsail_slam2d import closure_check, relations_audit
 
             row.extra["closure_check"] = closure_check(slam)
             row.extra["relations_audit"] = relations_audit(scans, slam)
-        rows.append(row)
-        _progress(row)
         if c == "b" or (c == "a" and reference is None):  # radish odometry (a) is the reference itself
             rows.append(odometry_row(name, c, given))
         if peers:

@@ -79,34 +79,36 @@ def _closures(r: Row) -> str:
     return f"{r.closures_accepted} / {r.closures_rejected if r.closures_rejected is not None else '–'}"
 
 
-def _map(r: Row) -> tuple[str, str]:
+def _map(r: Row) -> str:
+    """The map-consistency cells of the table: walls median (p90) | hits kept | occupied | area."""
     if not r.map:
-        return "", ""
+        return " | | | "
     m = r.map
-    walls = f"{100 * m['wall_thickness_m']:.1f} ({100 * m['wall_thickness_p90_m']:.1f})"
-    return walls, f"{100 * m['occupied_share']:.2f}"
+    return (f"{100 * m['wall_thickness_m']:.1f} ({100 * m['wall_thickness_p90_m']:.1f}) | "
+            f"{_fmt(100 * m['hits_kept_share'], '.0f')} | {100 * m['occupied_share']:.2f} | "
+            f"{m['observed_area_m2']:.0f}")  # fmt: skip
 
 
 def table(rows: list[Row], seed: int) -> list[str]:
     out = [
         "| log | cond. | method | scans | wall s | CPU s | RTF | keyframes | closures acc / rej | ATE vs reference "
-        "m rmse / max | ATE vs ours (a) m rmse / max | relations (mit-csail) | walls cm median (p90) | occupied % "
-        "| note |",
-        "|---|---|---|---:|---:|---:|---:|---:|---|---|---|---|---|---:|---|",
+        "m rmse / max | ATE vs ours (a) m rmse / max | relations (mit-csail) | walls cm median (p90) | hits kept % "
+        "| occupied % | area m² | note |",
+        "|---|---|---|---:|---:|---:|---:|---:|---|---|---|---|---|---:|---:|---:|---|",
     ]
     for r in rows:
-        walls, occ = _map(r)
         timed = r.method not in (ODOM, REF, "–") and not r.note.startswith("failed")
         out.append(
             f"| {r.log} | {_cond(r, seed)} | {r.method} | {r.scans} | {_fmt(r.wall_s, '.2f') if timed else ''} | "
             f"{_fmt(r.cpu_s, '.2f') if timed else ''} | {_fmt(r.rtf, '.0f') if timed else ''} | "
             f"{r.keyframes if r.keyframes is not None else ''} | {_closures(r)} | {_ate(r.ate_ref)} | "
-            f"{_ate(r.ate_ours_a)} | {_relations(r)} | {walls} | {occ} | {r.note.replace('|', '/')} |"
+            f"{_ate(r.ate_ours_a)} | {_relations(r)} | {_map(r)} | {r.note.replace('|', '/')} |"
         )
     t, rr = CARTOGRAPHER["trans"], CARTOGRAPHER["rot"]
     if any(r.log == "mit-csail" for r in rows):
         out.append(f"| mit-csail | a | Cartographer (published, Hess et al. 2016, 6-core Xeon) | 1988 | 35 | | 12 "
-                   f"| | | | | {t[0]} m, {rr[0]}° | | | mean of {t[0]} ± {t[1]} m, {rr[0]} ± {rr[1]}° |")  # fmt: skip
+                   f"| | | | | {t[0]} m, {rr[0]}° | | | | "
+                   f"| mean of {t[0]} ± {t[1]} m, {rr[0]} ± {rr[1]}° |")  # fmt: skip
     return out
 
 
@@ -207,8 +209,10 @@ def plot_gallery(folder: Path, name: str, grids: dict[str, tuple[OccupancyGrid, 
             title = f"reference: yag-slam's map ({src.condition})"
         else:
             title = f"ours ({key})"
-        a = src.ate_ref or src.ate_ours_a
-        title += f", ATE {a['rmse_m']:.2f} m" if a and src.method != REF else ""
+        if src.ate_ref:
+            title += f", ATE {src.ate_ref['rmse_m']:.2f} m"
+        elif src.ate_ours_a:
+            title += f", ATE {src.ate_ours_a['rmse_m']:.2f} m vs ours (a)"
         title += f", walls {100 * src.map['wall_thickness_m']:.1f} cm" if src.map else ""
         panels.append(MapPanel(title, grid, ends))
     file = f"{slug(name)}.png"
@@ -235,10 +239,15 @@ def markdown(rows: list[Row], *, command: str, seed: int, galleries: dict[str, s
         "mit-csail relations: the Kümmerle et al. (2009) metric over `mit-csail.relations` (mean translational and "
         "rotational error). Wall and CPU seconds: the pipeline alone, reading excluded; RTF: the log's duration "
         "over wall time, where its stamps increase (radish csail, intel, orebro and sick-laserazos have none). "
-        "Walls and occupied %: `lidarslam.eval.map_consistency` on a grid (0.05 m) of every n-th scan drawn at "
-        "each method's poses (the same scans for every method of a log, n so that ~150k beams are drawn): the "
-        "median (90th percentile) RMS spread of the hit cells about lines fitted within 0.3 m, which a doubled "
-        "or smeared wall raises, and the occupied share of the observed cells, which every ghost wall raises.",
+        "Map columns: `lidarslam.eval.map_consistency` on a grid (0.05 m) of every n-th scan drawn at each "
+        "method's poses (the same scans for every method of a log, n so that ~150k beams are drawn): walls, the "
+        "median (90th percentile) RMS spread of the hit cells about lines fitted within 0.3 m, which a doubled or "
+        "smeared wall raises; hits kept, the share of the cells hit by beams that the grid still holds occupied, "
+        "which falls where a misplaced scan's rays cross walls; occupied, the occupied share of the observed "
+        "cells, which a surviving ghost wall raises and a torn map lowers; area, the observed floor, which a "
+        "map drawn twice inflates. None is an accuracy: read them against the same log's map at the reference "
+        "poses (row `ref`) or against the other methods. A map broken into rigid pieces keeps straight walls and "
+        "shows in the other three.",
         "",
         f"Command: `{command}`",
         "",
@@ -247,6 +256,8 @@ def markdown(rows: list[Row], *, command: str, seed: int, galleries: dict[str, s
         *goals(rows),
         "",
     ]
+    if any(r.extra.get("closure_check") or r.extra.get("relations_audit") for r in rows):
+        out += ["### mit-csail: the closures and the relations", ""]
     for r in rows:
         check = r.extra.get("closure_check")
         if check:

@@ -49,6 +49,10 @@ def test_a_copy_the_grid_erased_still_shows_in_the_end_points() -> None:
     doubled = map_consistency(grid, ends)
     assert single.wall_thickness_m < 0.03
     assert doubled.wall_thickness_m > 0.07
+    # and the grid keeps far fewer of the cells the beams hit: the second pass's rays cleared the first copy
+    assert single.hits_kept_share > 0.7
+    assert doubled.hits_kept_share < 0.7 * single.hits_kept_share
+    assert math.isnan(map_consistency(grid).hits_kept_share)
 
 
 def test_a_copy_beyond_the_radius_shows_only_in_the_occupied_share() -> None:
@@ -74,6 +78,13 @@ def test_thickness_of_exact_lines_and_two_parallel_lines() -> None:
     pair = np.vstack([np.column_stack((x, np.zeros_like(x))), np.column_stack((x, np.full_like(x, 0.2)))])
     t = wall_thickness(pair, radius_m=0.3, min_neighbours=6, max_neighbours=32)
     assert float(np.median(t)) == pytest.approx(0.1, abs=0.02)  # half the gap when both lines are in reach
+
+
+def test_observed_area_is_the_known_cells_in_square_metres() -> None:
+    grid, ends = corridor_map()
+    m = map_consistency(grid, ends)
+    assert m.observed_area_m2 == pytest.approx(m.known_cells * 0.05**2)
+    assert 10.0 < m.observed_area_m2 < 40.0  # about the 8 m x 2 m strip in front of the wall and its fringe
 
 
 def test_an_empty_grid_is_refused() -> None:

@@ -1,24 +1,31 @@
-"""How consistent a 2D occupancy map is, without a reference: wall thickness and the share of occupied cells.
+"""How consistent a 2D occupancy map is, without a reference: wall thickness, kept hits, occupied share.
 
 A map built from poses that disagree draws each wall once per disagreeing pass: doubled, smeared or fanned
-out. Two figures show it without any ground truth:
+out, and the rays of a misplaced scan cross walls that other scans put there. Three figures show it without
+any ground truth:
 
 - **wall thickness**: for each occupied cell, the RMS distance of the occupied cells within ``radius_m`` to
-  the line fitted through them (the square root of the smaller eigenvalue of their covariance, as in the
-  plane-variance map metrics of Razlaw et al. 2015, "Evaluation of registration methods for sparse 3D laser
-  scans"); the median over the map. A straight, single wall one cell thick measures well under a cell; the
-  same wall doubled 20 cm apart measures about 10 cm.
-- **occupied share**: occupied cells over observed cells. A doubled wall doubles its occupied cells while
-  the free space around it stays about the same, so the share rises with every ghost wall that survives in
-  the grid, also with copies further apart than ``radius_m`` (weakly where the copy's pass also observed
-  new floor). It depends on the building too: compare maps of the same log.
+  the line fitted through them (the square root of the smaller eigenvalue of their covariance, the 2D
+  analogue of the mean plane variance of Razlaw et al. 2015, "Evaluation of registration methods for sparse
+  3D laser scans"); the median over the map. A straight, single wall one cell thick measures well under a
+  cell; the same wall doubled 20 cm apart about 10 cm. Copies further apart than ``radius_m``, and a map
+  broken into rigid pieces whose walls are each straight, do not show in it.
+- **kept hits** (with the end points): the share of the cells hit by beams that the grid still holds
+  occupied. Where scans agree a wall stays a wall; where a misplaced scan's rays cross it, its cells are
+  cleared: a ray-contradiction measure, in the spirit of Chandran-Ramesh & Newman's map-quality tests.
+- **occupied share**: occupied cells over observed cells. A ghost wall that survives in the grid raises
+  it; a map torn apart lowers it (misplaced rays clear walls and observe floor that is not there). It
+  depends on the building too.
+
+All three depend on the building and the sensor: compare maps of the same log, e.g. against the map drawn
+at reference poses.
 
 A ray-cast grid can hide a doubled wall: when a later pass sees the wall from a pose that puts it further
 away, its rays cross the earlier copy and mark it free. The end points of the beams keep every copy, so
 when they are given the thickness is measured on the cells they hit (``min_hits`` or more), not on the
 grid's occupied cells; the occupied share stays the grid's, the map as drawn.
 
-Both are computed with numpy and scipy's k-d tree, in about a second for a building.
+Computed with numpy and scipy's k-d tree, in about a second for a building.
 """
 
 from __future__ import annotations
@@ -51,8 +58,10 @@ class MapConsistency:
     """Reference-free figures of one occupancy map (see the module docstring)."""
 
     known_cells: int
+    observed_area_m2: float
     occupied_cells: int
     occupied_share: float
+    hits_kept_share: float  # NaN without end points
     wall_thickness_m: float
     wall_thickness_p90_m: float
     cells_measured: int
@@ -61,8 +70,10 @@ class MapConsistency:
     def summary(self) -> dict[str, float | int]:
         return {
             "known_cells": self.known_cells,
+            "observed_area_m2": self.observed_area_m2,
             "occupied_cells": self.occupied_cells,
             "occupied_share": self.occupied_share,
+            "hits_kept_share": self.hits_kept_share,
             "wall_thickness_m": self.wall_thickness_m,
             "wall_thickness_p90_m": self.wall_thickness_p90_m,
             "cells_measured": self.cells_measured,
@@ -80,13 +91,14 @@ def map_consistency(
     occupied_log_odds: float = 0.0,
     min_hits: int = 2,
 ) -> MapConsistency:
-    """Wall thickness (metres) and occupied share of ``grid``.
+    """Wall thickness (metres), kept hits and occupied share of ``grid``.
 
     A cell is occupied where its log-odds exceed ``occupied_log_odds`` and known where it is not 0. The
     thickness of an occupied cell uses its ``max_neighbours`` nearest occupied cells within ``radius_m``
     (itself included), and only cells with at least ``min_neighbours`` of them count (isolated returns
     have no wall to measure). ``end_points`` (N, 2) world metres, the beam end points the grid was built
-    from: the thickness is then measured on the grid's cells that ``min_hits`` or more of them fall in.
+    from: the thickness is then measured on the grid's cells that ``min_hits`` or more of them fall in, and
+    ``hits_kept_share`` is the share of those cells the grid holds occupied.
     """
     log_odds = np.asarray(grid.log_odds)
     if log_odds.ndim != 2:
@@ -97,16 +109,22 @@ def map_consistency(
     if known == 0:
         raise EvalError("map_consistency: the grid has no observed cell")
     res = float(grid.resolution_m)
+    kept = float("nan")
     if end_points is not None:
         cells = np.floor((np.asarray(end_points, np.float64) - np.asarray(grid.origin)) / res).astype(np.int64)
         hit, count = np.unique(cells, axis=0, return_counts=True)
         cols, rows = hit[count >= min_hits].T
+        inside = (rows >= 0) & (rows < log_odds.shape[0]) & (cols >= 0) & (cols < log_odds.shape[1])
+        if inside.any():
+            kept = float(np.mean(log_odds[rows[inside], cols[inside]] > occupied_log_odds))
     centres = np.column_stack((cols + 0.5, rows + 0.5)) * res
     thickness = wall_thickness(centres, radius_m=radius_m, min_neighbours=min_neighbours, max_neighbours=max_neighbours)
     return MapConsistency(
         known_cells=known,
+        observed_area_m2=known * res * res,
         occupied_cells=occupied,
         occupied_share=occupied / known,
+        hits_kept_share=kept,
         wall_thickness_m=float(np.median(thickness)) if thickness.size else float("nan"),
         wall_thickness_p90_m=float(np.percentile(thickness, 90)) if thickness.size else float("nan"),
         cells_measured=int(thickness.size),
