@@ -213,7 +213,10 @@ def plot_gallery(folder: Path, name: str, grids: dict[str, tuple[OccupancyGrid, 
             title += f", ATE {src.ate_ref['rmse_m']:.2f} m"
         elif src.ate_ours_a:
             title += f", ATE {src.ate_ours_a['rmse_m']:.2f} m vs ours (a)"
-        title += f", walls {100 * src.map['wall_thickness_m']:.1f} cm" if src.map else ""
+        if src.map:
+            title += f", walls {100 * src.map['wall_thickness_m']:.1f} cm"
+            kept = src.map["hits_kept_share"]
+            title += f", kept {100 * kept:.0f} %" if math.isfinite(kept) else ""
         panels.append(MapPanel(title, grid, ends))
     file = f"{slug(name)}.png"
     plot_map_gallery(folder / file, panels, title=name, width_px=800, columns=2)
