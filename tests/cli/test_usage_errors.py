@@ -36,6 +36,7 @@ USAGE_ERRORS = {
     "eval ate with one file": (["eval", "ate", "a.tum"], "Missing argument"),
     "eval rpe bad delta": (["eval", "rpe", "a.tum", "b.tum", "--delta", "one"], "Invalid value for '--delta'"),
     "serve bad port": (["serve", "--port", "http"], "Invalid value for '--port'"),
+    "serve port out of range": (["serve", "--port", "99999"], "Invalid value for '--port'"),
     "replay without CAPTURE": (["replay"], "Missing argument"),
     "capture rplidar unknown option": (["capture", "rplidar", "--baud", "9600"], "No such option: --baud"),
 }
@@ -56,7 +57,10 @@ def test_usage_errors_print_usage_and_exit_2(case: str) -> None:
 def test_a_known_error_is_one_line_and_exit_1(tmp_path) -> None:  # type: ignore[no-untyped-def]
     proc = run_cli("slam2d", str(tmp_path / "missing.clf"), "--out", str(tmp_path / "out"))
     assert proc.returncode == 1
-    assert proc.stderr.strip().splitlines() == [f"error: {tmp_path / 'missing.clf'}: no such file or folder"]
+    assert proc.stderr == f"error: {tmp_path / 'missing.clf'}: no such file or folder\n"
+    proc = run_cli("map3d", str(tmp_path / "missing"), "--out", str(tmp_path / "out"))
+    assert proc.returncode == 1
+    assert proc.stderr == f"error: {tmp_path / 'missing'}: capture does not exist\n"
 
 
 def test_help_shows_flags_without_a_type() -> None:

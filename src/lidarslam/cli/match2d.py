@@ -224,11 +224,12 @@ def bench_match_command(
 def _run_with_progress(run: Any, total: int, *, show: bool) -> MatchBenchResult:
     if not show or total < 10:
         return run(None)
-    from rich.progress import Progress
+    from lidarslam.cli.progress import progress_bar
 
-    with Progress(console=console(stderr=True), transient=True) as bar:
-        task = bar.add_task("matching pairs", total=total)
-        return run(lambda done: bar.update(task, completed=done))
+    start = time.perf_counter()
+    with progress_bar("bench", "pairs") as bar:
+        task = bar.add_task("matching", total=total, rate=0.0)
+        return run(lambda done: bar.update(task, completed=done, rate=done / max(time.perf_counter() - start, 1e-9)))
 
 
 def print_bench_table(result: MatchBenchResult, *, title: str) -> None:

@@ -25,12 +25,13 @@ def progress_bar(label: str, unit: str, *, enabled: bool = True) -> Any:
             return Text(f"{task.completed:>{len(str(int(task.total)))}.0f}/{task.total:.0f}  {rate:6.1f} {unit}/s",
                         style="progress.download")  # fmt: skip
 
+    console = Console(stderr=True)
     return Progress(
         TextColumn(f"[bold]{label}[/bold] {{task.description}}"),
         BarColumn(),
         CountAndRate(),
         TimeRemainingColumn(),
-        console=Console(stderr=True),
-        disable=not enabled,
+        console=console,
+        disable=not (enabled and console.is_terminal),  # off a terminal rich would still end with an empty line
         transient=True,
     )

@@ -46,7 +46,7 @@ def _is_loopback(host: str) -> bool:
 @app.command("serve", short_help="Run the mapping service: HTTP API, live viewer, a worker.")
 def serve(
     host: str = typer.Option("127.0.0.1", help="Bind address (loopback unless --allow-remote)."),
-    port: int = typer.Option(8000, help="TCP port."),
+    port: int = typer.Option(8000, min=0, max=65535, help="TCP port (0: any free one, printed)."),
     db: str = typer.Option(None, "--db", help="Database URL (default sqlite:///lidarslam.db or $LIDARSLAM_DB)."),
     allow_remote: bool = typer.Option(False, "--allow-remote", help="Allow binding a non-loopback address."),
     no_worker: bool = typer.Option(False, "--no-worker", help="Do not run a worker beside the server."),
