@@ -31,6 +31,7 @@ USAGE_ERRORS = {
     "unknown subcommand": (["eval", "atee"], "No such command 'atee'"),
     "bench match without LOG": (["bench", "match"], "Missing argument"),
     "bench trapezoid bad seed": (["bench", "trapezoid", "--seed", "x"], "Invalid value for '--seed'"),
+    "bench match no pairs": (["bench", "match", "sim:office", "--pairs", "0"], "Invalid value for '--pairs'"),
     "slam2d without --out": (["slam2d", "a.clf"], "Missing option '--out'"),
     "map3d without CAPTURE": (["map3d"], "Missing argument"),
     "eval ate with one file": (["eval", "ate", "a.tum"], "Missing argument"),

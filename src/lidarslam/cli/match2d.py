@@ -176,16 +176,18 @@ def _print_match(out: dict[str, Any]) -> None:
 @bench_app.command("match", short_help="Benchmark the matchers on scan pairs of a log.")
 def bench_match_command(
     log: Annotated[str, typer.Argument(metavar="LOG", help=LOG_HELP)],
-    pairs: Annotated[int, typer.Option(help="Number of consecutive scan pairs.")] = 50,
+    pairs: Annotated[int, typer.Option(min=1, help="Number of consecutive scan pairs.")] = 50,
     methods: Annotated[list[str] | None, typer.Option(help=METHODS_HELP)] = None,
     noise_xy: Annotated[float, typer.Option(
         "--noise-xy", help="Random offset added to each initial guess, up to ± this many metres in x and y.")] = 0.1,
     noise_theta: Annotated[float, typer.Option(
         "--noise-theta", help="Random offset added to each initial guess's heading, up to ± degrees.")] = 5.0,
     seed: Annotated[int, typer.Option(help="Random seed of the offsets and of simulated logs.")] = 0,
-    start: Annotated[int, typer.Option(help="Index of the first reference scan.")] = 0,
-    stride: Annotated[int, typer.Option(help="Scans from each reference scan to the scan aligned to it.")] = 1,
-    repeats: Annotated[int, typer.Option(help="Time each match this many times and keep the fastest.")] = 1,
+    start: Annotated[int, typer.Option(min=0, help="Index of the first reference scan.")] = 0,
+    stride: Annotated[int, typer.Option(
+        min=1, help="Scans from each reference scan to the scan aligned to it.")] = 1,
+    repeats: Annotated[int, typer.Option(
+        min=1, help="Time each match this many times and keep the fastest.")] = 1,
     reference: Annotated[str, typer.Option(help=REFERENCE_HELP.format(
         extra="relations (the --relations file's), "))] = "auto",
     relations: Annotated[Path | None, typer.Option(help="A Freiburg relations file giving the pairs and their "

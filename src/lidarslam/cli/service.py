@@ -160,7 +160,7 @@ def worker(
     db: str = typer.Option(None, "--db", help="Database URL (default sqlite:///lidarslam.db or $LIDARSLAM_DB)."),
     parent: int = typer.Option(0, hidden=True, help="Exit when this process id is gone (serve's own worker)."),
     checkpoint_every: int = typer.Option(
-        10, help="Save each session's mapping state every N frames; a restarted worker resumes from there."),
+        10, min=1, help="Save each session's mapping state every N frames; a restarted worker resumes from there."),
     lease_s: float = typer.Option(
         30.0, help="Seconds a session stays with a worker that stopped answering before another takes it over."),
 ) -> None:
@@ -247,11 +247,11 @@ def replay(
     ),
     wait: bool = typer.Option(False, "--wait", help="Wait until every frame is processed."),
     out: Path = typer.Option(None, help="With --wait: download trajectory.tum and the map into this folder."),
-    limit: int = typer.Option(0, help="Send only the first N frames (0 = all)."),
+    limit: int = typer.Option(0, min=0, help="Send only the first N frames (0 = all)."),
     every: int = typer.Option(1, min=1, help="Send every N-th frame (6: a 60 Hz capture at 10 Hz)."),
     no_imu: bool = typer.Option(False, "--no-imu", help="Depth: send depth only, not the capture's IMU samples."),
     json_out: bool = typer.Option(False, "--json", help="Print a JSON summary."),
-    retries: int = typer.Option(8, help="Retries per request (exponential backoff, honouring Retry-After)."),
+    retries: int = typer.Option(8, min=0, help="Retries per request (exponential backoff, honouring Retry-After)."),
 ) -> None:
     """Stream a recorded capture to the service like a live sensor; prints the session id."""
     import numpy as np
