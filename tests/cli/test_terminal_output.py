@@ -4,6 +4,7 @@ without cutting a number, and that are never cut when piped."""
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -22,7 +23,7 @@ HEADERS = ("pairs", "t err med cm", "t err p90 cm", "θ err med °", "success", 
 
 @pytest.fixture(scope="module")
 def log(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    scans = simulate_sequence(worlds.office(), sensors.SICK_LMS, worlds.office_path(80), np.random.default_rng(2))
+    scans = simulate_sequence(worlds.office(), sensors.SICK_LMS, worlds.office_path(300), np.random.default_rng(2))
     path = tmp_path_factory.mktemp("terminal") / "office.log"
     write_carmen(path, scans)
     return path
@@ -31,7 +32,7 @@ def log(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_slam2d_shows_a_progress_bar_on_a_terminal(log: Path, tmp_path: Path) -> None:
     run = run_on_terminal(["slam2d", str(log), "--out", str(tmp_path / "run")])
     assert run.code == 0, run.tty
-    assert "80/80" in run.tty and "scans/s" in run.tty and "slam2d" in run.tty
+    assert re.search(r"slam2d office\.log .* \d+/300 +\d+\.\d scans/s", run.tty), run.tty  # drawn at 10 Hz
     assert run.piped.strip().endswith(f"-> {tmp_path / 'run'}")  # the result line stays on stdout
 
 
@@ -39,7 +40,7 @@ def test_slam2d_json_draws_no_bar(log: Path, tmp_path: Path) -> None:
     run = run_on_terminal(["slam2d", str(log), "--out", str(tmp_path / "run"), "--json"])
     assert run.code == 0, run.tty
     assert "scans/s" not in run.tty
-    assert json.loads(run.piped)["scans_used"] == 80
+    assert json.loads(run.piped)["scans_used"] == 300
 
 
 def test_bench_table_fits_80_columns_without_cutting_numbers() -> None:
