@@ -35,14 +35,22 @@ class FrontEndConfig:
     min_correspondence_m: float = 0.1
     icp_iterations: int = 30
     icp_tolerance: float = 3e-4
+    # Steps this long or turns this wide start the registration from a correlative search (slam2d/frontend.py).
+    correlative_guess: bool = True
+    correlative_min_step_m: float = 0.3
+    correlative_min_step_rad: float = 0.15
+    restarts: int = 0  # registrations restarted from their optimum with the full gate
     requery_m: float = 0.0  # correspondences searched again after this motion (0: every iteration)
     requery_rad: float = 0.0
     min_inlier_fraction: float = 0.5
     min_points: int = 20
-    odom_sigma_xy_m: float = 0.1
-    odom_sigma_theta_rad: float = 0.05
-    motion_sigma_xy_m: float = 0.2
-    motion_sigma_theta_rad: float = 0.1
+    # Floors of the odometry prior's sigmas (the motion model of the ``odometry`` section gives the rest).
+    odom_sigma_xy_m: float = 0.0
+    odom_sigma_theta_rad: float = 0.0
+    point_sigma_m: float = 0.1  # each point-to-line residual's standard deviation against the prior
+    prior_huber_k: float = 2.0  # the odometry prior under a Huber kernel (Mahalanobis units; 0: plain)
+    motion_sigma_xy_m: float = 0.6  # the constant-velocity prior without odometry
+    motion_sigma_theta_rad: float = 0.3
     use_odometry: bool = True
     odom_max_step_m: float = 0.3
     odom_max_step_rad: float = 0.2
@@ -66,12 +74,39 @@ class FrontEndConfig:
 
 
 @dataclass(frozen=True)
+class OdometryConfig:
+    """The odometry motion model (:mod:`lidarslam.slam2d.motion_model`) and the graph's odometry edges.
+
+    Between consecutive keyframes the logged odometry becomes a pose-graph edge beside the scan match,
+    weighed by the motion model (sigma grows with distance and turn) under a Huber kernel, so where the scans
+    leave a direction free (a corridor) the odometry holds it, and a slipping wheel cannot bend the map.
+    """
+
+    graph_edges: bool = True
+    # The nominal model of good odometry; the front end scales it by what the log's odometry shows
+    # against confident scan matches (motion_model.OdometryCalibration).
+    base_xy_m: float = 0.01
+    xy_per_m: float = 0.02
+    base_theta_rad: float = 0.004
+    theta_per_m: float = 0.015
+    theta_per_rad: float = 0.02
+    huber_k: float = 1.345
+    optimize_every_keyframes: int = 0  # optimise the graph every n keyframes (0: at closures and the end only)
+
+
+@dataclass(frozen=True)
 class KeyframeConfig:
     """A scan becomes a keyframe once the robot travelled or turned enough since the last one."""
 
     distance_m: float = 0.4
     angle_rad: float = 0.2
     max_interval_s: float = 30.0
+    # Floors on the scan match's covariance of the edge between consecutive keyframes (matchers are
+    # overconfident); beside an odometry edge higher ones, so the two are weighed against each other.
+    match_floor_xy_m: float = 0.005
+    match_floor_theta_rad: float = 0.001
+    match_floor_with_odometry_xy_m: float = 0.01
+    match_floor_with_odometry_theta_rad: float = 0.003
 
 
 @dataclass(frozen=True)
@@ -83,11 +118,11 @@ class LoopClosureConfig:
     every_n_keyframes: int = 3
     max_candidates: int = 2
     base_radius_m: float = 1.0
-    radius_per_m: float = 0.05
-    max_radius_m: float = 5.0
+    radius_per_m: float = 0.1
+    max_radius_m: float = 10.0
     base_window_rad: float = 0.2
-    window_rad_per_m: float = 0.01
-    max_window_rad: float = 0.5
+    window_rad_per_m: float = 0.02
+    max_window_rad: float = 0.8
     submap_half_width: int = 6
     query_keyframes: int = 6
     resolution_m: float = 0.1
@@ -99,6 +134,9 @@ class LoopClosureConfig:
     min_inlier_fraction: float = 0.65
     max_rmse_m: float = 0.06
     min_constraint_eigen: float = 0.15
+    # A closure in a corridor (a direction below min_constraint_eigen) is kept across the corridor and in
+    # heading, with this sigma along it (0: rejected).
+    corridor_sigma_m: float = 5.0
     huber_k: float = 1.345
     max_chi2: float = 16.0
     sigma_floor_xy_m: float = 0.02
@@ -115,6 +153,7 @@ class RefineConfig:
     """
 
     enabled: bool = True
+    odometry_edges: bool = True  # the keyframe graph's odometry edges in the solve
     scan_to_scan: bool = True
     scan_voxel_m: float = 0.1  # the scan's points thinned again for its scan-to-scan edge
     normal_window: int = 2
@@ -162,6 +201,7 @@ class Slam2DConfig:
 
     frontend: FrontEndConfig = field(default_factory=FrontEndConfig)
     keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
+    odometry: OdometryConfig = field(default_factory=OdometryConfig)
     loop_closure: LoopClosureConfig = field(default_factory=LoopClosureConfig)
     grid: GridConfig = field(default_factory=GridConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)

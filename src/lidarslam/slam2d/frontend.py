@@ -25,6 +25,7 @@ from lidarslam.scan2d.correlative import CorrelativeConfig, CorrelativeMatcher
 from lidarslam.scan2d.feature_matcher import match_features
 from lidarslam.scan2d.features import FeatureSet, extract_features
 from lidarslam.slam2d.config import FrontEndConfig
+from lidarslam.slam2d.motion_model import MotionModel, OdometryCalibration
 from lidarslam.slam2d.localmap import PointMap, PosePrior, prior_information, register_points
 
 FloatArray = NDArray[np.float64]
@@ -63,6 +64,8 @@ class FrontEnd:
     last_match_covariance: FloatArray = field(default_factory=lambda: np.diag([1e-4, 1e-4, 1e-6]))
     local_features: FeatureSet | None = None
     feature_guesses: int = 0
+    motion_model: MotionModel | None = None
+    calibration: OdometryCalibration = field(default_factory=OdometryCalibration)
     _grid: CorrelativeMatcher | None = field(default=None, repr=False)
 
     def __getstate__(self) -> dict[str, object]:
@@ -129,14 +132,30 @@ class FrontEnd:
         predicted, odom_status, odom_turn = self._predict(stamp, odom)
         prior = None
         if odom_status == "used":
-            info = prior_information(predicted, cfg.odom_sigma_xy_m, cfg.odom_sigma_theta_rad)
-            prior = PosePrior(predicted, info)
+            sxy, sth = self._odometry_sigmas(self.last_pose.between(predicted))
+            prior = PosePrior(predicted, prior_information(predicted, sxy, sth))
         elif odom_status == "absent" and self.last_stamp is not None and stamp > self.last_stamp:
             # No odometry: the constant-velocity guess, loosely, holds directions the map leaves free.
             info = prior_information(predicted, cfg.motion_sigma_xy_m, cfg.motion_sigma_theta_rad)
             prior = PosePrior(predicted, info)
         start = self._feature_guess(points, predicted) if cfg.feature_initial else predicted
         match = self._register(points, start, prior)
+        step = self.last_pose.between(predicted)
+        if cfg.correlative_guess and (
+            step.translation_norm >= cfg.correlative_min_step_m or abs(step.theta) >= cfg.correlative_min_step_rad
+        ):
+            # A long step: ICP started from the prediction stops in the local minimum nearest to it (it
+            # inherits the odometry's error); started from the correlative search's best pose over the motion
+            # model's window it need not. The better fit of the two is kept.
+            guess = self._correlative_guess(points, predicted, step)
+            if guess is not None:
+                second = self._register(points, guess, prior)
+                if second.score > match.score:
+                    match = second
+        for _ in range(cfg.restarts):
+            # Restarted from its own optimum with the full gate: a registration that stopped short of the
+            # optimum (the gate shrank around the guess) moves on; one that converged stays.
+            match = self._register(points, match.T_ref_cur, prior)
         method = "map"
         if odom_status == "jump":
             # Implausible odometry: also try the constant-velocity guess and half the odometry's step.
@@ -158,10 +177,51 @@ class FrontEnd:
             if odom_status == "used" and match.score < cfg.odometry_fallback_score:
                 # Nothing fits: the plausible odometry is the better estimate.
                 pose, method = predicted, "odometry"
-                covariance = np.diag([cfg.odom_sigma_xy_m**2, cfg.odom_sigma_xy_m**2, cfg.odom_sigma_theta_rad**2])
+                sxy, sth = self._odometry_sigmas(self.last_pose.between(predicted))
+                covariance = np.diag([sxy**2, sxy**2, sth**2])
+        if (
+            self.motion_model is not None and odom_status == "used" and method == "map"
+            and match.score >= cfg.min_inlier_fraction and not match.degenerate
+        ):
+            # A confident match tells how far this log's odometry can be trusted: the scan's own pose, without
+            # the prior's pull (judged against the fused pose, a tight prior would confirm itself).
+            scan_only = match.details.get("T_scan_only", pose)
+            assert isinstance(scan_only, SE2)
+            self.calibration.observe(
+                self.motion_model, self.last_pose.between(predicted), self.last_pose.between(scan_only)
+            )
         self.last_match_covariance = covariance
         self._advance(pose, stamp, odom)
         return TrackResult(pose, covariance, match.score, method, odom_status, match)
+
+    def _odometry_sigmas(self, step: SE2) -> tuple[float, float]:
+        """The odometry prior's (sigma_xy_m, sigma_theta_rad): the calibrated motion model's, at least the floor."""
+        sxy, sth = self.calibration.sigmas(self.motion_model, step) if self.motion_model is not None else (0.0, 0.0)
+        return max(sxy, self.config.odom_sigma_xy_m), max(sth, self.config.odom_sigma_theta_rad)
+
+    def _correlative_guess(self, points: FloatArray, predicted: SE2, step: SE2) -> SE2 | None:
+        """The correlative search's best pose within 3 sigma of the motion model around ``predicted``."""
+        cfg = self.config
+        sxy, sth = self._odometry_sigmas(step)
+        found = self._correlative().match(
+            points, predicted, window_xy_m=min(3.0 * sxy, cfg.fallback_window_m),
+            window_theta_rad=min(3.0 * sth, cfg.fallback_window_rad),
+        )
+        return found.T_ref_cur if found.score >= 0.2 else None
+
+    def _correlative(self) -> CorrelativeMatcher:
+        assert self.local_map is not None
+        cfg = self.config
+        if self._grid is None:
+            # The project's correlative matcher (Olson's multi-level branch and bound) on the local map.
+            csm = CorrelativeConfig(
+                resolution_m=cfg.fallback_resolution_m,
+                sigma_m=cfg.fallback_resolution_m,
+                max_angular_step_rad=math.radians(1.0),
+                refine_iterations=0,
+            )
+            self._grid = CorrelativeMatcher(self.local_map.points, csm, ordered=False)
+        return self._grid
 
     def _feature_guess(self, points: FloatArray, predicted: SE2) -> SE2:
         """The feature matcher's pose of ``points`` against the local map's features, else the prediction."""
@@ -196,24 +256,16 @@ class FrontEnd:
             tolerance=cfg.icp_tolerance,
             requery_m=cfg.requery_m,
             requery_rad=cfg.requery_rad,
+            point_sigma_m=cfg.point_sigma_m,
+            prior_huber_k=cfg.prior_huber_k,
         )
 
     def _fallback(
         self, points: FloatArray, predicted: SE2, window_rad: float, prior: PosePrior | None
     ) -> MatchResult | None:
         """Correlative search around the prediction, then point-to-line refinement (with the same prior)."""
-        assert self.local_map is not None
         cfg = self.config
-        if self._grid is None:
-            # The project's correlative matcher (Olson's multi-level branch and bound) on the local map.
-            csm = CorrelativeConfig(
-                resolution_m=cfg.fallback_resolution_m,
-                sigma_m=cfg.fallback_resolution_m,
-                max_angular_step_rad=math.radians(1.0),
-                refine_iterations=0,
-            )
-            self._grid = CorrelativeMatcher(self.local_map.points, csm, ordered=False)
-        found = self._grid.match(
+        found = self._correlative().match(
             points, predicted, window_xy_m=cfg.fallback_window_m, window_theta_rad=min(window_rad, math.pi)
         )
         if found.score < 0.2:

@@ -210,6 +210,7 @@ def register_points(
     point_sigma_m: float = 0.03,
     requery_m: float = 0.0,
     requery_rad: float = 0.0,
+    prior_huber_k: float = 0.0,
 ) -> MatchResult:
     """Align ``points`` (N, 2, current frame) to ``local_map`` (reference frame) by point-to-line Gauss-Newton.
 
@@ -218,7 +219,8 @@ def register_points(
     fraction of points within ``min_correspondence_m`` of a map line, ``degenerate`` when one direction
     is barely constrained. ``details`` holds ``min_eigen`` (normalised translational constraint).
     Each point-to-line residual counts with standard deviation ``point_sigma_m`` against the prior.
-    Correspondences are searched again only after the pose moved ``requery_m`` / ``requery_rad`` (or the
+    With ``prior_huber_k`` > 0 the prior counts under a Huber kernel on its Mahalanobis distance: a
+    prediction the scan clearly refutes (a slipping wheel) loses its pull. Correspondences are searched again only after the pose moved ``requery_m`` / ``requery_rad`` (or the
     gate shrank) since the last search.
     """
     point_info = 1.0 / point_sigma_m**2
@@ -232,6 +234,7 @@ def register_points(
     weights = np.zeros(0)
     regulariser = np.eye(3) * 1e-9
     prior_mean = prior.mean.as_vector() if prior is not None else None
+    w_prior = 1.0
     nx_all, ny_all, nq_all = local_map.normal_columns()
     moved = np.empty_like(points)
     H_sum = np.zeros((3, 3))
@@ -265,8 +268,12 @@ def register_points(
         if prior is not None and prior_mean is not None:
             e = x - prior_mean
             e[2] = (e[2] + math.pi) % (2 * math.pi) - math.pi
-            H += prior.information
-            g += prior.information @ e
+            w_prior = 1.0
+            if prior_huber_k > 0.0:
+                d = math.sqrt(max(float(e @ prior.information @ e), 0.0))
+                w_prior = 1.0 if d <= prior_huber_k else prior_huber_k / d
+            H += w_prior * prior.information
+            g += w_prior * (prior.information @ e)
         dx = -_solve3(H, g)
         x += dx
         residuals, weights = r, w
@@ -278,12 +285,19 @@ def register_points(
             spread = math.sqrt(float(w @ (r * r)) / max(float(w.sum()), 1e-9))
             threshold = min(max(4.0 * spread, min_correspondence_m), threshold)
     T = SE2.from_vector(x)
+    free = x
+    if prior is not None and prior_mean is not None:
+        # Where the scan alone would have gone: one Gauss-Newton step from the fused optimum without the
+        # prior's pull (its gradient there is the scan's, with the sign turned).
+        e = x - prior_mean
+        e[2] = (e[2] + math.pi) % (2 * math.pi) - math.pi
+        free = x + _solve3(H_icp * point_info, w_prior * (prior.information @ e))
     dof = max(float(weights.sum()) - 3.0, 1.0)
     sigma2 = max(float(weights @ (residuals * residuals)) / dof, 1e-6)
     cov = np.asarray(sigma2 * np.linalg.inv(H_icp), dtype=np.float64)
     inliers = int(np.count_nonzero(np.abs(residuals) < min_correspondence_m))
     score = inliers / n if n else 0.0
-    eig = np.linalg.eigvalsh(H_icp[:2, :2] / max(n, 1))
+    eig, vec = np.linalg.eigh(H_icp[:2, :2] / max(n, 1))
     return MatchResult(
         T_ref_cur=T,
         covariance=cov,
@@ -293,7 +307,8 @@ def register_points(
         degenerate=bool(eig[0] < 0.05),
         score=float(score),
         residuals=residuals,
-        details={"min_eigen": float(eig[0]), "inliers": inliers, "points": n, "sigma_m": math.sqrt(sigma2)},
+        details={"min_eigen": float(eig[0]), "inliers": inliers, "points": n, "sigma_m": math.sqrt(sigma2),
+                 "weak_direction": (float(vec[0, 0]), float(vec[1, 0])), "T_scan_only": SE2.from_vector(free)},
     )
 
 

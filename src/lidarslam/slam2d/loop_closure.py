@@ -147,18 +147,45 @@ class LoopCloser:
         min_eigen = float(match.details.get("min_eigen", 0.0))  # type: ignore[arg-type]
         reason = ""
         shift = match.T_ref_cur.between(found.T_map_query)
+        covariance = match.covariance
+        degenerate = min_eigen < cfg.min_constraint_eigen
         if inliers < cfg.min_inlier_fraction:
             reason = "few inliers after refinement"
         elif sigma > cfg.max_rmse_m:
             reason = "residual too high after refinement"
-        elif min_eigen < cfg.min_constraint_eigen:
+        elif degenerate and cfg.corridor_sigma_m <= 0.0:
             reason = "degenerate: a direction is unconstrained"
-        elif shift.translation_norm > 4.0 * cfg.resolution_m or abs(shift.theta) > 0.05:
+        elif abs(shift.theta) > 0.05 or _across(shift, match.details, degenerate) > 4.0 * cfg.resolution_m:
             reason = "refinement left the search peak"
         if reason:
             return LoopCandidateResult(
                 candidate, current, False, reason, score=found.score, inlier_fraction=inliers
             )
+        if degenerate:
+            # A corridor: the closure holds across it and in heading; along it, it says nothing.
+            covariance = free_weak_direction(covariance, match.details, cfg.corridor_sigma_m)
         return LoopCandidateResult(
-            candidate, current, True, "accepted", match.T_ref_cur, match.covariance, found.score, inliers
+            candidate, current, True, "accepted (corridor)" if degenerate else "accepted",
+            match.T_ref_cur, covariance, found.score, inliers,
         )
+
+
+def _across(shift: SE2, details: dict[str, object], degenerate: bool) -> float:
+    """How far ``shift`` moved, not counting its part along a corridor's free direction."""
+    t = np.array([shift.x, shift.y])
+    if degenerate:
+        d = np.asarray(details.get("weak_direction", (1.0, 0.0)), dtype=np.float64)
+        t = t - (t @ d) * d
+    return float(np.hypot(t[0], t[1]))
+
+
+def free_weak_direction(covariance: FloatArray, details: dict[str, object], sigma_m: float) -> FloatArray:
+    """``covariance`` (3, 3) with ``sigma_m`` added along the registration's least constrained translation.
+
+    ``details["weak_direction"]``: the unit (x, y) vector of the smallest eigenvalue of the translational
+    Hessian, in the reference frame.
+    """
+    d = np.asarray(details.get("weak_direction", (1.0, 0.0)), dtype=np.float64)
+    out = np.array(covariance, dtype=np.float64)
+    out[:2, :2] += sigma_m**2 * np.outer(d, d)
+    return out

@@ -31,6 +31,7 @@ from lidarslam.slam2d.frontend import FrontEnd, extract_scan_features
 from lidarslam.slam2d.graph import Edge, PoseGraph, information_from_covariance
 from lidarslam.slam2d.grid import OccupancyGrid, build_occupancy_grid
 from lidarslam.slam2d.localmap import PointMap, estimate_normals, voxel_downsample
+from lidarslam.slam2d.motion_model import MotionModel
 from lidarslam.slam2d.loop_closure import LoopCandidateResult, LoopCloser
 from lidarslam.slam2d.refine import ScanChain, cross_pass_edges, refine_scans
 
@@ -48,6 +49,8 @@ class Keyframe:
     full_points: FloatArray
     laser_origin: FloatArray
     features: FeatureSet | None = None  # lines and corners (own frame), kept when frontend.feature_initial
+    odom: SE2 | None = None  # the logged odometry pose of the keyframe's scan
+    odometry_jumps: int = 0  # the front end's count of implausible odometry steps when the keyframe was made
 
 
 @dataclass
@@ -64,6 +67,8 @@ class Slam2DMetrics:
     fallbacks: int = 0
     odometry_jumps: int = 0
     poor_matches: int = 0
+    odometry_edges: int = 0
+    optimized_at: int = -1  # the keyframe count at the last optimisation
     time_total_s: float = 0.0
     time_loop_closure_s: float = 0.0
     time_optimize_s: float = 0.0
@@ -80,7 +85,9 @@ class Slam2D:
 
     def __init__(self, config: Slam2DConfig | None = None) -> None:
         self.config = config or Slam2DConfig()
-        self.frontend = FrontEnd(self.config.frontend)
+        o = self.config.odometry
+        self.motion_model = MotionModel(o.base_xy_m, o.xy_per_m, o.base_theta_rad, o.theta_per_m, o.theta_per_rad)
+        self.frontend = FrontEnd(self.config.frontend, motion_model=self.motion_model)
         self.graph = PoseGraph()
         self.closer = LoopCloser(self.config.loop_closure)
         self.interlace = InterlaceCalibration(self.config.frontend)
@@ -183,6 +190,8 @@ class Slam2D:
                 f"{self.config.frontend.min_points} valid returns within "
                 f"[{self.config.frontend.min_range_m}, {self.config.frontend.max_range_m}] m to start the map"
             )
+        if self._has_odometry_edges and self.metrics.optimized_at != len(self.keyframes) - 1:
+            self._optimize_with([])  # the odometry edges since the last optimisation
         if self.config.refine.enabled and len(self.scan_stamps) > 1:
             self._refine()
 
@@ -194,8 +203,9 @@ class Slam2D:
         if rcfg.cross_pass:
             clouds = [(kf.points, kf.normals) for kf in self.keyframes]
             cross = cross_pass_edges(self.graph.poses, clouds, rcfg)
+        keyframe_edges = [e for e in self.graph.edges if rcfg.odometry_edges or e.kind != "odometry"]
         result = refine_scans(
-            self.poses(), self.keyframe_scan, self.graph.edges, [*self.chain.edges.values(), *self.tracked_edges], cross
+            self.poses(), self.keyframe_scan, keyframe_edges, [*self.chain.edges.values(), *self.tracked_edges], cross
         )
         self.graph.poses = [result.poses[i] for i in self.keyframe_scan]
         self.scan_T_kf = [
@@ -257,7 +267,8 @@ class Slam2D:
         # Thin first (beam order is kept) so the normals' neighbourhoods span similar lengths at any density.
         thin = points[voxel_downsample(points, fcfg.map_voxel_m)]
         normals, ok = estimate_normals(thin, fcfg.normal_window)
-        kf = Keyframe(index, scan.stamp, thin[ok], normals[ok], points, scan.T_base_laser.translation)
+        kf = Keyframe(index, scan.stamp, thin[ok], normals[ok], points, scan.T_base_laser.translation,
+                      odom=scan.odom if fcfg.use_odometry else None, odometry_jumps=self.frontend.odometry_jumps)
         if fcfg.feature_initial:
             kf.features = extract_scan_features(points)
         if self.keyframes:
@@ -267,13 +278,42 @@ class Slam2D:
         self.keyframes.append(kf)
         k = self.graph.add_node(pose)
         if k > 0:
-            info = information_from_covariance(cov, 0.005, 0.001)
+            kcfg = self.config.keyframes
+            odometry = self._odometry_edge(k)
+            floors = (kcfg.match_floor_xy_m, kcfg.match_floor_theta_rad)
+            if odometry is not None:
+                floors = (kcfg.match_floor_with_odometry_xy_m, kcfg.match_floor_with_odometry_theta_rad)
+            info = information_from_covariance(cov, *floors)
             self.graph.add_edge(Edge(k - 1, k, self.graph.poses[k - 1].between(pose), info))
+            if odometry is not None:
+                self.graph.add_edge(odometry)
+                self.metrics.odometry_edges += 1
         self.metrics.keyframes = len(self.keyframes)
         lcfg = self.config.loop_closure
-        if lcfg.enabled and k % lcfg.every_n_keyframes == 0:
+        closing = lcfg.enabled and k % lcfg.every_n_keyframes == 0
+        if closing:
             self._close_loops(k)
+        every = self.config.odometry.optimize_every_keyframes
+        if every > 0 and k % every == 0 and self._has_odometry_edges and self.metrics.optimized_at != k:
+            self._optimize_with([])
         self._rebuild_local_map()
+
+    @property
+    def _has_odometry_edges(self) -> bool:
+        return self.metrics.odometry_edges > 0
+
+    def _odometry_edge(self, k: int) -> Edge | None:
+        """The logged odometry between keyframes k-1 and k as an edge, weighed by the calibrated motion model."""
+        ocfg = self.config.odometry
+        prev, cur = self.keyframes[k - 1], self.keyframes[k]
+        if not ocfg.graph_edges or prev.odom is None or cur.odom is None:
+            return None
+        if cur.odometry_jumps != prev.odometry_jumps:
+            return None  # an implausible odometry step lies between them
+        step = prev.odom.between(cur.odom)
+        sxy, sth = self.frontend.calibration.sigmas(self.motion_model, step)
+        info = np.diag([1.0 / sxy**2, 1.0 / sxy**2, 1.0 / sth**2])
+        return Edge(k - 1, k, step, info, "odometry", ocfg.huber_k)
 
     def _close_loops(self, current: int) -> None:
         start = time.perf_counter()
@@ -296,7 +336,12 @@ class Slam2D:
     def _optimize_with(self, new_edges: list[Edge]) -> None:
         """Add closures, optimise, and drop any closure the optimised graph disagrees with."""
         start = time.perf_counter()
+        if new_edges and self._has_odometry_edges and self.metrics.optimized_at != len(self.keyframes) - 1:
+            # Odometry edges hold the chain against the matches: the tension a closure adds is measured
+            # from the graph optimised without it.
+            self.graph.optimize()
         before = list(self.graph.poses)
+        tension = {id(e): self.graph.chi2(e) for e in self.graph.edges if e.kind == "sequential"}
         lcfg = self.config.loop_closure
         pending = list(new_edges)
         while pending:
@@ -304,7 +349,10 @@ class Slam2D:
                 self.graph.add_edge(e)
             self.graph.optimize()
             worst = max(pending, key=self.graph.chi2)
-            seq_worst = max((self.graph.chi2(e) for e in self.graph.edges if e.kind == "sequential"), default=0.0)
+            seq_worst = max(
+                (self.graph.chi2(e) - tension.get(id(e), 0.0) for e in self.graph.edges if e.kind == "sequential"),
+                default=0.0,
+            )
             if self.graph.chi2(worst) <= lcfg.max_chi2 and seq_worst <= 4.0 * lcfg.max_chi2:
                 break
             for e in pending:
@@ -316,6 +364,11 @@ class Slam2D:
             self.metrics.closure_reasons["inconsistent with the graph"] = (
                 self.metrics.closure_reasons.get("inconsistent with the graph", 0) + 1
             )
+        if not new_edges:
+            self.graph.optimize()  # the odometry edges alone
+            self.graph_version += 1
+            self.frontend.reanchor(self.graph.poses[-1])
+        self.metrics.optimized_at = len(self.keyframes) - 1
         if pending:
             self.metrics.closures_accepted += len(pending)
             self.closer.distance_since_closure_m = 0.0

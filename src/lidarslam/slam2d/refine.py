@@ -17,6 +17,7 @@ Gauss-Newton Hessian scaled by its residual variance, with floors (matchers are 
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -142,9 +143,13 @@ def refine_scans(
     A scan with no scan-to-scan edge stays tied to its predecessor by the tracked step, loosely.
     """
     graph = PoseGraph(poses=list(scan_poses))
+    # Two consecutive keyframe scans are already joined by the keyframe graph's edge (a scan-to-map match,
+    # and the odometry): their scan-to-scan edge would count the same step twice, less precisely.
+    kf_pairs = {j for i, j in itertools.pairwise(keyframe_scans) if j == i + 1}
+    scan_edges = [e for e in scan_edges if not (e.kind == "scan" and e.j in kf_pairs)]
     for e in scan_edges:
         graph.add_edge(e)
-    linked = {e.j for e in scan_edges if e.kind == "scan"}
+    linked = {e.j for e in scan_edges if e.kind == "scan"} | kf_pairs
     # A scan without its scan-to-scan edge keeps its tracked pose relative to its predecessor, loosely.
     loose = np.linalg.inv(np.diag([0.05**2, 0.05**2, 0.02**2]))
     for i in range(1, len(scan_poses)):
