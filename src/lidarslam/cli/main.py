@@ -18,8 +18,8 @@ from lidarslam.cli.app import app
 from lidarslam.cli.interrupt import EXIT_INTERRUPTED, INTERRUPTED, Interrupted
 from lidarslam.errors import LidarSlamError
 
-# Each module adds its commands to the app on import.
-COMMAND_MODULES: tuple[str, ...] = ("match2d", "slam2d", "map3d", "evaluate", "service")  # the order of --help
+# Each module adds its commands to the app on import, in the order of --help.
+COMMAND_MODULES: tuple[str, ...] = ("match2d", "slam2d", "map3d", "evaluate", "service", "replay")
 
 
 def load_commands() -> None:

@@ -1,17 +1,16 @@
-"""``lidarslam serve``, ``lidarslam worker``, ``lidarslam replay``, ``lidarslam capture rplidar``."""
+"""``lidarslam serve``, ``lidarslam worker``, ``lidarslam capture rplidar`` (``replay`` lives in
+:mod:`lidarslam.cli.replay`)."""
 
 from __future__ import annotations
 
 import errno
 import ipaddress
-import json
 import logging
 import os
 import secrets
 import socket
 import sys
 import threading
-import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -234,103 +233,6 @@ def _load_capture(path: Path) -> tuple[str, Sequence[Any], dict[str, Any], Any]:
     if (T.x, T.y, T.theta) != (0.0, 0.0, 0.0):
         params["T_base_laser"] = [T.x, T.y, T.theta]
     return "lidar2d", scans, params, None
-
-
-@app.command("replay", short_help="Stream a recorded capture to the service like a live sensor.")
-def replay(
-    capture: Path = typer.Argument(
-        ..., metavar="CAPTURE", help="A recorded capture: 2D log (CARMEN, bag, .dat) or depth capture folder."),
-    url: str = typer.Option("http://127.0.0.1:8000", help="URL of the mapping service (lidarslam serve)."),
-    rate: float = typer.Option(
-        None, help="Frames per second to send. Default: the capture's own pace, as long as it was recorded; "
-        "0: as fast as the service accepts them."
-    ),
-    wait: bool = typer.Option(False, "--wait", help="Wait until every frame is processed."),
-    out: Path = typer.Option(None, help="With --wait: download trajectory.tum and the map into this folder."),
-    limit: int = typer.Option(0, min=0, help="Send only the first N frames (0 = all)."),
-    every: int = typer.Option(1, min=1, help="Send every N-th frame (6: a 60 Hz capture at 10 Hz)."),
-    no_imu: bool = typer.Option(False, "--no-imu", help="Depth: send depth only, not the capture's IMU samples."),
-    json_out: bool = typer.Option(False, "--json", help="Print a JSON summary."),
-    retries: int = typer.Option(8, min=0, help="Retries per request (exponential backoff, honouring Retry-After)."),
-) -> None:
-    """Stream a recorded capture to the service like a live sensor; prints the session id."""
-    import numpy as np
-
-    from lidarslam.cli.progress import progress_bar
-    from lidarslam.cli.service_url import ReportUnreachable, check_service_url
-    from lidarslam.service.client import ImuChunker, ServiceClient, save_downloads
-
-    check_service_url(url)
-
-    kind, all_frames, params, imu = _load_capture(capture)
-    picked = range(0, len(all_frames), every)
-    frames = [all_frames[i] for i in picked] if every > 1 and kind == "lidar2d" else all_frames
-    if every > 1 and kind == "depth":  # lazy: frames are read from disk as they are sent
-        from lidarslam.depth3d.frame import LazyFrames
-
-        frames = LazyFrames(len(picked), lambda i: all_frames[picked[i]])
-    count = min(len(frames), limit) if limit > 0 else len(frames)
-    chunker = None
-    if kind == "depth" and imu is not None and not no_imu:  # each frame carries the samples since the last
-        params["R_camera_imu"] = np.asarray(imu.R_camera_imu, dtype=np.float64).ravel().tolist()
-        if imu.accel_sign is not None:  # the reader knows its device's convention (CoreMotion -1, REP 145 +1)
-            params["imu_accel_sign"] = int(imu.accel_sign)
-        chunker = ImuChunker(imu)
-    imu_sent = 0
-    with ServiceClient(url, retries=retries, transport=ReportUnreachable(url, retries=retries)) as client:
-        sid = client.create_session(kind, **params)
-        if not json_out:
-            typer.echo(f"session {sid}  token {client.token}")
-        start = time.monotonic()
-        latencies: list[float] = []
-        with progress_bar("replay", "frames", enabled=not json_out) as progress:
-            task = progress.add_task(f"uploading {kind} frames", total=count, rate=0.0)
-            stamp0 = float(frames[0].stamp)
-            for i in range(count):
-                frame = frames[i]
-                due = start + (frame.stamp - stamp0 if rate is None else (i / rate if rate > 0 else 0.0))
-                delay = due - time.monotonic()
-                if delay > 0:
-                    time.sleep(delay)
-                t0 = time.perf_counter()
-                if kind == "lidar2d":
-                    odom = tuple(frame.odom.as_vector()) if frame.odom is not None else None
-                    angles = None if "angles" in params else frame.angles
-                    client.upload_scan(sid, i, frame.ranges, frame.stamp, angles=angles, odom=odom)
-                else:
-                    K = frame.K
-                    chunk = chunker.next(float(frame.stamp)) if chunker is not None else None
-                    imu_sent += len(chunk.stamps) if chunk is not None else 0
-                    client.upload_depth(
-                        sid,
-                        i,
-                        frame.depth,
-                        frame.stamp,
-                        intrinsics=(K[0, 0], K[1, 1], K[0, 2], K[1, 2]),
-                        confidence=frame.confidence,
-                        imu=chunk,
-                    )
-                latencies.append((time.perf_counter() - t0) * 1000.0)
-                progress.update(task, completed=i + 1, rate=(i + 1) / max(time.monotonic() - start, 1e-9))
-        upload_s = time.monotonic() - start
-        summary: dict[str, Any] = {
-            "session": sid,
-            "token": client.token,
-            "frames": count,
-            "imu_samples": imu_sent,
-            "upload_s": round(upload_s, 3),
-            "frames_per_s": round(count / max(upload_s, 1e-9), 1),
-            "p95_upload_ms": round(float(np.percentile(latencies, 95)), 2),
-            "retries": client.retry_count,
-        }
-        if wait:
-            status = client.wait_processed(sid, count)
-            summary.update(
-                processed=status["frames_processed"], errors=status["errors"], wall_s=round(time.monotonic() - start, 3)
-            )
-            if out is not None:
-                summary["files"] = [str(p) for p in save_downloads(client, sid, kind, out)]
-    typer.echo(json.dumps(summary) if json_out else f"session {sid}: {summary}")
 
 
 @capture_app.command("rplidar", short_help="Stream a live RPLIDAR to the service.")
