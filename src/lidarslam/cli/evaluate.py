@@ -167,23 +167,51 @@ def eval_rpe_command(
     )
 
 
-@eval_app.command("clouds", short_help="Distances between two aligned point clouds.")
+@eval_app.command("clouds", short_help="Distances between two aligned point clouds, and each map's crispness.")
 def eval_clouds_command(
     source: Annotated[Path, typer.Argument(metavar="SOURCE", help="Aligned cloud (PLY/PCD), compared against TARGET.")],
-    target: Annotated[Path, typer.Argument(metavar="TARGET", help="Reference cloud (PLY/PCD) in the same frame.")],
+    target: Annotated[Path | None, typer.Argument(
+        metavar="[TARGET]", help="Reference cloud (PLY/PCD) in the same frame, e.g. map3d's map_reference.ply "
+        "(the same frames at the reference's poses). Without it only SOURCE's crispness is printed.")] = None,
     overlap_m: Annotated[float, typer.Option(
         "--overlap", help="Points of SOURCE within this distance of TARGET, metres, count as overlapping.")] = 0.05,
+    radius_m: Annotated[float, typer.Option(
+        "--radius", help="Crispness: neighbourhood radius of the local plane fits, metres.")] = 0.1,
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
 ) -> None:
     """Distances between two aligned point clouds: MSE (cm²), mean (cm), Hausdorff (m), and the same over the
-    overlap (the cloud metrics of Kazan, "Indoor SLAM using ICP and an iPhone")."""
+    overlap (the cloud metrics of Kazan, "Indoor SLAM using ICP and an iPhone"); and the reference-free
+    crispness of each (:mod:`lidarslam.eval.crispness`: spread of the points about locally fitted planes, cm;
+    a doubled or smeared wall raises it)."""
+    from lidarslam.errors import EvalError
     from lidarslam.eval.clouds import cloud_metrics
+    from lidarslam.eval.crispness import map_crispness
     from lidarslam.io.pointcloud import read_points
 
-    m = cloud_metrics(read_points(source).points, read_points(target).points, overlap_radius_m=overlap_m)
-    if as_json:
-        typer.echo(json.dumps(json_safe(m.as_dict()), allow_nan=False))
+    src = read_points(source).points
+    if target is None:  # the crispness is all there is to say: a cloud without surfaces is an error
+        crisp = map_crispness(src, radius_m=radius_m)
+        if as_json:
+            typer.echo(json.dumps(json_safe({"crispness": crisp.as_dict()}), allow_nan=False))
+        else:
+            typer.echo(f"crispness of {source.name}: {crisp.summary()}")
         return
-    typer.echo(f"MSE {m.mse_cm2:.2f} cm², mean {m.mean_cm:.2f} cm, Hausdorff {m.hausdorff_m:.3f} m; "
-               f"overlap {100 * m.overlap_fraction:.1f}%: MSE {m.overlap_mse_cm2:.2f} cm², "
-               f"mean {m.overlap_mean_cm:.2f} cm, RMSE {m.overlap_rmse_cm:.2f} cm")
+    dst = read_points(target).points
+    m = cloud_metrics(src, dst, overlap_radius_m=overlap_m)
+    result: dict[str, object] = dict(m.as_dict())
+    lines = [f"MSE {m.mse_cm2:.2f} cm², mean {m.mean_cm:.2f} cm, Hausdorff {m.hausdorff_m:.3f} m; "
+             f"overlap {100 * m.overlap_fraction:.1f}%: MSE {m.overlap_mse_cm2:.2f} cm², "
+             f"mean {m.overlap_mean_cm:.2f} cm, RMSE {m.overlap_rmse_cm:.2f} cm"]
+    for key, path, pts in (("crispness", source, src), ("crispness_target", target, dst)):
+        try:  # beside the distances, a cloud without surfaces only goes unmeasured
+            crisp = map_crispness(pts, radius_m=radius_m)
+        except EvalError as err:
+            result[key] = None
+            lines.append(f"crispness of {path.name}: not measured ({err})")
+            continue
+        result[key] = crisp.as_dict()
+        lines.append(f"crispness of {path.name}: {crisp.summary()}")
+    if as_json:
+        typer.echo(json.dumps(json_safe(result), allow_nan=False))
+        return
+    typer.echo("\n".join(lines))
