@@ -116,9 +116,9 @@ def bench_capture(label: str, capture: Capture, methods: list[str]) -> list[dict
         cfg = MapperConfig() if method in ("ours", "ours-no-imu") else for_backend(method.removeprefix("ours-"))
         result: RunResult = run_capture(capture, cfg, use_imu=not no_imu)
         traj = result.mapper.trajectory()
-        clouds = consecutive_metrics(result, traj.poses) if len(traj) == result.frames else None
-        if ref_clouds is None and len(capture.reference) == result.frames:
-            ref_clouds = consecutive_metrics(result, capture.reference.poses)
+        clouds = consecutive_metrics(result, traj)
+        if ref_clouds is None and capture.reference is not None:
+            ref_clouds = consecutive_metrics(result, capture.reference)
             rows.append({"method": "reference poses (ARKit / ground truth)", "clouds": ref_clouds})
         st = result.mapper.stats()
         row = score(method, capture, traj, result.processing_s, result.cpu_s, st.lost_frames, clouds)

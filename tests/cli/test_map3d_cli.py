@@ -45,6 +45,9 @@ def test_map3d_writes_the_run_folder(capture: Path, tmp_path: Path, backend: str
     assert (tmp_path / "run" / "mesh.ply").exists() == (backend is None)
     if backend is None:
         assert metrics["ate_rmse_m"] < 0.02
+        # the map's crispness beside the same keyframes' map at the reference's poses, and that map's file
+        assert metrics["crispness"]["spread_p50_cm"] < 2 * metrics["crispness_reference"]["spread_p50_cm"] + 0.5
+        assert (tmp_path / "run" / "map_reference.ply").exists()
 
 
 def test_map3d_rate_and_config_file(capture: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -72,6 +75,25 @@ def test_eval_clouds(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None
     assert main(["eval", "clouds", str(tmp_path / "b.ply"), str(tmp_path / "a.ply"), "--json"]) == 0
     m = json.loads(capsys.readouterr().out)
     assert m["hausdorff_m"] <= 0.0101 and m["overlap_fraction"] == 1.0
+    assert m["crispness"] is None  # random points in a cube: no surface to measure, the distances still are
+
+
+def test_eval_clouds_crispness_of_one_map_and_of_two(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    rng = np.random.default_rng(0)
+    wall = np.column_stack([rng.uniform(0, 2, (8000, 2)), rng.normal(0, 0.002, 8000)])
+    doubled = wall.copy()
+    doubled[::2, 2] += 0.06
+    write_ply(tmp_path / "wall.ply", wall)
+    write_ply(tmp_path / "doubled.ply", doubled)
+    assert main(["eval", "clouds", str(tmp_path / "wall.ply"), "--json"]) == 0
+    single = json.loads(capsys.readouterr().out)["crispness"]
+    assert single["spread_p50_cm"] < 0.5
+    assert main(["eval", "clouds", str(tmp_path / "doubled.ply"), str(tmp_path / "wall.ply")]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[1].startswith("crispness of doubled.ply: spread p50 ") and out[2].startswith("crispness of wall.ply")
+    assert main(["eval", "clouds", str(tmp_path / "doubled.ply"), str(tmp_path / "wall.ply"), "--json"]) == 0
+    both = json.loads(capsys.readouterr().out)
+    assert both["crispness"]["spread_p50_cm"] > 2.0 > both["crispness_target"]["spread_p50_cm"]
 
 
 def test_map3d_mesh_as_obj(capture: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -1,7 +1,9 @@
 """``lidarslam map3d CAPTURE --out DIR`` (``eval clouds`` lives in :mod:`lidarslam.cli.evaluate`).
 
 A thin shell over :func:`lidarslam.depth3d.pipeline.run_capture`: read the capture, map it with a progress
-bar, write the run folder (trajectory.tum, map.ply, mesh.ply with --mesh, metrics.json, config.json).
+bar, write the run folder (trajectory.tum, map.ply, mesh.ply with --mesh, metrics.json, config.json, and
+with reference poses map_reference.ply: the same keyframes at them, for ``lidarslam eval clouds``' crispness).
+A frame that cannot be read is skipped with a warning naming it (``--on-bad-frame fail`` ends the run instead).
 
 Ctrl-C writes nothing (``run_capture`` returns its mapper only at the end), prints one line and exits 130;
 the folder is written whole or not at all (:mod:`lidarslam.cli.runfolder`).
@@ -23,7 +25,8 @@ from lidarslam.cli.progress import progress_bar
 from lidarslam.cli.runfolder import staged_run_folder
 from lidarslam.errors import ConfigError, WriterError
 
-RUN_FILES = ("trajectory.tum", "map.ply", "mesh.ply", "mesh.obj", "mesh.mtl", "config.json", "metrics.json")
+RUN_FILES = ("trajectory.tum", "map.ply", "map_reference.ply", "mesh.ply", "mesh.obj", "mesh.mtl", "config.json",
+             "metrics.json")
 
 
 def load_mapper_config(path: Path | None) -> Any:
@@ -56,10 +59,15 @@ def map3d_command(
     as_json: Annotated[bool, typer.Option("--json", help="Print the metrics as JSON.")] = False,
     depth_topic: Annotated[str | None, typer.Option(
         "--depth-topic", help="ROS bags: the depth image topic (default: the only 16UC1/32FC1 one).")] = None,
+    on_bad_frame: Annotated[str, typer.Option(
+        "--on-bad-frame", help="A frame that cannot be read (corrupt, truncated, wrong size): skip (warn, count it "
+        "in metrics.json, go on) or fail (end the run with its error).")] = "skip",
 ) -> None:
     """3D mapping of depth frames: trajectory, point map, mesh and metrics against the capture's own poses."""
     if mesh_format not in ("ply", "obj"):
         raise ConfigError(f"--mesh-format: ply or obj, got {mesh_format!r}")
+    if on_bad_frame not in ("skip", "fail"):
+        raise ConfigError(f"--on-bad-frame: skip or fail, got {on_bad_frame!r}")
     cfg = load_mapper_config(config)
     if backend is not None:
         from lidarslam.depth3d.config import for_backend
@@ -67,23 +75,28 @@ def map3d_command(
         cfg = for_backend(backend, cfg)
     try:
         metrics = _map_and_write(capture, out, cfg, rate=rate, mesh_format=mesh_format if mesh else None,
-                                 use_imu=not no_imu, depth_topic=depth_topic, show_progress=not as_json)  # fmt: skip
+                                 use_imu=not no_imu, depth_topic=depth_topic, show_progress=not as_json,
+                                 on_bad_frame=on_bad_frame)  # fmt: skip
     except KeyboardInterrupt:
         raise Interrupted(f"{INTERRUPTED}: nothing written") from None
     if as_json:
         typer.echo(json.dumps(json_safe(metrics), allow_nan=False))
         return
     line = f"{metrics['frames']} frames, {metrics['frames_per_s']:.1f} frames/s, {metrics['lost_frames']} lost"
+    if metrics.get("bad_frames"):
+        line += f", {metrics['bad_frames']} bad frames skipped"
     if "ate_rmse_m" in metrics:
         line += f", ATE {100 * metrics['ate_rmse_m']:.1f} cm, end drift {100 * metrics['end_drift_m']:.1f} cm"
     typer.echo(f"{line} -> {out}")
 
 
 def _map_and_write(capture: Path, out: Path, cfg: Any, *, rate: float | None, mesh_format: str | None,
-                   use_imu: bool, depth_topic: str | None, show_progress: bool) -> dict[str, Any]:  # fmt: skip
+                   use_imu: bool, depth_topic: str | None, show_progress: bool,
+                   on_bad_frame: Any = "skip") -> dict[str, Any]:  # fmt: skip
     """Read the capture, map it with a progress bar, write the run folder; the metrics written."""
     from lidarslam.depth3d.config import config_to_dict
-    from lidarslam.depth3d.pipeline import evaluate_run, run_capture
+    from lidarslam.depth3d.pipeline import evaluate_run, reference_maps, run_capture
+    from lidarslam.geometry.trajectory import Trajectory
     from lidarslam.io.depth_registry import read_capture
     from lidarslam.io.pointcloud import write_ply
     from lidarslam.io.tum import write_tum
@@ -104,15 +117,21 @@ def _map_and_write(capture: Path, out: Path, cfg: Any, *, rate: float | None, me
             if done % 5 == 0 or done == total:
                 bar.update(task, completed=done, rate=done / max(time.perf_counter() - start, 1e-9))
 
-        result = run_capture(cap, cfg, use_imu=use_imu, on_frame=tick)
+        def warn(message: str) -> None:
+            typer.echo(f"warning: {message}", err=True)
+
+        result = run_capture(cap, cfg, use_imu=use_imu, on_frame=tick, on_bad_frame=on_bad_frame, warn=warn)
         bar.remove_task(task)
         bar.add_task("writing the run folder", total=None, rate=0.0)
-        metrics = evaluate_run(result, cap)
+        map_points, reference_map = reference_maps(result.mapper, cap.reference
+                                                   if isinstance(cap.reference, Trajectory) else None)
+        metrics = evaluate_run(result, cap, maps=(map_points, reference_map))
         with staged_run_folder(out, outputs=RUN_FILES) as stage:
             write_tum(stage / "trajectory.tum", result.mapper.trajectory())
-            map_points = result.mapper.map_points()
             write_ply(stage / "map.ply", map_points)
             metrics["map_points"] = len(map_points)
+            if reference_map is not None:  # the same keyframes at the reference's poses: compare its crispness
+                write_ply(stage / "map_reference.ply", reference_map)
             if mesh_format is not None:
                 import open3d as o3d
 

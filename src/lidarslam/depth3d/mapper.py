@@ -403,15 +403,22 @@ class Mapper3D:
         return MapperStats(len(self.stamps), len(self.keyframes), int(sum(self.lost)), len(self.skipped),
                            self.relocalized, self.loops, tuple(self.skipped), self.restarts)
 
-    def map_points(self, *, filtered: bool = True) -> NDArray[np.float64]:
-        """The global map (M, 3) metres: keyframe points at their optimised poses, averaged per voxel,
-        then statistical and radius outlier removal (``filtered``)."""
+    def map_points(self, *, filtered: bool = True,
+                   keyframe_poses: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+        """The global map (M, 3) metres: keyframe points at their optimised poses (or at ``keyframe_poses``
+        (K, 4, 4), one T_world_camera a keyframe: a reference's), averaged per voxel, then statistical and
+        radius outlier removal (``filtered``)."""
         c = self.config.map
         if self.config.mode == "seed":
             return self.seed_map.copy()
         if not self.keyframes:
             return np.zeros((0, 3))
-        pts = np.vstack([transform_points_3d(kf.T_world_camera, kf.map_points) for kf in self.keyframes])
+        if keyframe_poses is None:
+            keyframe_poses = np.stack([kf.T_world_camera for kf in self.keyframes])
+        if len(keyframe_poses) != len(self.keyframes):
+            raise DepthError(f"{len(keyframe_poses)} keyframe poses for {len(self.keyframes)} keyframes")
+        pts = np.vstack([transform_points_3d(T, kf.map_points)
+                         for T, kf in zip(keyframe_poses, self.keyframes, strict=True)])
         pts = cloud.voxel_downsample(pts, c.voxel_m)
         if filtered:
             pts = pts[cloud.statistical_outlier_mask(pts, neighbors=c.sor_neighbors, std_ratio=c.sor_std_ratio)]
