@@ -43,7 +43,8 @@ def load_mapper_config(path: Path | None) -> Any:
 @app.command("map3d", short_help="3D mapping of depth frames: trajectory, point map, mesh.")
 def map3d_command(
     capture: Annotated[Path, typer.Argument(metavar="CAPTURE",
-        help="A depth capture folder (Stray export, ARKit dump, 7-Scenes, TUM RGB-D) or a ROS1 .bag / ROS2 bag.")],
+        help="A depth capture folder (Stray export, ARKit dump, 3D Scanner App export, 7-Scenes, TUM RGB-D) or a ROS1 "
+        ".bag / ROS2 bag.")],
     out: Annotated[Path, typer.Option("--out", help="Output folder (created).")],
     backend: Annotated[str | None, typer.Option(
         "--backend", help="Registration: small-gicp (default), small-gicp-vgicp, open3d-p2p, open3d-p2plane, or "

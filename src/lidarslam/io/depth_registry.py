@@ -13,6 +13,7 @@ from lidarslam.depth3d.frame import Capture
 from lidarslam.errors import ReaderError
 from lidarslam.io.arkit_raw import is_arkit_raw, read_arkit_raw
 from lidarslam.io.rosbag_depth import is_depth_rosbag, read_depth_rosbag
+from lidarslam.io.scanner3d import is_scanner3d, read_scanner3d
 from lidarslam.io.sevenscenes import is_sevenscenes, read_sevenscenes
 from lidarslam.io.stray import is_stray, read_stray
 from lidarslam.io.tum_rgbd import is_tum_rgbd, read_tum_rgbd
@@ -21,6 +22,7 @@ from lidarslam.io.tum_rgbd import is_tum_rgbd, read_tum_rgbd
 DEPTH_READERS: tuple[tuple[str, Callable[[Path], bool], Callable[[Path], Capture]], ...] = (
     ("stray", is_stray, read_stray),
     ("arkit-raw", is_arkit_raw, read_arkit_raw),
+    ("3dscanner", is_scanner3d, read_scanner3d),
     ("7scenes", is_sevenscenes, read_sevenscenes),
     ("tum-rgbd", is_tum_rgbd, read_tum_rgbd),
     ("rosbag", is_depth_rosbag, read_depth_rosbag),
@@ -33,13 +35,15 @@ def detect_format(path: str | Path) -> str:
     if not p.exists():
         raise ReaderError(f"{p}: capture does not exist")
     if not p.is_dir() and not is_depth_rosbag(p):
-        raise ReaderError(f"{p}: a depth capture is a folder (Stray, ARKit, 7-Scenes, TUM RGB-D) or a depth ROS bag")
+        raise ReaderError(f"{p}: a depth capture is a folder (Stray, ARKit, 3D Scanner App, 7-Scenes, TUM RGB-D)"
+                          " or a depth ROS bag")
     for name, detect, _ in DEPTH_READERS:
         if detect(p):
             return name
     raise ReaderError(
         f"{p}: unknown capture layout: expected depth/ + camera_matrix.csv (Stray), frames.jsonl (ARKit raw)"
-        ", frame-NNNNNN.depth.png (7-Scenes), depth.txt (TUM RGB-D) or a ROS2 bag with a sensor_msgs/Image topic"
+        ", frame_NNNNN.json + depth_NNNNN.png (3D Scanner App), frame-NNNNNN.depth.png (7-Scenes), depth.txt"
+        " (TUM RGB-D) or a ROS2 bag with a sensor_msgs/Image topic"
     )
 
 
