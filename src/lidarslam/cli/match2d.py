@@ -28,6 +28,7 @@ import typer
 
 from lidarslam.cli.app import app, bench_app
 from lidarslam.cli.jsonout import json_safe
+from lidarslam.cli.kernels import prepare_kernels, say_on_stderr
 from lidarslam.cli.tables import console, print_table
 from lidarslam.errors import EvalError
 from lidarslam.eval.bench2d import METHODS, MatchBenchConfig, MatchBenchResult, ReferenceKind
@@ -54,9 +55,9 @@ def load_log(log: str, *, count: int, seed: int) -> tuple[list[LaserScan], Refer
 
     if log.startswith("sim:"):
         return simulated_log(log, count=count, seed=seed), "ground_truth"
-    from lidarslam.io.registry import read_scans
+    from lidarslam.cli.logs import read_log
 
-    scans = read_scans(Path(log))
+    scans = read_log(Path(log))
     if not scans:
         raise EvalError(f"{log}: the log holds no scans")
     if "corrected" in Path(log).name and all(s.pose is not None for s in scans):
@@ -124,6 +125,8 @@ def match_command(
         T_ref = None
     rng = np.random.default_rng(seed)
     initial = perturbed(T_ref or SE2.identity(), rng, noise_xy, noise_theta)
+    if method_name == "features":
+        prepare_kernels(say_on_stderr)  # compiled (first run only) or loaded from the cache, outside the timing
     t0 = time.perf_counter()
     result = match(scans[i], scans[j], method=method_name, initial=initial)
     ms = (time.perf_counter() - t0) * 1000.0
@@ -209,6 +212,8 @@ def bench_match_command(
         raise EvalError(f"{log}: --reference relations needs --relations FILE (no {sibling} found)")
     ref_pairs = relation_pairs(scans, read_relations(relations)) if relations is not None else None
     kind = "relations" if ref_pairs is not None else _reference(auto, reference)
+    if "features" in cfg.methods:
+        prepare_kernels(say_on_stderr)  # before the clock; the benchmark's untimed warm-up then loads them
     result = _run_with_progress(lambda progress: run_match_benchmark(
         scans, reference=kind, config=cfg, progress=progress, reference_pairs=ref_pairs), pairs,
         show=not json_out)  # fmt: skip
@@ -276,6 +281,8 @@ def bench_trapezoid_command(
     if refine_by not in refiners:
         raise EvalError(f"unknown --refine-by {refine_by!r}; valid: {', '.join(refiners)}")
     cfg = refiners[refine_by]() if refine else None
+    if "features" in _methods(methods):
+        prepare_kernels(say_on_stderr)
     result = run_trapezoid(seed, TrapezoidConfig(methods=_methods(methods), refine=cfg))
     if plot is not None:
         from lidarslam.viz.plots2d import plot_trapezoid

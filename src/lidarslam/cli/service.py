@@ -18,7 +18,7 @@ from typing import Any
 import typer
 
 from lidarslam.cli.app import PLAIN_HELP, app
-from lidarslam.errors import ServiceError
+from lidarslam.errors import ReaderError, ServiceError
 
 SINGLE_THREADED = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 capture_app = typer.Typer(help="Stream a live sensor to the mapping service.", **PLAIN_HELP)
@@ -216,7 +216,14 @@ def _load_capture(path: Path) -> tuple[str, Sequence[Any], dict[str, Any], Any]:
         return "depth", frames, depth_params, cap.imu
     from lidarslam.io.registry import read_scans
 
-    scans = read_scans(path)
+    try:
+        scans = read_scans(path)
+    except ReaderError as err:
+        if path.is_dir():  # neither a depth capture nor a ROS2 bag folder: name what it holds
+            from lidarslam.cli.logs import folder_message
+
+            raise ReaderError(folder_message(path, depth=True)) from err
+        raise
     if not scans:
         raise ServiceError(f"{path}: the log has no scans")
     import numpy as np

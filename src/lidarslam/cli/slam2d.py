@@ -22,25 +22,15 @@ import typer
 from lidarslam.cli.app import app
 from lidarslam.cli.interrupt import INTERRUPTED, Interrupted, stop_on_ctrl_c
 from lidarslam.cli.jsonout import json_safe
+from lidarslam.cli.kernels import prepare_kernels
+from lidarslam.cli.logs import read_log
 from lidarslam.cli.progress import progress_bar
 from lidarslam.cli.runfolder import staged_run_folder
-from lidarslam.errors import ReaderError, SlamError
+from lidarslam.errors import SlamError
 from lidarslam.scan2d import LaserScan
 
 RUN_FILES = ("trajectory.tum", "map.pgm", "map.yaml", "map.png", "map.ply", "graph.g2o", "map_trajectory.png",
              "config.json", "metrics.json")  # fmt: skip
-
-
-def read_log(path: Path) -> list[LaserScan]:
-    """Every scan of a 2D log, by the project's reader registry (CARMEN alone while it is missing)."""
-    if not path.exists():
-        raise ReaderError(f"{path}: no such file or folder")
-    from lidarslam.io.registry import read_scans
-
-    scans = list(read_scans(path))
-    if not scans:
-        raise SlamError(f"{path}: the log holds no scans")
-    return scans
 
 
 @app.command("slam2d", short_help="2D SLAM of a log: trajectory, occupancy map, pose graph.")
@@ -61,8 +51,12 @@ def slam2d_command(
             reading = bar.add_task(f"reading {log.name}", total=None, rate=0.0)
             read_start = time.perf_counter()
             scans = read_log(log)
+            if not scans:
+                raise SlamError(f"{log}: the log holds no scans")
             read_s = time.perf_counter() - read_start
             bar.remove_task(reading)
+            # compiled on a first run (said, and outside time_slam_s), else loaded from numba's cache
+            prepare_kernels(lambda message: bar.console.print(message, markup=False, highlight=False), slam2d=True)
             task = bar.add_task(log.name, total=len(scans), rate=0.0)
             slam = Slam2D(cfg)
             start = time.perf_counter()

@@ -1,0 +1,43 @@
+"""The numba kernels: a first run says it compiles them and keeps the compilation out of the timing; ``make
+install`` compiles them up front. Real subprocesses, each with its own empty numba cache (NUMBA_CACHE_DIR)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from lidarslam.cli.kernels import COMPILING
+
+CLI = [sys.executable, "-m", "lidarslam.cli.main"]
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def run(args: list[str], cache: Path) -> subprocess.CompletedProcess[str]:
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(cache)}
+    return subprocess.run(args, capture_output=True, text=True, timeout=600, env=env)
+
+
+def test_the_first_match_says_it_compiles_and_does_not_time_it(tmp_path: Path) -> None:
+    first = run([*CLI, "match", "sim:office", "--pair", "0", "1", "--json"], tmp_path)
+    assert first.returncode == 0, first.stderr
+    assert first.stderr.splitlines() == [COMPILING]
+    # compiling takes tens of seconds; the match itself a few milliseconds (was 166171.75 ms)
+    assert json.loads(first.stdout)["ms"] < 2000
+    again = run([*CLI, "match", "sim:office", "--pair", "0", "1", "--json"], tmp_path)
+    assert again.returncode == 0 and again.stderr == ""  # loaded from the cache, nothing to say
+    assert json.loads(again.stdout)["ms"] < 2000
+
+
+def test_make_install_compiles_the_kernels_up_front(tmp_path: Path) -> None:
+    install = next(line for line in (ROOT / "Makefile").read_text().splitlines() if "lidarslam.cli.kernels" in line)
+    assert install.lstrip().startswith("$(PY) -m lidarslam.cli.kernels")
+    warm = run([sys.executable, "-m", "lidarslam.cli.kernels"], tmp_path)
+    assert warm.returncode == 0, warm.stderr
+    assert warm.stderr.splitlines() == [COMPILING, "kernels compiled and cached"]
+    again = run([sys.executable, "-m", "lidarslam.cli.kernels"], tmp_path)
+    assert again.stderr.splitlines() == ["kernels already cached"]
+    bench = run([*CLI, "bench", "match", "sim:office", "--pairs", "3", "--methods", "features", "--json"], tmp_path)
+    assert bench.returncode == 0 and bench.stderr == "", bench.stderr
