@@ -76,7 +76,13 @@ def create_app(settings: Settings | None = None, *, db: Database | None = None) 
     app.include_router(results_router(db, access, artefacts))
     app.include_router(events_router(db, access))
     mount_viewer(app, settings.node_modules or find_node_modules())
-    app.add_middleware(BodyLimitMiddleware, max_bytes=limits.max_body_bytes)
+    app.add_middleware(
+        BodyLimitMiddleware,
+        max_bytes=limits.max_body_bytes,
+        body_idle_s=limits.body_idle_s,
+        body_timeout_s=limits.body_timeout_s,
+        admit=access.admit,
+    )
     return app
 
 

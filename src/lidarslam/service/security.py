@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import asyncio
 import hashlib
 import hmac
 import json
 import threading
 import time
 from collections.abc import Awaitable, Callable, MutableMapping
+from dataclasses import dataclass, field
 from typing import Any
 
 Scope = MutableMapping[str, Any]
@@ -15,6 +17,7 @@ Message = MutableMapping[str, Any]
 Receive = Callable[[], Awaitable[Message]]
 Send = Callable[[Message], Awaitable[None]]
 ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
+CLOSE = {"Connection": "close"}  # a refused body is not read: the connection cannot carry another request
 
 
 async def send_json_error(send: Send, status: int, message: str, headers: dict[str, str] | None = None) -> None:
@@ -25,19 +28,64 @@ async def send_json_error(send: Send, status: int, message: str, headers: dict[s
     await send({"type": "http.response.body", "body": body})
 
 
+@dataclass(frozen=True)
+class Refusal:
+    """A request refused from its headers alone, before any of its body is read."""
+
+    status: int
+    message: str
+    headers: dict[str, str] = field(default_factory=dict)
+
+
+# Who a request's body is charged to ("session:<id>", "client:<address>"), or a Refusal; from the headers only.
+Admit = Callable[[Scope], Awaitable[str | Refusal]]
+
+
+def client_key(scope: Scope) -> str:
+    client = scope.get("client")
+    return f"client:{client[0] if client else 'unknown'}"
+
+
 class BodyLimitMiddleware:
-    """Refuses request bodies beyond ``max_bytes`` with 413 before the app sees them (memory stays bounded), and
-    header blocks beyond ``max_header_bytes`` with 431."""
+    """Bounds the request bodies held in memory, before the app sees them:
+
+    * a body beyond ``max_bytes`` is refused with 413 (from its Content-Length, or as soon as it grows past);
+    * ``admit`` (authentication and the session, from the headers) runs before any byte of the body is read: a
+      request without a valid token costs no buffer at all;
+    * the bodies held at once, across requests, are capped at ``max_inflight_bytes`` and each client (the key
+      ``admit`` gives: a session, or an address) at ``max_client_bytes`` of them (503 + Retry-After beyond);
+      a body declared small (``small_body_bytes``) may also use a reserve of ``max_bytes`` beyond the cap, so
+      that big uploads, stalled or not, never block a 10 Hz stream of scans;
+    * a body that stops arriving for ``body_idle_s``, or is not complete after ``body_timeout_s``, is answered
+      408 and its connection closed: a stalled upload gives its share back;
+    * header blocks beyond ``max_header_bytes`` are refused with 431.
+    """
 
     def __init__(
-        self, app: ASGIApp, max_bytes: int, max_header_bytes: int = 16 * 1024, max_inflight_bytes: int | None = None
+        self,
+        app: ASGIApp,
+        max_bytes: int,
+        max_header_bytes: int = 16 * 1024,
+        max_inflight_bytes: int | None = None,
+        *,
+        max_client_bytes: int | None = None,
+        small_body_bytes: int = 1024 * 1024,
+        body_idle_s: float = 10.0,
+        body_timeout_s: float = 60.0,
+        admit: Admit | None = None,
     ) -> None:
         self.app = app
         self.max_bytes = max_bytes
         self.max_header_bytes = max_header_bytes
         # All bodies held at once, across requests: N concurrent near-limit uploads must not hold N x max_bytes.
         self.max_inflight_bytes = max_inflight_bytes or 4 * max_bytes
+        self.max_client_bytes = max_client_bytes or max_bytes
+        self.small_body_bytes = small_body_bytes
+        self.body_idle_s = body_idle_s
+        self.body_timeout_s = body_timeout_s
+        self.admit = admit
         self.inflight = 0
+        self.by_client: dict[str, int] = {}
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] == "http":
@@ -52,39 +100,71 @@ class BodyLimitMiddleware:
             return
         headers = dict(scope.get("headers") or [])
         declared = headers.get(b"content-length")
+        size: int | None = None
         if declared is not None:
             try:
                 size = int(declared)
             except ValueError:
-                await send_json_error(send, 400, "Content-Length is not an integer")
+                await send_json_error(send, 400, "Content-Length is not an integer", CLOSE)
                 return
             if size > self.max_bytes:
-                await send_json_error(send, 413, f"body of {size} bytes exceeds the limit of {self.max_bytes} bytes")
+                await send_json_error(send, 413, f"body of {size} bytes exceeds the limit of {self.max_bytes} bytes",
+                                      CLOSE)  # fmt: skip
                 return
+        key = await self.admit(scope) if self.admit is not None else client_key(scope)
+        if isinstance(key, Refusal):
+            await send_json_error(send, key.status, key.message, {**key.headers, **CLOSE})
+            return
+        small = size is not None and size <= self.small_body_bytes
+        body = await self._read(key, small, receive, send)
+        if body is not None:
+            await self._forward(scope, receive, send, body)
+
+    async def _read(self, key: str, small: bool, receive: Receive, send: Send) -> bytes | None:
+        """The whole body, charged to ``key`` while it is read; None when it was refused (answered) or the client
+        went away."""
+        cap = self.max_inflight_bytes + (self.max_bytes if small else 0)
         chunks: list[bytes] = []
         total = 0
+        deadline = time.monotonic() + self.body_timeout_s
         try:
             while True:
-                message = await receive()
+                wait_s = min(self.body_idle_s, deadline - time.monotonic())
+                try:
+                    message = await asyncio.wait_for(receive(), timeout=max(wait_s, 0.0))
+                except TimeoutError:
+                    idle = wait_s >= self.body_idle_s
+                    why = f"no body data for {self.body_idle_s:g} s" if idle else (
+                        f"body not complete after {self.body_timeout_s:g} s")  # fmt: skip
+                    await send_json_error(send, 408, f"{why} ({total} bytes received); send it again", CLOSE)
+                    return None
                 if message["type"] == "http.disconnect":
-                    return
+                    return None
                 chunk = message.get("body", b"")
                 total += len(chunk)
                 self.inflight += len(chunk)
+                self.by_client[key] = self.by_client.get(key, 0) + len(chunk)
                 if total > self.max_bytes:
-                    await send_json_error(send, 413, f"body exceeds the limit of {self.max_bytes} bytes")
-                    return
-                if self.inflight > self.max_inflight_bytes:
-                    await send_json_error(send, 503, "server busy receiving other uploads; retry", {"Retry-After": "1"})
-                    return
+                    await send_json_error(send, 413, f"body exceeds the limit of {self.max_bytes} bytes", CLOSE)
+                    return None
+                if self.by_client[key] > self.max_client_bytes:
+                    await send_json_error(send, 503, "this client's other uploads are still being received; retry",
+                                          {"Retry-After": "1", **CLOSE})  # fmt: skip
+                    return None
+                if self.inflight > cap:
+                    await send_json_error(send, 503, "server busy receiving other uploads; retry",
+                                          {"Retry-After": "1", **CLOSE})  # fmt: skip
+                    return None
                 chunks.append(chunk)
                 if not message.get("more_body", False):
-                    break
-            body = b"".join(chunks)
-            del chunks
-            await self._forward(scope, receive, send, body)
+                    return b"".join(chunks)
         finally:
             self.inflight -= total
+            left = self.by_client.get(key, 0) - total
+            if left > 0:
+                self.by_client[key] = left
+            else:
+                self.by_client.pop(key, None)
 
     async def _forward(self, scope: Scope, receive: Receive, send: Send, body: bytes) -> None:
         sent = False

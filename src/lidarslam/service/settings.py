@@ -48,6 +48,9 @@ class Limits:
     request_rate_per_s: float = 200.0
     request_burst: int = 400
     max_sessions: int = 10_000
+    # A request body that stops arriving for body_idle_s, or is not whole after body_timeout_s, is cut (408).
+    body_idle_s: float = 10.0
+    body_timeout_s: float = 60.0
 
 
 @dataclass(frozen=True)
@@ -74,6 +77,8 @@ class Settings:
             max_image_pixels=_env_int("LIDARSLAM_MAX_IMAGE_PIXELS", Limits.max_image_pixels),
             upload_rate_per_s=_env_float("LIDARSLAM_UPLOAD_RATE", Limits.upload_rate_per_s),
             request_rate_per_s=_env_float("LIDARSLAM_REQUEST_RATE", Limits.request_rate_per_s),
+            body_idle_s=_env_float("LIDARSLAM_BODY_IDLE_S", Limits.body_idle_s),
+            body_timeout_s=_env_float("LIDARSLAM_BODY_TIMEOUT_S", Limits.body_timeout_s),
         )
         settings = Settings(
             db_url=os.environ.get("LIDARSLAM_DB") or DEFAULT_DB_URL,

@@ -13,17 +13,21 @@ import threading
 import time
 
 from fastapi import Request
+from sqlalchemy.exc import DBAPIError, OperationalError
+from sqlalchemy.exc import TimeoutError as PoolTimeoutError
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from lidarslam.service import store
 from lidarslam.service.codec import UploadError
 from lidarslam.service.db import Database
-from lidarslam.service.security import RateLimiter, bearer_token, is_admin
+from lidarslam.service.security import RateLimiter, Refusal, Scope, bearer_token, client_key, is_admin
 from lidarslam.service.settings import Limits
 
 SESSION_ID = re.compile(r"^[0-9a-f]{32}$")
 SESSION_CACHE_S = 1.0
+# The session routes that take a body (POST .../frames, .../skip, .../token): authorized before it is read.
+SESSION_BODY_PATH = re.compile(r"^/api/v1/sessions/([^/]+)/[^/]+$")
 
 
 class TTLCache:
@@ -104,3 +108,20 @@ class Access:
         if info.token_expires_at is not None and time.time() > info.token_expires_at:
             raise UploadError("this session's token has expired", 403)
         return info
+
+    async def admit(self, scope: Scope) -> str | Refusal:
+        """Who a request's body is charged to, decided from its headers before any of the body is read
+        (:class:`~lidarslam.service.security.BodyLimitMiddleware`): a session route's token and session are
+        checked here, so a request without a valid token is refused without buffering a byte."""
+        match = SESSION_BODY_PATH.match(scope.get("path", ""))
+        if match is None:
+            return client_key(scope)
+        try:
+            await self.authorize(Request(scope), match.group(1))
+        except UploadError as err:
+            return Refusal(err.status, str(err))
+        except StarletteHTTPException as err:
+            return Refusal(err.status_code, str(err.detail), dict(err.headers or {}))
+        except (OperationalError, DBAPIError, PoolTimeoutError):
+            return Refusal(503, "database unavailable; nothing was stored, retry later", {"Retry-After": "2"})
+        return f"session:{match.group(1)}"
