@@ -151,6 +151,21 @@ def png_header(data: bytes, name: str) -> tuple[int, int, int, int]:
     return width, height, bit_depth, colour
 
 
+def png_ihdr_sizes(data: bytes) -> list[tuple[int, int]]:
+    """(width, height) of every IHDR chunk before the image data: a PNG has one, but Pillow decodes at the last
+    one it meets, so a second IHDR would get an image past a check of the first. Walks chunk headers only."""
+    sizes = []
+    off = 8
+    while off + 8 <= len(data):
+        length, kind = struct.unpack(">I4s", data[off : off + 8])
+        if kind == b"IHDR" and length >= 8 and off + 16 <= len(data):
+            sizes.append(struct.unpack(">II", data[off + 8 : off + 16]))
+        if kind in (b"IDAT", b"IEND"):
+            break
+        off += 12 + length
+    return sizes
+
+
 def check_image_size(width: int, height: int, max_pixels: int, name: str) -> None:
     if width < 2 or height < 2:
         raise UploadError(f"{name} is {width}x{height}; at least 2x2 pixels are needed", 422, name)
@@ -164,14 +179,28 @@ def decode_png(data: bytes, name: str, *, bit_depth: int, max_pixels: int) -> ND
 
     width, height, depth, colour = png_header(data, name)
     check_image_size(width, height, max_pixels, name)
+    sizes = png_ihdr_sizes(data)
+    for w, h in sizes[1:]:
+        if w * h > max_pixels:
+            raise UploadError(f"{name}: a second IHDR chunk says {w}x{h} = {w * h} pixels; the limit is {max_pixels}",
+                              413, name)  # fmt: skip
+    if len(sizes) > 1:
+        raise UploadError(f"{name}: PNG has {len(sizes)} IHDR chunks; a PNG has exactly one", 400, name)
     if colour != 0 or depth != bit_depth:
         raise UploadError(
             f"{name} must be a {bit_depth}-bit greyscale PNG, got bit depth {depth} colour type {colour}", 415, name
         )
+    # Not Image.MAX_IMAGE_PIXELS: it is process-wide, the readers of io/ share it; the size Pillow will decode at
+    # is checked here instead, after it read the header chunks and before it decodes anything.
     try:
         with Image.open(io.BytesIO(data)) as img:
+            if img.size != (width, height):  # what Pillow will decode, checked before it decodes anything
+                raise UploadError(f"{name}: PNG decodes at {img.size[0]}x{img.size[1]}, its IHDR says "
+                                  f"{width}x{height}", 400, name)  # fmt: skip
             img.load()
             arr = np.asarray(img)
+    except UploadError:
+        raise
     except Exception as err:  # PIL raises many types for corrupt streams
         raise UploadError(f"{name}: PNG cannot be decoded ({err})", 400, name) from err
     if arr.shape != (height, width):
