@@ -1,8 +1,10 @@
 """``lidarslam map3d CAPTURE --out DIR`` (``eval clouds`` lives in :mod:`lidarslam.cli.evaluate`).
 
 A thin shell over :func:`lidarslam.depth3d.pipeline.run_capture`: read the capture, map it with a progress
-bar, write the run folder (trajectory.tum, map.ply, mesh.ply with --mesh, metrics.json, config.json, and
-with reference poses map_reference.ply: the same keyframes at them, for ``lidarslam eval clouds``' crispness).
+bar, write the run folder (trajectory.tum, map.ply, mesh.ply with --mesh, map_trajectory.png with --plot,
+metrics.json, config.json, and when the capture has its device's poses reference.tum (them, at the frames' stamps,
+for ``lidarslam eval ate``) and map_reference.ply (the same keyframes at them, for ``lidarslam eval clouds``'
+crispness).
 A frame that cannot be read is skipped with a warning naming it (``--on-bad-frame fail`` ends the run instead).
 
 Ctrl-C writes nothing (``run_capture`` returns its mapper only at the end), prints one line and exits 130;
@@ -25,8 +27,8 @@ from lidarslam.cli.progress import progress_bar
 from lidarslam.cli.runfolder import staged_run_folder
 from lidarslam.errors import ConfigError, WriterError
 
-RUN_FILES = ("trajectory.tum", "map.ply", "map_reference.ply", "mesh.ply", "mesh.obj", "mesh.mtl", "config.json",
-             "metrics.json")
+RUN_FILES = ("trajectory.tum", "reference.tum", "map.ply", "map_reference.ply", "mesh.ply", "mesh.obj", "mesh.mtl",
+             "map_trajectory.png", "config.json", "metrics.json")
 
 
 def load_mapper_config(path: Path | None) -> Any:
@@ -57,6 +59,9 @@ def map3d_command(
         "--mesh-format", help="File format of the mesh: ply or obj (Wavefront, for Blender/MeshLab).")] = "ply",
     no_imu: Annotated[bool, typer.Option(
         "--no-imu", help="Ignore the capture's IMU samples (no gyroscope prior on the rotation).")] = False,
+    plot: Annotated[bool, typer.Option(
+        "--plot", help="Also write map_trajectory.png: the map seen from above, coloured by height, and the path.",
+    )] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print the metrics as JSON.")] = False,
     depth_topic: Annotated[str | None, typer.Option(
         "--depth-topic", help="ROS bags: the depth image topic (default: the only 16UC1/32FC1 one).")] = None,
@@ -77,7 +82,7 @@ def map3d_command(
     try:
         metrics = _map_and_write(capture, out, cfg, rate=rate, mesh_format=mesh_format if mesh else None,
                                  use_imu=not no_imu, depth_topic=depth_topic, show_progress=not as_json,
-                                 on_bad_frame=on_bad_frame)  # fmt: skip
+                                 on_bad_frame=on_bad_frame, plot=plot)  # fmt: skip
     except KeyboardInterrupt:
         raise Interrupted(f"{INTERRUPTED}: nothing written") from None
     if as_json:
@@ -93,7 +98,7 @@ def map3d_command(
 
 def _map_and_write(capture: Path, out: Path, cfg: Any, *, rate: float | None, mesh_format: str | None,
                    use_imu: bool, depth_topic: str | None, show_progress: bool,
-                   on_bad_frame: Any = "skip") -> dict[str, Any]:  # fmt: skip
+                   on_bad_frame: Any = "skip", plot: bool = False) -> dict[str, Any]:  # fmt: skip
     """Read the capture, map it with a progress bar, write the run folder; the metrics written."""
     from lidarslam.depth3d.config import config_to_dict
     from lidarslam.depth3d.pipeline import evaluate_run, reference_maps, run_capture
@@ -129,6 +134,8 @@ def _map_and_write(capture: Path, out: Path, cfg: Any, *, rate: float | None, me
         metrics = evaluate_run(result, cap, maps=(map_points, reference_map))
         with staged_run_folder(out, outputs=RUN_FILES) as stage:
             write_tum(stage / "trajectory.tum", result.mapper.trajectory())
+            if isinstance(cap.reference, Trajectory) and len(cap.reference):  # the device's own poses, for eval ate
+                write_tum(stage / "reference.tum", cap.reference)
             write_ply(stage / "map.ply", map_points)
             metrics["map_points"] = len(map_points)
             if reference_map is not None:  # the same keyframes at the reference's poses: compare its crispness
@@ -143,6 +150,12 @@ def _map_and_write(capture: Path, out: Path, cfg: Any, *, rate: float | None, me
                     raise WriterError(f"{out / mesh_path.name}: Open3D could not write the mesh")
                 metrics["mesh_vertices"] = len(tri.vertices)
                 metrics["mesh_triangles"] = len(tri.triangles)
+            if plot:
+                from lidarslam.viz.map3d_plots import plot_map3d_top
+
+                plot_map3d_top(stage / "map_trajectory.png", map_points, result.mapper.trajectory(),
+                               reference=cap.reference if isinstance(cap.reference, Trajectory) else None,
+                               title=f"{cap.name}: {len(map_points)} points, {metrics['frames']} frames")  # fmt: skip
             metrics["partial"] = False
             (stage / "config.json").write_text(json.dumps(config_to_dict(cfg), indent=2) + "\n")
             (stage / "metrics.json").write_text(json.dumps(json_safe(metrics), indent=2, allow_nan=False) + "\n")
