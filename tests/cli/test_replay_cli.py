@@ -105,3 +105,23 @@ def test_replay_refuses_a_negative_rate(tmp_path: Path) -> None:
     proc = subprocess.run([*CLI, "replay", str(log), "--rate", "-1"], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 1
     assert proc.stderr.splitlines() == ["error: --rate -1: a rate is 0 (as fast as the service accepts) or positive"]
+
+
+def test_the_service_maps_like_slam2d_on_float32_ranges_without_finish(service: str, tmp_path: Path) -> None:
+    """Why the service's mit-csail trajectory is not slam2d's (README, "The service and slam2d"): ranges travel
+    as float32, and a live session never ends, so Slam2D.finish() (the final refinement) never runs. With both
+    reproduced offline the trajectories agree to the TUM file's last digit."""
+    from lidarslam.io.registry import read_scans
+    from lidarslam.io.tum import read_tum
+    from lidarslam.slam2d import Slam2D, Slam2DConfig
+
+    log = office_log(tmp_path / "same.log", 60)
+    out = tmp_path / "svc"
+    proc = subprocess.run([*CLI, "replay", str(log), "--url", service, "--rate", "0", "--wait", "--out", str(out),
+                           "--json"], capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    served = read_tum(out / "trajectory.tum")
+    slam = Slam2D(Slam2DConfig())
+    for scan in read_scans(log):
+        slam.add_scan(replace(scan, ranges=scan.ranges.astype(np.float32).astype(np.float64)))
+    np.testing.assert_allclose(served.positions, slam.trajectory().positions, atol=2e-6)
