@@ -47,7 +47,7 @@ class FrontEndConfig:
     # Floors of the odometry prior's sigmas (the motion model of the ``odometry`` section gives the rest).
     odom_sigma_xy_m: float = 0.0
     odom_sigma_theta_rad: float = 0.0
-    point_sigma_m: float = 0.1  # each point-to-line residual's standard deviation against the prior
+    point_sigma_m: float = 0.07  # each point-to-line residual's standard deviation against the prior
     prior_huber_k: float = 2.0  # the odometry prior under a Huber kernel (Mahalanobis units; 0: plain)
     motion_sigma_xy_m: float = 0.6  # the constant-velocity prior without odometry
     motion_sigma_theta_rad: float = 0.3

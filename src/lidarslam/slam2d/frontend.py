@@ -66,6 +66,7 @@ class FrontEnd:
     feature_guesses: int = 0
     motion_model: MotionModel | None = None
     calibration: OdometryCalibration = field(default_factory=OdometryCalibration)
+    corrected_odom: SE2 | None = None  # the odometry chained from its steps with the calibration's correction
     _grid: CorrelativeMatcher | None = field(default=None, repr=False)
 
     def __getstate__(self) -> dict[str, object]:
@@ -104,10 +105,11 @@ class FrontEnd:
             cfg = self.config
             fast = step.translation_norm > cfg.odom_max_step_m and step.translation_norm > cfg.odom_max_speed_mps * dt
             spin = abs(step.theta) > cfg.odom_max_step_rad and abs(step.theta) > cfg.odom_max_turn_rate_rps * dt
+            corrected = self.calibration.correct(step)
             if dt <= 0.0 or not (fast or spin):
-                return self.last_pose @ step, "used", step.theta
+                return self.last_pose @ corrected, "used", step.theta
             self.odometry_jumps += int(count_jumps)
-            return self.last_pose @ step, "jump", step.theta
+            return self.last_pose @ corrected, "jump", step.theta
         v = SE2.from_vector(self.velocity * dt) if dt > 0 else SE2.identity()
         return self.last_pose @ v, "absent", 0.0
 
@@ -186,9 +188,9 @@ class FrontEnd:
             # A confident match tells how far this log's odometry can be trusted: the scan's own pose, without
             # the prior's pull (judged against the fused pose, a tight prior would confirm itself).
             scan_only = match.details.get("T_scan_only", pose)
-            assert isinstance(scan_only, SE2)
+            assert isinstance(scan_only, SE2) and odom is not None and self.last_odom is not None
             self.calibration.observe(
-                self.motion_model, self.last_pose.between(predicted), self.last_pose.between(scan_only)
+                self.motion_model, self.last_odom.between(odom), self.last_pose.between(scan_only)
             )
         self.last_match_covariance = covariance
         self._advance(pose, stamp, odom)
@@ -276,6 +278,12 @@ class FrontEnd:
         if self.last_pose is not None and self.last_stamp is not None and stamp > self.last_stamp:
             step = self.last_pose.between(pose).as_vector() / (stamp - self.last_stamp)
             self.velocity = step
+        if odom is None:
+            self.corrected_odom = None
+        elif self.last_odom is None or self.corrected_odom is None:
+            self.corrected_odom = odom
+        else:
+            self.corrected_odom = self.corrected_odom @ self.calibration.correct(self.last_odom.between(odom))
         self.last_pose = pose
         self.last_stamp = stamp
         self.last_odom = odom

@@ -15,7 +15,7 @@ being discarded past a fixed size.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -57,31 +57,65 @@ class MotionModel:
 class OdometryCalibration:
     """How far a log's odometry strays from the scans, learnt as the run goes by.
 
-    Each confidently matched step gives the odometry's error against the match, in units of the motion
-    model's sigmas; their spread over the last ``window`` steps, per translation and heading, scales the model. A log whose odometry is the corrected trajectory keeps
-    a scale near the matcher's own noise; odometry that slips or lags the scans is trusted less.
+    Wheel odometry errs in two ways (Borenstein & Feng 1996): systematically (a wrong wheel radius scales
+    every distance, unequal wheels turn the heading in proportion to the distance) and at random (slip).
+    Each confidently matched step gives both. The systematic part is a least-squares fit over the last
+    ``window_m`` metres of travel, ``matched distance = k · odometry distance`` and ``heading error =
+    c · odometry distance``, trimmed of outlying steps; it corrects every later step (:meth:`correct`) once it
+    is significant (``significance`` standard errors from none). What remains, in units of the motion
+    model's sigmas over the last ``window`` steps, scales the model: a log whose odometry is the corrected
+    trajectory keeps sigmas near the matcher's own noise; odometry that slips is trusted less.
     """
 
     window: int = 100
     min_samples: int = 10
-    min_scale: float = 1.0
+    min_scale: float = 0.3
     max_scale: float = 30.0
-    z_xy: list[float] | None = None
-    z_theta: list[float] | None = None
+    window_m: float = 30.0
+    min_travel_m: float = 5.0
+    significance: float = 3.0
+    max_drift_rad_per_m: float = 0.1
+    max_scale_error: float = 0.2
+    z_xy: list[float] = field(default_factory=list)
+    z_theta: list[float] = field(default_factory=list)
+    steps: list[tuple[float, float, float]] = field(default_factory=list)  # (odometry d, matched d, heading error)
+    distance_scale: float = 1.0  # k: the matched distance per odometry metre
+    drift_rad_per_m: float = 0.0  # c: the odometry's heading error per metre travelled
+
+    def correct(self, odometry_step: SE2) -> SE2:
+        """``odometry_step`` with the systematic errors learnt so far taken out."""
+        k, c = self.distance_scale, self.drift_rad_per_m
+        if k == 1.0 and c == 0.0:
+            return odometry_step
+        return SE2(odometry_step.x * k, odometry_step.y * k, odometry_step.theta - c * odometry_step.translation_norm)
 
     def observe(self, model: MotionModel, odometry_step: SE2, matched_step: SE2) -> None:
-        """Record one step: the odometry's relative pose and the scan match's, same start frame."""
-        if self.z_xy is None or self.z_theta is None:
-            self.z_xy, self.z_theta = [], []
-        sxy, sth = model.sigmas(odometry_step)
-        e = odometry_step.inverse() @ matched_step
+        """Record one step: the odometry's relative pose (as logged) and the scan match's, same start frame."""
+        d = odometry_step.translation_norm
+        e_theta = float(np.arctan2(np.sin(odometry_step.theta - matched_step.theta), np.cos(odometry_step.theta - matched_step.theta)))
+        self.steps.append((d, matched_step.translation_norm, e_theta))
+        travel = np.cumsum([s[0] for s in reversed(self.steps)])
+        keep = min(len(self.steps), int(np.searchsorted(travel, self.window_m)) + 1)  # the last window_m metres
+        del self.steps[: len(self.steps) - keep]
+        self._fit_systematic()
+        corrected = self.correct(odometry_step)
+        sxy, sth = model.sigmas(corrected)
+        e = corrected.inverse() @ matched_step
         self.z_xy.append(float(np.hypot(e.x, e.y)) / (sxy * 2.146))  # a 2D Gaussian radius: 90 % within 2.146 sigma
         self.z_theta.append(abs(e.theta) / (sth * 1.645))
         del self.z_xy[: -self.window], self.z_theta[: -self.window]
 
+    def _fit_systematic(self) -> None:
+        a = np.array(self.steps)
+        d, dm, e = a[:, 0], a[:, 1], a[:, 2]
+        if d.sum() < self.min_travel_m or len(d) < self.min_samples:
+            return
+        self.drift_rad_per_m = _significant_slope(d, e, 0.0, self.significance, self.max_drift_rad_per_m)
+        self.distance_scale = _significant_slope(d, dm, 1.0, self.significance, self.max_scale_error)
+
     def scales(self) -> tuple[float, float]:
         """(translation, heading) factors on the model's sigmas; 1 until ``min_samples`` steps were seen."""
-        if not self.z_xy or not self.z_theta or len(self.z_xy) < self.min_samples:
+        if len(self.z_xy) < self.min_samples:
             return 1.0, 1.0
         clip = lambda v: float(min(max(v, self.min_scale), self.max_scale))  # noqa: E731
         return clip(float(np.percentile(self.z_xy, 90))), clip(float(np.percentile(self.z_theta, 90)))
@@ -91,3 +125,27 @@ class OdometryCalibration:
         sxy, sth = model.sigmas(step)
         kxy, kth = self.scales()
         return sxy * kxy, sth * kth
+
+
+def _significant_slope(x: FloatArray, y: FloatArray, none: float, significance: float, max_offset: float) -> float:
+    """The slope of ``y = b · x`` (least squares through the origin, steps beyond 3 robust sigmas dropped),
+    or ``none`` when it lies within ``significance`` standard errors of it; at most ``max_offset`` from it."""
+    keep = np.ones(x.size, dtype=bool)
+    b = none
+    for _ in range(2):
+        xx, yy = x[keep], y[keep]
+        sxx = float(xx @ xx)
+        if sxx <= 0.0 or xx.size < 3:
+            return none
+        b = float(xx @ yy) / sxx
+        r = y - b * x
+        mad = 1.4826 * float(np.median(np.abs(r[keep]))) + 1e-9
+        keep = np.abs(r) <= 3.0 * mad
+    r = (y - b * x)[keep]
+    xx = x[keep]
+    if xx.size < 3:
+        return none
+    stderr = float(np.sqrt((r @ r) / (xx.size - 1) / (xx @ xx)))
+    if abs(b - none) <= significance * stderr:
+        return none
+    return float(np.clip(b, none - max_offset, none + max_offset))

@@ -49,7 +49,7 @@ class Keyframe:
     full_points: FloatArray
     laser_origin: FloatArray
     features: FeatureSet | None = None  # lines and corners (own frame), kept when frontend.feature_initial
-    odom: SE2 | None = None  # the logged odometry pose of the keyframe's scan
+    odom: SE2 | None = None  # the odometry pose of the keyframe's scan, systematic errors corrected as learnt
     odometry_jumps: int = 0  # the front end's count of implausible odometry steps when the keyframe was made
 
 
@@ -268,7 +268,7 @@ class Slam2D:
         thin = points[voxel_downsample(points, fcfg.map_voxel_m)]
         normals, ok = estimate_normals(thin, fcfg.normal_window)
         kf = Keyframe(index, scan.stamp, thin[ok], normals[ok], points, scan.T_base_laser.translation,
-                      odom=scan.odom if fcfg.use_odometry else None, odometry_jumps=self.frontend.odometry_jumps)
+                      odom=self.frontend.corrected_odom if fcfg.use_odometry else None, odometry_jumps=self.frontend.odometry_jumps)
         if fcfg.feature_initial:
             kf.features = extract_scan_features(points)
         if self.keyframes:
