@@ -34,8 +34,8 @@ def test_viewer_shows_the_2d_map(live_server: object, tmp_path: Path) -> None:
         client.download(sid, "map.yaml")
         client.download(sid, "map.png")
     img = screenshot(f"{url}/view/{sid}#token={token}", tmp_path)
-    area = img[80:, :, :]  # below the header: the map canvas
-    background = np.array([0x11, 0x11, 0x11])
+    area = img[100:, :, :]  # below the header (three lines at 800 px): the map canvas
+    background = np.array([0x3D, 0x43, 0x4C])  # what no beam has seen
     differs = np.abs(area - background).sum(axis=2) > 30
     assert differs.mean() > 0.05, f"only {differs.mean():.3%} of the map area is drawn"
     white = (area > 240).all(axis=2).mean()  # free cells of the occupancy grid
@@ -110,9 +110,9 @@ def test_viewer_shows_the_3d_point_map(live_server: object, tmp_path: Path) -> N
     faces = int(head.split(b"element face ")[1].split(b"\n")[0])
     assert head.startswith(b"ply\nformat binary_little_endian") and len(data) == 12 * vertices + 13 * faces
     img = screenshot(f"{url}/view/{sid}#token={token}", tmp_path, *WEBGL_FLAGS)
-    area = img[80:, :, :]
-    blue = (area[:, :, 2] > 150) & (area[:, :, 0] < 150)  # the points are drawn light blue on near-black
-    assert blue.mean() > 0.02, f"only {blue.mean():.3%} of the view shows map points"
+    area = img[100:, :, :]
+    vivid = (area.max(axis=2) - area.min(axis=2)) > 60  # the points are coloured by height on a grey page
+    assert vivid.mean() > 0.02, f"only {vivid.mean():.3%} of the view shows map points"
 
 
 def test_viewer_says_when_three_is_missing(tmp_path: Path) -> None:
@@ -223,7 +223,7 @@ def test_viewer_updates_live_without_reload(live_server: object, tmp_path: Path)
         finally:
             browser.close()
     img = np.asarray(Image.open(io.BytesIO(base64.b64decode(str(shot["data"])))).convert("RGB")).astype(int)
-    area = img[80:, :, :]
+    area = img[100:, :, :]
     blue = ((area[:, :, 2] > 200) & (area[:, :, 0] < 120)).sum()  # map points
     red = ((area[:, :, 0] > 200) & (area[:, :, 1] < 120)).sum()  # the path
     assert blue > 200 and red > 10
