@@ -62,18 +62,18 @@ class OdometryCalibration:
     Each confidently matched step gives both. The systematic part is a least-squares fit over the last
     ``window_m`` metres of travel, ``matched distance = k · odometry distance`` and ``heading error =
     c · odometry distance``, trimmed of outlying steps; it corrects every later step (:meth:`correct`) once it
-    is significant (``significance`` standard errors from none). What remains, in units of the motion
+    is significant (shrunk towards none by its standard error). What remains, in units of the motion
     model's sigmas over the last ``window`` steps, scales the model: a log whose odometry is the corrected
     trajectory keeps sigmas near the matcher's own noise; odometry that slips is trusted less.
     """
 
     window: int = 100
     min_samples: int = 10
-    min_scale: float = 0.3
+    min_scale: float = 1.0
     max_scale: float = 30.0
     window_m: float = 30.0
     min_travel_m: float = 5.0
-    significance: float = 3.0
+    significance: float = 2.5
     max_drift_rad_per_m: float = 0.1
     max_scale_error: float = 0.2
     z_xy: list[float] = field(default_factory=list)
@@ -93,7 +93,9 @@ class OdometryCalibration:
         """Record one step: the odometry's relative pose (as logged) and the scan match's, same start frame."""
         d = odometry_step.translation_norm
         e_theta = float(np.arctan2(np.sin(odometry_step.theta - matched_step.theta), np.cos(odometry_step.theta - matched_step.theta)))
-        self.steps.append((d, matched_step.translation_norm, e_theta))
+        # The matched step along the odometry's direction (its norm would grow with the match's noise).
+        along = (matched_step.x * odometry_step.x + matched_step.y * odometry_step.y) / d if d > 0.0 else 0.0
+        self.steps.append((d, along, e_theta))
         travel = np.cumsum([s[0] for s in reversed(self.steps)])
         keep = min(len(self.steps), int(np.searchsorted(travel, self.window_m)) + 1)  # the last window_m metres
         del self.steps[: len(self.steps) - keep]
@@ -129,7 +131,8 @@ class OdometryCalibration:
 
 def _significant_slope(x: FloatArray, y: FloatArray, none: float, significance: float, max_offset: float) -> float:
     """The slope of ``y = b · x`` (least squares through the origin, steps beyond 3 robust sigmas dropped),
-    or ``none`` when it lies within ``significance`` standard errors of it; at most ``max_offset`` from it."""
+    shrunk towards ``none``: ``none`` within ``significance`` standard errors of it, nearly ``b`` far beyond;
+    at most ``max_offset`` from ``none``."""
     keep = np.ones(x.size, dtype=bool)
     b = none
     for _ in range(2):
@@ -146,6 +149,7 @@ def _significant_slope(x: FloatArray, y: FloatArray, none: float, significance: 
     if xx.size < 3:
         return none
     stderr = float(np.sqrt((r @ r) / (xx.size - 1) / (xx @ xx)))
-    if abs(b - none) <= significance * stderr:
-        return none
-    return float(np.clip(b, none - max_offset, none + max_offset))
+    # Shrunk towards ``none`` (a hard threshold would switch the correction on and off as the window moves).
+    offset = b - none
+    shrink = max(0.0, 1.0 - (significance * stderr / abs(offset)) ** 2) if offset != 0.0 else 0.0
+    return float(none + np.clip(shrink * offset, -max_offset, max_offset))
