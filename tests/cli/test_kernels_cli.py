@@ -41,3 +41,24 @@ def test_make_install_compiles_the_kernels_up_front(tmp_path: Path) -> None:
     assert again.stderr.splitlines() == ["kernels already cached"]
     bench = run([*CLI, "bench", "match", "sim:office", "--pairs", "3", "--methods", "features", "--json"], tmp_path)
     assert bench.returncode == 0 and bench.stderr == "", bench.stderr
+
+
+def test_serve_says_its_worker_compiles_on_a_first_run(tmp_path: Path) -> None:
+    import signal
+
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache")}
+    args = [*CLI, "serve", "--port", "0", "--db", f"sqlite:///{tmp_path / 's.db'}", "--worker-mode", "thread"]
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        assert proc.stdout is not None and proc.stderr is not None
+        assert proc.stdout.readline().startswith("lidarslam service on ")
+        assert proc.stdout.readline().startswith("sessions: ")
+        first = proc.stderr.readline()
+        assert first.startswith("the worker is compiling its kernels (first run only")
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.communicate(timeout=120)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.communicate()

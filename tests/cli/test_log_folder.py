@@ -54,3 +54,15 @@ def test_replay_of_a_folder_without_captures_says_what_it_looks_for(tmp_path: Pa
     line = one_error_line(["replay", str(tmp_path), "--url", "http://127.0.0.1:9"])
     assert line == (f"error: {tmp_path} is a folder, not a 2D log or a depth capture, and holds no 2D log "
                     "(CARMEN .clf/.log, ROS bag, Hokuyo/YDLIDAR .dat) or depth capture")  # fmt: skip
+
+
+def test_map3d_of_a_folder_of_captures_names_them(tmp_path: Path) -> None:
+    from lidarslam.io.stray import write_stray
+    from lidarslam.sim.depth_camera import synthetic_frames
+
+    frames = synthetic_frames(2, shape=(48, 64), rate_hz=10.0)
+    for name in ("office", "kitchen"):
+        write_stray(tmp_path / name, frames, color_size=(640, 480))
+    line = one_error_line(["map3d", str(tmp_path), "--out", str(tmp_path / "out")])
+    assert line == (f"error: {tmp_path} is a folder of depth captures, not one: kitchen/, office/; give one, "
+                    f"e.g. {tmp_path / 'kitchen'}")  # fmt: skip

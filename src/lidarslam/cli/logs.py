@@ -1,9 +1,11 @@
-"""Reading the LOG argument of ``match``, ``bench match``, ``slam2d`` and ``replay``: a folder that is not itself a
-log (a ROS2 bag folder is) gets an error naming the logs inside it, so the user can pick one."""
+"""Reading the LOG argument of ``match``, ``bench match``, ``slam2d`` and ``replay`` (and map3d's CAPTURE): a folder
+that is not itself a log (a ROS2 bag folder is) or a capture gets an error naming the ones inside it, so the user can
+pick one."""
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 from lidarslam.errors import ReaderError
 from lidarslam.scan2d import LaserScan
@@ -65,3 +67,20 @@ def _is_depth_capture(path: Path) -> bool:
     except Exception:  # any reader's refusal: not a capture
         return False
     return True
+
+
+def read_capture_or_name_inside(path: Path) -> Any:
+    """:func:`lidarslam.io.depth_registry.read_capture`; for a folder that is no capture, its error names the
+    captures inside it (a folder of exports, as ../shared/data/depth)."""
+    from lidarslam.io.depth_registry import read_capture
+
+    try:
+        return read_capture(path)
+    except ReaderError as err:
+        inside = [p for p in sorted(path.iterdir()) if p.is_dir() and _is_depth_capture(p)] if path.is_dir() else []
+        if not inside:
+            raise
+        names = ", ".join(p.name + "/" for p in inside[:MAX_LISTED])
+        more = f" and {len(inside) - MAX_LISTED} more" if len(inside) > MAX_LISTED else ""
+        raise ReaderError(f"{path} is a folder of depth captures, not one: {names}{more}; give one, "
+                          f"e.g. {inside[0]}") from err  # fmt: skip

@@ -100,10 +100,10 @@ def _map_and_write(capture: Path, out: Path, cfg: Any, *, rate: float | None, me
                    use_imu: bool, depth_topic: str | None, show_progress: bool,
                    on_bad_frame: Any = "skip", plot: bool = False) -> dict[str, Any]:  # fmt: skip
     """Read the capture, map it with a progress bar, write the run folder; the metrics written."""
+    from lidarslam.cli.logs import read_capture_or_name_inside
     from lidarslam.depth3d.config import config_to_dict
     from lidarslam.depth3d.pipeline import evaluate_run, reference_maps, run_capture
     from lidarslam.geometry.trajectory import Trajectory
-    from lidarslam.io.depth_registry import read_capture
     from lidarslam.io.pointcloud import write_ply
     from lidarslam.io.tum import write_tum
 
@@ -114,7 +114,7 @@ def _map_and_write(capture: Path, out: Path, cfg: Any, *, rate: float | None, me
 
             cap = read_depth_rosbag(capture, depth_topic=depth_topic).subsampled(rate)
         else:
-            cap = read_capture(capture).subsampled(rate)
+            cap = read_capture_or_name_inside(capture).subsampled(rate)
         bar.remove_task(reading)
         task = bar.add_task(capture.name, total=len(cap.frames), rate=0.0)
         start = time.perf_counter()

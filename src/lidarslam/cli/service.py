@@ -79,6 +79,12 @@ def serve(
     base = f"http://{host}:{port}" if ":" not in host else f"http://[{host}]:{port}"
     typer.echo(f"lidarslam service on {base}  (database {application.state.db.safe_url()})")
     typer.echo(f"sessions: {base}/#admin={admin}")
+    if not no_worker:
+        from lidarslam.cli.kernels import SLAM2D_MODULES, uncached_kernels
+
+        if uncached_kernels(SLAM2D_MODULES):  # the worker compiles them before its first frame
+            typer.echo("the worker is compiling its kernels (first run only, about a minute); the first frames "
+                       "wait for it", err=True)  # fmt: skip
     stop = threading.Event()
     supervisor: WorkerSupervisor | None = None
     if not no_worker:
