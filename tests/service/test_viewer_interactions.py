@@ -163,8 +163,9 @@ def test_2d_scale_bar_legend_status_and_downloads(session_2d: tuple[str, str, st
         mantissa = metres / 10 ** math.floor(math.log10(metres))
         assert round(mantissa, 6) in (1, 2, 5)
         assert px == pytest.approx(metres * view(browser)["scale"])
+        assert browser.evaluate("lidarslamViewer.gridStepM") == metres  # grid lines a scale bar apart
         legend = str(browser.evaluate("document.querySelector('#legend').innerText"))
-        for word in ("occupied", "free", "not seen", "path", "start", "current pose"):
+        for word in ("occupied", "free", "not seen", "path", "start", "current pose", "grid"):
             assert word in legend
         browser.wait_for("document.querySelector('#status').textContent.includes('25 frames received · 25 mapped')")
         assert "updates" not in str(browser.evaluate("document.querySelector('#status').textContent"))

@@ -28,7 +28,7 @@ function phase(s, st) {
   if (st.frames_received === 0) return ["no frames yet", "empty"];
   if (st.frames_pending > 0) {
     return st.waiting_for_seq !== null ? [`waiting for frame ${st.waiting_for_seq}`, "mapping"]
-      : [`mapping, ${st.frames_pending} behind`, "mapping"];
+      : [`mapping, lag ${st.frames_pending}`, "mapping"];
   }
   if (Date.now() / 1000 - st.updated_at > listing.finishedAfterS) return ["finished", "finished"];
   return ["live", "live"];

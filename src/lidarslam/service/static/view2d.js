@@ -128,6 +128,7 @@ export function make2D(mapEl, legendEl) {
         ctx.drawImage(t.canvas, sx, sy, size * view.scale, size * view.scale);
       }
     }
+    drawGrid();
     const pts = points.view();
     const r = Math.min(4, Math.max(1.5, 0.05 * view.scale)); // about a 5 cm cell, kept visible
     ctx.fillStyle = COLOURS.points;
@@ -155,6 +156,24 @@ export function make2D(mapEl, legendEl) {
     }
     drawScaleBar();
     state.drawn = state.mapSeq >= 0;
+  }
+  // Faint lines every scale-bar length (1, 2 or 5 x 10^k m), on the map and off it.
+  function drawGrid() {
+    const step = niceLength(view.scale, 60);
+    const [x0, y1] = toWorld(0, 0), [x1, y0] = toWorld(W(), H());
+    ctx.strokeStyle = "rgba(128, 138, 150, 0.28)";
+    ctx.lineWidth = 1;
+    ctx.beginPath();
+    for (let x = Math.ceil(x0 / step) * step; x <= x1; x += step) {
+      const sx = Math.round(toScreen(x, 0)[0]) + 0.5;
+      ctx.moveTo(sx, 0); ctx.lineTo(sx, H());
+    }
+    for (let y = Math.ceil(y0 / step) * step; y <= y1; y += step) {
+      const sy = Math.round(toScreen(0, y)[1]) + 0.5;
+      ctx.moveTo(0, sy); ctx.lineTo(W(), sy);
+    }
+    ctx.stroke();
+    state.gridStepM = step;
   }
   // The current pose: an arrow along the heading (atan2 of the rotation's first column).
   function drawPose() {
@@ -241,6 +260,7 @@ export function make2D(mapEl, legendEl) {
     legendRow({ background: COLOURS.path, height: "3px" }, "path"),
     legendRow({ background: COLOURS.start, borderRadius: "50%" }, "start"),
     legendRow({ background: COLOURS.pose, clipPath: "polygon(0 0, 100% 50%, 0 100%, 30% 50%)" }, "current pose"),
+    legendRow({ border: "1px solid rgb(128, 138, 150)", background: "transparent" }, "grid: the scale bar's step"),
   );
 
   function applyDelta(msg) {

@@ -44,7 +44,8 @@ function updateStatus() {
   if (st) {
     parts.push(`${st.frames_received} frames received`, `${st.frames_processed} mapped`);
     if (st.frames_pending > 0) {
-      parts.push(st.waiting_for_seq !== null ? `waiting for frame ${st.waiting_for_seq}` : `${st.frames_pending} behind`);
+      parts.push(st.waiting_for_seq !== null ? `waiting for frame ${st.waiting_for_seq}`
+        : `lag ${st.frames_pending} frame${st.frames_pending === 1 ? "" : "s"}`);
     }
     if (st.errors) parts.push(`${st.errors} failed`);
   } else {
