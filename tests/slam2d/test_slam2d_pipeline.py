@@ -92,8 +92,24 @@ def test_corridor_accepts_no_false_closure() -> None:
     slam.finish()
     metrics = slam.metrics_dict()
     assert metrics["closure_attempts"] > 0
-    assert all(err < 0.3 for err in _loop_errors(slam, scans))
-    assert metrics["closures_accepted"] == 0
+    # A closure here can only say where across the corridor and which way round: it may be kept with its
+    # axis freed, and then it must be right across the corridor and in heading, and bend nothing.
+    for e in slam.graph_edges():
+        if e.kind != "loop":
+            continue
+        a, b = scans[slam.keyframes[e.i].scan_index].pose, scans[slam.keyframes[e.j].scan_index].pose
+        assert a is not None and b is not None
+        err = a.between(b).inverse() @ e.T_i_j
+        free = np.linalg.eigh(np.linalg.inv(e.information)[:2, :2])[1][:, -1]  # the freed direction
+        across = abs(float(np.array([err.x, err.y]) @ np.array([-free[1], free[0]])))
+        assert across < 0.1 and abs(err.theta) < math.radians(1.0)
+    anchor = scans[0].pose
+    assert anchor is not None
+    truth = [s.pose for s in scans if s.pose is not None]
+    est = [anchor @ p for p in slam.poses()]
+    assert max(abs(e.y - t.y) for e, t in zip(est, truth, strict=True)) < 0.1
+    heading_errors = [abs(math.remainder(e.theta - t.theta, math.tau)) for e, t in zip(est, truth, strict=True)]
+    assert max(heading_errors) < math.radians(1)
 
 
 def test_without_odometry_and_with_sparse_scans() -> None:

@@ -25,8 +25,8 @@ from lidarslam.scan2d.correlative import CorrelativeConfig, CorrelativeMatcher
 from lidarslam.scan2d.feature_matcher import match_features
 from lidarslam.scan2d.features import FeatureSet, extract_features
 from lidarslam.slam2d.config import FrontEndConfig
-from lidarslam.slam2d.motion_model import MotionModel, OdometryCalibration
 from lidarslam.slam2d.localmap import PointMap, PosePrior, prior_information, register_points
+from lidarslam.slam2d.motion_model import MotionModel, OdometryCalibration
 
 FloatArray = NDArray[np.float64]
 

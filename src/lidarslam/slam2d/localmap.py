@@ -220,7 +220,9 @@ def register_points(
     is barely constrained. ``details`` holds ``min_eigen`` (normalised translational constraint).
     Each point-to-line residual counts with standard deviation ``point_sigma_m`` against the prior.
     With ``prior_huber_k`` > 0 the prior counts under a Huber kernel on its Mahalanobis distance: a
-    prediction the scan clearly refutes (a slipping wheel) loses its pull. Correspondences are searched again only after the pose moved ``requery_m`` / ``requery_rad`` (or the
+    prediction the scan clearly refutes (a slipping wheel) loses its pull. ``details["T_scan_only"]`` is
+    the pose the scan alone would give at the optimum (the prior's pull taken out, to first order).
+    Correspondences are searched again only after the pose moved ``requery_m`` / ``requery_rad`` (or the
     gate shrank) since the last search.
     """
     point_info = 1.0 / point_sigma_m**2

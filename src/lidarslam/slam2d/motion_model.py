@@ -92,7 +92,8 @@ class OdometryCalibration:
     def observe(self, model: MotionModel, odometry_step: SE2, matched_step: SE2) -> None:
         """Record one step: the odometry's relative pose (as logged) and the scan match's, same start frame."""
         d = odometry_step.translation_norm
-        e_theta = float(np.arctan2(np.sin(odometry_step.theta - matched_step.theta), np.cos(odometry_step.theta - matched_step.theta)))
+        gap = odometry_step.theta - matched_step.theta
+        e_theta = float(np.arctan2(np.sin(gap), np.cos(gap)))
         # The matched step along the odometry's direction (its norm would grow with the match's noise).
         along = (matched_step.x * odometry_step.x + matched_step.y * odometry_step.y) / d if d > 0.0 else 0.0
         self.steps.append((d, along, e_theta))

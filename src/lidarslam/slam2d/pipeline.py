@@ -31,8 +31,8 @@ from lidarslam.slam2d.frontend import FrontEnd, extract_scan_features
 from lidarslam.slam2d.graph import Edge, PoseGraph, information_from_covariance
 from lidarslam.slam2d.grid import OccupancyGrid, build_occupancy_grid
 from lidarslam.slam2d.localmap import PointMap, estimate_normals, voxel_downsample
-from lidarslam.slam2d.motion_model import MotionModel
 from lidarslam.slam2d.loop_closure import LoopCandidateResult, LoopCloser
+from lidarslam.slam2d.motion_model import MotionModel
 from lidarslam.slam2d.refine import ScanChain, cross_pass_edges, refine_scans
 
 FloatArray = NDArray[np.float64]
@@ -267,8 +267,9 @@ class Slam2D:
         # Thin first (beam order is kept) so the normals' neighbourhoods span similar lengths at any density.
         thin = points[voxel_downsample(points, fcfg.map_voxel_m)]
         normals, ok = estimate_normals(thin, fcfg.normal_window)
+        odom = self.frontend.corrected_odom if fcfg.use_odometry else None
         kf = Keyframe(index, scan.stamp, thin[ok], normals[ok], points, scan.T_base_laser.translation,
-                      odom=self.frontend.corrected_odom if fcfg.use_odometry else None, odometry_jumps=self.frontend.odometry_jumps)
+                      odom=odom, odometry_jumps=self.frontend.odometry_jumps)
         if fcfg.feature_initial:
             kf.features = extract_scan_features(points)
         if self.keyframes:
