@@ -1,0 +1,64 @@
+"""The odometry motion model and its calibration against matched steps."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from lidarslam.geometry import SE2
+from lidarslam.slam2d.motion_model import MotionModel, OdometryCalibration
+
+MODEL = MotionModel(base_xy_m=0.01, xy_per_m=0.02, base_theta_rad=0.004, theta_per_m=0.015, theta_per_rad=0.02)
+
+
+def _feed(calibration: OdometryCalibration, rng: np.random.Generator, *, scale: float, drift_rad_per_m: float,
+          noise_rad: float, steps: int = 300) -> None:  # fmt: skip
+    """Steps of a robot driving 0.5 m and turning a little; the odometry scaled and drifting against the match."""
+    for _ in range(steps):
+        true = SE2(0.5, 0.0, float(rng.normal(0.0, 0.05)))
+        odometry = SE2(true.x * scale, true.y * scale, true.theta + drift_rad_per_m * 0.5 * scale)
+        dx, dy = rng.normal(0.0, 0.003, 2)
+        matched = SE2(true.x + dx, true.y + dy, true.theta + rng.normal(0.0, noise_rad))
+        calibration.observe(MODEL, odometry, matched)
+
+
+def test_learns_the_scale_and_drift_of_uncalibrated_wheels() -> None:
+    calibration = OdometryCalibration()
+    _feed(calibration, np.random.default_rng(1), scale=1.03, drift_rad_per_m=math.radians(1.5), noise_rad=0.002)
+    assert abs(calibration.distance_scale - 1 / 1.03) < 0.005
+    assert abs(calibration.drift_rad_per_m - math.radians(1.5) / 1.03) < math.radians(0.15)
+    # The correction takes the systematic error out of a step.
+    corrected = calibration.correct(SE2(1.03, 0.0, math.radians(1.5)))
+    assert abs(corrected.x - 1.0) < 0.01 and abs(corrected.theta) < math.radians(0.2)
+
+
+def test_exact_odometry_is_left_alone_and_keeps_the_model_sigmas() -> None:
+    calibration = OdometryCalibration()
+    _feed(calibration, np.random.default_rng(2), scale=1.0, drift_rad_per_m=0.0, noise_rad=0.002)
+    assert abs(calibration.distance_scale - 1.0) < 1e-3
+    assert abs(calibration.drift_rad_per_m) < math.radians(0.05)
+    assert calibration.scales() == (1.0, 1.0)  # never trusted beyond the model
+
+
+def test_noisy_odometry_is_trusted_less_without_inventing_a_drift() -> None:
+    calibration = OdometryCalibration()
+    _feed(calibration, np.random.default_rng(3), scale=1.0, drift_rad_per_m=0.0, noise_rad=0.05)
+    _, heading_scale = calibration.scales()
+    assert heading_scale > 2.0  # 0.05 rad of scatter per step against a model of ~0.015 rad
+    assert abs(calibration.drift_rad_per_m) < math.radians(0.5)
+
+
+def test_the_calibration_forgets_beyond_its_window() -> None:
+    calibration = OdometryCalibration(window_m=20.0)
+    _feed(calibration, np.random.default_rng(4), scale=1.0, drift_rad_per_m=math.radians(3.0), noise_rad=0.002)
+    _feed(calibration, np.random.default_rng(5), scale=1.0, drift_rad_per_m=0.0, noise_rad=0.002, steps=60)
+    assert sum(s[0] for s in calibration.steps) <= 20.5
+    assert abs(calibration.drift_rad_per_m) < math.radians(0.1)
+
+
+def test_sigmas_grow_with_distance_and_turn() -> None:
+    short, long = MODEL.sigmas(SE2(0.1, 0.0, 0.0)), MODEL.sigmas(SE2(2.0, 0.0, 0.0))
+    assert long[0] > short[0] and long[1] > short[1]
+    assert MODEL.sigmas(SE2(0.1, 0.0, 1.0))[1] > short[1]
+    np.testing.assert_allclose(MODEL.information(SE2(1.0, 0.0, 0.2)) @ MODEL.covariance(SE2(1.0, 0.0, 0.2)), np.eye(3))
