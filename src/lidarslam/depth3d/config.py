@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from lidarslam.configfile import override
+from lidarslam.depth3d.refine import RefineConfig
 from lidarslam.depth3d.registration import BACKENDS, RegistrationConfig
 from lidarslam.errors import ConfigError
 
@@ -22,11 +23,14 @@ class PreprocessConfig:
     local map's voxel is ``keyframes.target_voxel_m``). A frame more than ``dense_after_s`` after the last one
     (a 10 Hz stream, a gap) moved further and leaves more time: its source is denser (``dense_track_stride``,
     ``dense_voxel_m``; measured on stray-office-a @10 Hz: ATE 15.7 -> 9.6 cm, where @60 Hz it gained nothing
-    for 3x the time)."""
+    for 3x the time). ``max_depth_m`` 8 (was 4): the far end of a corridor is what pins the translation along it
+    (3dscanner-corridor frames 150-259: ATE 332 -> 122 cm); stray-office-a @60 Hz 7.8 -> 5.9 cm, @10 Hz 6.75 ->
+    5.88, without the IMU 14.5 -> 12.75; 7-Scenes-200 6.74 unchanged (the Kinect sees no further); 14-15 -> 17.6
+    ms CPU a frame @60 Hz."""
 
     min_confidence: int = 1
     min_depth_m: float = 0.1
-    max_depth_m: float = 4.0
+    max_depth_m: float = 8.0
     stride: int = 0
     track_stride: int = 2
     voxel_m: float = 0.08
@@ -183,6 +187,7 @@ class MapperConfig:
     keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
     loop: LoopConfig = field(default_factory=LoopConfig)
     map: MapConfig = field(default_factory=MapConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
     seed: SeedConfig = field(default_factory=SeedConfig)
 
     def __post_init__(self) -> None:

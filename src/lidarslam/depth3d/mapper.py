@@ -33,6 +33,7 @@ from lidarslam.depth3d.loop_closure import LoopVerifier, keyframe_target
 from lidarslam.depth3d.mesh import tsdf_mesh
 from lidarslam.depth3d.motion import InertialStep
 from lidarslam.depth3d.pose_graph import Edge
+from lidarslam.depth3d.refine import refine_keyframes
 from lidarslam.depth3d.registration import (
     Prepared,
     Registration,
@@ -87,6 +88,7 @@ class Mapper3D:
         self.mean_force: NDArray[np.float64] | None = None  # running mean of the world-frame specific force
         self.seed_map = np.zeros((0, 3))
         self.seed_poses: list[NDArray[np.float64]] = []
+        self.refined_edges = 0  # pair edges of the final refinement (finish()), 0 before it
         self._native = _Native()
 
     # -- pickling: drop the native handles ---------------------------------------------------------
@@ -102,6 +104,7 @@ class Mapper3D:
         state.setdefault("restarts", 0)
         state.setdefault("prior_rescued", 0)
         state.setdefault("velocity_age_s", 0.0)
+        state.setdefault("refined_edges", 0)
         self.__dict__.update(state)
         self._native = _Native()
 
@@ -181,6 +184,20 @@ class Mapper3D:
         if not lost and not relocalizing:  # a frame's budget: tracking, then at most one loop candidate
             self._verify_next_loop()  # coarse check, fine ICP; an accepted loop optimises the pose graph
         return T
+
+    def finish(self) -> int:
+        """After the last frame: the final refinement of all keyframes (:mod:`lidarslam.depth3d.refine`), which
+        moves them and the frames anchored to them; returns the number of pair edges used (0: not run)."""
+        if self.config.mode == "seed" or len(self.keyframes) < 3:
+            return 0
+        poses, edges = refine_keyframes(self.keyframes, self._registration(), self.config.refine)
+        for kf, T in zip(self.keyframes, poses, strict=True):
+            kf.T_world_camera = T
+        self._native.local_map = None  # rebuilt from the refined poses, should frames follow
+        if self._native.loops is not None:
+            self._native.loops.poses_moved()
+        self.refined_edges = edges
+        return edges
 
     # -- steps: preprocessing (lidarslam.depth3d.preprocess) ------------------------------------------
     def _stride(self, frame: DepthFrame) -> int:

@@ -93,8 +93,10 @@ def run_capture(capture: Capture, config: MapperConfig | None = None, *, use_imu
         result.frame_cpu_ms.append(1000.0 * (time.process_time() - c0))
         if on_frame is not None:
             on_frame(i + 1, n)
-    result.processing_s = elapsed
-    result.cpu_s = cpu
+    t0, c0 = time.perf_counter(), time.process_time()
+    mapper.finish()  # the final refinement of all keyframes
+    result.processing_s = elapsed + time.perf_counter() - t0
+    result.cpu_s = cpu + time.process_time() - c0
     result.frames = n
     if len(result.bad_frames) == n:
         raise DepthError(f"capture {capture.name}: none of its {n} frames could be read (first: "
@@ -167,6 +169,7 @@ def evaluate_run(result: RunResult, capture: Capture, *, maps: tuple[NDArray[np.
         "restarted_frames": stats.restarted_frames,
         "keyframes": stats.keyframes,
         "loop_closures": stats.loop_closures,
+        "refined_edges": result.mapper.refined_edges,
         "mode": result.mapper.config.mode,
         "backend": result.mapper.config.registration.backend if result.mapper.config.mode == "default" else "seed",
         "notes": list(capture.notes) + [f"frame {i} skipped: {why}" for i, why in result.bad_frames[:20]]

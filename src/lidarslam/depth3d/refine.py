@@ -1,0 +1,140 @@
+"""A final refinement of all keyframes: dense GICP edges between every pair of overlapping keyframes, one pose graph.
+
+Tracking registers each frame against the recent keyframes only, and the pose graph holds odometry edges between
+consecutive keyframes and the few verified loops; the error of each step stays. Here, once the capture is mapped,
+every keyframe is registered against each keyframe that sees the same place (camera centres within
+``radius_m``, viewing directions within ``max_angle_deg``, the ``max_neighbours`` nearest), each registration's
+small_gicp Hessian, scaled by its a-posteriori variance factor, is the information of its edge, and the graph of
+all of them (robust Cauchy kernel, the first keyframe fixed) is optimised; then the pairs are registered again
+from the refined poses, ``rounds`` times (multiway registration, as in Choi, Zhou & Koltun 2015 "Robust
+reconstruction of indoor scenes", without their line processes). Frames move with their keyframe.
+
+Clouds are prepared once, in each keyframe's own camera frame, so a round costs one GICP per pair.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from lidarslam.depth3d.keyframe import Keyframe, is_rigid
+from lidarslam.depth3d.registration import Prepared, Registration, orthonormalized
+from lidarslam.geometry.se3 import rotation_angle, se3_inverse
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    """The final refinement (:mod:`lidarslam.depth3d.refine`); off with ``enabled = False`` or ``rounds = 0``."""
+
+    enabled: bool = False
+    rounds: int = 2
+    radius_m: float = 1.5
+    max_angle_deg: float = 50.0
+    max_neighbours: int = 8
+    min_fitness: float = 0.5
+    max_correction_m: float = 0.15
+    max_correction_deg: float = 8.0
+    cauchy_k: float = 1000.0
+    max_correspondence_m: float = 0.1
+    information_scale: float = 0.01
+    max_source_points: int = 1500
+    fallback_sigma_m: float = 0.01
+    fallback_sigma_rad: float = 0.01
+    keep_odometry: bool = False
+
+
+@dataclass(frozen=True)
+class PairEdge:
+    """T_i_j (4, 4) of keyframe j in keyframe i's camera frame and its information (6, 6), rotation first."""
+
+    i: int
+    j: int
+    T_i_j: NDArray[np.float64]
+    information: NDArray[np.float64]
+
+
+def overlapping_pairs(poses: NDArray[np.float64], config: RefineConfig) -> list[tuple[int, int]]:
+    """(i, j), i < j: keyframes j among the ``max_neighbours`` nearest of i (by camera centre) within ``radius_m``,
+    viewing within ``max_angle_deg``; consecutive keyframes always."""
+    c = config
+    centres = poses[:, :3, 3]
+    views = poses[:, :3, 2]
+    pairs = {(k, k + 1) for k in range(len(poses) - 1)}
+    for i in range(len(poses)):
+        dist = np.linalg.norm(centres - centres[i], axis=1)
+        angle = np.degrees(np.arccos(np.clip(views @ views[i], -1.0, 1.0)))
+        near = np.flatnonzero((dist <= c.radius_m) & (angle <= c.max_angle_deg) & (np.arange(len(poses)) != i))
+        for j in near[np.argsort(dist[near], kind="stable")][: c.max_neighbours]:
+            pairs.add((min(i, int(j)), max(i, int(j))))
+    return sorted(pairs)
+
+
+def pair_edge(registration: Registration, targets: Sequence[Prepared], sources: Sequence[Prepared],
+              poses: NDArray[np.float64], i: int, j: int, config: RefineConfig) -> PairEdge | None:
+    """GICP of keyframe j's points onto keyframe i's from their relative pose; None when it does not hold (too
+    little overlap, a correction past the bounds, no Hessian)."""
+    c = config
+    T_init = se3_inverse(poses[i]) @ poses[j]
+    res = registration.align(targets[i], sources[j], T_init, max_correspondence_m=c.max_correspondence_m)
+    if res.hessian is None or res.cost is None or res.inliers <= 6 or not is_rigid(res.T_target_source):
+        return None
+    delta = se3_inverse(T_init) @ res.T_target_source
+    if (res.fitness < c.min_fitness or np.linalg.norm(delta[:3, 3]) > c.max_correction_m
+            or np.degrees(rotation_angle(delta[:3, :3])) > c.max_correction_deg):
+        return None
+    # the a-posteriori variance factor: the Hessian assumes unit-weight residuals (3 per matched point)
+    variance = max(2.0 * res.cost / (3.0 * res.inliers), 1e-9)
+    info = c.information_scale * 0.5 * (res.hessian + res.hessian.T) / variance
+    return PairEdge(i, j, orthonormalized(res.T_target_source), info)
+
+
+def optimize_pairs(poses: NDArray[np.float64], edges: Sequence[PairEdge], *, cauchy_k: float,
+                   iterations: int = 30) -> NDArray[np.float64]:
+    """The keyframe poses (K, 4, 4) T_world_camera after a GTSAM pose graph of ``edges`` (Cauchy kernel, the
+    first keyframe fixed)."""
+    import gtsam
+
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    for k, T in enumerate(poses):
+        values.insert(k, gtsam.Pose3(np.asarray(T, dtype=np.float64)))
+    graph.add(gtsam.PriorFactorPose3(0, gtsam.Pose3(poses[0]), gtsam.noiseModel.Constrained.All(6)))
+    for e in edges:
+        noise: Any = gtsam.noiseModel.Gaussian.Information(e.information)
+        noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(cauchy_k), noise)
+        graph.add(gtsam.BetweenFactorPose3(e.i, e.j, gtsam.Pose3(e.T_i_j), noise))
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(iterations)
+    result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+    return np.stack([orthonormalized(result.atPose3(k).matrix()) for k in range(len(poses))])
+
+
+def refine_keyframes(keyframes: Sequence[Keyframe], registration: Registration,
+                     config: RefineConfig) -> tuple[NDArray[np.float64], int]:
+    """(refined T_world_camera (K, 4, 4) of the keyframes, edges in the last round); the keyframes are not
+    changed. Fewer than 3 keyframes, or no edge, leave the poses as they are."""
+    poses = np.stack([kf.T_world_camera for kf in keyframes])
+    if not config.enabled or config.rounds <= 0 or len(keyframes) < 3:
+        return poses, 0
+    targets = [registration.prepare(kf.points, as_target=True) for kf in keyframes]
+    step = [max(1, int(np.ceil(len(kf.points) / max(config.max_source_points, 1)))) for kf in keyframes]
+    sources = [registration.prepare(kf.points[::k], as_target=False) for kf, k in zip(keyframes, step, strict=True)]
+    count = 0
+    tracked = poses.copy()
+    for _ in range(config.rounds):
+        pairs = overlapping_pairs(poses, config)
+        edges = [e for i, j in pairs if (e := pair_edge(registration, targets, sources, poses, i, j, config))]
+        count = len(edges)
+        if not edges:
+            break
+        held = {(e.i, e.j) for e in edges}
+        weak = np.diag([1.0 / config.fallback_sigma_rad**2] * 3 + [1.0 / config.fallback_sigma_m**2] * 3)
+        odometry = tracked if config.keep_odometry else poses  # the tracking's steps, or the current ones
+        edges += [PairEdge(k, k + 1, se3_inverse(odometry[k]) @ odometry[k + 1], weak)  # keep the graph connected
+                  for k in range(len(poses) - 1) if config.keep_odometry or (k, k + 1) not in held]
+        poses = optimize_pairs(poses, edges, cauchy_k=config.cauchy_k)
+    return poses, count

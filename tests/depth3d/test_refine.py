@@ -1,0 +1,58 @@
+"""The final refinement: pair edges between overlapping keyframes pull perturbed keyframes back to the truth."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from lidarslam.depth3d.config import MapperConfig
+from lidarslam.depth3d.mapper import Mapper3D
+from lidarslam.depth3d.motion import se3_exp
+from lidarslam.depth3d.refine import RefineConfig, overlapping_pairs
+from lidarslam.geometry.se3 import se3_inverse
+from lidarslam.sim.depth_camera import synthetic_frames
+
+
+def test_overlapping_pairs_join_near_keyframes_and_always_consecutive_ones() -> None:
+    poses = np.stack([np.eye(4)] * 4)
+    poses[:, 0, 3] = [0.0, 0.5, 1.0, 5.0]
+    pairs = overlapping_pairs(poses, RefineConfig(radius_m=0.6, max_neighbours=8))
+    assert pairs == [(0, 1), (1, 2), (2, 3)]
+    assert (0, 2) in overlapping_pairs(poses, RefineConfig(radius_m=1.2, max_neighbours=8))
+
+
+def test_refinement_brings_perturbed_keyframes_back() -> None:
+    frames = synthetic_frames(40, noise_m=0.002, seed=1)
+    cfg = MapperConfig(refine=RefineConfig(enabled=True, rounds=3))
+    cfg = dataclasses.replace(cfg, keyframes=dataclasses.replace(cfg.keyframes, translation_m=0.03, rotation_deg=3.0))
+    mapper = Mapper3D(cfg)
+    for f in frames:
+        mapper.add_frame(f)
+    assert len(mapper.keyframes) >= 5
+    T0 = se3_inverse(frames[0].T_world_camera)
+    truth = {f.index: T0 @ f.T_world_camera for f in frames}
+    rng = np.random.default_rng(0)
+    for kf in mapper.keyframes[1:]:  # 1-2 cm and ~0.5 degree off each
+        kf.T_world_camera = kf.T_world_camera @ se3_exp(np.concatenate([rng.normal(0, 0.008, 3),
+                                                                        rng.normal(0, 0.012, 3)]))
+
+    def error_m() -> float:
+        return float(np.mean([np.linalg.norm(kf.T_world_camera[:3, 3] - truth[kf.frame_index][:3, 3])
+                              for kf in mapper.keyframes[1:]]))
+
+    before = error_m()
+    edges = mapper.finish()
+    assert edges >= len(mapper.keyframes) - 1 and mapper.refined_edges == edges
+    assert error_m() < 0.3 * before
+    assert error_m() == pytest.approx(0.0, abs=0.005)
+
+
+def test_refinement_is_off_by_default_and_for_the_seed_mode() -> None:
+    mapper = Mapper3D(MapperConfig())
+    for f in synthetic_frames(12, noise_m=0.002, seed=1):
+        mapper.add_frame(f)
+    before = [kf.T_world_camera.copy() for kf in mapper.keyframes]
+    assert mapper.finish() == 0
+    assert all(np.array_equal(a, kf.T_world_camera) for a, kf in zip(before, mapper.keyframes, strict=True))
