@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
 
@@ -25,8 +26,14 @@ CLI = [sys.executable, "-m", "lidarslam.cli.main"]
 
 @pytest.fixture(scope="module")
 def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    with own_service(tmp_path_factory.mktemp("serve")) as url:
+        yield url
+
+
+@contextmanager
+def own_service(folder: Path) -> Iterator[str]:
     """``lidarslam serve --port 0`` with its worker in a thread; its base URL."""
-    db = tmp_path_factory.mktemp("serve") / "replay.db"
+    db = folder / "replay.db"
     args = ["serve", "--port", "0", "--db", f"sqlite:///{db}", "--worker-mode", "thread", "--admin-token", "adm"]
     proc = subprocess.Popen([*CLI, *args], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     try:
@@ -107,21 +114,28 @@ def test_replay_refuses_a_negative_rate(tmp_path: Path) -> None:
     assert proc.stderr.splitlines() == ["error: --rate -1: a rate is 0 (as fast as the service accepts) or positive"]
 
 
-def test_the_service_maps_like_slam2d_on_float32_ranges_without_finish(service: str, tmp_path: Path) -> None:
+def test_the_service_maps_like_slam2d_on_float32_ranges_without_finish(tmp_path: Path) -> None:
     """Why the service's mit-csail trajectory is not slam2d's (README, "The service and slam2d"): ranges travel
     as float32, and a live session never ends, so Slam2D.finish() (the final refinement) never runs. With both
-    reproduced offline the trajectories agree to the TUM file's last digit."""
-    from lidarslam.io.registry import read_scans
+    reproduced offline the trajectories agree to the TUM file's last digit. A serve of its own and the offline run
+    in a subprocess: both load the SLAM code of this very minute (not the one the module's serve started with)."""
     from lidarslam.io.tum import read_tum
-    from lidarslam.slam2d import Slam2D, Slam2DConfig
 
     log = office_log(tmp_path / "same.log", 60)
-    out = tmp_path / "svc"
-    proc = subprocess.run([*CLI, "replay", str(log), "--url", service, "--rate", "0", "--wait", "--out", str(out),
-                           "--json"], capture_output=True, text=True, timeout=300)  # fmt: skip
-    assert proc.returncode == 0, proc.stderr
-    served = read_tum(out / "trajectory.tum")
-    slam = Slam2D(Slam2DConfig())
-    for scan in read_scans(log):
-        slam.add_scan(replace(scan, ranges=scan.ranges.astype(np.float32).astype(np.float64)))
-    np.testing.assert_allclose(served.positions, slam.trajectory().positions, atol=2e-6)
+    with own_service(tmp_path) as url:
+        out = tmp_path / "svc"
+        proc = subprocess.run([*CLI, "replay", str(log), "--url", url, "--rate", "0", "--wait", "--out", str(out),
+                               "--json"], capture_output=True, text=True, timeout=300)  # fmt: skip
+        assert proc.returncode == 0, proc.stderr
+    offline = tmp_path / "offline.tum"
+    script = (
+        "import sys; from dataclasses import replace; import numpy as np\n"
+        "from lidarslam.io.registry import read_scans\nfrom lidarslam.io.tum import write_tum\n"
+        "from lidarslam.slam2d import Slam2D, Slam2DConfig\n"
+        "slam = Slam2D(Slam2DConfig())\n"
+        "for scan in read_scans(sys.argv[1]):\n"
+        "    slam.add_scan(replace(scan, ranges=scan.ranges.astype(np.float32).astype(np.float64)))\n"
+        "write_tum(sys.argv[2], slam.trajectory())  # no slam.finish(): a live session never ends\n"
+    )
+    subprocess.run([sys.executable, "-c", script, str(log), str(offline)], check=True, timeout=300)
+    np.testing.assert_allclose(read_tum(out / "trajectory.tum").positions, read_tum(offline).positions, atol=2e-6)
