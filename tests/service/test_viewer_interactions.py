@@ -236,6 +236,7 @@ def test_3d_colour_by_height_frustum_fit_and_follow(live_server: object, tmp_pat
         assert len(hues) >= 3  # a ramp of colours, not one flat one
         click(browser, "#follow")
         browser.wait_for("lidarslamViewer.view.follow === true && lidarslamViewer.view.auto === false")
+        assert browser.evaluate("lidarslamViewer.target") == pytest.approx(pose)  # the orbit centre: the camera
         click(browser, "#fit")
         browser.wait_for("lidarslamViewer.view.auto === true && lidarslamViewer.view.follow === false")
         names = browser.evaluate("[...document.querySelectorAll('#downloads button')].map(b => b.dataset.output)")

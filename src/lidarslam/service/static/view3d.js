@@ -139,6 +139,7 @@ export async function make3D(mapEl, legendEl, showError) {
     controls.target.copy(target);
     followed = target;
     controls.update();
+    state.target = [target.x, target.y, target.z];
   }
   function updateFloor() {
     if (!state.heightRange || floorGrid) return;
