@@ -35,8 +35,9 @@ FloatArray = NDArray[np.float64]
 class TrackResult:
     """The world pose of one scan and how it was found.
 
-    method: "first", "map" (registration from the prediction), "fallback" (after the correlative search) or
-    "odometry" (no fit was good enough; the plausible odometry step is kept).
+    method: "first", "map" (registration from the prediction), "fallback" (after the correlative search),
+    "odometry" (no fit was good enough; the plausible odometry step is kept) or "predicted" (no map to
+    register against yet, no odometry: the constant-velocity guess).
     odometry: "used", "jump" (implausible step, ignored), "absent".
     """
 
@@ -126,11 +127,17 @@ class FrontEnd:
     def track(self, points: FloatArray, stamp: float, odom: SE2 | None) -> TrackResult:
         """World pose of a scan with ``points`` (N, 2, base frame) at ``stamp`` seconds."""
         cfg = self.config
-        if self.last_pose is None or self.local_map is None or self.local_map.size < cfg.min_points:
-            first = self.last_pose or SE2.identity()
-            result = TrackResult(first, np.diag([1e-4, 1e-4, 1e-6]), 1.0, "first", "absent")
-            self._advance(first, stamp, odom)
+        if self.last_pose is None:
+            result = TrackResult(SE2.identity(), np.diag([1e-4, 1e-4, 1e-6]), 1.0, "first", "absent")
+            self._advance(SE2.identity(), stamp, odom)
             return result
+        if self.local_map is None or self.local_map.size < cfg.min_points:
+            # Too little map to register against yet (sparse returns): the prediction moves on, so the next
+            # keyframes can grow the map (a pose held still here would never make one).
+            _, status, _ = self._predict(stamp, odom, count_jumps=False)
+            pose = self.predict_only(stamp, odom)
+            method = "odometry" if status == "used" else "predicted"
+            return TrackResult(pose, self.last_match_covariance, 0.0, method, status)
         predicted, odom_status, odom_turn = self._predict(stamp, odom)
         prior = None
         if odom_status == "used":

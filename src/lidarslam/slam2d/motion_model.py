@@ -58,13 +58,13 @@ class OdometryCalibration:
     """How far a log's odometry strays from the scans, learnt as the run goes by.
 
     Wheel odometry errs in two ways (Borenstein & Feng 1996): systematically (a wrong wheel radius scales
-    every distance, unequal wheels turn the heading in proportion to the distance) and at random (slip).
-    Each confidently matched step gives both. The systematic part is a least-squares fit over the last
-    ``window_m`` metres of travel, ``matched distance = k · odometry distance`` and ``heading error =
-    c · odometry distance``, trimmed of outlying steps; it corrects every later step (:meth:`correct`) once it
-    is significant (shrunk towards none by its standard error). What remains, in units of the motion
-    model's sigmas over the last ``window`` steps, scales the model: a log whose odometry is the corrected
-    trajectory keeps sigmas near the matcher's own noise; odometry that slips is trusted less.
+    every distance; unequal wheels turn the heading in proportion to the distance; a wrong wheelbase scales
+    every turn) and at random (slip). Each confidently matched step gives both. The systematic part is a
+    least-squares fit over the last ``window_m`` metres of motion (a radian of turn counting as
+    ``metres_per_rad``), ``matched distance = k · odometry distance`` and ``heading error = c · odometry
+    distance + g · odometry turn``, trimmed of outlying steps and each term shrunk towards none by its
+    standard error; it corrects every later step (:meth:`correct`). What remains, in units of the motion
+    model's sigmas over the last ``window`` steps, scales the model: odometry that slips is trusted less.
     """
 
     window: int = 100
@@ -72,22 +72,27 @@ class OdometryCalibration:
     min_scale: float = 1.0
     max_scale: float = 30.0
     window_m: float = 30.0
+    metres_per_rad: float = 0.5
     min_travel_m: float = 5.0
     significance: float = 2.5
     max_drift_rad_per_m: float = 0.1
     max_scale_error: float = 0.2
+    max_turn_error: float = 1.0  # a turn scale of 0 at most: odometry whose turns the scans never show
     z_xy: list[float] = field(default_factory=list)
     z_theta: list[float] = field(default_factory=list)
-    steps: list[tuple[float, float, float]] = field(default_factory=list)  # (odometry d, matched d, heading error)
+    # (odometry distance, matched distance along it, odometry turn, heading error odometry - matched)
+    steps: list[tuple[float, float, float, float]] = field(default_factory=list)
     distance_scale: float = 1.0  # k: the matched distance per odometry metre
     drift_rad_per_m: float = 0.0  # c: the odometry's heading error per metre travelled
+    turn_error: float = 0.0  # g: the odometry's heading error per radian it turned
 
     def correct(self, odometry_step: SE2) -> SE2:
         """``odometry_step`` with the systematic errors learnt so far taken out."""
-        k, c = self.distance_scale, self.drift_rad_per_m
-        if k == 1.0 and c == 0.0:
+        k, c, g = self.distance_scale, self.drift_rad_per_m, self.turn_error
+        if k == 1.0 and c == 0.0 and g == 0.0:
             return odometry_step
-        return SE2(odometry_step.x * k, odometry_step.y * k, odometry_step.theta - c * odometry_step.translation_norm)
+        theta = odometry_step.theta - c * odometry_step.translation_norm - g * odometry_step.theta
+        return SE2(odometry_step.x * k, odometry_step.y * k, theta)
 
     def observe(self, model: MotionModel, odometry_step: SE2, matched_step: SE2) -> None:
         """Record one step: the odometry's relative pose (as logged) and the scan match's, same start frame."""
@@ -96,9 +101,9 @@ class OdometryCalibration:
         e_theta = float(np.arctan2(np.sin(gap), np.cos(gap)))
         # The matched step along the odometry's direction (its norm would grow with the match's noise).
         along = (matched_step.x * odometry_step.x + matched_step.y * odometry_step.y) / d if d > 0.0 else 0.0
-        self.steps.append((d, along, e_theta))
-        travel = np.cumsum([s[0] for s in reversed(self.steps)])
-        keep = min(len(self.steps), int(np.searchsorted(travel, self.window_m)) + 1)  # the last window_m metres
+        self.steps.append((d, along, odometry_step.theta, e_theta))
+        motion = np.cumsum([s[0] + self.metres_per_rad * abs(s[2]) for s in reversed(self.steps)])
+        keep = min(len(self.steps), int(np.searchsorted(motion, self.window_m)) + 1)  # the last window_m metres
         del self.steps[: len(self.steps) - keep]
         self._fit_systematic()
         corrected = self.correct(odometry_step)
@@ -110,11 +115,13 @@ class OdometryCalibration:
 
     def _fit_systematic(self) -> None:
         a = np.array(self.steps)
-        d, dm, e = a[:, 0], a[:, 1], a[:, 2]
-        if d.sum() < self.min_travel_m or len(d) < self.min_samples:
+        d, along, turn, e = a.T
+        if d.sum() + self.metres_per_rad * np.abs(turn).sum() < self.min_travel_m or len(d) < self.min_samples:
             return
-        self.drift_rad_per_m = _significant_slope(d, e, 0.0, self.significance, self.max_drift_rad_per_m)
-        self.distance_scale = _significant_slope(d, dm, 1.0, self.significance, self.max_scale_error)
+        (k,) = _shrunk_fit(d[:, None], along, np.array([1.0]), self.significance, np.array([self.max_scale_error]))
+        c, g = _shrunk_fit(np.column_stack([d, turn]), e, np.zeros(2), self.significance,
+                           np.array([self.max_drift_rad_per_m, self.max_turn_error]))  # fmt: skip
+        self.distance_scale, self.drift_rad_per_m, self.turn_error = float(k), float(c), float(g)
 
     def scales(self) -> tuple[float, float]:
         """(translation, heading) factors on the model's sigmas; 1 until ``min_samples`` steps were seen."""
@@ -130,27 +137,29 @@ class OdometryCalibration:
         return sxy * kxy, sth * kth
 
 
-def _significant_slope(x: FloatArray, y: FloatArray, none: float, significance: float, max_offset: float) -> float:
-    """The slope of ``y = b · x`` (least squares through the origin, steps beyond 3 robust sigmas dropped),
-    shrunk towards ``none``: ``none`` within ``significance`` standard errors of it, nearly ``b`` far beyond;
-    at most ``max_offset`` from ``none``."""
-    keep = np.ones(x.size, dtype=bool)
-    b = none
-    for _ in range(2):
-        xx, yy = x[keep], y[keep]
-        sxx = float(xx @ xx)
-        if sxx <= 0.0 or xx.size < 3:
+def _shrunk_fit(
+    X: FloatArray, y: FloatArray, none: FloatArray, significance: float, max_offset: FloatArray
+) -> FloatArray:
+    """Coefficients ``b`` of ``y = X b`` (least squares, rows beyond 3 robust sigmas dropped), each shrunk
+    towards ``none``: ``none`` within ``significance`` standard errors of it, nearly ``b`` far beyond (a
+    hard threshold would switch a correction on and off as the window moves); at most ``max_offset`` away."""
+    keep = np.ones(y.size, dtype=bool)
+    for _ in range(3):
+        Xk, yk = X[keep], y[keep]
+        normal = Xk.T @ Xk
+        if yk.size <= X.shape[1] + 1 or np.linalg.cond(normal) > 1e12:
             return none
-        b = float(xx @ yy) / sxx
-        r = y - b * x
+        b = np.linalg.solve(normal, Xk.T @ yk)
+        r = y - X @ b
         mad = 1.4826 * float(np.median(np.abs(r[keep]))) + 1e-9
         keep = np.abs(r) <= 3.0 * mad
-    r = (y - b * x)[keep]
-    xx = x[keep]
-    if xx.size < 3:
+    r = (y - X @ b)[keep]
+    Xk = X[keep]
+    if r.size <= X.shape[1] + 1:
         return none
-    stderr = float(np.sqrt((r @ r) / (xx.size - 1) / (xx @ xx)))
-    # Shrunk towards ``none`` (a hard threshold would switch the correction on and off as the window moves).
+    cov = np.linalg.inv(Xk.T @ Xk) * float(r @ r) / (r.size - X.shape[1])
+    stderr = np.sqrt(np.diag(cov))
     offset = b - none
-    shrink = max(0.0, 1.0 - (significance * stderr / abs(offset)) ** 2) if offset != 0.0 else 0.0
-    return float(none + np.clip(shrink * offset, -max_offset, max_offset))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        shrink = np.where(offset != 0.0, np.maximum(0.0, 1.0 - (significance * stderr / np.abs(offset)) ** 2), 0.0)
+    return none + np.clip(shrink * offset, -max_offset, max_offset)
