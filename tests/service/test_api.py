@@ -404,23 +404,10 @@ def test_event_stream(
     assert_json_error(client.get(f"/api/v1/sessions/{sid}/events"), 401)
 
 
-def test_unrenderable_map_is_a_409(client: TestClient, settings: Settings) -> None:
-    """A config the pipeline accepts but cannot render (grid cells of 0 m) gives a 4xx JSON error, not a 500."""
-    sensor, scans = sim_scans(3)
+def test_unrenderable_map_config_is_refused_at_creation(client: TestClient) -> None:
+    """A config that could not be rendered (grid cells of 0 m) is refused when the session is created, naming the
+    field (issue 14: the config bounds), instead of a 409 at the first download."""
+    sensor, _ = sim_scans(1)
     body = {**lidar_session_body(sensor), "config": {"grid": {"resolution_m": 0}}}
-    created = client.post("/api/v1/sessions", json=body).json()
-    for i, scan in enumerate(scans):
-        client.post(
-            f"/api/v1/sessions/{created['id']}/frames",
-            json=scan_json(i, scan),
-            headers=auth(created["token"]),
-        )
-    Worker(client.app.state.db, settings).run(until_idle=True)
-    res = client.get(f"/api/v1/sessions/{created['id']}/map.png", headers=auth(created["token"]))
-    assert_json_error(res, 409, "cannot be rendered")
-    assert (
-        client.get(
-            f"/api/v1/sessions/{created['id']}/trajectory.tum", headers=auth(created["token"])
-        ).status_code
-        == 200
-    )
+    res = client.post("/api/v1/sessions", json=body)
+    assert assert_json_error(res, 422, "config.grid.resolution_m")["field"] == "config.grid.resolution_m"

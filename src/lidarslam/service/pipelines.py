@@ -28,6 +28,7 @@ from lidarslam.service.codec import (
     decode_depth,
     decode_scan,
 )
+from lidarslam.service.config_bounds import check_config, check_grid_cells
 from lidarslam.service.live_map import LiveMapTracker, MapDelta
 
 KINDS = ("lidar2d", "depth")
@@ -102,9 +103,7 @@ def validate_params(kind: str, params: dict[str, Any], *, max_beams: int, max_pi
         out["rate_hz"] = r
     config = params.get("config")
     if config is not None:
-        if not isinstance(config, dict):
-            raise UploadError("config must be an object of sections", 422, "config")
-        out["config"] = config
+        out["config"] = check_config(kind, config)
     return out
 
 
@@ -130,12 +129,10 @@ class SessionPipeline:
                 else:
                     self._angles = None
             elif kind == "depth":
-                from lidarslam.depth3d.mapper import Mapper3D, MapperConfig
+                from lidarslam.depth3d.config import config_from_dict
+                from lidarslam.depth3d.mapper import Mapper3D
 
-                from_dict = getattr(MapperConfig, "from_dict", None)
-                if config and from_dict is None:
-                    raise UploadError("this depth mapper takes no config overrides", 422, "config")
-                cfg = from_dict(config) if from_dict is not None and config else MapperConfig()
+                cfg = config_from_dict(config)
                 if "imu_accel_sign" in params:  # the phone's accelerometer convention
                     cfg = replace(cfg, motion=replace(cfg.motion, accel_sign=float(params["imu_accel_sign"])))
                 self.core = Mapper3D(cfg)
@@ -255,8 +252,23 @@ class SessionPipeline:
         return np.asarray(self.core.map_points(), dtype=np.float64).reshape(-1, 3)
 
     def occupancy_grid(self) -> Any:
+        """The 2D map's occupancy grid; UploadError 413 when it would hold more than MAX_GRID_CELLS cells (its
+        extent: the beam end points within grid.max_range_m of the trajectory, as the grid clips them)."""
         if self.kind != "lidar2d":
             raise UploadError("occupancy grids exist for lidar2d sessions only", 404)
+        grid = self.core.config.grid
+        try:
+            xy = np.asarray(self.core.trajectory().positions, dtype=np.float64)[:, :2]
+        except LidarSlamError:  # nothing mapped yet: the grid says so itself
+            xy = np.zeros((0, 2))
+        if len(xy):
+            pts = np.asarray(self.core.point_map(), dtype=np.float64).reshape(-1, 2)
+            reach_lo, reach_hi = xy.min(axis=0) - grid.max_range_m, xy.max(axis=0) + grid.max_range_m
+            if len(pts):
+                pts = pts[np.all((pts >= reach_lo) & (pts <= reach_hi), axis=1)]
+            both = np.vstack([xy, pts])
+            extent = both.max(axis=0) - both.min(axis=0) + 2 * grid.margin_m
+            check_grid_cells((float(extent[0]), float(extent[1])), grid.resolution_m)
         return self.core.occupancy_grid()
 
     def mesh(self) -> Any:
