@@ -27,7 +27,6 @@ mapper's prior integrates the gyro to the frame's stamp, so it needs the sample 
 from __future__ import annotations
 
 import io
-import json
 import struct
 import zlib
 from dataclasses import dataclass
@@ -45,6 +44,7 @@ from lidarslam.service.upload_checks import (
     check_intrinsics,
     check_pose_matrix,
     check_seq,
+    parse_json_bounded,
 )
 
 DEPTH_MAGIC = b"LSDP"
@@ -53,6 +53,7 @@ DEPTH_ENCODING = "lsdp-v1"
 F_POSE, F_CONF, F_INTR, F_U16, F_IMU = 1, 2, 4, 8, 16
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 IMU_COUNT = struct.Struct("<I")
+META_MAX_NODES = 7 * MAX_IMU_SAMPLES + 256  # the imu rows, a pose, intrinsics and the scalars
 
 
 @dataclass(frozen=True, eq=False)
@@ -295,10 +296,7 @@ def parse_depth_parts(
     "width"?, "height"?, "imu"?: {"stamps", "accel", "gyro"}}`` (width and height are needed for raw float32
     depth; imu: :func:`imu_from_json`).
     """
-    try:
-        meta = json.loads(meta_raw)
-    except (ValueError, UnicodeDecodeError, RecursionError) as err:
-        raise UploadError(f"meta is not valid JSON: {err}", 400, "meta") from err
+    meta = parse_json_bounded(meta_raw, META_MAX_NODES, "meta")
     if not isinstance(meta, dict):
         raise UploadError("meta must be a JSON object", 422, "meta")
     unknown = set(meta) - {"seq", "stamp", "depth_scale", "intrinsics", "pose", "width", "height", "imu"}

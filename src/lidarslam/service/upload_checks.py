@@ -27,6 +27,28 @@ class UploadError(ServiceError):
         self.field = field
 
 
+def json_nodes(raw: str | bytes) -> int:
+    """An upper bound on the values in a JSON text, from its structural characters (commas, brackets and colons;
+    those inside strings count too): a few ms for 15 MB, where parsing ``[{},{},…]`` costs seconds and 20x its size
+    in Python objects."""
+    data = raw.encode("utf-8", "surrogatepass") if isinstance(raw, str) else raw
+    return data.count(b",") + data.count(b"[") + data.count(b"{") + data.count(b":") + 1
+
+
+def parse_json_bounded(raw: str | bytes, max_nodes: int, name: str) -> Any:
+    """``json.loads(raw)`` when it holds at most ``max_nodes`` values (see :func:`json_nodes`); else UploadError 413
+    before parsing anything. Malformed JSON is UploadError 400."""
+    import json
+
+    nodes = json_nodes(raw)
+    if nodes > max_nodes:
+        raise UploadError(f"{name} holds up to {nodes} JSON values, the limit is {max_nodes}", 413, name)
+    try:
+        return json.loads(raw)
+    except (ValueError, UnicodeDecodeError, RecursionError) as err:  # RecursionError: [[[[...]]]]
+        raise UploadError(f"{name} is not valid JSON: {err}", 400, name) from err
+
+
 def check_seq(value: Any, max_seq: int) -> int:
     if isinstance(value, bool) or not isinstance(value, int):
         raise UploadError(f"seq must be an integer, got {type(value).__name__}", 422, "seq")
@@ -38,7 +60,10 @@ def check_seq(value: Any, max_seq: int) -> int:
 def check_finite(value: Any, name: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise UploadError(f"{name} must be a number, got {type(value).__name__}", 422, name)
-    out = float(value)
+    try:
+        out = float(value)
+    except OverflowError as err:  # an integer of hundreds of digits
+        raise UploadError(f"{name} is an integer of {len(str(abs(value)))} digits, beyond float64", 422, name) from err
     if not np.isfinite(out):
         raise UploadError(f"{name} must be finite, got {out}", 422, name)
     return out
@@ -55,6 +80,8 @@ def float_list(value: Any, name: str, max_len: int) -> NDArray[np.float32]:
             out[i] = np.nan
         elif isinstance(v, bool) or not isinstance(v, (int, float)):
             raise UploadError(f"{name}[{i}] must be a number or null, got {type(v).__name__}", 422, name)
+        elif v != v:  # JSON NaN (Python's json reads it): no return, as null
+            out[i] = np.nan
         else:
             out[i] = np.float32(v) if abs(v) < 3e38 else np.float32(np.inf if v > 0 else -np.inf)  # no float(10**400)
     return out
@@ -63,7 +90,7 @@ def float_list(value: Any, name: str, max_len: int) -> NDArray[np.float32]:
 def check_pose_matrix(value: Any, name: str = "pose") -> NDArray[np.float64]:
     try:
         T = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError) as err:
+    except (TypeError, ValueError, OverflowError) as err:  # OverflowError: an integer beyond float64
         raise UploadError(f"{name} must be 16 numbers (a row-major 4x4 matrix)", 422, name) from err
     if T.size != 16:
         raise UploadError(f"{name} must have 16 numbers (row-major 4x4), got {T.size}", 422, name)

@@ -3,7 +3,6 @@ then the frame is checked against its session's sensor (beam count, image size, 
 
 from __future__ import annotations
 
-import json
 from typing import Any
 
 from fastapi import Request
@@ -20,6 +19,7 @@ from lidarslam.service.codec import (
     parse_scan_json,
 )
 from lidarslam.service.settings import Limits
+from lidarslam.service.upload_checks import parse_json_bounded
 
 
 async def parse_upload(request: Request, info: store.SessionInfo, limits: Limits) -> ScanUpload | DepthUpload:
@@ -28,11 +28,10 @@ async def parse_upload(request: Request, info: store.SessionInfo, limits: Limits
     if info.kind == "lidar2d":
         body = await request.body()
         if ctype == "application/json":
-            try:
-                obj = json.loads(body)
-            except (ValueError, UnicodeDecodeError, RecursionError) as err:  # RecursionError: [[[[...]]]]
-                raise UploadError(f"body is not valid JSON: {err}", 400) from err
-            scan = parse_scan_json(obj, max_seq=limits.max_seq, max_beams=limits.max_beams)
+            # Off the event loop, and refused unparsed beyond a scan's values (ranges and angles of max_beams).
+            max_nodes = 2 * limits.max_beams + 64
+            obj = await run_in_threadpool(parse_json_bounded, body, max_nodes, "body")
+            scan = await run_in_threadpool(parse_scan_json, obj, max_seq=limits.max_seq, max_beams=limits.max_beams)
         elif ctype == "application/octet-stream":
             scan = parse_scan_binary(body, max_seq=limits.max_seq, max_beams=limits.max_beams)
         else:
