@@ -2,9 +2,11 @@
 
     .venv/bin/python benchmarks/bench_match2d.py            # full run, rewrites '## 2D scan matching'
     .venv/bin/python benchmarks/bench_match2d.py --quick    # a short run, prints only
+    .venv/bin/python benchmarks/bench_match2d.py --logs aces,fhw --no-write   # only these real logs, prints
 
 (1) one pair and ten consecutive pairs of a real log, per method (the seed's scans 61/62 and 61..71);
-(2) up to N consecutive pairs of every real log in ../shared/data/lidar2d (CARMEN logs), and of simulated
+(2) up to N consecutive pairs of every real log in ../shared/data/lidar2d (every radish-corrected log, the
+    other CARMEN logs, a URG .dat and a ROS1 bag), and of simulated
     offices seen by a SICK LMS, a Hokuyo URG and an RPLIDAR A2, from initial guesses off by up to
     +-10 cm per axis and +-5 deg; pose error only where a reference better than odometry exists;
 (3) the trapezoid platform (ten simulated RPLIDAR A2 scans, nine aligned to the first).
@@ -14,6 +16,7 @@ The peer libraries (benchmarks/peers2d.py) run in the same process on the same p
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import platform
@@ -54,6 +57,7 @@ from lidarslam.scan2d.scan import LaserScan  # noqa: E402
 
 DATA = (ROOT / ".." / "shared" / "data" / "lidar2d").resolve()
 DOC = ROOT / "docs" / "BENCHMARKS.md"
+RESULTS = ROOT / "benchmarks" / "results" / "match2d.json"
 SECTION = "## 2D scan matching"
 BASELINES = ("icp", "plicp", "csm")
 #: each match is timed this many times and the fastest kept (set by --repeats)
@@ -65,6 +69,10 @@ REAL_LOGS: tuple[tuple[str, str, ReferenceKind], ...] = (
     ("radish freiburg-101 (corrected)", "radish-corrected/freiburg-101-corrected.log.gz", "corrected"),
     ("radish orebro (corrected)", "radish-corrected/orebro-corrected.log.gz", "corrected"),
     ("radish edmonton (corrected)", "radish-corrected/edmonton-corrected.log.gz", "corrected"),
+    ("radish aces (corrected)", "radish-corrected/aces-corrected.log.gz", "corrected"),
+    ("radish fhw (corrected)", "radish-corrected/fhw-corrected.log.gz", "corrected"),
+    ("radish intel (corrected)", "radish-corrected/intel-corrected.log.gz", "corrected"),
+    ("radish freiburg-079 (corrected)", "radish-corrected/freiburg-079-corrected.log.gz", "corrected"),
     ("mit-csail (Freiburg relations)", "mit-csail/mit-csail.clf", "relations"),
     ("sick-laserazos (odometry only)", "sick-laserazos/laserazosSM3.log", "odometry"),
     ("hokuyo-urg-mines, URG-04LX 682 (wheel odometry only)", "hokuyo-urg-mines/exp1.dat", "odometry"),
@@ -351,6 +359,8 @@ def goals(bench: dict[str, MatchBenchResult], trap: list[TrapezoidResult], peers
             cells.append(_mark(f.feature_err_mean_m <= best_f, text))
             cells += ["–", "–"]
         rows.append(cells)
+    if not trap:
+        return md_table(headers, rows)
     fm = [next(r for r in t.rows if r.method == "features") for t in trap]
     mean = float(np.mean([r.mean_rel_err for r in fm]))
     worst = float(np.max([r.max_rel_err for r in fm]))
@@ -374,6 +384,34 @@ def goals(bench: dict[str, MatchBenchResult], trap: list[TrapezoidResult], peers
 
 
 FIGURES = ROOT / "docs" / "figures"
+
+
+def command_line(argv: Sequence[str]) -> str:
+    """The command as run, ``nice -n N`` in front when the process ran niced."""
+    niceness = os.nice(0)
+    return " ".join([*(["nice", "-n", str(niceness)] if niceness > 0 else []),
+                     ".venv/bin/python", "benchmarks/bench_match2d.py", *argv])  # fmt: skip
+
+
+def write_results(path: Path, bench: dict[str, MatchBenchResult], command: str, stamp: str) -> None:
+    """Every log's summary rows (the tables of section (2)) as JSON, for scripts."""
+    data = {
+        "command": command,
+        "time": stamp,
+        "logs": {
+            label: {"reference": res.reference, "pairs": len(res.pair_indices),
+                    "unsolved_fraction": unsolved_fraction(res),
+                    "methods": [_json_safe(s.as_dict()) for s in res.summaries]}
+            for label, res in bench.items()
+        },
+    }  # fmt: skip
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(data, indent=1, allow_nan=False) + "\n", encoding="utf-8")
+
+
+def _json_safe(row: dict[str, object]) -> dict[str, object]:
+    """NaN and infinity (no pose error, no feature) as null."""
+    return {k: None if isinstance(v, float) and not math.isfinite(v) else v for k, v in row.items()}
 
 
 def write_figures(seed_log: Sequence[LaserScan] | None, bench: dict[str, MatchBenchResult],
@@ -401,6 +439,51 @@ def write_figures(seed_log: Sequence[LaserScan] | None, bench: dict[str, MatchBe
     return "\n\n" + "\n\n".join(lines)
 
 
+def simulated_parts(
+    sim_pairs: int,
+    trapezoid_seeds: int,
+    peers: dict[str, MatchFn],
+    bench: dict[str, MatchBenchResult],
+    parts: list[str],
+    log: Callable[[str], None],
+) -> list[TrapezoidResult]:
+    """The simulated logs (into ``bench`` and ``parts``), the degenerate corridor and the trapezoid (into
+    ``parts``); returns the trapezoid's runs."""
+    for label, spec in SIM_LOGS:
+        scans = simulated_log(spec, count=sim_pairs + 1, seed=1)
+        log(f"{label}: {len(scans)} scans")
+        res = run_bench(scans, "ground_truth", sim_pairs, peers, seed=1)
+        bench[label] = res
+        parts.append(
+            f"#### {label}: {len(res.pair_indices)} pairs, exact reference\n\n{summary_table(res)}{floor_note(res)}"
+        )
+    # a degenerate scene (not part of the goals): parallel walls say nothing about motion along them
+    scans = simulated_log("sim:corridor:sick", count=sim_pairs // 2 + 1, seed=1)
+    log(f"sim corridor: {len(scans)} scans")
+    res = run_bench(scans, "ground_truth", sim_pairs // 2, peers, seed=1)
+    degenerate = sum(r.degenerate for r in res.records if r.method == "features")
+    parts.append(
+        f"#### sim corridor, SICK LMS 361 (degenerate along the corridor; not in the goals): "
+        f"{len(res.pair_indices)} pairs\n\n{summary_table(res)}\n\nThe features matcher flagged "
+        f"{degenerate} of {len(res.pair_indices)} pairs `degenerate=True`; no method can recover the motion along "
+        "the corridor, so the errors there are the guess's offset."
+    )
+    log("trapezoid")
+    text, trap = trapezoid_section(list(range(trapezoid_seeds)), peers, refine=PoseGraphConfig())
+    parts.append(
+        "### (3) The trapezoid platform\n\nTen simulated RPLIDAR A2 scans of the platform from random "
+        "viewpoints around it (redrawn until every edge is seen), nine aligned to the first by each method "
+        "from their true relative pose plus up to ±10 cm / ±5° (the seed does not say how it initialised "
+        "them), merged; every edge measured as a surveyor of the real platform could (eval/segments.py): "
+        "from its topology and a rough guess of its vertices (±5 cm), passes that assign the merged points "
+        "to the edges of the previous pass's measured polygon (never the true one), robust total-least-squares "
+        "lines weighing each return by 1/σ² of the sensor's noise at its range and incidence (grazing returns "
+        "beyond 80° left out), intersected with their neighbours. `ground_truth` merges the scans at their "
+        f"exact poses: the floor the sensor's 1 % range noise leaves.\n\n{text}"
+    )
+    return trap
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--pairs", type=int, default=200, help="pairs per real log (default 200)")
@@ -410,7 +493,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="20 pairs, 2 trapezoid seeds, do not write the doc")
     ap.add_argument("--no-write", action="store_true", help="print the section instead of writing it")
     ap.add_argument("--doc", type=Path, default=DOC, help="the markdown file whose section is rewritten")
+    ap.add_argument("--results", type=Path, default=None,
+                    help=f"write the tables as JSON here (default {RESULTS.relative_to(ROOT)} when the doc is written)")
+    ap.add_argument("--logs", default="",
+                    help="only the real logs whose label holds one of these comma-separated words "
+                    "(no simulated logs, no trapezoid; implies --no-write)")  # fmt: skip
     args = ap.parse_args(argv)
+    argv_used = list(sys.argv[1:] if argv is None else argv)
+    wanted = [w.strip() for w in args.logs.split(",") if w.strip()]
+    if wanted:
+        args.no_write = True
     if args.quick:
         args.pairs, args.sim_pairs, args.trapezoid_seeds, args.no_write, args.repeats = 20, 20, 2, True, 1
     global REPEATS
@@ -423,7 +515,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     parts: list[str] = []
     bench: dict[str, MatchBenchResult] = {}
-    first = load_real(REAL_LOGS[0][1])
+    first = None if wanted else load_real(REAL_LOGS[0][1])
     if first is not None:
         log("seed experiment (pairs 61..71)")
         parts.append(
@@ -437,6 +529,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "a few cm, so errors and the 5 cm / 1° success test there are against an imperfect reference)."
     )
     for label, rel, ref in REAL_LOGS:
+        if wanted and not any(w in label for w in wanted):
+            continue
         scans = load_real(rel)
         if scans is None:
             parts.append(f"#### {label}\n\nskipped: {DATA / rel} is absent")
@@ -451,44 +545,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"#### {label}: {scans[0].beam_count} beams, {len(res.pair_indices)} pairs, reference "
             f"{ref}\n\n{summary_table(res)}{floor_note(res)}"
         )
-    for label, spec in SIM_LOGS:
-        scans = simulated_log(spec, count=args.sim_pairs + 1, seed=1)
-        log(f"{label}: {len(scans)} scans")
-        res = run_bench(scans, "ground_truth", args.sim_pairs, peers, seed=1)
-        bench[label] = res
-        parts.append(
-            f"#### {label}: {len(res.pair_indices)} pairs, exact reference\n\n{summary_table(res)}{floor_note(res)}"
-        )
-    # a degenerate scene (not part of the goals): parallel walls say nothing about motion along them
-    scans = simulated_log("sim:corridor:sick", count=args.sim_pairs // 2 + 1, seed=1)
-    log(f"sim corridor: {len(scans)} scans")
-    res = run_bench(scans, "ground_truth", args.sim_pairs // 2, peers, seed=1)
-    degenerate = sum(r.degenerate for r in res.records if r.method == "features")
-    parts.append(
-        f"#### sim corridor, SICK LMS 361 (degenerate along the corridor; not in the goals): "
-        f"{len(res.pair_indices)} pairs\n\n{summary_table(res)}\n\nThe features matcher flagged "
-        f"{degenerate} of {len(res.pair_indices)} pairs `degenerate=True`; no method can recover the motion along "
-        "the corridor, so the errors there are the guess's offset."
-    )
-    log("trapezoid")
-    text, trap = trapezoid_section(list(range(args.trapezoid_seeds)), peers, refine=PoseGraphConfig())
-    parts.append(
-        "### (3) The trapezoid platform\n\nTen simulated RPLIDAR A2 scans of the platform from random "
-        "viewpoints around it (redrawn until every edge is seen), nine aligned to the first by each method "
-        "from their true relative pose plus up to ±10 cm / ±5° (the seed does not say how it initialised "
-        "them), merged; every edge measured as a surveyor of the real platform could (eval/segments.py): "
-        "from its topology and a rough guess of its vertices (±5 cm), passes that assign the merged points "
-        "to the edges of the previous pass's measured polygon (never the true one), robust total-least-squares "
-        "lines weighing each return by 1/σ² of the sensor's noise at its range and incidence (grazing returns "
-        "beyond 80° left out), intersected with their neighbours. `ground_truth` merges the scans at their "
-        f"exact poses: the floor the sensor's 1 % range noise leaves.\n\n{text}"
-    )
-    figures = "" if args.no_write else write_figures(first, bench, trap[0], args.doc.parent / "figures")
+    trap: list[TrapezoidResult] = []
+    if not wanted:
+        trap = simulated_parts(args.sim_pairs, args.trapezoid_seeds, peers, bench, parts, log)
+    figures = "" if args.no_write or not trap else write_figures(first, bench, trap[0], args.doc.parent / "figures")
     parts.insert(0, "### Goals of issue 2\n\n" + goals(bench, trap, list(peers)) + figures)
     elapsed = time.perf_counter() - t_start
     stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     header = (
-        f"Command: `.venv/bin/python benchmarks/bench_match2d.py` (pairs {args.pairs}, sim pairs "
+        f"Command: `{command_line(argv_used)}` (pairs {args.pairs}, sim pairs "
         f"{args.sim_pairs}, trapezoid seeds {args.trapezoid_seeds}, repeats {args.repeats}); {stamp}, "
         f"{platform.processor() or platform.machine()}, Python {platform.python_version()}, {elapsed:.0f} s, "
         f"load average {load_start:.1f} at the start and {os.getloadavg()[0]:.1f} at the end (other jobs share the "
@@ -508,6 +573,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         + "."
     )
     body = header + "\n\n" + "\n\n".join(parts)
+    results = args.results or (None if args.no_write else RESULTS)
+    if results is not None:
+        write_results(results, bench, command_line(argv_used), stamp)
+        log(f"wrote {results}")
     if args.no_write:
         print(body)
     else:
