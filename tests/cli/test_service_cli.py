@@ -58,7 +58,7 @@ def test_serve_prints_the_url_it_listens_on(tmp_path: Path) -> None:
         first, second = proc.stdout.readline(), proc.stdout.readline()
         url = re.match(r"lidarslam service on (http://127\.0\.0\.1:\d+) ", first)
         assert url, first
-        assert second.strip() == f"sessions: {url.group(1)}/#admin=t0ken"
+        assert second.strip() == f"sessions: {url.group(1)}/ (with your admin token)"  # a supplied one: never shown
         deadline = time.monotonic() + 30
         while True:
             try:

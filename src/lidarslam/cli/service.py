@@ -67,7 +67,8 @@ def serve(
         )
     sock = bind_port(host, port)  # before anything is printed: a busy port is one line, not working-looking URLs
     port = sock.getsockname()[1]  # the one the system chose for --port 0
-    admin = admin_token or os.environ.get("LIDARSLAM_ADMIN_TOKEN") or secrets.token_urlsafe(24)
+    supplied = admin_token or Settings.from_env().admin_token  # also $LIDARSLAM_ADMIN_TOKEN_FILE
+    admin = supplied or secrets.token_urlsafe(24)
     settings = Settings.from_env(admin_token=admin)
     settings = Settings.from_env(admin_token=admin, db_url=_absolute_sqlite(db or settings.db_url))
     _configure_logging()
@@ -78,7 +79,8 @@ def serve(
         raise
     base = f"http://{host}:{port}" if ":" not in host else f"http://[{host}]:{port}"
     typer.echo(f"lidarslam service on {base}  (database {application.state.db.safe_url()})")
-    typer.echo(f"sessions: {base}/#admin={admin}")
+    # A token the operator supplied is never printed (logs and terminals keep it); a generated one must be.
+    typer.echo(f"sessions: {base}/#admin={admin}" if supplied is None else f"sessions: {base}/ (with your admin token)")
     if not no_worker:
         from lidarslam.cli.kernels import SLAM2D_MODULES, uncached_kernels
 
@@ -96,12 +98,12 @@ def serve(
                 "-m",
                 "lidarslam.cli.main",
                 "worker",
-                "--db",
-                settings.db_url,
                 "--parent",
                 str(os.getpid()),
             ]
-            supervisor = WorkerSupervisor(cmd, {**os.environ, **SINGLE_THREADED}).start()
+            # The URL (and its password) by environment: a command line is readable by every user (ps).
+            env = {**os.environ, **SINGLE_THREADED, "LIDARSLAM_DB": settings.db_url}
+            supervisor = WorkerSupervisor(cmd, env).start()
     if demo:
         threading.Thread(target=_demo, args=(base, admin, stop), daemon=True, name="demo").start()
     server = uvicorn.Server(uvicorn.Config(application, host=host, port=port, log_level="warning",

@@ -22,7 +22,7 @@ from lidarslam.service.api.frames import frames_router
 from lidarslam.service.api.health import health_router
 from lidarslam.service.api.results import results_router
 from lidarslam.service.api.sessions import sessions_router
-from lidarslam.service.db import Database
+from lidarslam.service.db import CorruptDatabaseError, Database
 from lidarslam.service.ingest import FrameWriter
 from lidarslam.service.render import ArtefactCache
 from lidarslam.service.security import BodyLimitMiddleware
@@ -40,9 +40,12 @@ def create_app(settings: Settings | None = None, *, db: Database | None = None) 
     migrated = threading.Event()
     stopping = threading.Event()
     if settings.run_migrations:
+        db.check_integrity()  # a damaged file is refused here (CorruptDatabaseError), never served as an outage
         try:
             db.migrate()
             migrated.set()
+        except CorruptDatabaseError:
+            raise
         except ServiceError as err:
             # The database is down (or not yet created): serve anyway, /readyz says 503 until the schema is there.
             log.warning("%s; serving without it (readyz: not ready), retrying every %d s", err, MIGRATE_RETRY_S)
@@ -74,7 +77,7 @@ def create_app(settings: Settings | None = None, *, db: Database | None = None) 
     app.include_router(sessions_router(db, access, artefacts, limits))
     app.include_router(frames_router(access, writer, limits))
     app.include_router(results_router(db, access, artefacts))
-    app.include_router(events_router(db, access))
+    app.include_router(events_router(db, access, limits))
     mount_viewer(app, settings.node_modules or find_node_modules())
     app.add_middleware(
         BodyLimitMiddleware,
@@ -91,6 +94,9 @@ def _migrate_when_up(db: Database, migrated: threading.Event, stopping: threadin
     while not stopping.wait(MIGRATE_RETRY_S):
         try:
             db.migrate(retries=1)
+        except CorruptDatabaseError as err:
+            log.error("%s; not serving it (readyz stays not ready)", err)
+            return
         except ServiceError as err:
             log.debug("database still unavailable: %s", err)
             continue

@@ -82,10 +82,10 @@ class ServiceClient:
             except httpx.TransportError as err:
                 last = f"{type(err).__name__}: {err}"
             else:
-                if res.status_code not in RETRY_STATUS:
-                    return res
-                last = f"HTTP {res.status_code}: {res.text[:200]}"
                 after = res.headers.get("retry-after")
+                if res.status_code not in RETRY_STATUS or (res.status_code == 429 and after is None):
+                    return res  # a 429 without Retry-After is a quota: retrying does not clear it
+                last = f"HTTP {res.status_code}: {res.text[:200]}"
                 if after is not None:
                     with contextlib.suppress(ValueError):
                         delay = max(delay, min(float(after), 30.0))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from collections.abc import Iterator
@@ -19,6 +20,19 @@ MIGRATIONS_DIR = Path(__file__).resolve().parent / "migrations"
 _MIGRATE_LOCK_KEY = 0x6C6964617253  # "lidarS": PostgreSQL advisory lock serialising concurrent start-ups
 _migrate_lock = threading.Lock()
 NEWEST_TABLE = "map_updates"  # created by the newest migration: present means migrated
+
+
+CORRUPTION_MARKERS = ("file is not a database", "database disk image is malformed", "malformed database schema")
+
+
+class CorruptDatabaseError(ServiceError):
+    """The database file is damaged: not an outage to wait out (the server refuses to start, requests get 500)."""
+
+
+def is_corruption(err: BaseException) -> bool:
+    """True for SQLite's errors of a damaged file (any of CORRUPTION_MARKERS in the message)."""
+    text = str(getattr(err, "orig", None) or err).lower()
+    return any(marker in text for marker in CORRUPTION_MARKERS)
 
 
 class Database:
@@ -91,11 +105,59 @@ class Database:
         except (OperationalError, DBAPIError):
             return False
 
+    def sqlite_path(self) -> Path | None:
+        """The SQLite file (None for PostgreSQL or an in-memory database)."""
+        name = self.engine.url.database
+        if self.dialect != "sqlite" or not name or name == ":memory:" or name.startswith("file:"):
+            return None
+        return Path(name)
+
+    def check_integrity(self) -> None:
+        """Refuse a damaged SQLite file before serving it: CorruptDatabaseError "database is corrupt: PATH (...)" for
+        a file of 0 bytes (SQLite would take it for a new empty database: earlier sessions silently gone), a header
+        that is not SQLite's, or pages that ``PRAGMA quick_check`` finds damaged. A missing file is a new database."""
+        path = self.sqlite_path()
+        if path is None or not path.exists():
+            return
+        if path.stat().st_size == 0:
+            raise CorruptDatabaseError(f"database is corrupt: {path} (0 bytes; an empty file is not a lidarslam "
+                                       "database: restore it from a backup, or remove it to start afresh)")  # fmt: skip
+        try:
+            with self.engine.connect() as conn:
+                problems = [str(r[0]) for r in conn.exec_driver_sql("PRAGMA quick_check(5)").fetchall()]
+        except (OperationalError, DBAPIError) as err:
+            if is_corruption(err):
+                raise CorruptDatabaseError(f"database is corrupt: {path} ({getattr(err, 'orig', err)})") from err
+            raise
+        if problems != ["ok"]:
+            raise CorruptDatabaseError(f"database is corrupt: {path} (integrity check: {'; '.join(problems)})")
+
+    def create_private(self) -> None:
+        """Create a missing SQLite file readable by its owner only (0600; its -wal and -shm files take the same
+        mode), with its header written at once: never a 0-byte file, which :meth:`check_integrity` refuses."""
+        path = self.sqlite_path()
+        if path is None or path.exists():
+            return
+        import sqlite3
+
+        try:
+            os.close(os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o600))
+        except FileExistsError:
+            return  # another process created it meanwhile
+        except OSError as err:
+            raise ServiceError(f"cannot create the database {path}: {err.strerror}") from err
+        con = sqlite3.connect(path)
+        try:
+            con.execute("PRAGMA journal_mode=WAL")  # writes the header
+        finally:
+            con.close()
+
     def migrate(self, *, retries: int = 3) -> None:
         """Upgrade the schema to the newest Alembic revision (safe when several processes start at once)."""
         from alembic import command
         from alembic.config import Config
 
+        self.create_private()
         cfg = Config()
         cfg.set_main_option("script_location", str(MIGRATIONS_DIR))
         cfg.set_main_option("sqlalchemy.url", self.url.replace("%", "%%"))
@@ -116,6 +178,9 @@ class Database:
                             conn.commit()
                 return
             except (OperationalError, DBAPIError) as err:
+                if is_corruption(err):
+                    raise CorruptDatabaseError(f"database is corrupt: {self.sqlite_path() or self.safe_url()} "
+                                               f"({getattr(err, 'orig', err)})") from err  # fmt: skip
                 # Another process may have created the tables between our check and our DDL: retry.
                 last = err
                 time.sleep(0.2 * (attempt + 1))

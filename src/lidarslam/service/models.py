@@ -54,6 +54,7 @@ class SessionRow(Base):
     updated_at: Mapped[float] = mapped_column(Float)
     revoked: Mapped[bool] = mapped_column(Boolean, default=False)
     token_expires_at: Mapped[float | None] = mapped_column(Float, nullable=True)
+    client: Mapped[str | None] = mapped_column(String(64), nullable=True, index=True)  # who created it (quota)
 
 
 class FrameRow(Base):

@@ -48,9 +48,15 @@ class Limits:
     request_rate_per_s: float = 200.0
     request_burst: int = 400
     max_sessions: int = 10_000
+    # Sessions one client address may hold; once it (or max_sessions) is reached, sessions idle this long expire.
+    max_sessions_per_client: int = 200
+    session_idle_s: float = 7 * 86400.0
     # A request body that stops arriving for body_idle_s, or is not whole after body_timeout_s, is cut (408).
     body_idle_s: float = 10.0
     body_timeout_s: float = 60.0
+    # Event streams (SSE) open at once: per session, per client address.
+    max_streams_per_session: int = 16
+    max_streams_per_client: int = 32
 
 
 @dataclass(frozen=True)
@@ -77,16 +83,38 @@ class Settings:
             max_image_pixels=_env_int("LIDARSLAM_MAX_IMAGE_PIXELS", Limits.max_image_pixels),
             upload_rate_per_s=_env_float("LIDARSLAM_UPLOAD_RATE", Limits.upload_rate_per_s),
             request_rate_per_s=_env_float("LIDARSLAM_REQUEST_RATE", Limits.request_rate_per_s),
+            max_sessions_per_client=_env_int("LIDARSLAM_MAX_SESSIONS_PER_CLIENT", Limits.max_sessions_per_client),
+            session_idle_s=_env_float("LIDARSLAM_SESSION_IDLE_S", Limits.session_idle_s),
             body_idle_s=_env_float("LIDARSLAM_BODY_IDLE_S", Limits.body_idle_s),
             body_timeout_s=_env_float("LIDARSLAM_BODY_TIMEOUT_S", Limits.body_timeout_s),
         )
         settings = Settings(
             db_url=os.environ.get("LIDARSLAM_DB") or DEFAULT_DB_URL,
-            admin_token=os.environ.get("LIDARSLAM_ADMIN_TOKEN") or None,
+            admin_token=os.environ.get("LIDARSLAM_ADMIN_TOKEN") or read_secret_file("LIDARSLAM_ADMIN_TOKEN_FILE"),
             limits=limits,
         )
         clean = {k: v for k, v in overrides.items() if v is not None}
         return replace(settings, **clean)  # type: ignore[arg-type]
+
+
+def read_secret_file(variable: str) -> str | None:
+    """The secret in the file named by the environment variable ``variable`` (its first line), or None when unset.
+    The file must not be readable by group or others (chmod 600): ConfigError otherwise, naming it."""
+    name = os.environ.get(variable)
+    if not name:
+        return None
+    path = Path(name)
+    try:
+        mode = path.stat().st_mode
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as err:
+        raise ConfigError(f"{variable}={name}: cannot read the secret: {err}") from err
+    if mode & 0o077:
+        raise ConfigError(f"{variable}={name} is readable by others (mode {mode & 0o777:o}); chmod 600 it")
+    secret = text.strip().splitlines()[0].strip() if text.strip() else ""
+    if not secret:
+        raise ConfigError(f"{variable}={name} is empty")
+    return secret
 
 
 def find_node_modules(start: Path | None = None) -> Path | None:

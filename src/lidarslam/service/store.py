@@ -43,17 +43,45 @@ class SessionInfo:
     token_expires_at: float | None
 
 
+class QuotaError(UploadError):
+    """A refusal that waiting does not clear (a quota reached): 429 without Retry-After."""
+
+    retry = False
+
+
 def create_session(
-    db: Database, kind: str, params: dict[str, Any], name: str, *, max_sessions: int, token_ttl_s: float | None
+    db: Database,
+    kind: str,
+    params: dict[str, Any],
+    name: str,
+    *,
+    max_sessions: int,
+    token_ttl_s: float | None,
+    client: str | None = None,
+    max_per_client: int | None = None,
+    idle_s: float | None = None,
 ) -> tuple[str, str]:
-    """A new session: returns (id, token); the token is shown once and stored hashed."""
+    """A new session: returns (id, token); the token is shown once and stored hashed. At most ``max_sessions`` in
+    all and ``max_per_client`` created by ``client``; when either is reached, sessions idle (nothing uploaded or
+    processed) for ``idle_s`` are deleted first, then QuotaError 429 if still full."""
     sid = uuid.uuid4().hex
     token = secrets.token_urlsafe(32)
     now = time.time()
     with db.session() as s:
         count = s.scalar(select(func.count()).select_from(SessionRow)) or 0
+        mine = 0
+        if client is not None and max_per_client is not None:
+            mine = s.scalar(select(func.count()).select_from(SessionRow).where(SessionRow.client == client)) or 0
+        full = count >= max_sessions or (max_per_client is not None and mine >= max_per_client)
+        if full and idle_s is not None:
+            expired = _delete_idle(s, now - idle_s, None if count >= max_sessions else client)
+            count -= expired
+            mine = s.scalar(select(func.count()).select_from(SessionRow).where(SessionRow.client == client)) or 0
         if count >= max_sessions:
-            raise UploadError(f"the server holds {count} sessions, the limit; delete some first", 429)
+            raise QuotaError(f"the server holds {count} sessions, the limit; delete some first", 429, "sessions")
+        if max_per_client is not None and mine >= max_per_client:
+            raise QuotaError(f"{client} created {mine} sessions, the limit a client; delete some first (idle ones"
+                             f" expire after {idle_s or 0:g} s)", 429, "sessions")  # fmt: skip
         s.add(
             SessionRow(
                 id=sid,
@@ -68,11 +96,25 @@ def create_session(
                 errors=0,
                 revoked=False,
                 token_expires_at=None if token_ttl_s is None else now + token_ttl_s,
+                client=None if client is None else client[:64],
             )
         )
         s.flush()
         s.add(LeaseRow(session_id=sid, owner=None, expires_at=0.0))
     return sid, token
+
+
+def _delete_idle(s: Any, before: float, client: str | None) -> int:
+    """Delete the sessions (of ``client``, or anyone's) not updated since ``before``; returns how many."""
+    query = select(SessionRow.id).where(SessionRow.updated_at < before)
+    if client is not None:
+        query = query.where(SessionRow.client == client)
+    ids = list(s.scalars(query.limit(1000)))
+    if ids:
+        for table in SESSION_TABLES:
+            s.execute(delete(table).where(table.session_id.in_(ids)))
+        s.execute(delete(SessionRow).where(SessionRow.id.in_(ids)))
+    return len(ids)
 
 
 def get_session(db: Database, sid: str) -> SessionInfo | None:
@@ -191,6 +233,14 @@ def clear_all(db: Database) -> int:
     return int(result.rowcount)  # type: ignore[attr-defined]
 
 
+def highest_seq(db: Database, sid: str) -> int:
+    """The highest sequence number stored for the session, or the one before its next expected frame."""
+    with db.read() as s:
+        top = s.scalar(select(func.max(FrameRow.seq)).where(FrameRow.session_id == sid))
+        nxt = s.scalar(select(SessionRow.next_seq).where(SessionRow.id == sid))
+    return max(-1 if top is None else int(top), -1 if nxt is None else int(nxt) - 1)
+
+
 def poses_after(db: Database, sid: str, after: int, limit: int) -> list[dict[str, Any]]:
     """Processed frames with seq > after, in order: seq, stamp, pose (16 numbers) or error."""
     with db.read() as s:
@@ -217,6 +267,18 @@ def map_updates_after(db: Database, sid: str, after: int, limit: int) -> list[tu
             .limit(limit)
         ).all()
     return [(int(r.seq), bytes(r.payload)) for r in rows]
+
+
+def session_versions(db: Database, sids: list[str]) -> dict[str, tuple[int, float, int | None]]:
+    """(next_seq, updated_at, checkpoint seq) of each of the sessions that exist: what changes when a result, a
+    frame or a checkpoint is committed. One query (the event streams' notifier)."""
+    with db.read() as s:
+        rows = s.execute(
+            select(SessionRow.id, SessionRow.next_seq, SessionRow.updated_at, CheckpointRow.seq)
+            .outerjoin(CheckpointRow, CheckpointRow.session_id == SessionRow.id)
+            .where(SessionRow.id.in_(sids))
+        ).all()
+    return {r[0]: (int(r[1]), float(r[2]), None if r[3] is None else int(r[3])) for r in rows}
 
 
 def checkpoint_seq(db: Database, sid: str) -> int | None:

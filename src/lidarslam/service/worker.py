@@ -33,7 +33,7 @@ from sqlalchemy.exc import DBAPIError, OperationalError
 
 from lidarslam.errors import LidarSlamError, ServiceError
 from lidarslam.service import store
-from lidarslam.service.db import Database
+from lidarslam.service.db import CorruptDatabaseError, Database, is_corruption
 from lidarslam.service.leases import LeaseLostError, Leases
 from lidarslam.service.pipelines import PipelineUnavailableError, SessionPipeline, new_pipeline, warm_up_pipelines
 from lidarslam.service.settings import Settings
@@ -94,6 +94,8 @@ class Worker:
                 done = self.step(stop)
                 backoff = self.settings.poll_s
             except (OperationalError, DBAPIError) as err:
+                if is_corruption(err):  # a damaged file is not an outage: stop instead of retrying for ever
+                    raise CorruptDatabaseError(f"database is corrupt: {self.db.sqlite_path()} ({err})") from err
                 # Database away (restart, network): keep nothing, retry with backoff.
                 self.stats.db_errors += 1
                 self._cache.clear()
@@ -282,10 +284,13 @@ def run_worker_forever(settings: Settings, stop: threading.Event | None = None) 
     """Entry point of ``lidarslam worker``: migrate, then work until stopped."""
     db = Database(settings.db_url, durable=False)  # results are recomputable from the durably stored frames
     if settings.run_migrations:
+        db.check_integrity()  # a damaged file: CorruptDatabaseError, not an outage to wait out
         while True:  # a worker started while the database restarts waits for it instead of exiting
             try:
                 db.migrate()
                 break
+            except CorruptDatabaseError:
+                raise
             except ServiceError as err:
                 log.warning("%s; retrying in 2 s", err)
                 if (stop or threading.Event()).wait(2.0):

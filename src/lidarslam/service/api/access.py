@@ -20,7 +20,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from lidarslam.service import store
 from lidarslam.service.codec import UploadError
-from lidarslam.service.db import Database
+from lidarslam.service.db import Database, is_corruption
 from lidarslam.service.security import RateLimiter, Refusal, Scope, bearer_token, client_key, is_admin
 from lidarslam.service.settings import Limits
 
@@ -122,6 +122,8 @@ class Access:
             return Refusal(err.status, str(err))
         except StarletteHTTPException as err:
             return Refusal(err.status_code, str(err.detail), dict(err.headers or {}))
-        except (OperationalError, DBAPIError, PoolTimeoutError):
+        except (OperationalError, DBAPIError, PoolTimeoutError) as err:
+            if is_corruption(err):
+                return Refusal(500, f"database is corrupt: {self.db.sqlite_path()}; nothing was stored")
             return Refusal(503, "database unavailable; nothing was stored, retry later", {"Retry-After": "2"})
         return f"session:{match.group(1)}"

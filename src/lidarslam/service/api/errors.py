@@ -19,6 +19,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from lidarslam.errors import LidarSlamError
 from lidarslam.service.codec import UploadError
+from lidarslam.service.db import is_corruption
 
 log = logging.getLogger("lidarslam.service")
 RETRY_AFTER_S = 2
@@ -32,7 +33,7 @@ class ErrorBody(BaseModel):
 
 # The error responses every route may give, for the OpenAPI schema.
 ERRORS: dict[int | str, dict[str, Any]] = {
-    code: {"model": ErrorBody} for code in (400, 401, 403, 404, 409, 413, 415, 422, 429, 503)
+    code: {"model": ErrorBody} for code in (400, 401, 403, 404, 408, 409, 413, 415, 422, 429, 500, 503)
 }
 
 
@@ -53,7 +54,8 @@ def database_unavailable(message: str) -> JSONResponse:
 def add_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(UploadError)
     async def _upload_error(_req: Request, err: UploadError) -> JSONResponse:
-        headers = {"Retry-After": "1"} if err.status == 429 else None
+        # A rate limit clears in a second; a quota (QuotaError) does not: no Retry-After, clients do not retry it.
+        headers = {"Retry-After": "1"} if err.status == 429 and getattr(err, "retry", True) else None
         return error_response(err.status, str(err), err.field, headers)
 
     @app.exception_handler(StarletteHTTPException)
@@ -73,7 +75,11 @@ def add_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(OperationalError)
     @app.exception_handler(DBAPIError)
     @app.exception_handler(PoolTimeoutError)
-    async def _db_error(_req: Request, err: Exception) -> JSONResponse:
+    async def _db_error(req: Request, err: Exception) -> JSONResponse:
+        if is_corruption(err):  # not an outage: retrying does not help, and /readyz says not ready from now on
+            req.app.state.corrupt = f"database is corrupt: {req.app.state.db.sqlite_path()}"
+            log.error("%s: %s", req.app.state.corrupt, err)
+            return error_response(500, f"{req.app.state.corrupt}; nothing was stored")
         log.warning("database unavailable: %s", err)
         return database_unavailable("database unavailable; nothing was stored, retry later")
 

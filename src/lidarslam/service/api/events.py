@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import time
 from collections.abc import AsyncIterator
@@ -15,19 +16,24 @@ from starlette.concurrency import run_in_threadpool
 
 from lidarslam.service import store
 from lidarslam.service.api.access import Access
+from lidarslam.service.api.notifier import EventNotifier, Subscription
 from lidarslam.service.api.schemas import clamp_seq
 from lidarslam.service.db import Database
 from lidarslam.service.live_map import MapSnapshot
+from lidarslam.service.settings import Limits
 
-EVENT_POLL_S = 0.02  # an idle event stream looks for new results this often (part of the live map's age)
+EVENT_POLL_S = 0.02  # the notifier looks for new results this often (part of the live map's age)
 KEEP_ALIVE_S = 10.0
 COMPACT_MIN_UPDATES = 32  # a client this many map updates behind gets them folded into one (MapSnapshot)
 _PAGE = 500
 DELETED_CHECK_S = 2.0
 
 
-def events_router(db: Database, access: Access) -> APIRouter:
+def events_router(db: Database, access: Access, limits: Limits) -> APIRouter:
     router = APIRouter(prefix="/api/v1/sessions/{sid}", tags=["results"])
+    notifier = EventNotifier(db, poll_s=EVENT_POLL_S, max_per_session=limits.max_streams_per_session,
+                             max_per_client=limits.max_streams_per_client)  # fmt: skip
+    router.notifier = notifier  # type: ignore[attr-defined]
 
     @router.get("/events")
     async def events(
@@ -46,14 +52,30 @@ def events_router(db: Database, access: Access) -> APIRouter:
             after = int(last_event)
         after = clamp_seq(after)
         map_after = after if map_after is None else clamp_seq(map_after)
-        stream = event_stream(db, sid, request, after, max_s, map_after=map_after, follow=follow)
-        return StreamingResponse(
+        sub = notifier.subscribe(sid, request.client.host if request.client else "unknown")
+        stream = event_stream(db, sid, request, after, max_s, map_after=map_after, follow=follow, sub=sub)
+        return SubscribedStream(
+            sub,
             stream,
             media_type="text/event-stream",
             headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
         )
 
     return router
+
+
+class SubscribedStream(StreamingResponse):
+    """A stream that gives its notifier place back however it ends (finished, client gone, cancelled)."""
+
+    def __init__(self, sub: Subscription, content: AsyncIterator[bytes], **kwargs: Any) -> None:
+        super().__init__(content, **kwargs)
+        self.sub = sub
+
+    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+        try:
+            await super().__call__(scope, receive, send)
+        finally:
+            self.sub.close()
 
 
 async def event_stream(
@@ -65,49 +87,70 @@ async def event_stream(
     *,
     map_after: int,
     follow: bool = True,
+    sub: Subscription | None = None,
 ) -> AsyncIterator[bytes]:
     """``status`` once, then as they are committed: ``pose`` per frame after ``after``, ``mapdelta`` per commit
     group after ``map_after`` (the live map's change, see :mod:`lidarslam.service.live_map`; one folded
     ``mapdelta`` for a client :data:`COMPACT_MIN_UPDATES` or more behind), ``map`` per new
     checkpoint (downloads changed). ``follow=False`` ends the stream once everything committed so far was sent
-    (a client's catch-up request)."""
+    (a client's catch-up request). With ``sub`` (the notifier's), an idle stream queries only when woken."""
     start = time.monotonic()
     last_ckpt: int | None = None
     last_beat = last_check = start
-    status = await run_in_threadpool(store.session_status, db, sid)
-    yield sse("status", json.dumps(status))
-    while True:
-        if await request.is_disconnected():
-            return
-        if max_s > 0 and time.monotonic() - start > max_s:
-            return
-        try:
-            rows, deltas, ckpt = await run_in_threadpool(_poll_events, db, sid, after, map_after)
-        except (OperationalError, DBAPIError):
-            yield b": database unavailable, retrying\n\n"
-            await asyncio.sleep(1.0)
-            continue
-        for row in rows:
-            after = row["seq"]
-            yield sse("pose", json.dumps(row), event_id=row["seq"])
-        for seq, body in deltas:
-            map_after = seq
-            yield b"event: mapdelta\ndata: " + body + b"\n\n"
-        if ckpt is not None and ckpt != last_ckpt:
-            last_ckpt = ckpt
-            yield sse("map", json.dumps({"checkpoint_seq": ckpt}))
-        if time.monotonic() - last_beat > KEEP_ALIVE_S:
-            last_beat = time.monotonic()
-            yield b": keep-alive\n\n"
-        if not rows and not deltas:
-            if not follow:
+    try:
+        status = await run_in_threadpool(store.session_status, db, sid)
+        yield sse("status", json.dumps(status))
+        while True:
+            if sub is not None:
+                sub.changed.clear()  # before the query: a change committed during it wakes the next wait
+            if await request.is_disconnected():
                 return
-            if time.monotonic() - last_check > DELETED_CHECK_S:
-                last_check = time.monotonic()
-                if await run_in_threadpool(store.get_session, db, sid) is None:
-                    yield sse("deleted", json.dumps({"id": sid}))
+            if max_s > 0 and time.monotonic() - start > max_s:
+                return
+            try:
+                rows, deltas, ckpt = await run_in_threadpool(_poll_events, db, sid, after, map_after)
+            except (OperationalError, DBAPIError):
+                yield b": database unavailable, retrying\n\n"
+                await asyncio.sleep(1.0)
+                continue
+            for row in rows:
+                after = row["seq"]
+                yield sse("pose", json.dumps(row), event_id=row["seq"])
+            for seq, body in deltas:
+                map_after = seq
+                yield b"event: mapdelta\ndata: " + body + b"\n\n"
+            if ckpt is not None and ckpt != last_ckpt:
+                last_ckpt = ckpt
+                yield sse("map", json.dumps({"checkpoint_seq": ckpt}))
+            if time.monotonic() - last_beat > KEEP_ALIVE_S:
+                last_beat = time.monotonic()
+                yield b": keep-alive\n\n"
+            if not rows and not deltas:
+                if not follow:
                     return
-            await asyncio.sleep(EVENT_POLL_S)
+                gone = sub is not None and sub.gone
+                if gone or time.monotonic() - last_check > DELETED_CHECK_S:
+                    last_check = time.monotonic()
+                    if await run_in_threadpool(store.get_session, db, sid) is None:
+                        yield sse("deleted", json.dumps({"id": sid}))
+                        return
+                await _wait(sub, max_s, start)
+    finally:
+        if sub is not None:
+            sub.close()
+
+
+async def _wait(sub: Subscription | None, max_s: float, start: float) -> None:
+    """Until the session changes (the notifier wakes the stream), a deletion check or keep-alive is due, or the
+    stream's ``max_s`` ends; without a notifier, one poll interval."""
+    if sub is None:
+        await asyncio.sleep(EVENT_POLL_S)
+        return
+    timeout = DELETED_CHECK_S
+    if max_s > 0:
+        timeout = min(timeout, max(0.0, max_s - (time.monotonic() - start)) + EVENT_POLL_S)
+    with contextlib.suppress(TimeoutError):
+        await asyncio.wait_for(sub.changed.wait(), timeout)
 
 
 def _poll_events(

@@ -5,7 +5,9 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
+from starlette.concurrency import run_in_threadpool
 
+from lidarslam.service import store
 from lidarslam.service.api.access import Access
 from lidarslam.service.api.bodies import parse_upload
 from lidarslam.service.api.schemas import FRAME_BODY, FrameAck, SkipFrame
@@ -36,6 +38,12 @@ def frames_router(access: Access, writer: FrameWriter, limits: Limits) -> APIRou
         await access.authorize(request, sid)
         if body.seq > limits.max_seq:
             raise UploadError(f"seq {body.seq} is out of range [0, {limits.max_seq}]", 422, "seq")
+        # A skip fills a gap: at most one past the highest frame stored (a skip far ahead is a frame that can never
+        # be reached, pending for good).
+        top = await run_in_threadpool(store.highest_seq, access.db, sid)
+        if body.seq > top + 1:
+            raise UploadError(f"seq {body.seq} is beyond the frames received (the highest is {top}): a skip declares"
+                              f" a frame before the next one sent lost, so at most {top + 1}", 422, "seq")  # fmt: skip
         return acknowledge(await writer.store(sid, body.seq, 0.0, SKIP_ENCODING, b""))
 
     return router

@@ -40,6 +40,9 @@ def sessions_router(db: Database, access: Access, artefacts: ArtefactCache, limi
             body.name,
             max_sessions=limits.max_sessions,
             token_ttl_s=body.token_ttl_s,
+            client=request.client.host if request.client else "unknown",
+            max_per_client=limits.max_sessions_per_client,
+            idle_s=limits.session_idle_s,
         )
         return SessionCreated(id=sid, token=token, kind=body.kind)
 

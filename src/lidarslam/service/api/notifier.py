@@ -1,0 +1,106 @@
+"""One watcher of the database for every open event stream of a process: each stream waits on its own event and
+queries only when its session changed, instead of every stream polling the database every 20 ms from the thread
+pool (200 streams that never read made every other request wait seconds).
+
+:class:`EventNotifier` polls, every ``poll_s``, one cheap row per watched session (its ``next_seq`` and
+``updated_at``, which every committed result changes, and its checkpoint's seq) in ONE query, and wakes the streams
+of the sessions that changed or are gone. It also caps the streams open at once per session and per client address.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from dataclasses import dataclass, field
+from typing import Any
+
+from sqlalchemy.exc import DBAPIError, OperationalError
+from starlette.concurrency import run_in_threadpool
+
+from lidarslam.service import store
+from lidarslam.service.db import Database
+from lidarslam.service.upload_checks import UploadError
+
+log = logging.getLogger("lidarslam.service")
+
+
+@dataclass(eq=False)
+class Subscription:
+    """One open stream: ``changed`` is set when its session changed (or is gone: ``gone``)."""
+
+    sid: str
+    client: str
+    notifier: EventNotifier
+    changed: asyncio.Event = field(default_factory=asyncio.Event)
+    gone: bool = False
+    closed: bool = False
+
+    def close(self) -> None:
+        """Give the stream's place back (idempotent)."""
+        if not self.closed:
+            self.closed = True
+            self.notifier._remove(self)
+
+
+class EventNotifier:
+    def __init__(self, db: Database, *, poll_s: float, max_per_session: int, max_per_client: int) -> None:
+        self.db = db
+        self.poll_s = poll_s
+        self.max_per_session = max_per_session
+        self.max_per_client = max_per_client
+        self._by_session: dict[str, set[Subscription]] = {}
+        self._by_client: dict[str, int] = {}
+        self._versions: dict[str, Any] = {}
+        self._task: asyncio.Task[None] | None = None
+        self.polls = 0
+
+    def subscribe(self, sid: str, client: str) -> Subscription:
+        """A place for one more stream of ``sid`` from ``client``; UploadError 429 when either has all theirs."""
+        if len(self._by_session.get(sid, ())) >= self.max_per_session:
+            raise UploadError(f"session {sid} has {self.max_per_session} event streams open, the limit; close one",
+                              429)  # fmt: skip
+        if self._by_client.get(client, 0) >= self.max_per_client:
+            raise UploadError(f"{client} has {self.max_per_client} event streams open, the limit; close one", 429)
+        sub = Subscription(sid, client, self)
+        self._by_session.setdefault(sid, set()).add(sub)
+        self._by_client[client] = self._by_client.get(client, 0) + 1
+        loop = asyncio.get_running_loop()
+        if self._task is None or self._task.done() or self._task.get_loop() is not loop:
+            self._task = loop.create_task(self._run(), name="event-notifier")
+        return sub
+
+    def _remove(self, sub: Subscription) -> None:
+        subs = self._by_session.get(sub.sid)
+        if subs is not None:
+            subs.discard(sub)
+            if not subs:
+                del self._by_session[sub.sid]
+                self._versions.pop(sub.sid, None)
+        left = self._by_client.get(sub.client, 0) - 1
+        if left > 0:
+            self._by_client[sub.client] = left
+        else:
+            self._by_client.pop(sub.client, None)
+
+    async def _run(self) -> None:
+        while self._by_session:
+            sids = list(self._by_session)
+            try:
+                versions = await run_in_threadpool(store.session_versions, self.db, sids)
+            except (OperationalError, DBAPIError) as err:
+                log.debug("event notifier: database unavailable: %s", err)
+                await asyncio.sleep(1.0)
+                continue
+            self.polls += 1
+            for sid in sids:
+                version = versions.get(sid)
+                if version is not None and self._versions.get(sid) == version:
+                    continue
+                first = sid not in self._versions
+                self._versions[sid] = version
+                if first and version is not None:
+                    continue  # the stream made its own first query
+                for sub in self._by_session.get(sid, ()):
+                    sub.gone = version is None
+                    sub.changed.set()
+            await asyncio.sleep(self.poll_s)
