@@ -3,7 +3,8 @@
     .venv/bin/python benchmarks/bench_depth3d.py [--quick] [--out benchmarks/results/depth3d.json]
 
 Captures (../shared/data/depth/): stray-office-a at its own 60 Hz and at 10 Hz (the seed's upload
-interval), 7scenes-50 (Kinect 640x480, subsampled to 320x240 by the mapper's stride), arkit-raw-object.
+interval), 7scenes-50 (Kinect 640x480, subsampled to 320x240 by the mapper's stride), arkit-raw-object,
+7scenes-200 (every 5th Kinect frame, ground truth) and 3dscanner-corridor (3D Scanner App, 5 Hz, 68 m).
 Methods: ``ours`` (default config: small_gicp GICP frame-to-local-map, gyro prior, loop closure), our mapper
 with the other back ends, ``seed`` (the replica: Open3D point-to-point against the global map, SOR,
 downsampling), and peers used as their authors ship them: KISS-ICP's python pipeline on the camera points,
@@ -95,6 +96,7 @@ def score(name: str, capture: Capture, traj: Trajectory, elapsed: float, cpu: fl
                            "cpu_ms_per_frame": 1000 * cpu / n, "lost_frames": lost}
     try:
         row["ate_rmse_cm"] = 100 * ate(traj, ref).rmse_m
+        row["sim3_ate_cm"] = 100 * ate(traj, ref, alignment="sim3").rmse_m
         row["end_drift_cm"] = 100 * end_drift_m(traj, ref)
     except Exception as err:  # a diverged peer: report, don't stop the run
         row["error"] = str(err)
@@ -122,6 +124,10 @@ def bench_capture(label: str, capture: Capture, methods: list[str]) -> list[dict
             rows.append({"method": "reference poses (ARKit / ground truth)", "clouds": ref_clouds})
         st = result.mapper.stats()
         row = score(method, capture, traj, result.processing_s, result.cpu_s, st.lost_frames, clouds)
+        if method in ("ours", "ours-no-imu"):  # the map's crispness beside the reference-posed map's
+            from lidarslam.depth3d.pipeline import crispness_metrics, reference_maps
+
+            row.update(crispness_metrics(*reference_maps(result.mapper, capture.reference)))
         row.update({"keyframes": st.keyframes, "loop_closures": st.loop_closures, "relocalized": st.relocalized_frames,
                     "cpu_ms_p99": float(np.percentile(result.frame_cpu_ms, 99)),
                     "cpu_ms_max": float(np.max(result.frame_cpu_ms))})
@@ -207,8 +213,9 @@ def render(report: dict[str, Any]) -> str:
     captures = report["captures"].items()
     ours = [(label, r) for method in ("ours", "ours-no-imu") for label, rows in captures for r in rows
             if r.get("method") == method]
-    lines.append("Reach (issue 4: ATE ≤ 3 cm against ARKit, ≤ 2 cm on 7-Scenes, end drift ≤ 2 cm, no lost frames, "
-                 "≥ 60 frames/s):")
+    lines.append("Reach (issue 13: ATE ≤ 3 cm against ARKit, ≤ 2 cm on 7-Scenes, end drift ≤ 2 cm, no lost frames, "
+                 "≥ 60 frames/s; crispness = spread p50 of the map about 10 cm plane fits, ours / at the reference's "
+                 "poses, `lidarslam eval clouds`):")
     lines.append("")
     for label, r in ours:
         if r["method"] != "ours":
@@ -218,9 +225,13 @@ def render(report: dict[str, Any]) -> str:
             cpu_fps = 1000.0 / r["cpu_ms_per_frame"] if r.get("cpu_ms_per_frame") else float("inf")
             worst = (f", worst frame {fmt(r['cpu_ms_max'], 0)} ms CPU (p99 {fmt(r['cpu_ms_p99'], 0)})"
                      if "cpu_ms_max" in r else "")
-            lines.append(f"- {label}: ATE {fmt(r['ate_rmse_cm'])} cm, end drift {fmt(r['end_drift_cm'])} cm, "
+            crisp = (f", crispness {fmt(r['crispness']['spread_p50_cm'], 2)} / "
+                     f"{fmt(r['crispness_reference']['spread_p50_cm'], 2)} cm"
+                     if "crispness" in r and "crispness_reference" in r else "")
+            sim3 = f" (Sim3 {fmt(r['sim3_ate_cm'])})" if "sim3_ate_cm" in r else ""
+            lines.append(f"- {label}: ATE {fmt(r['ate_rmse_cm'])} cm{sim3}, end drift {fmt(r['end_drift_cm'])} cm, "
                          f"{fmt(fps, 0)} frames/s wall ({fmt(cpu_fps, 0)} by CPU time), {r['lost_frames']} lost"
-                         + worst)
+                         + worst + crisp)
     phased = [(label, "`ours`", rows) for label, rows in report.get("phases", {}).items()]
     phased += [(label, "`ours-no-imu`", rows) for label, rows in report.get("phases_no_imu", {}).items()]
     for label, method, rows in phased:
@@ -265,6 +276,8 @@ def main() -> int:
         ("stray-office-a @10 Hz", stray.subsampled(10.0), with_imu_too),
         ("7scenes-50 (30 Hz)", read_capture(DATA / "7scenes-50"), all_methods),
         ("arkit-raw-object (4 frames)", read_capture(DATA / "arkit-raw-object"), ["ours", "seed", "small-gicp-f2f"]),
+        ("7scenes-200 (~6 Hz)", read_capture(DATA / "7scenes-200"), ["ours", "kiss-icp", "small-gicp-f2f"]),
+        ("3dscanner-corridor (5 Hz)", read_capture(DATA / "3dscanner-corridor"), ["ours", "small-gicp-f2f"]),
     ]
     if not args.quick:
         # at 60 Hz the seed replica (its map grows every frame) and the Open3D back ends take too long for
