@@ -87,14 +87,14 @@ BOUNDS_DEPTH: dict[str, Bound] = {
     "loop.coarse_iterations": (1, 30, False),
     "loop.coarse_stride": (1, 64, False),
     "loop.max_queued": (0, 16, False),
-    "map.voxel_m": (0.005, 1.0, False),
+    "map.voxel_m": (0.01, 1.0, False),
     "map.tsdf_voxel_m": (0.01, 1.0, False),
     "map.tsdf_truncation_m": (0.01, 1.0, False),
     "map.sor_neighbors": (1, 64, False),
     "map.radius_min_neighbors": (0, 64, False),
     "map.radius_m": (0.0, 1.0, False),
     "seed.filter_every": (1, 100_000, False),
-    "seed.map_voxel_m": (0.005, 1.0, False),
+    "seed.map_voxel_m": (0.01, 1.0, False),
     "seed.sor_neighbors": (1, 64, False),
 }
 
