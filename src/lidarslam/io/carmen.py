@@ -19,12 +19,17 @@ odometry is interpolated from the ODOM lines at the scan's timestamp. ``stamp`` 
 FLASER lines carry no maximum range, and SICK lasers report "no return" as a maximum reading (81.91 m in
 mit-csail, ~51.15 m in edmonton, 32.767 m in orebro). :func:`detect_max_reading` finds that spike at the
 top of the log's range histogram, and readings at or above it are invalid.
+
+A log whose last line is cut mid-record (a logger stopped while writing; the line has no newline and fewer
+fields than its message holds) is read without that record, with a :class:`~lidarslam.io.ReaderWarning`
+naming the file and the line. Any other malformed line raises :class:`ReaderError`.
 """
 
 from __future__ import annotations
 
 import gzip
 import math
+import warnings
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,6 +40,7 @@ from numpy.typing import NDArray
 
 from lidarslam.errors import ReaderError, ScanError, WriterError
 from lidarslam.geometry import SE2
+from lidarslam.io import ReaderWarning
 from lidarslam.io._scan_common import floats, integer, number, numbered_lines
 from lidarslam.scan2d import LaserScan
 
@@ -153,6 +159,36 @@ def _interpolate_odom(stamp: float, odom_t: NDArray[np.float64], odom_xyt: NDArr
 
 
 _PARSERS = {"FLASER": _parse_flaser, "ROBOTLASER1": _parse_robotlaser, "RAWLASER1": _parse_rawlaser}
+# the fields after the beams (and remissions) of a whole line, ipc_hostname and logger_timestamp included
+_TAIL_FIELDS = {"ROBOTLASER1": 14, "RAWLASER1": 3}
+_ODOM_FIELDS = 10
+
+
+def _complete_fields(t: list[str]) -> int | None:
+    """How many fields the whole line of the message ``t[0]`` holds, from the counts in ``t``; None when a
+    count is itself missing or not an integer (the line ends before it)."""
+    try:
+        if t[0] == "FLASER":
+            return int(t[1]) + 11
+        if t[0] == "ODOM":
+            return _ODOM_FIELDS
+        n = int(t[8])
+        return 10 + n + max(int(t[9 + n]), 0) + _TAIL_FIELDS[t[0]]
+    except (IndexError, ValueError):
+        return None
+
+
+def _cut_record(t: list[str]) -> str | None:
+    """Why the unterminated last line ``t`` is a record cut short, or None when it is whole (or no message
+    this reader parses)."""
+    parsed = (*_PARSERS, "ODOM")
+    if t[0] not in parsed:
+        cut_name = any(name.startswith(t[0]) for name in parsed)
+        return f"{t[0]!r}, the start of a message name" if cut_name and len(t) == 1 else None
+    need = _complete_fields(t)
+    if need is None:
+        return f"{t[0]} ending before its counts, {len(t)} fields"
+    return f"{t[0]} with {len(t)} of its {need} fields" if len(t) < need else None
 
 
 def read_carmen(path: str | Path, *, laser: str | None = None, range_max: float | None = None) -> list[LaserScan]:
@@ -170,6 +206,10 @@ def read_carmen(path: str | Path, *, laser: str | None = None, range_max: float 
     for lineno, line in numbered_lines(p):
         t = line.split()
         if not t or t[0].startswith("#"):
+            continue
+        if not line.endswith("\n") and (cut := _cut_record(t)) is not None:  # only the last line lacks one
+            warnings.warn(f"{p}: line {lineno}: the last line is cut mid-record ({cut}); read without it",
+                          ReaderWarning, stacklevel=2)  # fmt: skip
             continue
         kind = t[0]
         if kind in _PARSERS and (laser is None or kind == laser):
