@@ -4,6 +4,9 @@ pick one."""
 
 from __future__ import annotations
 
+import sys
+import warnings
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -13,19 +16,33 @@ from lidarslam.scan2d import LaserScan
 MAX_LISTED = 8  # names in the message; the rest are counted
 
 
-def read_log(path: Path) -> list[LaserScan]:
+def read_log(path: Path, warn: Callable[[str], None] | None = None) -> list[LaserScan]:
     """Every scan of a 2D log by the reader registry; a ReaderError naming the file, or for a folder that is
-    no log the logs it holds."""
+    no log the logs it holds. What the reader reads past (a :class:`~lidarslam.io.ReaderWarning`, such as a
+    last line cut mid-record) goes to ``warn``, by default one ``warning:`` line on stderr each."""
     if not path.exists():
         raise ReaderError(f"{path}: no such file or folder")
+    from lidarslam.io import ReaderWarning
     from lidarslam.io.registry import read_scans
 
     try:
-        return list(read_scans(path))
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", ReaderWarning)
+            scans = list(read_scans(path))
+        for w in caught:
+            if issubclass(w.category, ReaderWarning):
+                (warn or _print_warning)(str(w.message))
+            else:  # not ours to report: as if never caught
+                warnings.warn_explicit(w.message, w.category, w.filename, w.lineno, source=w.source)
+        return scans
     except ReaderError as err:
         if path.is_dir():
             raise ReaderError(folder_message(path, depth=False)) from err
         raise
+
+
+def _print_warning(message: str) -> None:
+    print(f"warning: {message}", file=sys.stderr)
 
 
 def folder_message(path: Path, *, depth: bool) -> str:

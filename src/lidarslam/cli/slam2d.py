@@ -3,6 +3,11 @@
 A thin shell over :class:`lidarslam.slam2d.Slam2D`: read the log, feed the scans with a progress bar,
 write the run folder (trajectory.tum, map.pgm/.yaml/.png, map.ply, graph.g2o, metrics.json, config.json).
 
+Lidar only (the pose graph and the prediction without odometry, as the benchmark's condition (c)) with
+``--no-odometry``, and by itself when no scan of the log has odometry; metrics.json says which
+(``"odometry"``), config.json holds ``frontend.use_odometry``. What the reader reads past (a last line cut
+mid-record) is one ``warning:`` line on stderr and in metrics.json's ``warnings``.
+
 Ctrl-C lets the current scan finish, writes the scans done so far as a run marked ``"partial": true`` in
 metrics.json, prints one line and exits 130; a second Ctrl-C stops at once and writes nothing. The folder
 is written whole or not at all (:mod:`lidarslam.cli.runfolder`).
@@ -10,6 +15,7 @@ is written whole or not at all (:mod:`lidarslam.cli.runfolder`).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from collections.abc import Callable, Sequence
@@ -41,6 +47,8 @@ def slam2d_command(
     config: Annotated[Path | None, typer.Option("--config", help="JSON or TOML config overriding defaults.")] = None,
     plot: Annotated[bool, typer.Option("--plot", help="Also write map_trajectory.png with the graph.")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print the metrics as JSON.")] = False,
+    no_odometry: Annotated[bool, typer.Option("--no-odometry",
+        help="Lidar only: leave the log's odometry out (chosen by itself when the log has none).")] = False,
 ) -> None:
     """2D SLAM of a log: trajectory, occupancy map, point map, pose graph and metrics."""
     from lidarslam.slam2d import Slam2D, Slam2DConfig
@@ -50,10 +58,19 @@ def slam2d_command(
         with progress_bar("slam2d", "scans", enabled=not as_json) as bar:
             reading = bar.add_task(f"reading {log.name}", total=None, rate=0.0)
             read_start = time.perf_counter()
-            scans = read_log(log)
+            reader_warnings: list[str] = []
+
+            def reader_warning(message: str) -> None:
+                reader_warnings.append(message)
+                bar.console.print(f"warning: {message}", markup=False, highlight=False, soft_wrap=True)
+
+            scans = read_log(log, warn=reader_warning)
             if not scans:
                 raise SlamError(f"{log}: the log holds no scans")
             read_s = time.perf_counter() - read_start
+            odometry = odometry_mode(scans, cfg.frontend.use_odometry, no_odometry=no_odometry)
+            if odometry != "logged":
+                cfg = dataclasses.replace(cfg, frontend=dataclasses.replace(cfg.frontend, use_odometry=False))
             bar.remove_task(reading)
             # compiled on a first run (said, and outside time_slam_s), else loaded from numba's cache
             prepare_kernels(lambda message: bar.console.print(message, markup=False, highlight=False), slam2d=True)
@@ -74,7 +91,8 @@ def slam2d_command(
                 raise Interrupted(f"{INTERRUPTED} before the first keyframe: nothing written")
             bar.add_task("writing the run folder", total=None, rate=0.0)
             metrics = write_run(slam, out, read_s=read_s, run_s=run_s, plot=plot,
-                                scans_total=len(scans) if stopped else None)  # fmt: skip
+                                scans_total=len(scans) if stopped else None, odometry=odometry,
+                                reader_warnings=reader_warnings)  # fmt: skip
     except KeyboardInterrupt:
         raise Interrupted(f"{INTERRUPTED}: nothing written") from None
     if stopped:
@@ -88,8 +106,19 @@ def slam2d_command(
             f"{metrics['closures_accepted']} closures accepted / {metrics['closures_rejected']} rejected, "
             f"{metrics['scans_per_s']:.1f} scans/s, {metrics['real_time_factor']:.1f}x real time -> {out}"
         )
-        for warning in metrics["warnings"]:
+        for warning in metrics["warnings"][len(reader_warnings):]:  # the reader's were said as they came
             typer.echo(f"warning: {warning}", err=True)
+
+
+def odometry_mode(scans: Sequence[LaserScan], use_odometry: bool, *, no_odometry: bool) -> str:
+    """What the run does with odometry, as metrics.json's ``"odometry"`` says it: "logged", or lidar only
+    with the reason ("none (--no-odometry)", "none (the log has none)", "none (frontend.use_odometry =
+    false)")."""
+    if no_odometry:
+        return "none (--no-odometry)"
+    if all(scan.odom is None for scan in scans):
+        return "none (the log has none)"
+    return "logged" if use_odometry else "none (frontend.use_odometry = false)"
 
 
 def feed_scans(slam: Any, scans: Sequence[LaserScan], advance: Callable[[int], None]) -> tuple[int, bool]:
@@ -105,11 +134,13 @@ def feed_scans(slam: Any, scans: Sequence[LaserScan], advance: Callable[[int], N
 
 
 def write_run(slam: Any, out: Path, *, read_s: float, run_s: float, plot: bool = False,
-              scans_total: int | None = None) -> dict[str, Any]:  # fmt: skip
+              scans_total: int | None = None, odometry: str | None = None,
+              reader_warnings: Sequence[str] = ()) -> dict[str, Any]:  # fmt: skip
     """Write the run folder of a :class:`Slam2D`; returns the metrics written to metrics.json.
 
     ``scans_total`` marks a partial run (stopped before the end of a log of that many scans, not finished):
-    metrics.json then says ``"partial": true``. The folder appears whole or not at all.
+    metrics.json then says ``"partial": true``. ``odometry`` (:func:`odometry_mode`) becomes its
+    ``"odometry"``; ``reader_warnings`` come first in its ``"warnings"``. The folder appears whole or not at all.
     """
     from lidarslam.io.g2o import G2oEdge, write_g2o
     from lidarslam.io.map_server import write_map_server
@@ -136,6 +167,8 @@ def write_run(slam: Any, out: Path, *, read_s: float, run_s: float, plot: bool =
         duration = metrics["data_duration_s"]
         metrics.update(
             {
+                **({} if odometry is None else {"odometry": odometry}),
+                "warnings": [*reader_warnings, *metrics["warnings"]],
                 "partial": scans_total is not None,
                 "time_read_s": read_s,
                 "time_slam_s": run_s,
