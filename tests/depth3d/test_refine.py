@@ -25,7 +25,7 @@ def test_overlapping_pairs_join_near_keyframes_and_always_consecutive_ones() -> 
 
 def test_refinement_brings_perturbed_keyframes_back() -> None:
     frames = synthetic_frames(40, noise_m=0.002, seed=1)
-    cfg = MapperConfig(refine=RefineConfig(enabled=True, rounds=3))
+    cfg = MapperConfig(refine=RefineConfig(when="always", rounds=3))
     cfg = dataclasses.replace(cfg, keyframes=dataclasses.replace(cfg.keyframes, translation_m=0.03, rotation_deg=3.0))
     mapper = Mapper3D(cfg)
     for f in frames:
@@ -49,10 +49,18 @@ def test_refinement_brings_perturbed_keyframes_back() -> None:
     assert error_m() == pytest.approx(0.0, abs=0.005)
 
 
-def test_refinement_is_off_by_default_and_for_the_seed_mode() -> None:
-    mapper = Mapper3D(MapperConfig())
-    for f in synthetic_frames(12, noise_m=0.002, seed=1):
-        mapper.add_frame(f)
-    before = [kf.T_world_camera.copy() for kf in mapper.keyframes]
-    assert mapper.finish() == 0
-    assert all(np.array_equal(a, kf.T_world_camera) for a, kf in zip(before, mapper.keyframes, strict=True))
+def test_by_default_only_a_run_without_imu_is_refined() -> None:
+    from lidarslam.errors import ConfigError
+    from lidarslam.sim.depth_camera import sweep_imu
+
+    frames = synthetic_frames(12, noise_m=0.002, seed=1)
+    plain, inertial = Mapper3D(MapperConfig()), Mapper3D(MapperConfig(), imu=sweep_imu(frames))
+    for f in frames:
+        plain.add_frame(f)
+        inertial.add_frame(f)
+    assert len(plain.keyframes) >= 3 and plain.finish() > 0
+    before = [kf.T_world_camera.copy() for kf in inertial.keyframes]
+    assert inertial.finish() == 0
+    assert all(np.array_equal(a, kf.T_world_camera) for a, kf in zip(before, inertial.keyframes, strict=True))
+    with pytest.raises(ConfigError, match=r"refine\.when"):
+        MapperConfig(refine=RefineConfig(when="sometimes"))

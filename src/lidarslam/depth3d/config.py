@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from lidarslam.configfile import override
-from lidarslam.depth3d.refine import RefineConfig
+from lidarslam.depth3d.refine import REFINE_WHEN, RefineConfig
 from lidarslam.depth3d.registration import BACKENDS, RegistrationConfig
 from lidarslam.errors import ConfigError
 
@@ -197,6 +197,8 @@ class MapperConfig:
             raise ConfigError(
                 f"registration.backend must be one of {', '.join(BACKENDS)}, got '{self.registration.backend}'"
             )
+        if self.refine.when not in REFINE_WHEN:
+            raise ConfigError(f"refine.when must be one of {', '.join(REFINE_WHEN)}, got '{self.refine.when}'")
         if self.preprocess.voxel_m <= 0 or self.map.voxel_m <= 0:
             raise ConfigError("preprocess.voxel_m and map.voxel_m must be positive")
 

@@ -33,7 +33,7 @@ from lidarslam.depth3d.loop_closure import LoopVerifier, keyframe_target
 from lidarslam.depth3d.mesh import tsdf_mesh
 from lidarslam.depth3d.motion import InertialStep
 from lidarslam.depth3d.pose_graph import Edge
-from lidarslam.depth3d.refine import refine_keyframes
+from lidarslam.depth3d.refine import refine_keyframes, should_refine
 from lidarslam.depth3d.registration import (
     Prepared,
     Registration,
@@ -186,9 +186,12 @@ class Mapper3D:
         return T
 
     def finish(self) -> int:
-        """After the last frame: the final refinement of all keyframes (:mod:`lidarslam.depth3d.refine`), which
-        moves them and the frames anchored to them; returns the number of pair edges used (0: not run)."""
-        if self.config.mode == "seed" or len(self.keyframes) < 3:
+        """After the last frame: the final refinement of all keyframes (:mod:`lidarslam.depth3d.refine`; by default
+        only for a run without inertial samples), which moves them and the frames anchored to them; returns the
+        number of pair edges used (0: not run)."""
+        had_imu = self.imu is not None and len(self.imu.stamps) > 0
+        if self.config.mode == "seed" or len(self.keyframes) < 3 or not should_refine(self.config.refine,
+                                                                                     had_imu=had_imu):
             return 0
         poses, edges = refine_keyframes(self.keyframes, self._registration(), self.config.refine)
         for kf, T in zip(self.keyframes, poses, strict=True):

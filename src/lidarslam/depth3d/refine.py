@@ -28,9 +28,16 @@ from lidarslam.geometry.se3 import rotation_angle, se3_inverse
 
 @dataclass(frozen=True)
 class RefineConfig:
-    """The final refinement (:mod:`lidarslam.depth3d.refine`); off with ``enabled = False`` or ``rounds = 0``."""
+    """The final refinement (:mod:`lidarslam.depth3d.refine`): ``when`` "without-imu" (the default: only for a run
+    that had no inertial samples), "always" or "never"; ``rounds = 0`` is off too.
 
-    enabled: bool = False
+    Measured (ATE against the reference, cm, off -> on): 7scenes-200 6.74 -> 5.7, stray-office-a without its
+    imu.csv @60 Hz 12.75 -> 9.12 (@10 Hz 11.75 -> 12.01, Sim3 8.8 -> 6.9); the maps come out crisper (stray-office-a
+    spread p50 1.98 -> 1.91 cm, ARKit's map 1.95). With the IMU the tracking's inertial information is worth more
+    than the depth's self-consistency against ARKit: stray-office-a @60 Hz 7.8 -> 11.2 cm (8.5 keeping the
+    tracking's odometry edges in the graph), so not then."""
+
+    when: str = "without-imu"
     rounds: int = 2
     radius_m: float = 1.5
     max_angle_deg: float = 50.0
@@ -113,12 +120,20 @@ def optimize_pairs(poses: NDArray[np.float64], edges: Sequence[PairEdge], *, cau
     return np.stack([orthonormalized(result.atPose3(k).matrix()) for k in range(len(poses))])
 
 
+REFINE_WHEN = ("without-imu", "always", "never")
+
+
+def should_refine(config: RefineConfig, *, had_imu: bool) -> bool:
+    """Whether :meth:`Mapper3D.finish` refines: by ``config.when`` and whether the run had inertial samples."""
+    return config.when == "always" or (config.when == "without-imu" and not had_imu)
+
+
 def refine_keyframes(keyframes: Sequence[Keyframe], registration: Registration,
                      config: RefineConfig) -> tuple[NDArray[np.float64], int]:
     """(refined T_world_camera (K, 4, 4) of the keyframes, edges in the last round); the keyframes are not
     changed. Fewer than 3 keyframes, or no edge, leave the poses as they are."""
     poses = np.stack([kf.T_world_camera for kf in keyframes])
-    if not config.enabled or config.rounds <= 0 or len(keyframes) < 3:
+    if config.rounds <= 0 or len(keyframes) < 3:
         return poses, 0
     targets = [registration.prepare(kf.points, as_target=True) for kf in keyframes]
     step = [max(1, int(np.ceil(len(kf.points) / max(config.max_source_points, 1)))) for kf in keyframes]
