@@ -138,7 +138,7 @@ def test_revoked_and_expired_tokens_are_refused(client: TestClient, two_sessions
     # A deleted session's token opens nothing, and cannot be used to resurrect the session by uploading.
     assert client.delete(f"/api/v1/sessions/{attacker['id']}", headers=auth(new)).status_code == 200
     for method, path, kwargs in protected_requests(client, attacker["id"], scans):
-        refused(_send(client, method, path, kwargs, auth(new)), 404)
+        refused(_send(client, method, path, kwargs, auth(new)), 403)  # as any wrong token: existence is not told
     # Nor another session: the deleted token is foreign to the victim.
     refused(client.get(f"/api/v1/sessions/{victim['id']}", headers=auth(new)), 403)
     sensor, _ = sim_scans(1)
@@ -160,9 +160,9 @@ def test_path_traversal_and_malformed_ids_are_refused(client: TestClient, two_se
     for bad in TRAVERSALS:
         for suffix in ("", "/frames", "/map.ply", "/trajectory.tum"):
             res = client.get(f"/api/v1/sessions/{bad}{suffix}", headers=auth(victim["token"]))
-            refused(res, 404, 405, 422)
+            refused(res, 403, 404, 405, 422)  # 403: a well-formed id that is not the token's (or anyone's)
             note("path traversal / malformed id")
-        refused(client.delete(f"/api/v1/sessions/{bad}", headers=auth(victim["token"])), 404, 405, 422)
+        refused(client.delete(f"/api/v1/sessions/{bad}", headers=auth(victim["token"])), 403, 404, 405, 422)
     # Hostile names are stored as text, never used as paths, and do not break listing.
     for name in ("../../etc/passwd", "<script>alert(1)</script>", "\x00\x01", "名前", "'; DROP TABLE sessions; --"):
         res = client.post("/api/v1/sessions", json={"kind": "lidar2d", "beam_count": 10, "angle_min": -1.0,
@@ -202,7 +202,8 @@ def test_admin_endpoints_need_the_admin_token(client: TestClient, two_sessions: 
     _victim_intact(client, victim)
     res = client.delete("/api/v1/sessions", headers=auth(ADMIN))
     assert res.status_code == 200 and res.json() == {"deleted": 2}
-    refused(client.get(f"/api/v1/sessions/{victim['id']}", headers=auth(victim["token"])), 404)
+    refused(client.get(f"/api/v1/sessions/{victim['id']}", headers=auth(victim["token"])), 403)
+    refused(client.get(f"/api/v1/sessions/{victim['id']}", headers=auth(ADMIN)), 404)  # the admin is told
 
 
 def test_oversized_headers_and_loopback_default_bind(tmp_path: Path) -> None:

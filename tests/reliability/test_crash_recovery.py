@@ -200,7 +200,7 @@ def test_deleting_a_session_while_the_worker_maps_it(tmp_path: Path, capture: An
     assert res.status_code == 200, res.text
     late = client.post(f"/api/v1/sessions/{doomed['id']}/frames", content=scan_binary(0, scans[0]),
                        headers=binary_headers(doomed["token"]))  # fmt: skip
-    assert late.status_code == 404 and late.json()["status"] == 404
+    assert late.status_code == 403 and late.json()["status"] == 403  # gone: the token opens nothing
     deadline = time.monotonic() + 120
     while len(processed_poses(settings.db_url, other["id"])) < N_FRAMES:
         assert thread.is_alive() and time.monotonic() < deadline, "the worker died or stalled after the delete"

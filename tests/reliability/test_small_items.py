@@ -46,3 +46,20 @@ def test_a_skip_far_ahead_is_refused(server: Any) -> None:
         status = http.get(f"/api/v1/sessions/{s['id']}", headers=hdr).json()
         assert status["frames_pending"] == 0, status
         assert http.post(url, json={"seq": 0}, headers=hdr).status_code == 200  # the next one: a gap to fill
+
+
+def test_an_unknown_session_answers_as_a_wrong_token(server: Any) -> None:
+    """Without the admin token, an unknown id and a wrong token get the same answer (was 404 against 403: whether a
+    session exists was told before the token was checked); the admin is told 404."""
+    from reliability_helpers import ADMIN
+
+    with httpx.Client(base_url=server.url, timeout=30) as http:
+        s = http.post("/api/v1/sessions", json={"kind": "depth"}).json()
+        wrong = http.get(f"/api/v1/sessions/{s['id']}", headers=auth("not-its-token"))
+        unknown = http.get(f"/api/v1/sessions/{'ab' * 16}", headers=auth("not-its-token"))
+        upload = http.post(f"/api/v1/sessions/{'ab' * 16}/frames", content=b"x", headers=auth("not-its-token"))
+        admin = http.get(f"/api/v1/sessions/{'ab' * 16}", headers=auth(ADMIN))
+    assert wrong.status_code == unknown.status_code == upload.status_code == 403, (
+        wrong.text, unknown.text, upload.text)
+    assert wrong.json() == unknown.json() == upload.json()
+    assert admin.status_code == 404, admin.text

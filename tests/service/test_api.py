@@ -174,7 +174,8 @@ def test_auth(client: TestClient, session: tuple[str, str, Any, list[Any]]) -> N
         stored = [r.token_sha256 for r in s.query(SessionRow).all()]
     assert new not in stored and all(len(h) == 64 for h in stored)
     assert client.delete(url, headers=auth(new)).json() == {"deleted": sid}
-    assert_json_error(client.get(url, headers=auth(new)), 404)
+    assert_json_error(client.get(url, headers=auth(new)), 403)  # as a wrong token: existence is not told
+    assert_json_error(client.get(url, headers=auth("admin-secret")), 404)
     assert client.delete("/api/v1/sessions", headers=auth("admin-secret")).json() == {"deleted": 1}
 
 

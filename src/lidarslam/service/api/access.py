@@ -88,7 +88,7 @@ class Access:
             raise UploadError("the admin token is wrong", 403)
 
     async def authorize(self, request: Request, sid: str) -> store.SessionInfo:
-        """The session, if the bearer token is its own (or the admin's); 401/403/404 otherwise."""
+        """The session, if the bearer token is its own (or the admin's); 401/403 otherwise (404 for the admin)."""
         if not SESSION_ID.match(sid):
             raise UploadError("session id must be 32 lowercase hex digits", 404, "id")
         token = bearer_token(request.headers.get("authorization"))
@@ -99,9 +99,13 @@ class Access:
             info = await run_in_threadpool(store.get_session, self.db, sid)
             if info is not None:
                 self.sessions.put(sid, info)
+        admin = is_admin(token, self.admin_sha)
         if info is None:
-            raise UploadError(f"session {sid} does not exist", 404, "id")
-        if is_admin(token, self.admin_sha):
+            if admin:
+                raise UploadError(f"session {sid} does not exist", 404, "id")
+            # As a wrong token: without the admin token, whether a session exists is not told.
+            raise UploadError("this token does not grant access to this session", 403)
+        if admin:
             return info
         if info.revoked or not store.token_matches(token, info.token_sha256):
             raise UploadError("this token does not grant access to this session", 403)
