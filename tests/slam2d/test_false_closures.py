@@ -1,0 +1,112 @@
+"""Wrong loop closures injected into a run of the office loop (issue 12: "a robust back end that survives a false
+closure: inject wrong closures into a run and show the map does not bend").
+
+Each wrong closure enters the pipeline's pose graph the way a verified closure does (``Slam2D._optimize_with``,
+the same information as a confident match floored by ``loop_closure.sigma_floor_*``, the same Huber kernel,
+the same consistency test against the graph), as the current keyframe is added, and the run goes on from
+there. Its relative pose is the true one composed with a known error, so a closure the back end keeps bends
+the map by about that error. Measured: ATE (SE(2) alignment) against the simulator's exact poses, beside the
+same log run without injections.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from lidarslam.eval.trajectory import AteResult, ate
+from lidarslam.geometry import SE2
+from lidarslam.geometry.trajectory import Trajectory
+from lidarslam.scan2d import LaserScan
+from lidarslam.sim import sensors, simulate_sequence, worlds
+from lidarslam.slam2d import Slam2D
+from lidarslam.slam2d.graph import Edge, information_from_covariance
+
+# keyframe -> (older keyframe, error composed onto their true relative pose); the lap has ~186 keyframes
+GROSS = {
+    60: (20, SE2(0.8, -0.5, math.radians(8.0))),  # a neighbouring room's doorway
+    100: (30, SE2(3.0, 2.0, math.radians(30.0))),  # another room altogether
+    130: (70, SE2(2.0, 0.0, 0.0)),  # two metres along the path, ~18 m of travel apart
+    160: (90, SE2(0.0, 0.0, math.radians(5.0))),  # the right place, turned 5 degrees
+}
+ALONG_THE_LOOP = {  # 80 keyframes (~24 m of travel) apart, wrong only along the older keyframe's heading
+    "0.5 m": {140: (60, SE2(0.5, 0.0, 0.0))},
+    "1.0 m": {140: (60, SE2(1.0, 0.0, 0.0))},
+}
+
+
+class FalseClosures(Slam2D):
+    """:class:`Slam2D` that, as keyframe k is added, also closes it to an older keyframe by a wrong closure."""
+
+    def __init__(self, truth: list[SE2], plan: dict[int, tuple[int, SE2]]) -> None:
+        super().__init__()
+        self.truth, self.plan = truth, plan
+        self.injected: list[Edge] = []
+
+    def _add_keyframe(self, index: int, scan: LaserScan, points: np.ndarray, pose: SE2) -> None:
+        super()._add_keyframe(index, scan, points, pose)
+        k = len(self.keyframes) - 1
+        if k not in self.plan:
+            return
+        c, error = self.plan[k]
+        T_true = self.truth[self.keyframes[c].scan_index].between(self.truth[self.keyframes[k].scan_index])
+        lcfg = self.config.loop_closure
+        confident = information_from_covariance(np.diag([1e-4, 1e-4, 1e-5]), lcfg.sigma_floor_xy_m,
+                                                lcfg.sigma_floor_theta_rad)  # fmt: skip
+        edge = Edge(c, k, T_true @ error, confident, "loop", lcfg.huber_k)
+        self.injected.append(edge)
+        self._optimize_with([edge])
+
+
+def run(scans: list[LaserScan], plan: dict[int, tuple[int, SE2]]) -> tuple[FalseClosures, AteResult]:
+    truth = [s.pose for s in scans]
+    assert all(p is not None for p in truth)
+    slam = FalseClosures(truth, plan)  # type: ignore[arg-type]
+    for scan in scans:
+        slam.add_scan(scan)
+    slam.finish()
+    reference = Trajectory.from_se2([s.stamp for s in scans], truth)  # type: ignore[arg-type]
+    return slam, ate(slam.trajectory(), reference, alignment="se2")
+
+
+def kept(slam: FalseClosures) -> list[Edge]:
+    """The injected closures still in the final graph."""
+    return [e for e in slam.injected if any(g is e for g in slam.graph.edges)]
+
+
+@pytest.fixture(scope="module", params=["odometry", "lidar only"])
+def office(request: pytest.FixtureRequest) -> tuple[str, list[LaserScan], AteResult]:
+    """A lap and a bit of the office (drifting odometry, or none), and the ATE of the run without injections."""
+    scans = simulate_sequence(worlds.office(), sensors.SICK_LMS, worlds.office_path(450), np.random.default_rng(7),
+                              with_odometry=request.param == "odometry")  # fmt: skip
+    slam, clean = run(scans, {})
+    assert clean.rmse_m < 0.02 and slam.metrics.closures_accepted >= 1  # the true closures of the lap
+    return request.param, scans, clean
+
+
+def test_four_gross_false_closures_are_rejected_and_the_map_stays(office: tuple[str, list, AteResult]) -> None:
+    # odometry: clean rmse 1.14 cm / max 2.07; injected 1.02 / 2.21, all four rejected. lidar only: 0.62 / 1.85 both
+    _, scans, clean = office
+    slam, hit = run(scans, GROSS)
+    assert len(slam.injected) == len(GROSS) and not kept(slam)
+    assert slam.metrics.closures_rejected_by_graph >= len(GROSS)
+    assert hit.rmse_m <= clean.rmse_m + 0.005
+    assert hit.max_m <= clean.max_m + 0.02
+
+
+@pytest.mark.parametrize("name", list(ALONG_THE_LOOP))
+def test_a_false_closure_along_the_loop(office: tuple[str, list, AteResult], name: str,
+                                        request: pytest.FixtureRequest) -> None:  # fmt: skip
+    condition, scans, clean = office
+    if condition == "odometry":
+        # Measured (2026-12-23): kept, the map bends: 0.5 m -> ATE rmse 16.2 cm / max 28.5 cm, 1.0 m -> 29.7 / 51.3
+        # (clean 1.14 / 2.07). With odometry edges the graph spreads the error over the 80 keyframes between the
+        # two within the consistency test's per-edge gates; lidar only, the same closures are rejected. An error
+        # across the path (1 m) or of 2 m, or any of >= 5 degrees, is rejected with odometry too (above).
+        request.applymarker(pytest.mark.xfail(strict=True, reason="the back end keeps this false closure (issue 12)"))
+    slam, hit = run(scans, ALONG_THE_LOOP[name])
+    assert not kept(slam)
+    assert hit.rmse_m <= clean.rmse_m + 0.005
+    assert hit.max_m <= clean.max_m + 0.02
