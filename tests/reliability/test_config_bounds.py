@@ -103,3 +103,47 @@ def test_the_occupancy_grid_cell_count_is_bounded() -> None:
         default.add(SCAN_ENCODING, ScanUpload(i, float(scan.stamp), np.full(angles.size, 29.0, np.float32), None,
                                               None).encode())  # fmt: skip
     assert default.occupancy_grid().shape[0] > 100
+
+
+def test_delete_stops_the_work_of_a_costly_session(server: Any) -> None:
+    """The costliest config within the bounds, 40 scans stored: a DELETE stops the worker within about one frame
+    (before: a session with icp_iterations 2e8 was never stopped, by DELETE or by its lease)."""
+    import threading
+
+    from reliability_helpers import binary_headers, scan_binary
+
+    from lidarslam.service.db import Database
+    from lidarslam.service.settings import Settings
+    from lidarslam.service.worker import Worker
+
+    sensor, scans = sim_scans(40)
+    config = {"frontend": {"icp_iterations": 50, "local_map_keyframes": 50, "map_voxel_m": 0.02, "restarts": 2},
+              "keyframes": {"distance_m": 0.0, "angle_rad": 0.0},
+              "loop_closure": {"every_n_keyframes": 1, "min_keyframe_gap": 10, "max_candidates": 4,
+                               "base_radius_m": 20.0, "max_radius_m": 20.0, "base_window_rad": 1.0,
+                               "max_window_rad": 1.0, "resolution_m": 0.05}}  # fmt: skip
+    with httpx.Client(base_url=server.url, timeout=30) as http:
+        s = http.post("/api/v1/sessions", json={**lidar_session_body(sensor), "config": config}).json()
+        for i, scan in enumerate(scans):
+            res = http.post(f"/api/v1/sessions/{s['id']}/frames", content=scan_binary(i, scan),
+                            headers=binary_headers(s["token"]))  # fmt: skip
+            assert res.status_code == 200, res.text[:200]
+        db_url = server.proc.args[server.proc.args.index("--db") + 1]
+        db = Database(db_url, durable=False)
+        worker = Worker(db, Settings(db_url=db_url, lease_s=30.0))
+        thread = threading.Thread(target=worker.run, kwargs={"until_idle": True}, daemon=True)
+        thread.start()
+        try:
+            deadline = time.monotonic() + 60
+            while worker.stats.frames < 12 and thread.is_alive():
+                assert time.monotonic() < deadline, worker.stats
+                time.sleep(0.05)
+            assert http.delete(f"/api/v1/sessions/{s['id']}", headers={"Authorization": f"Bearer {s['token']}"}
+                               ).status_code == 200  # fmt: skip
+            t0 = time.monotonic()
+            thread.join(timeout=30)
+            stopped_s = time.monotonic() - t0
+        finally:
+            db.dispose()
+    assert not thread.is_alive() and stopped_s < 6.0, (stopped_s, worker.stats)
+    assert worker.stats.frames < len(scans), worker.stats
