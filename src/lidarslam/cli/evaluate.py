@@ -171,7 +171,7 @@ def eval_rpe_command(
 def eval_clouds_command(
     source: Annotated[Path, typer.Argument(metavar="SOURCE", help="Aligned cloud (PLY/PCD), compared against TARGET.")],
     target: Annotated[Path | None, typer.Argument(
-        metavar="[TARGET]", help="Reference cloud (PLY/PCD) in the same frame, e.g. map3d's map_reference.ply "
+        metavar="TARGET", help="Reference cloud (PLY/PCD) in the same frame, e.g. map3d's map_reference.ply "
         "(the same frames at the reference's poses). Without it only SOURCE's crispness is printed.")] = None,
     overlap_m: Annotated[float, typer.Option(
         "--overlap", help="Points of SOURCE within this distance of TARGET, metres, count as overlapping.")] = 0.05,
@@ -180,9 +180,9 @@ def eval_clouds_command(
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
 ) -> None:
     """Distances between two aligned point clouds: MSE (cm²), mean (cm), Hausdorff (m), and the same over the
-    overlap (the cloud metrics of Kazan, "Indoor SLAM using ICP and an iPhone"); and the reference-free
-    crispness of each (:mod:`lidarslam.eval.crispness`: spread of the points about locally fitted planes, cm;
-    a doubled or smeared wall raises it)."""
+    overlap (the cloud metrics of Kazan, "Indoor SLAM using ICP and an iPhone"); and the crispness of each, which
+    needs no reference: the spread of the points about planes fitted in small neighbourhoods, cm (a doubled or
+    smeared wall raises it)."""
     from lidarslam.errors import EvalError
     from lidarslam.eval.clouds import cloud_metrics
     from lidarslam.eval.crispness import map_crispness
