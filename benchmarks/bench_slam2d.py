@@ -45,6 +45,7 @@ IMG = ROOT / "docs" / "img" / "slam2d"
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from docsections import replace_section  # noqa: E402
+from lidarslam.errors import SlamError  # noqa: E402
 from lidarslam.eval.map_consistency import map_consistency  # noqa: E402
 from lidarslam.eval.relations import read_relations, relation_errors  # noqa: E402
 from lidarslam.eval.trajectory import ate  # noqa: E402
@@ -223,7 +224,11 @@ def evaluate(name: str, scans: list[LaserScan], rows: list[Row]) -> dict[str, tu
         if rel is not None:
             r.relations = relation_errors(_traj(scans, r.poses), rel).summary()
         t = time.process_time()
-        grid, ends = rasterise(scans, _aligned(r.poses, frame) if frame is not None else r.poses, stride)
+        try:
+            grid, ends = rasterise(scans, _aligned(r.poses, frame) if frame is not None else r.poses, stride)
+        except SlamError as exc:  # a trajectory that ran away spans more cells than a grid may hold
+            r.extra["map_error"] = str(exc)
+            continue
         r.map = map_consistency(grid, ends).summary() | {"stride": stride}
         r.extra["map_cpu_s"] = time.process_time() - t
         if r.method == REF or (r.method == YAG and r.poses is frame):

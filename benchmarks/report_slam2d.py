@@ -82,7 +82,7 @@ def _closures(r: Row) -> str:
 def _map(r: Row) -> str:
     """The map-consistency cells of the table: walls median (p90) | hits kept | occupied | area."""
     if not r.map:
-        return " | | | "
+        return f"no map: {r.extra['map_error']} | | | " if r.extra.get("map_error") else " | | | "
     m = r.map
     return (f"{100 * m['wall_thickness_m']:.1f} ({100 * m['wall_thickness_p90_m']:.1f}) | "
             f"{_fmt(100 * m['hits_kept_share'], '.0f')} | {100 * m['occupied_share']:.2f} | "
