@@ -147,3 +147,14 @@ def test_delete_stops_the_work_of_a_costly_session(server: Any) -> None:
             db.dispose()
     assert not thread.is_alive() and stopped_s < 6.0, (stopped_s, worker.stats)
     assert worker.stats.frames < len(scans), worker.stats
+
+
+@pytest.mark.parametrize("kind", ["lidar2d", "depth"])
+def test_a_whole_saved_config_is_within_the_bounds(kind: str) -> None:
+    """Every default value passes (a config.json saved beside a run may be sent back whole)."""
+    from dataclasses import asdict
+
+    from lidarslam.service.config_bounds import check_config, default_config
+
+    config = asdict(default_config(kind))
+    assert check_config(kind, config) == config
