@@ -34,9 +34,9 @@ class RefineConfig:
     Measured (ATE against the reference, cm, off -> on): 7scenes-200 6.74 -> 6.1 (5.7 with 16 neighbours, 5.2
     with them and every source point, at twice the time), 7scenes-50 0.77 -> 0.9, stray-office-a without its
     imu.csv @60 Hz 12.75 -> 9.1 (@10 Hz 11.75 -> 12.0, Sim3 8.8 -> 6.9); the maps come out crisper (with the IMU:
-    stray-office-a spread p50 1.98 -> 1.91 cm, ARKit's map 1.95). With the IMU the tracking's inertial information is worth more
-    than the depth's self-consistency against ARKit: stray-office-a @60 Hz 7.8 -> 11.2 cm (8.5 keeping the
-    tracking's odometry edges in the graph), so not then."""
+    stray-office-a spread p50 1.98 -> 1.91 cm, ARKit's map 1.95). With the IMU the tracking's inertial
+    information is worth more than the depth's self-consistency against ARKit: stray-office-a @60 Hz
+    7.8 -> 11.2 cm (8.5 keeping the tracking's odometry edges in the graph), so not then."""
 
     when: str = "without-imu"
     rounds: int = 2
