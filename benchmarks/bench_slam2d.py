@@ -118,8 +118,12 @@ def run_ours(name: str, condition: str, scans: list[LaserScan]) -> tuple[Row, Sl
     slam.finish()
     wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
     m = slam.metrics_dict()
+    poses = slam.poses()
+    # Leading scans with too few returns to anchor the map get no pose: they stand at the first one here, so
+    # every row pairs with the log scan by scan (ydlidar-x4 194250's first scan has 2 returns).
+    poses = [poses[0]] * (len(scans) - len(poses)) + poses if poses else poses
     row = Row(name, condition, OURS, len(scans), wall, cpu, _duration(scans), m["keyframes"],
-              m["closures_accepted"], m["closures_rejected"], extra={"metrics": m}, poses=slam.poses())  # fmt: skip
+              m["closures_accepted"], m["closures_rejected"], extra={"metrics": m}, poses=poses)  # fmt: skip
     return row, slam
 
 
