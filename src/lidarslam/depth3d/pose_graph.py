@@ -5,6 +5,7 @@ State stays in numpy (picklable); the gtsam graph is built on each ``optimize()`
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -33,18 +34,30 @@ def optimize_pose_graph(poses: NDArray[np.float64], edges: list[Edge], *, huber_
 
     if len(poses) == 0:
         return poses
-    graph = gtsam.NonlinearFactorGraph()
-    values = gtsam.Values()
-    for k, T in enumerate(poses):
-        values.insert(k, gtsam.Pose3(np.asarray(T, dtype=np.float64)))
-    graph.add(gtsam.PriorFactorPose3(0, gtsam.Pose3(poses[0]), gtsam.noiseModel.Constrained.All(6)))
+    factors = []
     for e in edges:
         if not (0 <= e.i < len(poses) and 0 <= e.j < len(poses)):
             raise DepthError(f"pose graph edge {e.i}->{e.j} names a node outside 0..{len(poses) - 1}")
         noise: Any = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(e.sigmas, dtype=np.float64))
         if e.loop:
             noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(huber_k), noise)
-        graph.add(gtsam.BetweenFactorPose3(e.i, e.j, gtsam.Pose3(np.asarray(e.T_i_j, dtype=np.float64)), noise))
+        factors.append((e.i, e.j, e.T_i_j, noise))
+    return solve_between(poses, factors, iterations=iterations)
+
+
+def solve_between(poses: NDArray[np.float64], factors: Sequence[tuple[int, int, NDArray[np.float64], Any]], *,
+                  iterations: int) -> NDArray[np.float64]:
+    """(N, 4, 4) poses after Levenberg-Marquardt over GTSAM between-factors ``(i, j, T_i_j, noise model)``,
+    starting from ``poses``, node 0 held fixed."""
+    import gtsam
+
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    for k, T in enumerate(poses):
+        values.insert(k, gtsam.Pose3(np.asarray(T, dtype=np.float64)))
+    graph.add(gtsam.PriorFactorPose3(0, gtsam.Pose3(poses[0]), gtsam.noiseModel.Constrained.All(6)))
+    for i, j, T_i_j, noise in factors:
+        graph.add(gtsam.BetweenFactorPose3(i, j, gtsam.Pose3(np.asarray(T_i_j, dtype=np.float64)), noise))
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(iterations)
     result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()

@@ -22,6 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lidarslam.depth3d.keyframe import Keyframe, is_rigid
+from lidarslam.depth3d.pose_graph import solve_between
 from lidarslam.depth3d.registration import Prepared, Registration, orthonormalized
 from lidarslam.geometry.se3 import rotation_angle, se3_inverse
 
@@ -106,19 +107,12 @@ def optimize_pairs(poses: NDArray[np.float64], edges: Sequence[PairEdge], *, cau
     first keyframe fixed)."""
     import gtsam
 
-    graph = gtsam.NonlinearFactorGraph()
-    values = gtsam.Values()
-    for k, T in enumerate(poses):
-        values.insert(k, gtsam.Pose3(np.asarray(T, dtype=np.float64)))
-    graph.add(gtsam.PriorFactorPose3(0, gtsam.Pose3(poses[0]), gtsam.noiseModel.Constrained.All(6)))
+    factors = []
     for e in edges:
         noise: Any = gtsam.noiseModel.Gaussian.Information(e.information)
         noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(cauchy_k), noise)
-        graph.add(gtsam.BetweenFactorPose3(e.i, e.j, gtsam.Pose3(e.T_i_j), noise))
-    params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(iterations)
-    result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
-    return np.stack([orthonormalized(result.atPose3(k).matrix()) for k in range(len(poses))])
+        factors.append((e.i, e.j, e.T_i_j, noise))
+    return np.stack([orthonormalized(T) for T in solve_between(poses, factors, iterations=iterations)])
 
 
 REFINE_WHEN = ("without-imu", "always", "never")
