@@ -23,6 +23,7 @@ import typer
 from lidarslam.cli.app import app
 from lidarslam.cli.interrupt import INTERRUPTED, Interrupted
 from lidarslam.cli.jsonout import json_safe
+from lidarslam.cli.mcap_out import EncodingOption, McapOption, check_encoding, write_map3d_mcap
 from lidarslam.cli.progress import progress_bar
 from lidarslam.cli.runfolder import staged_run_folder
 from lidarslam.errors import ConfigError, WriterError
@@ -68,12 +69,15 @@ def map3d_command(
     on_bad_frame: Annotated[str, typer.Option(
         "--on-bad-frame", help="A frame that cannot be read (corrupt, truncated, wrong size): skip (warn, count it "
         "in metrics.json, go on) or fail (end the run with its error).")] = "skip",
+    mcap: Annotated[Path | None, McapOption] = None,
+    mcap_encoding: Annotated[str, EncodingOption] = "foxglove",
 ) -> None:
     """3D mapping of depth frames: trajectory, point map, mesh and metrics against the capture's own poses."""
     if mesh_format not in ("ply", "obj"):
         raise ConfigError(f"--mesh-format: ply or obj, got {mesh_format!r}")
     if on_bad_frame not in ("skip", "fail"):
         raise ConfigError(f"--on-bad-frame: skip or fail, got {on_bad_frame!r}")
+    check_encoding(mcap_encoding)
     cfg = load_mapper_config(config)
     if backend is not None:
         from lidarslam.depth3d.config import for_backend
@@ -82,7 +86,7 @@ def map3d_command(
     try:
         metrics = _map_and_write(capture, out, cfg, rate=rate, mesh_format=mesh_format if mesh else None,
                                  use_imu=not no_imu, depth_topic=depth_topic, show_progress=not as_json,
-                                 on_bad_frame=on_bad_frame, plot=plot)  # fmt: skip
+                                 on_bad_frame=on_bad_frame, plot=plot, mcap=(mcap, mcap_encoding))  # fmt: skip
     except KeyboardInterrupt:
         raise Interrupted(f"{INTERRUPTED}: nothing written") from None
     if as_json:
@@ -98,8 +102,10 @@ def map3d_command(
 
 def _map_and_write(capture: Path, out: Path, cfg: Any, *, rate: float | None, mesh_format: str | None,
                    use_imu: bool, depth_topic: str | None, show_progress: bool,
-                   on_bad_frame: Any = "skip", plot: bool = False) -> dict[str, Any]:  # fmt: skip
-    """Read the capture, map it with a progress bar, write the run folder; the metrics written."""
+                   on_bad_frame: Any = "skip", plot: bool = False,
+                   mcap: tuple[Path | None, str] = (None, "foxglove")) -> dict[str, Any]:  # fmt: skip
+    """Read the capture, map it with a progress bar, write the run folder (and the MCAP file ``mcap`` names,
+    with its encoding); the metrics written."""
     from lidarslam.cli.logs import read_capture_or_name_inside
     from lidarslam.depth3d.config import config_to_dict
     from lidarslam.depth3d.pipeline import evaluate_run, reference_maps, run_capture
@@ -159,4 +165,6 @@ def _map_and_write(capture: Path, out: Path, cfg: Any, *, rate: float | None, me
             metrics["partial"] = False
             (stage / "config.json").write_text(json.dumps(config_to_dict(cfg), indent=2) + "\n")
             (stage / "metrics.json").write_text(json.dumps(json_safe(metrics), indent=2, allow_nan=False) + "\n")
+        if mcap[0] is not None:
+            write_map3d_mcap(mcap[0], result.mapper, map_points, mcap[1])
     return metrics

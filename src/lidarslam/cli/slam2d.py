@@ -30,6 +30,7 @@ from lidarslam.cli.interrupt import INTERRUPTED, Interrupted, stop_on_ctrl_c
 from lidarslam.cli.jsonout import json_safe
 from lidarslam.cli.kernels import prepare_kernels
 from lidarslam.cli.logs import read_log
+from lidarslam.cli.mcap_out import EncodingOption, McapOption, check_encoding, write_slam2d_mcap
 from lidarslam.cli.progress import progress_bar
 from lidarslam.cli.runfolder import staged_run_folder
 from lidarslam.errors import SlamError
@@ -49,9 +50,13 @@ def slam2d_command(
     as_json: Annotated[bool, typer.Option("--json", help="Print the metrics as JSON.")] = False,
     no_odometry: Annotated[bool, typer.Option("--no-odometry",
         help="Lidar only: leave the log's odometry out (chosen by itself when the log has none).")] = False,
+    mcap: Annotated[Path | None, McapOption] = None,
+    mcap_encoding: Annotated[str, EncodingOption] = "foxglove",
 ) -> None:
     """2D SLAM of a log: trajectory, occupancy map, point map, pose graph and metrics."""
     from lidarslam.slam2d import Slam2D, Slam2DConfig
+
+    check_encoding(mcap_encoding)
 
     cfg = Slam2DConfig.load(config) if config is not None else Slam2DConfig()
     try:
@@ -93,6 +98,8 @@ def slam2d_command(
             metrics = write_run(slam, out, read_s=read_s, run_s=run_s, plot=plot,
                                 scans_total=len(scans) if stopped else None, odometry=odometry,
                                 reader_warnings=reader_warnings)  # fmt: skip
+            if mcap is not None:
+                write_slam2d_mcap(mcap, slam, scans[:done], mcap_encoding)
     except KeyboardInterrupt:
         raise Interrupted(f"{INTERRUPTED}: nothing written") from None
     if stopped:

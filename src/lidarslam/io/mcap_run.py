@@ -1,0 +1,221 @@
+"""A finished run as one MCAP file that Foxglove opens: scans or keyframe clouds, ``/tf``, the trajectory, the map,
+the loop closures.
+
+Two encodings of the same topics, both written by ``foxglove-sdk``'s MCAP writer:
+
+- ``"foxglove"`` (default): the Foxglove schemas in protobuf (``foxglove.LaserScan``, ``PointCloud``,
+  ``FrameTransforms``, ``PosesInFrame``, ``Grid``, ``SceneUpdate``), the messages the live WebSocket stream sends
+  (:mod:`lidarslam.service.foxglove_live`).
+- ``"ros2"``: a ROS 2 bag (profile ``ros2``, CDR, ``ros2msg`` schemas) of the ROS types that fit
+  (:mod:`lidarslam.io.ros2_messages`): ``rosbags`` and ``ros2 bag`` read it, Foxglove displays it as well.
+
+Why two and not one file holding both: ``rosbags`` reads every schema of an MCAP file as ROS message text and
+stops at the first protobuf one (``UnicodeDecodeError``), so a file with Foxglove protobuf channels is not a ROS 2
+bag to it, whatever else it holds.
+
+Topics: ``/scan`` (2D) or ``/points`` (3D keyframe clouds, sensor frame), ``/tf`` (map -> body per frame),
+``/tf_static`` (body -> laser, 2D), ``/trajectory``, ``/map`` (occupancy grid, 2D), ``/map_points``,
+``/loop_closures``. The trajectory, maps and closures are the optimised end result, logged once at the first
+frame's time so they show over the whole playback.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from lidarslam.errors import ReaderError, WriterError
+from lidarslam.geometry.trajectory import Trajectory
+
+FloatArray = NDArray[np.float64]
+ENCODINGS = ("foxglove", "ros2")
+TOPIC_SCAN, TOPIC_POINTS, TOPIC_TF, TOPIC_TF_STATIC = "/scan", "/points", "/tf", "/tf_static"
+TOPIC_TRAJECTORY, TOPIC_GRID, TOPIC_MAP_POINTS, TOPIC_CLOSURES = "/trajectory", "/map", "/map_points", "/loop_closures"
+
+
+@dataclass(frozen=True, eq=False)
+class ScanRecord:
+    """One 2D scan, beams evenly spaced: ranges (N,) metres (NaN: no return), in the laser frame."""
+
+    stamp_s: float
+    ranges_m: FloatArray
+    angle_min_rad: float
+    angle_increment_rad: float
+    range_min_m: float
+    range_max_m: float
+
+
+@dataclass(frozen=True, eq=False)
+class GridRecord:
+    """probabilities and observed (H, W), row = y; cell (0, 0)'s lower-left corner at origin_xy_m (map frame)."""
+
+    probabilities: FloatArray
+    observed: NDArray[np.bool_]
+    resolution_m: float
+    origin_xy_m: tuple[float, float]
+
+
+@dataclass(frozen=True, eq=False)
+class McapRun:
+    """What a run's MCAP holds. trajectory: T_map_body per frame. scans (2D, at trajectory stamps) with
+    T_body_laser; clouds: (stamp, (N, 3) sensor-frame points) per keyframe (3D); closures: (M, 3) start and end
+    positions (map frame) of the accepted loop closures."""
+
+    trajectory: Trajectory
+    body_frame: str = "base_link"
+    map_frame: str = "map"
+    scans: Sequence[ScanRecord] = ()
+    T_body_laser: FloatArray = field(default_factory=lambda: np.eye(4))
+    clouds: Sequence[tuple[float, FloatArray]] = ()
+    grid: GridRecord | None = None
+    map_points_m: FloatArray | None = None
+    closures: tuple[FloatArray, FloatArray] = field(default_factory=lambda: (np.zeros((0, 3)), np.zeros((0, 3))))
+
+
+class _Sink:
+    """One channel per topic in one foxglove-sdk context; ``log(topic, message, stamp_s)``."""
+
+    def __init__(self, ctx: Any, encoding: str) -> None:
+        self.ctx, self.encoding = ctx, encoding
+        self.channels: dict[str, Any] = {}
+
+    def log(self, topic: str, message: Any, stamp_s: float, msgtype: str | None = None) -> None:
+        import foxglove
+
+        channel = self.channels.get(topic)
+        if channel is None:
+            if self.encoding == "ros2":
+                from lidarslam.io.ros2_messages import message_definition
+
+                schema = foxglove.Schema(name=str(msgtype), encoding="ros2msg",
+                                         data=message_definition(str(msgtype)).encode())
+                channel = foxglove.Channel(topic, schema=schema, message_encoding="cdr", context=self.ctx)
+            else:
+                from foxglove import channels
+
+                kind = type(message).__name__
+                channel = getattr(channels, f"{kind}Channel")(topic, context=self.ctx)
+            self.channels[topic] = channel
+        channel.log(message, log_time=max(0, round(stamp_s * 1e9)))
+
+
+def write_mcap_run(path: str | Path, run: McapRun, *, encoding: str = "foxglove") -> None:
+    """Write ``run`` to ``path`` (replaced whole, or left as it was when writing fails)."""
+    import foxglove
+    from foxglove.mcap import MCAPWriteOptions
+
+    if encoding not in ENCODINGS:
+        raise WriterError(f"{path}: MCAP encoding must be one of {', '.join(ENCODINGS)}, got {encoding!r}")
+    if len(run.trajectory) == 0:
+        raise WriterError(f"{path}: the run has no poses to write")
+    p = Path(path)
+    tmp = p.with_name(p.name + ".incomplete")
+    ctx = foxglove.Context()
+    options = MCAPWriteOptions(profile="ros2" if encoding == "ros2" else "")
+    try:
+        writer = foxglove.open_mcap(tmp, allow_overwrite=True, context=ctx, writer_options=options)
+        try:
+            _log_run(_Sink(ctx, encoding), run)
+        finally:
+            writer.close()
+        os.replace(tmp, p)
+    except (OSError, RuntimeError) as err:  # foxglove-sdk raises its own errors for files it cannot write
+        tmp.unlink(missing_ok=True)
+        raise WriterError(f"{p}: cannot write the MCAP file: {err}") from err
+
+
+def _log_run(sink: _Sink, run: McapRun) -> None:
+    from lidarslam.io import foxglove_messages as fx
+    from lidarslam.io import ros2_messages as ros
+
+    ros2 = sink.encoding == "ros2"
+    traj, mf, bf = run.trajectory, run.map_frame, run.body_frame
+    t0 = float(traj.stamps[0])
+    if run.scans:
+        if ros2:
+            sink.log(TOPIC_TF_STATIC, ros.tf_message(t0, [(bf, "laser", run.T_body_laser)]), t0, ros.TF_MESSAGE)
+        else:
+            sink.log(TOPIC_TF_STATIC, fx.frame_transforms(t0, bf, "laser", run.T_body_laser), t0)
+    # the end result first, at the first frame's time
+    if ros2:
+        sink.log(TOPIC_TRAJECTORY, ros.path(t0, mf, traj.stamps, traj.poses), t0, ros.PATH)
+    else:
+        sink.log(TOPIC_TRAJECTORY, fx.poses_in_frame(t0, mf, traj.poses), t0)
+    if run.grid is not None:
+        g = run.grid
+        if ros2:
+            msg = ros.occupancy_grid(t0, mf, g.probabilities, g.observed, g.resolution_m, g.origin_xy_m)
+            sink.log(TOPIC_GRID, msg, t0, ros.OCCUPANCY_GRID)
+        else:
+            sink.log(TOPIC_GRID, fx.occupancy_grid(t0, mf, g.probabilities, g.observed, g.resolution_m,
+                                                   g.origin_xy_m), t0)
+    if run.map_points_m is not None:
+        if ros2:
+            sink.log(TOPIC_MAP_POINTS, ros.point_cloud2(t0, mf, run.map_points_m), t0, ros.POINT_CLOUD2)
+        else:
+            sink.log(TOPIC_MAP_POINTS, fx.point_cloud(t0, mf, run.map_points_m), t0)
+    starts, ends = run.closures
+    if ros2:
+        sink.log(TOPIC_CLOSURES, ros.loop_closure_markers(t0, mf, starts, ends), t0, ros.MARKER_ARRAY)
+    else:
+        sink.log(TOPIC_CLOSURES, fx.loop_closure_lines(t0, mf, starts, ends), t0)
+    # then the frames in time: the body's pose, the scan or keyframe cloud
+    for stamp, T in zip(traj.stamps, traj.poses, strict=True):
+        t = float(stamp)
+        if ros2:
+            sink.log(TOPIC_TF, ros.tf_message(t, [(mf, bf, T)]), t, ros.TF_MESSAGE)
+        else:
+            sink.log(TOPIC_TF, fx.frame_transforms(t, mf, bf, T), t)
+    for s in run.scans:
+        if ros2:
+            msg = ros.laser_scan(s.stamp_s, "laser", s.ranges_m, s.angle_min_rad, s.angle_increment_rad,
+                                 s.range_min_m, s.range_max_m)
+            sink.log(TOPIC_SCAN, msg, s.stamp_s, ros.LASER_SCAN)
+        else:
+            angle_max = s.angle_min_rad + s.angle_increment_rad * (len(s.ranges_m) - 1)
+            sink.log(TOPIC_SCAN, fx.laser_scan(s.stamp_s, "laser", np.eye(4), s.ranges_m, s.angle_min_rad,
+                                               angle_max), s.stamp_s)
+    for stamp, points in run.clouds:
+        if ros2:
+            sink.log(TOPIC_POINTS, ros.point_cloud2(stamp, bf, points), stamp, ros.POINT_CLOUD2)
+        else:
+            sink.log(TOPIC_POINTS, fx.point_cloud(stamp, bf, points), stamp)
+
+
+@dataclass(frozen=True)
+class McapChannel:
+    topic: str
+    schema: str
+    schema_encoding: str
+    message_encoding: str
+    messages: int
+
+
+def describe_mcap(path: str | Path) -> tuple[str, list[McapChannel]]:
+    """(profile, channels with their message counts) of an MCAP file, from its summary (the ``mcap`` reader)."""
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+
+    p = Path(path)
+    try:
+        with p.open("rb") as f:
+            reader = make_reader(f)
+            profile = reader.get_header().profile
+            summary = reader.get_summary()
+    except (OSError, McapError, ValueError) as err:
+        raise ReaderError(f"{p}: not a readable MCAP file: {err}") from err
+    if summary is None or summary.statistics is None:
+        raise ReaderError(f"{p}: the MCAP file has no summary (not finished?)")
+    counts = summary.statistics.channel_message_counts
+    out = []
+    for cid, ch in sorted(summary.channels.items()):
+        schema = summary.schemas.get(ch.schema_id)
+        out.append(McapChannel(ch.topic, schema.name if schema else "", schema.encoding if schema else "",
+                               ch.message_encoding, int(counts.get(cid, 0))))
+    return profile, out
