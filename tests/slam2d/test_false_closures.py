@@ -110,3 +110,34 @@ def test_a_false_closure_along_the_loop(office: tuple[str, list, AteResult], nam
     assert not kept(slam)
     assert hit.rmse_m <= clean.rmse_m + 0.005
     assert hit.max_m <= clean.max_m + 0.02
+
+
+class ForcedClosure(FalseClosures):
+    """A wrong closure let into the graph unchecked (as one accepted while little could contradict it)."""
+
+    def _optimize_with(self, new_edges: list[Edge]) -> None:
+        if any(e in self.injected for e in new_edges):
+            for e in new_edges:
+                self.graph.add_edge(e)
+            self.graph.optimize()
+            self.metrics.closures_accepted += len(new_edges)
+            return
+        super()._optimize_with(new_edges)
+
+
+def test_a_false_closure_let_in_early_is_dropped_when_later_closures_contradict_it(
+    office: tuple[str, list, AteResult],
+) -> None:
+    _, scans, _ = office
+    truth = [s.pose for s in scans]
+    slam = ForcedClosure(truth, {60: (20, SE2(1.5, 0.5, math.radians(4.0)))})  # type: ignore[arg-type]
+    for scan in scans:
+        slam.add_scan(scan)
+    slam.finish()
+    assert len(slam.injected) == 1 and not kept(slam)
+    assert slam.metrics.closure_reasons.get("contradicted by later closures", 0) >= 1
+    gate = slam.config.loop_closure.contradicted_chi2
+    assert all(slam.graph.chi2(e) <= gate for e in slam.graph.edges if e.kind == "loop")
+    # Measured (2026-12-24): dropped at the lap's end in both conditions, but the map does not heal (ATE rmse
+    # 13.0 cm with odometry, 4.0 lidar only; kept: 10.5 / 3.1): the scans tracked while it bent the graph carry
+    # the bend. On radish fhw (a) dropping such a closure (chi2 429) takes the ATE from 0.30 to 0.14 m.

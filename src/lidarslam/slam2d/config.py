@@ -139,6 +139,9 @@ class LoopClosureConfig:
     corridor_sigma_m: float = 5.0
     huber_k: float = 1.345
     max_chi2: float = 16.0
+    # An accepted closure whose error in the re-optimised graph later passes this (chi2, 3 dof) is dropped:
+    # the closures found since contradict it. Looser than max_chi2, which a true closure may just pass.
+    contradicted_chi2: float = 64.0
     sigma_floor_xy_m: float = 0.02
     sigma_floor_theta_rad: float = 0.005
 

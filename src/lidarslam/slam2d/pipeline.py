@@ -373,9 +373,33 @@ class Slam2D:
         if pending:
             self.metrics.closures_accepted += len(pending)
             self.closer.distance_since_closure_m = 0.0
+            self._drop_contradicted_closures(keep=pending)
             self.graph_version += 1
             self.frontend.reanchor(self.graph.poses[-1])
         self.metrics.time_optimize_s += time.perf_counter() - start
+
+    def _drop_contradicted_closures(self, keep: list[Edge]) -> None:
+        """Drop earlier closures the graph has come to disagree with, worst first, re-optimising after each.
+
+        A closure accepted early, when little of the graph could contradict it, may be wrong (a corridor
+        matched a few metres off); the closures found since pull against it under their robust kernels until
+        its error passes the consistency gate. ``keep``: the closures just accepted, already checked.
+        """
+        gate = self.config.loop_closure.contradicted_chi2
+        while True:
+            older = [e for e in self.graph.edges if e.kind == "loop" and all(e is not k for k in keep)]
+            if not older:
+                return
+            worst = max(older, key=self.graph.chi2)
+            if self.graph.chi2(worst) <= gate:
+                return
+            self.graph.remove_edge(worst)
+            self.graph.optimize()
+            self.metrics.closures_accepted -= 1
+            self.metrics.closures_rejected += 1
+            self.metrics.closures_rejected_by_graph += 1
+            reason = "contradicted by later closures"
+            self.metrics.closure_reasons[reason] = self.metrics.closure_reasons.get(reason, 0) + 1
 
     def _rebuild_local_map(self) -> None:
         n = self.config.frontend.local_map_keyframes
