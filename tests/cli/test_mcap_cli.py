@@ -1,5 +1,5 @@
 """``slam2d --mcap`` and ``map3d --mcap``: the run as MCAP, read back with the mcap reader (and rosbags for
-``--mcap-encoding ros2``); on real data (mit-csail, stray-office-a) when ../shared/data is there."""
+``--mcap-encoding ros2``); on a real ROS1 bag when ../shared/data is there."""
 
 from __future__ import annotations
 
@@ -67,10 +67,17 @@ def test_map3d_mcap_and_a_bad_encoding(tmp_path: Path, capsys: pytest.CaptureFix
 
 
 @pytest.mark.realdata
-def test_mit_csail_mcap(tmp_path: Path) -> None:
-    log = shared_path("lidar2d", "mit-csail", "mit-csail.clf")
-    mcap = tmp_path / "mit.mcap"
-    assert main(["slam2d", str(log), "--out", str(tmp_path / "mit"), "--json", "--mcap", str(mcap)]) == 0
-    counts = _counts(mcap)
-    assert counts["/scan"][1] == counts["/tf"][1] == len(read_tum(tmp_path / "mit" / "trajectory.tum"))
-    assert counts["/loop_closures"] == ("foxglove.SceneUpdate", 1)
+def test_a_real_ros1_bag_becomes_a_ros2_mcap(tmp_path: Path) -> None:
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    bag = shared_path("lidar2d", "hokuyo-rosbag1", "demo.bag")
+    mcap = tmp_path / "demo.mcap"
+    assert main(["slam2d", str(bag), "--out", str(tmp_path / "demo"), "--json", "--mcap", str(mcap),
+                 "--mcap-encoding", "ros2"]) == 0
+    n = len(read_tum(tmp_path / "demo" / "trajectory.tum"))
+    assert _counts(mcap)["/scan"] == ("sensor_msgs/msg/LaserScan", n)
+    with AnyReader([mcap], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as reader:
+        conn = next(c for c in reader.connections if c.topic == "/scan")
+        _, _, raw = next(reader.messages(connections=[conn]))
+        assert len(reader.deserialize(raw, conn.msgtype).ranges) == 681  # the Hokuyo's beams (README of the data)
