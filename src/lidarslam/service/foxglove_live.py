@@ -1,0 +1,226 @@
+"""Live sessions over the Foxglove WebSocket protocol (``foxglove-sdk``): ``lidarslam serve --foxglove-port N``.
+
+A running Foxglove (or any client of the protocol) connects to ``ws://HOST:N`` and sees every session's map grow.
+The bridge reads what the worker commits, as the browser's event stream does (``store.poses_after`` and
+``store.map_updates_after``, woken by one ``store.session_versions`` query every ``poll_s``), so it needs no hook in
+the worker or the pipelines and works with workers in other processes or on other machines.
+
+Per session ``SID`` (frames ``SID/map`` and ``SID/sensor``; message time = the frame's stamp):
+
+- ``/sessions/SID/tf`` (FrameTransforms) and ``/sessions/SID/pose`` (PoseInFrame): every processed frame;
+- ``/sessions/SID/path`` (PosesInFrame): the path so far, corrected after a loop closure;
+- ``/sessions/SID/map`` (PointCloud): the whole map so far, sent with every map change (a late client has it at
+  the next change);
+- ``/sessions/SID/grid`` (Grid, 2D sessions): the occupancy grid ray-cast from the keyframe scans, at most every
+  :data:`GRID_EVERY_S`.
+
+The messages are the ones an MCAP run holds (:mod:`lidarslam.io.foxglove_messages`).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from sqlalchemy.exc import DBAPIError, OperationalError
+
+from lidarslam.io import foxglove_messages as fx
+from lidarslam.service import store
+from lidarslam.service.db import Database
+from lidarslam.service.live_map import MapSnapshot, unb64
+
+log = logging.getLogger("lidarslam.service")
+POLL_S = 0.02  # as the event stream's notifier
+SESSIONS_EVERY_S = 1.0  # new sessions are looked for this often
+GRID_EVERY_S = 1.0  # a 2D session's grid is ray-cast again at most this often
+_PAGE = 500
+
+
+@dataclass(eq=False)
+class _Feed:
+    """What the bridge holds of one session: how far it has read, the map folded so far, its channels."""
+
+    sid: str
+    kind: str
+    after: int = -1
+    map_after: int = -1
+    version: Any = None
+    snapshot: MapSnapshot = field(default_factory=lambda: MapSnapshot(full=False))
+    poses: dict[int, NDArray[np.float64]] = field(default_factory=dict)  # seq -> T_map_sensor (4, 4)
+    stamps: dict[int, float] = field(default_factory=dict)
+    scans: list[dict[str, Any]] = field(default_factory=list)  # 2D keyframe scans: origin, ends (b64)
+    grid_config: dict[str, float] | None = None
+    grid_due: bool = False
+    grid_at: float = 0.0
+    channels: dict[str, Any] = field(default_factory=dict)
+
+
+class FoxgloveLive:
+    """The bridge: ``start()`` opens the WebSocket server and the polling thread, ``stop()`` ends both."""
+
+    def __init__(self, db: Database, *, host: str = "127.0.0.1", port: int = 8765, poll_s: float = POLL_S) -> None:
+        self.db, self.host, self.requested_port, self.poll_s = db, host, port, poll_s
+        self.feeds: dict[str, _Feed] = {}
+        self._ctx: Any = None
+        self._server: Any = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._sessions_at = 0.0
+
+    @property
+    def port(self) -> int:
+        return int(self._server.port) if self._server is not None else 0
+
+    def start(self) -> FoxgloveLive:
+        import foxglove
+
+        self._ctx = foxglove.Context()
+        self._server = foxglove.start_server(name="lidarslam", host=self.host, port=self.requested_port,
+                                             context=self._ctx)
+        self._thread = threading.Thread(target=self._run, daemon=True, name="foxglove-live")
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+        if self._server is not None:
+            self._server.stop()
+            self._server = None
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self.poll()
+            except (OperationalError, DBAPIError) as err:
+                log.debug("foxglove live: database unavailable: %s", err)
+                self._stop.wait(1.0)
+            except Exception:  # a bug here must not end the stream of every other session
+                log.exception("foxglove live: poll failed")
+                self._stop.wait(1.0)
+            self._stop.wait(self.poll_s)
+
+    # -- one round: new sessions, then what changed ----------------------------------------------------
+    def poll(self) -> None:
+        now = time.monotonic()
+        if now - self._sessions_at >= SESSIONS_EVERY_S:
+            self._sessions_at = now
+            known = {s["id"]: s["kind"] for s in store.list_sessions(self.db)}
+            for sid, kind in known.items():
+                if sid not in self.feeds:
+                    self.feeds[sid] = self._open(sid, kind)
+            for sid in [s for s in self.feeds if s not in known]:
+                self._close(sid)
+        if not self.feeds:
+            return
+        versions = store.session_versions(self.db, list(self.feeds))
+        for sid, feed in list(self.feeds.items()):
+            version = versions.get(sid)
+            if version is None:
+                self._close(sid)
+            elif version != feed.version:
+                feed.version = version
+                self._read(feed)
+            if feed.grid_due and time.monotonic() - feed.grid_at >= GRID_EVERY_S:
+                self._send_grid(feed)
+
+    def _open(self, sid: str, kind: str) -> _Feed:
+        """A session's feed with its channels, advertised from now on (a client subscribes before its frames)."""
+        feed = _Feed(sid, kind)
+        channels = [("tf", "FrameTransforms"), ("pose", "PoseInFrame"), ("path", "PosesInFrame"), ("map", "PointCloud")]
+        for name, schema in channels + ([("grid", "Grid")] if kind == "lidar2d" else []):
+            self._channel(feed, name, schema)
+        return feed
+
+    def _close(self, sid: str) -> None:
+        feed = self.feeds.pop(sid, None)
+        for channel in (feed.channels.values() if feed else ()):
+            channel.close()
+
+    def _read(self, feed: _Feed) -> None:
+        while True:
+            rows = store.poses_after(self.db, feed.sid, feed.after, _PAGE)
+            for row in rows:
+                feed.after = row["seq"]
+                if row["pose"] is not None:
+                    self._on_pose(feed, row["seq"], float(row["stamp"]), np.reshape(row["pose"], (4, 4)))
+            if len(rows) < _PAGE:
+                break
+        changed = False
+        for seq, body in store.map_updates_after(self.db, feed.sid, feed.map_after, _PAGE):
+            feed.map_after = seq
+            self._fold(feed, body)
+            changed = True
+        if changed:
+            self._send_map(feed)
+
+    def _channel(self, feed: _Feed, name: str, kind: str) -> Any:
+        channel = feed.channels.get(name)
+        if channel is None:
+            from foxglove import channels
+
+            channel = getattr(channels, f"{kind}Channel")(f"/sessions/{feed.sid}/{name}", context=self._ctx)
+            feed.channels[name] = channel
+        return channel
+
+    def _on_pose(self, feed: _Feed, seq: int, stamp: float, T: NDArray[np.float64]) -> None:
+        feed.poses[seq], feed.stamps[seq] = T, stamp
+        ns = max(0, round(stamp * 1e9))
+        mf, sf = f"{feed.sid}/map", f"{feed.sid}/sensor"
+        self._channel(feed, "tf", "FrameTransforms").log(fx.frame_transforms(stamp, mf, sf, T), log_time=ns)
+        self._channel(feed, "pose", "PoseInFrame").log(fx.pose_in_frame(stamp, mf, T), log_time=ns)
+
+    def _fold(self, feed: _Feed, payload: bytes) -> None:
+        feed.snapshot.add(payload)
+        body = json.loads(payload)
+        if body["full"]:  # a loop closure moved the map: its corrected path, every keyframe scan again
+            feed.scans = []
+            xyz = unb64(body.get("path", ""), 3)
+            for i, seq in enumerate(body.get("path_seqs", [])):
+                if seq in feed.poses:
+                    feed.poses[seq] = feed.poses[seq].copy()
+                    feed.poses[seq][:3, 3] = xyz[i]
+        if "grid" in body:
+            feed.grid_config = body["grid"]
+            feed.scans.extend(body.get("scans", []))
+            feed.grid_due = True
+
+    def _send_map(self, feed: _Feed) -> None:
+        seq = max(feed.stamps) if feed.stamps else -1
+        stamp = feed.stamps.get(seq, 0.0)
+        ns = max(0, round(stamp * 1e9))
+        mf = f"{feed.sid}/map"
+        cloud = self._channel(feed, "map", "PointCloud")
+        if cloud.has_sinks():
+            cloud.log(fx.point_cloud(stamp, mf, feed.snapshot.points().astype(np.float64)), log_time=ns)
+        path = self._channel(feed, "path", "PosesInFrame")
+        if path.has_sinks():
+            seqs = sorted(feed.poses)
+            path.log(fx.poses_in_frame(stamp, mf, np.array([feed.poses[s] for s in seqs]).reshape(-1, 4, 4)),
+                     log_time=ns)
+
+    def _send_grid(self, feed: _Feed) -> None:
+        from lidarslam.slam2d.config import GridConfig
+        from lidarslam.slam2d.grid import build_occupancy_grid
+
+        feed.grid_due, feed.grid_at = False, time.monotonic()
+        channel = self._channel(feed, "grid", "Grid")
+        if not feed.scans or feed.grid_config is None or not channel.has_sinks():
+            return
+        g = feed.grid_config  # the worker's grid config as the delta carries it (the rest: defaults)
+        config = GridConfig(resolution_m=g["resolution_m"], log_odds_hit=g["log_odds_hit"],
+                            log_odds_miss=g["log_odds_miss"], log_odds_min=g["log_odds_min"],
+                            log_odds_max=g["log_odds_max"])
+        origins = [np.asarray(s["origin"], dtype=np.float64) for s in feed.scans]
+        clouds = [unb64(s["ends"], 2).astype(np.float64) for s in feed.scans]
+        grid = build_occupancy_grid(origins, clouds, config)
+        stamp = feed.stamps[max(feed.stamps)] if feed.stamps else 0.0
+        channel.log(fx.occupancy_grid(stamp, f"{feed.sid}/map", grid.probabilities(), grid.observed(),
+                                      grid.resolution_m, tuple(grid.origin)), log_time=max(0, round(stamp * 1e9)))
