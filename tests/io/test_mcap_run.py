@@ -33,7 +33,7 @@ def planar_run(n: int = 12) -> McapRun:
 
 
 def _counts(path: Path) -> dict[str, tuple[str, str, int]]:
-    return {c.topic: (c.schema, c.message_encoding, c.messages) for c in describe_mcap(path)[1]}
+    return {c.topic: (c.schema, c.message_encoding, c.messages) for c in describe_mcap(path, validate=True)[1]}
 
 
 def test_foxglove_encoding_reads_back_with_the_mcap_reader(tmp_path: Path) -> None:
@@ -117,6 +117,13 @@ def test_bad_output_and_bad_input_name_the_file(tmp_path: Path) -> None:
     with pytest.raises(WriterError, match="cannot write"):
         write_mcap_run(tmp_path / "missing" / "a.mcap", planar_run(2))
     assert not (tmp_path / "missing").exists()
+    good = tmp_path / "good.mcap"
+    write_mcap_run(good, planar_run(200))
+    data = bytearray(good.read_bytes())
+    data[len(data) // 3] ^= 0xFF  # inside a chunk: its CRC no longer matches
+    (tmp_path / "flipped.mcap").write_bytes(bytes(data))
+    with pytest.raises(ReaderError, match=r"flipped\.mcap"):
+        describe_mcap(tmp_path / "flipped.mcap", validate=True)
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(b"not an mcap")
     with pytest.raises(ReaderError, match=r"bad\.mcap"):

@@ -197,22 +197,33 @@ class McapChannel:
     messages: int
 
 
-def describe_mcap(path: str | Path) -> tuple[str, list[McapChannel]]:
-    """(profile, channels with their message counts) of an MCAP file, from its summary (the ``mcap`` reader)."""
+def describe_mcap(path: str | Path, *, validate: bool = False) -> tuple[str, list[McapChannel]]:
+    """(profile, channels with their message counts) of an MCAP file, from its summary (the ``mcap`` reader).
+
+    ``validate``: also read every message with the chunks' CRCs checked, and require the counts to match the
+    summary's statistics."""
     from mcap.exceptions import McapError
     from mcap.reader import make_reader
 
     p = Path(path)
     try:
         with p.open("rb") as f:
-            reader = make_reader(f)
+            reader = make_reader(f, validate_crcs=validate)
             profile = reader.get_header().profile
             summary = reader.get_summary()
+            seen: dict[int, int] = {}
+            if validate:
+                for _, channel, _ in reader.iter_messages():
+                    seen[channel.id] = seen.get(channel.id, 0) + 1
     except (OSError, McapError, ValueError) as err:
         raise ReaderError(f"{p}: not a readable MCAP file: {err}") from err
+    except Exception as err:  # a corrupt chunk: zstandard's, lz4's or struct's errors
+        raise ReaderError(f"{p}: a chunk cannot be read (corrupt file?): {err!r}") from err
     if summary is None or summary.statistics is None:
         raise ReaderError(f"{p}: the MCAP file has no summary (not finished?)")
     counts = summary.statistics.channel_message_counts
+    if validate and seen != {cid: n for cid, n in counts.items() if n}:
+        raise ReaderError(f"{p}: the messages read ({seen}) differ from the summary's counts ({dict(counts)})")
     out = []
     for cid, ch in sorted(summary.channels.items()):
         schema = summary.schemas.get(ch.schema_id)
