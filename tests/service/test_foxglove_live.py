@@ -3,9 +3,13 @@ path and grid as the worker maps the uploaded scans (latency is measured in benc
 
 from __future__ import annotations
 
+import socket
+
 import numpy as np
+import pytest
 
 from conftest import LiveServer, lidar_session_body, sim_scans
+from lidarslam.errors import ServiceError
 from lidarslam.service.client import ServiceClient
 from lidarslam.service.foxglove_live import FoxgloveLive
 from lidarslam.service.foxglove_ws_client import FoxgloveWsClient
@@ -41,3 +45,11 @@ def test_a_client_receives_the_map_as_it_grows(live_server: LiveServer) -> None:
     assert len(path.poses) >= len(scans) - 1
     cells = np.frombuffer(grid.data, np.int8)
     assert grid.column_count > 10 and (cells > 50).sum() > 50 and (cells == -1).any()
+
+
+def test_a_busy_port_is_a_service_error(live_server: LiveServer) -> None:
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        with pytest.raises(ServiceError, match=f"cannot listen on 127.0.0.1:{busy.getsockname()[1]}"):
+            FoxgloveLive(live_server.app.state.db, port=busy.getsockname()[1]).start()

@@ -30,6 +30,7 @@ import numpy as np
 from numpy.typing import NDArray
 from sqlalchemy.exc import DBAPIError, OperationalError
 
+from lidarslam.errors import ServiceError
 from lidarslam.io import foxglove_messages as fx
 from lidarslam.service import store
 from lidarslam.service.db import Database
@@ -81,8 +82,12 @@ class FoxgloveLive:
         import foxglove
 
         self._ctx = foxglove.Context()
-        self._server = foxglove.start_server(name="lidarslam", host=self.host, port=self.requested_port,
-                                             context=self._ctx)
+        try:
+            self._server = foxglove.start_server(name="lidarslam", host=self.host, port=self.requested_port,
+                                                 context=self._ctx)
+        except RuntimeError as err:  # foxglove-sdk's FoxgloveError: "Failed to bind port: ..."
+            raise ServiceError(f"the Foxglove WebSocket server cannot listen on {self.host}:{self.requested_port}: "
+                               f"{err}") from err
         self._thread = threading.Thread(target=self._run, daemon=True, name="foxglove-live")
         self._thread.start()
         return self
