@@ -170,6 +170,9 @@ def worker(
         10, min=1, help="Save each session's mapping state every N frames; a restarted worker resumes from there."),
     lease_s: float = typer.Option(
         30.0, help="Seconds a session stays with a worker that stopped answering before another takes it over."),
+    frame_budget_s: float = typer.Option(
+        None, help="Stop a frame still being mapped after this many seconds, recorded as failed (0: never; "
+        "default 10 or $LIDARSLAM_FRAME_BUDGET_S)."),
 ) -> None:
     """Process pending frames of every session (several workers may share one database)."""
     if any(os.environ.get(k) != v for k, v in SINGLE_THREADED.items()):
@@ -183,7 +186,8 @@ def worker(
     _configure_logging()
     settings = Settings.from_env()
     settings = Settings.from_env(
-        db_url=_absolute_sqlite(db or settings.db_url), checkpoint_every=checkpoint_every, lease_s=lease_s
+        db_url=_absolute_sqlite(db or settings.db_url), checkpoint_every=checkpoint_every, lease_s=lease_s,
+        frame_budget_s=frame_budget_s,
     )
     stop = threading.Event()
     if parent:

@@ -71,6 +71,9 @@ class Settings:
     checkpoint_every: int = 10
     checkpoint_interval_s: float = 1.0
     poll_s: float = 0.02
+    # A frame still being mapped after this many seconds is stopped and recorded as failed (0: no budget); well
+    # under lease_s, so a frame never outlives its lease. The costliest config within the bounds: 2.4 s a 2D frame.
+    frame_budget_s: float = 10.0
     # Where the viewer's three.js lives (the npm step installs it at the repo root).
     node_modules: Path | None = None
     run_migrations: bool = True
@@ -92,6 +95,7 @@ class Settings:
             db_url=os.environ.get("LIDARSLAM_DB") or DEFAULT_DB_URL,
             admin_token=os.environ.get("LIDARSLAM_ADMIN_TOKEN") or read_secret_file("LIDARSLAM_ADMIN_TOKEN_FILE"),
             limits=limits,
+            frame_budget_s=_env_float("LIDARSLAM_FRAME_BUDGET_S", Settings.frame_budget_s),
         )
         clean = {k: v for k, v in overrides.items() if v is not None}
         return replace(settings, **clean)  # type: ignore[arg-type]

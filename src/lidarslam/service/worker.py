@@ -9,7 +9,8 @@ Design (one transaction per processed group of frames, so a worker killed at any
 3. **Process** frames in sequence order, only the next contiguous one; out-of-order uploads wait for the gap.
    Each result is committed in ONE transaction (:func:`lidarslam.service.worker_store.commit_results`) with the
    lease renewal, and every ``checkpoint_every`` frames or ``checkpoint_interval_s`` seconds the checkpoint of
-   the pipeline, and the live map's delta of the group.
+   the pipeline, and the live map's delta of the group. A frame still running after ``frame_budget_s`` is stopped
+   (:mod:`lidarslam.service.frame_budget`), committed as failed, and the pipeline rebuilt without it.
 4. When the session has no next frame, release the lease. The checkpoint of its last frame is written at once
    only when it is due by the rule of step 3 (or the session has none yet); else when the session stays idle for
    ``checkpoint_interval_s`` (a live 10 Hz session would otherwise write its whole state after every frame: MBs
@@ -34,6 +35,7 @@ from sqlalchemy.exc import DBAPIError, OperationalError
 from lidarslam.errors import LidarSlamError, ServiceError
 from lidarslam.service import store
 from lidarslam.service.db import CorruptDatabaseError, Database, is_corruption
+from lidarslam.service.frame_budget import FrameBudget, FrameOverBudget, over_budget_error
 from lidarslam.service.leases import LeaseLostError, Leases
 from lidarslam.service.pipelines import PipelineUnavailableError, SessionPipeline, new_pipeline, warm_up_pipelines
 from lidarslam.service.settings import Settings
@@ -44,6 +46,7 @@ from lidarslam.service.worker_store import (
     committed_frames,
     next_frames,
     next_seq_of,
+    over_budget_seqs,
     session_to_process,
 )
 
@@ -61,6 +64,7 @@ class WorkerStats:
     claims: int = 0
     lease_lost: int = 0
     db_errors: int = 0
+    over_budget: int = 0
 
 
 class Worker:
@@ -78,6 +82,7 @@ class Worker:
         self._ckpt_meta: dict[str, tuple[float, float]] = {}
         # Sessions whose newest processed frame has no checkpoint yet: sid -> (seq, monotonic time processed).
         self._unsaved: dict[str, tuple[int, float]] = {}
+        self.budget = FrameBudget(settings.frame_budget_s)
 
     @property
     def owner(self) -> str:
@@ -154,8 +159,24 @@ class Worker:
             group: list[Result] = []
             group_start = time.monotonic()
             for k, (seq, stamp, encoding, payload) in enumerate(frames):
-                pose, error = self._run_frame(pipeline, seq, encoding, payload)
+                pose, error, stopped = self._run_budgeted(pipeline, seq, encoding, payload)
                 group.append((seq, stamp, pose, error))
+                if stopped:
+                    # Stopped mid-frame, the pipeline's state is unknown: commit the frame as failed (with the ones
+                    # before it in the group, without their map delta), then rebuild the pipeline from the
+                    # checkpoint and the committed frames, skipping the stopped ones, and go on.
+                    commit_results(self.db, self.leases, sid, group, None, None)
+                    processed += len(group)
+                    self.stats.frames += len(group)
+                    next_seq = seq + 1
+                    self._cache.pop(sid, None)
+                    pipeline, _ = self._restore(sid, kind, params, next_seq, ckpt_seq)
+                    pipeline.live.full_due = True  # the frames committed with the stopped one sent no map delta
+                    # A checkpoint of the rebuilt state at once: another stop then replays nothing.
+                    self._checkpoint(sid, seq, pipeline)
+                    ckpt_seq, (last_ckpt_time, ckpt_cost_s) = seq, self._ckpt_meta[sid]
+                    self._cache[sid] = (seq, pipeline)
+                    break
                 # A backlog is committed in groups (one transaction per ~GROUP_S of work); a live frame alone.
                 if k < len(frames) - 1 and time.monotonic() - group_start < GROUP_S:
                     continue
@@ -253,18 +274,35 @@ class Worker:
                 pipeline, start, ckpt_seq = None, -1, None
         if pipeline is None:
             pipeline = new_pipeline(kind, params)
-        # Deterministic replay of the frames committed after the checkpoint.
+        # Deterministic replay of the frames committed after the checkpoint, without those stopped over budget.
         seq = start + 1
+        stopped = over_budget_seqs(self.db, sid, seq, next_seq)
         while seq < next_seq:
             rows = committed_frames(self.db, sid, seq, next_seq)
             if not rows:
                 break
             for row_seq, encoding, payload in rows:
-                self._run_frame(pipeline, row_seq, encoding, payload)
-                self.stats.replayed += 1
+                if row_seq not in stopped:
+                    self._run_frame(pipeline, row_seq, encoding, payload)
+                    self.stats.replayed += 1
                 seq = row_seq + 1
         pipeline.take_map_delta()  # the replayed frames' map updates were committed with their poses
         return pipeline, ckpt_seq
+
+    def _run_budgeted(
+        self, pipeline: SessionPipeline, seq: int, encoding: str, payload: bytes
+    ) -> tuple[list[float] | None, str | None, bool]:
+        """(pose, error, stopped): the frame through :meth:`_run_frame` within ``settings.frame_budget_s``; a frame
+        stopped there (``stopped`` True) gets pose None and the error :func:`over_budget_error`."""
+        t0 = time.monotonic()
+        try:
+            pose, error = self.budget.run(lambda: self._run_frame(pipeline, seq, encoding, payload))
+            return pose, error, False
+        except FrameOverBudget:
+            self.stats.over_budget += 1
+            error = over_budget_error(seq, self.budget.budget_s, time.monotonic() - t0)
+            log.warning("session frame stopped: %s", error)
+            return None, error, True
 
     @staticmethod
     def _run_frame(
@@ -297,9 +335,13 @@ def run_worker_forever(settings: Settings, stop: threading.Event | None = None) 
                     db.dispose()
                     return
     warm_up_pipelines()
+    if settings.frame_budget_s <= 0 or settings.frame_budget_s >= settings.lease_s:
+        log.warning("frame budget %g s, lease %g s: a frame may outlive its lease (another worker then takes the "
+                    "session over)", settings.frame_budget_s, settings.lease_s)  # fmt: skip
     worker = Worker(db, settings)
-    log.info("worker %s on %s", worker.owner, db.safe_url())
+    log.info("worker %s on %s (frame budget %g s)", worker.owner, db.safe_url(), settings.frame_budget_s)
     try:
         worker.run(stop)
     finally:
+        worker.budget.close()
         db.dispose()

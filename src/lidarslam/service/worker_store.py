@@ -16,6 +16,7 @@ from sqlalchemy import delete, insert, select, update
 from sqlalchemy.orm import Session
 
 from lidarslam.service.db import Database
+from lidarslam.service.frame_budget import OVER_BUDGET
 from lidarslam.service.leases import LeaseLostError, Leases
 from lidarslam.service.live_map import MapDelta
 from lidarslam.service.models import CheckpointRow, FrameRow, MapUpdateRow, PoseRow, SessionRow
@@ -69,6 +70,22 @@ def committed_frames(db: Database, sid: str, first: int, stop: int) -> list[tupl
             .limit(BATCH)
         ).all()
     return [(r.seq, r.encoding, r.payload) for r in rows]
+
+
+def over_budget_seqs(db: Database, sid: str, first: int, stop: int) -> set[int]:
+    """The seqs in ``first <= seq < stop`` whose frame the worker stopped over its time budget (a replay skips
+    them: the pipeline that went on had them rolled back)."""
+    with db.read() as s:
+        rows = s.scalars(
+            select(PoseRow.seq).where(
+                PoseRow.session_id == sid,
+                PoseRow.seq >= first,
+                PoseRow.seq < stop,
+                PoseRow.pose_json.is_(None),
+                PoseRow.error.like(f"frame %: {OVER_BUDGET} %"),
+            )
+        ).all()
+    return {int(v) for v in rows}
 
 
 def commit_results(
