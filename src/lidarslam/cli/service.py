@@ -52,6 +52,8 @@ def serve(
     worker_mode: str = typer.Option("process", help="Worker beside the server: 'process' or 'thread'."),
     admin_token: str = typer.Option(None, help="Admin token (default $LIDARSLAM_ADMIN_TOKEN, else a random one)."),
     demo: bool = typer.Option(False, "--demo", help="Feed a demo session with a simulated 2D capture at 10 Hz."),
+    foxglove_port: int = typer.Option(None, "--foxglove-port", min=0, max=65535, help="Also stream every live "
+        "session to Foxglove over its WebSocket protocol on this port (0: any free one, printed)."),
 ) -> None:
     """Run the mapping service (HTTP API, viewer and by default a worker)."""
     import uvicorn
@@ -77,10 +79,22 @@ def serve(
     except BaseException:
         sock.close()
         raise
+    bridge = None
+    if foxglove_port is not None:  # before anything is printed, as the HTTP port
+        from lidarslam.service.foxglove_live import FoxgloveLive
+
+        try:
+            bridge = FoxgloveLive(application.state.db, host=host, port=foxglove_port).start()
+        except BaseException:
+            sock.close()
+            raise
     base = f"http://{host}:{port}" if ":" not in host else f"http://[{host}]:{port}"
     typer.echo(f"lidarslam service on {base}  (database {application.state.db.safe_url()})")
     # A token the operator supplied is never printed (logs and terminals keep it); a generated one must be.
     typer.echo(f"sessions: {base}/#admin={admin}" if supplied is None else f"sessions: {base}/ (with your admin token)")
+    if bridge is not None:
+        typer.echo(f"foxglove: ws://{base.removeprefix('http://').rsplit(':', 1)[0]}:{bridge.port}  (in Foxglove: "
+                   "Open connection, Foxglove WebSocket)")
     if not no_worker:
         from lidarslam.cli.kernels import SLAM2D_MODULES, uncached_kernels
 
@@ -114,6 +128,8 @@ def serve(
         stop.set()
         if supervisor is not None:
             supervisor.stop()
+        if bridge is not None:
+            bridge.stop()
     if not server.started:
         raise ServiceError(f"the service on {base} did not start (see the log above)")
 

@@ -8,9 +8,9 @@ the worker or the pipelines and works with workers in other processes or on othe
 Per session ``SID`` (frames ``SID/map`` and ``SID/sensor``; message time = the frame's stamp):
 
 - ``/sessions/SID/tf`` (FrameTransforms) and ``/sessions/SID/pose`` (PoseInFrame): every processed frame;
-- ``/sessions/SID/path`` (PosesInFrame): the path so far, corrected after a loop closure;
-- ``/sessions/SID/map`` (PointCloud): the whole map so far, sent with every map change (a late client has it at
-  the next change);
+- ``/sessions/SID/map`` (PointCloud): the whole map so far, sent with every map change (a new keyframe, a loop
+  closure; a late client has it at the next change);
+- ``/sessions/SID/path`` (PosesInFrame): the path so far, corrected after a loop closure, with every map change;
 - ``/sessions/SID/grid`` (Grid, 2D sessions): the occupancy grid ray-cast from the keyframe scans, at most every
   :data:`GRID_EVERY_S`.
 
@@ -161,8 +161,7 @@ class FoxgloveLive:
         changed = False
         for seq, body in store.map_updates_after(self.db, feed.sid, feed.map_after, _PAGE):
             feed.map_after = seq
-            self._fold(feed, body)
-            changed = True
+            changed |= self._fold(feed, body)
         if changed:
             self._send_map(feed)
 
@@ -182,7 +181,8 @@ class FoxgloveLive:
         self._channel(feed, "tf", "FrameTransforms").log(fx.frame_transforms(stamp, mf, sf, T), log_time=ns)
         self._channel(feed, "pose", "PoseInFrame").log(fx.pose_in_frame(stamp, mf, T), log_time=ns)
 
-    def _fold(self, feed: _Feed, payload: bytes) -> None:
+    def _fold(self, feed: _Feed, payload: bytes) -> bool:
+        """Fold one stored map update into the feed; whether the map changed (most frames change the pose only)."""
         feed.snapshot.add(payload)
         body = json.loads(payload)
         if body["full"]:  # a loop closure moved the map: its corrected path, every keyframe scan again
@@ -195,7 +195,8 @@ class FoxgloveLive:
         if "grid" in body:
             feed.grid_config = body["grid"]
             feed.scans.extend(body.get("scans", []))
-            feed.grid_due = True
+            feed.grid_due = feed.grid_due or bool(body["full"] or body.get("scans"))
+        return bool(body["full"] or body["count"])
 
     def _send_map(self, feed: _Feed) -> None:
         seq = max(feed.stamps) if feed.stamps else -1
