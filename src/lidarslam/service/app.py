@@ -93,6 +93,7 @@ def _migrate_when_up(db: Database, migrated: threading.Event, stopping: threadin
     """Retry the start-up migration until the database answers (or the app stops)."""
     while not stopping.wait(MIGRATE_RETRY_S):
         try:
+            db.check_integrity()  # it was down at start: checked now
             db.migrate(retries=1)
         except CorruptDatabaseError as err:
             log.error("%s; not serving it (readyz stays not ready)", err)

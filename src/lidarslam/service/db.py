@@ -22,7 +22,22 @@ _migrate_lock = threading.Lock()
 NEWEST_TABLE = "map_updates"  # created by the newest migration: present means migrated
 
 
-CORRUPTION_MARKERS = ("file is not a database", "database disk image is malformed", "malformed database schema")
+CORRUPTION_MARKERS = (
+    # SQLite
+    "file is not a database",
+    "database disk image is malformed",
+    "malformed database schema",
+    # PostgreSQL: damaged heap, index or TOAST pages, or transaction status (most are SQLSTATE XX001 / XX002)
+    "invalid page in block",
+    "page verification failed",
+    "could not read block",
+    "missing chunk number",
+    "unexpected chunk number",
+    "unexpected zero page",
+    "could not access status of transaction",
+)
+# PostgreSQL's SQLSTATEs data_corrupted and index_corrupted.
+CORRUPTION_SQLSTATES = ("XX001", "XX002")
 
 
 class CorruptDatabaseError(ServiceError):
@@ -30,8 +45,12 @@ class CorruptDatabaseError(ServiceError):
 
 
 def is_corruption(err: BaseException) -> bool:
-    """True for SQLite's errors of a damaged file (any of CORRUPTION_MARKERS in the message)."""
-    text = str(getattr(err, "orig", None) or err).lower()
+    """True for the errors of a damaged database: SQLite's file, PostgreSQL's pages (SQLSTATE XX001/XX002, or
+    any of CORRUPTION_MARKERS in the message)."""
+    orig = getattr(err, "orig", None) or err
+    if getattr(orig, "sqlstate", None) in CORRUPTION_SQLSTATES:
+        return True
+    text = str(orig).lower()
     return any(marker in text for marker in CORRUPTION_MARKERS)
 
 
@@ -112,10 +131,21 @@ class Database:
             return None
         return Path(name)
 
+    def location(self) -> str:
+        """Where the data is, for messages: the SQLite file, else the URL with its password masked."""
+        path = self.sqlite_path()
+        return str(path) if path is not None else self.safe_url()
+
     def check_integrity(self) -> None:
-        """Refuse a damaged SQLite file before serving it: CorruptDatabaseError "database is corrupt: PATH (...)" for
-        a file of 0 bytes (SQLite would take it for a new empty database: earlier sessions silently gone), a header
-        that is not SQLite's, or pages that ``PRAGMA quick_check`` finds damaged. A missing file is a new database."""
+        """Refuse a damaged database before serving it (it only reads: nothing is changed or lost).
+
+        SQLite: CorruptDatabaseError "database is corrupt: PATH (...)" for a file of 0 bytes (SQLite would take it
+        for a new empty database: earlier sessions silently gone), a header that is not SQLite's, or pages that
+        ``PRAGMA quick_check`` finds damaged. A missing file is a new database. PostgreSQL: see
+        :func:`check_postgres_pages`."""
+        if self.dialect == "postgresql":
+            check_postgres_pages(self)
+            return
         path = self.sqlite_path()
         if path is None or not path.exists():
             return
@@ -193,6 +223,57 @@ class Database:
     def dispose(self) -> None:
         self.engine.dispose()
         self.read_engine.dispose()
+
+
+def check_postgres_pages(db: Database) -> None:
+    """Read every page of the service's tables on PostgreSQL: each table's heap and TOAST by sequential scans (page
+    headers, and checksums where the cluster has them), its B-tree indexes with ``amcheck``'s ``bt_index_check``
+    where that extension is installed. CorruptDatabaseError "database is corrupt: URL (table: error)" on a damaged
+    page; a database without the tables is a new one; a part that cannot be read otherwise (unreachable, not
+    permitted) is left to the migration's own retries and errors."""
+    from lidarslam.service.models import Base
+
+    try:
+        with db.engine.connect() as conn:
+            present = set(inspect(conn).get_table_names())
+            amcheck = conn.execute(text("SELECT 1 FROM pg_extension WHERE extname = 'amcheck'")).first() is not None
+            conn.commit()
+            for table in (t.name for t in Base.metadata.sorted_tables if t.name in present):
+                for what, statement in _page_reads(conn, table, amcheck):
+                    try:
+                        with conn.begin():
+                            for knob in ("indexscan", "indexonlyscan", "bitmapscan"):  # every heap page, in order
+                                conn.execute(text(f"SET LOCAL enable_{knob} = off"))
+                            conn.execute(text(statement))
+                    except (OperationalError, DBAPIError) as err:
+                        if is_corruption(err):
+                            problem = str(getattr(err, "orig", err)).strip()
+                            raise CorruptDatabaseError(f"database is corrupt: {db.safe_url()} ({what}: {problem})"
+                                                       ) from err  # fmt: skip
+                        if not db.ping():
+                            return
+    except (OperationalError, DBAPIError) as err:
+        if is_corruption(err):
+            raise CorruptDatabaseError(f"database is corrupt: {db.safe_url()} ({getattr(err, 'orig', err)})") from err
+
+
+def _page_reads(conn: Any, table: str, amcheck: bool) -> list[tuple[str, str]]:
+    """(what, statement) reading every page of ``table``: its heap, its TOAST table, its B-tree indexes."""
+    reads = [(f"table {table}", f'SELECT count(*) FROM "{table}"')]
+    with conn.begin():
+        toast = conn.execute(
+            text("SELECT reltoastrelid::regclass::text FROM pg_class WHERE oid = CAST(:t AS regclass) "
+                 "AND reltoastrelid <> 0"), {"t": table}
+        ).scalar()  # fmt: skip
+        indexes = [] if not amcheck else conn.execute(
+            text("SELECT i.indexrelid::regclass::text FROM pg_index i JOIN pg_class c ON c.oid = i.indexrelid "
+                 "JOIN pg_am a ON a.oid = c.relam WHERE i.indrelid = CAST(:t AS regclass) AND a.amname = 'btree'"),
+            {"t": table},
+        ).scalars().all()  # fmt: skip
+    if toast:
+        reads.append((f"table {table}, its TOAST {toast}", f"SELECT count(*) FROM {toast}"))
+    reads += [(f"table {table}, its index {i}", f"SELECT bt_index_check('{i}'::regclass)") for i in indexes]
+    return reads
 
 
 def _sqlite_pragmas(dbapi_conn: Any, _record: Any) -> None:

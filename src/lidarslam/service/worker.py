@@ -100,7 +100,7 @@ class Worker:
                 backoff = self.settings.poll_s
             except (OperationalError, DBAPIError) as err:
                 if is_corruption(err):  # a damaged file is not an outage: stop instead of retrying for ever
-                    raise CorruptDatabaseError(f"database is corrupt: {self.db.sqlite_path()} ({err})") from err
+                    raise CorruptDatabaseError(f"database is corrupt: {self.db.location()} ({err})") from err
                 # Database away (restart, network): keep nothing, retry with backoff.
                 self.stats.db_errors += 1
                 self._cache.clear()
@@ -322,9 +322,9 @@ def run_worker_forever(settings: Settings, stop: threading.Event | None = None) 
     """Entry point of ``lidarslam worker``: migrate, then work until stopped."""
     db = Database(settings.db_url, durable=False)  # results are recomputable from the durably stored frames
     if settings.run_migrations:
-        db.check_integrity()  # a damaged file: CorruptDatabaseError, not an outage to wait out
         while True:  # a worker started while the database restarts waits for it instead of exiting
             try:
+                db.check_integrity()  # a damaged database: CorruptDatabaseError, not an outage to wait out
                 db.migrate()
                 break
             except CorruptDatabaseError:

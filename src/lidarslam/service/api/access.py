@@ -128,6 +128,6 @@ class Access:
             return Refusal(err.status_code, str(err.detail), dict(err.headers or {}))
         except (OperationalError, DBAPIError, PoolTimeoutError) as err:
             if is_corruption(err):
-                return Refusal(500, f"database is corrupt: {self.db.sqlite_path()}; nothing was stored")
+                return Refusal(500, f"database is corrupt: {self.db.location()}; nothing was stored")
             return Refusal(503, "database unavailable; nothing was stored, retry later", {"Retry-After": "2"})
         return f"session:{match.group(1)}"

@@ -77,7 +77,7 @@ def add_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(PoolTimeoutError)
     async def _db_error(req: Request, err: Exception) -> JSONResponse:
         if is_corruption(err):  # not an outage: retrying does not help, and /readyz says not ready from now on
-            req.app.state.corrupt = f"database is corrupt: {req.app.state.db.sqlite_path()}"
+            req.app.state.corrupt = f"database is corrupt: {req.app.state.db.location()}"
             log.error("%s: %s", req.app.state.corrupt, err)
             return error_response(500, f"{req.app.state.corrupt}; nothing was stored")
         log.warning("database unavailable: %s", err)
