@@ -11,7 +11,11 @@ that frame (the request sent, same clock). Reported per capture, ms:
 - ``pose``: upload -> the frame's ``/sessions/SID/tf`` arrives (every frame);
 - ``map``: upload of the newest frame a ``/sessions/SID/map`` update includes -> its arrival (one update per map
   change: a 2D keyframe, a 3D keyframe, a loop closure); the goal is p95 <= 200 ms;
-- ``map_per_frame``: per frame, the time until a map update including it arrived.
+- ``map_per_frame``: per frame, the time until a map update including it arrived (a frame that is no keyframe
+  shows with the next keyframe: this is mostly the keyframe spacing);
+- ``pose_delivery`` / ``map_delivery``: what the stream itself adds, from the worker's commit of the frame (the
+  poses table) to the message's arrival; the rest of the latency is the worker's pace, which on a machine shared
+  with other jobs (the 1-minute load average is recorded) falls behind 10 Hz for 3D frames.
 
 Captures: the real Hokuyo log ../shared/data/lidar2d/hokuyo-urg-mines (10 Hz) or, when absent, the simulated RPLIDAR
 office; with ``--depth`` also stray-office-a at 10 Hz (every 6th frame), where the 3D mapper's own time per frame
@@ -84,16 +88,16 @@ def stamps_of(bodies: list[bytes], ctype: str) -> list[float]:
     return [float(parse_scan_binary(b, max_seq=1 << 40, max_beams=1 << 16).stamp) for b in bodies]
 
 
-def live_latency(server: FoxgloveServer, kind: str, params: dict[str, Any], bodies: list[bytes], ctype: str,
-                 rate_hz: float) -> dict[str, Any]:
+def live_latency(server: FoxgloveServer, db_url: str, kind: str, params: dict[str, Any], bodies: list[bytes],
+                 ctype: str, rate_hz: float) -> dict[str, Any]:
     """One session at ``rate_hz`` with a Foxglove client on its topics: the latencies of the module docstring."""
     stamps = stamps_of(bodies, ctype)
     index = {max(0, round(s * 1e9)): i for i, s in enumerate(stamps)}
     with httpx.Client(base_url=server.url, timeout=30) as c:
-        body = c.post("/api/v1/sessions", json={"kind": kind, "name": "foxglove bench", **params}).json()
-        sid, h = body["id"], {"Authorization": f"Bearer {body['token']}", "Content-Type": ctype}
-        prefix = f"/sessions/{sid}/"
-        with FoxgloveWsClient(f"ws://127.0.0.1:{server.ws_port}", lambda t: t.startswith(prefix)) as ws:
+        with FoxgloveWsClient(f"ws://127.0.0.1:{server.ws_port}") as ws:  # connected before the session exists
+            body = c.post("/api/v1/sessions", json={"kind": kind, "name": "foxglove bench", **params}).json()
+            sid, h = body["id"], {"Authorization": f"Bearer {body['token']}", "Content-Type": ctype}
+            prefix = f"/sessions/{sid}/"
             ws.wait_advertised(prefix + "map")
             sent: list[float] = []
             t0 = time.monotonic()
@@ -104,9 +108,10 @@ def live_latency(server: FoxgloveServer, kind: str, params: dict[str, Any], bodi
                 sent.append(time.monotonic())
                 if c.post(f"/api/v1/sessions/{sid}/frames", content=b, headers=h).status_code != 200:
                     raise RuntimeError(f"frame {i} refused")
-            ws.wait_for(prefix + "tf", len(bodies), timeout_s=300)
+            ws.wait_for(prefix + "tf", len(bodies), timeout_s=600)
             time.sleep(0.5)  # the last map update
             tfs, maps = ws.received(prefix + "tf"), ws.received(prefix + "map")
+        committed = commit_times(db_url, sid)
         c.delete(f"/api/v1/sessions/{sid}", headers=h)
     pose = [1000 * (m.arrived_s - sent[index[m.log_time_ns]]) for m in tfs if m.log_time_ns in index]
     newest = [(m.arrived_s, index[m.log_time_ns]) for m in maps if m.log_time_ns in index]
@@ -117,8 +122,26 @@ def live_latency(server: FoxgloveServer, kind: str, params: dict[str, Any], bodi
             k += 1
         if k < len(newest):
             per_frame.append(1000 * (newest[k][0] - sent[i]))
+    # what the stream adds: the worker's commit of the frame (wall clock) -> the message's arrival
+    wall = time.time() - time.monotonic()
+    delivery = [1000 * (m.arrived_s + wall - committed[index[m.log_time_ns]]) for m in tfs
+                if index.get(m.log_time_ns) in committed]
+    map_delivery = [1000 * (t + wall - committed[i]) for t, i in newest if i in committed]
     return {"kind": kind, "frames": len(bodies), "rate_hz": rate_hz, "map_updates": len(maps),
-            "pose_ms": stats(pose), "map_ms": stats(map_ms), "map_per_frame_ms": stats(per_frame)}
+            "pose_ms": stats(pose), "map_ms": stats(map_ms), "map_per_frame_ms": stats(per_frame),
+            "pose_delivery_ms": stats(delivery), "map_delivery_ms": stats(map_delivery),
+            "load_average_1min": os.getloadavg()[0]}
+
+
+def commit_times(db_url: str, sid: str) -> dict[int, float]:
+    """seq -> when the worker committed the frame's pose (the poses table, wall clock)."""
+    from sqlalchemy import create_engine, text
+
+    engine = create_engine(db_url)
+    with engine.connect() as conn:
+        rows = conn.execute(text("SELECT seq, processed_at FROM poses WHERE session_id = :s"), {"s": sid}).all()
+    engine.dispose()
+    return {int(r[0]): float(r[1]) for r in rows}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -136,12 +159,12 @@ def main(argv: list[str] | None = None) -> int:
         try:
             results["warm_up_ms"] = warm_up(server.url, db_url)
             bodies, params, source = mines_bodies(n)
-            results["captures"][source] = live_latency(server, "lidar2d", params, bodies,
+            results["captures"][source] = live_latency(server, db_url, "lidar2d", params, bodies,
                                                        "application/octet-stream", 10.0)
             if args.depth and STRAY.exists():
                 dbodies, dparams = depth_session(stray_10hz(n))
                 results["captures"]["stray-office-a (iPhone LiDAR, every 6th frame: 10 Hz)"] = live_latency(
-                    server, "depth", dparams, dbodies, "application/x-lidarslam-depth", 10.0)
+                    server, db_url, "depth", dparams, dbodies, "application/x-lidarslam-depth", 10.0)
         finally:
             server.close()
     print(json.dumps(results, indent=2))

@@ -19,20 +19,23 @@ def test_a_client_receives_the_map_as_it_grows(live_server: LiveServer) -> None:
     bridge = FoxgloveLive(live_server.app.state.db, port=0, poll_s=0.02).start()
     sensor, scans = sim_scans(30)
     try:
-        with ServiceClient(live_server.url, admin_token="admin-secret") as http:
+        # connected before the session's channels exist: a channel created while a client connects can be
+        # advertised to it before the server knows it has that client's subscription (foxglove-sdk 0.30)
+        with ServiceClient(live_server.url, admin_token="admin-secret") as http, \
+                FoxgloveWsClient(f"ws://127.0.0.1:{bridge.port}") as ws:
             body = lidar_session_body(sensor)
             sid = http.create_session(body.pop("kind"), **body)
-            with FoxgloveWsClient(f"ws://127.0.0.1:{bridge.port}", lambda t: t.startswith(f"/sessions/{sid}/")) as ws:
-                ws.wait_advertised(f"/sessions/{sid}/grid")  # a new session's channels, advertised within 1 s
-                for i, scan in enumerate(scans):
-                    http.upload_scan(sid, i, scan.ranges, scan.stamp, odom=tuple(scan.odom.as_vector()))
-                http.wait_processed(sid, len(scans), timeout_s=60)
-                maps = ws.wait_for(f"/sessions/{sid}/map")
-                tfs = ws.wait_for(f"/sessions/{sid}/tf", len(scans))
-                grid = ws.decode(ws.wait_for(f"/sessions/{sid}/grid", timeout_s=5)[-1])
-                path = ws.decode(ws.wait_for(f"/sessions/{sid}/path")[-1])
-                cloud = ws.decode(maps[-1])
-                last_tf = ws.decode(tfs[-1]).transforms[0]
+            ws.wait_advertised(f"/sessions/{sid}/grid")  # a new session's channels, advertised within 1 s
+            for i, scan in enumerate(scans):
+                http.upload_scan(sid, i, scan.ranges, scan.stamp, odom=tuple(scan.odom.as_vector()))
+            http.wait_processed(sid, len(scans), timeout_s=60)
+            maps = ws.wait_for(f"/sessions/{sid}/map")
+            tfs = ws.wait_for(f"/sessions/{sid}/tf", len(scans))
+            grid = ws.decode(ws.wait_for(f"/sessions/{sid}/grid", timeout_s=5)[-1])
+            path_message = ws.wait_for(f"/sessions/{sid}/path")[-1]
+            path = ws.decode(path_message)
+            cloud = ws.decode(maps[-1])
+            last_tf = ws.decode(tfs[-1]).transforms[0]
     finally:
         bridge.stop()
     assert len(maps) >= 2  # the map grew in steps, one message per change
@@ -42,7 +45,8 @@ def test_a_client_receives_the_map_as_it_grows(live_server: LiveServer) -> None:
     assert (last_tf.parent_frame_id, last_tf.child_frame_id) == (f"{sid}/map", f"{sid}/sensor")
     truth = scans[0].pose.inverse() @ scans[-1].pose
     assert np.hypot(last_tf.translation.x - truth.x, last_tf.translation.y - truth.y) < 0.1
-    assert len(path.poses) >= len(scans) - 1
+    # the path goes out with each map change: every frame up to that change
+    assert len(path.poses) == sum(m.log_time_ns <= path_message.log_time_ns for m in tfs) > 10
     cells = np.frombuffer(grid.data, np.int8)
     assert grid.column_count > 10 and (cells > 50).sum() > 50 and (cells == -1).any()
 

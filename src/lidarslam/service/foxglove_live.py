@@ -12,7 +12,7 @@ Per session ``SID`` (frames ``SID/map`` and ``SID/sensor``; message time = the f
   closure; a late client has it at the next change);
 - ``/sessions/SID/path`` (PosesInFrame): the path so far, corrected after a loop closure, with every map change;
 - ``/sessions/SID/grid`` (Grid, 2D sessions): the occupancy grid ray-cast from the keyframe scans, at most every
-  :data:`GRID_EVERY_S`.
+  :data:`GRID_EVERY_S` (and every five times as long as the last one took to build).
 
 The messages are the ones an MCAP run holds (:mod:`lidarslam.io.foxglove_messages`).
 """
@@ -34,12 +34,13 @@ from lidarslam.errors import ServiceError
 from lidarslam.io import foxglove_messages as fx
 from lidarslam.service import store
 from lidarslam.service.db import Database
-from lidarslam.service.live_map import MapSnapshot, unb64
+from lidarslam.service.live_map import unb64
 
 log = logging.getLogger("lidarslam.service")
 POLL_S = 0.02  # as the event stream's notifier
 SESSIONS_EVERY_S = 1.0  # new sessions are looked for this often
 GRID_EVERY_S = 1.0  # a 2D session's grid is ray-cast again at most this often
+DEPTH_VOXEL_M = 0.03  # a 3D map is shown thinned to this voxel at least (a message per keyframe stays ~1 MB)
 _PAGE = 500
 
 
@@ -52,13 +53,16 @@ class _Feed:
     after: int = -1
     map_after: int = -1
     version: Any = None
-    snapshot: MapSnapshot = field(default_factory=lambda: MapSnapshot(full=False))
+    points: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 3)))  # the map, thinned on voxel_m
+    pending: list[NDArray[np.float64]] = field(default_factory=list)  # points not yet thinned into ``points``
+    voxel_m: float = 0.0
     poses: dict[int, NDArray[np.float64]] = field(default_factory=dict)  # seq -> T_map_sensor (4, 4)
     stamps: dict[int, float] = field(default_factory=dict)
     scans: list[dict[str, Any]] = field(default_factory=list)  # 2D keyframe scans: origin, ends (b64)
     grid_config: dict[str, float] | None = None
     grid_due: bool = False
     grid_at: float = 0.0
+    grid_cost_s: float = 0.0  # how long the last grid took
     channels: dict[str, Any] = field(default_factory=dict)
 
 
@@ -133,7 +137,8 @@ class FoxgloveLive:
             elif version != feed.version:
                 feed.version = version
                 self._read(feed)
-            if feed.grid_due and time.monotonic() - feed.grid_at >= GRID_EVERY_S:
+            # a large grid takes seconds to ray-cast: at most a fifth of the time goes to it
+            if feed.grid_due and time.monotonic() - feed.grid_at >= max(GRID_EVERY_S, 5.0 * feed.grid_cost_s):
                 self._send_grid(feed)
 
     def _open(self, sid: str, kind: str) -> _Feed:
@@ -183,10 +188,11 @@ class FoxgloveLive:
 
     def _fold(self, feed: _Feed, payload: bytes) -> bool:
         """Fold one stored map update into the feed; whether the map changed (most frames change the pose only)."""
-        feed.snapshot.add(payload)
         body = json.loads(payload)
+        voxel = float(body.get("voxel_m") or 0.0)
+        feed.voxel_m = voxel if feed.kind == "lidar2d" else max(voxel, DEPTH_VOXEL_M)
         if body["full"]:  # a loop closure moved the map: its corrected path, every keyframe scan again
-            feed.scans = []
+            feed.points, feed.pending, feed.scans = np.zeros((0, 3)), [], []
             xyz = unb64(body.get("path", ""), 3)
             for i, seq in enumerate(body.get("path_seqs", [])):
                 if seq in feed.poses:
@@ -196,7 +202,19 @@ class FoxgloveLive:
             feed.grid_config = body["grid"]
             feed.scans.extend(body.get("scans", []))
             feed.grid_due = feed.grid_due or bool(body["full"] or body.get("scans"))
+        if body["count"]:
+            feed.pending.append(unb64(body["points"], 3).astype(np.float64))
         return bool(body["full"] or body["count"])
+
+    @staticmethod
+    def _map_points(feed: _Feed) -> NDArray[np.float64]:
+        """The map so far: the new points thinned together with the map already thinned (each point once)."""
+        from lidarslam.depth3d.cloud import voxel_downsample
+
+        if feed.pending:
+            feed.points = voxel_downsample(np.vstack([feed.points, *feed.pending]), feed.voxel_m)
+            feed.pending = []
+        return feed.points
 
     def _send_map(self, feed: _Feed) -> None:
         seq = max(feed.stamps) if feed.stamps else -1
@@ -205,7 +223,7 @@ class FoxgloveLive:
         mf = f"{feed.sid}/map"
         cloud = self._channel(feed, "map", "PointCloud")
         if cloud.has_sinks():
-            cloud.log(fx.point_cloud(stamp, mf, feed.snapshot.points().astype(np.float64)), log_time=ns)
+            cloud.log(fx.point_cloud(stamp, mf, self._map_points(feed)), log_time=ns)
         path = self._channel(feed, "path", "PosesInFrame")
         if path.has_sinks():
             seqs = sorted(feed.poses)
@@ -227,6 +245,7 @@ class FoxgloveLive:
         origins = [np.asarray(s["origin"], dtype=np.float64) for s in feed.scans]
         clouds = [unb64(s["ends"], 2).astype(np.float64) for s in feed.scans]
         grid = build_occupancy_grid(origins, clouds, config)
+        feed.grid_cost_s = time.monotonic() - feed.grid_at
         stamp = feed.stamps[max(feed.stamps)] if feed.stamps else 0.0
         channel.log(fx.occupancy_grid(stamp, f"{feed.sid}/map", grid.probabilities(), grid.observed(),
                                       grid.resolution_m, tuple(grid.origin)), log_time=max(0, round(stamp * 1e9)))
