@@ -100,11 +100,13 @@ def test_four_gross_false_closures_are_rejected_and_the_map_stays(office: tuple[
 def test_a_false_closure_along_the_loop(office: tuple[str, list, AteResult], name: str,
                                         request: pytest.FixtureRequest) -> None:  # fmt: skip
     condition, scans, clean = office
-    if condition == "odometry":
-        # Measured (2026-12-23): kept, the map bends: 0.5 m -> ATE rmse 16.2 cm / max 28.5 cm, 1.0 m -> 29.7 / 51.3
-        # (clean 1.14 / 2.07). With odometry edges the graph spreads the error over the 80 keyframes between the
-        # two within the consistency test's per-edge gates; lidar only, the same closures are rejected. An error
-        # across the path (1 m) or of 2 m, or any of >= 5 degrees, is rejected with odometry too (above).
+    if condition == "odometry" and name == "0.5 m":
+        # Measured (2026-12-23): kept, the map bends: 0.5 m -> ATE rmse 16.2 cm / max 28.5 cm (clean 1.14 / 2.07).
+        # With odometry edges the graph spreads the error over the 80 keyframes between the two within the
+        # consistency test's per-edge gates; lidar only, the same closure is rejected. Since the odometry edges
+        # are weighed by how well the keyframe steps' odometry agrees with the matches (2026-12-24) the 1.0 m
+        # one is rejected with odometry too; an error across the path (1 m) or of 2 m, or any of >= 5 degrees,
+        # always was (above).
         request.applymarker(pytest.mark.xfail(strict=True, reason="the back end keeps this false closure (issue 12)"))
     slam, hit = run(scans, ALONG_THE_LOOP[name])
     assert not kept(slam)

@@ -7,7 +7,7 @@ import math
 import numpy as np
 
 from lidarslam.geometry import SE2
-from lidarslam.slam2d.motion_model import MotionModel, OdometryCalibration
+from lidarslam.slam2d.motion_model import MotionModel, OdometryCalibration, SigmaScale
 
 MODEL = MotionModel(base_xy_m=0.01, xy_per_m=0.02, base_theta_rad=0.004, theta_per_m=0.015, theta_per_rad=0.02)
 
@@ -33,12 +33,31 @@ def test_learns_the_scale_and_drift_of_uncalibrated_wheels() -> None:
     assert abs(corrected.x - 1.0) < 0.01 and abs(corrected.theta) < math.radians(0.2)
 
 
-def test_exact_odometry_is_left_alone_and_keeps_the_model_sigmas() -> None:
+def test_exact_odometry_is_left_alone_and_trusted_down_to_the_matches_noise() -> None:
     calibration = OdometryCalibration()
     _feed(calibration, np.random.default_rng(2), scale=1.0, drift_rad_per_m=0.0, noise_rad=0.002)
     assert abs(calibration.distance_scale - 1.0) < 1e-3
     assert abs(calibration.drift_rad_per_m) < math.radians(0.05)
-    assert calibration.scales() == (1.0, 1.0)  # never trusted beyond the model
+    # 0.5 m steps: the model's sigmas are 2 cm / 0.014 rad, the match's scatter 3 mm / 0.002 rad.
+    xy, theta = calibration.scales()
+    floor = calibration.random.min_scale
+    assert floor <= xy < 0.6 and floor <= theta < 0.6
+
+
+def test_short_steps_never_trust_the_odometry_beyond_the_model() -> None:
+    scale = SigmaScale(min_scale=0.1)
+    rng = np.random.default_rng(6)
+    for _ in range(400):  # 2 cm steps: the model's base sigmas dwarf any error they could show
+        true = SE2(0.02, 0.0, 0.0)
+        scale.observe(MODEL, true, SE2(0.02 + rng.normal(0.0, 0.001), 0.0, rng.normal(0.0, 0.0005)))
+    assert scale.scales() == (1.0, 1.0)
+
+
+def test_no_scale_until_the_robot_moved() -> None:
+    scale = SigmaScale(min_scale=0.1)
+    for _ in range(50):
+        scale.observe(MODEL, SE2.identity(), SE2(0.001, 0.0, 0.0005))  # standing still, the match jittering
+    assert scale.scales() == (1.0, 1.0)
 
 
 def test_noisy_odometry_is_trusted_less_without_inventing_a_drift() -> None:

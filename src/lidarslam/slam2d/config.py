@@ -91,6 +91,10 @@ class OdometryConfig:
     theta_per_m: float = 0.015
     theta_per_rad: float = 0.02
     huber_k: float = 1.345
+    # The odometry edges' sigmas are the model's scaled by how far the keyframe steps' odometry strays from
+    # their confident matches (motion_model.SigmaScale), down to this: odometry better than the scans
+    # (a calibrated robot, or a log's SLAM-corrected poses) holds the graph where the matches drift.
+    edge_min_scale: float = 0.1
     optimize_every_keyframes: int = 0  # optimise the graph every n keyframes (0: at closures and the end only)
 
 

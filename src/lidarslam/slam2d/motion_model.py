@@ -54,6 +54,52 @@ class MotionModel:
 
 
 @dataclass
+class SigmaScale:
+    """How far the odometry strays from confident scan matches, in units of the motion model's sigmas.
+
+    Each observed step adds its translation and heading error over the model's sigma of that step; the 90th
+    percentile of the last ``window`` steps (over a Gaussian's own: 2.146 for a 2D radius, 1.645 for an
+    angle) scales the model, clipped to [1, max_scale]; below 1 (down to min_scale) only when the steps of at
+    least ``long_step_m`` of motion say so, as a short step's error is mostly the match's own. Until the
+    window holds ``min_samples`` steps and ``min_travel_m`` of motion (a radian counting as
+    ``metres_per_rad``) the scale is 1: a robot standing still shows nothing of its odometry's errors.
+    """
+
+    min_scale: float = 1.0
+    max_scale: float = 30.0
+    window: int = 100
+    min_samples: int = 10
+    min_travel_m: float = 5.0
+    metres_per_rad: float = 0.5
+    long_step_m: float = 0.3
+    z_xy: list[float] = field(default_factory=list)
+    z_theta: list[float] = field(default_factory=list)
+    z_motion: list[float] = field(default_factory=list)
+
+    def observe(self, model: MotionModel, odometry_step: SE2, matched_step: SE2) -> None:
+        """Record one step: the odometry's relative pose (corrected as known) and the match's, same start frame."""
+        sxy, sth = model.sigmas(odometry_step)
+        e = odometry_step.inverse() @ matched_step
+        self.z_xy.append(float(np.hypot(e.x, e.y)) / (sxy * 2.146))
+        self.z_theta.append(abs(e.theta) / (sth * 1.645))
+        self.z_motion.append(odometry_step.translation_norm + self.metres_per_rad * abs(odometry_step.theta))
+        del self.z_xy[: -self.window], self.z_theta[: -self.window], self.z_motion[: -self.window]
+
+    def scales(self) -> tuple[float, float]:
+        """(translation, heading) factors on the model's sigmas."""
+        if len(self.z_xy) < self.min_samples or sum(self.z_motion) < self.min_travel_m:
+            return 1.0, 1.0
+        z = np.array([self.z_xy, self.z_theta])
+        out = np.clip(np.percentile(z, 90, axis=1), 1.0, self.max_scale)
+        long = np.asarray(self.z_motion) >= self.long_step_m
+        if self.min_scale < 1.0 and long.sum() >= self.min_samples:
+            # Below the model only on steps long enough for the odometry's error to show past the match's own.
+            better = np.percentile(z[:, long], 90, axis=1)
+            out = np.where(better < 1.0, np.maximum(better, self.min_scale), out)
+        return float(out[0]), float(out[1])
+
+
+@dataclass
 class OdometryCalibration:
     """How far a log's odometry strays from the scans, learnt as the run goes by.
 
@@ -64,13 +110,10 @@ class OdometryCalibration:
     ``metres_per_rad``), ``matched distance = k · odometry distance`` and ``heading error = c · odometry
     distance + g · odometry turn``, trimmed of outlying steps and each term shrunk towards none by its
     standard error; it corrects every later step (:meth:`correct`). What remains, in units of the motion
-    model's sigmas over the last ``window`` steps, scales the model: odometry that slips is trusted less.
+    model's sigmas (:class:`SigmaScale`), scales the model: odometry that slips is trusted less.
     """
 
-    window: int = 100
     min_samples: int = 10
-    min_scale: float = 1.0
-    max_scale: float = 30.0
     window_m: float = 30.0
     metres_per_rad: float = 0.5
     min_travel_m: float = 5.0
@@ -78,8 +121,7 @@ class OdometryCalibration:
     max_drift_rad_per_m: float = 0.1
     max_scale_error: float = 0.2
     max_turn_error: float = 1.0  # a turn scale of 0 at most: odometry whose turns the scans never show
-    z_xy: list[float] = field(default_factory=list)
-    z_theta: list[float] = field(default_factory=list)
+    random: SigmaScale = field(default_factory=lambda: SigmaScale(min_scale=0.1))
     # (odometry distance, matched distance along it, odometry turn, heading error odometry - matched)
     steps: list[tuple[float, float, float, float]] = field(default_factory=list)
     distance_scale: float = 1.0  # k: the matched distance per odometry metre
@@ -106,12 +148,7 @@ class OdometryCalibration:
         keep = min(len(self.steps), int(np.searchsorted(motion, self.window_m)) + 1)  # the last window_m metres
         del self.steps[: len(self.steps) - keep]
         self._fit_systematic()
-        corrected = self.correct(odometry_step)
-        sxy, sth = model.sigmas(corrected)
-        e = corrected.inverse() @ matched_step
-        self.z_xy.append(float(np.hypot(e.x, e.y)) / (sxy * 2.146))  # a 2D Gaussian radius: 90 % within 2.146 sigma
-        self.z_theta.append(abs(e.theta) / (sth * 1.645))
-        del self.z_xy[: -self.window], self.z_theta[: -self.window]
+        self.random.observe(model, self.correct(odometry_step), matched_step)
 
     def _fit_systematic(self) -> None:
         a = np.array(self.steps)
@@ -124,11 +161,8 @@ class OdometryCalibration:
         self.distance_scale, self.drift_rad_per_m, self.turn_error = float(k), float(c), float(g)
 
     def scales(self) -> tuple[float, float]:
-        """(translation, heading) factors on the model's sigmas; 1 until ``min_samples`` steps were seen."""
-        if len(self.z_xy) < self.min_samples:
-            return 1.0, 1.0
-        clip = lambda v: float(min(max(v, self.min_scale), self.max_scale))  # noqa: E731
-        return clip(float(np.percentile(self.z_xy, 90))), clip(float(np.percentile(self.z_theta, 90)))
+        """(translation, heading) factors on the model's sigmas (:class:`SigmaScale`)."""
+        return self.random.scales()
 
     def sigmas(self, model: MotionModel, step: SE2) -> tuple[float, float]:
         """The model's sigmas of ``step`` scaled by what the log's odometry has shown so far."""

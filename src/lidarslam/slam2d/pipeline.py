@@ -32,7 +32,7 @@ from lidarslam.slam2d.graph import Edge, PoseGraph, information_from_covariance
 from lidarslam.slam2d.grid import OccupancyGrid, build_occupancy_grid
 from lidarslam.slam2d.localmap import PointMap, estimate_normals, voxel_downsample
 from lidarslam.slam2d.loop_closure import LoopCandidateResult, LoopCloser
-from lidarslam.slam2d.motion_model import MotionModel
+from lidarslam.slam2d.motion_model import MotionModel, SigmaScale
 from lidarslam.slam2d.refine import ScanChain, cross_pass_edges, refine_scans
 
 FloatArray = NDArray[np.float64]
@@ -88,6 +88,8 @@ class Slam2D:
         o = self.config.odometry
         self.motion_model = MotionModel(o.base_xy_m, o.xy_per_m, o.base_theta_rad, o.theta_per_m, o.theta_per_rad)
         self.frontend = FrontEnd(self.config.frontend, motion_model=self.motion_model)
+        self.edge_scale = SigmaScale(min_scale=o.edge_min_scale)  # the keyframe steps' odometry against matches
+        self._confident_track = False  # the last scan's match was confident and had plausible odometry
         self.graph = PoseGraph()
         self.closer = LoopCloser(self.config.loop_closure)
         self.interlace = InterlaceCalibration(self.config.frontend)
@@ -126,10 +128,17 @@ class Slam2D:
             return SE2.identity()
         if thin.shape[0] < cfg.min_points:
             self._warn_once("few_points", f"scan {index}: only {thin.shape[0]} usable returns; pose from prediction")
+            self._confident_track = False
             track_pose = self.frontend.predict_only(scan.stamp, scan.odom)
         else:
             # Register against the local map (odometry as initial guess and prior).
-            track_pose = self.frontend.track(thin, scan.stamp, scan.odom).T_world_scan
+            tracked = self.frontend.track(thin, scan.stamp, scan.odom)
+            track_pose = tracked.T_world_scan
+            self._confident_track = (
+                tracked.method == "map" and tracked.odometry == "used"
+                and tracked.score >= cfg.min_inlier_fraction
+                and not (tracked.match is not None and tracked.match.degenerate)
+            )
             if not math.isfinite(track_pose.x):
                 raise SlamError(f"scan {index}: registration diverged")
         if last_pose is not None and last_stamp is not None and scan.stamp > last_stamp:
@@ -312,8 +321,11 @@ class Slam2D:
         if cur.odometry_jumps != prev.odometry_jumps:
             return None  # an implausible odometry step lies between them
         step = prev.odom.between(cur.odom)
-        sxy, sth = self.frontend.calibration.sigmas(self.motion_model, step)
-        info = np.diag([1.0 / sxy**2, 1.0 / sxy**2, 1.0 / sth**2])
+        sxy, sth = self.motion_model.sigmas(step)
+        kxy, kth = self.edge_scale.scales()
+        if self._confident_track:
+            self.edge_scale.observe(self.motion_model, step, self.graph.poses[k - 1].between(self.graph.poses[k]))
+        info = np.diag([1.0 / (kxy * sxy) ** 2, 1.0 / (kxy * sxy) ** 2, 1.0 / (kth * sth) ** 2])
         return Edge(k - 1, k, step, info, "odometry", ocfg.huber_k)
 
     def _close_loops(self, current: int) -> None:
