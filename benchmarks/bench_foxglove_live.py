@@ -108,9 +108,14 @@ def live_latency(server: FoxgloveServer, db_url: str, kind: str, params: dict[st
                 sent.append(time.monotonic())
                 if c.post(f"/api/v1/sessions/{sid}/frames", content=b, headers=h).status_code != 200:
                     raise RuntimeError(f"frame {i} refused")
-            ws.wait_for(prefix + "tf", len(bodies), timeout_s=600)
-            time.sleep(0.5)  # the last map update
+            deadline = time.monotonic() + 900  # every frame processed (a failed one has no pose, so no tf)
+            while c.get(f"/api/v1/sessions/{sid}", headers=h).json()["frames_processed"] < len(bodies):
+                if time.monotonic() > deadline:
+                    raise RuntimeError("the worker did not process every frame within 900 s")
+                time.sleep(0.1)
+            time.sleep(0.5)  # the last messages on their way
             tfs, maps = ws.received(prefix + "tf"), ws.received(prefix + "map")
+            statuses = ws.statuses
         committed = commit_times(db_url, sid)
         c.delete(f"/api/v1/sessions/{sid}", headers=h)
     pose = [1000 * (m.arrived_s - sent[index[m.log_time_ns]]) for m in tfs if m.log_time_ns in index]
@@ -127,10 +132,10 @@ def live_latency(server: FoxgloveServer, db_url: str, kind: str, params: dict[st
     delivery = [1000 * (m.arrived_s + wall - committed[index[m.log_time_ns]]) for m in tfs
                 if index.get(m.log_time_ns) in committed]
     map_delivery = [1000 * (t + wall - committed[i]) for t, i in newest if i in committed]
-    return {"kind": kind, "frames": len(bodies), "rate_hz": rate_hz, "map_updates": len(maps),
+    return {"kind": kind, "frames": len(bodies), "rate_hz": rate_hz, "poses": len(tfs), "map_updates": len(maps),
             "pose_ms": stats(pose), "map_ms": stats(map_ms), "map_per_frame_ms": stats(per_frame),
             "pose_delivery_ms": stats(delivery), "map_delivery_ms": stats(map_delivery),
-            "load_average_1min": os.getloadavg()[0]}
+            "load_average_1min": os.getloadavg()[0], "server_statuses": statuses[:10]}
 
 
 def commit_times(db_url: str, sid: str) -> dict[int, float]:

@@ -18,8 +18,8 @@ from lidarslam.io.export import EXPORT_FORMATS
 def export_command(
     run_dir: Annotated[Path, typer.Argument(metavar="RUN_DIR", help="A run folder of slam2d or map3d.")],
     formats: Annotated[list[str] | None, typer.Option(
-        "--format", metavar="FORMAT", help=f"One of {', '.join(EXPORT_FORMATS)}; repeat it or separate by commas (default: every "
-        "format whose source the folder holds).")] = None,
+        "--format", metavar="FORMAT", help=f"One of {', '.join(EXPORT_FORMATS)}; repeat it or separate by commas "
+        "(default: every format whose source the folder holds).")] = None,
     out: Annotated[Path | None, typer.Option("--out", help="Write here instead of into RUN_DIR.")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the files written as JSON.")] = False,
 ) -> None:

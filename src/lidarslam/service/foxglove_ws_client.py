@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import base64
 import json
+import re
 import struct
 import threading
 import time
@@ -45,6 +46,7 @@ class FoxgloveWsClient:
         self._done: asyncio.Future[None] | None = None
         self._thread = threading.Thread(target=self._loop.run_until_complete, args=(self._main(),), daemon=True)
         self.error: BaseException | None = None
+        self.statuses: list[str] = []  # the server's status messages (errors such as an unknown channel)
 
     def __enter__(self) -> FoxgloveWsClient:
         self._thread.start()
@@ -110,19 +112,33 @@ class FoxgloveWsClient:
             now = time.monotonic()
             if isinstance(frame, str):
                 msg = json.loads(frame)
-                if msg.get("op") == "advertise":
-                    subs = []
+                if msg.get("op") == "status":
+                    self.statuses.append(str(msg.get("message", "")))
+                    unknown = re.match(r"Unknown channel ID: (\d+)", str(msg.get("message", "")))
+                    if unknown and int(unknown.group(1)) in self.channels:
+                        # advertised but not yet subscribable (foxglove-sdk 0.30 under load): ask again
+                        await asyncio.sleep(0.05)
+                        await self._subscribe(ws, [int(unknown.group(1))])
+                elif msg.get("op") == "unadvertise":
+                    for cid in msg.get("channelIds", []):
+                        self.channels.pop(cid, None)
+                elif msg.get("op") == "advertise":
                     for ch in msg["channels"]:
                         self.channels[ch["id"]] = ch
-                        if self.accept(ch["topic"]):
-                            sub_id = len(self._subs) + 1
-                            self._subs[sub_id] = ch["id"]
-                            subs.append({"id": sub_id, "channelId": ch["id"]})
-                    if subs:
-                        await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+                    await self._subscribe(ws, [ch["id"] for ch in msg["channels"] if self.accept(ch["topic"])])
                     self._ready.update(ch["topic"] for ch in msg["channels"])
             elif frame and frame[0] == _MESSAGE_DATA:
                 _, sub_id, log_time = _HEADER.unpack_from(frame)
-                topic = self.channels[self._subs[sub_id]]["topic"]
-                with self._lock:
-                    self.messages.append(Received(topic, log_time, bytes(frame[_HEADER.size:]), now))
+                channel = self.channels.get(self._subs[sub_id])
+                if channel is not None:
+                    with self._lock:
+                        self.messages.append(Received(channel["topic"], log_time, bytes(frame[_HEADER.size:]), now))
+
+    async def _subscribe(self, ws: Any, channel_ids: list[int]) -> None:
+        subs = []
+        for cid in channel_ids:
+            sub_id = len(self._subs) + 1
+            self._subs[sub_id] = cid
+            subs.append({"id": sub_id, "channelId": cid})
+        if subs:
+            await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
