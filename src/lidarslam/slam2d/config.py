@@ -95,6 +95,7 @@ class OdometryConfig:
     # their confident matches (motion_model.SigmaScale), down to this: odometry better than the scans
     # (a calibrated robot, or a log's SLAM-corrected poses) holds the graph where the matches drift.
     edge_min_scale: float = 0.1
+    recorrect_at_end: bool = True  # the odometry edges corrected again with the run's final calibration
     optimize_every_keyframes: int = 0  # optimise the graph every n keyframes (0: at closures and the end only)
 
 

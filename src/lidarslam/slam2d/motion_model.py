@@ -128,13 +128,19 @@ class OdometryCalibration:
     drift_rad_per_m: float = 0.0  # c: the odometry's heading error per metre travelled
     turn_error: float = 0.0  # g: the odometry's heading error per radian it turned
 
+    every_step: list[tuple[float, float, float, float]] = field(default_factory=list)  # the run's, for run_fit
+
     def correct(self, odometry_step: SE2) -> SE2:
         """``odometry_step`` with the systematic errors learnt so far taken out."""
-        k, c, g = self.distance_scale, self.drift_rad_per_m, self.turn_error
-        if k == 1.0 and c == 0.0 and g == 0.0:
-            return odometry_step
-        theta = odometry_step.theta - c * odometry_step.translation_norm - g * odometry_step.theta
-        return SE2(odometry_step.x * k, odometry_step.y * k, theta)
+        return _corrected(odometry_step, self.distance_scale, self.drift_rad_per_m, self.turn_error)
+
+    def run_fit(self) -> tuple[float, float, float]:
+        """(k, c, g) fitted to every step of the run so far, not only the window (1, 0, 0 when too few)."""
+        return self._fit(self.every_step) or (1.0, 0.0, 0.0)
+
+    def correct_with_run_fit(self, odometry_step: SE2, fit: tuple[float, float, float]) -> SE2:
+        """``odometry_step`` corrected by ``fit`` (from :meth:`run_fit`)."""
+        return _corrected(odometry_step, *fit)
 
     def observe(self, model: MotionModel, odometry_step: SE2, matched_step: SE2) -> None:
         """Record one step: the odometry's relative pose (as logged) and the scan match's, same start frame."""
@@ -144,6 +150,7 @@ class OdometryCalibration:
         # The matched step along the odometry's direction (its norm would grow with the match's noise).
         along = (matched_step.x * odometry_step.x + matched_step.y * odometry_step.y) / d if d > 0.0 else 0.0
         self.steps.append((d, along, odometry_step.theta, e_theta))
+        self.every_step.append(self.steps[-1])
         motion = np.cumsum([s[0] + self.metres_per_rad * abs(s[2]) for s in reversed(self.steps)])
         keep = min(len(self.steps), int(np.searchsorted(motion, self.window_m)) + 1)  # the last window_m metres
         del self.steps[: len(self.steps) - keep]
@@ -151,14 +158,20 @@ class OdometryCalibration:
         self.random.observe(model, self.correct(odometry_step), matched_step)
 
     def _fit_systematic(self) -> None:
-        a = np.array(self.steps)
-        d, along, turn, e = a.T
-        if d.sum() + self.metres_per_rad * np.abs(turn).sum() < self.min_travel_m or len(d) < self.min_samples:
-            return
+        fit = self._fit(self.steps)
+        if fit is not None:
+            self.distance_scale, self.drift_rad_per_m, self.turn_error = fit
+
+    def _fit(self, steps: list[tuple[float, float, float, float]]) -> tuple[float, float, float] | None:
+        if len(steps) < self.min_samples:
+            return None
+        d, along, turn, e = np.array(steps).T
+        if d.sum() + self.metres_per_rad * np.abs(turn).sum() < self.min_travel_m:
+            return None
         (k,) = _shrunk_fit(d[:, None], along, np.array([1.0]), self.significance, np.array([self.max_scale_error]))
         c, g = _shrunk_fit(np.column_stack([d, turn]), e, np.zeros(2), self.significance,
                            np.array([self.max_drift_rad_per_m, self.max_turn_error]))  # fmt: skip
-        self.distance_scale, self.drift_rad_per_m, self.turn_error = float(k), float(c), float(g)
+        return float(k), float(c), float(g)
 
     def scales(self) -> tuple[float, float]:
         """(translation, heading) factors on the model's sigmas (:class:`SigmaScale`)."""
@@ -169,6 +182,13 @@ class OdometryCalibration:
         sxy, sth = model.sigmas(step)
         kxy, kth = self.scales()
         return sxy * kxy, sth * kth
+
+
+def _corrected(step: SE2, k: float, c: float, g: float) -> SE2:
+    """``step`` scaled by k in distance, its heading less c per metre and g per radian turned."""
+    if k == 1.0 and c == 0.0 and g == 0.0:
+        return step
+    return SE2(step.x * k, step.y * k, step.theta - c * step.translation_norm - g * step.theta)
 
 
 def _shrunk_fit(

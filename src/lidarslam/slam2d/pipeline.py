@@ -50,6 +50,7 @@ class Keyframe:
     laser_origin: FloatArray
     features: FeatureSet | None = None  # lines and corners (own frame), kept when frontend.feature_initial
     odom: SE2 | None = None  # the odometry pose of the keyframe's scan, systematic errors corrected as learnt
+    logged_odom: SE2 | None = None  # the same as logged
     odometry_jumps: int = 0  # the front end's count of implausible odometry steps when the keyframe was made
 
 
@@ -199,7 +200,9 @@ class Slam2D:
                 f"{self.config.frontend.min_points} valid returns within "
                 f"[{self.config.frontend.min_range_m}, {self.config.frontend.max_range_m}] m to start the map"
             )
-        if self._has_odometry_edges and self.metrics.optimized_at != len(self.keyframes) - 1:
+        if self._has_odometry_edges and self.config.odometry.recorrect_at_end and self._recorrect_odometry_edges():
+            self._optimize_with([])
+        elif self._has_odometry_edges and self.metrics.optimized_at != len(self.keyframes) - 1:
             self._optimize_with([])  # the odometry edges since the last optimisation
         if self.config.refine.enabled and len(self.scan_stamps) > 1:
             self._refine()
@@ -278,7 +281,8 @@ class Slam2D:
         normals, ok = estimate_normals(thin, fcfg.normal_window)
         odom = self.frontend.corrected_odom if fcfg.use_odometry else None
         kf = Keyframe(index, scan.stamp, thin[ok], normals[ok], points, scan.T_base_laser.translation,
-                      odom=odom, odometry_jumps=self.frontend.odometry_jumps)
+                      odom=odom, logged_odom=scan.odom if odom is not None else None,
+                      odometry_jumps=self.frontend.odometry_jumps)
         if fcfg.feature_initial:
             kf.features = extract_scan_features(points)
         if self.keyframes:
@@ -327,6 +331,26 @@ class Slam2D:
             self.edge_scale.observe(self.motion_model, step, self.graph.poses[k - 1].between(self.graph.poses[k]))
         info = np.diag([1.0 / (kxy * sxy) ** 2, 1.0 / (kxy * sxy) ** 2, 1.0 / (kth * sth) ** 2])
         return Edge(k - 1, k, step, info, "odometry", ocfg.huber_k)
+
+    def _recorrect_odometry_edges(self) -> bool:
+        """Every odometry edge's step corrected again with the systematic errors fitted to the whole run.
+
+        The early edges were corrected with what had been learnt by then (nothing, at first); a wheel's radius
+        and a wheelbase do not change during a run, and the whole run's fit is not swayed by its last metres.
+        False when the fit found no systematic error (nothing changed).
+        """
+        cal = self.frontend.calibration
+        fit = cal.run_fit()
+        if fit == (1.0, 0.0, 0.0):
+            return False
+        out = []
+        for e in self.graph.edges:
+            a, b = self.keyframes[e.i].logged_odom, self.keyframes[e.j].logged_odom
+            if e.kind == "odometry" and a is not None and b is not None:
+                e = Edge(e.i, e.j, cal.correct_with_run_fit(a.between(b), fit), e.information, e.kind, e.robust_k)
+            out.append(e)
+        self.graph.edges = out
+        return True
 
     def _close_loops(self, current: int) -> None:
         start = time.perf_counter()
