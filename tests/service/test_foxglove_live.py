@@ -57,3 +57,15 @@ def test_a_busy_port_is_a_service_error(live_server: LiveServer) -> None:
         busy.listen()
         with pytest.raises(ServiceError, match=f"cannot listen on 127.0.0.1:{busy.getsockname()[1]}"):
             FoxgloveLive(live_server.app.state.db, port=busy.getsockname()[1]).start()
+
+
+def test_the_live_map_holds_one_point_per_voxel() -> None:
+    from lidarslam.service.foxglove_live import _Feed
+
+    feed = _Feed("s", "depth", voxel_m=0.1)
+    feed.pending = [np.array([[0.01, 0.01, 0.01], [0.02, 0.03, 0.04], [0.55, 0.0, 0.0]])]
+    first = FoxgloveLive._map_points(feed).copy()
+    assert len(first) == 2 and np.allclose(first[0], [0.01, 0.01, 0.01], atol=1e-6)
+    feed.pending = [np.array([[0.05, 0.05, 0.05], [1.0, 1.0, 1.0]])]  # one voxel held already, one new
+    second = FoxgloveLive._map_points(feed)
+    assert len(second) == 3 and np.allclose(second[:2], first) and np.allclose(second[2], [1.0, 1.0, 1.0])

@@ -34,7 +34,7 @@ from foxglove.messages import (
     Vector2,
     Vector3,
 )
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
 
 FloatArray = NDArray[np.float64]
@@ -92,7 +92,7 @@ XYZ_FIELDS = [PackedElementField(name=n, offset=4 * k, type=PackedElementFieldNu
               for k, n in enumerate("xyz")]
 
 
-def point_cloud(stamp_s: float, frame_id: str, points_m: FloatArray) -> PointCloud:
+def point_cloud(stamp_s: float, frame_id: str, points_m: ArrayLike) -> PointCloud:
     """(N, 3) points in ``frame_id`` (or (N, 2), lifted to z = 0) as float32 x, y, z."""
     p = np.asarray(points_m, dtype=np.float64)
     if p.ndim == 2 and p.shape[1] == 2:

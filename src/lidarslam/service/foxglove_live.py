@@ -53,7 +53,8 @@ class _Feed:
     after: int = -1
     map_after: int = -1
     version: Any = None
-    points: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 3)))  # the map, thinned on voxel_m
+    points: NDArray[np.float32] = field(default_factory=lambda: np.zeros((0, 3), np.float32))  # one per voxel
+    keys: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))  # their voxels, sorted
     pending: list[NDArray[np.float64]] = field(default_factory=list)  # points not yet thinned into ``points``
     voxel_m: float = 0.0
     poses: dict[int, NDArray[np.float64]] = field(default_factory=dict)  # seq -> T_map_sensor (4, 4)
@@ -192,7 +193,8 @@ class FoxgloveLive:
         voxel = float(body.get("voxel_m") or 0.0)
         feed.voxel_m = voxel if feed.kind == "lidar2d" else max(voxel, DEPTH_VOXEL_M)
         if body["full"]:  # a loop closure moved the map: its corrected path, every keyframe scan again
-            feed.points, feed.pending, feed.scans = np.zeros((0, 3)), [], []
+            feed.points, feed.keys = np.zeros((0, 3), np.float32), np.zeros(0, np.int64)
+            feed.pending, feed.scans = [], []
             xyz = unb64(body.get("path", ""), 3)
             for i, seq in enumerate(body.get("path_seqs", [])):
                 if seq in feed.poses:
@@ -203,17 +205,28 @@ class FoxgloveLive:
             feed.scans.extend(body.get("scans", []))
             feed.grid_due = feed.grid_due or bool(body["full"] or body.get("scans"))
         if body["count"]:
-            feed.pending.append(unb64(body["points"], 3).astype(np.float64))
+            feed.pending.append(unb64(body["points"], 3).astype(np.float64))  # voxel keys in float64, as the worker
         return bool(body["full"] or body["count"])
 
     @staticmethod
-    def _map_points(feed: _Feed) -> NDArray[np.float64]:
-        """The map so far: the new points thinned together with the map already thinned (each point once)."""
-        from lidarslam.depth3d.cloud import voxel_downsample
+    def _map_points(feed: _Feed) -> NDArray[np.float32]:
+        """The map so far, one point per voxel: the first point of each voxel not yet held is appended (a cost that
+        grows with the new points, not with the map)."""
+        from lidarslam.depth3d.cloud import voxel_keys
 
         if feed.pending:
-            feed.points = voxel_downsample(np.vstack([feed.points, *feed.pending]), feed.voxel_m)
+            new = np.vstack(feed.pending)
             feed.pending = []
+            if feed.voxel_m <= 0:
+                feed.points = np.vstack([feed.points, new.astype(np.float32)])
+                return feed.points
+            keys, first = np.unique(voxel_keys(new, feed.voxel_m), return_index=True)
+            held = np.zeros(len(keys), dtype=bool)
+            if len(feed.keys):
+                at = np.minimum(np.searchsorted(feed.keys, keys), len(feed.keys) - 1)
+                held = feed.keys[at] == keys
+            feed.points = np.vstack([feed.points, new[first[~held]].astype(np.float32)])
+            feed.keys = np.sort(np.concatenate([feed.keys, keys[~held]]))
         return feed.points
 
     def _send_map(self, feed: _Feed) -> None:
