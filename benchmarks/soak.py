@@ -1,13 +1,16 @@
 """The long reliability runs (``make soak``): fuzzing with many examples, many seeded kill -9 cycles of the
-worker and the server, PostgreSQL restarted under load, and concurrent uploads from many simulated clients on
-loopback; regenerates ``docs/RELIABILITY.md``.
+worker and the server, PostgreSQL restarted under load, concurrent uploads from many simulated clients on
+loopback, and issue 14's attacks each beside a 10 Hz client (benchmarks/soak_attacks.py).
 
-    nice .venv/bin/python benchmarks/soak.py                 # moderate (~5-10 min on 2 cores)
-    nice .venv/bin/python benchmarks/soak.py --scale 0.3     # a quick look
-    nice .venv/bin/python benchmarks/soak.py --scale 4       # an overnight-style run
+    nice .venv/bin/python benchmarks/soak.py                    # moderate (~10-15 min on 2 cores)
+    nice .venv/bin/python benchmarks/soak.py --scale 0.3        # a quick look
+    nice .venv/bin/python benchmarks/soak.py --scale 4          # an overnight-style run
+    nice .venv/bin/python benchmarks/soak.py --phases attacks   # some phases only: fuzz,api,uploads,crashes,...
 
-Every phase is bounded in count and time and stops by itself. The quick versions of the same attacks run in
-``make test`` (tests/reliability/).
+Every phase writes only its own block of ``docs/RELIABILITY.md``, between ``<!-- soak:PHASE -->`` and
+``<!-- /soak:PHASE -->`` (:func:`replace_block`); what is outside the blocks is written by hand and kept. A phase
+not run leaves its block as it was. Every phase is bounded in count and time and stops by itself. The quick
+versions of the same attacks run in ``make test`` (tests/reliability/).
 """
 
 from __future__ import annotations
@@ -33,6 +36,8 @@ sys.path.insert(0, str(TESTS))
 
 import httpx  # noqa: E402
 import reliability_helpers as rh  # noqa: E402
+
+PHASES = ("fuzz", "api", "uploads", "crashes", "load", "attacks")
 
 
 def log(msg: str) -> None:
@@ -310,18 +315,33 @@ def load_phase(workdir: Path, clients: int, seconds: float, rate_hz: float, fram
 # ---------------------------------------------------------------- report
 
 
-def write_report(results: dict[str, Any], path: Path, command: str) -> None:
+def replace_block(doc: Path, name: str, lines: list[str]) -> None:
+    """Write ``lines`` between ``<!-- soak:NAME -->`` and ``<!-- /soak:NAME -->`` of ``doc``, leaving the rest of the
+    file as it is; a block not there yet is appended at the end."""
+    text = doc.read_text(encoding="utf-8") if doc.exists() else "# Reliability and security\n"
+    begin, end = f"<!-- soak:{name} -->", f"<!-- /soak:{name} -->"
+    block = "\n".join([begin, *lines, end])
+    i, j = text.find(begin), text.find(end)
+    found = i >= 0 and j > i
+    text = text[:i] + block + text[j + len(end) :] if found else text.rstrip() + "\n\n" + block + "\n"
+    doc.write_text(text, encoding="utf-8")
+
+
+def header_lines(results: dict[str, Any], command: str) -> list[str]:
+    return [
+        "Regenerate with",
+        "",
+        "    nice .venv/bin/python benchmarks/soak.py                   # every phase (`make soak`)",
+        "    nice .venv/bin/python benchmarks/soak.py --phases attacks  # some: fuzz,api,uploads,crashes,load,attacks",
+        "",
+        f"The latest run: `{command}`, {results['date']} on {results['machine']}, {results['duration_min']:.1f} min; "
+        "each block names the run that wrote it. The quick versions of every attack run in `make test` "
+        "(`tests/reliability/`).",
+    ]
+
+
+def fuzz_lines(results: dict[str, Any]) -> list[str]:
     lines = [
-        "# Reliability and security",
-        "",
-        "Attacks on the readers and the mapping service, and what they showed. Regenerate with",
-        "",
-        f"    {command}",
-        "",
-        f"(`make soak` runs `benchmarks/soak.py`; last run {results['date']} on {results['machine']}, "
-        f"{results['duration_min']:.1f} min). The quick versions of every attack run in `make test` "
-        "(`tests/reliability/`, under two minutes).",
-        "",
         "## Readers fuzzed (hypothesis)",
         "",
         "Valid seeds (written by the project's writers, plus the head of the real recordings in ../shared/data) are "
@@ -339,8 +359,12 @@ def write_report(results: dict[str, Any], path: Path, command: str) -> None:
         lines.append(f"| {reader} | {r['tried']} | {r['parsed']} | {r['rejected']} | {r['escaped']} |")
     tot = {k: sum(r[k] for r in fuzz.values()) for k in ("tried", "parsed", "rejected", "escaped")}
     lines += [f"| **all** | **{tot['tried']}** | {tot['parsed']} | {tot['rejected']} | **{tot['escaped']}** |", "",
-              f"pytest: {results['fuzz']['summary']}", ""]  # fmt: skip
-    lines += [
+              f"pytest: {results['fuzz']['summary']}"]  # fmt: skip
+    return lines
+
+
+def api_lines(results: dict[str, Any]) -> list[str]:
+    lines = [
         "## API fuzzed from its OpenAPI schema (schemathesis)",
         "",
         "Valid and invalid cases for every operation, half of them aimed at a real session (its id, and its own, "
@@ -360,8 +384,12 @@ def write_report(results: dict[str, Any], path: Path, command: str) -> None:
         lines.append(f"| `{ep}` | {cells[0]} | {cells[1]} |")
     atot = {k: sum(r[k] for r in api.values()) for k in ("tried", "clean")}
     lines += [f"| **all** | **{atot['tried']} tried, {atot['clean']} clean** | |", "",
-              f"pytest: {results['api']['summary']}", ""]  # fmt: skip
-    lines += [
+              f"pytest: {results['api']['summary']}"]  # fmt: skip
+    return lines
+
+
+def uploads_lines(results: dict[str, Any]) -> list[str]:
+    lines = [
         "## Hostile uploads and access attacks",
         "",
         "Each refused with a 4xx JSON error, nothing stored, the other session unaffected; memory measured on a "
@@ -384,10 +412,13 @@ def write_report(results: dict[str, Any], path: Path, command: str) -> None:
         f"(bound asserted: 120 MB); while 16 clients streamed 15 MB bodies at once: {concurrent} MB (bound: 160 MB).",
         "",
         f"pytest: uploads {results['uploads']['summary']}; access {results['access']['summary']}",
-        "",
     ]
+    return lines
+
+
+def crashes_lines(results: dict[str, Any]) -> list[str]:
     wk, sk, pg = results["worker_kills"], results["server_kills"], results["postgres"]
-    lines += [
+    lines = [
         "## Crashes",
         "",
         "| scenario | cycles | frames | lost | processed twice | poses differing from an uninterrupted run |",
@@ -406,8 +437,11 @@ def write_report(results: dict[str, Any], path: Path, command: str) -> None:
             f"{pg['retries']} client retries on 503) | {pg['restarts']} | {pg['acked']} acknowledged, "
             f"{pg['processed']} processed | {pg['lost']} | {pg['duplicated']} | {pg['mismatched']} |"
         )
-    lines += [
-        "",
+    return lines
+
+
+def load_lines(results: dict[str, Any]) -> list[str]:
+    lines = [
         "## Load (loopback, SQLite, a worker process beside the server)",
         "",
         "| clients | pace | duration s | frames acknowledged | frames/s | p50 ms | p95 ms | p99 ms | errors "
@@ -425,74 +459,64 @@ def write_report(results: dict[str, Any], path: Path, command: str) -> None:
         "",
         "Frames are 2D scans (RPLIDAR A2, LS2D binary body). *processed* counts frames the single worker had "
         "mapped when the uploads stopped (it catches up afterwards; mapping is slower than accepting).",
-        "",
     ]
-    lines += ["## Bugs these attacks found (fixed)", ""] + [f"- {b}" for b in results["bugs"]] + [""]
-    lines += ["## Still open", ""] + [f"- {o}" for o in results["open"]] + [""]
-    path.write_text("\n".join(lines))
+    return lines
 
 
-BUGS = [
-    "`io/pointcloud.py`: malformed PLY/PCD headers (short `element`/`format`/`property` lines, non-integer counts, "
-    "repeated property names, unknown PCD TYPE/SIZE, FIELDS/SIZE/TYPE of different lengths, no newline after "
-    "`end_header`) raised IndexError/ValueError/KeyError/TypeError.",
-    "`io/arkit_raw.py`: non-UTF-8 `frames.jsonl`/`metadata.json` raised UnicodeDecodeError; a non-numeric "
-    "timestamp or size, or a non-string `depth_path`, raised ValueError/TypeError.",
-    "`io/rosbag.py`: corrupt chunks met while iterating messages (bz2 `OSError` in ROS1, sqlite "
-    "'database disk image is malformed' in ROS2) and a corrupt message definition in the record-scan fallback "
-    "(`TypesysError`) escaped.",
-    "`io/_depth_common.py`: a decompression-bomb PNG in a Stray or 7-Scenes folder raised PIL's "
-    "`DecompressionBombError`.",
-    "`service/app.py` + `service/codec.py`: a deeply nested JSON frame or multipart `meta` (`[[[[...]]]]`) raised "
-    "RecursionError -> 500; an integer range of 400 digits raised OverflowError -> 500; `poses?after=` or "
-    "`Last-Event-ID` beyond 64 bits raised OverflowError in SQLite -> 500.",
-    "`service/worker.py`: a worker started while the database was unreachable (PostgreSQL restarting) exited "
-    "after three migration attempts and never came back, so `serve`'s frames stayed pending for good (found by "
-    "the PostgreSQL restart under load); it now waits for the database.",
-    "`service/security.py`: the body limit was per request only, so 16 concurrent 15 MB uploads made the server "
-    "hold +270 MB; the bodies buffered at once are now capped at 4 x the limit (503 + Retry-After beyond it): "
-    "+93 MB measured for the same attack.",
-]
-OPEN = [
-    "The server does not start while the database is unreachable (it migrates at start-up); once up, it "
-    "rides out outages, and `lidarslam serve` restarts a worker subprocess that dies.",
-    "`io/arkit_raw.py` follows `depth_path` wherever it points (`../../x`): fine for a local file reader, "
-    "to be restricted if captures ever come from untrusted sources.",
-    "`GET /events?max_s=0` streams until the client disconnects (by design); a client that never reads is only "
-    "bounded by the server's keep-alive handling.",
-]
+def attacks_lines(results: dict[str, Any]) -> list[str]:
+    from soak_attacks import report
+
+    return ["## Issue 14's attacks, each beside a 10 Hz client", "", *report(results["attacks"]),
+            "", f"pytest (the same attacks asserted, tests/reliability/): {results['attacks']['summary']}"]  # fmt: skip
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--scale", type=float, default=1.0, help="multiply every count and duration")
-    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "RELIABILITY.md")
-    args = ap.parse_args()
-    s = args.scale
-    t_start = time.monotonic()
-    results: dict[str, Any] = {
-        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-        "machine": f"{platform.machine()}, {os.cpu_count()} cores",
-        "bugs": BUGS,
-        "open": OPEN,
-    }
-    with tempfile.TemporaryDirectory(prefix="lidarslam-soak-") as tmp:
-        work = Path(tmp)
+def write_report(results: dict[str, Any], path: Path, command: str) -> None:
+    """The blocks of the phases that ran (and the header naming this run); the rest of ``path`` is kept."""
+    replace_block(path, "header", header_lines(results, command))
+    stamp = ["", f"(phase `{{}}` of the soak run of {results['date']}, {results['machine']})"]
+    renders = {"fuzz": fuzz_lines, "api": api_lines, "uploads": uploads_lines, "crashes": crashes_lines,
+               "load": load_lines, "attacks": attacks_lines}  # fmt: skip
+    for name in results["phases"]:
+        replace_block(path, name, [*renders[name](results), stamp[0], stamp[1].format(name)])
+
+
+# The quick, asserted versions of issue 14's attacks (tests/reliability/), run by the attacks phase.
+ISSUE14_TESTS = ["test_stalled_bodies.py", "test_png_ihdr.py", "test_config_bounds.py", "test_frame_budget.py",
+                 "test_json_bodies.py", "test_event_streams.py", "test_session_quota.py", "test_huge_integers.py",
+                 "test_corrupt_database.py", "test_secrets.py", "test_small_items.py"]  # fmt: skip
+
+
+def run_tests(files: list[str]) -> str:
+    """pytest's summary line over ``files`` of tests/reliability/."""
+    cmd = [sys.executable, "-m", "pytest", "-p", "no:cacheprovider", *(str(TESTS / f) for f in files)]
+    res = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=3600)
+    out_lines = res.stdout.strip().splitlines() or ["(no output)"]
+    summary = next((x for x in reversed(out_lines) if " passed" in x or " failed" in x), out_lines[-1]).strip("= ")
+    if res.returncode != 0:
+        log(f"issue 14 tests FAILED:\n{res.stdout[-4000:]}")
+    return ("FAILED: " if res.returncode else "") + summary
+
+
+def run_phases(phases: list[str], s: float, work: Path, results: dict[str, Any]) -> None:
+    if "fuzz" in phases:
         log("fuzzing the readers")
         counts, summary = run_pytest("test_fuzz_readers.py", {"LIDARSLAM_FUZZ_EXAMPLES": str(int(400 * s))},
                                      "LIDARSLAM_FUZZ_STATS", work)  # fmt: skip
         results["fuzz"] = {"counts": counts, "summary": summary}
         log(f"  {summary}")
+    if "api" in phases:
         log("fuzzing the API (schemathesis)")
         counts, summary = run_pytest("test_api_schemathesis.py", {"LIDARSLAM_API_EXAMPLES": str(int(60 * s))},
                                      "LIDARSLAM_API_STATS", work)  # fmt: skip
         results["api"] = {"counts": counts, "summary": summary}
         log(f"  {summary}")
+    if "uploads" in phases:
         log("hostile uploads and access attacks")
         counts, summary = run_pytest("test_hostile_uploads.py", {}, "LIDARSLAM_UPLOAD_STATS", work)
         results["uploads"] = {"counts": counts, "summary": summary}
         counts, summary = run_pytest("test_access.py", {}, "LIDARSLAM_ACCESS_STATS", work)
         results["access"] = {"counts": counts, "summary": summary}
+    if "crashes" in phases:
         log("worker kill -9 cycles")
         results["worker_kills"] = worker_kill_cycles(work, sessions=max(1, int(6 * s)), kills_each=5, frames=40)
         log(f"  {results['worker_kills']}")
@@ -502,15 +526,51 @@ def main() -> None:
         log("PostgreSQL restarts under load")
         results["postgres"] = postgres_restart_under_load(work, clients=4, frames=int(120 * max(s, 0.5)), restarts=3)
         log(f"  {results['postgres']}")
+    if "load" in phases:
         results["load"] = []
         for clients, rate, secs in ((10, 10.0, 60 * s), (20, 0.0, 30 * s)):
             log(f"load: {clients} clients at {rate or 'max'} Hz for {secs:.0f} s")
             results["load"].append(load_phase(work, clients, max(5.0, secs), rate, frames=600))
             log(f"  { {k: v for k, v in results['load'][-1].items() if k != 'rss_mb_series'} }")
+    if "attacks" in phases:
+        from soak_attacks import run_attacks
+
+        log("issue 14's attacks, each beside a 10 Hz client")
+        results["attacks"] = run_attacks(work)
+        for name, row in results["attacks"]["attacks"].items():
+            log(f"  {name}: {row['outcome']}; p95 {row['bystander_p95_ms']} ms, RSS {row['server_rss_mb']}")
+        log("issue 14's tests")
+        results["attacks"]["summary"] = run_tests(ISSUE14_TESTS)
+        log(f"  {results['attacks']['summary']}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scale", type=float, default=1.0, help="multiply every count and duration")
+    ap.add_argument("--phases", default=",".join(PHASES), help=f"comma-separated, of {','.join(PHASES)}")
+    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "RELIABILITY.md")
+    args = ap.parse_args()
+    phases = [p.strip() for p in args.phases.split(",") if p.strip()]
+    if unknown := sorted(set(phases) - set(PHASES)):
+        ap.error(f"unknown phases {unknown}; choose from {','.join(PHASES)}")
+    s = args.scale
+    t_start = time.monotonic()
+    results: dict[str, Any] = {
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "machine": f"{platform.machine()}, {os.cpu_count()} cores",
+        "phases": phases,
+    }
+    with tempfile.TemporaryDirectory(prefix="lidarslam-soak-") as tmp:
+        run_phases(phases, s, Path(tmp), results)
     results["duration_min"] = (time.monotonic() - t_start) / 60
     command = "nice .venv/bin/python benchmarks/soak.py" + (f" --scale {s:g}" if s != 1.0 else "")
+    if set(phases) != set(PHASES):
+        command += f" --phases {','.join(phases)}"
     write_report(results, args.out, command)
-    (args.out.with_suffix(".json")).write_text(json.dumps(results, indent=1, default=str))
+    json_path = args.out.with_suffix(".json")
+    previous = json.loads(json_path.read_text()) if json_path.exists() else {}
+    previous.pop("bugs", None), previous.pop("open", None)  # hand-written in the Markdown now
+    json_path.write_text(json.dumps({**previous, **results}, indent=1, default=str))
     log(f"wrote {args.out} ({results['duration_min']:.1f} min)")
 
 
