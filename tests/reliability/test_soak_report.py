@@ -69,3 +69,26 @@ def test_the_real_document_keeps_its_hand_written_sections(tmp_path: Path) -> No
         start = original.index(f"<!-- soak:{block} -->")
         end = original.index(f"<!-- /soak:{block} -->")
         assert original[start:end] in text, block
+
+
+def test_every_phase_renders_the_tables_of_its_results(tmp_path: Path) -> None:
+    """The saved results of the last full run (docs/RELIABILITY.json) rendered again give the blocks in the document
+    (which the single-file report of that run wrote), line for line but the stamp naming the run."""
+    import json
+
+    results = json.loads((ROOT / "docs" / "RELIABILITY.json").read_text(encoding="utf-8"))
+    results["phases"] = list(soak.PHASES)
+    if "attacks" not in results:
+        results["attacks"] = attacks_results()["attacks"]
+    original = (ROOT / "docs" / "RELIABILITY.md").read_text(encoding="utf-8")
+    doc = tmp_path / "RELIABILITY.md"
+    doc.write_text(original, encoding="utf-8")
+    soak.write_report(results, doc, "nice .venv/bin/python benchmarks/soak.py")
+    text = doc.read_text(encoding="utf-8")
+
+    def block(doc_text: str, name: str) -> list[str]:
+        body = doc_text[doc_text.index(f"<!-- soak:{name} -->") : doc_text.index(f"<!-- /soak:{name} -->")]
+        return [line for line in body.splitlines() if not line.startswith("(phase `")]
+
+    for name in ("fuzz", "api", "uploads", "crashes", "load"):
+        assert block(text, name) == block(original, name), name
