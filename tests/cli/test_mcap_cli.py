@@ -1,5 +1,5 @@
 """``slam2d --mcap`` and ``map3d --mcap``: the run as MCAP, read back with the mcap reader (and rosbags for
-``--mcap-encoding ros2``); on a real ROS1 bag when ../shared/data is there."""
+``--mcap-encoding ros2``); on a real ROS1 bag and ARKit capture when ../shared/data is there."""
 
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ from lidarslam.sim.depth_camera import synthetic_frames
 
 
 def _counts(path: Path) -> dict[str, tuple[str, int]]:
-    return {c.topic: (c.schema, c.messages) for c in describe_mcap(path)[1]}
+    return {c.topic: (c.schema, c.messages) for c in describe_mcap(path, validate=True)[1]}
 
 
 @pytest.fixture(scope="module")
@@ -81,3 +81,13 @@ def test_a_real_ros1_bag_becomes_a_ros2_mcap(tmp_path: Path) -> None:
         conn = next(c for c in reader.connections if c.topic == "/scan")
         _, _, raw = next(reader.messages(connections=[conn]))
         assert len(reader.deserialize(raw, conn.msgtype).ranges) == 681  # the Hokuyo's beams (README of the data)
+
+
+@pytest.mark.realdata
+def test_a_real_arkit_capture_as_mcap(tmp_path: Path) -> None:
+    capture = shared_path("depth", "arkit-raw-object")
+    mcap = tmp_path / "object.mcap"
+    assert main(["map3d", str(capture), "--out", str(tmp_path / "object"), "--json", "--mcap", str(mcap)]) == 0
+    counts = _counts(mcap)
+    assert counts["/tf"] == ("foxglove.FrameTransforms", len(read_tum(tmp_path / "object" / "trajectory.tum")))
+    assert counts["/points"][1] >= 1 and counts["/map_points"] == ("foxglove.PointCloud", 1)

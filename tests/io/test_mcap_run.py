@@ -98,17 +98,19 @@ def test_ros2_encoding_is_a_ros2_bag_for_rosbags(tmp_path: Path) -> None:
     assert len(msgs["/loop_closures"].markers[0].points) == 2
 
 
-def test_a_3d_run_has_keyframe_clouds_and_no_scans(tmp_path: Path) -> None:
+@pytest.mark.parametrize(("encoding", "cloud_schema"), [("foxglove", "foxglove.PointCloud"),
+                                                      ("ros2", "sensor_msgs/msg/PointCloud2")])
+def test_a_3d_run_has_keyframe_clouds_and_no_scans(tmp_path: Path, encoding: str, cloud_schema: str) -> None:
     poses = np.tile(np.eye(4), (5, 1, 1))
     poses[:, 2, 3] = np.arange(5) * 0.1
     clouds = [(0.5 * k, np.random.default_rng(k).normal(size=(40, 3))) for k in (0, 2, 4)]
     run = McapRun(Trajectory(np.arange(5) * 0.25, poses), body_frame="camera", clouds=clouds,
                   map_points_m=np.zeros((10, 3)))
     path = tmp_path / "run3d.mcap"
-    write_mcap_run(path, run)
+    write_mcap_run(path, run, encoding=encoding)
     counts = _counts(path)
-    assert counts["/points"] == ("foxglove.PointCloud", "protobuf", 3)
-    assert counts["/tf"][2] == 5 and "/scan" not in counts and "/map" not in counts
+    assert counts["/points"][0] == cloud_schema and counts["/points"][2] == 3
+    assert counts["/tf"][2] == 5 and "/scan" not in counts and "/map" not in counts and "/tf_static" not in counts
 
 
 def test_bad_output_and_bad_input_name_the_file(tmp_path: Path) -> None:
