@@ -85,6 +85,8 @@ def test_ros2_encoding_is_a_ros2_bag_for_rosbags(tmp_path: Path) -> None:
                          "/loop_closures": "visualization_msgs/msg/MarkerArray", "/tf": "tf2_msgs/msg/TFMessage",
                          "/scan": "sensor_msgs/msg/LaserScan"}
         counts = {c.topic: c.msgcount for c in bag.connections}
+        durability = {c.topic: c.ext.offered_qos_profiles[0].durability.name for c in bag.connections}
+        assert durability["/tf_static"] == durability["/map"] == "TRANSIENT_LOCAL" and durability["/scan"] == "VOLATILE"
         assert counts["/scan"] == counts["/tf"] == 12
         msgs = {c.topic: bag.deserialize(raw, c.msgtype) for c, _, raw in bag.messages()}
     grid = msgs["/map"]

@@ -37,6 +37,8 @@ FloatArray = NDArray[np.float64]
 ENCODINGS = ("foxglove", "ros2")
 TOPIC_SCAN, TOPIC_POINTS, TOPIC_TF, TOPIC_TF_STATIC = "/scan", "/points", "/tf", "/tf_static"
 TOPIC_TRAJECTORY, TOPIC_GRID, TOPIC_MAP_POINTS, TOPIC_CLOSURES = "/trajectory", "/map", "/map_points", "/loop_closures"
+# logged once: in the ROS 2 encoding offered as transient local (latched), as rosbag2 records /tf_static and maps
+LATCHED_TOPICS = frozenset({TOPIC_TF_STATIC, TOPIC_TRAJECTORY, TOPIC_GRID, TOPIC_MAP_POINTS, TOPIC_CLOSURES})
 
 
 @dataclass(frozen=True, eq=False)
@@ -91,11 +93,12 @@ class _Sink:
         channel = self.channels.get(topic)
         if channel is None:
             if self.encoding == "ros2":
-                from lidarslam.io.ros2_messages import message_definition
+                from lidarslam.io.ros2_messages import message_definition, qos_metadata
 
                 schema = foxglove.Schema(name=str(msgtype), encoding="ros2msg",
                                          data=message_definition(str(msgtype)).encode())
-                channel = foxglove.Channel(topic, schema=schema, message_encoding="cdr", context=self.ctx)
+                channel = foxglove.Channel(topic, schema=schema, message_encoding="cdr", context=self.ctx,
+                                           metadata=qos_metadata(topic in LATCHED_TOPICS))
             else:
                 from foxglove import channels
 

@@ -42,6 +42,20 @@ def message_definition(msgtype: str) -> str:
     return str(text)
 
 
+@cache
+def qos_metadata(latched: bool) -> dict[str, str]:
+    """An MCAP channel's ``offered_qos_profiles`` as rosbag2 records it: reliable, keep last, and transient local
+    for a ``latched`` topic (the map, ``/tf_static``: a subscriber that joins late still gets the last message)."""
+    from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+    from rosbags.rosbag2.metadata import dump_qos_v8
+
+    zero = QosTime(0, 0)  # unspecified: the middleware's default (no deadline, no lifespan)
+    durability = QosDurability.TRANSIENT_LOCAL if latched else QosDurability.VOLATILE
+    qos = Qos(QosHistory.KEEP_LAST, 1 if latched else 10, QosReliability.RELIABLE, durability, zero, zero,
+              QosLiveliness.AUTOMATIC, zero, False)
+    return {"offered_qos_profiles": dump_qos_v8([qos])}
+
+
 def _t(name: str) -> Any:
     return typestore().types[name]
 
