@@ -36,9 +36,15 @@ def test_a_client_receives_the_map_as_it_grows(live_server: LiveServer) -> None:
             path = ws.decode(path_message)
             cloud = ws.decode(maps[-1])
             last_tf = ws.decode(tfs[-1]).transforms[0]
+        # a client that comes after the session finished gets its latest state as it subscribes
+        with FoxgloveWsClient(f"ws://127.0.0.1:{bridge.port}") as late:
+            late_map = late.decode(late.wait_for(f"/sessions/{sid}/map", timeout_s=5)[0])
+            late_tf = late.wait_for(f"/sessions/{sid}/tf", timeout_s=5)[0]
+            late.wait_for(f"/sessions/{sid}/grid", timeout_s=5)
     finally:
         bridge.stop()
     assert len(maps) >= 2  # the map grew in steps, one message per change
+    assert late_map.data == cloud.data and late_tf.log_time_ns == tfs[-1].log_time_ns
     assert cloud.frame_id == f"{sid}/map" and cloud.point_stride == 12 and len(cloud.data) > 12 * 100
     # each message carries its frame's stamp; the last transform is the last scan's pose (close to the truth)
     assert tfs[-1].log_time_ns == round(scans[-1].stamp * 1e9)

@@ -14,7 +14,9 @@ Per session ``SID`` (frames ``SID/map`` and ``SID/sensor``; message time = the f
 - ``/sessions/SID/grid`` (Grid, 2D sessions): the occupancy grid ray-cast from the keyframe scans, at most every
   :data:`GRID_EVERY_S` (and every five times as long as the last one took to build).
 
-The messages are the ones an MCAP run holds (:mod:`lidarslam.io.foxglove_messages`).
+A client that subscribes to a topic gets the session's latest message on it at once (the last pose, the map and path,
+the grid), so a Foxglove opened on a finished session shows its map. The messages are the ones an MCAP run holds
+(:mod:`lidarslam.io.foxglove_messages`).
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from foxglove.websocket import ServerListener
 from numpy.typing import NDArray
 from sqlalchemy.exc import DBAPIError, OperationalError
 
@@ -78,6 +81,8 @@ class FoxgloveLive:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._sessions_at = 0.0
+        self._resend: set[str] = set()  # topics a client just subscribed to (the server's thread adds them)
+        self._resend_lock = threading.Lock()
 
     @property
     def port(self) -> int:
@@ -89,7 +94,7 @@ class FoxgloveLive:
         self._ctx = foxglove.Context()
         try:
             self._server = foxglove.start_server(name="lidarslam", host=self.host, port=self.requested_port,
-                                                 context=self._ctx)
+                                                 context=self._ctx, server_listener=_Listener(self))
         except RuntimeError as err:  # foxglove-sdk's FoxgloveError: "Failed to bind port: ..."
             raise ServiceError(f"the Foxglove WebSocket server cannot listen on {self.host}:{self.requested_port}: "
                                f"{err}") from err
@@ -118,7 +123,13 @@ class FoxgloveLive:
             self._stop.wait(self.poll_s)
 
     # -- one round: new sessions, then what changed ----------------------------------------------------
+    def subscribed(self, topic: str) -> None:
+        """A client subscribed to ``topic``: the next poll sends it the session's latest state on it."""
+        with self._resend_lock:
+            self._resend.add(topic)
+
     def poll(self) -> None:
+        self._send_latest()
         now = time.monotonic()
         if now - self._sessions_at >= SESSIONS_EVERY_S:
             self._sessions_at = now
@@ -149,6 +160,24 @@ class FoxgloveLive:
         for name, schema in channels + ([("grid", "Grid")] if kind == "lidar2d" else []):
             self._channel(feed, name, schema)
         return feed
+
+    def _send_latest(self) -> None:
+        """What a client that just subscribed would otherwise wait for until the session changes (forever, once it
+        finished): the last pose, the map and path, the grid. Every subscriber of the topic gets it again."""
+        with self._resend_lock:
+            topics, self._resend = self._resend, set()
+        for topic in topics:
+            _, _, sid, name = [*topic.split("/"), "", "", "", ""][:4]
+            feed = self.feeds.get(sid)
+            if feed is None or not feed.stamps:
+                continue
+            if name in ("tf", "pose"):
+                seq = max(feed.stamps)
+                self._on_pose(feed, seq, feed.stamps[seq], feed.poses[seq])
+            elif name in ("map", "path"):
+                self._send_map(feed)
+            elif name == "grid" and feed.scans:
+                feed.grid_due, feed.grid_at = True, 0.0
 
     def _close(self, sid: str) -> None:
         feed = self.feeds.pop(sid, None)
@@ -262,3 +291,13 @@ class FoxgloveLive:
         stamp = feed.stamps[max(feed.stamps)] if feed.stamps else 0.0
         channel.log(fx.occupancy_grid(stamp, f"{feed.sid}/map", grid.probabilities(), grid.observed(),
                                       grid.resolution_m, tuple(grid.origin)), log_time=max(0, round(stamp * 1e9)))
+
+
+class _Listener(ServerListener):
+    """foxglove-sdk's server listener: passes subscriptions on to the bridge (called on the server's thread)."""
+
+    def __init__(self, bridge: FoxgloveLive) -> None:
+        self.bridge = bridge
+
+    def on_subscribe(self, client: Any, channel: Any) -> None:
+        self.bridge.subscribed(str(channel.topic))
