@@ -8,7 +8,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import shared_path
 from lidarslam.cli.main import main
 from lidarslam.io.carmen import write_carmen
 from lidarslam.io.mcap_run import describe_mcap
@@ -16,6 +15,17 @@ from lidarslam.io.stray import write_stray
 from lidarslam.io.tum import read_tum
 from lidarslam.sim import sensors, simulate_sequence, worlds
 from lidarslam.sim.depth_camera import synthetic_frames
+
+SHARED_DATA = (Path(__file__).resolve().parents[2] / ".." / "shared" / "data").resolve()
+
+
+def shared_path(*parts: str) -> Path:
+    """A path under ../shared/data, the test skipped with a reason when it is absent (not imported from conftest:
+    run beside tests/service, ``conftest`` names that folder's)."""
+    path = SHARED_DATA.joinpath(*parts)
+    if not path.exists():
+        pytest.skip(f"real data not available: {path} is absent")
+    return path
 
 
 def _counts(path: Path) -> dict[str, tuple[str, int]]:
