@@ -191,6 +191,35 @@ def config_overrides(ctx: Context) -> tuple[str, bool]:
             f"mapped in {took:.1f} s ({status.get('errors', '?')} frames over the 10 s budget)"), ok  # fmt: skip
 
 
+def fine_grid(ctx: Context) -> tuple[str, bool]:
+    """Item 3's map: three 29 m scans, ``grid.resolution_m`` 0.01 (the finest allowed), ``grid.max_range_m`` 100,
+    then ``GET map.pgm`` (at 0.005 m: 30 s and +3 GB in the API process before the bounds)."""
+    import numpy as np
+
+    from lidarslam.service.codec import ScanUpload
+
+    body = {**rh.lidar_session_body(ctx.sensor), "range_max": 40.0,
+            "config": {"grid": {"resolution_m": 0.01, "max_range_m": 100.0}}}  # fmt: skip
+    ranges = np.full(len(ctx.sensor.angles), 29.0, dtype=np.float32)
+    with httpx.Client(base_url=ctx.server.url, timeout=120) as http:
+        sid, token = new_session(http, body)
+        for i, scan in enumerate(ctx.scans[:3]):
+            upload = ScanUpload(i, float(scan.stamp), ranges, None, tuple(scan.odom.as_vector()))  # type: ignore[arg-type]
+            assert http.post(f"/api/v1/sessions/{sid}/frames", content=upload.encode(),
+                             headers=rh.binary_headers(token)).status_code == 200  # fmt: skip
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 60:
+            st = http.get(f"/api/v1/sessions/{sid}", headers=rh.auth(token)).json()
+            if st["frames_processed"] == 3 and st.get("checkpoint_seq") == 2:
+                break
+            time.sleep(0.1)
+        t0 = time.monotonic()
+        res = http.get(f"/api/v1/sessions/{sid}/map.pgm", headers=rh.auth(token))
+        took = time.monotonic() - t0
+    field_ = res.json().get("field") if res.headers.get("content-type", "").startswith("application/json") else None
+    return f"`GET map.pgm`: {res.status_code} naming {field_} in {took:.2f} s", res.status_code == 413
+
+
 def json_bodies(ctx: Context, seconds: float = 5.0) -> tuple[str, bool]:
     """Item 4: 3 clients posting a 15 MB JSON scan in a loop and one a 12 MB ``[{},{},...]``."""
     ranges_body = b'{"seq": 0, "stamp": 0.0, "ranges": [' + b"0.0," * (15 * MIB // 4 - 20) + b"0.0]}"
@@ -321,6 +350,7 @@ ATTACKS: list[tuple[str, str, Callable[[Context], tuple[str, bool]]]] = [
     ("PNG with a second IHDR 12000x12000 (depth, confidence)", "test_png_ihdr.py", second_ihdr),
     ("unbounded session config; the costliest bounded one", "test_config_bounds.py, test_frame_budget.py",
      config_overrides),
+    ("three 29 m scans, a 1 cm grid reaching 100 m, `GET map.pgm`", "test_config_bounds.py", fine_grid),
     ("3 x 15 MB JSON scans + 12 MB `[{},{},…]` in a loop, 5 s", "test_json_bodies.py", json_bodies),
     ("200 event streams never read, 10 sessions, 5 s", "test_event_streams.py", event_streams),
     ("`POST /sessions` in a loop from one address", "test_session_quota.py", session_quota),
@@ -408,20 +438,36 @@ def corrupt_databases(workdir: Path) -> dict[str, str]:
     return out
 
 
+def secrets_of(server: rh.ServerProcess, db: Path) -> dict[str, str]:
+    """Item 9 on the soak's own server: its output, its worker's command line, its database file's mode."""
+    import psutil
+
+    out = server.log.read_text(errors="replace")
+    workers = [" ".join(c.cmdline()) for c in psutil.Process(server.proc.pid).children(recursive=True)]
+    return {
+        "admin token given with --admin-token": "printed" if rh.ADMIN in out else "not printed",
+        "the worker's command line": "holds the database URL" if any("sqlite" in w for w in workers) else
+                                     f"no database URL (`{workers[0].split(' -m ')[-1] if workers else '?'}`)",
+        "the SQLite file it created": f"mode {db.stat().st_mode & 0o777:o}",
+    }  # fmt: skip
+
+
 def run_attacks(workdir: Path) -> dict[str, Any]:
     """Every attack of ATTACKS against one server with its worker; then the corrupt databases."""
     sensor, scans = rh.sim_scans(600, seed=2)
     bodies = [rh.scan_binary(i, s) for i, s in enumerate(scans)]
-    server = rh.start_server(f"sqlite:///{workdir / 'attacks.db'}", workdir, worker=True)
+    db = workdir / "attacks.db"
+    server = rh.start_server(f"sqlite:///{db}", workdir, worker=True)
     rows: dict[str, Any] = {}
     try:
         ctx = Context(server, sensor, scans, bodies, workdir)
         time.sleep(3.0)  # the worker's start-up (imports, kernels) is not an attack's
+        secrets = secrets_of(server, db)
         for name, test, attack in ATTACKS:
             rows[name] = {"test": test, **under_attack(ctx, attack)}
     finally:
         server.stop()
-    return {"attacks": rows, "corrupt": corrupt_databases(workdir)}
+    return {"attacks": rows, "secrets": secrets, "corrupt": corrupt_databases(workdir)}
 
 
 def report(results: dict[str, Any]) -> list[str]:
@@ -447,6 +493,8 @@ def report(results: dict[str, Any]) -> list[str]:
             f"{r['bystander_uploads']}, {r['bystander_p50_ms']} / {r['bystander_p95_ms']}{errors} | "
             f"{r['bystander_caught_up_s']} | {'met' if r['goal_met'] else '**not met**'} |"
         )
+    lines += ["", "Secrets (item 9), on the server above:", ""]
+    lines += [f"- {what}: {how}" for what, how in results.get("secrets", {}).items()]
     lines += ["", "A corrupt database (item 8), `lidarslam serve` on it:", ""]
     lines += [f"- {how}: {what}" for how, what in results["corrupt"].items()]
     return lines
