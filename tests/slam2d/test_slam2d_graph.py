@@ -69,3 +69,19 @@ def test_edge_error_is_zero_at_the_measurement_and_graph_pickles() -> None:
 def test_information_floor_bounds_an_overconfident_covariance() -> None:
     info = information_from_covariance(np.zeros((3, 3)), 0.01, 0.001)
     assert np.allclose(info, np.diag([1e4, 1e4, 1e6]))
+
+
+def test_chi2_many_agrees_with_chi2_edge_by_edge() -> None:
+    rng = np.random.default_rng(0)
+    graph = PoseGraph()
+    for _ in range(30):
+        graph.add_node(SE2(*rng.normal(0.0, 3.0, 2), rng.uniform(-3.1, 3.1)))
+    edges = []
+    for _ in range(100):
+        i, j = (int(v) for v in rng.choice(30, 2, replace=False))
+        A = rng.normal(size=(3, 3))
+        edges.append(Edge(i, j, SE2(*rng.normal(0.0, 2.0, 2), rng.uniform(-3.1, 3.1)), A @ A.T + np.eye(3)))
+    batch = graph.chi2_many(edges)
+    one_by_one = np.array([graph.chi2(e) for e in edges])
+    assert np.allclose(batch, one_by_one, rtol=1e-12, atol=1e-12)
+    assert graph.chi2_many([]).shape == (0,)

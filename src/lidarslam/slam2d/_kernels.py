@@ -143,6 +143,59 @@ def grid_nearest(  # pragma: no cover - compiled
         out_index[m] = best_i
 
 
+@numba.njit(cache=True, fastmath=False, nogil=True)
+def cast_rays(  # pragma: no cover - compiled
+    log_odds: NDArray[np.float32],
+    origins: FloatArray,
+    ends: FloatArray,
+    offsets: NDArray[np.int64],
+    lo_x: float,
+    lo_y: float,
+    res: float,
+    width: int,
+    miss: float,
+    hit: float,
+    lo_clip: float,
+    hi_clip: float,
+) -> None:
+    """Add every scan to the flat (H * W) float32 ``log_odds``, in order, the way the numpy rendering did.
+
+    Scan k: sensor at ``origins[k]``, beam ends ``ends[offsets[k]:offsets[k + 1]]`` (world metres). A beam is
+    sampled at ``steps = max(ceil(length / (0.7 res)), 1)`` points ``origin + vec · i / steps``, i < steps;
+    per scan each crossed cell that no beam ends in gains ``miss`` once, each end cell ``hit`` once, each
+    touched cell then clipped to [lo_clip, hi_clip].
+    """
+    n_cells = log_odds.size
+    seen = np.zeros(n_cells, dtype=np.int64)  # the last scan (k + 1) that touched the cell
+    ended = np.zeros(n_cells, dtype=np.int64)  # the last scan (k + 1) a beam ended in the cell
+    m = np.float32(miss)
+    h = np.float32(hit)
+    cmin = np.float32(lo_clip)
+    cmax = np.float32(hi_clip)
+    for k in range(origins.shape[0]):
+        tag = k + 1
+        ox, oy = origins[k, 0], origins[k, 1]
+        for j in range(offsets[k], offsets[k + 1]):
+            c = math.floor((ends[j, 1] - lo_y) / res) * width + math.floor((ends[j, 0] - lo_x) / res)
+            ended[c] = tag
+        for j in range(offsets[k], offsets[k + 1]):
+            vx, vy = ends[j, 0] - ox, ends[j, 1] - oy
+            steps = max(math.ceil(math.hypot(vx, vy) / (0.7 * res)), 1)
+            for i in range(steps):
+                t = i / steps
+                c = math.floor((oy + vy * t - lo_y) / res) * width + math.floor((ox + vx * t - lo_x) / res)
+                if seen[c] != tag and ended[c] != tag:
+                    seen[c] = tag
+                    v = log_odds[c] + m
+                    log_odds[c] = min(max(v, cmin), cmax)
+        for j in range(offsets[k], offsets[k + 1]):
+            c = math.floor((ends[j, 1] - lo_y) / res) * width + math.floor((ends[j, 0] - lo_x) / res)
+            if seen[c] != tag:
+                seen[c] = tag
+                v = log_odds[c] + h
+                log_odds[c] = min(max(v, cmin), cmax)
+
+
 def warm_up() -> None:
     """Compile (or load from numba's disk cache) every kernel on a tiny problem, outside any timing."""
     z = np.zeros(2)
@@ -150,3 +203,4 @@ def warm_up() -> None:
     pts = np.array([[0.0, 0.0], [0.3, 0.1]])
     order, starts = grid_build(pts, 0.0, 0.0, 2.0, 2, 2)
     grid_nearest(pts, order, starts, 0.0, 0.0, 2.0, 2, 2, pts, 0.5, np.empty(2, dtype=np.int64))
+    cast_rays(np.zeros(4, dtype=np.float32), pts[:1], pts[1:], np.array([0, 1]), 0.0, 0.0, 1.0, 2, -0.4, 0.9, -2.0, 3.5)

@@ -56,6 +56,27 @@ class PoseGraph:
     edges: list[Edge] = field(default_factory=list)
     optimizations: int = 0
     optimize_time_s: float = 0.0
+    # GTSAM's factor of each edge, built once (id(edge) -> (edge, factor)); not pickled
+    _factors: dict[int, tuple[Edge, Any]] = field(default_factory=dict, repr=False)
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = dict(self.__dict__)
+        state["_factors"] = {}
+        return state
+
+    def _factor(self, e: Edge) -> Any:
+        import gtsam
+
+        cached = self._factors.get(id(e))
+        if cached is not None and cached[0] is e:
+            return cached[1]
+        noise: Any = gtsam.noiseModel.Gaussian.Information(e.information)
+        if e.robust_k > 0.0:
+            noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(e.robust_k), noise)
+        z = gtsam.Pose2(e.T_i_j.x, e.T_i_j.y, e.T_i_j.theta)
+        factor = gtsam.BetweenFactorPose2(e.i, e.j, z, noise)
+        self._factors[id(e)] = (e, factor)
+        return factor
 
     @property
     def size(self) -> int:
@@ -77,6 +98,25 @@ class PoseGraph:
         e = edge_error(self.poses[edge.i], self.poses[edge.j], edge)
         return float(e @ edge.information @ e)
 
+    def chi2_many(self, edges: list[Edge]) -> FloatArray:
+        """:meth:`chi2` of each of ``edges`` at once (M,)."""
+        if not edges:
+            return np.zeros(0)
+        P = np.array([(p.x, p.y, p.theta) for p in self.poses])
+        i = np.array([e.i for e in edges])
+        j = np.array([e.j for e in edges])
+        Z = np.array([(e.T_i_j.x, e.T_i_j.y, e.T_i_j.theta) for e in edges])
+        info = np.stack([e.information for e in edges])
+        # the relative pose inv(T_i) T_j, then inv(T_i_j) applied to it
+        c, s = np.cos(P[i, 2]), np.sin(P[i, 2])
+        dx, dy = P[j, 0] - P[i, 0], P[j, 1] - P[i, 1]
+        lx, ly = c * dx + s * dy, -s * dx + c * dy
+        cz, sz = np.cos(Z[:, 2]), np.sin(Z[:, 2])
+        ex, ey = cz * (lx - Z[:, 0]) + sz * (ly - Z[:, 1]), -sz * (lx - Z[:, 0]) + cz * (ly - Z[:, 1])
+        gap = P[j, 2] - P[i, 2] - Z[:, 2]
+        e = np.column_stack([ex, ey, np.arctan2(np.sin(gap), np.cos(gap))])
+        return np.asarray(np.einsum("mi,mij,mj->m", e, info, e), dtype=np.float64)
+
     def optimize(self, max_iterations: int = 50) -> None:
         """Batch Levenberg-Marquardt over every node and edge, the first node held fixed."""
         import time
@@ -95,11 +135,10 @@ class PoseGraph:
             )
         )
         for e in self.edges:
-            noise: Any = gtsam.noiseModel.Gaussian.Information(e.information)
-            if e.robust_k > 0.0:
-                noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(e.robust_k), noise)
-            z = gtsam.Pose2(e.T_i_j.x, e.T_i_j.y, e.T_i_j.theta)
-            graph.add(gtsam.BetweenFactorPose2(e.i, e.j, z, noise))
+            graph.add(self._factor(e))
+        if len(self._factors) > 2 * len(self.edges) + 64:  # edges removed or replaced since
+            live = {id(e) for e in self.edges}
+            self._factors = {k: v for k, v in self._factors.items() if k in live}
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(max_iterations)
         params.setRelativeErrorTol(1e-6)

@@ -2,7 +2,7 @@
 
 Each beam marks the cells it crosses as free (sampled along the ray at 0.7 of the cell size, each
 cell counted once per scan) and its end cell as occupied. The grid is rendered once, after the
-pose graph has been optimised.
+pose graph has been optimised; the rays are cast by a compiled loop (``_kernels.cast_rays``).
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lidarslam.errors import SlamError
+from lidarslam.slam2d._kernels import cast_rays
 from lidarslam.slam2d.config import GridConfig
 
 FloatArray = NDArray[np.float64]
@@ -68,38 +69,18 @@ def build_occupancy_grid(
     if width * height > 200_000_000:
         raise SlamError(f"occupancy grid of {width} x {height} cells is too large; raise grid.resolution_m")
     log_odds = np.zeros(height * width, dtype=np.float32)
-    for origin, ends in zip(origins, ends_all, strict=True):
-        if ends.shape[0] == 0:
-            continue
-        o = np.asarray(origin, dtype=np.float64)
-        free, hit = _ray_cells(o, ends, lo, res, width)
-        log_odds[free] += np.float32(config.log_odds_miss)
-        log_odds[hit] += np.float32(config.log_odds_hit)
-        np.clip(log_odds, config.log_odds_min, config.log_odds_max, out=log_odds)
+    offsets = np.concatenate([[0], np.cumsum([e.shape[0] for e in ends_all])]).astype(np.int64)
+    cast_rays(
+        log_odds,
+        np.array([np.asarray(o, dtype=np.float64) for o in origins]).reshape(-1, 2),
+        np.vstack(ends_all).reshape(-1, 2),
+        offsets,
+        float(lo[0]), float(lo[1]), res, width,
+        config.log_odds_miss, config.log_odds_hit, config.log_odds_min, config.log_odds_max,
+    )  # fmt: skip
     return OccupancyGrid(log_odds.reshape(height, width), res, (float(lo[0]), float(lo[1])))
 
 
 def _clip_range(origin: FloatArray, ends: FloatArray, max_range_m: float) -> FloatArray:
     d = np.hypot(*(ends - origin).T) if ends.size else np.zeros(0)
     return ends[d <= max_range_m]
-
-
-def _ray_cells(
-    origin: FloatArray, ends: FloatArray, lo: FloatArray, res: float, width: int
-) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-    """Flat indices of the free cells (once each, end cells excluded) and the hit cells of one scan."""
-    vec = ends - origin
-    length = np.hypot(vec[:, 0], vec[:, 1])
-    steps = np.maximum(np.ceil(length / (0.7 * res)).astype(np.int64), 1)
-    total = int(steps.sum())
-    ray = np.repeat(np.arange(ends.shape[0]), steps)
-    start = np.cumsum(steps) - steps
-    t = (np.arange(total) - start[ray]) / steps[ray]
-    samples = origin + vec[ray] * t[:, None]
-    cells = np.floor((samples - lo) / res).astype(np.int64)
-    flat = cells[:, 1] * width + cells[:, 0]
-    hit_cells = np.floor((ends - lo) / res).astype(np.int64)
-    hit = np.unique(hit_cells[:, 1] * width + hit_cells[:, 0])
-    free = np.unique(flat)
-    free = free[~np.isin(free, hit, assume_unique=True)]
-    return free, hit

@@ -75,6 +75,7 @@ class SigmaScale:
     z_xy: list[float] = field(default_factory=list)
     z_theta: list[float] = field(default_factory=list)
     z_motion: list[float] = field(default_factory=list)
+    _scales: tuple[float, float] | None = None  # scales() since the last observe()
 
     def observe(self, model: MotionModel, odometry_step: SE2, matched_step: SE2) -> None:
         """Record one step: the odometry's relative pose (corrected as known) and the match's, same start frame."""
@@ -84,9 +85,15 @@ class SigmaScale:
         self.z_theta.append(abs(e.theta) / (sth * 1.645))
         self.z_motion.append(odometry_step.translation_norm + self.metres_per_rad * abs(odometry_step.theta))
         del self.z_xy[: -self.window], self.z_theta[: -self.window], self.z_motion[: -self.window]
+        self._scales = None
 
     def scales(self) -> tuple[float, float]:
         """(translation, heading) factors on the model's sigmas."""
+        if self._scales is None:
+            self._scales = self._estimate()
+        return self._scales
+
+    def _estimate(self) -> tuple[float, float]:
         if len(self.z_xy) < self.min_samples or sum(self.z_motion) < self.min_travel_m:
             return 1.0, 1.0
         z = np.array([self.z_xy, self.z_theta])

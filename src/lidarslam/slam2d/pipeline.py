@@ -378,7 +378,8 @@ class Slam2D:
             # from the graph optimised without it.
             self.graph.optimize()
         before = list(self.graph.poses)
-        tension = {id(e): self.graph.chi2(e) for e in self.graph.edges if e.kind == "sequential"}
+        sequential = [e for e in self.graph.edges if e.kind == "sequential"]
+        tension = self.graph.chi2_many(sequential)
         lcfg = self.config.loop_closure
         pending = list(new_edges)
         while pending:
@@ -386,10 +387,8 @@ class Slam2D:
                 self.graph.add_edge(e)
             self.graph.optimize()
             worst = max(pending, key=self.graph.chi2)
-            seq_worst = max(
-                (self.graph.chi2(e) - tension.get(id(e), 0.0) for e in self.graph.edges if e.kind == "sequential"),
-                default=0.0,
-            )
+            # The sequential edges' added tension (those of the graph before the closures; none are new).
+            seq_worst = float(np.max(self.graph.chi2_many(sequential) - tension, initial=0.0))
             if self.graph.chi2(worst) <= lcfg.max_chi2 and seq_worst <= 4.0 * lcfg.max_chi2:
                 break
             for e in pending:
