@@ -65,8 +65,9 @@ def test_map3d_mcap_and_a_bad_encoding(tmp_path: Path, capsys: pytest.CaptureFix
     capture = tmp_path / "room"
     write_stray(capture, synthetic_frames(20, shape=(96, 128), rate_hz=60.0), color_size=(1920, 1440))
     mcap = tmp_path / "run3d.mcap"
-    assert main(["map3d", str(capture), "--out", str(tmp_path / "out"), "--json", "--mcap", str(mcap)]) == 0
+    assert main(["map3d", str(capture), "--out", str(tmp_path / "out"), "--json", "--mesh", "--mcap", str(mcap)]) == 0
     counts = _counts(mcap)
+    assert counts["/mesh"] == ("foxglove.SceneUpdate", 1)
     assert counts["/tf"] == ("foxglove.FrameTransforms", 20)
     assert counts["/points"][0] == "foxglove.PointCloud" and counts["/points"][1] >= 1
     assert counts["/map_points"] == ("foxglove.PointCloud", 1) and "/scan" not in counts

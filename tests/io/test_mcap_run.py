@@ -106,13 +106,25 @@ def test_a_3d_run_has_keyframe_clouds_and_no_scans(tmp_path: Path, encoding: str
     poses = np.tile(np.eye(4), (5, 1, 1))
     poses[:, 2, 3] = np.arange(5) * 0.1
     clouds = [(0.5 * k, np.random.default_rng(k).normal(size=(40, 3))) for k in (0, 2, 4)]
+    vertices, triangles = np.eye(3), np.array([[0, 1, 2]])
     run = McapRun(Trajectory(np.arange(5) * 0.25, poses), body_frame="camera", clouds=clouds,
-                  map_points_m=np.zeros((10, 3)))
+                  map_points_m=np.zeros((10, 3)), mesh=(vertices, triangles))
     path = tmp_path / "run3d.mcap"
     write_mcap_run(path, run, encoding=encoding)
     counts = _counts(path)
     assert counts["/points"][0] == cloud_schema and counts["/points"][2] == 3
     assert counts["/tf"][2] == 5 and "/scan" not in counts and "/map" not in counts and "/tf_static" not in counts
+    mesh_schema = "foxglove.SceneUpdate" if encoding == "foxglove" else "visualization_msgs/msg/MarkerArray"
+    assert counts["/mesh"][0] == mesh_schema
+    if encoding == "foxglove":
+        from mcap.reader import make_reader
+        from mcap_protobuf.decoder import DecoderFactory
+
+        with path.open("rb") as f:
+            reader = make_reader(f, decoder_factories=[DecoderFactory()])
+            mesh = next(m for _, _, _, m in reader.iter_decoded_messages(topics=["/mesh"]))
+        tri = mesh.entities[0].triangles[0]
+        assert list(tri.indices) == [0, 1, 2] and (tri.points[1].x, tri.points[1].y) == (0.0, 1.0)
 
 
 def test_bad_output_and_bad_input_name_the_file(tmp_path: Path) -> None:

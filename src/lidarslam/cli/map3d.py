@@ -146,6 +146,7 @@ def _map_and_write(capture: Path, out: Path, cfg: Any, *, rate: float | None, me
             metrics["map_points"] = len(map_points)
             if reference_map is not None:  # the same keyframes at the reference's poses: compare its crispness
                 write_ply(stage / "map_reference.ply", reference_map)
+            tri = None
             if mesh_format is not None:
                 import open3d as o3d
 
@@ -166,5 +167,5 @@ def _map_and_write(capture: Path, out: Path, cfg: Any, *, rate: float | None, me
             (stage / "config.json").write_text(json.dumps(config_to_dict(cfg), indent=2) + "\n")
             (stage / "metrics.json").write_text(json.dumps(json_safe(metrics), indent=2, allow_nan=False) + "\n")
         if mcap[0] is not None:
-            write_map3d_mcap(mcap[0], result.mapper, map_points, mcap[1])
+            write_map3d_mcap(mcap[0], result.mapper, map_points, mcap[1], mesh=tri)
     return metrics

@@ -60,13 +60,16 @@ def write_slam2d_mcap(path: Path, slam: Any, scans_fed: Sequence[LaserScan], enc
     write_mcap_run(path, run, encoding=encoding)
 
 
-def write_map3d_mcap(path: Path, mapper: Any, map_points: NDArray[np.float64], encoding: str) -> None:
+def write_map3d_mcap(path: Path, mapper: Any, map_points: NDArray[np.float64], encoding: str,
+                     mesh: Any = None) -> None:
     """A :class:`lidarslam.depth3d.mapper.Mapper3D` run: each keyframe's map points in the camera frame at its
-    stamp, the point map, the accepted loop closures between keyframes."""
+    stamp, the point map, the accepted loop closures between keyframes, and the TSDF mesh (an Open3D TriangleMesh)
+    when given."""
     kfs = mapper.keyframes
     loops = [e for e in mapper.edges if e.loop]
     starts = np.array([kfs[e.i].T_world_camera[:3, 3] for e in loops]).reshape(-1, 3)
     ends = np.array([kfs[e.j].T_world_camera[:3, 3] for e in loops]).reshape(-1, 3)
     run = McapRun(mapper.trajectory(), body_frame="camera", clouds=[(kf.stamp, kf.map_points) for kf in kfs],
-                  map_points_m=map_points, closures=(starts, ends))
+                  map_points_m=map_points, closures=(starts, ends),
+                  mesh=None if mesh is None else (np.asarray(mesh.vertices), np.asarray(mesh.triangles)))
     write_mcap_run(path, run, encoding=encoding)

@@ -31,6 +31,7 @@ from foxglove.messages import (
     SceneEntity,
     SceneUpdate,
     Timestamp,
+    TriangleListPrimitive,
     Vector2,
     Vector3,
 )
@@ -134,3 +135,13 @@ def loop_closure_lines(stamp_s: float, frame_id: str, starts_m: FloatArray, ends
     entity = SceneEntity(timestamp=timestamp(stamp_s), frame_id=frame_id, id=entity_id, frame_locked=True,
                          lines=[line] if points else [])
     return SceneUpdate(entities=[entity])
+
+
+def triangle_mesh(stamp_s: float, frame_id: str, vertices_m: FloatArray, triangles: NDArray[np.int64],
+                  entity_id: str = "mesh") -> SceneUpdate:
+    """A triangle mesh (V, 3) vertices, (F, 3) vertex indices, in ``frame_id``, as one grey scene entity."""
+    points = [Point3(x=float(v[0]), y=float(v[1]), z=float(v[2])) for v in np.asarray(vertices_m).reshape(-1, 3)]
+    tri = TriangleListPrimitive(pose=pose(np.eye(4)), points=points, color=Color(r=0.75, g=0.75, b=0.72, a=1.0),
+                                indices=[int(i) for i in np.asarray(triangles).reshape(-1)])
+    return SceneUpdate(entities=[SceneEntity(timestamp=timestamp(stamp_s), frame_id=frame_id, id=entity_id,
+                                             frame_locked=True, triangles=[tri])])

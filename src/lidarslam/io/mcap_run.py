@@ -15,8 +15,8 @@ bag to it, whatever else it holds.
 
 Topics: ``/scan`` (2D) or ``/points`` (3D keyframe clouds, sensor frame), ``/tf`` (map -> body per frame),
 ``/tf_static`` (body -> laser, 2D), ``/trajectory``, ``/map`` (occupancy grid, 2D), ``/map_points``,
-``/loop_closures``. The trajectory, maps and closures are the optimised end result, logged once at the first
-frame's time so they show over the whole playback.
+``/loop_closures``, ``/mesh`` (3D with a mesh). The trajectory, maps, mesh and closures are the optimised end
+result, logged once at the first frame's time so they show over the whole playback.
 """
 
 from __future__ import annotations
@@ -37,8 +37,10 @@ FloatArray = NDArray[np.float64]
 ENCODINGS = ("foxglove", "ros2")
 TOPIC_SCAN, TOPIC_POINTS, TOPIC_TF, TOPIC_TF_STATIC = "/scan", "/points", "/tf", "/tf_static"
 TOPIC_TRAJECTORY, TOPIC_GRID, TOPIC_MAP_POINTS, TOPIC_CLOSURES = "/trajectory", "/map", "/map_points", "/loop_closures"
+TOPIC_MESH = "/mesh"
 # logged once: in the ROS 2 encoding offered as transient local (latched), as rosbag2 records /tf_static and maps
-LATCHED_TOPICS = frozenset({TOPIC_TF_STATIC, TOPIC_TRAJECTORY, TOPIC_GRID, TOPIC_MAP_POINTS, TOPIC_CLOSURES})
+LATCHED_TOPICS = frozenset({TOPIC_TF_STATIC, TOPIC_TRAJECTORY, TOPIC_GRID, TOPIC_MAP_POINTS, TOPIC_CLOSURES,
+                            TOPIC_MESH})
 
 
 @dataclass(frozen=True, eq=False)
@@ -67,7 +69,7 @@ class GridRecord:
 class McapRun:
     """What a run's MCAP holds. trajectory: T_map_body per frame. scans (2D, at trajectory stamps) with
     T_body_laser; clouds: (stamp, (N, 3) sensor-frame points) per keyframe (3D); closures: (M, 3) start and end
-    positions (map frame) of the accepted loop closures."""
+    positions (map frame) of the accepted loop closures; mesh: a TSDF mesh (3D, ``map3d --mesh``)."""
 
     trajectory: Trajectory
     body_frame: str = "base_link"
@@ -78,6 +80,7 @@ class McapRun:
     grid: GridRecord | None = None
     map_points_m: FloatArray | None = None
     closures: tuple[FloatArray, FloatArray] = field(default_factory=lambda: (np.zeros((0, 3)), np.zeros((0, 3))))
+    mesh: tuple[FloatArray, NDArray[np.int64]] | None = None  # (V, 3) vertices (map frame), (F, 3) triangles
 
 
 class _Sink:
@@ -168,6 +171,11 @@ def _log_run(sink: _Sink, run: McapRun) -> None:
         sink.log(TOPIC_CLOSURES, ros.loop_closure_markers(t0, mf, starts, ends), t0, ros.MARKER_ARRAY)
     else:
         sink.log(TOPIC_CLOSURES, fx.loop_closure_lines(t0, mf, starts, ends), t0)
+    if run.mesh is not None:
+        if ros2:
+            sink.log(TOPIC_MESH, ros.mesh_markers(t0, mf, *run.mesh), t0, ros.MARKER_ARRAY)
+        else:
+            sink.log(TOPIC_MESH, fx.triangle_mesh(t0, mf, *run.mesh), t0)
     # then the frames in time: the body's pose, the scan or keyframe cloud
     for stamp, T in zip(traj.stamps, traj.poses, strict=True):
         t = float(stamp)

@@ -134,14 +134,25 @@ def occupancy_grid(stamp_s: float, frame_id: str, probabilities: FloatArray, obs
 
 def loop_closure_markers(stamp_s: float, frame_id: str, starts_m: FloatArray, ends_m: FloatArray) -> bytes:
     """Accepted loop closures as one LINE_LIST marker (M segments start -> end)."""
+    segments = np.stack([np.asarray(starts_m).reshape(-1, 3), np.asarray(ends_m).reshape(-1, 3)], axis=1)
+    return _marker_array(stamp_s, frame_id, "loop_closures", "LINE_LIST", segments.reshape(-1, 3), (0.05, 0.0, 0.0),
+                         (1.0, 0.3, 0.1))
+
+
+def mesh_markers(stamp_s: float, frame_id: str, vertices_m: FloatArray, triangles: NDArray[np.int64]) -> bytes:
+    """A triangle mesh as one TRIANGLE_LIST marker (three points a triangle: the marker has no indices)."""
+    corners = np.asarray(vertices_m, dtype=np.float64)[np.asarray(triangles).reshape(-1)]
+    return _marker_array(stamp_s, frame_id, "mesh", "TRIANGLE_LIST", corners, (1.0, 1.0, 1.0), (0.75, 0.75, 0.72))
+
+
+def _marker_array(stamp_s: float, frame_id: str, ns: str, kind: str, points_m: FloatArray,
+                  scale: tuple[float, float, float], rgb: tuple[float, float, float]) -> bytes:
     marker, point = _t("visualization_msgs/msg/Marker"), _t("geometry_msgs/msg/Point")
-    pts = [point(x=float(p[0]), y=float(p[1]), z=float(p[2]))
-           for a, b in zip(np.asarray(starts_m).reshape(-1, 3), np.asarray(ends_m).reshape(-1, 3), strict=True)
-           for p in (a, b)]
+    pts = [point(x=float(p[0]), y=float(p[1]), z=float(p[2])) for p in np.asarray(points_m).reshape(-1, 3)]
     m = marker(
-        header=_header(stamp_s, frame_id), ns="loop_closures", id=0, type=marker.LINE_LIST, action=marker.ADD,
-        pose=_pose(np.eye(4)), scale=_t("geometry_msgs/msg/Vector3")(x=0.05, y=0.0, z=0.0),
-        color=_t("std_msgs/msg/ColorRGBA")(r=1.0, g=0.3, b=0.1, a=1.0),
+        header=_header(stamp_s, frame_id), ns=ns, id=0, type=getattr(marker, kind), action=marker.ADD,
+        pose=_pose(np.eye(4)), scale=_t("geometry_msgs/msg/Vector3")(x=scale[0], y=scale[1], z=scale[2]),
+        color=_t("std_msgs/msg/ColorRGBA")(r=rgb[0], g=rgb[1], b=rgb[2], a=1.0),
         lifetime=_t("builtin_interfaces/msg/Duration")(sec=0, nanosec=0), frame_locked=True, points=pts, colors=[],
         texture_resource="", texture=_t("sensor_msgs/msg/CompressedImage")(
             header=_header(stamp_s, frame_id), format="", data=np.zeros(0, np.uint8)),
