@@ -157,9 +157,7 @@ class FrontEnd:
             # inherits the odometry's error); started from the correlative search's best pose over the motion
             # model's window it need not. The better fit of the two is kept.
             guess = self._correlative_guess(points, predicted, step)
-            if guess is not None and _apart(guess, match.T_ref_cur, cfg.fallback_resolution_m, math.radians(1.0)):
-                # (a guess within the search's cell and angular step of where the first registration ended
-                # lies in the same basin: it would end there again)
+            if guess is not None:
                 second = self._register(points, guess, prior)
                 if second.score > match.score:
                     match = second
@@ -309,8 +307,3 @@ def extract_scan_features(points: FloatArray) -> FeatureSet:
 def _half(step: SE2) -> SE2:
     return SE2(0.5 * step.x, 0.5 * step.y, 0.5 * step.theta)
 
-
-def _apart(a: SE2, b: SE2, xy_m: float, theta_rad: float) -> bool:
-    """Whether two poses differ by more than ``xy_m`` in position or ``theta_rad`` in heading."""
-    d = a.between(b)
-    return d.translation_norm > xy_m or abs(d.theta) > theta_rad
