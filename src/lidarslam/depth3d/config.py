@@ -97,7 +97,14 @@ class TrackingConfig:
     phases lost track for good in the turn (92-93 cm ATE); with both, none (median 17.8 -> 11.5 cm).
     Before re-localising, a frame whose GICP was not trusted gets ``prior_rescue_iterations`` Gauss-Newton steps of
     GICP with the motion prior inside from the prediction (0: off; only with an IMU prior and frames more than
-    ``motion.prior_after_s`` apart), trusted on the same terms (fitness at its pose, correction)."""
+    ``motion.prior_after_s`` apart), trusted on the same terms (fitness at its pose, correction).
+
+    Along a translation direction the depth does not constrain (a corridor's axis: the GICP Hessian's translation
+    eigenvalue below ``degenerate_ratio`` of its largest) the frame keeps the prediction's translation instead of
+    the registration's (:func:`lidarslam.depth3d.tracking.hold_degenerate`; 0: off). 3dscanner-corridor (no IMU,
+    5 Hz): the weak direction lay within 6 degrees of ARKit's walking direction on most frames, the errors were
+    along it (ARKit's along-track steps alone in our trajectory: ATE 189 -> 27 cm), and the registration walked
+    the corridor 20 % short in stretches."""
 
     min_fitness: float = 0.3
     max_correction_m: float = 0.25
@@ -106,6 +113,7 @@ class TrackingConfig:
     relocalize_correspondence_m: float = 0.3
     restart_after_lost: int = 3
     prior_rescue_iterations: int = 10
+    degenerate_ratio: float = 0.005
 
 
 @dataclass(frozen=True)

@@ -146,6 +146,7 @@ class Mapper3D:
         if not self._trusted(result, T_pred) and self.local_map_end < len(self.keyframes):
             self.local_map_end = len(self.keyframes)  # the local map lagged: refresh it, try again
             result = self._register_local(source, T_pred)
+        free = result
         if not self._trusted(result, T_pred):  # GICP alone ran off: GICP with the prior inside, from the prediction
             rescue = self._rescue_with_prior(source, T_pred, frame.stamp, gyro=gyro, accel=inertial is not None)
             if rescue is not None and self._trusted(rescue, T_pred):
@@ -175,6 +176,9 @@ class Mapper3D:
         if not lost and not relocalizing and not rescued:  # the prior inside GICP, correspondences at the fused pose
             T = self._refine_with_prior(source, T, T_pred, frame.stamp, gyro=gyro, accel=accel,
                                         free=result)
+        if not lost and not restart:  # along what the depth leaves free (a corridor's axis) the prediction holds
+            T = tracking.hold_degenerate(T, T_pred, result.hessian if result.hessian is not None else free.hessian,
+                                         self.config.tracking.degenerate_ratio)
         self._update_motion(T, T_pred, inertial, frame.stamp, lost=lost)  # the inertial and the averaged velocity
         self._record(frame, T, lost=lost)
         if not lost and (restart or keyframes.is_keyframe(self.config.keyframes, self.keyframes[-1].T_world_camera, T)):

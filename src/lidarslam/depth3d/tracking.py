@@ -148,6 +148,27 @@ def prior_gicp(config: MotionConfig, registration: Registration, target: Prepare
     return T_out, inlier_fraction(target.native[1], gauss, T_out, max_correspondence_m=max_correspondence_m)
 
 
+def hold_degenerate(T: NDArray[np.float64], T_pred: NDArray[np.float64], hessian: NDArray[np.float64] | None,
+                    ratio: float) -> NDArray[np.float64]:
+    """T_world_camera (4, 4) with its translation replaced by the prediction T_pred's (4, 4) along the directions
+    the registration does not constrain: eigenvectors of the Hessian's translation block (6, 6 of rotation, then
+    translation, right perturbation: camera axes) whose eigenvalue is below ``ratio`` times the largest. This is
+    Zhang, Kaess & Singh's solution remapping ("On degeneracy of optimization-based state estimation problems",
+    ICRA 2016): in a corridor the depth fixes the position across it and leaves the axis to the motion model.
+    Unchanged without a Hessian or with ``ratio`` 0."""
+    if hessian is None or ratio <= 0:
+        return T
+    eigenvalues, vectors = np.linalg.eigh(np.asarray(hessian)[3:, 3:])
+    weak = vectors[:, eigenvalues < ratio * eigenvalues[-1]]
+    if weak.shape[1] == 0:
+        return T
+    R = T[:3, :3]
+    offset_camera = R.T @ (T_pred[:3, 3] - T[:3, 3])
+    held = T.copy()
+    held[:3, 3] += R @ (weak @ (weak.T @ offset_camera))
+    return held
+
+
 def trusted(config: TrackingConfig, result: RegistrationResult, T_pred: NDArray[np.float64], *,
             relaxed: bool = False) -> bool:
     """Whether a registration can be taken: rigid, fitness at least ``min_fitness``, and its correction from the
