@@ -101,10 +101,13 @@ class TrackingConfig:
 
     Along a translation direction the depth does not constrain (a corridor's axis: the GICP Hessian's translation
     eigenvalue below ``degenerate_ratio`` of its largest) the frame keeps the prediction's translation instead of
-    the registration's (:func:`lidarslam.depth3d.tracking.hold_degenerate`; 0: off). 3dscanner-corridor (no IMU,
+    the registration's (:func:`lidarslam.depth3d.tracking.hold_degenerate`; 0: off), once the prediction knows
+    something (an inertial step, or ``motion.cv_warmup_s`` of velocity: held from the start, a synthetic corridor
+    walk at 0.01 kept its zero initial velocity and walked 0.09 of 9.8 m). 3dscanner-corridor (no IMU,
     5 Hz): the weak direction lay within 6 degrees of ARKit's walking direction on most frames, the errors were
     along it (ARKit's along-track steps alone in our trajectory: ATE 189 -> 27 cm), and the registration walked
-    the corridor 20 % short in stretches."""
+    the corridor 20 % short in stretches. Ratio 0.002: 186 cm (nothing held), 0.005: 50, 0.01: 51 (stray-office-a
+    without IMU 9.6 / 9.0 cm against 9.1 without the hold), but 0.01 holds the synthetic corridor's pillar frames."""
 
     min_fitness: float = 0.3
     max_correction_m: float = 0.25

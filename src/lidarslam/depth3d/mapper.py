@@ -176,7 +176,8 @@ class Mapper3D:
         if not lost and not relocalizing and not rescued:  # the prior inside GICP, correspondences at the fused pose
             T = self._refine_with_prior(source, T, T_pred, frame.stamp, gyro=gyro, accel=accel,
                                         free=result)
-        if not lost and not restart:  # along what the depth leaves free (a corridor's axis) the prediction holds
+        informed = inertial is not None or self.velocity_age_s >= self.config.motion.cv_warmup_s
+        if not lost and not restart and informed:  # along what the depth leaves free the prediction holds
             T = tracking.hold_degenerate(T, T_pred, result.hessian if result.hessian is not None else free.hessian,
                                          self.config.tracking.degenerate_ratio)
         self._update_motion(T, T_pred, inertial, frame.stamp, lost=lost)  # the inertial and the averaged velocity
