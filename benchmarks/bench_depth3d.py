@@ -33,6 +33,43 @@ from lidarslam.geometry.trajectory import Trajectory
 from lidarslam.io.depth_registry import read_capture
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "depth"
+IMAGES = Path(__file__).resolve().parents[1] / "docs" / "img" / "depth3d"
+
+
+def slug(label: str) -> str:
+    """'stray-office-a @60 Hz' -> 'stray-office-a-60hz': a capture label as a file name."""
+    keep = "".join(ch if ch.isalnum() or ch == "-" else " " for ch in label.split("(")[0].lower())
+    return "-".join(keep.split()).replace("-hz", "hz")
+
+
+def draw_maps(path: Path, label: str, method: str, result: RunResult, capture: Capture,
+              maps: tuple[np.ndarray, np.ndarray | None]) -> str:
+    """One PNG: the top view of our map (our path, the reference's aligned onto it) beside the same keyframes'
+    map at the reference's poses; returns the path relative to docs/."""
+    import tempfile
+
+    from PIL import Image
+
+    from lidarslam.viz.map3d_plots import plot_map3d_top
+
+    own, at_reference = maps
+    traj = result.mapper.trajectory()
+    with tempfile.TemporaryDirectory() as tmp:
+        left, right = Path(tmp) / "own.png", Path(tmp) / "ref.png"
+        plot_map3d_top(left, own, traj, reference=capture.reference, title=f"{label}, {method}: our map and path")
+        panels = [Image.open(left)]
+        if at_reference is not None and capture.reference is not None:
+            plot_map3d_top(right, at_reference, capture.reference,
+                           title=f"{label}: the same keyframes at the reference's poses")
+            panels.append(Image.open(right))
+        out = Image.new("RGB", (sum(im.width for im in panels), max(im.height for im in panels)), "white")
+        x = 0
+        for im in panels:
+            out.paste(im.convert("RGB"), (x, 0))
+            x += im.width
+        path.parent.mkdir(parents=True, exist_ok=True)
+        out.save(path, optimize=True)
+    return str(path.relative_to(path.parents[2]))
 
 
 def preload(capture: Capture) -> Capture:
@@ -106,6 +143,7 @@ def score(name: str, capture: Capture, traj: Trajectory, elapsed: float, cpu: fl
 
 
 def bench_capture(label: str, capture: Capture, methods: list[str]) -> list[dict[str, Any]]:
+    """Every method on one capture; ``ours`` also draws its map (docs/img/depth3d/<capture>.png)."""
     rows = []
     ref_clouds: dict[str, float] | None = None
     for method in methods:
@@ -127,7 +165,10 @@ def bench_capture(label: str, capture: Capture, methods: list[str]) -> list[dict
         if method in ("ours", "ours-no-imu"):  # the map's crispness beside the reference-posed map's
             from lidarslam.depth3d.pipeline import crispness_metrics, reference_maps
 
-            row.update(crispness_metrics(*reference_maps(result.mapper, capture.reference)))
+            maps = reference_maps(result.mapper, capture.reference)
+            row.update(crispness_metrics(*maps))
+            if method == "ours":  # every benchmark shows each map as a picture
+                row["map_image"] = draw_maps(IMAGES / f"{slug(label)}.png", label, method, result, capture, maps)
         row.update({"keyframes": st.keyframes, "loop_closures": st.loop_closures, "relocalized": st.relocalized_frames,
                     "cpu_ms_p99": float(np.percentile(result.frame_cpu_ms, 99)),
                     "cpu_ms_max": float(np.max(result.frame_cpu_ms))})
@@ -210,6 +251,10 @@ def render(report: dict[str, Any]) -> str:
                 f"| {fmt(c.get('overlap_rmse_cm'), 2)} |"
             )
         lines.append("")
+        images = [r["map_image"] for r in rows if r.get("map_image")]
+        lines += [f"![{label}: our map from above beside the map at the reference's poses]({img})" for img in images]
+        if images:
+            lines.append("")
     captures = report["captures"].items()
     ours = [(label, r) for method in ("ours", "ours-no-imu") for label, rows in captures for r in rows
             if r.get("method") == method]
@@ -260,6 +305,7 @@ def main() -> int:
     ap.add_argument("--methods", help="comma-separated subset of the methods, e.g. 'ours' (a quick re-measure)")
     ap.add_argument("--phases", type=int, default=6,
                     help="also run ours on stray-office-a @10 Hz at this many subsampling phases (0: none)")
+    ap.add_argument("--only", help="comma-separated substrings of the capture labels to run, e.g. 'corridor,7scenes'")
     ap.add_argument("--no-imu", action="store_true",
                     help="only the runs without imu.csv: ours-no-imu on stray-office-a and its phases, ours on "
                          "7-Scenes (which has no IMU)")
@@ -293,6 +339,8 @@ def main() -> int:
             plan = [(label, cap, [m for m in methods if m != "ours" or cap.imu is None])
                     for label, cap, methods in plan]
         plan = [(label, cap, [m for m in methods if m in keep]) for label, cap, methods in plan]
+    if args.only:
+        plan = [p for p in plan if any(part in p[0] for part in args.only.split(","))]
     if args.from_json:
         report = json.loads(args.from_json.read_text())
         if args.write_docs:
