@@ -81,3 +81,19 @@ def test_sigmas_grow_with_distance_and_turn() -> None:
     assert long[0] > short[0] and long[1] > short[1]
     assert MODEL.sigmas(SE2(0.1, 0.0, 1.0))[1] > short[1]
     np.testing.assert_allclose(MODEL.information(SE2(1.0, 0.0, 0.2)) @ MODEL.covariance(SE2(1.0, 0.0, 0.2)), np.eye(3))
+
+
+def test_the_odometrys_jitter_on_short_steps_is_no_distance_scale() -> None:
+    def calibrated(chunk_m: float) -> float:
+        calibration = OdometryCalibration(chunk_m=chunk_m)
+        rng = np.random.default_rng(8)
+        for _ in range(1500):  # 5 cm steps; the odometry jitters by 1 cm in any direction (a SLAM-corrected log's)
+            true = SE2(0.05, 0.0, 0.0)
+            jx, jy = rng.normal(0.0, 0.01, 2)
+            odometry = SE2(true.x + jx, true.y + jy, 0.0)
+            matched = SE2(true.x + rng.normal(0.0, 0.002), rng.normal(0.0, 0.002), rng.normal(0.0, 0.0005))
+            calibration.observe(MODEL, odometry, matched)
+        return calibration.run_fit()[0]
+
+    assert abs(calibrated(0.5) - 1.0) < 0.01  # chunks of 0.5 m: the jitter cancels
+    assert calibrated(0.0) < 0.97  # step by step it reads as distance the scans do not confirm

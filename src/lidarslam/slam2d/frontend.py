@@ -199,6 +199,8 @@ class FrontEnd:
             self.calibration.observe(
                 self.motion_model, self.last_odom.between(odom), self.last_pose.between(scan_only)
             )
+        else:
+            self.calibration.break_chain()
         self.last_match_covariance = covariance
         self._advance(pose, stamp, odom)
         return TrackResult(pose, covariance, match.score, method, odom_status, match)

@@ -136,6 +136,9 @@ class OdometryCalibration:
     turn_error: float = 0.0  # g: the odometry's heading error per radian it turned
 
     every_step: list[tuple[float, float, float, float]] = field(default_factory=list)  # the run's, for run_fit
+    chunk_m: float = 0.5
+    _chunk_odometry: SE2 = field(default_factory=SE2.identity)
+    _chunk_match: SE2 = field(default_factory=SE2.identity)
 
     def correct(self, odometry_step: SE2) -> SE2:
         """``odometry_step`` with the systematic errors learnt so far taken out."""
@@ -150,7 +153,22 @@ class OdometryCalibration:
         return _corrected(odometry_step, *fit)
 
     def observe(self, model: MotionModel, odometry_step: SE2, matched_step: SE2) -> None:
-        """Record one step: the odometry's relative pose (as logged) and the scan match's, same start frame."""
+        """Record one step: the odometry's relative pose (as logged) and the scan match's, same start frame.
+
+        The systematic fit takes consecutive steps chained into chunks of at least ``chunk_m`` of motion: on
+        short steps the odometry's own jitter (centimetres, in any direction) would count as distance the scans
+        do not confirm and bias the distance scale low (errors in the variable). :meth:`break_chain` ends a chunk
+        where a step was not observed.
+        """
+        self._chunk_odometry = self._chunk_odometry @ odometry_step
+        self._chunk_match = self._chunk_match @ matched_step
+        chunk = self._chunk_odometry
+        if chunk.translation_norm + self.metres_per_rad * abs(chunk.theta) >= self.chunk_m:
+            self._add_chunk(chunk, self._chunk_match)
+            self.break_chain()
+        self.random.observe(model, self.correct(odometry_step), matched_step)
+
+    def _add_chunk(self, odometry_step: SE2, matched_step: SE2) -> None:
         d = odometry_step.translation_norm
         gap = odometry_step.theta - matched_step.theta
         e_theta = float(np.arctan2(np.sin(gap), np.cos(gap)))
@@ -162,7 +180,11 @@ class OdometryCalibration:
         keep = min(len(self.steps), int(np.searchsorted(motion, self.window_m)) + 1)  # the last window_m metres
         del self.steps[: len(self.steps) - keep]
         self._fit_systematic()
-        self.random.observe(model, self.correct(odometry_step), matched_step)
+
+    def break_chain(self) -> None:
+        """Start a new chunk of steps (the next observed step does not follow the last one)."""
+        self._chunk_odometry = SE2.identity()
+        self._chunk_match = SE2.identity()
 
     def _fit_systematic(self) -> None:
         fit = self._fit(self.steps)
