@@ -7,9 +7,11 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+import pytest
 from fastapi.testclient import TestClient
 
 from conftest import lidar_session_body, scan_json, sim_scans
+from lidarslam.service import worker as worker_module
 from lidarslam.service.app import create_app
 from lidarslam.service.settings import Settings
 from lidarslam.service.worker import Worker
@@ -24,7 +26,12 @@ def _session(client: TestClient, n: int) -> tuple[str, dict[str, str]]:
     return created["id"], auth
 
 
-def test_lagging_checkpoint_of_a_dead_worker_is_written_by_another(tmp_path: Path) -> None:
+def test_lagging_checkpoint_of_a_dead_worker_is_written_by_another(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # Every frame its own commit: the checkpoints fall every 5 frames whatever the machine's speed (grouped by
+    # time, a slow run could commit 19-23 as one group and checkpoint frame 23).
+    monkeypatch.setattr(worker_module, "GROUP_S", 0.0)
     n = 24
     ref_settings = Settings(db_url=f"sqlite:///{tmp_path / 'ref.db'}", checkpoint_every=5)
     ref = TestClient(create_app(ref_settings))
