@@ -146,7 +146,8 @@ class DevTools:
         self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         port_file = profile / "DevToolsActivePort"
         deadline = time.monotonic() + 30
-        while not port_file.exists() and time.monotonic() < deadline:
+        # Chromium creates the file before it writes the port into it: wait for its first line too.
+        while time.monotonic() < deadline and not (port_file.exists() and port_file.read_text().split()):
             time.sleep(0.1)
         port = int(port_file.read_text().split()[0])
         targets = json.loads(urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list", timeout=10).read())
