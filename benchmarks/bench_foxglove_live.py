@@ -28,7 +28,6 @@ import argparse
 import json
 import os
 import platform
-import subprocess
 import sys
 import tempfile
 import time
@@ -38,38 +37,19 @@ from typing import Any
 import httpx
 import numpy as np
 
-from bench_service import ADMIN, STRAY, depth_session, free_port, mines_bodies, stray_10hz, warm_up
+from bench_service import STRAY, Server, depth_session, free_port, mines_bodies, stray_10hz, warm_up
 from lidarslam.service.foxglove_ws_client import FoxgloveWsClient
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results" / "foxglove_live.json"
 
 
-class FoxgloveServer:
+class FoxgloveServer(Server):
     """``lidarslam serve --foxglove-port`` on free ports, until close()."""
 
     def __init__(self, db_url: str) -> None:
-        self.port, self.ws_port = free_port(), free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        cmd = [sys.executable, "-m", "lidarslam.cli.main", "serve", "--port", str(self.port), "--db", db_url,
-               "--admin-token", ADMIN, "--foxglove-port", str(self.ws_port)]
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            try:
-                if httpx.get(self.url + "/readyz", timeout=1).status_code == 200:
-                    return
-            except httpx.TransportError:
-                pass
-            time.sleep(0.2)
-        raise RuntimeError("server did not start")
-
-    def close(self) -> None:
-        self.proc.terminate()
-        try:
-            self.proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
+        self.ws_port = free_port()
+        super().__init__(db_url, "--foxglove-port", str(self.ws_port))
 
 
 def stats(values_ms: list[float]) -> dict[str, float]:

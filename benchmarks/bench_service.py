@@ -95,6 +95,7 @@ class Server:
             db_url,
             "--admin-token",
             ADMIN,
+            *extra,
         ]
         self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         deadline = time.monotonic() + 60
