@@ -29,9 +29,11 @@ def _session(client: TestClient, n: int) -> tuple[str, dict[str, str]]:
 def test_lagging_checkpoint_of_a_dead_worker_is_written_by_another(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    # Every frame its own commit: the checkpoints fall every 5 frames whatever the machine's speed (grouped by
-    # time, a slow run could commit 19-23 as one group and checkpoint frame 23).
+    # Every frame its own commit and no checkpoint put off for its cost: the checkpoints fall every 5 frames
+    # whatever the machine's speed (grouped by time, a slow run could commit 19-23 as one group and checkpoint
+    # frame 23; put off by the ~10 % rule on a loaded machine, one could land on 23).
     monkeypatch.setattr(worker_module, "GROUP_S", 0.0)
+    monkeypatch.setattr(worker_module, "CHECKPOINT_COST_FACTOR", 0.0)
     n = 24
     ref_settings = Settings(db_url=f"sqlite:///{tmp_path / 'ref.db'}", checkpoint_every=5)
     ref = TestClient(create_app(ref_settings))

@@ -54,6 +54,8 @@ __all__ = ["LeaseLostError", "Worker", "WorkerStats", "run_worker_forever"]
 
 log = logging.getLogger("lidarslam.worker")
 GROUP_S = 0.05
+# A checkpoint waits until this many times its last cost has passed since it (checkpoints <= ~10 % of the time).
+CHECKPOINT_COST_FACTOR = 10.0
 
 
 @dataclass
@@ -183,7 +185,7 @@ class Worker:
                 elapsed = time.monotonic() - last_ckpt_time
                 # Every N frames or T seconds, but never more than ~10 % of the time on checkpoints (a 3D map's
                 # pickle grows to many MB): the frames after a checkpoint are replayed on resume anyway.
-                due = elapsed >= 10 * ckpt_cost_s and (
+                due = elapsed >= CHECKPOINT_COST_FACTOR * ckpt_cost_s and (
                     seq - (ckpt_seq if ckpt_seq is not None else -1) >= self.settings.checkpoint_every
                     or elapsed >= self.settings.checkpoint_interval_s
                 )
