@@ -87,7 +87,10 @@ def replay(
     if rate is not None and rate < 0:
         raise ServiceError(f"--rate {rate:g}: a rate is 0 (as fast as the service accepts) or positive")
 
-    kind, all_frames, params, imu = _load_capture(capture)
+    from lidarslam.service.captures import add_imu_params, frame_upload
+
+    loaded = _load_capture(capture)
+    kind, all_frames, params, imu = loaded.kind, loaded.frames, loaded.params, loaded.imu
     picked = range(0, len(all_frames), every)
     frames: Sequence[Any] = [all_frames[i] for i in picked] if every > 1 and kind == "lidar2d" else all_frames
     if every > 1 and kind == "depth":  # lazy: frames are read from disk as they are sent
@@ -97,9 +100,7 @@ def replay(
     count = min(len(frames), limit) if limit > 0 else len(frames)
     chunker = None
     if kind == "depth" and imu is not None and not no_imu:  # each frame carries the samples since the last
-        params["R_camera_imu"] = np.asarray(imu.R_camera_imu, dtype=np.float64).ravel().tolist()
-        if imu.accel_sign is not None:  # the reader knows its device's convention (CoreMotion -1, REP 145 +1)
-            params["imu_accel_sign"] = int(imu.accel_sign)
+        add_imu_params(params, imu)
         chunker = ImuChunker(imu)
     imu_sent = 0
     stamp0 = float(frames[0].stamp)
@@ -125,23 +126,9 @@ def replay(
                 if delay > 0:
                     time.sleep(delay)
                 t0 = time.perf_counter()
-                if kind == "lidar2d":
-                    odom = tuple(frame.odom.as_vector()) if frame.odom is not None else None
-                    angles = None if "angles" in params else frame.angles
-                    client.upload_scan(sid, i, frame.ranges, frame.stamp, angles=angles, odom=odom)
-                else:
-                    K = frame.K
-                    chunk = chunker.next(float(frame.stamp)) if chunker is not None else None
-                    imu_sent += len(chunk.stamps) if chunk is not None else 0
-                    client.upload_depth(
-                        sid,
-                        i,
-                        frame.depth,
-                        frame.stamp,
-                        intrinsics=(K[0, 0], K[1, 1], K[0, 2], K[1, 2]),
-                        confidence=frame.confidence,
-                        imu=chunk,
-                    )
+                chunk = chunker.next(float(frame.stamp)) if chunker is not None else None
+                imu_sent += len(chunk.stamps) if chunk is not None else 0
+                client.send(sid, frame_upload(loaded, i, frame, chunk))
                 latencies.append((time.perf_counter() - t0) * 1000.0)
                 progress.update(task, completed=i + 1, rate=(i + 1) / max(time.monotonic() - start, 1e-9))
             upload_s = time.monotonic() - start

@@ -11,7 +11,6 @@ import secrets
 import socket
 import sys
 import threading
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -220,54 +219,18 @@ def worker(
         stop.set()
 
 
-def _load_capture(path: Path) -> tuple[str, Sequence[Any], dict[str, Any], Any]:
-    """('lidar2d' | 'depth', frames, session parameters, the capture's ImuSamples or None) of any capture the
-    readers know."""
-    from lidarslam.io.depth_registry import detect_format
+def _load_capture(path: Path) -> Any:
+    """:func:`lidarslam.service.captures.load_capture`; a folder that is no capture gets the logs it holds named."""
+    from lidarslam.service.captures import UnknownCaptureError, load_capture
 
     try:
-        detect_format(path)
-        is_depth = True
-    except Exception:
-        is_depth = False
-    if is_depth:
-        from lidarslam.io.depth_registry import read_capture
-
-        cap = read_capture(path)
-        frames = cap.frames  # lazy: frames are read from disk as they are sent
-        if len(frames) == 0:
-            raise ServiceError(f"{path}: the capture has no frames")
-        h, w = frames[0].shape
-        K = frames[0].K
-        intrinsics = {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2]}
-        depth_params = {"name": cap.name, "width": w, "height": h, "intrinsics": intrinsics}
-        return "depth", frames, depth_params, cap.imu
-    from lidarslam.io.registry import read_scans
-
-    try:
-        scans = read_scans(path)
-    except ReaderError as err:
+        return load_capture(path)
+    except UnknownCaptureError as err:
         if path.is_dir():  # neither a depth capture nor a ROS2 bag folder: name what it holds
             from lidarslam.cli.logs import folder_message
 
             raise ReaderError(folder_message(path, depth=True)) from err
         raise
-    if not scans:
-        raise ServiceError(f"{path}: the log has no scans")
-    import numpy as np
-
-    params: dict[str, Any] = {
-        "name": path.name,
-        "range_min": scans[0].range_min,
-        "range_max": min(scans[0].range_max, 1000.0),
-    }
-    first = scans[0].angles
-    if all(sc.angles.shape == first.shape and np.array_equal(sc.angles, first) for sc in scans):
-        params["angles"] = first.tolist()  # one beam layout: sent once, not with every scan
-    T = scans[0].T_base_laser
-    if (T.x, T.y, T.theta) != (0.0, 0.0, 0.0):
-        params["T_base_laser"] = [T.x, T.y, T.theta]
-    return "lidar2d", scans, params, None
 
 
 @capture_app.command("rplidar", short_help="Stream a live RPLIDAR to the service.")

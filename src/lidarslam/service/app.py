@@ -22,6 +22,7 @@ from lidarslam.service.api.frames import frames_router
 from lidarslam.service.api.health import health_router
 from lidarslam.service.api.results import results_router
 from lidarslam.service.api.sessions import sessions_router
+from lidarslam.service.api.uploads import uploads_router
 from lidarslam.service.db import CorruptDatabaseError, Database
 from lidarslam.service.ingest import FrameWriter
 from lidarslam.service.render import ArtefactCache
@@ -78,6 +79,7 @@ def create_app(settings: Settings | None = None, *, db: Database | None = None) 
     app.include_router(frames_router(access, writer, limits))
     app.include_router(results_router(db, access, artefacts))
     app.include_router(events_router(db, access, limits))
+    app.include_router(uploads_router(db, access, writer, limits, settings.uploads))
     mount_viewer(app, settings.node_modules or find_node_modules())
     app.add_middleware(
         BodyLimitMiddleware,

@@ -121,6 +121,12 @@ class ServiceClient:
         out["duplicate"] = res.headers.get("x-duplicate") == "1"
         return out
 
+    def send(self, sid: str, frame: ScanUpload | DepthUpload) -> dict[str, Any]:
+        """An upload built by :func:`lidarslam.service.captures.frame_upload`."""
+        if isinstance(frame, ScanUpload):
+            return self.upload(sid, frame.encode(), "application/octet-stream")
+        return self.upload(sid, frame.encode(), "application/x-lidarslam-depth")
+
     def upload_scan(
         self,
         sid: str,
@@ -153,21 +159,10 @@ class ServiceClient:
         imu: ImuChunk | None = None,
     ) -> dict[str, Any]:
         """One depth frame as a binary upload; ``imu``: its inertial samples (see :func:`imu_chunks`)."""
-        d = np.asarray(depth_m, np.float32)
-        # Millimetre uint16 halves the upload and is what iPhone/Kinect deliver anyway.
-        with np.errstate(invalid="ignore"):
-            mm = np.where(np.isfinite(d) & (d > 0), np.round(d * 1000.0), 0.0)
-        depth: np.ndarray = mm.astype(np.uint16) if float(mm.max(initial=0.0)) < 65535 else d
-        frame = DepthUpload(
-            seq,
-            float(stamp),
-            depth,
-            0.001,
-            None if confidence is None else np.asarray(confidence, np.uint8),
-            intrinsics,
-            None if pose is None else np.asarray(pose, np.float64),
-            imu,
-        )
+        from lidarslam.service.captures import depth_frame_upload
+
+        frame = depth_frame_upload(seq, depth_m, stamp, intrinsics=intrinsics, confidence=confidence, pose=pose,
+                                   imu=imu)  # fmt: skip
         return self.upload(sid, frame.encode(), "application/x-lidarslam-depth")
 
     def status(self, sid: str) -> dict[str, Any]:

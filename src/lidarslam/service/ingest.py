@@ -140,10 +140,16 @@ class FrameWriter:
         self._queue.put(item)
         return await item.future
 
-    def store_sync(self, sid: str, seq: int, stamp: float, encoding: str, payload: bytes) -> Ack:
+    def submit(self, sid: str, seq: int, stamp: float, encoding: str, payload: bytes) -> PendingFrame:
+        """Queue a frame without waiting: its ``done`` event is set once it is committed (or refused, ``result``
+        an exception), so a feeder can keep several frames in the writer's next batch."""
         item = self.pending(sid, seq, stamp, encoding, payload)
         self._ensure_thread()
         self._queue.put(item)
+        return item
+
+    def store_sync(self, sid: str, seq: int, stamp: float, encoding: str, payload: bytes) -> Ack:
+        item = self.submit(sid, seq, stamp, encoding, payload)
         item.done.wait()
         if isinstance(item.result, BaseException):
             raise item.result

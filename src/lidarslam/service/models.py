@@ -8,6 +8,8 @@
   :mod:`lidarslam.service.live_map`), committed with their poses; a ``full`` row replaces every older one.
 - ``leases``: which worker owns a session until when; claimed with ``FOR UPDATE SKIP LOCKED`` (PostgreSQL) or a
   conditional UPDATE (SQLite).
+- ``uploads``: a capture archive uploaded in chunks (:mod:`lidarslam.service.uploads`): bytes received so far, then
+  the session its frames are fed into and how far; ``upload_chunks`` its bytes, by offset, until it is mapped.
 """
 
 from __future__ import annotations
@@ -110,3 +112,35 @@ class LeaseRow(Base):
     session_id: Mapped[str] = session_key(primary_key=True)
     owner: Mapped[str | None] = mapped_column(String(100), nullable=True)
     expires_at: Mapped[float] = mapped_column(Float, default=0.0)
+
+
+class UploadRow(Base):
+    __tablename__ = "uploads"
+
+    id: Mapped[str] = mapped_column(String(32), primary_key=True)
+    token_sha256: Mapped[str] = mapped_column(String(64))  # also the session's, once there is one
+    name: Mapped[str] = mapped_column(String(200))
+    size: Mapped[int] = mapped_column(BigInteger)
+    sha256: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    received: Mapped[int] = mapped_column(BigInteger, default=0)  # bytes: the next chunk's offset
+    # receiving -> feeding -> done; failed (error says why) from either
+    state: Mapped[str] = mapped_column(String(16))
+    error: Mapped[str | None] = mapped_column(Text, nullable=True)
+    session_id: Mapped[str | None] = mapped_column(String(32), nullable=True)
+    kind: Mapped[str | None] = mapped_column(String(16), nullable=True)
+    format: Mapped[str | None] = mapped_column(String(32), nullable=True)
+    frames_total: Mapped[int] = mapped_column(Integer, default=0)
+    frames_fed: Mapped[int] = mapped_column(Integer, default=0)  # frames 0 .. frames_fed-1 are stored
+    created_at: Mapped[float] = mapped_column(Float)
+    updated_at: Mapped[float] = mapped_column(Float)  # the feeder's heartbeat while feeding
+    client: Mapped[str | None] = mapped_column(String(64), nullable=True, index=True)
+
+
+class UploadChunkRow(Base):
+    __tablename__ = "upload_chunks"
+
+    upload_id: Mapped[str] = mapped_column(
+        String(32), ForeignKey("uploads.id", ondelete="CASCADE"), primary_key=True
+    )
+    offset: Mapped[int] = mapped_column(BigInteger, primary_key=True)
+    data: Mapped[bytes] = mapped_column(LargeBinary)

@@ -60,12 +60,28 @@ class Limits:
 
 
 @dataclass(frozen=True)
+class UploadLimits:
+    """Capture archives uploaded from the viewer (:mod:`lidarslam.service.uploads`): beyond these, a 4xx JSON error
+    naming the entry, and nothing of the archive kept."""
+
+    max_archive_bytes: int = 2 * 1024**3
+    chunk_bytes: int = 4 * 1024 * 1024  # what a client is told to send per PUT (at most max_body_bytes)
+    max_unpacked_bytes: int = 8 * 1024**3  # the entries' sizes added up
+    max_entries: int = 100_000  # a million tiny files is refused before one is written
+    # An entry inflating more than this many times (and past 1 MiB) is a zip bomb; PNG, JPEG and CSV stay under 20.
+    max_ratio: float = 200.0
+    max_open_per_client: int = 8  # uploads still receiving, per client address
+    stale_s: float = 15.0  # a feeder silent this long is taken over (a restarted server resumes its uploads)
+
+
+@dataclass(frozen=True)
 class Settings:
     """Everything the app and the worker need; ``admin_token`` None disables the admin endpoints."""
 
     db_url: str = DEFAULT_DB_URL
     admin_token: str | None = None
     limits: Limits = field(default_factory=Limits)
+    uploads: UploadLimits = field(default_factory=UploadLimits)
     # Worker: lease length, checkpoint cadence (frames and seconds), poll interval when idle.
     lease_s: float = 30.0
     checkpoint_every: int = 10

@@ -60,12 +60,15 @@ def create_session(
     client: str | None = None,
     max_per_client: int | None = None,
     idle_s: float | None = None,
+    token_sha256: str | None = None,
 ) -> tuple[str, str]:
     """A new session: returns (id, token); the token is shown once and stored hashed. At most ``max_sessions`` in
     all and ``max_per_client`` created by ``client``; when either is reached, sessions idle (nothing uploaded or
-    processed) for ``idle_s`` are deleted first, then QuotaError 429 if still full."""
+    processed) for ``idle_s`` are deleted first, then QuotaError 429 if still full. ``token_sha256``: the hash
+    of a token made already (an archive upload's, so its page views the session it became); the token returned
+    is then ""."""
     sid = uuid.uuid4().hex
-    token = secrets.token_urlsafe(32)
+    token = "" if token_sha256 else secrets.token_urlsafe(32)
     now = time.time()
     with db.session() as s:
         count = s.scalar(select(func.count()).select_from(SessionRow)) or 0
@@ -86,7 +89,7 @@ def create_session(
             SessionRow(
                 id=sid,
                 kind=kind,
-                token_sha256=hash_token(token),
+                token_sha256=token_sha256 or hash_token(token),
                 params_json=json.dumps(params),
                 name=name,
                 created_at=now,

@@ -20,30 +20,38 @@ from lidarslam.service.settings import Limits
 log = logging.getLogger("lidarslam.service")
 
 
+def open_session(
+    db: Database, body: CreateSession, client: str, limits: Limits, *, token_sha256: str | None = None
+) -> tuple[str, str]:
+    """A new session from its creation body, checked as ``POST /api/v1/sessions`` checks it: (id, token)."""
+    raw = body.model_dump(exclude_none=True, exclude={"kind", "name", "token_ttl_s"})
+    params = validate_params(body.kind, raw, max_beams=limits.max_beams, max_pixels=limits.max_image_pixels)
+    try:
+        new_pipeline(body.kind, params)  # the config must build a pipeline
+    except PipelineUnavailableError as err:
+        log.warning("%s; frames will wait for a worker that has it", err)
+    return store.create_session(
+        db,
+        body.kind,
+        params,
+        body.name,
+        max_sessions=limits.max_sessions,
+        token_ttl_s=body.token_ttl_s,
+        client=client,
+        max_per_client=limits.max_sessions_per_client,
+        idle_s=limits.session_idle_s,
+        token_sha256=token_sha256,
+    )
+
+
 def sessions_router(db: Database, access: Access, artefacts: ArtefactCache, limits: Limits) -> APIRouter:
     router = APIRouter(prefix="/api/v1/sessions", tags=["sessions"])
 
     @router.post("", status_code=201, response_model=SessionCreated)
     async def create_session(body: CreateSession, request: Request) -> SessionCreated:
         access.limit_requests(request)
-        raw = body.model_dump(exclude_none=True, exclude={"kind", "name", "token_ttl_s"})
-        params = validate_params(body.kind, raw, max_beams=limits.max_beams, max_pixels=limits.max_image_pixels)
-        try:
-            await run_in_threadpool(new_pipeline, body.kind, params)  # the config must build a pipeline
-        except PipelineUnavailableError as err:
-            log.warning("%s; frames will wait for a worker that has it", err)
-        sid, token = await run_in_threadpool(
-            store.create_session,
-            db,
-            body.kind,
-            params,
-            body.name,
-            max_sessions=limits.max_sessions,
-            token_ttl_s=body.token_ttl_s,
-            client=request.client.host if request.client else "unknown",
-            max_per_client=limits.max_sessions_per_client,
-            idle_s=limits.session_idle_s,
-        )
+        client = request.client.host if request.client else "unknown"
+        sid, token = await run_in_threadpool(open_session, db, body, client, limits)
         return SessionCreated(id=sid, token=token, kind=body.kind)
 
     @router.get("")
