@@ -8,7 +8,8 @@
 import { state, correctPath } from "./common.js";
 
 const sid = location.pathname.split("/").filter(Boolean).pop();
-const token = new URLSearchParams(location.hash.replace(/^#/, "")).get("token") || "";
+const fragment = new URLSearchParams(location.hash.replace(/^#/, ""));
+const token = fragment.get("token") || "";
 const auth = { Authorization: "Bearer " + token };
 const statusEl = document.getElementById("status");
 const mapEl = document.getElementById("map");
@@ -208,6 +209,7 @@ async function main() {
   setupTools(view, status.kind);
   updateStatus();
   pollStatus();
+  if (fragment.get("upload")) import("./upload_progress.js").then((m) => m.watchUpload(fragment.get("upload"), auth));
   stream(view);
 }
 main();
