@@ -173,6 +173,37 @@ def test_a_plain_log_upload_and_a_feeder_that_died_resumes(small: Settings, tmp_
             assert s.get(SessionRow, sid).frames_received == 40  # each frame counted once
 
 
+def test_a_complete_upload_whose_server_died_before_opening_the_session(
+    small: Settings, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    _, scans = sim_scans(12)
+    log = tmp_path / "office.clf"
+    write_carmen(log, scans)
+    data = log.read_bytes()
+
+    class Crash(BaseException):
+        """The server process died here."""
+
+    def dying(*_args: Any) -> Any:
+        raise Crash
+
+    http = TestClient(create_app(small))  # not entered: each request has its own event loop, a crash ends one
+    uid, auth = start(http, data, "office.clf")
+    monkeypatch.setattr(uploads, "prepare", dying)
+    with pytest.raises(Crash):
+        http.put(f"/api/v1/uploads/{uid}?offset=0", content=data, headers=auth)
+    monkeypatch.undo()
+    body = http.get(f"/api/v1/uploads/{uid}", headers=auth).json()
+    assert body["state"] == "receiving" and body["received"] == len(data) and body["session"] is None
+    time.sleep(small.uploads.stale_s)
+    with TestClient(create_app(small)) as http:
+        assert http.get(f"/api/v1/uploads/{uid}", headers=auth).json()["state"] in ("feeding", "done")
+        done = wait_state(http, uid, auth, "done")
+        assert stored(http.app, done["session"]) == expected(log)
+        with http.app.state.db.read() as s:
+            assert s.scalar(select(func.count()).select_from(SessionRow)) == 1
+
+
 def bomb() -> bytes:
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:

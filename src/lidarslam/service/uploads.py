@@ -161,11 +161,12 @@ def delete_upload(db: Database, uid: str) -> None:
         s.execute(delete(UploadRow).where(UploadRow.id == uid))
 
 
-def claim(db: Database, uid: str, *, stale_s: float) -> bool:
-    """Take over feeding an upload whose feeder has been silent for ``stale_s`` (one process wins)."""
+def claim(db: Database, uid: str, *, stale_s: float, state: str = FEEDING) -> bool:
+    """Take over an upload in ``state`` untouched for ``stale_s`` seconds (one process wins): a feeder that went
+    silent, or a complete upload whose server died before it opened the session."""
     now = time.time()
     with db.session() as s:
-        stale = (UploadRow.id == uid, UploadRow.state == FEEDING, UploadRow.updated_at < now - stale_s)
+        stale = (UploadRow.id == uid, UploadRow.state == state, UploadRow.updated_at < now - stale_s)
         res = s.execute(update(UploadRow).where(*stale).values(updated_at=now))
     return bool(res.rowcount)  # type: ignore[attr-defined]
 

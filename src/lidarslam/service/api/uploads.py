@@ -5,8 +5,10 @@ there) and, once all did, how far the frames are fed into the session; ``DELETE`
 
 from __future__ import annotations
 
+import contextlib
 import re
 import shutil
+from functools import partial
 from typing import Any
 
 from fastapi import APIRouter, Query, Request
@@ -93,6 +95,14 @@ def uploads_router(db: Database, access: Access, writer: FrameWriter, limits: Li
         if info.state == uploads.FEEDING and await run_in_threadpool(
             uploads.resume_if_stale, db, writer, uid, upload_limits
         ):
+            info = await authorize(request, uid)
+        complete = info.state == uploads.RECEIVING and info.received == info.size
+        if complete and await run_in_threadpool(
+            partial(uploads.claim, db, uid, stale_s=upload_limits.stale_s, state=uploads.RECEIVING)
+        ):  # every byte came but the server stopped before it opened the session: open it now
+            client = request.client.host if request.client else "unknown"
+            with contextlib.suppress(UploadError):  # a refusal: the body below says 'failed' and why
+                await run_in_threadpool(finish, info, client)
             info = await authorize(request, uid)
         return info.body(chunk_bytes)
 

@@ -129,6 +129,11 @@ export async function uploadCapture(blob, name) {
       say(`uploading ${name}…`);
       info = await send(blob, info, token);
     }
+    while (info.state === "receiving" && info.received === info.size) {
+      // Every byte is in but the server stopped before it opened the session: it does so on a later GET.
+      await sleep(2000);
+      info = await (await uploadInfo(info.id, token)).json();
+    }
     if (info.state === "failed") throw new Error(info.error);
     up.sentAt = performance.now();
     up.phase = "processing";
