@@ -138,6 +138,30 @@ def test_a_ros1_bag_survives_a_dropped_network_and_its_2d_map_appears(live_serve
         browser.close()
 
 
+@pytest.mark.realdata
+def test_a_folder_is_zipped_in_the_page_and_mapped(live_server: object, shared_data: Path, tmp_path: Path) -> None:
+    from lidarslam.service.settings import find_node_modules
+
+    if find_node_modules() is None:
+        pytest.skip("node_modules/three is absent (the page zips folders with its fflate)")
+    folder = shared(shared_data, "depth", "arkit-raw-object")
+    browser = DevTools(f"{live_server.url}/", tmp_path, *WEBGL_FLAGS)  # type: ignore[attr-defined]
+    try:
+        wait_loaded(browser, "/")
+        choose(browser, "#capturedir", folder)
+        wait_loaded(browser, "/view/")
+        up = last_upload(browser)
+        assert up["name"] == "arkit-raw-object.zip" and up["sent"] == up["size"]
+        browser.wait_for("lidarslamViewer.upload && lidarslamViewer.upload.state === 'done'", 60)
+        assert browser.evaluate("lidarslamViewer.upload.format") == "arkit-raw"
+        total = int(browser.evaluate("lidarslamViewer.upload.frames_total"))  # type: ignore[arg-type]
+        sid = str(browser.evaluate("location.pathname.split('/').pop()"))
+        assert total == 4 and frames_of(live_server.app, sid) == list(range(total))  # type: ignore[attr-defined]
+        browser.wait_for("lidarslamViewer.drawn && lidarslamViewer.mapPoints > 1000", 120)
+    finally:
+        browser.close()
+
+
 def test_a_hostile_archive_is_refused_on_the_page(live_server: object, tmp_path: Path) -> None:
     evil = tmp_path / "evil.zip"
     with zipfile.ZipFile(evil, "w") as zf:
