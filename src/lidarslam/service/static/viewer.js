@@ -124,6 +124,16 @@ async function download(name, btn) {
 }
 
 // ---------------------------------------------------------------- event stream
+// The map is drawn at most every DRAW_EVERY_MS while events pour in (a capture fed at 100+ frames/s sends many
+// small reads; drawing a large point map for each one costs the page more than the map gains).
+const DRAW_EVERY_MS = 250;
+let drawTimer = null, lastDraw = -Infinity;
+function scheduleDraw(view) {
+  if (drawTimer !== null) return;
+  const wait = Math.max(0, lastDraw + DRAW_EVERY_MS - performance.now());
+  drawTimer = setTimeout(() => { drawTimer = null; lastDraw = performance.now(); view.draw(); }, wait);
+}
+
 // A finite catch-up request first (everything committed so far, then the response ends), then the live stream;
 // the cursors (last pose seq, last map delta seq) let a reconnection continue where the last one stopped.
 async function stream(view) {
@@ -162,7 +172,7 @@ async function stream(view) {
         }
         if (data && !handle(event, JSON.parse(data))) return false;
       }
-      view.draw();
+      scheduleDraw(view);
       updateStatus();
       return true;
     }
