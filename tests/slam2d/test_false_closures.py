@@ -101,17 +101,13 @@ def test_four_gross_false_closures_are_rejected_and_the_map_stays(office: tuple[
 
 
 @pytest.mark.parametrize("name", list(ALONG_THE_LOOP))
-def test_a_false_closure_along_the_loop(office: tuple[str, list, AteResult], name: str,
-                                        request: pytest.FixtureRequest) -> None:  # fmt: skip
-    condition, scans, clean = office
-    if condition == "odometry" and name == "0.5 m":
-        # Measured (2026-12-23): kept, the map bends: 0.5 m -> ATE rmse 16.2 cm / max 28.5 cm (clean 1.14 / 2.07).
-        # With odometry edges the graph spreads the error over the 80 keyframes between the two within the
-        # consistency test's per-edge gates; lidar only, the same closure is rejected. Since the odometry edges
-        # are weighed by how well the keyframe steps' odometry agrees with the matches (2026-12-24) the 1.0 m
-        # one is rejected with odometry too; an error across the path (1 m) or of 2 m, or any of >= 5 degrees,
-        # always was (above).
-        request.applymarker(pytest.mark.xfail(strict=True, reason="the back end keeps this false closure (issue 12)"))
+def test_a_false_closure_along_the_loop(office: tuple[str, list, AteResult], name: str) -> None:
+    # Until 2026-12-24 the 0.5 m one was kept with odometry (the graph spread it over the 80 keyframes between
+    # the two within the consistency test's per-edge gates: ATE rmse 16.2 cm); since the odometry edges are
+    # weighed by the keyframe steps' agreement with the matches, the 1.0 m one is rejected, and since a poor fit
+    # far beyond the calibrated odometry keeps the odometry step (frontend.prior_gate; without it, kept again)
+    # the 0.5 m one too. An error across the path (1 m) or of 2 m, or any of >= 5 degrees, always was (above).
+    _, scans, clean = office
     slam, hit = run(scans, ALONG_THE_LOOP[name])
     assert not kept(slam)
     assert hit.rmse_m <= clean.rmse_m + 0.005

@@ -25,7 +25,9 @@ def _feed(calibration: OdometryCalibration, rng: np.random.Generator, *, scale: 
 
 def test_learns_the_scale_and_drift_of_uncalibrated_wheels() -> None:
     calibration = OdometryCalibration()
+    assert not calibration.fitted
     _feed(calibration, np.random.default_rng(1), scale=1.03, drift_rad_per_m=math.radians(1.5), noise_rad=0.002)
+    assert calibration.fitted
     assert abs(calibration.distance_scale - 1 / 1.03) < 0.005
     assert abs(calibration.drift_rad_per_m - math.radians(1.5) / 1.03) < math.radians(0.15)
     # The correction takes the systematic error out of a step.

@@ -47,6 +47,14 @@ class FrontEndConfig:
     # Floors of the odometry prior's sigmas (the motion model of the ``odometry`` section gives the rest).
     odom_sigma_xy_m: float = 0.0
     odom_sigma_theta_rad: float = 0.0
+    # Until the log's odometry is calibrated (motion_model.OdometryCalibration.fitted) the prior's heading sigma
+    # is the nominal model's times this: the nominal model is good odometry's, and an unknown log's may drift
+    # degrees per metre (issue 12 (b): the heading error of the first tens of scans stayed in the map).
+    uncalibrated_theta_scale: float = 2.0
+    # A poor fit (score below min_inlier_fraction) more than this many sigmas (Mahalanobis) from the calibrated
+    # odometry's prediction is not believed: the odometry step is kept (0: no gate). A correlative restart or
+    # fallback that far from it is not taken over a fit within it.
+    prior_gate: float = 8.0
     point_sigma_m: float = 0.07  # each point-to-line residual's standard deviation against the prior
     prior_huber_k: float = 2.0  # the odometry prior under a Huber kernel (Mahalanobis units; 0: plain)
     motion_sigma_xy_m: float = 0.6  # the constant-velocity prior without odometry

@@ -159,7 +159,7 @@ class FrontEnd:
             guess = self._correlative_guess(points, predicted, step)
             if guess is not None:
                 second = self._register(points, guess, prior)
-                if second.score > match.score:
+                if second.score > match.score and self._not_less_plausible(second, match, prior):
                     match = second
         for _ in range(cfg.restarts):
             # Restarted from its own optimum with the full gate: a registration that stopped short of the
@@ -176,18 +176,24 @@ class FrontEnd:
             window_rad = cfg.fallback_window_rad + (abs(odom_turn) if odom_status == "jump" else 0.0)
             retry = self._fallback(points, predicted, window_rad, prior)
             # A wide search finds some fit anywhere: it must beat the local one clearly.
-            if retry is not None and retry.score > match.score + cfg.fallback_margin:
+            if (
+                retry is not None and retry.score > match.score + cfg.fallback_margin
+                and self._not_less_plausible(retry, match, prior)
+            ):
                 match, method = retry, "fallback"
                 self.fallbacks += 1
         pose = match.T_ref_cur
         covariance = match.covariance
-        if match.score < cfg.min_inlier_fraction:
-            self.poor_matches += 1
-            if odom_status == "used" and match.score < cfg.odometry_fallback_score:
-                # Nothing fits: the plausible odometry is the better estimate.
-                pose, method = predicted, "odometry"
-                sxy, sth = self._odometry_sigmas(self.last_pose.between(predicted))
-                covariance = np.diag([sxy**2, sxy**2, sth**2])
+        poor = match.score < cfg.min_inlier_fraction
+        self.poor_matches += int(poor)
+        if odom_status == "used" and poor and (
+            match.score < cfg.odometry_fallback_score or not self._plausible(match, prior)
+        ):
+            # Nothing fits, or a poor fit lies far beyond what the calibrated odometry allows: the odometry is
+            # the better estimate.
+            pose, method = predicted, "odometry"
+            sxy, sth = self._odometry_sigmas(self.last_pose.between(predicted))
+            covariance = np.diag([sxy**2, sxy**2, sth**2])
         if (
             self.motion_model is not None and odom_status == "used" and method == "map"
             and match.score >= cfg.min_inlier_fraction and not match.degenerate
@@ -205,9 +211,28 @@ class FrontEnd:
         self._advance(pose, stamp, odom)
         return TrackResult(pose, covariance, match.score, method, odom_status, match)
 
+    def _plausible(self, match: MatchResult, prior: PosePrior | None) -> bool:
+        """Whether ``match`` lies within ``prior_gate`` sigmas (Mahalanobis) of the prior's mean.
+
+        Only once the odometry is calibrated: before that the prior's sigmas are the nominal model's, not what
+        this log's odometry has shown."""
+        gate = self.config.prior_gate
+        if prior is None or gate <= 0.0 or not self.calibration.fitted:
+            return True
+        e = match.T_ref_cur.as_vector() - prior.mean.as_vector()  # the registration's parametrisation
+        e[2] = (e[2] + math.pi) % (2.0 * math.pi) - math.pi
+        return float(e @ prior.information @ e) <= gate * gate
+
+    def _not_less_plausible(self, candidate: MatchResult, current: MatchResult, prior: PosePrior | None) -> bool:
+        """A candidate beyond the gate may replace only a fit beyond it too (a wider search finds fits anywhere)."""
+        return self._plausible(candidate, prior) or not self._plausible(current, prior)
+
     def _odometry_sigmas(self, step: SE2) -> tuple[float, float]:
-        """The odometry prior's (sigma_xy_m, sigma_theta_rad): the calibrated motion model's, at least the floor."""
+        """The odometry prior's (sigma_xy_m, sigma_theta_rad): the calibrated motion model's, at least the floor;
+        the heading's widened until the calibration has its first fit (``uncalibrated_theta_scale``)."""
         sxy, sth = self.calibration.sigmas(self.motion_model, step) if self.motion_model is not None else (0.0, 0.0)
+        if not self.calibration.fitted:
+            sth *= self.config.uncalibrated_theta_scale
         return max(sxy, self.config.odom_sigma_xy_m), max(sth, self.config.odom_sigma_theta_rad)
 
     def _correlative_guess(self, points: FloatArray, predicted: SE2, step: SE2) -> SE2 | None:

@@ -134,6 +134,7 @@ class OdometryCalibration:
     distance_scale: float = 1.0  # k: the matched distance per odometry metre
     drift_rad_per_m: float = 0.0  # c: the odometry's heading error per metre travelled
     turn_error: float = 0.0  # g: the odometry's heading error per radian it turned
+    fitted: bool = False  # the systematic errors have been fitted once (enough confident steps)
 
     every_step: list[tuple[float, float, float, float]] = field(default_factory=list)  # the run's, for run_fit
     chunk_m: float = 0.5
@@ -190,6 +191,7 @@ class OdometryCalibration:
         fit = self._fit(self.steps)
         if fit is not None:
             self.distance_scale, self.drift_rad_per_m, self.turn_error = fit
+            self.fitted = True
 
     def _fit(self, steps: list[tuple[float, float, float, float]]) -> tuple[float, float, float] | None:
         if len(steps) < self.min_samples:
