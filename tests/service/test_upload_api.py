@@ -275,3 +275,24 @@ def test_declared_sizes_hashes_offsets_and_tokens_are_checked(small: Settings) -
         uid, auth = start(http, data, "x.zip")
         res = http.put(f"/api/v1/uploads/{uid}?offset=0", content=data[:-1] + b"\1", headers=auth)
         assert res.status_code == 422 and res.json()["field"] == "sha256"
+
+
+def test_a_zipped_folder_holding_one_2d_log_beside_other_files(small: Settings, tmp_path: Path) -> None:
+    _, scans = sim_scans(10)
+    folder = tmp_path / "office"
+    folder.mkdir()
+    write_carmen(folder / "office.clf", scans)
+    (folder / "office.relations").write_text("0.0 1.0 0.1 0 0 0 0 0.01\n")
+    (folder / "README.md").write_text("# a recording\n")
+    with TestClient(create_app(small)) as http:
+        data = zip_folder(folder, top="office")
+        uid, auth = start(http, data, "office.zip")
+        body = send_all(http, uid, auth, data, 1 << 20)
+        assert body["format"] == "carmen" and body["frames_total"] == 10
+        assert stored(http.app, wait_state(http, uid, auth, "done")["session"]) == expected(folder / "office.clf")
+        write_carmen(folder / "second.clf", scans)  # two logs: which one is not guessed
+        data = zip_folder(folder, top="office")
+        uid, auth = start(http, data, "office.zip")
+        res = http.put(f"/api/v1/uploads/{uid}?offset=0", content=data, headers=auth)
+        assert res.status_code == 422
+        assert res.json()["error"] == "office.zip: 2 2D logs in one upload (office.clf, second.clf); upload one of them"

@@ -36,7 +36,13 @@ from lidarslam.errors import LidarSlamError
 from lidarslam.service import store
 from lidarslam.service.api.bodies import check_depth_against_session, check_scan_against_session
 from lidarslam.service.archive import capture_root, unpack
-from lidarslam.service.captures import LoadedCapture, add_imu_params, frame_upload, load_capture
+from lidarslam.service.captures import (
+    LoadedCapture,
+    UnknownCaptureError,
+    add_imu_params,
+    frame_upload,
+    load_capture,
+)
 from lidarslam.service.codec import DEPTH_ENCODING, SCAN_ENCODING, ScanUpload, UploadError
 from lidarslam.service.db import Database
 from lidarslam.service.ingest import FrameWriter, PendingFrame
@@ -195,18 +201,48 @@ def prepare(db: Database, info: UploadInfo, limits: UploadLimits) -> Prepared:
         root = capture_root(files)
         try:
             capture = load_capture(root)
+        except UnknownCaptureError as err:
+            logs = scan_logs_in(root)
+            if len(logs) > 1:
+                names = ", ".join(p.name for p in logs)
+                raise UploadError(f"{info.name}: {len(logs)} 2D logs in one upload ({names}); upload one of them",
+                                  422, "archive") from err  # fmt: skip
+            if not logs:
+                raise _no_capture(info.name, files, root, err) from err
+            capture = load_capture(logs[0])  # a folder holding one 2D log beside other files (mit-csail/)
         except LidarSlamError as err:
-            inside = root.relative_to(files).as_posix()
-            where = info.name if inside == "." else f"{info.name}: {inside}"
-            held = ", ".join(sorted(p.name + ("/" if p.is_dir() else "") for p in root.iterdir())[:12]) \
-                if root.is_dir() else root.name  # fmt: skip
-            message = str(err).replace(str(root), where).replace(str(files), info.name)
-            raise UploadError(f"{where}: no capture the readers know ({message}); it holds: {held}", 422,
-                              "archive") from err  # fmt: skip
+            raise _no_capture(info.name, files, root, err) from err
         return Prepared(folder, capture)
     except BaseException:
         shutil.rmtree(folder, ignore_errors=True)
         raise
+
+
+def scan_logs_in(folder: Path) -> list[Path]:
+    """The files directly in ``folder`` that a 2D scan reader claims (by suffix and content)."""
+    from lidarslam.io.registry import detect_format
+
+    if not folder.is_dir():
+        return []
+    found = []
+    for path in sorted(folder.iterdir()):
+        try:
+            if path.is_file():
+                detect_format(path)
+                found.append(path)
+        except (LidarSlamError, OSError):
+            continue
+    return found
+
+
+def _no_capture(name: str, files: Path, root: Path, err: Exception) -> UploadError:
+    """The 422 of an upload in which no reader found a capture, naming where it looked and what is there."""
+    inside = root.relative_to(files).as_posix()
+    where = name if inside == "." else f"{name}: {inside}"
+    held = ", ".join(sorted(p.name + ("/" if p.is_dir() else "") for p in root.iterdir())[:12]) \
+        if root.is_dir() else root.name  # fmt: skip
+    message = str(err).replace(str(root), where).replace(str(files), name)
+    return UploadError(f"{where}: no capture the readers know ({message}); it holds: {held}", 422, "archive")
 
 
 def open_capture_session(db: Database, info: UploadInfo, capture: LoadedCapture, client: str, limits: Limits) -> str:
