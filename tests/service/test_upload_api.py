@@ -296,3 +296,19 @@ def test_a_zipped_folder_holding_one_2d_log_beside_other_files(small: Settings, 
         res = http.put(f"/api/v1/uploads/{uid}?offset=0", content=data, headers=auth)
         assert res.status_code == 422
         assert res.json()["error"] == "office.zip: 2 2D logs in one upload (office.clf, second.clf); upload one of them"
+
+
+def test_abandoned_uploads_are_deleted_and_clear_all_clears_uploads(small: Settings) -> None:
+    limits = replace(small.uploads, abandoned_s=0.2)
+    with TestClient(create_app(replace(small, uploads=limits))) as http:
+        data = archive(("a.txt", b"hello"))
+        uid, auth = start(http, data, "left.zip")
+        assert http.put(f"/api/v1/uploads/{uid}?offset=0", content=data[:10], headers=auth).status_code == 200
+        time.sleep(0.3)
+        other, _ = start(http, data, "new.zip")  # creating one deletes the abandoned one, chunks and all
+        assert http.get(f"/api/v1/uploads/{uid}", headers=auth).status_code == 403
+        with http.app.state.db.read() as s:
+            assert s.scalar(select(func.count()).select_from(UploadChunkRow)) == 0
+        admin = {"Authorization": "Bearer admin-secret"}
+        assert http.delete("/api/v1/sessions", headers=admin).status_code == 200
+        assert http.get(f"/api/v1/uploads/{other}", headers=admin).status_code == 404

@@ -72,6 +72,7 @@ class UploadLimits:
     max_ratio: float = 200.0
     max_open_per_client: int = 8  # uploads still receiving, per client address
     stale_s: float = 15.0  # a feeder silent this long is taken over (a restarted server resumes its uploads)
+    abandoned_s: float = 86400.0  # an upload receiving nothing this long is deleted (when a new one is created)
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,16 @@ from sqlalchemy import delete, func, select, update
 from lidarslam.service.codec import UploadError
 from lidarslam.service.db import Database
 from lidarslam.service.ingest import Ack
-from lidarslam.service.models import CheckpointRow, FrameRow, LeaseRow, MapUpdateRow, PoseRow, SessionRow
+from lidarslam.service.models import (
+    CheckpointRow,
+    FrameRow,
+    LeaseRow,
+    MapUpdateRow,
+    PoseRow,
+    SessionRow,
+    UploadChunkRow,
+    UploadRow,
+)
 
 SESSION_TABLES = (LeaseRow, CheckpointRow, MapUpdateRow, PoseRow, FrameRow)
 
@@ -233,6 +242,8 @@ def clear_all(db: Database) -> int:
         for table in SESSION_TABLES:
             s.execute(delete(table))
         result = s.execute(delete(SessionRow))
+        for upload_table in (UploadChunkRow, UploadRow):  # the capture uploads too: everything
+            s.execute(delete(upload_table))
     return int(result.rowcount)  # type: ignore[attr-defined]
 
 

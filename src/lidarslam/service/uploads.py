@@ -89,9 +89,16 @@ def _info(row: UploadRow) -> UploadInfo:
 def create_upload(
     db: Database, name: str, size: int, sha256: str | None, client: str, limits: UploadLimits
 ) -> tuple[str, str]:
-    """A new upload: (id, token). At most ``max_open_per_client`` still receiving per client (QuotaError 429)."""
+    """A new upload: (id, token). At most ``max_open_per_client`` still receiving per client (QuotaError 429);
+    uploads untouched for ``abandoned_s`` (not feeding) are deleted first."""
     uid, token, now = uuid.uuid4().hex, secrets.token_urlsafe(32), time.time()
     with db.session() as s:
+        # Abandoned uploads (a tab closed for good) give their bytes back; finished ones only their record.
+        idle = (UploadRow.state.in_((RECEIVING, DONE, FAILED)), UploadRow.updated_at < now - limits.abandoned_s)
+        gone = list(s.scalars(select(UploadRow.id).where(*idle).limit(100)))
+        if gone:
+            s.execute(delete(UploadChunkRow).where(UploadChunkRow.upload_id.in_(gone)))
+            s.execute(delete(UploadRow).where(UploadRow.id.in_(gone)))
         open_now = s.scalar(select(func.count()).select_from(UploadRow)
                             .where(UploadRow.client == client[:64], UploadRow.state == RECEIVING)) or 0  # fmt: skip
         if open_now >= limits.max_open_per_client:

@@ -27,8 +27,11 @@ function fragmentChunk() {
 
 const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
 
+const HASH_MAX_BYTES = 512 * 1048576; // crypto.subtle hashes a whole buffer: beyond this, no hash (no check)
+
 async function sha256hex(blob) {
   if (!(window.crypto && crypto.subtle)) return null; // not a secure context: the server skips the check
+  if (blob.size > HASH_MAX_BYTES) return null;
   const digest = await crypto.subtle.digest("SHA-256", await blob.arrayBuffer());
   return Array.from(new Uint8Array(digest), (b) => b.toString(16).padStart(2, "0")).join("");
 }
