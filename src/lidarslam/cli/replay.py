@@ -79,7 +79,7 @@ def replay(
     import numpy as np
 
     from lidarslam.cli.progress import progress_bar
-    from lidarslam.cli.service import _load_capture
+    from lidarslam.cli.service import _read_capture
     from lidarslam.cli.service_url import ReportUnreachable, check_service_url
     from lidarslam.service.client import ImuChunker, ServiceClient, save_downloads
 
@@ -89,7 +89,7 @@ def replay(
 
     from lidarslam.service.captures import add_imu_params, frame_upload
 
-    loaded = _load_capture(capture)
+    loaded = _read_capture(capture)
     kind, all_frames, params, imu = loaded.kind, loaded.frames, loaded.params, loaded.imu
     picked = range(0, len(all_frames), every)
     frames: Sequence[Any] = [all_frames[i] for i in picked] if every > 1 and kind == "lidar2d" else all_frames

@@ -219,7 +219,14 @@ def worker(
         stop.set()
 
 
-def _load_capture(path: Path) -> Any:
+def _load_capture(path: Path) -> tuple[str, Any, dict[str, Any], Any]:
+    """('lidar2d' | 'depth', frames, session parameters, the capture's ImuSamples or None) of any capture the
+    readers know."""
+    capture = _read_capture(path)
+    return capture.kind, capture.frames, capture.params, capture.imu
+
+
+def _read_capture(path: Path) -> Any:
     """:func:`lidarslam.service.captures.load_capture`; a folder that is no capture gets the logs it holds named."""
     from lidarslam.service.captures import UnknownCaptureError, load_capture
 
