@@ -312,3 +312,18 @@ def test_abandoned_uploads_are_deleted_and_clear_all_clears_uploads(small: Setti
         admin = {"Authorization": "Bearer admin-secret"}
         assert http.delete("/api/v1/sessions", headers=admin).status_code == 200
         assert http.get(f"/api/v1/uploads/{other}", headers=admin).status_code == 404
+
+
+def test_a_reader_that_breaks_is_one_refusal_not_a_500_at_every_get(
+    small: Settings, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    def broken(path: Path) -> Any:
+        raise ValueError("could not convert string to float: 'x'")
+
+    monkeypatch.setattr(uploads, "load_capture", broken)
+    with TestClient(create_app(small)) as http:
+        data = b"FLASER 3 1 1 1 0 0 0 0 0 0 0 host 0\n"
+        uid, auth = start(http, data, "broken.clf")
+        res = http.put(f"/api/v1/uploads/{uid}?offset=0", content=data, headers=auth)
+        assert res.status_code == 422 and "broken.clf: the capture could not be read (ValueError" in res.json()["error"]
+        assert http.get(f"/api/v1/uploads/{uid}", headers=auth).json()["state"] == "failed"

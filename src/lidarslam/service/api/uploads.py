@@ -6,6 +6,7 @@ there) and, once all did, how far the frames are fed into the session; ``DELETE`
 from __future__ import annotations
 
 import contextlib
+import logging
 import re
 import shutil
 from functools import partial
@@ -25,6 +26,7 @@ from lidarslam.service.security import bearer_token, is_admin
 from lidarslam.service.settings import Limits, UploadLimits
 
 UPLOAD_ID = re.compile(r"^[0-9a-f]{32}$")
+log = logging.getLogger("lidarslam.service")
 
 
 class CreateUpload(BaseModel):
@@ -64,6 +66,13 @@ def uploads_router(db: Database, access: Access, writer: FrameWriter, limits: Li
         except UploadError as err:
             uploads.fail(db, info.id, str(err))
             raise
+        except (OSError, ValueError, KeyError, IndexError, TypeError, RuntimeError) as err:
+            # A reader that broke on this input instead of raising ReaderError: still the upload's fault, and
+            # refused once (not 500 at every later GET).
+            log.exception("upload %s: reading %s failed", info.id, info.name)
+            message = f"{info.name}: the capture could not be read ({type(err).__name__}: {err})"
+            uploads.fail(db, info.id, message)
+            raise UploadError(message, 422, "archive") from err
         try:
             sid = uploads.open_capture_session(db, info, prepared.capture, client, limits)
             feeder = uploads.Feeder(db, writer, info.id, sid, prepared)
