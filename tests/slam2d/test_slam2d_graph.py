@@ -85,3 +85,20 @@ def test_chi2_many_agrees_with_chi2_edge_by_edge() -> None:
     one_by_one = np.array([graph.chi2(e) for e in edges])
     assert np.allclose(batch, one_by_one, rtol=1e-12, atol=1e-12)
     assert graph.chi2_many([]).shape == (0,)
+
+
+def test_only_a_closure_that_fixes_the_position_restarts_the_loop_search_radius() -> None:
+    from lidarslam.slam2d import Slam2D
+
+    truth = _square(np.random.default_rng(0))[0]
+    corridor = np.diag([1.0 / 5.0**2, 1e4, 1e5])  # free along x (a corridor closure's 5 m), fixed across and in heading
+    for information, restarted in ((corridor, False), (INFO * 10, True)):
+        slam = Slam2D()
+        for k, T in enumerate(truth):  # a consistent chain: the closure passes the graph's tests
+            slam.graph.add_node(T)
+            if k > 0:
+                slam.graph.add_edge(Edge(k - 1, k, truth[k - 1].between(T), INFO))
+        slam.closer.distance_since_closure_m = 40.0
+        slam._optimize_with([Edge(15, 0, truth[15].between(truth[0]), information, "loop", 1.345)])
+        assert slam.metrics.closures_accepted == 1
+        assert (slam.closer.distance_since_closure_m == 0.0) == restarted

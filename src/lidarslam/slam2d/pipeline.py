@@ -407,7 +407,11 @@ class Slam2D:
         self.metrics.optimized_at = len(self.keyframes) - 1
         if pending:
             self.metrics.closures_accepted += len(pending)
-            self.closer.distance_since_closure_m = 0.0
+            # The search radius restarts only where a closure fixed the position in every direction: a corridor
+            # closure says nothing along the corridor, where the drift still grows (fhw (b), seed 1: corridor
+            # closures kept the radius small while the front end drifted 8 m along the building; 2.99 -> 0.20 m).
+            if any(_fixes_position(e) for e in pending):
+                self.closer.distance_since_closure_m = 0.0
             self._drop_contradicted_closures(keep=pending)
             self.graph_version += 1
             self.frontend.reanchor(self.graph.poses[-1])
@@ -514,6 +518,11 @@ class Slam2D:
             "data_duration_s": span,
             "warnings": list(m.warnings),
         }
+
+
+def _fixes_position(edge: Edge) -> bool:
+    """Whether ``edge`` holds the relative position in every direction to better than a metre."""
+    return bool(np.linalg.eigvalsh(edge.information[:2, :2])[0] > 1.0)
 
 
 def _in_frame(cov_world: FloatArray, T_world_frame: SE2) -> FloatArray:
