@@ -283,16 +283,18 @@ def map_updates_after(db: Database, sid: str, after: int, limit: int) -> list[tu
     return [(int(r.seq), bytes(r.payload)) for r in rows]
 
 
-def session_versions(db: Database, sids: list[str]) -> dict[str, tuple[int, float, int | None]]:
-    """(next_seq, updated_at, checkpoint seq) of each of the sessions that exist: what changes when a result, a
-    frame or a checkpoint is committed. One query (the event streams' notifier)."""
+def session_versions(db: Database, sids: list[str]) -> dict[str, tuple[int, int, int | None]]:
+    """(next_seq, errors, checkpoint seq) of each of the sessions that exist: what changes when a result (a pose,
+    a failed frame, the map update committed with them) or a checkpoint is committed; not a frame received, which
+    no event reports (a capture fed at 100 frames/s woke every stream for nothing). One query (the event streams'
+    notifier)."""
     with db.read() as s:
         rows = s.execute(
-            select(SessionRow.id, SessionRow.next_seq, SessionRow.updated_at, CheckpointRow.seq)
+            select(SessionRow.id, SessionRow.next_seq, SessionRow.errors, CheckpointRow.seq)
             .outerjoin(CheckpointRow, CheckpointRow.session_id == SessionRow.id)
             .where(SessionRow.id.in_(sids))
         ).all()
-    return {r[0]: (int(r[1]), float(r[2]), None if r[3] is None else int(r[3])) for r in rows}
+    return {r[0]: (int(r[1]), int(r[2]), None if r[3] is None else int(r[3])) for r in rows}
 
 
 def checkpoint_seq(db: Database, sid: str) -> int | None:
