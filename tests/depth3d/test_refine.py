@@ -64,3 +64,24 @@ def test_by_default_only_a_run_without_imu_is_refined() -> None:
     assert all(np.array_equal(a, kf.T_world_camera) for a, kf in zip(before, inertial.keyframes, strict=True))
     with pytest.raises(ConfigError, match=r"refine\.when"):
         MapperConfig(refine=RefineConfig(when="sometimes"))
+
+
+def test_along_what_a_pair_leaves_free_the_tracking_step_holds() -> None:
+    # a corridor along the camera's z: the pair fixes x and y (it says x = 0.1 m), barely z (it says 0.3 m);
+    # the tracking's step (held to its prediction there) walked 0.5 m along z
+    from lidarslam.depth3d.refine import PairEdge, hold_free_directions, optimize_pairs
+
+    tracked = np.stack([np.eye(4), np.eye(4)])
+    tracked[1, :3, 3] = [0.0, 0.0, 0.5]
+    T_pair = np.eye(4)
+    T_pair[:3, 3] = [0.1, 0.0, 0.3]
+    info = np.diag([1e4, 1e4, 1e4, 1e4, 1e4, 1.0])
+    edges = hold_free_directions([PairEdge(0, 1, T_pair, info)], tracked, RefineConfig())
+    assert len(edges) == 2  # the pair without its free direction, and the tracking's step along it
+    assert edges[0].information[5, 5] < 1e-3 and edges[0].information[3, 3] == pytest.approx(1e4)
+    poses = optimize_pairs(tracked, edges, cauchy_k=1000.0)
+    assert poses[1, :3, 3] == pytest.approx([0.1, 0.0, 0.5], abs=1e-3)
+    # well constrained everywhere: nothing is held, the pair alone decides
+    full = hold_free_directions([PairEdge(0, 1, T_pair, np.diag([1e4] * 6))], tracked, RefineConfig())
+    assert len(full) == 1 and optimize_pairs(tracked, full, cauchy_k=1000.0)[1, :3, 3] == pytest.approx(
+        [0.1, 0.0, 0.3], abs=1e-3)

@@ -37,7 +37,22 @@ class RefineConfig:
     imu.csv @60 Hz 12.75 -> 9.1 (@10 Hz 11.75 -> 12.0, Sim3 8.8 -> 6.9); the maps come out crisper (with the IMU:
     stray-office-a spread p50 1.98 -> 1.91 cm, ARKit's map 1.95). With the IMU the tracking's inertial
     information is worth more than the depth's self-consistency against ARKit: stray-office-a @60 Hz
-    7.8 -> 11.2 cm (8.5 keeping the tracking's odometry edges in the graph), so not then."""
+    7.8 -> 11.2 cm (8.5 keeping the tracking's odometry edges in the graph), so not then.
+
+    Along the translation directions a pair leaves free (``hold_ratio``: the eigenvalue of its Hessian's
+    translation block below that share of the largest, as ``tracking.degenerate_ratio``) the pair edge pulls
+    nothing and the tracking's step between consecutive keyframes holds at ``hold_sigma_m``
+    (:func:`hold_free_directions`; 0: off). Without it the refinement undid the tracking's degenerate-direction
+    hold: 3dscanner-corridor ATE 37.4 cm unrefined, 49.9 refined, 30.0 with the hold (Sim3 34.4 / 31.4 / 23.9;
+    ratio 0.002 45.9, 0.01 42.2: noisy, every one below 49.9); checked on the others without an IMU:
+    stray-office-a @60 Hz 9.61 -> 9.85 (0.002: 9.58, 0.01: 9.87), @10 Hz 11.74 -> 11.56, 7scenes-200 6.15 and
+    7scenes-50 0.86 unchanged. Keeping all of the tracking's odometry edges instead (``keep_odometry``): corridor
+    39.2, stray-office-a 10.4 / 12.9, 7scenes-200 6.17.
+
+    7scenes-200: refined from the ground truth's own keyframe poses the graph ends where it ends from ours (kf ATE
+    6.00 cm both): its error is where the depth's pairs agree, not a local minimum of the tracking. Denser pair
+    clouds (the 2 cm map points) bring both to 5.3 (6000 source points: 4.9), and the whole run 6.15 -> 5.5 / 5.1,
+    but stray-office-a without IMU 9.6 -> 9.9, @10 Hz 11.7 -> 13.3 and the corridor 50 -> 82: not kept."""
 
     when: str = "without-imu"
     rounds: int = 2
@@ -54,6 +69,8 @@ class RefineConfig:
     fallback_sigma_m: float = 0.01
     fallback_sigma_rad: float = 0.01
     keep_odometry: bool = False
+    hold_ratio: float = 0.005
+    hold_sigma_m: float = 0.01
 
 
 @dataclass(frozen=True)
@@ -115,6 +132,39 @@ def optimize_pairs(poses: NDArray[np.float64], edges: Sequence[PairEdge], *, cau
     return np.stack([orthonormalized(T) for T in solve_between(poses, factors, iterations=iterations)])
 
 
+def weak_translation_directions(information: NDArray[np.float64], ratio: float) -> NDArray[np.float64]:
+    """(3, k) unit translation directions (camera axes) along which the translation block of ``information``
+    (6, 6, rotation first) has an eigenvalue below ``ratio`` of its largest; (3, 0) for none or ``ratio`` 0."""
+    if ratio <= 0:
+        return np.zeros((3, 0))
+    eigenvalues, vectors = np.linalg.eigh(0.5 * (information[3:, 3:] + information[3:, 3:].T))
+    return vectors[:, eigenvalues < ratio * eigenvalues[-1]]
+
+
+def hold_free_directions(edges: Sequence[PairEdge], tracked: NDArray[np.float64],
+                         config: RefineConfig) -> list[PairEdge]:
+    """The pair edges with nothing left along the translation directions each leaves free
+    (:func:`weak_translation_directions` at ``hold_ratio``), and for a consecutive pair (k, k + 1) with such
+    directions one more edge: the tracking's step between them (``tracked`` (K, 4, 4) T_world_camera) at
+    ``hold_sigma_m`` along those directions only. The tracking held the prediction there
+    (:func:`lidarslam.depth3d.tracking.hold_degenerate`); left in, the pairs' weak pull along a corridor's axis
+    undid that (3dscanner-corridor: ATE 37 cm without the refinement, 50 with it)."""
+    out = []
+    for e in edges:
+        weak = weak_translation_directions(e.information, config.hold_ratio)
+        if weak.shape[1] == 0:
+            out.append(e)
+            continue
+        Q = np.eye(6)
+        Q[3:, 3:] -= weak @ weak.T
+        out.append(PairEdge(e.i, e.j, e.T_i_j, Q @ e.information @ Q + 1e-6 * np.eye(6)))
+        if e.j == e.i + 1:
+            held = np.full((6, 6), 0.0)
+            held[3:, 3:] = weak @ weak.T / config.hold_sigma_m**2
+            out.append(PairEdge(e.i, e.j, se3_inverse(tracked[e.i]) @ tracked[e.j], held + 1e-6 * np.eye(6)))
+    return out
+
+
 REFINE_WHEN = ("without-imu", "always", "never")
 
 
@@ -142,6 +192,7 @@ def refine_keyframes(keyframes: Sequence[Keyframe], registration: Registration,
         if not edges:
             break
         held = {(e.i, e.j) for e in edges}
+        edges = hold_free_directions(edges, tracked, config)  # along a corridor's axis the tracking's steps hold
         weak = np.diag([1.0 / config.fallback_sigma_rad**2] * 3 + [1.0 / config.fallback_sigma_m**2] * 3)
         odometry = tracked if config.keep_odometry else poses  # the tracking's steps, or the current ones
         edges += [PairEdge(k, k + 1, se3_inverse(odometry[k]) @ odometry[k + 1], weak)  # keep the graph connected
