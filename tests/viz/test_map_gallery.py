@@ -43,3 +43,12 @@ def test_end_points_are_drawn_black(tmp_path: Path) -> None:
 def test_no_panel_is_refused(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="at least one panel"):
         plot_map_gallery(tmp_path / "x.png", [])
+
+
+def test_a_map_that_ran_away_gets_its_own_extent_and_the_others_keep_theirs(tmp_path: Path) -> None:
+    small = OccupancyGrid(np.full((100, 200), -1.0, dtype=np.float32), 0.05, (0.0, 0.0))  # 10 m x 5 m, all free
+    huge = OccupancyGrid(np.full((100, 200), -1.0, dtype=np.float32), 1.0, (-50.0, -20.0))  # 200 m x 100 m
+    panels = [MapPanel("ref", small), MapPanel("a", small), MapPanel("b", small), MapPanel("c", huge)]
+    grey = np.asarray(Image.open(plot_map_gallery(tmp_path / "g.png", panels, width_px=400)).convert("L"), float)
+    top_left = grey[: grey.shape[0] // 2, :200]
+    assert (top_left > 200).mean() > 0.5  # the small map fills its panel (on the huge one's extent: ~0.3 %)

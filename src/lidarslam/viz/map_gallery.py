@@ -24,11 +24,15 @@ class MapPanel:
     end_points: NDArray[np.float64] | None = None
 
 
+OWN_EXTENT_FACTOR = 3.0  # a panel this many times the median panel's size is drawn on its own extent
+
+
 def plot_map_gallery(
     path: str | Path, panels: Sequence[MapPanel], *, title: str = "", width_px: int = 800, columns: int = 2
 ) -> Path:
     """Write the panels as one greyscale PNG ``width_px`` wide, ``columns`` maps a row, all on one extent
-    and scale (the union of the grids' extents, so the maps must share a frame to compare). Occupied is
+    and scale (the union of the grids' extents, so the maps must share a frame to compare), but for a map
+    more than ``OWN_EXTENT_FACTOR`` times the median one's size, drawn on its own and said so. Occupied is
     black (a block of cells shown as one pixel is black when any of its cells is), free white, unobserved
     mid grey."""
     import matplotlib
@@ -40,8 +44,13 @@ def plot_map_gallery(
     if not panels:
         raise ValueError("plot_map_gallery needs at least one panel")
     extents = [_extent(p.grid) for p in panels]
-    x0, x1 = min(e[0] for e in extents), max(e[1] for e in extents)
-    y0, y1 = min(e[2] for e in extents), max(e[3] for e in extents)
+    # A map that ran away (many times the others' size) gets its own extent: on the shared one every other
+    # map would shrink to a few pixels.
+    size = np.array([max(e[1] - e[0], e[3] - e[2]) for e in extents])
+    own = size > OWN_EXTENT_FACTOR * float(np.median(size))
+    shared = [e for e, alone in zip(extents, own, strict=True) if not alone]
+    x0, x1 = min(e[0] for e in shared), max(e[1] for e in shared)
+    y0, y1 = min(e[2] for e in shared), max(e[3] for e in shared)
     cols = min(columns, len(panels))
     rows = math.ceil(len(panels) / cols)
     dpi, title_in, panel_title_in = 100, (0.3 if title else 0.05), 0.25
@@ -58,17 +67,18 @@ def plot_map_gallery(
         # At most one block of cells per display pixel, a block black when any of its cells is: a wall one
         # cell thick stays visible in a shrunk map (resampling would drop whole rows and columns of cells).
         pixels = width_px * (1.0 / cols - 0.008)
-        block = max(1, math.ceil((x1 - x0) / panel.grid.resolution_m / pixels))
+        px0, px1, py0, py1 = _own_view(extents[k], (x1 - x0) / (y1 - y0)) if own[k] else (x0, x1, y0, y1)
+        block = max(1, math.ceil((px1 - px0) / panel.grid.resolution_m / pixels))
         ax.imshow(_shown(panel, block), cmap="gray", origin="lower", vmin=0.0, vmax=1.0,
                   extent=_block_extent(panel.grid, block), interpolation="nearest")  # fmt: skip
-        ax.set_xlim(x0, x1)
-        ax.set_ylim(y0, y1)
+        ax.set_xlim(px0, px1)
+        ax.set_ylim(py0, py1)
         ax.set_facecolor((0.5, 0.5, 0.5))
         ax.set_xticks([])
         ax.set_yticks([])
         for spine in ax.spines.values():
             spine.set_linewidth(0.4)
-        ax.set_title(panel.title, fontsize=7, pad=3)
+        ax.set_title(panel.title + (f" (own scale: {size[k]:.0f} m across)" if own[k] else ""), fontsize=7, pad=3)
     buf = io.BytesIO()
     fig.savefig(buf, dpi=dpi, format="png")
     plt.close(fig)
@@ -78,6 +88,14 @@ def plot_map_gallery(
     # Grey levels only: one channel, a 16-level palette (a map is black, white and one grey).
     Image.open(buf).convert("L").quantize(16).save(out, optimize=True)
     return out
+
+
+def _own_view(extent: tuple[float, float, float, float], aspect: float) -> tuple[float, float, float, float]:
+    """``extent`` widened to the shared panels' width / height ``aspect``, about its centre."""
+    x0, x1, y0, y1 = extent
+    w, h = max(x1 - x0, (y1 - y0) * aspect), max(y1 - y0, (x1 - x0) / aspect)
+    cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
+    return cx - 0.5 * w, cx + 0.5 * w, cy - 0.5 * h, cy + 0.5 * h
 
 
 def _shown(panel: MapPanel, block: int) -> np.ndarray:
