@@ -73,19 +73,23 @@ def assert_depth_resume_is_exact(ref_url: str, crash_url: str) -> None:
         # Live, frame by frame: the worker checkpoints after frame CHECKPOINT_EVERY - 1, then processes the next
         # ones without (the next is due after frame 2 * CHECKPOINT_EVERY - 1, or after 1 s idle); SIGKILL right
         # after frame KILL_AT - 1 is committed, while that idle second runs.
-        for i in range(KILL_AT):
+        # On a loaded machine a checkpoint may come a frame or two late (the worker puts one off while the last
+        # cost more than ~10 % of the time since): the kill waits for a frame past the newest checkpoint.
+        for i in range(N_FRAMES - 5):
             upload(crash, sid, auth, frames, range(i, i + 1))
             deadline = time.monotonic() + 60
-            while status(crash, sid, auth)["frames_processed"] <= i:
+            while (now := status(crash, sid, auth))["frames_processed"] <= i:
                 assert procs[1].poll() is None and time.monotonic() < deadline, "the worker does not process"
                 time.sleep(0.002)
+            if i + 1 >= KILL_AT and now["checkpoint_seq"] is not None and now["checkpoint_seq"] < i:
+                break
         procs[1].send_signal(signal.SIGKILL)
         procs[1].wait(timeout=10)
         at_kill = status(crash, sid, auth)
         n, ckpt = at_kill["frames_processed"], at_kill["checkpoint_seq"]
         # Killed between checkpoints: the next worker restores frame `ckpt` and replays ckpt+1 .. n-1.
-        assert n == KILL_AT and ckpt is not None and ckpt < n - 1, at_kill
-        upload(crash, sid, auth, frames, range(KILL_AT, N_FRAMES))
+        assert n >= KILL_AT and ckpt is not None and ckpt < n - 1, at_kill
+        upload(crash, sid, auth, frames, range(n, N_FRAMES))
         procs[1] = spawn(crash_url)  # another worker process (its own owner id) takes the session over
         run_until_final_checkpoint(crash, sid, auth, procs[1])
         run_until_final_checkpoint(ref, ref_sid, ref_auth, procs[0])
