@@ -47,7 +47,8 @@ class RefineConfig:
     ratio 0.002 45.9, 0.01 42.2: noisy, every one below 49.9); checked on the others without an IMU:
     stray-office-a @60 Hz 9.61 -> 9.85 (0.002: 9.58, 0.01: 9.87), @10 Hz 11.74 -> 11.56, 7scenes-200 6.15 and
     7scenes-50 0.86 unchanged. Keeping all of the tracking's odometry edges instead (``keep_odometry``): corridor
-    39.2, stray-office-a 10.4 / 12.9, 7scenes-200 6.17.
+    39.2, stray-office-a 10.4 / 12.9, 7scenes-200 6.17. ``hold_sigma_m`` 1 / 3 / 10 cm: corridor 30.0 / 30.7 / 28.3,
+    stray-office-a @60 Hz 9.85 / 9.52 / -, @10 Hz 11.56 / 11.73 / -: the removal does the work.
 
     7scenes-200: refined from the ground truth's own keyframe poses the graph ends where it ends from ours (kf ATE
     6.00 cm both): its error is where the depth's pairs agree, not a local minimum of the tracking. Denser pair
