@@ -19,7 +19,8 @@ MODEL = MotionModel(_O.base_xy_m, _O.xy_per_m, _O.base_theta_rad, _O.theta_per_m
 
 
 def _frontend(offset: SE2, score: float, *, fitted: bool, monkeypatch: pytest.MonkeyPatch) -> FrontEnd:
-    """A front end one step into a run whose registration returns the prediction moved by ``offset``."""
+    """A front end one step into a run whose registration returns the prediction moved by ``offset`` (or by
+    ``frontend.next_fit``'s, once set)."""
     frontend = FrontEnd(FrontEndConfig(correlative_guess=False), motion_model=MODEL)
     wall = np.column_stack([np.linspace(-5.0, 5.0, 200), np.full(200, 3.0)])
     frontend.set_local_map(PointMap(wall, np.tile([0.0, -1.0], (200, 1))))
@@ -27,7 +28,8 @@ def _frontend(offset: SE2, score: float, *, fitted: bool, monkeypatch: pytest.Mo
     frontend.calibration.fitted = fitted
 
     def register(points: object, initial: SE2, prior: object) -> MatchResult:
-        return MatchResult(initial @ offset, np.eye(3) * 1e-4, 10, True, "test", score=score)
+        move, fit_score = getattr(frontend, "next_fit", (offset, score))
+        return MatchResult(initial @ move, np.eye(3) * 1e-4, 10, True, "test", score=fit_score)
 
     monkeypatch.setattr(frontend, "_register", register)
     monkeypatch.setattr(frontend, "_fallback", lambda *args: None)
@@ -62,3 +64,11 @@ def test_before_the_calibration_no_gate_and_a_wider_heading_prior(monkeypatch: p
     calibrated = frontend._odometry_sigmas(STEP)
     assert wide[0] == calibrated[0]
     assert wide[1] == pytest.approx(FrontEndConfig().uncalibrated_theta_scale * calibrated[1])
+
+
+def test_after_a_confident_fit_off_the_prediction_the_next_fit_is_not_gated(monkeypatch: pytest.MonkeyPatch) -> None:
+    frontend = _frontend(FAR, 0.8, fitted=True, monkeypatch=monkeypatch)
+    assert frontend.track(np.zeros((50, 2)), 0.5, STEP).method == "map"  # kept 10 deg off the odometry
+    frontend.next_fit = (FAR.inverse(), 0.3)  # type: ignore[attr-defined]  # a poor fit that comes back
+    back = frontend.track(np.zeros((50, 2)), 1.0, STEP @ STEP)
+    assert back.method == "map" and abs(back.T_world_scan.theta) < 1e-9

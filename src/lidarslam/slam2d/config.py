@@ -53,7 +53,8 @@ class FrontEndConfig:
     uncalibrated_theta_scale: float = 2.0
     # A poor fit (score below min_inlier_fraction) more than this many sigmas (Mahalanobis) from the calibrated
     # odometry's prediction is not believed: the odometry step is kept (0: no gate). A correlative restart or
-    # fallback that far from it is not taken over a fit within it.
+    # fallback that far from it is not taken over a fit within it. After a confident fit kept beyond the gate
+    # the next scan is not gated (its prediction starts from that pose; the fit may be the one coming back).
     prior_gate: float = 8.0
     point_sigma_m: float = 0.07  # each point-to-line residual's standard deviation against the prior
     prior_huber_k: float = 2.0  # the odometry prior under a Huber kernel (Mahalanobis units; 0: plain)

@@ -67,6 +67,7 @@ class FrontEnd:
     feature_guesses: int = 0
     motion_model: MotionModel | None = None
     calibration: OdometryCalibration = field(default_factory=OdometryCalibration)
+    _off_prediction: bool = False  # the last pose was kept beyond the gate from its prediction
     corrected_odom: SE2 | None = None  # the odometry chained from its steps with the calibration's correction
     _grid: CorrelativeMatcher | None = field(default=None, repr=False)
 
@@ -207,6 +208,10 @@ class FrontEnd:
             )
         else:
             self.calibration.break_chain()
+        # A pose kept far from the odometry's prediction (a confident fit) makes the next prediction suspect: the
+        # next fit is not gated by it (it may be the one that comes back).
+        self._off_prediction = False
+        self._off_prediction = method != "odometry" and prior is not None and not self._plausible(match, prior)
         self.last_match_covariance = covariance
         self._advance(pose, stamp, odom)
         return TrackResult(pose, covariance, match.score, method, odom_status, match)
@@ -217,7 +222,7 @@ class FrontEnd:
         Only once the odometry is calibrated: before that the prior's sigmas are the nominal model's, not what
         this log's odometry has shown."""
         gate = self.config.prior_gate
-        if prior is None or gate <= 0.0 or not self.calibration.fitted:
+        if prior is None or gate <= 0.0 or not self.calibration.fitted or self._off_prediction:
             return True
         e = match.T_ref_cur.as_vector() - prior.mean.as_vector()  # the registration's parametrisation
         e[2] = (e[2] + math.pi) % (2.0 * math.pi) - math.pi
