@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import socket
+import subprocess
 import threading
 import time
 from collections.abc import Iterator
@@ -116,3 +117,16 @@ def live_server(tmp_path: Path) -> Iterator[LiveServer]:
     server.should_exit = True
     thread.join(timeout=5)
     worker.join(timeout=5)
+
+
+@pytest.fixture(scope="module")
+def cluster() -> Iterator[Any]:
+    """A throw-away PostgreSQL cluster for the module (tests/service/pg_cluster.py); skipped when none starts."""
+    from pg_cluster import PgCluster
+
+    try:
+        pg = PgCluster()
+    except (RuntimeError, subprocess.SubprocessError) as err:
+        pytest.skip(f"cannot start a PostgreSQL cluster: {err}")
+    yield pg
+    pg.destroy()

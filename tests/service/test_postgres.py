@@ -10,7 +10,6 @@ import sys
 import threading
 import time
 import uuid
-from collections.abc import Iterator
 from typing import Any
 
 import pytest
@@ -30,16 +29,6 @@ pytestmark = [
         pg_bin() is None, reason="PostgreSQL binaries not installed (apt-get install postgresql)"
     ),
 ]
-
-
-@pytest.fixture(scope="module")
-def cluster() -> Iterator[PgCluster]:
-    try:
-        pg = PgCluster()
-    except (RuntimeError, subprocess.SubprocessError) as err:
-        pytest.skip(f"cannot start a PostgreSQL cluster: {err}")
-    yield pg
-    pg.destroy()
 
 
 @pytest.fixture

@@ -3,9 +3,7 @@ migration 0004 and their conditional updates on the other dialect)."""
 
 from __future__ import annotations
 
-import subprocess
 import uuid
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -24,16 +22,6 @@ pytestmark = [
     pytest.mark.postgres,
     pytest.mark.skipif(pg_bin() is None, reason="PostgreSQL binaries not installed (apt-get install postgresql)"),
 ]
-
-
-@pytest.fixture(scope="module")
-def cluster() -> Iterator[PgCluster]:
-    try:
-        pg = PgCluster()
-    except (RuntimeError, subprocess.SubprocessError) as err:
-        pytest.skip(f"cannot start a PostgreSQL cluster: {err}")
-    yield pg
-    pg.destroy()
 
 
 def test_an_upload_resumes_feeds_and_refuses_on_postgres(cluster: PgCluster, tmp_path: Path) -> None:
