@@ -40,3 +40,10 @@ def test_export_bad_input_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixt
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and err.startswith("error: ")
     assert ("obj2" if case == "bad-format" else str(folder)) in err
+
+
+def test_the_help_names_every_export_format() -> None:
+    from lidarslam.cli.export import FORMAT_NAMES  # spelt out there so that --help needs no numpy
+    from lidarslam.io.export import EXPORT_FORMATS
+
+    assert tuple(EXPORT_FORMATS) == FORMAT_NAMES

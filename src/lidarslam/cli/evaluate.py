@@ -10,14 +10,15 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
-import numpy as np
 import typer
 
 from lidarslam.cli.app import eval_app
 from lidarslam.cli.jsonout import json_safe
-from lidarslam.geometry.trajectory import Trajectory
+
+if TYPE_CHECKING:
+    from lidarslam.geometry.trajectory import Trajectory
 
 
 @eval_app.command("relations", short_help="Relation error of a trajectory (Kümmerle et al., 2009).")
@@ -59,6 +60,8 @@ PLANAR_TILT_DEG = 0.5  # whose z axis tilts less than this from the world's, mov
 
 def out_of_plane(traj: Trajectory) -> str | None:
     """Why ``traj`` is not planar ("z spans 0.41 m", "tilts up to 12.3°"), or None when it is."""
+    import numpy as np
+
     z = traj.poses[:, 2, 3]
     if np.ptp(z) > PLANAR_Z_SPAN_M:
         return f"z spans {np.ptp(z):.3g} m"

@@ -11,14 +11,17 @@ from typing import Annotated
 import typer
 
 from lidarslam.cli.app import app
-from lidarslam.io.export import EXPORT_FORMATS
+
+# the names of lidarslam.io.export.EXPORT_FORMATS, spelt out so that --help needs no numpy
+# (tests/cli/test_export_cli.py holds them equal)
+FORMAT_NAMES = ("pcd", "las", "laz", "glb", "gltf", "kitti")
 
 
 @app.command("export", short_help="Convert a run folder: PCD, LAS/LAZ, glTF/GLB, KITTI.")
 def export_command(
     run_dir: Annotated[Path, typer.Argument(metavar="RUN_DIR", help="A run folder of slam2d or map3d.")],
     formats: Annotated[list[str] | None, typer.Option(
-        "--format", metavar="FORMAT", help=f"One of {', '.join(EXPORT_FORMATS)}; repeat it or separate by commas "
+        "--format", metavar="FORMAT", help=f"One of {', '.join(FORMAT_NAMES)}; repeat it or separate by commas "
         "(default: every format whose source the folder holds).")] = None,
     out: Annotated[Path | None, typer.Option("--out", help="Write here instead of into RUN_DIR.")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the files written as JSON.")] = False,

@@ -8,10 +8,12 @@ import sys
 import warnings
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from lidarslam.errors import ReaderError
-from lidarslam.scan2d import LaserScan
+
+if TYPE_CHECKING:
+    from lidarslam.scan2d import LaserScan
 
 MAX_LISTED = 8  # names in the message; the rest are counted
 

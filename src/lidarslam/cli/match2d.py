@@ -22,7 +22,7 @@ import sys
 import time
 from dataclasses import replace
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
@@ -31,10 +31,11 @@ from lidarslam.cli.jsonout import json_safe
 from lidarslam.cli.kernels import prepare_kernels, say_on_stderr
 from lidarslam.cli.tables import console, print_table
 from lidarslam.errors import EvalError
-from lidarslam.eval.bench2d import METHODS, MatchBenchConfig, MatchBenchResult, ReferenceKind
-from lidarslam.eval.trapezoid import TrapezoidResult
-from lidarslam.geometry import SE2
-from lidarslam.scan2d.scan import LaserScan
+
+if TYPE_CHECKING:  # the benchmarks pull in numba and scipy (a second or two): each command imports what it runs
+    from lidarslam.eval.bench2d import MatchBenchResult, ReferenceKind
+    from lidarslam.eval.trapezoid import TrapezoidResult
+    from lidarslam.scan2d.scan import LaserScan
 
 _REFERENCES = ("auto", "ground_truth", "corrected", "relations", "odometry", "none")
 LOG_HELP = "A 2D lidar log file, or a simulated one: sim:office, sim:corridor or sim:trapezoid[:sick|hokuyo|rplidar]."
@@ -42,7 +43,6 @@ REFERENCE_HELP = ("What pose errors are measured against: auto (exact poses for 
                   "of *corrected* logs, else odometry, which is not a ground truth), ground_truth, corrected, {extra}"
                   "odometry or none.")  # fmt: skip
 METHODS_HELP = "Matchers to run: features, icp, plicp, csm (repeat the option or separate with commas; default: all)."
-
 
 
 def _dumps(obj: dict[str, Any]) -> str:
@@ -74,6 +74,8 @@ def _reference(auto: ReferenceKind, option: str) -> ReferenceKind:
 
 
 def _methods(values: list[str] | None) -> tuple[str, ...]:
+    from lidarslam.eval.bench2d import METHODS
+
     if not values:
         return METHODS
     out = tuple(m.strip() for v in values for m in v.split(",") if m.strip())
@@ -110,6 +112,7 @@ def match_command(
 
     from lidarslam.eval.bench2d import perturbed, reference_relative
     from lidarslam.eval.pose import pose_error
+    from lidarslam.geometry import SE2
     from lidarslam.scan2d.matcher import match
 
     (method_name,) = _methods([method])
@@ -199,7 +202,7 @@ def bench_match_command(
     json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object per method per line.")] = False,
 ) -> None:
     """Benchmark the matchers on scan pairs of a log, every method from the same perturbed initial guesses."""
-    from lidarslam.eval.bench2d import relation_pairs, run_match_benchmark
+    from lidarslam.eval.bench2d import MatchBenchConfig, relation_pairs, run_match_benchmark
     from lidarslam.eval.relations import read_relations
 
     cfg = MatchBenchConfig(methods=_methods(methods), pairs=pairs, start=start, stride=stride,

@@ -5,15 +5,18 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import numpy as np
 import typer
-from numpy.typing import NDArray
 
 from lidarslam.errors import ConfigError
-from lidarslam.io.mcap_run import ENCODINGS, GridRecord, McapRun, ScanRecord, write_mcap_run
-from lidarslam.scan2d import LaserScan
+
+if TYPE_CHECKING:  # the options are imported with the commands (--help); numpy and the writer only to write
+    import numpy as np
+    from numpy.typing import NDArray
+
+    from lidarslam.io.mcap_run import ScanRecord
+    from lidarslam.scan2d import LaserScan
 
 MCAP_HELP = "Also write the run as MCAP for Foxglove (scans or keyframe clouds, /tf, trajectory, map, loop closures)."
 ENCODING_HELP = "MCAP encoding: foxglove (Foxglove protobuf schemas) or ros2 (a ROS 2 bag of ROS types, CDR)."
@@ -23,11 +26,15 @@ EncodingOption = typer.Option("--mcap-encoding", help=ENCODING_HELP)
 
 
 def check_encoding(encoding: str) -> None:
+    from lidarslam.io.mcap_run import ENCODINGS
+
     if encoding not in ENCODINGS:
         raise ConfigError(f"--mcap-encoding: {' or '.join(ENCODINGS)}, got {encoding!r}")
 
 
 def _lift(T2: NDArray[np.float64]) -> NDArray[np.float64]:
+    import numpy as np
+
     T = np.eye(4)
     T[:2, :2], T[:2, 3] = T2[:2, :2], T2[:2, 2]
     return T
@@ -35,6 +42,10 @@ def _lift(T2: NDArray[np.float64]) -> NDArray[np.float64]:
 
 def scan_record(scan: LaserScan, stamp_s: float) -> ScanRecord:
     """The scan with its beams taken as evenly spaced from the first to the last angle; invalid returns NaN."""
+    import numpy as np
+
+    from lidarslam.io.mcap_run import ScanRecord
+
     n = len(scan.ranges)
     step = float(scan.angles[-1] - scan.angles[0]) / max(n - 1, 1)
     r = scan.ranges.copy()
@@ -45,6 +56,10 @@ def scan_record(scan: LaserScan, stamp_s: float) -> ScanRecord:
 def write_slam2d_mcap(path: Path, slam: Any, scans_fed: Sequence[LaserScan], encoding: str) -> None:
     """A :class:`lidarslam.slam2d.Slam2D` run: the scans it used (leading ones that anchored nothing have no pose)
     at their trajectory stamps, the occupancy grid, the point map and the accepted loop closures."""
+    import numpy as np
+
+    from lidarslam.io.mcap_run import GridRecord, McapRun, write_mcap_run
+
     traj = slam.trajectory()
     used = scans_fed[len(scans_fed) - len(traj):]
     grid = slam.occupancy_grid()
@@ -65,6 +80,10 @@ def write_map3d_mcap(path: Path, mapper: Any, map_points: NDArray[np.float64], e
     """A :class:`lidarslam.depth3d.mapper.Mapper3D` run: each keyframe's map points in the camera frame at its
     stamp, the point map, the accepted loop closures between keyframes, and the TSDF mesh (an Open3D TriangleMesh)
     when given."""
+    import numpy as np
+
+    from lidarslam.io.mcap_run import McapRun, write_mcap_run
+
     kfs = mapper.keyframes
     loops = [e for e in mapper.edges if e.loop]
     starts = np.array([kfs[e.i].T_world_camera[:3, 3] for e in loops]).reshape(-1, 3)

@@ -20,9 +20,8 @@ import json
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
-import numpy as np
 import typer
 
 from lidarslam.cli.app import app
@@ -34,7 +33,9 @@ from lidarslam.cli.mcap_out import EncodingOption, McapOption, check_encoding, w
 from lidarslam.cli.progress import progress_bar
 from lidarslam.cli.runfolder import staged_run_folder
 from lidarslam.errors import SlamError
-from lidarslam.scan2d import LaserScan
+
+if TYPE_CHECKING:  # numpy, scipy and numba are imported by the command, not by --help
+    from lidarslam.scan2d import LaserScan
 
 RUN_FILES = ("trajectory.tum", "map.pgm", "map.yaml", "map.png", "map.ply", "graph.g2o", "map_trajectory.png",
              "config.json", "metrics.json")  # fmt: skip
@@ -149,6 +150,8 @@ def write_run(slam: Any, out: Path, *, read_s: float, run_s: float, plot: bool =
     metrics.json then says ``"partial": true``. ``odometry`` (:func:`odometry_mode`) becomes its
     ``"odometry"``; ``reader_warnings`` come first in its ``"warnings"``. The folder appears whole or not at all.
     """
+    import numpy as np
+
     from lidarslam.io.g2o import G2oEdge, write_g2o
     from lidarslam.io.map_server import write_map_server
     from lidarslam.io.pointcloud import write_ply
