@@ -1,14 +1,24 @@
-"""Lidar only by the config (``frontend.use_odometry = false``, what ``slam2d --no-odometry`` sets) is the same
-run as a log without odometry (the benchmark's condition (c) drops ``odom`` from every scan)."""
+"""Lidar only: by the config (``frontend.use_odometry = false``, what ``slam2d --no-odometry`` sets) it is the same
+run as a log without odometry (the benchmark's condition (c) drops ``odom`` from every scan); a scan nothing fits
+does not send the constant-velocity guess away."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
+import pytest
 
+from lidarslam.geometry import SE2
+from lidarslam.io.registry import read_scans
+from lidarslam.scan2d import MatchResult
 from lidarslam.sim import sensors, simulate_sequence, worlds
 from lidarslam.slam2d import Slam2D, Slam2DConfig
+from lidarslam.slam2d.config import FrontEndConfig
+from lidarslam.slam2d.frontend import VELOCITY_DECAY, FrontEnd
+from lidarslam.slam2d.localmap import PointMap
 
 
 def test_use_odometry_false_equals_a_log_without_odometry() -> None:
@@ -25,3 +35,50 @@ def test_use_odometry_false_equals_a_log_without_odometry() -> None:
     assert np.array_equal(runs[0].trajectory().poses, runs[1].trajectory().poses)
     assert [e.kind for e in runs[0].graph_edges()] == [e.kind for e in runs[1].graph_edges()]
     assert "odometry" not in {e.kind for e in runs[0].graph_edges()}
+
+
+def _lost_frontend(fit: SE2, score: float, monkeypatch: pytest.MonkeyPatch) -> FrontEnd:
+    """A lidar-only front end at rest at the origin, moving at 0.5 m/s, whose registration returns ``fit``."""
+    frontend = FrontEnd(FrontEndConfig(correlative_guess=False))
+    wall = np.column_stack([np.linspace(-5.0, 5.0, 200), np.full(200, 3.0)])
+    frontend.set_local_map(PointMap(wall, np.tile([0.0, -1.0], (200, 1))))
+    frontend.last_pose, frontend.last_stamp, frontend.velocity = SE2.identity(), 0.0, np.array([0.5, 0.0, 0.0])
+    monkeypatch.setattr(
+        frontend, "_register", lambda *args: MatchResult(fit, np.eye(3) * 1e-4, 10, True, "test", score=score)
+    )
+    monkeypatch.setattr(frontend, "_fallback", lambda *args: None)
+    return frontend
+
+
+def test_without_odometry_a_scan_nothing_fits_keeps_the_guess_and_the_velocity_fades(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    frontend = _lost_frontend(SE2(3.0, 1.0, 0.5), 0.05, monkeypatch)  # a fit to nothing, 3 m away
+    result = frontend.track(np.zeros((50, 2)), 0.2, None)
+    assert result.method == "predicted"
+    assert result.T_world_scan.between(SE2(0.1, 0.0, 0.0)).translation_norm < 1e-9  # 0.5 m/s for 0.2 s
+    assert frontend.velocity == pytest.approx([0.5 * VELOCITY_DECAY, 0.0, 0.0])
+
+
+def test_the_velocity_stays_within_the_fastest_plausible_motion(monkeypatch: pytest.MonkeyPatch) -> None:
+    # A confident fit 0.17 m and 20 deg away over a 0.05 s stamp gap (YDLIDAR X4's first scans): 3.4 m/s, 7 rad/s.
+    frontend = _lost_frontend(SE2(0.0, 0.17, math.radians(20.0)), 0.9, monkeypatch)
+    frontend.track(np.zeros((50, 2)), 0.05, None)
+    cfg = frontend.config
+    assert math.hypot(*frontend.velocity[:2]) == pytest.approx(cfg.odom_max_speed_mps)
+    assert frontend.velocity[2] == pytest.approx(cfg.odom_max_turn_rate_rps)
+
+
+YDLIDAR = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "lidar2d" / "ydlidar-x4" / "run-193828.dat"
+
+
+@pytest.mark.skipif(not YDLIDAR.exists(), reason="../shared/data/lidar2d/ydlidar-x4 is not on this machine")
+def test_a_ydlidar_run_without_odometry_stays_in_its_room() -> None:
+    # 28 s of a robot that barely moves (0.8 m by its odometry), 30-200 returns a scan: lidar only, it ran 249 m
+    # away when each poor fit set the next scan's guess.
+    slam = Slam2D()
+    for scan in read_scans(YDLIDAR):
+        slam.add_scan(replace(scan, odom=None))
+    slam.finish()
+    xy = np.array([p.as_vector()[:2] for p in slam.poses()])
+    assert float(np.ptp(xy, axis=0).max()) < 3.0

@@ -30,14 +30,16 @@ from lidarslam.slam2d.motion_model import MotionModel, OdometryCalibration
 
 FloatArray = NDArray[np.float64]
 
+VELOCITY_DECAY = 0.5  # the constant-velocity guess kept after a scan no fit could measure
+
 
 @dataclass(frozen=True)
 class TrackResult:
     """The world pose of one scan and how it was found.
 
     method: "first", "map" (registration from the prediction), "fallback" (after the correlative search),
-    "odometry" (no fit was good enough; the plausible odometry step is kept) or "predicted" (no map to
-    register against yet, no odometry: the constant-velocity guess).
+    "odometry" (no fit was good enough; the plausible odometry step is kept) or "predicted" (no odometry, and
+    no map to register against yet or nothing fits: the constant-velocity guess).
     odometry: "used", "jump" (implausible step, ignored), "absent".
     """
 
@@ -195,6 +197,11 @@ class FrontEnd:
             pose, method = predicted, "odometry"
             sxy, sth = self._odometry_sigmas(self.last_pose.between(predicted))
             covariance = np.diag([sxy**2, sxy**2, sth**2])
+        elif odom_status != "used" and match.score < cfg.odometry_fallback_score:
+            # Nothing fits and no odometry: the motion model's guess, not a fit to nothing (a YDLIDAR X4 scan of
+            # 30 returns fitted nowhere set a 3 m/s velocity, and each next guess ran further away).
+            pose, method = predicted, "predicted"
+            covariance = np.diag([cfg.motion_sigma_xy_m**2, cfg.motion_sigma_xy_m**2, cfg.motion_sigma_theta_rad**2])
         if (
             self.motion_model is not None and odom_status == "used" and method == "map"
             and match.score >= cfg.min_inlier_fraction and not match.degenerate
@@ -213,7 +220,8 @@ class FrontEnd:
         self._off_prediction = False
         self._off_prediction = method != "odometry" and prior is not None and not self._plausible(match, prior)
         self.last_match_covariance = covariance
-        self._advance(pose, stamp, odom)
+        # Only a confident fit tells the velocity; after anything else the guess of the last one fades.
+        self._advance(pose, stamp, odom, measured=method in ("map", "fallback") and not poor and not match.degenerate)
         return TrackResult(pose, covariance, match.score, method, odom_status, match)
 
     def _plausible(self, match: MatchResult, prior: PosePrior | None) -> bool:
@@ -313,10 +321,21 @@ class FrontEnd:
             return None
         return self._register(points, found.T_ref_cur, prior)
 
-    def _advance(self, pose: SE2, stamp: float, odom: SE2 | None) -> None:
+    def _advance(self, pose: SE2, stamp: float, odom: SE2 | None, *, measured: bool = True) -> None:
+        """Move on to ``pose``; the velocity is the step's when ``measured`` (a confident fit), else it decays.
+
+        The velocity stays within the fastest plausible motion (``odom_max_speed_mps``, ``odom_max_turn_rate_rps``):
+        a step over a short stamp gap would otherwise extrapolate to tens of metres a second."""
+        cfg = self.config
         if self.last_pose is not None and self.last_stamp is not None and stamp > self.last_stamp:
-            step = self.last_pose.between(pose).as_vector() / (stamp - self.last_stamp)
-            self.velocity = step
+            if measured:
+                self.velocity = self.last_pose.between(pose).as_vector() / (stamp - self.last_stamp)
+            else:
+                self.velocity = self.velocity * VELOCITY_DECAY
+            speed = math.hypot(self.velocity[0], self.velocity[1])
+            if speed > cfg.odom_max_speed_mps:
+                self.velocity[:2] *= cfg.odom_max_speed_mps / speed
+            self.velocity[2] = float(np.clip(self.velocity[2], -cfg.odom_max_turn_rate_rps, cfg.odom_max_turn_rate_rps))
         if odom is None:
             self.corrected_odom = None
         elif self.last_odom is None or self.corrected_odom is None:
