@@ -1,18 +1,28 @@
 """The numba kernels: a first run says it compiles them and keeps the compilation out of the timing; ``make
-install`` compiles them up front. Real subprocesses, each with its own empty numba cache (NUMBA_CACHE_DIR)."""
+install`` compiles them up front. Real subprocesses, each with a numba cache of its own (NUMBA_CACHE_DIR).
+
+Compiling every kernel takes about a minute on two cores, so it is done once: ``make install``'s command fills an
+empty cache (:func:`installed_cache`), and the first-match test runs on a copy of that cache with one kernel's
+entries taken out, which it then compiles alone (extract_scan: ~8 s here, inside the match's timing it would show
+as seconds)."""
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
+
+import pytest
 
 from lidarslam.cli.kernels import COMPILING
 
 CLI = [sys.executable, "-m", "lidarslam.cli.main"]
 ROOT = Path(__file__).resolve().parents[2]
+# numba names a kernel's cache files <module>.<function>-<line>.<python>[.<n>].nbi/.nbc
+UNCACHED_KERNEL = "_segment_kernels.extract_scan-*"
 
 
 def run(args: list[str], cache: Path) -> subprocess.CompletedProcess[str]:
@@ -20,26 +30,44 @@ def run(args: list[str], cache: Path) -> subprocess.CompletedProcess[str]:
     return subprocess.run(args, capture_output=True, text=True, timeout=600, env=env)
 
 
-def test_the_first_match_says_it_compiles_and_does_not_time_it(tmp_path: Path) -> None:
-    first = run([*CLI, "match", "sim:office", "--pair", "0", "1", "--json"], tmp_path)
+@pytest.fixture(scope="module")
+def installed_cache(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, subprocess.CompletedProcess[str]]:
+    """An empty numba cache after ``python -m lidarslam.cli.kernels`` (make install), and what that printed."""
+    cache = tmp_path_factory.mktemp("numba-cache")
+    return cache, run([sys.executable, "-m", "lidarslam.cli.kernels"], cache)
+
+
+def test_the_first_match_says_it_compiles_and_does_not_time_it(
+    installed_cache: tuple[Path, subprocess.CompletedProcess[str]], tmp_path: Path
+) -> None:
+    assert installed_cache[1].returncode == 0, installed_cache[1].stderr
+    cache = tmp_path / "cache"
+    shutil.copytree(installed_cache[0], cache)
+    removed = list(cache.rglob(UNCACHED_KERNEL))
+    assert removed, f"no cache file {UNCACHED_KERNEL} in {cache}: has numba's cache layout changed?"
+    for path in removed:
+        path.unlink()
+    first = run([*CLI, "match", "sim:office", "--pair", "0", "1", "--json"], cache)
     assert first.returncode == 0, first.stderr
     assert first.stderr.splitlines() == [COMPILING]
-    # compiling takes tens of seconds; the match itself a few milliseconds (was 166171.75 ms)
+    # compiling takes seconds (all kernels: a minute); the match itself a few milliseconds (was 166171.75 ms)
     assert json.loads(first.stdout)["ms"] < 2000
-    again = run([*CLI, "match", "sim:office", "--pair", "0", "1", "--json"], tmp_path)
+    again = run([*CLI, "match", "sim:office", "--pair", "0", "1", "--json"], cache)
     assert again.returncode == 0 and again.stderr == ""  # loaded from the cache, nothing to say
     assert json.loads(again.stdout)["ms"] < 2000
 
 
-def test_make_install_compiles_the_kernels_up_front(tmp_path: Path) -> None:
+def test_make_install_compiles_the_kernels_up_front(
+    installed_cache: tuple[Path, subprocess.CompletedProcess[str]]
+) -> None:
     install = next(line for line in (ROOT / "Makefile").read_text().splitlines() if "lidarslam.cli.kernels" in line)
     assert install.lstrip().startswith("$(PY) -m lidarslam.cli.kernels")
-    warm = run([sys.executable, "-m", "lidarslam.cli.kernels"], tmp_path)
+    cache, warm = installed_cache
     assert warm.returncode == 0, warm.stderr
     assert warm.stderr.splitlines() == [COMPILING, "kernels compiled and cached"]
-    again = run([sys.executable, "-m", "lidarslam.cli.kernels"], tmp_path)
+    again = run([sys.executable, "-m", "lidarslam.cli.kernels"], cache)
     assert again.stderr.splitlines() == ["kernels already cached"]
-    bench = run([*CLI, "bench", "match", "sim:office", "--pairs", "3", "--methods", "features", "--json"], tmp_path)
+    bench = run([*CLI, "bench", "match", "sim:office", "--pairs", "3", "--methods", "features", "--json"], cache)
     assert bench.returncode == 0 and bench.stderr == "", bench.stderr
 
 
