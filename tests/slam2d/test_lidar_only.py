@@ -17,7 +17,7 @@ from lidarslam.scan2d import MatchResult
 from lidarslam.sim import sensors, simulate_sequence, worlds
 from lidarslam.slam2d import Slam2D, Slam2DConfig
 from lidarslam.slam2d.config import FrontEndConfig
-from lidarslam.slam2d.frontend import VELOCITY_DECAY, FrontEnd
+from lidarslam.slam2d.frontend import FrontEnd
 from lidarslam.slam2d.localmap import PointMap
 
 
@@ -50,14 +50,14 @@ def _lost_frontend(fit: SE2, score: float, monkeypatch: pytest.MonkeyPatch) -> F
     return frontend
 
 
-def test_without_odometry_a_scan_nothing_fits_keeps_the_guess_and_the_velocity_fades(
+def test_without_odometry_a_scan_nothing_fits_keeps_the_constant_velocity_guess(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     frontend = _lost_frontend(SE2(3.0, 1.0, 0.5), 0.05, monkeypatch)  # a fit to nothing, 3 m away
     result = frontend.track(np.zeros((50, 2)), 0.2, None)
     assert result.method == "predicted"
     assert result.T_world_scan.between(SE2(0.1, 0.0, 0.0)).translation_norm < 1e-9  # 0.5 m/s for 0.2 s
-    assert frontend.velocity == pytest.approx([0.5 * VELOCITY_DECAY, 0.0, 0.0])
+    assert frontend.velocity == pytest.approx([0.5, 0.0, 0.0])
 
 
 def test_the_velocity_stays_within_the_fastest_plausible_motion(monkeypatch: pytest.MonkeyPatch) -> None:

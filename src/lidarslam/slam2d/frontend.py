@@ -30,8 +30,6 @@ from lidarslam.slam2d.motion_model import MotionModel, OdometryCalibration
 
 FloatArray = NDArray[np.float64]
 
-VELOCITY_DECAY = 0.5  # the constant-velocity guess kept after a scan no fit could measure
-
 
 @dataclass(frozen=True)
 class TrackResult:
@@ -220,8 +218,7 @@ class FrontEnd:
         self._off_prediction = False
         self._off_prediction = method != "odometry" and prior is not None and not self._plausible(match, prior)
         self.last_match_covariance = covariance
-        # Only a confident fit tells the velocity; after anything else the guess of the last one fades.
-        self._advance(pose, stamp, odom, measured=method in ("map", "fallback") and not poor and not match.degenerate)
+        self._advance(pose, stamp, odom)
         return TrackResult(pose, covariance, match.score, method, odom_status, match)
 
     def _plausible(self, match: MatchResult, prior: PosePrior | None) -> bool:
@@ -321,17 +318,13 @@ class FrontEnd:
             return None
         return self._register(points, found.T_ref_cur, prior)
 
-    def _advance(self, pose: SE2, stamp: float, odom: SE2 | None, *, measured: bool = True) -> None:
-        """Move on to ``pose``; the velocity is the step's when ``measured`` (a confident fit), else it decays.
-
-        The velocity stays within the fastest plausible motion (``odom_max_speed_mps``, ``odom_max_turn_rate_rps``):
-        a step over a short stamp gap would otherwise extrapolate to tens of metres a second."""
+    def _advance(self, pose: SE2, stamp: float, odom: SE2 | None) -> None:
+        """Move on to ``pose``. The velocity is the step's, within the fastest plausible motion
+        (``odom_max_speed_mps``, ``odom_max_turn_rate_rps``): a step over a short stamp gap would otherwise
+        extrapolate to tens of metres a second."""
         cfg = self.config
         if self.last_pose is not None and self.last_stamp is not None and stamp > self.last_stamp:
-            if measured:
-                self.velocity = self.last_pose.between(pose).as_vector() / (stamp - self.last_stamp)
-            else:
-                self.velocity = self.velocity * VELOCITY_DECAY
+            self.velocity = self.last_pose.between(pose).as_vector() / (stamp - self.last_stamp)
             speed = math.hypot(self.velocity[0], self.velocity[1])
             if speed > cfg.odom_max_speed_mps:
                 self.velocity[:2] *= cfg.odom_max_speed_mps / speed
