@@ -204,6 +204,51 @@ def bench_phases(capture: Capture, rate_hz: float, phases: int, *, use_imu: bool
     return rows
 
 
+def reference_check(label: str, capture: Capture) -> dict[str, Any]:
+    """The depth against the capture's reference (:mod:`lidarslam.depth3d.consistency`), on the keyframes of a run
+    without the IMU: how far the refinement started at the reference's poses moves from them, beside the keyframe
+    ATE of that run's own refinement."""
+    from lidarslam.depth3d.consistency import depth_reference_agreement
+    from lidarslam.depth3d.pipeline import reference_keyframe_poses
+
+    print(f"  {label}: the depth against the reference ...", file=sys.stderr, flush=True)
+    result = run_capture(capture, MapperConfig(), use_imu=False, max_samples=1)
+    mapper = result.mapper
+    ref = reference_keyframe_poses(mapper, capture.reference) if capture.reference is not None else None
+    if ref is None or len(mapper.keyframes) < 3:
+        return {"error": "no reference pose for every keyframe, or fewer than 3 keyframes"}
+    stamps = np.array([kf.stamp for kf in mapper.keyframes])
+    own = Trajectory(stamps, np.stack([kf.T_world_camera for kf in mapper.keyframes]))
+    got = depth_reference_agreement(mapper.keyframes, ref, mapper._registration(), mapper.config.refine)
+    return {**got.as_dict(), "own_keyframe_ate_m": ate(own, Trajectory(stamps, ref)).rmse_m,
+            "own_ate_m": ate(mapper.trajectory(), capture.reference).rmse_m}
+
+
+def render_reference_check(rows: dict[str, dict[str, Any]]) -> list[str]:
+    lines = ["### The depth against the reference (generated: `bench_depth3d.py --reference-check`)", "",
+             "Each capture mapped without its IMU; its keyframes then put at the reference's poses and refined there "
+             "(the final refinement's pair edges, graph and holds, `lidarslam.depth3d.consistency`), and consecutive "
+             "keyframes registered from the reference's relative pose. \"from the reference\" = keyframe ATE of that "
+             "refinement against the reference: no depth-only mapper is expected to end much closer to the reference "
+             "than that; \"ours\" = the keyframe ATE of the run's own refinement. The consecutive pairs' moves are "
+             "medians; \"along step\" = the median move along the reference's step over its length (+3 % = the "
+             "depth's steps are 3 % longer).", "",
+             "| capture | keyframes | ATE ours (all frames) cm | keyframes: ours cm | from the reference cm | Sim3 cm "
+             "| consecutive pairs | move cm | move deg | along step % |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for label, r in rows.items():
+        if "error" in r:
+            lines.append(f"| {label} | {r['error']} |||||||||")
+            continue
+        lines.append(f"| {label} | {r['keyframes']:.0f} | {fmt(100 * r['own_ate_m'])} "
+                     f"| {fmt(100 * r['own_keyframe_ate_m'])} "
+                     f"| {fmt(100 * r['refined_ate_m'])} | {fmt(100 * r['refined_sim3_ate_m'])} "
+                     f"| {r['consecutive_pairs']:.0f} | {fmt(100 * r['consecutive_translation_m'], 2)} "
+                     f"| {fmt(r['consecutive_rotation_deg'], 2)} | {fmt(100 * r['along_step_excess'])} |")
+    lines.append("")
+    return lines
+
+
 def fmt(value: Any, digits: int = 1) -> str:
     return f"{value:.{digits}f}" if isinstance(value, int | float) and np.isfinite(value) else "—"
 
@@ -288,6 +333,8 @@ def render(report: dict[str, Any]) -> str:
                          f"{', '.join(str(r['lost_frames']) for r in rows)}; CPU ms/frame median "
                          f"{fmt(float(np.median([r['cpu_ms_per_frame'] for r in rows])), 0)}")
     lines.append("")
+    if report.get("reference_check"):
+        lines += render_reference_check(report["reference_check"])
     return "\n".join(lines) + "\n"
 
 
@@ -309,6 +356,9 @@ def main() -> int:
     ap.add_argument("--no-imu", action="store_true",
                     help="only the runs without imu.csv: ours-no-imu on stray-office-a and its phases, ours on "
                          "7-Scenes (which has no IMU)")
+    ap.add_argument("--reference-check", action="store_true",
+                    help="also measure how far the depth's own optimum lies from each capture's reference "
+                         "(lidarslam.depth3d.consistency, on a run without the IMU)")
     args = ap.parse_args()
     if not DATA.exists():
         print(f"no data at {DATA}", file=sys.stderr)
@@ -352,6 +402,9 @@ def main() -> int:
     for label, cap, methods in plan:
         report["captures"][label] = bench_capture(label, preload(cap), methods)
         args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(report, indent=2) + "\n")
+    if args.reference_check:
+        report["reference_check"] = {label: reference_check(label, preload(cap)) for label, cap, _ in plan}
         args.out.write_text(json.dumps(report, indent=2) + "\n")
     if args.phases > 0:
         if not args.no_imu:

@@ -174,6 +174,16 @@ def should_refine(config: RefineConfig, *, had_imu: bool) -> bool:
     return config.when == "always" or (config.when == "without-imu" and not had_imu)
 
 
+def pair_clouds(keyframes: Sequence[Keyframe], registration: Registration,
+                config: RefineConfig) -> tuple[list[Prepared], list[Prepared]]:
+    """(targets, sources): each keyframe's tracking points in its own camera frame, prepared once as a target and,
+    thinned to at most ``max_source_points``, as a source."""
+    targets = [registration.prepare(kf.points, as_target=True) for kf in keyframes]
+    step = [max(1, int(np.ceil(len(kf.points) / max(config.max_source_points, 1)))) for kf in keyframes]
+    sources = [registration.prepare(kf.points[::k], as_target=False) for kf, k in zip(keyframes, step, strict=True)]
+    return targets, sources
+
+
 def refine_keyframes(keyframes: Sequence[Keyframe], registration: Registration,
                      config: RefineConfig) -> tuple[NDArray[np.float64], int]:
     """(refined T_world_camera (K, 4, 4) of the keyframes, edges in the last round); the keyframes are not
@@ -181,9 +191,7 @@ def refine_keyframes(keyframes: Sequence[Keyframe], registration: Registration,
     poses = np.stack([kf.T_world_camera for kf in keyframes])
     if config.rounds <= 0 or len(keyframes) < 3:
         return poses, 0
-    targets = [registration.prepare(kf.points, as_target=True) for kf in keyframes]
-    step = [max(1, int(np.ceil(len(kf.points) / max(config.max_source_points, 1)))) for kf in keyframes]
-    sources = [registration.prepare(kf.points[::k], as_target=False) for kf, k in zip(keyframes, step, strict=True)]
+    targets, sources = pair_clouds(keyframes, registration, config)
     count = 0
     tracked = poses.copy()
     for _ in range(config.rounds):
