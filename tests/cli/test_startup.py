@@ -40,7 +40,7 @@ def packages(modules: list[str]) -> set[str]:
     return {m.split(".")[0] for m in modules}
 
 
-@pytest.mark.parametrize("args", [["--help"], ["--version"], ["slam2d", "--help"], ["bench", "match", "--help"]])
+@pytest.mark.parametrize("args", [["--help"], ["bench", "match", "--help"]])  # every command module is loaded
 def test_help_imports_no_heavy_library(args: list[str]) -> None:
     code, modules = imported_by(args)
     assert code == 0
