@@ -99,3 +99,28 @@ def test_the_odometrys_jitter_on_short_steps_is_no_distance_scale() -> None:
 
     assert abs(calibrated(0.5) - 1.0) < 0.01  # chunks of 0.5 m: the jitter cancels
     assert calibrated(0.0) < 0.97  # step by step it reads as distance the scans do not confirm
+
+
+def test_wheels_off_by_half_are_corrected_in_full() -> None:
+    # hokuyo-urg-mines: the documented encoder gives half the distance the scans show and half their turns (the
+    # fit was clipped to 20 % and the map smeared).
+    calibration = OdometryCalibration()
+    rng = np.random.default_rng(8)
+    for _ in range(300):
+        true = SE2(0.5, 0.0, float(rng.normal(0.0, 0.3)))
+        calibration.observe(MODEL, SE2(0.5 * true.x, 0.0, 0.5 * true.theta), true)
+    assert abs(calibration.distance_scale - 2.0) < 0.03
+    assert abs(calibration.turn_error - (-1.0)) < 0.05  # the corrected turn: 1 - g = 2 times the logged one
+    corrected = calibration.correct(SE2(0.25, 0.0, 0.1))
+    assert abs(corrected.x - 0.5) < 0.01 and abs(corrected.theta - 0.2) < 0.01
+
+
+def test_odometry_far_off_loses_its_weight_within_metres() -> None:
+    # 5 cm steps logged as 2.5 cm: before the systematic fit has its chunks (0.5 m of odometry each, ten of them),
+    # 2 m of motion shows the error and the prior's sigmas grow.
+    calibration = OdometryCalibration()
+    for _ in range(90):
+        calibration.observe(MODEL, SE2(0.025, 0.0, 0.0), SE2(0.05, 0.0, 0.0))
+    assert not calibration.fitted
+    xy, _ = calibration.scales()
+    assert xy > 1.0

@@ -126,9 +126,13 @@ class OdometryCalibration:
     min_travel_m: float = 5.0
     significance: float = 2.5
     max_drift_rad_per_m: float = 0.1
-    max_scale_error: float = 0.2
-    max_turn_error: float = 1.0  # a turn scale of 0 at most: odometry whose turns the scans never show
-    random: SigmaScale = field(default_factory=lambda: SigmaScale(min_scale=0.1))
+    # How wrong wheel odometry can be: a distance scale k within [1/f, f], a turn scale 1 - g within [0, f]
+    # (hokuyo-urg-mines' ticks give half the distance and half the turn its scans show; 0: turns never shown).
+    max_scale_factor: float = 3.0
+    max_turn_factor: float = 3.0
+    # The prior's scale from 2 m of motion on: odometry far off (hokuyo-urg-mines' half distances) must lose its
+    # weight before the systematic fit has its first chunks, or the first metres are mapped at its scale.
+    random: SigmaScale = field(default_factory=lambda: SigmaScale(min_scale=0.1, min_travel_m=2.0))
     # (odometry distance, matched distance along it, odometry turn, heading error odometry - matched)
     steps: list[tuple[float, float, float, float]] = field(default_factory=list)
     distance_scale: float = 1.0  # k: the matched distance per odometry metre
@@ -199,9 +203,11 @@ class OdometryCalibration:
         d, along, turn, e = np.array(steps).T
         if d.sum() + self.metres_per_rad * np.abs(turn).sum() < self.min_travel_m:
             return None
-        (k,) = _shrunk_fit(d[:, None], along, np.array([1.0]), self.significance, np.array([self.max_scale_error]))
+        f = self.max_scale_factor
+        (k,) = _shrunk_fit(d[:, None], along, np.array([1.0]), self.significance, np.array([1.0 / f]), np.array([f]))
+        c_max = self.max_drift_rad_per_m
         c, g = _shrunk_fit(np.column_stack([d, turn]), e, np.zeros(2), self.significance,
-                           np.array([self.max_drift_rad_per_m, self.max_turn_error]))  # fmt: skip
+                           np.array([-c_max, 1.0 - self.max_turn_factor]), np.array([c_max, 1.0]))  # fmt: skip
         return float(k), float(c), float(g)
 
     def scales(self) -> tuple[float, float]:
@@ -223,11 +229,11 @@ def _corrected(step: SE2, k: float, c: float, g: float) -> SE2:
 
 
 def _shrunk_fit(
-    X: FloatArray, y: FloatArray, none: FloatArray, significance: float, max_offset: FloatArray
+    X: FloatArray, y: FloatArray, none: FloatArray, significance: float, lo: FloatArray, hi: FloatArray
 ) -> FloatArray:
     """Coefficients ``b`` of ``y = X b`` (least squares, rows beyond 3 robust sigmas dropped), each shrunk
     towards ``none``: ``none`` within ``significance`` standard errors of it, nearly ``b`` far beyond (a
-    hard threshold would switch a correction on and off as the window moves); at most ``max_offset`` away."""
+    hard threshold would switch a correction on and off as the window moves); within [``lo``, ``hi``]."""
     keep = np.ones(y.size, dtype=bool)
     for _ in range(3):
         Xk, yk = X[keep], y[keep]
@@ -247,4 +253,4 @@ def _shrunk_fit(
     offset = b - none
     with np.errstate(divide="ignore", invalid="ignore"):
         shrink = np.where(offset != 0.0, np.maximum(0.0, 1.0 - (significance * stderr / np.abs(offset)) ** 2), 0.0)
-    return none + np.clip(shrink * offset, -max_offset, max_offset)
+    return np.clip(none + shrink * offset, lo, hi)
