@@ -232,7 +232,7 @@ def render_reference_check(rows: dict[str, dict[str, Any]]) -> list[str]:
              "refinement against the reference: no depth-only mapper is expected to end much closer to the reference "
              "than that; \"ours\" = the keyframe ATE of the run's own refinement. The consecutive pairs' moves are "
              "medians; \"along step\" = the median move along the reference's step over its length (+3 % = the "
-             "depth's steps are 3 % longer).", "",
+             "depth's steps are 3 % longer; over the steps of at least 5 cm, — for fewer than 10).", "",
              "| capture | keyframes | ATE ours (all frames) cm | keyframes: ours cm | from the reference cm | Sim3 cm "
              "| consecutive pairs | move cm | move deg | along step % |",
              "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
@@ -244,7 +244,8 @@ def render_reference_check(rows: dict[str, dict[str, Any]]) -> list[str]:
                      f"| {fmt(100 * r['own_keyframe_ate_m'])} "
                      f"| {fmt(100 * r['refined_ate_m'])} | {fmt(100 * r['refined_sim3_ate_m'])} "
                      f"| {r['consecutive_pairs']:.0f} | {fmt(100 * r['consecutive_translation_m'], 2)} "
-                     f"| {fmt(r['consecutive_rotation_deg'], 2)} | {fmt(100 * r['along_step_excess'])} |")
+                     f"| {fmt(r['consecutive_rotation_deg'], 2)} "
+                     f"| {fmt(100 * r['along_step_excess']) if r.get('along_steps', 0) >= 10 else '—'} |")
     lines.append("")
     return lines
 

@@ -39,7 +39,7 @@ def test_at_the_truth_the_depth_agrees_and_the_keyframes_stay(mapped: tuple[Mapp
     assert got.keyframes == len(mapper.keyframes) and got.consecutive_pairs == len(mapper.keyframes) - 1
     assert got.refined_ate_m < 0.003 and got.refined_sim3_ate_m <= got.refined_ate_m + 1e-9
     assert got.consecutive_translation_m < 0.003 and got.consecutive_rotation_deg < 0.2
-    assert abs(got.along_step_excess) < 0.02
+    assert abs(got.along_step_excess) < 0.02 and got.along_steps >= 5
     assert all(np.array_equal(a, kf.T_world_camera) for a, kf in zip(before, mapper.keyframes, strict=True))
 
 

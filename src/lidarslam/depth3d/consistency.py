@@ -39,7 +39,7 @@ class DepthReferenceAgreement:
     refinement started at the reference's poses. ``consecutive_*``: consecutive keyframes registered from the
     reference's relative pose, the median distance (m) and angle (degrees) the registration moves from it, and the
     median of its move along the reference's step over the step's length (``along_step_excess``: +0.03 = the
-    depth says steps are 3 % longer; short steps are left out of it)."""
+    depth says steps are 3 % longer; over the ``along_steps`` steps of at least ``min_step_m``)."""
 
     keyframes: int
     refined_ate_m: float
@@ -48,6 +48,7 @@ class DepthReferenceAgreement:
     consecutive_translation_m: float
     consecutive_rotation_deg: float
     along_step_excess: float
+    along_steps: int
 
     def as_dict(self) -> dict[str, float]:
         return {k: float(v) for k, v in dataclasses.asdict(self).items()}
@@ -88,4 +89,4 @@ def depth_reference_agreement(keyframes: Sequence[Keyframe], reference_poses: ND
         consecutive_pairs=len(translation),
         consecutive_translation_m=float(np.median(translation)) if translation else nan,
         consecutive_rotation_deg=float(np.median(rotation)) if rotation else nan,
-        along_step_excess=float(np.median(along)) if along else nan)
+        along_step_excess=float(np.median(along)) if along else nan, along_steps=len(along))
