@@ -225,14 +225,17 @@ def reference_check(label: str, capture: Capture) -> dict[str, Any]:
 
 
 def render_reference_check(rows: dict[str, dict[str, Any]]) -> list[str]:
-    lines = ["### The depth against the reference (generated: `bench_depth3d.py --reference-check`)", "",
-             "Each capture mapped without its IMU; its keyframes then put at the reference's poses and refined there "
+    import textwrap
+
+    about = ("Each capture mapped without its IMU; its keyframes then put at the reference's poses and refined there "
              "(the final refinement's pair edges, graph and holds, `lidarslam.depth3d.consistency`), and consecutive "
              "keyframes registered from the reference's relative pose. \"from the reference\" = keyframe ATE of that "
              "refinement against the reference: no depth-only mapper is expected to end much closer to the reference "
              "than that; \"ours\" = the keyframe ATE of the run's own refinement. The consecutive pairs' moves are "
              "medians; \"along step\" = the median move along the reference's step over its length (+3 % = the "
-             "depth's steps are 3 % longer; over the steps of at least 5 cm, — for fewer than 10).", "",
+             "depth's steps are 3 % longer; over the steps of at least 5 cm, — for fewer than 10).")
+    lines = ["### The depth against the reference (generated: `bench_depth3d.py --reference-check`)", "",
+             *textwrap.wrap(about, 115), "",
              "| capture | keyframes | ATE ours (all frames) cm | keyframes: ours cm | from the reference cm | Sim3 cm "
              "| consecutive pairs | move cm | move deg | along step % |",
              "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
