@@ -47,6 +47,21 @@ def start(http: Any, data: bytes, name: str, *, sha: bool = True) -> tuple[str, 
     return res.json()["id"], {"Authorization": "Bearer " + res.json()["token"]}
 
 
+def assert_refused_and_nothing_stored(http: Any, data: bytes, status: int, message: str) -> None:
+    """The whole archive in one chunk is answered ``status`` with ``message`` in its error; the upload is failed,
+    and no session and no chunk are left in the database."""
+    uid, auth = start(http, data, "capture.zip")
+    res = http.put(f"/api/v1/uploads/{uid}?offset=0", content=data, headers=auth)
+    assert res.status_code == status, res.text
+    body = res.json()
+    assert body["status"] == status and message in body["error"], body
+    after = http.get(f"/api/v1/uploads/{uid}", headers=auth).json()
+    assert after["state"] == "failed" and after["error"] == body["error"] and after["session"] is None
+    with http.app.state.db.read() as s:
+        assert s.scalar(select(func.count()).select_from(SessionRow)) == 0
+        assert s.scalar(select(func.count()).select_from(UploadChunkRow)) == 0
+
+
 def send_all(http: Any, uid: str, auth: dict[str, str], data: bytes, chunk: int) -> dict[str, Any]:
     body: dict[str, Any] = {}
     for offset in range(0, len(data), chunk):
@@ -244,16 +259,7 @@ HOSTILE = {
 def test_hostile_archives_are_refused_and_nothing_is_stored(small: Settings, case: str) -> None:
     data, status, message = HOSTILE[case]
     with TestClient(create_app(small)) as http:
-        uid, auth = start(http, data, "capture.zip")
-        res = http.put(f"/api/v1/uploads/{uid}?offset=0", content=data, headers=auth)
-        assert res.status_code == status, res.text
-        body = res.json()
-        assert body["status"] == status and message in body["error"], body
-        after = http.get(f"/api/v1/uploads/{uid}", headers=auth).json()
-        assert after["state"] == "failed" and after["error"] == body["error"] and after["session"] is None
-        with http.app.state.db.read() as s:
-            assert s.scalar(select(func.count()).select_from(SessionRow)) == 0
-            assert s.scalar(select(func.count()).select_from(UploadChunkRow)) == 0
+        assert_refused_and_nothing_stored(http, data, status, message)
 
 
 def test_declared_sizes_hashes_offsets_and_tokens_are_checked(small: Settings) -> None:

@@ -20,11 +20,11 @@ from pathlib import Path
 import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import func, select
-from test_upload_api import start
+from test_upload_api import assert_refused_and_nothing_stored
 
 from lidarslam.service.app import create_app
 from lidarslam.service.archive import unpack
-from lidarslam.service.models import SessionRow, UploadChunkRow, UploadRow
+from lidarslam.service.models import UploadRow
 from lidarslam.service.settings import Settings, UploadLimits
 from lidarslam.service.upload_checks import UploadError
 
@@ -122,16 +122,7 @@ def test_crafted_archives_are_refused_naming_the_entry(settings: Settings, tmp_p
     scratch.mkdir()
     monkeypatch.setattr(tempfile, "tempdir", str(scratch))
     with TestClient(create_app(settings)) as http:
-        uid, auth = start(http, data, "capture.zip")
-        res = http.put(f"/api/v1/uploads/{uid}?offset=0", content=data, headers=auth)
-        assert res.status_code == status, res.text
-        body = res.json()
-        assert body["status"] == status and message in body["error"], body
-        after = http.get(f"/api/v1/uploads/{uid}", headers=auth).json()
-        assert after["state"] == "failed" and after["session"] is None
-        with http.app.state.db.read() as s:
-            assert s.scalar(select(func.count()).select_from(SessionRow)) == 0
-            assert s.scalar(select(func.count()).select_from(UploadChunkRow)) == 0
+        assert_refused_and_nothing_stored(http, data, status, message)
     assert list(scratch.iterdir()) == [], "the unpacking folder was left behind"
     assert list(tmp_path.rglob("evil.txt")) == []
 
