@@ -161,7 +161,7 @@ class LikelihoodGrid:
             return None
         dx = (off[:, 0] - off[k, 0]) * self.resolution
         dy = (off[:, 1] - off[k, 1]) * self.resolution
-        dth = (rot - rot[k]) * step
+        dth = np.angle(np.exp(1j * (rot - rot[k]) * step))  # wrapped: a window of a full turn meets itself at ±pi
         far_away = np.hypot(dx, dy) + far * np.abs(dth) > rival_distance_m
         rival = float(bounds[far_away].max()) if np.any(far_away) else 0.0
         T = SE2(initial.x + off[k, 0] * self.resolution, initial.y + off[k, 1] * self.resolution, float(thetas[rot[k]]))

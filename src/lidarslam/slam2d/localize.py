@@ -1,0 +1,150 @@
+"""Localization in a saved 2D map, from anywhere: a global search, an ambiguity test, then tracking.
+
+Not told where the robot starts, the localizer searches the whole map (Hess et al. 2016's branch and bound
+over the map's likelihood grid, :class:`lidarslam.slam2d.branch_bound.LikelihoodGrid`, every translation
+and a full turn) with the last few scans stacked by their odometry into one query. The best pose counts
+only when no pose far from it scores nearly as well (a corridor of identical doors, a symmetric room):
+"not localized" is an answer, a confident wrong pose is the failure that matters. The pose found is
+refined point-to-line against the map's points and must keep enough inliers. Then each scan is tracked
+from the last pose and its odometry step; a run of poor fits (the robot carried elsewhere: a kidnapping)
+sends it back to the global search. The map is never changed.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from lidarslam.geometry import SE2
+from lidarslam.slam2d.branch_bound import LikelihoodGrid
+from lidarslam.slam2d.localmap import PointMap, register_points, voxel_downsample
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class LocalizeConfig:
+    """The global search, its acceptance tests, and tracking."""
+
+    grid_resolution_m: float = 0.1
+    grid_sigma_m: float = 0.1
+    query_voxel_m: float = 0.1
+    query_scans: int = 5  # scans stacked by their odometry into the global search's query
+    global_min_score: float = 0.55
+    ambiguity_ratio: float = 0.9  # the best pose's rival (farther than rival_distance_m) must score below this share
+    rival_distance_m: float = 1.0
+    global_max_nodes: int = 20_000
+    min_inlier_fraction: float = 0.6  # after the point-to-line refinement, global fix and tracking alike
+    max_correspondence_m: float = 0.5
+    min_correspondence_m: float = 0.1
+    track_voxel_m: float = 0.05
+    lost_after: int = 3  # consecutive poor tracking fits before the global search runs again
+
+
+@dataclass(frozen=True)
+class LocalizedScan:
+    """One scan's outcome: ``pose`` in the map frame (None when not localized), how, and how well."""
+
+    pose: SE2 | None
+    status: str  # "global" (found by the global search), "tracked", "lost" (tracking failed), "not localized"
+    score: float  # inlier fraction of the point-to-line fit against the map (0 without a pose)
+    covariance: FloatArray | None = None
+    reason: str = ""
+
+
+@dataclass
+class Localizer:
+    """Localizes scans (points in the robot frame, with optional odometry poses) in ``map_points``."""
+
+    map_points: PointMap
+    config: LocalizeConfig = field(default_factory=LocalizeConfig)
+    pose: SE2 | None = None
+    _grid: LikelihoodGrid | None = None
+    _history: list[tuple[FloatArray, SE2 | None]] = field(default_factory=list)
+    _last_odom: SE2 | None = None
+    _poor: int = 0
+
+    def localize(self, points: FloatArray, odom: SE2 | None = None, initial: SE2 | None = None) -> LocalizedScan:
+        """The map pose of a scan with ``points`` (N, 2, robot frame); ``initial`` skips the global search."""
+        cfg = self.config
+        step = self._last_odom.between(odom) if (odom is not None and self._last_odom is not None) else None
+        self._last_odom = odom
+        self._history.append((points, odom))
+        del self._history[: -cfg.query_scans]
+        if initial is not None:
+            self.pose = initial
+        if self.pose is not None:
+            guess = self.pose @ step if step is not None else self.pose
+            fit = self._refine(points, guess, cfg.track_voxel_m)
+            if fit is not None:
+                self._poor = 0
+                self.pose = fit[0]
+                return LocalizedScan(fit[0], "tracked", fit[1], fit[2])
+            self._poor += 1
+            if self._poor < cfg.lost_after:
+                self.pose = guess
+                return LocalizedScan(guess, "lost", 0.0, None, "a poor fit: the odometry's pose is kept")
+            self.pose = None
+        return self._global()
+
+    def _global(self) -> LocalizedScan:
+        cfg = self.config
+        query = self._stacked_query()
+        if query.shape[0] < 20 or self.map_points.size < 20:
+            return LocalizedScan(None, "not localized", 0.0, reason="too few points")
+        grid = self._likelihood_grid()
+        lo, hi = self.map_points.points.min(axis=0), self.map_points.points.max(axis=0)
+        centre = 0.5 * (lo + hi)
+        found = grid.search(
+            query,
+            SE2(float(centre[0]), float(centre[1]), 0.0),
+            window_m=0.5 * float(np.max(hi - lo)) + cfg.grid_resolution_m,
+            window_rad=math.pi,
+            min_score=cfg.global_min_score,
+            rival_distance_m=cfg.rival_distance_m,
+            max_nodes=cfg.global_max_nodes,
+        )
+        if found is None:
+            return LocalizedScan(None, "not localized", 0.0, reason="no pose scores above the minimum")
+        if found.rival_score > cfg.ambiguity_ratio * found.score:
+            return LocalizedScan(None, "not localized", 0.0, reason="ambiguous: a distant pose scores as well")
+        current = self._history[-1][0]
+        fit = self._refine(current, found.T_map_query, cfg.track_voxel_m)
+        if fit is None:
+            return LocalizedScan(None, "not localized", 0.0, reason="few inliers after refinement")
+        self.pose = fit[0]
+        self._poor = 0
+        return LocalizedScan(fit[0], "global", fit[1], fit[2])
+
+    def _stacked_query(self) -> FloatArray:
+        """The recent scans in the current scan's frame by their odometry (the current scan alone without it)."""
+        points, odom = self._history[-1]
+        parts = [points]
+        if odom is not None:
+            for past, past_odom in self._history[:-1]:
+                if past_odom is not None:
+                    parts.append(odom.between(past_odom).apply(past))
+        stacked = np.vstack(parts)
+        return stacked[voxel_downsample(stacked, self.config.query_voxel_m)]
+
+    def _likelihood_grid(self) -> LikelihoodGrid:
+        if self._grid is None:
+            cfg = self.config
+            self._grid = LikelihoodGrid(self.map_points.points, cfg.grid_resolution_m, cfg.grid_sigma_m)
+        return self._grid
+
+    def _refine(self, points: FloatArray, guess: SE2, voxel_m: float) -> tuple[SE2, float, FloatArray] | None:
+        cfg = self.config
+        thin = points[voxel_downsample(points, voxel_m)]
+        if thin.shape[0] < 20:
+            return None
+        match = register_points(
+            self.map_points, thin, guess,
+            max_correspondence_m=cfg.max_correspondence_m, min_correspondence_m=cfg.min_correspondence_m,
+        )  # fmt: skip
+        if match.score < cfg.min_inlier_fraction:
+            return None
+        return match.T_ref_cur, float(match.score), match.covariance
