@@ -1,7 +1,8 @@
 """``lidarslam slam2d LOG --out DIR`` (the ``eval`` commands live in :mod:`lidarslam.cli.evaluate`).
 
 A thin shell over :class:`lidarslam.slam2d.Slam2D`: read the log, feed the scans with a progress bar,
-write the run folder (trajectory.tum, map.pgm/.yaml/.png, map.ply, graph.g2o, metrics.json, config.json).
+write the run folder (trajectory.tum, map.pgm/.yaml/.png, map.ply, graph.g2o, metrics.json, config.json, and
+map2d.npz, the map that loads back: :mod:`lidarslam.slam2d.mapfile`).
 
 Lidar only (the pose graph and the prediction without odometry, as the benchmark's condition (c)) with
 ``--no-odometry``, and by itself when no scan of the log has odometry; metrics.json says which
@@ -37,8 +38,8 @@ from lidarslam.errors import SlamError
 if TYPE_CHECKING:  # numpy, scipy and numba are imported by the command, not by --help
     from lidarslam.scan2d import LaserScan
 
-RUN_FILES = ("trajectory.tum", "map.pgm", "map.yaml", "map.png", "map.ply", "graph.g2o", "map_trajectory.png",
-             "config.json", "metrics.json")  # fmt: skip
+RUN_FILES = ("trajectory.tum", "map.pgm", "map.yaml", "map.png", "map.ply", "graph.g2o", "map2d.npz",
+             "map_trajectory.png", "config.json", "metrics.json")  # fmt: skip
 
 
 @app.command("slam2d", short_help="2D SLAM of a log: trajectory, occupancy map, pose graph.")
@@ -156,6 +157,7 @@ def write_run(slam: Any, out: Path, *, read_s: float, run_s: float, plot: bool =
     from lidarslam.io.map_server import write_map_server
     from lidarslam.io.pointcloud import write_ply
     from lidarslam.io.tum import write_tum
+    from lidarslam.slam2d.mapfile import SavedMap2D
 
     with staged_run_folder(out, outputs=RUN_FILES) as stage:
         write_tum(stage / "trajectory.tum", slam.trajectory())
@@ -172,6 +174,7 @@ def write_run(slam: Any, out: Path, *, read_s: float, run_s: float, plot: bool =
         write_ply(stage / "map.ply", np.column_stack((pts, np.zeros(len(pts)))))
         edges = [G2oEdge(e.i, e.j, e.T_i_j, e.information) for e in slam.graph_edges()]
         write_g2o(stage / "graph.g2o", slam.keyframe_poses(), edges)
+        SavedMap2D.from_slam(slam).save(stage)  # map2d.npz: the map that loads back
         slam.config.save(stage / "config.json")
         metrics = slam.metrics_dict()
         duration = metrics["data_duration_s"]
