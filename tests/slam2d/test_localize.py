@@ -13,21 +13,27 @@ from lidarslam.slam2d.localize import Localizer
 from lidarslam.slam2d.localmap import PointMap, estimate_normals, scan_points
 
 
-def _map_of(scans: list[LaserScan]) -> PointMap:
-    """The map the scans draw at their true poses (points and normals in the world frame)."""
-    parts = []
+def _map_of(scans: list[LaserScan]) -> Localizer:
+    """A localizer in the map the scans draw at their true poses (world frame)."""
+    parts, returns = [], []
     for s in scans:
         pts = scan_points(s, 0.05, 30.0)
         normals, ok = estimate_normals(pts, 3)
         parts.append((s.pose, pts[ok], normals[ok]))
-    return PointMap.merge(parts, 0.05)
+        returns.append(s.pose.apply(pts))
+    return Localizer(PointMap.merge(parts, 0.05), np.vstack(returns))
 
 
 @pytest.fixture(scope="module")
-def office() -> tuple[World, PointMap]:
+def office() -> tuple[World, Localizer]:
     world = worlds.office()
     mapping = simulate_sequence(world, sensors.SICK_LMS, worlds.office_path(300), np.random.default_rng(1))
     return world, _map_of(mapping)
+
+
+def _fresh(template: Localizer) -> Localizer:
+    """A localizer in the same map (the likelihood grid shared), with no state of its own."""
+    return Localizer(template.map_points, template.grid_points, _grid=template._likelihood_grid())
 
 
 def _points(world: World, pose: SE2, rng: np.random.Generator) -> np.ndarray:
@@ -40,14 +46,14 @@ def _error(a: SE2, b: SE2) -> tuple[float, float]:
     return e.translation_norm, abs(float(np.degrees(e.theta)))
 
 
-def test_found_from_anywhere_within_ten_scans_and_never_wrong(office: tuple[World, PointMap]) -> None:
+def test_found_from_anywhere_within_ten_scans_and_never_wrong(office: tuple[World, Localizer]) -> None:
     """From several places on the loop (corridors, where one scan may be ambiguous, and the room), no initial
     pose: the scans with their odometry until the global search answers; every answer is right."""
     world, office_map = office
     rng = np.random.default_rng(2)
     path = worlds.office_path(300)
     for start in (20, 110, 200, 270):
-        localizer = Localizer(office_map)
+        localizer = _fresh(office_map)
         for k in range(start, start + 10):
             found = localizer.localize(_points(world, path[k], rng), odom=path[k])
             if found.pose is not None:
@@ -65,16 +71,16 @@ def test_a_symmetric_room_is_not_localized_rather_than_wrong() -> None:
     rng = np.random.default_rng(3)
     poses = [SE2(2.0 + 0.2 * i, 3.0, 0.0) for i in range(20)] + [SE2(8.0 - 0.2 * i, 3.0, np.pi) for i in range(20)]
     room_map = _map_of(simulate_sequence(world, sensors.SICK_LMS, poses, rng, with_odometry=False))
-    found = Localizer(room_map).localize(_points(world, SE2(3.0, 2.0, 0.3), rng))
+    found = _fresh(room_map).localize(_points(world, SE2(3.0, 2.0, 0.3), rng))
     assert found.pose is None
     assert found.status == "not localized" and "ambiguous" in found.reason
 
 
-def test_a_kidnapped_robot_is_found_again(office: tuple[World, PointMap]) -> None:
+def test_a_kidnapped_robot_is_found_again(office: tuple[World, Localizer]) -> None:
     world, office_map = office
     rng = np.random.default_rng(4)
     path = worlds.office_path(300)
-    localizer = Localizer(office_map)
+    localizer = _fresh(office_map)
     statuses = []
     for k in range(30, 36):  # localized, then tracked with odometry (here: the true poses)
         statuses.append(localizer.localize(_points(world, path[k], rng), odom=path[k]).status)
@@ -93,11 +99,11 @@ def test_a_kidnapped_robot_is_found_again(office: tuple[World, PointMap]) -> Non
         assert dt < 0.05 and dth < 1.0
 
 
-def test_a_given_initial_pose_is_used(office: tuple[World, PointMap]) -> None:
+def test_a_given_initial_pose_is_used(office: tuple[World, Localizer]) -> None:
     world, office_map = office
     path = worlds.office_path(300)
     near = path[150] @ SE2(0.1, -0.05, 0.03)
-    found = Localizer(office_map).localize(_points(world, path[150], np.random.default_rng(5)), initial=near)
+    found = _fresh(office_map).localize(_points(world, path[150], np.random.default_rng(5)), initial=near)
     assert found.status == "tracked" and found.pose is not None
     dt, dth = _error(found.pose, path[150])
     assert dt < 0.05 and dth < 1.0

@@ -87,6 +87,18 @@ class LikelihoodGrid:
             out[a:b] = flat_grid.take(cx).mean(axis=1)
         return out
 
+    def score(self, points: FloatArray, pose: SE2) -> float:
+        """Mean likelihood in [0, 1] of ``points`` (N, 2, query frame) placed at ``pose`` (0 outside the grid)."""
+        if points.shape[0] == 0:
+            return 0.0
+        world = pose.apply(points)
+        cells = np.floor((world - self.origin) / self.resolution).astype(np.int64)
+        base = self.grids[0]
+        inside = (cells[:, 0] >= 0) & (cells[:, 0] < base.shape[0]) & (cells[:, 1] >= 0) & (cells[:, 1] < base.shape[1])
+        values = np.zeros(points.shape[0])
+        values[inside] = base[cells[inside, 0], cells[inside, 1]]
+        return float(values.mean())
+
     def search(
         self,
         points: FloatArray,

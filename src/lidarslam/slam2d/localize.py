@@ -5,7 +5,7 @@ over the map's likelihood grid, :class:`lidarslam.slam2d.branch_bound.Likelihood
 and a full turn) with the last few scans stacked by their odometry into one query. The best pose counts
 only when no pose far from it scores nearly as well (a corridor of identical doors, a symmetric room):
 "not localized" is an answer, a confident wrong pose is the failure that matters. The pose found is
-refined point-to-line against the map's points and must keep enough inliers. Then each scan is tracked
+refined point-to-line against the map's points and must keep a high likelihood. Then each scan is tracked
 from the last pose and its odometry step; a run of poor fits (the robot carried elsewhere: a kidnapping)
 sends it back to the global search. The map is never changed.
 """
@@ -21,6 +21,7 @@ from numpy.typing import NDArray
 from lidarslam.geometry import SE2
 from lidarslam.slam2d.branch_bound import LikelihoodGrid
 from lidarslam.slam2d.localmap import PointMap, register_points, voxel_downsample
+from lidarslam.slam2d.mapfile import SavedMap2D
 
 FloatArray = NDArray[np.float64]
 
@@ -32,15 +33,21 @@ class LocalizeConfig:
     grid_resolution_m: float = 0.1
     grid_sigma_m: float = 0.1
     query_voxel_m: float = 0.1
-    query_scans: int = 5  # scans stacked by their odometry into the global search's query
+    query_scans: int = 10  # scans stacked by their odometry into the global search's query
     global_min_score: float = 0.55
     ambiguity_ratio: float = 0.9  # the best pose's rival (farther than rival_distance_m) must score below this share
     rival_distance_m: float = 1.0
     global_max_nodes: int = 20_000
-    min_inlier_fraction: float = 0.6  # after the point-to-line refinement, global fix and tracking alike
+    # After the point-to-line refinement (on the map's points with normals), the scan's likelihood on the grid of
+    # every return of the map: global fix and tracking alike. Not the fit's inlier share: a place mapped from
+    # afar or cluttered has returns but few points with normals (orebro: 0.98 likelihood, 24 % inliers).
+    min_fit_score: float = 0.6
+    max_refine_shift_m: float = 0.3  # the refinement may not wander further from where it started
     max_correspondence_m: float = 0.5
     min_correspondence_m: float = 0.1
     track_voxel_m: float = 0.05
+    track_window_m: float = 1.0  # the local search when a tracking fit fails
+    track_window_rad: float = 0.5
     lost_after: int = 3  # consecutive poor tracking fits before the global search runs again
 
 
@@ -50,7 +57,7 @@ class LocalizedScan:
 
     pose: SE2 | None
     status: str  # "global" (found by the global search), "tracked", "lost" (tracking failed), "not localized"
-    score: float  # inlier fraction of the point-to-line fit against the map (0 without a pose)
+    score: float  # the scan's mean likelihood on the map's grid at ``pose``, in [0, 1] (0 without a pose)
     covariance: FloatArray | None = None
     reason: str = ""
 
@@ -59,13 +66,21 @@ class LocalizedScan:
 class Localizer:
     """Localizes scans (points in the robot frame, with optional odometry poses) in ``map_points``."""
 
-    map_points: PointMap
+    map_points: PointMap  # points with normals, for the point-to-line refinement
+    grid_points: FloatArray  # every return of the map, for the likelihood grid (search and fit score)
     config: LocalizeConfig = field(default_factory=LocalizeConfig)
     pose: SE2 | None = None
     _grid: LikelihoodGrid | None = None
     _history: list[tuple[FloatArray, SE2 | None]] = field(default_factory=list)
     _last_odom: SE2 | None = None
     _poor: int = 0
+
+    @staticmethod
+    def in_map(saved: SavedMap2D, config: LocalizeConfig | None = None, voxel_m: float = 0.05) -> Localizer:
+        """A localizer in a saved map: its keyframes' points and normals at their optimised poses."""
+        with_normals = PointMap.merge([(kf.pose, kf.points, kf.normals) for kf in saved.keyframes], voxel_m)
+        returns = np.vstack([kf.pose.apply(kf.full_points) for kf in saved.keyframes])
+        return Localizer(with_normals, returns[voxel_downsample(returns, voxel_m)], config or LocalizeConfig())
 
     def localize(self, points: FloatArray, odom: SE2 | None = None, initial: SE2 | None = None) -> LocalizedScan:
         """The map pose of a scan with ``points`` (N, 2, robot frame); ``initial`` skips the global search."""
@@ -78,7 +93,7 @@ class Localizer:
             self.pose = initial
         if self.pose is not None:
             guess = self.pose @ step if step is not None else self.pose
-            fit = self._refine(points, guess, cfg.track_voxel_m)
+            fit = self._refine(points, guess, cfg.track_voxel_m) or self._local_search(points, guess)
             if fit is not None:
                 self._poor = 0
                 self.pose = fit[0]
@@ -88,6 +103,8 @@ class Localizer:
                 self.pose = guess
                 return LocalizedScan(guess, "lost", 0.0, None, "a poor fit: the odometry's pose is kept")
             self.pose = None
+            # The scans since tracking failed only: the ones before may lie where the robot was carried from.
+            del self._history[: -self._poor]
         return self._global()
 
     def _global(self) -> LocalizedScan:
@@ -96,7 +113,7 @@ class Localizer:
         if query.shape[0] < 20 or self.map_points.size < 20:
             return LocalizedScan(None, "not localized", 0.0, reason="too few points")
         grid = self._likelihood_grid()
-        lo, hi = self.map_points.points.min(axis=0), self.map_points.points.max(axis=0)
+        lo, hi = self.grid_points.min(axis=0), self.grid_points.max(axis=0)
         centre = 0.5 * (lo + hi)
         found = grid.search(
             query,
@@ -114,10 +131,24 @@ class Localizer:
         current = self._history[-1][0]
         fit = self._refine(current, found.T_map_query, cfg.track_voxel_m)
         if fit is None:
-            return LocalizedScan(None, "not localized", 0.0, reason="few inliers after refinement")
+            return LocalizedScan(None, "not localized", 0.0, reason="the refined pose scores below the minimum")
+        if fit[3]:
+            return LocalizedScan(None, "not localized", 0.0, reason="a corridor: the pose along it is undetermined")
         self.pose = fit[0]
         self._poor = 0
         return LocalizedScan(fit[0], "global", fit[1], fit[2])
+
+    def _local_search(self, points: FloatArray, guess: SE2) -> tuple[SE2, float, FloatArray, bool] | None:
+        """A fit from the branch-and-bound search within the tracking window around ``guess`` (a long or fast
+        step the point-to-line fit from the guess did not follow)."""
+        cfg = self.config
+        query = points[voxel_downsample(points, cfg.query_voxel_m)]
+        if query.shape[0] < 20:
+            return None
+        found = self._likelihood_grid().search(
+            query, guess, cfg.track_window_m, cfg.track_window_rad, min_score=cfg.global_min_score
+        )
+        return None if found is None else self._refine(points, found.T_map_query, cfg.track_voxel_m)
 
     def _stacked_query(self) -> FloatArray:
         """The recent scans in the current scan's frame by their odometry (the current scan alone without it)."""
@@ -133,10 +164,11 @@ class Localizer:
     def _likelihood_grid(self) -> LikelihoodGrid:
         if self._grid is None:
             cfg = self.config
-            self._grid = LikelihoodGrid(self.map_points.points, cfg.grid_resolution_m, cfg.grid_sigma_m)
+            self._grid = LikelihoodGrid(self.grid_points, cfg.grid_resolution_m, cfg.grid_sigma_m)
         return self._grid
 
-    def _refine(self, points: FloatArray, guess: SE2, voxel_m: float) -> tuple[SE2, float, FloatArray] | None:
+    def _refine(self, points: FloatArray, guess: SE2, voxel_m: float) -> tuple[SE2, float, FloatArray, bool] | None:
+        """The point-to-line fit from ``guess``: (pose, likelihood score, covariance, degenerate), or None."""
         cfg = self.config
         thin = points[voxel_downsample(points, voxel_m)]
         if thin.shape[0] < 20:
@@ -145,6 +177,9 @@ class Localizer:
             self.map_points, thin, guess,
             max_correspondence_m=cfg.max_correspondence_m, min_correspondence_m=cfg.min_correspondence_m,
         )  # fmt: skip
-        if match.score < cfg.min_inlier_fraction:
+        if guess.between(match.T_ref_cur).translation_norm > cfg.max_refine_shift_m:
             return None
-        return match.T_ref_cur, float(match.score), match.covariance
+        score = self._likelihood_grid().score(points[voxel_downsample(points, cfg.query_voxel_m)], match.T_ref_cur)
+        if score < cfg.min_fit_score:
+            return None
+        return match.T_ref_cur, score, match.covariance, match.degenerate
