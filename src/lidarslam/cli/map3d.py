@@ -7,6 +7,9 @@ for ``lidarslam eval ate``) and map_reference.ply (the same keyframes at them, f
 crispness).
 A frame that cannot be read is skipped with a warning naming it (``--on-bad-frame fail`` ends the run instead).
 
+With ``--map DIR`` nothing is mapped: every frame is localized in DIR's map (an earlier run folder), see
+:mod:`lidarslam.cli.localize3d`.
+
 Ctrl-C writes nothing (``run_capture`` returns its mapper only at the end), prints one line and exits 130;
 the folder is written whole or not at all (:mod:`lidarslam.cli.runfolder`).
 """
@@ -71,8 +74,18 @@ def map3d_command(
         "in metrics.json, go on) or fail (end the run with its error).")] = "skip",
     mcap: Annotated[Path | None, McapOption] = None,
     mcap_encoding: Annotated[str, EncodingOption] = "foxglove",
+    map_dir: Annotated[Path | None, typer.Option(
+        "--map", help="Localization only: every frame localized in this map3d run folder's map, no initial pose, "
+        "the map unchanged (writes trajectory.tum and localization.json).")] = None,
 ) -> None:
     """3D mapping of depth frames: trajectory, point map, mesh and metrics against the capture's own poses."""
+    if map_dir is not None:  # lidarslam.cli.localize3d
+        from lidarslam.cli.localize3d import check_localize_options, localize_capture
+
+        check_localize_options({"--backend": backend is not None, "--config": config is not None, "--mesh": mesh,
+                                "--plot": plot, "--no-imu": no_imu, "--mcap": mcap is not None})  # fmt: skip
+        localize_capture(capture, map_dir, out, rate=rate, depth_topic=depth_topic, as_json=as_json)
+        return
     if mesh_format not in ("ply", "obj"):
         raise ConfigError(f"--mesh-format: ply or obj, got {mesh_format!r}")
     if on_bad_frame not in ("skip", "fail"):
