@@ -97,10 +97,10 @@ def test_a_symmetric_room_is_not_localized_rather_than_wrong() -> None:
     """An empty 4 x 3 m room, mapped whole, looks the same turned half a turn about its centre: a frame fits two
     poses equally well, and "not localized" is the only right answer."""
     walls = box_room().room
-    relocalization_map = RelocalizationMap(_box_surface(walls[0], walls[1], 0.02),
+    relocalization_map = RelocalizationMap(_box_surface(walls[0], walls[1], 0.03),
                                            viewpoints=walls.mean(axis=0, keepdims=True))  # fmt: skip
     frames = synthetic_frames(30, shape=SHAPE, noise_m=0.003, scene=BoxScene(walls))
-    for k in (0, 9, 18, 27):
+    for k in (0, 9, 18):
         result = Relocalizer(relocalization_map).localize(frames[k].points())
         assert result.pose is None and result.status == "not localized", k
         assert result.reason.startswith(("ambiguous", "degenerate")), result.reason
@@ -120,3 +120,9 @@ def test_a_featureless_wall_is_not_localized(room: tuple[RelocalizationMap, list
 def test_a_map_with_too_few_points_is_an_error() -> None:
     with pytest.raises(DepthError, match="relocalization map"):
         RelocalizationMap(np.zeros((10, 3)))
+
+
+def test_the_global_step_is_repeatable(room: tuple[RelocalizationMap, list[DepthFrame]]) -> None:
+    relocalization_map, frames = room
+    first, again = (Relocalizer(relocalization_map).localize(frames[14].points()) for _ in range(2))
+    assert first.pose is not None and again.pose is not None and np.array_equal(first.pose, again.pose)

@@ -2,14 +2,15 @@
 
 Not told where the camera is, a frame is registered against the whole map by RANSAC over FPFH feature matches
 (Rusu et al. 2009, "Fast Point Feature Histograms"; Open3D's ``registration_ransac_based_on_feature_matching``),
-then refined point-to-plane (Chen & Medioni 1991) against the map. The pose counts only when the refined fit
-is good (inlier share, RMSE), well determined (the point-to-plane information has no weak direction: a wall or
-a corridor is not a place) and *unrivalled*: RANSAC runs again on the feature matches the pose does not explain
-(each frame point keeps its few nearest map features, so a symmetric twin's matches are among them), and when
-that second-best hypothesis, refined, lands elsewhere and fits nearly as well, the answer is "not localized".
-A confident wrong pose is the failure that matters. Then each frame is tracked by point-to-plane ICP from the
-constant-velocity guess; after ``lost_after`` poor fits in a row the global step runs again. The map is never
-changed. Deterministic: Open3D's RANSAC is seeded before every run and its correspondences come from numpy.
+then refined point-to-plane (Chen & Medioni 1991; small_gicp, the map's KD-tree built once) against the map.
+The pose counts only when the refined fit is good (inlier share, RMSE), well determined (the point-to-plane
+information has no weak direction) and *unrivalled*: RANSAC runs again with the map around the found pose taken
+out, and when that second-best hypothesis, refined against the whole map, lands elsewhere and fits nearly as
+well (a symmetric room, a repeated corner), the answer is "not localized". A confident wrong pose is the failure
+that matters. Then each frame is tracked by point-to-plane ICP from the last pose (a damped constant-velocity
+guess is an option, off by default: see ``velocity_damping``); after ``lost_after`` poor fits in a row the
+global step runs again. The map is never changed. Deterministic: Open3D's RANSAC is seeded before every run
+(``o3d.utility.random.seed``) and the rest is numpy and single-threaded small_gicp.
 
 Shapes: points (N, 3) float64 metres; poses 4x4 ``T_map_camera`` (camera-to-map, OpenCV camera axes).
 """
@@ -46,7 +47,11 @@ class RelocalizeConfig:
     correspondence_m: float = 0.05
     icp_iterations: int = 30
     icp_epsilon: float = 1e-4  # stop once a step moves less than this (rad and m)
-    velocity_damping: float = 1.0  # share of the last step in the tracking guess (0: the last pose)
+    # The share of the last step in the tracking guess (0: the last pose). 7scenes-50 in the reference map, from
+    # its first frame: 1 (constant velocity) drifted to 4.6 cm at frame 37 and lost frame 38 (in our map: 18 cm,
+    # a false fix), the ICP's error along a weakly constrained direction fed back through the velocity; 0: all
+    # 50 tracked, at most 2.2 cm from the truth.
+    velocity_damping: float = 0.0
     inlier_m: float = 0.03  # the fit's inliers: frame points with a map point this close
     min_fitness: float = 0.6  # share of the frame's points that are inliers
     max_rmse_m: float = 0.02
@@ -155,12 +160,11 @@ class Relocalizer:
     def _guess(self) -> FloatArray:
         """Constant velocity: the last step applied once more (the last pose alone after a reset)."""
         assert self.pose is not None
-        if self._previous is None:
+        share = self.config.velocity_damping
+        if self._previous is None or share == 0.0:
             return self.pose
         step = se3_inverse(self._previous) @ self.pose
-        if self.config.velocity_damping != 1.0:
-            step = _scaled_step(step, self.config.velocity_damping)
-        return self.pose @ step
+        return self.pose @ (step if share == 1.0 else _scaled_step(step, share))
 
     def _global(self, points: FloatArray, source: FloatArray) -> LocalizedFrame:
         cfg, m = self.config, self.map
