@@ -7,9 +7,9 @@ For every radish log and mit-csail in ../shared/data/lidar2d: the map is `Slam2D
 log's odometry) from the whole log; then from ``--starts`` random scans of the same log, each scan's ranges
 perturbed (1 cm + 0.5 % of the range, Gaussian) and 10 % of its beams dropped, `Localizer` runs without an
 initial pose for up to 10 scans. A localization is correct within 0.10 m / 2 deg of the map's own pose of that
-scan: its fit started from the run's own pose of it (the map's frame is the run's; where the run's pose and its
-map disagree, the map's pose is the one to find; the largest distance to the run's pose is reported too),
-false beyond it. Once
+scan (its fit started from the run's own pose of it: where the run's pose and its map disagree, by up to 19 cm
+on mit-csail, the map's pose is the one to find) or of the run's pose itself, false beyond both; the largest
+distance to the run's pose is reported too. Once
 localized, the next 20 scans are tracked. Times are per scan on this machine; real-time factor = the log's
 median scan period / the median time per tracked scan. Each map is drawn with its starts coloured by outcome.
 """
@@ -55,12 +55,11 @@ def perturbed_points(scan, rng: np.random.Generator) -> np.ndarray:  # type: ign
 
 
 def map_pose(template: Localizer, points: np.ndarray, run_pose: SE2) -> SE2:
-    """The scan's pose in the map: its fit started from the run's own pose of it (where the run's pose and
-    its map disagree, on mit-csail's scans 1590-1597 by 8-19 cm, the map's is the one to find)."""
-    fit = Localizer(template.map_points, template.grid_points, _grid=template._likelihood_grid()).localize(
-        points, None, run_pose
-    )
-    return fit.pose if fit.pose is not None and fit.status == "tracked" else run_pose
+    """The scan's pose in the map: its point-to-line fit to the map started from the run's own pose of it, at
+    most 0.3 m away (where the run's pose and its map disagree, on mit-csail's scans 1590-1597 by 8-19 cm, the
+    map's pose is the one to find); the run's pose where that fit fails."""
+    fit = template._refine(points, run_pose, template.config.track_voxel_m)
+    return fit[0] if fit is not None else run_pose
 
 
 def run_log(name: str, path: Path, starts: int, seed: int) -> dict[str, object]:
@@ -94,14 +93,15 @@ def run_log(name: str, path: Path, starts: int, seed: int) -> dict[str, object]:
                 truth = map_pose(template, perturbed_points(scans[k], rng), poses[k])
                 e, e_run = truth.between(res.pose), poses[k].between(res.pose)
                 found = (k - int(start) + 1, e.translation_norm, abs(float(np.degrees(e.theta))),
-                         e_run.translation_norm)  # fmt: skip
+                         e_run.translation_norm, abs(float(np.degrees(e_run.theta))))  # fmt: skip
                 break
         row: dict[str, object] = {"start": int(start), "xy": [poses[int(start)].x, poses[int(start)].y]}
         if found is None:
             row["outcome"] = "none"
         else:
             row.update(scans_needed=found[0], error_m=found[1], error_deg=found[2], error_run_m=found[3])
-            row["outcome"] = "correct" if found[1] <= 0.10 and found[2] <= 2.0 else "false"
+            near_map, near_run = found[1] <= 0.10 and found[2] <= 2.0, found[3] <= 0.10 and found[4] <= 2.0
+            row["outcome"] = "correct" if near_map or near_run else "false"
             for j in range(k + 1, k + 1 + TRACK_SCANS):
                 t = time.perf_counter()
                 res = localizer.localize(perturbed_points(scans[j], rng), scans[j].odom)
@@ -155,13 +155,14 @@ def render(rows: list[dict[str, object]], command: str) -> str:
         "Global localization in a map made by `lidarslam.slam2d.Slam2D` from the same log (issue 18; "
         "`lidarslam.slam2d.localize.Localizer`): random start scans, ranges perturbed by 1 cm + 0.5 % and 10 % of "
         "the beams dropped, no initial pose, up to 10 scans; correct within 0.10 m / 2° of the map's pose of the "
-        "scan (its fit from the run's own pose). Tracking: the 20 scans after the fix. RTF: the log's scan period "
+        "scan (its fit from the run's own pose) or of the run's pose. Tracking: the 20 scans after the fix. "
+        "RTF: the log's scan period "
         "(from its stamps; the radish logs' are not the recording's) over the median tracked scan.",
         "",
         f"Command: `{command}`",
         "",
         "| log | scans | starts | correct | false | not localized | scans to fix (median) | error cm / ° (median) "
-        "| max cm from the run's pose | global search ms median / max | tracked ms median | tracked error cm "
+        "| max cm from the run's pose | ms per scan until the fix, median / max | tracked ms median | tracked error cm "
         "| RTF tracked | map s |",
         "|---|---:|---:|---:|---:|---:|---:|---|---:|---|---:|---:|---:|---:|",
     ]

@@ -46,15 +46,16 @@ def _error(a: SE2, b: SE2) -> tuple[float, float]:
     return e.translation_norm, abs(float(np.degrees(e.theta)))
 
 
-def test_found_from_anywhere_within_ten_scans_and_never_wrong(office: tuple[World, Localizer]) -> None:
+def test_found_from_anywhere_within_fifteen_scans_and_never_wrong(office: tuple[World, Localizer]) -> None:
     """From several places on the loop (corridors, where one scan may be ambiguous, and the room), no initial
-    pose: the scans with their odometry until the global search answers; every answer is right."""
+    pose: the scans with their odometry until the global search's fix is confirmed; every answer is right.
+    (The corridor at scan 110 is ambiguous for its first scans: doors and pillars repeat.)"""
     world, office_map = office
     rng = np.random.default_rng(2)
     path = worlds.office_path(300)
     for start in (20, 110, 200, 270):
         localizer = _fresh(office_map)
-        for k in range(start, start + 10):
+        for k in range(start, start + 15):
             found = localizer.localize(_points(world, path[k], rng), odom=path[k])
             if found.pose is not None:
                 break
@@ -82,16 +83,18 @@ def test_a_kidnapped_robot_is_found_again(office: tuple[World, Localizer]) -> No
     path = worlds.office_path(300)
     localizer = _fresh(office_map)
     statuses = []
-    for k in range(30, 36):  # localized, then tracked with odometry (here: the true poses)
+    for k in range(30, 45):  # a fix, confirmed by the next scans and 1 m of motion, then tracked (odometry: truth)
         statuses.append(localizer.localize(_points(world, path[k], rng), odom=path[k]).status)
-    assert statuses[0] == "global" and set(statuses[1:]) == {"tracked"}
+    fix = statuses.index("global")
+    assert fix >= localizer.config.confirm_scans and set(statuses[:fix]) == {"not localized"}
+    assert set(statuses[fix + 1 :]) == {"tracked"}
     # Carried to the far side of the building; the odometry did not see it.
     after = []
-    for k in range(200, 210):
-        odom = path[35] @ path[200].between(path[k])
+    for k in range(200, 215):
+        odom = path[44] @ path[200].between(path[k])
         after.append(localizer.localize(_points(world, path[k], rng), odom=odom))
     first_fix = next(i for i, r in enumerate(after) if r.status == "global")
-    assert first_fix <= localizer.config.lost_after
+    assert first_fix <= 10
     assert all(r.pose is None or r.status == "lost" for r in after[:first_fix])
     for i, r in enumerate(after[first_fix:], start=first_fix):
         assert r.pose is not None

@@ -5,7 +5,9 @@ over the map's likelihood grid, :class:`lidarslam.slam2d.branch_bound.Likelihood
 and a full turn) with the last few scans stacked by their odometry into one query. The best pose counts
 only when no pose far from it scores nearly as well (a corridor of identical doors, a symmetric room):
 "not localized" is an answer, a confident wrong pose is the failure that matters. The pose found is
-refined point-to-line against the map's points and must keep a high likelihood. Then each scan is tracked
+refined point-to-line against the map's points and must keep a high likelihood, and it is reported only
+once the next scans, tracked from it, fit too (a wrong place rarely keeps fitting as the robot moves). Then
+each scan is tracked
 from the last pose and its odometry step; a run of poor fits (the robot carried elsewhere: a kidnapping)
 sends it back to the global search. The map is never changed.
 """
@@ -49,6 +51,12 @@ class LocalizeConfig:
     track_window_m: float = 1.0  # the local search when a tracking fit fails
     track_window_rad: float = 0.5
     lost_after: int = 3  # consecutive poor tracking fits before the global search runs again
+    # A global fix is reported once this many following scans tracked from it fit too (a wrong place rarely
+    # keeps fitting as the robot moves: orebro, fhw, mit-csail had fixes 4-40 m off that scored unrivalled).
+    confirm_scans: int = 2
+    # ... and once the odometry moved this far since the fix (turning on the spot at orebro's corridor ends
+    # kept fitting a twin corridor end 31 m away); without odometry the scans alone confirm.
+    confirm_travel_m: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -74,6 +82,8 @@ class Localizer:
     _history: list[tuple[FloatArray, SE2 | None]] = field(default_factory=list)
     _last_odom: SE2 | None = None
     _poor: int = 0
+    _confirming: int = 0  # tracked scans still to fit before the global fix in ``pose`` is reported
+    _confirm_travel_m: float = 0.0  # odometry travel since the fix (infinite without odometry)
 
     @staticmethod
     def in_map(saved: SavedMap2D, config: LocalizeConfig | None = None, voxel_m: float = 0.05) -> Localizer:
@@ -90,14 +100,24 @@ class Localizer:
         self._history.append((points, odom))
         del self._history[: -cfg.query_scans]
         if initial is not None:
-            self.pose = initial
+            self.pose, self._confirming = initial, 0
         if self.pose is not None:
             guess = self.pose @ step if step is not None else self.pose
             fit = self._refine(points, guess, cfg.track_voxel_m) or self._local_search(points, guess)
             if fit is not None:
                 self._poor = 0
                 self.pose = fit[0]
+                if self._confirming > 0:
+                    self._confirm_travel_m += step.translation_norm if step is not None else math.inf
+                    self._confirming -= 1
+                    if self._confirming > 0 or self._confirm_travel_m < cfg.confirm_travel_m:
+                        self._confirming = max(self._confirming, 1)
+                        return LocalizedScan(None, "not localized", 0.0, reason="a fix found, being confirmed")
+                    return LocalizedScan(fit[0], "global", fit[1], fit[2])
                 return LocalizedScan(fit[0], "tracked", fit[1], fit[2])
+            if self._confirming > 0:
+                self.pose, self._confirming = None, 0  # the fix did not hold: search again
+                return self._global()
             self._poor += 1
             if self._poor < cfg.lost_after:
                 self.pose = guess
@@ -136,6 +156,9 @@ class Localizer:
             return LocalizedScan(None, "not localized", 0.0, reason="a corridor: the pose along it is undetermined")
         self.pose = fit[0]
         self._poor = 0
+        if cfg.confirm_scans > 0:
+            self._confirming, self._confirm_travel_m = cfg.confirm_scans, 0.0
+            return LocalizedScan(None, "not localized", 0.0, reason="a fix found, being confirmed")
         return LocalizedScan(fit[0], "global", fit[1], fit[2])
 
     def _local_search(self, points: FloatArray, guess: SE2) -> tuple[SE2, float, FloatArray, bool] | None:
