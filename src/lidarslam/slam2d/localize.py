@@ -54,9 +54,10 @@ class LocalizeConfig:
     # A global fix is reported once this many following scans tracked from it fit too (a wrong place rarely
     # keeps fitting as the robot moves: orebro, fhw, mit-csail had fixes 4-40 m off that scored unrivalled).
     confirm_scans: int = 2
-    # ... and once the odometry moved this far since the fix (turning on the spot at orebro's corridor ends
-    # kept fitting a twin corridor end 31 m away); without odometry the scans alone confirm.
-    confirm_travel_m: float = 0.5
+    # ... and once the odometry moved this far since the fix; without odometry the scans alone confirm. Off: at
+    # 0.5 m orebro's twin corridor ends (31-40 m off, fitting while the robot turns on the spot and after) were
+    # still taken, while mit-csail and aces were not localized within 10 scans from 12 % / 8 % of the starts.
+    confirm_travel_m: float = 0.0
 
 
 @dataclass(frozen=True)
