@@ -158,7 +158,8 @@ class Relocalizer:
         return self._global(pts, source)
 
     def _guess(self) -> FloatArray:
-        """Constant velocity: the last step applied once more (the last pose alone after a reset)."""
+        """The tracking guess: the last pose moved on by ``velocity_damping`` of the last step (0, the default, or
+        after a reset: the last pose itself)."""
         assert self.pose is not None
         share = self.config.velocity_damping
         if self._previous is None or share == 0.0:
