@@ -64,14 +64,17 @@ def load_map_folder(map_dir: Path) -> tuple[Any, Any]:
 def localize_capture(capture: Path, map_dir: Path, out: Path, *, rate: float | None, depth_topic: str | None,
                      as_json: bool) -> None:  # fmt: skip
     """Localize every frame of ``capture`` in ``map_dir``'s map; write ``out``; print one line or the summary."""
+    import open3d as o3d
+
     from lidarslam.cli.logs import read_capture_or_name_inside
     from lidarslam.depth3d.preprocess import frame_points, frame_stride
     from lidarslam.depth3d.relocalize import Relocalizer
 
     relocalization_map, config = load_map_folder(map_dir)
     pre = config.preprocess
-    try:
-        with progress_bar("localize", "frames", enabled=not as_json) as bar:
+    try:  # Open3D's warnings (a RANSAC falling back from its mutual filter) would land on stdout, amid --json
+        with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error), \
+                progress_bar("localize", "frames", enabled=not as_json) as bar:  # fmt: skip
             if depth_topic is not None:
                 from lidarslam.io.rosbag_depth import read_depth_rosbag
 
