@@ -58,7 +58,7 @@ def map_pose(template: Localizer, points: np.ndarray, run_pose: SE2) -> SE2:
     """The scan's pose in the map: its point-to-line fit to the map started from the run's own pose of it, at
     most 0.3 m away (where the run's pose and its map disagree, on mit-csail's scans 1590-1597 by 8-19 cm, the
     map's pose is the one to find); the run's pose where that fit fails."""
-    fit = template._refine(points, run_pose, template.config.track_voxel_m)
+    fit = template.fit(points, run_pose)
     return fit[0] if fit is not None else run_pose
 
 
@@ -83,7 +83,7 @@ def run_log(name: str, path: Path, starts: int, seed: int) -> dict[str, object]:
     track_ms: list[float] = []
     track_err: list[float] = []
     for start in rng.integers(0, len(scans) - MAX_SCANS - TRACK_SCANS, starts):
-        localizer = Localizer(template.map_points, template.grid_points, _grid=template._likelihood_grid())
+        localizer = template.fresh()
         found = None
         for k in range(int(start), int(start) + MAX_SCANS):
             t = time.perf_counter()

@@ -33,7 +33,7 @@ def office() -> tuple[World, Localizer]:
 
 def _fresh(template: Localizer) -> Localizer:
     """A localizer in the same map (the likelihood grid shared), with no state of its own."""
-    return Localizer(template.map_points, template.grid_points, _grid=template._likelihood_grid())
+    return template.fresh()
 
 
 def _points(world: World, pose: SE2, rng: np.random.Generator) -> np.ndarray:

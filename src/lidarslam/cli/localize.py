@@ -19,6 +19,7 @@ import typer
 from lidarslam.cli.app import app
 from lidarslam.cli.interrupt import INTERRUPTED, Interrupted, stop_on_ctrl_c
 from lidarslam.cli.jsonout import json_safe
+from lidarslam.cli.localization_report import report_localization
 from lidarslam.cli.logs import read_log
 from lidarslam.cli.progress import progress_bar
 from lidarslam.cli.runfolder import staged_run_folder
@@ -74,17 +75,7 @@ def localize_command(
             _write(out, rows, summary)
     except KeyboardInterrupt:
         raise Interrupted(f"{INTERRUPTED}: nothing written") from None
-    if summary["partial"]:
-        raise Interrupted(f"{INTERRUPTED} after {len(rows)} of {len(scans)} scans: written to {out} (partial)")
-    if as_json:
-        typer.echo(json.dumps(json_safe(summary), allow_nan=False))
-    else:
-        first = summary["first_localized_scan"]
-        typer.echo(
-            f"{summary['localized']} of {summary['scans']} scans localized"
-            + (f" (first at scan {first})" if first is not None else " (none: see localization.json)")
-            + f", {summary['scans_per_s']:.0f} scans/s -> {out}"
-        )
+    report_localization(summary, unit="scan", done=len(rows), total=len(scans), out=out, as_json=as_json)
 
 
 def _row(index: int, stamp: float, res: Any, seconds: float) -> dict[str, Any]:

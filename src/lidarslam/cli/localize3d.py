@@ -17,10 +17,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import typer
 
 from lidarslam.cli.interrupt import INTERRUPTED, Interrupted, stop_on_ctrl_c
 from lidarslam.cli.jsonout import json_safe
+from lidarslam.cli.localization_report import report_localization
 from lidarslam.cli.progress import progress_bar
 from lidarslam.cli.runfolder import staged_run_folder
 from lidarslam.errors import ConfigError, DepthError, LidarSlamError, ReaderError
@@ -99,15 +99,8 @@ def localize_capture(capture: Path, map_dir: Path, out: Path, *, rate: float | N
             _write(out, rows, summary)
     except KeyboardInterrupt:
         raise Interrupted(f"{INTERRUPTED}: nothing written") from None
-    if summary["partial"]:
-        raise Interrupted(f"{INTERRUPTED} after {len(rows)} of {len(cap.frames)} frames: written to {out} (partial)")
-    if as_json:
-        typer.echo(json.dumps(json_safe(summary), allow_nan=False))
-    else:
-        first = summary["first_localized_frame"]
-        typer.echo(f"{summary['localized']} of {summary['frames']} frames localized"
-                   + (f" (first at frame {first})" if first is not None else " (none: see localization.json)")
-                   + f", {summary['frames_per_s']:.1f} frames/s -> {out}")  # fmt: skip
+    report_localization(summary, unit="frame", done=len(rows), total=len(cap.frames), out=out, as_json=as_json,
+                        rate_digits=1)  # fmt: skip
 
 
 def _row(index: int, stamp: float, res: Any, seconds: float) -> dict[str, Any]:

@@ -54,10 +54,6 @@ class LocalizeConfig:
     # A global fix is reported once this many following scans tracked from it fit too (a wrong place rarely
     # keeps fitting as the robot moves: orebro, fhw, mit-csail had fixes 4-40 m off that scored unrivalled).
     confirm_scans: int = 2
-    # ... and once the odometry moved this far since the fix; without odometry the scans alone confirm. Off: at
-    # 0.5 m orebro's twin corridor ends (31-40 m off, fitting while the robot turns on the spot and after) were
-    # still taken, while mit-csail and aces were not localized within 10 scans from 12 % / 8 % of the starts.
-    confirm_travel_m: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -84,7 +80,6 @@ class Localizer:
     _last_odom: SE2 | None = None
     _poor: int = 0
     _confirming: int = 0  # tracked scans still to fit before the global fix in ``pose`` is reported
-    _confirm_travel_m: float = 0.0  # odometry travel since the fix (infinite without odometry)
 
     @staticmethod
     def in_map(saved: SavedMap2D, config: LocalizeConfig | None = None, voxel_m: float = 0.05) -> Localizer:
@@ -92,6 +87,10 @@ class Localizer:
         with_normals = PointMap.merge([(kf.pose, kf.points, kf.normals) for kf in saved.keyframes], voxel_m)
         returns = np.vstack([kf.pose.apply(kf.full_points) for kf in saved.keyframes])
         return Localizer(with_normals, returns[voxel_downsample(returns, voxel_m)], config or LocalizeConfig())
+
+    def fresh(self) -> Localizer:
+        """A localizer in the same map (the likelihood grid shared) that knows nothing of the scans so far."""
+        return Localizer(self.map_points, self.grid_points, self.config, _grid=self._likelihood_grid())
 
     def localize(self, points: FloatArray, odom: SE2 | None = None, initial: SE2 | None = None) -> LocalizedScan:
         """The map pose of a scan with ``points`` (N, 2, robot frame); ``initial`` skips the global search."""
@@ -104,15 +103,13 @@ class Localizer:
             self.pose, self._confirming = initial, 0
         if self.pose is not None:
             guess = self.pose @ step if step is not None else self.pose
-            fit = self._refine(points, guess, cfg.track_voxel_m) or self._local_search(points, guess)
+            fit = self.fit(points, guess) or self._local_search(points, guess)
             if fit is not None:
                 self._poor = 0
                 self.pose = fit[0]
                 if self._confirming > 0:
-                    self._confirm_travel_m += step.translation_norm if step is not None else math.inf
                     self._confirming -= 1
-                    if self._confirming > 0 or self._confirm_travel_m < cfg.confirm_travel_m:
-                        self._confirming = max(self._confirming, 1)
+                    if self._confirming > 0:
                         return LocalizedScan(None, "not localized", 0.0, reason="a fix found, being confirmed")
                     return LocalizedScan(fit[0], "global", fit[1], fit[2])
                 return LocalizedScan(fit[0], "tracked", fit[1], fit[2])
@@ -150,7 +147,7 @@ class Localizer:
         if found.rival_score > cfg.ambiguity_ratio * found.score:
             return LocalizedScan(None, "not localized", 0.0, reason="ambiguous: a distant pose scores as well")
         current = self._history[-1][0]
-        fit = self._refine(current, found.T_map_query, cfg.track_voxel_m)
+        fit = self.fit(current, found.T_map_query)
         if fit is None:
             return LocalizedScan(None, "not localized", 0.0, reason="the refined pose scores below the minimum")
         if fit[3]:
@@ -158,7 +155,7 @@ class Localizer:
         self.pose = fit[0]
         self._poor = 0
         if cfg.confirm_scans > 0:
-            self._confirming, self._confirm_travel_m = cfg.confirm_scans, 0.0
+            self._confirming = cfg.confirm_scans
             return LocalizedScan(None, "not localized", 0.0, reason="a fix found, being confirmed")
         return LocalizedScan(fit[0], "global", fit[1], fit[2])
 
@@ -172,7 +169,7 @@ class Localizer:
         found = self._likelihood_grid().search(
             query, guess, cfg.track_window_m, cfg.track_window_rad, min_score=cfg.global_min_score
         )
-        return None if found is None else self._refine(points, found.T_map_query, cfg.track_voxel_m)
+        return None if found is None else self.fit(points, found.T_map_query)
 
     def _stacked_query(self) -> FloatArray:
         """The recent scans in the current scan's frame by their odometry (the current scan alone without it)."""
@@ -191,10 +188,11 @@ class Localizer:
             self._grid = LikelihoodGrid(self.grid_points, cfg.grid_resolution_m, cfg.grid_sigma_m)
         return self._grid
 
-    def _refine(self, points: FloatArray, guess: SE2, voxel_m: float) -> tuple[SE2, float, FloatArray, bool] | None:
-        """The point-to-line fit from ``guess``: (pose, likelihood score, covariance, degenerate), or None."""
+    def fit(self, points: FloatArray, guess: SE2) -> tuple[SE2, float, FloatArray, bool] | None:
+        """The point-to-line fit of ``points`` (robot frame) to the map from ``guess``: (pose, likelihood score,
+        covariance, degenerate), or None when it wanders off or scores below the minimum."""
         cfg = self.config
-        thin = points[voxel_downsample(points, voxel_m)]
+        thin = points[voxel_downsample(points, cfg.track_voxel_m)]
         if thin.shape[0] < 20:
             return None
         match = register_points(
