@@ -24,6 +24,7 @@ class Keyframe:
     depth: NDArray[np.float32]
     K: NDArray[np.float64]
     scale: float = 1.0
+    session: int = 0  # which capture made it: 0 the first, 1 the first continuation (Mapper3D.continuing), ...
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,7 @@ from lidarslam.depth3d.loop_closure import LoopVerifier, loop_candidates
 from lidarslam.depth3d.pose_graph import Edge, optimize_pose_graph
 from lidarslam.depth3d.preprocess import voxel_scale
 from lidarslam.depth3d.registration import orthonormalized
-from lidarslam.geometry.se3 import rotation_angle, se3_inverse
+from lidarslam.geometry.se3 import rotation_angle, se3_inverse, transform_points_3d
 
 
 def is_keyframe(config: KeyframeConfig, T_world_keyframe: NDArray[np.float64], T: NDArray[np.float64]) -> bool:
@@ -31,10 +31,12 @@ def is_keyframe(config: KeyframeConfig, T_world_keyframe: NDArray[np.float64], T
 
 
 def new_keyframe(frame: DepthFrame, T: NDArray[np.float64], dense: NDArray[np.float64], stride: int, *,
-                 preprocess: PreprocessConfig, keyframes: KeyframeConfig, map_config: MapConfig) -> Keyframe:
+                 preprocess: PreprocessConfig, keyframes: KeyframeConfig, map_config: MapConfig,
+                 session: int = 0) -> Keyframe:
     """The keyframe of ``frame`` at T_world_camera ``T`` (4, 4): its valid points ``dense`` (N, 3, camera frame,
     metres, on the ``stride`` grid) downsampled for tracking (``target_voxel_m``) and for the map (``voxel_m``),
-    both times the close-up scale, and the strided depth (invalid pixels 0) with its intrinsics for the TSDF."""
+    both times the close-up scale, and the strided depth (invalid pixels 0) with its intrinsics for the TSDF;
+    ``session``: the capture's number in the map."""
     c = preprocess
     mask = frame.valid_mask(min_confidence=c.min_confidence, min_depth_m=c.min_depth_m,
                             max_depth_m=c.max_depth_m, stride=stride)
@@ -44,7 +46,7 @@ def new_keyframe(frame: DepthFrame, T: NDArray[np.float64], dense: NDArray[np.fl
     scale = voxel_scale(dense, c)
     return Keyframe(frame.index, frame.stamp, orthonormalized(T),
                     cloud.voxel_downsample(dense, keyframes.target_voxel_m * scale),
-                    cloud.voxel_downsample(dense, map_config.voxel_m * scale), depth, K, scale)
+                    cloud.voxel_downsample(dense, map_config.voxel_m * scale), depth, K, scale, session)
 
 
 def odometry_edge(config: LoopConfig, i: int, j: int, T_i: NDArray[np.float64], T_j: NDArray[np.float64]) -> Edge:
@@ -52,6 +54,39 @@ def odometry_edge(config: LoopConfig, i: int, j: int, T_i: NDArray[np.float64], 
     c = config
     sig = np.array([c.odometry_sigma_rad] * 3 + [c.odometry_sigma_m] * 3)
     return Edge(i, j, se3_inverse(T_i) @ T_j, sig)
+
+
+def session_edge(config: LoopConfig, j: int, k: int, T_j: NDArray[np.float64], T_k: NDArray[np.float64]) -> Edge:
+    """The edge joining a new session's first keyframe k to the saved keyframe j it was registered against: a
+    loop edge (``loop_sigma_rad`` / ``loop_sigma_m``, robust), as the registration of two views of one place is."""
+    c = config
+    return Edge(j, k, se3_inverse(T_j) @ T_k, np.array([c.loop_sigma_rad] * 3 + [c.loop_sigma_m] * 3), loop=True)
+
+
+def nearest_keyframe(keyframes: list[Keyframe], T: NDArray[np.float64]) -> int:
+    """The index of the keyframe whose camera centre is nearest the pose T (4, 4) (the first of equals)."""
+    centres = np.array([kf.T_world_camera[:3, 3] for kf in keyframes])
+    return int(np.argmin(np.linalg.norm(centres - T[:3, 3], axis=1)))
+
+
+def rebased_edges(edges: list[Edge], keyframes: list[Keyframe]) -> list[Edge]:
+    """The edges with their T_i_j taken from the keyframes' poses (sigmas and kinds kept): a saved map's graph
+    holding its saved shape, which the final refinement (:mod:`lidarslam.depth3d.refine`) moved off the edges."""
+    return [Edge(e.i, e.j, orthonormalized(se3_inverse(keyframes[e.i].T_world_camera) @ keyframes[e.j].T_world_camera),
+                 e.sigmas, e.loop) for e in edges]
+
+
+def global_map(keyframes: list[Keyframe], poses: NDArray[np.float64], config: MapConfig, *,
+               filtered: bool = True) -> NDArray[np.float64]:
+    """The global map (M, 3) metres: the keyframes' map points at ``poses`` (K, 4, 4) T_world_camera, averaged per
+    voxel, then statistical and radius outlier removal (``filtered``)."""
+    c = config
+    pts = np.vstack([transform_points_3d(T, kf.map_points) for T, kf in zip(poses, keyframes, strict=True)])
+    pts = cloud.voxel_downsample(pts, c.voxel_m)
+    if filtered:
+        pts = pts[cloud.statistical_outlier_mask(pts, neighbors=c.sor_neighbors, std_ratio=c.sor_std_ratio)]
+        pts = pts[cloud.radius_outlier_mask(pts, radius_m=c.radius_m, min_neighbors=c.radius_min_neighbors)]
+    return pts
 
 
 def queue_loop_candidates(queue: list[tuple[int, int]], keyframes: list[Keyframe], config: LoopConfig) -> None:

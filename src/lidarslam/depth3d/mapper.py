@@ -19,13 +19,14 @@ small_gicp/Open3D handles are rebuilt lazily. The device poses of the frames are
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from lidarslam.depth3d import cloud, keyframes, preprocess, tracking
+from lidarslam.depth3d import keyframes, preprocess, tracking
 from lidarslam.depth3d.config import MapperConfig
 from lidarslam.depth3d.frame import DepthFrame, ImuSamples
 from lidarslam.depth3d.keyframe import Keyframe, MapperStats
@@ -43,8 +44,11 @@ from lidarslam.depth3d.registration import (
 )
 from lidarslam.depth3d.seed import seed_extend_map, seed_frame_points, seed_register
 from lidarslam.errors import DepthError
-from lidarslam.geometry.se3 import se3_inverse, transform_points_3d
+from lidarslam.geometry.se3 import se3_inverse
 from lidarslam.geometry.trajectory import Trajectory
+
+if TYPE_CHECKING:
+    from lidarslam.depth3d.mapfile import SavedMap3D
 
 
 @dataclass(eq=False)
@@ -89,7 +93,28 @@ class Mapper3D:
         self.seed_map = np.zeros((0, 3))
         self.seed_poses: list[NDArray[np.float64]] = []
         self.refined_edges = 0  # pair edges of the final refinement (finish()), 0 before it
+        self.session = 0  # this capture's number in the map (continuing(): one more than the saved map's)
+        self.session_start = 0  # its first keyframe: the local map holds none older
+        self.start_pose: NDArray[np.float64] | None = None  # continuing(): T_world_camera of the first frame
         self._native = _Native()
+
+    @classmethod
+    def continuing(cls, saved: SavedMap3D, T_world_camera: NDArray[np.float64], config: MapperConfig | None = None,
+                   *, imu: ImuSamples | None = None) -> Mapper3D:
+        """A mapper that goes on with a saved map (:mod:`lidarslam.depth3d.mapfile`) in a new capture whose first
+        frame was localized at ``T_world_camera`` (4, 4, the map's frame; e.g. by
+        :class:`lidarslam.depth3d.relocalize.Relocalizer`). The saved keyframes and edges are the start of its
+        graph, so loops between the sessions close and optimise one map; new keyframes are session
+        ``saved.sessions``. The saved edges are re-expressed at the saved poses (:func:`keyframes.rebased_edges`:
+        the final refinement moved the keyframes off them, and the first loop would pull the map back).
+        ``config``: the map's own by default (its voxels made the saved clouds)."""
+        mapper = cls(config or saved.mapper_config(), imu=imu)
+        mapper.keyframes = [dataclasses.replace(kf) for kf in saved.keyframes]  # the saved map's poses stay there
+        mapper.edges = keyframes.rebased_edges(list(saved.edges), mapper.keyframes)
+        mapper.session = saved.sessions
+        mapper.session_start = mapper.local_map_end = len(mapper.keyframes)
+        mapper.start_pose = np.asarray(T_world_camera, dtype=np.float64).copy()
+        return mapper
 
     # -- pickling: drop the native handles ---------------------------------------------------------
     def __getstate__(self) -> dict[str, Any]:
@@ -105,6 +130,9 @@ class Mapper3D:
         state.setdefault("prior_rescued", 0)
         state.setdefault("velocity_age_s", 0.0)
         state.setdefault("refined_edges", 0)
+        state.setdefault("session", 0)
+        state.setdefault("session_start", 0)
+        state.setdefault("start_pose", None)
         self.__dict__.update(state)
         self._native = _Native()
 
@@ -140,6 +168,8 @@ class Mapper3D:
             self._record(frame, np.eye(4), lost=False)
             self._add_keyframe(frame, np.eye(4))
             return np.eye(4)
+        if self.start_pose is not None:  # a continued map: the first frame starts where it was localized
+            return self._start_session(frame, source)
         T_pred, gyro, inertial = self._predict(frame.stamp)  # gyro rotation, inertial or constant velocity
         result = self._register_local(source, T_pred)  # frame to local map
         lost = relocalizing = rescued = False
@@ -342,7 +372,7 @@ class Mapper3D:
         if self.local_map_end == 0 or n - self.local_map_end >= max(1, c.local_map_every):
             self.local_map_end = n
         end = self.local_map_end
-        ids = list(range(max(0, end - c.local_map_size), end))
+        ids = list(range(max(self.session_start, end - c.local_map_size), end))
         key = tuple(ids)
         if self._native.local_map is None or self._native.local_map_key != key:
             self._native.local_map = keyframe_target(self._registration(), self.keyframes, ids, c.target_voxel_m)
@@ -361,21 +391,39 @@ class Mapper3D:
                                    self.config.keyframes.target_voxel_m)
 
     # -- steps: keyframes, loops, the pose graph (lidarslam.depth3d.keyframes) -------------------------
-    def _add_keyframe(self, frame: DepthFrame, T: NDArray[np.float64]) -> None:
-        """Keep ``frame`` at T_world_camera ``T`` as a keyframe, joined to the previous one by an odometry edge."""
+    def _add_keyframe(self, frame: DepthFrame, T: NDArray[np.float64], *, link: int | None = None) -> None:
+        """Keep ``frame`` at T_world_camera ``T`` as a keyframe, joined to the previous one by an odometry edge (or
+        to keyframe ``link`` by a loop edge: a new session's first keyframe, registered to the saved map)."""
         c = self.config
         stride = self._stride(frame)
         dense = self._points(frame, stride)
-        if self.keyframes:
+        if link is not None:
+            T_link = self.keyframes[link].T_world_camera
+            self.edges.append(keyframes.session_edge(c.loop, link, len(self.keyframes), T_link, T))
+        elif self.keyframes:
             prev = len(self.keyframes) - 1
             T_prev = self.keyframes[prev].T_world_camera
             self.edges.append(keyframes.odometry_edge(c.loop, prev, len(self.keyframes), T_prev, T))
         self.keyframes.append(keyframes.new_keyframe(frame, T, dense, stride, preprocess=c.preprocess,
-                                                     keyframes=c.keyframes, map_config=c.map))
+                                                     keyframes=c.keyframes, map_config=c.map,
+                                                     session=self.session))
         # this frame is the new keyframe's origin
         if self.anchors and self.frame_indices[-1] == frame.index:
             self.anchors[-1] = len(self.keyframes) - 1
             self.T_anchor_frame[-1] = np.eye(4)
+
+    def _start_session(self, frame: DepthFrame, source: Prepared) -> NDArray[np.float64]:
+        """A continued map's first frame: registered from its localized pose against the saved keyframes nearest
+        it (as re-localisation does), kept there when trusted (else at the localized pose), the session's first
+        keyframe, joined to the nearest saved keyframe."""
+        T_start, self.start_pose = self.start_pose, None
+        assert T_start is not None
+        fit = self._relocalize(source, T_start)
+        T = orthonormalized(fit.T_target_source) if self._trusted(fit, T_start, relaxed=True) else T_start
+        self._record(frame, T, lost=False)
+        self._add_keyframe(frame, T, link=keyframes.nearest_keyframe(self.keyframes[:self.session_start], T))
+        self.local_map_end = len(self.keyframes)
+        return T
 
     def _verify_next_loop(self) -> None:
         """Verify the oldest queued candidate; an accepted loop adds its edge and optimises the graph."""
@@ -442,13 +490,7 @@ class Mapper3D:
             keyframe_poses = np.stack([kf.T_world_camera for kf in self.keyframes])
         if len(keyframe_poses) != len(self.keyframes):
             raise DepthError(f"{len(keyframe_poses)} keyframe poses for {len(self.keyframes)} keyframes")
-        pts = np.vstack([transform_points_3d(T, kf.map_points)
-                         for T, kf in zip(keyframe_poses, self.keyframes, strict=True)])
-        pts = cloud.voxel_downsample(pts, c.voxel_m)
-        if filtered:
-            pts = pts[cloud.statistical_outlier_mask(pts, neighbors=c.sor_neighbors, std_ratio=c.sor_std_ratio)]
-            pts = pts[cloud.radius_outlier_mask(pts, radius_m=c.radius_m, min_neighbors=c.radius_min_neighbors)]
-        return pts
+        return keyframes.global_map(self.keyframes, keyframe_poses, c, filtered=filtered)
 
     def mesh(self) -> Any:
         """A TSDF mesh (open3d TriangleMesh) fused from the keyframes' depth at their optimised poses."""

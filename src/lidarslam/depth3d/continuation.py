@@ -1,0 +1,97 @@
+"""Continuing a saved 3D map with a new capture of the same place (issue 18): localize it, then map on.
+
+Three steps, each one call: :func:`relocalization_map` makes the saved map (:mod:`lidarslam.depth3d.mapfile`)
+ready for the global step (its merged, filtered map points, normals facing the keyframes' cameras, FPFH
+features); :func:`localize_start` runs that step (:class:`lidarslam.depth3d.relocalize.Relocalizer`: FPFH +
+RANSAC, the rival test, point-to-plane refinement) on the capture's first frames, one after the other, until one
+is localized; :func:`continue_capture` maps the capture from that frame with :meth:`Mapper3D.continuing`, whose
+graph starts with the saved keyframes and edges, so the new trajectory is in the saved map's frame, loops
+between the sessions close, and the result is one map. The frames before the localized one are left out.
+
+No files, no printing: the CLI (:mod:`lidarslam.cli.map3d`) reads and writes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from lidarslam.depth3d.config import MapperConfig, PreprocessConfig
+from lidarslam.depth3d.frame import Capture, LazyFrames
+from lidarslam.depth3d.keyframes import global_map
+from lidarslam.depth3d.mapfile import SavedMap3D
+from lidarslam.depth3d.mapper import Mapper3D
+from lidarslam.depth3d.pipeline import RunResult, run_capture
+from lidarslam.depth3d.preprocess import RayCache, frame_points, frame_stride
+from lidarslam.depth3d.relocalize import RelocalizationMap, RelocalizeConfig, Relocalizer
+from lidarslam.errors import DepthError, ReaderError
+
+FloatArray = NDArray[np.float64]
+
+LOCALIZE_WITHIN = 10  # frames the global step tries before a capture is refused
+
+
+@dataclass(frozen=True, eq=False)
+class SessionStart:
+    """Where a new capture begins in a saved map: its first localized frame (index in the capture), that frame's
+    T_map_camera (4, 4), the fit's inlier share, and why each earlier frame was not localized."""
+
+    frame: int
+    T_map_camera: FloatArray
+    score: float
+    not_localized: tuple[str, ...] = ()
+
+
+def relocalization_map(saved: SavedMap3D, config: RelocalizeConfig | None = None) -> RelocalizationMap:
+    """The saved map ready for the global step: its map points merged and filtered as ``map.ply`` is
+    (:func:`lidarslam.depth3d.keyframes.global_map`), normals facing the nearest keyframe camera."""
+    poses = saved.keyframe_poses()
+    points = global_map(list(saved.keyframes), poses, saved.mapper_config().map)
+    return RelocalizationMap(points, config, viewpoints=poses[:, :3, 3])
+
+
+def localize_start(relocalization_map: RelocalizationMap, capture: Capture, preprocess: PreprocessConfig, *,
+                   within: int = LOCALIZE_WITHIN) -> SessionStart:  # fmt: skip
+    """The first of the capture's first ``within`` frames the global step localizes (no initial pose); a
+    :class:`DepthError` naming the capture and the last frame's reason when none is. A frame that cannot be read
+    counts as not localized."""
+    localizer = Relocalizer(relocalization_map)
+    rays: RayCache = {}
+    reasons: list[str] = []
+    tried = min(within, len(capture.frames))
+    for k in range(tried):
+        try:
+            frame = capture.frames[k]
+        except ReaderError as err:
+            reasons.append(f"frame {k}: {err}")
+            continue
+        result = localizer.localize(frame_points(frame, preprocess, frame_stride(frame, preprocess), rays))
+        if result.pose is not None:
+            return SessionStart(k, result.pose, result.score, tuple(reasons))
+        reasons.append(f"frame {k}: {result.reason}")
+    last = reasons[-1] if reasons else "no frames"
+    raise DepthError(f"capture {capture.name}: not localized in the map within its first {tried} frames "
+                     f"(so not continued; last, {last})")  # fmt: skip
+
+
+def frames_from(capture: Capture, first: int) -> Capture:
+    """The capture from frame ``first`` on (the reference and IMU kept whole: they are paired by stamp)."""
+    frames = capture.frames
+    tail = LazyFrames(len(frames) - first, lambda i: frames[first + i])
+    return Capture(capture.name, tail, capture.reference, capture.imu, capture.format, capture.notes)
+
+
+def continue_capture(saved: SavedMap3D, capture: Capture, start: SessionStart, config: MapperConfig | None = None, *,
+                     use_imu: bool = True, on_frame: Callable[[int, int], None] | None = None,
+                     on_bad_frame: Literal["skip", "fail"] = "skip",
+                     warn: Callable[[str], None] | None = None) -> RunResult:  # fmt: skip
+    """Map ``capture`` from ``start.frame`` on, going on with ``saved`` (config: the map's own by default); the
+    result's mapper holds the whole map (saved and new keyframes, one graph, refined together by ``finish``) and
+    the new frames' trajectory in the saved map's frame."""
+    mapper = Mapper3D.continuing(saved, start.T_map_camera, config, imu=capture.imu if use_imu else None)
+    return run_capture(frames_from(capture, start.frame), mapper=mapper, on_frame=on_frame,
+                       on_bad_frame=on_bad_frame, warn=warn)  # fmt: skip
