@@ -4,6 +4,11 @@ A thin shell over :class:`lidarslam.slam2d.Slam2D`: read the log, feed the scans
 write the run folder (trajectory.tum, map.pgm/.yaml/.png, map.ply, graph.g2o, metrics.json, config.json, and
 map2d.npz, the map that loads back: :mod:`lidarslam.slam2d.mapfile`).
 
+``--continue DIR`` maps a new log of a place mapped before into the same map: the log is first localized in
+``DIR``'s map2d.npz (no initial pose needed), then mapped on from there (:mod:`lidarslam.slam2d.continuation`);
+the run folder holds the one map and pose graph of both, and this log's trajectory in the map's frame. The
+config is the map's unless ``--config`` is given. A log never localized in the map is one line and exit 1.
+
 Lidar only (the pose graph and the prediction without odometry, as the benchmark's condition (c)) with
 ``--no-odometry``, and by itself when no scan of the log has odometry; metrics.json says which
 (``"odometry"``), config.json holds ``frontend.use_odometry``. What the reader reads past (a last line cut
@@ -54,13 +59,21 @@ def slam2d_command(
         help="Lidar only: leave the log's odometry out (chosen by itself when the log has none).")] = False,
     mcap: Annotated[Path | None, McapOption] = None,
     mcap_encoding: Annotated[str, EncodingOption] = "foxglove",
+    continue_from: Annotated[Path | None, typer.Option("--continue", metavar="DIR",
+        help="A slam2d run folder of the same place: localize the log in its map, then extend it.")] = None,
 ) -> None:
     """2D SLAM of a log: trajectory, occupancy map, point map, pose graph and metrics."""
     from lidarslam.slam2d import Slam2D, Slam2DConfig
+    from lidarslam.slam2d.continuation import Continuation
+    from lidarslam.slam2d.mapfile import load_map2d
 
     check_encoding(mcap_encoding)
 
-    cfg = Slam2DConfig.load(config) if config is not None else Slam2DConfig()
+    saved = load_map2d(continue_from) if continue_from is not None else None
+    if config is not None:
+        cfg = Slam2DConfig.load(config)
+    else:
+        cfg = saved.slam2d_config() if saved is not None else Slam2DConfig()
     try:
         with progress_bar("slam2d", "scans", enabled=not as_json) as bar:
             reading = bar.add_task(f"reading {log.name}", total=None, rate=0.0)
@@ -82,19 +95,23 @@ def slam2d_command(
             # compiled on a first run (said, and outside time_slam_s), else loaded from numba's cache
             prepare_kernels(lambda message: bar.console.print(message, markup=False, highlight=False), slam2d=True)
             task = bar.add_task(log.name, total=len(scans), rate=0.0)
-            slam = Slam2D(cfg)
+            run: Slam2D | Continuation = Slam2D(cfg) if saved is None else Continuation(saved, cfg)
             start = time.perf_counter()
 
             def advance(done: int) -> None:
                 if done % 10 == 0 or done == len(scans):
                     bar.update(task, completed=done, rate=done / max(time.perf_counter() - start, 1e-9))
 
-            done, stopped = feed_scans(slam, scans, advance)
+            done, stopped = feed_scans(run, scans, advance)
             if not stopped:
-                slam.finish()
+                run.finish()
             run_s = time.perf_counter() - start
             bar.remove_task(task)
-            if stopped and not slam.keyframe_poses():
+            slam = run.slam if isinstance(run, Continuation) else run
+            if stopped and slam is None:
+                raise Interrupted(f"{INTERRUPTED} before the log was localized in the map: nothing written")
+            assert slam is not None
+            if stopped and len(slam.keyframe_poses()) == slam.map_keyframes:
                 raise Interrupted(f"{INTERRUPTED} before the first keyframe: nothing written")
             bar.add_task("writing the run folder", total=None, rate=0.0)
             metrics = write_run(slam, out, read_s=read_s, run_s=run_s, plot=plot,

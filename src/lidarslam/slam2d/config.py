@@ -30,6 +30,7 @@ class FrontEndConfig:
     scan_voxel_m: float = 0.05
     map_voxel_m: float = 0.03
     local_map_keyframes: int = 20
+    saved_map_radius_m: float = 5.0  # continuing a saved map: its keyframes this near the robot join the local map
     normal_window: int = 3
     max_correspondence_m: float = 0.5
     min_correspondence_m: float = 0.1

@@ -69,6 +69,9 @@ class FrontEnd:
     calibration: OdometryCalibration = field(default_factory=OdometryCalibration)
     _off_prediction: bool = False  # the last pose was kept beyond the gate from its prediction
     corrected_odom: SE2 | None = None  # the odometry chained from its steps with the calibration's correction
+    # Where the first scan starts (a run continuing a saved map: its pose there, registered against the local map
+    # before it is kept); None: at the origin.
+    start_pose: SE2 | None = None
     _grid: CorrelativeMatcher | None = field(default=None, repr=False)
 
     def __getstate__(self) -> dict[str, object]:
@@ -118,8 +121,9 @@ class FrontEnd:
     def predict_only(self, stamp: float, odom: SE2 | None) -> SE2:
         """Advance by the prediction alone (a scan too sparse to register); the covariance grows."""
         if self.last_pose is None:
-            self._advance(SE2.identity(), stamp, odom)
-            return SE2.identity()
+            first = self.start_pose or SE2.identity()
+            self._advance(first, stamp, odom)
+            return first
         predicted, _, _ = self._predict(stamp, odom)
         self.last_match_covariance = np.diag([0.1**2, 0.1**2, 0.05**2])
         self._advance(predicted, stamp, odom)
@@ -129,9 +133,7 @@ class FrontEnd:
         """World pose of a scan with ``points`` (N, 2, base frame) at ``stamp`` seconds."""
         cfg = self.config
         if self.last_pose is None:
-            result = TrackResult(SE2.identity(), np.diag([1e-4, 1e-4, 1e-6]), 1.0, "first", "absent")
-            self._advance(SE2.identity(), stamp, odom)
-            return result
+            return self._first(points, stamp, odom)
         if self.local_map is None or self.local_map.size < cfg.min_points:
             # Too little map to register against yet (sparse returns): the prediction moves on, so the next
             # keyframes can grow the map (a pose held still here would never make one).
@@ -220,6 +222,19 @@ class FrontEnd:
         self.last_match_covariance = covariance
         self._advance(pose, stamp, odom)
         return TrackResult(pose, covariance, match.score, method, odom_status, match)
+
+    def _first(self, points: FloatArray, stamp: float, odom: SE2 | None) -> TrackResult:
+        """The first scan: at the origin, or at ``start_pose`` refined against the local map when it fits there."""
+        pose, covariance, score, match = SE2.identity(), np.diag([1e-4, 1e-4, 1e-6]), 1.0, None
+        if self.start_pose is not None:
+            pose = self.start_pose
+            if self.local_map is not None and self.local_map.size >= self.config.min_points:
+                fitted = self._register(points, pose, None)
+                if fitted.score >= self.config.min_inlier_fraction and not fitted.degenerate:
+                    pose, covariance, score, match = fitted.T_ref_cur, fitted.covariance, fitted.score, fitted
+        self.last_match_covariance = covariance
+        self._advance(pose, stamp, odom)
+        return TrackResult(pose, covariance, score, "first", "absent", match)
 
     def _plausible(self, match: MatchResult, prior: PosePrior | None) -> bool:
         """Whether ``match`` lies within ``prior_gate`` sigmas (Mahalanobis) of the prior's mean.

@@ -25,7 +25,10 @@ FloatArray = NDArray[np.float64]
 
 @dataclass(frozen=True)
 class Edge:
-    """A relative-pose constraint ``T_i_j`` between keyframes i and j. kind: "sequential" or "loop"."""
+    """A relative-pose constraint ``T_i_j`` between keyframes i and j.
+
+    kind: "sequential", "odometry", "loop", or "session" (a continued map's first new keyframe to the saved map).
+    """
 
     i: int
     j: int

@@ -32,6 +32,7 @@ from lidarslam.slam2d.graph import Edge, PoseGraph, information_from_covariance
 from lidarslam.slam2d.grid import OccupancyGrid, build_occupancy_grid
 from lidarslam.slam2d.localmap import PointMap, estimate_normals, voxel_downsample
 from lidarslam.slam2d.loop_closure import LoopCandidateResult, LoopCloser
+from lidarslam.slam2d.mapfile import SavedMap2D
 from lidarslam.slam2d.motion_model import MotionModel, SigmaScale
 from lidarslam.slam2d.refine import ScanChain, cross_pass_edges, refine_scans
 
@@ -106,6 +107,38 @@ class Slam2D:
         self.graph_version = 0
         self._skipped_stamps: list[int] = []  # scans whose stamp did not increase
         self._skipped_before_start: list[int] = []  # scans too sparse to start the map
+        self.map_keyframes = 0  # keyframes 0..map_keyframes-1 come from a saved map this run continues
+
+    @staticmethod
+    def continuing(saved: SavedMap2D, start: SE2, config: Slam2DConfig | None = None) -> Slam2D:
+        """A run that continues the saved map: its keyframes and pose graph come first, in its frame.
+
+        The first scan added starts at ``start`` (its pose in the map, e.g. from
+        :class:`lidarslam.slam2d.localize.Localizer`; :class:`lidarslam.slam2d.continuation.Continuation` finds
+        it) and is registered against the saved keyframes around it; the first keyframe of the run is tied to
+        the nearest saved one by that fit. From there the run goes on as any: the local map also holds the
+        saved keyframes around the robot, loop closures search old and new keyframes alike, and the graph,
+        the refinement, the grid and the map file are of the one map. The trajectory holds this run's scans.
+        The saved edges are taken at the saved poses (see below).
+        """
+        slam = Slam2D(config or saved.slam2d_config())
+        for kf in saved.keyframes:
+            slam.keyframes.append(Keyframe(kf.scan_index, kf.stamp, kf.points, kf.normals, kf.full_points,
+                                           kf.laser_origin))  # fmt: skip
+            slam.graph.add_node(kf.pose)
+        poses = saved.keyframe_poses()
+        for e in saved.edges:
+            # Each saved edge as its final refinement left it (the scan-to-scan and cross-pass edges that made those
+            # poses are not saved): the saved map is at rest in the graph, as stiff as its edges made it.
+            slam.graph.add_edge(Edge(e.i, e.j, poses[e.i].between(poses[e.j]), e.information, e.kind, e.robust_k))
+        slam.map_keyframes = len(saved.keyframes)
+        # A saved keyframe's scan is not among this run's: in the refinement it is a node of its own, which
+        # scan indices below zero name (saved keyframe k is scan k - map_keyframes).
+        slam.keyframe_scan = list(range(-slam.map_keyframes, 0))
+        slam.metrics.keyframes = slam.map_keyframes
+        slam.frontend.start_pose = start
+        slam._rebuild_local_map(start)
+        return slam
 
     # ---------------------------------------------------------------- the story
     def add_scan(self, scan: LaserScan) -> SE2:
@@ -123,7 +156,7 @@ class Slam2D:
         keep = voxel_downsample(points, cfg.scan_voxel_m)
         thin = points[keep]
         last_pose, last_stamp = self.frontend.last_pose, self.frontend.last_stamp
-        if thin.shape[0] < cfg.min_points and not self.keyframes:
+        if thin.shape[0] < cfg.min_points and len(self.keyframes) == self.map_keyframes:
             # Nothing to anchor the map yet: the scan gets no pose (counted in a warning by finish()).
             self._skipped_before_start.append(index)
             return SE2.identity()
@@ -216,12 +249,18 @@ class Slam2D:
             clouds = [(kf.points, kf.normals) for kf in self.keyframes]
             cross = cross_pass_edges(self.graph.poses, clouds, rcfg)
         keyframe_edges = [e for e in self.graph.edges if rcfg.odometry_edges or e.kind != "odometry"]
+        # A continued map's saved keyframes are nodes of their own ahead of this run's scans (see continuing()).
+        n = self.map_keyframes
+        scan_edges = [Edge(e.i + n, e.j + n, e.T_i_j, e.information, e.kind, e.robust_k)
+                      for e in [*self.chain.edges.values(), *self.tracked_edges]]  # fmt: skip
+        keyframe_scans = [s + n for s in self.keyframe_scan]
         result = refine_scans(
-            self.poses(), self.keyframe_scan, keyframe_edges, [*self.chain.edges.values(), *self.tracked_edges], cross
+            [*self.graph.poses[:n], *self.poses()], keyframe_scans, keyframe_edges, scan_edges, cross,
+            unlinked=range(1, n + 1),
         )
-        self.graph.poses = [result.poses[i] for i in self.keyframe_scan]
+        self.graph.poses = [result.poses[i] for i in keyframe_scans]
         self.scan_T_kf = [
-            self.graph.poses[k].between(T) for k, T in zip(self.scan_keyframe, result.poses, strict=True)
+            self.graph.poses[k].between(T) for k, T in zip(self.scan_keyframe, result.poses[n:], strict=True)
         ]
         self.frontend.reanchor(result.poses[-1])
         self.metrics.refine = {
@@ -264,8 +303,8 @@ class Slam2D:
             self.metrics.warnings.append(f"{tag} {message}")
 
     def _is_keyframe(self, pose: SE2, stamp: float) -> bool:
-        if not self.keyframes:
-            return True
+        if len(self.keyframes) == self.map_keyframes:
+            return True  # the run's first keyframe
         cfg = self.config.keyframes
         step = self.graph.poses[-1].between(pose)
         return (
@@ -285,13 +324,16 @@ class Slam2D:
                       odometry_jumps=self.frontend.odometry_jumps)
         if fcfg.feature_initial:
             kf.features = extract_scan_features(points)
-        if self.keyframes:
+        first_of_run = len(self.keyframes) == self.map_keyframes
+        if self.keyframes and not first_of_run:
             prev = self.graph.poses[-1]
             cov = _in_frame(self.frontend.last_match_covariance, prev)
             self.closer.distance_since_closure_m += prev.between(pose).translation_norm
         self.keyframes.append(kf)
         k = self.graph.add_node(pose)
-        if k > 0:
+        if k > 0 and first_of_run:
+            self._tie_to_saved_map(k)
+        elif k > 0:
             kcfg = self.config.keyframes
             odometry = self._odometry_edge(k)
             floors = (kcfg.match_floor_xy_m, kcfg.match_floor_theta_rad)
@@ -311,6 +353,16 @@ class Slam2D:
         if every > 0 and k % every == 0 and self._has_odometry_edges and self.metrics.optimized_at != k:
             self._optimize_with([])
         self._rebuild_local_map()
+
+    def _tie_to_saved_map(self, k: int) -> None:
+        """The run's first keyframe to the nearest saved keyframe, by its fit to the saved map around it."""
+        saved = np.array([(p.x, p.y) for p in self.graph.poses[: self.map_keyframes]])
+        pose = self.graph.poses[k]
+        near = int(np.argmin(np.hypot(saved[:, 0] - pose.x, saved[:, 1] - pose.y)))
+        lcfg = self.config.loop_closure
+        cov = _in_frame(self.frontend.last_match_covariance, self.graph.poses[near])
+        info = information_from_covariance(cov, lcfg.sigma_floor_xy_m, lcfg.sigma_floor_theta_rad)
+        self.graph.add_edge(Edge(near, k, self.graph.poses[near].between(pose), info, "session", lcfg.huber_k))
 
     @property
     def _has_odometry_edges(self) -> bool:
@@ -440,11 +492,19 @@ class Slam2D:
             reason = "contradicted by later closures"
             self.metrics.closure_reasons[reason] = self.metrics.closure_reasons.get(reason, 0) + 1
 
-    def _rebuild_local_map(self) -> None:
+    def _rebuild_local_map(self, around: SE2 | None = None) -> None:
+        """The last keyframes' points; continuing a saved map, also its keyframes nearest to ``around`` (by
+        default the last keyframe)."""
         n = self.config.frontend.local_map_keyframes
-        first = max(0, len(self.keyframes) - n)
-        parts = [(self.graph.poses[k], self.keyframes[k].points, self.keyframes[k].normals)
-                 for k in range(first, len(self.keyframes))]
+        first = max(self.map_keyframes, len(self.keyframes) - n)
+        chosen = list(range(first, len(self.keyframes)))
+        if self.map_keyframes:
+            at = around if around is not None else self.graph.poses[-1]
+            saved = np.array([(p.x, p.y) for p in self.graph.poses[: self.map_keyframes]])
+            d = np.hypot(saved[:, 0] - at.x, saved[:, 1] - at.y)
+            near = np.argsort(d)[:n]
+            chosen += [int(k) for k in near if d[k] <= self.config.frontend.saved_map_radius_m and k < first]
+        parts = [(self.graph.poses[k], self.keyframes[k].points, self.keyframes[k].normals) for k in sorted(chosen)]
         self.frontend.set_local_map(PointMap.merge(parts, self.config.frontend.map_voxel_m))
         if self.config.frontend.feature_initial:
             first = max(0, len(self.keyframes) - self.config.frontend.feature_keyframes)
@@ -508,6 +568,7 @@ class Slam2D:
             "feature_guesses": self.frontend.feature_guesses,
             "interlace_delay_s": self.interlace.delay_s,
             "interlace_samples": self.interlace.samples,
+            "map_keyframes": self.map_keyframes,
             "time_total_s": m.time_total_s,
             "time_frontend_s": m.time_total_s - m.time_loop_closure_s - m.time_optimize_s - m.time_refine_s,
             "time_loop_closure_s": m.time_loop_closure_s,

@@ -18,6 +18,7 @@ Gauss-Newton Hessian scaled by its residual variance, with floors (matchers are 
 from __future__ import annotations
 
 import itertools
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -134,13 +135,15 @@ def refine_scans(
     keyframe_edges: list[Edge],
     scan_edges: list[Edge],
     cross: list[Edge],
+    unlinked: Iterable[int] = (),
 ) -> RefineResult:
     """One batch solve over every scan.
 
     ``scan_poses``: current world pose of every used scan (the initial values); ``keyframe_scans[k]``:
     the scan index of keyframe k; ``keyframe_edges`` and ``cross`` are in keyframe indices, ``scan_edges``
     in scan indices (kind "scan": scan-to-scan; "tracked": a keyframe's scan to a scan tracked from it).
-    A scan with no scan-to-scan edge stays tied to its predecessor by the tracked step, loosely.
+    A scan with no scan-to-scan edge stays tied to its predecessor by the tracked step, loosely, unless it is
+    ``unlinked`` (a saved map's keyframe, the first scan of a run continuing it: not tracked from the one before).
     """
     graph = PoseGraph(poses=list(scan_poses))
     # Two consecutive keyframe scans are already joined by the keyframe graph's edge (a scan-to-map match,
@@ -149,7 +152,7 @@ def refine_scans(
     scan_edges = [e for e in scan_edges if not (e.kind == "scan" and e.j in kf_pairs)]
     for e in scan_edges:
         graph.add_edge(e)
-    linked = {e.j for e in scan_edges if e.kind == "scan"} | kf_pairs
+    linked = {e.j for e in scan_edges if e.kind == "scan"} | kf_pairs | set(unlinked)
     # A scan without its scan-to-scan edge keeps its tracked pose relative to its predecessor, loosely.
     loose = np.linalg.inv(np.diag([0.05**2, 0.05**2, 0.02**2]))
     for i in range(1, len(scan_poses)):
