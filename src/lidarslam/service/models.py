@@ -2,12 +2,15 @@
 
 - ``sessions``: one capture being mapped; ``next_seq`` is the first sequence number not yet processed.
 - ``frames``: every acknowledged upload, unique on (session_id, seq): a re-sent frame is never stored twice.
-- ``poses``: one row per processed frame (the pose, or the error that frame raised), unique on (session_id, seq).
+- ``poses``: one row per processed frame (the pose, or the error that frame raised), unique on (session_id, seq);
+  in a session localizing in a map also the frame's localization status, score and why not localized.
 - ``checkpoints``: the pickled pipeline after frame ``seq``; written in the same transaction as that frame's pose.
 - ``map_updates``: the live map's delta of one commit group of frames ``first_seq .. seq`` (JSON, see
   :mod:`lidarslam.service.live_map`), committed with their poses; a ``full`` row replaces every older one.
 - ``leases``: which worker owns a session until when; claimed with ``FOR UPDATE SKIP LOCKED`` (PostgreSQL) or a
   conditional UPDATE (SQLite).
+- ``session_maps``: the map a session was created in (``"map": SID``), its own copy taken at creation
+  (:mod:`lidarslam.service.in_map`): the source session, the source's checkpoint seq, the mode and the map's bytes.
 - ``uploads``: a capture archive uploaded in chunks (:mod:`lidarslam.service.uploads`): bytes received so far, then
   the session its frames are fed into and how far; ``upload_chunks`` its bytes, by offset, until it is mapped.
 """
@@ -84,6 +87,10 @@ class PoseRow(Base):
     error: Mapped[str | None] = mapped_column(Text, nullable=True)
     processed_at: Mapped[float] = mapped_column(Float)
     worker: Mapped[str] = mapped_column(String(100))
+    # Sessions in a map (localize): "global" | "tracked" | "lost" | "not localized", the fit's score, why not.
+    localization: Mapped[str | None] = mapped_column(String(16), nullable=True)
+    score: Mapped[float | None] = mapped_column(Float, nullable=True)
+    reason: Mapped[str | None] = mapped_column(Text, nullable=True)
 
 
 class CheckpointRow(Base):
@@ -102,6 +109,18 @@ class MapUpdateRow(Base):
     seq: Mapped[int] = mapped_column(Integer, primary_key=True)
     first_seq: Mapped[int] = mapped_column(Integer)
     full: Mapped[bool] = mapped_column(Boolean, default=False)
+    payload: Mapped[bytes] = mapped_column(LargeBinary)
+    created_at: Mapped[float] = mapped_column(Float)
+
+
+class SessionMapRow(Base):
+    __tablename__ = "session_maps"
+
+    session_id: Mapped[str] = session_key(primary_key=True)
+    map_session_id: Mapped[str] = mapped_column(String(32))  # no foreign key: the source may be deleted later
+    map_seq: Mapped[int] = mapped_column(Integer)  # the source's checkpoint the map was taken from
+    mode: Mapped[str] = mapped_column(String(16))  # "localize" | "extend"
+    encoding: Mapped[str] = mapped_column(String(32))  # "map2d.npz"
     payload: Mapped[bytes] = mapped_column(LargeBinary)
     created_at: Mapped[float] = mapped_column(Float)
 

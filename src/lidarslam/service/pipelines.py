@@ -29,6 +29,7 @@ from lidarslam.service.codec import (
     decode_scan,
 )
 from lidarslam.service.config_bounds import check_config, check_grid_cells
+from lidarslam.service.in_map import BaseMap, core_in_map
 from lidarslam.service.live_map import LiveMapTracker, MapDelta
 
 KINDS = ("lidar2d", "depth")
@@ -108,19 +109,26 @@ def validate_params(kind: str, params: dict[str, Any], *, max_beams: int, max_pi
 
 
 class SessionPipeline:
-    """One session's mapping state; ``add(encoding, payload)`` returns the frame's (4, 4) T_world_sensor."""
+    """One session's mapping state; ``add(encoding, payload)`` returns the frame's (4, 4) T_world_sensor.
 
-    def __init__(self, kind: str, params: dict[str, Any]) -> None:
+    ``base``: the map a session was created in (:mod:`lidarslam.service.in_map`): its core localizes in it or
+    continues it instead of mapping from nothing."""
+
+    def __init__(self, kind: str, params: dict[str, Any], base: BaseMap | None = None) -> None:
         self.kind = kind
         self.params = params
         self.frames = 0
+        self.detail: dict[str, Any] | None = None  # the newest frame's localization, in a localize session
         config = params.get("config") or {}
         try:
             if kind == "lidar2d":
                 from lidarslam.slam2d.config import Slam2DConfig
                 from lidarslam.slam2d.pipeline import Slam2D
 
-                self.core: Any = Slam2D(Slam2DConfig.from_dict(config, source="session config"))
+                if base is not None:
+                    self.core: Any = core_in_map(kind, base, params.get("config"))
+                else:
+                    self.core = Slam2D(Slam2DConfig.from_dict(config, source="session config"))
                 if "angles" in params:
                     self._angles: NDArray[np.float64] | None = np.asarray(params["angles"], dtype=np.float64)
                 elif "angle_min" in params:
@@ -143,6 +151,7 @@ class SessionPipeline:
         self.live = LiveMapTracker(kind)
 
     def __setstate__(self, state: dict[str, Any]) -> None:
+        state.setdefault("detail", None)
         self.__dict__.update(state)
         if "live" not in state:  # a checkpoint from before live maps: the next delta is the whole map
             self.live = LiveMapTracker(self.kind)
@@ -152,10 +161,14 @@ class SessionPipeline:
             self.live.full_due = True
 
     # ---------------------------------------------------------------- frames
-    def add(self, encoding: str, payload: bytes, *, seq: int | None = None) -> tuple[float, NDArray[np.float64]]:
-        """Feed one stored frame (its sequence number ``seq``); returns (stamp, (4, 4) pose).
-        Raises LidarSlamError on an unusable frame. What the map gained waits in :meth:`take_map_delta`."""
+    def add(
+        self, encoding: str, payload: bytes, *, seq: int | None = None
+    ) -> tuple[float, NDArray[np.float64] | None]:
+        """Feed one stored frame (its sequence number ``seq``); returns (stamp, (4, 4) pose), the pose None for a
+        frame not localized in a session's map (``detail`` says why). Raises LidarSlamError on an unusable frame.
+        What the map gained waits in :meth:`take_map_delta`."""
         seq = self.frames if seq is None else seq
+        self.detail = None
         try:
             stamp, pose = self._add(encoding, payload)
         except Exception:
@@ -180,7 +193,7 @@ class SessionPipeline:
             self.live.drop_pending()
             return None
 
-    def _add(self, encoding: str, payload: bytes) -> tuple[float, NDArray[np.float64]]:
+    def _add(self, encoding: str, payload: bytes) -> tuple[float, NDArray[np.float64] | None]:
         if encoding == SKIP_ENCODING:  # the client declared this seq lost: nothing reaches the pipeline
             raise ServiceError("skipped: the client declared this frame lost")
         self.frames += 1
@@ -192,7 +205,7 @@ class SessionPipeline:
             raise ServiceError(f"depth session got a frame encoded as {encoding!r}")
         return self._add_depth(payload)
 
-    def _add_scan(self, payload: bytes) -> tuple[float, NDArray[np.float64]]:
+    def _add_scan(self, payload: bytes) -> tuple[float, NDArray[np.float64] | None]:
         from lidarslam.scan2d import LaserScan
 
         up = decode_scan(payload)
@@ -213,7 +226,9 @@ class SessionPipeline:
             T_base_laser=SE2(*tbl) if tbl is not None else SE2.identity(),
         )
         pose = self.core.add_scan(scan)
-        return up.stamp, se2_to_matrix4(pose)
+        if hasattr(self.core, "detail"):  # a session localizing in a map
+            self.detail = self.core.detail()
+        return up.stamp, None if pose is None else se2_to_matrix4(pose)
 
     def _add_depth(self, payload: bytes) -> tuple[float, NDArray[np.float64]]:
         from lidarslam.depth3d.frame import DepthFrame, ImuSamples
@@ -281,10 +296,10 @@ class PipelineUnavailableError(ServiceError):
     """The pipeline's module is not installed (yet): frames stay pending until a worker that has it runs."""
 
 
-def new_pipeline(kind: str, params: dict[str, Any]) -> SessionPipeline:
-    """A fresh pipeline; wraps unexpected pipeline construction errors."""
+def new_pipeline(kind: str, params: dict[str, Any], base: BaseMap | None = None) -> SessionPipeline:
+    """A fresh pipeline (in the map ``base`` when given); wraps unexpected pipeline construction errors."""
     try:
-        return SessionPipeline(kind, params)
+        return SessionPipeline(kind, params, base)
     except ModuleNotFoundError as err:
         raise PipelineUnavailableError(f"the {kind} pipeline is not available in this installation: {err}") from err
     except UploadError:

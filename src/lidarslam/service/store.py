@@ -18,6 +18,7 @@ from sqlalchemy import delete, func, select, update
 
 from lidarslam.service.codec import UploadError
 from lidarslam.service.db import Database
+from lidarslam.service.in_map import BaseMap
 from lidarslam.service.ingest import Ack
 from lidarslam.service.models import (
     CheckpointRow,
@@ -25,12 +26,13 @@ from lidarslam.service.models import (
     LeaseRow,
     MapUpdateRow,
     PoseRow,
+    SessionMapRow,
     SessionRow,
     UploadChunkRow,
     UploadRow,
 )
 
-SESSION_TABLES = (LeaseRow, CheckpointRow, MapUpdateRow, PoseRow, FrameRow)
+SESSION_TABLES = (LeaseRow, CheckpointRow, MapUpdateRow, PoseRow, FrameRow, SessionMapRow)
 
 
 def hash_token(token: str) -> str:
@@ -70,12 +72,13 @@ def create_session(
     max_per_client: int | None = None,
     idle_s: float | None = None,
     token_sha256: str | None = None,
+    base_map: BaseMap | None = None,
 ) -> tuple[str, str]:
     """A new session: returns (id, token); the token is shown once and stored hashed. At most ``max_sessions`` in
     all and ``max_per_client`` created by ``client``; when either is reached, sessions idle (nothing uploaded or
     processed) for ``idle_s`` are deleted first, then QuotaError 429 if still full. ``token_sha256``: the hash
     of a token made already (an archive upload's, so its page views the session it became); the token returned
-    is then ""."""
+    is then "". ``base_map``: the map the session is created in, stored with it."""
     sid = uuid.uuid4().hex
     token = "" if token_sha256 else secrets.token_urlsafe(32)
     now = time.time()
@@ -113,7 +116,28 @@ def create_session(
         )
         s.flush()
         s.add(LeaseRow(session_id=sid, owner=None, expires_at=0.0))
+        if base_map is not None:
+            s.add(SessionMapRow(session_id=sid, map_session_id=base_map.session, map_seq=base_map.seq,
+                                mode=base_map.mode, encoding=base_map.encoding, payload=base_map.payload,
+                                created_at=now))  # fmt: skip
     return sid, token
+
+
+def load_base_map(db: Database, sid: str) -> BaseMap | None:
+    """The map session ``sid`` was created in, or None."""
+    with db.read() as s:
+        row = s.get(SessionMapRow, sid)
+        if row is None:
+            return None
+        return BaseMap(row.map_session_id, row.map_seq, row.mode, row.encoding, bytes(row.payload))
+
+
+def map_source(db: Database, sid: str) -> tuple[str, int | None]:
+    """(kind, newest checkpoint seq) of a would-be map session (it exists: the caller's token was checked)."""
+    with db.read() as s:
+        kind = s.scalar(select(SessionRow.kind).where(SessionRow.id == sid))
+        ckpt = s.scalar(select(CheckpointRow.seq).where(CheckpointRow.session_id == sid))
+    return str(kind), ckpt
 
 
 def _delete_idle(s: Any, before: float, client: str | None) -> int:
@@ -173,6 +197,14 @@ def session_status(db: Database, sid: str) -> dict[str, Any] | None:
         next_present = s.scalar(
             select(func.count()).select_from(FrameRow).where(FrameRow.session_id == sid, FrameRow.seq == row.next_seq)
         )
+        base = s.execute(
+            select(SessionMapRow.map_session_id, SessionMapRow.map_seq, SessionMapRow.mode).where(
+                SessionMapRow.session_id == sid
+            )
+        ).first()
+        localization = None
+        if base is not None:
+            localization = _localization_summary(s, sid)
         last_error = s.scalars(
             select(PoseRow.error)
             .where(PoseRow.session_id == sid, PoseRow.error.is_not(None))
@@ -180,6 +212,10 @@ def session_status(db: Database, sid: str) -> dict[str, Any] | None:
             .limit(1)
         ).first()
     pending = row.frames_received - processed
+    in_map: dict[str, Any] = {}
+    if base is not None:
+        in_map = {"map": {"session": base.map_session_id, "seq": base.map_seq, "mode": base.mode},
+                  "localization": localization}  # fmt: skip
     return {
         "id": row.id,
         "kind": row.kind,
@@ -197,7 +233,31 @@ def session_status(db: Database, sid: str) -> dict[str, Any] | None:
         "checkpoint_seq": ckpt,
         "worker": lease.owner if lease is not None and lease.expires_at > now else None,
         "params": json.loads(row.params_json),
+        **in_map,
     }
+
+
+def _localization_summary(s: Any, sid: str) -> dict[str, Any]:
+    """A session in a map: its newest frame's localization and how many frames had each status."""
+    newest = s.execute(
+        select(PoseRow.seq, PoseRow.localization, PoseRow.score, PoseRow.reason)
+        .where(PoseRow.session_id == sid, PoseRow.localization.is_not(None))
+        .order_by(PoseRow.seq.desc())
+        .limit(1)
+    ).first()
+    counts = dict(
+        s.execute(
+            select(PoseRow.localization, func.count())
+            .where(PoseRow.session_id == sid, PoseRow.localization.is_not(None))
+            .group_by(PoseRow.localization)
+        ).all()
+    )
+    out: dict[str, Any] = {"status": None, "seq": None, "score": None, "counts": {k: int(v) for k, v in counts.items()}}
+    if newest is not None:
+        out.update(status=newest.localization, seq=newest.seq, score=newest.score)
+        if newest.reason:
+            out["reason"] = newest.reason
+    return out
 
 
 def list_sessions(db: Database) -> list[dict[str, Any]]:
@@ -259,15 +319,26 @@ def poses_after(db: Database, sid: str, after: int, limit: int) -> list[dict[str
     """Processed frames with seq > after, in order: seq, stamp, pose (16 numbers) or error."""
     with db.read() as s:
         rows = s.execute(
-            select(PoseRow.seq, PoseRow.stamp, PoseRow.pose_json, PoseRow.error)
+            select(
+                PoseRow.seq, PoseRow.stamp, PoseRow.pose_json, PoseRow.error, PoseRow.localization, PoseRow.score,
+                PoseRow.reason,
+            )
             .where(PoseRow.session_id == sid, PoseRow.seq > after)
             .order_by(PoseRow.seq)
             .limit(limit)
         ).all()
-    return [
-        {"seq": r.seq, "stamp": r.stamp, "pose": json.loads(r.pose_json) if r.pose_json else None, "error": r.error}
-        for r in rows
-    ]
+    return [_pose_row(r) for r in rows]
+
+
+def _pose_row(r: Any) -> dict[str, Any]:
+    """One processed frame as the API gives it; with ``localization`` in a session localizing in a map."""
+    out = {"seq": r.seq, "stamp": r.stamp, "pose": json.loads(r.pose_json) if r.pose_json else None, "error": r.error}
+    if r.localization is not None:
+        loc: dict[str, Any] = {"status": r.localization, "score": r.score}
+        if r.reason:
+            loc["reason"] = r.reason
+        out["localization"] = loc
+    return out
 
 
 def map_updates_after(db: Database, sid: str, after: int, limit: int) -> list[tuple[int, bytes]]:

@@ -29,6 +29,7 @@ import traceback
 import uuid
 from collections import OrderedDict
 from dataclasses import dataclass
+from typing import Any
 
 from sqlalchemy.exc import DBAPIError, OperationalError
 
@@ -159,15 +160,18 @@ class Worker:
             if not frames:
                 break
             group: list[Result] = []
+            details: dict[int, dict[str, Any]] = {}  # a session in a map: each frame's localization
             group_start = time.monotonic()
             for k, (seq, stamp, encoding, payload) in enumerate(frames):
                 pose, error, stopped = self._run_budgeted(pipeline, seq, encoding, payload)
                 group.append((seq, stamp, pose, error))
+                if pipeline.detail is not None and not stopped:
+                    details[seq] = pipeline.detail
                 if stopped:
                     # Stopped mid-frame, the pipeline's state is unknown: commit the frame as failed (with the ones
                     # before it in the group, without their map delta), then rebuild the pipeline from the
                     # checkpoint and the committed frames, skipping the stopped ones, and go on.
-                    commit_results(self.db, self.leases, sid, group, None, None)
+                    commit_results(self.db, self.leases, sid, group, None, None, details)
                     processed += len(group)
                     self.stats.frames += len(group)
                     next_seq = seq + 1
@@ -192,7 +196,7 @@ class Worker:
                 t0 = time.monotonic()
                 delta = pipeline.take_map_delta()  # before the pickle: nothing pending goes into a checkpoint
                 state = pickle.dumps(pipeline, protocol=pickle.HIGHEST_PROTOCOL) if due else None
-                commit_results(self.db, self.leases, sid, group, state, delta)
+                commit_results(self.db, self.leases, sid, group, state, delta, details)
                 self._cache[sid] = (seq, pipeline)
                 if state is not None:
                     ckpt_seq, last_ckpt_time = seq, time.monotonic()
@@ -202,7 +206,7 @@ class Worker:
                 next_seq = seq + 1
                 processed += len(group)
                 self.stats.frames += len(group)
-                group = []
+                group, details = [], {}
                 group_start = time.monotonic()
             if time.monotonic() > lease_deadline:
                 break  # let other sessions have their turn; the lease is renewed with every commit anyway
@@ -275,7 +279,10 @@ class Worker:
                 log.warning("session %s: checkpoint at seq %d unusable (%s); replaying from 0", sid, checkpoint[0], err)
                 pipeline, start, ckpt_seq = None, -1, None
         if pipeline is None:
-            pipeline = new_pipeline(kind, params)
+            base = store.load_base_map(self.db, sid) if params.get("map") else None
+            if params.get("map") and base is None:
+                raise PipelineUnavailableError(f"session {sid} was created in a map that is not stored with it")
+            pipeline = new_pipeline(kind, params, base)
         # Deterministic replay of the frames committed after the checkpoint, without those stopped over budget.
         seq = start + 1
         stopped = over_budget_seqs(self.db, sid, seq, next_seq)
@@ -312,6 +319,8 @@ class Worker:
     ) -> tuple[list[float] | None, str | None]:
         try:
             _stamp, T = pipeline.add(encoding, payload, seq=seq)
+            if T is None:  # not localized in the session's map: no pose, and no error (``pipeline.detail``)
+                return None, None
             return [float(v) for v in T.reshape(-1)], None
         except LidarSlamError as err:
             return None, f"frame {seq}: {err}"

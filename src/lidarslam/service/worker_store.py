@@ -89,10 +89,18 @@ def over_budget_seqs(db: Database, sid: str, first: int, stop: int) -> set[int]:
 
 
 def commit_results(
-    db: Database, leases: Leases, sid: str, group: list[Result], state: bytes | None, delta: MapDelta | None = None
+    db: Database,
+    leases: Leases,
+    sid: str,
+    group: list[Result],
+    state: bytes | None,
+    delta: MapDelta | None = None,
+    details: dict[int, dict[str, Any]] | None = None,
 ) -> None:
     """Consecutive results, optionally the checkpoint ``state`` after the last and the live map's ``delta`` over
-    the group, atomically; LeaseLostError when the lease is no longer ours or another worker advanced the session."""
+    the group, atomically; LeaseLostError when the lease is no longer ours or another worker advanced the session.
+    ``details``: per seq, a session in a map's localization of the frame (``status``, ``score``, ``reason``)."""
+    details = details or {}
     now = time.time()
     first, last = group[0][0], group[-1][0]
     with db.session() as s:
@@ -120,6 +128,9 @@ def commit_results(
                 "error": error,
                 "processed_at": now,
                 "worker": leases.owner[:100],
+                "localization": details.get(seq, {}).get("status"),
+                "score": details.get(seq, {}).get("score"),
+                "reason": details.get(seq, {}).get("reason"),
             }
             for seq, stamp, pose, error in group
         ]

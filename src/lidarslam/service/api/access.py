@@ -113,6 +113,25 @@ class Access:
             raise UploadError("this session's token has expired", 403)
         return info
 
+    async def authorize_map(self, request: Request, map_sid: str) -> store.SessionInfo:
+        """The session a new one is to be created in (``"map"``), if the request's bearer token may read its
+        outputs: its own token or the admin's, as for downloading its map. Every refusal names the field ``map``;
+        without the admin token an unknown session and another session's are the same 403."""
+        if not SESSION_ID.match(map_sid):
+            raise UploadError("map must be a session id (32 lowercase hex digits)", 422, "map")
+        if bearer_token(request.headers.get("authorization")) is None:
+            err = UploadError("a session in a map needs the map session's token (or the admin's): Authorization:"
+                              " Bearer TOKEN", 401, "map")  # fmt: skip
+            err.headers = {"WWW-Authenticate": "Bearer"}  # type: ignore[attr-defined]
+            raise err
+        try:
+            return await self.authorize(request, map_sid)
+        except UploadError as err:
+            message = str(err).replace("this session", f"the map session {map_sid}")
+            if err.status == 404:
+                message = f"map session {map_sid} does not exist"
+            raise UploadError(message, err.status, "map") from err
+
     async def admit(self, scope: Scope) -> str | Refusal:
         """Who a request's body is charged to, decided from its headers before any of the body is read
         (:class:`~lidarslam.service.security.BodyLimitMiddleware`): a session route's token and session are

@@ -56,6 +56,9 @@ def add_error_handlers(app: FastAPI) -> None:
     async def _upload_error(_req: Request, err: UploadError) -> JSONResponse:
         # A rate limit clears in a second; a quota (QuotaError) does not: no Retry-After, clients do not retry it.
         headers = {"Retry-After": "1"} if err.status == 429 and getattr(err, "retry", True) else None
+        extra = getattr(err, "headers", None)  # a 401 naming its field still says how to authenticate
+        if extra:
+            headers = {**(headers or {}), **extra}
         return error_response(err.status, str(err), err.field, headers)
 
     @app.exception_handler(StarletteHTTPException)

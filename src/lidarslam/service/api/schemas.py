@@ -35,6 +35,13 @@ class CreateSession(BaseModel):
     rate_hz: float | None = Field(None, gt=0, le=1000)
     config: dict[str, Any] | None = Field(None, description="pipeline config overrides (sections and fields)")
     token_ttl_s: float | None = Field(None, gt=0, le=10 * 365 * 86400, description="token lifetime, seconds")
+    map: str | None = Field(
+        None, description="the id of an earlier session whose map this one is created in (its token, or the admin's,"
+        " in Authorization)",
+    )
+    map_mode: Literal["localize", "extend"] | None = Field(
+        None, description="with map: localize in it (the default; the map is not changed) or extend it"
+    )
 
 
 MAX_SEQ_QUERY = 2**31 - 1  # the database's INTEGER: nothing comes after it anyway

@@ -13,6 +13,7 @@ from lidarslam.service.api.access import Access
 from lidarslam.service.api.schemas import CreateSession, SessionCreated
 from lidarslam.service.codec import UploadError
 from lidarslam.service.db import Database
+from lidarslam.service.in_map import take_base_map
 from lidarslam.service.pipelines import PipelineUnavailableError, new_pipeline, validate_params
 from lidarslam.service.render import ArtefactCache
 from lidarslam.service.settings import Limits
@@ -23,11 +24,21 @@ log = logging.getLogger("lidarslam.service")
 def open_session(
     db: Database, body: CreateSession, client: str, limits: Limits, *, token_sha256: str | None = None
 ) -> tuple[str, str]:
-    """A new session from its creation body, checked as ``POST /api/v1/sessions`` checks it: (id, token)."""
-    raw = body.model_dump(exclude_none=True, exclude={"kind", "name", "token_ttl_s"})
+    """A new session from its creation body, checked as ``POST /api/v1/sessions`` checks it: (id, token). A
+    session in a map (``body.map``, whose access the caller checked) takes its copy of the map here."""
+    raw = body.model_dump(exclude_none=True, exclude={"kind", "name", "token_ttl_s", "map", "map_mode"})
     params = validate_params(body.kind, raw, max_beams=limits.max_beams, max_pixels=limits.max_image_pixels)
+    base = None
+    if body.map is not None:
+        mode = body.map_mode or "localize"
+        map_kind, _ = store.map_source(db, body.map)
+        base = take_base_map(body.map, body.kind, mode, store.load_checkpoint(db, body.map), map_kind)
+        params.update(map=body.map, map_mode=mode)
+    elif body.map_mode is not None:
+        raise UploadError("map_mode needs map: the id of the session whose map this one is created in", 422,
+                          "map_mode")  # fmt: skip
     try:
-        new_pipeline(body.kind, params)  # the config must build a pipeline
+        new_pipeline(body.kind, params, base)  # the config must build a pipeline (in the map, when given)
     except PipelineUnavailableError as err:
         log.warning("%s; frames will wait for a worker that has it", err)
     return store.create_session(
@@ -41,6 +52,7 @@ def open_session(
         max_per_client=limits.max_sessions_per_client,
         idle_s=limits.session_idle_s,
         token_sha256=token_sha256,
+        base_map=base,
     )
 
 
@@ -51,6 +63,8 @@ def sessions_router(db: Database, access: Access, artefacts: ArtefactCache, limi
     async def create_session(body: CreateSession, request: Request) -> SessionCreated:
         access.limit_requests(request)
         client = request.client.host if request.client else "unknown"
+        if body.map is not None:  # reading the map session's map: as for downloading it
+            await access.authorize_map(request, body.map)
         sid, token = await run_in_threadpool(open_session, db, body, client, limits)
         return SessionCreated(id=sid, token=token, kind=body.kind)
 

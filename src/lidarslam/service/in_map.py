@@ -1,0 +1,213 @@
+"""A session in an existing map (``"map": SID`` at creation): the map taken once, and the cores that use it.
+
+At creation the map session's newest checkpoint gives its map, stored as the new session's own copy
+(``session_maps``): a 2D map as ``map2d.npz`` bytes (:mod:`lidarslam.slam2d.mapfile`, the versioned format
+that loads back without pickle); the map session may go on, be changed or be deleted, the new session keeps
+the map it was created in. Modes:
+
+- ``localize``: every frame is localized in the map (:class:`lidarslam.slam2d.localize.Localizer`), which is
+  never changed. :class:`Localization2D` stands where ``Slam2D`` stands in a plain session: the live map, the
+  map downloads and the occupancy grid are the saved map's, the trajectory the localized frames'.
+- ``extend``: the frames continue the map (``lidarslam.slam2d.continuation.Continuation``), when installed.
+
+The cores pickle with the session's pipeline (the worker's checkpoints) without the localizer's likelihood
+grid, which is rebuilt on first use after a load (as ``Slam2D`` does with its k-d trees).
+"""
+
+from __future__ import annotations
+
+import pickle
+import tempfile
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from lidarslam.errors import LidarSlamError, SlamError
+from lidarslam.geometry import SE2
+from lidarslam.service.codec import UploadError
+
+MAP_MODES = ("localize", "extend")
+MAP2D_ENCODING = "map2d.npz"
+STATUSES = ("global", "tracked", "lost", "not localized")
+
+
+@dataclass(frozen=True)
+class BaseMap:
+    """The map a session was created in: its source session, the source's checkpoint seq it was taken at, and
+    the map's bytes in ``encoding``."""
+
+    session: str
+    seq: int
+    mode: str
+    encoding: str
+    payload: bytes
+
+
+# -------------------------------------------------------------------- the map of a session
+def map2d_bytes(saved: Any) -> bytes:
+    """A SavedMap2D as the bytes of its ``map2d.npz``."""
+    with tempfile.TemporaryDirectory() as tmp:
+        return Path(saved.save(tmp)).read_bytes()
+
+
+def load_map2d_bytes(payload: bytes) -> Any:
+    """The SavedMap2D of :func:`map2d_bytes`' bytes (checked as ``load_map2d`` checks a file)."""
+    from lidarslam.slam2d.mapfile import MAP2D_FILE, load_map2d
+
+    with tempfile.TemporaryDirectory() as tmp:
+        (Path(tmp) / MAP2D_FILE).write_bytes(payload)
+        return load_map2d(tmp)
+
+
+def saved_map_of(core: Any) -> Any:
+    """The 2D map a session's core holds now: a ``Slam2D``'s keyframes, or the map a session in a map uses."""
+    from lidarslam.slam2d.mapfile import SavedMap2D
+
+    if isinstance(core, Localization2D):
+        return core.saved
+    slam = getattr(core, "slam", core)  # a continuation's Slam2D
+    if slam is None or not getattr(slam, "keyframes", None):
+        raise SlamError("no keyframe yet")
+    return SavedMap2D.from_slam(slam)
+
+
+def take_base_map(map_sid: str, kind: str, mode: str, checkpoint: tuple[int, bytes] | None,
+                  map_kind: str) -> BaseMap:  # fmt: skip
+    """The map of session ``map_sid`` (kind ``map_kind``, its newest ``checkpoint``) for a new ``kind`` session in
+    ``mode``; UploadError naming the field ``map`` when it holds none or is of another kind."""
+    if map_kind != kind:
+        raise UploadError(f"map session {map_sid} is a {map_kind} session: a {kind} session can only be created in a"
+                          f" {kind} session's map", 422, "map")  # fmt: skip
+    if kind != "lidar2d":
+        raise UploadError(f"a {kind} session cannot be created in a map yet (2D sessions only)", 422, "map")
+    if checkpoint is None:
+        raise UploadError(f"map session {map_sid} holds no map yet (no frame processed); create the session once it"
+                          " has mapped", 409, "map")  # fmt: skip
+    seq, state = checkpoint
+    try:
+        pipeline = pickle.loads(state)
+        saved = saved_map_of(pipeline.core)
+    except SlamError as err:
+        raise UploadError(f"map session {map_sid} holds no map yet ({err} after frame {seq}); create the session once"
+                          " it has mapped", 409, "map") from err  # fmt: skip
+    except Exception as err:  # a checkpoint of another code version
+        raise UploadError(f"the map of session {map_sid} cannot be read ({type(err).__name__}: {err}); try again once"
+                          " its worker has processed it", 409, "map") from err  # fmt: skip
+    return BaseMap(map_sid, seq, mode, MAP2D_ENCODING, map2d_bytes(saved))
+
+
+# -------------------------------------------------------------------- 2D localization
+@dataclass(frozen=True)
+class _FixedGraph:
+    """The saved map's keyframe poses, where a Slam2D has its pose graph (the live map reads ``poses``)."""
+
+    poses: tuple[SE2, ...]
+
+
+class Localization2D:
+    """Scans localized in a saved map, which is never changed: the core of a ``localize`` session.
+
+    It answers what the service asks of a ``Slam2D``: ``add_scan`` (the map pose, or None while not localized),
+    ``trajectory``, ``point_map``, ``occupancy_grid`` and, for the live map, ``keyframes``, ``graph.poses``,
+    ``graph_version``, ``scan_stamps``, ``poses`` and ``config``. ``last`` is the newest scan's
+    :class:`~lidarslam.slam2d.localize.LocalizedScan`.
+    """
+
+    def __init__(self, saved: Any) -> None:
+        from lidarslam.slam2d.localize import Localizer
+
+        self.saved = saved
+        self.config = saved.slam2d_config()
+        self.keyframes = saved.keyframes
+        self.graph = _FixedGraph(tuple(saved.keyframe_poses()))
+        self.graph_version = 0
+        self.localizer = Localizer.in_map(saved)
+        self.scan_stamps: list[float] = []  # of the scans with a pose
+        self._poses: list[SE2] = []
+        self.last: Any = None
+        self.counts = dict.fromkeys(STATUSES, 0)
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["localizer"] = replace(self.localizer, _grid=None)  # rebuilt on first use: MBs for a large map
+        return state
+
+    def add_scan(self, scan: Any) -> SE2 | None:
+        """The scan's pose in the map (``T_map_base``), or None while it is not localized."""
+        from lidarslam.slam2d.localmap import scan_points
+
+        fe = self.config.frontend
+        self.last = found = self.localizer.localize(scan_points(scan, fe.min_range_m, fe.max_range_m), scan.odom)
+        self.counts[found.status] = self.counts.get(found.status, 0) + 1
+        if found.pose is None:
+            return None
+        self.scan_stamps.append(scan.stamp)
+        self._poses.append(found.pose)
+        return found.pose
+
+    def detail(self) -> dict[str, Any]:
+        """The newest scan's outcome as the poses' ``localization`` (status, score, reason)."""
+        found = self.last
+        out: dict[str, Any] = {"status": found.status, "score": round(float(found.score), 4)}
+        if found.reason:
+            out["reason"] = found.reason
+        return out
+
+    def poses(self) -> list[SE2]:
+        return list(self._poses)
+
+    def trajectory(self) -> Any:
+        from lidarslam.geometry.trajectory import Trajectory
+
+        if not self._poses:
+            raise SlamError("no scan localized yet: the trajectory is empty")
+        return Trajectory.from_se2(np.array(self.scan_stamps), self._poses)
+
+    def point_map(self) -> NDArray[np.float64]:
+        """(N, 2) world points of the saved map, thinned on its map voxel, metres."""
+        from lidarslam.slam2d.localmap import PointMap
+
+        parts = [(kf.pose, kf.points, kf.normals) for kf in self.keyframes]
+        return PointMap.merge(parts, self.config.frontend.map_voxel_m).points
+
+    def occupancy_grid(self) -> Any:
+        """The saved map's occupancy grid (every keyframe scan at its pose)."""
+        from lidarslam.slam2d.grid import build_occupancy_grid
+
+        origins = [kf.pose.apply(kf.laser_origin[None, :])[0] for kf in self.keyframes]
+        clouds = [kf.pose.apply(kf.full_points) for kf in self.keyframes]
+        return build_occupancy_grid(origins, clouds, self.config.grid)
+
+
+def continuation_available() -> bool:
+    try:
+        import lidarslam.slam2d.continuation  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def core_in_map(kind: str, base: BaseMap, config: dict[str, Any] | None) -> Any:
+    """The core of a session created in ``base``: localization, or the map's continuation."""
+    if kind != "lidar2d" or base.encoding != MAP2D_ENCODING:
+        raise UploadError(f"a {kind} session cannot be created in a map yet (2D sessions only)", 422, "map")
+    try:
+        saved = load_map2d_bytes(base.payload)
+    except LidarSlamError as err:
+        raise UploadError(f"the map of session {base.session} cannot be read: {err}", 409, "map") from err
+    if base.mode == "localize":
+        if config:
+            raise UploadError("config: a session localizing in a map uses the map's config; leave config out",
+                              422, "config")  # fmt: skip
+        return Localization2D(saved)
+    if not continuation_available():
+        raise UploadError("map_mode 'extend' is not available in this installation (no lidarslam.slam2d.continuation"
+                          " yet); use map_mode 'localize'", 422, "map_mode")  # fmt: skip
+    from lidarslam.slam2d.config import Slam2DConfig
+    from lidarslam.slam2d.continuation import Continuation
+
+    cfg = Slam2DConfig.from_dict(config, source="session config") if config else None
+    return Continuation(saved, cfg)

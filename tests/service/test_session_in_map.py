@@ -1,0 +1,230 @@
+"""A session created in an earlier session's map (issue 18, item 5): ``"map": SID``, ``"map_mode": "localize"``.
+
+The simulated office is mapped by a first session; a second one, driving the same office from elsewhere, is
+localized in that map (found without an initial pose, then tracked, near the truth), which stays as it was; the
+viewer's live map of the second session is the first one's map. The refusals name their field."""
+
+from __future__ import annotations
+
+import pickle
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+from live_replay import replay
+
+from conftest import lidar_session_body, scan_json
+from lidarslam.geometry import SE2
+from lidarslam.service.app import create_app
+from lidarslam.service.settings import Settings
+from lidarslam.service.store import load_checkpoint
+from lidarslam.service.worker import Worker
+
+MAPPED_SCANS = 160  # about 32 m of the office loop
+START, STOP = 60, 110  # the second drive: inside the mapped part, not where the map began
+
+
+def auth(token: str) -> dict[str, str]:
+    return {"Authorization": f"Bearer {token}"}
+
+
+def assert_refused(res: Any, status: int, field: str, text: str) -> None:
+    assert res.status_code == status, res.text
+    body = res.json()
+    assert body["status"] == status and body.get("field") == field, body
+    assert text.lower() in body["error"].lower(), body["error"]
+
+
+@dataclass
+class Office:
+    client: TestClient
+    settings: Settings
+    sensor: Any
+    path: list[SE2]
+    map_sid: str
+    map_token: str
+    T_world_map: SE2  # the first session's map frame in the simulated world
+
+
+def upload(client: TestClient, sid: str, token: str, scans: list[Any], first: int = 0) -> None:
+    for seq, scan in enumerate(scans, start=first):
+        res = client.post(f"/api/v1/sessions/{sid}/frames", json=scan_json(seq, scan), headers=auth(token))
+        assert res.status_code == 200, res.text
+
+
+def process(office: Office) -> None:
+    Worker(office.client.app.state.db, office.settings).run(until_idle=True)
+
+
+@pytest.fixture(scope="module")
+def office(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Office]:
+    from lidarslam.sim import sensors, simulate_sequence, worlds
+
+    tmp: Path = tmp_path_factory.mktemp("in_map")
+    settings = Settings(db_url=f"sqlite:///{tmp / 'service.db'}", admin_token="admin-secret", checkpoint_every=5)
+    client = TestClient(create_app(settings))
+    sensor = sensors.RPLIDAR_A2
+    path = worlds.office_path(MAPPED_SCANS)
+    scans = simulate_sequence(worlds.office(), sensor, path, np.random.default_rng(0))
+    created = client.post("/api/v1/sessions", json=lidar_session_body(sensor)).json()
+    upload(client, created["id"], created["token"], scans)
+    office = Office(client, settings, sensor, path, created["id"], created["token"], SE2.identity())
+    process(office)
+    first = client.get(f"/api/v1/sessions/{created['id']}/poses?limit=1", headers=auth(created["token"])).json()
+    T = np.asarray(first["poses"][0]["pose"]).reshape(4, 4)  # the map frame: where the first session began
+    office.T_world_map = path[0] @ SE2(T[0, 3], T[1, 3], float(np.arctan2(T[1, 0], T[0, 0]))).inverse()
+    yield office
+
+
+def second_drive(office: Office, seed: int) -> list[Any]:
+    from lidarslam.sim import simulate_sequence, worlds
+
+    return simulate_sequence(worlds.office(), office.sensor, office.path[START:STOP], np.random.default_rng(seed))
+
+
+def create_in_map(office: Office, **extra: Any) -> tuple[str, str]:
+    body = {**lidar_session_body(office.sensor), "map": office.map_sid, **extra}
+    res = office.client.post("/api/v1/sessions", json=body, headers=auth(office.map_token))
+    assert res.status_code == 201, res.text
+    return res.json()["id"], res.json()["token"]
+
+
+def map_outputs(office: Office, sid: str, token: str) -> dict[str, bytes]:
+    return {name: office.client.get(f"/api/v1/sessions/{sid}/{name}", headers=auth(token)).content
+            for name in ("map.ply", "map.pgm", "map.yaml")}  # fmt: skip
+
+
+def test_a_session_is_localized_in_an_earlier_sessions_map_which_stays_unchanged(office: Office) -> None:
+    client = office.client
+    before = map_outputs(office, office.map_sid, office.map_token)
+    map_status = client.get(f"/api/v1/sessions/{office.map_sid}", headers=auth(office.map_token)).json()
+    sid, token = create_in_map(office)  # map_mode: "localize" by default
+    upload(client, sid, token, second_drive(office, seed=5))
+    process(office)
+
+    status = client.get(f"/api/v1/sessions/{sid}", headers=auth(token)).json()
+    assert status["frames_processed"] == STOP - START and status["errors"] == 0 and status["last_error"] is None
+    assert status["map"] == {"session": office.map_sid, "seq": MAPPED_SCANS - 1, "mode": "localize"}
+    loc = status["localization"]
+    assert loc["status"] == "tracked" and loc["seq"] == STOP - START - 1 and loc["score"] > 0.9
+    assert loc["counts"]["global"] == 1 and loc["counts"].get("lost", 0) == 0
+    assert loc["counts"]["not localized"] <= 5 and sum(loc["counts"].values()) == STOP - START
+
+    poses = client.get(f"/api/v1/sessions/{sid}/poses", headers=auth(token)).json()["poses"]
+    found = [p for p in poses if p["pose"] is not None]
+    assert found[0]["localization"]["status"] == "global"
+    for p in poses:
+        if p["pose"] is None:  # not localized yet: no pose and no error, the reason instead
+            assert p["error"] is None and p["localization"]["status"] == "not localized"
+            assert p["localization"]["reason"]
+            continue
+        T = np.asarray(p["pose"]).reshape(4, 4)
+        got = office.T_world_map @ SE2(T[0, 3], T[1, 3], float(np.arctan2(T[1, 0], T[0, 0])))
+        err = got.between(office.path[START + p["seq"]])
+        assert err.translation_norm < 0.05 and abs(np.degrees(err.theta)) < 1.0, (p["seq"], err)
+    tum = client.get(f"/api/v1/sessions/{sid}/trajectory.tum", headers=auth(token)).text.strip().splitlines()
+    assert len(tum) == len(found)
+
+    # The map session is untouched, and the new session's map downloads are the map it was localized in.
+    assert map_outputs(office, office.map_sid, office.map_token) == before
+    again = client.get(f"/api/v1/sessions/{office.map_sid}", headers=auth(office.map_token)).json()
+    assert again["checkpoint_seq"] == map_status["checkpoint_seq"] and again["updated_at"] == map_status["updated_at"]
+    assert map_outputs(office, sid, token) == before
+
+
+def test_the_viewer_gets_the_old_map_under_the_new_trajectory(office: Office) -> None:
+    """The event stream the viewer reads: the map's keyframe scans and points (its grid), then the localized
+    poses with their status."""
+    client = office.client
+    sid, token = create_in_map(office, map_mode="localize")
+    upload(client, sid, token, second_drive(office, seed=6)[:12])
+    process(office)
+    res = client.get(f"/api/v1/sessions/{sid}/events?max_s=0.3", headers=auth(token))
+    live, pose_events = replay(res.text)
+    core = pickle.loads(load_checkpoint(client.app.state.db, office.map_sid)[1]).core  # type: ignore[index]
+    assert len(live.scans) == len(core.keyframes)
+    want = np.vstack([T.apply(kf.points) for T, kf in zip(core.graph.poses, core.keyframes, strict=True)])
+    assert np.array_equal(live.cloud()[:, :2], want.astype(np.float32))
+    assert live.grid is not None and live.grid["resolution_m"] == core.config.grid.resolution_m
+    assert len(pose_events) == 12
+    assert {e["localization"]["status"] for e in pose_events} <= {"global", "tracked", "not localized"}
+    assert pose_events[-1]["localization"]["status"] == "tracked" and pose_events[-1]["pose"] is not None
+
+
+def test_checkpoints_leave_the_likelihood_grid_out_and_a_restart_continues_to_the_bit(office: Office) -> None:
+    """A worker that dies between frames: the next one restores the checkpoint (the localizer's grid rebuilt on
+    first use) and replays the frames after it; the poses are those of one uninterrupted run."""
+    client, db = office.client, office.client.app.state.db
+    scans = second_drive(office, seed=7)
+    straight, straight_token = create_in_map(office)
+    upload(client, straight, straight_token, scans)
+    process(office)
+    restarted, restarted_token = create_in_map(office)
+    upload(client, restarted, restarted_token, scans[:23])
+    Worker(db, office.settings).run(until_idle=True)
+    checkpoint = load_checkpoint(db, restarted)
+    assert checkpoint is not None
+    localizer = pickle.loads(checkpoint[1]).core.localizer
+    assert localizer._grid is None and localizer.pose is not None  # tracking state kept, the grid left out
+    upload(client, restarted, restarted_token, scans[23:], first=23)
+    Worker(db, office.settings).run(until_idle=True)  # a new worker: nothing cached, the checkpoint and a replay
+    a = client.get(f"/api/v1/sessions/{straight}/poses", headers=auth(straight_token)).json()["poses"]
+    b = client.get(f"/api/v1/sessions/{restarted}/poses", headers=auth(restarted_token)).json()["poses"]
+    assert len(a) == len(b) == len(scans) and a == b
+
+
+def test_refusals_name_their_field(office: Office) -> None:
+    client = office.client
+    body = {**lidar_session_body(office.sensor), "map": office.map_sid}
+    admin = auth("admin-secret")
+    other = client.post("/api/v1/sessions", json=lidar_session_body(office.sensor)).json()  # nothing mapped
+    unknown = "0" * 32
+    assert_refused(client.post("/api/v1/sessions", json=body), 401, "map", "map session's token")
+    assert client.post("/api/v1/sessions", json=body).headers["www-authenticate"] == "Bearer"
+    assert_refused(client.post("/api/v1/sessions", json=body, headers=auth(other["token"])), 403, "map",
+                   f"does not grant access to the map session {office.map_sid}")  # fmt: skip
+    # Unknown or not readable: the same answer, but the admin is told it does not exist.
+    assert_refused(client.post("/api/v1/sessions", json={**body, "map": unknown}, headers=auth(other["token"])),
+                   403, "map", "does not grant access")  # fmt: skip
+    assert_refused(client.post("/api/v1/sessions", json={**body, "map": unknown}, headers=admin), 404, "map",
+                   f"map session {unknown} does not exist")  # fmt: skip
+    assert_refused(client.post("/api/v1/sessions", json={**body, "map": "nope"}, headers=admin), 422, "map",
+                   "32 lowercase hex")  # fmt: skip
+    assert_refused(client.post("/api/v1/sessions", json={**body, "map": other["id"]}, headers=auth(other["token"])),
+                   409, "map", "holds no map yet")  # fmt: skip
+    depth = {"kind": "depth", "width": 4, "height": 4, "intrinsics": {"fx": 2.0, "fy": 2.0, "cx": 2.0, "cy": 2.0}}
+    assert_refused(client.post("/api/v1/sessions", json={**depth, "map": office.map_sid}, headers=admin), 422,
+                   "map", "is a lidar2d session")  # fmt: skip
+    no_map = {**lidar_session_body(office.sensor), "map_mode": "localize"}
+    assert_refused(client.post("/api/v1/sessions", json=no_map), 422, "map_mode", "map_mode needs map")
+    config = {**body, "config": {"frontend": {"max_range_m": 20.0}}}
+    assert_refused(client.post("/api/v1/sessions", json=config, headers=admin), 422, "config", "map's config")
+    from lidarslam.service.in_map import continuation_available
+
+    if not continuation_available():
+        assert_refused(client.post("/api/v1/sessions", json={**body, "map_mode": "extend"}, headers=admin), 422,
+                       "map_mode", "'extend' is not available")  # fmt: skip
+
+
+def test_the_session_keeps_its_map_when_the_map_session_is_deleted(office: Office) -> None:
+    """(Last: it deletes the module's map session.) A session in a map holds its own copy: rebuilt from nothing
+    after the map session is gone, it localizes as before."""
+    client, db = office.client, office.client.app.state.db
+    scans = second_drive(office, seed=8)[:15]
+    sid, token = create_in_map(office)
+    upload(client, sid, token, scans)
+    process(office)
+    before = client.get(f"/api/v1/sessions/{sid}/poses", headers=auth(token)).json()["poses"]
+    assert client.delete(f"/api/v1/sessions/{office.map_sid}", headers=auth(office.map_token)).status_code == 200
+    with db.session() as s:  # no checkpoint: the next worker builds the pipeline from the session's map copy
+        from lidarslam.service.models import CheckpointRow, MapUpdateRow, PoseRow, SessionRow
+
+        for table in (CheckpointRow, MapUpdateRow, PoseRow):
+            s.query(table).filter(table.session_id == sid).delete()
+        s.query(SessionRow).filter(SessionRow.id == sid).update({"next_seq": 0})
+    process(office)
+    assert client.get(f"/api/v1/sessions/{sid}/poses", headers=auth(token)).json()["poses"] == before
