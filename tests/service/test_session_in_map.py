@@ -228,3 +228,57 @@ def test_the_session_keeps_its_map_when_the_map_session_is_deleted(office: Offic
         s.query(SessionRow).filter(SessionRow.id == sid).update({"next_seq": 0})
     process(office)
     assert client.get(f"/api/v1/sessions/{sid}/poses", headers=auth(token)).json()["poses"] == before
+
+
+@pytest.mark.browser
+def test_the_viewer_draws_the_old_map_and_the_localized_path(live_server: Any, tmp_path: Path) -> None:
+    """Headless Chromium on ``/view/{id}`` of a session localized in an earlier session's map: the old map's
+    points and grid drawn, the localized path over them, the status line saying where and how well."""
+    import base64
+    import io
+
+    from PIL import Image
+    from test_viewer_browser import CHROMIUM, DevTools
+
+    from lidarslam.service.client import ServiceClient
+    from lidarslam.sim import sensors, simulate_sequence, worlds
+
+    if CHROMIUM is None:
+        pytest.skip("chromium is not installed (apt-get install chromium)")
+    sensor = sensors.RPLIDAR_A2
+    path = worlds.office_path(MAPPED_SCANS)
+    mapping = simulate_sequence(worlds.office(), sensor, path, np.random.default_rng(0))
+    drive = simulate_sequence(worlds.office(), sensor, path[START : START + 15], np.random.default_rng(9))
+    with ServiceClient(live_server.url) as client:
+        body = lidar_session_body(sensor)
+        map_sid = client.create_session(body.pop("kind"), **body)
+        for i, scan in enumerate(mapping):
+            client.upload_scan(map_sid, i, scan.ranges, scan.stamp, odom=tuple(scan.odom.as_vector()))
+        client.wait_processed(map_sid, len(mapping), timeout_s=120)
+        sid = client.create_session("lidar2d", **body, map=map_sid)  # the map session's token authorizes it
+        for i, scan in enumerate(drive):
+            client.upload_scan(sid, i, scan.ranges, scan.stamp, odom=tuple(scan.odom.as_vector()))
+        client.wait_processed(sid, len(drive), timeout_s=60)
+        poses = client.request("GET", f"/api/v1/sessions/{sid}/poses").json()["poses"]
+        localized = len([p for p in poses if p["pose"] is not None])
+        core = pickle.loads(load_checkpoint(live_server.app.state.db, map_sid)[1]).core  # type: ignore[index]
+        map_points = sum(len(kf.points) for kf in core.keyframes)
+        browser = DevTools(f"{live_server.url}/view/{sid}#token={client.token}", tmp_path)
+        try:
+            browser.wait_for(f"window.lidarslamViewer && lidarslamViewer.poses.length === {localized}"
+                             " && lidarslamViewer.drawn && lidarslamViewer.localization !== null")  # fmt: skip
+            assert browser.evaluate("lidarslamViewer.mapPoints") == map_points
+            assert browser.evaluate("lidarslamViewer.gridCells") > 0
+            assert browser.evaluate("lidarslamViewer.errors") == 0  # frames not localized are no errors
+            assert browser.evaluate("lidarslamViewer.localization.status") == "tracked"
+            browser.wait_for("document.getElementById('status').textContent.includes('localized in the map')")
+            text = browser.evaluate("document.getElementById('status').textContent")
+            assert f"the map of session {map_sid[:8]}: tracked, score" in str(text)
+            shot = browser.call("Page.captureScreenshot", format="png")
+        finally:
+            browser.close()
+    img = np.asarray(Image.open(io.BytesIO(base64.b64decode(str(shot["data"])))).convert("RGB")).astype(int)
+    area = img[100:, :, :]
+    blue = ((area[:, :, 2] > 200) & (area[:, :, 0] < 120)).sum()  # the old map's points
+    red = ((area[:, :, 0] > 200) & (area[:, :, 1] < 120)).sum()  # the localized path
+    assert blue > 200 and red > 10

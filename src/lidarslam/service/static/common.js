@@ -14,6 +14,9 @@ export const state = {
   scaleBar: null, // {metres, px} as drawn
   downloads: {}, // name -> {bytes} or {error} of each download button pressed
   heightRange: null, // 3D: [lo, hi] metres of the colour ramp
+  map: null, // a session created in another's map: {session, seq, mode} (the map drawn is that session's)
+  localization: null, // its newest frame's {status, score, reason?}; localized: frames per status so far
+  localized: {},
 };
 window.lidarslamViewer = state;
 

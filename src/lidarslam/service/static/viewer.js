@@ -53,6 +53,7 @@ function updateStatus() {
     parts.push(`${state.poses.length} poses`);
   }
   parts.push(`map ${state.mapPoints.toLocaleString("en")} points`);
+  if (st && st.map) parts.push(localizationText(st));
   const idle = st ? Date.now() / 1000 - st.updated_at : 0;
   state.finished = Boolean(st && st.frames_received > 0 && st.frames_pending === 0 && idle > state.idleFinishedS);
   let phase = "live";
@@ -63,6 +64,15 @@ function updateStatus() {
   const phaseEl = document.getElementById("phase");
   phaseEl.textContent = phase;
   phaseEl.className = state.finished ? "finished" : st && st.frames_pending > 0 ? "busy" : "live";
+}
+
+// A session in another's map: whose map, and the newest frame's localization (status and score, or why not).
+function localizationText(st) {
+  const where = `${st.map.mode === "localize" ? "localized in" : "extending"} the map of session ${st.map.session.slice(0, 8)}`;
+  const loc = state.localization || (st.localization && st.localization.status ? st.localization : null);
+  if (!loc) return where;
+  if (loc.status === "not localized") return `${where}: not localized${loc.reason ? " (" + loc.reason + ")" : ""}`;
+  return `${where}: ${loc.status}, score ${Number(loc.score).toFixed(2)}`;
 }
 
 async function pollStatus() {
@@ -141,7 +151,11 @@ async function stream(view) {
   function handle(event, msg) {
     if (event === "pose") {
       after = msg.seq;
-      if (msg.pose) { state.poses.push(msg.pose); state.seqs.push(msg.seq); } else state.errors += 1;
+      if (msg.pose) { state.poses.push(msg.pose); state.seqs.push(msg.seq); } else if (!msg.localization) state.errors += 1;
+      if (msg.localization) { // a session in a map: a frame not localized has no pose and is no error
+        state.localization = msg.localization;
+        state.localized[msg.localization.status] = (state.localized[msg.localization.status] || 0) + 1;
+      }
     } else if (event === "mapdelta") {
       view.applyDelta(msg);
       if (msg.full) { correctPath(msg); state.fulls += 1; }
@@ -204,8 +218,10 @@ async function main() {
   try { status = await getJSON(`/api/v1/sessions/${sid}`); } catch (err) { showError(err.message); return; }
   state.kind = status.kind;
   state.status = status;
+  state.map = status.map || null;
   const what = status.kind === "lidar2d" ? "2D" : "3D";
-  document.getElementById("title").textContent = `${what} · ${status.name || sid.slice(0, 8)}`;
+  document.getElementById("title").textContent = `${what} · ${status.name || sid.slice(0, 8)}`
+    + (status.map ? ` · in the map of ${status.map.session.slice(0, 8)}` : "");
   document.title = `${status.name || sid.slice(0, 8)} · lidarslam`;
   let view;
   if (status.kind === "lidar2d") {
