@@ -230,6 +230,54 @@ def test_the_session_keeps_its_map_when_the_map_session_is_deleted(office: Offic
     assert client.get(f"/api/v1/sessions/{sid}/poses", headers=auth(token)).json()["poses"] == before
 
 
+def test_a_depth_session_is_relocalized_in_an_earlier_depth_sessions_map(settings: Settings) -> None:
+    """Depth frames of the simulated room, no pose given: found by the global step, then tracked, within the
+    map's own error of the truth; the map downloads are the map session's, the map is left out of checkpoints."""
+    from conftest import DEPTH_CONTENT_TYPE, depth_session_body, depth_upload
+    from lidarslam.geometry.se3 import se3_inverse
+    from lidarslam.sim.depth_camera import synthetic_frames
+
+    client = TestClient(create_app(settings))
+    db = client.app.state.db
+
+    def upload_depth(sid: str, token: str, frames: list[Any]) -> None:
+        for seq, frame in enumerate(frames):
+            res = client.post(f"/api/v1/sessions/{sid}/frames", content=depth_upload(seq, frame).encode(),
+                              headers={**auth(token), "Content-Type": DEPTH_CONTENT_TYPE})  # fmt: skip
+            assert res.status_code == 200, res.text
+
+    mapping = synthetic_frames(30, shape=(96, 128), noise_m=0.003)
+    created = client.post("/api/v1/sessions", json=depth_session_body(mapping[0])).json()
+    upload_depth(created["id"], created["token"], mapping)
+    Worker(db, settings).run(until_idle=True)
+    first = client.get(f"/api/v1/sessions/{created['id']}/poses?limit=1", headers=auth(created["token"])).json()
+    T_world_map = mapping[0].T_world_camera @ se3_inverse(np.asarray(first["poses"][0]["pose"]).reshape(4, 4))
+
+    body = {**depth_session_body(mapping[0]), "map": created["id"]}
+    assert_refused(client.post("/api/v1/sessions", json={**body, "map_mode": "extend"},
+                               headers=auth(created["token"])), 422, "map_mode", "not available for depth")  # fmt: skip
+    res = client.post("/api/v1/sessions", json=body, headers=auth(created["token"]))
+    assert res.status_code == 201, res.text
+    sid, token = res.json()["id"], res.json()["token"]
+    drive = synthetic_frames(30, shape=(96, 128), noise_m=0.003, seed=4)[14:20]
+    upload_depth(sid, token, drive)
+    Worker(db, settings).run(until_idle=True)
+
+    poses = client.get(f"/api/v1/sessions/{sid}/poses", headers=auth(token)).json()["poses"]
+    assert [p["localization"]["status"] for p in poses] == ["global"] + ["tracked"] * (len(drive) - 1)
+    for p, frame in zip(poses, drive, strict=True):
+        d = se3_inverse(frame.T_world_camera) @ T_world_map @ np.asarray(p["pose"]).reshape(4, 4)
+        angle = np.degrees(np.arccos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1)))
+        assert np.linalg.norm(d[:3, 3]) < 0.04 and angle < 2.0, (p["seq"], d)
+    status = client.get(f"/api/v1/sessions/{sid}", headers=auth(token)).json()
+    assert status["map"]["mode"] == "localize" and status["localization"]["counts"] == {"global": 1, "tracked": 5}
+    map_ply = client.get(f"/api/v1/sessions/{created['id']}/map.ply", headers=auth(created["token"])).content
+    assert client.get(f"/api/v1/sessions/{sid}/map.ply", headers=auth(token)).content == map_ply
+    mesh = client.get(f"/api/v1/sessions/{sid}/mesh.ply", headers=auth(token))
+    assert mesh.status_code == 404 and "fuses no mesh" in mesh.json()["error"]
+    checkpoint = load_checkpoint(db, sid)
+    assert checkpoint is not None and pickle.loads(checkpoint[1]).core.relocalizer.map is None
+
 @pytest.mark.browser
 def test_the_viewer_draws_the_old_map_and_the_localized_path(live_server: Any, tmp_path: Path) -> None:
     """Headless Chromium on ``/view/{id}`` of a session localized in an earlier session's map: the old map's

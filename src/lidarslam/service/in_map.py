@@ -25,13 +25,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from lidarslam.errors import LidarSlamError, SlamError
+from lidarslam.errors import DepthError, LidarSlamError, SlamError
 from lidarslam.geometry import SE2
 from lidarslam.service.codec import UploadError
+from lidarslam.service.in_map3d import MAP3D_ENCODING, Relocalization3D, load_map3d_bytes, map3d_of
 
 MAP_MODES = ("localize", "extend")
 MAP2D_ENCODING = "map2d.npz"
-STATUSES = ("global", "tracked", "lost", "not localized")
 
 
 @dataclass(frozen=True)
@@ -81,16 +81,19 @@ def take_base_map(map_sid: str, kind: str, mode: str, checkpoint: tuple[int, byt
     if map_kind != kind:
         raise UploadError(f"map session {map_sid} is a {map_kind} session: a {kind} session can only be created in a"
                           f" {kind} session's map", 422, "map")  # fmt: skip
-    if kind != "lidar2d":
-        raise UploadError(f"a {kind} session cannot be created in a map yet (2D sessions only)", 422, "map")
+    if mode == "extend" and kind != "lidar2d":
+        raise UploadError(f"map_mode 'extend' is not available for {kind} sessions yet; use map_mode 'localize'",
+                          422, "map_mode")  # fmt: skip
     if checkpoint is None:
         raise UploadError(f"map session {map_sid} holds no map yet (no frame processed); create the session once it"
                           " has mapped", 409, "map")  # fmt: skip
     seq, state = checkpoint
     try:
         pipeline = pickle.loads(state)
+        if kind == "depth":
+            return BaseMap(map_sid, seq, mode, MAP3D_ENCODING, map3d_of(pipeline.core))
         saved = saved_map_of(pipeline.core)
-    except SlamError as err:
+    except (SlamError, DepthError) as err:
         raise UploadError(f"map session {map_sid} holds no map yet ({err} after frame {seq}); create the session once"
                           " it has mapped", 409, "map") from err  # fmt: skip
     except Exception as err:  # a checkpoint of another code version
@@ -128,7 +131,6 @@ class Localization2D:
         self.scan_stamps: list[float] = []  # of the scans with a pose
         self._poses: list[SE2] = []
         self.last: Any = None
-        self.counts = dict.fromkeys(STATUSES, 0)
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
@@ -141,7 +143,6 @@ class Localization2D:
 
         fe = self.config.frontend
         self.last = found = self.localizer.localize(scan_points(scan, fe.min_range_m, fe.max_range_m), scan.odom)
-        self.counts[found.status] = self.counts.get(found.status, 0) + 1
         if found.pose is None:
             return None
         self.scan_stamps.append(scan.stamp)
@@ -192,16 +193,21 @@ def continuation_available() -> bool:
 
 def core_in_map(kind: str, base: BaseMap, config: dict[str, Any] | None) -> Any:
     """The core of a session created in ``base``: localization, or the map's continuation."""
-    if kind != "lidar2d" or base.encoding != MAP2D_ENCODING:
-        raise UploadError(f"a {kind} session cannot be created in a map yet (2D sessions only)", 422, "map")
+    if base.mode == "localize" and config:
+        raise UploadError("config: a session localizing in a map uses the map's config; leave config out", 422,
+                          "config")  # fmt: skip
+    if base.encoding != (MAP2D_ENCODING if kind == "lidar2d" else MAP3D_ENCODING):
+        raise UploadError(f"the map of session {base.session} is no {kind} map ({base.encoding})", 409, "map")
     try:
+        if kind == "depth":
+            if base.mode != "localize":
+                raise UploadError("map_mode 'extend' is not available for depth sessions yet; use map_mode"
+                                  " 'localize'", 422, "map_mode")  # fmt: skip
+            return Relocalization3D(*load_map3d_bytes(base.payload))
         saved = load_map2d_bytes(base.payload)
     except LidarSlamError as err:
         raise UploadError(f"the map of session {base.session} cannot be read: {err}", 409, "map") from err
     if base.mode == "localize":
-        if config:
-            raise UploadError("config: a session localizing in a map uses the map's config; leave config out",
-                              422, "config")  # fmt: skip
         return Localization2D(saved)
     if not continuation_available():
         raise UploadError("map_mode 'extend' is not available in this installation (no lidarslam.slam2d.continuation"

@@ -140,10 +140,13 @@ class SessionPipeline:
                 from lidarslam.depth3d.config import config_from_dict
                 from lidarslam.depth3d.mapper import Mapper3D
 
-                cfg = config_from_dict(config)
-                if "imu_accel_sign" in params:  # the phone's accelerometer convention
-                    cfg = replace(cfg, motion=replace(cfg.motion, accel_sign=float(params["imu_accel_sign"])))
-                self.core = Mapper3D(cfg)
+                if base is not None:
+                    self.core = core_in_map(kind, base, params.get("config"))
+                else:
+                    cfg = config_from_dict(config)
+                    if "imu_accel_sign" in params:  # the phone's accelerometer convention
+                        cfg = replace(cfg, motion=replace(cfg.motion, accel_sign=float(params["imu_accel_sign"])))
+                    self.core = Mapper3D(cfg)
             else:
                 raise ServiceError(f"unknown session kind {kind!r}")
         except ConfigError as err:
@@ -230,7 +233,7 @@ class SessionPipeline:
             self.detail = self.core.detail()
         return up.stamp, None if pose is None else se2_to_matrix4(pose)
 
-    def _add_depth(self, payload: bytes) -> tuple[float, NDArray[np.float64]]:
+    def _add_depth(self, payload: bytes) -> tuple[float, NDArray[np.float64] | None]:
         from lidarslam.depth3d.frame import DepthFrame, ImuSamples
 
         up = decode_depth(payload)
@@ -251,8 +254,10 @@ class SessionPipeline:
             T_world_camera=up.pose,
             source="upload",
         )
-        pose = np.asarray(self.core.add_frame(frame), dtype=np.float64)
-        return up.stamp, pose
+        found = self.core.add_frame(frame)
+        if hasattr(self.core, "detail"):  # a session localizing in a map
+            self.detail = self.core.detail()
+        return up.stamp, None if found is None else np.asarray(found, dtype=np.float64)
 
     # ---------------------------------------------------------------- outputs
     def trajectory(self) -> Any:

@@ -1,0 +1,146 @@
+"""A depth session in an earlier depth session's map: the map's bytes and the relocalizing core.
+
+The map is what ``lidarslam map3d CAPTURE --map DIR`` reads from a run folder (``cli/localize3d.py``): the point
+map (the session's ``map.ply``), the camera positions of its trajectory (they orient the map's normals) and the
+mapper config whose preprocessing turns depth into points. Stored as ``map3d.npz`` bytes (no pickle):
+``header`` (JSON ``{"format": "lidarslam.service.map3d", "version": 1, "config": {...}}``), ``points`` (N, 3) and
+``viewpoints`` (K, 3) float64 metres.
+
+:class:`Relocalization3D` stands where ``Mapper3D`` stands in a plain depth session. The relocalization map (Open3D
+clouds and FPFH features: not picklable, seconds to build) is built on the first frame and rebuilt after a
+checkpoint is loaded; the relocalizer's tracking state pickles without it.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from lidarslam.errors import DepthError
+from lidarslam.service.codec import UploadError
+
+MAP3D_ENCODING = "map3d.npz"
+MAP3D_FORMAT = "lidarslam.service.map3d"
+STATUSES = ("global", "tracked", "lost", "not localized")
+
+
+def map3d_bytes(points: NDArray[np.float64], viewpoints: NDArray[np.float64], config: dict[str, Any]) -> bytes:
+    header = {"format": MAP3D_FORMAT, "version": 1, "config": config}
+    buf = io.BytesIO()
+    np.savez(buf, header=np.array(json.dumps(header)), points=np.asarray(points, dtype=np.float64).reshape(-1, 3),
+             viewpoints=np.asarray(viewpoints, dtype=np.float64).reshape(-1, 3))  # fmt: skip
+    return buf.getvalue()
+
+
+def load_map3d_bytes(payload: bytes) -> tuple[NDArray[np.float64], NDArray[np.float64], dict[str, Any]]:
+    """(points, viewpoints, config dict) of :func:`map3d_bytes`' bytes; DepthError when they are not such a map."""
+    try:
+        with np.load(io.BytesIO(payload), allow_pickle=False) as npz:
+            header = json.loads(str(npz["header"]))
+            points, viewpoints = npz["points"], npz["viewpoints"]
+    except (OSError, ValueError, KeyError) as err:
+        raise DepthError(f"not a stored 3D map ({err})") from err
+    if header.get("format") != MAP3D_FORMAT or header.get("version") != 1:
+        raise DepthError(f"not a stored 3D map of version 1 (header {header.get('format')!r} {header.get('version')})")
+    return points, viewpoints, dict(header["config"])
+
+
+def map3d_of(core: Any) -> bytes:
+    """The 3D map a depth session's core holds now; DepthError when it holds too few points to relocalize in."""
+    from lidarslam.depth3d.config import config_to_dict
+    from lidarslam.depth3d.relocalize import RelocalizeConfig
+
+    if isinstance(core, Relocalization3D):
+        return map3d_bytes(core.points, core.viewpoints, config_to_dict(core.config))
+    points = np.asarray(core.map_points(), dtype=np.float64).reshape(-1, 3)
+    if len(points) < RelocalizeConfig().min_points:
+        raise DepthError(f"{len(points)} map points")
+    viewpoints = np.asarray(core.trajectory().poses, dtype=np.float64)[:, :3, 3]
+    return map3d_bytes(points, viewpoints, config_to_dict(core.config))
+
+
+@dataclass(frozen=True)
+class _WholeMap:
+    """The saved map as one keyframe at the map's origin (what the live map publishes of a keyframe)."""
+
+    T_world_camera: NDArray[np.float64]
+    map_points: NDArray[np.float64]
+
+
+class Relocalization3D:
+    """Depth frames relocalized in a saved 3D map, which is never changed: the core of a ``localize`` session.
+
+    It answers what the service asks of a ``Mapper3D``: ``add_frame`` (T_map_camera, or None while not
+    localized), ``add_imu`` (unused: relocalization takes no motion prior), ``trajectory``, ``map_points`` and, for
+    the live map, ``keyframes``, ``loops``, ``stamps`` and ``config``; ``mesh`` is refused (no depth is fused).
+    """
+
+    def __init__(self, points: NDArray[np.float64], viewpoints: NDArray[np.float64], config: dict[str, Any]) -> None:
+        from lidarslam.depth3d.config import config_from_dict
+        from lidarslam.depth3d.relocalize import Relocalizer
+
+        self.points, self.viewpoints = points, viewpoints
+        self.config = config_from_dict(config)
+        self.keyframes = (_WholeMap(np.eye(4), points),)
+        self.loops = 0
+        self.stamps: list[float] = []  # of the frames with a pose
+        self._poses: list[NDArray[np.float64]] = []
+        self.last: Any = None
+        self.relocalizer: Any = Relocalizer(None)  # type: ignore[arg-type]  # its map: built on the first frame
+        self._rays: dict[Any, Any] = {}
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state.update(relocalizer=replace(self.relocalizer, map=None), _rays={})  # Open3D objects do not pickle
+        return state
+
+    def _ready(self) -> Any:
+        if self.relocalizer.map is None:
+            from lidarslam.depth3d.relocalize import RelocalizationMap
+
+            self.relocalizer = replace(self.relocalizer, map=RelocalizationMap(self.points, viewpoints=self.viewpoints))
+        return self.relocalizer
+
+    def add_imu(self, samples: Any) -> None:
+        """Relocalization uses no IMU prior: the samples are not needed."""
+
+    def add_frame(self, frame: Any) -> NDArray[np.float64] | None:
+        import open3d as o3d
+
+        from lidarslam.depth3d.preprocess import frame_points, frame_stride
+
+        pre = self.config.preprocess
+        points = frame_points(frame, pre, frame_stride(frame, pre), self._rays)
+        with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):  # RANSAC's fallback warnings
+            self.last = found = self._ready().localize(points)
+        if found.pose is None:
+            return None
+        self.stamps.append(frame.stamp)
+        self._poses.append(found.pose)
+        return np.asarray(found.pose, dtype=np.float64)
+
+    def detail(self) -> dict[str, Any]:
+        found = self.last
+        out: dict[str, Any] = {"status": found.status, "score": round(float(found.score), 4)}
+        if found.reason:
+            out["reason"] = found.reason
+        return out
+
+    def trajectory(self) -> Any:
+        from lidarslam.geometry.trajectory import Trajectory
+
+        if not self._poses:
+            raise DepthError("no frame localized yet: the trajectory is empty")
+        return Trajectory(np.array(self.stamps, dtype=np.float64), np.stack(self._poses))
+
+    def map_points(self, *, filtered: bool = True) -> NDArray[np.float64]:
+        """The saved map's points (N, 3), metres (filtered already when it was taken)."""
+        return self.points
+
+    def mesh(self) -> Any:
+        raise UploadError("a session localizing in a map fuses no mesh: download the map session's mesh.ply", 404)
