@@ -32,7 +32,7 @@ def auth(token: str) -> dict[str, str]:
     return {"Authorization": f"Bearer {token}"}
 
 
-def assert_refused(res: Any, status: int, field: str, text: str) -> None:
+def assert_refused(res: Any, status: int, field: str | None, text: str) -> None:
     assert res.status_code == status, res.text
     body = res.json()
     assert body["status"] == status and body.get("field") == field, body
@@ -203,11 +203,48 @@ def test_refusals_name_their_field(office: Office) -> None:
     assert_refused(client.post("/api/v1/sessions", json=no_map), 422, "map_mode", "map_mode needs map")
     config = {**body, "config": {"frontend": {"max_range_m": 20.0}}}
     assert_refused(client.post("/api/v1/sessions", json=config, headers=admin), 422, "config", "map's config")
-    from lidarslam.service.in_map import continuation_available
+    assert_refused(client.post("/api/v1/sessions", json={**body, "map_mode": "both"}, headers=admin), 422, None,
+                   "map_mode")  # fmt: skip
 
-    if not continuation_available():
-        assert_refused(client.post("/api/v1/sessions", json={**body, "map_mode": "extend"}, headers=admin), 422,
-                       "map_mode", "'extend' is not available")  # fmt: skip
+
+def test_an_extending_session_maps_on_into_one_map_and_leaves_the_map_session_as_it_was(office: Office) -> None:
+    """``map_mode: extend``: a drive that starts in the mapped part and goes on beyond it; localized in the map
+    first (no pose until then), then mapped on: one map of the old keyframes and the new, near the truth."""
+    from lidarslam.sim import simulate_sequence, worlds
+
+    client = office.client
+    before = map_outputs(office, office.map_sid, office.map_token)
+    path = worlds.office_path(MAPPED_SCANS + 80)
+    drive = simulate_sequence(worlds.office(), office.sensor, path[100:], np.random.default_rng(5))
+    sid, token = create_in_map(office, map_mode="extend", config={"loop_closure": {"enabled": True}})
+    upload(client, sid, token, drive)
+    process(office)
+
+    status = client.get(f"/api/v1/sessions/{sid}", headers=auth(token)).json()
+    assert status["frames_processed"] == len(drive) and status["errors"] == 0
+    assert status["map"] == {"session": office.map_sid, "seq": MAPPED_SCANS - 1, "mode": "extend"}
+    counts = status["localization"]["counts"]
+    assert counts["global"] == 1 and counts["not localized"] <= 5
+    poses = client.get(f"/api/v1/sessions/{sid}/poses?limit=1000", headers=auth(token)).json()["poses"]
+    held = counts["not localized"]
+    assert all(p["pose"] is None for p in poses[:held]) and all(p["pose"] is not None for p in poses[held:])
+    for p in poses[held:]:
+        T = np.asarray(p["pose"]).reshape(4, 4)
+        got = office.T_world_map @ SE2(T[0, 3], T[1, 3], float(np.arctan2(T[1, 0], T[0, 0])))
+        err = got.between(path[100 + p["seq"]])
+        assert err.translation_norm < 0.1 and abs(np.degrees(err.theta)) < 2.0, (p["seq"], err)
+    # One map: the old keyframes first, at their poses, then this session's, beyond the old map's reach.
+    core = pickle.loads(load_checkpoint(client.app.state.db, sid)[1]).core  # type: ignore[index]
+    old = pickle.loads(load_checkpoint(client.app.state.db, office.map_sid)[1]).core  # type: ignore[index]
+    slam = core.continuation.slam
+    assert slam.map_keyframes == len(old.keyframes) and len(slam.keyframes) > len(old.keyframes) + 20
+    assert core.continuation._localizer is None  # started: no localizer (nor its grid) left in the checkpoint
+    # The viewer: the whole map again once the run started (old and new keyframes), then what it gained.
+    live, _ = replay(client.get(f"/api/v1/sessions/{sid}/events?max_s=0.3", headers=auth(token)).text)
+    assert live.fulls == 1 and len(live.scans) == len(slam.keyframes)
+    grown = map_outputs(office, sid, token)
+    assert len(grown["map.ply"]) > 1.3 * len(before["map.ply"])
+    assert map_outputs(office, office.map_sid, office.map_token) == before
 
 
 def test_the_session_keeps_its_map_when_the_map_session_is_deleted(office: Office) -> None:

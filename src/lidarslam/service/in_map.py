@@ -8,7 +8,8 @@ the map it was created in. Modes:
 - ``localize``: every frame is localized in the map (:class:`lidarslam.slam2d.localize.Localizer`), which is
   never changed. :class:`Localization2D` stands where ``Slam2D`` stands in a plain session: the live map, the
   map downloads and the occupancy grid are the saved map's, the trajectory the localized frames'.
-- ``extend``: the frames continue the map (``lidarslam.slam2d.continuation.Continuation``), when installed.
+- ``extend`` (2D): the frames continue the map (:class:`Extension2D` over
+  ``lidarslam.slam2d.continuation.Continuation``): one map and one pose graph of the old keyframes and the new.
 
 The cores pickle with the session's pipeline (the worker's checkpoints) without the localizer's likelihood
 grid, which is rebuilt on first use after a load (as ``Slam2D`` does with its k-d trees).
@@ -68,8 +69,12 @@ def saved_map_of(core: Any) -> Any:
 
     if isinstance(core, Localization2D):
         return core.saved
-    slam = getattr(core, "slam", core)  # a continuation's Slam2D
-    if slam is None or not getattr(slam, "keyframes", None):
+    slam = core
+    if isinstance(core, Extension2D):  # the map so far: the saved one until the run started
+        slam = core.continuation.slam
+        if slam is None:
+            return core.view.saved
+    if not slam.keyframes:
         raise SlamError("no keyframe yet")
     return SavedMap2D.from_slam(slam)
 
@@ -102,7 +107,7 @@ def take_base_map(map_sid: str, kind: str, mode: str, checkpoint: tuple[int, byt
     return BaseMap(map_sid, seq, mode, MAP2D_ENCODING, map2d_bytes(saved))
 
 
-# -------------------------------------------------------------------- 2D localization
+# -------------------------------------------------------------------- 2D: the saved map as a core sees it
 @dataclass(frozen=True)
 class _FixedGraph:
     """The saved map's keyframe poses, where a Slam2D has its pose graph (the live map reads ``poses``)."""
@@ -110,23 +115,54 @@ class _FixedGraph:
     poses: tuple[SE2, ...]
 
 
-class Localization2D:
+class SavedMapView:
+    """A saved 2D map read as the service reads a ``Slam2D``'s map: ``keyframes``, ``graph.poses``,
+    ``graph_version``, ``config``, ``point_map()``, ``occupancy_grid()``."""
+
+    def __init__(self, saved: Any) -> None:
+        self.saved = saved
+        self.config = saved.slam2d_config()
+        self.keyframes = saved.keyframes
+        self.graph = _FixedGraph(tuple(saved.keyframe_poses()))
+        self.graph_version = 0
+
+    def point_map(self) -> NDArray[np.float64]:
+        """(N, 2) world points of the saved map, thinned on its map voxel, metres."""
+        from lidarslam.slam2d.localmap import PointMap
+
+        parts = [(kf.pose, kf.points, kf.normals) for kf in self.keyframes]
+        return PointMap.merge(parts, self.config.frontend.map_voxel_m).points
+
+    def occupancy_grid(self) -> Any:
+        """The saved map's occupancy grid (every keyframe scan at its pose)."""
+        from lidarslam.slam2d.grid import build_occupancy_grid
+
+        origins = [kf.pose.apply(kf.laser_origin[None, :])[0] for kf in self.keyframes]
+        clouds = [kf.pose.apply(kf.full_points) for kf in self.keyframes]
+        return build_occupancy_grid(origins, clouds, self.config.grid)
+
+
+def _outcome(found: Any) -> dict[str, Any]:
+    """A LocalizedScan as the poses' ``localization``: status, score, and why not localized."""
+    out: dict[str, Any] = {"status": found.status, "score": round(float(found.score), 4)}
+    if found.reason:
+        out["reason"] = found.reason
+    return out
+
+
+# -------------------------------------------------------------------- 2D localization
+class Localization2D(SavedMapView):
     """Scans localized in a saved map, which is never changed: the core of a ``localize`` session.
 
-    It answers what the service asks of a ``Slam2D``: ``add_scan`` (the map pose, or None while not localized),
-    ``trajectory``, ``point_map``, ``occupancy_grid`` and, for the live map, ``keyframes``, ``graph.poses``,
-    ``graph_version``, ``scan_stamps``, ``poses`` and ``config``. ``last`` is the newest scan's
+    Beside the map (:class:`SavedMapView`) it answers ``add_scan`` (the map pose, or None while not localized),
+    ``trajectory``, ``scan_stamps`` and ``poses`` (of the localized scans); ``last`` is the newest scan's
     :class:`~lidarslam.slam2d.localize.LocalizedScan`.
     """
 
     def __init__(self, saved: Any) -> None:
         from lidarslam.slam2d.localize import Localizer
 
-        self.saved = saved
-        self.config = saved.slam2d_config()
-        self.keyframes = saved.keyframes
-        self.graph = _FixedGraph(tuple(saved.keyframe_poses()))
-        self.graph_version = 0
+        super().__init__(saved)
         self.localizer = Localizer.in_map(saved)
         self.scan_stamps: list[float] = []  # of the scans with a pose
         self._poses: list[SE2] = []
@@ -150,12 +186,8 @@ class Localization2D:
         return found.pose
 
     def detail(self) -> dict[str, Any]:
-        """The newest scan's outcome as the poses' ``localization`` (status, score, reason)."""
-        found = self.last
-        out: dict[str, Any] = {"status": found.status, "score": round(float(found.score), 4)}
-        if found.reason:
-            out["reason"] = found.reason
-        return out
+        """The newest scan's outcome as the poses' ``localization``."""
+        return _outcome(self.last)
 
     def poses(self) -> list[SE2]:
         return list(self._poses)
@@ -167,20 +199,87 @@ class Localization2D:
             raise SlamError("no scan localized yet: the trajectory is empty")
         return Trajectory.from_se2(np.array(self.scan_stamps), self._poses)
 
-    def point_map(self) -> NDArray[np.float64]:
-        """(N, 2) world points of the saved map, thinned on its map voxel, metres."""
-        from lidarslam.slam2d.localmap import PointMap
 
-        parts = [(kf.pose, kf.points, kf.normals) for kf in self.keyframes]
-        return PointMap.merge(parts, self.config.frontend.map_voxel_m).points
+# -------------------------------------------------------------------- 2D extension
+class Extension2D:
+    """Scans that map on from a saved map: the core of an ``extend`` session
+    (``lidarslam.slam2d.continuation.Continuation``).
+
+    Until the scans are localized in the map it shows the saved map (:class:`SavedMapView`) and the frames have no
+    pose; from then on it is the continuation's ``Slam2D``, which holds the saved keyframes first and this session's
+    after them (one map, one pose graph). Its ``graph_version`` is the run's + 1 from the start, so the live map
+    sends the whole map (and the path of the scans held back, placed on the map) once the run starts.
+    """
+
+    def __init__(self, saved: Any, config: Any) -> None:
+        from lidarslam.slam2d.continuation import Continuation
+
+        self.view = SavedMapView(saved)
+        self.continuation = Continuation(saved, config)
+        self._outcome: dict[str, Any] | None = None
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        held = self.continuation._localizer  # while not localized: its likelihood grid is rebuilt on first use
+        if held is not None:
+            state["continuation"] = replace(self.continuation, _localizer=replace(held, _grid=None))
+        return state
+
+    @property
+    def _map(self) -> Any:
+        return self.continuation.slam if self.continuation.slam is not None else self.view
+
+    @property
+    def config(self) -> Any:
+        return self.continuation.slam.config if self.continuation.slam is not None else self.view.config
+
+    @property
+    def keyframes(self) -> Any:
+        return self._map.keyframes
+
+    @property
+    def graph(self) -> Any:
+        return self._map.graph
+
+    @property
+    def graph_version(self) -> int:
+        slam = self.continuation.slam
+        return 0 if slam is None else int(slam.graph_version) + 1
+
+    @property
+    def scan_stamps(self) -> list[float]:
+        slam = self.continuation.slam
+        return [] if slam is None else list(slam.scan_stamps)
+
+    def add_scan(self, scan: Any) -> SE2 | None:
+        """The scan's pose in the (growing) map, or None while the session is not yet localized in it."""
+        started = self.continuation.slam is not None
+        pose = self.continuation.add_scan(scan)
+        if started:
+            self._outcome = None  # mapping as any session
+        elif pose is None:
+            self._outcome = {"status": "not localized", "score": 0.0, "reason": "not yet localized in the map"}
+        else:
+            self._outcome = {"status": "global", "score": None, "reason": "localized in the map: mapping on from here"}
+        return pose
+
+    def detail(self) -> dict[str, Any] | None:
+        return self._outcome
+
+    def poses(self) -> list[SE2]:
+        slam = self.continuation.slam
+        return [] if slam is None else list(slam.poses())
+
+    def trajectory(self) -> Any:
+        if self.continuation.slam is None:
+            raise SlamError("not localized in the map yet: the trajectory is empty")
+        return self.continuation.slam.trajectory()
+
+    def point_map(self) -> NDArray[np.float64]:
+        return np.asarray(self._map.point_map(), dtype=np.float64)
 
     def occupancy_grid(self) -> Any:
-        """The saved map's occupancy grid (every keyframe scan at its pose)."""
-        from lidarslam.slam2d.grid import build_occupancy_grid
-
-        origins = [kf.pose.apply(kf.laser_origin[None, :])[0] for kf in self.keyframes]
-        clouds = [kf.pose.apply(kf.full_points) for kf in self.keyframes]
-        return build_occupancy_grid(origins, clouds, self.config.grid)
+        return self._map.occupancy_grid()
 
 
 def continuation_available() -> bool:
@@ -213,7 +312,14 @@ def core_in_map(kind: str, base: BaseMap, config: dict[str, Any] | None) -> Any:
         raise UploadError("map_mode 'extend' is not available in this installation (no lidarslam.slam2d.continuation"
                           " yet); use map_mode 'localize'", 422, "map_mode")  # fmt: skip
     from lidarslam.slam2d.config import Slam2DConfig
-    from lidarslam.slam2d.continuation import Continuation
 
-    cfg = Slam2DConfig.from_dict(config, source="session config") if config else None
-    return Continuation(saved, cfg)
+    # The session's config overrides the map's own, field by field.
+    cfg = Slam2DConfig.from_dict(_merged(saved.config, config), source="session config") if config else None
+    return Extension2D(saved, cfg)
+
+
+def _merged(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in overrides.items():
+        out[key] = _merged(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
+    return out

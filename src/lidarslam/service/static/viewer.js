@@ -72,6 +72,7 @@ function localizationText(st) {
   const loc = state.localization || (st.localization && st.localization.status ? st.localization : null);
   if (!loc) return where;
   if (loc.status === "not localized") return `${where}: not localized${loc.reason ? " (" + loc.reason + ")" : ""}`;
+  if (st.map.mode === "extend") return `${where}: localized in it, mapping on`;
   return `${where}: ${loc.status}, score ${Number(loc.score).toFixed(2)}`;
 }
 
