@@ -8,7 +8,10 @@ crispness).
 A frame that cannot be read is skipped with a warning naming it (``--on-bad-frame fail`` ends the run instead).
 
 With ``--map DIR`` nothing is mapped: every frame is localized in DIR's map (an earlier run folder), see
-:mod:`lidarslam.cli.localize3d`.
+:mod:`lidarslam.cli.localize3d`. With ``--continue DIR`` the capture extends DIR's map (its ``map3d.npz``, which
+every run folder holds): it is first localized there within its first ``--localize-within`` frames (refused
+otherwise), then mapped on with the saved keyframes and graph (:mod:`lidarslam.depth3d.continuation`); OUT is one
+map of both, the trajectory the new capture's in the saved map's frame, and its ``map3d.npz`` continues again.
 
 Ctrl-C writes nothing (``run_capture`` returns its mapper only at the end), prints one line and exits 130;
 the folder is written whole or not at all (:mod:`lidarslam.cli.runfolder`).
@@ -32,7 +35,7 @@ from lidarslam.cli.runfolder import staged_run_folder
 from lidarslam.errors import ConfigError, WriterError
 
 RUN_FILES = ("trajectory.tum", "reference.tum", "map.ply", "map_reference.ply", "mesh.ply", "mesh.obj", "mesh.mtl",
-             "map_trajectory.png", "config.json", "metrics.json")
+             "map_trajectory.png", "config.json", "metrics.json", "map3d.npz")
 
 
 def load_mapper_config(path: Path | None) -> Any:
@@ -77,8 +80,16 @@ def map3d_command(
     map_dir: Annotated[Path | None, typer.Option(
         "--map", help="Localization only: every frame localized in this map3d run folder's map, no initial pose, "
         "the map unchanged (writes trajectory.tum and localization.json).")] = None,
+    continue_dir: Annotated[Path | None, typer.Option(
+        "--continue", help="Extend this map3d run folder's map (its map3d.npz) with the capture, first localized in "
+        "it: OUT holds the one map of both, the capture's trajectory in the saved map's frame.")] = None,
+    localize_within: Annotated[int, typer.Option(
+        "--localize-within", min=1, help="With --continue: the frames the capture may take to be localized in the "
+        "map before it is refused.")] = 10,
 ) -> None:
     """3D mapping of depth frames: trajectory, point map, mesh and metrics against the capture's own poses."""
+    if map_dir is not None and continue_dir is not None:
+        raise ConfigError("--map and --continue: one or the other (--map localizes in a map, --continue extends it)")
     if map_dir is not None:  # lidarslam.cli.localize3d
         from lidarslam.cli.localize3d import check_localize_options, localize_capture
 
@@ -91,7 +102,17 @@ def map3d_command(
     if on_bad_frame not in ("skip", "fail"):
         raise ConfigError(f"--on-bad-frame: skip or fail, got {on_bad_frame!r}")
     check_encoding(mcap_encoding)
-    cfg = load_mapper_config(config)
+    continued = None
+    if continue_dir is not None:  # the map's own config: its voxels made the saved clouds
+        from lidarslam.depth3d.mapfile import load_map3d
+
+        refused = [name for name, on in (("--backend", backend is not None), ("--config", config is not None)) if on]
+        if refused:
+            raise ConfigError(f"{', '.join(refused)}: not with --continue (the saved map's own config is used)")
+        continued = (load_map3d(continue_dir), continue_dir, localize_within)
+        cfg = continued[0].mapper_config()
+    else:
+        cfg = load_mapper_config(config)
     if backend is not None:
         from lidarslam.depth3d.config import for_backend
 
@@ -99,7 +120,8 @@ def map3d_command(
     try:
         metrics = _map_and_write(capture, out, cfg, rate=rate, mesh_format=mesh_format if mesh else None,
                                  use_imu=not no_imu, depth_topic=depth_topic, show_progress=not as_json,
-                                 on_bad_frame=on_bad_frame, plot=plot, mcap=(mcap, mcap_encoding))  # fmt: skip
+                                 on_bad_frame=on_bad_frame, plot=plot, mcap=(mcap, mcap_encoding),
+                                 continued=continued)  # fmt: skip
     except KeyboardInterrupt:
         raise Interrupted(f"{INTERRUPTED}: nothing written") from None
     if as_json:
@@ -110,17 +132,24 @@ def map3d_command(
         line += f", {metrics['bad_frames']} bad frames skipped"
     if "ate_rmse_m" in metrics:
         line += f", ATE {100 * metrics['ate_rmse_m']:.1f} cm, end drift {100 * metrics['end_drift_m']:.1f} cm"
+    if "continued" in metrics:
+        c = metrics["continued"]
+        line += (f"; continued {c['map']} ({c['saved_keyframes']} keyframes) from frame {c['first_localized_frame']},"
+                 f" {c['cross_session_loops']} loops between the sessions")
     typer.echo(f"{line} -> {out}")
 
 
 def _map_and_write(capture: Path, out: Path, cfg: Any, *, rate: float | None, mesh_format: str | None,
                    use_imu: bool, depth_topic: str | None, show_progress: bool,
                    on_bad_frame: Any = "skip", plot: bool = False,
-                   mcap: tuple[Path | None, str] = (None, "foxglove")) -> dict[str, Any]:  # fmt: skip
-    """Read the capture, map it with a progress bar, write the run folder (and the MCAP file ``mcap`` names,
-    with its encoding); the metrics written."""
+                   mcap: tuple[Path | None, str] = (None, "foxglove"),
+                   continued: tuple[Any, Path, int] | None = None) -> dict[str, Any]:  # fmt: skip
+    """Read the capture, map it with a progress bar (or, ``continued`` = (the saved map, its folder, frames to
+    localize within), localize it there and map on), write the run folder (and the MCAP file ``mcap`` names, with
+    its encoding); the metrics written."""
     from lidarslam.cli.logs import read_capture_or_name_inside
     from lidarslam.depth3d.config import config_to_dict
+    from lidarslam.depth3d.mapfile import SavedMap3D
     from lidarslam.depth3d.pipeline import evaluate_run, reference_maps, run_capture
     from lidarslam.geometry.trajectory import Trajectory
     from lidarslam.io.pointcloud import write_ply
@@ -145,12 +174,19 @@ def _map_and_write(capture: Path, out: Path, cfg: Any, *, rate: float | None, me
         def warn(message: str) -> None:
             typer.echo(f"warning: {message}", err=True)
 
-        result = run_capture(cap, cfg, use_imu=use_imu, on_frame=tick, on_bad_frame=on_bad_frame, warn=warn)
+        if continued is None:
+            result = run_capture(cap, cfg, use_imu=use_imu, on_frame=tick, on_bad_frame=on_bad_frame, warn=warn)
+            reference = cap.reference if isinstance(cap.reference, Trajectory) else None
+        else:  # the saved keyframes have no poses in this capture's reference: no reference map
+            result, continued_metrics = _continue(cap, continued, cfg, bar, use_imu=use_imu, on_frame=tick,
+                                                  on_bad_frame=on_bad_frame, warn=warn)  # fmt: skip
+            reference = None
         bar.remove_task(task)
         bar.add_task("writing the run folder", total=None, rate=0.0)
-        map_points, reference_map = reference_maps(result.mapper, cap.reference
-                                                   if isinstance(cap.reference, Trajectory) else None)
+        map_points, reference_map = reference_maps(result.mapper, reference)
         metrics = evaluate_run(result, cap, maps=(map_points, reference_map))
+        if continued is not None:
+            metrics["continued"] = continued_metrics
         with staged_run_folder(out, outputs=RUN_FILES) as stage:
             write_tum(stage / "trajectory.tum", result.mapper.trajectory())
             if isinstance(cap.reference, Trajectory) and len(cap.reference):  # the device's own poses, for eval ate
@@ -177,8 +213,36 @@ def _map_and_write(capture: Path, out: Path, cfg: Any, *, rate: float | None, me
                                reference=cap.reference if isinstance(cap.reference, Trajectory) else None,
                                title=f"{cap.name}: {len(map_points)} points, {metrics['frames']} frames")  # fmt: skip
             metrics["partial"] = False
+            if cfg.mode == "default":  # the map that loads back (lidarslam.depth3d.mapfile; the seed keeps none)
+                SavedMap3D.from_mapper(result.mapper).save(stage)
             (stage / "config.json").write_text(json.dumps(config_to_dict(cfg), indent=2) + "\n")
             (stage / "metrics.json").write_text(json.dumps(json_safe(metrics), indent=2, allow_nan=False) + "\n")
         if mcap[0] is not None:
             write_map3d_mcap(mcap[0], result.mapper, map_points, mcap[1], mesh=tri)
     return metrics
+
+
+def _continue(cap: Any, continued: tuple[Any, Path, int], cfg: Any, bar: Any, **run: Any) -> tuple[Any, dict[str, Any]]:
+    """Localize ``cap`` in the saved map within its first frames, then map it on from there (``run``: the keywords
+    of :func:`continue_capture`); (the run, metrics.json's ``continued``)."""
+    import open3d as o3d
+
+    from lidarslam.depth3d.continuation import continue_capture, localize_start, relocalization_map
+
+    saved, folder, within = continued
+    t = time.perf_counter()
+    localizing = bar.add_task(f"localizing in {folder.name}", total=None, rate=0.0)
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):  # RANSAC's warnings off stdout
+        start = localize_start(relocalization_map(saved), cap, cfg.preprocess, within=within)
+    bar.remove_task(localizing)
+    localize_s = time.perf_counter() - t
+    result = continue_capture(saved, cap, start, cfg, **run)
+    n = len(saved.keyframes)
+    # the new edges after the first (which joins the session's first keyframe to the map it was localized in)
+    cross = sum(e.loop and e.i < n <= e.j for e in result.mapper.edges[len(saved.edges) + 1:])
+    return result, {
+        "map": str(folder), "saved_keyframes": n, "saved_sessions": saved.sessions, "session": result.mapper.session,
+        "first_localized_frame": start.frame, "localized_score": start.score, "localize_s": round(localize_s, 3),
+        "not_localized": list(start.not_localized), "cross_session_loops": int(cross),
+        "keyframes": len(result.mapper.keyframes), "pose_frame": "the saved map's (its first camera)",
+    }  # fmt: skip

@@ -74,8 +74,8 @@ def localize_start(relocalization_map: RelocalizationMap, capture: Capture, prep
             return SessionStart(k, result.pose, result.score, tuple(reasons))
         reasons.append(f"frame {k}: {result.reason}")
     last = reasons[-1] if reasons else "no frames"
-    raise DepthError(f"capture {capture.name}: not localized in the map within its first {tried} frames "
-                     f"(so not continued; last, {last})")  # fmt: skip
+    raise DepthError(f"capture {capture.name}: not localized in the map within its first {tried} frames, so not "
+                     f"continued ({last})")  # fmt: skip
 
 
 def frames_from(capture: Capture, first: int) -> Capture:

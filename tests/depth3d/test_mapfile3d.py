@@ -1,0 +1,211 @@
+"""The saved 3D map (map3d.npz): a round trip on a mapped synthetic sweep, one-line errors for every bad folder
+or file."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from lidarslam.depth3d.config import MapperConfig, config_to_dict, for_backend
+from lidarslam.depth3d.mapfile import MAP3D_FILE, MAP3D_FORMAT_VERSION, SavedMap3D, load_map3d
+from lidarslam.depth3d.mapper import Mapper3D
+from lidarslam.depth3d.pose_graph import Edge
+from lidarslam.errors import DepthError
+from lidarslam.sim.depth_camera import synthetic_frames
+
+
+@pytest.fixture(scope="module")
+def mapper() -> Mapper3D:
+    mapper = Mapper3D(MapperConfig())
+    for frame in synthetic_frames(24, noise_m=0.002, seed=1):
+        mapper.add_frame(frame)
+    mapper.finish()
+    return mapper
+
+
+@pytest.fixture(scope="module")
+def with_loop(mapper: Mapper3D) -> SavedMap3D:
+    """The run's map with one loop edge more (a short sweep closes none), so both edge kinds are saved."""
+    saved = SavedMap3D.from_mapper(mapper)
+    loop = Edge(0, 5, saved.keyframes[5].T_world_camera.copy(), np.full(6, 0.02), loop=True)
+    return dataclasses.replace(saved, edges=(*saved.edges, loop))
+
+
+@pytest.fixture(scope="module")
+def saved(with_loop: SavedMap3D, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    folder = tmp_path_factory.mktemp("map") / "run"
+    assert with_loop.save(folder) == folder / MAP3D_FILE
+    return folder
+
+
+def test_round_trip_keeps_every_keyframe_edge_and_the_config(mapper: Mapper3D, with_loop: SavedMap3D,
+                                                             saved: Path) -> None:  # fmt: skip
+    loaded = load_map3d(saved)
+    assert loaded.version == MAP3D_FORMAT_VERSION and loaded.sessions == 1
+    assert loaded.config == config_to_dict(mapper.config) and loaded.mapper_config() == mapper.config
+    assert len(loaded.keyframes) == len(mapper.keyframes) > 5
+    for mine, kf in zip(loaded.keyframes, mapper.keyframes, strict=True):
+        assert (mine.frame_index, mine.stamp, mine.scale, mine.session) == (kf.frame_index, kf.stamp, kf.scale, 0)
+        for name in ("T_world_camera", "points", "map_points", "depth", "K"):
+            mine_a, kf_a = getattr(mine, name), getattr(kf, name)
+            assert mine_a.dtype == kf_a.dtype and mine_a.shape == kf_a.shape
+            np.testing.assert_array_equal(mine_a, kf_a)
+    assert len(loaded.edges) == len(with_loop.edges) == len(mapper.edges) + 1
+    assert [e.loop for e in loaded.edges] == [False] * len(mapper.edges) + [True]
+    for mine_e, edge in zip(loaded.edges, with_loop.edges, strict=True):
+        assert (mine_e.i, mine_e.j, mine_e.loop) == (edge.i, edge.j, edge.loop)
+        np.testing.assert_array_equal(mine_e.T_i_j, edge.T_i_j)
+        np.testing.assert_array_equal(mine_e.sigmas, edge.sigmas)
+
+
+def test_the_saved_map_is_the_mappers_map(mapper: Mapper3D, saved: Path) -> None:
+    loaded = load_map3d(saved)
+    np.testing.assert_array_equal(loaded.keyframe_poses(), np.stack([kf.T_world_camera for kf in mapper.keyframes]))
+    assert loaded.world_map_points().shape == (sum(len(kf.map_points) for kf in mapper.keyframes), 3)
+    rebuilt = Mapper3D(loaded.mapper_config())
+    rebuilt.keyframes = list(loaded.keyframes)
+    np.testing.assert_array_equal(rebuilt.map_points(), mapper.map_points())
+
+
+def test_a_mapper_without_keyframes_or_in_seed_mode_has_no_map() -> None:
+    with pytest.raises(DepthError, match="no keyframes"):
+        SavedMap3D.from_mapper(Mapper3D())
+    seed = Mapper3D(for_backend("seed"))
+    seed.add_frame(synthetic_frames(1)[0])
+    with pytest.raises(DepthError, match="no keyframes"):
+        SavedMap3D.from_mapper(seed)
+
+
+# ---------------------------------------------------------------- bad folders and files
+
+
+def _arrays(folder: Path) -> dict[str, Any]:
+    with np.load(folder / MAP3D_FILE, allow_pickle=False) as npz:
+        return {name: npz[name] for name in npz.files}
+
+
+def _rewritten(saved: Path, target: Path, change: Callable[[dict[str, Any]], None]) -> Path:
+    arrays = _arrays(saved)
+    change(arrays)
+    target.mkdir()
+    with (target / MAP3D_FILE).open("wb") as f:
+        np.savez(f, **arrays)
+    return target
+
+
+def _header(**changes: Any) -> Callable[[dict[str, Any]], None]:
+    def change(arrays: dict[str, Any]) -> None:
+        header = json.loads(str(arrays["header"]))
+        header.update(changes)
+        arrays["header"] = np.array(json.dumps(header))
+
+    return change
+
+
+def _set(name: str, value: Any) -> Callable[[dict[str, Any]], None]:
+    def change(arrays: dict[str, Any]) -> None:
+        arrays[name] = value(arrays[name]) if callable(value) else value
+
+    return change
+
+
+def _drop(name: str) -> Callable[[dict[str, Any]], None]:
+    def change(arrays: dict[str, Any]) -> None:
+        del arrays[name]
+
+    return change
+
+
+def _foreign(arrays: dict[str, Any]) -> None:
+    arrays.clear()
+    arrays["x"] = np.zeros(3)
+
+
+def _non_finite(a: np.ndarray) -> np.ndarray:
+    a = a.copy()
+    a[0, 0] = np.nan
+    return a
+
+
+def _kind(a: np.ndarray) -> np.ndarray:
+    a = a.copy()
+    a[-1] = "teleport"
+    return a
+
+
+REWRITES: dict[str, tuple[Callable[[dict[str, Any]], None], str]] = {
+    "foreign npz": (_foreign, "not a lidarslam 3D map"),
+    "a 2D map": (_header(format="lidarslam.map2d"), "not a lidarslam 3D map"),
+    "header not json": (_set("header", np.array("{nope")), "malformed field 'header'"),
+    "newer version": (_header(version=MAP3D_FORMAT_VERSION + 1), "newer than this lidarslam reads"),
+    "older version": (_header(version=0), "unknown map format version 0"),
+    "version not int": (_header(version="1"), "malformed field 'version'"),
+    "no config": (_set("header", np.array(json.dumps({"format": "lidarslam.map3d", "version": 1}))),
+                  "missing field 'config'"),
+    "bad config": (_header(config={"keyframes": {"nope": 1}}), "malformed field 'config'"),
+    "config not a mapping": (_header(config=[1, 2]), "malformed field 'config'"),
+    "missing poses": (_drop("kf_pose"), "missing field 'kf_pose'"),
+    "missing depth": (_drop("kf_depth"), "missing field 'kf_depth'"),
+    "missing edges": (_drop("edge_sigmas"), "missing field 'edge_sigmas'"),
+    "poses of the wrong shape": (_set("kf_pose", lambda a: a[:, :3]), "malformed field 'kf_pose': expected floats"),
+    "poses as text": (_set("kf_pose", lambda a: a.astype(str)), "malformed field 'kf_pose'"),
+    "non-finite points": (_set("kf_map_points", _non_finite), "malformed field 'kf_map_points'.*non-finite"),
+    "bad offsets": (_set("kf_points_offsets", lambda a: a[::-1].copy()), "malformed field 'kf_points_offsets'"),
+    "depth cut short": (_set("kf_depth", lambda a: a[:-5]), "malformed field 'kf_depth'"),
+    "edge to no keyframe": (_set("edge_ij", lambda a: a + 1000), "malformed field 'edge_ij'"),
+    "zero sigma": (_set("edge_sigmas", lambda a: a * 0), "malformed field 'edge_sigmas'"),
+    "unknown edge kind": (_set("edge_kind", _kind), "malformed field 'edge_kind'.*teleport"),
+    "negative session": (_set("kf_session", lambda a: a - 1), "malformed field 'kf_session'"),
+    "no keyframes": (_set("kf_frame_index", np.zeros(0, dtype=np.int64)), "holds no keyframes"),
+}
+
+
+def _assert_one_line_error(folder: Path, message: str, named: Path) -> None:
+    with pytest.raises(DepthError, match=message) as info:
+        load_map3d(folder)
+    text = str(info.value)
+    assert "\n" not in text and text.startswith(str(named))
+
+
+@pytest.mark.parametrize("case", sorted(REWRITES))
+def test_a_foreign_or_malformed_map_is_a_one_line_error(saved: Path, tmp_path: Path, case: str) -> None:
+    change, message = REWRITES[case]
+    folder = _rewritten(saved, tmp_path / "bad", change)
+    _assert_one_line_error(folder, message, folder / MAP3D_FILE)
+
+
+def _flipped(data: bytes) -> bytes:
+    middle = bytearray(data)
+    for k in range(len(data) // 2, len(data) // 2 + 64):
+        middle[k] ^= 0xFF
+    return bytes(middle)
+
+
+DAMAGES: dict[str, tuple[Callable[[bytes], bytes], str]] = {
+    "truncated": (lambda data: data[: len(data) // 2], "truncated or corrupt"),
+    "bytes flipped": (_flipped, "truncated or corrupt"),
+    "empty": (lambda data: b"", "empty file"),
+    "a text file": (lambda data: b"ply\nformat ascii 1.0\n", "not a numpy .npz archive"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(DAMAGES))
+def test_a_damaged_file_is_a_one_line_error(saved: Path, tmp_path: Path, case: str) -> None:
+    damage, message = DAMAGES[case]
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / MAP3D_FILE).write_bytes(damage((saved / MAP3D_FILE).read_bytes()))
+    _assert_one_line_error(tmp_path / "bad", message, tmp_path / "bad" / MAP3D_FILE)
+
+
+def test_a_missing_folder_or_file_is_a_one_line_error(tmp_path: Path) -> None:
+    _assert_one_line_error(tmp_path / "absent", "no such folder", tmp_path / "absent")
+    (tmp_path / "file").write_text("x")
+    _assert_one_line_error(tmp_path / "file", "not a folder", tmp_path / "file")
+    (tmp_path / "empty").mkdir()
+    _assert_one_line_error(tmp_path / "empty", "no such file", tmp_path / "empty" / MAP3D_FILE)
