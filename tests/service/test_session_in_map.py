@@ -7,6 +7,7 @@ viewer's live map of the second session is the first one's map. The refusals nam
 from __future__ import annotations
 
 import pickle
+import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -62,10 +63,15 @@ def process(office: Office) -> None:
 
 @pytest.fixture(scope="module")
 def office(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Office]:
+    tmp: Path = tmp_path_factory.mktemp("in_map")
+    yield map_office(f"sqlite:///{tmp / 'service.db'}")
+
+
+def map_office(db_url: str) -> Office:
+    """The first session: MAPPED_SCANS scans of the office mapped, on the database at ``db_url``."""
     from lidarslam.sim import sensors, simulate_sequence, worlds
 
-    tmp: Path = tmp_path_factory.mktemp("in_map")
-    settings = Settings(db_url=f"sqlite:///{tmp / 'service.db'}", admin_token="admin-secret", checkpoint_every=5)
+    settings = Settings(db_url=db_url, admin_token="admin-secret", checkpoint_every=5)
     client = TestClient(create_app(settings))
     sensor = sensors.RPLIDAR_A2
     path = worlds.office_path(MAPPED_SCANS)
@@ -77,7 +83,7 @@ def office(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Office]:
     first = client.get(f"/api/v1/sessions/{created['id']}/poses?limit=1", headers=auth(created["token"])).json()
     T = np.asarray(first["poses"][0]["pose"]).reshape(4, 4)  # the map frame: where the first session began
     office.T_world_map = path[0] @ SE2(T[0, 3], T[1, 3], float(np.arctan2(T[1, 0], T[0, 0]))).inverse()
-    yield office
+    return office
 
 
 def second_drive(office: Office, seed: int) -> list[Any]:
@@ -134,6 +140,48 @@ def test_a_session_is_localized_in_an_earlier_sessions_map_which_stays_unchanged
     again = client.get(f"/api/v1/sessions/{office.map_sid}", headers=auth(office.map_token)).json()
     assert again["checkpoint_seq"] == map_status["checkpoint_seq"] and again["updated_at"] == map_status["updated_at"]
     assert map_outputs(office, sid, token) == before
+
+
+def test_an_extending_session_pickled_before_it_is_localized_goes_on_alike(office: Office) -> None:
+    """The extend core checkpointed while its scans are still held (not yet localized in the map): the
+    continuation's localizer is pickled without its likelihood grid, and the copy goes on as the original."""
+    from lidarslam.service.in_map import Extension2D, load_map2d_bytes
+
+    base = load_base_map_of(office)
+    original = Extension2D(load_map2d_bytes(base.payload), None)
+    scans = second_drive(office, seed=11)[:8]
+    assert original.add_scan(scans[0]) is None and original.detail()["status"] == "not localized"  # type: ignore[index]
+    copy = pickle.loads(pickle.dumps(original))
+    assert copy.continuation._localizer is not None and copy.continuation._localizer._grid is None
+    for scan in scans[1:]:
+        a, b = original.add_scan(scan), copy.add_scan(scan)
+        assert a == b
+    assert original.continuation.slam is not None
+    assert np.array_equal(copy.trajectory().poses, original.trajectory().poses)
+
+
+def load_base_map_of(office: Office) -> Any:
+    """The map a session created now in the module's map session would get (as the API takes it)."""
+    from lidarslam.service import store
+    from lidarslam.service.in_map import take_base_map
+
+    db = office.client.app.state.db
+    return take_base_map(office.map_sid, "lidar2d", "extend", store.load_checkpoint(db, office.map_sid), "lidar2d")
+
+
+@pytest.mark.postgres
+def test_localized_in_a_map_on_postgresql(cluster: Any) -> None:
+    """The same on PostgreSQL (migration 0005 there: session_maps, the poses' localization columns)."""
+    office = map_office(cluster.create_database("inmap" + uuid.uuid4().hex[:8]))
+    before = map_outputs(office, office.map_sid, office.map_token)
+    sid, token = create_in_map(office)
+    upload(office.client, sid, token, second_drive(office, seed=5)[:20])
+    process(office)
+    status = office.client.get(f"/api/v1/sessions/{sid}", headers=auth(token)).json()
+    assert status["frames_processed"] == 20 and status["localization"]["status"] == "tracked"
+    assert status["localization"]["counts"]["global"] == 1
+    assert map_outputs(office, office.map_sid, office.map_token) == before == map_outputs(office, sid, token)
+    office.client.app.state.db.dispose()
 
 
 def test_the_viewer_gets_the_old_map_under_the_new_trajectory(office: Office) -> None:
@@ -314,6 +362,16 @@ def test_a_depth_session_is_relocalized_in_an_earlier_depth_sessions_map(setting
     assert mesh.status_code == 404 and "fuses no mesh" in mesh.json()["error"]
     checkpoint = load_checkpoint(db, sid)
     assert checkpoint is not None and pickle.loads(checkpoint[1]).core.relocalizer.map is None
+    # Restored from it (a worker killed after frame 5), the map is rebuilt and tracking goes on from the last pose.
+    from lidarslam.service.codec import DEPTH_ENCODING
+
+    restored = pickle.loads(checkpoint[1])
+    following = synthetic_frames(30, shape=(96, 128), noise_m=0.003, seed=4)[20]
+    _stamp, T = restored.add(DEPTH_ENCODING, depth_upload(len(drive), following).encode(), seq=len(drive))
+    assert T is not None and restored.detail["status"] == "tracked"
+    d = se3_inverse(following.T_world_camera) @ T_world_map @ T
+    assert np.linalg.norm(d[:3, 3]) < 0.04
+
 
 @pytest.mark.browser
 def test_the_viewer_draws_the_old_map_and_the_localized_path(live_server: Any, tmp_path: Path) -> None:

@@ -164,9 +164,7 @@ class SessionPipeline:
             self.live.full_due = True
 
     # ---------------------------------------------------------------- frames
-    def add(
-        self, encoding: str, payload: bytes, *, seq: int | None = None
-    ) -> tuple[float, NDArray[np.float64] | None]:
+    def add(self, encoding: str, payload: bytes, *, seq: int | None = None) -> tuple[float, NDArray[np.float64] | None]:
         """Feed one stored frame (its sequence number ``seq``); returns (stamp, (4, 4) pose), the pose None for a
         frame not localized in a session's map (``detail`` says why). Raises LidarSlamError on an unusable frame.
         What the map gained waits in :meth:`take_map_delta`."""

@@ -320,7 +320,12 @@ def poses_after(db: Database, sid: str, after: int, limit: int) -> list[dict[str
     with db.read() as s:
         rows = s.execute(
             select(
-                PoseRow.seq, PoseRow.stamp, PoseRow.pose_json, PoseRow.error, PoseRow.localization, PoseRow.score,
+                PoseRow.seq,
+                PoseRow.stamp,
+                PoseRow.pose_json,
+                PoseRow.error,
+                PoseRow.localization,
+                PoseRow.score,
                 PoseRow.reason,
             )
             .where(PoseRow.session_id == sid, PoseRow.seq > after)
