@@ -35,6 +35,7 @@ from lidarslam.errors import ConfigError, SlamError, WriterError
 from lidarslam.geometry import SE2
 from lidarslam.slam2d.config import Slam2DConfig
 from lidarslam.slam2d.graph import Edge
+from lidarslam.slam2d.grid import OccupancyGrid, build_occupancy_grid
 
 if TYPE_CHECKING:
     from lidarslam.slam2d.pipeline import Slam2D
@@ -89,6 +90,13 @@ class SavedMap2D:
     def world_points(self) -> FloatArray:
         """(N, 2) float64 metres: every keyframe's map points in the world frame at its optimised pose."""
         return np.concatenate([kf.pose.apply(kf.points) for kf in self.keyframes]).reshape(-1, 2)
+
+    def occupancy_grid(self) -> OccupancyGrid:
+        """The log-odds occupancy grid of every keyframe's full scan at its pose (the map's grid config)."""
+        poses = self.keyframe_poses()
+        origins = [T.apply(kf.laser_origin[None, :])[0] for T, kf in zip(poses, self.keyframes, strict=True)]
+        clouds = [T.apply(kf.full_points) for T, kf in zip(poses, self.keyframes, strict=True)]
+        return build_occupancy_grid(origins, clouds, self.slam2d_config().grid)
 
     def slam2d_config(self) -> Slam2DConfig:
         """The config the map was made with."""

@@ -1,0 +1,83 @@
+"""``lidarslam merge A B --out C``: two slam2d maps of one place, made separately, joined into one.
+
+A thin shell over :func:`lidarslam.slam2d.merge.merge_maps`: load ``A/map2d.npz`` and ``B/map2d.npz``, place B's
+keyframes in A's map by global localization, optimise the joined graph, and write the map folder ``C`` in A's
+frame: map2d.npz (which ``slam2d --continue``, ``localize`` and ``merge`` read), map.pgm/.yaml/.png, map.ply,
+graph.g2o, config.json (A's) and metrics.json (where B went and what holds it there). Maps that do not overlap,
+or not recognisably, are one line and exit 1, and nothing is written.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from lidarslam.cli.app import app
+from lidarslam.cli.jsonout import json_safe
+from lidarslam.cli.progress import progress_bar
+from lidarslam.cli.runfolder import staged_run_folder
+
+MERGE_FILES = ("map2d.npz", "map.pgm", "map.yaml", "map.png", "map.ply", "graph.g2o", "config.json", "metrics.json")
+
+
+@app.command("merge", short_help="Join two 2D maps of one place into one.")
+def merge_command(
+    first: Annotated[Path, typer.Argument(metavar="A", help="A slam2d run folder: the frame of the result.")],
+    second: Annotated[Path, typer.Argument(metavar="B", help="A slam2d run folder of the same place.")],
+    out: Annotated[Path, typer.Option("--out", help="Output folder (created).")],
+    as_json: Annotated[bool, typer.Option("--json", help="Print the metrics as JSON.")] = False,
+) -> None:
+    """Join the map of B into the map of A (global localization of B's keyframes in A, one optimised graph)."""
+    from lidarslam.slam2d.mapfile import load_map2d
+    from lidarslam.slam2d.merge import merge_maps
+
+    a, b = load_map2d(first), load_map2d(second)
+    with progress_bar("merge", "maps", enabled=not as_json) as bar:
+        bar.add_task(f"placing {second.name} in {first.name}", total=None, rate=0.0)
+        start = time.perf_counter()
+        merged = merge_maps(a, b)
+        seconds = time.perf_counter() - start
+        metrics = {
+            "first": str(first), "second": str(second),
+            "keyframes_first": merged.keyframes_a, "keyframes_second": merged.keyframes_b,
+            "keyframes": len(merged.saved.keyframes),
+            "second_localized": merged.localized, "second_fitting": merged.agreeing,
+            "merge_edges": merged.merge_edges, "merge_edges_dropped": merged.merge_edges_dropped,
+            "T_first_second": [merged.T_a_b.x, merged.T_a_b.y, merged.T_a_b.theta], "time_s": seconds,
+        }  # fmt: skip
+        _write(out, merged.saved, metrics)
+    if as_json:
+        typer.echo(json.dumps(json_safe(metrics), allow_nan=False))
+    else:
+        typer.echo(
+            f"{merged.keyframes_a} + {merged.keyframes_b} keyframes joined by {merged.merge_edges} edges "
+            f"({merged.agreeing} keyframes of {second} fit {first}) in {seconds:.1f} s -> {out}"
+        )
+
+
+def _write(out: Path, saved: Any, metrics: dict[str, Any]) -> None:
+    import numpy as np
+
+    from lidarslam.io.g2o import G2oEdge, write_g2o
+    from lidarslam.io.map_server import write_map_server
+    from lidarslam.io.pointcloud import write_ply
+
+    with staged_run_folder(out, outputs=MERGE_FILES) as stage:
+        saved.save(stage)
+        grid = saved.occupancy_grid()
+        probs, seen = grid.probabilities(), grid.observed()
+        write_map_server(stage / "map.yaml", probs, grid.resolution_m, grid.origin, observed=seen)
+        write_map_server(stage / "map_png.yaml", probs, grid.resolution_m, grid.origin, observed=seen,
+                         image_format="png")  # fmt: skip
+        (stage / "map_png.png").replace(stage / "map.png")
+        (stage / "map_png.yaml").unlink()
+        pts = saved.world_points()
+        write_ply(stage / "map.ply", np.column_stack((pts, np.zeros(len(pts)))))
+        write_g2o(stage / "graph.g2o", saved.keyframe_poses(),
+                  [G2oEdge(e.i, e.j, e.T_i_j, e.information) for e in saved.edges])  # fmt: skip
+        saved.slam2d_config().save(stage / "config.json")
+        (stage / "metrics.json").write_text(json.dumps(json_safe(metrics), indent=2, allow_nan=False) + "\n")
