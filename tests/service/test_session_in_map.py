@@ -366,6 +366,8 @@ def test_a_depth_session_is_relocalized_in_an_earlier_depth_sessions_map(setting
     from lidarslam.service.codec import DEPTH_ENCODING
 
     restored = pickle.loads(checkpoint[1])
+    restored.prepare()  # as the worker does after a restore: the map built outside any frame's time budget
+    assert restored.core.relocalizer.map is not None
     following = synthetic_frames(30, shape=(96, 128), noise_m=0.003, seed=4)[20]
     _stamp, T = restored.add(DEPTH_ENCODING, depth_upload(len(drive), following).encode(), seq=len(drive))
     assert T is not None and restored.detail["status"] == "tracked"

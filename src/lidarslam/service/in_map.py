@@ -2,12 +2,13 @@
 
 At creation the map session's newest checkpoint gives its map, stored as the new session's own copy
 (``session_maps``): a 2D map as ``map2d.npz`` bytes (:mod:`lidarslam.slam2d.mapfile`, the versioned format
-that loads back without pickle); the map session may go on, be changed or be deleted, the new session keeps
-the map it was created in. Modes:
+that loads back without pickle), a depth map as ``map3d.npz`` bytes (:mod:`lidarslam.service.in_map3d`); the
+map session may go on, be changed or be deleted, the new session keeps the map it was created in. Modes:
 
-- ``localize``: every frame is localized in the map (:class:`lidarslam.slam2d.localize.Localizer`), which is
-  never changed. :class:`Localization2D` stands where ``Slam2D`` stands in a plain session: the live map, the
-  map downloads and the occupancy grid are the saved map's, the trajectory the localized frames'.
+- ``localize``: every frame is localized in the map (2D: :class:`lidarslam.slam2d.localize.Localizer`; depth:
+  :class:`lidarslam.service.in_map3d.Relocalization3D`), which is never changed. :class:`Localization2D` stands
+  where ``Slam2D`` stands in a plain session: the live map, the map downloads and the occupancy grid are the
+  saved map's, the trajectory the localized frames'.
 - ``extend`` (2D): the frames continue the map (:class:`Extension2D` over
   ``lidarslam.slam2d.continuation.Continuation``): one map and one pose graph of the old keyframes and the new.
 
@@ -31,7 +32,6 @@ from lidarslam.geometry import SE2
 from lidarslam.service.codec import UploadError
 from lidarslam.service.in_map3d import MAP3D_ENCODING, Relocalization3D, load_map3d_bytes, map3d_of
 
-MAP_MODES = ("localize", "extend")
 MAP2D_ENCODING = "map2d.npz"
 
 

@@ -7,8 +7,9 @@ mapper config whose preprocessing turns depth into points. Stored as ``map3d.npz
 ``viewpoints`` (K, 3) float64 metres.
 
 :class:`Relocalization3D` stands where ``Mapper3D`` stands in a plain depth session. The relocalization map (Open3D
-clouds and FPFH features: not picklable, seconds to build) is built on the first frame and rebuilt after a
-checkpoint is loaded; the relocalizer's tracking state pickles without it.
+clouds and FPFH features: not picklable, seconds to build) is built by :meth:`Relocalization3D.prepare` when the
+worker builds or restores the pipeline, outside any frame's time budget (else on the first frame); the
+relocalizer's tracking state pickles without it.
 """
 
 from __future__ import annotations
@@ -98,6 +99,10 @@ class Relocalization3D:
         state = self.__dict__.copy()
         state.update(relocalizer=replace(self.relocalizer, map=None), _rays={})  # Open3D objects do not pickle
         return state
+
+    def prepare(self) -> None:
+        """Build the relocalization map now (seconds: the FPFH features of the whole map)."""
+        self._ready()
 
     def _ready(self) -> Any:
         if self.relocalizer.map is None:

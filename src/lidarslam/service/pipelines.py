@@ -163,6 +163,14 @@ class SessionPipeline:
             self.live.seqs = list(range(self.live.recorded))
             self.live.full_due = True
 
+    def prepare(self) -> None:
+        """Build now what the core would build on its next frame and is slow (a depth session in a map: its
+        relocalization map, 12 s for stray-office-a's 480,000 points), so that it never counts against a
+        frame's time budget (the worker calls this after building or restoring a pipeline)."""
+        prepare = getattr(self.core, "prepare", None)
+        if prepare is not None:
+            prepare()
+
     # ---------------------------------------------------------------- frames
     def add(self, encoding: str, payload: bytes, *, seq: int | None = None) -> tuple[float, NDArray[np.float64] | None]:
         """Feed one stored frame (its sequence number ``seq``); returns (stamp, (4, 4) pose), the pose None for a

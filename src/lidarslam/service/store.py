@@ -132,12 +132,10 @@ def load_base_map(db: Database, sid: str) -> BaseMap | None:
         return BaseMap(row.map_session_id, row.map_seq, row.mode, row.encoding, bytes(row.payload))
 
 
-def map_source(db: Database, sid: str) -> tuple[str, int | None]:
-    """(kind, newest checkpoint seq) of a would-be map session (it exists: the caller's token was checked)."""
+def session_kind(db: Database, sid: str) -> str | None:
+    """The kind of a session ("lidar2d" or "depth"), None when there is no such session."""
     with db.read() as s:
-        kind = s.scalar(select(SessionRow.kind).where(SessionRow.id == sid))
-        ckpt = s.scalar(select(CheckpointRow.seq).where(CheckpointRow.session_id == sid))
-    return str(kind), ckpt
+        return s.scalar(select(SessionRow.kind).where(SessionRow.id == sid))
 
 
 def _delete_idle(s: Any, before: float, client: str | None) -> int:

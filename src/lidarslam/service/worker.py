@@ -283,6 +283,7 @@ class Worker:
             if params.get("map") and base is None:
                 raise PipelineUnavailableError(f"session {sid} was created in a map that is not stored with it")
             pipeline = new_pipeline(kind, params, base)
+        pipeline.prepare()  # slow lazy parts (a relocalization map) outside the frames' time budget
         # Deterministic replay of the frames committed after the checkpoint, without those stopped over budget.
         seq = start + 1
         stopped = over_budget_seqs(self.db, sid, seq, next_seq)

@@ -31,7 +31,9 @@ def open_session(
     base = None
     if body.map is not None:
         mode = body.map_mode or "localize"
-        map_kind, _ = store.map_source(db, body.map)
+        map_kind = store.session_kind(db, body.map)
+        if map_kind is None:  # deleted since its token was checked
+            raise UploadError(f"map session {body.map} does not exist", 404, "map")
         base = take_base_map(body.map, body.kind, mode, store.load_checkpoint(db, body.map), map_kind)
         params.update(map=body.map, map_mode=mode)
     elif body.map_mode is not None:
