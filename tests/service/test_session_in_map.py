@@ -427,3 +427,42 @@ def test_the_viewer_draws_the_old_map_and_the_localized_path(live_server: Any, t
     blue = ((area[:, :, 2] > 200) & (area[:, :, 0] < 120)).sum()  # the old map's points
     red = ((area[:, :, 0] > 200) & (area[:, :, 1] < 120)).sum()  # the localized path
     assert blue > 200 and red > 10
+
+
+def test_a_database_of_the_previous_revision_upgrades_and_keeps_its_sessions(tmp_path: Path) -> None:
+    """Migration 0005 on a database at 0004 holding a processed session: its poses read as before (no
+    localization), sessions in a map can be created in it."""
+    from alembic import command
+    from alembic.config import Config
+    from sqlalchemy import create_engine, text
+
+    from conftest import sim_scans
+    from lidarslam.service.db import MIGRATIONS_DIR
+
+    url = f"sqlite:///{tmp_path / 'old.db'}"
+    cfg = Config()
+    cfg.set_main_option("script_location", str(MIGRATIONS_DIR))
+    cfg.set_main_option("sqlalchemy.url", url)
+    engine = create_engine(url)
+    with engine.connect() as conn:
+        cfg.attributes["connection"] = conn
+        command.upgrade(cfg, "0004")
+        sid = {"sid": "a" * 32}
+        conn.execute(text("INSERT INTO sessions (id, kind, token_sha256, params_json, name, created_at,"
+                          " frames_received, next_seq, errors, updated_at, revoked)"
+                          " VALUES (:sid, 'lidar2d', 'x', '{}', '', 0, 1, 1, 0, 0, 0)"), sid)  # fmt: skip
+        conn.execute(text("INSERT INTO poses (session_id, seq, stamp, pose_json, processed_at, worker)"
+                          " VALUES (:sid, 0, 0.5, '[1]', 0, 'w')"), sid)  # fmt: skip
+        conn.commit()
+    engine.dispose()
+    settings = Settings(db_url=url, admin_token="admin-secret")
+    client = TestClient(create_app(settings))  # migrates to the newest revision
+    poses = client.get(f"/api/v1/sessions/{'a' * 32}/poses", headers=auth("admin-secret")).json()["poses"]
+    assert poses == [{"seq": 0, "stamp": 0.5, "pose": [1], "error": None}]
+    sensor, scans = sim_scans(12)
+    created = client.post("/api/v1/sessions", json=lidar_session_body(sensor)).json()
+    upload(client, created["id"], created["token"], scans)
+    Worker(client.app.state.db, settings).run(until_idle=True)
+    res = client.post("/api/v1/sessions", json={**lidar_session_body(sensor), "map": created["id"]},
+                      headers=auth(created["token"]))  # fmt: skip
+    assert res.status_code == 201, res.text
