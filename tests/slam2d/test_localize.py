@@ -110,3 +110,21 @@ def test_a_given_initial_pose_is_used(office: tuple[World, Localizer]) -> None:
     assert found.status == "tracked" and found.pose is not None
     dt, dth = _error(found.pose, path[150])
     assert dt < 0.05 and dth < 1.0
+
+
+def test_off_the_map_the_global_search_waits_for_motion(office: tuple[World, Localizer]) -> None:
+    """Scans of another place: searched on every scan while the query grows, then every retry_scans scans or
+    retry_m of motion, each of the others answered "not localized" at once."""
+    _, office_map = office
+    localizer = _fresh(office_map)
+    rng = np.random.default_rng(6)
+    corridor = worlds.corridor(60.0)
+    cfg = localizer.config
+    standing = [localizer.localize(_points(corridor, SE2(5.0, 0.0, 0.0), rng), odom=SE2(0.0, 0.0, 0.0))
+                for _ in range(cfg.query_scans + 3 * cfg.retry_scans)]  # fmt: skip
+    waited = [r for r in standing if r.reason.startswith("not found here")]
+    assert all(r.pose is None for r in standing)
+    assert len(waited) == 3 * (cfg.retry_scans - 1)  # searched at scans 16, 21, 26 only, past the first ten
+    moving = [localizer.localize(_points(corridor, SE2(5.0 + 0.6 * k, 0.0, 0.0), rng), odom=SE2(0.6 * k, 0.0, 0.0))
+              for k in range(1, 6)]  # fmt: skip
+    assert not any(r.reason.startswith("not found here") for r in moving)  # 0.6 m a scan: searched every scan

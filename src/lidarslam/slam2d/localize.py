@@ -54,6 +54,11 @@ class LocalizeConfig:
     # A global fix is reported once this many following scans tracked from it fit too (a wrong place rarely
     # keeps fitting as the robot moves: orebro, fhw, mit-csail had fixes 4-40 m off that scored unrivalled).
     confirm_scans: int = 2
+    # Not found: the global search runs on every scan while its query still grows (the first query_scans), then
+    # again only after this much motion by odometry (a radian counting as half a metre) or this many scans (a log
+    # going where the map is not would otherwise pay a search of the whole map for every scan).
+    retry_m: float = 0.5
+    retry_scans: int = 5
 
 
 @dataclass(frozen=True)
@@ -80,6 +85,9 @@ class Localizer:
     _last_odom: SE2 | None = None
     _poor: int = 0
     _confirming: int = 0  # tracked scans still to fit before the global fix in ``pose`` is reported
+    _searching: int = 0  # scans since the last fix or loss, all without one
+    _since_search: int = 0  # scans since the last global search
+    _moved_m: float = 0.0  # odometry motion since the last global search
 
     @staticmethod
     def in_map(saved: SavedMap2D, config: LocalizeConfig | None = None, voxel_m: float = 0.05) -> Localizer:
@@ -99,6 +107,8 @@ class Localizer:
         self._last_odom = odom
         self._history.append((points, odom))
         del self._history[: -cfg.query_scans]
+        if step is not None:
+            self._moved_m += step.translation_norm + 0.5 * abs(step.theta)
         if initial is not None:
             self.pose, self._confirming = initial, 0
         if self.pose is not None:
@@ -123,7 +133,21 @@ class Localizer:
             self.pose = None
             # The scans since tracking failed only: the ones before may lie where the robot was carried from.
             del self._history[: -self._poor]
-        return self._global()
+            self._searching = 0
+        return self._global_when_due()
+
+    def _global_when_due(self) -> LocalizedScan:
+        """The global search, on every scan while its query grows, then after enough motion (see the config)."""
+        cfg = self.config
+        self._searching += 1
+        self._since_search += 1
+        if self._searching > cfg.query_scans and self._since_search < cfg.retry_scans and self._moved_m < cfg.retry_m:
+            return LocalizedScan(None, "not localized", 0.0, reason="not found here; searching again after more motion")
+        self._since_search, self._moved_m = 0, 0.0
+        found = self._global()
+        if self.pose is not None:
+            self._searching = 0
+        return found
 
     def _global(self) -> LocalizedScan:
         cfg = self.config
