@@ -339,8 +339,6 @@ def test_a_depth_session_is_relocalized_in_an_earlier_depth_sessions_map(setting
     T_world_map = mapping[0].T_world_camera @ se3_inverse(np.asarray(first["poses"][0]["pose"]).reshape(4, 4))
 
     body = {**depth_session_body(mapping[0]), "map": created["id"]}
-    assert_refused(client.post("/api/v1/sessions", json={**body, "map_mode": "extend"},
-                               headers=auth(created["token"])), 422, "map_mode", "not available for depth")  # fmt: skip
     res = client.post("/api/v1/sessions", json=body, headers=auth(created["token"]))
     assert res.status_code == 201, res.text
     sid, token = res.json()["id"], res.json()["token"]
@@ -373,6 +371,63 @@ def test_a_depth_session_is_relocalized_in_an_earlier_depth_sessions_map(setting
     assert T is not None and restored.detail["status"] == "tracked"
     d = se3_inverse(following.T_world_camera) @ T_world_map @ T
     assert np.linalg.norm(d[:3, 3]) < 0.04
+
+
+def test_a_depth_session_extends_an_earlier_depth_sessions_map(settings: Settings) -> None:
+    """``map_mode: extend`` for depth: the first frame localized in the saved keyframes' map, then mapped on
+    (``Mapper3D.continuing``): one map whose saved keyframes come first, the new poses in the map's frame."""
+    from conftest import DEPTH_CONTENT_TYPE, depth_session_body, depth_upload
+    from lidarslam.geometry.se3 import se3_inverse
+    from lidarslam.sim.depth_camera import synthetic_frames
+
+    client = TestClient(create_app(settings))
+    db = client.app.state.db
+
+    def upload_depth(sid: str, token: str, frames: list[Any]) -> None:
+        for seq, frame in enumerate(frames):
+            res = client.post(f"/api/v1/sessions/{sid}/frames", content=depth_upload(seq, frame).encode(),
+                              headers={**auth(token), "Content-Type": DEPTH_CONTENT_TYPE})  # fmt: skip
+            assert res.status_code == 200, res.text
+
+    mapping = synthetic_frames(30, shape=(96, 128), noise_m=0.003)
+    created = client.post("/api/v1/sessions", json=depth_session_body(mapping[0])).json()
+    map_auth = auth(created["token"])
+    upload_depth(created["id"], created["token"], mapping)
+    Worker(db, settings).run(until_idle=True)
+    first = client.get(f"/api/v1/sessions/{created['id']}/poses?limit=1", headers=map_auth).json()
+    T_world_map = mapping[0].T_world_camera @ se3_inverse(np.asarray(first["poses"][0]["pose"]).reshape(4, 4))
+    map_ply = client.get(f"/api/v1/sessions/{created['id']}/map.ply", headers=map_auth).content
+    old_keyframes = len(pickle.loads(load_checkpoint(db, created["id"])[1]).core.keyframes)  # type: ignore[index]
+
+    body = {**depth_session_body(mapping[0]), "map": created["id"], "map_mode": "extend"}
+    res = client.post("/api/v1/sessions", json=body, headers=map_auth)
+    assert res.status_code == 201, res.text
+    sid, token = res.json()["id"], res.json()["token"]
+    drive = synthetic_frames(30, shape=(96, 128), noise_m=0.003, seed=4)[14:]
+    upload_depth(sid, token, drive)
+    Worker(db, settings).run(until_idle=True)
+
+    status = client.get(f"/api/v1/sessions/{sid}", headers=auth(token)).json()
+    assert status["errors"] == 0 and status["map"]["mode"] == "extend"
+    assert status["localization"]["counts"] == {"global": 1}
+    poses = client.get(f"/api/v1/sessions/{sid}/poses", headers=auth(token)).json()["poses"]
+    assert poses[0]["localization"]["status"] == "global" and all("localization" not in p for p in poses[1:])
+    for p, frame in zip(poses, drive, strict=True):
+        d = se3_inverse(frame.T_world_camera) @ T_world_map @ np.asarray(p["pose"]).reshape(4, 4)
+        assert np.linalg.norm(d[:3, 3]) < 0.04, (p["seq"], d)
+    core = pickle.loads(load_checkpoint(db, sid)[1]).core  # type: ignore[index]
+    assert core.relocalizer is None and core.mapper is not None
+    sessions = [kf.session for kf in core.mapper.keyframes]
+    assert sessions[:old_keyframes] == [0] * old_keyframes and sessions[old_keyframes:] and set(sessions) == {0, 1}
+    live, _ = replay(client.get(f"/api/v1/sessions/{sid}/events?max_s=0.3", headers=auth(token)).text)
+    assert live.fulls == 1  # the whole map once mapping began
+    assert client.get(f"/api/v1/sessions/{created['id']}/map.ply", headers=map_auth).content == map_ply
+    # A session that only localizes keeps no keyframes: extending its map is refused, naming the field.
+    loc = client.post("/api/v1/sessions", json={**body, "map_mode": "localize"}, headers=map_auth).json()
+    upload_depth(loc["id"], loc["token"], drive[:1])
+    Worker(db, settings).run(until_idle=True)
+    assert_refused(client.post("/api/v1/sessions", json={**body, "map": loc["id"]}, headers=auth(loc["token"])),
+                   422, "map", "keeps no keyframes")  # fmt: skip
 
 
 @pytest.mark.browser

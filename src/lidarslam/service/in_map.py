@@ -30,7 +30,16 @@ from numpy.typing import NDArray
 from lidarslam.errors import DepthError, LidarSlamError, SlamError
 from lidarslam.geometry import SE2
 from lidarslam.service.codec import UploadError
-from lidarslam.service.in_map3d import MAP3D_ENCODING, Relocalization3D, load_map3d_bytes, map3d_of
+from lidarslam.service.in_map3d import (
+    MAP3D_ENCODING,
+    POINTS3D_ENCODING,
+    Extension3D,
+    Relocalization3D,
+    load_map3d_bytes,
+    load_saved3d_bytes,
+    map3d_of,
+    saved3d_bytes,
+)
 
 MAP2D_ENCODING = "map2d.npz"
 
@@ -86,18 +95,19 @@ def take_base_map(map_sid: str, kind: str, mode: str, checkpoint: tuple[int, byt
     if map_kind != kind:
         raise UploadError(f"map session {map_sid} is a {map_kind} session: a {kind} session can only be created in a"
                           f" {kind} session's map", 422, "map")  # fmt: skip
-    if mode == "extend" and kind != "lidar2d":
-        raise UploadError(f"map_mode 'extend' is not available for {kind} sessions yet; use map_mode 'localize'",
-                          422, "map_mode")  # fmt: skip
     if checkpoint is None:
         raise UploadError(f"map session {map_sid} holds no map yet (no frame processed); create the session once it"
                           " has mapped", 409, "map")  # fmt: skip
     seq, state = checkpoint
     try:
         pipeline = pickle.loads(state)
+        if kind == "depth" and mode == "extend":
+            return BaseMap(map_sid, seq, mode, MAP3D_ENCODING, saved3d_bytes(pipeline.core))
         if kind == "depth":
-            return BaseMap(map_sid, seq, mode, MAP3D_ENCODING, map3d_of(pipeline.core))
+            return BaseMap(map_sid, seq, mode, POINTS3D_ENCODING, map3d_of(pipeline.core))
         saved = saved_map_of(pipeline.core)
+    except UploadError:
+        raise
     except (SlamError, DepthError) as err:
         raise UploadError(f"map session {map_sid} holds no map yet ({err} after frame {seq}); create the session once"
                           " it has mapped", 409, "map") from err  # fmt: skip
@@ -295,14 +305,18 @@ def core_in_map(kind: str, base: BaseMap, config: dict[str, Any] | None) -> Any:
     if base.mode == "localize" and config:
         raise UploadError("config: a session localizing in a map uses the map's config; leave config out", 422,
                           "config")  # fmt: skip
-    if base.encoding != (MAP2D_ENCODING if kind == "lidar2d" else MAP3D_ENCODING):
-        raise UploadError(f"the map of session {base.session} is no {kind} map ({base.encoding})", 409, "map")
+    want = {"lidar2d": MAP2D_ENCODING, "depth": POINTS3D_ENCODING if base.mode == "localize" else MAP3D_ENCODING}
+    if base.encoding != want.get(kind):
+        raise UploadError(f"the map of session {base.session} is no {kind} map to {base.mode} ({base.encoding})",
+                          409, "map")  # fmt: skip
     try:
-        if kind == "depth":
-            if base.mode != "localize":
-                raise UploadError("map_mode 'extend' is not available for depth sessions yet; use map_mode"
-                                  " 'localize'", 422, "map_mode")  # fmt: skip
+        if kind == "depth" and base.mode == "localize":
             return Relocalization3D(*load_map3d_bytes(base.payload))
+        if kind == "depth":
+            from lidarslam.depth3d.config import config_from_dict
+
+            saved3d = load_saved3d_bytes(base.payload)
+            return Extension3D(saved3d, config_from_dict(_merged(saved3d.config, config)) if config else None)
         saved = load_map2d_bytes(base.payload)
     except LidarSlamError as err:
         raise UploadError(f"the map of session {base.session} cannot be read: {err}", 409, "map") from err

@@ -1,10 +1,14 @@
-"""A depth session in an earlier depth session's map: the map's bytes and the relocalizing core.
+"""A depth session in an earlier depth session's map: the map's bytes and the cores that use it.
 
-The map is what ``lidarslam map3d CAPTURE --map DIR`` reads from a run folder (``cli/localize3d.py``): the point
-map (the session's ``map.ply``), the camera positions of its trajectory (they orient the map's normals) and the
-mapper config whose preprocessing turns depth into points. Stored as ``map3d.npz`` bytes (no pickle):
+``localize``: the map is what ``lidarslam map3d CAPTURE --map DIR`` reads from a run folder (``cli/localize3d.py``):
+the point map (the session's ``map.ply``), the camera positions of its trajectory (they orient the map's normals)
+and the mapper config whose preprocessing turns depth into points. Stored as ``points3d.npz`` bytes (no pickle):
 ``header`` (JSON ``{"format": "lidarslam.service.map3d", "version": 1, "config": {...}}``), ``points`` (N, 3) and
 ``viewpoints`` (K, 3) float64 metres.
+
+``extend``: the map is the map session's keyframes and pose graph as ``lidarslam map3d`` saves them
+(``map3d.npz``, :mod:`lidarslam.depth3d.mapfile`), continued as ``map3d --continue`` does
+(:mod:`lidarslam.depth3d.continuation`): :class:`Extension3D`.
 
 :class:`Relocalization3D` stands where ``Mapper3D`` stands in a plain depth session. The relocalization map (Open3D
 clouds and FPFH features: not picklable, seconds to build) is built by :meth:`Relocalization3D.prepare` when the
@@ -25,7 +29,8 @@ from numpy.typing import NDArray
 from lidarslam.errors import DepthError
 from lidarslam.service.codec import UploadError
 
-MAP3D_ENCODING = "map3d.npz"
+POINTS3D_ENCODING = "points3d.npz"
+MAP3D_ENCODING = "map3d.npz"  # lidarslam.depth3d.mapfile's SavedMap3D
 MAP3D_FORMAT = "lidarslam.service.map3d"
 STATUSES = ("global", "tracked", "lost", "not localized")
 
@@ -52,12 +57,17 @@ def load_map3d_bytes(payload: bytes) -> tuple[NDArray[np.float64], NDArray[np.fl
 
 
 def map3d_of(core: Any) -> bytes:
-    """The 3D map a depth session's core holds now; DepthError when it holds too few points to relocalize in."""
+    """The 3D map a depth session's core holds now, to relocalize in; DepthError when it holds too few points."""
     from lidarslam.depth3d.config import config_to_dict
     from lidarslam.depth3d.relocalize import RelocalizeConfig
 
     if isinstance(core, Relocalization3D):
         return map3d_bytes(core.points, core.viewpoints, config_to_dict(core.config))
+    if isinstance(core, Extension3D) and core.mapper is None:  # not yet mapping: the map it was created in
+        poses = core.saved.keyframe_poses()
+        return map3d_bytes(core.map_points(), poses[:, :3, 3], core.saved.config)
+    if isinstance(core, Extension3D):
+        core = core.mapper
     points = np.asarray(core.map_points(), dtype=np.float64).reshape(-1, 3)
     if len(points) < RelocalizeConfig().min_points:
         raise DepthError(f"{len(points)} map points")
@@ -149,3 +159,141 @@ class Relocalization3D:
 
     def mesh(self) -> Any:
         raise UploadError("a session localizing in a map fuses no mesh: download the map session's mesh.ply", 404)
+
+
+# -------------------------------------------------------------------- extend
+def saved3d_bytes(core: Any) -> bytes:
+    """The keyframes and pose graph of a depth session's core as ``map3d.npz`` bytes; DepthError when it has
+    none (no keyframe yet, the seed mode), UploadError when it is a session that only localizes."""
+    import tempfile
+    from pathlib import Path
+
+    from lidarslam.depth3d.mapfile import SavedMap3D
+
+    if isinstance(core, Relocalization3D):
+        raise UploadError("the map session only localizes in a map and keeps no keyframes to map on from: extend"
+                          " the map it localizes in", 422, "map")  # fmt: skip
+    if isinstance(core, Extension3D):
+        saved = core.saved if core.mapper is None else SavedMap3D.from_mapper(core.mapper)
+    else:
+        saved = SavedMap3D.from_mapper(core)
+    with tempfile.TemporaryDirectory() as tmp:
+        return Path(saved.save(tmp)).read_bytes()
+
+
+def load_saved3d_bytes(payload: bytes) -> Any:
+    """The SavedMap3D of :func:`saved3d_bytes`' bytes (checked as ``load_map3d`` checks a file)."""
+    import tempfile
+    from pathlib import Path
+
+    from lidarslam.depth3d.mapfile import MAP3D_FILE, load_map3d
+
+    with tempfile.TemporaryDirectory() as tmp:
+        (Path(tmp) / MAP3D_FILE).write_bytes(payload)
+        return load_map3d(tmp)
+
+
+class Extension3D:
+    """Depth frames that map on from a saved 3D map: the core of a depth ``extend`` session.
+
+    Until a frame is localized in the map (the relocalizer's global step, as ``map3d --continue``'s
+    :func:`~lidarslam.depth3d.continuation.localize_start`, but on every frame until one is: a live capture is not
+    refused), the saved map is shown (``keyframes``, ``map_points``) and the frames have no pose; that frame
+    starts :meth:`Mapper3D.continuing` at its localized pose, and from then on this is that mapper: one map and one
+    pose graph, the saved keyframes first. IMU samples before the start are not kept (the first frames map without
+    the inertial prior). ``loops`` is the mapper's + 1 from the start, so the live map sends the whole map once.
+    """
+
+    def __init__(self, saved: Any, config: Any = None) -> None:
+        self.saved = saved
+        self.mapper_config = config or saved.mapper_config()
+        self.mapper: Any = None
+        self.relocalizer: Any = None  # until the start; its map is built by prepare() or on the first frame
+        self._rays: dict[Any, Any] = {}
+        self._outcome: dict[str, Any] | None = None
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        if self.relocalizer is not None:
+            state["relocalizer"] = replace(self.relocalizer, map=None)
+        state["_rays"] = {}
+        return state
+
+    def prepare(self) -> None:
+        if self.mapper is None:
+            self._ready()
+
+    def _ready(self) -> Any:
+        from lidarslam.depth3d.continuation import relocalization_map
+        from lidarslam.depth3d.relocalize import Relocalizer
+
+        if self.relocalizer is None:
+            self.relocalizer = Relocalizer(relocalization_map(self.saved))
+        elif self.relocalizer.map is None:
+            self.relocalizer = replace(self.relocalizer, map=relocalization_map(self.saved))
+        return self.relocalizer
+
+    # -- what the service asks of a Mapper3D
+    @property
+    def config(self) -> Any:
+        return self.mapper.config if self.mapper is not None else self.mapper_config
+
+    @property
+    def keyframes(self) -> Any:
+        return self.mapper.keyframes if self.mapper is not None else self.saved.keyframes
+
+    @property
+    def loops(self) -> int:
+        return 0 if self.mapper is None else int(self.mapper.loops) + 1
+
+    @property
+    def stamps(self) -> list[float]:
+        return [] if self.mapper is None else list(self.mapper.stamps)
+
+    def add_imu(self, samples: Any) -> None:
+        if self.mapper is not None:
+            self.mapper.add_imu(samples)
+
+    def add_frame(self, frame: Any) -> NDArray[np.float64] | None:
+        if self.mapper is not None:
+            self._outcome = None  # mapping as any session
+            return np.asarray(self.mapper.add_frame(frame), dtype=np.float64)
+        import open3d as o3d
+
+        from lidarslam.depth3d.mapper import Mapper3D
+        from lidarslam.depth3d.preprocess import frame_points, frame_stride
+
+        pre = self.mapper_config.preprocess
+        points = frame_points(frame, pre, frame_stride(frame, pre), self._rays)
+        with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+            found = self._ready().localize(points)
+        if found.pose is None:
+            self._outcome = {"status": "not localized", "score": round(float(found.score), 4),
+                             "reason": found.reason or "not yet localized in the map"}  # fmt: skip
+            return None
+        self._outcome = {"status": "global", "score": round(float(found.score), 4),
+                         "reason": "localized in the map: mapping on from here"}  # fmt: skip
+        self.mapper = Mapper3D.continuing(self.saved, found.pose, self.mapper_config)
+        self.relocalizer, self._rays = None, {}
+        return np.asarray(self.mapper.add_frame(frame), dtype=np.float64)
+
+    def detail(self) -> dict[str, Any] | None:
+        return self._outcome
+
+    def trajectory(self) -> Any:
+        if self.mapper is None:
+            raise DepthError("not localized in the map yet: the trajectory is empty")
+        return self.mapper.trajectory()
+
+    def map_points(self, *, filtered: bool = True) -> NDArray[np.float64]:
+        if self.mapper is not None:
+            return np.asarray(self.mapper.map_points(filtered=filtered), dtype=np.float64)
+        from lidarslam.depth3d.keyframes import global_map
+
+        saved = self.saved
+        return global_map(list(saved.keyframes), saved.keyframe_poses(), saved.mapper_config().map, filtered=filtered)
+
+    def mesh(self) -> Any:
+        if self.mapper is None:
+            raise UploadError("not localized in the map yet: no mesh of the map it goes on with", 409)
+        return self.mapper.mesh()
