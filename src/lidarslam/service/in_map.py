@@ -9,8 +9,9 @@ map session may go on, be changed or be deleted, the new session keeps the map i
   :class:`lidarslam.service.in_map3d.Relocalization3D`), which is never changed. :class:`Localization2D` stands
   where ``Slam2D`` stands in a plain session: the live map, the map downloads and the occupancy grid are the
   saved map's, the trajectory the localized frames'.
-- ``extend`` (2D): the frames continue the map (:class:`Extension2D` over
-  ``lidarslam.slam2d.continuation.Continuation``): one map and one pose graph of the old keyframes and the new.
+- ``extend``: the frames continue the map (2D: :class:`Extension2D` over
+  ``lidarslam.slam2d.continuation.Continuation``; depth: :class:`lidarslam.service.in_map3d.Extension3D` over
+  ``Mapper3D.continuing``): one map and one pose graph of the old keyframes and the new.
 
 The cores pickle with the session's pipeline (the worker's checkpoints) without the localizer's likelihood
 grid, which is rebuilt on first use after a load (as ``Slam2D`` does with its k-d trees).
