@@ -430,6 +430,32 @@ def test_a_depth_session_extends_an_earlier_depth_sessions_map(settings: Setting
                    422, "map", "keeps no keyframes")  # fmt: skip
 
 
+def test_a_depth_extension_pickled_before_it_is_localized_goes_on_alike() -> None:
+    """The depth extend core checkpointed before any frame was localized (a frame without depth): pickled without
+    its relocalization map (Open3D objects), the copy rebuilds it and maps on as the original."""
+    from dataclasses import replace
+
+    from lidarslam.depth3d.config import MapperConfig
+    from lidarslam.depth3d.mapfile import SavedMap3D
+    from lidarslam.depth3d.mapper import Mapper3D
+    from lidarslam.service.in_map3d import Extension3D
+    from lidarslam.sim.depth_camera import synthetic_frames
+
+    mapper = Mapper3D(MapperConfig())
+    for frame in synthetic_frames(30, shape=(96, 128), noise_m=0.003):
+        mapper.add_frame(replace(frame, T_world_camera=None))
+    original = Extension3D(SavedMap3D.from_mapper(mapper))
+    drive = [replace(f, T_world_camera=None) for f in synthetic_frames(30, shape=(96, 128), noise_m=0.003, seed=4)]
+    assert original.add_frame(replace(drive[13], depth=np.zeros_like(drive[13].depth))) is None
+    assert original.detail() is not None and original.detail()["status"] == "not localized"  # type: ignore[index]
+    copy = pickle.loads(pickle.dumps(original))
+    assert copy.relocalizer is not None and copy.relocalizer.map is None and copy.mapper is None
+    for frame in drive[14:18]:
+        a, b = original.add_frame(frame), copy.add_frame(frame)
+        assert a is not None and b is not None and np.array_equal(a, b)
+    assert copy.mapper is not None and len(copy.keyframes) >= len(mapper.keyframes)
+
+
 @pytest.mark.browser
 def test_the_viewer_draws_the_old_map_and_the_localized_path(live_server: Any, tmp_path: Path) -> None:
     """Headless Chromium on ``/view/{id}`` of a session localized in an earlier session's map: the old map's
