@@ -15,6 +15,13 @@ by the SE(3) alignment of the run's trajectory onto the 7-Scenes ground truth (a
 so the errors include the map's own; and *reference*, the same keyframes at the ground truth's poses
 (map_reference.ply, the capture's world frame): the localizer's error alone. A localization is false beyond
 10 cm or 5 deg of the truth. Times are wall-clock per frame on this shared 2-core machine.
+
+Multi-session (``--sessions``, on by default): 7scenes-50 continues the saved map of 7scenes-200 (its map3d.npz,
+``lidarslam map3d CAPTURE --continue DIR``: :mod:`lidarslam.depth3d.continuation`): localized by the global step
+within its first frames, then mapped on with the saved keyframes and graph. Its trajectory is scored against the
+ground truth SE(3)-aligned by the whole continued run (ATE), and in the map's frame as the rows above (the truth
+brought in by the mapping run's global or local alignment); beside it the combined map's crispness against the
+saved map's, and how far the saved keyframes moved.
 """
 
 from __future__ import annotations
@@ -34,6 +41,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from docsections import replace_section  # noqa: E402
 from lidarslam.depth3d.config import MapperConfig, PreprocessConfig  # noqa: E402
+from lidarslam.depth3d.mapfile import SavedMap3D, load_map3d  # noqa: E402
 from lidarslam.depth3d.preprocess import frame_points, frame_stride  # noqa: E402
 from lidarslam.depth3d.relocalize import RelocalizationMap, Relocalizer  # noqa: E402
 from lidarslam.geometry.align import umeyama  # noqa: E402
@@ -50,12 +58,14 @@ FALSE_M, FALSE_DEG = 0.10, 5.0
 MapEntry = tuple[np.ndarray, np.ndarray, list[tuple[str, np.ndarray]], float]
 
 
-def build_maps(run: Path | None, clouds: list[np.ndarray]) -> dict[str, MapEntry]:
-    """{map name: (points, viewpoints, [(alignment, T_map_world)], map ATE m)} for ours and the reference's;
-    ``clouds``: the localized capture's frames at their true poses (world frame), for our map's local alignment."""
+def build_maps(run: Path | None, clouds: list[np.ndarray]) -> tuple[dict[str, MapEntry], SavedMap3D | None]:
+    """({map name: (points, viewpoints, [(alignment, T_map_world)], map ATE m)} for ours and the reference's, our
+    saved map (None: a ``--run`` folder without map3d.npz)); ``clouds``: the localized capture's frames at their
+    true poses (world frame), for our map's local alignment."""
     if run is not None:
         est, ref = read_tum(run / "trajectory.tum"), read_tum(run / "reference.tum")
         own, at_ref = read_ply(run / "map.ply").points, read_ply(run / "map_reference.ply").points
+        saved = load_map3d(run) if (run / "map3d.npz").is_file() else None
     else:
         from lidarslam.depth3d.pipeline import reference_maps, run_capture
 
@@ -65,6 +75,7 @@ def build_maps(run: Path | None, clouds: list[np.ndarray]) -> dict[str, MapEntry
         own, reference_map = reference_maps(result.mapper, ref)
         assert reference_map is not None
         at_ref = reference_map
+        saved = SavedMap3D.from_mapper(result.mapper)
     R, t, _ = umeyama(ref.poses[:, :3, 3], est.poses[:, :3, 3])
     T_map_world = se3_matrix(R, t)
     aligned = ref.poses[:, :3, 3] @ R.T + t
@@ -73,7 +84,7 @@ def build_maps(run: Path | None, clouds: list[np.ndarray]) -> dict[str, MapEntry
         "ours": (own, est.poses[:, :3, 3], [("global", T_map_world),
                                             ("local", local_alignment(own, T_map_world, clouds))], ate_m),
         "reference": (at_ref, ref.poses[:, :3, 3], [("—", np.eye(4))], 0.0),
-    }  # fmt: skip
+    }, saved  # fmt: skip
 
 
 def local_alignment(map_points: np.ndarray, T_map_world: np.ndarray, clouds: list[np.ndarray]) -> np.ndarray:
@@ -153,11 +164,109 @@ def summarize(name: str, alignment: str, mode: str, rows: list[dict[str, Any]], 
     }  # fmt: skip
 
 
+def continue_session(saved: SavedMap3D, alignments: list[tuple[str, np.ndarray]],
+                     ate_map_m: float) -> list[dict[str, Any]]:  # fmt: skip
+    """7scenes-50 continuing the saved map (localized, then mapped on): one row per alignment of the truth into the
+    map's frame, each with the ATE of the whole continued run, the crispness before and after, the time."""
+    import open3d as o3d
+
+    from lidarslam.depth3d.continuation import continue_capture, localize_start, relocalization_map
+    from lidarslam.depth3d.keyframes import global_map
+    from lidarslam.depth3d.pipeline import poses_at, run_capture
+    from lidarslam.eval.crispness import map_crispness
+    from lidarslam.eval.trajectory import ate
+
+    capture = read_sevenscenes(DATA / "7scenes-50")
+    t0 = time.perf_counter()
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        start = localize_start(relocalization_map(saved), capture, saved.mapper_config().preprocess)
+    t1 = time.perf_counter()
+    result = continue_capture(saved, capture, start, use_imu=False)
+    t2 = time.perf_counter()
+    alone = ate(run_capture(capture, MapperConfig(), use_imu=False).mapper.trajectory(), capture.reference)
+    mapper, est = result.mapper, result.mapper.trajectory()
+    n = len(saved.keyframes)
+    before = map_crispness(global_map(list(saved.keyframes), saved.keyframe_poses(), saved.mapper_config().map))
+    after = map_crispness(mapper.map_points())
+    moved = np.linalg.norm(np.stack([kf.T_world_camera[:3, 3] for kf in mapper.keyframes[:n]])
+                           - saved.keyframe_poses()[:, :3, 3], axis=1)  # fmt: skip
+    truth_world = poses_at(capture.reference, est.stamps)
+    se3 = ate(est, capture.reference, alignment="se3")
+    rows = []
+    for alignment, T_map_world in alignments:
+        per_frame = [{"frame": start.frame + k, "status": "continued", "seconds": 0.0, "reason": "", "score": 1.0,
+                      "rival": 0.0, "pose": T} for k, T in enumerate(est.poses)]  # fmt: skip
+        truth = {start.frame + k: T_map_world @ T for k, T in enumerate(truth_world) if T is not None}
+        errors = with_errors([r for r in per_frame if r["frame"] in truth], [truth.get(k, np.eye(4))
+                                                                             for k in range(len(capture.frames))])
+        done = [r for r in errors if "error_m" in r]
+        pos = np.array([100 * r["error_m"] for r in done])
+        rows.append({
+            "map": "ours", "alignment": alignment, "map_ate_cm": 100 * ate_map_m, "frames": len(capture.frames),
+            "first_localized": start.frame, "localized": len(est), "lost": mapper.stats().lost_frames,
+            "false": sum(r["error_m"] > FALSE_M or r["error_deg"] > FALSE_DEG for r in done),
+            "ate_se3_cm": 100 * se3.rmse_m, "alone_ate_cm": 100 * alone.rmse_m, "pos_median_cm": float(np.median(pos)),
+            "pos_p90_cm": float(np.percentile(pos, 90)), "pos_max_cm": float(np.max(pos)),
+            "rot_median_deg": float(np.median([r["error_deg"] for r in done])),
+            "saved_keyframes": n, "new_keyframes": len(mapper.keyframes) - n,
+            "loops_between": sum(e.loop and e.i < n <= e.j for e in mapper.edges[len(saved.edges) + 1:]),
+            "loops": mapper.stats().loop_closures, "moved_median_cm": float(100 * np.median(moved)),
+            "moved_max_cm": float(100 * np.max(moved)), "spread_before_cm": before.spread_p50_cm,
+            "spread_after_cm": after.spread_p50_cm, "thickness_before_cm": before.thickness_p50_cm,
+            "thickness_after_cm": after.thickness_p50_cm, "map_points_before": before.points,
+            "map_points_after": after.points, "localize_s": t1 - t0, "map_s": t2 - t1,
+        })  # fmt: skip
+    return rows
+
+
+def render_sessions(rows: list[dict[str, Any]]) -> list[str]:
+    """The multi-session table (empty without rows)."""
+    if not rows:
+        return []
+    r0 = rows[0]
+    lines = [
+        "",
+        "### Multi-session: 7scenes-50 continuing the map of 7scenes-200",
+        "",
+        "`lidarslam map3d CAPTURE --continue DIR --out OUT` (`lidarslam.depth3d.continuation`): 7scenes-50",
+        "localized in the saved map (map3d.npz) by the global step above within its first frames, then mapped on by",
+        "the 3D mapper with the saved keyframes and pose graph in its graph (loops close between the sessions, the",
+        "final refinement runs over both): one map, the new trajectory in the saved map's frame. *ATE*: the",
+        "continued trajectory against the ground truth SE(3)-aligned by the whole run (7scenes-50 mapped alone,",
+        f"in its own frame: {fmt(r0['alone_ate_cm'], 2)} cm); *in the map's frame*: against the truth brought into",
+        "the map's frame as above (*global*: by the mapping run's alignment, so the map's own error is in it;",
+        "*local*: where the capture goes), no alignment of the continued run (compare the localization-only rows",
+        "above). Crispness (spread / thickness p50, `lidarslam.eval.crispness`) of the saved map, then of the",
+        "combined one.",
+        "",
+        "| truth aligned | frames | localized (first at) | lost | false | ATE SE(3) cm | in the map's frame:"
+        " position median / p90 / max cm | rotation median deg | keyframes saved + new | loops between the"
+        " sessions (all loops) | saved keyframes moved median / max cm | map spread p50 cm, saved -> combined"
+        " | thickness p50 cm | map points | localize s | map s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['alignment']} | {r['frames']} | {r['localized']} ({r['first_localized']}) | {r['lost']} |"
+            f" {r['false']} | {fmt(r['ate_se3_cm'], 2)} | {fmt(r['pos_median_cm'], 2)} / {fmt(r['pos_p90_cm'], 2)}"
+            f" / {fmt(r['pos_max_cm'], 2)} | {fmt(r['rot_median_deg'], 2)} | {r['saved_keyframes']} +"
+            f" {r['new_keyframes']} | {r['loops_between']} ({r['loops']}) | {fmt(r['moved_median_cm'], 2)} /"
+            f" {fmt(r['moved_max_cm'], 2)} | {fmt(r['spread_before_cm'], 2)} -> {fmt(r['spread_after_cm'], 2)} |"
+            f" {fmt(r['thickness_before_cm'], 2)} -> {fmt(r['thickness_after_cm'], 2)} |"
+            f" {int(r['map_points_before'])} -> {int(r['map_points_after'])} | {fmt(r['localize_s'])} |"
+            f" {fmt(r['map_s'])} |"
+        )
+    lines += ["", f"The map's own ATE (7scenes-200): {fmt(r0['map_ate_cm'])} cm. Times wall-clock on the shared"
+              " machine; *map s* covers the continued mapping of the frames and the final refinement of all"
+              " keyframes."]  # fmt: skip
+    return lines
+
+
 def fmt(value: Any, digits: int = 1) -> str:
     return "—" if value is None or (isinstance(value, float) and not np.isfinite(value)) else f"{value:.{digits}f}"
 
 
-def render(rows: list[dict[str, Any]], command: str) -> str:
+def render(rows: list[dict[str, Any]], command: str, sessions: list[dict[str, Any]] | None = None) -> str:
     lines = [
         "Issue 18, item 4: the frames of 7scenes-50 (another sequence of the same 7-Scenes scene, 30 Hz) localized",
         "without an initial pose in the map of the 3D mapper on 7scenes-200 (default config), by",
@@ -197,6 +306,7 @@ def render(rows: list[dict[str, Any]], command: str) -> str:
                for r in rows if r["not_localized_reasons"] and r["alignment"] != "local"]  # fmt: skip
     if reasons:
         lines += ["", "Why frames were not localized: " + "; ".join(reasons) + "."]
+    lines += render_sessions(sessions or [])
     return "\n".join(lines) + "\n"
 
 
@@ -206,6 +316,7 @@ def main() -> None:
     ap.add_argument("--maps", default="ours,reference", help="comma-separated: ours, reference")
     ap.add_argument("--modes", default="sequence,middle,from scratch", help="comma-separated")
     ap.add_argument("--write-docs", action="store_true", help="replace '## 3D relocalization' in docs/BENCHMARKS.md")
+    ap.add_argument("--no-sessions", action="store_true", help="leave out the multi-session row")
     args = ap.parse_args()
     if not (DATA / "7scenes-50").is_dir() or not (DATA / "7scenes-200").is_dir():
         print(f"{DATA}: 7scenes-50 or 7scenes-200 missing, nothing to do")
@@ -215,7 +326,8 @@ def main() -> None:
     frames = list(capture.frames)
     points = [frame_points(f, pre, frame_stride(f, pre), rays) for f in frames]
     world = [f.T_world_camera for f in frames if f.T_world_camera is not None]
-    maps = build_maps(args.run, [transform_points_3d(T, p) for T, p in list(zip(world, points, strict=True))[::5]])
+    maps, saved = build_maps(args.run, [transform_points_3d(T, p)
+                                        for T, p in list(zip(world, points, strict=True))[::5]])  # fmt: skip
     orders = {"sequence": list(range(50)), "middle": list(range(25, 50)), "from scratch": list(range(50))}
     rows = []
     for name in args.maps.split(","):
@@ -227,13 +339,20 @@ def main() -> None:
                 row = summarize(name, alignment, mode, with_errors(per_frame, [T_map_world @ T for T in world]), ate_m)
                 rows.append(row)
                 print(json.dumps(row), flush=True)
+    sessions: list[dict[str, Any]] = []
+    if not args.no_sessions and saved is not None:
+        sessions = continue_session(saved, maps["ours"][2], maps["ours"][3])
+        for row in sessions:
+            print(json.dumps(row), flush=True)
     (ROOT / "benchmarks" / "results").mkdir(exist_ok=True)
     (ROOT / "benchmarks" / "results" / "localize3d.json").write_text(json.dumps(rows, indent=1) + "\n")
+    if sessions:
+        (ROOT / "benchmarks" / "results" / "continue3d.json").write_text(json.dumps(sessions, indent=1) + "\n")
     command = "python benchmarks/bench_localize3d.py " + " ".join(sys.argv[1:])
     if args.write_docs:
-        replace_section(DOC, "## 3D relocalization", render(rows, command))
+        replace_section(DOC, "## 3D relocalization", render(rows, command, sessions))
     else:
-        print(render(rows, command))
+        print(render(rows, command, sessions))
 
 
 if __name__ == "__main__":
