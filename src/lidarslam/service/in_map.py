@@ -293,14 +293,6 @@ class Extension2D:
         return self._map.occupancy_grid()
 
 
-def continuation_available() -> bool:
-    try:
-        import lidarslam.slam2d.continuation  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
 def core_in_map(kind: str, base: BaseMap, config: dict[str, Any] | None) -> Any:
     """The core of a session created in ``base``: localization, or the map's continuation."""
     if base.mode == "localize" and config:
@@ -313,22 +305,18 @@ def core_in_map(kind: str, base: BaseMap, config: dict[str, Any] | None) -> Any:
     try:
         if kind == "depth" and base.mode == "localize":
             return Relocalization3D(*load_map3d_bytes(base.payload))
-        if kind == "depth":
-            from lidarslam.depth3d.config import config_from_dict
-
-            saved3d = load_saved3d_bytes(base.payload)
-            return Extension3D(saved3d, config_from_dict(_merged(saved3d.config, config)) if config else None)
-        saved = load_map2d_bytes(base.payload)
+        saved: Any = load_saved3d_bytes(base.payload) if kind == "depth" else load_map2d_bytes(base.payload)
     except LidarSlamError as err:
         raise UploadError(f"the map of session {base.session} cannot be read: {err}", 409, "map") from err
     if base.mode == "localize":
         return Localization2D(saved)
-    if not continuation_available():
-        raise UploadError("map_mode 'extend' is not available in this installation (no lidarslam.slam2d.continuation"
-                          " yet); use map_mode 'localize'", 422, "map_mode")  # fmt: skip
+    # The session's config overrides the map's own, field by field (a ConfigError: 422 naming config).
+    if kind == "depth":
+        from lidarslam.depth3d.config import config_from_dict
+
+        return Extension3D(saved, config_from_dict(_merged(saved.config, config)) if config else None)
     from lidarslam.slam2d.config import Slam2DConfig
 
-    # The session's config overrides the map's own, field by field.
     cfg = Slam2DConfig.from_dict(_merged(saved.config, config), source="session config") if config else None
     return Extension2D(saved, cfg)
 

@@ -32,7 +32,6 @@ from lidarslam.service.codec import UploadError
 POINTS3D_ENCODING = "points3d.npz"
 MAP3D_ENCODING = "map3d.npz"  # lidarslam.depth3d.mapfile's SavedMap3D
 MAP3D_FORMAT = "lidarslam.service.map3d"
-STATUSES = ("global", "tracked", "lost", "not localized")
 
 
 def map3d_bytes(points: NDArray[np.float64], viewpoints: NDArray[np.float64], config: dict[str, Any]) -> bytes:
