@@ -102,7 +102,8 @@ function setupTools(view, kind) {
     else if (e.key === "-") view.zoom(1 / 1.5);
   });
   const box = document.getElementById("downloads");
-  for (const name of OUTPUTS[kind] || []) {
+  const localizing = state.map && state.map.mode === "localize"; // a session localizing in a map fuses no mesh
+  for (const name of (OUTPUTS[kind] || []).filter((n) => !(localizing && n === "mesh.ply"))) {
     const btn = document.createElement("button");
     btn.textContent = name;
     btn.title = `Download ${name} (rendered from the newest checkpoint)`;
