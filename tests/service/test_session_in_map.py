@@ -547,3 +547,40 @@ def test_a_database_of_the_previous_revision_upgrades_and_keeps_its_sessions(tmp
     res = client.post("/api/v1/sessions", json={**lidar_session_body(sensor), "map": created["id"]},
                       headers=auth(created["token"]))  # fmt: skip
     assert res.status_code == 201, res.text
+
+
+@pytest.mark.browser
+def test_the_3d_viewer_draws_the_old_point_map(live_server: Any, tmp_path: Path) -> None:
+    """Headless Chromium (WebGL in software) on a depth session localized in an earlier depth session's map: the
+    old point map whole, no mesh button, the status line."""
+    from test_viewer_browser import CHROMIUM, WEBGL_FLAGS, DevTools
+
+    from conftest import DEPTH_CONTENT_TYPE, depth_session_body, depth_upload
+    from lidarslam.service.client import ServiceClient
+    from lidarslam.sim.depth_camera import synthetic_frames
+
+    if CHROMIUM is None:
+        pytest.skip("chromium is not installed (apt-get install chromium)")
+    mapping = synthetic_frames(30, shape=(96, 128), noise_m=0.003)
+    drive = synthetic_frames(30, shape=(96, 128), noise_m=0.003, seed=4)[14:20]
+    with ServiceClient(live_server.url) as client:
+        map_sid = client.create_session(**depth_session_body(mapping[0]))
+        for i, frame in enumerate(mapping):
+            client.upload(map_sid, depth_upload(i, frame).encode(), DEPTH_CONTENT_TYPE)
+        client.wait_processed(map_sid, len(mapping), timeout_s=120)
+        header = client.download(map_sid, "map.ply").split(b"end_header\n")[0].decode()
+        map_points = int(header.split("element vertex ")[1].split()[0])
+        body = depth_session_body(mapping[0])
+        sid = client.create_session(body.pop("kind"), **body, map=map_sid)
+        for i, frame in enumerate(drive):
+            client.upload(sid, depth_upload(i, frame).encode(), DEPTH_CONTENT_TYPE)
+        client.wait_processed(sid, len(drive), timeout_s=120)
+        browser = DevTools(f"{live_server.url}/view/{sid}#token={client.token}", tmp_path, *WEBGL_FLAGS)
+        try:
+            browser.wait_for(f"window.lidarslamViewer && lidarslamViewer.poses.length === {len(drive)}"
+                             " && lidarslamViewer.drawn", 60)  # fmt: skip
+            assert browser.evaluate("lidarslamViewer.mapPoints") == map_points
+            assert browser.evaluate("document.querySelector('[data-output=\"mesh.ply\"]')") is None
+            browser.wait_for("document.getElementById('status').textContent.includes('localized in the map')")
+        finally:
+            browser.close()
