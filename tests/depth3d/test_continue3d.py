@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import pickle
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 import pytest
@@ -16,6 +17,7 @@ from lidarslam.depth3d.frame import Capture, DepthFrame
 from lidarslam.depth3d.mapfile import SavedMap3D, load_map3d
 from lidarslam.depth3d.mapper import Mapper3D
 from lidarslam.depth3d.pipeline import RunResult, run_capture
+from lidarslam.depth3d.relocalize import LocalizedFrame
 from lidarslam.errors import DepthError
 from lidarslam.eval.trajectory import ate
 from lidarslam.geometry.se3 import se3_inverse
@@ -145,3 +147,39 @@ def test_a_capture_of_another_place_is_refused(first: tuple[SavedMap3D, np.ndarr
     refused = r"capture corridor: not localized in the map within its first 3 frames, so not continued"
     with pytest.raises(DepthError, match=refused):
         continuation.localize_start(relocalization_map, elsewhere, saved.mapper_config().preprocess, within=3)
+
+
+class _Scripted:
+    """A stand-in for Relocalizer: answers from a script of statuses, one a call, shared across instances."""
+
+    script: ClassVar[list[str]] = []
+
+    def __init__(self, _map: object) -> None:
+        pass
+
+    def localize(self, points: np.ndarray) -> LocalizedFrame:
+        status = self.script.pop(0)
+        pose = np.eye(4) if status in ("global", "tracked") else None
+        return LocalizedFrame(pose, status, 0.9 if pose is not None else 0.0, reason="" if pose is not None else "no")
+
+
+@pytest.mark.parametrize(("script", "frame"), [(["global", "tracked"], 0),
+                                               (["not localized", "global", "lost", "global", "tracked"], 2)])
+def test_a_fix_counts_once_the_next_frame_tracks_from_it(monkeypatch: pytest.MonkeyPatch, second: list[DepthFrame],
+                                                         script: list[str], frame: int) -> None:  # fmt: skip
+    monkeypatch.setattr(continuation, "Relocalizer", _Scripted)
+    monkeypatch.setattr(_Scripted, "script", list(script))
+    start = continuation.localize_start(None, Capture("second", second), MapperConfig().preprocess)  # type: ignore[arg-type]
+    assert start.frame == frame and _Scripted.script == []
+    if frame:
+        assert start.not_localized == ("frame 0: no", "frame 1: found (inliers 0.90) but frame 2 did not track from "
+                                       "there (no)")  # fmt: skip
+
+
+def test_a_fix_the_next_frame_does_not_follow_is_refused(monkeypatch: pytest.MonkeyPatch,
+                                                         second: list[DepthFrame]) -> None:  # fmt: skip
+    monkeypatch.setattr(continuation, "Relocalizer", _Scripted)
+    monkeypatch.setattr(_Scripted, "script", ["global", "lost", "global", "lost"])
+    with pytest.raises(DepthError, match=r"first 2 frames, so not continued \(frame 1: found .* did not track"):
+        continuation.localize_start(None, Capture("second", second), MapperConfig().preprocess,  # type: ignore[arg-type]
+                                    within=2)

@@ -56,23 +56,40 @@ def relocalization_map(saved: SavedMap3D, config: RelocalizeConfig | None = None
 
 def localize_start(relocalization_map: RelocalizationMap, capture: Capture, preprocess: PreprocessConfig, *,
                    within: int = LOCALIZE_WITHIN) -> SessionStart:  # fmt: skip
-    """The first of the capture's first ``within`` frames the global step localizes (no initial pose); a
-    :class:`DepthError` naming the capture and the last frame's reason when none is. A frame that cannot be read
-    counts as not localized."""
-    localizer = Relocalizer(relocalization_map)
+    """The first of the capture's first ``within`` frames the global step localizes (no initial pose) and the
+    next frame confirms (tracked from it by the same :class:`Relocalizer`; the capture's last frame needs none);
+    a :class:`DepthError` naming the capture and the last frame's reason when none is. A frame that cannot be
+    read counts as not localized. The confirmation: a synthetic corridor's frame was found in a room's map at
+    0.71 of its points within 3 cm (0.6 pass), and its next frame did not track from there."""
     rays: RayCache = {}
     reasons: list[str] = []
     tried = min(within, len(capture.frames))
-    for k in range(tried):
+
+    def points(k: int) -> NDArray[np.float64] | None:
         try:
             frame = capture.frames[k]
         except ReaderError as err:
             reasons.append(f"frame {k}: {err}")
+            return None
+        return frame_points(frame, preprocess, frame_stride(frame, preprocess), rays)
+
+    for k in range(tried):
+        localizer = Relocalizer(relocalization_map)  # nothing carried over from a refuted fix
+        if (pts := points(k)) is None:
             continue
-        result = localizer.localize(frame_points(frame, preprocess, frame_stride(frame, preprocess), rays))
-        if result.pose is not None:
+        result = localizer.localize(pts)
+        if result.pose is None:
+            reasons.append(f"frame {k}: {result.reason}")
+            continue
+        if k + 1 == len(capture.frames):
             return SessionStart(k, result.pose, result.score, tuple(reasons))
-        reasons.append(f"frame {k}: {result.reason}")
+        if (after := points(k + 1)) is None:
+            continue
+        check = localizer.localize(after)
+        if check.status == "tracked":
+            return SessionStart(k, result.pose, result.score, tuple(reasons))
+        reasons.append(f"frame {k}: found (inliers {result.score:.2f}) but frame {k + 1} did not track from there "
+                       f"({check.reason or check.status})")  # fmt: skip
     last = reasons[-1] if reasons else "no frames"
     raise DepthError(f"capture {capture.name}: not localized in the map within its first {tried} frames, so not "
                      f"continued ({last})")  # fmt: skip
