@@ -409,10 +409,12 @@ def test_a_depth_session_extends_an_earlier_depth_sessions_map(settings: Setting
 
     status = client.get(f"/api/v1/sessions/{sid}", headers=auth(token)).json()
     assert status["errors"] == 0 and status["map"]["mode"] == "extend"
-    assert status["localization"]["counts"] == {"global": 1}
+    assert status["localization"]["counts"] == {"not localized": 1, "global": 1}
     poses = client.get(f"/api/v1/sessions/{sid}/poses", headers=auth(token)).json()["poses"]
-    assert poses[0]["localization"]["status"] == "global" and all("localization" not in p for p in poses[1:])
-    for p, frame in zip(poses, drive, strict=True):
+    # Found at the first frame, confirmed by the second (which starts the mapper with both), then mapping.
+    assert poses[0]["pose"] is None and "being confirmed" in poses[0]["localization"]["reason"]
+    assert poses[1]["localization"]["status"] == "global" and all("localization" not in p for p in poses[2:])
+    for p, frame in zip(poses[1:], drive[1:], strict=True):
         d = se3_inverse(frame.T_world_camera) @ T_world_map @ np.asarray(p["pose"]).reshape(4, 4)
         assert np.linalg.norm(d[:3, 3]) < 0.04, (p["seq"], d)
     core = pickle.loads(load_checkpoint(db, sid)[1]).core  # type: ignore[index]
@@ -450,9 +452,11 @@ def test_a_depth_extension_pickled_before_it_is_localized_goes_on_alike() -> Non
     assert original.detail() is not None and original.detail()["status"] == "not localized"  # type: ignore[index]
     copy = pickle.loads(pickle.dumps(original))
     assert copy.relocalizer is not None and copy.relocalizer.map is None and copy.mapper is None
-    for frame in drive[14:18]:
-        a, b = original.add_frame(frame), copy.add_frame(frame)
-        assert a is not None and b is not None and np.array_equal(a, b)
+    assert original.add_frame(drive[14]) is None and copy.add_frame(drive[14]) is None  # found, to be confirmed
+    twin = pickle.loads(pickle.dumps(copy))  # checkpointed with the found frame waiting for its confirmation
+    for frame in drive[15:18]:
+        a, b, c = original.add_frame(frame), copy.add_frame(frame), twin.add_frame(frame)
+        assert a is not None and b is not None and c is not None and np.array_equal(a, b) and np.array_equal(a, c)
     assert copy.mapper is not None and len(copy.keyframes) >= len(mapper.keyframes)
 
 

@@ -195,12 +195,15 @@ def load_saved3d_bytes(payload: bytes) -> Any:
 class Extension3D:
     """Depth frames that map on from a saved 3D map: the core of a depth ``extend`` session.
 
-    Until a frame is localized in the map (the relocalizer's global step, as ``map3d --continue``'s
-    :func:`~lidarslam.depth3d.continuation.localize_start`, but on every frame until one is: a live capture is not
-    refused), the saved map is shown (``keyframes``, ``map_points``) and the frames have no pose; that frame
-    starts :meth:`Mapper3D.continuing` at its localized pose, and from then on this is that mapper: one map and one
-    pose graph, the saved keyframes first. IMU samples before the start are not kept (the first frames map without
-    the inertial prior). ``loops`` is the mapper's + 1 from the start, so the live map sends the whole map once.
+    Until a frame is localized in the map, the saved map is shown (``keyframes``, ``map_points``) and the frames
+    have no pose. As ``map3d --continue``'s :func:`~lidarslam.depth3d.continuation.localize_start` (but on every
+    frame until one is: a live capture is not refused): the relocalizer's global step finds a frame, and the fix
+    counts once the next frame tracks from it (else the search goes on from that next frame, a fresh relocalizer);
+    then :meth:`Mapper3D.continuing` starts at the found frame's pose with that frame, then the confirming one, and
+    from then on this is that mapper: one map and one pose graph, the saved keyframes first. The found frame waits
+    in ``_candidate`` (it gets no pose of its own in the session's poses; the trajectory holds it). IMU samples
+    before the start are not kept (the first frames map without the inertial prior). ``loops`` is the mapper's + 1
+    from the start, so the live map sends the whole map once.
     """
 
     def __init__(self, saved: Any, config: Any = None) -> None:
@@ -208,6 +211,7 @@ class Extension3D:
         self.mapper_config = config or saved.mapper_config()
         self.mapper: Any = None
         self.relocalizer: Any = None  # until the start; its map is built by prepare() or on the first frame
+        self._candidate: tuple[Any, NDArray[np.float64], float] | None = None  # (frame, T_map_camera, score)
         self._rays: dict[Any, Any] = {}
         self._outcome: dict[str, Any] | None = None
 
@@ -261,20 +265,33 @@ class Extension3D:
 
         from lidarslam.depth3d.mapper import Mapper3D
         from lidarslam.depth3d.preprocess import frame_points, frame_stride
+        from lidarslam.depth3d.relocalize import Relocalizer
 
         pre = self.mapper_config.preprocess
         points = frame_points(frame, pre, frame_stride(frame, pre), self._rays)
         with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-            found = self._ready().localize(points)
+            relocalizer = self._ready()
+            if self._candidate is not None:  # the last frame's fix: does this frame track from it?
+                held, T_held, score = self._candidate
+                self._candidate = None
+                if relocalizer.localize(points).status == "tracked":
+                    self._outcome = {"status": "global", "score": round(score, 4),
+                                     "reason": "localized in the map (the frame before, confirmed by this one):"
+                                     " mapping on from here"}  # fmt: skip
+                    self.mapper = Mapper3D.continuing(self.saved, T_held, self.mapper_config)
+                    self.relocalizer, self._rays = None, {}
+                    self.mapper.add_frame(held)
+                    return np.asarray(self.mapper.add_frame(frame), dtype=np.float64)
+                relocalizer = self.relocalizer = Relocalizer(relocalizer.map)  # refuted: search again from here
+            found = relocalizer.localize(points)
         if found.pose is None:
             self._outcome = {"status": "not localized", "score": round(float(found.score), 4),
                              "reason": found.reason or "not yet localized in the map"}  # fmt: skip
             return None
-        self._outcome = {"status": "global", "score": round(float(found.score), 4),
-                         "reason": "localized in the map: mapping on from here"}  # fmt: skip
-        self.mapper = Mapper3D.continuing(self.saved, found.pose, self.mapper_config)
-        self.relocalizer, self._rays = None, {}
-        return np.asarray(self.mapper.add_frame(frame), dtype=np.float64)
+        self._candidate = (frame, found.pose, float(found.score))
+        self._outcome = {"status": "not localized", "score": round(float(found.score), 4),
+                         "reason": "a fix found, being confirmed by the next frame"}  # fmt: skip
+        return None
 
     def detail(self) -> dict[str, Any] | None:
         return self._outcome
