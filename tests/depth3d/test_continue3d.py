@@ -4,6 +4,7 @@ walls) that saves and continues again."""
 
 from __future__ import annotations
 
+import dataclasses
 import pickle
 from pathlib import Path
 from typing import ClassVar
@@ -183,3 +184,15 @@ def test_a_fix_the_next_frame_does_not_follow_is_refused(monkeypatch: pytest.Mon
     with pytest.raises(DepthError, match=r"first 2 frames, so not continued \(frame 1: found .* did not track"):
         continuation.localize_start(None, Capture("second", second), MapperConfig().preprocess,  # type: ignore[arg-type]
                                     within=2)
+
+
+def test_a_continuing_mapper_skips_empty_frames_before_its_first(first: tuple[SavedMap3D, np.ndarray],
+                                                                 second: list[DepthFrame],
+                                                                 start: continuation.SessionStart) -> None:
+    frames = second[start.frame : start.frame + 3]
+    blank = dataclasses.replace(frames[0], depth=np.zeros_like(frames[0].depth), stamp=frames[0].stamp - 0.01)
+    mapper = Mapper3D.continuing(first[0], start.T_map_camera)
+    np.testing.assert_array_equal(mapper.add_frame(blank), start.T_map_camera)  # too few points: not recorded
+    for frame in frames:
+        mapper.add_frame(frame)
+    assert len(mapper.trajectory()) == 3 and mapper.stats().skipped_frames == 1

@@ -285,6 +285,8 @@ class Mapper3D:
         self.skipped.append(reason)
         if not self.keyframes:
             return np.eye(4)
+        if self.start_pose is not None:  # a continued map's session has not started: nothing to predict from
+            return self.start_pose.copy()
         T, _, _ = self._predict(frame.stamp)  # the velocity is held
         self._record(frame, T, lost=True)
         return T
