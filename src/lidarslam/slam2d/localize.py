@@ -121,7 +121,7 @@ class Localizer:
                     self._confirming -= 1
                     if self._confirming > 0:
                         return LocalizedScan(None, "not localized", 0.0, reason="a fix found, being confirmed")
-                    return LocalizedScan(fit[0], "global", fit[1], fit[2])
+                    return self._search_again(fit)
                 return LocalizedScan(fit[0], "tracked", fit[1], fit[2])
             if self._confirming > 0:
                 self.pose, self._confirming = None, 0  # the fix did not hold: search again
@@ -150,10 +150,41 @@ class Localizer:
         return found
 
     def _global(self) -> LocalizedScan:
+        failure, fit = self._search()
+        if fit is None:
+            assert failure is not None
+            return failure
+        self.pose = fit[0]
+        self._poor = 0
+        if self.config.confirm_scans > 0:
+            self._confirming = self.config.confirm_scans
+            return LocalizedScan(None, "not localized", 0.0, reason="a fix found, being confirmed")
+        return LocalizedScan(fit[0], "global", fit[1], fit[2])
+
+    def _search_again(self, fit: tuple[SE2, float, FloatArray, bool]) -> LocalizedScan:
+        """A fix that kept fitting while being confirmed, reported only if the global search, its query grown by the
+        scans since, finds it again (orebro: a fix 31-40 m off that the first scans preferred kept fitting scan by
+        scan, while the grown query scored 0.50-0.65 there and 0.88-0.93 at the true place). Elsewhere: that place
+        is confirmed in its turn, unless a distant pose scores nearly as well there (the first search's ambiguity
+        test, which the place kept through the confirmation need not pass again)."""
+        failure, again = self._search(rival_test=False)
+        if again is not None and fit[0].between(again[0]).translation_norm <= self.config.rival_distance_m:
+            return LocalizedScan(fit[0], "global", fit[1], fit[2])
+        self.pose = None
+        if again is None or again[4]:
+            return failure if failure is not None else _not_localized("ambiguous: a distant pose scores as well")
+        self.pose, self._confirming = again[0], self.config.confirm_scans
+        return LocalizedScan(None, "not localized", 0.0, reason="the fix moved as the query grew, being confirmed")
+
+    def _search(
+        self, rival_test: bool = True
+    ) -> tuple[LocalizedScan | None, tuple[SE2, float, FloatArray, bool, bool] | None]:
+        """The global search on the stacked query and the refined fit: (None, fit + (ambiguous,)), or (why not,
+        None); without ``rival_test`` an ambiguous best pose is returned, marked."""
         cfg = self.config
         query = self._stacked_query()
         if query.shape[0] < 20 or self.map_points.size < 20:
-            return LocalizedScan(None, "not localized", 0.0, reason="too few points")
+            return _not_localized("too few points"), None
         grid = self._likelihood_grid()
         lo, hi = self.grid_points.min(axis=0), self.grid_points.max(axis=0)
         centre = 0.5 * (lo + hi)
@@ -167,21 +198,17 @@ class Localizer:
             max_nodes=cfg.global_max_nodes,
         )
         if found is None:
-            return LocalizedScan(None, "not localized", 0.0, reason="no pose scores above the minimum")
-        if found.rival_score > cfg.ambiguity_ratio * found.score:
-            return LocalizedScan(None, "not localized", 0.0, reason="ambiguous: a distant pose scores as well")
+            return _not_localized("no pose scores above the minimum"), None
+        ambiguous = found.rival_score > cfg.ambiguity_ratio * found.score
+        if ambiguous and rival_test:
+            return _not_localized("ambiguous: a distant pose scores as well"), None
         current = self._history[-1][0]
         fit = self.fit(current, found.T_map_query)
         if fit is None:
-            return LocalizedScan(None, "not localized", 0.0, reason="the refined pose scores below the minimum")
+            return _not_localized("the refined pose scores below the minimum"), None
         if fit[3]:
-            return LocalizedScan(None, "not localized", 0.0, reason="a corridor: the pose along it is undetermined")
-        self.pose = fit[0]
-        self._poor = 0
-        if cfg.confirm_scans > 0:
-            self._confirming = cfg.confirm_scans
-            return LocalizedScan(None, "not localized", 0.0, reason="a fix found, being confirmed")
-        return LocalizedScan(fit[0], "global", fit[1], fit[2])
+            return _not_localized("a corridor: the pose along it is undetermined"), None
+        return None, (*fit, ambiguous)
 
     def _local_search(self, points: FloatArray, guess: SE2) -> tuple[SE2, float, FloatArray, bool] | None:
         """A fit from the branch-and-bound search within the tracking window around ``guess`` (a long or fast
@@ -229,3 +256,7 @@ class Localizer:
         if score < cfg.min_fit_score:
             return None
         return match.T_ref_cur, score, match.covariance, match.degenerate
+
+
+def _not_localized(reason: str) -> LocalizedScan:
+    return LocalizedScan(None, "not localized", 0.0, reason=reason)
