@@ -19,7 +19,9 @@ from lidarslam.cli.interrupt import EXIT_INTERRUPTED, INTERRUPTED, Interrupted
 from lidarslam.errors import LidarSlamError
 
 # Each module adds its commands to the app on import, in the order of --help.
-COMMAND_MODULES: tuple[str, ...] = ("match2d", "slam2d", "localize", "merge", "map3d", "export", "evaluate", "service", "replay")
+COMMAND_MODULES: tuple[str, ...] = (
+    "match2d", "slam2d", "localize", "merge", "map3d", "export", "evaluate", "service", "replay",
+)
 
 
 def load_commands() -> None:

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -43,6 +42,13 @@ from lidarslam.depth3d.keyframe import Keyframe
 from lidarslam.depth3d.pose_graph import Edge
 from lidarslam.errors import DepthError, LidarSlamError, WriterError
 from lidarslam.geometry.se3 import transform_points_3d
+from lidarslam.io.map_archive import (
+    checked_field,
+    checked_offsets,
+    concatenate_ragged,
+    read_archive,
+    read_header,
+)
 
 if TYPE_CHECKING:
     from lidarslam.depth3d.mapper import Mapper3D
@@ -53,7 +59,6 @@ MAP3D_FORMAT_VERSION = 1
 MAP3D_FILE = "map3d.npz"
 MAP3D_FORMAT = "lidarslam.map3d"
 EDGE_KINDS = ("odometry", "loop")
-_KIND_NAMES = {"f": "floats", "i": "integers", "U": "text"}
 
 
 @dataclass(frozen=True)
@@ -146,52 +151,16 @@ def load_map3d(directory: str | Path) -> SavedMap3D:
 
 def _concatenate(parts: list[FloatArray]) -> tuple[FloatArray, NDArray[np.int64]]:
     """Ragged (n_k, 3) arrays as one (sum n_k, 3) array and its (K + 1,) offsets."""
-    offsets = np.zeros(len(parts) + 1, dtype=np.int64)
-    offsets[1:] = np.cumsum([len(p) for p in parts])
-    rows = [np.asarray(p, dtype=np.float64).reshape(-1, 3) for p in parts]
-    return (np.concatenate(rows) if rows else np.zeros((0, 3))), offsets
+    return concatenate_ragged(parts, 3)
 
 
 def _read_archive(path: Path) -> dict[str, NDArray[Any]]:
-    """Every array of the archive, read now so that a damaged member shows here."""
-    try:
-        with path.open("rb") as f:
-            magic = f.read(4)
-        if not magic:
-            raise DepthError(f"{path}: empty file (truncated?)")
-        if magic != b"PK\x03\x04":
-            raise DepthError(f"{path}: not a lidarslam 3D map (not a numpy .npz archive)")
-        with np.load(path, allow_pickle=False) as npz:
-            return {name: npz[name] for name in npz.files}
-    except DepthError:
-        raise
-    except (OSError, EOFError, ValueError, zipfile.BadZipFile) as err:
-        reason = str(err).splitlines()[0] if str(err) else type(err).__name__
-        raise DepthError(f"{path}: truncated or corrupt map file ({reason})") from err
+    return read_archive(path, "3D map", DepthError)
 
 
 def _header(path: Path, arrays: dict[str, NDArray[Any]]) -> dict[str, Any]:
     """The JSON header, checked: a lidarslam 3D map of a version this code reads, with a valid config."""
-    raw = arrays.get("header")
-    if raw is None or raw.dtype.kind != "U" or raw.shape != ():
-        raise DepthError(f"{path}: not a lidarslam 3D map (no 'header' field)")
-    try:
-        header = json.loads(str(raw))
-    except json.JSONDecodeError as err:
-        raise DepthError(f"{path}: malformed field 'header': not JSON ({err.msg} at char {err.pos})") from err
-    if not isinstance(header, dict) or header.get("format") != MAP3D_FORMAT:
-        raise DepthError(f"{path}: not a lidarslam 3D map (header 'format' is not {MAP3D_FORMAT!r})")
-    version = header.get("version")
-    if isinstance(version, bool) or not isinstance(version, int):
-        raise DepthError(f"{path}: malformed field 'version': expected an integer, got {version!r}")
-    if version > MAP3D_FORMAT_VERSION:
-        raise DepthError(f"{path}: map format version {version} is newer than this lidarslam reads "
-                         f"({MAP3D_FORMAT_VERSION}): update lidarslam")  # fmt: skip
-    if version != MAP3D_FORMAT_VERSION:
-        raise DepthError(f"{path}: unknown map format version {version} (this lidarslam reads "
-                         f"{MAP3D_FORMAT_VERSION})")  # fmt: skip
-    if "config" not in header:
-        raise DepthError(f"{path}: missing field 'config' in the header")
+    header = read_header(path, arrays, MAP3D_FORMAT, MAP3D_FORMAT_VERSION, "3D map", DepthError)
     try:
         if not isinstance(header["config"], dict):
             raise DepthError(f"expected a mapping, got {type(header['config']).__name__}")
@@ -203,26 +172,11 @@ def _header(path: Path, arrays: dict[str, NDArray[Any]]) -> dict[str, Any]:
 
 def _field(path: Path, arrays: dict[str, NDArray[Any]], name: str, shape: tuple[int | None, ...],
            kinds: str = "f") -> NDArray[Any]:  # fmt: skip
-    """The array ``name``, checked: its dtype kind in ``kinds`` ("f" float, "i" integer, "U" text) and its
-    shape ``shape`` (None: any length); floats must be finite."""
-    if name not in arrays:
-        raise DepthError(f"{path}: missing field {name!r}")
-    a = arrays[name]
-    want = "(" + ", ".join("n" if s is None else str(s) for s in shape) + ("," if len(shape) == 1 else "") + ")"
-    fits = a.ndim == len(shape) and all(s in (None, n) for s, n in zip(shape, a.shape, strict=True))
-    if a.dtype.kind not in kinds or not fits:
-        raise DepthError(f"{path}: malformed field {name!r}: expected {_KIND_NAMES[kinds]} of shape {want}, "
-                         f"got {a.dtype} of shape {a.shape}")  # fmt: skip
-    if a.dtype.kind == "f" and not np.isfinite(a).all():
-        raise DepthError(f"{path}: malformed field {name!r}: holds non-finite values")
-    return a
+    return checked_field(path, arrays, name, shape, kinds, DepthError)
 
 
 def _offsets(path: Path, arrays: dict[str, NDArray[Any]], name: str, n_keyframes: int, n_rows: int) -> list[int]:
-    offsets = _field(path, arrays, name, (n_keyframes + 1,), "i")
-    if offsets[0] != 0 or offsets[-1] != n_rows or (np.diff(offsets) < 0).any():
-        raise DepthError(f"{path}: malformed field {name!r}: offsets must rise from 0 to {n_rows}")
-    return [int(v) for v in offsets]
+    return checked_offsets(path, arrays, name, n_keyframes, n_rows, DepthError)
 
 
 def _keyframes(path: Path, arrays: dict[str, NDArray[Any]]) -> tuple[Keyframe, ...]:

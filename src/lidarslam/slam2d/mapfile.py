@@ -23,7 +23,6 @@ A version this code does not read, a foreign or damaged file, or a field of the 
 from __future__ import annotations
 
 import json
-import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -33,6 +32,13 @@ from numpy.typing import NDArray
 
 from lidarslam.errors import ConfigError, SlamError, WriterError
 from lidarslam.geometry import SE2
+from lidarslam.io.map_archive import (
+    checked_field,
+    checked_offsets,
+    concatenate_ragged,
+    read_archive,
+    read_header,
+)
 from lidarslam.slam2d.config import Slam2DConfig
 from lidarslam.slam2d.graph import Edge
 from lidarslam.slam2d.grid import OccupancyGrid, build_occupancy_grid
@@ -45,7 +51,6 @@ FloatArray = NDArray[np.float64]
 MAP2D_FORMAT_VERSION = 1
 MAP2D_FILE = "map2d.npz"
 MAP2D_FORMAT = "lidarslam.map2d"
-_KIND_NAMES = {"f": "floats", "i": "integers", "U": "text"}
 
 
 @dataclass(frozen=True)
@@ -152,51 +157,16 @@ def load_map2d(directory: str | Path) -> SavedMap2D:
 
 def _concatenate(parts: list[FloatArray]) -> tuple[FloatArray, NDArray[np.int64]]:
     """Ragged (n_k, 2) arrays as one (sum n_k, 2) array and its (K + 1,) offsets."""
-    offsets = np.zeros(len(parts) + 1, dtype=np.int64)
-    offsets[1:] = np.cumsum([len(p) for p in parts])
-    rows = [np.asarray(p, dtype=np.float64).reshape(-1, 2) for p in parts]
-    return (np.concatenate(rows) if rows else np.zeros((0, 2))), offsets
+    return concatenate_ragged(parts, 2)
 
 
 def _read_archive(path: Path) -> dict[str, NDArray[Any]]:
-    """Every array of the archive, read now so that a damaged member shows here."""
-    try:
-        with path.open("rb") as f:
-            magic = f.read(4)
-        if not magic:
-            raise SlamError(f"{path}: empty file (truncated?)")
-        if magic != b"PK\x03\x04":
-            raise SlamError(f"{path}: not a lidarslam 2D map (not a numpy .npz archive)")
-        with np.load(path, allow_pickle=False) as npz:
-            return {name: npz[name] for name in npz.files}
-    except SlamError:
-        raise
-    except (OSError, EOFError, ValueError, zipfile.BadZipFile) as err:
-        reason = str(err).splitlines()[0] if str(err) else type(err).__name__
-        raise SlamError(f"{path}: truncated or corrupt map file ({reason})") from err
+    return read_archive(path, "2D map", SlamError)
 
 
 def _header(path: Path, arrays: dict[str, NDArray[Any]]) -> dict[str, Any]:
     """The JSON header, checked: a lidarslam 2D map of a version this code reads, with a valid config."""
-    raw = arrays.get("header")
-    if raw is None or raw.dtype.kind != "U" or raw.shape != ():
-        raise SlamError(f"{path}: not a lidarslam 2D map (no 'header' field)")
-    try:
-        header = json.loads(str(raw))
-    except json.JSONDecodeError as err:
-        raise SlamError(f"{path}: malformed field 'header': not JSON ({err.msg} at char {err.pos})") from err
-    if not isinstance(header, dict) or header.get("format") != MAP2D_FORMAT:
-        raise SlamError(f"{path}: not a lidarslam 2D map (header 'format' is not {MAP2D_FORMAT!r})")
-    version = header.get("version")
-    if isinstance(version, bool) or not isinstance(version, int):
-        raise SlamError(f"{path}: malformed field 'version': expected an integer, got {version!r}")
-    if version > MAP2D_FORMAT_VERSION:
-        raise SlamError(f"{path}: map format version {version} is newer than this lidarslam reads "
-                        f"({MAP2D_FORMAT_VERSION}): update lidarslam")  # fmt: skip
-    if version != MAP2D_FORMAT_VERSION:
-        raise SlamError(f"{path}: unknown map format version {version} (this lidarslam reads {MAP2D_FORMAT_VERSION})")
-    if "config" not in header:
-        raise SlamError(f"{path}: missing field 'config' in the header")
+    header = read_header(path, arrays, MAP2D_FORMAT, MAP2D_FORMAT_VERSION, "2D map", SlamError)
     try:
         Slam2DConfig.from_dict(header["config"], source="config")
     except ConfigError as err:
@@ -206,26 +176,11 @@ def _header(path: Path, arrays: dict[str, NDArray[Any]]) -> dict[str, Any]:
 
 def _field(path: Path, arrays: dict[str, NDArray[Any]], name: str, shape: tuple[int | None, ...],
            kinds: str = "f") -> NDArray[Any]:  # fmt: skip
-    """The array ``name``, checked: its dtype kind in ``kinds`` ("f" float, "i" integer, "U" text) and its
-    shape ``shape`` (None: any length); floats must be finite."""
-    if name not in arrays:
-        raise SlamError(f"{path}: missing field {name!r}")
-    a = arrays[name]
-    want = "(" + ", ".join("n" if s is None else str(s) for s in shape) + ("," if len(shape) == 1 else "") + ")"
-    fits = a.ndim == len(shape) and all(s in (None, n) for s, n in zip(shape, a.shape, strict=True))
-    if a.dtype.kind not in kinds or not fits:
-        raise SlamError(f"{path}: malformed field {name!r}: expected {_KIND_NAMES[kinds]} of shape {want}, "
-                        f"got {a.dtype} of shape {a.shape}")  # fmt: skip
-    if a.dtype.kind == "f" and not np.isfinite(a).all():
-        raise SlamError(f"{path}: malformed field {name!r}: holds non-finite values")
-    return a
+    return checked_field(path, arrays, name, shape, kinds, SlamError)
 
 
 def _offsets(path: Path, arrays: dict[str, NDArray[Any]], name: str, n_keyframes: int, n_rows: int) -> list[int]:
-    offsets = _field(path, arrays, name, (n_keyframes + 1,), "i")
-    if offsets[0] != 0 or offsets[-1] != n_rows or (np.diff(offsets) < 0).any():
-        raise SlamError(f"{path}: malformed field {name!r}: offsets must rise from 0 to {n_rows}")
-    return [int(v) for v in offsets]
+    return checked_offsets(path, arrays, name, n_keyframes, n_rows, SlamError)
 
 
 def _assemble(path: Path, arrays: dict[str, NDArray[Any]], config: dict[str, Any]) -> SavedMap2D:
