@@ -20,6 +20,7 @@ from lidarslam.cli.app import app
 from lidarslam.cli.jsonout import json_safe
 from lidarslam.cli.progress import progress_bar
 from lidarslam.cli.runfolder import staged_run_folder
+from lidarslam.cli.slam2d import write_grid
 
 MERGE_FILES = ("map2d.npz", "map.pgm", "map.yaml", "map.png", "map.ply", "graph.g2o", "config.json", "metrics.json")
 
@@ -63,18 +64,11 @@ def _write(out: Path, saved: Any, metrics: dict[str, Any]) -> None:
     import numpy as np
 
     from lidarslam.io.g2o import G2oEdge, write_g2o
-    from lidarslam.io.map_server import write_map_server
     from lidarslam.io.pointcloud import write_ply
 
     with staged_run_folder(out, outputs=MERGE_FILES) as stage:
         saved.save(stage)
-        grid = saved.occupancy_grid()
-        probs, seen = grid.probabilities(), grid.observed()
-        write_map_server(stage / "map.yaml", probs, grid.resolution_m, grid.origin, observed=seen)
-        write_map_server(stage / "map_png.yaml", probs, grid.resolution_m, grid.origin, observed=seen,
-                         image_format="png")  # fmt: skip
-        (stage / "map_png.png").replace(stage / "map.png")
-        (stage / "map_png.yaml").unlink()
+        write_grid(stage, saved.occupancy_grid())
         pts = saved.world_points()
         write_ply(stage / "map.ply", np.column_stack((pts, np.zeros(len(pts)))))
         write_g2o(stage / "graph.g2o", saved.keyframe_poses(),

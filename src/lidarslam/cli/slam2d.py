@@ -171,7 +171,6 @@ def write_run(slam: Any, out: Path, *, read_s: float, run_s: float, plot: bool =
     import numpy as np
 
     from lidarslam.io.g2o import G2oEdge, write_g2o
-    from lidarslam.io.map_server import write_map_server
     from lidarslam.io.pointcloud import write_ply
     from lidarslam.io.tum import write_tum
     from lidarslam.slam2d.mapfile import SavedMap2D
@@ -180,12 +179,7 @@ def write_run(slam: Any, out: Path, *, read_s: float, run_s: float, plot: bool =
         write_tum(stage / "trajectory.tum", slam.trajectory())
         grid_start = time.perf_counter()
         grid = slam.occupancy_grid()
-        probs, seen = grid.probabilities(), grid.observed()
-        write_map_server(stage / "map.yaml", probs, grid.resolution_m, grid.origin, observed=seen)
-        write_map_server(stage / "map_png.yaml", probs, grid.resolution_m, grid.origin, observed=seen,
-                         image_format="png")  # fmt: skip
-        (stage / "map_png.png").replace(stage / "map.png")
-        (stage / "map_png.yaml").unlink()
+        write_grid(stage, grid)
         grid_s = time.perf_counter() - grid_start
         pts = slam.point_map()
         write_ply(stage / "map.ply", np.column_stack((pts, np.zeros(len(pts)))))
@@ -216,3 +210,15 @@ def write_run(slam: Any, out: Path, *, read_s: float, run_s: float, plot: bool =
             plot_slam2d(stage / "map_trajectory.png", grid, slam.poses(), slam.keyframe_poses(), slam.graph_edges())
         (stage / "metrics.json").write_text(json.dumps(json_safe(metrics), indent=2, allow_nan=False) + "\n")
     return metrics
+
+
+def write_grid(folder: Path, grid: Any) -> None:
+    """An :class:`lidarslam.slam2d.grid.OccupancyGrid` as ROS map_server files: map.pgm + map.yaml, and map.png."""
+    from lidarslam.io.map_server import write_map_server
+
+    probs, seen = grid.probabilities(), grid.observed()
+    write_map_server(folder / "map.yaml", probs, grid.resolution_m, grid.origin, observed=seen)
+    write_map_server(folder / "map_png.yaml", probs, grid.resolution_m, grid.origin, observed=seen,
+                     image_format="png")  # fmt: skip
+    (folder / "map_png.png").replace(folder / "map.png")
+    (folder / "map_png.yaml").unlink()
