@@ -26,11 +26,12 @@ import numpy as np
 
 from docsections import replace_section
 from lidarslam.depth3d.config import MapperConfig, for_backend
-from lidarslam.depth3d.frame import Capture, LazyFrames
-from lidarslam.depth3d.pipeline import RunResult, consecutive_metrics, run_capture
+from lidarslam.depth3d.pipeline import RunResult, run_capture
 from lidarslam.eval.trajectory import ate, end_drift_m
+from lidarslam.experiments.depth_run import consecutive_metrics
 from lidarslam.geometry.trajectory import Trajectory
 from lidarslam.io.depth_registry import read_capture
+from lidarslam.types.depth import Capture, LazyFrames
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "depth"
 IMAGES = Path(__file__).resolve().parents[1] / "docs" / "img" / "depth3d"
@@ -163,7 +164,7 @@ def bench_capture(label: str, capture: Capture, methods: list[str]) -> list[dict
         st = result.mapper.stats()
         row = score(method, capture, traj, result.processing_s, result.cpu_s, st.lost_frames, clouds)
         if method in ("ours", "ours-no-imu"):  # the map's crispness beside the reference-posed map's
-            from lidarslam.depth3d.pipeline import crispness_metrics, reference_maps
+            from lidarslam.experiments.depth_run import crispness_metrics, reference_maps
 
             maps = reference_maps(result.mapper, capture.reference)
             row.update(crispness_metrics(*maps))
@@ -209,7 +210,7 @@ def reference_check(label: str, capture: Capture) -> dict[str, Any]:
     without the IMU: how far the refinement started at the reference's poses moves from them, beside the keyframe
     ATE of that run's own refinement."""
     from lidarslam.depth3d.consistency import depth_reference_agreement
-    from lidarslam.depth3d.pipeline import reference_keyframe_poses
+    from lidarslam.experiments.depth_run import reference_keyframe_poses
 
     print(f"  {label}: the depth against the reference ...", file=sys.stderr, flush=True)
     result = run_capture(capture, MapperConfig(), use_imu=False, max_samples=1)

@@ -27,9 +27,9 @@ from pathlib import Path
 import numpy as np
 
 from lidarslam.geometry import SE2
-from lidarslam.scan2d import LaserScan
 from lidarslam.scan2d.feature_matcher import match_features, match_scans_features, warm_up
 from lidarslam.scan2d.features import extract_features
+from lidarslam.types import LaserScan
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "lidar2d"
 REAL = {

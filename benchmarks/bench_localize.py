@@ -34,7 +34,6 @@ from lidarslam.io.registry import read_scans  # noqa: E402
 from lidarslam.slam2d import Slam2D  # noqa: E402
 from lidarslam.slam2d.localize import Localizer  # noqa: E402
 from lidarslam.slam2d.localmap import scan_points  # noqa: E402
-from lidarslam.slam2d.mapfile import SavedMap2D  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data" / "lidar2d"
 DOC = ROOT / "docs" / "BENCHMARKS.md"
@@ -70,7 +69,7 @@ def run_log(name: str, path: Path, starts: int, seed: int) -> dict[str, object]:
         slam.add_scan(s)
     slam.finish()
     map_s = time.perf_counter() - t0
-    saved = SavedMap2D.from_slam(slam)
+    saved = slam.saved_map()
     template = Localizer.in_map(saved)
     world = template.map_points
     poses = slam.poses()

@@ -67,7 +67,8 @@ def build_maps(run: Path | None, clouds: list[np.ndarray]) -> tuple[dict[str, Ma
         own, at_ref = read_ply(run / "map.ply").points, read_ply(run / "map_reference.ply").points
         saved = load_map3d(run) if (run / "map3d.npz").is_file() else None
     else:
-        from lidarslam.depth3d.pipeline import reference_maps, run_capture
+        from lidarslam.depth3d.pipeline import run_capture
+        from lidarslam.experiments.depth_run import reference_maps
 
         capture = read_sevenscenes(DATA / "7scenes-200")
         result = run_capture(capture, MapperConfig(), use_imu=False)
@@ -75,7 +76,7 @@ def build_maps(run: Path | None, clouds: list[np.ndarray]) -> tuple[dict[str, Ma
         own, reference_map = reference_maps(result.mapper, ref)
         assert reference_map is not None
         at_ref = reference_map
-        saved = SavedMap3D.from_mapper(result.mapper)
+        saved = result.mapper.saved_map()
     R, t, _ = umeyama(ref.poses[:, :3, 3], est.poses[:, :3, 3])
     T_map_world = se3_matrix(R, t)
     aligned = ref.poses[:, :3, 3] @ R.T + t
@@ -172,9 +173,10 @@ def continue_session(saved: SavedMap3D, alignments: list[tuple[str, np.ndarray]]
 
     from lidarslam.depth3d.continuation import continue_capture, localize_start, relocalization_map
     from lidarslam.depth3d.keyframes import global_map
-    from lidarslam.depth3d.pipeline import poses_at, run_capture
+    from lidarslam.depth3d.pipeline import run_capture
     from lidarslam.eval.crispness import map_crispness
     from lidarslam.eval.trajectory import ate
+    from lidarslam.experiments.depth_run import poses_at
 
     capture = read_sevenscenes(DATA / "7scenes-50")
     t0 = time.perf_counter()

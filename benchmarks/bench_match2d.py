@@ -33,27 +33,24 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from docsections import replace_section  # noqa: E402
 from lidarslam.errors import MatchError  # noqa: E402
-from lidarslam.eval.bench2d import (  # noqa: E402
-    METHODS,
-    POSE_REFERENCES,
+from lidarslam.eval.relations import read_relations  # noqa: E402
+from lidarslam.experiments.bench2d import (  # noqa: E402
     MatchBenchConfig,
     MatchBenchResult,
-    MatchFn,
-    ReferenceKind,
-    ReferencePair,
     relation_pairs,
     run_match_benchmark,
     simulated_log,
 )
-from lidarslam.eval.multiview import MultiViewConfig  # noqa: E402
-from lidarslam.eval.paired import median_gap  # noqa: E402
-from lidarslam.eval.pairgraph import PoseGraphConfig  # noqa: E402
-from lidarslam.eval.relations import read_relations  # noqa: E402
-from lidarslam.eval.trapezoid import TrapezoidConfig, TrapezoidResult, TrapezoidRow, run_trapezoid  # noqa: E402
+from lidarslam.experiments.multiview import MultiViewConfig  # noqa: E402
+from lidarslam.experiments.paired import median_gap  # noqa: E402
+from lidarslam.experiments.pairgraph import PoseGraphConfig  # noqa: E402
+from lidarslam.experiments.pairs import METHODS, POSE_REFERENCES, ReferenceKind, ReferencePair  # noqa: E402
+from lidarslam.experiments.trapezoid import TrapezoidConfig, TrapezoidResult, TrapezoidRow, run_trapezoid  # noqa: E402
 from lidarslam.geometry import SE2  # noqa: E402
 from lidarslam.io.registry import read_scans  # noqa: E402
+from lidarslam.scan2d.matcher import MatchFn  # noqa: E402
 from lidarslam.scan2d.result import MatchResult  # noqa: E402
-from lidarslam.scan2d.scan import LaserScan  # noqa: E402
+from lidarslam.types.scan import LaserScan  # noqa: E402
 
 DATA = (ROOT / ".." / "shared" / "data" / "lidar2d").resolve()
 DOC = ROOT / "docs" / "BENCHMARKS.md"
@@ -305,13 +302,14 @@ def trapezoid_section(
     if refine is not None:
         r1, r2 = _trapezoid_tables(results, seeds, refined=True)
         how = (
-            "a pose graph (eval/pairgraph.py): every pair of the ten scans that overlaps at the pairwise "
+            "a pose graph (experiments/pairgraph.py): every pair of the ten scans that overlaps at the pairwise "
             f"estimates (≥ {100 * refine.min_overlap:.0f} % of the returns within "
             f"{100 * refine.overlap_gate_m:.0f} cm) "
             "matched by the same method from those estimates, then the SE(2) least squares over all those "
             "relative poses (GTSAM, each weighted by its matcher's covariance, Huber kernel), scan 0 fixed"
             if isinstance(refine, PoseGraphConfig)
-            else f"eval/multiview.py, {refine.rounds} Gauss-Seidel rounds: every scan k ≥ 1 re-aligned by the same "
+            else f"experiments/multiview.py, {refine.rounds} Gauss-Seidel rounds: every scan k ≥ 1 re-aligned by the "
+            "same "
             "method to a virtual scan of the other nine merged at their current poses, scan 0 fixed"
         )
         text += (

@@ -36,7 +36,6 @@ from lidarslam.slam2d import Slam2D  # noqa: E402
 from lidarslam.slam2d.continuation import Continuation  # noqa: E402
 from lidarslam.slam2d.localize import Localizer  # noqa: E402
 from lidarslam.slam2d.localmap import scan_points  # noqa: E402
-from lidarslam.slam2d.mapfile import SavedMap2D  # noqa: E402
 
 DOC = ROOT / "docs" / "BENCHMARKS.md"
 IMG = ROOT / "docs" / "img" / "sessions2d"
@@ -73,7 +72,7 @@ def run_log(name: str, path: Path) -> dict[str, object]:
     for s in scans[:half]:
         first.add_scan(s)
     first.finish()
-    saved = SavedMap2D.from_slam(first)
+    saved = first.saved_map()
     # (1) localized in the first half's map
     fc = first.config.frontend
     localizer = Localizer.in_map(saved)

@@ -11,8 +11,8 @@ import numpy as np
 
 from lidarslam.eval.relations import read_relations, relation_errors
 from lidarslam.geometry import SE2
-from lidarslam.scan2d import LaserScan
 from lidarslam.slam2d import Slam2D
+from lidarslam.types import LaserScan
 
 RELATIONS = (Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "lidar2d" / "mit-csail"
              / "mit-csail.relations").resolve()  # fmt: skip

@@ -5,7 +5,7 @@ Each ``run_<peer>(ref_pts, cur_pts, initial) -> (T_ref_cur, ms)`` aligns ``cur_p
 and returns the estimate with the wall time of everything the peer needs for that pair
 (building its map or tree, lifting to 3D, estimating normals, the registration itself).
 :func:`available_peers` wraps them as ``(ref: LaserScan, cur: LaserScan, initial) -> SE2``
-callables for ``lidarslam.eval.bench2d`` and says why any peer is unavailable.
+callables for ``lidarslam.experiments.bench2d`` and says why any peer is unavailable.
 
 Peers:
 - ``karto``: OpenKarto's correlative matcher (``karto-scanmatcher``, module ``karto_scanmatcher``):
@@ -42,7 +42,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lidarslam.geometry import SE2
-from lidarslam.scan2d.scan import LaserScan
+from lidarslam.types.scan import LaserScan
 
 FloatArray = NDArray[np.float64]
 PeerRun = Callable[[FloatArray, FloatArray, SE2], tuple[SE2, float]]

@@ -25,7 +25,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np
 
 from lidarslam.geometry import SE2
-from lidarslam.scan2d import LaserScan
+from lidarslam.types import LaserScan
 
 
 @dataclass(frozen=True)

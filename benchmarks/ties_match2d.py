@@ -25,15 +25,15 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_match2d import DATA, REAL_LOGS, SIM_LOGS, load_real
-from lidarslam.eval.bench2d import (
+from lidarslam.eval.relations import read_relations
+from lidarslam.experiments.bench2d import (
     MatchBenchConfig,
     MatchBenchResult,
     relation_pairs,
     run_match_benchmark,
     simulated_log,
 )
-from lidarslam.eval.paired import median_gap, reference_limited_share, translation_errors
-from lidarslam.eval.relations import read_relations
+from lidarslam.experiments.paired import median_gap, reference_limited_share, translation_errors
 
 BASELINES = ("icp", "plicp", "csm")
 

@@ -14,7 +14,6 @@ import numpy as np
 import pytest
 
 from lidarslam.cli.main import main
-from lidarslam.depth3d.frame import DepthFrame
 from lidarslam.depth3d.mapfile import MAP3D_FILE, load_map3d
 from lidarslam.eval.trajectory import ate
 from lidarslam.geometry.se3 import se3_inverse
@@ -22,6 +21,7 @@ from lidarslam.geometry.trajectory import Trajectory
 from lidarslam.io.stray import write_stray
 from lidarslam.io.tum import read_tum
 from lidarslam.sim.depth_camera import BoxScene, box_room, render_depth, sweep_trajectory, synthetic_frames
+from lidarslam.types.depth import DepthFrame
 
 LIDARSLAM = Path(sys.executable).parent / "lidarslam"
 SHAPE = (96, 128)

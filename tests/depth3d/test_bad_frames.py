@@ -11,8 +11,9 @@ from PIL import Image
 
 from lidarslam.cli.main import main
 from lidarslam.depth3d.config import MapperConfig
-from lidarslam.depth3d.pipeline import evaluate_run, run_capture
+from lidarslam.depth3d.pipeline import run_capture
 from lidarslam.errors import ConfigError, ReaderError
+from lidarslam.experiments.depth_run import evaluate_run
 from lidarslam.io.depth_registry import read_capture
 from lidarslam.io.stray import write_stray
 from lidarslam.sim.depth_camera import synthetic_frames

@@ -14,7 +14,6 @@ import pytest
 
 from lidarslam.depth3d import continuation
 from lidarslam.depth3d.config import MapperConfig
-from lidarslam.depth3d.frame import Capture, DepthFrame
 from lidarslam.depth3d.mapfile import SavedMap3D, load_map3d
 from lidarslam.depth3d.mapper import Mapper3D
 from lidarslam.depth3d.pipeline import RunResult, run_capture
@@ -24,6 +23,7 @@ from lidarslam.eval.trajectory import ate
 from lidarslam.geometry.se3 import se3_inverse
 from lidarslam.geometry.trajectory import Trajectory
 from lidarslam.sim.depth_camera import BoxScene, box_room, render_depth, sweep_trajectory, synthetic_frames
+from lidarslam.types.depth import Capture, DepthFrame
 
 SHAPE = (96, 128)
 K = np.array([[0.8 * 128, 0.0, 64.0], [0.0, 0.8 * 128, 48.0], [0.0, 0.0, 1.0]])
@@ -45,7 +45,7 @@ def first() -> tuple[SavedMap3D, np.ndarray]:
     frames = synthetic_frames(40, noise_m=0.002, seed=1)
     mapper = run_capture(Capture("first", frames), MapperConfig()).mapper
     assert frames[0].T_world_camera is not None
-    return SavedMap3D.from_mapper(mapper), se3_inverse(frames[0].T_world_camera)
+    return mapper.saved_map(), se3_inverse(frames[0].T_world_camera)
 
 
 @pytest.fixture(scope="module")
@@ -109,7 +109,7 @@ def test_the_continued_map_is_one_map(first: tuple[SavedMap3D, np.ndarray], cont
 
 def test_the_continued_map_saves_and_continues_again(first: tuple[SavedMap3D, np.ndarray], continued: RunResult,
                                                      tmp_path: Path) -> None:  # fmt: skip
-    SavedMap3D.from_mapper(continued.mapper).save(tmp_path)
+    continued.mapper.saved_map().save(tmp_path)
     both = load_map3d(tmp_path)
     assert both.sessions == 2 and len(both.keyframes) == len(continued.mapper.keyframes)
     assert len(both.edges) == len(continued.mapper.edges)

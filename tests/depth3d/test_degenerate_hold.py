@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 
 from lidarslam.depth3d.config import MapperConfig
-from lidarslam.depth3d.frame import DepthFrame
 from lidarslam.depth3d.mapper import Mapper3D
 from lidarslam.depth3d.tracking import hold_degenerate
 from lidarslam.geometry.se3 import se3_matrix
 from lidarslam.io.depth_registry import read_capture
 from lidarslam.sim.depth_camera import BoxScene, look_at, render_depth
+from lidarslam.types.depth import DepthFrame
 
 
 def rotation_z(deg: float) -> np.ndarray:

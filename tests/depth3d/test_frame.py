@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lidarslam.depth3d.frame import DepthFrame, scale_intrinsics
 from lidarslam.errors import DepthError
+from lidarslam.types.depth import DepthFrame, scale_intrinsics
 
 K = np.array([[100.0, 0.0, 32.0], [0.0, 100.0, 24.0], [0.0, 0.0, 1.0]])
 
@@ -64,7 +64,7 @@ def test_scale_intrinsics_maps_colour_to_depth_resolution() -> None:
 
 
 def test_precomputed_rays_give_the_same_points() -> None:
-    from lidarslam.depth3d.frame import ray_directions
+    from lidarslam.types.depth import ray_directions
 
     rng = np.random.default_rng(3)
     depth = rng.uniform(0.2, 6.0, (48, 64)).astype(np.float32)

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from lidarslam.depth3d.config import MapperConfig
-from lidarslam.depth3d.frame import ImuSamples
 from lidarslam.depth3d.mapper import Mapper3D
 from lidarslam.errors import DepthError
 from lidarslam.sim.depth_camera import sweep_imu, synthetic_frames
+from lidarslam.types.depth import ImuSamples
 
 
 def _samples(sign: float | None) -> ImuSamples:

@@ -11,13 +11,13 @@ import numpy as np
 import pytest
 
 from lidarslam.depth3d.config import LoopConfig, MapperConfig
-from lidarslam.depth3d.frame import DepthFrame
 from lidarslam.depth3d.loop_closure import LoopVerifier
 from lidarslam.depth3d.mapper import Mapper3D
 from lidarslam.eval.trajectory import ate
 from lidarslam.geometry.se3 import se3_inverse
 from lidarslam.geometry.trajectory import Trajectory
 from lidarslam.sim.depth_camera import synthetic_frames
+from lidarslam.types.depth import DepthFrame
 
 CONFIG = MapperConfig(loop=LoopConfig(min_keyframe_gap=8))
 

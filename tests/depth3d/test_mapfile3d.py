@@ -32,7 +32,7 @@ def mapper() -> Mapper3D:
 @pytest.fixture(scope="module")
 def with_loop(mapper: Mapper3D) -> SavedMap3D:
     """The run's map with one loop edge more (a short sweep closes none), so both edge kinds are saved."""
-    saved = SavedMap3D.from_mapper(mapper)
+    saved = mapper.saved_map()
     loop = Edge(0, 5, saved.keyframes[5].T_world_camera.copy(), np.full(6, 0.02), loop=True)
     return dataclasses.replace(saved, edges=(*saved.edges, loop))
 
@@ -75,11 +75,11 @@ def test_the_saved_map_is_the_mappers_map(mapper: Mapper3D, saved: Path) -> None
 
 def test_a_mapper_without_keyframes_or_in_seed_mode_has_no_map() -> None:
     with pytest.raises(DepthError, match="no keyframes"):
-        SavedMap3D.from_mapper(Mapper3D())
+        Mapper3D().saved_map()
     seed = Mapper3D(for_backend("seed"))
     seed.add_frame(synthetic_frames(1)[0])
     with pytest.raises(DepthError, match="no keyframes"):
-        SavedMap3D.from_mapper(seed)
+        seed.saved_map()
 
 
 # ---------------------------------------------------------------- bad folders and files

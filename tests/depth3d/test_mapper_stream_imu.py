@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 from lidarslam.depth3d.config import MapperConfig
-from lidarslam.depth3d.frame import DepthFrame, ImuSamples
 from lidarslam.depth3d.mapper import Mapper3D
 from lidarslam.errors import DepthError
 from lidarslam.sim.depth_camera import sweep_imu as synthetic_imu
 from lidarslam.sim.depth_camera import synthetic_frames
+from lidarslam.types.depth import DepthFrame, ImuSamples
 
 
 def sweep_imu(frames: list[DepthFrame]) -> ImuSamples:

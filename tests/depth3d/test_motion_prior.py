@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 
 from lidarslam.depth3d.config import MapperConfig
-from lidarslam.depth3d.frame import ImuSamples
 from lidarslam.depth3d.mapper import Mapper3D
 from lidarslam.depth3d.motion import fuse_with_prior, prior_information, se3_exp, se3_log
 from lidarslam.eval.trajectory import ate
 from lidarslam.geometry.se3 import se3_inverse
 from lidarslam.geometry.trajectory import Trajectory
 from lidarslam.sim.depth_camera import synthetic_frames
+from lidarslam.types.depth import ImuSamples
 
 
 def test_constrained_directions_keep_the_registration_and_free_ones_follow_the_prior() -> None:

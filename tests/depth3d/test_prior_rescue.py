@@ -8,10 +8,10 @@ import numpy as np
 from test_motion_prior import exact_gyro
 
 from lidarslam.depth3d.config import MapperConfig
-from lidarslam.depth3d.frame import DepthFrame
 from lidarslam.depth3d.mapper import Mapper3D
 from lidarslam.geometry.se3 import rotation_angle, se3_inverse
 from lidarslam.sim.depth_camera import synthetic_frames
+from lidarslam.types.depth import DepthFrame
 
 
 def tracked(frames: list[DepthFrame], n: int, config: MapperConfig | None = None) -> Mapper3D:

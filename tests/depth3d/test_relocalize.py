@@ -8,11 +8,11 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from lidarslam.depth3d.cloud import voxel_downsample
-from lidarslam.depth3d.frame import DepthFrame
 from lidarslam.depth3d.relocalize import LocalizedFrame, RelocalizationMap, Relocalizer
 from lidarslam.errors import DepthError
 from lidarslam.geometry.se3 import se3_inverse, transform_points_3d
 from lidarslam.sim.depth_camera import BoxScene, box_room, look_at, render_depth, synthetic_frames
+from lidarslam.types.depth import DepthFrame
 
 SHAPE = (96, 128)
 K = np.array([[0.8 * 128, 0.0, 64.0], [0.0, 0.8 * 128, 48.0], [0.0, 0.0, 1.0]])

@@ -10,9 +10,9 @@ import pytest
 from lidarslam.errors import EvalError
 from lidarslam.eval.features import feature_error, scan_feature_error, segment_distances
 from lidarslam.geometry import SE2
-from lidarslam.scan2d import LaserScan
 from lidarslam.scan2d.features import FeatureSet
 from lidarslam.sim import sensors, simulate_scan, worlds
+from lidarslam.types import LaserScan
 
 Pt = tuple[float, float]
 

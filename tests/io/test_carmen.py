@@ -13,8 +13,8 @@ import pytest
 from lidarslam.errors import ReaderError
 from lidarslam.geometry import SE2
 from lidarslam.io.carmen import detect_max_reading, read_carmen, write_carmen
-from lidarslam.scan2d import LaserScan
 from lidarslam.sim import sensors, simulate_sequence, worlds
+from lidarslam.types import LaserScan
 
 
 def _sim_scans(sensor: sensors.SensorModel, n: int = 12) -> list[LaserScan]:

@@ -13,8 +13,8 @@ from lidarslam.io.carmen import write_carmen
 from lidarslam.io.hokuyo_dat import write_hokuyo_dat
 from lidarslam.io.registry import READERS, detect_format, iter_scans, read_scans
 from lidarslam.io.rosbag import write_rosbag
-from lidarslam.scan2d import LaserScan
 from lidarslam.sim import sensors, simulate_sequence, worlds
+from lidarslam.types import LaserScan
 
 
 def _scans(sensor: sensors.SensorModel = sensors.SICK_LMS, n: int = 4) -> list[LaserScan]:

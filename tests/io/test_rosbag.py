@@ -10,8 +10,8 @@ import pytest
 
 from lidarslam.errors import ReaderError
 from lidarslam.io.rosbag import LASERSCAN, ROS1_MAGIC, read_rosbag, scan_ros1_records, write_rosbag
-from lidarslam.scan2d import LaserScan
 from lidarslam.sim import sensors, simulate_sequence, worlds
+from lidarslam.types import LaserScan
 
 
 def _scans(n: int = 15) -> list[LaserScan]:

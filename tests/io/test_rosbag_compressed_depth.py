@@ -15,7 +15,6 @@ import pytest
 from depth_bag_cases import BAGS, edit_message
 from PIL import Image
 
-from lidarslam.depth3d.frame import DepthFrame
 from lidarslam.errors import ReaderError, WriterError
 from lidarslam.io.depth_registry import detect_format, read_capture
 from lidarslam.io.ros_depth_image import COMPRESSED_IMAGE, IMAGE, depth_from_compressed
@@ -28,6 +27,7 @@ from lidarslam.io.rosbag_depth_writer import (
     write_depth_rosbag,
 )
 from lidarslam.sim.depth_camera import synthetic_frames
+from lidarslam.types.depth import DepthFrame
 
 EPOCH = 1_700_000_000.0
 RAW = "/camera/depth/image_raw"
@@ -238,7 +238,8 @@ def test_transport_choice_camera_info_namespace_and_colour_topics(tmp_path: Path
 
 def test_a_compressed_depth_bag_maps_end_to_end(tmp_path: Path) -> None:
     from lidarslam.depth3d.config import MapperConfig
-    from lidarslam.depth3d.pipeline import evaluate_run, run_capture
+    from lidarslam.depth3d.pipeline import run_capture
+    from lidarslam.experiments.depth_run import evaluate_run
 
     frames = [dataclasses.replace(f, stamp=EPOCH + f.stamp) for f in synthetic_frames(30, noise_m=0.002, seed=3)]
     path = tmp_path / "cd"

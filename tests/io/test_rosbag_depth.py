@@ -10,13 +10,13 @@ import pytest
 from depth_bag_cases import BAGS, edit_message
 from scipy.spatial.transform import Rotation
 
-from lidarslam.depth3d.frame import DepthFrame, ImuSamples, LazyFrames
 from lidarslam.errors import ReaderError
 from lidarslam.geometry.se3 import se3_matrix
 from lidarslam.io.depth_registry import detect_format, read_capture
 from lidarslam.io.rosbag_depth import CAMERA_INFO, IMAGE, read_depth_rosbag
 from lidarslam.io.rosbag_depth_writer import depth_bag_messages, write_bag_messages, write_depth_rosbag
 from lidarslam.sim.depth_camera import sweep_imu, synthetic_frames
+from lidarslam.types.depth import DepthFrame, ImuSamples, LazyFrames
 
 EPOCH = 1_700_000_000.0  # a real bag's stamps: float64 seconds then resolve ~0.24 us
 TOPIC = "/camera/depth/image_raw"
@@ -264,7 +264,7 @@ def test_a_ros1_bag_without_its_index_is_read_by_a_record_scan(tmp_path: Path) -
 def test_laserscan_bags_stay_2d_logs(tmp_path: Path) -> None:
     from lidarslam.cli.service import _load_capture
     from lidarslam.io.rosbag import write_rosbag
-    from lidarslam.scan2d import LaserScan
+    from lidarslam.types import LaserScan
 
     angles = np.linspace(-1.0, 1.0, 50)
     scans = [LaserScan(ranges=np.full(50, 2.0), angles=angles, stamp=EPOCH + k, range_min=0.1, range_max=5.0)
@@ -334,8 +334,9 @@ def test_mutated_bags_parse_or_fail_cleanly(tmp_path: Path, name: str, storage: 
 
 def test_a_bag_maps_end_to_end(tmp_path: Path) -> None:
     from lidarslam.depth3d.config import MapperConfig
-    from lidarslam.depth3d.frame import Capture
-    from lidarslam.depth3d.pipeline import evaluate_run, run_capture
+    from lidarslam.depth3d.pipeline import run_capture
+    from lidarslam.experiments.depth_run import evaluate_run
+    from lidarslam.types.depth import Capture
 
     frames = [dataclasses.replace(f, stamp=EPOCH + f.stamp) for f in synthetic_frames(30, noise_m=0.002, seed=3)]
     cfg = MapperConfig()

@@ -143,7 +143,7 @@ def _real_head(rel: str, lines: int) -> bytes | None:
 
 
 def _depth_frames(n: int = 3, w: int = 16, h: int = 12) -> list[Any]:
-    from lidarslam.depth3d.frame import DepthFrame
+    from lidarslam.types.depth import DepthFrame
 
     rng = np.random.default_rng(5)
     K = np.array([[14.0, 0.0, w / 2], [0.0, 14.0, h / 2], [0.0, 0.0, 1.0]])
@@ -234,7 +234,7 @@ def seeds(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
 
 
 def _stamped(scan: Any, offset: float) -> Any:
-    from lidarslam.scan2d import LaserScan
+    from lidarslam.types import LaserScan
 
     return LaserScan(ranges=scan.ranges, angles=scan.angles, stamp=offset + scan.stamp,
                      range_min=scan.range_min, range_max=scan.range_max)  # fmt: skip

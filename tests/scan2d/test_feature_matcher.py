@@ -164,7 +164,7 @@ def test_scan_without_features_falls_back_to_its_points() -> None:
     # a round pillar room: no straight walls, but plenty of returns for the point refinement
     angles = np.linspace(-math.pi, math.pi, 720, endpoint=False)
     r = 3.0 + 0.4 * np.sin(3.0 * angles)  # a smooth trefoil, no line anywhere
-    from lidarslam.scan2d import LaserScan
+    from lidarslam.types import LaserScan
 
     a = LaserScan(ranges=r, angles=angles)
     fa = extract_features(a)

@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lidarslam.eval.bench2d import reference_relative
-from lidarslam.eval.trapezoid import trapezoid_scans
+from lidarslam.experiments.pairs import reference_relative
+from lidarslam.experiments.trapezoid import trapezoid_scans
 from lidarslam.geometry import SE2
 from lidarslam.scan2d.feature_matcher import FeatureMatcherConfig, match_scans_features
 

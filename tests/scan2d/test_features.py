@@ -9,9 +9,9 @@ import pytest
 
 from lidarslam.errors import ScanError
 from lidarslam.geometry import SE2
-from lidarslam.scan2d import LaserScan
 from lidarslam.scan2d.features import FeatureSet, extract_features
 from lidarslam.sim import World, box_segments, sensors, simulate_scan
+from lidarslam.types import LaserScan
 
 ROOM = World.from_parts([box_segments(0.0, 0.0, 8.0, 5.0)], name="room")
 POSE = SE2(0.5, 0.3, 0.2)

@@ -10,10 +10,11 @@ import pytest
 
 from lidarslam.errors import ConfigError, LidarSlamError, MatchError
 from lidarslam.geometry import SE2
-from lidarslam.scan2d import LaserScan, match
+from lidarslam.scan2d import match
 from lidarslam.scan2d.icp import IcpConfig
 from lidarslam.scan2d.matcher import METHODS
 from lidarslam.sim import sensors, simulate_scan, worlds
+from lidarslam.types import LaserScan
 
 MOUNT = SE2(0.2, -0.05, math.radians(3.0))  # the laser off the base's centre: transforms are laser to laser
 

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from lidarslam.errors import ScanError
-from lidarslam.scan2d import LaserScan
+from lidarslam.types import LaserScan
 
 
 def test_points_skip_invalid_returns() -> None:

@@ -16,7 +16,6 @@ from PIL import Image
 
 from conftest import depth_session_body, depth_upload
 from lidarslam.depth3d.config import MapperConfig
-from lidarslam.depth3d.frame import DepthFrame, ImuSamples
 from lidarslam.depth3d.mapper import Mapper3D
 from lidarslam.service.app import create_app
 from lidarslam.service.client import ImuChunker, imu_chunks
@@ -26,6 +25,7 @@ from lidarslam.service.settings import Settings
 from lidarslam.service.upload_checks import IMU_MAX_LEAD_S, MAX_IMU_SAMPLES
 from lidarslam.sim.depth_camera import sweep_imu as synthetic_imu
 from lidarslam.sim.depth_camera import synthetic_frames
+from lidarslam.types.depth import DepthFrame, ImuSamples
 
 R_TURNED = np.array([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])  # Stray's IMU axes
 

@@ -438,7 +438,6 @@ def test_a_depth_extension_pickled_before_it_is_localized_goes_on_alike() -> Non
     from dataclasses import replace
 
     from lidarslam.depth3d.config import MapperConfig
-    from lidarslam.depth3d.mapfile import SavedMap3D
     from lidarslam.depth3d.mapper import Mapper3D
     from lidarslam.service.in_map3d import Extension3D
     from lidarslam.sim.depth_camera import synthetic_frames
@@ -446,7 +445,7 @@ def test_a_depth_extension_pickled_before_it_is_localized_goes_on_alike() -> Non
     mapper = Mapper3D(MapperConfig())
     for frame in synthetic_frames(30, shape=(96, 128), noise_m=0.003):
         mapper.add_frame(replace(frame, T_world_camera=None))
-    original = Extension3D(SavedMap3D.from_mapper(mapper))
+    original = Extension3D(mapper.saved_map())
     drive = [replace(f, T_world_camera=None) for f in synthetic_frames(30, shape=(96, 128), noise_m=0.003, seed=4)]
     assert original.add_frame(replace(drive[13], depth=np.zeros_like(drive[13].depth))) is None
     assert original.detail() is not None and original.detail()["status"] == "not localized"  # type: ignore[index]

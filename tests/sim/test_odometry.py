@@ -9,8 +9,8 @@ import pytest
 
 from lidarslam.errors import ScanError
 from lidarslam.geometry import SE2
-from lidarslam.scan2d import LaserScan
 from lidarslam.sim.odometry import degrade_odometry
+from lidarslam.types import LaserScan
 
 
 def scans_along(poses: list[SE2 | None]) -> list[LaserScan]:

@@ -27,7 +27,7 @@ def first_session() -> SavedMap2D:
     for scan in simulate_sequence(worlds.office(), sensors.SICK_LMS, PATH[:150], np.random.default_rng(1)):
         slam.add_scan(scan)
     slam.finish()
-    return SavedMap2D.from_slam(slam)
+    return slam.saved_map()
 
 
 @pytest.fixture(scope="module")
@@ -73,7 +73,7 @@ def test_the_saved_part_of_the_map_stays_where_it_was(
 
 def test_a_continued_map_saves_and_continues_again(continued: tuple[Continuation, Slam2D]) -> None:
     _, slam = continued
-    both = SavedMap2D.from_slam(slam)
+    both = slam.saved_map()
     assert len(both.keyframes) == len(slam.keyframes)
     third = simulate_sequence(worlds.office(), sensors.SICK_LMS, PATH[40:90], np.random.default_rng(3))
     run = Continuation(both)

@@ -19,10 +19,10 @@ import pytest
 from lidarslam.eval.trajectory import AteResult, ate
 from lidarslam.geometry import SE2
 from lidarslam.geometry.trajectory import Trajectory
-from lidarslam.scan2d import LaserScan
 from lidarslam.sim import sensors, simulate_sequence, worlds
 from lidarslam.slam2d import Slam2D
 from lidarslam.slam2d.graph import Edge, information_from_covariance
+from lidarslam.types import LaserScan
 
 # keyframe -> (older keyframe, error composed onto their true relative pose); the lap has ~186 keyframes
 GROSS = {

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 
 from lidarslam.geometry import SE2
-from lidarslam.scan2d import LaserScan
 from lidarslam.sim import sensors, simulate_sequence, worlds
 from lidarslam.sim.world import World, box_segments
 from lidarslam.slam2d.localize import Localizer
 from lidarslam.slam2d.localmap import PointMap, estimate_normals, scan_points
+from lidarslam.types import LaserScan
 
 
 def _map_of(scans: list[LaserScan]) -> Localizer:

@@ -16,10 +16,10 @@ from lidarslam.errors import SlamError
 from lidarslam.io.carmen import write_carmen
 from lidarslam.io.g2o import read_g2o
 from lidarslam.io.tum import read_tum
-from lidarslam.scan2d import LaserScan
 from lidarslam.sim import sensors, simulate_sequence, worlds
 from lidarslam.slam2d import Slam2D, Slam2DConfig
-from lidarslam.slam2d.mapfile import MAP2D_FILE, MAP2D_FORMAT_VERSION, SavedMap2D, load_map2d
+from lidarslam.slam2d.mapfile import MAP2D_FILE, MAP2D_FORMAT_VERSION, load_map2d
+from lidarslam.types import LaserScan
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +39,7 @@ def slam(office_scans: list[LaserScan]) -> Slam2D:
 @pytest.fixture(scope="module")
 def saved(slam: Slam2D, tmp_path_factory: pytest.TempPathFactory) -> Path:
     folder = tmp_path_factory.mktemp("map") / "run"
-    assert SavedMap2D.from_slam(slam).save(folder) == folder / MAP2D_FILE
+    assert slam.saved_map().save(folder) == folder / MAP2D_FILE
     return folder
 
 
@@ -77,7 +77,7 @@ def test_world_points_are_the_keyframe_points_at_their_poses(slam: Slam2D, saved
 
 def test_a_slam_without_keyframes_has_no_map() -> None:
     with pytest.raises(SlamError, match="no keyframes"):
-        SavedMap2D.from_slam(Slam2D())
+        Slam2D().saved_map()
 
 
 # ---------------------------------------------------------------- bad folders and files

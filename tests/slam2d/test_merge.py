@@ -20,7 +20,7 @@ def _map_of(poses: list[SE2], seed: int, world: worlds.World | None = None) -> S
     for scan in simulate_sequence(world or worlds.office(), sensors.SICK_LMS, poses, np.random.default_rng(seed)):
         slam.add_scan(scan)
     slam.finish()
-    return SavedMap2D.from_slam(slam)
+    return slam.saved_map()
 
 
 @pytest.fixture(scope="module")

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 
 from lidarslam.geometry import SE2
-from lidarslam.scan2d import LaserScan
 from lidarslam.sim import sensors, simulate_scan, worlds
 from lidarslam.slam2d import Slam2D, Slam2DConfig
 from lidarslam.slam2d.config import FrontEndConfig
 from lidarslam.slam2d.deskew import InterlaceCalibration, beam_points, deskew_interlaced
+from lidarslam.types import LaserScan
 
 DELAY_S = 1.0 / 75.0
 

@@ -11,9 +11,9 @@ import pytest
 
 from lidarslam.errors import SlamError
 from lidarslam.geometry import SE2
-from lidarslam.scan2d import LaserScan
 from lidarslam.sim import sensors, simulate_sequence, worlds
 from lidarslam.slam2d import Slam2D, Slam2DConfig
+from lidarslam.types import LaserScan
 
 PICKLE_AT = 380
 

@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Any
 from lidarslam.errors import ReaderError
 
 if TYPE_CHECKING:
-    from lidarslam.scan2d import LaserScan
+    from lidarslam.types import LaserScan
 
 MAX_LISTED = 8  # names in the message; the rest are counted
 

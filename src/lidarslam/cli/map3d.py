@@ -149,8 +149,8 @@ def _map_and_write(capture: Path, out: Path, cfg: Any, *, rate: float | None, me
     its encoding); the metrics written."""
     from lidarslam.cli.logs import read_capture_or_name_inside
     from lidarslam.depth3d.config import config_to_dict
-    from lidarslam.depth3d.mapfile import SavedMap3D
-    from lidarslam.depth3d.pipeline import evaluate_run, reference_maps, run_capture
+    from lidarslam.depth3d.pipeline import run_capture
+    from lidarslam.experiments.depth_run import evaluate_run, reference_maps
     from lidarslam.geometry.trajectory import Trajectory
     from lidarslam.io.pointcloud import write_ply
     from lidarslam.io.tum import write_tum
@@ -214,7 +214,7 @@ def _map_and_write(capture: Path, out: Path, cfg: Any, *, rate: float | None, me
                                title=f"{cap.name}: {len(map_points)} points, {metrics['frames']} frames")  # fmt: skip
             metrics["partial"] = False
             if cfg.mode == "default":  # the map that loads back (lidarslam.depth3d.mapfile; the seed keeps none)
-                SavedMap3D.from_mapper(result.mapper).save(stage)
+                result.mapper.saved_map().save(stage)
             (stage / "config.json").write_text(json.dumps(config_to_dict(cfg), indent=2) + "\n")
             (stage / "metrics.json").write_text(json.dumps(json_safe(metrics), indent=2, allow_nan=False) + "\n")
         if mcap[0] is not None:

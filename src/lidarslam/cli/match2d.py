@@ -1,9 +1,9 @@
 """``lidarslam match``, ``lidarslam bench match`` and ``lidarslam bench trapezoid``: thin shells over
-:mod:`lidarslam.eval.bench2d` and :func:`lidarslam.scan2d.matcher.match`.
+:mod:`lidarslam.experiments.bench2d` and :func:`lidarslam.scan2d.matcher.match`.
 
 LOG is a file any reader of :mod:`lidarslam.io.registry` understands, or a simulated log
 ``sim:WORLD[:SENSOR]`` (WORLD office, corridor or trapezoid; SENSOR sick, hokuyo or rplidar; see
-:func:`lidarslam.eval.bench2d.simulated_log`), whose poses are exact.
+:func:`lidarslam.experiments.bench2d.simulated_log`), whose poses are exact.
 
 The reference poses (``--reference auto``): simulated logs have ground truth; a file whose name contains
 ``corrected`` (the radish logs) has SLAM-corrected poses; any other log only odometry, against which no pose
@@ -33,9 +33,10 @@ from lidarslam.cli.tables import console, print_table
 from lidarslam.errors import EvalError
 
 if TYPE_CHECKING:  # the benchmarks pull in numba and scipy (a second or two): each command imports what it runs
-    from lidarslam.eval.bench2d import MatchBenchResult, ReferenceKind
-    from lidarslam.eval.trapezoid import TrapezoidResult
-    from lidarslam.scan2d.scan import LaserScan
+    from lidarslam.experiments.bench2d import MatchBenchResult
+    from lidarslam.experiments.pairs import ReferenceKind
+    from lidarslam.experiments.trapezoid import TrapezoidResult
+    from lidarslam.types.scan import LaserScan
 
 _REFERENCES = ("auto", "ground_truth", "corrected", "relations", "odometry", "none")
 LOG_HELP = "A 2D lidar log file, or a simulated one: sim:office, sim:corridor or sim:trapezoid[:sick|hokuyo|rplidar]."
@@ -51,7 +52,7 @@ def _dumps(obj: dict[str, Any]) -> str:
 
 def load_log(log: str, *, count: int, seed: int) -> tuple[list[LaserScan], ReferenceKind]:
     """The scans of LOG and what their poses are worth (see the module docstring)."""
-    from lidarslam.eval.bench2d import simulated_log
+    from lidarslam.experiments.bench2d import simulated_log
 
     if log.startswith("sim:"):
         return simulated_log(log, count=count, seed=seed), "ground_truth"
@@ -74,7 +75,7 @@ def _reference(auto: ReferenceKind, option: str) -> ReferenceKind:
 
 
 def _methods(values: list[str] | None) -> tuple[str, ...]:
-    from lidarslam.eval.bench2d import METHODS
+    from lidarslam.experiments.pairs import METHODS
 
     if not values:
         return METHODS
@@ -110,8 +111,8 @@ def match_command(
     --noise offset; prints the transform, its covariance and the error against the reference."""
     import numpy as np
 
-    from lidarslam.eval.bench2d import perturbed, reference_relative
     from lidarslam.eval.pose import pose_error
+    from lidarslam.experiments.pairs import perturbed, reference_relative
     from lidarslam.geometry import SE2
     from lidarslam.scan2d.matcher import match
 
@@ -202,8 +203,8 @@ def bench_match_command(
     json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object per method per line.")] = False,
 ) -> None:
     """Benchmark the matchers on scan pairs of a log, every method from the same perturbed initial guesses."""
-    from lidarslam.eval.bench2d import MatchBenchConfig, relation_pairs, run_match_benchmark
     from lidarslam.eval.relations import read_relations
+    from lidarslam.experiments.bench2d import MatchBenchConfig, relation_pairs, run_match_benchmark
 
     cfg = MatchBenchConfig(methods=_methods(methods), pairs=pairs, start=start, stride=stride,
                            noise_xy_m=noise_xy, noise_theta_deg=noise_theta, seed=seed, repeats=repeats)  # fmt: skip
@@ -276,9 +277,9 @@ def bench_trapezoid_command(
     ones. The 'ground_truth' row merges the scans at their exact poses: the error the sensor noise alone
     leaves. --refine adds rows refined with all ten scans (JSON "protocol": "pose_graph" or "virtual_scan";
     the paper's pairwise alignments are "pairwise")."""
-    from lidarslam.eval.multiview import MultiViewConfig
-    from lidarslam.eval.pairgraph import PoseGraphConfig
-    from lidarslam.eval.trapezoid import TrapezoidConfig, run_trapezoid
+    from lidarslam.experiments.multiview import MultiViewConfig
+    from lidarslam.experiments.pairgraph import PoseGraphConfig
+    from lidarslam.experiments.trapezoid import TrapezoidConfig, run_trapezoid
 
     refiners = {"graph": PoseGraphConfig, "virtual": MultiViewConfig}
     if refine_by not in refiners:

@@ -16,7 +16,7 @@ if TYPE_CHECKING:  # the options are imported with the commands (--help); numpy 
     from numpy.typing import NDArray
 
     from lidarslam.io.mcap_run import ScanRecord
-    from lidarslam.scan2d import LaserScan
+    from lidarslam.types import LaserScan
 
 MCAP_HELP = "Also write the run as MCAP for Foxglove (scans or keyframe clouds, /tf, trajectory, map, loop closures)."
 ENCODING_HELP = "MCAP encoding: foxglove (Foxglove protobuf schemas) or ros2 (a ROS 2 bag of ROS types, CDR)."

@@ -94,7 +94,7 @@ def replay(
     picked = range(0, len(all_frames), every)
     frames: Sequence[Any] = [all_frames[i] for i in picked] if every > 1 and kind == "lidar2d" else all_frames
     if every > 1 and kind == "depth":  # lazy: frames are read from disk as they are sent
-        from lidarslam.depth3d.frame import LazyFrames
+        from lidarslam.types.depth import LazyFrames
 
         frames = LazyFrames(len(picked), lambda i: all_frames[picked[i]])
     count = min(len(frames), limit) if limit > 0 else len(frames)

@@ -41,7 +41,7 @@ from lidarslam.cli.runfolder import staged_run_folder
 from lidarslam.errors import SlamError
 
 if TYPE_CHECKING:  # numpy, scipy and numba are imported by the command, not by --help
-    from lidarslam.scan2d import LaserScan
+    from lidarslam.types import LaserScan
 
 RUN_FILES = ("trajectory.tum", "map.pgm", "map.yaml", "map.png", "map.ply", "graph.g2o", "map2d.npz",
              "map_trajectory.png", "config.json", "metrics.json")  # fmt: skip
@@ -173,7 +173,6 @@ def write_run(slam: Any, out: Path, *, read_s: float, run_s: float, plot: bool =
     from lidarslam.io.g2o import G2oEdge, write_g2o
     from lidarslam.io.pointcloud import write_ply
     from lidarslam.io.tum import write_tum
-    from lidarslam.slam2d.mapfile import SavedMap2D
 
     with staged_run_folder(out, outputs=RUN_FILES) as stage:
         write_tum(stage / "trajectory.tum", slam.trajectory())
@@ -185,7 +184,7 @@ def write_run(slam: Any, out: Path, *, read_s: float, run_s: float, plot: bool =
         write_ply(stage / "map.ply", np.column_stack((pts, np.zeros(len(pts)))))
         edges = [G2oEdge(e.i, e.j, e.T_i_j, e.information) for e in slam.graph_edges()]
         write_g2o(stage / "graph.g2o", slam.keyframe_poses(), edges)
-        SavedMap2D.from_slam(slam).save(stage)  # map2d.npz: the map that loads back
+        slam.saved_map().save(stage)  # map2d.npz: the map that loads back
         slam.config.save(stage / "config.json")
         metrics = slam.metrics_dict()
         duration = metrics["data_duration_s"]

@@ -1,4 +1,4 @@
-"""Depth frames to points, registration back ends, the 3D mapper, map and mesh export.
+"""Depth frames (:mod:`lidarslam.types`) to points, registration back ends, the 3D mapper, map and mesh export.
 
 Kept light: importing :mod:`lidarslam.depth3d` loads numpy only; open3d, small_gicp and gtsam are
 loaded when the mapper is first used. ``Mapper3D`` and ``MapperConfig`` resolve lazily.
@@ -8,9 +8,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from lidarslam.depth3d.frame import Capture, DepthFrame, ImuSamples, LazyFrames, scale_intrinsics
-
-__all__ = ["Capture", "DepthFrame", "ImuSamples", "LazyFrames", "Mapper3D", "MapperConfig", "scale_intrinsics"]
+__all__ = ["Mapper3D", "MapperConfig"]
 
 
 def __getattr__(name: str) -> Any:

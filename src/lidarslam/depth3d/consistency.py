@@ -58,7 +58,7 @@ def depth_reference_agreement(keyframes: Sequence[Keyframe], reference_poses: ND
                               registration: Registration, config: RefineConfig, *,
                               min_step_m: float = 0.05) -> DepthReferenceAgreement:
     """The agreement of the keyframes' depth with ``reference_poses`` (K, 4, 4), one T_world_camera per keyframe
-    (e.g. :func:`lidarslam.depth3d.pipeline.reference_keyframe_poses`); ``along_step_excess`` over the reference's
+    (e.g. :func:`lidarslam.experiments.depth_run.reference_keyframe_poses`); ``along_step_excess`` over the reference's
     steps of at least ``min_step_m``. The keyframes are not changed."""
     if len(keyframes) < 3 or len(reference_poses) != len(keyframes):
         raise DepthError(f"the depth-reference check needs >= 3 keyframes and one reference pose each, got "

@@ -21,7 +21,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lidarslam.depth3d.config import MapperConfig, PreprocessConfig
-from lidarslam.depth3d.frame import Capture, LazyFrames
 from lidarslam.depth3d.keyframes import global_map
 from lidarslam.depth3d.mapfile import SavedMap3D
 from lidarslam.depth3d.mapper import Mapper3D
@@ -29,6 +28,7 @@ from lidarslam.depth3d.pipeline import RunResult, run_capture
 from lidarslam.depth3d.preprocess import RayCache, frame_points, frame_stride
 from lidarslam.depth3d.relocalize import RelocalizationMap, RelocalizeConfig, Relocalizer
 from lidarslam.errors import DepthError, ReaderError
+from lidarslam.types.depth import Capture, LazyFrames
 
 FloatArray = NDArray[np.float64]
 

@@ -13,13 +13,13 @@ from numpy.typing import NDArray
 
 from lidarslam.depth3d import cloud
 from lidarslam.depth3d.config import KeyframeConfig, LoopConfig, MapConfig, PreprocessConfig
-from lidarslam.depth3d.frame import DepthFrame
 from lidarslam.depth3d.keyframe import Keyframe
 from lidarslam.depth3d.loop_closure import LoopVerifier, loop_candidates
 from lidarslam.depth3d.pose_graph import Edge, optimize_pose_graph
 from lidarslam.depth3d.preprocess import voxel_scale
 from lidarslam.depth3d.registration import orthonormalized
 from lidarslam.geometry.se3 import rotation_angle, se3_inverse, transform_points_3d
+from lidarslam.types.depth import DepthFrame
 
 
 def is_keyframe(config: KeyframeConfig, T_world_keyframe: NDArray[np.float64], T: NDArray[np.float64]) -> bool:

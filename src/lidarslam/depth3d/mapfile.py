@@ -1,4 +1,4 @@
-"""A 3D map that loads back: ``SavedMap3D.from_mapper(mapper).save(dir)``, then ``load_map3d(dir)``.
+"""A 3D map that loads back: ``mapper.saved_map().save(dir)``, then ``load_map3d(dir)``.
 
 Everything :meth:`lidarslam.depth3d.mapper.Mapper3D.continuing` needs to go on mapping: the config, every
 keyframe as the mapper keeps it (frame index, stamp, session, optimised pose ``T_world_camera``, its tracking
@@ -28,16 +28,15 @@ A version this code does not read, a foreign or damaged file, or a field of the 
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from lidarslam.depth3d.config import MapperConfig, config_from_dict, config_to_dict
+from lidarslam.depth3d.config import MapperConfig, config_from_dict
 from lidarslam.depth3d.keyframe import Keyframe
 from lidarslam.depth3d.pose_graph import Edge
 from lidarslam.errors import DepthError, LidarSlamError, WriterError
@@ -49,9 +48,6 @@ from lidarslam.io.map_archive import (
     read_archive,
     read_header,
 )
-
-if TYPE_CHECKING:
-    from lidarslam.depth3d.mapper import Mapper3D
 
 FloatArray = NDArray[np.float64]
 
@@ -72,14 +68,6 @@ class SavedMap3D:
     keyframes: tuple[Keyframe, ...]
     edges: tuple[Edge, ...]
     version: int = MAP3D_FORMAT_VERSION
-
-    @staticmethod
-    def from_mapper(mapper: Mapper3D) -> SavedMap3D:
-        """The map of a run (after :meth:`Mapper3D.finish`): its keyframes at their optimised poses, its graph."""
-        if mapper.config.mode != "default" or not mapper.keyframes:
-            raise DepthError("no keyframes: no map to save (the seed mode keeps none)")
-        keyframes = tuple(dataclasses.replace(kf) for kf in mapper.keyframes)  # poses the mapper moves stay here
-        return SavedMap3D(config_to_dict(mapper.config), keyframes, tuple(mapper.edges))
 
     @property
     def sessions(self) -> int:

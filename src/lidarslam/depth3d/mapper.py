@@ -21,16 +21,16 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from lidarslam.depth3d import keyframes, preprocess, tracking
-from lidarslam.depth3d.config import MapperConfig
-from lidarslam.depth3d.frame import DepthFrame, ImuSamples
+from lidarslam.depth3d.config import MapperConfig, config_to_dict
 from lidarslam.depth3d.keyframe import Keyframe, MapperStats
 from lidarslam.depth3d.loop_closure import LoopVerifier, keyframe_target
+from lidarslam.depth3d.mapfile import SavedMap3D
 from lidarslam.depth3d.mesh import tsdf_mesh
 from lidarslam.depth3d.motion import InertialStep
 from lidarslam.depth3d.pose_graph import Edge
@@ -46,9 +46,7 @@ from lidarslam.depth3d.seed import seed_extend_map, seed_frame_points, seed_regi
 from lidarslam.errors import DepthError
 from lidarslam.geometry.se3 import se3_inverse
 from lidarslam.geometry.trajectory import Trajectory
-
-if TYPE_CHECKING:
-    from lidarslam.depth3d.mapfile import SavedMap3D
+from lidarslam.types.depth import DepthFrame, ImuSamples
 
 
 @dataclass(eq=False)
@@ -236,6 +234,14 @@ class Mapper3D:
             self._native.loops.poses_moved()
         self.refined_edges = edges
         return edges
+
+    def saved_map(self) -> SavedMap3D:
+        """The map of the run (after :meth:`finish`), to save and load back: its keyframes at their optimised
+        poses and its graph."""
+        if self.config.mode != "default" or not self.keyframes:
+            raise DepthError("no keyframes: no map to save (the seed mode keeps none)")
+        keyframes = tuple(dataclasses.replace(kf) for kf in self.keyframes)  # poses the mapper moves stay here
+        return SavedMap3D(config_to_dict(self.config), keyframes, tuple(self.edges))
 
     # -- steps: preprocessing (lidarslam.depth3d.preprocess) ------------------------------------------
     def _stride(self, frame: DepthFrame) -> int:

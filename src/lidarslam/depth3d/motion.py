@@ -26,7 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
-from lidarslam.depth3d.frame import ImuSamples
+from lidarslam.types.depth import ImuSamples
 
 
 @dataclass(frozen=True, eq=False)

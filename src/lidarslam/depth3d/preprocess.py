@@ -8,8 +8,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lidarslam.depth3d.config import PreprocessConfig
-from lidarslam.depth3d.frame import DepthFrame, ray_directions
 from lidarslam.depth3d.registration import Prepared, Registration
+from lidarslam.types.depth import DepthFrame, ray_directions
 
 RayCache = dict[tuple[bytes, tuple[int, int], int], NDArray[np.float64]]
 

@@ -13,8 +13,8 @@ from numpy.typing import NDArray
 
 from lidarslam.depth3d import cloud
 from lidarslam.depth3d.config import PreprocessConfig, SeedConfig
-from lidarslam.depth3d.frame import DepthFrame
 from lidarslam.geometry.se3 import transform_points_3d
+from lidarslam.types.depth import DepthFrame
 
 
 def seed_frame_points(frame: DepthFrame, preprocess: PreprocessConfig, seed: SeedConfig,

@@ -14,7 +14,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lidarslam.depth3d.config import MotionConfig, TrackingConfig
-from lidarslam.depth3d.frame import ImuSamples
 from lidarslam.depth3d.keyframe import Keyframe, is_rigid
 from lidarslam.depth3d.loop_closure import keyframe_target
 from lidarslam.depth3d.motion import (
@@ -29,6 +28,7 @@ from lidarslam.depth3d.motion import (
 from lidarslam.depth3d.prior_gicp import gaussian_source, inlier_fraction, refine_with_prior, target_points
 from lidarslam.depth3d.registration import Prepared, Registration, RegistrationResult, orthonormalized
 from lidarslam.geometry.se3 import rotation_angle, se3_inverse
+from lidarslam.types.depth import ImuSamples
 
 
 def accel_sign(imu: ImuSamples | None, config: MotionConfig) -> float:

@@ -30,7 +30,7 @@ from numpy.typing import NDArray
 from lidarslam.errors import EvalError, ScanError
 from lidarslam.geometry import SE2
 from lidarslam.scan2d.features import FeatureSet, extract_features
-from lidarslam.scan2d.scan import LaserScan
+from lidarslam.types.scan import LaserScan
 
 FloatArray = NDArray[np.float64]
 

@@ -22,9 +22,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from lidarslam.depth3d.frame import Capture, DepthFrame, LazyFrames
 from lidarslam.errors import DepthError, ReaderError
 from lidarslam.geometry.trajectory import Trajectory
+from lidarslam.types.depth import Capture, DepthFrame, LazyFrames
 
 #: OpenCV camera axes expressed in ARKit's camera axes (flip y and z).
 T_ARKIT_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])

@@ -42,7 +42,7 @@ from lidarslam.errors import ReaderError, ScanError, WriterError
 from lidarslam.geometry import SE2
 from lidarslam.io import ReaderWarning
 from lidarslam.io._scan_common import floats, integer, number, numbered_lines
-from lidarslam.scan2d import LaserScan
+from lidarslam.types import LaserScan
 
 LASER_MESSAGES = ("FLASER", "ROBOTLASER1", "RAWLASER1")
 KNOWN_MESSAGES = frozenset(

@@ -9,7 +9,6 @@ from __future__ import annotations
 from collections.abc import Callable
 from pathlib import Path
 
-from lidarslam.depth3d.frame import Capture
 from lidarslam.errors import ReaderError
 from lidarslam.io.arkit_raw import is_arkit_raw, read_arkit_raw
 from lidarslam.io.rosbag_depth import is_depth_rosbag, read_depth_rosbag
@@ -17,6 +16,7 @@ from lidarslam.io.scanner3d import is_scanner3d, read_scanner3d
 from lidarslam.io.sevenscenes import is_sevenscenes, read_sevenscenes
 from lidarslam.io.stray import is_stray, read_stray
 from lidarslam.io.tum_rgbd import is_tum_rgbd, read_tum_rgbd
+from lidarslam.types.depth import Capture
 
 #: (format name, detector, reader), tried in order.
 DEPTH_READERS: tuple[tuple[str, Callable[[Path], bool], Callable[[Path], Capture]], ...] = (

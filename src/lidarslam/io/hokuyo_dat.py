@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 from lidarslam.errors import ReaderError
 from lidarslam.geometry import SE2
 from lidarslam.io._scan_common import floats, numbered_lines
-from lidarslam.scan2d import LaserScan
+from lidarslam.types import LaserScan
 
 URG_BEAMS = 682
 URG_STEP_RAD = 2.0 * math.pi / 1024.0

@@ -16,7 +16,7 @@ from typing import Any, Protocol
 from lidarslam.errors import ReaderError
 from lidarslam.io import carmen, hokuyo_dat, rosbag, ydlidar_dat
 from lidarslam.io._scan_common import read_head
-from lidarslam.scan2d import LaserScan
+from lidarslam.types import LaserScan
 
 
 class ScanReader(Protocol):

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from lidarslam.errors import ReaderError, ScanError, WriterError
-from lidarslam.scan2d import LaserScan
+from lidarslam.types import LaserScan
 
 LASERSCAN = "sensor_msgs/msg/LaserScan"
 ROS1_MAGIC = b"#ROSBAG V2.0\n"

@@ -38,7 +38,6 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from lidarslam.depth3d.frame import Capture, DepthFrame, ImuSamples, LazyFrames
 from lidarslam.errors import DepthError, GeometryError, ReaderError
 from lidarslam.geometry.trajectory import Trajectory
 from lidarslam.io.ros_depth_image import (
@@ -52,6 +51,7 @@ from lidarslam.io.ros_depth_image import (
     depth_from_image,
 )
 from lidarslam.io.rosbag import ROS1_MAGIC, _bag_paths, _guarded, scan_ros1_records, sniff_rosbag
+from lidarslam.types.depth import Capture, DepthFrame, ImuSamples, LazyFrames
 
 CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
 IMU = "sensor_msgs/msg/Imu"

@@ -16,11 +16,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from lidarslam.depth3d.frame import DepthFrame, ImuSamples
 from lidarslam.errors import WriterError
 from lidarslam.io.ros_depth_image import COMPRESSED_IMAGE, CONFIG_HEADER, DEPTH_ENCODINGS, IMAGE
 from lidarslam.io.rosbag import bag_writer
 from lidarslam.io.rosbag_depth import CAMERA_INFO, IMU, ODOMETRY, POSE_STAMPED, TF_MESSAGE, namespace
+from lidarslam.types.depth import DepthFrame, ImuSamples
 
 _TF_MSGDEF = "geometry_msgs/TransformStamped[] transforms"
 #: depth_bag_messages' transports: the raw Image or a CompressedImage sub-topic of image_transport

@@ -24,10 +24,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from lidarslam.depth3d.frame import Capture, DepthFrame, LazyFrames, scale_intrinsics
 from lidarslam.errors import DepthError, ReaderError, WriterError
 from lidarslam.geometry.trajectory import Trajectory
 from lidarslam.io._depth_common import read_depth_png_mm, read_png
+from lidarslam.types.depth import Capture, DepthFrame, LazyFrames, scale_intrinsics
 
 #: OpenCV camera axes expressed in ARKit's (OpenGL) camera axes: flip y and z.
 T_GL_CV = np.diag([1.0, -1.0, -1.0, 1.0])

@@ -16,10 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
-from lidarslam.depth3d.frame import Capture, DepthFrame, LazyFrames
 from lidarslam.errors import DepthError, ReaderError
 from lidarslam.geometry.trajectory import Trajectory
 from lidarslam.io._depth_common import read_depth_png_mm, read_matrix_txt
+from lidarslam.types.depth import Capture, DepthFrame, LazyFrames
 
 KINECT_RATE_HZ = 30.0
 SEVENSCENES_K = np.array([[585.0, 0.0, 320.0], [0.0, 585.0, 240.0], [0.0, 0.0, 1.0]])

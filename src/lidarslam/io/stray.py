@@ -20,11 +20,11 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from lidarslam.depth3d.frame import Capture, DepthFrame, ImuSamples, LazyFrames, scale_intrinsics
 from lidarslam.errors import DepthError, ReaderError
 from lidarslam.geometry.se3 import matrix_from_quaternion
 from lidarslam.geometry.trajectory import Trajectory
 from lidarslam.io._depth_common import read_depth_png_mm, read_matrix_txt, read_numeric_csv, read_png
+from lidarslam.types.depth import Capture, DepthFrame, ImuSamples, LazyFrames, scale_intrinsics
 
 #: The IMU axes in the depth camera's (OpenCV) frame for Stray's landscape captures: x_cam = -y_imu,
 #: y_cam = -x_imu, z_cam = -z_imu (the back camera faces away from the screen's normal).

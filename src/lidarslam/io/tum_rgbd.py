@@ -30,12 +30,12 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
-from lidarslam.depth3d.frame import Capture, DepthFrame, LazyFrames
 from lidarslam.errors import DepthError, ReaderError
 from lidarslam.geometry.trajectory import Trajectory
 from lidarslam.io._depth_common import read_matrix_txt, read_png
 from lidarslam.io.arkit_raw import _inside
 from lidarslam.io.tum import read_tum
+from lidarslam.types.depth import Capture, DepthFrame, LazyFrames
 
 TUM_DEPTH_UNITS_PER_M = 5000.0
 

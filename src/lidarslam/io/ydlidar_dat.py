@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 from lidarslam.errors import ReaderError
 from lidarslam.geometry import SE2
 from lidarslam.io._scan_common import floats, numbered_lines
-from lidarslam.scan2d import LaserScan
+from lidarslam.types import LaserScan
 
 
 @dataclass(frozen=True)

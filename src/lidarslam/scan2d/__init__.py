@@ -1,7 +1,6 @@
-"""One 2D scan: LaserScan, segmentation, features and the matchers."""
+"""2D scan matching: segmentation, features and the matchers (the scan itself is :class:`lidarslam.types.LaserScan`)."""
 
 from lidarslam.scan2d.matcher import match
 from lidarslam.scan2d.result import MatchResult
-from lidarslam.scan2d.scan import LaserScan
 
-__all__ = ["LaserScan", "MatchResult", "match"]
+__all__ = ["MatchResult", "match"]

@@ -39,7 +39,7 @@ from lidarslam.scan2d.features import FeatureConfig, FeatureSet, extract_feature
 from lidarslam.scan2d.point_refine import RefineConfig, RefineResult, inlier_scorer, refine_points
 from lidarslam.scan2d.polish import PolishConfig, polish_best
 from lidarslam.scan2d.result import MatchResult
-from lidarslam.scan2d.scan import LaserScan
+from lidarslam.types.scan import LaserScan
 
 FloatArray = NDArray[np.float64]
 

@@ -22,8 +22,8 @@ from numpy.typing import NDArray
 from lidarslam.errors import ScanError
 from lidarslam.geometry import SE2
 from lidarslam.scan2d import _segment_kernels as kernels
-from lidarslam.scan2d.scan import LaserScan
 from lidarslam.scan2d.segment import SegmentConfig, segment_points
+from lidarslam.types.scan import LaserScan
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]

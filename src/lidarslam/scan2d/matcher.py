@@ -24,7 +24,7 @@ from lidarslam.scan2d.correlative import CorrelativeConfig, CorrelativeMatcher
 from lidarslam.scan2d.icp import IcpConfig, IcpMatcher
 from lidarslam.scan2d.plicp import PlIcpConfig, PlIcpMatcher
 from lidarslam.scan2d.result import MatchResult
-from lidarslam.scan2d.scan import LaserScan
+from lidarslam.types.scan import LaserScan
 
 #: fewest valid returns a scan needs for the point-level baselines
 MIN_POINTS = 10
@@ -109,3 +109,22 @@ def match(
     if initial is not None and not isinstance(initial, SE2):
         raise MatchError(f"match(method={method!r}): initial must be an SE2 or None, got {type(initial).__name__}")
     return fn(ref, cur, initial, config)
+
+
+#: A matcher under test: (ref scan, cur scan, initial T_ref_cur) -> estimated T_ref_cur (or a MatchResult).
+MatchFn = Callable[[LaserScan, LaserScan, SE2], "SE2 | MatchResult"]
+
+
+def library_matcher(method: str) -> MatchFn:
+    """A :data:`MatchFn` calling this project's ``lidarslam.scan2d.matcher.match`` with ``method``."""
+    def run(ref: LaserScan, cur: LaserScan, initial: SE2) -> MatchResult:
+        return match(ref, cur, method=method, initial=initial)
+
+    return run
+
+
+def estimate_of(out: SE2 | MatchResult) -> tuple[SE2, bool, bool]:
+    """A :data:`MatchFn`'s answer as (T_ref_cur, converged, degenerate); a bare SE2 counts as converged."""
+    if isinstance(out, MatchResult):
+        return out.T_ref_cur, out.converged, out.degenerate
+    return out, True, False

@@ -21,7 +21,7 @@ from lidarslam.service.codec import DepthUpload, ImuChunk, ScanUpload
 from lidarslam.service.upload_checks import IMU_MAX_AGE_S, IMU_MAX_LEAD_S, MAX_IMU_SAMPLES
 
 if TYPE_CHECKING:
-    from lidarslam.depth3d.frame import ImuSamples
+    from lidarslam.types.depth import ImuSamples
 
 RETRY_STATUS = {429, 500, 502, 503, 504}
 

@@ -59,7 +59,7 @@ META_MAX_NODES = 7 * MAX_IMU_SAMPLES + 256  # the imu rows, a pose, intrinsics a
 @dataclass(frozen=True, eq=False)
 class ImuChunk:
     """A frame's inertial samples: stamps (N,) s, accel (N, 3) m/s², gyro (N, 3) rad/s, all float64, in the
-    device's IMU frame (:class:`lidarslam.depth3d.frame.ImuSamples` without the session's R_camera_imu)."""
+    device's IMU frame (:class:`lidarslam.types.depth.ImuSamples` without the session's R_camera_imu)."""
 
     stamps: NDArray[np.float64]
     accel: NDArray[np.float64]

@@ -75,7 +75,6 @@ def load_map2d_bytes(payload: bytes) -> Any:
 
 def saved_map_of(core: Any) -> Any:
     """The 2D map a session's core holds now: a ``Slam2D``'s keyframes, or the map a session in a map uses."""
-    from lidarslam.slam2d.mapfile import SavedMap2D
 
     if isinstance(core, Localization2D):
         return core.saved
@@ -86,7 +85,7 @@ def saved_map_of(core: Any) -> Any:
             return core.view.saved
     if not slam.keyframes:
         raise SlamError("no keyframe yet")
-    return SavedMap2D.from_slam(slam)
+    return slam.saved_map()
 
 
 def take_base_map(map_sid: str, kind: str, mode: str, checkpoint: tuple[int, bytes] | None,

@@ -167,15 +167,14 @@ def saved3d_bytes(core: Any) -> bytes:
     import tempfile
     from pathlib import Path
 
-    from lidarslam.depth3d.mapfile import SavedMap3D
 
     if isinstance(core, Relocalization3D):
         raise UploadError("the map session only localizes in a map and keeps no keyframes to map on from: extend"
                           " the map it localizes in", 422, "map")  # fmt: skip
     if isinstance(core, Extension3D):
-        saved = core.saved if core.mapper is None else SavedMap3D.from_mapper(core.mapper)
+        saved = core.saved if core.mapper is None else core.mapper.saved_map()
     else:
-        saved = SavedMap3D.from_mapper(core)
+        saved = core.saved_map()
     with tempfile.TemporaryDirectory() as tmp:
         return Path(saved.save(tmp)).read_bytes()
 

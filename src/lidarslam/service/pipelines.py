@@ -215,7 +215,7 @@ class SessionPipeline:
         return self._add_depth(payload)
 
     def _add_scan(self, payload: bytes) -> tuple[float, NDArray[np.float64] | None]:
-        from lidarslam.scan2d import LaserScan
+        from lidarslam.types import LaserScan
 
         up = decode_scan(payload)
         if up.angles is not None:
@@ -240,7 +240,7 @@ class SessionPipeline:
         return up.stamp, None if pose is None else se2_to_matrix4(pose)
 
     def _add_depth(self, payload: bytes) -> tuple[float, NDArray[np.float64] | None]:
-        from lidarslam.depth3d.frame import DepthFrame, ImuSamples
+        from lidarslam.types.depth import DepthFrame, ImuSamples
 
         up = decode_depth(payload)
         if up.imu is not None and len(up.imu.stamps):  # the samples since the last frame, before the frame

@@ -13,9 +13,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from lidarslam.depth3d.frame import DepthFrame, ImuSamples
 from lidarslam.errors import DepthError
 from lidarslam.geometry.se3 import se3_matrix
+from lidarslam.types.depth import DepthFrame, ImuSamples
 
 
 @dataclass(frozen=True)

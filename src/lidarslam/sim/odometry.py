@@ -20,7 +20,7 @@ import numpy as np
 
 from lidarslam.errors import ScanError
 from lidarslam.geometry import SE2
-from lidarslam.scan2d import LaserScan
+from lidarslam.types import LaserScan
 
 
 def degrade_odometry(

@@ -10,9 +10,9 @@ import numpy as np
 
 from lidarslam.errors import ScanError
 from lidarslam.geometry import SE2
-from lidarslam.scan2d import LaserScan
 from lidarslam.sim.sensors import SensorModel
 from lidarslam.sim.world import World
+from lidarslam.types import LaserScan
 
 
 def simulate_scan(

@@ -13,12 +13,12 @@ from dataclasses import dataclass, field
 
 from lidarslam.errors import SlamError
 from lidarslam.geometry import SE2
-from lidarslam.scan2d import LaserScan
 from lidarslam.slam2d.config import Slam2DConfig
 from lidarslam.slam2d.localize import LocalizeConfig, Localizer
 from lidarslam.slam2d.localmap import scan_points
 from lidarslam.slam2d.mapfile import SavedMap2D
 from lidarslam.slam2d.pipeline import Slam2D
+from lidarslam.types import LaserScan
 
 
 @dataclass

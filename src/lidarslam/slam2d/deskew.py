@@ -21,9 +21,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lidarslam.geometry import SE2
-from lidarslam.scan2d import LaserScan
 from lidarslam.slam2d.config import FrontEndConfig
 from lidarslam.slam2d.localmap import PointMap, estimate_normals, register_points
+from lidarslam.types import LaserScan
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]

@@ -16,8 +16,9 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from lidarslam.geometry import SE2
-from lidarslam.scan2d import LaserScan, MatchResult
+from lidarslam.scan2d import MatchResult
 from lidarslam.slam2d._kernels import grid_build, grid_nearest, point_to_line_step
+from lidarslam.types import LaserScan
 
 FloatArray = NDArray[np.float64]
 

@@ -1,4 +1,4 @@
-"""A 2D map that loads back: ``SavedMap2D.from_slam(slam).save(dir)``, then ``load_map2d(dir)``.
+"""A 2D map that loads back: ``slam.saved_map().save(dir)``, then ``load_map2d(dir)``.
 
 Everything needed to localize in the map or continue it: the config, every keyframe (scan index, stamp,
 optimised pose ``T_world_kf``, its map points and normals and its full scan in its own frame, the laser
@@ -25,7 +25,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -42,9 +42,6 @@ from lidarslam.io.map_archive import (
 from lidarslam.slam2d.config import Slam2DConfig
 from lidarslam.slam2d.graph import Edge
 from lidarslam.slam2d.grid import OccupancyGrid, build_occupancy_grid
-
-if TYPE_CHECKING:
-    from lidarslam.slam2d.pipeline import Slam2D
 
 FloatArray = NDArray[np.float64]
 
@@ -74,19 +71,6 @@ class SavedMap2D:
     keyframes: tuple[MapKeyframe, ...]
     edges: tuple[Edge, ...]
     version: int = MAP2D_FORMAT_VERSION
-
-    @staticmethod
-    def from_slam(slam: Slam2D) -> SavedMap2D:
-        """The map of a run: its keyframes at their optimised poses and its pose graph."""
-        if not slam.keyframes:
-            raise SlamError("no keyframes: no map to save")
-        poses = slam.keyframe_poses()
-        keyframes = tuple(
-            MapKeyframe(kf.scan_index, kf.stamp, pose, kf.points, kf.normals, kf.full_points,
-                        np.asarray(kf.laser_origin, dtype=np.float64).reshape(2))
-            for kf, pose in zip(slam.keyframes, poses, strict=True)
-        )  # fmt: skip
-        return SavedMap2D(slam.config.to_dict(), keyframes, tuple(slam.graph_edges()))
 
     def keyframe_poses(self) -> list[SE2]:
         """The optimised keyframe poses ``T_world_kf``, in keyframe order."""

@@ -23,7 +23,6 @@ from numpy.typing import NDArray
 from lidarslam.errors import SlamError
 from lidarslam.geometry import SE2
 from lidarslam.geometry.trajectory import Trajectory
-from lidarslam.scan2d import LaserScan
 from lidarslam.scan2d.features import FeatureSet
 from lidarslam.slam2d.config import Slam2DConfig
 from lidarslam.slam2d.deskew import InterlaceCalibration, beam_points, deskew_interlaced
@@ -32,9 +31,10 @@ from lidarslam.slam2d.graph import Edge, PoseGraph, information_from_covariance
 from lidarslam.slam2d.grid import OccupancyGrid, build_occupancy_grid
 from lidarslam.slam2d.localmap import PointMap, estimate_normals, voxel_downsample
 from lidarslam.slam2d.loop_closure import LoopCandidateResult, LoopCloser
-from lidarslam.slam2d.mapfile import SavedMap2D
+from lidarslam.slam2d.mapfile import MapKeyframe, SavedMap2D
 from lidarslam.slam2d.motion_model import MotionModel, SigmaScale
 from lidarslam.slam2d.refine import ScanChain, cross_pass_edges, refine_scans
+from lidarslam.types import LaserScan
 
 FloatArray = NDArray[np.float64]
 
@@ -533,6 +533,18 @@ class Slam2D:
 
     def graph_edges(self) -> list[Edge]:
         return list(self.graph.edges)
+
+    def saved_map(self) -> SavedMap2D:
+        """The map of the run, to save and load back: its keyframes at their optimised poses and its pose graph."""
+        if not self.keyframes:
+            raise SlamError("no keyframes: no map to save")
+        poses = self.keyframe_poses()
+        keyframes = tuple(
+            MapKeyframe(kf.scan_index, kf.stamp, pose, kf.points, kf.normals, kf.full_points,
+                        np.asarray(kf.laser_origin, dtype=np.float64).reshape(2))
+            for kf, pose in zip(self.keyframes, poses, strict=True)
+        )  # fmt: skip
+        return SavedMap2D(self.config.to_dict(), keyframes, tuple(self.graph_edges()))
 
     def point_map(self) -> FloatArray:
         """(N, 2) world points of every keyframe, thinned on the map voxel, metres."""

@@ -14,12 +14,13 @@ from typing import Any
 import numpy as np
 
 from lidarslam.errors import WriterError
-from lidarslam.eval.bench2d import POSE_REFERENCES, MatchBenchResult, laser_pose
-from lidarslam.eval.trapezoid import TrapezoidResult
+from lidarslam.experiments.bench2d import MatchBenchResult
+from lidarslam.experiments.pairs import POSE_REFERENCES, laser_pose
+from lidarslam.experiments.trapezoid import TrapezoidResult
 from lidarslam.geometry import SE2
 from lidarslam.scan2d.features import FeatureSet
 from lidarslam.scan2d.result import MatchResult
-from lidarslam.scan2d.scan import LaserScan
+from lidarslam.types.scan import LaserScan
 
 REF_COLOUR = "#1f77b4"
 CUR_COLOUR = "#d62728"

@@ -13,9 +13,10 @@ cloud, never by the true polygon, and weighs each return by the sensor's noise a
 The issue's protocol is that pairwise one (``rows``). With ``TrapezoidConfig.refine`` set, every method's
 nine pairwise estimates are then refined and measured again (``refined``), by the same method's matcher:
 a second protocol reported beside the first, never in its place. A :class:`PoseGraphConfig` matches
-every overlapping pair and solves the SE(2) least squares (:func:`lidarslam.eval.pairgraph.refine_by_pose_graph`);
+every overlapping pair and solves the SE(2) least squares
+(:func:`lidarslam.experiments.pairgraph.refine_by_pose_graph`);
 a :class:`MultiViewConfig` re-aligns each scan to a virtual scan of the other nine merged
-(:func:`lidarslam.eval.multiview.refine_to_others`). Scan 0 stays fixed in both.
+(:func:`lidarslam.experiments.multiview.refine_to_others`). Scan 0 stays fixed in both.
 """
 
 from __future__ import annotations
@@ -28,20 +29,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from lidarslam.errors import EvalError, LidarSlamError
-from lidarslam.eval.bench2d import (
-    METHODS,
-    MatchFn,
-    estimate_of,
-    laser_pose,
-    library_matcher,
-    perturbed,
-    reference_relative,
-)
-from lidarslam.eval.multiview import MultiViewConfig, MultiViewResult, refine_to_others
-from lidarslam.eval.pairgraph import PoseGraphConfig, PoseGraphResult, refine_by_pose_graph
 from lidarslam.eval.segments import EdgeLengthConfig, EdgeLengthResult, measure_polygon_edges
+from lidarslam.experiments.multiview import MultiViewConfig, MultiViewResult, refine_to_others
+from lidarslam.experiments.pairgraph import PoseGraphConfig, PoseGraphResult, refine_by_pose_graph
+from lidarslam.experiments.pairs import METHODS, laser_pose, perturbed, reference_relative
 from lidarslam.geometry import SE2
-from lidarslam.scan2d.scan import LaserScan
+from lidarslam.scan2d.matcher import MatchFn, estimate_of, library_matcher
+from lidarslam.sim import sensors, simulate_scan, worlds
+from lidarslam.types.scan import LaserScan
 
 
 @dataclass(frozen=True)
@@ -146,8 +141,6 @@ _COVERAGE = EdgeLengthConfig(gate_m=0.15, first_gate_m=0.15, first_trim_m=0.05, 
 def trapezoid_scans(seed: int, config: TrapezoidConfig | None = None) -> list[LaserScan]:
     """The experiment's scans: RPLIDAR A2 scans of :func:`worlds.trapezoid_platform` from random viewpoints
     around it, redrawn (seeded) until every edge of the platform is seen well enough to be measured."""
-    from lidarslam.sim import sensors, simulate_scan, worlds
-
     cfg = config or TrapezoidConfig()
     world = worlds.trapezoid_platform()
     assert world.polygon is not None
@@ -173,8 +166,6 @@ def run_trapezoid(
     """The seed's trapezoid experiment (see the module docstring). The seed does not say how its nine scans
     were initialised; here each starts from its true pose relative to scan 0 plus the bench's uniform offset
     (default +-0.1 m per axis, +-5 deg), seeded by ``seed``."""
-    from lidarslam.sim import worlds
-
     cfg = config or TrapezoidConfig()
     scans = trapezoid_scans(seed, cfg)
     polygon = worlds.trapezoid_platform().polygon

@@ -11,7 +11,7 @@ its pose error (only when the reference is better than odometry) and by the seed
 (:mod:`lidarslam.eval.features`), computed the same way for every method. A method that raises a
 :class:`LidarSlamError` on a pair counts as a failure there and is scored at its initial guess.
 
-:func:`run_trapezoid` (in :mod:`lidarslam.eval.trapezoid`) is the seed's real-world experiment in
+:func:`run_trapezoid` (in :mod:`lidarslam.experiments.trapezoid`) is the seed's real-world experiment in
 simulation: ten RPLIDAR A2 scans of the trapezoidal platform, nine aligned to the first, the platform's edge
 lengths measured from the merged points.
 """
@@ -23,7 +23,6 @@ import math
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
-from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
@@ -31,25 +30,20 @@ from lidarslam.errors import EvalError, LidarSlamError
 from lidarslam.eval.features import FeatureErrorResult, feature_error
 from lidarslam.eval.pose import PoseError, pose_error, summarize_pose_errors
 from lidarslam.eval.relations import Relations
+from lidarslam.experiments.pairs import (
+    METHODS,
+    POSE_REFERENCES,
+    ReferenceKind,
+    ReferencePair,
+    perturbed,
+    reference_relative,
+)
+from lidarslam.experiments.trapezoid import trapezoid_scans
 from lidarslam.geometry import SE2
 from lidarslam.scan2d.features import FeatureSet, extract_features
-from lidarslam.scan2d.result import MatchResult
-from lidarslam.scan2d.scan import LaserScan
-
-if TYPE_CHECKING:
-    from lidarslam.eval.trapezoid import TrapezoidConfig, TrapezoidResult
-
-#: A matcher under test: (ref scan, cur scan, initial T_ref_cur) -> estimated T_ref_cur (or a MatchResult).
-MatchFn = Callable[[LaserScan, LaserScan, SE2], "SE2 | MatchResult"]
-#: What the reference poses are: exact (simulation), SLAM-corrected (radish logs), the relations of the
-#: Freiburg SLAM benchmark (Kümmerle et al. 2009; explicit pairs), odometry only, or nothing at all (a log
-#: without poses: the guess is the identity plus the offset).
-ReferenceKind = Literal["ground_truth", "corrected", "relations", "odometry", "none"]
-#: The kinds good enough to score pose errors against.
-POSE_REFERENCES: tuple[str, ...] = ("ground_truth", "corrected", "relations")
-#: An explicit benchmark pair: (ref index, cur index, reference T_ref_cur between the two lasers).
-ReferencePair = tuple[int, int, SE2]
-METHODS: tuple[str, ...] = ("features", "icp", "plicp", "csm")
+from lidarslam.scan2d.matcher import MatchFn, estimate_of, library_matcher
+from lidarslam.sim import sensors, simulate_sequence, worlds
+from lidarslam.types.scan import LaserScan
 
 
 @dataclass(frozen=True)
@@ -144,24 +138,6 @@ class MatchBenchResult:
         raise EvalError(f"no method {method!r} in this benchmark (have {[r.method for r in self.summaries]})")
 
 
-def laser_pose(scan: LaserScan, reference: ReferenceKind, index: int) -> SE2:
-    """The world pose of the scan's laser under the chosen reference: ``scan.pose`` for ground truth and
-    corrected logs; for odometry ``scan.odom``, or the log's own ``pose`` when it has no separate odometry;
-    the identity for ``none`` (consecutive scans of a log without poses are taken to be close)."""
-    if reference == "none":
-        return SE2.identity()
-    base = (scan.odom if scan.odom is not None else scan.pose) if reference == "odometry" else scan.pose
-    if base is None:
-        what = "odometry" if reference == "odometry" else "reference pose"
-        raise EvalError(f"scan {index} has no {what}; cannot benchmark against the {reference} reference")
-    return base @ scan.T_base_laser
-
-
-def reference_relative(scans: Sequence[LaserScan], i: int, j: int, reference: ReferenceKind) -> SE2:
-    """``T_ref_cur`` of scans i and j: inv(pose_i @ T_base_laser) @ (pose_j @ T_base_laser)."""
-    return laser_pose(scans[i], reference, i).inverse() @ laser_pose(scans[j], reference, j)
-
-
 def pair_indices(count: int, config: MatchBenchConfig) -> list[tuple[int, int]]:
     """The (ref, cur) index pairs of a log of ``count`` scans."""
     out: list[tuple[int, int]] = []
@@ -198,29 +174,6 @@ def relation_pairs(
     if not out:
         raise EvalError(f"no relation (of {len(relations)}) matches two scans within {max_dt_s} s")
     return out
-
-
-def perturbed(T: SE2, rng: np.random.Generator, noise_xy_m: float, noise_theta_deg: float) -> SE2:
-    """``T`` plus a uniform offset of up to +-noise_xy_m per axis and +-noise_theta_deg (applied in T's frame)."""
-    dx, dy = rng.uniform(-noise_xy_m, noise_xy_m, 2) if noise_xy_m > 0 else (0.0, 0.0)
-    dth = math.radians(float(rng.uniform(-noise_theta_deg, noise_theta_deg))) if noise_theta_deg > 0 else 0.0
-    return T @ SE2(float(dx), float(dy), dth)
-
-
-def library_matcher(method: str) -> MatchFn:
-    """A :data:`MatchFn` calling this project's ``lidarslam.scan2d.matcher.match`` with ``method``."""
-    from lidarslam.scan2d.matcher import match
-
-    def run(ref: LaserScan, cur: LaserScan, initial: SE2) -> MatchResult:
-        return match(ref, cur, method=method, initial=initial)
-
-    return run
-
-
-def estimate_of(out: SE2 | MatchResult) -> tuple[SE2, bool, bool]:
-    if isinstance(out, MatchResult):
-        return out.T_ref_cur, out.converged, out.degenerate
-    return out, True, False
 
 
 def _summarize(method: str, records: list[PairRecord], reference: ReferenceKind) -> MethodSummary:
@@ -346,8 +299,6 @@ def simulated_log(spec: str, *, count: int = 101, seed: int = 0) -> list[LaserSc
     (the trapezoid experiment's ten RPLIDAR A2 scans from random viewpoints; SENSOR is ignored).
     SENSOR: ``sick`` (default, SICK LMS 361 beams), ``hokuyo`` (URG-04LX), ``rplidar`` (A2, 360 deg).
     """
-    from lidarslam.sim import sensors, simulate_sequence, worlds
-
     parts = spec.split(":")
     if len(parts) not in (2, 3) or parts[0] != "sim" or parts[1] not in SIM_WORLDS:
         raise EvalError(f"simulated log {spec!r}: expected sim:WORLD[:SENSOR], WORLD one of {', '.join(SIM_WORLDS)}")
@@ -359,8 +310,6 @@ def simulated_log(spec: str, *, count: int = 101, seed: int = 0) -> list[LaserSc
         raise EvalError(f"a simulated log needs at least 2 scans, got {count}")
     rng = np.random.default_rng(seed)
     if parts[1] == "trapezoid":
-        from lidarslam.eval.trapezoid import trapezoid_scans
-
         return trapezoid_scans(seed)
     if parts[1] == "office":
         return simulate_sequence(worlds.office(), models[sensor_name], worlds.office_path(count), rng)
@@ -368,11 +317,3 @@ def simulated_log(spec: str, *, count: int = 101, seed: int = 0) -> list[LaserSc
     return simulate_sequence(worlds.corridor(), models[sensor_name], poses, rng)
 
 
-def run_trapezoid(
-    seed: int = 0, config: TrapezoidConfig | None = None, *, matchers: Mapping[str, MatchFn] | None = None
-) -> TrapezoidResult:
-    """The trapezoid experiment: :func:`lidarslam.eval.trapezoid.run_trapezoid` (kept here beside the
-    matching benchmark)."""
-    from lidarslam.eval.trapezoid import run_trapezoid as run
-
-    return run(seed, config, matchers=matchers)

@@ -1,4 +1,4 @@
-"""The pose graph over all overlapping pairs (eval/pairgraph.py) and the trapezoid's pose-graph protocol."""
+"""The pose graph over all overlapping pairs (experiments/pairgraph.py) and the trapezoid's pose-graph protocol."""
 
 from __future__ import annotations
 
@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 
 from lidarslam.errors import EvalError
-from lidarslam.eval.bench2d import library_matcher
-from lidarslam.eval.pairgraph import PoseGraphConfig, overlap_fraction, refine_by_pose_graph
-from lidarslam.eval.trapezoid import PAIRWISE, POSE_GRAPH, TrapezoidConfig, run_trapezoid
+from lidarslam.experiments.pairgraph import PoseGraphConfig, overlap_fraction, refine_by_pose_graph
+from lidarslam.experiments.trapezoid import PAIRWISE, POSE_GRAPH, TrapezoidConfig, run_trapezoid
 from lidarslam.geometry import SE2
-from lidarslam.scan2d.scan import LaserScan
+from lidarslam.scan2d.matcher import library_matcher
 from lidarslam.sim import sensors, simulate_scan, worlds
+from lidarslam.types.scan import LaserScan
 
 
 @pytest.fixture(scope="module")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from lidarslam.eval.trapezoid import TrapezoidConfig, run_trapezoid, trapezoid_scans
+from lidarslam.experiments.trapezoid import TrapezoidConfig, run_trapezoid, trapezoid_scans
 
 
 def test_the_guess_does_not_set_the_lengths() -> None:
@@ -31,7 +31,7 @@ def test_viewpoints_keep_their_clearance() -> None:
 
 def test_noise_free_scans_at_exact_poses_measure_exactly() -> None:
     from lidarslam.eval.segments import measure_polygon_edges
-    from lidarslam.eval.trapezoid import _merged_world_points
+    from lidarslam.experiments.trapezoid import _merged_world_points
     from lidarslam.geometry import SE2
     from lidarslam.sim import sensors, simulate_scan, worlds
 

@@ -1,4 +1,4 @@
-"""Multi-view refinement (eval/multiview.py): virtual scans and re-alignment, on noise-free scans with exact
+"""Multi-view refinement (experiments/multiview.py): virtual scans and re-alignment, on noise-free scans with exact
 poses, and the trapezoid experiment's second protocol."""
 
 from __future__ import annotations
@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 
 from lidarslam.errors import EvalError
-from lidarslam.eval.bench2d import library_matcher
-from lidarslam.eval.multiview import MultiViewConfig, refine_to_others, virtual_scan
-from lidarslam.eval.trapezoid import PAIRWISE, VIRTUAL_SCAN, TrapezoidConfig, run_trapezoid
+from lidarslam.experiments.multiview import MultiViewConfig, refine_to_others, virtual_scan
+from lidarslam.experiments.trapezoid import PAIRWISE, VIRTUAL_SCAN, TrapezoidConfig, run_trapezoid
 from lidarslam.geometry import SE2
-from lidarslam.scan2d.scan import LaserScan
+from lidarslam.scan2d.matcher import library_matcher
 from lidarslam.sim import sensors, simulate_scan, worlds
 from lidarslam.sim.world import World, polygon_segments
+from lidarslam.types.scan import LaserScan
 
 
 @pytest.fixture(scope="module")

@@ -20,10 +20,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lidarslam.errors import EvalError, LidarSlamError
-from lidarslam.eval.bench2d import MatchFn
 from lidarslam.geometry import SE2
+from lidarslam.scan2d.matcher import MatchFn
 from lidarslam.scan2d.result import MatchResult
-from lidarslam.scan2d.scan import LaserScan
+from lidarslam.types.scan import LaserScan
 
 
 @dataclass(frozen=True)

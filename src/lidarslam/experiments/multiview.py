@@ -37,9 +37,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lidarslam.errors import EvalError, LidarSlamError
-from lidarslam.eval.bench2d import MatchFn, estimate_of
 from lidarslam.geometry import SE2
-from lidarslam.scan2d.scan import LaserScan
+from lidarslam.scan2d.matcher import MatchFn, estimate_of
+from lidarslam.types.scan import LaserScan
 
 
 @dataclass(frozen=True)

@@ -8,18 +8,12 @@ import numpy as np
 import pytest
 
 from lidarslam.errors import EvalError, MatchError
-from lidarslam.eval.bench2d import (
-    MatchBenchConfig,
-    pair_indices,
-    perturbed,
-    reference_relative,
-    relation_pairs,
-    run_match_benchmark,
-)
-from lidarslam.eval.trapezoid import TrapezoidConfig, run_trapezoid
+from lidarslam.experiments.bench2d import MatchBenchConfig, pair_indices, relation_pairs, run_match_benchmark
+from lidarslam.experiments.pairs import perturbed, reference_relative
+from lidarslam.experiments.trapezoid import TrapezoidConfig, run_trapezoid
 from lidarslam.geometry import SE2
-from lidarslam.scan2d import LaserScan
 from lidarslam.sim import sensors, simulate_sequence, worlds
+from lidarslam.types import LaserScan
 
 
 @pytest.fixture(scope="module")

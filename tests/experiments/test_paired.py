@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from lidarslam.errors import EvalError
-from lidarslam.eval.bench2d import MatchBenchConfig, run_match_benchmark, simulated_log
-from lidarslam.eval.paired import median_gap, reference_limited_share, translation_errors
+from lidarslam.experiments.bench2d import MatchBenchConfig, run_match_benchmark, simulated_log
+from lidarslam.experiments.paired import median_gap, reference_limited_share, translation_errors
 from lidarslam.geometry import SE2
 
 
@@ -30,7 +30,7 @@ def _offset_matcher(dx: float, jitter: float = 0.0, seed: int = 0):
 
 
 def _run(scans, matchers):
-    from lidarslam.eval.bench2d import reference_relative
+    from lidarslam.experiments.pairs import reference_relative
 
     # every matcher knows the true relative pose of each pair it is given (keyed by the current scan)
     for i in range(len(scans) - 1):

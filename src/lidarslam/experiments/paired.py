@@ -1,4 +1,4 @@
-"""Paired comparisons of methods run on the same benchmark pairs (:class:`~lidarslam.eval.bench2d.MatchBenchResult`).
+"""Paired comparisons of methods run on the same benchmark pairs (:class:`~.bench2d.MatchBenchResult`).
 
 Medians of two methods' errors differ from run to run by more than their difference on real logs; these
 functions say whether a difference is one the pairs can tell: a percentile bootstrap that resamples the
@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lidarslam.errors import EvalError
-from lidarslam.eval.bench2d import MatchBenchResult, PairRecord
+from lidarslam.experiments.bench2d import MatchBenchResult, PairRecord
 
 
 @dataclass(frozen=True)
