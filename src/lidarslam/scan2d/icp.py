@@ -22,16 +22,15 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
 from lidarslam.geometry import SE2, umeyama
-from lidarslam.scan2d._pointops import (
-    check_iterative_config,
-    check_points,
-    covariance_from_information,
-    inflate_along,
-    is_degenerate,
-    line_jacobian,
-    pca_normals,
-    rotate,
+from lidarslam.scan2d._gated_icp import (
+    FinalAssociation,
+    GatedRun,
+    gated_result,
+    iterate_with_shrinking_gate,
+    too_few_correspondences,
+    trim_best,
 )
+from lidarslam.scan2d._pointops import check_iterative_config, check_points, line_jacobian, pca_normals, rotate
 from lidarslam.scan2d.result import MatchResult
 
 
@@ -71,16 +70,6 @@ class IcpConfig:
         check_iterative_config(self)
 
 
-def trim_best(distances: NDArray[np.float64], fraction: float, minimum: int) -> NDArray[np.bool_]:
-    """Mask of the ``fraction`` smallest distances (at least ``minimum`` of them, ties kept)."""
-    n = distances.size
-    keep = min(n, max(minimum, math.ceil(fraction * n)))
-    if keep >= n:
-        return np.ones(n, dtype=bool)
-    threshold = np.partition(distances, keep - 1)[keep - 1]
-    return np.asarray(distances <= threshold)
-
-
 class IcpMatcher:
     """Point-to-point ICP against one reference point set; the kd-tree is built once.
 
@@ -107,31 +96,18 @@ class IcpMatcher:
 
     def match(self, cur_pts: ArrayLike, initial: SE2 | None = None) -> MatchResult:
         """Align ``cur_pts`` (M, 2, current frame) to the reference; returns ``T_ref_cur``."""
-        cfg = self.config
-        cur = check_points(cur_pts, "icp current", cfg.min_matches)
-        T = initial or SE2.identity()
-        converged = False
-        iterations = 0
-        gate = cfg.max_correspondence_m
-        for iteration in range(1, cfg.max_iterations + 1):
-            iterations = iteration
+        cur = check_points(cur_pts, "icp current", self.config.min_matches)
+
+        def update(T: SE2, gate: float) -> tuple[SE2, float, float] | None:
             keep, ref_idx, _ = self._associate(cur, T, gate)
-            if keep.sum() < cfg.min_matches:
-                break
+            if keep.sum() < self.config.min_matches:
+                return None
             R, t, _ = umeyama(cur[keep], self.ref[ref_idx[keep]])
             T_new = SE2(float(t[0]), float(t[1]), math.atan2(R[1, 0], R[0, 0]))
             step = T.between(T_new)
-            T = T_new
-            small = step.translation_norm < cfg.tolerance_m and abs(step.theta) < cfg.tolerance_rad
-            settled = step.translation_norm < cfg.stage_tolerance_m and abs(step.theta) < cfg.stage_tolerance_rad
-            if gate <= cfg.min_correspondence_m and small:
-                converged = True
-                break
-            # shrink the gate only once the alignment has settled at the current one, so that
-            # a slowly converging rotation is not frozen by excluding the points that drive it
-            if settled:
-                gate = max(cfg.min_correspondence_m, gate * cfg.gate_decay)
-        return self._result(cur, T, gate, iterations, converged)
+            return T_new, step.translation_norm, abs(step.theta)
+
+        return self._result(cur, iterate_with_shrinking_gate(self.config, initial or SE2.identity(), update))
 
     def _associate(
         self, cur: NDArray[np.float64], T: SE2, gate: float
@@ -146,25 +122,16 @@ class IcpMatcher:
             keep[within] = trim_best(normalised, self.config.trim_fraction, self.config.min_matches)
         return keep, idx, dist
 
-    def _result(self, cur: NDArray[np.float64], T: SE2, gate: float, iterations: int, converged: bool) -> MatchResult:
+    def _result(self, cur: NDArray[np.float64], run: GatedRun[SE2]) -> MatchResult:
         cfg = self.config
-        keep, ref_idx, dist = self._associate(cur, T, gate)
+        T = run.state
+        keep, ref_idx, dist = self._associate(cur, T, run.gate)
         k = int(keep.sum())
         nearest = np.where(np.isfinite(dist), dist, np.inf)
         score = float(np.mean(nearest < cfg.inlier_distance_m))
         if k < cfg.min_matches:
-            return MatchResult(
-                T_ref_cur=T,
-                covariance=np.diag([1e6, 1e6, 1e6]),
-                iterations=iterations,
-                converged=False,
-                method=self.method,
-                degenerate=True,
-                score=score,
-                details={"matches": k, "reason": "too few correspondences"},
-            )
+            return too_few_correspondences(T, run.iterations, self.method, score=score, matches=k)
         matched_cur = cur[keep]
-        matched_ref = self.ref[ref_idx[keep]]
         residuals = dist[keep]
         rotated = rotate(matched_cur, T.theta)
         # point-to-point Hessian: rows [1, 0, -(Rp)_y] and [0, 1, (Rp)_x] per pair
@@ -174,33 +141,11 @@ class IcpMatcher:
         H[1, 2] = H[2, 1] = rotated[:, 0].sum()
         H[2, 2] = float((rotated**2).sum())
         sigma2 = float((residuals**2).sum() / max(2 * k - 3, 1))
-        covariance = covariance_from_information(H, sigma2)
         # point-to-point information is never singular (it would call a corridor well
         # constrained), so test with the reference's local line normals instead
         J = line_jacobian(self.normals()[ref_idx[keep]], rotated)
-        length = float(np.sqrt(np.mean(np.sum((rotated - rotated.mean(axis=0)) ** 2, axis=1))))
-        degenerate, ratio, fraction, weakest = is_degenerate(J, length, min_fraction=cfg.degenerate_fraction)
-        if degenerate:
-            covariance = inflate_along(covariance, weakest, cfg.degenerate_variance)
-        return MatchResult(
-            T_ref_cur=T,
-            covariance=covariance,
-            iterations=iterations,
-            converged=converged,
-            method=self.method,
-            degenerate=degenerate,
-            score=score,
-            matched_ref=matched_ref,
-            matched_cur=matched_cur,
-            residuals=residuals,
-            details={
-                "matches": k,
-                "gate_m": gate,
-                "sigma_m": math.sqrt(sigma2),
-                "information_ratio": ratio,
-                "constraining_fraction": fraction,
-            },
-        )
+        final = FinalAssociation(H, sigma2, J, rotated, self.ref[ref_idx[keep]], matched_cur, residuals)
+        return gated_result(cfg, self.method, T, run, final, score)
 
 
 def icp_points(

@@ -32,17 +32,15 @@ from scipy.spatial import cKDTree
 
 from lidarslam.errors import ConfigError
 from lidarslam.geometry import SE2
-from lidarslam.scan2d._pointops import (
-    check_iterative_config,
-    check_points,
-    covariance_from_information,
-    inflate_along,
-    is_degenerate,
-    line_jacobian,
-    pca_normals,
-    rotate,
+from lidarslam.scan2d._gated_icp import (
+    FinalAssociation,
+    GatedRun,
+    gated_result,
+    iterate_with_shrinking_gate,
+    too_few_correspondences,
+    trim_best,
 )
-from lidarslam.scan2d.icp import trim_best
+from lidarslam.scan2d._pointops import check_iterative_config, check_points, line_jacobian, pca_normals, rotate
 from lidarslam.scan2d.result import MatchResult
 
 
@@ -132,17 +130,12 @@ class PlIcpMatcher:
 
     def match(self, cur_pts: ArrayLike, initial: SE2 | None = None) -> MatchResult:
         """Align ``cur_pts`` (M, 2, current frame) to the reference; returns ``T_ref_cur``."""
-        cfg = self.config
-        cur = check_points(cur_pts, "plicp current", cfg.min_matches)
-        x = (initial or SE2.identity()).as_vector()
-        gate = cfg.max_correspondence_m
-        converged = False
-        iterations = 0
-        for iteration in range(1, cfg.max_iterations + 1):
-            iterations = iteration
+        cur = check_points(cur_pts, "plicp current", self.config.min_matches)
+
+        def update(x: NDArray[np.float64], gate: float) -> tuple[NDArray[np.float64], float, float] | None:
             assoc = self._associate(cur, x, gate)
             if assoc is None:
-                break
+                return None
             J, e, _, _, _ = assoc
             H = J.T @ J
             # a whisker of damping keeps an unconstrained direction (a corridor) at the guess
@@ -150,13 +143,10 @@ class PlIcpMatcher:
             step = -np.linalg.solve(H_damped, J.T @ e)
             x = x + step
             x[2] = math.atan2(math.sin(x[2]), math.cos(x[2]))
-            d_t, d_r = math.hypot(step[0], step[1]), abs(step[2])
-            if gate <= cfg.min_correspondence_m and d_t < cfg.tolerance_m and d_r < cfg.tolerance_rad:
-                converged = True
-                break
-            if d_t < cfg.stage_tolerance_m and d_r < cfg.stage_tolerance_rad:
-                gate = max(cfg.min_correspondence_m, gate * cfg.gate_decay)
-        return self._result(cur, x, gate, iterations, converged)
+            return x, math.hypot(step[0], step[1]), abs(step[2])
+
+        x0 = (initial or SE2.identity()).as_vector()
+        return self._result(cur, iterate_with_shrinking_gate(self.config, x0, update))
 
     def _associate(
         self, cur: NDArray[np.float64], x: NDArray[np.float64], gate: float
@@ -178,56 +168,21 @@ class PlIcpMatcher:
         J = line_jacobian(normals, rotated[cur_idx])
         return J, e, cur_idx, ref_idx, normals
 
-    def _result(
-        self, cur: NDArray[np.float64], x: NDArray[np.float64], gate: float, iterations: int, converged: bool
-    ) -> MatchResult:
+    def _result(self, cur: NDArray[np.float64], run: GatedRun[NDArray[np.float64]]) -> MatchResult:
         cfg = self.config
+        x = run.state
         T = SE2.from_vector(x)
         moved = T.apply(cur)
-        assoc = self._associate(cur, x, gate)
+        assoc = self._associate(cur, x, run.gate)
         if assoc is None:
-            return MatchResult(
-                T_ref_cur=T,
-                covariance=np.diag([1e6, 1e6, 1e6]),
-                iterations=iterations,
-                converged=False,
-                method=self.method,
-                degenerate=True,
-                score=0.0,
-                details={"matches": 0, "reason": "too few correspondences"},
-            )
+            return too_few_correspondences(T, run.iterations, self.method, score=0.0, matches=0)
         J, e, cur_idx, _, normals = assoc
-        k = e.size
         score = float(np.count_nonzero(np.abs(e) < cfg.inlier_distance_m) / cur.shape[0])
-        H = J.T @ J
-        sigma2 = float((e**2).sum() / max(k - 3, 1))
-        rotated = moved[cur_idx] - x[:2]
-        length = float(np.sqrt(np.mean(np.sum((rotated - rotated.mean(axis=0)) ** 2, axis=1))))
-        degenerate, ratio, fraction, weakest = is_degenerate(J, length, min_fraction=cfg.degenerate_fraction)
-        covariance = covariance_from_information(H, sigma2)
-        if degenerate:
-            covariance = inflate_along(covariance, weakest, cfg.degenerate_variance)
+        sigma2 = float((e**2).sum() / max(e.size - 3, 1))
         # the matched reference point is the foot of the perpendicular on the reference line
         foot = moved[cur_idx] - e[:, None] * normals
-        return MatchResult(
-            T_ref_cur=T,
-            covariance=covariance,
-            iterations=iterations,
-            converged=converged,
-            method=self.method,
-            degenerate=degenerate,
-            score=score,
-            matched_ref=foot,
-            matched_cur=cur[cur_idx],
-            residuals=np.abs(e),
-            details={
-                "matches": k,
-                "gate_m": gate,
-                "sigma_m": math.sqrt(sigma2),
-                "information_ratio": ratio,
-                "constraining_fraction": fraction,
-            },
-        )
+        final = FinalAssociation(J.T @ J, sigma2, J, moved[cur_idx] - x[:2], foot, cur[cur_idx], np.abs(e))
+        return gated_result(cfg, self.method, T, run, final, score)
 
 
 def plicp_points(
