@@ -336,49 +336,19 @@ class CorrelativeMatcher:
         """Sub-cell refinement, Olson's covariance, the degeneracy test and the result."""
         cfg = self.config
         res = self.resolution_m
-        t0 = T0.translation
         bt, ba, bc = peak
         # the 5 x 5 x 5 fine poses around the best one
         steps = np.arange(-2, 3)
         local_thetas = np.asarray(thetas[bt] + dtheta * steps, dtype=np.float64)
-        lix, liy = self.field.cells(cur, local_thetas, t0)
+        lix, liy = self.field.cells(cur, local_thetas, T0.translation)
         local = self.field.scores(self.field.table(1), lix, liy, ba + steps, bc + steps)
-        centre = local[2, 2, 2]
-        delta = [
-            parabola_peak(local[1, 2, 2], centre, local[3, 2, 2]),
-            parabola_peak(local[2, 1, 2], centre, local[2, 3, 2]),
-            parabola_peak(local[2, 2, 1], centre, local[2, 2, 3]),
-        ]
-        theta = float(thetas[bt] + delta[0] * dtheta)
-        T = SE2(float(t0[0] + (ba + delta[1]) * res), float(t0[1] + (bc + delta[2]) * res), theta)
+        T = self._subcell_pose(local, T0, float(thetas[bt]), dtheta, ba, bc)
         refined = 0
         if cfg.refine_iterations > 0:
             T, refined = self._refine(cur, T, dtheta)
-
-        # Olson's covariance from the score distribution around the peak, plus the grid's own spread
-        grid_t, grid_x, grid_y = np.meshgrid(
-            local_thetas, t0[0] + (ba + steps) * res, t0[1] + (bc + steps) * res, indexing="ij"
-        )
-        poses = np.column_stack((grid_x.ravel(), grid_y.ravel(), grid_t.ravel()))
-        covariance = weighted_covariance(poses, local.ravel()) + np.diag([res**2, res**2, dtheta**2]) / 12.0
-
-        # the curvature of the score at the peak: a direction along which it is nearly flat
-        # (a corridor's axis) is not constrained, whatever the noise made the maximum
-        reach = float(np.sqrt(np.mean(np.sum(cur**2, axis=1))))
-        flatness, weakest = self._flatness(cur, T, peak_axes(local, res, dtheta, reach), reach)
-        degenerate = flatness < cfg.degenerate_flatness
-        if degenerate:
-            # anywhere in the window along that direction: the variance of a uniform spread
-            half = np.array([wxy, wxy, wth])
-            extent = 1.0 / max(float(np.linalg.norm(weakest / np.maximum(half, 1e-9))), 1e-9)
-            covariance = covariance + (extent**2 / 3.0) * np.outer(weakest, weakest)
-
-        # normalised likelihood of the current points at the final pose (interpolated, so that
-        # the cell size does not cap it): 1 when every point lies on the reference
-        values = np.minimum(self.field.interpolate(T.apply(cur), with_gradient=False)[0], 0.0)
-        base = math.exp(self.field.floor)
-        score = float(np.clip(np.mean((np.exp(values) - base) / (1.0 - base)), 0.0, 1.0))
-
+        covariance = self._olson_covariance(local, local_thetas, T0, ba + steps, bc + steps, dtheta)
+        covariance, flatness, degenerate = self._degeneracy(cur, T, local, covariance, dtheta, wxy, wth)
+        score = self._likelihood_score(cur, T)
         n_xy = math.ceil(wxy / res - 1e-9)
         at_edge = bool((n_xy > 0 and max(abs(ba), abs(bc)) >= n_xy) or (thetas.size > 1 and bt in (0, thetas.size - 1)))
         if self._tree is None:
@@ -412,6 +382,60 @@ class CorrelativeMatcher:
                 "at_window_edge": at_edge,
             },
         )
+
+    def _subcell_pose(
+        self, local: NDArray[np.float64], T0: SE2, theta_peak: float, dtheta: float, ba: int, bc: int
+    ) -> SE2:
+        """The best fine pose (rotation ``theta_peak``, cell offsets ``ba``, ``bc`` from ``T0``) moved below one
+        cell and one rotation step by a parabola through its neighbours on each axis; ``local``: the (5, 5, 5)
+        fine scores around it (rotation, x, y)."""
+        res = self.resolution_m
+        t0 = T0.translation
+        centre = local[2, 2, 2]
+        delta = [
+            parabola_peak(local[1, 2, 2], centre, local[3, 2, 2]),
+            parabola_peak(local[2, 1, 2], centre, local[2, 3, 2]),
+            parabola_peak(local[2, 2, 1], centre, local[2, 2, 3]),
+        ]
+        theta = float(theta_peak + delta[0] * dtheta)
+        return SE2(float(t0[0] + (ba + delta[1]) * res), float(t0[1] + (bc + delta[2]) * res), theta)
+
+    def _olson_covariance(
+        self, local: NDArray[np.float64], local_thetas: NDArray[np.float64], T0: SE2, cells_x: NDArray[np.int_],
+        cells_y: NDArray[np.int_], dtheta: float,
+    ) -> NDArray[np.float64]:
+        """Olson's covariance from the score distribution over the fine poses around the peak (rotations
+        ``local_thetas``, cell offsets ``cells_x`` x ``cells_y`` from ``T0``), plus the grid's own spread."""
+        res = self.resolution_m
+        t0 = T0.translation
+        grid_t, grid_x, grid_y = np.meshgrid(local_thetas, t0[0] + cells_x * res, t0[1] + cells_y * res, indexing="ij")
+        poses = np.column_stack((grid_x.ravel(), grid_y.ravel(), grid_t.ravel()))
+        return np.asarray(
+            weighted_covariance(poses, local.ravel()) + np.diag([res**2, res**2, dtheta**2]) / 12.0, dtype=np.float64
+        )
+
+    def _degeneracy(
+        self, cur: NDArray[np.float64], T: SE2, local: NDArray[np.float64], covariance: NDArray[np.float64],
+        dtheta: float, wxy: float, wth: float,
+    ) -> tuple[NDArray[np.float64], float, bool]:
+        """(covariance, flatness, degenerate): the curvature of the score at the peak; a direction along which
+        it is nearly flat (a corridor's axis) is not constrained, whatever the noise made the maximum, and
+        gets the variance of a uniform spread over the window (``wxy``, ``wth`` half-widths) along it."""
+        reach = float(np.sqrt(np.mean(np.sum(cur**2, axis=1))))
+        flatness, weakest = self._flatness(cur, T, peak_axes(local, self.resolution_m, dtheta, reach), reach)
+        degenerate = flatness < self.config.degenerate_flatness
+        if degenerate:
+            half = np.array([wxy, wxy, wth])
+            extent = 1.0 / max(float(np.linalg.norm(weakest / np.maximum(half, 1e-9))), 1e-9)
+            covariance = covariance + (extent**2 / 3.0) * np.outer(weakest, weakest)
+        return covariance, flatness, degenerate
+
+    def _likelihood_score(self, cur: NDArray[np.float64], T: SE2) -> float:
+        """Normalised likelihood of the current points at ``T`` (interpolated, so that the cell size does not
+        cap it): 1 when every point lies on the reference."""
+        values = np.minimum(self.field.interpolate(T.apply(cur), with_gradient=False)[0], 0.0)
+        base = math.exp(self.field.floor)
+        return float(np.clip(np.mean((np.exp(values) - base) / (1.0 - base)), 0.0, 1.0))
 
 
 def correlative_match_points(

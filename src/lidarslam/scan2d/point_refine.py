@@ -107,26 +107,76 @@ def refine_points(
     cfg = config or RefineConfig()
     if ref_points.shape[0] < 3 or cur_points.shape[0] < 3:
         return None
+    pairs = _weighted_pairs(ref_sigma, cur_points, cur_normals, cur_sigma, cfg)
+    if ref_origin is not None and ref_bearings is not None:
+        return _refine_projective(ref_points, ref_normals, ref_bearings, ref_origin, pairs, T_ref_cur, radius, damping,
+                                  cfg)
+    return _refine_nearest(ref_points, ref_normals, pairs, T_ref_cur, radius, damping, cfg)
+
+
+@dataclass(frozen=True)
+class _WeightedPairs:
+    """What both associations weigh the pairs with: the strided current returns (pc, nc (K, 2)), the squared
+    noise sigmas of the current (sc2 (K,)) and reference (sr2 (P,)) returns, floored; the Cauchy kernel's
+    1 / scale^2; the fewest matches that still refine."""
+
+    pc: FloatArray
+    nc: FloatArray
+    sc2: FloatArray
+    sr2: FloatArray
+    inv_k2: float
+    min_matched: float
+
+
+def _weighted_pairs(ref_sigma: FloatArray, cur_points: FloatArray, cur_normals: FloatArray, cur_sigma: FloatArray,
+                    cfg: RefineConfig) -> _WeightedPairs:
     stride = max(1, math.ceil(cur_points.shape[0] / cfg.max_points))
     pc = np.ascontiguousarray(cur_points[::stride])
     nc = np.ascontiguousarray(cur_normals[::stride])
     sc2 = np.ascontiguousarray(cur_sigma[::stride] ** 2 + cfg.sigma_floor_m**2)
-    projective = ref_origin is not None and ref_bearings is not None
-    if projective:
-        assert ref_origin is not None and ref_bearings is not None
-        # work in the reference sensor's frame, where bearings index the returns
-        O_inv = ref_origin.inverse()
-        rpts = O_inv.apply(ref_points)
-        c0, s0 = math.cos(O_inv.theta), math.sin(O_inv.theta)
-        rn = ref_normals @ np.array([[c0, s0], [-s0, c0]])
-        T = O_inv @ T_ref_cur
-        tree = None
-    else:
-        rpts, rn, T = ref_points, ref_normals, T_ref_cur
-        tree = cKDTree(ref_points)
-    x, y, th = T.x, T.y, T.theta
-    inv_k2 = 1.0 / (cfg.kernel_sigma * cfg.kernel_sigma)
     sr2 = np.ascontiguousarray(ref_sigma**2 + cfg.sigma_floor_m**2)
+    inv_k2 = 1.0 / (cfg.kernel_sigma * cfg.kernel_sigma)
+    return _WeightedPairs(pc, nc, sc2, sr2, inv_k2, max(6.0, cfg.min_overlap * pc.shape[0]))
+
+
+def _refine_projective(ref_points: FloatArray, ref_normals: FloatArray, ref_bearings: FloatArray, ref_origin: SE2,
+                       pairs: _WeightedPairs, T_ref_cur: SE2, radius: float, damping: float,
+                       cfg: RefineConfig) -> RefineResult | None:
+    """:func:`refine_points` against one scan: in the reference sensor's frame, where bearings index the
+    returns, the loop compiled (:func:`_match_kernels.refine_projective`)."""
+    p = pairs
+    O_inv = ref_origin.inverse()
+    rpts = O_inv.apply(ref_points)
+    c0, s0 = math.cos(O_inv.theta), math.sin(O_inv.theta)
+    rn = ref_normals @ np.array([[c0, s0], [-s0, c0]])
+    T = O_inv @ T_ref_cur
+    x, y, th, H, matched, sum_r2, sum_wr2, it, ok = kernels.refine_projective(
+        p.pc, p.nc, p.sc2, rpts, rn, p.sr2, np.ascontiguousarray(ref_bearings), T.x, T.y, T.theta, cfg.gate_start_m,
+        cfg.gate_end_m, cfg.iterations, p.inv_k2, cfg.min_normal_cos, cfg.window, radius, damping, p.min_matched,
+        cfg.converge_trans_m, math.radians(cfg.converge_rot_deg),
+    )
+    if not ok:
+        return None
+    rmse = math.sqrt(sum_r2 / matched)
+    vf = sum_wr2 / max(matched - 3, 1)
+    T_out = ref_origin @ SE2(x, y, th)
+    # the normal matrix back in the reference frame: rotate its translation block
+    c0, s0 = math.cos(ref_origin.theta), math.sin(ref_origin.theta)
+    Rb = np.array([[c0, -s0, 0.0], [s0, c0, 0.0], [0.0, 0.0, 1.0]])
+    H = Rb @ H @ Rb.T
+    return RefineResult(
+        T_ref_cur=T_out, H=H, matched=matched, used=int(p.pc.shape[0]), iterations=it, rmse_m=rmse,
+        variance_factor=vf,
+    )
+
+
+def _refine_nearest(ref_points: FloatArray, ref_normals: FloatArray, pairs: _WeightedPairs, T_ref_cur: SE2,
+                    radius: float, damping: float, cfg: RefineConfig) -> RefineResult | None:
+    """:func:`refine_points` against a union of scans: nearest-neighbour association, the gate shrinking
+    geometrically from ``gate_start_m`` to ``gate_end_m``."""
+    p = pairs
+    tree = cKDTree(ref_points)
+    x, y, th = T_ref_cur.x, T_ref_cur.y, T_ref_cur.theta
     decay = (cfg.gate_end_m / cfg.gate_start_m) ** (1.0 / max(cfg.iterations - 1, 1))
     conv_rot = math.radians(cfg.converge_rot_deg)
     H = np.zeros((3, 3))
@@ -134,28 +184,15 @@ def refine_points(
     rmse = float("nan")
     vf = 1.0
     it = 0
-    min_matched = max(6.0, cfg.min_overlap * pc.shape[0])
-    if tree is None:
-        assert ref_bearings is not None
-        # the loop below, compiled (projective association needs no tree)
-        x, y, th, H, matched, sum_r2, sum_wr2, it, ok = kernels.refine_projective(
-            pc, nc, sc2, rpts, rn, sr2, np.ascontiguousarray(ref_bearings), x, y, th, cfg.gate_start_m,
-            cfg.gate_end_m, cfg.iterations, inv_k2, cfg.min_normal_cos, cfg.window, radius, damping, min_matched,
-            cfg.converge_trans_m, conv_rot,
-        )
-        if not ok:
-            return None
-        rmse = math.sqrt(sum_r2 / matched)
-        vf = sum_wr2 / max(matched - 3, 1)
-    for iteration in range(1, cfg.iterations + 1 if tree is not None else 1):
-        assert tree is not None
+    for iteration in range(1, cfg.iterations + 1):
         it = iteration
         gate = max(cfg.gate_start_m * decay ** (it - 1), cfg.gate_end_m)
-        given = tree.query(SE2(x, y, th).apply(pc), k=1, distance_upper_bound=gate)[1].astype(np.intp)
+        given = tree.query(SE2(x, y, th).apply(p.pc), k=1, distance_upper_bound=gate)[1].astype(np.intp)
         H, g, matched, sum_r2, sum_wr2 = kernels.point_normal_equations(
-            pc, nc, sc2, rpts, rn, sr2, np.zeros(0), given, x, y, th, gate, inv_k2, cfg.min_normal_cos, cfg.window
+            p.pc, p.nc, p.sc2, ref_points, ref_normals, p.sr2, np.zeros(0), given, x, y, th, gate, p.inv_k2,
+            cfg.min_normal_cos, cfg.window,
         )
-        if matched < min_matched:
+        if matched < p.min_matched:
             # little overlap (a far viewpoint): the points would follow whatever they happen to hit
             return None
         dx, dy, dth = damped_solve(H, g, radius, damping)
@@ -164,19 +201,10 @@ def refine_points(
         vf = sum_wr2 / max(matched - 3, 1)
         if math.hypot(dx, dy) < cfg.converge_trans_m and abs(dth) < conv_rot:
             break
-    T_out = SE2(x, y, th)
-    if projective:
-        assert ref_origin is not None
-        T_out = ref_origin @ T_out
-        # the normal matrix back in the reference frame: rotate its translation block
-        c0, s0 = math.cos(ref_origin.theta), math.sin(ref_origin.theta)
-        Rb = np.array([[c0, -s0, 0.0], [s0, c0, 0.0], [0.0, 0.0, 1.0]])
-        H = Rb @ H @ Rb.T
     return RefineResult(
-        T_ref_cur=T_out, H=H, matched=matched, used=int(pc.shape[0]), iterations=it, rmse_m=rmse,
+        T_ref_cur=SE2(x, y, th), H=H, matched=matched, used=int(p.pc.shape[0]), iterations=it, rmse_m=rmse,
         variance_factor=vf,
     )
-
 
 
 def inlier_fraction(
