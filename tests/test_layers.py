@@ -27,6 +27,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("slam2d", "depth3d"),
     ("experiments",),
     ("viz",),
+    ("runs",),
     ("service",),
     ("cli",),
 )

@@ -17,10 +17,10 @@ import numpy as np
 import pytest
 from cli_helpers import last_lines, run_on_terminal
 
-from lidarslam.cli.runfolder import staged_run_folder, staging_path
 from lidarslam.cli.slam2d import feed_scans
 from lidarslam.io.carmen import write_carmen
 from lidarslam.io.stray import write_stray
+from lidarslam.runs.folder import staged_run_folder, staging_path
 from lidarslam.sim import sensors, simulate_sequence, worlds
 from lidarslam.sim.depth_camera import synthetic_frames
 

@@ -15,7 +15,6 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 
 from lidarslam.cli.app import eval_app
-from lidarslam.cli.jsonout import json_safe
 
 if TYPE_CHECKING:
     from lidarslam.geometry.trajectory import Trajectory
@@ -35,6 +34,7 @@ def eval_relations_command(
     Freiburg relations file, as Kümmerle et al. (2009) define it."""
     from lidarslam.eval.relations import read_relations, relation_errors
     from lidarslam.io.tum import read_tum
+    from lidarslam.runs.folder import json_safe
 
     rel = read_relations(relations)
     result = relation_errors(read_tum(trajectory), rel, max_dt_s=max_dt)
@@ -97,6 +97,7 @@ def eval_ate_command(
     from lidarslam.errors import EvalError
     from lidarslam.eval.trajectory import ate
     from lidarslam.io.tum import read_tum
+    from lidarslam.runs.folder import json_safe
 
     if alignment is not None and alignment not in ("se2", "se3", "sim3", "none"):
         raise EvalError(f"--align must be se2, se3, sim3 or none, got {alignment!r}")
@@ -147,6 +148,7 @@ def eval_rpe_command(
     from lidarslam.errors import EvalError
     from lidarslam.eval.trajectory import rpe
     from lidarslam.io.tum import read_tum
+    from lidarslam.runs.folder import json_safe
 
     if unit not in ("frames", "s", "m"):
         raise EvalError(f"--unit must be frames, s or m, got {unit!r}")
@@ -190,6 +192,7 @@ def eval_clouds_command(
     from lidarslam.eval.clouds import cloud_metrics
     from lidarslam.eval.crispness import map_crispness
     from lidarslam.io.pointcloud import read_points
+    from lidarslam.runs.folder import json_safe
 
     src = read_points(source).points
     if target is None:  # the crispness is all there is to say: a cloud without surfaces is an error

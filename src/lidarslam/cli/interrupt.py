@@ -52,16 +52,3 @@ def stop_on_ctrl_c() -> Iterator[StopRequest]:
         yield stop
     finally:
         signal.signal(signal.SIGINT, previous)
-
-
-@contextmanager
-def ctrl_c_ignored() -> Iterator[None]:
-    """Ctrl-C is ignored within the block: the few renames that finish a run are not cut half-way."""
-    if not _in_main_thread():
-        yield
-        return
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, previous)

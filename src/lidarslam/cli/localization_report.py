@@ -9,7 +9,6 @@ from typing import Any
 import typer
 
 from lidarslam.cli.interrupt import INTERRUPTED, Interrupted
-from lidarslam.cli.jsonout import json_safe
 
 
 def report_localization(
@@ -18,6 +17,8 @@ def report_localization(
     """Exit 130 after Ctrl-C (the ``done`` of ``total`` ``unit``s written); else print ``summary`` as JSON or one
     line. ``summary`` holds ``"partial"``, ``"localized"``, ``"<unit>s"``, ``"first_localized_<unit>"`` and
     ``"<unit>s_per_s"``."""
+    from lidarslam.runs.folder import json_safe
+
     if summary["partial"]:
         raise Interrupted(f"{INTERRUPTED} after {done} of {total} {unit}s: written to {out} (partial)")
     if as_json:

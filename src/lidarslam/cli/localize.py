@@ -18,11 +18,9 @@ import typer
 
 from lidarslam.cli.app import app
 from lidarslam.cli.interrupt import INTERRUPTED, Interrupted, stop_on_ctrl_c
-from lidarslam.cli.jsonout import json_safe
 from lidarslam.cli.localization_report import report_localization
 from lidarslam.cli.logs import read_log
 from lidarslam.cli.progress import progress_bar
-from lidarslam.cli.runfolder import staged_run_folder
 from lidarslam.errors import SlamError
 
 RUN_FILES = ("trajectory.tum", "localization.json")
@@ -101,6 +99,7 @@ def _write(out: Path, rows: list[dict[str, Any]], summary: dict[str, Any]) -> No
     from lidarslam.geometry import SE2
     from lidarslam.geometry.trajectory import Trajectory
     from lidarslam.io.tum import write_tum
+    from lidarslam.runs.folder import json_safe, staged_run_folder
 
     with staged_run_folder(out, outputs=RUN_FILES) as stage:
         done = [r for r in rows if r["pose"] is not None]

@@ -19,10 +19,8 @@ from typing import Any
 import numpy as np
 
 from lidarslam.cli.interrupt import INTERRUPTED, Interrupted, stop_on_ctrl_c
-from lidarslam.cli.jsonout import json_safe
 from lidarslam.cli.localization_report import report_localization
 from lidarslam.cli.progress import progress_bar
-from lidarslam.cli.runfolder import staged_run_folder
 from lidarslam.errors import ConfigError, DepthError, LidarSlamError, ReaderError
 
 RUN_FILES = ("trajectory.tum", "localization.json")
@@ -130,6 +128,7 @@ def _write(out: Path, rows: list[dict[str, Any]], summary: dict[str, Any]) -> No
     from lidarslam.geometry.se3 import matrix_from_quaternion
     from lidarslam.geometry.trajectory import Trajectory
     from lidarslam.io.tum import write_tum
+    from lidarslam.runs.folder import json_safe, staged_run_folder
 
     with staged_run_folder(out, outputs=RUN_FILES) as stage:
         done = [r for r in rows if r["pose"] is not None]

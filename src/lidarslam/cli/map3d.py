@@ -14,7 +14,7 @@ otherwise), then mapped on with the saved keyframes and graph (:mod:`lidarslam.d
 map of both, the trajectory the new capture's in the saved map's frame, and its ``map3d.npz`` continues again.
 
 Ctrl-C writes nothing (``run_capture`` returns its mapper only at the end), prints one line and exits 130;
-the folder is written whole or not at all (:mod:`lidarslam.cli.runfolder`).
+the folder is written whole or not at all (:mod:`lidarslam.runs.folder`).
 """
 
 from __future__ import annotations
@@ -28,14 +28,9 @@ import typer
 
 from lidarslam.cli.app import app
 from lidarslam.cli.interrupt import INTERRUPTED, Interrupted
-from lidarslam.cli.jsonout import json_safe
 from lidarslam.cli.mcap_out import EncodingOption, McapOption, check_encoding, write_map3d_mcap
 from lidarslam.cli.progress import progress_bar
-from lidarslam.cli.runfolder import staged_run_folder
-from lidarslam.errors import ConfigError, WriterError
-
-RUN_FILES = ("trajectory.tum", "reference.tum", "map.ply", "map_reference.ply", "mesh.ply", "mesh.obj", "mesh.mtl",
-             "map_trajectory.png", "config.json", "metrics.json", "map3d.npz")
+from lidarslam.errors import ConfigError
 
 
 def load_mapper_config(path: Path | None) -> Any:
@@ -88,6 +83,8 @@ def map3d_command(
         "map before it is refused.")] = 10,
 ) -> None:
     """3D mapping of depth frames: trajectory, point map, mesh and metrics against the capture's own poses."""
+    from lidarslam.runs.folder import json_safe
+
     if map_dir is not None and continue_dir is not None:
         raise ConfigError("--map and --continue: one or the other (--map localizes in a map, --continue extends it)")
     if map_dir is not None:  # lidarslam.cli.localize3d
@@ -148,12 +145,10 @@ def _map_and_write(capture: Path, out: Path, cfg: Any, *, rate: float | None, me
     localize within), localize it there and map on), write the run folder (and the MCAP file ``mcap`` names, with
     its encoding); the metrics written."""
     from lidarslam.cli.logs import read_capture_or_name_inside
-    from lidarslam.depth3d.config import config_to_dict
     from lidarslam.depth3d.pipeline import run_capture
     from lidarslam.experiments.depth_run import evaluate_run, reference_maps
     from lidarslam.geometry.trajectory import Trajectory
-    from lidarslam.io.pointcloud import write_ply
-    from lidarslam.io.tum import write_tum
+    from lidarslam.runs.map3d import write_map3d_run
 
     with progress_bar("map3d", "frames", enabled=show_progress) as bar:
         reading = bar.add_task(f"reading {capture.name}", total=None, rate=0.0)
@@ -187,36 +182,8 @@ def _map_and_write(capture: Path, out: Path, cfg: Any, *, rate: float | None, me
         metrics = evaluate_run(result, cap, maps=(map_points, reference_map))
         if continued is not None:
             metrics["continued"] = continued_metrics
-        with staged_run_folder(out, outputs=RUN_FILES) as stage:
-            write_tum(stage / "trajectory.tum", result.mapper.trajectory())
-            if isinstance(cap.reference, Trajectory) and len(cap.reference):  # the device's own poses, for eval ate
-                write_tum(stage / "reference.tum", cap.reference)
-            write_ply(stage / "map.ply", map_points)
-            metrics["map_points"] = len(map_points)
-            if reference_map is not None:  # the same keyframes at the reference's poses: compare its crispness
-                write_ply(stage / "map_reference.ply", reference_map)
-            tri = None
-            if mesh_format is not None:
-                import open3d as o3d
-
-                tri = result.mapper.mesh()
-                mesh_path = stage / f"mesh.{mesh_format}"
-                written = o3d.io.write_triangle_mesh(str(mesh_path), tri)  # type: ignore[arg-type]
-                if not written:
-                    raise WriterError(f"{out / mesh_path.name}: Open3D could not write the mesh")
-                metrics["mesh_vertices"] = len(tri.vertices)
-                metrics["mesh_triangles"] = len(tri.triangles)
-            if plot:
-                from lidarslam.viz.map3d_plots import plot_map3d_top
-
-                plot_map3d_top(stage / "map_trajectory.png", map_points, result.mapper.trajectory(),
-                               reference=cap.reference if isinstance(cap.reference, Trajectory) else None,
-                               title=f"{cap.name}: {len(map_points)} points, {metrics['frames']} frames")  # fmt: skip
-            metrics["partial"] = False
-            if cfg.mode == "default":  # the map that loads back (lidarslam.depth3d.mapfile; the seed keeps none)
-                result.mapper.saved_map().save(stage)
-            (stage / "config.json").write_text(json.dumps(config_to_dict(cfg), indent=2) + "\n")
-            (stage / "metrics.json").write_text(json.dumps(json_safe(metrics), indent=2, allow_nan=False) + "\n")
+        tri = write_map3d_run(out, result.mapper, cap, metrics, cfg, map_points=map_points,
+                              reference_map=reference_map, mesh_format=mesh_format, plot=plot)
         if mcap[0] is not None:
             write_map3d_mcap(mcap[0], result.mapper, map_points, mcap[1], mesh=tri)
     return metrics

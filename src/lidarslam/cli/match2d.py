@@ -27,7 +27,6 @@ from typing import TYPE_CHECKING, Annotated, Any
 import typer
 
 from lidarslam.cli.app import app, bench_app
-from lidarslam.cli.jsonout import json_safe
 from lidarslam.cli.kernels import prepare_kernels, say_on_stderr
 from lidarslam.cli.tables import console, print_table
 from lidarslam.errors import EvalError
@@ -47,6 +46,8 @@ METHODS_HELP = "Matchers to run: features, icp, plicp, csm (repeat the option or
 
 
 def _dumps(obj: dict[str, Any]) -> str:
+    from lidarslam.runs.folder import json_safe
+
     return json.dumps(json_safe(obj), allow_nan=False)
 
 

@@ -12,17 +12,12 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated
 
 import typer
 
 from lidarslam.cli.app import app
-from lidarslam.cli.jsonout import json_safe
 from lidarslam.cli.progress import progress_bar
-from lidarslam.cli.runfolder import staged_run_folder
-from lidarslam.cli.slam2d import write_grid
-
-MERGE_FILES = ("map2d.npz", "map.pgm", "map.yaml", "map.png", "map.ply", "graph.g2o", "config.json", "metrics.json")
 
 
 @app.command("merge", short_help="Join two 2D maps of one place into one.")
@@ -33,6 +28,8 @@ def merge_command(
     as_json: Annotated[bool, typer.Option("--json", help="Print the metrics as JSON.")] = False,
 ) -> None:
     """Join the map of B into the map of A (global localization of B's keyframes in A, one optimised graph)."""
+    from lidarslam.runs.folder import json_safe
+    from lidarslam.runs.slam2d import write_merged_map
     from lidarslam.slam2d.mapfile import load_map2d
     from lidarslam.slam2d.merge import merge_maps
 
@@ -50,7 +47,7 @@ def merge_command(
             "merge_edges": merged.merge_edges, "merge_edges_dropped": merged.merge_edges_dropped,
             "T_first_second": [merged.T_a_b.x, merged.T_a_b.y, merged.T_a_b.theta], "time_s": seconds,
         }  # fmt: skip
-        _write(out, merged.saved, metrics)
+        write_merged_map(out, merged.saved, metrics)
     if as_json:
         typer.echo(json.dumps(json_safe(metrics), allow_nan=False))
     else:
@@ -58,20 +55,3 @@ def merge_command(
             f"{merged.keyframes_a} + {merged.keyframes_b} keyframes joined by {merged.merge_edges} edges "
             f"({merged.agreeing} keyframes of {second} fit {first}) in {seconds:.1f} s -> {out}"
         )
-
-
-def _write(out: Path, saved: Any, metrics: dict[str, Any]) -> None:
-    import numpy as np
-
-    from lidarslam.io.g2o import G2oEdge, write_g2o
-    from lidarslam.io.pointcloud import write_ply
-
-    with staged_run_folder(out, outputs=MERGE_FILES) as stage:
-        saved.save(stage)
-        write_grid(stage, saved.occupancy_grid())
-        pts = saved.world_points()
-        write_ply(stage / "map.ply", np.column_stack((pts, np.zeros(len(pts)))))
-        write_g2o(stage / "graph.g2o", saved.keyframe_poses(),
-                  [G2oEdge(e.i, e.j, e.T_i_j, e.information) for e in saved.edges])  # fmt: skip
-        saved.slam2d_config().save(stage / "config.json")
-        (stage / "metrics.json").write_text(json.dumps(json_safe(metrics), indent=2, allow_nan=False) + "\n")

@@ -16,7 +16,7 @@ mid-record) is one ``warning:`` line on stderr and in metrics.json's ``warnings`
 
 Ctrl-C lets the current scan finish, writes the scans done so far as a run marked ``"partial": true`` in
 metrics.json, prints one line and exits 130; a second Ctrl-C stops at once and writes nothing. The folder
-is written whole or not at all (:mod:`lidarslam.cli.runfolder`).
+is written whole or not at all (:mod:`lidarslam.runs.folder`).
 """
 
 from __future__ import annotations
@@ -32,20 +32,14 @@ import typer
 
 from lidarslam.cli.app import app
 from lidarslam.cli.interrupt import INTERRUPTED, Interrupted, stop_on_ctrl_c
-from lidarslam.cli.jsonout import json_safe
 from lidarslam.cli.kernels import prepare_kernels
 from lidarslam.cli.logs import read_log
 from lidarslam.cli.mcap_out import EncodingOption, McapOption, check_encoding, write_slam2d_mcap
 from lidarslam.cli.progress import progress_bar
-from lidarslam.cli.runfolder import staged_run_folder
 from lidarslam.errors import SlamError
 
 if TYPE_CHECKING:  # numpy, scipy and numba are imported by the command, not by --help
     from lidarslam.types import LaserScan
-
-RUN_FILES = ("trajectory.tum", "map.pgm", "map.yaml", "map.png", "map.ply", "graph.g2o", "map2d.npz",
-             "map_trajectory.png", "config.json", "metrics.json")  # fmt: skip
-
 
 @app.command("slam2d", short_help="2D SLAM of a log: trajectory, occupancy map, pose graph.")
 def slam2d_command(
@@ -63,6 +57,8 @@ def slam2d_command(
         help="A slam2d run folder of the same place: localize the log in its map, then extend it.")] = None,
 ) -> None:
     """2D SLAM of a log: trajectory, occupancy map, point map, pose graph and metrics."""
+    from lidarslam.runs.folder import json_safe
+    from lidarslam.runs.slam2d import write_slam2d_run
     from lidarslam.slam2d import Slam2D, Slam2DConfig
     from lidarslam.slam2d.continuation import Continuation
     from lidarslam.slam2d.mapfile import load_map2d
@@ -114,9 +110,9 @@ def slam2d_command(
             if stopped and len(slam.keyframe_poses()) == slam.map_keyframes:
                 raise Interrupted(f"{INTERRUPTED} before the first keyframe: nothing written")
             bar.add_task("writing the run folder", total=None, rate=0.0)
-            metrics = write_run(slam, out, read_s=read_s, run_s=run_s, plot=plot,
-                                scans_total=len(scans) if stopped else None, odometry=odometry,
-                                reader_warnings=reader_warnings)  # fmt: skip
+            metrics = write_slam2d_run(slam, out, read_s=read_s, run_s=run_s, plot=plot,
+                                       scans_total=len(scans) if stopped else None, odometry=odometry,
+                                       reader_warnings=reader_warnings)  # fmt: skip
             if mcap is not None:
                 write_slam2d_mcap(mcap, slam, scans[:done], mcap_encoding)
     except KeyboardInterrupt:
@@ -157,67 +153,3 @@ def feed_scans(slam: Any, scans: Sequence[LaserScan], advance: Callable[[int], N
             slam.add_scan(scan)
             advance(k + 1)
         return len(scans), stop.requested
-
-
-def write_run(slam: Any, out: Path, *, read_s: float, run_s: float, plot: bool = False,
-              scans_total: int | None = None, odometry: str | None = None,
-              reader_warnings: Sequence[str] = ()) -> dict[str, Any]:  # fmt: skip
-    """Write the run folder of a :class:`Slam2D`; returns the metrics written to metrics.json.
-
-    ``scans_total`` marks a partial run (stopped before the end of a log of that many scans, not finished):
-    metrics.json then says ``"partial": true``. ``odometry`` (:func:`odometry_mode`) becomes its
-    ``"odometry"``; ``reader_warnings`` come first in its ``"warnings"``. The folder appears whole or not at all.
-    """
-    import numpy as np
-
-    from lidarslam.io.g2o import G2oEdge, write_g2o
-    from lidarslam.io.pointcloud import write_ply
-    from lidarslam.io.tum import write_tum
-
-    with staged_run_folder(out, outputs=RUN_FILES) as stage:
-        write_tum(stage / "trajectory.tum", slam.trajectory())
-        grid_start = time.perf_counter()
-        grid = slam.occupancy_grid()
-        write_grid(stage, grid)
-        grid_s = time.perf_counter() - grid_start
-        pts = slam.point_map()
-        write_ply(stage / "map.ply", np.column_stack((pts, np.zeros(len(pts)))))
-        edges = [G2oEdge(e.i, e.j, e.T_i_j, e.information) for e in slam.graph_edges()]
-        write_g2o(stage / "graph.g2o", slam.keyframe_poses(), edges)
-        slam.saved_map().save(stage)  # map2d.npz: the map that loads back
-        slam.config.save(stage / "config.json")
-        metrics = slam.metrics_dict()
-        duration = metrics["data_duration_s"]
-        metrics.update(
-            {
-                **({} if odometry is None else {"odometry": odometry}),
-                "warnings": [*reader_warnings, *metrics["warnings"]],
-                "partial": scans_total is not None,
-                "time_read_s": read_s,
-                "time_slam_s": run_s,
-                "time_grid_s": grid_s,
-                "scans_per_s": metrics["scans_used"] / max(run_s, 1e-9),
-                "real_time_factor": duration / max(run_s, 1e-9),
-                "grid_cells": list(grid.shape),
-            }
-        )
-        if scans_total is not None:
-            metrics["scans_in_log"] = scans_total
-        if plot:
-            from lidarslam.viz.slam2d_plots import plot_slam2d
-
-            plot_slam2d(stage / "map_trajectory.png", grid, slam.poses(), slam.keyframe_poses(), slam.graph_edges())
-        (stage / "metrics.json").write_text(json.dumps(json_safe(metrics), indent=2, allow_nan=False) + "\n")
-    return metrics
-
-
-def write_grid(folder: Path, grid: Any) -> None:
-    """An :class:`lidarslam.slam2d.grid.OccupancyGrid` as ROS map_server files: map.pgm + map.yaml, and map.png."""
-    from lidarslam.io.map_server import write_map_server
-
-    probs, seen = grid.probabilities(), grid.observed()
-    write_map_server(folder / "map.yaml", probs, grid.resolution_m, grid.origin, observed=seen)
-    write_map_server(folder / "map_png.yaml", probs, grid.resolution_m, grid.origin, observed=seen,
-                     image_format="png")  # fmt: skip
-    (folder / "map_png.png").replace(folder / "map.png")
-    (folder / "map_png.yaml").unlink()

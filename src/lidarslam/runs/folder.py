@@ -8,16 +8,49 @@ leaves ``<out>`` as it was.
 
 from __future__ import annotations
 
+import json
+import math
 import os
 import shutil
+import signal
+import threading
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
-from lidarslam.cli.interrupt import ctrl_c_ignored
 from lidarslam.errors import WriterError
 
 METRICS = "metrics.json"  # written last: its presence says the folder is complete
+
+
+def json_safe(value: Any) -> Any:
+    """JSON has no NaN: NaN and inf become null, recursively through dicts, lists and tuples."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    return value
+
+
+def write_json(path: Path, value: Any, *, indent: int = 2) -> None:
+    """``value`` as strict JSON (NaN and inf as null) with a final newline: metrics.json and its kin."""
+    path.write_text(json.dumps(json_safe(value), indent=indent, allow_nan=False) + "\n")
+
+
+@contextmanager
+def ctrl_c_ignored() -> Iterator[None]:
+    """Ctrl-C is ignored within the block: the few renames that finish a run are not cut half-way."""
+    if threading.current_thread() is not threading.main_thread():  # Python sets handlers in the main thread only
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def staging_path(out: Path) -> Path:
