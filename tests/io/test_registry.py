@@ -11,7 +11,8 @@ import pytest
 from lidarslam.errors import ReaderError
 from lidarslam.io.carmen import write_carmen
 from lidarslam.io.hokuyo_dat import write_hokuyo_dat
-from lidarslam.io.registry import READERS, detect_format, iter_scans, read_scans
+from lidarslam.io.readers import SCAN_READERS
+from lidarslam.io.registry import detect_format, iter_scans, read_scans
 from lidarslam.io.rosbag import write_rosbag
 from lidarslam.sim import sensors, simulate_sequence, worlds
 from lidarslam.types import LaserScan
@@ -93,7 +94,7 @@ def test_format_override_and_options_reach_the_reader(tmp_path: Path) -> None:
     scans = read_scans(path, range_max=3.0)
     assert all(s.range_max < 3.0 for s in scans)
     assert iter(iter_scans(path)) is not None and len(list(iter_scans(path))) == 4
-    assert set(READERS) == {"carmen", "rosbag1", "rosbag2", "hokuyo_dat", "ydlidar_dat"}
+    assert set(SCAN_READERS) == {"carmen", "rosbag1", "rosbag2", "hokuyo_dat", "ydlidar_dat"}
 
 
 REAL = [

@@ -16,21 +16,6 @@ from lidarslam.errors import ReaderError
 GZIP_MAGIC = b"\x1f\x8b"
 
 
-def read_head(path: Path, size: int = 4096) -> bytes:
-    """The first ``size`` bytes of the file, decompressed when it is gzip; empty for a directory."""
-    if path.is_dir():
-        return b""
-    try:
-        with path.open("rb") as raw:
-            head = raw.read(size)
-        if head.startswith(GZIP_MAGIC):
-            with gzip.open(path, "rb") as gz:
-                return gz.read(size)
-    except (OSError, EOFError, zlib.error):
-        return head if "head" in locals() else b""
-    return head
-
-
 def open_text(path: Path) -> IO[str]:
     """The file as text (latin-1 never fails to decode), transparently gunzipped."""
     try:

@@ -254,6 +254,16 @@ def read_carmen(path: str | Path, *, laser: str | None = None, range_max: float 
     return scans
 
 
+def sniff_carmen(head: bytes) -> bool:
+    """The first line that is neither empty nor a ``#`` comment (of the first 50) starts with a CARMEN message."""
+    for raw in head.splitlines()[:50]:
+        tokens = raw.split()
+        if not tokens or tokens[0].startswith(b"#"):
+            continue
+        return tokens[0].decode("latin-1") in KNOWN_MESSAGES
+    return False
+
+
 def iter_carmen(path: str | Path, **options: object) -> Iterator[LaserScan]:
     """:func:`read_carmen` as an iterator (the whole log is parsed first: max-range detection needs it)."""
     yield from read_carmen(path, **options)  # type: ignore[arg-type]
