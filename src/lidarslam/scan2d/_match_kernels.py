@@ -47,45 +47,43 @@ def feature_normal_equations(  # pragma: no cover - compiled
     c, s = math.cos(th), math.sin(th)
     H = np.zeros((3, 3))
     g = np.zeros(3)
+    inv_k2 = 1.0 / (kernel * kernel)
+    line_ref, line_res, sq, nres = _line_rows(
+        H, g, cur_e, cur_inv_len, cur_sw, ref_a.shape[0], ref_d, ref_off_u, ref_off_v, ref_len, ref_sw, c, s, x, y,
+        gate_d, gate_sin, angle_cost, inv_k2,
+    )
+    corner_ref, sq, nres = _corner_rows(
+        H, g, sq, nres, cur_c, cur_ca, cur_csw, ref_c, ref_ca, ref_csw, c, s, x, y, gate_c, angle_gate_c, inv_k2,
+        corner_weight,
+    )
+    for a in range(3):
+        for b in range(a):
+            H[a, b] = H[b, a]
+    return H, g, sq, nres, line_ref, line_res, corner_ref
+
+
+@_jit
+def _line_rows(  # pragma: no cover - compiled
+    H: FloatArray, g: FloatArray, cur_e: FloatArray, cur_inv_len: FloatArray, cur_sw: FloatArray, lr: int,
+    ref_d: FloatArray, ref_off_u: FloatArray, ref_off_v: FloatArray, ref_len: FloatArray, ref_sw: FloatArray,
+    c: float, s: float, x: float, y: float, gate_d: float, gate_sin: float, angle_cost: float, inv_k2: float,
+) -> tuple[IntArray, FloatArray, float, int]:
+    """The lines' part of :func:`feature_normal_equations`: each current line's reference line and its two
+    endpoint rows added to ``H`` (upper triangle) and ``g``; returns (line_ref, line_res, sum w r^2, rows)."""
     sq = 0.0
     nres = 0
     lc = cur_e.shape[0]
-    lr = ref_a.shape[0]
     line_ref = np.full(lc, -1, dtype=np.intp)
     line_res = np.zeros((lc, 2))
-    inv_k2 = 1.0 / (kernel * kernel)
-    jrow = np.empty(3)
     for i in range(lc):
         q0x = c * cur_e[i, 0, 0] - s * cur_e[i, 0, 1] + x
         q0y = s * cur_e[i, 0, 0] + c * cur_e[i, 0, 1] + y
         q1x = c * cur_e[i, 1, 0] - s * cur_e[i, 1, 1] + x
         q1y = s * cur_e[i, 1, 0] + c * cur_e[i, 1, 1] + y
-        best = -1
-        best_cost = np.inf
-        bv0 = 0.0
-        bv1 = 0.0
-        for j in range(lr):
-            dx, dy = ref_d[j, 0], ref_d[j, 1]
-            u0 = q0x * dx + q0y * dy - ref_off_u[j]
-            u1 = q1x * dx + q1y * dy - ref_off_u[j]
-            if u1 <= u0:
-                continue
-            v0 = -q0x * dy + q0y * dx - ref_off_v[j]
-            v1 = -q1x * dy + q1y * dx - ref_off_v[j]
-            sin_d = abs(v1 - v0) * cur_inv_len[i]
-            if sin_d >= gate_sin:
-                continue
-            gap = max(u0 - ref_len[j], -u1, 0.0)
-            lateral = 0.0 if v0 * v1 <= 0.0 else min(abs(v0), abs(v1))
-            dist = math.hypot(gap, lateral)
-            if dist >= gate_d:
-                continue
-            cost = dist + angle_cost * sin_d
-            if cost < best_cost:
-                best_cost = cost
-                best = j
-                bv0 = v0
-                bv1 = v1
+        best, bv0, bv1 = _best_reference_line(
+            q0x, q0y, q1x, q1y, cur_inv_len[i], lr, ref_d, ref_off_u, ref_off_v, ref_len, gate_d, gate_sin,
+            angle_cost,
+        )
         if best < 0:
             continue
         line_ref[i] = best
@@ -98,15 +96,58 @@ def feature_normal_equations(  # pragma: no cover - compiled
             ly = (q0y if e == 0 else q1y) - y
             r = bv0 if e == 0 else bv1
             w = w0 / (1.0 + r * r * inv_k2)
-            jrow[0] = nx
-            jrow[1] = ny
-            jrow[2] = ny * lx - nx * ly
-            for a in range(3):
-                g[a] += w * jrow[a] * r
-                for b in range(a, 3):
-                    H[a, b] += w * jrow[a] * jrow[b]
+            add_weighted_row(H, g, w, nx, ny, ny * lx - nx * ly, r)
             sq += w * r * r
             nres += 1
+    return line_ref, line_res, sq, nres
+
+
+@_jit
+def _best_reference_line(  # pragma: no cover - compiled
+    q0x: float, q0y: float, q1x: float, q1y: float, inv_len: float, lr: int, ref_d: FloatArray,
+    ref_off_u: FloatArray, ref_off_v: FloatArray, ref_len: FloatArray, gate_d: float, gate_sin: float,
+    angle_cost: float,
+) -> tuple[int, float, float]:
+    """The reference line (-1: none) of the current segment q0-q1 (reference frame) at the lowest cost within
+    the gates, and both endpoints' signed distances to it."""
+    best = -1
+    best_cost = np.inf
+    bv0 = 0.0
+    bv1 = 0.0
+    for j in range(lr):
+        dx, dy = ref_d[j, 0], ref_d[j, 1]
+        u0 = q0x * dx + q0y * dy - ref_off_u[j]
+        u1 = q1x * dx + q1y * dy - ref_off_u[j]
+        if u1 <= u0:
+            continue
+        v0 = -q0x * dy + q0y * dx - ref_off_v[j]
+        v1 = -q1x * dy + q1y * dx - ref_off_v[j]
+        sin_d = abs(v1 - v0) * inv_len
+        if sin_d >= gate_sin:
+            continue
+        gap = max(u0 - ref_len[j], -u1, 0.0)
+        lateral = 0.0 if v0 * v1 <= 0.0 else min(abs(v0), abs(v1))
+        dist = math.hypot(gap, lateral)
+        if dist >= gate_d:
+            continue
+        cost = dist + angle_cost * sin_d
+        if cost < best_cost:
+            best_cost = cost
+            best = j
+            bv0 = v0
+            bv1 = v1
+    return best, bv0, bv1
+
+
+@_jit
+def _corner_rows(  # pragma: no cover - compiled
+    H: FloatArray, g: FloatArray, sq: float, nres: int, cur_c: FloatArray, cur_ca: FloatArray, cur_csw: FloatArray,
+    ref_c: FloatArray, ref_ca: FloatArray, ref_csw: FloatArray, c: float, s: float, x: float, y: float,
+    gate_c: float, angle_gate_c: float, inv_k2: float, corner_weight: float,
+) -> tuple[IntArray, float, int]:
+    """The corners' part of :func:`feature_normal_equations`: each current corner's nearest reference corner of
+    similar opening and its x and y rows added to ``H``, ``g``, ``sq`` and ``nres`` (continued from the
+    lines); returns (corner_ref, sum w r^2, rows)."""
     cc = cur_c.shape[0]
     corner_ref = np.full(cc, -1, dtype=np.intp)
     gate_c2 = gate_c * gate_c
@@ -130,19 +171,10 @@ def feature_normal_equations(  # pragma: no cover - compiled
         for e in range(2):
             r = (qx - ref_c[best, 0]) if e == 0 else (qy - ref_c[best, 1])
             w = w0 / (1.0 + r * r * inv_k2)
-            jrow[0] = 1.0 if e == 0 else 0.0
-            jrow[1] = 0.0 if e == 0 else 1.0
-            jrow[2] = -ly if e == 0 else lx
-            for a in range(3):
-                g[a] += w * jrow[a] * r
-                for b in range(a, 3):
-                    H[a, b] += w * jrow[a] * jrow[b]
+            add_weighted_row(H, g, w, 1.0 if e == 0 else 0.0, 0.0 if e == 0 else 1.0, -ly if e == 0 else lx, r)
             sq += w * r * r
             nres += 1
-    for a in range(3):
-        for b in range(a):
-            H[a, b] = H[b, a]
-    return H, g, sq, nres, line_ref, line_res, corner_ref
+    return corner_ref, sq, nres
 
 
 @_jit
