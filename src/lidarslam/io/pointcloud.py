@@ -67,6 +67,10 @@ def write_ply(path: str | Path, points: NDArray[np.float64], *, normals: NDArray
         raise WriterError(f"{p}: cannot write PLY: {err.strerror}") from err
 
 
+#: one PLY element: its name, count and properties (name, numpy type code or "list")
+_PlyElement = tuple[str, int, list[tuple[str, str]]]
+
+
 def read_ply(path: str | Path) -> PointCloud:
     """Read the vertex element of a PLY file."""
     p = Path(path)
@@ -77,11 +81,26 @@ def read_ply(path: str | Path) -> PointCloud:
     end = raw.find(b"end_header")
     if not raw.startswith(b"ply") or end < 0 or raw.find(b"\n", end) < 0:
         raise ReaderError(f"{p}: not a PLY file (no 'ply' magic or end_header)")
-    header_lines = raw[:end].decode("ascii", errors="replace").splitlines()
+    fmt, elements = _ply_header(raw[:end].decode("ascii", errors="replace").splitlines(), p)
     body = raw[raw.index(b"\n", end) + 1:]
+    if not elements or elements[0][0] != "vertex":
+        raise ReaderError(f"{p}: the first PLY element must be 'vertex'")
+    _, count, props = elements[0]
+    names = [n for n, _ in props]
+    if any(t == "list" for _, t in props) or not {"x", "y", "z"} <= set(names):
+        raise ReaderError(f"{p}: vertex element needs scalar x, y, z properties")
+    if fmt == "ascii":
+        return _assemble(_ply_ascii_vertices(body, count, props, p), p)
+    if fmt in ("binary_little_endian", "binary_big_endian"):
+        return _assemble(_ply_binary_vertices(body, "<" if fmt == "binary_little_endian" else ">", count, props, p), p)
+    raise ReaderError(f"{p}: unsupported PLY format '{fmt}'")
+
+
+def _ply_header(lines: list[str], p: Path) -> tuple[str, list[_PlyElement]]:
+    """The format word and the elements of a PLY header (its lines before end_header), errors naming the line."""
     fmt = ""
-    elements: list[tuple[str, int, list[tuple[str, str]]]] = []
-    for lineno, line in enumerate(header_lines, start=1):
+    elements: list[_PlyElement] = []
+    for lineno, line in enumerate(lines, start=1):
         parts = line.split()
         if not parts:
             continue
@@ -96,39 +115,41 @@ def read_ply(path: str | Path) -> PointCloud:
         elif parts[0] == "property":
             if not elements:
                 raise ReaderError(f"{p}:{lineno}: property before any element")
-            if parts[1] == "list":
-                elements[-1][2].append((parts[-1], "list"))
-            elif parts[1] in _PLY_TYPES:
-                elements[-1][2].append((parts[2], _PLY_TYPES[parts[1]]))
-            else:
-                raise ReaderError(f"{p}:{lineno}: unknown PLY property type '{parts[1]}'")
-    if not elements or elements[0][0] != "vertex":
-        raise ReaderError(f"{p}: the first PLY element must be 'vertex'")
-    _, count, props = elements[0]
+            elements[-1][2].append(_ply_property(parts, f"{p}:{lineno}"))
+    return fmt, elements
+
+
+def _ply_property(parts: list[str], where: str) -> tuple[str, str]:
+    """(name, numpy type code or "list") of a ``property`` header line split into words."""
+    if parts[1] == "list":
+        return parts[-1], "list"
+    if parts[1] in _PLY_TYPES:
+        return parts[2], _PLY_TYPES[parts[1]]
+    raise ReaderError(f"{where}: unknown PLY property type '{parts[1]}'")
+
+
+def _ply_ascii_vertices(body: bytes, count: int, props: list[tuple[str, str]],
+                        p: Path) -> dict[str, NDArray[np.float64]]:
+    text = body.decode("ascii", errors="replace").split("\n")[:count]
+    try:
+        table = np.array([[float(v) for v in line.split()[: len(props)]] for line in text], dtype=np.float64)
+    except ValueError as err:
+        raise ReaderError(f"{p}: non-numeric vertex value: {err}") from err
+    if table.shape != (count, len(props)):
+        raise ReaderError(f"{p}: expected {count} vertices of {len(props)} values, got {table.shape}")
+    return {n: table[:, i] for i, (n, _) in enumerate(props)}
+
+
+def _ply_binary_vertices(body: bytes, order: str, count: int, props: list[tuple[str, str]],
+                         p: Path) -> dict[str, NDArray[np.float64]]:
     names = [n for n, _ in props]
-    if any(t == "list" for _, t in props) or not {"x", "y", "z"} <= set(names):
-        raise ReaderError(f"{p}: vertex element needs scalar x, y, z properties")
-    if fmt == "ascii":
-        text = body.decode("ascii", errors="replace").split("\n")[:count]
-        try:
-            table = np.array([[float(v) for v in line.split()[: len(props)]] for line in text], dtype=np.float64)
-        except ValueError as err:
-            raise ReaderError(f"{p}: non-numeric vertex value: {err}") from err
-        if table.shape != (count, len(props)):
-            raise ReaderError(f"{p}: expected {count} vertices of {len(props)} values, got {table.shape}")
-        cols = {n: table[:, i] for i, n in enumerate(names)}
-    elif fmt in ("binary_little_endian", "binary_big_endian"):
-        order = "<" if fmt == "binary_little_endian" else ">"
-        if len(set(names)) != len(names):
-            raise ReaderError(f"{p}: vertex element repeats a property name ({', '.join(names)})")
-        dtype = np.dtype([(n, order + t) for n, t in props])
-        if len(body) < dtype.itemsize * count:
-            raise ReaderError(f"{p}: truncated: {count} vertices need {dtype.itemsize * count} bytes, got {len(body)}")
-        arr = np.frombuffer(body, dtype=dtype, count=count)
-        cols = {n: arr[n].astype(np.float64) for n in names}
-    else:
-        raise ReaderError(f"{p}: unsupported PLY format '{fmt}'")
-    return _assemble(cols, p)
+    if len(set(names)) != len(names):
+        raise ReaderError(f"{p}: vertex element repeats a property name ({', '.join(names)})")
+    dtype = np.dtype([(n, order + t) for n, t in props])
+    if len(body) < dtype.itemsize * count:
+        raise ReaderError(f"{p}: truncated: {count} vertices need {dtype.itemsize * count} bytes, got {len(body)}")
+    arr = np.frombuffer(body, dtype=dtype, count=count)
+    return {n: arr[n].astype(np.float64) for n in names}
 
 
 def _assemble(cols: dict[str, NDArray[np.float64]], p: Path) -> PointCloud:
@@ -166,6 +187,28 @@ def read_pcd(path: str | Path) -> PointCloud:
         raw = p.read_bytes()
     except OSError as err:
         raise ReaderError(f"{p}: cannot read PCD: {err.strerror}") from err
+    header, pos = _pcd_header(raw, p)
+    fields, dtype, n = _pcd_layout(header, p)
+    mode = header["DATA"][0]
+    if mode == "ascii":
+        cols = _pcd_ascii_columns(raw[pos:], fields, n, p)
+    elif mode == "binary":
+        if len(raw) - pos < dtype.itemsize * n:
+            raise ReaderError(f"{p}: truncated binary PCD")
+        arr = np.frombuffer(raw[pos:], dtype=dtype, count=n)
+        cols = {f: arr[f].astype(np.float64) for f in fields}
+    else:
+        raise ReaderError(f"{p}: unsupported PCD DATA mode '{mode}'")
+    if not {"x", "y", "z"} <= set(cols):
+        raise ReaderError(f"{p}: PCD needs x, y, z fields")
+    cols.update({k: cols[f"normal_{k[1]}"] for k in ("nx", "ny", "nz") if f"normal_{k[1]}" in cols})
+    finite = np.all(np.isfinite(np.column_stack([cols["x"], cols["y"], cols["z"]])), axis=1)
+    cols = {k: v[finite] for k, v in cols.items()}  # PCD marks missing points with NaN
+    return _assemble(cols, p)
+
+
+def _pcd_header(raw: bytes, p: Path) -> tuple[dict[str, list[str]], int]:
+    """The header's entries (key upper case -> words) up to DATA, and the offset of the data after it."""
     header: dict[str, list[str]] = {}
     pos = 0
     while pos < len(raw):
@@ -183,6 +226,11 @@ def read_pcd(path: str | Path) -> PointCloud:
     for key in ("FIELDS", "SIZE", "TYPE", "POINTS", "DATA"):
         if key not in header:
             raise ReaderError(f"{p}: PCD header lacks {key}")
+    return header, pos
+
+
+def _pcd_layout(header: dict[str, list[str]], p: Path) -> tuple[list[str], np.dtype[np.void], int]:
+    """The field names, the record dtype (little-endian) and the point count the header declares, checked."""
     fields = header["FIELDS"]
     counts = header.get("COUNT", ["1"] * len(fields))
     if any(c != "1" for c in counts):
@@ -198,30 +246,18 @@ def read_pcd(path: str | Path) -> PointCloud:
         raise ReaderError(f"{p}: PCD FIELDS, SIZE, TYPE and COUNT must list the same number of distinct fields")
     if any((t, s) not in types for _, s, t in layout):
         raise ReaderError(f"{p}: PCD field types {header['TYPE']} of sizes {header['SIZE']} are not supported")
-    dtype = np.dtype([(f, "<" + t + s) for f, s, t in layout])
-    mode = header["DATA"][0]
-    if mode == "ascii":
-        text = raw[pos:].decode("ascii", errors="replace").split("\n")[:n]
-        try:
-            table = np.array([[float(v) for v in line.split()] for line in text if line.strip()], dtype=np.float64)
-        except ValueError as err:
-            raise ReaderError(f"{p}: non-numeric PCD value: {err}") from err
-        if table.shape != (n, len(fields)):
-            raise ReaderError(f"{p}: expected {n} points of {len(fields)} fields, got {table.shape}")
-        cols = {f: table[:, i] for i, f in enumerate(fields)}
-    elif mode == "binary":
-        if len(raw) - pos < dtype.itemsize * n:
-            raise ReaderError(f"{p}: truncated binary PCD")
-        arr = np.frombuffer(raw[pos:], dtype=dtype, count=n)
-        cols = {f: arr[f].astype(np.float64) for f in fields}
-    else:
-        raise ReaderError(f"{p}: unsupported PCD DATA mode '{mode}'")
-    if not {"x", "y", "z"} <= set(cols):
-        raise ReaderError(f"{p}: PCD needs x, y, z fields")
-    cols.update({k: cols[f"normal_{k[1]}"] for k in ("nx", "ny", "nz") if f"normal_{k[1]}" in cols})
-    finite = np.all(np.isfinite(np.column_stack([cols["x"], cols["y"], cols["z"]])), axis=1)
-    cols = {k: v[finite] for k, v in cols.items()}  # PCD marks missing points with NaN
-    return _assemble(cols, p)
+    return fields, np.dtype([(f, "<" + t + s) for f, s, t in layout]), n
+
+
+def _pcd_ascii_columns(data: bytes, fields: list[str], n: int, p: Path) -> dict[str, NDArray[np.float64]]:
+    text = data.decode("ascii", errors="replace").split("\n")[:n]
+    try:
+        table = np.array([[float(v) for v in line.split()] for line in text if line.strip()], dtype=np.float64)
+    except ValueError as err:
+        raise ReaderError(f"{p}: non-numeric PCD value: {err}") from err
+    if table.shape != (n, len(fields)):
+        raise ReaderError(f"{p}: expected {n} points of {len(fields)} fields, got {table.shape}")
+    return {f: table[:, i] for i, f in enumerate(fields)}
 
 
 def read_points(path: str | Path) -> PointCloud:
