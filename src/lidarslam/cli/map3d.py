@@ -99,8 +99,23 @@ def map3d_command(
     if on_bad_frame not in ("skip", "fail"):
         raise ConfigError(f"--on-bad-frame: skip or fail, got {on_bad_frame!r}")
     check_encoding(mcap_encoding)
+    cfg, continued = _config_and_map(config, backend, continue_dir, localize_within)
+    try:
+        metrics = _map_and_write(capture, out, cfg, rate=rate, mesh_format=mesh_format if mesh else None,
+                                 use_imu=not no_imu, depth_topic=depth_topic, show_progress=not as_json,
+                                 on_bad_frame=on_bad_frame, plot=plot, mcap=(mcap, mcap_encoding),
+                                 continued=continued)  # fmt: skip
+    except KeyboardInterrupt:
+        raise Interrupted(f"{INTERRUPTED}: nothing written") from None
+    typer.echo(json.dumps(json_safe(metrics), allow_nan=False) if as_json else f"{_summary(metrics)} -> {out}")
+
+
+def _config_and_map(config: Path | None, backend: str | None, continue_dir: Path | None,
+                    localize_within: int) -> tuple[Any, tuple[Any, Path, int] | None]:
+    """The mapper config (``--config``, or with ``--continue`` the saved map's own, whose voxels made the saved
+    clouds; then ``--backend``) and, with ``--continue``, (the saved map, its folder, frames to localize within)."""
     continued = None
-    if continue_dir is not None:  # the map's own config: its voxels made the saved clouds
+    if continue_dir is not None:
         from lidarslam.depth3d.mapfile import load_map3d
 
         refused = [name for name, on in (("--backend", backend is not None), ("--config", config is not None)) if on]
@@ -114,16 +129,11 @@ def map3d_command(
         from lidarslam.depth3d.config import for_backend
 
         cfg = for_backend(backend, cfg)
-    try:
-        metrics = _map_and_write(capture, out, cfg, rate=rate, mesh_format=mesh_format if mesh else None,
-                                 use_imu=not no_imu, depth_topic=depth_topic, show_progress=not as_json,
-                                 on_bad_frame=on_bad_frame, plot=plot, mcap=(mcap, mcap_encoding),
-                                 continued=continued)  # fmt: skip
-    except KeyboardInterrupt:
-        raise Interrupted(f"{INTERRUPTED}: nothing written") from None
-    if as_json:
-        typer.echo(json.dumps(json_safe(metrics), allow_nan=False))
-        return
+    return cfg, continued
+
+
+def _summary(metrics: dict[str, Any]) -> str:
+    """The one line a run prints: frames, rate, lost and bad frames, ATE, and what a continued map joined."""
     line = f"{metrics['frames']} frames, {metrics['frames_per_s']:.1f} frames/s, {metrics['lost_frames']} lost"
     if metrics.get("bad_frames"):
         line += f", {metrics['bad_frames']} bad frames skipped"
@@ -133,7 +143,7 @@ def map3d_command(
         c = metrics["continued"]
         line += (f"; continued {c['map']} ({c['saved_keyframes']} keyframes) from frame {c['first_localized_frame']},"
                  f" {c['cross_session_loops']} loops between the sessions")
-    typer.echo(f"{line} -> {out}")
+    return line
 
 
 def _map_and_write(capture: Path, out: Path, cfg: Any, *, rate: float | None, mesh_format: str | None,

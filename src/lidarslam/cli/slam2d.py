@@ -72,22 +72,10 @@ def slam2d_command(
         cfg = saved.slam2d_config() if saved is not None else Slam2DConfig()
     try:
         with progress_bar("slam2d", "scans", enabled=not as_json) as bar:
-            reading = bar.add_task(f"reading {log.name}", total=None, rate=0.0)
-            read_start = time.perf_counter()
-            reader_warnings: list[str] = []
-
-            def reader_warning(message: str) -> None:
-                reader_warnings.append(message)
-                bar.console.print(f"warning: {message}", markup=False, highlight=False, soft_wrap=True)
-
-            scans = read_log(log, warn=reader_warning)
-            if not scans:
-                raise SlamError(f"{log}: the log holds no scans")
-            read_s = time.perf_counter() - read_start
+            scans, read_s, reader_warnings = _read_scans(log, bar)
             odometry = odometry_mode(scans, cfg.frontend.use_odometry, no_odometry=no_odometry)
             if odometry != "logged":
                 cfg = dataclasses.replace(cfg, frontend=dataclasses.replace(cfg.frontend, use_odometry=False))
-            bar.remove_task(reading)
             # compiled on a first run (said, and outside time_slam_s), else loaded from numba's cache
             prepare_kernels(lambda message: bar.console.print(message, markup=False, highlight=False), slam2d=True)
             task = bar.add_task(log.name, total=len(scans), rate=0.0)
@@ -122,14 +110,31 @@ def slam2d_command(
                           '(metrics.json: "partial": true)')  # fmt: skip
     if as_json:
         typer.echo(json.dumps(json_safe(metrics), allow_nan=False))
-    else:
-        typer.echo(
-            f"{metrics['scans_used']} scans, {metrics['keyframes']} keyframes, "
-            f"{metrics['closures_accepted']} closures accepted / {metrics['closures_rejected']} rejected, "
-            f"{metrics['scans_per_s']:.1f} scans/s, {metrics['real_time_factor']:.1f}x real time -> {out}"
-        )
-        for warning in metrics["warnings"][len(reader_warnings):]:  # the reader's were said as they came
-            typer.echo(f"warning: {warning}", err=True)
+        return
+    typer.echo(
+        f"{metrics['scans_used']} scans, {metrics['keyframes']} keyframes, "
+        f"{metrics['closures_accepted']} closures accepted / {metrics['closures_rejected']} rejected, "
+        f"{metrics['scans_per_s']:.1f} scans/s, {metrics['real_time_factor']:.1f}x real time -> {out}"
+    )
+    for warning in metrics["warnings"][len(reader_warnings):]:  # the reader's were said as they came
+        typer.echo(f"warning: {warning}", err=True)
+
+
+def _read_scans(log: Path, bar: Any) -> tuple[list[LaserScan], float, list[str]]:
+    """Read the log under a progress task: (its scans, seconds, the reader's warnings, each also shown at once)."""
+    reading = bar.add_task(f"reading {log.name}", total=None, rate=0.0)
+    read_start = time.perf_counter()
+    reader_warnings: list[str] = []
+
+    def reader_warning(message: str) -> None:
+        reader_warnings.append(message)
+        bar.console.print(f"warning: {message}", markup=False, highlight=False, soft_wrap=True)
+
+    scans = read_log(log, warn=reader_warning)
+    if not scans:
+        raise SlamError(f"{log}: the log holds no scans")
+    bar.remove_task(reading)
+    return scans, time.perf_counter() - read_start, reader_warnings
 
 
 def odometry_mode(scans: Sequence[LaserScan], use_odometry: bool, *, no_odometry: bool) -> str:

@@ -201,6 +201,62 @@ def _summarize(method: str, records: list[PairRecord], reference: ReferenceKind)
     )
 
 
+def _pairs_and_truths(
+    scans: Sequence[LaserScan], reference: ReferenceKind, cfg: MatchBenchConfig,
+    reference_pairs: Sequence[ReferencePair] | None,
+) -> tuple[list[tuple[int, int]], list[SE2]]:
+    """The benchmark's pairs and their reference ``T_ref_cur``: the given reference pairs (the first
+    ``cfg.pairs``), else consecutive pairs posed by the scans' reference."""
+    if reference_pairs is None:
+        pairs = pair_indices(len(scans), cfg)
+        return pairs, [reference_relative(scans, i, j, reference) for i, j in pairs]
+    chosen = list(reference_pairs)[: cfg.pairs] if cfg.pairs is not None else list(reference_pairs)
+    if not chosen:
+        raise EvalError("bench was given no reference pairs")
+    return [(i, j) for i, j, _ in chosen], [T for _, _, T in chosen]
+
+
+def _match_pair(fns: Mapping[str, MatchFn], ref: LaserScan, cur: LaserScan, T_init: SE2,
+                repeats: int) -> tuple[dict[str, tuple[SE2, bool, bool, bool]], dict[str, float]]:
+    """Every method on one pair: ({method: (T_est, converged, degenerate, failed)} of the first run, {method:
+    fastest ms}). The repeats interleave the methods, so a burst of load elsewhere does not fall on one only."""
+    outcome: dict[str, tuple[SE2, bool, bool, bool]] = {}
+    best_ms: dict[str, float] = dict.fromkeys(fns, math.inf)
+    for rep in range(repeats):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            try:
+                T_out, conv, degen = estimate_of(fn(ref, cur, T_init))
+                fail = False
+            except LidarSlamError:
+                T_out, conv, degen, fail = T_init, False, False, True
+            best_ms[name] = min(best_ms[name], (time.perf_counter() - t0) * 1000.0)
+            if rep == 0:
+                outcome[name] = (T_out, conv, degen, fail)
+    return outcome, best_ms
+
+
+def _record(name: str, pair: tuple[int, int], T_true: SE2, T_init: SE2, outcome: tuple[SE2, bool, bool, bool],
+            ms: float, features: tuple[FeatureSet | None, FeatureSet | None], reference: ReferenceKind) -> PairRecord:
+    """One method's estimate of one pair, scored: the pose error (against a pose reference) and the feature
+    residual (when both scans have features)."""
+    (i, j), (f_ref, f_cur) = pair, features
+    T_est, converged, degenerate, failed = outcome
+    ferr: FeatureErrorResult | None = (
+        feature_error(f_ref, f_cur, T_est) if f_ref is not None and f_cur is not None else None
+    )
+    perr = pose_error(T_est, T_true) if reference in POSE_REFERENCES else None
+    return PairRecord(
+        method=name, ref_index=i, cur_index=j, T_est=T_est, T_reference=T_true, T_initial=T_init,
+        ms=ms, failed=failed, converged=converged, degenerate=degenerate,
+        trans_err_m=perr.trans_m if perr else None, rot_err_deg=perr.rot_deg if perr else None,
+        success=(perr.is_success() and not failed) if perr else None,
+        feature_err_mean_m=ferr.mean_m if ferr else float("nan"),
+        feature_err_max_m=ferr.max_m if ferr else float("nan"),
+        feature_count=ferr.count if ferr else 0,
+    )  # fmt: skip
+
+
 def run_match_benchmark(
     scans: Sequence[LaserScan],
     *,
@@ -219,15 +275,7 @@ def run_match_benchmark(
     fns.update(matchers or {})
     if not fns:
         raise EvalError("bench needs at least one method")
-    if reference_pairs is not None:
-        chosen = list(reference_pairs)[: cfg.pairs] if cfg.pairs is not None else list(reference_pairs)
-        if not chosen:
-            raise EvalError("bench was given no reference pairs")
-        pairs = [(i, j) for i, j, _ in chosen]
-        truths = [T for _, _, T in chosen]
-    else:
-        pairs = pair_indices(len(scans), cfg)
-        truths = [reference_relative(scans, i, j, reference) for i, j in pairs]
+    pairs, truths = _pairs_and_truths(scans, reference, cfg, reference_pairs)
     rng = np.random.default_rng(cfg.seed)
     initials = [perturbed(T, rng, cfg.noise_xy_m, cfg.noise_theta_deg) for T in truths]
     features: dict[int, FeatureSet | None] = {}
@@ -248,36 +296,10 @@ def run_match_benchmark(
     by_method: dict[str, list[PairRecord]] = {name: [] for name in fns}
     for k, ((i, j), T_true, T_init) in enumerate(zip(pairs, truths, initials, strict=True)):
         f_ref, f_cur = features_of(i), features_of(j)
-        # repeats interleave the methods, so a burst of load elsewhere does not fall on one method only
-        outcome: dict[str, tuple[SE2, bool, bool, bool]] = {}
-        best_ms: dict[str, float] = dict.fromkeys(fns, math.inf)
-        for rep in range(cfg.repeats):
-            for name, fn in fns.items():
-                t0 = time.perf_counter()
-                try:
-                    T_out, conv, degen = estimate_of(fn(scans[i], scans[j], T_init))
-                    fail = False
-                except LidarSlamError:
-                    T_out, conv, degen, fail = T_init, False, False, True
-                best_ms[name] = min(best_ms[name], (time.perf_counter() - t0) * 1000.0)
-                if rep == 0:
-                    outcome[name] = (T_out, conv, degen, fail)
+        outcome, best_ms = _match_pair(fns, scans[i], scans[j], T_init, cfg.repeats)
         for name in fns:
-            T_est, converged, degenerate, failed = outcome[name]
-            ms = best_ms[name]
-            ferr: FeatureErrorResult | None = (
-                feature_error(f_ref, f_cur, T_est) if f_ref is not None and f_cur is not None else None
-            )
-            perr = pose_error(T_est, T_true) if reference in POSE_REFERENCES else None
-            by_method[name].append(PairRecord(
-                method=name, ref_index=i, cur_index=j, T_est=T_est, T_reference=T_true, T_initial=T_init,
-                ms=ms, failed=failed, converged=converged, degenerate=degenerate,
-                trans_err_m=perr.trans_m if perr else None, rot_err_deg=perr.rot_deg if perr else None,
-                success=(perr.is_success() and not failed) if perr else None,
-                feature_err_mean_m=ferr.mean_m if ferr else float("nan"),
-                feature_err_max_m=ferr.max_m if ferr else float("nan"),
-                feature_count=ferr.count if ferr else 0,
-            ))  # fmt: skip
+            by_method[name].append(_record(name, (i, j), T_true, T_init, outcome[name], best_ms[name],
+                                           (f_ref, f_cur), reference))  # fmt: skip
         if progress is not None:
             progress(k + 1)
     summaries = tuple(_summarize(name, recs, reference) for name, recs in by_method.items())
