@@ -80,50 +80,8 @@ def read_arkit_raw(path: str | Path) -> Capture:
     jsonl = root / "frames.jsonl"
     if not jsonl.is_file():
         raise ReaderError(f"{root}: not a raw ARKit dump (frames.jsonl is missing)")
-    name = root.name
-    if (root / "metadata.json").is_file():
-        try:
-            meta = json.loads((root / "metadata.json").read_text())
-        except (OSError, ValueError) as err:  # ValueError: JSONDecodeError and UnicodeDecodeError
-            raise ReaderError(f"{root / 'metadata.json'}: invalid JSON: {err}") from err
-        if isinstance(meta, dict) and meta.get("scan_mode"):
-            name = f"{root.name} ({meta.get('device_model', 'ARKit')}, {meta['scan_mode']})"
-    records: list[dict[str, Any]] = []
-    try:
-        text = jsonl.read_text()
-    except (OSError, UnicodeDecodeError) as err:
-        raise ReaderError(f"{jsonl}: cannot read: {err}") from err
-    for lineno, line in enumerate(text.splitlines(), start=1):
-        if not line.strip():
-            continue
-        where = f"{jsonl}:{lineno}"
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError as err:
-            raise ReaderError(f"{where}: invalid JSON: {err.msg}") from err
-        if not isinstance(rec, dict):
-            raise ReaderError(f"{where}: a frame record must be a JSON object")
-        rec["_where"] = where
-        for key in ("timestamp", "depth_path", "depth_width", "depth_height"):
-            _field(rec, key, where)
-        if not isinstance(rec["depth_path"], str) or not isinstance(rec.get("confidence_path") or "", str):
-            raise ReaderError(f"{where}: 'depth_path' and 'confidence_path' must be strings")
-        # A capture is a folder of its own: a record must not make the reader open files elsewhere.
-        rec["_depth"] = _inside(root, rec["depth_path"], "depth_path", where, len(records))
-        if rec.get("confidence_path"):
-            rec["_confidence"] = _inside(root, rec["confidence_path"], "confidence_path", where, len(records))
-        try:
-            rec["timestamp"], rec["depth_width"], rec["depth_height"] = (
-                float(rec["timestamp"]), int(rec["depth_width"]), int(rec["depth_height"])
-            )
-        except (TypeError, ValueError, OverflowError) as err:
-            raise ReaderError(f"{where}: timestamp, depth_width and depth_height must be numbers ({err})") from err
-        rec["_K"] = _matrix(rec, "intrinsics_depth", (3, 3), where)
-        rec["_T"] = _matrix(rec, "camera_to_world", (4, 4), where) @ T_ARKIT_OPENCV
-        rec["_T"][3] = (0.0, 0.0, 0.0, 1.0)
-        records.append(rec)
-    if not records:
-        raise ReaderError(f"{jsonl}: no frame records")
+    name = _capture_name(root)
+    records = _frame_records(root, jsonl)
     stamps = np.array([float(r["timestamp"]) for r in records])
     if np.any(np.diff(stamps) <= 0):
         bad = int(np.nonzero(np.diff(stamps) <= 0)[0][0]) + 1
@@ -144,3 +102,60 @@ def read_arkit_raw(path: str | Path) -> Capture:
             raise ReaderError(str(err)) from err
 
     return Capture(name, LazyFrames(len(records), load), Trajectory(stamps, poses), None, "arkit-raw")
+
+
+def _capture_name(root: Path) -> str:
+    """The folder's name, with the device and scan mode of metadata.json when it gives them."""
+    name = root.name
+    if (root / "metadata.json").is_file():
+        try:
+            meta = json.loads((root / "metadata.json").read_text())
+        except (OSError, ValueError) as err:  # ValueError: JSONDecodeError and UnicodeDecodeError
+            raise ReaderError(f"{root / 'metadata.json'}: invalid JSON: {err}") from err
+        if isinstance(meta, dict) and meta.get("scan_mode"):
+            name = f"{root.name} ({meta.get('device_model', 'ARKit')}, {meta['scan_mode']})"
+    return name
+
+
+def _frame_records(root: Path, jsonl: Path) -> list[dict[str, Any]]:
+    """The checked records of frames.jsonl, one a non-blank line; errors name the file and line."""
+    records: list[dict[str, Any]] = []
+    try:
+        text = jsonl.read_text()
+    except (OSError, UnicodeDecodeError) as err:
+        raise ReaderError(f"{jsonl}: cannot read: {err}") from err
+    for lineno, line in enumerate(text.splitlines(), start=1):
+        if line.strip():
+            records.append(_frame_record(root, line, f"{jsonl}:{lineno}", len(records)))
+    if not records:
+        raise ReaderError(f"{jsonl}: no frame records")
+    return records
+
+
+def _frame_record(root: Path, line: str, where: str, index: int) -> dict[str, Any]:
+    """One line's record, with the resolved files (``_depth``, ``_confidence``), ``_K``, ``_T`` (OpenCV axes)."""
+    try:
+        rec = json.loads(line)
+    except json.JSONDecodeError as err:
+        raise ReaderError(f"{where}: invalid JSON: {err.msg}") from err
+    if not isinstance(rec, dict):
+        raise ReaderError(f"{where}: a frame record must be a JSON object")
+    rec["_where"] = where
+    for key in ("timestamp", "depth_path", "depth_width", "depth_height"):
+        _field(rec, key, where)
+    if not isinstance(rec["depth_path"], str) or not isinstance(rec.get("confidence_path") or "", str):
+        raise ReaderError(f"{where}: 'depth_path' and 'confidence_path' must be strings")
+    # A capture is a folder of its own: a record must not make the reader open files elsewhere.
+    rec["_depth"] = _inside(root, rec["depth_path"], "depth_path", where, index)
+    if rec.get("confidence_path"):
+        rec["_confidence"] = _inside(root, rec["confidence_path"], "confidence_path", where, index)
+    try:
+        rec["timestamp"], rec["depth_width"], rec["depth_height"] = (
+            float(rec["timestamp"]), int(rec["depth_width"]), int(rec["depth_height"])
+        )
+    except (TypeError, ValueError, OverflowError) as err:
+        raise ReaderError(f"{where}: timestamp, depth_width and depth_height must be numbers ({err})") from err
+    rec["_K"] = _matrix(rec, "intrinsics_depth", (3, 3), where)
+    rec["_T"] = _matrix(rec, "camera_to_world", (4, 4), where) @ T_ARKIT_OPENCV
+    rec["_T"][3] = (0.0, 0.0, 0.0, 1.0)
+    return rec
