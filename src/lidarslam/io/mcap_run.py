@@ -84,13 +84,13 @@ class McapRun:
 
 
 class _Sink:
-    """One channel per topic in one foxglove-sdk context; ``log(topic, message, stamp_s)``."""
+    """One channel per topic in one foxglove-sdk context; ``log(topic, stamp_s, message, msgtype)``."""
 
     def __init__(self, ctx: Any, encoding: str) -> None:
         self.ctx, self.encoding = ctx, encoding
         self.channels: dict[str, Any] = {}
 
-    def log(self, topic: str, message: Any, stamp_s: float, msgtype: str | None = None) -> None:
+    def log(self, topic: str, stamp_s: float, message: Any, msgtype: str | None = None) -> None:
         import foxglove
 
         channel = self.channels.get(topic)
@@ -136,67 +136,94 @@ def write_mcap_run(path: str | Path, run: McapRun, *, encoding: str = "foxglove"
         raise WriterError(f"{p}: cannot write the MCAP file: {err}") from err
 
 
-def _log_run(sink: _Sink, run: McapRun) -> None:
-    from lidarslam.io import foxglove_messages as fx
-    from lidarslam.io import ros2_messages as ros
+class _FoxgloveEncoder:
+    """A run's messages in Foxglove's schemas, as (message, None): the sink names the channel by the type."""
 
-    ros2 = sink.encoding == "ros2"
+    def __init__(self) -> None:
+        from lidarslam.io import foxglove_messages
+
+        self.fx = foxglove_messages
+
+    def transform(self, t: float, parent: str, child: str, T: FloatArray) -> tuple[Any, None]:
+        return self.fx.frame_transforms(t, parent, child, T), None
+
+    def trajectory(self, t: float, frame: str, traj: Trajectory) -> tuple[Any, None]:
+        return self.fx.poses_in_frame(t, frame, traj.poses), None
+
+    def grid(self, t: float, frame: str, g: GridRecord) -> tuple[Any, None]:
+        return self.fx.occupancy_grid(t, frame, g.probabilities, g.observed, g.resolution_m, g.origin_xy_m), None
+
+    def points(self, t: float, frame: str, points_m: FloatArray) -> tuple[Any, None]:
+        return self.fx.point_cloud(t, frame, points_m), None
+
+    def closures(self, t: float, frame: str, starts: FloatArray, ends: FloatArray) -> tuple[Any, None]:
+        return self.fx.loop_closure_lines(t, frame, starts, ends), None
+
+    def mesh(self, t: float, frame: str, vertices: FloatArray, triangles: NDArray[np.int64]) -> tuple[Any, None]:
+        return self.fx.triangle_mesh(t, frame, vertices, triangles), None
+
+    def scan(self, s: ScanRecord) -> tuple[Any, None]:
+        angle_max = s.angle_min_rad + s.angle_increment_rad * (len(s.ranges_m) - 1)
+        return self.fx.laser_scan(s.stamp_s, "laser", np.eye(4), s.ranges_m, s.angle_min_rad, angle_max), None
+
+
+class _Ros2Encoder:
+    """A run's messages as serialised ROS 2 messages, as (CDR bytes, message type)."""
+
+    def __init__(self) -> None:
+        from lidarslam.io import ros2_messages
+
+        self.ros = ros2_messages
+
+    def transform(self, t: float, parent: str, child: str, T: FloatArray) -> tuple[bytes, str]:
+        return self.ros.tf_message(t, [(parent, child, T)]), self.ros.TF_MESSAGE
+
+    def trajectory(self, t: float, frame: str, traj: Trajectory) -> tuple[bytes, str]:
+        return self.ros.path(t, frame, traj.stamps, traj.poses), self.ros.PATH
+
+    def grid(self, t: float, frame: str, g: GridRecord) -> tuple[bytes, str]:
+        msg = self.ros.occupancy_grid(t, frame, g.probabilities, g.observed, g.resolution_m, g.origin_xy_m)
+        return msg, self.ros.OCCUPANCY_GRID
+
+    def points(self, t: float, frame: str, points_m: FloatArray) -> tuple[bytes, str]:
+        return self.ros.point_cloud2(t, frame, points_m), self.ros.POINT_CLOUD2
+
+    def closures(self, t: float, frame: str, starts: FloatArray, ends: FloatArray) -> tuple[bytes, str]:
+        return self.ros.loop_closure_markers(t, frame, starts, ends), self.ros.MARKER_ARRAY
+
+    def mesh(self, t: float, frame: str, vertices: FloatArray, triangles: NDArray[np.int64]) -> tuple[bytes, str]:
+        return self.ros.mesh_markers(t, frame, vertices, triangles), self.ros.MARKER_ARRAY
+
+    def scan(self, s: ScanRecord) -> tuple[bytes, str]:
+        msg = self.ros.laser_scan(s.stamp_s, "laser", s.ranges_m, s.angle_min_rad, s.angle_increment_rad,
+                                  s.range_min_m, s.range_max_m)
+        return msg, self.ros.LASER_SCAN
+
+
+def _log_run(sink: _Sink, run: McapRun) -> None:
+    enc = _Ros2Encoder() if sink.encoding == "ros2" else _FoxgloveEncoder()
     traj, mf, bf = run.trajectory, run.map_frame, run.body_frame
     t0 = float(traj.stamps[0])
     if run.scans:
-        if ros2:
-            sink.log(TOPIC_TF_STATIC, ros.tf_message(t0, [(bf, "laser", run.T_body_laser)]), t0, ros.TF_MESSAGE)
-        else:
-            sink.log(TOPIC_TF_STATIC, fx.frame_transforms(t0, bf, "laser", run.T_body_laser), t0)
+        sink.log(TOPIC_TF_STATIC, t0, *enc.transform(t0, bf, "laser", run.T_body_laser))
     # the end result first, at the first frame's time
-    if ros2:
-        sink.log(TOPIC_TRAJECTORY, ros.path(t0, mf, traj.stamps, traj.poses), t0, ros.PATH)
-    else:
-        sink.log(TOPIC_TRAJECTORY, fx.poses_in_frame(t0, mf, traj.poses), t0)
+    sink.log(TOPIC_TRAJECTORY, t0, *enc.trajectory(t0, mf, traj))
     if run.grid is not None:
-        g = run.grid
-        if ros2:
-            msg = ros.occupancy_grid(t0, mf, g.probabilities, g.observed, g.resolution_m, g.origin_xy_m)
-            sink.log(TOPIC_GRID, msg, t0, ros.OCCUPANCY_GRID)
-        else:
-            sink.log(TOPIC_GRID, fx.occupancy_grid(t0, mf, g.probabilities, g.observed, g.resolution_m,
-                                                   g.origin_xy_m), t0)
+        sink.log(TOPIC_GRID, t0, *enc.grid(t0, mf, run.grid))
     if run.map_points_m is not None:
-        if ros2:
-            sink.log(TOPIC_MAP_POINTS, ros.point_cloud2(t0, mf, run.map_points_m), t0, ros.POINT_CLOUD2)
-        else:
-            sink.log(TOPIC_MAP_POINTS, fx.point_cloud(t0, mf, run.map_points_m), t0)
+        sink.log(TOPIC_MAP_POINTS, t0, *enc.points(t0, mf, run.map_points_m))
     starts, ends = run.closures
-    if ros2:
-        sink.log(TOPIC_CLOSURES, ros.loop_closure_markers(t0, mf, starts, ends), t0, ros.MARKER_ARRAY)
-    else:
-        sink.log(TOPIC_CLOSURES, fx.loop_closure_lines(t0, mf, starts, ends), t0)
+    sink.log(TOPIC_CLOSURES, t0, *enc.closures(t0, mf, starts, ends))
     if run.mesh is not None:
-        if ros2:
-            sink.log(TOPIC_MESH, ros.mesh_markers(t0, mf, *run.mesh), t0, ros.MARKER_ARRAY)
-        else:
-            sink.log(TOPIC_MESH, fx.triangle_mesh(t0, mf, *run.mesh), t0)
+        sink.log(TOPIC_MESH, t0, *enc.mesh(t0, mf, *run.mesh))
     # then the frames in time: the body's pose, the scan or keyframe cloud
     for stamp, T in zip(traj.stamps, traj.poses, strict=True):
         t = float(stamp)
-        if ros2:
-            sink.log(TOPIC_TF, ros.tf_message(t, [(mf, bf, T)]), t, ros.TF_MESSAGE)
-        else:
-            sink.log(TOPIC_TF, fx.frame_transforms(t, mf, bf, T), t)
+        sink.log(TOPIC_TF, t, *enc.transform(t, mf, bf, T))
     for s in run.scans:
-        if ros2:
-            msg = ros.laser_scan(s.stamp_s, "laser", s.ranges_m, s.angle_min_rad, s.angle_increment_rad,
-                                 s.range_min_m, s.range_max_m)
-            sink.log(TOPIC_SCAN, msg, s.stamp_s, ros.LASER_SCAN)
-        else:
-            angle_max = s.angle_min_rad + s.angle_increment_rad * (len(s.ranges_m) - 1)
-            sink.log(TOPIC_SCAN, fx.laser_scan(s.stamp_s, "laser", np.eye(4), s.ranges_m, s.angle_min_rad,
-                                               angle_max), s.stamp_s)
+        sink.log(TOPIC_SCAN, s.stamp_s, *enc.scan(s))
     for stamp, points in run.clouds:
-        if ros2:
-            sink.log(TOPIC_POINTS, ros.point_cloud2(stamp, bf, points), stamp, ros.POINT_CLOUD2)
-        else:
-            sink.log(TOPIC_POINTS, fx.point_cloud(stamp, bf, points), stamp)
+        sink.log(TOPIC_POINTS, stamp, *enc.points(stamp, bf, points))
 
 
 @dataclass(frozen=True)
