@@ -138,51 +138,67 @@ def scan_ros1_records(path: str | Path) -> list[RawMessage]:
         raise ReaderError(f"{p}: cannot read: {err}") from err
     if not buf.startswith(ROS1_MAGIC):
         raise ReaderError(f"{p}: not a ROS1 bag v2.0 (magic {buf[:13]!r})")
-    conns: dict[int, tuple[str, str, str]] = {}
-    pending: list[tuple[int, int, bytes]] = []
+    found = _FoundRecords(normalize_msgtype)
     pos = len(ROS1_MAGIC)
     while pos < len(buf):
-        off, header, start, dlen = next(_records(memoryview(buf)[pos:], pos, p))
-        where = f"{p}: byte {pos + off}"
-        op = header["op"][0]
-        end = pos + start + dlen
-        if op == _OP_INDEX and "count" in header and _U32.unpack(header.get("ver", b"\x01\0\0\0"))[0] == 1:
-            spec_end = pos + start + 12 * _U32.unpack(header["count"])[0]
-            if end != spec_end and not _is_record_at(buf, end) and _is_record_at(buf, spec_end):
-                end = spec_end  # the declared data length is wrong; the entry count is right
-        if end > len(buf):
-            raise ReaderError(f"{where}: record data of {dlen} bytes runs past the end of the file (truncated?)")
-        data = buf[pos + start : end]
-        if op == _OP_CHUNK:
-            kind = header.get("compression", b"none").decode("latin-1")
-            chunk = _decompress(kind, data, _U32.unpack(header["size"])[0], where)
-            for _, h, s, n in _records(chunk, pos + start, p):
-                inner = chunk[s : s + n]
-                if len(inner) != n:
-                    raise ReaderError(f"{where}: a record inside the chunk is truncated")
-                if h["op"][0] == _OP_CONN:
-                    c, topic, msgtype, msgdef = _connection(h, inner, where)
-                    conns[c] = (topic, normalize_msgtype(msgtype), msgdef)
-                elif h["op"][0] == _OP_MSG:
-                    sec, nsec = struct.unpack("<II", h["time"])
-                    pending.append((_U32.unpack(h["conn"])[0], sec * 1_000_000_000 + nsec, inner))
-        elif op == _OP_CONN:
-            c, topic, msgtype, msgdef = _connection(header, data, where)
-            conns[c] = (topic, normalize_msgtype(msgtype), msgdef)
-        elif op == _OP_MSG:  # unchunked bags are not written by rosbag, but are valid
-            sec, nsec = struct.unpack("<II", header["time"])
-            pending.append((_U32.unpack(header["conn"])[0], sec * 1_000_000_000 + nsec, data))
-        elif op not in (_OP_HEADER, _OP_INDEX, _OP_CHUNK_INFO):
-            raise ReaderError(f"{where}: unknown record op {op:#04x}")
-        pos = end
+        pos = _walk_record(buf, pos, p, found)
     out = []
-    for conn, t, data in pending:
-        if conn not in conns:
+    for conn, t, data in found.pending:
+        if conn not in found.conns:
             raise ReaderError(f"{p}: a message refers to connection {conn}, which the bag never defines")
-        topic, msgtype, msgdef = conns[conn]
+        topic, msgtype, msgdef = found.conns[conn]
         out.append(RawMessage(topic, msgtype, msgdef, t, data))
     out.sort(key=lambda m: m.time_ns)
     return out
+
+
+class _FoundRecords:
+    """What the record walk collects: connections (id -> topic, type, definition), messages (conn, time, data)."""
+
+    def __init__(self, normalize_msgtype: Any) -> None:
+        self.normalize_msgtype = normalize_msgtype
+        self.conns: dict[int, tuple[str, str, str]] = {}
+        self.pending: list[tuple[int, int, bytes]] = []
+
+    def take(self, header: dict[str, bytes], data: bytes, where: str) -> bool:
+        """Keep a connection or message-data record; False for a record of another op."""
+        op = header["op"][0]
+        if op == _OP_CONN:
+            c, topic, msgtype, msgdef = _connection(header, data, where)
+            self.conns[c] = (topic, self.normalize_msgtype(msgtype), msgdef)
+        elif op == _OP_MSG:
+            sec, nsec = struct.unpack("<II", header["time"])
+            self.pending.append((_U32.unpack(header["conn"])[0], sec * 1_000_000_000 + nsec, data))
+        else:
+            return False
+        return True
+
+
+def _walk_record(buf: bytes, pos: int, p: Path, found: _FoundRecords) -> int:
+    """Take the record at ``pos`` (a chunk: the records inside it); the position of the next record."""
+    off, header, start, dlen = next(_records(memoryview(buf)[pos:], pos, p))
+    where = f"{p}: byte {pos + off}"
+    op = header["op"][0]
+    end = pos + start + dlen
+    if op == _OP_INDEX and "count" in header and _U32.unpack(header.get("ver", b"\x01\0\0\0"))[0] == 1:
+        spec_end = pos + start + 12 * _U32.unpack(header["count"])[0]
+        if end != spec_end and not _is_record_at(buf, end) and _is_record_at(buf, spec_end):
+            end = spec_end  # the declared data length is wrong; the entry count is right
+    if end > len(buf):
+        raise ReaderError(f"{where}: record data of {dlen} bytes runs past the end of the file (truncated?)")
+    data = buf[pos + start : end]
+    if op == _OP_CHUNK:
+        kind = header.get("compression", b"none").decode("latin-1")
+        chunk = _decompress(kind, data, _U32.unpack(header["size"])[0], where)
+        for _, h, s, n in _records(chunk, pos + start, p):
+            inner = chunk[s : s + n]
+            if len(inner) != n:
+                raise ReaderError(f"{where}: a record inside the chunk is truncated")
+            found.take(h, inner, where)
+    elif not found.take(header, data, where) and op not in (_OP_HEADER, _OP_INDEX, _OP_CHUNK_INFO):
+        # unchunked connection and message records are not written by rosbag, but are valid
+        raise ReaderError(f"{where}: unknown record op {op:#04x}")
+    return end
 
 
 # --- conversion ----------------------------------------------------------------------------------------
