@@ -212,47 +212,67 @@ def depth_bag_messages(
         tf = tf_static_message(store, [(camera_frame, imu_frame or "imu", T_camera_imu)], t0, ros1)
         out.append(("/tf_static", TF_MESSAGE, round(t0 * 1e9), tf))
     for seq, f in enumerate(frame_list):
-        d = f.depth.astype(np.float64)
-        valid = np.isfinite(d) & (d > 0)
-        if encoding == "16UC1":
-            px = np.where(valid, np.clip(np.round(d * 1000.0), 0, 65535), 0).astype(dtype)
-        else:
-            px = np.where(valid, d, np.nan).astype(dtype)
-        h, w = f.shape
-        rows = np.zeros((h, w * dtype.itemsize + row_padding), np.uint8)
-        rows[:, : w * dtype.itemsize] = px.view(np.uint8).reshape(h, -1)
         header = _header(store, f.stamp, camera_frame, seq, ros1)
         if transport == "raw":
-            image = t[IMAGE](header=header, height=h, width=w, encoding=encoding, is_bigendian=int(bigendian),
-                             step=rows.shape[1], data=rows.reshape(-1))
+            image = _raw_image(t, f, header, encoding, dtype, bigendian, row_padding)
             out.append((depth_topic, IMAGE, round(f.stamp * 1e9), image))
         else:
             fmt, data = encode_compressed_depth(f.depth, encoding, transport=transport, depth_max_m=depth_max_m,
                                                 codec=codec)
             image = t[COMPRESSED_IMAGE](header=header, format=fmt, data=np.frombuffer(data, np.uint8).copy())
             out.append((f"{depth_topic}/{transport}", COMPRESSED_IMAGE, round(f.stamp * 1e9), image))
-        k = f.K.reshape(-1).astype(np.float64)
-        P = np.hstack([f.K, np.zeros((3, 1))]).reshape(-1)
-        arrays = {"D": np.zeros(5), "K": k, "R": np.eye(3).reshape(-1), "P": P}
-        roi = t["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
-        info = t[CAMERA_INFO](header=header, height=h, width=w, distortion_model="plumb_bob", binning_x=0,
-                              binning_y=0, roi=roi, **{(n if ros1 else n.lower()): a for n, a in arrays.items()})
-        out.append((info_topic, CAMERA_INFO, round(f.stamp * 1e9), info))
+        out.append((info_topic, CAMERA_INFO, round(f.stamp * 1e9), _camera_info(t, f, header, ros1)))
         if odometry_topic is not None and f.T_world_camera is not None:
             odo = pose_message(store, ODOMETRY, f.T_world_camera, f.stamp, world_frame="odom", body_frame=camera_frame,
                                seq=seq, ros1=ros1)
             out.append((odometry_topic, ODOMETRY, round(f.stamp * 1e9), odo))
     if imu is not None:
-        vec, quat = t["geometry_msgs/msg/Vector3"], t["geometry_msgs/msg/Quaternion"]
-        unknown = np.zeros(9)
-        unknown[0] = -1.0  # REP 145: no orientation estimate
-        for seq, (s, a, g) in enumerate(zip(imu.stamps, imu.accel, imu.gyro, strict=True)):
-            msg = t[IMU](header=_header(store, float(s), imu_frame or camera_frame, seq, ros1),
-                         orientation=quat(0.0, 0.0, 0.0, 1.0), orientation_covariance=unknown,
-                         angular_velocity=vec(*map(float, g)), angular_velocity_covariance=np.zeros(9),
-                         linear_acceleration=vec(*map(float, a)), linear_acceleration_covariance=np.zeros(9))
-            out.append((imu_topic, IMU, round(float(s) * 1e9), msg))
+        out.extend(_imu_messages(store, imu, imu_topic, imu_frame or camera_frame, ros1))
     out.sort(key=lambda m: m[2])
+    return out
+
+
+def _raw_image(t: Any, f: DepthFrame, header: Any, encoding: str, dtype: np.dtype[Any], bigendian: bool,
+               row_padding: int) -> Any:
+    """The frame's sensor_msgs/Image: 16UC1 mm (invalid 0) or 32FC1 m (invalid NaN) as ``dtype`` (of that byte
+    order), ``row_padding`` bytes after each row."""
+    d = f.depth.astype(np.float64)
+    valid = np.isfinite(d) & (d > 0)
+    if encoding == "16UC1":
+        px = np.where(valid, np.clip(np.round(d * 1000.0), 0, 65535), 0).astype(dtype)
+    else:
+        px = np.where(valid, d, np.nan).astype(dtype)
+    h, w = f.shape
+    rows = np.zeros((h, w * dtype.itemsize + row_padding), np.uint8)
+    rows[:, : w * dtype.itemsize] = px.view(np.uint8).reshape(h, -1)
+    return t[IMAGE](header=header, height=h, width=w, encoding=encoding, is_bigendian=int(bigendian),
+                    step=rows.shape[1], data=rows.reshape(-1))
+
+
+def _camera_info(t: Any, f: DepthFrame, header: Any, ros1: bool) -> Any:
+    """The frame's sensor_msgs/CameraInfo: its K, no distortion (the field names are upper case in ROS1)."""
+    h, w = f.shape
+    k = f.K.reshape(-1).astype(np.float64)
+    P = np.hstack([f.K, np.zeros((3, 1))]).reshape(-1)
+    arrays = {"D": np.zeros(5), "K": k, "R": np.eye(3).reshape(-1), "P": P}
+    roi = t["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
+    return t[CAMERA_INFO](header=header, height=h, width=w, distortion_model="plumb_bob", binning_x=0,
+                          binning_y=0, roi=roi, **{(n if ros1 else n.lower()): a for n, a in arrays.items()})
+
+
+def _imu_messages(store: Any, imu: ImuSamples, topic: str, frame_id: str, ros1: bool) -> list[BagMessage]:
+    """One sensor_msgs/Imu a sample (accel and gyro as given, no orientation estimate: REP 145)."""
+    t = store.types
+    vec, quat = t["geometry_msgs/msg/Vector3"], t["geometry_msgs/msg/Quaternion"]
+    unknown = np.zeros(9)
+    unknown[0] = -1.0  # REP 145: no orientation estimate
+    out: list[BagMessage] = []
+    for seq, (s, a, g) in enumerate(zip(imu.stamps, imu.accel, imu.gyro, strict=True)):
+        msg = t[IMU](header=_header(store, float(s), frame_id, seq, ros1),
+                     orientation=quat(0.0, 0.0, 0.0, 1.0), orientation_covariance=unknown,
+                     angular_velocity=vec(*map(float, g)), angular_velocity_covariance=np.zeros(9),
+                     linear_acceleration=vec(*map(float, a)), linear_acceleration_covariance=np.zeros(9))
+        out.append((topic, IMU, round(float(s) * 1e9), msg))
     return out
 
 
