@@ -20,7 +20,7 @@ PACKAGE = SRC / "lidarslam"
 LAYERS: tuple[tuple[str, ...], ...] = (
     ("errors",),
     ("lidarslam", "configfile", "geometry"),
-    ("types",),
+    ("types", "posegraph"),
     ("io", "sim"),
     ("scan2d",),
     ("eval",),

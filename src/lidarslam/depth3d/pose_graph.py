@@ -1,6 +1,6 @@
 """A GTSAM ``Pose3`` pose graph over keyframes: odometry edges, verified loop edges, robust loops.
 
-State stays in numpy (picklable); the gtsam graph is built on each ``optimize()`` call.
+State stays in numpy (picklable); the gtsam graph is built (with :mod:`lidarslam.posegraph`) on each call.
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ from numpy.typing import NDArray
 
 from lidarslam.errors import DepthError
 from lidarslam.geometry.se3 import se3_inverse
+from lidarslam.posegraph import Anchor, Graph, LevenbergMarquardt, diagonal_sigmas, huber, poses_3d
 
 
 @dataclass(frozen=True)
@@ -30,17 +31,15 @@ class Edge:
 def optimize_pose_graph(poses: NDArray[np.float64], edges: list[Edge], *, huber_k: float = 1.345,
                         iterations: int = 50) -> NDArray[np.float64]:
     """Optimise (N, 4, 4) node poses T_world_node under the edges (node 0 fixed); Levenberg-Marquardt."""
-    import gtsam
-
     if len(poses) == 0:
         return poses
     factors = []
     for e in edges:
         if not (0 <= e.i < len(poses) and 0 <= e.j < len(poses)):
             raise DepthError(f"pose graph edge {e.i}->{e.j} names a node outside 0..{len(poses) - 1}")
-        noise: Any = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(e.sigmas, dtype=np.float64))
+        noise = diagonal_sigmas(np.asarray(e.sigmas, dtype=np.float64))
         if e.loop:
-            noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(huber_k), noise)
+            noise = huber(noise, huber_k)
         factors.append((e.i, e.j, e.T_i_j, noise))
     return solve_between(poses, factors, iterations=iterations)
 
@@ -49,19 +48,11 @@ def solve_between(poses: NDArray[np.float64], factors: Sequence[tuple[int, int, 
                   iterations: int) -> NDArray[np.float64]:
     """(N, 4, 4) poses after Levenberg-Marquardt over GTSAM between-factors ``(i, j, T_i_j, noise model)``,
     starting from ``poses``, node 0 held fixed."""
-    import gtsam
-
-    graph = gtsam.NonlinearFactorGraph()
-    values = gtsam.Values()
-    for k, T in enumerate(poses):
-        values.insert(k, gtsam.Pose3(np.asarray(T, dtype=np.float64)))
-    graph.add(gtsam.PriorFactorPose3(0, gtsam.Pose3(poses[0]), gtsam.noiseModel.Constrained.All(6)))
+    graph = Graph(poses)
+    graph.hold(0, Anchor.CONSTRAINED_PRIOR)
     for i, j, T_i_j, noise in factors:
-        graph.add(gtsam.BetweenFactorPose3(i, j, gtsam.Pose3(np.asarray(T_i_j, dtype=np.float64)), noise))
-    params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(iterations)
-    result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
-    return np.stack([result.atPose3(k).matrix() for k in range(len(poses))])
+        graph.between(i, j, T_i_j, noise)
+    return poses_3d(graph.solve(LevenbergMarquardt(max_iterations=iterations)), range(len(poses)))
 
 
 def relative(T_world_i: NDArray[np.float64], T_world_j: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -21,6 +21,7 @@ from numpy.typing import NDArray
 
 from lidarslam.errors import EvalError, LidarSlamError
 from lidarslam.geometry import SE2
+from lidarslam.posegraph import Anchor, Graph, diagonal_sigmas, gaussian_from_covariance, huber, poses_2d
 from lidarslam.scan2d.matcher import MatchFn
 from lidarslam.scan2d.result import MatchResult
 from lidarslam.types.scan import LaserScan
@@ -92,24 +93,19 @@ def refine_by_pose_graph(
 ) -> PoseGraphResult:
     """The pose graph of the module docstring: scans (n,), T_0_k (n,) their first estimates in scan 0's
     laser frame (``T_0_k[0]`` the identity: scan 0 stays fixed), ``fn`` the matcher."""
-    import gtsam
-
     cfg = config or PoseGraphConfig()
     n = len(scans)
     if n != len(T_0_k) or n < 2:
         raise EvalError(f"pose graph needs >= 2 scans and one pose each; got {n}, {len(T_0_k)}")
     if T_0_k[0].translation_norm > 1e-12 or abs(T_0_k[0].theta) > 1e-12:
         raise EvalError("pose graph keeps scan 0 fixed: T_0_k[0] must be the identity")
-    graph = gtsam.NonlinearFactorGraph()
-    values = gtsam.Values()
+    graph = Graph(T_0_k)
     # a weak prior (10 m, 60 deg) at every first estimate: a scan no pair reaches keeps it, the others
     # do not feel it
-    weak = gtsam.noiseModel.Diagonal.Sigmas(np.array([10.0, 10.0, math.radians(60.0)]))
-    for k, T in enumerate(T_0_k):
-        values.insert(k, gtsam.Pose2(T.x, T.y, T.theta))
-        graph.add(gtsam.PriorFactorPose2(k, gtsam.Pose2(T.x, T.y, T.theta), weak))
-    first = T_0_k[0]
-    graph.add(gtsam.NonlinearEqualityPose2(0, gtsam.Pose2(first.x, first.y, first.theta)))
+    weak = diagonal_sigmas(np.array([10.0, 10.0, math.radians(60.0)]))
+    for k in range(n):
+        graph.prior(k, weak)
+    graph.hold(0, Anchor.EQUALITY)
     pairs: list[tuple[int, int]] = []
     ms: list[float] = []
     skipped = failures = 0
@@ -130,17 +126,12 @@ def refine_by_pose_graph(
                 skipped += 1
                 continue
             T = out.T_ref_cur if isinstance(out, MatchResult) else out
-            gauss = gtsam.noiseModel.Gaussian.Covariance(_covariance(out, cfg))
-            noise = gauss if cfg.huber_k is None else gtsam.noiseModel.Robust.Create(
-                gtsam.noiseModel.mEstimator.Huber.Create(cfg.huber_k), gauss
-            )
-            graph.add(gtsam.BetweenFactorPose2(i, j, gtsam.Pose2(T.x, T.y, T.theta), noise))
+            gauss = gaussian_from_covariance(_covariance(out, cfg))
+            graph.between(i, j, T, gauss if cfg.huber_k is None else huber(gauss, cfg.huber_k))
             pairs.append((i, j))
     try:
-        solved = gtsam.LevenbergMarquardtOptimizer(graph, values).optimize()
+        solved = graph.solve()
     except RuntimeError as err:
         raise EvalError(f"pose graph over {n} scans and {len(pairs)} pairs cannot be solved: {err}") from err
-    poses = [first] + [
-        SE2(solved.atPose2(k).x(), solved.atPose2(k).y(), solved.atPose2(k).theta()) for k in range(1, n)
-    ]
+    poses = [T_0_k[0], *poses_2d(solved, range(1, n))]
     return PoseGraphResult(tuple(poses), tuple(pairs), skipped, tuple(ms), failures)

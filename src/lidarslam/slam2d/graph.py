@@ -3,7 +3,7 @@
 Nodes are keyframe poses ``T_world_kf``; edges are relative poses ``T_i_j`` with a (3, 3) information
 matrix of (x, y, theta) in frame i, GTSAM's Pose2 tangent order. Sequential edges come from the front
 end; loop-closure edges carry a Huber kernel. The graph keeps its state in numpy and python lists and
-builds GTSAM objects only inside :meth:`PoseGraph.optimize`, so it pickles and replays exactly.
+builds GTSAM objects (with :mod:`lidarslam.posegraph`) only to optimise, so it pickles and replays exactly.
 Between loop closures the graph is a chain whose optimum is the chain itself, so nodes are placed by
 composition and the batch Levenberg-Marquardt solve runs only after a closure.
 """
@@ -19,6 +19,15 @@ from numpy.typing import NDArray
 
 from lidarslam.errors import SlamError
 from lidarslam.geometry import SE2
+from lidarslam.posegraph import (
+    Anchor,
+    Graph,
+    LevenbergMarquardt,
+    between_factor,
+    gaussian_from_information,
+    huber,
+    poses_2d,
+)
 
 FloatArray = NDArray[np.float64]
 
@@ -68,16 +77,13 @@ class PoseGraph:
         return state
 
     def _factor(self, e: Edge) -> Any:
-        import gtsam
-
         cached = self._factors.get(id(e))
         if cached is not None and cached[0] is e:
             return cached[1]
-        noise: Any = gtsam.noiseModel.Gaussian.Information(e.information)
+        noise = gaussian_from_information(e.information)
         if e.robust_k > 0.0:
-            noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(e.robust_k), noise)
-        z = gtsam.Pose2(e.T_i_j.x, e.T_i_j.y, e.T_i_j.theta)
-        factor = gtsam.BetweenFactorPose2(e.i, e.j, z, noise)
+            noise = huber(noise, e.robust_k)
+        factor = between_factor(e.i, e.j, e.T_i_j, noise)
         self._factors[id(e)] = (e, factor)
         return factor
 
@@ -124,33 +130,16 @@ class PoseGraph:
         """Batch Levenberg-Marquardt over every node and edge, the first node held fixed."""
         import time
 
-        import gtsam
-
         start = time.perf_counter()
-        graph = gtsam.NonlinearFactorGraph()
-        values = gtsam.Values()
-        for k, T in enumerate(self.poses):
-            values.insert(k, gtsam.Pose2(T.x, T.y, T.theta))
-        first = self.poses[0]
-        graph.add(
-            gtsam.PriorFactorPose2(
-                0, gtsam.Pose2(first.x, first.y, first.theta), gtsam.noiseModel.Diagonal.Sigmas([1e-4, 1e-4, 1e-5])
-            )
-        )
+        graph = Graph(self.poses)
+        graph.hold(0, Anchor.TIGHT_PRIOR)
         for e in self.edges:
             graph.add(self._factor(e))
         if len(self._factors) > 2 * len(self.edges) + 64:  # edges removed or replaced since
             live = {id(e) for e in self.edges}
             self._factors = {k: v for k, v in self._factors.items() if k in live}
-        params = gtsam.LevenbergMarquardtParams()
-        params.setMaxIterations(max_iterations)
-        params.setRelativeErrorTol(1e-6)
-        params.setAbsoluteErrorTol(1e-6)
-        result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
-        out: list[SE2] = []
-        for k in range(len(self.poses)):
-            p = result.atPose2(k)
-            out.append(SE2(p.x(), p.y(), p.theta()))
+        settings = LevenbergMarquardt(max_iterations=max_iterations, relative_error_tol=1e-6, absolute_error_tol=1e-6)
+        out = poses_2d(graph.solve(settings), range(len(self.poses)))
         if not all(math.isfinite(p.x) and math.isfinite(p.y) for p in out):
             raise SlamError("pose graph optimisation diverged (non-finite poses)")
         self.poses = out
