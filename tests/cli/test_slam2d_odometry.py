@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from lidarslam.io.carmen import write_carmen
-from lidarslam.io.rosbag import write_rosbag
+from lidarslam.io.rosbag.scans import write_rosbag
 from lidarslam.sim import sensors, simulate_sequence, worlds
 
 CLI = [sys.executable, "-m", "lidarslam.cli.main"]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-from lidarslam.io.rosbag_depth_writer import BagMessage
+from lidarslam.io.rosbag.depth_writer import BagMessage
 
 #: (bag name, ROS2 storage): a ROS1 .bag, a ROS2 sqlite3 folder, a ROS2 mcap folder
 BAGS = [("bag.bag", "sqlite3"), ("bag2", "sqlite3"), ("bag2", "mcap")]

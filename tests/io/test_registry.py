@@ -13,7 +13,7 @@ from lidarslam.io.carmen import write_carmen
 from lidarslam.io.hokuyo_dat import write_hokuyo_dat
 from lidarslam.io.readers import SCAN_READERS
 from lidarslam.io.registry import detect_format, iter_scans, read_scans
-from lidarslam.io.rosbag import write_rosbag
+from lidarslam.io.rosbag.scans import write_rosbag
 from lidarslam.sim import sensors, simulate_sequence, worlds
 from lidarslam.types import LaserScan
 

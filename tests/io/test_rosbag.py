@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from lidarslam.errors import ReaderError
-from lidarslam.io.rosbag import LASERSCAN, ROS1_MAGIC, read_rosbag, scan_ros1_records, write_rosbag
+from lidarslam.io.rosbag.records import ROS1_MAGIC, scan_ros1_records
+from lidarslam.io.rosbag.scans import LASERSCAN, read_rosbag, write_rosbag
 from lidarslam.sim import sensors, simulate_sequence, worlds
 from lidarslam.types import LaserScan
 

@@ -17,9 +17,9 @@ from PIL import Image
 
 from lidarslam.errors import ReaderError, WriterError
 from lidarslam.io.depth_registry import detect_format, read_capture
-from lidarslam.io.ros_depth_image import COMPRESSED_IMAGE, IMAGE, depth_from_compressed
-from lidarslam.io.rosbag_depth import read_depth_rosbag
-from lidarslam.io.rosbag_depth_writer import (
+from lidarslam.io.rosbag.depth import read_depth_rosbag
+from lidarslam.io.rosbag.depth_image import COMPRESSED_IMAGE, IMAGE, depth_from_compressed
+from lidarslam.io.rosbag.depth_writer import (
     depth_bag_messages,
     depth_typestore,
     encode_compressed_depth,

@@ -13,8 +13,8 @@ from scipy.spatial.transform import Rotation
 from lidarslam.errors import ReaderError
 from lidarslam.geometry.se3 import se3_matrix
 from lidarslam.io.depth_registry import detect_format, read_capture
-from lidarslam.io.rosbag_depth import CAMERA_INFO, IMAGE, read_depth_rosbag
-from lidarslam.io.rosbag_depth_writer import depth_bag_messages, write_bag_messages, write_depth_rosbag
+from lidarslam.io.rosbag.depth import CAMERA_INFO, IMAGE, read_depth_rosbag
+from lidarslam.io.rosbag.depth_writer import depth_bag_messages, write_bag_messages, write_depth_rosbag
 from lidarslam.sim.depth_camera import sweep_imu, synthetic_frames
 from lidarslam.types.depth import DepthFrame, ImuSamples, LazyFrames
 
@@ -198,8 +198,8 @@ def test_imu_checks_and_frames_without_tf_static(tmp_path: Path) -> None:
 
 def test_reference_poses_from_odometry_moved_to_the_camera_by_tf_static(tmp_path: Path) -> None:
     from lidarslam.geometry.se3 import se3_inverse
-    from lidarslam.io.rosbag_depth import ODOMETRY, POSE_STAMPED, TF_MESSAGE
-    from lidarslam.io.rosbag_depth_writer import depth_typestore, pose_message, tf_static_message
+    from lidarslam.io.rosbag.depth import ODOMETRY, POSE_STAMPED, TF_MESSAGE
+    from lidarslam.io.rosbag.depth_writer import depth_typestore, pose_message, tf_static_message
 
     frames = _frames(4)
     poses = np.stack([f.T_world_camera for f in frames])
@@ -238,7 +238,7 @@ def test_reference_poses_from_odometry_moved_to_the_camera_by_tf_static(tmp_path
 def test_a_ros1_bag_without_its_index_is_read_by_a_record_scan(tmp_path: Path) -> None:
     import struct
 
-    from lidarslam.io.rosbag import ROS1_MAGIC
+    from lidarslam.io.rosbag.records import ROS1_MAGIC
 
     frames = _frames(4)
     imu = _ros_imu(frames)
@@ -263,7 +263,7 @@ def test_a_ros1_bag_without_its_index_is_read_by_a_record_scan(tmp_path: Path) -
 
 def test_laserscan_bags_stay_2d_logs(tmp_path: Path) -> None:
     from lidarslam.cli.service import _load_capture
-    from lidarslam.io.rosbag import write_rosbag
+    from lidarslam.io.rosbag.scans import write_rosbag
     from lidarslam.types import LaserScan
 
     angles = np.linspace(-1.0, 1.0, 50)

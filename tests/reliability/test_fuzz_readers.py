@@ -163,7 +163,7 @@ def seeds(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     from lidarslam.io.carmen import write_carmen
     from lidarslam.io.hokuyo_dat import write_hokuyo_dat
     from lidarslam.io.pointcloud import write_pcd, write_ply
-    from lidarslam.io.rosbag import write_rosbag
+    from lidarslam.io.rosbag.scans import write_rosbag
     from lidarslam.io.stray import write_stray
     from lidarslam.io.tum import write_tum
 

@@ -74,7 +74,7 @@ def localize_capture(capture: Path, map_dir: Path, out: Path, *, rate: float | N
         with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error), \
                 progress_bar("localize", "frames", enabled=not as_json) as bar:  # fmt: skip
             if depth_topic is not None:
-                from lidarslam.io.rosbag_depth import read_depth_rosbag
+                from lidarslam.io.rosbag.depth import read_depth_rosbag
 
                 cap = read_depth_rosbag(capture, depth_topic=depth_topic).subsampled(rate)
             else:

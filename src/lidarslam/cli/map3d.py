@@ -163,7 +163,7 @@ def _map_and_write(capture: Path, out: Path, cfg: Any, *, rate: float | None, me
     with progress_bar("map3d", "frames", enabled=show_progress) as bar:
         reading = bar.add_task(f"reading {capture.name}", total=None, rate=0.0)
         if depth_topic is not None:
-            from lidarslam.io.rosbag_depth import read_depth_rosbag
+            from lidarslam.io.rosbag.depth import read_depth_rosbag
 
             cap = read_depth_rosbag(capture, depth_topic=depth_topic).subsampled(rate)
         else:

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from lidarslam.errors import ReaderError
 from lidarslam.io.readers import CAPTURE_READERS, choose
-from lidarslam.io.rosbag_depth import is_depth_rosbag
+from lidarslam.io.rosbag.depth import is_depth_rosbag
 from lidarslam.types.depth import Capture
 
 

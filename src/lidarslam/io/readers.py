@@ -23,8 +23,9 @@ from lidarslam.io._scan_common import GZIP_MAGIC
 from lidarslam.io.arkit_raw import is_arkit_raw, read_arkit_raw
 from lidarslam.io.carmen import iter_carmen, sniff_carmen
 from lidarslam.io.hokuyo_dat import iter_hokuyo_dat, sniff_hokuyo_dat
-from lidarslam.io.rosbag import iter_rosbag, sniff_rosbag
-from lidarslam.io.rosbag_depth import is_depth_rosbag, read_depth_rosbag
+from lidarslam.io.rosbag.bags import sniff_rosbag
+from lidarslam.io.rosbag.depth import is_depth_rosbag, read_depth_rosbag
+from lidarslam.io.rosbag.scans import iter_rosbag
 from lidarslam.io.scanner3d import is_scanner3d, read_scanner3d
 from lidarslam.io.sevenscenes import is_sevenscenes, read_sevenscenes
 from lidarslam.io.stray import is_stray, read_stray

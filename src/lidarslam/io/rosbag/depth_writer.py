@@ -1,5 +1,5 @@
 """Writers of depth-camera ROS bags (ROS1 ``.bag``, ROS2 sqlite3 / mcap), the inverse of
-:mod:`lidarslam.io.rosbag_depth`: roundtrip tests and exports.
+:mod:`lidarslam.io.rosbag.depth`: roundtrip tests and exports.
 
 :func:`depth_bag_messages` builds the messages of a capture (Image, CameraInfo, Imu, /tf_static, Odometry) as
 ``(topic, type, bag time ns, message)`` tuples that a test may edit before :func:`write_bag_messages` writes them;
@@ -17,9 +17,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lidarslam.errors import WriterError
-from lidarslam.io.ros_depth_image import COMPRESSED_IMAGE, CONFIG_HEADER, DEPTH_ENCODINGS, IMAGE
-from lidarslam.io.rosbag import bag_writer
-from lidarslam.io.rosbag_depth import CAMERA_INFO, IMU, ODOMETRY, POSE_STAMPED, TF_MESSAGE, namespace
+from lidarslam.io.rosbag.bags import bag_writer
+from lidarslam.io.rosbag.depth import CAMERA_INFO, IMU, ODOMETRY, POSE_STAMPED, TF_MESSAGE, namespace
+from lidarslam.io.rosbag.depth_image import COMPRESSED_IMAGE, CONFIG_HEADER, DEPTH_ENCODINGS, IMAGE
 from lidarslam.types.depth import DepthFrame, ImuSamples
 
 _TF_MSGDEF = "geometry_msgs/TransformStamped[] transforms"

@@ -21,16 +21,14 @@ ROS2 bag's one pass over the topic), and frame i is read with a one-nanosecond t
 rosbags answers from the ROS1 index, the SQLite timestamp index or the MCAP chunk index without reading
 the other frames (a 185 MB bag of 300 640x480 frames: +10 MB resident). A ROS1 bag whose index rosbags
 refuses (an interrupted recording never wrote it) is read by the 2D reader's record scan, held in memory.
-The writers are in :mod:`lidarslam.io.rosbag_depth_writer`.
-Images and their compressed transports are decoded by :mod:`lidarslam.io.ros_depth_image`.
+The writers are in :mod:`lidarslam.io.rosbag.depth_writer`.
+Images and their compressed transports are decoded by :mod:`lidarslam.io.rosbag.depth_image`.
 """
 
 from __future__ import annotations
 
-import bisect
-import heapq
 import weakref
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -40,7 +38,8 @@ from numpy.typing import NDArray
 
 from lidarslam.errors import DepthError, GeometryError, ReaderError
 from lidarslam.geometry.trajectory import Trajectory
-from lidarslam.io.ros_depth_image import (
+from lidarslam.io.rosbag.bags import bag_path, guarded_messages, sniff_rosbag
+from lidarslam.io.rosbag.depth_image import (
     COMPRESSED_IMAGE,
     DEPTH_ENCODINGS,
     DEPTH_IMAGE_TYPES,
@@ -50,7 +49,7 @@ from lidarslam.io.ros_depth_image import (
     depth_from_compressed,
     depth_from_image,
 )
-from lidarslam.io.rosbag import ROS1_MAGIC, _bag_paths, _guarded, scan_ros1_records, sniff_rosbag
+from lidarslam.io.rosbag.records import ROS1_MAGIC, RecordScanReader
 from lidarslam.types.depth import Capture, DepthFrame, ImuSamples, LazyFrames
 
 CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
@@ -81,7 +80,7 @@ def is_depth_rosbag(path: Path) -> bool:
     if not is_bag:
         return False
     try:
-        reader = _open(_bag_paths(path), path)[0]
+        reader = _open(bag_path(path), path)[0]
     except ReaderError:
         return True
     try:
@@ -134,7 +133,7 @@ class _Topics:
 
 def _messages(reader: Any, topics: _Topics, topic: str, p: Path, **window: int) -> Iterator[tuple[int, Any]]:
     """(bag time ns, deserialised message) of one topic, in time order."""
-    for i, (conn, t, raw) in enumerate(_guarded(reader.messages(connections=topics.conns[topic], **window), p)):
+    for i, (conn, t, raw) in enumerate(guarded_messages(reader.messages(connections=topics.conns[topic], **window), p)):
         try:
             yield t, reader.deserialize(raw, conn.msgtype)
         except Exception as err:  # rosbags' serde errors on a corrupt payload
@@ -348,62 +347,7 @@ def _depth_times(reader: Any, topics: _Topics, topic: str, p: Path) -> list[int]
     if isinstance(owner, Reader1):  # the index holds them: no chunk is read
         ids = {c.id for c in topics.conns[topic]}
         return sorted(e.time for cid, entries in owner.indexes.items() if cid in ids for e in entries)
-    return [t for _, t, _ in _guarded(reader.messages(connections=topics.conns[topic]), p)]
-
-
-@dataclass(frozen=True)
-class _ScannedConnection:
-    id: int
-    topic: str
-    msgtype: str
-
-
-class _RecordScanReader:
-    """The part of rosbags' AnyReader this module uses, over :func:`lidarslam.io.rosbag.scan_ros1_records`: a ROS1
-    bag whose index rosbags refuses (broken, or never written by an interrupted recording), held in memory."""
-
-    def __init__(self, path: Path) -> None:
-        from rosbags.typesys import Stores, get_types_from_msg, get_typestore
-
-        self._store = get_typestore(Stores.ROS1_NOETIC)
-        self._by_conn: dict[int, list[tuple[int, bytes]]] = {}
-        self.connections: list[_ScannedConnection] = []
-        ids: dict[tuple[str, str], int] = {}
-        try:
-            messages = scan_ros1_records(path)  # in time order
-        except ReaderError:
-            raise
-        except Exception as err:  # a record header without its fields (KeyError), a short time field ...
-            raise ReaderError(f"{path}: malformed record: {err!r}") from err
-        for m in messages:
-            key = (m.topic, m.msgtype)
-            if key not in ids:
-                ids[key] = len(self.connections)
-                self.connections.append(_ScannedConnection(ids[key], m.topic, m.msgtype))
-                try:
-                    self._store.register(get_types_from_msg(m.msgdef, m.msgtype) if m.msgdef else {})
-                except Exception as err:  # rosbags' TypesysError on a corrupt definition
-                    raise ReaderError(f"{path}: the message definition of {m.topic} cannot be parsed: {err}") from err
-            self._by_conn.setdefault(ids[key], []).append((m.time_ns, m.data))
-        self.readers = [self]
-
-    def messages(self, connections: Iterable[_ScannedConnection] = (), start: int | None = None,
-                 stop: int | None = None) -> Iterator[tuple[_ScannedConnection, int, bytes]]:
-        chosen = list(connections) or self.connections
-        streams = []
-        for c in chosen:
-            rows = self._by_conn.get(c.id, [])
-            lo = 0 if start is None else bisect.bisect_left(rows, start, key=lambda r: r[0])
-            hi = len(rows) if stop is None else bisect.bisect_left(rows, stop, key=lambda r: r[0])
-            streams.append([(t, c.id, data) for t, data in rows[lo:hi]])
-        for t, cid, data in heapq.merge(*streams, key=lambda r: r[0]):
-            yield self.connections[cid], t, data
-
-    def deserialize(self, raw: bytes, msgtype: str) -> Any:
-        return self._store.deserialize_ros1(raw, msgtype)
-
-    def close(self) -> None:
-        """Nothing to close: the bag was read at once."""
+    return [t for _, t, _ in guarded_messages(reader.messages(connections=topics.conns[topic]), p)]
 
 
 def _open(bag: Path, p: Path) -> tuple[Any, str | None]:
@@ -418,7 +362,7 @@ def _open(bag: Path, p: Path) -> tuple[Any, str | None]:
         if bag.is_dir():
             raise ReaderError(f"{p}: rosbags cannot open this bag: {err!r}") from err
         try:
-            scanned = _RecordScanReader(bag)
+            scanned = RecordScanReader(bag)
         except ReaderError as scan_err:
             raise ReaderError(f"{p}: rosbags cannot open this bag ({err!r}), nor a record scan: {scan_err}") from err
         return scanned, f"rosbags refused the bag's index ({err}): read by a record scan, the whole bag in memory"
@@ -435,7 +379,7 @@ def read_depth_rosbag(path: str | Path, *, depth_topic: str | None = None, imu_t
     p = Path(path)
     if not p.exists():
         raise ReaderError(f"{p}: no such bag")
-    bag = _bag_paths(p)
+    bag = bag_path(p)
     reader, scanned = _open(bag, p)
     try:
         topics = _Topics.of(reader)
