@@ -1,4 +1,5 @@
-"""Shared helpers of the depth readers: images, CSV tables, pose lists (one place for the error messages)."""
+"""Shared helpers of the depth readers: images, CSV tables, pose lists, paths a capture names (one place for the
+error messages)."""
 
 from __future__ import annotations
 
@@ -79,3 +80,15 @@ def read_matrix_txt(path: Path, shape: tuple[int, int]) -> NDArray[np.float64]:
     if not np.all(np.isfinite(numbers)):
         raise ReaderError(f"{path}: NaN or inf in matrix")
     return numbers.reshape(shape)
+
+
+def path_inside(root: Path, rel: str, key: str, where: str, index: int) -> Path:
+    """``root / rel`` when it stays inside the capture folder (symlinks resolved); else ReaderError naming the frame."""
+    base = root.resolve()
+    try:
+        target = (base / rel).resolve()
+    except (OSError, ValueError) as err:  # ValueError: an embedded NUL byte
+        raise ReaderError(f"{where}: frame {index}: '{key}' {rel!r} is not a usable path: {err}") from err
+    if not target.is_relative_to(base):
+        raise ReaderError(f"{where}: frame {index}: '{key}' {rel!r} points outside the capture folder {base}")
+    return target

@@ -24,6 +24,7 @@ from numpy.typing import NDArray
 
 from lidarslam.errors import DepthError, ReaderError
 from lidarslam.geometry.trajectory import Trajectory
+from lidarslam.io._depth_common import path_inside
 from lidarslam.types.depth import Capture, DepthFrame, LazyFrames
 
 #: OpenCV camera axes expressed in ARKit's camera axes (flip y and z).
@@ -60,18 +61,6 @@ def _raw(path: Path, dtype: type, count: int, where: str) -> NDArray[Any]:
     if data.size != count:
         raise ReaderError(f"{where}: {path} holds {data.size} values, expected {count}")
     return data
-
-
-def _inside(root: Path, rel: str, key: str, where: str, index: int) -> Path:
-    """``root / rel`` when it stays inside the capture folder (symlinks resolved); else ReaderError naming the frame."""
-    base = root.resolve()
-    try:
-        target = (base / rel).resolve()
-    except (OSError, ValueError) as err:  # ValueError: an embedded NUL byte
-        raise ReaderError(f"{where}: frame {index}: '{key}' {rel!r} is not a usable path: {err}") from err
-    if not target.is_relative_to(base):
-        raise ReaderError(f"{where}: frame {index}: '{key}' {rel!r} points outside the capture folder {base}")
-    return target
 
 
 def read_arkit_raw(path: str | Path) -> Capture:
@@ -146,9 +135,9 @@ def _frame_record(root: Path, line: str, where: str, index: int) -> dict[str, An
     if not isinstance(rec["depth_path"], str) or not isinstance(rec.get("confidence_path") or "", str):
         raise ReaderError(f"{where}: 'depth_path' and 'confidence_path' must be strings")
     # A capture is a folder of its own: a record must not make the reader open files elsewhere.
-    rec["_depth"] = _inside(root, rec["depth_path"], "depth_path", where, index)
+    rec["_depth"] = path_inside(root, rec["depth_path"], "depth_path", where, index)
     if rec.get("confidence_path"):
-        rec["_confidence"] = _inside(root, rec["confidence_path"], "confidence_path", where, index)
+        rec["_confidence"] = path_inside(root, rec["confidence_path"], "confidence_path", where, index)
     try:
         rec["timestamp"], rec["depth_width"], rec["depth_height"] = (
             float(rec["timestamp"]), int(rec["depth_width"]), int(rec["depth_height"])

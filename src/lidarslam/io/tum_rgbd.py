@@ -32,8 +32,7 @@ from scipy.spatial.transform import Rotation
 
 from lidarslam.errors import DepthError, ReaderError
 from lidarslam.geometry.trajectory import Trajectory
-from lidarslam.io._depth_common import read_matrix_txt, read_png
-from lidarslam.io.arkit_raw import _inside
+from lidarslam.io._depth_common import path_inside, read_matrix_txt, read_png
 from lidarslam.io.tum import read_tum
 from lidarslam.types.depth import Capture, DepthFrame, LazyFrames
 
@@ -108,7 +107,7 @@ def read_stamp_list(path: Path, root: Path) -> tuple[NDArray[np.float64], list[P
         if _STAMP_NAME.match(stem) and abs(float(stem) - stamp) > 1e-5:
             # TUM names each image after its stamp: a disagreement means a shifted or edited list
             raise ReaderError(f"{where}: timestamp {fields[0]} differs from the image's name {fields[1]!r}")
-        files.append(_inside(root, fields[1], "filename", where, len(files)))
+        files.append(path_inside(root, fields[1], "filename", where, len(files)))
         stamps.append(stamp)
         lines.append(lineno)
     if not stamps:
