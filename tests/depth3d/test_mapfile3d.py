@@ -14,7 +14,7 @@ import pytest
 
 from lidarslam.depth3d.config import MapperConfig, config_to_dict, for_backend
 from lidarslam.depth3d.mapfile import MAP3D_FILE, MAP3D_FORMAT_VERSION, SavedMap3D, load_map3d
-from lidarslam.depth3d.mapper import Mapper3D
+from lidarslam.depth3d.mapper import Mapper3D, make_mapper
 from lidarslam.depth3d.pose_graph import Edge
 from lidarslam.errors import DepthError
 from lidarslam.sim.depth_camera import synthetic_frames
@@ -76,7 +76,7 @@ def test_the_saved_map_is_the_mappers_map(mapper: Mapper3D, saved: Path) -> None
 def test_a_mapper_without_keyframes_or_in_seed_mode_has_no_map() -> None:
     with pytest.raises(DepthError, match="no keyframes"):
         Mapper3D().saved_map()
-    seed = Mapper3D(for_backend("seed"))
+    seed = make_mapper(for_backend("seed"))
     seed.add_frame(synthetic_frames(1)[0])
     with pytest.raises(DepthError, match="no keyframes"):
         seed.saved_map()

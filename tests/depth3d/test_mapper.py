@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from lidarslam.depth3d.config import MapperConfig, for_backend
-from lidarslam.depth3d.mapper import Mapper3D
+from lidarslam.depth3d.mapper import Mapper3D, make_mapper
 from lidarslam.eval.trajectory import ate
 from lidarslam.geometry.se3 import se3_inverse
 from lidarslam.geometry.trajectory import Trajectory
@@ -80,7 +80,9 @@ def test_lost_frames_keep_the_prediction_and_do_not_corrupt_the_map(frames: list
 
 
 def test_seed_mode_replays_the_papers_pipeline(frames: list[DepthFrame]) -> None:
-    mapper = run(for_backend("seed"), frames[:8])
+    mapper = make_mapper(for_backend("seed"))
+    for f in frames[:8]:
+        mapper.add_frame(f)
     assert len(mapper.trajectory()) == 8
     assert len(mapper.map_points()) > 100
     assert mapper.config.mode == "seed"

@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 from lidarslam.depth3d.config import MapperConfig, PreprocessConfig
 from lidarslam.depth3d.keyframes import global_map
 from lidarslam.depth3d.mapfile import SavedMap3D
-from lidarslam.depth3d.mapper import Mapper3D
+from lidarslam.depth3d.mapper import continue_mapper
 from lidarslam.depth3d.pipeline import RunResult, run_capture
 from lidarslam.depth3d.preprocess import RayCache, frame_points, frame_stride
 from lidarslam.depth3d.relocalize import RelocalizationMap, RelocalizeConfig, Relocalizer
@@ -109,6 +109,6 @@ def continue_capture(saved: SavedMap3D, capture: Capture, start: SessionStart, c
     """Map ``capture`` from ``start.frame`` on, going on with ``saved`` (config: the map's own by default); the
     result's mapper holds the whole map (saved and new keyframes, one graph, refined together by ``finish``) and
     the new frames' trajectory in the saved map's frame."""
-    mapper = Mapper3D.continuing(saved, start.T_map_camera, config, imu=capture.imu if use_imu else None)
+    mapper = continue_mapper(saved, start.T_map_camera, config, imu=capture.imu if use_imu else None)
     return run_capture(frames_from(capture, start.frame), mapper=mapper, on_frame=on_frame,
                        on_bad_frame=on_bad_frame, warn=warn)  # fmt: skip

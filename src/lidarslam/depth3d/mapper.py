@@ -4,9 +4,9 @@
 pose (gyro rotation, accelerometer or constant-velocity translation), register it against the local map of
 recent keyframes, check the result, weigh it against the prediction by their information
 (:mod:`lidarslam.depth3d.motion`), keep a keyframe now and then and close loops on it in a GTSAM pose graph.
-``mode="seed"`` replays the seed pipeline instead
+``mode="seed"`` is another mapper, :class:`lidarslam.depth3d.seed.SeedMapper3D`, which replays the seed pipeline
 (Kazan, "Indoor SLAM using ICP and an iPhone": point-to-point ICP of every frame against the global map,
-statistical outlier removal and downsampling of the map).
+statistical outlier removal and downsampling of the map); :func:`make_mapper` picks the mapper of a config.
 
 The class holds the state and the loop; the steps are plain functions in their own modules:
 :mod:`~lidarslam.depth3d.preprocess` (the tracking source), :mod:`~lidarslam.depth3d.tracking` (prediction, the
@@ -31,6 +31,7 @@ from lidarslam.depth3d.config import MapperConfig, config_to_dict
 from lidarslam.depth3d.keyframe import Keyframe, MapperStats
 from lidarslam.depth3d.loop_closure import LoopVerifier, keyframe_target
 from lidarslam.depth3d.mapfile import SavedMap3D
+from lidarslam.depth3d.mapper_base import DepthMapper
 from lidarslam.depth3d.mesh import tsdf_mesh
 from lidarslam.depth3d.motion import InertialStep
 from lidarslam.depth3d.pose_graph import Edge
@@ -42,8 +43,8 @@ from lidarslam.depth3d.registration import (
     make_registration,
     orthonormalized,
 )
-from lidarslam.depth3d.seed import seed_extend_map, seed_frame_points, seed_register
-from lidarslam.errors import DepthError
+from lidarslam.depth3d.seed import SeedMapper3D
+from lidarslam.errors import ConfigError, DepthError
 from lidarslam.geometry.se3 import se3_inverse
 from lidarslam.geometry.trajectory import Trajectory
 from lidarslam.types.depth import DepthFrame, ImuSamples
@@ -61,24 +62,54 @@ class _Native:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-class Mapper3D:
+def make_mapper(config: MapperConfig | None = None, *, imu: ImuSamples | None = None) -> DepthMapper:
+    """The mapper of ``config`` (default ``MapperConfig()``): :class:`Mapper3D`, or for mode "seed"
+    :class:`lidarslam.depth3d.seed.SeedMapper3D`."""
+    config = config or MapperConfig()
+    if config.mode == "seed":
+        return SeedMapper3D(config, imu=imu)
+    return Mapper3D(config, imu=imu)
+
+
+def continue_mapper(saved: SavedMap3D, T_world_camera: NDArray[np.float64], config: MapperConfig | None = None,
+                    *, imu: ImuSamples | None = None) -> DepthMapper:
+    """The mapper of ``config`` (the saved map's own by default) going on with ``saved`` from ``T_world_camera``:
+    :meth:`Mapper3D.continuing`, or for mode "seed" :meth:`lidarslam.depth3d.seed.SeedMapper3D.continuing`."""
+    config = config or saved.mapper_config()
+    if config.mode == "seed":
+        return SeedMapper3D.continuing(saved, T_world_camera, config, imu=imu)
+    return Mapper3D.continuing(saved, T_world_camera, config, imu=imu)
+
+
+@dataclass(frozen=True)
+class _Tracking:
+    """How a frame was registered: the result taken, GICP's own (before any rescue), and the outcome."""
+
+    result: RegistrationResult
+    free: RegistrationResult
+    lost: bool  # nothing trusted: the frame keeps its prediction
+    relocalizing: bool  # the local map failed: registered against the keyframes near the prediction
+    rescued: bool  # taken from GICP with the prior inside
+    restart: bool  # lost once too often in a row: tracking goes on from the prediction as a new keyframe
+
+
+class Mapper3D(DepthMapper):
     """Incremental 3D mapping of depth frames. ``add_frame(frame) -> T_world_camera (4, 4)``.
 
     imu: optional gyro samples for the rotation prior (the frames' device poses are never used).
     """
 
     def __init__(self, config: MapperConfig | None = None, *, imu: ImuSamples | None = None) -> None:
-        self.config = config or MapperConfig()
-        self.imu = imu
-        self.stamps: list[float] = []
-        self.frame_indices: list[int] = []
+        config = config or MapperConfig()
+        if config.mode == "seed":
+            raise ConfigError("mapper mode 'seed' is SeedMapper3D's (lidarslam.depth3d.seed; make_mapper picks the "
+                              "mapper of a config)")
+        super().__init__(config, imu)
         self.anchors: list[int] = []  # keyframe each frame is expressed in
         self.T_anchor_frame: list[NDArray[np.float64]] = []
-        self.lost: list[bool] = []
         self.relocalized = 0
         self.restarts = 0  # frames taken at their prediction after restart_after_lost lost ones
         self.prior_rescued = 0  # of the relocalized: by GICP with the prior inside, from the prediction
-        self.skipped: list[str] = []
         self.keyframes: list[Keyframe] = []
         self.edges: list[Edge] = []
         self.loops = 0
@@ -88,8 +119,6 @@ class Mapper3D:
         self.velocity_age_s = 0.0  # seconds of tracked motion averaged into velocity (the CV prior's warm-up)
         self.v_world: NDArray[np.float64] | None = None  # inertial velocity (3,) m/s, world frame
         self.mean_force: NDArray[np.float64] | None = None  # running mean of the world-frame specific force
-        self.seed_map = np.zeros((0, 3))
-        self.seed_poses: list[NDArray[np.float64]] = []
         self.refined_edges = 0  # pair edges of the final refinement (finish()), 0 before it
         self.session = 0  # this capture's number in the map (continuing(): one more than the saved map's)
         self.session_start = 0  # its first keyframe: the local map holds none older
@@ -121,6 +150,10 @@ class Mapper3D:
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
+        if state["config"].mode == "seed":  # a checkpoint from before the seed mode had its own class
+            self.__class__ = SeedMapper3D  # type: ignore[assignment]
+            self.__setstate__(state)
+            return
         # a checkpoint from before these fields: loops were verified at once, the map held every keyframe
         state.setdefault("loop_queue", [])
         state.setdefault("local_map_end", len(state["keyframes"]))
@@ -134,31 +167,10 @@ class Mapper3D:
         self.__dict__.update(state)
         self._native = _Native()
 
-    # -- streaming inertial data -----------------------------------------------------------------
-    def add_imu(self, samples: ImuSamples) -> None:
-        """Append inertial samples that arrived with a frame (feed them before that frame).
-
-        The mapper reads the gyro and accelerometer from the last tracked frame to the new frame's stamp, so a
-        frame's prior needs the samples up to the first one after its stamp; with those present the streamed
-        run equals the run given all samples up front (``imu=``) to the bit. Samples older than the last one at or
-        before the last tracked frame are dropped (no later frame reads them), so a checkpoint stays small.
-        Samples at or before the newest one held are ignored (a re-sent overlap).
-        """
-        held = self.imu
-        if held is None:
-            held = ImuSamples(np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)), samples.R_camera_imu,
-                              samples.accel_sign)
-        elif self.stamps:
-            held = held.since(self.stamps[self._last_tracked()])
-        self.imu = held.appended(samples)
-
     # -- the main loop ----------------------------------------------------------------------------
     def add_frame(self, frame: DepthFrame) -> NDArray[np.float64]:
         """Track one frame and update the map; returns its estimated T_world_camera (4, 4)."""
-        if self.stamps and frame.stamp <= self.stamps[-1]:
-            raise DepthError(f"depth frame {frame.index}: stamp {frame.stamp} does not follow {self.stamps[-1]}")
-        if self.config.mode == "seed":
-            return self._add_frame_seed(frame)
+        self._check_follows(frame)
         source = self._preprocess(frame)  # confidence and range filter, voxel downsample, covariances
         if len(source.points) < self.config.preprocess.min_points:  # too little to register: keep the prediction
             return self._skip(frame, f"frame {frame.index}: {len(source.points)} valid points")
@@ -169,6 +181,17 @@ class Mapper3D:
         if self.start_pose is not None:  # a continued map: the first frame starts where it was localized
             return self._start_session(frame, source)
         T_pred, gyro, inertial = self._predict(frame.stamp)  # gyro rotation, inertial or constant velocity
+        tracked = self._track(source, T_pred, frame.stamp, gyro=gyro, accel=inertial is not None)  # to the map
+        T = self._estimate(source, tracked, T_pred, frame.stamp, gyro=gyro, inertial=inertial)  # and the prior
+        self._update_motion(T, T_pred, inertial, frame.stamp, lost=tracked.lost)  # inertial, averaged velocity
+        self._record(frame, T, lost=tracked.lost)
+        self._update_map(frame, T, tracked)  # a keyframe now and then, a loop candidate verified
+        return T
+
+    def _track(self, source: Prepared, T_pred: NDArray[np.float64], stamp: float, *, gyro: bool,
+               accel: bool) -> _Tracking:
+        """The frame registered to the local map from the prediction; if not trusted, again against a refreshed
+        local map, then by GICP with the prior inside, then against more of the map (re-localisation)."""
         result = self._register_local(source, T_pred)  # frame to local map
         lost = relocalizing = rescued = False
         if not self._trusted(result, T_pred) and self.local_map_end < len(self.keyframes):
@@ -176,7 +199,7 @@ class Mapper3D:
             result = self._register_local(source, T_pred)
         free = result
         if not self._trusted(result, T_pred):  # GICP alone ran off: GICP with the prior inside, from the prediction
-            rescue = self._rescue_with_prior(source, T_pred, frame.stamp, gyro=gyro, accel=inertial is not None)
+            rescue = self._rescue_with_prior(source, T_pred, stamp, gyro=gyro, accel=accel)
             if rescue is not None and self._trusted(rescue, T_pred):
                 result, rescued = rescue, True
                 self.relocalized += 1
@@ -193,38 +216,46 @@ class Mapper3D:
         if restart:  # the view has left the map (a fast turn): go on from the prediction as a new keyframe
             lost = False
             self.restarts += 1
-        # the registration weighed against the motion prior (gyro rotation, inertial translation)
+        return _Tracking(result, free, lost, relocalizing, rescued, restart)
+
+    def _estimate(self, source: Prepared, tracked: _Tracking, T_pred: NDArray[np.float64], stamp: float, *,
+                  gyro: bool, inertial: InertialStep | None) -> NDArray[np.float64]:
+        """The frame's pose: the registration weighed against the motion prior (gyro rotation, inertial
+        translation), refined by GICP with the prior inside, held at the prediction where the depth leaves it free."""
+        t, result = tracked, tracked.result
         accel = inertial is not None
-        if lost or restart:
+        if t.lost or t.restart:
             T = T_pred
-        elif rescued:  # the prior is inside already
+        elif t.rescued:  # the prior is inside already
             T = result.T_target_source
         else:
-            T = self._fuse_prior(result, T_pred, frame.stamp, gyro=gyro, accel=accel)
-        if not lost and not relocalizing and not rescued:  # the prior inside GICP, correspondences at the fused pose
-            T = self._refine_with_prior(source, T, T_pred, frame.stamp, gyro=gyro, accel=accel,
-                                        free=result)
+            T = self._fuse_prior(result, T_pred, stamp, gyro=gyro, accel=accel)
+        if not t.lost and not t.relocalizing and not t.rescued:  # the prior inside GICP, at the fused pose
+            T = self._refine_with_prior(source, T, T_pred, stamp, gyro=gyro, accel=accel, free=result)
         informed = inertial is not None or self.velocity_age_s >= self.config.motion.cv_warmup_s
-        if not lost and not restart and informed:  # along what the depth leaves free the prediction holds
-            T = tracking.hold_degenerate(T, T_pred, result.hessian if result.hessian is not None else free.hessian,
-                                         self.config.tracking.degenerate_ratio)
-        self._update_motion(T, T_pred, inertial, frame.stamp, lost=lost)  # the inertial and the averaged velocity
-        self._record(frame, T, lost=lost)
-        if not lost and (restart or keyframes.is_keyframe(self.config.keyframes, self.keyframes[-1].T_world_camera, T)):
+        if not t.lost and not t.restart and informed:  # along what the depth leaves free the prediction holds
+            hessian = result.hessian if result.hessian is not None else t.free.hessian
+            T = tracking.hold_degenerate(T, T_pred, hessian, self.config.tracking.degenerate_ratio)
+        return T
+
+    def _update_map(self, frame: DepthFrame, T: NDArray[np.float64], tracked: _Tracking) -> None:
+        """A tracked frame that moved far enough from the last keyframe (or restarts tracking) becomes one, its
+        old neighbours queued as loop candidates; then at most one candidate is verified (a frame's budget)."""
+        if tracked.lost:
+            return
+        if tracked.restart or keyframes.is_keyframe(self.config.keyframes, self.keyframes[-1].T_world_camera, T):
             self._add_keyframe(frame, T)
             # old keyframes near the new one, verified later, one a frame
             keyframes.queue_loop_candidates(self.loop_queue, self.keyframes, self.config.loop)
-        if not lost and not relocalizing:  # a frame's budget: tracking, then at most one loop candidate
+        if not tracked.relocalizing:  # a frame's budget: tracking, then at most one loop candidate
             self._verify_next_loop()  # coarse check, fine ICP; an accepted loop optimises the pose graph
-        return T
 
     def finish(self) -> int:
         """After the last frame: the final refinement of all keyframes (:mod:`lidarslam.depth3d.refine`; by default
         only for a run without inertial samples), which moves them and the frames anchored to them; returns the
         number of pair edges used (0: not run)."""
         had_imu = self.imu is not None and len(self.imu.stamps) > 0
-        if self.config.mode == "seed" or len(self.keyframes) < 3 or not should_refine(self.config.refine,
-                                                                                     had_imu=had_imu):
+        if len(self.keyframes) < 3 or not should_refine(self.config.refine, had_imu=had_imu):
             return 0
         poses, edges = refine_keyframes(self.keyframes, self._registration(), self.config.refine)
         for kf, T in zip(self.keyframes, poses, strict=True):
@@ -238,7 +269,7 @@ class Mapper3D:
     def saved_map(self) -> SavedMap3D:
         """The map of the run (after :meth:`finish`), to save and load back: its keyframes at their optimised
         poses and its graph."""
-        if self.config.mode != "default" or not self.keyframes:
+        if not self.keyframes:
             raise DepthError("no keyframes: no map to save (the seed mode keeps none)")
         keyframes = tuple(dataclasses.replace(kf) for kf in self.keyframes)  # poses the mapper moves stay here
         return SavedMap3D(config_to_dict(self.config), keyframes, tuple(self.edges))
@@ -267,12 +298,6 @@ class Mapper3D:
         while run < len(self.lost) and self.lost[-1 - run]:
             run += 1
         return run
-
-    def _last_tracked(self) -> int:
-        base = len(self.stamps) - 1
-        while base > 0 and self.lost[base]:
-            base -= 1
-        return base
 
     def _since_tracked(self, stamp: float) -> float:
         """Seconds from the last tracked frame to ``stamp``."""
@@ -449,35 +474,10 @@ class Mapper3D:
         self._native.local_map = None  # the local map is rebuilt from the optimised poses
         self._native.loops.poses_moved()
 
-    # -- the seed replica (lidarslam.depth3d.seed) ------------------------------------------------
-    def _add_frame_seed(self, frame: DepthFrame) -> NDArray[np.float64]:
-        c = self.config
-        pts = seed_frame_points(frame, c.preprocess, c.seed, self._stride(frame))
-        if len(pts) < c.preprocess.min_points:
-            self.skipped.append(f"frame {frame.index}: {len(pts)} valid points")
-            T = self.seed_poses[-1] if self.seed_poses else np.eye(4)
-            self._record_seed(frame, T, lost=bool(self.seed_poses))
-            return T
-        T = seed_register(self.seed_map, pts, self.seed_poses[-1], c.seed, c.registration.max_iterations) \
-            if self.seed_poses else np.eye(4)
-        self.seed_map = seed_extend_map(self.seed_map, pts, T, c.seed,
-                                        filter_now=len(self.seed_poses) % c.seed.filter_every == 0)
-        self._record_seed(frame, T, lost=False)
-        return T
-
-    def _record_seed(self, frame: DepthFrame, T: NDArray[np.float64], *, lost: bool) -> None:
-        self.seed_poses.append(T.copy())
-        self.stamps.append(frame.stamp)
-        self.frame_indices.append(frame.index)
-        self.lost.append(lost)
-
     # -- results ----------------------------------------------------------------------------------
     def trajectory(self) -> Trajectory:
         """T_world_camera of every tracked frame, at the frames' own stamps (optimised keyframes applied)."""
-        if self.config.mode == "seed":
-            poses = np.stack(self.seed_poses) if self.seed_poses else np.zeros((0, 4, 4))
-        else:
-            poses = np.stack([self._pose(k) for k in range(len(self.stamps))]) if self.stamps else np.zeros((0, 4, 4))
+        poses = np.stack([self._pose(k) for k in range(len(self.stamps))]) if self.stamps else np.zeros((0, 4, 4))
         return Trajectory(np.array(self.stamps, dtype=np.float64), poses)
 
     def stats(self) -> MapperStats:
@@ -490,8 +490,6 @@ class Mapper3D:
         (K, 4, 4), one T_world_camera a keyframe: a reference's), averaged per voxel, then statistical and
         radius outlier removal (``filtered``)."""
         c = self.config.map
-        if self.config.mode == "seed":
-            return self.seed_map.copy()
         if not self.keyframes:
             return np.zeros((0, 3))
         if keyframe_poses is None:
@@ -502,6 +500,6 @@ class Mapper3D:
 
     def mesh(self) -> Any:
         """A TSDF mesh (open3d TriangleMesh) fused from the keyframes' depth at their optimised poses."""
-        if self.config.mode == "seed" or not self.keyframes:
+        if not self.keyframes:
             raise DepthError("a TSDF mesh needs keyframes: run the default mode on at least one frame")
         return tsdf_mesh(self.keyframes, self.config.map, self.config.preprocess.max_depth_m)

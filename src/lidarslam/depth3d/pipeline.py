@@ -21,7 +21,8 @@ from numpy.typing import NDArray
 
 from lidarslam.depth3d import cloud
 from lidarslam.depth3d.config import MapperConfig
-from lidarslam.depth3d.mapper import Mapper3D
+from lidarslam.depth3d.mapper import make_mapper
+from lidarslam.depth3d.mapper_base import DepthMapper
 from lidarslam.errors import ConfigError, DepthError, ReaderError
 from lidarslam.types.depth import Capture, DepthFrame
 
@@ -30,7 +31,7 @@ from lidarslam.types.depth import Capture, DepthFrame
 class RunResult:
     """A mapped capture: the mapper (trajectory, map, mesh), timing, and sample scans for the cloud metrics."""
 
-    mapper: Mapper3D
+    mapper: DepthMapper
     processing_s: float
     frames: int
     sample_indices: list[int] = field(default_factory=list)
@@ -50,18 +51,18 @@ BAD_FRAME_POLICIES = ("skip", "fail")
 def run_capture(capture: Capture, config: MapperConfig | None = None, *, use_imu: bool = True,
                 on_frame: Callable[[int, int], None] | None = None, max_samples: int = 60,
                 sample_voxel_m: float = 0.02, on_bad_frame: Literal["skip", "fail"] = "skip",
-                warn: Callable[[str], None] | None = None, mapper: Mapper3D | None = None) -> RunResult:
+                warn: Callable[[str], None] | None = None, mapper: DepthMapper | None = None) -> RunResult:
     """Map every frame of ``capture``; keeps ``max_samples`` consecutive pairs of scans for the cloud metrics.
 
     Timing covers ``add_frame`` only (not reading the frames from disk). A bad frame (see the module docstring)
     is skipped and passed to ``warn`` as one line naming it, or with ``on_bad_frame="fail"`` raises.
-    ``mapper``: one to go on with (:meth:`Mapper3D.continuing`: its config and IMU samples; ``config`` and
-    ``use_imu`` are then not read), else a new one.
+    ``mapper``: one to go on with (:func:`lidarslam.depth3d.mapper.continue_mapper`: its config and IMU samples;
+    ``config`` and ``use_imu`` are then not read), else a new one.
     """
     if on_bad_frame not in BAD_FRAME_POLICIES:
         raise ConfigError(f"on_bad_frame must be one of {', '.join(BAD_FRAME_POLICIES)}, got {on_bad_frame!r}")
     if mapper is None:
-        mapper = Mapper3D(config or MapperConfig(), imu=capture.imu if use_imu else None)
+        mapper = make_mapper(config or MapperConfig(), imu=capture.imu if use_imu else None)
     cfg = mapper.config
     n = len(capture.frames)
     if n == 0:

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from lidarslam.depth3d.mapper import Mapper3D
+from lidarslam.depth3d.mapper_base import DepthMapper
 from lidarslam.depth3d.pipeline import RunResult
 from lidarslam.errors import LidarSlamError
 from lidarslam.eval.clouds import cloud_metrics
@@ -103,7 +103,7 @@ def evaluate_run(result: RunResult, capture: Capture, *, maps: tuple[NDArray[np.
     return metrics
 
 
-def reference_keyframe_poses(mapper: Mapper3D, reference: Trajectory) -> NDArray[np.float64] | None:
+def reference_keyframe_poses(mapper: DepthMapper, reference: Trajectory) -> NDArray[np.float64] | None:
     """(K, 4, 4) the reference's poses of the mapper's keyframes (by stamp), or None when one has none."""
     poses = poses_at(reference, [kf.stamp for kf in mapper.keyframes])
     if not poses or any(T is None for T in poses):
@@ -111,7 +111,7 @@ def reference_keyframe_poses(mapper: Mapper3D, reference: Trajectory) -> NDArray
     return np.stack([T for T in poses if T is not None])
 
 
-def reference_maps(mapper: Mapper3D, reference: Trajectory | None) -> tuple[NDArray[np.float64],
+def reference_maps(mapper: DepthMapper, reference: Trajectory | None) -> tuple[NDArray[np.float64],
                                                                           NDArray[np.float64] | None]:
     """(the map as written, the same keyframes' map at the reference's poses or None without them)."""
     own = mapper.map_points()

@@ -262,7 +262,7 @@ class Extension3D:
             return np.asarray(self.mapper.add_frame(frame), dtype=np.float64)
         import open3d as o3d
 
-        from lidarslam.depth3d.mapper import Mapper3D
+        from lidarslam.depth3d.mapper import continue_mapper
         from lidarslam.depth3d.preprocess import frame_points, frame_stride
         from lidarslam.depth3d.relocalize import Relocalizer
 
@@ -277,7 +277,7 @@ class Extension3D:
                     self._outcome = {"status": "global", "score": round(score, 4),
                                      "reason": "localized in the map (the frame before, confirmed by this one):"
                                      " mapping on from here"}  # fmt: skip
-                    self.mapper = Mapper3D.continuing(self.saved, T_held, self.mapper_config)
+                    self.mapper = continue_mapper(self.saved, T_held, self.mapper_config)
                     self.relocalizer, self._rays = None, {}
                     self.mapper.add_frame(held)
                     return np.asarray(self.mapper.add_frame(frame), dtype=np.float64)
