@@ -13,8 +13,10 @@ from scipy.spatial.transform import Rotation
 from lidarslam.errors import ReaderError
 from lidarslam.geometry.se3 import se3_matrix
 from lidarslam.io.depth_registry import detect_format, read_capture
-from lidarslam.io.rosbag.depth import CAMERA_INFO, IMAGE, read_depth_rosbag
+from lidarslam.io.rosbag.depth import read_depth_rosbag
+from lidarslam.io.rosbag.depth_image import IMAGE
 from lidarslam.io.rosbag.depth_writer import depth_bag_messages, write_bag_messages, write_depth_rosbag
+from lidarslam.io.rosbag.topics import CAMERA_INFO
 from lidarslam.sim.depth_camera import sweep_imu, synthetic_frames
 from lidarslam.types.depth import DepthFrame, ImuSamples, LazyFrames
 
@@ -198,8 +200,8 @@ def test_imu_checks_and_frames_without_tf_static(tmp_path: Path) -> None:
 
 def test_reference_poses_from_odometry_moved_to_the_camera_by_tf_static(tmp_path: Path) -> None:
     from lidarslam.geometry.se3 import se3_inverse
-    from lidarslam.io.rosbag.depth import ODOMETRY, POSE_STAMPED, TF_MESSAGE
     from lidarslam.io.rosbag.depth_writer import depth_typestore, pose_message, tf_static_message
+    from lidarslam.io.rosbag.topics import ODOMETRY, POSE_STAMPED, TF_MESSAGE
 
     frames = _frames(4)
     poses = np.stack([f.T_world_camera for f in frames])

@@ -22,22 +22,20 @@ rosbags answers from the ROS1 index, the SQLite timestamp index or the MCAP chun
 the other frames (a 185 MB bag of 300 640x480 frames: +10 MB resident). A ROS1 bag whose index rosbags
 refuses (an interrupted recording never wrote it) is read by the 2D reader's record scan, held in memory.
 The writers are in :mod:`lidarslam.io.rosbag.depth_writer`.
-Images and their compressed transports are decoded by :mod:`lidarslam.io.rosbag.depth_image`.
+Images and their compressed transports are decoded by :mod:`lidarslam.io.rosbag.depth_image`; the IMU and the
+reference poses are read by :mod:`lidarslam.io.rosbag.motion`.
 """
 
 from __future__ import annotations
 
 import weakref
-from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from lidarslam.errors import DepthError, GeometryError, ReaderError
-from lidarslam.geometry.trajectory import Trajectory
+from lidarslam.errors import DepthError, ReaderError
 from lidarslam.io.rosbag.bags import bag_path, guarded_messages, sniff_rosbag
 from lidarslam.io.rosbag.depth_image import (
     COMPRESSED_IMAGE,
@@ -49,17 +47,10 @@ from lidarslam.io.rosbag.depth_image import (
     depth_from_compressed,
     depth_from_image,
 )
+from lidarslam.io.rosbag.motion import choose_imu_topic, choose_pose_topic, imu_samples, reference_poses, static_tree
 from lidarslam.io.rosbag.records import ROS1_MAGIC, RecordScanReader
-from lidarslam.types.depth import Capture, DepthFrame, ImuSamples, LazyFrames
-
-CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
-IMU = "sensor_msgs/msg/Imu"
-TF_MESSAGE = "tf2_msgs/msg/TFMessage"
-ODOMETRY = "nav_msgs/msg/Odometry"
-POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
-POSE_TYPES = (ODOMETRY, POSE_STAMPED)
-#: child frame -> (parent frame, T_parent_child (4, 4)), the static tf tree
-_Tree = dict[str, tuple[str, NDArray[np.float64]]]
+from lidarslam.io.rosbag.topics import CAMERA_INFO, Topics, header_stamp, namespace, topic_messages
+from lidarslam.types.depth import Capture, DepthFrame, LazyFrames
 
 
 def is_depth_rosbag(path: Path) -> bool:
@@ -84,11 +75,11 @@ def is_depth_rosbag(path: Path) -> bool:
     except ReaderError:
         return True
     try:
-        topics = _Topics.of(reader)
+        topics = Topics.of(reader)
         if topics.with_type(IMAGE) or any(t.endswith("/compressedDepth") for t in topics.with_type(COMPRESSED_IMAGE)):
             return True
         for t in (t for t in topics.with_type(COMPRESSED_IMAGE) if t.endswith("/compressed")):
-            first = next(_messages(reader, topics, t, path), None)
+            first = next(topic_messages(reader, topics, t, path), None)
             if first is not None and _depth_encoding(first[1], COMPRESSED_IMAGE) in DEPTH_ENCODINGS:
                 return True
         return False
@@ -98,46 +89,9 @@ def is_depth_rosbag(path: Path) -> bool:
         reader.close()
 
 
-def _stamp(header: Any, time_ns: int) -> float:
-    sec, nsec = int(header.stamp.sec), int(header.stamp.nanosec)
-    return sec + 1e-9 * nsec if (sec or nsec) else time_ns * 1e-9
-
-
 def _K_of(info: Any) -> NDArray[np.float64]:
     k = info.k if hasattr(info, "k") else info.K  # ROS2 spells the fields in lower case
     return np.asarray(k, dtype=np.float64).reshape(3, 3)
-
-
-def namespace(topic: str) -> str:
-    """The topic's namespace: ``/camera/depth`` of ``/camera/depth/image_raw``."""
-    return topic.rsplit("/", 1)[0]
-
-
-@dataclass(frozen=True)
-class _Topics:
-    """The connections of each topic of an open bag and the message type of each topic."""
-
-    conns: dict[str, list[Any]]
-    types: dict[str, str]
-
-    @classmethod
-    def of(cls, reader: Any) -> _Topics:
-        conns: dict[str, list[Any]] = {}
-        for c in reader.connections:
-            conns.setdefault(c.topic, []).append(c)
-        return cls(conns, {t: cs[0].msgtype for t, cs in conns.items()})
-
-    def with_type(self, msgtype: str) -> list[str]:
-        return sorted(t for t, typ in self.types.items() if typ == msgtype)
-
-
-def _messages(reader: Any, topics: _Topics, topic: str, p: Path, **window: int) -> Iterator[tuple[int, Any]]:
-    """(bag time ns, deserialised message) of one topic, in time order."""
-    for i, (conn, t, raw) in enumerate(guarded_messages(reader.messages(connections=topics.conns[topic], **window), p)):
-        try:
-            yield t, reader.deserialize(raw, conn.msgtype)
-        except Exception as err:  # rosbags' serde errors on a corrupt payload
-            raise ReaderError(f"{p}: message {i} on {topic} does not deserialise: {err}") from err
 
 
 def _depth_encoding(msg: Any, msgtype: str) -> str:
@@ -145,7 +99,7 @@ def _depth_encoding(msg: Any, msgtype: str) -> str:
     return str(msg.encoding) if msgtype == IMAGE else str(msg.format).partition(";")[0].strip()
 
 
-def _choose_depth_topic(reader: Any, topics: _Topics, depth_topic: str | None, p: Path) -> str:
+def _choose_depth_topic(reader: Any, topics: Topics, depth_topic: str | None, p: Path) -> str:
     listing = ", ".join(f"{t} ({typ})" for t, typ in sorted(topics.types.items())) or "none"
     if depth_topic is not None:
         if depth_topic not in topics.types:
@@ -158,7 +112,7 @@ def _choose_depth_topic(reader: Any, topics: _Topics, depth_topic: str | None, p
     candidates = topics.with_type(IMAGE) + [t for t in topics.with_type(COMPRESSED_IMAGE)
                                             if base_topic(t, COMPRESSED_IMAGE) != t]
     for t in sorted(candidates):  # the first message's encoding tells depth from colour and infrared
-        first = next(_messages(reader, topics, t, p), None)
+        first = next(topic_messages(reader, topics, t, p), None)
         encodings[t] = _depth_encoding(first[1], topics.types[t]) if first is not None else "no messages"
     depth = [t for t, enc in encodings.items() if enc in DEPTH_ENCODINGS]
     # one camera recorded in several transports: the raw image, else compressedDepth (lossless), else compressed
@@ -174,12 +128,12 @@ def _choose_depth_topic(reader: Any, topics: _Topics, depth_topic: str | None, p
     raise ReaderError(f"{p}: no 16UC1/32FC1 depth image topic; image topics: {images}; topics: {listing}")
 
 
-def _camera_info(reader: Any, topics: _Topics, depth_topic: str, p: Path) -> tuple[NDArray[np.float64], int, int]:
+def _camera_info(reader: Any, topics: Topics, depth_topic: str, p: Path) -> tuple[NDArray[np.float64], int, int]:
     info_topic = f"{namespace(base_topic(depth_topic, topics.types[depth_topic]))}/camera_info"
     if topics.types.get(info_topic) != CAMERA_INFO:
         others = ", ".join(topics.with_type(CAMERA_INFO)) or "none"
         raise ReaderError(f"{p}: no {CAMERA_INFO} on {info_topic} for {depth_topic} (camera_info topics: {others})")
-    first = next(_messages(reader, topics, info_topic, p), None)
+    first = next(topic_messages(reader, topics, info_topic, p), None)
     if first is None:
         raise ReaderError(f"{p}: {info_topic} holds no messages")
     K = _K_of(first[1])
@@ -188,158 +142,7 @@ def _camera_info(reader: Any, topics: _Topics, depth_topic: str, p: Path) -> tup
     return K, int(first[1].width), int(first[1].height)
 
 
-def _choose_imu_topic(topics: _Topics, imu_topic: str | None, depth_topic: str,
-                      p: Path) -> tuple[str | None, str | None]:
-    """(the IMU topic or None, a note when several are left unchosen: RealSense's separate gyro and accel)."""
-    if imu_topic is not None:
-        if topics.types.get(imu_topic) != IMU:
-            raise ReaderError(f"{p}: {imu_topic!r} is not an {IMU} topic (those: {', '.join(topics.with_type(IMU))})")
-        return imu_topic, None
-    imus = topics.with_type(IMU)
-    if len(imus) <= 1:
-        return (imus[0] if imus else None), None
-
-    def shared(t: str) -> int:  # namespace levels in common with the depth topic (/camera/imu for /camera/depth/..)
-        a, b = t.split("/")[:-1], depth_topic.split("/")[:-1]
-        return next((k for k, (x, y) in enumerate(zip(a, b, strict=False)) if x != y), min(len(a), len(b)))
-
-    best = max(shared(t) for t in imus)
-    near = [t for t in imus if shared(t) == best]
-    if len(near) > 1:
-        return None, f"no IMU: several IMU topics ({', '.join(imus)}); choose one with imu_topic="
-    return near[0], None
-
-
-def _static_tree(reader: Any, topics: _Topics, p: Path) -> _Tree:
-    """child frame -> (parent frame, T_parent_child (4, 4)) from every ``/tf_static`` message."""
-    from lidarslam.geometry.se3 import matrix_from_quaternion
-
-    tree: _Tree = {}
-    if topics.types.get("/tf_static") != TF_MESSAGE:
-        return tree
-    for _, msg in _messages(reader, topics, "/tf_static", p):
-        for tf in msg.transforms:
-            tr, q = tf.transform.translation, tf.transform.rotation
-            T = matrix_from_quaternion([tr.x, tr.y, tr.z], [q.x, q.y, q.z, q.w])
-            tree[str(tf.child_frame_id).lstrip("/")] = (str(tf.header.frame_id).lstrip("/"), T)
-    return tree
-
-
-def _T_root(tree: _Tree, frame: str) -> tuple[str, NDArray[np.float64]]:
-    T = np.eye(4)
-    seen = {frame}
-    while frame in tree:
-        frame, T_parent_child = tree[frame][0], tree[frame][1]
-        T = T_parent_child @ T
-        if frame in seen:
-            break  # a cycle in a broken tf tree: stop rather than loop
-        seen.add(frame)
-    return frame, T
-
-
-def _T_between(tree: _Tree, target: str, source: str) -> NDArray[np.float64] | None:
-    """T_target_source from the static tf tree; None when the two frames are not linked."""
-    if target == source:
-        return np.eye(4)
-    (root_t, T_rt), (root_s, T_rs) = _T_root(tree, target), _T_root(tree, source)
-    if not target or not source or root_t != root_s:
-        return None
-    return np.asarray(np.linalg.inv(T_rt) @ T_rs, dtype=np.float64)
-
-
-def _imu(reader: Any, topics: _Topics, topic: str, camera_frame: str, tree: _Tree,
-         p: Path) -> tuple[ImuSamples | None, str]:
-    """The samples and a note; None when the topic is empty or has no gyro (covariance[0] = -1, REP 145)."""
-    stamps: list[float] = []
-    accel, gyro, dropped = [], [], []
-    imu_frame = ""
-    has_gyro = has_accel = False
-    for i, (t, msg) in enumerate(_messages(reader, topics, topic, p)):
-        stamp = _stamp(msg.header, t)
-        if stamps and stamp <= stamps[-1]:  # a re-sent or reordered sample: the integration needs increasing times
-            dropped.append(i)
-            continue
-        has_gyro |= float(msg.angular_velocity_covariance[0]) != -1.0
-        has_accel |= float(msg.linear_acceleration_covariance[0]) != -1.0
-        stamps.append(stamp)
-        a, g = msg.linear_acceleration, msg.angular_velocity
-        accel.append((a.x, a.y, a.z))
-        gyro.append((g.x, g.y, g.z))
-        if not np.all(np.isfinite([stamp, *accel[-1], *gyro[-1]])):
-            raise ReaderError(f"{p}: message {i} on {topic}: NaN or inf in the IMU sample")
-        imu_frame = imu_frame or str(msg.header.frame_id).lstrip("/")
-    if not has_gyro:
-        why = "holds no messages" if not stamps else "has no gyro (angular_velocity_covariance[0] = -1)"
-        return None, f"IMU {topic} {why}: not used"
-    table = np.column_stack([stamps, accel, gyro])
-    T = _T_between(tree, camera_frame, imu_frame)
-    if imu_frame == camera_frame:
-        how = f"R_camera_imu identity ({topic} and the depth images share frame {camera_frame!r})"
-    elif T is not None:
-        how = f"R_camera_imu from /tf_static ({imu_frame!r} -> {camera_frame!r})"
-    else:
-        how = f"R_camera_imu assumed identity: /tf_static does not link {imu_frame!r} to {camera_frame!r}"
-    R = np.eye(3) if T is None else T[:3, :3].copy()
-    imu = ImuSamples(table[:, 0].copy(), table[:, 1:4].copy(), table[:, 4:7].copy(), R, accel_sign=1.0)
-    sign = ("ROS accelerometer convention (REP 145: accel_sign +1)" if has_accel else
-            "no accelerometer (linear_acceleration_covariance[0] = -1: map with motion.use_accel = false)")
-    note = f"IMU {topic}: {len(stamps)} samples, {sign}; {how}"
-    if dropped:
-        note += f"; {len(dropped)} samples not after the one before dropped (first: message {dropped[0]})"
-    return imu, note
-
-
-def _choose_pose_topic(topics: _Topics, pose_topic: str | None, p: Path) -> tuple[str | None, str | None]:
-    """(the reference topic or None, a note when several are left unchosen)."""
-    if pose_topic is not None:
-        if topics.types.get(pose_topic) not in POSE_TYPES:
-            raise ReaderError(f"{p}: {pose_topic!r} is not a {' or '.join(POSE_TYPES)} topic")
-        return pose_topic, None
-    found = sorted(t for t, typ in topics.types.items() if typ in POSE_TYPES)
-    if len(found) > 1:
-        return None, f"no reference: several pose topics ({', '.join(found)}); choose one with pose_topic="
-    return (found[0] if found else None), None
-
-
-def _reference(reader: Any, topics: _Topics, topic: str, camera_frame: str, tree: _Tree,
-               p: Path) -> tuple[Trajectory, str]:
-    """The poses of an Odometry / PoseStamped topic at their header stamps, moved from the message's child frame
-    to the depth camera by /tf_static when it links them (``T_world_camera = T_world_body @ T_body_camera``)."""
-    from lidarslam.geometry.se3 import matrix_from_quaternion
-
-    stamps: list[float] = []
-    poses: list[NDArray[np.float64]] = []
-    body = ""
-    for i, (t, msg) in enumerate(_messages(reader, topics, topic, p)):
-        odometry = hasattr(msg, "child_frame_id")
-        pose = msg.pose.pose if odometry else msg.pose
-        body = body or (str(msg.child_frame_id).lstrip("/") if odometry else "")
-        pos, q = pose.position, pose.orientation
-        try:
-            T = matrix_from_quaternion([pos.x, pos.y, pos.z], [q.x, q.y, q.z, q.w])
-        except GeometryError as err:
-            raise ReaderError(f"{p}: message {i} on {topic}: {err}") from err
-        stamps.append(_stamp(msg.header, t))
-        if not np.all(np.isfinite(T)):
-            raise ReaderError(f"{p}: message {i} on {topic}: NaN or inf in the pose")
-        if i and stamps[-1] <= stamps[-2]:
-            raise ReaderError(f"{p}: message {i} on {topic}: stamp {stamps[-1]:.9f} does not increase")
-        poses.append(T)
-    if not poses:
-        raise ReaderError(f"{p}: {topic} holds no messages")
-    T_body_camera = _T_between(tree, body, camera_frame) if body else None
-    if body == camera_frame:
-        how = f"poses of the depth camera's frame {camera_frame!r}"
-    elif T_body_camera is not None:
-        poses = [T @ T_body_camera for T in poses]
-        how = f"{body!r} moved to {camera_frame!r} by /tf_static"
-    else:
-        why = f"/tf_static does not link {body!r} to {camera_frame!r}" if body else "PoseStamped names no body frame"
-        how = f"taken as the camera's poses ({why})"
-    return Trajectory(np.array(stamps), np.stack(poses)), f"reference {topic}: {len(poses)} poses, {how}"
-
-
-def _depth_times(reader: Any, topics: _Topics, topic: str, p: Path) -> list[int]:
+def _depth_times(reader: Any, topics: Topics, topic: str, p: Path) -> list[int]:
     """The bag times (ns) of the topic's messages, in order, without deserialising them."""
     from rosbags.rosbag1 import Reader as Reader1
 
@@ -382,28 +185,28 @@ def read_depth_rosbag(path: str | Path, *, depth_topic: str | None = None, imu_t
     bag = bag_path(p)
     reader, scanned = _open(bag, p)
     try:
-        topics = _Topics.of(reader)
+        topics = Topics.of(reader)
         topic = _choose_depth_topic(reader, topics, depth_topic, p)
         K, width, height = _camera_info(reader, topics, topic, p)
         times = _depth_times(reader, topics, topic, p)
         if not times:
             raise ReaderError(f"{p}: {topic} holds no messages")
-        first = next(_messages(reader, topics, topic, p))[1]
+        first = next(topic_messages(reader, topics, topic, p))[1]
         msgtype = topics.types[topic]
         described = first.encoding if msgtype == IMAGE else f"{COMPRESSED_IMAGE} {first.format!r}"
         notes = [f"depth {topic} ({described}, {width}x{height}), K from "
                  f"{namespace(base_topic(topic, msgtype))}/camera_info"]
         notes.extend([scanned] if scanned else [])
         camera_frame = str(first.header.frame_id).lstrip("/")
-        tree = _static_tree(reader, topics, p)
+        tree = static_tree(reader, topics, p)
         imu = reference = None
-        chosen_imu, unchosen = _choose_imu_topic(topics, imu_topic, topic, p)
+        chosen_imu, unchosen = choose_imu_topic(topics, imu_topic, topic, p)
         if chosen_imu is not None:
-            imu, unchosen = _imu(reader, topics, chosen_imu, camera_frame, tree, p)
+            imu, unchosen = imu_samples(reader, topics, chosen_imu, camera_frame, tree, p)
         notes.extend([unchosen] if unchosen else [])
-        chosen_poses, unchosen = _choose_pose_topic(topics, pose_topic, p)
+        chosen_poses, unchosen = choose_pose_topic(topics, pose_topic, p)
         if chosen_poses is not None:
-            reference, unchosen = _reference(reader, topics, chosen_poses, camera_frame, tree, p)
+            reference, unchosen = reference_poses(reader, topics, chosen_poses, camera_frame, tree, p)
         notes.extend([unchosen] if unchosen else [])
     finally:
         reader.close()
@@ -419,7 +222,7 @@ def read_depth_rosbag(path: str | Path, *, depth_topic: str | None = None, imu_t
             weakref.finalize(frames, state["reader"].close)
         where = f"{p}: message {i} on {topic}"
         window = {"start": times[i], "stop": times[i] + 1}
-        msgs = [m for _, m in _messages(state["reader"], topics_open(), topic, p, **window)]
+        msgs = [m for _, m in topic_messages(state["reader"], topics_open(), topic, p, **window)]
         if len(msgs) <= ranks[i]:
             raise ReaderError(f"{where}: the message is gone (bag changed since it was opened?)")
         msg = msgs[ranks[i]]
@@ -430,13 +233,13 @@ def read_depth_rosbag(path: str | Path, *, depth_topic: str | None = None, imu_t
         if depth.shape != (height, width):
             raise ReaderError(f"{where}: image is {depth.shape[1]}x{depth.shape[0]}, its camera_info {width}x{height}")
         try:
-            return DepthFrame(depth, K, _stamp(msg.header, times[i]), i, None, None, where)
+            return DepthFrame(depth, K, header_stamp(msg.header, times[i]), i, None, None, where)
         except DepthError as err:
             raise ReaderError(str(err)) from err
 
-    def topics_open() -> _Topics:
+    def topics_open() -> Topics:
         if "topics" not in state:
-            state["topics"] = _Topics.of(state["reader"])
+            state["topics"] = Topics.of(state["reader"])
         return state["topics"]
 
     frames = LazyFrames(len(times), load)

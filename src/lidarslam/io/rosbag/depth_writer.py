@@ -18,8 +18,8 @@ from numpy.typing import NDArray
 
 from lidarslam.errors import WriterError
 from lidarslam.io.rosbag.bags import bag_writer
-from lidarslam.io.rosbag.depth import CAMERA_INFO, IMU, ODOMETRY, POSE_STAMPED, TF_MESSAGE, namespace
 from lidarslam.io.rosbag.depth_image import COMPRESSED_IMAGE, CONFIG_HEADER, DEPTH_ENCODINGS, IMAGE
+from lidarslam.io.rosbag.topics import CAMERA_INFO, IMU, ODOMETRY, POSE_STAMPED, TF_MESSAGE, namespace
 from lidarslam.types.depth import DepthFrame, ImuSamples
 
 _TF_MSGDEF = "geometry_msgs/TransformStamped[] transforms"
