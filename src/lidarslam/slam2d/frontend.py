@@ -141,15 +141,41 @@ class FrontEnd:
             pose = self.predict_only(stamp, odom)
             method = "odometry" if status == "used" else "predicted"
             return TrackResult(pose, self.last_match_covariance, 0.0, method, status)
-        predicted, odom_status, odom_turn = self._predict(stamp, odom)
-        prior = None
+        predicted, odom_status, odom_turn = self._predict(stamp, odom)  # odometry, or constant velocity
+        prior = self._prior(predicted, odom_status, stamp)  # the prediction as a weighted prior
+        match = self._match(points, predicted, prior, odom_status, stamp)  # point-to-line from the best guesses
+        match, method = self._fallback_if_poor(points, match, predicted, prior, odom_status, odom_turn)
+        pose, covariance, method = self._judged(match, method, predicted, prior, odom_status)  # or the prediction
+        self._learn_odometry(match, pose, method, odom_status, odom)  # a confident match calibrates the odometry
+        # A pose kept far from the odometry's prediction (a confident fit) makes the next prediction suspect: the
+        # next fit is not gated by it (it may be the one that comes back).
+        self._off_prediction = False
+        self._off_prediction = method != "odometry" and prior is not None and not self._plausible(match, prior)
+        self.last_match_covariance = covariance
+        self._advance(pose, stamp, odom)
+        return TrackResult(pose, covariance, match.score, method, odom_status, match)
+
+    def _prior(self, predicted: SE2, odom_status: str, stamp: float) -> PosePrior | None:
+        """The prediction as a prior on the registration: the plausible odometry weighed by the calibrated motion
+        model; without odometry, loosely, the constant-velocity guess; none after an odometry jump."""
+        assert self.last_pose is not None
+        cfg = self.config
         if odom_status == "used":
             sxy, sth = self._odometry_sigmas(self.last_pose.between(predicted))
-            prior = PosePrior(predicted, prior_information(predicted, sxy, sth))
-        elif odom_status == "absent" and self.last_stamp is not None and stamp > self.last_stamp:
+            return PosePrior(predicted, prior_information(predicted, sxy, sth))
+        if odom_status == "absent" and self.last_stamp is not None and stamp > self.last_stamp:
             # No odometry: the constant-velocity guess, loosely, holds directions the map leaves free.
             info = prior_information(predicted, cfg.motion_sigma_xy_m, cfg.motion_sigma_theta_rad)
-            prior = PosePrior(predicted, info)
+            return PosePrior(predicted, info)
+        return None
+
+    def _match(self, points: FloatArray, predicted: SE2, prior: PosePrior | None, odom_status: str,
+               stamp: float) -> MatchResult:
+        """The registration from the prediction (or the feature matcher's guess), from the correlative search's
+        guess after a long step, restarted from its optimum; after an odometry jump also from the constant
+        velocity and from half the odometry's step. The best fit is kept."""
+        assert self.last_pose is not None
+        cfg = self.config
         start = self._feature_guess(points, predicted) if cfg.feature_initial else predicted
         match = self._register(points, start, prior)
         step = self.last_pose.between(predicted)
@@ -168,23 +194,38 @@ class FrontEnd:
             # Restarted from its own optimum with the full gate: a registration that stopped short of the
             # optimum (the gate shrank around the guess) moves on; one that converged stays.
             match = self._register(points, match.T_ref_cur, prior)
-        method = "map"
         if odom_status == "jump":
             # Implausible odometry: also try the constant-velocity guess and half the odometry's step.
             for guess in (self._constant_velocity(stamp), self.last_pose @ _half(self.last_pose.between(predicted))):
                 second = self._register(points, guess, None)
                 if second.score > match.score:
                     match = second
-        if match.score < cfg.min_inlier_fraction:
-            window_rad = cfg.fallback_window_rad + (abs(odom_turn) if odom_status == "jump" else 0.0)
-            retry = self._fallback(points, predicted, window_rad, prior)
-            # A wide search finds some fit anywhere: it must beat the local one clearly.
-            if (
-                retry is not None and retry.score > match.score + cfg.fallback_margin
-                and self._not_less_plausible(retry, match, prior)
-            ):
-                match, method = retry, "fallback"
-                self.fallbacks += 1
+        return match
+
+    def _fallback_if_poor(self, points: FloatArray, match: MatchResult, predicted: SE2, prior: PosePrior | None,
+                          odom_status: str, odom_turn: float) -> tuple[MatchResult, str]:
+        """A poor fit (too few inliers) retried by the correlative search over a wider window around the
+        prediction; (the match kept, "map" or "fallback")."""
+        cfg = self.config
+        if match.score >= cfg.min_inlier_fraction:
+            return match, "map"
+        window_rad = cfg.fallback_window_rad + (abs(odom_turn) if odom_status == "jump" else 0.0)
+        retry = self._fallback(points, predicted, window_rad, prior)
+        # A wide search finds some fit anywhere: it must beat the local one clearly.
+        if (
+            retry is not None and retry.score > match.score + cfg.fallback_margin
+            and self._not_less_plausible(retry, match, prior)
+        ):
+            self.fallbacks += 1
+            return retry, "fallback"
+        return match, "map"
+
+    def _judged(self, match: MatchResult, method: str, predicted: SE2, prior: PosePrior | None,
+                odom_status: str) -> tuple[SE2, FloatArray, str]:
+        """(pose, covariance, method): the match's, or the prediction's where nothing fits (or a poor fit lies far
+        beyond what the calibrated odometry allows)."""
+        assert self.last_pose is not None
+        cfg = self.config
         pose = match.T_ref_cur
         covariance = match.covariance
         poor = match.score < cfg.min_inlier_fraction
@@ -202,26 +243,26 @@ class FrontEnd:
             # 30 returns fitted nowhere set a 3 m/s velocity, and each next guess ran further away).
             pose, method = predicted, "predicted"
             covariance = np.diag([cfg.motion_sigma_xy_m**2, cfg.motion_sigma_xy_m**2, cfg.motion_sigma_theta_rad**2])
+        return pose, covariance, method
+
+    def _learn_odometry(self, match: MatchResult, pose: SE2, method: str, odom_status: str,
+                        odom: SE2 | None) -> None:
+        """A confident match tells how far this log's odometry can be trusted: the scan's own pose, without the
+        prior's pull (judged against the fused pose, a tight prior would confirm itself); any other scan breaks
+        the calibration's chain of steps."""
+        cfg = self.config
         if (
             self.motion_model is not None and odom_status == "used" and method == "map"
             and match.score >= cfg.min_inlier_fraction and not match.degenerate
         ):
-            # A confident match tells how far this log's odometry can be trusted: the scan's own pose, without
-            # the prior's pull (judged against the fused pose, a tight prior would confirm itself).
             scan_only = match.details.get("T_scan_only", pose)
             assert isinstance(scan_only, SE2) and odom is not None and self.last_odom is not None
+            assert self.last_pose is not None
             self.calibration.observe(
                 self.motion_model, self.last_odom.between(odom), self.last_pose.between(scan_only)
             )
         else:
             self.calibration.break_chain()
-        # A pose kept far from the odometry's prediction (a confident fit) makes the next prediction suspect: the
-        # next fit is not gated by it (it may be the one that comes back).
-        self._off_prediction = False
-        self._off_prediction = method != "odometry" and prior is not None and not self._plausible(match, prior)
-        self.last_match_covariance = covariance
-        self._advance(pose, stamp, odom)
-        return TrackResult(pose, covariance, match.score, method, odom_status, match)
 
     def _first(self, points: FloatArray, stamp: float, odom: SE2 | None) -> TrackResult:
         """The first scan: at the origin, or at ``start_pose`` refined against the local map when it fits there."""

@@ -232,34 +232,20 @@ def register_points(
     H_icp = np.eye(3) * 1e-9
     converged = False
     it = 0
-    n = points.shape[0]
     residuals = np.zeros(0)
     weights = np.zeros(0)
     regulariser = np.eye(3) * 1e-9
     prior_mean = prior.mean.as_vector() if prior is not None else None
     w_prior = 1.0
-    nx_all, ny_all, nq_all = local_map.normal_columns()
     moved = np.empty_like(points)
     H_sum = np.zeros((3, 3))
     g_sum = np.zeros(3)
     x_query, threshold_query = x.copy(), threshold
     for it in range(1, iterations + 1):
-        c, s = math.cos(x[2]), math.sin(x[2])
         # New correspondences only when the pose or the gate moved since the last query (the k-d tree
         # query is most of an iteration's cost; near convergence the nearest lines do not change).
-        if (
-            it <= 2
-            or abs(x[0] - x_query[0]) + abs(x[1] - x_query[1]) > requery_m
-            or abs(x[2] - x_query[2]) > requery_rad
-            or threshold < 0.8 * threshold_query
-        ):
-            moved[:, 0] = c * points[:, 0] - s * points[:, 1] + x[0]
-            moved[:, 1] = s * points[:, 0] + c * points[:, 1] + x[1]
-            idx = local_map.nearest(moved, threshold, max_correspondence_m)
-            ok = idx >= 0
-            idx_ok = idx[ok]
-            nx, ny, nq = nx_all[idx_ok], ny_all[idx_ok], nq_all[idx_ok]
-            px, py = np.ascontiguousarray(points[ok, 0]), np.ascontiguousarray(points[ok, 1])
+        if it <= 2 or _moved_since(x, x_query, requery_m, requery_rad) or threshold < 0.8 * threshold_query:
+            px, py, nx, ny, nq = _matched_lines(local_map, points, x, threshold, max_correspondence_m, moved)
             x_query, threshold_query = x.copy(), threshold
             r = np.empty(px.size)
             w = np.empty(px.size)
@@ -269,12 +255,8 @@ def register_points(
         H = H_icp * point_info
         g = g_sum * point_info
         if prior is not None and prior_mean is not None:
-            e = x - prior_mean
-            e[2] = (e[2] + math.pi) % (2 * math.pi) - math.pi
-            w_prior = 1.0
-            if prior_huber_k > 0.0:
-                d = math.sqrt(max(float(e @ prior.information @ e), 0.0))
-                w_prior = 1.0 if d <= prior_huber_k else prior_huber_k / d
+            e = _wrapped_error(x, prior_mean)
+            w_prior = _prior_weight(e, prior.information, prior_huber_k)
             H += w_prior * prior.information
             g += w_prior * (prior.information @ e)
         dx = -_solve3(H, g)
@@ -287,14 +269,58 @@ def register_points(
             # Scalar maths in Python: numpy's sum/clip wrappers cost more than the sums themselves here.
             spread = math.sqrt(float(w @ (r * r)) / max(float(w.sum()), 1e-9))
             threshold = min(max(4.0 * spread, min_correspondence_m), threshold)
-    T = SE2.from_vector(x)
     free = x
     if prior is not None and prior_mean is not None:
         # Where the scan alone would have gone: one Gauss-Newton step from the fused optimum without the
         # prior's pull (its gradient there is the scan's, with the sign turned).
-        e = x - prior_mean
-        e[2] = (e[2] + math.pi) % (2 * math.pi) - math.pi
+        e = _wrapped_error(x, prior_mean)
         free = x + _solve3(H_icp * point_info, w_prior * (prior.information @ e))
+    return _match_result(x, free, H_icp, residuals, weights, points.shape[0], it, converged, min_correspondence_m)
+
+
+def _moved_since(x: FloatArray, x_query: FloatArray, requery_m: float, requery_rad: float) -> bool:
+    """Whether the pose (x, y, theta) moved more than ``requery_m`` / ``requery_rad`` from ``x_query``."""
+    return bool(abs(x[0] - x_query[0]) + abs(x[1] - x_query[1]) > requery_m or abs(x[2] - x_query[2]) > requery_rad)
+
+
+def _matched_lines(local_map: PointMap, points: FloatArray, x: FloatArray, threshold: float,
+                   max_correspondence_m: float,
+                   moved: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    """The points (current frame) with a map point within ``threshold`` at the pose ``x``, and that map point's
+    line: (px, py, nx, ny, nq), nq the line's offset (normal·point). ``moved``: (N, 2) scratch for the moved
+    points."""
+    c, s = math.cos(x[2]), math.sin(x[2])
+    moved[:, 0] = c * points[:, 0] - s * points[:, 1] + x[0]
+    moved[:, 1] = s * points[:, 0] + c * points[:, 1] + x[1]
+    idx = local_map.nearest(moved, threshold, max_correspondence_m)
+    ok = idx >= 0
+    idx_ok = idx[ok]
+    nx_all, ny_all, nq_all = local_map.normal_columns()
+    nx, ny, nq = nx_all[idx_ok], ny_all[idx_ok], nq_all[idx_ok]
+    px, py = np.ascontiguousarray(points[ok, 0]), np.ascontiguousarray(points[ok, 1])
+    return px, py, nx, ny, nq
+
+
+def _wrapped_error(x: FloatArray, mean: FloatArray) -> FloatArray:
+    """``x - mean`` (x, y, theta), the angle wrapped to [-pi, pi)."""
+    e = x - mean
+    e[2] = (e[2] + math.pi) % (2 * math.pi) - math.pi
+    return e
+
+
+def _prior_weight(e: FloatArray, information: FloatArray, huber_k: float) -> float:
+    """The prior's weight at error ``e``: 1, or under a Huber kernel (``huber_k`` > 0) on its Mahalanobis
+    distance."""
+    if huber_k > 0.0:
+        d = math.sqrt(max(float(e @ information @ e), 0.0))
+        return 1.0 if d <= huber_k else huber_k / d
+    return 1.0
+
+
+def _match_result(x: FloatArray, free: FloatArray, H_icp: FloatArray, residuals: FloatArray, weights: FloatArray,
+                  n: int, iterations: int, converged: bool, min_correspondence_m: float) -> MatchResult:
+    """The MatchResult of the optimum ``x`` (see :func:`register_points`): the covariance from the scan's
+    Hessian ``H_icp`` scaled by the residual variance, the inlier score, the degeneracy of the translation."""
     dof = max(float(weights.sum()) - 3.0, 1.0)
     sigma2 = max(float(weights @ (residuals * residuals)) / dof, 1e-6)
     cov = np.asarray(sigma2 * np.linalg.inv(H_icp), dtype=np.float64)
@@ -302,9 +328,9 @@ def register_points(
     score = inliers / n if n else 0.0
     eig, vec = np.linalg.eigh(H_icp[:2, :2] / max(n, 1))
     return MatchResult(
-        T_ref_cur=T,
+        T_ref_cur=SE2.from_vector(x),
         covariance=cov,
-        iterations=it,
+        iterations=iterations,
         converged=converged,
         method="slam2d.point_to_line",
         degenerate=bool(eig[0] < 0.05),
