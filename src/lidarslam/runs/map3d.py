@@ -14,7 +14,7 @@ import open3d as o3d
 from numpy.typing import NDArray
 
 from lidarslam.depth3d.config import MapperConfig, config_to_dict
-from lidarslam.depth3d.mapper import Mapper3D
+from lidarslam.depth3d.mapper_base import DepthMapper
 from lidarslam.errors import WriterError
 from lidarslam.geometry.trajectory import Trajectory
 from lidarslam.io.pointcloud import write_ply
@@ -26,7 +26,7 @@ MAP3D_FILES = ("trajectory.tum", "reference.tum", "map.ply", "map_reference.ply"
                "map_trajectory.png", "config.json", "metrics.json", "map3d.npz")
 
 
-def write_map3d_run(out: Path, mapper: Mapper3D, cap: Capture, metrics: dict[str, Any], cfg: MapperConfig, *,
+def write_map3d_run(out: Path, mapper: DepthMapper, cap: Capture, metrics: dict[str, Any], cfg: MapperConfig, *,
                     map_points: NDArray[np.float64], reference_map: NDArray[np.float64] | None,
                     mesh_format: str | None, plot: bool) -> o3d.geometry.TriangleMesh | None:
     """Write the run folder (``metrics`` gains map_points, mesh_vertices/triangles and partial); the mesh written,
