@@ -17,7 +17,9 @@ import pytest
 from reliability_helpers import lidar_session_body, sim_scans, start_server
 
 from lidarslam.service.codec import SCAN_ENCODING, ScanUpload, UploadError
-from lidarslam.service.pipelines import SessionPipeline, validate_params
+from lidarslam.service.depth_pipeline import DepthPipeline
+from lidarslam.service.pipelines import validate_params
+from lidarslam.service.scan_pipeline import ScanPipeline
 
 INTR = {"fx": 200.0, "fy": 200.0, "cx": 128.0, "cy": 96.0}
 
@@ -74,7 +76,7 @@ def test_a_depth_session_takes_config_overrides(server: Any) -> None:
     with httpx.Client(base_url=server.url, timeout=30) as http:
         res = http.post("/api/v1/sessions", json={"kind": "depth", "intrinsics": INTR, "config": config})
     assert res.status_code == 201, res.text[:300]
-    pipeline = SessionPipeline("depth", {"intrinsics": list(INTR.values()), "config": config})
+    pipeline = DepthPipeline({"intrinsics": list(INTR.values()), "config": config})
     assert pipeline.core.config.keyframes.local_map_size == 20 and pipeline.core.config.map.voxel_m == 0.03
 
 
@@ -86,7 +88,7 @@ def test_the_occupancy_grid_cell_count_is_bounded() -> None:
     params = validate_params("lidar2d", {k: v for k, v in body.items() if k not in ("kind", "name")}
                              | {"config": {"grid": {"resolution_m": 0.01, "max_range_m": 100.0}}},
                              max_beams=100_000, max_pixels=4_000_000)  # fmt: skip
-    pipeline = SessionPipeline("lidar2d", params)
+    pipeline = ScanPipeline(params)
     angles = np.asarray(sensor.angles)
     for i, scan in enumerate(scans):
         ranges = np.full(angles.size, 29.0, dtype=np.float32)
@@ -98,7 +100,7 @@ def test_the_occupancy_grid_cell_count_is_bounded() -> None:
     assert err.value.status == 413 and err.value.field == "config.grid.resolution_m", err.value
     assert time.monotonic() - t0 < 1.0
     # the default resolution on the same scans renders
-    default = SessionPipeline("lidar2d", {k: v for k, v in params.items() if k != "config"})
+    default = ScanPipeline({k: v for k, v in params.items() if k != "config"})
     for i, scan in enumerate(scans):
         default.add(SCAN_ENCODING, ScanUpload(i, float(scan.stamp), np.full(angles.size, 29.0, np.float32), None,
                                               None).encode())  # fmt: skip

@@ -29,7 +29,7 @@ from sqlalchemy import delete
 from lidarslam.service.app import create_app
 from lidarslam.service.frame_budget import FrameBudget, FrameOverBudget
 from lidarslam.service.models import CheckpointRow
-from lidarslam.service.pipelines import SessionPipeline
+from lidarslam.service.pipeline_base import FramePipeline
 from lidarslam.service.settings import Settings
 from lidarslam.service.worker import Worker
 
@@ -46,9 +46,9 @@ COSTLY = {"frontend": {"icp_iterations": 50, "local_map_keyframes": 50, "map_vox
 def hanging_frame(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
     """Frame HANG_SEQ of every session changes the pipeline, then does not end (for HANG_S, so that a worker
     without a budget fails the test instead of hanging it)."""
-    original = SessionPipeline.add
+    original = FramePipeline.add
 
-    def add(self: SessionPipeline, encoding: str, payload: bytes, *, seq: int | None = None) -> Any:
+    def add(self: FramePipeline, encoding: str, payload: bytes, *, seq: int | None = None) -> Any:
         out = original(self, encoding, payload, seq=seq)  # its scan is in the map: the state must be rolled back
         if seq == HANG_SEQ:
             end = time.monotonic() + HANG_S
@@ -56,7 +56,7 @@ def hanging_frame(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
                 time.sleep(0.005)
         return out
 
-    monkeypatch.setattr(SessionPipeline, "add", add)
+    monkeypatch.setattr(FramePipeline, "add", add)
     yield
 
 

@@ -20,7 +20,8 @@ from lidarslam.depth3d.mapper import Mapper3D
 from lidarslam.service.app import create_app
 from lidarslam.service.client import ImuChunker, imu_chunks
 from lidarslam.service.codec import ImuChunk, UploadError, decode_depth, parse_depth_binary
-from lidarslam.service.pipelines import SessionPipeline, validate_params
+from lidarslam.service.depth_pipeline import DepthPipeline
+from lidarslam.service.pipelines import validate_params
 from lidarslam.service.settings import Settings
 from lidarslam.service.upload_checks import IMU_MAX_LEAD_S, MAX_IMU_SAMPLES
 from lidarslam.sim.depth_camera import sweep_imu as synthetic_imu
@@ -171,7 +172,7 @@ def test_pipeline_streamed_with_imu_equals_the_offline_mapper_and_resumes_from_a
     params = validate_params(raw.pop("kind"), raw, max_beams=10, max_pixels=10**6)  # as the API stores them
     payloads = [depth_upload(i, f, imu=c).encode()
                 for i, (f, c) in enumerate(zip(frames, imu_chunks(imu, [f.stamp for f in frames]), strict=True))]
-    pipeline = SessionPipeline("depth", params)
+    pipeline = DepthPipeline(params)
     for i, body in enumerate(payloads[:9]):
         pipeline.add("lsdp-v1", body, seq=i)
     resumed = pickle.loads(pickle.dumps(pipeline))  # the worker's checkpoint
@@ -182,19 +183,19 @@ def test_pipeline_streamed_with_imu_equals_the_offline_mapper_and_resumes_from_a
     # an Android-convention phone (+9.81 up at rest) says so: the negated readings give the same trajectory
     flipped = [depth_upload(i, f, imu=ImuChunk(c.stamps, -c.accel, c.gyro))
                for i, (f, c) in enumerate(zip(frames, imu_chunks(imu, [f.stamp for f in frames]), strict=True))]
-    android = SessionPipeline("depth", {**params, "imu_accel_sign": 1})
+    android = DepthPipeline({**params, "imu_accel_sign": 1})
     for i, up in enumerate(flipped):
         android.add("lsdp-v1", up.encode(), seq=i)
     np.testing.assert_array_equal(android.trajectory().poses, offline.trajectory().poses)
     # without the session's R_camera_imu the samples would be read in the camera's axes: another trajectory
     params.pop("R_camera_imu")
-    wrong = SessionPipeline("depth", params)
+    wrong = DepthPipeline(params)
     for i, body in enumerate(payloads):
         wrong.add("lsdp-v1", body, seq=i)
     assert not np.array_equal(wrong.trajectory().poses, offline.trajectory().poses)
     # frames without samples keep working as before: the mapper without an IMU
     blind = Mapper3D(MapperConfig())
-    plain = SessionPipeline("depth", params)
+    plain = DepthPipeline(params)
     for i, f in enumerate(frames):
         blind.add_frame(f)
         plain.add("lsdp-v1", depth_upload(i, f).encode(), seq=i)

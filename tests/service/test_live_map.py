@@ -162,20 +162,20 @@ def test_a_client_joining_late_gets_the_map_from_the_start(settings: Settings) -
 def test_a_failing_live_map_never_costs_a_frame_its_pose(monkeypatch: Any) -> None:
     from conftest import sim_scans
     from lidarslam.service.codec import SCAN_ENCODING, ScanUpload
-    from lidarslam.service.live_map import LiveMapTracker
-    from lidarslam.service.pipelines import SessionPipeline
+    from lidarslam.service.live_map import ScanLiveMap
+    from lidarslam.service.scan_pipeline import ScanPipeline
 
     sensor, scans = sim_scans(8, seed=5)
     params = {k: v for k, v in lidar_session_body(sensor).items() if k in ("angles", "range_min", "range_max")}
-    good, flaky = SessionPipeline("lidar2d", params), SessionPipeline("lidar2d", params)
-    real = LiveMapTracker._after_scan
+    good, flaky = ScanPipeline(params), ScanPipeline(params)
+    real = ScanLiveMap._after_scan
 
-    def broken(self: LiveMapTracker, core: Any) -> None:
+    def broken(self: ScanLiveMap, core: Any) -> None:
         if len(core.scan_stamps) == 3:
             raise RuntimeError("a bug in the live map")
         real(self, core)
 
-    monkeypatch.setattr(LiveMapTracker, "_after_scan", broken)
+    monkeypatch.setattr(ScanLiveMap, "_after_scan", broken)
     deltas = []
     for i, scan in enumerate(scans):
         body = ScanUpload(i, scan.stamp, scan.ranges.astype(np.float32), None, tuple(scan.odom.as_vector())).encode()

@@ -93,10 +93,10 @@ def _clip(origin: NDArray[np.float64], ends: NDArray[np.float64], max_range_m: f
 
 
 class LiveMapTracker:
-    """Follows a ``Slam2D`` or ``Mapper3D`` frame by frame; :meth:`take` returns the delta since the last take."""
+    """Follows a session's core frame by frame; :meth:`take` returns the delta since the last take. One subclass
+    per kind of core (:class:`ScanLiveMap`, :class:`DepthLiveMap`) says what a frame adds to its map."""
 
-    def __init__(self, kind: str) -> None:
-        self.kind = kind
+    def __init__(self) -> None:
         self.keyframes = 0  # keyframes already published
         self.version = 0  # Slam2D.graph_version / Mapper3D.loops already published
         self.seed_rows = 0
@@ -115,6 +115,28 @@ class LiveMapTracker:
         state.update(_first=None, _points=[], _scans=[], _pose=None)
         return state
 
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        if type(self) is LiveMapTracker:  # pickled before the trackers were one class per kind: its kind's
+            self.__class__ = TRACKERS[state["kind"]]
+        self.__dict__.update(state)
+
+    # ---------------------------------------------------------------- what a kind says
+    def recorded_frames(self, core: Any) -> int:
+        """How many frames the core holds a pose for."""
+        raise NotImplementedError
+
+    def _gain(self, core: Any) -> None:
+        """Gather what the core's map gained with its newest frame (or set ``full_due``)."""
+        raise NotImplementedError
+
+    def _describe(self, core: Any, delta: MapDelta) -> None:
+        """The delta's map description (its thinning voxel, a 2D map's grid)."""
+        raise NotImplementedError
+
+    def _full_map(self, core: Any, delta: MapDelta) -> NDArray[np.float32]:
+        """Fill the delta with the whole map, note what was published; returns every frame's position (M, 3)."""
+        raise NotImplementedError
+
     # ---------------------------------------------------------------- per frame
     def after_frame(self, core: Any, seq: int, pose: NDArray[np.float64] | None) -> None:
         """Record what the core gained with frame ``seq`` (call after every frame, also failed ones: pose None)."""
@@ -122,18 +144,53 @@ class LiveMapTracker:
             self._first = seq
         self._last = seq
         self._pose = None if pose is None else [float(v) for v in np.asarray(pose).reshape(-1)]
-        recorded = len(core.scan_stamps if self.kind == "lidar2d" else core.stamps)
+        recorded = self.recorded_frames(core)
         if recorded > self.recorded:
             self.seqs.extend([seq] * (recorded - self.recorded))
             self.recorded = recorded
         if self.full_due:
             return
-        if self.kind == "lidar2d":
-            self._after_scan(core)
-        elif getattr(core.config, "mode", "default") == "seed":
-            self._after_seed(core)
-        else:
-            self._after_depth(core)
+        self._gain(core)
+
+    # ---------------------------------------------------------------- publishing
+    def take(self, core: Any) -> MapDelta | None:
+        """The delta of the frames since the last take (None when there were none); resets the pending parts."""
+        if self._first is None:
+            return None
+        delta = MapDelta(self._first, self._last, pose=self._pose)
+        self._describe(core, delta)
+        try:
+            if self.full_due:
+                self._fill_full(core, delta)
+            else:
+                if self._points:
+                    delta.points = np.vstack(self._points)
+                delta.scans = self._scans
+        finally:
+            self.drop_pending()
+        return delta
+
+    def drop_pending(self) -> None:
+        """Forget the parts gathered since the last take (the frames were replayed, or the delta failed)."""
+        self._first, self._pose, self._points, self._scans = None, None, [], []
+
+    def _fill_full(self, core: Any, delta: MapDelta) -> None:
+        delta.full = True
+        xyz = self._full_map(core, delta)
+        n = min(len(xyz), len(self.seqs))
+        delta.path_seqs = self.seqs[len(self.seqs) - n :]
+        delta.path_xyz = np.ascontiguousarray(xyz[len(xyz) - n :])
+        self.full_due = False
+
+
+class ScanLiveMap(LiveMapTracker):
+    """The live map of a ``Slam2D`` core (or a 2D session in a map): keyframe points and scans, its grid."""
+
+    def recorded_frames(self, core: Any) -> int:
+        return len(core.scan_stamps)
+
+    def _gain(self, core: Any) -> None:
+        self._after_scan(core)
 
     def _after_scan(self, core: Any) -> None:
         if core.graph_version != self.version:  # a closure moved the keyframes
@@ -150,6 +207,44 @@ class LiveMapTracker:
         origin = T.apply(kf.laser_origin[None, :])[0]
         ends = _clip(origin, T.apply(kf.full_points), core.config.grid.max_range_m)
         return origin.astype(np.float32), ends.astype(np.float32)
+
+    def _describe(self, core: Any, delta: MapDelta) -> None:
+        delta.voxel_m = float(core.config.frontend.map_voxel_m)
+        g = core.config.grid
+        delta.grid = {
+            "resolution_m": g.resolution_m,
+            "log_odds_hit": g.log_odds_hit,
+            "log_odds_miss": g.log_odds_miss,
+            "log_odds_min": g.log_odds_min,
+            "log_odds_max": g.log_odds_max,
+        }
+
+    def _full_map(self, core: Any, delta: MapDelta) -> NDArray[np.float32]:
+        delta.points = _xyz(core.point_map()) if core.keyframes else np.zeros((0, 3), np.float32)
+        delta.scans = [self._scan(core, k) for k in range(len(core.keyframes))]
+        poses = core.poses()
+        xyz = np.array([[T.x, T.y, 0.0] for T in poses], dtype=np.float32).reshape(-1, 3)
+        self.keyframes, self.version = len(core.keyframes), core.graph_version
+        return xyz
+
+
+def _seed_mode(core: Any) -> bool:
+    """A depth core in the seed mode (its map is the seed pipeline's, re-filtered its own way)."""
+    return bool(getattr(core.config, "mode", "default") == "seed")
+
+
+class DepthLiveMap(LiveMapTracker):
+    """The live map of a ``Mapper3D`` core (or a depth session in a map): keyframe points, or the seed map's
+    appended rows in the seed mode."""
+
+    def recorded_frames(self, core: Any) -> int:
+        return len(core.stamps)
+
+    def _gain(self, core: Any) -> None:
+        if _seed_mode(core):
+            self._after_seed(core)
+        else:
+            self._after_depth(core)
 
     def _after_depth(self, core: Any) -> None:
         from lidarslam.geometry.se3 import transform_points_3d
@@ -173,60 +268,23 @@ class LiveMapTracker:
         self.seed_rows = rows
         self.seed_last = core.seed_map[rows - 1].tolist() if rows else None
 
-    # ---------------------------------------------------------------- publishing
-    def take(self, core: Any) -> MapDelta | None:
-        """The delta of the frames since the last take (None when there were none); resets the pending parts."""
-        if self._first is None:
-            return None
-        delta = MapDelta(self._first, self._last, pose=self._pose)
-        if self.kind == "lidar2d":
-            delta.voxel_m = float(core.config.frontend.map_voxel_m)
-            g = core.config.grid
-            delta.grid = {
-                "resolution_m": g.resolution_m,
-                "log_odds_hit": g.log_odds_hit,
-                "log_odds_miss": g.log_odds_miss,
-                "log_odds_min": g.log_odds_min,
-                "log_odds_max": g.log_odds_max,
-            }
-        elif getattr(core.config, "mode", "default") != "seed":  # the seed map is filtered its own way
+    def _describe(self, core: Any, delta: MapDelta) -> None:
+        if not _seed_mode(core):  # the seed map is filtered its own way
             delta.voxel_m = float(core.config.map.voxel_m)
-        try:
-            if self.full_due:
-                self._fill_full(core, delta)
-            else:
-                if self._points:
-                    delta.points = np.vstack(self._points)
-                delta.scans = self._scans
-        finally:
-            self.drop_pending()
-        return delta
 
-    def drop_pending(self) -> None:
-        """Forget the parts gathered since the last take (the frames were replayed, or the delta failed)."""
-        self._first, self._pose, self._points, self._scans = None, None, [], []
-
-    def _fill_full(self, core: Any, delta: MapDelta) -> None:
-        delta.full = True
-        if self.kind == "lidar2d":
-            delta.points = _xyz(core.point_map()) if core.keyframes else np.zeros((0, 3), np.float32)
-            delta.scans = [self._scan(core, k) for k in range(len(core.keyframes))]
-            poses = core.poses()
-            xyz = np.array([[T.x, T.y, 0.0] for T in poses], dtype=np.float32).reshape(-1, 3)
-            self.keyframes, self.version = len(core.keyframes), core.graph_version
+    def _full_map(self, core: Any, delta: MapDelta) -> NDArray[np.float32]:
+        delta.points = np.asarray(core.map_points(filtered=False), dtype=np.float32).reshape(-1, 3)
+        traj = core.trajectory()
+        xyz = np.asarray(traj.poses, dtype=np.float32).reshape(-1, 4, 4)[:, :3, 3]
+        if _seed_mode(core):
+            self.seed_rows = len(core.seed_map)
+            self.seed_last = core.seed_map[-1].tolist() if self.seed_rows else None
         else:
-            delta.points = np.asarray(core.map_points(filtered=False), dtype=np.float32).reshape(-1, 3)
-            traj = core.trajectory()
-            xyz = np.asarray(traj.poses, dtype=np.float32).reshape(-1, 4, 4)[:, :3, 3]
-            if getattr(core.config, "mode", "default") == "seed":
-                self.seed_rows = len(core.seed_map)
-                self.seed_last = core.seed_map[-1].tolist() if self.seed_rows else None
-            else:
-                self.keyframes, self.version = len(getattr(core, "keyframes", ())), getattr(core, "loops", 0)
-        n = min(len(xyz), len(self.seqs))
-        delta.path_seqs = self.seqs[len(self.seqs) - n :]
-        delta.path_xyz = np.ascontiguousarray(xyz[len(xyz) - n :])
-        self.full_due = False
+            self.keyframes, self.version = len(getattr(core, "keyframes", ())), getattr(core, "loops", 0)
+        return xyz
+
+
+TRACKERS: dict[str, type[LiveMapTracker]] = {"lidar2d": ScanLiveMap, "depth": DepthLiveMap}
 
 
 # -------------------------------------------------------------------- compaction (the event stream's side)

@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 
 from lidarslam.service.codec import UploadError
 from lidarslam.service.db import Database
-from lidarslam.service.pipelines import SessionPipeline
+from lidarslam.service.pipeline_base import GridPipeline, MeshPipeline, Pipeline
 from lidarslam.service.store import load_checkpoint
 
 OCCUPIED_THRESH, FREE_THRESH = 0.65, 0.196
@@ -108,15 +108,19 @@ def mesh_bytes(mesh: Any) -> bytes:
     raise UploadError(f"the mapper returned a mesh of unknown type {type(mesh).__name__}", 500)
 
 
-def render(pipeline: SessionPipeline, name: str) -> bytes:
-    """One artefact (a key of MEDIA_TYPES) of the pipeline."""
+def render(pipeline: Pipeline, name: str) -> bytes:
+    """One artefact (a key of MEDIA_TYPES) of the pipeline; UploadError 404 for one its kind does not have."""
     if name == "trajectory.tum":
         return tum_bytes(pipeline.trajectory())
     if name == "map.ply":
         return ply_points(pipeline.map_points())
     if name == "mesh.ply":
+        if not isinstance(pipeline, MeshPipeline):
+            raise UploadError("meshes exist for depth sessions only", 404)
         return mesh_bytes(pipeline.mesh())
     if name in ("map.pgm", "map.png", "map.yaml"):
+        if not isinstance(pipeline, GridPipeline):
+            raise UploadError("occupancy grids exist for lidar2d sessions only", 404)
         grid = pipeline.occupancy_grid()
         if name == "map.yaml":
             return grid_yaml(grid)
@@ -130,7 +134,7 @@ class ArtefactCache:
 
     def __init__(self, db: Database, size: int = 16) -> None:
         self.db = db
-        self._pipelines: OrderedDict[str, tuple[int, SessionPipeline]] = OrderedDict()
+        self._pipelines: OrderedDict[str, tuple[int, Pipeline]] = OrderedDict()
         self._bytes: OrderedDict[tuple[str, int, str], bytes] = OrderedDict()
         self._size = size
         self._lock = threading.Lock()

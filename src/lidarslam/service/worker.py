@@ -38,7 +38,7 @@ from lidarslam.service import store
 from lidarslam.service.db import CorruptDatabaseError, Database, is_corruption
 from lidarslam.service.frame_budget import FrameBudget, FrameOverBudget, over_budget_error
 from lidarslam.service.leases import LeaseLostError, Leases
-from lidarslam.service.pipelines import PipelineUnavailableError, SessionPipeline, new_pipeline, warm_up_pipelines
+from lidarslam.service.pipelines import Pipeline, PipelineUnavailableError, new_pipeline, warm_up_pipelines
 from lidarslam.service.settings import Settings
 from lidarslam.service.worker_store import (
     Result,
@@ -70,6 +70,21 @@ class WorkerStats:
     over_budget: int = 0
 
 
+@dataclass
+class _Run:
+    """One session's processing by :meth:`Worker.process`: its pipeline, where it is, its checkpoint's state."""
+
+    sid: str
+    kind: str
+    params: dict[str, Any]
+    pipeline: Pipeline
+    next_seq: int
+    ckpt_seq: int | None
+    last_ckpt_time: float  # monotonic time of the last checkpoint
+    ckpt_cost_s: float  # what it cost
+    processed: int = 0
+
+
 class Worker:
     """Processes pending frames of any session; several workers (processes, machines) can share one database."""
 
@@ -79,7 +94,7 @@ class Worker:
         owner = owner or f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:6]}"
         self.leases = Leases(db, owner, settings.lease_s)
         self.stats = WorkerStats()
-        self._cache: OrderedDict[str, tuple[int, SessionPipeline]] = OrderedDict()
+        self._cache: OrderedDict[str, tuple[int, Pipeline]] = OrderedDict()
         self._cache_size = cache_size
         # Per session: (monotonic time of its last checkpoint, what that checkpoint cost, s).
         self._ckpt_meta: dict[str, tuple[float, float]] = {}
@@ -149,77 +164,104 @@ class Worker:
 
     # ---------------------------------------------------------------- processing
     def process(self, sid: str, stop: threading.Event | None = None) -> int:
+        """Process the session's contiguous pending frames (until ``stop``, or half its lease, has passed);
+        returns how many were processed."""
         kind, params, next_seq, ckpt_seq = session_to_process(self.db, sid)
         pipeline, ckpt_seq = self._restore(sid, kind, params, next_seq, ckpt_seq)
         last_ckpt_time, ckpt_cost_s = self._ckpt_meta.get(sid, (time.monotonic(), 0.0))
+        run = _Run(sid, kind, params, pipeline, next_seq, ckpt_seq, last_ckpt_time, ckpt_cost_s)
         unsaved = self._unsaved.pop(sid, None)
-        processed = 0
         lease_deadline = time.monotonic() + self.settings.lease_s * 0.5
         while stop is None or not stop.is_set():
-            frames = next_frames(self.db, sid, next_seq)
+            frames = next_frames(self.db, sid, run.next_seq)
             if not frames:
                 break
-            group: list[Result] = []
-            details: dict[int, dict[str, Any]] = {}  # a session in a map: each frame's localization
-            group_start = time.monotonic()
-            for k, (seq, stamp, encoding, payload) in enumerate(frames):
-                pose, error, stopped = self._run_budgeted(pipeline, seq, encoding, payload)
-                group.append((seq, stamp, pose, error))
-                if pipeline.detail is not None and not stopped:
-                    details[seq] = pipeline.detail
-                if stopped:
-                    # Stopped mid-frame, the pipeline's state is unknown: commit the frame as failed (with the ones
-                    # before it in the group, without their map delta), then rebuild the pipeline from the
-                    # checkpoint and the committed frames, skipping the stopped ones, and go on.
-                    commit_results(self.db, self.leases, sid, group, None, None, details)
-                    processed += len(group)
-                    self.stats.frames += len(group)
-                    next_seq = seq + 1
-                    self._cache.pop(sid, None)
-                    pipeline, _ = self._restore(sid, kind, params, next_seq, ckpt_seq)
-                    pipeline.live.full_due = True  # the frames committed with the stopped one sent no map delta
-                    # A checkpoint of the rebuilt state at once: another stop then replays nothing.
-                    self._checkpoint(sid, seq, pipeline)
-                    ckpt_seq, (last_ckpt_time, ckpt_cost_s) = seq, self._ckpt_meta[sid]
-                    self._cache[sid] = (seq, pipeline)
-                    break
-                # A backlog is committed in groups (one transaction per ~GROUP_S of work); a live frame alone.
-                if k < len(frames) - 1 and time.monotonic() - group_start < GROUP_S:
-                    continue
-                elapsed = time.monotonic() - last_ckpt_time
-                # Every N frames or T seconds, but never more than ~10 % of the time on checkpoints (a 3D map's
-                # pickle grows to many MB): the frames after a checkpoint are replayed on resume anyway.
-                due = elapsed >= CHECKPOINT_COST_FACTOR * ckpt_cost_s and (
-                    seq - (ckpt_seq if ckpt_seq is not None else -1) >= self.settings.checkpoint_every
-                    or elapsed >= self.settings.checkpoint_interval_s
-                )
-                t0 = time.monotonic()
-                delta = pipeline.take_map_delta()  # before the pickle: nothing pending goes into a checkpoint
-                state = pickle.dumps(pipeline, protocol=pickle.HIGHEST_PROTOCOL) if due else None
-                commit_results(self.db, self.leases, sid, group, state, delta, details)
-                self._cache[sid] = (seq, pipeline)
-                if state is not None:
-                    ckpt_seq, last_ckpt_time = seq, time.monotonic()
-                    ckpt_cost_s = last_ckpt_time - t0
-                    self._ckpt_meta[sid] = (last_ckpt_time, ckpt_cost_s)
-                    self.stats.checkpoints += 1
-                next_seq = seq + 1
-                processed += len(group)
-                self.stats.frames += len(group)
-                group, details = [], {}
-                group_start = time.monotonic()
+            self._process_frames(run, frames)
             if time.monotonic() > lease_deadline:
                 break  # let other sessions have their turn; the lease is renewed with every commit anyway
+        self._settle_checkpoint(run, unsaved)
+        self._trim_cache(sid)
+        self.release(sid)
+        return run.processed
+
+    def _process_frames(self, run: _Run, frames: list[tuple[int, float, str, bytes]]) -> None:
+        """The frames through the pipeline, committed in groups (one transaction per ~GROUP_S of work in a
+        backlog; a live frame alone)."""
+        group: list[Result] = []
+        details: dict[int, dict[str, Any]] = {}  # a session in a map: each frame's localization
+        group_start = time.monotonic()
+        for k, (seq, stamp, encoding, payload) in enumerate(frames):
+            pose, error, stopped = self._run_budgeted(run.pipeline, seq, encoding, payload)
+            group.append((seq, stamp, pose, error))
+            if run.pipeline.detail is not None and not stopped:
+                details[seq] = run.pipeline.detail
+            if stopped:
+                self._rebuild_after_stop(run, seq, group, details)
+                return
+            if k < len(frames) - 1 and time.monotonic() - group_start < GROUP_S:
+                continue
+            self._commit_group(run, seq, group, details)
+            group, details = [], {}
+            group_start = time.monotonic()
+
+    def _commit_group(self, run: _Run, seq: int, group: list[Result], details: dict[int, dict[str, Any]]) -> None:
+        """The group's results, its live map delta and, when due, the checkpoint after ``seq``, in one
+        transaction. Due every N frames or T seconds, but never more than ~10 % of the time on checkpoints (a
+        3D map's pickle grows to many MB): the frames after a checkpoint are replayed on resume anyway."""
+        sid, pipeline = run.sid, run.pipeline
+        elapsed = time.monotonic() - run.last_ckpt_time
+        due = elapsed >= CHECKPOINT_COST_FACTOR * run.ckpt_cost_s and (
+            seq - (run.ckpt_seq if run.ckpt_seq is not None else -1) >= self.settings.checkpoint_every
+            or elapsed >= self.settings.checkpoint_interval_s
+        )
+        t0 = time.monotonic()
+        delta = pipeline.take_map_delta()  # before the pickle: nothing pending goes into a checkpoint
+        state = pickle.dumps(pipeline, protocol=pickle.HIGHEST_PROTOCOL) if due else None
+        commit_results(self.db, self.leases, sid, group, state, delta, details)
+        self._cache[sid] = (seq, pipeline)
+        if state is not None:
+            run.ckpt_seq, run.last_ckpt_time = seq, time.monotonic()
+            run.ckpt_cost_s = run.last_ckpt_time - t0
+            self._ckpt_meta[sid] = (run.last_ckpt_time, run.ckpt_cost_s)
+            self.stats.checkpoints += 1
+        run.next_seq = seq + 1
+        run.processed += len(group)
+        self.stats.frames += len(group)
+
+    def _rebuild_after_stop(self, run: _Run, seq: int, group: list[Result], details: dict[int, dict[str, Any]]) -> None:
+        """Stopped mid-frame ``seq``, the pipeline's state is unknown: commit the frame as failed (with the ones
+        before it in the group, without their map delta), then rebuild the pipeline from the checkpoint and the
+        committed frames, skipping the stopped ones."""
+        sid = run.sid
+        commit_results(self.db, self.leases, sid, group, None, None, details)
+        run.processed += len(group)
+        self.stats.frames += len(group)
+        run.next_seq = seq + 1
+        self._cache.pop(sid, None)
+        run.pipeline, _ = self._restore(sid, run.kind, run.params, run.next_seq, run.ckpt_seq)
+        run.pipeline.live.full_due = True  # the frames committed with the stopped one sent no map delta
+        # A checkpoint of the rebuilt state at once: another stop then replays nothing.
+        self._checkpoint(sid, seq, run.pipeline)
+        run.ckpt_seq, (run.last_ckpt_time, run.ckpt_cost_s) = seq, self._ckpt_meta[sid]
+        self._cache[sid] = (seq, run.pipeline)
+
+    def _settle_checkpoint(self, run: _Run, unsaved: tuple[int, float] | None) -> None:
+        """After the frames: the checkpoint of the newest one now (the session's first, or one a dead worker
+        left missing), or noted as due once the session stays idle (:meth:`flush_checkpoints`)."""
+        sid, processed, next_seq, ckpt_seq = run.sid, run.processed, run.next_seq, run.ckpt_seq
         if not processed and unsaved is not None:
             self._unsaved[sid] = unsaved
         elif not processed and next_seq > 0 and ckpt_seq != next_seq - 1:
             # Claimed for its missing checkpoint (the worker that processed it died first): replayed, write it.
-            self._checkpoint(sid, next_seq - 1, pipeline)
+            self._checkpoint(sid, next_seq - 1, run.pipeline)
         if processed and ckpt_seq != next_seq - 1:
             if ckpt_seq is None:  # a first checkpoint at once: downloads need one
-                self._checkpoint(sid, next_seq - 1, pipeline)
+                self._checkpoint(sid, next_seq - 1, run.pipeline)
             else:
                 self._unsaved[sid] = (next_seq - 1, time.monotonic())
+
+    def _trim_cache(self, sid: str) -> None:
+        """``sid`` the newest of the cached pipelines; the oldest beyond ``cache_size`` checkpointed and dropped."""
         if sid in self._cache:
             self._cache.move_to_end(sid)
         while len(self._cache) > self._cache_size:
@@ -228,11 +270,9 @@ class Worker:
                 self.flush_checkpoints(idle_s=0.0, only=old)
             self._cache.pop(old, None)
             self._unsaved.pop(old, None)
-        self.release(sid)
-        return processed
 
     # ---------------------------------------------------------------- checkpoints
-    def _checkpoint(self, sid: str, seq: int, pipeline: SessionPipeline) -> None:
+    def _checkpoint(self, sid: str, seq: int, pipeline: Pipeline) -> None:
         """The checkpoint after frame ``seq`` (the caller holds the lease)."""
         t0 = time.monotonic()
         commit_checkpoint(self.db, self.leases, sid, seq, pickle.dumps(pipeline, protocol=pickle.HIGHEST_PROTOCOL))
@@ -264,13 +304,13 @@ class Worker:
 
     def _restore(
         self, sid: str, kind: str, params: dict[str, object], next_seq: int, ckpt_seq: int | None
-    ) -> tuple[SessionPipeline, int | None]:
+    ) -> tuple[Pipeline, int | None]:
         cached = self._cache.get(sid)
         if cached is not None and cached[0] == next_seq - 1:
             return cached[1], ckpt_seq
         self._cache.pop(sid, None)
         start = -1
-        pipeline: SessionPipeline | None = None
+        pipeline: Pipeline | None = None
         checkpoint = store.load_checkpoint(self.db, sid) if ckpt_seq is not None else None
         if checkpoint is not None:
             try:
@@ -300,7 +340,7 @@ class Worker:
         return pipeline, ckpt_seq
 
     def _run_budgeted(
-        self, pipeline: SessionPipeline, seq: int, encoding: str, payload: bytes
+        self, pipeline: Pipeline, seq: int, encoding: str, payload: bytes
     ) -> tuple[list[float] | None, str | None, bool]:
         """(pose, error, stopped): the frame through :meth:`_run_frame` within ``settings.frame_budget_s``; a frame
         stopped there (``stopped`` True) gets pose None and the error :func:`over_budget_error`."""
@@ -316,7 +356,7 @@ class Worker:
 
     @staticmethod
     def _run_frame(
-        pipeline: SessionPipeline, seq: int, encoding: str, payload: bytes
+        pipeline: Pipeline, seq: int, encoding: str, payload: bytes
     ) -> tuple[list[float] | None, str | None]:
         try:
             _stamp, T = pipeline.add(encoding, payload, seq=seq)
