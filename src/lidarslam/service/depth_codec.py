@@ -340,5 +340,24 @@ def parse_depth_parts(
 
 
 def decode_depth(payload: bytes) -> DepthUpload:
-    """The stored form back (trusted: it was validated on upload)."""
-    return parse_depth_binary(payload, max_seq=2**32, max_pixels=2**40)
+    """The stored form back, read as it was stored: it passed :func:`parse_depth_binary`'s checks on upload, so
+    nothing is checked again (the values are those the checks returned)."""
+    vals = DEPTH_HEADER.unpack_from(payload)
+    flags, seq, width, height, stamp, scale = vals[2:8]
+    u16, n, off = bool(flags & F_U16), width * height, DEPTH_HEADER.size
+    bpp = 2 if u16 else 4
+    depth = np.frombuffer(payload, "<u2" if u16 else "<f4", n, off).reshape(height, width)
+    depth = depth.astype(np.uint16 if u16 else np.float32)
+    end = off + n * bpp
+    conf = None
+    if flags & F_CONF:
+        conf = np.frombuffer(payload, np.uint8, n, end).reshape(height, width).copy()
+        end += n
+    intrinsics = tuple(float(v) for v in vals[8:12]) if flags & F_INTR else None
+    T = np.asarray(vals[12:28], dtype=np.float64).reshape(4, 4) if flags & F_POSE else None
+    imu = None
+    if flags & F_IMU:
+        count = IMU_COUNT.unpack_from(payload, end)[0]
+        rows = np.frombuffer(payload, "<f8", 7 * count, end + IMU_COUNT.size).reshape(count, 7).astype(np.float64)
+        imu = ImuChunk(rows[:, 0].copy(), rows[:, 1:4].copy(), rows[:, 4:7].copy())
+    return DepthUpload(seq, float(stamp), depth, float(scale) if u16 else 1.0, conf, intrinsics, T, imu)  # type: ignore[arg-type]

@@ -134,5 +134,12 @@ def parse_scan_binary(body: bytes, *, max_seq: int, max_beams: int) -> ScanUploa
 
 
 def decode_scan(payload: bytes) -> ScanUpload:
-    """The stored form back (trusted: it was validated on upload)."""
-    return parse_scan_binary(payload, max_seq=2**32, max_beams=2**31)
+    """The stored form back, read as it was stored: it passed :func:`parse_scan_binary`'s checks on upload, so
+    nothing is checked again (the values are those the checks returned)."""
+    _magic, _version, flags, seq, n, stamp, ox, oy, oth = SCAN_HEADER.unpack_from(payload)
+    ranges = np.frombuffer(payload, "<f4", n, SCAN_HEADER.size).astype(np.float32)
+    angles = None
+    if flags & F_ANGLES:
+        angles = np.frombuffer(payload, "<f4", n, SCAN_HEADER.size + 4 * n).astype(np.float32)
+    odom = (float(ox), float(oy), float(oth)) if flags & F_ODOM else None
+    return ScanUpload(seq, float(stamp), ranges, angles, odom)
