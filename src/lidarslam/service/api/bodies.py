@@ -25,22 +25,31 @@ from lidarslam.service.upload_checks import parse_json_bounded
 async def parse_upload(request: Request, info: store.SessionInfo, limits: Limits) -> ScanUpload | DepthUpload:
     """The frame in ``request``'s body for the session ``info``; UploadError (4xx) when it is not one."""
     ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
-    if info.kind == "lidar2d":
-        body = await request.body()
-        if ctype == "application/json":
-            # Off the event loop, and refused unparsed beyond a scan's values (ranges and angles of max_beams).
-            max_nodes = 2 * limits.max_beams + 64
-            obj = await run_in_threadpool(parse_json_bounded, body, max_nodes, "body")
-            scan = await run_in_threadpool(parse_scan_json, obj, max_seq=limits.max_seq, max_beams=limits.max_beams)
-        elif ctype == "application/octet-stream":
-            scan = parse_scan_binary(body, max_seq=limits.max_seq, max_beams=limits.max_beams)
-        else:
-            raise UploadError(
-                f"lidar2d frames are application/json or application/octet-stream, not {ctype or 'none'!r}",
-                415,
-            )
-        check_scan_against_session(scan, info.params)
-        return scan
+    parse = parse_scan_upload if info.kind == "lidar2d" else parse_depth_upload
+    return await parse(request, ctype, info, limits)
+
+
+async def parse_scan_upload(request: Request, ctype: str, info: store.SessionInfo, limits: Limits) -> ScanUpload:
+    """A 2D scan as JSON or the LS2D binary layout, checked against the session's beams."""
+    body = await request.body()
+    if ctype == "application/json":
+        # Off the event loop, and refused unparsed beyond a scan's values (ranges and angles of max_beams).
+        max_nodes = 2 * limits.max_beams + 64
+        obj = await run_in_threadpool(parse_json_bounded, body, max_nodes, "body")
+        scan = await run_in_threadpool(parse_scan_json, obj, max_seq=limits.max_seq, max_beams=limits.max_beams)
+    elif ctype == "application/octet-stream":
+        scan = parse_scan_binary(body, max_seq=limits.max_seq, max_beams=limits.max_beams)
+    else:
+        raise UploadError(
+            f"lidar2d frames are application/json or application/octet-stream, not {ctype or 'none'!r}",
+            415,
+        )
+    check_scan_against_session(scan, info.params)
+    return scan
+
+
+async def parse_depth_upload(request: Request, ctype: str, info: store.SessionInfo, limits: Limits) -> DepthUpload:
+    """A depth frame in the LSDP binary layout or as multipart parts, checked against the session's camera."""
     if ctype in ("application/x-lidarslam-depth", "application/octet-stream"):
         frame = parse_depth_binary(await request.body(), max_seq=limits.max_seq, max_pixels=limits.max_image_pixels)
     elif ctype == "multipart/form-data":

@@ -9,6 +9,7 @@ import contextlib
 import logging
 import re
 import shutil
+from dataclasses import dataclass
 from functools import partial
 from typing import Any
 
@@ -38,31 +39,43 @@ class CreateUpload(BaseModel):
     sha256: str | None = Field(None, pattern="^[0-9a-f]{64}$", description="hex digest, checked once all arrived")
 
 
-def uploads_router(db: Database, access: Access, writer: FrameWriter, limits: Limits,
-                   upload_limits: UploadLimits) -> APIRouter:  # fmt: skip
-    router = APIRouter(prefix="/api/v1/uploads", tags=["uploads"])
-    chunk_bytes = min(upload_limits.chunk_bytes, limits.max_body_bytes)
+def client_host(request: Request) -> str:
+    """The address the request came from (the session's client), ``unknown`` when the server does not know it."""
+    return request.client.host if request.client else "unknown"
 
-    async def authorize(request: Request, uid: str) -> uploads.UploadInfo:
-        if not UPLOAD_ID.match(uid):
-            raise UploadError("upload id must be 32 lowercase hex digits", 404, "id")
-        token = bearer_token(request.headers.get("authorization"))
-        if token is None:
-            raise StarletteHTTPException(401, "missing Authorization: Bearer TOKEN", {"WWW-Authenticate": "Bearer"})
-        info = await run_in_threadpool(uploads.get_upload, db, uid)
-        admin = is_admin(token, access.admin_sha)
-        if info is None:
-            if admin:
-                raise UploadError(f"upload {uid} does not exist", 404, "id")
-            raise UploadError("this token does not grant access to this upload", 403)
-        if not admin and not store.token_matches(token, info.token_sha256):
-            raise UploadError("this token does not grant access to this upload", 403)
-        return info
 
-    def finish(info: uploads.UploadInfo, client: str) -> None:
-        """Every byte arrived: check, unpack, read, open the session and start feeding it (or refuse, 4xx)."""
+async def authorize_upload(db: Database, access: Access, request: Request, uid: str) -> uploads.UploadInfo:
+    """The upload ``uid``, when the request's bearer token is its token or the admin token (else 401, 403, 404)."""
+    if not UPLOAD_ID.match(uid):
+        raise UploadError("upload id must be 32 lowercase hex digits", 404, "id")
+    token = bearer_token(request.headers.get("authorization"))
+    if token is None:
+        raise StarletteHTTPException(401, "missing Authorization: Bearer TOKEN", {"WWW-Authenticate": "Bearer"})
+    info = await run_in_threadpool(uploads.get_upload, db, uid)
+    admin = is_admin(token, access.admin_sha)
+    if info is None:
+        if admin:
+            raise UploadError(f"upload {uid} does not exist", 404, "id")
+        raise UploadError("this token does not grant access to this upload", 403)
+    if not admin and not store.token_matches(token, info.token_sha256):
+        raise UploadError("this token does not grant access to this upload", 403)
+    return info
+
+
+@dataclass(frozen=True)
+class UploadFinisher:
+    """What an upload whose every byte arrived goes through: check, unpack, read, open the session and start
+    feeding it (or refuse, 4xx)."""
+
+    db: Database
+    writer: FrameWriter
+    limits: Limits
+    upload_limits: UploadLimits
+
+    def __call__(self, info: uploads.UploadInfo, client: str) -> None:
+        db = self.db
         try:
-            prepared = uploads.prepare(db, info, upload_limits)
+            prepared = uploads.prepare(db, info, self.upload_limits)
         except UploadError as err:
             uploads.fail(db, info.id, str(err))
             raise
@@ -74,8 +87,8 @@ def uploads_router(db: Database, access: Access, writer: FrameWriter, limits: Li
             uploads.fail(db, info.id, message)
             raise UploadError(message, 422, "archive") from err
         try:
-            sid = uploads.open_capture_session(db, info, prepared.capture, client, limits)
-            feeder = uploads.Feeder(db, writer, info.id, sid, prepared)
+            sid = uploads.open_capture_session(db, info, prepared.capture, client, self.limits)
+            feeder = uploads.Feeder(db, self.writer, info.id, sid, prepared)
         except BaseException as err:
             shutil.rmtree(prepared.folder, ignore_errors=True)
             if isinstance(err, UploadError):
@@ -83,13 +96,21 @@ def uploads_router(db: Database, access: Access, writer: FrameWriter, limits: Li
             raise
         feeder.thread.start()
 
+
+def uploads_router(db: Database, access: Access, writer: FrameWriter, limits: Limits,
+                   upload_limits: UploadLimits) -> APIRouter:  # fmt: skip
+    router = APIRouter(prefix="/api/v1/uploads", tags=["uploads"])
+    chunk_bytes = min(upload_limits.chunk_bytes, limits.max_body_bytes)
+    finish = UploadFinisher(db, writer, limits, upload_limits)
+    authorize = partial(authorize_upload, db, access)
+
     @router.post("", status_code=201)
     async def create_upload(body: CreateUpload, request: Request) -> dict[str, Any]:
         access.limit_requests(request)
         if body.size > upload_limits.max_archive_bytes:
             raise UploadError(f"{body.name}: {body.size} bytes, more than the limit of "
                               f"{upload_limits.max_archive_bytes} bytes an upload", 413, "size")  # fmt: skip
-        client = request.client.host if request.client else "unknown"
+        client = client_host(request)
         uid, token = await run_in_threadpool(
             uploads.create_upload, db, body.name, body.size, body.sha256, client, upload_limits
         )
@@ -109,7 +130,7 @@ def uploads_router(db: Database, access: Access, writer: FrameWriter, limits: Li
         if complete and await run_in_threadpool(
             partial(uploads.claim, db, uid, stale_s=upload_limits.stale_s, state=uploads.RECEIVING)
         ):  # every byte came but the server stopped before it opened the session: open it now
-            client = request.client.host if request.client else "unknown"
+            client = client_host(request)
             with contextlib.suppress(UploadError):  # a refusal: the body below says 'failed' and why
                 await run_in_threadpool(finish, info, client)
             info = await authorize(request, uid)
@@ -124,7 +145,7 @@ def uploads_router(db: Database, access: Access, writer: FrameWriter, limits: Li
         data = await request.body()
         info = await run_in_threadpool(uploads.put_chunk, db, uid, offset, data)
         if info.received == info.size:
-            client = request.client.host if request.client else "unknown"
+            client = client_host(request)
             await run_in_threadpool(finish, info, client)
             info = await authorize(request, uid)
         return info.body(chunk_bytes)
