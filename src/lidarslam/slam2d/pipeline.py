@@ -160,30 +160,43 @@ class Slam2D:
             # Nothing to anchor the map yet: the scan gets no pose (counted in a warning by finish()).
             self._skipped_before_start.append(index)
             return SE2.identity()
-        if thin.shape[0] < cfg.min_points:
-            self._warn_once("few_points", f"scan {index}: only {thin.shape[0]} usable returns; pose from prediction")
-            self._confident_track = False
-            track_pose = self.frontend.predict_only(scan.stamp, scan.odom)
-        else:
-            # Register against the local map (odometry as initial guess and prior).
-            tracked = self.frontend.track(thin, scan.stamp, scan.odom)
-            track_pose = tracked.T_world_scan
-            self._confident_track = (
-                tracked.method == "map" and tracked.odometry == "used"
-                and tracked.score >= cfg.min_inlier_fraction
-                and not (tracked.match is not None and tracked.match.degenerate)
-            )
-            if not math.isfinite(track_pose.x):
-                raise SlamError(f"scan {index}: registration diverged")
+        track_pose = self._track(index, scan, thin)  # against the local map, or by the prediction alone
         if last_pose is not None and last_stamp is not None and scan.stamp > last_stamp:
-            # The tracked motion (not the prediction) places the two sweeps for the map and the refinement.
+            # The tracked motion (not the prediction) places the two sweeps for the map and the refinement: a
+            # de-skew of its own, not the first one again (on mit-csail the two differ in every scan, by up to 14 cm).
             twist = last_pose.between(track_pose).as_vector() / (scan.stamp - last_stamp)
             self.interlace.observe(raw, odd, twist)
             if delay:
                 points = deskew_interlaced(raw, odd, twist, delay)
                 thin = points[keep]
+        T_world_scan = self._place(index, scan, track_pose, points, thin)  # a keyframe, or a pose in the last one
+        self.metrics.time_total_s += time.perf_counter() - start
+        return T_world_scan
+
+    def _track(self, index: int, scan: LaserScan, thin: FloatArray) -> SE2:
+        """The scan's tracked world pose: registered against the local map (odometry as initial guess and prior),
+        or, with too few returns, the front end's prediction."""
+        cfg = self.config.frontend
+        if thin.shape[0] < cfg.min_points:
+            self._warn_once("few_points", f"scan {index}: only {thin.shape[0]} usable returns; pose from prediction")
+            self._confident_track = False
+            return self.frontend.predict_only(scan.stamp, scan.odom)
+        tracked = self.frontend.track(thin, scan.stamp, scan.odom)
+        track_pose = tracked.T_world_scan
+        self._confident_track = (
+            tracked.method == "map" and tracked.odometry == "used"
+            and tracked.score >= cfg.min_inlier_fraction
+            and not (tracked.match is not None and tracked.match.degenerate)
+        )
+        if not math.isfinite(track_pose.x):
+            raise SlamError(f"scan {index}: registration diverged")
+        return track_pose
+
+    def _place(self, index: int, scan: LaserScan, track_pose: SE2, points: FloatArray, thin: FloatArray) -> SE2:
+        """Keep the scan: a keyframe when the robot moved or turned enough since the last one, else its pose
+        relative to the last keyframe; the final refinement's edges. Its world pose, following the graph."""
         # A keyframe when the robot moved or turned enough since the last one.
-        is_keyframe = self._is_keyframe(track_pose, scan.stamp) and points.shape[0] >= cfg.min_points
+        is_keyframe = self._is_keyframe(track_pose, scan.stamp) and points.shape[0] >= self.config.frontend.min_points
         if is_keyframe:
             self.keyframe_scan.append(len(self.scan_stamps))
             self._add_keyframe(index, scan, points, track_pose)
@@ -208,7 +221,6 @@ class Slam2D:
                 self.tracked_edges.append(Edge(self.keyframe_scan[kf], used, self.scan_T_kf[-1], info, "tracked"))
             if self.config.refine.scan_to_scan:
                 self.chain.add(used, T_world_scan, points, thin)
-        self.metrics.time_total_s += time.perf_counter() - start
         return T_world_scan
 
     def finish(self) -> None:
