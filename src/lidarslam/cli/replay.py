@@ -9,14 +9,16 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import typer
 
 from lidarslam.cli.app import app
 from lidarslam.errors import ServiceError
+
+if TYPE_CHECKING:
+    from lidarslam.service.replay_stream import ReplayPlan
 
 # --wait gives up when the service has processed no frame for this long (a stalled or missing worker)
 STALL_S = 600.0
@@ -76,84 +78,75 @@ def replay(
 ) -> None:
     """Stream a recorded capture to the service like a live sensor; prints the live-view URL first, then a
     summary."""
-    import numpy as np
-
-    from lidarslam.cli.progress import progress_bar
     from lidarslam.cli.service import _read_capture
-    from lidarslam.cli.service_url import ReportUnreachable, check_service_url
-    from lidarslam.service.client import ImuChunker, ServiceClient, save_downloads
+    from lidarslam.cli.service_url import check_service_url
+    from lidarslam.service.replay_stream import ReplayOptions, plan_replay
 
     check_service_url(url)
     if rate is not None and rate < 0:
         raise ServiceError(f"--rate {rate:g}: a rate is 0 (as fast as the service accepts) or positive")
+    plan = plan_replay(_read_capture(capture), ReplayOptions(rate=rate, limit=limit, every=every, imu=not no_imu))
+    summary = _stream(plan, url, rate, retries=retries, wait=wait, out=out, json_out=json_out)
+    if json_out:
+        typer.echo(json.dumps(summary))
+        return
+    for line in summary_lines(summary):
+        typer.echo(line)
 
-    from lidarslam.service.captures import add_imu_params, frame_upload
 
-    loaded = _read_capture(capture)
-    kind, all_frames, params, imu = loaded.kind, loaded.frames, loaded.params, loaded.imu
-    picked = range(0, len(all_frames), every)
-    frames: Sequence[Any] = [all_frames[i] for i in picked] if every > 1 and kind == "lidar2d" else all_frames
-    if every > 1 and kind == "depth":  # lazy: frames are read from disk as they are sent
-        from lidarslam.types.depth import LazyFrames
+def _stream(plan: ReplayPlan, url: str, rate: float | None, *, retries: int, wait: bool, out: Path | None,
+            json_out: bool) -> dict[str, Any]:  # fmt: skip
+    """The plan's frames sent to a new session (with ``wait``, mapped, and with ``out`` downloaded); the
+    summary (the keys of ``--json``)."""
+    import numpy as np
 
-        frames = LazyFrames(len(picked), lambda i: all_frames[picked[i]])
-    count = min(len(frames), limit) if limit > 0 else len(frames)
-    chunker = None
-    if kind == "depth" and imu is not None and not no_imu:  # each frame carries the samples since the last
-        add_imu_params(params, imu)
-        chunker = ImuChunker(imu)
-    imu_sent = 0
-    stamp0 = float(frames[0].stamp)
+    from lidarslam.cli.progress import progress_bar
+    from lidarslam.cli.service_url import ReportUnreachable
+    from lidarslam.service.client import ServiceClient, save_downloads
+    from lidarslam.service.replay_stream import send_frames
+
+    count = plan.count
     with ServiceClient(url, retries=retries, transport=ReportUnreachable(url, retries=retries)) as client:
-        sid = client.create_session(kind, **params)
+        sid = client.create_session(plan.kind, **plan.capture.params)
         view = view_url(url, sid, client.token or "")  # create_session sets the session's token
         if not json_out:
-            typer.echo(f"live view: {view}")
-            if rate is None and count > 1:
-                span = float(frames[count - 1].stamp) - stamp0
-                if span > 30.0:
-                    typer.echo(f"sending at the capture's own pace: {duration_words(span)} "
-                               "(--rate 0: as fast as the service accepts, --rate HZ: that many frames a second)",
-                               err=True)  # fmt: skip
-        start = time.monotonic()
-        latencies: list[float] = []
+            _announce(view, plan, rate)
         with progress_bar("replay", "frames", enabled=not json_out) as progress:
             task = progress.add_task("sending", total=count, rate=0.0)
-            for i in range(count):
-                frame = frames[i]
-                due = start + (frame.stamp - stamp0 if rate is None else (i / rate if rate > 0 else 0.0))
-                delay = due - time.monotonic()
-                if delay > 0:
-                    time.sleep(delay)
-                t0 = time.perf_counter()
-                chunk = chunker.next(float(frame.stamp)) if chunker is not None else None
-                imu_sent += len(chunk.stamps) if chunk is not None else 0
-                client.send(sid, frame_upload(loaded, i, frame, chunk))
-                latencies.append((time.perf_counter() - t0) * 1000.0)
-                progress.update(task, completed=i + 1, rate=(i + 1) / max(time.monotonic() - start, 1e-9))
-            upload_s = time.monotonic() - start
+
+            def sent(done: int, elapsed: float) -> None:
+                progress.update(task, completed=done, rate=done / max(elapsed, 1e-9))
+
+            stats = send_frames(client, sid, plan, rate, sent)
             status = wait_mapped(client, sid, count, progress) if wait else None
         summary: dict[str, Any] = {
             "session": sid,
             "token": client.token,
             "view": view,
             "frames": count,
-            "imu_samples": imu_sent,
-            "upload_s": round(upload_s, 3),
-            "frames_per_s": round(count / max(upload_s, 1e-9), 1),
-            "p95_upload_ms": round(float(np.percentile(latencies, 95)), 2),
+            "imu_samples": stats.imu_samples,
+            "upload_s": round(stats.upload_s, 3),
+            "frames_per_s": round(count / max(stats.upload_s, 1e-9), 1),
+            "p95_upload_ms": round(float(np.percentile(stats.latencies_ms, 95)), 2),
             "retries": client.retry_count,
         }
         if status is not None:
             summary.update(processed=status["frames_processed"], errors=status["errors"],
-                           wall_s=round(time.monotonic() - start, 3))  # fmt: skip
+                           wall_s=round(time.monotonic() - stats.started, 3))  # fmt: skip
             if out is not None:
-                summary["files"] = [str(p) for p in save_downloads(client, sid, kind, out)]
-    if json_out:
-        typer.echo(json.dumps(summary))
-        return
-    for line in summary_lines(summary):
-        typer.echo(line)
+                summary["files"] = [str(p) for p in save_downloads(client, sid, plan.kind, out)]
+    return summary
+
+
+def _announce(view: str, plan: ReplayPlan, rate: float | None) -> None:
+    """The live-view URL, and how long the capture's own pace takes when that is over half a minute."""
+    typer.echo(f"live view: {view}")
+    if rate is None and plan.count > 1:
+        span = plan.span_s()
+        if span > 30.0:
+            typer.echo(f"sending at the capture's own pace: {duration_words(span)} "
+                       "(--rate 0: as fast as the service accepts, --rate HZ: that many frames a second)",
+                       err=True)  # fmt: skip
 
 
 def wait_mapped(client: Any, sid: str, count: int, progress: Any, *, poll_s: float = 0.25) -> dict[str, Any]:

@@ -12,12 +12,17 @@ import socket
 import sys
 import threading
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import typer
 
 from lidarslam.cli.app import PLAIN_HELP, app
 from lidarslam.errors import ReaderError, ServiceError
+
+if TYPE_CHECKING:
+    from lidarslam.service.foxglove_live import FoxgloveLive
+    from lidarslam.service.settings import Settings
+    from lidarslam.service.supervisor import WorkerSupervisor
 
 SINGLE_THREADED = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 capture_app = typer.Typer(help="Stream a live sensor to the mapping service.", **PLAIN_HELP)
@@ -58,9 +63,6 @@ def serve(
     import uvicorn
 
     from lidarslam.service.app import create_app
-    from lidarslam.service.settings import Settings
-    from lidarslam.service.supervisor import WorkerSupervisor
-    from lidarslam.service.worker import run_worker_forever
 
     if not allow_remote and not _is_loopback(host):
         raise ServiceError(
@@ -68,55 +70,19 @@ def serve(
         )
     sock = bind_port(host, port)  # before anything is printed: a busy port is one line, not working-looking URLs
     port = sock.getsockname()[1]  # the one the system chose for --port 0
-    supplied = admin_token or Settings.from_env().admin_token  # also $LIDARSLAM_ADMIN_TOKEN_FILE
-    admin = supplied or secrets.token_urlsafe(24)
-    settings = Settings.from_env(admin_token=admin)
-    settings = Settings.from_env(admin_token=admin, db_url=_absolute_sqlite(db or settings.db_url))
+    settings, admin, supplied = _serve_settings(db, admin_token)
     _configure_logging()
     try:
         application = create_app(settings)
+        # before anything is printed, as the HTTP port
+        bridge = _start_foxglove(application, host, foxglove_port) if foxglove_port is not None else None
     except BaseException:
         sock.close()
         raise
-    bridge = None
-    if foxglove_port is not None:  # before anything is printed, as the HTTP port
-        from lidarslam.service.foxglove_live import FoxgloveLive
-
-        try:
-            bridge = FoxgloveLive(application.state.db, host=host, port=foxglove_port).start()
-        except BaseException:
-            sock.close()
-            raise
     base = f"http://{host}:{port}" if ":" not in host else f"http://[{host}]:{port}"
-    typer.echo(f"lidarslam service on {base}  (database {application.state.db.safe_url()})")
-    # A token the operator supplied is never printed (logs and terminals keep it); a generated one must be.
-    typer.echo(f"sessions: {base}/#admin={admin}" if supplied is None else f"sessions: {base}/ (with your admin token)")
-    if bridge is not None:
-        typer.echo(f"foxglove: ws://{base.removeprefix('http://').rsplit(':', 1)[0]}:{bridge.port}  (in Foxglove: "
-                   "Open connection, Foxglove WebSocket)")
-    if not no_worker:
-        from lidarslam.cli.kernels import SLAM2D_MODULES, uncached_kernels
-
-        if uncached_kernels(SLAM2D_MODULES):  # the worker compiles them before its first frame
-            typer.echo("the worker is compiling its kernels (first run only, about a minute); the first frames "
-                       "wait for it", err=True)  # fmt: skip
+    _print_addresses(base, application, admin, supplied, bridge)
     stop = threading.Event()
-    supervisor: WorkerSupervisor | None = None
-    if not no_worker:
-        if worker_mode == "thread":
-            threading.Thread(target=run_worker_forever, args=(settings, stop), daemon=True, name="worker").start()
-        else:
-            cmd = [
-                sys.executable,
-                "-m",
-                "lidarslam.cli.main",
-                "worker",
-                "--parent",
-                str(os.getpid()),
-            ]
-            # The URL (and its password) by environment: a command line is readable by every user (ps).
-            env = {**os.environ, **SINGLE_THREADED, "LIDARSLAM_DB": settings.db_url}
-            supervisor = WorkerSupervisor(cmd, env).start()
+    supervisor = None if no_worker else _start_worker(settings, worker_mode, stop)
     if demo:
         threading.Thread(target=_demo, args=(base, admin, stop), daemon=True, name="demo").start()
     server = uvicorn.Server(uvicorn.Config(application, host=host, port=port, log_level="warning",
@@ -131,6 +97,59 @@ def serve(
             bridge.stop()
     if not server.started:
         raise ServiceError(f"the service on {base} did not start (see the log above)")
+
+
+def _serve_settings(db: str | None, admin_token: str | None) -> tuple[Settings, str, str | None]:
+    """(settings, the admin token, the token the operator supplied or None): ``--admin-token``, else
+    $LIDARSLAM_ADMIN_TOKEN (or its _FILE), else a random one; the database URL of ``--db`` or the environment."""
+    from lidarslam.service.settings import Settings
+
+    supplied = admin_token or Settings.from_env().admin_token  # also $LIDARSLAM_ADMIN_TOKEN_FILE
+    admin = supplied or secrets.token_urlsafe(24)
+    settings = Settings.from_env(admin_token=admin)
+    settings = Settings.from_env(admin_token=admin, db_url=_absolute_sqlite(db or settings.db_url))
+    return settings, admin, supplied
+
+
+def _start_foxglove(application: Any, host: str, foxglove_port: int) -> FoxgloveLive:
+    """The Foxglove WebSocket bridge of every live session, started."""
+    from lidarslam.service.foxglove_live import FoxgloveLive
+
+    return FoxgloveLive(application.state.db, host=host, port=foxglove_port).start()
+
+
+def _print_addresses(base: str, application: Any, admin: str, supplied: str | None, bridge: Any) -> None:
+    typer.echo(f"lidarslam service on {base}  (database {application.state.db.safe_url()})")
+    # A token the operator supplied is never printed (logs and terminals keep it); a generated one must be.
+    typer.echo(f"sessions: {base}/#admin={admin}" if supplied is None else f"sessions: {base}/ (with your admin token)")
+    if bridge is not None:
+        typer.echo(f"foxglove: ws://{base.removeprefix('http://').rsplit(':', 1)[0]}:{bridge.port}  (in Foxglove: "
+                   "Open connection, Foxglove WebSocket)")
+
+
+def _start_worker(settings: Settings, worker_mode: str, stop: threading.Event) -> WorkerSupervisor | None:
+    """The worker beside the server: a thread (``worker_mode`` 'thread'), else a supervised process (returned)."""
+    from lidarslam.cli.kernels import SLAM2D_MODULES, uncached_kernels
+    from lidarslam.service.supervisor import WorkerSupervisor
+    from lidarslam.service.worker import run_worker_forever
+
+    if uncached_kernels(SLAM2D_MODULES):  # the worker compiles them before its first frame
+        typer.echo("the worker is compiling its kernels (first run only, about a minute); the first frames "
+                   "wait for it", err=True)  # fmt: skip
+    if worker_mode == "thread":
+        threading.Thread(target=run_worker_forever, args=(settings, stop), daemon=True, name="worker").start()
+        return None
+    cmd = [
+        sys.executable,
+        "-m",
+        "lidarslam.cli.main",
+        "worker",
+        "--parent",
+        str(os.getpid()),
+    ]
+    # The URL (and its password) by environment: a command line is readable by every user (ps).
+    env = {**os.environ, **SINGLE_THREADED, "LIDARSLAM_DB": settings.db_url}
+    return WorkerSupervisor(cmd, env).start()
 
 
 def bind_port(host: str, port: int) -> socket.socket:
