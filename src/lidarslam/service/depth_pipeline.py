@@ -67,6 +67,7 @@ class DepthPipeline(FramePipeline):
     KIND = "depth"
     ENCODING = DEPTH_ENCODING
     TRACKER = DepthLiveMap
+    check_params = staticmethod(check_depth_params)
 
     def __init__(self, params: dict[str, Any], base: BaseMap | None = None) -> None:
         from lidarslam.depth3d.config import config_from_dict

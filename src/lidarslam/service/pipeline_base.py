@@ -10,6 +10,7 @@ The registry of kinds is :mod:`lidarslam.service.pipelines`.
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from typing import Any, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
@@ -61,14 +62,17 @@ class FramePipeline:
     """The part of every kind's pipeline that does not depend on the kind; ``add(encoding, payload)`` returns the
     frame's stamp and (4, 4) T_world_sensor.
 
-    A kind sets ``KIND``, ``ENCODING`` (its stored frame layout), ``TRACKER`` (its live map) and implements
-    :meth:`_add_payload`; its constructor builds ``self.core`` and then calls :meth:`_start`."""
+    A kind sets ``KIND``, ``ENCODING`` (its stored frame layout), ``TRACKER`` (its live map), ``check_params``
+    (its sensor parameters' check) and implements :meth:`_add_payload`; its constructor calls :meth:`_start`
+    and builds ``self.core``."""
 
     KIND: ClassVar[str]
     ENCODING: ClassVar[str]
     TRACKER: ClassVar[type[LiveMapTracker]]
     core: Any
     live: LiveMapTracker
+    # The sensor parameters of a new session, normalised (keyword arguments max_beams, max_pixels).
+    check_params: ClassVar[Callable[..., dict[str, Any]]]
 
     def _start(self, params: dict[str, Any]) -> None:
         self.kind = self.KIND

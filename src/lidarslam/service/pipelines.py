@@ -7,16 +7,15 @@ contract): :class:`lidarslam.service.scan_pipeline.ScanPipeline` (``lidar2d``) a
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from typing import Any
 
 from lidarslam.errors import ConfigError, LidarSlamError, ServiceError
 from lidarslam.service.codec import UploadError, check_finite
 from lidarslam.service.config_bounds import check_config
-from lidarslam.service.depth_pipeline import DepthPipeline, check_depth_params
+from lidarslam.service.depth_pipeline import DepthPipeline
 from lidarslam.service.in_map import BaseMap
 from lidarslam.service.pipeline_base import SKIP_ENCODING, FramePipeline, Pipeline
-from lidarslam.service.scan_pipeline import ScanPipeline, check_scan_params, se2_to_matrix4
+from lidarslam.service.scan_pipeline import ScanPipeline, se2_to_matrix4
 
 __all__ = [
     "KINDS",
@@ -33,16 +32,14 @@ __all__ = [
 
 PIPELINES: dict[str, type[FramePipeline]] = {"lidar2d": ScanPipeline, "depth": DepthPipeline}
 KINDS = tuple(PIPELINES)
-# Each kind's check of its sensor parameters (keyword arguments max_beams, max_pixels).
-PARAM_CHECKS: dict[str, Callable[..., dict[str, Any]]] = {"lidar2d": check_scan_params, "depth": check_depth_params}
 
 
 def validate_params(kind: str, params: dict[str, Any], *, max_beams: int, max_pixels: int) -> dict[str, Any]:
     """Check the sensor parameters of a new session; returns them normalised. Raises UploadError (422)."""
-    check = PARAM_CHECKS.get(kind)
-    if check is None:
+    cls = PIPELINES.get(kind)
+    if cls is None:
         raise UploadError(f"kind must be one of {list(KINDS)}, got {kind!r}", 422, "kind")
-    out = check(params, max_beams=max_beams, max_pixels=max_pixels)
+    out = cls.check_params(params, max_beams=max_beams, max_pixels=max_pixels)
     rate = params.get("rate_hz")
     if rate is not None:
         r = check_finite(rate, "rate_hz")

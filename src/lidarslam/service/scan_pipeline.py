@@ -83,6 +83,7 @@ class ScanPipeline(FramePipeline):
     KIND = "lidar2d"
     ENCODING = SCAN_ENCODING
     TRACKER = ScanLiveMap
+    check_params = staticmethod(check_scan_params)
 
     def __init__(self, params: dict[str, Any], base: BaseMap | None = None) -> None:
         from lidarslam.slam2d.config import Slam2DConfig
