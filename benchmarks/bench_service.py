@@ -453,6 +453,34 @@ def scan_bodies(n: int) -> tuple[list[bytes], dict[str, Any]]:
     }
 
 
+def live_runs(
+    server: Server, db_url: str, n_live: int, skip_mapper_timing: bool
+) -> tuple[dict[str, float], list[dict[str, Any]], list[tuple[str, dict[str, float]]], dict[str, Any]]:
+    """The worker's cold start, the live sessions (2D, depth), the 3D mapper alone and the 2D end-to-end rate."""
+    # Live sessions first, on an idle worker (the load runs below leave it a backlog), once the worker
+    # has loaded both pipelines (a cold worker's first frame waits for imports and compiles: timed apart).
+    cold = warm_up(server.url, db_url)
+    live: list[dict[str, Any]] = []
+    mapper: list[tuple[str, dict[str, float]]] = []
+    mb, mp_, live_source = mines_bodies(n_live)
+    live.append(map_age(server.url, db_url, "lidar2d", mp_, mb, "application/octet-stream", 10.0))
+    live[-1]["capture"] = live_source.split(" (")[0]
+    captures = [("simulated box room 128x96", sim_depth(n_live))]
+    if STRAY.exists():
+        captures.insert(0, ("stray-office-a 256x192", stray_10hz(n_live)))
+    for name, dframes in captures:
+        db_, dp = depth_session(dframes)
+        live.append(map_age(server.url, db_url, "depth", dp, db_, "application/x-lidarslam-depth", 10.0))
+        live[-1]["capture"] = name
+    if not skip_mapper_timing:
+        for name, which in (("stray-office-a 256x192", "stray"), ("simulated box room 128x96", "sim")):
+            if which == "stray" and not STRAY.exists():
+                continue
+            mapper.append((name, mapper_ms(which, n_live)))
+    sb, sp = scan_bodies(100)
+    return cold, live, mapper, end_to_end(server.url, sp, sb)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=10.0)
@@ -475,29 +503,9 @@ def main(argv: list[str] | None = None) -> int:
         live: list[dict[str, Any]] = []
         mapper: list[tuple[str, dict[str, float]]] = []
         flat2d: dict[str, Any] = {}
-        live_source = ""
         cold: dict[str, float] = {}
         if not args.only_accept:
-            # Live sessions first, on an idle worker (the load runs below leave it a backlog), once the worker
-            # has loaded both pipelines (a cold worker's first frame waits for imports and compiles: timed apart).
-            cold = warm_up(server.url, db_url)
-            mb, mp_, live_source = mines_bodies(n_live)
-            live.append(map_age(server.url, db_url, "lidar2d", mp_, mb, "application/octet-stream", 10.0))
-            live[-1]["capture"] = live_source.split(" (")[0]
-            captures = [("simulated box room 128x96", sim_depth(n_live))]
-            if STRAY.exists():
-                captures.insert(0, ("stray-office-a 256x192", stray_10hz(n_live)))
-            for name, dframes in captures:
-                db_, dp = depth_session(dframes)
-                live.append(map_age(server.url, db_url, "depth", dp, db_, "application/x-lidarslam-depth", 10.0))
-                live[-1]["capture"] = name
-            if not args.skip_mapper_timing:
-                for name, which in (("stray-office-a 256x192", "stray"), ("simulated box room 128x96", "sim")):
-                    if which == "stray" and not STRAY.exists():
-                        continue
-                    mapper.append((name, mapper_ms(which, n_live)))
-            sb, sp = scan_bodies(100)
-            flat2d = end_to_end(server.url, sp, sb)
+            cold, live, mapper, flat2d = live_runs(server, db_url, n_live, args.skip_mapper_timing)
         paced = run_clients(server.url, params, bodies, 10, args.seconds, 10.0)
         flat = run_clients(server.url, params, bodies, 10, args.seconds, 0.0)
         if args.only_accept:
