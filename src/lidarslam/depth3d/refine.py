@@ -16,7 +16,6 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -25,6 +24,7 @@ from lidarslam.depth3d.keyframe import Keyframe, is_rigid
 from lidarslam.depth3d.pose_graph import solve_between
 from lidarslam.depth3d.registration import Prepared, Registration, orthonormalized
 from lidarslam.geometry.se3 import rotation_angle, se3_inverse
+from lidarslam.posegraph import cauchy, gaussian_from_information
 
 
 @dataclass(frozen=True)
@@ -123,13 +123,7 @@ def optimize_pairs(poses: NDArray[np.float64], edges: Sequence[PairEdge], *, cau
                    iterations: int = 30) -> NDArray[np.float64]:
     """The keyframe poses (K, 4, 4) T_world_camera after a GTSAM pose graph of ``edges`` (Cauchy kernel, the
     first keyframe fixed)."""
-    import gtsam
-
-    factors = []
-    for e in edges:
-        noise: Any = gtsam.noiseModel.Gaussian.Information(e.information)
-        noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(cauchy_k), noise)
-        factors.append((e.i, e.j, e.T_i_j, noise))
+    factors = [(e.i, e.j, e.T_i_j, cauchy(gaussian_from_information(e.information), cauchy_k)) for e in edges]
     return np.stack([orthonormalized(T) for T in solve_between(poses, factors, iterations=iterations)])
 
 
