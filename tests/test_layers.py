@@ -152,3 +152,21 @@ def test_the_readme_draws_each_layer(names: tuple[str, ...]) -> None:
     for name in names:
         if name != "lidarslam":
             assert name in drawing, f"README's layer drawing lacks {name}"
+
+
+def _third_party_importers(package: str) -> list[str]:
+    """The lidarslam modules that import the third-party ``package`` (any import statement, lazy ones too)."""
+    out = []
+    for name, path in MODULES.items():
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), str(path))):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else []
+            if isinstance(node, ast.ImportFrom) and not node.level:
+                names = [node.module or ""]
+            if any(n == package or n.startswith(package + ".") for n in names):
+                out.append(name)
+                break
+    return sorted(out)
+
+
+def test_one_module_builds_gtsam_graphs() -> None:
+    assert _third_party_importers("gtsam") == ["lidarslam.posegraph"]
