@@ -264,8 +264,8 @@ def test_a_ros1_bag_without_its_index_is_read_by_a_record_scan(tmp_path: Path) -
 
 
 def test_laserscan_bags_stay_2d_logs(tmp_path: Path) -> None:
-    from lidarslam.cli.service import _load_capture
     from lidarslam.io.rosbag.scans import write_rosbag
+    from lidarslam.service.captures import load_capture
     from lidarslam.types import LaserScan
 
     angles = np.linspace(-1.0, 1.0, 50)
@@ -275,18 +275,18 @@ def test_laserscan_bags_stay_2d_logs(tmp_path: Path) -> None:
         write_rosbag(bag, scans)
         with pytest.raises(ReaderError, match=r"depth ROS bag|unknown capture layout"):
             detect_format(bag)
-        assert _load_capture(bag)[0] == "lidar2d"  # lidarslam replay sends it as a 2D log, as before
+        assert load_capture(bag).kind == "lidar2d"  # lidarslam replay sends it as a 2D log, as before
 
 
 def test_the_real_laserscan_bag_is_not_a_depth_capture(shared_data: Path) -> None:
-    from lidarslam.cli.service import _load_capture
+    from lidarslam.service.captures import load_capture
 
     demo = shared_data / "lidar2d" / "hokuyo-rosbag1" / "demo.bag"  # its index is broken: the record scan reads it
     if not demo.exists():
         pytest.skip(f"{demo} is absent")
     with pytest.raises(ReaderError, match=r"demo\.bag: a depth capture is a folder .* or a depth ROS bag"):
         detect_format(demo)
-    assert _load_capture(demo)[0] == "lidar2d"
+    assert load_capture(demo).kind == "lidar2d"
 
 
 def test_not_a_bag(tmp_path: Path) -> None:

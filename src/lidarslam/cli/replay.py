@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any
 import typer
 
 from lidarslam.cli.app import app
-from lidarslam.errors import ServiceError
+from lidarslam.errors import ReaderError, ServiceError
 
 if TYPE_CHECKING:
     from lidarslam.service.replay_stream import ReplayPlan
@@ -78,7 +78,6 @@ def replay(
 ) -> None:
     """Stream a recorded capture to the service like a live sensor; prints the live-view URL first, then a
     summary."""
-    from lidarslam.cli.service import _read_capture
     from lidarslam.cli.service_url import check_service_url
     from lidarslam.service.replay_stream import ReplayOptions, plan_replay
 
@@ -170,3 +169,17 @@ def wait_mapped(client: Any, sid: str, count: int, progress: Any, *, poll_s: flo
             raise ServiceError(f"session {sid}: {done}/{count} frames processed and none for "
                                f"{STALL_S:.0f} s{worker}")  # fmt: skip
         time.sleep(poll_s)
+
+
+def _read_capture(path: Path) -> Any:
+    """:func:`lidarslam.service.captures.load_capture`; a folder that is no capture gets the logs it holds named."""
+    from lidarslam.service.captures import UnknownCaptureError, load_capture
+
+    try:
+        return load_capture(path)
+    except UnknownCaptureError as err:
+        if path.is_dir():  # neither a depth capture nor a ROS2 bag folder: name what it holds
+            from lidarslam.cli.logs import folder_message
+
+            raise ReaderError(folder_message(path, depth=True)) from err
+        raise

@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Any
 import typer
 
 from lidarslam.cli.app import PLAIN_HELP, app
-from lidarslam.errors import ReaderError, ServiceError
+from lidarslam.errors import ServiceError
 
 if TYPE_CHECKING:
     from lidarslam.service.foxglove_live import FoxgloveLive
@@ -236,27 +236,6 @@ def worker(
         run_worker_forever(settings, stop)
     except KeyboardInterrupt:
         stop.set()
-
-
-def _load_capture(path: Path) -> tuple[str, Any, dict[str, Any], Any]:
-    """('lidar2d' | 'depth', frames, session parameters, the capture's ImuSamples or None) of any capture the
-    readers know."""
-    capture = _read_capture(path)
-    return capture.kind, capture.frames, capture.params, capture.imu
-
-
-def _read_capture(path: Path) -> Any:
-    """:func:`lidarslam.service.captures.load_capture`; a folder that is no capture gets the logs it holds named."""
-    from lidarslam.service.captures import UnknownCaptureError, load_capture
-
-    try:
-        return load_capture(path)
-    except UnknownCaptureError as err:
-        if path.is_dir():  # neither a depth capture nor a ROS2 bag folder: name what it holds
-            from lidarslam.cli.logs import folder_message
-
-            raise ReaderError(folder_message(path, depth=True)) from err
-        raise
 
 
 @capture_app.command("rplidar", short_help="Stream a live RPLIDAR to the service.")
