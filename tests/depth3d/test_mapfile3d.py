@@ -5,9 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
@@ -18,6 +16,7 @@ from lidarslam.depth3d.mapper import Mapper3D, make_mapper
 from lidarslam.depth3d.pose_graph import Edge
 from lidarslam.errors import DepthError
 from lidarslam.sim.depth_camera import synthetic_frames
+from map_archive_edits import Change, damaged, damages, drop, foreign, header, non_finite, rewritten, set_array
 
 
 @pytest.fixture(scope="module")
@@ -85,84 +84,37 @@ def test_a_mapper_without_keyframes_or_in_seed_mode_has_no_map() -> None:
 # ---------------------------------------------------------------- bad folders and files
 
 
-def _arrays(folder: Path) -> dict[str, Any]:
-    with np.load(folder / MAP3D_FILE, allow_pickle=False) as npz:
-        return {name: npz[name] for name in npz.files}
-
-
-def _rewritten(saved: Path, target: Path, change: Callable[[dict[str, Any]], None]) -> Path:
-    arrays = _arrays(saved)
-    change(arrays)
-    target.mkdir()
-    with (target / MAP3D_FILE).open("wb") as f:
-        np.savez(f, **arrays)
-    return target
-
-
-def _header(**changes: Any) -> Callable[[dict[str, Any]], None]:
-    def change(arrays: dict[str, Any]) -> None:
-        header = json.loads(str(arrays["header"]))
-        header.update(changes)
-        arrays["header"] = np.array(json.dumps(header))
-
-    return change
-
-
-def _set(name: str, value: Any) -> Callable[[dict[str, Any]], None]:
-    def change(arrays: dict[str, Any]) -> None:
-        arrays[name] = value(arrays[name]) if callable(value) else value
-
-    return change
-
-
-def _drop(name: str) -> Callable[[dict[str, Any]], None]:
-    def change(arrays: dict[str, Any]) -> None:
-        del arrays[name]
-
-    return change
-
-
-def _foreign(arrays: dict[str, Any]) -> None:
-    arrays.clear()
-    arrays["x"] = np.zeros(3)
-
-
-def _non_finite(a: np.ndarray) -> np.ndarray:
-    a = a.copy()
-    a[0, 0] = np.nan
-    return a
-
-
 def _kind(a: np.ndarray) -> np.ndarray:
     a = a.copy()
     a[-1] = "teleport"
     return a
 
 
-REWRITES: dict[str, tuple[Callable[[dict[str, Any]], None], str]] = {
-    "foreign npz": (_foreign, "not a lidarslam 3D map"),
-    "a 2D map": (_header(format="lidarslam.map2d"), "not a lidarslam 3D map"),
-    "header not json": (_set("header", np.array("{nope")), "malformed field 'header'"),
-    "newer version": (_header(version=MAP3D_FORMAT_VERSION + 1), "newer than this lidarslam reads"),
-    "older version": (_header(version=0), "unknown map format version 0"),
-    "version not int": (_header(version="1"), "malformed field 'version'"),
-    "no config": (_set("header", np.array(json.dumps({"format": "lidarslam.map3d", "version": 1}))),
+REWRITES: dict[str, tuple[Change, str]] = {
+    "foreign npz": (foreign, "not a lidarslam 3D map"),
+    "a 2D map": (header(format="lidarslam.map2d"), "not a lidarslam 3D map"),
+    "header not json": (set_array("header", np.array("{nope")), "malformed field 'header'"),
+    "newer version": (header(version=MAP3D_FORMAT_VERSION + 1), "newer than this lidarslam reads"),
+    "older version": (header(version=0), "unknown map format version 0"),
+    "version not int": (header(version="1"), "malformed field 'version'"),
+    "no config": (set_array("header", np.array(json.dumps({"format": "lidarslam.map3d", "version": 1}))),
                   "missing field 'config'"),
-    "bad config": (_header(config={"keyframes": {"nope": 1}}), "malformed field 'config'"),
-    "config not a mapping": (_header(config=[1, 2]), "malformed field 'config'"),
-    "missing poses": (_drop("kf_pose"), "missing field 'kf_pose'"),
-    "missing depth": (_drop("kf_depth"), "missing field 'kf_depth'"),
-    "missing edges": (_drop("edge_sigmas"), "missing field 'edge_sigmas'"),
-    "poses of the wrong shape": (_set("kf_pose", lambda a: a[:, :3]), "malformed field 'kf_pose': expected floats"),
-    "poses as text": (_set("kf_pose", lambda a: a.astype(str)), "malformed field 'kf_pose'"),
-    "non-finite points": (_set("kf_map_points", _non_finite), "malformed field 'kf_map_points'.*non-finite"),
-    "bad offsets": (_set("kf_points_offsets", lambda a: a[::-1].copy()), "malformed field 'kf_points_offsets'"),
-    "depth cut short": (_set("kf_depth", lambda a: a[:-5]), "malformed field 'kf_depth'"),
-    "edge to no keyframe": (_set("edge_ij", lambda a: a + 1000), "malformed field 'edge_ij'"),
-    "zero sigma": (_set("edge_sigmas", lambda a: a * 0), "malformed field 'edge_sigmas'"),
-    "unknown edge kind": (_set("edge_kind", _kind), "malformed field 'edge_kind'.*teleport"),
-    "negative session": (_set("kf_session", lambda a: a - 1), "malformed field 'kf_session'"),
-    "no keyframes": (_set("kf_frame_index", np.zeros(0, dtype=np.int64)), "holds no keyframes"),
+    "bad config": (header(config={"keyframes": {"nope": 1}}), "malformed field 'config'"),
+    "config not a mapping": (header(config=[1, 2]), "malformed field 'config'"),
+    "missing poses": (drop("kf_pose"), "missing field 'kf_pose'"),
+    "missing depth": (drop("kf_depth"), "missing field 'kf_depth'"),
+    "missing edges": (drop("edge_sigmas"), "missing field 'edge_sigmas'"),
+    "poses of the wrong shape": (set_array("kf_pose", lambda a: a[:, :3]),
+                                 "malformed field 'kf_pose': expected floats"),
+    "poses as text": (set_array("kf_pose", lambda a: a.astype(str)), "malformed field 'kf_pose'"),
+    "non-finite points": (set_array("kf_map_points", non_finite), "malformed field 'kf_map_points'.*non-finite"),
+    "bad offsets": (set_array("kf_points_offsets", lambda a: a[::-1].copy()), "malformed field 'kf_points_offsets'"),
+    "depth cut short": (set_array("kf_depth", lambda a: a[:-5]), "malformed field 'kf_depth'"),
+    "edge to no keyframe": (set_array("edge_ij", lambda a: a + 1000), "malformed field 'edge_ij'"),
+    "zero sigma": (set_array("edge_sigmas", lambda a: a * 0), "malformed field 'edge_sigmas'"),
+    "unknown edge kind": (set_array("edge_kind", _kind), "malformed field 'edge_kind'.*teleport"),
+    "negative session": (set_array("kf_session", lambda a: a - 1), "malformed field 'kf_session'"),
+    "no keyframes": (set_array("kf_frame_index", np.zeros(0, dtype=np.int64)), "holds no keyframes"),
 }
 
 
@@ -176,31 +128,18 @@ def _assert_one_line_error(folder: Path, message: str, named: Path) -> None:
 @pytest.mark.parametrize("case", sorted(REWRITES))
 def test_a_foreign_or_malformed_map_is_a_one_line_error(saved: Path, tmp_path: Path, case: str) -> None:
     change, message = REWRITES[case]
-    folder = _rewritten(saved, tmp_path / "bad", change)
+    folder = rewritten(saved, tmp_path / "bad", MAP3D_FILE, change)
     _assert_one_line_error(folder, message, folder / MAP3D_FILE)
 
 
-def _flipped(data: bytes) -> bytes:
-    middle = bytearray(data)
-    for k in range(len(data) // 2, len(data) // 2 + 64):
-        middle[k] ^= 0xFF
-    return bytes(middle)
-
-
-DAMAGES: dict[str, tuple[Callable[[bytes], bytes], str]] = {
-    "truncated": (lambda data: data[: len(data) // 2], "truncated or corrupt"),
-    "bytes flipped": (_flipped, "truncated or corrupt"),
-    "empty": (lambda data: b"", "empty file"),
-    "a text file": (lambda data: b"ply\nformat ascii 1.0\n", "not a numpy .npz archive"),
-}
+DAMAGES = damages(b"ply\nformat ascii 1.0\n")
 
 
 @pytest.mark.parametrize("case", sorted(DAMAGES))
 def test_a_damaged_file_is_a_one_line_error(saved: Path, tmp_path: Path, case: str) -> None:
     damage, message = DAMAGES[case]
-    (tmp_path / "bad").mkdir()
-    (tmp_path / "bad" / MAP3D_FILE).write_bytes(damage((saved / MAP3D_FILE).read_bytes()))
-    _assert_one_line_error(tmp_path / "bad", message, tmp_path / "bad" / MAP3D_FILE)
+    folder = damaged(saved, tmp_path / "bad", MAP3D_FILE, damage)
+    _assert_one_line_error(folder, message, folder / MAP3D_FILE)
 
 
 def test_a_missing_folder_or_file_is_a_one_line_error(tmp_path: Path) -> None:

@@ -4,9 +4,7 @@ file, and the ``slam2d`` command writing a map that loads back with the graph's 
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
@@ -20,6 +18,7 @@ from lidarslam.sim import sensors, simulate_sequence, worlds
 from lidarslam.slam2d import Slam2D, Slam2DConfig
 from lidarslam.slam2d.mapfile import MAP2D_FILE, MAP2D_FORMAT_VERSION, load_map2d
 from lidarslam.types import LaserScan
+from map_archive_edits import Change, damaged, damages, drop, foreign, header, non_finite, rewritten, set_array
 
 
 @pytest.fixture(scope="module")
@@ -83,112 +82,46 @@ def test_a_slam_without_keyframes_has_no_map() -> None:
 # ---------------------------------------------------------------- bad folders and files
 
 
-def _arrays(folder: Path) -> dict[str, Any]:
-    with np.load(folder / MAP2D_FILE, allow_pickle=False) as npz:
-        return {name: npz[name] for name in npz.files}
-
-
-def _rewritten(saved: Path, target: Path, change: Callable[[dict[str, Any]], None]) -> Path:
-    arrays = _arrays(saved)
-    change(arrays)
-    target.mkdir()
-    with (target / MAP2D_FILE).open("wb") as f:
-        np.savez(f, **arrays)
-    return target
-
-
-def _header(**changes: Any) -> Callable[[dict[str, Any]], None]:
-    def change(arrays: dict[str, Any]) -> None:
-        header = json.loads(str(arrays["header"]))
-        header.update(changes)
-        arrays["header"] = np.array(json.dumps(header))
-
-    return change
-
-
-def _set(name: str, value: Any) -> Callable[[dict[str, Any]], None]:
-    def change(arrays: dict[str, Any]) -> None:
-        arrays[name] = value(arrays[name]) if callable(value) else value
-
-    return change
-
-
-def _drop(name: str) -> Callable[[dict[str, Any]], None]:
-    def change(arrays: dict[str, Any]) -> None:
-        del arrays[name]
-
-    return change
-
-
-def _foreign(arrays: dict[str, Any]) -> None:
-    arrays.clear()
-    arrays["x"] = np.zeros(3)
-
-
-def _non_finite(a: np.ndarray) -> np.ndarray:
-    a = a.copy()
-    a[0, 0] = np.nan
-    return a
-
-
-REWRITES: dict[str, tuple[Callable[[dict[str, Any]], None], str]] = {
-    "foreign npz": (_foreign, "not a lidarslam 2D map"),
-    "foreign header": (_header(format="someone.else"), "not a lidarslam 2D map"),
-    "header not json": (_set("header", np.array("{nope")), "malformed field 'header'"),
-    "newer version": (_header(version=MAP2D_FORMAT_VERSION + 1), "newer than this lidarslam reads"),
-    "older version": (_header(version=0), "unknown map format version 0"),
-    "version not int": (_header(version="1"), "malformed field 'version'"),
+REWRITES: dict[str, tuple[Change, str]] = {
+    "foreign npz": (foreign, "not a lidarslam 2D map"),
+    "foreign header": (header(format="someone.else"), "not a lidarslam 2D map"),
+    "header not json": (set_array("header", np.array("{nope")), "malformed field 'header'"),
+    "newer version": (header(version=MAP2D_FORMAT_VERSION + 1), "newer than this lidarslam reads"),
+    "older version": (header(version=0), "unknown map format version 0"),
+    "version not int": (header(version="1"), "malformed field 'version'"),
     "no config": (
-        _set("header", np.array(json.dumps({"format": "lidarslam.map2d", "version": 1}))),
+        set_array("header", np.array(json.dumps({"format": "lidarslam.map2d", "version": 1}))),
         "missing field 'config'",
     ),
-    "bad config": (_header(config={"frontend": {"nope": 1}}), "malformed field 'config'.*unknown field"),
-    "missing poses": (_drop("kf_pose"), "missing field 'kf_pose'"),
-    "missing edges": (_drop("edge_information"), "missing field 'edge_information'"),
+    "bad config": (header(config={"frontend": {"nope": 1}}), "malformed field 'config'.*unknown field"),
+    "missing poses": (drop("kf_pose"), "missing field 'kf_pose'"),
+    "missing edges": (drop("edge_information"), "missing field 'edge_information'"),
     "poses of the wrong shape": (
-        _set("kf_pose", lambda a: a[:, :2]),
+        set_array("kf_pose", lambda a: a[:, :2]),
         "malformed field 'kf_pose': expected floats of shape",
     ),
-    "poses as text": (_set("kf_pose", lambda a: a.astype(str)), "malformed field 'kf_pose'"),
-    "non-finite points": (_set("kf_points", _non_finite), "malformed field 'kf_points'.*non-finite"),
-    "bad offsets": (_set("kf_points_offsets", lambda a: a[::-1].copy()), "malformed field 'kf_points_offsets'"),
-    "edge to no keyframe": (_set("edge_ij", lambda a: a + 1000), "malformed field 'edge_ij'"),
-    "no keyframes": (_set("kf_scan_index", np.zeros(0, dtype=np.int64)), "holds no keyframes"),
+    "poses as text": (set_array("kf_pose", lambda a: a.astype(str)), "malformed field 'kf_pose'"),
+    "non-finite points": (set_array("kf_points", non_finite), "malformed field 'kf_points'.*non-finite"),
+    "bad offsets": (set_array("kf_points_offsets", lambda a: a[::-1].copy()), "malformed field 'kf_points_offsets'"),
+    "edge to no keyframe": (set_array("edge_ij", lambda a: a + 1000), "malformed field 'edge_ij'"),
+    "no keyframes": (set_array("kf_scan_index", np.zeros(0, dtype=np.int64)), "holds no keyframes"),
 }
 
 
 @pytest.mark.parametrize("case", sorted(REWRITES))
 def test_a_foreign_or_malformed_map_is_a_one_line_error(saved: Path, tmp_path: Path, case: str) -> None:
     change, message = REWRITES[case]
-    folder = _rewritten(saved, tmp_path / "bad", change)
+    folder = rewritten(saved, tmp_path / "bad", MAP2D_FILE, change)
     _assert_one_line_error(folder, message, folder / MAP2D_FILE)
 
 
-def _damaged(saved: Path, folder: Path, damage: Callable[[bytes], bytes]) -> Path:
-    folder.mkdir()
-    (folder / MAP2D_FILE).write_bytes(damage((saved / MAP2D_FILE).read_bytes()))
-    return folder
-
-
-def _flipped(data: bytes) -> bytes:
-    middle = bytearray(data)
-    for k in range(len(data) // 2, len(data) // 2 + 64):
-        middle[k] ^= 0xFF
-    return bytes(middle)
-
-
-DAMAGES: dict[str, tuple[Callable[[bytes], bytes], str]] = {
-    "truncated": (lambda data: data[: len(data) // 2], "truncated or corrupt"),
-    "bytes flipped": (_flipped, "truncated or corrupt"),
-    "empty": (lambda data: b"", "empty file"),
-    "a text file": (lambda data: b"VERTEX_SE2 0 0 0 0\n", "not a numpy .npz archive"),
-}
+DAMAGES = damages(b"VERTEX_SE2 0 0 0 0\n")
 
 
 @pytest.mark.parametrize("case", sorted(DAMAGES))
 def test_a_damaged_file_is_a_one_line_error(saved: Path, tmp_path: Path, case: str) -> None:
     damage, message = DAMAGES[case]
-    folder = _damaged(saved, tmp_path / "bad", damage)
+    folder = damaged(saved, tmp_path / "bad", MAP2D_FILE, damage)
     _assert_one_line_error(folder, message, folder / MAP2D_FILE)
 
 
