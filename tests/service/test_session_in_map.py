@@ -315,35 +315,48 @@ def test_the_session_keeps_its_map_when_the_map_session_is_deleted(office: Offic
     assert client.get(f"/api/v1/sessions/{sid}/poses", headers=auth(token)).json()["poses"] == before
 
 
+def upload_depth(client: TestClient, sid: str, token: str, frames: list[Any]) -> None:
+    from conftest import DEPTH_CONTENT_TYPE, depth_upload
+
+    for seq, frame in enumerate(frames):
+        res = client.post(f"/api/v1/sessions/{sid}/frames", content=depth_upload(seq, frame).encode(),
+                          headers={**auth(token), "Content-Type": DEPTH_CONTENT_TYPE})  # fmt: skip
+        assert res.status_code == 200, res.text
+
+
+def map_depth_room(client: TestClient, settings: Settings) -> tuple[list[Any], dict[str, Any], np.ndarray]:
+    """A depth session mapping the simulated room, processed: its frames, its created body (id, token) and
+    T_world_map, the map's frame in the simulation's (from its first pose)."""
+    from conftest import depth_session_body
+    from lidarslam.geometry.se3 import se3_inverse
+    from lidarslam.sim.depth_camera import synthetic_frames
+
+    mapping = synthetic_frames(30, shape=(96, 128), noise_m=0.003)
+    created = client.post("/api/v1/sessions", json=depth_session_body(mapping[0])).json()
+    upload_depth(client, created["id"], created["token"], mapping)
+    Worker(client.app.state.db, settings).run(until_idle=True)
+    first = client.get(f"/api/v1/sessions/{created['id']}/poses?limit=1", headers=auth(created["token"])).json()
+    T_world_map = mapping[0].T_world_camera @ se3_inverse(np.asarray(first["poses"][0]["pose"]).reshape(4, 4))
+    return mapping, created, T_world_map
+
+
 def test_a_depth_session_is_relocalized_in_an_earlier_depth_sessions_map(settings: Settings) -> None:
     """Depth frames of the simulated room, no pose given: found by the global step, then tracked, within the
     map's own error of the truth; the map downloads are the map session's, the map is left out of checkpoints."""
-    from conftest import DEPTH_CONTENT_TYPE, depth_session_body, depth_upload
+    from conftest import depth_session_body, depth_upload
     from lidarslam.geometry.se3 import se3_inverse
     from lidarslam.sim.depth_camera import synthetic_frames
 
     client = TestClient(create_app(settings))
     db = client.app.state.db
-
-    def upload_depth(sid: str, token: str, frames: list[Any]) -> None:
-        for seq, frame in enumerate(frames):
-            res = client.post(f"/api/v1/sessions/{sid}/frames", content=depth_upload(seq, frame).encode(),
-                              headers={**auth(token), "Content-Type": DEPTH_CONTENT_TYPE})  # fmt: skip
-            assert res.status_code == 200, res.text
-
-    mapping = synthetic_frames(30, shape=(96, 128), noise_m=0.003)
-    created = client.post("/api/v1/sessions", json=depth_session_body(mapping[0])).json()
-    upload_depth(created["id"], created["token"], mapping)
-    Worker(db, settings).run(until_idle=True)
-    first = client.get(f"/api/v1/sessions/{created['id']}/poses?limit=1", headers=auth(created["token"])).json()
-    T_world_map = mapping[0].T_world_camera @ se3_inverse(np.asarray(first["poses"][0]["pose"]).reshape(4, 4))
+    mapping, created, T_world_map = map_depth_room(client, settings)
 
     body = {**depth_session_body(mapping[0]), "map": created["id"]}
     res = client.post("/api/v1/sessions", json=body, headers=auth(created["token"]))
     assert res.status_code == 201, res.text
     sid, token = res.json()["id"], res.json()["token"]
     drive = synthetic_frames(30, shape=(96, 128), noise_m=0.003, seed=4)[14:20]
-    upload_depth(sid, token, drive)
+    upload_depth(client, sid, token, drive)
     Worker(db, settings).run(until_idle=True)
 
     poses = client.get(f"/api/v1/sessions/{sid}/poses", headers=auth(token)).json()["poses"]
@@ -376,26 +389,14 @@ def test_a_depth_session_is_relocalized_in_an_earlier_depth_sessions_map(setting
 def test_a_depth_session_extends_an_earlier_depth_sessions_map(settings: Settings) -> None:
     """``map_mode: extend`` for depth: the first frame localized in the saved keyframes' map, then mapped on
     (``Mapper3D.continuing``): one map whose saved keyframes come first, the new poses in the map's frame."""
-    from conftest import DEPTH_CONTENT_TYPE, depth_session_body, depth_upload
+    from conftest import depth_session_body
     from lidarslam.geometry.se3 import se3_inverse
     from lidarslam.sim.depth_camera import synthetic_frames
 
     client = TestClient(create_app(settings))
     db = client.app.state.db
-
-    def upload_depth(sid: str, token: str, frames: list[Any]) -> None:
-        for seq, frame in enumerate(frames):
-            res = client.post(f"/api/v1/sessions/{sid}/frames", content=depth_upload(seq, frame).encode(),
-                              headers={**auth(token), "Content-Type": DEPTH_CONTENT_TYPE})  # fmt: skip
-            assert res.status_code == 200, res.text
-
-    mapping = synthetic_frames(30, shape=(96, 128), noise_m=0.003)
-    created = client.post("/api/v1/sessions", json=depth_session_body(mapping[0])).json()
+    mapping, created, T_world_map = map_depth_room(client, settings)
     map_auth = auth(created["token"])
-    upload_depth(created["id"], created["token"], mapping)
-    Worker(db, settings).run(until_idle=True)
-    first = client.get(f"/api/v1/sessions/{created['id']}/poses?limit=1", headers=map_auth).json()
-    T_world_map = mapping[0].T_world_camera @ se3_inverse(np.asarray(first["poses"][0]["pose"]).reshape(4, 4))
     map_ply = client.get(f"/api/v1/sessions/{created['id']}/map.ply", headers=map_auth).content
     old_keyframes = len(pickle.loads(load_checkpoint(db, created["id"])[1]).core.keyframes)  # type: ignore[index]
 
@@ -404,7 +405,7 @@ def test_a_depth_session_extends_an_earlier_depth_sessions_map(settings: Setting
     assert res.status_code == 201, res.text
     sid, token = res.json()["id"], res.json()["token"]
     drive = synthetic_frames(30, shape=(96, 128), noise_m=0.003, seed=4)[14:]
-    upload_depth(sid, token, drive)
+    upload_depth(client, sid, token, drive)
     Worker(db, settings).run(until_idle=True)
 
     status = client.get(f"/api/v1/sessions/{sid}", headers=auth(token)).json()
@@ -426,7 +427,7 @@ def test_a_depth_session_extends_an_earlier_depth_sessions_map(settings: Setting
     assert client.get(f"/api/v1/sessions/{created['id']}/map.ply", headers=map_auth).content == map_ply
     # A session that only localizes keeps no keyframes: extending its map is refused, naming the field.
     loc = client.post("/api/v1/sessions", json={**body, "map_mode": "localize"}, headers=map_auth).json()
-    upload_depth(loc["id"], loc["token"], drive[:1])
+    upload_depth(client, loc["id"], loc["token"], drive[:1])
     Worker(db, settings).run(until_idle=True)
     assert_refused(client.post("/api/v1/sessions", json={**body, "map": loc["id"]}, headers=auth(loc["token"])),
                    422, "map", "keeps no keyframes")  # fmt: skip
