@@ -53,11 +53,11 @@ from lidarslam.geometry import SE2  # noqa: E402
 from lidarslam.geometry.align import umeyama  # noqa: E402
 from lidarslam.geometry.trajectory import Trajectory  # noqa: E402
 from lidarslam.io.registry import read_scans  # noqa: E402
-from lidarslam.scan2d import LaserScan  # noqa: E402
 from lidarslam.sim.odometry import degrade_odometry  # noqa: E402
 from lidarslam.slam2d import Slam2D  # noqa: E402
 from lidarslam.slam2d.config import GridConfig  # noqa: E402
 from lidarslam.slam2d.grid import OccupancyGrid, build_occupancy_grid  # noqa: E402
+from lidarslam.types import LaserScan  # noqa: E402
 from report_slam2d import CONDITIONS, KISS, ODOM, OURS, REF, YAG, Row, markdown, plot_gallery  # noqa: E402
 
 LOGS: dict[str, str] = {
