@@ -82,7 +82,6 @@ class DepthPipeline(FramePipeline):
                 cfg = replace(cfg, motion=replace(cfg.motion, accel_sign=float(params["imu_accel_sign"])))
             self.core = make_mapper(cfg)
         self._K = _session_K(params)
-        self.live = DepthLiveMap()
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         super().__setstate__(state)

@@ -63,8 +63,8 @@ class FramePipeline:
     frame's stamp and (4, 4) T_world_sensor.
 
     A kind sets ``KIND``, ``ENCODING`` (its stored frame layout), ``TRACKER`` (its live map), ``check_params``
-    (its sensor parameters' check) and implements :meth:`_add_payload`; its constructor calls :meth:`_start`
-    and builds ``self.core``."""
+    (its sensor parameters' check) and implements :meth:`_add_payload`; its constructor calls :meth:`_start` (the
+    frame count, the live map) and builds ``self.core``."""
 
     KIND: ClassVar[str]
     ENCODING: ClassVar[str]
@@ -79,6 +79,7 @@ class FramePipeline:
         self.params = params
         self.frames = 0
         self.detail: dict[str, Any] | None = None
+        self.live = self.TRACKER()
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         state.setdefault("detail", None)

@@ -95,7 +95,6 @@ class ScanPipeline(FramePipeline):
         else:
             self.core = Slam2D(Slam2DConfig.from_dict(params.get("config") or {}, source="session config"))
         self._angles = _session_angles(params)
-        self.live = ScanLiveMap()
 
     def _add_payload(self, payload: bytes) -> tuple[float, NDArray[np.float64] | None]:
         from lidarslam.types import LaserScan
