@@ -165,19 +165,6 @@ def _associate_lines(
     return ci, ri, np.stack((v0[ci, ri], v1[ci, ri]), axis=1)
 
 
-def _corner_pairs(
-    ref_pts: FloatArray, ref_ang: FloatArray, cur_pts: FloatArray, cur_ang: FloatArray, gate: float,
-    angle_gate: float,
-) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
-    dx = cur_pts[:, 0, None] - ref_pts[None, :, 0]
-    dy = cur_pts[:, 1, None] - ref_pts[None, :, 1]
-    d2 = np.where(np.abs(cur_ang[:, None] - ref_ang[None, :]) < angle_gate, dx * dx + dy * dy, np.inf)
-    best = np.argmin(d2, axis=1)
-    rows = np.arange(cur_pts.shape[0])
-    ok = d2[rows, best] < gate * gate
-    return rows[ok], best[ok]
-
-
 @dataclass(frozen=True)
 class _Assoc:
     """The associations of one iteration and the weighted normal equations they give."""
@@ -194,10 +181,6 @@ class _Assoc:
     @property
     def line_cur(self) -> NDArray[np.intp]:
         return np.flatnonzero(self.line_ref >= 0)
-
-    @property
-    def corner_cur(self) -> NDArray[np.intp]:
-        return np.flatnonzero(self.corner_ref >= 0)
 
 
 @dataclass(frozen=True)
