@@ -53,6 +53,13 @@ class LevenbergMarquardt:
     absolute_error_tol: float | None = None
 
 
+def load_gtsam() -> None:
+    """Import GTSAM now, not at the first graph (the service's worker calls this before its first frame: an
+    import stopped halfway by a frame's time budget leaves GTSAM's native types half registered, and every later
+    import in the process fails with "generic_type: type ... is already registered")."""
+    import gtsam  # noqa: F401
+
+
 # -- noise models -----------------------------------------------------------------------------------------------
 
 

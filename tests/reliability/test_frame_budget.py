@@ -170,3 +170,17 @@ def test_costly_frames_are_stopped_in_a_real_worker_and_other_sessions_go_on(tmp
     took = [float(m.group(1)) for e in errors if (m := re.search(r"stopped after ([\d.]+) s", e))]
     assert len(took) == len(errors) and max(took) < 0.5, took  # stopped within the ICP's Python loop
     assert all(p["pose"] is not None and p["error"] is None for p in rows[1]), [p for p in rows[1] if p["error"]]
+
+
+def test_the_worker_imports_the_native_libraries_before_its_first_frame() -> None:
+    """A frame stopped over its budget in the middle of GTSAM's first import left GTSAM's types half registered:
+    every later frame of the worker failed ('generic_type: type "KeyList" is already registered!'). The worker's
+    warm-up imports GTSAM, small_gicp and Open3D before any frame, outside every budget."""
+    import subprocess
+    import sys
+
+    code = ("import sys\nfrom lidarslam.service.pipelines import warm_up_pipelines\n"
+            "assert not {'gtsam', 'small_gicp', 'open3d'} & set(sys.modules)\nwarm_up_pipelines()\n"
+            "print(sorted({'gtsam', 'small_gicp', 'open3d'} & set(sys.modules)))")  # fmt: skip
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=True)
+    assert out.stdout.split("\n")[-2] == "['gtsam', 'open3d', 'small_gicp']", out.stdout + out.stderr

@@ -207,6 +207,14 @@ class Open3dIcp:
         )
 
 
+def load_backends() -> None:
+    """Import the native back ends (small_gicp, Open3D) now, not at the first registration (see
+    :func:`lidarslam.posegraph.load_gtsam`: an import stopped halfway by a frame's time budget leaves a native
+    module unusable until the process restarts). ImportError when one is not installed."""
+    import open3d  # noqa: F401
+    import small_gicp  # noqa: F401
+
+
 def orthonormalized(T: NDArray[np.float64]) -> NDArray[np.float64]:
     """T with its rotation block projected onto SO(3) (solvers drift off it by rounding)."""
     out = np.array(T, dtype=np.float64)

@@ -88,13 +88,24 @@ def new_pipeline(kind: str, params: dict[str, Any], base: BaseMap | None = None)
 
 
 def warm_up_pipelines() -> None:
-    """Import every pipeline and compile the 2D kernels before the first frame: on a cold start that takes
-    seconds, which the first live frames would otherwise wait for."""
+    """Import every pipeline, the native libraries they load on first use (GTSAM, small_gicp, Open3D) and compile
+    the 2D kernels before the first frame: on a cold start that takes seconds, which the first live frames would
+    otherwise wait for, and a frame stopped over its time budget in the middle of a native import would leave
+    that library unusable in the worker (tests/reliability/test_frame_budget.py saw GTSAM's types half
+    registered and every later frame of the session failing)."""
+    from lidarslam.depth3d.registration import load_backends
+    from lidarslam.posegraph import load_gtsam
+
     for kind in KINDS:
         try:
             _build(kind, {}, None)
         except (ImportError, LidarSlamError):
             continue  # that pipeline is unavailable: its sessions wait (PipelineUnavailableError)
+    for load in (load_gtsam, load_backends):
+        try:
+            load()
+        except ImportError:
+            continue  # not installed: the pipelines that need it say so when they are built
     try:
         from lidarslam.slam2d._kernels import warm_up
     except ImportError:
