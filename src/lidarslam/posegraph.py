@@ -199,6 +199,13 @@ class Graph:
 
 def poses_2d(result: Any, keys: Sequence[int] | range) -> list[SE2]:
     """The :class:`SE2` of each of ``keys`` in a solved graph's ``Values``."""
+    if isinstance(keys, range) and keys.start == 0 and keys.step == 1 and result.size() == len(keys):
+        import gtsam
+
+        # every value, in key order, in one call (the poses of a 2D graph are all its values)
+        xyt = gtsam.utilities.extractPose2(result)
+        if xyt.shape[0] == len(keys):
+            return [SE2(x, y, theta) for x, y, theta in xyt.tolist()]
     out = []
     for k in keys:
         p = result.atPose2(k)

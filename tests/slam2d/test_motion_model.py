@@ -124,3 +124,12 @@ def test_odometry_far_off_loses_its_weight_within_metres() -> None:
     assert not calibration.fitted
     xy, _ = calibration.scales()
     assert xy > 1.0
+
+
+def test_the_sigma_scales_percentile_is_numpys() -> None:
+    from lidarslam.slam2d.motion_model import _percentile90
+
+    rng = np.random.default_rng(5)
+    for n in [1, 2, 9, 10, 11, 57, 100, 131]:
+        z = np.round(rng.exponential(size=(2, n)), 2)
+        np.testing.assert_array_equal(_percentile90(z), np.percentile(z, 90, axis=1))

@@ -15,6 +15,10 @@ from numpy.typing import ArrayLike, NDArray
 
 from lidarslam.errors import GeometryError
 
+_PI = math.pi
+_TWO_PI = 2.0 * math.pi
+_set = object.__setattr__
+
 
 def wrap_angle(theta: float) -> float:
     """Angle wrapped into [-pi, pi), radians."""
@@ -35,11 +39,15 @@ class SE2:
     theta: float = 0.0
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.x) and math.isfinite(self.y) and math.isfinite(self.theta)):
-            raise GeometryError(f"SE2 needs finite x, y, theta; got ({self.x}, {self.y}, {self.theta})")
-        object.__setattr__(self, "theta", wrap_angle(float(self.theta)))
-        object.__setattr__(self, "x", float(self.x))
-        object.__setattr__(self, "y", float(self.y))
+        # Built hundreds of thousands of times per run: wrap_angle inlined, floats not converted again.
+        x, y, theta = self.x, self.y, self.theta
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(theta)):
+            raise GeometryError(f"SE2 needs finite x, y, theta; got ({x}, {y}, {theta})")
+        _set(self, "theta", (float(theta) + _PI) % _TWO_PI - _PI)
+        if type(x) is not float:
+            _set(self, "x", float(x))
+        if type(y) is not float:
+            _set(self, "y", float(y))
 
     @staticmethod
     def identity() -> SE2:

@@ -53,6 +53,14 @@ def quaternion_from_matrix(T: ArrayLike) -> tuple[NDArray[np.float64], NDArray[n
     return m[:3, 3].copy(), np.asarray(Rotation.from_matrix(m[:3, :3]).as_quat(), dtype=np.float64)
 
 
+def quaternions_from_matrices(T: ArrayLike) -> NDArray[np.float64]:
+    """(N, 4) quaternions (qx, qy, qz, qw) of (N, 4, 4) transforms, as :func:`quaternion_from_matrix` gives each."""
+    m = np.asarray(T, dtype=np.float64)
+    if m.shape[0] == 0:
+        return np.zeros((0, 4))
+    return np.asarray(Rotation.from_matrix(m[:, :3, :3]).as_quat(), dtype=np.float64).reshape(-1, 4)
+
+
 def rotation_angle(R: ArrayLike) -> float:
     """Angle of a rotation matrix, radians in [0, pi]."""
     m = np.asarray(R, dtype=np.float64)

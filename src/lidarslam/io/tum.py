@@ -7,15 +7,16 @@ from pathlib import Path
 import numpy as np
 
 from lidarslam.errors import ReaderError, WriterError
-from lidarslam.geometry.se3 import matrix_from_quaternion, quaternion_from_matrix
+from lidarslam.geometry.se3 import matrix_from_quaternion, quaternions_from_matrices
 from lidarslam.geometry.trajectory import Trajectory
 
 
 def write_tum(path: str | Path, trajectory: Trajectory) -> None:
     """Write one line per pose; stamps with microsecond precision, positions in metres."""
     lines = []
-    for stamp, T in zip(trajectory.stamps, trajectory.poses, strict=True):
-        t, q = quaternion_from_matrix(T)
+    quaternions = quaternions_from_matrices(trajectory.poses)
+    for stamp, T, q in zip(trajectory.stamps, trajectory.poses, quaternions, strict=True):
+        t = T[:3, 3]
         lines.append(
             f"{stamp:.6f} {t[0]:.6f} {t[1]:.6f} {t[2]:.6f} {q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}\n"
         )

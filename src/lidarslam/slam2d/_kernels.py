@@ -204,3 +204,47 @@ def warm_up() -> None:
     order, starts = grid_build(pts, 0.0, 0.0, 2.0, 2, 2)
     grid_nearest(pts, order, starts, 0.0, 0.0, 2.0, 2, 2, pts, 0.5, np.empty(2, dtype=np.int64))
     cast_rays(np.zeros(4, dtype=np.float32), pts[:1], pts[1:], np.array([0, 1]), 0.0, 0.0, 1.0, 2, -0.4, 0.9, -2.0, 3.5)
+
+
+@numba.njit(cache=True, fastmath=False, nogil=True)
+def matched_lines(  # pragma: no cover - compiled
+    points: FloatArray,
+    c: float,
+    s: float,
+    x: float,
+    y: float,
+    map_points: FloatArray,
+    order: NDArray[np.int64],
+    starts: NDArray[np.int64],
+    origin_x: float,
+    origin_y: float,
+    inv_cell: float,
+    n_x: int,
+    n_y: int,
+    max_distance: float,
+    map_nx: FloatArray,
+    map_ny: FloatArray,
+    map_nq: FloatArray,
+    out: FloatArray,
+) -> int:
+    """The (N, 2) ``points`` moved by (x, y; cos c, sin s), each matched to its nearest map point within
+    ``max_distance`` (:func:`grid_nearest`'s rule); the K matched rows of ``out`` (5, N) are the points'
+    own coordinates and their map point's line (px, py, nx, ny, nq), in input order. Returns K."""
+    n = points.shape[0]
+    query = np.empty((n, 2))
+    for m in range(n):
+        query[m, 0] = c * points[m, 0] - s * points[m, 1] + x
+        query[m, 1] = s * points[m, 0] + c * points[m, 1] + y
+    index = np.empty(n, dtype=np.int64)
+    grid_nearest(map_points, order, starts, origin_x, origin_y, inv_cell, n_x, n_y, query, max_distance, index)
+    k = 0
+    for m in range(n):
+        i = index[m]
+        if i >= 0:
+            out[0, k] = points[m, 0]
+            out[1, k] = points[m, 1]
+            out[2, k] = map_nx[i]
+            out[3, k] = map_ny[i]
+            out[4, k] = map_nq[i]
+            k += 1
+    return k

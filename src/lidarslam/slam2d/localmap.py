@@ -17,7 +17,7 @@ from scipy.spatial import cKDTree
 
 from lidarslam.geometry import SE2
 from lidarslam.scan2d import MatchResult
-from lidarslam.slam2d._kernels import grid_build, grid_nearest, point_to_line_step
+from lidarslam.slam2d._kernels import grid_build, grid_nearest, matched_lines, point_to_line_step
 from lidarslam.types import LaserScan
 
 FloatArray = NDArray[np.float64]
@@ -119,9 +119,7 @@ class PointMap:
         A bucket grid of ``cell_m`` cells (``max_distance_m`` <= ``cell_m``) is built on first use; a map
         too wide for a dense grid of that cell falls back on the k-d tree.
         """
-        grid = self._grid
-        if grid is None or grid.cell != cell_m:
-            grid = self._grid = _CellGrid.build(self.points, cell_m)
+        grid = self.cell_grid(cell_m)
         if grid.order.size == 0 and self.points.shape[0] > 0:
             dist, idx = self.tree.query(query, distance_upper_bound=max_distance_m)
             return np.where(dist <= max_distance_m, idx, -1).astype(np.int64)
@@ -131,6 +129,13 @@ class PointMap:
             grid.n_x, grid.n_y, np.ascontiguousarray(query), min(max_distance_m, grid.cell), out,
         )  # fmt: skip
         return out
+
+    def cell_grid(self, cell_m: float) -> _CellGrid:
+        """The points bucketed in cells of ``cell_m`` (built on first use; empty order: too wide a map)."""
+        grid = self._grid
+        if grid is None or grid.cell != cell_m:
+            grid = self._grid = _CellGrid.build(self.points, cell_m)
+        return grid
 
     @property
     def size(self) -> int:
@@ -290,12 +295,21 @@ def _matched_lines(local_map: PointMap, points: FloatArray, x: FloatArray, thres
     line: (px, py, nx, ny, nq), nq the line's offset (normal·point). ``moved``: (N, 2) scratch for the moved
     points."""
     c, s = math.cos(x[2]), math.sin(x[2])
+    grid = local_map.cell_grid(max_correspondence_m)
+    nx_all, ny_all, nq_all = local_map.normal_columns()
+    if grid.order.size > 0:  # one compiled loop: move, match, gather
+        out = np.empty((5, points.shape[0]))
+        k = matched_lines(
+            points, c, s, float(x[0]), float(x[1]), local_map.points, grid.order, grid.starts, grid.origin[0],
+            grid.origin[1], 1.0 / grid.cell, grid.n_x, grid.n_y, min(threshold, grid.cell), nx_all, ny_all, nq_all,
+            out,
+        )  # fmt: skip
+        return out[0, :k], out[1, :k], out[2, :k], out[3, :k], out[4, :k]
     moved[:, 0] = c * points[:, 0] - s * points[:, 1] + x[0]
     moved[:, 1] = s * points[:, 0] + c * points[:, 1] + x[1]
     idx = local_map.nearest(moved, threshold, max_correspondence_m)
     ok = idx >= 0
     idx_ok = idx[ok]
-    nx_all, ny_all, nq_all = local_map.normal_columns()
     nx, ny, nq = nx_all[idx_ok], ny_all[idx_ok], nq_all[idx_ok]
     px, py = np.ascontiguousarray(points[ok, 0]), np.ascontiguousarray(points[ok, 1])
     return px, py, nx, ny, nq

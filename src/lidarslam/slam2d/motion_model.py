@@ -15,6 +15,7 @@ being discarded past a fixed size.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -97,11 +98,11 @@ class SigmaScale:
         if len(self.z_xy) < self.min_samples or sum(self.z_motion) < self.min_travel_m:
             return 1.0, 1.0
         z = np.array([self.z_xy, self.z_theta])
-        out = np.clip(np.percentile(z, 90, axis=1), 1.0, self.max_scale)
+        out = np.clip(_percentile90(z), 1.0, self.max_scale)
         long = np.asarray(self.z_motion) >= self.long_step_m
         if self.min_scale < 1.0 and long.sum() >= self.min_samples:
             # Below the model only on steps long enough for the odometry's error to show past the match's own.
-            better = np.percentile(z[:, long], 90, axis=1)
+            better = _percentile90(z[:, long])
             out = np.where(better < 1.0, np.maximum(better, self.min_scale), out)
         return float(out[0]), float(out[1])
 
@@ -219,6 +220,19 @@ class OdometryCalibration:
         sxy, sth = model.sigmas(step)
         kxy, kth = self.scales()
         return sxy * kxy, sth * kth
+
+
+def _percentile90(z: FloatArray) -> FloatArray:
+    """Each row's 90th percentile, equal to ``np.percentile(z, 90, axis=1)`` (linear) at a tenth of its cost."""
+    n = z.shape[1]
+    v = 0.9 * (n - 1)
+    lo = math.floor(v)
+    t = v - lo
+    hi = min(lo + 1, n - 1)
+    part = np.partition(z, (lo, hi), axis=1)
+    a, b = part[:, lo], part[:, hi]
+    d = b - a
+    return a + d * t if t < 0.5 else b - d * (1.0 - t)  # numpy's lerp, exact either side
 
 
 def _corrected(step: SE2, k: float, c: float, g: float) -> SE2:
