@@ -196,16 +196,6 @@ def cast_rays(  # pragma: no cover - compiled
                 log_odds[c] = min(max(v, cmin), cmax)
 
 
-def warm_up() -> None:
-    """Compile (or load from numba's disk cache) every kernel on a tiny problem, outside any timing."""
-    z = np.zeros(2)
-    point_to_line_step(z, z, z + 1.0, z, z, 0.0, 0.0, 0.0, 0.1, np.zeros((3, 3)), np.zeros(3), np.zeros(2), np.zeros(2))
-    pts = np.array([[0.0, 0.0], [0.3, 0.1]])
-    order, starts = grid_build(pts, 0.0, 0.0, 2.0, 2, 2)
-    grid_nearest(pts, order, starts, 0.0, 0.0, 2.0, 2, 2, pts, 0.5, np.empty(2, dtype=np.int64))
-    cast_rays(np.zeros(4, dtype=np.float32), pts[:1], pts[1:], np.array([0, 1]), 0.0, 0.0, 1.0, 2, -0.4, 0.9, -2.0, 3.5)
-
-
 @numba.njit(cache=True, fastmath=False, nogil=True)
 def matched_lines(  # pragma: no cover - compiled
     points: FloatArray,
@@ -248,3 +238,15 @@ def matched_lines(  # pragma: no cover - compiled
             out[4, k] = map_nq[i]
             k += 1
     return k
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's disk cache) every kernel on a tiny problem, outside any timing."""
+    z = np.zeros(2)
+    point_to_line_step(z, z, z + 1.0, z, z, 0.0, 0.0, 0.0, 0.1, np.zeros((3, 3)), np.zeros(3), np.zeros(2), np.zeros(2))
+    pts = np.array([[0.0, 0.0], [0.3, 0.1]])
+    order, starts = grid_build(pts, 0.0, 0.0, 2.0, 2, 2)
+    grid_nearest(pts, order, starts, 0.0, 0.0, 2.0, 2, 2, pts, 0.5, np.empty(2, dtype=np.int64))
+    matched_lines(pts, 1.0, 0.0, 0.0, 0.0, pts, order, starts, 0.0, 0.0, 2.0, 2, 2, 0.5, z, z, z, np.empty((5, 2)))
+    cast_rays(np.zeros(4, dtype=np.float32), pts[:1], pts[1:], np.array([0, 1]), 0.0, 0.0, 1.0, 2, -0.4, 0.9, -2.0, 3.5)
+
