@@ -27,7 +27,10 @@ import argparse
 import json
 import math
 import os
+import statistics
+import subprocess
 import sys
+import tempfile
 import time
 import traceback
 from collections.abc import Callable
@@ -242,12 +245,27 @@ def evaluate(name: str, scans: list[LaserScan], rows: list[Row]) -> dict[str, tu
     return grids
 
 
+def time_command(path: Path, runs: int) -> dict[str, Any]:
+    """``lidarslam slam2d LOG --out DIR`` as a user runs it, ``runs`` times in fresh processes (start-up, reading,
+    SLAM, grid and every output): each run's wall seconds and their median."""
+    exe = Path(sys.executable).with_name("lidarslam")
+    walls = []
+    for _ in range(runs):
+        with tempfile.TemporaryDirectory() as tmp:
+            start = time.perf_counter()
+            subprocess.run([str(exe), "slam2d", str(path), "--out", f"{tmp}/run"], check=True, capture_output=True)
+            walls.append(time.perf_counter() - start)
+    return {"log": path.name, "runs_s": walls, "median_s": statistics.median(walls)}
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     parser.add_argument("--only", action="append", help="log name(s) from LOGS (repeatable)")
     parser.add_argument("--conditions", default="a,b,c", help="comma-separated subset of a,b,c (default all)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the degraded odometry of condition (b)")
     parser.add_argument("--no-peers", action="store_true", help="lidarslam only (no yag-slam, no KISS-ICP)")
+    parser.add_argument("--command-runs", type=int, default=3,
+                        help="times the whole lidarslam slam2d command is run on mit-csail first (0: not)")
     parser.add_argument("--json", type=Path, help="also write every row as JSON here")
     parser.add_argument("--pictures", type=Path, help="draw the map gallery PNGs into this folder")
     parser.add_argument("--write-docs", action="store_true",
@@ -269,6 +287,10 @@ def main() -> int:
     rows: list[Row] = []
     galleries: dict[str, str] = {}
     started = time.perf_counter()
+    command_timing = None
+    if args.command_runs > 0 and (DATA / LOGS["mit-csail"]).exists() and (not args.only or "mit-csail" in args.only):
+        command_timing = time_command(DATA / LOGS["mit-csail"], args.command_runs)  # first: the machine is quietest
+        print(f"lidarslam slam2d mit-csail: {command_timing['median_s']:.2f} s median", file=sys.stderr, flush=True)
     for name, rel in LOGS.items():
         if args.only and name not in args.only:
             continue
@@ -292,13 +314,13 @@ def main() -> int:
     command += f" --conditions {args.conditions}" if conditions != list(CONDITIONS) else ""
     command += f" --seed {args.seed}"
     command += (" --no-peers" if args.no_peers else "") + " --write-docs"
-    section = markdown(rows, command=command, seed=args.seed, galleries=galleries,
+    section = markdown(rows, command=command, seed=args.seed, galleries=galleries, command_timing=command_timing,
                        image_prefix="img/slam2d/" if args.write_docs else f"{pictures}/")  # fmt: skip
     print(section)
     print(f"total {time.perf_counter() - started:.0f} s wall", file=sys.stderr)
     payload = {"command": command, "seed": args.seed, "conditions": conditions,
                "date_utc": time.strftime("%Y-%m-%d %H:%M", time.gmtime()),
-               "rows": [r.as_json() for r in rows]}  # fmt: skip
+               "command_timing": command_timing, "rows": [r.as_json() for r in rows]}  # fmt: skip
     if args.write_docs:
         replace_section(ROOT / "docs" / "BENCHMARKS.md", "## 2D SLAM", section)
         (ROOT / "benchmarks" / "results" / "slam2d.json").write_text(json.dumps(payload, indent=1, default=str))

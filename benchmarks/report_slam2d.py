@@ -120,8 +120,9 @@ def _verdict(ok: bool) -> str:
     return "met" if ok else "**NOT met**"
 
 
-def goals(rows: list[Row]) -> list[str]:
-    """Issue 12's "What it must reach", each as met / NOT met with every row's figure."""
+def goals(rows: list[Row], command_timing: dict[str, Any] | None = None) -> list[str]:
+    """Issue 12's "What it must reach", each as met / NOT met with every row's figure; ``command_timing``: the
+    whole ``lidarslam slam2d`` command's runs on mit-csail (bench_slam2d.time_command)."""
     radish = sorted({r.log for r in rows if r.log.startswith("radish")})
     out: list[str] = []
 
@@ -185,7 +186,14 @@ def goals(rows: list[Row]) -> list[str]:
         out.append(f"- (c) every dense log's map with single, straight walls: judged in the gallery below "
                    f"(wall thickness median: {'; '.join(parts)})")  # fmt: skip
     mit = _find(rows, "mit-csail", "a", OURS)
-    if mit is not None:
+    if mit is not None and command_timing is not None:
+        rtf = mit.duration_s / command_timing["median_s"]
+        runs = ", ".join(f"{s:.2f}" for s in command_timing["runs_s"])
+        out.append(f"- ≥ 50× real time on mit-csail: {_verdict(rtf >= 50)} ({rtf:.0f}× for the whole `lidarslam "
+                   f"slam2d` command, start-up to every output written: {command_timing['median_s']:.2f} s median "
+                   f"of {runs} s wall for {mit.duration_s:.0f} s of data, run before the other logs; the pipeline "
+                   f"alone in the table {mit.rtf:.0f}× by wall clock beside the peers)")  # fmt: skip
+    elif mit is not None:
         out.append(f"- ≥ 50× real time on mit-csail: {_verdict(mit.rtf >= 50)} ({mit.rtf:.0f}× by wall clock, "
                    f"{mit.duration_s / mit.cpu_s:.0f}× by CPU; the pipeline alone, while the goal counts the whole "
                    f"`lidarslam slam2d` command: reading, grid and writing come on top)")  # fmt: skip
@@ -223,7 +231,8 @@ def plot_gallery(folder: Path, name: str, grids: dict[str, tuple[OccupancyGrid, 
     return file
 
 
-def markdown(rows: list[Row], *, command: str, seed: int, galleries: dict[str, str], image_prefix: str) -> str:
+def markdown(rows: list[Row], *, command: str, seed: int, galleries: dict[str, str], image_prefix: str,
+             command_timing: dict[str, Any] | None = None) -> str:
     out = [
         "Every 2D log of `../shared/data/lidar2d/` through `lidarslam.slam2d.Slam2D` with its default config (the "
         "same for every log and condition), under three odometry conditions (issue 12): (a) odometry as logged; "
@@ -256,7 +265,7 @@ def markdown(rows: list[Row], *, command: str, seed: int, galleries: dict[str, s
         "",
         "### Goals of issue 12",
         "",
-        *goals(rows),
+        *goals(rows, command_timing),
         "",
     ]
     if any(r.extra.get("closure_check") or r.extra.get("relations_audit") for r in rows):
