@@ -133,3 +133,61 @@ def test_the_sigma_scales_percentile_is_numpys() -> None:
     for n in [1, 2, 9, 10, 11, 57, 100, 131]:
         z = np.round(rng.exponential(size=(2, n)), 2)
         np.testing.assert_array_equal(_percentile90(z), np.percentile(z, 90, axis=1))
+
+
+def _loops(rng: np.random.Generator, *, noise: float, count: int, steps: int = 40) -> list:
+    """Loops of ``steps`` odometry steps (0.5 m, small turns) whose misclosure is ``noise`` times MODEL's own,
+    each closed exactly up to a closure sigma of 5 mm / 0.05 degrees."""
+    from lidarslam.slam2d.motion_model import ClosedLoop
+
+    closure = np.diag([0.005**2, 0.005**2, math.radians(0.05) ** 2])
+    out = []
+    for _ in range(count):
+        odometry, truth = [], SE2.identity()
+        for _ in range(steps):
+            step = SE2(0.5, 0.0, float(rng.normal(0.0, 0.1)))
+            sxy, sth = MODEL.sigmas(step)
+            error = rng.normal(0.0, 1.0, 3) * noise * np.array([sxy, sxy, sth])
+            noisy = SE2(step.x + error[0], step.y + error[1], step.theta + error[2])
+            truth = truth @ step
+            odometry.append((noisy, None))
+        out.append(ClosedLoop(odometry, truth, closure))
+    return out
+
+
+def test_loops_tell_how_far_the_odometry_strays() -> None:
+    from lidarslam.slam2d.motion_model import loop_scales
+
+    rng = np.random.default_rng(11)
+    for noise in (0.05, 0.3, 2.0):
+        scales = loop_scales(_loops(rng, noise=noise, count=30), MODEL)
+        assert scales is not None and scales[1] is not None
+        assert noise / 1.6 < scales[1] < noise * 1.6  # the heading's factor, from 30 loops
+        assert scales[0] is None or scales[0] < noise * 1.6  # the slips hide behind the heading's error
+
+
+def test_too_few_loops_tell_nothing_and_one_false_closure_moves_little() -> None:
+    from lidarslam.slam2d.motion_model import ClosedLoop, loop_scales
+
+    rng = np.random.default_rng(12)
+    assert loop_scales(_loops(rng, noise=0.3, count=4), MODEL, min_loops=5) is None
+    loops = _loops(rng, noise=0.3, count=20)
+    honest = loop_scales(loops, MODEL)
+    wrong = ClosedLoop(loops[0].steps, loops[0].measured @ SE2(3.0, -2.0, 0.5), loops[0].covariance)
+    fooled = loop_scales([*loops, wrong], MODEL)
+    assert honest is not None and fooled is not None and honest[1] is not None and fooled[1] is not None
+    assert abs(fooled[1] - honest[1]) < 0.2 * honest[1]
+
+
+def test_a_bridged_gap_counts_with_its_own_covariance() -> None:
+    from lidarslam.slam2d.motion_model import ClosedLoop, loop_scales
+
+    rng = np.random.default_rng(13)
+    loops = _loops(rng, noise=0.3, count=20)
+    # a gap bridged by a step of the scans, off by 10 cm / 1 degree and saying so: the factor does not move
+    gap = np.diag([0.1**2, 0.1**2, math.radians(1.0) ** 2])
+    bridged = [ClosedLoop([*lp.steps[:-1], (lp.steps[-1][0] @ SE2(0.1, 0.0, math.radians(1.0)), gap)], lp.measured,
+                          lp.covariance) for lp in loops]  # fmt: skip
+    a, b = loop_scales(loops, MODEL), loop_scales(bridged, MODEL)
+    assert a is not None and b is not None and a[1] is not None and b[1] is not None
+    assert 0.6 * a[1] < b[1] < 1.6 * a[1]

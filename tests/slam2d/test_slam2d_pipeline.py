@@ -69,6 +69,22 @@ def test_office_loop_is_accurate_and_closes(office_run: tuple[list[LaserScan], S
     assert np.array_equal(traj.stamps, [s.stamp for s in scans])
 
 
+def test_the_loops_weigh_the_odometry_once(office_run: tuple[list[LaserScan], Slam2D, bytes]) -> None:
+    """With enough closed loops (here 3, the lap has 5) the odometry edges take the weight its misclosures show
+    and the matches' edges their scans' own steps; the map is as good as with the run's own weighting."""
+    scans, default, _ = office_run
+    assert default.metrics.odometry_loop_scales is None  # 5 closures: below the default's 10
+    slam = Slam2D(Slam2DConfig.from_dict({"odometry": {"loop_min_closures": 3}}))
+    for scan in scans:
+        slam.add_scan(scan)
+    slam.finish()
+    scales = slam.metrics_dict()["odometry_loop_scales"]
+    assert scales is not None and all(0.01 <= k <= 100.0 for k in scales)
+    swapped = [e for e in slam.graph_edges() if e.kind == "sequential" and e.j in slam._scan_only_steps]
+    assert swapped and all(e.T_i_j == slam._scan_only_steps[e.j] for e in swapped)
+    assert _errors_m(slam, scans).mean() < _errors_m(default, scans).mean() + 0.005
+
+
 def test_pickled_mid_run_continues_identically(office_run: tuple[list[LaserScan], Slam2D, bytes]) -> None:
     scans, slam, blob = office_run
     copy = pickle.loads(blob)

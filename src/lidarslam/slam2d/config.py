@@ -105,6 +105,11 @@ class OdometryConfig:
     # their confident matches (motion_model.SigmaScale), down to this: odometry better than the scans
     # (a calibrated robot, or a log's SLAM-corrected poses) holds the graph where the matches drift.
     edge_min_scale: float = 0.1
+    # At the end of a run with at least loop_min_closures closures (fewer: too noisy a median), the odometry's
+    # edges are weighed by what it got wrong over those loops (motion_model.loop_scales) and the matches' edges
+    # become the scans' own steps (the prior's pull taken out): the odometry counts once, as the loops weigh it.
+    loop_weighting: bool = True
+    loop_min_closures: int = 10
     recorrect_at_end: bool = True  # the odometry edges corrected again with the run's final calibration
     optimize_every_keyframes: int = 0  # optimise the graph every n keyframes (0: at closures and the end only)
 

@@ -16,6 +16,7 @@ being discarded past a fixed size.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -268,3 +269,95 @@ def _shrunk_fit(
     with np.errstate(divide="ignore", invalid="ignore"):
         shrink = np.where(offset != 0.0, np.maximum(0.0, 1.0 - (significance * stderr / np.abs(offset)) ** 2), 0.0)
     return np.clip(none + shrink * offset, lo, hi)
+
+
+@dataclass(frozen=True)
+class ClosedLoop:
+    """One closed loop seen by the odometry: its steps from the loop's first keyframe to its last, and what the
+    closure measured between those two keyframes (relative pose and covariance, in the last one's frame).
+    A step with a covariance of its own is not the odometry's (a gap in it, bridged by the scans): it counts
+    with that covariance, unscaled."""
+
+    steps: list[tuple[SE2, FloatArray | None]]
+    measured: SE2
+    covariance: FloatArray
+
+
+def loop_scales(loops: list[ClosedLoop], model: MotionModel,
+                min_loops: int = 5) -> tuple[float | None, float | None] | None:  # fmt: skip
+    """(translation, heading) factors on ``model``'s sigmas that make the odometry's misclosure over the loops
+    as large as the scaled model predicts, or None with fewer than ``min_loops`` loops. A factor is None where
+    the loops do not tell it: the misclosure is explained without that noise (over a loop, a heading error
+    moves the position far more than a slip of the wheels does).
+
+    A loop's misclosure (the odometry chained from its first keyframe to its last, against the closure) is
+    what the odometry got wrong over the loop, whatever the scans did: odometry far better than the scans
+    (a calibrated robot, or SLAM-corrected poses) shows it here, where step-by-step comparisons with the
+    matches only see the matches' own noise. The chain's covariance is propagated to first order, the
+    translation and heading parts apart (it is linear in each); the factors make the median Mahalanobis
+    misclosure that of a Gaussian (heading first, 1 dof; then the whole pose, 3 dof). Medians: a false
+    closure among the loops does not move them.
+    """
+    parts = [_chain(loop, model) for loop in loops]
+    if len(parts) < min_loops:
+        return None
+    def heading(k: float) -> float:
+        return float(np.median([e[2] ** 2 / (k**2 * c_th[2, 2] + c_loop[2, 2]) for e, _, c_th, c_loop in parts]))
+
+    s_th = _scale_for(heading, _CHI2_MEDIAN_1)
+    k_th = s_th if s_th is not None else _SCALE_RANGE[0]
+
+    def whole(k: float) -> float:
+        return float(np.median([e @ np.linalg.solve(k**2 * c_xy + k_th**2 * c_th + c_loop, e)
+                                for e, c_xy, c_th, c_loop in parts]))  # fmt: skip
+
+    return _scale_for(whole, _CHI2_MEDIAN_3), s_th
+
+
+_SCALE_RANGE = (0.01, 100.0)
+
+
+def _scale_for(median_chi2: Callable[[float], float], target: float) -> float | None:
+    """The factor in _SCALE_RANGE at which the decreasing ``median_chi2`` reaches ``target`` (bisection in log);
+    None when it is below the target even at the smallest factor (the noise is not needed to explain it)."""
+    lo, hi = _SCALE_RANGE
+    if median_chi2(lo) <= target:
+        return None
+    if median_chi2(hi) >= target:
+        return hi
+    a, b = math.log(lo), math.log(hi)
+    for _ in range(30):
+        m = 0.5 * (a + b)
+        a, b = (m, b) if median_chi2(math.exp(m)) > target else (a, m)
+    return math.exp(0.5 * (a + b))
+
+
+_CHI2_MEDIAN_1 = 0.4549  # the median of a chi-square with 1 and 3 degrees of freedom
+_CHI2_MEDIAN_3 = 2.3660
+
+
+def _chain(loop: ClosedLoop, model: MotionModel) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """(misclosure (3,), translation-noise covariance, heading-noise covariance, the closure's covariance), all
+    in the loop's last keyframe frame (right perturbations: T_true = T · Exp(delta))."""
+    T = SE2.identity()
+    c_xy, c_th = np.zeros((3, 3)), np.zeros((3, 3))
+    c_fixed = np.asarray(loop.covariance, dtype=np.float64)  # the closure's, moved to the chain's end below
+    c_bridged = np.zeros((3, 3))
+    for step, own in loop.steps:
+        Ad = _adjoint(step.inverse())
+        c_xy, c_th, c_bridged = Ad @ c_xy @ Ad.T, Ad @ c_th @ Ad.T, Ad @ c_bridged @ Ad.T
+        if own is not None:
+            c_bridged = c_bridged + own
+        else:
+            sxy, sth = model.sigmas(step)
+            c_xy = c_xy + np.diag([sxy**2, sxy**2, 0.0])
+            c_th = c_th + np.diag([0.0, 0.0, sth**2])
+        T = T @ step
+    e = T.between(loop.measured)
+    return np.array([e.x, e.y, e.theta]), c_xy, c_th, c_fixed + c_bridged
+
+
+def _adjoint(T: SE2) -> FloatArray:
+    """SE(2)'s adjoint of ``T`` on (x, y, theta) tangent vectors."""
+    c, s = math.cos(T.theta), math.sin(T.theta)
+    return np.array([[c, -s, T.y], [s, c, -T.x], [0.0, 0.0, 1.0]])

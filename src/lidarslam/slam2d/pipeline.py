@@ -32,7 +32,7 @@ from lidarslam.slam2d.grid import OccupancyGrid, build_occupancy_grid
 from lidarslam.slam2d.localmap import PointMap, estimate_normals, voxel_downsample
 from lidarslam.slam2d.loop_closure import LoopCandidateResult, LoopCloser
 from lidarslam.slam2d.mapfile import MapKeyframe, SavedMap2D
-from lidarslam.slam2d.motion_model import MotionModel, SigmaScale
+from lidarslam.slam2d.motion_model import ClosedLoop, MotionModel, SigmaScale, loop_scales
 from lidarslam.slam2d.refine import ScanChain, cross_pass_edges, refine_scans
 from lidarslam.types import LaserScan
 
@@ -77,6 +77,7 @@ class Slam2DMetrics:
     time_refine_s: float = 0.0
     refine: dict[str, float] = field(default_factory=dict)
     closure_checks: list[dict[str, Any]] = field(default_factory=list)
+    odometry_loop_scales: list[float] | None = None  # the odometry edges' final factors from the closed loops
     first_stamp: float | None = None
     last_stamp: float | None = None
     warnings: list[str] = field(default_factory=list)
@@ -92,6 +93,9 @@ class Slam2D:
         self.frontend = FrontEnd(self.config.frontend, motion_model=self.motion_model)
         self.edge_scale = SigmaScale(min_scale=o.edge_min_scale)  # the keyframe steps' odometry against matches
         self._confident_track = False  # the last scan's match was confident and had plausible odometry
+        self._scan_only: SE2 | None = None  # the last scan's pose by its scan alone (the odometry prior's pull out)
+        self._scan_only_steps: dict[int, SE2] = {}  # keyframe k: its step from k - 1 by its scan alone
+        self._scan_only_tracked: dict[int, SE2] = {}  # tracked edge n: the scan in its keyframe by the scan alone
         self.graph = PoseGraph()
         self.closer = LoopCloser(self.config.loop_closure)
         self.interlace = InterlaceCalibration(self.config.frontend)
@@ -180,9 +184,13 @@ class Slam2D:
         if thin.shape[0] < cfg.min_points:
             self._warn_once("few_points", f"scan {index}: only {thin.shape[0]} usable returns; pose from prediction")
             self._confident_track = False
+            self._scan_only = None
             return self.frontend.predict_only(scan.stamp, scan.odom)
         tracked = self.frontend.track(thin, scan.stamp, scan.odom)
         track_pose = tracked.T_world_scan
+        details = tracked.match.details if tracked.match is not None and tracked.method == "map" else {}
+        scan_only = details.get("T_scan_only")
+        self._scan_only = scan_only if isinstance(scan_only, SE2) and tracked.odometry == "used" else None
         self._confident_track = (
             tracked.method == "map" and tracked.odometry == "used"
             and tracked.score >= cfg.min_inlier_fraction
@@ -219,6 +227,8 @@ class Slam2D:
                     rcfg.tracked_floor_theta_rad,
                 )
                 self.tracked_edges.append(Edge(self.keyframe_scan[kf], used, self.scan_T_kf[-1], info, "tracked"))
+                if self._scan_only is not None:
+                    self._scan_only_tracked[len(self.tracked_edges) - 1] = self.graph.poses[kf].between(self._scan_only)
             if self.config.refine.scan_to_scan:
                 self.chain.add(used, T_world_scan, points, thin)
         return T_world_scan
@@ -245,7 +255,11 @@ class Slam2D:
                 f"{self.config.frontend.min_points} valid returns within "
                 f"[{self.config.frontend.min_range_m}, {self.config.frontend.max_range_m}] m to start the map"
             )
-        if self._has_odometry_edges and self.config.odometry.recorrect_at_end and self._recorrect_odometry_edges():
+        ocfg = self.config.odometry
+        changed = self._has_odometry_edges and ocfg.recorrect_at_end and self._recorrect_odometry_edges()
+        if self._has_odometry_edges and ocfg.loop_weighting:
+            changed = self._reweigh_odometry_by_loops() or changed
+        if changed:
             self._optimize_with([])
         elif self._has_odometry_edges and self.metrics.optimized_at != len(self.keyframes) - 1:
             self._optimize_with([])  # the odometry edges since the last optimisation
@@ -263,8 +277,12 @@ class Slam2D:
         keyframe_edges = [e for e in self.graph.edges if rcfg.odometry_edges or e.kind != "odometry"]
         # A continued map's saved keyframes are nodes of their own ahead of this run's scans (see continuing()).
         n = self.map_keyframes
+        tracked = self.tracked_edges
+        if self.metrics.odometry_loop_scales is not None:  # the odometry weighed by its edges: the scans' own
+            tracked = [Edge(e.i, e.j, self._scan_only_tracked.get(m, e.T_i_j), e.information, e.kind, e.robust_k)
+                       for m, e in enumerate(tracked)]  # fmt: skip
         scan_edges = [Edge(e.i + n, e.j + n, e.T_i_j, e.information, e.kind, e.robust_k)
-                      for e in [*self.chain.edges.values(), *self.tracked_edges]]  # fmt: skip
+                      for e in [*self.chain.edges.values(), *tracked]]  # fmt: skip
         keyframe_scans = [s + n for s in self.keyframe_scan]
         result = refine_scans(
             [*self.graph.poses[:n], *self.poses()], keyframe_scans, keyframe_edges, scan_edges, cross,
@@ -353,6 +371,9 @@ class Slam2D:
                 floors = (kcfg.match_floor_with_odometry_xy_m, kcfg.match_floor_with_odometry_theta_rad)
             info = information_from_covariance(cov, *floors)
             self.graph.add_edge(Edge(k - 1, k, self.graph.poses[k - 1].between(pose), info))
+            if odometry is not None and self._scan_only is not None:
+                # The same step by the scan alone, for when the odometry edges get their weight from the loops.
+                self._scan_only_steps[k] = self.graph.poses[k - 1].between(self._scan_only)
             if odometry is not None:
                 self.graph.add_edge(odometry)
                 self.metrics.odometry_edges += 1
@@ -412,6 +433,43 @@ class Slam2D:
             a, b = self.keyframes[e.i].logged_odom, self.keyframes[e.j].logged_odom
             if e.kind == "odometry" and a is not None and b is not None:
                 e = Edge(e.i, e.j, cal.correct_with_run_fit(a.between(b), fit), e.information, e.kind, e.robust_k)
+            out.append(e)
+        self.graph.edges = out
+        return True
+
+    def _reweigh_odometry_by_loops(self) -> bool:
+        """The odometry edges weighed by what the odometry got wrong over the run's closed loops
+        (motion_model.loop_scales); False (nothing changed) with too few loops. Gaps in the odometry are bridged by
+        the matches' steps. This run's edges only: a continued map's saved edges stay as saved."""
+        first = self.map_keyframes
+        odometry = {e.j: e for e in self.graph.edges if e.kind == "odometry" and e.j == e.i + 1 and e.i >= first}
+        matched = {e.j: e for e in self.graph.edges if e.kind == "sequential" and e.j == e.i + 1 and e.i >= first}
+        steps: dict[int, tuple[SE2, FloatArray | None]] = {
+            k: (e.T_i_j, _covariance(e)) for k, e in matched.items()  # a gap in the odometry
+        }
+        steps.update({k: (e.T_i_j, None) for k, e in odometry.items()})
+        loops = [
+            ClosedLoop([steps[k] for k in range(e.i + 1, e.j + 1)], e.T_i_j, _covariance(e))
+            for e in self.graph.edges
+            if e.kind == "loop" and first <= e.i < e.j and all(k in steps for k in range(e.i + 1, e.j + 1))
+        ]
+        scales = loop_scales(loops, self.motion_model, self.config.odometry.loop_min_closures)
+        if scales is None:
+            return False
+        # Where the loops do not tell: the heading's, the steps' own comparison with the matches; the translation
+        # as good as the heading (over a loop a heading error hides a wheel's slip).
+        kth = scales[1] if scales[1] is not None else self.edge_scale.scales()[1]
+        kxy = scales[0] if scales[0] is not None else kth
+        self.metrics.odometry_loop_scales = [kxy, kth]
+        out = []
+        for e in self.graph.edges:
+            if e.kind == "odometry" and e.i >= first:
+                sxy, sth = self.motion_model.sigmas(e.T_i_j)
+                info = np.diag([1.0 / (kxy * sxy) ** 2, 1.0 / (kxy * sxy) ** 2, 1.0 / (kth * sth) ** 2])
+                e = Edge(e.i, e.j, e.T_i_j, info, e.kind, e.robust_k)
+            elif e.kind == "sequential" and e.j == e.i + 1 and e.j in self._scan_only_steps:
+                # the odometry now weighed once, by its edge: the match's step without its prior's pull
+                e = Edge(e.i, e.j, self._scan_only_steps[e.j], e.information, e.kind, e.robust_k)
             out.append(e)
         self.graph.edges = out
         return True
@@ -586,6 +644,7 @@ class Slam2D:
             "closure_attempts": self.closer.attempts,
             "closure_reasons": dict(m.closure_reasons),
             "optimizations": self.graph.optimizations,
+            "odometry_loop_scales": m.odometry_loop_scales,
             "frontend_fallbacks": self.frontend.fallbacks,
             "odometry_jumps_ignored": self.frontend.odometry_jumps,
             "poor_matches": self.frontend.poor_matches,
@@ -603,6 +662,10 @@ class Slam2D:
             "data_duration_s": span,
             "warnings": list(m.warnings),
         }
+
+
+def _covariance(edge: Edge) -> FloatArray:
+    return np.asarray(np.linalg.inv(edge.information), dtype=np.float64)
 
 
 def _fixes_position(edge: Edge) -> bool:
