@@ -301,15 +301,18 @@ def loop_scales(loops: list[ClosedLoop], model: MotionModel,
     parts = [_chain(loop, model) for loop in loops]
     if len(parts) < min_loops:
         return None
+    e = np.array([p[0] for p in parts])  # (L, 3) misclosures
+    c_xy, c_th, c_loop = (np.array([p[i] for p in parts]) for i in (1, 2, 3))  # (L, 3, 3) each
+
     def heading(k: float) -> float:
-        return float(np.median([e[2] ** 2 / (k**2 * c_th[2, 2] + c_loop[2, 2]) for e, _, c_th, c_loop in parts]))
+        return float(np.median(e[:, 2] ** 2 / (k**2 * c_th[:, 2, 2] + c_loop[:, 2, 2])))
 
     s_th = _scale_for(heading, _CHI2_MEDIAN_1)
     k_th = s_th if s_th is not None else _SCALE_RANGE[0]
 
     def whole(k: float) -> float:
-        return float(np.median([e @ np.linalg.solve(k**2 * c_xy + k_th**2 * c_th + c_loop, e)
-                                for e, c_xy, c_th, c_loop in parts]))  # fmt: skip
+        cov = k**2 * c_xy + k_th**2 * c_th + c_loop
+        return float(np.median(np.einsum("li,li->l", e, np.linalg.solve(cov, e[:, :, None])[:, :, 0])))
 
     return _scale_for(whole, _CHI2_MEDIAN_3), s_th
 

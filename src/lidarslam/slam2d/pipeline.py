@@ -189,7 +189,9 @@ class Slam2D:
         tracked = self.frontend.track(thin, scan.stamp, scan.odom)
         track_pose = tracked.T_world_scan
         details = tracked.match.details if tracked.match is not None and tracked.method == "map" else {}
-        scan_only = details.get("T_scan_only")
+        # The scan's own pose, where it holds every direction (in a corridor its covariance claims more along it
+        # than the scan shows: mit-csail's scans 1577-1581 moved 4-5 cm at a claimed 1-2 cm, bending a closure).
+        scan_only = details.get("T_scan_only") if tracked.match is not None and not tracked.match.degenerate else None
         self._scan_only = scan_only if isinstance(scan_only, SE2) and tracked.odometry == "used" else None
         self._confident_track = (
             tracked.method == "map" and tracked.odometry == "used"
@@ -456,10 +458,12 @@ class Slam2D:
         scales = loop_scales(loops, self.motion_model, self.config.odometry.loop_min_closures)
         if scales is None:
             return False
-        # Where the loops do not tell: the heading's, the steps' own comparison with the matches; the translation
-        # as good as the heading (over a loop a heading error hides a wheel's slip).
-        kth = scales[1] if scales[1] is not None else self.edge_scale.scales()[1]
-        kxy = scales[0] if scales[0] is not None else kth
+        # Where the loops do not tell: the heading's, the steps' own comparison with the matches (an upper bound: it
+        # holds the matches' noise too); the translation's, that bound, and no worse than the heading's (over a
+        # loop a heading error hides a wheel's slip).
+        step_xy, step_th = self.edge_scale.scales()
+        kth = scales[1] if scales[1] is not None else step_th
+        kxy = scales[0] if scales[0] is not None else min(kth, step_xy)
         self.metrics.odometry_loop_scales = [kxy, kth]
         out = []
         for e in self.graph.edges:
