@@ -191,3 +191,32 @@ def test_a_bridged_gap_counts_with_its_own_covariance() -> None:
     a, b = loop_scales(loops, MODEL), loop_scales(bridged, MODEL)
     assert a is not None and b is not None and a[1] is not None and b[1] is not None
     assert 0.6 * a[1] < b[1] < 1.6 * a[1]
+
+
+def test_the_chains_covariance_is_the_step_by_step_propagation() -> None:
+    """motion_model._chain's one-pass sum against propagating Ad(step^-1) C Ad(step^-1)^T + Q step by step."""
+    from lidarslam.slam2d.motion_model import ClosedLoop, _chain
+
+    def adjoint(T: SE2) -> np.ndarray:
+        c, s = math.cos(T.theta), math.sin(T.theta)
+        return np.array([[c, -s, T.y], [s, c, -T.x], [0.0, 0.0, 1.0]])
+
+    rng = np.random.default_rng(14)
+    steps = [(SE2(*(rng.normal(size=3) * [0.5, 0.1, 0.3])), np.diag([1e-3, 2e-3, 1e-4]) if k % 7 == 3 else None)
+             for k in range(60)]  # fmt: skip
+    loop = ClosedLoop(steps, SE2(1.0, 2.0, 0.3), np.diag([1e-4, 1e-4, 1e-6]))
+    c_xy, c_th, c_own, T = np.zeros((3, 3)), np.zeros((3, 3)), np.zeros((3, 3)), SE2.identity()
+    for step, own in steps:
+        Ad = adjoint(step.inverse())
+        c_xy, c_th, c_own = Ad @ c_xy @ Ad.T, Ad @ c_th @ Ad.T, Ad @ c_own @ Ad.T
+        if own is None:
+            sxy, sth = MODEL.sigmas(step)
+            c_xy, c_th = c_xy + np.diag([sxy**2, sxy**2, 0.0]), c_th + np.diag([0.0, 0.0, sth**2])
+        else:
+            c_own = c_own + own
+        T = T @ step
+    e = T.between(loop.measured)
+    got = _chain(loop, MODEL)
+    np.testing.assert_allclose(got[0], [e.x, e.y, e.theta], atol=1e-9)
+    for a, b in zip(got[1:], (c_xy, c_th, c_own + loop.covariance), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)

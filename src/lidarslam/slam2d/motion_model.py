@@ -340,27 +340,35 @@ _CHI2_MEDIAN_3 = 2.3660
 
 
 def _chain(loop: ClosedLoop, model: MotionModel) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-    """(misclosure (3,), translation-noise covariance, heading-noise covariance, the closure's covariance), all
-    in the loop's last keyframe frame (right perturbations: T_true = T · Exp(delta))."""
-    T = SE2.identity()
-    c_xy, c_th = np.zeros((3, 3)), np.zeros((3, 3))
-    c_fixed = np.asarray(loop.covariance, dtype=np.float64)  # the closure's, moved to the chain's end below
-    c_bridged = np.zeros((3, 3))
-    for step, own in loop.steps:
-        Ad = _adjoint(step.inverse())
-        c_xy, c_th, c_bridged = Ad @ c_xy @ Ad.T, Ad @ c_th @ Ad.T, Ad @ c_bridged @ Ad.T
-        if own is not None:
-            c_bridged = c_bridged + own
-        else:
-            sxy, sth = model.sigmas(step)
-            c_xy = c_xy + np.diag([sxy**2, sxy**2, 0.0])
-            c_th = c_th + np.diag([0.0, 0.0, sth**2])
-        T = T @ step
-    e = T.between(loop.measured)
-    return np.array([e.x, e.y, e.theta]), c_xy, c_th, c_fixed + c_bridged
+    """(misclosure (3,), translation-noise covariance, heading-noise covariance, the closure's and the bridged
+    steps' covariance), all in the loop's last keyframe frame (right perturbations: T_true = T · Exp(delta)).
 
-
-def _adjoint(T: SE2) -> FloatArray:
-    """SE(2)'s adjoint of ``T`` on (x, y, theta) tangent vectors."""
-    c, s = math.cos(T.theta), math.sin(T.theta)
-    return np.array([[c, -s, T.y], [s, c, -T.x], [0.0, 0.0, 1.0]])
+    Step m's noise reaches the end as Ad(P_L)^-1 Ad(P_m) (P_m: the chain's first m steps composed), so the
+    chain's covariance is Ad(P_L)^-1 [sum_m Ad(P_m) Q_m Ad(P_m)^T] Ad(P_L)^-T: one pass of array maths.
+    """
+    xyt = np.array([(s.x, s.y, s.theta) for s, _ in loop.steps], dtype=np.float64).reshape(-1, 3)
+    own = np.array([c is not None for _, c in loop.steps], dtype=bool)
+    heading = np.cumsum(xyt[:, 2])
+    before = np.concatenate([[0.0], heading[:-1]])  # the heading each step starts from
+    c, s = np.cos(before), np.sin(before)
+    x = np.cumsum(c * xyt[:, 0] - s * xyt[:, 1])
+    y = np.cumsum(s * xyt[:, 0] + c * xyt[:, 1])
+    ad = np.zeros((xyt.shape[0], 3, 3))  # Ad(P_m) of each prefix P_m (the chain after step m)
+    cm, sm = np.cos(heading), np.sin(heading)
+    ad[:, 0, 0], ad[:, 0, 1], ad[:, 0, 2] = cm, -sm, y
+    ad[:, 1, 0], ad[:, 1, 1], ad[:, 1, 2] = sm, cm, -x
+    ad[:, 2, 2] = 1.0
+    d = np.hypot(xyt[:, 0], xyt[:, 1])
+    sxy = np.where(own, 0.0, model.base_xy_m + model.xy_per_m * d)
+    sth = np.where(own, 0.0, model.base_theta_rad + model.theta_per_m * d + model.theta_per_rad * np.abs(xyt[:, 2]))
+    q_xy = np.einsum("mij,m,mkj->ik", ad[:, :, :2], sxy**2, ad[:, :, :2])
+    q_th = np.einsum("mi,m,mk->ik", ad[:, :, 2], sth**2, ad[:, :, 2])
+    q_own = np.zeros((3, 3))
+    for m in np.flatnonzero(own):
+        q_own += ad[m] @ np.asarray(loop.steps[m][1]) @ ad[m].T
+    end_inv = np.linalg.inv(ad[-1])
+    def to_end(q: FloatArray) -> FloatArray:
+        return np.asarray(end_inv @ q @ end_inv.T, dtype=np.float64)
+    e = SE2(float(x[-1]), float(y[-1]), float(heading[-1])).between(loop.measured)
+    closure = np.asarray(loop.covariance, dtype=np.float64)
+    return np.array([e.x, e.y, e.theta]), to_end(q_xy), to_end(q_th), closure + to_end(q_own)
