@@ -61,7 +61,7 @@ def map_pose(template: Localizer, points: np.ndarray, run_pose: SE2) -> SE2:
     return fit[0] if fit is not None else run_pose
 
 
-def run_log(name: str, path: Path, starts: int, seed: int) -> dict[str, object]:
+def run_log(name: str, path: Path, starts: int, seed: int, pictures: Path | None = None) -> dict[str, object]:
     scans = list(read_scans(path))
     t0 = time.perf_counter()
     slam = Slam2D()
@@ -109,7 +109,8 @@ def run_log(name: str, path: Path, starts: int, seed: int) -> dict[str, object]:
                     track_err.append(poses[j].between(res.pose).translation_norm)
         outcomes.append(row)
     correct = [o for o in outcomes if o["outcome"] == "correct"]
-    draw(name, world.points, outcomes)
+    if pictures is not None:
+        draw(pictures, name, world.points, outcomes)
     track_med = float(np.median(track_ms)) if track_ms else float("nan")
     return {
         "log": name, "scans": len(scans), "map_s": map_s, "map_points": world.size, "starts": starts,
@@ -127,13 +128,13 @@ def run_log(name: str, path: Path, starts: int, seed: int) -> dict[str, object]:
     }  # fmt: skip
 
 
-def draw(name: str, points: np.ndarray, outcomes: list[dict[str, object]]) -> None:
+def draw(folder: Path, name: str, points: np.ndarray, outcomes: list[dict[str, object]]) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    IMG.mkdir(parents=True, exist_ok=True)
+    folder.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(figsize=(6, 6))
     ax.scatter(points[:, 0], points[:, 1], s=0.2, c="0.4", linewidths=0)
     for outcome, colour in (("correct", "tab:green"), ("none", "tab:orange"), ("false", "tab:red")):
@@ -142,7 +143,7 @@ def draw(name: str, points: np.ndarray, outcomes: list[dict[str, object]]) -> No
     ax.set_aspect("equal")
     ax.legend(loc="best", fontsize=7)
     ax.set_title(f"{name}: global localization starts")
-    fig.savefig(IMG / f"{name}.png", dpi=80, bbox_inches="tight")
+    fig.savefig(folder / f"{name}.png", dpi=80, bbox_inches="tight")
     plt.close(fig)
 
 
@@ -184,20 +185,23 @@ def main() -> None:
     ap.add_argument("--logs", default=",".join(LOGS), help="comma-separated log names")
     ap.add_argument("--starts", type=int, default=200)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--write-docs", action="store_true", help="replace '## 2D localization' in docs/BENCHMARKS.md")
+    ap.add_argument("--write-docs", action="store_true",
+                    help="replace '## 2D localization' in docs/BENCHMARKS.md, draw docs/img/localize/, save "
+                         "benchmarks/results/localize.json")  # fmt: skip
+    ap.add_argument("--pictures", type=Path, help="draw the starts on each map into this folder")
     args = ap.parse_args()
     rows = []
     for name in args.logs.split(","):
         if not LOGS[name].exists():
             print(f"{name}: {LOGS[name]} missing, skipped")
             continue
-        row = run_log(name, LOGS[name], args.starts, args.seed)
+        row = run_log(name, LOGS[name], args.starts, args.seed, IMG if args.write_docs else args.pictures)
         rows.append(row)
         print(json.dumps({k: v for k, v in row.items() if k != "outcomes"}), flush=True)
-    (ROOT / "benchmarks" / "results").mkdir(exist_ok=True)
-    (ROOT / "benchmarks" / "results" / "localize.json").write_text(json.dumps(rows, indent=1) + "\n")
     command = "python benchmarks/bench_localize.py " + " ".join(sys.argv[1:])
-    if args.write_docs:
+    if args.write_docs:  # a partial or trial run leaves the recorded results alone
+        (ROOT / "benchmarks" / "results").mkdir(exist_ok=True)
+        (ROOT / "benchmarks" / "results" / "localize.json").write_text(json.dumps(rows, indent=1) + "\n")
         replace_section(DOC, "## 2D localization", render(rows, command))
     else:
         print(render(rows, command))
