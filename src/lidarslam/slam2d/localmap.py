@@ -124,10 +124,7 @@ class PointMap:
             dist, idx = self.tree.query(query, distance_upper_bound=max_distance_m)
             return np.where(dist <= max_distance_m, idx, -1).astype(np.int64)
         out = np.empty(query.shape[0], dtype=np.int64)
-        grid_nearest(
-            self.points, grid.order, grid.starts, grid.origin[0], grid.origin[1], 1.0 / grid.cell,
-            grid.n_x, grid.n_y, np.ascontiguousarray(query), min(max_distance_m, grid.cell), out,
-        )  # fmt: skip
+        grid_nearest(self.points, *grid.kernel_args(), np.ascontiguousarray(query), min(max_distance_m, grid.cell), out)
         return out
 
     def cell_grid(self, cell_m: float) -> _CellGrid:
@@ -174,6 +171,10 @@ class _CellGrid:
     starts: NDArray[np.int64]
 
     MAX_CELLS = 4_000_000
+
+    def kernel_args(self) -> tuple[NDArray[np.int64], NDArray[np.int64], float, float, float, int, int]:
+        """(order, starts, origin x, origin y, 1 / cell, n_x, n_y): the grid as the compiled search takes it."""
+        return self.order, self.starts, self.origin[0], self.origin[1], 1.0 / self.cell, self.n_x, self.n_y
 
     @staticmethod
     def build(points: FloatArray, cell_m: float) -> _CellGrid:
@@ -299,11 +300,8 @@ def _matched_lines(local_map: PointMap, points: FloatArray, x: FloatArray, thres
     nx_all, ny_all, nq_all = local_map.normal_columns()
     if grid.order.size > 0:  # one compiled loop: move, match, gather
         out = np.empty((5, points.shape[0]))
-        k = matched_lines(
-            points, c, s, float(x[0]), float(x[1]), local_map.points, grid.order, grid.starts, grid.origin[0],
-            grid.origin[1], 1.0 / grid.cell, grid.n_x, grid.n_y, min(threshold, grid.cell), nx_all, ny_all, nq_all,
-            out,
-        )  # fmt: skip
+        k = matched_lines(points, c, s, float(x[0]), float(x[1]), local_map.points, *grid.kernel_args(),
+                          min(threshold, grid.cell), nx_all, ny_all, nq_all, out)  # fmt: skip
         return out[0, :k], out[1, :k], out[2, :k], out[3, :k], out[4, :k]
     moved[:, 0] = c * points[:, 0] - s * points[:, 1] + x[0]
     moved[:, 1] = s * points[:, 0] + c * points[:, 1] + x[1]

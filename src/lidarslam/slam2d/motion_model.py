@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -39,9 +40,12 @@ class MotionModel:
 
     def sigmas(self, step: SE2) -> tuple[float, float]:
         """(sigma_xy_m, sigma_theta_rad) of the relative pose ``step``."""
-        d = step.translation_norm
-        sigma_xy = self.base_xy_m + self.xy_per_m * d
-        sigma_theta = self.base_theta_rad + self.theta_per_m * d + self.theta_per_rad * abs(step.theta)
+        return self.sigmas_for(step.translation_norm, abs(step.theta))
+
+    def sigmas_for(self, distance: Any, turn: Any) -> tuple[Any, Any]:
+        """:meth:`sigmas` of steps of that length (m) and absolute turn (rad): floats, or arrays of them."""
+        sigma_xy = self.base_xy_m + self.xy_per_m * distance
+        sigma_theta = self.base_theta_rad + self.theta_per_m * distance + self.theta_per_rad * turn
         return sigma_xy, sigma_theta
 
     def covariance(self, step: SE2) -> FloatArray:
@@ -358,9 +362,8 @@ def _chain(loop: ClosedLoop, model: MotionModel) -> tuple[FloatArray, FloatArray
     ad[:, 0, 0], ad[:, 0, 1], ad[:, 0, 2] = cm, -sm, y
     ad[:, 1, 0], ad[:, 1, 1], ad[:, 1, 2] = sm, cm, -x
     ad[:, 2, 2] = 1.0
-    d = np.hypot(xyt[:, 0], xyt[:, 1])
-    sxy = np.where(own, 0.0, model.base_xy_m + model.xy_per_m * d)
-    sth = np.where(own, 0.0, model.base_theta_rad + model.theta_per_m * d + model.theta_per_rad * np.abs(xyt[:, 2]))
+    sxy, sth = model.sigmas_for(np.hypot(xyt[:, 0], xyt[:, 1]), np.abs(xyt[:, 2]))
+    sxy, sth = np.where(own, 0.0, sxy), np.where(own, 0.0, sth)  # a bridged step has its own covariance
     q_xy = np.einsum("mij,m,mkj->ik", ad[:, :, :2], sxy**2, ad[:, :, :2])
     q_th = np.einsum("mi,m,mk->ik", ad[:, :, 2], sth**2, ad[:, :, 2])
     q_own = np.zeros((3, 3))

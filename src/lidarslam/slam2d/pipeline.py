@@ -416,8 +416,7 @@ class Slam2D:
         kxy, kth = self.edge_scale.scales()
         if self._confident_track:
             self.edge_scale.observe(self.motion_model, step, self.graph.poses[k - 1].between(self.graph.poses[k]))
-        info = np.diag([1.0 / (kxy * sxy) ** 2, 1.0 / (kxy * sxy) ** 2, 1.0 / (kth * sth) ** 2])
-        return Edge(k - 1, k, step, info, "odometry", ocfg.huber_k)
+        return Edge(k - 1, k, step, _scaled_information(sxy, sth, kxy, kth), "odometry", ocfg.huber_k)
 
     def _recorrect_odometry_edges(self) -> bool:
         """Every odometry edge's step corrected again with the systematic errors fitted to the whole run.
@@ -468,8 +467,7 @@ class Slam2D:
         out = []
         for e in self.graph.edges:
             if e.kind == "odometry" and e.i >= first:
-                sxy, sth = self.motion_model.sigmas(e.T_i_j)
-                info = np.diag([1.0 / (kxy * sxy) ** 2, 1.0 / (kxy * sxy) ** 2, 1.0 / (kth * sth) ** 2])
+                info = _scaled_information(*self.motion_model.sigmas(e.T_i_j), kxy, kth)
                 e = Edge(e.i, e.j, e.T_i_j, info, e.kind, e.robust_k)
             elif e.kind == "sequential" and e.j == e.i + 1 and e.j in self._scan_only_steps:
                 # the odometry now weighed once, by its edge: the match's step without its prior's pull
@@ -666,6 +664,11 @@ class Slam2D:
             "data_duration_s": span,
             "warnings": list(m.warnings),
         }
+
+
+def _scaled_information(sxy: float, sth: float, kxy: float, kth: float) -> FloatArray:
+    """The information of a motion-model step of sigmas (sxy, sth) scaled by (kxy, kth)."""
+    return np.diag([1.0 / (kxy * sxy) ** 2, 1.0 / (kxy * sxy) ** 2, 1.0 / (kth * sth) ** 2])
 
 
 def _covariance(edge: Edge) -> FloatArray:
