@@ -98,6 +98,7 @@ def test_real_mines_log(shared_data: Path) -> None:
         pytest.skip(f"{path} is absent")
     scans = read_hokuyo_dat(path)
     assert len(scans) == 756 and {s.beam_count for s in scans} == {682}
+    assert {s.time_increment for s in scans} == {0.1 / 1024}  # the URG-04LX's 100 ms turn of 1024 steps
     stamps = np.array([s.stamp for s in scans])
     assert np.all(np.diff(stamps) > 0)
     valid = np.concatenate([s.ranges[s.valid_mask()] for s in scans])

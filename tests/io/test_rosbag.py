@@ -19,7 +19,7 @@ def _scans(n: int = 15) -> list[LaserScan]:
     out = simulate_sequence(worlds.office(), sensors.HOKUYO_URG, worlds.office_path(n), np.random.default_rng(9))
     return [
         LaserScan(ranges=s.ranges, angles=s.angles, stamp=1_600_000_000.0 + s.stamp, range_min=s.range_min,
-                  range_max=s.range_max)
+                  range_max=s.range_max, time_increment=0.1 / 1024)
         for s in out
     ]  # fmt: skip
 
@@ -33,6 +33,7 @@ def _assert_same(got: list[LaserScan], want: list[LaserScan]) -> None:
         assert g.range_min == pytest.approx(w.range_min, rel=1e-6)
         assert g.range_max == pytest.approx(w.range_max, rel=1e-6)
         assert np.array_equal(g.valid_mask(), w.valid_mask())
+        assert g.time_increment == pytest.approx(w.time_increment, rel=1e-6)  # the beams' timing survives
 
 
 @pytest.mark.parametrize("compression", [None, "bz2", "lz4"])
@@ -122,6 +123,7 @@ def test_real_hokuyo_bag(shared_data: Path) -> None:
     assert len(scans) == 360
     assert {s.beam_count for s in scans} == {681}
     assert scans[0].range_max == pytest.approx(5.6) and scans[0].range_min == pytest.approx(0.02)
+    assert scans[0].time_increment == pytest.approx(0.1 / 1024)  # the driver's beam timing: a 10 Hz URG
     dt = np.diff([s.stamp for s in scans])
     assert np.all(dt > 0.09) and np.all(dt < 0.11)  # 10 Hz, no gaps
     valid = np.concatenate([s.ranges[s.valid_mask()] for s in scans])

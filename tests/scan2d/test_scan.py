@@ -26,3 +26,9 @@ def test_require_points_names_the_shortfall() -> None:
     scan = LaserScan.from_fov([np.nan] * 10, 0.0, 0.1)
     with pytest.raises(ScanError, match="0 valid returns of 10 beams"):
         scan.require_points(3)
+
+
+def test_beam_timing_must_be_finite() -> None:
+    assert LaserScan.from_fov([1.0, 2.0], 0.0, 0.1).time_increment == 0.0  # unknown unless the log says
+    with pytest.raises(ScanError, match="time_increment nan is not finite"):
+        LaserScan.from_fov([1.0, 2.0], 0.0, 0.1, time_increment=float("nan"))

@@ -37,6 +37,30 @@ def test_ray_cast_off_centre_hits_the_nearest_wall_and_misses_give_inf() -> None
     assert math.isinf(r[3])  # looks away from everything
 
 
+def test_ray_cast_from_one_origin_per_beam() -> None:
+    world = worlds.office()
+    angles = np.linspace(-math.pi, math.pi, 200, endpoint=False)
+    origins = np.column_stack((np.linspace(1.0, 3.0, 200), np.full(200, 1.0)))
+    each = world.cast_rays(origins, angles)
+    one_by_one = [world.cast_rays(o, a)[0] for o, a in zip(origins, angles, strict=True)]
+    np.testing.assert_allclose(each, one_by_one, rtol=0, atol=1e-12)
+
+
+def test_a_sweep_taken_while_turning_sees_each_beam_from_its_own_pose() -> None:
+    """Beam i of a timed sweep is cast from the pose ``i * time_increment`` along the arc of the twist."""
+    sensor = sensors.RPLIDAR_A2
+    T, twist, dt = SE2(2.0, 1.0, 0.3), np.array([0.5, 0.0, 1.0]), 0.1 / sensor.beam_count
+    scan = simulate_scan(worlds.office(), sensor, T, None, twist=twist, time_increment=dt)
+    assert scan.time_increment == dt and scan.pose == T
+    for i in (0, 400, 799):
+        th = twist[2] * i * dt
+        step = SE2(0.5 * math.sin(th) / twist[2], 0.5 * (1 - math.cos(th)) / twist[2], th) if i else SE2.identity()
+        one = simulate_scan(worlds.office(), sensor, T @ step, None)
+        assert scan.ranges[i] == pytest.approx(one.ranges[i], abs=1e-9)
+    still = simulate_scan(worlds.office(), sensor, T, None)
+    assert scan.ranges[0] == still.ranges[0] and not np.allclose(scan.ranges[400:], still.ranges[400:])
+
+
 def test_simulated_points_lie_on_the_walls_at_the_true_pose() -> None:
     world = worlds.office()
     pose = worlds.office_path(40)[-1]

@@ -40,6 +40,7 @@ class HokuyoDatConfig:
     T_base_laser: SE2 = field(default_factory=lambda: SE2(0.145, 0.0, 0.0))
     range_min_m: float = 0.02
     range_max_m: float = 5.6
+    time_increment_s: float = 0.1 / 1024.0  # the URG-04LX turns in 100 ms, 1024 steps, one beam a step
     time_field: int = 0
     left_ticks_field: int = 2
     right_ticks_field: int = 3
@@ -104,6 +105,7 @@ def read_hokuyo_dat(path: str | Path, *, config: HokuyoDatConfig | None = None) 
             range_max=cfg.range_max_m,
             odom=odom[i],
             T_base_laser=cfg.T_base_laser,
+            time_increment=cfg.time_increment_s,
         )
         for i in range(len(lines))
     ]

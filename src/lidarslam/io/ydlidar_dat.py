@@ -7,7 +7,11 @@ from line to line, so the step is 360 deg / count). 0 means no return; the senso
 The README does not give the units of the motion. Per-scan values (up to ~38 for dist_travelled in
 0.14 s, up to ~20 for dtheta) fit millimetres and degrees (0.27 m/s, 140 deg/s), the defaults here.
 The first line's motion refers to a time before the log (dt of 89 s and 185 s in the two runs), so the
-odometry starts at the origin with the first scan.
+odometry starts at the origin with the first scan. Each line is one turn of the head (a line registered
+to the previous one of a standing robot fits at 1.00 times its angle step, also the lines of twice the
+usual count). The beams' timing is not in the log, so the scans carry none (``time_increment`` 0): taken
+as one turn in the median dt (~0.13 s) over the line's samples, the SLAM's de-skew made both runs' maps
+worse without odometry (hits kept 51 -> 33 % and 84 -> 58 %), so that guess is not made.
 """
 
 from __future__ import annotations

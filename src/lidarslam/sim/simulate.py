@@ -7,12 +7,21 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
+from numpy.typing import NDArray
 
 from lidarslam.errors import ScanError
 from lidarslam.geometry import SE2
 from lidarslam.sim.sensors import SensorModel
 from lidarslam.sim.world import World
 from lidarslam.types import LaserScan
+
+
+def _moved(twist: NDArray[np.float64], t: float) -> SE2:
+    """The base's motion over ``t`` seconds at the constant body ``twist`` (vx, vy, omega): an exact arc."""
+    th = float(twist[2]) * t
+    a, b = (math.sin(th) / th, (1.0 - math.cos(th)) / th) if abs(th) > 1e-9 else (1.0, 0.0)
+    vx, vy = float(twist[0]) * t, float(twist[1]) * t
+    return SE2(a * vx - b * vy, b * vx + a * vy, th)
 
 
 def simulate_scan(
@@ -23,15 +32,28 @@ def simulate_scan(
     stamp: float = 0.0,
     *,
     odom: SE2 | None = None,
+    twist: NDArray[np.float64] | None = None,
+    time_increment: float = 0.0,
 ) -> LaserScan:
     """One scan of ``world`` taken by ``sensor`` on a robot base at ``T_world_base``.
 
     Ranges are exact distances to the walls plus Gaussian noise of ``sensor.range_sigma`` (none when ``rng``
     is None); beams that hit nothing, land outside ``[range_min, range_max]`` or drop out read
     ``sensor.no_return``. The scan's ``pose`` is the exact ``T_world_base``; ``odom`` is passed through.
+    With a ``twist`` (vx, vy, omega of the base in its own frame, m/s and rad/s) and a ``time_increment``
+    (s), the robot moves during the sweep: beam i is cast from ``T_world_base @ exp(twist * i * time_increment)``,
+    as a spinning scanner takes its beams, and the scan carries that ``time_increment``.
     """
-    T_world_laser = T_world_base @ sensor.T_base_laser
-    true_ranges = world.cast_rays((T_world_laser.x, T_world_laser.y), sensor.angles + T_world_laser.theta)
+    if twist is not None and time_increment != 0.0:
+        xi = np.asarray(twist, dtype=np.float64)
+        times = np.arange(sensor.beam_count) * time_increment
+        T_world_lasers = [T_world_base @ _moved(xi, float(t)) @ sensor.T_base_laser for t in times]
+        origins = np.array([(T.x, T.y) for T in T_world_lasers])
+        headings = np.array([T.theta for T in T_world_lasers])
+        true_ranges = world.cast_rays(origins, sensor.angles + headings)
+    else:
+        T_world_laser = T_world_base @ sensor.T_base_laser
+        true_ranges = world.cast_rays((T_world_laser.x, T_world_laser.y), sensor.angles + T_world_laser.theta)
     ranges = true_ranges.copy()
     hit = np.isfinite(true_ranges)
     if rng is not None:
@@ -50,6 +72,7 @@ def simulate_scan(
         odom=odom,
         pose=T_world_base,
         T_base_laser=sensor.T_base_laser,
+        time_increment=time_increment,
     )
 
 

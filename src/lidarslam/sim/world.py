@@ -98,18 +98,18 @@ class World:
         return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
 
     def cast_rays(self, origin: ArrayLike, directions: ArrayLike) -> NDArray[np.float64]:
-        """Distance (N,) metres from ``origin`` (2,) along each world-frame direction angle (N,) rad to the
-        nearest wall; ``inf`` where the beam hits nothing.
+        """Distance (N,) metres from ``origin`` (2,), or one origin per beam (N, 2), along each world-frame
+        direction angle (N,) rad to the nearest wall; ``inf`` where the beam hits nothing.
 
         Solves ``o + t d = p + u e`` for every beam d and segment (p, e) with 2D cross products.
         """
-        o = np.asarray(origin, dtype=np.float64).reshape(2)
+        o = np.asarray(origin, dtype=np.float64).reshape(-1, 2)
         ang = np.asarray(directions, dtype=np.float64).reshape(-1)
         dx, dy = np.cos(ang)[:, None], np.sin(ang)[:, None]  # (N, 1)
         p = self.segments[:, 0, :]
         e = self.segments[:, 1, :] - p
         ex, ey = e[None, :, 0], e[None, :, 1]  # (1, M)
-        wx, wy = (p[:, 0] - o[0])[None, :], (p[:, 1] - o[1])[None, :]  # origin -> segment start
+        wx, wy = p[None, :, 0] - o[:, 0:1], p[None, :, 1] - o[:, 1:2]  # origin -> segment start, (1 or N, M)
         denom = _cross(dx, dy, ex, ey)  # (N, M)
         ok = np.abs(denom) > _PARALLEL_EPS
         safe = np.where(ok, denom, 1.0)

@@ -77,6 +77,9 @@ class FrontEndConfig:
     # errors by under 1 % and doubled the front end's time (see docs/BENCHMARKS.md, 2D SLAM).
     feature_initial: bool = False
     feature_keyframes: int = 6
+    # A spinning scanner's sweep (slam2d/deskew.py): every return moved to the stamp's pose by the tracked motion,
+    # where the scan gives its beams' timing (LaserScan.time_increment). Such a scan skips the interlace below.
+    deskew_sweep: bool = True
     # Interlaced sweeps (slam2d/deskew.py): the odd beams' delay, < 0 to measure it on the first moving scans.
     interlace_delay_s: float = -1.0
     interlace_samples: int = 40

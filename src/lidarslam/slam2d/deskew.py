@@ -1,4 +1,15 @@
-"""Interlaced sweeps: the odd beams of a scan are taken a little later than the even ones.
+"""A scan's returns moved to one instant: the sweep of a spinning scanner, and interlaced sweeps.
+
+A spinning scanner (a Hokuyo URG, an RPLIDAR or a YDLIDAR) takes its beams one after another over its whole
+turn: 66 ms for a URG-04LX's 240°, ~140 ms for a YDLIDAR X4's 360°. A robot turning at 60°/s meanwhile turns
+4-8° between the first beam and the last, so a wall seen at both ends of the sweep is drawn twice. When the
+log gives the beams' timing (``LaserScan.time_increment``: ROS bags carry it, the Hokuyo and YDLIDAR readers
+know their sensors), :func:`deskew` moves each return to the pose at the end of the sweep by the tracked motion,
+as KISS-ICP and Cartographer do with per-point times. The end, not the stamp (the first beam): the step tracked
+from the previous scan to this one is the motion during this scan's sweep, while at the first beam the sweep
+lies ahead, in a step not yet tracked (simulated RPLIDAR at 1 m/s and up to 80 deg/s: ATE 5.0 cm taken as
+one instant, 4.0 deskewed to the first beam, 1.9 to the end; 1.7 without the skew), so :func:`at_sweep_end`
+stamps such a scan at its end.
 
 A SICK LMS at 0.5° resolution builds its 361 beams from two 1° sweeps of its rotating mirror, one
 sweep (13.3 ms at 75 Hz) apart, shifted by half a degree. While the robot moves, the two halves see
@@ -8,14 +19,14 @@ normal and every match during fast turns. The delay is not in the log, so :class
 measures it on the run's own scans: the odd half registered to the even half of a moving scan gives a
 shift, the tracked velocity times the delay predicts it, and the least-squares delay over the first
 moving scans is kept when it is clearly non-zero (a sensor without interlaced sweeps measures ~0 and
-its scans are left as they are). :func:`deskew_interlaced` then moves both halves to the scan's mid
-time (``delay / 2`` after the even sweep) by the constant-velocity motion.
+its scans are left as they are). :func:`interlace_times` then puts both halves at the scan's mid time
+(``delay / 2`` after the even sweep) for :func:`deskew`.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -29,31 +40,66 @@ FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
 
+def _usable(scan: LaserScan, min_range_m: float, max_range_m: float) -> BoolArray:
+    return scan.valid_mask() & (scan.ranges >= min_range_m) & (scan.ranges <= max_range_m)
+
+
 def beam_points(scan: LaserScan, min_range_m: float, max_range_m: float) -> tuple[FloatArray, BoolArray]:
     """Valid returns as (M, 2) base-frame points in beam order, and (M,) True where the beam index is odd."""
-    ok = scan.valid_mask() & (scan.ranges >= min_range_m) & (scan.ranges <= max_range_m)
+    ok = _usable(scan, min_range_m, max_range_m)
     r, a = scan.ranges[ok], scan.angles[ok]
     pts = scan.T_base_laser.apply(np.column_stack((r * np.cos(a), r * np.sin(a))))
     odd = (np.flatnonzero(ok) % 2).astype(bool)
     return pts, odd
 
 
-def deskew_interlaced(points: FloatArray, odd: BoolArray, twist: FloatArray, delay_s: float) -> FloatArray:
-    """Both halves of an interlaced scan moved to its mid time.
+def sweep_span(scan: LaserScan) -> float:
+    """Seconds from the scan's stamp (its first beam) to its last-measured beam; 0 without beam timing."""
+    return max(0.0, (scan.beam_count - 1) * scan.time_increment)
 
-    points: (M, 2) base frame, metres; odd: (M,) the beams of the later sweep; twist: (vx, vy, omega)
-    of the base in its own frame (m/s, rad/s); delay_s: the odd sweep's delay after the even one.
-    A point seen ``t`` seconds after the mid time, from the pose ``exp(twist · t)``, is mapped by it.
+
+def at_sweep_end(scan: LaserScan) -> LaserScan:
+    """The scan stamped at the end of its sweep (the scan itself when it has no beam timing)."""
+    span = sweep_span(scan)
+    return replace(scan, stamp=scan.stamp + span) if span > 0.0 else scan
+
+
+def beam_times(scan: LaserScan, min_range_m: float, max_range_m: float) -> FloatArray:
+    """(M,) seconds (<= 0) from the end of the sweep back to when each of :func:`beam_points`' returns was
+    measured (beam i at ``i * time_increment`` after the first; a negative increment measures the last first)."""
+    index = np.flatnonzero(_usable(scan, min_range_m, max_range_m)).astype(np.float64)
+    return index * scan.time_increment - sweep_span(scan)
+
+
+def interlace_times(odd: BoolArray, delay_s: float) -> FloatArray:
+    """(M,) seconds after the scan's mid time of each return of an interlaced scan (even sweep first)."""
+    return np.where(odd, 0.5 * delay_s, -0.5 * delay_s)
+
+
+def deskew(points: FloatArray, times: FloatArray | None, twist: FloatArray) -> FloatArray:
+    """Returns seen at ``times`` moved to the pose at time 0.
+
+    points: (M, 2) base frame, metres; times: (M,) seconds after the reference time, None for a scan taken
+    at one instant (``points`` are returned as they are); twist: (vx, vy, omega) of the base in its own frame
+    (m/s, rad/s). A point seen ``t`` seconds after the reference, from the pose ``exp(twist · t)``, is mapped
+    by it (to first order in the motion).
     """
-    if delay_s == 0.0 or points.shape[0] == 0:
+    if times is None or points.shape[0] == 0:
         return points
-    t = np.where(odd, 0.5 * delay_s, -0.5 * delay_s)
-    dth = twist[2] * t
+    dth = twist[2] * times
     c, s = np.cos(dth), np.sin(dth)
     out = np.empty_like(points)
-    out[:, 0] = c * points[:, 0] - s * points[:, 1] + twist[0] * t
-    out[:, 1] = s * points[:, 0] + c * points[:, 1] + twist[1] * t
+    out[:, 0] = c * points[:, 0] - s * points[:, 1] + twist[0] * times
+    out[:, 1] = s * points[:, 0] + c * points[:, 1] + twist[1] * times
     return out
+
+
+def deskew_interlaced(points: FloatArray, odd: BoolArray, twist: FloatArray, delay_s: float) -> FloatArray:
+    """Both halves of an interlaced scan moved to its mid time (``odd``: the beams of the later sweep;
+    ``delay_s``: the odd sweep's delay after the even one); see :func:`deskew`."""
+    if delay_s == 0.0:
+        return points
+    return deskew(points, interlace_times(odd, delay_s), twist)
 
 
 @dataclass

@@ -88,6 +88,22 @@ class FrontEnd:
         """Move the last tracked pose (after the graph moved its keyframe)."""
         self.last_pose = T_world_scan
 
+    def refit_last(self, points: FloatArray, previous: SE2, previous_stamp: float) -> SE2:
+        """The last tracked scan registered again from its pose with ``points`` (N, 2, base frame; the same
+        returns, now moved to one instant by the tracked motion), without a prior: the prediction has had its
+        say in the first fit, this one is the scan's own (on hokuyo-urg-mines the odometry prior again made
+        the map's walls 6.7 cm thick, against 6.2 without it and 6.4 with no de-skew). The fit is kept when it
+        holds (enough inliers, not degenerate: in a corridor the prior's pose stays), and the velocity becomes
+        the step from ``previous`` (the pose before, at ``previous_stamp``) to it; returns the last pose."""
+        assert self.last_pose is not None and self.last_stamp is not None and self.local_map is not None
+        match = self._register(points, self.last_pose, None)
+        if match.degenerate or match.score < self.config.min_inlier_fraction:
+            return self.last_pose
+        self.last_pose = match.T_ref_cur
+        if self.last_stamp > previous_stamp:
+            self.velocity = self._plausible_velocity(previous.between(self.last_pose), self.last_stamp - previous_stamp)
+        return self.last_pose
+
     def predicted_twist(self, stamp: float, odom: SE2 | None) -> FloatArray:
         """(vx, vy, omega) of the predicted step to ``stamp`` in the last pose's frame (m/s, rad/s); 0 if unknown.
 
@@ -378,13 +394,8 @@ class FrontEnd:
         """Move on to ``pose``. The velocity is the step's, within the fastest plausible motion
         (``odom_max_speed_mps``, ``odom_max_turn_rate_rps``): a step over a short stamp gap would otherwise
         extrapolate to tens of metres a second."""
-        cfg = self.config
         if self.last_pose is not None and self.last_stamp is not None and stamp > self.last_stamp:
-            self.velocity = self.last_pose.between(pose).as_vector() / (stamp - self.last_stamp)
-            speed = math.hypot(self.velocity[0], self.velocity[1])
-            if speed > cfg.odom_max_speed_mps:
-                self.velocity[:2] *= cfg.odom_max_speed_mps / speed
-            self.velocity[2] = float(np.clip(self.velocity[2], -cfg.odom_max_turn_rate_rps, cfg.odom_max_turn_rate_rps))
+            self.velocity = self._plausible_velocity(self.last_pose.between(pose), stamp - self.last_stamp)
         if odom is None:
             self.corrected_odom = None
         elif self.last_odom is None or self.corrected_odom is None:
@@ -394,6 +405,17 @@ class FrontEnd:
         self.last_pose = pose
         self.last_stamp = stamp
         self.last_odom = odom
+
+    def _plausible_velocity(self, step: SE2, dt: float) -> FloatArray:
+        """(vx, vy, omega) of ``step`` taken in ``dt`` seconds, within ``odom_max_speed_mps`` and
+        ``odom_max_turn_rate_rps``."""
+        cfg = self.config
+        v = step.as_vector() / dt
+        speed = math.hypot(v[0], v[1])
+        if speed > cfg.odom_max_speed_mps:
+            v[:2] *= cfg.odom_max_speed_mps / speed
+        v[2] = float(np.clip(v[2], -cfg.odom_max_turn_rate_rps, cfg.odom_max_turn_rate_rps))
+        return v
 
 
 def extract_scan_features(points: FloatArray) -> FeatureSet:

@@ -25,7 +25,14 @@ from lidarslam.geometry import SE2
 from lidarslam.geometry.trajectory import Trajectory
 from lidarslam.scan2d.features import FeatureSet
 from lidarslam.slam2d.config import Slam2DConfig
-from lidarslam.slam2d.deskew import InterlaceCalibration, beam_points, deskew_interlaced
+from lidarslam.slam2d.deskew import (
+    InterlaceCalibration,
+    at_sweep_end,
+    beam_points,
+    beam_times,
+    deskew,
+    interlace_times,
+)
 from lidarslam.slam2d.frontend import FrontEnd, extract_scan_features
 from lidarslam.slam2d.graph import Edge, PoseGraph, information_from_covariance
 from lidarslam.slam2d.grid import OccupancyGrid, build_occupancy_grid
@@ -37,6 +44,7 @@ from lidarslam.slam2d.refine import ScanChain, cross_pass_edges, refine_scans
 from lidarslam.types import LaserScan
 
 FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
 
 
 @dataclass
@@ -93,6 +101,7 @@ class Slam2D:
         self.frontend = FrontEnd(self.config.frontend, motion_model=self.motion_model)
         self.edge_scale = SigmaScale(min_scale=o.edge_min_scale)  # the keyframe steps' odometry against matches
         self._confident_track = False  # the last scan's match was confident and had plausible odometry
+        self._fit_ok = False  # the last scan's registration against the local map held (enough inliers, not degenerate)
         self._scan_only: SE2 | None = None  # the last scan's pose by its scan alone (the odometry prior's pull out)
         self._scan_only_steps: dict[int, SE2] = {}  # keyframe k: its step from k - 1 by its scan alone
         self._scan_only_tracked: dict[int, SE2] = {}  # tracked edge n: the scan in its keyframe by the scan alone
@@ -149,14 +158,16 @@ class Slam2D:
         """Track one scan and return its world pose ``T_world_base`` (later closures may still move it)."""
         index = self.metrics.scans_in
         self.metrics.scans_in += 1
+        if self.config.frontend.deskew_sweep:
+            scan = at_sweep_end(scan)  # a spinning scanner's pose is for the end of its sweep
         self._check_stamp(scan.stamp, index)
         start = time.perf_counter()
         cfg = self.config.frontend
-        # Preprocess: valid ranges in the base frame, interlaced sweeps moved to the scan's mid time by the
-        # predicted motion, thinned for registration.
+        # Preprocess: valid ranges in the base frame, moved to one instant by the predicted motion (a spinning
+        # scanner's sweep, or interlaced sweeps), thinned for registration.
         raw, odd = beam_points(scan, cfg.min_range_m, cfg.max_range_m)
-        delay = self.interlace.delay_s or 0.0
-        points = deskew_interlaced(raw, odd, self.frontend.predicted_twist(scan.stamp, scan.odom), delay)
+        times = self._sweep_times(scan, odd)
+        points = deskew(raw, times, self.frontend.predicted_twist(scan.stamp, scan.odom))
         keep = voxel_downsample(points, cfg.scan_voxel_m)
         thin = points[keep]
         last_pose, last_stamp = self.frontend.last_pose, self.frontend.last_stamp
@@ -166,16 +177,32 @@ class Slam2D:
             return SE2.identity()
         track_pose = self._track(index, scan, thin)  # against the local map, or by the prediction alone
         if last_pose is not None and last_stamp is not None and scan.stamp > last_stamp:
-            # The tracked motion (not the prediction) places the two sweeps for the map and the refinement: a
+            # The tracked motion (not the prediction) places the returns for the map and the refinement: a
             # de-skew of its own, not the first one again (on mit-csail the two differ in every scan, by up to 14 cm).
             twist = last_pose.between(track_pose).as_vector() / (scan.stamp - last_stamp)
-            self.interlace.observe(raw, odd, twist)
-            if delay:
-                points = deskew_interlaced(raw, odd, twist, delay)
+            if scan.time_increment == 0.0:
+                self.interlace.observe(raw, odd, twist)
+            elif times is not None and self._fit_ok:
+                # A spinning scanner's sweep moved by the predicted motion was registered; moved by the tracked
+                # one it is registered once more (the same fit from its pose), as KISS-ICP-like pipelines iterate.
+                track_pose = self.frontend.refit_last(deskew(raw, times, twist)[keep], last_pose, last_stamp)
+                twist = last_pose.between(track_pose).as_vector() / (scan.stamp - last_stamp)
+            if times is not None:
+                points = deskew(raw, times, twist)
                 thin = points[keep]
         T_world_scan = self._place(index, scan, track_pose, points, thin)  # a keyframe, or a pose in the last one
         self.metrics.time_total_s += time.perf_counter() - start
         return T_world_scan
+
+    def _sweep_times(self, scan: LaserScan, odd: BoolArray) -> FloatArray | None:
+        """Each return's time (s) after the instant its scan's pose is for: the scan's own beam timing before the
+        end of its sweep (see :func:`at_sweep_end`), else the interlaced sweeps' measured delay about the mid
+        time; None: the scan is taken as one instant."""
+        cfg = self.config.frontend
+        if scan.time_increment != 0.0:
+            return beam_times(scan, cfg.min_range_m, cfg.max_range_m) if cfg.deskew_sweep else None
+        delay = self.interlace.delay_s or 0.0
+        return interlace_times(odd, delay) if delay else None
 
     def _track(self, index: int, scan: LaserScan, thin: FloatArray) -> SE2:
         """The scan's tracked world pose: registered against the local map (odometry as initial guess and prior),
@@ -184,6 +211,7 @@ class Slam2D:
         if thin.shape[0] < cfg.min_points:
             self._warn_once("few_points", f"scan {index}: only {thin.shape[0]} usable returns; pose from prediction")
             self._confident_track = False
+            self._fit_ok = False
             self._scan_only = None
             return self.frontend.predict_only(scan.stamp, scan.odom)
         tracked = self.frontend.track(thin, scan.stamp, scan.odom)
@@ -193,6 +221,8 @@ class Slam2D:
         # than the scan shows: mit-csail's scans 1577-1581 moved 4-5 cm at a claimed 1-2 cm, bending a closure).
         scan_only = details.get("T_scan_only") if tracked.match is not None and not tracked.match.degenerate else None
         self._scan_only = scan_only if isinstance(scan_only, SE2) and tracked.odometry == "used" else None
+        self._fit_ok = (tracked.method == "map" and tracked.score >= cfg.min_inlier_fraction
+                        and not (tracked.match is not None and tracked.match.degenerate))
         self._confident_track = (
             tracked.method == "map" and tracked.odometry == "used"
             and tracked.score >= cfg.min_inlier_fraction

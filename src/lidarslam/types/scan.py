@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -21,6 +22,9 @@ class LaserScan:
     odom: the odometry pose of the robot base in the odometry frame, when the log has one.
     pose: a reference pose of the robot base (e.g. SLAM-corrected, or simulated ground truth).
     T_base_laser: where the laser sits on the robot base.
+    time_increment: seconds between consecutive beams, as ``sensor_msgs/LaserScan`` has it: beam i is measured
+        at ``stamp + i * time_increment``. A spinning scanner (Hokuyo, RPLIDAR, YDLIDAR) takes its sweep while the
+        robot moves, so the SLAM front end moves each return to the stamp's pose; 0 when the log does not say.
     """
 
     ranges: NDArray[np.float64]
@@ -31,6 +35,7 @@ class LaserScan:
     odom: SE2 | None = None
     pose: SE2 | None = None
     T_base_laser: SE2 = field(default_factory=SE2.identity)
+    time_increment: float = 0.0
 
     def __post_init__(self) -> None:
         ranges = np.asarray(self.ranges, dtype=np.float64).reshape(-1)
@@ -43,6 +48,8 @@ class LaserScan:
             raise ScanError("scan angles contain NaN or inf")
         if not np.isfinite(self.stamp):
             raise ScanError(f"scan stamp {self.stamp} is not finite")
+        if not math.isfinite(self.time_increment):
+            raise ScanError(f"scan time_increment {self.time_increment} is not finite")
         if not (self.range_min >= 0.0 and self.range_max > self.range_min):
             raise ScanError(f"scan range limits [{self.range_min}, {self.range_max}] are invalid")
         object.__setattr__(self, "ranges", ranges)

@@ -34,8 +34,11 @@ def scan_from_message(msg: Any, time_ns: int, where: str) -> LaserScan:
         stamp = time_ns * 1e-9
     rmin = float(msg.range_min) if math.isfinite(msg.range_min) and msg.range_min > 0 else 0.0
     rmax = float(msg.range_max) if msg.range_max > rmin else math.inf
+    # The beams' timing when the driver fills it in (a sweep longer than a second is not a scanner's).
+    dt = float(msg.time_increment)
+    dt = dt if math.isfinite(dt) and abs(dt) * ranges.size <= 1.0 else 0.0
     try:
-        return LaserScan(ranges=ranges, angles=angles, stamp=stamp, range_min=rmin, range_max=rmax)
+        return LaserScan(ranges=ranges, angles=angles, stamp=stamp, range_min=rmin, range_max=rmax, time_increment=dt)
     except ScanError as err:
         raise ReaderError(f"{where}: {err}") from err
 
@@ -130,7 +133,7 @@ def _message(store: Any, scan: LaserScan, seq: int, frame_id: str, ros1: bool) -
         angle_min=float(scan.angles[0]),
         angle_max=float(scan.angles[-1]),
         angle_increment=inc,
-        time_increment=0.0,
+        time_increment=float(scan.time_increment),
         scan_time=0.0,
         range_min=float(scan.range_min),
         range_max=float(scan.range_max),
