@@ -7,7 +7,9 @@ capture replayed, frame for frame.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import queue
+import threading
+from collections.abc import Generator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -119,3 +121,45 @@ def frame_upload(capture: LoadedCapture, seq: int, frame: Any, imu: ImuChunk | N
     K = frame.K
     return depth_frame_upload(seq, frame.depth, frame.stamp, intrinsics=(K[0, 0], K[1, 1], K[0, 2], K[1, 2]),
                               confidence=frame.confidence, imu=imu)  # fmt: skip
+
+
+def read_ahead(frames: Sequence[Any], depth: int) -> Generator[Any, None, None]:
+    """The frames in order, read by a thread of their own up to ``depth`` frames ahead: the images of the next
+    frames decode (the decoders release the GIL) while this one is encoded, hashed and committed. One thread
+    reads, as the caller would have; a reader's error is raised here at its frame. Close the iterator (or let it
+    go) to stop the reading thread."""
+    ready: queue.Queue[tuple[Any, BaseException | None]] = queue.Queue(maxsize=max(1, depth))
+    stop = threading.Event()
+    end = object()
+
+    def put(item: tuple[Any, BaseException | None]) -> bool:
+        while not stop.is_set():
+            try:
+                ready.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def read() -> None:
+        try:
+            for frame in frames:
+                if not put((frame, None)):
+                    return
+        except BaseException as err:  # the consumer raises it, after the frames read before it
+            put((end, err))
+            return
+        put((end, None))
+
+    reader = threading.Thread(target=read, daemon=True, name="capture-read-ahead")
+    reader.start()
+    try:
+        while True:
+            frame, err = ready.get()
+            if err is not None:
+                raise err
+            if frame is end:
+                return
+            yield frame
+    finally:
+        stop.set()

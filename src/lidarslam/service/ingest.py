@@ -57,28 +57,37 @@ class PendingFrame:
 
 
 def commit_frames(db: Database, batch: list[PendingFrame]) -> None:
-    """Store a batch in one transaction; sets each item's result (Ack or UploadError) only if the commit succeeds."""
+    """Store a batch in one transaction; sets each item's result (Ack or UploadError) only if the commit succeeds.
+
+    One multi-row INSERT for the batch (a statement per frame cost more than SQLite's own work on a 150 KB depth
+    frame): the first item of each (session, seq) is inserted unless that seq is stored already; every other item
+    is then judged against what is stored under its seq, committed before or in this very batch."""
     results: dict[int, Ack | BaseException] = {}
     with db.session() as s:
         sids = {item.sid for item in batch}
         alive = set(s.scalars(select(SessionRow.id).where(SessionRow.id.in_(sids))))
+        first: dict[tuple[str, int], int] = {}  # (session, seq) -> index of its first item in the batch
+        for k, item in enumerate(batch):
+            if item.sid in alive:
+                first.setdefault((item.sid, item.seq), k)
+            else:
+                results[k] = UploadError(f"session {item.sid} does not exist (deleted?)", 404, "id")
+        inserted = _insert(s, db.dialect, [batch[k] for k in first.values()])
+        stored = {key: batch[first[key]].sha256 for key in inserted}
+        stored.update(_stored_sha256(s, [key for key in first if key not in inserted]))
         added: Counter[str] = Counter()
         for k, item in enumerate(batch):
-            if item.sid not in alive:
-                results[k] = UploadError(f"session {item.sid} does not exist (deleted?)", 404, "id")
+            if k in results:
                 continue
-            if _insert(s, db.dialect, item):
+            key = (item.sid, item.seq)
+            if first[key] == k and key in inserted:
                 results[k] = Ack(item.sid, item.seq, item.sha256, duplicate=False)
                 added[item.sid] += 1
-                continue
-            existing = s.scalar(
-                select(FrameRow.sha256).where(FrameRow.session_id == item.sid, FrameRow.seq == item.seq)
-            )
-            if existing == item.sha256:
+            elif stored.get(key) == item.sha256:
                 results[k] = Ack(item.sid, item.seq, item.sha256, duplicate=True)
             else:
                 results[k] = UploadError(
-                    f"seq {item.seq} was already stored with different content (sha256 {str(existing)[:12]}…);"
+                    f"seq {item.seq} was already stored with different content (sha256 {str(stored.get(key))[:12]}…);"
                     " sequence numbers must be unique within a session",
                     409,
                     "seq",
@@ -94,29 +103,42 @@ def commit_frames(db: Database, batch: list[PendingFrame]) -> None:
         item.result = results[k]
 
 
-def _insert(s: Session, dialect: str, item: PendingFrame) -> bool:
-    values = {
-        "session_id": item.sid,
-        "seq": item.seq,
-        "stamp": item.stamp,
-        "encoding": item.encoding,
-        "payload": item.payload,
-        "sha256": item.sha256,
-        "received_at": time.time(),
-    }
+def _insert(s: Session, dialect: str, items: list[PendingFrame]) -> set[tuple[str, int]]:
+    """Insert the items (distinct (session, seq) each) in one statement; the keys of those not stored before."""
+    if not items:
+        return set()
+    now = time.time()
+    rows = [{"session_id": item.sid, "seq": item.seq, "stamp": item.stamp, "encoding": item.encoding,
+             "payload": item.payload, "sha256": item.sha256, "received_at": now} for item in items]  # fmt: skip
     maker = pg_insert if dialect == "postgresql" else sqlite_insert
-    stmt = maker(FrameRow).values(**values).on_conflict_do_nothing(index_elements=["session_id", "seq"])
-    # RETURNING tells inserted from skipped on both dialects (rowcount is not reliable for ON CONFLICT).
-    return s.execute(stmt.returning(FrameRow.id)).first() is not None
+    stmt = maker(FrameRow).on_conflict_do_nothing(index_elements=["session_id", "seq"])
+    # RETURNING tells inserted from skipped on both dialects (rowcount is not reliable for ON CONFLICT); its
+    # order is unspecified, hence the keys. Executed with many rows, SQLAlchemy sends them as multi-row INSERTs
+    # ("insertmanyvalues") from one cached compilation.
+    returned = s.execute(stmt.returning(FrameRow.session_id, FrameRow.seq), rows)
+    return {(sid, int(seq)) for sid, seq in returned}
+
+
+def _stored_sha256(s: Session, keys: list[tuple[str, int]]) -> dict[tuple[str, int], str]:
+    """The sha256 stored under each (session, seq) of ``keys`` that is stored."""
+    by_session: dict[str, list[int]] = {}
+    for sid, seq in keys:
+        by_session.setdefault(sid, []).append(seq)
+    found: dict[tuple[str, int], str] = {}
+    for sid, seqs in by_session.items():
+        query = select(FrameRow.seq, FrameRow.sha256).where(FrameRow.session_id == sid, FrameRow.seq.in_(seqs))
+        found.update({(sid, int(seq)): sha for seq, sha in s.execute(query)})
+    return found
 
 
 class FrameWriter:
-    """The single writer thread of the API process; ``store`` (async) and ``store_sync`` queue a frame."""
+    """The single writer thread of the API process; ``store`` (async) and ``store_sync`` queue a frame,
+    ``submit_many`` a group of them that goes into one commit."""
 
     def __init__(self, db: Database, *, max_batch: int = 64) -> None:
         self.db = db
         self.max_batch = max_batch
-        self._queue: queue.Queue[PendingFrame] = queue.Queue()
+        self._queue: queue.Queue[list[PendingFrame]] = queue.Queue()  # a group stays in one batch
         self._thread: threading.Thread | None = None
         self._lock = threading.Lock()
         self.batches = 0
@@ -137,16 +159,22 @@ class FrameWriter:
         item.loop = asyncio.get_running_loop()
         item.future = item.loop.create_future()
         self._ensure_thread()
-        self._queue.put(item)
+        self._queue.put([item])
         return await item.future
 
     def submit(self, sid: str, seq: int, stamp: float, encoding: str, payload: bytes) -> PendingFrame:
         """Queue a frame without waiting: its ``done`` event is set once it is committed (or refused, ``result``
         an exception), so a feeder can keep several frames in the writer's next batch."""
         item = self.pending(sid, seq, stamp, encoding, payload)
-        self._ensure_thread()
-        self._queue.put(item)
+        self.submit_many([item])
         return item
+
+    def submit_many(self, items: list[PendingFrame]) -> None:
+        """Queue frames made by :meth:`pending` without waiting, to be committed together (a feeder's group:
+        one transaction for many frames costs little more than for one); each item's ``done`` as in ``submit``."""
+        if items:
+            self._ensure_thread()
+            self._queue.put(items)
 
     def store_sync(self, sid: str, seq: int, stamp: float, encoding: str, payload: bytes) -> Ack:
         item = self.submit(sid, seq, stamp, encoding, payload)
@@ -158,10 +186,10 @@ class FrameWriter:
 
     def _run(self) -> None:
         while True:
-            batch = [self._queue.get()]
+            batch = list(self._queue.get())
             while len(batch) < self.max_batch:
                 try:
-                    batch.append(self._queue.get_nowait())
+                    batch.extend(self._queue.get_nowait())
                 except queue.Empty:
                     break
             try:

@@ -9,14 +9,16 @@ The upload's state lives in the database (tables ``uploads`` and ``upload_chunks
 3. ``prepare`` once the last byte came: the chunks joined and hashed, unpacked under the checks of
    :mod:`lidarslam.service.archive`, the capture read by the reader registries, a session opened.
 4. :class:`Feeder` stores frame 0, 1, ... through the API's frame writer (the path of ``POST .../frames``, with its
-   exactly-once sequence numbers) and records ``frames_fed`` as it goes; a feeder whose heartbeat stopped (a
-   restarted server) is taken over and continues from there: frames it sends again are acknowledged as duplicates.
+   exactly-once sequence numbers; ``GROUP_FRAMES`` frames a commit, the next frames decoded meanwhile in a thread of
+   their own) and records ``frames_fed`` as it goes; a feeder whose heartbeat stopped (a restarted server) is taken
+   over and continues from there: frames it sends again are acknowledged as duplicates.
 
 A refused archive leaves nothing behind but the refusal: its chunks are deleted, no session exists.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import logging
 import secrets
@@ -26,6 +28,7 @@ import threading
 import time
 import uuid
 from collections import deque
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -42,6 +45,7 @@ from lidarslam.service.captures import (
     add_imu_params,
     frame_upload,
     load_capture,
+    read_ahead,
 )
 from lidarslam.service.codec import DEPTH_ENCODING, SCAN_ENCODING, ScanUpload, UploadError
 from lidarslam.service.db import Database
@@ -51,7 +55,9 @@ from lidarslam.service.settings import Limits, UploadLimits
 
 log = logging.getLogger("lidarslam.service")
 RECEIVING, FEEDING, DONE, FAILED = "receiving", "feeding", "done", "failed"
-IN_FLIGHT = 32  # frames queued in the writer at once: its next batch fills while the last one commits
+GROUP_FRAMES = 16  # frames the feeder hands the writer together, committed in one transaction
+IN_FLIGHT = 32  # frames queued in the writer at once: the next group is read while the last one commits
+READ_AHEAD = 8  # frames decoded ahead, in a thread of their own
 HEARTBEAT_S = 0.5
 
 
@@ -298,8 +304,19 @@ class Feeder:
         capture = self.prepared.capture
         chunker = ImuChunker(capture.imu) if capture.kind == "depth" and capture.imu is not None else None
         window: deque[tuple[int, PendingFrame]] = deque()
+        with contextlib.closing(read_ahead(capture.frames, READ_AHEAD)) as frames:
+            fed = self._submit_all(frames, chunker, window)
+        while window:
+            fed = self._settle(window.popleft()) + 1
+        self._record(fed, DONE)
+
+    def _submit_all(self, frames: Iterator[Any], chunker: Any, window: deque[tuple[int, PendingFrame]]) -> int:
+        """Hand the writer every frame from ``start`` on, in groups, at most ``IN_FLIGHT`` uncommitted (in
+        ``window``); returns the frames fed (committed, in order) so far, recorded every ``HEARTBEAT_S``."""
+        capture = self.prepared.capture
+        group: list[tuple[int, PendingFrame]] = []
         fed, beat = self.start, time.monotonic()
-        for seq, frame in enumerate(capture.frames):
+        for seq, frame in enumerate(frames):
             chunk = chunker.next(float(frame.stamp)) if chunker is not None else None  # stateful: every frame
             if seq < self.start:
                 continue
@@ -310,15 +327,22 @@ class Feeder:
             else:
                 check_depth_against_session(upload, self.params)
                 encoding = DEPTH_ENCODING
-            window.append((seq, self.writer.submit(self.sid, seq, upload.stamp, encoding, upload.encode())))
+            group.append((seq, self.writer.pending(self.sid, seq, upload.stamp, encoding, upload.encode())))
+            if len(group) < GROUP_FRAMES:
+                continue
+            self._submit(group, window)
+            group = []
             while window and (len(window) >= IN_FLIGHT or window[0][1].done.is_set()):
                 fed = self._settle(window.popleft()) + 1
             if time.monotonic() - beat > HEARTBEAT_S:
                 self._record(fed, FEEDING)
                 beat = time.monotonic()
-        while window:
-            fed = self._settle(window.popleft()) + 1
-        self._record(fed, DONE)
+        self._submit(group, window)
+        return fed
+
+    def _submit(self, group: list[tuple[int, PendingFrame]], window: deque[tuple[int, PendingFrame]]) -> None:
+        self.writer.submit_many([pending for _, pending in group])
+        window.extend(group)
 
     @staticmethod
     def _settle(item: tuple[int, PendingFrame]) -> int:
