@@ -70,3 +70,33 @@ def test_a_checkpoint_of_the_one_class_pipeline_goes_on_alike() -> None:
         a, b = straight.take_map_delta(), resumed.take_map_delta()
         assert a is not None and b is not None and a.to_json() == b.to_json()
     np.testing.assert_array_equal(resumed.map_points(), straight.map_points())
+
+
+def test_a_lidar2d_session_with_beam_timing_maps_as_the_offline_slam() -> None:
+    """``time_increment`` among the session's parameters: the scans are de-skewed as ``lidarslam slam2d`` does."""
+    from dataclasses import replace
+
+    from lidarslam.service.scan_pipeline import check_scan_params
+    from lidarslam.sim import sensors, simulate_scan, worlds
+    from lidarslam.slam2d import Slam2D
+
+    sensor = sensors.RPLIDAR_A2
+    dt = 0.1 / sensor.beam_count
+    path = worlds.office_path(16, step_m=0.1, max_turn_deg=8.0)
+    twists = [a.between(b).as_vector() / 0.1 for a, b in zip(path[:-1], path[1:], strict=True)]
+    rng = np.random.default_rng(1)
+    scans = [simulate_scan(worlds.office(), sensor, path[i], rng, stamp=0.1 * i, twist=twists[i], time_increment=dt)
+             for i in range(15)]  # fmt: skip
+    scans = [replace(s, ranges=s.ranges.astype(np.float32).astype(np.float64)) for s in scans]  # as uploaded
+    body = {k: v for k, v in lidar_session_body(sensor).items() if k in ("angles", "range_min", "range_max")}
+    params = check_scan_params({**body, "time_increment": dt}, max_beams=10_000, max_pixels=0)
+    assert params["time_increment"] == dt
+    online = ScanPipeline(params)
+    offline = Slam2D()
+    for i, scan in enumerate(scans):
+        _, pose = online.add(SCAN_ENCODING, ScanUpload(i, scan.stamp, scan.ranges.astype(np.float32), None,
+                                                        None).encode(), seq=i)  # fmt: skip
+        want = offline.add_scan(replace(scan, pose=None))
+        assert pose is not None and np.allclose(pose[:2, 3], [want.x, want.y], atol=1e-9)
+    with pytest.raises(UploadError, match="longer than a second"):
+        check_scan_params({**body, "time_increment": 0.01}, max_beams=10_000, max_pixels=0)

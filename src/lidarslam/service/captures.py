@@ -73,6 +73,8 @@ def load_capture(path: Path) -> LoadedCapture:
     T = scans[0].T_base_laser
     if (T.x, T.y, T.theta) != (0.0, 0.0, 0.0):
         params["T_base_laser"] = [T.x, T.y, T.theta]
+    if scans[0].time_increment:
+        params["time_increment"] = scans[0].time_increment  # the sensor's beam timing, as the log gives it
     return LoadedCapture("lidar2d", scans, params, None, scan_format)
 
 

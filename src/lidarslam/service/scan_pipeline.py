@@ -62,6 +62,13 @@ def check_scan_params(params: dict[str, Any], *, max_beams: int, max_pixels: int
         if not isinstance(tbl, list) or len(tbl) != 3:
             raise UploadError("T_base_laser must be [x, y, theta]", 422, "T_base_laser")
         out["T_base_laser"] = [check_finite(v, "T_base_laser") for v in tbl]
+    dt = check_finite(params.get("time_increment", 0.0), "time_increment")
+    beams = len(out["angles"]) if "angles" in out else out.get("beam_count", 0)
+    if abs(dt) * beams > 1.0:
+        raise UploadError(f"time_increment {dt} s makes a sweep of {beams} beams longer than a second", 422,
+                          "time_increment")  # fmt: skip
+    if dt:
+        out["time_increment"] = dt
     return out
 
 
@@ -115,6 +122,7 @@ class ScanPipeline(FramePipeline):
             range_max=float(self.params.get("range_max", 1000.0)),
             odom=SE2(*up.odom) if up.odom is not None else None,
             T_base_laser=SE2(*tbl) if tbl is not None else SE2.identity(),
+            time_increment=float(self.params.get("time_increment", 0.0)),
         )
         pose = self.core.add_scan(scan)
         self._localization()

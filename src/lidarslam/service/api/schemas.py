@@ -20,6 +20,11 @@ class CreateSession(BaseModel):
     range_min: float | None = Field(None, ge=0, le=1000)
     range_max: float | None = Field(None, gt=0, le=1000)
     T_base_laser: list[float] | None = Field(None, min_length=3, max_length=3)
+    time_increment: float | None = Field(
+        None, ge=-0.01, le=0.01,
+        description="lidar2d: seconds between consecutive beams, as sensor_msgs/LaserScan (beam i at stamp + i *"
+        " time_increment); the SLAM de-skews each scan's sweep by it. Default 0: unknown",
+    )
     width: int | None = Field(None, description="depth: image width, pixels", ge=2, le=100_000)
     height: int | None = Field(None, description="depth: image height, pixels", ge=2, le=100_000)
     intrinsics: dict[str, float] | None = Field(None, description="depth: fx, fy, cx, cy at the depth resolution")
