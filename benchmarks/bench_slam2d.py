@@ -59,6 +59,7 @@ from lidarslam.io.registry import read_scans  # noqa: E402
 from lidarslam.sim.odometry import degrade_odometry  # noqa: E402
 from lidarslam.slam2d import Slam2D  # noqa: E402
 from lidarslam.slam2d.config import GridConfig  # noqa: E402
+from lidarslam.slam2d.deskew import beam_points, beam_times, deskew  # noqa: E402
 from lidarslam.slam2d.grid import OccupancyGrid, build_occupancy_grid  # noqa: E402
 from lidarslam.types import LaserScan  # noqa: E402
 from report_slam2d import CONDITIONS, KISS, ODOM, OURS, REF, YAG, Row, markdown, plot_gallery  # noqa: E402
@@ -202,12 +203,27 @@ def _aligned(poses: list[SE2], onto: list[SE2]) -> list[SE2]:
     return [T @ p for p in poses]
 
 
-def rasterise(scans: list[LaserScan], poses: list[SE2], stride: int) -> tuple[OccupancyGrid, np.ndarray]:
-    """The occupancy grid of every ``stride``-th scan at ``poses`` (T_world_base) and its beam end points."""
+def rasterise(scans: list[LaserScan], poses: list[SE2], stride: int, *, deskewed: bool = False
+              ) -> tuple[OccupancyGrid, np.ndarray]:
+    """The occupancy grid of every ``stride``-th scan at ``poses`` (T_world_base) and its beam end points.
+
+    ``deskewed``: the poses are for the end of each timed sweep (ours: ``LaserScan.time_increment``), so such a
+    scan's returns are drawn moved there by the motion of the same trajectory, as our map draws them; the peers
+    take each scan as one instant and get it as it is."""
     idx = range(0, len(scans), stride)
     origins = [poses[k].apply(scans[k].T_base_laser.translation[None, :])[0] for k in idx]
-    clouds = [poses[k].apply(scans[k].points_in_base()) for k in idx]
+    clouds = [poses[k].apply(_points(scans, poses, k, deskewed)) for k in idx]
     return build_occupancy_grid(origins, clouds, GridConfig()), np.vstack(clouds)
+
+
+def _points(scans: list[LaserScan], poses: list[SE2], k: int, deskewed: bool) -> np.ndarray:
+    """Scan ``k``'s returns in the base frame, de-skewed by the step from pose k - 1 to k when asked and timed."""
+    scan = scans[k]
+    if not deskewed or scan.time_increment == 0.0 or k == 0 or scan.stamp <= scans[k - 1].stamp:
+        return scan.points_in_base()
+    points, _ = beam_points(scan, 0.0, math.inf)
+    twist = poses[k - 1].between(poses[k]).as_vector() / (scan.stamp - scans[k - 1].stamp)
+    return deskew(points, beam_times(scan, 0.0, math.inf), twist)
 
 
 def evaluate(name: str, scans: list[LaserScan], rows: list[Row]) -> dict[str, tuple[OccupancyGrid, np.ndarray, Row]]:
@@ -232,7 +248,8 @@ def evaluate(name: str, scans: list[LaserScan], rows: list[Row]) -> dict[str, tu
             r.relations = relation_errors(_traj(scans, r.poses), rel).summary()
         t = time.process_time()
         try:
-            grid, ends = rasterise(scans, _aligned(r.poses, frame) if frame is not None else r.poses, stride)
+            poses = _aligned(r.poses, frame) if frame is not None else r.poses
+            grid, ends = rasterise(scans, poses, stride, deskewed=r.method == OURS)
         except SlamError as exc:  # a trajectory that ran away spans more cells than a grid may hold
             r.extra["map_error"] = str(exc)
             continue
