@@ -58,6 +58,8 @@ def serve(
     demo: bool = typer.Option(False, "--demo", help="Feed a demo session with a simulated 2D capture at 10 Hz."),
     foxglove_port: int = typer.Option(None, "--foxglove-port", min=0, max=65535, help="Also stream every live "
         "session to Foxglove over its WebSocket protocol on this port (0: any free one, printed)."),
+    foxglove_host: str = typer.Option("127.0.0.1", "--foxglove-host", help="Bind address of the Foxglove stream; it "
+        "has no token (every session's map to whoever connects), so loopback unless --allow-remote, whatever --host."),
 ) -> None:
     """Run the mapping service (HTTP API, viewer and by default a worker)."""
     import uvicorn
@@ -68,6 +70,9 @@ def serve(
         raise ServiceError(
             f"refusing to bind {host}: not a loopback address; pass --allow-remote to expose the service"
         )
+    if foxglove_port is not None and not allow_remote and not _is_loopback(foxglove_host):
+        raise ServiceError(f"refusing to bind the Foxglove stream to {foxglove_host}: it has no token and shows every "
+                           "session; pass --allow-remote to expose it")
     sock = bind_port(host, port)  # before anything is printed: a busy port is one line, not working-looking URLs
     port = sock.getsockname()[1]  # the one the system chose for --port 0
     settings, admin, supplied = _serve_settings(db, admin_token)
@@ -75,7 +80,7 @@ def serve(
     try:
         application = create_app(settings)
         # before anything is printed, as the HTTP port
-        bridge = _start_foxglove(application, host, foxglove_port) if foxglove_port is not None else None
+        bridge = _start_foxglove(application, foxglove_host, foxglove_port) if foxglove_port is not None else None
     except BaseException:
         sock.close()
         raise
@@ -123,8 +128,8 @@ def _print_addresses(base: str, application: Any, admin: str, supplied: str | No
     # A token the operator supplied is never printed (logs and terminals keep it); a generated one must be.
     typer.echo(f"sessions: {base}/#admin={admin}" if supplied is None else f"sessions: {base}/ (with your admin token)")
     if bridge is not None:
-        typer.echo(f"foxglove: ws://{base.removeprefix('http://').rsplit(':', 1)[0]}:{bridge.port}  (in Foxglove: "
-                   "Open connection, Foxglove WebSocket)")
+        host = f"[{bridge.host}]" if ":" in bridge.host else bridge.host
+        typer.echo(f"foxglove: ws://{host}:{bridge.port}  (in Foxglove: Open connection, Foxglove WebSocket)")
 
 
 def _start_worker(settings: Settings, worker_mode: str, stop: threading.Event) -> WorkerSupervisor | None:
