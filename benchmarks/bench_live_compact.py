@@ -26,7 +26,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 
-from bench_service import depth_session, free_port, scan_bodies, sim_depth
+from bench_service import depth_session, free_port, scan_bodies, sim_depth, wait_ready
 
 
 def build(kind: str, n: int, db_url: str) -> tuple[str, str]:
@@ -61,14 +61,8 @@ def serve(db_url: str, threshold: int) -> tuple[str, subprocess.Popen[bytes]]:
     cmd = [sys.executable, __file__, "--serve", db_url, str(port), str(threshold)]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        try:
-            if httpx.get(url + "/readyz", timeout=1).status_code == 200:
-                return url, proc
-        except httpx.TransportError:
-            time.sleep(0.2)
-    raise RuntimeError("server did not start")
+    wait_ready(url, proc)
+    return url, proc
 
 
 def _serve_here(db_url: str, port: int, threshold: int) -> None:

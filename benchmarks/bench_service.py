@@ -80,6 +80,20 @@ def encode_depth(seq: int, depth: Any, conf: Any, stamp: float) -> bytes:
     return DepthUpload(seq, float(stamp), mm, 0.001, conf, None, None).encode()
 
 
+def wait_ready(url: str, proc: subprocess.Popen[bytes], timeout_s: float = 60.0) -> None:
+    """Until ``url``'s ``/readyz`` answers 200; the process killed and RuntimeError after ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            if httpx.get(url + "/readyz", timeout=1).status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        time.sleep(0.2)
+    proc.kill()
+    raise RuntimeError("server did not start")
+
+
 class Server:
     def __init__(self, db_url: str, *extra: str) -> None:
         self.port = free_port()
@@ -98,15 +112,7 @@ class Server:
             *extra,
         ]
         self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            try:
-                if httpx.get(self.url + "/readyz", timeout=1).status_code == 200:
-                    return
-            except httpx.TransportError:
-                pass
-            time.sleep(0.2)
-        raise RuntimeError("server did not start")
+        wait_ready(self.url, self.proc)
 
     def close(self) -> None:
         self.proc.terminate()

@@ -35,7 +35,7 @@ sys.path.insert(0, str(ROOT / "tests" / "service"))  # the tests' DevTools drive
 
 from test_viewer_browser import CHROMIUM, WEBGL_FLAGS, DevTools  # noqa: E402
 
-from bench_service import free_port  # noqa: E402
+from bench_service import free_port, wait_ready  # noqa: E402
 
 
 def zip_capture(folder: Path, out: Path) -> Path:
@@ -68,16 +68,8 @@ def serve(db_path: Path, profile: Path | None = None) -> tuple[str, subprocess.P
         env["SAMPLE_OUT"] = str(profile)
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
     url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        try:
-            if httpx.get(url + "/readyz", timeout=1).status_code == 200:
-                return url, proc
-        except httpx.TransportError:
-            pass
-        time.sleep(0.2)
-    proc.kill()
-    raise RuntimeError("server did not start")
+    wait_ready(url, proc)
+    return url, proc
 
 
 def counts(db_path: Path) -> tuple[int, int]:
