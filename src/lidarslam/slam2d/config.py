@@ -77,6 +77,8 @@ class FrontEndConfig:
     # errors by under 1 % and doubled the front end's time (see docs/BENCHMARKS.md, 2D SLAM).
     feature_initial: bool = False
     feature_keyframes: int = 6
+    # Returns that move with the robot (its body, a mast: slam2d/self_hits.py), learnt on the first moving scans.
+    self_hits: bool = True
     # A spinning scanner's sweep (slam2d/deskew.py): every return moved to the stamp's pose by the tracked motion,
     # where the scan gives its beams' timing (LaserScan.time_increment). Such a scan skips the interlace below.
     deskew_sweep: bool = True

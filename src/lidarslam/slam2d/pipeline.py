@@ -41,6 +41,7 @@ from lidarslam.slam2d.loop_closure import LoopCandidateResult, LoopCloser
 from lidarslam.slam2d.mapfile import MapKeyframe, SavedMap2D
 from lidarslam.slam2d.motion_model import ClosedLoop, MotionModel, SigmaScale, loop_scales
 from lidarslam.slam2d.refine import ScanChain, cross_pass_edges, refine_scans
+from lidarslam.slam2d.self_hits import SelfHits
 from lidarslam.types import LaserScan
 
 FloatArray = NDArray[np.float64]
@@ -108,6 +109,7 @@ class Slam2D:
         self.graph = PoseGraph()
         self.closer = LoopCloser(self.config.loop_closure)
         self.interlace = InterlaceCalibration(self.config.frontend)
+        self.self_hits = SelfHits()
         self.keyframes: list[Keyframe] = []
         self.scan_stamps: list[float] = []
         self.scan_keyframe: list[int] = []
@@ -167,6 +169,10 @@ class Slam2D:
         # scanner's sweep, or interlaced sweeps), thinned for registration.
         raw, odd = beam_points(scan, cfg.min_range_m, cfg.max_range_m)
         times = self._sweep_times(scan, odd)
+        measured = raw
+        if cfg.self_hits and (own := self.self_hits.own(raw)) is not None:
+            raw, odd = raw[~own], odd[~own]
+            times = times[~own] if times is not None else None
         points = deskew(raw, times, self.frontend.predicted_twist(scan.stamp, scan.odom))
         keep = voxel_downsample(points, cfg.scan_voxel_m)
         thin = points[keep]
@@ -190,6 +196,8 @@ class Slam2D:
             if times is not None:
                 points = deskew(raw, times, twist)
                 thin = points[keep]
+        if cfg.self_hits:
+            self.self_hits.observe(measured, track_pose)
         T_world_scan = self._place(index, scan, track_pose, points, thin)  # a keyframe, or a pose in the last one
         self.metrics.time_total_s += time.perf_counter() - start
         return T_world_scan
@@ -682,6 +690,7 @@ class Slam2D:
             "poor_matches": self.frontend.poor_matches,
             "feature_guesses": self.frontend.feature_guesses,
             "interlace_delay_s": self.interlace.delay_s,
+            "self_hit_cells": self.self_hits.fixed,
             "interlace_samples": self.interlace.samples,
             "map_keyframes": self.map_keyframes,
             "time_total_s": m.time_total_s,
