@@ -45,8 +45,20 @@ def test_pgm_header_and_errors(tmp_path: Path) -> None:
     write_pgm(tmp_path / "a.pgm", img)
     assert (tmp_path / "a.pgm").read_bytes().startswith(b"P5\n")
     assert np.array_equal(read_pgm(tmp_path / "a.pgm"), img)
-    (tmp_path / "b.pgm").write_bytes(b"P2\n2 2\n255\n0 0 0 0\n")
-    with pytest.raises(ReaderError, match="P5"):
-        read_pgm(tmp_path / "b.pgm")
+    (tmp_path / "plain.pgm").write_bytes(b"P2\n# a comment\n2 2\n255\n0 205 254 7\n")  # plain PGM reads too
+    assert np.array_equal(read_pgm(tmp_path / "plain.pgm"), [[0, 205], [254, 7]])
+    (tmp_path / "colour.pgm").write_bytes(b"P6\n1 1\n255\n\x00\x01\x02")
+    with pytest.raises(ReaderError, match=r"colour\.pgm: only 8-bit greyscale PGM \(P5 or P2"):
+        read_pgm(tmp_path / "colour.pgm")
+    (tmp_path / "cut.pgm").write_bytes((tmp_path / "a.pgm").read_bytes()[:-3])
+    with pytest.raises(ReaderError, match=r"cut\.pgm: truncated"):
+        read_pgm(tmp_path / "cut.pgm")
+    (tmp_path / "junk.pgm").write_bytes(b"hello")
+    with pytest.raises(ReaderError, match=r"junk\.pgm: not a PGM"):
+        read_pgm(tmp_path / "junk.pgm")
+    with pytest.raises(ReaderError, match=r"missing\.pgm: cannot read PGM"):
+        read_pgm(tmp_path / "missing.pgm")
+    with pytest.raises(WriterError, match="cannot write PGM"):
+        write_pgm(tmp_path / "no" / "dir.pgm", img)
     with pytest.raises(WriterError, match="format"):
         write_map_server(tmp_path / "m.yaml", np.zeros((2, 2)), 0.05, (0.0, 0.0), image_format="jpg")

@@ -30,13 +30,10 @@ def _points(points_m: FloatArray, path: Path) -> FloatArray:
 
 
 def write_pcd_open3d(path: str | Path, points_m: FloatArray) -> None:
-    """(N, 3) metres as a binary PCD (Open3D)."""
-    import open3d as o3d
+    """(N, 3) metres as a binary PCD (Open3D): :func:`lidarslam.io.pointcloud.write_pcd`."""
+    from lidarslam.io.pointcloud import write_pcd
 
-    p = Path(path)
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(_points(points_m, p)))
-    if not o3d.io.write_point_cloud(str(p), cloud, write_ascii=False):  # type: ignore[arg-type]
-        raise WriterError(f"{p}: Open3D could not write the point cloud")
+    write_pcd(path, points_m)
 
 
 def write_las(path: str | Path, points_m: FloatArray) -> None:

@@ -87,56 +87,49 @@ def write_map_server(
 
 
 def write_pgm(path: str | Path, image: NDArray[np.uint8]) -> None:
-    """Binary (P5) 8-bit PGM."""
-    img = np.asarray(image, dtype=np.uint8)
-    if img.ndim != 2:
-        raise WriterError(f"{path}: PGM image must be 2D, got shape {img.shape}")
-    header = f"P5\n# lidarslam occupancy map\n{img.shape[1]} {img.shape[0]}\n255\n".encode("ascii")
-    try:
-        Path(path).write_bytes(header + img.tobytes())
-    except OSError as err:
-        raise WriterError(f"{path}: cannot write PGM: {err.strerror}") from err
+    """Binary (P5) 8-bit PGM of an (H, W) image (Pillow)."""
+    _write_greyscale(path, image, "PGM", "PPM")
 
 
 def write_png(path: str | Path, image: NDArray[np.uint8]) -> None:
-    """8-bit greyscale PNG (Pillow)."""
+    """8-bit greyscale PNG of an (H, W) image (Pillow)."""
+    _write_greyscale(path, image, "PNG", "PNG")
+
+
+def _write_greyscale(path: str | Path, image: NDArray[np.uint8], what: str, pillow_format: str) -> None:
     from PIL import Image
 
+    img = np.ascontiguousarray(image, dtype=np.uint8)
+    if img.ndim != 2:
+        raise WriterError(f"{path}: {what} image must be 2D, got shape {img.shape}")
     try:
-        Image.fromarray(np.asarray(image, dtype=np.uint8), mode="L").save(str(path))
+        Image.fromarray(img).save(str(path), format=pillow_format)  # (H, W) uint8 is Pillow's mode L
     except OSError as err:
-        raise WriterError(f"{path}: cannot write PNG: {err}") from err
+        raise WriterError(f"{path}: cannot write {what}: {err.strerror or err}") from err
 
 
 def read_pgm(path: str | Path) -> NDArray[np.uint8]:
-    """A binary (P5) 8-bit PGM, comments allowed in the header."""
-    p = Path(path)
+    """An 8-bit greyscale PGM (binary P5 or plain P2; Pillow) as (H, W) uint8, row 0 the top."""
+    return _read_greyscale(Path(path), "PGM", "PPM")
+
+
+def _read_greyscale(p: Path, what: str, pillow_format: str | None) -> NDArray[np.uint8]:
+    """(H, W) uint8 of an image in one Pillow format (None: any, converted to grey); a missing, broken or (PGM) not
+    8-bit greyscale one is a ReaderError."""
+    from PIL import Image, UnidentifiedImageError
+
     try:
-        data = p.read_bytes()
-    except OSError as err:
-        raise ReaderError(f"{p}: cannot read PGM: {err.strerror}") from err
-    tokens: list[bytes] = []
-    pos = 0
-    while len(tokens) < 4:
-        while pos < len(data) and data[pos : pos + 1].isspace():
-            pos += 1
-        if data[pos : pos + 1] == b"#":
-            pos = data.index(b"\n", pos) + 1
-            continue
-        end = pos
-        while end < len(data) and not data[end : end + 1].isspace():
-            end += 1
-        if end == pos:
-            raise ReaderError(f"{p}: truncated PGM header")
-        tokens.append(data[pos:end])
-        pos = end
-    if tokens[0] != b"P5" or tokens[3] != b"255":
-        raise ReaderError(f"{p}: only binary 8-bit PGM (P5, maxval 255) is supported, got {tokens[0]!r}")
-    w, h = int(tokens[1]), int(tokens[2])
-    body = data[pos + 1 : pos + 1 + w * h]
-    if len(body) != w * h:
-        raise ReaderError(f"{p}: PGM body has {len(body)} bytes, {w * h} expected")
-    return np.frombuffer(body, dtype=np.uint8).reshape(h, w).copy()
+        with Image.open(p, formats=None if pillow_format is None else [pillow_format]) as img:
+            if pillow_format == "PPM" and img.mode != "L":  # P6 colour, P4 bitmaps, 16-bit PGM
+                raise ReaderError(f"{p}: only 8-bit greyscale PGM (P5 or P2, maxval <= 255) is supported, "
+                                  f"got a {img.mode} image")
+            return np.array(img.convert("L"), dtype=np.uint8)
+    except FileNotFoundError as err:
+        raise ReaderError(f"{p}: cannot read {what}: no such file") from err
+    except UnidentifiedImageError as err:
+        raise ReaderError(f"{p}: not a {what} file") from err
+    except (OSError, ValueError, SyntaxError, Image.DecompressionBombError) as err:  # truncated, a broken header
+        raise ReaderError(f"{p}: truncated or broken {what}: {err}") from err
 
 
 def read_map_server(path_yaml: str | Path) -> MapImage:
@@ -162,9 +155,7 @@ def read_map_server(path_yaml: str | Path) -> MapImage:
     if image_path.suffix.lower() == ".pgm":
         image = read_pgm(image_path)
     else:
-        from PIL import Image
-
-        image = np.asarray(Image.open(image_path).convert("L"), dtype=np.uint8)
+        image = _read_greyscale(image_path, "map image", None)  # PNG, or whatever else Pillow reads
     return MapImage(
         image=image,
         resolution_m=float(meta["resolution"]),

@@ -1,8 +1,9 @@
 """PLY and PCD point clouds: read and write (N, 3) points, optionally with normals and colours.
 
-PLY: ``ascii`` and ``binary_little_endian`` / ``binary_big_endian`` vertex elements (other elements, such as
-faces, are skipped when they come after the vertices). PCD: ``ascii`` and ``binary`` data (not
-``binary_compressed``). Written files are binary little-endian PLY and binary PCD.
+PLY through plyfile: the ``vertex`` element of ``ascii``, ``binary_little_endian`` and ``binary_big_endian``
+files (other elements, such as faces, are read and dropped); written as binary little-endian with float32
+x y z, as Open3D, CloudCompare and PCL read it. PCD: ``ascii`` and ``binary`` data read (not
+``binary_compressed``); written binary by Open3D.
 """
 
 from __future__ import annotations
@@ -12,14 +13,9 @@ from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
+from plyfile import PlyData, PlyElement, PlyElementParseError, PlyHeaderParseError, PlyListProperty
 
 from lidarslam.errors import ReaderError, WriterError
-
-_PLY_TYPES = {
-    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
-    "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
-}
 
 
 @dataclass(frozen=True, eq=False)
@@ -36,12 +32,13 @@ def _check(points: NDArray[np.float64], path: Path) -> None:
         raise WriterError(f"{path}: points must be (N, 3), got {points.shape}")
 
 
-def write_ply(path: str | Path, points: NDArray[np.float64], *, normals: NDArray[np.float64] | None = None,
-              colors: NDArray[np.float64] | None = None) -> None:
-    """Binary little-endian PLY with float32 x y z (+ nx ny nz, + uchar red green blue)."""
-    p = Path(path)
+def ply_cloud(points: NDArray[np.float64], *, normals: NDArray[np.float64] | None = None,
+              colors: NDArray[np.float64] | None = None, comment: str = "lidarslam") -> PlyData:
+    """A binary little-endian PLY (plyfile) of one vertex element: float32 x y z (+ nx ny nz, + uchar red green blue).
+
+    points (N, 3) metres; normals (N, 3); colors (N, 3) in [0, 1]. Write it with ``.write(path_or_binary_stream)``.
+    """
     pts = np.asarray(points, dtype=np.float64)
-    _check(pts, p)
     fields: list[tuple[str, str]] = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
     if normals is not None:
         fields += [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
@@ -55,101 +52,62 @@ def write_ply(path: str | Path, points: NDArray[np.float64], *, normals: NDArray
     if colors is not None:
         c = np.clip(np.asarray(colors) * 255.0, 0, 255).round().astype(np.uint8)
         data["red"], data["green"], data["blue"] = c[:, 0], c[:, 1], c[:, 2]
-    names = {"<f4": "float", "u1": "uchar"}
-    header = ["ply", "format binary_little_endian 1.0", "comment lidarslam", f"element vertex {len(pts)}"]
-    header += [f"property {names[t]} {n}" for n, t in fields]
-    header.append("end_header")
+    return PlyData([PlyElement.describe(data, "vertex")], byte_order="<", comments=[comment])
+
+
+def write_ply(path: str | Path, points: NDArray[np.float64], *, normals: NDArray[np.float64] | None = None,
+              colors: NDArray[np.float64] | None = None) -> None:
+    """Binary little-endian PLY with float32 x y z (+ nx ny nz, + uchar red green blue), as :func:`ply_cloud`."""
+    p = Path(path)
+    pts = np.asarray(points, dtype=np.float64)
+    _check(pts, p)
+    ply = ply_cloud(pts, normals=normals, colors=colors)
     try:
         with p.open("wb") as fh:
-            fh.write(("\n".join(header) + "\n").encode("ascii"))
-            fh.write(data.tobytes())
+            ply.write(fh)
     except OSError as err:
         raise WriterError(f"{p}: cannot write PLY: {err.strerror}") from err
 
 
-#: one PLY element: its name, count and properties (name, numpy type code or "list")
-_PlyElement = tuple[str, int, list[tuple[str, str]]]
-
-
 def read_ply(path: str | Path) -> PointCloud:
-    """Read the vertex element of a PLY file."""
+    """The vertex element of an ascii or binary PLY file (plyfile); other elements, such as faces, are dropped."""
     p = Path(path)
     try:
-        raw = p.read_bytes()
+        rows, size = _ply_rows_declared(p), p.stat().st_size
+        if rows > size:
+            raise ReaderError(f"{p}: truncated PLY: its header declares {rows} rows, more than its {size} bytes hold")
+        ply = PlyData.read(str(p))  # binary vertices are memory-mapped, not parsed row by row
     except OSError as err:
-        raise ReaderError(f"{p}: cannot read PLY: {err.strerror}") from err
-    end = raw.find(b"end_header")
-    if not raw.startswith(b"ply") or end < 0 or raw.find(b"\n", end) < 0:
-        raise ReaderError(f"{p}: not a PLY file (no 'ply' magic or end_header)")
-    fmt, elements = _ply_header(raw[:end].decode("ascii", errors="replace").splitlines(), p)
-    body = raw[raw.index(b"\n", end) + 1:]
-    if not elements or elements[0][0] != "vertex":
-        raise ReaderError(f"{p}: the first PLY element must be 'vertex'")
-    _, count, props = elements[0]
-    names = [n for n, _ in props]
-    if any(t == "list" for _, t in props) or not {"x", "y", "z"} <= set(names):
+        raise ReaderError(f"{p}: cannot read PLY: {err.strerror or err}") from err
+    except PlyHeaderParseError as err:
+        raise ReaderError(f"{p}: not a PLY file, or a broken PLY header: {err}") from err
+    except PlyElementParseError as err:
+        raise ReaderError(f"{p}: truncated or malformed PLY data: {err}") from err
+    except (ValueError, OverflowError, MemoryError) as err:  # e.g. two properties of one name
+        raise ReaderError(f"{p}: unreadable PLY: {err}") from err
+    if "vertex" not in ply:
+        raise ReaderError(f"{p}: PLY file has no 'vertex' element")
+    vertex = ply["vertex"]
+    scalars = [prop.name for prop in vertex.properties if not isinstance(prop, PlyListProperty)]
+    if not {"x", "y", "z"} <= set(scalars):
         raise ReaderError(f"{p}: vertex element needs scalar x, y, z properties")
-    if fmt == "ascii":
-        return _assemble(_ply_ascii_vertices(body, count, props, p), p)
-    if fmt in ("binary_little_endian", "binary_big_endian"):
-        return _assemble(_ply_binary_vertices(body, "<" if fmt == "binary_little_endian" else ">", count, props, p), p)
-    raise ReaderError(f"{p}: unsupported PLY format '{fmt}'")
+    return _assemble({name: np.asarray(vertex[name], dtype=np.float64) for name in scalars}, p)
 
 
-def _ply_header(lines: list[str], p: Path) -> tuple[str, list[_PlyElement]]:
-    """The format word and the elements of a PLY header (its lines before end_header), errors naming the line."""
-    fmt = ""
-    elements: list[_PlyElement] = []
-    for lineno, line in enumerate(lines, start=1):
-        parts = line.split()
-        if not parts:
-            continue
-        if parts[0] in ("format", "element", "property") and len(parts) < (2 if parts[0] == "format" else 3):
-            raise ReaderError(f"{p}:{lineno}: incomplete PLY header line {line[:80]!r}")
-        if parts[0] == "element" and not parts[2].isdigit():
-            raise ReaderError(f"{p}:{lineno}: PLY element count {parts[2][:40]!r} is not a non-negative integer")
-        if parts[0] == "format":
-            fmt = parts[1]
-        elif parts[0] == "element":
-            elements.append((parts[1], int(parts[2]), []))
-        elif parts[0] == "property":
-            if not elements:
-                raise ReaderError(f"{p}:{lineno}: property before any element")
-            elements[-1][2].append(_ply_property(parts, f"{p}:{lineno}"))
-    return fmt, elements
-
-
-def _ply_property(parts: list[str], where: str) -> tuple[str, str]:
-    """(name, numpy type code or "list") of a ``property`` header line split into words."""
-    if parts[1] == "list":
-        return parts[-1], "list"
-    if parts[1] in _PLY_TYPES:
-        return parts[2], _PLY_TYPES[parts[1]]
-    raise ReaderError(f"{where}: unknown PLY property type '{parts[1]}'")
-
-
-def _ply_ascii_vertices(body: bytes, count: int, props: list[tuple[str, str]],
-                        p: Path) -> dict[str, NDArray[np.float64]]:
-    text = body.decode("ascii", errors="replace").split("\n")[:count]
-    try:
-        table = np.array([[float(v) for v in line.split()[: len(props)]] for line in text], dtype=np.float64)
-    except ValueError as err:
-        raise ReaderError(f"{p}: non-numeric vertex value: {err}") from err
-    if table.shape != (count, len(props)):
-        raise ReaderError(f"{p}: expected {count} vertices of {len(props)} values, got {table.shape}")
-    return {n: table[:, i] for i, (n, _) in enumerate(props)}
-
-
-def _ply_binary_vertices(body: bytes, order: str, count: int, props: list[tuple[str, str]],
-                         p: Path) -> dict[str, NDArray[np.float64]]:
-    names = [n for n, _ in props]
-    if len(set(names)) != len(names):
-        raise ReaderError(f"{p}: vertex element repeats a property name ({', '.join(names)})")
-    dtype = np.dtype([(n, order + t) for n, t in props])
-    if len(body) < dtype.itemsize * count:
-        raise ReaderError(f"{p}: truncated: {count} vertices need {dtype.itemsize * count} bytes, got {len(body)}")
-    arr = np.frombuffer(body, dtype=dtype, count=count)
-    return {n: arr[n].astype(np.float64) for n in names}
+def _ply_rows_declared(p: Path) -> int:
+    """The rows of all elements a PLY header declares (in its first 64 KiB). plyfile allocates an element's rows
+    before it reads them, faces as Python objects: a count the file cannot hold is refused before that."""
+    with p.open("rb") as fh:
+        head = fh.read(65536).split(b"end_header", 1)[0]
+    rows = 0
+    for line in head.splitlines():
+        words = line.split()
+        if len(words) == 3 and words[0] == b"element":
+            try:
+                rows += max(int(words[2]), 0)
+            except ValueError:
+                continue  # plyfile names the bad line
+    return rows
 
 
 def _assemble(cols: dict[str, NDArray[np.float64]], p: Path) -> PointCloud:
@@ -164,20 +122,19 @@ def _assemble(cols: dict[str, NDArray[np.float64]], p: Path) -> PointCloud:
 
 
 def write_pcd(path: str | Path, points: NDArray[np.float64]) -> None:
-    """Binary PCD v0.7 with float32 x y z."""
+    """Binary PCD v0.7 with float32 x y z (Open3D, as PCL reads it)."""
+    import open3d as o3d
+
     p = Path(path)
     pts = np.asarray(points, dtype=np.float64)
     _check(pts, p)
-    header = (
-        "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\n"
-        f"COUNT 1 1 1\nWIDTH {len(pts)}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {len(pts)}\nDATA binary\n"
-    )
     try:
-        with p.open("wb") as fh:
-            fh.write(header.encode("ascii"))
-            fh.write(pts.astype("<f4").tobytes())
+        p.open("wb").close()  # Open3D only answers False: let the OS say why a path cannot be written
     except OSError as err:
         raise WriterError(f"{p}: cannot write PCD: {err.strerror}") from err
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    if not o3d.io.write_point_cloud(str(p), cloud, write_ascii=False):  # type: ignore[arg-type]
+        raise WriterError(f"{p}: Open3D could not write the point cloud")
 
 
 def read_pcd(path: str | Path) -> PointCloud:

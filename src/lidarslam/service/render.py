@@ -36,26 +36,27 @@ MEDIA_TYPES = {
 
 def ply_points(points: NDArray[np.float64]) -> bytes:
     """Binary little-endian PLY of (N, 3) points as float32 x, y, z."""
-    pts = np.ascontiguousarray(np.asarray(points, dtype="<f4").reshape(-1, 3))
-    header = (
-        "ply\nformat binary_little_endian 1.0\ncomment lidarslam map\n"
-        f"element vertex {len(pts)}\nproperty float x\nproperty float y\nproperty float z\nend_header\n"
-    )
-    return header.encode("ascii") + pts.tobytes()
+    from lidarslam.io.pointcloud import ply_cloud
+
+    buf = io.BytesIO()
+    ply_cloud(np.asarray(points, dtype=np.float64).reshape(-1, 3), comment="lidarslam map").write(buf)
+    return buf.getvalue()
 
 
 def ply_mesh(vertices: NDArray[np.float64], triangles: NDArray[np.int64]) -> bytes:
-    """Binary little-endian PLY of a triangle mesh: vertices (V, 3) metres, triangles (F, 3) vertex indices."""
-    v = np.ascontiguousarray(np.asarray(vertices, dtype="<f4").reshape(-1, 3))
-    t = np.asarray(triangles, dtype="<i4").reshape(-1, 3)
-    faces = np.zeros(len(t), dtype=[("n", "u1"), ("i", "<i4", (3,))])
-    faces["n"], faces["i"] = 3, t
-    header = (
-        "ply\nformat binary_little_endian 1.0\ncomment lidarslam mesh\n"
-        f"element vertex {len(v)}\nproperty float x\nproperty float y\nproperty float z\n"
-        f"element face {len(t)}\nproperty list uchar int vertex_indices\nend_header\n"
-    )
-    return header.encode("ascii") + v.tobytes() + faces.tobytes()
+    """Binary little-endian PLY of a triangle mesh: vertices (V, 3) metres, triangles (F, 3) vertex indices.
+
+    float32 x y z per vertex, ``list uchar int vertex_indices`` per face, as Open3D and CloudCompare read it.
+    trimesh writes it, not plyfile: plyfile writes list properties row by row (280 ms for 200k faces, trimesh 30).
+    """
+    import trimesh
+
+    mesh = trimesh.Trimesh(vertices=np.asarray(vertices, dtype=np.float64).reshape(-1, 3),
+                           faces=np.asarray(triangles, dtype=np.int64).reshape(-1, 3), process=False, validate=False)
+    data = mesh.export(file_type="ply", encoding="binary")
+    if not isinstance(data, bytes):
+        raise UploadError("trimesh returned no PLY bytes for the mesh", 500)
+    return data
 
 
 def grid_image(grid: Any) -> NDArray[np.uint8]:
@@ -78,15 +79,20 @@ def grid_yaml(grid: Any, image: str = "map.pgm") -> bytes:
 
 
 def pgm(img: NDArray[np.uint8]) -> bytes:
-    h, w = img.shape
-    return f"P5\n# lidarslam occupancy grid\n{w} {h}\n255\n".encode("ascii") + img.tobytes()
+    """Binary (P5) 8-bit PGM of an (H, W) uint8 image (Pillow)."""
+    return _greyscale(img, "PPM")
 
 
 def png(img: NDArray[np.uint8]) -> bytes:
+    """8-bit greyscale PNG of an (H, W) uint8 image (Pillow)."""
+    return _greyscale(img, "PNG")
+
+
+def _greyscale(img: NDArray[np.uint8], fmt: str) -> bytes:
     from PIL import Image
 
     buf = io.BytesIO()
-    Image.fromarray(img, mode="L").save(buf, format="PNG")
+    Image.fromarray(np.ascontiguousarray(img, dtype=np.uint8)).save(buf, format=fmt)  # (H, W) uint8 is mode L
     return buf.getvalue()
 
 
