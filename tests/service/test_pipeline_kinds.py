@@ -4,6 +4,7 @@ their kind's classes and going on alike."""
 
 from __future__ import annotations
 
+import itertools
 import pickle
 from typing import Any
 
@@ -83,7 +84,7 @@ def test_a_lidar2d_session_with_beam_timing_maps_as_the_offline_slam() -> None:
     sensor = sensors.RPLIDAR_A2
     dt = 0.1 / sensor.beam_count
     path = worlds.office_path(16, step_m=0.1, max_turn_deg=8.0)
-    twists = [a.between(b).as_vector() / 0.1 for a, b in zip(path[:-1], path[1:], strict=True)]
+    twists = [a.between(b).as_vector() / 0.1 for a, b in itertools.pairwise(path)]
     rng = np.random.default_rng(1)
     scans = [simulate_scan(worlds.office(), sensor, path[i], rng, stamp=0.1 * i, twist=twists[i], time_increment=dt)
              for i in range(15)]  # fmt: skip

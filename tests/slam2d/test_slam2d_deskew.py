@@ -3,6 +3,8 @@ RPLIDAR sweeps taken while the robot turns."""
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -133,7 +135,7 @@ def test_slam_takes_a_fast_turning_sweep_apart() -> None:
     same scans simulated without the skew: 0.6 cm)."""
     path = worlds.office_path(121, step_m=0.1, max_turn_deg=8.0)
     dt = 0.1
-    twists = [a.between(b).as_vector() / dt for a, b in zip(path[:-1], path[1:], strict=True)]
+    twists = [a.between(b).as_vector() / dt for a, b in itertools.pairwise(path)]
     rng = np.random.default_rng(0)
     scans = [_timed_scan(path[i], twists[i], rng, stamp=i * dt) for i in range(120)]
     ends = [_arc(path[i], twists[i], (scans[i].beam_count - 1) * scans[i].time_increment) for i in range(120)]
