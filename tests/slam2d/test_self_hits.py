@@ -64,3 +64,16 @@ def test_slam_maps_without_the_mast_and_leaves_a_clean_log_alone() -> None:
     assert masted.metrics_dict()["self_hit_cells"] >= 1
     late = [kf for kf in masted.keyframes if kf.scan_index > 40]
     assert late and all(np.min(np.hypot(kf.full_points[:, 0], kf.full_points[:, 1])) > 0.3 for kf in late)
+
+
+def test_a_wall_beside_a_straight_run_is_not_the_robot() -> None:
+    """Driving straight 0.4 m from a wall, its returns stay in the same base-frame cells: not masked until the robot
+    has faced three ways (radish freiburg-079 has such a wall at 0.95 m for its first scans)."""
+    world = worlds.corridor(length_m=40.0, width_m=0.8)
+    path = [SE2(1.0 + 0.1 * k, 0.0, 0.0) for k in range(80)]
+    scans = simulate_sequence(world, sensors.RPLIDAR_A2, path, np.random.default_rng(2), with_odometry=False)
+    hits = SelfHits()
+    for scan, pose in zip(scans, path, strict=True):
+        hits.observe(scan.points_in_base(), pose)
+    assert hits.scans == 80 and hits.cells is None
+    assert hits.own(scans[-1].points_in_base()) is None
