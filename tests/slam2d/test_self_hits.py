@@ -50,7 +50,8 @@ def test_a_robot_standing_still_learns_nothing() -> None:
 
 def test_slam_maps_without_the_mast_and_leaves_a_clean_log_alone() -> None:
     clean = _scans(80, mast=False)
-    default = Slam2D()
+    on = {"frontend": {"self_hits": True}}  # off by default
+    default = Slam2D(Slam2DConfig.from_dict(on))
     off = Slam2D(Slam2DConfig.from_dict({"frontend": {"self_hits": False}}))
     for scan in clean:
         default.add_scan(scan)
@@ -58,7 +59,7 @@ def test_slam_maps_without_the_mast_and_leaves_a_clean_log_alone() -> None:
     assert default.metrics_dict()["self_hit_cells"] == 0
     assert [p.as_vector().tolist() for p in default.poses()] == [p.as_vector().tolist() for p in off.poses()]
 
-    masted = Slam2D()
+    masted = Slam2D(Slam2DConfig.from_dict(on))
     for scan in _scans(80, mast=True):
         masted.add_scan(scan)
     assert masted.metrics_dict()["self_hit_cells"] >= 1

@@ -78,7 +78,9 @@ class FrontEndConfig:
     feature_initial: bool = False
     feature_keyframes: int = 6
     # Returns that move with the robot (its body, a mast: slam2d/self_hits.py), learnt on the first moving scans.
-    self_hits: bool = True
+    # Off: on ydlidar-x4 193828 (its body in 15 % of its returns) the map got crisper but without odometry the
+    # trajectory of a robot that moved 0.8 m spread over 5.7 m instead of under 3 (docs/BENCHMARKS.md, 2D SLAM).
+    self_hits: bool = False
     # A spinning scanner's sweep (slam2d/deskew.py): every return moved to the stamp's pose by the tracked motion,
     # where the scan gives its beams' timing (LaserScan.time_increment). Such a scan skips the interlace below.
     deskew_sweep: bool = True

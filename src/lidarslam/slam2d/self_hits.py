@@ -9,8 +9,9 @@ scans facing each way (20 scans at least, each 5 cm or 6 deg from the last, over
 heading: a wall beside a straight run also stays put in the base frame, radish freiburg-079's at 0.95 m, until the
 robot turns) are masked from then on, with their neighbours (a return jittering across a cell edge goes too). On
 ydlidar-x4 193828 the body's cells hold a return in 52-79 % of its first 29 moving scans, any world cell in at most
-7 % (the scans keep ~10 % of their samples). Until the robot has moved enough
-nothing is masked; every other log of ../shared/data has no such cell and maps as before.
+7 % (the scans keep ~10 % of their samples). Until the robot has moved enough nothing is masked; every other log
+of ../shared/data has no such cell. Off by default (``frontend.self_hits``): on 193828 without odometry the masked
+run's trajectory spread over 5.7 m where the robot moved 0.8 m (docs/BENCHMARKS.md, 2D SLAM, "Fifth round").
 """
 
 from __future__ import annotations
