@@ -20,7 +20,7 @@ from lidarslam.slam2d.deskew import (
     beam_points,
     beam_times,
     deskew,
-    deskew_interlaced,
+    interlace_times,
 )
 from lidarslam.types import LaserScan
 
@@ -51,14 +51,13 @@ def test_deskew_moves_both_sweeps_to_the_mid_pose() -> None:
     T_mid = SE2(2.0, 1.0, 0.3)
     scan = _interlaced_scan(T_mid, twist, DELAY_S, None)
     raw, odd = beam_points(scan, 0.05, 40.0)
-    fixed = deskew_interlaced(raw, odd, twist, DELAY_S)
+    fixed = deskew(raw, interlace_times(odd, DELAY_S), twist)
     # Every point seen from the mid pose lies on a wall: its distance to the nearest wall segment.
     walls_raw = _wall_distance(T_mid.apply(raw))
     walls_fixed = _wall_distance(T_mid.apply(fixed))
     for half in (odd, ~odd):
         assert np.median(walls_raw[half]) > 0.004
         assert np.median(walls_fixed[half]) < 0.05 * np.median(walls_raw[half])
-    assert deskew_interlaced(raw, odd, twist, 0.0) is raw
 
 
 @pytest.mark.parametrize(("delay_s", "expect_on"), [(DELAY_S, True), (0.0, False)])

@@ -81,7 +81,7 @@ class FrontEndConfig:
     # Off: on ydlidar-x4 193828 (its body in 15 % of its returns) the map got crisper but without odometry the
     # trajectory of a robot that moved 0.8 m spread over 5.7 m instead of under 3 (docs/BENCHMARKS.md, 2D SLAM).
     self_hits: bool = False
-    # A spinning scanner's sweep (slam2d/deskew.py): every return moved to the stamp's pose by the tracked motion,
+    # A spinning scanner's sweep (slam2d/deskew.py): every return moved to the pose at the end of the sweep,
     # where the scan gives its beams' timing (LaserScan.time_increment). Such a scan skips the interlace below.
     deskew_sweep: bool = True
     # Interlaced sweeps (slam2d/deskew.py): the odd beams' delay, < 0 to measure it on the first moving scans.

@@ -3,13 +3,13 @@
 A spinning scanner (a Hokuyo URG, an RPLIDAR or a YDLIDAR) takes its beams one after another over its whole
 turn: 66 ms for a URG-04LX's 240°, ~140 ms for a YDLIDAR X4's 360°. A robot turning at 60°/s meanwhile turns
 4-8° between the first beam and the last, so a wall seen at both ends of the sweep is drawn twice. When the
-log gives the beams' timing (``LaserScan.time_increment``: ROS bags carry it, the Hokuyo and YDLIDAR readers
-know their sensors), :func:`deskew` moves each return to the pose at the end of the sweep by the tracked motion,
+log gives the beams' timing (``LaserScan.time_increment``: ROS bags carry it, the Hokuyo ``.dat`` reader knows
+its URG-04LX), :func:`deskew` moves each return to the pose at the end of the sweep by the tracked motion,
 as KISS-ICP and Cartographer do with per-point times. The end, not the stamp (the first beam): the step tracked
 from the previous scan to this one is the motion during this scan's sweep, while at the first beam the sweep
 lies ahead, in a step not yet tracked (simulated RPLIDAR at 1 m/s and up to 80 deg/s: ATE 5.0 cm taken as
-one instant, 4.0 deskewed to the first beam, 1.9 to the end; 1.7 without the skew), so :func:`at_sweep_end`
-stamps such a scan at its end.
+one instant, 4.0 deskewed to the first beam, 2.2 to the end, 1.8 registered again there; 1.7 without the
+skew), so :func:`at_sweep_end` stamps such a scan at its end.
 
 A SICK LMS at 0.5° resolution builds its 361 beams from two 1° sweeps of its rotating mirror, one
 sweep (13.3 ms at 75 Hz) apart, shifted by half a degree. While the robot moves, the two halves see
@@ -92,14 +92,6 @@ def deskew(points: FloatArray, times: FloatArray | None, twist: FloatArray) -> F
     out[:, 0] = c * points[:, 0] - s * points[:, 1] + twist[0] * times
     out[:, 1] = s * points[:, 0] + c * points[:, 1] + twist[1] * times
     return out
-
-
-def deskew_interlaced(points: FloatArray, odd: BoolArray, twist: FloatArray, delay_s: float) -> FloatArray:
-    """Both halves of an interlaced scan moved to its mid time (``odd``: the beams of the later sweep;
-    ``delay_s``: the odd sweep's delay after the even one); see :func:`deskew`."""
-    if delay_s == 0.0:
-        return points
-    return deskew(points, interlace_times(odd, delay_s), twist)
 
 
 @dataclass

@@ -231,11 +231,7 @@ class Slam2D:
         self._scan_only = scan_only if isinstance(scan_only, SE2) and tracked.odometry == "used" else None
         self._fit_ok = (tracked.method == "map" and tracked.score >= cfg.min_inlier_fraction
                         and not (tracked.match is not None and tracked.match.degenerate))
-        self._confident_track = (
-            tracked.method == "map" and tracked.odometry == "used"
-            and tracked.score >= cfg.min_inlier_fraction
-            and not (tracked.match is not None and tracked.match.degenerate)
-        )
+        self._confident_track = self._fit_ok and tracked.odometry == "used"
         if not math.isfinite(track_pose.x):
             raise SlamError(f"scan {index}: registration diverged")
         return track_pose
