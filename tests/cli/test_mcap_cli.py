@@ -11,6 +11,7 @@ import pytest
 from lidarslam.cli.main import main
 from lidarslam.io.carmen import write_carmen
 from lidarslam.io.mcap_run import describe_mcap
+from lidarslam.io.registry import read_scans
 from lidarslam.io.stray import write_stray
 from lidarslam.io.tum import read_tum
 from lidarslam.sim import sensors, simulate_sequence, worlds
@@ -91,7 +92,12 @@ def test_a_real_ros1_bag_becomes_a_ros2_mcap(tmp_path: Path) -> None:
     with AnyReader([mcap], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as reader:
         conn = next(c for c in reader.connections if c.topic == "/scan")
         _, _, raw = next(reader.messages(connections=[conn]))
-        assert len(reader.deserialize(raw, conn.msgtype).ranges) == 681  # the Hokuyo's beams (README of the data)
+        msg = reader.deserialize(raw, conn.msgtype)
+    assert len(msg.ranges) == 681  # the Hokuyo's beams (README of the data)
+    first = next(iter(read_scans(bag)))
+    # the bag's beam timing and its first scan's own stamp (its first beam), not the trajectory's sweep-end stamp
+    assert msg.time_increment == pytest.approx(first.time_increment) and msg.time_increment > 0
+    assert msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec == pytest.approx(first.stamp, abs=1e-6)
 
 
 @pytest.mark.realdata

@@ -144,3 +144,29 @@ def test_bad_output_and_bad_input_name_the_file(tmp_path: Path) -> None:
     bad.write_bytes(b"not an mcap")
     with pytest.raises(ReaderError, match=r"bad\.mcap"):
         describe_mcap(bad)
+
+
+def test_a_timed_scan_keeps_its_beam_timing_in_the_ros2_encoding(tmp_path: Path) -> None:
+    """A spinning scanner's scan, stamped at its sweep's end where its pose holds, becomes a LaserScan stamped at
+    its first beam with that time_increment, as sensor_msgs/LaserScan defines them; our bag reader reads both."""
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    from lidarslam.io.rosbag.scans import scan_from_message
+
+    dt = 0.1 / 1024
+    run = planar_run(6)
+    timed = [ScanRecord(s.stamp_s, s.ranges_m, s.angle_min_rad, s.angle_increment_rad, s.range_min_m, s.range_max_m,
+                        time_increment_s=dt) for s in run.scans]
+    path = tmp_path / "timed.mcap"
+    write_mcap_run(path, McapRun(run.trajectory, scans=timed, T_body_laser=run.T_body_laser), encoding="ros2")
+    with AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as bag:
+        conn = [c for c in bag.connections if c.topic == "/scan"]
+        scans = [scan_from_message(bag.deserialize(raw, c.msgtype), t, "timed.mcap")
+                 for c, t, raw in bag.messages(connections=conn)]
+    assert [s.time_increment for s in scans] == pytest.approx([dt] * 6)
+    span = 180 * dt
+    assert [s.stamp for s in scans] == pytest.approx([s.stamp_s - span for s in timed], abs=1e-6)
+    foxglove = tmp_path / "timed-foxglove.mcap"  # no beam timing in foxglove.LaserScan: stamped where its pose is
+    write_mcap_run(foxglove, McapRun(run.trajectory, scans=timed, T_body_laser=run.T_body_laser))
+    assert _counts(foxglove)["/scan"][2] == 6

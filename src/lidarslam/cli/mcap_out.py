@@ -41,7 +41,8 @@ def _lift(T2: NDArray[np.float64]) -> NDArray[np.float64]:
 
 
 def scan_record(scan: LaserScan, stamp_s: float) -> ScanRecord:
-    """The scan with its beams taken as evenly spaced from the first to the last angle; invalid returns NaN."""
+    """The scan with its beams taken as evenly spaced from the first to the last angle, invalid returns NaN, at
+    ``stamp_s`` (its trajectory stamp: a timed scan's sweep end) with its beams' timing."""
     import numpy as np
 
     from lidarslam.io.mcap_run import ScanRecord
@@ -50,7 +51,8 @@ def scan_record(scan: LaserScan, stamp_s: float) -> ScanRecord:
     step = float(scan.angles[-1] - scan.angles[0]) / max(n - 1, 1)
     r = scan.ranges.copy()
     r[~(np.isfinite(r) & (r > scan.range_min) & (r <= scan.range_max))] = np.nan
-    return ScanRecord(stamp_s, r, float(scan.angles[0]), step, scan.range_min, min(scan.range_max, 1e6))
+    return ScanRecord(stamp_s, r, float(scan.angles[0]), step, scan.range_min, min(scan.range_max, 1e6),
+                      time_increment_s=scan.time_increment)
 
 
 def write_slam2d_mcap(path: Path, slam: Any, scans_fed: Sequence[LaserScan], encoding: str) -> None:

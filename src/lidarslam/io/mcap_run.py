@@ -45,7 +45,12 @@ LATCHED_TOPICS = frozenset({TOPIC_TF_STATIC, TOPIC_TRAJECTORY, TOPIC_GRID, TOPIC
 
 @dataclass(frozen=True, eq=False)
 class ScanRecord:
-    """One 2D scan, beams evenly spaced: ranges (N,) metres (NaN: no return), in the laser frame."""
+    """One 2D scan, beams evenly spaced: ranges (N,) metres (NaN: no return), in the laser frame.
+
+    ``stamp_s``: when the scan's pose holds (lidarslam stamps a spinning scanner's scan at the end of its sweep);
+    ``time_increment_s``: seconds between beams, as ``sensor_msgs/LaserScan.time_increment`` has it (0: unknown).
+    The ROS 2 message is stamped at its first-measured beam, as that message defines it.
+    """
 
     stamp_s: float
     ranges_m: FloatArray
@@ -53,6 +58,12 @@ class ScanRecord:
     angle_increment_rad: float
     range_min_m: float
     range_max_m: float
+    time_increment_s: float = 0.0
+
+    @property
+    def first_beam_stamp_s(self) -> float:
+        """The stamp of a ``sensor_msgs/LaserScan``: beam i measured ``i * time_increment`` after it."""
+        return self.stamp_s - max(0.0, (len(self.ranges_m) - 1) * self.time_increment_s)
 
 
 @dataclass(frozen=True, eq=False)
@@ -195,8 +206,8 @@ class _Ros2Encoder:
         return self.ros.mesh_markers(t, frame, vertices, triangles), self.ros.MARKER_ARRAY
 
     def scan(self, s: ScanRecord) -> tuple[bytes, str]:
-        msg = self.ros.laser_scan(s.stamp_s, "laser", s.ranges_m, s.angle_min_rad, s.angle_increment_rad,
-                                  s.range_min_m, s.range_max_m)
+        msg = self.ros.laser_scan(s.first_beam_stamp_s, "laser", s.ranges_m, s.angle_min_rad, s.angle_increment_rad,
+                                  s.range_min_m, s.range_max_m, time_increment_s=s.time_increment_s)
         return msg, self.ros.LASER_SCAN
 
 

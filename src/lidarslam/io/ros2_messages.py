@@ -91,12 +91,13 @@ def tf_message(stamp_s: float, transforms: Sequence[tuple[str, str, FloatArray]]
 
 
 def laser_scan(stamp_s: float, frame_id: str, ranges_m: FloatArray, angle_min_rad: float, angle_increment_rad: float,
-               range_min_m: float, range_max_m: float) -> bytes:
+               range_min_m: float, range_max_m: float, *, time_increment_s: float = 0.0) -> bytes:
+    """``sensor_msgs/LaserScan`` stamped at its first-measured beam, ``time_increment_s`` between beams."""
     ranges = np.asarray(ranges_m, dtype=np.float32)
     return _serialize(_t(LASER_SCAN)(
         header=_header(stamp_s, frame_id), angle_min=float(angle_min_rad),
         angle_max=float(angle_min_rad + angle_increment_rad * (len(ranges) - 1)),
-        angle_increment=float(angle_increment_rad), time_increment=0.0, scan_time=0.0,
+        angle_increment=float(angle_increment_rad), time_increment=float(time_increment_s), scan_time=0.0,
         range_min=float(range_min_m), range_max=min(float(range_max_m), float(np.finfo(np.float32).max)),
         ranges=ranges, intensities=np.zeros(0, np.float32)))
 
