@@ -29,6 +29,8 @@ class SearchResult:
     score: float
     rival_score: float
     nodes_scored: int
+    # The best-scoring leaves far from the best pose, best first (only when the search is asked for them).
+    rivals: tuple[tuple[SE2, float], ...] = ()
 
 
 class LikelihoodGrid:
@@ -110,8 +112,10 @@ class LikelihoodGrid:
         angular_step_rad: float | None = None,
         rival_distance_m: float = 0.4,
         max_nodes: int = 20_000,
+        rivals: int = 0,
     ) -> SearchResult | None:
-        """Best pose of ``points`` (N, 2, query frame) within ``initial`` ± window, or None below ``min_score``."""
+        """Best pose of ``points`` (N, 2, query frame) within ``initial`` ± window, or None below ``min_score``;
+        with ``rivals`` > 0 the result lists that many of the best leaves farther than ``rival_distance_m``."""
         if points.shape[0] == 0:
             return None
         ranges = np.hypot(points[:, 0], points[:, 1])
@@ -175,9 +179,31 @@ class LikelihoodGrid:
         dy = (off[:, 1] - off[k, 1]) * self.resolution
         dth = np.angle(np.exp(1j * (rot - rot[k]) * step))  # wrapped: a window of a full turn meets itself at ±pi
         far_away = np.hypot(dx, dy) + far * np.abs(dth) > rival_distance_m
+        return self._result(initial, thetas[rot], off, bounds, far_away, nodes, rivals)
+
+    def _result(
+        self,
+        initial: SE2,
+        theta: FloatArray,
+        off: NDArray[np.int64],
+        bounds: FloatArray,
+        far_away: NDArray[np.bool_],
+        nodes: int,
+        rivals: int,
+    ) -> SearchResult:
+        """The best leaf, the best score far from it, and the ``rivals`` best leaves far from it."""
+        k = int(np.argmax(bounds))
+
+        def pose(i: int) -> SE2:
+            return SE2(
+                initial.x + off[i, 0] * self.resolution, initial.y + off[i, 1] * self.resolution, float(theta[i])
+            )
+
         rival = float(bounds[far_away].max()) if np.any(far_away) else 0.0
-        T = SE2(initial.x + off[k, 0] * self.resolution, initial.y + off[k, 1] * self.resolution, float(thetas[rot[k]]))
-        return SearchResult(T_map_query=T, score=best, rival_score=rival, nodes_scored=nodes)
+        distant = np.flatnonzero(far_away)
+        listed = distant[np.argsort(-bounds[distant], kind="stable")[:rivals]] if rivals > 0 else distant[:0]
+        listing = tuple((pose(int(i)), float(bounds[i])) for i in listed)
+        return SearchResult(pose(k), float(bounds[k]), rival, nodes, listing)  # fmt: skip
 
 
 def _children(
