@@ -87,6 +87,9 @@ def create_app(settings: Settings | None = None, *, db: Database | None = None) 
         body_idle_s=limits.body_idle_s,
         body_timeout_s=limits.body_timeout_s,
         admit=access.admit,
+        max_json_bytes=limits.max_json_body_bytes,
+        json_why=f"{limits.max_json_values} values of {limits.json_value_bytes} bytes, the most a JSON scan of "
+        f"{limits.max_beams} beams holds; send larger frames as application/octet-stream",
     )
     return app
 

@@ -20,8 +20,11 @@ ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
 CLOSE = {"Connection": "close"}  # a refused body is not read: the connection cannot carry another request
 
 
-async def send_json_error(send: Send, status: int, message: str, headers: dict[str, str] | None = None) -> None:
-    body = json.dumps({"error": message, "status": status}).encode()
+async def send_json_error(
+    send: Send, status: int, message: str, headers: dict[str, str] | None = None, *, field: str | None = None
+) -> None:
+    error: dict[str, Any] = {"error": message, "status": status, **({"field": field} if field else {})}
+    body = json.dumps(error, separators=(",", ":")).encode()
     raw = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
     raw += [(k.lower().encode(), v.encode()) for k, v in (headers or {}).items()]
     await send({"type": "http.response.start", "status": status, "headers": raw})
@@ -37,6 +40,28 @@ class Refusal:
     headers: dict[str, str] = field(default_factory=dict)
 
 
+@dataclass(frozen=True)
+class BodyLimit:
+    """The most bytes a request's body may hold (``what``: "body", "JSON body"); ``field`` names it in a 413."""
+
+    max_bytes: int
+    what: str
+    field: str | None = None
+    why: str = ""
+
+    def refusal(self, size: int | None) -> str:
+        """The 413's message for a body declaring ``size`` bytes (None: one that grew past the limit)."""
+        of = "" if size is None else f" of {size} bytes"
+        return f"{self.what}{of} exceeds the limit of {self.max_bytes} bytes{self.why}"
+
+
+def is_json(content_type: bytes) -> bool:
+    """Whether a Content-Type header names JSON (``application/json``, ``application/*+json``; any parameters)."""
+    media_type = content_type.split(b";")[0].strip().lower()
+    structured = media_type.startswith(b"application/") and media_type.endswith(b"+json")
+    return media_type == b"application/json" or structured
+
+
 # Who a request's body is charged to ("session:<id>", "client:<address>"), or a Refusal; from the headers only.
 Admit = Callable[[Scope], Awaitable[str | Refusal]]
 
@@ -49,7 +74,9 @@ def client_key(scope: Scope) -> str:
 class BodyLimitMiddleware:
     """Bounds the request bodies held in memory, before the app sees them:
 
-    * a body beyond ``max_bytes`` is refused with 413 (from its Content-Length, or as soon as it grows past);
+    * a body beyond ``max_bytes`` is refused with 413 (from its Content-Length, or as soon as it grows past); a JSON
+      body (``application/json``, ``application/*+json``) beyond ``max_json_bytes`` likewise, so that a JSON body
+      too large to be a valid frame is never received (receiving 15 MB bodies in a loop slowed every request);
     * ``admit`` (authentication and the session, from the headers) runs before any byte of the body is read: a
       request without a valid token costs no buffer at all;
     * the bodies held at once, across requests, are capped at ``max_inflight_bytes`` and each client (the key
@@ -73,9 +100,13 @@ class BodyLimitMiddleware:
         body_idle_s: float = 10.0,
         body_timeout_s: float = 60.0,
         admit: Admit | None = None,
+        max_json_bytes: int | None = None,
+        json_why: str = "",
     ) -> None:
         self.app = app
         self.max_bytes = max_bytes
+        self.max_json_bytes = min(max_bytes, max_json_bytes or max_bytes)
+        self.json_why = json_why
         self.max_header_bytes = max_header_bytes
         # All bodies held at once, across requests: N concurrent near-limit uploads must not hold N x max_bytes.
         self.max_inflight_bytes = max_inflight_bytes or 4 * max_bytes
@@ -99,6 +130,7 @@ class BodyLimitMiddleware:
             await self.app(scope, receive, send)
             return
         headers = dict(scope.get("headers") or [])
+        limit = self.body_limit(headers)
         declared = headers.get(b"content-length")
         size: int | None = None
         if declared is not None:
@@ -107,20 +139,26 @@ class BodyLimitMiddleware:
             except ValueError:
                 await send_json_error(send, 400, "Content-Length is not an integer", CLOSE)
                 return
-            if size > self.max_bytes:
-                await send_json_error(send, 413, f"body of {size} bytes exceeds the limit of {self.max_bytes} bytes",
-                                      CLOSE)  # fmt: skip
+            if size > limit.max_bytes:
+                await send_json_error(send, 413, limit.refusal(size), CLOSE, field=limit.field)
                 return
         key = await self.admit(scope) if self.admit is not None else client_key(scope)
         if isinstance(key, Refusal):
             await send_json_error(send, key.status, key.message, {**key.headers, **CLOSE})
             return
         small = size is not None and size <= self.small_body_bytes
-        body = await self._read(key, small, receive, send)
+        body = await self._read(key, small, limit, receive, send)
         if body is not None:
             await self._forward(scope, receive, send, body)
 
-    async def _read(self, key: str, small: bool, receive: Receive, send: Send) -> bytes | None:
+    def body_limit(self, headers: dict[bytes, bytes]) -> BodyLimit:
+        """The limit of a request's body, by its Content-Type."""
+        if is_json(headers.get(b"content-type", b"")):
+            why = f" ({self.json_why})" if self.json_why else ""
+            return BodyLimit(self.max_json_bytes, "JSON body", "body", why)
+        return BodyLimit(self.max_bytes, "body")
+
+    async def _read(self, key: str, small: bool, limit: BodyLimit, receive: Receive, send: Send) -> bytes | None:
         """The whole body, charged to ``key`` while it is read; None when it was refused (answered) or the client
         went away."""
         cap = self.max_inflight_bytes + (self.max_bytes if small else 0)
@@ -144,8 +182,8 @@ class BodyLimitMiddleware:
                 total += len(chunk)
                 self.inflight += len(chunk)
                 self.by_client[key] = self.by_client.get(key, 0) + len(chunk)
-                if total > self.max_bytes:
-                    await send_json_error(send, 413, f"body exceeds the limit of {self.max_bytes} bytes", CLOSE)
+                if total > limit.max_bytes:
+                    await send_json_error(send, 413, limit.refusal(None), CLOSE, field=limit.field)
                     return None
                 if self.by_client[key] > self.max_client_bytes:
                     await send_json_error(send, 503, "this client's other uploads are still being received; retry",

@@ -41,6 +41,10 @@ class Limits:
     max_image_pixels: int = 4_000_000
     max_beams: int = 100_000
     max_seq: int = 2**31 - 1
+    # The bytes a JSON body may take a value: a float64's longest text is 24 characters ("-2.2250738585072014e-308"),
+    # with ", " and an indentation of 8 a pretty-printed one 34; a JSON body longer than max_json_values values of
+    # this width cannot be a valid scan and is refused from its Content-Length, unread.
+    json_value_bytes: int = 40
     # Uploads per session (token bucket): sustained rate and burst.
     upload_rate_per_s: float = 500.0
     upload_burst: int = 1000
@@ -57,6 +61,17 @@ class Limits:
     # Event streams (SSE) open at once: per session, per client address.
     max_streams_per_session: int = 16
     max_streams_per_client: int = 32
+
+    @property
+    def max_json_values(self) -> int:
+        """The values a JSON scan may hold: its ranges and angles, and 64 for the rest (seq, stamp, odom, keys)."""
+        return 2 * self.max_beams + 64
+
+    @property
+    def max_json_body_bytes(self) -> int:
+        """The largest JSON body (any route): max_json_values values of json_value_bytes (8 002 560 bytes by
+        default), and at most max_body_bytes."""
+        return min(self.max_body_bytes, self.max_json_values * self.json_value_bytes)
 
 
 @dataclass(frozen=True)

@@ -33,9 +33,9 @@ async def parse_scan_upload(request: Request, ctype: str, info: store.SessionInf
     """A 2D scan as JSON or the LS2D binary layout, checked against the session's beams."""
     body = await request.body()
     if ctype == "application/json":
-        # Off the event loop, and refused unparsed beyond a scan's values (ranges and angles of max_beams).
-        max_nodes = 2 * limits.max_beams + 64
-        obj = await run_in_threadpool(parse_json_bounded, body, max_nodes, "body")
+        # Off the event loop, and refused unparsed beyond a scan's values (ranges and angles of max_beams); a body too
+        # long to hold only that many was refused from its headers (Limits.max_json_body_bytes).
+        obj = await run_in_threadpool(parse_json_bounded, body, limits.max_json_values, "body")
         scan = await run_in_threadpool(parse_scan_json, obj, max_seq=limits.max_seq, max_beams=limits.max_beams)
     elif ctype == "application/octet-stream":
         scan = parse_scan_binary(body, max_seq=limits.max_seq, max_beams=limits.max_beams)
