@@ -19,6 +19,7 @@ from lidarslam.slam2d import Slam2D, Slam2DConfig
 from lidarslam.slam2d.config import FrontEndConfig
 from lidarslam.slam2d.frontend import FrontEnd
 from lidarslam.slam2d.localmap import PointMap
+from lidarslam.types import LaserScan
 
 
 def test_use_odometry_false_equals_a_log_without_odometry() -> None:
@@ -82,3 +83,32 @@ def test_a_ydlidar_run_without_odometry_stays_in_its_room() -> None:
     slam.finish()
     xy = np.array([p.as_vector()[:2] for p in slam.poses()])
     assert float(np.ptp(xy, axis=0).max()) < 3.0
+
+
+MIT_CSAIL = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "lidar2d" / "mit-csail" / "mit-csail.clf"
+
+
+def _track_without_odometry(scans: list[LaserScan], range_max_m: float, hold_sigma_m: float) -> list[SE2]:
+    config = Slam2DConfig.from_dict({"frontend": {"motion_hold_sigma_m": hold_sigma_m},
+                                     "loop_closure": {"enabled": False}, "refine": {"enabled": False}})
+    slam = Slam2D(config)
+    for scan in scans:
+        slam.add_scan(replace(scan, odom=None, range_max=min(scan.range_max, range_max_m)))
+    slam.finish()
+    return slam.poses()
+
+
+@pytest.mark.skipif(not MIT_CSAIL.exists(), reason="../shared/data/lidar2d/mit-csail is not on this machine")
+def test_a_short_range_scanner_without_odometry_keeps_walking_down_a_corridor() -> None:
+    # mit-csail scans 480-620 (28 m, two corridors) seen to 8 m, as a cheap scanner sees them, and no odometry:
+    # along the corridors the scans hold nothing, and a fit left free there slid back and stopped while the robot
+    # walked on (its end 3.9 m from where the full-range scans put it). Held to the constant-velocity prediction
+    # along the free direction, it ends within 0.1 m of it.
+    scans = read_scans(MIT_CSAIL)[480:620]
+    full = _track_without_odometry(scans, 80.0, 0.1)
+    reached = full[0].between(full[-1])
+    held = _track_without_odometry(scans, 8.0, 0.1)
+    slid = _track_without_odometry(scans, 8.0, 0.0)
+    assert reached.translation_norm > 15.0
+    assert reached.between(held[0].between(held[-1])).translation_norm < 0.5
+    assert reached.between(slid[0].between(slid[-1])).translation_norm > 2.0  # the failure the hold mends

@@ -61,6 +61,9 @@ class FrontEndConfig:
     prior_huber_k: float = 2.0  # the odometry prior under a Huber kernel (Mahalanobis units; 0: plain)
     motion_sigma_xy_m: float = 0.6  # the constant-velocity prior without odometry
     motion_sigma_theta_rad: float = 0.3
+    # ... except along a direction the scan leaves free (a corridor): there a fit is registered again from the
+    # prediction with the prior this tight along it, so it keeps the motion instead of sliding (0: no hold).
+    motion_hold_sigma_m: float = 0.1
     use_odometry: bool = True
     odom_max_step_m: float = 0.3
     odom_max_step_rad: float = 0.2

@@ -29,6 +29,9 @@ from lidarslam.slam2d.localmap import PointMap, PosePrior, prior_information, re
 from lidarslam.slam2d.motion_model import MotionModel, OdometryCalibration
 
 FloatArray = NDArray[np.float64]
+# A fit held along a corridor may lose a few inliers to the one that slid (it fits the doors a step off); more
+# than this and the hold is the worse explanation of the scan.
+_HOLD_SCORE_MARGIN = 0.05
 
 
 @dataclass(frozen=True)
@@ -160,6 +163,7 @@ class FrontEnd:
         predicted, odom_status, odom_turn = self._predict(stamp, odom)  # odometry, or constant velocity
         prior = self._prior(predicted, odom_status, stamp)  # the prediction as a weighted prior
         match = self._match(points, predicted, prior, odom_status, stamp)  # point-to-line from the best guesses
+        match = self._held_along_free_direction(points, match, predicted, prior, odom_status)
         match, method = self._fallback_if_poor(points, match, predicted, prior, odom_status, odom_turn)
         pose, covariance, method = self._judged(match, method, predicted, prior, odom_status)  # or the prediction
         self._learn_odometry(match, pose, method, odom_status, odom)  # a confident match calibrates the odometry
@@ -217,6 +221,23 @@ class FrontEnd:
                 if second.score > match.score:
                     match = second
         return match
+
+    def _held_along_free_direction(self, points: FloatArray, match: MatchResult, predicted: SE2,
+                                   prior: PosePrior | None, odom_status: str) -> MatchResult:
+        """Without odometry, a fit the scan leaves free along a direction (a corridor) registered again from the
+        constant-velocity prediction with the prior tight along that direction (``motion_hold_sigma_m``): the
+        loose prior lets the registration slide there (mit-csail with its ranges cut to 8 m stopped in a corridor
+        while the robot walked on, and its relations error went from 2.6 to 14 cm). The held fit is kept unless it
+        fits clearly worse."""
+        cfg = self.config
+        if odom_status != "absent" or prior is None or not match.degenerate or cfg.motion_hold_sigma_m <= 0.0:
+            return match
+        d = np.asarray(match.details.get("weak_direction", (1.0, 0.0)), dtype=np.float64)
+        information = prior.information.copy()
+        along = float(d @ information[:2, :2] @ d)  # the loose prior's information along it
+        information[:2, :2] += max(1.0 / cfg.motion_hold_sigma_m**2 - along, 0.0) * np.outer(d, d)
+        held = self._register(points, predicted, PosePrior(prior.mean, information))
+        return held if held.score >= match.score - _HOLD_SCORE_MARGIN else match
 
     def _fallback_if_poor(self, points: FloatArray, match: MatchResult, predicted: SE2, prior: PosePrior | None,
                           odom_status: str, odom_turn: float) -> tuple[MatchResult, str]:
