@@ -20,6 +20,7 @@ import argparse
 import json
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
@@ -189,15 +190,22 @@ def main() -> None:
                     help="replace '## 2D localization' in docs/BENCHMARKS.md, draw docs/img/localize/, save "
                          "benchmarks/results/localize.json")  # fmt: skip
     ap.add_argument("--pictures", type=Path, help="draw the starts on each map into this folder")
+    ap.add_argument("--jobs", type=int, default=1, help="logs run in this many processes at once (times get noisier)")
     args = ap.parse_args()
-    rows = []
+    names = []
     for name in args.logs.split(","):
-        if not LOGS[name].exists():
+        if LOGS[name].exists():
+            names.append(name)
+        else:
             print(f"{name}: {LOGS[name]} missing, skipped")
-            continue
-        row = run_log(name, LOGS[name], args.starts, args.seed, IMG if args.write_docs else args.pictures)
-        rows.append(row)
-        print(json.dumps({k: v for k, v in row.items() if k != "outcomes"}), flush=True)
+    pictures = IMG if args.write_docs else args.pictures
+    jobs = [(n, LOGS[n], args.starts, args.seed, pictures) for n in names]
+    with ProcessPoolExecutor(max(1, args.jobs)) as pool:
+        futures = [pool.submit(run_log, *job) for job in jobs]
+        rows = []
+        for future in futures:
+            rows.append(future.result())
+            print(json.dumps({k: v for k, v in rows[-1].items() if k != "outcomes"}), flush=True)
     command = "python benchmarks/bench_localize.py " + " ".join(sys.argv[1:])
     if args.write_docs:  # a partial or trial run leaves the recorded results alone
         (ROOT / "benchmarks" / "results").mkdir(exist_ok=True)

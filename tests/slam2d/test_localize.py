@@ -128,3 +128,43 @@ def test_off_the_map_the_global_search_waits_for_motion(office: tuple[World, Loc
     moving = [localizer.localize(_points(corridor, SE2(5.0 + 0.6 * k, 0.0, 0.0), rng), odom=SE2(0.6 * k, 0.0, 0.0))
               for k in range(1, 6)]  # fmt: skip
     assert not any(r.reason.startswith("not found here") for r in moving)  # 0.6 m a scan: searched every scan
+
+
+def test_scans_are_joined_by_their_registration_where_the_odometry_stands_still(
+    office: tuple[World, Localizer],
+) -> None:
+    """mit-csail's odometry at times reports no motion while the robot moves 0.2 m a scan: the searching
+    localizer registers each scan onto the last, so the stacked query is still the place's and the fix right."""
+    world, office_map = office
+    rng = np.random.default_rng(7)
+    path = worlds.office_path(300)
+    localizer = _fresh(office_map)
+    for k in range(110, 125):
+        found = localizer.localize(_points(world, path[k], rng), odom=SE2(0.0, 0.0, 0.0))
+        if found.pose is not None:
+            break
+    assert found.status == "global", found.reason
+    assert found.pose is not None
+    dt, dth = _error(found.pose, path[k])
+    assert dt < 0.05 and dth < 1.0
+    # The stack holds the scans where they were: the first scan's points lie on the map.
+    points, local = localizer._history[0]
+    moved = found.pose @ localizer._history[-1][1].between(local)
+    assert office_map._likelihood_grid().score(points, moved) > 0.8
+
+
+def test_the_search_lists_distant_leaves_best_first_only_when_asked(office: tuple[World, Localizer]) -> None:
+    world, office_map = office
+    path = worlds.office_path(300)
+    points = _points(world, path[200], np.random.default_rng(8))
+    grid = office_map._likelihood_grid()
+    plain = grid.search(points, path[200], 2.0, 0.5, min_score=0.3, rival_distance_m=1.0)
+    listed = grid.search(points, path[200], 2.0, 0.5, min_score=0.3, rival_distance_m=1.0, rivals=5)
+    assert plain is not None and listed is not None and plain.rivals == ()
+    assert (plain.T_map_query, plain.score, plain.rival_score) == (listed.T_map_query, listed.score, listed.rival_score)
+    scores = [s for _, s in listed.rivals]
+    assert 0 < len(scores) <= 5 and scores == sorted(scores, reverse=True) and scores[0] == listed.rival_score
+    far = float(np.percentile(np.hypot(points[:, 0], points[:, 1]), 90))  # the search's lever for a turn
+    for pose, _ in listed.rivals:
+        step = listed.T_map_query.between(pose)
+        assert step.translation_norm + far * abs(step.theta) > 1.0

@@ -21,8 +21,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lidarslam.geometry import SE2
-from lidarslam.slam2d.branch_bound import LikelihoodGrid
-from lidarslam.slam2d.localmap import PointMap, register_points, voxel_downsample
+from lidarslam.slam2d.branch_bound import LikelihoodGrid, SearchResult
+from lidarslam.slam2d.localmap import PointMap, estimate_normals, register_points, voxel_downsample
 from lidarslam.slam2d.mapfile import SavedMap2D
 
 FloatArray = NDArray[np.float64]
@@ -38,7 +38,27 @@ class LocalizeConfig:
     query_scans: int = 10  # scans stacked by their odometry into the global search's query
     global_min_score: float = 0.55
     ambiguity_ratio: float = 0.9  # the best pose's rival (farther than rival_distance_m) must score below this share
+    # ... or leave this many times the best pose's share of the query unexplained (1 - score): near a perfect fit
+    # the likelihood's ratio says little (aces' corridors: 0.98 at the place, 0.93 in a corridor 10 m and 90° off).
+    misfit_ratio: float = 2.0
+    misfit_margin: float = 0.03  # ... and score this much below it (a perfect fit's twin scores 0.998 against 1.0)
+    # While searching, each scan is joined to the last by registering it from the odometry's step: kept if this
+    # share of it fits within min_correspondence_m, not degenerate, and within these of the odometry's step.
+    join_min_inliers: float = 0.5
+    join_max_m: float = 0.5
+    join_max_rad: float = 0.35
     rival_distance_m: float = 1.0
+    # The search's best leaves far from the best pose that are checked as rivals. One joined to the best pose by a
+    # path of poses all scoring at least ridge_share of its own score is the same place (a corridor's slope: aces'
+    # and orebro's corridors scored 0.90-0.96 of the best 1 m along them), not a rival.
+    rival_leaves: int = 32
+    ridge_share: float = 0.95
+    ridge_step_m: float = 0.1
+    # A fit whose point-to-line constraint is weak along one direction (a corridor) is placed along it by the
+    # likelihood of the stacked scans, if that peaks: weak_axis_m from the best offset on either side, it scores
+    # weak_axis_drop less (orebro's cluttered corridors: 0.87 -> 0.78-0.80 at 0.3 m; aces' bare ones 0.99 -> 0.96).
+    weak_axis_m: float = 0.3
+    weak_axis_drop: float = 0.05
     global_max_nodes: int = 20_000
     # After the point-to-line refinement (on the map's points with normals), the scan's likelihood on the grid of
     # every return of the map: global fix and tracking alike. Not the fit's inlier share: a place mapped from
@@ -81,7 +101,7 @@ class Localizer:
     config: LocalizeConfig = field(default_factory=LocalizeConfig)
     pose: SE2 | None = None
     _grid: LikelihoodGrid | None = None
-    _history: list[tuple[FloatArray, SE2 | None]] = field(default_factory=list)
+    _history: list[tuple[FloatArray, SE2]] = field(default_factory=list)  # recent scans, chained poses
     _last_odom: SE2 | None = None
     _poor: int = 0
     _confirming: int = 0  # tracked scans still to fit before the global fix in ``pose`` is reported
@@ -105,15 +125,19 @@ class Localizer:
         cfg = self.config
         step = self._last_odom.between(odom) if (odom is not None and self._last_odom is not None) else None
         self._last_odom = odom
-        self._history.append((points, odom))
-        del self._history[: -cfg.query_scans]
+        tracking = self.pose is not None and initial is None
+        if not tracking:
+            self._extend(points, self._joined(points, step))
         if step is not None:
             self._moved_m += step.translation_norm + 0.5 * abs(step.theta)
         if initial is not None:
             self.pose, self._confirming = initial, 0
         if self.pose is not None:
+            before = self.pose
             guess = self.pose @ step if step is not None else self.pose
             fit = self.fit(points, guess) or self._local_search(points, guess)
+            if tracking:
+                self._extend(points, before.between(fit[0] if fit is not None else guess))
             if fit is not None:
                 self._poor = 0
                 self.pose = fit[0]
@@ -135,6 +159,42 @@ class Localizer:
             del self._history[: -self._poor]
             self._searching = 0
         return self._global_when_due()
+
+    def _extend(self, points: FloatArray, step: SE2 | None) -> None:
+        """The scan appended to the recent ones, ``step`` from the last (None: the chain starts again with it)."""
+        if step is None or not self._history:
+            self._history.clear()
+            self._history.append((points, SE2(0.0, 0.0, 0.0)))
+            return
+        self._history.append((points, self._history[-1][1] @ step))
+        del self._history[: -self.config.query_scans]
+
+    def _joined(self, points: FloatArray, odom_step: SE2 | None) -> SE2 | None:
+        """The step from the last scan to this one while searching: the scan registered onto the last one from the
+        odometry's step (mit-csail's odometry: 10 deg off in turns, still while the robot moves 0.2 m a scan), the
+        odometry's step where that fails, None without either."""
+        cfg = self.config
+        if not self._history:
+            return None
+        last = self._history[-1][0]
+        guess = odom_step if odom_step is not None else SE2(0.0, 0.0, 0.0)
+        normals, ok = estimate_normals(last, 3)
+        thin = points[voxel_downsample(points, cfg.track_voxel_m)]
+        if int(ok.sum()) < 20 or thin.shape[0] < 20:
+            return odom_step
+        match = register_points(
+            PointMap(last[ok], normals[ok]), thin, guess,
+            max_correspondence_m=cfg.max_correspondence_m, min_correspondence_m=cfg.min_correspondence_m,
+        )  # fmt: skip
+        off = guess.between(match.T_ref_cur)
+        if (
+            match.score < cfg.join_min_inliers
+            or match.degenerate
+            or off.translation_norm > cfg.join_max_m
+            or abs(off.theta) > cfg.join_max_rad
+        ):
+            return odom_step
+        return match.T_ref_cur
 
     def _global_when_due(self) -> LocalizedScan:
         """The global search, on every scan while its query grows, then after enough motion (see the config)."""
@@ -164,12 +224,16 @@ class Localizer:
     def _search_again(self, fit: tuple[SE2, float, FloatArray, bool]) -> LocalizedScan:
         """A fix that kept fitting while being confirmed, reported only if the global search, its query grown by the
         scans since, finds it again (orebro: a fix 31-40 m off that the first scans preferred kept fitting scan by
-        scan, while the grown query scored 0.50-0.65 there and 0.88-0.93 at the true place). Elsewhere: that place
-        is confirmed in its turn, unless a distant pose scores nearly as well there (the first search's ambiguity
-        test, which the place kept through the confirmation need not pass again)."""
+        scan, while the grown query scored 0.50-0.65 there and 0.88-0.93 at the true place), and only once no rival
+        scores nearly as well (until then it is tracked and searched again scan by scan). Elsewhere: that place is
+        confirmed in its turn, unless a distant pose scores nearly as well there."""
         failure, again = self._search(rival_test=False)
         if again is not None and fit[0].between(again[0]).translation_norm <= self.config.rival_distance_m:
-            return LocalizedScan(fit[0], "global", fit[1], fit[2])
+            self.pose = again[0]  # refined on the grown query: the tracked pose may carry the first fit's error
+            if again[4]:  # a twin still scores as well (mit-csail: 0.975 against 0.970 13.6 m away): wait
+                self._confirming = 1
+                return _not_localized("ambiguous: a distant pose scores as well; the fix is being confirmed")
+            return LocalizedScan(again[0], "global", again[1], again[2])
         self.pose = None
         if again is None or again[4]:
             return failure if failure is not None else _not_localized("ambiguous: a distant pose scores as well")
@@ -196,19 +260,78 @@ class Localizer:
             min_score=cfg.global_min_score,
             rival_distance_m=cfg.rival_distance_m,
             max_nodes=cfg.global_max_nodes,
+            rivals=cfg.rival_leaves,
         )
         if found is None:
             return _not_localized("no pose scores above the minimum"), None
-        ambiguous = found.rival_score > cfg.ambiguity_ratio * found.score
+        ambiguous = self._has_rival(query, found)
         if ambiguous and rival_test:
             return _not_localized("ambiguous: a distant pose scores as well"), None
-        current = self._history[-1][0]
-        fit = self.fit(current, found.T_map_query)
+        fit = self._refine_found(found.T_map_query)
         if fit is None:
             return _not_localized("the refined pose scores below the minimum"), None
         if fit[3]:
             return _not_localized("a corridor: the pose along it is undetermined"), None
         return None, (*fit, ambiguous)
+
+    def _has_rival(self, query: FloatArray, found: SearchResult) -> bool:
+        """Whether a pose far from the best scores nearly as well (``ambiguity_ratio``) at a distinct place: one
+        that a valley separates from the best, not a slope of the same ridge."""
+        cfg = self.config
+        for pose, score in found.rivals:
+            if score <= cfg.ambiguity_ratio * found.score:
+                break
+            if _worse_fit(score, found.score, cfg):
+                continue
+            if self._path_min(query, found.T_map_query, pose) < cfg.ridge_share * score:
+                return True
+        return False
+
+    def _path_min(self, query: FloatArray, a: SE2, b: SE2) -> float:
+        """The lowest likelihood of ``query`` on the straight path of poses from ``a`` to ``b`` (ends excluded)."""
+        step = a.between(b)
+        far = float(np.percentile(np.hypot(query[:, 0], query[:, 1]), 90))
+        length = math.hypot(b.x - a.x, b.y - a.y) + far * abs(step.theta)
+        n = max(2, math.ceil(length / self.config.ridge_step_m))
+        grid = self._likelihood_grid()
+        dtheta = math.remainder(b.theta - a.theta, 2.0 * math.pi)
+        scores = [
+            grid.score(query, SE2(a.x + t * (b.x - a.x), a.y + t * (b.y - a.y), a.theta + t * dtheta))
+            for t in np.arange(1, n) / n
+        ]
+        return min(scores)
+
+    def _refine_found(self, guess: SE2) -> tuple[SE2, float, FloatArray, bool] | None:
+        """The global search's pose refined on the stacked scans (a corridor's ends and doors in the earlier
+        scans fix the pose along it), placed along a weak direction by the likelihood (orebro's corridors,
+        degenerate for the point-to-line fit, were found but never reported), then refined on the current scan
+        alone from there unless that alone is degenerate."""
+        stacked = self.fit(self._stacked(self.config.track_voxel_m), guess)
+        if stacked is not None and stacked[3]:
+            stacked = self._along_weak_axis(stacked)
+        if stacked is None or stacked[3]:
+            return stacked
+        alone = self.fit(self._history[-1][0], stacked[0])
+        return stacked if alone is None or alone[3] else alone
+
+    def _along_weak_axis(self, fit: tuple[SE2, float, FloatArray, bool]) -> tuple[SE2, float, FloatArray, bool]:
+        """A degenerate fit moved along its weakest direction to the stacked scans' likelihood peak, no longer
+        degenerate if the likelihood falls off on both sides of it (see ``weak_axis_m``); else as it was."""
+        cfg = self.config
+        pose = fit[0]
+        axis = np.linalg.eigh(fit[2][:2, :2])[1][:, -1]
+        reach = 2.0 * cfg.weak_axis_m
+        offsets = np.linspace(-reach, reach, 2 * round(reach / 0.02) + 1)
+        query, grid = self._stacked_query(), self._likelihood_grid()
+        shifted = [SE2(pose.x + d * axis[0], pose.y + d * axis[1], pose.theta) for d in offsets]
+        scores = np.array([grid.score_smooth(query, p) for p in shifted])
+        k = int(np.argmax(scores))
+        side = round(cfg.weak_axis_m / 0.02)
+        if not side <= k < offsets.size - side:
+            return fit
+        if max(scores[k - side], scores[k + side]) > scores[k] - cfg.weak_axis_drop:
+            return fit
+        return shifted[k], float(scores[k]), fit[2], False
 
     def _local_search(self, points: FloatArray, guess: SE2) -> tuple[SE2, float, FloatArray, bool] | None:
         """A fit from the branch-and-bound search within the tracking window around ``guess`` (a long or fast
@@ -223,15 +346,14 @@ class Localizer:
         return None if found is None else self.fit(points, found.T_map_query)
 
     def _stacked_query(self) -> FloatArray:
-        """The recent scans in the current scan's frame by their odometry (the current scan alone without it)."""
-        points, odom = self._history[-1]
-        parts = [points]
-        if odom is not None:
-            for past, past_odom in self._history[:-1]:
-                if past_odom is not None:
-                    parts.append(odom.between(past_odom).apply(past))
+        return self._stacked(self.config.query_voxel_m)
+
+    def _stacked(self, voxel_m: float) -> FloatArray:
+        """The recent scans in the current scan's frame by their chained steps (see :meth:`_joined`)."""
+        points, local = self._history[-1]
+        parts = [points] + [local.between(past_local).apply(past) for past, past_local in self._history[:-1]]
         stacked = np.vstack(parts)
-        return stacked[voxel_downsample(stacked, self.config.query_voxel_m)]
+        return stacked[voxel_downsample(stacked, voxel_m)]
 
     def _likelihood_grid(self) -> LikelihoodGrid:
         if self._grid is None:
@@ -260,3 +382,8 @@ class Localizer:
 
 def _not_localized(reason: str) -> LocalizedScan:
     return LocalizedScan(None, "not localized", 0.0, reason=reason)
+
+
+def _worse_fit(score: float, best: float, cfg: LocalizeConfig) -> bool:
+    """Whether a pose scoring ``score`` leaves clearly more of the query unexplained than one scoring ``best``."""
+    return 1.0 - score >= cfg.misfit_ratio * (1.0 - best) and best - score >= cfg.misfit_margin
