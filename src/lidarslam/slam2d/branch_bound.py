@@ -101,6 +101,19 @@ class LikelihoodGrid:
         values[inside] = base[cells[inside, 0], cells[inside, 1]]
         return float(values.mean())
 
+    def score_smooth(self, points: FloatArray, pose: SE2) -> float:
+        """As :meth:`score`, the grid interpolated bilinearly between cell centres (smooth in the pose)."""
+        if points.shape[0] == 0:
+            return 0.0
+        base = self.grids[0]
+        u = (pose.apply(points) - self.origin) / self.resolution - 0.5
+        i = np.clip(np.floor(u).astype(np.int64), 0, np.array(base.shape) - 2)
+        f = np.clip(u - i, 0.0, 1.0)
+        ix, iy, fx, fy = i[:, 0], i[:, 1], f[:, 0], f[:, 1]
+        lower = base[ix, iy] * (1.0 - fy) + base[ix, iy + 1] * fy
+        upper = base[ix + 1, iy] * (1.0 - fy) + base[ix + 1, iy + 1] * fy
+        return float(np.mean(lower * (1.0 - fx) + upper * fx))
+
     def search(
         self,
         points: FloatArray,
