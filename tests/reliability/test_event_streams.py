@@ -8,10 +8,12 @@ Against a real server on loopback, with bare sockets that send the request and n
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import socket
 import statistics
 import time
+from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -19,6 +21,17 @@ from typing import Any
 import httpx
 import pytest
 from reliability_helpers import auth, binary_headers, lidar_session_body, scan_binary, sim_scans, start_server
+from sqlalchemy import update
+from starlette.requests import Request
+
+from lidarslam.service import store
+from lidarslam.service.api import events
+from lidarslam.service.api.access import Access
+from lidarslam.service.api.notifier import EventNotifier
+from lidarslam.service.db import Database
+from lidarslam.service.models import SessionRow
+from lidarslam.service.settings import Limits
+from lidarslam.service.upload_checks import UploadError
 
 SOCKETS = 200
 SESSIONS = 10
@@ -92,3 +105,87 @@ def test_streams_that_never_read_do_not_starve_the_server(server: Any) -> None:
     assert refused.status_code == 429 and refused.json()["status"] == 429, refused.text[:200]
     assert again.status_code == 200 and "event: status" in again.text, again.text[:200]
     assert statistics.median(status_s) < 0.1 and max(upload_s) < 0.5, STATS
+
+
+# ---------------------------------------------------------------- an idle stream costs no query
+
+
+class _OpenRequest:
+    """The one thing :func:`event_stream` asks of its request: the client never goes away."""
+
+    async def is_disconnected(self) -> bool:
+        return False
+
+
+def test_an_idle_stream_queries_the_database_only_when_the_notifier_wakes_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Four streams of a session where nothing happens, held 4.5 s: after their first query (and one more when
+    the notifier first sees the session) they query nothing; a committed result wakes each once, a deletion ends
+    each with ``deleted``. Before: every stream queried its events and its session every 2 s (the deletion
+    check), which beside 32 streams that never read was about half of the thread pool's work."""
+    db = Database(f"sqlite:///{tmp_path / 'idle.db'}")
+    db.migrate()
+    sid, _ = store.create_session(db, "depth", {}, "idle", max_sessions=10, token_ttl_s=None)
+    queries: Counter[str] = Counter()
+    poll_events, get_session = events._poll_events, store.get_session
+    monkeypatch.setattr(events, "_poll_events", lambda *a: (queries.update(["events"]), poll_events(*a))[1])
+    monkeypatch.setattr(store, "get_session", lambda *a: (queries.update(["session"]), get_session(*a))[1])
+
+    def commit_a_result() -> None:  # what the worker's commit changes in the session's row: one failed frame
+        with db.session() as s:
+            s.execute(update(SessionRow).where(SessionRow.id == sid).values(errors=SessionRow.errors + 1))
+
+    async def scenario() -> tuple[Counter[str], Counter[str], Counter[str], list[list[bytes]]]:
+        notifier = EventNotifier(db, poll_s=events.EVENT_POLL_S, max_per_session=16, max_per_client=32)
+        received: list[list[bytes]] = [[] for _ in range(4)]
+
+        async def consume(out: list[bytes]) -> None:
+            sub = notifier.subscribe(sid, "127.0.0.1")
+            async for event in events.event_stream(db, sid, _OpenRequest(), -1, 0.0, map_after=-1,  # type: ignore[arg-type]
+                                                   sub=sub):  # fmt: skip
+                out.append(event)
+
+        tasks = [asyncio.create_task(consume(out)) for out in received]
+        await asyncio.sleep(4.5)
+        idle = Counter(queries)
+        await asyncio.to_thread(commit_a_result)
+        await asyncio.sleep(1.0)
+        woken = Counter(queries)
+        await asyncio.to_thread(store.delete_session, db, sid)
+        await asyncio.wait_for(asyncio.gather(*tasks), 10.0)
+        return idle, woken, Counter(queries), received
+
+    idle, woken, ended, received = asyncio.run(scenario())
+    assert idle["events"] <= 2 * 4 and idle["session"] == 0, idle
+    assert woken["events"] - idle["events"] == 4 and woken["session"] == 0, (idle, woken)
+    assert all(out[0].startswith(b"event: status") and out[-1].startswith(b"event: deleted") for out in received)
+    assert ended["session"] == 4, ended
+
+
+def test_a_burst_of_requests_reads_each_session_once(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """200 requests at once over 10 sessions not in the cache (the attack's 200 streams, opened together): each
+    session read once, the other requests waiting for that read; all authorized, a wrong token still refused.
+    Before: each of the 200 read its session through the thread pool (none was cached yet when it looked)."""
+    db = Database(f"sqlite:///{tmp_path / 'burst.db'}")
+    db.migrate()
+    sessions = [store.create_session(db, "depth", {}, f"s{k}", max_sessions=20, token_ttl_s=None) for k in range(10)]
+    reads: Counter[str] = Counter()
+    get_session = store.get_session
+    monkeypatch.setattr(store, "get_session", lambda d, sid: (reads.update([sid]), get_session(d, sid))[1])
+    access = Access(db, None, Limits())
+
+    def request(token: str) -> Request:
+        return Request({"type": "http", "method": "GET", "path": "/", "headers": [(b"authorization",
+                        f"Bearer {token}".encode())]})  # fmt: skip
+
+    async def burst() -> list[Any]:
+        calls = [access.authorize(request(sessions[k % 10][1]), sessions[k % 10][0]) for k in range(200)]
+        calls.append(access.authorize(request("not-the-token"), sessions[0][0]))
+        return await asyncio.gather(*calls, return_exceptions=True)
+
+    answers = asyncio.run(burst())
+    refused = [a for a in answers[:200] if not isinstance(a, store.SessionInfo)]
+    assert not refused, refused[:3]
+    assert isinstance(answers[200], UploadError) and answers[200].status == 403, answers[200]
+    assert reads == Counter({sid: 1 for sid, _ in sessions}), reads

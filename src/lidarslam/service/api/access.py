@@ -7,6 +7,7 @@ at once; another API process sharing the database sees a revocation within ``SES
 
 from __future__ import annotations
 
+import asyncio
 import hashlib
 import re
 import threading
@@ -69,6 +70,7 @@ class Access:
         self.admin_sha = hashlib.sha256(admin_token.encode()).hexdigest() if admin_token else None
         self.requests = RateLimiter(limits.request_rate_per_s, limits.request_burst)
         self.sessions = TTLCache(SESSION_CACHE_S)
+        self._lookups: dict[str, asyncio.Task[store.SessionInfo | None]] = {}  # the session reads in flight
 
     def limit_requests(self, request: Request) -> None:
         host = request.client.host if request.client else "unknown"
@@ -94,11 +96,7 @@ class Access:
         token = bearer_token(request.headers.get("authorization"))
         if token is None:
             raise StarletteHTTPException(401, "missing Authorization: Bearer TOKEN", {"WWW-Authenticate": "Bearer"})
-        info = self.sessions.get(sid)
-        if info is None:
-            info = await run_in_threadpool(store.get_session, self.db, sid)
-            if info is not None:
-                self.sessions.put(sid, info)
+        info = await self.session_info(sid)
         admin = is_admin(token, self.admin_sha)
         if info is None:
             if admin:
@@ -112,6 +110,43 @@ class Access:
         if info.token_expires_at is not None and time.time() > info.token_expires_at:
             raise UploadError("this session's token has expired", 403)
         return info
+
+    async def session_info(self, sid: str) -> store.SessionInfo | None:
+        """The session ``sid`` (None if it does not exist): from the cache, else read once for every request that
+        asks meanwhile; a burst of 200 requests over 10 sessions whose entries had expired (200 event streams
+        opened at once) read 10 rows, not 200 through the thread pool."""
+        info = self.sessions.get(sid)
+        if info is not None:
+            return info
+        loop = asyncio.get_running_loop()
+        lookup = self._lookups.get(sid)
+        if lookup is None or lookup.get_loop() is not loop:
+            lookup = loop.create_task(self._read_session(sid))
+            self._lookups[sid] = lookup
+            lookup.add_done_callback(lambda done: self._lookup_done(sid, done))
+        return await asyncio.shield(lookup)  # a request that goes away does not cancel the others' read
+
+    async def _read_session(self, sid: str) -> store.SessionInfo | None:
+        info = await run_in_threadpool(store.get_session, self.db, sid)
+        if info is not None and self._lookups.get(sid) is asyncio.current_task():  # not forgotten meanwhile
+            self.sessions.put(sid, info)
+        return info
+
+    def forget(self, sid: str | None = None) -> None:
+        """After a session (None: every session) was deleted or its token rotated: its cached row and any read of
+        it in flight are dropped, so the next request reads it again."""
+        if sid is None:
+            self.sessions.clear()
+            self._lookups.clear()
+        else:
+            self.sessions.forget(sid)
+            self._lookups.pop(sid, None)
+
+    def _lookup_done(self, sid: str, done: asyncio.Task[store.SessionInfo | None]) -> None:
+        if self._lookups.get(sid) is done:
+            del self._lookups[sid]
+        if not done.cancelled():
+            done.exception()  # retrieved: every request that awaited it was told, or none is left to tell
 
     async def authorize_map(self, request: Request, map_sid: str) -> store.SessionInfo:
         """The session a new one is to be created in (``"map"``), if the request's bearer token may read its

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import json
 import time
 from collections.abc import AsyncIterator
+from dataclasses import dataclass
 from typing import Any
 
 from fastapi import APIRouter, Request
@@ -26,7 +26,7 @@ EVENT_POLL_S = 0.02  # the notifier looks for new results this often (part of th
 KEEP_ALIVE_S = 10.0
 COMPACT_MIN_UPDATES = 32  # a client this many map updates behind gets them folded into one (MapSnapshot)
 _PAGE = 500
-DELETED_CHECK_S = 2.0
+DELETED_CHECK_S = 2.0  # without a notifier, a stream looks this often whether its session was deleted
 
 
 def events_router(db: Database, access: Access, limits: Limits) -> APIRouter:
@@ -93,64 +93,95 @@ async def event_stream(
     group after ``map_after`` (the live map's change, see :mod:`lidarslam.service.live_map`; one folded
     ``mapdelta`` for a client :data:`COMPACT_MIN_UPDATES` or more behind), ``map`` per new
     checkpoint (downloads changed). ``follow=False`` ends the stream once everything committed so far was sent
-    (a client's catch-up request). With ``sub`` (the notifier's), an idle stream queries only when woken."""
-    start = time.monotonic()
-    last_ckpt: int | None = None
-    last_beat = last_check = start
+    (a client's catch-up request). With ``sub`` (the notifier's), a stream that has sent everything queries the
+    database only when the notifier wakes it (its session changed or is gone): an idle stream costs no query at
+    all, only a keep-alive comment every :data:`KEEP_ALIVE_S`; without, it polls every :data:`EVENT_POLL_S`."""
+    start = last_beat = last_check = time.monotonic()
+    cursor = StreamCursor(after, map_after)
+    due = True  # query the database on this pass: the first one, after a wake-up, while pages keep coming
     try:
         status = await run_in_threadpool(store.session_status, db, sid)
         yield sse("status", json.dumps(status))
         while True:
-            if sub is not None:
-                sub.changed.clear()  # before the query: a change committed during it wakes the next wait
-            if await request.is_disconnected():
+            if await request.is_disconnected() or (max_s > 0 and time.monotonic() - start > max_s):
                 return
-            if max_s > 0 and time.monotonic() - start > max_s:
-                return
-            try:
-                rows, deltas, ckpt = await run_in_threadpool(_poll_events, db, sid, after, map_after)
-            except (OperationalError, DBAPIError):
-                yield b": database unavailable, retrying\n\n"
-                await asyncio.sleep(1.0)
-                continue
-            for row in rows:
-                after = row["seq"]
-                yield sse("pose", json.dumps(row), event_id=row["seq"])
-            for seq, body in deltas:
-                map_after = seq
-                yield b"event: mapdelta\ndata: " + body + b"\n\n"
-            if ckpt is not None and ckpt != last_ckpt:
-                last_ckpt = ckpt
-                yield sse("map", json.dumps({"checkpoint_seq": ckpt}))
-            if time.monotonic() - last_beat > KEEP_ALIVE_S:
-                last_beat = time.monotonic()
-                yield b": keep-alive\n\n"
-            if not rows and not deltas:
-                if not follow:
+            more = False
+            if due:
+                if sub is not None:
+                    sub.changed.clear()  # before the query: a change committed during it wakes the next wait
+                try:
+                    events, more = await _next_events(db, sid, cursor)
+                except (OperationalError, DBAPIError):
+                    yield b": database unavailable, retrying\n\n"
+                    await asyncio.sleep(1.0)
+                    continue
+                for event in events:
+                    yield event
+                if not more and not follow:
                     return
-                gone = sub is not None and sub.gone
-                if gone or time.monotonic() - last_check > DELETED_CHECK_S:
+                if not more and _deletion_check_due(sub, last_check):
                     last_check = time.monotonic()
                     if await run_in_threadpool(store.get_session, db, sid) is None:
                         yield sse("deleted", json.dumps({"id": sid}))
                         return
-                await _wait(sub, max_s, start)
+            if time.monotonic() - last_beat > KEEP_ALIVE_S:
+                last_beat = time.monotonic()
+                yield b": keep-alive\n\n"
+            if not more:
+                due = await _wait(sub, max_s, start, last_beat)
     finally:
         if sub is not None:
             sub.close()
 
 
-async def _wait(sub: Subscription | None, max_s: float, start: float) -> None:
-    """Until the session changes (the notifier wakes the stream), a deletion check or keep-alive is due, or the
-    stream's ``max_s`` ends; without a notifier, one poll interval."""
+@dataclass
+class StreamCursor:
+    """What a stream has sent so far: the seq of its last pose, of its last map update, its checkpoint's."""
+
+    after: int
+    map_after: int
+    checkpoint: int | None = None
+
+
+async def _next_events(db: Database, sid: str, cursor: StreamCursor) -> tuple[list[bytes], bool]:
+    """The events committed after ``cursor`` (one thread hop), the cursor moved past them; and whether there were
+    poses or map updates (a full page may have more behind it)."""
+    rows, deltas, ckpt = await run_in_threadpool(_poll_events, db, sid, cursor.after, cursor.map_after)
+    events = []
+    for row in rows:
+        cursor.after = row["seq"]
+        events.append(sse("pose", json.dumps(row), event_id=row["seq"]))
+    for seq, body in deltas:
+        cursor.map_after = seq
+        events.append(b"event: mapdelta\ndata: " + body + b"\n\n")
+    if ckpt is not None and ckpt != cursor.checkpoint:
+        cursor.checkpoint = ckpt
+        events.append(sse("map", json.dumps({"checkpoint_seq": ckpt})))
+    return events, bool(rows or deltas)
+
+
+def _deletion_check_due(sub: Subscription | None, last_check: float) -> bool:
+    """Whether a stream that found nothing new should look whether its session still exists: when the notifier
+    saw it gone; without a notifier, every :data:`DELETED_CHECK_S`."""
+    if sub is not None:
+        return sub.gone
+    return time.monotonic() - last_check > DELETED_CHECK_S
+
+
+async def _wait(sub: Subscription | None, max_s: float, start: float, last_beat: float) -> bool:
+    """Whether the stream should query again: True when the notifier woke it (its session changed or is gone),
+    False when its keep-alive or its ``max_s`` came due first; without a notifier, True after one poll interval."""
     if sub is None:
         await asyncio.sleep(EVENT_POLL_S)
-        return
-    timeout = DELETED_CHECK_S
+        return True
+    timeout = max(0.0, last_beat + KEEP_ALIVE_S - time.monotonic()) + EVENT_POLL_S
     if max_s > 0:
         timeout = min(timeout, max(0.0, max_s - (time.monotonic() - start)) + EVENT_POLL_S)
-    with contextlib.suppress(TimeoutError):
+    try:
         await asyncio.wait_for(sub.changed.wait(), timeout)
+    except TimeoutError:
+        return False
+    return True
 
 
 def _poll_events(

@@ -4,7 +4,9 @@ pool (200 streams that never read made every other request wait seconds).
 
 :class:`EventNotifier` polls, every ``poll_s``, one cheap row per watched session (its ``next_seq`` and
 ``updated_at``, which every committed result changes, and its checkpoint's seq) in ONE query, and wakes the streams
-of the sessions that changed or are gone. It also caps the streams open at once per session and per client address.
+of the sessions that changed or are gone; a stream queries the database only when woken (an idle one not at all: a
+deletion check every 2 s per stream was most of the thread pool's work beside 32 streams that never read). It also
+caps the streams open at once per session and per client address.
 """
 
 from __future__ import annotations
@@ -96,10 +98,9 @@ class EventNotifier:
                 version = versions.get(sid)
                 if version is not None and self._versions.get(sid) == version:
                     continue
-                first = sid not in self._versions
+                # Also on a session's first poll: its streams queried before it, and a result committed between
+                # their query and this poll would otherwise wait for the next change (they do not poll by time).
                 self._versions[sid] = version
-                if first and version is not None:
-                    continue  # the stream made its own first query
                 for sub in self._by_session.get(sid, ()):
                     sub.gone = version is None
                     sub.changed.set()

@@ -80,7 +80,7 @@ def sessions_router(db: Database, access: Access, artefacts: ArtefactCache, limi
     async def clear_sessions(request: Request) -> dict[str, Any]:
         access.require_admin(request)
         count = await run_in_threadpool(store.clear_all, db)
-        access.sessions.clear()
+        access.forget()
         artefacts.forget()
         return {"deleted": count}
 
@@ -97,7 +97,7 @@ def sessions_router(db: Database, access: Access, artefacts: ArtefactCache, limi
     async def delete_session(sid: str, request: Request) -> dict[str, Any]:
         await access.authorize(request, sid)
         await run_in_threadpool(store.delete_session, db, sid)
-        access.sessions.forget(sid)
+        access.forget(sid)
         artefacts.forget(sid)
         return {"deleted": sid}
 
@@ -105,7 +105,7 @@ def sessions_router(db: Database, access: Access, artefacts: ArtefactCache, limi
     async def rotate_token(sid: str, request: Request) -> dict[str, str]:
         await access.authorize(request, sid)
         token = await run_in_threadpool(store.rotate_token, db, sid)
-        access.sessions.forget(sid)
+        access.forget(sid)
         return {"id": sid, "token": token}
 
     return router
