@@ -65,6 +65,7 @@ class LocalizeConfig:
     # afar or cluttered has returns but few points with normals (orebro: 0.98 likelihood, 24 % inliers).
     min_fit_score: float = 0.6
     max_refine_shift_m: float = 0.3  # the refinement may not wander further from where it started
+    refine_max_loss: float = 0.004  # nor fit the current scan worse than the global search's pose by more than this
     max_correspondence_m: float = 0.5
     min_correspondence_m: float = 0.1
     track_voxel_m: float = 0.05
@@ -312,7 +313,13 @@ class Localizer:
         if stacked is None or stacked[3]:
             return stacked
         alone = self.fit(self._history[-1][0], stacked[0])
-        return stacked if alone is None or alone[3] else alone
+        refined = stacked if alone is None or alone[3] else alone
+        # The current scan must fit the refined pose nearly as well as the search's: a stack joined wrong in a turn
+        # on the spot (orebro's start, 13 cm) or a slide along a corridor (aces, 10 cm) fit it 0.006 worse; right
+        # fixes (mit-csail) from 0.0025 worse to 0.035 better.
+        current, grid = self._history[-1][0], self._likelihood_grid()
+        worse = grid.score_smooth(current, guess) - grid.score_smooth(current, refined[0])
+        return refined if worse <= self.config.refine_max_loss else None
 
     def _along_weak_axis(self, fit: tuple[SE2, float, FloatArray, bool]) -> tuple[SE2, float, FloatArray, bool]:
         """A degenerate fit moved along its weakest direction to the stacked scans' likelihood peak, no longer
