@@ -26,7 +26,7 @@ its scans are left as they are). :func:`interlace_times` then puts both halves a
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -152,3 +152,34 @@ class InterlaceCalibration:
         dof = max(3 * self.samples - 1, 1)
         std_err = math.sqrt(residual / dof / self.sum_vv)
         return delay if abs(delay) > 4.0 * std_err else 0.0
+
+
+@dataclass
+class SweepMotion:
+    """The tracked twist for de-skewing the next sweep where no front end tracks it (localization in a saved map):
+    the last step between two posed scans over its time, in its frame; zero before two poses, after a scan with
+    none, or across a gap longer than ``max_gap_s``."""
+
+    max_gap_s: float = 1.0
+    twist: FloatArray = field(default_factory=lambda: np.zeros(3))
+    _last: tuple[SE2, float] | None = None
+
+    def update(self, pose: SE2 | None, stamp: float) -> None:
+        """The pose found for the scan stamped ``stamp`` (its sweep's end), None when it was not found."""
+        last = self._last
+        if pose is not None and last is not None and 0.0 < stamp - last[1] <= self.max_gap_s:
+            self.twist = last[0].between(pose).as_vector() / (stamp - last[1])
+        else:
+            self.twist = np.zeros(3)
+        self._last = None if pose is None else (pose, stamp)
+
+
+def swept_points(scan: LaserScan, min_range_m: float, max_range_m: float,
+                 twist: FloatArray) -> tuple[float, FloatArray]:
+    """(stamp, points): a timed scan's returns (M, 2, base frame) moved to the end of its sweep by ``twist``
+    (vx, vy, omega), stamped there, as the SLAM pipeline takes them; a scan without beam timing as it is."""
+    points, _ = beam_points(scan, min_range_m, max_range_m)
+    if scan.time_increment == 0.0:
+        return scan.stamp, points
+    moved = deskew(points, beam_times(scan, min_range_m, max_range_m), twist)
+    return at_sweep_end(scan).stamp, moved
