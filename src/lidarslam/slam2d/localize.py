@@ -2,14 +2,18 @@
 
 Not told where the robot starts, the localizer searches the whole map (Hess et al. 2016's branch and bound
 over the map's likelihood grid, :class:`lidarslam.slam2d.branch_bound.LikelihoodGrid`, every translation
-and a full turn) with the last few scans stacked by their odometry into one query. The best pose counts
-only when no pose far from it scores nearly as well (a corridor of identical doors, a symmetric room):
-"not localized" is an answer, a confident wrong pose is the failure that matters. The pose found is
-refined point-to-line against the map's points and must keep a high likelihood, and it is reported only
-once the next scans, tracked from it, fit too (a wrong place rarely keeps fitting as the robot moves). Then
-each scan is tracked
-from the last pose and its odometry step; a run of poor fits (the robot carried elsewhere: a kidnapping)
-sends it back to the global search. The map is never changed.
+and a full turn) with the last few scans stacked into one query, each joined to the last by registering it
+from the odometry's step (the odometry's step alone where that fails). The best pose counts only when no
+pose at a distinct place scores nearly as well (a corridor of identical doors, a symmetric room): a rival
+is a leaf of the search far from the best that a valley of the likelihood separates from it (not a slope of
+the same corridor) and that does not leave clearly more of the query unexplained. "Not localized" is an
+answer, a confident wrong pose is the failure that matters. The pose found is refined point-to-line on the
+stacked scans (along a corridor, where that fit is weak, placed by the likelihood if it peaks), then on the
+current scan, and must keep a high likelihood; it is reported only once the next scans, tracked from it,
+fit too and the search, its query grown by them, finds it again with no rival (a wrong place rarely keeps
+fitting as the robot moves). Then each scan is tracked from the last pose and its odometry step; a run of
+poor fits (the robot carried elsewhere: a kidnapping) sends it back to the global search. The map is never
+changed.
 """
 
 from __future__ import annotations
