@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/bench_localize.py --starts 200 --write-docs   # rewrites '## 2D localization'
     .venv/bin/python benchmarks/bench_localize.py --logs orebro --starts 20   # prints only
+    .venv/bin/python benchmarks/bench_localize.py --starts 200 --jobs 2 --write-docs   # two logs at a time
 
 For every radish log and mit-csail in ../shared/data/lidar2d: the map is `Slam2D`'s (default config, the
 log's odometry) from the whole log; then from ``--starts`` random scans of the same log, each scan's ranges
