@@ -33,7 +33,9 @@ class MergeConfig:
     """How ``b`` is placed in ``a`` and held there."""
 
     min_agreeing: int = 5  # localized keyframes of b that agree on its place in a, at least
-    search_every: int = 3  # placing b: every n-th of its keyframes goes to the localizer (a global search costs)
+    # placing b: every n-th of its keyframes goes to the localizer; every one, since the localizer joins consecutive
+    # scans by registration while it searches (every 3rd: 1.2 m apart, the office test's overlap no longer placed)
+    search_every: int = 1
     agree_m: float = 0.3
     agree_rad: float = math.radians(3.0)
     sigma_floor_xy_m: float = 0.02
