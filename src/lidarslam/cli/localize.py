@@ -43,16 +43,15 @@ def localize_command(
 ) -> None:
     """Localize every scan of LOG in the map of a slam2d run folder; the map is not changed."""
     from lidarslam.geometry import SE2
-    from lidarslam.slam2d.deskew import SweepMotion, swept_points
+    from lidarslam.slam2d.deskew import SweepMotion
     from lidarslam.slam2d.localize import Localizer
-    from lidarslam.slam2d.localmap import scan_points
     from lidarslam.slam2d.mapfile import load_map2d
 
     saved = load_map2d(map_dir)
     frontend = saved.config.get("frontend", {})
     min_range, max_range = float(frontend.get("min_range_m", 0.05)), float(frontend.get("max_range_m", 40.0))
     # a spinning scanner's sweep moved to its end by the motion localized so far, as the map's run took it
-    deskewing, motion = bool(frontend.get("deskew_sweep", True)), SweepMotion()
+    motion = SweepMotion(enabled=bool(frontend.get("deskew_sweep", True)))
     try:
         with progress_bar("localize", "scans", enabled=not as_json) as bar:
             scans = read_log(log, warn=lambda m: bar.console.print(f"warning: {m}", markup=False, highlight=False))
@@ -68,10 +67,9 @@ def localize_command(
                         break
                     given = SE2(*initial) if (initial is not None and k == 0) else None
                     t = time.perf_counter()
-                    stamp, points = (swept_points(scan, min_range, max_range, motion.twist) if deskewing
-                                     else (scan.stamp, scan_points(scan, min_range, max_range)))
+                    stamp, points = motion.points(scan, min_range, max_range)
                     res = localizer.localize(points, scan.odom, given)
-                    motion.update(res.pose if res.status in ("global", "tracked") else None, stamp)
+                    motion.update(res.fixed, stamp)
                     rows.append(_row(k, stamp, res, time.perf_counter() - t))
                     if (k + 1) % 10 == 0 or k + 1 == len(scans):
                         bar.update(task, completed=k + 1, rate=(k + 1) / max(time.perf_counter() - start, 1e-9))

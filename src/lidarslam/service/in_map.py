@@ -186,15 +186,14 @@ class Localization2D(SavedMapView):
     def add_scan(self, scan: Any) -> SE2 | None:
         """The scan's pose in the map (``T_map_base``), or None while it is not localized. A spinning scanner's
         sweep is moved to its end by the motion localized so far, and stamped there, as the map's run took it."""
-        from lidarslam.slam2d.deskew import SweepMotion, swept_points
-        from lidarslam.slam2d.localmap import scan_points
+        from lidarslam.slam2d.deskew import SweepMotion
 
         fe = self.config.frontend
-        motion = self.__dict__.setdefault("motion", SweepMotion())  # (a session pickled before it had none)
-        stamp, points = (swept_points(scan, fe.min_range_m, fe.max_range_m, motion.twist) if fe.deskew_sweep
-                         else (scan.stamp, scan_points(scan, fe.min_range_m, fe.max_range_m)))
+        # (a session pickled before it had one gets one)
+        motion = self.__dict__.setdefault("motion", SweepMotion(enabled=fe.deskew_sweep))
+        stamp, points = motion.points(scan, fe.min_range_m, fe.max_range_m)
         self.last = found = self.localizer.localize(points, scan.odom)
-        motion.update(found.pose if found.status in ("global", "tracked") else None, stamp)
+        motion.update(found.fixed, stamp)
         if found.pose is None:
             return None
         self.scan_stamps.append(stamp)

@@ -49,14 +49,15 @@ class Continuation:
         points = scan_points(scan, config.frontend.min_range_m, config.frontend.max_range_m)
         odom = scan.odom if config.frontend.use_odometry else None
         found = self._localizer.localize(points, odom, self.initial if index == 0 else None)
-        if found.pose is None or found.status not in ("global", "tracked"):
+        pose = found.fixed
+        if pose is None:
             if len(self._held) >= self.max_scans_to_localize:
                 raise SlamError(
                     f"not localized in the map within the first {len(self._held)} scans (the last: "
                     f"{found.reason or found.status}); is the log of the mapped place?"
                 )
             return None
-        return self._start(found.pose, scan, config)
+        return self._start(pose, scan, config)
 
     def _start(self, pose: SE2, scan: LaserScan, config: Slam2DConfig) -> SE2:
         held, self._held, self._localizer = self._held, [], None

@@ -156,13 +156,20 @@ class InterlaceCalibration:
 
 @dataclass
 class SweepMotion:
-    """The tracked twist for de-skewing the next sweep where no front end tracks it (localization in a saved map):
-    the last step between two posed scans over its time, in its frame; zero before two poses, after a scan with
-    none, or across a gap longer than ``max_gap_s``."""
+    """De-skewing sweeps where no front end tracks them (localization in a saved map): the twist is the last step
+    between two posed scans over its time, in its frame; zero before two poses, after a scan with none, or across a
+    gap longer than ``max_gap_s``. ``enabled`` False (a map made with ``frontend.deskew_sweep`` off): as they are."""
 
+    enabled: bool = True
     max_gap_s: float = 1.0
     twist: FloatArray = field(default_factory=lambda: np.zeros(3))
     _last: tuple[SE2, float] | None = None
+
+    def points(self, scan: LaserScan, min_range_m: float, max_range_m: float) -> tuple[float, FloatArray]:
+        """(stamp, points (M, 2, base frame)) of the next scan: see :func:`swept_points`; as it is when not enabled."""
+        if self.enabled:
+            return swept_points(scan, min_range_m, max_range_m, self.twist)
+        return scan.stamp, beam_points(scan, min_range_m, max_range_m)[0]
 
     def update(self, pose: SE2 | None, stamp: float) -> None:
         """The pose found for the scan stamped ``stamp`` (its sweep's end), None when it was not found."""

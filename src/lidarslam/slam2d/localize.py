@@ -96,6 +96,11 @@ class LocalizedScan:
     covariance: FloatArray | None = None
     reason: str = ""
 
+    @property
+    def fixed(self) -> SE2 | None:
+        """The pose when the scan is localized (found by the global search or tracked), else None."""
+        return self.pose if self.status in ("global", "tracked") else None
+
 
 @dataclass
 class Localizer:

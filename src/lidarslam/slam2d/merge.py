@@ -118,10 +118,10 @@ def _place(localizer: Localizer, b: SavedMap2D, cfg: MergeConfig) -> tuple[SE2, 
     ``min_agreeing`` fixes agree; (the median of those placements, keyframes localized), or None."""
     votes: list[SE2] = []
     for kf in b.keyframes[:: cfg.search_every]:
-        found = localizer.localize(kf.full_points, kf.pose)
-        if found.pose is None or found.status not in ("global", "tracked"):
+        pose = localizer.localize(kf.full_points, kf.pose).fixed
+        if pose is None:
             continue
-        votes.append(found.pose @ kf.pose.inverse())
+        votes.append(pose @ kf.pose.inverse())
         agree = [T for T in votes if _close(votes[-1], T, cfg)]
         if len(agree) >= cfg.min_agreeing:
             x, y = float(np.median([T.x for T in agree])), float(np.median([T.y for T in agree]))
