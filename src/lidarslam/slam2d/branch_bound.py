@@ -17,6 +17,7 @@ from numpy.typing import NDArray
 from scipy import ndimage
 
 from lidarslam.geometry import SE2
+from lidarslam.slam2d._kernels import node_scores
 
 FloatArray = NDArray[np.float64]
 
@@ -73,20 +74,8 @@ class LikelihoodGrid:
 
         Indices outside the grid are clipped onto its zero padding, so they score zero.
         """
-        grid = self.grids[level]
-        flat_grid = grid.ravel()
-        h, w = grid.shape
         out = np.empty(rot.shape[0])
-        chunk = max(1, 400_000 // max(cells.shape[1], 1))
-        for a in range(0, rot.shape[0], chunk):
-            b = min(a + chunk, rot.shape[0])
-            cx = cells[rot[a:b], :, 0] + off[a:b, None, 0].astype(np.int32)
-            cy = cells[rot[a:b], :, 1] + off[a:b, None, 1].astype(np.int32)
-            np.clip(cx, 0, h - 1, out=cx)
-            np.clip(cy, 0, w - 1, out=cy)
-            cx *= w
-            cx += cy
-            out[a:b] = flat_grid.take(cx).mean(axis=1)
+        node_scores(self.grids[level], cells, rot, off, out)
         return out
 
     def score(self, points: FloatArray, pose: SE2) -> float:
