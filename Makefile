@@ -11,6 +11,7 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[dev,peers]'
 	@if [ -f package.json ]; then npm install --no-audit --no-fund --silent; fi
+	$(PY) -m compileall -q src  # the bytecode a pip-installed package has (with PYTHONDONTWRITEBYTECODE set, imports never write it)
 	$(PY) -m lidarslam.cli.kernels  # compile the numba kernels into their on-disk cache now, not in the first match
 	touch $(STAMP)
 

@@ -264,8 +264,13 @@ def evaluate(name: str, scans: list[LaserScan], rows: list[Row]) -> dict[str, tu
 
 def time_command(path: Path, runs: int) -> dict[str, Any]:
     """``lidarslam slam2d LOG --out DIR`` as a user runs it, ``runs`` times in fresh processes (start-up, reading,
-    SLAM, grid and every output): each run's wall seconds and their median."""
+    SLAM, grid and every output): each run's wall seconds and their median. The package's bytecode is compiled
+    first, as ``pip install`` leaves it (an editable checkout, with PYTHONDONTWRITEBYTECODE set, would otherwise
+    compile every module again in each run)."""
+    import lidarslam
+
     exe = Path(sys.executable).with_name("lidarslam")
+    subprocess.run([sys.executable, "-m", "compileall", "-q", str(Path(lidarslam.__file__).parent)], check=True)
     walls = []
     for _ in range(runs):
         with tempfile.TemporaryDirectory() as tmp:
