@@ -54,6 +54,18 @@ def test_branch_and_bound_finds_the_exhaustive_optimum() -> None:
     assert fast.details["blocks_expanded"] < fast.details["blocks"]
 
 
+@pytest.mark.parametrize("refine", [0, 3])
+def test_best_pose_is_the_match_pose_and_score(refine: int) -> None:
+    path = worlds.office_path(3)
+    ref, cur, truth = laser_pair(sensors.HOKUYO_URG, path[0], path[1], seed=5)
+    matcher = CorrelativeMatcher(ref, CorrelativeConfig(refine_iterations=refine), ordered=False)
+    initial = truth @ SE2(0.1, 0.08, math.radians(-4.0))
+    full = matcher.match(cur, initial, window_xy_m=0.3, window_theta_rad=math.radians(8))
+    pose, score = matcher.best_pose(cur, initial, window_xy_m=0.3, window_theta_rad=math.radians(8))
+    assert pose == full.T_ref_cur and score == full.score
+    assert pose_errors(truth, pose)[0] < 0.02
+
+
 @pytest.mark.parametrize("sensor", [sensors.SICK_LMS, sensors.RPLIDAR_A2], ids=lambda s: s.name)
 def test_recovers_a_known_motion_from_a_perturbed_guess(sensor) -> None:
     path = worlds.office_path(3)

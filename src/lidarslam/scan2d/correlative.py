@@ -100,6 +100,24 @@ class CorrelativeConfig:
             raise ConfigError("CorrelativeConfig needs 0 < min_angular_step_rad <= max_angular_step_rad")
 
 
+@dataclass(frozen=True)
+class _Peak:
+    """The branch and bound's best fine pose, ``peak`` = (rotation, x cell, y cell) offsets from ``T0``, and what
+    it was searched with: the search points ``cur`` (thinned) and ``full``, the rotations, the windows."""
+
+    cur: NDArray[np.float64]
+    full: NDArray[np.float64]
+    T0: SE2
+    thetas: NDArray[np.float64]
+    dtheta: float
+    peak: tuple[int, int, int]
+    best_score: float
+    blocks: int
+    wxy: float
+    wth: float
+    expanded: int
+
+
 class CorrelativeMatcher:
     """Olson's correlative matcher against one reference; the tables are built once.
 
@@ -137,6 +155,27 @@ class CorrelativeMatcher:
         window_xy_m: half-width of the translation window per axis, metres; window_theta_rad:
         half-width of the rotation window, radians (defaults from the config).
         """
+        found = self._search(cur_pts, initial, window_xy_m, window_theta_rad)
+        return self._finish(found)
+
+    def best_pose(
+        self,
+        cur_pts: ArrayLike,
+        initial: SE2 | None = None,
+        *,
+        window_xy_m: float | None = None,
+        window_theta_rad: float | None = None,
+    ) -> tuple[SE2, float]:
+        """:meth:`match`'s ``T_ref_cur`` and ``score`` alone, without its covariance, degeneracy test and
+        inlier sets (for a caller that only takes the pose as a guess)."""
+        found = self._search(cur_pts, initial, window_xy_m, window_theta_rad)
+        T, _, _, _ = self._peak_pose(found)
+        return T, self._likelihood_score(found.cur, T)
+
+    def _search(
+        self, cur_pts: ArrayLike, initial: SE2 | None, window_xy_m: float | None, window_theta_rad: float | None
+    ) -> _Peak:
+        """The branch and bound of :meth:`match`: the best fine pose of the window and what it was found with."""
         cfg = self.config
         full = check_points(cur_pts, "csm current", 3)
         cur = thin_to_cells(full, self.resolution_m) if cfg.thin_to_cells else full
@@ -167,7 +206,7 @@ class CorrelativeMatcher:
             ]
         )
         peak, best_score, expanded = self._branch_and_bound(bounds, starts, widths, ix, iy, n_xy)
-        return self._finish(cur, full, T0, thetas, dtheta, peak, best_score, int(bounds.size), wxy, wth, expanded)
+        return _Peak(cur, full, T0, thetas, dtheta, peak, best_score, int(bounds.size), wxy, wth, expanded)
 
     def _widths(self, span: int) -> list[int]:
         """Block widths in fine cells, finest first: 1, k, k·f, ... while a block fits in the window."""
@@ -319,24 +358,12 @@ class CorrelativeMatcher:
         step = self.resolution_m / max(reach, 1e-6)
         return float(np.clip(step, cfg.min_angular_step_rad, cfg.max_angular_step_rad))
 
-    def _finish(
-        self,
-        cur: NDArray[np.float64],
-        full: NDArray[np.float64],
-        T0: SE2,
-        thetas: NDArray[np.float64],
-        dtheta: float,
-        peak: tuple[int, int, int],
-        best_score: float,
-        blocks: int,
-        wxy: float,
-        wth: float,
-        expanded: int,
-    ) -> MatchResult:
-        """Sub-cell refinement, Olson's covariance, the degeneracy test and the result."""
+    def _peak_pose(self, found: _Peak) -> tuple[SE2, NDArray[np.float64], NDArray[np.float64], int]:
+        """(pose, local, local_thetas, refined): the best fine pose moved below a cell by a parabola through the
+        (5, 5, 5) fine scores ``local`` around it (rotations ``local_thetas``), then refined if configured."""
         cfg = self.config
-        res = self.resolution_m
-        bt, ba, bc = peak
+        cur, T0, thetas, dtheta = found.cur, found.T0, found.thetas, found.dtheta
+        bt, ba, bc = found.peak
         # the 5 x 5 x 5 fine poses around the best one
         steps = np.arange(-2, 3)
         local_thetas = np.asarray(thetas[bt] + dtheta * steps, dtype=np.float64)
@@ -346,6 +373,17 @@ class CorrelativeMatcher:
         refined = 0
         if cfg.refine_iterations > 0:
             T, refined = self._refine(cur, T, dtheta)
+        return T, local, local_thetas, refined
+
+    def _finish(self, found: _Peak) -> MatchResult:
+        """Sub-cell refinement, Olson's covariance, the degeneracy test and the result."""
+        cfg = self.config
+        res = self.resolution_m
+        cur, full, T0, thetas, dtheta = found.cur, found.full, found.T0, found.thetas, found.dtheta
+        best_score, blocks, wxy, wth, expanded = found.best_score, found.blocks, found.wxy, found.wth, found.expanded
+        bt, ba, bc = found.peak
+        steps = np.arange(-2, 3)
+        T, local, local_thetas, refined = self._peak_pose(found)
         covariance = self._olson_covariance(local, local_thetas, T0, ba + steps, bc + steps, dtheta)
         covariance, flatness, degenerate = self._degeneracy(cur, T, local, covariance, dtheta, wxy, wth)
         score = self._likelihood_score(cur, T)

@@ -342,11 +342,11 @@ class FrontEnd:
         """The correlative search's best pose within 3 sigma of the motion model around ``predicted``."""
         cfg = self.config
         sxy, sth = self._odometry_sigmas(step)
-        found = self._correlative().match(
+        pose, score = self._correlative().best_pose(
             points, predicted, window_xy_m=min(3.0 * sxy, cfg.fallback_window_m),
             window_theta_rad=min(3.0 * sth, cfg.fallback_window_rad),
         )
-        return found.T_ref_cur if found.score >= 0.2 else None
+        return pose if score >= 0.2 else None
 
     def _correlative(self) -> CorrelativeMatcher:
         assert self.local_map is not None
