@@ -334,6 +334,46 @@ def node_scores(  # pragma: no cover - compiled
         out[k] = (np.float32(0.0) + _pairwise_sum(row, n, los, ns, stage, left)) / count
 
 
+@numba.njit(cache=True, fastmath=False, nogil=True)
+def line_moments(  # pragma: no cover - compiled
+    points: FloatArray, window: int, terms: FloatArray, ok: NDArray[np.bool_]
+) -> None:
+    """The PCA of each of the (M, 2) beam-ordered ``points``' ±``window`` neighbours (indices clipped at the ends):
+    ``terms[i]`` = (2 c_xy, c_xx - c_yy) of its covariance, whose half arctan2 is the line's direction, and
+    ``ok[i]`` whether it is a line (every neighbour within 0.1 m + 5 % of the range per beam apart, a clear
+    dominant direction, not within ``window`` of an end). M >= 2 window + 1. The sums run in the order of
+    numpy's per-offset accumulation, so every value equals :func:`lidarslam.slam2d.localmap.estimate_normals`'s."""
+    m = points.shape[0]
+    count = float(2 * window + 1)
+    for i in range(m):
+        max_gap = 0.1 + 0.05 * np.hypot(points[i, 0], points[i, 1])
+        sx = sy = sxx = syy = sxy = 0.0
+        good = window <= i < m - window
+        for off in range(-window, window + 1):
+            j = min(max(i + off, 0), m - 1)
+            qx = points[j, 0] - points[i, 0]
+            qy = points[j, 1] - points[i, 1]
+            if np.hypot(qx, qy) > max_gap * max(1, abs(off)):
+                good = False
+            sx += qx
+            sy += qy
+            sxx += qx * qx
+            syy += qy * qy
+            sxy += qx * qy
+        mx = sx / count
+        my = sy / count
+        cxx = sxx / count - mx * mx
+        cyy = syy / count - my * my
+        cxy = sxy / count - mx * my
+        tr = cxx + cyy
+        disc = math.sqrt(max(tr * tr / 4.0 - (cxx * cyy - cxy * cxy), 0.0))
+        lam_small = tr / 2.0 - disc
+        lam_big = tr / 2.0 + disc
+        terms[i, 0] = 2.0 * cxy
+        terms[i, 1] = cxx - cyy
+        ok[i] = good and lam_big > 1e-8 and lam_small < 0.1 * lam_big
+
+
 def warm_up() -> None:
     """Compile (or load from numba's disk cache) every kernel on a tiny problem, outside any timing."""
     z = np.zeros(2)
@@ -345,4 +385,5 @@ def warm_up() -> None:
     cast_rays(np.zeros(4, dtype=np.float32), pts[:1], pts[1:], np.array([0, 1]), 0.0, 0.0, 1.0, 2, -0.4, 0.9, -2.0, 3.5)
     node_scores(np.zeros((2, 2), dtype=np.float32), np.zeros((1, 1, 2), dtype=np.int32), np.zeros(1, dtype=np.int64),
                 np.zeros((1, 2), dtype=np.int64), np.empty(1))
+    line_moments(np.zeros((3, 2)), 1, np.empty((3, 2)), np.empty(3, dtype=np.bool_))
 

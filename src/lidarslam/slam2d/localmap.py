@@ -17,7 +17,7 @@ from scipy.spatial import cKDTree
 
 from lidarslam.geometry import SE2
 from lidarslam.scan2d import MatchResult
-from lidarslam.slam2d._kernels import grid_build, grid_nearest, matched_lines, point_to_line_step
+from lidarslam.slam2d._kernels import grid_build, grid_nearest, line_moments, matched_lines, point_to_line_step
 from lidarslam.types import LaserScan
 
 FloatArray = NDArray[np.float64]
@@ -54,38 +54,12 @@ def estimate_normals(points: FloatArray, window: int) -> tuple[FloatArray, NDArr
     ok = np.zeros(m, dtype=bool)
     if m < 2 * window + 1:
         return normals, ok
-    ranges = np.hypot(points[:, 0], points[:, 1])
-    max_gap = 0.1 + 0.05 * ranges
-    sx = np.zeros(m)
-    sy = np.zeros(m)
-    sxx = np.zeros(m)
-    syy = np.zeros(m)
-    sxy = np.zeros(m)
-    count = np.zeros(m)
-    good = np.ones(m, dtype=bool)
-    for off in range(-window, window + 1):
-        idx = np.clip(np.arange(m) + off, 0, m - 1)
-        q = points[idx] - points
-        dist = np.hypot(q[:, 0], q[:, 1])
-        good &= dist <= max_gap * max(1, abs(off))
-        sx += q[:, 0]
-        sy += q[:, 1]
-        sxx += q[:, 0] ** 2
-        syy += q[:, 1] ** 2
-        sxy += q[:, 0] * q[:, 1]
-        count += 1
-    ends = np.arange(m)
-    good &= (ends >= window) & (ends < m - window)
-    mx, my = sx / count, sy / count
-    cxx, cyy, cxy = sxx / count - mx**2, syy / count - my**2, sxy / count - mx * my
-    # Smallest eigenvector of the 2x2 covariance: the normal; eigenvalue ratio tells line vs blob.
-    tr, det = cxx + cyy, cxx * cyy - cxy**2
-    disc = np.sqrt(np.maximum(tr**2 / 4.0 - det, 0.0))
-    lam_small, lam_big = tr / 2.0 - disc, tr / 2.0 + disc
-    angle = 0.5 * np.arctan2(2.0 * cxy, cxx - cyy)  # direction of the line
+    terms = np.empty((m, 2))
+    line_moments(np.ascontiguousarray(points, dtype=np.float64), window, terms, ok)
+    # The trigonometry stays in numpy: its vectorised sin, cos and arctan2 differ from libm's in the last bit.
+    angle = 0.5 * np.arctan2(terms[:, 0], terms[:, 1])  # direction of the line
     normals[:, 0] = -np.sin(angle)
     normals[:, 1] = np.cos(angle)
-    ok = good & (lam_big > 1e-8) & (lam_small < 0.1 * lam_big)
     return normals, ok
 
 
