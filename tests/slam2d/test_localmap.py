@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lidarslam.slam2d.localmap import PointMap, _matched_lines, estimate_normals
+from lidarslam.slam2d.localmap import PointMap, _matched_lines, estimate_normals, voxel_downsample
 
 
 def _wall_map(rng: np.random.Generator) -> PointMap:
@@ -72,3 +72,14 @@ def test_normals_of_walls_and_a_corner(window: int) -> None:
     assert np.abs(normals[window + 2 : 110, 1]).min() > 0.99 and np.abs(normals[130 : 240 - window - 2, 0]).min() > 0.99
     assert not ok[119]  # the corner
     assert estimate_normals(pts[:2 * window], window)[1].sum() == 0  # too few points: none
+
+
+@pytest.mark.parametrize("spread_m", [2.0, 2000.0])  # a table of every voxel, and too wide a map for one
+def test_voxel_downsample_keeps_the_first_point_of_each_voxel(spread_m: float) -> None:
+    rng = np.random.default_rng(11)
+    pts = rng.uniform(-spread_m, spread_m, size=(3000, 2))
+    pts[1500:] = pts[:1500] + rng.uniform(-0.01, 0.01, size=(1500, 2))  # later points in the same voxels
+    keep = voxel_downsample(pts, 0.05)
+    cells = np.floor(pts / 0.05).astype(np.int64)
+    _, first = np.unique(cells, axis=0, return_index=True)
+    np.testing.assert_array_equal(keep, np.sort(first))

@@ -374,6 +374,21 @@ def line_moments(  # pragma: no cover - compiled
         ok[i] = good and lam_big > 1e-8 and lam_small < 0.1 * lam_big
 
 
+@numba.njit(cache=True, fastmath=False, nogil=True)
+def first_of_each_key(keys: NDArray[np.int64], n_keys: int) -> NDArray[np.int64]:  # pragma: no cover - compiled
+    """Indices of the first occurrence of each key in ``keys`` (each in [0, n_keys)), in input order."""
+    seen = np.zeros(n_keys, dtype=np.bool_)
+    out = np.empty(keys.shape[0], dtype=np.int64)
+    n = 0
+    for i in range(keys.shape[0]):
+        k = keys[i]
+        if not seen[k]:
+            seen[k] = True
+            out[n] = i
+            n += 1
+    return out[:n]
+
+
 def warm_up() -> None:
     """Compile (or load from numba's disk cache) every kernel on a tiny problem, outside any timing."""
     z = np.zeros(2)
@@ -386,4 +401,5 @@ def warm_up() -> None:
     node_scores(np.zeros((2, 2), dtype=np.float32), np.zeros((1, 1, 2), dtype=np.int32), np.zeros(1, dtype=np.int64),
                 np.zeros((1, 2), dtype=np.int64), np.empty(1))
     line_moments(np.zeros((3, 2)), 1, np.empty((3, 2)), np.empty(3, dtype=np.bool_))
+    first_of_each_key(np.zeros(2, dtype=np.int64), 1)
 

@@ -17,7 +17,14 @@ from scipy.spatial import cKDTree
 
 from lidarslam.geometry import SE2
 from lidarslam.scan2d import MatchResult
-from lidarslam.slam2d._kernels import grid_build, grid_nearest, line_moments, matched_lines, point_to_line_step
+from lidarslam.slam2d._kernels import (
+    first_of_each_key,
+    grid_build,
+    grid_nearest,
+    line_moments,
+    matched_lines,
+    point_to_line_step,
+)
 from lidarslam.types import LaserScan
 
 FloatArray = NDArray[np.float64]
@@ -38,7 +45,11 @@ def voxel_downsample(points: FloatArray, voxel_m: float) -> NDArray[np.intp]:
     cells = np.floor(points / voxel_m).astype(np.int64)
     # One int64 key per voxel (row-wise np.unique is an order of magnitude slower).
     cells -= cells.min(axis=0)
-    keys = cells[:, 0] * (int(cells[:, 1].max()) + 1) + cells[:, 1]
+    width = int(cells[:, 1].max()) + 1
+    keys = cells[:, 0] * width + cells[:, 1]
+    n_keys = (int(cells[:, 0].max()) + 1) * width
+    if n_keys <= 512 * points.shape[0] + 65536:  # a table of every voxel is cheap: one pass over the points
+        return first_of_each_key(keys, n_keys)
     _, first = np.unique(keys, return_index=True)
     return np.sort(first)
 
