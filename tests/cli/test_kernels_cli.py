@@ -90,3 +90,31 @@ def test_serve_says_its_worker_compiles_on_a_first_run(tmp_path: Path) -> None:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.communicate()
+
+
+def test_slam2d_takes_the_feature_matcher_kernels_only_when_its_front_end_uses_them(
+    installed_cache: tuple[Path, subprocess.CompletedProcess[str]], tmp_path: Path
+) -> None:
+    import numpy as np
+
+    from lidarslam.io.carmen import write_carmen
+    from lidarslam.sim import sensors, simulate_sequence, worlds
+
+    assert installed_cache[1].returncode == 0, installed_cache[1].stderr
+    cache = tmp_path / "cache"
+    shutil.copytree(installed_cache[0], cache)
+    for path in cache.rglob(UNCACHED_KERNEL):  # a feature matcher kernel the cache lacks
+        path.unlink()
+    log = tmp_path / "office.log"
+    scans = simulate_sequence(worlds.office(), sensors.SICK_LMS, worlds.office_path(8), np.random.default_rng(1))
+    write_carmen(log, scans)
+    plain = run([*CLI, "slam2d", str(log), "--out", str(tmp_path / "plain"), "--json"], cache)
+    assert plain.returncode == 0, plain.stderr
+    # (the progress bar's console wraps the message at the terminal's width)
+    assert "compiling" not in plain.stderr  # the default front end never calls the matcher: nothing to compile
+    config = tmp_path / "features.toml"
+    config.write_text("[frontend]\nfeature_initial = true\n")
+    features = run([*CLI, "slam2d", str(log), "--out", str(tmp_path / "features"), "--config", str(config), "--json"],
+                   cache)  # fmt: skip
+    assert features.returncode == 0, features.stderr
+    assert COMPILING in " ".join(features.stderr.split())

@@ -15,7 +15,8 @@ from collections.abc import Callable
 # the modules holding cache=True kernels (numba keys its cache by the source file): the feature matcher's, then
 # slam2d's registration
 MATCHER_MODULES = ("lidarslam.scan2d._segment_kernels", "lidarslam.scan2d._match_kernels")
-SLAM2D_MODULES = (*MATCHER_MODULES, "lidarslam.slam2d._kernels")
+REGISTRATION_MODULES = ("lidarslam.slam2d._kernels",)
+SLAM2D_MODULES = (*MATCHER_MODULES, *REGISTRATION_MODULES)
 COMPILING = "compiling kernels (first run only, about a minute; later runs load them from the cache)"
 
 
@@ -40,15 +41,18 @@ def uncached_kernels(modules: tuple[str, ...] = SLAM2D_MODULES) -> list[str]:
     return missing
 
 
-def prepare_kernels(say: Callable[[str], None] | None = None, *, slam2d: bool = False) -> bool:
-    """Load the feature matcher's kernels (``slam2d``: and the SLAM registration's) from the cache, a second or
-    so, compiling those the cache lacks after ``say``-ing so; whether anything was compiled."""
-    compile_needed = bool(uncached_kernels(SLAM2D_MODULES if slam2d else MATCHER_MODULES))
+def prepare_kernels(say: Callable[[str], None] | None = None, *, slam2d: bool = False, matcher: bool = True) -> bool:
+    """Load the feature matcher's kernels (``slam2d``: and the SLAM registration's; ``matcher=False``: those alone,
+    as slam2d uses the matcher only with ``frontend.feature_initial``) from the cache, a second or so, compiling
+    those the cache lacks after ``say``-ing so; whether anything was compiled."""
+    modules = (MATCHER_MODULES if matcher else ()) + (REGISTRATION_MODULES if slam2d else ())
+    compile_needed = bool(uncached_kernels(modules))
     if compile_needed and say is not None:
         say(COMPILING)
-    from lidarslam.scan2d.feature_matcher import warm_up as warm_matcher
+    if matcher:
+        from lidarslam.scan2d.feature_matcher import warm_up as warm_matcher
 
-    warm_matcher()
+        warm_matcher()
     if slam2d:
         from lidarslam.slam2d._kernels import warm_up as warm_registration
 

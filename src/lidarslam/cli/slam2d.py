@@ -77,7 +77,8 @@ def slam2d_command(
             if odometry != "logged":
                 cfg = dataclasses.replace(cfg, frontend=dataclasses.replace(cfg.frontend, use_odometry=False))
             # compiled on a first run (said, and outside time_slam_s), else loaded from numba's cache
-            prepare_kernels(lambda message: bar.console.print(message, markup=False, highlight=False), slam2d=True)
+            prepare_kernels(lambda message: bar.console.print(message, markup=False, highlight=False), slam2d=True,
+                            matcher=cfg.frontend.feature_initial)
             task = bar.add_task(log.name, total=len(scans), rate=0.0)
             run: Slam2D | Continuation = Slam2D(cfg) if saved is None else Continuation(saved, cfg)
             start = time.perf_counter()
