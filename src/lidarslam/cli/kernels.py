@@ -15,7 +15,7 @@ from collections.abc import Callable
 # the modules holding cache=True kernels (numba keys its cache by the source file): the feature matcher's, then
 # slam2d's registration
 MATCHER_MODULES = ("lidarslam.scan2d._segment_kernels", "lidarslam.scan2d._match_kernels")
-REGISTRATION_MODULES = ("lidarslam.slam2d._kernels",)
+REGISTRATION_MODULES = ("lidarslam.slam2d._search_kernels", "lidarslam.slam2d._kernels")
 SLAM2D_MODULES = (*MATCHER_MODULES, *REGISTRATION_MODULES)
 COMPILING = "compiling kernels (first run only, about a minute; later runs load them from the cache)"
 

@@ -17,7 +17,7 @@ from numpy.typing import NDArray
 from scipy import ndimage
 
 from lidarslam.geometry import SE2
-from lidarslam.slam2d._kernels import node_scores
+from lidarslam.slam2d._search_kernels import node_scores
 
 FloatArray = NDArray[np.float64]
 
