@@ -112,3 +112,15 @@ def test_a_short_range_scanner_without_odometry_keeps_walking_down_a_corridor() 
     assert reached.translation_norm > 15.0
     assert reached.between(held[0].between(held[-1])).translation_norm < 0.5
     assert reached.between(slid[0].between(slid[-1])).translation_norm > 2.0  # the failure the hold mends
+
+
+def test_without_odometry_a_poor_fit_is_searched_again_over_the_fastest_turn_since_the_last_scan(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # the constant-velocity guess knows nothing of a turn that reversed: the fallback's window grows with the gap
+    frontend = _lost_frontend(SE2(0.3, 0.0, 0.0), 0.3, monkeypatch)  # a poor fit (score under 0.5)
+    windows: list[float] = []
+    monkeypatch.setattr(frontend, "_fallback", lambda points, predicted, window_rad, prior: windows.append(window_rad))
+    frontend.track(np.zeros((50, 2)), 0.64, None)
+    cfg = frontend.config
+    assert windows == [pytest.approx(cfg.fallback_window_rad + cfg.odom_max_turn_rate_rps * 0.64)]

@@ -164,7 +164,7 @@ class FrontEnd:
         prior = self._prior(predicted, odom_status, stamp)  # the prediction as a weighted prior
         match = self._match(points, predicted, prior, odom_status, stamp)  # point-to-line from the best guesses
         match = self._held_along_free_direction(points, match, predicted, prior, odom_status)
-        match, method = self._fallback_if_poor(points, match, predicted, prior, odom_status, odom_turn)
+        match, method = self._fallback_if_poor(points, match, predicted, prior, odom_status, odom_turn, stamp)
         pose, covariance, method = self._judged(match, method, predicted, prior, odom_status)  # or the prediction
         self._learn_odometry(match, pose, method, odom_status, odom)  # a confident match calibrates the odometry
         # A pose kept far from the odometry's prediction (a confident fit) makes the next prediction suspect: the
@@ -240,13 +240,18 @@ class FrontEnd:
         return held if held.score >= match.score - _HOLD_SCORE_MARGIN else match
 
     def _fallback_if_poor(self, points: FloatArray, match: MatchResult, predicted: SE2, prior: PosePrior | None,
-                          odom_status: str, odom_turn: float) -> tuple[MatchResult, str]:
+                          odom_status: str, odom_turn: float, stamp: float) -> tuple[MatchResult, str]:
         """A poor fit (too few inliers) retried by the correlative search over a wider window around the
         prediction; (the match kept, "map" or "fallback")."""
         cfg = self.config
         if match.score >= cfg.min_inlier_fraction:
             return match, "map"
         window_rad = cfg.fallback_window_rad + (abs(odom_turn) if odom_status == "jump" else 0.0)
+        if odom_status == "absent" and self.last_stamp is not None:
+            # Without odometry the constant-velocity guess knows nothing of a turn that reversed: the scan may have
+            # turned by as much as the fastest plausible turn over its gap (mit-csail every third scan, lidar only:
+            # a 64 deg reversal in 0.64 s outside the window tore the map's end, ATE 3.10 -> 0.23 m).
+            window_rad += cfg.odom_max_turn_rate_rps * max(stamp - self.last_stamp, 0.0)
         retry = self._fallback(points, predicted, window_rad, prior)
         # A wide search finds some fit anywhere: it must beat the local one clearly.
         if (
