@@ -124,3 +124,18 @@ def test_without_odometry_a_poor_fit_is_searched_again_over_the_fastest_turn_sin
     frontend.track(np.zeros((50, 2)), 0.64, None)
     cfg = frontend.config
     assert windows == [pytest.approx(cfg.fallback_window_rad + cfg.odom_max_turn_rate_rps * 0.64)]
+
+
+@pytest.mark.skipif(not MIT_CSAIL.exists(), reason="../shared/data/lidar2d/mit-csail is not on this machine")
+def test_every_third_scan_without_odometry_follows_a_turn_that_reversed() -> None:
+    # mit-csail scans 1830-1929, every third (0.64 s apart), no odometry: at scan 1899 the robot turned -24 deg and
+    # then +40 deg; the constant-velocity guess 64 deg off, the fallback's +-40 deg missed, and the fit slid 1.3 m
+    # (then 2 m a scan). Each step of the odometry's is at most 0.8 m: none of ours may be much longer.
+    scans = read_scans(MIT_CSAIL)[1830:1930:3]
+    poses = _track_without_odometry(scans, 80.0, 0.1)
+    odometry = [s.odom for s in scans]
+    assert all(o is not None for o in odometry)
+    for k in range(1, len(poses)):
+        step = poses[k - 1].between(poses[k])
+        logged = odometry[k - 1].between(odometry[k])  # type: ignore[union-attr]
+        assert step.translation_norm < logged.translation_norm + 0.3, (k, step, logged)
