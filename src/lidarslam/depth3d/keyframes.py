@@ -83,9 +83,9 @@ def global_map(keyframes: list[Keyframe], poses: NDArray[np.float64], config: Ma
     c = config
     pts = np.vstack([transform_points_3d(T, kf.map_points) for T, kf in zip(poses, keyframes, strict=True)])
     pts = cloud.voxel_downsample(pts, c.voxel_m)
-    if filtered:
-        pts = pts[cloud.statistical_outlier_mask(pts, neighbors=c.sor_neighbors, std_ratio=c.sor_std_ratio)]
-        pts = pts[cloud.radius_outlier_mask(pts, radius_m=c.radius_m, min_neighbors=c.radius_min_neighbors)]
+    if filtered:  # statistical, then radius outlier removal, from one neighbour query
+        pts = cloud.outlier_filtered(pts, neighbors=c.sor_neighbors, std_ratio=c.sor_std_ratio, radius_m=c.radius_m,
+                                     min_neighbors=c.radius_min_neighbors)
     return pts
 
 
