@@ -194,17 +194,19 @@ class Mapper3D(DepthMapper):
         local map, then by GICP with the prior inside, then against more of the map (re-localisation)."""
         result = self._register_local(source, T_pred)  # frame to local map
         lost = relocalizing = rescued = False
-        if not self._trusted(result, T_pred) and self.local_map_end < len(self.keyframes):
+        ok = self._trusted(result, T_pred)  # judged once per result taken
+        if not ok and self.local_map_end < len(self.keyframes):
             self.local_map_end = len(self.keyframes)  # the local map lagged: refresh it, try again
             result = self._register_local(source, T_pred)
+            ok = self._trusted(result, T_pred)
         free = result
-        if not self._trusted(result, T_pred):  # GICP alone ran off: GICP with the prior inside, from the prediction
+        if not ok:  # GICP alone ran off: GICP with the prior inside, from the prediction
             rescue = self._rescue_with_prior(source, T_pred, stamp, gyro=gyro, accel=accel)
             if rescue is not None and self._trusted(rescue, T_pred):
-                result, rescued = rescue, True
+                result, rescued, ok = rescue, True, True
                 self.relocalized += 1
                 self.prior_rescued += 1
-        if not self._trusted(result, T_pred):  # lost: re-localise against more of the map
+        if not ok:  # lost: re-localise against more of the map
             relocalizing = True
             retry = self._relocalize(source, T_pred)
             if self._trusted(retry, T_pred, relaxed=True):
