@@ -156,7 +156,6 @@ def _map_and_write(capture: Path, out: Path, cfg: Any, *, rate: float | None, me
     its encoding); the metrics written."""
     from lidarslam.cli.logs import read_capture_or_name_inside
     from lidarslam.depth3d.pipeline import run_capture
-    from lidarslam.experiments.depth_run import evaluate_run, reference_maps
     from lidarslam.geometry.trajectory import Trajectory
     from lidarslam.runs.map3d import write_map3d_run
 
@@ -188,8 +187,7 @@ def _map_and_write(capture: Path, out: Path, cfg: Any, *, rate: float | None, me
             reference = None
         bar.remove_task(task)
         bar.add_task("writing the run folder", total=None, rate=0.0)
-        map_points, reference_map = reference_maps(result.mapper, reference)
-        metrics = evaluate_run(result, cap, maps=(map_points, reference_map))
+        map_points, reference_map, metrics = _maps_and_metrics(result, cap, reference)
         if continued is not None:
             metrics["continued"] = continued_metrics
         tri = write_map3d_run(out, result.mapper, cap, metrics, cfg, map_points=map_points,
@@ -197,6 +195,39 @@ def _map_and_write(capture: Path, out: Path, cfg: Any, *, rate: float | None, me
         if mcap[0] is not None:
             write_map3d_mcap(mcap[0], result.mapper, map_points, mcap[1], mesh=tri)
     return metrics
+
+
+def _maps_and_metrics(result: Any, cap: Any, reference: Any) -> tuple[Any, Any, dict[str, Any]]:
+    """The map, the same keyframes' map at the reference's poses (None without them) and the run's metrics, as
+    :func:`lidarslam.experiments.depth_run.reference_maps` and ``evaluate_run`` give them one after the other; the
+    map at the reference and its crispness are made on a second thread while this one scores the run (scipy's
+    KD-trees and numpy's sorts let go of the GIL): stray-office-a 12.5 s of CPU either way, 41-48 -> 36-38 s wall
+    under a load of 5-7 on 2 cores. metrics.json's keys keep their order (the crispness of the map at the
+    reference comes last, as ``evaluate_run`` puts it)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from lidarslam.experiments.depth_run import evaluate_run, reference_keyframe_poses
+
+    mapper = result.mapper
+    poses = None
+    if mapper.config.mode != "seed" and mapper.keyframes and reference is not None:
+        poses = reference_keyframe_poses(mapper, reference)
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="map3d-reference") as pool:
+        at_reference = pool.submit(_reference_map, mapper, poses) if poses is not None else None
+        map_points = mapper.map_points()
+        metrics = evaluate_run(result, cap, maps=(map_points, None))
+        reference_map, crispness = at_reference.result() if at_reference is not None else (None, {})
+    metrics.update(crispness)
+    return map_points, reference_map, metrics
+
+
+def _reference_map(mapper: Any, poses: Any) -> tuple[Any, dict[str, Any]]:
+    """The keyframes' map at ``poses`` (K, 4, 4) and metrics.json's ``crispness_reference`` (or its error)."""
+    from lidarslam.experiments.depth_run import crispness_metrics
+
+    reference_map = mapper.map_points(keyframe_poses=poses)
+    crispness = crispness_metrics(reference_map, None)  # keyed as the estimate's map: renamed
+    return reference_map, {key.replace("crispness", "crispness_reference", 1): v for key, v in crispness.items()}
 
 
 def _continue(cap: Any, continued: tuple[Any, Path, int], cfg: Any, bar: Any, **run: Any) -> tuple[Any, dict[str, Any]]:
