@@ -12,7 +12,7 @@ error ends the run, as before.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -23,7 +23,6 @@ from lidarslam.depth3d import cloud
 from lidarslam.depth3d.config import MapperConfig
 from lidarslam.depth3d.mapper import make_mapper
 from lidarslam.depth3d.mapper_base import DepthMapper
-from lidarslam.depth3d.prefetch import FramePrefetcher, can_prefetch
 from lidarslam.errors import ConfigError, DepthError, ReaderError
 from lidarslam.types.depth import Capture, DepthFrame
 
@@ -72,31 +71,28 @@ def run_capture(capture: Capture, config: MapperConfig | None = None, *, use_imu
     sampled = {i for k in range(0, n - 1, every) for i in (k, k + 1)}
     result = RunResult(mapper, 0.0, 0)
     elapsed = cpu = 0.0
-    with _frame_source(capture) as frames:
-        for i in range(n):
-            t0, c0, r0 = time.perf_counter(), time.process_time(), frames.cpu_s()
-            try:
-                frame = frames.get(i)  # read ahead on another thread where the reader allows it (prefetch.py)
-                t0, c0, r0 = time.perf_counter(), time.process_time(), frames.cpu_s()
-                mapper.add_frame(frame)
-            except (ReaderError, DepthError) as err:  # add_frame checks a frame before it changes any state
-                if on_bad_frame == "fail":
-                    raise
-                result.bad_frames.append((i, str(err)))
-                if warn is not None:
-                    warn(f"frame {i} of {capture.name} skipped: {err}")
-            else:
-                if i in sampled:
-                    result.sample_indices.append(i)
-                    result.sample_stamps.append(frame.stamp)
-                    result.sample_points.append(_scan_points(frame, cfg, sample_voxel_m))
-            # the process's CPU time less the reading thread's: the mapper's own
-            frame_cpu = max(0.0, time.process_time() - c0 - (frames.cpu_s() - r0))
-            elapsed += time.perf_counter() - t0
-            cpu += frame_cpu
-            result.frame_cpu_ms.append(1000.0 * frame_cpu)
-            if on_frame is not None:
-                on_frame(i + 1, n)
+    for i in range(n):
+        t0, c0 = time.perf_counter(), time.process_time()
+        try:
+            frame = capture.frames[i]
+            t0, c0 = time.perf_counter(), time.process_time()
+            mapper.add_frame(frame)
+        except (ReaderError, DepthError) as err:  # add_frame checks a frame before it changes any state
+            if on_bad_frame == "fail":
+                raise
+            result.bad_frames.append((i, str(err)))
+            if warn is not None:
+                warn(f"frame {i} of {capture.name} skipped: {err}")
+        else:
+            if i in sampled:
+                result.sample_indices.append(i)
+                result.sample_stamps.append(frame.stamp)
+                result.sample_points.append(_scan_points(frame, cfg, sample_voxel_m))
+        elapsed += time.perf_counter() - t0
+        cpu += time.process_time() - c0
+        result.frame_cpu_ms.append(1000.0 * (time.process_time() - c0))
+        if on_frame is not None:
+            on_frame(i + 1, n)
     t0, c0 = time.perf_counter(), time.process_time()
     mapper.finish()  # the final refinement of all keyframes
     result.processing_s = elapsed + time.perf_counter() - t0
@@ -106,32 +102,6 @@ def run_capture(capture: Capture, config: MapperConfig | None = None, *, use_imu
         raise DepthError(f"capture {capture.name}: none of its {n} frames could be read (first: "
                          f"{result.bad_frames[0][1]})")
     return result
-
-
-class _InlineFrames:
-    """``frames[i]`` read on the calling thread (a reader :func:`can_prefetch` does not name)."""
-
-    def __init__(self, frames: Sequence[DepthFrame]) -> None:
-        self._frames = frames
-
-    def get(self, i: int) -> DepthFrame:
-        return self._frames[i]
-
-    def cpu_s(self) -> float:
-        return 0.0
-
-    def __enter__(self) -> _InlineFrames:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        return None
-
-
-def _frame_source(capture: Capture) -> FramePrefetcher | _InlineFrames:
-    """The capture's frames, read ahead on another thread when its reader allows it."""
-    if can_prefetch(capture.format):
-        return FramePrefetcher(capture.frames)
-    return _InlineFrames(capture.frames)
 
 
 def _scan_points(frame: DepthFrame, cfg: MapperConfig, voxel_m: float) -> NDArray[np.float64]:
