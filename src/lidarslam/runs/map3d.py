@@ -7,10 +7,9 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import open3d as o3d
 from numpy.typing import NDArray
 
 from lidarslam.depth3d.config import MapperConfig, config_to_dict
@@ -21,6 +20,9 @@ from lidarslam.io.pointcloud import write_ply
 from lidarslam.io.tum import write_tum
 from lidarslam.runs.folder import staged_run_folder, write_json
 from lidarslam.types.depth import Capture
+
+if TYPE_CHECKING:  # Open3D (0.7 s to import) only when a mesh is asked for
+    import open3d as o3d
 
 MAP3D_FILES = ("trajectory.tum", "reference.tum", "map.ply", "map_reference.ply", "mesh.ply", "mesh.obj", "mesh.mtl",
                "map_trajectory.png", "config.json", "metrics.json", "map3d.npz")
@@ -41,6 +43,8 @@ def write_map3d_run(out: Path, mapper: DepthMapper, cap: Capture, metrics: dict[
             write_ply(stage / "map_reference.ply", reference_map)
         tri = None
         if mesh_format is not None:
+            import open3d as o3d
+
             tri = mapper.mesh()
             mesh_path = stage / f"mesh.{mesh_format}"
             written = o3d.io.write_triangle_mesh(str(mesh_path), tri)  # type: ignore[arg-type]
