@@ -33,11 +33,12 @@ async def send_json_error(
 
 @dataclass(frozen=True)
 class Refusal:
-    """A request refused from its headers alone, before any of its body is read."""
+    """A request refused from its headers alone, before any of its body is read (``field`` named in the error)."""
 
     status: int
     message: str
     headers: dict[str, str] = field(default_factory=dict)
+    field: str | None = None
 
 
 @dataclass(frozen=True)
@@ -62,8 +63,17 @@ def is_json(content_type: bytes) -> bool:
     return media_type == b"application/json" or structured
 
 
-# Who a request's body is charged to ("session:<id>", "client:<address>"), or a Refusal; from the headers only.
-Admit = Callable[[Scope], Awaitable[str | Refusal]]
+@dataclass(frozen=True)
+class Admission:
+    """Who a request's body is charged to (``key``: "session:<id>", "client:<address>") and, where its route knows
+    the most a valid body can hold (a frame of its session's kind, as its Content-Type), that tighter ``limit``."""
+
+    key: str
+    limit: BodyLimit | None = None
+
+
+# Who a request's body is charged to (a key, or an Admission), or a Refusal; decided from the headers only.
+Admit = Callable[[Scope], Awaitable[str | Admission | Refusal]]
 
 
 def client_key(scope: Scope) -> str:
@@ -78,7 +88,8 @@ class BodyLimitMiddleware:
       body (``application/json``, ``application/*+json``) beyond ``max_json_bytes`` likewise, so that a JSON body
       too large to be a valid frame is never received (receiving 15 MB bodies in a loop slowed every request);
     * ``admit`` (authentication and the session, from the headers) runs before any byte of the body is read: a
-      request without a valid token costs no buffer at all;
+      request without a valid token costs no buffer at all, a frame of a content type its session does not take
+      is refused (415), and one longer than the largest frame of its type (an :class:`Admission`'s limit) 413;
     * the bodies held at once, across requests, are capped at ``max_inflight_bytes`` and each client (the key
       ``admit`` gives: a session, or an address) at ``max_client_bytes`` of them (503 + Retry-After beyond);
       a body declared small (``small_body_bytes``) may also use a reserve of ``max_bytes`` beyond the cap, so
@@ -142,10 +153,17 @@ class BodyLimitMiddleware:
             if size > limit.max_bytes:
                 await send_json_error(send, 413, limit.refusal(size), CLOSE, field=limit.field)
                 return
-        key = await self.admit(scope) if self.admit is not None else client_key(scope)
-        if isinstance(key, Refusal):
-            await send_json_error(send, key.status, key.message, {**key.headers, **CLOSE})
+        admitted = await self.admit(scope) if self.admit is not None else client_key(scope)
+        if isinstance(admitted, Refusal):
+            await send_json_error(send, admitted.status, admitted.message, {**admitted.headers, **CLOSE},
+                                  field=admitted.field)  # fmt: skip
             return
+        key = admitted.key if isinstance(admitted, Admission) else admitted
+        if isinstance(admitted, Admission) and admitted.limit is not None:
+            limit = admitted.limit if admitted.limit.max_bytes < limit.max_bytes else limit
+            if size is not None and size > limit.max_bytes:
+                await send_json_error(send, 413, limit.refusal(size), CLOSE, field=limit.field)
+                return
         small = size is not None and size <= self.small_body_bytes
         body = await self._read(key, small, limit, receive, send)
         if body is not None:

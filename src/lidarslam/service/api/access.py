@@ -20,15 +20,16 @@ from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from lidarslam.service import store
+from lidarslam.service.api.bodies import frame_body_limit
 from lidarslam.service.codec import UploadError
 from lidarslam.service.db import Database, is_corruption
-from lidarslam.service.security import RateLimiter, Refusal, Scope, bearer_token, client_key, is_admin
+from lidarslam.service.security import Admission, RateLimiter, Refusal, Scope, bearer_token, client_key, is_admin
 from lidarslam.service.settings import Limits
 
 SESSION_ID = re.compile(r"^[0-9a-f]{32}$")
 SESSION_CACHE_S = 1.0
 # The session routes that take a body (POST .../frames, .../skip, .../token): authorized before it is read.
-SESSION_BODY_PATH = re.compile(r"^/api/v1/sessions/([^/]+)/[^/]+$")
+SESSION_BODY_PATH = re.compile(r"^/api/v1/sessions/([^/]+)/([^/]+)$")
 
 
 class TTLCache:
@@ -67,6 +68,7 @@ class Access:
 
     def __init__(self, db: Database, admin_token: str | None, limits: Limits) -> None:
         self.db = db
+        self.limits = limits
         self.admin_sha = hashlib.sha256(admin_token.encode()).hexdigest() if admin_token else None
         self.requests = RateLimiter(limits.request_rate_per_s, limits.request_burst)
         self.sessions = TTLCache(SESSION_CACHE_S)
@@ -167,17 +169,22 @@ class Access:
                 message = f"map session {map_sid} does not exist"
             raise UploadError(message, err.status, "map") from err
 
-    async def admit(self, scope: Scope) -> str | Refusal:
+    async def admit(self, scope: Scope) -> str | Admission | Refusal:
         """Who a request's body is charged to, decided from its headers before any of the body is read
         (:class:`~lidarslam.service.security.BodyLimitMiddleware`): a session route's token and session are
-        checked here, so a request without a valid token is refused without buffering a byte."""
+        checked here, so a request without a valid token is refused without buffering a byte; so is a frame of a
+        content type its session does not take (415), and one longer than the largest frame of its type (413)."""
+        request = Request(scope)
         match = SESSION_BODY_PATH.match(scope.get("path", ""))
         if match is None:
             return client_key(scope)
         try:
-            await self.authorize(Request(scope), match.group(1))
+            info = await self.authorize(request, match.group(1))
+            if match.group(2) == "frames":
+                limit = frame_body_limit(info.kind, request.headers.get("content-type", ""), self.limits)
+                return Admission(f"session:{match.group(1)}", limit)
         except UploadError as err:
-            return Refusal(err.status, str(err))
+            return Refusal(err.status, str(err), field=err.field)
         except StarletteHTTPException as err:
             return Refusal(err.status_code, str(err.detail), dict(err.headers or {}))
         except (OperationalError, DBAPIError, PoolTimeoutError) as err:
