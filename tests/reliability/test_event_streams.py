@@ -12,6 +12,7 @@ import asyncio
 import contextlib
 import socket
 import statistics
+import threading
 import time
 from collections import Counter
 from collections.abc import Iterator
@@ -189,3 +190,49 @@ def test_a_burst_of_requests_reads_each_session_once(tmp_path: Path, monkeypatch
     assert not refused, refused[:3]
     assert isinstance(answers[200], UploadError) and answers[200].status == 403, answers[200]
     assert reads == Counter({sid: 1 for sid, _ in sessions}), reads
+
+
+def test_a_burst_of_streams_reads_the_database_two_threads_at_a_time(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """32 streams opened at once (the attack's admitted ones) over 4 sessions: their first status and polls run at
+    most ``STREAM_QUERY_THREADS`` (2) at a time, each stream still gets its status. Before: each read took a thread
+    of the pool, 32 at once, and the frame writer's commits (another client's uploads) waited for the GIL behind
+    them (commit p95 174-558 ms against 50-144 two at a time, measured)."""
+    db = Database(f"sqlite:///{tmp_path / 'wide.db'}")
+    db.migrate()
+    sids = [store.create_session(db, "depth", {}, f"w{k}", max_sessions=10, token_ttl_s=None)[0] for k in range(4)]
+    running, widest = 0, 0
+    lock = threading.Lock()
+    status = store.session_status
+
+    def tracked(*args: Any) -> Any:
+        nonlocal running, widest
+        with lock:
+            running += 1
+            widest = max(widest, running)
+        try:
+            time.sleep(0.02)  # a read's time, so that reads started together overlap
+            return status(*args)
+        finally:
+            with lock:
+                running -= 1
+
+    monkeypatch.setattr(store, "session_status", tracked)
+
+    async def scenario() -> list[bytes]:
+        notifier = EventNotifier(db, poll_s=events.EVENT_POLL_S, max_per_session=16, max_per_client=32)
+
+        async def first_event(sid: str) -> bytes:
+            stream = events.event_stream(db, sid, _OpenRequest(), -1, 0.0, map_after=-1,  # type: ignore[arg-type]
+                                         sub=notifier.subscribe(sid, "127.0.0.1"))  # fmt: skip
+            try:
+                return await anext(stream)
+            finally:
+                await stream.aclose()
+
+        return await asyncio.wait_for(asyncio.gather(*(first_event(sids[k % 4]) for k in range(32))), 30.0)
+
+    firsts = asyncio.run(scenario())
+    assert all(event.startswith(b"event: status") for event in firsts), firsts[:2]
+    assert widest <= 2, f"{widest} reads at once"

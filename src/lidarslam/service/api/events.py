@@ -12,11 +12,10 @@ from typing import Any
 from fastapi import APIRouter, Request
 from fastapi.responses import StreamingResponse
 from sqlalchemy.exc import DBAPIError, OperationalError
-from starlette.concurrency import run_in_threadpool
 
 from lidarslam.service import store
 from lidarslam.service.api.access import Access
-from lidarslam.service.api.notifier import EventNotifier, Subscription
+from lidarslam.service.api.notifier import EventNotifier, Subscription, stream_query
 from lidarslam.service.api.schemas import clamp_seq
 from lidarslam.service.db import Database
 from lidarslam.service.live_map import MapSnapshot
@@ -100,7 +99,7 @@ async def event_stream(
     cursor = StreamCursor(after, map_after)
     due = True  # query the database on this pass: the first one, after a wake-up, while pages keep coming
     try:
-        status = await run_in_threadpool(store.session_status, db, sid)
+        status = await stream_query(store.session_status, db, sid)
         yield sse("status", json.dumps(status))
         while True:
             if await request.is_disconnected() or (max_s > 0 and time.monotonic() - start > max_s):
@@ -121,7 +120,7 @@ async def event_stream(
                     return
                 if not more and _deletion_check_due(sub, last_check):
                     last_check = time.monotonic()
-                    if await run_in_threadpool(store.get_session, db, sid) is None:
+                    if await stream_query(store.get_session, db, sid) is None:
                         yield sse("deleted", json.dumps({"id": sid}))
                         return
             if time.monotonic() - last_beat > KEEP_ALIVE_S:
@@ -146,7 +145,7 @@ class StreamCursor:
 async def _next_events(db: Database, sid: str, cursor: StreamCursor) -> tuple[list[bytes], bool]:
     """The events committed after ``cursor`` (one thread hop), the cursor moved past them; and whether there were
     poses or map updates (a full page may have more behind it)."""
-    rows, deltas, ckpt = await run_in_threadpool(_poll_events, db, sid, cursor.after, cursor.map_after)
+    rows, deltas, ckpt = await stream_query(_poll_events, db, sid, cursor.after, cursor.map_after)
     events = []
     for row in rows:
         cursor.after = row["seq"]

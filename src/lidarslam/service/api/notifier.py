@@ -12,18 +12,41 @@ caps the streams open at once per session and per client address.
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
+import weakref
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
+import anyio.to_thread
+from anyio import CapacityLimiter
 from sqlalchemy.exc import DBAPIError, OperationalError
-from starlette.concurrency import run_in_threadpool
 
 from lidarslam.service import store
 from lidarslam.service.db import Database
 from lidarslam.service.upload_checks import UploadError
 
 log = logging.getLogger("lidarslam.service")
+T = TypeVar("T")
+STREAM_QUERY_THREADS = 2  # the event streams' database reads running at once, in all
+_limiters: weakref.WeakKeyDictionary[asyncio.AbstractEventLoop, CapacityLimiter] = weakref.WeakKeyDictionary()
+
+
+async def stream_query(func: Callable[..., T], *args: Any) -> T:
+    """``func(*args)`` in the thread pool, at most :data:`STREAM_QUERY_THREADS` of the event streams' reads at once.
+
+    A read holds the GIL for most of its time (SQLAlchemy builds and maps rows in Python), and the frame writer's
+    commit takes the GIL back at every call into SQLite: 32 streams opened at once ran 32 reading threads, and the
+    commits of another client's uploads waited behind them. Measured with 96 stream starts (a status and two polls
+    each) beside a writer committing a scan every 10 ms, four runs: 32 wide, the commits' p50 58-145 ms, p95
+    174-558 ms, 9-33 commits in the burst; 2 wide, p50 26-43 ms, p95 50-144 ms, 30-42 commits; the burst itself took
+    as long either way (1.3-3.0 s against 1.3-2.7 s, on 2 cores at load 7-10)."""
+    loop = asyncio.get_running_loop()
+    limiter = _limiters.get(loop)
+    if limiter is None:
+        limiter = _limiters[loop] = CapacityLimiter(STREAM_QUERY_THREADS)
+    return await anyio.to_thread.run_sync(functools.partial(func, *args), limiter=limiter)
 
 
 @dataclass(eq=False)
@@ -88,7 +111,7 @@ class EventNotifier:
         while self._by_session:
             sids = list(self._by_session)
             try:
-                versions = await run_in_threadpool(store.session_versions, self.db, sids)
+                versions = await stream_query(store.session_versions, self.db, sids)
             except (OperationalError, DBAPIError) as err:
                 log.debug("event notifier: database unavailable: %s", err)
                 await asyncio.sleep(1.0)
