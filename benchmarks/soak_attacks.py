@@ -13,9 +13,11 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import socket
 import statistics
 import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -32,6 +34,8 @@ from test_png_ihdr import INTR, two_ihdr_png
 from test_png_ihdr import small_png as png_of
 from test_stalled_bodies import Staller
 
+from soak_bystander import write_bodies
+
 MIB = 2**20
 GOAL_P95_MS, GOAL_RSS_MB = 100.0, 1024.0
 
@@ -44,39 +48,41 @@ class Context:
     bodies: list[bytes]
     workdir: Path
 
+    @property
+    def bodies_file(self) -> Path:
+        """The bystander's bodies, written once for its processes."""
+        path = self.workdir / "bystander-bodies.bin"
+        if not path.exists():
+            write_bodies(path, self.bodies)
+        return path
+
 
 @dataclass
 class Bystander:
-    """Uploads scans at 10 Hz to its own session until stopped; (monotonic time, latency ms) of every upload."""
+    """Uploads scans at 10 Hz to its own session until stopped, in a process of its own (benchmarks/soak_bystander.py:
+    another client, not a thread beside the attackers'); (monotonic time, latency ms) of every upload."""
 
     url: str
-    bodies: list[bytes]
+    bodies_file: Path
     sid: str = ""
     token: str = ""
     samples: list[tuple[float, float]] = field(default_factory=list)
     errors: list[str] = field(default_factory=list)
     sent: int = 0
-    stop: threading.Event = field(default_factory=threading.Event)
+    proc: subprocess.Popen[str] | None = None
 
-    def run(self) -> None:
-        with httpx.Client(base_url=self.url, timeout=30) as http:
-            start = time.monotonic()
-            for i, body in enumerate(self.bodies):
-                if self.stop.is_set():
-                    return
-                time.sleep(max(0.0, start + i / 10 - time.monotonic()))
-                t0 = time.perf_counter()
-                try:
-                    res = http.post(f"/api/v1/sessions/{self.sid}/frames", content=body,
-                                    headers=rh.binary_headers(self.token))  # fmt: skip
-                except httpx.HTTPError as err:
-                    self.errors.append(f"frame {i}: {err}")
-                    continue
-                if res.status_code == 200:
-                    self.samples.append((time.monotonic(), 1000 * (time.perf_counter() - t0)))
-                    self.sent = i + 1
-                else:
-                    self.errors.append(f"frame {i}: {res.status_code} {res.text[:120]}")
+    def start(self) -> None:
+        cmd = [sys.executable, str(Path(__file__).with_name("soak_bystander.py")), self.url, self.sid, self.token,
+               str(self.bodies_file)]  # fmt: skip
+        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        assert self.proc.stdout is not None and self.proc.stdout.readline().strip() == "ready"
+
+    def stop(self) -> None:
+        assert self.proc is not None
+        out, _ = self.proc.communicate("", timeout=60)
+        result = json.loads(out.strip().splitlines()[-1])
+        self.samples = [(at, ms) for at, ms in result["samples"]]
+        self.errors, self.sent = result["errors"], result["sent"]
 
 
 class RssSampler:
@@ -361,20 +367,19 @@ ATTACKS: list[tuple[str, str, Callable[[Context], tuple[str, bool]]]] = [
 
 def under_attack(ctx: Context, attack: Callable[[Context], tuple[str, bool]]) -> dict[str, Any]:
     """One attack with the bystander uploading and the RSS sampled; the row of the report."""
-    by = Bystander(ctx.server.url, ctx.bodies)
+    by = Bystander(ctx.server.url, ctx.bodies_file)
     with httpx.Client(base_url=ctx.server.url, timeout=30) as http:
         by.sid, by.token = new_session(http, rh.lidar_session_body(ctx.sensor))
     sampler = RssSampler(ctx.server.proc.pid)
-    thread = threading.Thread(target=by.run, daemon=True)
-    thread.start()
+    by.start()
     time.sleep(1.0)
     server_before, worker_before = sampler.sample()
     with sampler:
         t0 = time.monotonic()
         outcome, ok = attack(ctx)
         t1 = time.monotonic()
-    by.stop.set()
-    thread.join()
+        load = os.getloadavg()[0]
+    by.stop()
     lat = sorted(ms for at, ms in by.samples if t0 <= at <= t1)
     caught_up = None
     with httpx.Client(base_url=ctx.server.url, timeout=30) as http:
@@ -401,6 +406,7 @@ def under_attack(ctx: Context, attack: Callable[[Context], tuple[str, bool]]) ->
         "bystander_p95_ms": pct(0.95),
         "bystander_errors": by.errors[:5],
         "bystander_caught_up_s": None if caught_up is None else round(caught_up, 1),
+        "load_1min": round(load, 1),
     }
     row["goal_met"] = bool(lat) and row["bystander_p95_ms"] <= GOAL_P95_MS and row["server_rss_mb"][1] < GOAL_RSS_MB
     return row
@@ -476,12 +482,14 @@ def report(results: dict[str, Any]) -> list[str]:
         "Each attack as an attacker sends it, against one `lidarslam serve` with its worker process (SQLite, default "
         "limits), while a bystander client uploads 2D scans (LS2D binary) at 10 Hz to its own session. *RSS*: the "
         "server (API) process before the attack / at its peak / a second after; the worker process beside it. "
-        "*Mapped after*: seconds after the attack until the worker had mapped every bystander frame. Goal (issue "
+        "*Mapped after*: seconds after the attack until the worker had mapped every bystander frame. *Load*: the "
+        "machine's 1-minute load average as the attack ended (2 cores; other jobs' too). The bystander is a process of "
+        "its own, the attackers threads of the soak's. Goal (issue "
         f"14): bystander p95 <= {GOAL_P95_MS:g} ms and server RSS < 1 GB.",
         "",
         "| attack | answered | s | server RSS MB | worker RSS MB | bystander uploads, p50 / p95 ms | mapped after s "
-        "| goal |",
-        "|---|---|---:|---|---|---|---:|---|",
+        "| load | goal |",
+        "|---|---|---:|---|---|---|---:|---:|---|",
     ]
     for name, r in results["attacks"].items():
         flag = "" if r["as_expected"] else " **(not as expected)**"
@@ -491,7 +499,7 @@ def report(results: dict[str, Any]) -> list[str]:
             f"| {name}{test} | {r['outcome']}{flag} | {r['seconds']} | "
             f"{' / '.join(map(str, r['server_rss_mb']))} | {' / '.join(map(str, r['worker_rss_mb']))} | "
             f"{r['bystander_uploads']}, {r['bystander_p50_ms']} / {r['bystander_p95_ms']}{errors} | "
-            f"{r['bystander_caught_up_s']} | {'met' if r['goal_met'] else '**not met**'} |"
+            f"{r['bystander_caught_up_s']} | {r.get('load_1min', '')} | {'met' if r['goal_met'] else '**not met**'} |"
         )
     lines += ["", "Secrets (item 9), on the server above:", ""]
     lines += [f"- {what}: {how}" for what, how in results.get("secrets", {}).items()]
