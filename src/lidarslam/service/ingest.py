@@ -98,6 +98,9 @@ def commit_frames(db: Database, batch: list[PendingFrame]) -> None:
                 update(SessionRow)
                 .where(SessionRow.id == sid)
                 .values(frames_received=SessionRow.frames_received + n, updated_at=now)
+                # no SessionRow is loaded in this session, so nothing to synchronise: evaluating it cost 0.3-0.7 ms
+                # of the writer's 2-3.6 ms of CPU a one-frame commit, GIL held
+                .execution_options(synchronize_session=False)
             )
     for k, item in enumerate(batch):  # committed: now, and only now, the answers exist
         item.result = results[k]
