@@ -483,7 +483,8 @@ def write_report(results: dict[str, Any], path: Path, command: str) -> None:
 # The quick, asserted versions of issue 14's attacks (tests/reliability/), run by the attacks phase.
 ISSUE14_TESTS = ["test_stalled_bodies.py", "test_png_ihdr.py", "test_config_bounds.py", "test_frame_budget.py",
                  "test_json_bodies.py", "test_event_streams.py", "test_session_quota.py", "test_huge_integers.py",
-                 "test_corrupt_database.py", "test_secrets.py", "test_small_items.py"]  # fmt: skip
+                 "test_corrupt_database.py", "test_secrets.py", "test_small_items.py",
+                 "test_frame_headers.py"]  # fmt: skip
 
 
 def run_tests(files: list[str]) -> str:

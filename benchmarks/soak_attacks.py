@@ -251,6 +251,32 @@ def json_bodies(ctx: Context, seconds: float = 5.0) -> tuple[str, bool]:
     return f"{len(codes)} bodies in {seconds:g} s: {counted(codes)}", set(codes) == {413}
 
 
+def frame_headers(ctx: Context, seconds: float = 5.0) -> tuple[str, bool]:
+    """Bodies a lidar2d session cannot take, in a loop: 15 MiB of ``text/plain`` and a 10 MiB LS2D body (the largest
+    scan is 800 048 bytes); refused from their headers, none of the body read."""
+    with httpx.Client(base_url=ctx.server.url, timeout=30) as http:
+        sessions = [new_session(http, rh.lidar_session_body(ctx.sensor)) for _ in range(2)]
+    cases = ((bytes(15 * MIB), "text/plain"), (bytes(10 * MIB), "application/octet-stream"))
+    codes: dict[str, list[int]] = {ctype: [] for _, ctype in cases}
+    stop = time.monotonic() + seconds
+
+    def attack(body: bytes, ctype: str, sid: str, token: str) -> None:
+        with httpx.Client(base_url=ctx.server.url, timeout=60) as http:
+            while time.monotonic() < stop:
+                res = http.post(f"/api/v1/sessions/{sid}/frames", content=body,
+                                headers={**rh.auth(token), "Content-Type": ctype})  # fmt: skip
+                codes[ctype].append(res.status_code)
+
+    threads = [threading.Thread(target=attack, args=(*c, *s)) for c, s in zip(cases, sessions, strict=True)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    text, ls2d = codes["text/plain"], codes["application/octet-stream"]
+    return (f"in {seconds:g} s: text/plain {counted(text)}; LS2D of 10 MiB {counted(ls2d)}",
+            set(text) == {415} and set(ls2d) == {413})  # fmt: skip
+
+
 def event_streams(ctx: Context, sockets: int = 200, hold_s: float = 5.0) -> tuple[str, bool]:
     """Item 5: 200 sockets ``GET .../events`` over 10 sessions that never read the stream."""
     with httpx.Client(base_url=ctx.server.url, timeout=30) as http:
@@ -359,6 +385,8 @@ ATTACKS: list[tuple[str, str, Callable[[Context], tuple[str, bool]]]] = [
     ("three 29 m scans, a 1 cm grid reaching 100 m, `GET map.pgm`", "test_config_bounds.py", fine_grid),
     ("3 x 15 MB JSON scans + 12 MB `[{},{},…]` in a loop, 5 s", "test_json_bodies.py", json_bodies),
     ("200 event streams never read, 10 sessions, 5 s", "test_event_streams.py", event_streams),
+    ("15 MiB `text/plain` and 10 MiB LS2D bodies to a lidar2d session in a loop, 5 s", "test_frame_headers.py",
+     frame_headers),
     ("`POST /sessions` in a loop from one address", "test_session_quota.py", session_quota),
     ("400-digit integers", "test_huge_integers.py", huge_integers),
     ("NaN ranges, skip 2^31-1, unknown session id", "test_small_items.py", small_items),
