@@ -137,10 +137,11 @@ def counted(codes: list[int]) -> str:
 
 def stalled_bodies(ctx: Context) -> tuple[str, bool]:
     """Item 1: 4 sockets, no token, Content-Length 16 MiB, all but the last byte, then silence; and 4 with tokens
-    (their own sessions) that send 1 MiB and go silent."""
+    (their own depth sessions, which take 16 MiB frames; a lidar2d one refuses an LS2D body beyond 800 048 bytes
+    from its headers) that send 1 MiB and go silent."""
     port, path = ctx.server.port, f"/api/v1/sessions/{'ab' * 16}/frames"
     with httpx.Client(base_url=ctx.server.url, timeout=30) as http:
-        tokens = [new_session(http, rh.lidar_session_body(ctx.sensor)) for _ in range(4)]
+        tokens = [new_session(http, {"kind": "depth"}) for _ in range(4)]
     anonymous = [Staller(port, path, None, 16 * MIB, 16 * MIB - 1) for _ in range(4)]
     held = [Staller(port, f"/api/v1/sessions/{sid}/frames", tok, 16 * MIB, MIB) for sid, tok in tokens]
     t0 = time.monotonic()
