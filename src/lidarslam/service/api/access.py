@@ -174,10 +174,10 @@ class Access:
         (:class:`~lidarslam.service.security.BodyLimitMiddleware`): a session route's token and session are
         checked here, so a request without a valid token is refused without buffering a byte; so is a frame of a
         content type its session does not take (415), and one longer than the largest frame of its type (413)."""
-        request = Request(scope)
         match = SESSION_BODY_PATH.match(scope.get("path", ""))
         if match is None:
             return client_key(scope)
+        request = Request(scope)
         try:
             info = await self.authorize(request, match.group(1))
             if match.group(2) == "frames":
