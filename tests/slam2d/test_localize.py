@@ -8,7 +8,8 @@ import pytest
 from lidarslam.geometry import SE2
 from lidarslam.sim import sensors, simulate_sequence, worlds
 from lidarslam.sim.world import World, box_segments
-from lidarslam.slam2d.localize import Localizer
+from lidarslam.slam2d.branch_bound import LikelihoodGrid
+from lidarslam.slam2d.localize import LocalizeConfig, Localizer, doubt_m
 from lidarslam.slam2d.localmap import PointMap, estimate_normals, scan_points
 from lidarslam.types import LaserScan
 
@@ -168,3 +169,38 @@ def test_the_search_lists_distant_leaves_best_first_only_when_asked(office: tupl
     for pose, _ in listed.rivals:
         step = listed.T_map_query.between(pose)
         assert step.translation_norm + far * abs(step.theta) > 1.0
+
+
+def _wall_points(ends: list[tuple[float, float, float, float]], step_m: float = 0.02) -> np.ndarray:
+    """Points every ``step_m`` along each wall (x0, y0, x1, y1), metres."""
+    parts = []
+    for x0, y0, x1, y1 in ends:
+        n = max(2, int(np.hypot(x1 - x0, y1 - y0) / step_m) + 1)
+        t = np.linspace(0.0, 1.0, n)[:, None]
+        parts.append(np.hstack((x0 + t * (x1 - x0), y0 + t * (y1 - y0))))
+    return np.vstack(parts)
+
+
+def test_a_fix_along_a_bare_corridor_is_in_doubt_and_one_in_a_room_is_not() -> None:
+    """The doubt of a fix (how far a pose fitting nearly as well reaches): along a corridor's walls, the window's
+    reach; in a room whose walls all show, a few centimetres; and 14 cm off the room's true pose, at least as far
+    as the truth (it fits better)."""
+    config = LocalizeConfig()
+    corridor = _wall_points([(0.0, 0.03, 40.0, 0.03), (0.0, 2.03, 40.0, 2.03)])
+    grid = LikelihoodGrid(corridor, config.grid_resolution_m, config.grid_sigma_m)
+    pose = SE2(20.0, 1.0, 0.3)
+    seen = corridor[np.abs(corridor[:, 0] - 20.0) < 6.0]
+    scan = pose.inverse().apply(seen)
+    assert doubt_m(grid, [scan], pose, config) >= config.settle_window_m - 1e-9
+
+    # Turned off the grid's axes: walls along cell borders would make the likelihood's cells show.
+    room = SE2(0.037, 0.013, 0.5).apply(_wall_points(
+        [(0.0, 0.0, 4.0, 0.0), (4.0, 0.0, 4.0, 3.0), (4.0, 3.0, 0.0, 3.0), (0.0, 3.0, 0.0, 0.0), (1.0, 1.0, 1.5, 1.0)]
+    ))  # fmt: skip
+    grid = LikelihoodGrid(room, config.grid_resolution_m, config.grid_sigma_m)
+    pose = SE2(1.2, 2.6, 0.9)  # inside the turned room
+    scan = pose.inverse().apply(room)
+    assert doubt_m(grid, [scan], pose, config) <= 0.07
+    off = SE2(pose.x + 0.1, pose.y + 0.1, pose.theta)
+    assert doubt_m(grid, [scan], off, config) >= 0.14
+    assert doubt_m(grid, [scan], off, config) > config.settle_m

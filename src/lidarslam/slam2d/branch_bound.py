@@ -114,6 +114,29 @@ class LikelihoodGrid:
         upper = base[ix + 1, iy] * (1.0 - fy) + base[ix + 1, iy + 1] * fy
         return float(np.mean(lower * (1.0 - fx) + upper * fx))
 
+    def score_smooth_near(
+        self, points: FloatArray, pose: SE2, offsets_m: FloatArray, dthetas_rad: FloatArray
+    ) -> FloatArray:
+        """:meth:`score_smooth` of ``points`` (N, 2, query frame) at every pose ``pose`` shifted by ``offsets_m``
+        (K, 2, map frame) and turned by ``dthetas_rad`` (R,): (R, K) mean likelihoods."""
+        base = self.grids[0]
+        top = np.array(base.shape) - 2
+        out = np.empty((dthetas_rad.size, offsets_m.shape[0]))
+        chunk = max(1, 2_000_000 // max(points.shape[0], 1))
+        for r, dtheta in enumerate(dthetas_rad):
+            turned = SE2(pose.x, pose.y, pose.theta + float(dtheta)).apply(points)
+            for a in range(0, offsets_m.shape[0], chunk):
+                b = min(a + chunk, offsets_m.shape[0])
+                ux = (turned[None, :, 0] + offsets_m[a:b, None, 0] - self.origin[0]) / self.resolution - 0.5
+                uy = (turned[None, :, 1] + offsets_m[a:b, None, 1] - self.origin[1]) / self.resolution - 0.5
+                ix = np.clip(np.floor(ux).astype(np.int64), 0, top[0])
+                iy = np.clip(np.floor(uy).astype(np.int64), 0, top[1])
+                fx, fy = np.clip(ux - ix, 0.0, 1.0), np.clip(uy - iy, 0.0, 1.0)
+                lower = base[ix, iy] * (1.0 - fy) + base[ix, iy + 1] * fy
+                upper = base[ix + 1, iy] * (1.0 - fy) + base[ix + 1, iy + 1] * fy
+                out[r, a:b] = (lower * (1.0 - fx) + upper * fx).mean(axis=1)
+        return out
+
     def search(
         self,
         points: FloatArray,

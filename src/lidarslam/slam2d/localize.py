@@ -84,6 +84,17 @@ class LocalizeConfig:
     # going where the map is not would otherwise pay a search of the whole map for every scan).
     retry_m: float = 0.5
     retry_scans: int = 5
+    # A confirmed fix is reported only once it is settled: no pose farther than settle_m from it (within
+    # settle_window_m and settle_window_deg) fits the current scan or the stacked query within settle_drop of its
+    # likelihood. Otherwise it is tracked and searched again scan by scan. The near misses of 10-21 cm were fixes
+    # whose doubt reached that far: along a corridor the point-to-line fit barely held (fhw: a pose 0.23 m along
+    # it fit the scan as well), a better-fitting pose 14 cm away (orebro's first scan: 0.928 against 0.874), the
+    # stack preferring a pose 12 cm along the corridor (aces: +0.043); right fixes' doubt reached 0.03-0.13 m.
+    settle_m: float = 0.15
+    settle_drop: float = 0.005
+    settle_window_m: float = 0.3
+    settle_step_m: float = 0.03
+    settle_window_deg: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -243,12 +254,23 @@ class Localizer:
             if again[4]:  # a twin still scores as well (mit-csail: 0.975 against 0.970 13.6 m away): wait
                 self._confirming = 1
                 return _not_localized("ambiguous: a distant pose scores as well; the fix is being confirmed")
+            doubt_m = self.doubt_m(again[0])
+            if doubt_m > self.config.settle_m:  # a corridor or a better fit nearby: wait for the scans to settle it
+                self._confirming = 1
+                return _not_localized(f"unsettled: a pose {doubt_m:.2f} m away fits as well; being confirmed")
             return LocalizedScan(again[0], "global", again[1], again[2])
         self.pose = None
         if again is None or again[4]:
             return failure if failure is not None else _not_localized("ambiguous: a distant pose scores as well")
         self.pose, self._confirming = again[0], self.config.confirm_scans
         return LocalizedScan(None, "not localized", 0.0, reason="the fix moved as the query grew, being confirmed")
+
+    def doubt_m(self, pose: SE2) -> float:
+        """How far the doubt of a fix at ``pose`` reaches on the current scan and the stacked query (metres; see
+        :func:`doubt_m`)."""
+        cfg, current = self.config, self._history[-1][0]
+        scans = [current[voxel_downsample(current, cfg.query_voxel_m)], self._stacked_query()]
+        return doubt_m(self._likelihood_grid(), scans, pose, cfg)
 
     def _search(
         self, rival_test: bool = True
@@ -394,6 +416,25 @@ class Localizer:
         if score < cfg.min_fit_score:
             return None
         return match.T_ref_cur, score, match.covariance, match.degenerate
+
+
+def doubt_m(grid: LikelihoodGrid, scans: list[FloatArray], pose: SE2, config: LocalizeConfig) -> float:
+    """The farthest distance from ``pose`` (metres, within ``config.settle_window_m``) of a pose, turned by up to
+    ``settle_window_deg`` too, where one of ``scans`` ((N, 2) each, robot frame) fits the smooth likelihood within
+    ``settle_drop`` of its fit at ``pose``: along a corridor the window's reach, in a corner a few centimetres."""
+    steps = np.arange(-config.settle_window_m, config.settle_window_m + 1e-9, config.settle_step_m)
+    gx, gy = np.meshgrid(steps, steps, indexing="ij")
+    offsets = np.column_stack((gx.ravel(), gy.ravel()))
+    distance = np.hypot(offsets[:, 0], offsets[:, 1])
+    dthetas = np.radians(np.linspace(-config.settle_window_deg, config.settle_window_deg, 5))
+    doubt = 0.0
+    for points in scans:
+        if points.shape[0] == 0:
+            continue
+        here = grid.score_smooth(points, pose)
+        near = (grid.score_smooth_near(points, pose, offsets, dthetas) >= here - config.settle_drop).any(axis=0)
+        doubt = max(doubt, float(distance[near].max()))
+    return doubt
 
 
 def _not_localized(reason: str) -> LocalizedScan:
