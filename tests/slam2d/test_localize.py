@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import pytest
 
@@ -9,7 +11,7 @@ from lidarslam.geometry import SE2
 from lidarslam.sim import sensors, simulate_sequence, worlds
 from lidarslam.sim.world import World, box_segments
 from lidarslam.slam2d.branch_bound import LikelihoodGrid
-from lidarslam.slam2d.localize import LocalizeConfig, Localizer, doubt_m
+from lidarslam.slam2d.localize import LocalizeConfig, LocalizedScan, Localizer, doubt_m
 from lidarslam.slam2d.localmap import PointMap, estimate_normals, scan_points
 from lidarslam.types import LaserScan
 
@@ -129,6 +131,36 @@ def test_off_the_map_the_global_search_waits_for_motion(office: tuple[World, Loc
     moving = [localizer.localize(_points(corridor, SE2(5.0 + 0.6 * k, 0.0, 0.0), rng), odom=SE2(0.6 * k, 0.0, 0.0))
               for k in range(1, 6)]  # fmt: skip
     assert not any(r.reason.startswith("not found here") for r in moving)  # 0.6 m a scan: searched every scan
+
+
+def test_candidates_that_fail_their_confirmation_do_not_restart_the_searches(office: tuple[World, Localizer]) -> None:
+    """Off the map, a search that keeps proposing a place which then does not fit (edmonton's second half in its
+    first half's map: 56 searches in 60 scans) is still searched only every retry_scans scans past the first ten."""
+    _, office_map = office
+
+    @dataclass
+    class WrongCandidates(Localizer):
+        searches: int = 0
+
+        def _search(
+            self, rival_test: bool = True
+        ) -> tuple[LocalizedScan | None, tuple[SE2, float, np.ndarray, bool, bool] | None]:
+            self.searches += 1  # a place far outside the map: the tracked scans cannot fit it
+            return None, (SE2(1e4, 1e4, 0.0), 0.9, np.eye(3), False, False)
+
+    localizer = WrongCandidates(office_map.map_points, office_map.grid_points, _grid=office_map.fresh()._grid)
+    rng = np.random.default_rng(7)
+    corridor = worlds.corridor(60.0)
+    cfg = localizer.config
+    scans = cfg.query_scans + 4 * cfg.retry_scans
+    found = [
+        localizer.localize(_points(corridor, SE2(5.0, 0.0, 0.0), rng), odom=SE2(0.0, 0.0, 0.0)) for _ in range(scans)
+    ]
+    assert all(r.pose is None for r in found)
+    # The first ten scans: a candidate each time it is due (then a scan tracking it fails: searched again at once);
+    # after them one search per retry_scans scans.
+    assert localizer.searches <= cfg.query_scans + 4
+    assert localizer.searches >= 4 + cfg.query_scans // 2
 
 
 def test_scans_are_joined_by_their_registration_where_the_odometry_stands_still(

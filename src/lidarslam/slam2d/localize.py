@@ -126,8 +126,8 @@ class Localizer:
     _last_odom: SE2 | None = None
     _poor: int = 0
     _confirming: int = 0  # tracked scans still to fit before the global fix in ``pose`` is reported
-    _searching: int = 0  # scans since the last fix or loss, all without one
-    _since_search: int = 0  # scans since the last global search
+    _searching: int = 0  # scans since the last fix reported or the loss, all without one (candidates too)
+    _since_search: int = 0  # scans since the last global search (the confirmation's re-search too)
     _moved_m: float = 0.0  # odometry motion since the last global search
 
     @staticmethod
@@ -143,6 +143,14 @@ class Localizer:
 
     def localize(self, points: FloatArray, odom: SE2 | None = None, initial: SE2 | None = None) -> LocalizedScan:
         """The map pose of a scan with ``points`` (N, 2, robot frame); ``initial`` skips the global search."""
+        self._since_search += 1
+        found = self._localize(points, odom, initial)
+        # Counted until a fix is reported, not reset by a candidate: off the map (edmonton's second half in its first
+        # half's map) wrong candidates kept turning up, each restarting a search on every scan (56 in 60 scans).
+        self._searching = 0 if found.fixed is not None else self._searching + 1
+        return found
+
+    def _localize(self, points: FloatArray, odom: SE2 | None, initial: SE2 | None) -> LocalizedScan:
         cfg = self.config
         step = self._last_odom.between(odom) if (odom is not None and self._last_odom is not None) else None
         self._last_odom = odom
@@ -169,8 +177,8 @@ class Localizer:
                     return self._search_again(fit)
                 return LocalizedScan(fit[0], "tracked", fit[1], fit[2])
             if self._confirming > 0:
-                self.pose, self._confirming = None, 0  # the fix did not hold: search again
-                return self._global()
+                self.pose, self._confirming = None, 0  # the fix did not hold: search again when due
+                return self._global_when_due()
             self._poor += 1
             if self._poor < cfg.lost_after:
                 self.pose = guess
@@ -220,17 +228,12 @@ class Localizer:
     def _global_when_due(self) -> LocalizedScan:
         """The global search, on every scan while its query grows, then after enough motion (see the config)."""
         cfg = self.config
-        self._searching += 1
-        self._since_search += 1
-        if self._searching > cfg.query_scans and self._since_search < cfg.retry_scans and self._moved_m < cfg.retry_m:
+        if self._searching >= cfg.query_scans and self._since_search < cfg.retry_scans and self._moved_m < cfg.retry_m:
             return LocalizedScan(None, "not localized", 0.0, reason="not found here; searching again after more motion")
-        self._since_search, self._moved_m = 0, 0.0
-        found = self._global()
-        if self.pose is not None:
-            self._searching = 0
-        return found
+        return self._global()
 
     def _global(self) -> LocalizedScan:
+        self._since_search, self._moved_m = 0, 0.0
         failure, fit = self._search()
         if fit is None:
             assert failure is not None
@@ -248,6 +251,7 @@ class Localizer:
         scan, while the grown query scored 0.50-0.65 there and 0.88-0.93 at the true place), and only once no rival
         scores nearly as well (until then it is tracked and searched again scan by scan). Elsewhere: that place is
         confirmed in its turn, unless a distant pose scores nearly as well there."""
+        self._since_search, self._moved_m = 0, 0.0
         failure, again = self._search(rival_test=False)
         if again is not None and fit[0].between(again[0]).translation_norm <= self.config.rival_distance_m:
             self.pose = again[0]  # refined on the grown query: the tracked pose may carry the first fit's error
