@@ -116,8 +116,8 @@ def test_a_given_initial_pose_is_used(office: tuple[World, Localizer]) -> None:
 
 
 def test_off_the_map_the_global_search_waits_for_motion(office: tuple[World, Localizer]) -> None:
-    """Scans of another place: searched on every scan while the query grows, then every retry_scans scans or
-    retry_m of motion, each of the others answered "not localized" at once."""
+    """Scans of another place: searched on every scan while the query grows, then, moving, once every retry_scans
+    scans however far each moves (half the query new), standing, not again; the others answered at once."""
     _, office_map = office
     localizer = _fresh(office_map)
     rng = np.random.default_rng(6)
@@ -127,10 +127,12 @@ def test_off_the_map_the_global_search_waits_for_motion(office: tuple[World, Loc
                 for _ in range(cfg.query_scans + 3 * cfg.retry_scans)]  # fmt: skip
     waited = [r for r in standing if r.reason.startswith("not found here")]
     assert all(r.pose is None for r in standing)
-    assert len(waited) == 3 * (cfg.retry_scans - 1)  # searched at scans 16, 21, 26 only, past the first ten
+    assert len(waited) == 3 * cfg.retry_scans  # none searched past the first ten: nothing new to find
     moving = [localizer.localize(_points(corridor, SE2(5.0 + 0.6 * k, 0.0, 0.0), rng), odom=SE2(0.6 * k, 0.0, 0.0))
-              for k in range(1, 6)]  # fmt: skip
-    assert not any(r.reason.startswith("not found here") for r in moving)  # 0.6 m a scan: searched every scan
+              for k in range(1, 3 * cfg.retry_scans + 1)]  # fmt: skip
+    searched = [k for k, r in enumerate(moving) if not r.reason.startswith("not found here")]
+    assert all(r.pose is None for r in moving)
+    assert len(searched) == 3  # 0.6 m a scan (the radish logs move ~1 m): every retry_scans scans, not every scan
 
 
 def test_candidates_that_fail_their_confirmation_do_not_restart_the_searches(office: tuple[World, Localizer]) -> None:
@@ -153,9 +155,8 @@ def test_candidates_that_fail_their_confirmation_do_not_restart_the_searches(off
     corridor = worlds.corridor(60.0)
     cfg = localizer.config
     scans = cfg.query_scans + 4 * cfg.retry_scans
-    found = [
-        localizer.localize(_points(corridor, SE2(5.0, 0.0, 0.0), rng), odom=SE2(0.0, 0.0, 0.0)) for _ in range(scans)
-    ]
+    here = SE2(5.0, 0.0, 0.0)
+    found = [localizer.localize(_points(corridor, here, rng), odom=SE2(0.2 * k, 0.0, 0.0)) for k in range(scans)]
     assert all(r.pose is None for r in found)
     # The first ten scans: a candidate each time it is due (then a scan tracking it fails: searched again at once);
     # after them one search per retry_scans scans.

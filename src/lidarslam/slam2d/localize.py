@@ -80,8 +80,10 @@ class LocalizeConfig:
     # keeps fitting as the robot moves: orebro, fhw, mit-csail had fixes 4-40 m off that scored unrivalled).
     confirm_scans: int = 2
     # Not found: the global search runs on every scan while its query still grows (the first query_scans), then
-    # again only after this much motion by odometry (a radian counting as half a metre) or this many scans (a log
-    # going where the map is not would otherwise pay a search of the whole map for every scan).
+    # again only once this many scans have renewed half the query and the robot has moved this much by odometry
+    # (a radian counting as half a metre; standing still the query shows nothing new). Not "either": the radish
+    # logs move ~1 m a scan, and edmonton's second half off its first half's map paid a search of the whole map
+    # on 56 of its first 60 scans (147.6 s continued, against 5.3 s for the single run).
     retry_m: float = 0.5
     retry_scans: int = 5
     # A confirmed fix is reported only once it is settled: no pose farther than settle_m from it (within
@@ -226,9 +228,9 @@ class Localizer:
         return match.T_ref_cur
 
     def _global_when_due(self) -> LocalizedScan:
-        """The global search, on every scan while its query grows, then after enough motion (see the config)."""
+        """The global search, on every scan while its query grows, then once it is half new (see the config)."""
         cfg = self.config
-        if self._searching >= cfg.query_scans and self._since_search < cfg.retry_scans and self._moved_m < cfg.retry_m:
+        if self._searching >= cfg.query_scans and (self._since_search < cfg.retry_scans or self._moved_m < cfg.retry_m):
             return LocalizedScan(None, "not localized", 0.0, reason="not found here; searching again after more motion")
         return self._global()
 
