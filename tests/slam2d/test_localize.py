@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import pytest
 
 from lidarslam.geometry import SE2
 from lidarslam.sim import sensors, simulate_sequence, worlds
 from lidarslam.sim.world import World, box_segments
-from lidarslam.slam2d.localize import Localizer
+from lidarslam.slam2d.branch_bound import LikelihoodGrid
+from lidarslam.slam2d.localize import LocalizeConfig, LocalizedScan, Localizer, doubt_m
 from lidarslam.slam2d.localmap import PointMap, estimate_normals, scan_points
 from lidarslam.types import LaserScan
 
@@ -113,8 +116,8 @@ def test_a_given_initial_pose_is_used(office: tuple[World, Localizer]) -> None:
 
 
 def test_off_the_map_the_global_search_waits_for_motion(office: tuple[World, Localizer]) -> None:
-    """Scans of another place: searched on every scan while the query grows, then every retry_scans scans or
-    retry_m of motion, each of the others answered "not localized" at once."""
+    """Scans of another place: searched on every scan while the query grows, then, moving, once every retry_scans
+    scans however far each moves (half the query new), standing, not again; the others answered at once."""
     _, office_map = office
     localizer = _fresh(office_map)
     rng = np.random.default_rng(6)
@@ -124,10 +127,41 @@ def test_off_the_map_the_global_search_waits_for_motion(office: tuple[World, Loc
                 for _ in range(cfg.query_scans + 3 * cfg.retry_scans)]  # fmt: skip
     waited = [r for r in standing if r.reason.startswith("not found here")]
     assert all(r.pose is None for r in standing)
-    assert len(waited) == 3 * (cfg.retry_scans - 1)  # searched at scans 16, 21, 26 only, past the first ten
+    assert len(waited) == 3 * cfg.retry_scans  # none searched past the first ten: nothing new to find
     moving = [localizer.localize(_points(corridor, SE2(5.0 + 0.6 * k, 0.0, 0.0), rng), odom=SE2(0.6 * k, 0.0, 0.0))
-              for k in range(1, 6)]  # fmt: skip
-    assert not any(r.reason.startswith("not found here") for r in moving)  # 0.6 m a scan: searched every scan
+              for k in range(1, 3 * cfg.retry_scans + 1)]  # fmt: skip
+    searched = [k for k, r in enumerate(moving) if not r.reason.startswith("not found here")]
+    assert all(r.pose is None for r in moving)
+    assert len(searched) == 3  # 0.6 m a scan (the radish logs move ~1 m): every retry_scans scans, not every scan
+
+
+def test_candidates_that_fail_their_confirmation_do_not_restart_the_searches(office: tuple[World, Localizer]) -> None:
+    """Off the map, a search that keeps proposing a place which then does not fit (edmonton's second half in its
+    first half's map: 56 searches in 60 scans) is still searched only every retry_scans scans past the first ten."""
+    _, office_map = office
+
+    @dataclass
+    class WrongCandidates(Localizer):
+        searches: int = 0
+
+        def _search(
+            self, rival_test: bool = True
+        ) -> tuple[LocalizedScan | None, tuple[SE2, float, np.ndarray, bool, bool] | None]:
+            self.searches += 1  # a place far outside the map: the tracked scans cannot fit it
+            return None, (SE2(1e4, 1e4, 0.0), 0.9, np.eye(3), False, False)
+
+    localizer = WrongCandidates(office_map.map_points, office_map.grid_points, _grid=office_map.fresh()._grid)
+    rng = np.random.default_rng(7)
+    corridor = worlds.corridor(60.0)
+    cfg = localizer.config
+    scans = cfg.query_scans + 4 * cfg.retry_scans
+    here = SE2(5.0, 0.0, 0.0)
+    found = [localizer.localize(_points(corridor, here, rng), odom=SE2(0.2 * k, 0.0, 0.0)) for k in range(scans)]
+    assert all(r.pose is None for r in found)
+    # The first ten scans: a candidate each time it is due (then a scan tracking it fails: searched again at once);
+    # after them one search per retry_scans scans.
+    assert localizer.searches <= cfg.query_scans + 4
+    assert localizer.searches >= 4 + cfg.query_scans // 2
 
 
 def test_scans_are_joined_by_their_registration_where_the_odometry_stands_still(
@@ -168,3 +202,38 @@ def test_the_search_lists_distant_leaves_best_first_only_when_asked(office: tupl
     for pose, _ in listed.rivals:
         step = listed.T_map_query.between(pose)
         assert step.translation_norm + far * abs(step.theta) > 1.0
+
+
+def _wall_points(ends: list[tuple[float, float, float, float]], step_m: float = 0.02) -> np.ndarray:
+    """Points every ``step_m`` along each wall (x0, y0, x1, y1), metres."""
+    parts = []
+    for x0, y0, x1, y1 in ends:
+        n = max(2, int(np.hypot(x1 - x0, y1 - y0) / step_m) + 1)
+        t = np.linspace(0.0, 1.0, n)[:, None]
+        parts.append(np.hstack((x0 + t * (x1 - x0), y0 + t * (y1 - y0))))
+    return np.vstack(parts)
+
+
+def test_a_fix_along_a_bare_corridor_is_in_doubt_and_one_in_a_room_is_not() -> None:
+    """The doubt of a fix (how far a pose fitting nearly as well reaches): along a corridor's walls, the window's
+    reach; in a room whose walls all show, a few centimetres; and 14 cm off the room's true pose, at least as far
+    as the truth (it fits better)."""
+    config = LocalizeConfig()
+    corridor = _wall_points([(0.0, 0.03, 40.0, 0.03), (0.0, 2.03, 40.0, 2.03)])
+    grid = LikelihoodGrid(corridor, config.grid_resolution_m, config.grid_sigma_m)
+    pose = SE2(20.0, 1.0, 0.3)
+    seen = corridor[np.abs(corridor[:, 0] - 20.0) < 6.0]
+    scan = pose.inverse().apply(seen)
+    assert doubt_m(grid, [scan], pose, config) >= config.settle_window_m - 1e-9
+
+    # Turned off the grid's axes: walls along cell borders would make the likelihood's cells show.
+    room = SE2(0.037, 0.013, 0.5).apply(_wall_points(
+        [(0.0, 0.0, 4.0, 0.0), (4.0, 0.0, 4.0, 3.0), (4.0, 3.0, 0.0, 3.0), (0.0, 3.0, 0.0, 0.0), (1.0, 1.0, 1.5, 1.0)]
+    ))  # fmt: skip
+    grid = LikelihoodGrid(room, config.grid_resolution_m, config.grid_sigma_m)
+    pose = SE2(1.2, 2.6, 0.9)  # inside the turned room
+    scan = pose.inverse().apply(room)
+    assert doubt_m(grid, [scan], pose, config) <= 0.07
+    off = SE2(pose.x + 0.1, pose.y + 0.1, pose.theta)
+    assert doubt_m(grid, [scan], off, config) >= 0.14
+    assert doubt_m(grid, [scan], off, config) > config.settle_m

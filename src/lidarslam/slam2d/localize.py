@@ -80,10 +80,23 @@ class LocalizeConfig:
     # keeps fitting as the robot moves: orebro, fhw, mit-csail had fixes 4-40 m off that scored unrivalled).
     confirm_scans: int = 2
     # Not found: the global search runs on every scan while its query still grows (the first query_scans), then
-    # again only after this much motion by odometry (a radian counting as half a metre) or this many scans (a log
-    # going where the map is not would otherwise pay a search of the whole map for every scan).
+    # again only once this many scans have renewed half the query and the robot has moved this much by odometry
+    # (a radian counting as half a metre; standing still the query shows nothing new). Not "either": the radish
+    # logs move ~1 m a scan, and edmonton's second half off its first half's map paid a search of the whole map
+    # on 56 of its first 60 scans (147.6 s continued, against 5.3 s for the single run).
     retry_m: float = 0.5
     retry_scans: int = 5
+    # A confirmed fix is reported only once it is settled: no pose farther than settle_m from it (within
+    # settle_window_m and settle_window_deg) fits the current scan or the stacked query within settle_drop of its
+    # likelihood. Otherwise it is tracked and searched again scan by scan. The near misses of 10-21 cm were fixes
+    # whose doubt reached that far: along a corridor the point-to-line fit barely held (fhw: a pose 0.23 m along
+    # it fit the scan as well), a better-fitting pose 14 cm away (orebro's first scan: 0.928 against 0.874), the
+    # stack preferring a pose 12 cm along the corridor (aces: +0.043); right fixes' doubt reached 0.03-0.13 m.
+    settle_m: float = 0.15
+    settle_drop: float = 0.005
+    settle_window_m: float = 0.3
+    settle_step_m: float = 0.03
+    settle_window_deg: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -115,8 +128,8 @@ class Localizer:
     _last_odom: SE2 | None = None
     _poor: int = 0
     _confirming: int = 0  # tracked scans still to fit before the global fix in ``pose`` is reported
-    _searching: int = 0  # scans since the last fix or loss, all without one
-    _since_search: int = 0  # scans since the last global search
+    _searching: int = 0  # scans since the last fix reported or the loss, all without one (candidates too)
+    _since_search: int = 0  # scans since the last global search (the confirmation's re-search too)
     _moved_m: float = 0.0  # odometry motion since the last global search
 
     @staticmethod
@@ -132,6 +145,14 @@ class Localizer:
 
     def localize(self, points: FloatArray, odom: SE2 | None = None, initial: SE2 | None = None) -> LocalizedScan:
         """The map pose of a scan with ``points`` (N, 2, robot frame); ``initial`` skips the global search."""
+        self._since_search += 1
+        found = self._localize(points, odom, initial)
+        # Counted until a fix is reported, not reset by a candidate: off the map (edmonton's second half in its first
+        # half's map) wrong candidates kept turning up, each restarting a search on every scan (56 in 60 scans).
+        self._searching = 0 if found.fixed is not None else self._searching + 1
+        return found
+
+    def _localize(self, points: FloatArray, odom: SE2 | None, initial: SE2 | None) -> LocalizedScan:
         cfg = self.config
         step = self._last_odom.between(odom) if (odom is not None and self._last_odom is not None) else None
         self._last_odom = odom
@@ -158,8 +179,8 @@ class Localizer:
                     return self._search_again(fit)
                 return LocalizedScan(fit[0], "tracked", fit[1], fit[2])
             if self._confirming > 0:
-                self.pose, self._confirming = None, 0  # the fix did not hold: search again
-                return self._global()
+                self.pose, self._confirming = None, 0  # the fix did not hold: search again when due
+                return self._global_when_due()
             self._poor += 1
             if self._poor < cfg.lost_after:
                 self.pose = guess
@@ -207,19 +228,14 @@ class Localizer:
         return match.T_ref_cur
 
     def _global_when_due(self) -> LocalizedScan:
-        """The global search, on every scan while its query grows, then after enough motion (see the config)."""
+        """The global search, on every scan while its query grows, then once it is half new (see the config)."""
         cfg = self.config
-        self._searching += 1
-        self._since_search += 1
-        if self._searching > cfg.query_scans and self._since_search < cfg.retry_scans and self._moved_m < cfg.retry_m:
+        if self._searching >= cfg.query_scans and (self._since_search < cfg.retry_scans or self._moved_m < cfg.retry_m):
             return LocalizedScan(None, "not localized", 0.0, reason="not found here; searching again after more motion")
-        self._since_search, self._moved_m = 0, 0.0
-        found = self._global()
-        if self.pose is not None:
-            self._searching = 0
-        return found
+        return self._global()
 
     def _global(self) -> LocalizedScan:
+        self._since_search, self._moved_m = 0, 0.0
         failure, fit = self._search()
         if fit is None:
             assert failure is not None
@@ -237,18 +253,30 @@ class Localizer:
         scan, while the grown query scored 0.50-0.65 there and 0.88-0.93 at the true place), and only once no rival
         scores nearly as well (until then it is tracked and searched again scan by scan). Elsewhere: that place is
         confirmed in its turn, unless a distant pose scores nearly as well there."""
+        self._since_search, self._moved_m = 0, 0.0
         failure, again = self._search(rival_test=False)
         if again is not None and fit[0].between(again[0]).translation_norm <= self.config.rival_distance_m:
             self.pose = again[0]  # refined on the grown query: the tracked pose may carry the first fit's error
             if again[4]:  # a twin still scores as well (mit-csail: 0.975 against 0.970 13.6 m away): wait
                 self._confirming = 1
                 return _not_localized("ambiguous: a distant pose scores as well; the fix is being confirmed")
+            doubt_m = self.doubt_m(again[0])
+            if doubt_m > self.config.settle_m:  # a corridor or a better fit nearby: wait for the scans to settle it
+                self._confirming = 1
+                return _not_localized(f"unsettled: a pose {doubt_m:.2f} m away fits as well; being confirmed")
             return LocalizedScan(again[0], "global", again[1], again[2])
         self.pose = None
         if again is None or again[4]:
             return failure if failure is not None else _not_localized("ambiguous: a distant pose scores as well")
         self.pose, self._confirming = again[0], self.config.confirm_scans
         return LocalizedScan(None, "not localized", 0.0, reason="the fix moved as the query grew, being confirmed")
+
+    def doubt_m(self, pose: SE2) -> float:
+        """How far the doubt of a fix at ``pose`` reaches on the current scan and the stacked query (metres; see
+        :func:`doubt_m`)."""
+        cfg, current = self.config, self._history[-1][0]
+        scans = [current[voxel_downsample(current, cfg.query_voxel_m)], self._stacked_query()]
+        return doubt_m(self._likelihood_grid(), scans, pose, cfg)
 
     def _search(
         self, rival_test: bool = True
@@ -394,6 +422,25 @@ class Localizer:
         if score < cfg.min_fit_score:
             return None
         return match.T_ref_cur, score, match.covariance, match.degenerate
+
+
+def doubt_m(grid: LikelihoodGrid, scans: list[FloatArray], pose: SE2, config: LocalizeConfig) -> float:
+    """The farthest distance from ``pose`` (metres, within ``config.settle_window_m``) of a pose, turned by up to
+    ``settle_window_deg`` too, where one of ``scans`` ((N, 2) each, robot frame) fits the smooth likelihood within
+    ``settle_drop`` of its fit at ``pose``: along a corridor the window's reach, in a corner a few centimetres."""
+    steps = np.arange(-config.settle_window_m, config.settle_window_m + 1e-9, config.settle_step_m)
+    gx, gy = np.meshgrid(steps, steps, indexing="ij")
+    offsets = np.column_stack((gx.ravel(), gy.ravel()))
+    distance = np.hypot(offsets[:, 0], offsets[:, 1])
+    dthetas = np.radians(np.linspace(-config.settle_window_deg, config.settle_window_deg, 5))
+    doubt = 0.0
+    for points in scans:
+        if points.shape[0] == 0:
+            continue
+        here = grid.score_smooth(points, pose)
+        near = (grid.score_smooth_near(points, pose, offsets, dthetas) >= here - config.settle_drop).any(axis=0)
+        doubt = max(doubt, float(distance[near].max()))
+    return doubt
 
 
 def _not_localized(reason: str) -> LocalizedScan:
