@@ -38,12 +38,13 @@ def statistical_outlier_mask(
 
 
 def radius_outlier_mask(
-    points: NDArray[np.float64], *, radius_m: float = 0.05, min_neighbors: int = 4
+    points: NDArray[np.float64], *, radius_m: float = 0.05, min_neighbors: int = 4, workers: int = 1
 ) -> NDArray[np.bool_]:
-    """Keep points with at least ``min_neighbors`` other points within ``radius_m``."""
+    """Keep points with at least ``min_neighbors`` other points within ``radius_m`` (``workers``: the query's
+    threads; the counts do not depend on them)."""
     if len(points) == 0:
         return np.ones(0, dtype=bool)
-    counts = cKDTree(points).query_ball_point(points, r=radius_m, return_length=True)
+    counts = cKDTree(points).query_ball_point(points, r=radius_m, return_length=True, workers=workers)
     return np.asarray(counts - 1 >= min_neighbors)
 
 
@@ -59,7 +60,7 @@ def outlier_filtered(points: NDArray[np.float64], *, neighbors: int = 16, std_ra
     ``workers``: threads of the KD-tree queries (scipy's; the distances do not depend on them).
     The map of stray-office-a (495 k points): 4.45 -> 3.0 s CPU, the same points to the bit."""
     if len(points) <= neighbors:  # statistical_outlier_mask keeps them all
-        return radius_filtered(points, radius_m=radius_m, min_neighbors=min_neighbors, workers=workers)
+        return points[radius_outlier_mask(points, radius_m=radius_m, min_neighbors=min_neighbors, workers=workers)]
     dist, idx = cKDTree(points).query(points, k=neighbors + 1, workers=workers)
     mean_d = dist[:, 1:].mean(axis=1)
     keep = mean_d <= mean_d.mean() + std_ratio * mean_d.std()
@@ -79,15 +80,6 @@ def outlier_filtered(points: NDArray[np.float64], *, neighbors: int = 16, std_ra
         counts = cKDTree(kept).query_ball_point(kept[unsure], r=radius_m, return_length=True, workers=workers)
         stays[unsure] = counts - 1 >= min_neighbors
     return kept[stays]
-
-
-def radius_filtered(points: NDArray[np.float64], *, radius_m: float, min_neighbors: int,
-                    workers: int = -1) -> NDArray[np.float64]:
-    """``points`` (N, 3) with at least ``min_neighbors`` others within ``radius_m`` (:func:`radius_outlier_mask`)."""
-    if len(points) == 0:
-        return points
-    counts = cKDTree(points).query_ball_point(points, r=radius_m, return_length=True, workers=workers)
-    return points[counts - 1 >= min_neighbors]
 
 
 def overlap_fraction(a: NDArray[np.float64], b: NDArray[np.float64], *, radius_m: float) -> float:

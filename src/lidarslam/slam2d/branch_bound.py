@@ -94,22 +94,14 @@ class LikelihoodGrid:
         """As :meth:`score`, the grid interpolated bilinearly between cell centres (smooth in the pose)."""
         if points.shape[0] == 0:
             return 0.0
-        base = self.grids[0]
         u = (pose.apply(points) - self.origin) / self.resolution - 0.5
-        i = np.clip(np.floor(u).astype(np.int64), 0, np.array(base.shape) - 2)
-        f = np.clip(u - i, 0.0, 1.0)
-        ix, iy, fx, fy = i[:, 0], i[:, 1], f[:, 0], f[:, 1]
-        lower = base[ix, iy] * (1.0 - fy) + base[ix, iy + 1] * fy
-        upper = base[ix + 1, iy] * (1.0 - fy) + base[ix + 1, iy + 1] * fy
-        return float(np.mean(lower * (1.0 - fx) + upper * fx))
+        return float(np.mean(self._bilinear(u[:, 0], u[:, 1])))
 
     def score_smooth_near(
         self, points: FloatArray, pose: SE2, offsets_m: FloatArray, dthetas_rad: FloatArray
     ) -> FloatArray:
         """:meth:`score_smooth` of ``points`` (N, 2, query frame) at every pose ``pose`` shifted by ``offsets_m``
         (K, 2, map frame) and turned by ``dthetas_rad`` (R,): (R, K) mean likelihoods."""
-        base = self.grids[0]
-        top = np.array(base.shape) - 2
         out = np.empty((dthetas_rad.size, offsets_m.shape[0]))
         chunk = max(1, 2_000_000 // max(points.shape[0], 1))
         for r, dtheta in enumerate(dthetas_rad):
@@ -118,13 +110,19 @@ class LikelihoodGrid:
                 b = min(a + chunk, offsets_m.shape[0])
                 ux = (turned[None, :, 0] + offsets_m[a:b, None, 0] - self.origin[0]) / self.resolution - 0.5
                 uy = (turned[None, :, 1] + offsets_m[a:b, None, 1] - self.origin[1]) / self.resolution - 0.5
-                ix = np.clip(np.floor(ux).astype(np.int64), 0, top[0])
-                iy = np.clip(np.floor(uy).astype(np.int64), 0, top[1])
-                fx, fy = np.clip(ux - ix, 0.0, 1.0), np.clip(uy - iy, 0.0, 1.0)
-                lower = base[ix, iy] * (1.0 - fy) + base[ix, iy + 1] * fy
-                upper = base[ix + 1, iy] * (1.0 - fy) + base[ix + 1, iy + 1] * fy
-                out[r, a:b] = (lower * (1.0 - fx) + upper * fx).mean(axis=1)
+                out[r, a:b] = self._bilinear(ux, uy).mean(axis=1)
         return out
+
+    def _bilinear(self, ux: FloatArray, uy: FloatArray) -> FloatArray:
+        """The base grid interpolated at continuous cell coordinates ``ux``, ``uy`` (any one shape; cell centres at
+        integers), clamped onto the grid."""
+        base = self.grids[0]
+        ix = np.clip(np.floor(ux).astype(np.int64), 0, base.shape[0] - 2)
+        iy = np.clip(np.floor(uy).astype(np.int64), 0, base.shape[1] - 2)
+        fx, fy = np.clip(ux - ix, 0.0, 1.0), np.clip(uy - iy, 0.0, 1.0)
+        lower = base[ix, iy] * (1.0 - fy) + base[ix, iy + 1] * fy
+        upper = base[ix + 1, iy] * (1.0 - fy) + base[ix + 1, iy + 1] * fy
+        return np.asarray(lower * (1.0 - fx) + upper * fx, dtype=np.float64)
 
     def search(
         self,
