@@ -42,6 +42,33 @@ class PreprocessConfig:
 
 
 @dataclass(frozen=True)
+class GyroCalibrationConfig:
+    """``enabled``: estimate and apply (off: the declared calibration always). ``window_s``: the stretch of freely
+    tracked frames one residual spans. ``min_windows`` before a fit, then a fit every ``refit_windows`` more, over
+    the latest ``max_windows`` (a slowly wandering bias is followed; the fit's cost stays bounded).
+    ``huber_deg``: the loss's scale; ``rotation_prior_deg``: how far the declared camera-IMU rotation is trusted
+    (a robust prior of one window's weight: a few windows, or a turn about one axis, leave it where it is).
+    ``probation_deg_s``: until the first fit the gyro prior's sigma grows by this rate (added in quadrature): an
+    unchecked gyro does not hold the first frames against the depth. ``certain_share``: the standard error of a
+    fit's change to the predicted rotations (a rate) must stay below this share of the change; ``material_share``:
+    the change against the prior's gyro sigma. Measured on stray-office-a, its imu.csv perturbed (ATE cm before ->
+    after, no IMU 9.85 @60 Hz / 11.56 @10 Hz): clean 5.83 -> 5.95 / 5.36 -> 5.48 (the probation's cost); gyro bias
+    3 deg/s 42.89 -> 8.28 / 14.21 -> 4.63; 1 deg/s 9.66 -> 11.34 / 7.44 -> 6.29; declared rotation 3 deg off 8.17 ->
+    8.09 @60 Hz, 10 deg 13.17 -> 12.61, 90 deg 88.06 -> 62.48 (the 15 s capture's turns leave it uncertain)."""
+
+    enabled: bool = True
+    window_s: float = 0.5
+    min_windows: int = 3
+    refit_windows: int = 1
+    max_windows: int = 400
+    huber_deg: float = 0.5
+    rotation_prior_deg: float = 5.0
+    probation_deg_s: float = 10.0
+    certain_share: float = 0.33
+    material_share: float = 0.5
+
+
+@dataclass(frozen=True)
 class MotionConfig:
     """Constant-velocity prediction from the poses of the last ``velocity_window_s``, scaled by ``damping``;
     with ``use_gyro`` and IMU samples, the rotation comes from the integrated gyro instead. The prediction is
@@ -86,6 +113,7 @@ class MotionConfig:
     cv_angular_accel_sigma_rad_per_s2: float = 1.0
     cv_warmup_s: float = 0.3
     cv_reference_cost: float = 0.0075
+    gyro_calibration: GyroCalibrationConfig = field(default_factory=GyroCalibrationConfig)
 
 
 @dataclass(frozen=True)

@@ -27,7 +27,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lidarslam.depth3d import keyframes, preprocess, tracking
-from lidarslam.depth3d.config import MapperConfig, config_to_dict
+from lidarslam.depth3d.config import GyroCalibrationConfig, MapperConfig, MotionConfig, config_to_dict
+from lidarslam.depth3d.gyro_calibration import GyroCalibrator
 from lidarslam.depth3d.keyframe import Keyframe, MapperStats
 from lidarslam.depth3d.loop_closure import LoopVerifier, keyframe_target
 from lidarslam.depth3d.mapfile import SavedMap3D
@@ -60,6 +61,7 @@ class _Native:
     rays: preprocess.RayCache = field(default_factory=dict)
     loops: LoopVerifier | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+    calibrated: tuple[Any, Any, ImuSamples | None] = (None, None, None)  # (imu, fit, the imu with the fit applied)
 
 
 def make_mapper(config: MapperConfig | None = None, *, imu: ImuSamples | None = None) -> DepthMapper:
@@ -123,6 +125,7 @@ class Mapper3D(DepthMapper):
         self.session = 0  # this capture's number in the map (continuing(): one more than the saved map's)
         self.session_start = 0  # its first keyframe: the local map holds none older
         self.start_pose: NDArray[np.float64] | None = None  # continuing(): T_world_camera of the first frame
+        self.gyro_calibrator = GyroCalibrator(config.motion.gyro_calibration)  # the gyro checked against the depth
         self._native = _Native()
 
     @classmethod
@@ -164,6 +167,7 @@ class Mapper3D(DepthMapper):
         state.setdefault("session", 0)
         state.setdefault("session_start", 0)
         state.setdefault("start_pose", None)
+        state.setdefault("gyro_calibrator", GyroCalibrator(GyroCalibrationConfig(enabled=False)))
         self.__dict__.update(state)
         self._native = _Native()
 
@@ -183,6 +187,7 @@ class Mapper3D(DepthMapper):
         T_pred, gyro, inertial = self._predict(frame.stamp)  # gyro rotation, inertial or constant velocity
         tracked = self._track(source, T_pred, frame.stamp, gyro=gyro, accel=inertial is not None)  # to the map
         T = self._estimate(source, tracked, T_pred, frame.stamp, gyro=gyro, inertial=inertial)  # and the prior
+        self._check_gyro(frame.stamp, source, T, tracked)
         self._update_motion(T, T_pred, inertial, frame.stamp, lost=tracked.lost)  # inertial, averaged velocity
         self._record(frame, T, lost=tracked.lost)
         self._update_map(frame, T, tracked)  # a keyframe now and then, a loop candidate verified
@@ -329,8 +334,55 @@ class Mapper3D(DepthMapper):
         """T_world_camera (4, 4) predicted at ``stamp`` from the last tracked frame (:func:`tracking.predict`),
         whether the rotation came from the gyro, and the inertial step (None without one)."""
         base = self._last_tracked()
-        return tracking.predict(self.config.motion, self.imu, self._pose(base), self.stamps[base], stamp,
+        return tracking.predict(self.config.motion, self._calibrated_imu(), self._pose(base), self.stamps[base], stamp,
                                 velocity=self.velocity, v_world=self.v_world, mean_force=self.mean_force)
+
+    def _check_gyro(self, stamp: float, source: Prepared, T: NDArray[np.float64], tracked: _Tracking) -> None:
+        """The raw gyro beside the depth alone (:mod:`lidarslam.depth3d.gyro_calibration`): a window of freely
+        tracked frames closes with the frame registered to its first (GICP, frame to frame: neither the map nor the
+        fused poses, which the gyro's prior shaped, enter the depth's rotation)."""
+        cal = self.gyro_calibrator
+        if not cal.config.enabled or self.imu is None:
+            return
+        free = not (tracked.lost or tracked.relocalizing or tracked.rescued or tracked.restart)
+        cal.step(stamp, free, self.imu)
+        if not free:
+            return
+        if cal.due(stamp) and cal.start_pose is not None and cal.start_points is not None:
+            reg = self._registration()
+            T_init = se3_inverse(cal.start_pose) @ T
+            got = reg.align(reg.prepare(cal.start_points, as_target=True), source, T_init)
+            ok = tracking.trusted(self.config.tracking, got, T_init)
+            cal.close(stamp, got.T_target_source[:3, :3] if ok else None, self.imu,
+                      self.config.motion.gyro_sigma_deg_per_s)
+        if cal.start_stamp is None:
+            cal.open(stamp, T, source.points)
+
+    def _motion(self) -> MotionConfig:
+        """The motion prior's config. The gyro's sigma grows, added in quadrature, by what is not known of its
+        calibration: ``gyro_calibration.probation_deg_s`` until the first fit, the fit's own standard error (a rate,
+        :attr:`GyroFit.change_sigma_deg_s`) while one is applied; a fit that confirms the declared calibration
+        leaves it as configured."""
+        cal = self.gyro_calibrator
+        c = self.config.motion
+        if not cal.config.enabled or self.imu is None:
+            return c
+        if cal.fit is None:
+            extra = cal.config.probation_deg_s
+        elif cal.fit.applied:
+            extra = cal.fit.change_sigma_deg_s
+        else:
+            return c
+        return dataclasses.replace(c, gyro_sigma_deg_per_s=float(np.hypot(c.gyro_sigma_deg_per_s, extra)))
+
+    def _calibrated_imu(self) -> ImuSamples | None:
+        """The IMU samples with the gyro calibration applied (the same object while none is), cached per samples
+        and fit."""
+        imu, fit, out = self._native.calibrated
+        if imu is not self.imu or fit is not self.gyro_calibrator.fit:
+            out = self.gyro_calibrator.calibrated(self.imu)
+            self._native.calibrated = (self.imu, self.gyro_calibrator.fit, out)
+        return out
 
     def _update_motion(self, T: NDArray[np.float64], T_pred: NDArray[np.float64], inertial: InertialStep | None,
                        stamp: float, *, lost: bool) -> None:
@@ -348,19 +400,19 @@ class Mapper3D(DepthMapper):
     def _prior_info(self, dt: float, *, gyro: bool, accel: bool,
                     free: RegistrationResult | None = None) -> NDArray[np.float64]:
         """(6, 6) information of the prediction ``dt`` s ahead (:func:`tracking.prior_info`)."""
-        return tracking.prior_info(self.config.motion, dt, self.velocity_age_s, gyro=gyro, accel=accel, free=free)
+        return tracking.prior_info(self._motion(), dt, self.velocity_age_s, gyro=gyro, accel=accel, free=free)
 
     def _fuse_prior(self, result: RegistrationResult, T_pred: NDArray[np.float64], stamp: float, *,
                     gyro: bool, accel: bool) -> NDArray[np.float64]:
         """The registration weighed against the prediction by their information (:func:`tracking.fuse_prior`)."""
-        return tracking.fuse_prior(self.config.motion, result, T_pred, self._since_tracked(stamp),
+        return tracking.fuse_prior(self._motion(), result, T_pred, self._since_tracked(stamp),
                                    self.velocity_age_s, gyro=gyro, accel=accel)
 
     def _prior_gicp(self, source: Prepared, T: NDArray[np.float64], T_pred: NDArray[np.float64], stamp: float, *,
                     gyro: bool, accel: bool, iterations: int,
                     free: RegistrationResult | None = None) -> tuple[NDArray[np.float64], float] | None:
         """GICP with the prior inside against the local map from ``T`` (:func:`tracking.prior_gicp`)."""
-        return tracking.prior_gicp(self.config.motion, self._registration(), self._native.local_map, source, T,
+        return tracking.prior_gicp(self._motion(), self._registration(), self._native.local_map, source, T,
                                    T_pred, self._since_tracked(stamp), self.velocity_age_s, gyro=gyro, accel=accel,
                                    iterations=iterations,
                                    max_correspondence_m=self.config.registration.max_correspondence_m,

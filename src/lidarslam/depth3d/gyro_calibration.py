@@ -1,0 +1,196 @@
+"""The gyro checked against the depth: its bias and the camera-IMU rotation, estimated while mapping.
+
+The gyro's rotation is the mapper's strongest prior, and two errors a reader cannot see turn it against the depth: a
+rotation between the IMU's axes and the camera's other than the one declared (a device, mount or convention the
+reader does not know; ``R_camera_imu`` assumed identity when a bag's ``/tf_static`` lacks the link) and a gyro bias
+(raw rates, as ROS IMU topics and most MEMS parts give them; CoreMotion's are compensated). On stray-office-a @10
+Hz a declared rotation 10° off took the ATE from 5.4 to 16.8 cm, a bias of 3 °/s to 20.5 cm, both worse than no IMU.
+
+While tracking, each stretch of about ``window_s`` of frames registered freely to the local map (the registration
+before any prior is fused, so it does not see the gyro) gives the camera's rotation over it, ``dR_c``, beside the
+raw gyro's preintegrated over the same time, ``dR_i``, and its first-order change with the bias (Forster et al.,
+"On-Manifold Preintegration for Real-Time Visual-Inertial Odometry", 2017: ``dR_i(b) = dR_i Exp(J b)``). The rotation
+``R`` and the bias ``b`` then minimise, under a Huber loss, the residuals of the hand-eye relation (as VINS-Mono
+calibrates its camera-IMU rotation online, Qin et al. 2018)::
+
+    r_k = Log((R dR_i,k Exp(J_k b) R^T)^T dR_c,k)
+
+Their standard errors come from the fit's Jacobian and the residuals' robust spread. A fit replaces the declared
+calibration only where it is certain (its standard error below a share of the change) and the change matters: the
+rate error it removes, ``|b|`` plus the rotation's angle times the median turn rate, exceeds ``material_share``
+of the prior's own ``gyro_sigma_deg_per_s``. A declared calibration that holds is left as it is, to the bit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+from lidarslam.depth3d.config import GyroCalibrationConfig
+from lidarslam.types.depth import ImuSamples
+
+
+@dataclass(frozen=True)
+class GyroFit:
+    """The fitted correction: ``rotvec`` (3,) rad, the declared R_camera_imu becomes ``Exp(rotvec) @ R_camera_imu``;
+    ``bias`` (3,) rad/s in the IMU's axes, subtracted from the gyro; their standard errors; the windows fitted and
+    their median residual before and after (deg); ``applied``: certain and material, so the mapper uses it."""
+
+    rotvec: NDArray[np.float64]
+    bias: NDArray[np.float64]
+    rotvec_sigma: NDArray[np.float64]
+    bias_sigma: NDArray[np.float64]
+    windows: int
+    residual_before_deg: float
+    residual_after_deg: float
+    median_rate_deg_s: float
+    change_deg_s: float  # the median change of a window's predicted rotation, as a rate
+    change_sigma_deg_s: float  # its standard error
+    applied: bool
+
+    def as_dict(self) -> dict[str, object]:
+        return {"rotation_deg": float(np.degrees(np.linalg.norm(self.rotvec))),
+                "rotation_sigma_deg": float(np.degrees(np.linalg.norm(self.rotvec_sigma))),
+                "bias_deg_s": float(np.degrees(np.linalg.norm(self.bias))),
+                "bias_sigma_deg_s": float(np.degrees(np.linalg.norm(self.bias_sigma))),
+                "windows": self.windows, "residual_before_deg": self.residual_before_deg,
+                "residual_after_deg": self.residual_after_deg, "change_deg_s": self.change_deg_s,
+                "change_sigma_deg_s": self.change_sigma_deg_s, "applied": self.applied}
+
+
+def preintegrate(imu: ImuSamples, t0: float, t1: float) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+    """The raw gyro's rotation from t0 to t1 in the IMU's axes (3, 3) and its Jacobian (3, 3) in the bias:
+    ``dR(b) = dR Exp(J b)`` to first order; None when the samples do not cover [t0, t1]."""
+    samples = imu.interval(t0, t1)
+    if samples is None:
+        return None
+    times, gyro, _ = samples
+    h = np.diff(times)
+    steps = Rotation.from_rotvec(0.5 * (gyro[1:] + gyro[:-1]) * h[:, None]).as_matrix()
+    R = np.eye(3)
+    J = np.zeros((3, 3))
+    for step, dt in zip(steps, h, strict=True):
+        R = R @ step
+        J = step.T @ J - dt * np.eye(3)
+    return R, J
+
+
+@dataclass(eq=False)
+class GyroCalibrator:
+    """Windows of freely tracked frames, and the fit over them (:func:`fit_gyro`). The mapper calls :meth:`step`
+    after every frame and, when :meth:`due`, registers the frame to the window's first (:attr:`start_points`) and
+    passes the rotation to :meth:`close`."""
+
+    config: GyroCalibrationConfig = field(default_factory=GyroCalibrationConfig)
+    camera: list[NDArray[np.float64]] = field(default_factory=list)  # dR_c of each window
+    imu: list[NDArray[np.float64]] = field(default_factory=list)  # dR_i, raw, IMU axes
+    jacobian: list[NDArray[np.float64]] = field(default_factory=list)
+    durations: list[float] = field(default_factory=list)
+    fit: GyroFit | None = None
+    start_stamp: float | None = None  # the open window's first frame: stamp, T_world_camera, its points
+    start_pose: NDArray[np.float64] | None = None
+    start_points: NDArray[np.float64] | None = None
+    _open: tuple[NDArray[np.float64], NDArray[np.float64]] = (np.eye(3), np.zeros((3, 3)))  # dR_i and J so far
+    _last: float | None = None
+    _since_fit: int = 0  # windows added since the last fit
+
+    def step(self, stamp: float, tracked: bool, imu: ImuSamples | None) -> None:
+        """The gyro from the previous frame to this one (``tracked``: freely, else the open window ends unused)."""
+        if not self.config.enabled or imu is None:
+            return
+        step = preintegrate(imu, self._last, stamp) if tracked and self._last is not None else None
+        self._last = stamp if tracked else None
+        if step is None:
+            self.start_stamp = self.start_pose = self.start_points = None
+            return
+        R0, J0 = self._open
+        self._open = (R0 @ step[0], step[0].T @ J0 + step[1])
+
+    def due(self, stamp: float) -> bool:
+        """Whether the frame at ``stamp`` closes the open window."""
+        return self.start_stamp is not None and stamp - self.start_stamp >= self.config.window_s
+
+    def open(self, stamp: float, T_world_camera: NDArray[np.float64], points: NDArray[np.float64]) -> None:
+        """A window starts at this frame."""
+        if self.config.enabled:
+            self.start_stamp, self.start_pose, self.start_points = stamp, T_world_camera.copy(), points
+            self._open = (np.eye(3), np.zeros((3, 3)))
+
+    def close(self, stamp: float, R_start_camera: NDArray[np.float64] | None, imu: ImuSamples,
+              prior_gyro_sigma_deg_s: float) -> None:
+        """The depth's rotation from the window's first frame to this one (None: its registration failed, the
+        window is dropped), then a fit when due."""
+        if R_start_camera is not None and self.start_stamp is not None:
+            self.camera.append(np.asarray(R_start_camera, dtype=np.float64))
+            self.imu.append(self._open[0])
+            self.jacobian.append(self._open[1])
+            self.durations.append(stamp - self.start_stamp)
+            self._since_fit += 1
+        extra = len(self.camera) - self.config.max_windows
+        if extra > 0:
+            del self.camera[:extra], self.imu[:extra], self.jacobian[:extra], self.durations[:extra]
+        if len(self.camera) >= self.config.min_windows and self._since_fit >= self.config.refit_windows:
+            self.fit = fit_gyro(np.array(self.camera), np.array(self.imu), np.array(self.jacobian),
+                                np.array(self.durations), imu.R_camera_imu, self.config, prior_gyro_sigma_deg_s)
+            self._since_fit = 0
+        self.start_stamp = self.start_pose = self.start_points = None
+
+    def calibrated(self, imu: ImuSamples | None) -> ImuSamples | None:
+        """``imu`` with the applied fit: the bias taken off the gyro, the camera-IMU rotation corrected; as given
+        while no fit is applied."""
+        fit = self.fit
+        if imu is None or fit is None or not fit.applied:
+            return imu
+        R = Rotation.from_rotvec(fit.rotvec).as_matrix() @ imu.R_camera_imu
+        return ImuSamples(imu.stamps, imu.accel, imu.gyro - fit.bias, R, imu.accel_sign)
+
+
+def fit_gyro(camera: NDArray[np.float64], imu: NDArray[np.float64], jacobian: NDArray[np.float64],
+             durations: NDArray[np.float64], R_camera_imu: NDArray[np.float64], config: GyroCalibrationConfig,
+             prior_gyro_sigma_deg_s: float) -> GyroFit:
+    """The rotation correction and bias over windows (K, 3, 3) each of camera and raw IMU rotations and bias
+    Jacobians, (K,) seconds long, from the declared ``R_camera_imu``; see the module docstring."""
+    Rc = Rotation.from_matrix(camera)
+    R0 = np.asarray(R_camera_imu, dtype=np.float64)
+
+    def residuals(x: NDArray[np.float64]) -> NDArray[np.float64]:
+        R = Rotation.from_rotvec(x[:3]).as_matrix() @ R0
+        moved = np.einsum("kij,j->ki", jacobian, x[3:])
+        Ri = Rotation.from_matrix(imu) * Rotation.from_rotvec(moved)
+        predicted = Rotation.from_matrix(R) * Ri * Rotation.from_matrix(R.T)
+        return np.asarray((predicted.inv() * Rc).as_rotvec().ravel(), dtype=np.float64)
+
+    scale = np.radians(config.huber_deg)
+    prior = scale / np.radians(config.rotation_prior_deg)  # the declared rotation, held like one window at its sigma
+
+    def with_prior(x: NDArray[np.float64]) -> NDArray[np.float64]:
+        return np.concatenate([residuals(x), prior * x[:3]])
+
+    r0 = residuals(np.zeros(6))
+    out = least_squares(with_prior, np.zeros(6), loss="huber", f_scale=scale, x_scale=np.full(6, 0.01))
+    r = out.fun[:-3]
+    spread = 1.4826 * float(np.median(np.abs(r - np.median(r))))
+    try:
+        cov = np.linalg.inv(out.jac.T @ out.jac) * spread**2
+    except np.linalg.LinAlgError:
+        cov = np.full((6, 6), np.inf)
+    sigma = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    rotvec, bias = out.x[:3], out.x[3:]
+    norms = np.linalg.norm(r0.reshape(-1, 3), axis=1), np.linalg.norm(r.reshape(-1, 3), axis=1)
+    rate = float(np.median(np.linalg.norm(Rc.as_rotvec(), axis=1) / durations))
+    # What the fit changes in each window's predicted rotation, as a rate, and that change's standard error through
+    # the fit's covariance (a rotation about the only axis turned, unobservable, changes nothing and weighs
+    # nothing); certain when the error is small against the change, material against the prior's own sigma.
+    change = np.linalg.norm((r0 - r).reshape(-1, 3), axis=1) / durations
+    rows = out.jac[:-3].reshape(-1, 3, 6)
+    spread_k = np.sqrt(np.clip(np.einsum("kij,jl,kil->k", rows, cov, rows), 0.0, None)) / durations
+    removed, removed_sigma = float(np.median(change)), float(np.median(spread_k))
+    certain = removed_sigma <= config.certain_share * removed
+    material = removed > config.material_share * np.radians(prior_gyro_sigma_deg_s)
+    return GyroFit(rotvec, bias, sigma[:3], sigma[3:], len(camera), float(np.degrees(np.median(norms[0]))),
+                   float(np.degrees(np.median(norms[1]))), float(np.degrees(rate)), float(np.degrees(removed)),
+                   float(np.degrees(removed_sigma)), bool(certain and material))
