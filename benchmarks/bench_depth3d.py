@@ -205,6 +205,69 @@ def bench_phases(capture: Capture, rate_hz: float, phases: int, *, use_imu: bool
     return rows
 
 
+#: The gyro faults of ``--imu-faults``: (label, gyro bias deg/s, declared camera-IMU rotation off by deg, about an axis)
+IMU_FAULTS: list[tuple[str, float, float, tuple[float, float, float]]] = [
+    ("as recorded", 0.0, 0.0, (0.0, 0.0, 1.0)),
+    ("gyro bias 1 deg/s", 1.0, 0.0, (0.0, 0.0, 1.0)),
+    ("gyro bias 3 deg/s", 3.0, 0.0, (0.0, 0.0, 1.0)),
+    ("rotation 10 deg off", 0.0, 10.0, (0.3, 1.0, -0.4)),
+    ("rotation 90 deg off (oblique)", 0.0, 90.0, (0.3, 1.0, -0.4)),
+    ("axes mixed up (90 deg about z)", 0.0, 90.0, (0.0, 0.0, 1.0)),
+]
+
+
+def faulty_imu(imu: Any, bias_deg_s: float, off_deg: float, axis: tuple[float, float, float]) -> Any:
+    """``imu`` with a constant gyro bias (along a fixed oblique direction of the IMU's axes) and its declared
+    camera-IMU rotation turned by ``off_deg`` about ``axis`` (in the camera's axes)."""
+    from scipy.spatial.transform import Rotation
+
+    from lidarslam.types.depth import ImuSamples
+
+    d = np.array([0.6, -0.5, 0.62]) / np.linalg.norm([0.6, -0.5, 0.62])
+    a = np.asarray(axis, dtype=float) / np.linalg.norm(axis)
+    R = Rotation.from_rotvec(np.radians(off_deg) * a).as_matrix() @ imu.R_camera_imu
+    return ImuSamples(imu.stamps, imu.accel, imu.gyro + np.radians(bias_deg_s) * d, R, imu.accel_sign)
+
+
+def bench_imu_faults(stray: Capture) -> list[dict[str, Any]]:
+    """``ours`` on stray-office-a @60 Hz and @10 Hz (phase 0) with its imu.csv given each fault of
+    :data:`IMU_FAULTS`, with the gyro's calibration (``motion.gyro_calibration``) and without it, beside no IMU."""
+    import dataclasses
+
+    off = MapperConfig()
+    off = dataclasses.replace(off, motion=dataclasses.replace(
+        off.motion, gyro_calibration=dataclasses.replace(off.motion.gyro_calibration, enabled=False)))
+    rows = []
+    for rate, cap in (("60 Hz", stray), ("10 Hz", phase_capture(stray, 10.0, 0))):
+        frames = preload(cap)
+        none = run_capture(frames, MapperConfig(), use_imu=False, max_samples=1)
+        none_cm = 100 * ate(none.mapper.trajectory(), cap.reference).rmse_m
+        for label, bias, rot, axis in IMU_FAULTS:
+            print(f"  imu faults @{rate}: {label} ...", file=sys.stderr, flush=True)
+            faulty = Capture(frames.name, frames.frames, frames.reference, faulty_imu(stray.imu, bias, rot, axis),
+                             frames.format, frames.notes)
+            row: dict[str, Any] = {"rate": rate, "fault": label, "no_imu_cm": none_cm}
+            for key, cfg in (("calibrated", MapperConfig()), ("uncalibrated", off)):
+                result = run_capture(faulty, cfg, max_samples=1)
+                row[f"{key}_cm"] = 100 * ate(result.mapper.trajectory(), cap.reference).rmse_m
+                fit = getattr(result.mapper, "gyro_calibrator", None)
+                if key == "calibrated" and fit is not None and fit.fit is not None:
+                    row["fit"] = fit.fit.as_dict()
+            rows.append(row)
+    return rows
+
+
+def render_imu_faults(rows: list[dict[str, Any]]) -> list[str]:
+    lines = ["| rate | imu.csv | ATE cm, calibrated | uncalibrated | no IMU | fitted bias deg/s | fitted rotation deg "
+             "| applied |", "|---|---|---:|---:|---:|---:|---:|---|"]
+    for r in rows:
+        f = r.get("fit") or {}
+        lines.append(f"| {r['rate']} | {r['fault']} | {fmt(r['calibrated_cm'])} | {fmt(r['uncalibrated_cm'])} "
+                     f"| {fmt(r['no_imu_cm'])} | {fmt(f.get('bias_deg_s'), 2)} | {fmt(f.get('rotation_deg'))} "
+                     f"| {'yes' if f.get('applied') else 'no'} |")
+    return lines
+
+
 def reference_check(label: str, capture: Capture) -> dict[str, Any]:
     """The depth against the capture's reference (:mod:`lidarslam.depth3d.consistency`), on the keyframes of a run
     without the IMU: how far the refinement started at the reference's poses moves from them, beside the keyframe
@@ -361,6 +424,9 @@ def main() -> int:
     ap.add_argument("--no-imu", action="store_true",
                     help="only the runs without imu.csv: ours-no-imu on stray-office-a and its phases, ours on "
                          "7-Scenes (which has no IMU)")
+    ap.add_argument("--imu-faults", action="store_true",
+                    help="only the gyro-fault table: stray-office-a @60 / @10 Hz with its imu.csv biased or its camera-"
+                         "IMU rotation wrong, the gyro calibration on and off (printed, and kept in --out)")
     ap.add_argument("--reference-check", action="store_true",
                     help="also measure how far the depth's own optimum lies from each capture's reference "
                          "(lidarslam.depth3d.consistency, on a run without the IMU)")
@@ -396,6 +462,13 @@ def main() -> int:
         plan = [(label, cap, [m for m in methods if m in keep]) for label, cap, methods in plan]
     if args.only:
         plan = [p for p in plan if any(part in p[0] for part in args.only.split(","))]
+    if args.imu_faults:
+        rows = bench_imu_faults(stray)
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps({"imu_faults": rows,
+                                        "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}, indent=2) + "\n")
+        print("\n".join(render_imu_faults(rows)))
+        return 0
     if args.from_json:
         report = json.loads(args.from_json.read_text())
         if args.write_docs:

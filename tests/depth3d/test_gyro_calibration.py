@@ -65,6 +65,16 @@ def test_the_fit_finds_a_wrong_declared_rotation_and_a_bias() -> None:
     assert fit.residual_after_deg < fit.residual_before_deg
 
 
+def test_an_axis_mix_up_is_found_beyond_the_fine_fits_prior() -> None:
+    """A reader that swapped two axes (90 degrees about z): far outside the declared rotation's 5 degree prior, found
+    among the 24 axis conventions, then fitted finely."""
+    R_off = Rotation.from_rotvec(np.radians([1.0, -2.0, 90.0])).as_matrix()
+    fit = fit_gyro(*_windows(R_off, np.zeros(3), 6, 0.4), np.eye(3), GyroCalibrationConfig(), 0.3)
+    assert fit.applied
+    R_fit = Rotation.from_rotvec(fit.rotvec).as_matrix()
+    assert np.degrees(Rotation.from_matrix(R_fit.T @ R_off).magnitude()) < 2.0
+
+
 def test_a_declared_calibration_that_holds_is_kept() -> None:
     fit = fit_gyro(*_windows(np.eye(3), np.zeros(3), 40, 0.4), np.eye(3), GyroCalibrationConfig(), 0.3)
     assert not fit.applied

@@ -51,10 +51,8 @@ class GyroCalibrationConfig:
     ``probation_deg_s``: until the first fit the gyro prior's sigma grows by this rate (added in quadrature): an
     unchecked gyro does not hold the first frames against the depth. ``certain_share``: the standard error of a
     fit's change to the predicted rotations (a rate) must stay below this share of the change; ``material_share``:
-    the change against the prior's gyro sigma. Measured on stray-office-a, its imu.csv perturbed (ATE cm before ->
-    after, no IMU 9.85 @60 Hz / 11.56 @10 Hz): clean 5.83 -> 5.95 / 5.36 -> 5.48 (the probation's cost); gyro bias
-    3 deg/s 42.89 -> 8.28 / 14.21 -> 4.63; 1 deg/s 9.66 -> 11.34 / 7.44 -> 6.29; declared rotation 3 deg off 8.17 ->
-    8.09 @60 Hz, 10 deg 13.17 -> 12.61, 90 deg 88.06 -> 62.48 (the 15 s capture's turns leave it uncertain)."""
+    the change against the prior's gyro sigma. Measured on stray-office-a with its imu.csv given a bias or a wrong
+    rotation, on and off: docs/BENCHMARKS.md, ``bench_depth3d.py --imu-faults``."""
 
     enabled: bool = True
     window_s: float = 0.5

@@ -6,8 +6,9 @@ reader does not know; ``R_camera_imu`` assumed identity when a bag's ``/tf_stati
 (raw rates, as ROS IMU topics and most MEMS parts give them; CoreMotion's are compensated). On stray-office-a @10
 Hz a declared rotation 10° off took the ATE from 5.4 to 16.8 cm, a bias of 3 °/s to 20.5 cm, both worse than no IMU.
 
-While tracking, each stretch of about ``window_s`` of frames registered freely to the local map (the registration
-before any prior is fused, so it does not see the gyro) gives the camera's rotation over it, ``dR_c``, beside the
+While tracking, each stretch of about ``window_s`` of freely tracked frames closes with its last frame registered to
+its first (frame to frame: neither the map nor the fused poses, which the gyro's prior shaped, enter; registered to
+the local map instead, a 3 deg/s bias read 1.3), the camera's rotation over it, ``dR_c``, beside the
 raw gyro's preintegrated over the same time, ``dR_i``, and its first-order change with the bias (Forster et al.,
 "On-Manifold Preintegration for Real-Time Visual-Inertial Odometry", 2017: ``dR_i(b) = dR_i Exp(J b)``). The rotation
 ``R`` and the bias ``b`` then minimise, under a Huber loss, the residuals of the hand-eye relation (as VINS-Mono
@@ -15,10 +16,13 @@ calibrates its camera-IMU rotation online, Qin et al. 2018)::
 
     r_k = Log((R dR_i,k Exp(J_k b) R^T)^T dR_c,k)
 
-Their standard errors come from the fit's Jacobian and the residuals' robust spread. A fit replaces the declared
-calibration only where it is certain (its standard error below a share of the change) and the change matters: the
-rate error it removes, ``|b|`` plus the rotation's angle times the median turn rate, exceeds ``material_share``
-of the prior's own ``gyro_sigma_deg_per_s``. A declared calibration that holds is left as it is, to the bit.
+An axis mix-up (one of the 24 rotations that map axes onto axes, put before the declared rotation) that explains the
+windows far better than the declared one is fitted too, and the lower cost wins. The standard errors come from the
+fit's Jacobian and the residuals' robust spread. The rotation and the bias each replace the declared calibration
+only where certain (the standard error of what that part changes in the windows' predicted rotations below a share
+of the change) and material: the change, a rate, exceeds ``material_share`` of the prior's own
+``gyro_sigma_deg_per_s``. A declared calibration that holds is left as it is. Until the first fit the mapper holds an
+unchecked gyro less tightly (``probation_deg_s``), and while a fit is applied its standard error widens the prior.
 """
 
 from __future__ import annotations
@@ -38,7 +42,8 @@ from lidarslam.types.depth import ImuSamples
 class GyroFit:
     """The fitted correction: ``rotvec`` (3,) rad, the declared R_camera_imu becomes ``Exp(rotvec) @ R_camera_imu``;
     ``bias`` (3,) rad/s in the IMU's axes, subtracted from the gyro; their standard errors; the windows fitted and
-    their median residual before and after (deg); ``applied``: certain and material, so the mapper uses it."""
+    their median residual before and after (deg). Each part is applied on its own, when certain and material
+    (``rotation_applied``, ``bias_applied``); ``applied``: either is."""
 
     rotvec: NDArray[np.float64]
     bias: NDArray[np.float64]
@@ -48,9 +53,22 @@ class GyroFit:
     residual_before_deg: float
     residual_after_deg: float
     median_rate_deg_s: float
-    change_deg_s: float  # the median change of a window's predicted rotation, as a rate
+    change_deg_s: float  # the median change of a window's predicted rotation by the applied parts, as a rate
     change_sigma_deg_s: float  # its standard error
-    applied: bool
+    rotation_applied: bool
+    bias_applied: bool
+
+    @property
+    def applied(self) -> bool:
+        return self.rotation_applied or self.bias_applied
+
+    @property
+    def applied_rotvec(self) -> NDArray[np.float64]:
+        return self.rotvec if self.rotation_applied else np.zeros(3)
+
+    @property
+    def applied_bias(self) -> NDArray[np.float64]:
+        return self.bias if self.bias_applied else np.zeros(3)
 
     def as_dict(self) -> dict[str, object]:
         return {"rotation_deg": float(np.degrees(np.linalg.norm(self.rotvec))),
@@ -59,7 +77,8 @@ class GyroFit:
                 "bias_sigma_deg_s": float(np.degrees(np.linalg.norm(self.bias_sigma))),
                 "windows": self.windows, "residual_before_deg": self.residual_before_deg,
                 "residual_after_deg": self.residual_after_deg, "change_deg_s": self.change_deg_s,
-                "change_sigma_deg_s": self.change_sigma_deg_s, "applied": self.applied}
+                "change_sigma_deg_s": self.change_sigma_deg_s, "rotation_applied": self.rotation_applied,
+                "bias_applied": self.bias_applied}
 
 
 def preintegrate(imu: ImuSamples, t0: float, t1: float) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
@@ -145,8 +164,8 @@ class GyroCalibrator:
         fit = self.fit
         if imu is None or fit is None or not fit.applied:
             return imu
-        R = Rotation.from_rotvec(fit.rotvec).as_matrix() @ imu.R_camera_imu
-        return ImuSamples(imu.stamps, imu.accel, imu.gyro - fit.bias, R, imu.accel_sign)
+        R = Rotation.from_rotvec(fit.applied_rotvec).as_matrix() @ imu.R_camera_imu
+        return ImuSamples(imu.stamps, imu.accel, imu.gyro - fit.applied_bias, R, imu.accel_sign)
 
 
 def fit_gyro(camera: NDArray[np.float64], imu: NDArray[np.float64], jacobian: NDArray[np.float64],
@@ -154,24 +173,28 @@ def fit_gyro(camera: NDArray[np.float64], imu: NDArray[np.float64], jacobian: ND
              prior_gyro_sigma_deg_s: float) -> GyroFit:
     """The rotation correction and bias over windows (K, 3, 3) each of camera and raw IMU rotations and bias
     Jacobians, (K,) seconds long, from the declared ``R_camera_imu``; see the module docstring."""
-    Rc = Rotation.from_matrix(camera)
-    R0 = np.asarray(R_camera_imu, dtype=np.float64)
-
-    def residuals(x: NDArray[np.float64]) -> NDArray[np.float64]:
-        R = Rotation.from_rotvec(x[:3]).as_matrix() @ R0
-        moved = np.einsum("kij,j->ki", jacobian, x[3:])
-        Ri = Rotation.from_matrix(imu) * Rotation.from_rotvec(moved)
-        predicted = Rotation.from_matrix(R) * Ri * Rotation.from_matrix(R.T)
-        return np.asarray((predicted.inv() * Rc).as_rotvec().ravel(), dtype=np.float64)
-
+    Rc, Ri = Rotation.from_matrix(camera), Rotation.from_matrix(imu)
     scale = np.radians(config.huber_deg)
+    declared = np.asarray(R_camera_imu, dtype=np.float64)
     prior = scale / np.radians(config.rotation_prior_deg)  # the declared rotation, held like one window at its sigma
 
-    def with_prior(x: NDArray[np.float64]) -> NDArray[np.float64]:
-        return np.concatenate([residuals(x), prior * x[:3]])
+    def residuals(x: NDArray[np.float64], R0: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The windows' hand-eye residuals (3K,) with the rotation Exp(x[:3]) R0 and the bias x[3:]."""
+        R = Rotation.from_rotvec(x[:3]).as_matrix() @ R0
+        moved = Ri * Rotation.from_rotvec(np.einsum("kij,j->ki", jacobian, x[3:]))
+        predicted = Rotation.from_matrix(R) * moved * Rotation.from_matrix(R.T)
+        return np.asarray((predicted.inv() * Rc).as_rotvec().ravel(), dtype=np.float64)
 
-    r0 = residuals(np.zeros(6))
-    out = least_squares(with_prior, np.zeros(6), loss="huber", f_scale=scale, x_scale=np.full(6, 0.01))
+    # the fine fit about the declared rotation and, where an axis mix-up explains the windows far better, about that
+    # one too (its prior then on it): the lower cost wins
+    starts = [declared]
+    convention = axis_convention(camera, imu, declared, scale)
+    if not np.allclose(convention, np.eye(3)):
+        starts.append(convention @ declared)
+    fits = [least_squares(lambda x, R0=R0: np.concatenate([residuals(x, R0), prior * x[:3]]), np.zeros(6),
+                          loss="huber", f_scale=scale, x_scale=np.full(6, 0.01)) for R0 in starts]
+    pick = int(np.argmin([f.cost for f in fits]))
+    out, R0 = fits[pick], starts[pick]
     r = out.fun[:-3]
     spread = 1.4826 * float(np.median(np.abs(r - np.median(r))))
     try:
@@ -179,18 +202,58 @@ def fit_gyro(camera: NDArray[np.float64], imu: NDArray[np.float64], jacobian: ND
     except np.linalg.LinAlgError:
         cov = np.full((6, 6), np.inf)
     sigma = np.sqrt(np.clip(np.diag(cov), 0.0, None))
-    rotvec, bias = out.x[:3], out.x[3:]
-    norms = np.linalg.norm(r0.reshape(-1, 3), axis=1), np.linalg.norm(r.reshape(-1, 3), axis=1)
+    bias = out.x[3:]
+    rotvec = (Rotation.from_rotvec(out.x[:3]) * Rotation.from_matrix(R0 @ declared.T)).as_rotvec()
+    r0 = residuals(np.zeros(6), declared)
     rate = float(np.median(np.linalg.norm(Rc.as_rotvec(), axis=1) / durations))
-    # What the fit changes in each window's predicted rotation, as a rate, and that change's standard error through
-    # the fit's covariance (a rotation about the only axis turned, unobservable, changes nothing and weighs
-    # nothing); certain when the error is small against the change, material against the prior's own sigma.
-    change = np.linalg.norm((r0 - r).reshape(-1, 3), axis=1) / durations
     rows = out.jac[:-3].reshape(-1, 3, 6)
-    spread_k = np.sqrt(np.clip(np.einsum("kij,jl,kil->k", rows, cov, rows), 0.0, None)) / durations
-    removed, removed_sigma = float(np.median(change)), float(np.median(spread_k))
-    certain = removed_sigma <= config.certain_share * removed
-    material = removed > config.material_share * np.radians(prior_gyro_sigma_deg_s)
+
+    def judged(part: slice, x: NDArray[np.float64]) -> tuple[bool, float, float]:
+        """Whether one part (rotation or bias) is applied: what it alone changes in each window's predicted rotation,
+        as a rate, against that change's standard error through the fit's covariance (a rotation about the only
+        axis turned changes nothing and weighs nothing): certain when the error is small against the change,
+        material against the prior's own sigma."""
+        change = float(np.median(np.linalg.norm((r0 - residuals(x, declared)).reshape(-1, 3), axis=1) / durations))
+        J = rows[:, :, part]
+        error = float(np.median(np.sqrt(np.clip(np.einsum("kij,jl,kil->k", J, cov[part, part], J), 0.0, None))
+                                / durations))
+        certain = error <= config.certain_share * change
+        return certain and change > config.material_share * np.radians(prior_gyro_sigma_deg_s), change, error
+
+    rotation_applied, *_ = judged(slice(0, 3), np.concatenate([rotvec, np.zeros(3)]))
+    bias_applied, *_ = judged(slice(3, 6), np.concatenate([np.zeros(3), bias]))
+    both = np.concatenate([rotvec if rotation_applied else np.zeros(3), bias if bias_applied else np.zeros(3)])
+    used = [k for k, on in ((0, rotation_applied), (1, bias_applied)) if on]
+    part = slice(3 * min(used), 3 * max(used) + 3) if used else slice(0, 6)
+    _, change, error = judged(part, both)
+    norms = np.linalg.norm(r0.reshape(-1, 3), axis=1), np.linalg.norm(r.reshape(-1, 3), axis=1)
     return GyroFit(rotvec, bias, sigma[:3], sigma[3:], len(camera), float(np.degrees(np.median(norms[0]))),
-                   float(np.degrees(np.median(norms[1]))), float(np.degrees(rate)), float(np.degrees(removed)),
-                   float(np.degrees(removed_sigma)), bool(certain and material))
+                   float(np.degrees(np.median(norms[1]))), float(np.degrees(rate)), float(np.degrees(change)),
+                   float(np.degrees(error)), rotation_applied, bias_applied)
+
+
+#: The 24 rotations that map the axes onto the axes (signed permutations): the conventions a reader can mix up.
+AXIS_CONVENTIONS = Rotation.create_group("O").as_matrix()
+
+
+def axis_convention(camera: NDArray[np.float64], imu: NDArray[np.float64], declared: NDArray[np.float64],
+                    scale: float, ratio: float = 0.5) -> NDArray[np.float64]:
+    """The rotation (3, 3) among :data:`AXIS_CONVENTIONS` that, put before the declared camera-IMU rotation, best
+    explains the windows (the robust cost of their hand-eye residuals, bias ignored), taken only when its cost is
+    below ``ratio`` of the declared's (identity otherwise): a 90 or 180 degree mix-up of axes lies far outside
+    what the fine fit's prior lets it move."""
+    Rc, Ri = Rotation.from_matrix(camera), Rotation.from_matrix(imu)
+    costs = np.array([_huber_cost(_hand_eye_residuals(Rc, Ri, P @ declared), scale) for P in AXIS_CONVENTIONS])
+    identity = int(np.argmin([np.linalg.norm(P - np.eye(3)) for P in AXIS_CONVENTIONS]))
+    best = int(np.argmin(costs))
+    return AXIS_CONVENTIONS[best] if costs[best] < ratio * costs[identity] else np.eye(3)
+
+
+def _hand_eye_residuals(Rc: Rotation, Ri: Rotation, R: NDArray[np.float64]) -> NDArray[np.float64]:
+    predicted = Rotation.from_matrix(R) * Ri * Rotation.from_matrix(R.T)
+    return np.asarray((predicted.inv() * Rc).as_rotvec().ravel(), dtype=np.float64)
+
+
+def _huber_cost(r: NDArray[np.float64], scale: float) -> float:
+    a = np.abs(r)
+    return float(np.sum(np.where(a <= scale, 0.5 * a * a, scale * a - 0.5 * scale * scale)))

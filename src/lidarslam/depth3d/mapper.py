@@ -46,9 +46,13 @@ from lidarslam.depth3d.registration import (
 )
 from lidarslam.depth3d.seed import SeedMapper3D
 from lidarslam.errors import ConfigError, DepthError
-from lidarslam.geometry.se3 import se3_inverse
+from lidarslam.geometry.se3 import rotation_angle, se3_inverse
 from lidarslam.geometry.trajectory import Trajectory
 from lidarslam.types.depth import DepthFrame, ImuSamples
+
+#: A change of the camera-IMU rotation in use beyond this (an axis mix-up found) restarts the accelerometer's running
+#: gravity and velocity; the fine fit's changes of a few degrees the running mean absorbs.
+AXES_RESET_DEG = 10.0
 
 
 @dataclass(eq=False)
@@ -126,6 +130,7 @@ class Mapper3D(DepthMapper):
         self.session_start = 0  # its first keyframe: the local map holds none older
         self.start_pose: NDArray[np.float64] | None = None  # continuing(): T_world_camera of the first frame
         self.gyro_calibrator = GyroCalibrator(config.motion.gyro_calibration)  # the gyro checked against the depth
+        self.imu_axes: NDArray[np.float64] | None = None  # R_camera_imu the prediction last used
         self._native = _Native()
 
     @classmethod
@@ -168,6 +173,7 @@ class Mapper3D(DepthMapper):
         state.setdefault("session_start", 0)
         state.setdefault("start_pose", None)
         state.setdefault("gyro_calibrator", GyroCalibrator(GyroCalibrationConfig(enabled=False)))
+        state.setdefault("imu_axes", None)
         self.__dict__.update(state)
         self._native = _Native()
 
@@ -382,6 +388,11 @@ class Mapper3D(DepthMapper):
         if imu is not self.imu or fit is not self.gyro_calibrator.fit:
             out = self.gyro_calibrator.calibrated(self.imu)
             self._native.calibrated = (self.imu, self.gyro_calibrator.fit, out)
+        if out is not None:
+            used = self.imu_axes
+            if used is not None and rotation_angle(used.T @ out.R_camera_imu) > np.radians(AXES_RESET_DEG):
+                self.mean_force = self.v_world = None  # the accelerometer's axes turned: its gravity starts again
+            self.imu_axes = out.R_camera_imu
         return out
 
     def _update_motion(self, T: NDArray[np.float64], T_pred: NDArray[np.float64], inertial: InertialStep | None,
