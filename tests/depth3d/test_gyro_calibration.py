@@ -130,3 +130,19 @@ def test_the_mapper_takes_a_biased_gyro_off_and_keeps_an_exact_one() -> None:
     on = ate(calibrated.trajectory(), _truth(frames)).rmse_m
     assert on < 0.3 * off
     assert on < exact_off + 0.005
+
+
+def test_the_run_metrics_say_what_was_recalibrated() -> None:
+    import json
+
+    from lidarslam.depth3d.pipeline import run_capture
+    from lidarslam.experiments.depth_run import evaluate_run
+    from lidarslam.types.depth import Capture
+
+    frames = synthetic_frames(60, noise_m=0.004, seed=2)
+    exact = sweep_imu(frames, rate_hz=200.0)
+    biased = ImuSamples(exact.stamps, exact.accel, exact.gyro + np.radians([3.0, -4.0, 2.0]), exact.R_camera_imu)
+    capture = Capture("sweep", frames, _truth(frames), biased, "synthetic", ())
+    metrics = evaluate_run(run_capture(capture, MapperConfig(), max_samples=2), capture)
+    gyro = json.loads(json.dumps(metrics))["gyro_calibration"]
+    assert gyro["bias_applied"] and 3.0 < gyro["bias_deg_s"] < 7.5

@@ -137,6 +137,11 @@ def _summary(metrics: dict[str, Any]) -> str:
     line = f"{metrics['frames']} frames, {metrics['frames_per_s']:.1f} frames/s, {metrics['lost_frames']} lost"
     if metrics.get("bad_frames"):
         line += f", {metrics['bad_frames']} bad frames skipped"
+    gyro = metrics.get("gyro_calibration") or {}
+    if gyro.get("bias_applied") or gyro.get("rotation_applied"):
+        bias = gyro["bias_deg_s"] if gyro["bias_applied"] else 0.0
+        turn = gyro["rotation_deg"] if gyro["rotation_applied"] else 0.0
+        line += f", gyro recalibrated (bias {bias:.2f} deg/s, camera-IMU rotation {turn:.1f} deg)"
     if "ate_rmse_m" in metrics:
         line += f", ATE {100 * metrics['ate_rmse_m']:.1f} cm, end drift {100 * metrics['end_drift_m']:.1f} cm"
     if "continued" in metrics:

@@ -218,7 +218,7 @@ def fit_gyro(camera: NDArray[np.float64], imu: NDArray[np.float64], jacobian: ND
         error = float(np.median(np.sqrt(np.clip(np.einsum("kij,jl,kil->k", J, cov[part, part], J), 0.0, None))
                                 / durations))
         certain = error <= config.certain_share * change
-        return certain and change > config.material_share * np.radians(prior_gyro_sigma_deg_s), change, error
+        return bool(certain and change > config.material_share * np.radians(prior_gyro_sigma_deg_s)), change, error
 
     rotation_applied, *_ = judged(slice(0, 3), np.concatenate([rotvec, np.zeros(3)]))
     bias_applied, *_ = judged(slice(3, 6), np.concatenate([np.zeros(3), bias]))

@@ -82,6 +82,9 @@ def evaluate_run(result: RunResult, capture: Capture, *, maps: tuple[NDArray[np.
         "notes": list(capture.notes) + [f"frame {i} skipped: {why}" for i, why in result.bad_frames[:20]]
         + list(stats.skipped[:20]),
     }
+    calibrator = getattr(result.mapper, "gyro_calibrator", None)
+    if calibrator is not None and calibrator.fit is not None:  # the gyro checked against the depth
+        metrics["gyro_calibration"] = calibrator.fit.as_dict()
     ref = capture.reference
     if isinstance(ref, Trajectory) and len(est) >= 3:
         try:
