@@ -257,14 +257,32 @@ def bench_imu_faults(stray: Capture) -> list[dict[str, Any]]:
     return rows
 
 
+def applied_parts(fit: dict[str, Any]) -> str:
+    parts = [name for name in ("rotation", "bias") if fit.get(f"{name}_applied")]
+    return " and ".join(parts) if parts else "neither"
+
+
+def imu_faults_command(stray: Capture, out: Path, from_json: Path | None) -> int:
+    """``--imu-faults``: run the faults (or read an earlier run's JSON) and print the table."""
+    if from_json is not None:
+        rows = json.loads(from_json.read_text())["imu_faults"]
+    else:
+        rows = bench_imu_faults(stray)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps({"imu_faults": rows, "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())},
+                                  indent=2) + "\n")
+    print("\n".join(render_imu_faults(rows)))
+    return 0
+
+
 def render_imu_faults(rows: list[dict[str, Any]]) -> list[str]:
     lines = ["| rate | imu.csv | ATE cm, calibrated | uncalibrated | no IMU | fitted bias deg/s | fitted rotation deg "
-             "| applied |", "|---|---|---:|---:|---:|---:|---:|---|"]
+             "| applied at the end |", "|---|---|---:|---:|---:|---:|---:|---|"]
     for r in rows:
         f = r.get("fit") or {}
         lines.append(f"| {r['rate']} | {r['fault']} | {fmt(r['calibrated_cm'])} | {fmt(r['uncalibrated_cm'])} "
                      f"| {fmt(r['no_imu_cm'])} | {fmt(f.get('bias_deg_s'), 2)} | {fmt(f.get('rotation_deg'))} "
-                     f"| {'yes' if f.get('applied') else 'no'} |")
+                     f"| {applied_parts(f)} |")
     return lines
 
 
@@ -463,12 +481,7 @@ def main() -> int:
     if args.only:
         plan = [p for p in plan if any(part in p[0] for part in args.only.split(","))]
     if args.imu_faults:
-        rows = bench_imu_faults(stray)
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps({"imu_faults": rows,
-                                        "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}, indent=2) + "\n")
-        print("\n".join(render_imu_faults(rows)))
-        return 0
+        return imu_faults_command(stray, args.out, args.from_json)
     if args.from_json:
         report = json.loads(args.from_json.read_text())
         if args.write_docs:
