@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 
 from lidarslam.depth3d.config import MapperConfig
@@ -59,12 +57,7 @@ def exact_gyro(frames: list) -> ImuSamples:
 
 def test_mapper_with_an_exact_gyro_tracks_the_sweep() -> None:
     frames = synthetic_frames(30, noise_m=0.004, seed=2)
-    # a gyro known to be calibrated (the whole one-second sweep would be inside the default's probation, where an
-    # unchecked gyro holds less: tests/depth3d/test_gyro_calibration.py)
-    cfg = MapperConfig()
-    cfg = dataclasses.replace(cfg, motion=dataclasses.replace(
-        cfg.motion, gyro_calibration=dataclasses.replace(cfg.motion.gyro_calibration, enabled=False)))
-    mapper = Mapper3D(cfg, imu=exact_gyro(frames))
+    mapper = Mapper3D(MapperConfig(), imu=exact_gyro(frames))
     for f in frames:
         mapper.add_frame(f)
     T0 = se3_inverse(frames[0].T_world_camera)

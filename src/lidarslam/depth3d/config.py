@@ -48,8 +48,7 @@ class GyroCalibrationConfig:
     the latest ``max_windows`` (a slowly wandering bias is followed; the fit's cost stays bounded).
     ``huber_deg``: the loss's scale; ``rotation_prior_deg``: how far the declared camera-IMU rotation is trusted
     (a robust prior of one window's weight: a few windows, or a turn about one axis, leave it where it is).
-    ``probation_deg_s``: until the first fit the gyro prior's sigma grows by this rate (added in quadrature): an
-    unchecked gyro does not hold the first frames against the depth. ``certain_share``: the standard error of a
+    ``certain_share``: the standard error of a
     fit's change to the predicted rotations (a rate) must stay below this share of the change; ``material_share``:
     the change against the prior's gyro sigma. Measured on stray-office-a with its imu.csv given a bias or a wrong
     rotation, on and off: docs/BENCHMARKS.md, ``bench_depth3d.py --imu-faults``."""
@@ -61,7 +60,6 @@ class GyroCalibrationConfig:
     max_windows: int = 400
     huber_deg: float = 0.5
     rotation_prior_deg: float = 5.0
-    probation_deg_s: float = 10.0
     certain_share: float = 0.33
     material_share: float = 0.5
 

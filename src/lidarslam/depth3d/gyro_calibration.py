@@ -21,8 +21,8 @@ windows far better than the declared one is fitted too, and the lower cost wins.
 fit's Jacobian and the residuals' robust spread. The rotation and the bias each replace the declared calibration
 only where certain (the standard error of what that part changes in the windows' predicted rotations below a share
 of the change) and material: the change, a rate, exceeds ``material_share`` of the prior's own
-``gyro_sigma_deg_per_s``. A declared calibration that holds is left as it is. Until the first fit the mapper holds an
-unchecked gyro less tightly (``probation_deg_s``), and while a fit is applied its standard error widens the prior.
+``gyro_sigma_deg_per_s``. A declared calibration that holds is left as it is, to the bit; while a fit is applied its
+standard error widens the prior.
 """
 
 from __future__ import annotations

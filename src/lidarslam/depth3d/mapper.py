@@ -365,21 +365,14 @@ class Mapper3D(DepthMapper):
             cal.open(stamp, T, source.points)
 
     def _motion(self) -> MotionConfig:
-        """The motion prior's config. The gyro's sigma grows, added in quadrature, by what is not known of its
-        calibration: ``gyro_calibration.probation_deg_s`` until the first fit, the fit's own standard error (a rate,
-        :attr:`GyroFit.change_sigma_deg_s`) while one is applied; a fit that confirms the declared calibration
-        leaves it as configured."""
-        cal = self.gyro_calibrator
+        """The motion prior's config: while a gyro calibration is applied, the gyro's sigma grows by the calibration's
+        own standard error (a rate, :attr:`GyroFit.change_sigma_deg_s`), the two added in quadrature."""
+        fit = self.gyro_calibrator.fit
         c = self.config.motion
-        if not cal.config.enabled or self.imu is None:
+        if fit is None or not fit.applied:
             return c
-        if cal.fit is None:
-            extra = cal.config.probation_deg_s
-        elif cal.fit.applied:
-            extra = cal.fit.change_sigma_deg_s
-        else:
-            return c
-        return dataclasses.replace(c, gyro_sigma_deg_per_s=float(np.hypot(c.gyro_sigma_deg_per_s, extra)))
+        return dataclasses.replace(c, gyro_sigma_deg_per_s=float(np.hypot(c.gyro_sigma_deg_per_s,
+                                                                           fit.change_sigma_deg_s)))
 
     def _calibrated_imu(self) -> ImuSamples | None:
         """The IMU samples with the gyro calibration applied (the same object while none is), cached per samples
