@@ -180,10 +180,8 @@ def fit_gyro(camera: NDArray[np.float64], imu: NDArray[np.float64], jacobian: ND
 
     def residuals(x: NDArray[np.float64], R0: NDArray[np.float64]) -> NDArray[np.float64]:
         """The windows' hand-eye residuals (3K,) with the rotation Exp(x[:3]) R0 and the bias x[3:]."""
-        R = Rotation.from_rotvec(x[:3]).as_matrix() @ R0
         moved = Ri * Rotation.from_rotvec(np.einsum("kij,j->ki", jacobian, x[3:]))
-        predicted = Rotation.from_matrix(R) * moved * Rotation.from_matrix(R.T)
-        return np.asarray((predicted.inv() * Rc).as_rotvec().ravel(), dtype=np.float64)
+        return _hand_eye_residuals(Rc, moved, Rotation.from_rotvec(x[:3]).as_matrix() @ R0)
 
     # the fine fit about the declared rotation and, where an axis mix-up explains the windows far better, about that
     # one too (its prior then on it): the lower cost wins
@@ -250,6 +248,7 @@ def axis_convention(camera: NDArray[np.float64], imu: NDArray[np.float64], decla
 
 
 def _hand_eye_residuals(Rc: Rotation, Ri: Rotation, R: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(3K,) Log((R Ri R^T)^T Rc) of K windows: the depth's rotations Rc against the gyro's Ri seen through R."""
     predicted = Rotation.from_matrix(R) * Ri * Rotation.from_matrix(R.T)
     return np.asarray((predicted.inv() * Rc).as_rotvec().ravel(), dtype=np.float64)
 
