@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from lidarslam.geometry import SE2
+from lidarslam.geometry import SE2, umeyama
+from lidarslam.io.registry import read_scans
 from lidarslam.sim import sensors, simulate_sequence, worlds
 from lidarslam.sim.world import World, box_segments
+from lidarslam.slam2d import Slam2D
 from lidarslam.slam2d.branch_bound import LikelihoodGrid
 from lidarslam.slam2d.localize import LocalizeConfig, LocalizedScan, Localizer, doubt_m
 from lidarslam.slam2d.localmap import PointMap, estimate_normals, scan_points
@@ -80,7 +83,9 @@ def test_a_symmetric_room_is_not_localized_rather_than_wrong() -> None:
     assert found.status == "not localized" and "ambiguous" in found.reason
 
 
-def test_a_kidnapped_robot_is_found_again(office: tuple[World, Localizer]) -> None:
+def test_a_kidnapped_robot_is_found_again_once_the_jump_has_held(office: tuple[World, Localizer]) -> None:
+    """Carried off, the robot is found again; the fix, far from where the odometry carried the lost pose, is held
+    for jump_hold_scans more tracked scans before it is reported (a twin of an unmapped place would not hold)."""
     world, office_map = office
     rng = np.random.default_rng(4)
     path = worlds.office_path(300)
@@ -93,12 +98,15 @@ def test_a_kidnapped_robot_is_found_again(office: tuple[World, Localizer]) -> No
     assert set(statuses[fix + 1 :]) == {"tracked"}
     # Carried to the far side of the building; the odometry did not see it.
     after = []
-    for k in range(200, 215):
+    cfg = localizer.config
+    for k in range(200, 230):
         odom = path[44] @ path[200].between(path[k])
         after.append(localizer.localize(_points(world, path[k], rng), odom=odom))
     first_fix = next(i for i, r in enumerate(after) if r.status == "global")
-    assert first_fix <= 10
+    assert first_fix <= 10 + cfg.jump_hold_scans
     assert all(r.pose is None or r.status == "lost" for r in after[:first_fix])
+    held = [r for r in after[:first_fix] if "jump" in r.reason]
+    assert len(held) == cfg.jump_hold_scans, [r.reason for r in after[:first_fix]]
     for i, r in enumerate(after[first_fix:], start=first_fix):
         assert r.pose is not None
         dt, dth = _error(r.pose, path[200 + i])
@@ -237,3 +245,39 @@ def test_a_fix_along_a_bare_corridor_is_in_doubt_and_one_in_a_room_is_not() -> N
     off = SE2(pose.x + 0.1, pose.y + 0.1, pose.theta)
     assert doubt_m(grid, [scan], off, config) >= 0.14
     assert doubt_m(grid, [scan], off, config) > config.settle_m
+
+
+INTEL = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "lidar2d" / "radish-corrected"
+INTEL = INTEL / "intel-corrected.log.gz"
+
+
+@pytest.mark.skipif(not INTEL.exists(), reason="../shared/data/lidar2d/radish-corrected is not on this machine")
+def test_intel_second_half_in_its_first_half_map_is_never_localized_far_off() -> None:
+    """Intel's second half localized scan by scan in its first half's map (as bench_sessions2d): where the robot
+    leaves that map, a twin of the place fit the scans. Tracking slid 0.9-2.2 m into one (scans 533-535, the
+    tracking window's search), and after a loss at scan 604 a place 27.8 m off was confirmed and reported (606),
+    later one 28.6 m off (660). Every scan localized must lie within 0.3 m of the reference."""
+    scans = read_scans(INTEL)
+    half = len(scans) // 2
+    reference = np.array([(s.pose.x, s.pose.y) if s.pose is not None else (np.nan, np.nan) for s in scans])
+    first = Slam2D()
+    for scan in scans[:half]:
+        first.add_scan(scan)
+    first.finish()
+    # The first half's map frame onto the reference's.
+    mapped = np.array([(p.x, p.y) for p in first.poses()])
+    rotation, shift, _ = umeyama(mapped, reference[:half])
+    localizer = Localizer.in_map(first.saved_map())
+    fc = first.config.frontend
+    localized, off = 0, []
+    for k in range(half, 680):
+        found = localizer.localize(scan_points(scans[k], fc.min_range_m, fc.max_range_m), scans[k].odom)
+        if found.fixed is None:
+            continue
+        localized += 1
+        at = rotation @ np.array([found.fixed.x, found.fixed.y]) + shift
+        error_m = float(np.hypot(*(at - reference[k])))
+        if error_m > 0.3:
+            off.append((k, found.status, round(error_m, 2)))
+    assert off == []
+    assert localized >= 90  # the scans on the map (103 of these 225; 106 with the false ones before)

@@ -11,9 +11,12 @@ answer, a confident wrong pose is the failure that matters. The pose found is re
 stacked scans (along a corridor, where that fit is weak, placed by the likelihood if it peaks), then on the
 current scan, and must keep a high likelihood; it is reported only once the next scans, tracked from it,
 fit too and the search, its query grown by them, finds it again with no rival (a wrong place rarely keeps
-fitting as the robot moves). Then each scan is tracked from the last pose and its odometry step; a run of
-poor fits (the robot carried elsewhere: a kidnapping) sends it back to the global search. The map is never
-changed.
+fitting as the robot moves). Then each scan is tracked from the last pose and its odometry step (a scan that
+does not fit from there but registers onto the last scan is not searched for elsewhere: the robot is leaving the
+map, not jumping); a run of poor fits (the robot gone where the map does not reach, or carried elsewhere: a
+kidnapping) sends it back to the global search. A fix found then far from where the odometry carried the lost
+pose (a jump: more often a twin of the unmapped place than a kidnapping) is reported only once more scans have
+fitted it. The map is never changed.
 """
 
 from __future__ import annotations
@@ -97,6 +100,15 @@ class LocalizeConfig:
     settle_window_m: float = 0.3
     settle_step_m: float = 0.03
     settle_window_deg: float = 1.0
+    # A jump: a candidate fix farther than jump_m + jump_share * the motion since from where the odometry carried the
+    # pose when tracking was lost. A run of poor fits is the robot gone where the map does not reach far more often
+    # than carried off; a twin of the place it went to then fits the scans there (intel's second half in its first
+    # half's map: places 27.8 and 28.6 m off fit 0.84-0.91 and 0.62-0.77 while the odometry's pose stayed within
+    # 6 cm of the truth). A jump confirmed (and found again by the search) is reported only once this many more
+    # tracked scans fit it too: the twins kept fitting 0 and 5 scans beyond their confirmation, then no more.
+    jump_m: float = 1.0
+    jump_share: float = 0.1
+    jump_hold_scans: int = 10
 
 
 @dataclass(frozen=True)
@@ -127,10 +139,14 @@ class Localizer:
     _history: list[tuple[FloatArray, SE2]] = field(default_factory=list)  # recent scans, chained poses
     _last_odom: SE2 | None = None
     _poor: int = 0
+    _unbroken: int = 0  # the latest scans tracked in a chain without a break (see _refit), this one included
     _confirming: int = 0  # tracked scans still to fit before the global fix in ``pose`` is reported
+    _holding: int = 0  # tracked scans still to fit before a confirmed jump in ``pose`` is reported
     _searching: int = 0  # scans since the last fix reported or the loss, all without one (candidates too)
     _since_search: int = 0  # scans since the last global search (the confirmation's re-search too)
     _moved_m: float = 0.0  # odometry motion since the last global search
+    _reckoned: SE2 | None = None  # since tracking was lost: its last pose carried on by each scan's step (a jump)
+    _reckoned_m: float = 0.0  # the motion since (a radian as half a metre)
 
     @staticmethod
     def in_map(saved: SavedMap2D, config: LocalizeConfig | None = None, voxel_m: float = 0.05) -> Localizer:
@@ -150,6 +166,8 @@ class Localizer:
         # Counted until a fix is reported, not reset by a candidate: off the map (edmonton's second half in its first
         # half's map) wrong candidates kept turning up, each restarting a search on every scan (56 in 60 scans).
         self._searching = 0 if found.fixed is not None else self._searching + 1
+        if found.fixed is not None:
+            self._reckoned = None
         return found
 
     def _localize(self, points: FloatArray, odom: SE2 | None, initial: SE2 | None) -> LocalizedScan:
@@ -166,9 +184,14 @@ class Localizer:
         if self.pose is not None:
             before = self.pose
             guess = self.pose @ step if step is not None else self.pose
-            fit = self.fit(points, guess) or self._local_search(points, guess)
+            fit = self.fit(points, guess)
+            if fit is None and tracking:
+                fit, guess = self._refit(points, step, guess)
+            elif fit is None:
+                fit = self._local_search(points, guess)
             if tracking:
                 self._extend(points, before.between(fit[0] if fit is not None else guess))
+            self._unbroken += 1
             if fit is not None:
                 self._poor = 0
                 self.pose = fit[0]
@@ -177,22 +200,36 @@ class Localizer:
                     if self._confirming > 0:
                         return LocalizedScan(None, "not localized", 0.0, reason="a fix found, being confirmed")
                     return self._search_again(fit)
+                if self._holding > 0:
+                    self._holding -= 1
+                    if self._holding > 0:
+                        return _not_localized("a jump from where tracking was lost, being confirmed")
+                    return LocalizedScan(fit[0], "global", fit[1], fit[2])
                 return LocalizedScan(fit[0], "tracked", fit[1], fit[2])
-            if self._confirming > 0:
-                self.pose, self._confirming = None, 0  # the fix did not hold: search again when due
+            if self._confirming > 0 or self._holding > 0:
+                self.pose, self._confirming, self._holding = None, 0, 0  # the fix did not hold: search when due
                 return self._global_when_due()
             self._poor += 1
             if self._poor < cfg.lost_after:
                 self.pose = guess
-                return LocalizedScan(guess, "lost", 0.0, None, "a poor fit: the odometry's pose is kept")
+                return LocalizedScan(guess, "lost", 0.0, None, "a poor fit: the pose carried on by the step")
             self.pose = None
-            # The scans since tracking failed only: the ones before may lie where the robot was carried from.
-            del self._history[: -self._poor]
+            # The scans before a break in the chain (a scan that did not register onto the last one) may lie where
+            # the robot was carried from: the query keeps the scans since. Without a break the robot only went
+            # where the map does not reach (intel's second half, scans 602-604 in its first half's map), and the
+            # scans before it, on the map, keep a place that fits the scans off it alone out of the query (it fit
+            # them at 0.87-0.90 for three scans, 27.8 m from the robot, and was reported at scan 606).
+            del self._history[: -max(self._poor, self._unbroken)]
             self._searching = 0
+            self._reckoned, self._reckoned_m = guess, 0.0
         return self._global_when_due()
 
     def _extend(self, points: FloatArray, step: SE2 | None) -> None:
         """The scan appended to the recent ones, ``step`` from the last (None: the chain starts again with it)."""
+        if self._reckoned is not None:
+            self._reckoned = None if step is None else self._reckoned @ step
+            if step is not None:
+                self._reckoned_m += step.translation_norm + 0.5 * abs(step.theta)
         if step is None or not self._history:
             self._history.clear()
             self._history.append((points, SE2(0.0, 0.0, 0.0)))
@@ -200,10 +237,38 @@ class Localizer:
         self._history.append((points, self._history[-1][1] @ step))
         del self._history[: -self.config.query_scans]
 
+    def _refit(
+        self, points: FloatArray, odom_step: SE2 | None, guess: SE2
+    ) -> tuple[tuple[SE2, float, FloatArray, bool] | None, SE2]:
+        """A tracked scan that did not fit the map from the odometry's ``guess``: (fit or None, the pose it is kept
+        at), from the tracking window's search. If the scan registers onto the last one, the robot moved by that
+        step: the fit is searched from there and may not leave it by more than max_refine_shift_m (else none: the
+        map does not explain the scan, the robot is leaving the map, not jumping). Intel's second half, leaving its
+        first half's map, jumped 0.9, 2.2 and 1.6 m (scans 533-535) to poses the window's search scored 0.62-0.79,
+        the truth 0.56-0.18; freiburg-079's scan 2522, a fit from 4 cm off that scored under the minimum, was found
+        by it 5 cm from the truth. Only a scan that breaks the chain (a step the odometry missed) is searched for
+        in the whole window."""
+        assert self.pose is not None
+        step = self._registered_step(points, odom_step)
+        if step is None:
+            self._unbroken = 0
+            return self._local_search(points, guess), guess
+        guess = self.pose @ step
+        fit = self.fit(points, guess) or self._local_search(points, guess)
+        if fit is not None and guess.between(fit[0]).translation_norm > self.config.max_refine_shift_m:
+            fit = None
+        return fit, guess
+
     def _joined(self, points: FloatArray, odom_step: SE2 | None) -> SE2 | None:
         """The step from the last scan to this one while searching: the scan registered onto the last one from the
         odometry's step (mit-csail's odometry: 10 deg off in turns, still while the robot moves 0.2 m a scan), the
         odometry's step where that fails, None without either."""
+        step = self._registered_step(points, odom_step)
+        return step if step is not None else odom_step
+
+    def _registered_step(self, points: FloatArray, odom_step: SE2 | None) -> SE2 | None:
+        """The scan registered onto the last one from the odometry's step (no motion without one), or None where
+        that fails: too few points, too few within min_correspondence_m, degenerate, or far from the odometry."""
         cfg = self.config
         if not self._history:
             return None
@@ -212,7 +277,7 @@ class Localizer:
         normals, ok = estimate_normals(last, 3)
         thin = points[voxel_downsample(points, cfg.track_voxel_m)]
         if int(ok.sum()) < 20 or thin.shape[0] < 20:
-            return odom_step
+            return None
         match = register_points(
             PointMap(last[ok], normals[ok]), thin, guess,
             max_correspondence_m=cfg.max_correspondence_m, min_correspondence_m=cfg.min_correspondence_m,
@@ -224,7 +289,7 @@ class Localizer:
             or off.translation_norm > cfg.join_max_m
             or abs(off.theta) > cfg.join_max_rad
         ):
-            return odom_step
+            return None
         return match.T_ref_cur
 
     def _global_when_due(self) -> LocalizedScan:
@@ -245,6 +310,17 @@ class Localizer:
         if self.config.confirm_scans > 0:
             self._confirming = self.config.confirm_scans
             return LocalizedScan(None, "not localized", 0.0, reason="a fix found, being confirmed")
+        return self._report(fit)
+
+    def _report(self, fit: tuple[SE2, float, FloatArray, bool, bool]) -> LocalizedScan:
+        """A confirmed fix, reported, or held for ``jump_hold_scans`` more tracked scans if it is a jump from where
+        tracking was lost (see ``jump_m``)."""
+        cfg = self.config
+        if self._reckoned is not None and cfg.jump_hold_scans > 0:
+            jump_m = self._reckoned.between(fit[0]).translation_norm
+            if jump_m > cfg.jump_m + cfg.jump_share * self._reckoned_m:
+                self._holding = cfg.jump_hold_scans
+                return _not_localized(f"a jump of {jump_m:.1f} m from where tracking was lost, being confirmed")
         return LocalizedScan(fit[0], "global", fit[1], fit[2])
 
     def _search_again(self, fit: tuple[SE2, float, FloatArray, bool]) -> LocalizedScan:
@@ -264,7 +340,7 @@ class Localizer:
             if doubt_m > self.config.settle_m:  # a corridor or a better fit nearby: wait for the scans to settle it
                 self._confirming = 1
                 return _not_localized(f"unsettled: a pose {doubt_m:.2f} m away fits as well; being confirmed")
-            return LocalizedScan(again[0], "global", again[1], again[2])
+            return self._report(again)
         self.pose = None
         if again is None or again[4]:
             return failure if failure is not None else _not_localized("ambiguous: a distant pose scores as well")
