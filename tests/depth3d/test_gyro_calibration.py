@@ -155,3 +155,20 @@ def test_the_run_metrics_say_what_was_recalibrated() -> None:
     metrics = evaluate_run(run_capture(capture, MapperConfig(), max_samples=2), capture)
     gyro = json.loads(json.dumps(metrics))["gyro_calibration"]
     assert gyro["bias_applied"] and 3.0 < gyro["bias_deg_s"] < 7.5
+
+
+def test_a_mapper_calibrating_its_gyro_resumes_bitwise_from_a_pickle() -> None:
+    import pickle
+
+    frames = synthetic_frames(90, noise_m=0.004, seed=2)
+    exact = sweep_imu(frames, rate_hz=200.0)
+    biased = ImuSamples(exact.stamps, exact.accel, exact.gyro + np.radians([3.0, -4.0, 2.0]), exact.R_camera_imu)
+    straight = _run(frames, biased, True)
+    first = Mapper3D(MapperConfig(), imu=biased)
+    for f in frames[:60]:
+        first.add_frame(f)
+    assert first.gyro_calibrator.fit is not None and first.gyro_calibrator.fit.applied  # resumed mid-calibration
+    resumed = pickle.loads(pickle.dumps(first))
+    for f in frames[60:]:
+        resumed.add_frame(f)
+    assert np.array_equal(resumed.trajectory().poses, straight.trajectory().poses)

@@ -44,8 +44,9 @@ class PreprocessConfig:
 @dataclass(frozen=True)
 class GyroCalibrationConfig:
     """``enabled``: estimate and apply (off: the declared calibration always). ``window_s``: the stretch of freely
-    tracked frames one residual spans. ``min_windows`` before a fit, then a fit every ``refit_windows`` more, over
-    the latest ``max_windows`` (a slowly wandering bias is followed; the fit's cost stays bounded).
+    tracked frames one residual spans. ``min_windows`` before a fit, then a fit every ``refit_windows`` more (and
+    every tenth more of those held: 57 ms a fit at 400), over the latest ``max_windows`` (a slowly wandering bias is
+    followed; the fit's cost stays bounded).
     ``huber_deg``: the loss's scale; ``rotation_prior_deg``: how far the declared camera-IMU rotation is trusted
     (a robust prior of one window's weight: a few windows, or a turn about one axis, leave it where it is).
     ``certain_share``: the standard error of a

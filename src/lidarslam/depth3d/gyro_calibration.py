@@ -152,7 +152,8 @@ class GyroCalibrator:
         extra = len(self.camera) - self.config.max_windows
         if extra > 0:
             del self.camera[:extra], self.imu[:extra], self.jacobian[:extra], self.durations[:extra]
-        if len(self.camera) >= self.config.min_windows and self._since_fit >= self.config.refit_windows:
+        n = len(self.camera)  # a fit every refit_windows, and once many are in, when they have grown by a tenth
+        if n >= self.config.min_windows and self._since_fit >= max(self.config.refit_windows, n // 10):
             self.fit = fit_gyro(np.array(self.camera), np.array(self.imu), np.array(self.jacobian),
                                 np.array(self.durations), imu.R_camera_imu, self.config, prior_gyro_sigma_deg_s)
             self._since_fit = 0
