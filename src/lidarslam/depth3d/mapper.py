@@ -355,7 +355,7 @@ class Mapper3D(DepthMapper):
         if not free:
             return
         if cal.due(stamp) and cal.start_pose is not None and cal.start_points is not None:
-            reg = self._registration()
+            reg = self._pair_registration()
             T_init = se3_inverse(cal.start_pose) @ T
             got = reg.align(reg.prepare(cal.start_points, as_target=True), source, T_init)
             ok = tracking.trusted(self.config.tracking, got, T_init)
@@ -452,6 +452,18 @@ class Mapper3D(DepthMapper):
         if self._native.registration is None:
             self._native.registration = make_registration(self.config.registration)
         return self._native.registration
+
+    def _pair_registration(self) -> Registration:
+        """The gyro check's frame-to-frame registration: the tracking's, converged 10 times tighter (its stop at
+        steps under 0.1 deg leaves a window's rotation that much toward the guess, which the gyro's prior shaped:
+        a 3 deg/s bias read as 2.5-2.9)."""
+        if "pair_registration" not in self._native.extra:
+            c = self.config.registration
+            tight = dataclasses.replace(c, rotation_epsilon_rad=0.1 * c.rotation_epsilon_rad,
+                                        translation_epsilon_m=0.1 * c.translation_epsilon_m)
+            self._native.extra["pair_registration"] = make_registration(tight)
+        reg: Registration = self._native.extra["pair_registration"]
+        return reg
 
     def _register_local(self, source: Prepared, T_pred: NDArray[np.float64]) -> RegistrationResult:
         """Against the last ``local_map_size`` keyframes before ``local_map_end``, which moves to the newest keyframe
