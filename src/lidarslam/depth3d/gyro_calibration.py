@@ -52,7 +52,6 @@ class GyroFit:
     windows: int
     residual_before_deg: float
     residual_after_deg: float
-    median_rate_deg_s: float
     change_deg_s: float  # the median change of a window's predicted rotation by the applied parts, as a rate
     change_sigma_deg_s: float  # its standard error
     rotation_applied: bool
@@ -204,35 +203,35 @@ def fit_gyro(camera: NDArray[np.float64], imu: NDArray[np.float64], jacobian: ND
     bias = out.x[3:]
     rotvec = (Rotation.from_rotvec(out.x[:3]) * Rotation.from_matrix(R0 @ declared.T)).as_rotvec()
     r0 = residuals(np.zeros(6), declared)
-    rate = float(np.median(np.linalg.norm(Rc.as_rotvec(), axis=1) / durations))
     rows = out.jac[:-3].reshape(-1, 3, 6)
 
-    def judged(part: slice, x: NDArray[np.float64]) -> tuple[bool, float, float]:
+    def judged(part: NDArray[np.intp], x: NDArray[np.float64]) -> tuple[bool, float, float]:
         """Whether one part (rotation or bias) is applied: what it alone changes in each window's predicted rotation,
         as a rate, against that change's standard error through the fit's covariance (a rotation about the only
         axis turned changes nothing and weighs nothing): certain when the error is small against the change,
         material against the prior's own sigma."""
         change = float(np.median(np.linalg.norm((r0 - residuals(x, declared)).reshape(-1, 3), axis=1) / durations))
         J = rows[:, :, part]
-        error = float(np.median(np.sqrt(np.clip(np.einsum("kij,jl,kil->k", J, cov[part, part], J), 0.0, None))
+        error = float(np.median(np.sqrt(np.clip(np.einsum("kij,jl,kil->k", J, cov[np.ix_(part, part)], J), 0.0, None))
                                 / durations))
         certain = error <= config.certain_share * change
         return bool(certain and change > config.material_share * np.radians(prior_gyro_sigma_deg_s)), change, error
 
-    rotation_applied, *_ = judged(slice(0, 3), np.concatenate([rotvec, np.zeros(3)]))
-    bias_applied, *_ = judged(slice(3, 6), np.concatenate([np.zeros(3), bias]))
+    rotation, bias_part = np.arange(3), np.arange(3, 6)
+    rotation_applied, *_ = judged(rotation, np.concatenate([rotvec, np.zeros(3)]))
+    bias_applied, *_ = judged(bias_part, np.concatenate([np.zeros(3), bias]))
     both = np.concatenate([rotvec if rotation_applied else np.zeros(3), bias if bias_applied else np.zeros(3)])
-    used = [k for k, on in ((0, rotation_applied), (1, bias_applied)) if on]
-    part = slice(3 * min(used), 3 * max(used) + 3) if used else slice(0, 6)
-    _, change, error = judged(part, both)
+    applied = [p for p, on in ((rotation, rotation_applied), (bias_part, bias_applied)) if on]
+    _, change, error = judged(np.concatenate(applied) if applied else np.arange(6), both)
     norms = np.linalg.norm(r0.reshape(-1, 3), axis=1), np.linalg.norm(r.reshape(-1, 3), axis=1)
     return GyroFit(rotvec, bias, sigma[:3], sigma[3:], len(camera), float(np.degrees(np.median(norms[0]))),
-                   float(np.degrees(np.median(norms[1]))), float(np.degrees(rate)), float(np.degrees(change)),
+                   float(np.degrees(np.median(norms[1]))), float(np.degrees(change)),
                    float(np.degrees(error)), rotation_applied, bias_applied)
 
 
 #: The 24 rotations that map the axes onto the axes (signed permutations): the conventions a reader can mix up.
 AXIS_CONVENTIONS = Rotation.create_group("O").as_matrix()
+_IDENTITY = int(np.argmin([np.linalg.norm(P - np.eye(3)) for P in AXIS_CONVENTIONS]))
 
 
 def axis_convention(camera: NDArray[np.float64], imu: NDArray[np.float64], declared: NDArray[np.float64],
@@ -243,9 +242,8 @@ def axis_convention(camera: NDArray[np.float64], imu: NDArray[np.float64], decla
     what the fine fit's prior lets it move."""
     Rc, Ri = Rotation.from_matrix(camera), Rotation.from_matrix(imu)
     costs = np.array([_huber_cost(_hand_eye_residuals(Rc, Ri, P @ declared), scale) for P in AXIS_CONVENTIONS])
-    identity = int(np.argmin([np.linalg.norm(P - np.eye(3)) for P in AXIS_CONVENTIONS]))
     best = int(np.argmin(costs))
-    return AXIS_CONVENTIONS[best] if costs[best] < ratio * costs[identity] else np.eye(3)
+    return AXIS_CONVENTIONS[best] if costs[best] < ratio * costs[_IDENTITY] else np.eye(3)
 
 
 def _hand_eye_residuals(Rc: Rotation, Ri: Rotation, R: NDArray[np.float64]) -> NDArray[np.float64]:
