@@ -65,6 +65,9 @@ class FrontEndConfig:
     # prediction with the prior this tight along it, so it keeps the motion instead of sliding (0: no hold).
     motion_hold_sigma_m: float = 0.1
     use_odometry: bool = True
+    # A reading repeated while the tracked motion says the robot moves is a stall (the odometry's messages stopped
+    # coming; slam2d/frontend.py) when the constant-velocity fit's inlier share beats the odometry's by this.
+    stall_margin: float = 0.1
     odom_max_step_m: float = 0.3
     odom_max_step_rad: float = 0.2
     odom_max_speed_mps: float = 3.0

@@ -41,7 +41,8 @@ class TrackResult:
     method: "first", "map" (registration from the prediction), "fallback" (after the correlative search),
     "odometry" (no fit was good enough; the plausible odometry step is kept) or "predicted" (no odometry, and
     no map to register against yet or nothing fits: the constant-velocity guess).
-    odometry: "used", "jump" (implausible step, ignored), "absent".
+    odometry: "used", "jump" (implausible step, ignored), "stalled" (the reading stood still while the robot
+    moved: no news, as "absent"), "absent".
     """
 
     T_world_scan: SE2
@@ -63,6 +64,7 @@ class FrontEnd:
     last_odom: SE2 | None = None
     velocity: FloatArray = field(default_factory=lambda: np.zeros(3))
     odometry_jumps: int = 0
+    odometry_stalled_scans: int = 0
     fallbacks: int = 0
     poor_matches: int = 0
     last_match_covariance: FloatArray = field(default_factory=lambda: np.diag([1e-4, 1e-4, 1e-6]))
@@ -71,6 +73,11 @@ class FrontEnd:
     motion_model: MotionModel | None = None
     calibration: OdometryCalibration = field(default_factory=OdometryCalibration)
     _off_prediction: bool = False  # the last pose was kept beyond the gate from its prediction
+    # While the odometry's reading stands still although the robot moves (a dropped or late odometry message:
+    # mit-csail's reading froze three times for 4 scans while the robot turned up to 85 deg, then caught up in
+    # one step): the pose and stamp of the last scan its reading belongs to. The step that ends the stall is
+    # the odometry's motion since then, laid from there.
+    _stall: tuple[SE2, float] | None = None
     corrected_odom: SE2 | None = None  # the odometry chained from its steps with the calibration's correction
     # Where the first scan starts (a run continuing a saved map: its pose there, registered against the local map
     # before it is kept); None: at the origin.
@@ -88,8 +95,16 @@ class FrontEnd:
         self._grid = None
 
     def reanchor(self, T_world_scan: SE2) -> None:
-        """Move the last tracked pose (after the graph moved its keyframe)."""
+        """Move the last tracked pose (after the graph moved its keyframe), and a stalled odometry's pose with it."""
+        if self._stall is not None and self.last_pose is not None:
+            moved = T_world_scan @ self.last_pose.inverse()
+            self._stall = (moved @ self._stall[0], self._stall[1])
         self.last_pose = T_world_scan
+
+    @property
+    def odometry_stalled(self) -> bool:
+        """Whether the odometry's reading stood still at the last scan while the robot moved (see ``_stall``)."""
+        return self._stall is not None
 
     def refit_last(self, points: FloatArray, previous: SE2, previous_stamp: float) -> SE2:
         """The last tracked scan registered again from its pose with ``points`` (N, 2, base frame; the same
@@ -123,19 +138,51 @@ class FrontEnd:
         """Predicted world pose, the odometry status, and the odometry's turn of this step (rad)."""
         assert self.last_pose is not None
         dt = stamp - self.last_stamp if self.last_stamp is not None else 0.0
+        v = SE2.from_vector(self.velocity * dt) if dt > 0 else SE2.identity()
         if odom is not None and self.last_odom is not None and self.config.use_odometry:
+            if self._stalled(odom):
+                return self.last_pose @ v, "stalled", 0.0
             step = self.last_odom.between(odom)
+            base, base_stamp = self._odometry_base()  # the pose the reading before this one belongs to
+            dt = stamp - base_stamp
             # A jump is a step both large and implausibly fast; without usable stamps no step is judged.
             cfg = self.config
             fast = step.translation_norm > cfg.odom_max_step_m and step.translation_norm > cfg.odom_max_speed_mps * dt
             spin = abs(step.theta) > cfg.odom_max_step_rad and abs(step.theta) > cfg.odom_max_turn_rate_rps * dt
             corrected = self.calibration.correct(step)
-            if dt <= 0.0 or not (fast or spin):
-                return self.last_pose @ corrected, "used", step.theta
+            # The step that ends a stall is a guess, not a prior: a stream that dropped readings may catch up in
+            # parts (mit-csail 802-803: the position one scan, the heading the next).
+            if self._stall is None and (dt <= 0.0 or not (fast or spin)):
+                return base @ corrected, "used", step.theta
             self.odometry_jumps += int(count_jumps)
-            return self.last_pose @ corrected, "jump", step.theta
-        v = SE2.from_vector(self.velocity * dt) if dt > 0 else SE2.identity()
+            return base @ corrected, "jump", step.theta
         return self.last_pose @ v, "absent", 0.0
+
+    def _stalled(self, odom: SE2) -> bool:
+        """Whether the stall goes on: ``odom`` repeats the reading the stall froze at."""
+        return self._stall is not None and self._repeats(odom)
+
+    def _repeats(self, odom: SE2) -> bool:
+        """Whether ``odom`` is the last reading again."""
+        assert self.last_odom is not None
+        step = self.last_odom.between(odom)
+        return step.translation_norm <= _UNCHANGED and abs(step.theta) <= _UNCHANGED
+
+    def _may_stall(self, stamp: float, odom: SE2 | None, odom_status: str) -> bool:
+        """Whether this scan may start a stall: the odometry used repeats its reading while the tracked motion over
+        the scan's gap is at least ``_MOVING_M`` or ``_MOVING_RAD`` (a robot that stops keeps its reading too)."""
+        if odom_status != "used" or odom is None or self.last_odom is None or not self._repeats(odom):
+            return False
+        dt = stamp - self.last_stamp if self.last_stamp is not None else 0.0
+        return dt > 0.0 and (
+            math.hypot(self.velocity[0], self.velocity[1]) * dt >= _MOVING_M
+            or abs(self.velocity[2]) * dt >= _MOVING_RAD
+        )
+
+    def _odometry_base(self) -> tuple[SE2, float]:
+        """(pose, stamp) of the scan the last odometry reading belongs to: the last scan, or a stall's start."""
+        assert self.last_pose is not None and self.last_stamp is not None
+        return self._stall if self._stall is not None else (self.last_pose, self.last_stamp)
 
     def predict_only(self, stamp: float, odom: SE2 | None) -> SE2:
         """Advance by the prediction alone (a scan too sparse to register); the covariance grows."""
@@ -161,32 +208,54 @@ class FrontEnd:
             method = "odometry" if status == "used" else "predicted"
             return TrackResult(pose, self.last_match_covariance, 0.0, method, status)
         predicted, odom_status, odom_turn = self._predict(stamp, odom)  # odometry, or constant velocity
-        prior = self._prior(predicted, odom_status, stamp)  # the prediction as a weighted prior
-        match = self._match(points, predicted, prior, odom_status, stamp)  # point-to-line from the best guesses
-        match = self._held_along_free_direction(points, match, predicted, prior, odom_status)
-        match, method = self._fallback_if_poor(points, match, predicted, prior, odom_status, odom_turn, stamp)
-        pose, covariance, method = self._judged(match, method, predicted, prior, odom_status)  # or the prediction
+        prior, match, method, pose, covariance = self._fit(points, predicted, odom_status, odom_turn, stamp)
+        starts_stall = False
+        if self._may_stall(stamp, odom, odom_status):
+            # The reading repeats while the robot moved: it stopped (the odometry holds) or the odometry's messages
+            # stopped coming (a stall: the reading says nothing). The scan tells: the constant-velocity fit must
+            # beat the odometry's clearly.
+            counters = (self.fallbacks, self.poor_matches, self.feature_guesses)
+            moving = self._constant_velocity(stamp)
+            other = self._fit(points, moving, "stalled", 0.0, stamp)
+            if other[1].score >= match.score + cfg.stall_margin:
+                predicted, odom_status, odom_turn = moving, "stalled", 0.0
+                prior, match, method, pose, covariance = other
+                starts_stall = True
+            else:
+                self.fallbacks, self.poor_matches, self.feature_guesses = counters
         self._learn_odometry(match, pose, method, odom_status, odom)  # a confident match calibrates the odometry
         # A pose kept far from the odometry's prediction (a confident fit) makes the next prediction suspect: the
         # next fit is not gated by it (it may be the one that comes back).
         self._off_prediction = False
         self._off_prediction = method != "odometry" and prior is not None and not self._plausible(match, prior)
         self.last_match_covariance = covariance
-        self._advance(pose, stamp, odom)
+        self._advance(pose, stamp, odom, starts_stall=starts_stall)
         return TrackResult(pose, covariance, match.score, method, odom_status, match)
+
+    def _fit(self, points: FloatArray, predicted: SE2, odom_status: str, odom_turn: float,
+             stamp: float) -> tuple[PosePrior | None, MatchResult, str, SE2, FloatArray]:
+        """(prior, match, method, pose, covariance) of the scan from ``predicted``: the prediction as a weighted
+        prior, point-to-line from the best guesses, held along a free direction, retried when poor, judged."""
+        prior = self._prior(predicted, odom_status, stamp)
+        match = self._match(points, predicted, prior, odom_status, stamp)
+        match = self._held_along_free_direction(points, match, predicted, prior, odom_status)
+        match, method = self._fallback_if_poor(points, match, predicted, prior, odom_status, odom_turn, stamp)
+        pose, covariance, method = self._judged(match, method, predicted, prior, odom_status)  # or the prediction
+        return prior, match, method, pose, covariance
 
     def _prior(self, predicted: SE2, odom_status: str, stamp: float) -> PosePrior | None:
         """The prediction as a prior on the registration: the plausible odometry weighed by the calibrated motion
-        model; without odometry, loosely, the constant-velocity guess; none after an odometry jump."""
+        model; without odometry (and after an odometry jump), loosely, the constant-velocity guess."""
         assert self.last_pose is not None
         cfg = self.config
         if odom_status == "used":
-            sxy, sth = self._odometry_sigmas(self.last_pose.between(predicted))
+            sxy, sth = self._odometry_sigmas(self._odometry_base()[0].between(predicted))
             return PosePrior(predicted, prior_information(predicted, sxy, sth))
-        if odom_status == "absent" and self.last_stamp is not None and stamp > self.last_stamp:
+        if odom_status in _MOTION_PRIOR and self.last_stamp is not None and stamp > self.last_stamp:
             # No odometry: the constant-velocity guess, loosely, holds directions the map leaves free.
-            info = prior_information(predicted, cfg.motion_sigma_xy_m, cfg.motion_sigma_theta_rad)
-            return PosePrior(predicted, info)
+            moving = predicted if odom_status != "jump" else self._constant_velocity(stamp)
+            info = prior_information(moving, cfg.motion_sigma_xy_m, cfg.motion_sigma_theta_rad)
+            return PosePrior(moving, info)
         return None
 
     def _match(self, points: FloatArray, predicted: SE2, prior: PosePrior | None, odom_status: str,
@@ -217,7 +286,7 @@ class FrontEnd:
         if odom_status == "jump":
             # Implausible odometry: also try the constant-velocity guess and half the odometry's step.
             for guess in (self._constant_velocity(stamp), self.last_pose @ _half(self.last_pose.between(predicted))):
-                second = self._register(points, guess, None)
+                second = self._register(points, guess, prior)
                 if second.score > match.score:
                     match = second
         return match
@@ -230,7 +299,7 @@ class FrontEnd:
         while the robot walked on, and its relations error went from 2.6 to 14 cm). The held fit is kept unless it
         fits clearly worse."""
         cfg = self.config
-        if odom_status != "absent" or prior is None or not match.degenerate or cfg.motion_hold_sigma_m <= 0.0:
+        if odom_status not in _MOTION_PRIOR or prior is None or not match.degenerate or cfg.motion_hold_sigma_m <= 0.0:
             return match
         d = np.asarray(match.details.get("weak_direction", (1.0, 0.0)), dtype=np.float64)
         information = prior.information.copy()
@@ -247,7 +316,7 @@ class FrontEnd:
         if match.score >= cfg.min_inlier_fraction:
             return match, "map"
         window_rad = cfg.fallback_window_rad + (abs(odom_turn) if odom_status == "jump" else 0.0)
-        if odom_status == "absent" and self.last_stamp is not None:
+        if odom_status in _NO_ODOMETRY and self.last_stamp is not None:
             # Without odometry the constant-velocity guess knows nothing of a turn that reversed: the scan may have
             # turned by as much as the fastest plausible turn over its gap (mit-csail every third scan, lidar only:
             # a 64 deg reversal in 0.64 s outside the window tore the map's end, ATE 3.10 -> 0.23 m).
@@ -278,7 +347,7 @@ class FrontEnd:
             # Nothing fits, or a poor fit lies far beyond what the calibrated odometry allows: the odometry is
             # the better estimate.
             pose, method = predicted, "odometry"
-            sxy, sth = self._odometry_sigmas(self.last_pose.between(predicted))
+            sxy, sth = self._odometry_sigmas(self._odometry_base()[0].between(predicted))
             covariance = np.diag([sxy**2, sxy**2, sth**2])
         elif odom_status != "used" and match.score < cfg.odometry_fallback_score:
             # Nothing fits and no odometry: the motion model's guess, not a fit to nothing (a YDLIDAR X4 scan of
@@ -299,9 +368,8 @@ class FrontEnd:
         ):
             scan_only = match.details.get("T_scan_only", pose)
             assert isinstance(scan_only, SE2) and odom is not None and self.last_odom is not None
-            assert self.last_pose is not None
             self.calibration.observe(
-                self.motion_model, self.last_odom.between(odom), self.last_pose.between(scan_only)
+                self.motion_model, self.last_odom.between(odom), self._odometry_base()[0].between(scan_only)
             )
         else:
             self.calibration.break_chain()
@@ -416,10 +484,16 @@ class FrontEnd:
             return None
         return self._register(points, found.T_ref_cur, prior)
 
-    def _advance(self, pose: SE2, stamp: float, odom: SE2 | None) -> None:
+    def _advance(self, pose: SE2, stamp: float, odom: SE2 | None, *, starts_stall: bool = False) -> None:
         """Move on to ``pose``. The velocity is the step's, within the fastest plausible motion
         (``odom_max_speed_mps``, ``odom_max_turn_rate_rps``): a step over a short stamp gap would otherwise
         extrapolate to tens of metres a second."""
+        if starts_stall:
+            assert self.last_pose is not None and self.last_stamp is not None
+            self._stall = (self.last_pose, self.last_stamp)
+        elif odom is None or self.last_odom is None or not self._stalled(odom):
+            self._stall = None
+        self.odometry_stalled_scans += int(self._stall is not None)
         if self.last_pose is not None and self.last_stamp is not None and stamp > self.last_stamp:
             self.velocity = self._plausible_velocity(self.last_pose.between(pose), stamp - self.last_stamp)
         if odom is None:
@@ -442,6 +516,13 @@ class FrontEnd:
             v[:2] *= cfg.odom_max_speed_mps / speed
         v[2] = float(np.clip(v[2], -cfg.odom_max_turn_rate_rps, cfg.odom_max_turn_rate_rps))
         return v
+
+
+_NO_ODOMETRY = ("absent", "stalled")  # odometry statuses under which the constant-velocity prediction serves
+_MOTION_PRIOR = (*_NO_ODOMETRY, "jump")  # ... and those whose prior is the constant velocity's (a jump is no prior)
+_UNCHANGED = 1e-9  # a reading "repeats" the last within this (metres, radians: arithmetic noise of between())
+_MOVING_M = 0.05  # tracked motion over a scan's gap from which a repeated reading is a stall, not a robot at rest
+_MOVING_RAD = math.radians(2.0)
 
 
 def extract_scan_features(points: FloatArray) -> FeatureSet:

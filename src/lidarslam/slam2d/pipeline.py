@@ -384,7 +384,8 @@ class Slam2D:
         # Thin first (beam order is kept) so the normals' neighbourhoods span similar lengths at any density.
         thin = points[voxel_downsample(points, fcfg.map_voxel_m)]
         normals, ok = estimate_normals(thin, fcfg.normal_window)
-        odom = self.frontend.corrected_odom if fcfg.use_odometry else None
+        # A keyframe made while the odometry's reading stood still (a stall) has no reading of its own pose.
+        odom = self.frontend.corrected_odom if fcfg.use_odometry and not self.frontend.odometry_stalled else None
         kf = Keyframe(index, scan.stamp, thin[ok], normals[ok], points, scan.T_base_laser.translation,
                       odom=odom, logged_odom=scan.odom if odom is not None else None,
                       odometry_jumps=self.frontend.odometry_jumps)
@@ -683,6 +684,7 @@ class Slam2D:
             "odometry_loop_scales": m.odometry_loop_scales,
             "frontend_fallbacks": self.frontend.fallbacks,
             "odometry_jumps_ignored": self.frontend.odometry_jumps,
+            "odometry_stalled_scans": self.frontend.odometry_stalled_scans,
             "poor_matches": self.frontend.poor_matches,
             "feature_guesses": self.frontend.feature_guesses,
             "interlace_delay_s": self.interlace.delay_s,
