@@ -519,7 +519,7 @@ class FrontEnd:
 
 
 _NO_ODOMETRY = ("absent", "stalled")  # odometry statuses under which the constant-velocity prediction serves
-_MOTION_PRIOR = (*_NO_ODOMETRY, "jump")  # ... and those whose prior is the constant velocity's (a jump is no prior)
+_MOTION_PRIOR = (*_NO_ODOMETRY, "jump")  # statuses whose prior is the constant velocity (a jump's step: a guess only)
 _UNCHANGED = 1e-9  # a reading "repeats" the last within this (metres, radians: arithmetic noise of between())
 _MOVING_M = 0.05  # tracked motion over a scan's gap from which a repeated reading is a stall, not a robot at rest
 _MOVING_RAD = math.radians(2.0)
