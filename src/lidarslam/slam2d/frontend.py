@@ -277,7 +277,7 @@ class FrontEnd:
             guess = self._correlative_guess(points, predicted, step)
             if guess is not None:
                 second = self._register(points, guess, prior)
-                if second.score > match.score and self._not_less_plausible(second, match, prior):
+                if second.score > match.score and self._not_less_plausible(second, match, prior, stamp):
                     match = second
         for _ in range(cfg.restarts):
             # Restarted from its own optimum with the full gate: a registration that stopped short of the
@@ -325,7 +325,7 @@ class FrontEnd:
         # A wide search finds some fit anywhere: it must beat the local one clearly.
         if (
             retry is not None and retry.score > match.score + cfg.fallback_margin
-            and self._not_less_plausible(retry, match, prior)
+            and self._not_less_plausible(retry, match, prior, stamp)
         ):
             self.fallbacks += 1
             return retry, "fallback"
@@ -399,9 +399,18 @@ class FrontEnd:
         e[2] = (e[2] + math.pi) % (2.0 * math.pi) - math.pi
         return float(e @ prior.information @ e) <= gate * gate
 
-    def _not_less_plausible(self, candidate: MatchResult, current: MatchResult, prior: PosePrior | None) -> bool:
-        """A candidate beyond the gate may replace only a fit beyond it too (a wider search finds fits anywhere)."""
-        return self._plausible(candidate, prior) or not self._plausible(current, prior)
+    def _not_less_plausible(self, candidate: MatchResult, current: MatchResult, prior: PosePrior | None,
+                            stamp: float) -> bool:
+        """A candidate beyond the gate may replace only a fit beyond it too (a wider search finds fits anywhere), or a
+        poor fit it outscores twice over while it keeps the tracked motion going better than that fit does: then the
+        odometry is what is wrong (mit-csail 1731, its stream a scan late: the odometry turned -4.9 deg, a fit of 91 %
+        inliers +7.2 deg 8.4 sigmas from it, the poor one of 43 % -6.6 deg within the gate, the motion +5.6 deg)."""
+        if self._plausible(candidate, prior) or not self._plausible(current, prior):
+            return True
+        if candidate.score < max(2.0 * current.score, self.config.min_inlier_fraction):
+            return False
+        moving = self._constant_velocity(stamp)
+        return _off(moving, candidate.T_ref_cur) < _off(moving, current.T_ref_cur)
 
     def _odometry_sigmas(self, step: SE2) -> tuple[float, float]:
         """The odometry prior's (sigma_xy_m, sigma_theta_rad): the calibrated motion model's, at least the floor;
@@ -531,6 +540,12 @@ def extract_scan_features(points: FloatArray) -> FeatureSet:
         return extract_features(points)
     except LidarSlamError:
         return FeatureSet()
+
+
+def _off(expected: SE2, pose: SE2) -> float:
+    """How far ``pose`` lies from ``expected``: metres, a radian counting as half a metre."""
+    e = expected.between(pose)
+    return e.translation_norm + 0.5 * abs(e.theta)
 
 
 def _half(step: SE2) -> SE2:
