@@ -72,3 +72,29 @@ def test_after_a_confident_fit_off_the_prediction_the_next_fit_is_not_gated(monk
     frontend.next_fit = (FAR.inverse(), 0.3)  # type: ignore[attr-defined]  # a poor fit that comes back
     back = frontend.track(np.zeros((50, 2)), 1.0, STEP @ STEP)
     assert back.method == "map" and abs(back.T_world_scan.theta) < 1e-9
+
+
+def _gated_fallback(velocity: np.ndarray, monkeypatch: pytest.MonkeyPatch) -> FrontEnd:
+    """A calibrated front end whose registration fits poorly (30 %) near the odometry's straight step, and whose
+    correlative retry fits 80 % turned by FAR, beyond the gate; ``velocity``: the tracked motion before."""
+    frontend = _frontend(SE2.identity(), 0.3, fitted=True, monkeypatch=monkeypatch)
+    frontend.velocity = velocity
+
+    def fallback(points: object, predicted: SE2, window_rad: float, prior: object) -> MatchResult:
+        return MatchResult(predicted @ FAR, np.eye(3) * 1e-4, 10, True, "test", score=0.8)
+
+    monkeypatch.setattr(frontend, "_fallback", fallback)
+    return frontend
+
+
+def test_a_confident_fit_beyond_the_gate_replaces_a_poor_one_where_the_motion_goes_on(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # The robot was turning 10 deg a step (20 deg/s for 0.5 s) and walking on; the odometry says straight on.
+    turning = np.array([2.0, 0.0, 2.0 * FAR.theta])
+    result = _gated_fallback(turning, monkeypatch).track(np.zeros((50, 2)), 0.5, STEP)
+    assert result.method == "fallback" and abs(result.T_world_scan.theta - FAR.theta) < 1e-9
+    # Going straight before, the odometry's straight step is the motion: the turned fit, beyond the gate, is not
+    # taken over the poor one within it.
+    straight = _gated_fallback(np.array([2.0, 0.0, 0.0]), monkeypatch).track(np.zeros((50, 2)), 0.5, STEP)
+    assert straight.method == "map" and abs(straight.T_world_scan.theta) < 1e-9
