@@ -184,3 +184,38 @@ def test_the_worker_imports_the_native_libraries_before_its_first_frame() -> Non
             "print(sorted({'gtsam', 'small_gicp', 'open3d'} & set(sys.modules)))")  # fmt: skip
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=True)
     assert out.stdout.split("\n")[-2] == "['gtsam', 'open3d', 'small_gicp']", out.stdout + out.stderr
+
+
+class _Converting:
+    """A pipeline whose ``add`` runs until the budget's stop lands, which it turns into a SystemError as numba's
+    dispatcher does when the stop lands as a kernel returns; with ``at_once`` it raises that error at once."""
+
+    def __init__(self, *, at_once: bool = False) -> None:
+        self.at_once = at_once
+
+    def add(self, encoding: str, payload: bytes, *, seq: int | None = None) -> Any:
+        if self.at_once:
+            raise SystemError("a pipeline bug")
+        try:
+            end = time.monotonic() + HANG_S
+            while time.monotonic() < end:
+                time.sleep(0.001)
+        except FrameOverBudget as stop:
+            raise SystemError("CPUDispatcher(<function grid_build>) returned a result with an exception set") from stop
+        return None
+
+
+def test_the_budget_landing_in_compiled_code_is_still_the_budget(tmp_path: Path) -> None:
+    # CI, 2026-12-25: the stop landed as numba's dispatcher returned, which raised "SystemError: CPUDispatcher(...)
+    # returned a result with an exception set": the frame was recorded as an internal error and the pipeline kept,
+    # mid-frame, instead of rebuilt.
+    settings = Settings(db_url=f"sqlite:///{tmp_path / 'cause.db'}", admin_token="a" * 24, frame_budget_s=BUDGET_S)
+    worker = Worker(TestClient(create_app(settings)).app.state.db, settings)
+    try:
+        pose, error, stopped = worker._run_budgeted(_Converting(), 3, "binary", b"")  # type: ignore[arg-type]
+        assert stopped and pose is None and error is not None and "over its time budget of 0.3 s" in error, error
+        assert worker.stats.over_budget == 1
+        pose, error, stopped = worker._run_budgeted(_Converting(at_once=True), 4, "binary", b"")  # type: ignore[arg-type]
+        assert not stopped and error == "frame 4: internal error SystemError: a pipeline bug"
+    finally:
+        worker.budget.close()

@@ -8,7 +8,9 @@ and the frames committed since, without the stopped frames (:data:`OVER_BUDGET`)
 same state as the one that went on.
 
 Limit: the exception lands only between bytecodes. A single call into compiled code (a numba kernel, GTSAM's
-optimiser) ends first; the config bounds (:mod:`lidarslam.service.config_bounds`) keep every such call short.
+optimiser) ends first; the config bounds (:mod:`lidarslam.service.config_bounds`) keep every such call short. Landing
+as such a call returns, it may come out as another error (numba's dispatcher: ``SystemError: ... returned a result
+with an exception set``): whatever a call raises once :attr:`FrameBudget.fired` is the budget's stop.
 """
 
 from __future__ import annotations
@@ -66,6 +68,12 @@ class FrameBudget:
                 if self._fired:  # fired as fn returned: the exception may still be pending; never let it out later
                     _raise_in(threading.get_ident(), None)
                 self._armed, self._fired = None, False
+
+    @property
+    def fired(self) -> bool:
+        """Whether the call in hand has had its budget's stop raised into it."""
+        with self._cond:
+            return self._fired
 
     def close(self) -> None:
         with self._cond:

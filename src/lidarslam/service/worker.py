@@ -354,18 +354,20 @@ class Worker:
             log.warning("session frame stopped: %s", error)
             return None, error, True
 
-    @staticmethod
     def _run_frame(
-        pipeline: Pipeline, seq: int, encoding: str, payload: bytes
+        self, pipeline: Pipeline, seq: int, encoding: str, payload: bytes
     ) -> tuple[list[float] | None, str | None]:
         try:
             _stamp, T = pipeline.add(encoding, payload, seq=seq)
             if T is None:  # not localized in the session's map: no pose, and no error (``pipeline.detail``)
                 return None, None
             return [float(v) for v in T.reshape(-1)], None
-        except LidarSlamError as err:
-            return None, f"frame {seq}: {err}"
-        except Exception as err:  # a pipeline bug must not stall the session: record it against the frame
+        except Exception as err:
+            if self.budget.fired:  # the budget's stop, come out of compiled code as another error
+                raise FrameOverBudget from err
+            if isinstance(err, LidarSlamError):
+                return None, f"frame {seq}: {err}"
+            # a pipeline bug must not stall the session: record it against the frame
             log.error("frame %d raised:\n%s", seq, traceback.format_exc())
             return None, f"frame {seq}: internal error {type(err).__name__}: {err}"
 
