@@ -216,11 +216,10 @@ class FrontEnd:
             # beat the odometry's clearly.
             counters = (self.fallbacks, self.poor_matches, self.feature_guesses)
             moving = self._constant_velocity(stamp)
-            other = self._fit(points, moving, "stalled", 0.0, stamp)
-            if other[1].score >= match.score + cfg.stall_margin:
-                predicted, odom_status, odom_turn = moving, "stalled", 0.0
-                prior, match, method, pose, covariance = other
-                starts_stall = True
+            stalled = self._fit(points, moving, "stalled", 0.0, stamp)
+            if stalled[1].score >= match.score + cfg.stall_margin:  # (prior, match, method, pose, covariance)
+                odom_status, starts_stall = "stalled", True
+                prior, match, method, pose, covariance = stalled
             else:
                 self.fallbacks, self.poor_matches, self.feature_guesses = counters
         self._learn_odometry(match, pose, method, odom_status, odom)  # a confident match calibrates the odometry
