@@ -87,6 +87,19 @@ def _gated_fallback(velocity: np.ndarray, monkeypatch: pytest.MonkeyPatch) -> Fr
     return frontend
 
 
+def test_after_a_confident_fit_off_the_prediction_a_poor_fit_moving_on_away_keeps_the_odometry(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # fhw (b), a turn in place: each poor fit 7-9 deg off correct odometry, ungated by the one before it.
+    frontend = _frontend(FAR, 0.8, fitted=True, monkeypatch=monkeypatch)
+    kept = frontend.track(np.zeros((50, 2)), 0.5, STEP)
+    assert kept.method == "map"  # kept 10 deg off the odometry
+    frontend.next_fit = (FAR, 0.3)  # type: ignore[attr-defined]  # a poor fit 10 deg further on
+    on = frontend.track(np.zeros((50, 2)), 1.0, STEP @ STEP)
+    assert on.method == "odometry"
+    assert on.T_world_scan.theta == pytest.approx(kept.T_world_scan.theta, abs=1e-9)  # the odometry's step from there
+
+
 def test_a_confident_fit_beyond_the_gate_replaces_a_poor_one_where_the_motion_goes_on(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:

@@ -6,6 +6,7 @@ import math
 import pickle
 
 import numpy as np
+import pytest
 
 from lidarslam.geometry import SE2
 from lidarslam.slam2d.graph import Edge, PoseGraph, edge_error, information_from_covariance
@@ -87,18 +88,21 @@ def test_chi2_many_agrees_with_chi2_edge_by_edge() -> None:
     assert graph.chi2_many([]).shape == (0,)
 
 
-def test_only_a_closure_that_fixes_the_position_restarts_the_loop_search_radius() -> None:
+def test_only_a_closure_that_fixes_the_position_shortens_the_loop_search_s_travel() -> None:
     from lidarslam.slam2d import Slam2D
+    from lidarslam.slam2d.loop_closure import travel_between
 
     truth = _square(np.random.default_rng(0))[0]
     corridor = np.diag([1.0 / 5.0**2, 1e4, 1e5])  # free along x (a corridor closure's 5 m), fixed across and in heading
-    for information, restarted in ((corridor, False), (INFO * 10, True)):
+    for information, shortcut in ((corridor, False), (INFO * 10, True)):
         slam = Slam2D()
         for k, T in enumerate(truth):  # a consistent chain: the closure passes the graph's tests
             slam.graph.add_node(T)
             if k > 0:
                 slam.graph.add_edge(Edge(k - 1, k, truth[k - 1].between(T), INFO))
-        slam.closer.distance_since_closure_m = 40.0
         slam._optimize_with([Edge(15, 0, truth[15].between(truth[0]), information, "loop", 1.345)])
         assert slam.metrics.closures_accepted == 1
-        assert (slam.closer.distance_since_closure_m == 0.0) == restarted
+        travel = travel_between(slam.graph.edges, len(truth), 15)
+        # 15 steps of 1 m back along the chain, or none across the closure (and 2 m to keyframe 2 through it)
+        assert travel[0] == pytest.approx(1e-9 if shortcut else 15.0, abs=1e-6)
+        assert travel[2] == pytest.approx(2.0 if shortcut else 13.0, abs=1e-6)

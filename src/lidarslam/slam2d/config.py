@@ -168,8 +168,9 @@ class LoopClosureConfig:
     max_rmse_m: float = 0.06
     min_constraint_eigen: float = 0.15
     # A closure in a corridor (a direction below min_constraint_eigen) is kept across the corridor and in
-    # heading, with this sigma along it (0: rejected).
-    corridor_sigma_m: float = 5.0
+    # heading, with this sigma along it (0: rejected): along it the match says nothing (fhw (b) seed 5, aces (b)
+    # seed 2: corridor closures 10.7 and 7.5 m wrong along their corridors pulled the map at 5 m).
+    corridor_sigma_m: float = 100.0
     huber_k: float = 1.345
     max_chi2: float = 16.0
     # An accepted closure whose error in the re-optimised graph later passes this (chi2, 3 dof) is dropped:

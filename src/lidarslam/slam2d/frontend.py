@@ -72,7 +72,9 @@ class FrontEnd:
     feature_guesses: int = 0
     motion_model: MotionModel | None = None
     calibration: OdometryCalibration = field(default_factory=OdometryCalibration)
-    _off_prediction: bool = False  # the last pose was kept beyond the gate from its prediction
+    # The last pose was kept beyond the gate from its prediction: the world-frame move from that pose back to its
+    # prediction (None: it was not).
+    _off_prediction: SE2 | None = None
     # While the odometry's reading stands still although the robot moves (a dropped or late odometry message:
     # mit-csail's reading froze three times for 4 scans while the robot turned up to 85 deg, then caught up in
     # one step): the pose and stamp of the last scan its reading belongs to. The step that ends the stall is
@@ -95,10 +97,14 @@ class FrontEnd:
         self._grid = None
 
     def reanchor(self, T_world_scan: SE2) -> None:
-        """Move the last tracked pose (after the graph moved its keyframe), and a stalled odometry's pose with it."""
-        if self._stall is not None and self.last_pose is not None:
+        """Move the last tracked pose (after the graph moved its keyframe), and with it a stalled odometry's pose and
+        the way back to a prediction the pose was kept off."""
+        if self.last_pose is not None:
             moved = T_world_scan @ self.last_pose.inverse()
-            self._stall = (moved @ self._stall[0], self._stall[1])
+            if self._stall is not None:
+                self._stall = (moved @ self._stall[0], self._stall[1])
+            if self._off_prediction is not None:
+                self._off_prediction = moved @ self._off_prediction @ moved.inverse()
         self.last_pose = T_world_scan
 
     @property
@@ -225,8 +231,9 @@ class FrontEnd:
         self._learn_odometry(match, pose, method, odom_status, odom)  # a confident match calibrates the odometry
         # A pose kept far from the odometry's prediction (a confident fit) makes the next prediction suspect: the
         # next fit is not gated by it (it may be the one that comes back).
-        self._off_prediction = False
-        self._off_prediction = method != "odometry" and prior is not None and not self._plausible(match, prior)
+        self._off_prediction = None
+        if method != "odometry" and prior is not None and not self._plausible(match, prior):
+            self._off_prediction = prior.mean @ pose.inverse()
         self.last_match_covariance = covariance
         self._advance(pose, stamp, odom, starts_stall=starts_stall)
         return TrackResult(pose, covariance, match.score, method, odom_status, match)
@@ -390,11 +397,21 @@ class FrontEnd:
         """Whether ``match`` lies within ``prior_gate`` sigmas (Mahalanobis) of the prior's mean.
 
         Only once the odometry is calibrated: before that the prior's sigmas are the nominal model's, not what
-        this log's odometry has shown."""
+        this log's odometry has shown. After a pose kept beyond the gate the prediction starts from that pose, so
+        the fit that comes back would read as implausible (csail (b): a confident turn-in-place fit 9.8 deg off
+        correct odometry at scan 42, the next scan's fit back refused, the 9 deg kept in the map): a confident fit
+        is then not gated, and a poor one is gated about the odometry laid from where the pose before was
+        predicted. A poor fit that moves on away is refused (fhw (b) seed 1, a turn in place: scans 57-59 of 35-46 %
+        inliers took 9.1, 7.3 and 6.6 deg steps off correct odometry, each ungated by the one before)."""
         gate = self.config.prior_gate
-        if prior is None or gate <= 0.0 or not self.calibration.fitted or self._off_prediction:
+        if prior is None or gate <= 0.0 or not self.calibration.fitted:
             return True
-        e = match.T_ref_cur.as_vector() - prior.mean.as_vector()  # the registration's parametrisation
+        mean = prior.mean
+        if self._off_prediction is not None:
+            if match.score >= self.config.min_inlier_fraction:
+                return True
+            mean = self._off_prediction @ mean
+        e = match.T_ref_cur.as_vector() - mean.as_vector()  # the registration's parametrisation
         e[2] = (e[2] + math.pi) % (2.0 * math.pi) - math.pi
         return float(e @ prior.information @ e) <= gate * gate
 

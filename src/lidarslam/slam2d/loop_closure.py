@@ -1,7 +1,11 @@
 """Loop closure: candidates near the current estimate, verified by branch and bound, refined, tested.
 
 Candidates are older keyframes (outside the local map) whose estimated position lies within a radius
-that grows with the distance travelled since the last accepted closure (the drift it may hide).
+that grows with the distance travelled between them and the current keyframe, counted along the pose
+graph (:func:`travel_between`): the drift the graph may hide between the two. An accepted closure that
+holds the position is a shortcut there, so the robot that comes back to a place it closed a loop at
+searches it narrowly, and one that comes back to the start of a long chain searches wide, however
+recently it closed a loop elsewhere (slam_toolbox and Karto search within a distance along the graph).
 Each is verified by a wide-window correlative search (:mod:`lidarslam.slam2d.branch_bound`) of a
 query submap (the current keyframe and its predecessors) against the candidate's submap (its
 neighbouring keyframes), then refined by point-to-line registration. A closure is rejected when
@@ -13,14 +17,18 @@ The pipeline applies the last test, consistency with the rest of the graph, afte
 from __future__ import annotations
 
 from collections import OrderedDict
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.sparse import coo_array
+from scipy.sparse.csgraph import dijkstra
 
 from lidarslam.geometry import SE2
 from lidarslam.slam2d.branch_bound import LikelihoodGrid
 from lidarslam.slam2d.config import LoopClosureConfig
+from lidarslam.slam2d.graph import Edge
 from lidarslam.slam2d.localmap import PointMap, register_points
 
 FloatArray = NDArray[np.float64]
@@ -45,7 +53,6 @@ class LoopCloser:
     """Finds and verifies loop closures. Caches candidate submaps per graph version (dropped on pickling)."""
 
     config: LoopClosureConfig
-    distance_since_closure_m: float = 0.0
     attempts: int = 0
     _cache: OrderedDict[tuple[int, int], tuple[PointMap, LikelihoodGrid]] = field(
         default_factory=OrderedDict, repr=False
@@ -56,16 +63,19 @@ class LoopCloser:
         state["_cache"] = OrderedDict()
         return state
 
-    def search_radius_m(self) -> float:
+    def search_radius_m(self, travel_m: float) -> float:
+        """The search radius for a candidate ``travel_m`` metres away along the graph."""
         cfg = self.config
-        return min(cfg.base_radius_m + cfg.radius_per_m * self.distance_since_closure_m, cfg.max_radius_m)
+        return float(min(cfg.base_radius_m + cfg.radius_per_m * travel_m, cfg.max_radius_m))
 
-    def window_rad(self) -> float:
+    def window_rad(self, travel_m: float) -> float:
+        """The heading window for a candidate ``travel_m`` metres away along the graph."""
         cfg = self.config
-        return min(cfg.base_window_rad + cfg.window_rad_per_m * self.distance_since_closure_m, cfg.max_window_rad)
+        return float(min(cfg.base_window_rad + cfg.window_rad_per_m * travel_m, cfg.max_window_rad))
 
-    def candidates(self, poses: list[SE2], current: int) -> list[int]:
-        """Older keyframes within the search radius of keyframe ``current``, nearest first, spread apart."""
+    def candidates(self, poses: list[SE2], current: int, edges: Iterable[Edge]) -> list[tuple[int, float]]:
+        """Older keyframes within their search radius of keyframe ``current``, nearest first, spread apart, each
+        with its distance from the current one along the pose graph ``edges`` (:func:`travel_between`), metres."""
         cfg = self.config
         last = current - cfg.min_keyframe_gap
         if last <= 0:
@@ -73,7 +83,10 @@ class LoopCloser:
         xy = np.array([[p.x, p.y] for p in poses[:last]])
         here = np.array([poses[current].x, poses[current].y])
         dist = np.hypot(*(xy - here).T)
-        radius = self.search_radius_m()
+        if not np.any(dist <= cfg.max_radius_m):
+            return []  # nothing within the widest radius: the graph need not be walked
+        travel = travel_between(edges, len(poses), current)[:last]
+        radius = np.minimum(cfg.base_radius_m + cfg.radius_per_m * travel, cfg.max_radius_m)
         near = np.flatnonzero(dist <= radius)
         order = near[np.argsort(dist[near], kind="stable")]
         picked: list[int] = []
@@ -82,7 +95,7 @@ class LoopCloser:
                 picked.append(int(k))
             if len(picked) >= cfg.max_candidates:
                 break
-        return picked
+        return [(k, float(travel[k])) for k in picked]
 
     def _submap(
         self, poses: list[SE2], clouds: list[tuple[FloatArray, FloatArray]], center: int, version: int
@@ -109,8 +122,10 @@ class LoopCloser:
         candidate: int,
         current: int,
         version: int,
+        travel_m: float,
     ) -> LoopCandidateResult:
-        """Verify one candidate. ``clouds[k]`` = (points, normals) of keyframe k in its own frame."""
+        """Verify one candidate ``travel_m`` metres from the current keyframe along the graph (its search window).
+        ``clouds[k]`` = (points, normals) of keyframe k in its own frame."""
         cfg = self.config
         self.attempts += 1
         submap, grid = self._submap(poses, clouds, candidate, version)
@@ -124,8 +139,8 @@ class LoopCloser:
         found = grid.search(
             query.points,
             initial,
-            self.search_radius_m(),
-            self.window_rad(),
+            self.search_radius_m(travel_m),
+            self.window_rad(travel_m),
             min_score=cfg.min_score,
             angular_step_rad=cfg.angular_step_rad or None,
         )
@@ -168,6 +183,30 @@ class LoopCloser:
             candidate, current, True, "accepted (corridor)" if degenerate else "accepted",
             match.T_ref_cur, covariance, found.score, inliers,
         )
+
+
+def fixes_position(edge: Edge) -> bool:
+    """Whether ``edge`` holds the relative position in every direction to better than a metre."""
+    return bool(np.linalg.eigvalsh(edge.information[:2, :2])[0] > 1.0)
+
+
+def travel_between(edges: Iterable[Edge], n: int, source: int) -> FloatArray:
+    """Metres between keyframe ``source`` and each of the ``n`` keyframes along the pose graph ((n,); inf where no
+    path leads): a sequential edge counts its step's length, a closure (or a continued map's tie) that holds the
+    position in every direction counts nothing, as the drift it fixed is gone; a corridor closure, which leaves
+    the drift along the corridor, and the odometry edges beside the steps are no shortcut (fhw (b), seed 1:
+    corridor closures kept the search narrow while the front end drifted 8 m along the building)."""
+    edges = list(edges)
+    steps = [(e.i, e.j, e.T_i_j.translation_norm) for e in edges if e.kind == "sequential"]
+    # A zero would be no edge to the sparse graph: a shortcut gets a length far below any step's.
+    steps += [(e.i, e.j, 1e-9) for e in edges if e.kind in ("loop", "session") and fixes_position(e)]
+    if not steps:
+        out = np.full(n, np.inf)
+        out[source] = 0.0
+        return out
+    i, j, w = (np.array(c) for c in zip(*steps, strict=True))
+    graph = coo_array((np.maximum(w, 1e-9), (i, j)), shape=(n, n)).tocsr()
+    return np.asarray(dijkstra(graph, directed=False, indices=source), dtype=np.float64)
 
 
 def _across(shift: SE2, details: dict[str, object], degenerate: bool) -> float:

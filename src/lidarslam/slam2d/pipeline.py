@@ -395,7 +395,6 @@ class Slam2D:
         if self.keyframes and not first_of_run:
             prev = self.graph.poses[-1]
             cov = _in_frame(self.frontend.last_match_covariance, prev)
-            self.closer.distance_since_closure_m += prev.between(pose).translation_norm
         self.keyframes.append(kf)
         k = self.graph.add_node(pose)
         if k > 0 and first_of_run:
@@ -516,8 +515,8 @@ class Slam2D:
         clouds = [(kf.points, kf.normals) for kf in self.keyframes]
         accepted: list[Edge] = []
         lcfg = self.config.loop_closure
-        for cand in self.closer.candidates(self.graph.poses, current):
-            res = self.closer.verify(self.graph.poses, clouds, cand, current, self.graph_version)
+        for cand, travel_m in self.closer.candidates(self.graph.poses, current, self.graph.edges):
+            res = self.closer.verify(self.graph.poses, clouds, cand, current, self.graph_version, travel_m)
             self.loop_results.append(res)
             self.metrics.closure_reasons[res.reason] = self.metrics.closure_reasons.get(res.reason, 0) + 1
             if not res.accepted or res.T_cand_cur is None or res.covariance is None:
@@ -566,11 +565,6 @@ class Slam2D:
         self.metrics.optimized_at = len(self.keyframes) - 1
         if pending:
             self.metrics.closures_accepted += len(pending)
-            # The search radius restarts only where a closure fixed the position in every direction: a corridor
-            # closure says nothing along the corridor, where the drift still grows (fhw (b), seed 1: corridor
-            # closures kept the radius small while the front end drifted 8 m along the building; 2.99 -> 0.20 m).
-            if any(_fixes_position(e) for e in pending):
-                self.closer.distance_since_closure_m = 0.0
             self._drop_contradicted_closures(keep=pending)
             self.graph_version += 1
             self.frontend.reanchor(self.graph.poses[-1])
@@ -710,11 +704,6 @@ def _scaled_information(sxy: float, sth: float, kxy: float, kth: float) -> Float
 
 def _covariance(edge: Edge) -> FloatArray:
     return np.asarray(np.linalg.inv(edge.information), dtype=np.float64)
-
-
-def _fixes_position(edge: Edge) -> bool:
-    """Whether ``edge`` holds the relative position in every direction to better than a metre."""
-    return bool(np.linalg.eigvalsh(edge.information[:2, :2])[0] > 1.0)
 
 
 def _in_frame(cov_world: FloatArray, T_world_frame: SE2) -> FloatArray:
