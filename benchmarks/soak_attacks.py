@@ -6,6 +6,13 @@ what the server answered the attacker, the server's RSS (the API process; the wo
 peak and after, the bystander's upload p50 / p95 during the attack, and how long after the attack the worker had
 mapped every bystander frame. The goal (issue 14): p95 <= 100 ms and the server's RSS under 1 GB during any attack.
 
+The attackers run in a process of their own at ``ATTACKER_NICE`` (19): in the field an attacker runs on another
+machine, and its CPU does not come out of the server's and the bystander's. On this machine (2 cores, shared) the
+attackers' threads at nice 0 took 0.25-0.5 cores during the JSON bodies, as much as the server and its worker
+together. At nice 19 they get the CPU that the server, its worker, the bystander (nice 0) and other jobs leave; the
+row says how many requests they got answered, so an attack weakened by it shows. The CPU of the server, its worker,
+the attackers and the bystander during each attack is measured (psutil; getrusage in the attackers' process).
+
 The same attacks, asserted, are the tests in tests/reliability/ named in each row.
 """
 
@@ -13,7 +20,9 @@ from __future__ import annotations
 
 import contextlib
 import json
+import multiprocessing
 import os
+import resource
 import socket
 import statistics
 import subprocess
@@ -38,6 +47,7 @@ from soak_bystander import write_bodies
 
 MIB = 2**20
 GOAL_P95_MS, GOAL_RSS_MB = 100.0, 1024.0
+ATTACKER_NICE = 19  # the attackers' process: as on another machine, their CPU not taken from the server's share
 
 
 @dataclass
@@ -120,6 +130,66 @@ class RssSampler:
     def __exit__(self, *_exc: object) -> None:
         self._stop.set()
         self._thread.join()
+
+
+def cpu_seconds(pid: int) -> tuple[float, float]:
+    """The CPU seconds (user + system) used so far by process ``pid`` and by its children (the worker)."""
+    import psutil
+
+    try:
+        proc = psutil.Process(pid)
+        own = sum(proc.cpu_times()[:2])
+        children = sum(sum(c.cpu_times()[:2]) for c in proc.children(recursive=True))
+    except psutil.Error:
+        return 0.0, 0.0
+    return own, children
+
+
+Attack = Callable[["Context"], tuple[str, bool]]
+
+
+def _attacker(attack: Attack, ctx: Context, nice: int, conn: Any) -> None:
+    """The attackers' process: lowered to ``nice``, it waits for the go, runs ``attack`` and sends back what was
+    answered, whether as expected, its start and end (monotonic, shared by every process of the machine) and the
+    CPU seconds its threads used."""
+    os.nice(nice)
+    conn.recv()
+    cpu0 = resource.getrusage(resource.RUSAGE_SELF)
+    t0 = time.monotonic()
+    try:
+        outcome, ok = attack(ctx)
+    except Exception as err:  # reported in the row, as not expected
+        outcome, ok = f"the attack raised {err!r}", False
+    t1 = time.monotonic()
+    cpu1 = resource.getrusage(resource.RUSAGE_SELF)
+    cpu = (cpu1.ru_utime - cpu0.ru_utime) + (cpu1.ru_stime - cpu0.ru_stime)
+    conn.send((outcome, ok, t0, t1, cpu))
+    conn.close()
+
+
+@dataclass
+class AttackerProcess:
+    """``attack(ctx)`` in a forked process at ``nice`` (started before the samplers' threads: a fork with none)."""
+
+    attack: Attack
+    ctx: Context
+    nice: int = ATTACKER_NICE
+    proc: Any = None
+    conn: Any = None
+
+    def start(self) -> None:
+        mp = multiprocessing.get_context("fork")
+        self.conn, child = mp.Pipe()
+        self.proc = mp.Process(target=_attacker, args=(self.attack, self.ctx, self.nice, child), daemon=True)
+        self.proc.start()
+        child.close()
+
+    def run(self) -> tuple[str, bool, float, float, float]:
+        """Go; (what was answered, as expected, start, end, the attackers' CPU seconds) once it ended."""
+        self.conn.send("go")
+        result = self.conn.recv()
+        self.proc.join(30)
+        return result  # type: ignore[no-any-return]
 
 
 def new_session(http: httpx.Client, body: dict[str, Any]) -> tuple[str, str]:
@@ -377,7 +447,7 @@ def no_attack(_ctx: Context, seconds: float = 5.0) -> tuple[str, bool]:
     return f"(nothing sent for {seconds:g} s)", True
 
 
-ATTACKS: list[tuple[str, str, Callable[[Context], tuple[str, bool]]]] = [
+ATTACKS: list[tuple[str, str, Attack]] = [
     ("none: the bystander alone, 5 s", "", no_attack),
     ("4 stalled 16 MiB bodies without a token; 4 with tokens", "test_stalled_bodies.py", stalled_bodies),
     ("PNG with a second IHDR 12000x12000 (depth, confidence)", "test_png_ihdr.py", second_ihdr),
@@ -394,19 +464,25 @@ ATTACKS: list[tuple[str, str, Callable[[Context], tuple[str, bool]]]] = [
 ]
 
 
-def under_attack(ctx: Context, attack: Callable[[Context], tuple[str, bool]]) -> dict[str, Any]:
-    """One attack with the bystander uploading and the RSS sampled; the row of the report."""
+def under_attack(ctx: Context, attack: Attack, *, attacker_nice: int = ATTACKER_NICE) -> dict[str, Any]:
+    """One attack, in a process of its own at ``attacker_nice``, with the bystander uploading and the RSS and CPU
+    sampled; the row of the report."""
+    import psutil
+
     by = Bystander(ctx.server.url, ctx.bodies_file)
     with httpx.Client(base_url=ctx.server.url, timeout=30) as http:
         by.sid, by.token = new_session(http, rh.lidar_session_body(ctx.sensor))
-    sampler = RssSampler(ctx.server.proc.pid)
+    attacker = AttackerProcess(attack, ctx, attacker_nice)
+    attacker.start()
     by.start()
     time.sleep(1.0)
+    sampler = RssSampler(ctx.server.proc.pid)
     server_before, worker_before = sampler.sample()
     with sampler:
-        t0 = time.monotonic()
-        outcome, ok = attack(ctx)
-        t1 = time.monotonic()
+        cpu0, by_cpu0 = cpu_seconds(ctx.server.proc.pid), sum(psutil.Process(by.proc.pid).cpu_times()[:2])
+        load_before = os.getloadavg()[0]
+        outcome, ok, t0, t1, attacker_cpu = attacker.run()
+        cpu1, by_cpu1 = cpu_seconds(ctx.server.proc.pid), sum(psutil.Process(by.proc.pid).cpu_times()[:2])
         load = os.getloadavg()[0]
     by.stop()
     lat = sorted(ms for at, ms in by.samples if t0 <= at <= t1)
@@ -424,6 +500,7 @@ def under_attack(ctx: Context, attack: Callable[[Context], tuple[str, bool]]) ->
     def pct(p: float) -> float:
         return round(lat[min(len(lat) - 1, int(p * len(lat)))], 1) if lat else float("nan")
 
+    span = max(t1 - t0, 1e-3)
     row = {
         "outcome": outcome,
         "as_expected": ok,
@@ -436,7 +513,12 @@ def under_attack(ctx: Context, attack: Callable[[Context], tuple[str, bool]]) ->
         "bystander_errors": by.errors[:5],
         "bystander_caught_up_s": None if caught_up is None else round(caught_up, 1),
         "load_1min": round(load, 1),
-    }
+        "load_1min_before": round(load_before, 1),
+        "attacker_nice": attacker_nice,
+        # cores used on average during the attack: the server (API process), its worker, the attackers, the bystander
+        "cpu_cores": {"server": round((cpu1[0] - cpu0[0]) / span, 2), "worker": round((cpu1[1] - cpu0[1]) / span, 2),
+                      "attackers": round(attacker_cpu / span, 2), "bystander": round((by_cpu1 - by_cpu0) / span, 2)},
+    }  # fmt: skip
     row["goal_met"] = bool(lat) and row["bystander_p95_ms"] <= GOAL_P95_MS and row["server_rss_mb"][1] < GOAL_RSS_MB
     return row
 
@@ -505,30 +587,45 @@ def run_attacks(workdir: Path) -> dict[str, Any]:
     return {"attacks": rows, "secrets": secrets, "corrupt": corrupt_databases(workdir)}
 
 
+def cpu_cell(r: dict[str, Any]) -> str:
+    """The cores used during the attack: server / worker / attackers / bystander (rows of older runs: none)."""
+    cpu = r.get("cpu_cores")
+    return "" if not cpu else " / ".join(f"{cpu[k]:.2f}" for k in ("server", "worker", "attackers", "bystander"))
+
+
 def report(results: dict[str, Any]) -> list[str]:
     """The Markdown lines of the attacks' section body."""
+    rows = results["attacks"].values()
+    nices = sorted({r["attacker_nice"] for r in rows if "attacker_nice" in r})
+    attackers = "The bystander is a process of its own, the attackers threads of the soak's. "
+    if nices:
+        attackers = (f"The attackers run in a process of their own at nice {', '.join(map(str, nices))}, as on "
+                     "another machine (their CPU not taken from the server's and the bystander's, which run at nice 0; "
+                     "they get what is left, and *answered* shows how much they sent); the bystander is a process of "
+                     "its own. ")  # fmt: skip
     lines = [
         "Each attack as an attacker sends it, against one `lidarslam serve` with its worker process (SQLite, default "
         "limits), while a bystander client uploads 2D scans (LS2D binary) at 10 Hz to its own session. *RSS*: the "
         "server (API) process before the attack / at its peak / a second after; the worker process beside it. "
-        "*Mapped after*: seconds after the attack until the worker had mapped every bystander frame. *Load*: the "
-        "machine's 1-minute load average as the attack ended (2 cores; other jobs' too). The bystander is a process of "
-        "its own, the attackers threads of the soak's. Goal (issue "
-        f"14): bystander p95 <= {GOAL_P95_MS:g} ms and server RSS < 1 GB.",
+        "*Mapped after*: seconds after the attack until the worker had mapped every bystander frame. *CPU*: the cores "
+        "used on average during the attack by the server (API process) / its worker / the attackers / the bystander. "
+        "*Load*: the machine's 1-minute load average as the attack began and as it ended (2 cores; other jobs' too). "
+        f"{attackers}Goal (issue 14): bystander p95 <= {GOAL_P95_MS:g} ms and server RSS < 1 GB.",
         "",
         "| attack | answered | s | server RSS MB | worker RSS MB | bystander uploads, p50 / p95 ms | mapped after s "
-        "| load | goal |",
-        "|---|---|---:|---|---|---|---:|---:|---|",
+        "| CPU cores | load | goal |",
+        "|---|---|---:|---|---|---|---:|---|---|---|",
     ]
     for name, r in results["attacks"].items():
         flag = "" if r["as_expected"] else " **(not as expected)**"
         errors = f", {len(r['bystander_errors'])} errors" if r["bystander_errors"] else ""
         test = f" (`{r['test']}`)" if r["test"] else ""
+        load = f"{r['load_1min_before']} / {r['load_1min']}" if "load_1min_before" in r else r.get("load_1min", "")
         lines.append(
             f"| {name}{test} | {r['outcome']}{flag} | {r['seconds']} | "
             f"{' / '.join(map(str, r['server_rss_mb']))} | {' / '.join(map(str, r['worker_rss_mb']))} | "
             f"{r['bystander_uploads']}, {r['bystander_p50_ms']} / {r['bystander_p95_ms']}{errors} | "
-            f"{r['bystander_caught_up_s']} | {r.get('load_1min', '')} | {'met' if r['goal_met'] else '**not met**'} |"
+            f"{r['bystander_caught_up_s']} | {cpu_cell(r)} | {load} | {'met' if r['goal_met'] else '**not met**'} |"
         )
     lines += ["", "Secrets (item 9), on the server above:", ""]
     lines += [f"- {what}: {how}" for what, how in results.get("secrets", {}).items()]
