@@ -236,3 +236,77 @@ def test_a_burst_of_streams_reads_the_database_two_threads_at_a_time(
     firsts = asyncio.run(scenario())
     assert all(event.startswith(b"event: status") for event in firsts), firsts[:2]
     assert widest <= 2, f"{widest} reads at once"
+
+
+def test_a_client_at_its_stream_cap_is_refused_before_the_app(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A client with all its streams open asks for one more: ``429`` from its own count, before the app routes the
+    request, checks its token or reads its session (the attack's 168 refused streams each went through the whole
+    FastAPI stack and the session lookup). Before: the session was read and the token checked first (an unknown
+    token: 401). Another client still opens its stream."""
+    from lidarslam.service.app import create_app
+    from lidarslam.service.settings import Settings
+
+    notifiers: list[EventNotifier] = []  # the app's, as it makes it
+    init = EventNotifier.__init__
+
+    def capturing_init(self: EventNotifier, *args: Any, **kwargs: Any) -> None:
+        notifiers.append(self)
+        init(self, *args, **kwargs)
+
+    monkeypatch.setattr(EventNotifier, "__init__", capturing_init)
+    app = create_app(Settings(db_url=f"sqlite:///{tmp_path / 'cap.db'}"))
+    sid, token = store.create_session(app.state.db, "lidar2d", {}, "cap", max_sessions=10, token_ttl_s=None)
+    reads: Counter[str] = Counter()
+    get_session = store.get_session
+    monkeypatch.setattr(store, "get_session", lambda d, s: (reads.update([s]), get_session(d, s))[1])
+    limit = Limits().max_streams_per_client
+    notifiers[0]._by_client["127.0.0.1"] = limit  # its streams, all open
+    path = f"/api/v1/sessions/{sid}/events"
+
+    async def ask(address: str, headers: dict[str, str], query: str = "") -> httpx.Response:
+        transport = httpx.ASGITransport(app=app, client=(address, 40000))
+        async with httpx.AsyncClient(transport=transport, base_url="http://test") as client:
+            return await client.get(path + query, headers=headers)
+
+    async def scenario() -> tuple[httpx.Response, httpx.Response, int, httpx.Response]:
+        at_cap, no_token = await ask("127.0.0.1", auth(token)), await ask("127.0.0.1", {})
+        refused_reads = reads[sid]
+        return at_cap, no_token, refused_reads, await ask("127.0.0.2", auth(token), "?follow=false")
+
+    at_cap, no_token, refused_reads, other = asyncio.run(scenario())
+    assert at_cap.status_code == 429 and at_cap.json()["error"] == (
+        f"127.0.0.1 has {limit} event streams open, the limit; close one"), at_cap.text  # fmt: skip
+    assert at_cap.headers["retry-after"] == "1"
+    assert no_token.status_code == 429, no_token.text
+    assert refused_reads == 0, "the session was read for a request refused from the client's own count"
+    assert other.status_code == 200 and other.text.startswith("event: status"), other.text[:200]
+
+
+def test_streams_that_start_together_share_one_status_read(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """32 streams opened at once over 4 sessions (the attack's admitted ones): one status read a session, shared by
+    the streams that asked while it was in flight; each stream still gets its own session's status first. Before:
+    32 reads, seven queries each."""
+    db = Database(f"sqlite:///{tmp_path / 'shared.db'}")
+    db.migrate()
+    sids = [store.create_session(db, "depth", {}, f"s{k}", max_sessions=10, token_ttl_s=None)[0] for k in range(4)]
+    reads: Counter[str] = Counter()
+    status = store.session_status
+    monkeypatch.setattr(store, "session_status", lambda d, s: (reads.update([s]), status(d, s))[1])
+
+    async def scenario() -> list[bytes]:
+        notifier = EventNotifier(db, poll_s=events.EVENT_POLL_S, max_per_session=16, max_per_client=32)
+
+        async def first_event(sid: str) -> bytes:
+            stream = events.event_stream(db, sid, _OpenRequest(), -1, 0.0, map_after=-1,  # type: ignore[arg-type]
+                                         sub=notifier.subscribe(sid, "127.0.0.1"))  # fmt: skip
+            try:
+                return await anext(stream)
+            finally:
+                await stream.aclose()
+
+        return await asyncio.wait_for(asyncio.gather(*(first_event(sids[k % 4]) for k in range(32))), 30.0)
+
+    firsts = asyncio.run(scenario())
+    for k, event in enumerate(firsts):
+        assert event.startswith(b"event: status") and sids[k % 4].encode() in event, event[:200]
+    assert reads == Counter({sid: 1 for sid in sids}), reads

@@ -20,6 +20,7 @@ from lidarslam.service.api.errors import ERRORS, add_error_handlers
 from lidarslam.service.api.events import events_router
 from lidarslam.service.api.frames import frames_router
 from lidarslam.service.api.health import health_router
+from lidarslam.service.api.notifier import StreamCapMiddleware
 from lidarslam.service.api.results import results_router
 from lidarslam.service.api.sessions import sessions_router
 from lidarslam.service.api.uploads import uploads_router
@@ -78,7 +79,9 @@ def create_app(settings: Settings | None = None, *, db: Database | None = None) 
     app.include_router(sessions_router(db, access, artefacts, limits))
     app.include_router(frames_router(access, writer, limits))
     app.include_router(results_router(db, access, artefacts))
-    app.include_router(events_router(db, access, limits))
+    events = events_router(db, access, limits)
+    app.include_router(events)
+    app.state.notifier = events.notifier  # type: ignore[attr-defined]
     app.include_router(uploads_router(db, access, writer, limits, settings.uploads))
     mount_viewer(app, settings.node_modules or find_node_modules())
     app.add_middleware(
@@ -91,6 +94,7 @@ def create_app(settings: Settings | None = None, *, db: Database | None = None) 
         json_why=f"{limits.max_json_values} values of {limits.json_value_bytes} bytes, the most a JSON scan of "
         f"{limits.max_beams} beams holds; send larger frames as application/octet-stream",
     )
+    app.add_middleware(StreamCapMiddleware, notifier=app.state.notifier)  # outermost: before the body limits
     return app
 
 

@@ -99,7 +99,7 @@ async def event_stream(
     cursor = StreamCursor(after, map_after)
     due = True  # query the database on this pass: the first one, after a wake-up, while pages keep coming
     try:
-        status = await stream_query(store.session_status, db, sid)
+        status = await (sub.notifier.status(sid) if sub is not None else stream_query(store.session_status, db, sid))
         yield sse("status", json.dumps(status))
         while True:
             if await request.is_disconnected() or (max_s > 0 and time.monotonic() - start > max_s):

@@ -6,7 +6,9 @@ pool (200 streams that never read made every other request wait seconds).
 ``updated_at``, which every committed result changes, and its checkpoint's seq) in ONE query, and wakes the streams
 of the sessions that changed or are gone; a stream queries the database only when woken (an idle one not at all: a
 deletion check every 2 s per stream was most of the thread pool's work beside 32 streams that never read). It also
-caps the streams open at once per session and per client address.
+caps the streams open at once per session and per client address; a client at its cap is refused by
+:class:`StreamCapMiddleware` before the app (routing, the token, the session) sees the request. The streams of a
+session that start together share one read of its status (:meth:`EventNotifier.status`).
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from __future__ import annotations
 import asyncio
 import functools
 import logging
+import re
 import weakref
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -25,6 +28,7 @@ from sqlalchemy.exc import DBAPIError, OperationalError
 
 from lidarslam.service import store
 from lidarslam.service.db import Database
+from lidarslam.service.security import ASGIApp, Receive, Scope, Send, send_json_error
 from lidarslam.service.upload_checks import UploadError
 
 log = logging.getLogger("lidarslam.service")
@@ -77,15 +81,40 @@ class EventNotifier:
         self._by_client: dict[str, int] = {}
         self._versions: dict[str, Any] = {}
         self._task: asyncio.Task[None] | None = None
+        self._statuses: dict[str, asyncio.Task[dict[str, Any] | None]] = {}  # the status reads in flight
         self.polls = 0
+
+    async def status(self, sid: str) -> dict[str, Any] | None:
+        """The session's status (:func:`store.session_status`) for a stream that starts: one read for every stream
+        of ``sid`` that asks while it is in flight. 32 streams opened at once over 10 sessions read 10 statuses, not
+        32 (seven queries each, 2-5 ms of CPU with the GIL held mostly, while another client's commits wait)."""
+        loop = asyncio.get_running_loop()
+        read = self._statuses.get(sid)
+        if read is None or read.get_loop() is not loop:
+            read = loop.create_task(stream_query(store.session_status, self.db, sid))
+            self._statuses[sid] = read
+            read.add_done_callback(lambda done: self._status_done(sid, done))
+        return await asyncio.shield(read)  # a stream that goes away does not cancel the others' read
+
+    def _status_done(self, sid: str, done: asyncio.Task[dict[str, Any] | None]) -> None:
+        if self._statuses.get(sid) is done:
+            del self._statuses[sid]
+        if not done.cancelled():
+            done.exception()  # retrieved: every stream that awaited it was told, or none is left to tell
+
+    def client_refusal(self, client: str) -> str | None:
+        """Why ``client`` may open no more streams (it has all its own open), or None."""
+        if self._by_client.get(client, 0) >= self.max_per_client:
+            return f"{client} has {self.max_per_client} event streams open, the limit; close one"
+        return None
 
     def subscribe(self, sid: str, client: str) -> Subscription:
         """A place for one more stream of ``sid`` from ``client``; UploadError 429 when either has all theirs."""
         if len(self._by_session.get(sid, ())) >= self.max_per_session:
             raise UploadError(f"session {sid} has {self.max_per_session} event streams open, the limit; close one",
                               429)  # fmt: skip
-        if self._by_client.get(client, 0) >= self.max_per_client:
-            raise UploadError(f"{client} has {self.max_per_client} event streams open, the limit; close one", 429)
+        if (refusal := self.client_refusal(client)) is not None:
+            raise UploadError(refusal, 429)
         sub = Subscription(sid, client, self)
         self._by_session.setdefault(sid, set()).add(sub)
         self._by_client[client] = self._by_client.get(client, 0) + 1
@@ -128,3 +157,26 @@ class EventNotifier:
                     sub.gone = version is None
                     sub.changed.set()
             await asyncio.sleep(self.poll_s)
+
+
+EVENTS_PATH = re.compile(r"^/api/v1/sessions/[^/]+/events$")
+
+
+class StreamCapMiddleware:
+    """Refuses ``GET …/events`` from a client that has all its streams open (429, as :meth:`EventNotifier.subscribe`
+    does) before the app sees the request: no routing, no token check, no session read. 200 streams opened at once
+    by one address: 168 refused, each through the whole FastAPI stack before (about 0.5 ms of CPU each on the event
+    loop, in a burst). The client's own count only: a session's cap is still told after its token is checked."""
+
+    def __init__(self, app: ASGIApp, notifier: EventNotifier) -> None:
+        self.app = app
+        self.notifier = notifier
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] == "http" and scope["method"] == "GET" and EVENTS_PATH.match(scope.get("path", "")):
+            client = scope.get("client")
+            refusal = self.notifier.client_refusal(client[0] if client else "unknown")
+            if refusal is not None:
+                await send_json_error(send, 429, refusal, {"Retry-After": "1"})
+                return
+        await self.app(scope, receive, send)
