@@ -2,10 +2,13 @@
 worker and the server, PostgreSQL restarted under load, concurrent uploads from many simulated clients on
 loopback, and issue 14's attacks each beside a 10 Hz client (benchmarks/soak_attacks.py).
 
-    nice .venv/bin/python benchmarks/soak.py                    # moderate (~10-15 min on 2 cores)
-    nice .venv/bin/python benchmarks/soak.py --scale 0.3        # a quick look
-    nice .venv/bin/python benchmarks/soak.py --scale 4          # an overnight-style run
-    nice .venv/bin/python benchmarks/soak.py --phases attacks   # some phases only: fuzz,api,uploads,crashes,...
+    .venv/bin/python benchmarks/soak.py                    # moderate (~10-15 min on 2 cores)
+    .venv/bin/python benchmarks/soak.py --scale 0.3        # a quick look
+    .venv/bin/python benchmarks/soak.py --scale 4          # an overnight-style run
+    .venv/bin/python benchmarks/soak.py --phases attacks   # some phases only: fuzz,api,uploads,crashes,...
+
+At normal priority: the attacks phase measures a bystander's latency beside the server, and lowers only its own
+attackers (a process of their own at nice 19, as on another machine; benchmarks/soak_attacks.py).
 
 Every phase writes only its own block of ``docs/RELIABILITY.md``, between ``<!-- soak:PHASE -->`` and
 ``<!-- /soak:PHASE -->`` (:func:`replace_block`); what is outside the blocks is written by hand and kept. A phase
@@ -331,8 +334,10 @@ def header_lines(results: dict[str, Any], command: str) -> list[str]:
     return [
         "Regenerate with",
         "",
-        "    nice .venv/bin/python benchmarks/soak.py                   # every phase (`make soak`)",
-        "    nice .venv/bin/python benchmarks/soak.py --phases attacks  # some: fuzz,api,uploads,crashes,load,attacks",
+        "    .venv/bin/python benchmarks/soak.py                   # every phase (`make soak`)",
+        "    .venv/bin/python benchmarks/soak.py --phases attacks  # some: fuzz,api,uploads,crashes,load,attacks",
+        "",
+        "at normal priority (the attacks phase runs its attackers at nice 19 itself).",
         "",
         f"The latest run: `{command}`, {results['date']} on {results['machine']}, {results['duration_min']:.1f} min; "
         "each block names the run that wrote it. The quick versions of every attack run in `make test` "
@@ -564,7 +569,9 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="lidarslam-soak-") as tmp:
         run_phases(phases, s, Path(tmp), results)
     results["duration_min"] = (time.monotonic() - t_start) / 60
-    command = "nice .venv/bin/python benchmarks/soak.py" + (f" --scale {s:g}" if s != 1.0 else "")
+    niceness = os.nice(0)
+    command = f"{f'nice -n {niceness} ' if niceness else ''}.venv/bin/python benchmarks/soak.py" + (
+        f" --scale {s:g}" if s != 1.0 else "")  # fmt: skip
     if set(phases) != set(PHASES):
         command += f" --phases {','.join(phases)}"
     write_report(results, args.out, command)
