@@ -310,3 +310,47 @@ def test_streams_that_start_together_share_one_status_read(tmp_path: Path, monke
     for k, event in enumerate(firsts):
         assert event.startswith(b"event: status") and sids[k % 4].encode() in event, event[:200]
     assert reads == Counter({sid: 1 for sid in sids}), reads
+
+
+def test_the_notifiers_first_poll_does_not_query_again_for_streams_that_saw_the_session_as_it_is(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Eight streams of a session where nothing happens: each queries its events once (the version it read before
+    them handed to the notifier), and the notifier's first poll of the session, finding that version, wakes none.
+    Before: that first poll woke every stream for a second query (16 for 8 streams; beside the attack's 32
+    admitted streams, 32 more reads in the burst). A result committed afterwards still wakes each once."""
+    db = Database(f"sqlite:///{tmp_path / 'first.db'}")
+    db.migrate()
+    sid, _ = store.create_session(db, "depth", {}, "first", max_sessions=10, token_ttl_s=None)
+    queries: Counter[str] = Counter()
+    poll_events = events._poll_events
+    monkeypatch.setattr(events, "_poll_events", lambda *a: (queries.update([a[1]]), poll_events(*a))[1])
+
+    def commit_a_result() -> None:
+        with db.session() as s:
+            s.execute(update(SessionRow).where(SessionRow.id == sid).values(errors=SessionRow.errors + 1))
+
+    async def scenario() -> tuple[int, int, int]:
+        notifier = EventNotifier(db, poll_s=events.EVENT_POLL_S, max_per_session=16, max_per_client=32)
+
+        async def consume() -> None:
+            stream = events.event_stream(db, sid, _OpenRequest(), -1, 0.0, map_after=-1,  # type: ignore[arg-type]
+                                         sub=notifier.subscribe(sid, "127.0.0.1"))  # fmt: skip
+            async for _event in stream:
+                pass
+
+        tasks = [asyncio.create_task(consume()) for _ in range(8)]
+        await asyncio.sleep(1.5)
+        idle, polls = queries[sid], notifier.polls
+        await asyncio.to_thread(commit_a_result)
+        await asyncio.sleep(1.0)
+        woken = queries[sid]
+        for task in tasks:
+            task.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        return idle, polls, woken
+
+    idle, polls, woken = asyncio.run(scenario())
+    assert polls >= 10, polls  # the notifier did poll the session meanwhile
+    assert idle == 8, f"{idle} event queries by 8 streams of an idle session"
+    assert woken - idle == 8, (idle, woken)

@@ -109,7 +109,7 @@ async def event_stream(
                 if sub is not None:
                     sub.changed.clear()  # before the query: a change committed during it wakes the next wait
                 try:
-                    events, more = await _next_events(db, sid, cursor)
+                    events, more = await _next_events(db, sid, cursor, sub)
                 except (OperationalError, DBAPIError):
                     yield b": database unavailable, retrying\n\n"
                     await asyncio.sleep(1.0)
@@ -142,10 +142,17 @@ class StreamCursor:
     checkpoint: int | None = None
 
 
-async def _next_events(db: Database, sid: str, cursor: StreamCursor) -> tuple[list[bytes], bool]:
+async def _next_events(
+    db: Database, sid: str, cursor: StreamCursor, sub: Subscription | None = None
+) -> tuple[list[bytes], bool]:
     """The events committed after ``cursor`` (one thread hop), the cursor moved past them; and whether there were
-    poses or map updates (a full page may have more behind it)."""
-    rows, deltas, ckpt = await stream_query(_poll_events, db, sid, cursor.after, cursor.map_after)
+    poses or map updates (a full page may have more behind it). With ``sub``, the session's version read before
+    the events is handed to the notifier (:meth:`EventNotifier.saw`): its first poll of the session then wakes the
+    stream only if something was committed since, not every stream for a second query."""
+    version, (rows, deltas, ckpt) = await stream_query(_versioned_poll, db, sid, cursor.after, cursor.map_after,
+                                                       sub is not None)  # fmt: skip
+    if sub is not None:
+        sub.notifier.saw(sid, version)
     events = []
     for row in rows:
         cursor.after = row["seq"]
@@ -157,6 +164,15 @@ async def _next_events(db: Database, sid: str, cursor: StreamCursor) -> tuple[li
         cursor.checkpoint = ckpt
         events.append(sse("map", json.dumps({"checkpoint_seq": ckpt})))
     return events, bool(rows or deltas)
+
+
+def _versioned_poll(
+    db: Database, sid: str, after: int, map_after: int, with_version: bool
+) -> tuple[Any, tuple[list[dict[str, Any]], list[tuple[int, bytes]], int | None]]:
+    """The session's version (:func:`store.session_versions`; None without ``with_version`` or when it is gone),
+    read BEFORE its events, so that the events hold at least everything up to that version; then the events."""
+    version = store.session_versions(db, [sid]).get(sid) if with_version else None
+    return version, _poll_events(db, sid, after, map_after)
 
 
 def _deletion_check_due(sub: Subscription | None, last_check: float) -> bool:

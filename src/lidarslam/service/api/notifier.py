@@ -34,6 +34,7 @@ from lidarslam.service.upload_checks import UploadError
 log = logging.getLogger("lidarslam.service")
 T = TypeVar("T")
 STREAM_QUERY_THREADS = 2  # the event streams' database reads running at once, in all
+_STALE = object()  # a session's version as streams saw it differently: the next poll wakes them all
 _limiters: weakref.WeakKeyDictionary[asyncio.AbstractEventLoop, CapacityLimiter] = weakref.WeakKeyDictionary()
 
 
@@ -122,6 +123,19 @@ class EventNotifier:
         if self._task is None or self._task.done() or self._task.get_loop() is not loop:
             self._task = loop.create_task(self._run(), name="event-notifier")
         return sub
+
+    def saw(self, sid: str, version: Any) -> None:
+        """A stream of ``sid`` read its events after reading the session at ``version``. The notifier's first poll
+        of a session woke every stream for a second query (a result committed between a stream's query and that
+        poll would otherwise have waited for the next change); with the version the streams read, it wakes them
+        only if the session changed since. Streams that read it at different versions are all woken."""
+        if version is None or sid not in self._by_session:
+            return
+        known = self._versions.get(sid)
+        if known is None:
+            self._versions[sid] = version
+        elif known != version:
+            self._versions[sid] = _STALE
 
     def _remove(self, sub: Subscription) -> None:
         subs = self._by_session.get(sub.sid)
