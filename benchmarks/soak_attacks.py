@@ -189,7 +189,7 @@ class AttackerProcess:
         self.conn.send("go")
         result = self.conn.recv()
         self.proc.join(30)
-        return result  # type: ignore[no-any-return]
+        return result
 
 
 def new_session(http: httpx.Client, body: dict[str, Any]) -> tuple[str, str]:
@@ -475,6 +475,7 @@ def under_attack(ctx: Context, attack: Attack, *, attacker_nice: int = ATTACKER_
     attacker = AttackerProcess(attack, ctx, attacker_nice)
     attacker.start()
     by.start()
+    assert by.proc is not None
     time.sleep(1.0)
     sampler = RssSampler(ctx.server.proc.pid)
     server_before, worker_before = sampler.sample()
@@ -501,7 +502,7 @@ def under_attack(ctx: Context, attack: Attack, *, attacker_nice: int = ATTACKER_
         return round(lat[min(len(lat) - 1, int(p * len(lat)))], 1) if lat else float("nan")
 
     span = max(t1 - t0, 1e-3)
-    row = {
+    row: dict[str, Any] = {
         "outcome": outcome,
         "as_expected": ok,
         "seconds": round(t1 - t0, 1),
