@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import pickle
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -63,40 +64,62 @@ def map_pose(template: Localizer, points: np.ndarray, run_pose: SE2) -> SE2:
     return fit[0] if fit is not None else run_pose
 
 
-def run_log(name: str, path: Path, starts: int, seed: int, pictures: Path | None = None) -> dict[str, object]:
+def mapped(name: str, path: Path, cache: Path | None) -> tuple[list, object, list[SE2], float]:  # type: ignore[type-arg]
+    """The log's scans, `Slam2D`'s saved map and poses of it, and the seconds the mapping took (read back from
+    ``cache`` when it holds them: the mapping is deterministic, a replay of a few starts need not repeat it)."""
     scans = list(read_scans(path))
+    stored = cache / f"{name}.pkl" if cache is not None else None
+    if stored is not None and stored.exists():
+        saved, poses, map_s = pickle.loads(stored.read_bytes())
+        return scans, saved, poses, map_s
     t0 = time.perf_counter()
     slam = Slam2D()
     for s in scans:
         slam.add_scan(s)
     slam.finish()
     map_s = time.perf_counter() - t0
-    saved = slam.saved_map()
-    template = Localizer.in_map(saved)
+    saved, poses = slam.saved_map(), slam.poses()
+    if stored is not None:
+        stored.parent.mkdir(parents=True, exist_ok=True)
+        stored.write_bytes(pickle.dumps((saved, poses, map_s)))
+    return scans, saved, poses, map_s
+
+
+def run_log(
+    name: str, path: Path, starts: int, seed: int, pictures: Path | None = None, only: list[int] | None = None,
+    cache: Path | None = None,
+) -> dict[str, object]:  # fmt: skip
+    """``starts`` random starts on the log (``only``: those of them, by their index in the draw, each replayed
+    exactly as in the whole run: a start's perturbations come from its own generator, seeded by seed and index)."""
+    scans, saved, poses, map_s = mapped(name, path, cache)
+    template = Localizer.in_map(saved)  # type: ignore[arg-type]
     world = template.map_points
-    poses = slam.poses()
     stamps = np.array([s.stamp for s in scans])
     span = float(stamps[-1] - stamps[0]) / max(len(scans) - 1, 1)
     period = span if span > 0.01 else None  # the radish logs' stamps are not the recording's
-    rng = np.random.default_rng(seed)
+    drawn = np.random.default_rng(seed).integers(0, len(scans) - MAX_SCANS - TRACK_SCANS, starts)
     outcomes: list[dict[str, object]] = []
     global_ms: list[float] = []
     track_ms: list[float] = []
     track_err: list[float] = []
-    for start in rng.integers(0, len(scans) - MAX_SCANS - TRACK_SCANS, starts):
+    for index in only if only is not None else range(starts):
+        start = int(drawn[index])
+        rng = np.random.default_rng([seed, index])
         localizer = template.fresh()
         found = None
-        for k in range(int(start), int(start) + MAX_SCANS):
+        reasons: list[str] = []
+        for k in range(start, start + MAX_SCANS):
             t = time.perf_counter()
             res = localizer.localize(perturbed_points(scans[k], rng), scans[k].odom)
             global_ms.append(1000.0 * (time.perf_counter() - t))
+            reasons.append(res.reason or res.status)
             if res.pose is not None:
                 truth = map_pose(template, perturbed_points(scans[k], rng), poses[k])
                 e, e_run = truth.between(res.pose), poses[k].between(res.pose)
-                found = (k - int(start) + 1, e.translation_norm, abs(float(np.degrees(e.theta))),
+                found = (k - start + 1, e.translation_norm, abs(float(np.degrees(e.theta))),
                          e_run.translation_norm, abs(float(np.degrees(e_run.theta))))  # fmt: skip
                 break
-        row: dict[str, object] = {"start": int(start), "xy": [poses[int(start)].x, poses[int(start)].y]}
+        row: dict[str, object] = {"index": index, "start": start, "xy": [poses[start].x, poses[start].y]}
         if found is None:
             row["outcome"] = "none"
         else:
@@ -109,7 +132,9 @@ def run_log(name: str, path: Path, starts: int, seed: int, pictures: Path | None
                 track_ms.append(1000.0 * (time.perf_counter() - t))
                 if res.pose is not None and res.status == "tracked":
                     track_err.append(poses[j].between(res.pose).translation_norm)
+        row["reasons"] = reasons
         outcomes.append(row)
+    starts = len(outcomes)
     correct = [o for o in outcomes if o["outcome"] == "correct"]
     if pictures is not None:
         draw(pictures, name, world.points, outcomes)
@@ -192,6 +217,10 @@ def main() -> None:
                          "benchmarks/results/localize.json")  # fmt: skip
     ap.add_argument("--pictures", type=Path, help="draw the starts on each map into this folder")
     ap.add_argument("--jobs", type=int, default=1, help="logs run in this many processes at once (times get noisier)")
+    ap.add_argument("--only", help="comma-separated start indices (0 .. starts-1, the order of the draw): replay "
+                    "those starts alone, each exactly as in the whole run")
+    ap.add_argument("--json", type=Path, help="write every log's row, its per-start outcomes too, to this file")
+    ap.add_argument("--map-cache", type=Path, help="keep each log's map in this folder and read it back from there")
     args = ap.parse_args()
     names = []
     for name in args.logs.split(","):
@@ -200,13 +229,16 @@ def main() -> None:
         else:
             print(f"{name}: {LOGS[name]} missing, skipped")
     pictures = IMG if args.write_docs else args.pictures
-    jobs = [(n, LOGS[n], args.starts, args.seed, pictures) for n in names]
+    only = [int(i) for i in args.only.split(",")] if args.only else None
+    jobs = [(n, LOGS[n], args.starts, args.seed, pictures, only, args.map_cache) for n in names]
     with ProcessPoolExecutor(max(1, args.jobs)) as pool:
         futures = [pool.submit(run_log, *job) for job in jobs]
         rows = []
         for future in futures:
             rows.append(future.result())
             print(json.dumps({k: v for k, v in rows[-1].items() if k != "outcomes"}), flush=True)
+    if args.json is not None:
+        args.json.write_text(json.dumps(rows, indent=1) + "\n")
     command = "python benchmarks/bench_localize.py " + " ".join(sys.argv[1:])
     if args.write_docs:  # a partial or trial run leaves the recorded results alone
         (ROOT / "benchmarks" / "results").mkdir(exist_ok=True)
