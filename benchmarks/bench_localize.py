@@ -237,8 +237,8 @@ def main() -> None:
         for future in futures:
             rows.append(future.result())
             print(json.dumps({k: v for k, v in rows[-1].items() if k != "outcomes"}), flush=True)
-    if args.json is not None:
-        args.json.write_text(json.dumps(rows, indent=1) + "\n")
+            if args.json is not None:  # log by log: a long run's finished logs can be read while it goes on
+                args.json.write_text(json.dumps(rows, indent=1) + "\n")
     command = "python benchmarks/bench_localize.py " + " ".join(sys.argv[1:])
     if args.write_docs:  # a partial or trial run leaves the recorded results alone
         (ROOT / "benchmarks" / "results").mkdir(exist_ok=True)
