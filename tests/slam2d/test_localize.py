@@ -154,9 +154,9 @@ def test_candidates_that_fail_their_confirmation_do_not_restart_the_searches(off
 
         def _search(
             self, rival_test: bool = True
-        ) -> tuple[LocalizedScan | None, tuple[SE2, float, np.ndarray, bool, bool] | None]:
+        ) -> tuple[LocalizedScan | None, tuple[SE2, float, np.ndarray, bool, bool] | None, SE2 | None]:
             self.searches += 1  # a place far outside the map: the tracked scans cannot fit it
-            return None, (SE2(1e4, 1e4, 0.0), 0.9, np.eye(3), False, False)
+            return None, (SE2(1e4, 1e4, 0.0), 0.9, np.eye(3), False, False), SE2(1e4, 1e4, 0.0)
 
     localizer = WrongCandidates(office_map.map_points, office_map.grid_points, _grid=office_map.fresh()._grid)
     rng = np.random.default_rng(7)

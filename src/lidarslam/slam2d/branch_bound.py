@@ -136,9 +136,13 @@ class LikelihoodGrid:
         rival_distance_m: float = 0.4,
         max_nodes: int = 20_000,
         rivals: int = 0,
+        exact: bool = False,
     ) -> SearchResult | None:
         """Best pose of ``points`` (N, 2, query frame) within ``initial`` ± window, or None below ``min_score``;
-        with ``rivals`` > 0 the result lists that many of the best leaves farther than ``rival_distance_m``."""
+        with ``rivals`` > 0 the result lists that many of the best leaves farther than ``rival_distance_m``.
+        A level holding more than ``max_nodes`` nodes keeps only its best ``max_nodes``, which may drop the best
+        pose's branch (mit-csail: a query scoring 0.96 at its true pose, found at 0.73 16 m off); ``exact``
+        searches those later instead (see :meth:`_search_exact`)."""
         if points.shape[0] == 0:
             return None
         ranges = np.hypot(points[:, 0], points[:, 1])
@@ -179,6 +183,10 @@ class LikelihoodGrid:
             g_rot, g_off = g_rot[k : k + 1], g_off[k : k + 1]
             greedy = float(sc[k])
         lower = max(lower, 0.9 * greedy)
+        if exact:
+            return self._search_exact(initial, thetas, cells, step, far, top, w, rot, off, bounds, lower, nodes,
+                                      min_score=min_score, rival_distance_m=rival_distance_m, chunk=max_nodes,
+                                      rivals=rivals)  # fmt: skip
         keep = bounds >= lower
         rot, off, bounds = rot[keep], off[keep], bounds[keep]
         for level in range(top - 1, -1, -1):
@@ -192,6 +200,13 @@ class LikelihoodGrid:
             if rot.size > max_nodes:
                 order = np.argsort(-bounds, kind="stable")[:max_nodes]
                 rot, off, bounds = rot[order], off[order], bounds[order]
+        return self._leaves(initial, thetas, step, far, rot, off, bounds, nodes, min_score, rival_distance_m, rivals)
+
+    def _leaves(
+        self, initial: SE2, thetas: FloatArray, step: float, far: float, rot: NDArray[np.int64], off: NDArray[np.int64],
+        bounds: FloatArray, nodes: int, min_score: float, rival_distance_m: float, rivals: int,
+    ) -> SearchResult | None:  # fmt: skip
+        """The result from the surviving leaves: the best, and the leaves far from it."""
         if rot.size == 0:
             return None
         k = int(np.argmax(bounds))
@@ -203,6 +218,43 @@ class LikelihoodGrid:
         dth = np.angle(np.exp(1j * (rot - rot[k]) * step))  # wrapped: a window of a full turn meets itself at ±pi
         far_away = np.hypot(dx, dy) + far * np.abs(dth) > rival_distance_m
         return self._result(initial, thetas[rot], off, bounds, far_away, nodes, rivals)
+
+    def _search_exact(
+        self, initial: SE2, thetas: FloatArray, cells: NDArray[np.int32], step: float, far: float, top: int, w: int,
+        rot: NDArray[np.int64], off: NDArray[np.int64], bounds: FloatArray, lower: float, nodes: int, *,
+        min_score: float, rival_distance_m: float, chunk: int, rivals: int,
+    ) -> SearchResult | None:  # fmt: skip
+        """The sweep without a cap on the nodes kept: where a level holds more than ``chunk`` nodes, the best
+        ``chunk`` of them are taken down to the leaves first and the rest put back for later; every leaf found
+        raises the bound to 0.9 of the best one so far (the rivals' share, see ``search``). No node that could
+        hold the best pose, or a leaf scoring 0.9 of it, is dropped."""
+        pending = [(top, rot, off, bounds)]
+        leaves: list[tuple[NDArray[np.int64], NDArray[np.int64], FloatArray]] = []
+        while pending:
+            level, rot, off, bounds = pending.pop()
+            keep = bounds >= lower
+            rot, off, bounds = rot[keep], off[keep], bounds[keep]
+            if rot.size == 0:
+                continue
+            if level == 0:
+                leaves.append((rot, off, bounds))
+                lower = max(lower, 0.9 * float(bounds.max()))
+                continue
+            if rot.size > chunk:
+                order = np.argsort(-bounds, kind="stable")
+                rest, order = order[chunk:], order[:chunk]
+                pending.append((level, rot[rest], off[rest], bounds[rest]))
+                rot, off, bounds = rot[order], off[order], bounds[order]
+            rot, off = _children(rot, off, level - 1, w)
+            bounds = self._score(level - 1, cells, rot, off)
+            nodes += bounds.size
+            pending.append((level - 1, rot, off, bounds))
+        if not leaves:
+            return None
+        rot, off, bounds = (np.concatenate(parts) for parts in zip(*leaves, strict=True))
+        keep = bounds >= lower
+        rot, off, bounds = rot[keep], off[keep], bounds[keep]
+        return self._leaves(initial, thetas, step, far, rot, off, bounds, nodes, min_score, rival_distance_m, rivals)
 
     def _result(
         self,

@@ -66,6 +66,8 @@ class LocalizeConfig:
     # weak_axis_drop less (orebro's cluttered corridors: 0.87 -> 0.78-0.80 at 0.3 m; aces' bare ones 0.99 -> 0.96).
     weak_axis_m: float = 0.3
     weak_axis_drop: float = 0.05
+    # The global search takes the nodes of a level this many at a time, best first, and drops none that could
+    # hold the best pose (capped at this many, it missed mit-csail's true place: 0.96 there, 0.73 found 16 m off).
     global_max_nodes: int = 20_000
     # After the point-to-line refinement (on the map's points with normals), the scan's likelihood on the grid of
     # every return of the map: global fix and tracking alike. Not the fit's inlier share: a place mapped from
@@ -100,6 +102,10 @@ class LocalizeConfig:
     settle_window_m: float = 0.3
     settle_step_m: float = 0.03
     settle_window_deg: float = 1.0
+    # ... and no pose turned by these (degrees, either way; within settle_window_m) fits within settle_drop either: a
+    # fix whose heading is in doubt beyond the window's turns is in doubt as far as the window reaches (mit-csail: a
+    # fix 3.2 deg off reported, the current scan fitting the true heading 0.958 against 0.898 at the fix).
+    settle_turns_deg: tuple[float, ...] = (2.0, 3.0, 4.0)
     # A jump: a candidate fix farther than jump_m + jump_share * the motion since from where the odometry carried the
     # pose when tracking was lost. A run of poor fits is the robot gone where the map does not reach far more often
     # than carried off; a twin of the place it went to then fits the scans there (intel's second half in its first
@@ -301,7 +307,7 @@ class Localizer:
 
     def _global(self) -> LocalizedScan:
         self._since_search, self._moved_m = 0, 0.0
-        failure, fit = self._search()
+        failure, fit, _ = self._search()
         if fit is None:
             assert failure is not None
             return failure
@@ -330,7 +336,14 @@ class Localizer:
         scores nearly as well (until then it is tracked and searched again scan by scan). Elsewhere: that place is
         confirmed in its turn, unless a distant pose scores nearly as well there."""
         self._since_search, self._moved_m = 0, 0.0
-        failure, again = self._search(rival_test=False)
+        failure, again, leaf = self._search(rival_test=False)
+        if again is None and leaf is not None and fit[0].between(leaf).translation_norm <= self.config.rival_distance_m:
+            # Found again here, its refinement refused (a corridor, or a loss on the current scan that right fixes
+            # showed too: fhw's true poses fit the current scan up to 0.06 worse than the search's leaf): not a
+            # sign of another place, so the fix stays tracked and is searched again on the next scan.
+            assert failure is not None
+            self._confirming = 1
+            return _not_localized(f"found again but {failure.reason}; the fix is being confirmed")
         if again is not None and fit[0].between(again[0]).translation_norm <= self.config.rival_distance_m:
             self.pose = again[0]  # refined on the grown query: the tracked pose may carry the first fit's error
             if again[4]:  # a twin still scores as well (mit-csail: 0.975 against 0.970 13.6 m away): wait
@@ -356,13 +369,14 @@ class Localizer:
 
     def _search(
         self, rival_test: bool = True
-    ) -> tuple[LocalizedScan | None, tuple[SE2, float, FloatArray, bool, bool] | None]:
-        """The global search on the stacked query and the refined fit: (None, fit + (ambiguous,)), or (why not,
-        None); without ``rival_test`` an ambiguous best pose is returned, marked."""
+    ) -> tuple[LocalizedScan | None, tuple[SE2, float, FloatArray, bool, bool] | None, SE2 | None]:
+        """The global search on the stacked query and the refined fit: (None, fit + (ambiguous,), the search's
+        pose), or (why not, None, the search's pose where its refinement was refused, else None); without
+        ``rival_test`` an ambiguous best pose is returned, marked."""
         cfg = self.config
         query = self._stacked_query()
         if query.shape[0] < 20 or self.map_points.size < 20:
-            return _not_localized("too few points"), None
+            return _not_localized("too few points"), None, None
         grid = self._likelihood_grid()
         lo, hi = self.grid_points.min(axis=0), self.grid_points.max(axis=0)
         centre = 0.5 * (lo + hi)
@@ -375,18 +389,19 @@ class Localizer:
             rival_distance_m=cfg.rival_distance_m,
             max_nodes=cfg.global_max_nodes,
             rivals=cfg.rival_leaves,
+            exact=True,
         )
         if found is None:
-            return _not_localized("no pose scores above the minimum"), None
+            return _not_localized("no pose scores above the minimum"), None, None
         ambiguous = self._has_rival(query, found)
         if ambiguous and rival_test:
-            return _not_localized("ambiguous: a distant pose scores as well"), None
+            return _not_localized("ambiguous: a distant pose scores as well"), None, None
         fit = self._refine_found(found.T_map_query)
         if fit is None:
-            return _not_localized("the refined pose scores below the minimum"), None
+            return _not_localized("the refined pose scores below the minimum"), None, found.T_map_query
         if fit[3]:
-            return _not_localized("a corridor: the pose along it is undetermined"), None
-        return None, (*fit, ambiguous)
+            return _not_localized("a corridor: the pose along it is undetermined"), None, found.T_map_query
+        return None, (*fit, ambiguous), found.T_map_query
 
     def _has_rival(self, query: FloatArray, found: SearchResult) -> bool:
         """Whether a pose far from the best scores nearly as well (``ambiguity_ratio``) at a distinct place: one
@@ -503,12 +518,14 @@ class Localizer:
 def doubt_m(grid: LikelihoodGrid, scans: list[FloatArray], pose: SE2, config: LocalizeConfig) -> float:
     """The farthest distance from ``pose`` (metres, within ``config.settle_window_m``) of a pose, turned by up to
     ``settle_window_deg`` too, where one of ``scans`` ((N, 2) each, robot frame) fits the smooth likelihood within
-    ``settle_drop`` of its fit at ``pose``: along a corridor the window's reach, in a corner a few centimetres."""
+    ``settle_drop`` of its fit at ``pose``: along a corridor the window's reach, in a corner a few centimetres. A
+    pose turned by one of ``settle_turns_deg`` fitting as well puts the doubt at the window's reach."""
     steps = np.arange(-config.settle_window_m, config.settle_window_m + 1e-9, config.settle_step_m)
     gx, gy = np.meshgrid(steps, steps, indexing="ij")
     offsets = np.column_stack((gx.ravel(), gy.ravel()))
     distance = np.hypot(offsets[:, 0], offsets[:, 1])
     dthetas = np.radians(np.linspace(-config.settle_window_deg, config.settle_window_deg, 5))
+    turns = np.radians(np.concatenate([-np.asarray(config.settle_turns_deg), np.asarray(config.settle_turns_deg)]))
     doubt = 0.0
     for points in scans:
         if points.shape[0] == 0:
@@ -516,6 +533,9 @@ def doubt_m(grid: LikelihoodGrid, scans: list[FloatArray], pose: SE2, config: Lo
         here = grid.score_smooth(points, pose)
         near = (grid.score_smooth_near(points, pose, offsets, dthetas) >= here - config.settle_drop).any(axis=0)
         doubt = max(doubt, float(distance[near].max()))
+        turned = grid.score_smooth_near(points, pose, offsets, turns) if turns.size else np.zeros((0, 0))
+        if bool((turned >= here - config.settle_drop).any()):
+            doubt = max(doubt, config.settle_window_m)
     return doubt
 
 
