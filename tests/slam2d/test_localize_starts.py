@@ -15,12 +15,6 @@ from lidarslam.slam2d.localize import LocalizeConfig, Localizer, doubt_m
 from lidarslam.slam2d.localmap import PointMap, estimate_normals, scan_points
 
 
-def _circle(centre: tuple[float, float], radius_m: float, step_m: float = 0.02) -> np.ndarray:
-    n = math.ceil(2.0 * math.pi * radius_m / step_m)
-    a = np.linspace(0.0, 2.0 * math.pi, n, endpoint=False)
-    return np.column_stack((centre[0] + radius_m * np.cos(a), centre[1] + radius_m * np.sin(a)))
-
-
 def _wall(x0: float, y0: float, x1: float, y1: float, step_m: float = 0.02) -> np.ndarray:
     n = max(2, math.ceil(math.hypot(x1 - x0, y1 - y0) / step_m))
     t = np.linspace(0.0, 1.0, n)[:, None]
@@ -48,17 +42,23 @@ def test_the_exact_search_finds_the_place_a_capped_one_drops() -> None:
     assert e.translation_norm < 0.15 and abs(e.theta) < math.radians(1.0)
 
 
-def test_a_heading_in_doubt_is_doubt_as_far_as_the_window() -> None:
-    """In a round room every heading fits alike: the fix is unsettled (mit-csail: a fix 3.2 deg off reported, the
-    true heading fitting the scan 0.96 against 0.90), though no pose shifted or turned by up to 1 deg fits as well."""
+def test_a_fix_whose_heading_is_off_is_in_doubt_as_far_as_the_window() -> None:
+    """Turned 3 deg off in a small room (mit-csail: a fix 3.2 deg off reported, the true heading fitting the scan
+    0.96 against 0.90), the poses shifted and turned by up to 1 deg that fit as well lie within 6 cm, settled as
+    before; one turned by 2-4 deg fits clearly better: the fix is unsettled. At the true heading it is settled."""
     config = LocalizeConfig()
-    ring = _circle((5.037, 5.013), 4.0)
-    grid = LikelihoodGrid(ring, config.grid_resolution_m, config.grid_sigma_m)
-    pose = SE2(5.037, 5.013, 0.3)
-    scan = pose.inverse().apply(ring)
-    assert doubt_m(grid, [scan], pose, config) >= config.settle_window_m
-    square = LocalizeConfig(settle_turns_deg=())
-    assert doubt_m(grid, [scan], pose, square) <= config.settle_m  # shifted: off the ring; turned by 1 deg: alike
+    frame = SE2(0.037, 0.013, 0.2)  # off the grid's axes: walls along cell borders would make the cells show
+    room = frame.apply(np.vstack([
+        _wall(0.0, 0.0, 4.0, 0.0), _wall(4.0, 0.0, 4.0, 3.0), _wall(4.0, 3.0, 0.0, 3.0), _wall(0.0, 3.0, 0.0, 0.0),
+        _wall(1.0, 1.0, 1.6, 1.0), _wall(3.0, 1.8, 3.0, 2.5),
+    ]))  # fmt: skip
+    grid = LikelihoodGrid(room, config.grid_resolution_m, config.grid_sigma_m)
+    pose = frame @ SE2(2.0, 1.5, 0.5)
+    scan = pose.inverse().apply(room[::2])
+    assert doubt_m(grid, [scan], pose, config) <= config.settle_m
+    turned = SE2(pose.x, pose.y, pose.theta + math.radians(3.0))
+    assert doubt_m(grid, [scan], turned, config) >= config.settle_window_m
+    assert doubt_m(grid, [scan], turned, LocalizeConfig(settle_turns_deg=())) <= config.settle_m  # as before
 
 
 def test_a_fix_whose_re_search_refinement_is_refused_stays_in_confirmation() -> None:

@@ -102,10 +102,12 @@ class LocalizeConfig:
     settle_window_m: float = 0.3
     settle_step_m: float = 0.03
     settle_window_deg: float = 1.0
-    # ... and no pose turned by these (degrees, either way; within settle_window_m) fits within settle_drop either: a
-    # fix whose heading is in doubt beyond the window's turns is in doubt as far as the window reaches (mit-csail: a
-    # fix 3.2 deg off reported, the current scan fitting the true heading 0.958 against 0.898 at the fix).
+    # ... and no pose turned by these (degrees, either way; shifted within settle_window_m) fits settle_turn_gain
+    # better: a fix whose heading is wrong beyond the window's turns is in doubt as far as the window reaches
+    # (mit-csail: a fix 3.2 deg off reported, the current scan fitting 0.046-0.065 better turned by 2-4 deg; at right
+    # fixes turned poses fit at most 0.008 better: a short scan's heading is loose, within settle_drop is not enough).
     settle_turns_deg: tuple[float, ...] = (2.0, 3.0, 4.0)
+    settle_turn_gain: float = 0.02
     # A jump: a candidate fix farther than jump_m + jump_share * the motion since from where the odometry carried the
     # pose when tracking was lost. A run of poor fits is the robot gone where the map does not reach far more often
     # than carried off; a twin of the place it went to then fits the scans there (intel's second half in its first
@@ -519,7 +521,7 @@ def doubt_m(grid: LikelihoodGrid, scans: list[FloatArray], pose: SE2, config: Lo
     """The farthest distance from ``pose`` (metres, within ``config.settle_window_m``) of a pose, turned by up to
     ``settle_window_deg`` too, where one of ``scans`` ((N, 2) each, robot frame) fits the smooth likelihood within
     ``settle_drop`` of its fit at ``pose``: along a corridor the window's reach, in a corner a few centimetres. A
-    pose turned by one of ``settle_turns_deg`` fitting as well puts the doubt at the window's reach."""
+    pose turned by one of ``settle_turns_deg`` fitting ``settle_turn_gain`` better puts it at the window's reach."""
     steps = np.arange(-config.settle_window_m, config.settle_window_m + 1e-9, config.settle_step_m)
     gx, gy = np.meshgrid(steps, steps, indexing="ij")
     offsets = np.column_stack((gx.ravel(), gy.ravel()))
@@ -534,7 +536,7 @@ def doubt_m(grid: LikelihoodGrid, scans: list[FloatArray], pose: SE2, config: Lo
         near = (grid.score_smooth_near(points, pose, offsets, dthetas) >= here - config.settle_drop).any(axis=0)
         doubt = max(doubt, float(distance[near].max()))
         turned = grid.score_smooth_near(points, pose, offsets, turns) if turns.size else np.zeros((0, 0))
-        if bool((turned >= here - config.settle_drop).any()):
+        if bool((turned >= here + config.settle_turn_gain).any()):
             doubt = max(doubt, config.settle_window_m)
     return doubt
 
