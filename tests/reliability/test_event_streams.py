@@ -192,6 +192,26 @@ def test_a_burst_of_requests_reads_each_session_once(tmp_path: Path, monkeypatch
     assert reads == Counter({sid: 1 for sid, _ in sessions}), reads
 
 
+def _first_events_of_32_streams(db: Database, sids: list[str]) -> list[bytes]:
+    """32 event streams opened at once over the 4 sessions ``sids`` (stream k on ``sids[k % 4]``): each one's first
+    event."""
+
+    async def scenario() -> list[bytes]:
+        notifier = EventNotifier(db, poll_s=events.EVENT_POLL_S, max_per_session=16, max_per_client=32)
+
+        async def first_event(sid: str) -> bytes:
+            stream = events.event_stream(db, sid, _OpenRequest(), -1, 0.0, map_after=-1,  # type: ignore[arg-type]
+                                         sub=notifier.subscribe(sid, "127.0.0.1"))  # fmt: skip
+            try:
+                return await anext(stream)
+            finally:
+                await stream.aclose()
+
+        return await asyncio.wait_for(asyncio.gather(*(first_event(sids[k % 4]) for k in range(32))), 30.0)
+
+    return asyncio.run(scenario())
+
+
 def test_a_burst_of_streams_reads_the_database_two_threads_at_a_time(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -220,20 +240,7 @@ def test_a_burst_of_streams_reads_the_database_two_threads_at_a_time(
 
     monkeypatch.setattr(store, "session_status", tracked)
 
-    async def scenario() -> list[bytes]:
-        notifier = EventNotifier(db, poll_s=events.EVENT_POLL_S, max_per_session=16, max_per_client=32)
-
-        async def first_event(sid: str) -> bytes:
-            stream = events.event_stream(db, sid, _OpenRequest(), -1, 0.0, map_after=-1,  # type: ignore[arg-type]
-                                         sub=notifier.subscribe(sid, "127.0.0.1"))  # fmt: skip
-            try:
-                return await anext(stream)
-            finally:
-                await stream.aclose()
-
-        return await asyncio.wait_for(asyncio.gather(*(first_event(sids[k % 4]) for k in range(32))), 30.0)
-
-    firsts = asyncio.run(scenario())
+    firsts = _first_events_of_32_streams(db, sids)
     assert all(event.startswith(b"event: status") for event in firsts), firsts[:2]
     assert widest <= 2, f"{widest} reads at once"
 
@@ -293,20 +300,7 @@ def test_streams_that_start_together_share_one_status_read(tmp_path: Path, monke
     status = store.session_status
     monkeypatch.setattr(store, "session_status", lambda d, s: (reads.update([s]), status(d, s))[1])
 
-    async def scenario() -> list[bytes]:
-        notifier = EventNotifier(db, poll_s=events.EVENT_POLL_S, max_per_session=16, max_per_client=32)
-
-        async def first_event(sid: str) -> bytes:
-            stream = events.event_stream(db, sid, _OpenRequest(), -1, 0.0, map_after=-1,  # type: ignore[arg-type]
-                                         sub=notifier.subscribe(sid, "127.0.0.1"))  # fmt: skip
-            try:
-                return await anext(stream)
-            finally:
-                await stream.aclose()
-
-        return await asyncio.wait_for(asyncio.gather(*(first_event(sids[k % 4]) for k in range(32))), 30.0)
-
-    firsts = asyncio.run(scenario())
+    firsts = _first_events_of_32_streams(db, sids)
     for k, event in enumerate(firsts):
         assert event.startswith(b"event: status") and sids[k % 4].encode() in event, event[:200]
     assert reads == Counter({sid: 1 for sid in sids}), reads
