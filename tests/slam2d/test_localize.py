@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from localize_helpers import true_pose_map
 
 from lidarslam.geometry import SE2, umeyama
 from lidarslam.io.registry import read_scans
@@ -15,19 +16,13 @@ from lidarslam.sim.world import World, box_segments
 from lidarslam.slam2d import Slam2D
 from lidarslam.slam2d.branch_bound import LikelihoodGrid
 from lidarslam.slam2d.localize import LocalizeConfig, LocalizedScan, Localizer, doubt_m
-from lidarslam.slam2d.localmap import PointMap, estimate_normals, scan_points
+from lidarslam.slam2d.localmap import scan_points
 from lidarslam.types import LaserScan
 
 
 def _map_of(scans: list[LaserScan]) -> Localizer:
     """A localizer in the map the scans draw at their true poses (world frame)."""
-    parts, returns = [], []
-    for s in scans:
-        pts = scan_points(s, 0.05, 30.0)
-        normals, ok = estimate_normals(pts, 3)
-        parts.append((s.pose, pts[ok], normals[ok]))
-        returns.append(s.pose.apply(pts))
-    return Localizer(PointMap.merge(parts, 0.05), np.vstack(returns))
+    return Localizer(*true_pose_map(scans))
 
 
 @pytest.fixture(scope="module")

@@ -7,12 +7,13 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from localize_helpers import true_pose_map
 
 from lidarslam.geometry import SE2
 from lidarslam.sim import sensors, simulate_sequence, worlds
 from lidarslam.slam2d.branch_bound import LikelihoodGrid
 from lidarslam.slam2d.localize import LocalizeConfig, Localizer, doubt_m
-from lidarslam.slam2d.localmap import PointMap, estimate_normals, scan_points
+from lidarslam.slam2d.localmap import scan_points
 
 
 def _wall(x0: float, y0: float, x1: float, y1: float, step_m: float = 0.02) -> np.ndarray:
@@ -68,12 +69,6 @@ def test_a_fix_whose_re_search_refinement_is_refused_stays_in_confirmation() -> 
     world = worlds.office()
     path = worlds.office_path(300)
     mapping = simulate_sequence(world, sensors.SICK_LMS, path, np.random.default_rng(1))
-    parts, returns = [], []
-    for s in mapping:
-        pts = scan_points(s, 0.05, 30.0)
-        normals, ok = estimate_normals(pts, 3)
-        parts.append((s.pose, pts[ok], normals[ok]))
-        returns.append(s.pose.apply(pts))
 
     @dataclass
     class OnceRefused(Localizer):
@@ -83,7 +78,7 @@ def test_a_fix_whose_re_search_refinement_is_refused_stays_in_confirmation() -> 
             self.refinements += 1  # the first (the candidate) and the third on pass, the second is refused
             return None if self.refinements == 2 else super()._refine_found(guess)
 
-    localizer = OnceRefused(PointMap.merge(parts, 0.05), np.vstack(returns))
+    localizer = OnceRefused(*true_pose_map(mapping))
     rng = np.random.default_rng(2)
     found = []
     for k in range(20, 30):
